@@ -1,0 +1,6 @@
+//! LESV engine and service.
+//!
+//! Data flows one way: `scene_io -> fusion -> volume` when building a scene,
+//! `volume -> query` when answering, and `api` translates gRPC to and from `query`.
+
+pub mod volume;

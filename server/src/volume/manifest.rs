@@ -1,0 +1,100 @@
+//! `manifest.json`: what a volume holds and which shard files make it up.
+
+use std::path::Path;
+
+use serde::{Deserialize, Serialize};
+
+use super::error::{Result, VolumeError};
+use super::key::RootCube;
+
+pub const MANIFEST_FILE: &str = "manifest.json";
+pub const FORMAT_NAME: &str = "lesv-volume";
+pub const FORMAT_VERSION: u32 = 1;
+
+#[derive(Clone, Debug, Serialize, Deserialize, PartialEq)]
+pub struct Manifest {
+    /// Always `"lesv-volume"`.
+    pub format: String,
+    pub format_version: u32,
+    pub scene_id: String,
+    pub feature_dim: u32,
+    /// Which encoder the features are aligned with; text queries need the same one.
+    pub embedding_space: String,
+    /// Octree root cube: min corner (metres) and edge length.
+    pub origin: [f64; 3],
+    pub root_size: f64,
+    /// Shallowest and deepest level of any voxel.
+    pub min_level: u32,
+    pub max_level: u32,
+    pub voxel_count: u64,
+    pub shards: Vec<ShardEntry>,
+    /// How the volume was made (free-form, for people; never read back as settings).
+    #[serde(default)]
+    pub provenance: serde_json::Value,
+}
+
+#[derive(Clone, Debug, Serialize, Deserialize, PartialEq)]
+pub struct ShardEntry {
+    /// File name inside the volume directory.
+    pub file: String,
+    pub voxel_count: u64,
+    /// First and last voxel key (Morton order), as in the shard.
+    pub first_key: u64,
+    pub last_key: u64,
+    /// Axis-aligned bounds of the shard's voxels (min corner, max corner), metres.
+    pub bounds_min: [f32; 3],
+    pub bounds_max: [f32; 3],
+    /// File length in bytes.
+    pub bytes: u64,
+    /// CRC32 of the shard header, which itself holds a CRC32 per column.
+    pub header_crc32: u32,
+}
+
+impl Manifest {
+    pub fn root_cube(&self) -> RootCube {
+        RootCube { origin: self.origin.into(), root_size: self.root_size }
+    }
+
+    pub fn read(dir: &Path) -> Result<Manifest> {
+        let path = dir.join(MANIFEST_FILE);
+        let text = std::fs::read(&path).map_err(VolumeError::io(&path))?;
+        let manifest: Manifest = serde_json::from_slice(&text)
+            .map_err(|e| VolumeError::InvalidManifest { path: path.clone(), reason: e.to_string() })?;
+        manifest.check(&path)?;
+        Ok(manifest)
+    }
+
+    fn check(&self, path: &Path) -> Result<()> {
+        let invalid = |reason: String| Err(VolumeError::InvalidManifest { path: path.into(), reason });
+        if self.format != FORMAT_NAME {
+            return invalid(format!("format is {:?}, expected {FORMAT_NAME:?}", self.format));
+        }
+        if self.format_version != FORMAT_VERSION {
+            return invalid(format!(
+                "format version {} is not supported (this build reads version {FORMAT_VERSION}); re-fuse the scene",
+                self.format_version
+            ));
+        }
+        if self.feature_dim == 0 {
+            return invalid("feature_dim is 0".into());
+        }
+        if !(self.root_size.is_finite() && self.root_size > 0.0 && self.origin.iter().all(|v| v.is_finite())) {
+            return invalid("the root cube (origin, root_size) is not finite and positive".into());
+        }
+        let total: u64 = self.shards.iter().map(|s| s.voxel_count).sum();
+        if total != self.voxel_count {
+            return invalid(format!("voxel_count is {} but the shards hold {total}", self.voxel_count));
+        }
+        for pair in self.shards.windows(2) {
+            if pair[0].last_key >= pair[1].first_key {
+                return invalid(format!("shards {} and {} overlap or are out of Morton order", pair[0].file, pair[1].file));
+            }
+        }
+        for shard in &self.shards {
+            if shard.file.contains(['/', '\\']) || shard.file.starts_with('.') {
+                return invalid(format!("shard file name {:?} must be a plain name inside the volume directory", shard.file));
+            }
+        }
+        Ok(())
+    }
+}

@@ -1,0 +1,105 @@
+//! Opening a published volume: the manifest, then every shard memory-mapped and checked
+//! against it.
+
+use std::path::{Path, PathBuf};
+
+use super::error::{Result, VolumeError};
+use super::key::{RootCube, VoxelKey};
+use super::manifest::{MANIFEST_FILE, Manifest};
+use super::shard::Shard;
+
+#[derive(Debug)]
+pub struct Volume {
+    dir: PathBuf,
+    manifest: Manifest,
+    shards: Vec<Shard>,
+}
+
+impl Volume {
+    /// Opens and fully verifies a volume (every column checksum: one pass over the bytes).
+    pub fn open(dir: &Path) -> Result<Volume> {
+        Self::open_with(dir, true)
+    }
+
+    /// `verify_data = false` checks structure, sizes and header checksums only, for callers
+    /// that verified the same files moments ago.
+    pub fn open_with(dir: &Path, verify_data: bool) -> Result<Volume> {
+        let manifest = Manifest::read(dir)?;
+        let mut shards = Vec::with_capacity(manifest.shards.len());
+        for entry in &manifest.shards {
+            let path = dir.join(&entry.file);
+            let shard = Shard::open(&path, verify_data)?;
+            let mismatch = |what: String| Err(VolumeError::ManifestMismatch { path: path.clone(), what });
+            if shard.len() as u64 != entry.voxel_count {
+                return mismatch(format!("shard holds {} voxels, manifest says {}", shard.len(), entry.voxel_count));
+            }
+            if shard.feature_dim() as u32 != manifest.feature_dim {
+                return mismatch(format!("feature dimension {} vs manifest {}", shard.feature_dim(), manifest.feature_dim));
+            }
+            if shard.mapped_bytes() as u64 != entry.bytes {
+                return mismatch(format!("file is {} bytes, manifest says {}", shard.mapped_bytes(), entry.bytes));
+            }
+            if shard.header_crc() != entry.header_crc32 {
+                return mismatch(format!(
+                    "header checksum {:08x}, manifest says {:08x}",
+                    shard.header_crc(),
+                    entry.header_crc32
+                ));
+            }
+            let keys = shard.keys();
+            if let (Some(&first), Some(&last)) = (keys.first(), keys.last())
+                && (first != entry.first_key || last != entry.last_key)
+            {
+                return mismatch("first/last voxel key differ from the manifest's".into());
+            }
+            shards.push(shard);
+        }
+        Ok(Volume { dir: dir.into(), manifest, shards })
+    }
+
+    pub fn dir(&self) -> &Path {
+        &self.dir
+    }
+
+    pub fn manifest(&self) -> &Manifest {
+        &self.manifest
+    }
+
+    pub fn shards(&self) -> &[Shard] {
+        &self.shards
+    }
+
+    pub fn scene_id(&self) -> &str {
+        &self.manifest.scene_id
+    }
+
+    pub fn feature_dim(&self) -> usize {
+        self.manifest.feature_dim as usize
+    }
+
+    pub fn voxel_count(&self) -> usize {
+        self.manifest.voxel_count as usize
+    }
+
+    pub fn root_cube(&self) -> RootCube {
+        self.manifest.root_cube()
+    }
+
+    /// Bytes mapped (on disk, paged in on demand; not heap).
+    pub fn mapped_bytes(&self) -> u64 {
+        self.shards.iter().map(|s| s.mapped_bytes() as u64).sum::<u64>()
+    }
+
+    /// Every voxel in Morton order as `(shard index, index in shard, key)`.
+    pub fn voxels(&self) -> impl Iterator<Item = (usize, usize, VoxelKey)> + '_ {
+        self.shards.iter().enumerate().flat_map(|(s, shard)| {
+            shard.keys().iter().enumerate().map(move |(v, &k)| (s, v, VoxelKey::decode(k).expect("keys verified on open")))
+        })
+    }
+}
+
+/// True when `dir` looks like a volume (has a manifest); used to tell volumes from
+/// staging leftovers and stray files.
+pub fn is_volume_dir(dir: &Path) -> bool {
+    dir.join(MANIFEST_FILE).is_file()
+}

@@ -1,0 +1,369 @@
+//! The shard file: a fixed header, a column table, and 64-byte-aligned little-endian
+//! columns that are memory-mapped and read in place. See FORMAT.md for the byte layout.
+
+use std::fs::File;
+use std::io::{BufWriter, Write};
+use std::path::{Path, PathBuf};
+
+use half::f16;
+use memmap2::Mmap;
+
+use super::error::{Result, VolumeError};
+
+pub const SHARD_MAGIC: [u8; 8] = *b"LESVSHRD";
+pub const SHARD_VERSION: u32 = 1;
+pub const ALIGN: u64 = 64;
+const FIXED_HEADER_LEN: usize = 40;
+const COLUMN_ENTRY_LEN: usize = 32;
+
+/// The columns of a shard, in file order. The numeric ids are part of the format.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+#[repr(u32)]
+pub enum Column {
+    /// `u64` voxel keys, strictly increasing (Morton order).
+    Keys = 1,
+    /// `f32` geometry value per voxel (surface density today; TSDF later).
+    Geometry = 2,
+    /// `u8 x 4` RGBA colour per voxel.
+    Colour = 3,
+    /// `f16 x D` L2-normalised language feature per voxel.
+    Feature = 4,
+    /// `f32` sum of fusion weights per voxel.
+    Weight = 5,
+}
+
+pub const COLUMNS: [Column; 5] = [Column::Keys, Column::Geometry, Column::Colour, Column::Feature, Column::Weight];
+
+impl Column {
+    pub fn name(self) -> &'static str {
+        match self {
+            Column::Keys => "keys",
+            Column::Geometry => "geometry",
+            Column::Colour => "colour",
+            Column::Feature => "feature",
+            Column::Weight => "weight",
+        }
+    }
+
+    /// Bytes per voxel.
+    fn width(self, feature_dim: usize) -> u64 {
+        match self {
+            Column::Keys => 8,
+            Column::Geometry | Column::Weight | Column::Colour => 4,
+            Column::Feature => 2 * feature_dim as u64,
+        }
+    }
+}
+
+/// One shard's data, borrowed: what the writer takes.
+#[derive(Clone, Copy, Debug)]
+pub struct ShardColumns<'a> {
+    pub keys: &'a [u64],
+    pub geometry: &'a [f32],
+    pub colour: &'a [[u8; 4]],
+    pub feature: &'a [f16],
+    pub weight: &'a [f32],
+}
+
+impl ShardColumns<'_> {
+    pub fn len(&self) -> usize {
+        self.keys.len()
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.keys.is_empty()
+    }
+
+    fn bytes(&self, column: Column) -> &[u8] {
+        match column {
+            Column::Keys => bytemuck::cast_slice(self.keys),
+            Column::Geometry => bytemuck::cast_slice(self.geometry),
+            Column::Colour => bytemuck::cast_slice(self.colour),
+            Column::Feature => bytemuck::cast_slice(self.feature),
+            Column::Weight => bytemuck::cast_slice(self.weight),
+        }
+    }
+
+    pub(crate) fn validate(&self, feature_dim: usize) -> Result<()> {
+        let n = self.keys.len();
+        let lens = [self.geometry.len(), self.colour.len(), self.weight.len(), self.feature.len() / feature_dim.max(1)];
+        if lens.iter().any(|&l| l != n) || self.feature.len() != n * feature_dim {
+            return Err(VolumeError::InvalidInput(format!(
+                "shard columns disagree in length: {n} keys, {} geometry, {} colour, {} weight, {} feature values (D = {feature_dim})",
+                self.geometry.len(),
+                self.colour.len(),
+                self.weight.len(),
+                self.feature.len()
+            )));
+        }
+        if let Some(w) = self.keys.windows(2).position(|w| w[0] >= w[1]) {
+            return Err(VolumeError::InvalidInput(format!(
+                "voxel keys must be strictly increasing (Morton order): key {} is not below key {}",
+                w,
+                w + 1
+            )));
+        }
+        Ok(())
+    }
+}
+
+/// What the header says about one column.
+#[derive(Clone, Copy, Debug)]
+struct ColumnEntry {
+    id: u32,
+    offset: u64,
+    length: u64,
+    crc32: u32,
+}
+
+fn align_up(v: u64) -> u64 {
+    v.div_ceil(ALIGN) * ALIGN
+}
+
+fn header_len(columns: usize) -> u64 {
+    align_up((FIXED_HEADER_LEN + columns * COLUMN_ENTRY_LEN) as u64)
+}
+
+/// Writes one shard file; returns the header's CRC (recorded in the manifest).
+/// Little-endian only: this crate does not build for big-endian targets (see mod.rs).
+pub(crate) fn write_shard(path: &Path, columns: &ShardColumns, feature_dim: usize) -> Result<u32> {
+    let n = columns.len() as u64;
+    let mut entries = Vec::with_capacity(COLUMNS.len());
+    let mut offset = header_len(COLUMNS.len());
+    for column in COLUMNS {
+        let bytes = columns.bytes(column);
+        debug_assert_eq!(bytes.len() as u64, n * column.width(feature_dim));
+        entries.push(ColumnEntry { id: column as u32, offset, length: bytes.len() as u64, crc32: crc32fast::hash(bytes) });
+        offset = align_up(offset + bytes.len() as u64);
+    }
+    let header = encode_header(n, feature_dim as u32, &entries);
+    let header_crc = le_u32(&header, 32);
+
+    let file = File::create(path).map_err(VolumeError::io(path))?;
+    let mut out = BufWriter::with_capacity(1 << 20, file);
+    let mut written = header.len() as u64;
+    out.write_all(&header).map_err(VolumeError::io(path))?;
+    for (column, entry) in COLUMNS.iter().zip(&entries) {
+        let pad = entry.offset - written;
+        out.write_all(&[0u8; ALIGN as usize][..pad as usize]).map_err(VolumeError::io(path))?;
+        out.write_all(columns.bytes(*column)).map_err(VolumeError::io(path))?;
+        written = entry.offset + entry.length;
+    }
+    let pad = align_up(written) - written;
+    out.write_all(&[0u8; ALIGN as usize][..pad as usize]).map_err(VolumeError::io(path))?;
+    let file = out.into_inner().map_err(|e| VolumeError::Io { path: path.into(), source: e.into_error() })?;
+    file.sync_all().map_err(VolumeError::io(path))?;
+    Ok(header_crc)
+}
+
+/// Header bytes; the CRC field (bytes 32..36) covers the whole header with itself zeroed.
+fn encode_header(voxel_count: u64, feature_dim: u32, entries: &[ColumnEntry]) -> Vec<u8> {
+    let len = header_len(entries.len()) as usize;
+    let mut h = Vec::with_capacity(len);
+    h.extend_from_slice(&SHARD_MAGIC);
+    h.extend_from_slice(&SHARD_VERSION.to_le_bytes());
+    h.extend_from_slice(&(len as u32).to_le_bytes());
+    h.extend_from_slice(&voxel_count.to_le_bytes());
+    h.extend_from_slice(&feature_dim.to_le_bytes());
+    h.extend_from_slice(&(entries.len() as u32).to_le_bytes());
+    h.extend_from_slice(&0u32.to_le_bytes()); // header CRC, filled below
+    h.extend_from_slice(&0u32.to_le_bytes()); // reserved
+    for e in entries {
+        h.extend_from_slice(&e.id.to_le_bytes());
+        h.extend_from_slice(&0u32.to_le_bytes()); // reserved
+        h.extend_from_slice(&e.offset.to_le_bytes());
+        h.extend_from_slice(&e.length.to_le_bytes());
+        h.extend_from_slice(&e.crc32.to_le_bytes());
+        h.extend_from_slice(&0u32.to_le_bytes()); // reserved
+    }
+    h.resize(len, 0);
+    let crc = crc32fast::hash(&h);
+    h[32..36].copy_from_slice(&crc.to_le_bytes());
+    h
+}
+
+fn le_u32(b: &[u8], at: usize) -> u32 {
+    u32::from_le_bytes(b[at..at + 4].try_into().unwrap())
+}
+
+fn le_u64(b: &[u8], at: usize) -> u64 {
+    u64::from_le_bytes(b[at..at + 8].try_into().unwrap())
+}
+
+/// A memory-mapped shard whose header, lengths and checksums have been checked.
+/// Column accessors borrow straight from the mapping: nothing is copied to the heap.
+#[derive(Debug)]
+pub struct Shard {
+    path: PathBuf,
+    map: Mmap,
+    voxel_count: usize,
+    feature_dim: usize,
+    header_crc: u32,
+    ranges: [(usize, usize); COLUMNS.len()],
+}
+
+impl Shard {
+    /// Maps `path` and checks everything before trusting a byte: magic, version, header
+    /// CRC, column table, bounds, alignment, then (if `verify_data`) every column's CRC
+    /// and key order.
+    pub fn open(path: &Path, verify_data: bool) -> Result<Shard> {
+        let file = File::open(path).map_err(VolumeError::io(path))?;
+        let file_len = file.metadata().map_err(VolumeError::io(path))?.len();
+        let truncated = |what: &str, needed: u64| VolumeError::Truncated {
+            path: path.into(),
+            what: what.into(),
+            needed,
+            actual: file_len,
+        };
+        if file_len < FIXED_HEADER_LEN as u64 {
+            if file_len >= 8 {
+                let mut magic = [0u8; 8];
+                std::io::Read::read_exact(&mut &file, &mut magic).map_err(VolumeError::io(path))?;
+                if magic != SHARD_MAGIC {
+                    return Err(VolumeError::BadMagic { path: path.into() });
+                }
+            }
+            return Err(truncated("the shard header", FIXED_HEADER_LEN as u64));
+        }
+        // SAFETY: the volume is immutable once published (writers publish new directories,
+        // never rewrite shards in place), so the mapping does not change under us.
+        let map = unsafe { Mmap::map(&file) }.map_err(VolumeError::io(path))?;
+        let b = &map[..];
+        if b[..8] != SHARD_MAGIC {
+            return Err(VolumeError::BadMagic { path: path.into() });
+        }
+        let version = le_u32(b, 8);
+        if version != SHARD_VERSION {
+            return Err(VolumeError::UnsupportedVersion { path: path.into(), found: version, supported: SHARD_VERSION });
+        }
+        let header_len = le_u32(b, 12) as u64;
+        let voxel_count = le_u64(b, 16);
+        let feature_dim = le_u32(b, 24) as usize;
+        let column_count = le_u32(b, 28) as usize;
+        let malformed = |reason: String| VolumeError::MalformedShard { path: path.into(), reason };
+        if column_count > 64 || header_len != self::header_len(column_count) {
+            return Err(malformed(format!("header length {header_len} does not fit {column_count} columns")));
+        }
+        if file_len < header_len {
+            return Err(truncated("the column table", header_len));
+        }
+        let mut header = b[..header_len as usize].to_vec();
+        let stored_crc = le_u32(&header, 32);
+        header[32..36].fill(0);
+        let computed = crc32fast::hash(&header);
+        if stored_crc != computed {
+            return Err(VolumeError::ChecksumMismatch { path: path.into(), what: "header".into(), stored: stored_crc, computed });
+        }
+        if feature_dim == 0 || feature_dim > 65536 {
+            return Err(malformed(format!("feature dimension {feature_dim} is out of range 1..=65536")));
+        }
+        let mut ranges = [(0usize, 0usize); COLUMNS.len()];
+        for (slot, column) in COLUMNS.iter().enumerate() {
+            let at = FIXED_HEADER_LEN + slot * COLUMN_ENTRY_LEN;
+            let entry = ColumnEntry {
+                id: le_u32(b, at),
+                offset: le_u64(b, at + 8),
+                length: le_u64(b, at + 16),
+                crc32: le_u32(b, at + 24),
+            };
+            if slot >= column_count || entry.id != *column as u32 {
+                return Err(malformed(format!("column {} ({}) is missing from the column table", *column as u32, column.name())));
+            }
+            let expected_len = voxel_count.checked_mul(column.width(feature_dim));
+            if expected_len != Some(entry.length) {
+                return Err(malformed(format!(
+                    "column {} holds {} bytes, but {voxel_count} voxels need {:?}",
+                    column.name(),
+                    entry.length,
+                    expected_len
+                )));
+            }
+            if entry.offset % ALIGN != 0 || entry.offset < header_len {
+                return Err(malformed(format!("column {} starts at offset {}, not 64-byte aligned after the header", column.name(), entry.offset)));
+            }
+            let end = entry.offset.checked_add(entry.length).ok_or_else(|| malformed("column end overflows".into()))?;
+            if end > file_len {
+                return Err(truncated(&format!("column {}", column.name()), end));
+            }
+            let range = (entry.offset as usize, end as usize);
+            if verify_data {
+                let computed = crc32fast::hash(&b[range.0..range.1]);
+                if computed != entry.crc32 {
+                    return Err(VolumeError::ChecksumMismatch {
+                        path: path.into(),
+                        what: format!("column {}", column.name()),
+                        stored: entry.crc32,
+                        computed,
+                    });
+                }
+            }
+            ranges[slot] = range;
+        }
+        let shard = Shard { path: path.into(), voxel_count: voxel_count as usize, feature_dim, header_crc: stored_crc, ranges, map };
+        if verify_data {
+            if let Some(at) = shard.keys().windows(2).position(|w| w[0] >= w[1]) {
+                return Err(malformed(format!("voxel keys are not strictly increasing at voxel {at}")));
+            }
+            if let Some(at) = shard.keys().iter().position(|&k| super::VoxelKey::decode(k).is_none()) {
+                return Err(malformed(format!("voxel {at} has an invalid key {:#x}", shard.keys()[at])));
+            }
+        }
+        Ok(shard)
+    }
+
+    pub fn path(&self) -> &Path {
+        &self.path
+    }
+
+    pub fn len(&self) -> usize {
+        self.voxel_count
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.voxel_count == 0
+    }
+
+    pub fn feature_dim(&self) -> usize {
+        self.feature_dim
+    }
+
+    pub fn header_crc(&self) -> u32 {
+        self.header_crc
+    }
+
+    pub fn mapped_bytes(&self) -> usize {
+        self.map.len()
+    }
+
+    fn column(&self, column: Column) -> &[u8] {
+        let (start, end) = self.ranges[COLUMNS.iter().position(|c| *c == column).unwrap()];
+        &self.map[start..end]
+    }
+
+    // The casts cannot fail: the map is page-aligned, every column offset is 64-aligned
+    // and every length a multiple of the element size (all checked in `open`).
+    pub fn keys(&self) -> &[u64] {
+        bytemuck::cast_slice(self.column(Column::Keys))
+    }
+
+    pub fn geometry(&self) -> &[f32] {
+        bytemuck::cast_slice(self.column(Column::Geometry))
+    }
+
+    pub fn colour(&self) -> &[[u8; 4]] {
+        bytemuck::cast_slice(self.column(Column::Colour))
+    }
+
+    /// All features, voxel-major: voxel `v` is `[v * D .. (v + 1) * D]`.
+    pub fn features(&self) -> &[f16] {
+        bytemuck::cast_slice(self.column(Column::Feature))
+    }
+
+    pub fn feature(&self, voxel: usize) -> &[f16] {
+        &self.features()[voxel * self.feature_dim..(voxel + 1) * self.feature_dim]
+    }
+
+    pub fn weight(&self) -> &[f32] {
+        bytemuck::cast_slice(self.column(Column::Weight))
+    }
+}

@@ -1,0 +1,238 @@
+//! Store tests: round trips and every corruption case, each a typed error naming the file.
+
+use std::fs;
+use std::path::{Path, PathBuf};
+
+use half::f16;
+
+use super::*;
+
+fn write_small(root: &Path, id: &str, dim: usize) -> Manifest {
+    write_random_volume(root, id, 5_000, dim, 2_000, 7).unwrap()
+}
+
+fn shard_path(root: &Path, id: &str, n: usize) -> PathBuf {
+    root.join(id).join(format!("shard-{n:05}.lsv"))
+}
+
+fn flip_byte(path: &Path, at: u64) {
+    let mut bytes = fs::read(path).unwrap();
+    bytes[at as usize] ^= 0x5a;
+    fs::write(path, bytes).unwrap();
+}
+
+#[test]
+fn round_trip_of_a_million_voxels() {
+    let dir = tempfile::tempdir().unwrap();
+    let dim = 64;
+    let manifest = write_random_volume(dir.path(), "big", 1_000_000, dim, 262_144, 42).unwrap();
+    assert_eq!(manifest.voxel_count, 1_000_000);
+    assert_eq!(manifest.shards.len(), 4);
+    let volume = Volume::open(&dir.path().join("big")).unwrap();
+    assert_eq!(volume.voxel_count(), 1_000_000);
+    assert_eq!(volume.feature_dim(), dim);
+
+    // Regenerate the same stream and compare every column, voxel by voxel.
+    let again = tempfile::tempdir().unwrap();
+    write_random_volume(again.path(), "big", 1_000_000, dim, 1_000_000, 42).unwrap();
+    let reference = Volume::open(&again.path().join("big")).unwrap();
+    let ref_shard = &reference.shards()[0];
+    let mut offset = 0;
+    for shard in volume.shards() {
+        let n = shard.len();
+        assert_eq!(shard.keys(), &ref_shard.keys()[offset..offset + n]);
+        assert_eq!(shard.geometry(), &ref_shard.geometry()[offset..offset + n]);
+        assert_eq!(shard.colour(), &ref_shard.colour()[offset..offset + n]);
+        assert_eq!(shard.weight(), &ref_shard.weight()[offset..offset + n]);
+        assert_eq!(shard.features(), &ref_shard.features()[offset * dim..(offset + n) * dim]);
+        offset += n;
+    }
+    // Features were stored normalised.
+    let f = volume.shards()[2].feature(1234);
+    let norm: f32 = f.iter().map(|v| v.to_f32().powi(2)).sum::<f32>().sqrt();
+    assert!((norm - 1.0).abs() < 5e-3, "norm {norm}");
+    // Keys decode, in Morton order, across shards.
+    let keys: Vec<u64> = volume.voxels().map(|(_, _, k)| k.encode()).collect();
+    assert!(keys.windows(2).all(|w| w[0] < w[1]));
+}
+
+#[test]
+fn columns_are_read_in_place_from_the_mapping() {
+    let dir = tempfile::tempdir().unwrap();
+    write_small(dir.path(), "s", 16);
+    let volume = Volume::open(&dir.path().join("s")).unwrap();
+    let shard = &volume.shards()[0];
+    for ptr in [shard.keys().as_ptr() as usize, shard.features().as_ptr() as usize, shard.weight().as_ptr() as usize] {
+        assert_eq!(ptr % ALIGN as usize, 0, "column is 64-byte aligned in memory");
+    }
+    // The feature slice lies inside the mapping: its address is within mapped_bytes of the keys'.
+    let base = shard.keys().as_ptr() as usize;
+    let feat = shard.features().as_ptr() as usize;
+    assert!(feat > base && feat < base + shard.mapped_bytes());
+}
+
+#[test]
+fn bad_magic_is_a_typed_error_naming_the_file() {
+    let dir = tempfile::tempdir().unwrap();
+    write_small(dir.path(), "s", 8);
+    let path = shard_path(dir.path(), "s", 1);
+    flip_byte(&path, 0);
+    let err = Volume::open(&dir.path().join("s")).unwrap_err();
+    assert!(matches!(err, VolumeError::BadMagic { .. }), "{err}");
+    assert!(err.to_string().contains("shard-00001.lsv"), "{err}");
+    assert!(err.is_corruption());
+}
+
+#[test]
+fn truncated_shard_is_reported_with_sizes() {
+    let dir = tempfile::tempdir().unwrap();
+    write_small(dir.path(), "s", 8);
+    let path = shard_path(dir.path(), "s", 0);
+    let len = fs::metadata(&path).unwrap().len();
+    fs::OpenOptions::new().write(true).open(&path).unwrap().set_len(len - 1000).unwrap();
+    let err = Volume::open(&dir.path().join("s")).unwrap_err();
+    assert!(matches!(err, VolumeError::Truncated { .. }), "{err}");
+    assert!(err.to_string().contains("shard-00000.lsv") && err.to_string().contains("truncated"), "{err}");
+    // Cut into the header itself too.
+    fs::OpenOptions::new().write(true).open(&path).unwrap().set_len(20).unwrap();
+    assert!(matches!(Volume::open(&dir.path().join("s")).unwrap_err(), VolumeError::Truncated { .. }));
+}
+
+#[test]
+fn flipped_feature_byte_is_a_checksum_mismatch_naming_the_column() {
+    let dir = tempfile::tempdir().unwrap();
+    write_small(dir.path(), "s", 8);
+    let path = shard_path(dir.path(), "s", 2);
+    let len = fs::metadata(&path).unwrap().len();
+    // The feature column is the second largest; the weight column sits after it, so a byte
+    // at 70% of the file lands in the features.
+    flip_byte(&path, len * 7 / 10);
+    let err = Volume::open(&dir.path().join("s")).unwrap_err();
+    match &err {
+        VolumeError::ChecksumMismatch { what, .. } => assert_eq!(what, "column feature"),
+        other => panic!("expected checksum mismatch, got {other}"),
+    }
+    assert!(err.to_string().contains("shard-00002.lsv"));
+}
+
+#[test]
+fn flipped_header_byte_is_a_header_checksum_mismatch() {
+    let dir = tempfile::tempdir().unwrap();
+    write_small(dir.path(), "s", 8);
+    let path = shard_path(dir.path(), "s", 0);
+    flip_byte(&path, 16); // voxel count
+    let err = Volume::open(&dir.path().join("s")).unwrap_err();
+    assert!(matches!(&err, VolumeError::ChecksumMismatch { what, .. } if what == "header"), "{err}");
+}
+
+#[test]
+fn shard_from_another_write_disagrees_with_the_manifest() {
+    let dir = tempfile::tempdir().unwrap();
+    write_small(dir.path(), "a", 8);
+    write_random_volume(dir.path(), "b", 5_000, 8, 2_000, 99).unwrap();
+    fs::copy(shard_path(dir.path(), "b", 0), shard_path(dir.path(), "a", 0)).unwrap();
+    let err = Volume::open(&dir.path().join("a")).unwrap_err();
+    assert!(matches!(err, VolumeError::ManifestMismatch { .. }), "{err}");
+    assert!(err.to_string().contains("shard-00000.lsv"), "{err}");
+}
+
+#[test]
+fn manifest_that_lies_about_counts_is_rejected() {
+    let dir = tempfile::tempdir().unwrap();
+    write_small(dir.path(), "s", 8);
+    let path = dir.path().join("s").join(MANIFEST_FILE);
+    let mut manifest: serde_json::Value = serde_json::from_slice(&fs::read(&path).unwrap()).unwrap();
+    manifest["shards"][0]["voxel_count"] = 1999.into();
+    manifest["voxel_count"] = 4999.into();
+    fs::write(&path, serde_json::to_vec(&manifest).unwrap()).unwrap();
+    let err = Volume::open(&dir.path().join("s")).unwrap_err();
+    assert!(matches!(err, VolumeError::ManifestMismatch { .. }), "{err}");
+
+    fs::write(&path, b"{ not json").unwrap();
+    let err = Volume::open(&dir.path().join("s")).unwrap_err();
+    assert!(matches!(err, VolumeError::InvalidManifest { .. }), "{err}");
+    assert!(err.to_string().contains("manifest.json"));
+}
+
+#[test]
+fn missing_shard_is_an_io_error_naming_it() {
+    let dir = tempfile::tempdir().unwrap();
+    write_small(dir.path(), "s", 8);
+    fs::remove_file(shard_path(dir.path(), "s", 1)).unwrap();
+    let err = Volume::open(&dir.path().join("s")).unwrap_err();
+    assert!(matches!(err, VolumeError::Io { .. }) && err.to_string().contains("shard-00001.lsv"), "{err}");
+}
+
+#[test]
+fn writer_rejects_unsorted_keys_and_ragged_columns_and_leaves_nothing() {
+    let dir = tempfile::tempdir().unwrap();
+    let spec = VolumeSpec {
+        scene_id: "w".into(),
+        feature_dim: 2,
+        embedding_space: "x".into(),
+        root: RootCube { origin: glam::DVec3::ZERO, root_size: 1.0 },
+        provenance: serde_json::Value::Null,
+    };
+    let key = |i| VoxelKey::new(3, i, 0, 0).unwrap().encode();
+    let feature = [f16::ONE; 4];
+    {
+        let mut writer = VolumeWriter::create(dir.path(), spec.clone(), false).unwrap();
+        let unsorted = ShardColumns { keys: &[key(2), key(1)], geometry: &[0.0; 2], colour: &[[0; 4]; 2], feature: &feature, weight: &[1.0; 2] };
+        assert!(matches!(writer.write_shard(&unsorted), Err(VolumeError::InvalidInput(_))));
+        let ragged = ShardColumns { keys: &[key(1), key(2)], geometry: &[0.0; 1], colour: &[[0; 4]; 2], feature: &feature, weight: &[1.0; 2] };
+        assert!(matches!(writer.write_shard(&ragged), Err(VolumeError::InvalidInput(_))));
+    }
+    // The dropped writer removed its staging directory and published nothing.
+    assert_eq!(fs::read_dir(dir.path()).unwrap().count(), 0);
+    assert!(matches!(
+        VolumeWriter::create(dir.path(), VolumeSpec { scene_id: "../evil".into(), ..spec }, false),
+        Err(VolumeError::InvalidInput(_))
+    ));
+}
+
+#[test]
+fn replacing_a_volume_swaps_it_whole_and_refuses_without_replace() {
+    let dir = tempfile::tempdir().unwrap();
+    write_random_volume(dir.path(), "s", 3_000, 8, 1_000, 1).unwrap();
+    write_random_volume(dir.path(), "s", 1_500, 4, 1_000, 2).unwrap();
+    let volume = Volume::open(&dir.path().join("s")).unwrap();
+    assert_eq!((volume.voxel_count(), volume.feature_dim(), volume.shards().len()), (1_500, 4, 2));
+    let names: Vec<_> = fs::read_dir(dir.path()).unwrap().map(|e| e.unwrap().file_name()).collect();
+    assert_eq!(names, vec![std::ffi::OsString::from("s")], "no staging leftovers");
+    let spec = VolumeSpec {
+        scene_id: "s".into(),
+        feature_dim: 4,
+        embedding_space: "x".into(),
+        root: RootCube { origin: glam::DVec3::ZERO, root_size: 1.0 },
+        provenance: serde_json::Value::Null,
+    };
+    assert!(matches!(VolumeWriter::create(dir.path(), spec, false), Err(VolumeError::AlreadyExists { .. })));
+}
+
+#[test]
+fn pack_and_unpack_round_trip_and_reject_corrupt_archives() {
+    let dir = tempfile::tempdir().unwrap();
+    write_small(dir.path(), "s", 16);
+    let archive = dir.path().join(format!("s{PACKED_EXTENSION}"));
+    let packed = pack(&dir.path().join("s"), &archive, 3).unwrap();
+    assert!(packed > 0);
+    let dest = tempfile::tempdir().unwrap();
+    let out = unpack(&archive, dest.path(), false).unwrap();
+    assert_eq!(out, dest.path().join("s"));
+    let (a, b) = (Volume::open(&dir.path().join("s")).unwrap(), Volume::open(&out).unwrap());
+    assert_eq!(a.manifest(), b.manifest());
+    for (x, y) in a.shards().iter().zip(b.shards()) {
+        assert_eq!(x.features(), y.features());
+    }
+    // Unpacking again without replace refuses and leaves the existing copy alone.
+    assert!(matches!(unpack(&archive, dest.path(), false), Err(VolumeError::AlreadyExists { .. })));
+    // A damaged archive never publishes.
+    let mut bytes = fs::read(&archive).unwrap();
+    let mid = bytes.len() / 2;
+    bytes.truncate(mid);
+    let broken = dir.path().join("broken.lesv.tar.zst");
+    fs::write(&broken, bytes).unwrap();
+    let dest2 = tempfile::tempdir().unwrap();
+    assert!(unpack(&broken, dest2.path(), false).is_err());
+    assert_eq!(fs::read_dir(dest2.path()).unwrap().count(), 0, "nothing published, no staging left");
+}

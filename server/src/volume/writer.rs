@@ -1,0 +1,193 @@
+//! Streaming volume writer: shards go to disk as they come (memory is bounded by one
+//! shard), and the finished volume appears atomically under its final name.
+
+use std::fs::{self, File};
+use std::path::{Path, PathBuf};
+
+use glam::DVec3;
+
+use super::error::{Result, VolumeError};
+use super::key::{RootCube, VoxelKey};
+use super::manifest::{FORMAT_NAME, FORMAT_VERSION, MANIFEST_FILE, Manifest, ShardEntry};
+use super::shard::{ShardColumns, write_shard};
+
+/// What a volume is, fixed before the first shard is written.
+#[derive(Clone, Debug)]
+pub struct VolumeSpec {
+    pub scene_id: String,
+    pub feature_dim: usize,
+    pub embedding_space: String,
+    pub root: RootCube,
+    pub provenance: serde_json::Value,
+}
+
+pub struct VolumeWriter {
+    spec: VolumeSpec,
+    staging: PathBuf,
+    target: PathBuf,
+    replace: bool,
+    shards: Vec<ShardEntry>,
+    levels: Option<(u32, u32)>,
+    finished: bool,
+}
+
+/// Scene ids become directory names: keep them to a safe alphabet.
+pub fn validate_scene_id(scene_id: &str) -> Result<()> {
+    let ok = !scene_id.is_empty()
+        && scene_id.len() <= 128
+        && !scene_id.starts_with('.')
+        && scene_id.chars().all(|c| c.is_ascii_alphanumeric() || "-_.".contains(c));
+    if ok {
+        Ok(())
+    } else {
+        Err(VolumeError::InvalidInput(format!(
+            "scene id {scene_id:?} must be 1-128 characters of letters, digits, '-', '_' or '.', not starting with '.'"
+        )))
+    }
+}
+
+impl VolumeWriter {
+    /// Starts a volume that will be published as `scenes_root/<scene_id>`. Work happens in
+    /// a hidden staging directory beside it (same file system, so the final rename is
+    /// atomic); a writer dropped before [`finish`](Self::finish) leaves nothing behind.
+    pub fn create(scenes_root: &Path, spec: VolumeSpec, replace: bool) -> Result<VolumeWriter> {
+        validate_scene_id(&spec.scene_id)?;
+        if spec.feature_dim == 0 {
+            return Err(VolumeError::InvalidInput("feature dimension must be at least 1".into()));
+        }
+        fs::create_dir_all(scenes_root).map_err(VolumeError::io(scenes_root))?;
+        let target = scenes_root.join(&spec.scene_id);
+        if target.exists() && !replace {
+            return Err(VolumeError::AlreadyExists { path: target });
+        }
+        let nonce = std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).unwrap_or_default().as_nanos();
+        let staging = scenes_root.join(format!(".staging-{}-{}-{nonce}", spec.scene_id, std::process::id()));
+        fs::create_dir(&staging).map_err(VolumeError::io(&staging))?;
+        Ok(VolumeWriter { spec, staging, target, replace, shards: Vec::new(), levels: None, finished: false })
+    }
+
+    pub fn spec(&self) -> &VolumeSpec {
+        &self.spec
+    }
+
+    /// Writes one shard. Shards must come in Morton order, each after the last.
+    pub fn write_shard(&mut self, columns: &ShardColumns) -> Result<()> {
+        if columns.is_empty() {
+            return Ok(());
+        }
+        columns.validate(self.spec.feature_dim)?;
+        if let Some(prev) = self.shards.last()
+            && columns.keys[0] <= prev.last_key
+        {
+            return Err(VolumeError::InvalidInput("shards must be written in Morton order, each after the last".into()));
+        }
+        let (mut lo, mut hi) = (DVec3::splat(f64::INFINITY), DVec3::splat(f64::NEG_INFINITY));
+        let (mut min_level, mut max_level) = self.levels.unwrap_or((u32::MAX, 0));
+        for &raw in columns.keys {
+            let key = VoxelKey::decode(raw)
+                .ok_or_else(|| VolumeError::InvalidInput(format!("{raw:#x} is not a valid voxel key")))?;
+            let half = self.spec.root.voxel_size(key.level) * 0.5;
+            let centre = self.spec.root.centre(key);
+            lo = lo.min(centre - half);
+            hi = hi.max(centre + half);
+            min_level = min_level.min(key.level);
+            max_level = max_level.max(key.level);
+        }
+        self.levels = Some((min_level, max_level));
+        let file = format!("shard-{:05}.lsv", self.shards.len());
+        let path = self.staging.join(&file);
+        let header_crc32 = write_shard(&path, columns, self.spec.feature_dim)?;
+        let bytes = fs::metadata(&path).map_err(VolumeError::io(&path))?.len();
+        self.shards.push(ShardEntry {
+            file,
+            voxel_count: columns.len() as u64,
+            first_key: columns.keys[0],
+            last_key: *columns.keys.last().unwrap(),
+            bounds_min: lo.as_vec3().to_array(),
+            bounds_max: hi.as_vec3().to_array(),
+            bytes,
+            header_crc32,
+        });
+        Ok(())
+    }
+
+    /// Writes the manifest, syncs everything, and moves the volume into place in one
+    /// rename (an existing volume of the same id is swapped out atomically when replacing).
+    pub fn finish(mut self) -> Result<Manifest> {
+        let (min_level, max_level) = self.levels.unwrap_or((0, 0));
+        let manifest = Manifest {
+            format: FORMAT_NAME.into(),
+            format_version: FORMAT_VERSION,
+            scene_id: self.spec.scene_id.clone(),
+            feature_dim: self.spec.feature_dim as u32,
+            embedding_space: self.spec.embedding_space.clone(),
+            origin: self.spec.root.origin.to_array(),
+            root_size: self.spec.root.root_size,
+            min_level,
+            max_level,
+            voxel_count: self.shards.iter().map(|s| s.voxel_count).sum(),
+            shards: std::mem::take(&mut self.shards),
+            provenance: self.spec.provenance.clone(),
+        };
+        let path = self.staging.join(MANIFEST_FILE);
+        let json = serde_json::to_vec_pretty(&manifest).expect("manifest serialises");
+        fs::write(&path, json).map_err(VolumeError::io(&path))?;
+        File::open(&path).and_then(|f| f.sync_all()).map_err(VolumeError::io(&path))?;
+        sync_dir(&self.staging)?;
+        publish(&self.staging, &self.target, self.replace)?;
+        self.finished = true;
+        Ok(manifest)
+    }
+}
+
+impl Drop for VolumeWriter {
+    fn drop(&mut self) {
+        if !self.finished {
+            let _ = fs::remove_dir_all(&self.staging);
+        }
+    }
+}
+
+pub(crate) fn sync_dir(dir: &Path) -> Result<()> {
+    File::open(dir).and_then(|f| f.sync_all()).map_err(VolumeError::io(dir))
+}
+
+/// Moves a complete, synced `staging` directory to `target` so that readers see either
+/// the old volume or the new one, never a mix. Replacing uses `renameat2(RENAME_EXCHANGE)`,
+/// which std does not expose, to swap the two directories in one step.
+pub(crate) fn publish(staging: &Path, target: &Path, replace: bool) -> Result<()> {
+    let parent = target.parent().unwrap_or(Path::new("."));
+    if target.exists() {
+        if !replace {
+            return Err(VolumeError::AlreadyExists { path: target.into() });
+        }
+        exchange(staging, target)?;
+        sync_dir(parent)?;
+        // `staging` now holds the old volume.
+        fs::remove_dir_all(staging).map_err(VolumeError::io(staging))?;
+    } else {
+        fs::rename(staging, target).map_err(VolumeError::io(target))?;
+        sync_dir(parent)?;
+    }
+    Ok(())
+}
+
+#[cfg(target_os = "linux")]
+fn exchange(a: &Path, b: &Path) -> Result<()> {
+    use std::ffi::CString;
+    use std::os::unix::ffi::OsStrExt;
+    let ca = CString::new(a.as_os_str().as_bytes()).map_err(|e| VolumeError::InvalidInput(e.to_string()))?;
+    let cb = CString::new(b.as_os_str().as_bytes()).map_err(|e| VolumeError::InvalidInput(e.to_string()))?;
+    // SAFETY: both are valid NUL-terminated paths; renameat2 only reads them.
+    let rc = unsafe { libc::renameat2(libc::AT_FDCWD, ca.as_ptr(), libc::AT_FDCWD, cb.as_ptr(), libc::RENAME_EXCHANGE) };
+    if rc == 0 { Ok(()) } else { Err(VolumeError::Io { path: b.into(), source: std::io::Error::last_os_error() }) }
+}
+
+#[cfg(not(target_os = "linux"))]
+fn exchange(a: &Path, b: &Path) -> Result<()> {
+    // Not atomic: a reader may briefly find no volume. Linux is the supported platform.
+    let old = b.with_extension("old");
+    fs::rename(b, &old).map_err(VolumeError::io(b))?;
+    fs::rename(a, b).map_err(VolumeError::io(b))?;
+    fs::rename(&old, a).map_err(VolumeError::io(a))
+}
