@@ -1,0 +1,67 @@
+//! `.npy` arrays in and out, through `npyz`: float arrays of any of f16/f32/f64 read as
+//! f32 (features, depth, points, embeddings), and f32/i32 arrays written.
+
+use std::fs::File;
+use std::io::{BufReader, BufWriter};
+use std::path::Path;
+
+use half::f16;
+use npyz::WriterBuilder;
+
+use super::SceneError;
+
+/// A float array read from `.npy`, converted to f32, in C (row-major) order.
+#[derive(Clone, Debug)]
+pub struct NpyArray {
+    pub shape: Vec<usize>,
+    pub data: Vec<f32>,
+    /// The file's element type as numpy writes it (`<f2`, `<f4`, `<f8`).
+    pub dtype: String,
+}
+
+pub fn read_f32(path: &Path) -> Result<NpyArray, SceneError> {
+    let bad = |reason: String| SceneError::BadFile { path: path.into(), reason };
+    let file = File::open(path).map_err(|e| SceneError::io(path, e))?;
+    let npy = npyz::NpyFile::new(BufReader::new(file)).map_err(|e| bad(format!("not a readable .npy file: {e}")))?;
+    if npy.order() == npyz::Order::Fortran {
+        return Err(bad("Fortran-ordered arrays are not supported; save with np.ascontiguousarray".into()));
+    }
+    let shape: Vec<usize> = npy.shape().iter().map(|&d| d as usize).collect();
+    let dtype = match npy.dtype() {
+        npyz::DType::Plain(ts) => ts.to_string(),
+        other => return Err(bad(format!("expected a plain float array, found dtype {other:?}"))),
+    };
+    let read_err = |e: std::io::Error| bad(format!("array data unreadable ({dtype}): {e}"));
+    let data: Vec<f32> = match dtype.trim_start_matches(['<', '>', '|', '=']) {
+        "f2" => npy.into_vec::<f16>().map_err(read_err)?.into_iter().map(f16::to_f32).collect(),
+        "f4" => npy.into_vec::<f32>().map_err(read_err)?,
+        "f8" => npy.into_vec::<f64>().map_err(read_err)?.into_iter().map(|v| v as f32).collect(),
+        _ => return Err(bad(format!("dtype {dtype} is not a float type (float16, float32 or float64 expected)"))),
+    };
+    let expected: usize = shape.iter().product();
+    if data.len() != expected {
+        return Err(bad(format!("holds {} values, its shape {shape:?} needs {expected}", data.len())));
+    }
+    Ok(NpyArray { shape, data, dtype })
+}
+
+fn write<T: npyz::Serialize + npyz::AutoSerialize + Copy>(path: &Path, shape: &[usize], data: &[T]) -> Result<(), SceneError> {
+    let io = |e: std::io::Error| SceneError::io(path, e);
+    let file = File::create(path).map_err(io)?;
+    let shape: Vec<u64> = shape.iter().map(|&d| d as u64).collect();
+    let mut writer = npyz::WriteOptions::new().default_dtype().shape(&shape).writer(BufWriter::new(file)).begin_nd().map_err(io)?;
+    writer.extend(data.iter().copied()).map_err(io)?;
+    writer.finish().map_err(io)
+}
+
+pub fn write_f32(path: &Path, shape: &[usize], data: &[f32]) -> Result<(), SceneError> {
+    write(path, shape, data)
+}
+
+pub fn write_f16(path: &Path, shape: &[usize], data: &[f16]) -> Result<(), SceneError> {
+    write(path, shape, data)
+}
+
+pub fn write_i32(path: &Path, shape: &[usize], data: &[i32]) -> Result<(), SceneError> {
+    write(path, shape, data)
+}
