@@ -4,4 +4,5 @@
 //! `volume -> query` when answering, and `api` translates gRPC to and from `query`.
 
 pub mod scene_io;
+pub mod synthetic;
 pub mod volume;
