@@ -1,0 +1,334 @@
+//! Volume fusion: scene frames in, a fused voxel feature volume out.
+//!
+//! Implements DESIGN.md method step 4 with `w_conf = 1` (confidence from the multi-level
+//! TSDF comes with the geometry stage): voxels are allocated from back-projected depth at
+//! one octree level, then for every voxel `i` and view `k` in which its centre projects
+//! inside the image onto valid depth, `w = exp(-(z_ik - D_k(pi_k(x_i)))^2 / (2 beta^2))`,
+//! `F_i = sum w f / (sum w + eps)` with `f` the bilinear feature sample, then L2-normalised.
+//! Voxels are independent, so fusion runs in spatial batches (one shard of Morton-ordered
+//! voxels at a time, all frames streamed past it): memory is bounded by the batch.
+//!
+//! Depends on `scene_io` (input) and `volume` (output).
+
+mod frames;
+
+use std::collections::HashMap;
+use std::path::Path;
+use std::time::Instant;
+
+use glam::DVec3;
+use half::f16;
+use rayon::prelude::*;
+use serde::Serialize;
+
+use crate::scene_io::{Scene, SceneError};
+use crate::volume::{RootCube, ShardColumns, VolumeError, VolumeSpec, VolumeWriter, VoxelKey};
+use frames::FrameStore;
+
+#[derive(Clone, Debug)]
+pub struct FusionOptions {
+    /// Voxel edge in metres; `None` picks twice the median pixel footprint `z / f`.
+    pub voxel_size: Option<f64>,
+    /// Depth tolerance of the fusion weight, metres; `None` uses the voxel size.
+    pub beta: Option<f64>,
+    /// Ablation switch: `false` replaces the depth weight by 1 (every view that sees the
+    /// voxel's direction counts, occluded or not). Only for experiments and tests.
+    pub depth_weight: bool,
+    /// Voxels per spatial batch, which is also one shard.
+    pub batch_voxels: usize,
+    /// Decoded frames kept in memory across batches, in bytes; frames beyond it are
+    /// re-read from disk for every batch.
+    pub frame_cache_bytes: usize,
+    /// Embedding space recorded in the manifest; `None` takes the scene's, else "unknown".
+    pub embedding_space: Option<String>,
+    /// Replace an existing volume of the same id.
+    pub replace: bool,
+}
+
+impl Default for FusionOptions {
+    fn default() -> Self {
+        FusionOptions {
+            voxel_size: None,
+            beta: None,
+            depth_weight: true,
+            batch_voxels: 1 << 18,
+            frame_cache_bytes: 2 << 30,
+            embedding_space: None,
+            replace: false,
+        }
+    }
+}
+
+#[derive(Debug, thiserror::Error)]
+pub enum FusionError {
+    #[error(transparent)]
+    Scene(#[from] SceneError),
+    #[error(transparent)]
+    Volume(#[from] VolumeError),
+    #[error("{0}")]
+    Invalid(String),
+}
+
+/// Where fusion is, for progress displays.
+#[derive(Clone, Debug)]
+pub struct Progress {
+    pub stage: &'static str,
+    pub done: u64,
+    pub total: u64,
+}
+
+#[derive(Clone, Debug, Serialize)]
+pub struct FusionReport {
+    pub scene_id: String,
+    pub frames: usize,
+    pub feature_dim: usize,
+    pub voxel_size: f64,
+    pub beta: f64,
+    pub level: u32,
+    pub voxel_count: u64,
+    /// Voxels dropped because no view gave them weight.
+    pub unobserved_voxels: u64,
+    pub shard_count: usize,
+    pub seconds: f64,
+}
+
+/// Fuses `scene` into `scenes_root/<scene_id>`.
+pub fn fuse(
+    scene: &Scene,
+    scenes_root: &Path,
+    scene_id: &str,
+    options: &FusionOptions,
+    progress: &(dyn Fn(Progress) + Sync),
+) -> Result<FusionReport, FusionError> {
+    let started = Instant::now();
+    crate::volume::validate_scene_id(scene_id)?;
+    let frame_count = scene.frames.len();
+    let mut store = FrameStore::new(scene, options.frame_cache_bytes);
+
+    // Pass 1: bounds of the back-projected depth, the pixel footprint, and D.
+    let (mut lo, mut hi) = (DVec3::splat(f64::INFINITY), DVec3::splat(f64::NEG_INFINITY));
+    let mut footprints = Vec::with_capacity(frame_count);
+    for (k, frame) in scene.frames.iter().enumerate() {
+        progress(Progress { stage: "reading frames", done: k as u64, total: frame_count as u64 });
+        let data = store.get(k)?;
+        let mut depths: Vec<f32> = Vec::new();
+        for_each_depth_point(frame, &data.depth, |p, z| {
+            lo = lo.min(p);
+            hi = hi.max(p);
+            depths.push(z);
+        });
+        if !depths.is_empty() {
+            let mid = depths.len() / 2;
+            let median = *depths.select_nth_unstable_by(mid, f32::total_cmp).1 as f64;
+            footprints.push(median / frame.intrinsics.fx.max(frame.intrinsics.fy));
+        }
+    }
+    let dim = store.feature_dim().ok_or_else(|| FusionError::Invalid("the scene has no frames".into()))?;
+    if footprints.is_empty() {
+        return Err(FusionError::Invalid(format!(
+            "{}: no frame has any valid depth; check depth_file_path and depth_unit_scale_factor",
+            scene.dir.display()
+        )));
+    }
+    let voxel_size = match options.voxel_size {
+        Some(v) if v.is_finite() && v > 0.0 => v,
+        Some(v) => return Err(FusionError::Invalid(format!("voxel size {v} must be a positive number of metres"))),
+        None => {
+            let mid = footprints.len() / 2;
+            let median = *footprints.select_nth_unstable_by(mid, f64::total_cmp).1;
+            ((2.0 * median * 1000.0).round() / 1000.0).max(0.001)
+        }
+    };
+    let beta = options.beta.unwrap_or(voxel_size);
+    if !(beta.is_finite() && beta > 0.0) {
+        return Err(FusionError::Invalid(format!("beta {beta} must be a positive number of metres")));
+    }
+    let (root, level) = RootCube::covering(lo, hi, voxel_size).ok_or_else(|| {
+        FusionError::Invalid(format!(
+            "a voxel size of {voxel_size} m is too fine for a scene {:.1} m across (at most 2^18 voxels per axis)",
+            (hi - lo).max_element()
+        ))
+    })?;
+
+    // Pass 2: allocate the voxels every depth sample falls in, counting samples.
+    let mut hits: HashMap<u64, u32> = HashMap::new();
+    for (k, frame) in scene.frames.iter().enumerate() {
+        progress(Progress { stage: "allocating voxels", done: k as u64, total: frame_count as u64 });
+        let data = store.get(k)?;
+        for_each_depth_point(frame, &data.depth, |p, _| {
+            if let Some(key) = root.locate(p, level) {
+                *hits.entry(key.encode()).or_default() += 1;
+            }
+        });
+    }
+    let mut keys: Vec<u64> = hits.keys().copied().collect();
+    keys.sort_unstable();
+
+    // Pass 3: fuse batch by batch; each batch becomes one shard.
+    let embedding_space = options
+        .embedding_space
+        .clone()
+        .or_else(|| scene.embedding_space.clone())
+        .unwrap_or_else(|| "unknown".into());
+    let spec = VolumeSpec {
+        scene_id: scene_id.into(),
+        feature_dim: dim,
+        embedding_space,
+        root,
+        provenance: serde_json::json!({
+            "tool": format!("lesv {}", env!("CARGO_PKG_VERSION")),
+            "source": scene.dir.display().to_string(),
+            "frames": frame_count,
+            "voxel_size": voxel_size,
+            "beta": beta,
+            "depth_weight": options.depth_weight,
+            "confidence": "off (w_conf = 1)",
+        }),
+    };
+    let mut writer = VolumeWriter::create(scenes_root, spec, options.replace)?;
+    let batch = options.batch_voxels.max(1);
+    let batches = keys.len().div_ceil(batch);
+    let mut unobserved = 0u64;
+    let mut written = 0u64;
+    for (b, batch_keys) in keys.chunks(batch).enumerate() {
+        let fused = fuse_batch(&mut store, scene, &root, batch_keys, dim, beta, options.depth_weight, |k| {
+            progress(Progress {
+                stage: "fusing",
+                done: (b * frame_count + k) as u64,
+                total: (batches * frame_count) as u64,
+            })
+        })?;
+        let mut columns = FusedColumns::default();
+        for (v, &key) in batch_keys.iter().enumerate() {
+            let weight = fused.weight[v];
+            let feature = &fused.feature[v * dim..(v + 1) * dim];
+            let norm = feature.iter().map(|x| x * x).sum::<f32>().sqrt();
+            if weight <= 1e-6 || norm <= 1e-12 {
+                unobserved += 1;
+                continue;
+            }
+            columns.keys.push(key);
+            columns.geometry.push(hits[&key] as f32);
+            let c = &fused.colour[v * 3..v * 3 + 3];
+            let channel = |x: f32| (x / weight).round().clamp(0.0, 255.0) as u8;
+            columns.colour.push([channel(c[0]), channel(c[1]), channel(c[2]), 255]);
+            columns.feature.extend(feature.iter().map(|x| f16::from_f32(x / norm)));
+            columns.weight.push(weight);
+        }
+        written += columns.keys.len() as u64;
+        writer.write_shard(&ShardColumns {
+            keys: &columns.keys,
+            geometry: &columns.geometry,
+            colour: &columns.colour,
+            feature: &columns.feature,
+            weight: &columns.weight,
+        })?;
+    }
+    progress(Progress { stage: "publishing", done: 1, total: 1 });
+    let manifest = writer.finish()?;
+    Ok(FusionReport {
+        scene_id: scene_id.into(),
+        frames: frame_count,
+        feature_dim: dim,
+        voxel_size,
+        beta,
+        level,
+        voxel_count: written,
+        unobserved_voxels: unobserved,
+        shard_count: manifest.shards.len(),
+        seconds: started.elapsed().as_secs_f64(),
+    })
+}
+
+#[derive(Default)]
+struct FusedColumns {
+    keys: Vec<u64>,
+    geometry: Vec<f32>,
+    colour: Vec<[u8; 4]>,
+    feature: Vec<f16>,
+    weight: Vec<f32>,
+}
+
+/// Weighted sums for one batch: `feature` is `sum w f` (n x D), `colour` `sum w rgb`
+/// (n x 3), `weight` `sum w`.
+struct BatchSums {
+    feature: Vec<f32>,
+    colour: Vec<f32>,
+    weight: Vec<f32>,
+}
+
+/// Voxels handed to one rayon task: small enough to balance, large enough to amortise.
+const VOXELS_PER_TASK: usize = 2048;
+
+#[allow(clippy::too_many_arguments)]
+fn fuse_batch(
+    store: &mut FrameStore,
+    scene: &Scene,
+    root: &RootCube,
+    keys: &[u64],
+    dim: usize,
+    beta: f64,
+    depth_weight: bool,
+    progress: impl Fn(usize),
+) -> Result<BatchSums, FusionError> {
+    let n = keys.len();
+    let centres: Vec<DVec3> = keys.iter().map(|&k| root.centre(VoxelKey::decode(k).expect("keys made here"))).collect();
+    let mut sums = BatchSums { feature: vec![0.0; n * dim], colour: vec![0.0; n * 3], weight: vec![0.0; n] };
+    let inv_two_beta_sq = 1.0 / (2.0 * beta * beta);
+    for (k, frame) in scene.frames.iter().enumerate() {
+        progress(k);
+        let data = store.get(k)?;
+        let (w, h) = (frame.intrinsics.width, frame.intrinsics.height);
+        sums.feature
+            .par_chunks_mut(VOXELS_PER_TASK * dim)
+            .zip(sums.colour.par_chunks_mut(VOXELS_PER_TASK * 3))
+            .zip(sums.weight.par_chunks_mut(VOXELS_PER_TASK))
+            .zip(centres.par_chunks(VOXELS_PER_TASK))
+            .for_each(|(((feature, colour), weight), centres)| {
+                let mut sample = vec![0f32; dim];
+                for (v, &centre) in centres.iter().enumerate() {
+                    let Some((u, px_v, z)) = frame.project(centre) else { continue };
+                    if !(u >= 0.0 && px_v >= 0.0 && u < w as f64 && px_v < h as f64) {
+                        continue;
+                    }
+                    let surface = data.depth.at_image_pixel(u, px_v, w, h) as f64;
+                    if !surface.is_finite() {
+                        continue;
+                    }
+                    let ws = if depth_weight { (-(z - surface).powi(2) * inv_two_beta_sq).exp() as f32 } else { 1.0 };
+                    if ws < 1e-8 {
+                        continue;
+                    }
+                    data.features.sample_bilinear(u, px_v, w, h, &mut sample);
+                    for (acc, s) in feature[v * dim..(v + 1) * dim].iter_mut().zip(&sample) {
+                        *acc += ws * s;
+                    }
+                    if let Some(rgb) = data.rgb.at_image_pixel(u, px_v, w, h) {
+                        for c in 0..3 {
+                            colour[v * 3 + c] += ws * rgb[c] as f32;
+                        }
+                    }
+                    weight[v] += ws;
+                }
+            });
+    }
+    Ok(sums)
+}
+
+/// Calls `visit(world point, z)` for every valid depth pixel, at the pixel's centre.
+fn for_each_depth_point(frame: &crate::scene_io::Frame, depth: &crate::scene_io::DepthMap, mut visit: impl FnMut(DVec3, f32)) {
+    let k = frame.intrinsics;
+    let (sx, sy) = (k.width as f64 / depth.width as f64, k.height as f64 / depth.height as f64);
+    for row in 0..depth.height {
+        for col in 0..depth.width {
+            let z = depth.data[(row * depth.width + col) as usize];
+            if z.is_finite() {
+                let (u, v) = ((col as f64 + 0.5) * sx, (row as f64 + 0.5) * sy);
+                visit(frame.unproject(u, v, z as f64), z);
+            }
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests;

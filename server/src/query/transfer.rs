@@ -1,0 +1,219 @@
+//! Point transfer: each point takes its K nearest voxel centres (a k-d tree built once
+//! per scene on load), weights them `exp(-d^2 / (2 sigma^2))`, averages their features,
+//! and picks the label whose embedding has the highest cosine with that mean.
+
+use std::num::NonZero;
+
+use kiddo::SquaredEuclidean;
+use kiddo::immutable::float::kdtree::ImmutableKdTree;
+use rayon::prelude::*;
+
+use super::QueryError;
+use crate::volume::{Volume, VoxelKey};
+
+/// Most neighbours a request may ask for.
+pub const MAX_K: usize = 64;
+
+/// A memory-mapped volume plus the spatial index over its voxel centres.
+pub struct SceneIndex {
+    volume: Volume,
+    tree: ImmutableKdTree<f32, u32, 3, 32>,
+    /// Global index of each shard's first voxel, plus the total at the end.
+    shard_starts: Vec<usize>,
+    finest_voxel_size: f64,
+    bounds: [[f32; 3]; 2],
+}
+
+/// `C x D` label embeddings, each row L2-normalised on construction.
+#[derive(Clone, Debug)]
+pub struct LabelMatrix {
+    count: usize,
+    dim: usize,
+    rows: Vec<f32>,
+}
+
+impl LabelMatrix {
+    pub fn new(count: usize, dim: usize, mut rows: Vec<f32>) -> Result<Self, QueryError> {
+        if count == 0 || dim == 0 {
+            return Err(QueryError::InvalidArgument("the label set is empty: give at least one label embedding".into()));
+        }
+        if rows.len() != count * dim {
+            return Err(QueryError::InvalidArgument(format!(
+                "label embeddings hold {} floats, but {count} labels x {dim} dims need {}",
+                rows.len(),
+                count * dim
+            )));
+        }
+        for (c, row) in rows.chunks_exact_mut(dim).enumerate() {
+            if row.iter().any(|v| !v.is_finite()) {
+                return Err(QueryError::InvalidArgument(format!("label embedding {c} holds NaN or infinite values")));
+            }
+            let norm = row.iter().map(|v| v * v).sum::<f32>().sqrt();
+            if norm < 1e-12 {
+                return Err(QueryError::InvalidArgument(format!("label embedding {c} is all zeros")));
+            }
+            row.iter_mut().for_each(|v| *v /= norm);
+        }
+        Ok(LabelMatrix { count, dim, rows })
+    }
+
+    pub fn count(&self) -> usize {
+        self.count
+    }
+
+    pub fn dim(&self) -> usize {
+        self.dim
+    }
+}
+
+#[derive(Clone, Copy, Debug)]
+pub struct TransferParams {
+    pub k: usize,
+    /// Gaussian scale of the neighbour weights, metres.
+    pub sigma: f64,
+    /// Neighbours farther than this are ignored.
+    pub max_distance: f64,
+}
+
+#[derive(Clone, Debug, Default)]
+pub struct TransferResult {
+    /// Row of the label matrix per point, -1 when no voxel is within reach.
+    pub labels: Vec<i32>,
+    /// Cosine of each point's feature with its label (NaN when unlabelled).
+    pub scores: Vec<f32>,
+    /// `N x D` interpolated features (normalised), when asked for.
+    pub features: Option<Vec<f32>>,
+}
+
+impl SceneIndex {
+    pub fn build(volume: Volume) -> SceneIndex {
+        let root = volume.root_cube();
+        let mut centres = Vec::with_capacity(volume.voxel_count());
+        let mut shard_starts = Vec::with_capacity(volume.shards().len() + 1);
+        let (mut lo, mut hi) = ([f32::INFINITY; 3], [f32::NEG_INFINITY; 3]);
+        let mut finest_level = 0;
+        for shard in volume.shards() {
+            shard_starts.push(centres.len());
+            for &raw in shard.keys() {
+                let key = VoxelKey::decode(raw).expect("keys verified on open");
+                finest_level = finest_level.max(key.level);
+                let c = root.centre_f32(key).to_array();
+                for a in 0..3 {
+                    lo[a] = lo[a].min(c[a]);
+                    hi[a] = hi[a].max(c[a]);
+                }
+                centres.push(c);
+            }
+        }
+        shard_starts.push(centres.len());
+        let tree = ImmutableKdTree::new_from_slice(&centres);
+        let finest_voxel_size = root.voxel_size(finest_level);
+        SceneIndex { volume, tree, shard_starts, finest_voxel_size, bounds: [lo, hi] }
+    }
+
+    pub fn volume(&self) -> &Volume {
+        &self.volume
+    }
+
+    pub fn finest_voxel_size(&self) -> f64 {
+        self.finest_voxel_size
+    }
+
+    /// Min and max voxel centre.
+    pub fn bounds(&self) -> [[f32; 3]; 2] {
+        self.bounds
+    }
+
+    fn feature(&self, global: usize) -> &[half::f16] {
+        let shard = self.shard_starts.partition_point(|&s| s <= global) - 1;
+        self.volume.shards()[shard].feature(global - self.shard_starts[shard])
+    }
+
+    /// Defaults for a request's zero fields: K = 8, sigma = the finest voxel size,
+    /// reach = 4 sigma. Checks the rest.
+    pub fn params(&self, k: u32, sigma: f32, max_distance: f32) -> Result<TransferParams, QueryError> {
+        let k = if k == 0 { 8 } else { k as usize };
+        if k > MAX_K {
+            return Err(QueryError::InvalidArgument(format!("k = {k} neighbours is more than the maximum of {MAX_K}")));
+        }
+        let sigma = if sigma == 0.0 { self.finest_voxel_size } else { sigma as f64 };
+        if !(sigma.is_finite() && sigma > 0.0) {
+            return Err(QueryError::InvalidArgument(format!("sigma {sigma} must be a positive number of metres")));
+        }
+        let max_distance = if max_distance == 0.0 { 4.0 * sigma } else { max_distance as f64 };
+        if !(max_distance.is_finite() && max_distance > 0.0) {
+            return Err(QueryError::InvalidArgument(format!("max_distance {max_distance} must be a positive number of metres")));
+        }
+        Ok(TransferParams { k, sigma, max_distance })
+    }
+
+    pub fn transfer(
+        &self,
+        points: &[[f32; 3]],
+        labels: &LabelMatrix,
+        params: TransferParams,
+        want_features: bool,
+    ) -> Result<TransferResult, QueryError> {
+        let dim = self.volume.feature_dim();
+        if labels.dim() != dim {
+            return Err(QueryError::InvalidArgument(format!(
+                "label embeddings are {} wide but scene {} has {dim}-dimensional features",
+                labels.dim(),
+                self.volume.scene_id()
+            )));
+        }
+        if points.is_empty() {
+            return Err(QueryError::InvalidArgument("the point chunk is empty: send at least one xyz triple".into()));
+        }
+        if let Some(i) = points.iter().position(|p| p.iter().any(|v| !v.is_finite())) {
+            return Err(QueryError::InvalidArgument(format!("point {i} is not finite: {:?}", points[i])));
+        }
+        let k = NonZero::new(params.k.min(self.volume.voxel_count()).max(1)).unwrap();
+        let inv_two_sigma_sq = 1.0 / (2.0 * params.sigma * params.sigma);
+        let reach_sq = params.max_distance * params.max_distance;
+        let per_point: Vec<(i32, f32, Vec<f32>)> = points
+            .par_iter()
+            .with_min_len(256)
+            .map(|p| {
+                let mut mean = vec![0f32; dim];
+                let mut total = 0f64;
+                if self.volume.voxel_count() > 0 {
+                    for nn in self.tree.nearest_n::<SquaredEuclidean>(p, k) {
+                        let d2 = nn.distance as f64;
+                        if d2 > reach_sq {
+                            continue;
+                        }
+                        let w = (-d2 * inv_two_sigma_sq).exp();
+                        total += w;
+                        for (m, f) in mean.iter_mut().zip(self.feature(nn.item as usize)) {
+                            *m += w as f32 * f.to_f32();
+                        }
+                    }
+                }
+                let norm = mean.iter().map(|v| v * v).sum::<f32>().sqrt();
+                if total <= 0.0 || norm < 1e-12 {
+                    mean.fill(f32::NAN);
+                    return (-1, f32::NAN, mean);
+                }
+                mean.iter_mut().for_each(|v| *v /= norm);
+                let (mut best, mut best_score) = (0usize, f32::NEG_INFINITY);
+                for (c, row) in labels.rows.chunks_exact(dim).enumerate() {
+                    let score: f32 = row.iter().zip(&mean).map(|(a, b)| a * b).sum();
+                    if score > best_score {
+                        (best, best_score) = (c, score);
+                    }
+                }
+                (best as i32, best_score, mean)
+            })
+            .collect();
+        let mut result = TransferResult {
+            labels: per_point.iter().map(|r| r.0).collect(),
+            scores: per_point.iter().map(|r| r.1).collect(),
+            features: None,
+        };
+        if want_features {
+            result.features = Some(per_point.into_iter().flat_map(|r| r.2).collect());
+        }
+        Ok(result)
+    }
+}
