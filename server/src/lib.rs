@@ -3,6 +3,8 @@
 //! Data flows one way: `scene_io -> fusion -> volume` when building a scene,
 //! `volume -> query` when answering, and `api` translates gRPC to and from `query`.
 
+pub mod api;
+pub mod catalog;
 pub mod fusion;
 pub mod query;
 pub mod scene_io;

@@ -9,7 +9,7 @@ fn fused_miou(dir: &Path, data: &Path, id: &str, options: &FusionOptions) -> (f6
     let report = fuse(&scene, data, id, options, &|_| {}).unwrap();
     let index = SceneIndex::build(Volume::open(&data.join(id)).unwrap());
     let points = npy::read_f32(&dir.join("gt/points.npy")).unwrap();
-    let truth = read_i32(&dir.join("gt/labels.npy"));
+    let (_, truth) = npy::read_i32(&dir.join("gt/labels.npy")).unwrap();
     let emb = npy::read_f32(&dir.join("gt/label_embeddings.npy")).unwrap();
     let labels = LabelMatrix::new(emb.shape[0], emb.shape[1], emb.data).unwrap();
     let pts: Vec<[f32; 3]> = points.data.chunks_exact(3).map(|c| [c[0], c[1], c[2]]).collect();
@@ -17,12 +17,6 @@ fn fused_miou(dir: &Path, data: &Path, id: &str, options: &FusionOptions) -> (f6
     let result = index.transfer(&pts, &labels, params, false).unwrap();
     let (miou, _) = synthetic::mean_iou(&result.labels, &truth, synthetic::CLASS_NAMES.len());
     (miou, report)
-}
-
-fn read_i32(path: &Path) -> Vec<i32> {
-    let bytes = std::fs::read(path).unwrap();
-    let npy = npyz::NpyFile::new(&bytes[..]).unwrap();
-    npy.into_vec::<i32>().unwrap()
 }
 
 #[test]

@@ -65,3 +65,27 @@ pub fn write_f16(path: &Path, shape: &[usize], data: &[f16]) -> Result<(), Scene
 pub fn write_i32(path: &Path, shape: &[usize], data: &[i32]) -> Result<(), SceneError> {
     write(path, shape, data)
 }
+
+/// Reads an integer array (`int32`, or `int64` within range) as i32, in C order.
+pub fn read_i32(path: &Path) -> Result<(Vec<usize>, Vec<i32>), SceneError> {
+    let bad = |reason: String| SceneError::BadFile { path: path.into(), reason };
+    let file = File::open(path).map_err(|e| SceneError::io(path, e))?;
+    let npy = npyz::NpyFile::new(BufReader::new(file)).map_err(|e| bad(format!("not a readable .npy file: {e}")))?;
+    let shape: Vec<usize> = npy.shape().iter().map(|&d| d as usize).collect();
+    let dtype = match npy.dtype() {
+        npyz::DType::Plain(ts) => ts.to_string(),
+        other => return Err(bad(format!("expected a plain integer array, found dtype {other:?}"))),
+    };
+    let read_err = |e: std::io::Error| bad(format!("array data unreadable ({dtype}): {e}"));
+    let data = match dtype.trim_start_matches(['<', '>', '|', '=']) {
+        "i4" => npy.into_vec::<i32>().map_err(read_err)?,
+        "i8" => npy
+            .into_vec::<i64>()
+            .map_err(read_err)?
+            .into_iter()
+            .map(|v| i32::try_from(v).map_err(|_| bad(format!("value {v} does not fit int32"))))
+            .collect::<Result<_, _>>()?,
+        _ => return Err(bad(format!("dtype {dtype} is not int32 or int64"))),
+    };
+    Ok((shape, data))
+}

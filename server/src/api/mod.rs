@@ -1,0 +1,96 @@
+//! gRPC layer: translates `lesv.v1` requests into `catalog`/`query` calls and errors into
+//! status codes. Holds no logic of its own.
+
+mod scene_query;
+
+use std::net::SocketAddr;
+use std::sync::Arc;
+use std::time::Duration;
+
+use lesv_proto::v1::scene_query_server::SceneQueryServer;
+use tonic::transport::Server;
+
+use crate::catalog::Catalog;
+pub use scene_query::SceneQueryService;
+
+/// Largest request or response message, bytes (a 1M-point chunk is 12 MB of xyz).
+pub const MAX_MESSAGE_BYTES: usize = 64 << 20;
+
+pub struct ServeOptions {
+    pub addr: SocketAddr,
+    /// How often to look for new or replaced volumes; `None` only at start.
+    pub rescan: Option<Duration>,
+}
+
+/// Serves until SIGINT/SIGTERM (or `shutdown` resolves), then drains in-flight calls.
+pub async fn serve(
+    catalog: Arc<Catalog>,
+    options: ServeOptions,
+    shutdown: impl std::future::Future<Output = ()> + Send + 'static,
+    ready: impl FnOnce(SocketAddr),
+) -> anyhow::Result<()> {
+    let (health_reporter, health_service) = tonic_health::server::health_reporter();
+    health_reporter.set_serving::<SceneQueryServer<SceneQueryService>>().await;
+    let reflection_v1 = tonic_reflection::server::Builder::configure()
+        .register_encoded_file_descriptor_set(lesv_proto::FILE_DESCRIPTOR_SET)
+        .register_encoded_file_descriptor_set(tonic_health::pb::FILE_DESCRIPTOR_SET)
+        .build_v1()?;
+    // grpcurl 1.8 speaks only the v1alpha reflection API.
+    let reflection_v1alpha = tonic_reflection::server::Builder::configure()
+        .register_encoded_file_descriptor_set(lesv_proto::FILE_DESCRIPTOR_SET)
+        .register_encoded_file_descriptor_set(tonic_health::pb::FILE_DESCRIPTOR_SET)
+        .build_v1alpha()?;
+    let query = SceneQueryServer::new(SceneQueryService::new(catalog.clone()))
+        .max_decoding_message_size(MAX_MESSAGE_BYTES)
+        .max_encoding_message_size(MAX_MESSAGE_BYTES);
+
+    if let Some(every) = options.rescan {
+        let catalog = catalog.clone();
+        tokio::spawn(async move {
+            let mut tick = tokio::time::interval(every);
+            tick.tick().await;
+            loop {
+                tick.tick().await;
+                let catalog = catalog.clone();
+                match tokio::task::spawn_blocking(move || catalog.refresh()).await {
+                    Ok(Ok(n)) if n > 0 => tracing::info!(loaded = n, "rescan loaded scenes"),
+                    Ok(Err(e)) => tracing::warn!(error = %e, "rescan failed"),
+                    _ => {}
+                }
+            }
+        });
+    }
+
+    let listener = tokio::net::TcpListener::bind(options.addr).await?;
+    let local = listener.local_addr()?;
+    ready(local);
+    let reporter = health_reporter.clone();
+    let shutdown = async move {
+        shutdown.await;
+        tracing::info!("shutting down: finishing in-flight calls");
+        reporter.set_not_serving::<SceneQueryServer<SceneQueryService>>().await;
+    };
+    Server::builder()
+        .add_service(health_service)
+        .add_service(reflection_v1)
+        .add_service(reflection_v1alpha)
+        .add_service(query)
+        .serve_with_incoming_shutdown(tokio_stream::wrappers::TcpListenerStream::new(listener), shutdown)
+        .await?;
+    Ok(())
+}
+
+/// Resolves on SIGINT or SIGTERM.
+pub async fn shutdown_signal() {
+    let ctrl_c = tokio::signal::ctrl_c();
+    #[cfg(unix)]
+    {
+        let mut term = tokio::signal::unix::signal(tokio::signal::unix::SignalKind::terminate()).expect("SIGTERM handler");
+        tokio::select! {
+            _ = ctrl_c => {},
+            _ = term.recv() => {},
+        }
+    }
+    #[cfg(not(unix))]
+    let _ = ctrl_c.await;
+}
