@@ -1,1 +1,8 @@
-fn main(){}
+//! The `lesv` binary: every verb of the service (serve, fuse, query clients, demo, store
+//! maintenance). Thin: parses arguments, calls the library, prints results.
+
+mod cli;
+
+fn main() -> std::process::ExitCode {
+    cli::main()
+}
