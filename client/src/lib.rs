@@ -32,12 +32,19 @@ pub enum ClientError {
         #[source]
         source: tonic::transport::Error,
     },
-    #[error("{}: {}", .0.code(), .0.message())]
-    Status(#[from] tonic::Status),
+    /// The server's answer: a gRPC status code and a sentence saying what to fix.
+    #[error("{:?}: {}", .0.code(), .0.message())]
+    Status(tonic::Status),
     #[error("invalid request: {0}")]
     InvalidInput(String),
     #[error("the server broke the protocol: {0}")]
     Protocol(String),
+}
+
+impl From<tonic::Status> for ClientError {
+    fn from(status: tonic::Status) -> Self {
+        ClientError::Status(status)
+    }
 }
 
 impl ClientError {
@@ -107,16 +114,26 @@ pub struct Client {
 }
 
 fn le_f32(bytes: &[u8]) -> Vec<f32> {
-    bytes.chunks_exact(4).map(|b| f32::from_le_bytes(b.try_into().unwrap())).collect()
+    bytes
+        .chunks_exact(4)
+        .map(|b| f32::from_le_bytes(b.try_into().unwrap()))
+        .collect()
 }
 
 impl Client {
     pub async fn connect(url: &str) -> Result<Client, ClientError> {
-        let url = if url.contains("://") { url.to_string() } else { format!("http://{url}") };
+        let url = if url.contains("://") {
+            url.to_string()
+        } else {
+            format!("http://{url}")
+        };
         let endpoint = Channel::from_shared(url.clone())
             .map_err(|e| ClientError::InvalidInput(format!("bad server URL {url:?}: {e}")))?
             .connect_timeout(std::time::Duration::from_secs(10));
-        let channel = endpoint.connect().await.map_err(|source| ClientError::Connect { url, source })?;
+        let channel = endpoint
+            .connect()
+            .await
+            .map_err(|source| ClientError::Connect { url, source })?;
         let inner = SceneQueryClient::new(channel)
             .max_decoding_message_size(MAX_MESSAGE_BYTES)
             .max_encoding_message_size(MAX_MESSAGE_BYTES);
@@ -124,11 +141,22 @@ impl Client {
     }
 
     pub async fn list_scenes(&mut self) -> Result<Vec<SceneInfo>, ClientError> {
-        Ok(self.inner.list_scenes(pb::ListScenesRequest {}).await?.into_inner().scenes)
+        Ok(self
+            .inner
+            .list_scenes(pb::ListScenesRequest {})
+            .await?
+            .into_inner()
+            .scenes)
     }
 
     pub async fn get_scene(&mut self, scene_id: &str) -> Result<SceneInfo, ClientError> {
-        Ok(self.inner.get_scene(pb::GetSceneRequest { scene_id: scene_id.into() }).await?.into_inner())
+        Ok(self
+            .inner
+            .get_scene(pb::GetSceneRequest {
+                scene_id: scene_id.into(),
+            })
+            .await?
+            .into_inner())
     }
 
     /// Labels `points` with the nearest-voxel features of `scene_id`, streaming them in
@@ -141,19 +169,35 @@ impl Client {
         options: TransferOptions,
         mut progress: impl FnMut(usize, usize),
     ) -> Result<Transferred, ClientError> {
-        let chunk = if options.chunk_points == 0 { DEFAULT_CHUNK_POINTS } else { options.chunk_points };
+        let chunk = if options.chunk_points == 0 {
+            DEFAULT_CHUNK_POINTS
+        } else {
+            options.chunk_points
+        };
         let mut requests = Vec::with_capacity(points.len().div_ceil(chunk).max(1));
-        let chunks: Vec<&[[f32; 3]]> = if points.is_empty() { vec![&[]] } else { points.chunks(chunk).collect() };
+        let chunks: Vec<&[[f32; 3]]> = if points.is_empty() {
+            vec![&[]]
+        } else {
+            points.chunks(chunk).collect()
+        };
         for (i, part) in chunks.into_iter().enumerate() {
             let first = i == 0;
             requests.push(pb::TransferPointsRequest {
-                scene_id: if first { scene_id.into() } else { String::new() },
+                scene_id: if first {
+                    scene_id.into()
+                } else {
+                    String::new()
+                },
                 labels: first.then(|| pb::LabelEmbeddings {
                     data: labels.data.iter().flat_map(|v| v.to_le_bytes()).collect(),
                     count: labels.count as u32,
                     dim: labels.dim as u32,
                 }),
-                points: part.iter().flatten().flat_map(|v| v.to_le_bytes()).collect(),
+                points: part
+                    .iter()
+                    .flatten()
+                    .flat_map(|v| v.to_le_bytes())
+                    .collect(),
                 return_features: options.return_features,
                 k: options.k,
                 sigma: options.sigma,
@@ -161,14 +205,28 @@ impl Client {
             });
         }
         let expected_chunks = requests.len();
-        let mut responses = self.inner.transfer_points(tokio_stream::iter(requests)).await?.into_inner();
+        let mut responses = self
+            .inner
+            .transfer_points(tokio_stream::iter(requests))
+            .await?
+            .into_inner();
         let mut out = Transferred::default();
         let mut received = 0;
         while let Some(message) = responses.message().await? {
-            if message.chunk_index != received as u64 || message.point_offset != out.labels.len() as u64 {
-                return Err(ClientError::Protocol(format!("chunk {} arrived out of order", message.chunk_index)));
+            if message.chunk_index != received as u64
+                || message.point_offset != out.labels.len() as u64
+            {
+                return Err(ClientError::Protocol(format!(
+                    "chunk {} arrived out of order",
+                    message.chunk_index
+                )));
             }
-            out.labels.extend(message.labels.chunks_exact(4).map(|b| i32::from_le_bytes(b.try_into().unwrap())));
+            out.labels.extend(
+                message
+                    .labels
+                    .chunks_exact(4)
+                    .map(|b| i32::from_le_bytes(b.try_into().unwrap())),
+            );
             out.scores.extend(le_f32(&message.scores));
             out.features.extend(le_f32(&message.features));
             received += 1;
@@ -191,7 +249,8 @@ impl Client {
         labels: &Labels,
         options: TransferOptions,
     ) -> Result<Transferred, ClientError> {
-        self.transfer_points_with_progress(scene_id, points, labels, options, |_, _| {}).await
+        self.transfer_points_with_progress(scene_id, points, labels, options, |_, _| {})
+            .await
     }
 
     /// The generated tonic client, for calls this wrapper does not cover yet.

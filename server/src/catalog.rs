@@ -38,7 +38,11 @@ fn modified(path: &Path) -> Option<SystemTime> {
 
 impl Catalog {
     pub fn new(data_dir: &Path) -> Catalog {
-        Catalog { data_dir: data_dir.into(), scenes: DashMap::new(), broken: DashMap::new() }
+        Catalog {
+            data_dir: data_dir.into(),
+            scenes: DashMap::new(),
+            broken: DashMap::new(),
+        }
     }
 
     pub fn scenes_dir(&self) -> PathBuf {
@@ -58,7 +62,11 @@ impl Catalog {
         let mut loaded = 0;
         for entry in std::fs::read_dir(&scenes_dir)? {
             let path = entry?.path();
-            let name = path.file_name().and_then(|n| n.to_str()).unwrap_or("").to_string();
+            let name = path
+                .file_name()
+                .and_then(|n| n.to_str())
+                .unwrap_or("")
+                .to_string();
             if name.starts_with('.') {
                 continue; // staging directories of writers in flight
             }
@@ -77,7 +85,11 @@ impl Catalog {
             } else {
                 continue;
             };
-            let id = dir.file_name().and_then(|n| n.to_str()).unwrap_or("").to_string();
+            let id = dir
+                .file_name()
+                .and_then(|n| n.to_str())
+                .unwrap_or("")
+                .to_string();
             seen.push(id.clone());
             let stamp = modified(&dir.join(MANIFEST_FILE));
             if let Some(current) = self.scenes.get(&id)
@@ -91,14 +103,24 @@ impl Catalog {
             }
             match Volume::open(&dir) {
                 Ok(volume) if volume.scene_id() != id => {
-                    let reason = format!("{}: manifest names scene {:?}, but the directory is {id:?}", dir.display(), volume.scene_id());
+                    let reason = format!(
+                        "{}: manifest names scene {:?}, but the directory is {id:?}",
+                        dir.display(),
+                        volume.scene_id()
+                    );
                     tracing::error!("{reason}");
                     self.broken.insert(id, (reason, stamp));
                 }
                 Ok(volume) => {
                     tracing::info!(scene = %id, voxels = volume.voxel_count(), dim = volume.feature_dim(), "scene loaded");
                     let index = SceneIndex::build(volume);
-                    self.scenes.insert(id.clone(), Arc::new(LoadedScene { index, manifest_modified: stamp }));
+                    self.scenes.insert(
+                        id.clone(),
+                        Arc::new(LoadedScene {
+                            index,
+                            manifest_modified: stamp,
+                        }),
+                    );
                     self.broken.remove(&id);
                     loaded += 1;
                 }

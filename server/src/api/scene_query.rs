@@ -22,12 +22,18 @@ impl SceneQueryService {
 
     fn scene(&self, id: &str) -> Result<Arc<LoadedScene>, Status> {
         if id.is_empty() {
-            return Err(Status::invalid_argument("scene_id is empty: name the scene to query (ListScenes shows them)"));
+            return Err(Status::invalid_argument(
+                "scene_id is empty: name the scene to query (ListScenes shows them)",
+            ));
         }
         match self.catalog.get(id) {
             Lookup::Found(scene) => Ok(scene),
-            Lookup::Broken(reason) => Err(Status::data_loss(format!("scene {id:?} cannot be served: {reason}"))),
-            Lookup::Missing => Err(Status::not_found(format!("no scene {id:?} on this server; ListScenes shows the loaded ones"))),
+            Lookup::Broken(reason) => Err(Status::data_loss(format!(
+                "scene {id:?} cannot be served: {reason}"
+            ))),
+            Lookup::Missing => Err(Status::not_found(format!(
+                "no scene {id:?} on this server; ListScenes shows the loaded ones"
+            ))),
         }
     }
 }
@@ -66,23 +72,33 @@ fn unpack_f32(bytes: &[u8], group: usize, what: &str) -> Result<Vec<f32>, Status
             bytes.len()
         )));
     }
-    Ok(bytes.chunks_exact(4).map(|b| f32::from_le_bytes(b.try_into().unwrap())).collect())
+    Ok(bytes
+        .chunks_exact(4)
+        .map(|b| f32::from_le_bytes(b.try_into().unwrap()))
+        .collect())
 }
 
 fn pack<T: Copy>(values: &[T], to_le: impl Fn(T) -> [u8; 4]) -> Vec<u8> {
     values.iter().flat_map(|&v| to_le(v)).collect()
 }
 
-type TransferStream = Pin<Box<dyn Stream<Item = Result<pb::TransferPointsResponse, Status>> + Send>>;
+type TransferStream =
+    Pin<Box<dyn Stream<Item = Result<pb::TransferPointsResponse, Status>> + Send>>;
 
 #[tonic::async_trait]
 impl SceneQuery for SceneQueryService {
-    async fn list_scenes(&self, _: Request<pb::ListScenesRequest>) -> Result<Response<pb::ListScenesResponse>, Status> {
+    async fn list_scenes(
+        &self,
+        _: Request<pb::ListScenesRequest>,
+    ) -> Result<Response<pb::ListScenesResponse>, Status> {
         let scenes = self.catalog.list().iter().map(|s| scene_info(s)).collect();
         Ok(Response::new(pb::ListScenesResponse { scenes }))
     }
 
-    async fn get_scene(&self, request: Request<pb::GetSceneRequest>) -> Result<Response<pb::SceneInfo>, Status> {
+    async fn get_scene(
+        &self,
+        request: Request<pb::GetSceneRequest>,
+    ) -> Result<Response<pb::SceneInfo>, Status> {
         let scene = self.scene(&request.get_ref().scene_id)?;
         Ok(Response::new(scene_info(&scene)))
     }
@@ -96,16 +112,25 @@ impl SceneQuery for SceneQueryService {
         let mut incoming = request.into_inner();
         let first = match incoming.next().await {
             Some(message) => message?,
-            None => return Err(Status::invalid_argument("the request stream is empty: send at least one chunk")),
+            None => {
+                return Err(Status::invalid_argument(
+                    "the request stream is empty: send at least one chunk",
+                ));
+            }
         };
         let scene = self.scene(&first.scene_id)?;
-        let label_msg = first
-            .labels
-            .as_ref()
-            .ok_or_else(|| Status::invalid_argument("the first chunk must carry the labels (a C x D embedding matrix)"))?;
+        let label_msg = first.labels.as_ref().ok_or_else(|| {
+            Status::invalid_argument(
+                "the first chunk must carry the labels (a C x D embedding matrix)",
+            )
+        })?;
         let rows = unpack_f32(&label_msg.data, 1, "labels.data")?;
-        let labels = LabelMatrix::new(label_msg.count as usize, label_msg.dim as usize, rows).map_err(query_status)?;
-        let params = scene.index.params(first.k, first.sigma, first.max_distance).map_err(query_status)?;
+        let labels = LabelMatrix::new(label_msg.count as usize, label_msg.dim as usize, rows)
+            .map_err(query_status)?;
+        let params = scene
+            .index
+            .params(first.k, first.sigma, first.max_distance)
+            .map_err(query_status)?;
         let want_features = first.return_features;
         let scene_id = first.scene_id.clone();
 
@@ -136,12 +161,18 @@ impl SceneQuery for SceneQueryService {
                         .await;
                     return;
                 }
-                let result = unpack_f32(&message.points, 3, &format!("chunk {chunk_index} points")).and_then(|flat| {
-                    let points: Vec<[f32; 3]> = flat.chunks_exact(3).map(|c| [c[0], c[1], c[2]]).collect();
-                    let (scene, labels) = (scene.clone(), labels.clone());
-                    tokio::task::block_in_place(|| scene.index.transfer(&points, &labels, params, want_features))
+                let result = unpack_f32(&message.points, 3, &format!("chunk {chunk_index} points"))
+                    .and_then(|flat| {
+                        let points: Vec<[f32; 3]> =
+                            flat.chunks_exact(3).map(|c| [c[0], c[1], c[2]]).collect();
+                        let (scene, labels) = (scene.clone(), labels.clone());
+                        tokio::task::block_in_place(|| {
+                            scene
+                                .index
+                                .transfer(&points, &labels, params, want_features)
+                        })
                         .map_err(|e| Status::invalid_argument(format!("chunk {chunk_index}: {e}")))
-                });
+                    });
                 let reply = result.map(|r| {
                     let n = r.labels.len() as u64;
                     let response = pb::TransferPointsResponse {
@@ -150,7 +181,10 @@ impl SceneQuery for SceneQueryService {
                         point_count: n as u32,
                         labels: pack(&r.labels, i32::to_le_bytes),
                         scores: pack(&r.scores, f32::to_le_bytes),
-                        features: r.features.map(|f| pack(&f, f32::to_le_bytes)).unwrap_or_default(),
+                        features: r
+                            .features
+                            .map(|f| pack(&f, f32::to_le_bytes))
+                            .unwrap_or_default(),
                     };
                     offset += n;
                     response
@@ -162,6 +196,8 @@ impl SceneQuery for SceneQueryService {
                 chunk_index += 1;
             }
         });
-        Ok(Response::new(Box::pin(tokio_stream::wrappers::ReceiverStream::new(rx))))
+        Ok(Response::new(Box::pin(
+            tokio_stream::wrappers::ReceiverStream::new(rx),
+        )))
     }
 }

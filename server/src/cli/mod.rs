@@ -19,7 +19,11 @@ use lesv_server::volume;
 use progress::Progress;
 
 #[derive(Parser)]
-#[command(name = "lesv", version, about = "Open-vocabulary 3D scene understanding: fuse language features into sparse voxels and query them over gRPC")]
+#[command(
+    name = "lesv",
+    version,
+    about = "Open-vocabulary 3D scene understanding: fuse language features into sparse voxels and query them over gRPC"
+)]
 struct Cli {
     #[command(subcommand)]
     command: Command,
@@ -205,8 +209,11 @@ struct DemoArgs {
 
 pub fn main() -> ExitCode {
     tracing_subscriber::fmt()
-        .with_env_filter(tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "info".into()))
+        .with_env_filter(
+            tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "info".into()),
+        )
         .with_writer(std::io::stderr)
+        .with_ansi(std::io::IsTerminal::is_terminal(&std::io::stderr()))
         .init();
     let cli = Cli::parse();
     match run(cli.command) {
@@ -219,11 +226,16 @@ pub fn main() -> ExitCode {
 }
 
 fn runtime() -> Result<tokio::runtime::Runtime> {
-    Ok(tokio::runtime::Builder::new_multi_thread().enable_all().build()?)
+    Ok(tokio::runtime::Builder::new_multi_thread()
+        .enable_all()
+        .build()?)
 }
 
 fn print_json(value: &impl serde::Serialize) {
-    println!("{}", serde_json::to_string_pretty(value).expect("serialisable"));
+    println!(
+        "{}",
+        serde_json::to_string_pretty(value).expect("serialisable")
+    );
 }
 
 fn run(command: Command) -> Result<()> {
@@ -240,7 +252,10 @@ fn run(command: Command) -> Result<()> {
                 println!("no scenes");
             } else {
                 for s in &scenes {
-                    println!("{}\t{} voxels\tD={}\t{}", s.scene_id, s.voxel_count, s.feature_dim, s.embedding_space);
+                    println!(
+                        "{}\t{} voxels\tD={}\t{}",
+                        s.scene_id, s.voxel_count, s.feature_dim, s.embedding_space
+                    );
                 }
             }
             Ok(())
@@ -279,12 +294,24 @@ fn run(command: Command) -> Result<()> {
             Ok(())
         }
         Command::Demo(args) => demo(args),
-        Command::Pack { volume_dir, out, level } => {
+        Command::Pack {
+            volume_dir,
+            out,
+            level,
+        } => {
             let bytes = volume::pack(&volume_dir, &out, level)?;
-            println!("packed {} into {} ({bytes} bytes)", volume_dir.display(), out.display());
+            println!(
+                "packed {} into {} ({bytes} bytes)",
+                volume_dir.display(),
+                out.display()
+            );
             Ok(())
         }
-        Command::Unpack { archive, data, force } => {
+        Command::Unpack {
+            archive,
+            data,
+            force,
+        } => {
             let dir = volume::unpack(&archive, &data.join("scenes"), force)?;
             println!("unpacked {} into {}", archive.display(), dir.display());
             Ok(())
@@ -297,12 +324,28 @@ fn run(command: Command) -> Result<()> {
                     "shards": v.shards().len(), "bytes": v.mapped_bytes(),
                 }));
             } else {
-                println!("{}: ok ({} voxels in {} shards, {} bytes)", volume_dir.display(), v.voxel_count(), v.shards().len(), v.mapped_bytes());
+                println!(
+                    "{}: ok ({} voxels in {} shards, {} bytes)",
+                    volume_dir.display(),
+                    v.voxel_count(),
+                    v.shards().len(),
+                    v.mapped_bytes()
+                );
             }
             Ok(())
         }
-        Command::Miou { predicted, truth, classes, json } => miou(&predicted, &truth, classes.as_deref(), json),
-        Command::BenchWrite { data, voxels, dim, shard_voxels } => {
+        Command::Miou {
+            predicted,
+            truth,
+            classes,
+            json,
+        } => miou(&predicted, &truth, classes.as_deref(), json),
+        Command::BenchWrite {
+            data,
+            voxels,
+            dim,
+            shard_voxels,
+        } => {
             let started = std::time::Instant::now();
             volume::write_random_volume(&data, "bench", voxels, dim, shard_voxels, 1)?;
             print_json(&serde_json::json!({
@@ -331,15 +374,32 @@ fn scene_json(s: &lesv_client::SceneInfo) -> serde_json::Value {
     })
 }
 
-fn serve(data: &Path, addr: SocketAddr, rescan_secs: u64, ready: impl FnOnce(SocketAddr)) -> Result<()> {
+fn serve(
+    data: &Path,
+    addr: SocketAddr,
+    rescan_secs: u64,
+    ready: impl FnOnce(SocketAddr),
+) -> Result<()> {
     let catalog = Arc::new(Catalog::new(data));
-    let loaded = catalog.refresh().with_context(|| format!("cannot read {}", catalog.scenes_dir().display()))?;
+    let loaded = catalog
+        .refresh()
+        .with_context(|| format!("cannot read {}", catalog.scenes_dir().display()))?;
     tracing::info!(scenes = loaded, data = %data.display(), "catalog ready");
-    let options = ServeOptions { addr, rescan: (rescan_secs > 0).then(|| Duration::from_secs(rescan_secs)) };
-    runtime()?.block_on(api::serve(catalog, options, api::shutdown_signal(), |local| {
-        tracing::info!(addr = %local, "serving lesv.v1.SceneQuery");
-        ready(local);
-    }))
+    let options = ServeOptions {
+        addr,
+        rescan: (rescan_secs > 0).then(|| Duration::from_secs(rescan_secs)),
+    };
+    runtime()?.block_on(api::serve(
+        catalog,
+        options,
+        api::shutdown_signal(),
+        |local| {
+            tracing::info!(addr = %local, "serving lesv.v1.SceneQuery");
+            // One machine-readable line on stdout, for scripts that start a server on port 0.
+            println!("lesv: listening on {local}");
+            ready(local);
+        },
+    ))
 }
 
 fn fuse(args: FuseArgs) -> Result<()> {
@@ -354,7 +414,13 @@ fn fuse(args: FuseArgs) -> Result<()> {
         ..Default::default()
     };
     let progress = Progress::new();
-    let report = fusion::fuse(&scene, &args.data.join("scenes"), &args.scene_id, &options, &|p| progress.update(p.stage, p.done, p.total))?;
+    let report = fusion::fuse(
+        &scene,
+        &args.data.join("scenes"),
+        &args.scene_id,
+        &options,
+        &|p| progress.update(p.stage, p.done, p.total),
+    )?;
     progress.finish();
     if args.json {
         print_json(&report);
@@ -380,7 +446,9 @@ async fn transfer(args: TransferArgs) -> Result<()> {
             let (count, dim, data) = scene_io::read_matrix(path)?;
             lesv_client::Labels::new(count, dim, data)?
         }
-        (None, Some(_)) => bail!("text labels (--labels) need the server's text tower, which this build does not have yet; pass --label-embeddings E.npy"),
+        (None, Some(_)) => bail!(
+            "text labels (--labels) need the server's text tower, which this build does not have yet; pass --label-embeddings E.npy"
+        ),
         (None, None) => bail!("give the labels: --label-embeddings E.npy (a float (C, D) matrix)"),
     };
     let mut client = lesv_client::Client::connect(&args.server.server).await?;
@@ -393,7 +461,9 @@ async fn transfer(args: TransferArgs) -> Result<()> {
     };
     let started = std::time::Instant::now();
     let out = client
-        .transfer_points_with_progress(&args.scene, &points, &labels, options, |done, total| progress.update("transferring", done as u64, total as u64))
+        .transfer_points_with_progress(&args.scene, &points, &labels, options, |done, total| {
+            progress.update("transferring", done as u64, total as u64)
+        })
         .await?;
     progress.finish();
     let seconds = started.elapsed().as_secs_f64();
@@ -402,13 +472,21 @@ async fn transfer(args: TransferArgs) -> Result<()> {
         npy::write_f32(path, &[out.scores.len()], &out.scores)?;
     }
     if let Some(path) = &args.features_out {
-        let dim = if out.labels.is_empty() { 0 } else { out.features.len() / out.labels.len() };
+        let dim = if out.labels.is_empty() {
+            0
+        } else {
+            out.features.len() / out.labels.len()
+        };
         npy::write_f32(path, &[out.labels.len(), dim], &out.features)?;
     }
     let mut counts = vec![0u64; labels.count()];
     let mut unlabelled = 0u64;
     for &l in &out.labels {
-        if l >= 0 { counts[l as usize] += 1 } else { unlabelled += 1 }
+        if l >= 0 {
+            counts[l as usize] += 1
+        } else {
+            unlabelled += 1
+        }
     }
     if args.server.json {
         print_json(&serde_json::json!({
@@ -416,7 +494,11 @@ async fn transfer(args: TransferArgs) -> Result<()> {
             "label_counts": counts, "unlabelled": unlabelled, "seconds": seconds,
         }));
     } else {
-        println!("labelled {} points in {seconds:.2} s -> {} ({unlabelled} out of reach)", points.len(), args.out.display());
+        println!(
+            "labelled {} points in {seconds:.2} s -> {} ({unlabelled} out of reach)",
+            points.len(),
+            args.out.display()
+        );
     }
     Ok(())
 }
@@ -425,13 +507,21 @@ fn miou(predicted: &Path, truth: &Path, classes: Option<&str>, json: bool) -> Re
     let (_, pred) = npy::read_i32(predicted)?;
     let (_, gt) = npy::read_i32(truth)?;
     if pred.len() != gt.len() {
-        bail!("{} has {} labels but {} has {}", predicted.display(), pred.len(), truth.display(), gt.len());
+        bail!(
+            "{} has {} labels but {} has {}",
+            predicted.display(),
+            pred.len(),
+            truth.display(),
+            gt.len()
+        );
     }
     if let Some(bad) = gt.iter().find(|&&t| t < 0) {
         bail!("{}: ground-truth label {bad} is negative", truth.display());
     }
     let names: Vec<String> = match classes {
-        Some(c) if c.parse::<usize>().is_ok() => (0..c.parse::<usize>().unwrap()).map(|i| i.to_string()).collect(),
+        Some(c) if c.parse::<usize>().is_ok() => (0..c.parse::<usize>().unwrap())
+            .map(|i| i.to_string())
+            .collect(),
         Some(c) => c.split(',').map(|s| s.trim().to_string()).collect(),
         None => {
             let n = gt.iter().chain(&pred).copied().max().unwrap_or(-1) + 1;
@@ -439,12 +529,18 @@ fn miou(predicted: &Path, truth: &Path, classes: Option<&str>, json: bool) -> Re
         }
     };
     if let Some(t) = gt.iter().find(|&&t| t as usize >= names.len()) {
-        bail!("ground-truth label {t} is outside the {} classes", names.len());
+        bail!(
+            "ground-truth label {t} is outside the {} classes",
+            names.len()
+        );
     }
     let (mean, per_class) = synthetic::mean_iou(&pred, &gt, names.len());
     if json {
-        let per: serde_json::Map<String, serde_json::Value> =
-            names.iter().zip(&per_class).filter_map(|(n, iou)| iou.map(|v| (n.clone(), v.into()))).collect();
+        let per: serde_json::Map<String, serde_json::Value> = names
+            .iter()
+            .zip(&per_class)
+            .filter_map(|(n, iou)| iou.map(|v| (n.clone(), v.into())))
+            .collect();
         print_json(&serde_json::json!({ "miou": mean, "points": gt.len(), "per_class": per }));
     } else {
         for (name, iou) in names.iter().zip(&per_class) {
@@ -460,25 +556,55 @@ fn miou(predicted: &Path, truth: &Path, classes: Option<&str>, json: bool) -> Re
 fn demo(args: DemoArgs) -> Result<()> {
     let scene_dir = args.dir.join("scene");
     let data = args.dir.join("data");
-    println!("1/3  building a synthetic room in {} (seed {}) ...", scene_dir.display(), args.seed);
-    let summary = synthetic::generate(&scene_dir, &SyntheticOptions { seed: args.seed, ..Default::default() })?;
-    println!("     {} frames, {} classes, {} ground-truth points", summary.frames, summary.classes.len(), summary.gt_points);
-    println!("2/3  fusing it into {} ...", data.join("scenes/demo").display());
+    println!(
+        "1/3  building a synthetic room in {} (seed {}) ...",
+        scene_dir.display(),
+        args.seed
+    );
+    let summary = synthetic::generate(
+        &scene_dir,
+        &SyntheticOptions {
+            seed: args.seed,
+            ..Default::default()
+        },
+    )?;
+    println!(
+        "     {} frames, {} classes, {} ground-truth points",
+        summary.frames,
+        summary.classes.len(),
+        summary.gt_points
+    );
+    println!(
+        "2/3  fusing it into {} ...",
+        data.join("scenes/demo").display()
+    );
     let scene = scene_io::read_scene(&scene_dir)?;
     let progress = Progress::new();
-    let options = FusionOptions { replace: true, ..Default::default() };
-    let report = fusion::fuse(&scene, &data.join("scenes"), "demo", &options, &|p| progress.update(p.stage, p.done, p.total))?;
+    let options = FusionOptions {
+        replace: true,
+        ..Default::default()
+    };
+    let report = fusion::fuse(&scene, &data.join("scenes"), "demo", &options, &|p| {
+        progress.update(p.stage, p.done, p.total)
+    })?;
     progress.finish();
-    println!("     {} voxels of {} m in {:.2} s", report.voxel_count, report.voxel_size, report.seconds);
+    println!(
+        "     {} voxels of {} m in {:.2} s",
+        report.voxel_count, report.voxel_size, report.seconds
+    );
     // Self-check in process: label the ground-truth points and score them.
-    let index = lesv_server::query::SceneIndex::build(volume::Volume::open(&data.join("scenes/demo"))?);
+    let index =
+        lesv_server::query::SceneIndex::build(volume::Volume::open(&data.join("scenes/demo"))?);
     let points: Vec<[f32; 3]> = scene_io::read_points(&scene_dir.join("gt/points.npy"))?;
     let (c, d, e) = scene_io::read_matrix(&scene_dir.join("gt/label_embeddings.npy"))?;
     let labels = lesv_server::query::LabelMatrix::new(c, d, e)?;
     let result = index.transfer(&points, &labels, index.params(0, 0.0, 0.0)?, false)?;
     let (_, truth) = npy::read_i32(&scene_dir.join("gt/labels.npy"))?;
     let (miou, _) = synthetic::mean_iou(&result.labels, &truth, summary.classes.len());
-    println!("     point-transfer mIoU on the ground truth: {:.1}", miou * 100.0);
+    println!(
+        "     point-transfer mIoU on the ground truth: {:.1}",
+        miou * 100.0
+    );
     if args.no_serve {
         return Ok(());
     }
@@ -490,14 +616,20 @@ fn demo(args: DemoArgs) -> Result<()> {
         println!("Try, from another terminal:");
         println!("  grpcurl -plaintext {addr} list");
         println!("  grpcurl -plaintext {addr} grpc.health.v1.Health/Check");
-        println!("  grpcurl -plaintext -d '{{\"scene_id\":\"demo\"}}' {addr} lesv.v1.SceneQuery/GetScene");
+        println!(
+            "  grpcurl -plaintext -d '{{\"scene_id\":\"demo\"}}' {addr} lesv.v1.SceneQuery/GetScene"
+        );
         println!("  cargo run --release -- scenes --server http://{addr}");
         println!(
             "  cargo run --release -- transfer --server http://{addr} --scene demo --points {} --label-embeddings {} --out pred.npy",
             gt.join("points.npy").display(),
             gt.join("label_embeddings.npy").display()
         );
-        println!("  cargo run --release -- miou pred.npy {} --classes \"{}\"", gt.join("labels.npy").display(), synthetic::CLASS_NAMES.join(","));
+        println!(
+            "  cargo run --release -- miou pred.npy {} --classes \"{}\"",
+            gt.join("labels.npy").display(),
+            synthetic::CLASS_NAMES.join(",")
+        );
         println!();
     })
 }

@@ -14,10 +14,17 @@ impl Progress {
     pub fn new() -> Progress {
         let bar = std::io::stderr().is_terminal().then(|| {
             let bar = ProgressBar::new(1);
-            bar.set_style(ProgressStyle::with_template("{msg:>18} [{bar:40}] {pos}/{len} {elapsed}").unwrap().progress_chars("=> "));
+            bar.set_style(
+                ProgressStyle::with_template("{msg:>18} [{bar:40}] {pos}/{len} {elapsed}")
+                    .unwrap()
+                    .progress_chars("=> "),
+            );
             bar
         });
-        Progress { bar, last: Mutex::new((String::new(), u64::MAX)) }
+        Progress {
+            bar,
+            last: Mutex::new((String::new(), u64::MAX)),
+        }
     }
 
     pub fn update(&self, stage: &str, done: u64, total: u64) {

@@ -27,7 +27,13 @@ pub struct FrameStore<'a> {
 
 impl<'a> FrameStore<'a> {
     pub fn new(scene: &'a Scene, budget: usize) -> Self {
-        FrameStore { scene, cache: vec![None; scene.frames.len()], budget, used: 0, dim: None }
+        FrameStore {
+            scene,
+            cache: vec![None; scene.frames.len()],
+            budget,
+            used: 0,
+            dim: None,
+        }
     }
 
     /// Feature width, known once the first frame is loaded.
@@ -44,7 +50,11 @@ impl<'a> FrameStore<'a> {
         let features = frame.load_features(self.dim)?;
         let rgb = frame.load_rgb()?;
         self.dim = Some(features.dim);
-        let data = Arc::new(FrameData { depth, features, rgb });
+        let data = Arc::new(FrameData {
+            depth,
+            features,
+            rgb,
+        });
         let bytes = data.bytes();
         if self.used + bytes <= self.budget {
             self.used += bytes;

@@ -109,7 +109,11 @@ pub fn fuse(
     let (mut lo, mut hi) = (DVec3::splat(f64::INFINITY), DVec3::splat(f64::NEG_INFINITY));
     let mut footprints = Vec::with_capacity(frame_count);
     for (k, frame) in scene.frames.iter().enumerate() {
-        progress(Progress { stage: "reading frames", done: k as u64, total: frame_count as u64 });
+        progress(Progress {
+            stage: "reading frames",
+            done: k as u64,
+            total: frame_count as u64,
+        });
         let data = store.get(k)?;
         let mut depths: Vec<f32> = Vec::new();
         for_each_depth_point(frame, &data.depth, |p, z| {
@@ -123,7 +127,9 @@ pub fn fuse(
             footprints.push(median / frame.intrinsics.fx.max(frame.intrinsics.fy));
         }
     }
-    let dim = store.feature_dim().ok_or_else(|| FusionError::Invalid("the scene has no frames".into()))?;
+    let dim = store
+        .feature_dim()
+        .ok_or_else(|| FusionError::Invalid("the scene has no frames".into()))?;
     if footprints.is_empty() {
         return Err(FusionError::Invalid(format!(
             "{}: no frame has any valid depth; check depth_file_path and depth_unit_scale_factor",
@@ -132,7 +138,11 @@ pub fn fuse(
     }
     let voxel_size = match options.voxel_size {
         Some(v) if v.is_finite() && v > 0.0 => v,
-        Some(v) => return Err(FusionError::Invalid(format!("voxel size {v} must be a positive number of metres"))),
+        Some(v) => {
+            return Err(FusionError::Invalid(format!(
+                "voxel size {v} must be a positive number of metres"
+            )));
+        }
         None => {
             let mid = footprints.len() / 2;
             let median = *footprints.select_nth_unstable_by(mid, f64::total_cmp).1;
@@ -141,7 +151,9 @@ pub fn fuse(
     };
     let beta = options.beta.unwrap_or(voxel_size);
     if !(beta.is_finite() && beta > 0.0) {
-        return Err(FusionError::Invalid(format!("beta {beta} must be a positive number of metres")));
+        return Err(FusionError::Invalid(format!(
+            "beta {beta} must be a positive number of metres"
+        )));
     }
     let (root, level) = RootCube::covering(lo, hi, voxel_size).ok_or_else(|| {
         FusionError::Invalid(format!(
@@ -153,7 +165,11 @@ pub fn fuse(
     // Pass 2: allocate the voxels every depth sample falls in, counting samples.
     let mut hits: HashMap<u64, u32> = HashMap::new();
     for (k, frame) in scene.frames.iter().enumerate() {
-        progress(Progress { stage: "allocating voxels", done: k as u64, total: frame_count as u64 });
+        progress(Progress {
+            stage: "allocating voxels",
+            done: k as u64,
+            total: frame_count as u64,
+        });
         let data = store.get(k)?;
         for_each_depth_point(frame, &data.depth, |p, _| {
             if let Some(key) = root.locate(p, level) {
@@ -191,13 +207,22 @@ pub fn fuse(
     let mut unobserved = 0u64;
     let mut written = 0u64;
     for (b, batch_keys) in keys.chunks(batch).enumerate() {
-        let fused = fuse_batch(&mut store, scene, &root, batch_keys, dim, beta, options.depth_weight, |k| {
-            progress(Progress {
-                stage: "fusing",
-                done: (b * frame_count + k) as u64,
-                total: (batches * frame_count) as u64,
-            })
-        })?;
+        let fused = fuse_batch(
+            &mut store,
+            scene,
+            &root,
+            batch_keys,
+            dim,
+            beta,
+            options.depth_weight,
+            |k| {
+                progress(Progress {
+                    stage: "fusing",
+                    done: (b * frame_count + k) as u64,
+                    total: (batches * frame_count) as u64,
+                })
+            },
+        )?;
         let mut columns = FusedColumns::default();
         for (v, &key) in batch_keys.iter().enumerate() {
             let weight = fused.weight[v];
@@ -211,8 +236,12 @@ pub fn fuse(
             columns.geometry.push(hits[&key] as f32);
             let c = &fused.colour[v * 3..v * 3 + 3];
             let channel = |x: f32| (x / weight).round().clamp(0.0, 255.0) as u8;
-            columns.colour.push([channel(c[0]), channel(c[1]), channel(c[2]), 255]);
-            columns.feature.extend(feature.iter().map(|x| f16::from_f32(x / norm)));
+            columns
+                .colour
+                .push([channel(c[0]), channel(c[1]), channel(c[2]), 255]);
+            columns
+                .feature
+                .extend(feature.iter().map(|x| f16::from_f32(x / norm)));
             columns.weight.push(weight);
         }
         written += columns.keys.len() as u64;
@@ -224,7 +253,11 @@ pub fn fuse(
             weight: &columns.weight,
         })?;
     }
-    progress(Progress { stage: "publishing", done: 1, total: 1 });
+    progress(Progress {
+        stage: "publishing",
+        done: 1,
+        total: 1,
+    });
     let manifest = writer.finish()?;
     Ok(FusionReport {
         scene_id: scene_id.into(),
@@ -272,8 +305,15 @@ fn fuse_batch(
     progress: impl Fn(usize),
 ) -> Result<BatchSums, FusionError> {
     let n = keys.len();
-    let centres: Vec<DVec3> = keys.iter().map(|&k| root.centre(VoxelKey::decode(k).expect("keys made here"))).collect();
-    let mut sums = BatchSums { feature: vec![0.0; n * dim], colour: vec![0.0; n * 3], weight: vec![0.0; n] };
+    let centres: Vec<DVec3> = keys
+        .iter()
+        .map(|&k| root.centre(VoxelKey::decode(k).expect("keys made here")))
+        .collect();
+    let mut sums = BatchSums {
+        feature: vec![0.0; n * dim],
+        colour: vec![0.0; n * 3],
+        weight: vec![0.0; n],
+    };
     let inv_two_beta_sq = 1.0 / (2.0 * beta * beta);
     for (k, frame) in scene.frames.iter().enumerate() {
         progress(k);
@@ -287,7 +327,9 @@ fn fuse_batch(
             .for_each(|(((feature, colour), weight), centres)| {
                 let mut sample = vec![0f32; dim];
                 for (v, &centre) in centres.iter().enumerate() {
-                    let Some((u, px_v, z)) = frame.project(centre) else { continue };
+                    let Some((u, px_v, z)) = frame.project(centre) else {
+                        continue;
+                    };
                     if !(u >= 0.0 && px_v >= 0.0 && u < w as f64 && px_v < h as f64) {
                         continue;
                     }
@@ -295,7 +337,11 @@ fn fuse_batch(
                     if !surface.is_finite() {
                         continue;
                     }
-                    let ws = if depth_weight { (-(z - surface).powi(2) * inv_two_beta_sq).exp() as f32 } else { 1.0 };
+                    let ws = if depth_weight {
+                        (-(z - surface).powi(2) * inv_two_beta_sq).exp() as f32
+                    } else {
+                        1.0
+                    };
                     if ws < 1e-8 {
                         continue;
                     }
@@ -316,9 +362,16 @@ fn fuse_batch(
 }
 
 /// Calls `visit(world point, z)` for every valid depth pixel, at the pixel's centre.
-fn for_each_depth_point(frame: &crate::scene_io::Frame, depth: &crate::scene_io::DepthMap, mut visit: impl FnMut(DVec3, f32)) {
+fn for_each_depth_point(
+    frame: &crate::scene_io::Frame,
+    depth: &crate::scene_io::DepthMap,
+    mut visit: impl FnMut(DVec3, f32),
+) {
     let k = frame.intrinsics;
-    let (sx, sy) = (k.width as f64 / depth.width as f64, k.height as f64 / depth.height as f64);
+    let (sx, sy) = (
+        k.width as f64 / depth.width as f64,
+        k.height as f64 / depth.height as f64,
+    );
     for row in 0..depth.height {
         for col in 0..depth.width {
             let z = depth.data[(row * depth.width + col) as usize];

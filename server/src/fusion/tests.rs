@@ -12,7 +12,11 @@ fn fused_miou(dir: &Path, data: &Path, id: &str, options: &FusionOptions) -> (f6
     let (_, truth) = npy::read_i32(&dir.join("gt/labels.npy")).unwrap();
     let emb = npy::read_f32(&dir.join("gt/label_embeddings.npy")).unwrap();
     let labels = LabelMatrix::new(emb.shape[0], emb.shape[1], emb.data).unwrap();
-    let pts: Vec<[f32; 3]> = points.data.chunks_exact(3).map(|c| [c[0], c[1], c[2]]).collect();
+    let pts: Vec<[f32; 3]> = points
+        .data
+        .chunks_exact(3)
+        .map(|c| [c[0], c[1], c[2]])
+        .collect();
     let params = index.params(0, 0.0, 0.0).unwrap();
     let result = index.transfer(&pts, &labels, params, false).unwrap();
     let (miou, _) = synthetic::mean_iou(&result.labels, &truth, synthetic::CLASS_NAMES.len());
@@ -24,11 +28,25 @@ fn depth_weighted_fusion_labels_the_synthetic_room_and_beats_the_ablation() {
     let scene_dir = tempfile::tempdir().unwrap();
     let data = tempfile::tempdir().unwrap();
     synthetic::generate(scene_dir.path(), &SyntheticOptions::default()).unwrap();
-    let options = FusionOptions { batch_voxels: 20_000, ..Default::default() };
+    let options = FusionOptions {
+        batch_voxels: 20_000,
+        ..Default::default()
+    };
     let (with_weight, report) = fused_miou(scene_dir.path(), data.path(), "a", &options);
-    let (without, _) = fused_miou(scene_dir.path(), data.path(), "b", &FusionOptions { depth_weight: false, ..options });
+    let (without, _) = fused_miou(
+        scene_dir.path(),
+        data.path(),
+        "b",
+        &FusionOptions {
+            depth_weight: false,
+            ..options
+        },
+    );
     eprintln!("mIoU with depth weight {with_weight:.3}, without {without:.3}; {report:?}");
     assert!(report.shard_count > 1, "several spatial batches were used");
     assert!(with_weight >= 0.70, "mIoU {with_weight}");
-    assert!(with_weight > without + 0.02, "depth weight {with_weight} vs none {without}");
+    assert!(
+        with_weight > without + 0.02,
+        "depth weight {with_weight} vs none {without}"
+    );
 }

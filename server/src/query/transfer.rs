@@ -35,7 +35,9 @@ pub struct LabelMatrix {
 impl LabelMatrix {
     pub fn new(count: usize, dim: usize, mut rows: Vec<f32>) -> Result<Self, QueryError> {
         if count == 0 || dim == 0 {
-            return Err(QueryError::InvalidArgument("the label set is empty: give at least one label embedding".into()));
+            return Err(QueryError::InvalidArgument(
+                "the label set is empty: give at least one label embedding".into(),
+            ));
         }
         if rows.len() != count * dim {
             return Err(QueryError::InvalidArgument(format!(
@@ -46,11 +48,15 @@ impl LabelMatrix {
         }
         for (c, row) in rows.chunks_exact_mut(dim).enumerate() {
             if row.iter().any(|v| !v.is_finite()) {
-                return Err(QueryError::InvalidArgument(format!("label embedding {c} holds NaN or infinite values")));
+                return Err(QueryError::InvalidArgument(format!(
+                    "label embedding {c} holds NaN or infinite values"
+                )));
             }
             let norm = row.iter().map(|v| v * v).sum::<f32>().sqrt();
             if norm < 1e-12 {
-                return Err(QueryError::InvalidArgument(format!("label embedding {c} is all zeros")));
+                return Err(QueryError::InvalidArgument(format!(
+                    "label embedding {c} is all zeros"
+                )));
             }
             row.iter_mut().for_each(|v| *v /= norm);
         }
@@ -108,7 +114,13 @@ impl SceneIndex {
         shard_starts.push(centres.len());
         let tree = ImmutableKdTree::new_from_slice(&centres);
         let finest_voxel_size = root.voxel_size(finest_level);
-        SceneIndex { volume, tree, shard_starts, finest_voxel_size, bounds: [lo, hi] }
+        SceneIndex {
+            volume,
+            tree,
+            shard_starts,
+            finest_voxel_size,
+            bounds: [lo, hi],
+        }
     }
 
     pub fn volume(&self) -> &Volume {
@@ -131,20 +143,43 @@ impl SceneIndex {
 
     /// Defaults for a request's zero fields: K = 8, sigma = the finest voxel size,
     /// reach = 4 sigma. Checks the rest.
-    pub fn params(&self, k: u32, sigma: f32, max_distance: f32) -> Result<TransferParams, QueryError> {
+    pub fn params(
+        &self,
+        k: u32,
+        sigma: f32,
+        max_distance: f32,
+    ) -> Result<TransferParams, QueryError> {
         let k = if k == 0 { 8 } else { k as usize };
         if k > MAX_K {
-            return Err(QueryError::InvalidArgument(format!("k = {k} neighbours is more than the maximum of {MAX_K}")));
+            return Err(QueryError::InvalidArgument(format!(
+                "k = {k} neighbours is more than the maximum of {MAX_K}"
+            )));
         }
-        let sigma = if sigma == 0.0 { self.finest_voxel_size } else { sigma as f64 };
+        let sigma = if sigma == 0.0 {
+            self.finest_voxel_size
+        } else {
+            sigma as f64
+        };
         if !(sigma.is_finite() && sigma > 0.0) {
-            return Err(QueryError::InvalidArgument(format!("sigma {sigma} must be a positive number of metres")));
+            return Err(QueryError::InvalidArgument(format!(
+                "sigma {sigma} must be a positive number of metres"
+            )));
         }
-        let max_distance = if max_distance == 0.0 { 4.0 * sigma } else { max_distance as f64 };
+        let max_distance = if max_distance == 0.0 {
+            4.0 * sigma
+        } else {
+            max_distance as f64
+        };
         if !(max_distance.is_finite() && max_distance > 0.0) {
-            return Err(QueryError::InvalidArgument(format!("max_distance {max_distance} must be a positive number of metres")));
+            return Err(QueryError::InvalidArgument(format!(
+                "max_distance {max_distance} must be a positive number of metres"
+            )));
         }
-        Ok(TransferParams { k, sigma, max_distance })
+        Ok(TransferParams {
+            k,
+            sigma,
+            max_distance,
+        })
     }
 
     pub fn transfer(
@@ -163,10 +198,15 @@ impl SceneIndex {
             )));
         }
         if points.is_empty() {
-            return Err(QueryError::InvalidArgument("the point chunk is empty: send at least one xyz triple".into()));
+            return Err(QueryError::InvalidArgument(
+                "the point chunk is empty: send at least one xyz triple".into(),
+            ));
         }
         if let Some(i) = points.iter().position(|p| p.iter().any(|v| !v.is_finite())) {
-            return Err(QueryError::InvalidArgument(format!("point {i} is not finite: {:?}", points[i])));
+            return Err(QueryError::InvalidArgument(format!(
+                "point {i} is not finite: {:?}",
+                points[i]
+            )));
         }
         let k = NonZero::new(params.k.min(self.volume.voxel_count()).max(1)).unwrap();
         let inv_two_sigma_sq = 1.0 / (2.0 * params.sigma * params.sigma);

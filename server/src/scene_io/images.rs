@@ -4,9 +4,9 @@ use std::fs::File;
 use std::io::BufReader;
 use std::path::Path;
 
+use super::SceneError;
 use super::npy;
 use super::transforms::Frame;
-use super::SceneError;
 
 /// z-depth in metres, row-major; invalid pixels are NaN.
 #[derive(Clone, Debug)]
@@ -54,14 +54,28 @@ impl FeatureMap {
     /// they cover; outside the outermost centres the border cells are held.
     pub fn sample_bilinear(&self, u: f64, v: f64, image_w: u32, image_h: u32, out: &mut [f32]) {
         let fx = (u * self.width as f64 / image_w as f64 - 0.5).clamp(0.0, (self.width - 1) as f64);
-        let fy = (v * self.height as f64 / image_h as f64 - 0.5).clamp(0.0, (self.height - 1) as f64);
+        let fy =
+            (v * self.height as f64 / image_h as f64 - 0.5).clamp(0.0, (self.height - 1) as f64);
         let (x0, y0) = (fx.floor() as usize, fy.floor() as usize);
         let (x1, y1) = ((x0 + 1).min(self.width - 1), (y0 + 1).min(self.height - 1));
         let (tx, ty) = ((fx - x0 as f64) as f32, (fy - y0 as f64) as f32);
-        let weights = [(1.0 - tx) * (1.0 - ty), tx * (1.0 - ty), (1.0 - tx) * ty, tx * ty];
-        let cells = [self.cell(y0, x0), self.cell(y0, x1), self.cell(y1, x0), self.cell(y1, x1)];
+        let weights = [
+            (1.0 - tx) * (1.0 - ty),
+            tx * (1.0 - ty),
+            (1.0 - tx) * ty,
+            tx * ty,
+        ];
+        let cells = [
+            self.cell(y0, x0),
+            self.cell(y0, x1),
+            self.cell(y1, x0),
+            self.cell(y1, x1),
+        ];
         for (d, o) in out.iter_mut().enumerate() {
-            *o = weights[0] * cells[0][d] + weights[1] * cells[1][d] + weights[2] * cells[2][d] + weights[3] * cells[3][d];
+            *o = weights[0] * cells[0][d]
+                + weights[1] * cells[1][d]
+                + weights[2] * cells[2][d]
+                + weights[3] * cells[3][d];
         }
     }
 }
@@ -84,14 +98,23 @@ impl RgbImage {
 }
 
 fn decode_png(path: &Path) -> Result<(png::OutputInfo, Vec<u8>), SceneError> {
-    let bad = |reason: String| SceneError::BadFile { path: path.into(), reason };
+    let bad = |reason: String| SceneError::BadFile {
+        path: path.into(),
+        reason,
+    };
     let file = File::open(path).map_err(|e| SceneError::io(path, e))?;
     let mut decoder = png::Decoder::new(BufReader::new(file));
     decoder.set_transformations(png::Transformations::EXPAND);
-    let mut reader = decoder.read_info().map_err(|e| bad(format!("not a readable PNG: {e}")))?;
-    let size = reader.output_buffer_size().ok_or_else(|| bad("PNG is too large".into()))?;
+    let mut reader = decoder
+        .read_info()
+        .map_err(|e| bad(format!("not a readable PNG: {e}")))?;
+    let size = reader
+        .output_buffer_size()
+        .ok_or_else(|| bad("PNG is too large".into()))?;
     let mut buf = vec![0u8; size];
-    let info = reader.next_frame(&mut buf).map_err(|e| bad(format!("PNG data unreadable: {e}")))?;
+    let info = reader
+        .next_frame(&mut buf)
+        .map_err(|e| bad(format!("PNG data unreadable: {e}")))?;
     buf.truncate(info.buffer_size());
     Ok((info, buf))
 }
@@ -101,13 +124,22 @@ impl Frame {
     /// `.npy`: float metres; 0, negative-zero, NaN and inf mark invalid pixels (the common
     /// sensor conventions); a negative depth is an error.
     pub fn load_depth(&self) -> Result<DepthMap, SceneError> {
-        let path = self.depth_path.as_ref().ok_or_else(|| self.error("has no depth_file_path"))?;
+        let path = self
+            .depth_path
+            .as_ref()
+            .ok_or_else(|| self.error("has no depth_file_path"))?;
         let in_frame = |e: SceneError| self.error(e.to_string());
-        let ext = path.extension().and_then(|e| e.to_str()).unwrap_or("").to_ascii_lowercase();
+        let ext = path
+            .extension()
+            .and_then(|e| e.to_str())
+            .unwrap_or("")
+            .to_ascii_lowercase();
         let depth = match ext.as_str() {
             "png" => {
                 let (info, buf) = decode_png(path).map_err(in_frame)?;
-                if info.color_type != png::ColorType::Grayscale || info.bit_depth != png::BitDepth::Sixteen {
+                if info.color_type != png::ColorType::Grayscale
+                    || info.bit_depth != png::BitDepth::Sixteen
+                {
                     return Err(self.error(format!(
                         "{}: depth PNG must be 16-bit grayscale, found {:?} {:?}",
                         path.display(),
@@ -123,21 +155,54 @@ impl Frame {
                         v => v as f32 * scale,
                     })
                     .collect();
-                DepthMap { width: info.width, height: info.height, data }
+                DepthMap {
+                    width: info.width,
+                    height: info.height,
+                    data,
+                }
             }
             "npy" => {
                 let array = npy::read_f32(path).map_err(in_frame)?;
                 let (h, w) = match array.shape.as_slice() {
                     [h, w] | [h, w, 1] => (*h, *w),
-                    s => return Err(self.error(format!("{}: depth must have shape (h, w), found {s:?}", path.display()))),
+                    s => {
+                        return Err(self.error(format!(
+                            "{}: depth must have shape (h, w), found {s:?}",
+                            path.display()
+                        )));
+                    }
                 };
                 if let Some(i) = array.data.iter().position(|&d| d < 0.0) {
-                    return Err(self.error(format!("{}: negative depth {} at pixel {}", path.display(), array.data[i], i)));
+                    return Err(self.error(format!(
+                        "{}: negative depth {} at pixel {}",
+                        path.display(),
+                        array.data[i],
+                        i
+                    )));
                 }
-                let data = array.data.into_iter().map(|d| if d.is_finite() && d > 0.0 { d } else { f32::NAN }).collect();
-                DepthMap { width: w as u32, height: h as u32, data }
+                let data = array
+                    .data
+                    .into_iter()
+                    .map(|d| {
+                        if d.is_finite() && d > 0.0 {
+                            d
+                        } else {
+                            f32::NAN
+                        }
+                    })
+                    .collect();
+                DepthMap {
+                    width: w as u32,
+                    height: h as u32,
+                    data,
+                }
             }
-            _ => return Err(self.error(format!("{}: depth must be a 16-bit .png or a .npy", path.display()))),
+            _ => {
+                return Err(self.error(format!(
+                    "{}: depth must be a 16-bit .png or a .npy",
+                    path.display()
+                )));
+            }
         };
         if depth.width == 0 || depth.height == 0 {
             return Err(self.error(format!("{}: depth map is empty", path.display())));
@@ -148,13 +213,24 @@ impl Frame {
     /// The frame's dense feature map, `(h, w, D)` f16/f32. NaN or infinite values are an
     /// error (a broken feature extractor), as is a width `expected_dim` does not match.
     pub fn load_features(&self, expected_dim: Option<usize>) -> Result<FeatureMap, SceneError> {
-        let path = self.feature_path.as_ref().ok_or_else(|| self.error("has no feature_file_path"))?;
+        let path = self
+            .feature_path
+            .as_ref()
+            .ok_or_else(|| self.error("has no feature_file_path"))?;
         let array = npy::read_f32(path).map_err(|e| self.error(e.to_string()))?;
         let [h, w, dim] = array.shape[..] else {
-            return Err(self.error(format!("{}: features must have shape (h, w, D), found {:?}", path.display(), array.shape)));
+            return Err(self.error(format!(
+                "{}: features must have shape (h, w, D), found {:?}",
+                path.display(),
+                array.shape
+            )));
         };
         if h == 0 || w == 0 || dim == 0 {
-            return Err(self.error(format!("{}: features have an empty shape {:?}", path.display(), array.shape)));
+            return Err(self.error(format!(
+                "{}: features have an empty shape {:?}",
+                path.display(),
+                array.shape
+            )));
         }
         if let Some(expected) = expected_dim
             && dim != expected
@@ -174,42 +250,82 @@ impl Frame {
                 array.data[i]
             )));
         }
-        Ok(FeatureMap { width: w, height: h, dim, data: array.data })
+        Ok(FeatureMap {
+            width: w,
+            height: h,
+            dim,
+            data: array.data,
+        })
     }
 
     /// The frame's colour image (PNG, 8 or 16 bit, grey/RGB/RGBA; or JPEG).
     pub fn load_rgb(&self) -> Result<RgbImage, SceneError> {
         let path = &self.image_path;
         let in_frame = |e: SceneError| self.error(e.to_string());
-        let ext = path.extension().and_then(|e| e.to_str()).unwrap_or("").to_ascii_lowercase();
+        let ext = path
+            .extension()
+            .and_then(|e| e.to_str())
+            .unwrap_or("")
+            .to_ascii_lowercase();
         match ext.as_str() {
             "png" => {
                 let (info, buf) = decode_png(path).map_err(in_frame)?;
                 let channels = info.color_type.samples();
-                let bytes_per_sample = if info.bit_depth == png::BitDepth::Sixteen { 2 } else { 1 };
+                let bytes_per_sample = if info.bit_depth == png::BitDepth::Sixteen {
+                    2
+                } else {
+                    1
+                };
                 let stride = channels * bytes_per_sample;
                 let data = buf
                     .chunks_exact(stride)
                     .map(|px| {
                         let s = |c: usize| px[c.min(channels - 1).min(2) * bytes_per_sample];
-                        if channels >= 3 { [s(0), s(1), s(2)] } else { [s(0), s(0), s(0)] }
+                        if channels >= 3 {
+                            [s(0), s(1), s(2)]
+                        } else {
+                            [s(0), s(0), s(0)]
+                        }
                     })
                     .collect();
-                Ok(RgbImage { width: info.width, height: info.height, data })
+                Ok(RgbImage {
+                    width: info.width,
+                    height: info.height,
+                    data,
+                })
             }
             "jpg" | "jpeg" => {
-                let file = File::open(path).map_err(|e| self.error(format!("{}: {e}", path.display())))?;
+                let file =
+                    File::open(path).map_err(|e| self.error(format!("{}: {e}", path.display())))?;
                 let mut decoder = jpeg_decoder::Decoder::new(BufReader::new(file));
-                let pixels = decoder.decode().map_err(|e| self.error(format!("{}: not a readable JPEG: {e}", path.display())))?;
-                let info = decoder.info().ok_or_else(|| self.error(format!("{}: JPEG has no header", path.display())))?;
+                let pixels = decoder.decode().map_err(|e| {
+                    self.error(format!("{}: not a readable JPEG: {e}", path.display()))
+                })?;
+                let info = decoder
+                    .info()
+                    .ok_or_else(|| self.error(format!("{}: JPEG has no header", path.display())))?;
                 let data = match info.pixel_format {
-                    jpeg_decoder::PixelFormat::RGB24 => pixels.chunks_exact(3).map(|p| [p[0], p[1], p[2]]).collect(),
+                    jpeg_decoder::PixelFormat::RGB24 => {
+                        pixels.chunks_exact(3).map(|p| [p[0], p[1], p[2]]).collect()
+                    }
                     jpeg_decoder::PixelFormat::L8 => pixels.iter().map(|&g| [g, g, g]).collect(),
-                    other => return Err(self.error(format!("{}: JPEG pixel format {other:?} is not supported", path.display()))),
+                    other => {
+                        return Err(self.error(format!(
+                            "{}: JPEG pixel format {other:?} is not supported",
+                            path.display()
+                        )));
+                    }
                 };
-                Ok(RgbImage { width: info.width as u32, height: info.height as u32, data })
+                Ok(RgbImage {
+                    width: info.width as u32,
+                    height: info.height as u32,
+                    data,
+                })
             }
-            _ => Err(self.error(format!("{}: colour images must be .png or .jpg", path.display()))),
+            _ => Err(self.error(format!(
+                "{}: colour images must be .png or .jpg",
+                path.display()
+            ))),
         }
     }
 }

@@ -18,39 +18,62 @@ pub use transforms::{Frame, Intrinsics, Scene, read_scene};
 
 #[derive(Debug, thiserror::Error)]
 pub enum SceneError {
-    #[error("{path}: {source}")]
+    // The cause is in the message, not chained as a source, so `{:#}` prints it once.
+    #[error("{path}: {cause}")]
     Io {
         path: PathBuf,
-        #[source]
-        source: std::io::Error,
+        cause: std::io::Error,
     },
     #[error("{path}: {reason}")]
     BadFile { path: PathBuf, reason: String },
     #[error("frame {frame} ({name}): {reason}")]
-    BadFrame { frame: usize, name: String, reason: String },
+    BadFrame {
+        frame: usize,
+        name: String,
+        reason: String,
+    },
     #[error("{path}: {reason}")]
     BadScene { path: PathBuf, reason: String },
 }
 
 impl SceneError {
     pub(crate) fn io(path: &Path, source: std::io::Error) -> SceneError {
-        SceneError::Io { path: path.into(), source }
+        SceneError::Io {
+            path: path.into(),
+            cause: source,
+        }
     }
 }
 
 /// Reads an `(N, 3)` point cloud from `.npy` (any float type) or `.ply` (vertex x y z).
 pub fn read_points(path: &Path) -> Result<Vec<[f32; 3]>, SceneError> {
-    let ext = path.extension().and_then(|e| e.to_str()).unwrap_or("").to_ascii_lowercase();
+    let ext = path
+        .extension()
+        .and_then(|e| e.to_str())
+        .unwrap_or("")
+        .to_ascii_lowercase();
     let points = match ext.as_str() {
         "npy" => {
             let array = npy::read_f32(path)?;
             if array.shape.len() != 2 || array.shape[1] != 3 {
-                return Err(SceneError::BadFile { path: path.into(), reason: format!("points must have shape (N, 3), found {:?}", array.shape) });
+                return Err(SceneError::BadFile {
+                    path: path.into(),
+                    reason: format!("points must have shape (N, 3), found {:?}", array.shape),
+                });
             }
-            array.data.chunks_exact(3).map(|c| [c[0], c[1], c[2]]).collect()
+            array
+                .data
+                .chunks_exact(3)
+                .map(|c| [c[0], c[1], c[2]])
+                .collect()
         }
         "ply" => ply::read_points(path)?,
-        _ => return Err(SceneError::BadFile { path: path.into(), reason: "point files must be .npy (N, 3) or .ply".into() }),
+        _ => {
+            return Err(SceneError::BadFile {
+                path: path.into(),
+                reason: "point files must be .npy (N, 3) or .ply".into(),
+            });
+        }
     };
     Ok(points)
 }
@@ -59,7 +82,13 @@ pub fn read_points(path: &Path) -> Result<Vec<[f32; 3]>, SceneError> {
 pub fn read_matrix(path: &Path) -> Result<(usize, usize, Vec<f32>), SceneError> {
     let array = npy::read_f32(path)?;
     if array.shape.len() != 2 || array.shape[0] == 0 || array.shape[1] == 0 {
-        return Err(SceneError::BadFile { path: path.into(), reason: format!("expected a non-empty (C, D) matrix, found shape {:?}", array.shape) });
+        return Err(SceneError::BadFile {
+            path: path.into(),
+            reason: format!(
+                "expected a non-empty (C, D) matrix, found shape {:?}",
+                array.shape
+            ),
+        });
     }
     Ok((array.shape[0], array.shape[1], array.data))
 }

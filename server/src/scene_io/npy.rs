@@ -20,36 +20,72 @@ pub struct NpyArray {
 }
 
 pub fn read_f32(path: &Path) -> Result<NpyArray, SceneError> {
-    let bad = |reason: String| SceneError::BadFile { path: path.into(), reason };
+    let bad = |reason: String| SceneError::BadFile {
+        path: path.into(),
+        reason,
+    };
     let file = File::open(path).map_err(|e| SceneError::io(path, e))?;
-    let npy = npyz::NpyFile::new(BufReader::new(file)).map_err(|e| bad(format!("not a readable .npy file: {e}")))?;
+    let npy = npyz::NpyFile::new(BufReader::new(file))
+        .map_err(|e| bad(format!("not a readable .npy file: {e}")))?;
     if npy.order() == npyz::Order::Fortran {
-        return Err(bad("Fortran-ordered arrays are not supported; save with np.ascontiguousarray".into()));
+        return Err(bad(
+            "Fortran-ordered arrays are not supported; save with np.ascontiguousarray".into(),
+        ));
     }
     let shape: Vec<usize> = npy.shape().iter().map(|&d| d as usize).collect();
     let dtype = match npy.dtype() {
         npyz::DType::Plain(ts) => ts.to_string(),
-        other => return Err(bad(format!("expected a plain float array, found dtype {other:?}"))),
+        other => {
+            return Err(bad(format!(
+                "expected a plain float array, found dtype {other:?}"
+            )));
+        }
     };
     let read_err = |e: std::io::Error| bad(format!("array data unreadable ({dtype}): {e}"));
     let data: Vec<f32> = match dtype.trim_start_matches(['<', '>', '|', '=']) {
-        "f2" => npy.into_vec::<f16>().map_err(read_err)?.into_iter().map(f16::to_f32).collect(),
+        "f2" => npy
+            .into_vec::<f16>()
+            .map_err(read_err)?
+            .into_iter()
+            .map(f16::to_f32)
+            .collect(),
         "f4" => npy.into_vec::<f32>().map_err(read_err)?,
-        "f8" => npy.into_vec::<f64>().map_err(read_err)?.into_iter().map(|v| v as f32).collect(),
-        _ => return Err(bad(format!("dtype {dtype} is not a float type (float16, float32 or float64 expected)"))),
+        "f8" => npy
+            .into_vec::<f64>()
+            .map_err(read_err)?
+            .into_iter()
+            .map(|v| v as f32)
+            .collect(),
+        _ => {
+            return Err(bad(format!(
+                "dtype {dtype} is not a float type (float16, float32 or float64 expected)"
+            )));
+        }
     };
     let expected: usize = shape.iter().product();
     if data.len() != expected {
-        return Err(bad(format!("holds {} values, its shape {shape:?} needs {expected}", data.len())));
+        return Err(bad(format!(
+            "holds {} values, its shape {shape:?} needs {expected}",
+            data.len()
+        )));
     }
     Ok(NpyArray { shape, data, dtype })
 }
 
-fn write<T: npyz::Serialize + npyz::AutoSerialize + Copy>(path: &Path, shape: &[usize], data: &[T]) -> Result<(), SceneError> {
+fn write<T: npyz::Serialize + npyz::AutoSerialize + Copy>(
+    path: &Path,
+    shape: &[usize],
+    data: &[T],
+) -> Result<(), SceneError> {
     let io = |e: std::io::Error| SceneError::io(path, e);
     let file = File::create(path).map_err(io)?;
     let shape: Vec<u64> = shape.iter().map(|&d| d as u64).collect();
-    let mut writer = npyz::WriteOptions::new().default_dtype().shape(&shape).writer(BufWriter::new(file)).begin_nd().map_err(io)?;
+    let mut writer = npyz::WriteOptions::new()
+        .default_dtype()
+        .shape(&shape)
+        .writer(BufWriter::new(file))
+        .begin_nd()
+        .map_err(io)?;
     writer.extend(data.iter().copied()).map_err(io)?;
     writer.finish().map_err(io)
 }
@@ -68,13 +104,21 @@ pub fn write_i32(path: &Path, shape: &[usize], data: &[i32]) -> Result<(), Scene
 
 /// Reads an integer array (`int32`, or `int64` within range) as i32, in C order.
 pub fn read_i32(path: &Path) -> Result<(Vec<usize>, Vec<i32>), SceneError> {
-    let bad = |reason: String| SceneError::BadFile { path: path.into(), reason };
+    let bad = |reason: String| SceneError::BadFile {
+        path: path.into(),
+        reason,
+    };
     let file = File::open(path).map_err(|e| SceneError::io(path, e))?;
-    let npy = npyz::NpyFile::new(BufReader::new(file)).map_err(|e| bad(format!("not a readable .npy file: {e}")))?;
+    let npy = npyz::NpyFile::new(BufReader::new(file))
+        .map_err(|e| bad(format!("not a readable .npy file: {e}")))?;
     let shape: Vec<usize> = npy.shape().iter().map(|&d| d as usize).collect();
     let dtype = match npy.dtype() {
         npyz::DType::Plain(ts) => ts.to_string(),
-        other => return Err(bad(format!("expected a plain integer array, found dtype {other:?}"))),
+        other => {
+            return Err(bad(format!(
+                "expected a plain integer array, found dtype {other:?}"
+            )));
+        }
     };
     let read_err = |e: std::io::Error| bad(format!("array data unreadable ({dtype}): {e}"));
     let data = match dtype.trim_start_matches(['<', '>', '|', '=']) {

@@ -37,7 +37,11 @@ fn read_scalar(bytes: &[u8], t: &str, enc: Encoding) -> f64 {
     macro_rules! num {
         ($ty:ty) => {{
             let arr: [u8; std::mem::size_of::<$ty>()] = bytes.try_into().unwrap();
-            if enc == Encoding::BinaryLe { <$ty>::from_le_bytes(arr) as f64 } else { <$ty>::from_be_bytes(arr) as f64 }
+            if enc == Encoding::BinaryLe {
+                <$ty>::from_le_bytes(arr) as f64
+            } else {
+                <$ty>::from_be_bytes(arr) as f64
+            }
         }};
     }
     match t {
@@ -54,17 +58,25 @@ fn read_scalar(bytes: &[u8], t: &str, enc: Encoding) -> f64 {
 
 /// Reads the `x y z` of every vertex, as f32 triples.
 pub fn read_points(path: &Path) -> Result<Vec<[f32; 3]>, SceneError> {
-    let bad = |reason: String| SceneError::BadFile { path: path.into(), reason };
+    let bad = |reason: String| SceneError::BadFile {
+        path: path.into(),
+        reason,
+    };
     let file = std::fs::File::open(path).map_err(|e| SceneError::io(path, e))?;
     let mut reader = BufReader::new(file);
     let mut line = String::new();
-    let next_line = |reader: &mut BufReader<std::fs::File>, line: &mut String| -> Result<(), SceneError> {
-        line.clear();
-        if reader.read_line(line).map_err(|e| SceneError::io(path, e))? == 0 {
-            return Err(bad("header ends before end_header".into()));
-        }
-        Ok(())
-    };
+    let next_line =
+        |reader: &mut BufReader<std::fs::File>, line: &mut String| -> Result<(), SceneError> {
+            line.clear();
+            if reader
+                .read_line(line)
+                .map_err(|e| SceneError::io(path, e))?
+                == 0
+            {
+                return Err(bad("header ends before end_header".into()));
+            }
+            Ok(())
+        };
     next_line(&mut reader, &mut line)?;
     if line.trim_end() != "ply" {
         return Err(bad("not a PLY file (first line is not `ply`)".into()));
@@ -80,16 +92,24 @@ pub fn read_points(path: &Path) -> Result<Vec<[f32; 3]>, SceneError> {
             ["format", "binary_big_endian", _] => encoding = Some(Encoding::BinaryBe),
             ["element", name, count] => elements.push(Element {
                 name: name.to_string(),
-                count: count.parse().map_err(|_| bad(format!("bad element count {count:?}")))?,
+                count: count
+                    .parse()
+                    .map_err(|_| bad(format!("bad element count {count:?}")))?,
                 properties: vec![],
             }),
             ["property", "list", count_t, item_t, name] => {
-                let el = elements.last_mut().ok_or_else(|| bad("property before any element".into()))?;
-                el.properties.push((name.to_string(), 0, format!("list:{count_t}:{item_t}")));
+                let el = elements
+                    .last_mut()
+                    .ok_or_else(|| bad("property before any element".into()))?;
+                el.properties
+                    .push((name.to_string(), 0, format!("list:{count_t}:{item_t}")));
             }
             ["property", t, name] => {
-                let size = type_size(t).ok_or_else(|| bad(format!("unknown property type {t:?}")))?;
-                let el = elements.last_mut().ok_or_else(|| bad("property before any element".into()))?;
+                let size =
+                    type_size(t).ok_or_else(|| bad(format!("unknown property type {t:?}")))?;
+                let el = elements
+                    .last_mut()
+                    .ok_or_else(|| bad("property before any element".into()))?;
                 el.properties.push((name.to_string(), size, t.to_string()));
             }
             ["end_header"] => break,
@@ -111,12 +131,20 @@ pub fn read_points(path: &Path) -> Result<Vec<[f32; 3]>, SceneError> {
         };
         if encoding == Encoding::Ascii {
             for row in 0..element.count {
-                next_line(&mut reader, &mut line).map_err(|_| bad(format!("ends at {} row {row} of {}", element.name, element.count)))?;
+                next_line(&mut reader, &mut line).map_err(|_| {
+                    bad(format!(
+                        "ends at {} row {row} of {}",
+                        element.name, element.count
+                    ))
+                })?;
                 if let Some(xyz) = xyz {
                     let words: Vec<&str> = line.split_whitespace().collect();
                     let mut p = [0f32; 3];
                     for (slot, &idx) in xyz.iter().enumerate() {
-                        p[slot] = words.get(idx).and_then(|w| w.parse().ok()).ok_or_else(|| bad(format!("vertex {row}: unreadable coordinate")))?;
+                        p[slot] = words
+                            .get(idx)
+                            .and_then(|w| w.parse().ok())
+                            .ok_or_else(|| bad(format!("vertex {row}: unreadable coordinate")))?;
                     }
                     points.push(p);
                 }
@@ -126,13 +154,25 @@ pub fn read_points(path: &Path) -> Result<Vec<[f32; 3]>, SceneError> {
                 let mut p = [0f32; 3];
                 for (idx, (_, size, t)) in element.properties.iter().enumerate() {
                     let mut buf = [0u8; 8];
-                    let short = |_| bad(format!("file ends inside {} {row} of {}", element.name, element.count));
+                    let short = |_| {
+                        bad(format!(
+                            "file ends inside {} {row} of {}",
+                            element.name, element.count
+                        ))
+                    };
                     if let Some(rest) = t.strip_prefix("list:") {
                         let (count_t, item_t) = rest.split_once(':').unwrap();
-                        let (cs, is) = (type_size(count_t).ok_or_else(|| bad("bad list type".into()))?, type_size(item_t).ok_or_else(|| bad("bad list type".into()))?);
+                        let (cs, is) = (
+                            type_size(count_t).ok_or_else(|| bad("bad list type".into()))?,
+                            type_size(item_t).ok_or_else(|| bad("bad list type".into()))?,
+                        );
                         reader.read_exact(&mut buf[..cs]).map_err(short)?;
                         let count = read_scalar(&buf[..cs], count_t, encoding) as usize;
-                        std::io::copy(&mut (&mut reader).take((count * is) as u64), &mut std::io::sink()).map_err(|e| SceneError::io(path, e))?;
+                        std::io::copy(
+                            &mut (&mut reader).take((count * is) as u64),
+                            &mut std::io::sink(),
+                        )
+                        .map_err(|e| SceneError::io(path, e))?;
                         continue;
                     }
                     reader.read_exact(&mut buf[..*size]).map_err(short)?;
@@ -155,7 +195,11 @@ pub fn read_points(path: &Path) -> Result<Vec<[f32; 3]>, SceneError> {
 }
 
 /// Writes points with RGB colours as a binary little-endian PLY.
-pub fn write_coloured_points(path: &Path, points: &[[f32; 3]], colours: &[[u8; 3]]) -> Result<(), SceneError> {
+pub fn write_coloured_points(
+    path: &Path,
+    points: &[[f32; 3]],
+    colours: &[[u8; 3]],
+) -> Result<(), SceneError> {
     let io = |e| SceneError::io(path, e);
     let mut out = std::io::BufWriter::new(std::fs::File::create(path).map_err(io)?);
     write!(

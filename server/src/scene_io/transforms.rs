@@ -37,7 +37,11 @@ pub struct Frame {
 
 impl Frame {
     pub(crate) fn error(&self, reason: impl Into<String>) -> SceneError {
-        SceneError::BadFrame { frame: self.index, name: self.name.clone(), reason: reason.into() }
+        SceneError::BadFrame {
+            frame: self.index,
+            name: self.name.clone(),
+            reason: reason.into(),
+        }
     }
 
     /// Camera centre in world coordinates.
@@ -113,25 +117,51 @@ struct RawTransforms {
 
 /// Reads `transforms.json` from `path` (the file, or the directory holding it).
 pub fn read_scene(path: &Path) -> Result<Scene, SceneError> {
-    let file = if path.is_dir() { path.join("transforms.json") } else { path.to_path_buf() };
+    let file = if path.is_dir() {
+        path.join("transforms.json")
+    } else {
+        path.to_path_buf()
+    };
+    if !file.is_file() {
+        return Err(SceneError::BadScene {
+            path: file,
+            reason: "no such file: pass a scene directory holding transforms.json (nerfstudio layout), or the file itself".into(),
+        });
+    }
     let dir = file.parent().unwrap_or(Path::new(".")).to_path_buf();
     let text = std::fs::read(&file).map_err(|e| SceneError::io(&file, e))?;
-    let bad_scene = |reason: String| SceneError::BadScene { path: file.clone(), reason };
-    let raw: RawTransforms = serde_json::from_slice(&text).map_err(|e| bad_scene(format!("not a valid transforms.json: {e}")))?;
+    let bad_scene = |reason: String| SceneError::BadScene {
+        path: file.clone(),
+        reason,
+    };
+    let raw: RawTransforms = serde_json::from_slice(&text)
+        .map_err(|e| bad_scene(format!("not a valid transforms.json: {e}")))?;
     if raw.frames.is_empty() {
         return Err(bad_scene("has no frames".into()));
     }
     let global_scale = raw.depth_unit_scale_factor.unwrap_or(0.001);
     if !(global_scale.is_finite() && global_scale > 0.0) {
-        return Err(bad_scene(format!("depth_unit_scale_factor {global_scale} must be a positive number")));
+        return Err(bad_scene(format!(
+            "depth_unit_scale_factor {global_scale} must be a positive number"
+        )));
     }
     let mut frames = Vec::with_capacity(raw.frames.len());
     for (index, rf) in raw.frames.into_iter().enumerate() {
         let name = rf.file_path.clone().unwrap_or_else(|| format!("#{index}"));
-        let err = |reason: String| SceneError::BadFrame { frame: index, name: name.clone(), reason };
-        let file_path = rf.file_path.as_deref().ok_or_else(|| err("has no file_path".into()))?;
+        let err = |reason: String| SceneError::BadFrame {
+            frame: index,
+            name: name.clone(),
+            reason,
+        };
+        let file_path = rf
+            .file_path
+            .as_deref()
+            .ok_or_else(|| err("has no file_path".into()))?;
         let intrinsics = resolve_intrinsics(&rf.intrinsics, &raw.intrinsics).map_err(err)?;
-        let matrix = rf.transform_matrix.as_ref().ok_or_else(|| err("has no transform_matrix".into()))?;
+        let matrix = rf
+            .transform_matrix
+            .as_ref()
+            .ok_or_else(|| err("has no transform_matrix".into()))?;
         let cam_to_world = parse_matrix(matrix).map_err(err)?;
         let world_to_cam = cam_to_world.inverse();
         if !world_to_cam.is_finite() {
@@ -150,12 +180,20 @@ pub fn read_scene(path: &Path) -> Result<Scene, SceneError> {
             depth_scale,
         });
     }
-    Ok(Scene { dir, frames, embedding_space: raw.embedding_space })
+    Ok(Scene {
+        dir,
+        frames,
+        embedding_space: raw.embedding_space,
+    })
 }
 
 fn resolve_intrinsics(frame: &RawIntrinsics, global: &RawIntrinsics) -> Result<Intrinsics, String> {
     let pick = |f: Option<f64>, g: Option<f64>| f.or(g);
-    let model = frame.camera_model.clone().or_else(|| global.camera_model.clone()).unwrap_or_else(|| "PINHOLE".into());
+    let model = frame
+        .camera_model
+        .clone()
+        .or_else(|| global.camera_model.clone())
+        .unwrap_or_else(|| "PINHOLE".into());
     let distortion = [
         pick(frame.k1, global.k1),
         pick(frame.k2, global.k2),
@@ -176,10 +214,21 @@ fn resolve_intrinsics(frame: &RawIntrinsics, global: &RawIntrinsics) -> Result<I
     }
     let w = pick(frame.w, global.w).ok_or("no image width `w`")?;
     let h = pick(frame.h, global.h).ok_or("no image height `h`")?;
-    if !(w >= 1.0 && h >= 1.0 && w.fract() == 0.0 && h.fract() == 0.0 && w <= 65536.0 && h <= 65536.0) {
-        return Err(format!("image size {w} x {h} must be whole pixels in 1..=65536"));
+    if !(w >= 1.0
+        && h >= 1.0
+        && w.fract() == 0.0
+        && h.fract() == 0.0
+        && w <= 65536.0
+        && h <= 65536.0)
+    {
+        return Err(format!(
+            "image size {w} x {h} must be whole pixels in 1..=65536"
+        ));
     }
-    let fx = match (pick(frame.fl_x, global.fl_x), pick(frame.camera_angle_x, global.camera_angle_x)) {
+    let fx = match (
+        pick(frame.fl_x, global.fl_x),
+        pick(frame.camera_angle_x, global.camera_angle_x),
+    ) {
         (Some(f), _) => f,
         (None, Some(angle)) => 0.5 * w / (0.5 * angle).tan(),
         (None, None) => return Err("no focal length (`fl_x` or `camera_angle_x`)".into()),
@@ -193,9 +242,18 @@ fn resolve_intrinsics(frame: &RawIntrinsics, global: &RawIntrinsics) -> Result<I
         }
     }
     if fx <= 0.0 || fy <= 0.0 {
-        return Err(format!("focal lengths must be positive (fl_x {fx}, fl_y {fy})"));
+        return Err(format!(
+            "focal lengths must be positive (fl_x {fx}, fl_y {fy})"
+        ));
     }
-    Ok(Intrinsics { fx, fy, cx, cy, width: w as u32, height: h as u32 })
+    Ok(Intrinsics {
+        fx,
+        fy,
+        cx,
+        cy,
+        width: w as u32,
+        height: h as u32,
+    })
 }
 
 fn parse_matrix(rows: &[Vec<f64>]) -> Result<DMat4, String> {
@@ -205,7 +263,19 @@ fn parse_matrix(rows: &[Vec<f64>]) -> Result<DMat4, String> {
     if rows.iter().flatten().any(|v| !v.is_finite()) {
         return Err("transform_matrix holds NaN or infinite values".into());
     }
-    let row = |r: usize| if r < rows.len() { DVec4::from_slice(&rows[r]) } else { DVec4::new(0.0, 0.0, 0.0, 1.0) };
+    let row = |r: usize| {
+        if r < rows.len() {
+            DVec4::from_slice(&rows[r])
+        } else {
+            DVec4::new(0.0, 0.0, 0.0, 1.0)
+        }
+    };
     // transforms.json is row-major; glam is column-major.
-    Ok(DMat4::from_cols_array_2d(&[row(0).to_array(), row(1).to_array(), row(2).to_array(), row(3).to_array()]).transpose())
+    Ok(DMat4::from_cols_array_2d(&[
+        row(0).to_array(),
+        row(1).to_array(),
+        row(2).to_array(),
+        row(3).to_array(),
+    ])
+    .transpose())
 }

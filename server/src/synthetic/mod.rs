@@ -58,8 +58,20 @@ impl Default for SyntheticOptions {
     }
 }
 
-pub const CLASS_NAMES: [&str; 12] =
-    ["floor", "wall", "ceiling", "table", "cabinet", "sofa", "lamp", "trash bin", "ball", "mug", "book", "globe"];
+pub const CLASS_NAMES: [&str; 12] = [
+    "floor",
+    "wall",
+    "ceiling",
+    "table",
+    "cabinet",
+    "sofa",
+    "lamp",
+    "trash bin",
+    "ball",
+    "mug",
+    "book",
+    "globe",
+];
 
 const CLASS_COLOURS: [[u8; 3]; 12] = [
     [150, 120, 90],
@@ -94,37 +106,90 @@ pub struct SyntheticSummary {
 }
 
 fn cuboid(min: [f64; 3], max: [f64; 3], label: u32) -> Object {
-    Object { shape: Shape::Cuboid { min: min.into(), max: max.into() }, label }
+    Object {
+        shape: Shape::Cuboid {
+            min: min.into(),
+            max: max.into(),
+        },
+        label,
+    }
 }
 
 /// The room and its objects for `seed`: the same furniture, shifted and resized a little.
 pub fn layout(options: &SyntheticOptions) -> Layout {
     let mut rng = ChaCha8Rng::seed_from_u64(options.seed ^ 0x5eed_1a70);
     let mut j = |scale: f64| (rng.random::<f64>() - 0.5) * 2.0 * scale;
-    let room = Room { size: DVec3::new(6.0, 5.0, 2.8), floor_label: 0, wall_label: 1, ceiling_label: 2 };
+    let room = Room {
+        size: DVec3::new(6.0, 5.0, 2.8),
+        floor_label: 0,
+        wall_label: 1,
+        ceiling_label: 2,
+    };
     let (cx, cy) = (3.0 + j(0.2), 2.5 + j(0.2));
     let table_h = 0.74 + j(0.04);
     let (tw, td) = (0.6 + j(0.08), 0.4 + j(0.05));
     let mut objects = vec![
         // Centre cluster: a table with a mug and a book on it, a ball and a bin on the floor.
         cuboid([cx - tw, cy - td, 0.0], [cx + tw, cy + td, table_h], 3),
-        Object { shape: Shape::Cylinder { centre_xy: [cx - 0.25 + j(0.05), cy + 0.1], radius: 0.05, z0: table_h, z1: table_h + 0.11 }, label: 9 },
-        cuboid([cx + 0.15, cy - 0.25, table_h], [cx + 0.4, cy - 0.05, table_h + 0.05], 10),
-        Object { shape: Shape::Cylinder { centre_xy: [cx + tw + 0.35, cy - 0.5 + j(0.1)], radius: 0.17, z0: 0.0, z1: 0.45 }, label: 7 },
+        Object {
+            shape: Shape::Cylinder {
+                centre_xy: [cx - 0.25 + j(0.05), cy + 0.1],
+                radius: 0.05,
+                z0: table_h,
+                z1: table_h + 0.11,
+            },
+            label: 9,
+        },
+        cuboid(
+            [cx + 0.15, cy - 0.25, table_h],
+            [cx + 0.4, cy - 0.05, table_h + 0.05],
+            10,
+        ),
+        Object {
+            shape: Shape::Cylinder {
+                centre_xy: [cx + tw + 0.35, cy - 0.5 + j(0.1)],
+                radius: 0.17,
+                z0: 0.0,
+                z1: 0.45,
+            },
+            label: 7,
+        },
         // Against the walls: a cabinet with a globe on top, a sofa hiding a ball, a floor lamp.
         cuboid([0.05, 1.6 + j(0.2), 0.0], [0.55, 2.6 + j(0.2), 1.8], 4),
         cuboid([2.0 + j(0.2), 4.15, 0.0], [4.1 + j(0.2), 4.95, 0.85], 5),
-        Object { shape: Shape::Cylinder { centre_xy: [5.6, 0.45 + j(0.1)], radius: 0.1, z0: 0.0, z1: 1.6 }, label: 6 },
+        Object {
+            shape: Shape::Cylinder {
+                centre_xy: [5.6, 0.45 + j(0.1)],
+                radius: 0.1,
+                z0: 0.0,
+                z1: 1.6,
+            },
+            label: 6,
+        },
     ];
     let cabinet_top = match objects[4].shape {
-        Shape::Cuboid { min, max } => DVec3::new((min.x + max.x) / 2.0, (min.y + max.y) / 2.0, max.z),
+        Shape::Cuboid { min, max } => {
+            DVec3::new((min.x + max.x) / 2.0, (min.y + max.y) / 2.0, max.z)
+        }
         _ => unreachable!(),
     };
-    objects.push(Object { shape: Shape::Sphere { centre: cabinet_top + DVec3::new(0.0, 0.0, 0.15), radius: 0.15 }, label: 11 });
+    objects.push(Object {
+        shape: Shape::Sphere {
+            centre: cabinet_top + DVec3::new(0.0, 0.0, 0.15),
+            radius: 0.15,
+        },
+        label: 11,
+    });
     // The ball sits in the gap between sofa and the centre, partly hidden by the sofa from
     // the cameras on the far side, and by the table from others.
     let ball_x = 3.0 + j(0.5);
-    objects.push(Object { shape: Shape::Sphere { centre: DVec3::new(ball_x, 3.85, 0.2), radius: 0.2 }, label: 8 });
+    objects.push(Object {
+        shape: Shape::Sphere {
+            centre: DVec3::new(ball_x, 3.85, 0.2),
+            radius: 0.2,
+        },
+        label: 8,
+    });
 
     // Cameras on a ring between the centre cluster and the wall furniture; two of every
     // three look inwards at the cluster, the third outwards at the walls.
@@ -133,7 +198,8 @@ pub fn layout(options: &SyntheticOptions) -> Layout {
     for f in 0..options.frames {
         let angle = f as f64 / options.frames as f64 * std::f64::consts::TAU + j(0.08);
         let radial = DVec3::new(angle.cos(), angle.sin(), 0.0);
-        let position = centre + DVec3::new(1.85 * radial.x, 1.35 * radial.y, 1.3 + j(0.25).abs() * 1.6);
+        let position =
+            centre + DVec3::new(1.85 * radial.x, 1.35 * radial.y, 1.3 + j(0.25).abs() * 1.6);
         let target = if f % 3 == 2 {
             position + radial * 2.0 + DVec3::new(j(0.5), j(0.5), -0.8 + j(0.3))
         } else {
@@ -141,7 +207,11 @@ pub fn layout(options: &SyntheticOptions) -> Layout {
         };
         cameras.push(look_at(position, target));
     }
-    Layout { room, objects, cameras }
+    Layout {
+        room,
+        objects,
+        cameras,
+    }
 }
 
 /// OpenGL camera-to-world looking from `eye` at `target`, world +Z up.
@@ -149,7 +219,12 @@ pub fn look_at(eye: DVec3, target: DVec3) -> DMat4 {
     let forward = (target - eye).normalize();
     let right = forward.cross(DVec3::Z).normalize();
     let up = right.cross(forward);
-    DMat4::from_cols(right.extend(0.0), up.extend(0.0), (-forward).extend(0.0), DVec4::new(eye.x, eye.y, eye.z, 1.0))
+    DMat4::from_cols(
+        right.extend(0.0),
+        up.extend(0.0),
+        (-forward).extend(0.0),
+        DVec4::new(eye.x, eye.y, eye.z, 1.0),
+    )
 }
 
 /// Per-class unit embeddings, `(C, D)` row-major, deterministic in `seed`.
@@ -179,10 +254,18 @@ pub fn render(layout: &Layout, cam_to_world: &DMat4, options: &SyntheticOptions)
     let eye = cam_to_world.w_axis.truncate();
     let forward = -cam_to_world.z_axis.truncate();
     let light = DVec3::new(0.3, 0.5, 1.0).normalize();
-    let mut view = View { depth: vec![f32::NAN; w * h], labels: vec![u32::MAX; w * h], rgb: vec![[0; 3]; w * h] };
+    let mut view = View {
+        depth: vec![f32::NAN; w * h],
+        labels: vec![u32::MAX; w * h],
+        rgb: vec![[0; 3]; w * h],
+    };
     for v in 0..h {
         for u in 0..w {
-            let cam_dir = DVec3::new((u as f64 + 0.5 - cx) / options.focal, -(v as f64 + 0.5 - cy) / options.focal, -1.0);
+            let cam_dir = DVec3::new(
+                (u as f64 + 0.5 - cx) / options.focal,
+                -(v as f64 + 0.5 - cy) / options.focal,
+                -1.0,
+            );
             let dir = cam_to_world.transform_vector3(cam_dir).normalize();
             if let Some(hit) = cast(&layout.room, &layout.objects, eye, dir) {
                 let i = v * w + u;
@@ -198,7 +281,12 @@ pub fn render(layout: &Layout, cam_to_world: &DMat4, options: &SyntheticOptions)
 }
 
 /// Feature map of a view: each patch averages its pixels' class embeddings, then noise.
-pub fn pooled_features(view: &View, embeddings: &[f32], options: &SyntheticOptions, rng: &mut ChaCha8Rng) -> (usize, usize, Vec<f16>) {
+pub fn pooled_features(
+    view: &View,
+    embeddings: &[f32],
+    options: &SyntheticOptions,
+    rng: &mut ChaCha8Rng,
+) -> (usize, usize, Vec<f16>) {
     let (w, patch, dim) = (options.width as usize, options.patch as usize, options.dim);
     let (fw, fh) = (w.div_ceil(patch), (options.height as usize).div_ceil(patch));
     let noise = Normal::new(0.0f32, options.feature_noise.max(0.0)).unwrap();
@@ -219,18 +307,31 @@ pub fn pooled_features(view: &View, embeddings: &[f32], options: &SyntheticOptio
                 }
             }
             let scale = if n > 0 { 1.0 / n as f32 } else { 0.0 };
-            out.extend(acc.iter().map(|a| f16::from_f32(a * scale + noise.sample(rng))));
+            out.extend(
+                acc.iter()
+                    .map(|a| f16::from_f32(a * scale + noise.sample(rng))),
+            );
         }
     }
     (fh, fw, out)
 }
 
-fn write_png(path: &Path, width: u32, height: u32, colour: png::ColorType, depth: png::BitDepth, data: &[u8]) -> Result<(), SceneError> {
+fn write_png(
+    path: &Path,
+    width: u32,
+    height: u32,
+    colour: png::ColorType,
+    depth: png::BitDepth,
+    data: &[u8],
+) -> Result<(), SceneError> {
     let file = fs::File::create(path).map_err(|e| SceneError::io(path, e))?;
     let mut encoder = png::Encoder::new(std::io::BufWriter::new(file), width, height);
     encoder.set_color(colour);
     encoder.set_depth(depth);
-    let bad = |e: png::EncodingError| SceneError::BadFile { path: path.into(), reason: e.to_string() };
+    let bad = |e: png::EncodingError| SceneError::BadFile {
+        path: path.into(),
+        reason: e.to_string(),
+    };
     let mut writer = encoder.write_header().map_err(bad)?;
     writer.write_image_data(data).map_err(bad)?;
     writer.finish().map_err(bad)
@@ -252,13 +353,33 @@ pub fn generate(out: &Path, options: &SyntheticOptions) -> Result<SyntheticSumma
         let view = render(&layout, cam, options);
         let name = format!("frame_{f:05}");
         let rgb_bytes: Vec<u8> = view.rgb.iter().flatten().copied().collect();
-        write_png(&out.join(format!("images/{name}.png")), options.width, options.height, png::ColorType::Rgb, png::BitDepth::Eight, &rgb_bytes)?;
+        write_png(
+            &out.join(format!("images/{name}.png")),
+            options.width,
+            options.height,
+            png::ColorType::Rgb,
+            png::BitDepth::Eight,
+            &rgb_bytes,
+        )?;
         let depth_mm: Vec<u8> = view
             .depth
             .iter()
-            .flat_map(|&d| if d.is_finite() { ((d * 1000.0).round().clamp(1.0, 65535.0) as u16).to_be_bytes() } else { [0, 0] })
+            .flat_map(|&d| {
+                if d.is_finite() {
+                    ((d * 1000.0).round().clamp(1.0, 65535.0) as u16).to_be_bytes()
+                } else {
+                    [0, 0]
+                }
+            })
             .collect();
-        write_png(&out.join(format!("depth/{name}.png")), options.width, options.height, png::ColorType::Grayscale, png::BitDepth::Sixteen, &depth_mm)?;
+        write_png(
+            &out.join(format!("depth/{name}.png")),
+            options.width,
+            options.height,
+            png::ColorType::Grayscale,
+            png::BitDepth::Sixteen,
+            &depth_mm,
+        )?;
         let mut frame = serde_json::json!({
             "file_path": format!("images/{name}.png"),
             "depth_file_path": format!("depth/{name}.png"),
@@ -266,7 +387,11 @@ pub fn generate(out: &Path, options: &SyntheticOptions) -> Result<SyntheticSumma
         });
         if options.write_features {
             let (fh, fw, features) = pooled_features(&view, &embeddings, options, &mut rng);
-            npy::write_f16(&out.join(format!("features/{name}.npy")), &[fh, fw, options.dim], &features)?;
+            npy::write_f16(
+                &out.join(format!("features/{name}.npy")),
+                &[fh, fw, options.dim],
+                &features,
+            )?;
             frame["feature_file_path"] = format!("features/{name}.npy").into();
         }
         frames_json.push(frame);
@@ -282,16 +407,22 @@ pub fn generate(out: &Path, options: &SyntheticOptions) -> Result<SyntheticSumma
         "frames": frames_json,
     });
     let path = out.join("transforms.json");
-    fs::write(&path, serde_json::to_vec_pretty(&transforms).unwrap()).map_err(|e| SceneError::io(&path, e))?;
+    fs::write(&path, serde_json::to_vec_pretty(&transforms).unwrap())
+        .map_err(|e| SceneError::io(&path, e))?;
 
     let (points, labels) = ground_truth(&layout, &depths, options, &mut rng);
     let flat: Vec<f32> = points.iter().flatten().copied().collect();
     npy::write_f32(&out.join("gt/points.npy"), &[points.len(), 3], &flat)?;
     npy::write_i32(&out.join("gt/labels.npy"), &[labels.len()], &labels)?;
-    npy::write_f32(&out.join("gt/label_embeddings.npy"), &[CLASS_NAMES.len(), options.dim], &embeddings)?;
+    npy::write_f32(
+        &out.join("gt/label_embeddings.npy"),
+        &[CLASS_NAMES.len(), options.dim],
+        &embeddings,
+    )?;
     let classes = serde_json::json!({ "classes": CLASS_NAMES, "colours": CLASS_COLOURS });
     let path = out.join("gt/classes.json");
-    fs::write(&path, serde_json::to_vec_pretty(&classes).unwrap()).map_err(|e| SceneError::io(&path, e))?;
+    fs::write(&path, serde_json::to_vec_pretty(&classes).unwrap())
+        .map_err(|e| SceneError::io(&path, e))?;
     Ok(SyntheticSummary {
         frames: layout.cameras.len(),
         classes: CLASS_NAMES.iter().map(|s| s.to_string()).collect(),
@@ -302,31 +433,67 @@ pub fn generate(out: &Path, options: &SyntheticOptions) -> Result<SyntheticSumma
 
 /// Area-weighted points on every surface, kept when some camera sees them (its depth at
 /// the point's pixel agrees within 2 cm + 1%).
-fn ground_truth(layout: &Layout, depths: &[Vec<f32>], options: &SyntheticOptions, rng: &mut ChaCha8Rng) -> (Vec<[f32; 3]>, Vec<i32>) {
+fn ground_truth(
+    layout: &Layout,
+    depths: &[Vec<f32>],
+    options: &SyntheticOptions,
+    rng: &mut ChaCha8Rng,
+) -> (Vec<[f32; 3]>, Vec<i32>) {
     let s = layout.room.size;
     let room_surfaces = [
-        (cuboid([0.0, 0.0, 0.0], [s.x, s.y, 0.0], 0), options.gt_density / 4.0),
-        (cuboid([0.0, 0.0, s.z], [s.x, s.y, s.z], 2), options.gt_density / 4.0),
-        (cuboid([0.0, 0.0, 0.0], [s.x, 0.0, s.z], 1), options.gt_density / 4.0),
-        (cuboid([0.0, s.y, 0.0], [s.x, s.y, s.z], 1), options.gt_density / 4.0),
-        (cuboid([0.0, 0.0, 0.0], [0.0, s.y, s.z], 1), options.gt_density / 4.0),
-        (cuboid([s.x, 0.0, 0.0], [s.x, s.y, s.z], 1), options.gt_density / 4.0),
+        (
+            cuboid([0.0, 0.0, 0.0], [s.x, s.y, 0.0], 0),
+            options.gt_density / 4.0,
+        ),
+        (
+            cuboid([0.0, 0.0, s.z], [s.x, s.y, s.z], 2),
+            options.gt_density / 4.0,
+        ),
+        (
+            cuboid([0.0, 0.0, 0.0], [s.x, 0.0, s.z], 1),
+            options.gt_density / 4.0,
+        ),
+        (
+            cuboid([0.0, s.y, 0.0], [s.x, s.y, s.z], 1),
+            options.gt_density / 4.0,
+        ),
+        (
+            cuboid([0.0, 0.0, 0.0], [0.0, s.y, s.z], 1),
+            options.gt_density / 4.0,
+        ),
+        (
+            cuboid([s.x, 0.0, 0.0], [s.x, s.y, s.z], 1),
+            options.gt_density / 4.0,
+        ),
     ];
-    let objects = layout.objects.iter().map(|o| (o.clone(), options.gt_density));
-    let views: Vec<(DMat4, &Vec<f32>)> = layout.cameras.iter().map(|c| c.inverse()).zip(depths).collect();
+    let objects = layout
+        .objects
+        .iter()
+        .map(|o| (o.clone(), options.gt_density));
+    let views: Vec<(DMat4, &Vec<f32>)> = layout
+        .cameras
+        .iter()
+        .map(|c| c.inverse())
+        .zip(depths)
+        .collect();
     let (w, h) = (options.width as f64, options.height as f64);
     let (mut points, mut labels) = (Vec::new(), Vec::new());
     for (object, density) in room_surfaces.into_iter().chain(objects) {
         let count = ((object.shape.area() * density).round() as usize).max(50);
         for _ in 0..count {
-            let p = object.shape.sample_surface([rng.random(), rng.random(), rng.random()]);
+            let p = object
+                .shape
+                .sample_surface([rng.random(), rng.random(), rng.random()]);
             let seen = views.iter().any(|(world_to_cam, depth)| {
                 let c = world_to_cam.transform_point3(p);
                 let z = -c.z;
                 if z <= 0.05 {
                     return false;
                 }
-                let (u, v) = (options.focal * c.x / z + w / 2.0, h / 2.0 - options.focal * c.y / z);
+                let (u, v) = (
+                    options.focal * c.x / z + w / 2.0,
+                    h / 2.0 - options.focal * c.y / z,
+                );
                 if !(u >= 0.0 && v >= 0.0 && u < w && v < h) {
                     return false;
                 }
@@ -345,7 +512,11 @@ fn ground_truth(layout: &Layout, depths: &[Vec<f32>], options: &SyntheticOptions
 /// Mean intersection-over-union over the classes present in `truth`, and each class's IoU
 /// (`None` for classes absent from the ground truth). Predictions of -1 count as wrong.
 pub fn mean_iou(predicted: &[i32], truth: &[i32], classes: usize) -> (f64, Vec<Option<f64>>) {
-    let (mut tp, mut fp, mut fn_) = (vec![0u64; classes], vec![0u64; classes], vec![0u64; classes]);
+    let (mut tp, mut fp, mut fn_) = (
+        vec![0u64; classes],
+        vec![0u64; classes],
+        vec![0u64; classes],
+    );
     for (&p, &t) in predicted.iter().zip(truth) {
         if p == t {
             tp[t as usize] += 1;
@@ -356,10 +527,14 @@ pub fn mean_iou(predicted: &[i32], truth: &[i32], classes: usize) -> (f64, Vec<O
             }
         }
     }
-    let per_class: Vec<Option<f64>> =
-        (0..classes).map(|c| (tp[c] + fn_[c] > 0).then(|| tp[c] as f64 / (tp[c] + fp[c] + fn_[c]) as f64)).collect();
+    let per_class: Vec<Option<f64>> = (0..classes)
+        .map(|c| (tp[c] + fn_[c] > 0).then(|| tp[c] as f64 / (tp[c] + fp[c] + fn_[c]) as f64))
+        .collect();
     let present: Vec<f64> = per_class.iter().flatten().copied().collect();
-    (present.iter().sum::<f64>() / present.len().max(1) as f64, per_class)
+    (
+        present.iter().sum::<f64>() / present.len().max(1) as f64,
+        per_class,
+    )
 }
 
 #[cfg(test)]
@@ -371,13 +546,20 @@ mod tests {
         let layout = layout(&SyntheticOptions::default());
         // Straight down from above the table centre: the table top.
         let table = &layout.objects[0];
-        let Shape::Cuboid { min, max } = table.shape else { panic!() };
+        let Shape::Cuboid { min, max } = table.shape else {
+            panic!()
+        };
         let above = DVec3::new((min.x + max.x) / 2.0 + 0.3, (min.y + max.y) / 2.0, 2.0);
         let hit = cast(&layout.room, &layout.objects, above, -DVec3::Z).unwrap();
         assert_eq!(hit.label, 3);
         assert!((hit.t - (2.0 - max.z)).abs() < 1e-9);
         // Straight up: the ceiling.
-        assert_eq!(cast(&layout.room, &layout.objects, above, DVec3::Z).unwrap().label, 2);
+        assert_eq!(
+            cast(&layout.room, &layout.objects, above, DVec3::Z)
+                .unwrap()
+                .label,
+            2
+        );
     }
 
     #[test]
@@ -393,7 +575,11 @@ mod tests {
     #[test]
     fn generated_scene_reads_back_and_depth_matches_projection() {
         let dir = tempfile::tempdir().unwrap();
-        let options = SyntheticOptions { frames: 4, gt_density: 200.0, ..Default::default() };
+        let options = SyntheticOptions {
+            frames: 4,
+            gt_density: 200.0,
+            ..Default::default()
+        };
         let summary = generate(dir.path(), &options).unwrap();
         assert!(summary.gt_points > 500, "{summary:?}");
         let scene = crate::scene_io::read_scene(dir.path()).unwrap();
@@ -401,7 +587,10 @@ mod tests {
         let frame = &scene.frames[1];
         let depth = frame.load_depth().unwrap();
         let features = frame.load_features(None).unwrap();
-        assert_eq!((features.height, features.width, features.dim), (18, 24, 64));
+        assert_eq!(
+            (features.height, features.width, features.dim),
+            (18, 24, 64)
+        );
         // Unproject a pixel with its depth and project back: the same pixel and depth.
         let (u, v) = (100.5, 60.5);
         let z = depth.at_image_pixel(u, v, 192, 144) as f64;
@@ -413,6 +602,9 @@ mod tests {
         let layout = layout(&options);
         let dir = (world - frame.position()).normalize();
         let hit = cast(&layout.room, &layout.objects, frame.position(), dir).unwrap();
-        assert!(((frame.position() + dir * hit.t) - world).length() < 2e-3, "depth PNG is mm-quantised");
+        assert!(
+            ((frame.position() + dir * hit.t) - world).length() < 2e-3,
+            "depth PNG is mm-quantised"
+        );
     }
 }

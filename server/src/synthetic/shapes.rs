@@ -13,10 +13,21 @@ pub struct Hit {
 #[derive(Clone, Debug)]
 pub enum Shape {
     /// Axis-aligned box.
-    Cuboid { min: DVec3, max: DVec3 },
+    Cuboid {
+        min: DVec3,
+        max: DVec3,
+    },
     /// Vertical (z-axis) solid cylinder with caps.
-    Cylinder { centre_xy: [f64; 2], radius: f64, z0: f64, z1: f64 },
-    Sphere { centre: DVec3, radius: f64 },
+    Cylinder {
+        centre_xy: [f64; 2],
+        radius: f64,
+        z0: f64,
+        z1: f64,
+    },
+    Sphere {
+        centre: DVec3,
+        radius: f64,
+    },
 }
 
 #[derive(Clone, Debug)]
@@ -36,12 +47,23 @@ impl Shape {
                 if t_near > t_far || t_far <= 1e-9 || t_near <= 1e-9 {
                     return None;
                 }
-                let axis = if lo.x >= lo.y && lo.x >= lo.z { 0 } else if lo.y >= lo.z { 1 } else { 2 };
+                let axis = if lo.x >= lo.y && lo.x >= lo.z {
+                    0
+                } else if lo.y >= lo.z {
+                    1
+                } else {
+                    2
+                };
                 let mut normal = DVec3::ZERO;
                 normal[axis] = -dir[axis].signum();
                 Some((t_near, normal))
             }
-            Shape::Cylinder { centre_xy, radius, z0, z1 } => {
+            Shape::Cylinder {
+                centre_xy,
+                radius,
+                z0,
+                z1,
+            } => {
                 let mut best: Option<(f64, DVec3)> = None;
                 let (ox, oy) = (origin.x - centre_xy[0], origin.y - centre_xy[1]);
                 let a = dir.x * dir.x + dir.y * dir.y;
@@ -53,7 +75,10 @@ impl Shape {
                         let t = (-b - disc.sqrt()) / (2.0 * a);
                         let z = origin.z + t * dir.z;
                         if t > 1e-9 && z >= z0 && z <= z1 {
-                            best = Some((t, DVec3::new(ox + t * dir.x, oy + t * dir.y, 0.0).normalize()));
+                            best = Some((
+                                t,
+                                DVec3::new(ox + t * dir.x, oy + t * dir.y, 0.0).normalize(),
+                            ));
                         }
                     }
                 }
@@ -61,7 +86,10 @@ impl Shape {
                     if dir.z.abs() > 1e-12 {
                         let t = (zc - origin.z) / dir.z;
                         let (px, py) = (ox + t * dir.x, oy + t * dir.y);
-                        if t > 1e-9 && px * px + py * py <= radius * radius && best.is_none_or(|b| t < b.0) {
+                        if t > 1e-9
+                            && px * px + py * py <= radius * radius
+                            && best.is_none_or(|b| t < b.0)
+                        {
                             best = Some((t, DVec3::new(0.0, 0.0, nz)));
                         }
                     }
@@ -89,7 +117,9 @@ impl Shape {
                 let e = max - min;
                 2.0 * (e.x * e.y + e.y * e.z + e.x * e.z)
             }
-            Shape::Cylinder { radius, z0, z1, .. } => 2.0 * std::f64::consts::PI * radius * (z1 - z0 + radius),
+            Shape::Cylinder { radius, z0, z1, .. } => {
+                2.0 * std::f64::consts::PI * radius * (z1 - z0 + radius)
+            }
             Shape::Sphere { radius, .. } => 4.0 * std::f64::consts::PI * radius * radius,
         }
     }
@@ -99,7 +129,14 @@ impl Shape {
         match *self {
             Shape::Cuboid { min, max } => {
                 let e = max - min;
-                let faces = [e.y * e.z, e.y * e.z, e.x * e.z, e.x * e.z, e.x * e.y, e.x * e.y];
+                let faces = [
+                    e.y * e.z,
+                    e.y * e.z,
+                    e.x * e.z,
+                    e.x * e.z,
+                    e.x * e.y,
+                    e.x * e.y,
+                ];
                 let total: f64 = faces.iter().sum();
                 let mut pick = r[0] * total;
                 let mut face = 5;
@@ -123,18 +160,31 @@ impl Shape {
                 p[axis] = if side == 0 { min[axis] } else { max[axis] };
                 p
             }
-            Shape::Cylinder { centre_xy, radius, z0, z1 } => {
+            Shape::Cylinder {
+                centre_xy,
+                radius,
+                z0,
+                z1,
+            } => {
                 let side = 2.0 * std::f64::consts::PI * radius * (z1 - z0);
                 let cap = std::f64::consts::PI * radius * radius;
                 let pick = r[0] * (side + 2.0 * cap);
                 let angle = r[1] * std::f64::consts::TAU;
                 if pick < side {
                     let z = z0 + (pick / side) * (z1 - z0);
-                    DVec3::new(centre_xy[0] + radius * angle.cos(), centre_xy[1] + radius * angle.sin(), z)
+                    DVec3::new(
+                        centre_xy[0] + radius * angle.cos(),
+                        centre_xy[1] + radius * angle.sin(),
+                        z,
+                    )
                 } else {
                     let rho = radius * r[2].sqrt();
                     let z = if pick < side + cap { z0 } else { z1 };
-                    DVec3::new(centre_xy[0] + rho * angle.cos(), centre_xy[1] + rho * angle.sin(), z)
+                    DVec3::new(
+                        centre_xy[0] + rho * angle.cos(),
+                        centre_xy[1] + rho * angle.sin(),
+                        z,
+                    )
                 }
             }
             Shape::Sphere { centre, radius } => {
@@ -164,7 +214,11 @@ impl Room {
             if dir[axis].abs() < 1e-12 {
                 continue;
             }
-            let wall = if dir[axis] > 0.0 { self.size[axis] } else { 0.0 };
+            let wall = if dir[axis] > 0.0 {
+                self.size[axis]
+            } else {
+                0.0
+            };
             let t = (wall - origin[axis]) / dir[axis];
             if t > 1e-9 && best.is_none_or(|b| t < b.t) {
                 let mut normal = DVec3::ZERO;
@@ -188,7 +242,11 @@ pub fn cast(room: &Room, objects: &[Object], origin: DVec3, dir: DVec3) -> Optio
         if let Some((t, normal)) = object.shape.intersect(origin, dir)
             && best.is_none_or(|b| t < b.t)
         {
-            best = Some(Hit { t, normal, label: object.label });
+            best = Some(Hit {
+                t,
+                normal,
+                label: object.label,
+            });
         }
     }
     best

@@ -32,7 +32,9 @@ impl VoxelKey {
 
     pub fn encode(self) -> u64 {
         let shift = MAX_LEVEL - self.level;
-        let morton = spread3(self.i << shift) | (spread3(self.j << shift) << 1) | (spread3(self.k << shift) << 2);
+        let morton = spread3(self.i << shift)
+            | (spread3(self.j << shift) << 1)
+            | (spread3(self.k << shift) << 2);
         (morton << LEVEL_BITS) | self.level as u64
     }
 
@@ -45,12 +47,21 @@ impl VoxelKey {
         }
         let morton = key >> LEVEL_BITS;
         let shift = MAX_LEVEL - level;
-        let (fi, fj, fk) = (compact3(morton), compact3(morton >> 1), compact3(morton >> 2));
+        let (fi, fj, fk) = (
+            compact3(morton),
+            compact3(morton >> 1),
+            compact3(morton >> 2),
+        );
         let low_mask = (1u32 << shift) - 1;
         if (fi | fj | fk) & low_mask != 0 {
             return None;
         }
-        Some(Self { level, i: fi >> shift, j: fj >> shift, k: fk >> shift })
+        Some(Self {
+            level,
+            i: fi >> shift,
+            j: fj >> shift,
+            k: fk >> shift,
+        })
     }
 }
 
@@ -134,7 +145,12 @@ mod tests {
     fn keys_round_trip_at_every_level() {
         for level in 0..=MAX_LEVEL {
             let top = (1u32 << level) - 1;
-            for (i, j, k) in [(0, 0, 0), (top, 0, top / 2), (top / 3, top, 1.min(top)), (top, top, top)] {
+            for (i, j, k) in [
+                (0, 0, 0),
+                (top, 0, top / 2),
+                (top / 3, top, 1.min(top)),
+                (top, top, top),
+            ] {
                 let key = VoxelKey::new(level, i, j, k).unwrap();
                 assert_eq!(VoxelKey::decode(key.encode()), Some(key), "level {level}");
             }
@@ -164,7 +180,9 @@ mod tests {
 
     #[test]
     fn locate_and_centre_agree() {
-        let (cube, level) = RootCube::covering(DVec3::new(-1.0, 0.0, 2.0), DVec3::new(3.0, 2.5, 4.0), 0.05).unwrap();
+        let (cube, level) =
+            RootCube::covering(DVec3::new(-1.0, 0.0, 2.0), DVec3::new(3.0, 2.5, 4.0), 0.05)
+                .unwrap();
         assert!((cube.voxel_size(level) - 0.05).abs() < 1e-12);
         let p = DVec3::new(0.123, 1.777, 3.01);
         let key = cube.locate(p, level).unwrap();

@@ -52,22 +52,36 @@ pub struct ShardEntry {
 
 impl Manifest {
     pub fn root_cube(&self) -> RootCube {
-        RootCube { origin: self.origin.into(), root_size: self.root_size }
+        RootCube {
+            origin: self.origin.into(),
+            root_size: self.root_size,
+        }
     }
 
     pub fn read(dir: &Path) -> Result<Manifest> {
         let path = dir.join(MANIFEST_FILE);
         let text = std::fs::read(&path).map_err(VolumeError::io(&path))?;
-        let manifest: Manifest = serde_json::from_slice(&text)
-            .map_err(|e| VolumeError::InvalidManifest { path: path.clone(), reason: e.to_string() })?;
+        let manifest: Manifest =
+            serde_json::from_slice(&text).map_err(|e| VolumeError::InvalidManifest {
+                path: path.clone(),
+                reason: e.to_string(),
+            })?;
         manifest.check(&path)?;
         Ok(manifest)
     }
 
     fn check(&self, path: &Path) -> Result<()> {
-        let invalid = |reason: String| Err(VolumeError::InvalidManifest { path: path.into(), reason });
+        let invalid = |reason: String| {
+            Err(VolumeError::InvalidManifest {
+                path: path.into(),
+                reason,
+            })
+        };
         if self.format != FORMAT_NAME {
-            return invalid(format!("format is {:?}, expected {FORMAT_NAME:?}", self.format));
+            return invalid(format!(
+                "format is {:?}, expected {FORMAT_NAME:?}",
+                self.format
+            ));
         }
         if self.format_version != FORMAT_VERSION {
             return invalid(format!(
@@ -78,21 +92,33 @@ impl Manifest {
         if self.feature_dim == 0 {
             return invalid("feature_dim is 0".into());
         }
-        if !(self.root_size.is_finite() && self.root_size > 0.0 && self.origin.iter().all(|v| v.is_finite())) {
+        if !(self.root_size.is_finite()
+            && self.root_size > 0.0
+            && self.origin.iter().all(|v| v.is_finite()))
+        {
             return invalid("the root cube (origin, root_size) is not finite and positive".into());
         }
         let total: u64 = self.shards.iter().map(|s| s.voxel_count).sum();
         if total != self.voxel_count {
-            return invalid(format!("voxel_count is {} but the shards hold {total}", self.voxel_count));
+            return invalid(format!(
+                "voxel_count is {} but the shards hold {total}",
+                self.voxel_count
+            ));
         }
         for pair in self.shards.windows(2) {
             if pair[0].last_key >= pair[1].first_key {
-                return invalid(format!("shards {} and {} overlap or are out of Morton order", pair[0].file, pair[1].file));
+                return invalid(format!(
+                    "shards {} and {} overlap or are out of Morton order",
+                    pair[0].file, pair[1].file
+                ));
             }
         }
         for shard in &self.shards {
             if shard.file.contains(['/', '\\']) || shard.file.starts_with('.') {
-                return invalid(format!("shard file name {:?} must be a plain name inside the volume directory", shard.file));
+                return invalid(format!(
+                    "shard file name {:?} must be a plain name inside the volume directory",
+                    shard.file
+                ));
             }
         }
         Ok(())

@@ -5,7 +5,9 @@
 //! nothing else in the crate; `fusion` writes volumes, `query` and `api` read them.
 
 #[cfg(target_endian = "big")]
-compile_error!("the volume format is little-endian and read in place; big-endian targets are not supported");
+compile_error!(
+    "the volume format is little-endian and read in place; big-endian targets are not supported"
+);
 
 mod error;
 mod key;

@@ -31,7 +31,10 @@ pub fn write_random_volume(
         scene_id: scene_id.into(),
         feature_dim: dim,
         embedding_space: "random".into(),
-        root: RootCube { origin: glam::DVec3::new(-5.0, -5.0, -1.0), root_size: 10.24 },
+        root: RootCube {
+            origin: glam::DVec3::new(-5.0, -5.0, -1.0),
+            root_size: 10.24,
+        },
         provenance: serde_json::json!({ "generator": "random", "seed": seed }),
     };
     let mut writer = VolumeWriter::create(scenes_root, spec, true)?;
@@ -39,7 +42,8 @@ pub fn write_random_volume(
     let max_gap = ((1u64 << 30) / (voxels as u64 + 1)).clamp(1, 200);
     let mut morton = 0u64;
     let mut written = 0;
-    let (mut keys, mut geometry, mut colour, mut feature, mut weight) = (vec![], vec![], vec![], vec![], vec![]);
+    let (mut keys, mut geometry, mut colour, mut feature, mut weight) =
+        (vec![], vec![], vec![], vec![], vec![]);
     let mut row = vec![0f32; dim];
     while written < voxels {
         let n = shard_voxels.min(voxels - written);
@@ -60,7 +64,13 @@ pub fn write_random_volume(
             let norm = row.iter().map(|v| v * v).sum::<f32>().sqrt().max(1e-12);
             feature.extend(row.iter().map(|v| f16::from_f32(v / norm)));
         }
-        writer.write_shard(&ShardColumns { keys: &keys, geometry: &geometry, colour: &colour, feature: &feature, weight: &weight })?;
+        writer.write_shard(&ShardColumns {
+            keys: &keys,
+            geometry: &geometry,
+            colour: &colour,
+            feature: &feature,
+            weight: &weight,
+        })?;
         written += n;
     }
     writer.finish()

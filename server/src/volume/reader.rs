@@ -29,15 +29,32 @@ impl Volume {
         for entry in &manifest.shards {
             let path = dir.join(&entry.file);
             let shard = Shard::open(&path, verify_data)?;
-            let mismatch = |what: String| Err(VolumeError::ManifestMismatch { path: path.clone(), what });
+            let mismatch = |what: String| {
+                Err(VolumeError::ManifestMismatch {
+                    path: path.clone(),
+                    what,
+                })
+            };
             if shard.len() as u64 != entry.voxel_count {
-                return mismatch(format!("shard holds {} voxels, manifest says {}", shard.len(), entry.voxel_count));
+                return mismatch(format!(
+                    "shard holds {} voxels, manifest says {}",
+                    shard.len(),
+                    entry.voxel_count
+                ));
             }
             if shard.feature_dim() as u32 != manifest.feature_dim {
-                return mismatch(format!("feature dimension {} vs manifest {}", shard.feature_dim(), manifest.feature_dim));
+                return mismatch(format!(
+                    "feature dimension {} vs manifest {}",
+                    shard.feature_dim(),
+                    manifest.feature_dim
+                ));
             }
             if shard.mapped_bytes() as u64 != entry.bytes {
-                return mismatch(format!("file is {} bytes, manifest says {}", shard.mapped_bytes(), entry.bytes));
+                return mismatch(format!(
+                    "file is {} bytes, manifest says {}",
+                    shard.mapped_bytes(),
+                    entry.bytes
+                ));
             }
             if shard.header_crc() != entry.header_crc32 {
                 return mismatch(format!(
@@ -54,7 +71,11 @@ impl Volume {
             }
             shards.push(shard);
         }
-        Ok(Volume { dir: dir.into(), manifest, shards })
+        Ok(Volume {
+            dir: dir.into(),
+            manifest,
+            shards,
+        })
     }
 
     pub fn dir(&self) -> &Path {
@@ -87,13 +108,20 @@ impl Volume {
 
     /// Bytes mapped (on disk, paged in on demand; not heap).
     pub fn mapped_bytes(&self) -> u64 {
-        self.shards.iter().map(|s| s.mapped_bytes() as u64).sum::<u64>()
+        self.shards
+            .iter()
+            .map(|s| s.mapped_bytes() as u64)
+            .sum::<u64>()
     }
 
     /// Every voxel in Morton order as `(shard index, index in shard, key)`.
     pub fn voxels(&self) -> impl Iterator<Item = (usize, usize, VoxelKey)> + '_ {
         self.shards.iter().enumerate().flat_map(|(s, shard)| {
-            shard.keys().iter().enumerate().map(move |(v, &k)| (s, v, VoxelKey::decode(k).expect("keys verified on open")))
+            shard
+                .keys()
+                .iter()
+                .enumerate()
+                .map(move |(v, &k)| (s, v, VoxelKey::decode(k).expect("keys verified on open")))
         })
     }
 }

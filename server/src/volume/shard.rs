@@ -32,7 +32,13 @@ pub enum Column {
     Weight = 5,
 }
 
-pub const COLUMNS: [Column; 5] = [Column::Keys, Column::Geometry, Column::Colour, Column::Feature, Column::Weight];
+pub const COLUMNS: [Column; 5] = [
+    Column::Keys,
+    Column::Geometry,
+    Column::Colour,
+    Column::Feature,
+    Column::Weight,
+];
 
 impl Column {
     pub fn name(self) -> &'static str {
@@ -86,7 +92,12 @@ impl ShardColumns<'_> {
 
     pub(crate) fn validate(&self, feature_dim: usize) -> Result<()> {
         let n = self.keys.len();
-        let lens = [self.geometry.len(), self.colour.len(), self.weight.len(), self.feature.len() / feature_dim.max(1)];
+        let lens = [
+            self.geometry.len(),
+            self.colour.len(),
+            self.weight.len(),
+            self.feature.len() / feature_dim.max(1),
+        ];
         if lens.iter().any(|&l| l != n) || self.feature.len() != n * feature_dim {
             return Err(VolumeError::InvalidInput(format!(
                 "shard columns disagree in length: {n} keys, {} geometry, {} colour, {} weight, {} feature values (D = {feature_dim})",
@@ -133,7 +144,12 @@ pub(crate) fn write_shard(path: &Path, columns: &ShardColumns, feature_dim: usiz
     for column in COLUMNS {
         let bytes = columns.bytes(column);
         debug_assert_eq!(bytes.len() as u64, n * column.width(feature_dim));
-        entries.push(ColumnEntry { id: column as u32, offset, length: bytes.len() as u64, crc32: crc32fast::hash(bytes) });
+        entries.push(ColumnEntry {
+            id: column as u32,
+            offset,
+            length: bytes.len() as u64,
+            crc32: crc32fast::hash(bytes),
+        });
         offset = align_up(offset + bytes.len() as u64);
     }
     let header = encode_header(n, feature_dim as u32, &entries);
@@ -145,13 +161,19 @@ pub(crate) fn write_shard(path: &Path, columns: &ShardColumns, feature_dim: usiz
     out.write_all(&header).map_err(VolumeError::io(path))?;
     for (column, entry) in COLUMNS.iter().zip(&entries) {
         let pad = entry.offset - written;
-        out.write_all(&[0u8; ALIGN as usize][..pad as usize]).map_err(VolumeError::io(path))?;
-        out.write_all(columns.bytes(*column)).map_err(VolumeError::io(path))?;
+        out.write_all(&[0u8; ALIGN as usize][..pad as usize])
+            .map_err(VolumeError::io(path))?;
+        out.write_all(columns.bytes(*column))
+            .map_err(VolumeError::io(path))?;
         written = entry.offset + entry.length;
     }
     let pad = align_up(written) - written;
-    out.write_all(&[0u8; ALIGN as usize][..pad as usize]).map_err(VolumeError::io(path))?;
-    let file = out.into_inner().map_err(|e| VolumeError::Io { path: path.into(), source: e.into_error() })?;
+    out.write_all(&[0u8; ALIGN as usize][..pad as usize])
+        .map_err(VolumeError::io(path))?;
+    let file = out.into_inner().map_err(|e| VolumeError::Io {
+        path: path.into(),
+        cause: e.into_error(),
+    })?;
     file.sync_all().map_err(VolumeError::io(path))?;
     Ok(header_crc)
 }
@@ -234,15 +256,24 @@ impl Shard {
         }
         let version = le_u32(b, 8);
         if version != SHARD_VERSION {
-            return Err(VolumeError::UnsupportedVersion { path: path.into(), found: version, supported: SHARD_VERSION });
+            return Err(VolumeError::UnsupportedVersion {
+                path: path.into(),
+                found: version,
+                supported: SHARD_VERSION,
+            });
         }
         let header_len = le_u32(b, 12) as u64;
         let voxel_count = le_u64(b, 16);
         let feature_dim = le_u32(b, 24) as usize;
         let column_count = le_u32(b, 28) as usize;
-        let malformed = |reason: String| VolumeError::MalformedShard { path: path.into(), reason };
+        let malformed = |reason: String| VolumeError::MalformedShard {
+            path: path.into(),
+            reason,
+        };
         if column_count > 64 || header_len != self::header_len(column_count) {
-            return Err(malformed(format!("header length {header_len} does not fit {column_count} columns")));
+            return Err(malformed(format!(
+                "header length {header_len} does not fit {column_count} columns"
+            )));
         }
         if file_len < header_len {
             return Err(truncated("the column table", header_len));
@@ -252,10 +283,17 @@ impl Shard {
         header[32..36].fill(0);
         let computed = crc32fast::hash(&header);
         if stored_crc != computed {
-            return Err(VolumeError::ChecksumMismatch { path: path.into(), what: "header".into(), stored: stored_crc, computed });
+            return Err(VolumeError::ChecksumMismatch {
+                path: path.into(),
+                what: "header".into(),
+                stored: stored_crc,
+                computed,
+            });
         }
         if feature_dim == 0 || feature_dim > 65536 {
-            return Err(malformed(format!("feature dimension {feature_dim} is out of range 1..=65536")));
+            return Err(malformed(format!(
+                "feature dimension {feature_dim} is out of range 1..=65536"
+            )));
         }
         let mut ranges = [(0usize, 0usize); COLUMNS.len()];
         for (slot, column) in COLUMNS.iter().enumerate() {
@@ -267,7 +305,11 @@ impl Shard {
                 crc32: le_u32(b, at + 24),
             };
             if slot >= column_count || entry.id != *column as u32 {
-                return Err(malformed(format!("column {} ({}) is missing from the column table", *column as u32, column.name())));
+                return Err(malformed(format!(
+                    "column {} ({}) is missing from the column table",
+                    *column as u32,
+                    column.name()
+                )));
             }
             let expected_len = voxel_count.checked_mul(column.width(feature_dim));
             if expected_len != Some(entry.length) {
@@ -279,9 +321,16 @@ impl Shard {
                 )));
             }
             if entry.offset % ALIGN != 0 || entry.offset < header_len {
-                return Err(malformed(format!("column {} starts at offset {}, not 64-byte aligned after the header", column.name(), entry.offset)));
+                return Err(malformed(format!(
+                    "column {} starts at offset {}, not 64-byte aligned after the header",
+                    column.name(),
+                    entry.offset
+                )));
             }
-            let end = entry.offset.checked_add(entry.length).ok_or_else(|| malformed("column end overflows".into()))?;
+            let end = entry
+                .offset
+                .checked_add(entry.length)
+                .ok_or_else(|| malformed("column end overflows".into()))?;
             if end > file_len {
                 return Err(truncated(&format!("column {}", column.name()), end));
             }
@@ -299,13 +348,29 @@ impl Shard {
             }
             ranges[slot] = range;
         }
-        let shard = Shard { path: path.into(), voxel_count: voxel_count as usize, feature_dim, header_crc: stored_crc, ranges, map };
+        let shard = Shard {
+            path: path.into(),
+            voxel_count: voxel_count as usize,
+            feature_dim,
+            header_crc: stored_crc,
+            ranges,
+            map,
+        };
         if verify_data {
             if let Some(at) = shard.keys().windows(2).position(|w| w[0] >= w[1]) {
-                return Err(malformed(format!("voxel keys are not strictly increasing at voxel {at}")));
+                return Err(malformed(format!(
+                    "voxel keys are not strictly increasing at voxel {at}"
+                )));
             }
-            if let Some(at) = shard.keys().iter().position(|&k| super::VoxelKey::decode(k).is_none()) {
-                return Err(malformed(format!("voxel {at} has an invalid key {:#x}", shard.keys()[at])));
+            if let Some(at) = shard
+                .keys()
+                .iter()
+                .position(|&k| super::VoxelKey::decode(k).is_none())
+            {
+                return Err(malformed(format!(
+                    "voxel {at} has an invalid key {:#x}",
+                    shard.keys()[at]
+                )));
             }
         }
         Ok(shard)

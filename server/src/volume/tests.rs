@@ -44,7 +44,10 @@ fn round_trip_of_a_million_voxels() {
         assert_eq!(shard.geometry(), &ref_shard.geometry()[offset..offset + n]);
         assert_eq!(shard.colour(), &ref_shard.colour()[offset..offset + n]);
         assert_eq!(shard.weight(), &ref_shard.weight()[offset..offset + n]);
-        assert_eq!(shard.features(), &ref_shard.features()[offset * dim..(offset + n) * dim]);
+        assert_eq!(
+            shard.features(),
+            &ref_shard.features()[offset * dim..(offset + n) * dim]
+        );
         offset += n;
     }
     // Features were stored normalised.
@@ -62,8 +65,16 @@ fn columns_are_read_in_place_from_the_mapping() {
     write_small(dir.path(), "s", 16);
     let volume = Volume::open(&dir.path().join("s")).unwrap();
     let shard = &volume.shards()[0];
-    for ptr in [shard.keys().as_ptr() as usize, shard.features().as_ptr() as usize, shard.weight().as_ptr() as usize] {
-        assert_eq!(ptr % ALIGN as usize, 0, "column is 64-byte aligned in memory");
+    for ptr in [
+        shard.keys().as_ptr() as usize,
+        shard.features().as_ptr() as usize,
+        shard.weight().as_ptr() as usize,
+    ] {
+        assert_eq!(
+            ptr % ALIGN as usize,
+            0,
+            "column is 64-byte aligned in memory"
+        );
     }
     // The feature slice lies inside the mapping: its address is within mapped_bytes of the keys'.
     let base = shard.keys().as_ptr() as usize;
@@ -89,13 +100,29 @@ fn truncated_shard_is_reported_with_sizes() {
     write_small(dir.path(), "s", 8);
     let path = shard_path(dir.path(), "s", 0);
     let len = fs::metadata(&path).unwrap().len();
-    fs::OpenOptions::new().write(true).open(&path).unwrap().set_len(len - 1000).unwrap();
+    fs::OpenOptions::new()
+        .write(true)
+        .open(&path)
+        .unwrap()
+        .set_len(len - 1000)
+        .unwrap();
     let err = Volume::open(&dir.path().join("s")).unwrap_err();
     assert!(matches!(err, VolumeError::Truncated { .. }), "{err}");
-    assert!(err.to_string().contains("shard-00000.lsv") && err.to_string().contains("truncated"), "{err}");
+    assert!(
+        err.to_string().contains("shard-00000.lsv") && err.to_string().contains("truncated"),
+        "{err}"
+    );
     // Cut into the header itself too.
-    fs::OpenOptions::new().write(true).open(&path).unwrap().set_len(20).unwrap();
-    assert!(matches!(Volume::open(&dir.path().join("s")).unwrap_err(), VolumeError::Truncated { .. }));
+    fs::OpenOptions::new()
+        .write(true)
+        .open(&path)
+        .unwrap()
+        .set_len(20)
+        .unwrap();
+    assert!(matches!(
+        Volume::open(&dir.path().join("s")).unwrap_err(),
+        VolumeError::Truncated { .. }
+    ));
 }
 
 #[test]
@@ -122,7 +149,10 @@ fn flipped_header_byte_is_a_header_checksum_mismatch() {
     let path = shard_path(dir.path(), "s", 0);
     flip_byte(&path, 16); // voxel count
     let err = Volume::open(&dir.path().join("s")).unwrap_err();
-    assert!(matches!(&err, VolumeError::ChecksumMismatch { what, .. } if what == "header"), "{err}");
+    assert!(
+        matches!(&err, VolumeError::ChecksumMismatch { what, .. } if what == "header"),
+        "{err}"
+    );
 }
 
 #[test]
@@ -130,7 +160,11 @@ fn shard_from_another_write_disagrees_with_the_manifest() {
     let dir = tempfile::tempdir().unwrap();
     write_small(dir.path(), "a", 8);
     write_random_volume(dir.path(), "b", 5_000, 8, 2_000, 99).unwrap();
-    fs::copy(shard_path(dir.path(), "b", 0), shard_path(dir.path(), "a", 0)).unwrap();
+    fs::copy(
+        shard_path(dir.path(), "b", 0),
+        shard_path(dir.path(), "a", 0),
+    )
+    .unwrap();
     let err = Volume::open(&dir.path().join("a")).unwrap_err();
     assert!(matches!(err, VolumeError::ManifestMismatch { .. }), "{err}");
     assert!(err.to_string().contains("shard-00000.lsv"), "{err}");
@@ -141,7 +175,8 @@ fn manifest_that_lies_about_counts_is_rejected() {
     let dir = tempfile::tempdir().unwrap();
     write_small(dir.path(), "s", 8);
     let path = dir.path().join("s").join(MANIFEST_FILE);
-    let mut manifest: serde_json::Value = serde_json::from_slice(&fs::read(&path).unwrap()).unwrap();
+    let mut manifest: serde_json::Value =
+        serde_json::from_slice(&fs::read(&path).unwrap()).unwrap();
     manifest["shards"][0]["voxel_count"] = 1999.into();
     manifest["voxel_count"] = 4999.into();
     fs::write(&path, serde_json::to_vec(&manifest).unwrap()).unwrap();
@@ -160,7 +195,10 @@ fn missing_shard_is_an_io_error_naming_it() {
     write_small(dir.path(), "s", 8);
     fs::remove_file(shard_path(dir.path(), "s", 1)).unwrap();
     let err = Volume::open(&dir.path().join("s")).unwrap_err();
-    assert!(matches!(err, VolumeError::Io { .. }) && err.to_string().contains("shard-00001.lsv"), "{err}");
+    assert!(
+        matches!(err, VolumeError::Io { .. }) && err.to_string().contains("shard-00001.lsv"),
+        "{err}"
+    );
 }
 
 #[test]
@@ -170,22 +208,50 @@ fn writer_rejects_unsorted_keys_and_ragged_columns_and_leaves_nothing() {
         scene_id: "w".into(),
         feature_dim: 2,
         embedding_space: "x".into(),
-        root: RootCube { origin: glam::DVec3::ZERO, root_size: 1.0 },
+        root: RootCube {
+            origin: glam::DVec3::ZERO,
+            root_size: 1.0,
+        },
         provenance: serde_json::Value::Null,
     };
     let key = |i| VoxelKey::new(3, i, 0, 0).unwrap().encode();
     let feature = [f16::ONE; 4];
     {
         let mut writer = VolumeWriter::create(dir.path(), spec.clone(), false).unwrap();
-        let unsorted = ShardColumns { keys: &[key(2), key(1)], geometry: &[0.0; 2], colour: &[[0; 4]; 2], feature: &feature, weight: &[1.0; 2] };
-        assert!(matches!(writer.write_shard(&unsorted), Err(VolumeError::InvalidInput(_))));
-        let ragged = ShardColumns { keys: &[key(1), key(2)], geometry: &[0.0; 1], colour: &[[0; 4]; 2], feature: &feature, weight: &[1.0; 2] };
-        assert!(matches!(writer.write_shard(&ragged), Err(VolumeError::InvalidInput(_))));
+        let unsorted = ShardColumns {
+            keys: &[key(2), key(1)],
+            geometry: &[0.0; 2],
+            colour: &[[0; 4]; 2],
+            feature: &feature,
+            weight: &[1.0; 2],
+        };
+        assert!(matches!(
+            writer.write_shard(&unsorted),
+            Err(VolumeError::InvalidInput(_))
+        ));
+        let ragged = ShardColumns {
+            keys: &[key(1), key(2)],
+            geometry: &[0.0; 1],
+            colour: &[[0; 4]; 2],
+            feature: &feature,
+            weight: &[1.0; 2],
+        };
+        assert!(matches!(
+            writer.write_shard(&ragged),
+            Err(VolumeError::InvalidInput(_))
+        ));
     }
     // The dropped writer removed its staging directory and published nothing.
     assert_eq!(fs::read_dir(dir.path()).unwrap().count(), 0);
     assert!(matches!(
-        VolumeWriter::create(dir.path(), VolumeSpec { scene_id: "../evil".into(), ..spec }, false),
+        VolumeWriter::create(
+            dir.path(),
+            VolumeSpec {
+                scene_id: "../evil".into(),
+                ..spec
+            },
+            false
+        ),
         Err(VolumeError::InvalidInput(_))
     ));
 }
@@ -196,17 +262,37 @@ fn replacing_a_volume_swaps_it_whole_and_refuses_without_replace() {
     write_random_volume(dir.path(), "s", 3_000, 8, 1_000, 1).unwrap();
     write_random_volume(dir.path(), "s", 1_500, 4, 1_000, 2).unwrap();
     let volume = Volume::open(&dir.path().join("s")).unwrap();
-    assert_eq!((volume.voxel_count(), volume.feature_dim(), volume.shards().len()), (1_500, 4, 2));
-    let names: Vec<_> = fs::read_dir(dir.path()).unwrap().map(|e| e.unwrap().file_name()).collect();
-    assert_eq!(names, vec![std::ffi::OsString::from("s")], "no staging leftovers");
+    assert_eq!(
+        (
+            volume.voxel_count(),
+            volume.feature_dim(),
+            volume.shards().len()
+        ),
+        (1_500, 4, 2)
+    );
+    let names: Vec<_> = fs::read_dir(dir.path())
+        .unwrap()
+        .map(|e| e.unwrap().file_name())
+        .collect();
+    assert_eq!(
+        names,
+        vec![std::ffi::OsString::from("s")],
+        "no staging leftovers"
+    );
     let spec = VolumeSpec {
         scene_id: "s".into(),
         feature_dim: 4,
         embedding_space: "x".into(),
-        root: RootCube { origin: glam::DVec3::ZERO, root_size: 1.0 },
+        root: RootCube {
+            origin: glam::DVec3::ZERO,
+            root_size: 1.0,
+        },
         provenance: serde_json::Value::Null,
     };
-    assert!(matches!(VolumeWriter::create(dir.path(), spec, false), Err(VolumeError::AlreadyExists { .. })));
+    assert!(matches!(
+        VolumeWriter::create(dir.path(), spec, false),
+        Err(VolumeError::AlreadyExists { .. })
+    ));
 }
 
 #[test]
@@ -219,13 +305,19 @@ fn pack_and_unpack_round_trip_and_reject_corrupt_archives() {
     let dest = tempfile::tempdir().unwrap();
     let out = unpack(&archive, dest.path(), false).unwrap();
     assert_eq!(out, dest.path().join("s"));
-    let (a, b) = (Volume::open(&dir.path().join("s")).unwrap(), Volume::open(&out).unwrap());
+    let (a, b) = (
+        Volume::open(&dir.path().join("s")).unwrap(),
+        Volume::open(&out).unwrap(),
+    );
     assert_eq!(a.manifest(), b.manifest());
     for (x, y) in a.shards().iter().zip(b.shards()) {
         assert_eq!(x.features(), y.features());
     }
     // Unpacking again without replace refuses and leaves the existing copy alone.
-    assert!(matches!(unpack(&archive, dest.path(), false), Err(VolumeError::AlreadyExists { .. })));
+    assert!(matches!(
+        unpack(&archive, dest.path(), false),
+        Err(VolumeError::AlreadyExists { .. })
+    ));
     // A damaged archive never publishes.
     let mut bytes = fs::read(&archive).unwrap();
     let mid = bytes.len() / 2;
@@ -234,5 +326,9 @@ fn pack_and_unpack_round_trip_and_reject_corrupt_archives() {
     fs::write(&broken, bytes).unwrap();
     let dest2 = tempfile::tempdir().unwrap();
     assert!(unpack(&broken, dest2.path(), false).is_err());
-    assert_eq!(fs::read_dir(dest2.path()).unwrap().count(), 0, "nothing published, no staging left");
+    assert_eq!(
+        fs::read_dir(dest2.path()).unwrap().count(),
+        0,
+        "nothing published, no staging left"
+    );
 }

@@ -36,7 +36,9 @@ pub fn validate_scene_id(scene_id: &str) -> Result<()> {
     let ok = !scene_id.is_empty()
         && scene_id.len() <= 128
         && !scene_id.starts_with('.')
-        && scene_id.chars().all(|c| c.is_ascii_alphanumeric() || "-_.".contains(c));
+        && scene_id
+            .chars()
+            .all(|c| c.is_ascii_alphanumeric() || "-_.".contains(c));
     if ok {
         Ok(())
     } else {
@@ -53,17 +55,34 @@ impl VolumeWriter {
     pub fn create(scenes_root: &Path, spec: VolumeSpec, replace: bool) -> Result<VolumeWriter> {
         validate_scene_id(&spec.scene_id)?;
         if spec.feature_dim == 0 {
-            return Err(VolumeError::InvalidInput("feature dimension must be at least 1".into()));
+            return Err(VolumeError::InvalidInput(
+                "feature dimension must be at least 1".into(),
+            ));
         }
         fs::create_dir_all(scenes_root).map_err(VolumeError::io(scenes_root))?;
         let target = scenes_root.join(&spec.scene_id);
         if target.exists() && !replace {
             return Err(VolumeError::AlreadyExists { path: target });
         }
-        let nonce = std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).unwrap_or_default().as_nanos();
-        let staging = scenes_root.join(format!(".staging-{}-{}-{nonce}", spec.scene_id, std::process::id()));
+        let nonce = std::time::SystemTime::now()
+            .duration_since(std::time::UNIX_EPOCH)
+            .unwrap_or_default()
+            .as_nanos();
+        let staging = scenes_root.join(format!(
+            ".staging-{}-{}-{nonce}",
+            spec.scene_id,
+            std::process::id()
+        ));
         fs::create_dir(&staging).map_err(VolumeError::io(&staging))?;
-        Ok(VolumeWriter { spec, staging, target, replace, shards: Vec::new(), levels: None, finished: false })
+        Ok(VolumeWriter {
+            spec,
+            staging,
+            target,
+            replace,
+            shards: Vec::new(),
+            levels: None,
+            finished: false,
+        })
     }
 
     pub fn spec(&self) -> &VolumeSpec {
@@ -79,13 +98,16 @@ impl VolumeWriter {
         if let Some(prev) = self.shards.last()
             && columns.keys[0] <= prev.last_key
         {
-            return Err(VolumeError::InvalidInput("shards must be written in Morton order, each after the last".into()));
+            return Err(VolumeError::InvalidInput(
+                "shards must be written in Morton order, each after the last".into(),
+            ));
         }
         let (mut lo, mut hi) = (DVec3::splat(f64::INFINITY), DVec3::splat(f64::NEG_INFINITY));
         let (mut min_level, mut max_level) = self.levels.unwrap_or((u32::MAX, 0));
         for &raw in columns.keys {
-            let key = VoxelKey::decode(raw)
-                .ok_or_else(|| VolumeError::InvalidInput(format!("{raw:#x} is not a valid voxel key")))?;
+            let key = VoxelKey::decode(raw).ok_or_else(|| {
+                VolumeError::InvalidInput(format!("{raw:#x} is not a valid voxel key"))
+            })?;
             let half = self.spec.root.voxel_size(key.level) * 0.5;
             let centre = self.spec.root.centre(key);
             lo = lo.min(centre - half);
@@ -132,7 +154,9 @@ impl VolumeWriter {
         let path = self.staging.join(MANIFEST_FILE);
         let json = serde_json::to_vec_pretty(&manifest).expect("manifest serialises");
         fs::write(&path, json).map_err(VolumeError::io(&path))?;
-        File::open(&path).and_then(|f| f.sync_all()).map_err(VolumeError::io(&path))?;
+        File::open(&path)
+            .and_then(|f| f.sync_all())
+            .map_err(VolumeError::io(&path))?;
         sync_dir(&self.staging)?;
         publish(&self.staging, &self.target, self.replace)?;
         self.finished = true;
@@ -149,7 +173,9 @@ impl Drop for VolumeWriter {
 }
 
 pub(crate) fn sync_dir(dir: &Path) -> Result<()> {
-    File::open(dir).and_then(|f| f.sync_all()).map_err(VolumeError::io(dir))
+    File::open(dir)
+        .and_then(|f| f.sync_all())
+        .map_err(VolumeError::io(dir))
 }
 
 /// Moves a complete, synced `staging` directory to `target` so that readers see either
@@ -159,7 +185,9 @@ pub(crate) fn publish(staging: &Path, target: &Path, replace: bool) -> Result<()
     let parent = target.parent().unwrap_or(Path::new("."));
     if target.exists() {
         if !replace {
-            return Err(VolumeError::AlreadyExists { path: target.into() });
+            return Err(VolumeError::AlreadyExists {
+                path: target.into(),
+            });
         }
         exchange(staging, target)?;
         sync_dir(parent)?;
@@ -176,11 +204,28 @@ pub(crate) fn publish(staging: &Path, target: &Path, replace: bool) -> Result<()
 fn exchange(a: &Path, b: &Path) -> Result<()> {
     use std::ffi::CString;
     use std::os::unix::ffi::OsStrExt;
-    let ca = CString::new(a.as_os_str().as_bytes()).map_err(|e| VolumeError::InvalidInput(e.to_string()))?;
-    let cb = CString::new(b.as_os_str().as_bytes()).map_err(|e| VolumeError::InvalidInput(e.to_string()))?;
+    let ca = CString::new(a.as_os_str().as_bytes())
+        .map_err(|e| VolumeError::InvalidInput(e.to_string()))?;
+    let cb = CString::new(b.as_os_str().as_bytes())
+        .map_err(|e| VolumeError::InvalidInput(e.to_string()))?;
     // SAFETY: both are valid NUL-terminated paths; renameat2 only reads them.
-    let rc = unsafe { libc::renameat2(libc::AT_FDCWD, ca.as_ptr(), libc::AT_FDCWD, cb.as_ptr(), libc::RENAME_EXCHANGE) };
-    if rc == 0 { Ok(()) } else { Err(VolumeError::Io { path: b.into(), source: std::io::Error::last_os_error() }) }
+    let rc = unsafe {
+        libc::renameat2(
+            libc::AT_FDCWD,
+            ca.as_ptr(),
+            libc::AT_FDCWD,
+            cb.as_ptr(),
+            libc::RENAME_EXCHANGE,
+        )
+    };
+    if rc == 0 {
+        Ok(())
+    } else {
+        Err(VolumeError::Io {
+            path: b.into(),
+            cause: std::io::Error::last_os_error(),
+        })
+    }
 }
 
 #[cfg(not(target_os = "linux"))]

@@ -1,0 +1,489 @@
+//! End to end: the real `lesv` binary, a real server process on loopback, real files.
+
+use std::io::{BufRead, BufReader};
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command, Stdio};
+
+use lesv_client::{Client, Labels, TransferOptions};
+use lesv_server::scene_io::npy;
+use lesv_server::synthetic;
+
+const LESV: &str = env!("CARGO_BIN_EXE_lesv");
+
+fn lesv(args: &[&str]) -> std::process::Output {
+    let out = Command::new(LESV)
+        .args(args)
+        .env("RUST_LOG", "warn")
+        .output()
+        .expect("run lesv");
+    out
+}
+
+fn lesv_ok(args: &[&str]) -> String {
+    let out = lesv(args);
+    assert!(
+        out.status.success(),
+        "lesv {args:?} failed:\n{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    String::from_utf8(out.stdout).unwrap()
+}
+
+/// A `lesv serve` process on an ephemeral port, killed on drop.
+struct Server {
+    child: Child,
+    addr: String,
+}
+
+impl Server {
+    fn start(data: &Path) -> Server {
+        let mut child = Command::new(LESV)
+            .args([
+                "serve",
+                "--data",
+                data.to_str().unwrap(),
+                "--addr",
+                "127.0.0.1:0",
+                "--rescan-secs",
+                "1",
+            ])
+            .env("RUST_LOG", "warn")
+            .stdout(Stdio::piped())
+            .spawn()
+            .expect("start lesv serve");
+        let mut lines = BufReader::new(child.stdout.take().unwrap()).lines();
+        let addr = loop {
+            let line = lines
+                .next()
+                .expect("server exited before listening")
+                .unwrap();
+            if let Some(addr) = line.strip_prefix("lesv: listening on ") {
+                break addr.to_string();
+            }
+        };
+        Server { child, addr }
+    }
+
+    fn url(&self) -> String {
+        format!("http://{}", self.addr)
+    }
+}
+
+impl Drop for Server {
+    fn drop(&mut self) {
+        let _ = self.child.kill();
+        let _ = self.child.wait();
+    }
+}
+
+struct Demo {
+    _tmp: tempfile::TempDir,
+    scene: PathBuf,
+    data: PathBuf,
+}
+
+fn demo_scene(seed: u64) -> Demo {
+    let tmp = tempfile::tempdir().unwrap();
+    let scene = tmp.path().join("scene");
+    let data = tmp.path().join("data");
+    lesv_ok(&[
+        "demo-scene",
+        "--out",
+        scene.to_str().unwrap(),
+        "--seed",
+        &seed.to_string(),
+    ]);
+    Demo {
+        _tmp: tmp,
+        scene,
+        data,
+    }
+}
+
+fn miou_of(pred: &Path, truth: &Path) -> f64 {
+    let (_, p) = npy::read_i32(pred).unwrap();
+    let (_, t) = npy::read_i32(truth).unwrap();
+    assert_eq!(p.len(), t.len());
+    synthetic::mean_iou(&p, &t, synthetic::CLASS_NAMES.len()).0
+}
+
+#[test]
+fn fuse_serve_transfer_scores_the_synthetic_room_and_the_depth_weight_matters() {
+    let demo = demo_scene(0);
+    let (scene, data) = (demo.scene.to_str().unwrap(), demo.data.to_str().unwrap());
+    let report: serde_json::Value = serde_json::from_str(&lesv_ok(&[
+        "fuse",
+        scene,
+        "--data",
+        data,
+        "--scene-id",
+        "room",
+        "--json",
+        "--batch-voxels",
+        "30000",
+    ]))
+    .unwrap();
+    assert!(report["shard_count"].as_u64().unwrap() > 1, "{report}");
+    lesv_ok(&[
+        "fuse",
+        scene,
+        "--data",
+        data,
+        "--scene-id",
+        "room-noweight",
+        "--no-depth-weight",
+    ]);
+    let server = Server::start(&demo.data);
+    let gt = demo.scene.join("gt");
+    let mut scores = Vec::new();
+    for id in ["room", "room-noweight"] {
+        let pred = demo.data.join(format!("{id}.npy"));
+        let out = lesv_ok(&[
+            "transfer",
+            "--server",
+            &server.url(),
+            "--scene",
+            id,
+            "--points",
+            gt.join("points.npy").to_str().unwrap(),
+            "--label-embeddings",
+            gt.join("label_embeddings.npy").to_str().unwrap(),
+            "--out",
+            pred.to_str().unwrap(),
+            "--json",
+        ]);
+        let summary: serde_json::Value = serde_json::from_str(&out).unwrap();
+        assert_eq!(summary["unlabelled"], 0, "{summary}");
+        scores.push(miou_of(&pred, &gt.join("labels.npy")));
+    }
+    eprintln!(
+        "mIoU: depth-weighted {:.3}, unweighted {:.3}",
+        scores[0], scores[1]
+    );
+    assert!(scores[0] >= 0.70, "mIoU {:.3} below 0.70", scores[0]);
+    assert!(
+        scores[0] > scores[1] + 0.02,
+        "depth weight {:.3} vs none {:.3}",
+        scores[0],
+        scores[1]
+    );
+
+    // `lesv miou` agrees with the library computation.
+    let m: serde_json::Value = serde_json::from_str(&lesv_ok(&[
+        "miou",
+        demo.data.join("room.npy").to_str().unwrap(),
+        gt.join("labels.npy").to_str().unwrap(),
+        "--classes",
+        "12",
+        "--json",
+    ]))
+    .unwrap();
+    assert!((m["miou"].as_f64().unwrap() - scores[0]).abs() < 1e-9);
+
+    let listed: serde_json::Value =
+        serde_json::from_str(&lesv_ok(&["scenes", "--server", &server.url(), "--json"])).unwrap();
+    let ids: Vec<&str> = listed
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|s| s["scene_id"].as_str().unwrap())
+        .collect();
+    assert_eq!(ids, ["room", "room-noweight"]);
+}
+
+#[test]
+fn transfer_reads_ply_points_and_returns_features_on_request() {
+    let demo = demo_scene(3);
+    lesv_ok(&[
+        "fuse",
+        demo.scene.to_str().unwrap(),
+        "--data",
+        demo.data.to_str().unwrap(),
+        "--scene-id",
+        "s",
+    ]);
+    let (_, truth) = npy::read_i32(&demo.scene.join("gt/labels.npy")).unwrap();
+    let points = lesv_server::scene_io::read_points(&demo.scene.join("gt/points.npy")).unwrap();
+    let ply = demo.data.join("points.ply");
+    let colours = vec![[0u8; 3]; points.len()];
+    lesv_server::scene_io::ply::write_coloured_points(&ply, &points, &colours).unwrap();
+    let server = Server::start(&demo.data);
+    let (pred, feats) = (demo.data.join("p.npy"), demo.data.join("f.npy"));
+    lesv_ok(&[
+        "transfer",
+        "--server",
+        &server.url(),
+        "--scene",
+        "s",
+        "--points",
+        ply.to_str().unwrap(),
+        "--label-embeddings",
+        demo.scene.join("gt/label_embeddings.npy").to_str().unwrap(),
+        "--out",
+        pred.to_str().unwrap(),
+        "--features-out",
+        feats.to_str().unwrap(),
+    ]);
+    let (_, p) = npy::read_i32(&pred).unwrap();
+    assert_eq!(p.len(), truth.len());
+    assert!(
+        synthetic::mean_iou(&p, &truth, 12).0 >= 0.70,
+        "unseen seed 3 scores too"
+    );
+    let f = npy::read_f32(&feats).unwrap();
+    assert_eq!(f.shape, vec![truth.len(), 64]);
+    let norm: f32 = f.data[..64].iter().map(|v| v * v).sum::<f32>().sqrt();
+    assert!(
+        (norm - 1.0).abs() < 1e-3,
+        "features come back normalised, norm {norm}"
+    );
+}
+
+#[tokio::test(flavor = "multi_thread")]
+async fn bad_requests_get_the_right_status_codes_and_say_why() {
+    let tmp = tempfile::tempdir().unwrap();
+    lesv_server::volume::write_random_volume(&tmp.path().join("scenes"), "r", 5_000, 16, 5_000, 1)
+        .unwrap();
+    let server = Server::start(tmp.path());
+    let mut client = Client::connect(&server.url()).await.unwrap();
+    let labels = Labels::new(2, 16, vec![0.25; 32]).unwrap();
+    let point = [[0.0f32, 0.0, 0.0]];
+
+    let err = client.get_scene("missing").await.unwrap_err();
+    assert_eq!(err.code(), Some(tonic::Code::NotFound));
+    assert!(err.to_string().contains("\"missing\""), "{err}");
+    let err = client
+        .transfer_points("missing", &point, &labels, Default::default())
+        .await
+        .unwrap_err();
+    assert_eq!(err.code(), Some(tonic::Code::NotFound));
+
+    let nan = [[0.0, f32::NAN, 1.0]];
+    let err = client
+        .transfer_points("r", &nan, &labels, Default::default())
+        .await
+        .unwrap_err();
+    assert_eq!(err.code(), Some(tonic::Code::InvalidArgument));
+    assert!(err.to_string().contains("point 0 is not finite"), "{err}");
+
+    let err = client
+        .transfer_points("r", &[], &labels, Default::default())
+        .await
+        .unwrap_err();
+    assert_eq!(err.code(), Some(tonic::Code::InvalidArgument));
+    assert!(err.to_string().contains("empty"), "{err}");
+
+    let wide = Labels::new(2, 8, vec![0.5; 16]).unwrap();
+    let err = client
+        .transfer_points("r", &point, &wide, Default::default())
+        .await
+        .unwrap_err();
+    assert_eq!(err.code(), Some(tonic::Code::InvalidArgument));
+    assert!(
+        err.to_string().contains("8 wide") && err.to_string().contains("16-dimensional"),
+        "{err}"
+    );
+
+    let err = client
+        .transfer_points(
+            "r",
+            &point,
+            &labels,
+            TransferOptions {
+                k: 1000,
+                ..Default::default()
+            },
+        )
+        .await
+        .unwrap_err();
+    assert_eq!(err.code(), Some(tonic::Code::InvalidArgument));
+
+    // The second chunk being bad fails the stream with that chunk named.
+    let mut points = vec![[1.0f32, 1.0, 1.0]; 10];
+    points[7] = [f32::INFINITY, 0.0, 0.0];
+    let err = client
+        .transfer_points(
+            "r",
+            &points,
+            &labels,
+            TransferOptions {
+                chunk_points: 5,
+                ..Default::default()
+            },
+        )
+        .await
+        .unwrap_err();
+    assert!(
+        err.to_string().contains("chunk 1") && err.to_string().contains("point 2"),
+        "{err}"
+    );
+
+    // Good requests still work on the same connection after all that.
+    let ok = client
+        .transfer_points("r", &points[..5], &labels, Default::default())
+        .await
+        .unwrap();
+    assert_eq!(ok.labels.len(), 5);
+}
+
+#[tokio::test(flavor = "multi_thread")]
+async fn corrupt_shard_is_data_loss_and_a_new_volume_is_served_without_restart() {
+    let tmp = tempfile::tempdir().unwrap();
+    let scenes = tmp.path().join("scenes");
+    lesv_server::volume::write_random_volume(&scenes, "bad", 3_000, 8, 1_000, 1).unwrap();
+    let shard = scenes.join("bad/shard-00001.lsv");
+    let mut bytes = std::fs::read(&shard).unwrap();
+    let n = bytes.len();
+    bytes[n / 2] ^= 0xff;
+    std::fs::write(&shard, bytes).unwrap();
+    let server = Server::start(tmp.path());
+    let mut client = Client::connect(&server.url()).await.unwrap();
+    let err = client.get_scene("bad").await.unwrap_err();
+    assert_eq!(err.code(), Some(tonic::Code::DataLoss));
+    assert!(
+        err.to_string().contains("shard-00001.lsv") && err.to_string().contains("checksum"),
+        "{err}"
+    );
+    assert!(
+        client.list_scenes().await.unwrap().is_empty(),
+        "a corrupt scene is not listed as servable"
+    );
+
+    // Publish a good volume while the server runs: the rescan picks it up.
+    lesv_server::volume::write_random_volume(&scenes, "late", 2_000, 8, 1_000, 2).unwrap();
+    let mut found = false;
+    for _ in 0..50 {
+        if client.get_scene("late").await.is_ok() {
+            found = true;
+            break;
+        }
+        tokio::time::sleep(std::time::Duration::from_millis(100)).await;
+    }
+    assert!(found, "volume published after start was not served");
+    assert_eq!(client.get_scene("late").await.unwrap().voxel_count, 2_000);
+}
+
+#[test]
+fn grpcurl_lists_the_services_and_health_is_serving() {
+    let Ok(grpcurl) = which("grpcurl") else {
+        panic!(
+            "grpcurl not found on PATH: run the tests through scripts/test, which fetches it into .tools/bin"
+        );
+    };
+    let tmp = tempfile::tempdir().unwrap();
+    lesv_server::volume::write_random_volume(&tmp.path().join("scenes"), "r", 100, 4, 100, 1)
+        .unwrap();
+    let server = Server::start(tmp.path());
+    let run = |args: &[&str]| {
+        let out = Command::new(&grpcurl).args(args).output().unwrap();
+        assert!(
+            out.status.success(),
+            "grpcurl {args:?}: {}",
+            String::from_utf8_lossy(&out.stderr)
+        );
+        String::from_utf8(out.stdout).unwrap()
+    };
+    let list = run(&["-plaintext", &server.addr, "list"]);
+    assert!(
+        list.contains("lesv.v1.SceneQuery") && list.contains("grpc.health.v1.Health"),
+        "{list}"
+    );
+    let health = run(&["-plaintext", &server.addr, "grpc.health.v1.Health/Check"]);
+    assert!(health.contains("SERVING"), "{health}");
+    let scene = run(&[
+        "-plaintext",
+        "-d",
+        r#"{"scene_id":"r"}"#,
+        &server.addr,
+        "lesv.v1.SceneQuery/GetScene",
+    ]);
+    assert!(scene.contains("\"voxelCount\": \"100\""), "{scene}");
+}
+
+fn which(name: &str) -> Result<PathBuf, ()> {
+    std::env::var_os("PATH")
+        .iter()
+        .flat_map(std::env::split_paths)
+        .map(|dir| dir.join(name))
+        .find(|p| p.is_file())
+        .ok_or(())
+}
+
+#[test]
+fn cli_errors_name_the_problem_and_exit_nonzero() {
+    let tmp = tempfile::tempdir().unwrap();
+    let out = lesv(&[
+        "fuse",
+        tmp.path().join("nowhere").to_str().unwrap(),
+        "--data",
+        tmp.path().to_str().unwrap(),
+        "--scene-id",
+        "x",
+    ]);
+    assert!(!out.status.success());
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(stderr.contains("transforms.json"), "{stderr}");
+
+    let demo = demo_scene(1);
+    let bad_id = lesv(&[
+        "fuse",
+        demo.scene.to_str().unwrap(),
+        "--data",
+        demo.data.to_str().unwrap(),
+        "--scene-id",
+        "../up",
+    ]);
+    assert!(!bad_id.status.success());
+    assert!(String::from_utf8_lossy(&bad_id.stderr).contains("scene id"));
+
+    // A feature map with a NaN: the error names the frame and the cell.
+    let feature = demo.scene.join("features/frame_00002.npy");
+    let mut array = npy::read_f32(&feature).unwrap();
+    array.data[5 * 64 + 3] = f32::NAN;
+    npy::write_f32(&feature, &array.shape, &array.data).unwrap();
+    let out = lesv(&[
+        "fuse",
+        demo.scene.to_str().unwrap(),
+        "--data",
+        demo.data.to_str().unwrap(),
+        "--scene-id",
+        "x",
+    ]);
+    assert!(!out.status.success());
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(
+        stderr.contains("frame 2") && stderr.contains("NaN") && stderr.contains("channel 3"),
+        "{stderr}"
+    );
+    assert!(
+        !demo.data.join("scenes/x").exists(),
+        "a failed fusion publishes nothing"
+    );
+}
+
+#[test]
+#[ignore = "benchmark: writes ~1.1 GB; run with --ignored --nocapture"]
+fn store_write_peak_memory_does_not_grow_with_volume_size() {
+    let tmp = tempfile::tempdir().unwrap();
+    let peak = |voxels: usize| -> u64 {
+        let out = lesv_ok(&[
+            "bench-write",
+            "--data",
+            tmp.path().to_str().unwrap(),
+            "--voxels",
+            &voxels.to_string(),
+        ]);
+        let v: serde_json::Value = serde_json::from_str(&out).unwrap();
+        v["peak_rss_bytes"].as_u64().unwrap()
+    };
+    let small = peak(1_000_000);
+    let large = peak(8_000_000);
+    let growth = large as f64 / small as f64 - 1.0;
+    println!(
+        "peak RSS: 1M voxels {:.1} MiB, 8M voxels {:.1} MiB (+{:.1}%)",
+        small as f64 / 1048576.0,
+        large as f64 / 1048576.0,
+        growth * 100.0
+    );
+    assert!(growth <= 0.20, "peak RSS grew {:.1}%", growth * 100.0);
+}
