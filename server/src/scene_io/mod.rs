@@ -92,3 +92,6 @@ pub fn read_matrix(path: &Path) -> Result<(usize, usize, Vec<f32>), SceneError> 
     }
     Ok((array.shape[0], array.shape[1], array.data))
 }
+
+#[cfg(test)]
+mod tests;
