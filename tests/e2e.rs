@@ -11,12 +11,11 @@ use lesv_server::synthetic;
 const LESV: &str = env!("CARGO_BIN_EXE_lesv");
 
 fn lesv(args: &[&str]) -> std::process::Output {
-    let out = Command::new(LESV)
+    Command::new(LESV)
         .args(args)
         .env("RUST_LOG", "warn")
         .output()
-        .expect("run lesv");
-    out
+        .expect("run lesv")
 }
 
 fn lesv_ok(args: &[&str]) -> String {
@@ -486,4 +485,55 @@ fn store_write_peak_memory_does_not_grow_with_volume_size() {
         growth * 100.0
     );
     assert!(growth <= 0.20, "peak RSS grew {:.1}%", growth * 100.0);
+}
+
+#[tokio::test(flavor = "multi_thread")]
+async fn packed_volume_dropped_into_scenes_is_unpacked_to_the_cache_and_served() {
+    let tmp = tempfile::tempdir().unwrap();
+    let source = tmp.path().join("source");
+    lesv_server::volume::write_random_volume(&source, "packed", 4_000, 8, 1_500, 5).unwrap();
+    let data = tmp.path().join("data");
+    std::fs::create_dir_all(data.join("scenes")).unwrap();
+    let archive = data.join("scenes/packed.lesv.tar.zst");
+    lesv_ok(&[
+        "pack",
+        source.join("packed").to_str().unwrap(),
+        archive.to_str().unwrap(),
+    ]);
+    let server = Server::start(&data);
+    let mut client = Client::connect(&server.url()).await.unwrap();
+    let info = client.get_scene("packed").await.unwrap();
+    assert_eq!(
+        (info.voxel_count, info.shard_count, info.feature_dim),
+        (4_000, 3, 8)
+    );
+    assert!(data.join("cache/packed/manifest.json").is_file());
+    // The served features are the packed ones: transfer at a voxel centre returns its feature.
+    let volume = lesv_server::volume::Volume::open(&source.join("packed")).unwrap();
+    let key = lesv_server::volume::VoxelKey::decode(volume.shards()[1].keys()[10]).unwrap();
+    let centre = volume.root_cube().centre_f32(key).to_array();
+    let expected: Vec<f32> = volume.shards()[1]
+        .feature(10)
+        .iter()
+        .map(|v| v.to_f32())
+        .collect();
+    let labels = Labels::new(1, 8, expected.clone()).unwrap();
+    let options = TransferOptions {
+        k: 1,
+        return_features: true,
+        ..Default::default()
+    };
+    let out = client
+        .transfer_points("packed", &[centre], &labels, options)
+        .await
+        .unwrap();
+    assert_eq!(out.labels, vec![0]);
+    assert!(
+        (out.scores[0] - 1.0).abs() < 1e-3,
+        "score {}",
+        out.scores[0]
+    );
+    for (a, b) in out.features.iter().zip(&expected) {
+        assert!((a - b).abs() < 2e-3);
+    }
 }

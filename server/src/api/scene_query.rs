@@ -66,7 +66,7 @@ fn scene_info(scene: &LoadedScene) -> pb::SceneInfo {
 
 /// Packed little-endian f32 -> values; the length must be a multiple of `group` floats.
 fn unpack_f32(bytes: &[u8], group: usize, what: &str) -> Result<Vec<f32>, Status> {
-    if bytes.len() % (4 * group) != 0 {
+    if !bytes.len().is_multiple_of(4 * group) {
         return Err(Status::invalid_argument(format!(
             "{what} is {} bytes, not a whole number of {group} little-endian float32 values",
             bytes.len()

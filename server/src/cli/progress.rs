@@ -34,7 +34,7 @@ impl Progress {
             bar.set_position(done);
             return;
         }
-        let decile = if total == 0 { 10 } else { done * 10 / total };
+        let decile = (done * 10).checked_div(total).unwrap_or(10);
         let mut last = self.last.lock().unwrap();
         if last.0 != stage || last.1 != decile {
             *last = (stage.to_string(), decile);

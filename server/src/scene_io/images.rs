@@ -20,12 +20,8 @@ impl DepthMap {
     /// The depth under image pixel `(u, v)` of an image `image_w x image_h` (the map may
     /// have another resolution), nearest sample; NaN when invalid or outside.
     pub fn at_image_pixel(&self, u: f64, v: f64, image_w: u32, image_h: u32) -> f32 {
-        let x = (u * self.width as f64 / image_w as f64).floor();
-        let y = (v * self.height as f64 / image_h as f64).floor();
-        if x < 0.0 || y < 0.0 || x >= self.width as f64 || y >= self.height as f64 {
-            return f32::NAN;
-        }
-        self.data[y as usize * self.width as usize + x as usize]
+        raster_index(u, v, image_w, image_h, self.width, self.height)
+            .map_or(f32::NAN, |i| self.data[i])
     }
 
     pub fn valid_count(&self) -> usize {
@@ -90,11 +86,24 @@ pub struct RgbImage {
 
 impl RgbImage {
     pub fn at_image_pixel(&self, u: f64, v: f64, image_w: u32, image_h: u32) -> Option<[u8; 3]> {
-        let x = (u * self.width as f64 / image_w as f64).floor();
-        let y = (v * self.height as f64 / image_h as f64).floor();
-        (x >= 0.0 && y >= 0.0 && x < self.width as f64 && y < self.height as f64)
-            .then(|| self.data[y as usize * self.width as usize + x as usize])
+        raster_index(u, v, image_w, image_h, self.width, self.height).map(|i| self.data[i])
     }
+}
+
+/// Index of the sample under image pixel `(u, v)` in a `width x height` raster that
+/// covers an `image_w x image_h` image (nearest sample); `None` outside.
+fn raster_index(
+    u: f64,
+    v: f64,
+    image_w: u32,
+    image_h: u32,
+    width: u32,
+    height: u32,
+) -> Option<usize> {
+    let x = (u * width as f64 / image_w as f64).floor();
+    let y = (v * height as f64 / image_h as f64).floor();
+    (x >= 0.0 && y >= 0.0 && x < width as f64 && y < height as f64)
+        .then(|| y as usize * width as usize + x as usize)
 }
 
 fn decode_png(path: &Path) -> Result<(png::OutputInfo, Vec<u8>), SceneError> {
@@ -129,11 +138,7 @@ impl Frame {
             .as_ref()
             .ok_or_else(|| self.error("has no depth_file_path"))?;
         let in_frame = |e: SceneError| self.error(e.to_string());
-        let ext = path
-            .extension()
-            .and_then(|e| e.to_str())
-            .unwrap_or("")
-            .to_ascii_lowercase();
+        let ext = super::extension(path);
         let depth = match ext.as_str() {
             "png" => {
                 let (info, buf) = decode_png(path).map_err(in_frame)?;
@@ -262,11 +267,7 @@ impl Frame {
     pub fn load_rgb(&self) -> Result<RgbImage, SceneError> {
         let path = &self.image_path;
         let in_frame = |e: SceneError| self.error(e.to_string());
-        let ext = path
-            .extension()
-            .and_then(|e| e.to_str())
-            .unwrap_or("")
-            .to_ascii_lowercase();
+        let ext = super::extension(path);
         match ext.as_str() {
             "png" => {
                 let (info, buf) = decode_png(path).map_err(in_frame)?;

@@ -45,13 +45,17 @@ impl SceneError {
     }
 }
 
-/// Reads an `(N, 3)` point cloud from `.npy` (any float type) or `.ply` (vertex x y z).
-pub fn read_points(path: &Path) -> Result<Vec<[f32; 3]>, SceneError> {
-    let ext = path
-        .extension()
+/// A file's extension, lower-cased ("" when it has none).
+pub(crate) fn extension(path: &Path) -> String {
+    path.extension()
         .and_then(|e| e.to_str())
         .unwrap_or("")
-        .to_ascii_lowercase();
+        .to_ascii_lowercase()
+}
+
+/// Reads an `(N, 3)` point cloud from `.npy` (any float type) or `.ply` (vertex x y z).
+pub fn read_points(path: &Path) -> Result<Vec<[f32; 3]>, SceneError> {
+    let ext = extension(path);
     let points = match ext.as_str() {
         "npy" => {
             let array = npy::read_f32(path)?;

@@ -15,34 +15,51 @@ use super::SceneError;
 pub struct NpyArray {
     pub shape: Vec<usize>,
     pub data: Vec<f32>,
-    /// The file's element type as numpy writes it (`<f2`, `<f4`, `<f8`).
+    /// The file's element type without its byte-order mark (`f2`, `f4`, `f8`).
     pub dtype: String,
 }
 
-pub fn read_f32(path: &Path) -> Result<NpyArray, SceneError> {
-    let bad = |reason: String| SceneError::BadFile {
-        path: path.into(),
-        reason,
-    };
+type NpyReader = npyz::NpyFile<BufReader<File>>;
+
+/// Opens an `.npy` file and reads its header: the reader, the shape, and the dtype as
+/// numpy writes it without the byte-order mark (`f4`, `i8`, ...).
+fn open(path: &Path) -> Result<(NpyReader, Vec<usize>, String), SceneError> {
     let file = File::open(path).map_err(|e| SceneError::io(path, e))?;
     let npy = npyz::NpyFile::new(BufReader::new(file))
-        .map_err(|e| bad(format!("not a readable .npy file: {e}")))?;
+        .map_err(|e| bad(path, format!("not a readable .npy file: {e}")))?;
     if npy.order() == npyz::Order::Fortran {
         return Err(bad(
+            path,
             "Fortran-ordered arrays are not supported; save with np.ascontiguousarray".into(),
         ));
     }
     let shape: Vec<usize> = npy.shape().iter().map(|&d| d as usize).collect();
     let dtype = match npy.dtype() {
-        npyz::DType::Plain(ts) => ts.to_string(),
+        npyz::DType::Plain(ts) => ts
+            .to_string()
+            .trim_start_matches(['<', '>', '|', '='])
+            .to_string(),
         other => {
-            return Err(bad(format!(
-                "expected a plain float array, found dtype {other:?}"
-            )));
+            return Err(bad(
+                path,
+                format!("expected a plain numeric array, found dtype {other:?}"),
+            ));
         }
     };
-    let read_err = |e: std::io::Error| bad(format!("array data unreadable ({dtype}): {e}"));
-    let data: Vec<f32> = match dtype.trim_start_matches(['<', '>', '|', '=']) {
+    Ok((npy, shape, dtype))
+}
+
+fn bad(path: &Path, reason: String) -> SceneError {
+    SceneError::BadFile {
+        path: path.into(),
+        reason,
+    }
+}
+
+pub fn read_f32(path: &Path) -> Result<NpyArray, SceneError> {
+    let (npy, shape, dtype) = open(path)?;
+    let read_err = |e: std::io::Error| bad(path, format!("array data unreadable ({dtype}): {e}"));
+    let data: Vec<f32> = match dtype.as_str() {
         "f2" => npy
             .into_vec::<f16>()
             .map_err(read_err)?
@@ -57,17 +74,21 @@ pub fn read_f32(path: &Path) -> Result<NpyArray, SceneError> {
             .map(|v| v as f32)
             .collect(),
         _ => {
-            return Err(bad(format!(
-                "dtype {dtype} is not a float type (float16, float32 or float64 expected)"
-            )));
+            return Err(bad(
+                path,
+                format!("dtype {dtype} is not a float type (float16, float32 or float64 expected)"),
+            ));
         }
     };
     let expected: usize = shape.iter().product();
     if data.len() != expected {
-        return Err(bad(format!(
-            "holds {} values, its shape {shape:?} needs {expected}",
-            data.len()
-        )));
+        return Err(bad(
+            path,
+            format!(
+                "holds {} values, its shape {shape:?} needs {expected}",
+                data.len()
+            ),
+        ));
     }
     Ok(NpyArray { shape, data, dtype })
 }
@@ -104,32 +125,19 @@ pub fn write_i32(path: &Path, shape: &[usize], data: &[i32]) -> Result<(), Scene
 
 /// Reads an integer array (`int32`, or `int64` within range) as i32, in C order.
 pub fn read_i32(path: &Path) -> Result<(Vec<usize>, Vec<i32>), SceneError> {
-    let bad = |reason: String| SceneError::BadFile {
-        path: path.into(),
-        reason,
-    };
-    let file = File::open(path).map_err(|e| SceneError::io(path, e))?;
-    let npy = npyz::NpyFile::new(BufReader::new(file))
-        .map_err(|e| bad(format!("not a readable .npy file: {e}")))?;
-    let shape: Vec<usize> = npy.shape().iter().map(|&d| d as usize).collect();
-    let dtype = match npy.dtype() {
-        npyz::DType::Plain(ts) => ts.to_string(),
-        other => {
-            return Err(bad(format!(
-                "expected a plain integer array, found dtype {other:?}"
-            )));
-        }
-    };
-    let read_err = |e: std::io::Error| bad(format!("array data unreadable ({dtype}): {e}"));
-    let data = match dtype.trim_start_matches(['<', '>', '|', '=']) {
+    let (npy, shape, dtype) = open(path)?;
+    let read_err = |e: std::io::Error| bad(path, format!("array data unreadable ({dtype}): {e}"));
+    let data = match dtype.as_str() {
         "i4" => npy.into_vec::<i32>().map_err(read_err)?,
         "i8" => npy
             .into_vec::<i64>()
             .map_err(read_err)?
             .into_iter()
-            .map(|v| i32::try_from(v).map_err(|_| bad(format!("value {v} does not fit int32"))))
+            .map(|v| {
+                i32::try_from(v).map_err(|_| bad(path, format!("value {v} does not fit int32")))
+            })
             .collect::<Result<_, _>>()?,
-        _ => return Err(bad(format!("dtype {dtype} is not int32 or int64"))),
+        _ => return Err(bad(path, format!("dtype {dtype} is not int32 or int64"))),
     };
     Ok((shape, data))
 }

@@ -346,7 +346,7 @@ pub fn generate(out: &Path, options: &SyntheticOptions) -> Result<SyntheticSumma
     for sub in ["images", "depth", "features", "gt"] {
         fs::create_dir_all(out.join(sub)).map_err(|e| SceneError::io(&out.join(sub), e))?;
     }
-    let mut rng = ChaCha8Rng::seed_from_u64(options.seed ^ 0xfea7_0e5);
+    let mut rng = ChaCha8Rng::seed_from_u64(options.seed ^ 0x0fea_70e5);
     let mut frames_json = Vec::new();
     let mut depths = Vec::with_capacity(layout.cameras.len());
     for (f, cam) in layout.cameras.iter().enumerate() {

@@ -73,7 +73,7 @@ fn spread3(v: u32) -> u64 {
     x = (x | (x << 8)) & 0x100f_00f0_0f00_f00f;
     x = (x | (x << 4)) & 0x10c3_0c30_c30c_30c3;
     x = (x | (x << 2)) & 0x1249_2492_4924_9249;
-    x as u64
+    x
 }
 
 /// Inverse of [`spread3`]: gather every third bit.

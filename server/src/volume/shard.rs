@@ -320,7 +320,7 @@ impl Shard {
                     expected_len
                 )));
             }
-            if entry.offset % ALIGN != 0 || entry.offset < header_len {
+            if !entry.offset.is_multiple_of(ALIGN) || entry.offset < header_len {
                 return Err(malformed(format!(
                     "column {} starts at offset {}, not 64-byte aligned after the header",
                     column.name(),
