@@ -257,3 +257,59 @@ impl SceneIndex {
         Ok(result)
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::volume::{Volume, write_random_volume};
+
+    fn index(voxels: usize) -> (tempfile::TempDir, SceneIndex) {
+        let dir = tempfile::tempdir().unwrap();
+        write_random_volume(dir.path(), "v", voxels, 4, 1_000, 3).unwrap();
+        let index = SceneIndex::build(Volume::open(&dir.path().join("v")).unwrap());
+        (dir, index)
+    }
+
+    #[test]
+    fn a_point_on_a_voxel_centre_with_k1_gets_that_voxels_feature() {
+        let (_dir, index) = index(2_500);
+        let shard = &index.volume().shards()[2];
+        let key = VoxelKey::decode(shard.keys()[7]).unwrap();
+        let centre = index.volume().root_cube().centre_f32(key).to_array();
+        let feature: Vec<f32> = shard.feature(7).iter().map(|v| v.to_f32()).collect();
+        let mut rows = vec![0.0; 8];
+        rows[4..].copy_from_slice(&feature);
+        rows[0] = 1.0; // label 0: unrelated axis
+        let labels = LabelMatrix::new(2, 4, rows).unwrap();
+        let params = index.params(1, 0.0, 0.0).unwrap();
+        let out = index.transfer(&[centre], &labels, params, true).unwrap();
+        assert_eq!(out.labels, vec![1]);
+        assert!((out.scores[0] - 1.0).abs() < 1e-3);
+        let got = out.features.unwrap();
+        assert!(got.iter().zip(&feature).all(|(a, b)| (a - b).abs() < 2e-3));
+    }
+
+    #[test]
+    fn points_out_of_reach_and_empty_volumes_are_unlabelled_not_a_panic() {
+        let (_dir, index) = index(500);
+        let labels = LabelMatrix::new(1, 4, vec![1.0, 0.0, 0.0, 0.0]).unwrap();
+        let params = index.params(0, 0.0, 0.0).unwrap();
+        let out = index.transfer(&[[1e6, 1e6, 1e6]], &labels, params, false).unwrap();
+        assert_eq!(out.labels, vec![-1]);
+        assert!(out.scores[0].is_nan());
+
+        let (_dir, empty) = self::index(0);
+        assert_eq!(empty.volume().voxel_count(), 0);
+        let params = empty.params(0, 0.0, 0.0).unwrap();
+        let out = empty.transfer(&[[0.0, 0.0, 0.0]], &labels, params, false).unwrap();
+        assert_eq!(out.labels, vec![-1]);
+    }
+
+    #[test]
+    fn label_matrices_are_checked() {
+        assert!(LabelMatrix::new(0, 4, vec![]).is_err());
+        assert!(LabelMatrix::new(2, 2, vec![1.0; 3]).is_err());
+        assert!(LabelMatrix::new(1, 2, vec![0.0, 0.0]).unwrap_err().to_string().contains("all zeros"));
+        assert!(LabelMatrix::new(1, 2, vec![f32::NAN, 1.0]).unwrap_err().to_string().contains("NaN"));
+    }
+}

@@ -226,8 +226,8 @@ pub struct Shard {
 
 impl Shard {
     /// Maps `path` and checks everything before trusting a byte: magic, version, header
-    /// CRC, column table, bounds, alignment, then (if `verify_data`) every column's CRC
-    /// and key order.
+    /// CRC, column table, bounds, alignment, then (if `verify_data`) every column's CRC;
+    /// key order and validity always.
     pub fn open(path: &Path, verify_data: bool) -> Result<Shard> {
         let file = File::open(path).map_err(VolumeError::io(path))?;
         let file_len = file.metadata().map_err(VolumeError::io(path))?.len();
@@ -356,22 +356,22 @@ impl Shard {
             ranges,
             map,
         };
-        if verify_data {
-            if let Some(at) = shard.keys().windows(2).position(|w| w[0] >= w[1]) {
-                return Err(malformed(format!(
-                    "voxel keys are not strictly increasing at voxel {at}"
-                )));
-            }
-            if let Some(at) = shard
-                .keys()
-                .iter()
-                .position(|&k| super::VoxelKey::decode(k).is_none())
-            {
-                return Err(malformed(format!(
-                    "voxel {at} has an invalid key {:#x}",
-                    shard.keys()[at]
-                )));
-            }
+        // Keys are checked even without `verify_data` (8 bytes a voxel): every reader
+        // decodes them and may rely on them being valid and sorted.
+        if let Some(at) = shard.keys().windows(2).position(|w| w[0] >= w[1]) {
+            return Err(malformed(format!(
+                "voxel keys are not strictly increasing at voxel {at}"
+            )));
+        }
+        if let Some(at) = shard
+            .keys()
+            .iter()
+            .position(|&k| super::VoxelKey::decode(k).is_none())
+        {
+            return Err(malformed(format!(
+                "voxel {at} has an invalid key {:#x}",
+                shard.keys()[at]
+            )));
         }
         Ok(shard)
     }
