@@ -315,8 +315,24 @@ fn fuse_batch(
         weight: vec![0.0; n],
     };
     let inv_two_beta_sq = 1.0 / (2.0 * beta * beta);
+    // The batch's bounds (voxel centres, grown by a voxel) let frames that cannot see it
+    // be skipped without decoding them.
+    let half = keys.first().map_or(0.0, |&k| {
+        root.voxel_size(VoxelKey::decode(k).unwrap().level)
+    });
+    let lo = centres
+        .iter()
+        .fold(DVec3::splat(f64::INFINITY), |a, &c| a.min(c))
+        - half;
+    let hi = centres
+        .iter()
+        .fold(DVec3::splat(f64::NEG_INFINITY), |a, &c| a.max(c))
+        + half;
     for (k, frame) in scene.frames.iter().enumerate() {
         progress(k);
+        if n == 0 || !may_see_box(frame, lo, hi) {
+            continue;
+        }
         let data = store.get(k)?;
         let (w, h) = (frame.intrinsics.width, frame.intrinsics.height);
         sums.feature
@@ -359,6 +375,39 @@ fn fuse_batch(
             });
     }
     Ok(sums)
+}
+
+/// False only when the box `[lo, hi]` is certainly outside the frame's view: every corner
+/// is behind the camera, or every corner is in front and all project beyond the same
+/// image edge. (With all
+/// corners in front, the box's image lies inside the hull of the corners' images.)
+fn may_see_box(frame: &crate::scene_io::Frame, lo: DVec3, hi: DVec3) -> bool {
+    let (w, h) = (
+        frame.intrinsics.width as f64,
+        frame.intrinsics.height as f64,
+    );
+    let mut outside = [true; 4]; // left, right, above, below
+    let mut behind = 0;
+    for corner in 0..8 {
+        let p = DVec3::new(
+            if corner & 1 == 0 { lo.x } else { hi.x },
+            if corner & 2 == 0 { lo.y } else { hi.y },
+            if corner & 4 == 0 { lo.z } else { hi.z },
+        );
+        let Some((u, v, _)) = frame.project(p) else {
+            behind += 1;
+            continue;
+        };
+        outside[0] &= u < 0.0;
+        outside[1] &= u >= w;
+        outside[2] &= v < 0.0;
+        outside[3] &= v >= h;
+    }
+    match behind {
+        8 => false,   // wholly behind the camera
+        1..8 => true, // straddles the camera plane: keep it, to be safe
+        _ => !outside.iter().any(|&o| o),
+    }
 }
 
 /// Calls `visit(world point, z)` for every valid depth pixel, at the pixel's centre.

@@ -50,3 +50,69 @@ fn depth_weighted_fusion_labels_the_synthetic_room_and_beats_the_ablation() {
         "depth weight {with_weight} vs none {without}"
     );
 }
+
+#[test]
+fn batch_size_does_not_change_the_fused_volume() {
+    // Small batches cull frames per batch; one big batch culls nothing. Same answer.
+    let scene_dir = tempfile::tempdir().unwrap();
+    let data = tempfile::tempdir().unwrap();
+    let options = SyntheticOptions {
+        frames: 8,
+        gt_density: 50.0,
+        ..Default::default()
+    };
+    synthetic::generate(scene_dir.path(), &options).unwrap();
+    let scene = read_scene(scene_dir.path()).unwrap();
+    let small = FusionOptions {
+        batch_voxels: 3_000,
+        ..Default::default()
+    };
+    let whole = FusionOptions {
+        batch_voxels: usize::MAX,
+        ..Default::default()
+    };
+    fuse(&scene, data.path(), "small", &small, &|_| {}).unwrap();
+    fuse(&scene, data.path(), "whole", &whole, &|_| {}).unwrap();
+    let (a, b) = (
+        Volume::open(&data.path().join("small")).unwrap(),
+        Volume::open(&data.path().join("whole")).unwrap(),
+    );
+    assert!(a.shards().len() > 5 && b.shards().len() == 1);
+    let concat = |v: &Volume| -> (Vec<u64>, Vec<half::f16>, Vec<f32>) {
+        let mut out = (vec![], vec![], vec![]);
+        for s in v.shards() {
+            out.0.extend_from_slice(s.keys());
+            out.1.extend_from_slice(s.features());
+            out.2.extend_from_slice(s.weight());
+        }
+        out
+    };
+    assert_eq!(concat(&a), concat(&b));
+}
+
+#[test]
+fn frames_that_cannot_see_a_box_are_culled_and_others_are_not() {
+    let scene_dir = tempfile::tempdir().unwrap();
+    synthetic::generate(
+        scene_dir.path(),
+        &SyntheticOptions {
+            frames: 1,
+            gt_density: 10.0,
+            ..Default::default()
+        },
+    )
+    .unwrap();
+    let frame = &read_scene(scene_dir.path()).unwrap().frames[0];
+    let ahead = frame.unproject(96.0, 72.0, 2.0);
+    assert!(may_see_box(frame, ahead - 0.1, ahead + 0.1));
+    let behind = frame.unproject(96.0, 72.0, -2.0);
+    assert!(!may_see_box(frame, behind - 0.1, behind + 0.1));
+    let left = frame.unproject(-300.0, 72.0, 2.0);
+    assert!(!may_see_box(frame, left - 0.1, left + 0.1));
+    // A box around the camera itself (corners behind it) is never culled.
+    assert!(may_see_box(
+        frame,
+        frame.position() - 1.0,
+        frame.position() + 1.0
+    ));
+}

@@ -294,14 +294,18 @@ mod tests {
         let (_dir, index) = index(500);
         let labels = LabelMatrix::new(1, 4, vec![1.0, 0.0, 0.0, 0.0]).unwrap();
         let params = index.params(0, 0.0, 0.0).unwrap();
-        let out = index.transfer(&[[1e6, 1e6, 1e6]], &labels, params, false).unwrap();
+        let out = index
+            .transfer(&[[1e6, 1e6, 1e6]], &labels, params, false)
+            .unwrap();
         assert_eq!(out.labels, vec![-1]);
         assert!(out.scores[0].is_nan());
 
         let (_dir, empty) = self::index(0);
         assert_eq!(empty.volume().voxel_count(), 0);
         let params = empty.params(0, 0.0, 0.0).unwrap();
-        let out = empty.transfer(&[[0.0, 0.0, 0.0]], &labels, params, false).unwrap();
+        let out = empty
+            .transfer(&[[0.0, 0.0, 0.0]], &labels, params, false)
+            .unwrap();
         assert_eq!(out.labels, vec![-1]);
     }
 
@@ -309,7 +313,17 @@ mod tests {
     fn label_matrices_are_checked() {
         assert!(LabelMatrix::new(0, 4, vec![]).is_err());
         assert!(LabelMatrix::new(2, 2, vec![1.0; 3]).is_err());
-        assert!(LabelMatrix::new(1, 2, vec![0.0, 0.0]).unwrap_err().to_string().contains("all zeros"));
-        assert!(LabelMatrix::new(1, 2, vec![f32::NAN, 1.0]).unwrap_err().to_string().contains("NaN"));
+        assert!(
+            LabelMatrix::new(1, 2, vec![0.0, 0.0])
+                .unwrap_err()
+                .to_string()
+                .contains("all zeros")
+        );
+        assert!(
+            LabelMatrix::new(1, 2, vec![f32::NAN, 1.0])
+                .unwrap_err()
+                .to_string()
+                .contains("NaN")
+        );
     }
 }
