@@ -379,8 +379,8 @@ fn fuse_batch(
 
 /// False only when the box `[lo, hi]` is certainly outside the frame's view: every corner
 /// is behind the camera, or every corner is in front and all project beyond the same
-/// image edge. (With all
-/// corners in front, the box's image lies inside the hull of the corners' images.)
+/// image edge (with all corners in front, the box's image lies inside the hull of the
+/// corners' images).
 fn may_see_box(frame: &crate::scene_io::Frame, lo: DVec3, hi: DVec3) -> bool {
     let (w, h) = (
         frame.intrinsics.width as f64,
