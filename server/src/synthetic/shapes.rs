@@ -148,7 +148,7 @@ impl Shape {
                     pick -= a;
                 }
                 let (axis, side) = (face / 2, face % 2);
-                let mut p = min + DVec3::new(r[1], r[2], r[1]) * e;
+                let mut p = min;
                 // The two free coordinates come from r[1], r[2]; the fixed one is the face.
                 let free: [usize; 2] = match axis {
                     0 => [1, 2],
