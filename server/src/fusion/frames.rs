@@ -36,6 +36,10 @@ impl<'a> FrameStore<'a> {
         }
     }
 
+    pub fn scene(&self) -> &'a Scene {
+        self.scene
+    }
+
     /// Feature width, known once the first frame is loaded.
     pub fn feature_dim(&self) -> Option<usize> {
         self.dim

@@ -108,15 +108,9 @@ pub fn fuse(
     // Pass 1: bounds of the back-projected depth, the pixel footprint, and D.
     let (mut lo, mut hi) = (DVec3::splat(f64::INFINITY), DVec3::splat(f64::NEG_INFINITY));
     let mut footprints = Vec::with_capacity(frame_count);
-    for (k, frame) in scene.frames.iter().enumerate() {
-        progress(Progress {
-            stage: "reading frames",
-            done: k as u64,
-            total: frame_count as u64,
-        });
-        let data = store.get(k)?;
+    for_each_frame_depth(&mut store, "reading frames", progress, |frame, depth| {
         let mut depths: Vec<f32> = Vec::new();
-        for_each_depth_point(frame, &data.depth, |p, z| {
+        for_each_depth_point(frame, depth, |p, z| {
             lo = lo.min(p);
             hi = hi.max(p);
             depths.push(z);
@@ -126,7 +120,7 @@ pub fn fuse(
             let median = *depths.select_nth_unstable_by(mid, f32::total_cmp).1 as f64;
             footprints.push(median / frame.intrinsics.fx.max(frame.intrinsics.fy));
         }
-    }
+    })?;
     let dim = store
         .feature_dim()
         .ok_or_else(|| FusionError::Invalid("the scene has no frames".into()))?;
@@ -164,19 +158,13 @@ pub fn fuse(
 
     // Pass 2: allocate the voxels every depth sample falls in, counting samples.
     let mut hits: HashMap<u64, u32> = HashMap::new();
-    for (k, frame) in scene.frames.iter().enumerate() {
-        progress(Progress {
-            stage: "allocating voxels",
-            done: k as u64,
-            total: frame_count as u64,
-        });
-        let data = store.get(k)?;
-        for_each_depth_point(frame, &data.depth, |p, _| {
+    for_each_frame_depth(&mut store, "allocating voxels", progress, |frame, depth| {
+        for_each_depth_point(frame, depth, |p, _| {
             if let Some(key) = root.locate(p, level) {
                 *hits.entry(key.encode()).or_default() += 1;
             }
         });
-    }
+    })?;
     let mut keys: Vec<u64> = hits.keys().copied().collect();
     keys.sort_unstable();
 
@@ -408,6 +396,27 @@ fn may_see_box(frame: &crate::scene_io::Frame, lo: DVec3, hi: DVec3) -> bool {
         1..8 => true, // straddles the camera plane: keep it, to be safe
         _ => !outside.iter().any(|&o| o),
     }
+}
+
+/// Loads every frame in turn (reporting `stage` progress) and hands its depth map to `visit`.
+fn for_each_frame_depth(
+    store: &mut FrameStore,
+    stage: &'static str,
+    progress: &(dyn Fn(Progress) + Sync),
+    mut visit: impl FnMut(&crate::scene_io::Frame, &crate::scene_io::DepthMap),
+) -> Result<(), FusionError> {
+    let frames = &store.scene().frames;
+    let total = frames.len() as u64;
+    for (k, frame) in frames.iter().enumerate() {
+        progress(Progress {
+            stage,
+            done: k as u64,
+            total,
+        });
+        let data = store.get(k)?;
+        visit(frame, &data.depth);
+    }
+    Ok(())
 }
 
 /// Calls `visit(world point, z)` for every valid depth pixel, at the pixel's centre.
