@@ -9,4 +9,5 @@ pub mod fusion;
 pub mod query;
 pub mod scene_io;
 pub mod synthetic;
+pub mod text;
 pub mod volume;
