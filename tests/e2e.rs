@@ -392,7 +392,7 @@ fn grpcurl_lists_the_services_and_health_is_serving() {
     let scene = run(&[
         "-plaintext",
         "-d",
-        r#"{"scene_id":"r"}"#,
+        r#"{"scene":"r"}"#,
         &server.addr,
         "lesv.v1.SceneQuery/GetScene",
     ]);

@@ -11,6 +11,9 @@
 //! let labels = lesv_client::Labels::new(2, 4, vec![1.0, 0.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0])?;
 //! let out = client.transfer_points(&scenes[0].scene_id, &points, &labels, Default::default()).await?;
 //! println!("point 0 is label {}", out.labels[0]);
+//! // Text queries need a server started with a text tower (`--text-model DIR`):
+//! let mask = client.mask(&scenes[0].scene_id, &"red chair".into(), &Default::default()).await?;
+//! println!("{} voxels match", mask.stats.count);
 //! # Ok(()) }
 //! ```
 
@@ -57,12 +60,17 @@ impl ClientError {
     }
 }
 
-/// A label set as `count x dim` float32 embeddings, row-major.
+/// A label set for point transfer: `count x dim` float32 embeddings (row-major), or text
+/// prompts that the server's text tower encodes.
 #[derive(Clone, Debug)]
 pub struct Labels {
-    count: usize,
-    dim: usize,
-    data: Vec<f32>,
+    kind: LabelKind,
+}
+
+#[derive(Clone, Debug)]
+enum LabelKind {
+    Embeddings { count: usize, dim: usize, data: Vec<f32> },
+    Texts(Vec<String>),
 }
 
 impl Labels {
@@ -74,16 +82,145 @@ impl Labels {
                 data.len()
             )));
         }
-        Ok(Labels { count, dim, data })
+        Ok(Labels {
+            kind: LabelKind::Embeddings { count, dim, data },
+        })
+    }
+
+    /// Labels given as text prompts (`["chair", "table"]`), encoded by the server.
+    pub fn texts(prompts: Vec<String>) -> Result<Self, ClientError> {
+        if prompts.is_empty() || prompts.iter().any(|p| p.trim().is_empty()) {
+            return Err(ClientError::InvalidInput(
+                "label prompts must be a non-empty list of non-empty texts".into(),
+            ));
+        }
+        Ok(Labels {
+            kind: LabelKind::Texts(prompts),
+        })
     }
 
     pub fn count(&self) -> usize {
-        self.count
+        match &self.kind {
+            LabelKind::Embeddings { count, .. } => *count,
+            LabelKind::Texts(t) => t.len(),
+        }
     }
 
-    pub fn dim(&self) -> usize {
-        self.dim
+    /// Embedding width, or `None` for text prompts.
+    pub fn dim(&self) -> Option<usize> {
+        match &self.kind {
+            LabelKind::Embeddings { dim, .. } => Some(*dim),
+            LabelKind::Texts(_) => None,
+        }
     }
+}
+
+/// What to look for: text (encoded by the server's tower) or the client's own embedding.
+#[derive(Clone, Debug)]
+pub enum Query {
+    Text(String),
+    Embedding(Vec<f32>),
+}
+
+impl From<&str> for Query {
+    fn from(text: &str) -> Self {
+        Query::Text(text.into())
+    }
+}
+
+impl From<Vec<f32>> for Query {
+    fn from(embedding: Vec<f32>) -> Self {
+        Query::Embedding(embedding)
+    }
+}
+
+impl Query {
+    fn to_pb(&self) -> pb::Query {
+        match self {
+            Query::Text(text) => pb::Query {
+                text: text.clone(),
+                embedding: vec![],
+            },
+            Query::Embedding(e) => pb::Query {
+                text: String::new(),
+                embedding: e.clone(),
+            },
+        }
+    }
+}
+
+pub use pb::ScoreMode;
+
+#[derive(Clone, Debug, Default)]
+pub struct SimilarityOptions {
+    /// `Unspecified` = the server default (cosine).
+    pub mode: ScoreMode,
+    /// Relevancy negatives (empty = the server's canonical ones).
+    pub negatives: Vec<Query>,
+    pub top_k: Option<u32>,
+    pub min_score: Option<f32>,
+    /// Voxels per response chunk (0 = server default).
+    pub chunk_voxels: u32,
+}
+
+#[derive(Clone, Debug, Default)]
+pub struct MaskOptions {
+    /// `Unspecified` = the server default (normalized).
+    pub mode: ScoreMode,
+    pub negatives: Vec<Query>,
+    /// `None` = the mode's default threshold.
+    pub threshold: Option<f32>,
+    pub chunk_voxels: u32,
+}
+
+/// Voxels in an answer, as parallel arrays.
+#[derive(Clone, Debug, Default)]
+pub struct Voxels {
+    /// `(morton << 5) | level` keys.
+    pub ids: Vec<u64>,
+    pub centres: Vec<[f32; 3]>,
+    pub sizes: Vec<f32>,
+    pub scores: Vec<f32>,
+}
+
+impl Voxels {
+    pub fn len(&self) -> usize {
+        self.ids.len()
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.ids.is_empty()
+    }
+
+    fn extend(&mut self, ids: &[u8], centres: &[u8], sizes: &[u8], scores: &[u8], count: usize) -> Result<(), ClientError> {
+        if ids.len() != count * 8 || centres.len() != count * 12 || sizes.len() != count * 4 || scores.len() != count * 4 {
+            return Err(ClientError::Protocol(format!(
+                "a chunk of {count} voxels carried {} id, {} centre, {} size and {} score bytes",
+                ids.len(),
+                centres.len(),
+                sizes.len(),
+                scores.len()
+            )));
+        }
+        self.ids.extend(ids.chunks_exact(8).map(|b| u64::from_le_bytes(b.try_into().unwrap())));
+        self.centres.extend(le_f32(centres).chunks_exact(3).map(|c| [c[0], c[1], c[2]]));
+        self.sizes.extend(le_f32(sizes));
+        self.scores.extend(le_f32(scores));
+        Ok(())
+    }
+}
+
+#[derive(Clone, Debug, Default)]
+pub struct SimilarityAnswer {
+    pub voxels: Voxels,
+    pub scene_voxels: u64,
+    pub mode: ScoreMode,
+}
+
+#[derive(Clone, Debug, Default)]
+pub struct MaskAnswer {
+    pub stats: pb::MaskStats,
+    pub voxels: Voxels,
 }
 
 #[derive(Clone, Copy, Debug, Default)]
@@ -111,6 +248,7 @@ pub struct Transferred {
 #[derive(Clone)]
 pub struct Client {
     inner: SceneQueryClient<Channel>,
+    timeout: Option<std::time::Duration>,
 }
 
 fn le_f32(bytes: &[u8]) -> Vec<f32> {
@@ -137,24 +275,40 @@ impl Client {
         let inner = SceneQueryClient::new(channel)
             .max_decoding_message_size(MAX_MESSAGE_BYTES)
             .max_encoding_message_size(MAX_MESSAGE_BYTES);
-        Ok(Client { inner })
+        Ok(Client { inner, timeout: None })
+    }
+
+    /// Every later call carries this deadline (`grpc-timeout`); the server stops work
+    /// on a call whose deadline passed and answers DEADLINE_EXCEEDED.
+    pub fn with_timeout(mut self, timeout: std::time::Duration) -> Client {
+        self.timeout = Some(timeout);
+        self
+    }
+
+    fn request<T>(&self, message: T) -> tonic::Request<T> {
+        let mut request = tonic::Request::new(message);
+        if let Some(t) = self.timeout {
+            request.set_timeout(t);
+        }
+        request
     }
 
     pub async fn list_scenes(&mut self) -> Result<Vec<SceneInfo>, ClientError> {
         Ok(self
             .inner
-            .list_scenes(pb::ListScenesRequest {})
+            .list_scenes(self.request(pb::ListScenesRequest {}))
             .await?
             .into_inner()
             .scenes)
     }
 
     pub async fn get_scene(&mut self, scene_id: &str) -> Result<SceneInfo, ClientError> {
+        let request = self.request(pb::GetSceneRequest {
+            scene: scene_id.into(),
+        });
         Ok(self
             .inner
-            .get_scene(pb::GetSceneRequest {
-                scene_id: scene_id.into(),
-            })
+            .get_scene(request)
             .await?
             .into_inner())
     }
@@ -183,16 +337,19 @@ impl Client {
         for (i, part) in chunks.into_iter().enumerate() {
             let first = i == 0;
             requests.push(pb::TransferPointsRequest {
-                scene_id: if first {
-                    scene_id.into()
-                } else {
-                    String::new()
+                scene: if first { scene_id.into() } else { String::new() },
+                labels: match (&labels.kind, first) {
+                    (LabelKind::Embeddings { count, dim, data }, true) => Some(pb::LabelEmbeddings {
+                        data: data.iter().flat_map(|v| v.to_le_bytes()).collect(),
+                        count: *count as u32,
+                        dim: *dim as u32,
+                    }),
+                    _ => None,
                 },
-                labels: first.then(|| pb::LabelEmbeddings {
-                    data: labels.data.iter().flat_map(|v| v.to_le_bytes()).collect(),
-                    count: labels.count as u32,
-                    dim: labels.dim as u32,
-                }),
+                label_texts: match (&labels.kind, first) {
+                    (LabelKind::Texts(t), true) => t.clone(),
+                    _ => vec![],
+                },
                 points: part
                     .iter()
                     .flatten()
@@ -207,7 +364,7 @@ impl Client {
         let expected_chunks = requests.len();
         let mut responses = self
             .inner
-            .transfer_points(tokio_stream::iter(requests))
+            .transfer_points(self.request(tokio_stream::iter(requests)))
             .await?
             .into_inner();
         let mut out = Transferred::default();
@@ -251,6 +408,83 @@ impl Client {
     ) -> Result<Transferred, ClientError> {
         self.transfer_points_with_progress(scene_id, points, labels, options, |_, _| {})
             .await
+    }
+
+    /// Embeddings of `texts` from the server's text tower.
+    pub async fn encode_text(&mut self, texts: &[String]) -> Result<pb::EncodeTextResponse, ClientError> {
+        let request = self.request(pb::EncodeTextRequest { texts: texts.to_vec() });
+        Ok(self.inner.encode_text(request).await?.into_inner())
+    }
+
+    /// Scores the voxels of `scene_id` against `query`.
+    pub async fn similarity(
+        &mut self,
+        scene_id: &str,
+        query: &Query,
+        options: &SimilarityOptions,
+    ) -> Result<SimilarityAnswer, ClientError> {
+        let request = self.request(pb::SimilarityRequest {
+            scene: scene_id.into(),
+            query: Some(query.to_pb()),
+            mode: options.mode as i32,
+            negatives: options.negatives.iter().map(Query::to_pb).collect(),
+            top_k: options.top_k,
+            min_score: options.min_score,
+            chunk_voxels: options.chunk_voxels,
+        });
+        let mut stream = self.inner.similarity(request).await?.into_inner();
+        let mut answer = SimilarityAnswer::default();
+        let mut total = None;
+        while let Some(m) = stream.message().await? {
+            if m.voxel_offset != answer.voxels.len() as u64 {
+                return Err(ClientError::Protocol(format!("chunk {} arrived out of order", m.chunk_index)));
+            }
+            answer.voxels.extend(&m.voxel_ids, &m.centres, &m.sizes, &m.scores, m.voxel_count as usize)?;
+            answer.scene_voxels = m.scene_voxels;
+            answer.mode = m.mode();
+            total = Some(m.total_voxels);
+        }
+        if total.is_some_and(|t| t != answer.voxels.len() as u64) {
+            return Err(ClientError::Protocol(format!(
+                "received {} of {} voxels",
+                answer.voxels.len(),
+                total.unwrap_or(0)
+            )));
+        }
+        Ok(answer)
+    }
+
+    /// The voxels of `scene_id` whose score passes the threshold, with statistics.
+    pub async fn mask(&mut self, scene_id: &str, query: &Query, options: &MaskOptions) -> Result<MaskAnswer, ClientError> {
+        let request = self.request(pb::MaskRequest {
+            scene: scene_id.into(),
+            query: Some(query.to_pb()),
+            mode: options.mode as i32,
+            negatives: options.negatives.iter().map(Query::to_pb).collect(),
+            threshold: options.threshold,
+            chunk_voxels: options.chunk_voxels,
+        });
+        let mut stream = self.inner.mask(request).await?.into_inner();
+        let mut answer = MaskAnswer::default();
+        let mut have_stats = false;
+        while let Some(m) = stream.message().await? {
+            if let Some(stats) = m.stats {
+                answer.stats = stats;
+                have_stats = true;
+            }
+            if m.voxel_offset != answer.voxels.len() as u64 {
+                return Err(ClientError::Protocol(format!("chunk {} arrived out of order", m.chunk_index)));
+            }
+            answer.voxels.extend(&m.voxel_ids, &m.centres, &m.sizes, &m.scores, m.voxel_count as usize)?;
+        }
+        if !have_stats || answer.stats.count != answer.voxels.len() as u64 {
+            return Err(ClientError::Protocol(format!(
+                "the mask announced {} voxels and sent {}",
+                answer.stats.count,
+                answer.voxels.len()
+            )));
+        }
+        Ok(answer)
     }
 
     /// The generated tonic client, for calls this wrapper does not cover yet.

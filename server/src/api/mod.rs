@@ -11,6 +11,7 @@ use lesv_proto::v1::scene_query_server::SceneQueryServer;
 use tonic::transport::Server;
 
 use crate::catalog::Catalog;
+use crate::text::TextTower;
 pub use scene_query::SceneQueryService;
 
 /// Largest request or response message, bytes (a 1M-point chunk is 12 MB of xyz).
@@ -20,6 +21,8 @@ pub struct ServeOptions {
     pub addr: SocketAddr,
     /// How often to look for new or replaced volumes; `None` only at start.
     pub rescan: Option<Duration>,
+    /// The text tower for text queries; without one, only embedding queries work.
+    pub tower: Option<Arc<TextTower>>,
 }
 
 /// Serves until SIGINT/SIGTERM (or `shutdown` resolves), then drains in-flight calls.
@@ -42,7 +45,7 @@ pub async fn serve(
         .register_encoded_file_descriptor_set(lesv_proto::FILE_DESCRIPTOR_SET)
         .register_encoded_file_descriptor_set(tonic_health::pb::FILE_DESCRIPTOR_SET)
         .build_v1alpha()?;
-    let query = SceneQueryServer::new(SceneQueryService::new(catalog.clone()))
+    let query = SceneQueryServer::new(SceneQueryService::new(catalog.clone(), options.tower.clone()))
         .max_decoding_message_size(MAX_MESSAGE_BYTES)
         .max_encoding_message_size(MAX_MESSAGE_BYTES);
 

@@ -2,6 +2,7 @@
 
 use std::pin::Pin;
 use std::sync::Arc;
+use std::time::{Duration, Instant};
 
 use futures::Stream;
 use lesv_proto::v1::{self as pb, scene_query_server::SceneQuery};
@@ -9,21 +10,27 @@ use tokio_stream::StreamExt;
 use tonic::{Request, Response, Status, Streaming};
 
 use crate::catalog::{Catalog, LoadedScene, Lookup};
-use crate::query::{LabelMatrix, QueryError};
+use crate::query::{self, Budget, LabelMatrix, QueryError, QueryInput, ScoreMode, Selection};
+use crate::text::TextTower;
+
+/// Voxels per response message unless the request says otherwise, and the most it may ask.
+const DEFAULT_CHUNK_VOXELS: usize = 65_536;
+const MAX_CHUNK_VOXELS: usize = 1 << 20;
 
 pub struct SceneQueryService {
     catalog: Arc<Catalog>,
+    tower: Option<Arc<TextTower>>,
 }
 
 impl SceneQueryService {
-    pub fn new(catalog: Arc<Catalog>) -> Self {
-        SceneQueryService { catalog }
+    pub fn new(catalog: Arc<Catalog>, tower: Option<Arc<TextTower>>) -> Self {
+        SceneQueryService { catalog, tower }
     }
 
     fn scene(&self, id: &str) -> Result<Arc<LoadedScene>, Status> {
         if id.is_empty() {
             return Err(Status::invalid_argument(
-                "scene_id is empty: name the scene to query (ListScenes shows them)",
+                "scene is empty: name the scene to query (ListScenes shows them)",
             ));
         }
         match self.catalog.get(id) {
@@ -41,6 +48,181 @@ impl SceneQueryService {
 fn query_status(e: QueryError) -> Status {
     match e {
         QueryError::InvalidArgument(msg) => Status::invalid_argument(msg),
+        QueryError::FailedPrecondition(msg) => Status::failed_precondition(msg),
+        QueryError::Cancelled => Status::cancelled(e.to_string()),
+        QueryError::DeadlineExceeded => Status::deadline_exceeded(e.to_string()),
+        QueryError::Internal(msg) => Status::internal(msg),
+    }
+}
+
+/// The request's deadline from its `grpc-timeout` header ("{digits}{H|M|S|m|u|n}").
+fn deadline<T>(request: &Request<T>) -> Result<Option<Instant>, Status> {
+    let Some(value) = request.metadata().get("grpc-timeout") else {
+        return Ok(None);
+    };
+    let text = value.to_str().unwrap_or("");
+    let bad = || Status::invalid_argument(format!("grpc-timeout {text:?} is not a valid timeout"));
+    if text.len() < 2 || text.len() > 9 {
+        return Err(bad());
+    }
+    let (digits, unit) = text.split_at(text.len() - 1);
+    let amount: u64 = digits.parse().map_err(|_| bad())?;
+    let timeout = match unit {
+        "H" => Duration::from_secs(amount * 3600),
+        "M" => Duration::from_secs(amount * 60),
+        "S" => Duration::from_secs(amount),
+        "m" => Duration::from_millis(amount),
+        "u" => Duration::from_micros(amount),
+        "n" => Duration::from_nanos(amount),
+        _ => return Err(bad()),
+    };
+    Ok(Instant::now().checked_add(timeout))
+}
+
+/// Runs CPU work off the async threads. The returned future holds a guard that cancels
+/// `budget` when dropped, so a scan stops soon after its caller goes away.
+async fn run_blocking<T: Send + 'static>(
+    budget: &Budget,
+    work: impl FnOnce() -> Result<T, QueryError> + Send + 'static,
+) -> Result<T, Status> {
+    let cancel_when_abandoned = budget.cancel_on_drop();
+    let result = tokio::task::spawn_blocking(work).await;
+    cancel_when_abandoned.disarm();
+    result
+        .map_err(|e| Status::internal(format!("query task failed: {e}")))?
+        .map_err(query_status)
+}
+
+fn chunk_size(requested: u32) -> Result<usize, Status> {
+    match requested as usize {
+        0 => Ok(DEFAULT_CHUNK_VOXELS),
+        n if n > MAX_CHUNK_VOXELS => Err(Status::invalid_argument(format!(
+            "chunk_voxels {n} is more than the maximum of {MAX_CHUNK_VOXELS}"
+        ))),
+        n => Ok(n),
+    }
+}
+
+fn pb_mode(mode: &ScoreMode) -> pb::ScoreMode {
+    match mode {
+        ScoreMode::Cosine => pb::ScoreMode::Cosine,
+        ScoreMode::Normalized => pb::ScoreMode::Normalized,
+        ScoreMode::Relevancy { .. } => pb::ScoreMode::Relevancy,
+    }
+}
+
+/// Packed rows of one chunk of voxels: ids, centres, sizes, scores.
+fn voxel_bytes(scene: &LoadedScene, globals: &[usize], scores: &[f32]) -> [Vec<u8>; 4] {
+    let (keys, centres, sizes) = query::voxel_rows(&scene.index, globals);
+    let chunk_scores: Vec<f32> = globals.iter().map(|&g| scores[g]).collect();
+    [
+        keys.iter().flat_map(|k| k.to_le_bytes()).collect(),
+        pack(centres.as_flattened(), f32::to_le_bytes),
+        pack(&sizes, f32::to_le_bytes),
+        pack(&chunk_scores, f32::to_le_bytes),
+    ]
+}
+
+/// A scored, selected answer, ready to be streamed in chunks.
+struct Scored {
+    scene: Arc<LoadedScene>,
+    scores: Vec<f32>,
+    selected: Vec<usize>,
+    mode: ScoreMode,
+}
+
+impl SceneQueryService {
+    fn input<'a>(query: Option<&'a pb::Query>, what: &str) -> Result<QueryInput<'a>, Status> {
+        let query = query.ok_or_else(|| Status::invalid_argument(format!("{what} is missing: give {{\"text\": ...}} or {{\"embedding\": [...]}}")))?;
+        match (query.text.is_empty(), query.embedding.is_empty()) {
+            (false, true) => Ok(QueryInput::Text(&query.text)),
+            (true, false) => Ok(QueryInput::Embedding(&query.embedding)),
+            (true, true) => Err(Status::invalid_argument(format!(
+                "{what} is empty: give a text or an embedding"
+            ))),
+            (false, false) => Err(Status::invalid_argument(format!(
+                "{what} has both a text and an embedding: give one"
+            ))),
+        }
+    }
+
+    /// The unit query vector and score mode of a Similarity or Mask request.
+    fn resolve(
+        &self,
+        scene: &LoadedScene,
+        query: Option<&pb::Query>,
+        mode: i32,
+        negatives: &[pb::Query],
+        default: pb::ScoreMode,
+    ) -> Result<(Vec<f32>, ScoreMode), Status> {
+        let tower = self.tower.as_deref();
+        let input = Self::input(query, "query")?;
+        let embedding = query::query_embedding(&scene.index, tower, input).map_err(query_status)?;
+        let mode = match pb::ScoreMode::try_from(mode) {
+            Ok(pb::ScoreMode::Unspecified) => default,
+            Ok(m) => m,
+            Err(_) => return Err(Status::invalid_argument(format!("mode {mode} is not a score mode"))),
+        };
+        if mode != pb::ScoreMode::Relevancy && !negatives.is_empty() {
+            return Err(Status::invalid_argument("negatives are only used with mode RELEVANCY"));
+        }
+        let mode = match mode {
+            pb::ScoreMode::Cosine | pb::ScoreMode::Unspecified => ScoreMode::Cosine,
+            pb::ScoreMode::Normalized => ScoreMode::Normalized,
+            pb::ScoreMode::Relevancy => {
+                let negatives = if negatives.is_empty() {
+                    let canonical: Vec<String> = query::DEFAULT_NEGATIVES.iter().map(|s| s.to_string()).collect();
+                    let rows = query::text_embeddings(&scene.index, tower, &canonical).map_err(|e| match e {
+                        QueryError::FailedPrecondition(m) => Status::failed_precondition(format!(
+                            "RELEVANCY encodes its default negatives as text, which fails here ({m}); \
+                             or pass negatives as embeddings"
+                        )),
+                        other => query_status(other),
+                    })?;
+                    let dim = scene.index.volume().feature_dim();
+                    rows.chunks_exact(dim).map(<[f32]>::to_vec).collect()
+                } else {
+                    negatives
+                        .iter()
+                        .enumerate()
+                        .map(|(i, n)| {
+                            let what = format!("negative {i}");
+                            let input = Self::input(Some(n), &what)?;
+                            query::query_embedding(&scene.index, tower, input).map_err(query_status)
+                        })
+                        .collect::<Result<_, _>>()?
+                };
+                ScoreMode::Relevancy { negatives }
+            }
+        };
+        Ok((embedding, mode))
+    }
+
+    /// Streams `scored.selected` in chunks of `chunk`, each built by `message`.
+    fn stream_chunks<M: Send + 'static>(
+        scored: Scored,
+        chunk: usize,
+        budget: Budget,
+        message: impl Fn(&Scored, usize, usize, [Vec<u8>; 4], usize) -> M + Send + 'static,
+    ) -> Pin<Box<dyn Stream<Item = Result<M, Status>> + Send>> {
+        let (tx, rx) = tokio::sync::mpsc::channel(4);
+        tokio::task::spawn_blocking(move || {
+            let total = scored.selected.len();
+            let chunks: Vec<&[usize]> = if total == 0 { vec![&[]] } else { scored.selected.chunks(chunk).collect() };
+            let mut offset = 0;
+            for (i, globals) in chunks.into_iter().enumerate() {
+                if let Err(e) = budget.check() {
+                    let _ = tx.blocking_send(Err(query_status(e)));
+                    return;
+                }
+                let bytes = voxel_bytes(&scored.scene, globals, &scored.scores);
+                if tx.blocking_send(Ok(message(&scored, i, offset, bytes, globals.len()))).is_err() {
+                    return; // the client went away
+                }
+                offset += globals.len();
+            }
+        });
+        Box::pin(tokio_stream::wrappers::ReceiverStream::new(rx))
     }
 }
 
@@ -84,6 +266,8 @@ fn pack<T: Copy>(values: &[T], to_le: impl Fn(T) -> [u8; 4]) -> Vec<u8> {
 
 type TransferStream =
     Pin<Box<dyn Stream<Item = Result<pb::TransferPointsResponse, Status>> + Send>>;
+type SimilarityStream = Pin<Box<dyn Stream<Item = Result<pb::SimilarityResponse, Status>> + Send>>;
+type MaskStream = Pin<Box<dyn Stream<Item = Result<pb::MaskResponse, Status>> + Send>>;
 
 #[tonic::async_trait]
 impl SceneQuery for SceneQueryService {
@@ -99,7 +283,7 @@ impl SceneQuery for SceneQueryService {
         &self,
         request: Request<pb::GetSceneRequest>,
     ) -> Result<Response<pb::SceneInfo>, Status> {
-        let scene = self.scene(&request.get_ref().scene_id)?;
+        let scene = self.scene(&request.get_ref().scene)?;
         Ok(Response::new(scene_info(&scene)))
     }
 
@@ -118,21 +302,34 @@ impl SceneQuery for SceneQueryService {
                 ));
             }
         };
-        let scene = self.scene(&first.scene_id)?;
-        let label_msg = first.labels.as_ref().ok_or_else(|| {
-            Status::invalid_argument(
-                "the first chunk must carry the labels (a C x D embedding matrix)",
-            )
-        })?;
-        let rows = unpack_f32(&label_msg.data, 1, "labels.data")?;
-        let labels = LabelMatrix::new(label_msg.count as usize, label_msg.dim as usize, rows)
-            .map_err(query_status)?;
+        let scene = self.scene(&first.scene)?;
+        let labels = match (&first.labels, first.label_texts.is_empty()) {
+            (Some(label_msg), true) => {
+                let rows = unpack_f32(&label_msg.data, 1, "labels.data")?;
+                LabelMatrix::new(label_msg.count as usize, label_msg.dim as usize, rows).map_err(query_status)?
+            }
+            (None, false) => {
+                let (scene, tower, texts) = (scene.clone(), self.tower.clone(), first.label_texts.clone());
+                run_blocking(&Budget::unlimited(), move || query::label_matrix(&scene.index, tower.as_deref(), &texts))
+                    .await?
+            }
+            (Some(_), false) => {
+                return Err(Status::invalid_argument(
+                    "the first chunk carries both labels and label_texts: give one label set",
+                ));
+            }
+            (None, true) => {
+                return Err(Status::invalid_argument(
+                    "the first chunk must carry the labels: a C x D embedding matrix (labels) or text prompts (label_texts)",
+                ));
+            }
+        };
         let params = scene
             .index
             .params(first.k, first.sigma, first.max_distance)
             .map_err(query_status)?;
         let want_features = first.return_features;
-        let scene_id = first.scene_id.clone();
+        let scene_id = first.scene.clone();
 
         let (tx, rx) = tokio::sync::mpsc::channel(4);
         let labels = Arc::new(labels);
@@ -152,11 +349,11 @@ impl SceneQuery for SceneQueryService {
                         None => return,
                     },
                 };
-                if !message.scene_id.is_empty() && message.scene_id != scene_id {
+                if !message.scene.is_empty() && message.scene != scene_id {
                     let _ = tx
                         .send(Err(Status::invalid_argument(format!(
                             "chunk {chunk_index} names scene {:?}, but this stream queries {scene_id:?}",
-                            message.scene_id
+                            message.scene
                         ))))
                         .await;
                     return;
@@ -199,5 +396,154 @@ impl SceneQuery for SceneQueryService {
         Ok(Response::new(Box::pin(
             tokio_stream::wrappers::ReceiverStream::new(rx),
         )))
+    }
+
+    async fn encode_text(
+        &self,
+        request: Request<pb::EncodeTextRequest>,
+    ) -> Result<Response<pb::EncodeTextResponse>, Status> {
+        let tower = self.tower.clone().ok_or_else(|| {
+            Status::failed_precondition("this server has no text tower loaded (start it with --text-model DIR)")
+        })?;
+        let budget = Budget::with_deadline(deadline(&request)?);
+        let texts = request.into_inner().texts;
+        if texts.is_empty() {
+            return Err(Status::invalid_argument("texts is empty: give at least one text"));
+        }
+        let (t, input) = (tower.clone(), texts.clone());
+        let rows = run_blocking(&budget, move || {
+            t.encode(&input).map_err(|e| match e {
+                crate::text::TextError::InvalidInput(m) => QueryError::InvalidArgument(m),
+                other => QueryError::Internal(other.to_string()),
+            })
+        })
+        .await?;
+        let dim = tower.embedding_dim();
+        let spec = tower.spec();
+        Ok(Response::new(pb::EncodeTextResponse {
+            embeddings: texts
+                .into_iter()
+                .zip(rows.chunks_exact(dim))
+                .map(|(text, values)| pb::TextEmbedding { text, values: values.to_vec() })
+                .collect(),
+            dim: dim as u32,
+            embedding_space: tower.embedding_space().into(),
+            normalized: spec.normalize,
+            logit_scale: spec.logit_scale.unwrap_or(0.0),
+            logit_bias: spec.logit_bias.unwrap_or(0.0),
+        }))
+    }
+
+    type SimilarityStream = SimilarityStream;
+
+    async fn similarity(
+        &self,
+        request: Request<pb::SimilarityRequest>,
+    ) -> Result<Response<Self::SimilarityStream>, Status> {
+        let budget = Budget::with_deadline(deadline(&request)?);
+        let r = request.into_inner();
+        let scene = self.scene(&r.scene)?;
+        let chunk = chunk_size(r.chunk_voxels)?;
+        let (embedding, mode) = self.resolve(&scene, r.query.as_ref(), r.mode, &r.negatives, pb::ScoreMode::Cosine)?;
+        let (lo, hi) = mode.range();
+        if let Some(floor) = r.min_score
+            && !(floor.is_finite() && (lo..=hi).contains(&floor))
+        {
+            return Err(Status::invalid_argument(format!(
+                "min_score {floor} is outside the {} range [{lo}, {hi}]",
+                mode.name()
+            )));
+        }
+        if let Some(k) = r.top_k
+            && (k == 0 || k as usize > query::MAX_TOP_K)
+        {
+            return Err(Status::invalid_argument(format!(
+                "top_k {k} must be between 1 and {}; leave it out to get every voxel",
+                query::MAX_TOP_K
+            )));
+        }
+        let (s, b) = (scene.clone(), budget.clone());
+        let scored = run_blocking(&budget, move || {
+            let scores = query::scores(&s.index, &embedding, &mode, &b)?;
+            let mut selected = match r.min_score {
+                Some(floor) => query::select(&scores, Selection::MinScore(floor)),
+                None => query::select(&scores, Selection::All),
+            };
+            if let Some(k) = r.top_k {
+                let order = query::select(&selected.iter().map(|&g| scores[g]).collect::<Vec<_>>(), Selection::TopK(k as usize));
+                selected = order.into_iter().map(|i| selected[i]).collect();
+            }
+            Ok(Scored { scene: s, scores, selected, mode })
+        })
+        .await?;
+        let scene_voxels = scene.index.volume().voxel_count() as u64;
+        let stream = Self::stream_chunks(scored, chunk, budget, move |scored, i, offset, bytes, count| {
+            let [voxel_ids, centres, sizes, scores] = bytes;
+            pb::SimilarityResponse {
+                chunk_index: i as u32,
+                voxel_offset: offset as u64,
+                voxel_count: count as u32,
+                total_voxels: scored.selected.len() as u64,
+                scene_voxels,
+                voxel_ids,
+                centres,
+                sizes,
+                scores,
+                mode: pb_mode(&scored.mode) as i32,
+            }
+        });
+        Ok(Response::new(stream))
+    }
+
+    type MaskStream = MaskStream;
+
+    async fn mask(&self, request: Request<pb::MaskRequest>) -> Result<Response<Self::MaskStream>, Status> {
+        let budget = Budget::with_deadline(deadline(&request)?);
+        let r = request.into_inner();
+        let scene = self.scene(&r.scene)?;
+        let chunk = chunk_size(r.chunk_voxels)?;
+        let (embedding, mode) = self.resolve(&scene, r.query.as_ref(), r.mode, &r.negatives, pb::ScoreMode::Normalized)?;
+        let threshold = r.threshold.unwrap_or_else(|| query::default_mask_threshold(&mode));
+        let (lo, hi) = mode.range();
+        if !(threshold.is_finite() && (lo..=hi).contains(&threshold)) {
+            return Err(Status::invalid_argument(format!(
+                "threshold {threshold} is outside the {} range [{lo}, {hi}]",
+                mode.name()
+            )));
+        }
+        let (s, b) = (scene.clone(), budget.clone());
+        let (scored, stats) = run_blocking(&budget, move || {
+            let scores = query::scores(&s.index, &embedding, &mode, &b)?;
+            let selected = query::select(&scores, Selection::MinScore(threshold));
+            let stats = query::mask_stats(&s.index, &scores, &selected);
+            Ok((Scored { scene: s, scores, selected, mode }, stats))
+        })
+        .await?;
+        let stats = pb::MaskStats {
+            count: stats.count as u64,
+            bounds: stats.bounds.as_flattened().to_vec(),
+            min_score: stats.min_score,
+            max_score: stats.max_score,
+            mean_score: stats.mean_score,
+            scene_min_score: stats.scene_min_score,
+            scene_max_score: stats.scene_max_score,
+            threshold,
+            mode: pb_mode(&scored.mode) as i32,
+            scene_voxels: scene.index.volume().voxel_count() as u64,
+        };
+        let stream = Self::stream_chunks(scored, chunk, budget, move |_, i, offset, bytes, count| {
+            let [voxel_ids, centres, sizes, scores] = bytes;
+            pb::MaskResponse {
+                stats: (i == 0).then(|| stats.clone()),
+                chunk_index: i as u32,
+                voxel_offset: offset as u64,
+                voxel_count: count as u32,
+                voxel_ids,
+                centres,
+                sizes,
+                scores,
+            }
+        });
+        Ok(Response::new(stream))
     }
 }

@@ -1,6 +1,8 @@
 //! Argument parsing and the verbs. Each verb is a short function over the library.
 
+mod demo;
 mod progress;
+mod query;
 
 use std::net::SocketAddr;
 use std::path::{Path, PathBuf};
@@ -15,8 +17,10 @@ use lesv_server::catalog::Catalog;
 use lesv_server::fusion::{self, FusionOptions};
 use lesv_server::scene_io::{self, npy};
 use lesv_server::synthetic::{self, SyntheticOptions};
+use lesv_server::text::TextTower;
 use lesv_server::volume;
 use progress::Progress;
+use query::TextModelArgs;
 
 #[derive(Parser)]
 #[command(
@@ -36,7 +40,13 @@ enum Command {
     /// Fuse a scene (transforms.json + depth + features) into a voxel volume.
     Fuse(FuseArgs),
     /// Label 3D points (.npy or .ply) with a served scene.
-    Transfer(TransferArgs),
+    Transfer(query::TransferArgs),
+    /// Score a served scene's voxels against a text or embedding query.
+    Query(query::QueryArgs),
+    /// The voxels of a served scene that match a query (optionally as a .ply).
+    Mask(query::MaskArgs),
+    /// Encode texts with a server's (or a local) text tower.
+    Encode(query::EncodeArgs),
     /// List the scenes a server holds.
     Scenes(ServerArgs),
     /// Show one scene of a server.
@@ -48,7 +58,7 @@ enum Command {
     /// Write a synthetic scene (analytic room, depth, features, ground truth).
     DemoScene(DemoSceneArgs),
     /// Build a synthetic scene, fuse it, check it, and serve it.
-    Demo(DemoArgs),
+    Demo(demo::DemoArgs),
     /// Pack a volume directory into a .lesv.tar.zst archive.
     Pack {
         volume_dir: PathBuf,
@@ -104,6 +114,8 @@ struct ServeArgs {
     /// Seconds between scans for new or replaced volumes (0: only at start).
     #[arg(long, default_value_t = 2)]
     rescan_secs: u64,
+    #[command(flatten)]
+    model: TextModelArgs,
 }
 
 #[derive(Args)]
@@ -136,43 +148,13 @@ struct FuseArgs {
     json: bool,
 }
 
-#[derive(Args)]
-struct ServerArgs {
+#[derive(Args, Debug)]
+pub struct ServerArgs {
     /// Server address, e.g. http://127.0.0.1:50051.
     #[arg(long, env = "LESV_SERVER", default_value = "http://127.0.0.1:50051")]
-    server: String,
+    pub server: String,
     #[arg(long)]
-    json: bool,
-}
-
-#[derive(Args)]
-struct TransferArgs {
-    #[command(flatten)]
-    server: ServerArgs,
-    #[arg(long)]
-    scene: String,
-    /// Points: float (N, 3) .npy, or .ply vertices.
-    #[arg(long)]
-    points: PathBuf,
-    /// Label embeddings: float (C, D) .npy.
-    #[arg(long, conflicts_with = "labels")]
-    label_embeddings: Option<PathBuf>,
-    /// Label prompts, comma-separated (needs the server's text tower).
-    #[arg(long)]
-    labels: Option<String>,
-    /// Output: int32 (N,) row indices of the labels (-1: no voxel within reach).
-    #[arg(long)]
-    out: PathBuf,
-    /// Also write float32 (N,) cosine scores here.
-    #[arg(long)]
-    scores_out: Option<PathBuf>,
-    /// Also write float32 (N, D) interpolated features here.
-    #[arg(long)]
-    features_out: Option<PathBuf>,
-    #[arg(long, default_value_t = 0)]
-    k: u32,
-    #[arg(long, default_value_t = 0.0)]
-    sigma: f32,
+    pub json: bool,
 }
 
 #[derive(Args)]
@@ -189,22 +171,12 @@ struct DemoSceneArgs {
     /// Leave out feature maps (an image-only scene).
     #[arg(long)]
     no_features: bool,
+    /// Build the class features from this text tower's encodings of the class names
+    /// (D becomes the tower's width), so text queries work on the scene.
+    #[command(flatten)]
+    model: TextModelArgs,
     #[arg(long)]
     json: bool,
-}
-
-#[derive(Args)]
-struct DemoArgs {
-    /// Working directory for the scene and the data directory.
-    #[arg(long, default_value = "lesv-demo")]
-    dir: PathBuf,
-    #[arg(long, default_value = "127.0.0.1:50051")]
-    addr: SocketAddr,
-    #[arg(long, default_value_t = 0)]
-    seed: u64,
-    /// Build, fuse and check, then exit instead of serving.
-    #[arg(long)]
-    no_serve: bool,
 }
 
 pub fn main() -> ExitCode {
@@ -231,7 +203,7 @@ fn runtime() -> Result<tokio::runtime::Runtime> {
         .build()?)
 }
 
-fn print_json(value: &impl serde::Serialize) {
+pub fn print_json(value: &impl serde::Serialize) {
     println!(
         "{}",
         serde_json::to_string_pretty(value).expect("serialisable")
@@ -240,9 +212,12 @@ fn print_json(value: &impl serde::Serialize) {
 
 fn run(command: Command) -> Result<()> {
     match command {
-        Command::Serve(args) => serve(&args.data, args.addr, args.rescan_secs, |_| {}),
+        Command::Serve(args) => serve(&args.data, args.addr, args.rescan_secs, args.model.load()?, |_| {}),
         Command::Fuse(args) => fuse(args),
-        Command::Transfer(args) => runtime()?.block_on(transfer(args)),
+        Command::Transfer(args) => runtime()?.block_on(query::transfer(args)),
+        Command::Query(args) => runtime()?.block_on(query::query(args)),
+        Command::Mask(args) => runtime()?.block_on(query::mask(args)),
+        Command::Encode(args) => runtime()?.block_on(query::encode(args)),
         Command::Scenes(args) => runtime()?.block_on(async {
             let mut client = lesv_client::Client::connect(&args.server).await?;
             let scenes = client.list_scenes().await?;
@@ -278,7 +253,8 @@ fn run(command: Command) -> Result<()> {
                 write_features: !args.no_features,
                 ..Default::default()
             };
-            let summary = synthetic::generate(&args.out, &options)?;
+            let tower = args.model.load()?;
+            let summary = demo::generate_scene(&args.out, options, tower.as_deref())?;
             if args.json {
                 print_json(&summary);
             } else {
@@ -293,7 +269,7 @@ fn run(command: Command) -> Result<()> {
             }
             Ok(())
         }
-        Command::Demo(args) => demo(args),
+        Command::Demo(args) => demo::demo(args),
         Command::Pack {
             volume_dir,
             out,
@@ -378,6 +354,7 @@ fn serve(
     data: &Path,
     addr: SocketAddr,
     rescan_secs: u64,
+    tower: Option<Arc<TextTower>>,
     ready: impl FnOnce(SocketAddr),
 ) -> Result<()> {
     let catalog = Arc::new(Catalog::new(data));
@@ -388,6 +365,7 @@ fn serve(
     let options = ServeOptions {
         addr,
         rescan: (rescan_secs > 0).then(|| Duration::from_secs(rescan_secs)),
+        tower,
     };
     runtime()?.block_on(api::serve(
         catalog,
@@ -434,70 +412,6 @@ fn fuse(args: FuseArgs) -> Result<()> {
             report.shard_count,
             report.seconds,
             args.data.join("scenes").join(&args.scene_id).display()
-        );
-    }
-    Ok(())
-}
-
-async fn transfer(args: TransferArgs) -> Result<()> {
-    let points = scene_io::read_points(&args.points)?;
-    let labels = match (&args.label_embeddings, &args.labels) {
-        (Some(path), _) => {
-            let (count, dim, data) = scene_io::read_matrix(path)?;
-            lesv_client::Labels::new(count, dim, data)?
-        }
-        (None, Some(_)) => bail!(
-            "text labels (--labels) need the server's text tower, which this build does not have yet; pass --label-embeddings E.npy"
-        ),
-        (None, None) => bail!("give the labels: --label-embeddings E.npy (a float (C, D) matrix)"),
-    };
-    let mut client = lesv_client::Client::connect(&args.server.server).await?;
-    let progress = Progress::new();
-    let options = lesv_client::TransferOptions {
-        k: args.k,
-        sigma: args.sigma,
-        return_features: args.features_out.is_some(),
-        ..Default::default()
-    };
-    let started = std::time::Instant::now();
-    let out = client
-        .transfer_points_with_progress(&args.scene, &points, &labels, options, |done, total| {
-            progress.update("transferring", done as u64, total as u64)
-        })
-        .await?;
-    progress.finish();
-    let seconds = started.elapsed().as_secs_f64();
-    npy::write_i32(&args.out, &[out.labels.len()], &out.labels)?;
-    if let Some(path) = &args.scores_out {
-        npy::write_f32(path, &[out.scores.len()], &out.scores)?;
-    }
-    if let Some(path) = &args.features_out {
-        let dim = if out.labels.is_empty() {
-            0
-        } else {
-            out.features.len() / out.labels.len()
-        };
-        npy::write_f32(path, &[out.labels.len(), dim], &out.features)?;
-    }
-    let mut counts = vec![0u64; labels.count()];
-    let mut unlabelled = 0u64;
-    for &l in &out.labels {
-        if l >= 0 {
-            counts[l as usize] += 1
-        } else {
-            unlabelled += 1
-        }
-    }
-    if args.server.json {
-        print_json(&serde_json::json!({
-            "scene": args.scene, "points": points.len(), "out": args.out.display().to_string(),
-            "label_counts": counts, "unlabelled": unlabelled, "seconds": seconds,
-        }));
-    } else {
-        println!(
-            "labelled {} points in {seconds:.2} s -> {} ({unlabelled} out of reach)",
-            points.len(),
-            args.out.display()
         );
     }
     Ok(())
@@ -553,83 +467,3 @@ fn miou(predicted: &Path, truth: &Path, classes: Option<&str>, json: bool) -> Re
     Ok(())
 }
 
-fn demo(args: DemoArgs) -> Result<()> {
-    let scene_dir = args.dir.join("scene");
-    let data = args.dir.join("data");
-    println!(
-        "1/3  building a synthetic room in {} (seed {}) ...",
-        scene_dir.display(),
-        args.seed
-    );
-    let summary = synthetic::generate(
-        &scene_dir,
-        &SyntheticOptions {
-            seed: args.seed,
-            ..Default::default()
-        },
-    )?;
-    println!(
-        "     {} frames, {} classes, {} ground-truth points",
-        summary.frames,
-        summary.classes.len(),
-        summary.gt_points
-    );
-    println!(
-        "2/3  fusing it into {} ...",
-        data.join("scenes/demo").display()
-    );
-    let scene = scene_io::read_scene(&scene_dir)?;
-    let progress = Progress::new();
-    let options = FusionOptions {
-        replace: true,
-        ..Default::default()
-    };
-    let report = fusion::fuse(&scene, &data.join("scenes"), "demo", &options, &|p| {
-        progress.update(p.stage, p.done, p.total)
-    })?;
-    progress.finish();
-    println!(
-        "     {} voxels of {} m in {:.2} s",
-        report.voxel_count, report.voxel_size, report.seconds
-    );
-    // Self-check in process: label the ground-truth points and score them.
-    let index =
-        lesv_server::query::SceneIndex::build(volume::Volume::open(&data.join("scenes/demo"))?);
-    let points: Vec<[f32; 3]> = scene_io::read_points(&scene_dir.join("gt/points.npy"))?;
-    let (c, d, e) = scene_io::read_matrix(&scene_dir.join("gt/label_embeddings.npy"))?;
-    let labels = lesv_server::query::LabelMatrix::new(c, d, e)?;
-    let result = index.transfer(&points, &labels, index.params(0, 0.0, 0.0)?, false)?;
-    let (_, truth) = npy::read_i32(&scene_dir.join("gt/labels.npy"))?;
-    let (miou, _) = synthetic::mean_iou(&result.labels, &truth, summary.classes.len());
-    println!(
-        "     point-transfer mIoU on the ground truth: {:.1}",
-        miou * 100.0
-    );
-    if args.no_serve {
-        return Ok(());
-    }
-    println!("3/3  serving on {} (Ctrl-C stops)", args.addr);
-    let (dir, addr) = (args.dir.clone(), args.addr);
-    serve(&data, args.addr, 2, move |_| {
-        let gt = dir.join("scene/gt");
-        println!();
-        println!("Try, from another terminal:");
-        println!("  grpcurl -plaintext {addr} list");
-        println!("  grpcurl -plaintext {addr} grpc.health.v1.Health/Check");
-        println!(
-            "  grpcurl -plaintext -d '{{\"scene_id\":\"demo\"}}' {addr} lesv.v1.SceneQuery/GetScene"
-        );
-        println!("  cargo run --release -- scenes --server http://{addr}");
-        println!(
-            "  cargo run --release -- transfer --server http://{addr} --scene demo --points {} --label-embeddings {} --out pred.npy",
-            gt.join("points.npy").display(),
-            gt.join("label_embeddings.npy").display()
-        );
-        println!(
-            "  cargo run --release -- miou pred.npy {} --classes \"{}\"",
-            gt.join("labels.npy").display(),
-            synthetic::CLASS_NAMES.join(",")
-        );
-        println!();
-    })
-}

@@ -136,7 +136,14 @@ impl SceneIndex {
         self.bounds
     }
 
-    fn feature(&self, global: usize) -> &[half::f16] {
+    /// The key of voxel `global` (its index in volume order).
+    pub fn key(&self, global: usize) -> VoxelKey {
+        let shard = self.shard_starts.partition_point(|&s| s <= global) - 1;
+        let raw = self.volume.shards()[shard].keys()[global - self.shard_starts[shard]];
+        VoxelKey::decode(raw).expect("keys verified on open")
+    }
+
+    pub(crate) fn feature(&self, global: usize) -> &[half::f16] {
         let shard = self.shard_starts.partition_point(|&s| s <= global) - 1;
         self.volume.shards()[shard].feature(global - self.shard_starts[shard])
     }

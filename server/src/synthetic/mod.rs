@@ -39,6 +39,17 @@ pub struct SyntheticOptions {
     pub write_features: bool,
     /// Ground-truth surface points per square metre on objects (the room gets a quarter).
     pub gt_density: f64,
+    /// Class embeddings to build the features from, instead of random ones: e.g. a text
+    /// tower's encodings of [`CLASS_NAMES`], so that text queries and the features share
+    /// one space. `dim` must match.
+    pub class_embeddings: Option<ClassEmbeddings>,
+}
+
+/// `(CLASS_NAMES.len(), dim)` row-major embeddings and the id of their space.
+#[derive(Clone, Debug)]
+pub struct ClassEmbeddings {
+    pub rows: Vec<f32>,
+    pub embedding_space: String,
 }
 
 impl Default for SyntheticOptions {
@@ -54,6 +65,7 @@ impl Default for SyntheticOptions {
             feature_noise: 0.05,
             write_features: true,
             gt_density: 1500.0,
+            class_embeddings: None,
         }
     }
 }
@@ -342,7 +354,24 @@ fn write_png(
 /// `labels.npy` (N,) i32, `label_embeddings.npy` (C, D) f32, `classes.json`).
 pub fn generate(out: &Path, options: &SyntheticOptions) -> Result<SyntheticSummary, SceneError> {
     let layout = layout(options);
-    let embeddings = class_embeddings(options.seed, options.dim);
+    let (embeddings, embedding_space) = match &options.class_embeddings {
+        Some(given) => {
+            if given.rows.len() != CLASS_NAMES.len() * options.dim {
+                return Err(SceneError::BadScene {
+                    path: out.into(),
+                    reason: format!(
+                        "{} class embedding values given; {} classes x D={} need {}",
+                        given.rows.len(),
+                        CLASS_NAMES.len(),
+                        options.dim,
+                        CLASS_NAMES.len() * options.dim
+                    ),
+                });
+            }
+            (given.rows.clone(), given.embedding_space.clone())
+        }
+        None => (class_embeddings(options.seed, options.dim), format!("lesv-synthetic-seed{}", options.seed)),
+    };
     for sub in ["images", "depth", "features", "gt"] {
         fs::create_dir_all(out.join(sub)).map_err(|e| SceneError::io(&out.join(sub), e))?;
     }
@@ -403,7 +432,7 @@ pub fn generate(out: &Path, options: &SyntheticOptions) -> Result<SyntheticSumma
         "cx": options.width as f64 / 2.0, "cy": options.height as f64 / 2.0,
         "w": options.width, "h": options.height,
         "depth_unit_scale_factor": 0.001,
-        "embedding_space": format!("lesv-synthetic-seed{}", options.seed),
+        "embedding_space": embedding_space,
         "frames": frames_json,
     });
     let path = out.join("transforms.json");

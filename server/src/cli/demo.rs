@@ -1,0 +1,131 @@
+//! `lesv demo`: build a synthetic room, fuse it, check it, serve it; and the shared
+//! construction of a demo scene whose class embeddings come from a text tower.
+
+use std::net::SocketAddr;
+use std::path::{Path, PathBuf};
+
+use anyhow::Result;
+use clap::Args;
+use lesv_server::fusion::{self, FusionOptions};
+use lesv_server::query::{LabelMatrix, SceneIndex};
+use lesv_server::scene_io::{self, npy};
+use lesv_server::synthetic::{self, ClassEmbeddings, SyntheticOptions, SyntheticSummary};
+use lesv_server::text::TextTower;
+use lesv_server::volume;
+
+use super::progress::Progress;
+use super::query::TextModelArgs;
+use super::serve;
+
+#[derive(Args)]
+pub struct DemoArgs {
+    /// Working directory for the scene and the data directory.
+    #[arg(long, default_value = "lesv-demo")]
+    dir: PathBuf,
+    #[arg(long, default_value = "127.0.0.1:50051")]
+    addr: SocketAddr,
+    #[arg(long, default_value_t = 0)]
+    seed: u64,
+    /// Build, fuse and check, then exit instead of serving.
+    #[arg(long)]
+    no_serve: bool,
+    /// With a text tower, the room's class features are the tower's encodings of the
+    /// class names, so text queries work on the demo scene.
+    #[command(flatten)]
+    model: TextModelArgs,
+}
+
+/// Writes a synthetic scene; with a tower, its class embeddings are the tower's own
+/// encodings of the class names (text and features then share one space).
+pub fn generate_scene(out: &Path, mut options: SyntheticOptions, tower: Option<&TextTower>) -> Result<SyntheticSummary> {
+    if let Some(tower) = tower {
+        let names: Vec<String> = synthetic::CLASS_NAMES.iter().map(|s| s.to_string()).collect();
+        options.dim = tower.embedding_dim();
+        options.class_embeddings = Some(ClassEmbeddings {
+            rows: tower.encode(&names)?,
+            embedding_space: tower.embedding_space().into(),
+        });
+    }
+    Ok(synthetic::generate(out, &options)?)
+}
+
+pub fn demo(args: DemoArgs) -> Result<()> {
+    let scene_dir = args.dir.join("scene");
+    let data = args.dir.join("data");
+    let tower = args.model.load()?;
+    println!("1/3  building a synthetic room in {} (seed {}) ...", scene_dir.display(), args.seed);
+    let options = SyntheticOptions {
+        seed: args.seed,
+        ..Default::default()
+    };
+    let summary = generate_scene(&scene_dir, options, tower.as_deref())?;
+    println!(
+        "     {} frames, {} classes, {} ground-truth points, D={}{}",
+        summary.frames,
+        summary.classes.len(),
+        summary.gt_points,
+        summary.dim,
+        match &tower {
+            Some(t) => format!(", features in the text tower's space {}", t.embedding_space()),
+            None => String::from(" (random class embeddings: no --text-model, so no text queries)"),
+        }
+    );
+    println!("2/3  fusing it into {} ...", data.join("scenes/demo").display());
+    let scene = scene_io::read_scene(&scene_dir)?;
+    let progress = Progress::new();
+    let options = FusionOptions {
+        replace: true,
+        ..Default::default()
+    };
+    let report = fusion::fuse(&scene, &data.join("scenes"), "demo", &options, &|p| {
+        progress.update(p.stage, p.done, p.total)
+    })?;
+    progress.finish();
+    println!("     {} voxels of {} m in {:.2} s", report.voxel_count, report.voxel_size, report.seconds);
+    // Self-check in process: label the ground-truth points and score them.
+    let index = SceneIndex::build(volume::Volume::open(&data.join("scenes/demo"))?);
+    let points: Vec<[f32; 3]> = scene_io::read_points(&scene_dir.join("gt/points.npy"))?;
+    let (c, d, e) = scene_io::read_matrix(&scene_dir.join("gt/label_embeddings.npy"))?;
+    let labels = LabelMatrix::new(c, d, e)?;
+    let result = index.transfer(&points, &labels, index.params(0, 0.0, 0.0)?, false)?;
+    let (_, truth) = npy::read_i32(&scene_dir.join("gt/labels.npy"))?;
+    let (miou, _) = synthetic::mean_iou(&result.labels, &truth, summary.classes.len());
+    println!("     point-transfer mIoU on the ground truth: {:.1}", miou * 100.0);
+    if args.no_serve {
+        return Ok(());
+    }
+    println!("3/3  serving on {} (Ctrl-C stops)", args.addr);
+    let (dir, addr, has_text) = (args.dir.clone(), args.addr, tower.is_some());
+    serve(&data, args.addr, 2, tower, move |_| {
+        let gt = dir.join("scene/gt");
+        let lesv = "cargo run --release --";
+        println!();
+        println!("Try, from another terminal:");
+        println!("  grpcurl -plaintext {addr} list");
+        println!("  grpcurl -plaintext {addr} grpc.health.v1.Health/Check");
+        println!("  grpcurl -plaintext -d '{{\"scene\":\"demo\"}}' {addr} lesv.v1.SceneQuery/GetScene");
+        if has_text {
+            println!(
+                "  grpcurl -plaintext -d '{{\"scene\":\"demo\",\"query\":{{\"text\":\"sofa\"}},\"top_k\":3}}' {addr} lesv.v1.SceneQuery/Similarity"
+            );
+            println!("  {lesv} mask --server http://{addr} --scene demo --text globe --ply globe.ply");
+            println!(
+                "  {lesv} transfer --server http://{addr} --scene demo --points {} --labels \"{}\" --out pred.npy",
+                gt.join("points.npy").display(),
+                synthetic::CLASS_NAMES.join(",")
+            );
+        } else {
+            println!(
+                "  {lesv} transfer --server http://{addr} --scene demo --points {} --label-embeddings {} --out pred.npy",
+                gt.join("points.npy").display(),
+                gt.join("label_embeddings.npy").display()
+            );
+        }
+        println!(
+            "  {lesv} miou pred.npy {} --classes \"{}\"",
+            gt.join("labels.npy").display(),
+            synthetic::CLASS_NAMES.join(",")
+        );
+        println!();
+    })
+}
