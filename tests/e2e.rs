@@ -1,110 +1,13 @@
 //! End to end: the real `lesv` binary, a real server process on loopback, real files.
 
-use std::io::{BufRead, BufReader};
-use std::path::{Path, PathBuf};
-use std::process::{Child, Command, Stdio};
+mod common;
 
+use std::process::Command;
+
+use common::*;
 use lesv_client::{Client, Labels, TransferOptions};
 use lesv_server::scene_io::npy;
 use lesv_server::synthetic;
-
-const LESV: &str = env!("CARGO_BIN_EXE_lesv");
-
-fn lesv(args: &[&str]) -> std::process::Output {
-    Command::new(LESV)
-        .args(args)
-        .env("RUST_LOG", "warn")
-        .output()
-        .expect("run lesv")
-}
-
-fn lesv_ok(args: &[&str]) -> String {
-    let out = lesv(args);
-    assert!(
-        out.status.success(),
-        "lesv {args:?} failed:\n{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
-    String::from_utf8(out.stdout).unwrap()
-}
-
-/// A `lesv serve` process on an ephemeral port, killed on drop.
-struct Server {
-    child: Child,
-    addr: String,
-}
-
-impl Server {
-    fn start(data: &Path) -> Server {
-        let mut child = Command::new(LESV)
-            .args([
-                "serve",
-                "--data",
-                data.to_str().unwrap(),
-                "--addr",
-                "127.0.0.1:0",
-                "--rescan-secs",
-                "1",
-            ])
-            .env("RUST_LOG", "warn")
-            .stdout(Stdio::piped())
-            .spawn()
-            .expect("start lesv serve");
-        let mut lines = BufReader::new(child.stdout.take().unwrap()).lines();
-        let addr = loop {
-            let line = lines
-                .next()
-                .expect("server exited before listening")
-                .unwrap();
-            if let Some(addr) = line.strip_prefix("lesv: listening on ") {
-                break addr.to_string();
-            }
-        };
-        Server { child, addr }
-    }
-
-    fn url(&self) -> String {
-        format!("http://{}", self.addr)
-    }
-}
-
-impl Drop for Server {
-    fn drop(&mut self) {
-        let _ = self.child.kill();
-        let _ = self.child.wait();
-    }
-}
-
-struct Demo {
-    _tmp: tempfile::TempDir,
-    scene: PathBuf,
-    data: PathBuf,
-}
-
-fn demo_scene(seed: u64) -> Demo {
-    let tmp = tempfile::tempdir().unwrap();
-    let scene = tmp.path().join("scene");
-    let data = tmp.path().join("data");
-    lesv_ok(&[
-        "demo-scene",
-        "--out",
-        scene.to_str().unwrap(),
-        "--seed",
-        &seed.to_string(),
-    ]);
-    Demo {
-        _tmp: tmp,
-        scene,
-        data,
-    }
-}
-
-fn miou_of(pred: &Path, truth: &Path) -> f64 {
-    let (_, p) = npy::read_i32(pred).unwrap();
-    let (_, t) = npy::read_i32(truth).unwrap();
-    assert_eq!(p.len(), t.len());
-    synthetic::mean_iou(&p, &t, synthetic::CLASS_NAMES.len()).0
-}
 
 #[test]
 fn fuse_serve_transfer_scores_the_synthetic_room_and_the_depth_weight_matters() {
@@ -364,11 +267,7 @@ async fn corrupt_shard_is_data_loss_and_a_new_volume_is_served_without_restart()
 
 #[test]
 fn grpcurl_lists_the_services_and_health_is_serving() {
-    let Ok(grpcurl) = which("grpcurl") else {
-        panic!(
-            "grpcurl not found on PATH: run the tests through scripts/test, which fetches it into .tools/bin"
-        );
-    };
+    let grpcurl = grpcurl();
     let tmp = tempfile::tempdir().unwrap();
     lesv_server::volume::write_random_volume(&tmp.path().join("scenes"), "r", 100, 4, 100, 1)
         .unwrap();
@@ -397,15 +296,6 @@ fn grpcurl_lists_the_services_and_health_is_serving() {
         "lesv.v1.SceneQuery/GetScene",
     ]);
     assert!(scene.contains("\"voxelCount\": \"100\""), "{scene}");
-}
-
-fn which(name: &str) -> Result<PathBuf, ()> {
-    std::env::var_os("PATH")
-        .iter()
-        .flat_map(std::env::split_paths)
-        .map(|dir| dir.join(name))
-        .find(|p| p.is_file())
-        .ok_or(())
 }
 
 #[test]

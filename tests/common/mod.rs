@@ -1,0 +1,154 @@
+//! Helpers shared by the end-to-end test binaries: the real `lesv` binary, a real
+//! server process on loopback, synthetic scenes in temporary directories.
+#![allow(dead_code)] // each test binary uses its own subset
+
+use std::io::{BufRead, BufReader};
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command, Stdio};
+
+use lesv_server::scene_io::npy;
+use lesv_server::synthetic;
+
+pub const LESV: &str = env!("CARGO_BIN_EXE_lesv");
+
+pub fn lesv(args: &[&str]) -> std::process::Output {
+    Command::new(LESV)
+        .args(args)
+        .env("RUST_LOG", "warn")
+        .output()
+        .expect("run lesv")
+}
+
+pub fn lesv_ok(args: &[&str]) -> String {
+    let out = lesv(args);
+    assert!(
+        out.status.success(),
+        "lesv {args:?} failed:\n{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    String::from_utf8(out.stdout).unwrap()
+}
+
+/// A `lesv serve` process on an ephemeral port, killed on drop.
+pub struct Server {
+    pub child: Child,
+    pub addr: String,
+}
+
+impl Server {
+    pub fn start(data: &Path) -> Server {
+        Server::start_with(data, &[])
+    }
+
+    /// A server with extra `serve` flags (e.g. `--text-model DIR`).
+    pub fn start_with(data: &Path, extra: &[&str]) -> Server {
+        let mut child = Command::new(LESV)
+            .args([
+                "serve",
+                "--data",
+                data.to_str().unwrap(),
+                "--addr",
+                "127.0.0.1:0",
+                "--rescan-secs",
+                "1",
+            ])
+            .args(extra)
+            .env("RUST_LOG", "warn")
+            .stdout(Stdio::piped())
+            .spawn()
+            .expect("start lesv serve");
+        let mut lines = BufReader::new(child.stdout.take().unwrap()).lines();
+        let addr = loop {
+            let line = lines
+                .next()
+                .expect("server exited before listening")
+                .unwrap();
+            if let Some(addr) = line.strip_prefix("lesv: listening on ") {
+                break addr.to_string();
+            }
+        };
+        Server { child, addr }
+    }
+
+    pub fn url(&self) -> String {
+        format!("http://{}", self.addr)
+    }
+}
+
+impl Drop for Server {
+    fn drop(&mut self) {
+        let _ = self.child.kill();
+        let _ = self.child.wait();
+    }
+}
+
+pub struct Demo {
+    pub _tmp: tempfile::TempDir,
+    pub scene: PathBuf,
+    pub data: PathBuf,
+}
+
+pub fn demo_scene(seed: u64) -> Demo {
+    let tmp = tempfile::tempdir().unwrap();
+    let scene = tmp.path().join("scene");
+    let data = tmp.path().join("data");
+    lesv_ok(&[
+        "demo-scene",
+        "--out",
+        scene.to_str().unwrap(),
+        "--seed",
+        &seed.to_string(),
+    ]);
+    Demo {
+        _tmp: tmp,
+        scene,
+        data,
+    }
+}
+
+pub fn miou_of(pred: &Path, truth: &Path) -> f64 {
+    let (_, p) = npy::read_i32(pred).unwrap();
+    let (_, t) = npy::read_i32(truth).unwrap();
+    assert_eq!(p.len(), t.len());
+    synthetic::mean_iou(&p, &t, synthetic::CLASS_NAMES.len()).0
+}
+
+
+/// The tiny text tower and ONNX Runtime that `scripts/setup-tools` makes, or a panic
+/// saying so (text tests must not pass vacuously).
+pub fn tiny_tower() -> (PathBuf, PathBuf) {
+    let root = Path::new(env!("CARGO_MANIFEST_DIR")).parent().unwrap().to_path_buf();
+    let dir = std::env::var_os("LESV_TINY_TOWER")
+        .map(PathBuf::from)
+        .unwrap_or_else(|| root.join(".tools/models/tiny-text"));
+    let runtime = std::env::var_os("ORT_DYLIB_PATH")
+        .map(PathBuf::from)
+        .unwrap_or_else(|| root.join(".tools/lib/libonnxruntime.so"));
+    assert!(
+        dir.join("text_tower.json").exists() && runtime.exists(),
+        "the tiny text tower or ONNX Runtime is missing ({} / {}): run scripts/setup-tools",
+        dir.display(),
+        runtime.display()
+    );
+    (dir, runtime)
+}
+
+/// Where grpcurl is: on PATH, or in .tools/bin.
+pub fn grpcurl() -> PathBuf {
+    let root = Path::new(env!("CARGO_MANIFEST_DIR")).parent().unwrap();
+    let local = root.join(".tools/bin/grpcurl");
+    if local.exists() {
+        return local;
+    }
+    which("grpcurl").expect("grpcurl is missing: run scripts/setup-tools")
+}
+
+pub fn which(name: &str) -> Result<PathBuf, ()> {
+    std::env::var_os("PATH")
+        .and_then(|paths| {
+            std::env::split_paths(&paths)
+                .map(|d| d.join(name))
+                .find(|p| p.is_file())
+        })
+        .ok_or(())
+}
