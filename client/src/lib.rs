@@ -69,7 +69,11 @@ pub struct Labels {
 
 #[derive(Clone, Debug)]
 enum LabelKind {
-    Embeddings { count: usize, dim: usize, data: Vec<f32> },
+    Embeddings {
+        count: usize,
+        dim: usize,
+        data: Vec<f32>,
+    },
     Texts(Vec<String>),
 }
 
@@ -192,8 +196,19 @@ impl Voxels {
         self.ids.is_empty()
     }
 
-    fn extend(&mut self, ids: &[u8], centres: &[u8], sizes: &[u8], scores: &[u8], count: usize) -> Result<(), ClientError> {
-        if ids.len() != count * 8 || centres.len() != count * 12 || sizes.len() != count * 4 || scores.len() != count * 4 {
+    fn extend(
+        &mut self,
+        ids: &[u8],
+        centres: &[u8],
+        sizes: &[u8],
+        scores: &[u8],
+        count: usize,
+    ) -> Result<(), ClientError> {
+        if ids.len() != count * 8
+            || centres.len() != count * 12
+            || sizes.len() != count * 4
+            || scores.len() != count * 4
+        {
             return Err(ClientError::Protocol(format!(
                 "a chunk of {count} voxels carried {} id, {} centre, {} size and {} score bytes",
                 ids.len(),
@@ -202,8 +217,12 @@ impl Voxels {
                 scores.len()
             )));
         }
-        self.ids.extend(ids.chunks_exact(8).map(|b| u64::from_le_bytes(b.try_into().unwrap())));
-        self.centres.extend(le_f32(centres).chunks_exact(3).map(|c| [c[0], c[1], c[2]]));
+        self.ids.extend(
+            ids.chunks_exact(8)
+                .map(|b| u64::from_le_bytes(b.try_into().unwrap())),
+        );
+        self.centres
+            .extend(le_f32(centres).chunks_exact(3).map(|c| [c[0], c[1], c[2]]));
         self.sizes.extend(le_f32(sizes));
         self.scores.extend(le_f32(scores));
         Ok(())
@@ -275,7 +294,10 @@ impl Client {
         let inner = SceneQueryClient::new(channel)
             .max_decoding_message_size(MAX_MESSAGE_BYTES)
             .max_encoding_message_size(MAX_MESSAGE_BYTES);
-        Ok(Client { inner, timeout: None })
+        Ok(Client {
+            inner,
+            timeout: None,
+        })
     }
 
     /// Every later call carries this deadline (`grpc-timeout`); the server stops work
@@ -306,11 +328,7 @@ impl Client {
         let request = self.request(pb::GetSceneRequest {
             scene: scene_id.into(),
         });
-        Ok(self
-            .inner
-            .get_scene(request)
-            .await?
-            .into_inner())
+        Ok(self.inner.get_scene(request).await?.into_inner())
     }
 
     /// Labels `points` with the nearest-voxel features of `scene_id`, streaming them in
@@ -337,13 +355,19 @@ impl Client {
         for (i, part) in chunks.into_iter().enumerate() {
             let first = i == 0;
             requests.push(pb::TransferPointsRequest {
-                scene: if first { scene_id.into() } else { String::new() },
+                scene: if first {
+                    scene_id.into()
+                } else {
+                    String::new()
+                },
                 labels: match (&labels.kind, first) {
-                    (LabelKind::Embeddings { count, dim, data }, true) => Some(pb::LabelEmbeddings {
-                        data: data.iter().flat_map(|v| v.to_le_bytes()).collect(),
-                        count: *count as u32,
-                        dim: *dim as u32,
-                    }),
+                    (LabelKind::Embeddings { count, dim, data }, true) => {
+                        Some(pb::LabelEmbeddings {
+                            data: data.iter().flat_map(|v| v.to_le_bytes()).collect(),
+                            count: *count as u32,
+                            dim: *dim as u32,
+                        })
+                    }
                     _ => None,
                 },
                 label_texts: match (&labels.kind, first) {
@@ -411,8 +435,13 @@ impl Client {
     }
 
     /// Embeddings of `texts` from the server's text tower.
-    pub async fn encode_text(&mut self, texts: &[String]) -> Result<pb::EncodeTextResponse, ClientError> {
-        let request = self.request(pb::EncodeTextRequest { texts: texts.to_vec() });
+    pub async fn encode_text(
+        &mut self,
+        texts: &[String],
+    ) -> Result<pb::EncodeTextResponse, ClientError> {
+        let request = self.request(pb::EncodeTextRequest {
+            texts: texts.to_vec(),
+        });
         Ok(self.inner.encode_text(request).await?.into_inner())
     }
 
@@ -437,9 +466,18 @@ impl Client {
         let mut total = None;
         while let Some(m) = stream.message().await? {
             if m.voxel_offset != answer.voxels.len() as u64 {
-                return Err(ClientError::Protocol(format!("chunk {} arrived out of order", m.chunk_index)));
+                return Err(ClientError::Protocol(format!(
+                    "chunk {} arrived out of order",
+                    m.chunk_index
+                )));
             }
-            answer.voxels.extend(&m.voxel_ids, &m.centres, &m.sizes, &m.scores, m.voxel_count as usize)?;
+            answer.voxels.extend(
+                &m.voxel_ids,
+                &m.centres,
+                &m.sizes,
+                &m.scores,
+                m.voxel_count as usize,
+            )?;
             answer.scene_voxels = m.scene_voxels;
             answer.mode = m.mode();
             total = Some(m.total_voxels);
@@ -455,7 +493,12 @@ impl Client {
     }
 
     /// The voxels of `scene_id` whose score passes the threshold, with statistics.
-    pub async fn mask(&mut self, scene_id: &str, query: &Query, options: &MaskOptions) -> Result<MaskAnswer, ClientError> {
+    pub async fn mask(
+        &mut self,
+        scene_id: &str,
+        query: &Query,
+        options: &MaskOptions,
+    ) -> Result<MaskAnswer, ClientError> {
         let request = self.request(pb::MaskRequest {
             scene: scene_id.into(),
             query: Some(query.to_pb()),
@@ -473,9 +516,18 @@ impl Client {
                 have_stats = true;
             }
             if m.voxel_offset != answer.voxels.len() as u64 {
-                return Err(ClientError::Protocol(format!("chunk {} arrived out of order", m.chunk_index)));
+                return Err(ClientError::Protocol(format!(
+                    "chunk {} arrived out of order",
+                    m.chunk_index
+                )));
             }
-            answer.voxels.extend(&m.voxel_ids, &m.centres, &m.sizes, &m.scores, m.voxel_count as usize)?;
+            answer.voxels.extend(
+                &m.voxel_ids,
+                &m.centres,
+                &m.sizes,
+                &m.scores,
+                m.voxel_count as usize,
+            )?;
         }
         if !have_stats || answer.stats.count != answer.voxels.len() as u64 {
             return Err(ClientError::Protocol(format!(

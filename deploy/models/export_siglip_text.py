@@ -34,11 +34,13 @@ def canonicalize(text, lowercase, strip_punctuation):
 
 
 def our_ids(backend, text, spec):
+    # Same steps as server/src/text/mod.rs: the tokenizer truncates (keeping its special
+    # tokens) to max_length, less one when we append end-of-sequence; then we pad.
+    backend.enable_truncation(spec["max_length"] - int(spec["append_eos"]))
     ids = backend.encode(canonicalize(text, spec["lowercase"], spec["strip_punctuation"]),
                          add_special_tokens=True).ids
     if spec["append_eos"]:
-        ids = ids[: spec["max_length"] - 1] + [spec["eos_id"]]
-    ids = ids[: spec["max_length"]]
+        ids = ids + [spec["eos_id"]]
     return ids + [spec["pad_id"]] * (spec["max_length"] - len(ids))
 
 

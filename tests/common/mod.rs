@@ -113,11 +113,13 @@ pub fn miou_of(pred: &Path, truth: &Path) -> f64 {
     synthetic::mean_iou(&p, &t, synthetic::CLASS_NAMES.len()).0
 }
 
-
 /// The tiny text tower and ONNX Runtime that `scripts/setup-tools` makes, or a panic
 /// saying so (text tests must not pass vacuously).
 pub fn tiny_tower() -> (PathBuf, PathBuf) {
-    let root = Path::new(env!("CARGO_MANIFEST_DIR")).parent().unwrap().to_path_buf();
+    let root = Path::new(env!("CARGO_MANIFEST_DIR"))
+        .parent()
+        .unwrap()
+        .to_path_buf();
     let dir = std::env::var_os("LESV_TINY_TOWER")
         .map(PathBuf::from)
         .unwrap_or_else(|| root.join(".tools/models/tiny-text"));

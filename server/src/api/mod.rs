@@ -8,6 +8,7 @@ use std::sync::Arc;
 use std::time::Duration;
 
 use lesv_proto::v1::scene_query_server::SceneQueryServer;
+use tokio_stream::StreamExt;
 use tonic::transport::Server;
 
 use crate::catalog::Catalog;
@@ -45,9 +46,12 @@ pub async fn serve(
         .register_encoded_file_descriptor_set(lesv_proto::FILE_DESCRIPTOR_SET)
         .register_encoded_file_descriptor_set(tonic_health::pb::FILE_DESCRIPTOR_SET)
         .build_v1alpha()?;
-    let query = SceneQueryServer::new(SceneQueryService::new(catalog.clone(), options.tower.clone()))
-        .max_decoding_message_size(MAX_MESSAGE_BYTES)
-        .max_encoding_message_size(MAX_MESSAGE_BYTES);
+    let query = SceneQueryServer::new(SceneQueryService::new(
+        catalog.clone(),
+        options.tower.clone(),
+    ))
+    .max_decoding_message_size(MAX_MESSAGE_BYTES)
+    .max_encoding_message_size(MAX_MESSAGE_BYTES);
 
     if let Some(every) = options.rescan {
         let catalog = catalog.clone();
@@ -83,7 +87,12 @@ pub async fn serve(
         .add_service(reflection_v1alpha)
         .add_service(query)
         .serve_with_incoming_shutdown(
-            tokio_stream::wrappers::TcpListenerStream::new(listener),
+            // Small replies must not wait for Nagle + delayed ACK (a 40 ms stall each).
+            tokio_stream::wrappers::TcpListenerStream::new(listener).map(|stream| {
+                let stream = stream?;
+                stream.set_nodelay(true)?;
+                Ok::<_, std::io::Error>(stream)
+            }),
             shutdown,
         )
         .await?;

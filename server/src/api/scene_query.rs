@@ -133,7 +133,11 @@ struct Scored {
 
 impl SceneQueryService {
     fn input<'a>(query: Option<&'a pb::Query>, what: &str) -> Result<QueryInput<'a>, Status> {
-        let query = query.ok_or_else(|| Status::invalid_argument(format!("{what} is missing: give {{\"text\": ...}} or {{\"embedding\": [...]}}")))?;
+        let query = query.ok_or_else(|| {
+            Status::invalid_argument(format!(
+                "{what} is missing: give {{\"text\": ...}} or {{\"embedding\": [...]}}"
+            ))
+        })?;
         match (query.text.is_empty(), query.embedding.is_empty()) {
             (false, true) => Ok(QueryInput::Text(&query.text)),
             (true, false) => Ok(QueryInput::Embedding(&query.embedding)),
@@ -161,17 +165,26 @@ impl SceneQueryService {
         let mode = match pb::ScoreMode::try_from(mode) {
             Ok(pb::ScoreMode::Unspecified) => default,
             Ok(m) => m,
-            Err(_) => return Err(Status::invalid_argument(format!("mode {mode} is not a score mode"))),
+            Err(_) => {
+                return Err(Status::invalid_argument(format!(
+                    "mode {mode} is not a score mode"
+                )));
+            }
         };
         if mode != pb::ScoreMode::Relevancy && !negatives.is_empty() {
-            return Err(Status::invalid_argument("negatives are only used with mode RELEVANCY"));
+            return Err(Status::invalid_argument(
+                "negatives are only used with mode RELEVANCY",
+            ));
         }
         let mode = match mode {
             pb::ScoreMode::Cosine | pb::ScoreMode::Unspecified => ScoreMode::Cosine,
             pb::ScoreMode::Normalized => ScoreMode::Normalized,
             pb::ScoreMode::Relevancy => {
                 let negatives = if negatives.is_empty() {
-                    let canonical: Vec<String> = query::DEFAULT_NEGATIVES.iter().map(|s| s.to_string()).collect();
+                    let canonical: Vec<String> = query::DEFAULT_NEGATIVES
+                        .iter()
+                        .map(|s| s.to_string())
+                        .collect();
                     let rows = query::text_embeddings(&scene.index, tower, &canonical).map_err(|e| match e {
                         QueryError::FailedPrecondition(m) => Status::failed_precondition(format!(
                             "RELEVANCY encodes its default negatives as text, which fails here ({m}); \
@@ -208,7 +221,11 @@ impl SceneQueryService {
         let (tx, rx) = tokio::sync::mpsc::channel(4);
         tokio::task::spawn_blocking(move || {
             let total = scored.selected.len();
-            let chunks: Vec<&[usize]> = if total == 0 { vec![&[]] } else { scored.selected.chunks(chunk).collect() };
+            let chunks: Vec<&[usize]> = if total == 0 {
+                vec![&[]]
+            } else {
+                scored.selected.chunks(chunk).collect()
+            };
             let mut offset = 0;
             for (i, globals) in chunks.into_iter().enumerate() {
                 if let Err(e) = budget.check() {
@@ -216,7 +233,10 @@ impl SceneQueryService {
                     return;
                 }
                 let bytes = voxel_bytes(&scored.scene, globals, &scored.scores);
-                if tx.blocking_send(Ok(message(&scored, i, offset, bytes, globals.len()))).is_err() {
+                if tx
+                    .blocking_send(Ok(message(&scored, i, offset, bytes, globals.len())))
+                    .is_err()
+                {
                     return; // the client went away
                 }
                 offset += globals.len();
@@ -306,12 +326,16 @@ impl SceneQuery for SceneQueryService {
         let labels = match (&first.labels, first.label_texts.is_empty()) {
             (Some(label_msg), true) => {
                 let rows = unpack_f32(&label_msg.data, 1, "labels.data")?;
-                LabelMatrix::new(label_msg.count as usize, label_msg.dim as usize, rows).map_err(query_status)?
+                LabelMatrix::new(label_msg.count as usize, label_msg.dim as usize, rows)
+                    .map_err(query_status)?
             }
             (None, false) => {
-                let (scene, tower, texts) = (scene.clone(), self.tower.clone(), first.label_texts.clone());
-                run_blocking(&Budget::unlimited(), move || query::label_matrix(&scene.index, tower.as_deref(), &texts))
-                    .await?
+                let (scene, tower, texts) =
+                    (scene.clone(), self.tower.clone(), first.label_texts.clone());
+                run_blocking(&Budget::unlimited(), move || {
+                    query::label_matrix(&scene.index, tower.as_deref(), &texts)
+                })
+                .await?
             }
             (Some(_), false) => {
                 return Err(Status::invalid_argument(
@@ -403,12 +427,16 @@ impl SceneQuery for SceneQueryService {
         request: Request<pb::EncodeTextRequest>,
     ) -> Result<Response<pb::EncodeTextResponse>, Status> {
         let tower = self.tower.clone().ok_or_else(|| {
-            Status::failed_precondition("this server has no text tower loaded (start it with --text-model DIR)")
+            Status::failed_precondition(
+                "this server has no text tower loaded (start it with --text-model DIR)",
+            )
         })?;
         let budget = Budget::with_deadline(deadline(&request)?);
         let texts = request.into_inner().texts;
         if texts.is_empty() {
-            return Err(Status::invalid_argument("texts is empty: give at least one text"));
+            return Err(Status::invalid_argument(
+                "texts is empty: give at least one text",
+            ));
         }
         let (t, input) = (tower.clone(), texts.clone());
         let rows = run_blocking(&budget, move || {
@@ -424,7 +452,10 @@ impl SceneQuery for SceneQueryService {
             embeddings: texts
                 .into_iter()
                 .zip(rows.chunks_exact(dim))
-                .map(|(text, values)| pb::TextEmbedding { text, values: values.to_vec() })
+                .map(|(text, values)| pb::TextEmbedding {
+                    text,
+                    values: values.to_vec(),
+                })
                 .collect(),
             dim: dim as u32,
             embedding_space: tower.embedding_space().into(),
@@ -444,7 +475,13 @@ impl SceneQuery for SceneQueryService {
         let r = request.into_inner();
         let scene = self.scene(&r.scene)?;
         let chunk = chunk_size(r.chunk_voxels)?;
-        let (embedding, mode) = self.resolve(&scene, r.query.as_ref(), r.mode, &r.negatives, pb::ScoreMode::Cosine)?;
+        let (embedding, mode) = self.resolve(
+            &scene,
+            r.query.as_ref(),
+            r.mode,
+            &r.negatives,
+            pb::ScoreMode::Cosine,
+        )?;
         let (lo, hi) = mode.range();
         if let Some(floor) = r.min_score
             && !(floor.is_finite() && (lo..=hi).contains(&floor))
@@ -465,45 +502,69 @@ impl SceneQuery for SceneQueryService {
         let (s, b) = (scene.clone(), budget.clone());
         let scored = run_blocking(&budget, move || {
             let scores = query::scores(&s.index, &embedding, &mode, &b)?;
-            let mut selected = match r.min_score {
-                Some(floor) => query::select(&scores, Selection::MinScore(floor)),
-                None => query::select(&scores, Selection::All),
+            let selected = match (r.min_score, r.top_k) {
+                (None, None) => query::select(&scores, Selection::All),
+                (None, Some(k)) => query::select(&scores, Selection::TopK(k as usize)),
+                (Some(floor), None) => query::select(&scores, Selection::MinScore(floor)),
+                (Some(floor), Some(k)) => {
+                    let above = query::select(&scores, Selection::MinScore(floor));
+                    let their_scores: Vec<f32> = above.iter().map(|&g| scores[g]).collect();
+                    let order = query::select(&their_scores, Selection::TopK(k as usize));
+                    order.into_iter().map(|i| above[i]).collect()
+                }
             };
-            if let Some(k) = r.top_k {
-                let order = query::select(&selected.iter().map(|&g| scores[g]).collect::<Vec<_>>(), Selection::TopK(k as usize));
-                selected = order.into_iter().map(|i| selected[i]).collect();
-            }
-            Ok(Scored { scene: s, scores, selected, mode })
+            Ok(Scored {
+                scene: s,
+                scores,
+                selected,
+                mode,
+            })
         })
         .await?;
         let scene_voxels = scene.index.volume().voxel_count() as u64;
-        let stream = Self::stream_chunks(scored, chunk, budget, move |scored, i, offset, bytes, count| {
-            let [voxel_ids, centres, sizes, scores] = bytes;
-            pb::SimilarityResponse {
-                chunk_index: i as u32,
-                voxel_offset: offset as u64,
-                voxel_count: count as u32,
-                total_voxels: scored.selected.len() as u64,
-                scene_voxels,
-                voxel_ids,
-                centres,
-                sizes,
-                scores,
-                mode: pb_mode(&scored.mode) as i32,
-            }
-        });
+        let stream = Self::stream_chunks(
+            scored,
+            chunk,
+            budget,
+            move |scored, i, offset, bytes, count| {
+                let [voxel_ids, centres, sizes, scores] = bytes;
+                pb::SimilarityResponse {
+                    chunk_index: i as u32,
+                    voxel_offset: offset as u64,
+                    voxel_count: count as u32,
+                    total_voxels: scored.selected.len() as u64,
+                    scene_voxels,
+                    voxel_ids,
+                    centres,
+                    sizes,
+                    scores,
+                    mode: pb_mode(&scored.mode) as i32,
+                }
+            },
+        );
         Ok(Response::new(stream))
     }
 
     type MaskStream = MaskStream;
 
-    async fn mask(&self, request: Request<pb::MaskRequest>) -> Result<Response<Self::MaskStream>, Status> {
+    async fn mask(
+        &self,
+        request: Request<pb::MaskRequest>,
+    ) -> Result<Response<Self::MaskStream>, Status> {
         let budget = Budget::with_deadline(deadline(&request)?);
         let r = request.into_inner();
         let scene = self.scene(&r.scene)?;
         let chunk = chunk_size(r.chunk_voxels)?;
-        let (embedding, mode) = self.resolve(&scene, r.query.as_ref(), r.mode, &r.negatives, pb::ScoreMode::Normalized)?;
-        let threshold = r.threshold.unwrap_or_else(|| query::default_mask_threshold(&mode));
+        let (embedding, mode) = self.resolve(
+            &scene,
+            r.query.as_ref(),
+            r.mode,
+            &r.negatives,
+            pb::ScoreMode::Normalized,
+        )?;
+        let threshold = r
+            .threshold
+            .unwrap_or_else(|| query::default_mask_threshold(&mode));
         let (lo, hi) = mode.range();
         if !(threshold.is_finite() && (lo..=hi).contains(&threshold)) {
             return Err(Status::invalid_argument(format!(
@@ -516,7 +577,15 @@ impl SceneQuery for SceneQueryService {
             let scores = query::scores(&s.index, &embedding, &mode, &b)?;
             let selected = query::select(&scores, Selection::MinScore(threshold));
             let stats = query::mask_stats(&s.index, &scores, &selected);
-            Ok((Scored { scene: s, scores, selected, mode }, stats))
+            Ok((
+                Scored {
+                    scene: s,
+                    scores,
+                    selected,
+                    mode,
+                },
+                stats,
+            ))
         })
         .await?;
         let stats = pb::MaskStats {
@@ -531,19 +600,20 @@ impl SceneQuery for SceneQueryService {
             mode: pb_mode(&scored.mode) as i32,
             scene_voxels: scene.index.volume().voxel_count() as u64,
         };
-        let stream = Self::stream_chunks(scored, chunk, budget, move |_, i, offset, bytes, count| {
-            let [voxel_ids, centres, sizes, scores] = bytes;
-            pb::MaskResponse {
-                stats: (i == 0).then(|| stats.clone()),
-                chunk_index: i as u32,
-                voxel_offset: offset as u64,
-                voxel_count: count as u32,
-                voxel_ids,
-                centres,
-                sizes,
-                scores,
-            }
-        });
+        let stream =
+            Self::stream_chunks(scored, chunk, budget, move |_, i, offset, bytes, count| {
+                let [voxel_ids, centres, sizes, scores] = bytes;
+                pb::MaskResponse {
+                    stats: (i == 0).then(|| stats.clone()),
+                    chunk_index: i as u32,
+                    voxel_offset: offset as u64,
+                    voxel_count: count as u32,
+                    voxel_ids,
+                    centres,
+                    sizes,
+                    scores,
+                }
+            });
         Ok(Response::new(stream))
     }
 }

@@ -37,9 +37,16 @@ pub struct DemoArgs {
 
 /// Writes a synthetic scene; with a tower, its class embeddings are the tower's own
 /// encodings of the class names (text and features then share one space).
-pub fn generate_scene(out: &Path, mut options: SyntheticOptions, tower: Option<&TextTower>) -> Result<SyntheticSummary> {
+pub fn generate_scene(
+    out: &Path,
+    mut options: SyntheticOptions,
+    tower: Option<&TextTower>,
+) -> Result<SyntheticSummary> {
     if let Some(tower) = tower {
-        let names: Vec<String> = synthetic::CLASS_NAMES.iter().map(|s| s.to_string()).collect();
+        let names: Vec<String> = synthetic::CLASS_NAMES
+            .iter()
+            .map(|s| s.to_string())
+            .collect();
         options.dim = tower.embedding_dim();
         options.class_embeddings = Some(ClassEmbeddings {
             rows: tower.encode(&names)?,
@@ -53,7 +60,11 @@ pub fn demo(args: DemoArgs) -> Result<()> {
     let scene_dir = args.dir.join("scene");
     let data = args.dir.join("data");
     let tower = args.model.load()?;
-    println!("1/3  building a synthetic room in {} (seed {}) ...", scene_dir.display(), args.seed);
+    println!(
+        "1/3  building a synthetic room in {} (seed {}) ...",
+        scene_dir.display(),
+        args.seed
+    );
     let options = SyntheticOptions {
         seed: args.seed,
         ..Default::default()
@@ -66,11 +77,17 @@ pub fn demo(args: DemoArgs) -> Result<()> {
         summary.gt_points,
         summary.dim,
         match &tower {
-            Some(t) => format!(", features in the text tower's space {}", t.embedding_space()),
+            Some(t) => format!(
+                ", features in the text tower's space {}",
+                t.embedding_space()
+            ),
             None => String::from(" (random class embeddings: no --text-model, so no text queries)"),
         }
     );
-    println!("2/3  fusing it into {} ...", data.join("scenes/demo").display());
+    println!(
+        "2/3  fusing it into {} ...",
+        data.join("scenes/demo").display()
+    );
     let scene = scene_io::read_scene(&scene_dir)?;
     let progress = Progress::new();
     let options = FusionOptions {
@@ -81,7 +98,10 @@ pub fn demo(args: DemoArgs) -> Result<()> {
         progress.update(p.stage, p.done, p.total)
     })?;
     progress.finish();
-    println!("     {} voxels of {} m in {:.2} s", report.voxel_count, report.voxel_size, report.seconds);
+    println!(
+        "     {} voxels of {} m in {:.2} s",
+        report.voxel_count, report.voxel_size, report.seconds
+    );
     // Self-check in process: label the ground-truth points and score them.
     let index = SceneIndex::build(volume::Volume::open(&data.join("scenes/demo"))?);
     let points: Vec<[f32; 3]> = scene_io::read_points(&scene_dir.join("gt/points.npy"))?;
@@ -90,7 +110,10 @@ pub fn demo(args: DemoArgs) -> Result<()> {
     let result = index.transfer(&points, &labels, index.params(0, 0.0, 0.0)?, false)?;
     let (_, truth) = npy::read_i32(&scene_dir.join("gt/labels.npy"))?;
     let (miou, _) = synthetic::mean_iou(&result.labels, &truth, summary.classes.len());
-    println!("     point-transfer mIoU on the ground truth: {:.1}", miou * 100.0);
+    println!(
+        "     point-transfer mIoU on the ground truth: {:.1}",
+        miou * 100.0
+    );
     if args.no_serve {
         return Ok(());
     }
@@ -103,12 +126,16 @@ pub fn demo(args: DemoArgs) -> Result<()> {
         println!("Try, from another terminal:");
         println!("  grpcurl -plaintext {addr} list");
         println!("  grpcurl -plaintext {addr} grpc.health.v1.Health/Check");
-        println!("  grpcurl -plaintext -d '{{\"scene\":\"demo\"}}' {addr} lesv.v1.SceneQuery/GetScene");
+        println!(
+            "  grpcurl -plaintext -d '{{\"scene\":\"demo\"}}' {addr} lesv.v1.SceneQuery/GetScene"
+        );
         if has_text {
             println!(
                 "  grpcurl -plaintext -d '{{\"scene\":\"demo\",\"query\":{{\"text\":\"sofa\"}},\"top_k\":3}}' {addr} lesv.v1.SceneQuery/Similarity"
             );
-            println!("  {lesv} mask --server http://{addr} --scene demo --text globe --ply globe.ply");
+            println!(
+                "  {lesv} mask --server http://{addr} --scene demo --text globe --ply globe.ply"
+            );
             println!(
                 "  {lesv} transfer --server http://{addr} --scene demo --points {} --labels \"{}\" --out pred.npy",
                 gt.join("points.npy").display(),

@@ -212,7 +212,13 @@ pub fn print_json(value: &impl serde::Serialize) {
 
 fn run(command: Command) -> Result<()> {
     match command {
-        Command::Serve(args) => serve(&args.data, args.addr, args.rescan_secs, args.model.load()?, |_| {}),
+        Command::Serve(args) => serve(
+            &args.data,
+            args.addr,
+            args.rescan_secs,
+            args.model.load()?,
+            |_| {},
+        ),
         Command::Fuse(args) => fuse(args),
         Command::Transfer(args) => runtime()?.block_on(query::transfer(args)),
         Command::Query(args) => runtime()?.block_on(query::query(args)),
@@ -466,4 +472,3 @@ fn miou(predicted: &Path, truth: &Path, classes: Option<&str>, json: bool) -> Re
     }
     Ok(())
 }
-

@@ -71,7 +71,11 @@ pub struct QueryInputArgs {
     #[arg(long)]
     scene: String,
     /// What to look for, in words (needs the server's text tower).
-    #[arg(long, required_unless_present = "embedding", conflicts_with = "embedding")]
+    #[arg(
+        long,
+        required_unless_present = "embedding",
+        conflicts_with = "embedding"
+    )]
     text: Option<String>,
     /// Or a query embedding: float (D,) or (C, D) .npy (with --row).
     #[arg(long)]
@@ -98,12 +102,21 @@ impl QueryInputArgs {
         if let Some(text) = &self.text {
             return Ok(Query::Text(text.clone()));
         }
-        let path = self.embedding.as_ref().expect("clap requires text or embedding");
+        let path = self
+            .embedding
+            .as_ref()
+            .expect("clap requires text or embedding");
         let (rows, dim, data) = scene_io::read_matrix(path)?;
         if self.row >= rows {
-            bail!("{} has {rows} rows; --row {} is out of range", path.display(), self.row);
+            bail!(
+                "{} has {rows} rows; --row {} is out of range",
+                path.display(),
+                self.row
+            );
         }
-        Ok(Query::Embedding(data[self.row * dim..(self.row + 1) * dim].to_vec()))
+        Ok(Query::Embedding(
+            data[self.row * dim..(self.row + 1) * dim].to_vec(),
+        ))
     }
 
     fn negatives(&self) -> Vec<Query> {
@@ -117,7 +130,9 @@ impl QueryInputArgs {
     async fn client(&self, server: &ServerArgs) -> Result<Client> {
         let client = Client::connect(&server.server).await?;
         Ok(match self.timeout {
-            Some(t) if t > 0.0 && t.is_finite() => client.with_timeout(std::time::Duration::from_secs_f64(t)),
+            Some(t) if t > 0.0 && t.is_finite() => {
+                client.with_timeout(std::time::Duration::from_secs_f64(t))
+            }
             Some(t) => bail!("--timeout {t} must be a positive number of seconds"),
             None => client,
         })
@@ -175,8 +190,17 @@ pub struct EncodeArgs {
 
 /// A colour ramp for scores in [lo, hi]: dark blue -> cyan -> yellow -> red.
 fn ramp(score: f32, lo: f32, hi: f32) -> [u8; 3] {
-    let t = if hi > lo { ((score - lo) / (hi - lo)).clamp(0.0, 1.0) } else { 1.0 };
-    const STOPS: [[f32; 3]; 4] = [[20.0, 30.0, 140.0], [0.0, 200.0, 220.0], [250.0, 220.0, 0.0], [220.0, 20.0, 20.0]];
+    let t = if hi > lo {
+        ((score - lo) / (hi - lo)).clamp(0.0, 1.0)
+    } else {
+        1.0
+    };
+    const STOPS: [[f32; 3]; 4] = [
+        [20.0, 30.0, 140.0],
+        [0.0, 200.0, 220.0],
+        [250.0, 220.0, 0.0],
+        [220.0, 20.0, 20.0],
+    ];
     let x = t * 3.0;
     let i = (x.floor() as usize).min(2);
     let f = x - i as f32;
@@ -185,7 +209,12 @@ fn ramp(score: f32, lo: f32, hi: f32) -> [u8; 3] {
 }
 
 fn write_voxel_ply(path: &Path, voxels: &Voxels) -> Result<()> {
-    let (lo, hi) = voxels.scores.iter().fold((f32::INFINITY, f32::NEG_INFINITY), |(lo, hi), &v| (lo.min(v), hi.max(v)));
+    let (lo, hi) = voxels
+        .scores
+        .iter()
+        .fold((f32::INFINITY, f32::NEG_INFINITY), |(lo, hi), &v| {
+            (lo.min(v), hi.max(v))
+        });
     let colours: Vec<[u8; 3]> = voxels.scores.iter().map(|&s| ramp(s, lo, hi)).collect();
     ply::write_coloured_points(path, &voxels.centres, &colours)?;
     Ok(())
@@ -232,8 +261,16 @@ pub async fn query(args: QueryArgs) -> Result<()> {
     }
     if let Some(out) = &args.out {
         let base = out.with_extension("");
-        npy::write_f32(&base.with_extension("scores.npy"), &[voxels.len()], &voxels.scores)?;
-        npy::write_f32(&base.with_extension("centres.npy"), &[voxels.len(), 3], voxels.centres.as_flattened())?;
+        npy::write_f32(
+            &base.with_extension("scores.npy"),
+            &[voxels.len()],
+            &voxels.scores,
+        )?;
+        npy::write_f32(
+            &base.with_extension("centres.npy"),
+            &[voxels.len(), 3],
+            voxels.centres.as_flattened(),
+        )?;
     }
     let mode = answer.mode.as_str_name().to_lowercase();
     if args.server.json {
@@ -253,7 +290,10 @@ pub async fn query(args: QueryArgs) -> Result<()> {
         );
         for i in 0..voxels.len().min(20) {
             let [x, y, z] = voxels.centres[i];
-            println!("  {:>8.4}  at ({x:7.3}, {y:7.3}, {z:7.3})  size {:.3}", voxels.scores[i], voxels.sizes[i]);
+            println!(
+                "  {:>8.4}  at ({x:7.3}, {y:7.3}, {z:7.3})  size {:.3}",
+                voxels.scores[i], voxels.sizes[i]
+            );
         }
         if voxels.len() > 20 {
             println!("  ... {} more", voxels.len() - 20);
@@ -297,14 +337,25 @@ pub async fn mask(args: MaskArgs) -> Result<()> {
         );
         if stats.count > 0 {
             let b = &stats.bounds;
-            println!("  bounds  ({:.3}, {:.3}, {:.3}) .. ({:.3}, {:.3}, {:.3})", b[0], b[1], b[2], b[3], b[4], b[5]);
+            println!(
+                "  bounds  ({:.3}, {:.3}, {:.3}) .. ({:.3}, {:.3}, {:.3})",
+                b[0], b[1], b[2], b[3], b[4], b[5]
+            );
             println!(
                 "  scores  min {:.4}  mean {:.4}  max {:.4}  (scene {:.4} .. {:.4})",
-                stats.min_score, stats.mean_score, stats.max_score, stats.scene_min_score, stats.scene_max_score
+                stats.min_score,
+                stats.mean_score,
+                stats.max_score,
+                stats.scene_min_score,
+                stats.scene_max_score
             );
         }
         if let Some(path) = &input.ply {
-            println!("  wrote {} points to {}", answer.voxels.len(), path.display());
+            println!(
+                "  wrote {} points to {}",
+                answer.voxels.len(),
+                path.display()
+            );
         }
     }
     Ok(())
@@ -314,12 +365,20 @@ pub async fn encode(args: EncodeArgs) -> Result<()> {
     let (rows, dim, space) = match args.model.load()? {
         Some(tower) => {
             let rows = tower.encode(&args.texts)?;
-            (rows, tower.embedding_dim(), tower.embedding_space().to_string())
+            (
+                rows,
+                tower.embedding_dim(),
+                tower.embedding_space().to_string(),
+            )
         }
         None => {
             let mut client = Client::connect(&args.server).await?;
             let answer = client.encode_text(&args.texts).await?;
-            let rows = answer.embeddings.iter().flat_map(|e| e.values.iter().copied()).collect();
+            let rows = answer
+                .embeddings
+                .iter()
+                .flat_map(|e| e.values.iter().copied())
+                .collect();
             (rows, answer.dim as usize, answer.embedding_space)
         }
     };
@@ -333,9 +392,14 @@ pub async fn encode(args: EncodeArgs) -> Result<()> {
             .zip(rows.chunks_exact(dim))
             .map(|(t, r)| serde_json::json!({ "text": t, "embedding": r }))
             .collect();
-        print_json(&serde_json::json!({ "embedding_space": space, "dim": dim, "embeddings": embeddings }));
+        print_json(
+            &serde_json::json!({ "embedding_space": space, "dim": dim, "embeddings": embeddings }),
+        );
     } else {
-        println!("{} texts -> {dim}-dim embeddings of space {space}", args.texts.len());
+        println!(
+            "{} texts -> {dim}-dim embeddings of space {space}",
+            args.texts.len()
+        );
         if let Some(out) = &args.out {
             println!("  wrote {}", out.display());
         }
@@ -377,7 +441,10 @@ pub struct TransferArgs {
 }
 
 fn prompts(list: &str) -> Vec<String> {
-    list.split(',').map(|s| s.trim().to_string()).filter(|s| !s.is_empty()).collect()
+    list.split(',')
+        .map(|s| s.trim().to_string())
+        .filter(|s| !s.is_empty())
+        .collect()
 }
 
 pub async fn transfer(args: TransferArgs) -> Result<()> {
@@ -392,7 +459,8 @@ pub async fn transfer(args: TransferArgs) -> Result<()> {
             (lesv_client::Labels::texts(names.clone())?, Some(names))
         }
         (None, None, Some(path)) => {
-            let text = std::fs::read_to_string(path).with_context(|| format!("cannot read {}", path.display()))?;
+            let text = std::fs::read_to_string(path)
+                .with_context(|| format!("cannot read {}", path.display()))?;
             let names: Vec<String> = text
                 .lines()
                 .map(str::trim)
@@ -429,7 +497,11 @@ pub async fn transfer(args: TransferArgs) -> Result<()> {
         npy::write_f32(path, &[out.scores.len()], &out.scores)?;
     }
     if let Some(path) = &args.features_out {
-        let dim = if out.labels.is_empty() { 0 } else { out.features.len() / out.labels.len() };
+        let dim = if out.labels.is_empty() {
+            0
+        } else {
+            out.features.len() / out.labels.len()
+        };
         npy::write_f32(path, &[out.labels.len(), dim], &out.features)?;
     }
     let mut counts = vec![0u64; labels.count()];

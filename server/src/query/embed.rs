@@ -62,7 +62,9 @@ pub fn query_embedding(
         QueryInput::Embedding(e) => unit_query(index, e, "query embedding"),
         QueryInput::Text(t) => {
             if t.trim().is_empty() {
-                return Err(QueryError::InvalidArgument("the query text is empty".into()));
+                return Err(QueryError::InvalidArgument(
+                    "the query text is empty".into(),
+                ));
             }
             text_embeddings(index, tower, &[t.to_string()])
         }
@@ -70,12 +72,20 @@ pub fn query_embedding(
 }
 
 /// A label matrix from text prompts (encoded by the tower) for point transfer.
-pub fn label_matrix(index: &SceneIndex, tower: Option<&TextTower>, prompts: &[String]) -> Result<LabelMatrix, QueryError> {
+pub fn label_matrix(
+    index: &SceneIndex,
+    tower: Option<&TextTower>,
+    prompts: &[String],
+) -> Result<LabelMatrix, QueryError> {
     if prompts.is_empty() {
-        return Err(QueryError::InvalidArgument("the label list is empty".into()));
+        return Err(QueryError::InvalidArgument(
+            "the label list is empty".into(),
+        ));
     }
     if let Some(i) = prompts.iter().position(|p| p.trim().is_empty()) {
-        return Err(QueryError::InvalidArgument(format!("label prompt {i} is empty")));
+        return Err(QueryError::InvalidArgument(format!(
+            "label prompt {i} is empty"
+        )));
     }
     let rows = text_embeddings(index, tower, prompts)?;
     LabelMatrix::new(prompts.len(), index.volume().feature_dim(), rows)

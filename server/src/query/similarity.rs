@@ -77,7 +77,11 @@ pub enum Selection {
 pub const MAX_TOP_K: usize = 10_000_000;
 
 /// Checks a query embedding against the scene and returns it unit length.
-pub fn unit_query(index: &SceneIndex, embedding: &[f32], what: &str) -> Result<Vec<f32>, QueryError> {
+pub fn unit_query(
+    index: &SceneIndex,
+    embedding: &[f32],
+    what: &str,
+) -> Result<Vec<f32>, QueryError> {
     let dim = index.volume().feature_dim();
     if embedding.is_empty() {
         return Err(QueryError::InvalidArgument(format!("the {what} is empty")));
@@ -90,24 +94,35 @@ pub fn unit_query(index: &SceneIndex, embedding: &[f32], what: &str) -> Result<V
         )));
     }
     if embedding.iter().any(|v| !v.is_finite()) {
-        return Err(QueryError::InvalidArgument(format!("the {what} holds NaN or infinite values")));
+        return Err(QueryError::InvalidArgument(format!(
+            "the {what} holds NaN or infinite values"
+        )));
     }
     let norm = embedding.iter().map(|v| v * v).sum::<f32>().sqrt();
     if norm < 1e-12 {
-        return Err(QueryError::InvalidArgument(format!("the {what} is all zeros")));
+        return Err(QueryError::InvalidArgument(format!(
+            "the {what} is all zeros"
+        )));
     }
     Ok(embedding.iter().map(|v| v / norm).collect())
 }
 
-/// Dot product of an f16 feature row with an f32 query. `scratch` holds the converted
-/// row; `half` converts with F16C/AVX where the CPU has them.
+/// Dot product of an f16 feature row with an f32 query. On x86-64 with AVX2, FMA and F16C
+/// (checked once at run time, so one binary runs everywhere) a fused kernel converts and
+/// multiplies eight lanes per instruction; elsewhere `half` converts into `scratch`
+/// and a portable loop with eight accumulators does the rest.
 #[inline]
 fn dot(row: &[f16], query: &[f32], scratch: &mut [f32]) -> f32 {
+    #[cfg(target_arch = "x86_64")]
+    {
+        if simd::available() {
+            // SAFETY: the CPU has the features `dot_avx2` is compiled for (checked above).
+            return unsafe { simd::dot_avx2(row, query) };
+        }
+    }
     row.convert_to_f32_slice(scratch);
-    // Eight independent accumulators let the compiler vectorise the reduction.
     let mut acc = [0f32; 8];
-    let chunks = scratch.chunks_exact(8).zip(query.chunks_exact(8));
-    for (a, b) in chunks {
+    for (a, b) in scratch.chunks_exact(8).zip(query.chunks_exact(8)) {
         for l in 0..8 {
             acc[l] += a[l] * b[l];
         }
@@ -120,9 +135,63 @@ fn dot(row: &[f16], query: &[f32], scratch: &mut [f32]) -> f32 {
     sum
 }
 
+/// Hand-written because no maintained crate offers a fused f16 x f32 dot product with
+/// run-time dispatch; `half` converts slices but leaves the multiply to a second pass.
+#[cfg(target_arch = "x86_64")]
+mod simd {
+    use std::arch::x86_64::*;
+    use std::sync::OnceLock;
+
+    use half::f16;
+
+    pub fn available() -> bool {
+        static AVAILABLE: OnceLock<bool> = OnceLock::new();
+        *AVAILABLE.get_or_init(|| {
+            is_x86_feature_detected!("avx2")
+                && is_x86_feature_detected!("fma")
+                && is_x86_feature_detected!("f16c")
+        })
+    }
+
+    #[target_feature(enable = "avx2,fma,f16c")]
+    pub unsafe fn dot_avx2(row: &[f16], query: &[f32]) -> f32 {
+        let n = row.len().min(query.len());
+        let (r, q) = (row.as_ptr() as *const u16, query.as_ptr());
+        let mut acc = [_mm256_setzero_ps(); 4];
+        let mut i = 0;
+        // SAFETY: every load reads lanes i..i+8 (or i..i+32) with i + width <= n.
+        unsafe {
+            while i + 32 <= n {
+                for (l, a) in acc.iter_mut().enumerate() {
+                    let h = _mm_loadu_si128(r.add(i + 8 * l) as *const __m128i);
+                    *a = _mm256_fmadd_ps(_mm256_cvtph_ps(h), _mm256_loadu_ps(q.add(i + 8 * l)), *a);
+                }
+                i += 32;
+            }
+            while i + 8 <= n {
+                let h = _mm_loadu_si128(r.add(i) as *const __m128i);
+                acc[0] = _mm256_fmadd_ps(_mm256_cvtph_ps(h), _mm256_loadu_ps(q.add(i)), acc[0]);
+                i += 8;
+            }
+            let sum = _mm256_add_ps(_mm256_add_ps(acc[0], acc[1]), _mm256_add_ps(acc[2], acc[3]));
+            let lanes: [f32; 8] = std::mem::transmute(sum);
+            let mut total: f32 = lanes.iter().sum();
+            while i < n {
+                total += row[i].to_f32() * query[i];
+                i += 1;
+            }
+            total
+        }
+    }
+}
+
 /// Cosines of `queries` (unit rows) with every voxel, `queries.len()` scores per voxel,
 /// voxel-major, in volume order.
-pub fn cosines(index: &SceneIndex, queries: &[Vec<f32>], budget: &Budget) -> Result<Vec<f32>, QueryError> {
+pub fn cosines(
+    index: &SceneIndex,
+    queries: &[Vec<f32>],
+    budget: &Budget,
+) -> Result<Vec<f32>, QueryError> {
     let dim = index.volume().feature_dim();
     let q = queries.len();
     let mut scores = vec![0f32; index.volume().voxel_count() * q];
@@ -151,19 +220,31 @@ pub fn cosines(index: &SceneIndex, queries: &[Vec<f32>], budget: &Budget) -> Res
 }
 
 /// Per-voxel scores of one unit query in `mode`, in volume order.
-pub fn scores(index: &SceneIndex, query: &[f32], mode: &ScoreMode, budget: &Budget) -> Result<Vec<f32>, QueryError> {
+pub fn scores(
+    index: &SceneIndex,
+    query: &[f32],
+    mode: &ScoreMode,
+    budget: &Budget,
+) -> Result<Vec<f32>, QueryError> {
     match mode {
         ScoreMode::Cosine => cosines(index, &[query.to_vec()], budget),
         ScoreMode::Normalized => {
             let mut s = cosines(index, &[query.to_vec()], budget)?;
-            let (lo, hi) = s.iter().fold((f32::INFINITY, f32::NEG_INFINITY), |(lo, hi), &v| (lo.min(v), hi.max(v)));
+            let (lo, hi) = s
+                .iter()
+                .fold((f32::INFINITY, f32::NEG_INFINITY), |(lo, hi), &v| {
+                    (lo.min(v), hi.max(v))
+                });
             let span = hi - lo;
-            s.par_iter_mut().for_each(|v| *v = if span > 0.0 { (*v - lo) / span } else { 0.0 });
+            s.par_iter_mut()
+                .for_each(|v| *v = if span > 0.0 { (*v - lo) / span } else { 0.0 });
             Ok(s)
         }
         ScoreMode::Relevancy { negatives } => {
             if negatives.is_empty() {
-                return Err(QueryError::InvalidArgument("relevancy needs at least one negative".into()));
+                return Err(QueryError::InvalidArgument(
+                    "relevancy needs at least one negative".into(),
+                ));
             }
             let mut all = Vec::with_capacity(negatives.len() + 1);
             all.push(query.to_vec());
@@ -248,15 +329,26 @@ pub fn mask_stats(index: &SceneIndex, scores: &[f32], selected: &[usize]) -> Mas
         max = max.max(scores[g]);
         sum += scores[g] as f64;
     }
-    let (scene_min, scene_max) =
-        scores.iter().fold((f32::INFINITY, f32::NEG_INFINITY), |(lo, hi), &v| (lo.min(v), hi.max(v)));
+    let (scene_min, scene_max) = scores
+        .iter()
+        .fold((f32::INFINITY, f32::NEG_INFINITY), |(lo, hi), &v| {
+            (lo.min(v), hi.max(v))
+        });
     let finite_or_zero = |v: f32| if v.is_finite() { v } else { 0.0 };
     MaskStats {
         count: selected.len(),
-        bounds: if selected.is_empty() { [[0.0; 3]; 2] } else { [lo, hi] },
+        bounds: if selected.is_empty() {
+            [[0.0; 3]; 2]
+        } else {
+            [lo, hi]
+        },
         min_score: finite_or_zero(min),
         max_score: finite_or_zero(max),
-        mean_score: if selected.is_empty() { 0.0 } else { (sum / selected.len() as f64) as f32 },
+        mean_score: if selected.is_empty() {
+            0.0
+        } else {
+            (sum / selected.len() as f64) as f32
+        },
         scene_min_score: finite_or_zero(scene_min),
         scene_max_score: finite_or_zero(scene_max),
     }
@@ -286,7 +378,11 @@ mod tests {
         let s = scores(&index, &query, &ScoreMode::Cosine, &Budget::unlimited()).unwrap();
         assert_eq!(s.len(), 3000);
         for g in [0, 1, 699, 700, 2999] {
-            let want: f32 = feature(&index, g).iter().zip(&query).map(|(a, b)| a * b).sum();
+            let want: f32 = feature(&index, g)
+                .iter()
+                .zip(&query)
+                .map(|(a, b)| a * b)
+                .sum();
             assert!((s[g] - want).abs() < 1e-5, "voxel {g}: {} vs {want}", s[g]);
         }
         assert_eq!(select(&s, Selection::TopK(1)), vec![target]);
@@ -300,14 +396,38 @@ mod tests {
     }
 
     #[test]
+    fn the_simd_kernel_matches_the_portable_one_for_every_width() {
+        let mut scratch = vec![0f32; 300];
+        for width in [1, 7, 8, 9, 31, 32, 33, 64, 255, 256, 300] {
+            let row: Vec<f16> = (0..width)
+                .map(|i| f16::from_f32(((i * 37) % 11) as f32 / 7.0 - 0.7))
+                .collect();
+            let q: Vec<f32> = (0..width)
+                .map(|i| ((i * 13) % 5) as f32 / 3.0 - 0.6)
+                .collect();
+            let want: f32 = row.iter().zip(&q).map(|(a, b)| a.to_f32() * b).sum();
+            let got = dot(&row, &q, &mut scratch[..width]);
+            assert!(
+                (got - want).abs() <= 1e-4 * (1.0 + want.abs()),
+                "width {width}: {got} vs {want}"
+            );
+        }
+    }
+
+    #[test]
     fn normalized_spans_zero_to_one_and_keeps_the_order() {
         let (_d, index) = index(1500, 8);
         let query = unit_query(&index, &feature(&index, 3), "query").unwrap();
         let c = scores(&index, &query, &ScoreMode::Cosine, &Budget::unlimited()).unwrap();
         let n = scores(&index, &query, &ScoreMode::Normalized, &Budget::unlimited()).unwrap();
-        let (lo, hi) = n.iter().fold((1f32, 0f32), |(lo, hi), &v| (lo.min(v), hi.max(v)));
+        let (lo, hi) = n
+            .iter()
+            .fold((1f32, 0f32), |(lo, hi), &v| (lo.min(v), hi.max(v)));
         assert!(lo.abs() < 1e-6 && (hi - 1.0).abs() < 1e-6);
-        assert_eq!(select(&c, Selection::TopK(20)), select(&n, Selection::TopK(20)));
+        assert_eq!(
+            select(&c, Selection::TopK(20)),
+            select(&n, Selection::TopK(20))
+        );
     }
 
     #[test]
@@ -315,8 +435,19 @@ mod tests {
         let (_d, index) = index(800, 4);
         let query = unit_query(&index, &[1.0, 0.0, 0.0, 0.0], "query").unwrap();
         let negatives = vec![vec![0.0, 1.0, 0.0, 0.0], vec![0.0, 0.0, 1.0, 0.0]];
-        let c = cosines(&index, &[query.clone(), negatives[0].clone(), negatives[1].clone()], &Budget::unlimited()).unwrap();
-        let r = scores(&index, &query, &ScoreMode::Relevancy { negatives }, &Budget::unlimited()).unwrap();
+        let c = cosines(
+            &index,
+            &[query.clone(), negatives[0].clone(), negatives[1].clone()],
+            &Budget::unlimited(),
+        )
+        .unwrap();
+        let r = scores(
+            &index,
+            &query,
+            &ScoreMode::Relevancy { negatives },
+            &Budget::unlimited(),
+        )
+        .unwrap();
         for g in [0, 100, 799] {
             let (cq, n1, n2) = (c[g * 3], c[g * 3 + 1], c[g * 3 + 2]);
             let softmax = |n: f32| (10.0 * cq).exp() / ((10.0 * cq).exp() + (10.0 * n).exp());
@@ -328,16 +459,44 @@ mod tests {
     #[test]
     fn bad_queries_and_spent_budgets_are_errors() {
         let (_d, index) = index(100, 4);
-        assert!(unit_query(&index, &[1.0, 0.0], "query").unwrap_err().to_string().contains("2 dimensions"));
-        assert!(unit_query(&index, &[f32::NAN, 0.0, 0.0, 1.0], "query").unwrap_err().to_string().contains("NaN"));
-        assert!(unit_query(&index, &[0.0; 4], "query").unwrap_err().to_string().contains("zeros"));
-        assert!(unit_query(&index, &[], "query").unwrap_err().to_string().contains("empty"));
+        assert!(
+            unit_query(&index, &[1.0, 0.0], "query")
+                .unwrap_err()
+                .to_string()
+                .contains("2 dimensions")
+        );
+        assert!(
+            unit_query(&index, &[f32::NAN, 0.0, 0.0, 1.0], "query")
+                .unwrap_err()
+                .to_string()
+                .contains("NaN")
+        );
+        assert!(
+            unit_query(&index, &[0.0; 4], "query")
+                .unwrap_err()
+                .to_string()
+                .contains("zeros")
+        );
+        assert!(
+            unit_query(&index, &[], "query")
+                .unwrap_err()
+                .to_string()
+                .contains("empty")
+        );
         let budget = Budget::unlimited();
         budget.cancel();
         let q = unit_query(&index, &[1.0, 0.0, 0.0, 0.0], "query").unwrap();
-        assert!(matches!(scores(&index, &q, &ScoreMode::Cosine, &budget), Err(QueryError::Cancelled)));
-        let late = Budget::with_deadline(Some(std::time::Instant::now() - std::time::Duration::from_millis(1)));
-        assert!(matches!(scores(&index, &q, &ScoreMode::Cosine, &late), Err(QueryError::DeadlineExceeded)));
+        assert!(matches!(
+            scores(&index, &q, &ScoreMode::Cosine, &budget),
+            Err(QueryError::Cancelled)
+        ));
+        let late = Budget::with_deadline(Some(
+            std::time::Instant::now() - std::time::Duration::from_millis(1),
+        ));
+        assert!(matches!(
+            scores(&index, &q, &ScoreMode::Cosine, &late),
+            Err(QueryError::DeadlineExceeded)
+        ));
     }
 
     #[test]
@@ -352,8 +511,8 @@ mod tests {
         let root = index.volume().root_cube();
         for &g in &sel {
             let c = root.centre_f32(index.key(g)).to_array();
-            for a in 0..3 {
-                assert!(stats.bounds[0][a] < c[a] && c[a] < stats.bounds[1][a]);
+            for (a, v) in c.iter().enumerate() {
+                assert!(stats.bounds[0][a] < *v && *v < stats.bounds[1][a]);
             }
         }
         let empty = mask_stats(&index, &s, &[]);

@@ -370,7 +370,10 @@ pub fn generate(out: &Path, options: &SyntheticOptions) -> Result<SyntheticSumma
             }
             (given.rows.clone(), given.embedding_space.clone())
         }
-        None => (class_embeddings(options.seed, options.dim), format!("lesv-synthetic-seed{}", options.seed)),
+        None => (
+            class_embeddings(options.seed, options.dim),
+            format!("lesv-synthetic-seed{}", options.seed),
+        ),
     };
     for sub in ["images", "depth", "features", "gt"] {
         fs::create_dir_all(out.join(sub)).map_err(|e| SceneError::io(&out.join(sub), e))?;

@@ -50,21 +50,27 @@ impl EmbeddingCache {
             return;
         }
         let tick = self.clock.fetch_add(1, Ordering::Relaxed);
-        self.entries.insert(key, (embedding.into(), AtomicU64::new(tick)));
+        self.entries
+            .insert(key, (embedding.into(), AtomicU64::new(tick)));
         if self.entries.len() > self.capacity {
             self.evict_older_half();
         }
     }
 
     fn evict_older_half(&self) {
-        let mut ticks: Vec<u64> = self.entries.iter().map(|e| e.1.load(Ordering::Relaxed)).collect();
+        let mut ticks: Vec<u64> = self
+            .entries
+            .iter()
+            .map(|e| e.1.load(Ordering::Relaxed))
+            .collect();
         let keep = self.capacity / 2;
         if ticks.len() <= keep {
             return;
         }
         let cut = ticks.len() - keep;
         let (_, &mut threshold, _) = ticks.select_nth_unstable(cut - 1);
-        self.entries.retain(|_, v| v.1.load(Ordering::Relaxed) > threshold);
+        self.entries
+            .retain(|_, v| v.1.load(Ordering::Relaxed) > threshold);
     }
 
     pub fn len(&self) -> usize {
@@ -77,7 +83,10 @@ impl EmbeddingCache {
 
     /// (hits, misses) since start.
     pub fn stats(&self) -> (u64, u64) {
-        (self.hits.load(Ordering::Relaxed), self.misses.load(Ordering::Relaxed))
+        (
+            self.hits.load(Ordering::Relaxed),
+            self.misses.load(Ordering::Relaxed),
+        )
     }
 }
 

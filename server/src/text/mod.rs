@@ -96,7 +96,11 @@ impl TextTower {
     /// Loads the runtime (once per process), the tokenizer and the graph, then encodes a
     /// probe text to check that the output has the described shape. Every failure is an
     /// error that says what to fix; none panics.
-    pub fn load(model_dir: &Path, runtime: &Path, cache_entries: usize) -> Result<TextTower, TextError> {
+    pub fn load(
+        model_dir: &Path,
+        runtime: &Path,
+        cache_entries: usize,
+    ) -> Result<TextTower, TextError> {
         let spec = TowerSpec::read(model_dir)?;
         let tokenizer_path = model_dir.join(TOKENIZER_FILE);
         if !tokenizer_path.exists() {
@@ -105,10 +109,24 @@ impl TextTower {
                 message: "missing (the HF `tokenizers` JSON of the tower)".into(),
             });
         }
-        let tokenizer = Tokenizer::from_file(&tokenizer_path).map_err(|e| TextError::Model {
-            path: tokenizer_path.clone(),
-            message: format!("not a valid tokenizer: {e}"),
-        })?;
+        let mut tokenizer =
+            Tokenizer::from_file(&tokenizer_path).map_err(|e| TextError::Model {
+                path: tokenizer_path.clone(),
+                message: format!("not a valid tokenizer: {e}"),
+            })?;
+        // The tokenizer truncates (keeping the special tokens its post-processor adds, as
+        // HF's `truncation=True` does), leaving room for an appended end-of-sequence; we pad.
+        let room = spec.max_length - usize::from(spec.append_eos);
+        tokenizer
+            .with_truncation(Some(tokenizers::TruncationParams {
+                max_length: room,
+                ..Default::default()
+            }))
+            .map(|t| t.with_padding(None))
+            .map_err(|e| TextError::Model {
+                path: tokenizer_path.clone(),
+                message: format!("cannot truncate to {room} tokens: {e}"),
+            })?;
         let model_path = model_dir.join(MODEL_FILE);
         if !model_path.exists() {
             return Err(TextError::Model {
@@ -132,10 +150,12 @@ impl TextTower {
             cache: EmbeddingCache::new(cache_entries),
         };
         // Probe: the output must be finite and `embedding_dim` wide.
-        let probe = tower.run(&[tower.token_ids("a photo")?]).map_err(|e| TextError::Model {
-            path: model_path.clone(),
-            message: format!("probe encoding failed: {e}"),
-        })?;
+        let probe = tower
+            .run(&[tower.token_ids("a photo")?])
+            .map_err(|e| TextError::Model {
+                path: model_path.clone(),
+                message: format!("probe encoding failed: {e}"),
+            })?;
         if probe.iter().any(|v| !v.is_finite()) {
             return Err(TextError::Model {
                 path: model_path,
@@ -180,8 +200,7 @@ impl TextTower {
             .map_err(|e| TextError::Inference(format!("tokenizer: {e}")))?;
         let mut ids: Vec<i64> = encoding.get_ids().iter().map(|&i| i as i64).collect();
         let eos = spec.eos_id.filter(|_| spec.append_eos).map(i64::from);
-        let room = spec.max_length - usize::from(eos.is_some());
-        ids.truncate(room);
+        ids.truncate(spec.max_length - usize::from(eos.is_some()));
         ids.extend(eos);
         ids.resize(spec.max_length, spec.pad_id as i64);
         Ok(ids)
@@ -266,14 +285,21 @@ impl TextTower {
         let outputs = match &spec.attention_mask {
             None => session.run(ort::inputs![spec.input_ids.as_str() => ids]),
             Some(mask_name) => {
-                let mask: Vec<i64> = flat.iter().map(|&i| i64::from(i != spec.pad_id as i64)).collect();
+                let mask: Vec<i64> = flat
+                    .iter()
+                    .map(|&i| i64::from(i != spec.pad_id as i64))
+                    .collect();
                 let mask = Tensor::from_array(([rows, len], mask)).map_err(infer)?;
-                session.run(ort::inputs![spec.input_ids.as_str() => ids, mask_name.as_str() => mask])
+                session
+                    .run(ort::inputs![spec.input_ids.as_str() => ids, mask_name.as_str() => mask])
             }
         }
         .map_err(infer)?;
         let value = outputs.get(&spec.output).ok_or_else(|| {
-            TextError::Inference(format!("the graph produced no output named {:?}", spec.output))
+            TextError::Inference(format!(
+                "the graph produced no output named {:?}",
+                spec.output
+            ))
         })?;
         let (shape, data) = value.try_extract_tensor::<f32>().map_err(infer)?;
         let shape: Vec<usize> = shape.iter().map(|&d| d as usize).collect();
@@ -282,7 +308,11 @@ impl TextTower {
                 "output {:?} has shape {shape:?}; pooling {:?} with embedding_dim {dim} expects {}",
                 spec.output,
                 spec.pooling,
-                if spec.pooling == Pooling::None { format!("[{rows}, {dim}]") } else { format!("[{rows}, L, {dim}]") }
+                if spec.pooling == Pooling::None {
+                    format!("[{rows}, {dim}]")
+                } else {
+                    format!("[{rows}, L, {dim}]")
+                }
             ))
         };
         match spec.pooling {
@@ -304,12 +334,16 @@ impl TextTower {
                         Pooling::LastToken => out.extend_from_slice(token(positions - 1)),
                         Pooling::Eos => {
                             let eos = spec.eos_id.map(i64::from);
-                            let p = ids.iter().position(|&i| Some(i) == eos).unwrap_or(positions - 1);
+                            let p = ids
+                                .iter()
+                                .position(|&i| Some(i) == eos)
+                                .unwrap_or(positions - 1);
                             out.extend_from_slice(token(p.min(positions - 1)));
                         }
                         Pooling::Mean => {
-                            let used: Vec<usize> =
-                                (0..positions.min(ids.len())).filter(|&p| ids[p] != spec.pad_id as i64).collect();
+                            let used: Vec<usize> = (0..positions.min(ids.len()))
+                                .filter(|&p| ids[p] != spec.pad_id as i64)
+                                .collect();
                             let mut mean = vec![0f32; dim];
                             for &p in &used {
                                 mean.iter_mut().zip(token(p)).for_each(|(m, v)| *m += v);
@@ -341,7 +375,9 @@ fn runtime_environment(runtime: &Path) -> Result<ort::environment::Environment, 
         }
         return Ok(environment.clone());
     }
-    let runtime_error = |e: &dyn std::fmt::Display| TextError::Runtime { message: e.to_string() };
+    let runtime_error = |e: &dyn std::fmt::Display| TextError::Runtime {
+        message: e.to_string(),
+    };
     let environment = ort::init_from(runtime)
         .map_err(|e| runtime_error(&e))?
         .with_name("lesv")
@@ -368,20 +404,30 @@ fn check_names(session: &Session, spec: &TowerSpec, model_path: &Path) -> Result
         if !inputs.contains(&name) {
             return Err(TextError::Model {
                 path: model_path.into(),
-                message: format!("the graph has no input {name:?} (it has {inputs:?}); fix text_tower.json"),
+                message: format!(
+                    "the graph has no input {name:?} (it has {inputs:?}); fix text_tower.json"
+                ),
             });
         }
     }
-    if let Some(extra) = inputs.iter().find(|n| **n != spec.input_ids && Some(**n) != spec.attention_mask.as_deref()) {
+    if let Some(extra) = inputs
+        .iter()
+        .find(|n| **n != spec.input_ids && Some(**n) != spec.attention_mask.as_deref())
+    {
         return Err(TextError::Model {
             path: model_path.into(),
-            message: format!("the graph wants input {extra:?}, which text_tower.json does not name"),
+            message: format!(
+                "the graph wants input {extra:?}, which text_tower.json does not name"
+            ),
         });
     }
     if !outputs.contains(&spec.output.as_str()) {
         return Err(TextError::Model {
             path: model_path.into(),
-            message: format!("the graph has no output {:?} (it has {outputs:?}); fix text_tower.json", spec.output),
+            message: format!(
+                "the graph has no output {:?} (it has {outputs:?}); fix text_tower.json",
+                spec.output
+            ),
         });
     }
     Ok(())

@@ -108,7 +108,8 @@ impl TowerSpec {
             path: path.clone(),
             message: format!("not a valid tower description: {e}"),
         })?;
-        spec.validate().map_err(|message| TextError::Model { path, message })?;
+        spec.validate()
+            .map_err(|message| TextError::Model { path, message })?;
         Ok(spec)
     }
 
@@ -120,7 +121,10 @@ impl TowerSpec {
             return Err("`embedding_dim` is 0".into());
         }
         if !(2..=4096).contains(&self.max_length) {
-            return Err(format!("`max_length` {} is outside 2..=4096", self.max_length));
+            return Err(format!(
+                "`max_length` {} is outside 2..=4096",
+                self.max_length
+            ));
         }
         if self.append_eos && self.eos_id.is_none() {
             return Err("`append_eos` is set but `eos_id` is not".into());

@@ -8,7 +8,10 @@ use super::*;
 /// The generated tiny tower and the runtime library next to it, or a panic that says how
 /// to make them (these tests must not pass vacuously).
 pub(crate) fn tiny_tower() -> (PathBuf, PathBuf) {
-    let root = Path::new(env!("CARGO_MANIFEST_DIR")).parent().unwrap().to_path_buf();
+    let root = Path::new(env!("CARGO_MANIFEST_DIR"))
+        .parent()
+        .unwrap()
+        .to_path_buf();
     let dir = std::env::var_os("LESV_TINY_TOWER")
         .map(PathBuf::from)
         .unwrap_or_else(|| root.join(".tools/models/tiny-text"));
@@ -52,7 +55,11 @@ fn matches_python_onnxruntime_on_the_same_ids() {
     let reference = reference(&dir);
     assert!(reference.texts.len() >= 10);
     for (i, text) in reference.texts.iter().enumerate() {
-        assert_eq!(tower.token_ids(text).unwrap(), reference.ids[i], "token ids of {text:?}");
+        assert_eq!(
+            tower.token_ids(text).unwrap(),
+            reference.ids[i],
+            "token ids of {text:?}"
+        );
     }
     let raw = tower.run(&reference.ids).unwrap();
     let encoded = tower.encode(&reference.texts).unwrap();
@@ -60,13 +67,28 @@ fn matches_python_onnxruntime_on_the_same_ids() {
     let mut worst = 0f32;
     for (i, want) in reference.embeddings.iter().enumerate() {
         let got = &raw[i * dim..(i + 1) * dim];
-        worst = want.iter().zip(got).map(|(a, b)| (a - b).abs()).fold(worst, f32::max);
+        worst = want
+            .iter()
+            .zip(got)
+            .map(|(a, b)| (a - b).abs())
+            .fold(worst, f32::max);
         let want_unit = unit(want);
         let got_unit = &encoded[i * dim..(i + 1) * dim];
-        let d = want_unit.iter().zip(got_unit).map(|(a, b)| (a - b).abs()).fold(0f32, f32::max);
-        assert!(d <= 1e-4, "normalised embedding of {:?} differs by {d}", reference.texts[i]);
+        let d = want_unit
+            .iter()
+            .zip(got_unit)
+            .map(|(a, b)| (a - b).abs())
+            .fold(0f32, f32::max);
+        assert!(
+            d <= 1e-4,
+            "normalised embedding of {:?} differs by {d}",
+            reference.texts[i]
+        );
     }
-    assert!(worst <= 1e-4, "raw outputs differ from Python's by up to {worst}");
+    assert!(
+        worst <= 1e-4,
+        "raw outputs differ from Python's by up to {worst}"
+    );
 }
 
 #[test]
@@ -77,7 +99,11 @@ fn canonical_variants_share_one_cache_entry() {
     let (hits0, _) = tower.cache().stats();
     let b = tower.encode(&["  Coffee,   MUG! ".into()]).unwrap();
     assert_eq!(a, b);
-    assert_eq!(tower.cache().stats().0, hits0 + 1, "second form should hit the cache");
+    assert_eq!(
+        tower.cache().stats().0,
+        hits0 + 1,
+        "second form should hit the cache"
+    );
     let c = tower.encode(&["coffee table".into()]).unwrap();
     assert_ne!(a, c, "different texts must encode differently");
     let norm: f32 = a.iter().map(|v| v * v).sum::<f32>().sqrt();
@@ -93,7 +119,10 @@ fn rejects_unusable_texts() {
         assert!(matches!(err, TextError::InvalidInput(_)), "{bad:?}: {err}");
     }
     let many = vec!["mug".to_string(); MAX_TEXTS + 1];
-    assert!(matches!(tower.encode(&many), Err(TextError::InvalidInput(_))));
+    assert!(matches!(
+        tower.encode(&many),
+        Err(TextError::InvalidInput(_))
+    ));
     // A long text is truncated to max_length, keeping the end-of-sequence token.
     let ids = tower.token_ids(&"chair ".repeat(200)).unwrap();
     assert_eq!(ids.len(), 64);
@@ -110,7 +139,8 @@ fn copy_dir(from: &Path, to: &Path) {
 
 fn edit_spec(dir: &Path, edit: impl FnOnce(&mut serde_json::Value)) {
     let path = dir.join(SPEC_FILE);
-    let mut spec: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(&path).unwrap()).unwrap();
+    let mut spec: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(&path).unwrap()).unwrap();
     edit(&mut spec);
     std::fs::write(&path, serde_json::to_string(&spec).unwrap()).unwrap();
 }
@@ -121,14 +151,22 @@ fn templates_average_normalised_prompts() {
     let plain = load(&dir).unwrap();
     let tmp = tempfile::tempdir().unwrap();
     copy_dir(&dir, tmp.path());
-    edit_spec(tmp.path(), |s| s["templates"] = serde_json::json!(["a photo of a {}", "the {}"]));
+    edit_spec(tmp.path(), |s| {
+        s["templates"] = serde_json::json!(["a photo of a {}", "the {}"])
+    });
     let templated = load(tmp.path()).unwrap();
     let got = templated.encode(&["mug".into()]).unwrap();
-    let parts = plain.encode(&["a photo of a mug".into(), "the mug".into()]).unwrap();
+    let parts = plain
+        .encode(&["a photo of a mug".into(), "the mug".into()])
+        .unwrap();
     let dim = plain.embedding_dim();
     let mean: Vec<f32> = (0..dim).map(|d| parts[d] + parts[dim + d]).collect();
     let want = unit(&mean);
-    let diff = want.iter().zip(&got).map(|(a, b)| (a - b).abs()).fold(0f32, f32::max);
+    let diff = want
+        .iter()
+        .zip(&got)
+        .map(|(a, b)| (a - b).abs())
+        .fold(0f32, f32::max);
     assert!(diff < 1e-5, "templated embedding differs by {diff}");
 }
 
@@ -147,7 +185,10 @@ fn model_problems_are_errors_that_name_the_fix() {
     copy_dir(&dir, &wrong_output);
     edit_spec(&wrong_output, |s| s["output"] = "text_embeds".into());
     let err = load(&wrong_output).unwrap_err().to_string();
-    assert!(err.contains("no output \"text_embeds\"") && err.contains("pooler_output"), "{err}");
+    assert!(
+        err.contains("no output \"text_embeds\"") && err.contains("pooler_output"),
+        "{err}"
+    );
 
     let unknown_key = tmp.path().join("unknown-key");
     copy_dir(&dir, &unknown_key);
@@ -174,8 +215,14 @@ fn model_problems_are_errors_that_name_the_fix() {
 fn canonicalisation_follows_the_spec() {
     let (dir, _) = tiny_tower();
     let mut spec = TowerSpec::read(&dir).unwrap();
-    assert_eq!(canonicalize(&spec, "  A Red-Car, please!  "), "a redcar please");
+    assert_eq!(
+        canonicalize(&spec, "  A Red-Car, please!  "),
+        "a redcar please"
+    );
     spec.lowercase = false;
     spec.strip_punctuation = false;
-    assert_eq!(canonicalize(&spec, "  A Red-Car,\tplease! "), "A Red-Car, please!");
+    assert_eq!(
+        canonicalize(&spec, "  A Red-Car,\tplease! "),
+        "A Red-Car, please!"
+    );
 }
