@@ -14,6 +14,8 @@ mod frames;
 
 use std::collections::HashMap;
 use std::path::Path;
+use std::sync::Arc;
+use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::Instant;
 
 use glam::DVec3;
@@ -43,6 +45,11 @@ pub struct FusionOptions {
     pub embedding_space: Option<String>,
     /// Replace an existing volume of the same id.
     pub replace: bool,
+    /// Set from another thread to stop: fusion checks it between frames and batches,
+    /// returns [`FusionError::Cancelled`] and publishes nothing.
+    pub cancel: Option<Arc<AtomicBool>>,
+    /// Recorded in the manifest's provenance (e.g. the job that made the volume).
+    pub provenance: serde_json::Value,
 }
 
 impl Default for FusionOptions {
@@ -55,6 +62,8 @@ impl Default for FusionOptions {
             frame_cache_bytes: 2 << 30,
             embedding_space: None,
             replace: false,
+            cancel: None,
+            provenance: serde_json::Value::Null,
         }
     }
 }
@@ -67,6 +76,8 @@ pub enum FusionError {
     Volume(#[from] VolumeError),
     #[error("{0}")]
     Invalid(String),
+    #[error("fusion was cancelled")]
+    Cancelled,
 }
 
 /// Where fusion is, for progress displays.
@@ -75,6 +86,8 @@ pub struct Progress {
     pub stage: &'static str,
     pub done: u64,
     pub total: u64,
+    /// Voxels allocated so far (0 until the allocation pass ends).
+    pub voxels: u64,
 }
 
 #[derive(Clone, Debug, Serialize)]
@@ -102,13 +115,14 @@ pub fn fuse(
 ) -> Result<FusionReport, FusionError> {
     let started = Instant::now();
     crate::volume::validate_scene_id(scene_id)?;
+    let cancelled = || options.cancel.as_ref().is_some_and(|c| c.load(Ordering::Relaxed));
     let frame_count = scene.frames.len();
     let mut store = FrameStore::new(scene, options.frame_cache_bytes);
 
     // Pass 1: bounds of the back-projected depth, the pixel footprint, and D.
     let (mut lo, mut hi) = (DVec3::splat(f64::INFINITY), DVec3::splat(f64::NEG_INFINITY));
     let mut footprints = Vec::with_capacity(frame_count);
-    for_each_frame_depth(&mut store, "reading frames", progress, |frame, depth| {
+    for_each_frame_depth(&mut store, "reading frames", progress, &cancelled, |frame, depth| {
         let mut depths: Vec<f32> = Vec::new();
         for_each_depth_point(frame, depth, |p, z| {
             lo = lo.min(p);
@@ -158,7 +172,7 @@ pub fn fuse(
 
     // Pass 2: allocate the voxels every depth sample falls in, counting samples.
     let mut hits: HashMap<u64, u32> = HashMap::new();
-    for_each_frame_depth(&mut store, "allocating voxels", progress, |frame, depth| {
+    for_each_frame_depth(&mut store, "allocating voxels", progress, &cancelled, |frame, depth| {
         for_each_depth_point(frame, depth, |p, _| {
             if let Some(key) = root.locate(p, level) {
                 *hits.entry(key.encode()).or_default() += 1;
@@ -187,6 +201,7 @@ pub fn fuse(
             "beta": beta,
             "depth_weight": options.depth_weight,
             "confidence": "off (w_conf = 1)",
+            "job": options.provenance,
         }),
     };
     let mut writer = VolumeWriter::create(scenes_root, spec, options.replace)?;
@@ -195,6 +210,9 @@ pub fn fuse(
     let mut unobserved = 0u64;
     let mut written = 0u64;
     for (b, batch_keys) in keys.chunks(batch).enumerate() {
+        if cancelled() {
+            return Err(FusionError::Cancelled); // the writer's drop removes the staging dir
+        }
         let fused = fuse_batch(
             &mut store,
             scene,
@@ -208,6 +226,7 @@ pub fn fuse(
                     stage: "fusing",
                     done: (b * frame_count + k) as u64,
                     total: (batches * frame_count) as u64,
+                    voxels: keys.len() as u64,
                 })
             },
         )?;
@@ -245,6 +264,7 @@ pub fn fuse(
         stage: "publishing",
         done: 1,
         total: 1,
+        voxels: written,
     });
     let manifest = writer.finish()?;
     Ok(FusionReport {
@@ -403,15 +423,20 @@ fn for_each_frame_depth(
     store: &mut FrameStore,
     stage: &'static str,
     progress: &(dyn Fn(Progress) + Sync),
+    cancelled: &dyn Fn() -> bool,
     mut visit: impl FnMut(&crate::scene_io::Frame, &crate::scene_io::DepthMap),
 ) -> Result<(), FusionError> {
     let frames = &store.scene().frames;
     let total = frames.len() as u64;
     for (k, frame) in frames.iter().enumerate() {
+        if cancelled() {
+            return Err(FusionError::Cancelled);
+        }
         progress(Progress {
             stage,
             done: k as u64,
             total,
+            voxels: 0,
         });
         let data = store.get(k)?;
         visit(frame, &data.depth);

@@ -1,0 +1,433 @@
+//! Fusion jobs: a durable queue (SQLite under `DATA_DIR/jobs.db`) and background workers
+//! that run `fusion::fuse` and publish volumes the catalog then serves.
+//!
+//! Guarantees: a submitted job is on disk before `submit` returns; a job that was running
+//! when the process died is re-run on the next start (or, when its volume had already
+//! been published, marked succeeded after checking that volume); a job is reported
+//! succeeded only after its volume is published; a cancelled or failed job leaves no
+//! volume (fusion writes into a staging directory that is removed unless published).
+//!
+//! Depends on `scene_io` and `fusion`. Knows nothing of gRPC.
+
+mod store;
+
+use std::path::{Path, PathBuf};
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::{Arc, Condvar, Mutex};
+use std::time::{Duration, Instant};
+
+use dashmap::DashMap;
+use serde::{Deserialize, Serialize};
+use tokio::sync::broadcast;
+
+use crate::fusion::{self, FusionError, FusionOptions};
+use crate::scene_io;
+use crate::volume::{self, Manifest};
+pub use store::JobStore;
+
+/// File name of the job database inside the data directory.
+pub const DB_FILE: &str = "jobs.db";
+/// Most jobs one list call returns.
+pub const MAX_LIST: usize = 10_000;
+
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum JobState {
+    Queued,
+    Running,
+    Succeeded,
+    Failed,
+    Cancelled,
+}
+
+impl JobState {
+    pub fn name(self) -> &'static str {
+        match self {
+            JobState::Queued => "queued",
+            JobState::Running => "running",
+            JobState::Succeeded => "succeeded",
+            JobState::Failed => "failed",
+            JobState::Cancelled => "cancelled",
+        }
+    }
+
+    pub fn parse(name: &str) -> Option<JobState> {
+        [JobState::Queued, JobState::Running, JobState::Succeeded, JobState::Failed, JobState::Cancelled]
+            .into_iter()
+            .find(|s| s.name() == name)
+    }
+
+    pub fn is_final(self) -> bool {
+        matches!(self, JobState::Succeeded | JobState::Failed | JobState::Cancelled)
+    }
+}
+
+/// Fusion options a job carries; `None` = the fusion default.
+#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
+pub struct JobOptions {
+    pub voxel_size: Option<f64>,
+    pub beta: Option<f64>,
+    pub embedding_space: Option<String>,
+    pub replace: bool,
+    pub batch_voxels: Option<usize>,
+}
+
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct JobSpec {
+    pub scene_id: String,
+    /// Scene directory, canonical (absolute, no symlinks) once submitted.
+    pub source: PathBuf,
+    pub options: JobOptions,
+}
+
+/// A job as stored, plus what the worker knows about it.
+#[derive(Clone, Debug, PartialEq)]
+pub struct JobRecord {
+    pub id: String,
+    pub spec: JobSpec,
+    pub state: JobState,
+    pub stage: String,
+    pub fraction: f64,
+    pub voxels: u64,
+    pub message: String,
+    /// The fusion report of a succeeded job.
+    pub result: Option<serde_json::Value>,
+    pub attempts: u32,
+    pub cancel_requested: bool,
+    pub created_at: f64,
+    pub started_at: Option<f64>,
+    pub finished_at: Option<f64>,
+}
+
+impl JobRecord {
+    /// Seconds left, extrapolated from the time and fraction so far; `None` when unknown.
+    pub fn eta_seconds(&self) -> Option<f64> {
+        if self.state != JobState::Running || self.fraction <= 0.01 {
+            return None;
+        }
+        let elapsed = now() - self.started_at?;
+        Some((elapsed / self.fraction * (1.0 - self.fraction)).max(0.0))
+    }
+}
+
+#[derive(Debug, thiserror::Error)]
+pub enum JobError {
+    /// The submission cannot run as given; nothing was queued.
+    #[error("{0}")]
+    InvalidArgument(String),
+    #[error("no job {0:?}")]
+    NotFound(String),
+    #[error("job store: {0}")]
+    Store(String),
+}
+
+/// Unix time in seconds.
+pub fn now() -> f64 {
+    std::time::SystemTime::now()
+        .duration_since(std::time::UNIX_EPOCH)
+        .map_or(0.0, |d| d.as_secs_f64())
+}
+
+pub struct JobsConfig {
+    /// Directories submissions may read scenes from (canonicalised on start).
+    pub allowed_roots: Vec<PathBuf>,
+    /// Jobs running at once.
+    pub concurrency: usize,
+}
+
+/// The queue and its workers.
+pub struct Jobs {
+    store: JobStore,
+    scenes_root: PathBuf,
+    allowed_roots: Vec<PathBuf>,
+    events: broadcast::Sender<JobRecord>,
+    cancels: DashMap<String, Arc<AtomicBool>>,
+    wake: (Mutex<()>, Condvar),
+    on_published: Box<dyn Fn(&str) + Send + Sync>,
+}
+
+/// Share of the job each fusion stage covers, for one overall fraction.
+fn stage_span(stage: &str) -> (f64, f64) {
+    match stage {
+        "reading frames" => (0.0, 0.1),
+        "allocating voxels" => (0.1, 0.2),
+        "fusing" => (0.2, 0.97),
+        "publishing" => (0.97, 1.0),
+        _ => (0.0, 1.0),
+    }
+}
+
+impl Jobs {
+    /// Opens the queue under `data_dir`, requeues jobs a dead process left running,
+    /// removes staging directories such a process left behind, and starts the workers.
+    /// `on_published(scene_id)` runs after each published volume (e.g. a catalog refresh).
+    pub fn start(
+        data_dir: &Path,
+        config: JobsConfig,
+        on_published: impl Fn(&str) + Send + Sync + 'static,
+    ) -> Result<Arc<Jobs>, JobError> {
+        let store = JobStore::open(&data_dir.join(DB_FILE))?;
+        let requeued = store.recover()?;
+        if !requeued.is_empty() {
+            tracing::warn!(jobs = ?requeued, "re-running jobs interrupted by a restart");
+        }
+        let scenes_root = data_dir.join("scenes");
+        std::fs::create_dir_all(&scenes_root)
+            .map_err(|e| JobError::Store(format!("cannot create {}: {e}", scenes_root.display())))?;
+        remove_stale_staging(&scenes_root);
+        let allowed_roots = config
+            .allowed_roots
+            .iter()
+            .filter_map(|r| match r.canonicalize() {
+                Ok(c) => Some(c),
+                Err(e) => {
+                    tracing::warn!(root = %r.display(), error = %e, "allowed root is not usable; ignoring it");
+                    None
+                }
+            })
+            .collect();
+        let jobs = Arc::new(Jobs {
+            store,
+            scenes_root,
+            allowed_roots,
+            events: broadcast::channel(1024).0,
+            cancels: DashMap::new(),
+            wake: (Mutex::new(()), Condvar::new()),
+            on_published: Box::new(on_published),
+        });
+        for worker in 0..config.concurrency.max(1) {
+            let jobs = jobs.clone();
+            std::thread::Builder::new()
+                .name(format!("lesv-job-worker-{worker}"))
+                .spawn(move || jobs.work())
+                .map_err(|e| JobError::Store(format!("cannot start a worker: {e}")))?;
+        }
+        Ok(jobs)
+    }
+
+    pub fn allowed_roots(&self) -> &[PathBuf] {
+        &self.allowed_roots
+    }
+
+    /// Checks and queues a job. Refused (nothing queued) when the scene id is not valid,
+    /// the source is missing, outside the allowed roots or not a readable scene, or the
+    /// volume exists and `replace` is off.
+    pub fn submit(&self, mut spec: JobSpec) -> Result<JobRecord, JobError> {
+        let invalid = JobError::InvalidArgument;
+        volume::validate_scene_id(&spec.scene_id).map_err(|e| invalid(e.to_string()))?;
+        let source = spec
+            .source
+            .canonicalize()
+            .map_err(|e| invalid(format!("source {}: {e}", spec.source.display())))?;
+        if !self.allowed_roots.iter().any(|root| source.starts_with(root)) {
+            return Err(invalid(format!(
+                "source {} is outside the directories this server may read ({}); start it with --allow-root DIR",
+                source.display(),
+                if self.allowed_roots.is_empty() {
+                    "none".to_string()
+                } else {
+                    self.allowed_roots.iter().map(|r| r.display().to_string()).collect::<Vec<_>>().join(", ")
+                }
+            )));
+        }
+        scene_io::read_scene(&source).map_err(|e| invalid(format!("not a usable scene: {e}")))?;
+        if !spec.options.replace && self.scenes_root.join(&spec.scene_id).exists() {
+            return Err(invalid(format!(
+                "scene {:?} already exists; set replace to overwrite it",
+                spec.scene_id
+            )));
+        }
+        if let Some(v) = spec.options.voxel_size.filter(|v| !(v.is_finite() && *v > 0.0)) {
+            return Err(invalid(format!("voxel_size {v} must be a positive number of metres")));
+        }
+        if let Some(b) = spec.options.beta.filter(|b| !(b.is_finite() && *b > 0.0)) {
+            return Err(invalid(format!("beta {b} must be a positive number of metres")));
+        }
+        if spec.options.batch_voxels == Some(0) {
+            return Err(invalid("batch_voxels must be at least 1".into()));
+        }
+        spec.source = source;
+        let id = new_job_id();
+        let job = self.store.insert(&id, &spec)?;
+        tracing::info!(job = %id, scene = %spec.scene_id, source = %spec.source.display(), "job queued");
+        let _ = self.events.send(job.clone());
+        self.wake.1.notify_one();
+        Ok(job)
+    }
+
+    pub fn get(&self, id: &str) -> Result<JobRecord, JobError> {
+        self.store.get(id)?.ok_or_else(|| JobError::NotFound(id.into()))
+    }
+
+    pub fn list(&self, state: Option<JobState>, limit: usize) -> Result<Vec<JobRecord>, JobError> {
+        self.store.list(state, limit.clamp(1, MAX_LIST))
+    }
+
+    /// Cancels a queued job at once and a running one at its next frame or batch.
+    pub fn cancel(&self, id: &str) -> Result<JobRecord, JobError> {
+        let job = self.store.request_cancel(id)?.ok_or_else(|| JobError::NotFound(id.into()))?;
+        if let Some(flag) = self.cancels.get(id) {
+            flag.store(true, Ordering::Relaxed);
+        }
+        if job.state == JobState::Cancelled {
+            let _ = self.events.send(job.clone());
+        }
+        Ok(job)
+    }
+
+    /// The job now and a receiver of every later snapshot (of all jobs: filter by id).
+    pub fn subscribe(&self, id: &str) -> Result<(JobRecord, broadcast::Receiver<JobRecord>), JobError> {
+        let receiver = self.events.subscribe();
+        Ok((self.get(id)?, receiver))
+    }
+
+    fn work(self: Arc<Self>) {
+        loop {
+            match self.store.claim_next() {
+                Ok(Some(job)) => self.run(job),
+                Ok(None) => {
+                    let guard = self.wake.0.lock().unwrap_or_else(|p| p.into_inner());
+                    let _ = self.wake.1.wait_timeout(guard, Duration::from_secs(1));
+                }
+                Err(e) => {
+                    tracing::error!(error = %e, "cannot read the job queue");
+                    std::thread::sleep(Duration::from_secs(1));
+                }
+            }
+        }
+    }
+
+    fn publish_event(&self, id: &str) {
+        if let Ok(Some(job)) = self.store.get(id) {
+            let _ = self.events.send(job);
+        }
+    }
+
+    fn run(&self, job: JobRecord) {
+        let id = job.id.clone();
+        tracing::info!(job = %id, scene = %job.spec.scene_id, attempt = job.attempts, "job started");
+        let cancel = Arc::new(AtomicBool::new(job.cancel_requested));
+        self.cancels.insert(id.clone(), cancel.clone());
+        self.publish_event(&id);
+        let outcome = match self.already_published(&job) {
+            Some(report) => Ok(report),
+            None => std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| self.fuse(&job, cancel))).unwrap_or_else(
+                |panic| {
+                    let what = panic
+                        .downcast_ref::<String>()
+                        .cloned()
+                        .or_else(|| panic.downcast_ref::<&str>().map(|s| s.to_string()))
+                        .unwrap_or_default();
+                    Err(FusionError::Invalid(format!("internal error (a bug; please report it): {what}")))
+                },
+            ),
+        };
+        self.cancels.remove(&id);
+        let finished = match outcome {
+            Ok(report) => {
+                (self.on_published)(&job.spec.scene_id);
+                self.store.finish(&id, JobState::Succeeded, "", Some(&report))
+            }
+            Err(FusionError::Cancelled) => self.store.finish(&id, JobState::Cancelled, "cancelled while running", None),
+            Err(e) => self.store.finish(&id, JobState::Failed, &e.to_string(), None),
+        };
+        if let Err(e) = finished {
+            tracing::error!(job = %id, error = %e, "cannot record the job's end");
+        }
+        if let Ok(Some(done)) = self.store.get(&id) {
+            tracing::info!(job = %id, state = done.state.name(), message = %done.message, "job finished");
+            let _ = self.events.send(done);
+        }
+    }
+
+    /// A job re-run after a crash whose volume had been published before the crash: the
+    /// manifest names the job. Checked (every column's checksum) before it counts.
+    fn already_published(&self, job: &JobRecord) -> Option<serde_json::Value> {
+        if job.attempts <= 1 {
+            return None;
+        }
+        let dir = self.scenes_root.join(&job.spec.scene_id);
+        let manifest = Manifest::read(&dir).ok()?;
+        if manifest.provenance["job"]["job_id"] != job.id.as_str() {
+            return None;
+        }
+        let volume = volume::Volume::open(&dir).ok()?;
+        tracing::info!(job = %job.id, "volume was published before the restart; verified it");
+        Some(serde_json::json!({
+            "scene_id": job.spec.scene_id, "voxel_count": volume.voxel_count(), "shard_count": volume.shards().len(),
+            "feature_dim": volume.feature_dim(), "volume_dir": dir.display().to_string(),
+            "frames": manifest.provenance["frames"], "voxel_size": manifest.provenance["voxel_size"],
+            "beta": manifest.provenance["beta"], "seconds": 0.0,
+        }))
+    }
+
+    fn fuse(&self, job: &JobRecord, cancel: Arc<AtomicBool>) -> Result<serde_json::Value, FusionError> {
+        let scene = scene_io::read_scene(&job.spec.source)?;
+        let o = &job.spec.options;
+        let defaults = FusionOptions::default();
+        let options = FusionOptions {
+            voxel_size: o.voxel_size,
+            beta: o.beta,
+            embedding_space: o.embedding_space.clone(),
+            replace: o.replace || job.attempts > 1,
+            batch_voxels: o.batch_voxels.unwrap_or(defaults.batch_voxels),
+            cancel: Some(cancel),
+            provenance: serde_json::json!({ "job_id": job.id, "attempt": job.attempts }),
+            ..defaults
+        };
+        // Progress goes to watchers at most every 100 ms and to the database every 500 ms.
+        let last = Mutex::new((Instant::now() - Duration::from_secs(1), Instant::now() - Duration::from_secs(1), String::new()));
+        let progress = |p: fusion::Progress| {
+            let (start, end) = stage_span(p.stage);
+            let fraction = start + (end - start) * (p.done as f64 / p.total.max(1) as f64);
+            let mut last = last.lock().unwrap_or_else(|e| e.into_inner());
+            let stage_changed = last.2 != p.stage;
+            if stage_changed || last.0.elapsed() >= Duration::from_millis(100) {
+                last.0 = Instant::now();
+                let mut snapshot = job.clone();
+                snapshot.state = JobState::Running;
+                (snapshot.stage, snapshot.fraction, snapshot.voxels) = (p.stage.into(), fraction, p.voxels);
+                if stage_changed || last.1.elapsed() >= Duration::from_millis(500) {
+                    last.1 = Instant::now();
+                    last.2 = p.stage.into();
+                    let _ = self.store.progress(&job.id, p.stage, fraction, p.voxels);
+                }
+                let _ = self.events.send(snapshot);
+            }
+        };
+        let report = fusion::fuse(&scene, &self.scenes_root, &job.spec.scene_id, &options, &progress)?;
+        let mut value = serde_json::to_value(&report).expect("serialisable");
+        value["volume_dir"] = self.scenes_root.join(&job.spec.scene_id).display().to_string().into();
+        Ok(value)
+    }
+}
+
+/// `job-<unix ms>-<random>`: sortable by submission and unique without coordination.
+fn new_job_id() -> String {
+    use rand::Rng;
+    let millis = (now() * 1000.0) as u64;
+    format!("job-{millis:x}-{:06x}", rand::rng().random_range(0..0x100_0000u32))
+}
+
+/// Staging directories of writers that never finished: their process (the pid in the
+/// name, `.staging-<scene>-<pid>-<nonce>`) is gone. A live `lesv fuse` keeps its own.
+fn remove_stale_staging(scenes_root: &Path) {
+    let Ok(entries) = std::fs::read_dir(scenes_root) else {
+        return;
+    };
+    for entry in entries.flatten() {
+        let name = entry.file_name().to_string_lossy().into_owned();
+        let Some(rest) = name.strip_prefix(".staging-") else {
+            continue;
+        };
+        let pid = rest.rsplit('-').nth(1).and_then(|p| p.parse::<u32>().ok());
+        let alive = pid.is_some_and(|p| p == std::process::id() || Path::new(&format!("/proc/{p}")).exists());
+        if !alive {
+            tracing::info!(dir = %entry.path().display(), "removing an unfinished staging directory");
+            let _ = std::fs::remove_dir_all(entry.path());
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests;

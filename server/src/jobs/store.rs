@@ -1,0 +1,213 @@
+//! The durable job table: SQLite in WAL mode with `synchronous = FULL`, so a job that was
+//! acknowledged survives a crash or power loss. One connection behind a mutex: the queue
+//! sees a handful of writes per second, far below what SQLite serialises comfortably.
+
+use std::path::Path;
+use std::sync::Mutex;
+
+use rusqlite::{Connection, OptionalExtension, Row, params};
+
+use super::{JobError, JobRecord, JobSpec, JobState, now};
+
+pub struct JobStore {
+    db: Mutex<Connection>,
+}
+
+const SCHEMA: &str = "
+CREATE TABLE IF NOT EXISTS jobs (
+    seq          INTEGER PRIMARY KEY AUTOINCREMENT,
+    id           TEXT NOT NULL UNIQUE,
+    scene_id     TEXT NOT NULL,
+    source       TEXT NOT NULL,
+    options      TEXT NOT NULL,
+    state        TEXT NOT NULL,
+    stage        TEXT NOT NULL DEFAULT '',
+    fraction     REAL NOT NULL DEFAULT 0,
+    voxels       INTEGER NOT NULL DEFAULT 0,
+    message      TEXT NOT NULL DEFAULT '',
+    result       TEXT,
+    attempts     INTEGER NOT NULL DEFAULT 0,
+    cancel       INTEGER NOT NULL DEFAULT 0,
+    created_at   REAL NOT NULL,
+    started_at   REAL,
+    finished_at  REAL
+);
+CREATE INDEX IF NOT EXISTS jobs_state ON jobs(state, seq);
+";
+
+const COLUMNS: &str = "id, scene_id, source, options, state, stage, fraction, voxels, message, result, \
+                       attempts, cancel, created_at, started_at, finished_at";
+
+fn db_error(e: rusqlite::Error) -> JobError {
+    JobError::Store(e.to_string())
+}
+
+fn record(row: &Row<'_>) -> rusqlite::Result<JobRecord> {
+    let options: String = row.get(3)?;
+    let state: String = row.get(4)?;
+    let result: Option<String> = row.get(9)?;
+    Ok(JobRecord {
+        id: row.get(0)?,
+        spec: JobSpec {
+            scene_id: row.get(1)?,
+            source: row.get::<_, String>(2)?.into(),
+            options: serde_json::from_str(&options).unwrap_or_default(),
+        },
+        state: JobState::parse(&state).unwrap_or(JobState::Failed),
+        stage: row.get(5)?,
+        fraction: row.get(6)?,
+        voxels: row.get::<_, i64>(7)? as u64,
+        message: row.get(8)?,
+        result: result.and_then(|r| serde_json::from_str(&r).ok()),
+        attempts: row.get::<_, i64>(10)? as u32,
+        cancel_requested: row.get::<_, i64>(11)? != 0,
+        created_at: row.get(12)?,
+        started_at: row.get(13)?,
+        finished_at: row.get(14)?,
+    })
+}
+
+impl JobStore {
+    /// Opens (creating if needed) the job database at `path`.
+    pub fn open(path: &Path) -> Result<JobStore, JobError> {
+        if let Some(parent) = path.parent() {
+            std::fs::create_dir_all(parent)
+                .map_err(|e| JobError::Store(format!("cannot create {}: {e}", parent.display())))?;
+        }
+        let db = Connection::open(path).map_err(|e| JobError::Store(format!("{}: {e}", path.display())))?;
+        db.busy_timeout(std::time::Duration::from_secs(5)).map_err(db_error)?;
+        db.pragma_update(None, "journal_mode", "WAL").map_err(db_error)?;
+        db.pragma_update(None, "synchronous", "FULL").map_err(db_error)?;
+        db.execute_batch(SCHEMA).map_err(db_error)?;
+        Ok(JobStore { db: Mutex::new(db) })
+    }
+
+    fn db(&self) -> std::sync::MutexGuard<'_, Connection> {
+        self.db.lock().unwrap_or_else(|p| p.into_inner())
+    }
+
+    pub fn insert(&self, id: &str, spec: &JobSpec) -> Result<JobRecord, JobError> {
+        let options = serde_json::to_string(&spec.options).expect("serialisable");
+        self.db()
+            .execute(
+                "INSERT INTO jobs (id, scene_id, source, options, state, created_at) VALUES (?1, ?2, ?3, ?4, ?5, ?6)",
+                params![id, spec.scene_id, spec.source.display().to_string(), options, JobState::Queued.name(), now()],
+            )
+            .map_err(db_error)?;
+        self.get(id)?.ok_or_else(|| JobError::Store("inserted job vanished".into()))
+    }
+
+    pub fn get(&self, id: &str) -> Result<Option<JobRecord>, JobError> {
+        self.db()
+            .query_row(&format!("SELECT {COLUMNS} FROM jobs WHERE id = ?1"), [id], record)
+            .optional()
+            .map_err(db_error)
+    }
+
+    /// Newest first.
+    pub fn list(&self, state: Option<JobState>, limit: usize) -> Result<Vec<JobRecord>, JobError> {
+        let db = self.db();
+        let sql = format!("SELECT {COLUMNS} FROM jobs WHERE (?1 IS NULL OR state = ?1) ORDER BY seq DESC LIMIT ?2");
+        let mut statement = db.prepare(&sql).map_err(db_error)?;
+        let rows = statement
+            .query_map(params![state.map(JobState::name), limit as i64], record)
+            .map_err(db_error)?;
+        rows.collect::<rusqlite::Result<_>>().map_err(db_error)
+    }
+
+    /// Moves the oldest queued job to running (one transaction, so two workers never
+    /// take the same job) and returns it.
+    pub fn claim_next(&self) -> Result<Option<JobRecord>, JobError> {
+        let mut db = self.db();
+        let tx = db.transaction().map_err(db_error)?;
+        let id: Option<String> = tx
+            .query_row("SELECT id FROM jobs WHERE state = 'queued' ORDER BY seq LIMIT 1", [], |r| r.get(0))
+            .optional()
+            .map_err(db_error)?;
+        let Some(id) = id else {
+            return Ok(None);
+        };
+        tx.execute(
+            "UPDATE jobs SET state = 'running', attempts = attempts + 1, started_at = ?2, stage = 'starting', \
+             fraction = 0, voxels = 0, message = '' WHERE id = ?1",
+            params![id, now()],
+        )
+        .map_err(db_error)?;
+        let job = tx.query_row(&format!("SELECT {COLUMNS} FROM jobs WHERE id = ?1"), [&id], record).map_err(db_error)?;
+        tx.commit().map_err(db_error)?;
+        Ok(Some(job))
+    }
+
+    pub fn progress(&self, id: &str, stage: &str, fraction: f64, voxels: u64) -> Result<(), JobError> {
+        self.db()
+            .execute(
+                "UPDATE jobs SET stage = ?2, fraction = ?3, voxels = ?4 WHERE id = ?1 AND state = 'running'",
+                params![id, stage, fraction, voxels as i64],
+            )
+            .map_err(db_error)?;
+        Ok(())
+    }
+
+    /// Records a final state. `result` is the fusion report (JSON) of a succeeded job.
+    pub fn finish(
+        &self,
+        id: &str,
+        state: JobState,
+        message: &str,
+        result: Option<&serde_json::Value>,
+    ) -> Result<(), JobError> {
+        let result = result.map(|r| r.to_string());
+        let fraction_sql = if state == JobState::Succeeded { ", fraction = 1" } else { "" };
+        self.db()
+            .execute(
+                &format!(
+                    "UPDATE jobs SET state = ?2, message = ?3, result = ?4, finished_at = ?5, stage = ''{fraction_sql} \
+                     WHERE id = ?1"
+                ),
+                params![id, state.name(), message, result, now()],
+            )
+            .map_err(db_error)?;
+        Ok(())
+    }
+
+    /// Marks a job for cancellation; a queued one is cancelled at once. Returns the job
+    /// as it is afterwards.
+    pub fn request_cancel(&self, id: &str) -> Result<Option<JobRecord>, JobError> {
+        {
+            let db = self.db();
+            db.execute(
+                "UPDATE jobs SET state = 'cancelled', finished_at = ?2, message = 'cancelled before it started' \
+                 WHERE id = ?1 AND state = 'queued'",
+                params![id, now()],
+            )
+            .map_err(db_error)?;
+            db.execute("UPDATE jobs SET cancel = 1 WHERE id = ?1 AND state = 'running'", [id]).map_err(db_error)?;
+        }
+        self.get(id)
+    }
+
+    /// At start: jobs left `running` by a process that died go back to the queue (or to
+    /// cancelled, when a cancel was asked). Returns the requeued ids.
+    pub fn recover(&self) -> Result<Vec<String>, JobError> {
+        let db = self.db();
+        db.execute(
+            "UPDATE jobs SET state = 'cancelled', finished_at = ?1, message = 'cancelled (the server stopped while it ran)' \
+             WHERE state = 'running' AND cancel = 1",
+            [now()],
+        )
+        .map_err(db_error)?;
+        let mut statement = db.prepare("SELECT id FROM jobs WHERE state = 'running' ORDER BY seq").map_err(db_error)?;
+        let ids: Vec<String> = statement
+            .query_map([], |r| r.get(0))
+            .map_err(db_error)?
+            .collect::<rusqlite::Result<_>>()
+            .map_err(db_error)?;
+        db.execute(
+            "UPDATE jobs SET state = 'queued', stage = '', message = 'interrupted by a server restart; re-running' \
+             WHERE state = 'running'",
+            [],
+        )
+        .map_err(db_error)?;
+        Ok(ids)
+    }
+}
