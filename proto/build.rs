@@ -9,6 +9,8 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
         .into_iter()
         .filter(|p| p.extension().is_some_and(|ext| ext == "proto"))
         .collect();
+    // The directory too, so that a new .proto file triggers a rebuild.
+    println!("cargo:rerun-if-changed=lesv/v1");
     for proto in &protos {
         println!("cargo:rerun-if-changed={}", proto.display());
     }

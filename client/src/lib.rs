@@ -18,10 +18,11 @@
 //! ```
 
 use lesv_proto::v1 as pb;
+use pb::reconstruction_client::ReconstructionClient;
 use pb::scene_query_client::SceneQueryClient;
 use tonic::transport::Channel;
 
-pub use lesv_proto::v1::SceneInfo;
+pub use lesv_proto::v1::{FusionOptions, Job, JobEvent, JobState, SceneInfo};
 
 /// Points per request chunk by default: 64 Ki points = 768 KiB of xyz.
 pub const DEFAULT_CHUNK_POINTS: usize = 65_536;
@@ -267,6 +268,7 @@ pub struct Transferred {
 #[derive(Clone)]
 pub struct Client {
     inner: SceneQueryClient<Channel>,
+    jobs: ReconstructionClient<Channel>,
     timeout: Option<std::time::Duration>,
 }
 
@@ -291,11 +293,13 @@ impl Client {
             .connect()
             .await
             .map_err(|source| ClientError::Connect { url, source })?;
+        let jobs = ReconstructionClient::new(channel.clone());
         let inner = SceneQueryClient::new(channel)
             .max_decoding_message_size(MAX_MESSAGE_BYTES)
             .max_encoding_message_size(MAX_MESSAGE_BYTES);
         Ok(Client {
             inner,
+            jobs,
             timeout: None,
         })
     }
@@ -537,6 +541,51 @@ impl Client {
             )));
         }
         Ok(answer)
+    }
+
+    /// Queues a fusion job of the scene directory `source` (a path on the server).
+    pub async fn submit_fusion(
+        &mut self,
+        source: &str,
+        scene_id: &str,
+        options: FusionOptions,
+    ) -> Result<Job, ClientError> {
+        let request = self.request(pb::SubmitFusionRequest {
+            source: source.into(),
+            scene_id: scene_id.into(),
+            options: Some(options),
+        });
+        Ok(self.jobs.submit_fusion(request).await?.into_inner())
+    }
+
+    pub async fn get_job(&mut self, id: &str) -> Result<Job, ClientError> {
+        let request = self.request(pb::GetJobRequest { id: id.into() });
+        Ok(self.jobs.get_job(request).await?.into_inner())
+    }
+
+    /// Newest first; `state` `Unspecified` = every state, `limit` 0 = the server's default.
+    pub async fn list_jobs(
+        &mut self,
+        state: JobState,
+        limit: u32,
+    ) -> Result<Vec<Job>, ClientError> {
+        let request = self.request(pb::ListJobsRequest {
+            state: state as i32,
+            limit,
+        });
+        Ok(self.jobs.list_jobs(request).await?.into_inner().jobs)
+    }
+
+    pub async fn cancel_job(&mut self, id: &str) -> Result<Job, ClientError> {
+        let request = self.request(pb::CancelJobRequest { id: id.into() });
+        Ok(self.jobs.cancel_job(request).await?.into_inner())
+    }
+
+    /// The job now, then every change until it finishes.
+    pub async fn watch_job(&mut self, id: &str) -> Result<tonic::Streaming<JobEvent>, ClientError> {
+        // No deadline here: a watch lasts as long as the job.
+        let request = pb::WatchJobRequest { id: id.into() };
+        Ok(self.jobs.watch_job(request).await?.into_inner())
     }
 
     /// The generated tonic client, for calls this wrapper does not cover yet.

@@ -104,6 +104,7 @@ fn main() -> anyhow::Result<()> {
             addr: "127.0.0.1:0".parse().unwrap(),
             rescan: None,
             tower: server_tower,
+            jobs: None,
         };
         let _ = api::serve(server_catalog, options, std::future::pending(), |a| {
             addr_tx.send(a).unwrap()

@@ -1,18 +1,22 @@
 //! gRPC layer: translates `lesv.v1` requests into `catalog`/`query` calls and errors into
 //! status codes. Holds no logic of its own.
 
+mod reconstruction;
 mod scene_query;
 
 use std::net::SocketAddr;
 use std::sync::Arc;
 use std::time::Duration;
 
+use lesv_proto::v1::reconstruction_server::ReconstructionServer;
 use lesv_proto::v1::scene_query_server::SceneQueryServer;
 use tokio_stream::StreamExt;
 use tonic::transport::Server;
 
 use crate::catalog::Catalog;
+use crate::jobs::Jobs;
 use crate::text::TextTower;
+pub use reconstruction::ReconstructionService;
 pub use scene_query::SceneQueryService;
 
 /// Largest request or response message, bytes (a 1M-point chunk is 12 MB of xyz).
@@ -24,6 +28,8 @@ pub struct ServeOptions {
     pub rescan: Option<Duration>,
     /// The text tower for text queries; without one, only embedding queries work.
     pub tower: Option<Arc<TextTower>>,
+    /// The fusion job queue; without it the Reconstruction service is not offered.
+    pub jobs: Option<Arc<Jobs>>,
 }
 
 /// Serves until SIGINT/SIGTERM (or `shutdown` resolves), then drains in-flight calls.
@@ -37,6 +43,15 @@ pub async fn serve(
     health_reporter
         .set_serving::<SceneQueryServer<SceneQueryService>>()
         .await;
+    let reconstruction = options
+        .jobs
+        .clone()
+        .map(|jobs| ReconstructionServer::new(ReconstructionService::new(jobs)));
+    if reconstruction.is_some() {
+        health_reporter
+            .set_serving::<ReconstructionServer<ReconstructionService>>()
+            .await;
+    }
     let reflection_v1 = tonic_reflection::server::Builder::configure()
         .register_encoded_file_descriptor_set(lesv_proto::FILE_DESCRIPTOR_SET)
         .register_encoded_file_descriptor_set(tonic_health::pb::FILE_DESCRIPTOR_SET)
@@ -86,6 +101,7 @@ pub async fn serve(
         .add_service(reflection_v1)
         .add_service(reflection_v1alpha)
         .add_service(query)
+        .add_optional_service(reconstruction)
         .serve_with_incoming_shutdown(
             // Small replies must not wait for Nagle + delayed ACK (a 40 ms stall each).
             tokio_stream::wrappers::TcpListenerStream::new(listener).map(|stream| {

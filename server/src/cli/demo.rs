@@ -119,7 +119,7 @@ pub fn demo(args: DemoArgs) -> Result<()> {
     }
     println!("3/3  serving on {} (Ctrl-C stops)", args.addr);
     let (dir, addr, has_text) = (args.dir.clone(), args.addr, tower.is_some());
-    serve(&data, args.addr, 2, tower, move |_| {
+    serve(&data, args.addr, 2, tower, Default::default(), move |_| {
         let gt = dir.join("scene/gt");
         let lesv = "cargo run --release --";
         println!();

@@ -1,6 +1,7 @@
 //! Argument parsing and the verbs. Each verb is a short function over the library.
 
 mod demo;
+mod jobs;
 mod progress;
 mod query;
 
@@ -47,6 +48,8 @@ enum Command {
     Mask(query::MaskArgs),
     /// Encode texts with a server's (or a local) text tower.
     Encode(query::EncodeArgs),
+    /// Fusion jobs on a server: submit, get, list, watch, cancel.
+    Jobs(jobs::JobsArgs),
     /// List the scenes a server holds.
     Scenes(ServerArgs),
     /// Show one scene of a server.
@@ -116,6 +119,12 @@ struct ServeArgs {
     rescan_secs: u64,
     #[command(flatten)]
     model: TextModelArgs,
+    /// Directories fusion jobs may read scenes from (repeatable; default DATA_DIR/inbox).
+    #[arg(long = "allow-root", env = "LESV_ALLOW_ROOTS", value_delimiter = ',')]
+    allow_roots: Vec<PathBuf>,
+    /// Fusion jobs running at once.
+    #[arg(long, default_value_t = 1)]
+    max_running_jobs: usize,
 }
 
 #[derive(Args)]
@@ -165,6 +174,11 @@ struct DemoSceneArgs {
     seed: u64,
     #[arg(long, default_value_t = 32)]
     frames: usize,
+    /// Image size in pixels (the focal length scales with the width).
+    #[arg(long, default_value_t = 192)]
+    width: u32,
+    #[arg(long, default_value_t = 144)]
+    height: u32,
     /// Feature channels.
     #[arg(long, default_value_t = 64)]
     dim: usize,
@@ -212,13 +226,15 @@ pub fn print_json(value: &impl serde::Serialize) {
 
 fn run(command: Command) -> Result<()> {
     match command {
-        Command::Serve(args) => serve(
-            &args.data,
-            args.addr,
-            args.rescan_secs,
-            args.model.load()?,
-            |_| {},
-        ),
+        Command::Serve(args) => {
+            let tower = args.model.load()?;
+            let jobs = JobsSetup {
+                allow_roots: args.allow_roots,
+                max_running: args.max_running_jobs,
+            };
+            serve(&args.data, args.addr, args.rescan_secs, tower, jobs, |_| {})
+        }
+        Command::Jobs(args) => runtime()?.block_on(jobs::run(args)),
         Command::Fuse(args) => fuse(args),
         Command::Transfer(args) => runtime()?.block_on(query::transfer(args)),
         Command::Query(args) => runtime()?.block_on(query::query(args)),
@@ -255,6 +271,9 @@ fn run(command: Command) -> Result<()> {
             let options = SyntheticOptions {
                 seed: args.seed,
                 frames: args.frames,
+                width: args.width,
+                height: args.height,
+                focal: 150.0 * args.width as f64 / 192.0,
                 dim: args.dim,
                 write_features: !args.no_features,
                 ..Default::default()
@@ -356,11 +375,19 @@ fn scene_json(s: &lesv_client::SceneInfo) -> serde_json::Value {
     })
 }
 
+/// Where the server's fusion jobs may read from and how many run at once.
+#[derive(Default)]
+struct JobsSetup {
+    allow_roots: Vec<PathBuf>,
+    max_running: usize,
+}
+
 fn serve(
     data: &Path,
     addr: SocketAddr,
     rescan_secs: u64,
     tower: Option<Arc<TextTower>>,
+    jobs: JobsSetup,
     ready: impl FnOnce(SocketAddr),
 ) -> Result<()> {
     let catalog = Arc::new(Catalog::new(data));
@@ -368,10 +395,34 @@ fn serve(
         .refresh()
         .with_context(|| format!("cannot read {}", catalog.scenes_dir().display()))?;
     tracing::info!(scenes = loaded, data = %data.display(), "catalog ready");
+    let allowed_roots = if jobs.allow_roots.is_empty() {
+        let inbox = data.join("inbox");
+        std::fs::create_dir_all(&inbox)
+            .with_context(|| format!("cannot create {}", inbox.display()))?;
+        vec![inbox]
+    } else {
+        jobs.allow_roots
+    };
+    let published = catalog.clone();
+    let jobs = lesv_server::jobs::Jobs::start(
+        data,
+        lesv_server::jobs::JobsConfig {
+            allowed_roots,
+            concurrency: jobs.max_running.max(1),
+        },
+        move |scene| {
+            // Serve the new volume now rather than at the next rescan.
+            if let Err(e) = published.refresh() {
+                tracing::warn!(scene, error = %e, "refresh after publishing failed");
+            }
+        },
+    )?;
+    tracing::info!(roots = ?jobs.allowed_roots(), "fusion jobs accepted from");
     let options = ServeOptions {
         addr,
         rescan: (rescan_secs > 0).then(|| Duration::from_secs(rescan_secs)),
         tower,
+        jobs: Some(jobs),
     };
     runtime()?.block_on(api::serve(
         catalog,

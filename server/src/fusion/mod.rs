@@ -115,26 +115,37 @@ pub fn fuse(
 ) -> Result<FusionReport, FusionError> {
     let started = Instant::now();
     crate::volume::validate_scene_id(scene_id)?;
-    let cancelled = || options.cancel.as_ref().is_some_and(|c| c.load(Ordering::Relaxed));
+    let cancelled = || {
+        options
+            .cancel
+            .as_ref()
+            .is_some_and(|c| c.load(Ordering::Relaxed))
+    };
     let frame_count = scene.frames.len();
     let mut store = FrameStore::new(scene, options.frame_cache_bytes);
 
     // Pass 1: bounds of the back-projected depth, the pixel footprint, and D.
     let (mut lo, mut hi) = (DVec3::splat(f64::INFINITY), DVec3::splat(f64::NEG_INFINITY));
     let mut footprints = Vec::with_capacity(frame_count);
-    for_each_frame_depth(&mut store, "reading frames", progress, &cancelled, |frame, depth| {
-        let mut depths: Vec<f32> = Vec::new();
-        for_each_depth_point(frame, depth, |p, z| {
-            lo = lo.min(p);
-            hi = hi.max(p);
-            depths.push(z);
-        });
-        if !depths.is_empty() {
-            let mid = depths.len() / 2;
-            let median = *depths.select_nth_unstable_by(mid, f32::total_cmp).1 as f64;
-            footprints.push(median / frame.intrinsics.fx.max(frame.intrinsics.fy));
-        }
-    })?;
+    for_each_frame_depth(
+        &mut store,
+        "reading frames",
+        progress,
+        &cancelled,
+        |frame, depth| {
+            let mut depths: Vec<f32> = Vec::new();
+            for_each_depth_point(frame, depth, |p, z| {
+                lo = lo.min(p);
+                hi = hi.max(p);
+                depths.push(z);
+            });
+            if !depths.is_empty() {
+                let mid = depths.len() / 2;
+                let median = *depths.select_nth_unstable_by(mid, f32::total_cmp).1 as f64;
+                footprints.push(median / frame.intrinsics.fx.max(frame.intrinsics.fy));
+            }
+        },
+    )?;
     let dim = store
         .feature_dim()
         .ok_or_else(|| FusionError::Invalid("the scene has no frames".into()))?;
@@ -172,13 +183,19 @@ pub fn fuse(
 
     // Pass 2: allocate the voxels every depth sample falls in, counting samples.
     let mut hits: HashMap<u64, u32> = HashMap::new();
-    for_each_frame_depth(&mut store, "allocating voxels", progress, &cancelled, |frame, depth| {
-        for_each_depth_point(frame, depth, |p, _| {
-            if let Some(key) = root.locate(p, level) {
-                *hits.entry(key.encode()).or_default() += 1;
-            }
-        });
-    })?;
+    for_each_frame_depth(
+        &mut store,
+        "allocating voxels",
+        progress,
+        &cancelled,
+        |frame, depth| {
+            for_each_depth_point(frame, depth, |p, _| {
+                if let Some(key) = root.locate(p, level) {
+                    *hits.entry(key.encode()).or_default() += 1;
+                }
+            });
+        },
+    )?;
     let mut keys: Vec<u64> = hits.keys().copied().collect();
     keys.sort_unstable();
 

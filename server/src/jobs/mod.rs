@@ -52,13 +52,22 @@ impl JobState {
     }
 
     pub fn parse(name: &str) -> Option<JobState> {
-        [JobState::Queued, JobState::Running, JobState::Succeeded, JobState::Failed, JobState::Cancelled]
-            .into_iter()
-            .find(|s| s.name() == name)
+        [
+            JobState::Queued,
+            JobState::Running,
+            JobState::Succeeded,
+            JobState::Failed,
+            JobState::Cancelled,
+        ]
+        .into_iter()
+        .find(|s| s.name() == name)
     }
 
     pub fn is_final(self) -> bool {
-        matches!(self, JobState::Succeeded | JobState::Failed | JobState::Cancelled)
+        matches!(
+            self,
+            JobState::Succeeded | JobState::Failed | JobState::Cancelled
+        )
     }
 }
 
@@ -172,8 +181,9 @@ impl Jobs {
             tracing::warn!(jobs = ?requeued, "re-running jobs interrupted by a restart");
         }
         let scenes_root = data_dir.join("scenes");
-        std::fs::create_dir_all(&scenes_root)
-            .map_err(|e| JobError::Store(format!("cannot create {}: {e}", scenes_root.display())))?;
+        std::fs::create_dir_all(&scenes_root).map_err(|e| {
+            JobError::Store(format!("cannot create {}: {e}", scenes_root.display()))
+        })?;
         remove_stale_staging(&scenes_root);
         let allowed_roots = config
             .allowed_roots
@@ -219,14 +229,22 @@ impl Jobs {
             .source
             .canonicalize()
             .map_err(|e| invalid(format!("source {}: {e}", spec.source.display())))?;
-        if !self.allowed_roots.iter().any(|root| source.starts_with(root)) {
+        if !self
+            .allowed_roots
+            .iter()
+            .any(|root| source.starts_with(root))
+        {
             return Err(invalid(format!(
                 "source {} is outside the directories this server may read ({}); start it with --allow-root DIR",
                 source.display(),
                 if self.allowed_roots.is_empty() {
                     "none".to_string()
                 } else {
-                    self.allowed_roots.iter().map(|r| r.display().to_string()).collect::<Vec<_>>().join(", ")
+                    self.allowed_roots
+                        .iter()
+                        .map(|r| r.display().to_string())
+                        .collect::<Vec<_>>()
+                        .join(", ")
                 }
             )));
         }
@@ -237,11 +255,19 @@ impl Jobs {
                 spec.scene_id
             )));
         }
-        if let Some(v) = spec.options.voxel_size.filter(|v| !(v.is_finite() && *v > 0.0)) {
-            return Err(invalid(format!("voxel_size {v} must be a positive number of metres")));
+        if let Some(v) = spec
+            .options
+            .voxel_size
+            .filter(|v| !(v.is_finite() && *v > 0.0))
+        {
+            return Err(invalid(format!(
+                "voxel_size {v} must be a positive number of metres"
+            )));
         }
         if let Some(b) = spec.options.beta.filter(|b| !(b.is_finite() && *b > 0.0)) {
-            return Err(invalid(format!("beta {b} must be a positive number of metres")));
+            return Err(invalid(format!(
+                "beta {b} must be a positive number of metres"
+            )));
         }
         if spec.options.batch_voxels == Some(0) {
             return Err(invalid("batch_voxels must be at least 1".into()));
@@ -256,7 +282,9 @@ impl Jobs {
     }
 
     pub fn get(&self, id: &str) -> Result<JobRecord, JobError> {
-        self.store.get(id)?.ok_or_else(|| JobError::NotFound(id.into()))
+        self.store
+            .get(id)?
+            .ok_or_else(|| JobError::NotFound(id.into()))
     }
 
     pub fn list(&self, state: Option<JobState>, limit: usize) -> Result<Vec<JobRecord>, JobError> {
@@ -265,7 +293,10 @@ impl Jobs {
 
     /// Cancels a queued job at once and a running one at its next frame or batch.
     pub fn cancel(&self, id: &str) -> Result<JobRecord, JobError> {
-        let job = self.store.request_cancel(id)?.ok_or_else(|| JobError::NotFound(id.into()))?;
+        let job = self
+            .store
+            .request_cancel(id)?
+            .ok_or_else(|| JobError::NotFound(id.into()))?;
         if let Some(flag) = self.cancels.get(id) {
             flag.store(true, Ordering::Relaxed);
         }
@@ -276,7 +307,10 @@ impl Jobs {
     }
 
     /// The job now and a receiver of every later snapshot (of all jobs: filter by id).
-    pub fn subscribe(&self, id: &str) -> Result<(JobRecord, broadcast::Receiver<JobRecord>), JobError> {
+    pub fn subscribe(
+        &self,
+        id: &str,
+    ) -> Result<(JobRecord, broadcast::Receiver<JobRecord>), JobError> {
         let receiver = self.events.subscribe();
         Ok((self.get(id)?, receiver))
     }
@@ -311,25 +345,34 @@ impl Jobs {
         self.publish_event(&id);
         let outcome = match self.already_published(&job) {
             Some(report) => Ok(report),
-            None => std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| self.fuse(&job, cancel))).unwrap_or_else(
-                |panic| {
-                    let what = panic
-                        .downcast_ref::<String>()
-                        .cloned()
-                        .or_else(|| panic.downcast_ref::<&str>().map(|s| s.to_string()))
-                        .unwrap_or_default();
-                    Err(FusionError::Invalid(format!("internal error (a bug; please report it): {what}")))
-                },
-            ),
+            None => {
+                std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| self.fuse(&job, cancel)))
+                    .unwrap_or_else(|panic| {
+                        let what = panic
+                            .downcast_ref::<String>()
+                            .cloned()
+                            .or_else(|| panic.downcast_ref::<&str>().map(|s| s.to_string()))
+                            .unwrap_or_default();
+                        Err(FusionError::Invalid(format!(
+                            "internal error (a bug; please report it): {what}"
+                        )))
+                    })
+            }
         };
         self.cancels.remove(&id);
         let finished = match outcome {
             Ok(report) => {
                 (self.on_published)(&job.spec.scene_id);
-                self.store.finish(&id, JobState::Succeeded, "", Some(&report))
+                self.store
+                    .finish(&id, JobState::Succeeded, "", Some(&report))
             }
-            Err(FusionError::Cancelled) => self.store.finish(&id, JobState::Cancelled, "cancelled while running", None),
-            Err(e) => self.store.finish(&id, JobState::Failed, &e.to_string(), None),
+            Err(FusionError::Cancelled) => {
+                self.store
+                    .finish(&id, JobState::Cancelled, "cancelled while running", None)
+            }
+            Err(e) => self
+                .store
+                .finish(&id, JobState::Failed, &e.to_string(), None),
         };
         if let Err(e) = finished {
             tracing::error!(job = %id, error = %e, "cannot record the job's end");
@@ -361,7 +404,11 @@ impl Jobs {
         }))
     }
 
-    fn fuse(&self, job: &JobRecord, cancel: Arc<AtomicBool>) -> Result<serde_json::Value, FusionError> {
+    fn fuse(
+        &self,
+        job: &JobRecord,
+        cancel: Arc<AtomicBool>,
+    ) -> Result<serde_json::Value, FusionError> {
         let scene = scene_io::read_scene(&job.spec.source)?;
         let o = &job.spec.options;
         let defaults = FusionOptions::default();
@@ -376,7 +423,11 @@ impl Jobs {
             ..defaults
         };
         // Progress goes to watchers at most every 100 ms and to the database every 500 ms.
-        let last = Mutex::new((Instant::now() - Duration::from_secs(1), Instant::now() - Duration::from_secs(1), String::new()));
+        let last = Mutex::new((
+            Instant::now() - Duration::from_secs(1),
+            Instant::now() - Duration::from_secs(1),
+            String::new(),
+        ));
         let progress = |p: fusion::Progress| {
             let (start, end) = stage_span(p.stage);
             let fraction = start + (end - start) * (p.done as f64 / p.total.max(1) as f64);
@@ -386,7 +437,8 @@ impl Jobs {
                 last.0 = Instant::now();
                 let mut snapshot = job.clone();
                 snapshot.state = JobState::Running;
-                (snapshot.stage, snapshot.fraction, snapshot.voxels) = (p.stage.into(), fraction, p.voxels);
+                (snapshot.stage, snapshot.fraction, snapshot.voxels) =
+                    (p.stage.into(), fraction, p.voxels);
                 if stage_changed || last.1.elapsed() >= Duration::from_millis(500) {
                     last.1 = Instant::now();
                     last.2 = p.stage.into();
@@ -395,9 +447,20 @@ impl Jobs {
                 let _ = self.events.send(snapshot);
             }
         };
-        let report = fusion::fuse(&scene, &self.scenes_root, &job.spec.scene_id, &options, &progress)?;
+        let report = fusion::fuse(
+            &scene,
+            &self.scenes_root,
+            &job.spec.scene_id,
+            &options,
+            &progress,
+        )?;
         let mut value = serde_json::to_value(&report).expect("serialisable");
-        value["volume_dir"] = self.scenes_root.join(&job.spec.scene_id).display().to_string().into();
+        value["volume_dir"] = self
+            .scenes_root
+            .join(&job.spec.scene_id)
+            .display()
+            .to_string()
+            .into();
         Ok(value)
     }
 }
@@ -406,7 +469,10 @@ impl Jobs {
 fn new_job_id() -> String {
     use rand::Rng;
     let millis = (now() * 1000.0) as u64;
-    format!("job-{millis:x}-{:06x}", rand::rng().random_range(0..0x100_0000u32))
+    format!(
+        "job-{millis:x}-{:06x}",
+        rand::rng().random_range(0..0x100_0000u32)
+    )
 }
 
 /// Staging directories of writers that never finished: their process (the pid in the
@@ -421,7 +487,8 @@ fn remove_stale_staging(scenes_root: &Path) {
             continue;
         };
         let pid = rest.rsplit('-').nth(1).and_then(|p| p.parse::<u32>().ok());
-        let alive = pid.is_some_and(|p| p == std::process::id() || Path::new(&format!("/proc/{p}")).exists());
+        let alive = pid
+            .is_some_and(|p| p == std::process::id() || Path::new(&format!("/proc/{p}")).exists());
         if !alive {
             tracing::info!(dir = %entry.path().display(), "removing an unfinished staging directory");
             let _ = std::fs::remove_dir_all(entry.path());

@@ -74,10 +74,14 @@ impl JobStore {
             std::fs::create_dir_all(parent)
                 .map_err(|e| JobError::Store(format!("cannot create {}: {e}", parent.display())))?;
         }
-        let db = Connection::open(path).map_err(|e| JobError::Store(format!("{}: {e}", path.display())))?;
-        db.busy_timeout(std::time::Duration::from_secs(5)).map_err(db_error)?;
-        db.pragma_update(None, "journal_mode", "WAL").map_err(db_error)?;
-        db.pragma_update(None, "synchronous", "FULL").map_err(db_error)?;
+        let db = Connection::open(path)
+            .map_err(|e| JobError::Store(format!("{}: {e}", path.display())))?;
+        db.busy_timeout(std::time::Duration::from_secs(5))
+            .map_err(db_error)?;
+        db.pragma_update(None, "journal_mode", "WAL")
+            .map_err(db_error)?;
+        db.pragma_update(None, "synchronous", "FULL")
+            .map_err(db_error)?;
         db.execute_batch(SCHEMA).map_err(db_error)?;
         Ok(JobStore { db: Mutex::new(db) })
     }
@@ -94,12 +98,17 @@ impl JobStore {
                 params![id, spec.scene_id, spec.source.display().to_string(), options, JobState::Queued.name(), now()],
             )
             .map_err(db_error)?;
-        self.get(id)?.ok_or_else(|| JobError::Store("inserted job vanished".into()))
+        self.get(id)?
+            .ok_or_else(|| JobError::Store("inserted job vanished".into()))
     }
 
     pub fn get(&self, id: &str) -> Result<Option<JobRecord>, JobError> {
         self.db()
-            .query_row(&format!("SELECT {COLUMNS} FROM jobs WHERE id = ?1"), [id], record)
+            .query_row(
+                &format!("SELECT {COLUMNS} FROM jobs WHERE id = ?1"),
+                [id],
+                record,
+            )
             .optional()
             .map_err(db_error)
     }
@@ -107,7 +116,9 @@ impl JobStore {
     /// Newest first.
     pub fn list(&self, state: Option<JobState>, limit: usize) -> Result<Vec<JobRecord>, JobError> {
         let db = self.db();
-        let sql = format!("SELECT {COLUMNS} FROM jobs WHERE (?1 IS NULL OR state = ?1) ORDER BY seq DESC LIMIT ?2");
+        let sql = format!(
+            "SELECT {COLUMNS} FROM jobs WHERE (?1 IS NULL OR state = ?1) ORDER BY seq DESC LIMIT ?2"
+        );
         let mut statement = db.prepare(&sql).map_err(db_error)?;
         let rows = statement
             .query_map(params![state.map(JobState::name), limit as i64], record)
@@ -121,7 +132,11 @@ impl JobStore {
         let mut db = self.db();
         let tx = db.transaction().map_err(db_error)?;
         let id: Option<String> = tx
-            .query_row("SELECT id FROM jobs WHERE state = 'queued' ORDER BY seq LIMIT 1", [], |r| r.get(0))
+            .query_row(
+                "SELECT id FROM jobs WHERE state = 'queued' ORDER BY seq LIMIT 1",
+                [],
+                |r| r.get(0),
+            )
             .optional()
             .map_err(db_error)?;
         let Some(id) = id else {
@@ -133,12 +148,24 @@ impl JobStore {
             params![id, now()],
         )
         .map_err(db_error)?;
-        let job = tx.query_row(&format!("SELECT {COLUMNS} FROM jobs WHERE id = ?1"), [&id], record).map_err(db_error)?;
+        let job = tx
+            .query_row(
+                &format!("SELECT {COLUMNS} FROM jobs WHERE id = ?1"),
+                [&id],
+                record,
+            )
+            .map_err(db_error)?;
         tx.commit().map_err(db_error)?;
         Ok(Some(job))
     }
 
-    pub fn progress(&self, id: &str, stage: &str, fraction: f64, voxels: u64) -> Result<(), JobError> {
+    pub fn progress(
+        &self,
+        id: &str,
+        stage: &str,
+        fraction: f64,
+        voxels: u64,
+    ) -> Result<(), JobError> {
         self.db()
             .execute(
                 "UPDATE jobs SET stage = ?2, fraction = ?3, voxels = ?4 WHERE id = ?1 AND state = 'running'",
@@ -157,7 +184,11 @@ impl JobStore {
         result: Option<&serde_json::Value>,
     ) -> Result<(), JobError> {
         let result = result.map(|r| r.to_string());
-        let fraction_sql = if state == JobState::Succeeded { ", fraction = 1" } else { "" };
+        let fraction_sql = if state == JobState::Succeeded {
+            ", fraction = 1"
+        } else {
+            ""
+        };
         self.db()
             .execute(
                 &format!(
@@ -181,7 +212,11 @@ impl JobStore {
                 params![id, now()],
             )
             .map_err(db_error)?;
-            db.execute("UPDATE jobs SET cancel = 1 WHERE id = ?1 AND state = 'running'", [id]).map_err(db_error)?;
+            db.execute(
+                "UPDATE jobs SET cancel = 1 WHERE id = ?1 AND state = 'running'",
+                [id],
+            )
+            .map_err(db_error)?;
         }
         self.get(id)
     }
@@ -196,7 +231,9 @@ impl JobStore {
             [now()],
         )
         .map_err(db_error)?;
-        let mut statement = db.prepare("SELECT id FROM jobs WHERE state = 'running' ORDER BY seq").map_err(db_error)?;
+        let mut statement = db
+            .prepare("SELECT id FROM jobs WHERE state = 'running' ORDER BY seq")
+            .map_err(db_error)?;
         let ids: Vec<String> = statement
             .query_map([], |r| r.get(0))
             .map_err(db_error)?

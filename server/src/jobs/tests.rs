@@ -6,16 +6,33 @@ use crate::synthetic::{self, SyntheticOptions};
 
 fn small_scene(dir: &Path) -> PathBuf {
     let scene = dir.join("inbox/room");
-    synthetic::generate(&scene, &SyntheticOptions { frames: 6, width: 96, height: 72, focal: 75.0, ..Default::default() }).unwrap();
+    synthetic::generate(
+        &scene,
+        &SyntheticOptions {
+            frames: 6,
+            width: 96,
+            height: 72,
+            focal: 75.0,
+            ..Default::default()
+        },
+    )
+    .unwrap();
     scene
 }
 
 fn start(data: &Path, roots: Vec<PathBuf>) -> (Arc<Jobs>, Arc<AtomicUsize>) {
     let published = Arc::new(AtomicUsize::new(0));
     let counter = published.clone();
-    let jobs = Jobs::start(data, JobsConfig { allowed_roots: roots, concurrency: 1 }, move |_| {
-        counter.fetch_add(1, Ordering::SeqCst);
-    })
+    let jobs = Jobs::start(
+        data,
+        JobsConfig {
+            allowed_roots: roots,
+            concurrency: 1,
+        },
+        move |_| {
+            counter.fetch_add(1, Ordering::SeqCst);
+        },
+    )
     .unwrap();
     (jobs, published)
 }
@@ -32,7 +49,11 @@ fn wait_final(jobs: &Jobs, id: &str) -> JobRecord {
 }
 
 fn spec(scene: &Path, id: &str) -> JobSpec {
-    JobSpec { scene_id: id.into(), source: scene.into(), options: JobOptions::default() }
+    JobSpec {
+        scene_id: id.into(),
+        source: scene.into(),
+        options: JobOptions::default(),
+    }
 }
 
 #[test]
@@ -49,15 +70,24 @@ fn a_job_runs_publishes_once_and_is_listed() {
     assert_eq!(done.attempts, 1);
     let report = done.result.unwrap();
     let volume = volume::Volume::open(&data.join("scenes/room")).unwrap();
-    assert_eq!(report["voxel_count"].as_u64().unwrap(), volume.voxel_count() as u64);
-    assert_eq!(volume.manifest().provenance["job"]["job_id"], job.id.as_str());
+    assert_eq!(
+        report["voxel_count"].as_u64().unwrap(),
+        volume.voxel_count() as u64
+    );
+    assert_eq!(
+        volume.manifest().provenance["job"]["job_id"],
+        job.id.as_str()
+    );
     assert_eq!(published.load(Ordering::SeqCst), 1);
     let listed = jobs.list(None, 10).unwrap();
     assert_eq!(listed.len(), 1);
     assert_eq!(jobs.list(Some(JobState::Failed), 10).unwrap().len(), 0);
     // The same id again without replace is refused at submit.
     let err = jobs.submit(spec(&scene, "room")).unwrap_err();
-    assert!(matches!(err, JobError::InvalidArgument(_)) && err.to_string().contains("replace"), "{err}");
+    assert!(
+        matches!(err, JobError::InvalidArgument(_)) && err.to_string().contains("replace"),
+        "{err}"
+    );
 }
 
 #[test]
@@ -65,7 +95,17 @@ fn bad_submissions_are_refused_and_queue_nothing() {
     let tmp = tempfile::tempdir().unwrap();
     let scene = small_scene(tmp.path());
     let outside = tmp.path().join("elsewhere/room");
-    synthetic::generate(&outside, &SyntheticOptions { frames: 2, width: 32, height: 24, focal: 25.0, ..Default::default() }).unwrap();
+    synthetic::generate(
+        &outside,
+        &SyntheticOptions {
+            frames: 2,
+            width: 32,
+            height: 24,
+            focal: 25.0,
+            ..Default::default()
+        },
+    )
+    .unwrap();
     let broken = tmp.path().join("inbox/broken");
     std::fs::create_dir_all(&broken).unwrap();
     std::fs::write(broken.join("transforms.json"), "{ not json").unwrap();
@@ -73,16 +113,34 @@ fn bad_submissions_are_refused_and_queue_nothing() {
     let cases = [
         (spec(&tmp.path().join("inbox/missing"), "a"), "missing"),
         (spec(&outside, "a"), "outside"),
-        (spec(&tmp.path().join("inbox/../elsewhere/room"), "a"), "outside"),
+        (
+            spec(&tmp.path().join("inbox/../elsewhere/room"), "a"),
+            "outside",
+        ),
         (spec(&broken, "a"), "not a usable scene"),
         (spec(&scene, "../escape"), "scene id"),
-        (JobSpec { options: JobOptions { voxel_size: Some(-1.0), ..Default::default() }, ..spec(&scene, "a") }, "voxel_size"),
+        (
+            JobSpec {
+                options: JobOptions {
+                    voxel_size: Some(-1.0),
+                    ..Default::default()
+                },
+                ..spec(&scene, "a")
+            },
+            "voxel_size",
+        ),
     ];
     for (bad, hint) in cases {
         let err = jobs.submit(bad.clone()).unwrap_err();
-        assert!(matches!(err, JobError::InvalidArgument(_)), "{bad:?}: {err}");
+        assert!(
+            matches!(err, JobError::InvalidArgument(_)),
+            "{bad:?}: {err}"
+        );
         let text = err.to_string();
-        assert!(text.contains(hint) || (hint == "missing" && text.contains("No such file")), "{hint}: {text}");
+        assert!(
+            text.contains(hint) || (hint == "missing" && text.contains("No such file")),
+            "{hint}: {text}"
+        );
     }
     assert!(jobs.list(None, 100).unwrap().is_empty());
 }
@@ -92,16 +150,28 @@ fn a_scene_that_fails_during_fusion_fails_the_job_with_the_reason_and_leaves_not
     let tmp = tempfile::tempdir().unwrap();
     let scene = small_scene(tmp.path());
     // Frame 3's feature map gets another width: detected only when fusion reads it.
-    let features = std::fs::read_dir(scene.join("features")).unwrap().map(|e| e.unwrap().path()).max().unwrap();
+    let features = std::fs::read_dir(scene.join("features"))
+        .unwrap()
+        .map(|e| e.unwrap().path())
+        .max()
+        .unwrap();
     crate::scene_io::npy::write_f32(&features, &[9, 12, 32], &vec![0.5; 9 * 12 * 32]).unwrap();
     let data = tmp.path().join("data");
     let (jobs, published) = start(&data, vec![tmp.path().join("inbox")]);
     let job = jobs.submit(spec(&scene, "room")).unwrap();
     let done = wait_final(&jobs, &job.id);
     assert_eq!(done.state, JobState::Failed);
-    assert!(done.message.contains("32") && done.message.contains("64"), "{}", done.message);
+    assert!(
+        done.message.contains("32") && done.message.contains("64"),
+        "{}",
+        done.message
+    );
     assert!(!data.join("scenes/room").exists());
-    assert_eq!(std::fs::read_dir(data.join("scenes")).unwrap().count(), 0, "staging left behind");
+    assert_eq!(
+        std::fs::read_dir(data.join("scenes")).unwrap().count(),
+        0,
+        "staging left behind"
+    );
     assert_eq!(published.load(Ordering::SeqCst), 0);
 }
 
@@ -113,7 +183,9 @@ fn a_job_running_when_the_process_died_is_rerun_on_start() {
     // Simulate the dead process: a job row left `running`, and a stale staging dir.
     {
         let store = JobStore::open(&data.join(DB_FILE)).unwrap();
-        store.insert("job-dead", &spec(&scene.canonicalize().unwrap(), "room")).unwrap();
+        store
+            .insert("job-dead", &spec(&scene.canonicalize().unwrap(), "room"))
+            .unwrap();
         assert_eq!(store.claim_next().unwrap().unwrap().id, "job-dead");
         std::fs::create_dir_all(data.join("scenes/.staging-room-999999999-1")).unwrap();
     }
@@ -126,18 +198,35 @@ fn a_job_running_when_the_process_died_is_rerun_on_start() {
         .unwrap()
         .map(|e| e.unwrap().file_name().to_string_lossy().into_owned())
         .collect();
-    assert_eq!(names, vec!["room".to_string()], "exactly one volume and no staging");
+    assert_eq!(
+        names,
+        vec!["room".to_string()],
+        "exactly one volume and no staging"
+    );
 }
 
 #[test]
 fn cancelling_stops_a_running_job_and_publishes_nothing() {
     let tmp = tempfile::tempdir().unwrap();
     let scene = tmp.path().join("inbox/big");
-    synthetic::generate(&scene, &SyntheticOptions { frames: 24, ..Default::default() }).unwrap();
+    synthetic::generate(
+        &scene,
+        &SyntheticOptions {
+            frames: 24,
+            ..Default::default()
+        },
+    )
+    .unwrap();
     let data = tmp.path().join("data");
     let (jobs, _) = start(&data, vec![tmp.path().join("inbox")]);
     let job = jobs
-        .submit(JobSpec { options: JobOptions { batch_voxels: Some(2000), ..Default::default() }, ..spec(&scene, "big") })
+        .submit(JobSpec {
+            options: JobOptions {
+                batch_voxels: Some(2000),
+                ..Default::default()
+            },
+            ..spec(&scene, "big")
+        })
         .unwrap();
     let (_, mut events) = jobs.subscribe(&job.id).unwrap();
     // Wait until it is fusing, then cancel.
@@ -151,12 +240,27 @@ fn cancelling_stops_a_running_job_and_publishes_nothing() {
     jobs.cancel(&job.id).unwrap();
     let done = wait_final(&jobs, &job.id);
     assert_eq!(done.state, JobState::Cancelled);
-    assert!(asked.elapsed() < Duration::from_secs(2), "took {:?} to stop", asked.elapsed());
-    assert_eq!(std::fs::read_dir(data.join("scenes")).unwrap().count(), 0, "a cancelled job left files");
+    assert!(
+        asked.elapsed() < Duration::from_secs(2),
+        "took {:?} to stop",
+        asked.elapsed()
+    );
+    assert_eq!(
+        std::fs::read_dir(data.join("scenes")).unwrap().count(),
+        0,
+        "a cancelled job left files"
+    );
     // A queued job is cancelled at once.
     let queued = jobs.submit(spec(&scene, "later")).unwrap();
     let c = jobs.cancel(&queued.id).unwrap();
-    assert!(c.state == JobState::Cancelled || c.state == JobState::Running, "{:?}", c.state);
+    assert!(
+        c.state == JobState::Cancelled || c.state == JobState::Running,
+        "{:?}",
+        c.state
+    );
     assert_eq!(wait_final(&jobs, &queued.id).state, JobState::Cancelled);
-    assert!(matches!(jobs.cancel("job-none"), Err(JobError::NotFound(_))));
+    assert!(matches!(
+        jobs.cancel("job-none"),
+        Err(JobError::NotFound(_))
+    ));
 }

@@ -1,0 +1,247 @@
+//! `lesv.v1.Reconstruction`: fusion jobs.
+
+use std::pin::Pin;
+use std::sync::Arc;
+
+use futures::Stream;
+use lesv_proto::v1::{self as pb, reconstruction_server::Reconstruction};
+use tokio::sync::broadcast::error::RecvError;
+use tonic::{Request, Response, Status};
+
+use crate::jobs::{JobError, JobOptions, JobRecord, JobSpec, JobState, Jobs};
+
+pub struct ReconstructionService {
+    jobs: Arc<Jobs>,
+}
+
+impl ReconstructionService {
+    pub fn new(jobs: Arc<Jobs>) -> Self {
+        ReconstructionService { jobs }
+    }
+}
+
+fn status(e: JobError) -> Status {
+    match e {
+        JobError::InvalidArgument(m) => Status::invalid_argument(m),
+        JobError::NotFound(_) => Status::not_found(format!("{e}; ListJobs shows the known jobs")),
+        JobError::Store(m) => Status::internal(m),
+    }
+}
+
+fn pb_state(state: JobState) -> pb::JobState {
+    match state {
+        JobState::Queued => pb::JobState::Queued,
+        JobState::Running => pb::JobState::Running,
+        JobState::Succeeded => pb::JobState::Succeeded,
+        JobState::Failed => pb::JobState::Failed,
+        JobState::Cancelled => pb::JobState::Cancelled,
+    }
+}
+
+fn pb_job(job: &JobRecord) -> pb::Job {
+    let o = &job.spec.options;
+    let r = job.result.as_ref();
+    let num = |key: &str| r.and_then(|r| r[key].as_f64()).unwrap_or(0.0);
+    pb::Job {
+        id: job.id.clone(),
+        scene_id: job.spec.scene_id.clone(),
+        source: job.spec.source.display().to_string(),
+        state: pb_state(job.state) as i32,
+        stage: job.stage.clone(),
+        fraction: job.fraction as f32,
+        voxels: job.voxels,
+        eta_seconds: job.eta_seconds().unwrap_or(0.0) as f32,
+        message: job.message.clone(),
+        result: r.map(|r| pb::FusionResult {
+            voxel_count: num("voxel_count") as u64,
+            shard_count: num("shard_count") as u32,
+            frames: num("frames") as u32,
+            feature_dim: num("feature_dim") as u32,
+            voxel_size: num("voxel_size") as f32,
+            beta: num("beta") as f32,
+            seconds: num("seconds"),
+            volume_dir: r["volume_dir"].as_str().unwrap_or_default().into(),
+        }),
+        created_at: job.created_at,
+        started_at: job.started_at.unwrap_or(0.0),
+        finished_at: job.finished_at.unwrap_or(0.0),
+        attempts: job.attempts,
+        options: Some(pb::FusionOptions {
+            voxel_size: o.voxel_size.map(|v| v as f32),
+            beta: o.beta.map(|v| v as f32),
+            embedding_space: o.embedding_space.clone().unwrap_or_default(),
+            replace: o.replace,
+            batch_voxels: o.batch_voxels.map(|v| v as u32),
+        }),
+    }
+}
+
+fn job_id(id: &str) -> Result<&str, Status> {
+    if id.is_empty() {
+        return Err(Status::invalid_argument(
+            "id is empty: name the job (ListJobs shows them)",
+        ));
+    }
+    Ok(id)
+}
+
+/// The jobs layer reads SQLite synchronously; keep that off the async threads.
+async fn blocking<T: Send + 'static>(
+    work: impl FnOnce() -> Result<T, JobError> + Send + 'static,
+) -> Result<T, Status> {
+    tokio::task::spawn_blocking(work)
+        .await
+        .map_err(|e| Status::internal(format!("job task failed: {e}")))?
+        .map_err(status)
+}
+
+type WatchStream = Pin<Box<dyn Stream<Item = Result<pb::JobEvent, Status>> + Send>>;
+
+#[tonic::async_trait]
+impl Reconstruction for ReconstructionService {
+    async fn submit_fusion(
+        &self,
+        request: Request<pb::SubmitFusionRequest>,
+    ) -> Result<Response<pb::Job>, Status> {
+        let r = request.into_inner();
+        if r.source.is_empty() {
+            return Err(Status::invalid_argument(
+                "source is empty: give the scene directory to fuse",
+            ));
+        }
+        let o = r.options.unwrap_or_default();
+        let spec = JobSpec {
+            scene_id: r.scene_id,
+            source: r.source.into(),
+            options: JobOptions {
+                voxel_size: o.voxel_size.map(f64::from),
+                beta: o.beta.map(f64::from),
+                embedding_space: Some(o.embedding_space).filter(|s| !s.is_empty()),
+                replace: o.replace,
+                batch_voxels: o.batch_voxels.map(|v| v as usize),
+            },
+        };
+        let jobs = self.jobs.clone();
+        let job = blocking(move || jobs.submit(spec)).await?;
+        Ok(Response::new(pb_job(&job)))
+    }
+
+    async fn get_job(
+        &self,
+        request: Request<pb::GetJobRequest>,
+    ) -> Result<Response<pb::Job>, Status> {
+        let id = job_id(&request.get_ref().id)?.to_string();
+        let jobs = self.jobs.clone();
+        Ok(Response::new(pb_job(
+            &blocking(move || jobs.get(&id)).await?,
+        )))
+    }
+
+    async fn list_jobs(
+        &self,
+        request: Request<pb::ListJobsRequest>,
+    ) -> Result<Response<pb::ListJobsResponse>, Status> {
+        let r = request.into_inner();
+        let state = match pb::JobState::try_from(r.state) {
+            Ok(pb::JobState::Unspecified) => None,
+            Ok(s) => JobState::parse(&s.as_str_name().to_lowercase()),
+            Err(_) => {
+                return Err(Status::invalid_argument(format!(
+                    "state {} is not a job state",
+                    r.state
+                )));
+            }
+        };
+        if r.limit as usize > crate::jobs::MAX_LIST {
+            return Err(Status::invalid_argument(format!(
+                "limit {} is over {}",
+                r.limit,
+                crate::jobs::MAX_LIST
+            )));
+        }
+        let limit = if r.limit == 0 { 100 } else { r.limit as usize };
+        let jobs = self.jobs.clone();
+        let list = blocking(move || jobs.list(state, limit)).await?;
+        Ok(Response::new(pb::ListJobsResponse {
+            jobs: list.iter().map(pb_job).collect(),
+        }))
+    }
+
+    async fn cancel_job(
+        &self,
+        request: Request<pb::CancelJobRequest>,
+    ) -> Result<Response<pb::Job>, Status> {
+        let id = job_id(&request.get_ref().id)?.to_string();
+        let jobs = self.jobs.clone();
+        Ok(Response::new(pb_job(
+            &blocking(move || jobs.cancel(&id)).await?,
+        )))
+    }
+
+    type WatchJobStream = WatchStream;
+
+    async fn watch_job(
+        &self,
+        request: Request<pb::WatchJobRequest>,
+    ) -> Result<Response<Self::WatchJobStream>, Status> {
+        let id = job_id(&request.get_ref().id)?.to_string();
+        let jobs = self.jobs.clone();
+        let (now, mut events) = {
+            let id = id.clone();
+            blocking(move || jobs.subscribe(&id)).await?
+        };
+        let jobs = self.jobs.clone();
+        let stream = async_stream_of(move |tx| async move {
+            let mut last = now;
+            if tx
+                .send(Ok(pb::JobEvent {
+                    job: Some(pb_job(&last)),
+                }))
+                .await
+                .is_err()
+            {
+                return;
+            }
+            while !last.state.is_final() {
+                let next = match events.recv().await {
+                    Ok(job) if job.id == id => job,
+                    Ok(_) => continue,
+                    // Fell behind: the store has the current state.
+                    Err(RecvError::Lagged(_)) => match jobs.get(&id) {
+                        Ok(job) => job,
+                        Err(e) => {
+                            let _ = tx.send(Err(status(e))).await;
+                            return;
+                        }
+                    },
+                    Err(RecvError::Closed) => return,
+                };
+                if next == last {
+                    continue;
+                }
+                last = next;
+                if tx
+                    .send(Ok(pb::JobEvent {
+                        job: Some(pb_job(&last)),
+                    }))
+                    .await
+                    .is_err()
+                {
+                    return; // the watcher went away; the job goes on
+                }
+            }
+        });
+        Ok(Response::new(stream))
+    }
+}
+
+/// A stream fed by a task: `produce(tx)` sends items until it returns.
+fn async_stream_of<F, Fut>(produce: F) -> WatchStream
+where
+    F: FnOnce(tokio::sync::mpsc::Sender<Result<pb::JobEvent, Status>>) -> Fut,
+    Fut: std::future::Future<Output = ()> + Send + 'static,
+{
+    let (tx, rx) = tokio::sync::mpsc::channel(16);
+    tokio::spawn(produce(tx));
+    Box::pin(tokio_stream::wrappers::ReceiverStream::new(rx))
+}
