@@ -6,6 +6,7 @@
 pub mod api;
 pub mod catalog;
 pub mod fusion;
+pub mod geometry;
 pub mod jobs;
 pub mod query;
 pub mod scene_io;

@@ -92,7 +92,7 @@ impl RgbImage {
 
 /// Index of the sample under image pixel `(u, v)` in a `width x height` raster that
 /// covers an `image_w x image_h` image (nearest sample); `None` outside.
-fn raster_index(
+pub(crate) fn raster_index(
     u: f64,
     v: f64,
     image_w: u32,

@@ -216,3 +216,29 @@ pub fn write_coloured_points(
     }
     out.flush().map_err(io)
 }
+
+/// Writes a triangle mesh as a binary little-endian PLY (vertices, then faces as
+/// `uchar`-counted `uint` index lists), readable by MeshLab, CloudCompare and Blender.
+pub fn write_mesh(path: &Path, vertices: &[[f32; 3]], triangles: &[[u32; 3]]) -> Result<(), SceneError> {
+    let io = |e| SceneError::io(path, e);
+    let mut out = std::io::BufWriter::new(std::fs::File::create(path).map_err(io)?);
+    write!(
+        out,
+        "ply\nformat binary_little_endian 1.0\ncomment written by lesv\nelement vertex {}\nproperty float x\nproperty float y\nproperty float z\nelement face {}\nproperty list uchar uint vertex_indices\nend_header\n",
+        vertices.len(),
+        triangles.len()
+    )
+    .map_err(io)?;
+    for p in vertices {
+        for v in p {
+            out.write_all(&v.to_le_bytes()).map_err(io)?;
+        }
+    }
+    for t in triangles {
+        out.write_all(&[3]).map_err(io)?;
+        for i in t {
+            out.write_all(&i.to_le_bytes()).map_err(io)?;
+        }
+    }
+    out.flush().map_err(io)
+}

@@ -36,6 +36,30 @@ pub struct Frame {
 }
 
 impl Frame {
+    /// A pinhole camera at `eye` looking down world -Z (+Y up), for geometry tests.
+    #[cfg(test)]
+    pub(crate) fn looking_down_for_tests(eye: DVec3, width: u32, height: u32, focal: f64) -> Frame {
+        let cam_to_world = DMat4::from_translation(eye);
+        Frame {
+            index: 0,
+            name: "test".into(),
+            intrinsics: Intrinsics {
+                fx: focal,
+                fy: focal,
+                cx: width as f64 / 2.0,
+                cy: height as f64 / 2.0,
+                width,
+                height,
+            },
+            cam_to_world,
+            world_to_cam: cam_to_world.inverse(),
+            image_path: PathBuf::new(),
+            depth_path: None,
+            feature_path: None,
+            depth_scale: 0.001,
+        }
+    }
+
     pub(crate) fn error(&self, reason: impl Into<String>) -> SceneError {
         SceneError::BadFrame {
             frame: self.index,

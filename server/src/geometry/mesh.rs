@@ -1,0 +1,179 @@
+//! Surface nets on a sparse corner field: one vertex per cell the surface crosses (the
+//! mean of its edges' zero crossings), one quad per crossed edge joining the four cells
+//! around it. Written here because the maintained surface-nets crates work on dense
+//! arrays, and a sparse scene's bounding grid would be mostly empty.
+
+use glam::DVec3;
+use rustc_hash::FxHashMap;
+
+use super::blend::Field;
+use super::tsdf::Corner;
+
+#[derive(Clone, Debug, Default)]
+pub struct Mesh {
+    pub vertices: Vec<[f32; 3]>,
+    pub triangles: Vec<[u32; 3]>,
+}
+
+/// Open edges and holes of a mesh.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, serde::Serialize)]
+pub struct MeshBoundary {
+    /// Edges used by one triangle only.
+    pub boundary_edges: usize,
+    /// Connected loops of boundary edges: holes (and the mesh's outer borders).
+    pub holes: usize,
+}
+
+fn value(field: &Field, c: Corner) -> Option<f32> {
+    field.values.get(&c).copied().filter(|v| !v.is_nan())
+}
+
+/// Extracts the zero level set of `field`, whose corner `(i, j, k)` is at
+/// `origin + (i, j, k) * field.voxel_size`.
+pub fn surface_nets(field: &Field, origin: DVec3) -> Mesh {
+    let size = field.voxel_size;
+    let mut mesh = Mesh::default();
+    let mut cell_vertex: FxHashMap<Corner, u32> = FxHashMap::default();
+    let mut cells = field.surface_cells();
+    cells.sort_unstable(); // deterministic vertex order
+    for cell in cells {
+        let corner = |d: i32| [cell[0] + (d & 1), cell[1] + ((d >> 1) & 1), cell[2] + ((d >> 2) & 1)];
+        let values: Vec<f32> = (0..8).map(|d| value(field, corner(d)).expect("surface cells are complete")).collect();
+        let (mut sum, mut crossings) = (DVec3::ZERO, 0);
+        for a in 0..8i32 {
+            for axis in 0..3 {
+                let b = a | (1 << axis);
+                if b == a {
+                    continue;
+                }
+                let (va, vb) = (values[a as usize], values[b as usize]);
+                if (va < 0.0) != (vb < 0.0) {
+                    let t = (va / (va - vb)) as f64;
+                    let pa = DVec3::new((a & 1) as f64, ((a >> 1) & 1) as f64, ((a >> 2) & 1) as f64);
+                    let pb = DVec3::new((b & 1) as f64, ((b >> 1) & 1) as f64, ((b >> 2) & 1) as f64);
+                    sum += pa + (pb - pa) * t;
+                    crossings += 1;
+                }
+            }
+        }
+        let local = sum / crossings.max(1) as f64;
+        let p = origin + (DVec3::new(cell[0] as f64, cell[1] as f64, cell[2] as f64) + local) * size;
+        cell_vertex.insert(cell, mesh.vertices.len() as u32);
+        mesh.vertices.push([p.x as f32, p.y as f32, p.z as f32]);
+    }
+    // Each crossed edge from corner c along `axis` is shared by the four cells whose min
+    // corners are c minus 0/1 steps along the other two axes.
+    let mut corners: Vec<Corner> = field.values.keys().copied().collect();
+    corners.sort_unstable();
+    for c in corners {
+        let Some(v0) = value(field, c) else { continue };
+        for axis in 0..3 {
+            let mut next = c;
+            next[axis] += 1;
+            let Some(v1) = value(field, next) else { continue };
+            if (v0 < 0.0) == (v1 < 0.0) {
+                continue;
+            }
+            let (b, d) = ((axis + 1) % 3, (axis + 2) % 3);
+            let cell = |db: i32, dd: i32| {
+                let mut k = c;
+                k[b] -= db;
+                k[d] -= dd;
+                cell_vertex.get(&k).copied()
+            };
+            let (Some(q0), Some(q1), Some(q2), Some(q3)) = (cell(0, 0), cell(1, 0), cell(1, 1), cell(0, 1)) else {
+                continue;
+            };
+            // Wind the quad so that its normal points from inside (< 0) to outside.
+            if v0 < 0.0 {
+                mesh.triangles.push([q0, q1, q2]);
+                mesh.triangles.push([q0, q2, q3]);
+            } else {
+                mesh.triangles.push([q0, q2, q1]);
+                mesh.triangles.push([q0, q3, q2]);
+            }
+        }
+    }
+    mesh
+}
+
+impl Mesh {
+    pub fn boundary(&self) -> MeshBoundary {
+        let mut edges: FxHashMap<(u32, u32), u32> = FxHashMap::default();
+        for t in &self.triangles {
+            for (a, b) in [(t[0], t[1]), (t[1], t[2]), (t[2], t[0])] {
+                *edges.entry((a.min(b), a.max(b))).or_default() += 1;
+            }
+        }
+        let open: Vec<(u32, u32)> = edges.into_iter().filter(|&(_, n)| n == 1).map(|(e, _)| e).collect();
+        // Union-find over the vertices of open edges: each component is one loop.
+        let mut parent: FxHashMap<u32, u32> = FxHashMap::default();
+        fn find(parent: &mut FxHashMap<u32, u32>, x: u32) -> u32 {
+            let p = *parent.get(&x).unwrap_or(&x);
+            if p == x {
+                return x;
+            }
+            let root = find(parent, p);
+            parent.insert(x, root);
+            root
+        }
+        for &(a, b) in &open {
+            parent.entry(a).or_insert(a);
+            parent.entry(b).or_insert(b);
+            let (ra, rb) = (find(&mut parent, a), find(&mut parent, b));
+            if ra != rb {
+                parent.insert(ra, rb);
+            }
+        }
+        let vertices: Vec<u32> = parent.keys().copied().collect();
+        let mut roots: Vec<u32> = vertices.into_iter().map(|v| find(&mut parent, v)).collect();
+        roots.sort_unstable();
+        roots.dedup();
+        MeshBoundary {
+            boundary_edges: open.len(),
+            holes: roots.len(),
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// The signed distance to a sphere of radius 1.3 around (2, 2, 2), at corners 0..=4.
+    fn sphere(skip: Option<Corner>) -> Field {
+        let mut values = FxHashMap::default();
+        for i in 0..=4 {
+            for j in 0..=4 {
+                for k in 0..=4 {
+                    let p = DVec3::new(i as f64, j as f64, k as f64);
+                    values.insert([i, j, k], ((p - DVec3::splat(2.0)).length() - 1.3) as f32);
+                }
+            }
+        }
+        if let Some(c) = skip {
+            values.insert(c, f32::NAN);
+        }
+        Field { voxel_size: 1.0, values }
+    }
+
+    #[test]
+    fn a_sphere_becomes_a_closed_mesh_near_its_surface() {
+        let mesh = surface_nets(&sphere(None), DVec3::ZERO);
+        assert!(mesh.triangles.len() >= 24, "{} triangles", mesh.triangles.len());
+        for v in &mesh.vertices {
+            let r = (DVec3::new(v[0] as f64, v[1] as f64, v[2] as f64) - DVec3::splat(2.0)).length();
+            assert!((r - 1.3).abs() < 0.35, "vertex at radius {r}");
+        }
+        assert_eq!(mesh.boundary(), MeshBoundary { boundary_edges: 0, holes: 0 });
+    }
+
+    #[test]
+    fn an_unknown_corner_on_the_surface_opens_one_hole() {
+        // Corner (2, 2, 1) is 1 from the centre: next to the surface, so cells around it drop out.
+        let mesh = surface_nets(&sphere(Some([2, 2, 1])), DVec3::ZERO);
+        let boundary = mesh.boundary();
+        assert!(boundary.boundary_edges > 0);
+        assert_eq!(boundary.holes, 1);
+    }
+}

@@ -1,0 +1,122 @@
+//! Scene geometry (DESIGN.md method steps 2-3): a sparse TSDF at the corners of several
+//! octree levels, their multi-level blend, the mesh of its zero level set, and that
+//! mesh's depth rendered into each view, which gives every pixel its confidence.
+//!
+//! Depends on `scene_io` only (frames and depth maps in); `fusion` drives it.
+
+mod blend;
+mod mesh;
+mod render;
+mod tsdf;
+
+use glam::DVec3;
+use serde::Serialize;
+
+pub use blend::{Field, blend_levels, blend_value, quantile, single_level};
+pub use mesh::{Mesh, MeshBoundary, surface_nets};
+pub use render::{confidence, render_depth};
+pub use tsdf::{Corner, TsdfGrid};
+
+/// Knobs of the geometry stage; defaults in [`Default`].
+#[derive(Clone, Debug, PartialEq, Serialize)]
+pub struct GeometryOptions {
+    /// TSDF levels: the finest (cells of the finest voxel size) and `levels - 1`
+    /// coarser ones, each twice the previous. 1 = the finest level alone.
+    pub levels: u32,
+    /// Truncation distance in cells of each level.
+    pub truncation_voxels: f64,
+    /// Quantile of the finest level's corner weights that sets `tau`.
+    pub tau_q: f64,
+    /// Temperature `T` of the blend's sigmoid (relative to `tau`).
+    pub temperature: f64,
+    /// `sigma` of the confidence `exp(-|D_mesh - D| / (2 sigma))`, metres; `None` = the
+    /// finest voxel size.
+    pub sigma: Option<f64>,
+}
+
+impl Default for GeometryOptions {
+    fn default() -> Self {
+        GeometryOptions {
+            levels: 3,
+            truncation_voxels: 3.0,
+            tau_q: 0.3,
+            temperature: 0.5,
+            sigma: None,
+        }
+    }
+}
+
+impl GeometryOptions {
+    pub fn validate(&self) -> Result<(), String> {
+        if !(1..=6).contains(&self.levels) {
+            return Err(format!("levels {} must be between 1 and 6", self.levels));
+        }
+        if !(self.truncation_voxels.is_finite() && self.truncation_voxels >= 1.0) {
+            return Err(format!("truncation of {} cells must be at least 1", self.truncation_voxels));
+        }
+        if !(0.0..=1.0).contains(&self.tau_q) {
+            return Err(format!("tau_q {} must be in [0, 1]", self.tau_q));
+        }
+        if !(self.temperature.is_finite() && self.temperature > 0.0) {
+            return Err(format!("temperature T {} must be positive", self.temperature));
+        }
+        if let Some(s) = self.sigma.filter(|s| !(s.is_finite() && *s > 0.0)) {
+            return Err(format!("sigma {s} must be a positive number of metres"));
+        }
+        Ok(())
+    }
+}
+
+/// Empty TSDF grids for `options.levels` levels, finest first.
+pub fn tsdf_levels(origin: DVec3, finest_voxel_size: f64, options: &GeometryOptions) -> Vec<TsdfGrid> {
+    (0..options.levels)
+        .map(|l| {
+            let size = finest_voxel_size * f64::from(1u32 << l);
+            TsdfGrid::new(origin, size, size * options.truncation_voxels)
+        })
+        .collect()
+}
+
+impl Field {
+    /// Trilinear sample at world point `p` (corners at `origin + c * voxel_size`); NaN
+    /// when a corner with weight is unknown.
+    pub fn sample(&self, origin: DVec3, p: DVec3) -> f32 {
+        let q = (p - origin) / self.voxel_size;
+        let base = q.floor();
+        let f = q - base;
+        let b = [base.x as i32, base.y as i32, base.z as i32];
+        let mut sum = 0f64;
+        for d in 0..8 {
+            let step = [d & 1, (d >> 1) & 1, (d >> 2) & 1];
+            let w = [f.x, f.y, f.z]
+                .iter()
+                .zip(step)
+                .map(|(&t, s)| if s == 1 { t } else { 1.0 - t })
+                .product::<f64>();
+            if w == 0.0 {
+                continue;
+            }
+            match self.values.get(&[b[0] + step[0], b[1] + step[1], b[2] + step[2]]) {
+                Some(v) if !v.is_nan() => sum += w * *v as f64,
+                _ => return f32::NAN,
+            }
+        }
+        sum as f32
+    }
+}
+
+/// What the geometry stage made, for reports.
+#[derive(Clone, Debug, Default, Serialize)]
+pub struct GeometryReport {
+    pub levels: u32,
+    /// TSDF corners per level, finest first.
+    pub corners: Vec<usize>,
+    pub mesh_vertices: usize,
+    pub mesh_triangles: usize,
+    /// Open edges and holes of the mesh from the multi-level blend ...
+    pub mesh_boundary: MeshBoundary,
+    /// ... and of the mesh from the finest level alone, for comparison.
+    pub finest_only_boundary: MeshBoundary,
+    pub sigma: f64,
+    pub seconds: f64,
+}
