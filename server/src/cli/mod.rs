@@ -153,8 +153,48 @@ struct FuseArgs {
     /// Ablation: weight every view 1 instead of by depth agreement.
     #[arg(long, hide = true)]
     no_depth_weight: bool,
+    #[command(flatten)]
+    geometry: GeometryArgs,
+    /// Write the scene's mesh (from the multi-level TSDF) as a PLY.
+    #[arg(long)]
+    mesh: Option<PathBuf>,
     #[arg(long)]
     json: bool,
+}
+
+/// The geometry stage's knobs (defaults: README, "Fusion").
+#[derive(Args, Debug, Clone)]
+pub struct GeometryArgs {
+    /// Ablation: no mesh-depth confidence (w_conf = 1).
+    #[arg(long)]
+    no_confidence: bool,
+    /// Confidence scale sigma, metres (default: the voxel size).
+    #[arg(long)]
+    sigma: Option<f64>,
+    /// TSDF levels (finest plus coarser ones); 1 = the finest alone.
+    #[arg(long, default_value_t = 3)]
+    tsdf_levels: u32,
+    /// Quantile of the finest corner weights that sets tau.
+    #[arg(long, default_value_t = 0.3)]
+    tau_q: f64,
+    /// Temperature T of the multi-level blend.
+    #[arg(long, default_value_t = 0.5)]
+    temperature: f64,
+    /// TSDF truncation, in cells of each level.
+    #[arg(long, default_value_t = 3.0)]
+    truncation_voxels: f64,
+}
+
+impl GeometryArgs {
+    fn options(&self) -> lesv_server::geometry::GeometryOptions {
+        lesv_server::geometry::GeometryOptions {
+            levels: self.tsdf_levels,
+            truncation_voxels: self.truncation_voxels,
+            tau_q: self.tau_q,
+            temperature: self.temperature,
+            sigma: self.sigma,
+        }
+    }
 }
 
 #[derive(Args, Debug)]
@@ -443,6 +483,9 @@ fn fuse(args: FuseArgs) -> Result<()> {
         voxel_size: args.voxel_size,
         beta: args.beta,
         depth_weight: !args.no_depth_weight,
+        confidence: !args.geometry.no_confidence,
+        geometry: args.geometry.options(),
+        mesh_out: args.mesh.clone(),
         batch_voxels: args.batch_voxels,
         embedding_space: args.embedding_space,
         replace: args.force,

@@ -1,10 +1,13 @@
 //! Volume fusion: scene frames in, a fused voxel feature volume out.
 //!
-//! Implements DESIGN.md method step 4 with `w_conf = 1` (confidence from the multi-level
-//! TSDF comes with the geometry stage): voxels are allocated from back-projected depth at
-//! one octree level, then for every voxel `i` and view `k` in which its centre projects
-//! inside the image onto valid depth, `w = exp(-(z_ik - D_k(pi_k(x_i)))^2 / (2 beta^2))`,
+//! Implements DESIGN.md method steps 2-4: voxels are allocated from back-projected depth
+//! at one octree level; the `geometry` stage integrates a multi-level TSDF, blends it,
+//! extracts a mesh and renders its depth into every view, which gives each pixel a
+//! confidence `w_conf = exp(-|D_mesh - D| / (2 sigma))`; then for every voxel `i` and view
+//! `k` in which its centre projects inside the image onto valid depth,
+//! `w = exp(-(z_ik - D_k(pi_k(x_i)))^2 / (2 beta^2)) * w_conf`,
 //! `F_i = sum w f / (sum w + eps)` with `f` the bilinear feature sample, then L2-normalised.
+//! The geometry column stores the blended TSDF at each voxel centre (NaN where unknown).
 //! Voxels are independent, so fusion runs in spatial batches (one shard of Morton-ordered
 //! voxels at a time, all frames streamed past it): memory is bounded by the batch.
 //!
@@ -23,7 +26,8 @@ use half::f16;
 use rayon::prelude::*;
 use serde::Serialize;
 
-use crate::scene_io::{Scene, SceneError};
+use crate::geometry::{self, GeometryOptions, GeometryReport};
+use crate::scene_io::{Scene, SceneError, raster_index};
 use crate::volume::{RootCube, ShardColumns, VolumeError, VolumeSpec, VolumeWriter, VoxelKey};
 use frames::FrameStore;
 
@@ -50,6 +54,12 @@ pub struct FusionOptions {
     pub cancel: Option<Arc<AtomicBool>>,
     /// Recorded in the manifest's provenance (e.g. the job that made the volume).
     pub provenance: serde_json::Value,
+    /// Multiply the depth weight by the mesh-depth confidence (`false`: `w_conf = 1`, for
+    /// ablations; the TSDF and mesh are then only built when `mesh_out` asks).
+    pub confidence: bool,
+    pub geometry: GeometryOptions,
+    /// Also write the scene's mesh here (binary PLY).
+    pub mesh_out: Option<std::path::PathBuf>,
 }
 
 impl Default for FusionOptions {
@@ -64,6 +74,9 @@ impl Default for FusionOptions {
             replace: false,
             cancel: None,
             provenance: serde_json::Value::Null,
+            confidence: true,
+            geometry: GeometryOptions::default(),
+            mesh_out: None,
         }
     }
 }
@@ -103,6 +116,9 @@ pub struct FusionReport {
     pub unobserved_voxels: u64,
     pub shard_count: usize,
     pub seconds: f64,
+    pub confidence: bool,
+    /// The TSDF and mesh, when built.
+    pub geometry: Option<GeometryReport>,
 }
 
 /// Fuses `scene` into `scenes_root/<scene_id>`.
@@ -199,6 +215,16 @@ pub fn fuse(
     let mut keys: Vec<u64> = hits.keys().copied().collect();
     keys.sort_unstable();
 
+    // Geometry: multi-level TSDF, mesh, confidence maps.
+    options.geometry.validate().map_err(FusionError::Invalid)?;
+    let geometry = if options.confidence || options.mesh_out.is_some() {
+        Some(geometry_pass(
+            &mut store, scene, &root, voxel_size, options, progress, &cancelled,
+        )?)
+    } else {
+        None
+    };
+
     // Pass 3: fuse batch by batch; each batch becomes one shard.
     let embedding_space = options
         .embedding_space
@@ -217,7 +243,7 @@ pub fn fuse(
             "voxel_size": voxel_size,
             "beta": beta,
             "depth_weight": options.depth_weight,
-            "confidence": "off (w_conf = 1)",
+            "confidence": if options.confidence { serde_json::to_value(&options.geometry).unwrap() } else { "off (w_conf = 1)".into() },
             "job": options.provenance,
         }),
     };
@@ -238,6 +264,10 @@ pub fn fuse(
             dim,
             beta,
             options.depth_weight,
+            geometry
+                .as_ref()
+                .filter(|_| options.confidence)
+                .map(|g| g.confidence.as_slice()),
             |k| {
                 progress(Progress {
                     stage: "fusing",
@@ -257,7 +287,13 @@ pub fn fuse(
                 continue;
             }
             columns.keys.push(key);
-            columns.geometry.push(hits[&key] as f32);
+            columns.geometry.push(match &geometry {
+                Some(g) => g.field.sample(
+                    root.origin,
+                    root.centre(VoxelKey::decode(key).expect("keys made here")),
+                ),
+                None => f32::NAN,
+            });
             let c = &fused.colour[v * 3..v * 3 + 3];
             let channel = |x: f32| (x / weight).round().clamp(0.0, 255.0) as u8;
             columns
@@ -295,6 +331,105 @@ pub fn fuse(
         unobserved_voxels: unobserved,
         shard_count: manifest.shards.len(),
         seconds: started.elapsed().as_secs_f64(),
+        confidence: options.confidence,
+        geometry: geometry.map(|g| g.report),
+    })
+}
+
+/// What the geometry stage hands to fusion.
+struct GeometryOutput {
+    /// The blended TSDF at the finest level.
+    field: geometry::Field,
+    /// Per frame, per depth pixel: confidence, 0..=255.
+    confidence: Vec<Vec<u8>>,
+    report: GeometryReport,
+}
+
+/// Frames rendered at once (decoded together, then rasterised in parallel).
+const RENDER_CHUNK: usize = 8;
+
+fn geometry_pass(
+    store: &mut FrameStore,
+    scene: &Scene,
+    root: &RootCube,
+    voxel_size: f64,
+    options: &FusionOptions,
+    progress: &(dyn Fn(Progress) + Sync),
+    cancelled: &dyn Fn() -> bool,
+) -> Result<GeometryOutput, FusionError> {
+    let started = Instant::now();
+    let g = &options.geometry;
+    let mut levels = geometry::tsdf_levels(root.origin, voxel_size, g);
+    for_each_frame_depth(
+        store,
+        "tsdf: marking",
+        progress,
+        cancelled,
+        |frame, depth| {
+            levels.iter_mut().for_each(|l| l.allocate(frame, depth));
+        },
+    )?;
+    levels.iter_mut().for_each(|l| l.prepare());
+    for_each_frame_depth(
+        store,
+        "tsdf: integrating",
+        progress,
+        cancelled,
+        |frame, depth| {
+            levels.iter_mut().for_each(|l| l.integrate(frame, depth));
+        },
+    )?;
+    progress(Progress {
+        stage: "meshing",
+        done: 0,
+        total: 1,
+        voxels: 0,
+    });
+    let field = geometry::blend_levels(&levels, g.tau_q, g.temperature);
+    let mesh = geometry::surface_nets(&field, root.origin);
+    if let Some(path) = &options.mesh_out {
+        crate::scene_io::ply::write_mesh(path, &mesh.vertices, &mesh.triangles)?;
+    }
+    let sigma = g.sigma.unwrap_or(voxel_size);
+    let frames = &scene.frames;
+    let mut confidence = Vec::with_capacity(frames.len());
+    for first in (0..frames.len()).step_by(RENDER_CHUNK) {
+        if cancelled() {
+            return Err(FusionError::Cancelled);
+        }
+        progress(Progress {
+            stage: "rendering mesh depth",
+            done: first as u64,
+            total: frames.len() as u64,
+            voxels: 0,
+        });
+        let chunk: Vec<_> = (first..(first + RENDER_CHUNK).min(frames.len()))
+            .map(|k| store.get(k).map(|data| (k, data)))
+            .collect::<Result<_, _>>()?;
+        let maps: Vec<Vec<u8>> = chunk
+            .par_iter()
+            .map(|(k, data)| {
+                let depth = &data.depth;
+                let mesh_depth =
+                    geometry::render_depth(&mesh, &frames[*k], depth.width, depth.height);
+                geometry::confidence(&mesh_depth, depth, sigma)
+            })
+            .collect();
+        confidence.extend(maps);
+    }
+    let report = GeometryReport {
+        levels: g.levels,
+        corners: levels.iter().map(|l| l.len()).collect(),
+        mesh_vertices: mesh.vertices.len(),
+        mesh_triangles: mesh.triangles.len(),
+        mesh_boundary: mesh.boundary(),
+        sigma,
+        seconds: started.elapsed().as_secs_f64(),
+    };
+    Ok(GeometryOutput {
+        field,
+        confidence,
+        report,
     })
 }
 
@@ -327,6 +462,7 @@ fn fuse_batch(
     dim: usize,
     beta: f64,
     depth_weight: bool,
+    confidence: Option<&[Vec<u8>]>,
     progress: impl Fn(usize),
 ) -> Result<BatchSums, FusionError> {
     let n = keys.len();
@@ -355,11 +491,13 @@ fn fuse_batch(
         + half;
     for (k, frame) in scene.frames.iter().enumerate() {
         progress(k);
-        if n == 0 || !may_see_box(frame, lo, hi) {
+        if n == 0 || !frame.may_see_box(lo, hi) {
             continue;
         }
         let data = store.get(k)?;
         let (w, h) = (frame.intrinsics.width, frame.intrinsics.height);
+        let (dw, dh) = (data.depth.width, data.depth.height);
+        let frame_confidence = confidence.map(|maps| maps[k].as_slice());
         sums.feature
             .par_chunks_mut(VOXELS_PER_TASK * dim)
             .zip(sums.colour.par_chunks_mut(VOXELS_PER_TASK * 3))
@@ -374,15 +512,21 @@ fn fuse_batch(
                     if !(u >= 0.0 && px_v >= 0.0 && u < w as f64 && px_v < h as f64) {
                         continue;
                     }
-                    let surface = data.depth.at_image_pixel(u, px_v, w, h) as f64;
+                    let Some(pixel) = raster_index(u, px_v, w, h, dw, dh) else {
+                        continue;
+                    };
+                    let surface = data.depth.data[pixel] as f64;
                     if !surface.is_finite() {
                         continue;
                     }
-                    let ws = if depth_weight {
+                    let mut ws = if depth_weight {
                         (-(z - surface).powi(2) * inv_two_beta_sq).exp() as f32
                     } else {
                         1.0
                     };
+                    if let Some(conf) = frame_confidence {
+                        ws *= conf[pixel] as f32 / 255.0;
+                    }
                     if ws < 1e-8 {
                         continue;
                     }
@@ -400,39 +544,6 @@ fn fuse_batch(
             });
     }
     Ok(sums)
-}
-
-/// False only when the box `[lo, hi]` is certainly outside the frame's view: every corner
-/// is behind the camera, or every corner is in front and all project beyond the same
-/// image edge (with all corners in front, the box's image lies inside the hull of the
-/// corners' images).
-fn may_see_box(frame: &crate::scene_io::Frame, lo: DVec3, hi: DVec3) -> bool {
-    let (w, h) = (
-        frame.intrinsics.width as f64,
-        frame.intrinsics.height as f64,
-    );
-    let mut outside = [true; 4]; // left, right, above, below
-    let mut behind = 0;
-    for corner in 0..8 {
-        let p = DVec3::new(
-            if corner & 1 == 0 { lo.x } else { hi.x },
-            if corner & 2 == 0 { lo.y } else { hi.y },
-            if corner & 4 == 0 { lo.z } else { hi.z },
-        );
-        let Some((u, v, _)) = frame.project(p) else {
-            behind += 1;
-            continue;
-        };
-        outside[0] &= u < 0.0;
-        outside[1] &= u >= w;
-        outside[2] &= v < 0.0;
-        outside[3] &= v >= h;
-    }
-    match behind {
-        8 => false,   // wholly behind the camera
-        1..8 => true, // straddles the camera plane: keep it, to be safe
-        _ => !outside.iter().any(|&o| o),
-    }
 }
 
 /// Loads every frame in turn (reporting `stage` progress) and hands its depth map to `visit`.

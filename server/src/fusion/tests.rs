@@ -104,15 +104,11 @@ fn frames_that_cannot_see_a_box_are_culled_and_others_are_not() {
     .unwrap();
     let frame = &read_scene(scene_dir.path()).unwrap().frames[0];
     let ahead = frame.unproject(96.0, 72.0, 2.0);
-    assert!(may_see_box(frame, ahead - 0.1, ahead + 0.1));
+    assert!(frame.may_see_box(ahead - 0.1, ahead + 0.1));
     let behind = frame.unproject(96.0, 72.0, -2.0);
-    assert!(!may_see_box(frame, behind - 0.1, behind + 0.1));
+    assert!(!frame.may_see_box(behind - 0.1, behind + 0.1));
     let left = frame.unproject(-300.0, 72.0, 2.0);
-    assert!(!may_see_box(frame, left - 0.1, left + 0.1));
+    assert!(!frame.may_see_box(left - 0.1, left + 0.1));
     // A box around the camera itself (corners behind it) is never culled.
-    assert!(may_see_box(
-        frame,
-        frame.position() - 1.0,
-        frame.position() + 1.0
-    ));
+    assert!(frame.may_see_box(frame.position() - 1.0, frame.position() + 1.0));
 }

@@ -15,7 +15,13 @@ use rustc_hash::FxHashMap;
 use super::tsdf::{Corner, TsdfGrid};
 
 /// The blended value at one corner; see the module documentation for the rules.
-pub fn blend_value(phi_fine: f32, weight_fine: f32, phi_coarse: f32, tau: f32, temperature: f32) -> f32 {
+pub fn blend_value(
+    phi_fine: f32,
+    weight_fine: f32,
+    phi_coarse: f32,
+    tau: f32,
+    temperature: f32,
+) -> f32 {
     if phi_fine.is_nan() {
         return phi_coarse; // alpha = 0 (NaN too when the coarse one is)
     }
@@ -47,7 +53,11 @@ impl Field {
     /// with non-zero weight is missing or NaN.
     fn at_finer_corner(&self, c: Corner) -> f32 {
         let base = [c[0].div_euclid(2), c[1].div_euclid(2), c[2].div_euclid(2)];
-        let odd = [c[0].rem_euclid(2) == 1, c[1].rem_euclid(2) == 1, c[2].rem_euclid(2) == 1];
+        let odd = [
+            c[0].rem_euclid(2) == 1,
+            c[1].rem_euclid(2) == 1,
+            c[2].rem_euclid(2) == 1,
+        ];
         let mut sum = 0f32;
         for d in 0..8 {
             let step = [d & 1, (d >> 1) & 1, (d >> 2) & 1];
@@ -109,7 +119,13 @@ pub fn blend_levels(levels: &[TsdfGrid], tau_q: f64, temperature: f64) -> Field 
     let coarsest = levels.last().expect("at least one level");
     let mut field = single_level(coarsest);
     for fine in levels.iter().rev().skip(1) {
-        let mut weights: Vec<f32> = fine.corners().iter().map(|&c| fine.get(c)).filter(|(p, _)| !p.is_nan()).map(|(_, w)| w).collect();
+        let mut weights: Vec<f32> = fine
+            .corners()
+            .iter()
+            .map(|&c| fine.get(c))
+            .filter(|(p, _)| !p.is_nan())
+            .map(|(_, w)| w)
+            .collect();
         let tau = quantile(&mut weights, tau_q).max(1e-6);
         // Domain: the fine corners, plus the fine corners of coarse surface cells.
         let mut domain: Vec<Corner> = fine.corners().to_vec();
@@ -129,7 +145,16 @@ pub fn blend_levels(levels: &[TsdfGrid], tau_q: f64, temperature: f64) -> Field 
             .into_iter()
             .map(|c| {
                 let (phi, weight) = fine.get(c);
-                (c, blend_value(phi, weight, field.at_finer_corner(c), tau, temperature as f32))
+                (
+                    c,
+                    blend_value(
+                        phi,
+                        weight,
+                        field.at_finer_corner(c),
+                        tau,
+                        temperature as f32,
+                    ),
+                )
             })
             .collect();
         field = Field {
@@ -200,7 +225,11 @@ mod tests {
         let partial = field(&values[..7]);
         assert!(partial.at_finer_corner([1, 1, 1]).is_nan());
         assert_eq!(partial.at_finer_corner([0, 0, 0]), 0.0);
-        assert_eq!(coarse.surface_cells(), Vec::<Corner>::new(), "all >= 0: no surface");
+        assert_eq!(
+            coarse.surface_cells(),
+            Vec::<Corner>::new(),
+            "all >= 0: no surface"
+        );
         let mut signed = values.clone();
         signed[0].1 = -1.0;
         assert_eq!(field(&signed).surface_cells(), vec![[0, 0, 0]]);
@@ -210,7 +239,8 @@ mod tests {
     fn a_hole_in_the_fine_level_is_filled_from_the_coarse_one() {
         use glam::DVec3;
         // Two levels over a plane z = 0.5 seen from above, the fine one missing a patch.
-        let frame = crate::scene_io::Frame::looking_down_for_tests(DVec3::new(0.5, 0.5, 3.0), 64, 64, 40.0);
+        let frame =
+            crate::scene_io::Frame::looking_down_for_tests(DVec3::new(0.5, 0.5, 3.0), 64, 64, 40.0);
         let plane = |skip: bool| {
             let mut data = vec![2.5f32; 64 * 64];
             if skip {

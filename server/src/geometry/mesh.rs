@@ -37,8 +37,16 @@ pub fn surface_nets(field: &Field, origin: DVec3) -> Mesh {
     let mut cells = field.surface_cells();
     cells.sort_unstable(); // deterministic vertex order
     for cell in cells {
-        let corner = |d: i32| [cell[0] + (d & 1), cell[1] + ((d >> 1) & 1), cell[2] + ((d >> 2) & 1)];
-        let values: Vec<f32> = (0..8).map(|d| value(field, corner(d)).expect("surface cells are complete")).collect();
+        let corner = |d: i32| {
+            [
+                cell[0] + (d & 1),
+                cell[1] + ((d >> 1) & 1),
+                cell[2] + ((d >> 2) & 1),
+            ]
+        };
+        let values: Vec<f32> = (0..8)
+            .map(|d| value(field, corner(d)).expect("surface cells are complete"))
+            .collect();
         let (mut sum, mut crossings) = (DVec3::ZERO, 0);
         for a in 0..8i32 {
             for axis in 0..3 {
@@ -49,15 +57,18 @@ pub fn surface_nets(field: &Field, origin: DVec3) -> Mesh {
                 let (va, vb) = (values[a as usize], values[b as usize]);
                 if (va < 0.0) != (vb < 0.0) {
                     let t = (va / (va - vb)) as f64;
-                    let pa = DVec3::new((a & 1) as f64, ((a >> 1) & 1) as f64, ((a >> 2) & 1) as f64);
-                    let pb = DVec3::new((b & 1) as f64, ((b >> 1) & 1) as f64, ((b >> 2) & 1) as f64);
+                    let pa =
+                        DVec3::new((a & 1) as f64, ((a >> 1) & 1) as f64, ((a >> 2) & 1) as f64);
+                    let pb =
+                        DVec3::new((b & 1) as f64, ((b >> 1) & 1) as f64, ((b >> 2) & 1) as f64);
                     sum += pa + (pb - pa) * t;
                     crossings += 1;
                 }
             }
         }
         let local = sum / crossings.max(1) as f64;
-        let p = origin + (DVec3::new(cell[0] as f64, cell[1] as f64, cell[2] as f64) + local) * size;
+        let p =
+            origin + (DVec3::new(cell[0] as f64, cell[1] as f64, cell[2] as f64) + local) * size;
         cell_vertex.insert(cell, mesh.vertices.len() as u32);
         mesh.vertices.push([p.x as f32, p.y as f32, p.z as f32]);
     }
@@ -70,7 +81,9 @@ pub fn surface_nets(field: &Field, origin: DVec3) -> Mesh {
         for axis in 0..3 {
             let mut next = c;
             next[axis] += 1;
-            let Some(v1) = value(field, next) else { continue };
+            let Some(v1) = value(field, next) else {
+                continue;
+            };
             if (v0 < 0.0) == (v1 < 0.0) {
                 continue;
             }
@@ -81,7 +94,9 @@ pub fn surface_nets(field: &Field, origin: DVec3) -> Mesh {
                 k[d] -= dd;
                 cell_vertex.get(&k).copied()
             };
-            let (Some(q0), Some(q1), Some(q2), Some(q3)) = (cell(0, 0), cell(1, 0), cell(1, 1), cell(0, 1)) else {
+            let (Some(q0), Some(q1), Some(q2), Some(q3)) =
+                (cell(0, 0), cell(1, 0), cell(1, 1), cell(0, 1))
+            else {
                 continue;
             };
             // Wind the quad so that its normal points from inside (< 0) to outside.
@@ -105,7 +120,11 @@ impl Mesh {
                 *edges.entry((a.min(b), a.max(b))).or_default() += 1;
             }
         }
-        let open: Vec<(u32, u32)> = edges.into_iter().filter(|&(_, n)| n == 1).map(|(e, _)| e).collect();
+        let open: Vec<(u32, u32)> = edges
+            .into_iter()
+            .filter(|&(_, n)| n == 1)
+            .map(|(e, _)| e)
+            .collect();
         // Union-find over the vertices of open edges: each component is one loop.
         let mut parent: FxHashMap<u32, u32> = FxHashMap::default();
         fn find(parent: &mut FxHashMap<u32, u32>, x: u32) -> u32 {
@@ -154,18 +173,32 @@ mod tests {
         if let Some(c) = skip {
             values.insert(c, f32::NAN);
         }
-        Field { voxel_size: 1.0, values }
+        Field {
+            voxel_size: 1.0,
+            values,
+        }
     }
 
     #[test]
     fn a_sphere_becomes_a_closed_mesh_near_its_surface() {
         let mesh = surface_nets(&sphere(None), DVec3::ZERO);
-        assert!(mesh.triangles.len() >= 24, "{} triangles", mesh.triangles.len());
+        assert!(
+            mesh.triangles.len() >= 24,
+            "{} triangles",
+            mesh.triangles.len()
+        );
         for v in &mesh.vertices {
-            let r = (DVec3::new(v[0] as f64, v[1] as f64, v[2] as f64) - DVec3::splat(2.0)).length();
+            let r =
+                (DVec3::new(v[0] as f64, v[1] as f64, v[2] as f64) - DVec3::splat(2.0)).length();
             assert!((r - 1.3).abs() < 0.35, "vertex at radius {r}");
         }
-        assert_eq!(mesh.boundary(), MeshBoundary { boundary_edges: 0, holes: 0 });
+        assert_eq!(
+            mesh.boundary(),
+            MeshBoundary {
+                boundary_edges: 0,
+                holes: 0
+            }
+        );
     }
 
     #[test]

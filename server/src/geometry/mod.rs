@@ -52,13 +52,19 @@ impl GeometryOptions {
             return Err(format!("levels {} must be between 1 and 6", self.levels));
         }
         if !(self.truncation_voxels.is_finite() && self.truncation_voxels >= 1.0) {
-            return Err(format!("truncation of {} cells must be at least 1", self.truncation_voxels));
+            return Err(format!(
+                "truncation of {} cells must be at least 1",
+                self.truncation_voxels
+            ));
         }
         if !(0.0..=1.0).contains(&self.tau_q) {
             return Err(format!("tau_q {} must be in [0, 1]", self.tau_q));
         }
         if !(self.temperature.is_finite() && self.temperature > 0.0) {
-            return Err(format!("temperature T {} must be positive", self.temperature));
+            return Err(format!(
+                "temperature T {} must be positive",
+                self.temperature
+            ));
         }
         if let Some(s) = self.sigma.filter(|s| !(s.is_finite() && *s > 0.0)) {
             return Err(format!("sigma {s} must be a positive number of metres"));
@@ -68,7 +74,11 @@ impl GeometryOptions {
 }
 
 /// Empty TSDF grids for `options.levels` levels, finest first.
-pub fn tsdf_levels(origin: DVec3, finest_voxel_size: f64, options: &GeometryOptions) -> Vec<TsdfGrid> {
+pub fn tsdf_levels(
+    origin: DVec3,
+    finest_voxel_size: f64,
+    options: &GeometryOptions,
+) -> Vec<TsdfGrid> {
     (0..options.levels)
         .map(|l| {
             let size = finest_voxel_size * f64::from(1u32 << l);
@@ -96,7 +106,10 @@ impl Field {
             if w == 0.0 {
                 continue;
             }
-            match self.values.get(&[b[0] + step[0], b[1] + step[1], b[2] + step[2]]) {
+            match self
+                .values
+                .get(&[b[0] + step[0], b[1] + step[1], b[2] + step[2]])
+            {
                 Some(v) if !v.is_nan() => sum += w * *v as f64,
                 _ => return f32::NAN,
             }
@@ -113,10 +126,9 @@ pub struct GeometryReport {
     pub corners: Vec<usize>,
     pub mesh_vertices: usize,
     pub mesh_triangles: usize,
-    /// Open edges and holes of the mesh from the multi-level blend ...
+    /// Open edges and holes of the mesh (compare `levels` 1, the finest level alone,
+    /// with the multi-level blend).
     pub mesh_boundary: MeshBoundary,
-    /// ... and of the mesh from the finest level alone, for comparison.
-    pub finest_only_boundary: MeshBoundary,
     pub sigma: f64,
     pub seconds: f64,
 }

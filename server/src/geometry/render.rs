@@ -14,7 +14,10 @@ use super::mesh::Mesh;
 /// image; NaN where no triangle covers the pixel centre.
 pub fn render_depth(mesh: &Mesh, frame: &Frame, width: u32, height: u32) -> Vec<f32> {
     let k = frame.intrinsics;
-    let (sx, sy) = (width as f64 / k.width as f64, height as f64 / k.height as f64);
+    let (sx, sy) = (
+        width as f64 / k.width as f64,
+        height as f64 / k.height as f64,
+    );
     let projected: Vec<Option<(f64, f64, f64)>> = mesh
         .vertices
         .iter()
@@ -26,8 +29,11 @@ pub fn render_depth(mesh: &Mesh, frame: &Frame, width: u32, height: u32) -> Vec<
         .collect();
     let mut depth = vec![f32::INFINITY; (width * height) as usize];
     for t in &mesh.triangles {
-        let (Some(a), Some(b), Some(c)) = (projected[t[0] as usize], projected[t[1] as usize], projected[t[2] as usize])
-        else {
+        let (Some(a), Some(b), Some(c)) = (
+            projected[t[0] as usize],
+            projected[t[1] as usize],
+            projected[t[2] as usize],
+        ) else {
             continue;
         };
         let area = (b.0 - a.0) * (c.1 - a.1) - (b.1 - a.1) * (c.0 - a.0);
@@ -55,7 +61,10 @@ pub fn render_depth(mesh: &Mesh, frame: &Frame, width: u32, height: u32) -> Vec<
             }
         }
     }
-    depth.iter_mut().filter(|d| d.is_infinite()).for_each(|d| *d = f32::NAN);
+    depth
+        .iter_mut()
+        .filter(|d| d.is_infinite())
+        .for_each(|d| *d = f32::NAN);
     depth
 }
 
@@ -91,7 +100,12 @@ mod tests {
     fn a_plane_renders_at_its_depth_and_confidence_falls_with_disagreement() {
         // Two triangles: the square [0, 1]^2 at z = 0.5, seen from (0.5, 0.5, 3) looking down.
         let mesh = Mesh {
-            vertices: vec![[0.0, 0.0, 0.5], [1.0, 0.0, 0.5], [1.0, 1.0, 0.5], [0.0, 1.0, 0.5]],
+            vertices: vec![
+                [0.0, 0.0, 0.5],
+                [1.0, 0.0, 0.5],
+                [1.0, 1.0, 0.5],
+                [0.0, 1.0, 0.5],
+            ],
             triangles: vec![[0, 1, 2], [0, 2, 3]],
         };
         let frame = Frame::looking_down_for_tests(DVec3::new(0.5, 0.5, 3.0), 64, 64, 40.0);
@@ -103,7 +117,11 @@ mod tests {
         // The square spans 40 / 2.5 = 16 px at full resolution, 8 at half: 64 pixels.
         assert!((56..=72).contains(&covered), "{covered} pixels covered");
 
-        let mut frame_depth = DepthMap { width: 32, height: 32, data: vec![2.5; 32 * 32] };
+        let mut frame_depth = DepthMap {
+            width: 32,
+            height: 32,
+            data: vec![2.5; 32 * 32],
+        };
         frame_depth.data[16 * 32 + 16] = 2.7; // 0.2 m off the mesh
         frame_depth.data[16 * 32 + 17] = f32::NAN;
         let conf = confidence(&depth, &frame_depth, 0.1);

@@ -21,10 +21,32 @@ pub struct TsdfGrid {
     /// Truncation distance, metres.
     pub truncation: f64,
     origin: DVec3,
+    /// Cells marked by `allocate`, turned into corners at the first `integrate`.
+    marked: Vec<Corner>,
     index: FxHashMap<Corner, u32>,
+    /// In Morton order, so that each run of `CHUNK` corners is a compact box that a
+    /// frame can skip at once when it cannot see it.
     corners: Vec<Corner>,
+    /// Bounds (metres) of each run of `CHUNK` corners.
+    chunk_bounds: Vec<(DVec3, DVec3)>,
     phi_sum: Vec<f32>,
     weight: Vec<f32>,
+}
+
+/// Corners per culling box and per parallel work item.
+const CHUNK: usize = 2048;
+
+/// Interleaved bits of a corner (offset so that the -1 a band can reach stays positive).
+fn morton(c: &Corner) -> u64 {
+    fn spread(v: i32) -> u64 {
+        let mut x = (v + 2).max(0) as u64 & 0x1f_ffff;
+        x = (x | (x << 32)) & 0x1f00000000ffff;
+        x = (x | (x << 16)) & 0x1f0000ff0000ff;
+        x = (x | (x << 8)) & 0x100f00f00f00f00f;
+        x = (x | (x << 4)) & 0x10c30c30c30c30c3;
+        (x | (x << 2)) & 0x1249249249249249
+    }
+    spread(c[0]) | (spread(c[1]) << 1) | (spread(c[2]) << 2)
 }
 
 impl TsdfGrid {
@@ -33,8 +55,10 @@ impl TsdfGrid {
             voxel_size,
             truncation,
             origin,
+            marked: Vec::new(),
             index: FxHashMap::default(),
             corners: Vec::new(),
+            chunk_bounds: Vec::new(),
             phi_sum: Vec::new(),
             weight: Vec::new(),
         }
@@ -48,88 +72,149 @@ impl TsdfGrid {
         self.origin + DVec3::new(c[0] as f64, c[1] as f64, c[2] as f64) * self.voxel_size
     }
 
-    fn cell_of(&self, p: DVec3) -> Corner {
-        let q = ((p - self.origin) / self.voxel_size).floor();
-        [q.x as i32, q.y as i32, q.z as i32]
-    }
-
-    fn add_corner(&mut self, c: Corner) {
-        if !self.index.contains_key(&c) {
-            self.index.insert(c, self.corners.len() as u32);
-            self.corners.push(c);
-            self.phi_sum.push(0.0);
-            self.weight.push(0.0);
-        }
-    }
-
-    /// Marks the corners of the cells that the rays of `depth` cross within the band.
+    /// Marks the cells that the rays of `depth` cross within the band.
     pub fn allocate(&mut self, frame: &Frame, depth: &DepthMap) {
         let k = frame.intrinsics;
-        let (sx, sy) = (k.width as f64 / depth.width as f64, k.height as f64 / depth.height as f64);
+        let (sx, sy) = (
+            k.width as f64 / depth.width as f64,
+            k.height as f64 / depth.height as f64,
+        );
         let focal = k.fx.max(k.fy) / sx.max(sy);
         let eye = frame.position();
-        let mut cells: Vec<Corner> = Vec::new();
         // Pixels are visited on a grid whose pitch is about one cell at the median depth.
-        let mut depths: Vec<f32> = depth.data.iter().copied().filter(|d| d.is_finite()).collect();
+        let mut depths: Vec<f32> = depth
+            .data
+            .iter()
+            .copied()
+            .filter(|d| d.is_finite())
+            .collect();
         if depths.is_empty() {
             return;
         }
         let mid = depths.len() / 2;
         let median = *depths.select_nth_unstable_by(mid, f32::total_cmp).1 as f64;
         let stride = ((self.voxel_size * focal / median / 1.5).floor() as u32).max(1);
-        let steps = (2.0 * self.truncation / (self.voxel_size * 0.5)).ceil() as i32;
-        for row in (0..depth.height).step_by(stride as usize) {
-            for col in (0..depth.width).step_by(stride as usize) {
-                let z = depth.data[(row * depth.width + col) as usize];
-                if !z.is_finite() {
-                    continue;
+        // Steps of 3/4 of a cell along the ray: every cell the band crosses is marked or
+        // has a marked neighbour sharing its corners.
+        let steps = (2.0 * self.truncation / (self.voxel_size * 0.75)).ceil() as i32;
+        let (truncation, origin, size) = (self.truncation, self.origin, self.voxel_size);
+        let rows: Vec<u32> = (0..depth.height).step_by(stride as usize).collect();
+        let mut cells: Vec<Corner> = rows
+            .par_iter()
+            .flat_map_iter(|&row| {
+                let mut out = Vec::new();
+                for col in (0..depth.width).step_by(stride as usize) {
+                    let z = depth.data[(row * depth.width + col) as usize];
+                    if !z.is_finite() {
+                        continue;
+                    }
+                    let (u, v) = ((col as f64 + 0.5) * sx, (row as f64 + 0.5) * sy);
+                    let surface = frame.unproject(u, v, z as f64);
+                    let direction = (surface - eye).normalize_or_zero();
+                    for s in 0..=steps {
+                        let t = -truncation + s as f64 * (2.0 * truncation / steps as f64);
+                        let q = ((surface + direction * t - origin) / size).floor();
+                        out.push([q.x as i32, q.y as i32, q.z as i32]);
+                    }
                 }
-                let (u, v) = ((col as f64 + 0.5) * sx, (row as f64 + 0.5) * sy);
-                let surface = frame.unproject(u, v, z as f64);
-                let direction = (surface - eye).normalize_or_zero();
-                for s in 0..=steps {
-                    let t = -self.truncation + s as f64 * (2.0 * self.truncation / steps as f64);
-                    cells.push(self.cell_of(surface + direction * t));
-                }
-            }
-        }
-        cells.sort_unstable();
+                out
+            })
+            .collect();
+        cells.par_sort_unstable();
         cells.dedup();
-        for c in cells {
-            for d in 0..8 {
-                self.add_corner([c[0] + (d & 1), c[1] + ((d >> 1) & 1), c[2] + ((d >> 2) & 1)]);
-            }
+        self.marked.extend(cells);
+    }
+
+    /// Turns marked cells into corners; `integrate` calls it when needed.
+    pub fn prepare(&mut self) {
+        self.build_corners();
+    }
+
+    fn build_corners(&mut self) {
+        if self.marked.is_empty() {
+            return;
         }
+        // Sort by Morton key (computed once per item): equal cells and corners end up
+        // adjacent, and runs of corners come out spatially compact.
+        let sorted_unique = |items: Vec<Corner>| -> Vec<Corner> {
+            let mut keyed: Vec<(u64, Corner)> =
+                items.into_par_iter().map(|c| (morton(&c), c)).collect();
+            keyed.par_sort_unstable_by_key(|k| k.0);
+            keyed.dedup_by_key(|k| k.0);
+            keyed.into_iter().map(|k| k.1).collect()
+        };
+        let cells = sorted_unique(std::mem::take(&mut self.marked));
+        let mut expanded: Vec<Corner> = cells
+            .par_iter()
+            .flat_map_iter(|c| {
+                (0..8).map(move |d| [c[0] + (d & 1), c[1] + ((d >> 1) & 1), c[2] + ((d >> 2) & 1)])
+            })
+            .collect();
+        expanded.extend(self.corners.drain(..));
+        let corners = sorted_unique(expanded);
+        // (Re)built from scratch: marking after integration would lose sums, so refuse it.
+        assert!(
+            self.weight.iter().all(|&w| w == 0.0),
+            "TsdfGrid: allocate after integrate"
+        );
+        self.index = corners
+            .iter()
+            .enumerate()
+            .map(|(i, &c)| (c, i as u32))
+            .collect();
+        self.phi_sum = vec![0.0; corners.len()];
+        self.weight = vec![0.0; corners.len()];
+        self.chunk_bounds = corners
+            .chunks(CHUNK)
+            .map(|chunk| {
+                let (lo, hi) = chunk.iter().fold(
+                    (DVec3::splat(f64::INFINITY), DVec3::splat(f64::NEG_INFINITY)),
+                    |(lo, hi), c| {
+                        let p = self.origin
+                            + DVec3::new(c[0] as f64, c[1] as f64, c[2] as f64) * self.voxel_size;
+                        (lo.min(p), hi.max(p))
+                    },
+                );
+                (lo, hi)
+            })
+            .collect();
+        self.corners = corners;
     }
 
     /// Updates every corner from one view.
     pub fn integrate(&mut self, frame: &Frame, depth: &DepthMap) {
+        self.build_corners();
         let (w, h) = (frame.intrinsics.width, frame.intrinsics.height);
         let truncation = self.truncation;
         let (origin, size) = (self.origin, self.voxel_size);
         self.corners
-            .par_iter()
-            .zip(self.phi_sum.par_iter_mut())
-            .zip(self.weight.par_iter_mut())
-            .with_min_len(4096)
-            .for_each(|((c, phi), weight)| {
-                let p = origin + DVec3::new(c[0] as f64, c[1] as f64, c[2] as f64) * size;
-                let Some((u, v, z)) = frame.project(p) else {
-                    return;
-                };
-                if !(u >= 0.0 && v >= 0.0 && u < w as f64 && v < h as f64) {
+            .par_chunks(CHUNK)
+            .zip(self.phi_sum.par_chunks_mut(CHUNK))
+            .zip(self.weight.par_chunks_mut(CHUNK))
+            .zip(self.chunk_bounds.par_iter())
+            .for_each(|(((corners, phi), weight), &(lo, hi))| {
+                if !frame.may_see_box(lo, hi) {
                     return;
                 }
-                let d = depth.at_image_pixel(u, v, w, h) as f64;
-                if !d.is_finite() {
-                    return;
+                for (i, c) in corners.iter().enumerate() {
+                    let p = origin + DVec3::new(c[0] as f64, c[1] as f64, c[2] as f64) * size;
+                    let Some((u, v, z)) = frame.project(p) else {
+                        continue;
+                    };
+                    if !(u >= 0.0 && v >= 0.0 && u < w as f64 && v < h as f64) {
+                        continue;
+                    }
+                    let d = depth.at_image_pixel(u, v, w, h) as f64;
+                    if !d.is_finite() {
+                        continue;
+                    }
+                    let sdf = d - z;
+                    if sdf < -truncation {
+                        continue;
+                    }
+                    phi[i] += (sdf / truncation).clamp(-1.0, 1.0) as f32;
+                    weight[i] += 1.0;
                 }
-                let sdf = d - z;
-                if sdf < -truncation {
-                    return;
-                }
-                *phi += (sdf / truncation).clamp(-1.0, 1.0) as f32;
-                *weight += 1.0;
             });
     }
 
@@ -150,7 +235,14 @@ impl TsdfGrid {
         match self.index.get(&c) {
             Some(&i) => {
                 let w = self.weight[i as usize];
-                (if w > 0.0 { self.phi_sum[i as usize] / w } else { f32::NAN }, w)
+                (
+                    if w > 0.0 {
+                        self.phi_sum[i as usize] / w
+                    } else {
+                        f32::NAN
+                    },
+                    w,
+                )
             }
             None => (f32::NAN, 0.0),
         }

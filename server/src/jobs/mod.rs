@@ -158,9 +158,13 @@ pub struct Jobs {
 /// Share of the job each fusion stage covers, for one overall fraction.
 fn stage_span(stage: &str) -> (f64, f64) {
     match stage {
-        "reading frames" => (0.0, 0.1),
-        "allocating voxels" => (0.1, 0.2),
-        "fusing" => (0.2, 0.97),
+        "reading frames" => (0.0, 0.08),
+        "allocating voxels" => (0.08, 0.15),
+        "tsdf: marking" => (0.15, 0.25),
+        "tsdf: integrating" => (0.25, 0.4),
+        "meshing" => (0.4, 0.45),
+        "rendering mesh depth" => (0.45, 0.55),
+        "fusing" => (0.55, 0.97),
         "publishing" => (0.97, 1.0),
         _ => (0.0, 1.0),
     }

@@ -13,6 +13,7 @@ mod transforms;
 
 use std::path::{Path, PathBuf};
 
+pub(crate) use images::raster_index;
 pub use images::{DepthMap, FeatureMap, RgbImage};
 pub use transforms::{Frame, Intrinsics, Scene, read_scene};
 

@@ -219,7 +219,11 @@ pub fn write_coloured_points(
 
 /// Writes a triangle mesh as a binary little-endian PLY (vertices, then faces as
 /// `uchar`-counted `uint` index lists), readable by MeshLab, CloudCompare and Blender.
-pub fn write_mesh(path: &Path, vertices: &[[f32; 3]], triangles: &[[u32; 3]]) -> Result<(), SceneError> {
+pub fn write_mesh(
+    path: &Path,
+    vertices: &[[f32; 3]],
+    triangles: &[[u32; 3]],
+) -> Result<(), SceneError> {
     let io = |e| SceneError::io(path, e);
     let mut out = std::io::BufWriter::new(std::fs::File::create(path).map_err(io)?);
     write!(

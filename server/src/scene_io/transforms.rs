@@ -85,6 +85,36 @@ impl Frame {
         Some((k.fx * cam.x / z + k.cx, k.cy - k.fy * cam.y / z, z))
     }
 
+    /// False only when the box `[lo, hi]` is certainly outside the frame's view: every corner
+    /// is behind the camera, or every corner is in front and all project beyond the same
+    /// image edge (with all corners in front, the box's image lies inside the hull of the
+    /// corners' images).
+    pub fn may_see_box(&self, lo: DVec3, hi: DVec3) -> bool {
+        let (w, h) = (self.intrinsics.width as f64, self.intrinsics.height as f64);
+        let mut outside = [true; 4]; // left, right, above, below
+        let mut behind = 0;
+        for corner in 0..8 {
+            let p = DVec3::new(
+                if corner & 1 == 0 { lo.x } else { hi.x },
+                if corner & 2 == 0 { lo.y } else { hi.y },
+                if corner & 4 == 0 { lo.z } else { hi.z },
+            );
+            let Some((u, v, _)) = self.project(p) else {
+                behind += 1;
+                continue;
+            };
+            outside[0] &= u < 0.0;
+            outside[1] &= u >= w;
+            outside[2] &= v < 0.0;
+            outside[3] &= v >= h;
+        }
+        match behind {
+            8 => false,   // wholly behind the camera
+            1..8 => true, // straddles the camera plane: keep it, to be safe
+            _ => !outside.iter().any(|&o| o),
+        }
+    }
+
     /// Pixel (u, v) at z-depth `z` -> world point. Inverse of [`project`](Self::project).
     pub fn unproject(&self, u: f64, v: f64, z: f64) -> DVec3 {
         let k = &self.intrinsics;
