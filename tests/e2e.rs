@@ -55,7 +55,10 @@ fn fuse_serve_transfer_scores_the_synthetic_room_and_the_depth_weight_matters() 
             "--json",
         ]);
         let summary: serde_json::Value = serde_json::from_str(&out).unwrap();
-        assert_eq!(summary["unlabelled"], 0, "{summary}");
+        // Confidence drops voxels that only pixels far off the mesh see; a handful of
+        // ground-truth points may lose every voxel within reach (9 of 65 909 on seed 0).
+        let unlabelled = summary["unlabelled"].as_u64().unwrap();
+        assert!(unlabelled * 2000 < 65_909, "{summary}");
         scores.push(miou_of(&pred, &gt.join("labels.npy")));
     }
     eprintln!(
@@ -426,4 +429,86 @@ async fn packed_volume_dropped_into_scenes_is_unpacked_to_the_cache_and_served()
     for (a, b) in out.features.iter().zip(&expected) {
         assert!((a - b).abs() < 2e-3);
     }
+}
+
+/// Mean IoU of a served scene's transfer of the ground-truth points.
+fn served_miou(server: &Server, scene_id: &str, demo: &Demo) -> f64 {
+    let gt = demo.scene.join("gt");
+    let pred = demo.data.join(format!("{scene_id}.npy"));
+    lesv_ok(&[
+        "transfer",
+        "--server",
+        &server.url(),
+        "--scene",
+        scene_id,
+        "--points",
+        gt.join("points.npy").to_str().unwrap(),
+        "--label-embeddings",
+        gt.join("label_embeddings.npy").to_str().unwrap(),
+        "--out",
+        pred.to_str().unwrap(),
+    ]);
+    miou_of(&pred, &gt.join("labels.npy"))
+}
+
+#[test]
+fn on_noisy_depth_confidence_raises_miou_and_multi_level_tsdf_leaves_fewer_holes() {
+    let tmp = tempfile::tempdir().unwrap();
+    let scene = tmp.path().join("noisy");
+    lesv_ok(&[
+        "demo-scene",
+        "--out",
+        scene.to_str().unwrap(),
+        "--seed",
+        "0",
+        "--depth-noise",
+        "0.01",
+        "--depth-dropout",
+        "0.03",
+        "--flying-pixels",
+        "0.5",
+    ]);
+    let mesh = tmp.path().join("mesh.ply");
+    let demo = Demo {
+        data: tmp.path().join("data"),
+        scene,
+        _tmp: tmp,
+    };
+    let (scene, data) = (demo.scene.to_str().unwrap(), demo.data.to_str().unwrap());
+    let fuse = |id: &str, extra: &[&str]| -> serde_json::Value {
+        let mut args = vec!["fuse", scene, "--data", data, "--scene-id", id, "--json"];
+        args.extend(extra);
+        serde_json::from_str(&lesv_ok(&args)).unwrap()
+    };
+    let on = fuse("on", &["--mesh", mesh.to_str().unwrap()]);
+    let off = fuse("off", &["--no-confidence"]);
+    let finest = fuse("finest", &["--tsdf-levels", "1"]);
+    assert!(
+        off["geometry"].is_null(),
+        "no confidence, no mesh asked: no geometry stage"
+    );
+    let holes = |r: &serde_json::Value| r["geometry"]["mesh_boundary"]["holes"].as_u64().unwrap();
+    assert!(
+        holes(&on) * 3 / 2 < holes(&finest),
+        "multi-level holes {} vs finest-level holes {}",
+        holes(&on),
+        holes(&finest)
+    );
+    let vertices = on["geometry"]["mesh_vertices"].as_u64().unwrap();
+    assert_eq!(
+        lesv_server::scene_io::read_points(&mesh).unwrap().len() as u64,
+        vertices,
+        "the PLY holds the mesh"
+    );
+
+    let server = Server::start(&demo.data);
+    let (with, without) = (
+        served_miou(&server, "on", &demo),
+        served_miou(&server, "off", &demo),
+    );
+    assert!(
+        with > without + 0.005,
+        "mIoU with confidence {with:.4}, without {without:.4}"
+    );
+    assert!(with > 0.75, "{with}");
 }

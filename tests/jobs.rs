@@ -71,7 +71,7 @@ async fn wait_for(
 
 #[tokio::test(flavor = "multi_thread")]
 async fn a_job_killed_with_its_server_finishes_after_restart_and_publishes_once() {
-    let demo = big_scene(0);
+    let demo = demo_scene(0);
     let root = demo.scene.parent().unwrap();
     let mut server = job_server(&demo.data, root);
     let mut client = Client::connect(&server.url()).await.unwrap();
@@ -80,9 +80,12 @@ async fn a_job_killed_with_its_server_finishes_after_restart_and_publishes_once(
         .await
         .unwrap();
     assert_eq!(job.state(), JobState::Queued);
-    let running = wait_for(&mut client, &job.id, "fusing", |j| j.stage == "fusing").await;
-    assert_eq!(running.state(), JobState::Running);
-    assert!(running.voxels > 0, "{running:?}");
+    // Past voxel allocation, inside the geometry stage or later.
+    let running = wait_for(&mut client, &job.id, "a running job", |j| {
+        j.state() == JobState::Running && j.fraction >= 0.15
+    })
+    .await;
+    assert!(!running.stage.is_empty(), "{running:?}");
     // Queries are answered while the job runs.
     assert!(client.list_scenes().await.unwrap().is_empty());
 
@@ -111,7 +114,7 @@ async fn a_job_killed_with_its_server_finishes_after_restart_and_publishes_once(
 
 #[tokio::test(flavor = "multi_thread")]
 async fn two_watchers_see_the_same_events_and_leaving_does_not_stop_the_job() {
-    let demo = big_scene(1);
+    let demo = demo_scene(1);
     let root = demo.scene.parent().unwrap();
     let server = job_server(&demo.data, root);
     let mut client = Client::connect(&server.url()).await.unwrap();
@@ -144,7 +147,12 @@ async fn two_watchers_see_the_same_events_and_leaving_does_not_stop_the_job() {
     assert_eq!(seen_a, seen_b, "watchers saw different events");
     assert_eq!(seen_a.first().unwrap().0, JobState::Queued);
     assert_eq!(seen_a.last().unwrap().0, JobState::Succeeded);
-    assert!(seen_a.iter().any(|e| e.1 == "fusing"), "{seen_a:?}");
+    for stage in ["tsdf: integrating", "rendering mesh depth", "fusing"] {
+        assert!(
+            seen_a.iter().any(|e| e.1 == stage),
+            "no {stage:?} event: {seen_a:?}"
+        );
+    }
     let first = wait_for(&mut client, &first.id, "the first job", |j| {
         j.state() == JobState::Succeeded
     })

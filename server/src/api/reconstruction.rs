@@ -72,6 +72,11 @@ fn pb_job(job: &JobRecord) -> pb::Job {
             embedding_space: o.embedding_space.clone().unwrap_or_default(),
             replace: o.replace,
             batch_voxels: o.batch_voxels.map(|v| v as u32),
+            no_confidence: o.no_confidence,
+            sigma: o.sigma.map(|v| v as f32),
+            tsdf_levels: o.tsdf_levels,
+            tau_q: o.tau_q.map(|v| v as f32),
+            temperature: o.temperature.map(|v| v as f32),
         }),
     }
 }
@@ -119,6 +124,11 @@ impl Reconstruction for ReconstructionService {
                 embedding_space: Some(o.embedding_space).filter(|s| !s.is_empty()),
                 replace: o.replace,
                 batch_voxels: o.batch_voxels.map(|v| v as usize),
+                no_confidence: o.no_confidence,
+                sigma: o.sigma.map(f64::from),
+                tsdf_levels: o.tsdf_levels,
+                tau_q: o.tau_q.map(f64::from),
+                temperature: o.temperature.map(f64::from),
             },
         };
         let jobs = self.jobs.clone();

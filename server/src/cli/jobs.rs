@@ -47,6 +47,17 @@ enum JobsCommand {
         /// Then watch it until it finishes.
         #[arg(long)]
         watch: bool,
+        /// Ablation: no mesh-depth confidence.
+        #[arg(long)]
+        no_confidence: bool,
+        #[arg(long)]
+        sigma: Option<f32>,
+        #[arg(long)]
+        tsdf_levels: Option<u32>,
+        #[arg(long)]
+        tau_q: Option<f32>,
+        #[arg(long)]
+        temperature: Option<f32>,
     },
     /// Show one job.
     Get { id: String },
@@ -136,6 +147,11 @@ pub async fn run(args: JobsArgs) -> Result<()> {
             batch_voxels,
             force,
             watch: then_watch,
+            no_confidence,
+            sigma,
+            tsdf_levels,
+            tau_q,
+            temperature,
         } => {
             // The server reads the path; send it absolute so the server's cwd does not matter.
             let source = std::path::absolute(&scene_dir).unwrap_or(scene_dir);
@@ -145,6 +161,11 @@ pub async fn run(args: JobsArgs) -> Result<()> {
                 embedding_space: embedding_space.unwrap_or_default(),
                 replace: force,
                 batch_voxels,
+                no_confidence,
+                sigma,
+                tsdf_levels,
+                tau_q,
+                temperature,
             };
             let job = client
                 .submit_fusion(&source.display().to_string(), &scene_id, options)

@@ -168,7 +168,7 @@ pub struct GeometryArgs {
     /// Ablation: no mesh-depth confidence (w_conf = 1).
     #[arg(long)]
     no_confidence: bool,
-    /// Confidence scale sigma, metres (default: the voxel size).
+    /// Confidence scale sigma, metres (default: half the voxel size).
     #[arg(long)]
     sigma: Option<f64>,
     /// TSDF levels (finest plus coarser ones); 1 = the finest alone.
@@ -225,6 +225,15 @@ struct DemoSceneArgs {
     /// Leave out feature maps (an image-only scene).
     #[arg(long)]
     no_features: bool,
+    /// Depth noise: standard deviation K * z^2 metres (e.g. 0.01).
+    #[arg(long, default_value_t = 0.0)]
+    depth_noise: f64,
+    /// Share of depth pixels dropped (e.g. 0.02).
+    #[arg(long, default_value_t = 0.0)]
+    depth_dropout: f64,
+    /// Probability of a flying pixel on each depth edge pixel (e.g. 0.5).
+    #[arg(long, default_value_t = 0.0)]
+    flying_pixels: f64,
     /// Build the class features from this text tower's encodings of the class names
     /// (D becomes the tower's width), so text queries work on the scene.
     #[command(flatten)]
@@ -314,6 +323,11 @@ fn run(command: Command) -> Result<()> {
                 width: args.width,
                 height: args.height,
                 focal: 150.0 * args.width as f64 / 192.0,
+                depth_faults: synthetic::DepthFaults {
+                    noise: args.depth_noise,
+                    dropout: args.depth_dropout,
+                    flying_pixels: args.flying_pixels,
+                },
                 dim: args.dim,
                 write_features: !args.no_features,
                 ..Default::default()

@@ -390,7 +390,7 @@ fn geometry_pass(
     if let Some(path) = &options.mesh_out {
         crate::scene_io::ply::write_mesh(path, &mesh.vertices, &mesh.triangles)?;
     }
-    let sigma = g.sigma.unwrap_or(voxel_size);
+    let sigma = g.sigma.unwrap_or(voxel_size / 2.0);
     let frames = &scene.frames;
     let mut confidence = Vec::with_capacity(frames.len());
     for first in (0..frames.len()).step_by(RENDER_CHUNK) {

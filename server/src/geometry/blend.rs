@@ -10,6 +10,7 @@
 //! own corners plus every fine corner inside a coarse cell that holds a surface, which is
 //! how holes of the fine level get filled.
 
+use rayon::prelude::*;
 use rustc_hash::FxHashMap;
 
 use super::tsdf::{Corner, TsdfGrid};
@@ -77,10 +78,18 @@ impl Field {
 
     /// Cells (by min corner) whose 8 corners are all known and not all of one sign.
     pub fn surface_cells(&self) -> Vec<Corner> {
-        let mut cells = Vec::new();
-        for (&c, &v) in &self.values {
+        let entries: Vec<(Corner, f32)> = self.values.iter().map(|(&c, &v)| (c, v)).collect();
+        entries
+            .into_par_iter()
+            .filter_map(|(c, v)| self.surface_cell(c, v))
+            .collect()
+    }
+
+    /// `Some(c)` when the cell with min corner `c` (value `v`) is complete and crossed.
+    fn surface_cell(&self, c: Corner, v: f32) -> Option<Corner> {
+        {
             if v.is_nan() {
-                continue;
+                return None;
             }
             let (mut neg, mut pos, mut complete) = (v < 0.0, v >= 0.0, true);
             for d in 1..8 {
@@ -96,11 +105,8 @@ impl Field {
                     }
                 }
             }
-            if complete && neg && pos {
-                cells.push(c);
-            }
+            (complete && neg && pos).then_some(c)
         }
-        cells
     }
 }
 
@@ -139,10 +145,10 @@ pub fn blend_levels(levels: &[TsdfGrid], tau_q: f64, temperature: f64) -> Field 
                 }
             }
         }
-        domain.sort_unstable();
+        domain.par_sort_unstable();
         domain.dedup();
-        let values = domain
-            .into_iter()
+        let values: Vec<(Corner, f32)> = domain
+            .into_par_iter()
             .map(|c| {
                 let (phi, weight) = fine.get(c);
                 (
@@ -157,6 +163,7 @@ pub fn blend_levels(levels: &[TsdfGrid], tau_q: f64, temperature: f64) -> Field 
                 )
             })
             .collect();
+        let values: FxHashMap<Corner, f32> = values.into_iter().collect();
         field = Field {
             voxel_size: fine.voxel_size,
             values,

@@ -4,6 +4,7 @@
 //! arrays, and a sparse scene's bounding grid would be mostly empty.
 
 use glam::DVec3;
+use rayon::prelude::*;
 use rustc_hash::FxHashMap;
 
 use super::blend::Field;
@@ -31,85 +32,102 @@ fn value(field: &Field, c: Corner) -> Option<f32> {
 /// Extracts the zero level set of `field`, whose corner `(i, j, k)` is at
 /// `origin + (i, j, k) * field.voxel_size`.
 pub fn surface_nets(field: &Field, origin: DVec3) -> Mesh {
-    let size = field.voxel_size;
-    let mut mesh = Mesh::default();
-    let mut cell_vertex: FxHashMap<Corner, u32> = FxHashMap::default();
     let mut cells = field.surface_cells();
-    cells.sort_unstable(); // deterministic vertex order
-    for cell in cells {
-        let corner = |d: i32| {
-            [
-                cell[0] + (d & 1),
-                cell[1] + ((d >> 1) & 1),
-                cell[2] + ((d >> 2) & 1),
-            ]
-        };
-        let values: Vec<f32> = (0..8)
-            .map(|d| value(field, corner(d)).expect("surface cells are complete"))
-            .collect();
-        let (mut sum, mut crossings) = (DVec3::ZERO, 0);
-        for a in 0..8i32 {
-            for axis in 0..3 {
-                let b = a | (1 << axis);
-                if b == a {
-                    continue;
-                }
-                let (va, vb) = (values[a as usize], values[b as usize]);
-                if (va < 0.0) != (vb < 0.0) {
-                    let t = (va / (va - vb)) as f64;
-                    let pa =
-                        DVec3::new((a & 1) as f64, ((a >> 1) & 1) as f64, ((a >> 2) & 1) as f64);
-                    let pb =
-                        DVec3::new((b & 1) as f64, ((b >> 1) & 1) as f64, ((b >> 2) & 1) as f64);
-                    sum += pa + (pb - pa) * t;
-                    crossings += 1;
-                }
-            }
-        }
-        let local = sum / crossings.max(1) as f64;
-        let p =
-            origin + (DVec3::new(cell[0] as f64, cell[1] as f64, cell[2] as f64) + local) * size;
-        cell_vertex.insert(cell, mesh.vertices.len() as u32);
-        mesh.vertices.push([p.x as f32, p.y as f32, p.z as f32]);
-    }
+    cells.par_sort_unstable(); // deterministic vertex order
+    let vertices: Vec<[f32; 3]> = cells
+        .par_iter()
+        .map(|&cell| cell_vertex_position(field, cell, origin))
+        .collect();
+    let cell_vertex: FxHashMap<Corner, u32> = cells
+        .iter()
+        .enumerate()
+        .map(|(i, &c)| (c, i as u32))
+        .collect();
     // Each crossed edge from corner c along `axis` is shared by the four cells whose min
     // corners are c minus 0/1 steps along the other two axes.
     let mut corners: Vec<Corner> = field.values.keys().copied().collect();
-    corners.sort_unstable();
-    for c in corners {
-        let Some(v0) = value(field, c) else { continue };
-        for axis in 0..3 {
-            let mut next = c;
-            next[axis] += 1;
-            let Some(v1) = value(field, next) else {
-                continue;
+    corners.par_sort_unstable();
+    let quads: Vec<[u32; 6]> = corners
+        .par_iter()
+        .flat_map_iter(|&c| {
+            let mut out = Vec::new();
+            let Some(v0) = value(field, c) else {
+                return out;
             };
-            if (v0 < 0.0) == (v1 < 0.0) {
+            for axis in 0..3 {
+                let mut next = c;
+                next[axis] += 1;
+                let Some(v1) = value(field, next) else {
+                    continue;
+                };
+                if (v0 < 0.0) == (v1 < 0.0) {
+                    continue;
+                }
+                let (b, d) = ((axis + 1) % 3, (axis + 2) % 3);
+                let cell = |db: i32, dd: i32| {
+                    let mut k = c;
+                    k[b] -= db;
+                    k[d] -= dd;
+                    cell_vertex.get(&k).copied()
+                };
+                let (Some(q0), Some(q1), Some(q2), Some(q3)) =
+                    (cell(0, 0), cell(1, 0), cell(1, 1), cell(0, 1))
+                else {
+                    continue;
+                };
+                // Wind the quad so that its normal points from inside (< 0) to outside.
+                out.push(if v0 < 0.0 {
+                    [q0, q1, q2, q0, q2, q3]
+                } else {
+                    [q0, q2, q1, q0, q3, q2]
+                });
+            }
+            out
+        })
+        .collect();
+    let triangles = quads
+        .iter()
+        .flat_map(|q| [[q[0], q[1], q[2]], [q[3], q[4], q[5]]])
+        .collect();
+    Mesh {
+        vertices,
+        triangles,
+    }
+}
+
+/// The surface-nets vertex of a crossed cell: the mean of its edges' zero crossings.
+fn cell_vertex_position(field: &Field, cell: Corner, origin: DVec3) -> [f32; 3] {
+    let corner = |d: i32| {
+        [
+            cell[0] + (d & 1),
+            cell[1] + ((d >> 1) & 1),
+            cell[2] + ((d >> 2) & 1),
+        ]
+    };
+    let values: Vec<f32> = (0..8)
+        .map(|d| value(field, corner(d)).expect("surface cells are complete"))
+        .collect();
+    let (mut sum, mut crossings) = (DVec3::ZERO, 0);
+    for a in 0..8i32 {
+        for axis in 0..3 {
+            let b = a | (1 << axis);
+            if b == a {
                 continue;
             }
-            let (b, d) = ((axis + 1) % 3, (axis + 2) % 3);
-            let cell = |db: i32, dd: i32| {
-                let mut k = c;
-                k[b] -= db;
-                k[d] -= dd;
-                cell_vertex.get(&k).copied()
-            };
-            let (Some(q0), Some(q1), Some(q2), Some(q3)) =
-                (cell(0, 0), cell(1, 0), cell(1, 1), cell(0, 1))
-            else {
-                continue;
-            };
-            // Wind the quad so that its normal points from inside (< 0) to outside.
-            if v0 < 0.0 {
-                mesh.triangles.push([q0, q1, q2]);
-                mesh.triangles.push([q0, q2, q3]);
-            } else {
-                mesh.triangles.push([q0, q2, q1]);
-                mesh.triangles.push([q0, q3, q2]);
+            let (va, vb) = (values[a as usize], values[b as usize]);
+            if (va < 0.0) != (vb < 0.0) {
+                let t = (va / (va - vb)) as f64;
+                let pa = DVec3::new((a & 1) as f64, ((a >> 1) & 1) as f64, ((a >> 2) & 1) as f64);
+                let pb = DVec3::new((b & 1) as f64, ((b >> 1) & 1) as f64, ((b >> 2) & 1) as f64);
+                sum += pa + (pb - pa) * t;
+                crossings += 1;
             }
         }
     }
-    mesh
+    let local = sum / crossings.max(1) as f64;
+    let p = origin
+        + (DVec3::new(cell[0] as f64, cell[1] as f64, cell[2] as f64) + local) * field.voxel_size;
+    [p.x as f32, p.y as f32, p.z as f32]
 }
 
 impl Mesh {

@@ -69,25 +69,45 @@ pub fn render_depth(mesh: &Mesh, frame: &Frame, width: u32, height: u32) -> Vec<
 }
 
 /// Per-pixel confidence of a frame's own depth against the mesh depth (same raster):
-/// `exp(-|D_mesh - D| / (2 sigma))`; 1 where the mesh has no depth (no evidence either
-/// way), 0 where the frame's depth is invalid. Quantised to u8 (255 = 1) to keep the maps
-/// of long sequences small.
+/// `exp(-|D_mesh - D| / (2 sigma))`, 0 where the frame's depth is invalid. Where the mesh
+/// has no depth (a hole, or beyond it) there is no evidence either way: such pixels get
+/// the frame's median confidence, so that they count like a typical pixel of their view
+/// (1 would let them outweigh every pixel the mesh vouches for). Quantised to u8
+/// (255 = 1) to keep the maps of long sequences small.
 pub fn confidence(mesh_depth: &[f32], depth: &DepthMap, sigma: f64) -> Vec<u8> {
     debug_assert_eq!(mesh_depth.len(), depth.data.len());
     let inv = 1.0 / (2.0 * sigma);
-    mesh_depth
+    let mut conf: Vec<Option<u8>> = mesh_depth
         .iter()
         .zip(&depth.data)
         .map(|(&m, &d)| {
             if !d.is_finite() {
-                0
+                Some(0)
             } else if !m.is_finite() {
-                255
+                None
             } else {
-                ((-((m - d).abs() as f64) * inv).exp() * 255.0).round() as u8
+                // Rounds to 0 beyond |D_mesh - D| = 2 sigma ln 510 (6.2 x 2 sigma; 16 cm at
+                // the defaults): such a pixel contributes nothing, and a voxel that only
+                // such pixels see gets no weight and is dropped as an outlier (flying
+                // pixels, noise). On the noisy room this pruning is most of the gain.
+                Some(((-((m - d).abs() as f64) * inv).exp() * 255.0).round() as u8)
             }
         })
-        .collect()
+        .collect();
+    let mut known: Vec<u8> = mesh_depth
+        .iter()
+        .zip(&depth.data)
+        .zip(&conf)
+        .filter(|((m, d), _)| m.is_finite() && d.is_finite())
+        .filter_map(|(_, c)| *c)
+        .collect();
+    let median = if known.is_empty() {
+        255
+    } else {
+        let mid = known.len() / 2;
+        *known.select_nth_unstable(mid).1
+    };
+    conf.iter_mut().map(|c| c.unwrap_or(median)).collect()
 }
 
 #[cfg(test)]
@@ -128,6 +148,21 @@ mod tests {
         assert_eq!(conf[16 * 32 + 15], 255);
         assert_eq!(conf[16 * 32 + 16], ((-1.0f64).exp() * 255.0).round() as u8); // exp(-0.2 / 0.2)
         assert_eq!(conf[16 * 32 + 17], 0);
-        assert_eq!(conf[0], 255, "no mesh there: no evidence against the depth");
+        assert_eq!(
+            conf[0], 255,
+            "no mesh there: the frame's median (all others agree)"
+        );
+        // With most covered pixels off by 0.2 m, the median (and so the uncovered pixels) drops.
+        let off = DepthMap {
+            width: 32,
+            height: 32,
+            data: depth
+                .iter()
+                .map(|d| if d.is_finite() { d + 0.2 } else { 2.5 })
+                .collect(),
+        };
+        let conf = confidence(&depth, &off, 0.1);
+        assert_eq!(conf[0], conf[16 * 32 + 16]);
+        assert_eq!(conf[0], ((-1.0f64).exp() * 255.0).round() as u8);
     }
 }

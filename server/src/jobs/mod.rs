@@ -79,6 +79,29 @@ pub struct JobOptions {
     pub embedding_space: Option<String>,
     pub replace: bool,
     pub batch_voxels: Option<usize>,
+    #[serde(default)]
+    pub no_confidence: bool,
+    #[serde(default)]
+    pub sigma: Option<f64>,
+    #[serde(default)]
+    pub tsdf_levels: Option<u32>,
+    #[serde(default)]
+    pub tau_q: Option<f64>,
+    #[serde(default)]
+    pub temperature: Option<f64>,
+}
+
+impl JobOptions {
+    fn geometry(&self) -> crate::geometry::GeometryOptions {
+        let d = crate::geometry::GeometryOptions::default();
+        crate::geometry::GeometryOptions {
+            levels: self.tsdf_levels.unwrap_or(d.levels),
+            tau_q: self.tau_q.unwrap_or(d.tau_q),
+            temperature: self.temperature.unwrap_or(d.temperature),
+            sigma: self.sigma,
+            ..d
+        }
+    }
 }
 
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -276,6 +299,7 @@ impl Jobs {
         if spec.options.batch_voxels == Some(0) {
             return Err(invalid("batch_voxels must be at least 1".into()));
         }
+        spec.options.geometry().validate().map_err(invalid)?;
         spec.source = source;
         let id = new_job_id();
         let job = self.store.insert(&id, &spec)?;
@@ -424,6 +448,8 @@ impl Jobs {
             batch_voxels: o.batch_voxels.unwrap_or(defaults.batch_voxels),
             cancel: Some(cancel),
             provenance: serde_json::json!({ "job_id": job.id, "attempt": job.attempts }),
+            confidence: !o.no_confidence,
+            geometry: o.geometry(),
             ..defaults
         };
         // Progress goes to watchers at most every 100 ms and to the database every 500 ms.

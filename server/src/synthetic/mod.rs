@@ -43,6 +43,85 @@ pub struct SyntheticOptions {
     /// tower's encodings of [`CLASS_NAMES`], so that text queries and the features share
     /// one space. `dim` must match.
     pub class_embeddings: Option<ClassEmbeddings>,
+    /// Depth-sensor faults written into the depth maps (the ground truth stays exact).
+    pub depth_faults: DepthFaults,
+}
+
+/// Faults of a real depth sensor, applied to each written depth map in this order:
+/// flying pixels at depth edges, noise growing with z^2, dropouts.
+#[derive(Clone, Copy, Debug, Default, PartialEq)]
+pub struct DepthFaults {
+    /// Gaussian noise with standard deviation `noise * z^2` metres (structured-light and
+    /// stereo sensors: error grows with the square of the distance). E.g. 0.01.
+    pub noise: f64,
+    /// Share of pixels whose depth is lost (0 = invalid).
+    pub dropout: f64,
+    /// Probability that a pixel on a depth edge (a 4-neighbour more than 10 cm away)
+    /// takes a depth between its own and the neighbour's, as time-of-flight and stereo
+    /// sensors produce at silhouettes.
+    pub flying_pixels: f64,
+}
+
+impl DepthFaults {
+    pub fn any(&self) -> bool {
+        self.noise > 0.0 || self.dropout > 0.0 || self.flying_pixels > 0.0
+    }
+
+    /// The faulty copy of a `width x height` z-depth map (NaN = no surface).
+    pub fn apply(
+        &self,
+        depth: &[f32],
+        width: usize,
+        height: usize,
+        rng: &mut impl Rng,
+    ) -> Vec<f32> {
+        let mut out = depth.to_vec();
+        if self.flying_pixels > 0.0 {
+            for r in 0..height {
+                for c in 0..width {
+                    let d = depth[r * width + c];
+                    if !d.is_finite() {
+                        continue;
+                    }
+                    let neighbours = [
+                        (r.wrapping_sub(1), c),
+                        (r + 1, c),
+                        (r, c.wrapping_sub(1)),
+                        (r, c + 1),
+                    ];
+                    let far = neighbours
+                        .iter()
+                        .filter(|&&(nr, nc)| nr < height && nc < width)
+                        .map(|&(nr, nc)| depth[nr * width + nc])
+                        .find(|n| n.is_finite() && (n - d).abs() > 0.1);
+                    if let Some(n) = far
+                        && rng.random::<f64>() < self.flying_pixels
+                    {
+                        let t: f32 = rng.random_range(0.2..0.8);
+                        out[r * width + c] = d + (n - d) * t;
+                    }
+                }
+            }
+        }
+        if self.noise > 0.0 {
+            for d in out.iter_mut().filter(|d| d.is_finite()) {
+                let sigma = self.noise * (*d as f64).powi(2);
+                let n: f64 = rand_distr::Distribution::sample(
+                    &rand_distr::Normal::new(0.0, sigma).unwrap(),
+                    rng,
+                );
+                *d = (*d as f64 + n).max(0.01) as f32;
+            }
+        }
+        if self.dropout > 0.0 {
+            for d in out.iter_mut() {
+                if rng.random::<f64>() < self.dropout {
+                    *d = f32::NAN;
+                }
+            }
+        }
+        out
+    }
 }
 
 /// `(CLASS_NAMES.len(), dim)` row-major embeddings and the id of their space.
@@ -66,6 +145,7 @@ impl Default for SyntheticOptions {
             write_features: true,
             gt_density: 1500.0,
             class_embeddings: None,
+            depth_faults: DepthFaults::default(),
         }
     }
 }
@@ -379,11 +459,23 @@ pub fn generate(out: &Path, options: &SyntheticOptions) -> Result<SyntheticSumma
         fs::create_dir_all(out.join(sub)).map_err(|e| SceneError::io(&out.join(sub), e))?;
     }
     let mut rng = ChaCha8Rng::seed_from_u64(options.seed ^ 0x0fea_70e5);
+    // A separate stream, so that faults do not change the features or the ground truth.
+    let mut fault_rng = ChaCha8Rng::seed_from_u64(options.seed ^ 0xdead_0de9);
     let mut frames_json = Vec::new();
     let mut depths = Vec::with_capacity(layout.cameras.len());
     for (f, cam) in layout.cameras.iter().enumerate() {
         let view = render(&layout, cam, options);
         let name = format!("frame_{f:05}");
+        let written_depth = if options.depth_faults.any() {
+            options.depth_faults.apply(
+                &view.depth,
+                options.width as usize,
+                options.height as usize,
+                &mut fault_rng,
+            )
+        } else {
+            view.depth.clone()
+        };
         let rgb_bytes: Vec<u8> = view.rgb.iter().flatten().copied().collect();
         write_png(
             &out.join(format!("images/{name}.png")),
@@ -393,8 +485,7 @@ pub fn generate(out: &Path, options: &SyntheticOptions) -> Result<SyntheticSumma
             png::BitDepth::Eight,
             &rgb_bytes,
         )?;
-        let depth_mm: Vec<u8> = view
-            .depth
+        let depth_mm: Vec<u8> = written_depth
             .iter()
             .flat_map(|&d| {
                 if d.is_finite() {
