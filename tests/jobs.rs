@@ -24,30 +24,6 @@ fn slow_options() -> FusionOptions {
     }
 }
 
-/// A bigger room (96 frames of 384 x 288) that takes seconds to fuse with `slow_options`.
-fn big_scene(seed: u64) -> Demo {
-    let tmp = tempfile::tempdir().unwrap();
-    let scene = tmp.path().join("scene");
-    let seed = seed.to_string();
-    lesv_ok(&[
-        "demo-scene",
-        "--out",
-        scene.to_str().unwrap(),
-        "--seed",
-        &seed,
-        "--frames",
-        "96",
-        "--width",
-        "384",
-        "--height",
-        "288",
-    ]);
-    Demo {
-        data: tmp.path().join("data"),
-        scene,
-        _tmp: tmp,
-    }
-}
 
 async fn wait_for(
     client: &mut Client,

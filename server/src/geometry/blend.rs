@@ -187,7 +187,7 @@ mod tests {
         assert!((blend_value(0.8, 4.0, 0.2, 4.0, 0.5) - 0.5).abs() < 1e-6);
         // W = 6, tau = 4, T = 0.5: alpha = sigmoid((6 - 4) / 2) = sigmoid(1) = 0.731059.
         let alpha = 0.731_058_6f32;
-        let want = alpha * 1.0 + (1.0 - alpha) * -1.0;
+        let want = alpha - (1.0 - alpha); // phi_fine 1, phi_coarse -1
         assert!((blend_value(1.0, 6.0, -1.0, 4.0, 0.5) - want).abs() < 1e-5);
         // W = 2: sigmoid(-1) = 0.268941.
         let alpha = 0.268_941_4f32;

@@ -150,7 +150,7 @@ impl TsdfGrid {
                 (0..8).map(move |d| [c[0] + (d & 1), c[1] + ((d >> 1) & 1), c[2] + ((d >> 2) & 1)])
             })
             .collect();
-        expanded.extend(self.corners.drain(..));
+        expanded.append(&mut self.corners);
         let corners = sorted_unique(expanded);
         // (Re)built from scratch: marking after integration would lose sums, so refuse it.
         assert!(
