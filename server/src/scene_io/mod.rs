@@ -1,7 +1,7 @@
 //! Scene input: what a fusion job reads.
 //!
 //! Owns the nerfstudio `transforms.json` reader (PINHOLE cameras, OpenGL camera-to-world
-//! poses), per-frame depth (16-bit PNG scaled by `depth_unit_scale_factor`, or `.npy`
+//! poses), the ScanNet export reader (`color/ depth/ pose/ intrinsic/`, see `scannet.rs`), per-frame depth (16-bit PNG scaled by `depth_unit_scale_factor`, or `.npy`
 //! metres), dense feature maps (`.npy` `(h, w, D)`, f16/f32), RGB images, and point
 //! clouds (`.npy`, `.ply`). Depends on nothing else in the crate. Errors name the frame
 //! and the file.
@@ -9,6 +9,7 @@
 mod images;
 pub mod npy;
 pub mod ply;
+mod scannet;
 mod transforms;
 
 use std::path::{Path, PathBuf};

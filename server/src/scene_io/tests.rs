@@ -190,3 +190,63 @@ fn point_npy_must_be_n_by_3() {
             .contains("(N, 3)")
     );
 }
+
+/// Rewrites a synthetic nerfstudio scene in ScanNet's exported layout.
+fn to_scannet(from: &Path, to: &Path, invalid_pose_at: Option<usize>) {
+    let scene = read_scene(from).unwrap();
+    for sub in ["color", "depth", "pose", "intrinsic", "features"] {
+        fs::create_dir_all(to.join(sub)).unwrap();
+    }
+    let k = scene.frames[0].intrinsics;
+    let intrinsic = format!("{} 0 {} 0\n0 {} {} 0\n0 0 1 0\n0 0 0 1\n", k.fx, k.cx, k.fy, k.cy);
+    fs::write(to.join("intrinsic/intrinsic_depth.txt"), intrinsic).unwrap();
+    let flip = glam::DMat4::from_diagonal(glam::DVec4::new(1.0, -1.0, -1.0, 1.0));
+    for (n, frame) in scene.frames.iter().enumerate() {
+        let cv = frame.cam_to_world * flip;
+        let mut text: String = (0..4)
+            .map(|r| {
+                let row = cv.row(r);
+                format!("{} {} {} {}\n", row.x, row.y, row.z, row.w)
+            })
+            .collect();
+        if invalid_pose_at == Some(n) {
+            text = "-inf -inf -inf -inf\n".repeat(4);
+        }
+        fs::write(to.join(format!("pose/{n}.txt")), text).unwrap();
+        fs::copy(&frame.image_path, to.join(format!("color/{n}.png"))).unwrap();
+        fs::copy(frame.depth_path.as_ref().unwrap(), to.join(format!("depth/{n}.png"))).unwrap();
+        fs::copy(frame.feature_path.as_ref().unwrap(), to.join(format!("features/{n}.npy"))).unwrap();
+    }
+    fs::write(to.join("features/embedding_space.txt"), "space-x\n").unwrap();
+}
+
+#[test]
+fn a_scannet_export_reads_as_the_same_cameras() {
+    let tmp = tempfile::tempdir().unwrap();
+    let nerf = tmp.path().join("nerf");
+    small_scene(&nerf);
+    let scannet = tmp.path().join("scannet");
+    to_scannet(&nerf, &scannet, Some(1));
+    let a = read_scene(&nerf).unwrap();
+    let b = read_scene(&scannet).unwrap();
+    assert_eq!(b.frames.len(), a.frames.len() - 1, "the -inf pose is skipped");
+    assert_eq!(b.embedding_space.as_deref(), Some("space-x"));
+    // Frame 2 of the export is frame 2 of the original (frame 1 was skipped).
+    let (fa, fb) = (&a.frames[2], &b.frames[1]);
+    assert_eq!(fa.intrinsics, fb.intrinsics);
+    let p = fa.unproject(40.0, 30.0, 2.0);
+    let (u, v, z) = fb.project(p).unwrap();
+    assert!((u - 40.0).abs() < 1e-6 && (v - 30.0).abs() < 1e-6 && (z - 2.0).abs() < 1e-6);
+    let depth_a = fa.load_depth().unwrap();
+    let depth_b = fb.load_depth().unwrap();
+    assert_eq!(depth_a.data.len(), depth_b.data.len());
+    assert!(fb.load_features(None).is_ok() && fb.load_rgb().is_ok());
+
+    // Broken pieces name the file.
+    fs::write(scannet.join("pose/3.txt"), "1 2 3").unwrap();
+    let err = read_scene(&scannet).unwrap_err().to_string();
+    assert!(err.contains("pose/3.txt") && err.contains("16"), "{err}");
+    fs::remove_file(scannet.join("intrinsic/intrinsic_depth.txt")).unwrap();
+    let err = read_scene(&scannet).unwrap_err().to_string();
+    assert!(err.contains("intrinsic_depth.txt"), "{err}");
+}

@@ -171,6 +171,9 @@ struct RawTransforms {
 
 /// Reads `transforms.json` from `path` (the file, or the directory holding it).
 pub fn read_scene(path: &Path) -> Result<Scene, SceneError> {
+    if path.is_dir() && !path.join("transforms.json").exists() && super::scannet::is_scannet_dir(path) {
+        return super::scannet::read_scannet(path);
+    }
     let file = if path.is_dir() {
         path.join("transforms.json")
     } else {
@@ -179,7 +182,7 @@ pub fn read_scene(path: &Path) -> Result<Scene, SceneError> {
     if !file.is_file() {
         return Err(SceneError::BadScene {
             path: file,
-            reason: "no such file: pass a scene directory holding transforms.json (nerfstudio layout), or the file itself".into(),
+            reason: "no such file: pass a scene directory holding transforms.json (nerfstudio layout) or ScanNet's color/ depth/ pose/ intrinsic/ folders, or the transforms.json itself".into(),
         });
     }
     let dir = file.parent().unwrap_or(Path::new(".")).to_path_buf();
