@@ -24,7 +24,6 @@ fn slow_options() -> FusionOptions {
     }
 }
 
-
 async fn wait_for(
     client: &mut Client,
     id: &str,

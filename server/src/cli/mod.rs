@@ -515,7 +515,9 @@ fn fuse(args: FuseArgs) -> Result<()> {
     )?;
     progress.finish();
     if args.json {
-        print_json(&report);
+        let mut value = serde_json::to_value(&report).expect("serialisable");
+        value["peak_rss_bytes"] = peak_rss_bytes().into();
+        print_json(&value);
     } else {
         println!(
             "fused {} frames into {} voxels ({} m, beta {} m, {} shards) in {:.1} s: {}",

@@ -119,6 +119,46 @@ pub struct FusionReport {
     pub confidence: bool,
     /// The TSDF and mesh, when built.
     pub geometry: Option<GeometryReport>,
+    /// (voxel, view) pairs that contributed a feature sample.
+    pub samples: u64,
+    /// Wall time per stage, seconds, in the order the stages ran.
+    pub stage_seconds: Vec<(String, f64)>,
+}
+
+/// Wall time per progress stage: a stage lasts from its first report to the next stage's.
+struct StageClock {
+    state: std::sync::Mutex<(Vec<(String, f64)>, Option<(&'static str, Instant)>)>,
+}
+
+impl StageClock {
+    fn new() -> StageClock {
+        StageClock {
+            state: std::sync::Mutex::new((Vec::new(), None)),
+        }
+    }
+
+    fn observe(&self, stage: &'static str) {
+        let mut state = self.state.lock().unwrap_or_else(|p| p.into_inner());
+        let (done, current) = &mut *state;
+        match current {
+            Some((name, _)) if *name == stage => {}
+            _ => {
+                if let Some((name, since)) = current.take() {
+                    done.push((name.to_string(), since.elapsed().as_secs_f64()));
+                }
+                *current = Some((stage, Instant::now()));
+            }
+        }
+    }
+
+    fn finish(&self) -> Vec<(String, f64)> {
+        let mut state = self.state.lock().unwrap_or_else(|p| p.into_inner());
+        let (done, current) = &mut *state;
+        if let Some((name, since)) = current.take() {
+            done.push((name.to_string(), since.elapsed().as_secs_f64()));
+        }
+        std::mem::take(done)
+    }
 }
 
 /// Fuses `scene` into `scenes_root/<scene_id>`.
@@ -131,6 +171,13 @@ pub fn fuse(
 ) -> Result<FusionReport, FusionError> {
     let started = Instant::now();
     crate::volume::validate_scene_id(scene_id)?;
+    let clock = StageClock::new();
+    let outer_progress = progress;
+    let progress = &|p: Progress| {
+        clock.observe(p.stage);
+        outer_progress(p)
+    };
+    let samples = std::sync::atomic::AtomicU64::new(0);
     let cancelled = || {
         options
             .cancel
@@ -268,6 +315,7 @@ pub fn fuse(
                 .as_ref()
                 .filter(|_| options.confidence)
                 .map(|g| g.confidence.as_slice()),
+            &samples,
             |k| {
                 progress(Progress {
                     stage: "fusing",
@@ -333,6 +381,8 @@ pub fn fuse(
         seconds: started.elapsed().as_secs_f64(),
         confidence: options.confidence,
         geometry: geometry.map(|g| g.report),
+        samples: samples.into_inner(),
+        stage_seconds: clock.finish(),
     })
 }
 
@@ -463,6 +513,7 @@ fn fuse_batch(
     beta: f64,
     depth_weight: bool,
     confidence: Option<&[Vec<u8>]>,
+    samples: &std::sync::atomic::AtomicU64,
     progress: impl Fn(usize),
 ) -> Result<BatchSums, FusionError> {
     let n = keys.len();
@@ -505,6 +556,7 @@ fn fuse_batch(
             .zip(centres.par_chunks(VOXELS_PER_TASK))
             .for_each(|(((feature, colour), weight), centres)| {
                 let mut sample = vec![0f32; dim];
+                let mut taken = 0u64;
                 for (v, &centre) in centres.iter().enumerate() {
                     let Some((u, px_v, z)) = frame.project(centre) else {
                         continue;
@@ -540,7 +592,9 @@ fn fuse_batch(
                         }
                     }
                     weight[v] += ws;
+                    taken += 1;
                 }
+                samples.fetch_add(taken, Ordering::Relaxed);
             });
     }
     Ok(sums)

@@ -1,7 +1,8 @@
 //! A sparse TSDF at the corners of one octree level, integrated from depth maps.
 //!
 //! Corners live where depth says a surface is near: every valid depth pixel (subsampled
-//! to about one per cell) marks the cells its ray crosses within the truncation band.
+//! to about one per cell) marks the cells its ray crosses within 1.5 cells of the surface
+//! (or the truncation, if shorter).
 //! Each corner is then updated from every view by projection: `sdf = D(pi(x)) - z(x)`,
 //! skipped when `sdf < -truncation` (occluded), else `phi += clamp(sdf / truncation,
 //! -1, 1)` with weight 1 per view. `phi = sum / weight`; a corner no view saw is NaN.
@@ -23,6 +24,8 @@ pub struct TsdfGrid {
     origin: DVec3,
     /// Cells marked by `allocate`, turned into corners at the first `integrate`.
     marked: Vec<Corner>,
+    /// Length of `marked` after its last deduplication.
+    marked_unique: usize,
     index: FxHashMap<Corner, u32>,
     /// In Morton order, so that each run of `CHUNK` corners is a compact box that a
     /// frame can skip at once when it cannot see it.
@@ -35,6 +38,15 @@ pub struct TsdfGrid {
 
 /// Corners per culling box and per parallel work item.
 const CHUNK: usize = 2048;
+
+/// `items` sorted by Morton key (computed once per item) without repeats: equal cells
+/// end up adjacent, and runs of corners come out spatially compact.
+fn sorted_unique(items: Vec<Corner>) -> Vec<Corner> {
+    let mut keyed: Vec<(u64, Corner)> = items.into_par_iter().map(|c| (morton(&c), c)).collect();
+    keyed.par_sort_unstable_by_key(|k| k.0);
+    keyed.dedup_by_key(|k| k.0);
+    keyed.into_iter().map(|k| k.1).collect()
+}
 
 /// Interleaved bits of a corner (offset so that the -1 a band can reach stays positive).
 fn morton(c: &Corner) -> u64 {
@@ -56,6 +68,7 @@ impl TsdfGrid {
             truncation,
             origin,
             marked: Vec::new(),
+            marked_unique: 0,
             index: FxHashMap::default(),
             corners: Vec::new(),
             chunk_bounds: Vec::new(),
@@ -94,10 +107,12 @@ impl TsdfGrid {
         let mid = depths.len() / 2;
         let median = *depths.select_nth_unstable_by(mid, f32::total_cmp).1 as f64;
         let stride = ((self.voxel_size * focal / median / 1.5).floor() as u32).max(1);
-        // Steps of 3/4 of a cell along the ray: every cell the band crosses is marked or
-        // has a marked neighbour sharing its corners.
-        let steps = (2.0 * self.truncation / (self.voxel_size * 0.75)).ceil() as i32;
-        let (truncation, origin, size) = (self.truncation, self.origin, self.voxel_size);
+        // Cells within 1.5 cells of the surface along the ray (or the truncation, if
+        // shorter), in steps of 3/4 of a cell: enough corners around the zero crossing for
+        // the mesh; integration still updates every marked corner from every view.
+        let reach = self.truncation.min(1.5 * self.voxel_size);
+        let steps = (2.0 * reach / (self.voxel_size * 0.75)).ceil() as i32;
+        let (origin, size) = (self.origin, self.voxel_size);
         let rows: Vec<u32> = (0..depth.height).step_by(stride as usize).collect();
         let mut cells: Vec<Corner> = rows
             .par_iter()
@@ -112,7 +127,7 @@ impl TsdfGrid {
                     let surface = frame.unproject(u, v, z as f64);
                     let direction = (surface - eye).normalize_or_zero();
                     for s in 0..=steps {
-                        let t = -truncation + s as f64 * (2.0 * truncation / steps as f64);
+                        let t = -reach + s as f64 * (2.0 * reach / steps as f64);
                         let q = ((surface + direction * t - origin) / size).floor();
                         out.push([q.x as i32, q.y as i32, q.z as i32]);
                     }
@@ -123,6 +138,13 @@ impl TsdfGrid {
         cells.par_sort_unstable();
         cells.dedup();
         self.marked.extend(cells);
+        // Views overlap: most cells are marked by many frames. Deduplicate whenever the
+        // list has doubled since the last pass, so memory stays near the unique count.
+        if self.marked.len() > 2 * self.marked_unique.max(1 << 16) {
+            let marked = std::mem::take(&mut self.marked);
+            self.marked = sorted_unique(marked);
+            self.marked_unique = self.marked.len();
+        }
     }
 
     /// Turns marked cells into corners; `integrate` calls it when needed.
@@ -144,12 +166,28 @@ impl TsdfGrid {
             keyed.into_iter().map(|k| k.1).collect()
         };
         let cells = sorted_unique(std::mem::take(&mut self.marked));
+        // Expand cells to corners chunk by chunk: Morton-sorted cells share most corners
+        // with their chunk's neighbours, so deduplicating each chunk first keeps the list
+        // near the final size instead of 8 times it.
         let mut expanded: Vec<Corner> = cells
-            .par_iter()
-            .flat_map_iter(|c| {
-                (0..8).map(move |d| [c[0] + (d & 1), c[1] + ((d >> 1) & 1), c[2] + ((d >> 2) & 1)])
+            .par_chunks(1 << 15)
+            .flat_map_iter(|chunk| {
+                let corners: Vec<Corner> = chunk
+                    .iter()
+                    .flat_map(|c| {
+                        (0..8).map(move |d| {
+                            [c[0] + (d & 1), c[1] + ((d >> 1) & 1), c[2] + ((d >> 2) & 1)]
+                        })
+                    })
+                    .collect();
+                let mut keyed: Vec<(u64, Corner)> =
+                    corners.into_iter().map(|c| (morton(&c), c)).collect();
+                keyed.sort_unstable_by_key(|k| k.0);
+                keyed.dedup_by_key(|k| k.0);
+                keyed.into_iter().map(|k| k.1)
             })
             .collect();
+        drop(cells);
         expanded.append(&mut self.corners);
         let corners = sorted_unique(expanded);
         // (Re)built from scratch: marking after integration would lose sums, so refuse it.

@@ -92,14 +92,16 @@ impl JobStore {
 
     pub fn insert(&self, id: &str, spec: &JobSpec) -> Result<JobRecord, JobError> {
         let options = serde_json::to_string(&spec.options).expect("serialisable");
-        self.db()
-            .execute(
-                "INSERT INTO jobs (id, scene_id, source, options, state, created_at) VALUES (?1, ?2, ?3, ?4, ?5, ?6)",
-                params![id, spec.scene_id, spec.source.display().to_string(), options, JobState::Queued.name(), now()],
-            )
-            .map_err(db_error)?;
-        self.get(id)?
-            .ok_or_else(|| JobError::Store("inserted job vanished".into()))
+        // One lock for both statements: a worker must not claim the job in between, or
+        // the caller would be told it is running before it was ever queued.
+        let db = self.db();
+        db.execute(
+            "INSERT INTO jobs (id, scene_id, source, options, state, created_at) VALUES (?1, ?2, ?3, ?4, ?5, ?6)",
+            params![id, spec.scene_id, spec.source.display().to_string(), options, JobState::Queued.name(), now()],
+        )
+        .map_err(db_error)?;
+        db.query_row(&format!("SELECT {COLUMNS} FROM jobs WHERE id = ?1"), [id], record)
+            .map_err(db_error)
     }
 
     pub fn get(&self, id: &str) -> Result<Option<JobRecord>, JobError> {

@@ -43,7 +43,10 @@ fn read_matrix4(path: &Path) -> Result<DMat4, SceneError> {
         });
     }
     // Row-major in the file; glam is column-major.
-    let rows: Vec<DVec4> = values.chunks(4).map(|r| DVec4::new(r[0], r[1], r[2], r[3])).collect();
+    let rows: Vec<DVec4> = values
+        .chunks(4)
+        .map(|r| DVec4::new(r[0], r[1], r[2], r[3]))
+        .collect();
     Ok(DMat4::from_cols(rows[0], rows[1], rows[2], rows[3]).transpose())
 }
 
@@ -64,10 +67,12 @@ fn frame_numbers(dir: &Path) -> Result<Vec<u64>, SceneError> {
 
 fn png_size(path: &Path) -> Result<(u32, u32), SceneError> {
     let file = std::fs::File::open(path).map_err(|e| SceneError::io(path, e))?;
-    let reader = png::Decoder::new(std::io::BufReader::new(file)).read_info().map_err(|e| SceneError::BadFile {
-        path: path.into(),
-        reason: format!("not a readable PNG: {e}"),
-    })?;
+    let reader = png::Decoder::new(std::io::BufReader::new(file))
+        .read_info()
+        .map_err(|e| SceneError::BadFile {
+            path: path.into(),
+            reason: format!("not a readable PNG: {e}"),
+        })?;
     let info = reader.info();
     Ok((info.width, info.height))
 }
@@ -80,7 +85,9 @@ pub fn read_scannet(dir: &Path) -> Result<Scene, SceneError> {
     let k = read_matrix4(&dir.join("intrinsic/intrinsic_depth.txt"))?;
     let (fx, fy, cx, cy) = (k.x_axis.x, k.y_axis.y, k.z_axis.x, k.z_axis.y);
     if ![fx, fy, cx, cy].iter().all(|v| v.is_finite()) || fx <= 0.0 || fy <= 0.0 {
-        return Err(bad(format!("intrinsic_depth.txt: fx {fx}, fy {fy}, cx {cx}, cy {cy} are not a pinhole camera")));
+        return Err(bad(format!(
+            "intrinsic_depth.txt: fx {fx}, fy {fy}, cx {cx}, cy {cy} are not a pinhole camera"
+        )));
     }
     let numbers = frame_numbers(dir)?;
     if numbers.is_empty() {
@@ -88,7 +95,14 @@ pub fn read_scannet(dir: &Path) -> Result<Scene, SceneError> {
     }
     let first_depth = dir.join(format!("depth/{}.png", numbers[0]));
     let (width, height) = png_size(&first_depth)?;
-    let intrinsics = Intrinsics { fx, fy, cx, cy, width, height };
+    let intrinsics = Intrinsics {
+        fx,
+        fy,
+        cx,
+        cy,
+        width,
+        height,
+    };
     // OpenCV camera (looks down +Z, y down) -> the OpenGL convention of `Frame`.
     let flip = DMat4::from_diagonal(DVec4::new(1.0, -1.0, -1.0, 1.0));
     let mut frames = Vec::with_capacity(numbers.len());

@@ -198,7 +198,10 @@ fn to_scannet(from: &Path, to: &Path, invalid_pose_at: Option<usize>) {
         fs::create_dir_all(to.join(sub)).unwrap();
     }
     let k = scene.frames[0].intrinsics;
-    let intrinsic = format!("{} 0 {} 0\n0 {} {} 0\n0 0 1 0\n0 0 0 1\n", k.fx, k.cx, k.fy, k.cy);
+    let intrinsic = format!(
+        "{} 0 {} 0\n0 {} {} 0\n0 0 1 0\n0 0 0 1\n",
+        k.fx, k.cx, k.fy, k.cy
+    );
     fs::write(to.join("intrinsic/intrinsic_depth.txt"), intrinsic).unwrap();
     let flip = glam::DMat4::from_diagonal(glam::DVec4::new(1.0, -1.0, -1.0, 1.0));
     for (n, frame) in scene.frames.iter().enumerate() {
@@ -214,8 +217,16 @@ fn to_scannet(from: &Path, to: &Path, invalid_pose_at: Option<usize>) {
         }
         fs::write(to.join(format!("pose/{n}.txt")), text).unwrap();
         fs::copy(&frame.image_path, to.join(format!("color/{n}.png"))).unwrap();
-        fs::copy(frame.depth_path.as_ref().unwrap(), to.join(format!("depth/{n}.png"))).unwrap();
-        fs::copy(frame.feature_path.as_ref().unwrap(), to.join(format!("features/{n}.npy"))).unwrap();
+        fs::copy(
+            frame.depth_path.as_ref().unwrap(),
+            to.join(format!("depth/{n}.png")),
+        )
+        .unwrap();
+        fs::copy(
+            frame.feature_path.as_ref().unwrap(),
+            to.join(format!("features/{n}.npy")),
+        )
+        .unwrap();
     }
     fs::write(to.join("features/embedding_space.txt"), "space-x\n").unwrap();
 }
@@ -229,7 +240,11 @@ fn a_scannet_export_reads_as_the_same_cameras() {
     to_scannet(&nerf, &scannet, Some(1));
     let a = read_scene(&nerf).unwrap();
     let b = read_scene(&scannet).unwrap();
-    assert_eq!(b.frames.len(), a.frames.len() - 1, "the -inf pose is skipped");
+    assert_eq!(
+        b.frames.len(),
+        a.frames.len() - 1,
+        "the -inf pose is skipped"
+    );
     assert_eq!(b.embedding_space.as_deref(), Some("space-x"));
     // Frame 2 of the export is frame 2 of the original (frame 1 was skipped).
     let (fa, fb) = (&a.frames[2], &b.frames[1]);

@@ -171,7 +171,10 @@ struct RawTransforms {
 
 /// Reads `transforms.json` from `path` (the file, or the directory holding it).
 pub fn read_scene(path: &Path) -> Result<Scene, SceneError> {
-    if path.is_dir() && !path.join("transforms.json").exists() && super::scannet::is_scannet_dir(path) {
+    if path.is_dir()
+        && !path.join("transforms.json").exists()
+        && super::scannet::is_scannet_dir(path)
+    {
         return super::scannet::read_scannet(path);
     }
     let file = if path.is_dir() {
