@@ -127,8 +127,11 @@ pub struct FusionReport {
 
 /// Wall time per progress stage: a stage lasts from its first report to the next stage's.
 struct StageClock {
-    state: std::sync::Mutex<(Vec<(String, f64)>, Option<(&'static str, Instant)>)>,
+    /// Finished stages with their seconds, and the running one with its start.
+    state: std::sync::Mutex<StageTimes>,
 }
+
+type StageTimes = (Vec<(String, f64)>, Option<(&'static str, Instant)>);
 
 impl StageClock {
     fn new() -> StageClock {
