@@ -77,6 +77,7 @@ fn pb_job(job: &JobRecord) -> pb::Job {
             tsdf_levels: o.tsdf_levels,
             tau_q: o.tau_q.map(|v| v as f32),
             temperature: o.temperature.map(|v| v as f32),
+            octree_levels: o.octree_levels,
         }),
     }
 }
@@ -129,6 +130,7 @@ impl Reconstruction for ReconstructionService {
                 tsdf_levels: o.tsdf_levels,
                 tau_q: o.tau_q.map(f64::from),
                 temperature: o.temperature.map(f64::from),
+                octree_levels: o.octree_levels,
             },
         };
         let jobs = self.jobs.clone();

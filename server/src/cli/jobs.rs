@@ -58,6 +58,8 @@ enum JobsCommand {
         tau_q: Option<f32>,
         #[arg(long)]
         temperature: Option<f32>,
+        #[arg(long)]
+        octree_levels: Option<u32>,
     },
     /// Show one job.
     Get { id: String },
@@ -152,6 +154,7 @@ pub async fn run(args: JobsArgs) -> Result<()> {
             tsdf_levels,
             tau_q,
             temperature,
+            octree_levels,
         } => {
             // The server reads the path; send it absolute so the server's cwd does not matter.
             let source = std::path::absolute(&scene_dir).unwrap_or(scene_dir);
@@ -166,6 +169,7 @@ pub async fn run(args: JobsArgs) -> Result<()> {
                 tsdf_levels,
                 tau_q,
                 temperature,
+                octree_levels,
             };
             let job = client
                 .submit_fusion(&source.display().to_string(), &scene_id, options)

@@ -147,6 +147,13 @@ struct FuseArgs {
     /// Voxels per spatial batch (= per shard).
     #[arg(long, default_value_t = 262_144)]
     batch_voxels: usize,
+    /// Octree levels for the voxels: the finest (--voxel-size) and coarser ones for
+    /// samples whose pixel footprint is larger; 1 = a uniform grid.
+    #[arg(long, default_value_t = 3)]
+    octree_levels: u32,
+    /// Voxel edge asked for by a depth sample, in pixel footprints z/f.
+    #[arg(long, default_value_t = 2.0)]
+    footprint_scale: f64,
     /// Replace an existing volume of this id.
     #[arg(long)]
     force: bool,
@@ -497,6 +504,8 @@ fn fuse(args: FuseArgs) -> Result<()> {
         voxel_size: args.voxel_size,
         beta: args.beta,
         depth_weight: !args.no_depth_weight,
+        octree_levels: args.octree_levels,
+        footprint_scale: args.footprint_scale,
         confidence: !args.geometry.no_confidence,
         geometry: args.geometry.options(),
         mesh_out: args.mesh.clone(),

@@ -42,6 +42,12 @@ pub struct FusionOptions {
     pub depth_weight: bool,
     /// Voxels per spatial batch, which is also one shard.
     pub batch_voxels: usize,
+    /// Octree levels the leaves may use: the finest (edge `voxel_size`) and up to
+    /// `octree_levels - 1` coarser ones, each twice the edge. 1 = a uniform grid.
+    pub octree_levels: u32,
+    /// A depth sample asks for voxels `footprint_scale` times its pixel footprint `z / f`
+    /// (finer near the cameras), clamped to the octree's levels.
+    pub footprint_scale: f64,
     /// Decoded frames kept in memory across batches, in bytes; frames beyond it are
     /// re-read from disk for every batch.
     pub frame_cache_bytes: usize,
@@ -69,6 +75,8 @@ impl Default for FusionOptions {
             beta: None,
             depth_weight: true,
             batch_voxels: 1 << 18,
+            octree_levels: 3,
+            footprint_scale: 2.0,
             frame_cache_bytes: 2 << 30,
             embedding_space: None,
             replace: false,
@@ -247,7 +255,52 @@ pub fn fuse(
         ))
     })?;
 
-    // Pass 2: allocate the voxels every depth sample falls in, counting samples.
+    // Pass 2: allocate leaves of the octree. Each depth sample asks for the level whose
+    // voxel edge matches its pixel footprint (`footprint_scale * z / f`, clamped to the
+    // octree's levels); a voxel that would contain finer voxels asked for elsewhere is
+    // split instead (its samples go down to the first level with no finer voxel inside),
+    // so the leaves are disjoint.
+    if !(1..=8).contains(&options.octree_levels) {
+        return Err(FusionError::Invalid(format!(
+            "octree levels {} must be between 1 and 8",
+            options.octree_levels
+        )));
+    }
+    let min_level = level.saturating_sub(options.octree_levels - 1);
+    let wanted_level = |z: f32, frame: &crate::scene_io::Frame| -> u32 {
+        let footprint =
+            options.footprint_scale * z as f64 / frame.intrinsics.fx.max(frame.intrinsics.fy);
+        let coarser = (footprint / voxel_size).log2().floor().max(0.0) as u32;
+        level.saturating_sub(coarser).max(min_level)
+    };
+    let mut blocked: std::collections::HashSet<u64> = std::collections::HashSet::new();
+    if min_level < level {
+        for_each_frame_depth(
+            &mut store,
+            "planning octree",
+            progress,
+            &cancelled,
+            |frame, depth| {
+                for_each_depth_point(frame, depth, |p, z| {
+                    let want = wanted_level(z, frame);
+                    if let Some(key) = root.locate(p, want) {
+                        // Every strict ancestor of a wanted voxel must not be a leaf. Walk up
+                        // from the parent; an ancestor already blocked has its own ancestors
+                        // blocked too (they were added with it), so stop there.
+                        for up in (min_level..want).rev() {
+                            let shift = want - up;
+                            let parent =
+                                VoxelKey::new(up, key.i >> shift, key.j >> shift, key.k >> shift)
+                                    .expect("an ancestor of a voxel inside the root");
+                            if !blocked.insert(parent.encode()) {
+                                break;
+                            }
+                        }
+                    }
+                });
+            },
+        )?;
+    }
     let mut hits: HashMap<u64, u32> = HashMap::new();
     for_each_frame_depth(
         &mut store,
@@ -255,9 +308,15 @@ pub fn fuse(
         progress,
         &cancelled,
         |frame, depth| {
-            for_each_depth_point(frame, depth, |p, _| {
-                if let Some(key) = root.locate(p, level) {
+            for_each_depth_point(frame, depth, |p, z| {
+                let mut at = wanted_level(z, frame);
+                while let Some(key) = root.locate(p, at) {
+                    if at < level && blocked.contains(&key.encode()) {
+                        at += 1;
+                        continue;
+                    }
                     *hits.entry(key.encode()).or_default() += 1;
+                    break;
                 }
             });
         },
@@ -532,9 +591,11 @@ fn fuse_batch(
     let inv_two_beta_sq = 1.0 / (2.0 * beta * beta);
     // The batch's bounds (voxel centres, grown by a voxel) let frames that cannot see it
     // be skipped without decoding them.
-    let half = keys.first().map_or(0.0, |&k| {
-        root.voxel_size(VoxelKey::decode(k).unwrap().level)
-    });
+    let coarsest = keys
+        .iter()
+        .map(|&k| VoxelKey::decode(k).unwrap().level)
+        .min();
+    let half = coarsest.map_or(0.0, |l| root.voxel_size(l));
     let lo = centres
         .iter()
         .fold(DVec3::splat(f64::INFINITY), |a, &c| a.min(c))

@@ -112,3 +112,65 @@ fn frames_that_cannot_see_a_box_are_culled_and_others_are_not() {
     // A box around the camera itself (corners behind it) is never culled.
     assert!(frame.may_see_box(frame.position() - 1.0, frame.position() + 1.0));
 }
+
+#[test]
+fn octree_leaves_are_disjoint_and_coarser_far_from_the_cameras() {
+    let scene_dir = tempfile::tempdir().unwrap();
+    let data = tempfile::tempdir().unwrap();
+    synthetic::generate(
+        scene_dir.path(),
+        &SyntheticOptions {
+            frames: 12,
+            ..Default::default()
+        },
+    )
+    .unwrap();
+    let scene = read_scene(scene_dir.path()).unwrap();
+    // A fine finest level, so that most samples ask for coarser voxels.
+    let options = FusionOptions {
+        voxel_size: Some(0.01),
+        octree_levels: 4,
+        confidence: false,
+        ..Default::default()
+    };
+    fuse(&scene, data.path(), "oct", &options, &|_| {}).unwrap();
+    let volume = Volume::open(&data.path().join("oct")).unwrap();
+    let keys: Vec<VoxelKey> = volume.voxels().map(|(_, _, k)| k).collect();
+    let set: std::collections::HashSet<u64> = keys.iter().map(|k| k.encode()).collect();
+    let levels: std::collections::BTreeSet<u32> = keys.iter().map(|k| k.level).collect();
+    assert!(levels.len() >= 2, "one level only: {levels:?}");
+    let (min, max) = (*levels.first().unwrap(), *levels.last().unwrap());
+    assert!(max - min <= 3);
+    for k in &keys {
+        for up in min..k.level {
+            let s = k.level - up;
+            let parent = VoxelKey::new(up, k.i >> s, k.j >> s, k.k >> s).unwrap();
+            assert!(
+                !set.contains(&parent.encode()),
+                "{k:?} lies inside leaf {parent:?}"
+            );
+        }
+    }
+    // Coarse leaves sit farther from the nearest camera than fine ones.
+    let root = volume.root_cube();
+    let cameras: Vec<DVec3> = scene.frames.iter().map(|f| f.position()).collect();
+    let mean_distance = |level: u32| {
+        let d: Vec<f64> = keys
+            .iter()
+            .filter(|k| k.level == level)
+            .map(|k| {
+                cameras
+                    .iter()
+                    .map(|c| (root.centre(*k) - *c).length())
+                    .fold(f64::INFINITY, f64::min)
+            })
+            .collect();
+        d.iter().sum::<f64>() / d.len() as f64
+    };
+    assert!(
+        mean_distance(min) > mean_distance(max),
+        "coarse {} vs fine {}",
+        mean_distance(min),
+        mean_distance(max)
+    );
+}

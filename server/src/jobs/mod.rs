@@ -89,6 +89,8 @@ pub struct JobOptions {
     pub tau_q: Option<f64>,
     #[serde(default)]
     pub temperature: Option<f64>,
+    #[serde(default)]
+    pub octree_levels: Option<u32>,
 }
 
 impl JobOptions {
@@ -300,6 +302,11 @@ impl Jobs {
             return Err(invalid("batch_voxels must be at least 1".into()));
         }
         spec.options.geometry().validate().map_err(invalid)?;
+        if let Some(l) = spec.options.octree_levels.filter(|l| !(1..=8).contains(l)) {
+            return Err(invalid(format!(
+                "octree_levels {l} must be between 1 and 8"
+            )));
+        }
         spec.source = source;
         let id = new_job_id();
         let job = self.store.insert(&id, &spec)?;
@@ -450,6 +457,7 @@ impl Jobs {
             provenance: serde_json::json!({ "job_id": job.id, "attempt": job.attempts }),
             confidence: !o.no_confidence,
             geometry: o.geometry(),
+            octree_levels: o.octree_levels.unwrap_or(defaults.octree_levels),
             ..defaults
         };
         // Progress goes to watchers at most every 100 ms and to the database every 500 ms.

@@ -100,8 +100,12 @@ impl JobStore {
             params![id, spec.scene_id, spec.source.display().to_string(), options, JobState::Queued.name(), now()],
         )
         .map_err(db_error)?;
-        db.query_row(&format!("SELECT {COLUMNS} FROM jobs WHERE id = ?1"), [id], record)
-            .map_err(db_error)
+        db.query_row(
+            &format!("SELECT {COLUMNS} FROM jobs WHERE id = ?1"),
+            [id],
+            record,
+        )
+        .map_err(db_error)
     }
 
     pub fn get(&self, id: &str) -> Result<Option<JobRecord>, JobError> {
