@@ -487,12 +487,14 @@ fn on_noisy_depth_confidence_raises_miou_and_multi_level_tsdf_leaves_fewer_holes
         off["geometry"].is_null(),
         "no confidence, no mesh asked: no geometry stage"
     );
-    let holes = |r: &serde_json::Value| r["geometry"]["mesh_boundary"]["holes"].as_u64().unwrap();
+    let boundary = |r: &serde_json::Value, what: &str| r["geometry"]["mesh_boundary"][what].as_u64().unwrap();
+    // Seed 0 measured: 5 409 holes / 56 616 open edges vs 8 279 / 117 487.
     assert!(
-        holes(&on) * 3 / 2 < holes(&finest),
-        "multi-level holes {} vs finest-level holes {}",
-        holes(&on),
-        holes(&finest)
+        boundary(&on, "holes") < boundary(&finest, "holes")
+            && boundary(&on, "boundary_edges") * 3 / 2 < boundary(&finest, "boundary_edges"),
+        "multi-level {:?} vs finest level alone {:?}",
+        on["geometry"]["mesh_boundary"],
+        finest["geometry"]["mesh_boundary"]
     );
     let vertices = on["geometry"]["mesh_vertices"].as_u64().unwrap();
     assert_eq!(
