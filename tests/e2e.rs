@@ -487,7 +487,8 @@ fn on_noisy_depth_confidence_raises_miou_and_multi_level_tsdf_leaves_fewer_holes
         off["geometry"].is_null(),
         "no confidence, no mesh asked: no geometry stage"
     );
-    let boundary = |r: &serde_json::Value, what: &str| r["geometry"]["mesh_boundary"][what].as_u64().unwrap();
+    let boundary =
+        |r: &serde_json::Value, what: &str| r["geometry"]["mesh_boundary"][what].as_u64().unwrap();
     // Seed 0 measured: 5 409 holes / 56 616 open edges vs 8 279 / 117 487.
     assert!(
         boundary(&on, "holes") < boundary(&finest, "holes")

@@ -42,22 +42,6 @@ fn text_scene(seed: u64, id: &str) -> Demo {
     demo
 }
 
-fn demo_scene_with(seed: u64, extra: &[String]) -> Demo {
-    let tmp = tempfile::tempdir().unwrap();
-    let scene = tmp.path().join("scene");
-    let data = tmp.path().join("data");
-    let mut args = vec!["demo-scene", "--out", scene.to_str().unwrap(), "--seed"];
-    let seed = seed.to_string();
-    args.push(&seed);
-    args.extend(strs(extra));
-    lesv_ok(&args);
-    Demo {
-        _tmp: tmp,
-        scene,
-        data,
-    }
-}
-
 fn fuse_into(demo: &Demo, id: &str) {
     lesv_ok(&[
         "fuse",

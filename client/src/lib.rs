@@ -197,14 +197,21 @@ impl Voxels {
         self.ids.is_empty()
     }
 
-    fn extend(
+    /// Appends one response chunk (packed ids, centres, sizes, scores) after checking
+    /// that it comes in order and its arrays agree on the count.
+    fn append_chunk(
         &mut self,
-        ids: &[u8],
-        centres: &[u8],
-        sizes: &[u8],
-        scores: &[u8],
+        chunk_index: u32,
+        offset: u64,
+        bytes: [&[u8]; 4],
         count: usize,
     ) -> Result<(), ClientError> {
+        if offset != self.ids.len() as u64 {
+            return Err(ClientError::Protocol(format!(
+                "chunk {chunk_index} arrived out of order"
+            )));
+        }
+        let [ids, centres, sizes, scores] = bytes;
         if ids.len() != count * 8
             || centres.len() != count * 12
             || sizes.len() != count * 4
@@ -469,17 +476,10 @@ impl Client {
         let mut answer = SimilarityAnswer::default();
         let mut total = None;
         while let Some(m) = stream.message().await? {
-            if m.voxel_offset != answer.voxels.len() as u64 {
-                return Err(ClientError::Protocol(format!(
-                    "chunk {} arrived out of order",
-                    m.chunk_index
-                )));
-            }
-            answer.voxels.extend(
-                &m.voxel_ids,
-                &m.centres,
-                &m.sizes,
-                &m.scores,
+            answer.voxels.append_chunk(
+                m.chunk_index,
+                m.voxel_offset,
+                [&m.voxel_ids, &m.centres, &m.sizes, &m.scores],
                 m.voxel_count as usize,
             )?;
             answer.scene_voxels = m.scene_voxels;
@@ -519,17 +519,10 @@ impl Client {
                 answer.stats = stats;
                 have_stats = true;
             }
-            if m.voxel_offset != answer.voxels.len() as u64 {
-                return Err(ClientError::Protocol(format!(
-                    "chunk {} arrived out of order",
-                    m.chunk_index
-                )));
-            }
-            answer.voxels.extend(
-                &m.voxel_ids,
-                &m.centres,
-                &m.sizes,
-                &m.scores,
+            answer.voxels.append_chunk(
+                m.chunk_index,
+                m.voxel_offset,
+                [&m.voxel_ids, &m.centres, &m.sizes, &m.scores],
                 m.voxel_count as usize,
             )?;
         }

@@ -89,16 +89,24 @@ pub struct Demo {
 }
 
 pub fn demo_scene(seed: u64) -> Demo {
+    demo_scene_with(seed, &[])
+}
+
+/// A synthetic room from `lesv demo-scene` with extra flags (e.g. `--text-model DIR`).
+pub fn demo_scene_with(seed: u64, extra: &[String]) -> Demo {
     let tmp = tempfile::tempdir().unwrap();
     let scene = tmp.path().join("scene");
     let data = tmp.path().join("data");
-    lesv_ok(&[
+    let seed = seed.to_string();
+    let mut args = vec![
         "demo-scene",
         "--out",
         scene.to_str().unwrap(),
         "--seed",
-        &seed.to_string(),
-    ]);
+        &seed,
+    ];
+    args.extend(extra.iter().map(String::as_str));
+    lesv_ok(&args);
     Demo {
         _tmp: tmp,
         scene,

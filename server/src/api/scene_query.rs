@@ -103,6 +103,18 @@ fn chunk_size(requested: u32) -> Result<usize, Status> {
     }
 }
 
+/// A score bound (min_score, threshold) must be a number inside the mode's range.
+fn in_range(value: f32, mode: &ScoreMode, what: &str) -> Result<(), Status> {
+    let (lo, hi) = mode.range();
+    if value.is_finite() && (lo..=hi).contains(&value) {
+        return Ok(());
+    }
+    Err(Status::invalid_argument(format!(
+        "{what} {value} is outside the {} range [{lo}, {hi}]",
+        mode.name()
+    )))
+}
+
 fn pb_mode(mode: &ScoreMode) -> pb::ScoreMode {
     match mode {
         ScoreMode::Cosine => pb::ScoreMode::Cosine,
@@ -209,6 +221,23 @@ impl SceneQueryService {
             }
         };
         Ok((embedding, mode))
+    }
+
+    /// What Similarity and Mask share: the scene, the chunk size, the unit query and the
+    /// score mode (`default` when the request leaves it unspecified).
+    fn scan_request(
+        &self,
+        scene: &str,
+        chunk_voxels: u32,
+        query: Option<&pb::Query>,
+        mode: i32,
+        negatives: &[pb::Query],
+        default: pb::ScoreMode,
+    ) -> Result<(Arc<LoadedScene>, usize, Vec<f32>, ScoreMode), Status> {
+        let scene = self.scene(scene)?;
+        let chunk = chunk_size(chunk_voxels)?;
+        let (embedding, mode) = self.resolve(&scene, query, mode, negatives, default)?;
+        Ok((scene, chunk, embedding, mode))
     }
 
     /// Streams `scored.selected` in chunks of `chunk`, each built by `message`.
@@ -473,23 +502,16 @@ impl SceneQuery for SceneQueryService {
     ) -> Result<Response<Self::SimilarityStream>, Status> {
         let budget = Budget::with_deadline(deadline(&request)?);
         let r = request.into_inner();
-        let scene = self.scene(&r.scene)?;
-        let chunk = chunk_size(r.chunk_voxels)?;
-        let (embedding, mode) = self.resolve(
-            &scene,
+        let (scene, chunk, embedding, mode) = self.scan_request(
+            &r.scene,
+            r.chunk_voxels,
             r.query.as_ref(),
             r.mode,
             &r.negatives,
             pb::ScoreMode::Cosine,
         )?;
-        let (lo, hi) = mode.range();
-        if let Some(floor) = r.min_score
-            && !(floor.is_finite() && (lo..=hi).contains(&floor))
-        {
-            return Err(Status::invalid_argument(format!(
-                "min_score {floor} is outside the {} range [{lo}, {hi}]",
-                mode.name()
-            )));
+        if let Some(floor) = r.min_score {
+            in_range(floor, &mode, "min_score")?;
         }
         if let Some(k) = r.top_k
             && (k == 0 || k as usize > query::MAX_TOP_K)
@@ -553,10 +575,9 @@ impl SceneQuery for SceneQueryService {
     ) -> Result<Response<Self::MaskStream>, Status> {
         let budget = Budget::with_deadline(deadline(&request)?);
         let r = request.into_inner();
-        let scene = self.scene(&r.scene)?;
-        let chunk = chunk_size(r.chunk_voxels)?;
-        let (embedding, mode) = self.resolve(
-            &scene,
+        let (scene, chunk, embedding, mode) = self.scan_request(
+            &r.scene,
+            r.chunk_voxels,
             r.query.as_ref(),
             r.mode,
             &r.negatives,
@@ -565,13 +586,7 @@ impl SceneQuery for SceneQueryService {
         let threshold = r
             .threshold
             .unwrap_or_else(|| query::default_mask_threshold(&mode));
-        let (lo, hi) = mode.range();
-        if !(threshold.is_finite() && (lo..=hi).contains(&threshold)) {
-            return Err(Status::invalid_argument(format!(
-                "threshold {threshold} is outside the {} range [{lo}, {hi}]",
-                mode.name()
-            )));
-        }
+        in_range(threshold, &mode, "threshold")?;
         let (s, b) = (scene.clone(), budget.clone());
         let (scored, stats) = run_blocking(&budget, move || {
             let scores = query::scores(&s.index, &embedding, &mode, &b)?;
