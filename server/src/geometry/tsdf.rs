@@ -39,19 +39,24 @@ pub struct TsdfGrid {
 /// Corners per culling box and per parallel work item.
 const CHUNK: usize = 2048;
 
-/// `items` sorted by Morton key (computed once per item) without repeats: equal cells
-/// end up adjacent, and runs of corners come out spatially compact.
+/// `items` sorted by Morton key without repeats: equal cells end up adjacent, and runs
+/// of corners come out spatially compact. Sorts the 8-byte keys, not the corners.
 fn sorted_unique(items: Vec<Corner>) -> Vec<Corner> {
-    let mut keyed: Vec<(u64, Corner)> = items.into_par_iter().map(|c| (morton(&c), c)).collect();
-    keyed.par_sort_unstable_by_key(|k| k.0);
-    keyed.dedup_by_key(|k| k.0);
-    keyed.into_iter().map(|k| k.1).collect()
+    let mut keys: Vec<u64> = items.into_par_iter().map(|c| morton(&c)).collect();
+    keys.par_sort_unstable();
+    keys.dedup();
+    keys.into_par_iter().map(unmorton).collect()
 }
 
-/// Interleaved bits of a corner (offset so that the -1 a band can reach stays positive).
+/// Corner coordinates are offset by this before interleaving, so that the few cells a
+/// band reaches outside the root cube (negative indices) keep distinct keys. The finest
+/// level has at most 2^18 cells per axis; 21 bits per axis leave room on both sides.
+const MORTON_OFFSET: i32 = 1 << 19;
+
+/// Interleaved bits of a corner.
 fn morton(c: &Corner) -> u64 {
     fn spread(v: i32) -> u64 {
-        let mut x = (v + 2).max(0) as u64 & 0x1f_ffff;
+        let mut x = (v + MORTON_OFFSET).clamp(0, 0x1f_ffff) as u64;
         x = (x | (x << 32)) & 0x1f00000000ffff;
         x = (x | (x << 16)) & 0x1f0000ff0000ff;
         x = (x | (x << 8)) & 0x100f00f00f00f00f;
@@ -59,6 +64,20 @@ fn morton(c: &Corner) -> u64 {
         (x | (x << 2)) & 0x1249249249249249
     }
     spread(c[0]) | (spread(c[1]) << 1) | (spread(c[2]) << 2)
+}
+
+/// Inverse of [`morton`].
+fn unmorton(key: u64) -> Corner {
+    fn compact(mut x: u64) -> i32 {
+        x &= 0x1249249249249249;
+        x = (x | (x >> 2)) & 0x10c30c30c30c30c3;
+        x = (x | (x >> 4)) & 0x100f00f00f00f00f;
+        x = (x | (x >> 8)) & 0x1f0000ff0000ff;
+        x = (x | (x >> 16)) & 0x1f00000000ffff;
+        x = (x | (x >> 32)) & 0x1f_ffff;
+        x as i32 - MORTON_OFFSET
+    }
+    [compact(key), compact(key >> 1), compact(key >> 2)]
 }
 
 impl TsdfGrid {
@@ -156,15 +175,6 @@ impl TsdfGrid {
         if self.marked.is_empty() {
             return;
         }
-        // Sort by Morton key (computed once per item): equal cells and corners end up
-        // adjacent, and runs of corners come out spatially compact.
-        let sorted_unique = |items: Vec<Corner>| -> Vec<Corner> {
-            let mut keyed: Vec<(u64, Corner)> =
-                items.into_par_iter().map(|c| (morton(&c), c)).collect();
-            keyed.par_sort_unstable_by_key(|k| k.0);
-            keyed.dedup_by_key(|k| k.0);
-            keyed.into_iter().map(|k| k.1).collect()
-        };
         let cells = sorted_unique(std::mem::take(&mut self.marked));
         // Expand cells to corners chunk by chunk: Morton-sorted cells share most corners
         // with their chunk's neighbours, so deduplicating each chunk first keeps the list
@@ -180,11 +190,10 @@ impl TsdfGrid {
                         })
                     })
                     .collect();
-                let mut keyed: Vec<(u64, Corner)> =
-                    corners.into_iter().map(|c| (morton(&c), c)).collect();
-                keyed.sort_unstable_by_key(|k| k.0);
-                keyed.dedup_by_key(|k| k.0);
-                keyed.into_iter().map(|k| k.1)
+                let mut keys: Vec<u64> = corners.iter().map(morton).collect();
+                keys.sort_unstable();
+                keys.dedup();
+                keys.into_iter().map(unmorton)
             })
             .collect();
         drop(cells);
@@ -284,5 +293,33 @@ impl TsdfGrid {
             }
             None => (f32::NAN, 0.0),
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn morton_keys_round_trip_and_order_without_collisions() {
+        let corners: Vec<Corner> = vec![
+            [0, 0, 0],
+            [-3, 5, 7],
+            [-1, -1, -1],
+            [262_144, 1, 2],
+            [5, -40, 9],
+            [5, -40, 9],
+        ];
+        for c in &corners {
+            assert_eq!(unmorton(morton(c)), *c);
+        }
+        let unique = sorted_unique(corners.clone());
+        assert_eq!(
+            unique.len(),
+            5,
+            "one duplicate removed, negatives kept apart"
+        );
+        let keys: Vec<u64> = unique.iter().map(morton).collect();
+        assert!(keys.windows(2).all(|w| w[0] < w[1]));
     }
 }
