@@ -245,3 +245,19 @@ fn cli_submit_watch_list_and_cancel() {
     assert!(String::from_utf8_lossy(&watched.stderr).contains("cancelled"));
     assert!(!demo.data.join("scenes/cancelled").exists());
 }
+
+#[tokio::test(flavor = "multi_thread")]
+async fn a_server_without_jobs_writes_no_database_and_says_so() {
+    let tmp = tempfile::tempdir().unwrap();
+    lesv_server::volume::write_random_volume(&tmp.path().join("scenes"), "r", 100, 4, 100, 1)
+        .unwrap();
+    let server = Server::start_with(tmp.path(), &["--no-jobs"]);
+    let mut client = Client::connect(&server.url()).await.unwrap();
+    assert_eq!(client.list_scenes().await.unwrap().len(), 1);
+    let err = client
+        .list_jobs(JobState::Unspecified, 0)
+        .await
+        .unwrap_err();
+    assert_eq!(err.code(), Some(Code::Unimplemented), "{err}");
+    assert!(!tmp.path().join("jobs.db").exists());
+}

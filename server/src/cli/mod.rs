@@ -125,6 +125,10 @@ struct ServeArgs {
     /// Fusion jobs running at once.
     #[arg(long, default_value_t = 1)]
     max_running_jobs: usize,
+    /// Serve queries only: no Reconstruction service, no job database (for a read-only
+    /// data directory).
+    #[arg(long)]
+    no_jobs: bool,
 }
 
 #[derive(Args)]
@@ -287,6 +291,7 @@ fn run(command: Command) -> Result<()> {
             let jobs = JobsSetup {
                 allow_roots: args.allow_roots,
                 max_running: args.max_running_jobs,
+                disabled: args.no_jobs,
             };
             serve(&args.data, args.addr, args.rescan_secs, tower, jobs, |_| {})
         }
@@ -441,21 +446,15 @@ fn scene_json(s: &lesv_client::SceneInfo) -> serde_json::Value {
 struct JobsSetup {
     allow_roots: Vec<PathBuf>,
     max_running: usize,
+    disabled: bool,
 }
 
-fn serve(
+/// The durable job queue and its workers; published volumes refresh `catalog`.
+fn start_jobs(
     data: &Path,
-    addr: SocketAddr,
-    rescan_secs: u64,
-    tower: Option<Arc<TextTower>>,
+    catalog: &Arc<Catalog>,
     jobs: JobsSetup,
-    ready: impl FnOnce(SocketAddr),
-) -> Result<()> {
-    let catalog = Arc::new(Catalog::new(data));
-    let loaded = catalog
-        .refresh()
-        .with_context(|| format!("cannot read {}", catalog.scenes_dir().display()))?;
-    tracing::info!(scenes = loaded, data = %data.display(), "catalog ready");
+) -> Result<Arc<lesv_server::jobs::Jobs>> {
     let allowed_roots = if jobs.allow_roots.is_empty() {
         let inbox = data.join("inbox");
         std::fs::create_dir_all(&inbox)
@@ -479,11 +478,34 @@ fn serve(
         },
     )?;
     tracing::info!(roots = ?jobs.allowed_roots(), "fusion jobs accepted from");
+    Ok(jobs)
+}
+
+fn serve(
+    data: &Path,
+    addr: SocketAddr,
+    rescan_secs: u64,
+    tower: Option<Arc<TextTower>>,
+    jobs: JobsSetup,
+    ready: impl FnOnce(SocketAddr),
+) -> Result<()> {
+    let catalog = Arc::new(Catalog::new(data));
+    let loaded = catalog
+        .refresh()
+        .with_context(|| format!("cannot read {}", catalog.scenes_dir().display()))?;
+    tracing::info!(scenes = loaded, data = %data.display(), "catalog ready");
+    let jobs = if jobs.disabled {
+        None
+    } else {
+        Some(start_jobs(data, &catalog, jobs).context(
+            "cannot start the fusion job queue; pass --no-jobs to serve a read-only data directory",
+        )?)
+    };
     let options = ServeOptions {
         addr,
         rescan: (rescan_secs > 0).then(|| Duration::from_secs(rescan_secs)),
         tower,
-        jobs: Some(jobs),
+        jobs,
     };
     runtime()?.block_on(api::serve(
         catalog,
