@@ -183,7 +183,8 @@ pub struct Jobs {
 /// Share of the job each fusion stage covers, for one overall fraction.
 fn stage_span(stage: &str) -> (f64, f64) {
     match stage {
-        "reading frames" => (0.0, 0.08),
+        "reading frames" => (0.0, 0.04),
+        "planning octree" => (0.04, 0.08),
         "allocating voxels" => (0.08, 0.15),
         "tsdf: marking" => (0.15, 0.25),
         "tsdf: integrating" => (0.25, 0.4),
@@ -193,6 +194,33 @@ fn stage_span(stage: &str) -> (f64, f64) {
         "publishing" => (0.97, 1.0),
         _ => (0.0, 1.0),
     }
+}
+
+#[cfg(test)]
+#[test]
+fn the_stage_spans_cover_the_job_in_order() {
+    let stages = [
+        "reading frames",
+        "planning octree",
+        "allocating voxels",
+        "tsdf: marking",
+        "tsdf: integrating",
+        "meshing",
+        "rendering mesh depth",
+        "fusing",
+        "publishing",
+    ];
+    let mut end = 0.0;
+    for stage in stages {
+        let (a, b) = stage_span(stage);
+        assert_eq!(
+            a, end,
+            "{stage} does not start where the previous stage ended"
+        );
+        assert!(b > a);
+        end = b;
+    }
+    assert_eq!(end, 1.0);
 }
 
 impl Jobs {
