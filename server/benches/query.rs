@@ -200,11 +200,7 @@ fn main() -> anyhow::Result<()> {
 }
 
 fn tiny_tower() -> Option<Arc<TextTower>> {
-    let root = std::path::Path::new(env!("CARGO_MANIFEST_DIR"))
-        .parent()?
-        .to_path_buf();
-    let dir = root.join(".tools/models/tiny-text");
-    let runtime = root.join(".tools/lib/libonnxruntime.so");
+    let (dir, runtime) = lesv_server::text::dev_tiny_tower();
     if !dir.exists() || !runtime.exists() {
         return None;
     }

@@ -124,16 +124,7 @@ pub fn miou_of(pred: &Path, truth: &Path) -> f64 {
 /// The tiny text tower and ONNX Runtime that `scripts/setup-tools` makes, or a panic
 /// saying so (text tests must not pass vacuously).
 pub fn tiny_tower() -> (PathBuf, PathBuf) {
-    let root = Path::new(env!("CARGO_MANIFEST_DIR"))
-        .parent()
-        .unwrap()
-        .to_path_buf();
-    let dir = std::env::var_os("LESV_TINY_TOWER")
-        .map(PathBuf::from)
-        .unwrap_or_else(|| root.join(".tools/models/tiny-text"));
-    let runtime = std::env::var_os("ORT_DYLIB_PATH")
-        .map(PathBuf::from)
-        .unwrap_or_else(|| root.join(".tools/lib/libonnxruntime.so"));
+    let (dir, runtime) = lesv_server::text::dev_tiny_tower();
     assert!(
         dir.join("text_tower.json").exists() && runtime.exists(),
         "the tiny text tower or ONNX Runtime is missing ({} / {}): run scripts/setup-tools",

@@ -72,6 +72,24 @@ pub fn find_runtime(explicit: Option<&Path>, model_dir: &Path) -> PathBuf {
         .unwrap_or_else(|| PathBuf::from("libonnxruntime.so.1"))
 }
 
+/// Where `scripts/setup-tools` puts the tiny test tower and ONNX Runtime in this checkout
+/// (`LESV_TINY_TOWER` and `ORT_DYLIB_PATH` override them): `(model dir, runtime library)`.
+/// For tests and benchmarks; the paths may not exist.
+#[doc(hidden)]
+pub fn dev_tiny_tower() -> (PathBuf, PathBuf) {
+    let root = Path::new(env!("CARGO_MANIFEST_DIR"))
+        .parent()
+        .unwrap_or(Path::new("."))
+        .to_path_buf();
+    let dir = std::env::var_os("LESV_TINY_TOWER")
+        .map(PathBuf::from)
+        .unwrap_or_else(|| root.join(".tools/models/tiny-text"));
+    let runtime = std::env::var_os("ORT_DYLIB_PATH")
+        .map(PathBuf::from)
+        .unwrap_or_else(|| root.join(".tools/lib/libonnxruntime.so"));
+    (dir, runtime)
+}
+
 /// A loaded text tower. Safe to share between threads: encoding runs under a lock (one
 /// ONNX run at a time, each using ONNX Runtime's own thread pool).
 pub struct TextTower {

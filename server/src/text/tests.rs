@@ -8,16 +8,7 @@ use super::*;
 /// The generated tiny tower and the runtime library next to it, or a panic that says how
 /// to make them (these tests must not pass vacuously).
 pub(crate) fn tiny_tower() -> (PathBuf, PathBuf) {
-    let root = Path::new(env!("CARGO_MANIFEST_DIR"))
-        .parent()
-        .unwrap()
-        .to_path_buf();
-    let dir = std::env::var_os("LESV_TINY_TOWER")
-        .map(PathBuf::from)
-        .unwrap_or_else(|| root.join(".tools/models/tiny-text"));
-    let runtime = std::env::var_os("ORT_DYLIB_PATH")
-        .map(PathBuf::from)
-        .unwrap_or_else(|| root.join(".tools/lib/libonnxruntime.so"));
+    let (dir, runtime) = dev_tiny_tower();
     assert!(
         dir.join(SPEC_FILE).exists() && runtime.exists(),
         "the tiny text tower or ONNX Runtime is missing ({} / {}): run scripts/setup-tools",
