@@ -27,6 +27,8 @@ import numpy as np
 import onnx
 from onnx import TensorProto, helper, numpy_helper
 
+from tinyonnx import Graph
+
 MAX_LEN = 64
 WIDTH = 64
 HEADS = 4
@@ -76,44 +78,6 @@ def token_ids(tok, text):
     ids = tok.encode(canonicalize(text), add_special_tokens=False).ids[: MAX_LEN - 1]
     ids.append(EOS_ID)
     return ids + [PAD_ID] * (MAX_LEN - len(ids))
-
-
-class Graph:
-    def __init__(self, rng):
-        self.rng = rng
-        self.nodes, self.inits = [], []
-        self.count = 0
-
-    def name(self, prefix):
-        self.count += 1
-        return f"{prefix}_{self.count}"
-
-    def weight(self, prefix, shape, std=None, value=None):
-        if value is None:
-            value = self.rng.normal(0.0, std, size=shape).astype(np.float32)
-        n = self.name(prefix)
-        self.inits.append(numpy_helper.from_array(np.asarray(value, dtype=np.float32), n))
-        return n
-
-    def const_i64(self, prefix, value):
-        n = self.name(prefix)
-        self.inits.append(numpy_helper.from_array(np.asarray(value, dtype=np.int64), n))
-        return n
-
-    def op(self, op_type, inputs, **attrs):
-        out = self.name(op_type.lower())
-        self.nodes.append(helper.make_node(op_type, inputs, [out], **attrs))
-        return out
-
-    def linear(self, x, n_in, n_out, std):
-        w = self.weight("w", (n_in, n_out), std)
-        b = self.weight("b", (n_out,), 0.02)
-        return self.op("Add", [self.op("MatMul", [x, w]), b])
-
-    def layer_norm(self, x, width):
-        gamma = self.weight("ln_g", (width,), value=1.0 + self.rng.normal(0, 0.05, width))
-        beta = self.weight("ln_b", (width,), value=self.rng.normal(0, 0.05, width))
-        return self.op("LayerNormalization", [x, gamma, beta], axis=-1, epsilon=1e-6)
 
 
 def build_model(rng, vocab_size):

@@ -28,17 +28,10 @@ pub const MAX_TEXTS: usize = 1024;
 /// Default number of cached embeddings.
 pub const DEFAULT_CACHE_ENTRIES: usize = 16_384;
 
-/// How to install the runtime, for error messages.
-const RUNTIME_HINT: &str = "install ONNX Runtime >= 1.31: `scripts/setup-tools` puts it in \
-    .tools/lib/libonnxruntime.so, or take `onnxruntime/capi/libonnxruntime.so.*` from the \
-    PyPI wheel (`pip download onnxruntime==1.31.1 --no-deps --only-binary=:all: \
-    --python-version 3.12 --platform manylinux_2_28_x86_64`), and pass its path with \
-    --onnxruntime or ORT_DYLIB_PATH";
-
 #[derive(Debug, thiserror::Error)]
 pub enum TextError {
     /// ONNX Runtime could not be found or loaded, or is too old.
-    #[error("ONNX Runtime: {message}; {RUNTIME_HINT}")]
+    #[error("ONNX Runtime: {message}; {}", crate::onnx::RUNTIME_HINT)]
     Runtime { message: String },
     /// A model file is missing or does not fit its description.
     #[error("text tower {}: {message}", path.display())]
@@ -51,43 +44,17 @@ pub enum TextError {
     Inference(String),
 }
 
-/// Where the ONNX Runtime library is looked for, first match wins: `explicit` (the
-/// `--onnxruntime` flag), `ORT_DYLIB_PATH`, `libonnxruntime.so` in the model directory,
-/// `.tools/lib/libonnxruntime.so` under the current directory (what `scripts/setup-tools`
-/// makes), and finally the bare name for the system loader (`/usr/lib`, `LD_LIBRARY_PATH`).
-pub fn find_runtime(explicit: Option<&Path>, model_dir: &Path) -> PathBuf {
-    if let Some(path) = explicit {
-        return path.into();
-    }
-    if let Some(path) = std::env::var_os("ORT_DYLIB_PATH").filter(|p| !p.is_empty()) {
-        return path.into();
-    }
-    let candidates = [
-        model_dir.join("libonnxruntime.so"),
-        PathBuf::from(".tools/lib/libonnxruntime.so"),
-    ];
-    candidates
-        .into_iter()
-        .find(|p| p.exists())
-        .unwrap_or_else(|| PathBuf::from("libonnxruntime.so.1"))
-}
+pub use crate::onnx::find_runtime;
 
 /// Where `scripts/setup-tools` puts the tiny test tower and ONNX Runtime in this checkout
 /// (`LESV_TINY_TOWER` and `ORT_DYLIB_PATH` override them): `(model dir, runtime library)`.
 /// For tests and benchmarks; the paths may not exist.
 #[doc(hidden)]
 pub fn dev_tiny_tower() -> (PathBuf, PathBuf) {
-    let root = Path::new(env!("CARGO_MANIFEST_DIR"))
-        .parent()
-        .unwrap_or(Path::new("."))
-        .to_path_buf();
-    let dir = std::env::var_os("LESV_TINY_TOWER")
-        .map(PathBuf::from)
-        .unwrap_or_else(|| root.join(".tools/models/tiny-text"));
-    let runtime = std::env::var_os("ORT_DYLIB_PATH")
-        .map(PathBuf::from)
-        .unwrap_or_else(|| root.join(".tools/lib/libonnxruntime.so"));
-    (dir, runtime)
+    (
+        crate::onnx::dev_tool_path("LESV_TINY_TOWER", "models/tiny-text"),
+        crate::onnx::dev_tool_path("ORT_DYLIB_PATH", "lib/libonnxruntime.so"),
+    )
 }
 
 /// A loaded text tower. Safe to share between threads: encoding runs under a lock (one
@@ -152,7 +119,8 @@ impl TextTower {
                 message: "missing (the ONNX export of the text tower)".into(),
             });
         }
-        let environment = runtime_environment(runtime)?;
+        let environment =
+            crate::onnx::environment(runtime).map_err(|message| TextError::Runtime { message })?;
         let session = Session::builder(&environment)
             .and_then(|mut b| b.commit_from_file(&model_path))
             .map_err(|e| TextError::Model {
@@ -376,33 +344,6 @@ impl TextTower {
             }
         }
     }
-}
-
-/// ONNX Runtime allows one environment per process (and loads its library once), so the
-/// first tower loaded fixes both; later loads share them.
-fn runtime_environment(runtime: &Path) -> Result<ort::environment::Environment, TextError> {
-    static RUNTIME: Mutex<Option<(PathBuf, ort::environment::Environment)>> = Mutex::new(None);
-    let mut loaded = RUNTIME.lock().unwrap_or_else(|p| p.into_inner());
-    if let Some((path, environment)) = loaded.as_ref() {
-        if path != runtime {
-            tracing::warn!(
-                "ONNX Runtime is already loaded from {}; ignoring {}",
-                path.display(),
-                runtime.display()
-            );
-        }
-        return Ok(environment.clone());
-    }
-    let runtime_error = |e: &dyn std::fmt::Display| TextError::Runtime {
-        message: e.to_string(),
-    };
-    let environment = ort::init_from(runtime)
-        .map_err(|e| runtime_error(&e))?
-        .with_name("lesv")
-        .build()
-        .map_err(|e| runtime_error(&e))?;
-    *loaded = Some((runtime.into(), environment.clone()));
-    Ok(environment)
 }
 
 fn normalized(row: &[f32], normalize: bool) -> Vec<f32> {
