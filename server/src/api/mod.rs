@@ -16,7 +16,7 @@ use tonic::transport::Server;
 use crate::catalog::Catalog;
 use crate::jobs::Jobs;
 use crate::text::TextTower;
-pub use reconstruction::ReconstructionService;
+pub use reconstruction::{ReconstructionService, pb_features};
 pub use scene_query::SceneQueryService;
 
 /// Largest request or response message, bytes (a 1M-point chunk is 12 MB of xyz).

@@ -8,6 +8,7 @@ use lesv_proto::v1::{self as pb, reconstruction_server::Reconstruction};
 use tokio::sync::broadcast::error::RecvError;
 use tonic::{Request, Response, Status};
 
+use crate::features::ExtractOptions;
 use crate::jobs::{JobError, JobOptions, JobRecord, JobSpec, JobState, Jobs};
 
 pub struct ReconstructionService {
@@ -78,8 +79,46 @@ fn pb_job(job: &JobRecord) -> pb::Job {
             tau_q: o.tau_q.map(|v| v as f32),
             temperature: o.temperature.map(|v| v as f32),
             octree_levels: o.octree_levels,
+            features: o.features.as_ref().map(pb_features),
         }),
     }
+}
+
+/// Extraction options in their request form (defaults left unset).
+pub fn pb_features(o: &ExtractOptions) -> pb::FeatureExtraction {
+    let d = ExtractOptions::default();
+    pb::FeatureExtraction {
+        resolution: Some(o.resolution as u32).filter(|&r| r as usize != d.resolution),
+        crop_height: o.crop.map(|c| c[0] as u32),
+        crop_width: o.crop.map(|c| c[1] as u32),
+        stride_height: o.stride.map(|s| s[0] as u32),
+        stride_width: o.stride.map(|s| s[1] as u32),
+        sigma: o.sigma.map(|s| s as f32),
+        uniform: o.uniform,
+        no_scga: !o.scga,
+        scga_scale: Some(o.scga_scale).filter(|&s| s != d.scga_scale),
+    }
+}
+
+/// Request options to extraction options; a crop or stride needs both sides.
+fn extract_options(pb: pb::FeatureExtraction) -> Result<ExtractOptions, Status> {
+    let d = ExtractOptions::default();
+    let pair = |name: &str, h: Option<u32>, w: Option<u32>| match (h, w) {
+        (None, None) => Ok(None),
+        (Some(h), Some(w)) => Ok(Some([h as usize, w as usize])),
+        _ => Err(Status::invalid_argument(format!(
+            "features.{name}_height and features.{name}_width go together"
+        ))),
+    };
+    Ok(ExtractOptions {
+        resolution: pb.resolution.map_or(d.resolution, |r| r as usize),
+        crop: pair("crop", pb.crop_height, pb.crop_width)?,
+        stride: pair("stride", pb.stride_height, pb.stride_width)?,
+        sigma: pb.sigma.map(f64::from),
+        uniform: pb.uniform,
+        scga: !pb.no_scga,
+        scga_scale: pb.scga_scale.unwrap_or(d.scga_scale),
+    })
 }
 
 fn job_id(id: &str) -> Result<&str, Status> {
@@ -131,6 +170,7 @@ impl Reconstruction for ReconstructionService {
                 tau_q: o.tau_q.map(f64::from),
                 temperature: o.temperature.map(f64::from),
                 octree_levels: o.octree_levels,
+                features: o.features.map(extract_options).transpose()?,
             },
         };
         let jobs = self.jobs.clone();

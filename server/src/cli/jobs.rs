@@ -60,6 +60,9 @@ enum JobsCommand {
         temperature: Option<f32>,
         #[arg(long)]
         octree_levels: Option<u32>,
+        /// For frames without features (the server's image tower computes them).
+        #[command(flatten)]
+        extract: super::features::ExtractArgs,
     },
     /// Show one job.
     Get { id: String },
@@ -155,6 +158,7 @@ pub async fn run(args: JobsArgs) -> Result<()> {
             tau_q,
             temperature,
             octree_levels,
+            extract,
         } => {
             // The server reads the path; send it absolute so the server's cwd does not matter.
             let source = std::path::absolute(&scene_dir).unwrap_or(scene_dir);
@@ -170,6 +174,7 @@ pub async fn run(args: JobsArgs) -> Result<()> {
                 tau_q,
                 temperature,
                 octree_levels,
+                features: extract.to_pb(),
             };
             let job = client
                 .submit_fusion(&source.display().to_string(), &scene_id, options)

@@ -1,6 +1,7 @@
 //! Argument parsing and the verbs. Each verb is a short function over the library.
 
 mod demo;
+mod features;
 mod jobs;
 mod progress;
 mod query;
@@ -40,6 +41,8 @@ enum Command {
     Serve(ServeArgs),
     /// Fuse a scene (transforms.json + depth + features) into a voxel volume.
     Fuse(FuseArgs),
+    /// Compute (or find cached) image-tower features for a scene's image-only frames.
+    Extract(features::ExtractCommand),
     /// Label 3D points (.npy or .ply) with a served scene.
     Transfer(query::TransferArgs),
     /// Score a served scene's voxels against a text or embedding query.
@@ -119,6 +122,8 @@ struct ServeArgs {
     rescan_secs: u64,
     #[command(flatten)]
     model: TextModelArgs,
+    #[command(flatten)]
+    image: features::ImageModelArgs,
     /// Directories fusion jobs may read scenes from (repeatable; default DATA_DIR/inbox).
     #[arg(long = "allow-root", env = "LESV_ALLOW_ROOTS", value_delimiter = ',')]
     allow_roots: Vec<PathBuf>,
@@ -169,6 +174,14 @@ struct FuseArgs {
     /// Write the scene's mesh (from the multi-level TSDF) as a PLY.
     #[arg(long)]
     mesh: Option<PathBuf>,
+    /// For frames without a feature file: the image tower that computes them.
+    #[command(flatten)]
+    image: features::ImageModelArgs,
+    /// ONNX Runtime shared library (default: see `lesv serve --help`).
+    #[arg(long, env = "LESV_ONNXRUNTIME")]
+    onnxruntime: Option<PathBuf>,
+    #[command(flatten)]
+    extract: features::ExtractArgs,
     #[arg(long)]
     json: bool,
 }
@@ -288,7 +301,11 @@ fn run(command: Command) -> Result<()> {
     match command {
         Command::Serve(args) => {
             let tower = args.model.load()?;
+            let image_tower = args
+                .image
+                .load(args.model.onnxruntime.as_deref(), tower.as_deref())?;
             let jobs = JobsSetup {
+                image_tower,
                 allow_roots: args.allow_roots,
                 max_running: args.max_running_jobs,
                 disabled: args.no_jobs,
@@ -297,6 +314,7 @@ fn run(command: Command) -> Result<()> {
         }
         Command::Jobs(args) => runtime()?.block_on(jobs::run(args)),
         Command::Fuse(args) => fuse(args),
+        Command::Extract(args) => features::extract(args),
         Command::Transfer(args) => runtime()?.block_on(query::transfer(args)),
         Command::Query(args) => runtime()?.block_on(query::query(args)),
         Command::Mask(args) => runtime()?.block_on(query::mask(args)),
@@ -444,6 +462,7 @@ fn scene_json(s: &lesv_client::SceneInfo) -> serde_json::Value {
 /// Where the server's fusion jobs may read from and how many run at once.
 #[derive(Default)]
 struct JobsSetup {
+    image_tower: Option<Arc<lesv_server::features::ImageTower>>,
     allow_roots: Vec<PathBuf>,
     max_running: usize,
     disabled: bool,
@@ -469,6 +488,7 @@ fn start_jobs(
         lesv_server::jobs::JobsConfig {
             allowed_roots,
             concurrency: jobs.max_running.max(1),
+            image_tower: jobs.image_tower,
         },
         move |scene| {
             // Serve the new volume now rather than at the next rescan.
@@ -522,6 +542,13 @@ fn serve(
 
 fn fuse(args: FuseArgs) -> Result<()> {
     let scene = scene_io::read_scene(&args.scene_dir)?;
+    let progress = Progress::new();
+    let image_tower = match lesv_server::features::needs_extraction(&scene) {
+        true => args.image.load(args.onnxruntime.as_deref(), None)?,
+        false => None,
+    };
+    let (scene, extraction) =
+        features::complete_scene(scene, image_tower.as_deref(), &args.extract, &progress)?;
     let options = FusionOptions {
         voxel_size: args.voxel_size,
         beta: args.beta,
@@ -536,7 +563,6 @@ fn fuse(args: FuseArgs) -> Result<()> {
         replace: args.force,
         ..Default::default()
     };
-    let progress = Progress::new();
     let report = fusion::fuse(
         &scene,
         &args.data.join("scenes"),
@@ -548,6 +574,9 @@ fn fuse(args: FuseArgs) -> Result<()> {
     if args.json {
         let mut value = serde_json::to_value(&report).expect("serialisable");
         value["peak_rss_bytes"] = peak_rss_bytes().into();
+        if let Some(extraction) = &extraction {
+            value["features"] = serde_json::to_value(extraction).expect("serialisable");
+        }
         print_json(&value);
     } else {
         println!(

@@ -20,6 +20,7 @@ use dashmap::DashMap;
 use serde::{Deserialize, Serialize};
 use tokio::sync::broadcast;
 
+use crate::features::{self, ExtractOptions, FeatureError, ImageTower};
 use crate::fusion::{self, FusionError, FusionOptions};
 use crate::scene_io;
 use crate::volume::{self, Manifest};
@@ -91,6 +92,9 @@ pub struct JobOptions {
     pub temperature: Option<f64>,
     #[serde(default)]
     pub octree_levels: Option<u32>,
+    /// How features are extracted for frames without a feature file (`None`: defaults).
+    #[serde(default)]
+    pub features: Option<ExtractOptions>,
 }
 
 impl JobOptions {
@@ -167,6 +171,9 @@ pub struct JobsConfig {
     pub allowed_roots: Vec<PathBuf>,
     /// Jobs running at once.
     pub concurrency: usize,
+    /// Computes features for frames that have none (image-only scenes); without it such
+    /// scenes are refused at submission.
+    pub image_tower: Option<Arc<ImageTower>>,
 }
 
 /// The queue and its workers.
@@ -174,13 +181,19 @@ pub struct Jobs {
     store: JobStore,
     scenes_root: PathBuf,
     allowed_roots: Vec<PathBuf>,
+    image_tower: Option<Arc<ImageTower>>,
+    /// Where feature maps are cached when a scene directory is not writable.
+    feature_cache: PathBuf,
     events: broadcast::Sender<JobRecord>,
     cancels: DashMap<String, Arc<AtomicBool>>,
     wake: (Mutex<()>, Condvar),
     on_published: Box<dyn Fn(&str) + Send + Sync>,
 }
 
-/// Share of the job each fusion stage covers, for one overall fraction.
+/// The progress stage of feature extraction (the first half of an image-only job).
+pub const EXTRACTING: &str = "extracting features";
+
+/// Share of the fusion each fusion stage covers, for one overall fraction.
 fn stage_span(stage: &str) -> (f64, f64) {
     match stage {
         "reading frames" => (0.0, 0.04),
@@ -257,6 +270,8 @@ impl Jobs {
             store,
             scenes_root,
             allowed_roots,
+            image_tower: config.image_tower,
+            feature_cache: data_dir.join("feature-cache"),
             events: broadcast::channel(1024).0,
             cancels: DashMap::new(),
             wake: (Mutex::new(()), Condvar::new()),
@@ -305,7 +320,25 @@ impl Jobs {
                 }
             )));
         }
-        scene_io::read_scene(&source).map_err(|e| invalid(format!("not a usable scene: {e}")))?;
+        let scene = scene_io::read_scene(&source)
+            .map_err(|e| invalid(format!("not a usable scene: {e}")))?;
+        if features::needs_extraction(&scene) {
+            let Some(tower) = &self.image_tower else {
+                let frame = scene.frames.iter().find(|f| f.feature_path.is_none());
+                return Err(invalid(format!(
+                    "frame {:?} has no feature_file_path and this server has no image tower to compute features from the images; start it with --image-model DIR (deploy/models/README.md)",
+                    frame.map(|f| f.name.as_str()).unwrap_or_default()
+                )));
+            };
+            let k = &scene.frames[0].intrinsics;
+            tower
+                .plan(
+                    k.width as usize,
+                    k.height as usize,
+                    &spec.options.features.clone().unwrap_or_default(),
+                )
+                .map_err(|e| invalid(format!("feature extraction: {e}")))?;
+        }
         if !spec.options.replace && self.scenes_root.join(&spec.scene_id).exists() {
             return Err(invalid(format!(
                 "scene {:?} already exists; set replace to overwrite it",
@@ -474,6 +507,7 @@ impl Jobs {
     ) -> Result<serde_json::Value, FusionError> {
         let scene = scene_io::read_scene(&job.spec.source)?;
         let o = &job.spec.options;
+        let extracting = features::needs_extraction(&scene);
         let defaults = FusionOptions::default();
         let options = FusionOptions {
             voxel_size: o.voxel_size,
@@ -494,8 +528,15 @@ impl Jobs {
             Instant::now() - Duration::from_secs(1),
             String::new(),
         ));
+        // With image-only frames, extraction is the first half of the job.
+        let (offset, share) = if extracting { (0.5, 0.5) } else { (0.0, 1.0) };
         let progress = |p: fusion::Progress| {
-            let (start, end) = stage_span(p.stage);
+            let (start, end) = if p.stage == EXTRACTING {
+                (0.0, 0.5)
+            } else {
+                let (start, end) = stage_span(p.stage);
+                (offset + share * start, offset + share * end)
+            };
             let fraction = start + (end - start) * (p.done as f64 / p.total.max(1) as f64);
             let mut last = last.lock().unwrap_or_else(|e| e.into_inner());
             let stage_changed = last.2 != p.stage;
@@ -513,6 +554,42 @@ impl Jobs {
                 let _ = self.events.send(snapshot);
             }
         };
+        let (scene, extraction) = if extracting {
+            let tower = self.image_tower.as_ref().ok_or_else(|| {
+                FusionError::Invalid(
+                    "the scene needs feature extraction but this server has no image tower (--image-model)".into(),
+                )
+            })?;
+            let extract = o.features.clone().unwrap_or_default();
+            let cancel = options.cancel.clone();
+            let (scene, report) = features::extract_scene(
+                &scene,
+                tower,
+                &extract,
+                Some(&self.feature_cache),
+                &|done, total| {
+                    progress(fusion::Progress {
+                        stage: EXTRACTING,
+                        done: done as u64,
+                        total: total as u64,
+                        voxels: 0,
+                    })
+                },
+                &|| cancel.as_ref().is_some_and(|c| c.load(Ordering::Relaxed)),
+            )
+            .map_err(|e| match e {
+                FeatureError::Cancelled => FusionError::Cancelled,
+                FeatureError::Scene(e) => FusionError::Scene(e),
+                other => FusionError::Invalid(other.to_string()),
+            })?;
+            (scene, Some(report))
+        } else {
+            (scene, None)
+        };
+        let mut options = options;
+        if let Some(report) = &extraction {
+            options.provenance["features"] = serde_json::to_value(report).expect("serialisable");
+        }
         let report = fusion::fuse(
             &scene,
             &self.scenes_root,
@@ -521,6 +598,9 @@ impl Jobs {
             &progress,
         )?;
         let mut value = serde_json::to_value(&report).expect("serialisable");
+        if let Some(extraction) = extraction {
+            value["features"] = serde_json::to_value(extraction).expect("serialisable");
+        }
         value["volume_dir"] = self
             .scenes_root
             .join(&job.spec.scene_id)
