@@ -261,3 +261,275 @@ async fn a_server_without_jobs_writes_no_database_and_says_so() {
     assert_eq!(err.code(), Some(Code::Unimplemented), "{err}");
     assert!(!tmp.path().join("jobs.db").exists());
 }
+
+/// The tiny image tower `scripts/setup-tools` makes, or a panic saying so.
+fn tiny_image_tower() -> std::path::PathBuf {
+    let dir = lesv_server::features::dev_tiny_image_tower();
+    assert!(
+        dir.join("image_tower.json").exists(),
+        "the tiny image tower is missing ({}): run scripts/setup-tools",
+        dir.display()
+    );
+    dir
+}
+
+#[tokio::test(flavor = "multi_thread")]
+async fn an_image_only_scene_is_extracted_fused_and_queried_by_text() {
+    let demo = demo_scene_with(0, &["--no-features".to_string()]);
+    let root = demo.scene.parent().unwrap();
+    let (text_dir, runtime) = tiny_tower();
+    let image_dir = tiny_image_tower();
+
+    // Without an image tower the submission is refused, saying what to pass.
+    {
+        let server = job_server(&demo.data.join("plain"), root);
+        let mut client = Client::connect(&server.url()).await.unwrap();
+        let err = client
+            .submit_fusion(
+                demo.scene.to_str().unwrap(),
+                "room",
+                FusionOptions::default(),
+            )
+            .await
+            .unwrap_err();
+        assert_eq!(err.code(), Some(Code::InvalidArgument));
+        assert!(err.to_string().contains("--image-model"), "{err}");
+    }
+
+    let server = Server::start_with(
+        &demo.data,
+        &[
+            "--allow-root",
+            root.to_str().unwrap(),
+            "--text-model",
+            text_dir.to_str().unwrap(),
+            "--image-model",
+            image_dir.to_str().unwrap(),
+            "--onnxruntime",
+            runtime.to_str().unwrap(),
+        ],
+    );
+    let mut client = Client::connect(&server.url()).await.unwrap();
+    // Extraction options travel with the job and are checked at submission.
+    let bad = FusionOptions {
+        features: Some(lesv_proto::v1::FeatureExtraction {
+            stride_height: Some(128),
+            stride_width: Some(128),
+            ..Default::default()
+        }),
+        ..Default::default()
+    };
+    let err = client
+        .submit_fusion(demo.scene.to_str().unwrap(), "room", bad)
+        .await
+        .unwrap_err();
+    assert_eq!(err.code(), Some(Code::InvalidArgument));
+    assert!(err.to_string().contains("stride"), "{err}");
+
+    let job = client
+        .submit_fusion(
+            demo.scene.to_str().unwrap(),
+            "room",
+            FusionOptions::default(),
+        )
+        .await
+        .unwrap();
+    let mut events = client.watch_job(&job.id).await.unwrap();
+    let mut stages: Vec<(String, f32)> = Vec::new();
+    let done = loop {
+        let event = events
+            .message()
+            .await
+            .unwrap()
+            .expect("events until the end");
+        let j = event.job.unwrap();
+        if !j.stage.is_empty() && stages.last().is_none_or(|(s, _)| *s != j.stage) {
+            stages.push((j.stage.clone(), j.fraction));
+        }
+        if j.state() != JobState::Queued && j.state() != JobState::Running {
+            break j;
+        }
+    };
+    assert_eq!(done.state(), JobState::Succeeded, "{}", done.message);
+    let names: Vec<&str> = stages.iter().map(|(s, _)| s.as_str()).collect();
+    let first = names.iter().position(|s| *s != "starting");
+    assert_eq!(
+        first.map(|i| names[i]),
+        Some("extracting features"),
+        "{names:?}"
+    );
+    assert!(names.contains(&"fusing"), "{names:?}");
+    let fusing_at = stages
+        .iter()
+        .find(|(s, _)| s == "reading frames")
+        .unwrap()
+        .1;
+    assert!(
+        fusing_at >= 0.5,
+        "fusion starts after extraction's half: {stages:?}"
+    );
+
+    // Features were cached beside the scene, one f16 map per frame.
+    let cache = std::fs::read_dir(demo.scene.join(".lesv-features"))
+        .unwrap()
+        .next()
+        .unwrap()
+        .unwrap()
+        .path();
+    let maps = std::fs::read_dir(&cache)
+        .unwrap()
+        .filter(|e| {
+            e.as_ref()
+                .unwrap()
+                .path()
+                .extension()
+                .is_some_and(|x| x == "npy")
+        })
+        .count();
+    assert_eq!(maps, 32);
+
+    // The volume is in the towers' space and answers text queries.
+    let info = client.get_scene("room").await.unwrap();
+    assert_eq!(info.embedding_space, "lesv-tiny-siglip-seed0");
+    assert_eq!(info.feature_dim, 64);
+    let answer = client
+        .similarity(
+            "room",
+            &"sofa".into(),
+            &lesv_client::SimilarityOptions::default(),
+        )
+        .await
+        .unwrap();
+    assert_eq!(answer.voxels.len() as u64, info.voxel_count);
+    assert!(
+        answer
+            .voxels
+            .scores
+            .iter()
+            .all(|s| s.is_finite() && s.abs() <= 1.0 + 1e-5)
+    );
+    let spread = answer
+        .voxels
+        .scores
+        .iter()
+        .fold((1f32, -1f32), |(lo, hi), &s| (lo.min(s), hi.max(s)));
+    assert!(
+        spread.1 - spread.0 > 0.05,
+        "scores vary over the scene: {spread:?}"
+    );
+    let mask = client
+        .mask("room", &"sofa".into(), &lesv_client::MaskOptions::default())
+        .await
+        .unwrap();
+    assert!(mask.stats.count > 0 && mask.stats.count < info.voxel_count);
+
+    // The fused image features carry the scene's classes: prototypes from half of the
+    // ground-truth points label the other half far above chance (1 in 12).
+    let points: Vec<[f32; 3]> =
+        lesv_server::scene_io::read_points(&demo.scene.join("gt/points.npy")).unwrap();
+    let (_, truth) =
+        lesv_server::scene_io::npy::read_i32(&demo.scene.join("gt/labels.npy")).unwrap();
+    let dim = 64;
+    let one = lesv_client::Labels::new(1, dim, vec![1.0; dim]).unwrap();
+    let transferred = client
+        .transfer_points(
+            "room",
+            &points,
+            &one,
+            lesv_client::TransferOptions {
+                return_features: true,
+                ..Default::default()
+            },
+        )
+        .await
+        .unwrap();
+    // A random tower's features share a large common component: centre them first.
+    let classes = lesv_server::synthetic::CLASS_NAMES.len();
+    let features = &transferred.features;
+    let mut mean = vec![0f32; dim];
+    // Points with no voxel in reach have no feature (NaN, label -1).
+    let reached = |i: usize| transferred.labels[i] >= 0;
+    let mut n = 0f32;
+    for (_, f) in features
+        .chunks_exact(dim)
+        .enumerate()
+        .filter(|(i, _)| reached(*i))
+    {
+        mean.iter_mut().zip(f).for_each(|(m, v)| *m += v);
+        n += 1.0;
+    }
+    mean.iter_mut().for_each(|m| *m /= n);
+    let centred = |f: &[f32]| -> Vec<f32> { f.iter().zip(&mean).map(|(v, m)| v - m).collect() };
+    let mut prototypes = vec![0f32; classes * dim];
+    for (i, f) in features
+        .chunks_exact(dim)
+        .enumerate()
+        .step_by(2)
+        .filter(|(i, _)| reached(*i))
+    {
+        let c = truth[i] as usize;
+        prototypes[c * dim..(c + 1) * dim]
+            .iter_mut()
+            .zip(centred(f))
+            .for_each(|(p, v)| *p += v);
+    }
+    let (mut predicted, mut expected) = (Vec::new(), Vec::new());
+    for (i, f) in features
+        .chunks_exact(dim)
+        .enumerate()
+        .skip(1)
+        .step_by(2)
+        .filter(|(i, _)| reached(*i))
+    {
+        let f = centred(f);
+        let score = |c: usize| {
+            let p = &prototypes[c * dim..(c + 1) * dim];
+            let norm = p.iter().map(|v| v * v).sum::<f32>().sqrt().max(1e-12);
+            p.iter().zip(&f).map(|(a, b)| a * b).sum::<f32>() / norm
+        };
+        let best = (0..classes)
+            .max_by(|&a, &b| score(a).total_cmp(&score(b)))
+            .unwrap();
+        predicted.push(best as i32);
+        expected.push(truth[i]);
+    }
+    let (miou, _) = lesv_server::synthetic::mean_iou(&predicted, &expected, classes);
+    eprintln!("image-feature prototype mIoU {:.1}", miou * 100.0);
+    assert!(miou > 0.3, "prototype mIoU {miou}");
+}
+
+#[test]
+fn a_server_refuses_an_image_tower_of_another_space_than_its_text_tower() {
+    let (text_dir, runtime) = tiny_tower();
+    let tmp = tempfile::tempdir().unwrap();
+    let other = tmp.path().join("text");
+    std::fs::create_dir_all(&other).unwrap();
+    for entry in std::fs::read_dir(&text_dir).unwrap() {
+        let path = entry.unwrap().path();
+        std::fs::copy(&path, other.join(path.file_name().unwrap())).unwrap();
+    }
+    let spec_path = other.join("text_tower.json");
+    let mut spec: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(&spec_path).unwrap()).unwrap();
+    spec["embedding_space"] = "some-other-space".into();
+    std::fs::write(&spec_path, serde_json::to_vec(&spec).unwrap()).unwrap();
+    let out = lesv(&[
+        "serve",
+        "--data",
+        tmp.path().join("data").to_str().unwrap(),
+        "--addr",
+        "127.0.0.1:0",
+        "--text-model",
+        other.to_str().unwrap(),
+        "--image-model",
+        tiny_image_tower().to_str().unwrap(),
+        "--onnxruntime",
+        runtime.to_str().unwrap(),
+    ]);
+    assert!(!out.status.success());
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(
+        stderr.contains("some-other-space") && stderr.contains("lesv-tiny-siglip-seed0"),
+        "{stderr}"
+    );
+}

@@ -5,9 +5,9 @@
 
 pub mod api;
 pub mod catalog;
+pub mod features;
 pub mod fusion;
 pub mod geometry;
-pub mod features;
 pub mod jobs;
 pub mod onnx;
 pub mod query;

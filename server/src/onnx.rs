@@ -64,8 +64,16 @@ pub fn environment(runtime: &Path) -> Result<Environment, String> {
 /// The input and output names of a loaded graph.
 pub fn io_names(session: &ort::session::Session) -> (Vec<String>, Vec<String>) {
     (
-        session.inputs().iter().map(|o| o.name().to_string()).collect(),
-        session.outputs().iter().map(|o| o.name().to_string()).collect(),
+        session
+            .inputs()
+            .iter()
+            .map(|o| o.name().to_string())
+            .collect(),
+        session
+            .outputs()
+            .iter()
+            .map(|o| o.name().to_string())
+            .collect(),
     )
 }
 

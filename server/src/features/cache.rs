@@ -107,9 +107,8 @@ pub fn extract_scene(
             let half: Vec<f16> = map.data.iter().map(|&v| f16::from_f32(v)).collect();
             let partial = cache_dir.join(format!(".{index:05}-{}.partial", std::process::id()));
             npy::write_f16(&partial, &[map.height, map.width, map.dim], &half)?;
-            std::fs::rename(&partial, &path).map_err(|e| {
-                FeatureError::Scene(crate::scene_io::SceneError::io(&path, e))
-            })?;
+            std::fs::rename(&partial, &path)
+                .map_err(|e| FeatureError::Scene(crate::scene_io::SceneError::io(&path, e)))?;
             report.extracted += 1;
         }
         out.frames[index].feature_path = Some(path);
@@ -129,7 +128,13 @@ fn cache_key(tower: &ImageTower, options: &ExtractOptions) -> String {
     let space: String = tower
         .embedding_space()
         .chars()
-        .map(|c| if c.is_ascii_alphanumeric() || c == '-' || c == '_' { c } else { '_' })
+        .map(|c| {
+            if c.is_ascii_alphanumeric() || c == '-' || c == '_' {
+                c
+            } else {
+                '_'
+            }
+        })
         .take(64)
         .collect();
     format!("{space}-{crc:08x}")

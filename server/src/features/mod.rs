@@ -221,7 +221,10 @@ impl ImageTower {
             other => {
                 return Err(model_error(
                     &model_path,
-                    format!("input {:?} must be a (batch, 3, H, W) tensor, found {other:?}", spec.input),
+                    format!(
+                        "input {:?} must be a (batch, 3, H, W) tensor, found {other:?}",
+                        spec.input
+                    ),
                 ));
             }
         };
@@ -347,9 +350,7 @@ impl ImageTower {
                 "stride {stride:?} must be positive and at most the crop {crop:?}, or pixels are left out"
             ));
         }
-        let sigma = options
-            .sigma
-            .unwrap_or(crop[0].min(crop[1]) as f64 / 4.0);
+        let sigma = options.sigma.unwrap_or(crop[0].min(crop[1]) as f64 / 4.0);
         if !(sigma.is_finite() && sigma > 0.0) {
             return invalid(format!("sigma {sigma} must be a positive number of pixels"));
         }
@@ -500,7 +501,8 @@ impl ImageTower {
     ) -> Result<Vec<FeatureMap>, FeatureError> {
         let spec = &self.spec;
         let patch = spec.patch_size;
-        if h % patch != 0 || w % patch != 0 || pixels.len() != count * 3 * h * w {
+        if !h.is_multiple_of(patch) || !w.is_multiple_of(patch) || pixels.len() != count * 3 * h * w
+        {
             return Err(FeatureError::InvalidInput(format!(
                 "{count} crops of {h} x {w} do not fit {} values and patch size {patch}",
                 pixels.len()
@@ -519,7 +521,11 @@ impl ImageTower {
         let (shape, data) = value.try_extract_tensor::<f32>().map_err(infer)?;
         let shape: Vec<usize> = shape.iter().map(|&d| d as usize).collect();
         let channels = match (spec.output_layout, &shape[..]) {
-            (OutputLayout::Tokens, &[b, n, c]) if b == count && n == spec.prefix_tokens + th * tw => c,
+            (OutputLayout::Tokens, &[b, n, c])
+                if b == count && n == spec.prefix_tokens + th * tw =>
+            {
+                c
+            }
             (OutputLayout::Nchw, &[b, c, gh, gw]) if b == count && gh == th && gw == tw => c,
             _ => {
                 return Err(FeatureError::Inference(format!(
@@ -527,7 +533,8 @@ impl ImageTower {
                     spec.output,
                     spec.output_layout,
                     match spec.output_layout {
-                        OutputLayout::Tokens => format!("[{count}, {} + {th} * {tw}, C]", spec.prefix_tokens),
+                        OutputLayout::Tokens =>
+                            format!("[{count}, {} + {th} * {tw}, C]", spec.prefix_tokens),
                         OutputLayout::Nchw => format!("[{count}, C, {th}, {tw}]"),
                     }
                 )));

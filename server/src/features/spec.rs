@@ -117,12 +117,9 @@ impl ImageTowerSpec {
             ));
         }
         if !(1..=256).contains(&self.patch_size) {
-            return Err(format!(
-                "patch_size {} must be in 1..=256",
-                self.patch_size
-            ));
+            return Err(format!("patch_size {} must be in 1..=256", self.patch_size));
         }
-        if self.resolution_step == 0 || self.resolution_step % self.patch_size != 0 {
+        if self.resolution_step == 0 || !self.resolution_step.is_multiple_of(self.patch_size) {
             return Err(format!(
                 "resolution_step {} must be a positive multiple of patch_size {}",
                 self.resolution_step, self.patch_size

@@ -57,7 +57,10 @@ fn reference_image(r: &Reference) -> RgbImage {
 
 fn max_abs_diff(a: &[f32], b: &[f32]) -> f32 {
     assert_eq!(a.len(), b.len());
-    a.iter().zip(b).map(|(x, y)| (x - y).abs()).fold(0.0, f32::max)
+    a.iter()
+        .zip(b)
+        .map(|(x, y)| (x - y).abs())
+        .fold(0.0, f32::max)
 }
 
 /// A synthetic room view: real structure (objects, edges, shading) for the seam test.
@@ -92,7 +95,10 @@ fn matches_python_onnxruntime_on_the_reference_image() {
         [r.tokens_shape[0], r.tokens_shape[1]]
     );
     let worst = max_abs_diff(&grid.data, &r.tokens);
-    assert!(worst < 1e-4, "Rust vs Python onnxruntime: max |diff| {worst}");
+    assert!(
+        worst < 1e-4,
+        "Rust vs Python onnxruntime: max |diff| {worst}"
+    );
 }
 
 #[test]
@@ -112,12 +118,17 @@ fn batched_crops_equal_one_at_a_time() {
         out
     };
     let (a, b) = (crop(0), crop(64));
-    let both = tower.infer(&[a.clone(), b.clone()].concat(), 2, 64, 64).unwrap();
+    let both = tower
+        .infer(&[a.clone(), b.clone()].concat(), 2, 64, 64)
+        .unwrap();
     let one = tower.infer(&a, 1, 64, 64).unwrap();
     let two = tower.infer(&b, 1, 64, 64).unwrap();
     assert!(max_abs_diff(&both[0].data, &one[0].data) < 1e-5);
     assert!(max_abs_diff(&both[1].data, &two[0].data) < 1e-5);
-    assert!(max_abs_diff(&both[0].data, &both[1].data) > 1e-2, "different crops, different tokens");
+    assert!(
+        max_abs_diff(&both[0].data, &both[1].data) > 1e-2,
+        "different crops, different tokens"
+    );
 }
 
 #[test]
@@ -125,12 +136,22 @@ fn one_window_over_the_whole_image_is_direct_inference() {
     let tower = tower();
     let r = reference();
     let image = reference_image(&r);
-    let plan = tower.plan(r.width, r.height, &ExtractOptions::default()).unwrap();
-    assert_eq!(plan.crops.len(), 1, "a 64x48 image fits one native 64x64 window");
+    let plan = tower
+        .plan(r.width, r.height, &ExtractOptions::default())
+        .unwrap();
+    assert_eq!(
+        plan.crops.len(),
+        1,
+        "a 64x48 image fits one native 64x64 window"
+    );
     assert!(!plan.scga, "SCGA runs only with several windows");
     let (map, times) = tower.extract(&image, &ExtractOptions::default()).unwrap();
     assert_eq!(times.windows, 1);
-    assert_eq!([map.height, map.width], [r.height, r.width], "capped at the image size");
+    assert_eq!(
+        [map.height, map.width],
+        [r.height, r.width],
+        "capped at the image size"
+    );
     // Direct inference, from the Python tokens: normalise, upsample, normalise.
     let patch = tower.spec().patch_size;
     let mut tokens = FeatureMap {
@@ -143,7 +164,10 @@ fn one_window_over_the_whole_image_is_direct_inference() {
     let mut direct = window::resample(&tokens, r.width, r.height);
     window::normalize_cells(&mut direct);
     let worst = max_abs_diff(&map.data, &direct.data);
-    assert!(worst < 1e-4, "one window vs direct inference: max |diff| {worst}");
+    assert!(
+        worst < 1e-4,
+        "one window vs direct inference: max |diff| {worst}"
+    );
     // And at a lower output resolution.
     let small = ExtractOptions {
         resolution: 32,
@@ -213,7 +237,10 @@ fn scga_runs_with_several_windows_and_changes_the_map() {
     assert!(a.data.iter().all(|v| v.is_finite()));
     for cell in a.data.chunks_exact(a.dim).step_by(97) {
         let norm = cell.iter().map(|v| v * v).sum::<f32>().sqrt();
-        assert!((norm - 1.0).abs() < 1e-4, "cells are unit vectors, found {norm}");
+        assert!(
+            (norm - 1.0).abs() < 1e-4,
+            "cells are unit vectors, found {norm}"
+        );
     }
     assert!(max_abs_diff(&a.data, &b.data) > 1e-2);
 }
@@ -230,8 +257,15 @@ fn crop_positions_cover_the_image_with_the_last_flush() {
         for s in &starts {
             covered[*s..s + crop].iter_mut().for_each(|c| *c = true);
         }
-        assert!(covered.iter().all(|&c| c), "{len} {crop} {stride}: {starts:?}");
-        assert!(starts.windows(2).all(|w| w[1] > w[0] && w[1] - w[0] <= stride));
+        assert!(
+            covered.iter().all(|&c| c),
+            "{len} {crop} {stride}: {starts:?}"
+        );
+        assert!(
+            starts
+                .windows(2)
+                .all(|w| w[1] > w[0] && w[1] - w[0] <= stride)
+        );
     }
 }
 
@@ -260,10 +294,34 @@ fn plans_follow_the_options_and_refuse_bad_ones() {
         Err(FeatureError::InvalidInput(m)) => m,
         other => panic!("expected InvalidInput, got {other:?}"),
     };
-    assert!(bad(ExtractOptions { crop: Some([60, 64]), ..Default::default() }).contains("multiples"));
-    assert!(bad(ExtractOptions { stride: Some([80, 80]), ..Default::default() }).contains("stride"));
-    assert!(bad(ExtractOptions { sigma: Some(f64::NAN), ..Default::default() }).contains("sigma"));
-    assert!(bad(ExtractOptions { resolution: 0, ..Default::default() }).contains("resolution"));
+    assert!(
+        bad(ExtractOptions {
+            crop: Some([60, 64]),
+            ..Default::default()
+        })
+        .contains("multiples")
+    );
+    assert!(
+        bad(ExtractOptions {
+            stride: Some([80, 80]),
+            ..Default::default()
+        })
+        .contains("stride")
+    );
+    assert!(
+        bad(ExtractOptions {
+            sigma: Some(f64::NAN),
+            ..Default::default()
+        })
+        .contains("sigma")
+    );
+    assert!(
+        bad(ExtractOptions {
+            resolution: 0,
+            ..Default::default()
+        })
+        .contains("resolution")
+    );
 }
 
 fn copy_tower(to: &Path) {
@@ -324,7 +382,6 @@ fn image_only_scene(dir: &Path, frames: usize) -> Scene {
     read_scene(dir).unwrap()
 }
 
-
 #[test]
 fn scene_extraction_writes_f16_maps_and_a_rerun_reads_them() {
     let tower = tower();
@@ -337,11 +394,15 @@ fn scene_extraction_writes_f16_maps_and_a_rerun_reads_them() {
         calls.fetch_add(1, Ordering::Relaxed);
     };
     let options = ExtractOptions::default();
-    let (out, report) = extract_scene(&scene, &tower, &options, None, &progress, &|| false).unwrap();
+    let (out, report) =
+        extract_scene(&scene, &tower, &options, None, &progress, &|| false).unwrap();
     assert_eq!((report.extracted, report.cached, report.given), (3, 0, 0));
     assert_eq!(calls.load(Ordering::Relaxed), 3);
     assert!(!needs_extraction(&out));
-    assert_eq!(out.embedding_space.as_deref(), Some(tower.embedding_space()));
+    assert_eq!(
+        out.embedding_space.as_deref(),
+        Some(tower.embedding_space())
+    );
     assert!(report.cache_dir.starts_with(tmp.path().join(CACHE_DIR)));
     let first = out.frames[0].feature_path.clone().unwrap();
     let array = npy::read_f32(&first).unwrap();
@@ -351,7 +412,8 @@ fn scene_extraction_writes_f16_maps_and_a_rerun_reads_them() {
     assert_eq!((map.width, map.height), (192, 144));
 
     // Same tower and options: nothing is recomputed.
-    let (again, report) = extract_scene(&scene, &tower, &options, None, &|_, _| {}, &|| false).unwrap();
+    let (again, report) =
+        extract_scene(&scene, &tower, &options, None, &|_, _| {}, &|| false).unwrap();
     assert_eq!((report.extracted, report.cached), (0, 3));
     assert_eq!(again.frames[0].feature_path, Some(first.clone()));
     // Other options: another cache directory.
@@ -369,7 +431,11 @@ fn scene_extraction_writes_f16_maps_and_a_rerun_reads_them() {
     let bytes: Vec<u8> = rgb.data.iter().flatten().copied().collect();
     let mut encoder = png::Encoder::new(std::fs::File::create(image).unwrap(), 192, 144);
     encoder.set_color(png::ColorType::Rgb);
-    encoder.write_header().unwrap().write_image_data(&bytes).unwrap();
+    encoder
+        .write_header()
+        .unwrap()
+        .write_image_data(&bytes)
+        .unwrap();
     let (_, report) = extract_scene(&scene, &tower, &options, None, &|_, _| {}, &|| false).unwrap();
     assert_eq!((report.extracted, report.cached), (1, 2));
 }
@@ -381,9 +447,19 @@ fn an_unwritable_scene_directory_caches_under_the_fallback() {
     let scene = image_only_scene(&tmp.path().join("scene"), 1);
     // A file where the cache directory should go: it cannot be created there.
     std::fs::write(scene.dir.join(CACHE_DIR), b"in the way").unwrap();
-    let err = extract_scene(&scene, &tower, &ExtractOptions::default(), None, &|_, _| {}, &|| false)
-        .unwrap_err();
-    assert!(err.to_string().contains("cannot write the feature cache"), "{err}");
+    let err = extract_scene(
+        &scene,
+        &tower,
+        &ExtractOptions::default(),
+        None,
+        &|_, _| {},
+        &|| false,
+    )
+    .unwrap_err();
+    assert!(
+        err.to_string().contains("cannot write the feature cache"),
+        "{err}"
+    );
     let fallback = tmp.path().join("data/feature-cache");
     let (out, report) = extract_scene(
         &scene,
@@ -416,12 +492,21 @@ fn extraction_stops_when_cancelled_and_leaves_no_partial_files() {
     )
     .unwrap_err();
     assert!(matches!(err, FeatureError::Cancelled));
-    let dir = std::fs::read_dir(tmp.path().join(CACHE_DIR)).unwrap().next().unwrap().unwrap().path();
+    let dir = std::fs::read_dir(tmp.path().join(CACHE_DIR))
+        .unwrap()
+        .next()
+        .unwrap()
+        .unwrap()
+        .path();
     let files: Vec<String> = std::fs::read_dir(&dir)
         .unwrap()
         .map(|e| e.unwrap().file_name().to_string_lossy().into_owned())
         .collect();
-    assert_eq!(files.iter().filter(|f| f.ends_with(".npy")).count(), 1, "{files:?}");
+    assert_eq!(
+        files.iter().filter(|f| f.ends_with(".npy")).count(),
+        1,
+        "{files:?}"
+    );
     assert!(!files.iter().any(|f| f.ends_with(".partial")), "{files:?}");
 }
 
@@ -431,8 +516,15 @@ fn a_frame_with_a_broken_image_names_the_frame() {
     let tmp = tempfile::tempdir().unwrap();
     let scene = image_only_scene(tmp.path(), 2);
     std::fs::write(&scene.frames[1].image_path, b"not a png").unwrap();
-    let err = extract_scene(&scene, &tower, &ExtractOptions::default(), None, &|_, _| {}, &|| false)
-        .unwrap_err()
-        .to_string();
+    let err = extract_scene(
+        &scene,
+        &tower,
+        &ExtractOptions::default(),
+        None,
+        &|_, _| {},
+        &|| false,
+    )
+    .unwrap_err()
+    .to_string();
     assert!(err.contains("frame 1") && err.contains("PNG"), "{err}");
 }

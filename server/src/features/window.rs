@@ -40,9 +40,7 @@ pub fn positions(len: usize, crop: usize, stride: usize) -> Vec<usize> {
     let crop = crop.min(len);
     let stride = stride.max(1);
     let count = (len - crop).div_ceil(stride) + 1;
-    (0..count)
-        .map(|i| (i * stride).min(len - crop))
-        .collect()
+    (0..count).map(|i| (i * stride).min(len - crop)).collect()
 }
 
 /// The crops tiling a `width x height` image.
@@ -224,8 +222,5 @@ pub fn seam_jumps(map: &FeatureMap, crops: &[Crop], image_w: usize, image_h: usi
             }
         }
     }
-    (
-        across / n_across.max(1) as f64,
-        rest / n_rest.max(1) as f64,
-    )
+    (across / n_across.max(1) as f64, rest / n_rest.max(1) as f64)
 }

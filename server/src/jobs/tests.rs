@@ -28,6 +28,7 @@ fn start(data: &Path, roots: Vec<PathBuf>) -> (Arc<Jobs>, Arc<AtomicUsize>) {
         JobsConfig {
             allowed_roots: roots,
             concurrency: 1,
+            image_tower: None,
         },
         move |_| {
             counter.fetch_add(1, Ordering::SeqCst);
