@@ -179,7 +179,9 @@ pub fn extract(args: ExtractCommand) -> Result<()> {
         return Ok(());
     };
     if args.json {
-        print_json(&report);
+        let mut value = serde_json::to_value(&report).expect("serialisable");
+        value["peak_rss_bytes"] = super::peak_rss_bytes().into();
+        print_json(&value);
     } else {
         let t = &report.times;
         println!(

@@ -443,7 +443,7 @@ fn run(command: Command) -> Result<()> {
 }
 
 /// Peak resident set size of this process (Linux `VmHWM`).
-fn peak_rss_bytes() -> Option<u64> {
+pub(crate) fn peak_rss_bytes() -> Option<u64> {
     let status = std::fs::read_to_string("/proc/self/status").ok()?;
     let line = status.lines().find(|l| l.starts_with("VmHWM:"))?;
     let kb: u64 = line.split_whitespace().nth(1)?.parse().ok()?;

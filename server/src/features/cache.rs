@@ -36,6 +36,10 @@ pub struct ExtractionReport {
     pub seconds: f64,
     /// Summed over the extracted frames.
     pub times: ExtractTimes,
+    /// Reading and decoding images (and hashing them for the cache), seconds.
+    pub decode_seconds: f64,
+    /// Writing the f16 maps, seconds.
+    pub write_seconds: f64,
     /// Output map size of the last extracted or cached frame, `[h, w]`.
     pub map_size: [usize; 2],
     /// Whether the tower's graph has SCRA (from image_tower.json).
@@ -87,6 +91,7 @@ pub fn extract_scene(
             return Err(FeatureError::Cancelled);
         }
         let frame = &scene.frames[index];
+        let decode_started = Instant::now();
         let bytes = std::fs::read(&frame.image_path).map_err(|e| {
             FeatureError::Scene(frame.error(format!("{}: {e}", frame.image_path.display())))
         })?;
@@ -94,8 +99,10 @@ pub fn extract_scene(
         drop(bytes);
         if path.is_file() {
             report.cached += 1;
+            report.decode_seconds += decode_started.elapsed().as_secs_f64();
         } else {
             let image = frame.load_rgb()?;
+            report.decode_seconds += decode_started.elapsed().as_secs_f64();
             let (map, times) = tower.extract(&image, options).map_err(|e| match e {
                 FeatureError::InvalidInput(m) | FeatureError::Inference(m) => {
                     FeatureError::Scene(frame.error(format!("feature extraction: {m}")))
@@ -104,11 +111,15 @@ pub fn extract_scene(
             })?;
             report.times.add(&times);
             report.map_size = [map.height, map.width];
-            let half: Vec<f16> = map.data.iter().map(|&v| f16::from_f32(v)).collect();
+            let write_started = Instant::now();
+            // The slice conversion uses F16C when the CPU has it (run-time detection).
+            let mut half = vec![f16::ZERO; map.data.len()];
+            half::slice::HalfFloatSliceExt::convert_from_f32_slice(&mut half[..], &map.data);
             let partial = cache_dir.join(format!(".{index:05}-{}.partial", std::process::id()));
             npy::write_f16(&partial, &[map.height, map.width, map.dim], &half)?;
             std::fs::rename(&partial, &path)
                 .map_err(|e| FeatureError::Scene(crate::scene_io::SceneError::io(&path, e)))?;
+            report.write_seconds += write_started.elapsed().as_secs_f64();
             report.extracted += 1;
         }
         out.frames[index].feature_path = Some(path);

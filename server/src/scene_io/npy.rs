@@ -115,8 +115,35 @@ pub fn write_f32(path: &Path, shape: &[usize], data: &[f32]) -> Result<(), Scene
     write(path, shape, data)
 }
 
+/// Writes f16 in one block: npyz serialises element by element (about 12 ns each), which
+/// made writing feature maps most of the extraction time. The header is NPY format 1.0:
+/// magic, version, little-endian header length, then the dict padded with spaces so that
+/// the data starts on a 64-byte boundary.
 pub fn write_f16(path: &Path, shape: &[usize], data: &[f16]) -> Result<(), SceneError> {
-    write(path, shape, data)
+    use std::io::Write;
+    let io = |e: std::io::Error| SceneError::io(path, e);
+    let dims: Vec<String> = shape.iter().map(|d| d.to_string()).collect();
+    let shape_text = match dims.len() {
+        1 => format!("({},)", dims[0]),
+        _ => format!("({})", dims.join(", ")),
+    };
+    let mut header = format!("{{'descr': '<f2', 'fortran_order': False, 'shape': {shape_text}, }}");
+    let unpadded = 10 + header.len() + 1;
+    header.push_str(&" ".repeat(unpadded.next_multiple_of(64) - unpadded));
+    header.push('\n');
+    let header_len = u16::try_from(header.len()).map_err(|_| {
+        bad(
+            path,
+            format!("shape {shape:?} makes too long an .npy header"),
+        )
+    })?;
+    let mut file = BufWriter::new(File::create(path).map_err(io)?);
+    file.write_all(b"\x93NUMPY\x01\x00").map_err(io)?;
+    file.write_all(&header_len.to_le_bytes()).map_err(io)?;
+    file.write_all(header.as_bytes()).map_err(io)?;
+    let bits: Vec<u16> = data.iter().map(|v| v.to_bits().to_le()).collect();
+    file.write_all(bytemuck::cast_slice(&bits)).map_err(io)?;
+    file.flush().map_err(io)
 }
 
 pub fn write_i32(path: &Path, shape: &[usize], data: &[i32]) -> Result<(), SceneError> {

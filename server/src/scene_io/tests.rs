@@ -265,3 +265,26 @@ fn a_scannet_export_reads_as_the_same_cameras() {
     let err = read_scene(&scannet).unwrap_err().to_string();
     assert!(err.contains("intrinsic_depth.txt"), "{err}");
 }
+
+#[test]
+fn f16_npy_files_round_trip_with_an_aligned_header() {
+    let tmp = tempfile::tempdir().unwrap();
+    for shape in [vec![5], vec![3, 4, 2], vec![0, 7]] {
+        let n: usize = shape.iter().product();
+        let values: Vec<half::f16> = (0..n)
+            .map(|i| half::f16::from_f32(i as f32 * 0.25 - 1.0))
+            .collect();
+        let path = tmp.path().join(format!("{}.npy", shape.len()));
+        npy::write_f16(&path, &shape, &values).unwrap();
+        let bytes = std::fs::read(&path).unwrap();
+        assert_eq!(&bytes[..8], b"\x93NUMPY\x01\x00");
+        let header_len = u16::from_le_bytes([bytes[8], bytes[9]]) as usize;
+        assert_eq!((10 + header_len) % 64, 0, "data starts 64-byte aligned");
+        assert_eq!(bytes.len(), 10 + header_len + 2 * n);
+        let array = npy::read_f32(&path).unwrap();
+        assert_eq!(array.shape, shape);
+        assert_eq!(array.dtype, "f2");
+        let want: Vec<f32> = values.iter().map(|v| v.to_f32()).collect();
+        assert_eq!(array.data, want);
+    }
+}
