@@ -33,6 +33,10 @@ pub struct DemoArgs {
     /// class names, so text queries work on the demo scene.
     #[command(flatten)]
     model: TextModelArgs,
+    /// With an image tower, the demo also writes an image-only copy of the room (no
+    /// feature files) and serves fusion jobs that extract its features.
+    #[command(flatten)]
+    image: super::features::ImageModelArgs,
 }
 
 /// Writes a synthetic scene; with a tower, its class embeddings are the tower's own
@@ -60,6 +64,9 @@ pub fn demo(args: DemoArgs) -> Result<()> {
     let scene_dir = args.dir.join("scene");
     let data = args.dir.join("data");
     let tower = args.model.load()?;
+    let image_tower = args
+        .image
+        .load(args.model.onnxruntime.as_deref(), tower.as_deref())?;
     println!(
         "1/3  building a synthetic room in {} (seed {}) ...",
         scene_dir.display(),
@@ -114,12 +121,36 @@ pub fn demo(args: DemoArgs) -> Result<()> {
         "     point-transfer mIoU on the ground truth: {:.1}",
         miou * 100.0
     );
+    let rgb_dir = args.dir.join("scene-rgb");
+    if image_tower.is_some() {
+        let options = SyntheticOptions {
+            seed: args.seed,
+            write_features: false,
+            ..Default::default()
+        };
+        synthetic::generate(&rgb_dir, &options)?;
+        println!(
+            "     and an image-only copy in {} for a fusion job with the image tower",
+            rgb_dir.display()
+        );
+    }
     if args.no_serve {
         return Ok(());
     }
     println!("3/3  serving on {} (Ctrl-C stops)", args.addr);
     let (dir, addr, has_text) = (args.dir.clone(), args.addr, tower.is_some());
-    serve(&data, args.addr, 2, tower, Default::default(), move |_| {
+    let has_image = image_tower.is_some();
+    let jobs = super::JobsSetup {
+        allow_roots: if has_image {
+            vec![args.dir.clone()]
+        } else {
+            Vec::new()
+        },
+        image_tower,
+        ..Default::default()
+    };
+    let rgb_dir = std::path::absolute(&rgb_dir).unwrap_or(rgb_dir);
+    serve(&data, args.addr, 2, tower, jobs, move |_| {
         let gt = dir.join("scene/gt");
         let lesv = "cargo run --release --";
         println!();
@@ -147,6 +178,13 @@ pub fn demo(args: DemoArgs) -> Result<()> {
                 gt.join("points.npy").display(),
                 gt.join("label_embeddings.npy").display()
             );
+        }
+        if has_image {
+            println!(
+                "  {lesv} jobs submit {} --scene-id rgb --watch --server http://{addr}   # image features, then fusion",
+                rgb_dir.display()
+            );
+            println!("  {lesv} query --server http://{addr} --scene rgb --text sofa --top-k 5");
         }
         println!(
             "  {lesv} miou pred.npy {} --classes \"{}\"",

@@ -461,11 +461,11 @@ fn scene_json(s: &lesv_client::SceneInfo) -> serde_json::Value {
 
 /// Where the server's fusion jobs may read from and how many run at once.
 #[derive(Default)]
-struct JobsSetup {
-    image_tower: Option<Arc<lesv_server::features::ImageTower>>,
-    allow_roots: Vec<PathBuf>,
-    max_running: usize,
-    disabled: bool,
+pub(crate) struct JobsSetup {
+    pub image_tower: Option<Arc<lesv_server::features::ImageTower>>,
+    pub allow_roots: Vec<PathBuf>,
+    pub max_running: usize,
+    pub disabled: bool,
 }
 
 /// The durable job queue and its workers; published volumes refresh `catalog`.
