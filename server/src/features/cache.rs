@@ -97,7 +97,7 @@ pub fn extract_scene(
         })?;
         let path = cache_dir.join(format!("{index:05}-{:08x}.npy", crc32fast::hash(&bytes)));
         drop(bytes);
-        if path.is_file() {
+        if cached_map_is_whole(&path, tower.embedding_dim()) {
             report.cached += 1;
             report.decode_seconds += decode_started.elapsed().as_secs_f64();
         } else {
@@ -130,6 +130,26 @@ pub fn extract_scene(
     }
     report.seconds = started.elapsed().as_secs_f64();
     Ok((out, report))
+}
+
+/// Whether a cached map is there and whole: an f16 `(h, w, D)` header and exactly the
+/// data it announces (our writer aligns the data to 64 bytes). Anything else, e.g. a file
+/// cut short by a full disk, is computed again.
+fn cached_map_is_whole(path: &Path, dim: usize) -> bool {
+    let Ok(meta) = std::fs::metadata(path) else {
+        return false;
+    };
+    let whole = match npy::header(path) {
+        Ok((shape, dtype)) if dtype == "f2" && shape.len() == 3 && shape[2] == dim => {
+            let data = (shape.iter().product::<usize>() * 2) as u64;
+            meta.len() >= data + 10 && (meta.len() - data).is_multiple_of(64)
+        }
+        _ => false,
+    };
+    if !whole {
+        tracing::warn!(file = %path.display(), "cached feature map is damaged; extracting it again");
+    }
+    whole
 }
 
 /// `<space>-<crc of tower fingerprint and options>`, safe as a file name.

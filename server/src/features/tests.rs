@@ -416,6 +416,12 @@ fn scene_extraction_writes_f16_maps_and_a_rerun_reads_them() {
         extract_scene(&scene, &tower, &options, None, &|_, _| {}, &|| false).unwrap();
     assert_eq!((report.extracted, report.cached), (0, 3));
     assert_eq!(again.frames[0].feature_path, Some(first.clone()));
+    // A damaged cache file (cut short) is extracted again, the others are read.
+    let bytes = std::fs::read(&first).unwrap();
+    std::fs::write(&first, &bytes[..bytes.len() / 2]).unwrap();
+    let (_, report) = extract_scene(&scene, &tower, &options, None, &|_, _| {}, &|| false).unwrap();
+    assert_eq!((report.extracted, report.cached), (1, 2));
+    assert_eq!(std::fs::read(&first).unwrap(), bytes);
     // Other options: another cache directory.
     let other = ExtractOptions {
         resolution: 96,

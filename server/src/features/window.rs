@@ -86,7 +86,18 @@ pub fn blend(
                     continue;
                 }
                 let (centre_u, centre_v) = crop.centre();
-                for (col, out) in out_row.chunks_exact_mut(dim).enumerate() {
+                // Only the columns whose centres can fall inside the crop (the exact test
+                // follows); a row meets few of the crops across it.
+                let to_col = |x: usize| x as f64 * grid_w as f64 / image_w as f64 - 0.5;
+                let first = (to_col(crop.x).floor().max(0.0) as usize).min(grid_w);
+                let last =
+                    ((to_col(crop.x + crop.width).ceil() + 1.0).max(0.0) as usize).min(grid_w);
+                for (col, out) in out_row
+                    .chunks_exact_mut(dim)
+                    .enumerate()
+                    .skip(first)
+                    .take(last.saturating_sub(first))
+                {
                     let u = (col as f64 + 0.5) * image_w as f64 / grid_w as f64;
                     let local_u = u - crop.x as f64;
                     if local_u < 0.0 || local_u >= crop.width as f64 {

@@ -56,6 +56,12 @@ fn bad(path: &Path, reason: String) -> SceneError {
     }
 }
 
+/// The shape and dtype (`f2`, `f4`, ...) of an `.npy` file, from its header alone.
+pub fn header(path: &Path) -> Result<(Vec<usize>, String), SceneError> {
+    let (_, shape, dtype) = open(path)?;
+    Ok((shape, dtype))
+}
+
 pub fn read_f32(path: &Path) -> Result<NpyArray, SceneError> {
     let (npy, shape, dtype) = open(path)?;
     let read_err = |e: std::io::Error| bad(path, format!("array data unreadable ({dtype}): {e}"));
