@@ -448,7 +448,7 @@ impl ImageTower {
         map = self.language(map)?;
         times.head = started.elapsed().as_secs_f64();
         let started = Instant::now();
-        let mut map = window::resample(&map, plan.out_w, plan.out_h);
+        let mut map = window::resample(map, plan.out_w, plan.out_h);
         window::normalize_cells(&mut map);
         times.blend += started.elapsed().as_secs_f64();
         Ok((map, times))

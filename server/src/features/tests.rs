@@ -161,7 +161,7 @@ fn one_window_over_the_whole_image_is_direct_inference() {
         data: r.tokens.clone(),
     };
     window::normalize_cells(&mut tokens);
-    let mut direct = window::resample(&tokens, r.width, r.height);
+    let mut direct = window::resample(tokens.clone(), r.width, r.height);
     window::normalize_cells(&mut direct);
     let worst = max_abs_diff(&map.data, &direct.data);
     assert!(
@@ -175,7 +175,7 @@ fn one_window_over_the_whole_image_is_direct_inference() {
     };
     let (map, _) = tower.extract(&image, &small).unwrap();
     assert_eq!([map.height, map.width], [24, 32]);
-    let mut direct = window::resample(&tokens, 32, 24);
+    let mut direct = window::resample(tokens.clone(), 32, 24);
     window::normalize_cells(&mut direct);
     assert!(max_abs_diff(&map.data, &direct.data) < 1e-4);
 }

@@ -73,12 +73,15 @@ pub fn blend(
     weighting: Weighting,
 ) -> FeatureMap {
     let dim = crops.first().map_or(0, |(_, tokens)| tokens.dim);
-    let mut data = vec![0f32; grid_w * grid_h * dim];
+    // Written zeros, not `vec![0.0; n]`: calloc's pages are the shared zero page until
+    // written, and the `+=` below reads first, so every page would take a second
+    // (copy-on-write) fault with a TLB flush on every core -- most of the blend's time.
+    let mut data = Vec::with_capacity(grid_w * grid_h * dim);
+    data.resize(grid_w * grid_h * dim, 0f32);
     data.par_chunks_mut(grid_w * dim)
         .enumerate()
         .for_each(|(row, out_row)| {
             let v = (row as f64 + 0.5) * image_h as f64 / grid_h as f64;
-            let mut sample = vec![0f32; dim];
             let mut total = vec![0f64; grid_w];
             for (crop, tokens) in crops {
                 let local_v = v - crop.y as f64;
@@ -113,18 +116,15 @@ pub fn blend(
                     // A cell at a crop's far corner can underflow to 0 weight; keep a floor
                     // so that a pixel covered only there still gets a value.
                     let weight = weight.max(1e-30);
-                    tokens.sample_bilinear(
+                    total[col] += weight;
+                    tokens.add_bilinear(
                         local_u,
                         local_v,
                         crop.width as u32,
                         crop.height as u32,
-                        &mut sample,
+                        weight as f32,
+                        out,
                     );
-                    total[col] += weight;
-                    let weight = weight as f32;
-                    out.iter_mut()
-                        .zip(&sample)
-                        .for_each(|(o, s)| *o += weight * s);
                 }
             }
             for (col, out) in out_row.chunks_exact_mut(dim).enumerate() {
@@ -144,10 +144,11 @@ pub fn blend(
     }
 }
 
-/// `map` resampled to `width x height` (bilinear, cell centres aligned, borders held).
-pub fn resample(map: &FeatureMap, width: usize, height: usize) -> FeatureMap {
+/// `map` resampled to `width x height` (bilinear, cell centres aligned, borders held);
+/// `map` itself when it has that size already.
+pub fn resample(map: FeatureMap, width: usize, height: usize) -> FeatureMap {
     if map.width == width && map.height == height {
-        return map.clone();
+        return map;
     }
     let dim = map.dim;
     let mut data = vec![0f32; width * height * dim];

@@ -49,29 +49,37 @@ impl FeatureMap {
     /// image `image_w x image_h`, into `out`. Cell centres sit at the middle of the pixels
     /// they cover; outside the outermost centres the border cells are held.
     pub fn sample_bilinear(&self, u: f64, v: f64, image_w: u32, image_h: u32, out: &mut [f32]) {
+        out.fill(0.0);
+        self.add_bilinear(u, v, image_w, image_h, 1.0, out);
+    }
+
+    /// `out += weight * sample_bilinear(u, v, ...)`, in one pass (the four taps' slices are
+    /// zipped, so the loop vectorises).
+    pub fn add_bilinear(
+        &self,
+        u: f64,
+        v: f64,
+        image_w: u32,
+        image_h: u32,
+        weight: f32,
+        out: &mut [f32],
+    ) {
         let fx = (u * self.width as f64 / image_w as f64 - 0.5).clamp(0.0, (self.width - 1) as f64);
         let fy =
             (v * self.height as f64 / image_h as f64 - 0.5).clamp(0.0, (self.height - 1) as f64);
         let (x0, y0) = (fx.floor() as usize, fy.floor() as usize);
         let (x1, y1) = ((x0 + 1).min(self.width - 1), (y0 + 1).min(self.height - 1));
         let (tx, ty) = ((fx - x0 as f64) as f32, (fy - y0 as f64) as f32);
-        let weights = [
-            (1.0 - tx) * (1.0 - ty),
-            tx * (1.0 - ty),
-            (1.0 - tx) * ty,
-            tx * ty,
+        let [w00, w01, w10, w11] = [
+            weight * (1.0 - tx) * (1.0 - ty),
+            weight * tx * (1.0 - ty),
+            weight * (1.0 - tx) * ty,
+            weight * tx * ty,
         ];
-        let cells = [
-            self.cell(y0, x0),
-            self.cell(y0, x1),
-            self.cell(y1, x0),
-            self.cell(y1, x1),
-        ];
-        for (d, o) in out.iter_mut().enumerate() {
-            *o = weights[0] * cells[0][d]
-                + weights[1] * cells[1][d]
-                + weights[2] * cells[2][d]
-                + weights[3] * cells[3][d];
+        let (a, b) = (self.cell(y0, x0), self.cell(y0, x1));
+        let (c, d) = (self.cell(y1, x0), self.cell(y1, x1));
+        for ((((o, a), b), c), d) in out.iter_mut().zip(a).zip(b).zip(c).zip(d) {
+            *o += w00 * a + w01 * b + w10 * c + w11 * d;
         }
     }
 }
