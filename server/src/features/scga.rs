@@ -36,16 +36,20 @@ pub fn aggregate(tokens: &[f32], n: usize, dim: usize, scale: f32) -> Vec<f32> {
             let rows = out_block.len() / dim;
             let mut sim: Array2<f32> = unit.slice(s![start..start + rows, ..]).dot(&unit.t());
             for (i, mut row) in sim.rows_mut().into_iter().enumerate() {
-                let scaled = row.mapv(|v| (v - mean) * scale);
-                // The diagonal (cos 1) is never below the mean, so every row keeps a term.
-                let max = scaled.iter().copied().fold(0f32, f32::max);
+                let row = row.as_slice_mut().expect("standard layout");
+                // scale > 0, so the largest scaled term comes from the largest similarity;
+                // the diagonal (cos 1) is never below the mean, so every row keeps a term.
+                let max = (row.iter().copied().fold(f32::MIN, f32::max) - mean) * scale;
+                let max = max.max(0.0);
                 let mut total = 0f32;
-                for (o, &a) in row.iter_mut().zip(&scaled) {
+                for o in row.iter_mut() {
+                    let a = (*o - mean) * scale;
                     *o = if a < 0.0 { 0.0 } else { (a - max).exp() };
                     total += *o;
                 }
                 if total > 0.0 {
-                    row /= total;
+                    let inverse = 1.0 / total;
+                    row.iter_mut().for_each(|o| *o *= inverse);
                 } else {
                     // A zero token has no direction: it keeps itself.
                     row.fill(0.0);
