@@ -7,27 +7,13 @@
 //! the cost of SCGA and of the windows at 640 x 480, and the seam measure of Gaussian vs
 //! uniform blending.
 
-use std::process::Command;
-
 use lesv_server::features::{ExtractOptions, ImageTower, window};
 use lesv_server::scene_io::RgbImage;
 use lesv_server::synthetic::{self, SyntheticOptions};
 
-const LESV: &str = env!("CARGO_BIN_EXE_lesv");
+mod common;
 
-fn lesv(args: &[&str]) -> String {
-    let out = Command::new(LESV)
-        .args(args)
-        .env("RUST_LOG", "warn")
-        .output()
-        .expect("run lesv");
-    assert!(
-        out.status.success(),
-        "lesv {args:?}: {}",
-        String::from_utf8_lossy(&out.stderr)
-    );
-    String::from_utf8(out.stdout).unwrap()
-}
+use common::lesv;
 
 fn main() {
     let tower_dir = lesv_server::features::dev_tiny_image_tower();

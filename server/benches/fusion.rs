@@ -5,23 +5,9 @@
 //! prints, measured in this run: voxel-view samples per second, wall time per stage, and
 //! peak RSS, with the 8x / 1x ratios.
 
-use std::process::Command;
+mod common;
 
-const LESV: &str = env!("CARGO_BIN_EXE_lesv");
-
-fn lesv(args: &[&str]) -> String {
-    let out = Command::new(LESV)
-        .args(args)
-        .env("RUST_LOG", "warn")
-        .output()
-        .expect("run lesv");
-    assert!(
-        out.status.success(),
-        "lesv {args:?}: {}",
-        String::from_utf8_lossy(&out.stderr)
-    );
-    String::from_utf8(out.stdout).unwrap()
-}
+use common::lesv;
 
 fn main() {
     let tmp = tempfile::tempdir().unwrap();
