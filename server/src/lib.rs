@@ -5,6 +5,7 @@
 
 pub mod api;
 pub mod catalog;
+pub mod config;
 pub mod features;
 pub mod fusion;
 pub mod geometry;
