@@ -101,10 +101,8 @@ fn main() -> anyhow::Result<()> {
     let server_tower = tower.clone();
     runtime.spawn(async move {
         let options = ServeOptions {
-            addr: "127.0.0.1:0".parse().unwrap(),
-            rescan: None,
             tower: server_tower,
-            jobs: None,
+            ..ServeOptions::new("127.0.0.1:0".parse().unwrap())
         };
         let _ = api::serve(server_catalog, options, std::future::pending(), |a| {
             addr_tx.send(a).unwrap()

@@ -10,6 +10,7 @@ pub mod features;
 pub mod fusion;
 pub mod geometry;
 pub mod jobs;
+pub mod metrics;
 pub mod onnx;
 pub mod query;
 pub mod scene_io;

@@ -1,6 +1,7 @@
 //! gRPC layer: translates `lesv.v1` requests into `catalog`/`query` calls and errors into
 //! status codes. Holds no logic of its own.
 
+mod guard;
 mod reconstruction;
 mod scene_query;
 
@@ -14,13 +15,21 @@ use tokio_stream::StreamExt;
 use tonic::transport::Server;
 
 use crate::catalog::Catalog;
+use crate::config::Limits;
 use crate::jobs::Jobs;
+use crate::metrics::Metrics;
 use crate::text::TextTower;
+pub use guard::GuardConfig;
 pub use reconstruction::{ReconstructionService, pb_features};
 pub use scene_query::SceneQueryService;
 
-/// Largest request or response message, bytes (a 1M-point chunk is 12 MB of xyz).
-pub const MAX_MESSAGE_BYTES: usize = 64 << 20;
+/// TLS material, PEM.
+pub struct TlsFiles {
+    pub cert: Vec<u8>,
+    pub key: Vec<u8>,
+    /// When given, clients must present a certificate this CA signed.
+    pub client_ca: Option<Vec<u8>>,
+}
 
 pub struct ServeOptions {
     pub addr: SocketAddr,
@@ -30,6 +39,27 @@ pub struct ServeOptions {
     pub tower: Option<Arc<TextTower>>,
     /// The fusion job queue; without it the Reconstruction service is not offered.
     pub jobs: Option<Arc<Jobs>>,
+    pub limits: Limits,
+    /// Accepted bearer tokens; empty = no auth.
+    pub tokens: Vec<String>,
+    pub tls: Option<TlsFiles>,
+    pub metrics: Arc<Metrics>,
+}
+
+impl ServeOptions {
+    /// Plain loopback-style serving with default limits (tests, the demo).
+    pub fn new(addr: SocketAddr) -> ServeOptions {
+        ServeOptions {
+            addr,
+            rescan: None,
+            tower: None,
+            jobs: None,
+            limits: Limits::default(),
+            tokens: Vec::new(),
+            tls: None,
+            metrics: Arc::new(Metrics::new()),
+        }
+    }
 }
 
 /// Serves until SIGINT/SIGTERM (or `shutdown` resolves), then drains in-flight calls.
@@ -61,12 +91,39 @@ pub async fn serve(
         .register_encoded_file_descriptor_set(lesv_proto::FILE_DESCRIPTOR_SET)
         .register_encoded_file_descriptor_set(tonic_health::pb::FILE_DESCRIPTOR_SET)
         .build_v1alpha()?;
+    let max_message = options.limits.max_message_bytes;
     let query = SceneQueryServer::new(SceneQueryService::new(
         catalog.clone(),
         options.tower.clone(),
+        options.limits.clone(),
+        options.metrics.clone(),
     ))
-    .max_decoding_message_size(MAX_MESSAGE_BYTES)
-    .max_encoding_message_size(MAX_MESSAGE_BYTES);
+    .max_decoding_message_size(max_message)
+    .max_encoding_message_size(max_message);
+    let reconstruction = reconstruction.map(|r| {
+        r.max_decoding_message_size(max_message)
+            .max_encoding_message_size(max_message)
+    });
+    let guard = guard::GuardLayer::new(
+        GuardConfig {
+            tokens: options.tokens.clone(),
+            max_concurrent: options.limits.max_concurrent_requests,
+            default_deadline: Duration::from_secs_f64(options.limits.default_deadline_secs),
+            max_deadline: Duration::from_secs_f64(options.limits.max_deadline_secs),
+        },
+        options.metrics.clone(),
+    );
+    let mut builder = Server::builder();
+    if let Some(tls) = &options.tls {
+        let mut config = tonic::transport::ServerTlsConfig::new()
+            .identity(tonic::transport::Identity::from_pem(&tls.cert, &tls.key));
+        if let Some(ca) = &tls.client_ca {
+            config = config.client_ca_root(tonic::transport::Certificate::from_pem(ca));
+        }
+        builder = builder
+            .tls_config(config)
+            .map_err(|e| anyhow::anyhow!("TLS configuration: {e}"))?;
+    }
 
     if let Some(every) = options.rescan {
         let catalog = catalog.clone();
@@ -96,7 +153,8 @@ pub async fn serve(
             .set_not_serving::<SceneQueryServer<SceneQueryService>>()
             .await;
     };
-    Server::builder()
+    builder
+        .layer(guard)
         .add_service(health_service)
         .add_service(reflection_v1)
         .add_service(reflection_v1alpha)

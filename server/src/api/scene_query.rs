@@ -20,11 +20,42 @@ const MAX_CHUNK_VOXELS: usize = 1 << 20;
 pub struct SceneQueryService {
     catalog: Arc<Catalog>,
     tower: Option<Arc<TextTower>>,
+    limits: crate::config::Limits,
+    metrics: Arc<crate::metrics::Metrics>,
 }
 
 impl SceneQueryService {
-    pub fn new(catalog: Arc<Catalog>, tower: Option<Arc<TextTower>>) -> Self {
-        SceneQueryService { catalog, tower }
+    pub fn new(
+        catalog: Arc<Catalog>,
+        tower: Option<Arc<TextTower>>,
+        limits: crate::config::Limits,
+        metrics: Arc<crate::metrics::Metrics>,
+    ) -> Self {
+        SceneQueryService {
+            catalog,
+            tower,
+            limits,
+            metrics,
+        }
+    }
+
+    /// RESOURCE_EXHAUSTED when an answer would hold more voxels than `max_results`.
+    fn check_answer_size(&self, voxels: usize, hint: &str) -> Result<(), Status> {
+        if voxels > self.limits.max_results {
+            return Err(Status::resource_exhausted(format!(
+                "the answer would hold {voxels} voxels, more than this server's limit of {} (limits.max_results); {hint}",
+                self.limits.max_results
+            )));
+        }
+        Ok(())
+    }
+
+    /// Counts the feature bytes a scan of `scene` read.
+    fn count_scan(&self, scene: &LoadedScene) {
+        let volume = scene.index.volume();
+        self.metrics
+            .scan_bytes
+            .inc_by((volume.voxel_count() * volume.feature_dim() * 2) as u64);
     }
 
     fn scene(&self, id: &str) -> Result<Arc<LoadedScene>, Status> {
@@ -386,6 +417,7 @@ impl SceneQuery for SceneQueryService {
 
         let (tx, rx) = tokio::sync::mpsc::channel(4);
         let labels = Arc::new(labels);
+        let max_points = self.limits.max_points_per_request as u64;
         tokio::spawn(async move {
             let mut chunk = Some(first);
             let mut chunk_index = 0u64;
@@ -412,6 +444,15 @@ impl SceneQuery for SceneQueryService {
                     return;
                 }
                 let result = unpack_f32(&message.points, 3, &format!("chunk {chunk_index} points"))
+                    .and_then(|flat| {
+                        let total = offset + (flat.len() / 3) as u64;
+                        if total > max_points {
+                            return Err(Status::resource_exhausted(format!(
+                                "this call has sent {total} points, more than this server's limit of {max_points} per call (limits.max_points_per_request); split the cloud over several calls"
+                            )));
+                        }
+                        Ok(flat)
+                    })
                     .and_then(|flat| {
                         let points: Vec<[f32; 3]> =
                             flat.chunks_exact(3).map(|c| [c[0], c[1], c[2]]).collect();
@@ -513,12 +554,12 @@ impl SceneQuery for SceneQueryService {
         if let Some(floor) = r.min_score {
             in_range(floor, &mode, "min_score")?;
         }
+        let max_k = query::MAX_TOP_K.min(self.limits.max_results);
         if let Some(k) = r.top_k
-            && (k == 0 || k as usize > query::MAX_TOP_K)
+            && (k == 0 || k as usize > max_k)
         {
             return Err(Status::invalid_argument(format!(
-                "top_k {k} must be between 1 and {}; leave it out to get every voxel",
-                query::MAX_TOP_K
+                "top_k {k} must be between 1 and {max_k}; leave it out to get every voxel"
             )));
         }
         let (s, b) = (scene.clone(), budget.clone());
@@ -543,6 +584,8 @@ impl SceneQuery for SceneQueryService {
             })
         })
         .await?;
+        self.count_scan(&scene);
+        self.check_answer_size(scored.selected.len(), "ask for top_k or a higher min_score")?;
         let scene_voxels = scene.index.volume().voxel_count() as u64;
         let stream = Self::stream_chunks(
             scored,
@@ -603,6 +646,8 @@ impl SceneQuery for SceneQueryService {
             ))
         })
         .await?;
+        self.count_scan(&scene);
+        self.check_answer_size(scored.selected.len(), "raise the threshold")?;
         let stats = pb::MaskStats {
             count: stats.count as u64,
             bounds: stats.bounds.as_flattened().to_vec(),

@@ -15,7 +15,6 @@ use lesv_server::volume;
 
 use super::progress::Progress;
 use super::query::TextModelArgs;
-use super::serve;
 
 #[derive(Args)]
 pub struct DemoArgs {
@@ -140,17 +139,18 @@ pub fn demo(args: DemoArgs) -> Result<()> {
     println!("3/3  serving on {} (Ctrl-C stops)", args.addr);
     let (dir, addr, has_text) = (args.dir.clone(), args.addr, tower.is_some());
     let has_image = image_tower.is_some();
-    let jobs = super::JobsSetup {
-        allow_roots: if has_image {
-            vec![args.dir.clone()]
-        } else {
-            Vec::new()
-        },
-        image_tower,
-        ..Default::default()
-    };
+    let mut config = lesv_server::config::Config::default();
+    config.server.data = Some(data.clone());
+    config.server.addr = args.addr;
+    if has_image {
+        config.jobs.allow_roots = vec![args.dir.clone()];
+    }
     let rgb_dir = std::path::absolute(&rgb_dir).unwrap_or(rgb_dir);
-    serve(&data, args.addr, 2, tower, jobs, move |_| {
+    let towers = super::serve::Loaded {
+        text: tower,
+        image: image_tower,
+    };
+    super::serve::serve(&config, towers, move |_| {
         let gt = dir.join("scene/gt");
         let lesv = "cargo run --release --";
         println!();

@@ -5,21 +5,16 @@ mod features;
 mod jobs;
 mod progress;
 mod query;
+mod serve;
 
-use std::net::SocketAddr;
 use std::path::{Path, PathBuf};
 use std::process::ExitCode;
-use std::sync::Arc;
-use std::time::Duration;
 
-use anyhow::{Context, Result, bail};
+use anyhow::{Result, bail};
 use clap::{Args, Parser, Subcommand};
-use lesv_server::api::{self, ServeOptions};
-use lesv_server::catalog::Catalog;
 use lesv_server::fusion::{self, FusionOptions};
 use lesv_server::scene_io::{self, npy};
 use lesv_server::synthetic::{self, SyntheticOptions};
-use lesv_server::text::TextTower;
 use lesv_server::volume;
 use progress::Progress;
 use query::TextModelArgs;
@@ -38,7 +33,10 @@ struct Cli {
 #[derive(Subcommand)]
 enum Command {
     /// Serve every scene under DATA_DIR/scenes over gRPC.
-    Serve(ServeArgs),
+    Serve(serve::ServeArgs),
+    /// Configuration: `lesv config check` resolves and checks what `serve` would use.
+    #[command(subcommand)]
+    Config(serve::ConfigCommand),
     /// Fuse a scene (transforms.json + depth + features) into a voxel volume.
     Fuse(FuseArgs),
     /// Compute (or find cached) image-tower features for a scene's image-only frames.
@@ -108,32 +106,6 @@ enum Command {
         #[arg(long, default_value_t = 262_144)]
         shard_voxels: usize,
     },
-}
-
-#[derive(Args)]
-struct ServeArgs {
-    /// Data directory: volumes live in DATA_DIR/scenes/<scene id>/.
-    #[arg(long, env = "LESV_DATA")]
-    data: PathBuf,
-    #[arg(long, env = "LESV_ADDR", default_value = "127.0.0.1:50051")]
-    addr: SocketAddr,
-    /// Seconds between scans for new or replaced volumes (0: only at start).
-    #[arg(long, default_value_t = 2)]
-    rescan_secs: u64,
-    #[command(flatten)]
-    model: TextModelArgs,
-    #[command(flatten)]
-    image: features::ImageModelArgs,
-    /// Directories fusion jobs may read scenes from (repeatable; default DATA_DIR/inbox).
-    #[arg(long = "allow-root", env = "LESV_ALLOW_ROOTS", value_delimiter = ',')]
-    allow_roots: Vec<PathBuf>,
-    /// Fusion jobs running at once.
-    #[arg(long, default_value_t = 1)]
-    max_running_jobs: usize,
-    /// Serve queries only: no Reconstruction service, no job database (for a read-only
-    /// data directory).
-    #[arg(long)]
-    no_jobs: bool,
 }
 
 #[derive(Args)]
@@ -267,14 +239,28 @@ struct DemoSceneArgs {
 }
 
 pub fn main() -> ExitCode {
-    tracing_subscriber::fmt()
-        .with_env_filter(
-            tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "info".into()),
-        )
-        .with_writer(std::io::stderr)
-        .with_ansi(std::io::IsTerminal::is_terminal(&std::io::stderr()))
-        .init();
     let cli = Cli::parse();
+    // `serve` may ask for JSON logs in its configuration, so resolve that first (its
+    // errors are reported again, through the logger, when the command runs).
+    let json_logs = match &cli.command {
+        Command::Serve(args) => args.resolve().is_ok_and(|c| serve::wants_json_logs(&c)),
+        _ => false,
+    };
+    let filter =
+        tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "info".into());
+    if json_logs {
+        tracing_subscriber::fmt()
+            .json()
+            .with_env_filter(filter)
+            .with_writer(std::io::stderr)
+            .init();
+    } else {
+        tracing_subscriber::fmt()
+            .with_env_filter(filter)
+            .with_writer(std::io::stderr)
+            .with_ansi(std::io::IsTerminal::is_terminal(&std::io::stderr()))
+            .init();
+    }
     match run(cli.command) {
         Ok(()) => ExitCode::SUCCESS,
         Err(e) => {
@@ -300,18 +286,11 @@ pub fn print_json(value: &impl serde::Serialize) {
 fn run(command: Command) -> Result<()> {
     match command {
         Command::Serve(args) => {
-            let tower = args.model.load()?;
-            let image_tower = args
-                .image
-                .load(args.model.onnxruntime.as_deref(), tower.as_deref())?;
-            let jobs = JobsSetup {
-                image_tower,
-                allow_roots: args.allow_roots,
-                max_running: args.max_running_jobs,
-                disabled: args.no_jobs,
-            };
-            serve(&args.data, args.addr, args.rescan_secs, tower, jobs, |_| {})
+            let config = args.resolve()?;
+            let towers = serve::load_towers(&config)?;
+            serve::serve(&config, towers, |_| {})
         }
+        Command::Config(command) => serve::check(command),
         Command::Jobs(args) => runtime()?.block_on(jobs::run(args)),
         Command::Fuse(args) => fuse(args),
         Command::Extract(args) => features::extract(args),
@@ -457,87 +436,6 @@ fn scene_json(s: &lesv_client::SceneInfo) -> serde_json::Value {
         "root_size": s.root_size, "min_level": s.min_level, "max_level": s.max_level,
         "bounds": s.bounds, "mapped_bytes": s.mapped_bytes, "finest_voxel_size": s.finest_voxel_size,
     })
-}
-
-/// Where the server's fusion jobs may read from and how many run at once.
-#[derive(Default)]
-pub(crate) struct JobsSetup {
-    pub image_tower: Option<Arc<lesv_server::features::ImageTower>>,
-    pub allow_roots: Vec<PathBuf>,
-    pub max_running: usize,
-    pub disabled: bool,
-}
-
-/// The durable job queue and its workers; published volumes refresh `catalog`.
-fn start_jobs(
-    data: &Path,
-    catalog: &Arc<Catalog>,
-    jobs: JobsSetup,
-) -> Result<Arc<lesv_server::jobs::Jobs>> {
-    let allowed_roots = if jobs.allow_roots.is_empty() {
-        let inbox = data.join("inbox");
-        std::fs::create_dir_all(&inbox)
-            .with_context(|| format!("cannot create {}", inbox.display()))?;
-        vec![inbox]
-    } else {
-        jobs.allow_roots
-    };
-    let published = catalog.clone();
-    let jobs = lesv_server::jobs::Jobs::start(
-        data,
-        lesv_server::jobs::JobsConfig {
-            allowed_roots,
-            concurrency: jobs.max_running.max(1),
-            image_tower: jobs.image_tower,
-        },
-        move |scene| {
-            // Serve the new volume now rather than at the next rescan.
-            if let Err(e) = published.refresh() {
-                tracing::warn!(scene, error = %e, "refresh after publishing failed");
-            }
-        },
-    )?;
-    tracing::info!(roots = ?jobs.allowed_roots(), "fusion jobs accepted from");
-    Ok(jobs)
-}
-
-fn serve(
-    data: &Path,
-    addr: SocketAddr,
-    rescan_secs: u64,
-    tower: Option<Arc<TextTower>>,
-    jobs: JobsSetup,
-    ready: impl FnOnce(SocketAddr),
-) -> Result<()> {
-    let catalog = Arc::new(Catalog::new(data));
-    let loaded = catalog
-        .refresh()
-        .with_context(|| format!("cannot read {}", catalog.scenes_dir().display()))?;
-    tracing::info!(scenes = loaded, data = %data.display(), "catalog ready");
-    let jobs = if jobs.disabled {
-        None
-    } else {
-        Some(start_jobs(data, &catalog, jobs).context(
-            "cannot start the fusion job queue; pass --no-jobs to serve a read-only data directory",
-        )?)
-    };
-    let options = ServeOptions {
-        addr,
-        rescan: (rescan_secs > 0).then(|| Duration::from_secs(rescan_secs)),
-        tower,
-        jobs,
-    };
-    runtime()?.block_on(api::serve(
-        catalog,
-        options,
-        api::shutdown_signal(),
-        |local| {
-            tracing::info!(addr = %local, "serving lesv.v1.SceneQuery");
-            // One machine-readable line on stdout, for scripts that start a server on port 0.
-            println!("lesv: listening on {local}");
-            ready(local);
-        },
-    ))
 }
 
 fn fuse(args: FuseArgs) -> Result<()> {

@@ -383,6 +383,11 @@ impl Jobs {
             .ok_or_else(|| JobError::NotFound(id.into()))
     }
 
+    /// Jobs per state, for metrics (empty when the database cannot be read).
+    pub fn state_counts(&self) -> Vec<(String, u64)> {
+        self.store.state_counts().unwrap_or_default()
+    }
+
     pub fn list(&self, state: Option<JobState>, limit: usize) -> Result<Vec<JobRecord>, JobError> {
         self.store.list(state, limit.clamp(1, MAX_LIST))
     }

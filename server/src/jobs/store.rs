@@ -119,6 +119,20 @@ impl JobStore {
             .map_err(db_error)
     }
 
+    /// How many jobs are in each state (states with none left out).
+    pub fn state_counts(&self) -> Result<Vec<(String, u64)>, JobError> {
+        let db = self.db();
+        let mut statement = db
+            .prepare("SELECT state, COUNT(*) FROM jobs GROUP BY state ORDER BY state")
+            .map_err(db_error)?;
+        let rows = statement
+            .query_map([], |r| {
+                Ok((r.get::<_, String>(0)?, r.get::<_, i64>(1)? as u64))
+            })
+            .map_err(db_error)?;
+        rows.collect::<rusqlite::Result<_>>().map_err(db_error)
+    }
+
     /// Newest first.
     pub fn list(&self, state: Option<JobState>, limit: usize) -> Result<Vec<JobRecord>, JobError> {
         let db = self.db();

@@ -1,0 +1,385 @@
+//! `lesv serve` and `lesv config check`: the configuration (file, environment, flags),
+//! the towers, the job queue, TLS, tokens, metrics, and the gRPC server.
+
+use std::net::SocketAddr;
+use std::path::{Path, PathBuf};
+use std::sync::Arc;
+use std::time::Duration;
+
+use anyhow::{Context, Result, bail};
+use clap::{Args, Subcommand};
+use lesv_server::api::{self, ServeOptions, TlsFiles};
+use lesv_server::catalog::Catalog;
+use lesv_server::config::{self, Config, LogFormat};
+use lesv_server::features::ImageTower;
+use lesv_server::metrics::Metrics;
+use lesv_server::text::TextTower;
+
+use super::{print_json, runtime};
+
+/// Every `serve` flag overrides the configuration key of the same name (README,
+/// "Configuration"); unset flags leave the file's, the environment's or the default value.
+#[derive(Args, Debug, Default)]
+pub struct ServeArgs {
+    /// Configuration file (TOML; `deploy/lesv.toml` lists every key).
+    #[arg(long, env = "LESV_CONFIG")]
+    pub config: Option<PathBuf>,
+    /// Data directory: volumes live in DATA_DIR/scenes/<scene id>/.
+    #[arg(long)]
+    data: Option<PathBuf>,
+    /// Listen address (default 127.0.0.1:50051).
+    #[arg(long)]
+    addr: Option<SocketAddr>,
+    /// Seconds between scans for new or replaced volumes (0: only at start; default 2).
+    #[arg(long)]
+    rescan_secs: Option<u64>,
+    /// Text tower directory (text.onnx, tokenizer.json, text_tower.json).
+    #[arg(long)]
+    text_model: Option<PathBuf>,
+    /// Image tower directory (image.onnx, image_tower.json), for image-only jobs.
+    #[arg(long)]
+    image_model: Option<PathBuf>,
+    /// ONNX Runtime shared library (default: ORT_DYLIB_PATH, the model directory,
+    /// .tools/lib/libonnxruntime.so, then the system's libonnxruntime.so.1).
+    #[arg(long)]
+    onnxruntime: Option<PathBuf>,
+    /// Text embeddings kept in the cache.
+    #[arg(long)]
+    text_cache: Option<usize>,
+    /// Directories fusion jobs may read scenes from (repeatable; default DATA_DIR/inbox).
+    #[arg(long = "allow-root", value_delimiter = ',')]
+    allow_roots: Vec<PathBuf>,
+    /// Fusion jobs running at once.
+    #[arg(long)]
+    max_running_jobs: Option<usize>,
+    /// Serve queries only: no Reconstruction service, no job database.
+    #[arg(long)]
+    no_jobs: bool,
+    /// Bearer tokens, one per line: every call but health checks must carry one.
+    #[arg(long)]
+    tokens_file: Option<PathBuf>,
+    /// TLS certificate chain and key (PEM).
+    #[arg(long)]
+    tls_cert: Option<PathBuf>,
+    #[arg(long)]
+    tls_key: Option<PathBuf>,
+    /// CA (PEM) that client certificates must chain to (mTLS).
+    #[arg(long)]
+    tls_client_ca: Option<PathBuf>,
+    /// Allow a non-loopback address without TLS and tokens.
+    #[arg(long)]
+    insecure: bool,
+    #[arg(long)]
+    max_concurrent_requests: Option<usize>,
+    #[arg(long)]
+    max_results: Option<usize>,
+    #[arg(long)]
+    max_points_per_request: Option<usize>,
+    #[arg(long)]
+    max_message_bytes: Option<usize>,
+    #[arg(long)]
+    default_deadline_secs: Option<f64>,
+    #[arg(long)]
+    max_deadline_secs: Option<f64>,
+    /// text or json.
+    #[arg(long)]
+    log_format: Option<String>,
+    /// Serve Prometheus metrics on http://ADDR/metrics.
+    #[arg(long)]
+    metrics_addr: Option<SocketAddr>,
+}
+
+impl ServeArgs {
+    fn overrides(&self) -> Vec<(&'static str, toml::Value)> {
+        use toml::Value;
+        let path = |p: &Path| Value::String(p.display().to_string());
+        let mut out: Vec<(&'static str, Value)> = Vec::new();
+        let mut put = |key: &'static str, value: Option<Value>| {
+            if let Some(v) = value {
+                out.push((key, v));
+            }
+        };
+        put("data", self.data.as_deref().map(path));
+        put("addr", self.addr.map(|a| Value::String(a.to_string())));
+        put(
+            "rescan_secs",
+            self.rescan_secs.map(|v| Value::Integer(v as i64)),
+        );
+        put("text_model", self.text_model.as_deref().map(path));
+        put("image_model", self.image_model.as_deref().map(path));
+        put("onnxruntime", self.onnxruntime.as_deref().map(path));
+        put(
+            "text_cache",
+            self.text_cache.map(|v| Value::Integer(v as i64)),
+        );
+        put(
+            "allow_roots",
+            (!self.allow_roots.is_empty())
+                .then(|| Value::Array(self.allow_roots.iter().map(|p| path(p)).collect())),
+        );
+        put(
+            "max_running_jobs",
+            self.max_running_jobs.map(|v| Value::Integer(v as i64)),
+        );
+        put("no_jobs", self.no_jobs.then_some(Value::Boolean(true)));
+        put("tokens_file", self.tokens_file.as_deref().map(path));
+        put("tls_cert", self.tls_cert.as_deref().map(path));
+        put("tls_key", self.tls_key.as_deref().map(path));
+        put("tls_client_ca", self.tls_client_ca.as_deref().map(path));
+        put("insecure", self.insecure.then_some(Value::Boolean(true)));
+        let int = |v: Option<usize>| v.map(|v| Value::Integer(v as i64));
+        put("max_concurrent_requests", int(self.max_concurrent_requests));
+        put("max_results", int(self.max_results));
+        put("max_points_per_request", int(self.max_points_per_request));
+        put("max_message_bytes", int(self.max_message_bytes));
+        put(
+            "default_deadline_secs",
+            self.default_deadline_secs.map(Value::Float),
+        );
+        put(
+            "max_deadline_secs",
+            self.max_deadline_secs.map(Value::Float),
+        );
+        put("log_format", self.log_format.clone().map(Value::String));
+        put(
+            "metrics_addr",
+            self.metrics_addr.map(|a| Value::String(a.to_string())),
+        );
+        out
+    }
+
+    /// The effective configuration: defaults < file < `LESV_<KEY>` < flags.
+    pub fn resolve(&self) -> Result<Config> {
+        Ok(Config::resolve(
+            self.config.as_deref(),
+            |var| std::env::var(var).ok(),
+            &self.overrides(),
+        )?)
+    }
+}
+
+#[derive(Subcommand)]
+pub enum ConfigCommand {
+    /// Resolve the configuration as `serve` would (file, environment, flags), check it
+    /// (files readable, towers loadable, TLS material valid, exposure), and print it.
+    Check {
+        #[command(flatten)]
+        serve: ServeArgs,
+        #[arg(long)]
+        json: bool,
+    },
+}
+
+/// Whether `command` asks for JSON logs (only `serve` has the setting).
+pub fn wants_json_logs(config: &Config) -> bool {
+    config.observability.log_format == LogFormat::Json
+}
+
+/// What `serve` needs beyond the configuration: loaded towers.
+pub struct Loaded {
+    pub text: Option<Arc<TextTower>>,
+    pub image: Option<Arc<ImageTower>>,
+}
+
+/// Loads the towers the configuration names (each a clear error when it cannot load, or
+/// when their spaces differ).
+pub fn load_towers(config: &Config) -> Result<Loaded> {
+    let m = &config.models;
+    let text = match &m.text_model {
+        Some(dir) => {
+            let runtime = lesv_server::onnx::find_runtime(m.onnxruntime.as_deref(), dir);
+            let tower = TextTower::load(dir, &runtime, m.text_cache)
+                .with_context(|| format!("cannot load the text tower in {}", dir.display()))?;
+            tracing::info!(model = %dir.display(), runtime = %runtime.display(),
+                space = tower.embedding_space(), dim = tower.embedding_dim(), "text tower loaded");
+            Some(Arc::new(tower))
+        }
+        None => None,
+    };
+    let image = super::features::ImageModelArgs {
+        image_model: m.image_model.clone(),
+    }
+    .load(m.onnxruntime.as_deref(), text.as_deref())?;
+    Ok(Loaded { text, image })
+}
+
+/// Reads the TLS files the configuration names, checking they parse as PEM.
+fn tls_files(config: &Config) -> Result<Option<TlsFiles>> {
+    let t = &config.tls;
+    let (Some(cert), Some(key)) = (&t.tls_cert, &t.tls_key) else {
+        return Ok(None);
+    };
+    let read = |path: &Path, what: &str| -> Result<Vec<u8>> {
+        let bytes = std::fs::read(path)
+            .with_context(|| format!("cannot read the TLS {what} {}", path.display()))?;
+        let text = String::from_utf8_lossy(&bytes);
+        if !text.contains("-----BEGIN ") {
+            bail!("{} is not PEM (the TLS {what})", path.display());
+        }
+        Ok(bytes)
+    };
+    Ok(Some(TlsFiles {
+        cert: read(cert, "certificate")?,
+        key: read(key, "private key")?,
+        client_ca: t
+            .tls_client_ca
+            .as_deref()
+            .map(|p| read(p, "client CA"))
+            .transpose()?,
+    }))
+}
+
+/// `lesv config check`.
+pub fn check(command: ConfigCommand) -> Result<()> {
+    let ConfigCommand::Check { serve, json } = command;
+    let config = serve.resolve()?;
+    let mut problems: Vec<String> = Vec::new();
+    if config.server.data.is_none() {
+        problems.push("server.data is not set (--data, LESV_DATA or the file)".into());
+    }
+    if let Some(p) = config.exposure_problem() {
+        problems.push(p);
+    }
+    if let Err(e) = config::load_tokens(&config.auth) {
+        problems.push(e.to_string());
+    }
+    if let Err(e) = tls_files(&config) {
+        problems.push(format!("{e:#}"));
+    }
+    if let Err(e) = load_towers(&config) {
+        problems.push(format!("{e:#}"));
+    }
+    for root in &config.jobs.allow_roots {
+        if !root.is_dir() {
+            problems.push(format!(
+                "allow_roots: {} is not a directory",
+                root.display()
+            ));
+        }
+    }
+    if json {
+        let mut value =
+            serde_json::to_value(toml::from_str::<toml::Table>(&config.to_toml_redacted())?)?;
+        value["problems"] = serde_json::json!(problems);
+        print_json(&value);
+    } else {
+        print!("{}", config.to_toml_redacted());
+        for p in &problems {
+            eprintln!("problem: {p}");
+        }
+    }
+    if !problems.is_empty() {
+        bail!("{} problem(s) in the configuration", problems.len());
+    }
+    if !json {
+        eprintln!("configuration ok");
+    }
+    Ok(())
+}
+
+/// The durable job queue and its workers; published volumes refresh `catalog`.
+fn start_jobs(
+    config: &Config,
+    data: &Path,
+    catalog: &Arc<Catalog>,
+    image_tower: Option<Arc<ImageTower>>,
+) -> Result<Arc<lesv_server::jobs::Jobs>> {
+    let allowed_roots = if config.jobs.allow_roots.is_empty() {
+        let inbox = data.join("inbox");
+        std::fs::create_dir_all(&inbox)
+            .with_context(|| format!("cannot create {}", inbox.display()))?;
+        vec![inbox]
+    } else {
+        config.jobs.allow_roots.clone()
+    };
+    let published = catalog.clone();
+    let jobs = lesv_server::jobs::Jobs::start(
+        data,
+        lesv_server::jobs::JobsConfig {
+            allowed_roots,
+            concurrency: config.jobs.max_running_jobs.max(1),
+            image_tower,
+        },
+        move |scene| {
+            // Serve the new volume now rather than at the next rescan.
+            if let Err(e) = published.refresh() {
+                tracing::warn!(scene, error = %e, "refresh after publishing failed");
+            }
+        },
+    )?;
+    tracing::info!(roots = ?jobs.allowed_roots(), "fusion jobs accepted from");
+    Ok(jobs)
+}
+
+/// Serves until SIGINT/SIGTERM; `ready` runs once the listener is bound.
+pub fn serve(config: &Config, towers: Loaded, ready: impl FnOnce(SocketAddr)) -> Result<()> {
+    if let Some(problem) = config.exposure_problem() {
+        tracing::error!("{problem}");
+        bail!("{problem}");
+    }
+    let data = config.server.data.clone().context(
+        "no data directory: pass --data DIR (or set LESV_DATA, or server.data in the file)",
+    )?;
+    let tokens = config::load_tokens(&config.auth)?;
+    let tls = tls_files(config)?;
+    let catalog = Arc::new(Catalog::new(&data));
+    let loaded = catalog
+        .refresh()
+        .with_context(|| format!("cannot read {}", catalog.scenes_dir().display()))?;
+    tracing::info!(scenes = loaded, data = %data.display(), "catalog ready");
+    let jobs = if config.jobs.no_jobs {
+        None
+    } else {
+        Some(start_jobs(config, &data, &catalog, towers.image).context(
+            "cannot start the fusion job queue; pass --no-jobs to serve a read-only data directory",
+        )?)
+    };
+    let metrics = Arc::new(Metrics::new());
+    {
+        let (catalog, jobs) = (catalog.clone(), jobs.clone());
+        metrics.set_snapshot(Box::new(move || {
+            let scenes = catalog
+                .list()
+                .iter()
+                .map(|s| {
+                    let v = s.index.volume();
+                    (v.scene_id().to_string(), v.mapped_bytes())
+                })
+                .collect();
+            let states = jobs.as_ref().map(|j| j.state_counts()).unwrap_or_default();
+            (scenes, states)
+        }));
+    }
+    let options = ServeOptions {
+        rescan: (config.server.rescan_secs > 0)
+            .then(|| Duration::from_secs(config.server.rescan_secs)),
+        tower: towers.text,
+        jobs,
+        limits: config.limits.clone(),
+        tokens,
+        tls,
+        metrics: metrics.clone(),
+        ..ServeOptions::new(config.server.addr)
+    };
+    tracing::info!(
+        tls = options.tls.is_some(),
+        auth = !options.tokens.is_empty(),
+        max_concurrent = config.limits.max_concurrent_requests,
+        "gRPC gate"
+    );
+    let metrics_addr = config.observability.metrics_addr;
+    runtime()?.block_on(async move {
+        if let Some(addr) = metrics_addr {
+            let local = lesv_server::metrics::serve(addr, metrics, api::shutdown_signal()).await?;
+            tracing::info!(addr = %local, "serving Prometheus metrics on /metrics");
+            println!("lesv: metrics on {local}");
+        }
+        api::serve(catalog, options, api::shutdown_signal(), |local| {
+            tracing::info!(addr = %local, "serving lesv.v1.SceneQuery");
+            // One machine-readable line on stdout, for scripts that start a server on port 0.
+            println!("lesv: listening on {local}");
+            ready(local);
+        })
+        .await
+    })
+}
