@@ -277,6 +277,7 @@ pub struct Client {
     inner: SceneQueryClient<Channel>,
     jobs: ReconstructionClient<Channel>,
     timeout: Option<std::time::Duration>,
+    token: Option<tonic::metadata::MetadataValue<tonic::metadata::Ascii>>,
 }
 
 fn le_f32(bytes: &[u8]) -> Vec<f32> {
@@ -286,16 +287,63 @@ fn le_f32(bytes: &[u8]) -> Vec<f32> {
         .collect()
 }
 
+/// How to reach a server that asks for TLS or a bearer token.
+#[derive(Clone, Debug, Default)]
+pub struct ConnectOptions {
+    /// Sent on every call as `authorization: Bearer <token>`.
+    pub token: Option<String>,
+    /// PEM CA that signed the server's certificate (a private CA); without it an
+    /// `https://` server is checked against the built-in web PKI roots.
+    pub ca_pem: Option<Vec<u8>>,
+    /// Client certificate chain and key (PEM), for servers that require mTLS.
+    pub identity: Option<(Vec<u8>, Vec<u8>)>,
+    /// Name the server's certificate must carry (default: the URL's host).
+    pub domain: Option<String>,
+}
+
 impl Client {
+    /// Connects to `url` (`http://host:port`, or `https://` for TLS).
     pub async fn connect(url: &str) -> Result<Client, ClientError> {
+        Client::connect_with(url, ConnectOptions::default()).await
+    }
+
+    pub async fn connect_with(url: &str, options: ConnectOptions) -> Result<Client, ClientError> {
         let url = if url.contains("://") {
             url.to_string()
         } else {
             format!("http://{url}")
         };
-        let endpoint = Channel::from_shared(url.clone())
+        let mut endpoint = Channel::from_shared(url.clone())
             .map_err(|e| ClientError::InvalidInput(format!("bad server URL {url:?}: {e}")))?
             .connect_timeout(std::time::Duration::from_secs(10));
+        let tls_wanted =
+            url.starts_with("https://") || options.ca_pem.is_some() || options.identity.is_some();
+        if tls_wanted {
+            let mut tls = tonic::transport::ClientTlsConfig::new();
+            tls = match &options.ca_pem {
+                Some(ca) => tls.ca_certificate(tonic::transport::Certificate::from_pem(ca)),
+                None => tls.with_webpki_roots(),
+            };
+            if let Some((cert, key)) = &options.identity {
+                tls = tls.identity(tonic::transport::Identity::from_pem(cert, key));
+            }
+            if let Some(domain) = &options.domain {
+                tls = tls.domain_name(domain.clone());
+            }
+            endpoint = endpoint
+                .tls_config(tls)
+                .map_err(|e| ClientError::InvalidInput(format!("TLS settings: {e}")))?;
+        }
+        let token = match &options.token {
+            Some(t) => Some(
+                format!("Bearer {t}")
+                    .parse::<tonic::metadata::MetadataValue<tonic::metadata::Ascii>>()
+                    .map_err(|_| {
+                        ClientError::InvalidInput("the token must be printable ASCII".into())
+                    })?,
+            ),
+            None => None,
+        };
         let channel = endpoint
             .connect()
             .await
@@ -308,6 +356,7 @@ impl Client {
             inner,
             jobs,
             timeout: None,
+            token,
         })
     }
 
@@ -322,6 +371,11 @@ impl Client {
         let mut request = tonic::Request::new(message);
         if let Some(t) = self.timeout {
             request.set_timeout(t);
+        }
+        if let Some(token) = &self.token {
+            request
+                .metadata_mut()
+                .insert("authorization", token.clone());
         }
         request
     }

@@ -141,7 +141,7 @@ fn print_job(job: &Job, json: bool) {
 }
 
 pub async fn run(args: JobsArgs) -> Result<()> {
-    let mut client = Client::connect(&args.server).await?;
+    let mut client = super::connect(&args.server).await?;
     match args.command {
         JobsCommand::Submit {
             scene_dir,

@@ -10,7 +10,7 @@ mod serve;
 use std::path::{Path, PathBuf};
 use std::process::ExitCode;
 
-use anyhow::{Result, bail};
+use anyhow::{Context, Result, bail};
 use clap::{Args, Parser, Subcommand};
 use lesv_server::fusion::{self, FusionOptions};
 use lesv_server::scene_io::{self, npy};
@@ -270,6 +270,33 @@ pub fn main() -> ExitCode {
     }
 }
 
+/// A client for the CLI's verbs: `LESV_TOKEN` (or the first token of `LESV_TOKEN_FILE`)
+/// is sent as the bearer token; `LESV_CA_CERT` names the PEM CA of an `https://` server
+/// with a private CA, and `LESV_TLS_DOMAIN` the name its certificate carries.
+pub(crate) async fn connect(url: &str) -> Result<lesv_client::Client> {
+    let env = |name: &str| std::env::var(name).ok().filter(|v| !v.is_empty());
+    let token = match (env("LESV_TOKEN"), env("LESV_TOKEN_FILE")) {
+        (Some(t), _) => Some(t),
+        (None, Some(file)) => std::fs::read_to_string(&file)
+            .with_context(|| format!("cannot read LESV_TOKEN_FILE {file}"))?
+            .lines()
+            .map(str::trim)
+            .find(|l| !l.is_empty() && !l.starts_with('#'))
+            .map(String::from),
+        (None, None) => None,
+    };
+    let ca_pem = env("LESV_CA_CERT")
+        .map(|p| std::fs::read(&p).with_context(|| format!("cannot read LESV_CA_CERT {p}")))
+        .transpose()?;
+    let options = lesv_client::ConnectOptions {
+        token,
+        ca_pem,
+        identity: None,
+        domain: env("LESV_TLS_DOMAIN"),
+    };
+    Ok(lesv_client::Client::connect_with(url, options).await?)
+}
+
 fn runtime() -> Result<tokio::runtime::Runtime> {
     Ok(tokio::runtime::Builder::new_multi_thread()
         .enable_all()
@@ -299,7 +326,7 @@ fn run(command: Command) -> Result<()> {
         Command::Mask(args) => runtime()?.block_on(query::mask(args)),
         Command::Encode(args) => runtime()?.block_on(query::encode(args)),
         Command::Scenes(args) => runtime()?.block_on(async {
-            let mut client = lesv_client::Client::connect(&args.server).await?;
+            let mut client = connect(&args.server).await?;
             let scenes = client.list_scenes().await?;
             if args.json {
                 print_json(&scenes.iter().map(scene_json).collect::<Vec<_>>());
@@ -316,7 +343,7 @@ fn run(command: Command) -> Result<()> {
             Ok(())
         }),
         Command::Scene { server, scene_id } => runtime()?.block_on(async {
-            let mut client = lesv_client::Client::connect(&server.server).await?;
+            let mut client = connect(&server.server).await?;
             let scene = client.get_scene(&scene_id).await?;
             if server.json {
                 print_json(&scene_json(&scene));

@@ -128,7 +128,7 @@ impl QueryInputArgs {
     }
 
     async fn client(&self, server: &ServerArgs) -> Result<Client> {
-        let client = Client::connect(&server.server).await?;
+        let client = super::connect(&server.server).await?;
         Ok(match self.timeout {
             Some(t) if t > 0.0 && t.is_finite() => {
                 client.with_timeout(std::time::Duration::from_secs_f64(t))
@@ -372,7 +372,7 @@ pub async fn encode(args: EncodeArgs) -> Result<()> {
             )
         }
         None => {
-            let mut client = Client::connect(&args.server).await?;
+            let mut client = super::connect(&args.server).await?;
             let answer = client.encode_text(&args.texts).await?;
             let rows = answer
                 .embeddings
@@ -476,7 +476,7 @@ pub async fn transfer(args: TransferArgs) -> Result<()> {
             "give the labels: --label-embeddings E.npy (a float (C, D) matrix), --labels \"a,b,c\" or --labels-file F"
         ),
     };
-    let mut client = Client::connect(&args.server.server).await?;
+    let mut client = super::connect(&args.server.server).await?;
     let progress = Progress::new();
     let options = lesv_client::TransferOptions {
         k: args.k,

@@ -1,0 +1,526 @@
+//! End to end for operating the server: TLS and bearer tokens, the exposure rule, load
+//! shedding, limits, metrics, JSON logs, the configuration file and `lesv config check`,
+//! SIGTERM draining. Real `lesv serve` processes over loopback, real certificates.
+
+mod common;
+
+use std::io::{BufRead, BufReader, Read, Write};
+use std::path::Path;
+use std::process::{Command, Stdio};
+use std::time::{Duration, Instant};
+
+use common::*;
+use lesv_client::{Client, ConnectOptions, Labels, SimilarityOptions};
+use tonic::Code;
+
+const TOKEN: &str = "test-token-0123456789abcdef";
+
+/// A CA, and a server certificate for 127.0.0.1 and localhost that it signed, as PEM
+/// files in `dir`: (ca.pem, cert.pem, key.pem).
+fn certificates(dir: &Path) -> (Vec<u8>, std::path::PathBuf, std::path::PathBuf) {
+    let ca_key = rcgen::KeyPair::generate().unwrap();
+    let mut ca_params = rcgen::CertificateParams::new(Vec::<String>::new()).unwrap();
+    ca_params.is_ca = rcgen::IsCa::Ca(rcgen::BasicConstraints::Unconstrained);
+    ca_params
+        .distinguished_name
+        .push(rcgen::DnType::CommonName, "lesv test CA");
+    let ca = ca_params.self_signed(&ca_key).unwrap();
+    let issuer = rcgen::Issuer::new(ca_params, ca_key);
+    let key = rcgen::KeyPair::generate().unwrap();
+    let params =
+        rcgen::CertificateParams::new(vec!["localhost".to_string(), "127.0.0.1".to_string()])
+            .unwrap();
+    let cert = params.signed_by(&key, &issuer).unwrap();
+    let (cert_path, key_path) = (dir.join("cert.pem"), dir.join("key.pem"));
+    std::fs::write(&cert_path, cert.pem()).unwrap();
+    std::fs::write(&key_path, key.serialize_pem()).unwrap();
+    (ca.pem().into_bytes(), cert_path, key_path)
+}
+
+/// A data directory holding the fused demo room as scene "r".
+fn room() -> Demo {
+    let demo = demo_scene(0);
+    lesv_ok(&[
+        "fuse",
+        demo.scene.to_str().unwrap(),
+        "--data",
+        demo.data.to_str().unwrap(),
+        "--scene-id",
+        "r",
+    ]);
+    demo
+}
+
+#[tokio::test(flavor = "multi_thread")]
+async fn tls_and_tokens_let_in_only_those_they_should() {
+    let demo = room();
+    let tmp = tempfile::tempdir().unwrap();
+    let (ca, cert, key) = certificates(tmp.path());
+    let tokens = tmp.path().join("tokens");
+    std::fs::write(&tokens, format!("# robots\n{TOKEN}\n")).unwrap();
+    let server = Server::start_with(
+        &demo.data,
+        &[
+            "--tls-cert",
+            cert.to_str().unwrap(),
+            "--tls-key",
+            key.to_str().unwrap(),
+            "--tokens-file",
+            tokens.to_str().unwrap(),
+        ],
+    );
+    let url = format!("https://{}", server.addr);
+    let with = |token: Option<&str>| ConnectOptions {
+        token: token.map(String::from),
+        ca_pem: Some(ca.clone()),
+        domain: Some("localhost".into()),
+        ..Default::default()
+    };
+    // The right token over TLS works.
+    let mut client = Client::connect_with(&url, with(Some(TOKEN))).await.unwrap();
+    assert_eq!(client.list_scenes().await.unwrap().len(), 1);
+    // No token, or a wrong one: UNAUTHENTICATED, on every service.
+    for token in [None, Some("wrong-token-0123456789abcdef")] {
+        let mut client = Client::connect_with(&url, with(token)).await.unwrap();
+        let err = client.list_scenes().await.unwrap_err();
+        assert_eq!(err.code(), Some(Code::Unauthenticated), "{err}");
+        let err = client
+            .list_jobs(lesv_client::JobState::Unspecified, 10)
+            .await
+            .unwrap_err();
+        assert_eq!(err.code(), Some(Code::Unauthenticated), "{err}");
+    }
+    // Health needs no token (probes).
+    let channel = tonic::transport::Channel::from_shared(url.clone())
+        .unwrap()
+        .tls_config(
+            tonic::transport::ClientTlsConfig::new()
+                .ca_certificate(tonic::transport::Certificate::from_pem(&ca))
+                .domain_name("localhost"),
+        )
+        .unwrap()
+        .connect()
+        .await
+        .unwrap();
+    let mut health = tonic_health::pb::health_client::HealthClient::new(channel);
+    let status = health
+        .check(tonic_health::pb::HealthCheckRequest {
+            service: String::new(),
+        })
+        .await
+        .unwrap();
+    assert_eq!(status.into_inner().status, 1); // SERVING
+    // Plain text against the TLS port fails to connect or to call.
+    let plain = Client::connect(&format!("http://{}", server.addr)).await;
+    if let Ok(mut plain) = plain {
+        assert!(plain.list_scenes().await.is_err());
+    }
+    // A client that does not trust the CA is refused.
+    let untrusting = ConnectOptions {
+        token: Some(TOKEN.into()),
+        domain: Some("localhost".into()),
+        ..Default::default()
+    };
+    let refused = match Client::connect_with(&url, untrusting).await {
+        Err(_) => true,
+        Ok(mut c) => c.list_scenes().await.is_err(),
+    };
+    assert!(refused);
+    // The CLI takes the token and CA from the environment.
+    let ca_file = tmp.path().join("ca.pem");
+    std::fs::write(&ca_file, &ca).unwrap();
+    let out = Command::new(LESV)
+        .args(["scenes", "--server", &url, "--json"])
+        .env("LESV_TOKEN", TOKEN)
+        .env("LESV_CA_CERT", &ca_file)
+        .env("LESV_TLS_DOMAIN", "localhost")
+        .output()
+        .unwrap();
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    assert!(String::from_utf8_lossy(&out.stdout).contains("\"r\""));
+}
+
+#[test]
+fn a_public_address_needs_tls_and_tokens_or_insecure() {
+    let tmp = tempfile::tempdir().unwrap();
+    let data = tmp.path().join("data");
+    let out = lesv(&[
+        "serve",
+        "--data",
+        data.to_str().unwrap(),
+        "--addr",
+        "0.0.0.0:0",
+        "--no-jobs",
+    ]);
+    assert!(!out.status.success());
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(
+        stderr.contains("refusing to listen on 0.0.0.0:0") && stderr.contains("--insecure"),
+        "{stderr}"
+    );
+    // With --insecure it starts (and is killed here).
+    let mut child = Command::new(LESV)
+        .args([
+            "serve",
+            "--data",
+            data.to_str().unwrap(),
+            "--addr",
+            "0.0.0.0:0",
+            "--no-jobs",
+            "--insecure",
+        ])
+        .env("RUST_LOG", "warn")
+        .stdout(Stdio::piped())
+        .spawn()
+        .unwrap();
+    let mut line = String::new();
+    BufReader::new(child.stdout.take().unwrap())
+        .read_line(&mut line)
+        .unwrap();
+    assert!(line.starts_with("lesv: listening on 0.0.0.0:"), "{line}");
+    child.kill().unwrap();
+    child.wait().unwrap();
+}
+
+#[tokio::test(flavor = "multi_thread")]
+async fn over_the_concurrency_limit_calls_are_shed_not_queued() {
+    let (text_dir, runtime) = tiny_tower();
+    let tmp = tempfile::tempdir().unwrap();
+    let server = Server::start_with(
+        &tmp.path().join("data"),
+        &[
+            "--no-jobs",
+            "--text-model",
+            text_dir.to_str().unwrap(),
+            "--onnxruntime",
+            runtime.to_str().unwrap(),
+            "--max-concurrent-requests",
+            "1",
+        ],
+    );
+    // Each call encodes 1024 texts no other call has asked for: tens of milliseconds.
+    let mut calls = Vec::new();
+    for c in 0..8 {
+        let url = server.url();
+        calls.push(tokio::spawn(async move {
+            let mut client = Client::connect(&url).await.unwrap();
+            let texts: Vec<String> = (0..1024).map(|i| format!("object {c} {i}")).collect();
+            client
+                .encode_text(&texts)
+                .await
+                .map(|_| ())
+                .map_err(|e| e.code())
+        }));
+    }
+    let mut ok = 0;
+    let mut shed = 0;
+    for call in calls {
+        match call.await.unwrap() {
+            Ok(()) => ok += 1,
+            Err(Some(Code::ResourceExhausted)) => shed += 1,
+            Err(other) => panic!("unexpected error {other:?}"),
+        }
+    }
+    assert!(ok >= 1 && shed >= 1, "ok {ok}, shed {shed}");
+    // Health is never shed.
+    let mut client = Client::connect(&server.url()).await.unwrap();
+    assert!(client.list_scenes().await.is_ok());
+}
+
+#[tokio::test(flavor = "multi_thread")]
+async fn limits_on_results_and_points_are_enforced_with_clear_codes() {
+    let demo = room();
+    let server = Server::start_with(
+        &demo.data,
+        &[
+            "--no-jobs",
+            "--max-results",
+            "50",
+            "--max-points-per-request",
+            "1000",
+        ],
+    );
+    let mut client = Client::connect(&server.url()).await.unwrap();
+    let info = client.get_scene("r").await.unwrap();
+    let query = lesv_client::Query::Embedding(vec![0.1; info.feature_dim as usize]);
+    let err = client
+        .similarity("r", &query, &SimilarityOptions::default())
+        .await
+        .unwrap_err();
+    assert_eq!(err.code(), Some(Code::ResourceExhausted), "{err}");
+    assert!(err.to_string().contains("max_results"), "{err}");
+    let too_many = SimilarityOptions {
+        top_k: Some(51),
+        ..Default::default()
+    };
+    let err = client.similarity("r", &query, &too_many).await.unwrap_err();
+    assert_eq!(err.code(), Some(Code::InvalidArgument), "{err}");
+    let fine = SimilarityOptions {
+        top_k: Some(50),
+        ..Default::default()
+    };
+    assert_eq!(
+        client
+            .similarity("r", &query, &fine)
+            .await
+            .unwrap()
+            .voxels
+            .len(),
+        50
+    );
+    let labels = Labels::new(
+        1,
+        info.feature_dim as usize,
+        vec![1.0; info.feature_dim as usize],
+    )
+    .unwrap();
+    let points = vec![[1.0f32, 1.0, 1.0]; 1500];
+    let err = client
+        .transfer_points("r", &points, &labels, Default::default())
+        .await
+        .unwrap_err();
+    assert_eq!(err.code(), Some(Code::ResourceExhausted), "{err}");
+    assert!(
+        client
+            .transfer_points("r", &points[..1000], &labels, Default::default())
+            .await
+            .is_ok()
+    );
+}
+
+/// `GET path` over plain HTTP/1.1: the body.
+fn http_get(addr: &str, path: &str) -> String {
+    let mut stream = std::net::TcpStream::connect(addr).unwrap();
+    write!(
+        stream,
+        "GET {path} HTTP/1.1\r\nHost: {addr}\r\nConnection: close\r\n\r\n"
+    )
+    .unwrap();
+    let mut response = String::new();
+    stream.read_to_string(&mut response).unwrap();
+    assert!(response.starts_with("HTTP/1.1 200"), "{response}");
+    response
+        .split("\r\n\r\n")
+        .nth(1)
+        .unwrap_or_default()
+        .to_string()
+}
+
+#[tokio::test(flavor = "multi_thread")]
+async fn metrics_count_calls_scans_scenes_and_jobs_and_logs_can_be_json() {
+    let demo = room();
+    let mut child = Command::new(LESV)
+        .args([
+            "serve",
+            "--data",
+            demo.data.to_str().unwrap(),
+            "--addr",
+            "127.0.0.1:0",
+            "--metrics-addr",
+            "127.0.0.1:0",
+            "--log-format",
+            "json",
+        ])
+        .env("RUST_LOG", "info")
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap();
+    let mut lines = BufReader::new(child.stdout.take().unwrap()).lines();
+    let (mut metrics_addr, mut addr) = (None, None);
+    while addr.is_none() {
+        let line = lines.next().unwrap().unwrap();
+        if let Some(a) = line.strip_prefix("lesv: metrics on ") {
+            metrics_addr = Some(a.to_string());
+        }
+        if let Some(a) = line.strip_prefix("lesv: listening on ") {
+            addr = Some(a.to_string());
+        }
+    }
+    let (metrics_addr, addr) = (metrics_addr.unwrap(), addr.unwrap());
+    let mut client = Client::connect(&format!("http://{addr}")).await.unwrap();
+    let info = client.get_scene("r").await.unwrap();
+    let query = lesv_client::Query::Embedding(vec![0.1; info.feature_dim as usize]);
+    let top = SimilarityOptions {
+        top_k: Some(5),
+        ..Default::default()
+    };
+    client.similarity("r", &query, &top).await.unwrap();
+    assert!(client.get_scene("nope").await.is_err());
+    let text = tokio::task::spawn_blocking(move || http_get(&metrics_addr, "/metrics"))
+        .await
+        .unwrap();
+    let scan_bytes = info.voxel_count * info.feature_dim as u64 * 2;
+    for want in [
+        "lesv_calls_total{rpc=\"lesv.v1.SceneQuery/Similarity\",code=\"Ok\"} 1".to_string(),
+        "lesv_calls_total{rpc=\"lesv.v1.SceneQuery/GetScene\",code=\"NotFound\"} 1".to_string(),
+        "lesv_call_seconds_bucket".to_string(),
+        format!("lesv_scan_bytes_total {scan_bytes}"),
+        "lesv_scenes_loaded 1".to_string(),
+        format!("lesv_scene_bytes{{scene=\"r\"}} {}", info.mapped_bytes),
+    ] {
+        assert!(text.contains(&want), "{want} missing from\n{text}");
+    }
+    child.kill().unwrap();
+    child.wait().unwrap();
+    let mut stderr = String::new();
+    child
+        .stderr
+        .take()
+        .unwrap()
+        .read_to_string(&mut stderr)
+        .unwrap();
+    let logged: Vec<serde_json::Value> = stderr
+        .lines()
+        .map(|l| serde_json::from_str(l).unwrap_or_else(|e| panic!("not JSON ({e}): {l}")))
+        .collect();
+    assert!(
+        logged
+            .iter()
+            .any(|l| l["fields"]["message"] == "catalog ready"),
+        "{stderr}"
+    );
+}
+
+#[test]
+fn config_files_and_config_check() {
+    let tmp = tempfile::tempdir().unwrap();
+    let data = tmp.path().join("data");
+    let file = tmp.path().join("lesv.toml");
+    std::fs::write(
+        &file,
+        format!(
+            "[server]\ndata = \"{}\"\naddr = \"127.0.0.1:0\"\n[jobs]\nno_jobs = true\n[limits]\nmax_results = 77\n",
+            data.display()
+        ),
+    )
+    .unwrap();
+    let out = lesv(&["config", "check", "--config", file.to_str().unwrap()]);
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let shown = String::from_utf8_lossy(&out.stdout);
+    assert!(
+        shown.contains("max_results = 77") && shown.contains("max_concurrent_requests = 256"),
+        "{shown}"
+    );
+    // Environment and flags override the file.
+    let out = Command::new(LESV)
+        .args([
+            "config",
+            "check",
+            "--config",
+            file.to_str().unwrap(),
+            "--max-results",
+            "88",
+            "--json",
+        ])
+        .env("LESV_MAX_CONCURRENT_REQUESTS", "5")
+        .output()
+        .unwrap();
+    assert!(out.status.success());
+    let json: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    assert_eq!(json["limits"]["max_results"], 88);
+    assert_eq!(json["limits"]["max_concurrent_requests"], 5);
+    // Problems are listed and fail the check.
+    let out = Command::new(LESV)
+        .args([
+            "config",
+            "check",
+            "--config",
+            file.to_str().unwrap(),
+            "--addr",
+            "0.0.0.0:1",
+            "--text-model",
+            "/nonexistent",
+        ])
+        .env("LESV_TOKENS", "short")
+        .output()
+        .unwrap();
+    assert!(!out.status.success());
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    for want in ["refusing to listen", "too short", "/nonexistent"] {
+        assert!(stderr.contains(want), "{want} missing from {stderr}");
+    }
+    // An unknown key is an error that names the file.
+    std::fs::write(&file, "[server]\nport = 1\n").unwrap();
+    let out = lesv(&["config", "check", "--config", file.to_str().unwrap()]);
+    assert!(!out.status.success());
+    assert!(String::from_utf8_lossy(&out.stderr).contains("unknown field `port`"));
+    // serve reads the file too.
+    std::fs::write(
+        &file,
+        format!(
+            "[server]\ndata = \"{}\"\naddr = \"127.0.0.1:0\"\n[jobs]\nno_jobs = true\n",
+            data.display()
+        ),
+    )
+    .unwrap();
+    let mut child = Command::new(LESV)
+        .args(["serve", "--config", file.to_str().unwrap()])
+        .env("RUST_LOG", "warn")
+        .stdout(Stdio::piped())
+        .spawn()
+        .unwrap();
+    let mut line = String::new();
+    BufReader::new(child.stdout.take().unwrap())
+        .read_line(&mut line)
+        .unwrap();
+    assert!(line.starts_with("lesv: listening on 127.0.0.1:"), "{line}");
+    child.kill().unwrap();
+    child.wait().unwrap();
+}
+
+#[tokio::test(flavor = "multi_thread")]
+async fn sigterm_lets_calls_in_flight_finish_then_stops() {
+    let (text_dir, runtime) = tiny_tower();
+    let tmp = tempfile::tempdir().unwrap();
+    let mut server = Server::start_with(
+        &tmp.path().join("data"),
+        &[
+            "--no-jobs",
+            "--text-model",
+            text_dir.to_str().unwrap(),
+            "--onnxruntime",
+            runtime.to_str().unwrap(),
+        ],
+    );
+    let url = server.url();
+    // A slow call: 1024 uncached texts.
+    let call = tokio::spawn(async move {
+        let mut client = Client::connect(&url).await.unwrap();
+        let texts: Vec<String> = (0..1024).map(|i| format!("thing {i}")).collect();
+        let answer = client.encode_text(&texts).await.map(|r| r.embeddings.len());
+        (answer, Instant::now())
+    });
+    tokio::time::sleep(Duration::from_millis(60)).await;
+    let pid = server.child.id() as i32;
+    let terminated_at = Instant::now();
+    unsafe { libc::kill(pid, libc::SIGTERM) };
+    let (answered, answered_at) = call.await.unwrap();
+    assert_eq!(answered.unwrap(), 1024, "the call in flight was answered");
+    assert!(
+        answered_at > terminated_at,
+        "the call was still in flight at SIGTERM"
+    );
+    let started = Instant::now();
+    let status = loop {
+        if let Some(status) = server.child.try_wait().unwrap() {
+            break status;
+        }
+        assert!(
+            started.elapsed() < Duration::from_secs(20),
+            "did not stop after SIGTERM"
+        );
+        std::thread::sleep(Duration::from_millis(20));
+    };
+    assert!(status.success(), "exit status {status:?}");
+    // New connections are refused once it stopped.
+    assert!(Client::connect(&server.url()).await.is_err());
+}
