@@ -533,3 +533,110 @@ fn a_server_refuses_an_image_tower_of_another_space_than_its_text_tower() {
         "{stderr}"
     );
 }
+
+/// SIGKILL trials: each submits a fusion job, kills the server at a random moment (from
+/// just after submission to past the job's end), restarts it, and checks that the job
+/// ends succeeded, that the published volume is whole and the same as an uninterrupted
+/// fusion's, and that no staging directory or second volume is left behind.
+async fn crash_trials(trials: usize, seed: u64) {
+    use rand::{Rng, SeedableRng};
+    let demo = demo_scene(0);
+    let root = demo.scene.parent().unwrap();
+    // The uninterrupted result, and how long it takes.
+    let reference_data = demo.data.join("reference");
+    let started = Instant::now();
+    let reference: serde_json::Value = serde_json::from_str(&lesv_ok(&[
+        "fuse",
+        demo.scene.to_str().unwrap(),
+        "--data",
+        reference_data.to_str().unwrap(),
+        "--scene-id",
+        "room",
+        "--json",
+    ]))
+    .unwrap();
+    let fuse_ms = started.elapsed().as_millis() as u64;
+    let mut rng = rand::rngs::StdRng::seed_from_u64(seed);
+    let mut killed_running = 0;
+    for trial in 0..trials {
+        let data = demo.data.join(format!("trial-{trial}"));
+        let kill_after = Duration::from_millis(rng.random_range(0..fuse_ms * 3 / 2 + 200));
+        let mut server = job_server(&data, root);
+        let mut client = Client::connect(&server.url()).await.unwrap();
+        let job = client
+            .submit_fusion(
+                demo.scene.to_str().unwrap(),
+                "room",
+                FusionOptions::default(),
+            )
+            .await
+            .unwrap();
+        tokio::time::sleep(kill_after).await;
+        let before = client.get_job(&job.id).await.unwrap();
+        killed_running += usize::from(before.state() == JobState::Running);
+        server.child.kill().unwrap(); // SIGKILL
+        server.child.wait().unwrap();
+        drop(server);
+        // Whatever was on disk at the kill is never a half volume.
+        let published = data.join("scenes/room");
+        if published.exists() {
+            lesv_ok(&["verify", published.to_str().unwrap()]);
+        }
+        let server = job_server(&data, root);
+        let mut client = Client::connect(&server.url()).await.unwrap();
+        let done = wait_for(&mut client, &job.id, "the job after restart", |j| {
+            !matches!(j.state(), JobState::Queued | JobState::Running)
+        })
+        .await;
+        assert_eq!(
+            done.state(),
+            JobState::Succeeded,
+            "trial {trial} (killed after {kill_after:?} while {:?}): {}",
+            before.state(),
+            done.message
+        );
+        lesv_ok(&["verify", data.to_str().unwrap()]);
+        let scene = wait_for_scene(&mut client, "room").await;
+        assert_eq!(
+            scene.voxel_count,
+            reference["voxel_count"].as_u64().unwrap(),
+            "trial {trial}: the volume differs from the uninterrupted fusion"
+        );
+        let entries: Vec<String> = std::fs::read_dir(data.join("scenes"))
+            .unwrap()
+            .map(|e| e.unwrap().file_name().to_string_lossy().into_owned())
+            .collect();
+        assert_eq!(
+            entries,
+            vec!["room".to_string()],
+            "trial {trial}: left behind {entries:?}"
+        );
+    }
+    eprintln!("{trials} crash trials passed ({killed_running} killed while the job ran)");
+}
+
+async fn wait_for_scene(client: &mut Client, id: &str) -> lesv_client::SceneInfo {
+    let started = Instant::now();
+    loop {
+        if let Ok(scene) = client.get_scene(id).await {
+            return scene;
+        }
+        assert!(
+            started.elapsed() < Duration::from_secs(30),
+            "scene {id} never served"
+        );
+        tokio::time::sleep(Duration::from_millis(50)).await;
+    }
+}
+
+/// The reduced form CI runs; `crash_trials_full` is the 20-trial one.
+#[tokio::test(flavor = "multi_thread")]
+async fn jobs_killed_at_random_moments_are_never_lost_nor_half_published() {
+    crash_trials(3, 7).await;
+}
+
+#[tokio::test(flavor = "multi_thread")]
+#[ignore = "20 SIGKILL trials, about two minutes: cargo test --release --test jobs -- --ignored"]
+async fn crash_trials_full() {
+    crash_trials(20, 2026).await;
+}

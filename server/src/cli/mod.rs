@@ -78,9 +78,11 @@ enum Command {
         #[arg(long)]
         force: bool,
     },
-    /// Check every checksum of a volume directory.
+    /// Check every manifest and shard checksum of a volume, or of every scene of a data
+    /// directory (exit status 1 when any is damaged).
     Verify {
-        volume_dir: PathBuf,
+        /// A volume directory, or a data directory (every scene under scenes/).
+        path: PathBuf,
         #[arg(long)]
         json: bool,
     },
@@ -407,24 +409,7 @@ fn run(command: Command) -> Result<()> {
             println!("unpacked {} into {}", archive.display(), dir.display());
             Ok(())
         }
-        Command::Verify { volume_dir, json } => {
-            let v = volume::Volume::open(&volume_dir)?;
-            if json {
-                print_json(&serde_json::json!({
-                    "ok": true, "scene_id": v.scene_id(), "voxels": v.voxel_count(),
-                    "shards": v.shards().len(), "bytes": v.mapped_bytes(),
-                }));
-            } else {
-                println!(
-                    "{}: ok ({} voxels in {} shards, {} bytes)",
-                    volume_dir.display(),
-                    v.voxel_count(),
-                    v.shards().len(),
-                    v.mapped_bytes()
-                );
-            }
-            Ok(())
-        }
+        Command::Verify { path, json } => verify(&path, json),
         Command::Miou {
             predicted,
             truth,
@@ -514,6 +499,69 @@ fn fuse(args: FuseArgs) -> Result<()> {
             report.seconds,
             args.data.join("scenes").join(&args.scene_id).display()
         );
+    }
+    Ok(())
+}
+
+/// `lesv verify`: one volume, or every volume of a data directory.
+fn verify(path: &Path, json: bool) -> Result<()> {
+    let dirs: Vec<PathBuf> = if path.join(volume::MANIFEST_FILE).exists() {
+        vec![path.to_path_buf()]
+    } else if path.join("scenes").is_dir() {
+        let mut dirs: Vec<PathBuf> = std::fs::read_dir(path.join("scenes"))
+            .with_context(|| format!("cannot list {}", path.join("scenes").display()))?
+            .filter_map(|e| e.ok().map(|e| e.path()))
+            .filter(|p| {
+                p.is_dir()
+                    && !p
+                        .file_name()
+                        .is_some_and(|n| n.to_string_lossy().starts_with('.'))
+            })
+            .collect();
+        dirs.sort();
+        dirs
+    } else {
+        bail!(
+            "{} is neither a volume (no {}) nor a data directory (no scenes/)",
+            path.display(),
+            volume::MANIFEST_FILE
+        );
+    };
+    let mut results = Vec::new();
+    let mut damaged = 0;
+    for dir in &dirs {
+        match volume::Volume::open(dir) {
+            Ok(v) => {
+                if !json {
+                    println!(
+                        "{}: ok ({} voxels in {} shards, {} bytes)",
+                        dir.display(),
+                        v.voxel_count(),
+                        v.shards().len(),
+                        v.mapped_bytes()
+                    );
+                }
+                results.push(serde_json::json!({
+                    "path": dir.display().to_string(), "ok": true, "scene_id": v.scene_id(),
+                    "voxels": v.voxel_count(), "shards": v.shards().len(), "bytes": v.mapped_bytes(),
+                }));
+            }
+            Err(e) => {
+                damaged += 1;
+                if !json {
+                    println!("{}: DAMAGED: {e}", dir.display());
+                }
+                results.push(serde_json::json!({
+                    "path": dir.display().to_string(), "ok": false, "error": e.to_string(),
+                }));
+            }
+        }
+    }
+    if json {
+        print_json(&serde_json::json!({ "volumes": results, "damaged": damaged }));
+    }
+    if damaged > 0 {
+        bail!("{damaged} of {} volumes are damaged", dirs.len());
     }
     Ok(())
 }
