@@ -142,6 +142,18 @@ async fn tls_and_tokens_let_in_only_those_they_should() {
         String::from_utf8_lossy(&out.stderr)
     );
     assert!(String::from_utf8_lossy(&out.stdout).contains("\"r\""));
+    // `lesv health` (the container probe) needs TLS settings but no token.
+    let out = Command::new(LESV)
+        .args(["health", "--server", &url])
+        .env("LESV_CA_CERT", &ca_file)
+        .env("LESV_TLS_DOMAIN", "localhost")
+        .output()
+        .unwrap();
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
 }
 
 #[test]
@@ -523,4 +535,120 @@ async fn sigterm_lets_calls_in_flight_finish_then_stops() {
     assert!(status.success(), "exit status {status:?}");
     // New connections are refused once it stopped.
     assert!(Client::connect(&server.url()).await.is_err());
+}
+
+fn repo_file(path: &str) -> String {
+    let root = Path::new(env!("CARGO_MANIFEST_DIR")).parent().unwrap();
+    std::fs::read_to_string(root.join(path)).unwrap_or_else(|e| panic!("{path}: {e}"))
+}
+
+#[test]
+fn deploy_files_parse_and_agree_with_the_code() {
+    use yaml_rust2::{Yaml, YamlLoader};
+    let docs = YamlLoader::load_from_str(&repo_file("deploy/k8s/lesv.yaml")).expect("valid YAML");
+    let kind = |d: &Yaml| d["kind"].as_str().unwrap_or_default().to_string();
+    let kinds: Vec<String> = docs.iter().map(kind).collect();
+    for want in [
+        "ConfigMap",
+        "Secret",
+        "PersistentVolumeClaim",
+        "Deployment",
+        "Service",
+    ] {
+        assert!(kinds.iter().any(|k| k == want), "no {want} in {kinds:?}");
+    }
+    for d in &docs {
+        assert!(
+            d["apiVersion"].as_str().is_some(),
+            "{d:?} has no apiVersion"
+        );
+        assert!(
+            d["metadata"]["name"].as_str().is_some(),
+            "{d:?} has no name"
+        );
+    }
+    let find = |k: &str| docs.iter().find(|d| kind(d) == k).unwrap();
+    // The ConfigMap's lesv.toml is a configuration this server accepts.
+    let tmp = tempfile::tempdir().unwrap();
+    let toml_path = tmp.path().join("lesv.toml");
+    std::fs::write(
+        &toml_path,
+        find("ConfigMap")["data"]["lesv.toml"].as_str().unwrap(),
+    )
+    .unwrap();
+    let config = lesv_server::config::Config::resolve(Some(&toml_path), |_| None, &[]).unwrap();
+    assert!(config.tls_enabled() && config.auth_enabled() && config.exposure_problem().is_none());
+    // The Deployment mounts what it declares, exposes what the Service targets, and
+    // probes with a verb the binary has.
+    let pod = &find("Deployment")["spec"]["template"]["spec"];
+    let container = &pod["containers"][0];
+    let volumes: Vec<&str> = pod["volumes"]
+        .as_vec()
+        .unwrap()
+        .iter()
+        .map(|v| v["name"].as_str().unwrap())
+        .collect();
+    for mount in container["volumeMounts"].as_vec().unwrap() {
+        assert!(
+            volumes.contains(&mount["name"].as_str().unwrap()),
+            "{mount:?}"
+        );
+    }
+    let ports: Vec<&str> = container["ports"]
+        .as_vec()
+        .unwrap()
+        .iter()
+        .map(|p| p["name"].as_str().unwrap())
+        .collect();
+    for port in find("Service")["spec"]["ports"].as_vec().unwrap() {
+        assert!(
+            ports.contains(&port["targetPort"].as_str().unwrap()),
+            "{port:?}"
+        );
+    }
+    let probe: Vec<&str> = container["readinessProbe"]["exec"]["command"]
+        .as_vec()
+        .unwrap()
+        .iter()
+        .map(|c| c.as_str().unwrap())
+        .collect();
+    assert_eq!(&probe[..2], ["lesv", "health"]);
+    assert!(lesv(&["health", "--help"]).status.success());
+    assert_eq!(container["args"][0].as_str(), Some("serve"));
+
+    // deploy/lesv.toml is accepted and names every key.
+    let example = repo_file("deploy/lesv.toml");
+    std::fs::write(&toml_path, &example).unwrap();
+    lesv_server::config::Config::resolve(Some(&toml_path), |_| None, &[]).unwrap();
+    for (_, key) in lesv_server::config::KEYS {
+        assert!(
+            example.contains(key),
+            "deploy/lesv.toml does not mention {key}"
+        );
+    }
+    // The systemd unit runs the real verbs.
+    let unit = repo_file("deploy/systemd/lesv.service");
+    for want in [
+        "[Unit]",
+        "[Service]",
+        "[Install]",
+        "ExecStart=/usr/local/bin/lesv serve",
+        "ExecStartPre=/usr/local/bin/lesv config check",
+        "User=lesv",
+    ] {
+        assert!(unit.contains(want), "lesv.service lacks {want}");
+    }
+    // The Dockerfile is multi-stage, runs unprivileged, and carries ONNX Runtime.
+    let dockerfile = repo_file("deploy/Dockerfile");
+    assert!(
+        dockerfile.matches("\nFROM ").count() + usize::from(dockerfile.starts_with("FROM ")) >= 3
+    );
+    for want in [
+        "USER lesv",
+        "libonnxruntime.so",
+        "ENTRYPOINT [\"/usr/local/bin/lesv\"]",
+        "VOLUME [\"/data\", \"/models\"]",
+    ] {
+        assert!(dockerfile.contains(want), "Dockerfile lacks {want}");
+    }
 }

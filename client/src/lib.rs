@@ -276,6 +276,7 @@ pub struct Transferred {
 pub struct Client {
     inner: SceneQueryClient<Channel>,
     jobs: ReconstructionClient<Channel>,
+    health: tonic_health::pb::health_client::HealthClient<Channel>,
     timeout: Option<std::time::Duration>,
     token: Option<tonic::metadata::MetadataValue<tonic::metadata::Ascii>>,
 }
@@ -349,12 +350,14 @@ impl Client {
             .await
             .map_err(|source| ClientError::Connect { url, source })?;
         let jobs = ReconstructionClient::new(channel.clone());
+        let health = tonic_health::pb::health_client::HealthClient::new(channel.clone());
         let inner = SceneQueryClient::new(channel)
             .max_decoding_message_size(MAX_MESSAGE_BYTES)
             .max_encoding_message_size(MAX_MESSAGE_BYTES);
         Ok(Client {
             inner,
             jobs,
+            health,
             timeout: None,
             token,
         })
@@ -378,6 +381,16 @@ impl Client {
                 .insert("authorization", token.clone());
         }
         request
+    }
+
+    /// Whether the server reports itself serving (`grpc.health.v1`; no token needed).
+    /// `service` "" is the whole server, or e.g. "lesv.v1.SceneQuery".
+    pub async fn health(&mut self, service: &str) -> Result<bool, ClientError> {
+        let request = self.request(tonic_health::pb::HealthCheckRequest {
+            service: service.into(),
+        });
+        let status = self.health.check(request).await?.into_inner().status;
+        Ok(status == tonic_health::pb::health_check_response::ServingStatus::Serving as i32)
     }
 
     pub async fn list_scenes(&mut self) -> Result<Vec<SceneInfo>, ClientError> {

@@ -78,6 +78,15 @@ enum Command {
         #[arg(long)]
         force: bool,
     },
+    /// Exit 0 when the server reports itself serving (for probes and scripts; no token
+    /// needed; TLS settings from LESV_CA_CERT / LESV_TLS_DOMAIN).
+    Health {
+        #[arg(long, env = "LESV_SERVER", default_value = "http://127.0.0.1:50051")]
+        server: String,
+        /// One service (e.g. lesv.v1.Reconstruction) instead of the whole server.
+        #[arg(long, default_value = "")]
+        service: String,
+    },
     /// Check every manifest and shard checksum of a volume, or of every scene of a data
     /// directory (exit status 1 when any is damaged).
     Verify {
@@ -410,6 +419,15 @@ fn run(command: Command) -> Result<()> {
             Ok(())
         }
         Command::Verify { path, json } => verify(&path, json),
+        Command::Health { server, service } => runtime()?.block_on(async {
+            let mut client = connect(&server).await?;
+            if client.health(&service).await? {
+                println!("serving");
+                Ok(())
+            } else {
+                bail!("{server} is not serving {service:?}")
+            }
+        }),
         Command::Miou {
             predicted,
             truth,
