@@ -34,7 +34,53 @@ fn certificates(dir: &Path) -> (Vec<u8>, std::path::PathBuf, std::path::PathBuf)
     let (cert_path, key_path) = (dir.join("cert.pem"), dir.join("key.pem"));
     std::fs::write(&cert_path, cert.pem()).unwrap();
     std::fs::write(&key_path, key.serialize_pem()).unwrap();
+    // A client certificate from the same CA, for the mTLS test.
+    let client_key = rcgen::KeyPair::generate().unwrap();
+    let client = rcgen::CertificateParams::new(vec!["robot-7".to_string()])
+        .unwrap()
+        .signed_by(&client_key, &issuer)
+        .unwrap();
+    std::fs::write(dir.join("client.pem"), client.pem()).unwrap();
+    std::fs::write(dir.join("client.key"), client_key.serialize_pem()).unwrap();
+    std::fs::write(dir.join("ca.pem"), ca.pem()).unwrap();
     (ca.pem().into_bytes(), cert_path, key_path)
+}
+
+#[tokio::test(flavor = "multi_thread")]
+async fn with_a_client_ca_only_clients_with_its_certificates_get_in() {
+    let tmp = tempfile::tempdir().unwrap();
+    let (ca, cert, key) = certificates(tmp.path());
+    let server = Server::start_with(
+        &tmp.path().join("data"),
+        &[
+            "--no-jobs",
+            "--tls-cert",
+            cert.to_str().unwrap(),
+            "--tls-key",
+            key.to_str().unwrap(),
+            "--tls-client-ca",
+            tmp.path().join("ca.pem").to_str().unwrap(),
+        ],
+    );
+    let url = format!("https://{}", server.addr);
+    let options = |identity: bool| ConnectOptions {
+        ca_pem: Some(ca.clone()),
+        domain: Some("localhost".into()),
+        identity: identity.then(|| {
+            (
+                std::fs::read(tmp.path().join("client.pem")).unwrap(),
+                std::fs::read(tmp.path().join("client.key")).unwrap(),
+            )
+        }),
+        ..Default::default()
+    };
+    let mut client = Client::connect_with(&url, options(true)).await.unwrap();
+    assert!(client.list_scenes().await.unwrap().is_empty());
+    let refused = match Client::connect_with(&url, options(false)).await {
+        Err(_) => true,
+        Ok(mut c) => c.list_scenes().await.is_err(),
+    };
+    assert!(refused, "a client without a certificate got in");
 }
 
 /// A data directory holding the fused demo room as scene "r".

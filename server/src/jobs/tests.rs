@@ -110,9 +110,13 @@ fn bad_submissions_are_refused_and_queue_nothing() {
     let broken = tmp.path().join("inbox/broken");
     std::fs::create_dir_all(&broken).unwrap();
     std::fs::write(broken.join("transforms.json"), "{ not json").unwrap();
+    // A symlink inside the allowed root that points outside it.
+    let link = tmp.path().join("inbox/link");
+    std::os::unix::fs::symlink(&outside, &link).unwrap();
     let (jobs, _) = start(&tmp.path().join("data"), vec![tmp.path().join("inbox")]);
     let cases = [
         (spec(&tmp.path().join("inbox/missing"), "a"), "missing"),
+        (spec(&link, "a"), "outside"),
         (spec(&outside, "a"), "outside"),
         (
             spec(&tmp.path().join("inbox/../elsewhere/room"), "a"),
