@@ -17,3 +17,6 @@ pub mod scene_io;
 pub mod synthetic;
 pub mod text;
 pub mod volume;
+
+#[cfg(test)]
+mod fuzz;
