@@ -383,7 +383,7 @@ async fn metrics_count_calls_scans_scenes_and_jobs_and_logs_can_be_json() {
             "--log-format",
             "json",
         ])
-        .env("RUST_LOG", "info")
+        .env("RUST_LOG", "info,lesv_server::api=debug")
         .stdout(Stdio::piped())
         .stderr(Stdio::piped())
         .spawn()
@@ -440,6 +440,15 @@ async fn metrics_count_calls_scans_scenes_and_jobs_and_logs_can_be_json() {
         logged
             .iter()
             .any(|l| l["fields"]["message"] == "catalog ready"),
+        "{stderr}"
+    );
+    // Each call has its span, named after the RPC.
+    assert!(
+        logged
+            .iter()
+            .any(|l| l["fields"]["message"] == "call answered"
+                && l["span"]["name"] == "rpc"
+                && l["span"]["rpc"] == "lesv.v1.SceneQuery/Similarity"),
         "{stderr}"
     );
 }

@@ -10,6 +10,7 @@ use std::time::{Duration, Instant};
 use subtle::ConstantTimeEq;
 use tokio::sync::Semaphore;
 use tonic::Status;
+use tracing::Instrument;
 
 use crate::metrics::Metrics;
 
@@ -191,9 +192,10 @@ where
         // The clone is the one that was polled ready (tower's usual swap).
         let clone = self.inner.clone();
         let mut inner = std::mem::replace(&mut self.inner, clone);
+        let span = tracing::info_span!("rpc", rpc = %path.trim_start_matches('/'));
         Box::pin(async move {
             let started = Instant::now();
-            let response = inner.call(request).await;
+            let response = inner.call(request).instrument(span.clone()).await;
             drop(permit);
             if let Ok(r) = &response {
                 // Errors raised before any message travel in the headers (trailers-only);
@@ -204,7 +206,11 @@ where
                     .and_then(|v| v.to_str().ok())
                     .and_then(|v| v.parse::<i32>().ok())
                     .map_or(tonic::Code::Ok, tonic::Code::from_i32);
-                state.metrics.observe_call(&path, code, started.elapsed());
+                let took = started.elapsed();
+                state.metrics.observe_call(&path, code, took);
+                span.in_scope(|| {
+                    tracing::debug!(code = ?code, ms = took.as_secs_f64() * 1e3, "call answered")
+                });
             }
             response
         })

@@ -155,7 +155,9 @@ impl StageClock {
             Some((name, _)) if *name == stage => {}
             _ => {
                 if let Some((name, since)) = current.take() {
-                    done.push((name.to_string(), since.elapsed().as_secs_f64()));
+                    let seconds = since.elapsed().as_secs_f64();
+                    tracing::info!(stage = name, seconds, "stage done");
+                    done.push((name.to_string(), seconds));
                 }
                 *current = Some((stage, Instant::now()));
             }
@@ -166,7 +168,9 @@ impl StageClock {
         let mut state = self.state.lock().unwrap_or_else(|p| p.into_inner());
         let (done, current) = &mut *state;
         if let Some((name, since)) = current.take() {
-            done.push((name.to_string(), since.elapsed().as_secs_f64()));
+            let seconds = since.elapsed().as_secs_f64();
+            tracing::info!(stage = name, seconds, "stage done");
+            done.push((name.to_string(), seconds));
         }
         std::mem::take(done)
     }

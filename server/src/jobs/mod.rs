@@ -440,6 +440,9 @@ impl Jobs {
 
     fn run(&self, job: JobRecord) {
         let id = job.id.clone();
+        // Every log line of the job (its stages included) carries the job and scene.
+        let span = tracing::info_span!("job", job = %id, scene = %job.spec.scene_id);
+        let _entered = span.enter();
         tracing::info!(job = %id, scene = %job.spec.scene_id, attempt = job.attempts, "job started");
         let cancel = Arc::new(AtomicBool::new(job.cancel_requested));
         self.cancels.insert(id.clone(), cancel.clone());
