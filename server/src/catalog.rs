@@ -4,26 +4,71 @@
 //!
 //! A volume that fails to open is remembered with its error (served as DATA_LOSS), never
 //! a panic; `refresh` picks up volumes published after start and replaced ones.
+//!
+//! With a memory budget ([`Catalog::set_memory_budget`]), the mapped bytes of loaded
+//! scenes are kept under it by unloading the least recently queried ones; an unloaded
+//! scene stays listed (its summary is kept) and is mapped again by its next query.
 
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
+use std::sync::atomic::{AtomicU64, Ordering};
 use std::time::SystemTime;
 
 use dashmap::DashMap;
 
 use crate::query::SceneIndex;
-use crate::volume::{self, MANIFEST_FILE, PACKED_EXTENSION, Volume, VolumeError};
+use crate::volume::{self, MANIFEST_FILE, Manifest, PACKED_EXTENSION, Volume, VolumeError};
+
+/// What is known of a scene without its volume mapped: enough to list it.
+#[derive(Clone, Debug)]
+pub struct SceneSummary {
+    pub manifest: Manifest,
+    pub bounds: [[f32; 3]; 2],
+    pub mapped_bytes: u64,
+    pub finest_voxel_size: f64,
+    /// Whether the volume is mapped now.
+    pub loaded: bool,
+}
 
 pub struct LoadedScene {
     pub index: SceneIndex,
     manifest_modified: Option<SystemTime>,
+    dir: PathBuf,
+    /// The catalog clock at the last query (for LRU unloading).
+    last_used: AtomicU64,
+}
+
+impl LoadedScene {
+    pub fn summary(&self) -> SceneSummary {
+        let volume = self.index.volume();
+        SceneSummary {
+            manifest: volume.manifest().clone(),
+            bounds: self.index.bounds(),
+            mapped_bytes: volume.mapped_bytes(),
+            finest_voxel_size: self.index.finest_voxel_size(),
+            loaded: true,
+        }
+    }
+}
+
+/// An unloaded scene: where it is, and its summary.
+struct ColdScene {
+    dir: PathBuf,
+    manifest_modified: Option<SystemTime>,
+    summary: SceneSummary,
 }
 
 pub struct Catalog {
     data_dir: PathBuf,
     scenes: DashMap<String, Arc<LoadedScene>>,
+    cold: DashMap<String, ColdScene>,
     /// Scene id -> why it could not be loaded, and the manifest time it was tried at.
     broken: DashMap<String, (String, Option<SystemTime>)>,
+    /// Mapped bytes allowed for loaded scenes; 0 = no budget.
+    budget: AtomicU64,
+    clock: AtomicU64,
+    /// Serialises loading on demand and unloading.
+    loading: std::sync::Mutex<()>,
 }
 
 pub enum Lookup {
@@ -41,7 +86,85 @@ impl Catalog {
         Catalog {
             data_dir: data_dir.into(),
             scenes: DashMap::new(),
+            cold: DashMap::new(),
             broken: DashMap::new(),
+            budget: AtomicU64::new(0),
+            clock: AtomicU64::new(0),
+            loading: std::sync::Mutex::new(()),
+        }
+    }
+
+    /// Keeps the mapped bytes of loaded scenes at or under `bytes` (0 = no budget) by
+    /// unloading the least recently queried ones. One scene larger than the budget is
+    /// still served (alone).
+    pub fn set_memory_budget(&self, bytes: u64) {
+        self.budget.store(bytes, Ordering::Relaxed);
+        self.enforce_budget(None);
+    }
+
+    fn tick(&self) -> u64 {
+        self.clock.fetch_add(1, Ordering::Relaxed) + 1
+    }
+
+    /// Opens `dir` as scene `id`: the loaded scene, or why it cannot be served.
+    fn open(&self, id: &str, dir: &Path, stamp: Option<SystemTime>) -> Result<LoadedScene, String> {
+        match Volume::open(dir) {
+            Ok(volume) if volume.scene_id() != id => Err(format!(
+                "{}: manifest names scene {:?}, but the directory is {id:?}",
+                dir.display(),
+                volume.scene_id()
+            )),
+            Ok(volume) => {
+                tracing::info!(scene = %id, voxels = volume.voxel_count(), dim = volume.feature_dim(), "scene loaded");
+                Ok(LoadedScene {
+                    index: SceneIndex::build(volume),
+                    manifest_modified: stamp,
+                    dir: dir.into(),
+                    last_used: AtomicU64::new(self.tick()),
+                })
+            }
+            Err(e) => Err(e.to_string()),
+        }
+    }
+
+    /// Unloads least recently used scenes (never `keep`) until the budget holds.
+    fn enforce_budget(&self, keep: Option<&str>) {
+        let budget = self.budget.load(Ordering::Relaxed);
+        if budget == 0 {
+            return;
+        }
+        let _guard = self.loading.lock().unwrap_or_else(|p| p.into_inner());
+        loop {
+            let total: u64 = self
+                .scenes
+                .iter()
+                .map(|s| s.index.volume().mapped_bytes())
+                .sum();
+            if total <= budget {
+                return;
+            }
+            let coldest = self
+                .scenes
+                .iter()
+                .filter(|s| Some(s.key().as_str()) != keep)
+                .min_by_key(|s| s.last_used.load(Ordering::Relaxed))
+                .map(|s| s.key().clone());
+            let Some(id) = coldest else {
+                return;
+            };
+            if let Some((id, scene)) = self.scenes.remove(&id) {
+                let mut summary = scene.summary();
+                summary.loaded = false;
+                tracing::info!(scene = %id, bytes = summary.mapped_bytes, "scene unloaded (memory budget)");
+                self.cold.insert(
+                    id,
+                    ColdScene {
+                        dir: scene.dir.clone(),
+                        manifest_modified: scene.manifest_modified,
+                        summary,
+                    },
+                );
+            }
         }
     }
 
@@ -97,40 +220,36 @@ impl Catalog {
             {
                 continue;
             }
+            // An unloaded scene waits for its next query, unless it was replaced.
+            if self
+                .cold
+                .get(&id)
+                .is_some_and(|c| c.manifest_modified == stamp)
+            {
+                continue;
+            }
             // A broken scene is retried only when its manifest changes.
             if stamp.is_some() && self.broken.get(&id).is_some_and(|b| b.1 == stamp) {
                 continue;
             }
-            match Volume::open(&dir) {
-                Ok(volume) if volume.scene_id() != id => {
-                    let reason = format!(
-                        "{}: manifest names scene {:?}, but the directory is {id:?}",
-                        dir.display(),
-                        volume.scene_id()
-                    );
-                    tracing::error!("{reason}");
-                    self.broken.insert(id, (reason, stamp));
-                }
-                Ok(volume) => {
-                    tracing::info!(scene = %id, voxels = volume.voxel_count(), dim = volume.feature_dim(), "scene loaded");
-                    let index = SceneIndex::build(volume);
-                    self.scenes.insert(
-                        id.clone(),
-                        Arc::new(LoadedScene {
-                            index,
-                            manifest_modified: stamp,
-                        }),
-                    );
+            match self.open(&id, &dir, stamp) {
+                Ok(scene) => {
+                    self.scenes.insert(id.clone(), Arc::new(scene));
+                    self.cold.remove(&id);
                     self.broken.remove(&id);
                     loaded += 1;
+                    self.enforce_budget(Some(&id));
                 }
-                Err(e) => {
-                    tracing::error!(scene = %id, error = %e, "scene cannot be served");
-                    self.broken.insert(id, (e.to_string(), stamp));
+                Err(reason) => {
+                    tracing::error!(scene = %id, error = %reason, "scene cannot be served");
+                    self.scenes.remove(&id);
+                    self.cold.remove(&id);
+                    self.broken.insert(id, (reason, stamp));
                 }
             }
         }
         self.scenes.retain(|id, _| seen.contains(id));
+        self.cold.retain(|id, _| seen.contains(id));
         self.broken.retain(|id, _| seen.contains(id));
         Ok(loaded)
     }
@@ -157,9 +276,44 @@ impl Catalog {
         Ok(dir)
     }
 
+    /// The scene, mapped again first when the memory budget had unloaded it.
     pub fn get(&self, id: &str) -> Lookup {
         if let Some(scene) = self.scenes.get(id) {
+            scene.last_used.store(self.tick(), Ordering::Relaxed);
             return Lookup::Found(scene.clone());
+        }
+        if self.cold.contains_key(id) {
+            let loaded = {
+                let _guard = self.loading.lock().unwrap_or_else(|p| p.into_inner());
+                // Another caller may have loaded it while we waited.
+                if let Some(scene) = self.scenes.get(id) {
+                    Ok(scene.clone())
+                } else if let Some((_, cold)) = self.cold.remove(id) {
+                    match self.open(id, &cold.dir, cold.manifest_modified) {
+                        Ok(scene) => {
+                            let scene = Arc::new(scene);
+                            self.scenes.insert(id.to_string(), scene.clone());
+                            Ok(scene)
+                        }
+                        Err(reason) => {
+                            tracing::error!(scene = %id, error = %reason, "unloaded scene cannot be mapped again");
+                            self.broken
+                                .insert(id.to_string(), (reason.clone(), cold.manifest_modified));
+                            Err(reason)
+                        }
+                    }
+                } else {
+                    Err(String::new())
+                }
+            };
+            return match loaded {
+                Ok(scene) => {
+                    self.enforce_budget(Some(id));
+                    Lookup::Found(scene)
+                }
+                Err(reason) if !reason.is_empty() => Lookup::Broken(reason),
+                Err(_) => self.get(id),
+            };
         }
         match self.broken.get(id) {
             Some(broken) => Lookup::Broken(broken.0.clone()),
@@ -174,11 +328,71 @@ impl Catalog {
         scenes
     }
 
+    /// Every servable scene, loaded or unloaded by the budget, sorted by id.
+    pub fn summaries(&self) -> Vec<SceneSummary> {
+        let mut all: Vec<SceneSummary> = self
+            .scenes
+            .iter()
+            .map(|s| s.summary())
+            .chain(self.cold.iter().map(|c| c.summary.clone()))
+            .collect();
+        all.sort_by(|a, b| a.manifest.scene_id.cmp(&b.manifest.scene_id));
+        all
+    }
+
     pub fn len(&self) -> usize {
         self.scenes.len()
     }
 
     pub fn is_empty(&self) -> bool {
         self.scenes.is_empty()
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_memory_budget_unloads_the_least_recently_used_scenes_and_reloads_on_demand() {
+        let tmp = tempfile::tempdir().unwrap();
+        let scenes = tmp.path().join("scenes");
+        for (i, id) in ["a", "b", "c"].iter().enumerate() {
+            volume::write_random_volume(&scenes, id, 2000, 16, 4096, i as u64).unwrap();
+        }
+        let catalog = Catalog::new(tmp.path());
+        assert_eq!(catalog.refresh().unwrap(), 3);
+        let one = catalog.list()[0].index.volume().mapped_bytes();
+        // Room for two scenes: the coldest goes.
+        let found = |id: &str| matches!(catalog.get(id), Lookup::Found(_));
+        assert!(found("b") && found("c"));
+        catalog.set_memory_budget(one * 2 + one / 2);
+        let loaded = |c: &Catalog| {
+            c.list()
+                .iter()
+                .map(|s| s.index.volume().scene_id().to_string())
+                .collect::<Vec<_>>()
+        };
+        assert_eq!(loaded(&catalog), vec!["b", "c"]);
+        // Still listed, marked unloaded.
+        let summaries = catalog.summaries();
+        assert_eq!(summaries.len(), 3);
+        assert!(!summaries[0].loaded && summaries[0].manifest.scene_id == "a");
+        assert_eq!(summaries[0].manifest.voxel_count, 2000);
+        // A query maps it again, and the least recently used other scene goes.
+        assert!(found("c"));
+        assert!(found("a"));
+        assert_eq!(loaded(&catalog), vec!["a", "c"]);
+        // A rescan does not reload an unloaded scene.
+        catalog.refresh().unwrap();
+        assert_eq!(loaded(&catalog), vec!["a", "c"]);
+        // A budget below one scene still serves the one asked for.
+        catalog.set_memory_budget(1);
+        assert!(found("b"));
+        assert_eq!(loaded(&catalog), vec!["b"]);
+        // No budget: everything stays once loaded.
+        catalog.set_memory_budget(0);
+        assert!(found("a") && found("c"));
+        assert_eq!(loaded(&catalog).len(), 3);
     }
 }

@@ -9,7 +9,7 @@ use lesv_proto::v1::{self as pb, scene_query_server::SceneQuery};
 use tokio_stream::StreamExt;
 use tonic::{Request, Response, Status, Streaming};
 
-use crate::catalog::{Catalog, LoadedScene, Lookup};
+use crate::catalog::{Catalog, LoadedScene, Lookup, SceneSummary};
 use crate::query::{self, Budget, LabelMatrix, QueryError, QueryInput, ScoreMode, Selection};
 use crate::text::TextTower;
 
@@ -306,10 +306,9 @@ impl SceneQueryService {
     }
 }
 
-fn scene_info(scene: &LoadedScene) -> pb::SceneInfo {
-    let volume = scene.index.volume();
-    let manifest = volume.manifest();
-    let [lo, hi] = scene.index.bounds();
+fn scene_info(summary: &SceneSummary) -> pb::SceneInfo {
+    let manifest = &summary.manifest;
+    let [lo, hi] = summary.bounds;
     pb::SceneInfo {
         scene_id: manifest.scene_id.clone(),
         feature_dim: manifest.feature_dim,
@@ -321,8 +320,8 @@ fn scene_info(scene: &LoadedScene) -> pb::SceneInfo {
         min_level: manifest.min_level,
         max_level: manifest.max_level,
         bounds: lo.iter().chain(&hi).copied().collect(),
-        mapped_bytes: volume.mapped_bytes(),
-        finest_voxel_size: scene.index.finest_voxel_size() as f32,
+        mapped_bytes: summary.mapped_bytes,
+        finest_voxel_size: summary.finest_voxel_size as f32,
     }
 }
 
@@ -355,7 +354,7 @@ impl SceneQuery for SceneQueryService {
         &self,
         _: Request<pb::ListScenesRequest>,
     ) -> Result<Response<pb::ListScenesResponse>, Status> {
-        let scenes = self.catalog.list().iter().map(|s| scene_info(s)).collect();
+        let scenes = self.catalog.summaries().iter().map(scene_info).collect();
         Ok(Response::new(pb::ListScenesResponse { scenes }))
     }
 
@@ -364,7 +363,7 @@ impl SceneQuery for SceneQueryService {
         request: Request<pb::GetSceneRequest>,
     ) -> Result<Response<pb::SceneInfo>, Status> {
         let scene = self.scene(&request.get_ref().scene)?;
-        Ok(Response::new(scene_info(&scene)))
+        Ok(Response::new(scene_info(&scene.summary())))
     }
 
     type TransferPointsStream = TransferStream;

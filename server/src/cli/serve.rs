@@ -81,6 +81,9 @@ pub struct ServeArgs {
     default_deadline_secs: Option<f64>,
     #[arg(long)]
     max_deadline_secs: Option<f64>,
+    /// Mapped bytes of loaded scenes; least recently queried ones are unloaded beyond it.
+    #[arg(long)]
+    scene_memory_budget_bytes: Option<u64>,
     /// text or json.
     #[arg(long)]
     log_format: Option<String>,
@@ -139,6 +142,11 @@ impl ServeArgs {
         put(
             "max_deadline_secs",
             self.max_deadline_secs.map(Value::Float),
+        );
+        put(
+            "scene_memory_budget_bytes",
+            self.scene_memory_budget_bytes
+                .map(|v| Value::Integer(v as i64)),
         );
         put("log_format", self.log_format.clone().map(Value::String));
         put(
@@ -323,6 +331,7 @@ pub fn serve(config: &Config, towers: Loaded, ready: impl FnOnce(SocketAddr)) ->
     let tokens = config::load_tokens(&config.auth)?;
     let tls = tls_files(config)?;
     let catalog = Arc::new(Catalog::new(&data));
+    catalog.set_memory_budget(config.limits.scene_memory_budget_bytes);
     let loaded = catalog
         .refresh()
         .with_context(|| format!("cannot read {}", catalog.scenes_dir().display()))?;
