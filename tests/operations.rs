@@ -454,6 +454,22 @@ async fn metrics_count_calls_scans_scenes_and_jobs_and_logs_can_be_json() {
 }
 
 #[test]
+fn every_configuration_key_has_a_serve_flag() {
+    let help = String::from_utf8(lesv(&["serve", "--help"]).stdout).unwrap();
+    for (_, key) in lesv_server::config::KEYS {
+        // Tokens come from a file or the environment only: a flag would show them in `ps`.
+        if *key == "tokens" {
+            continue;
+        }
+        let flag = match *key {
+            "allow_roots" => "--allow-root".to_string(),
+            k => format!("--{}", k.replace('_', "-")),
+        };
+        assert!(help.contains(&flag), "no {flag} flag for {key}");
+    }
+}
+
+#[test]
 fn config_files_and_config_check() {
     let tmp = tempfile::tempdir().unwrap();
     let data = tmp.path().join("data");
