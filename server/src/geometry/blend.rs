@@ -145,8 +145,7 @@ pub fn blend_levels(levels: &[TsdfGrid], tau_q: f64, temperature: f64) -> Field 
                 }
             }
         }
-        domain.par_sort_unstable();
-        domain.dedup();
+        super::tsdf::sort_dedup_corners(&mut domain);
         let values: Vec<(Corner, f32)> = domain
             .into_par_iter()
             .map(|c| {

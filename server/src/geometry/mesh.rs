@@ -33,7 +33,7 @@ fn value(field: &Field, c: Corner) -> Option<f32> {
 /// `origin + (i, j, k) * field.voxel_size`.
 pub fn surface_nets(field: &Field, origin: DVec3) -> Mesh {
     let mut cells = field.surface_cells();
-    cells.par_sort_unstable(); // deterministic vertex order
+    super::tsdf::sort_dedup_corners(&mut cells); // deterministic vertex order
     let vertices: Vec<[f32; 3]> = cells
         .par_iter()
         .map(|&cell| cell_vertex_position(field, cell, origin))
@@ -46,7 +46,7 @@ pub fn surface_nets(field: &Field, origin: DVec3) -> Mesh {
     // Each crossed edge from corner c along `axis` is shared by the four cells whose min
     // corners are c minus 0/1 steps along the other two axes.
     let mut corners: Vec<Corner> = field.values.keys().copied().collect();
-    corners.par_sort_unstable();
+    super::tsdf::sort_dedup_corners(&mut corners);
     let quads: Vec<[u32; 6]> = corners
         .par_iter()
         .flat_map_iter(|&c| {

@@ -22,8 +22,9 @@ pub struct TsdfGrid {
     /// Truncation distance, metres.
     pub truncation: f64,
     origin: DVec3,
-    /// Cells marked by `allocate`, turned into corners at the first `integrate`.
-    marked: Vec<Corner>,
+    /// Morton keys of the cells marked by `allocate`, turned into corners at the first
+    /// `integrate`.
+    marked: Vec<u64>,
     /// Length of `marked` after its last deduplication.
     marked_unique: usize,
     index: FxHashMap<Corner, u32>,
@@ -42,10 +43,22 @@ const CHUNK: usize = 2048;
 /// `items` sorted by Morton key without repeats: equal cells end up adjacent, and runs
 /// of corners come out spatially compact. Sorts the 8-byte keys, not the corners.
 fn sorted_unique(items: Vec<Corner>) -> Vec<Corner> {
-    let mut keys: Vec<u64> = items.into_par_iter().map(|c| morton(&c)).collect();
+    let keys: Vec<u64> = items.into_par_iter().map(|c| morton(&c)).collect();
+    unique_keys(keys).into_par_iter().map(unmorton).collect()
+}
+
+/// Sorted, without repeats.
+fn unique_keys(mut keys: Vec<u64>) -> Vec<u64> {
     keys.par_sort_unstable();
     keys.dedup();
-    keys.into_par_iter().map(unmorton).collect()
+    keys
+}
+
+/// `corners` in Morton order without repeats, in place. Sorting the 8-byte keys is
+/// several times faster than comparing coordinate triples, and the order keeps
+/// neighbours close for the hash lookups that follow.
+pub(crate) fn sort_dedup_corners(corners: &mut Vec<Corner>) {
+    *corners = sorted_unique(std::mem::take(corners));
 }
 
 /// Corner coordinates are offset by this before interleaving, so that the few cells a
@@ -133,7 +146,7 @@ impl TsdfGrid {
         let steps = (2.0 * reach / (self.voxel_size * 0.75)).ceil() as i32;
         let (origin, size) = (self.origin, self.voxel_size);
         let rows: Vec<u32> = (0..depth.height).step_by(stride as usize).collect();
-        let mut cells: Vec<Corner> = rows
+        let cells: Vec<u64> = rows
             .par_iter()
             .flat_map_iter(|&row| {
                 let mut out = Vec::new();
@@ -148,20 +161,17 @@ impl TsdfGrid {
                     for s in 0..=steps {
                         let t = -reach + s as f64 * (2.0 * reach / steps as f64);
                         let q = ((surface + direction * t - origin) / size).floor();
-                        out.push([q.x as i32, q.y as i32, q.z as i32]);
+                        out.push(morton(&[q.x as i32, q.y as i32, q.z as i32]));
                     }
                 }
                 out
             })
             .collect();
-        cells.par_sort_unstable();
-        cells.dedup();
         self.marked.extend(cells);
         // Views overlap: most cells are marked by many frames. Deduplicate whenever the
         // list has doubled since the last pass, so memory stays near the unique count.
         if self.marked.len() > 2 * self.marked_unique.max(1 << 16) {
-            let marked = std::mem::take(&mut self.marked);
-            self.marked = sorted_unique(marked);
+            self.marked = unique_keys(std::mem::take(&mut self.marked));
             self.marked_unique = self.marked.len();
         }
     }
@@ -175,7 +185,10 @@ impl TsdfGrid {
         if self.marked.is_empty() {
             return;
         }
-        let cells = sorted_unique(std::mem::take(&mut self.marked));
+        let cells: Vec<Corner> = unique_keys(std::mem::take(&mut self.marked))
+            .into_par_iter()
+            .map(unmorton)
+            .collect();
         // Expand cells to corners chunk by chunk: Morton-sorted cells share most corners
         // with their chunk's neighbours, so deduplicating each chunk first keeps the list
         // near the final size instead of 8 times it.
