@@ -77,7 +77,7 @@ impl State {
 }
 
 /// `{digits}{H|M|S|m|u|n}` (the gRPC wire format, at most 8 digits).
-fn parse_grpc_timeout(text: &str) -> Option<Duration> {
+pub(super) fn parse_grpc_timeout(text: &str) -> Option<Duration> {
     let (digits, unit) = text.split_at(text.len().checked_sub(1)?);
     if digits.is_empty() || digits.len() > 8 {
         return None;

@@ -2,7 +2,7 @@
 
 use std::pin::Pin;
 use std::sync::Arc;
-use std::time::{Duration, Instant};
+use std::time::Instant;
 
 use futures::Stream;
 use lesv_proto::v1::{self as pb, scene_query_server::SceneQuery};
@@ -92,21 +92,9 @@ fn deadline<T>(request: &Request<T>) -> Result<Option<Instant>, Status> {
         return Ok(None);
     };
     let text = value.to_str().unwrap_or("");
-    let bad = || Status::invalid_argument(format!("grpc-timeout {text:?} is not a valid timeout"));
-    if text.len() < 2 || text.len() > 9 {
-        return Err(bad());
-    }
-    let (digits, unit) = text.split_at(text.len() - 1);
-    let amount: u64 = digits.parse().map_err(|_| bad())?;
-    let timeout = match unit {
-        "H" => Duration::from_secs(amount * 3600),
-        "M" => Duration::from_secs(amount * 60),
-        "S" => Duration::from_secs(amount),
-        "m" => Duration::from_millis(amount),
-        "u" => Duration::from_micros(amount),
-        "n" => Duration::from_nanos(amount),
-        _ => return Err(bad()),
-    };
+    let timeout = super::guard::parse_grpc_timeout(text).ok_or_else(|| {
+        Status::invalid_argument(format!("grpc-timeout {text:?} is not a valid timeout"))
+    })?;
     Ok(Instant::now().checked_add(timeout))
 }
 
