@@ -618,13 +618,13 @@ async fn crash_trials(trials: usize, seed: u64) {
 async fn wait_for_scene(client: &mut Client, id: &str) -> lesv_client::SceneInfo {
     let started = Instant::now();
     loop {
-        if let Ok(scene) = client.get_scene(id).await {
-            return scene;
+        match client.get_scene(id).await {
+            Ok(scene) => return scene,
+            Err(e) => assert!(
+                started.elapsed() < Duration::from_secs(30),
+                "scene {id} never served: {e}"
+            ),
         }
-        assert!(
-            started.elapsed() < Duration::from_secs(30),
-            "scene {id} never served"
-        );
         tokio::time::sleep(Duration::from_millis(50)).await;
     }
 }

@@ -220,28 +220,17 @@ fn a_public_address_needs_tls_and_tokens_or_insecure() {
         stderr.contains("refusing to listen on 0.0.0.0:0") && stderr.contains("--insecure"),
         "{stderr}"
     );
-    // With --insecure it starts (and is killed here).
-    let mut child = Command::new(LESV)
-        .args([
-            "serve",
-            "--data",
-            data.to_str().unwrap(),
-            "--addr",
-            "0.0.0.0:0",
-            "--no-jobs",
-            "--insecure",
-        ])
-        .env("RUST_LOG", "warn")
-        .stdout(Stdio::piped())
-        .spawn()
-        .unwrap();
-    let mut line = String::new();
-    BufReader::new(child.stdout.take().unwrap())
-        .read_line(&mut line)
-        .unwrap();
-    assert!(line.starts_with("lesv: listening on 0.0.0.0:"), "{line}");
-    child.kill().unwrap();
-    child.wait().unwrap();
+    // With --insecure it starts (and is killed on drop).
+    let server = Server::spawn(&[
+        "serve",
+        "--data",
+        data.to_str().unwrap(),
+        "--addr",
+        "0.0.0.0:0",
+        "--no-jobs",
+        "--insecure",
+    ]);
+    assert!(server.addr.starts_with("0.0.0.0:"), "{}", server.addr);
 }
 
 #[tokio::test(flavor = "multi_thread")]
@@ -545,19 +534,8 @@ fn config_files_and_config_check() {
         ),
     )
     .unwrap();
-    let mut child = Command::new(LESV)
-        .args(["serve", "--config", file.to_str().unwrap()])
-        .env("RUST_LOG", "warn")
-        .stdout(Stdio::piped())
-        .spawn()
-        .unwrap();
-    let mut line = String::new();
-    BufReader::new(child.stdout.take().unwrap())
-        .read_line(&mut line)
-        .unwrap();
-    assert!(line.starts_with("lesv: listening on 127.0.0.1:"), "{line}");
-    child.kill().unwrap();
-    child.wait().unwrap();
+    let server = Server::spawn(&["serve", "--config", file.to_str().unwrap()]);
+    assert!(server.addr.starts_with("127.0.0.1:"), "{}", server.addr);
 }
 
 #[tokio::test(flavor = "multi_thread")]

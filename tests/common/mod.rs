@@ -42,17 +42,24 @@ impl Server {
 
     /// A server with extra `serve` flags (e.g. `--text-model DIR`).
     pub fn start_with(data: &Path, extra: &[&str]) -> Server {
+        let mut args = vec![
+            "serve",
+            "--data",
+            data.to_str().unwrap(),
+            "--addr",
+            "127.0.0.1:0",
+            "--rescan-secs",
+            "1",
+        ];
+        args.extend(extra);
+        Server::spawn(&args)
+    }
+
+    /// `lesv ARGS` (a `serve` command line, addresses included), once it says where it
+    /// listens.
+    pub fn spawn(args: &[&str]) -> Server {
         let mut child = Command::new(LESV)
-            .args([
-                "serve",
-                "--data",
-                data.to_str().unwrap(),
-                "--addr",
-                "127.0.0.1:0",
-                "--rescan-secs",
-                "1",
-            ])
-            .args(extra)
+            .args(args)
             .env("RUST_LOG", "warn")
             .stdout(Stdio::piped())
             .spawn()
