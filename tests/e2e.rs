@@ -405,11 +405,7 @@ async fn packed_volume_dropped_into_scenes_is_unpacked_to_the_cache_and_served()
     let volume = lesv_server::volume::Volume::open(&source.join("packed")).unwrap();
     let key = lesv_server::volume::VoxelKey::decode(volume.shards()[1].keys()[10]).unwrap();
     let centre = volume.root_cube().centre_f32(key).to_array();
-    let expected: Vec<f32> = volume.shards()[1]
-        .feature(10)
-        .iter()
-        .map(|v| v.to_f32())
-        .collect();
+    let expected: Vec<f32> = volume.shards()[1].feature(10);
     let labels = Labels::new(1, 8, expected.clone()).unwrap();
     let options = TransferOptions {
         k: 1,

@@ -63,7 +63,7 @@ fn main() -> anyhow::Result<()> {
         .volume()
         .shards()
         .iter()
-        .map(|s| s.features().len() * 2)
+        .map(|s| s.features().byte_len())
         .sum();
 
     // Floor: read every feature byte once, both cores, wide loads.
@@ -73,8 +73,9 @@ fn main() -> anyhow::Result<()> {
             .shards()
             .iter()
             .map(|s| {
-                let words: &[u64] =
-                    bytemuck::cast_slice(bytemuck::cast_slice::<_, u8>(s.features()));
+                let words: &[u64] = bytemuck::cast_slice(bytemuck::cast_slice::<_, u8>(
+                    s.features().as_f16().unwrap(),
+                ));
                 words
                     .par_chunks(1 << 16)
                     .map(|c| c.iter().fold(0u64, |a, &w| a ^ w))

@@ -138,7 +138,7 @@ fn fuzz_volume_manifest_and_shards() {
             // A volume that opened is whole: every column has its voxel count.
             for shard in v.shards() {
                 assert_eq!(shard.keys().len(), shard.len());
-                assert_eq!(shard.features().len(), shard.len() * shard.feature_dim());
+                assert_eq!(shard.features().len(), shard.len());
                 assert_eq!(shard.weight().len(), shard.len());
             }
         }

@@ -10,7 +10,9 @@ use tokio_stream::StreamExt;
 use tonic::{Request, Response, Status, Streaming};
 
 use crate::catalog::{Catalog, LoadedScene, Lookup, SceneSummary};
-use crate::query::{self, Budget, LabelMatrix, QueryError, QueryInput, ScoreMode, Selection};
+use crate::query::{
+    self, Budget, LabelMatrix, QueryError, QueryInput, Ranked, ScoreMode, Selection,
+};
 use crate::text::TextTower;
 
 /// Voxels per response message unless the request says otherwise, and the most it may ask.
@@ -143,22 +145,20 @@ fn pb_mode(mode: &ScoreMode) -> pb::ScoreMode {
 }
 
 /// Packed rows of one chunk of voxels: ids, centres, sizes, scores.
-fn voxel_bytes(scene: &LoadedScene, globals: &[usize], scores: &[f32]) -> [Vec<u8>; 4] {
+fn voxel_bytes(scene: &LoadedScene, globals: &[usize], chunk_scores: &[f32]) -> [Vec<u8>; 4] {
     let (keys, centres, sizes) = query::voxel_rows(&scene.index, globals);
-    let chunk_scores: Vec<f32> = globals.iter().map(|&g| scores[g]).collect();
     [
         keys.iter().flat_map(|k| k.to_le_bytes()).collect(),
         pack(centres.as_flattened(), f32::to_le_bytes),
         pack(&sizes, f32::to_le_bytes),
-        pack(&chunk_scores, f32::to_le_bytes),
+        pack(chunk_scores, f32::to_le_bytes),
     ]
 }
 
 /// A scored, selected answer, ready to be streamed in chunks.
 struct Scored {
     scene: Arc<LoadedScene>,
-    scores: Vec<f32>,
-    selected: Vec<usize>,
+    ranked: Ranked,
     mode: ScoreMode,
 }
 
@@ -268,19 +268,24 @@ impl SceneQueryService {
     ) -> Pin<Box<dyn Stream<Item = Result<M, Status>> + Send>> {
         let (tx, rx) = tokio::sync::mpsc::channel(4);
         tokio::task::spawn_blocking(move || {
-            let total = scored.selected.len();
-            let chunks: Vec<&[usize]> = if total == 0 {
-                vec![&[]]
+            let total = scored.ranked.voxels.len();
+            let chunks: Vec<(&[usize], &[f32])> = if total == 0 {
+                vec![(&[], &[])]
             } else {
-                scored.selected.chunks(chunk).collect()
+                scored
+                    .ranked
+                    .voxels
+                    .chunks(chunk)
+                    .zip(scored.ranked.scores.chunks(chunk))
+                    .collect()
             };
             let mut offset = 0;
-            for (i, globals) in chunks.into_iter().enumerate() {
+            for (i, (globals, chunk_scores)) in chunks.into_iter().enumerate() {
                 if let Err(e) = budget.check() {
                     let _ = tx.blocking_send(Err(query_status(e)));
                     return;
                 }
-                let bytes = voxel_bytes(&scored.scene, globals, &scored.scores);
+                let bytes = voxel_bytes(&scored.scene, globals, chunk_scores);
                 if tx
                     .blocking_send(Ok(message(&scored, i, offset, bytes, globals.len())))
                     .is_err()
@@ -551,28 +556,23 @@ impl SceneQuery for SceneQueryService {
         }
         let (s, b) = (scene.clone(), budget.clone());
         let scored = run_blocking(&budget, move || {
-            let scores = query::scores(&s.index, &embedding, &mode, &b)?;
-            let selected = match (r.min_score, r.top_k) {
-                (None, None) => query::select(&scores, Selection::All),
-                (None, Some(k)) => query::select(&scores, Selection::TopK(k as usize)),
-                (Some(floor), None) => query::select(&scores, Selection::MinScore(floor)),
-                (Some(floor), Some(k)) => {
-                    let above = query::select(&scores, Selection::MinScore(floor));
-                    let their_scores: Vec<f32> = above.iter().map(|&g| scores[g]).collect();
-                    let order = query::select(&their_scores, Selection::TopK(k as usize));
-                    order.into_iter().map(|i| above[i]).collect()
-                }
+            let selection = Selection {
+                top_k: r.top_k.map(|k| k as usize),
+                min_score: r.min_score,
             };
+            let ranked = query::search(&s.index, &embedding, &mode, selection, &b)?;
             Ok(Scored {
                 scene: s,
-                scores,
-                selected,
+                ranked,
                 mode,
             })
         })
         .await?;
         self.count_scan(&scene);
-        self.check_answer_size(scored.selected.len(), "ask for top_k or a higher min_score")?;
+        self.check_answer_size(
+            scored.ranked.voxels.len(),
+            "ask for top_k or a higher min_score",
+        )?;
         let scene_voxels = scene.index.volume().voxel_count() as u64;
         let stream = Self::stream_chunks(
             scored,
@@ -584,7 +584,7 @@ impl SceneQuery for SceneQueryService {
                     chunk_index: i as u32,
                     voxel_offset: offset as u64,
                     voxel_count: count as u32,
-                    total_voxels: scored.selected.len() as u64,
+                    total_voxels: scored.ranked.voxels.len() as u64,
                     scene_voxels,
                     voxel_ids,
                     centres,
@@ -619,14 +619,18 @@ impl SceneQuery for SceneQueryService {
         in_range(threshold, &mode, "threshold")?;
         let (s, b) = (scene.clone(), budget.clone());
         let (scored, stats) = run_blocking(&budget, move || {
-            let scores = query::scores(&s.index, &embedding, &mode, &b)?;
-            let selected = query::select(&scores, Selection::MinScore(threshold));
-            let stats = query::mask_stats(&s.index, &scores, &selected);
+            let ranked = query::search(
+                &s.index,
+                &embedding,
+                &mode,
+                Selection::min_score(threshold),
+                &b,
+            )?;
+            let stats = query::mask_stats(&s.index, &ranked);
             Ok((
                 Scored {
                     scene: s,
-                    scores,
-                    selected,
+                    ranked,
                     mode,
                 },
                 stats,
@@ -634,7 +638,7 @@ impl SceneQuery for SceneQueryService {
         })
         .await?;
         self.count_scan(&scene);
-        self.check_answer_size(scored.selected.len(), "raise the threshold")?;
+        self.check_answer_size(scored.ranked.voxels.len(), "raise the threshold")?;
         let stats = pb::MaskStats {
             count: stats.count as u64,
             bounds: stats.bounds.as_flattened().to_vec(),

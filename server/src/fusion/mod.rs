@@ -28,7 +28,10 @@ use serde::Serialize;
 
 use crate::geometry::{self, GeometryOptions, GeometryReport};
 use crate::scene_io::{Scene, SceneError, raster_index};
-use crate::volume::{RootCube, ShardColumns, VolumeError, VolumeSpec, VolumeWriter, VoxelKey};
+use crate::volume::{
+    FeatureEncoding, FeatureRows, RootCube, ShardColumns, VolumeError, VolumeSpec, VolumeWriter,
+    VoxelKey,
+};
 use frames::FrameStore;
 
 #[derive(Clone, Debug)]
@@ -66,6 +69,8 @@ pub struct FusionOptions {
     pub geometry: GeometryOptions,
     /// Also write the scene's mesh here (binary PLY).
     pub mesh_out: Option<std::path::PathBuf>,
+    /// How the volume stores features: f16 (default) or int8 with a per-voxel scale.
+    pub feature_encoding: FeatureEncoding,
 }
 
 impl Default for FusionOptions {
@@ -85,6 +90,7 @@ impl Default for FusionOptions {
             confidence: true,
             geometry: GeometryOptions::default(),
             mesh_out: None,
+            feature_encoding: FeatureEncoding::F16,
         }
     }
 }
@@ -347,6 +353,7 @@ pub fn fuse(
     let spec = VolumeSpec {
         scene_id: scene_id.into(),
         feature_dim: dim,
+        feature_encoding: options.feature_encoding,
         embedding_space,
         root,
         provenance: serde_json::json!({
@@ -423,7 +430,10 @@ pub fn fuse(
             keys: &columns.keys,
             geometry: &columns.geometry,
             colour: &columns.colour,
-            feature: &columns.feature,
+            feature: FeatureRows::F16 {
+                dim,
+                values: &columns.feature,
+            },
             weight: &columns.weight,
         })?;
     }

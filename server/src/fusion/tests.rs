@@ -82,7 +82,7 @@ fn batch_size_does_not_change_the_fused_volume() {
         let mut out = (vec![], vec![], vec![]);
         for s in v.shards() {
             out.0.extend_from_slice(s.keys());
-            out.1.extend_from_slice(s.features());
+            out.1.extend_from_slice(s.features().as_f16().unwrap());
             out.2.extend_from_slice(s.weight());
         }
         out

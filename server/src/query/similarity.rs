@@ -5,18 +5,16 @@
 //! The scan is one pass over the memory-mapped f16 feature columns, in parallel chunks,
 //! checking the request's budget (cancellation, deadline) between chunks.
 
-use half::f16;
-use half::slice::HalfFloatSliceExt;
 use rayon::prelude::*;
 
+use super::kernel::{self, Isa};
 use super::{Budget, QueryError, SceneIndex};
+use crate::volume::FeatureRows;
 
 /// LERF's canonical negatives.
 pub const DEFAULT_NEGATIVES: [&str; 4] = ["object", "things", "stuff", "texture"];
 /// LERF's softmax temperature for relevancy.
 pub const RELEVANCY_TEMPERATURE: f32 = 10.0;
-/// Voxels per parallel work item (and per budget check).
-const SCAN_CHUNK: usize = 8192;
 
 /// How raw cosines become scores.
 #[derive(Clone, Debug)]
@@ -63,14 +61,34 @@ pub fn default_mask_threshold(mode: &ScoreMode) -> f32 {
     }
 }
 
-/// Which voxels a similarity request returns.
-#[derive(Clone, Copy, Debug)]
-pub enum Selection {
-    All,
-    /// The `k` best, best first.
-    TopK(usize),
-    /// Every voxel scoring at least this, in volume order.
-    MinScore(f32),
+/// Which voxels a similarity request returns: those scoring at least `min_score` (all
+/// when `None`), and of those the `top_k` best, best first (all, in volume order, when
+/// `None`).
+#[derive(Clone, Copy, Debug, Default, PartialEq)]
+pub struct Selection {
+    pub top_k: Option<usize>,
+    pub min_score: Option<f32>,
+}
+
+impl Selection {
+    pub const ALL: Selection = Selection {
+        top_k: None,
+        min_score: None,
+    };
+
+    pub fn top_k(k: usize) -> Selection {
+        Selection {
+            top_k: Some(k),
+            min_score: None,
+        }
+    }
+
+    pub fn min_score(floor: f32) -> Selection {
+        Selection {
+            top_k: None,
+            min_score: Some(floor),
+        }
+    }
 }
 
 /// Most voxels a top-k request may ask for (the whole scene is `Selection::All`).
@@ -107,82 +125,46 @@ pub fn unit_query(
     Ok(embedding.iter().map(|v| v / norm).collect())
 }
 
-/// Dot product of an f16 feature row with an f32 query. On x86-64 with AVX2, FMA and F16C
-/// (checked once at run time, so one binary runs everywhere) a fused kernel converts and
-/// multiplies eight lanes per instruction; elsewhere `half` converts into `scratch`
-/// and a portable loop with eight accumulators does the rest.
-#[inline]
-fn dot(row: &[f16], query: &[f32], scratch: &mut [f32]) -> f32 {
-    #[cfg(target_arch = "x86_64")]
-    {
-        if simd::available() {
-            // SAFETY: the CPU has the features `dot_avx2` is compiled for (checked above).
-            return unsafe { simd::dot_avx2(row, query) };
-        }
-    }
-    row.convert_to_f32_slice(scratch);
-    let mut acc = [0f32; 8];
-    for (a, b) in scratch.chunks_exact(8).zip(query.chunks_exact(8)) {
-        for l in 0..8 {
-            acc[l] += a[l] * b[l];
-        }
-    }
-    let tail = scratch.len() / 8 * 8;
-    let mut sum: f32 = acc.iter().sum();
-    for i in tail..scratch.len() {
-        sum += scratch[i] * query[i];
-    }
-    sum
+/// Feature bytes one parallel work item reads: big enough to amortise scheduling, small
+/// enough that its scores stay in L2 and that both cores get an even share.
+const CHUNK_BYTES: usize = 1 << 20;
+
+/// A run of voxels inside one shard (the unit of parallel work and of budget checks).
+struct Chunk<'a> {
+    /// Global index of the first voxel.
+    first: usize,
+    rows: FeatureRows<'a>,
 }
 
-/// Hand-written because no maintained crate offers a fused f16 x f32 dot product with
-/// run-time dispatch; `half` converts slices but leaves the multiply to a second pass.
-#[cfg(target_arch = "x86_64")]
-mod simd {
-    use std::arch::x86_64::*;
-    use std::sync::OnceLock;
-
-    use half::f16;
-
-    pub fn available() -> bool {
-        static AVAILABLE: OnceLock<bool> = OnceLock::new();
-        *AVAILABLE.get_or_init(|| {
-            is_x86_feature_detected!("avx2")
-                && is_x86_feature_detected!("fma")
-                && is_x86_feature_detected!("f16c")
-        })
-    }
-
-    #[target_feature(enable = "avx2,fma,f16c")]
-    pub unsafe fn dot_avx2(row: &[f16], query: &[f32]) -> f32 {
-        let n = row.len().min(query.len());
-        let (r, q) = (row.as_ptr() as *const u16, query.as_ptr());
-        let mut acc = [_mm256_setzero_ps(); 4];
-        let mut i = 0;
-        // SAFETY: every load reads lanes i..i+8 (or i..i+32) with i + width <= n.
-        unsafe {
-            while i + 32 <= n {
-                for (l, a) in acc.iter_mut().enumerate() {
-                    let h = _mm_loadu_si128(r.add(i + 8 * l) as *const __m128i);
-                    *a = _mm256_fmadd_ps(_mm256_cvtph_ps(h), _mm256_loadu_ps(q.add(i + 8 * l)), *a);
-                }
-                i += 32;
-            }
-            while i + 8 <= n {
-                let h = _mm_loadu_si128(r.add(i) as *const __m128i);
-                acc[0] = _mm256_fmadd_ps(_mm256_cvtph_ps(h), _mm256_loadu_ps(q.add(i)), acc[0]);
-                i += 8;
-            }
-            let sum = _mm256_add_ps(_mm256_add_ps(acc[0], acc[1]), _mm256_add_ps(acc[2], acc[3]));
-            let lanes: [f32; 8] = std::mem::transmute(sum);
-            let mut total: f32 = lanes.iter().sum();
-            while i < n {
-                total += row[i].to_f32() * query[i];
-                i += 1;
-            }
-            total
+fn chunks(index: &SceneIndex) -> Vec<Chunk<'_>> {
+    let volume = index.volume();
+    let per_chunk = (CHUNK_BYTES
+        / volume
+            .manifest()
+            .feature_encoding
+            .bytes_per_voxel(volume.feature_dim()))
+    .max(64);
+    let mut out = Vec::new();
+    let mut first = 0;
+    for shard in volume.shards() {
+        let rows = shard.features();
+        let mut start = 0;
+        while start < rows.len() {
+            let count = per_chunk.min(rows.len() - start);
+            out.push(Chunk {
+                first: first + start,
+                rows: rows.slice(start, count),
+            });
+            start += count;
         }
+        first += rows.len();
     }
+    out
+}
+
+/// `queries` (unit rows, `q` of them) back to back, the layout the kernels take.
+fn flatten(queries: &[Vec<f32>]) -> Vec<f32> {
+    queries.iter().flatten().copied().collect()
 }
 
 /// Cosines of `queries` (unit rows) with every voxel, `queries.len()` scores per voxel,
@@ -192,31 +174,51 @@ pub fn cosines(
     queries: &[Vec<f32>],
     budget: &Budget,
 ) -> Result<Vec<f32>, QueryError> {
-    let dim = index.volume().feature_dim();
+    let isa = Isa::detect();
     let q = queries.len();
+    let flat = flatten(queries);
     let mut scores = vec![0f32; index.volume().voxel_count() * q];
-    let mut offset = 0;
-    for shard in index.volume().shards() {
-        let n = shard.len();
-        let features = shard.features();
-        let out = &mut scores[offset * q..(offset + n) * q];
-        out.par_chunks_mut(SCAN_CHUNK * q)
-            .enumerate()
-            .try_for_each(|(c, out)| {
-                budget.check()?;
-                let mut scratch = vec![0f32; dim];
-                let first = c * SCAN_CHUNK;
-                for (v, slot) in out.chunks_exact_mut(q).enumerate() {
-                    let row = &features[(first + v) * dim..][..dim];
-                    for (s, query) in slot.iter_mut().zip(queries) {
-                        *s = dot(row, query, &mut scratch);
-                    }
-                }
-                Ok(())
-            })?;
-        offset += n;
+    let chunks = chunks(index);
+    let mut rest = scores.as_mut_slice();
+    let mut work = Vec::with_capacity(chunks.len());
+    for chunk in &chunks {
+        let (out, tail) = rest.split_at_mut(chunk.rows.len() * q);
+        work.push((chunk, out));
+        rest = tail;
     }
+    work.into_par_iter().try_for_each(|(chunk, out)| {
+        budget.check()?;
+        kernel::dot_rows(isa, chunk.rows, &flat, out);
+        Ok(())
+    })?;
     Ok(scores)
+}
+
+/// The query rows a mode scans with: the query, then any negatives.
+fn mode_queries(query: &[f32], mode: &ScoreMode) -> Result<Vec<Vec<f32>>, QueryError> {
+    let mut all = vec![query.to_vec()];
+    if let ScoreMode::Relevancy { negatives } = mode {
+        if negatives.is_empty() {
+            return Err(QueryError::InvalidArgument(
+                "relevancy needs at least one negative".into(),
+            ));
+        }
+        all.extend(negatives.iter().cloned());
+    }
+    Ok(all)
+}
+
+/// One voxel's score from its cosines with [`mode_queries`] (raw cosine for Normalized,
+/// which is rescaled once the scene's range is known).
+#[inline]
+fn voxel_score(mode: &ScoreMode, cosines: &[f32]) -> f32 {
+    match mode {
+        ScoreMode::Relevancy { .. } => cosines[1..]
+            .iter()
+            .map(|&n| 1.0 / (1.0 + (RELEVANCY_TEMPERATURE * (n - cosines[0])).exp()))
+            .fold(f32::INFINITY, f32::min),
+        _ => cosines[0],
+    }
 }
 
 /// Per-voxel scores of one unit query in `mode`, in volume order.
@@ -226,59 +228,231 @@ pub fn scores(
     mode: &ScoreMode,
     budget: &Budget,
 ) -> Result<Vec<f32>, QueryError> {
-    match mode {
-        ScoreMode::Cosine => cosines(index, &[query.to_vec()], budget),
-        ScoreMode::Normalized => {
-            let mut s = cosines(index, &[query.to_vec()], budget)?;
-            let (lo, hi) = s
-                .iter()
-                .fold((f32::INFINITY, f32::NEG_INFINITY), |(lo, hi), &v| {
-                    (lo.min(v), hi.max(v))
-                });
-            let span = hi - lo;
-            s.par_iter_mut()
-                .for_each(|v| *v = if span > 0.0 { (*v - lo) / span } else { 0.0 });
-            Ok(s)
-        }
-        ScoreMode::Relevancy { negatives } => {
-            if negatives.is_empty() {
-                return Err(QueryError::InvalidArgument(
-                    "relevancy needs at least one negative".into(),
-                ));
-            }
-            let mut all = Vec::with_capacity(negatives.len() + 1);
-            all.push(query.to_vec());
-            all.extend(negatives.iter().cloned());
-            let stride = all.len();
-            let cos = cosines(index, &all, budget)?;
-            Ok(cos
-                .par_chunks_exact(stride)
-                .map(|c| {
-                    c[1..]
-                        .iter()
-                        .map(|&n| 1.0 / (1.0 + (RELEVANCY_TEMPERATURE * (n - c[0])).exp()))
-                        .fold(f32::INFINITY, f32::min)
-                })
-                .collect())
-        }
+    let queries = mode_queries(query, mode)?;
+    let cos = cosines(index, &queries, budget)?;
+    let mut s: Vec<f32> = if queries.len() == 1 {
+        cos
+    } else {
+        cos.par_chunks_exact(queries.len())
+            .map(|c| voxel_score(mode, c))
+            .collect()
+    };
+    if let ScoreMode::Normalized = mode {
+        let (lo, hi) = range(&s);
+        let span = hi - lo;
+        s.par_iter_mut()
+            .for_each(|v| *v = if span > 0.0 { (*v - lo) / span } else { 0.0 });
     }
+    Ok(s)
 }
 
-/// Global voxel indices chosen by `selection`: best first for top k, volume order
-/// otherwise.
+fn range(scores: &[f32]) -> (f32, f32) {
+    scores
+        .iter()
+        .fold((f32::INFINITY, f32::NEG_INFINITY), |(lo, hi), &v| {
+            (lo.min(v), hi.max(v))
+        })
+}
+
+/// Global voxel indices chosen by `selection` from materialised scores: best first when
+/// `top_k` is set, volume order otherwise.
 pub fn select(scores: &[f32], selection: Selection) -> Vec<usize> {
-    match selection {
-        Selection::All => (0..scores.len()).collect(),
-        Selection::MinScore(floor) => (0..scores.len()).filter(|&i| scores[i] >= floor).collect(),
-        Selection::TopK(k) => {
-            let mut order: Vec<usize> = (0..scores.len()).collect();
-            let by_score = |a: &usize, b: &usize| scores[*b].total_cmp(&scores[*a]).then(a.cmp(b));
-            if k < order.len() {
-                order.select_nth_unstable_by(k, by_score);
-                order.truncate(k);
+    let floor = selection.min_score.unwrap_or(f32::NEG_INFINITY);
+    let mut chosen: Vec<usize> = match selection.min_score {
+        None => (0..scores.len()).collect(),
+        Some(_) => (0..scores.len()).filter(|&i| scores[i] >= floor).collect(),
+    };
+    if let Some(k) = selection.top_k {
+        let by_score = |a: &usize, b: &usize| scores[*b].total_cmp(&scores[*a]).then(a.cmp(b));
+        if k < chosen.len() {
+            chosen.select_nth_unstable_by(k, by_score);
+            chosen.truncate(k);
+        }
+        chosen.par_sort_unstable_by(by_score);
+    }
+    chosen
+}
+
+/// A selection with its scores, plus the scene-wide score range (for mask statistics and
+/// clients judging a threshold).
+#[derive(Clone, Debug, Default)]
+pub struct Ranked {
+    /// Global voxel indices: best first for top k, volume order otherwise.
+    pub voxels: Vec<usize>,
+    /// `scores[i]` belongs to `voxels[i]`.
+    pub scores: Vec<f32>,
+    pub scene_min: f32,
+    pub scene_max: f32,
+}
+
+/// Scores every voxel and keeps what `selection` asks for. Top-k and score-floor requests
+/// stream: each work item scores its voxels into a small buffer and keeps only the
+/// candidates (a top-k pool pruned to k whenever it doubles), so no scene-sized score
+/// array is built. The two cases that need every score (all voxels, or a floor on
+/// min-max normalised scores, which depend on the whole scene) materialise them.
+pub fn search(
+    index: &SceneIndex,
+    query: &[f32],
+    mode: &ScoreMode,
+    selection: Selection,
+    budget: &Budget,
+) -> Result<Ranked, QueryError> {
+    let streams = match (mode, selection) {
+        (
+            _,
+            Selection {
+                top_k: None,
+                min_score: None,
+            },
+        ) => false,
+        (
+            ScoreMode::Normalized,
+            Selection {
+                min_score: Some(_), ..
+            },
+        ) => false,
+        _ => true,
+    };
+    if !streams {
+        let s = scores(index, query, mode, budget)?;
+        let voxels = select(&s, selection);
+        let (lo, hi) = range(&s);
+        return Ok(Ranked {
+            scores: voxels.iter().map(|&g| s[g]).collect(),
+            voxels,
+            scene_min: lo,
+            scene_max: hi,
+        });
+    }
+    let queries = mode_queries(query, mode)?;
+    let q = queries.len();
+    let flat = flatten(&queries);
+    let isa = Isa::detect();
+    let floor = selection.min_score.unwrap_or(f32::NEG_INFINITY);
+    let fresh = || Pool::new(selection.top_k, floor);
+    let pool = chunks(index)
+        .par_iter()
+        .try_fold(
+            || (fresh(), Vec::new()),
+            |(mut pool, mut buf), chunk| {
+                budget.check()?;
+                buf.resize(chunk.rows.len() * q, 0.0);
+                kernel::dot_rows(isa, chunk.rows, &flat, &mut buf);
+                for (v, cos) in buf.chunks_exact(q).enumerate() {
+                    pool.offer(chunk.first + v, voxel_score(mode, cos));
+                }
+                Ok::<_, QueryError>((pool, buf))
+            },
+        )
+        .map(|r| r.map(|(pool, _)| pool))
+        .try_reduce(fresh, |a, b| Ok(a.merge(b)))?;
+    let mut ranked = pool.finish();
+    if let ScoreMode::Normalized = mode {
+        let span = ranked.scene_max - ranked.scene_min;
+        let lo = ranked.scene_min;
+        ranked
+            .scores
+            .iter_mut()
+            .for_each(|v| *v = if span > 0.0 { (*v - lo) / span } else { 0.0 });
+        ranked.scene_min = 0.0;
+        ranked.scene_max = if span > 0.0 { 1.0 } else { 0.0 };
+        // Rescaling can round neighbouring cosines to one value: order those ties by
+        // index, as the materialised path does.
+        if selection.top_k.is_some() {
+            let mut pairs: Vec<(f32, usize)> = ranked
+                .scores
+                .iter()
+                .copied()
+                .zip(ranked.voxels.iter().copied())
+                .collect();
+            pairs.par_sort_unstable_by(best_first);
+            (ranked.scores, ranked.voxels) = pairs.into_iter().unzip();
+        }
+    }
+    Ok(ranked)
+}
+
+/// Candidates of a streaming scan. With a `top_k`, `cut` is a lower bound of the k-th
+/// best score seen (so most voxels are rejected with one comparison) and the pool is
+/// pruned back to k whenever it reaches twice that.
+struct Pool {
+    top_k: Option<usize>,
+    floor: f32,
+    cut: f32,
+    candidates: Vec<(f32, usize)>,
+    lo: f32,
+    hi: f32,
+}
+
+/// Best score first, then the lower voxel index (deterministic ties).
+fn best_first(a: &(f32, usize), b: &(f32, usize)) -> std::cmp::Ordering {
+    b.0.total_cmp(&a.0).then(a.1.cmp(&b.1))
+}
+
+impl Pool {
+    fn new(top_k: Option<usize>, floor: f32) -> Pool {
+        Pool {
+            top_k,
+            floor,
+            cut: f32::NEG_INFINITY,
+            candidates: Vec::new(),
+            lo: f32::INFINITY,
+            hi: f32::NEG_INFINITY,
+        }
+    }
+
+    #[inline]
+    fn offer(&mut self, voxel: usize, score: f32) {
+        self.lo = self.lo.min(score);
+        self.hi = self.hi.max(score);
+        if score >= self.floor && score >= self.cut {
+            self.candidates.push((score, voxel));
+            if let Some(k) = self.top_k
+                && self.candidates.len() >= 2 * k.max(512)
+            {
+                self.prune(k);
             }
-            order.par_sort_unstable_by(by_score);
-            order
+        }
+    }
+
+    fn prune(&mut self, k: usize) {
+        if self.candidates.len() > k {
+            self.candidates.select_nth_unstable_by(k - 1, best_first);
+            self.candidates.truncate(k);
+            self.cut = self.cut.max(self.candidates[k - 1].0);
+        }
+    }
+
+    fn merge(mut self, mut other: Pool) -> Pool {
+        if other.candidates.len() > self.candidates.len() {
+            std::mem::swap(&mut self.candidates, &mut other.candidates);
+        }
+        self.candidates.append(&mut other.candidates);
+        // Each cut bounds the k-th best of its own pool, so the larger bounds the union's.
+        self.cut = self.cut.max(other.cut);
+        self.lo = self.lo.min(other.lo);
+        self.hi = self.hi.max(other.hi);
+        if let Some(k) = self.top_k
+            && self.candidates.len() >= 2 * k.max(512)
+        {
+            self.prune(k);
+        }
+        self
+    }
+
+    fn finish(mut self) -> Ranked {
+        match self.top_k {
+            Some(k) => {
+                self.prune(k);
+                self.candidates.par_sort_unstable_by(best_first);
+            }
+            None => self.candidates.par_sort_unstable_by_key(|c| c.1),
+        }
+        Ranked {
+            scores: self.candidates.iter().map(|c| c.0).collect(),
+            voxels: self.candidates.iter().map(|c| c.1).collect(),
+            scene_min: self.lo,
+            scene_max: self.hi,
         }
     }
 }
@@ -313,11 +487,12 @@ pub struct MaskStats {
 }
 
 /// The statistics of a selection of voxels.
-pub fn mask_stats(index: &SceneIndex, scores: &[f32], selected: &[usize]) -> MaskStats {
+pub fn mask_stats(index: &SceneIndex, ranked: &Ranked) -> MaskStats {
+    let selected = &ranked.voxels;
     let root = index.volume().root_cube();
     let (mut lo, mut hi) = ([f32::INFINITY; 3], [f32::NEG_INFINITY; 3]);
     let (mut min, mut max, mut sum) = (f32::INFINITY, f32::NEG_INFINITY, 0f64);
-    for &g in selected {
+    for (&g, &score) in selected.iter().zip(&ranked.scores) {
         let key = index.key(g);
         let c = root.centre_f32(key).to_array();
         let half = root.voxel_size(key.level) as f32 / 2.0;
@@ -325,15 +500,11 @@ pub fn mask_stats(index: &SceneIndex, scores: &[f32], selected: &[usize]) -> Mas
             lo[a] = lo[a].min(c[a] - half);
             hi[a] = hi[a].max(c[a] + half);
         }
-        min = min.min(scores[g]);
-        max = max.max(scores[g]);
-        sum += scores[g] as f64;
+        min = min.min(score);
+        max = max.max(score);
+        sum += score as f64;
     }
-    let (scene_min, scene_max) = scores
-        .iter()
-        .fold((f32::INFINITY, f32::NEG_INFINITY), |(lo, hi), &v| {
-            (lo.min(v), hi.max(v))
-        });
+    let (scene_min, scene_max) = (ranked.scene_min, ranked.scene_max);
     let finite_or_zero = |v: f32| if v.is_finite() { v } else { 0.0 };
     MaskStats {
         count: selected.len(),
@@ -367,7 +538,7 @@ mod tests {
     }
 
     fn feature(index: &SceneIndex, g: usize) -> Vec<f32> {
-        index.feature(g).iter().map(|v| v.to_f32()).collect()
+        index.feature(g)
     }
 
     #[test]
@@ -385,33 +556,60 @@ mod tests {
                 .sum();
             assert!((s[g] - want).abs() < 1e-5, "voxel {g}: {} vs {want}", s[g]);
         }
-        assert_eq!(select(&s, Selection::TopK(1)), vec![target]);
-        let top = select(&s, Selection::TopK(50));
+        assert_eq!(select(&s, Selection::top_k(1)), vec![target]);
+        let top = select(&s, Selection::top_k(50));
         assert_eq!(top.len(), 50);
         assert!(top.windows(2).all(|w| s[w[0]] >= s[w[1]]));
         let floor = s[top[49]];
-        let above = select(&s, Selection::MinScore(floor));
+        let above = select(&s, Selection::min_score(floor));
         assert!(above.len() >= 50 && above.windows(2).all(|w| w[0] < w[1]));
-        assert_eq!(select(&s, Selection::TopK(10_000)).len(), 3000);
+        assert_eq!(select(&s, Selection::top_k(10_000)).len(), 3000);
     }
 
     #[test]
-    fn the_simd_kernel_matches_the_portable_one_for_every_width() {
-        let mut scratch = vec![0f32; 300];
-        for width in [1, 7, 8, 9, 31, 32, 33, 64, 255, 256, 300] {
-            let row: Vec<f16> = (0..width)
-                .map(|i| f16::from_f32(((i * 37) % 11) as f32 / 7.0 - 0.7))
-                .collect();
-            let q: Vec<f32> = (0..width)
-                .map(|i| ((i * 13) % 5) as f32 / 3.0 - 0.6)
-                .collect();
-            let want: f32 = row.iter().zip(&q).map(|(a, b)| a.to_f32() * b).sum();
-            let got = dot(&row, &q, &mut scratch[..width]);
-            assert!(
-                (got - want).abs() <= 1e-4 * (1.0 + want.abs()),
-                "width {width}: {got} vs {want}"
-            );
+    fn streaming_search_equals_select_over_materialised_scores() {
+        // Several chunks (CHUNK_BYTES / 2D voxels each) and shards, so pools merge.
+        let (_d, index) = index(40_000, 16);
+        let query = unit_query(&index, &feature(&index, 31_337), "query").unwrap();
+        let negatives = vec![feature(&index, 5), feature(&index, 17)];
+        let modes = [
+            ScoreMode::Cosine,
+            ScoreMode::Normalized,
+            ScoreMode::Relevancy { negatives },
+        ];
+        let budget = Budget::unlimited();
+        for mode in &modes {
+            let s = scores(&index, &query, mode, &budget).unwrap();
+            let (lo, hi) = range(&s);
+            let floor = lo + 0.8 * (hi - lo);
+            for selection in [
+                Selection::top_k(1),
+                Selection::top_k(700),
+                Selection::top_k(40_000),
+                Selection::min_score(floor),
+                Selection {
+                    top_k: Some(50),
+                    min_score: Some(floor),
+                },
+                Selection::ALL,
+            ] {
+                let ranked = search(&index, &query, mode, selection, &budget).unwrap();
+                let want = select(&s, selection);
+                assert_eq!(ranked.voxels, want, "{} {selection:?}", mode.name());
+                for (g, score) in ranked.voxels.iter().zip(&ranked.scores) {
+                    assert!((s[*g] - score).abs() < 1e-6);
+                }
+                assert!(
+                    (ranked.scene_min - lo).abs() < 1e-6 && (ranked.scene_max - hi).abs() < 1e-6
+                );
+            }
         }
+        assert_eq!(
+            search(&index, &query, &modes[0], Selection::top_k(1), &budget)
+                .unwrap()
+                .voxels,
+            vec![31_337]
+        );
     }
 
     #[test]
@@ -425,8 +623,8 @@ mod tests {
             .fold((1f32, 0f32), |(lo, hi), &v| (lo.min(v), hi.max(v)));
         assert!(lo.abs() < 1e-6 && (hi - 1.0).abs() < 1e-6);
         assert_eq!(
-            select(&c, Selection::TopK(20)),
-            select(&n, Selection::TopK(20))
+            select(&c, Selection::top_k(20)),
+            select(&n, Selection::top_k(20))
         );
     }
 
@@ -504,8 +702,18 @@ mod tests {
         let (_d, index) = index(500, 4);
         let q = unit_query(&index, &[1.0, 0.0, 0.0, 0.0], "query").unwrap();
         let s = scores(&index, &q, &ScoreMode::Cosine, &Budget::unlimited()).unwrap();
-        let sel = select(&s, Selection::MinScore(0.5));
-        let stats = mask_stats(&index, &s, &sel);
+        let ranked = search(
+            &index,
+            &q,
+            &ScoreMode::Cosine,
+            Selection::min_score(0.5),
+            &Budget::unlimited(),
+        )
+        .unwrap();
+        let sel = select(&s, Selection::min_score(0.5));
+        assert_eq!(ranked.voxels, sel);
+        let stats = mask_stats(&index, &ranked);
+        assert_eq!((stats.scene_min_score, stats.scene_max_score), range(&s));
         assert_eq!(stats.count, sel.len());
         assert!(stats.min_score >= 0.5 && stats.max_score <= 1.0 + 1e-6);
         let root = index.volume().root_cube();
@@ -515,7 +723,7 @@ mod tests {
                 assert!(stats.bounds[0][a] < *v && *v < stats.bounds[1][a]);
             }
         }
-        let empty = mask_stats(&index, &s, &[]);
+        let empty = mask_stats(&index, &Ranked::default());
         assert_eq!((empty.count, empty.mean_score), (0, 0.0));
     }
 }

@@ -138,14 +138,29 @@ impl SceneIndex {
 
     /// The key of voxel `global` (its index in volume order).
     pub fn key(&self, global: usize) -> VoxelKey {
-        let shard = self.shard_starts.partition_point(|&s| s <= global) - 1;
-        let raw = self.volume.shards()[shard].keys()[global - self.shard_starts[shard]];
+        let (shard, local) = self.locate(global);
+        let raw = self.volume.shards()[shard].keys()[local];
         VoxelKey::decode(raw).expect("keys verified on open")
     }
 
-    pub(crate) fn feature(&self, global: usize) -> &[half::f16] {
+    /// Which shard holds voxel `global`, and its index there.
+    fn locate(&self, global: usize) -> (usize, usize) {
         let shard = self.shard_starts.partition_point(|&s| s <= global) - 1;
-        self.volume.shards()[shard].feature(global - self.shard_starts[shard])
+        (shard, global - self.shard_starts[shard])
+    }
+
+    /// Voxel `global`'s feature as f32.
+    pub fn feature(&self, global: usize) -> Vec<f32> {
+        let (shard, local) = self.locate(global);
+        self.volume.shards()[shard].feature(local)
+    }
+
+    /// `acc += weight * feature(global)`.
+    fn add_feature(&self, global: usize, weight: f32, acc: &mut [f32]) {
+        let (shard, local) = self.locate(global);
+        self.volume.shards()[shard]
+            .features()
+            .add_scaled(local, weight, acc);
     }
 
     /// Defaults for a request's zero fields: K = 8, sigma = the finest voxel size,
@@ -232,9 +247,7 @@ impl SceneIndex {
                         }
                         let w = (-d2 * inv_two_sigma_sq).exp();
                         total += w;
-                        for (m, f) in mean.iter_mut().zip(self.feature(nn.item as usize)) {
-                            *m += w as f32 * f.to_f32();
-                        }
+                        self.add_feature(nn.item as usize, w as f32, &mut mean);
                     }
                 }
                 let norm = mean.iter().map(|v| v * v).sum::<f32>().sqrt();
@@ -283,7 +296,7 @@ mod tests {
         let shard = &index.volume().shards()[2];
         let key = VoxelKey::decode(shard.keys()[7]).unwrap();
         let centre = index.volume().root_cube().centre_f32(key).to_array();
-        let feature: Vec<f32> = shard.feature(7).iter().map(|v| v.to_f32()).collect();
+        let feature = shard.feature(7);
         let mut rows = vec![0.0; 8];
         rows[4..].copy_from_slice(&feature);
         rows[0] = 1.0; // label 0: unrelated axis

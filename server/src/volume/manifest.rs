@@ -4,6 +4,7 @@ use std::path::Path;
 
 use serde::{Deserialize, Serialize};
 
+use super::encoding::FeatureEncoding;
 use super::error::{Result, VolumeError};
 use super::key::RootCube;
 
@@ -18,6 +19,9 @@ pub struct Manifest {
     pub format_version: u32,
     pub scene_id: String,
     pub feature_dim: u32,
+    /// How the feature column is stored: `"f16"` (the default when absent) or `"int8"`.
+    #[serde(default)]
+    pub feature_encoding: FeatureEncoding,
     /// Which encoder the features are aligned with; text queries need the same one.
     pub embedding_space: String,
     /// Octree root cube: min corner (metres) and edge length.

@@ -9,6 +9,7 @@ compile_error!(
     "the volume format is little-endian and read in place; big-endian targets are not supported"
 );
 
+mod encoding;
 mod error;
 mod key;
 mod manifest;
@@ -18,11 +19,12 @@ mod reader;
 mod shard;
 mod writer;
 
+pub use encoding::{FeatureEncoding, FeatureRows, quantize_row};
 pub use error::{Result, VolumeError};
 pub use key::{MAX_LEVEL, RootCube, VoxelKey};
 pub use manifest::{FORMAT_VERSION, MANIFEST_FILE, Manifest, ShardEntry};
 pub use pack::{PACKED_EXTENSION, pack, unpack};
-pub use random::write_random_volume;
+pub use random::{write_random_volume, write_random_volume_as};
 pub use reader::{Volume, is_volume_dir};
 pub use shard::{ALIGN, Column, SHARD_MAGIC, SHARD_VERSION, Shard, ShardColumns};
 pub use writer::{VolumeSpec, VolumeWriter, validate_scene_id};

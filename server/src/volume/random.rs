@@ -7,6 +7,7 @@ use half::f16;
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 
+use super::encoding::{FeatureEncoding, FeatureRows};
 use super::error::Result;
 use super::key::{MAX_LEVEL, RootCube};
 use super::manifest::Manifest;
@@ -26,10 +27,32 @@ pub fn write_random_volume(
     shard_voxels: usize,
     seed: u64,
 ) -> Result<Manifest> {
+    write_random_volume_as(
+        scenes_root,
+        scene_id,
+        voxels,
+        dim,
+        shard_voxels,
+        seed,
+        FeatureEncoding::F16,
+    )
+}
+
+/// [`write_random_volume`] with features stored as `encoding`.
+pub fn write_random_volume_as(
+    scenes_root: &Path,
+    scene_id: &str,
+    voxels: usize,
+    dim: usize,
+    shard_voxels: usize,
+    seed: u64,
+    encoding: FeatureEncoding,
+) -> Result<Manifest> {
     let mut rng = ChaCha8Rng::seed_from_u64(seed);
     let spec = VolumeSpec {
         scene_id: scene_id.into(),
         feature_dim: dim,
+        feature_encoding: encoding,
         embedding_space: "random".into(),
         root: RootCube {
             origin: glam::DVec3::new(-5.0, -5.0, -1.0),
@@ -68,7 +91,10 @@ pub fn write_random_volume(
             keys: &keys,
             geometry: &geometry,
             colour: &colour,
-            feature: &feature,
+            feature: FeatureRows::F16 {
+                dim,
+                values: &feature,
+            },
             weight: &weight,
         })?;
         written += n;

@@ -49,6 +49,13 @@ impl Volume {
                     manifest.feature_dim
                 ));
             }
+            if shard.feature_encoding() != manifest.feature_encoding {
+                return mismatch(format!(
+                    "features are stored as {}, manifest says {}",
+                    shard.feature_encoding(),
+                    manifest.feature_encoding
+                ));
+            }
             if shard.mapped_bytes() as u64 != entry.bytes {
                 return mismatch(format!(
                     "file is {} bytes, manifest says {}",

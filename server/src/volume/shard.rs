@@ -8,6 +8,7 @@ use std::path::{Path, PathBuf};
 use half::f16;
 use memmap2::Mmap;
 
+use super::encoding::{FeatureEncoding, FeatureRows};
 use super::error::{Result, VolumeError};
 
 pub const SHARD_MAGIC: [u8; 8] = *b"LESVSHRD";
@@ -30,15 +31,40 @@ pub enum Column {
     Feature = 4,
     /// `f32` sum of fusion weights per voxel.
     Weight = 5,
+    /// `i8 x D` feature codes per voxel (int8 volumes, in place of `Feature`).
+    FeatureCodes = 6,
+    /// `f32` per-voxel scale of the codes: `x = scale * code / 127` (int8 volumes).
+    FeatureScale = 7,
 }
 
-pub const COLUMNS: [Column; 5] = [
+const F16_COLUMNS: [Column; 5] = [
     Column::Keys,
     Column::Geometry,
     Column::Colour,
     Column::Feature,
     Column::Weight,
 ];
+
+const INT8_COLUMNS: [Column; 6] = [
+    Column::Keys,
+    Column::Geometry,
+    Column::Colour,
+    Column::FeatureCodes,
+    Column::FeatureScale,
+    Column::Weight,
+];
+
+/// The columns of a shard with features stored as `encoding`, in file order.
+pub fn columns_for(encoding: FeatureEncoding) -> &'static [Column] {
+    match encoding {
+        FeatureEncoding::F16 => &F16_COLUMNS,
+        FeatureEncoding::Int8 => &INT8_COLUMNS,
+    }
+}
+
+/// The slot that tells the encodings apart: the fourth column is `Feature` or
+/// `FeatureCodes`.
+const FEATURE_SLOT: usize = 3;
 
 impl Column {
     pub fn name(self) -> &'static str {
@@ -48,6 +74,8 @@ impl Column {
             Column::Colour => "colour",
             Column::Feature => "feature",
             Column::Weight => "weight",
+            Column::FeatureCodes => "feature codes",
+            Column::FeatureScale => "feature scale",
         }
     }
 
@@ -55,8 +83,9 @@ impl Column {
     fn width(self, feature_dim: usize) -> u64 {
         match self {
             Column::Keys => 8,
-            Column::Geometry | Column::Weight | Column::Colour => 4,
+            Column::Geometry | Column::Weight | Column::Colour | Column::FeatureScale => 4,
             Column::Feature => 2 * feature_dim as u64,
+            Column::FeatureCodes => feature_dim as u64,
         }
     }
 }
@@ -67,7 +96,8 @@ pub struct ShardColumns<'a> {
     pub keys: &'a [u64],
     pub geometry: &'a [f32],
     pub colour: &'a [[u8; 4]],
-    pub feature: &'a [f16],
+    /// Rows in the encoding they are written with.
+    pub feature: FeatureRows<'a>,
     pub weight: &'a [f32],
 }
 
@@ -85,26 +115,42 @@ impl ShardColumns<'_> {
             Column::Keys => bytemuck::cast_slice(self.keys),
             Column::Geometry => bytemuck::cast_slice(self.geometry),
             Column::Colour => bytemuck::cast_slice(self.colour),
-            Column::Feature => bytemuck::cast_slice(self.feature),
             Column::Weight => bytemuck::cast_slice(self.weight),
+            feature => match (feature, self.feature) {
+                (Column::Feature, FeatureRows::F16 { values, .. }) => bytemuck::cast_slice(values),
+                (Column::FeatureCodes, FeatureRows::Int8 { codes, .. }) => {
+                    bytemuck::cast_slice(codes)
+                }
+                (Column::FeatureScale, FeatureRows::Int8 { scales, .. }) => {
+                    bytemuck::cast_slice(scales)
+                }
+                _ => unreachable!("the column set follows the rows' encoding"),
+            },
         }
     }
 
     pub(crate) fn validate(&self, feature_dim: usize) -> Result<()> {
         let n = self.keys.len();
+        let feature_values = match self.feature {
+            FeatureRows::F16 { values, .. } => values.len(),
+            FeatureRows::Int8 { codes, .. } => codes.len(),
+        };
         let lens = [
             self.geometry.len(),
             self.colour.len(),
             self.weight.len(),
-            self.feature.len() / feature_dim.max(1),
+            self.feature.len(),
         ];
-        if lens.iter().any(|&l| l != n) || self.feature.len() != n * feature_dim {
+        if lens.iter().any(|&l| l != n)
+            || feature_values != n * feature_dim
+            || self.feature.dim() != feature_dim
+        {
             return Err(VolumeError::InvalidInput(format!(
-                "shard columns disagree in length: {n} keys, {} geometry, {} colour, {} weight, {} feature values (D = {feature_dim})",
+                "shard columns disagree in length: {n} keys, {} geometry, {} colour, {} weight, {feature_values} feature values of width {} (D = {feature_dim})",
                 self.geometry.len(),
                 self.colour.len(),
                 self.weight.len(),
-                self.feature.len()
+                self.feature.dim()
             )));
         }
         if let Some(w) = self.keys.windows(2).position(|w| w[0] >= w[1]) {
@@ -139,9 +185,10 @@ fn header_len(columns: usize) -> u64 {
 /// Little-endian only: this crate does not build for big-endian targets (see mod.rs).
 pub(crate) fn write_shard(path: &Path, columns: &ShardColumns, feature_dim: usize) -> Result<u32> {
     let n = columns.len() as u64;
-    let mut entries = Vec::with_capacity(COLUMNS.len());
-    let mut offset = header_len(COLUMNS.len());
-    for column in COLUMNS {
+    let set = columns_for(columns.feature.encoding());
+    let mut entries = Vec::with_capacity(set.len());
+    let mut offset = header_len(set.len());
+    for &column in set {
         let bytes = columns.bytes(column);
         debug_assert_eq!(bytes.len() as u64, n * column.width(feature_dim));
         entries.push(ColumnEntry {
@@ -159,7 +206,7 @@ pub(crate) fn write_shard(path: &Path, columns: &ShardColumns, feature_dim: usiz
     let mut out = BufWriter::with_capacity(1 << 20, file);
     let mut written = header.len() as u64;
     out.write_all(&header).map_err(VolumeError::io(path))?;
-    for (column, entry) in COLUMNS.iter().zip(&entries) {
+    for (column, entry) in set.iter().zip(&entries) {
         let pad = entry.offset - written;
         out.write_all(&[0u8; ALIGN as usize][..pad as usize])
             .map_err(VolumeError::io(path))?;
@@ -220,8 +267,10 @@ pub struct Shard {
     map: Mmap,
     voxel_count: usize,
     feature_dim: usize,
+    encoding: FeatureEncoding,
     header_crc: u32,
-    ranges: [(usize, usize); COLUMNS.len()],
+    /// Byte ranges of `columns_for(encoding)`, in that order.
+    ranges: Vec<(usize, usize)>,
 }
 
 impl Shard {
@@ -295,8 +344,17 @@ impl Shard {
                 "feature dimension {feature_dim} is out of range 1..=65536"
             )));
         }
-        let mut ranges = [(0usize, 0usize); COLUMNS.len()];
-        for (slot, column) in COLUMNS.iter().enumerate() {
+        let slot_id = |slot: usize| le_u32(b, FIXED_HEADER_LEN + slot * COLUMN_ENTRY_LEN);
+        let encoding = if column_count > FEATURE_SLOT
+            && slot_id(FEATURE_SLOT) == Column::FeatureCodes as u32
+        {
+            FeatureEncoding::Int8
+        } else {
+            FeatureEncoding::F16
+        };
+        let set = columns_for(encoding);
+        let mut ranges = Vec::with_capacity(set.len());
+        for (slot, column) in set.iter().enumerate() {
             let at = FIXED_HEADER_LEN + slot * COLUMN_ENTRY_LEN;
             let entry = ColumnEntry {
                 id: le_u32(b, at),
@@ -346,12 +404,13 @@ impl Shard {
                     });
                 }
             }
-            ranges[slot] = range;
+            ranges.push(range);
         }
         let shard = Shard {
             path: path.into(),
             voxel_count: voxel_count as usize,
             feature_dim,
+            encoding,
             header_crc: stored_crc,
             ranges,
             map,
@@ -401,7 +460,11 @@ impl Shard {
     }
 
     fn column(&self, column: Column) -> &[u8] {
-        let (start, end) = self.ranges[COLUMNS.iter().position(|c| *c == column).unwrap()];
+        let slot = columns_for(self.encoding)
+            .iter()
+            .position(|c| *c == column)
+            .expect("only columns of the shard's encoding are asked for");
+        let (start, end) = self.ranges[slot];
         &self.map[start..end]
     }
 
@@ -419,13 +482,29 @@ impl Shard {
         bytemuck::cast_slice(self.column(Column::Colour))
     }
 
-    /// All features, voxel-major: voxel `v` is `[v * D .. (v + 1) * D]`.
-    pub fn features(&self) -> &[f16] {
-        bytemuck::cast_slice(self.column(Column::Feature))
+    pub fn feature_encoding(&self) -> FeatureEncoding {
+        self.encoding
     }
 
-    pub fn feature(&self, voxel: usize) -> &[f16] {
-        &self.features()[voxel * self.feature_dim..(voxel + 1) * self.feature_dim]
+    /// All features, voxel-major, in their stored encoding.
+    pub fn features(&self) -> FeatureRows<'_> {
+        let dim = self.feature_dim;
+        match self.encoding {
+            FeatureEncoding::F16 => FeatureRows::F16 {
+                dim,
+                values: bytemuck::cast_slice::<u8, f16>(self.column(Column::Feature)),
+            },
+            FeatureEncoding::Int8 => FeatureRows::Int8 {
+                dim,
+                codes: bytemuck::cast_slice(self.column(Column::FeatureCodes)),
+                scales: bytemuck::cast_slice(self.column(Column::FeatureScale)),
+            },
+        }
+    }
+
+    /// Voxel `voxel`'s feature as f32.
+    pub fn feature(&self, voxel: usize) -> Vec<f32> {
+        self.features().decode(voxel)
     }
 
     pub fn weight(&self) -> &[f32] {

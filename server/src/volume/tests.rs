@@ -45,14 +45,14 @@ fn round_trip_of_a_million_voxels() {
         assert_eq!(shard.colour(), &ref_shard.colour()[offset..offset + n]);
         assert_eq!(shard.weight(), &ref_shard.weight()[offset..offset + n]);
         assert_eq!(
-            shard.features(),
-            &ref_shard.features()[offset * dim..(offset + n) * dim]
+            shard.features().as_f16().unwrap(),
+            &ref_shard.features().as_f16().unwrap()[offset * dim..(offset + n) * dim]
         );
         offset += n;
     }
     // Features were stored normalised.
     let f = volume.shards()[2].feature(1234);
-    let norm: f32 = f.iter().map(|v| v.to_f32().powi(2)).sum::<f32>().sqrt();
+    let norm: f32 = f.iter().map(|v| v.powi(2)).sum::<f32>().sqrt();
     assert!((norm - 1.0).abs() < 5e-3, "norm {norm}");
     // Keys decode, in Morton order, across shards.
     let keys: Vec<u64> = volume.voxels().map(|(_, _, k)| k.encode()).collect();
@@ -67,7 +67,7 @@ fn columns_are_read_in_place_from_the_mapping() {
     let shard = &volume.shards()[0];
     for ptr in [
         shard.keys().as_ptr() as usize,
-        shard.features().as_ptr() as usize,
+        shard.features().as_f16().unwrap().as_ptr() as usize,
         shard.weight().as_ptr() as usize,
     ] {
         assert_eq!(
@@ -78,7 +78,7 @@ fn columns_are_read_in_place_from_the_mapping() {
     }
     // The feature slice lies inside the mapping: its address is within mapped_bytes of the keys'.
     let base = shard.keys().as_ptr() as usize;
-    let feat = shard.features().as_ptr() as usize;
+    let feat = shard.features().as_f16().unwrap().as_ptr() as usize;
     assert!(feat > base && feat < base + shard.mapped_bytes());
 }
 
@@ -207,6 +207,7 @@ fn writer_rejects_unsorted_keys_and_ragged_columns_and_leaves_nothing() {
     let spec = VolumeSpec {
         scene_id: "w".into(),
         feature_dim: 2,
+        feature_encoding: FeatureEncoding::F16,
         embedding_space: "x".into(),
         root: RootCube {
             origin: glam::DVec3::ZERO,
@@ -222,7 +223,10 @@ fn writer_rejects_unsorted_keys_and_ragged_columns_and_leaves_nothing() {
             keys: &[key(2), key(1)],
             geometry: &[0.0; 2],
             colour: &[[0; 4]; 2],
-            feature: &feature,
+            feature: FeatureRows::F16 {
+                dim: 2,
+                values: &feature,
+            },
             weight: &[1.0; 2],
         };
         assert!(matches!(
@@ -233,7 +237,10 @@ fn writer_rejects_unsorted_keys_and_ragged_columns_and_leaves_nothing() {
             keys: &[key(1), key(2)],
             geometry: &[0.0; 1],
             colour: &[[0; 4]; 2],
-            feature: &feature,
+            feature: FeatureRows::F16 {
+                dim: 2,
+                values: &feature,
+            },
             weight: &[1.0; 2],
         };
         assert!(matches!(
@@ -282,6 +289,7 @@ fn replacing_a_volume_swaps_it_whole_and_refuses_without_replace() {
     let spec = VolumeSpec {
         scene_id: "s".into(),
         feature_dim: 4,
+        feature_encoding: FeatureEncoding::F16,
         embedding_space: "x".into(),
         root: RootCube {
             origin: glam::DVec3::ZERO,
@@ -330,5 +338,54 @@ fn pack_and_unpack_round_trip_and_reject_corrupt_archives() {
         fs::read_dir(dest2.path()).unwrap().count(),
         0,
         "nothing published, no staging left"
+    );
+}
+
+#[test]
+fn int8_volumes_round_trip_within_a_code_step_and_record_their_encoding() {
+    let dir = tempfile::tempdir().unwrap();
+    let f16_manifest = write_random_volume(dir.path(), "a", 3000, 24, 1000, 9).unwrap();
+    let int8_manifest =
+        write_random_volume_as(dir.path(), "b", 3000, 24, 1000, 9, FeatureEncoding::Int8).unwrap();
+    assert_eq!(f16_manifest.feature_encoding, FeatureEncoding::F16);
+    assert_eq!(int8_manifest.feature_encoding, FeatureEncoding::Int8);
+    let (a, b) = (
+        Volume::open(&dir.path().join("a")).unwrap(),
+        Volume::open(&dir.path().join("b")).unwrap(),
+    );
+    // Same seed, same voxels; int8 files are smaller (D + 4 bytes of features, not 2D).
+    let bytes = |v: &Volume| v.shards().iter().map(|s| s.mapped_bytes()).sum::<usize>();
+    assert!(bytes(&b) < bytes(&a));
+    for (sa, sb) in a.shards().iter().zip(b.shards()) {
+        assert_eq!(sa.keys(), sb.keys());
+        assert_eq!(sb.feature_encoding(), FeatureEncoding::Int8);
+        for v in [0, 17, sa.len() - 1] {
+            let (x, y) = (sa.feature(v), sb.feature(v));
+            let step = x.iter().fold(0f32, |m, v| m.max(v.abs())) / 127.0;
+            for (p, q) in x.iter().zip(&y) {
+                assert!((p - q).abs() <= step * 0.5 + 1e-3, "{p} vs {q}");
+            }
+        }
+    }
+    // A manifest that disagrees with its shards' encoding is caught on open.
+    let path = dir.path().join("b").join(MANIFEST_FILE);
+    let text = fs::read_to_string(&path).unwrap();
+    assert!(text.contains("\"feature_encoding\": \"int8\""));
+    fs::write(&path, text.replace("\"int8\"", "\"f16\"")).unwrap();
+    let err = Volume::open(&dir.path().join("b")).unwrap_err();
+    assert!(
+        matches!(err, VolumeError::ManifestMismatch { .. }) && err.to_string().contains("int8"),
+        "{err}"
+    );
+    // Old manifests without the field read as f16.
+    let path = dir.path().join("a").join(MANIFEST_FILE);
+    let text = fs::read_to_string(&path).unwrap();
+    fs::write(&path, text.replace("\"feature_encoding\": \"f16\",", "")).unwrap();
+    assert_eq!(
+        Volume::open(&dir.path().join("a"))
+            .unwrap()
+            .manifest()
+            .feature_encoding,
+        FeatureEncoding::F16
     );
 }

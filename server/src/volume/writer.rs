@@ -6,6 +6,7 @@ use std::path::{Path, PathBuf};
 
 use glam::DVec3;
 
+use super::encoding::{FeatureEncoding, FeatureRows, quantize_row};
 use super::error::{Result, VolumeError};
 use super::key::{RootCube, VoxelKey};
 use super::manifest::{FORMAT_NAME, FORMAT_VERSION, MANIFEST_FILE, Manifest, ShardEntry};
@@ -16,6 +17,8 @@ use super::shard::{ShardColumns, write_shard};
 pub struct VolumeSpec {
     pub scene_id: String,
     pub feature_dim: usize,
+    /// How shards store features; f16 rows handed to an int8 writer are quantised.
+    pub feature_encoding: FeatureEncoding,
     pub embedding_space: String,
     pub root: RootCube,
     pub provenance: serde_json::Value,
@@ -118,7 +121,36 @@ impl VolumeWriter {
         self.levels = Some((min_level, max_level));
         let file = format!("shard-{:05}.lsv", self.shards.len());
         let path = self.staging.join(&file);
-        let header_crc32 = write_shard(&path, columns, self.spec.feature_dim)?;
+        let header_crc32 = match (self.spec.feature_encoding, columns.feature) {
+            (FeatureEncoding::Int8, FeatureRows::F16 { .. }) => {
+                let dim = self.spec.feature_dim;
+                let mut codes = vec![0i8; columns.len() * dim];
+                let mut row = vec![0f32; dim];
+                let scales: Vec<f32> = codes
+                    .chunks_exact_mut(dim)
+                    .enumerate()
+                    .map(|(v, out)| {
+                        columns.feature.decode_into(v, &mut row);
+                        quantize_row(&row, out)
+                    })
+                    .collect();
+                let quantised = ShardColumns {
+                    feature: FeatureRows::Int8 {
+                        dim,
+                        codes: &codes,
+                        scales: &scales,
+                    },
+                    ..*columns
+                };
+                write_shard(&path, &quantised, dim)?
+            }
+            (FeatureEncoding::F16, FeatureRows::Int8 { .. }) => {
+                return Err(VolumeError::InvalidInput(
+                    "int8 feature rows cannot be written to an f16 volume".into(),
+                ));
+            }
+            _ => write_shard(&path, columns, self.spec.feature_dim)?,
+        };
         let bytes = fs::metadata(&path).map_err(VolumeError::io(&path))?.len();
         self.shards.push(ShardEntry {
             file,
@@ -142,6 +174,7 @@ impl VolumeWriter {
             format_version: FORMAT_VERSION,
             scene_id: self.spec.scene_id.clone(),
             feature_dim: self.spec.feature_dim as u32,
+            feature_encoding: self.spec.feature_encoding,
             embedding_space: self.spec.embedding_space.clone(),
             origin: self.spec.root.origin.to_array(),
             root_size: self.spec.root.root_size,
