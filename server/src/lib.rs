@@ -9,6 +9,7 @@ pub mod config;
 pub mod features;
 pub mod fusion;
 pub mod geometry;
+pub mod gpu;
 pub mod jobs;
 pub mod metrics;
 pub mod onnx;

@@ -32,7 +32,10 @@ use crate::volume::{
     FeatureEncoding, FeatureRows, RootCube, ShardColumns, VolumeError, VolumeSpec, VolumeWriter,
     VoxelKey,
 };
+pub use frames::FrameData;
 use frames::FrameStore;
+
+use crate::gpu::{ComputeDevice, GpuFusion};
 
 #[derive(Clone, Debug)]
 pub struct FusionOptions {
@@ -71,6 +74,8 @@ pub struct FusionOptions {
     pub mesh_out: Option<std::path::PathBuf>,
     /// How the volume stores features: f16 (default) or int8 with a per-voxel scale.
     pub feature_encoding: FeatureEncoding,
+    /// Where the fusion step runs (`auto`: a real GPU when present, else the CPU).
+    pub device: ComputeDevice,
 }
 
 impl Default for FusionOptions {
@@ -91,6 +96,7 @@ impl Default for FusionOptions {
             geometry: GeometryOptions::default(),
             mesh_out: None,
             feature_encoding: FeatureEncoding::F16,
+            device: ComputeDevice::Auto,
         }
     }
 }
@@ -105,6 +111,8 @@ pub enum FusionError {
     Invalid(String),
     #[error("fusion was cancelled")]
     Cancelled,
+    #[error(transparent)]
+    Gpu(#[from] crate::gpu::GpuError),
 }
 
 /// Where fusion is, for progress displays.
@@ -137,6 +145,8 @@ pub struct FusionReport {
     pub samples: u64,
     /// Wall time per stage, seconds, in the order the stages ran.
     pub stage_seconds: Vec<(String, f64)>,
+    /// Where the fusion step ran: "cpu" or the GPU's name.
+    pub device: String,
 }
 
 /// Wall time per progress stage: a stage lasts from its first report to the next stage's.
@@ -207,6 +217,8 @@ pub fn fuse(
     };
     let frame_count = scene.frames.len();
     let mut store = FrameStore::new(scene, options.frame_cache_bytes);
+    let gpu = options.device.resolve()?.map(GpuFusion::new);
+    let device = gpu.as_ref().map_or("cpu".to_string(), |g| g.gpu().name());
 
     // Pass 1: bounds of the back-projected depth, the pixel footprint, and D.
     let (mut lo, mut hi) = (DVec3::splat(f64::INFINITY), DVec3::splat(f64::NEG_INFINITY));
@@ -363,6 +375,8 @@ pub fn fuse(
             "voxel_size": voxel_size,
             "beta": beta,
             "depth_weight": options.depth_weight,
+            "feature_encoding": options.feature_encoding.name(),
+            "device": device,
             "confidence": if options.confidence { serde_json::to_value(&options.geometry).unwrap() } else { "off (w_conf = 1)".into() },
             "job": options.provenance,
         }),
@@ -389,6 +403,7 @@ pub fn fuse(
                 .filter(|_| options.confidence)
                 .map(|g| g.confidence.as_slice()),
             &samples,
+            gpu.as_ref(),
             |k| {
                 progress(Progress {
                     stage: "fusing",
@@ -459,6 +474,7 @@ pub fn fuse(
         geometry: geometry.map(|g| g.report),
         samples: samples.into_inner(),
         stage_seconds: clock.finish(),
+        device,
     })
 }
 
@@ -590,6 +606,7 @@ fn fuse_batch(
     depth_weight: bool,
     confidence: Option<&[Vec<u8>]>,
     samples: &std::sync::atomic::AtomicU64,
+    gpu: Option<&GpuFusion>,
     progress: impl Fn(usize),
 ) -> Result<BatchSums, FusionError> {
     let n = keys.len();
@@ -618,6 +635,32 @@ fn fuse_batch(
         .iter()
         .fold(DVec3::splat(f64::NEG_INFINITY), |a, &c| a.max(c))
         + half;
+    if let Some(gpu) = gpu {
+        let batch = gpu.begin(&centres, dim)?;
+        for (k, frame) in scene.frames.iter().enumerate() {
+            progress(k);
+            if n == 0 || !frame.may_see_box(lo, hi) {
+                continue;
+            }
+            let data = store.get(k)?;
+            let frame_confidence = confidence.map(|maps| maps[k].as_slice());
+            gpu.add_frame(
+                &batch,
+                frame,
+                &data,
+                frame_confidence,
+                depth_weight,
+                inv_two_beta_sq,
+            )?;
+        }
+        let totals = gpu.finish(batch)?;
+        samples.fetch_add(totals.samples, Ordering::Relaxed);
+        return Ok(BatchSums {
+            feature: totals.feature,
+            colour: totals.colour,
+            weight: totals.weight,
+        });
+    }
     for (k, frame) in scene.frames.iter().enumerate() {
         progress(k);
         if n == 0 || !frame.may_see_box(lo, hi) {
