@@ -11,11 +11,12 @@
 
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
-use std::sync::atomic::{AtomicU64, Ordering};
+use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use std::time::SystemTime;
 
 use dashmap::DashMap;
 
+use crate::gpu::{Gpu, GpuFeatures};
 use crate::query::SceneIndex;
 use crate::volume::{self, MANIFEST_FILE, Manifest, PACKED_EXTENSION, Volume, VolumeError};
 
@@ -69,6 +70,10 @@ pub struct Catalog {
     clock: AtomicU64,
     /// Serialises loading on demand and unloading.
     loading: std::sync::Mutex<()>,
+    /// Read shards into the page cache as scenes load.
+    prefetch: AtomicBool,
+    /// Scenes' features are uploaded here as they load (scans then run on it).
+    gpu: std::sync::RwLock<Option<Arc<Gpu>>>,
 }
 
 pub enum Lookup {
@@ -91,7 +96,19 @@ impl Catalog {
             budget: AtomicU64::new(0),
             clock: AtomicU64::new(0),
             loading: std::sync::Mutex::new(()),
+            prefetch: AtomicBool::new(false),
+            gpu: std::sync::RwLock::new(None),
         }
+    }
+
+    /// Whether scenes loaded from now on are read into the page cache as they load.
+    pub fn set_prefetch(&self, prefetch: bool) {
+        self.prefetch.store(prefetch, Ordering::Relaxed);
+    }
+
+    /// Scenes loaded from now on keep their features on `gpu` and scan there.
+    pub fn set_gpu(&self, gpu: Option<Arc<Gpu>>) {
+        *self.gpu.write().unwrap() = gpu;
     }
 
     /// Keeps the mapped bytes of loaded scenes at or under `bytes` (0 = no budget) by
@@ -116,8 +133,26 @@ impl Catalog {
             )),
             Ok(volume) => {
                 tracing::info!(scene = %id, voxels = volume.voxel_count(), dim = volume.feature_dim(), "scene loaded");
+                if self.prefetch.load(Ordering::Relaxed) {
+                    volume.prefetch();
+                }
+                let mut index = SceneIndex::build(volume);
+                if let Some(gpu) = self.gpu.read().unwrap().clone() {
+                    let parts: Vec<_> = index
+                        .volume()
+                        .shards()
+                        .iter()
+                        .map(|s| s.features())
+                        .collect();
+                    match GpuFeatures::upload(gpu, &parts) {
+                        Ok(features) => index.attach_gpu(features),
+                        Err(e) => {
+                            tracing::warn!(scene = %id, error = %e, "features stay on the CPU")
+                        }
+                    }
+                }
                 Ok(LoadedScene {
-                    index: SceneIndex::build(volume),
+                    index,
                     manifest_modified: stamp,
                     dir: dir.into(),
                     last_used: AtomicU64::new(self.tick()),

@@ -30,6 +30,12 @@ pub struct ServerSection {
     pub rescan_secs: u64,
     /// Listen on a non-loopback address without TLS and tokens anyway.
     pub insecure: bool,
+    /// Where scans and fusion run: `auto` (a real GPU when present, else the CPU),
+    /// `cpu`, or `gpu` (any adapter, software ones included; an error without one).
+    pub device: crate::gpu::ComputeDevice,
+    /// Ask the kernel to read a scene's shards into the page cache as it loads
+    /// (`madvise(WILLNEED)`), so the first query does not wait on the disk.
+    pub prefetch: bool,
 }
 
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -123,6 +129,8 @@ impl Default for Config {
                 addr: SocketAddr::from(([127, 0, 0, 1], 50051)),
                 rescan_secs: 2,
                 insecure: false,
+                device: crate::gpu::ComputeDevice::Auto,
+                prefetch: true,
             },
             models: ModelsSection {
                 text_model: None,
@@ -190,6 +198,8 @@ pub const KEYS: &[(&str, &str)] = &[
     ("server", "addr"),
     ("server", "rescan_secs"),
     ("server", "insecure"),
+    ("server", "device"),
+    ("server", "prefetch"),
     ("models", "text_model"),
     ("models", "image_model"),
     ("models", "onnxruntime"),

@@ -10,6 +10,7 @@ use tonic::{Request, Response, Status};
 
 use crate::features::ExtractOptions;
 use crate::jobs::{JobError, JobOptions, JobRecord, JobSpec, JobState, Jobs};
+use crate::volume::FeatureEncoding;
 
 pub struct ReconstructionService {
     jobs: Arc<Jobs>,
@@ -80,6 +81,10 @@ fn pb_job(job: &JobRecord) -> pb::Job {
             temperature: o.temperature.map(|v| v as f32),
             octree_levels: o.octree_levels,
             features: o.features.as_ref().map(pb_features),
+            feature_encoding: match o.feature_encoding {
+                FeatureEncoding::F16 => String::new(),
+                other => other.name().into(),
+            },
         }),
     }
 }
@@ -171,6 +176,13 @@ impl Reconstruction for ReconstructionService {
                 temperature: o.temperature.map(f64::from),
                 octree_levels: o.octree_levels,
                 features: o.features.map(extract_options).transpose()?,
+                feature_encoding: if o.feature_encoding.is_empty() {
+                    FeatureEncoding::F16
+                } else {
+                    o.feature_encoding
+                        .parse()
+                        .map_err(Status::invalid_argument)?
+                },
             },
         };
         let jobs = self.jobs.clone();

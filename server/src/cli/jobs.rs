@@ -60,6 +60,9 @@ enum JobsCommand {
         temperature: Option<f32>,
         #[arg(long)]
         octree_levels: Option<u32>,
+        /// How the volume stores features: f16 (default) or int8 (half the bytes).
+        #[arg(long, default_value = "f16")]
+        feature_encoding: lesv_server::volume::FeatureEncoding,
         /// For frames without features (the server's image tower computes them).
         #[command(flatten)]
         extract: super::features::ExtractArgs,
@@ -158,6 +161,7 @@ pub async fn run(args: JobsArgs) -> Result<()> {
             tau_q,
             temperature,
             octree_levels,
+            feature_encoding,
             extract,
         } => {
             // The server reads the path; send it absolute so the server's cwd does not matter.
@@ -175,6 +179,10 @@ pub async fn run(args: JobsArgs) -> Result<()> {
                 temperature,
                 octree_levels,
                 features: extract.to_pb(),
+                feature_encoding: match feature_encoding {
+                    lesv_server::volume::FeatureEncoding::F16 => String::new(),
+                    other => other.name().into(),
+                },
             };
             let job = client
                 .submit_fusion(&source.display().to_string(), &scene_id, options)

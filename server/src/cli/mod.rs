@@ -157,6 +157,13 @@ struct FuseArgs {
     /// Write the scene's mesh (from the multi-level TSDF) as a PLY.
     #[arg(long)]
     mesh: Option<PathBuf>,
+    /// How the volume stores features: f16 (default) or int8 (one scale per voxel; half
+    /// the bytes, so scans read half as much).
+    #[arg(long, default_value = "f16")]
+    feature_encoding: lesv_server::volume::FeatureEncoding,
+    /// Where the fusion step runs: auto (a real GPU when present), cpu, or gpu.
+    #[arg(long, default_value = "auto")]
+    device: lesv_server::gpu::ComputeDevice,
     /// For frames without a feature file: the image tower that computes them.
     #[command(flatten)]
     image: features::ImageModelArgs,
@@ -482,6 +489,8 @@ fn fuse(args: FuseArgs) -> Result<()> {
         beta: args.beta,
         depth_weight: !args.no_depth_weight,
         octree_levels: args.octree_levels,
+        feature_encoding: args.feature_encoding,
+        device: args.device,
         footprint_scale: args.footprint_scale,
         confidence: !args.geometry.no_confidence,
         geometry: args.geometry.options(),

@@ -33,6 +33,12 @@ pub struct ServeArgs {
     /// Seconds between scans for new or replaced volumes (0: only at start; default 2).
     #[arg(long)]
     rescan_secs: Option<u64>,
+    /// Where scans and fusion run: auto (a real GPU when present), cpu, or gpu.
+    #[arg(long)]
+    device: Option<lesv_server::gpu::ComputeDevice>,
+    /// Read shards into the page cache as scenes load (madvise WILLNEED; default true).
+    #[arg(long)]
+    prefetch: Option<bool>,
     /// Text tower directory (text.onnx, tokenizer.json, text_tower.json).
     #[arg(long)]
     text_model: Option<PathBuf>,
@@ -108,6 +114,8 @@ impl ServeArgs {
             "rescan_secs",
             self.rescan_secs.map(|v| Value::Integer(v as i64)),
         );
+        put("device", self.device.map(|d| Value::String(d.to_string())));
+        put("prefetch", self.prefetch.map(Value::Boolean));
         put("text_model", self.text_model.as_deref().map(path));
         put("image_model", self.image_model.as_deref().map(path));
         put("onnxruntime", self.onnxruntime.as_deref().map(path));
@@ -307,6 +315,7 @@ fn start_jobs(
             allowed_roots,
             concurrency: config.jobs.max_running_jobs.max(1),
             image_tower,
+            device: config.server.device,
         },
         move |scene| {
             // Serve the new volume now rather than at the next rescan.
@@ -332,6 +341,15 @@ pub fn serve(config: &Config, towers: Loaded, ready: impl FnOnce(SocketAddr)) ->
     let tls = tls_files(config)?;
     let catalog = Arc::new(Catalog::new(&data));
     catalog.set_memory_budget(config.limits.scene_memory_budget_bytes);
+    catalog.set_prefetch(config.server.prefetch);
+    match config.server.device.resolve() {
+        Ok(Some(gpu)) => {
+            tracing::info!(gpu = %gpu.name(), "scans run on the GPU");
+            catalog.set_gpu(Some(gpu));
+        }
+        Ok(None) => tracing::info!(device = %config.server.device, "scans run on the CPU"),
+        Err(e) => bail!("--device {}: {e}", config.server.device),
+    }
     let loaded = catalog
         .refresh()
         .with_context(|| format!("cannot read {}", catalog.scenes_dir().display()))?;

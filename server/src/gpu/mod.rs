@@ -29,7 +29,8 @@ pub enum GpuError {
 }
 
 /// Where kernels run.
-#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "lowercase")]
 pub enum ComputeDevice {
     /// A real GPU if there is one, else the CPU.
     #[default]

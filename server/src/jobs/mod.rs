@@ -95,6 +95,9 @@ pub struct JobOptions {
     /// How features are extracted for frames without a feature file (`None`: defaults).
     #[serde(default)]
     pub features: Option<ExtractOptions>,
+    /// How the volume stores features (f16 unless asked).
+    #[serde(default)]
+    pub feature_encoding: crate::volume::FeatureEncoding,
 }
 
 impl JobOptions {
@@ -174,6 +177,8 @@ pub struct JobsConfig {
     /// Computes features for frames that have none (image-only scenes); without it such
     /// scenes are refused at submission.
     pub image_tower: Option<Arc<ImageTower>>,
+    /// Where the fusion step runs.
+    pub device: crate::gpu::ComputeDevice,
 }
 
 /// The queue and its workers.
@@ -182,6 +187,7 @@ pub struct Jobs {
     scenes_root: PathBuf,
     allowed_roots: Vec<PathBuf>,
     image_tower: Option<Arc<ImageTower>>,
+    device: crate::gpu::ComputeDevice,
     /// Where feature maps are cached when a scene directory is not writable.
     feature_cache: PathBuf,
     events: broadcast::Sender<JobRecord>,
@@ -271,6 +277,7 @@ impl Jobs {
             scenes_root,
             allowed_roots,
             image_tower: config.image_tower,
+            device: config.device,
             feature_cache: data_dir.join("feature-cache"),
             events: broadcast::channel(1024).0,
             cancels: DashMap::new(),
@@ -528,6 +535,8 @@ impl Jobs {
             confidence: !o.no_confidence,
             geometry: o.geometry(),
             octree_levels: o.octree_levels.unwrap_or(defaults.octree_levels),
+            feature_encoding: o.feature_encoding,
+            device: self.device,
             ..defaults
         };
         // Progress goes to watchers at most every 100 ms and to the database every 500 ms.

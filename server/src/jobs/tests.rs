@@ -29,6 +29,7 @@ fn start(data: &Path, roots: Vec<PathBuf>) -> (Arc<Jobs>, Arc<AtomicUsize>) {
             allowed_roots: roots,
             concurrency: 1,
             image_tower: None,
+            device: crate::gpu::ComputeDevice::Cpu,
         },
         move |_| {
             counter.fetch_add(1, Ordering::SeqCst);

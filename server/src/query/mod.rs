@@ -15,8 +15,9 @@ mod transfer;
 pub use budget::{Budget, CancelOnDrop};
 pub use embed::{QueryInput, label_matrix, query_embedding, text_embeddings};
 pub use similarity::{
-    DEFAULT_NEGATIVES, MAX_TOP_K, MaskStats, RELEVANCY_TEMPERATURE, Ranked, ScoreMode, Selection,
-    cosines, default_mask_threshold, mask_stats, scores, search, select, unit_query, voxel_rows,
+    DEFAULT_NEGATIVES, MAX_TOP_K, MaskStats, RELEVANCY_TEMPERATURE, Ranked, ScanSource, ScoreMode,
+    Selection, cosines, cosines_in, default_mask_threshold, mask_stats, scores, scores_in, search,
+    search_in, select, unit_query, voxel_rows,
 };
 pub use transfer::{LabelMatrix, SceneIndex, TransferParams, TransferResult};
 

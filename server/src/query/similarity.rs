@@ -136,18 +136,34 @@ struct Chunk<'a> {
     rows: FeatureRows<'a>,
 }
 
-fn chunks(index: &SceneIndex) -> Vec<Chunk<'_>> {
-    let volume = index.volume();
-    let per_chunk = (CHUNK_BYTES
-        / volume
-            .manifest()
-            .feature_encoding
-            .bytes_per_voxel(volume.feature_dim()))
-    .max(64);
+/// What a scan reads: every shard's feature rows in volume order, and their GPU copy
+/// when the scene has one. The benchmark builds these over in-memory rows.
+#[derive(Clone, Copy, Debug)]
+pub struct ScanSource<'a> {
+    pub parts: &'a [FeatureRows<'a>],
+    pub gpu: Option<&'a crate::gpu::GpuFeatures>,
+}
+
+impl ScanSource<'_> {
+    fn voxel_count(&self) -> usize {
+        self.parts.iter().map(|p| p.len()).sum()
+    }
+}
+
+fn parts(index: &SceneIndex) -> Vec<FeatureRows<'_>> {
+    index
+        .volume()
+        .shards()
+        .iter()
+        .map(|s| s.features())
+        .collect()
+}
+
+fn chunks<'a>(parts: &[FeatureRows<'a>]) -> Vec<Chunk<'a>> {
     let mut out = Vec::new();
     let mut first = 0;
-    for shard in volume.shards() {
-        let rows = shard.features();
+    for &rows in parts {
+        let per_chunk = (CHUNK_BYTES / rows.encoding().bytes_per_voxel(rows.dim())).max(64);
         let mut start = 0;
         while start < rows.len() {
             let count = per_chunk.min(rows.len() - start);
@@ -174,11 +190,31 @@ pub fn cosines(
     queries: &[Vec<f32>],
     budget: &Budget,
 ) -> Result<Vec<f32>, QueryError> {
+    let parts = parts(index);
+    let source = ScanSource {
+        parts: &parts,
+        gpu: index.gpu(),
+    };
+    cosines_in(source, queries, budget)
+}
+
+/// [`cosines`] over any rows.
+pub fn cosines_in(
+    source: ScanSource<'_>,
+    queries: &[Vec<f32>],
+    budget: &Budget,
+) -> Result<Vec<f32>, QueryError> {
+    if let Some(gpu) = source.gpu {
+        budget.check()?;
+        return gpu
+            .dots(queries)
+            .map_err(|e| QueryError::Internal(format!("the GPU scan failed: {e}")));
+    }
     let isa = Isa::detect();
     let q = queries.len();
     let flat = flatten(queries);
-    let mut scores = vec![0f32; index.volume().voxel_count() * q];
-    let chunks = chunks(index);
+    let mut scores = vec![0f32; source.voxel_count() * q];
+    let chunks = chunks(source.parts);
     let mut rest = scores.as_mut_slice();
     let mut work = Vec::with_capacity(chunks.len());
     for chunk in &chunks {
@@ -228,8 +264,27 @@ pub fn scores(
     mode: &ScoreMode,
     budget: &Budget,
 ) -> Result<Vec<f32>, QueryError> {
+    let parts = parts(index);
+    scores_in(
+        ScanSource {
+            parts: &parts,
+            gpu: index.gpu(),
+        },
+        query,
+        mode,
+        budget,
+    )
+}
+
+/// [`scores`] over any rows.
+pub fn scores_in(
+    source: ScanSource<'_>,
+    query: &[f32],
+    mode: &ScoreMode,
+    budget: &Budget,
+) -> Result<Vec<f32>, QueryError> {
     let queries = mode_queries(query, mode)?;
-    let cos = cosines(index, &queries, budget)?;
+    let cos = cosines_in(source, &queries, budget)?;
     let mut s: Vec<f32> = if queries.len() == 1 {
         cos
     } else {
@@ -297,24 +352,47 @@ pub fn search(
     selection: Selection,
     budget: &Budget,
 ) -> Result<Ranked, QueryError> {
-    let streams = match (mode, selection) {
-        (
-            _,
-            Selection {
-                top_k: None,
-                min_score: None,
-            },
-        ) => false,
-        (
-            ScoreMode::Normalized,
-            Selection {
-                min_score: Some(_), ..
-            },
-        ) => false,
-        _ => true,
-    };
+    let parts = parts(index);
+    search_in(
+        ScanSource {
+            parts: &parts,
+            gpu: index.gpu(),
+        },
+        query,
+        mode,
+        selection,
+        budget,
+    )
+}
+
+/// [`search`] over any rows.
+pub fn search_in(
+    source: ScanSource<'_>,
+    query: &[f32],
+    mode: &ScoreMode,
+    selection: Selection,
+    budget: &Budget,
+) -> Result<Ranked, QueryError> {
+    // A GPU returns every score at once; select from them.
+    let streams = source.gpu.is_none()
+        && match (mode, selection) {
+            (
+                _,
+                Selection {
+                    top_k: None,
+                    min_score: None,
+                },
+            ) => false,
+            (
+                ScoreMode::Normalized,
+                Selection {
+                    min_score: Some(_), ..
+                },
+            ) => false,
+            _ => true,
+        };
     if !streams {
-        let s = scores(index, query, mode, budget)?;
+        let s = scores_in(source, query, mode, budget)?;
         let voxels = select(&s, selection);
         let (lo, hi) = range(&s);
         return Ok(Ranked {
@@ -330,7 +408,7 @@ pub fn search(
     let isa = Isa::detect();
     let floor = selection.min_score.unwrap_or(f32::NEG_INFINITY);
     let fresh = || Pool::new(selection.top_k, floor);
-    let pool = chunks(index)
+    let pool = chunks(source.parts)
         .par_iter()
         .try_fold(
             || (fresh(), Vec::new()),

@@ -22,6 +22,8 @@ pub struct SceneIndex {
     shard_starts: Vec<usize>,
     finest_voxel_size: f64,
     bounds: [[f32; 3]; 2],
+    /// The features on a GPU, when the server scans there.
+    gpu: Option<crate::gpu::GpuFeatures>,
 }
 
 /// `C x D` label embeddings, each row L2-normalised on construction.
@@ -120,7 +122,18 @@ impl SceneIndex {
             shard_starts,
             finest_voxel_size,
             bounds: [lo, hi],
+            gpu: None,
         }
+    }
+
+    /// Scans of this scene run on `features` (uploaded from this volume) from now on.
+    pub fn attach_gpu(&mut self, features: crate::gpu::GpuFeatures) {
+        debug_assert_eq!(features.voxel_count(), self.volume.voxel_count());
+        self.gpu = Some(features);
+    }
+
+    pub fn gpu(&self) -> Option<&crate::gpu::GpuFeatures> {
+        self.gpu.as_ref()
     }
 
     pub fn volume(&self) -> &Volume {

@@ -93,6 +93,16 @@ impl Volume {
         &self.manifest
     }
 
+    /// Starts reading every shard into the page cache (`madvise(WILLNEED)`, async).
+    pub fn prefetch(&self) {
+        self.shards.iter().for_each(Shard::prefetch);
+    }
+
+    /// Drops this process's resident pages of the volume (the page cache keeps them).
+    pub fn release(&self) {
+        self.shards.iter().for_each(Shard::release);
+    }
+
     pub fn shards(&self) -> &[Shard] {
         &self.shards
     }

@@ -259,6 +259,16 @@ fn le_u64(b: &[u8], at: usize) -> u64 {
     u64::from_le_bytes(b[at..at + 8].try_into().unwrap())
 }
 
+/// `madvise(DONTNEED)` on a read-only shared file mapping: drops its page-table entries
+/// (and so this process's resident pages) without touching the file or the page cache.
+fn shard_release(map: &Mmap) {
+    // SAFETY: the mapping is shared, read-only and file-backed, so DONTNEED cannot lose
+    // data: the next access faults the same bytes back in from the page cache or file.
+    if let Err(e) = unsafe { map.unchecked_advise(memmap2::UncheckedAdvice::DontNeed) } {
+        tracing::debug!(error = %e, "madvise(DONTNEED) failed");
+    }
+}
+
 /// A memory-mapped shard whose header, lengths and checksums have been checked.
 /// Column accessors borrow straight from the mapping: nothing is copied to the heap.
 #[derive(Debug)]
@@ -406,6 +416,12 @@ impl Shard {
             }
             ranges.push(range);
         }
+        if verify_data {
+            // The checksums just touched every page through the mapping; let go of those
+            // page-table entries so an idle scene costs (almost) no resident memory. The
+            // pages stay in the page cache and come back on the next read.
+            shard_release(&map);
+        }
         let shard = Shard {
             path: path.into(),
             voxel_count: voxel_count as usize,
@@ -480,6 +496,38 @@ impl Shard {
 
     pub fn colour(&self) -> &[[u8; 4]] {
         bytemuck::cast_slice(self.column(Column::Colour))
+    }
+
+    /// Asks the kernel to start reading the whole shard into the page cache (async).
+    pub fn prefetch(&self) {
+        if let Err(e) = self.map.advise(memmap2::Advice::WillNeed) {
+            tracing::debug!(path = %self.path.display(), error = %e, "madvise(WILLNEED) failed");
+        }
+    }
+
+    /// Drops this process's page-table entries for the shard (its resident memory); the
+    /// data stays in the page cache.
+    pub fn release(&self) {
+        shard_release(&self.map);
+    }
+
+    /// Pages of the shard resident in the page cache, of all its pages (`mincore`).
+    pub fn cached_fraction(&self) -> f64 {
+        let page = 4096usize;
+        let pages = self.map.len().div_ceil(page);
+        let mut resident = vec![0u8; pages];
+        // SAFETY: the mapping is live and `resident` holds one byte per page.
+        let rc = unsafe {
+            libc::mincore(
+                self.map.as_ptr() as *mut libc::c_void,
+                self.map.len(),
+                resident.as_mut_ptr(),
+            )
+        };
+        if rc != 0 || pages == 0 {
+            return 0.0;
+        }
+        resident.iter().filter(|&&b| b & 1 == 1).count() as f64 / pages as f64
     }
 
     pub fn feature_encoding(&self) -> FeatureEncoding {
