@@ -7,8 +7,8 @@ use std::path::{Path, PathBuf};
 use anyhow::Result;
 use clap::Args;
 use lesv_server::fusion::{self, FusionOptions};
-use lesv_server::query::{LabelMatrix, SceneIndex};
-use lesv_server::scene_io::{self, npy};
+use lesv_server::query::SceneIndex;
+use lesv_server::scene_io;
 use lesv_server::synthetic::{self, ClassEmbeddings, SyntheticOptions, SyntheticSummary};
 use lesv_server::text::TextTower;
 use lesv_server::volume;
@@ -110,12 +110,7 @@ pub fn demo(args: DemoArgs) -> Result<()> {
     );
     // Self-check in process: label the ground-truth points and score them.
     let index = SceneIndex::build(volume::Volume::open(&data.join("scenes/demo"))?);
-    let points: Vec<[f32; 3]> = scene_io::read_points(&scene_dir.join("gt/points.npy"))?;
-    let (c, d, e) = scene_io::read_matrix(&scene_dir.join("gt/label_embeddings.npy"))?;
-    let labels = LabelMatrix::new(c, d, e)?;
-    let result = index.transfer(&points, &labels, index.params(0, 0.0, 0.0)?, false)?;
-    let (_, truth) = npy::read_i32(&scene_dir.join("gt/labels.npy"))?;
-    let (miou, _) = synthetic::mean_iou(&result.labels, &truth, summary.classes.len());
+    let miou = synthetic::ground_truth_miou(&scene_dir, &index)?;
     println!(
         "     point-transfer mIoU on the ground truth: {:.1}",
         miou * 100.0

@@ -1,5 +1,6 @@
 //! Argument parsing and the verbs. Each verb is a short function over the library.
 
+mod bench;
 mod demo;
 mod features;
 mod jobs;
@@ -78,6 +79,10 @@ enum Command {
         #[arg(long)]
         force: bool,
     },
+    /// Measure this machine's read bandwidth and time the scan, fusion and memory paths
+    /// against it; prints ratios (README "Performance"). Exit 1 when a correctness check
+    /// (GPU = CPU, int8 near f16) fails.
+    Bench(bench::BenchArgs),
     /// Exit 0 when the server reports itself serving (for probes and scripts; no token
     /// needed; TLS settings from LESV_CA_CERT / LESV_TLS_DOMAIN).
     Health {
@@ -426,6 +431,7 @@ fn run(command: Command) -> Result<()> {
             Ok(())
         }
         Command::Verify { path, json } => verify(&path, json),
+        Command::Bench(args) => bench::run(args),
         Command::Health { server, service } => runtime()?.block_on(async {
             let mut client = connect(&server).await?;
             if client.health(&service).await? {

@@ -8,19 +8,7 @@ fn fused_miou(dir: &Path, data: &Path, id: &str, options: &FusionOptions) -> (f6
     let scene = read_scene(dir).unwrap();
     let report = fuse(&scene, data, id, options, &|_| {}).unwrap();
     let index = SceneIndex::build(Volume::open(&data.join(id)).unwrap());
-    let points = npy::read_f32(&dir.join("gt/points.npy")).unwrap();
-    let (_, truth) = npy::read_i32(&dir.join("gt/labels.npy")).unwrap();
-    let emb = npy::read_f32(&dir.join("gt/label_embeddings.npy")).unwrap();
-    let labels = LabelMatrix::new(emb.shape[0], emb.shape[1], emb.data).unwrap();
-    let pts: Vec<[f32; 3]> = points
-        .data
-        .chunks_exact(3)
-        .map(|c| [c[0], c[1], c[2]])
-        .collect();
-    let params = index.params(0, 0.0, 0.0).unwrap();
-    let result = index.transfer(&pts, &labels, params, false).unwrap();
-    let (miou, _) = synthetic::mean_iou(&result.labels, &truth, synthetic::CLASS_NAMES.len());
-    (miou, report)
+    (synthetic::ground_truth_miou(dir, &index).unwrap(), report)
 }
 
 #[test]

@@ -634,6 +634,21 @@ fn ground_truth(
 
 /// Mean intersection-over-union over the classes present in `truth`, and each class's IoU
 /// (`None` for classes absent from the ground truth). Predictions of -1 count as wrong.
+/// Point-transfer mIoU of a fused volume on a generated scene's ground truth
+/// (`gt/points.npy`, `gt/labels.npy`, `gt/label_embeddings.npy`), default K, sigma, reach.
+pub fn ground_truth_miou(
+    scene_dir: &Path,
+    index: &crate::query::SceneIndex,
+) -> anyhow::Result<f64> {
+    use crate::scene_io::{self, npy};
+    let points: Vec<[f32; 3]> = scene_io::read_points(&scene_dir.join("gt/points.npy"))?;
+    let (c, d, e) = scene_io::read_matrix(&scene_dir.join("gt/label_embeddings.npy"))?;
+    let labels = crate::query::LabelMatrix::new(c, d, e)?;
+    let result = index.transfer(&points, &labels, index.params(0, 0.0, 0.0)?, false)?;
+    let (_, truth) = npy::read_i32(&scene_dir.join("gt/labels.npy"))?;
+    Ok(mean_iou(&result.labels, &truth, c).0)
+}
+
 pub fn mean_iou(predicted: &[i32], truth: &[i32], classes: usize) -> (f64, Vec<Option<f64>>) {
     let (mut tp, mut fp, mut fn_) = (
         vec![0u64; classes],
