@@ -62,9 +62,38 @@ pub fn read_floor(bytes: &[u8]) -> u64 {
         .reduce(|| 0, |a, b| a ^ b)
 }
 
+/// Asks for transparent huge pages on a fresh, untouched buffer, as numpy does for
+/// its large arrays: with 4 KiB pages the hardware prefetchers stop at every page edge
+/// and a streaming read loses about a third of the bandwidth. Advice only; harmless
+/// where refused.
+fn advise_huge_pages<T>(buffer: &mut [T]) {
+    // madvise wants a page-aligned start: advise the whole pages inside the buffer.
+    let start = buffer.as_mut_ptr() as usize;
+    let end = start + std::mem::size_of_val(buffer);
+    let first = start.next_multiple_of(4096);
+    if end > first {
+        // SAFETY: madvise on whole pages this slice owns; HUGEPAGE changes no contents.
+        unsafe {
+            libc::madvise(
+                first as *mut libc::c_void,
+                (end - first) / 4096 * 4096,
+                libc::MADV_HUGEPAGE,
+            );
+        }
+    }
+}
+
+/// A zeroed buffer whose pages are not yet touched (so huge-page advice still applies).
+fn fresh_buffer<T: bytemuck::Pod + bytemuck::Zeroable>(len: usize) -> Vec<T> {
+    // `vec![0u8; n]` maps zeroed pages lazily; the cast keeps that allocation.
+    let mut raw: Vec<T> = bytemuck::zeroed_vec(len);
+    advise_huge_pages(&mut raw);
+    raw
+}
+
 /// `voxels` random unit rows of width `dim`, as f16 (deterministic, in parallel).
 fn random_rows(voxels: usize, dim: usize) -> Vec<f16> {
-    let mut values = vec![f16::ZERO; voxels * dim];
+    let mut values: Vec<f16> = fresh_buffer(voxels * dim);
     values
         .par_chunks_mut(dim * 4096)
         .enumerate()
@@ -91,7 +120,7 @@ fn random_rows(voxels: usize, dim: usize) -> Vec<f16> {
 }
 
 fn quantise(values: &[f16], dim: usize) -> (Vec<i8>, Vec<f32>) {
-    let mut codes = vec![0i8; values.len()];
+    let mut codes: Vec<i8> = fresh_buffer(values.len());
     let scales: Vec<f32> = codes
         .par_chunks_mut(dim)
         .zip(values.par_chunks(dim))

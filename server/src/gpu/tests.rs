@@ -58,7 +58,20 @@ fn gpu_scan_equals_the_cpu_scan_for_f16_and_int8_and_split_segments() {
             .collect();
         // 9 queries: two dispatches (8 + 1).
         let queries = unit_rows(9, dim, dim);
-        let cpu = cosines(&index, &queries, &Budget::unlimited()).unwrap();
+        // The exact f32-query reference (the CPU's int8 kernel may quantise the query).
+        let cpu: Vec<f32> = (0..index.volume().voxel_count())
+            .flat_map(|g| {
+                let row = index.feature(g);
+                queries
+                    .iter()
+                    .map(move |q| row.iter().zip(q).map(|(a, b)| a * b).sum::<f32>())
+                    .collect::<Vec<_>>()
+            })
+            .collect();
+        if encoding == FeatureEncoding::F16 {
+            let kernel = cosines(&index, &queries, &Budget::unlimited()).unwrap();
+            assert!(kernel.iter().zip(&cpu).all(|(a, b)| (a - b).abs() < 1e-4));
+        }
         for segment_bytes in [gpu.max_binding_bytes(), 64 * 1024] {
             let features = GpuFeatures::upload_split(gpu.clone(), &parts, segment_bytes).unwrap();
             assert_eq!(features.voxel_count(), 5000);

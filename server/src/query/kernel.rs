@@ -20,6 +20,9 @@ pub enum Isa {
     Portable,
     Avx2,
     Avx512,
+    /// AVX-512 with VNNI and BW: int8 rows meet an int8 copy of the query in
+    /// `vpdpbusd` (64 products per instruction), so int8 scans stay memory-bound.
+    Avx512Vnni,
 }
 
 impl Isa {
@@ -30,6 +33,11 @@ impl Isa {
             #[cfg(target_arch = "x86_64")]
             {
                 if is_x86_feature_detected!("avx512f") {
+                    if is_x86_feature_detected!("avx512vnni")
+                        && is_x86_feature_detected!("avx512bw")
+                    {
+                        return Isa::Avx512Vnni;
+                    }
                     return Isa::Avx512;
                 }
                 if is_x86_feature_detected!("avx2")
@@ -46,7 +54,7 @@ impl Isa {
     /// Every kernel this CPU can run, widest first (for tests and the benchmark).
     pub fn available() -> Vec<Isa> {
         let best = Isa::detect();
-        [Isa::Avx512, Isa::Avx2, Isa::Portable]
+        [Isa::Avx512Vnni, Isa::Avx512, Isa::Avx2, Isa::Portable]
             .into_iter()
             .filter(|&isa| isa as u8 <= best as u8)
             .collect()
@@ -57,6 +65,7 @@ impl Isa {
             Isa::Portable => "portable",
             Isa::Avx2 => "avx2+f16c+fma",
             Isa::Avx512 => "avx512f",
+            Isa::Avx512Vnni => "avx512f+vnni",
         }
     }
 }
@@ -68,6 +77,20 @@ pub fn dot_rows(isa: Isa, rows: FeatureRows<'_>, queries: &[f32], out: &mut [f32
     let dim = rows.dim();
     let q = queries.len() / dim;
     debug_assert_eq!(out.len(), rows.len() * q);
+    #[cfg(target_arch = "x86_64")]
+    if let (Isa::Avx512Vnni, FeatureRows::Int8 { .. }) = (isa, rows) {
+        // SAFETY: `isa` says the CPU has AVX-512F, BW and VNNI.
+        unsafe { x86::dot_rows_int8_vnni(rows, queries, out) };
+        return;
+    }
+    #[cfg(target_arch = "x86_64")]
+    if matches!(isa, Isa::Avx512 | Isa::Avx512Vnni) && q == 1 && dim < 256 {
+        // One query (the common case): four rows at a time share each query load and
+        // their reductions, so the per-row fixed cost stops showing at small D.
+        // SAFETY: `isa` says the CPU has AVX-512F.
+        unsafe { x86::dot_rows_one_query_avx512(rows, queries, out) };
+        return;
+    }
     match rows {
         FeatureRows::F16 { values, .. } => {
             let mut scratch = Vec::new();
@@ -97,7 +120,7 @@ fn dot_f16(isa: Isa, row: &[f16], query: &[f32], scratch: &mut Vec<f32>) -> f32 
     match isa {
         // SAFETY: `isa` comes from `Isa::detect`/`available`, so the CPU has the features.
         #[cfg(target_arch = "x86_64")]
-        Isa::Avx512 => unsafe { x86::dot_f16_avx512(row, query) },
+        Isa::Avx512 | Isa::Avx512Vnni => unsafe { x86::dot_f16_avx512(row, query) },
         #[cfg(target_arch = "x86_64")]
         Isa::Avx2 => unsafe { x86::dot_f16_avx2(row, query) },
         _ => {
@@ -114,7 +137,7 @@ fn dot_i8(isa: Isa, row: &[i8], query: &[f32]) -> f32 {
     match isa {
         // SAFETY: as in `dot_f16`.
         #[cfg(target_arch = "x86_64")]
-        Isa::Avx512 => unsafe { x86::dot_i8_avx512(row, query) },
+        Isa::Avx512 | Isa::Avx512Vnni => unsafe { x86::dot_i8_avx512(row, query) },
         #[cfg(target_arch = "x86_64")]
         Isa::Avx2 => unsafe { x86::dot_i8_avx2(row, query) },
         _ => portable_dot(row, query, |c| c as f32),
@@ -144,9 +167,169 @@ mod x86 {
 
     use half::f16;
 
+    use crate::volume::FeatureRows;
+
     // Each kernel keeps four accumulators so consecutive FMAs do not wait on each other,
     // and finishes a width that is not a multiple of its lane count with scalar code.
     // SAFETY (all loads below): lanes i..i+W are read only while i + W <= n.
+
+    /// int8 rows against int8 copies of the queries: `vpdpbusd` multiplies unsigned by
+    /// signed bytes, so the codes are flipped to unsigned (`c + 128`, an XOR) and the
+    /// query's `128 * sum(q)` is taken off again. The query is quantised symmetrically,
+    /// `q ~ qscale * k / 127`, which adds at most half a query step per element to the
+    /// f32-query result (see the test's bound).
+    #[target_feature(enable = "avx512f,avx512bw,avx512vnni")]
+    pub unsafe fn dot_rows_int8_vnni(rows: FeatureRows<'_>, queries: &[f32], out: &mut [f32]) {
+        let FeatureRows::Int8 { dim, codes, scales } = rows else {
+            unreachable!("int8 rows only")
+        };
+        let q = queries.len() / dim;
+        let blocks = dim.div_ceil(64);
+        // Each query: codes padded to whole 64-byte blocks, its scale, and 128 * sum.
+        let mut qcodes = vec![0i8; q * blocks * 64];
+        let mut qscale = vec![0f32; q];
+        let mut offset = vec![0i32; q];
+        for j in 0..q {
+            let query = &queries[j * dim..(j + 1) * dim];
+            let scale = crate::volume::quantize_row(
+                query,
+                &mut qcodes[j * blocks * 64..j * blocks * 64 + dim],
+            );
+            qscale[j] = scale / 127.0;
+            offset[j] = 128
+                * qcodes[j * blocks * 64..(j + 1) * blocks * 64]
+                    .iter()
+                    .map(|&k| k as i32)
+                    .sum::<i32>();
+        }
+        let flip = _mm512_set1_epi8(-128);
+        let tail = dim - (blocks - 1) * 64;
+        let tail_mask: __mmask64 = if tail == 64 {
+            u64::MAX
+        } else {
+            (1u64 << tail) - 1
+        };
+        unsafe {
+            for (v, slot) in out.chunks_exact_mut(q).enumerate() {
+                let row = codes.as_ptr().add(v * dim);
+                let step = scales[v] / 127.0;
+                for (j, s) in slot.iter_mut().enumerate() {
+                    let qrow = qcodes.as_ptr().add(j * blocks * 64);
+                    let mut acc = _mm512_setzero_si512();
+                    for b in 0..blocks {
+                        if j == 0 {
+                            _mm_prefetch::<_MM_HINT_T0>(row.add(64 * b).wrapping_add(4096));
+                        }
+                        let mask = if b + 1 == blocks { tail_mask } else { u64::MAX };
+                        // Masked-off lanes load 0, flip to 128, and meet a 0 query byte.
+                        let f =
+                            _mm512_xor_si512(_mm512_maskz_loadu_epi8(mask, row.add(64 * b)), flip);
+                        let k = _mm512_loadu_si512(qrow.add(64 * b) as *const __m512i);
+                        acc = _mm512_dpbusd_epi32(acc, f, k);
+                    }
+                    let total = _mm512_reduce_add_epi32(acc) - offset[j];
+                    *s = total as f32 * qscale[j] * step;
+                }
+            }
+        }
+    }
+
+    /// Four 16-lane sums -> their four totals, in one shuffle tree.
+    #[target_feature(enable = "avx512f")]
+    unsafe fn reduce4(a: [__m512; 4]) -> [f32; 4] {
+        // 512 -> 256: add the halves of each.
+        let half = |v: __m512| {
+            _mm256_add_ps(
+                _mm512_castps512_ps256(v),
+                _mm256_castpd_ps(_mm512_extractf64x4_pd(_mm512_castps_pd(v), 1)),
+            )
+        };
+        let (h0, h1, h2, h3) = (half(a[0]), half(a[1]), half(a[2]), half(a[3]));
+        // Interleave pairwise and add: after two rounds lane groups hold the four sums.
+        let s01 = _mm256_hadd_ps(h0, h1);
+        let s23 = _mm256_hadd_ps(h2, h3);
+        let s = _mm256_hadd_ps(s01, s23); // [r0 r1 r2 r3 | r0 r1 r2 r3] partial
+        let t = _mm_add_ps(_mm256_castps256_ps128(s), _mm256_extractf128_ps(s, 1));
+        let mut sums = [0f32; 4];
+        // SAFETY: `sums` holds four floats.
+        unsafe { _mm_storeu_ps(sums.as_mut_ptr(), t) };
+        sums
+    }
+
+    /// `out[v] = rows[v] · query` for every row, four rows per pass.
+    #[target_feature(enable = "avx512f")]
+    pub unsafe fn dot_rows_one_query_avx512(rows: FeatureRows<'_>, query: &[f32], out: &mut [f32]) {
+        let dim = rows.dim();
+        let count = rows.len();
+        let blocks = dim / 16;
+        let q = query.as_ptr();
+        let mut v = 0;
+        unsafe {
+            while v + 4 <= count {
+                let mut acc = [_mm512_setzero_ps(); 4];
+                match rows {
+                    FeatureRows::F16 { values, .. } => {
+                        let base = values.as_ptr() as *const u16;
+                        for b in 0..blocks {
+                            let qv = _mm512_loadu_ps(q.add(16 * b));
+                            for (r, a) in acc.iter_mut().enumerate() {
+                                let h = _mm256_loadu_si256(
+                                    base.add((v + r) * dim + 16 * b) as *const __m256i
+                                );
+                                *a = _mm512_fmadd_ps(_mm512_cvtph_ps(h), qv, *a);
+                            }
+                        }
+                    }
+                    FeatureRows::Int8 { codes, .. } => {
+                        let base = codes.as_ptr();
+                        for b in 0..blocks {
+                            let qv = _mm512_loadu_ps(q.add(16 * b));
+                            for (r, a) in acc.iter_mut().enumerate() {
+                                let c = _mm_loadu_si128(
+                                    base.add((v + r) * dim + 16 * b) as *const __m128i
+                                );
+                                *a = _mm512_fmadd_ps(
+                                    _mm512_cvtepi32_ps(_mm512_cvtepi8_epi32(c)),
+                                    qv,
+                                    *a,
+                                );
+                            }
+                        }
+                    }
+                }
+                let mut sums = reduce4(acc);
+                if blocks * 16 < dim {
+                    let mut tail = [0f32; 16];
+                    for (r, sum) in sums.iter_mut().enumerate() {
+                        rows.decode_tail(v + r, blocks * 16, &mut tail);
+                        *sum += tail[..dim - blocks * 16]
+                            .iter()
+                            .zip(&query[blocks * 16..])
+                            .map(|(a, b)| a * b)
+                            .sum::<f32>();
+                    }
+                }
+                if let FeatureRows::Int8 { scales, .. } = rows {
+                    for (r, sum) in sums.iter_mut().enumerate() {
+                        *sum *= scales[v + r] / 127.0;
+                    }
+                }
+                out[v..v + 4].copy_from_slice(&sums);
+                v += 4;
+            }
+            // The last rows one at a time.
+            for v in v..count {
+                out[v] = match rows {
+                    FeatureRows::F16 { values, .. } => {
+                        dot_f16_avx512(&values[v * dim..(v + 1) * dim], query)
+                    }
+                    FeatureRows::Int8 { codes, scales, .. } => {
+                        dot_i8_avx512(&codes[v * dim..(v + 1) * dim], query) * scales[v] / 127.0
+                    }
+                };
+            }
+        }
+    }
 
     #[target_feature(enable = "avx512f")]
     pub unsafe fn dot_f16_avx512(row: &[f16], query: &[f32]) -> f32 {
@@ -156,6 +339,11 @@ mod x86 {
         let mut i = 0;
         unsafe {
             while i + 64 <= n {
+                // Two lines, 4 KiB ahead: the stream stays ahead of the loads even across
+                // the 4 KiB page edges where hardware prefetchers stop (a prefetch past
+                // the row's end is harmless: it never faults).
+                _mm_prefetch::<_MM_HINT_T0>(r.add(i).wrapping_add(2048) as *const i8);
+                _mm_prefetch::<_MM_HINT_T0>(r.add(i).wrapping_add(2048 + 32) as *const i8);
                 for (l, a) in acc.iter_mut().enumerate() {
                     let h = _mm256_loadu_si256(r.add(i + 16 * l) as *const __m256i);
                     *a =
@@ -282,6 +470,17 @@ mod tests {
     use super::*;
     use crate::volume::quantize_row;
 
+    /// f32 rounding, plus (VNNI only) half a query step on every element:
+    /// `sum |x_i| * max|q| / 254`.
+    fn int8_tolerance(isa: Isa, row: &[f32], query: &[f32], want: f32) -> f32 {
+        let rounding = 1e-4 * (1.0 + want.abs());
+        if isa != Isa::Avx512Vnni {
+            return rounding;
+        }
+        let qmax = query.iter().fold(0f32, |m, v| m.max(v.abs()));
+        rounding + row.iter().map(|v| v.abs()).sum::<f32>() * qmax / 254.0 * 1.01
+    }
+
     #[test]
     fn every_kernel_matches_the_plain_sum_for_every_width() {
         for isa in Isa::available() {
@@ -328,11 +527,60 @@ mod tests {
                     let query = &queries[j * width..(j + 1) * width];
                     let want: f32 = decoded.iter().zip(query).map(|(a, b)| a * b).sum();
                     assert!(
-                        (out[j] - want).abs() <= 1e-4 * (1.0 + want.abs()),
+                        (out[j] - want).abs() <= int8_tolerance(isa, &decoded, query, want),
                         "{} int8 width {width}: {} vs {want}",
                         isa.name(),
                         out[j]
                     );
+                }
+            }
+        }
+    }
+
+    #[test]
+    fn one_query_block_kernel_matches_row_by_row_for_odd_counts_and_widths() {
+        for isa in Isa::available() {
+            for (count, width) in [(1, 16), (3, 17), (4, 64), (9, 7), (13, 256), (6, 1152)] {
+                let values: Vec<f32> = (0..count * width)
+                    .map(|i| ((i * 31) % 17) as f32 / 9.0 - 0.9)
+                    .collect();
+                let f16s: Vec<f16> = values.iter().map(|&v| f16::from_f32(v)).collect();
+                let query: Vec<f32> = (0..width)
+                    .map(|i| ((i * 11) % 7) as f32 / 4.0 - 0.7)
+                    .collect();
+                let mut codes = vec![0i8; count * width];
+                let scales: Vec<f32> = codes
+                    .chunks_exact_mut(width)
+                    .zip(values.chunks_exact(width))
+                    .map(|(c, r)| quantize_row(r, c))
+                    .collect();
+                for rows in [
+                    FeatureRows::F16 {
+                        dim: width,
+                        values: &f16s,
+                    },
+                    FeatureRows::Int8 {
+                        dim: width,
+                        codes: &codes,
+                        scales: &scales,
+                    },
+                ] {
+                    let mut out = vec![0f32; count];
+                    dot_rows(isa, rows, &query, &mut out);
+                    for (v, got) in out.iter().enumerate() {
+                        let decoded = rows.decode(v);
+                        let want: f32 = decoded.iter().zip(&query).map(|(a, b)| a * b).sum();
+                        let tolerance = match rows {
+                            FeatureRows::Int8 { .. } => int8_tolerance(isa, &decoded, &query, want),
+                            FeatureRows::F16 { .. } => 1e-4 * (1.0 + want.abs()),
+                        };
+                        assert!(
+                            (got - want).abs() <= tolerance,
+                            "{} {:?} {count}x{width} row {v}: {got} vs {want}",
+                            isa.name(),
+                            rows.encoding()
+                        );
+                    }
                 }
             }
         }

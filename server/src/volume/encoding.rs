@@ -155,6 +155,29 @@ impl<'a> FeatureRows<'a> {
         }
     }
 
+    /// Elements `from..dim` of row `voxel`, decoded (without the int8 scale) into
+    /// `out[..dim - from]`: the tail a SIMD kernel leaves.
+    pub fn decode_tail(&self, voxel: usize, from: usize, out: &mut [f32]) {
+        match *self {
+            FeatureRows::F16 { dim, values } => {
+                for (o, v) in out
+                    .iter_mut()
+                    .zip(&values[voxel * dim + from..(voxel + 1) * dim])
+                {
+                    *o = v.to_f32();
+                }
+            }
+            FeatureRows::Int8 { dim, codes, .. } => {
+                for (o, &c) in out
+                    .iter_mut()
+                    .zip(&codes[voxel * dim + from..(voxel + 1) * dim])
+                {
+                    *o = c as f32;
+                }
+            }
+        }
+    }
+
     /// Row `voxel` as f32.
     pub fn decode(&self, voxel: usize) -> Vec<f32> {
         let mut out = vec![0f32; self.dim()];
