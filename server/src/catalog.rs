@@ -137,6 +137,8 @@ impl Catalog {
                     volume.prefetch();
                 }
                 let mut index = SceneIndex::build(volume);
+                // Building the index read every key; the mapping need not stay resident.
+                index.volume().release();
                 if let Some(gpu) = self.gpu.read().unwrap().clone() {
                     let parts: Vec<_> = index
                         .volume()

@@ -178,3 +178,60 @@ pub fn print(m: &MemoryResult) {
         }
     );
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn an_opened_volume_keeps_almost_nothing_resident_until_it_is_scanned() {
+        let dir = tempfile::tempdir().unwrap();
+        write_random_volume(dir.path(), "v", 40_000, 64, 10_000, 2).unwrap();
+        let volume = Volume::open(&dir.path().join("v")).unwrap(); // verifies every byte
+        let bytes: u64 = volume
+            .shards()
+            .iter()
+            .map(|s| s.mapped_bytes() as u64)
+            .sum();
+        let idle = resident_under(dir.path());
+        assert!(idle * 20 <= bytes, "idle resident {idle} of {bytes} bytes");
+        // Reading the features maps them in (so the measure sees residency)...
+        let sum: f32 = volume
+            .shards()
+            .iter()
+            .map(|s| {
+                s.features()
+                    .as_f16()
+                    .unwrap()
+                    .iter()
+                    .map(|v| v.to_f32())
+                    .sum::<f32>()
+            })
+            .sum();
+        std::hint::black_box(sum);
+        let touched = resident_under(dir.path());
+        assert!(
+            touched * 2 > bytes,
+            "after a scan {touched} of {bytes} bytes resident"
+        );
+        // ...and releasing lets go of them again.
+        volume.release();
+        assert!(resident_under(dir.path()) * 20 <= bytes);
+        // Prefetch brings every page of an evicted volume back into the page cache.
+        if evict(&volume) {
+            volume.prefetch();
+            let started = Instant::now();
+            let cached = || volume.shards().iter().all(|s| s.cached_fraction() > 0.99);
+            while !cached() && started.elapsed() < Duration::from_secs(10) {
+                std::thread::sleep(Duration::from_millis(5));
+            }
+            assert!(cached(), "prefetch left pages out");
+            assert!(
+                resident_under(dir.path()) * 20 <= bytes,
+                "prefetch maps nothing in"
+            );
+        } else {
+            eprintln!("eviction refused here: the prefetch half of this test did not run");
+        }
+    }
+}

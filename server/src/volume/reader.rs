@@ -76,6 +76,8 @@ impl Volume {
             {
                 return mismatch("first/last voxel key differ from the manifest's".into());
             }
+            // The key checks above faulted pages (and their neighbours) back in.
+            shard.release();
             shards.push(shard);
         }
         Ok(Volume {

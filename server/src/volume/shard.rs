@@ -416,12 +416,6 @@ impl Shard {
             }
             ranges.push(range);
         }
-        if verify_data {
-            // The checksums just touched every page through the mapping; let go of those
-            // page-table entries so an idle scene costs (almost) no resident memory. The
-            // pages stay in the page cache and come back on the next read.
-            shard_release(&map);
-        }
         let shard = Shard {
             path: path.into(),
             voxel_count: voxel_count as usize,
@@ -448,6 +442,10 @@ impl Shard {
                 shard.keys()[at]
             )));
         }
+        // The checks just touched pages through the mapping (every page, with
+        // `verify_data`); let go of those page-table entries so an idle scene costs
+        // (almost) no resident memory. The pages stay in the page cache.
+        shard.release();
         Ok(shard)
     }
 
@@ -499,9 +497,19 @@ impl Shard {
     }
 
     /// Asks the kernel to start reading the whole shard into the page cache (async).
+    /// One `madvise(WILLNEED)` reads ahead at most the device's readahead window (a few
+    /// MiB), so the shard is advised in 4 MiB pieces.
     pub fn prefetch(&self) {
-        if let Err(e) = self.map.advise(memmap2::Advice::WillNeed) {
-            tracing::debug!(path = %self.path.display(), error = %e, "madvise(WILLNEED) failed");
+        const PIECE: usize = 4 << 20;
+        for offset in (0..self.map.len()).step_by(PIECE) {
+            let len = PIECE.min(self.map.len() - offset);
+            if let Err(e) = self
+                .map
+                .advise_range(memmap2::Advice::WillNeed, offset, len)
+            {
+                tracing::debug!(path = %self.path.display(), error = %e, "madvise(WILLNEED) failed");
+                return;
+            }
         }
     }
 
