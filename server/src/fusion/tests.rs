@@ -1,6 +1,6 @@
 use super::*;
-use crate::query::{LabelMatrix, SceneIndex};
-use crate::scene_io::{npy, read_scene};
+use crate::query::SceneIndex;
+use crate::scene_io::read_scene;
 use crate::synthetic::{self, SyntheticOptions};
 use crate::volume::Volume;
 

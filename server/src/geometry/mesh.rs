@@ -44,10 +44,11 @@ pub fn surface_nets(field: &Field, origin: DVec3) -> Mesh {
         .map(|(i, &c)| (c, i as u32))
         .collect();
     // Each crossed edge from corner c along `axis` is shared by the four cells whose min
-    // corners are c minus 0/1 steps along the other two axes.
-    let mut corners: Vec<Corner> = field.values.keys().copied().collect();
-    super::tsdf::sort_dedup_corners(&mut corners);
-    let quads: Vec<[u32; 6]> = corners
+    // corners are c minus 0/1 steps along the other two axes. One of them is the cell
+    // whose min corner is c, and a quad needs all four to be surface cells, so walking
+    // the surface cells' min-corner edges finds every quad (without visiting the field's
+    // many uncrossed corners).
+    let quads: Vec<[u32; 6]> = cells
         .par_iter()
         .flat_map_iter(|&c| {
             let mut out = Vec::new();
@@ -132,17 +133,29 @@ fn cell_vertex_position(field: &Field, cell: Corner, origin: DVec3) -> [f32; 3] 
 
 impl Mesh {
     pub fn boundary(&self) -> MeshBoundary {
-        let mut edges: FxHashMap<(u32, u32), u32> = FxHashMap::default();
-        for t in &self.triangles {
-            for (a, b) in [(t[0], t[1]), (t[1], t[2]), (t[2], t[0])] {
-                *edges.entry((a.min(b), a.max(b))).or_default() += 1;
-            }
-        }
-        let open: Vec<(u32, u32)> = edges
-            .into_iter()
-            .filter(|&(_, n)| n == 1)
-            .map(|(e, _)| e)
+        // Every triangle edge as one sortable word; an edge used once is open. A parallel
+        // sort beats a hash map of counts here (hundreds of thousands of edges).
+        let mut edges: Vec<u64> = self
+            .triangles
+            .par_iter()
+            .flat_map_iter(|t| {
+                [(t[0], t[1]), (t[1], t[2]), (t[2], t[0])]
+                    .map(|(a, b)| ((a.min(b) as u64) << 32) | a.max(b) as u64)
+            })
             .collect();
+        edges.par_sort_unstable();
+        let mut open: Vec<(u32, u32)> = Vec::new();
+        let mut i = 0;
+        while i < edges.len() {
+            let mut j = i + 1;
+            while j < edges.len() && edges[j] == edges[i] {
+                j += 1;
+            }
+            if j - i == 1 {
+                open.push(((edges[i] >> 32) as u32, edges[i] as u32));
+            }
+            i = j;
+        }
         // Union-find over the vertices of open edges: each component is one loop.
         let mut parent: FxHashMap<u32, u32> = FxHashMap::default();
         fn find(parent: &mut FxHashMap<u32, u32>, x: u32) -> u32 {
