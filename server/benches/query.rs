@@ -16,11 +16,11 @@ use std::time::{Duration, Instant};
 
 use lesv_client::{Client, Query, SimilarityOptions};
 use lesv_server::api::{self, ServeOptions};
+use lesv_server::bench::read_floor;
 use lesv_server::catalog::{Catalog, Lookup};
 use lesv_server::query::{self, Budget, ScoreMode};
 use lesv_server::text::TextTower;
 use lesv_server::volume::write_random_volume;
-use rayon::prelude::*;
 
 fn env_usize(name: &str, default: usize) -> usize {
     std::env::var(name)
@@ -66,21 +66,13 @@ fn main() -> anyhow::Result<()> {
         .map(|s| s.features().byte_len())
         .sum();
 
-    // Floor: read every feature byte once, both cores, wide loads.
+    // Floor: read every feature byte once, both cores, wide loads (as `lesv bench`).
     let floor = median(7, || {
         let sum: u64 = index
             .volume()
             .shards()
             .iter()
-            .map(|s| {
-                let words: &[u64] = bytemuck::cast_slice(bytemuck::cast_slice::<_, u8>(
-                    s.features().as_f16().unwrap(),
-                ));
-                words
-                    .par_chunks(1 << 16)
-                    .map(|c| c.iter().fold(0u64, |a, &w| a ^ w))
-                    .reduce(|| 0, |a, b| a ^ b)
-            })
+            .map(|s| read_floor(bytemuck::cast_slice(s.features().as_f16().unwrap())))
             .fold(0, |a, b| a ^ b);
         std::hint::black_box(sum);
     });

@@ -25,6 +25,10 @@ use serde::Serialize;
 
 use crate::gpu::ComputeDevice;
 
+pub use scan::read_floor;
+
+pub use scan::read_floor;
+
 /// What to run.
 #[derive(Clone, Debug)]
 pub struct BenchOptions {
