@@ -27,8 +27,6 @@ use crate::gpu::ComputeDevice;
 
 pub use scan::read_floor;
 
-pub use scan::read_floor;
-
 /// What to run.
 #[derive(Clone, Debug)]
 pub struct BenchOptions {
