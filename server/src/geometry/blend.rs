@@ -125,12 +125,12 @@ pub fn blend_levels(levels: &[TsdfGrid], tau_q: f64, temperature: f64) -> Field 
     let coarsest = levels.last().expect("at least one level");
     let mut field = single_level(coarsest);
     for fine in levels.iter().rev().skip(1) {
+        // Observed corners' weights (phi is NaN exactly where the weight is 0).
         let mut weights: Vec<f32> = fine
-            .corners()
+            .weights()
             .iter()
-            .map(|&c| fine.get(c))
-            .filter(|(p, _)| !p.is_nan())
-            .map(|(_, w)| w)
+            .copied()
+            .filter(|&w| w > 0.0)
             .collect();
         let tau = quantile(&mut weights, tau_q).max(1e-6);
         // Domain: the fine corners, plus the fine corners of coarse surface cells.

@@ -164,6 +164,11 @@ impl TsdfGrid {
                         out.push(morton(&[q.x as i32, q.y as i32, q.z as i32]));
                     }
                 }
+                // Neighbouring pixels and steps of one row mostly land in the same cells:
+                // drop those repeats here, in cache, so the frame-wide list (sorted again
+                // later) is a fraction of the size.
+                out.sort_unstable();
+                out.dedup();
                 out
             })
             .collect();
@@ -288,6 +293,11 @@ impl TsdfGrid {
 
     pub fn corners(&self) -> &[Corner] {
         &self.corners
+    }
+
+    /// The weight of every corner, in `corners()` order (0 where no view saw it).
+    pub fn weights(&self) -> &[f32] {
+        &self.weight
     }
 
     /// `(phi, weight)` at a corner: phi NaN when no view saw it (or it was never marked).
