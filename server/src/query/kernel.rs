@@ -209,8 +209,37 @@ mod x86 {
         } else {
             (1u64 << tail) - 1
         };
+        let mut first = 0;
+        if q == 1 {
+            // One query: four rows per pass share each query block and one reduction.
+            let qrow = qcodes.as_ptr();
+            let rows_count = out.len();
+            unsafe {
+                while first + 4 <= rows_count {
+                    let mut acc = [_mm512_setzero_si512(); 4];
+                    for b in 0..blocks {
+                        let mask = if b + 1 == blocks { tail_mask } else { u64::MAX };
+                        let k = _mm512_loadu_si512(qrow.add(64 * b) as *const __m512i);
+                        for (r, a) in acc.iter_mut().enumerate() {
+                            let row = codes.as_ptr().add((first + r) * dim + 64 * b);
+                            _mm_prefetch::<_MM_HINT_T0>(row.wrapping_add(4096));
+                            let f = _mm512_xor_si512(_mm512_maskz_loadu_epi8(mask, row), flip);
+                            *a = _mm512_dpbusd_epi32(*a, f, k);
+                        }
+                    }
+                    // Lanes stay below 2^24 for D < 2048, so f32 sums of them are exact
+                    // there and within one part in 10^7 beyond.
+                    let sums = reduce4(acc.map(|a| _mm512_cvtepi32_ps(a)));
+                    for (r, sum) in sums.iter().enumerate() {
+                        out[first + r] =
+                            (sum - offset[0] as f32) * qscale[0] * (scales[first + r] / 127.0);
+                    }
+                    first += 4;
+                }
+            }
+        }
         unsafe {
-            for (v, slot) in out.chunks_exact_mut(q).enumerate() {
+            for (v, slot) in out.chunks_exact_mut(q).enumerate().skip(first) {
                 let row = codes.as_ptr().add(v * dim);
                 let step = scales[v] / 127.0;
                 for (j, s) in slot.iter_mut().enumerate() {
