@@ -337,7 +337,8 @@ fn numpy_matvec(python: &PathBuf, voxels: usize, dim: usize, runs: usize) -> any
     let script = format!(
         "import numpy as np, time\n\
          rng = np.random.default_rng(0)\n\
-         F = rng.random(({voxels}, {dim}), dtype=np.float32) - 0.5\n\
+         F = rng.random(({voxels}, {dim}), dtype=np.float32)\n\
+         F -= 0.5\n\
          q = rng.random({dim}, dtype=np.float32)\n\
          F @ q\n\
          ts = []\n\
@@ -346,12 +347,11 @@ fn numpy_matvec(python: &PathBuf, voxels: usize, dim: usize, runs: usize) -> any
     );
     let out = Command::new(python).args(["-c", &script]).output()?;
     if !out.status.success() {
+        let stderr = String::from_utf8_lossy(&out.stderr);
         anyhow::bail!(
-            "{}",
-            String::from_utf8_lossy(&out.stderr)
-                .lines()
-                .last()
-                .unwrap_or("failed")
+            "python exited with {} {}",
+            out.status,
+            stderr.lines().last().unwrap_or("")
         );
     }
     Ok(String::from_utf8_lossy(&out.stdout).trim().parse()?)
