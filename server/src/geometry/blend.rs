@@ -112,7 +112,12 @@ impl Field {
 
 /// The field of one level on its own: phi where observed, NaN elsewhere.
 pub fn single_level(grid: &TsdfGrid) -> Field {
-    let values = grid.corners().iter().map(|&c| (c, grid.get(c).0)).collect();
+    let values = grid
+        .corners()
+        .iter()
+        .enumerate()
+        .map(|(i, &c)| (c, grid.at(i).0))
+        .collect();
     Field {
         voxel_size: grid.voxel_size,
         values,
@@ -146,10 +151,11 @@ pub fn blend_levels(levels: &[TsdfGrid], tau_q: f64, temperature: f64) -> Field 
             }
         }
         super::tsdf::sort_dedup_corners(&mut domain);
+        let found = fine.lookup_sorted(&domain);
         let values: Vec<(Corner, f32)> = domain
             .into_par_iter()
-            .map(|c| {
-                let (phi, weight) = fine.get(c);
+            .zip(found)
+            .map(|(c, (phi, weight))| {
                 (
                     c,
                     blend_value(

@@ -9,7 +9,6 @@
 
 use glam::DVec3;
 use rayon::prelude::*;
-use rustc_hash::FxHashMap;
 
 use crate::scene_io::{DepthMap, Frame};
 
@@ -27,7 +26,6 @@ pub struct TsdfGrid {
     marked: Vec<u64>,
     /// Length of `marked` after its last deduplication.
     marked_unique: usize,
-    index: FxHashMap<Corner, u32>,
     /// In Morton order, so that each run of `CHUNK` corners is a compact box that a
     /// frame can skip at once when it cannot see it.
     corners: Vec<Corner>,
@@ -101,7 +99,6 @@ impl TsdfGrid {
             origin,
             marked: Vec::new(),
             marked_unique: 0,
-            index: FxHashMap::default(),
             corners: Vec::new(),
             chunk_bounds: Vec::new(),
             phi_sum: Vec::new(),
@@ -222,11 +219,6 @@ impl TsdfGrid {
             self.weight.iter().all(|&w| w == 0.0),
             "TsdfGrid: allocate after integrate"
         );
-        self.index = corners
-            .iter()
-            .enumerate()
-            .map(|(i, &c)| (c, i as u32))
-            .collect();
         self.phi_sum = vec![0.0; corners.len()];
         self.weight = vec![0.0; corners.len()];
         self.chunk_bounds = corners
@@ -300,22 +292,51 @@ impl TsdfGrid {
         &self.weight
     }
 
+    /// `(phi, weight)` of corner number `i` (in `corners()` order).
+    pub fn at(&self, i: usize) -> (f32, f32) {
+        let w = self.weight[i];
+        (
+            if w > 0.0 {
+                self.phi_sum[i] / w
+            } else {
+                f32::NAN
+            },
+            w,
+        )
+    }
+
     /// `(phi, weight)` at a corner: phi NaN when no view saw it (or it was never marked).
+    /// A binary search over the Morton-ordered corners; for many lookups at once, see
+    /// [`lookup_sorted`](Self::lookup_sorted).
     pub fn get(&self, c: Corner) -> (f32, f32) {
-        match self.index.get(&c) {
-            Some(&i) => {
-                let w = self.weight[i as usize];
-                (
-                    if w > 0.0 {
-                        self.phi_sum[i as usize] / w
-                    } else {
-                        f32::NAN
-                    },
-                    w,
-                )
-            }
-            None => (f32::NAN, 0.0),
+        let key = morton(&c);
+        match self.corners.binary_search_by_key(&key, morton) {
+            Ok(i) => self.at(i),
+            Err(_) => (f32::NAN, 0.0),
         }
+    }
+
+    /// [`get`](Self::get) of every corner of `sorted` (Morton order, no repeats), by
+    /// walking both sorted lists side by side: no hash map of the corners is needed.
+    pub fn lookup_sorted(&self, sorted: &[Corner]) -> Vec<(f32, f32)> {
+        sorted
+            .par_chunks(1 << 15)
+            .flat_map_iter(|chunk| {
+                let first = morton(&chunk[0]);
+                let mut i = self.corners.partition_point(|c| morton(c) < first);
+                chunk.iter().map(move |c| {
+                    let key = morton(c);
+                    while i < self.corners.len() && morton(&self.corners[i]) < key {
+                        i += 1;
+                    }
+                    if i < self.corners.len() && self.corners[i] == *c {
+                        self.at(i)
+                    } else {
+                        (f32::NAN, 0.0)
+                    }
+                })
+            })
+            .collect()
     }
 }
 
