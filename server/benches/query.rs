@@ -12,11 +12,11 @@
 //! `LESV_BENCH_VOXELS` and `LESV_BENCH_DIM` change the volume size.
 
 use std::sync::Arc;
-use std::time::{Duration, Instant};
+use std::time::Duration;
 
 use lesv_client::{Client, Query, SimilarityOptions};
 use lesv_server::api::{self, ServeOptions};
-use lesv_server::bench::read_floor;
+use lesv_server::bench::{median, read_floor};
 use lesv_server::catalog::{Catalog, Lookup};
 use lesv_server::query::{self, Budget, ScoreMode};
 use lesv_server::text::TextTower;
@@ -27,20 +27,6 @@ fn env_usize(name: &str, default: usize) -> usize {
         .ok()
         .and_then(|v| v.parse().ok())
         .unwrap_or(default)
-}
-
-/// Median wall time of `runs` calls (after one warm-up).
-fn median(runs: usize, mut f: impl FnMut()) -> Duration {
-    f();
-    let mut times: Vec<Duration> = (0..runs)
-        .map(|_| {
-            let t = Instant::now();
-            f();
-            t.elapsed()
-        })
-        .collect();
-    times.sort();
-    times[runs / 2]
 }
 
 fn ms(d: Duration) -> f64 {

@@ -140,12 +140,7 @@ impl Catalog {
                 // Building the index read every key; the mapping need not stay resident.
                 index.volume().release();
                 if let Some(gpu) = self.gpu.read().unwrap().clone() {
-                    let parts: Vec<_> = index
-                        .volume()
-                        .shards()
-                        .iter()
-                        .map(|s| s.features())
-                        .collect();
+                    let parts = index.volume().feature_rows();
                     match GpuFeatures::upload(gpu, &parts) {
                         Ok(features) => index.attach_gpu(features),
                         Err(e) => {

@@ -179,7 +179,7 @@ pub fn print(report: &Report) {
 }
 
 /// Median of `runs` timed calls after one warm-up.
-fn median(runs: usize, mut f: impl FnMut()) -> Duration {
+pub fn median(runs: usize, mut f: impl FnMut()) -> Duration {
     f();
     let mut times: Vec<Duration> = (0..runs.max(1))
         .map(|_| {

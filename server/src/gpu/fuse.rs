@@ -223,27 +223,7 @@ impl GpuFusion {
                 &part.colour_weight_sums,
                 &batch.taken,
             ];
-            let bind = gpu.device.create_bind_group(&wgpu::BindGroupDescriptor {
-                label: Some("fuse"),
-                layout: &self.pipeline.get_bind_group_layout(0),
-                entries: &entries
-                    .iter()
-                    .enumerate()
-                    .map(|(i, b)| wgpu::BindGroupEntry {
-                        binding: i as u32,
-                        resource: b.as_entire_binding(),
-                    })
-                    .collect::<Vec<_>>(),
-            });
-            {
-                let mut pass = encoder.begin_compute_pass(&wgpu::ComputePassDescriptor {
-                    label: Some("fuse"),
-                    timestamp_writes: None,
-                });
-                pass.set_pipeline(&self.pipeline);
-                pass.set_bind_group(0, &bind, &[]);
-                pass.dispatch_workgroups(x, y, 1);
-            }
+            gpu.dispatch(&mut encoder, "fuse", &self.pipeline, &entries, (x, y));
             uniforms.push(uniform);
         }
         gpu.queue.submit([encoder.finish()]);

@@ -210,26 +210,19 @@ impl GpuFeatures {
                 size,
                 wgpu::BufferUsages::STORAGE | wgpu::BufferUsages::COPY_SRC,
             );
-            let bind = gpu.device.create_bind_group(&wgpu::BindGroupDescriptor {
-                label: Some("scan"),
-                layout: &self.pipeline.get_bind_group_layout(0),
-                entries: &[
-                    entry(0, &uniform),
-                    entry(1, &segment.features),
-                    entry(2, &segment.scales),
-                    entry(3, &query_buffer),
-                    entry(4, &out),
+            gpu.dispatch(
+                &mut encoder,
+                "scan",
+                &self.pipeline,
+                &[
+                    &uniform,
+                    &segment.features,
+                    &segment.scales,
+                    &query_buffer,
+                    &out,
                 ],
-            });
-            {
-                let mut pass = encoder.begin_compute_pass(&wgpu::ComputePassDescriptor {
-                    label: Some("scan"),
-                    timestamp_writes: None,
-                });
-                pass.set_pipeline(&self.pipeline);
-                pass.set_bind_group(0, &bind, &[]);
-                pass.dispatch_workgroups(x, y, 1);
-            }
+                (x, y),
+            );
             outputs.push((out, size));
             keep.push(uniform);
         }
@@ -240,13 +233,6 @@ impl GpuFeatures {
             scores.extend_from_slice(&bytemuck::pod_collect_to_vec::<u8, f32>(&chunk));
         }
         Ok(scores)
-    }
-}
-
-fn entry(binding: u32, buffer: &wgpu::Buffer) -> wgpu::BindGroupEntry<'_> {
-    wgpu::BindGroupEntry {
-        binding,
-        resource: buffer.as_entire_binding(),
     }
 }
 

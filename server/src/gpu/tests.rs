@@ -50,12 +50,7 @@ fn gpu_scan_equals_the_cpu_scan_for_f16_and_int8_and_split_segments() {
         let id = format!("v{dim}{encoding}");
         write_random_volume_as(dir.path(), &id, 5000, dim, 1700, 3, encoding).unwrap();
         let index = SceneIndex::build(Volume::open(&dir.path().join(&id)).unwrap());
-        let parts: Vec<_> = index
-            .volume()
-            .shards()
-            .iter()
-            .map(|s| s.features())
-            .collect();
+        let parts = index.volume().feature_rows();
         // 9 queries: two dispatches (8 + 1).
         let queries = unit_rows(9, dim, dim);
         // The exact f32-query reference (the CPU's int8 kernel may quantise the query).

@@ -150,15 +150,6 @@ impl ScanSource<'_> {
     }
 }
 
-fn parts(index: &SceneIndex) -> Vec<FeatureRows<'_>> {
-    index
-        .volume()
-        .shards()
-        .iter()
-        .map(|s| s.features())
-        .collect()
-}
-
 fn chunks<'a>(parts: &[FeatureRows<'a>]) -> Vec<Chunk<'a>> {
     let mut out = Vec::new();
     let mut first = 0;
@@ -190,7 +181,7 @@ pub fn cosines(
     queries: &[Vec<f32>],
     budget: &Budget,
 ) -> Result<Vec<f32>, QueryError> {
-    let parts = parts(index);
+    let parts = index.volume().feature_rows();
     let source = ScanSource {
         parts: &parts,
         gpu: index.gpu(),
@@ -264,7 +255,7 @@ pub fn scores(
     mode: &ScoreMode,
     budget: &Budget,
 ) -> Result<Vec<f32>, QueryError> {
-    let parts = parts(index);
+    let parts = index.volume().feature_rows();
     scores_in(
         ScanSource {
             parts: &parts,
@@ -352,7 +343,7 @@ pub fn search(
     selection: Selection,
     budget: &Budget,
 ) -> Result<Ranked, QueryError> {
-    let parts = parts(index);
+    let parts = index.volume().feature_rows();
     search_in(
         ScanSource {
             parts: &parts,

@@ -105,6 +105,11 @@ impl Volume {
         self.shards.iter().for_each(Shard::release);
     }
 
+    /// Every shard's feature rows, in volume order.
+    pub fn feature_rows(&self) -> Vec<super::FeatureRows<'_>> {
+        self.shards.iter().map(Shard::features).collect()
+    }
+
     pub fn shards(&self) -> &[Shard] {
         &self.shards
     }
