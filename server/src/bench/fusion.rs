@@ -66,7 +66,6 @@ fn lesv(binary: &Path, args: &[&str]) -> anyhow::Result<String> {
     Ok(String::from_utf8(out.stdout)?)
 }
 
-#[allow(clippy::too_many_arguments)]
 fn fuse(
     binary: &Path,
     scene: &Path,

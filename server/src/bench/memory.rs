@@ -70,8 +70,7 @@ fn evict(volume: &Volume) -> bool {
             unsafe { libc::posix_fadvise(file.as_raw_fd(), 0, 0, libc::POSIX_FADV_DONTNEED) };
         }
     }
-    let cached: f64 = volume.shards().iter().map(|s| s.cached_fraction()).sum();
-    cached / (volume.shards().len().max(1) as f64) < 0.5
+    volume.cached_fraction() < 0.5
 }
 
 pub fn run(options: &BenchOptions, scratch: &Path) -> anyhow::Result<MemoryResult> {
@@ -123,15 +122,7 @@ pub fn run(options: &BenchOptions, scratch: &Path) -> anyhow::Result<MemoryResul
     evict(volume);
     let started = Instant::now();
     volume.prefetch();
-    let fraction = || {
-        volume
-            .shards()
-            .iter()
-            .map(|s| s.cached_fraction())
-            .sum::<f64>()
-            / volume.shards().len().max(1) as f64
-    };
-    while fraction() < 0.99 && started.elapsed() < Duration::from_secs(10) {
+    while volume.cached_fraction() < 0.99 && started.elapsed() < Duration::from_secs(10) {
         std::thread::sleep(Duration::from_millis(2));
     }
     let prefetch = started.elapsed();

@@ -316,14 +316,15 @@ pub fn run(
 
 /// python3 (or `LESV_PYTHON`, or the repo's `.tools/venv`) that can import numpy.
 fn find_python(given: Option<PathBuf>) -> Option<PathBuf> {
-    let candidates: Vec<PathBuf> = given
-        .into_iter()
-        .chain(std::env::var_os("LESV_PYTHON").map(PathBuf::from))
-        .chain([
-            PathBuf::from(".tools/venv/bin/python"),
-            PathBuf::from("python3"),
-        ])
-        .collect();
+    // A python the user names is the only candidate.
+    let candidates: Vec<PathBuf> =
+        match given.or_else(|| std::env::var_os("LESV_PYTHON").map(PathBuf::from)) {
+            Some(python) => vec![python],
+            None => vec![
+                PathBuf::from(".tools/venv/bin/python"),
+                PathBuf::from("python3"),
+            ],
+        };
     candidates.into_iter().find(|p| {
         Command::new(p)
             .args(["-c", "import numpy"])

@@ -207,11 +207,7 @@ impl GpuFusion {
                 inv_two_beta_sq: inv_two_beta_sq as f32,
                 _pad: [0; 2],
             };
-            let uniform = gpu.buffer_init(
-                "frame",
-                bytemuck::bytes_of(&params),
-                wgpu::BufferUsages::UNIFORM,
-            );
+            let uniform = gpu.uniform("frame", &params);
             let entries = [
                 &uniform,
                 &part.centres,

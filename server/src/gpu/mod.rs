@@ -214,6 +214,15 @@ impl Gpu {
         pass.dispatch_workgroups(x, y, 1);
     }
 
+    /// A uniform buffer holding `value`.
+    fn uniform<T: bytemuck::Pod>(&self, label: &str, value: &T) -> wgpu::Buffer {
+        self.buffer_init(
+            label,
+            bytemuck::bytes_of(value),
+            wgpu::BufferUsages::UNIFORM,
+        )
+    }
+
     fn buffer_init(&self, label: &str, bytes: &[u8], usage: wgpu::BufferUsages) -> wgpu::Buffer {
         use wgpu::util::DeviceExt;
         // Bindings may not be empty: pad to one word.

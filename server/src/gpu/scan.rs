@@ -38,6 +38,8 @@ pub struct GpuFeatures {
     dim: usize,
     encoding: FeatureEncoding,
     words_per_row: usize,
+    /// Floats per padded query row: `words_per_row` words of 2 (f16) or 4 (int8) values.
+    dim_padded: usize,
     voxels: usize,
     bytes: u64,
 }
@@ -124,6 +126,7 @@ impl GpuFeatures {
             dim,
             encoding,
             words_per_row,
+            dim_padded: words_per_row * per_word,
             voxels,
             bytes,
         })
@@ -167,11 +170,7 @@ impl GpuFeatures {
 
     fn dispatch(&self, queries: &[Vec<f32>]) -> Result<Vec<f32>, GpuError> {
         let gpu = &self.gpu;
-        let per_word = match self.encoding {
-            FeatureEncoding::F16 => 2,
-            FeatureEncoding::Int8 => 4,
-        };
-        let dim_padded = self.words_per_row * per_word;
+        let dim_padded = self.dim_padded;
         let mut flat = vec![0f32; queries.len() * dim_padded];
         for (j, query) in queries.iter().enumerate() {
             flat[j * dim_padded..j * dim_padded + self.dim].copy_from_slice(&query[..self.dim]);
@@ -199,11 +198,7 @@ impl GpuFeatures {
                 dim_padded: dim_padded as u32,
                 _pad: [0; 2],
             };
-            let uniform = gpu.buffer_init(
-                "scan params",
-                bytemuck::bytes_of(&params),
-                wgpu::BufferUsages::UNIFORM,
-            );
+            let uniform = gpu.uniform("scan params", &params);
             let size = (segment.rows * queries.len() * 4) as u64;
             let out = gpu.buffer(
                 "scores",

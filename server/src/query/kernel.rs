@@ -71,8 +71,7 @@ impl Isa {
 }
 
 /// `out[v * q + j] = rows[v] · queries[j]` for every row `v` and query `j`, where
-/// `queries` holds `q` rows of `rows.dim()` floats back to back. `scratch` holds at least
-/// `dim` floats (used by the portable path only).
+/// `queries` holds `q` rows of `rows.dim()` floats back to back.
 pub fn dot_rows(isa: Isa, rows: FeatureRows<'_>, queries: &[f32], out: &mut [f32]) {
     let dim = rows.dim();
     let q = queries.len() / dim;

@@ -100,6 +100,12 @@ impl Volume {
         self.shards.iter().for_each(Shard::prefetch);
     }
 
+    /// Mean fraction of the shards' pages in the page cache (`mincore`).
+    pub fn cached_fraction(&self) -> f64 {
+        let total: f64 = self.shards.iter().map(Shard::cached_fraction).sum();
+        total / self.shards.len().max(1) as f64
+    }
+
     /// Drops this process's resident pages of the volume (the page cache keeps them).
     pub fn release(&self) {
         self.shards.iter().for_each(Shard::release);
