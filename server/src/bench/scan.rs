@@ -274,7 +274,7 @@ pub fn run(
             Some(_) if (voxels * dim * 4) as u64 + (512 << 20) > available_memory() => {
                 skipped.push(format!(
                     "numpy: f32 copy needs {} MB",
-                    voxels * dim * 4 >> 20
+                    (voxels * dim * 4) >> 20
                 ));
                 None
             }

@@ -15,7 +15,6 @@
 
 mod frames;
 
-use std::collections::HashMap;
 use std::path::Path;
 use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, Ordering};
@@ -24,6 +23,7 @@ use std::time::Instant;
 use glam::DVec3;
 use half::f16;
 use rayon::prelude::*;
+use rustc_hash::FxHashSet;
 use serde::Serialize;
 
 use crate::geometry::{self, GeometryOptions, GeometryReport};
@@ -295,7 +295,8 @@ pub fn fuse(
         let coarser = (footprint / voxel_size).log2().floor().max(0.0) as u32;
         level.saturating_sub(coarser).max(min_level)
     };
-    let mut blocked: std::collections::HashSet<u64> = std::collections::HashSet::new();
+    // FxHash: the keys are already well-mixed integers, and SipHash was most of these passes.
+    let mut blocked: FxHashSet<u64> = FxHashSet::default();
     if min_level < level {
         for_each_frame_depth(
             &mut store,
@@ -303,48 +304,50 @@ pub fn fuse(
             progress,
             &cancelled,
             |frame, depth| {
-                for_each_depth_point(frame, depth, |p, z| {
-                    let want = wanted_level(z, frame);
-                    if let Some(key) = root.locate(p, want) {
-                        // Every strict ancestor of a wanted voxel must not be a leaf. Walk up
-                        // from the parent; an ancestor already blocked has its own ancestors
-                        // blocked too (they were added with it), so stop there.
-                        for up in (min_level..want).rev() {
-                            let shift = want - up;
-                            let parent =
-                                VoxelKey::new(up, key.i >> shift, key.j >> shift, key.k >> shift)
-                                    .expect("an ancestor of a voxel inside the root");
-                            if !blocked.insert(parent.encode()) {
-                                break;
-                            }
+                let wanted = depth_point_keys(frame, depth, |p, z| {
+                    root.locate(p, wanted_level(z, frame))
+                        .map(|key| key.encode())
+                });
+                for key in wanted {
+                    let key = VoxelKey::decode(key).expect("keys made here");
+                    // Every strict ancestor of a wanted voxel must not be a leaf. Walk up
+                    // from the parent; an ancestor already blocked has its own ancestors
+                    // blocked too (they were added with it), so stop there.
+                    for up in (min_level..key.level).rev() {
+                        let shift = key.level - up;
+                        let parent =
+                            VoxelKey::new(up, key.i >> shift, key.j >> shift, key.k >> shift)
+                                .expect("an ancestor of a voxel inside the root");
+                        if !blocked.insert(parent.encode()) {
+                            break;
                         }
                     }
-                });
+                }
             },
         )?;
     }
-    let mut hits: HashMap<u64, u32> = HashMap::new();
+    let mut leaves: FxHashSet<u64> = FxHashSet::default();
     for_each_frame_depth(
         &mut store,
         "allocating voxels",
         progress,
         &cancelled,
         |frame, depth| {
-            for_each_depth_point(frame, depth, |p, z| {
+            leaves.extend(depth_point_keys(frame, depth, |p, z| {
                 let mut at = wanted_level(z, frame);
                 while let Some(key) = root.locate(p, at) {
                     if at < level && blocked.contains(&key.encode()) {
                         at += 1;
                         continue;
                     }
-                    *hits.entry(key.encode()).or_default() += 1;
-                    break;
+                    return Some(key.encode());
                 }
-            });
+                None
+            }));
         },
     )?;
-    let mut keys: Vec<u64> = hits.keys().copied().collect();
-    keys.sort_unstable();
+    let mut keys: Vec<u64> = leaves.into_iter().collect();
+    keys.par_sort_unstable();
 
     // Geometry: multi-level TSDF, mesh, confidence maps.
     options.geometry.validate().map_err(FusionError::Invalid)?;
@@ -745,6 +748,39 @@ fn for_each_frame_depth(
         visit(frame, &data.depth);
     }
     Ok(())
+}
+
+/// `key(world point, z)` of every valid depth pixel, without repeats within a row: rows
+/// run in parallel, and neighbouring pixels mostly give the same voxel, so the caller's
+/// set sees a fraction of the pixels.
+fn depth_point_keys(
+    frame: &crate::scene_io::Frame,
+    depth: &crate::scene_io::DepthMap,
+    key: impl Fn(DVec3, f32) -> Option<u64> + Sync,
+) -> Vec<u64> {
+    let k = frame.intrinsics;
+    let (sx, sy) = (
+        k.width as f64 / depth.width as f64,
+        k.height as f64 / depth.height as f64,
+    );
+    (0..depth.height)
+        .into_par_iter()
+        .flat_map_iter(|row| {
+            let mut out: Vec<u64> = (0..depth.width)
+                .filter_map(|col| {
+                    let z = depth.data[(row * depth.width + col) as usize];
+                    if !z.is_finite() {
+                        return None;
+                    }
+                    let (u, v) = ((col as f64 + 0.5) * sx, (row as f64 + 0.5) * sy);
+                    key(frame.unproject(u, v, z as f64), z)
+                })
+                .collect();
+            out.sort_unstable();
+            out.dedup();
+            out
+        })
+        .collect()
 }
 
 /// Calls `visit(world point, z)` for every valid depth pixel, at the pixel's centre.

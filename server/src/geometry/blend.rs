@@ -11,8 +11,8 @@
 //! how holes of the fine level get filled.
 
 use rayon::prelude::*;
-use rustc_hash::FxHashMap;
 
+use super::bricks::BrickMap;
 use super::tsdf::{Corner, TsdfGrid};
 
 /// The blended value at one corner; see the module documentation for the rules.
@@ -42,13 +42,45 @@ pub fn quantile(values: &mut [f32], q: f64) -> f32 {
     *values.select_nth_unstable_by(rank, f32::total_cmp).1
 }
 
-/// A scalar field at the corners of one level (the blended TSDF).
+/// A scalar field at the corners of one level (the blended TSDF); NaN where unknown.
 pub struct Field {
     pub voxel_size: f64,
-    pub values: FxHashMap<Corner, f32>,
+    values: BrickMap<f32>,
 }
 
 impl Field {
+    /// From `corners` in Morton order (as [`TsdfGrid::corners`] and the blend's domain
+    /// are) with `value(i)` at `corners[i]`.
+    pub fn from_sorted(
+        voxel_size: f64,
+        corners: &[Corner],
+        value: impl Fn(usize) -> f32 + Sync,
+    ) -> Field {
+        Field {
+            voxel_size,
+            values: BrickMap::from_grouped(corners, f32::NAN, value),
+        }
+    }
+
+    /// From corner/value pairs in any order (tests and small fields).
+    pub fn from_pairs(voxel_size: f64, pairs: impl IntoIterator<Item = (Corner, f32)>) -> Field {
+        let mut values = BrickMap::new(f32::NAN);
+        for (c, v) in pairs {
+            values.insert(c, v);
+        }
+        Field { voxel_size, values }
+    }
+
+    /// The value at corner `c`: NaN when unknown.
+    pub fn get(&self, c: Corner) -> f32 {
+        self.values.get(c)
+    }
+
+    /// Known corners and their values, in no particular order.
+    pub fn known(&self) -> impl Iterator<Item = (Corner, f32)> + '_ {
+        self.values.iter()
+    }
+
     /// The field at fine-level corner `c`, where this field is one level coarser: the
     /// trilinear interpolation of the coarse corners around `c / 2`, NaN when a corner
     /// with non-zero weight is missing or NaN.
@@ -67,61 +99,35 @@ impl Field {
                 continue;
             }
             let w: f32 = (0..3).map(|a| if odd[a] { 0.5 } else { 1.0 }).product();
-            let key = [base[0] + step[0], base[1] + step[1], base[2] + step[2]];
-            match self.values.get(&key) {
-                Some(v) if !v.is_nan() => sum += w * v,
-                _ => return f32::NAN,
+            let v = self.get([base[0] + step[0], base[1] + step[1], base[2] + step[2]]);
+            if v.is_nan() {
+                return f32::NAN;
             }
+            sum += w * v;
         }
         sum
     }
 
     /// Cells (by min corner) whose 8 corners are all known and not all of one sign.
     pub fn surface_cells(&self) -> Vec<Corner> {
-        let entries: Vec<(Corner, f32)> = self.values.iter().map(|(&c, &v)| (c, v)).collect();
-        entries
-            .into_par_iter()
-            .filter_map(|(c, v)| self.surface_cell(c, v))
-            .collect()
-    }
-
-    /// `Some(c)` when the cell with min corner `c` (value `v`) is complete and crossed.
-    fn surface_cell(&self, c: Corner, v: f32) -> Option<Corner> {
-        {
-            if v.is_nan() {
-                return None;
-            }
-            let (mut neg, mut pos, mut complete) = (v < 0.0, v >= 0.0, true);
+        self.values.par_filter_map(|c, v, near| {
+            let (mut neg, mut pos) = (v < 0.0, v >= 0.0);
             for d in 1..8 {
-                let key = [c[0] + (d & 1), c[1] + ((d >> 1) & 1), c[2] + ((d >> 2) & 1)];
-                match self.values.get(&key) {
-                    Some(w) if !w.is_nan() => {
-                        neg |= *w < 0.0;
-                        pos |= *w >= 0.0;
-                    }
-                    _ => {
-                        complete = false;
-                        break;
-                    }
+                let w = near.get([c[0] + (d & 1), c[1] + ((d >> 1) & 1), c[2] + ((d >> 2) & 1)]);
+                if w.is_nan() {
+                    return None;
                 }
+                neg |= w < 0.0;
+                pos |= w >= 0.0;
             }
-            (complete && neg && pos).then_some(c)
-        }
+            (neg && pos).then_some(c)
+        })
     }
 }
 
 /// The field of one level on its own: phi where observed, NaN elsewhere.
 pub fn single_level(grid: &TsdfGrid) -> Field {
-    let values = grid
-        .corners()
-        .iter()
-        .enumerate()
-        .map(|(i, &c)| (c, grid.at(i).0))
-        .collect();
-    Field {
-        voxel_size: grid.voxel_size,
-        values,
-    }
+    Field::from_sorted(grid.voxel_size, grid.corners(), |i| grid.at(i).0)
 }
 
 /// Blends `levels` (finest first, each twice the previous cell size) into one field at
@@ -152,27 +158,20 @@ pub fn blend_levels(levels: &[TsdfGrid], tau_q: f64, temperature: f64) -> Field 
         }
         super::tsdf::sort_dedup_corners(&mut domain);
         let found = fine.lookup_sorted(&domain);
-        let values: Vec<(Corner, f32)> = domain
-            .into_par_iter()
+        let values: Vec<f32> = domain
+            .par_iter()
             .zip(found)
-            .map(|(c, (phi, weight))| {
-                (
-                    c,
-                    blend_value(
-                        phi,
-                        weight,
-                        field.at_finer_corner(c),
-                        tau,
-                        temperature as f32,
-                    ),
+            .map(|(&c, (phi, weight))| {
+                blend_value(
+                    phi,
+                    weight,
+                    field.at_finer_corner(c),
+                    tau,
+                    temperature as f32,
                 )
             })
             .collect();
-        let values: FxHashMap<Corner, f32> = values.into_iter().collect();
-        field = Field {
-            voxel_size: fine.voxel_size,
-            values,
-        };
+        field = Field::from_sorted(fine.voxel_size, &domain, |i| values[i]);
     }
     field
 }
@@ -213,10 +212,7 @@ mod tests {
     }
 
     fn field(values: &[(Corner, f32)]) -> Field {
-        Field {
-            voxel_size: 2.0,
-            values: values.iter().copied().collect(),
-        }
+        Field::from_pairs(2.0, values.iter().copied())
     }
 
     #[test]
@@ -279,8 +275,8 @@ mod tests {
         // The corner at the centre of the hole, just below the plane: (0.5, 0.5, 0.45).
         // Coarse phi there interpolates -1/3 (z = 0.4) and 0 (z = 0.5): -1/6.
         let centre = [10, 10, 9];
-        assert!(alone.values.get(&centre).is_none_or(|v| v.is_nan()));
-        let v = blended.values[&centre];
+        assert!(alone.get(centre).is_nan());
+        let v = blended.get(centre);
         assert!((v + 1.0 / 6.0).abs() < 1e-4, "filled value {v}");
         assert!(blended.surface_cells().len() > alone.surface_cells().len());
     }

@@ -8,6 +8,7 @@ use rayon::prelude::*;
 use rustc_hash::FxHashMap;
 
 use super::blend::Field;
+use super::bricks::BrickMap;
 use super::tsdf::Corner;
 
 #[derive(Clone, Debug, Default)]
@@ -26,7 +27,7 @@ pub struct MeshBoundary {
 }
 
 fn value(field: &Field, c: Corner) -> Option<f32> {
-    field.values.get(&c).copied().filter(|v| !v.is_nan())
+    Some(field.get(c)).filter(|v| !v.is_nan())
 }
 
 /// Extracts the zero level set of `field`, whose corner `(i, j, k)` is at
@@ -38,11 +39,7 @@ pub fn surface_nets(field: &Field, origin: DVec3) -> Mesh {
         .par_iter()
         .map(|&cell| cell_vertex_position(field, cell, origin))
         .collect();
-    let cell_vertex: FxHashMap<Corner, u32> = cells
-        .iter()
-        .enumerate()
-        .map(|(i, &c)| (c, i as u32))
-        .collect();
+    let cell_vertex = BrickMap::from_grouped(&cells, u32::MAX, |i| i as u32);
     // Each crossed edge from corner c along `axis` is shared by the four cells whose min
     // corners are c minus 0/1 steps along the other two axes. One of them is the cell
     // whose min corner is c, and a quad needs all four to be surface cells, so walking
@@ -69,7 +66,7 @@ pub fn surface_nets(field: &Field, origin: DVec3) -> Mesh {
                     let mut k = c;
                     k[b] -= db;
                     k[d] -= dd;
-                    cell_vertex.get(&k).copied()
+                    Some(cell_vertex.get(k)).filter(|&i| i != u32::MAX)
                 };
                 let (Some(q0), Some(q1), Some(q2), Some(q3)) =
                     (cell(0, 0), cell(1, 0), cell(1, 1), cell(0, 1))
@@ -192,22 +189,17 @@ mod tests {
 
     /// The signed distance to a sphere of radius 1.3 around (2, 2, 2), at corners 0..=4.
     fn sphere(skip: Option<Corner>) -> Field {
-        let mut values = FxHashMap::default();
+        let mut values = Vec::new();
         for i in 0..=4 {
             for j in 0..=4 {
                 for k in 0..=4 {
                     let p = DVec3::new(i as f64, j as f64, k as f64);
-                    values.insert([i, j, k], ((p - DVec3::splat(2.0)).length() - 1.3) as f32);
+                    values.push(([i, j, k], ((p - DVec3::splat(2.0)).length() - 1.3) as f32));
                 }
             }
         }
-        if let Some(c) = skip {
-            values.insert(c, f32::NAN);
-        }
-        Field {
-            voxel_size: 1.0,
-            values,
-        }
+        values.retain(|(c, _)| Some(*c) != skip);
+        Field::from_pairs(1.0, values)
     }
 
     #[test]

@@ -5,6 +5,7 @@
 //! Depends on `scene_io` only (frames and depth maps in); `fusion` drives it.
 
 mod blend;
+mod bricks;
 mod mesh;
 mod render;
 mod tsdf;
@@ -107,13 +108,11 @@ impl Field {
             if w == 0.0 {
                 continue;
             }
-            match self
-                .values
-                .get(&[b[0] + step[0], b[1] + step[1], b[2] + step[2]])
-            {
-                Some(v) if !v.is_nan() => sum += w * *v as f64,
-                _ => return f32::NAN,
+            let v = self.get([b[0] + step[0], b[1] + step[1], b[2] + step[2]]);
+            if v.is_nan() {
+                return f32::NAN;
             }
+            sum += w * v as f64;
         }
         sum as f32
     }

@@ -366,22 +366,22 @@ pub fn search_in(
 ) -> Result<Ranked, QueryError> {
     // A GPU returns every score at once; select from them.
     let streams = source.gpu.is_none()
-        && match (mode, selection) {
+        && !matches!(
+            (mode, selection),
             (
                 _,
                 Selection {
                     top_k: None,
                     min_score: None,
                 },
-            ) => false,
-            (
+            ) | (
                 ScoreMode::Normalized,
                 Selection {
-                    min_score: Some(_), ..
+                    min_score: Some(_),
+                    ..
                 },
-            ) => false,
-            _ => true,
-        };
+            )
+        );
     if !streams {
         let s = scores_in(source, query, mode, budget)?;
         let voxels = select(&s, selection);
