@@ -9,6 +9,7 @@
 
 use glam::DVec3;
 use rayon::prelude::*;
+use rustc_hash::FxHashMap;
 
 use crate::scene_io::{DepthMap, Frame};
 
@@ -21,11 +22,13 @@ pub struct TsdfGrid {
     /// Truncation distance, metres.
     pub truncation: f64,
     origin: DVec3,
-    /// Morton keys of the cells marked by `allocate`, turned into corners at the first
-    /// `integrate`.
-    marked: Vec<u64>,
-    /// Length of `marked` after its last deduplication.
-    marked_unique: usize,
+    /// Cells marked by `allocate`, as bitmasks of 4 x 4 x 4 bricks: brick key (a cell's
+    /// Morton key >> 6) -> bit `key & 63` set per marked cell. A band of cells is hit
+    /// many times per frame and by most frames; setting bits in a small map costs a
+    /// fraction of sorting every hit. Turned into corners at the first `integrate`.
+    marked: FxHashMap<u64, u64>,
+    /// Cells were marked since the corners were last built.
+    marked_changed: bool,
     /// In Morton order, so that each run of `CHUNK` corners is a compact box that a
     /// frame can skip at once when it cannot see it.
     corners: Vec<Corner>,
@@ -91,14 +94,92 @@ fn unmorton(key: u64) -> Corner {
     [compact(key), compact(key >> 1), compact(key >> 2)]
 }
 
+/// ORs the masks of `b` into `a` (the larger one is kept and grown).
+fn merge_bricks(a: FxHashMap<u64, u64>, b: FxHashMap<u64, u64>) -> FxHashMap<u64, u64> {
+    let (mut big, small) = if a.len() >= b.len() { (a, b) } else { (b, a) };
+    for (brick, mask) in small {
+        *big.entry(brick).or_default() |= mask;
+    }
+    big
+}
+
+/// Bit `x + 4y + 16z` of a brick's cell for bit `morton(x, y, z)` (2 bits per axis).
+const MORTON_TO_LINEAR: [u8; 64] = {
+    let mut table = [0u8; 64];
+    let mut m = 0;
+    while m < 64 {
+        let x = (m & 1) | ((m >> 2) & 2);
+        let y = ((m >> 1) & 1) | ((m >> 3) & 2);
+        let z = ((m >> 2) & 1) | ((m >> 4) & 2);
+        table[m] = (x + 4 * y + 16 * z) as u8;
+        m += 1;
+    }
+    table
+};
+
+fn permute(mut mask: u64, table: impl Fn(usize) -> u8) -> u64 {
+    let mut out = 0;
+    while mask != 0 {
+        out |= 1 << table(mask.trailing_zeros() as usize);
+        mask &= mask - 1;
+    }
+    out
+}
+
+fn to_linear(mask: u64) -> u64 {
+    permute(mask, |m| MORTON_TO_LINEAR[m])
+}
+
+const LINEAR_TO_MORTON: [u8; 64] = {
+    let mut table = [0u8; 64];
+    let mut m = 0;
+    while m < 64 {
+        table[MORTON_TO_LINEAR[m] as usize] = m as u8;
+        m += 1;
+    }
+    table
+};
+
+fn to_morton(mask: u64) -> u64 {
+    permute(mask, |l| LINEAR_TO_MORTON[l])
+}
+
+/// A linear-layout brick mask dilated by one step along +x, +y and +z: the eight
+/// (brick offset, mask) parts, offset 0 being the brick itself.
+fn dilate(mask: u64) -> [([i32; 3], u64); 8] {
+    // Bits at the last x, y or z layer of the brick, and how far a step moves a bit.
+    const LAST: [u64; 3] = [
+        0x8888_8888_8888_8888,
+        0xf000_f000_f000_f000,
+        0xffff_0000_0000_0000,
+    ];
+    const STEP: [u32; 3] = [1, 4, 16];
+    let mut parts = [([0i32; 3], 0u64); 8];
+    parts[0].1 = mask;
+    let mut count = 1;
+    for axis in 0..3 {
+        for p in 0..count {
+            let (offset, m) = parts[p];
+            let inside = (m & !LAST[axis]) << STEP[axis];
+            let across = (m & LAST[axis]) >> (3 * STEP[axis]);
+            parts[p].1 = m | inside;
+            let mut next = offset;
+            next[axis] += 1;
+            parts[count + p] = (next, across);
+        }
+        count *= 2;
+    }
+    parts
+}
+
 impl TsdfGrid {
     pub fn new(origin: DVec3, voxel_size: f64, truncation: f64) -> TsdfGrid {
         TsdfGrid {
             voxel_size,
             truncation,
             origin,
-            marked: Vec::new(),
-            marked_unique: 0,
+            marked: FxHashMap::default(),
+            marked_changed: false,
             corners: Vec::new(),
             chunk_bounds: Vec::new(),
             phi_sum: Vec::new(),
@@ -143,39 +224,43 @@ impl TsdfGrid {
         let steps = (2.0 * reach / (self.voxel_size * 0.75)).ceil() as i32;
         let (origin, size) = (self.origin, self.voxel_size);
         let rows: Vec<u32> = (0..depth.height).step_by(stride as usize).collect();
-        let cells: Vec<u64> = rows
+        let marked = rows
             .par_iter()
-            .flat_map_iter(|&row| {
-                let mut out = Vec::new();
-                for col in (0..depth.width).step_by(stride as usize) {
-                    let z = depth.data[(row * depth.width + col) as usize];
-                    if !z.is_finite() {
-                        continue;
+            .fold(
+                FxHashMap::default,
+                |mut bricks: FxHashMap<u64, u64>, &row| {
+                    // Consecutive steps and pixels mostly stay in one brick: skip the lookup.
+                    let (mut brick, mut bits) = (u64::MAX, 0u64);
+                    for col in (0..depth.width).step_by(stride as usize) {
+                        let z = depth.data[(row * depth.width + col) as usize];
+                        if !z.is_finite() {
+                            continue;
+                        }
+                        let (u, v) = ((col as f64 + 0.5) * sx, (row as f64 + 0.5) * sy);
+                        let surface = frame.unproject(u, v, z as f64);
+                        let direction = (surface - eye).normalize_or_zero();
+                        for s in 0..=steps {
+                            let t = -reach + s as f64 * (2.0 * reach / steps as f64);
+                            let q = ((surface + direction * t - origin) / size).floor();
+                            let key = morton(&[q.x as i32, q.y as i32, q.z as i32]);
+                            if key >> 6 != brick {
+                                if brick != u64::MAX {
+                                    *bricks.entry(brick).or_default() |= bits;
+                                }
+                                (brick, bits) = (key >> 6, 0);
+                            }
+                            bits |= 1 << (key & 63);
+                        }
                     }
-                    let (u, v) = ((col as f64 + 0.5) * sx, (row as f64 + 0.5) * sy);
-                    let surface = frame.unproject(u, v, z as f64);
-                    let direction = (surface - eye).normalize_or_zero();
-                    for s in 0..=steps {
-                        let t = -reach + s as f64 * (2.0 * reach / steps as f64);
-                        let q = ((surface + direction * t - origin) / size).floor();
-                        out.push(morton(&[q.x as i32, q.y as i32, q.z as i32]));
+                    if brick != u64::MAX {
+                        *bricks.entry(brick).or_default() |= bits;
                     }
-                }
-                // Neighbouring pixels and steps of one row mostly land in the same cells:
-                // drop those repeats here, in cache, so the frame-wide list (sorted again
-                // later) is a fraction of the size.
-                out.sort_unstable();
-                out.dedup();
-                out
-            })
-            .collect();
-        self.marked.extend(cells);
-        // Views overlap: most cells are marked by many frames. Deduplicate whenever the
-        // list has doubled since the last pass, so memory stays near the unique count.
-        if self.marked.len() > 2 * self.marked_unique.max(1 << 16) {
-            self.marked = unique_keys(std::mem::take(&mut self.marked));
-            self.marked_unique = self.marked.len();
-        }
+                    bricks
+                },
+            )
+            .reduce(FxHashMap::default, merge_bricks);
+        self.marked = merge_bricks(std::mem::take(&mut self.marked), marked);
+        self.marked_changed = true;
     }
 
     /// Turns marked cells into corners; `integrate` calls it when needed.
@@ -184,45 +269,57 @@ impl TsdfGrid {
     }
 
     fn build_corners(&mut self) {
-        if self.marked.is_empty() {
+        if !self.marked_changed {
             return;
         }
-        let cells: Vec<Corner> = unique_keys(std::mem::take(&mut self.marked))
-            .into_par_iter()
-            .map(unmorton)
-            .collect();
-        // Expand cells to corners chunk by chunk: Morton-sorted cells share most corners
-        // with their chunk's neighbours, so deduplicating each chunk first keeps the list
-        // near the final size instead of 8 times it.
-        let mut expanded: Vec<Corner> = cells
-            .par_chunks(1 << 15)
-            .flat_map_iter(|chunk| {
-                let corners: Vec<Corner> = chunk
-                    .iter()
-                    .flat_map(|c| {
-                        (0..8).map(move |d| {
-                            [c[0] + (d & 1), c[1] + ((d >> 1) & 1), c[2] + ((d >> 2) & 1)]
-                        })
-                    })
-                    .collect();
-                let mut keys: Vec<u64> = corners.iter().map(morton).collect();
-                keys.sort_unstable();
-                keys.dedup();
-                keys.into_iter().map(unmorton)
-            })
-            .collect();
-        drop(cells);
-        expanded.append(&mut self.corners);
-        let corners = sorted_unique(expanded);
+        self.marked_changed = false;
         // (Re)built from scratch: marking after integration would lose sums, so refuse it.
         assert!(
             self.weight.iter().all(|&w| w == 0.0),
             "TsdfGrid: allocate after integrate"
         );
+        // The corners of a cell are the cell plus one step along +x, +y, +z: dilate each
+        // brick's mask by those steps (bits leaving the brick go to its neighbours).
+        let cell_bricks: Vec<(u64, u64)> = self.marked.iter().map(|(&b, &m)| (b, m)).collect();
+        let corners = cell_bricks
+            .par_chunks(1 << 12)
+            .fold(FxHashMap::default, |mut out: FxHashMap<u64, u64>, chunk| {
+                for &(brick, cells) in chunk {
+                    let base = unmorton(brick << 6);
+                    for (offset, mask) in dilate(to_linear(cells)) {
+                        if mask == 0 {
+                            continue;
+                        }
+                        let c = [
+                            base[0] + 4 * offset[0],
+                            base[1] + 4 * offset[1],
+                            base[2] + 4 * offset[2],
+                        ];
+                        *out.entry(morton(&c) >> 6).or_default() |= to_morton(mask);
+                    }
+                }
+                out
+            })
+            .reduce(FxHashMap::default, merge_bricks);
+        let mut bricks: Vec<(u64, u64)> = corners.into_iter().collect();
+        bricks.par_sort_unstable_by_key(|&(b, _)| b);
+        // Bricks in key order, bits in ascending order: the corners come out in Morton order.
+        let corners: Vec<Corner> = bricks
+            .par_iter()
+            .flat_map_iter(|&(brick, mut mask)| {
+                std::iter::from_fn(move || {
+                    (mask != 0).then(|| {
+                        let bit = mask.trailing_zeros() as u64;
+                        mask &= mask - 1;
+                        unmorton((brick << 6) | bit)
+                    })
+                })
+            })
+            .collect();
         self.phi_sum = vec![0.0; corners.len()];
         self.weight = vec![0.0; corners.len()];
         self.chunk_bounds = corners
-            .chunks(CHUNK)
+            .par_chunks(CHUNK)
             .map(|chunk| {
                 let (lo, hi) = chunk.iter().fold(
                     (DVec3::splat(f64::INFINITY), DVec3::splat(f64::NEG_INFINITY)),
@@ -343,6 +440,51 @@ impl TsdfGrid {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn marked_cells_become_exactly_their_corners_in_morton_order() {
+        // Cells scattered over brick edges and negative coordinates, some repeated.
+        let mut cells: Vec<Corner> = Vec::new();
+        let mut state = 7u64;
+        for _ in 0..3000 {
+            state = state
+                .wrapping_mul(6364136223846793005)
+                .wrapping_add(1442695040888963407);
+            let r = |shift: u32| ((state >> shift) % 23) as i32 - 9;
+            cells.push([r(10), r(20), r(30)]);
+        }
+        let mut grid = TsdfGrid::new(DVec3::ZERO, 1.0, 3.0);
+        for c in &cells {
+            let key = morton(c);
+            *grid.marked.entry(key >> 6).or_default() |= 1 << (key & 63);
+        }
+        grid.marked_changed = true;
+        grid.prepare();
+        let want = sorted_unique(
+            cells
+                .iter()
+                .flat_map(|c| {
+                    (0..8).map(move |d| {
+                        [c[0] + (d & 1), c[1] + ((d >> 1) & 1), c[2] + ((d >> 2) & 1)]
+                    })
+                })
+                .collect(),
+        );
+        assert_eq!(grid.corners(), want.as_slice());
+    }
+
+    #[test]
+    fn brick_masks_permute_both_ways() {
+        for bit in 0..64 {
+            assert_eq!(to_morton(to_linear(1 << bit)), 1 << bit);
+        }
+        // Morton index 7 = low bits of x, y, z: local (1, 1, 1), linear 1 + 4 + 16.
+        assert_eq!(to_linear(1 << 7), 1 << 21);
+        // Morton index 16 = the high bit of y: local (0, 2, 0), linear 8.
+        assert_eq!(to_linear(1 << 16), 1 << 8);
+        // Morton index 8 = the high bit of x: linear 2.
+        assert_eq!(to_linear(1 << 8), 1 << 2);
+    }
 
     #[test]
     fn morton_keys_round_trip_and_order_without_collisions() {
