@@ -1,6 +1,13 @@
-//! Decoded frames for fusion, kept in memory up to a byte budget so that later batches
-//! do not decode them again; frames past the budget are decoded on every use.
+//! Decoded frames for fusion. Up to a byte budget they stay in memory; past it they are
+//! written once, decoded, to a scratch file and read back from it on every later use.
+//! Fusion visits every frame many times (once per pass and per tile), so decoding
+//! again would cost far more than a read, and the file's pages live in the kernel's page
+//! cache rather than in this process: peak memory stays at the budget whatever the
+//! scene's size.
 
+use std::fs::File;
+use std::os::unix::fs::FileExt;
+use std::path::Path;
 use std::sync::Arc;
 
 use crate::scene_io::{DepthMap, FeatureMap, RgbImage, Scene, SceneError};
@@ -17,19 +24,36 @@ impl FrameData {
     }
 }
 
+/// Where a spilled frame lies in the scratch file, and its shapes.
+#[derive(Clone, Copy)]
+struct Spilled {
+    offset: u64,
+    depth: (u32, u32),
+    features: (usize, usize, usize),
+    rgb: (u32, u32),
+}
+
 pub struct FrameStore<'a> {
     scene: &'a Scene,
     cache: Vec<Option<Arc<FrameData>>>,
+    spilled: Vec<Option<Spilled>>,
+    /// Created at the first frame past the budget, in `scratch_dir` (removed on drop).
+    spill: Option<(File, u64)>,
+    scratch_dir: Option<std::path::PathBuf>,
     budget: usize,
     used: usize,
     dim: Option<usize>,
 }
 
 impl<'a> FrameStore<'a> {
-    pub fn new(scene: &'a Scene, budget: usize) -> Self {
+    /// `scratch_dir`: where the spill file goes (`None`: the system's temporary dir).
+    pub fn new(scene: &'a Scene, budget: usize, scratch_dir: Option<&Path>) -> Self {
         FrameStore {
             scene,
             cache: vec![None; scene.frames.len()],
+            spilled: vec![None; scene.frames.len()],
+            spill: None,
+            scratch_dir: scratch_dir.map(Path::to_path_buf),
             budget,
             used: 0,
             dim: None,
@@ -45,9 +69,18 @@ impl<'a> FrameStore<'a> {
         self.dim
     }
 
+    /// Bytes of frames kept in memory.
+    #[cfg(test)]
+    pub fn cached_bytes(&self) -> usize {
+        self.used
+    }
+
     pub fn get(&mut self, index: usize) -> Result<Arc<FrameData>, SceneError> {
         if let Some(data) = &self.cache[index] {
             return Ok(data.clone());
+        }
+        if let Some(at) = self.spilled[index] {
+            return self.read_spilled(at).map(Arc::new);
         }
         let frame = &self.scene.frames[index];
         let depth = frame.load_depth()?;
@@ -63,7 +96,117 @@ impl<'a> FrameStore<'a> {
         if self.used + bytes <= self.budget {
             self.used += bytes;
             self.cache[index] = Some(data.clone());
+        } else {
+            self.write_spilled(index, &data)?;
         }
         Ok(data)
+    }
+
+    /// The scratch file's failures name its directory (the file itself has no name).
+    fn spill_error(&self, e: std::io::Error) -> SceneError {
+        let dir = self.scratch_dir.clone().unwrap_or_else(std::env::temp_dir);
+        SceneError::io(&dir.join("(fusion scratch file)"), e)
+    }
+
+    fn write_spilled(&mut self, index: usize, data: &FrameData) -> Result<(), SceneError> {
+        if self.spill.is_none() {
+            let file = match &self.scratch_dir {
+                Some(dir) => tempfile::tempfile_in(dir),
+                None => tempfile::tempfile(),
+            }
+            .map_err(|e| self.spill_error(e))?;
+            self.spill = Some((file, 0));
+        }
+        let (file, end) = self.spill.as_ref().expect("created above");
+        let offset = *end;
+        let parts: [&[u8]; 3] = [
+            bytemuck::cast_slice(&data.depth.data),
+            bytemuck::cast_slice(&data.features.data),
+            bytemuck::cast_slice(&data.rgb.data),
+        ];
+        let mut at = offset;
+        for part in parts {
+            file.write_all_at(part, at)
+                .map_err(|e| self.spill_error(e))?;
+            at += part.len() as u64;
+        }
+        self.spill.as_mut().expect("created above").1 = at;
+        self.spilled[index] = Some(Spilled {
+            offset,
+            depth: (data.depth.width, data.depth.height),
+            features: (data.features.width, data.features.height, data.features.dim),
+            rgb: (data.rgb.width, data.rgb.height),
+        });
+        Ok(())
+    }
+
+    fn read_spilled(&self, at: Spilled) -> Result<FrameData, SceneError> {
+        let (file, _) = self.spill.as_ref().expect("a frame was spilled");
+        let read = |offset: u64, bytes: &mut [u8]| {
+            file.read_exact_at(bytes, offset)
+                .map_err(|e| self.spill_error(e))
+        };
+        let mut depth = vec![0f32; (at.depth.0 * at.depth.1) as usize];
+        let mut features = vec![0f32; at.features.0 * at.features.1 * at.features.2];
+        let mut rgb = vec![[0u8; 3]; (at.rgb.0 * at.rgb.1) as usize];
+        let mut offset = at.offset;
+        read(offset, bytemuck::cast_slice_mut(&mut depth))?;
+        offset += depth.len() as u64 * 4;
+        read(offset, bytemuck::cast_slice_mut(&mut features))?;
+        offset += features.len() as u64 * 4;
+        read(offset, bytemuck::cast_slice_mut(&mut rgb))?;
+        Ok(FrameData {
+            depth: DepthMap {
+                width: at.depth.0,
+                height: at.depth.1,
+                data: depth,
+            },
+            features: FeatureMap {
+                width: at.features.0,
+                height: at.features.1,
+                dim: at.features.2,
+                data: features,
+            },
+            rgb: RgbImage {
+                width: at.rgb.0,
+                height: at.rgb.1,
+                data: rgb,
+            },
+        })
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn frames_past_the_budget_come_back_from_the_scratch_file_unchanged() {
+        let dir = tempfile::tempdir().unwrap();
+        let options = crate::synthetic::SyntheticOptions {
+            frames: 4,
+            ..Default::default()
+        };
+        crate::synthetic::generate(dir.path(), &options).unwrap();
+        let scene = crate::scene_io::read_scene(dir.path()).unwrap();
+        let mut all = FrameStore::new(&scene, usize::MAX, None);
+        // Room for one frame: the other three spill.
+        let one = all.get(0).unwrap().bytes();
+        let mut tight = FrameStore::new(&scene, one, Some(dir.path()));
+        for round in 0..2 {
+            for k in 0..4 {
+                let (a, b) = (all.get(k).unwrap(), tight.get(k).unwrap());
+                assert_eq!(a.depth.data.len(), b.depth.data.len());
+                assert!(
+                    a.depth.data.iter().zip(&b.depth.data).all(|(x, y)| x.to_bits() == y.to_bits()),
+                    "round {round} frame {k}: depth"
+                );
+                assert_eq!(a.features.data, b.features.data, "round {round} frame {k}");
+                assert_eq!((a.features.width, a.features.dim), (b.features.width, b.features.dim));
+                assert_eq!(a.rgb.data, b.rgb.data);
+            }
+        }
+        assert_eq!(tight.cached_bytes(), one);
+        assert_eq!(tight.spilled.iter().flatten().count(), 3);
     }
 }

@@ -54,8 +54,9 @@ pub struct FusionOptions {
     /// A depth sample asks for voxels `footprint_scale` times its pixel footprint `z / f`
     /// (finer near the cameras), clamped to the octree's levels.
     pub footprint_scale: f64,
-    /// Decoded frames kept in memory across batches, in bytes; frames beyond it are
-    /// re-read from disk for every batch.
+    /// Decoded frames kept in memory, in bytes; frames beyond it go to a scratch file
+    /// beside the volumes (in the page cache, not in this process) and are read back
+    /// from it on every use. Small by default so that memory does not grow with the scene.
     pub frame_cache_bytes: usize,
     /// Embedding space recorded in the manifest; `None` takes the scene's, else "unknown".
     pub embedding_space: Option<String>,
@@ -87,7 +88,7 @@ impl Default for FusionOptions {
             batch_voxels: 1 << 18,
             octree_levels: 3,
             footprint_scale: 2.0,
-            frame_cache_bytes: 2 << 30,
+            frame_cache_bytes: 16 << 20,
             embedding_space: None,
             replace: false,
             cancel: None,
@@ -216,7 +217,8 @@ pub fn fuse(
             .is_some_and(|c| c.load(Ordering::Relaxed))
     };
     let frame_count = scene.frames.len();
-    let mut store = FrameStore::new(scene, options.frame_cache_bytes);
+    std::fs::create_dir_all(scenes_root).map_err(|e| SceneError::io(scenes_root, e))?;
+    let mut store = FrameStore::new(scene, options.frame_cache_bytes, Some(scenes_root));
     let gpu = options.device.resolve()?.map(GpuFusion::new);
     let device = gpu.as_ref().map_or("cpu".to_string(), |g| g.gpu().name());
 
