@@ -22,6 +22,8 @@ pub struct FusionRun {
     pub stage_seconds: Vec<(String, f64)>,
     pub peak_rss_bytes: u64,
     pub device: String,
+    /// Spatial tiles the scene was fused in.
+    pub tiles: u64,
     /// Point-transfer mIoU on the room's ground truth, 0..1.
     pub miou: f64,
 }
@@ -97,6 +99,7 @@ fn fuse(
         stage_seconds: serde_json::from_value(report["stage_seconds"].clone()).unwrap_or_default(),
         peak_rss_bytes: number("peak_rss_bytes") as u64,
         device: report["device"].as_str().unwrap_or("cpu").into(),
+        tiles: number("tiles") as u64,
         miou: synthetic::ground_truth_miou(scene, &index)?,
     })
 }
@@ -199,16 +202,17 @@ pub fn print(f: &FusionResult) {
     runs.extend(f.room_gpu.as_ref());
     runs.push(&f.large);
     println!(
-        "{:>10} {:>6} {:>8} {:>9} {:>8} {:>12} {:>9} {:>7}  device",
-        "run", "frames", "voxels", "samples", "seconds", "samples/s", "peak MiB", "mIoU"
+        "{:>10} {:>6} {:>8} {:>9} {:>6} {:>8} {:>12} {:>9} {:>7}  device",
+        "run", "frames", "voxels", "samples", "tiles", "seconds", "samples/s", "peak MiB", "mIoU"
     );
     for r in &runs {
         println!(
-            "{:>10} {:>6} {:>8} {:>9} {:>8.3} {:>12.3e} {:>9.0} {:>7.2}  {}",
+            "{:>10} {:>6} {:>8} {:>9} {:>6} {:>8.3} {:>12.3e} {:>9.0} {:>7.2}  {}",
             r.label,
             r.frames,
             r.voxels,
             r.samples,
+            r.tiles,
             r.seconds,
             r.samples_per_second(),
             r.peak_rss_bytes as f64 / 1048576.0,

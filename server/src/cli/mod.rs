@@ -141,8 +141,9 @@ struct FuseArgs {
     /// Embedding space of the features (default: transforms.json's, else "unknown").
     #[arg(long)]
     embedding_space: Option<String>,
-    /// Voxels per spatial batch (= per shard).
-    #[arg(long, default_value_t = 262_144)]
+    /// Most voxels per spatial tile: fusion holds one tile's TSDF, mesh and sums at a
+    /// time, so this bounds its memory (a tile is at most one shard).
+    #[arg(long, default_value_t = 131_072)]
     batch_voxels: usize,
     /// Octree levels for the voxels: the finest (--voxel-size) and coarser ones for
     /// samples whose pixel footprint is larger; 1 = a uniform grid.

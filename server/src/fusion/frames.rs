@@ -198,11 +198,18 @@ mod tests {
                 let (a, b) = (all.get(k).unwrap(), tight.get(k).unwrap());
                 assert_eq!(a.depth.data.len(), b.depth.data.len());
                 assert!(
-                    a.depth.data.iter().zip(&b.depth.data).all(|(x, y)| x.to_bits() == y.to_bits()),
+                    a.depth
+                        .data
+                        .iter()
+                        .zip(&b.depth.data)
+                        .all(|(x, y)| x.to_bits() == y.to_bits()),
                     "round {round} frame {k}: depth"
                 );
                 assert_eq!(a.features.data, b.features.data, "round {round} frame {k}");
-                assert_eq!((a.features.width, a.features.dim), (b.features.width, b.features.dim));
+                assert_eq!(
+                    (a.features.width, a.features.dim),
+                    (b.features.width, b.features.dim)
+                );
                 assert_eq!(a.rgb.data, b.rgb.data);
             }
         }

@@ -14,6 +14,7 @@
 //! Depends on `scene_io` (input) and `volume` (output).
 
 mod frames;
+mod tiles;
 
 use std::path::Path;
 use std::sync::Arc;
@@ -26,7 +27,7 @@ use rayon::prelude::*;
 use rustc_hash::FxHashSet;
 use serde::Serialize;
 
-use crate::geometry::{self, GeometryOptions, GeometryReport};
+use crate::geometry::{self, CellBox, GeometryOptions, GeometryReport};
 use crate::scene_io::{Scene, SceneError, raster_index};
 use crate::volume::{
     FeatureEncoding, FeatureRows, RootCube, ShardColumns, VolumeError, VolumeSpec, VolumeWriter,
@@ -46,7 +47,9 @@ pub struct FusionOptions {
     /// Ablation switch: `false` replaces the depth weight by 1 (every view that sees the
     /// voxel's direction counts, occluded or not). Only for experiments and tests.
     pub depth_weight: bool,
-    /// Voxels per spatial batch, which is also one shard.
+    /// Most voxels per spatial tile (see `tiles`): fusion holds one tile's TSDF, mesh
+    /// and feature sums at a time, so this bounds its memory. A tile is at most one
+    /// shard; small neighbouring tiles share one.
     pub batch_voxels: usize,
     /// Octree levels the leaves may use: the finest (edge `voxel_size`) and up to
     /// `octree_levels - 1` coarser ones, each twice the edge. 1 = a uniform grid.
@@ -85,7 +88,7 @@ impl Default for FusionOptions {
             voxel_size: None,
             beta: None,
             depth_weight: true,
-            batch_voxels: 1 << 18,
+            batch_voxels: 1 << 17,
             octree_levels: 3,
             footprint_scale: 2.0,
             frame_cache_bytes: 16 << 20,
@@ -124,6 +127,10 @@ pub struct Progress {
     pub total: u64,
     /// Voxels allocated so far (0 until the allocation pass ends).
     pub voxels: u64,
+    /// The spatial tile being built, of `tiles` (0 of 1 outside the tile stages; the
+    /// tile stages' `done` and `total` count within the tile).
+    pub tile: u64,
+    pub tiles: u64,
 }
 
 #[derive(Clone, Debug, Serialize)]
@@ -144,13 +151,17 @@ pub struct FusionReport {
     pub geometry: Option<GeometryReport>,
     /// (voxel, view) pairs that contributed a feature sample.
     pub samples: u64,
-    /// Wall time per stage, seconds, in the order the stages ran.
+    /// Wall time per stage, seconds, in the order the stages first ran (tile stages
+    /// summed over the tiles).
     pub stage_seconds: Vec<(String, f64)>,
+    /// Spatial tiles the scene was built in (1: the whole scene at once).
+    pub tiles: usize,
     /// Where the fusion step ran: "cpu" or the GPU's name.
     pub device: String,
 }
 
-/// Wall time per progress stage: a stage lasts from its first report to the next stage's.
+/// Wall time per progress stage: a stage lasts from its first report to the next stage's,
+/// summed over its runs (one per tile).
 struct StageClock {
     /// Finished stages with their seconds, and the running one with its start.
     state: std::sync::Mutex<StageTimes>,
@@ -172,9 +183,7 @@ impl StageClock {
             Some((name, _)) if *name == stage => {}
             _ => {
                 if let Some((name, since)) = current.take() {
-                    let seconds = since.elapsed().as_secs_f64();
-                    tracing::info!(stage = name, seconds, "stage done");
-                    done.push((name.to_string(), seconds));
+                    add_stage(done, name, since.elapsed().as_secs_f64());
                 }
                 *current = Some((stage, Instant::now()));
             }
@@ -185,11 +194,18 @@ impl StageClock {
         let mut state = self.state.lock().unwrap_or_else(|p| p.into_inner());
         let (done, current) = &mut *state;
         if let Some((name, since)) = current.take() {
-            let seconds = since.elapsed().as_secs_f64();
-            tracing::info!(stage = name, seconds, "stage done");
-            done.push((name.to_string(), seconds));
+            add_stage(done, name, since.elapsed().as_secs_f64());
         }
         std::mem::take(done)
+    }
+}
+
+/// Stages run again for every tile: their times add up under one name.
+fn add_stage(done: &mut Vec<(String, f64)>, name: &str, seconds: f64) {
+    tracing::debug!(stage = name, seconds, "stage done");
+    match done.iter_mut().find(|(n, _)| n == name) {
+        Some((_, total)) => *total += seconds,
+        None => done.push((name.to_string(), seconds)),
     }
 }
 
@@ -351,11 +367,17 @@ pub fn fuse(
     let mut keys: Vec<u64> = leaves.into_iter().collect();
     keys.par_sort_unstable();
 
-    // Geometry: multi-level TSDF, mesh, confidence maps.
+    // Geometry and fusion run tile by tile (see `tiles`); a scene within one batch of
+    // voxels is a single tile.
     options.geometry.validate().map_err(FusionError::Invalid)?;
-    let geometry = if options.confidence || options.mesh_out.is_some() {
-        Some(geometry_pass(
-            &mut store, scene, &root, voxel_size, options, progress, &cancelled,
+    let batch = options.batch_voxels.max(1);
+    let tiles = tiles::plan(&keys, level, batch);
+    let ownership = tiles::Ownership::new(&tiles, RENDER_REACH);
+    let with_geometry = options.confidence || options.mesh_out.is_some();
+    let sigma = options.geometry.sigma.unwrap_or(voxel_size / 2.0);
+    let taus = if with_geometry && tiles.len() > 1 {
+        Some(tile_taus(
+            &mut store, &root, voxel_size, options, &tiles, &ownership, progress, &cancelled,
         )?)
     } else {
         None
@@ -387,39 +409,86 @@ pub fn fuse(
         }),
     };
     let mut writer = VolumeWriter::create(scenes_root, spec, options.replace)?;
-    let batch = options.batch_voxels.max(1);
-    let batches = keys.len().div_ceil(batch);
     let mut unobserved = 0u64;
     let mut written = 0u64;
-    for (b, batch_keys) in keys.chunks(batch).enumerate() {
+    let mut geometry_report = with_geometry.then(|| GeometryReport {
+        levels: options.geometry.levels,
+        corners: vec![0; options.geometry.levels as usize],
+        sigma,
+        ..Default::default()
+    });
+    let mut edges = geometry::EdgeTally::default();
+    let mut mesh_parts: Vec<(usize, geometry::Mesh)> = Vec::new();
+    let geometry_started = Instant::now();
+    let mut geometry_seconds = 0.0;
+    let mut pending = FusedColumns::default();
+    for (t, tile) in tiles.iter().enumerate() {
         if cancelled() {
             return Err(FusionError::Cancelled); // the writer's drop removes the staging dir
         }
+        let tile_keys = &keys[tile.keys.clone()];
+        let at = TileAt {
+            index: t,
+            count: tiles.len(),
+            voxels: keys.len() as u64,
+        };
+        let geometry = if with_geometry {
+            let started = Instant::now();
+            let g = tile_geometry(
+                &mut store,
+                &root,
+                voxel_size,
+                options,
+                tile,
+                &ownership,
+                taus.as_deref(),
+                at,
+                progress,
+                &cancelled,
+            )?;
+            let report = geometry_report.as_mut().expect("made with geometry");
+            for (total, n) in report.corners.iter_mut().zip(&g.corners) {
+                *total += n;
+            }
+            report.mesh_vertices += g
+                .mesh
+                .cells
+                .iter()
+                .filter(|&&c| ownership.owns(t, c))
+                .count();
+            report.mesh_triangles += g.mesh.owned;
+            edges.add(&g.mesh, tile.core);
+            geometry_seconds += started.elapsed().as_secs_f64();
+            Some(g)
+        } else {
+            None
+        };
         let fused = fuse_batch(
             &mut store,
             scene,
             &root,
-            batch_keys,
+            tile_keys,
             dim,
             beta,
             options.depth_weight,
             geometry
                 .as_ref()
                 .filter(|_| options.confidence)
-                .map(|g| g.confidence.as_slice()),
+                .map(|g| (&g.mesh, sigma)),
             &samples,
             gpu.as_ref(),
-            |k| {
+            &|stage, k| {
                 progress(Progress {
-                    stage: "fusing",
-                    done: (b * frame_count + k) as u64,
-                    total: (batches * frame_count) as u64,
-                    voxels: keys.len() as u64,
+                    stage,
+                    done: k as u64,
+                    total: frame_count as u64,
+                    voxels: at.voxels,
+                    tile: at.index as u64,
+                    tiles: at.count as u64,
                 })
             },
         )?;
-        let mut columns = FusedColumns::default();
-        for (v, &key) in batch_keys.iter().enumerate() {
+        for (v, &key) in tile_keys.iter().enumerate() {
             let weight = fused.weight[v];
             let feature = &fused.feature[v * dim..(v + 1) * dim];
             let norm = feature.iter().map(|x| x * x).sum::<f32>().sqrt();
@@ -427,8 +496,8 @@ pub fn fuse(
                 unobserved += 1;
                 continue;
             }
-            columns.keys.push(key);
-            columns.geometry.push(match &geometry {
+            pending.keys.push(key);
+            pending.geometry.push(match &geometry {
                 Some(g) => g.field.sample(
                     root.origin,
                     root.centre(VoxelKey::decode(key).expect("keys made here")),
@@ -437,31 +506,57 @@ pub fn fuse(
             });
             let c = &fused.colour[v * 3..v * 3 + 3];
             let channel = |x: f32| (x / weight).round().clamp(0.0, 255.0) as u8;
-            columns
+            pending
                 .colour
                 .push([channel(c[0]), channel(c[1]), channel(c[2]), 255]);
-            columns
+            pending
                 .feature
                 .extend(feature.iter().map(|x| f16::from_f32(x / norm)));
-            columns.weight.push(weight);
+            pending.weight.push(weight);
         }
-        written += columns.keys.len() as u64;
-        writer.write_shard(&ShardColumns {
-            keys: &columns.keys,
-            geometry: &columns.geometry,
-            colour: &columns.colour,
-            feature: FeatureRows::F16 {
-                dim,
-                values: &columns.feature,
-            },
-            weight: &columns.weight,
-        })?;
+        if let Some(g) = geometry
+            && options.mesh_out.is_some()
+        {
+            mesh_parts.push((t, g.mesh));
+        }
+        drop(fused);
+        // Small tiles share a shard: one is written once half a batch has gathered.
+        if pending.keys.len() >= batch.div_ceil(2) || t + 1 == tiles.len() {
+            written += pending.keys.len() as u64;
+            writer.write_shard(&ShardColumns {
+                keys: &pending.keys,
+                geometry: &pending.geometry,
+                colour: &pending.colour,
+                feature: FeatureRows::F16 {
+                    dim,
+                    values: &pending.feature,
+                },
+                weight: &pending.weight,
+            })?;
+            pending = FusedColumns::default();
+        }
+    }
+    let _ = geometry_started;
+    if let Some(report) = geometry_report.as_mut() {
+        report.mesh_boundary = edges.finish();
+        report.seconds = geometry_seconds;
+    }
+    if let Some(path) = &options.mesh_out {
+        let owned: Vec<Vec<bool>> = mesh_parts
+            .iter()
+            .map(|(t, mesh)| mesh.cells.iter().map(|&c| ownership.owns(*t, c)).collect())
+            .collect();
+        let meshes: Vec<geometry::Mesh> = mesh_parts.into_iter().map(|(_, m)| m).collect();
+        let (vertices, triangles) = geometry::join_tiles(&meshes, &owned);
+        crate::scene_io::ply::write_mesh(path, &vertices, &triangles)?;
     }
     progress(Progress {
         stage: "publishing",
         done: 1,
         total: 1,
         voxels: written,
+        tile: 0,
+        tiles: 1,
     });
     let manifest = writer.finish()?;
     Ok(FusionReport {
@@ -476,107 +571,187 @@ pub fn fuse(
         shard_count: manifest.shards.len(),
         seconds: started.elapsed().as_secs_f64(),
         confidence: options.confidence,
-        geometry: geometry.map(|g| g.report),
+        geometry: geometry_report,
         samples: samples.into_inner(),
         stage_seconds: clock.finish(),
+        tiles: tiles.len(),
         device,
     })
 }
 
-/// What the geometry stage hands to fusion.
-struct GeometryOutput {
-    /// The blended TSDF at the finest level.
+/// Where a tile stands among all, for progress.
+#[derive(Clone, Copy)]
+struct TileAt {
+    index: usize,
+    count: usize,
+    voxels: u64,
+}
+
+/// What one tile's geometry hands to fusion.
+struct TileGeometry {
+    /// The blended TSDF at the finest level, exact over the tile's cells.
     field: geometry::Field,
-    /// Per frame, per depth pixel: confidence, 0..=255.
-    confidence: Vec<Vec<u8>>,
-    report: GeometryReport,
+    /// The mesh of the tile and its margin (owned triangles first).
+    mesh: geometry::Mesh,
+    /// TSDF corners per level, finest first (with the margin's).
+    corners: Vec<usize>,
 }
 
 /// Frames rendered at once (decoded together, then rasterised in parallel).
 const RENDER_CHUNK: usize = 8;
 
-fn geometry_pass(
+/// Cells (finest level) around a tile whose TSDF is built with it. Each blended level
+/// reaches about two of its own cells into the next (its corners' cells, the coarser
+/// level's interpolation and surface cells), and the mesh rendered for the tile reaches
+/// [`RENDER_REACH`] beyond it: four of the coarsest level's cells, plus that, covers both.
+fn tile_margin(options: &GeometryOptions) -> i32 {
+    4 * (1i32 << (options.levels - 1)) + RENDER_REACH + 2
+}
+
+/// Finest cells beyond a tile whose mesh is rendered with it: a view's nearest surface
+/// near the border may be a neighbour's, and the depth weight reaches about three voxels.
+/// Also how far a tile owns cells of nodes without voxels.
+const RENDER_REACH: i32 = 4;
+
+/// Marks and integrates `levels` over the frames that can see them.
+fn build_tsdf(
     store: &mut FrameStore,
-    scene: &Scene,
+    levels: &mut [geometry::TsdfGrid],
+    region: (DVec3, DVec3),
+    at: Option<TileAt>,
+    progress: &(dyn Fn(Progress) + Sync),
+    cancelled: &dyn Fn() -> bool,
+) -> Result<(), FusionError> {
+    let (lo, hi) = region;
+    let frames = &store.scene().frames;
+    let seen: Vec<usize> = (0..frames.len())
+        .filter(|&k| frames[k].may_see_box(lo, hi))
+        .collect();
+    for (stage, integrate) in [("tsdf: marking", false), ("tsdf: integrating", true)] {
+        for &k in &seen {
+            if cancelled() {
+                return Err(FusionError::Cancelled);
+            }
+            progress(Progress {
+                stage: if at.is_none() { "tsdf: weights" } else { stage },
+                done: k as u64,
+                total: frames.len() as u64,
+                voxels: at.map_or(0, |a| a.voxels),
+                tile: at.map_or(0, |a| a.index as u64),
+                tiles: at.map_or(1, |a| a.count as u64),
+            });
+            let data = store.get(k)?;
+            let frame = &store.scene().frames[k];
+            for l in levels.iter_mut() {
+                if integrate {
+                    l.integrate(frame, &data.depth);
+                } else {
+                    l.allocate(frame, &data.depth);
+                }
+            }
+        }
+        if !integrate {
+            levels.iter_mut().for_each(|l| l.prepare());
+        }
+    }
+    Ok(())
+}
+
+/// The region (metres) a tile's TSDF covers, clamped to the scene's root cube and margin.
+fn tile_bounds(root: &RootCube, voxel_size: f64, cells: CellBox, margin: f64) -> (DVec3, DVec3) {
+    let (lo, hi) = cells.metres(root.origin, voxel_size);
+    let (root_lo, root_hi) = (
+        root.origin - DVec3::splat(margin),
+        root.origin + DVec3::splat(root.root_size + margin),
+    );
+    (lo.max(root_lo), hi.min(root_hi))
+}
+
+/// The blend's `tau` per fine level over the whole scene, for scenes of several tiles:
+/// each tile counts the weights of the corners it owns, whose TSDF needs only one more
+/// cell below it. Only the levels that have a `tau` are built.
+fn tile_taus(
+    store: &mut FrameStore,
     root: &RootCube,
     voxel_size: f64,
     options: &FusionOptions,
+    tiles: &[tiles::Tile],
+    ownership: &tiles::Ownership,
     progress: &(dyn Fn(Progress) + Sync),
     cancelled: &dyn Fn() -> bool,
-) -> Result<GeometryOutput, FusionError> {
-    let started = Instant::now();
+) -> Result<Vec<f32>, FusionError> {
     let g = &options.geometry;
-    let mut levels = geometry::tsdf_levels(root.origin, voxel_size, g);
-    for_each_frame_depth(
-        store,
-        "tsdf: marking",
-        progress,
-        cancelled,
-        |frame, depth| {
-            levels.iter_mut().for_each(|l| l.allocate(frame, depth));
-        },
-    )?;
-    levels.iter_mut().for_each(|l| l.prepare());
-    for_each_frame_depth(
-        store,
-        "tsdf: integrating",
-        progress,
-        cancelled,
-        |frame, depth| {
-            levels.iter_mut().for_each(|l| l.integrate(frame, depth));
-        },
-    )?;
+    let fine_levels = (g.levels - 1) as usize;
+    let mut histograms = vec![geometry::WeightHistogram::default(); fine_levels];
+    let mut fine = g.clone();
+    fine.levels = g.levels - 1;
+    // The corners a tile owns (its cells and those it reaches), with every cell that
+    // touches them: one more cell of each level around them.
+    let margin = RENDER_REACH + (1 << fine_levels);
+    for (t, tile) in tiles.iter().enumerate() {
+        if fine_levels == 0 {
+            break;
+        }
+        let region = tile.core.grown(margin);
+        let bounds = tile_bounds(root, voxel_size, region, voxel_size * f64::from(margin));
+        let mut levels =
+            geometry::tsdf_levels(root.origin, voxel_size, &fine, region, Some(bounds));
+        build_tsdf(store, &mut levels, bounds, None, progress, cancelled)?;
+        for (l, (grid, histogram)) in levels.iter().zip(&mut histograms).enumerate() {
+            let step = 1i32 << l;
+            for (c, &w) in grid.corners().iter().zip(grid.weights()) {
+                if ownership.owns(t, [c[0] * step, c[1] * step, c[2] * step]) {
+                    histogram.add(w);
+                }
+            }
+        }
+    }
+    Ok(histograms.iter().map(|h| h.tau(g.tau_q)).collect())
+}
+
+#[allow(clippy::too_many_arguments)]
+fn tile_geometry(
+    store: &mut FrameStore,
+    root: &RootCube,
+    voxel_size: f64,
+    options: &FusionOptions,
+    tile: &tiles::Tile,
+    ownership: &tiles::Ownership,
+    taus: Option<&[f32]>,
+    at: TileAt,
+    progress: &(dyn Fn(Progress) + Sync),
+    cancelled: &dyn Fn() -> bool,
+) -> Result<TileGeometry, FusionError> {
+    let g = &options.geometry;
+    let margin = tile_margin(g);
+    let region = tile.core.grown(margin);
+    let bounds = tile_bounds(root, voxel_size, region, voxel_size * f64::from(margin));
+    // A single tile marks everything, as the whole-scene method does.
+    let limit = (region != CellBox::ALL).then_some(bounds);
+    let mut levels = geometry::tsdf_levels(root.origin, voxel_size, g, region, limit);
+    build_tsdf(store, &mut levels, bounds, Some(at), progress, cancelled)?;
     progress(Progress {
         stage: "meshing",
         done: 0,
         total: 1,
-        voxels: 0,
+        voxels: at.voxels,
+        tile: at.index as u64,
+        tiles: at.count as u64,
     });
-    let field = geometry::blend_levels(&levels, g.tau_q, g.temperature);
-    let mesh = geometry::surface_nets(&field, root.origin);
-    if let Some(path) = &options.mesh_out {
-        crate::scene_io::ply::write_mesh(path, &mesh.vertices, &mesh.triangles)?;
-    }
-    let sigma = g.sigma.unwrap_or(voxel_size / 2.0);
-    let frames = &scene.frames;
-    let mut confidence = Vec::with_capacity(frames.len());
-    for first in (0..frames.len()).step_by(RENDER_CHUNK) {
-        if cancelled() {
-            return Err(FusionError::Cancelled);
-        }
-        progress(Progress {
-            stage: "rendering mesh depth",
-            done: first as u64,
-            total: frames.len() as u64,
-            voxels: 0,
-        });
-        let chunk: Vec<_> = (first..(first + RENDER_CHUNK).min(frames.len()))
-            .map(|k| store.get(k).map(|data| (k, data)))
-            .collect::<Result<_, _>>()?;
-        let maps: Vec<Vec<u8>> = chunk
-            .par_iter()
-            .map(|(k, data)| {
-                let depth = &data.depth;
-                let mesh_depth =
-                    geometry::render_depth(&mesh, &frames[*k], depth.width, depth.height);
-                geometry::confidence(&mesh_depth, depth, sigma)
-            })
-            .collect();
-        confidence.extend(maps);
-    }
-    let report = GeometryReport {
-        levels: g.levels,
-        corners: levels.iter().map(|l| l.len()).collect(),
-        mesh_vertices: mesh.vertices.len(),
-        mesh_triangles: mesh.triangles.len(),
-        mesh_boundary: mesh.boundary(),
-        sigma,
-        seconds: started.elapsed().as_secs_f64(),
+    let field = match taus {
+        Some(taus) => geometry::blend_levels_with(&levels, taus, g.temperature),
+        None => geometry::blend_levels(&levels, g.tau_q, g.temperature),
     };
-    Ok(GeometryOutput {
+    let corners = levels.iter().map(|l| l.len()).collect();
+    drop(levels);
+    let mesh =
+        geometry::surface_nets_in(&field, root.origin, tile.core.grown(RENDER_REACH), &|c| {
+            ownership.owns(at.index, c)
+        });
+    Ok(TileGeometry {
         field,
-        confidence,
-        report,
+        mesh,
+        corners,
     })
 }
 
@@ -609,10 +784,10 @@ fn fuse_batch(
     dim: usize,
     beta: f64,
     depth_weight: bool,
-    confidence: Option<&[Vec<u8>]>,
+    confidence: Option<(&geometry::Mesh, f64)>,
     samples: &std::sync::atomic::AtomicU64,
     gpu: Option<&GpuFusion>,
-    progress: impl Fn(usize),
+    progress: &dyn Fn(&'static str, usize),
 ) -> Result<BatchSums, FusionError> {
     let n = keys.len();
     let centres: Vec<DVec3> = keys
@@ -640,24 +815,63 @@ fn fuse_batch(
         .iter()
         .fold(DVec3::splat(f64::NEG_INFINITY), |a, &c| a.max(c))
         + half;
-    if let Some(gpu) = gpu {
-        let batch = gpu.begin(&centres, dim)?;
-        for (k, frame) in scene.frames.iter().enumerate() {
-            progress(k);
-            if n == 0 || !frame.may_see_box(lo, hi) {
+    let frames = &scene.frames;
+    let seen: Vec<usize> = (0..frames.len())
+        .filter(|&k| n > 0 && frames[k].may_see_box(lo, hi))
+        .collect();
+    let gpu_batch = match gpu {
+        Some(gpu) => Some(gpu.begin(&centres, dim)?),
+        None => None,
+    };
+    // Frames in chunks: the chunk's mesh depth (and so confidence) is rendered in
+    // parallel, then each frame is fused.
+    for chunk in seen.chunks(RENDER_CHUNK) {
+        let data: Vec<Arc<FrameData>> = chunk
+            .iter()
+            .map(|&k| store.get(k))
+            .collect::<Result<_, _>>()?;
+        let maps: Option<Vec<Vec<u8>>> = confidence.map(|(mesh, sigma)| {
+            progress("rendering mesh depth", chunk[0]);
+            chunk
+                .par_iter()
+                .zip(&data)
+                .map(|(&k, data)| {
+                    let depth = &data.depth;
+                    let mesh_depth =
+                        geometry::render_depth(mesh, &frames[k], depth.width, depth.height);
+                    geometry::confidence(&mesh_depth, depth, sigma)
+                })
+                .collect()
+        });
+        for (i, (&k, data)) in chunk.iter().zip(&data).enumerate() {
+            progress("fusing", k);
+            let frame = &frames[k];
+            let frame_confidence = maps.as_ref().map(|m| m[i].as_slice());
+            if let (Some(gpu), Some(batch)) = (gpu, gpu_batch.as_ref()) {
+                gpu.add_frame(
+                    batch,
+                    frame,
+                    data,
+                    frame_confidence,
+                    depth_weight,
+                    inv_two_beta_sq,
+                )?;
                 continue;
             }
-            let data = store.get(k)?;
-            let frame_confidence = confidence.map(|maps| maps[k].as_slice());
-            gpu.add_frame(
-                &batch,
+            fuse_frame(
                 frame,
-                &data,
+                data,
                 frame_confidence,
+                &centres,
+                &mut sums,
+                dim,
                 depth_weight,
                 inv_two_beta_sq,
-            )?;
+                samples,
+            );
         }
+    }
+    if let (Some(gpu), Some(batch)) = (gpu, gpu_batch) {
         let totals = gpu.finish(batch)?;
         samples.fetch_add(totals.samples, Ordering::Relaxed);
         return Ok(BatchSums {
@@ -666,64 +880,71 @@ fn fuse_batch(
             weight: totals.weight,
         });
     }
-    for (k, frame) in scene.frames.iter().enumerate() {
-        progress(k);
-        if n == 0 || !frame.may_see_box(lo, hi) {
-            continue;
-        }
-        let data = store.get(k)?;
-        let (w, h) = (frame.intrinsics.width, frame.intrinsics.height);
-        let (dw, dh) = (data.depth.width, data.depth.height);
-        let frame_confidence = confidence.map(|maps| maps[k].as_slice());
-        sums.feature
-            .par_chunks_mut(VOXELS_PER_TASK * dim)
-            .zip(sums.colour.par_chunks_mut(VOXELS_PER_TASK * 3))
-            .zip(sums.weight.par_chunks_mut(VOXELS_PER_TASK))
-            .zip(centres.par_chunks(VOXELS_PER_TASK))
-            .for_each(|(((feature, colour), weight), centres)| {
-                let mut sample = vec![0f32; dim];
-                let mut taken = 0u64;
-                for (v, &centre) in centres.iter().enumerate() {
-                    let Some((u, px_v, z)) = frame.project(centre) else {
-                        continue;
-                    };
-                    if !(u >= 0.0 && px_v >= 0.0 && u < w as f64 && px_v < h as f64) {
-                        continue;
-                    }
-                    let Some(pixel) = raster_index(u, px_v, w, h, dw, dh) else {
-                        continue;
-                    };
-                    let surface = data.depth.data[pixel] as f64;
-                    if !surface.is_finite() {
-                        continue;
-                    }
-                    let mut ws = if depth_weight {
-                        (-(z - surface).powi(2) * inv_two_beta_sq).exp() as f32
-                    } else {
-                        1.0
-                    };
-                    if let Some(conf) = frame_confidence {
-                        ws *= conf[pixel] as f32 / 255.0;
-                    }
-                    if ws < 1e-8 {
-                        continue;
-                    }
-                    data.features.sample_bilinear(u, px_v, w, h, &mut sample);
-                    for (acc, s) in feature[v * dim..(v + 1) * dim].iter_mut().zip(&sample) {
-                        *acc += ws * s;
-                    }
-                    if let Some(rgb) = data.rgb.at_image_pixel(u, px_v, w, h) {
-                        for c in 0..3 {
-                            colour[v * 3 + c] += ws * rgb[c] as f32;
-                        }
-                    }
-                    weight[v] += ws;
-                    taken += 1;
-                }
-                samples.fetch_add(taken, Ordering::Relaxed);
-            });
-    }
     Ok(sums)
+}
+
+/// Adds one frame's samples to every voxel of a batch on the CPU.
+#[allow(clippy::too_many_arguments)]
+fn fuse_frame(
+    frame: &crate::scene_io::Frame,
+    data: &FrameData,
+    frame_confidence: Option<&[u8]>,
+    centres: &[DVec3],
+    sums: &mut BatchSums,
+    dim: usize,
+    depth_weight: bool,
+    inv_two_beta_sq: f64,
+    samples: &std::sync::atomic::AtomicU64,
+) {
+    let (w, h) = (frame.intrinsics.width, frame.intrinsics.height);
+    let (dw, dh) = (data.depth.width, data.depth.height);
+    sums.feature
+        .par_chunks_mut(VOXELS_PER_TASK * dim)
+        .zip(sums.colour.par_chunks_mut(VOXELS_PER_TASK * 3))
+        .zip(sums.weight.par_chunks_mut(VOXELS_PER_TASK))
+        .zip(centres.par_chunks(VOXELS_PER_TASK))
+        .for_each(|(((feature, colour), weight), centres)| {
+            let mut sample = vec![0f32; dim];
+            let mut taken = 0u64;
+            for (v, &centre) in centres.iter().enumerate() {
+                let Some((u, px_v, z)) = frame.project(centre) else {
+                    continue;
+                };
+                if !(u >= 0.0 && px_v >= 0.0 && u < w as f64 && px_v < h as f64) {
+                    continue;
+                }
+                let Some(pixel) = raster_index(u, px_v, w, h, dw, dh) else {
+                    continue;
+                };
+                let surface = data.depth.data[pixel] as f64;
+                if !surface.is_finite() {
+                    continue;
+                }
+                let mut ws = if depth_weight {
+                    (-(z - surface).powi(2) * inv_two_beta_sq).exp() as f32
+                } else {
+                    1.0
+                };
+                if let Some(conf) = frame_confidence {
+                    ws *= conf[pixel] as f32 / 255.0;
+                }
+                if ws < 1e-8 {
+                    continue;
+                }
+                data.features.sample_bilinear(u, px_v, w, h, &mut sample);
+                for (acc, s) in feature[v * dim..(v + 1) * dim].iter_mut().zip(&sample) {
+                    *acc += ws * s;
+                }
+                if let Some(rgb) = data.rgb.at_image_pixel(u, px_v, w, h) {
+                    for c in 0..3 {
+                        colour[v * 3 + c] += ws * rgb[c] as f32;
+                    }
+                }
+                weight[v] += ws;
+                taken += 1;
+            }
+            samples.fetch_add(taken, Ordering::Relaxed);
+        });
 }
 
 /// Loads every frame in turn (reporting `stage` progress) and hands its depth map to `visit`.
@@ -745,6 +966,8 @@ fn for_each_frame_depth(
             done: k as u64,
             total,
             voxels: 0,
+            tile: 0,
+            tiles: 1,
         });
         let data = store.get(k)?;
         visit(frame, &data.depth);

@@ -40,42 +40,71 @@ fn depth_weighted_fusion_labels_the_synthetic_room_and_beats_the_ablation() {
 }
 
 #[test]
-fn batch_size_does_not_change_the_fused_volume() {
-    // Small batches cull frames per batch; one big batch culls nothing. Same answer.
+fn tiles_give_the_whole_scene_geometry_and_nearly_its_features() {
+    // Small tiles build their TSDF over a margin and render their own mesh; one tile is
+    // the whole-scene method. The geometry must be the same; the features may differ
+    // only where a view's confidence came from a neighbour's surface.
     let scene_dir = tempfile::tempdir().unwrap();
     let data = tempfile::tempdir().unwrap();
-    let options = SyntheticOptions {
-        frames: 8,
-        gt_density: 50.0,
-        ..Default::default()
-    };
-    synthetic::generate(scene_dir.path(), &options).unwrap();
-    let scene = read_scene(scene_dir.path()).unwrap();
+    synthetic::generate(scene_dir.path(), &SyntheticOptions::default()).unwrap();
     let small = FusionOptions {
-        batch_voxels: 3_000,
+        batch_voxels: 12_000,
         ..Default::default()
     };
     let whole = FusionOptions {
         batch_voxels: usize::MAX,
         ..Default::default()
     };
-    fuse(&scene, data.path(), "small", &small, &|_| {}).unwrap();
-    fuse(&scene, data.path(), "whole", &whole, &|_| {}).unwrap();
+    let (miou_tiled, tiled) = fused_miou(scene_dir.path(), data.path(), "small", &small);
+    let (miou_whole, one) = fused_miou(scene_dir.path(), data.path(), "whole", &whole);
+    assert!(tiled.tiles > 8 && one.tiles == 1, "{} tiles", tiled.tiles);
+    let (a, b) = (tiled.geometry.unwrap(), one.geometry.unwrap());
+    assert_eq!(
+        (a.mesh_triangles, a.mesh_vertices, a.mesh_boundary),
+        (b.mesh_triangles, b.mesh_vertices, b.mesh_boundary),
+        "the tiles' meshes join into the whole scene's"
+    );
     let (a, b) = (
         Volume::open(&data.path().join("small")).unwrap(),
         Volume::open(&data.path().join("whole")).unwrap(),
     );
-    assert!(a.shards().len() > 5 && b.shards().len() == 1);
-    let concat = |v: &Volume| -> (Vec<u64>, Vec<half::f16>, Vec<f32>) {
-        let mut out = (vec![], vec![], vec![]);
+    assert!(a.shards().len() > 3 && b.shards().len() == 1);
+    let rows = |v: &Volume| -> std::collections::HashMap<u64, (f32, Vec<f32>)> {
+        let mut out = std::collections::HashMap::new();
         for s in v.shards() {
-            out.0.extend_from_slice(s.keys());
-            out.1.extend_from_slice(s.features().as_f16().unwrap());
-            out.2.extend_from_slice(s.weight());
+            for (i, &key) in s.keys().iter().enumerate() {
+                out.insert(key, (s.geometry()[i], s.feature(i)));
+            }
         }
         out
     };
-    assert_eq!(concat(&a), concat(&b));
+    let (a, b) = (rows(&a), rows(&b));
+    let common: Vec<u64> = b.keys().filter(|k| a.contains_key(k)).copied().collect();
+    assert!(
+        common.len() as f64 >= 0.999 * b.len() as f64,
+        "{} of {}",
+        common.len(),
+        b.len()
+    );
+    let mut close = 0;
+    for key in &common {
+        let ((ga, fa), (gb, fb)) = (&a[key], &b[key]);
+        assert!(
+            ga.to_bits() == gb.to_bits(),
+            "geometry at {key}: {ga} vs {gb}"
+        );
+        let cos: f32 = fa.iter().zip(fb).map(|(x, y)| x * y).sum();
+        close += usize::from(cos > 0.999);
+    }
+    assert!(
+        close as f64 >= 0.98 * common.len() as f64,
+        "{close} of {} features close",
+        common.len()
+    );
+    assert!(
+        (miou_tiled - miou_whole).abs() < 0.005,
+        "mIoU {miou_tiled} vs {miou_whole}"
+    );
 }
 
 #[test]

@@ -130,20 +130,80 @@ pub fn single_level(grid: &TsdfGrid) -> Field {
     Field::from_sorted(grid.voxel_size, grid.corners(), |i| grid.at(i).0)
 }
 
+/// `tau` of one fine level: the `tau_q` quantile of its observed corners' weights.
+pub fn level_tau(grid: &TsdfGrid, tau_q: f64) -> f32 {
+    let mut weights: Vec<f32> = grid
+        .weights()
+        .iter()
+        .copied()
+        .filter(|&w| w > 0.0)
+        .collect();
+    quantile(&mut weights, tau_q).max(1e-6)
+}
+
+/// How many corners of a level have each weight. Weights count the views that saw a
+/// corner (whole numbers), so counts give the exact quantile of corners that were never
+/// in memory together (a scene fused tile by tile).
+#[derive(Clone, Debug, Default, PartialEq)]
+pub struct WeightHistogram {
+    counts: Vec<u64>,
+}
+
+impl WeightHistogram {
+    /// Counts an observed corner's weight (0 = unobserved: not counted).
+    pub fn add(&mut self, weight: f32) {
+        if weight > 0.0 {
+            let w = weight.round() as usize;
+            if self.counts.len() <= w {
+                self.counts.resize(w + 1, 0);
+            }
+            self.counts[w] += 1;
+        }
+    }
+
+    pub fn merge(&mut self, other: &WeightHistogram) {
+        if self.counts.len() < other.counts.len() {
+            self.counts.resize(other.counts.len(), 0);
+        }
+        for (a, b) in self.counts.iter_mut().zip(&other.counts) {
+            *a += b;
+        }
+    }
+
+    /// [`quantile`] of the counted weights, as [`level_tau`] takes it.
+    pub fn tau(&self, tau_q: f64) -> f32 {
+        let total: u64 = self.counts.iter().sum();
+        if total == 0 {
+            return 1e-6; // as quantile: NaN, floored
+        }
+        let rank = (tau_q.clamp(0.0, 1.0) * (total - 1) as f64).round() as u64;
+        let mut seen = 0;
+        for (w, &n) in self.counts.iter().enumerate() {
+            seen += n;
+            if seen > rank {
+                return (w as f32).max(1e-6);
+            }
+        }
+        unreachable!("rank < total")
+    }
+}
+
 /// Blends `levels` (finest first, each twice the previous cell size) into one field at
 /// the finest level.
 pub fn blend_levels(levels: &[TsdfGrid], tau_q: f64, temperature: f64) -> Field {
+    let taus: Vec<f32> = levels[..levels.len().saturating_sub(1)]
+        .iter()
+        .map(|l| level_tau(l, tau_q))
+        .collect();
+    blend_levels_with(levels, &taus, temperature)
+}
+
+/// [`blend_levels`] with each fine level's `tau` given (`taus[i]` for `levels[i]`).
+pub fn blend_levels_with(levels: &[TsdfGrid], taus: &[f32], temperature: f64) -> Field {
     let coarsest = levels.last().expect("at least one level");
     let mut field = single_level(coarsest);
-    for fine in levels.iter().rev().skip(1) {
-        // Observed corners' weights (phi is NaN exactly where the weight is 0).
-        let mut weights: Vec<f32> = fine
-            .weights()
-            .iter()
-            .copied()
-            .filter(|&w| w > 0.0)
-            .collect();
-        let tau = quantile(&mut weights, tau_q).max(1e-6);
+    for (l, fine) in levels.iter().enumerate().rev().skip(1) {
+        let tau = taus[l];
         // Domain: the fine corners, plus the fine corners of coarse surface cells.
         let mut domain: Vec<Corner> = fine.corners().to_vec();
         for cell in field.surface_cells() {

@@ -7,14 +7,21 @@ use glam::DVec3;
 use rayon::prelude::*;
 use rustc_hash::FxHashMap;
 
+use super::CellBox;
 use super::blend::Field;
 use super::bricks::BrickMap;
-use super::tsdf::Corner;
+use super::tsdf::{Corner, morton};
 
 #[derive(Clone, Debug, Default)]
 pub struct Mesh {
     pub vertices: Vec<[f32; 3]>,
     pub triangles: Vec<[u32; 3]>,
+    /// The surface cell each vertex belongs to (empty for meshes made elsewhere): a
+    /// vertex's identity across the tiles of one scene.
+    pub cells: Vec<Corner>,
+    /// `triangles[..owned]` come from cells this mesh owns; the rest (a tile's margin)
+    /// only help rendering and belong to a neighbouring tile.
+    pub owned: usize,
 }
 
 /// Open edges and holes of a mesh.
@@ -33,6 +40,17 @@ fn value(field: &Field, c: Corner) -> Option<f32> {
 /// Extracts the zero level set of `field`, whose corner `(i, j, k)` is at
 /// `origin + (i, j, k) * field.voxel_size`.
 pub fn surface_nets(field: &Field, origin: DVec3) -> Mesh {
+    surface_nets_in(field, origin, CellBox::ALL, &|_| true)
+}
+
+/// [`surface_nets`] for the quads whose first cell is in `keep`; those whose first cell
+/// is `owned` too come first and are counted in [`Mesh::owned`].
+pub fn surface_nets_in(
+    field: &Field,
+    origin: DVec3,
+    keep: CellBox,
+    owned: &(dyn Fn(Corner) -> bool + Sync),
+) -> Mesh {
     let mut cells = field.surface_cells();
     super::tsdf::sort_dedup_corners(&mut cells); // deterministic vertex order
     let vertices: Vec<[f32; 3]> = cells
@@ -45,10 +63,12 @@ pub fn surface_nets(field: &Field, origin: DVec3) -> Mesh {
     // whose min corner is c, and a quad needs all four to be surface cells, so walking
     // the surface cells' min-corner edges finds every quad (without visiting the field's
     // many uncrossed corners).
-    let quads: Vec<[u32; 6]> = cells
+    let quads: Vec<([u32; 6], bool)> = cells
         .par_iter()
+        .filter(|&&c| keep.contains(c))
         .flat_map_iter(|&c| {
             let mut out = Vec::new();
+            let own = owned(c);
             let Some(v0) = value(field, c) else {
                 return out;
             };
@@ -74,22 +94,28 @@ pub fn surface_nets(field: &Field, origin: DVec3) -> Mesh {
                     continue;
                 };
                 // Wind the quad so that its normal points from inside (< 0) to outside.
-                out.push(if v0 < 0.0 {
+                let quad = if v0 < 0.0 {
                     [q0, q1, q2, q0, q2, q3]
                 } else {
                     [q0, q2, q1, q0, q3, q2]
-                });
+                };
+                out.push((quad, own));
             }
             out
         })
         .collect();
+    let owned_quads = quads.iter().filter(|(_, own)| *own).count();
     let triangles = quads
         .iter()
-        .flat_map(|q| [[q[0], q[1], q[2]], [q[3], q[4], q[5]]])
+        .filter(|(_, own)| *own)
+        .chain(quads.iter().filter(|(_, own)| !*own))
+        .flat_map(|(q, _)| [[q[0], q[1], q[2]], [q[3], q[4], q[5]]])
         .collect();
     Mesh {
         vertices,
         triangles,
+        cells,
+        owned: 2 * owned_quads,
     }
 }
 
@@ -129,33 +155,72 @@ fn cell_vertex_position(field: &Field, cell: Corner, origin: DVec3) -> [f32; 3] 
 }
 
 impl Mesh {
+    /// Open edges and holes of the owned triangles.
     pub fn boundary(&self) -> MeshBoundary {
-        // Every triangle edge as one sortable word; an edge used once is open. A parallel
-        // sort beats a hash map of counts here (hundreds of thousands of edges).
-        let mut edges: Vec<u64> = self
-            .triangles
-            .par_iter()
-            .flat_map_iter(|t| {
-                [(t[0], t[1]), (t[1], t[2]), (t[2], t[0])]
-                    .map(|(a, b)| ((a.min(b) as u64) << 32) | a.max(b) as u64)
-            })
-            .collect();
-        edges.par_sort_unstable();
-        let mut open: Vec<(u32, u32)> = Vec::new();
-        let mut i = 0;
-        while i < edges.len() {
-            let mut j = i + 1;
-            while j < edges.len() && edges[j] == edges[i] {
-                j += 1;
-            }
-            if j - i == 1 {
-                open.push(((edges[i] >> 32) as u32, edges[i] as u32));
-            }
-            i = j;
+        let mut tally = EdgeTally::default();
+        tally.add(self, CellBox::ALL);
+        tally.finish()
+    }
+
+    /// A vertex's identity: its cell's Morton key, or its index for meshes without cells.
+    fn vertex_id(&self, v: u32) -> u64 {
+        match self.cells.get(v as usize) {
+            Some(c) => morton(c),
+            None => v as u64,
         }
+    }
+}
+
+/// Counts the open edges of a mesh made tile by tile, holding only each tile's edges
+/// near its borders: an edge whose cells both lie at least one cell inside the tile's
+/// owned box on its upper sides is used only by quads of that tile (a quad's cells are
+/// its first cell and the ones one step below it), so it is settled within the tile.
+#[derive(Default)]
+pub struct EdgeTally {
+    /// Edges used once, settled.
+    open: Vec<(u64, u64)>,
+    /// Every use of an edge near a tile border, settled at the end.
+    seams: Vec<(u64, u64)>,
+}
+
+impl EdgeTally {
+    /// Adds the owned triangles of `mesh`, made for the tile owning the cells `owned`.
+    pub fn add(&mut self, mesh: &Mesh, owned: CellBox) {
+        let inner = CellBox {
+            lo: owned.lo,
+            hi: owned.hi.map(|v| if v == i32::MAX { v } else { v - 1 }),
+        };
+        let settled = |v: u32| {
+            mesh.cells
+                .get(v as usize)
+                .is_none_or(|&c| inner.contains(c))
+        };
+        let (mut local, seams): (Vec<(u64, u64)>, Vec<(u64, u64)>) = mesh.triangles[..mesh.owned]
+            .par_iter()
+            .flat_map_iter(|t| [(t[0], t[1]), (t[1], t[2]), (t[2], t[0])])
+            .map(|(a, b)| {
+                let (ka, kb) = (mesh.vertex_id(a), mesh.vertex_id(b));
+                ((ka.min(kb), ka.max(kb)), settled(a) && settled(b))
+            })
+            .partition_map(|(edge, settled)| {
+                if settled {
+                    rayon::iter::Either::Left(edge)
+                } else {
+                    rayon::iter::Either::Right(edge)
+                }
+            });
+        local.par_sort_unstable();
+        self.open.extend(used_once(&local));
+        self.seams.extend(seams);
+    }
+
+    pub fn finish(mut self) -> MeshBoundary {
+        self.seams.par_sort_unstable();
+        let mut open = used_once(&self.seams);
+        open.append(&mut self.open);
         // Union-find over the vertices of open edges: each component is one loop.
-        let mut parent: FxHashMap<u32, u32> = FxHashMap::default();
-        fn find(parent: &mut FxHashMap<u32, u32>, x: u32) -> u32 {
+        let mut parent: FxHashMap<u64, u64> = FxHashMap::default();
+        fn find(parent: &mut FxHashMap<u64, u64>, x: u64) -> u64 {
             let p = *parent.get(&x).unwrap_or(&x);
             if p == x {
                 return x;
@@ -172,8 +237,8 @@ impl Mesh {
                 parent.insert(ra, rb);
             }
         }
-        let vertices: Vec<u32> = parent.keys().copied().collect();
-        let mut roots: Vec<u32> = vertices.into_iter().map(|v| find(&mut parent, v)).collect();
+        let vertices: Vec<u64> = parent.keys().copied().collect();
+        let mut roots: Vec<u64> = vertices.into_iter().map(|v| find(&mut parent, v)).collect();
         roots.sort_unstable();
         roots.dedup();
         MeshBoundary {
@@ -181,6 +246,54 @@ impl Mesh {
             holes: roots.len(),
         }
     }
+}
+
+/// One mesh from the meshes of a scene's tiles: each tile's owned triangles, and the
+/// vertices of the cells it owns (`owned_vertices[i][v]`), shared across tiles by cell.
+pub fn join_tiles(parts: &[Mesh], owned_vertices: &[Vec<bool>]) -> (Vec<[f32; 3]>, Vec<[u32; 3]>) {
+    let mut vertices: Vec<(u64, [f32; 3])> = parts
+        .iter()
+        .zip(owned_vertices)
+        .flat_map(|(mesh, owned)| {
+            (0..mesh.vertices.len())
+                .filter(|&v| owned[v])
+                .map(|v| (mesh.vertex_id(v as u32), mesh.vertices[v]))
+        })
+        .collect();
+    vertices.par_sort_unstable_by_key(|&(key, _)| key);
+    vertices.dedup_by_key(|&mut (key, _)| key);
+    let index = |key: u64| {
+        vertices
+            .binary_search_by_key(&key, |&(k, _)| k)
+            .expect("a triangle's cells are owned by some tile") as u32
+    };
+    let triangles = parts
+        .iter()
+        .flat_map(|mesh| {
+            mesh.triangles[..mesh.owned]
+                .iter()
+                .map(|t| t.map(|v| index(mesh.vertex_id(v))))
+        })
+        .collect();
+    (vertices.into_iter().map(|(_, p)| p).collect(), triangles)
+}
+
+/// The edges of a sorted list that appear exactly once. A parallel sort beats a hash map
+/// of counts here (hundreds of thousands of edges).
+fn used_once(sorted: &[(u64, u64)]) -> Vec<(u64, u64)> {
+    let mut open = Vec::new();
+    let mut i = 0;
+    while i < sorted.len() {
+        let mut j = i + 1;
+        while j < sorted.len() && sorted[j] == sorted[i] {
+            j += 1;
+        }
+        if j - i == 1 {
+            open.push(sorted[i]);
+        }
+        i = j;
+    }
+    open
 }
 
 #[cfg(test)]

@@ -13,8 +13,11 @@ mod tsdf;
 use glam::DVec3;
 use serde::Serialize;
 
-pub use blend::{Field, blend_levels, blend_value, quantile, single_level};
-pub use mesh::{Mesh, MeshBoundary, surface_nets};
+pub use blend::{
+    Field, WeightHistogram, blend_levels, blend_levels_with, blend_value, level_tau, quantile,
+    single_level,
+};
+pub use mesh::{EdgeTally, Mesh, MeshBoundary, join_tiles, surface_nets, surface_nets_in};
 pub use render::{confidence, render_depth};
 pub use tsdf::{Corner, TsdfGrid};
 
@@ -75,18 +78,86 @@ impl GeometryOptions {
     }
 }
 
-/// Empty TSDF grids for `options.levels` levels, finest first.
+/// Empty TSDF grids for `options.levels` levels, finest first, each marking only the
+/// cells of `region` (finest-level cells; every level takes the cells that overlap it)
+/// inside `limit` (metres; a finite box lets marking skip pixels that cannot reach it).
 pub fn tsdf_levels(
     origin: DVec3,
     finest_voxel_size: f64,
     options: &GeometryOptions,
+    region: CellBox,
+    limit: Option<(DVec3, DVec3)>,
 ) -> Vec<TsdfGrid> {
     (0..options.levels)
         .map(|l| {
             let size = finest_voxel_size * f64::from(1u32 << l);
             TsdfGrid::new(origin, size, size * options.truncation_voxels)
+                .with_region(region.coarser(l), limit)
         })
         .collect()
+}
+
+/// A box of cells `[lo, hi)` of one level; `i32::MIN` / `i32::MAX` leave a side open.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct CellBox {
+    pub lo: [i32; 3],
+    pub hi: [i32; 3],
+}
+
+impl CellBox {
+    /// Every cell.
+    pub const ALL: CellBox = CellBox {
+        lo: [i32::MIN; 3],
+        hi: [i32::MAX; 3],
+    };
+
+    pub fn contains(&self, c: Corner) -> bool {
+        (0..3).all(|a| self.lo[a] <= c[a] && c[a] < self.hi[a])
+    }
+
+    /// Grown by `cells` on every closed side (negative: shrunk).
+    pub fn grown(&self, cells: i32) -> CellBox {
+        let side = |v: i32, by: i32| {
+            if v == i32::MIN || v == i32::MAX {
+                v
+            } else {
+                v.saturating_add(by)
+            }
+        };
+        CellBox {
+            lo: self.lo.map(|v| side(v, -cells)),
+            hi: self.hi.map(|v| side(v, cells)),
+        }
+    }
+
+    /// The cells of the level `level` steps coarser that overlap this box.
+    pub fn coarser(&self, level: u32) -> CellBox {
+        let up = |v: i32| {
+            if v == i32::MAX {
+                v
+            } else {
+                ((v as i64 + (1i64 << level) - 1) >> level) as i32
+            }
+        };
+        CellBox {
+            lo: self.lo.map(|v| if v == i32::MIN { v } else { v >> level }),
+            hi: self.hi.map(up),
+        }
+    }
+
+    /// The box in metres for cells of `voxel_size` from `origin`, open sides at infinity.
+    pub fn metres(&self, origin: DVec3, voxel_size: f64) -> (DVec3, DVec3) {
+        let at = |v: i32, open: f64| {
+            if v == i32::MIN || v == i32::MAX {
+                open
+            } else {
+                v as f64 * voxel_size
+            }
+        };
+        let lo = self.lo.map(|v| at(v, f64::NEG_INFINITY));
+        let hi = self.hi.map(|v| at(v, f64::INFINITY));
+        (origin + DVec3::from(lo), origin + DVec3::from(hi))
+    }
 }
 
 impl Field {

@@ -127,6 +127,7 @@ mod tests {
                 [0.0, 1.0, 0.5],
             ],
             triangles: vec![[0, 1, 2], [0, 2, 3]],
+            ..Default::default()
         };
         let frame = Frame::looking_down_for_tests(DVec3::new(0.5, 0.5, 3.0), 64, 64, 40.0);
         let depth = render_depth(&mesh, &frame, 32, 32); // half resolution

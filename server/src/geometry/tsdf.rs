@@ -11,6 +11,7 @@ use glam::DVec3;
 use rayon::prelude::*;
 use rustc_hash::FxHashMap;
 
+use super::CellBox;
 use crate::scene_io::{DepthMap, Frame};
 
 /// Integer corner (or cell) coordinates of one level.
@@ -22,6 +23,11 @@ pub struct TsdfGrid {
     /// Truncation distance, metres.
     pub truncation: f64,
     origin: DVec3,
+    /// Only cells inside it are marked (a tile and its margin, in this level's cells).
+    region: CellBox,
+    /// A finite box (metres) holding every cell that can be marked: lets `allocate` skip
+    /// the pixels of a view that cannot reach the region.
+    limit: Option<(DVec3, DVec3)>,
     /// Cells marked by `allocate`, as bitmasks of 4 x 4 x 4 bricks: brick key (a cell's
     /// Morton key >> 6) -> bit `key & 63` set per marked cell. A band of cells is hit
     /// many times per frame and by most frames; setting bits in a small map costs a
@@ -68,7 +74,7 @@ pub(crate) fn sort_dedup_corners(corners: &mut Vec<Corner>) {
 const MORTON_OFFSET: i32 = 1 << 19;
 
 /// Interleaved bits of a corner.
-fn morton(c: &Corner) -> u64 {
+pub(crate) fn morton(c: &Corner) -> u64 {
     fn spread(v: i32) -> u64 {
         let mut x = (v + MORTON_OFFSET).clamp(0, 0x1f_ffff) as u64;
         x = (x | (x << 32)) & 0x1f00000000ffff;
@@ -92,6 +98,53 @@ fn unmorton(key: u64) -> Corner {
         x as i32 - MORTON_OFFSET
     }
     [compact(key), compact(key >> 1), compact(key >> 2)]
+}
+
+/// Depth-map columns and rows that can show the box `[lo, hi]`: its corners' image
+/// bounds when the box is finite and wholly in front of the camera, else everything.
+fn pixel_window(
+    frame: &Frame,
+    lo: DVec3,
+    hi: DVec3,
+    width: u32,
+    height: u32,
+    sx: f64,
+    sy: f64,
+) -> (std::ops::Range<u32>, std::ops::Range<u32>) {
+    let all = (0..width, 0..height);
+    if !(lo.is_finite() && hi.is_finite()) {
+        return all;
+    }
+    if lo.cmpgt(hi).any() {
+        return (0..0, 0..0);
+    }
+    let (mut u0, mut u1, mut v0, mut v1) = (
+        f64::INFINITY,
+        f64::NEG_INFINITY,
+        f64::INFINITY,
+        f64::NEG_INFINITY,
+    );
+    for corner in 0..8 {
+        let p = DVec3::new(
+            if corner & 1 == 0 { lo.x } else { hi.x },
+            if corner & 2 == 0 { lo.y } else { hi.y },
+            if corner & 4 == 0 { lo.z } else { hi.z },
+        );
+        let Some((u, v, _)) = frame.project(p) else {
+            return all;
+        };
+        (u0, u1, v0, v1) = (
+            u0.min(u / sx),
+            u1.max(u / sx),
+            v0.min(v / sy),
+            v1.max(v / sy),
+        );
+    }
+    let clamp = |x: f64, n: u32| x.clamp(0.0, n as f64) as u32;
+    (
+        clamp(u0.floor() - 1.0, width)..clamp(u1.ceil() + 1.0, width),
+        clamp(v0.floor() - 1.0, height)..clamp(v1.ceil() + 1.0, height),
+    )
 }
 
 /// ORs the masks of `b` into `a` (the larger one is kept and grown).
@@ -178,6 +231,8 @@ impl TsdfGrid {
             voxel_size,
             truncation,
             origin,
+            region: CellBox::ALL,
+            limit: None,
             marked: FxHashMap::default(),
             marked_changed: false,
             corners: Vec::new(),
@@ -185,6 +240,13 @@ impl TsdfGrid {
             phi_sum: Vec::new(),
             weight: Vec::new(),
         }
+    }
+
+    /// Marks only cells of `region` (this level's cells) within `limit` (metres).
+    pub fn with_region(mut self, region: CellBox, limit: Option<(DVec3, DVec3)>) -> TsdfGrid {
+        self.region = region;
+        self.limit = limit;
+        self
     }
 
     pub fn origin(&self) -> DVec3 {
@@ -223,7 +285,22 @@ impl TsdfGrid {
         let reach = self.truncation.min(1.5 * self.voxel_size);
         let steps = (2.0 * reach / (self.voxel_size * 0.75)).ceil() as i32;
         let (origin, size) = (self.origin, self.voxel_size);
-        let rows: Vec<u32> = (0..depth.height).step_by(stride as usize).collect();
+        let region = self.region;
+        // A pixel whose surface point is farther than the band from the region marks
+        // nothing there: skip it before walking its ray.
+        let (near_lo, near_hi) = region.metres(origin, size);
+        let margin = DVec3::splat(reach + size);
+        let (mut near_lo, mut near_hi) = (near_lo - margin, near_hi + margin);
+        if let Some((lo, hi)) = self.limit {
+            (near_lo, near_hi) = (near_lo.max(lo - margin), near_hi.min(hi + margin));
+        }
+        // Only the pixels where that box can appear (its image's bounds), on the same
+        // sampling grid as the whole image.
+        let (cols, rows) = pixel_window(frame, near_lo, near_hi, depth.width, depth.height, sx, sy);
+        let rows: Vec<u32> = (0..depth.height)
+            .step_by(stride as usize)
+            .filter(|r| rows.contains(r))
+            .collect();
         let marked = rows
             .par_iter()
             .fold(
@@ -231,18 +308,28 @@ impl TsdfGrid {
                 |mut bricks: FxHashMap<u64, u64>, &row| {
                     // Consecutive steps and pixels mostly stay in one brick: skip the lookup.
                     let (mut brick, mut bits) = (u64::MAX, 0u64);
-                    for col in (0..depth.width).step_by(stride as usize) {
+                    for col in (0..depth.width)
+                        .step_by(stride as usize)
+                        .filter(|c| cols.contains(c))
+                    {
                         let z = depth.data[(row * depth.width + col) as usize];
                         if !z.is_finite() {
                             continue;
                         }
                         let (u, v) = ((col as f64 + 0.5) * sx, (row as f64 + 0.5) * sy);
                         let surface = frame.unproject(u, v, z as f64);
+                        if surface.cmplt(near_lo).any() || surface.cmpgt(near_hi).any() {
+                            continue;
+                        }
                         let direction = (surface - eye).normalize_or_zero();
                         for s in 0..=steps {
                             let t = -reach + s as f64 * (2.0 * reach / steps as f64);
                             let q = ((surface + direction * t - origin) / size).floor();
-                            let key = morton(&[q.x as i32, q.y as i32, q.z as i32]);
+                            let cell = [q.x as i32, q.y as i32, q.z as i32];
+                            if !region.contains(cell) {
+                                continue;
+                            }
+                            let key = morton(&cell);
                             if key >> 6 != brick {
                                 if brick != u64::MAX {
                                     *bricks.entry(brick).or_default() |= bits;
@@ -374,6 +461,14 @@ impl TsdfGrid {
 
     pub fn len(&self) -> usize {
         self.corners.len()
+    }
+
+    /// Bounds (metres) of all corners; `None` when there are none.
+    pub fn bounds(&self) -> Option<(DVec3, DVec3)> {
+        self.chunk_bounds
+            .iter()
+            .copied()
+            .reduce(|(lo, hi), (l, h)| (lo.min(l), hi.max(h)))
     }
 
     pub fn is_empty(&self) -> bool {

@@ -205,14 +205,30 @@ fn stage_span(stage: &str) -> (f64, f64) {
         "reading frames" => (0.0, 0.04),
         "planning octree" => (0.04, 0.08),
         "allocating voxels" => (0.08, 0.15),
-        "tsdf: marking" => (0.15, 0.25),
-        "tsdf: integrating" => (0.25, 0.4),
-        "meshing" => (0.4, 0.45),
-        "rendering mesh depth" => (0.45, 0.55),
-        "fusing" => (0.55, 0.97),
+        "tsdf: weights" => (0.15, 0.25),
+        "tsdf: marking" => (0.25, 0.32),
+        "tsdf: integrating" => (0.32, 0.45),
+        "meshing" => (0.45, 0.55),
+        // Rendering and fusing alternate frame by frame: one span, counted in frames.
+        "rendering mesh depth" | "fusing" => (0.55, 0.97),
         "publishing" => (0.97, 1.0),
         _ => (0.0, 1.0),
     }
+}
+
+/// The stages run once per spatial tile: together they cover `TILE_SPAN`.
+const TILE_SPAN: (f64, f64) = (0.25, 0.97);
+
+/// The overall fraction (0..1) of a fusion progress report.
+fn fusion_fraction(p: &fusion::Progress) -> f64 {
+    let (start, end) = stage_span(p.stage);
+    let within = start + (end - start) * (p.done as f64 / p.total.max(1) as f64);
+    let (first, last) = TILE_SPAN;
+    if p.tiles <= 1 || !(first..last).contains(&start) {
+        return within;
+    }
+    let in_tile = (within - first) / (last - first);
+    first + (last - first) * (p.tile as f64 + in_tile) / p.tiles as f64
 }
 
 #[cfg(test)]
@@ -222,10 +238,10 @@ fn the_stage_spans_cover_the_job_in_order() {
         "reading frames",
         "planning octree",
         "allocating voxels",
+        "tsdf: weights",
         "tsdf: marking",
         "tsdf: integrating",
         "meshing",
-        "rendering mesh depth",
         "fusing",
         "publishing",
     ];
@@ -240,6 +256,28 @@ fn the_stage_spans_cover_the_job_in_order() {
         end = b;
     }
     assert_eq!(end, 1.0);
+    assert_eq!(stage_span("rendering mesh depth"), stage_span("fusing"));
+    // Across tiles the fraction only grows: tile 0's fusing ends below tile 1's marking.
+    let at = |stage: &'static str, done: u64, tile: u64| {
+        fusion_fraction(&fusion::Progress {
+            stage,
+            done,
+            total: 10,
+            voxels: 0,
+            tile,
+            tiles: 3,
+        })
+    };
+    let order = [
+        at("tsdf: marking", 0, 0),
+        at("fusing", 9, 0),
+        at("tsdf: marking", 0, 1),
+        at("meshing", 0, 1),
+        at("fusing", 10, 2),
+        at("publishing", 5, 0),
+    ];
+    assert!(order.windows(2).all(|w| w[0] < w[1]), "{order:?}");
+    assert!((order[4] - TILE_SPAN.1).abs() < 1e-9);
 }
 
 impl Jobs {
@@ -548,13 +586,11 @@ impl Jobs {
         // With image-only frames, extraction is the first half of the job.
         let (offset, share) = if extracting { (0.5, 0.5) } else { (0.0, 1.0) };
         let progress = |p: fusion::Progress| {
-            let (start, end) = if p.stage == EXTRACTING {
-                (0.0, 0.5)
+            let fraction = if p.stage == EXTRACTING {
+                0.5 * (p.done as f64 / p.total.max(1) as f64)
             } else {
-                let (start, end) = stage_span(p.stage);
-                (offset + share * start, offset + share * end)
+                offset + share * fusion_fraction(&p)
             };
-            let fraction = start + (end - start) * (p.done as f64 / p.total.max(1) as f64);
             let mut last = last.lock().unwrap_or_else(|e| e.into_inner());
             let stage_changed = last.2 != p.stage;
             if stage_changed || last.0.elapsed() >= Duration::from_millis(100) {
@@ -590,6 +626,8 @@ impl Jobs {
                         done: done as u64,
                         total: total as u64,
                         voxels: 0,
+                        tile: 0,
+                        tiles: 1,
                     })
                 },
                 &|| cancel.as_ref().is_some_and(|c| c.load(Ordering::Relaxed)),
