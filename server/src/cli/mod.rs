@@ -141,8 +141,8 @@ struct FuseArgs {
     /// Embedding space of the features (default: transforms.json's, else "unknown").
     #[arg(long)]
     embedding_space: Option<String>,
-    /// Most voxels per spatial tile: fusion holds one tile's TSDF, mesh and sums at a
-    /// time, so this bounds its memory (a tile is at most one shard).
+    /// Most voxels per spatial tile: fusion holds one tile's TSDF and mesh at a time, so
+    /// this bounds its memory. Shards hold about half as many.
     #[arg(long, default_value_t = 131_072)]
     batch_voxels: usize,
     /// Octree levels for the voxels: the finest (--voxel-size) and coarser ones for

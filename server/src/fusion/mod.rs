@@ -47,9 +47,9 @@ pub struct FusionOptions {
     /// Ablation switch: `false` replaces the depth weight by 1 (every view that sees the
     /// voxel's direction counts, occluded or not). Only for experiments and tests.
     pub depth_weight: bool,
-    /// Most voxels per spatial tile (see `tiles`): fusion holds one tile's TSDF, mesh
-    /// and feature sums at a time, so this bounds its memory. A tile is at most one
-    /// shard; small neighbouring tiles share one.
+    /// Most voxels per spatial tile (see `tiles`): fusion holds one tile's TSDF and mesh
+    /// at a time, so this bounds its memory. Shards are written once half this many
+    /// voxels have gathered (small neighbouring tiles share one).
     pub batch_voxels: usize,
     /// Octree levels the leaves may use: the finest (edge `voxel_size`) and up to
     /// `octree_levels - 1` coarser ones, each twice the edge. 1 = a uniform grid.
@@ -375,6 +375,7 @@ pub fn fuse(
     let ownership = tiles::Ownership::new(&tiles, RENDER_REACH);
     let with_geometry = options.confidence || options.mesh_out.is_some();
     let sigma = options.geometry.sigma.unwrap_or(voxel_size / 2.0);
+    release_freed_memory();
     let taus = if with_geometry && tiles.len() > 1 {
         Some(tile_taus(
             &mut store, &root, voxel_size, options, &tiles, &ownership, progress, &cancelled,
@@ -419,13 +420,13 @@ pub fn fuse(
     });
     let mut edges = geometry::EdgeTally::default();
     let mut mesh_parts: Vec<(usize, geometry::Mesh)> = Vec::new();
-    let geometry_started = Instant::now();
     let mut geometry_seconds = 0.0;
     let mut pending = FusedColumns::default();
     for (t, tile) in tiles.iter().enumerate() {
         if cancelled() {
             return Err(FusionError::Cancelled); // the writer's drop removes the staging dir
         }
+        release_freed_memory();
         let tile_keys = &keys[tile.keys.clone()];
         let at = TileAt {
             index: t,
@@ -446,6 +447,13 @@ pub fn fuse(
                 progress,
                 &cancelled,
             )?;
+            tracing::debug!(
+                tile = t,
+                voxels = tile_keys.len(),
+                corners = ?g.corners,
+                triangles = g.mesh.triangles.len(),
+                "tile geometry"
+            );
             let report = geometry_report.as_mut().expect("made with geometry");
             for (total, n) in report.corners.iter_mut().zip(&g.corners) {
                 *total += n;
@@ -463,7 +471,42 @@ pub fn fuse(
         } else {
             None
         };
-        let fused = fuse_batch(
+        let mut emit = |sub_keys: &[u64], fused: BatchSums| -> Result<(), FusionError> {
+            for (v, &key) in sub_keys.iter().enumerate() {
+                let weight = fused.weight[v];
+                let feature = &fused.feature[v * dim..(v + 1) * dim];
+                let norm = feature.iter().map(|x| x * x).sum::<f32>().sqrt();
+                if weight <= 1e-6 || norm <= 1e-12 {
+                    unobserved += 1;
+                    continue;
+                }
+                pending.keys.push(key);
+                pending.geometry.push(match &geometry {
+                    Some(g) => g.field.sample(
+                        root.origin,
+                        root.centre(VoxelKey::decode(key).expect("keys made here")),
+                    ),
+                    None => f32::NAN,
+                });
+                let c = &fused.colour[v * 3..v * 3 + 3];
+                let channel = |x: f32| (x / weight).round().clamp(0.0, 255.0) as u8;
+                pending
+                    .colour
+                    .push([channel(c[0]), channel(c[1]), channel(c[2]), 255]);
+                pending
+                    .feature
+                    .extend(feature.iter().map(|x| f16::from_f32(x / norm)));
+                pending.weight.push(weight);
+            }
+            // A shard is written once half a tile's worth has gathered (small tiles share
+            // one; a tile never spans more than two).
+            if pending.keys.len() >= batch.div_ceil(2) {
+                written += pending.keys.len() as u64;
+                pending.write(&mut writer, dim)?;
+            }
+            Ok(())
+        };
+        fuse_tile(
             &mut store,
             scene,
             &root,
@@ -487,56 +530,16 @@ pub fn fuse(
                     tiles: at.count as u64,
                 })
             },
+            &mut emit,
         )?;
-        for (v, &key) in tile_keys.iter().enumerate() {
-            let weight = fused.weight[v];
-            let feature = &fused.feature[v * dim..(v + 1) * dim];
-            let norm = feature.iter().map(|x| x * x).sum::<f32>().sqrt();
-            if weight <= 1e-6 || norm <= 1e-12 {
-                unobserved += 1;
-                continue;
-            }
-            pending.keys.push(key);
-            pending.geometry.push(match &geometry {
-                Some(g) => g.field.sample(
-                    root.origin,
-                    root.centre(VoxelKey::decode(key).expect("keys made here")),
-                ),
-                None => f32::NAN,
-            });
-            let c = &fused.colour[v * 3..v * 3 + 3];
-            let channel = |x: f32| (x / weight).round().clamp(0.0, 255.0) as u8;
-            pending
-                .colour
-                .push([channel(c[0]), channel(c[1]), channel(c[2]), 255]);
-            pending
-                .feature
-                .extend(feature.iter().map(|x| f16::from_f32(x / norm)));
-            pending.weight.push(weight);
-        }
         if let Some(g) = geometry
             && options.mesh_out.is_some()
         {
             mesh_parts.push((t, g.mesh));
         }
-        drop(fused);
-        // Small tiles share a shard: one is written once half a batch has gathered.
-        if pending.keys.len() >= batch.div_ceil(2) || t + 1 == tiles.len() {
-            written += pending.keys.len() as u64;
-            writer.write_shard(&ShardColumns {
-                keys: &pending.keys,
-                geometry: &pending.geometry,
-                colour: &pending.colour,
-                feature: FeatureRows::F16 {
-                    dim,
-                    values: &pending.feature,
-                },
-                weight: &pending.weight,
-            })?;
-            pending = FusedColumns::default();
-        }
     }
-    let _ = geometry_started;
+    written += pending.keys.len() as u64;
+    pending.write(&mut writer, dim)?;
     if let Some(report) = geometry_report.as_mut() {
         report.mesh_boundary = edges.finish();
         report.seconds = geometry_seconds;
@@ -579,6 +582,16 @@ pub fn fuse(
     })
 }
 
+/// Hands memory freed so far back to the system (glibc keeps freed pages for reuse, so
+/// a pass's hash sets or a tile's buffers would otherwise stay resident).
+fn release_freed_memory() {
+    #[cfg(all(target_os = "linux", target_env = "gnu"))]
+    // SAFETY: malloc_trim only returns free heap pages to the kernel.
+    unsafe {
+        libc::malloc_trim(0);
+    }
+}
+
 /// Where a tile stands among all, for progress.
 #[derive(Clone, Copy)]
 struct TileAt {
@@ -600,12 +613,13 @@ struct TileGeometry {
 /// Frames rendered at once (decoded together, then rasterised in parallel).
 const RENDER_CHUNK: usize = 8;
 
-/// Cells (finest level) around a tile whose TSDF is built with it. Each blended level
-/// reaches about two of its own cells into the next (its corners' cells, the coarser
-/// level's interpolation and surface cells), and the mesh rendered for the tile reaches
-/// [`RENDER_REACH`] beyond it: four of the coarsest level's cells, plus that, covers both.
+/// Cells (finest level) around a tile whose TSDF is built with it, so that the blended
+/// field is exact over the tile and the cells its mesh needs: a corner's value depends
+/// on its own cells and on the next coarser level about one of that level's cells away
+/// (interpolation, surface cells), which sums to under two of the coarsest level's cells.
+/// (The tiling test finds the field exact even with a margin of one cell.)
 fn tile_margin(options: &GeometryOptions) -> i32 {
-    4 * (1i32 << (options.levels - 1)) + RENDER_REACH + 2
+    2 * (1i32 << (options.levels - 1)) + 2
 }
 
 /// Finest cells beyond a tile whose mesh is rendered with it: a view's nearest surface
@@ -764,6 +778,27 @@ struct FusedColumns {
     weight: Vec<f32>,
 }
 
+impl FusedColumns {
+    /// Writes the gathered voxels as one shard (none when empty) and starts again.
+    fn write(&mut self, writer: &mut VolumeWriter, dim: usize) -> Result<(), FusionError> {
+        if self.keys.is_empty() {
+            return Ok(());
+        }
+        writer.write_shard(&ShardColumns {
+            keys: &self.keys,
+            geometry: &self.geometry,
+            colour: &self.colour,
+            feature: FeatureRows::F16 {
+                dim,
+                values: &self.feature,
+            },
+            weight: &self.weight,
+        })?;
+        *self = FusedColumns::default();
+        Ok(())
+    }
+}
+
 /// Weighted sums for one batch: `feature` is `sum w f` (n x D), `colour` `sum w rgb`
 /// (n x 3), `weight` `sum w`.
 struct BatchSums {
@@ -775,8 +810,33 @@ struct BatchSums {
 /// Voxels handed to one rayon task: small enough to balance, large enough to amortise.
 const VOXELS_PER_TASK: usize = 2048;
 
+/// Bytes of feature sums fused at once: a tile's voxels go through in sub-batches of
+/// this size, so the sums never need a whole tile's worth of memory.
+const SUMS_BYTES: usize = 8 << 20;
+
+/// Bounds (metres) of the voxels of `keys`, grown by the coarsest one's edge.
+fn voxel_bounds(root: &RootCube, keys: &[u64], centres: &[DVec3]) -> (DVec3, DVec3) {
+    let coarsest = keys
+        .iter()
+        .map(|&k| VoxelKey::decode(k).expect("keys made here").level)
+        .min();
+    let half = coarsest.map_or(0.0, |l| root.voxel_size(l));
+    let lo = centres
+        .iter()
+        .fold(DVec3::splat(f64::INFINITY), |a, &c| a.min(c))
+        - half;
+    let hi = centres
+        .iter()
+        .fold(DVec3::splat(f64::NEG_INFINITY), |a, &c| a.max(c))
+        + half;
+    (lo, hi)
+}
+
+/// Fuses the voxels of one tile from every frame that can see them, handing each
+/// sub-batch's sums to `emit(keys, sums)` in key order. With a mesh, each frame's
+/// confidence comes from that mesh's depth, rendered once per frame for the tile.
 #[allow(clippy::too_many_arguments)]
-fn fuse_batch(
+fn fuse_tile(
     store: &mut FrameStore,
     scene: &Scene,
     root: &RootCube,
@@ -788,70 +848,74 @@ fn fuse_batch(
     samples: &std::sync::atomic::AtomicU64,
     gpu: Option<&GpuFusion>,
     progress: &dyn Fn(&'static str, usize),
-) -> Result<BatchSums, FusionError> {
-    let n = keys.len();
+    emit: &mut dyn FnMut(&[u64], BatchSums) -> Result<(), FusionError>,
+) -> Result<(), FusionError> {
+    if keys.is_empty() {
+        return Ok(());
+    }
+    let frames = &scene.frames;
     let centres: Vec<DVec3> = keys
         .iter()
         .map(|&k| root.centre(VoxelKey::decode(k).expect("keys made here")))
         .collect();
-    let mut sums = BatchSums {
-        feature: vec![0.0; n * dim],
-        colour: vec![0.0; n * 3],
-        weight: vec![0.0; n],
-    };
-    let inv_two_beta_sq = 1.0 / (2.0 * beta * beta);
-    // The batch's bounds (voxel centres, grown by a voxel) let frames that cannot see it
-    // be skipped without decoding them.
-    let coarsest = keys
-        .iter()
-        .map(|&k| VoxelKey::decode(k).unwrap().level)
-        .min();
-    let half = coarsest.map_or(0.0, |l| root.voxel_size(l));
-    let lo = centres
-        .iter()
-        .fold(DVec3::splat(f64::INFINITY), |a, &c| a.min(c))
-        - half;
-    let hi = centres
-        .iter()
-        .fold(DVec3::splat(f64::NEG_INFINITY), |a, &c| a.max(c))
-        + half;
-    let frames = &scene.frames;
+    // The tile's bounds let frames that cannot see it be skipped without reading them.
+    let (lo, hi) = voxel_bounds(root, keys, &centres);
     let seen: Vec<usize> = (0..frames.len())
-        .filter(|&k| n > 0 && frames[k].may_see_box(lo, hi))
+        .filter(|&k| frames[k].may_see_box(lo, hi))
         .collect();
-    let gpu_batch = match gpu {
-        Some(gpu) => Some(gpu.begin(&centres, dim)?),
-        None => None,
-    };
-    // Frames in chunks: the chunk's mesh depth (and so confidence) is rendered in
-    // parallel, then each frame is fused.
-    for chunk in seen.chunks(RENDER_CHUNK) {
-        let data: Vec<Arc<FrameData>> = chunk
-            .iter()
-            .map(|&k| store.get(k))
-            .collect::<Result<_, _>>()?;
-        let maps: Option<Vec<Vec<u8>>> = confidence.map(|(mesh, sigma)| {
+    // Confidence maps of the seen frames (one byte per depth pixel), rendered in chunks
+    // of frames in parallel.
+    let mut maps: Vec<Vec<u8>> = Vec::new();
+    if let Some((mesh, sigma)) = confidence {
+        for chunk in seen.chunks(RENDER_CHUNK) {
             progress("rendering mesh depth", chunk[0]);
-            chunk
-                .par_iter()
-                .zip(&data)
-                .map(|(&k, data)| {
-                    let depth = &data.depth;
-                    let mesh_depth =
-                        geometry::render_depth(mesh, &frames[k], depth.width, depth.height);
-                    geometry::confidence(&mesh_depth, depth, sigma)
-                })
-                .collect()
-        });
-        for (i, (&k, data)) in chunk.iter().zip(&data).enumerate() {
-            progress("fusing", k);
+            let data: Vec<Arc<FrameData>> = chunk
+                .iter()
+                .map(|&k| store.get(k))
+                .collect::<Result<_, _>>()?;
+            maps.par_extend(chunk.par_iter().zip(&data).map(|(&k, data)| {
+                let depth = &data.depth;
+                let mesh_depth =
+                    geometry::render_depth(mesh, &frames[k], depth.width, depth.height);
+                geometry::confidence(&mesh_depth, depth, sigma)
+            }));
+        }
+    }
+    let inv_two_beta_sq = 1.0 / (2.0 * beta * beta);
+    let per_batch = (SUMS_BYTES / (4 * (dim + 4))).max(1024);
+    for (b, (sub_keys, sub_centres)) in keys
+        .chunks(per_batch)
+        .zip(centres.chunks(per_batch))
+        .enumerate()
+    {
+        let n = sub_keys.len();
+        let (sub_lo, sub_hi) = voxel_bounds(root, sub_keys, sub_centres);
+        let mut sums = BatchSums {
+            feature: vec![0.0; n * dim],
+            colour: vec![0.0; n * 3],
+            weight: vec![0.0; n],
+        };
+        let gpu_batch = match gpu {
+            Some(gpu) => Some(gpu.begin(sub_centres, dim)?),
+            None => None,
+        };
+        for (i, &k) in seen.iter().enumerate() {
             let frame = &frames[k];
-            let frame_confidence = maps.as_ref().map(|m| m[i].as_slice());
+            if !frame.may_see_box(sub_lo, sub_hi) {
+                continue;
+            }
+            progress(
+                "fusing",
+                (b * seen.len() + i) * frames.len()
+                    / (keys.len().div_ceil(per_batch) * seen.len()).max(1),
+            );
+            let data = store.get(k)?;
+            let frame_confidence = confidence.map(|_| maps[i].as_slice());
             if let (Some(gpu), Some(batch)) = (gpu, gpu_batch.as_ref()) {
                 gpu.add_frame(
                     batch,
                     frame,
-                    data,
+                    &data,
                     frame_confidence,
                     depth_weight,
                     inv_two_beta_sq,
@@ -860,9 +924,9 @@ fn fuse_batch(
             }
             fuse_frame(
                 frame,
-                data,
+                &data,
                 frame_confidence,
-                &centres,
+                sub_centres,
                 &mut sums,
                 dim,
                 depth_weight,
@@ -870,17 +934,18 @@ fn fuse_batch(
                 samples,
             );
         }
+        if let (Some(gpu), Some(batch)) = (gpu, gpu_batch) {
+            let totals = gpu.finish(batch)?;
+            samples.fetch_add(totals.samples, Ordering::Relaxed);
+            sums = BatchSums {
+                feature: totals.feature,
+                colour: totals.colour,
+                weight: totals.weight,
+            };
+        }
+        emit(sub_keys, sums)?;
     }
-    if let (Some(gpu), Some(batch)) = (gpu, gpu_batch) {
-        let totals = gpu.finish(batch)?;
-        samples.fetch_add(totals.samples, Ordering::Relaxed);
-        return Ok(BatchSums {
-            feature: totals.feature,
-            colour: totals.colour,
-            weight: totals.weight,
-        });
-    }
-    Ok(sums)
+    Ok(())
 }
 
 /// Adds one frame's samples to every voxel of a batch on the CPU.
