@@ -24,6 +24,62 @@ impl FrameData {
     }
 }
 
+/// An append-only scratch file, created on first use in `dir` (the system's temporary
+/// directory when `None`) and removed when dropped. Its pages live in the kernel's page
+/// cache, not in this process.
+pub struct Scratch {
+    file: Option<File>,
+    end: u64,
+    dir: Option<std::path::PathBuf>,
+}
+
+impl Scratch {
+    pub fn new(dir: Option<&Path>) -> Scratch {
+        Scratch {
+            file: None,
+            end: 0,
+            dir: dir.map(Path::to_path_buf),
+        }
+    }
+
+    /// Failures name the directory (the file itself has no name).
+    fn error(&self, e: std::io::Error) -> SceneError {
+        let dir = self.dir.clone().unwrap_or_else(std::env::temp_dir);
+        SceneError::io(&dir.join("(fusion scratch file)"), e)
+    }
+
+    /// Appends `parts` one after another; returns where the first starts.
+    pub fn append(&mut self, parts: &[&[u8]]) -> Result<u64, SceneError> {
+        if self.file.is_none() {
+            let file = match &self.dir {
+                Some(dir) => tempfile::tempfile_in(dir),
+                None => tempfile::tempfile(),
+            }
+            .map_err(|e| self.error(e))?;
+            self.file = Some(file);
+        }
+        let file = self.file.as_ref().expect("created above");
+        let (start, mut at) = (self.end, self.end);
+        for part in parts {
+            file.write_all_at(part, at).map_err(|e| self.error(e))?;
+            at += part.len() as u64;
+        }
+        self.end = at;
+        Ok(start)
+    }
+
+    /// Fills `out` from `offset` (written before by [`append`](Self::append)).
+    pub fn read(&self, offset: u64, out: &mut [u8]) -> Result<(), SceneError> {
+        let file = self.file.as_ref().expect("read after append");
+        file.read_exact_at(out, offset).map_err(|e| self.error(e))
+    }
+
+    /// Forgets everything written (the file is reused from its start).
+    pub fn clear(&mut self) {
+        self.end = 0;
+    }
+}
+
 /// Where a spilled frame lies in the scratch file, and its shapes.
 #[derive(Clone, Copy)]
 struct Spilled {
@@ -37,9 +93,7 @@ pub struct FrameStore<'a> {
     scene: &'a Scene,
     cache: Vec<Option<Arc<FrameData>>>,
     spilled: Vec<Option<Spilled>>,
-    /// Created at the first frame past the budget, in `scratch_dir` (removed on drop).
-    spill: Option<(File, u64)>,
-    scratch_dir: Option<std::path::PathBuf>,
+    spill: Scratch,
     budget: usize,
     used: usize,
     dim: Option<usize>,
@@ -52,8 +106,7 @@ impl<'a> FrameStore<'a> {
             scene,
             cache: vec![None; scene.frames.len()],
             spilled: vec![None; scene.frames.len()],
-            spill: None,
-            scratch_dir: scratch_dir.map(Path::to_path_buf),
+            spill: Scratch::new(scratch_dir),
             budget,
             used: 0,
             dim: None,
@@ -102,35 +155,12 @@ impl<'a> FrameStore<'a> {
         Ok(data)
     }
 
-    /// The scratch file's failures name its directory (the file itself has no name).
-    fn spill_error(&self, e: std::io::Error) -> SceneError {
-        let dir = self.scratch_dir.clone().unwrap_or_else(std::env::temp_dir);
-        SceneError::io(&dir.join("(fusion scratch file)"), e)
-    }
-
     fn write_spilled(&mut self, index: usize, data: &FrameData) -> Result<(), SceneError> {
-        if self.spill.is_none() {
-            let file = match &self.scratch_dir {
-                Some(dir) => tempfile::tempfile_in(dir),
-                None => tempfile::tempfile(),
-            }
-            .map_err(|e| self.spill_error(e))?;
-            self.spill = Some((file, 0));
-        }
-        let (file, end) = self.spill.as_ref().expect("created above");
-        let offset = *end;
-        let parts: [&[u8]; 3] = [
+        let offset = self.spill.append(&[
             bytemuck::cast_slice(&data.depth.data),
             bytemuck::cast_slice(&data.features.data),
             bytemuck::cast_slice(&data.rgb.data),
-        ];
-        let mut at = offset;
-        for part in parts {
-            file.write_all_at(part, at)
-                .map_err(|e| self.spill_error(e))?;
-            at += part.len() as u64;
-        }
-        self.spill.as_mut().expect("created above").1 = at;
+        ])?;
         self.spilled[index] = Some(Spilled {
             offset,
             depth: (data.depth.width, data.depth.height),
@@ -141,11 +171,7 @@ impl<'a> FrameStore<'a> {
     }
 
     fn read_spilled(&self, at: Spilled) -> Result<FrameData, SceneError> {
-        let (file, _) = self.spill.as_ref().expect("a frame was spilled");
-        let read = |offset: u64, bytes: &mut [u8]| {
-            file.read_exact_at(bytes, offset)
-                .map_err(|e| self.spill_error(e))
-        };
+        let read = |offset: u64, bytes: &mut [u8]| self.spill.read(offset, bytes);
         let mut depth = vec![0f32; (at.depth.0 * at.depth.1) as usize];
         let mut features = vec![0f32; at.features.0 * at.features.1 * at.features.2];
         let mut rgb = vec![[0u8; 3]; (at.rgb.0 * at.rgb.1) as usize];

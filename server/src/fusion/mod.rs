@@ -34,7 +34,7 @@ use crate::volume::{
     VoxelKey,
 };
 pub use frames::FrameData;
-use frames::FrameStore;
+use frames::{FrameStore, Scratch};
 
 use crate::gpu::{ComputeDevice, GpuFusion};
 
@@ -422,6 +422,7 @@ pub fn fuse(
     let mut mesh_parts: Vec<(usize, geometry::Mesh)> = Vec::new();
     let mut geometry_seconds = 0.0;
     let mut pending = FusedColumns::default();
+    let mut scratch = Scratch::new(Some(scenes_root));
     for (t, tile) in tiles.iter().enumerate() {
         if cancelled() {
             return Err(FusionError::Cancelled); // the writer's drop removes the staging dir
@@ -530,6 +531,7 @@ pub fn fuse(
                     tiles: at.count as u64,
                 })
             },
+            &mut scratch,
             &mut emit,
         )?;
         if let Some(g) = geometry
@@ -609,9 +611,6 @@ struct TileGeometry {
     /// TSDF corners per level, finest first (with the margin's).
     corners: Vec<usize>,
 }
-
-/// Frames rendered at once (decoded together, then rasterised in parallel).
-const RENDER_CHUNK: usize = 8;
 
 /// Cells (finest level) around a tile whose TSDF is built with it, so that the blended
 /// field is exact over the tile and the cells its mesh needs: a corner's value depends
@@ -848,6 +847,7 @@ fn fuse_tile(
     samples: &std::sync::atomic::AtomicU64,
     gpu: Option<&GpuFusion>,
     progress: &dyn Fn(&'static str, usize),
+    scratch: &mut Scratch,
     emit: &mut dyn FnMut(&[u64], BatchSums) -> Result<(), FusionError>,
 ) -> Result<(), FusionError> {
     if keys.is_empty() {
@@ -863,24 +863,34 @@ fn fuse_tile(
     let seen: Vec<usize> = (0..frames.len())
         .filter(|&k| frames[k].may_see_box(lo, hi))
         .collect();
-    // Confidence maps of the seen frames (one byte per depth pixel), rendered in chunks
-    // of frames in parallel.
-    let mut maps: Vec<Vec<u8>> = Vec::new();
+    // Confidence maps of the seen frames (one byte per depth pixel), rendered a few
+    // frames at a time in parallel, wait in the scratch file for every sub-batch.
+    let mut maps: Vec<(u64, usize)> = Vec::new();
+    scratch.clear();
     if let Some((mesh, sigma)) = confidence {
-        for chunk in seen.chunks(RENDER_CHUNK) {
+        let chunk_frames = 2 * rayon::current_num_threads();
+        for chunk in seen.chunks(chunk_frames) {
             progress("rendering mesh depth", chunk[0]);
             let data: Vec<Arc<FrameData>> = chunk
                 .iter()
                 .map(|&k| store.get(k))
                 .collect::<Result<_, _>>()?;
-            maps.par_extend(chunk.par_iter().zip(&data).map(|(&k, data)| {
-                let depth = &data.depth;
-                let mesh_depth =
-                    geometry::render_depth(mesh, &frames[k], depth.width, depth.height);
-                geometry::confidence(&mesh_depth, depth, sigma)
-            }));
+            let rendered: Vec<Vec<u8>> = chunk
+                .par_iter()
+                .zip(&data)
+                .map(|(&k, data)| {
+                    let depth = &data.depth;
+                    let mesh_depth =
+                        geometry::render_depth(mesh, &frames[k], depth.width, depth.height);
+                    geometry::confidence(&mesh_depth, depth, sigma)
+                })
+                .collect();
+            for map in rendered {
+                maps.push((scratch.append(&[&map])?, map.len()));
+            }
         }
     }
+    let mut map = Vec::new();
     let inv_two_beta_sq = 1.0 / (2.0 * beta * beta);
     let per_batch = (SUMS_BYTES / (4 * (dim + 4))).max(1024);
     for (b, (sub_keys, sub_centres)) in keys
@@ -910,7 +920,15 @@ fn fuse_tile(
                     / (keys.len().div_ceil(per_batch) * seen.len()).max(1),
             );
             let data = store.get(k)?;
-            let frame_confidence = confidence.map(|_| maps[i].as_slice());
+            let frame_confidence = match confidence {
+                Some(_) => {
+                    let (offset, len) = maps[i];
+                    map.resize(len, 0);
+                    scratch.read(offset, &mut map)?;
+                    Some(map.as_slice())
+                }
+                None => None,
+            };
             if let (Some(gpu), Some(batch)) = (gpu, gpu_batch.as_ref()) {
                 gpu.add_frame(
                     batch,
