@@ -683,6 +683,7 @@ fn tile_bounds(root: &RootCube, voxel_size: f64, cells: CellBox, margin: f64) ->
 /// The blend's `tau` per fine level over the whole scene, for scenes of several tiles:
 /// each tile counts the weights of the corners it owns, whose TSDF needs only one more
 /// cell below it. Only the levels that have a `tau` are built.
+#[allow(clippy::too_many_arguments)]
 fn tile_taus(
     store: &mut FrameStore,
     root: &RootCube,
@@ -809,6 +810,9 @@ struct BatchSums {
 /// Voxels handed to one rayon task: small enough to balance, large enough to amortise.
 const VOXELS_PER_TASK: usize = 2048;
 
+/// Receives each sub-batch's keys and sums.
+type EmitSums<'a> = dyn FnMut(&[u64], BatchSums) -> Result<(), FusionError> + 'a;
+
 /// Bytes of feature sums fused at once: a tile's voxels go through in sub-batches of
 /// this size, so the sums never need a whole tile's worth of memory.
 const SUMS_BYTES: usize = 8 << 20;
@@ -848,7 +852,7 @@ fn fuse_tile(
     gpu: Option<&GpuFusion>,
     progress: &dyn Fn(&'static str, usize),
     scratch: &mut Scratch,
-    emit: &mut dyn FnMut(&[u64], BatchSums) -> Result<(), FusionError>,
+    emit: &mut EmitSums<'_>,
 ) -> Result<(), FusionError> {
     if keys.is_empty() {
         return Ok(());

@@ -171,6 +171,9 @@ impl Mesh {
     }
 }
 
+/// Edges as pairs of vertex ids, smaller first.
+type Edges = Vec<(u64, u64)>;
+
 /// Counts the open edges of a mesh made tile by tile, holding only each tile's edges
 /// near its borders: an edge whose cells both lie at least one cell inside the tile's
 /// owned box on its upper sides is used only by quads of that tile (a quad's cells are
@@ -195,7 +198,7 @@ impl EdgeTally {
                 .get(v as usize)
                 .is_none_or(|&c| inner.contains(c))
         };
-        let (mut local, seams): (Vec<(u64, u64)>, Vec<(u64, u64)>) = mesh.triangles[..mesh.owned]
+        let (mut local, seams): (Edges, Edges) = mesh.triangles[..mesh.owned]
             .par_iter()
             .flat_map_iter(|t| [(t[0], t[1]), (t[1], t[2]), (t[2], t[0])])
             .map(|(a, b)| {
