@@ -376,12 +376,22 @@ pub fn fuse(
     let with_geometry = options.confidence || options.mesh_out.is_some();
     let sigma = options.geometry.sigma.unwrap_or(voxel_size / 2.0);
     release_freed_memory();
-    let taus = if with_geometry && tiles.len() > 1 {
-        Some(tile_taus(
-            &mut store, &root, voxel_size, options, &tiles, &ownership, progress, &cancelled,
-        )?)
+    let mut tsdf_spill = Scratch::new(Some(scenes_root));
+    let (taus, saved) = if with_geometry && tiles.len() > 1 {
+        let (taus, saved) = tile_taus(
+            &mut store,
+            &root,
+            voxel_size,
+            options,
+            &tiles,
+            &ownership,
+            &mut tsdf_spill,
+            progress,
+            &cancelled,
+        )?;
+        (Some(taus), saved)
     } else {
-        None
+        (None, Vec::new())
     };
 
     // Pass 3: fuse batch by batch; each batch becomes one shard.
@@ -444,6 +454,7 @@ pub fn fuse(
                 tile,
                 &ownership,
                 taus.as_deref(),
+                saved.get(t).map(|s| (&tsdf_spill, s)),
                 at,
                 progress,
                 &cancelled,
@@ -691,26 +702,18 @@ fn tile_taus(
     options: &FusionOptions,
     tiles: &[tiles::Tile],
     ownership: &tiles::Ownership,
+    spill: &mut Scratch,
     progress: &(dyn Fn(Progress) + Sync),
     cancelled: &dyn Fn() -> bool,
-) -> Result<Vec<f32>, FusionError> {
+) -> Result<(Vec<f32>, Vec<SavedTsdf>), FusionError> {
     let g = &options.geometry;
     let fine_levels = (g.levels - 1) as usize;
     let mut histograms = vec![geometry::WeightHistogram::default(); fine_levels];
-    let mut fine = g.clone();
-    fine.levels = g.levels - 1;
-    // The corners a tile owns (its cells and those it reaches), with every cell that
-    // touches them: one more cell of each level around them.
-    let margin = RENDER_REACH + (1 << fine_levels);
+    let mut saved = Vec::with_capacity(tiles.len());
     for (t, tile) in tiles.iter().enumerate() {
-        if fine_levels == 0 {
-            break;
-        }
-        let region = tile.core.grown(margin);
-        let bounds = tile_bounds(root, voxel_size, region, voxel_size * f64::from(margin));
-        let mut levels =
-            geometry::tsdf_levels(root.origin, voxel_size, &fine, region, Some(bounds));
-        build_tsdf(store, &mut levels, bounds, None, progress, cancelled)?;
+        let levels = tile_tsdf(
+            store, root, voxel_size, options, tile, None, progress, cancelled,
+        )?;
         for (l, (grid, histogram)) in levels.iter().zip(&mut histograms).enumerate() {
             let step = 1i32 << l;
             for (c, &w) in grid.corners().iter().zip(grid.weights()) {
@@ -719,8 +722,82 @@ fn tile_taus(
                 }
             }
         }
+        // Kept in the scratch file (the page cache), so each tile is integrated once.
+        let mut tile_levels = Vec::with_capacity(levels.len());
+        for grid in &levels {
+            let (corners, phi, weight) = grid.parts();
+            let offset = spill.append(&[
+                bytemuck::cast_slice(corners),
+                bytemuck::cast_slice(phi),
+                bytemuck::cast_slice(weight),
+            ])?;
+            tile_levels.push((offset, corners.len()));
+        }
+        saved.push(SavedTsdf {
+            levels: tile_levels,
+        });
     }
-    Ok(histograms.iter().map(|h| h.tau(g.tau_q)).collect())
+    Ok((histograms.iter().map(|h| h.tau(g.tau_q)).collect(), saved))
+}
+
+/// Where a tile's integrated TSDF levels lie in the scratch file: (offset, corners).
+struct SavedTsdf {
+    levels: Vec<(u64, usize)>,
+}
+
+/// A tile's TSDF levels, marked and integrated from the frames that see its region.
+#[allow(clippy::too_many_arguments)]
+fn tile_tsdf(
+    store: &mut FrameStore,
+    root: &RootCube,
+    voxel_size: f64,
+    options: &FusionOptions,
+    tile: &tiles::Tile,
+    at: Option<TileAt>,
+    progress: &(dyn Fn(Progress) + Sync),
+    cancelled: &dyn Fn() -> bool,
+) -> Result<Vec<geometry::TsdfGrid>, FusionError> {
+    let g = &options.geometry;
+    let margin = tile_margin(g);
+    let region = tile.core.grown(margin);
+    let bounds = tile_bounds(root, voxel_size, region, voxel_size * f64::from(margin));
+    // A single tile marks everything, as the whole-scene method does.
+    let limit = (region != CellBox::ALL).then_some(bounds);
+    let mut levels = geometry::tsdf_levels(root.origin, voxel_size, g, region, limit);
+    build_tsdf(store, &mut levels, bounds, at, progress, cancelled)?;
+    Ok(levels)
+}
+
+/// Reads back the levels [`tile_taus`] kept.
+fn load_tsdf(
+    spill: &Scratch,
+    saved: &SavedTsdf,
+    root: &RootCube,
+    voxel_size: f64,
+    options: &GeometryOptions,
+) -> Result<Vec<geometry::TsdfGrid>, FusionError> {
+    let mut levels = Vec::with_capacity(saved.levels.len());
+    for (l, &(offset, n)) in saved.levels.iter().enumerate() {
+        let mut corners = vec![[0i32; 3]; n];
+        let mut phi = vec![0f32; n];
+        let mut weight = vec![0f32; n];
+        let mut at = offset;
+        spill.read(at, bytemuck::cast_slice_mut(&mut corners))?;
+        at += n as u64 * 12;
+        spill.read(at, bytemuck::cast_slice_mut(&mut phi))?;
+        at += n as u64 * 4;
+        spill.read(at, bytemuck::cast_slice_mut(&mut weight))?;
+        let size = voxel_size * f64::from(1u32 << l);
+        levels.push(geometry::TsdfGrid::from_parts(
+            root.origin,
+            size,
+            size * options.truncation_voxels,
+            corners,
+            phi,
+            weight,
+        ));
+    }
+    Ok(levels)
 }
 
 #[allow(clippy::too_many_arguments)]
@@ -732,18 +809,25 @@ fn tile_geometry(
     tile: &tiles::Tile,
     ownership: &tiles::Ownership,
     taus: Option<&[f32]>,
+    saved: Option<(&Scratch, &SavedTsdf)>,
     at: TileAt,
     progress: &(dyn Fn(Progress) + Sync),
     cancelled: &dyn Fn() -> bool,
 ) -> Result<TileGeometry, FusionError> {
     let g = &options.geometry;
-    let margin = tile_margin(g);
-    let region = tile.core.grown(margin);
-    let bounds = tile_bounds(root, voxel_size, region, voxel_size * f64::from(margin));
-    // A single tile marks everything, as the whole-scene method does.
-    let limit = (region != CellBox::ALL).then_some(bounds);
-    let mut levels = geometry::tsdf_levels(root.origin, voxel_size, g, region, limit);
-    build_tsdf(store, &mut levels, bounds, Some(at), progress, cancelled)?;
+    let levels = match saved {
+        Some((spill, saved)) => load_tsdf(spill, saved, root, voxel_size, g)?,
+        None => tile_tsdf(
+            store,
+            root,
+            voxel_size,
+            options,
+            tile,
+            Some(at),
+            progress,
+            cancelled,
+        )?,
+    };
     progress(Progress {
         stage: "meshing",
         done: 0,

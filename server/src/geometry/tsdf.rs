@@ -405,20 +405,7 @@ impl TsdfGrid {
             .collect();
         self.phi_sum = vec![0.0; corners.len()];
         self.weight = vec![0.0; corners.len()];
-        self.chunk_bounds = corners
-            .par_chunks(CHUNK)
-            .map(|chunk| {
-                let (lo, hi) = chunk.iter().fold(
-                    (DVec3::splat(f64::INFINITY), DVec3::splat(f64::NEG_INFINITY)),
-                    |(lo, hi), c| {
-                        let p = self.origin
-                            + DVec3::new(c[0] as f64, c[1] as f64, c[2] as f64) * self.voxel_size;
-                        (lo.min(p), hi.max(p))
-                    },
-                );
-                (lo, hi)
-            })
-            .collect();
+        self.chunk_bounds = self.bounds_of(&corners);
         self.corners = corners;
     }
 
@@ -461,6 +448,43 @@ impl TsdfGrid {
 
     pub fn len(&self) -> usize {
         self.corners.len()
+    }
+
+    /// The integrated state: corners (Morton order), phi sums and weights, for keeping
+    /// a grid outside memory and bringing it back with [`from_parts`](Self::from_parts).
+    pub fn parts(&self) -> (&[Corner], &[f32], &[f32]) {
+        (&self.corners, &self.phi_sum, &self.weight)
+    }
+
+    /// A grid integrated elsewhere, from its [`parts`](Self::parts); marks no more cells.
+    pub fn from_parts(
+        origin: DVec3,
+        voxel_size: f64,
+        truncation: f64,
+        corners: Vec<Corner>,
+        phi_sum: Vec<f32>,
+        weight: Vec<f32>,
+    ) -> TsdfGrid {
+        assert!(corners.len() == phi_sum.len() && corners.len() == weight.len());
+        let mut grid = TsdfGrid::new(origin, voxel_size, truncation);
+        grid.chunk_bounds = grid.bounds_of(&corners);
+        (grid.corners, grid.phi_sum, grid.weight) = (corners, phi_sum, weight);
+        grid
+    }
+
+    fn bounds_of(&self, corners: &[Corner]) -> Vec<(DVec3, DVec3)> {
+        corners
+            .par_chunks(CHUNK)
+            .map(|chunk| {
+                chunk.iter().fold(
+                    (DVec3::splat(f64::INFINITY), DVec3::splat(f64::NEG_INFINITY)),
+                    |(lo, hi), &c| {
+                        let p = self.position(c);
+                        (lo.min(p), hi.max(p))
+                    },
+                )
+            })
+            .collect()
     }
 
     /// Bounds (metres) of all corners; `None` when there are none.
