@@ -118,28 +118,10 @@ fn pixel_window(
     if lo.cmpgt(hi).any() {
         return (0..0, 0..0);
     }
-    let (mut u0, mut u1, mut v0, mut v1) = (
-        f64::INFINITY,
-        f64::NEG_INFINITY,
-        f64::INFINITY,
-        f64::NEG_INFINITY,
-    );
-    for corner in 0..8 {
-        let p = DVec3::new(
-            if corner & 1 == 0 { lo.x } else { hi.x },
-            if corner & 2 == 0 { lo.y } else { hi.y },
-            if corner & 4 == 0 { lo.z } else { hi.z },
-        );
-        let Some((u, v, _)) = frame.project(p) else {
-            return all;
-        };
-        (u0, u1, v0, v1) = (
-            u0.min(u / sx),
-            u1.max(u / sx),
-            v0.min(v / sy),
-            v1.max(v / sy),
-        );
-    }
+    let Some((u0, u1, v0, v1)) = frame.box_image_bounds(lo, hi) else {
+        return all;
+    };
+    let (u0, u1, v0, v1) = (u0 / sx, u1 / sx, v0 / sy, v1 / sy);
     let clamp = |x: f64, n: u32| x.clamp(0.0, n as f64) as u32;
     (
         clamp(u0.floor() - 1.0, width)..clamp(u1.ceil() + 1.0, width),

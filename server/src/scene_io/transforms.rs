@@ -93,12 +93,7 @@ impl Frame {
         let (w, h) = (self.intrinsics.width as f64, self.intrinsics.height as f64);
         let mut outside = [true; 4]; // left, right, above, below
         let mut behind = 0;
-        for corner in 0..8 {
-            let p = DVec3::new(
-                if corner & 1 == 0 { lo.x } else { hi.x },
-                if corner & 2 == 0 { lo.y } else { hi.y },
-                if corner & 4 == 0 { lo.z } else { hi.z },
-            );
+        for p in box_corners(lo, hi) {
             let Some((u, v, _)) = self.project(p) else {
                 behind += 1;
                 continue;
@@ -116,11 +111,44 @@ impl Frame {
     }
 
     /// Pixel (u, v) at z-depth `z` -> world point. Inverse of [`project`](Self::project).
+    /// Pixel bounds `(u_min, u_max, v_min, v_max)` of the box's corners, or `None` when
+    /// a corner is behind the camera. With all corners in front, the box's image lies
+    /// inside these bounds.
+    pub fn box_image_bounds(&self, lo: DVec3, hi: DVec3) -> Option<(f64, f64, f64, f64)> {
+        let mut bounds = (
+            f64::INFINITY,
+            f64::NEG_INFINITY,
+            f64::INFINITY,
+            f64::NEG_INFINITY,
+        );
+        for p in box_corners(lo, hi) {
+            let (u, v, _) = self.project(p)?;
+            bounds = (
+                bounds.0.min(u),
+                bounds.1.max(u),
+                bounds.2.min(v),
+                bounds.3.max(v),
+            );
+        }
+        Some(bounds)
+    }
+
     pub fn unproject(&self, u: f64, v: f64, z: f64) -> DVec3 {
         let k = &self.intrinsics;
         let cam = DVec3::new((u - k.cx) / k.fx * z, -(v - k.cy) / k.fy * z, -z);
         self.cam_to_world.transform_point3(cam)
     }
+}
+
+/// The eight corners of the box `[lo, hi]`.
+fn box_corners(lo: DVec3, hi: DVec3) -> impl Iterator<Item = DVec3> {
+    (0..8).map(move |corner| {
+        DVec3::new(
+            if corner & 1 == 0 { lo.x } else { hi.x },
+            if corner & 2 == 0 { lo.y } else { hi.y },
+            if corner & 4 == 0 { lo.z } else { hi.z },
+        )
+    })
 }
 
 #[derive(Clone, Debug)]
