@@ -378,7 +378,7 @@ pub fn fuse(
     release_freed_memory();
     let mut tsdf_spill = Scratch::new(Some(scenes_root));
     let (taus, saved) = if with_geometry && tiles.len() > 1 {
-        let (taus, saved) = tile_taus(
+        let (taus, saved) = integrate_tiles(
             &mut store,
             &root,
             voxel_size,
@@ -691,11 +691,11 @@ fn tile_bounds(root: &RootCube, voxel_size: f64, cells: CellBox, margin: f64) ->
     (lo.max(root_lo), hi.min(root_hi))
 }
 
-/// The blend's `tau` per fine level over the whole scene, for scenes of several tiles:
-/// each tile counts the weights of the corners it owns, whose TSDF needs only one more
-/// cell below it. Only the levels that have a `tau` are built.
+/// First pass over a scene of several tiles: integrates each tile's TSDF once, keeps
+/// its levels in `spill` for the tile pass, and counts the weights of the corners each
+/// tile owns, which gives the blend's `tau` per fine level over the whole scene.
 #[allow(clippy::too_many_arguments)]
-fn tile_taus(
+fn integrate_tiles(
     store: &mut FrameStore,
     root: &RootCube,
     voxel_size: f64,
@@ -768,7 +768,7 @@ fn tile_tsdf(
     Ok(levels)
 }
 
-/// Reads back the levels [`tile_taus`] kept.
+/// Reads back the levels [`integrate_tiles`] kept.
 fn load_tsdf(
     spill: &Scratch,
     saved: &SavedTsdf,

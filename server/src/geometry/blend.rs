@@ -76,11 +76,6 @@ impl Field {
         self.values.get(c)
     }
 
-    /// Known corners and their values, in no particular order.
-    pub fn known(&self) -> impl Iterator<Item = (Corner, f32)> + '_ {
-        self.values.iter()
-    }
-
     /// The field at fine-level corner `c`, where this field is one level coarser: the
     /// trilinear interpolation of the coarse corners around `c / 2`, NaN when a corner
     /// with non-zero weight is missing or NaN.
@@ -158,15 +153,6 @@ impl WeightHistogram {
                 self.counts.resize(w + 1, 0);
             }
             self.counts[w] += 1;
-        }
-    }
-
-    pub fn merge(&mut self, other: &WeightHistogram) {
-        if self.counts.len() < other.counts.len() {
-            self.counts.resize(other.counts.len(), 0);
-        }
-        for (a, b) in self.counts.iter_mut().zip(&other.counts) {
-            *a += b;
         }
     }
 

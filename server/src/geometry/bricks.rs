@@ -127,6 +127,7 @@ impl<T: Copy + Send + Sync + PartialEq> BrickMap<T> {
     }
 
     /// Every set corner with its value (in no particular order).
+    #[cfg(test)]
     pub fn iter(&self) -> impl Iterator<Item = (Corner, T)> + '_ {
         self.keys
             .iter()

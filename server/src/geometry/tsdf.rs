@@ -469,14 +469,6 @@ impl TsdfGrid {
             .collect()
     }
 
-    /// Bounds (metres) of all corners; `None` when there are none.
-    pub fn bounds(&self) -> Option<(DVec3, DVec3)> {
-        self.chunk_bounds
-            .iter()
-            .copied()
-            .reduce(|(lo, hi), (l, h)| (lo.min(l), hi.max(h)))
-    }
-
     pub fn is_empty(&self) -> bool {
         self.corners.is_empty()
     }
