@@ -91,7 +91,7 @@ impl Default for FusionOptions {
             batch_voxels: 1 << 17,
             octree_levels: 3,
             footprint_scale: 2.0,
-            frame_cache_bytes: 16 << 20,
+            frame_cache_bytes: 8 << 20,
             embedding_space: None,
             replace: false,
             cancel: None,
@@ -364,6 +364,7 @@ pub fn fuse(
             }));
         },
     )?;
+    drop(blocked);
     let mut keys: Vec<u64> = leaves.into_iter().collect();
     keys.par_sort_unstable();
 
@@ -372,6 +373,7 @@ pub fn fuse(
     options.geometry.validate().map_err(FusionError::Invalid)?;
     let batch = options.batch_voxels.max(1);
     let tiles = tiles::plan(&keys, level, batch);
+    let keys = tiles::TileKeys::new(keys, tiles.len(), scenes_root)?;
     let ownership = tiles::Ownership::new(&tiles, RENDER_REACH);
     let with_geometry = options.confidence || options.mesh_out.is_some();
     let sigma = options.geometry.sigma.unwrap_or(voxel_size / 2.0);
@@ -437,8 +439,14 @@ pub fn fuse(
         if cancelled() {
             return Err(FusionError::Cancelled); // the writer's drop removes the staging dir
         }
+        // Voxels gathered from earlier tiles are written now, unless few, so that they
+        // are not held through this tile's geometry (the peak of a tile's memory).
+        if pending.keys.len() >= batch.div_ceil(8) {
+            written += pending.keys.len() as u64;
+            pending.write(&mut writer, dim)?;
+        }
         release_freed_memory();
-        let tile_keys = &keys[tile.keys.clone()];
+        let tile_keys = &*keys.get(tile.keys.clone())?;
         let at = TileAt {
             index: t,
             count: tiles.len(),

@@ -8,7 +8,12 @@
 //! every value inside the node is the one a whole-scene TSDF would give, and owns the
 //! mesh cells of its node (cells beyond the root cube belong to the tile at that face).
 
+use std::borrow::Cow;
 use std::ops::Range;
+use std::path::Path;
+
+use super::frames::Scratch;
+use crate::scene_io::SceneError;
 
 use crate::geometry::CellBox;
 use crate::volume::{MAX_LEVEL, VoxelKey};
@@ -76,6 +81,45 @@ pub fn plan(keys: &[u64], finest: u32, max_voxels: usize) -> Vec<Tile> {
 /// Which tile owns a cell (finest level): the tile whose node holds it, else (a cell of
 /// a node no voxel reached, near the surface of a neighbour) the first tile whose
 /// margin reaches it, else none.
+/// The scene's sorted voxel keys, as the tile pass reads them: one tile's run at a time.
+/// With several tiles they wait in a scratch file (the page cache), so the process holds
+/// one tile's keys rather than the scene's (8 bytes a voxel).
+pub struct TileKeys {
+    len: usize,
+    memory: Option<Vec<u64>>,
+    spill: Scratch,
+}
+
+impl TileKeys {
+    pub fn new(keys: Vec<u64>, tiles: usize, scratch_dir: &Path) -> Result<TileKeys, SceneError> {
+        let mut spill = Scratch::new(Some(scratch_dir));
+        let len = keys.len();
+        let memory = if tiles > 1 {
+            spill.append(&[bytemuck::cast_slice(&keys)])?;
+            None
+        } else {
+            Some(keys)
+        };
+        Ok(TileKeys { len, memory, spill })
+    }
+
+    /// Voxels in the scene.
+    pub fn len(&self) -> usize {
+        self.len
+    }
+
+    /// The keys of `range` (a tile's [`Tile::keys`]).
+    pub fn get(&self, range: Range<usize>) -> Result<Cow<'_, [u64]>, SceneError> {
+        if let Some(keys) = &self.memory {
+            return Ok(Cow::Borrowed(&keys[range]));
+        }
+        let mut keys = vec![0u64; range.len()];
+        self.spill
+            .read(range.start as u64 * 8, bytemuck::cast_slice_mut(&mut keys))?;
+        Ok(Cow::Owned(keys))
+    }
+}
+
 pub struct Ownership {
     cores: Vec<CellBox>,
     reach: i32,
@@ -174,5 +218,20 @@ mod tests {
         let single = plan(&keys, finest, keys.len());
         assert_eq!(single.len(), 1);
         assert_eq!(single[0].core, CellBox::ALL);
+    }
+
+    #[test]
+    fn tile_keys_read_back_each_run_as_it_was_in_memory_or_spilled() {
+        let dir = tempfile::tempdir().unwrap();
+        let keys: Vec<u64> = (0..10_000u64).map(|k| k * k + 7).collect();
+        let ranges = [0..1, 17..4_113, 9_000..10_000, 5..5];
+        for tiles in [1, 3] {
+            let stored = TileKeys::new(keys.clone(), tiles, dir.path()).unwrap();
+            assert_eq!(stored.len(), keys.len());
+            assert_eq!(stored.memory.is_some(), tiles == 1);
+            for range in ranges.clone() {
+                assert_eq!(&*stored.get(range.clone()).unwrap(), &keys[range]);
+            }
+        }
     }
 }
