@@ -292,12 +292,27 @@ pub fn scores_in(
     Ok(s)
 }
 
+/// (min, max) of `scores`, NaN ignored. Sixteen lanes of running bounds, so the compiler
+/// keeps them in vector registers instead of one loop-carried pair per score (which cost
+/// more than the dot products at small D).
 fn range(scores: &[f32]) -> (f32, f32) {
-    scores
-        .iter()
-        .fold((f32::INFINITY, f32::NEG_INFINITY), |(lo, hi), &v| {
-            (lo.min(v), hi.max(v))
-        })
+    const LANES: usize = 16;
+    let (mut lo, mut hi) = ([f32::INFINITY; LANES], [f32::NEG_INFINITY; LANES]);
+    let mut blocks = scores.chunks_exact(LANES);
+    for block in &mut blocks {
+        for l in 0..LANES {
+            lo[l] = lo[l].min(block[l]);
+            hi[l] = hi[l].max(block[l]);
+        }
+    }
+    for (l, &v) in blocks.remainder().iter().enumerate() {
+        lo[l] = lo[l].min(v);
+        hi[l] = hi[l].max(v);
+    }
+    (
+        lo.iter().copied().fold(f32::INFINITY, f32::min),
+        hi.iter().copied().fold(f32::NEG_INFINITY, f32::max),
+    )
 }
 
 /// Global voxel indices chosen by `selection` from materialised scores: best first when
@@ -407,9 +422,13 @@ pub fn search_in(
                 budget.check()?;
                 buf.resize(chunk.rows.len() * q, 0.0);
                 kernel::dot_rows(isa, chunk.rows, &flat, &mut buf);
-                for (v, cos) in buf.chunks_exact(q).enumerate() {
-                    pool.offer(chunk.first + v, voxel_score(mode, cos));
+                if q > 1 {
+                    // Each voxel's score over its q cosines, in place (v <= v * q).
+                    for v in 0..chunk.rows.len() {
+                        buf[v] = voxel_score(mode, &buf[v * q..(v + 1) * q]);
+                    }
                 }
+                pool.offer(chunk.first, &buf[..chunk.rows.len()]);
                 Ok::<_, QueryError>((pool, buf))
             },
         )
@@ -470,16 +489,23 @@ impl Pool {
         }
     }
 
-    #[inline]
-    fn offer(&mut self, voxel: usize, score: f32) {
-        self.lo = self.lo.min(score);
-        self.hi = self.hi.max(score);
-        if score >= self.floor && score >= self.cut {
-            self.candidates.push((score, voxel));
-            if let Some(k) = self.top_k
-                && self.candidates.len() >= 2 * k.max(512)
-            {
-                self.prune(k);
+    /// Offers the scores of the voxels `first..first + scores.len()`.
+    fn offer(&mut self, first: usize, scores: &[f32]) {
+        let (lo, hi) = range(scores);
+        self.lo = self.lo.min(lo);
+        self.hi = self.hi.max(hi);
+        // Both bounds are numbers (the floor may be -inf), so one comparison with the
+        // larger is the two; NaN scores fail it.
+        let mut bar = self.floor.max(self.cut);
+        for (v, &score) in scores.iter().enumerate() {
+            if score >= bar {
+                self.candidates.push((score, first + v));
+                if let Some(k) = self.top_k
+                    && self.candidates.len() >= 2 * k.max(512)
+                {
+                    self.prune(k);
+                    bar = self.floor.max(self.cut);
+                }
             }
         }
     }
@@ -633,6 +659,25 @@ mod tests {
         let above = select(&s, Selection::min_score(floor));
         assert!(above.len() >= 50 && above.windows(2).all(|w| w[0] < w[1]));
         assert_eq!(select(&s, Selection::top_k(10_000)).len(), 3000);
+    }
+
+    #[test]
+    fn range_is_the_plain_min_and_max_ignoring_nan_at_any_length() {
+        for n in [0usize, 1, 15, 16, 17, 100] {
+            let mut v: Vec<f32> = (0..n)
+                .map(|i| ((i * 37 % 101) as f32 - 50.0) / 7.0)
+                .collect();
+            if n > 3 {
+                v[3] = f32::NAN;
+            }
+            let plain = v
+                .iter()
+                .filter(|x| !x.is_nan())
+                .fold((f32::INFINITY, f32::NEG_INFINITY), |(lo, hi), &x| {
+                    (lo.min(x), hi.max(x))
+                });
+            assert_eq!(range(&v), plain, "n = {n}");
+        }
     }
 
     #[test]
