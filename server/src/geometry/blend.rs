@@ -190,19 +190,16 @@ pub fn blend_levels_with(levels: &[TsdfGrid], taus: &[f32], temperature: f64) ->
     let mut field = single_level(coarsest);
     for (l, fine) in levels.iter().enumerate().rev().skip(1) {
         let tau = taus[l];
-        // Domain: the fine corners, plus the fine corners of coarse surface cells.
-        let mut domain: Vec<Corner> = fine.corners().to_vec();
-        for cell in field.surface_cells() {
-            let base = [cell[0] * 2, cell[1] * 2, cell[2] * 2];
-            for dx in 0..3 {
-                for dy in 0..3 {
-                    for dz in 0..3 {
-                        domain.push([base[0] + dx, base[1] + dy, base[2] + dz]);
-                    }
-                }
-            }
-        }
-        super::tsdf::sort_dedup_corners(&mut domain);
+        // Domain: the fine corners, plus the 3^3 fine corners of each coarse surface cell.
+        let bases: Vec<Corner> = field
+            .surface_cells()
+            .into_iter()
+            .map(|c| [c[0] * 2, c[1] * 2, c[2] * 2])
+            .collect();
+        let filled = super::tsdf::corner_blocks(&bases, 3);
+        drop(bases);
+        let domain = super::tsdf::merge_sorted_corners(fine.corners(), &filled);
+        drop(filled);
         let found = fine.lookup_sorted(&domain);
         let values: Vec<f32> = domain
             .par_iter()

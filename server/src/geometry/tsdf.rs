@@ -129,6 +129,76 @@ fn pixel_window(
     )
 }
 
+/// The corners set in `bricks` (Morton key >> 6 -> bit mask of its low 6 bits), in Morton
+/// order: bricks in key order, bits in ascending order.
+fn corners_of_bricks(bricks: FxHashMap<u64, u64>) -> Vec<Corner> {
+    let mut bricks: Vec<(u64, u64)> = bricks.into_iter().collect();
+    bricks.par_sort_unstable_by_key(|&(b, _)| b);
+    bricks
+        .par_iter()
+        .flat_map_iter(|&(brick, mut mask)| {
+            std::iter::from_fn(move || {
+                (mask != 0).then(|| {
+                    let bit = mask.trailing_zeros() as u64;
+                    mask &= mask - 1;
+                    unmorton((brick << 6) | bit)
+                })
+            })
+        })
+        .collect()
+}
+
+/// Every corner `base + [0, side)^3` of every `base`, in Morton order without repeats.
+/// Blocks overlap heavily (the blend's 3^3 fine corners per coarse cell share faces), so
+/// the set is kept as brick bit masks, a few bytes per distinct brick, rather than as a
+/// list of every repeat to sort (20 bytes per repeat, the peak of a tile's blend).
+pub(crate) fn corner_blocks(bases: &[Corner], side: i32) -> Vec<Corner> {
+    let bricks = bases
+        .par_chunks(1 << 12)
+        .fold(FxHashMap::default, |mut out: FxHashMap<u64, u64>, chunk| {
+            // Neighbouring corners mostly share a brick: OR into the last one until the
+            // brick changes, then into the map.
+            let (mut brick, mut mask) = (u64::MAX, 0u64);
+            for base in chunk {
+                for dz in 0..side {
+                    for dy in 0..side {
+                        for dx in 0..side {
+                            let key = morton(&[base[0] + dx, base[1] + dy, base[2] + dz]);
+                            if key >> 6 != brick {
+                                if mask != 0 {
+                                    *out.entry(brick).or_default() |= mask;
+                                }
+                                (brick, mask) = (key >> 6, 0);
+                            }
+                            mask |= 1 << (key & 63);
+                        }
+                    }
+                }
+            }
+            if mask != 0 {
+                *out.entry(brick).or_default() |= mask;
+            }
+            out
+        })
+        .reduce(FxHashMap::default, merge_bricks);
+    corners_of_bricks(bricks)
+}
+
+/// The union of two lists in Morton order without repeats, in that order.
+pub(crate) fn merge_sorted_corners(a: &[Corner], b: &[Corner]) -> Vec<Corner> {
+    let mut out = Vec::with_capacity(a.len().max(b.len()));
+    let (mut i, mut j) = (0, 0);
+    while i < a.len() && j < b.len() {
+        let (ka, kb) = (morton(&a[i]), morton(&b[j]));
+        out.push(if ka <= kb { a[i] } else { b[j] });
+        i += usize::from(ka <= kb);
+        j += usize::from(kb <= ka);
+    }
+    out.extend_from_slice(&a[i..]);
+    out.extend_from_slice(&b[j..]);
+    out
+}
+
 /// ORs the masks of `b` into `a` (the larger one is kept and grown).
 fn merge_bricks(a: FxHashMap<u64, u64>, b: FxHashMap<u64, u64>) -> FxHashMap<u64, u64> {
     let (mut big, small) = if a.len() >= b.len() { (a, b) } else { (b, a) };
@@ -370,21 +440,7 @@ impl TsdfGrid {
                 out
             })
             .reduce(FxHashMap::default, merge_bricks);
-        let mut bricks: Vec<(u64, u64)> = corners.into_iter().collect();
-        bricks.par_sort_unstable_by_key(|&(b, _)| b);
-        // Bricks in key order, bits in ascending order: the corners come out in Morton order.
-        let corners: Vec<Corner> = bricks
-            .par_iter()
-            .flat_map_iter(|&(brick, mut mask)| {
-                std::iter::from_fn(move || {
-                    (mask != 0).then(|| {
-                        let bit = mask.trailing_zeros() as u64;
-                        mask &= mask - 1;
-                        unmorton((brick << 6) | bit)
-                    })
-                })
-            })
-            .collect();
+        let corners = corners_of_bricks(corners);
         self.phi_sum = vec![0.0; corners.len()];
         self.weight = vec![0.0; corners.len()];
         self.chunk_bounds = self.bounds_of(&corners);
@@ -577,6 +633,32 @@ mod tests {
         assert_eq!(to_linear(1 << 16), 1 << 8);
         // Morton index 8 = the high bit of x: linear 2.
         assert_eq!(to_linear(1 << 8), 1 << 2);
+    }
+
+    #[test]
+    fn corner_blocks_and_merges_give_the_brute_force_sets_in_morton_order() {
+        // Overlapping 3^3 blocks across brick edges and negative coordinates, in no order.
+        let bases: Vec<Corner> = (0..5_000)
+            .map(|i: i32| [(i * 7) % 23 - 6, (i * 13) % 19 - 9, (i * 5) % 17 * 2 - 3])
+            .collect();
+        let mut want: Vec<Corner> = bases
+            .iter()
+            .flat_map(|b| (0..27).map(move |d| [b[0] + d % 3, b[1] + d / 3 % 3, b[2] + d / 9]))
+            .collect();
+        sort_dedup_corners(&mut want);
+        assert_eq!(corner_blocks(&bases, 3), want);
+        assert!(corner_blocks(&[], 3).is_empty());
+        // A merge is the sorted union, whichever side holds a corner.
+        let other = sorted_unique(
+            (0..400)
+                .map(|i: i32| [i % 31 - 10, i % 7, i % 11 - 4])
+                .collect(),
+        );
+        let mut union = [want.clone(), other.clone()].concat();
+        sort_dedup_corners(&mut union);
+        assert_eq!(merge_sorted_corners(&want, &other), union);
+        assert_eq!(merge_sorted_corners(&other, &want), union);
+        assert_eq!(merge_sorted_corners(&[], &other), other);
     }
 
     #[test]
