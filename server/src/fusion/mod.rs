@@ -219,7 +219,6 @@ pub fn fuse(
 ) -> Result<FusionReport, FusionError> {
     let started = Instant::now();
     crate::volume::validate_scene_id(scene_id)?;
-    tune_allocator();
     let clock = StageClock::new();
     let outer_progress = progress;
     let progress = &|p: Progress| {
@@ -602,29 +601,6 @@ pub fn fuse(
         tiles: tiles.len(),
         device,
     })
-}
-
-/// Fixes glibc's thresholds for fusion's allocation pattern (once per process). By default
-/// glibc raises its mmap threshold to the largest block freed so far (up to 32 MiB) and
-/// its trim threshold to twice that, so after the first tile every tile-sized buffer
-/// (sums, columns, a tile's field and mesh) comes from heaps that are kept, not handed
-/// back: peak RSS then grows with how the tiles' buffers happen to interleave. Fixed at
-/// 4 MiB (blocks above it are mapped, and unmapped when freed) and 8 MiB (heap tops
-/// kept), the process holds about what is live: measured 66 MiB instead of 76 for the room
-/// and 70 instead of 77-82 for 8x its voxels, at the same speed (a 128 KiB trim threshold,
-/// glibc's default when only the mmap one is set, cost 15-25 % in page faults).
-fn tune_allocator() {
-    #[cfg(all(target_os = "linux", target_env = "gnu"))]
-    {
-        static TUNED: std::sync::Once = std::sync::Once::new();
-        TUNED.call_once(|| {
-            // SAFETY: mallopt only changes allocator parameters; it is thread-safe.
-            unsafe {
-                libc::mallopt(libc::M_MMAP_THRESHOLD, 4 << 20);
-                libc::mallopt(libc::M_TRIM_THRESHOLD, 8 << 20);
-            }
-        });
-    }
 }
 
 /// Hands memory freed so far back to the system (glibc keeps freed pages for reuse, so
