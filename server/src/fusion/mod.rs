@@ -492,6 +492,10 @@ pub fn fuse(
             None
         };
         let mut emit = |sub_keys: &[u64], fused: BatchSums| -> Result<(), FusionError> {
+            if pending.keys.is_empty() {
+                // The most it holds before a write: no growth by doubling and copying.
+                pending.reserve(batch.div_ceil(2) + sub_batch_voxels(dim), dim);
+            }
             for (v, &key) in sub_keys.iter().enumerate() {
                 let weight = fused.weight[v];
                 let feature = &fused.feature[v * dim..(v + 1) * dim];
@@ -871,6 +875,14 @@ struct FusedColumns {
 }
 
 impl FusedColumns {
+    fn reserve(&mut self, voxels: usize, dim: usize) {
+        self.keys.reserve_exact(voxels);
+        self.geometry.reserve_exact(voxels);
+        self.colour.reserve_exact(voxels);
+        self.feature.reserve_exact(voxels * dim);
+        self.weight.reserve_exact(voxels);
+    }
+
     /// Writes the gathered voxels as one shard (none when empty) and starts again.
     fn write(&mut self, writer: &mut VolumeWriter, dim: usize) -> Result<(), FusionError> {
         if self.keys.is_empty() {
@@ -908,6 +920,11 @@ type EmitSums<'a> = dyn FnMut(&[u64], BatchSums) -> Result<(), FusionError> + 'a
 /// Bytes of feature sums fused at once: a tile's voxels go through in sub-batches of
 /// this size, so the sums never need a whole tile's worth of memory.
 const SUMS_BYTES: usize = 8 << 20;
+
+/// Voxels fused at once: [`SUMS_BYTES`] of sums.
+fn sub_batch_voxels(dim: usize) -> usize {
+    (SUMS_BYTES / (4 * (dim + 4))).max(1024)
+}
 
 /// Bounds (metres) of the voxels of `keys`, grown by the coarsest one's edge.
 fn voxel_bounds(root: &RootCube, keys: &[u64], centres: &[DVec3]) -> (DVec3, DVec3) {
@@ -988,7 +1005,7 @@ fn fuse_tile(
     }
     let mut map = Vec::new();
     let inv_two_beta_sq = 1.0 / (2.0 * beta * beta);
-    let per_batch = (SUMS_BYTES / (4 * (dim + 4))).max(1024);
+    let per_batch = sub_batch_voxels(dim);
     for (b, (sub_keys, sub_centres)) in keys
         .chunks(per_batch)
         .zip(centres.chunks(per_batch))
