@@ -494,7 +494,8 @@ pub fn fuse(
         let mut emit = |sub_keys: &[u64], fused: BatchSums| -> Result<(), FusionError> {
             if pending.keys.is_empty() {
                 // The most it holds before a write: no growth by doubling and copying.
-                pending.reserve(batch.div_ceil(2) + sub_batch_voxels(dim), dim);
+                let most = batch.div_ceil(2).saturating_add(sub_batch_voxels(dim));
+                pending.reserve(most.min(keys.len()), dim);
             }
             for (v, &key) in sub_keys.iter().enumerate() {
                 let weight = fused.weight[v];
