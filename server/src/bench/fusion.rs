@@ -17,9 +17,11 @@ pub struct FusionRun {
     pub frames: u64,
     pub voxels: u64,
     pub samples: u64,
-    /// Geometry and fusion together, as `lesv fuse` reports it.
+    /// Geometry and fusion together, as `lesv fuse` reports it (for the room: the median
+    /// of three runs, one with `--quick`).
     pub seconds: f64,
     pub stage_seconds: Vec<(String, f64)>,
+    /// Peak RSS of the process (for the room: the lowest of its runs).
     pub peak_rss_bytes: u64,
     pub device: String,
     /// Spatial tiles the scene was fused in.
@@ -104,6 +106,20 @@ fn fuse(
     })
 }
 
+/// The room fused `runs` times (its time is under a second, so one run is at the mercy
+/// of whatever else the machine does): the run of median time, with the lowest peak RSS
+/// of all runs, so that the 8x run's RSS ratio is not flattered by an unlucky room.
+fn fuse_median(binary: &Path, room: &Path, data: &Path, runs: usize) -> anyhow::Result<FusionRun> {
+    let mut all = (0..runs.max(1))
+        .map(|_| fuse(binary, room, data, "room", &["--device", "cpu"]))
+        .collect::<anyhow::Result<Vec<_>>>()?;
+    let lowest_rss = all.iter().map(|r| r.peak_rss_bytes).min().unwrap_or(0);
+    all.sort_by(|a, b| a.seconds.total_cmp(&b.seconds));
+    let mut median = all.swap_remove(all.len() / 2);
+    median.peak_rss_bytes = lowest_rss;
+    Ok(median)
+}
+
 pub fn run(
     options: &BenchOptions,
     scratch: &Path,
@@ -139,8 +155,7 @@ pub fn run(
             height,
         ],
     )?;
-    let cpu = ["--device", "cpu"];
-    let base = fuse(&binary, &room, &data, "room", &cpu)?;
+    let base = fuse_median(&binary, &room, &data, if options.quick { 1 } else { 3 })?;
     let room_voxel_size = Volume::open(&data.join("scenes/room"))?
         .manifest()
         .provenance["voxel_size"]

@@ -122,7 +122,8 @@ pub fn run(options: &BenchOptions) -> anyhow::Result<Report> {
         None => tempfile::tempdir()?,
     };
     let mut checks = Vec::new();
-    let scan = scan::run(options, gpu.clone(), &mut checks)?;
+    // Fusion first: the scans allocate and free gigabytes, and on a small machine the
+    // kernel's reclaim after them slowed the next process's fusion by up to 40 %.
     let fusion = if options.skip_fusion {
         None
     } else {
@@ -133,6 +134,7 @@ pub fn run(options: &BenchOptions) -> anyhow::Result<Report> {
             &mut checks,
         )?)
     };
+    let scan = scan::run(options, gpu.clone(), &mut checks)?;
     let memory = if options.skip_memory {
         None
     } else {
