@@ -10,6 +10,7 @@ use std::os::unix::fs::FileExt;
 use std::path::Path;
 use std::sync::Arc;
 
+use crate::geometry::median_depth;
 use crate::scene_io::{DepthMap, FeatureMap, RgbImage, Scene, SceneError};
 
 pub struct FrameData {
@@ -97,6 +98,8 @@ pub struct FrameStore<'a> {
     budget: usize,
     used: usize,
     dim: Option<usize>,
+    /// Each frame's [`median_depth`] once found (`Some(None)`: no finite depth).
+    medians: Vec<Option<Option<f64>>>,
 }
 
 impl<'a> FrameStore<'a> {
@@ -110,6 +113,7 @@ impl<'a> FrameStore<'a> {
             budget,
             used: 0,
             dim: None,
+            medians: vec![None; scene.frames.len()],
         }
     }
 
@@ -126,6 +130,12 @@ impl<'a> FrameStore<'a> {
     #[cfg(test)]
     pub fn cached_bytes(&self) -> usize {
         self.used
+    }
+
+    /// The median depth of frame `index`, whose depth map is `depth`: found once, then
+    /// remembered (every tile's TSDF marking asks for it).
+    pub fn median_depth(&mut self, index: usize, depth: &DepthMap) -> Option<f64> {
+        *self.medians[index].get_or_insert_with(|| median_depth(depth))
     }
 
     pub fn get(&mut self, index: usize) -> Result<Arc<FrameData>, SceneError> {

@@ -678,12 +678,13 @@ fn build_tsdf(
                 tiles: at.map_or(1, |a| a.count as u64),
             });
             let data = store.get(k)?;
+            let median = store.median_depth(k, &data.depth);
             let frame = &store.scene().frames[k];
             for l in levels.iter_mut() {
                 if integrate {
                     l.integrate(frame, &data.depth);
-                } else {
-                    l.allocate(frame, &data.depth);
+                } else if let Some(median) = median {
+                    l.allocate_with_median(frame, &data.depth, median);
                 }
             }
         }

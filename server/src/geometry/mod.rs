@@ -19,7 +19,7 @@ pub use blend::{
 };
 pub use mesh::{EdgeTally, Mesh, MeshBoundary, join_tiles, surface_nets, surface_nets_in};
 pub use render::{confidence, render_depth};
-pub use tsdf::{Corner, TsdfGrid};
+pub use tsdf::{Corner, TsdfGrid, median_depth};
 
 /// Knobs of the geometry stage; defaults in [`Default`].
 #[derive(Clone, Debug, PartialEq, Serialize)]

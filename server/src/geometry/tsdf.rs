@@ -129,6 +129,22 @@ fn pixel_window(
     )
 }
 
+/// The median of a depth map's finite values (`None` when it has none): what
+/// [`TsdfGrid::allocate`] sets its pixel stride by.
+pub fn median_depth(depth: &DepthMap) -> Option<f64> {
+    let mut depths: Vec<f32> = depth
+        .data
+        .iter()
+        .copied()
+        .filter(|d| d.is_finite())
+        .collect();
+    if depths.is_empty() {
+        return None;
+    }
+    let mid = depths.len() / 2;
+    Some(*depths.select_nth_unstable_by(mid, f32::total_cmp).1 as f64)
+}
+
 /// The corners set in `bricks` (Morton key >> 6 -> bit mask of its low 6 bits), in Morton
 /// order: bricks in key order, bits in ascending order.
 fn corners_of_bricks(bricks: FxHashMap<u64, u64>) -> Vec<Corner> {
@@ -311,6 +327,15 @@ impl TsdfGrid {
 
     /// Marks the cells that the rays of `depth` cross within the band.
     pub fn allocate(&mut self, frame: &Frame, depth: &DepthMap) {
+        if let Some(median) = median_depth(depth) {
+            self.allocate_with_median(frame, depth, median);
+        }
+    }
+
+    /// [`allocate`](Self::allocate) with the depth map's [`median_depth`] known (it sets
+    /// the pixel stride, and a scene fused in tiles would otherwise find it again for
+    /// every tile and level).
+    pub fn allocate_with_median(&mut self, frame: &Frame, depth: &DepthMap, median: f64) {
         let k = frame.intrinsics;
         let (sx, sy) = (
             k.width as f64 / depth.width as f64,
@@ -319,17 +344,6 @@ impl TsdfGrid {
         let focal = k.fx.max(k.fy) / sx.max(sy);
         let eye = frame.position();
         // Pixels are visited on a grid whose pitch is about one cell at the median depth.
-        let mut depths: Vec<f32> = depth
-            .data
-            .iter()
-            .copied()
-            .filter(|d| d.is_finite())
-            .collect();
-        if depths.is_empty() {
-            return;
-        }
-        let mid = depths.len() / 2;
-        let median = *depths.select_nth_unstable_by(mid, f32::total_cmp).1 as f64;
         let stride = ((self.voxel_size * focal / median / 1.5).floor() as u32).max(1);
         // Cells within 1.5 cells of the surface along the ray (or the truncation, if
         // shorter), in steps of 3/4 of a cell: enough corners around the zero crossing for
