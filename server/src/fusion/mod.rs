@@ -442,8 +442,7 @@ pub fn fuse(
         // Voxels gathered from earlier tiles are written now, unless few, so that they
         // are not held through this tile's geometry (the peak of a tile's memory).
         if pending.keys.len() >= batch.div_ceil(8) {
-            written += pending.keys.len() as u64;
-            pending.write(&mut writer, dim)?;
+            written += pending.write(&mut writer, dim)?;
         }
         release_freed_memory();
         let tile_keys = &*keys.get(tile.keys.clone())?;
@@ -526,8 +525,7 @@ pub fn fuse(
             // A shard is written once half a tile's worth has gathered (small tiles share
             // one; a tile never spans more than two).
             if pending.keys.len() >= batch.div_ceil(2) {
-                written += pending.keys.len() as u64;
-                pending.write(&mut writer, dim)?;
+                written += pending.write(&mut writer, dim)?;
             }
             Ok(())
         };
@@ -564,8 +562,7 @@ pub fn fuse(
             mesh_parts.push((t, g.mesh));
         }
     }
-    written += pending.keys.len() as u64;
-    pending.write(&mut writer, dim)?;
+    written += pending.write(&mut writer, dim)?;
     if let Some(report) = geometry_report.as_mut() {
         report.mesh_boundary = edges.finish();
         report.seconds = geometry_seconds;
@@ -885,11 +882,13 @@ impl FusedColumns {
         self.weight.reserve_exact(voxels);
     }
 
-    /// Writes the gathered voxels as one shard (none when empty) and starts again.
-    fn write(&mut self, writer: &mut VolumeWriter, dim: usize) -> Result<(), FusionError> {
+    /// Writes the gathered voxels as one shard (none when empty) and starts again;
+    /// returns how many it wrote.
+    fn write(&mut self, writer: &mut VolumeWriter, dim: usize) -> Result<u64, FusionError> {
         if self.keys.is_empty() {
-            return Ok(());
+            return Ok(0);
         }
+        let count = self.keys.len() as u64;
         writer.write_shard(&ShardColumns {
             keys: &self.keys,
             geometry: &self.geometry,
@@ -901,7 +900,7 @@ impl FusedColumns {
             weight: &self.weight,
         })?;
         *self = FusedColumns::default();
-        Ok(())
+        Ok(count)
     }
 }
 
