@@ -13,9 +13,8 @@ use std::ops::Range;
 use std::path::Path;
 
 use super::frames::Scratch;
-use crate::scene_io::SceneError;
-
 use crate::geometry::CellBox;
+use crate::scene_io::SceneError;
 use crate::volume::{MAX_LEVEL, VoxelKey};
 
 pub struct Tile {
@@ -78,9 +77,6 @@ pub fn plan(keys: &[u64], finest: u32, max_voxels: usize) -> Vec<Tile> {
     tiles
 }
 
-/// Which tile owns a cell (finest level): the tile whose node holds it, else (a cell of
-/// a node no voxel reached, near the surface of a neighbour) the first tile whose
-/// margin reaches it, else none.
 /// The scene's sorted voxel keys, as the tile pass reads them: one tile's run at a time.
 /// With several tiles they wait in a scratch file (the page cache), so the process holds
 /// one tile's keys rather than the scene's (8 bytes a voxel).
@@ -120,6 +116,9 @@ impl TileKeys {
     }
 }
 
+/// Which tile owns a cell (finest level): the tile whose node holds it, else (a cell of
+/// a node no voxel reached, near the surface of a neighbour) the first tile whose
+/// margin reaches it, else none.
 pub struct Ownership {
     cores: Vec<CellBox>,
     reach: i32,

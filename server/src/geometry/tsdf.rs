@@ -172,28 +172,18 @@ pub(crate) fn corner_blocks(bases: &[Corner], side: i32) -> Vec<Corner> {
     let bricks = bases
         .par_chunks(1 << 12)
         .fold(FxHashMap::default, |mut out: FxHashMap<u64, u64>, chunk| {
-            // Neighbouring corners mostly share a brick: OR into the last one until the
-            // brick changes, then into the map.
-            let (mut brick, mut mask) = (u64::MAX, 0u64);
+            let mut bits = BrickBits::default();
             for base in chunk {
                 for dz in 0..side {
                     for dy in 0..side {
                         for dx in 0..side {
                             let key = morton(&[base[0] + dx, base[1] + dy, base[2] + dz]);
-                            if key >> 6 != brick {
-                                if mask != 0 {
-                                    *out.entry(brick).or_default() |= mask;
-                                }
-                                (brick, mask) = (key >> 6, 0);
-                            }
-                            mask |= 1 << (key & 63);
+                            bits.set(key, &mut out);
                         }
                     }
                 }
             }
-            if mask != 0 {
-                *out.entry(brick).or_default() |= mask;
-            }
+            bits.flush(&mut out);
             out
         })
         .reduce(FxHashMap::default, merge_bricks);
@@ -213,6 +203,42 @@ pub(crate) fn merge_sorted_corners(a: &[Corner], b: &[Corner]) -> Vec<Corner> {
     out.extend_from_slice(&a[i..]);
     out.extend_from_slice(&b[j..]);
     out
+}
+
+/// Sets corners' bits (by Morton key) in a map of brick masks. Consecutive keys mostly
+/// fall in one brick, so bits gather in the last brick until it changes, and the map is
+/// looked up once per run instead of once per key.
+struct BrickBits {
+    brick: u64,
+    bits: u64,
+}
+
+impl Default for BrickBits {
+    fn default() -> Self {
+        BrickBits {
+            brick: u64::MAX,
+            bits: 0,
+        }
+    }
+}
+
+impl BrickBits {
+    #[inline]
+    fn set(&mut self, key: u64, out: &mut FxHashMap<u64, u64>) {
+        if key >> 6 != self.brick {
+            self.flush(out);
+            self.brick = key >> 6;
+        }
+        self.bits |= 1 << (key & 63);
+    }
+
+    /// Hands the gathered bits to `out` (call once at the end).
+    fn flush(&mut self, out: &mut FxHashMap<u64, u64>) {
+        if self.bits != 0 {
+            *out.entry(self.brick).or_default() |= self.bits;
+            self.bits = 0;
+        }
+    }
 }
 
 /// ORs the masks of `b` into `a` (the larger one is kept and grown).
@@ -372,8 +398,7 @@ impl TsdfGrid {
             .fold(
                 FxHashMap::default,
                 |mut bricks: FxHashMap<u64, u64>, &row| {
-                    // Consecutive steps and pixels mostly stay in one brick: skip the lookup.
-                    let (mut brick, mut bits) = (u64::MAX, 0u64);
+                    let mut bits = BrickBits::default();
                     for col in (0..depth.width)
                         .step_by(stride as usize)
                         .filter(|c| cols.contains(c))
@@ -395,19 +420,10 @@ impl TsdfGrid {
                             if !region.contains(cell) {
                                 continue;
                             }
-                            let key = morton(&cell);
-                            if key >> 6 != brick {
-                                if brick != u64::MAX {
-                                    *bricks.entry(brick).or_default() |= bits;
-                                }
-                                (brick, bits) = (key >> 6, 0);
-                            }
-                            bits |= 1 << (key & 63);
+                            bits.set(morton(&cell), &mut bricks);
                         }
                     }
-                    if brick != u64::MAX {
-                        *bricks.entry(brick).or_default() |= bits;
-                    }
+                    bits.flush(&mut bricks);
                     bricks
                 },
             )
