@@ -33,7 +33,7 @@ pub struct SceneSummary {
 
 pub struct LoadedScene {
     pub index: SceneIndex,
-    manifest_modified: Option<SystemTime>,
+    stamp: Option<Stamp>,
     dir: PathBuf,
     /// The catalog clock at the last query (for LRU unloading).
     last_used: AtomicU64,
@@ -55,7 +55,7 @@ impl LoadedScene {
 /// An unloaded scene: where it is, and its summary.
 struct ColdScene {
     dir: PathBuf,
-    manifest_modified: Option<SystemTime>,
+    stamp: Option<Stamp>,
     summary: SceneSummary,
 }
 
@@ -64,7 +64,7 @@ pub struct Catalog {
     scenes: DashMap<String, Arc<LoadedScene>>,
     cold: DashMap<String, ColdScene>,
     /// Scene id -> why it could not be loaded, and the manifest time it was tried at.
-    broken: DashMap<String, (String, Option<SystemTime>)>,
+    broken: DashMap<String, (String, Option<Stamp>)>,
     /// Mapped bytes allowed for loaded scenes; 0 = no budget.
     budget: AtomicU64,
     clock: AtomicU64,
@@ -84,6 +84,25 @@ pub enum Lookup {
 
 fn modified(path: &Path) -> Option<SystemTime> {
     std::fs::metadata(path).and_then(|m| m.modified()).ok()
+}
+
+/// What a volume directory's files are now: name, length, modification time and inode of
+/// each (sorted). Any change — a shard truncated, rewritten in place or replaced, not only
+/// a new manifest — makes the catalog open and verify the scene again.
+pub type Stamp = Vec<(std::ffi::OsString, u64, Option<SystemTime>, u64)>;
+
+fn stamp_of(dir: &Path) -> Option<Stamp> {
+    use std::os::unix::fs::MetadataExt;
+    let mut files: Stamp = std::fs::read_dir(dir)
+        .ok()?
+        .filter_map(|e| {
+            let e = e.ok()?;
+            let m = e.metadata().ok()?;
+            Some((e.file_name(), m.len(), m.modified().ok(), m.ino()))
+        })
+        .collect();
+    files.sort();
+    Some(files)
 }
 
 impl Catalog {
@@ -124,7 +143,7 @@ impl Catalog {
     }
 
     /// Opens `dir` as scene `id`: the loaded scene, or why it cannot be served.
-    fn open(&self, id: &str, dir: &Path, stamp: Option<SystemTime>) -> Result<LoadedScene, String> {
+    fn open(&self, id: &str, dir: &Path, stamp: Option<Stamp>) -> Result<LoadedScene, String> {
         match Volume::open(dir) {
             Ok(volume) if volume.scene_id() != id => Err(format!(
                 "{}: manifest names scene {:?}, but the directory is {id:?}",
@@ -150,7 +169,7 @@ impl Catalog {
                 }
                 Ok(LoadedScene {
                     index,
-                    manifest_modified: stamp,
+                    stamp,
                     dir: dir.into(),
                     last_used: AtomicU64::new(self.tick()),
                 })
@@ -192,7 +211,7 @@ impl Catalog {
                     id,
                     ColdScene {
                         dir: scene.dir.clone(),
-                        manifest_modified: scene.manifest_modified,
+                        stamp: scene.stamp.clone(),
                         summary,
                     },
                 );
@@ -246,9 +265,9 @@ impl Catalog {
                 .unwrap_or("")
                 .to_string();
             seen.push(id.clone());
-            let stamp = modified(&dir.join(MANIFEST_FILE));
+            let stamp = stamp_of(&dir);
             if let Some(current) = self.scenes.get(&id)
-                && current.manifest_modified == stamp
+                && current.stamp == stamp
             {
                 continue;
             }
@@ -256,7 +275,7 @@ impl Catalog {
             if self
                 .cold
                 .get(&id)
-                .is_some_and(|c| c.manifest_modified == stamp)
+                .is_some_and(|c| c.stamp == stamp)
             {
                 continue;
             }
@@ -264,7 +283,7 @@ impl Catalog {
             if stamp.is_some() && self.broken.get(&id).is_some_and(|b| b.1 == stamp) {
                 continue;
             }
-            match self.open(&id, &dir, stamp) {
+            match self.open(&id, &dir, stamp.clone()) {
                 Ok(scene) => {
                     self.scenes.insert(id.clone(), Arc::new(scene));
                     self.cold.remove(&id);
@@ -296,23 +315,23 @@ impl Catalog {
             _ => false,
         };
         if !fresh {
-            let out = volume::unpack(archive, &cache, true)?;
-            if out != dir {
-                return Err(VolumeError::InvalidInput(format!(
-                    "{}: holds scene {:?}; name packed volumes <scene id>{PACKED_EXTENSION}",
-                    archive.display(),
-                    out.file_name().unwrap_or_default()
-                )));
-            }
+            volume::unpack(archive, &cache, true, Some(stem))?;
         }
         Ok(dir)
     }
 
     /// The scene, mapped again first when the memory budget had unloaded it.
     pub fn get(&self, id: &str) -> Lookup {
-        if let Some(scene) = self.scenes.get(id) {
+        if let Some(scene) = self.scenes.get(id).map(|s| s.clone()) {
+            if scene.index.volume().faulted() {
+                self.reverify(id);
+                return match self.broken.get(id) {
+                    Some(broken) => Lookup::Broken(broken.0.clone()),
+                    None => Lookup::Missing,
+                };
+            }
             scene.last_used.store(self.tick(), Ordering::Relaxed);
-            return Lookup::Found(scene.clone());
+            return Lookup::Found(scene);
         }
         if self.cold.contains_key(id) {
             let loaded = {
@@ -321,7 +340,7 @@ impl Catalog {
                 if let Some(scene) = self.scenes.get(id) {
                     Ok(scene.clone())
                 } else if let Some((_, cold)) = self.cold.remove(id) {
-                    match self.open(id, &cold.dir, cold.manifest_modified) {
+                    match self.open(id, &cold.dir, cold.stamp.clone()) {
                         Ok(scene) => {
                             let scene = Arc::new(scene);
                             self.scenes.insert(id.to_string(), scene.clone());
@@ -330,7 +349,7 @@ impl Catalog {
                         Err(reason) => {
                             tracing::error!(scene = %id, error = %reason, "unloaded scene cannot be mapped again");
                             self.broken
-                                .insert(id.to_string(), (reason.clone(), cold.manifest_modified));
+                                .insert(id.to_string(), (reason.clone(), cold.stamp));
                             Err(reason)
                         }
                     }
@@ -350,6 +369,34 @@ impl Catalog {
         match self.broken.get(id) {
             Some(broken) => Lookup::Broken(broken.0.clone()),
             None => Lookup::Missing,
+        }
+    }
+
+    /// Opens and verifies scene `id` again (every checksum), now: a scene whose files no
+    /// longer pass becomes broken (DATA_LOSS) and the others are untouched. Called when a
+    /// query found the scene's data implausible or its mapping faulted.
+    pub fn reverify(&self, id: &str) {
+        let Some(current) = self.scenes.get(id).map(|s| s.clone()) else {
+            return;
+        };
+        let _guard = self.loading.lock().unwrap_or_else(|p| p.into_inner());
+        let stamp = stamp_of(&current.dir);
+        let faulted = current.index.volume().faulted();
+        let result = if faulted {
+            Err("a shard shrank on disk while it was mapped (read past its end)".to_string())
+        } else {
+            self.open(id, &current.dir, stamp.clone())
+        };
+        match result {
+            Ok(scene) => {
+                tracing::warn!(scene = %id, "scene checked again and served again");
+                self.scenes.insert(id.to_string(), Arc::new(scene));
+            }
+            Err(reason) => {
+                tracing::error!(scene = %id, error = %reason, "scene failed its checks; answering DATA_LOSS");
+                self.scenes.remove(id);
+                self.broken.insert(id.to_string(), (reason, stamp));
+            }
         }
     }
 

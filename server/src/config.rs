@@ -55,6 +55,12 @@ pub struct JobsSection {
     pub max_running_jobs: usize,
     /// Queries only: no Reconstruction service, no job database.
     pub no_jobs: bool,
+    /// Times a job may be started: one whose worker died that often (killed, out of
+    /// memory) ends FAILED instead of being re-run at every start.
+    pub max_job_attempts: u32,
+    /// Largest image a job decodes (colour, depth or feature map), in pixels; checked
+    /// from the file's header before anything is allocated.
+    pub max_image_pixels: u64,
 }
 
 #[derive(Clone, Default, PartialEq, Serialize, Deserialize)]
@@ -104,6 +110,14 @@ pub struct Limits {
     /// Bytes of loaded scenes kept mapped; beyond it the least recently used scenes are
     /// unloaded (and mapped again on their next query). 0 = no budget.
     pub scene_memory_budget_bytes: u64,
+    /// WatchJob and Health/Watch streams open at once (they take no call permit).
+    pub max_watch_streams: usize,
+    /// Negatives one RELEVANCY query may bring.
+    pub max_negatives: usize,
+    /// Texts one EncodeText call, or one TransferPoints label set, may encode.
+    pub max_texts_per_request: usize,
+    /// Labels x points one TransferPoints chunk may score (its cost is this times D).
+    pub max_label_point_pairs: u64,
 }
 
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -119,6 +133,8 @@ pub struct ObservabilitySection {
     pub log_format: LogFormat,
     /// Where Prometheus scrapes `GET /metrics` (plain HTTP); unset = no metrics endpoint.
     pub metrics_addr: Option<SocketAddr>,
+    /// `GET /metrics` needs `authorization: Bearer <token>` with one of the server's tokens.
+    pub metrics_require_token: bool,
 }
 
 impl Default for Config {
@@ -142,6 +158,8 @@ impl Default for Config {
                 allow_roots: Vec::new(),
                 max_running_jobs: 1,
                 no_jobs: false,
+                max_job_attempts: 3,
+                max_image_pixels: crate::scene_io::DEFAULT_MAX_IMAGE_PIXELS,
             },
             auth: AuthSection::default(),
             tls: TlsSection::default(),
@@ -149,6 +167,7 @@ impl Default for Config {
             observability: ObservabilitySection {
                 log_format: LogFormat::Text,
                 metrics_addr: None,
+                metrics_require_token: false,
             },
         }
     }
@@ -188,6 +207,10 @@ impl Default for Limits {
             max_deadline_secs: 3600.0,
             max_concurrent_requests: 256,
             scene_memory_budget_bytes: 0,
+            max_watch_streams: 64,
+            max_negatives: 64,
+            max_texts_per_request: 1024,
+            max_label_point_pairs: 1 << 26,
         }
     }
 }
@@ -207,6 +230,8 @@ pub const KEYS: &[(&str, &str)] = &[
     ("jobs", "allow_roots"),
     ("jobs", "max_running_jobs"),
     ("jobs", "no_jobs"),
+    ("jobs", "max_job_attempts"),
+    ("jobs", "max_image_pixels"),
     ("auth", "tokens_file"),
     ("auth", "tokens"),
     ("tls", "tls_cert"),
@@ -219,8 +244,13 @@ pub const KEYS: &[(&str, &str)] = &[
     ("limits", "max_deadline_secs"),
     ("limits", "max_concurrent_requests"),
     ("limits", "scene_memory_budget_bytes"),
+    ("limits", "max_watch_streams"),
+    ("limits", "max_negatives"),
+    ("limits", "max_texts_per_request"),
+    ("limits", "max_label_point_pairs"),
     ("observability", "log_format"),
     ("observability", "metrics_addr"),
+    ("observability", "metrics_require_token"),
 ];
 
 /// Keys whose values are lists: their environment variables are comma-separated.
@@ -346,10 +376,25 @@ impl Config {
                 l.max_message_bytes
             ));
         }
-        if l.max_points_per_request == 0 || l.max_results == 0 || l.max_concurrent_requests == 0 {
+        if l.max_points_per_request == 0
+            || l.max_results == 0
+            || l.max_concurrent_requests == 0
+            || l.max_watch_streams == 0
+            || l.max_negatives == 0
+            || l.max_texts_per_request == 0
+            || l.max_label_point_pairs == 0
+        {
             return invalid(
-                "max_points_per_request, max_results and max_concurrent_requests must be at least 1"
+                "max_points_per_request, max_results, max_concurrent_requests, max_watch_streams, max_negatives, max_texts_per_request and max_label_point_pairs must be at least 1"
                     .into(),
+            );
+        }
+        if self.jobs.max_job_attempts == 0 || self.jobs.max_image_pixels == 0 {
+            return invalid("max_job_attempts and max_image_pixels must be at least 1".into());
+        }
+        if self.observability.metrics_require_token && !self.auth_enabled() {
+            return invalid(
+                "metrics_require_token needs bearer tokens (tokens_file or LESV_TOKENS)".into(),
             );
         }
         if !(l.default_deadline_secs > 0.0
@@ -399,6 +444,17 @@ impl Config {
                 "refusing to listen on {} (not loopback) without {}: anyone who can reach it could read every scene and submit jobs; configure them, or pass --insecure (server.insecure) if the network is trusted",
                 self.server.addr,
                 missing.join(" and ")
+            )
+        })
+    }
+
+    /// Why `/metrics` is exposed, if it is: served on a non-loopback address with no token
+    /// required (it names scenes and shows traffic to anyone who can reach it).
+    pub fn metrics_exposure_problem(&self) -> Option<String> {
+        let addr = self.observability.metrics_addr?;
+        (!addr.ip().is_loopback() && !self.observability.metrics_require_token).then(|| {
+            format!(
+                "metrics_addr {addr} is not loopback and /metrics needs no token: anyone who can reach it sees scene names and traffic; set metrics_require_token (with tokens), or serve metrics on 127.0.0.1"
             )
         })
     }

@@ -80,7 +80,7 @@ impl Metrics {
         );
         registry.register(
             "call_seconds",
-            "Time to the response headers of gRPC calls, by RPC",
+            "Duration of gRPC calls to their last message, by RPC",
             latency.clone(),
         );
         registry.register(
@@ -117,7 +117,8 @@ impl Metrics {
         }
     }
 
-    /// One finished call: `path` is the gRPC path (`/lesv.v1.SceneQuery/Similarity`).
+    /// One finished call: `rpc` is the method (`lesv.v1.SceneQuery/Similarity`) or `other`;
+    /// the gate passes only names from a fixed set, never a caller's raw path.
     pub fn observe_call(&self, path: &str, code: tonic::Code, took: Duration) {
         let rpc = path.trim_start_matches('/').to_string();
         self.calls
@@ -162,16 +163,27 @@ impl Metrics {
 }
 
 /// Serves `GET /metrics` on `addr` until `shutdown` resolves; returns the bound address.
+/// With `tokens`, a scrape must carry `authorization: Bearer <one of them>` (else 401).
 pub async fn serve(
     addr: SocketAddr,
     metrics: Arc<Metrics>,
+    tokens: Vec<String>,
     shutdown: impl std::future::Future<Output = ()> + Send + 'static,
 ) -> std::io::Result<SocketAddr> {
+    use axum::response::IntoResponse;
+    let tokens: Arc<Vec<Vec<u8>>> = Arc::new(tokens.into_iter().map(String::into_bytes).collect());
     let app = axum::Router::new().route(
         "/metrics",
-        axum::routing::get(move || {
-            let metrics = metrics.clone();
+        axum::routing::get(move |headers: axum::http::HeaderMap| {
+            let (metrics, tokens) = (metrics.clone(), tokens.clone());
             async move {
+                if !crate::api::bearer_matches(&tokens, &headers) {
+                    return (
+                        axum::http::StatusCode::UNAUTHORIZED,
+                        "send `authorization: Bearer <token>`\n",
+                    )
+                        .into_response();
+                }
                 (
                     [(
                         axum::http::header::CONTENT_TYPE,
@@ -179,6 +191,7 @@ pub async fn serve(
                     )],
                     metrics.encode(),
                 )
+                    .into_response()
             }
         }),
     );

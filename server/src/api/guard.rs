@@ -2,13 +2,17 @@
 //! shedding, deadlines, and the per-call metrics. Health checks pass untouched, so that
 //! probes work without tokens and under load.
 
+use std::collections::HashSet;
+use std::future::Future as _;
 use std::pin::Pin;
 use std::sync::Arc;
 use std::task::{Context, Poll};
 use std::time::{Duration, Instant};
 
+use bytes::Bytes;
+use http_body::{Frame, SizeHint};
 use subtle::ConstantTimeEq;
-use tokio::sync::Semaphore;
+use tokio::sync::{OwnedSemaphorePermit, Semaphore};
 use tonic::Status;
 use tracing::Instrument;
 
@@ -16,11 +20,20 @@ use crate::metrics::Metrics;
 
 const HEALTH_PREFIX: &str = "/grpc.health.v1.Health/";
 
+/// Calls that may stay open for as long as what they watch: they take a watch permit
+/// (`max_watch_streams`) instead of a call permit, and no deadline ends them.
+const WATCH_PATHS: [&str; 2] = [
+    "/lesv.v1.Reconstruction/WatchJob",
+    "/grpc.health.v1.Health/Watch",
+];
+
 /// What the gate enforces.
 pub struct GuardConfig {
     /// Accepted bearer tokens; empty = no auth.
     pub tokens: Vec<String>,
     pub max_concurrent: usize,
+    /// Open WatchJob and Health/Watch streams at once.
+    pub max_watch_streams: usize,
     /// Given to calls without `grpc-timeout`; longer ones are cut to `max_deadline`.
     pub default_deadline: Duration,
     pub max_deadline: Duration,
@@ -30,35 +43,63 @@ struct State {
     tokens: Vec<Vec<u8>>,
     permits: Arc<Semaphore>,
     max_concurrent: usize,
+    watch_permits: Arc<Semaphore>,
+    max_watch_streams: usize,
     default_deadline: Duration,
     max_deadline: Duration,
     metrics: Arc<Metrics>,
+    /// Every method path this server answers: metrics label calls by these alone, so a
+    /// caller cannot mint a series per path it makes up.
+    known: HashSet<String>,
+}
+
+/// `/package.Service/Method` of every method in the encoded descriptor sets.
+fn method_paths(sets: &[&[u8]]) -> HashSet<String> {
+    use prost::Message;
+    let mut paths = HashSet::new();
+    for bytes in sets {
+        let Ok(set) = prost_types::FileDescriptorSet::decode(*bytes) else {
+            continue;
+        };
+        for file in set.file {
+            for service in &file.service {
+                for method in &service.method {
+                    paths.insert(format!(
+                        "/{}.{}/{}",
+                        file.package(),
+                        service.name(),
+                        method.name()
+                    ));
+                }
+            }
+        }
+    }
+    for version in ["v1", "v1alpha"] {
+        paths.insert(format!(
+            "/grpc.reflection.{version}.ServerReflection/ServerReflectionInfo"
+        ));
+    }
+    paths
 }
 
 impl State {
     /// `authorization: Bearer <token>` matching one of the tokens, compared in constant
     /// time (every token is compared, so the time does not say which one matched).
     fn authorized(&self, headers: &http::HeaderMap) -> bool {
-        if self.tokens.is_empty() {
-            return true;
-        }
-        let Some(given) = headers
-            .get(http::header::AUTHORIZATION)
-            .and_then(|v| v.to_str().ok())
-            .and_then(|v| v.strip_prefix("Bearer "))
-        else {
-            return false;
-        };
-        let given = given.trim().as_bytes();
-        let mut ok = subtle::Choice::from(0);
-        for token in &self.tokens {
-            ok |= token.as_slice().ct_eq(given);
-        }
-        ok.into()
+        bearer_matches(&self.tokens, headers)
     }
 
-    /// The call's `grpc-timeout`, defaulted and capped.
-    fn deadline(&self, headers: &mut http::HeaderMap) {
+    /// The metrics label of `path`: the method, or `other` for a path no service has.
+    fn rpc_label(&self, path: &str) -> String {
+        if self.known.contains(path) {
+            path.trim_start_matches('/').to_string()
+        } else {
+            "other".to_string()
+        }
+    }
+
+    /// The call's `grpc-timeout`, defaulted and capped; returns it.
+    fn deadline(&self, headers: &mut http::HeaderMap) -> Duration {
         let asked = headers
             .get("grpc-timeout")
             .and_then(|v| v.to_str().ok())
@@ -73,7 +114,29 @@ impl State {
                 http::HeaderValue::from_str(&format!("{millis}m")).expect("ascii"),
             );
         }
+        deadline
     }
+}
+
+/// Whether `headers` carry `authorization: Bearer <one of tokens>` (always, when there
+/// are no tokens). Constant time in the token compared.
+pub fn bearer_matches(tokens: &[Vec<u8>], headers: &http::HeaderMap) -> bool {
+    if tokens.is_empty() {
+        return true;
+    }
+    let Some(given) = headers
+        .get(http::header::AUTHORIZATION)
+        .and_then(|v| v.to_str().ok())
+        .and_then(|v| v.strip_prefix("Bearer "))
+    else {
+        return false;
+    };
+    let given = given.trim().as_bytes();
+    let mut ok = subtle::Choice::from(0);
+    for token in tokens {
+        ok |= token.as_slice().ct_eq(given);
+    }
+    ok.into()
 }
 
 /// `{digits}{H|M|S|m|u|n}` (the gRPC wire format, at most 8 digits).
@@ -107,9 +170,15 @@ impl GuardLayer {
                 tokens: config.tokens.into_iter().map(String::into_bytes).collect(),
                 permits: Arc::new(Semaphore::new(config.max_concurrent)),
                 max_concurrent: config.max_concurrent,
+                watch_permits: Arc::new(Semaphore::new(config.max_watch_streams)),
+                max_watch_streams: config.max_watch_streams,
                 default_deadline: config.default_deadline,
                 max_deadline: config.max_deadline,
                 metrics,
+                known: method_paths(&[
+                    lesv_proto::FILE_DESCRIPTOR_SET,
+                    tonic_health::pb::FILE_DESCRIPTOR_SET,
+                ]),
             }),
         }
     }
@@ -134,6 +203,124 @@ pub struct Guard<S> {
 
 type BoxFuture<T> = Pin<Box<dyn std::future::Future<Output = T> + Send>>;
 
+/// The gRPC status in a header map (`grpc-status`), if any.
+fn status_in(headers: &http::HeaderMap) -> Option<tonic::Code> {
+    headers
+        .get("grpc-status")
+        .and_then(|v| v.to_str().ok())
+        .and_then(|v| v.parse::<i32>().ok())
+        .map(tonic::Code::from_i32)
+}
+
+/// Records one call in the metrics once, when it ends.
+struct CallRecord {
+    state: Arc<State>,
+    rpc: String,
+    started: Instant,
+    span: tracing::Span,
+}
+
+impl CallRecord {
+    fn finish(self, code: tonic::Code) {
+        let took = self.started.elapsed();
+        self.state.metrics.observe_call(&self.rpc, code, took);
+        self.span.in_scope(|| {
+            tracing::debug!(code = ?code, ms = took.as_secs_f64() * 1e3, "call ended")
+        });
+    }
+}
+
+/// A response body that holds the call's permit until its last frame (so a streaming call
+/// counts against the limit for as long as it streams), ends the stream with
+/// DEADLINE_EXCEEDED when its deadline passes first, and records the call's real final
+/// code: the trailers' status, or CANCELLED when the client went away.
+struct CallBody {
+    inner: Option<tonic::body::Body>,
+    _permit: Option<OwnedSemaphorePermit>,
+    deadline: Option<Pin<Box<tokio::time::Sleep>>>,
+    record: Option<CallRecord>,
+    /// The status the headers carried (trailers-only responses).
+    header_code: Option<tonic::Code>,
+}
+
+impl CallBody {
+    fn end(&mut self, code: tonic::Code) {
+        self.inner = None;
+        self._permit = None;
+        if let Some(record) = self.record.take() {
+            record.finish(code);
+        }
+    }
+}
+
+impl http_body::Body for CallBody {
+    type Data = Bytes;
+    type Error = Status;
+
+    fn poll_frame(
+        mut self: Pin<&mut Self>,
+        cx: &mut Context<'_>,
+    ) -> Poll<Option<Result<Frame<Bytes>, Status>>> {
+        let this = &mut *self;
+        let Some(inner) = this.inner.as_mut() else {
+            return Poll::Ready(None);
+        };
+        match Pin::new(inner).poll_frame(cx) {
+            Poll::Ready(Some(Ok(frame))) => {
+                if let Some(trailers) = frame.trailers_ref() {
+                    let code = status_in(trailers).unwrap_or(tonic::Code::Ok);
+                    this.end(code);
+                }
+                return Poll::Ready(Some(Ok(frame)));
+            }
+            Poll::Ready(Some(Err(e))) => {
+                this.end(tonic::Code::Internal);
+                return Poll::Ready(Some(Err(e)));
+            }
+            Poll::Ready(None) => {
+                let code = this.header_code.unwrap_or(tonic::Code::Ok);
+                this.end(code);
+                return Poll::Ready(None);
+            }
+            Poll::Pending => {}
+        }
+        if let Some(sleep) = this.deadline.as_mut()
+            && sleep.as_mut().poll(cx).is_ready()
+        {
+            // Dropping the inner body drops the service's stream, which stops its producer.
+            this.end(tonic::Code::DeadlineExceeded);
+            let mut trailers = http::HeaderMap::new();
+            trailers.insert("grpc-status", http::HeaderValue::from(4));
+            trailers.insert(
+                "grpc-message",
+                http::HeaderValue::from_static("the call's deadline passed while it streamed"),
+            );
+            return Poll::Ready(Some(Ok(Frame::trailers(trailers))));
+        }
+        Poll::Pending
+    }
+
+    fn is_end_stream(&self) -> bool {
+        self.inner.as_ref().is_none_or(|b| b.is_end_stream())
+    }
+
+    fn size_hint(&self) -> SizeHint {
+        self.inner
+            .as_ref()
+            .map_or_else(|| SizeHint::with_exact(0), |b| b.size_hint())
+    }
+}
+
+impl Drop for CallBody {
+    fn drop(&mut self) {
+        // Dropped before its end: the client reset the stream or went away.
+        if let Some(record) = self.record.take() {
+            record.finish(tonic::Code::Cancelled);
+        }
+    }
+}
+
+
 impl<S, B> tower::Service<http::Request<B>> for Guard<S>
 where
     S: tower::Service<http::Request<B>, Response = http::Response<tonic::body::Body>>
@@ -154,24 +341,43 @@ where
     fn call(&mut self, mut request: http::Request<B>) -> Self::Future {
         let path = request.uri().path().to_string();
         let state = self.state.clone();
+        let rpc = state.rpc_label(&path);
         let refuse = |status: Status, state: &State| {
             state
                 .metrics
-                .observe_call(&path, status.code(), Duration::ZERO);
+                .observe_call(&rpc, status.code(), Duration::ZERO);
             let response = status.into_http::<tonic::body::Body>();
             Box::pin(async move { Ok(response) }) as Self::Future
         };
-        let permit = if path.starts_with(HEALTH_PREFIX) {
+        let watch = WATCH_PATHS.contains(&path.as_str());
+        let health = path.starts_with(HEALTH_PREFIX);
+        if !health && !state.authorized(request.headers()) {
+            return refuse(
+                Status::unauthenticated(
+                    "missing or unknown bearer token: send `authorization: Bearer <token>`",
+                ),
+                &state,
+            );
+        }
+        // Health checks take no permit (probes must work under load); watches take a
+        // watch permit; everything else a call permit.
+        let permit = if watch {
+            match state.watch_permits.clone().try_acquire_owned() {
+                Ok(permit) => Some(permit),
+                Err(_) => {
+                    state.metrics.shed.inc();
+                    return refuse(
+                        Status::resource_exhausted(format!(
+                            "the server is at its limit of {} open watch streams (limits.max_watch_streams); close one or retry later",
+                            state.max_watch_streams
+                        )),
+                        &state,
+                    );
+                }
+            }
+        } else if health {
             None
         } else {
-            if !state.authorized(request.headers()) {
-                return refuse(
-                    Status::unauthenticated(
-                        "missing or unknown bearer token: send `authorization: Bearer <token>`",
-                    ),
-                    &state,
-                );
-            }
             match state.permits.clone().try_acquire_owned() {
                 Ok(permit) => Some(permit),
                 Err(_) => {
@@ -186,33 +392,32 @@ where
                 }
             }
         };
-        if permit.is_some() {
-            state.deadline(request.headers_mut());
-        }
+        let deadline = (!watch && !health).then(|| state.deadline(request.headers_mut()));
         // The clone is the one that was polled ready (tower's usual swap).
         let clone = self.inner.clone();
         let mut inner = std::mem::replace(&mut self.inner, clone);
-        let span = tracing::info_span!("rpc", rpc = %path.trim_start_matches('/'));
+        let span = tracing::info_span!("rpc", rpc = %rpc);
         Box::pin(async move {
             let started = Instant::now();
-            let response = inner.call(request).instrument(span.clone()).await;
-            drop(permit);
-            if let Ok(r) = &response {
-                // Errors raised before any message travel in the headers (trailers-only);
-                // calls that stream count as OK here.
-                let code = r
-                    .headers()
-                    .get("grpc-status")
-                    .and_then(|v| v.to_str().ok())
-                    .and_then(|v| v.parse::<i32>().ok())
-                    .map_or(tonic::Code::Ok, tonic::Code::from_i32);
-                let took = started.elapsed();
-                state.metrics.observe_call(&path, code, took);
-                span.in_scope(|| {
-                    tracing::debug!(code = ?code, ms = took.as_secs_f64() * 1e3, "call answered")
-                });
-            }
-            response
+            let ends_at = deadline.map(|d| tokio::time::Instant::now() + d);
+            let response = inner.call(request).instrument(span.clone()).await?;
+            let (parts, body) = response.into_parts();
+            let body = CallBody {
+                inner: Some(body),
+                _permit: permit,
+                deadline: ends_at.map(|t| Box::pin(tokio::time::sleep_until(t))),
+                header_code: status_in(&parts.headers),
+                record: Some(CallRecord {
+                    state,
+                    rpc,
+                    started,
+                    span,
+                }),
+            };
+            Ok(http::Response::from_parts(
+                parts,
+                tonic::body::Body::new(body),
+            ))
         })
     }
 }
@@ -237,6 +442,9 @@ mod tests {
             tokens: tokens.iter().map(|t| t.as_bytes().to_vec()).collect(),
             permits: Arc::new(Semaphore::new(1)),
             max_concurrent: 1,
+            watch_permits: Arc::new(Semaphore::new(1)),
+            max_watch_streams: 1,
+            known: method_paths(&[lesv_proto::FILE_DESCRIPTOR_SET]),
             default_deadline: Duration::from_secs(30),
             max_deadline: Duration::from_secs(60),
             metrics: Arc::new(Metrics::new()),
@@ -258,6 +466,21 @@ mod tests {
         assert!(!with("first-token-0123456789"));
         assert!(!s.authorized(&http::HeaderMap::new()));
         assert!(state(&[]).authorized(&http::HeaderMap::new()));
+    }
+
+    #[test]
+    fn metrics_labels_are_known_methods_or_other() {
+        let s = state(&[]);
+        assert_eq!(
+            s.rpc_label("/lesv.v1.SceneQuery/Similarity"),
+            "lesv.v1.SceneQuery/Similarity"
+        );
+        assert_eq!(
+            s.rpc_label("/lesv.v1.Reconstruction/WatchJob"),
+            "lesv.v1.Reconstruction/WatchJob"
+        );
+        assert_eq!(s.rpc_label("/lesv.v1.SceneQuery/Nope"), "other");
+        assert_eq!(s.rpc_label(&format!("/{}", "x".repeat(4000))), "other");
     }
 
     #[test]

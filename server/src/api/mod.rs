@@ -19,7 +19,7 @@ use crate::config::Limits;
 use crate::jobs::Jobs;
 use crate::metrics::Metrics;
 use crate::text::TextTower;
-pub use guard::GuardConfig;
+pub use guard::{GuardConfig, bearer_matches};
 pub use reconstruction::{ReconstructionService, pb_features};
 pub use scene_query::SceneQueryService;
 
@@ -108,6 +108,7 @@ pub async fn serve(
         GuardConfig {
             tokens: options.tokens.clone(),
             max_concurrent: options.limits.max_concurrent_requests,
+            max_watch_streams: options.limits.max_watch_streams,
             default_deadline: Duration::from_secs_f64(options.limits.default_deadline_secs),
             max_deadline: Duration::from_secs_f64(options.limits.max_deadline_secs),
         },

@@ -52,6 +52,27 @@ impl SceneQueryService {
         Ok(())
     }
 
+    /// RESOURCE_EXHAUSTED when a call brings more texts to encode than the limit.
+    fn check_text_count(&self, count: usize, what: &str) -> Result<(), Status> {
+        if count > self.limits.max_texts_per_request {
+            return Err(Status::resource_exhausted(format!(
+                "{count} {what} is more than this server's limit of {} per call (limits.max_texts_per_request); split them over several calls",
+                self.limits.max_texts_per_request
+            )));
+        }
+        Ok(())
+    }
+
+    /// A scan found the scene's data not as verified: have the catalog check it again
+    /// (in the background), so later calls get DATA_LOSS at once.
+    fn scan_failed(&self, scene: &str, status: Status) -> Status {
+        if status.code() == tonic::Code::DataLoss {
+            let (catalog, id) = (self.catalog.clone(), scene.to_string());
+            tokio::task::spawn_blocking(move || catalog.reverify(&id));
+        }
+        status
+    }
+
     /// Counts the feature bytes a scan of `scene` read.
     fn count_scan(&self, scene: &LoadedScene) {
         let volume = scene.index.volume();
@@ -85,6 +106,7 @@ fn query_status(e: QueryError) -> Status {
         QueryError::Cancelled => Status::cancelled(e.to_string()),
         QueryError::DeadlineExceeded => Status::deadline_exceeded(e.to_string()),
         QueryError::Internal(msg) => Status::internal(msg),
+        QueryError::DataLoss(msg) => Status::data_loss(msg),
     }
 }
 
@@ -202,6 +224,13 @@ impl SceneQueryService {
                 )));
             }
         };
+        if negatives.len() > self.limits.max_negatives {
+            return Err(Status::resource_exhausted(format!(
+                "{} negatives is more than this server's limit of {} per query (limits.max_negatives)",
+                negatives.len(),
+                self.limits.max_negatives
+            )));
+        }
         if mode != pb::ScoreMode::Relevancy && !negatives.is_empty() {
             return Err(Status::invalid_argument(
                 "negatives are only used with mode RELEVANCY",
@@ -365,6 +394,7 @@ impl SceneQuery for SceneQueryService {
         &self,
         request: Request<Streaming<pb::TransferPointsRequest>>,
     ) -> Result<Response<Self::TransferPointsStream>, Status> {
+        let budget = Budget::with_deadline(deadline(&request)?);
         let mut incoming = request.into_inner();
         let first = match incoming.next().await {
             Some(message) => message?,
@@ -382,9 +412,10 @@ impl SceneQuery for SceneQueryService {
                     .map_err(query_status)?
             }
             (None, false) => {
+                self.check_text_count(first.label_texts.len(), "label_texts")?;
                 let (scene, tower, texts) =
                     (scene.clone(), self.tower.clone(), first.label_texts.clone());
-                run_blocking(&Budget::unlimited(), move || {
+                run_blocking(&budget, move || {
                     query::label_matrix(&scene.index, tower.as_deref(), &texts)
                 })
                 .await?
@@ -410,7 +441,12 @@ impl SceneQuery for SceneQueryService {
         let (tx, rx) = tokio::sync::mpsc::channel(4);
         let labels = Arc::new(labels);
         let max_points = self.limits.max_points_per_request as u64;
+        let max_pairs = self.limits.max_label_point_pairs;
+        let catalog = self.catalog.clone();
         tokio::spawn(async move {
+            // Cancelled when this task ends early (the client went away), so a chunk being
+            // scored stops at its next block.
+            let _cancel_when_done = budget.cancel_on_drop();
             let mut chunk = Some(first);
             let mut chunk_index = 0u64;
             let mut offset = 0u64;
@@ -443,6 +479,14 @@ impl SceneQuery for SceneQueryService {
                                 "this call has sent {total} points, more than this server's limit of {max_points} per call (limits.max_points_per_request); split the cloud over several calls"
                             )));
                         }
+                        let pairs = (flat.len() / 3) as u64 * labels.count() as u64;
+                        if pairs > max_pairs {
+                            return Err(Status::resource_exhausted(format!(
+                                "chunk {chunk_index}: {} points x {} labels is {pairs} label-point pairs, more than this server's limit of {max_pairs} per chunk (limits.max_label_point_pairs); send smaller chunks or fewer labels",
+                                flat.len() / 3,
+                                labels.count()
+                            )));
+                        }
                         Ok(flat)
                     })
                     .and_then(|flat| {
@@ -452,9 +496,14 @@ impl SceneQuery for SceneQueryService {
                         tokio::task::block_in_place(|| {
                             scene
                                 .index
-                                .transfer(&points, &labels, params, want_features)
+                                .transfer(&points, &labels, params, want_features, &budget)
                         })
-                        .map_err(|e| Status::invalid_argument(format!("chunk {chunk_index}: {e}")))
+                        .map_err(|e| match e {
+                            QueryError::InvalidArgument(m) => {
+                                Status::invalid_argument(format!("chunk {chunk_index}: {m}"))
+                            }
+                            other => query_status(other),
+                        })
                     });
                 let reply = result.map(|r| {
                     let n = r.labels.len() as u64;
@@ -472,6 +521,12 @@ impl SceneQuery for SceneQueryService {
                     offset += n;
                     response
                 });
+                if let Err(status) = &reply
+                    && status.code() == tonic::Code::DataLoss
+                {
+                    let (catalog, id) = (catalog.clone(), scene_id.clone());
+                    tokio::task::spawn_blocking(move || catalog.reverify(&id));
+                }
                 let failed = reply.is_err();
                 if tx.send(reply).await.is_err() || failed {
                     return; // client went away, or we reported an error and end the stream
@@ -500,6 +555,7 @@ impl SceneQuery for SceneQueryService {
                 "texts is empty: give at least one text",
             ));
         }
+        self.check_text_count(texts.len(), "texts")?;
         let (t, input) = (tower.clone(), texts.clone());
         let rows = run_blocking(&budget, move || {
             t.encode(&input).map_err(|e| match e {
@@ -535,6 +591,7 @@ impl SceneQuery for SceneQueryService {
     ) -> Result<Response<Self::SimilarityStream>, Status> {
         let budget = Budget::with_deadline(deadline(&request)?);
         let r = request.into_inner();
+        let r_scene = r.scene.clone();
         let (scene, chunk, embedding, mode) = self.scan_request(
             &r.scene,
             r.chunk_voxels,
@@ -567,7 +624,8 @@ impl SceneQuery for SceneQueryService {
                 mode,
             })
         })
-        .await?;
+        .await
+        .map_err(|e| self.scan_failed(&r_scene, e))?;
         self.count_scan(&scene);
         self.check_answer_size(
             scored.ranked.voxels.len(),
@@ -605,6 +663,7 @@ impl SceneQuery for SceneQueryService {
     ) -> Result<Response<Self::MaskStream>, Status> {
         let budget = Budget::with_deadline(deadline(&request)?);
         let r = request.into_inner();
+        let r_scene = r.scene.clone();
         let (scene, chunk, embedding, mode) = self.scan_request(
             &r.scene,
             r.chunk_voxels,
@@ -636,7 +695,8 @@ impl SceneQuery for SceneQueryService {
                 stats,
             ))
         })
-        .await?;
+        .await
+        .map_err(|e| self.scan_failed(&r_scene, e))?;
         self.count_scan(&scene);
         self.check_answer_size(scored.ranked.voxels.len(), "raise the threshold")?;
         let stats = pb::MaskStats {

@@ -427,7 +427,7 @@ fn run(command: Command) -> Result<()> {
             data,
             force,
         } => {
-            let dir = volume::unpack(&archive, &data.join("scenes"), force)?;
+            let dir = volume::unpack(&archive, &data.join("scenes"), force, None)?;
             println!("unpacked {} into {}", archive.display(), dir.display());
             Ok(())
         }

@@ -96,6 +96,27 @@ pub struct ServeArgs {
     /// Serve Prometheus metrics on http://ADDR/metrics.
     #[arg(long)]
     metrics_addr: Option<SocketAddr>,
+    /// /metrics needs a bearer token (one of the server's tokens).
+    #[arg(long)]
+    metrics_require_token: bool,
+    /// Open WatchJob and Health/Watch streams at once.
+    #[arg(long)]
+    max_watch_streams: Option<usize>,
+    /// Negatives one RELEVANCY query may bring.
+    #[arg(long)]
+    max_negatives: Option<usize>,
+    /// Texts one EncodeText call or TransferPoints label set may encode.
+    #[arg(long)]
+    max_texts_per_request: Option<usize>,
+    /// Labels x points one TransferPoints chunk may score.
+    #[arg(long)]
+    max_label_point_pairs: Option<u64>,
+    /// Starts a job gets; one whose worker died that often ends FAILED.
+    #[arg(long)]
+    max_job_attempts: Option<u32>,
+    /// Largest image (colour, depth, feature map) a job decodes, in pixels.
+    #[arg(long)]
+    max_image_pixels: Option<u64>,
 }
 
 impl ServeArgs {
@@ -161,6 +182,20 @@ impl ServeArgs {
             "metrics_addr",
             self.metrics_addr.map(|a| Value::String(a.to_string())),
         );
+        put(
+            "metrics_require_token",
+            self.metrics_require_token.then_some(Value::Boolean(true)),
+        );
+        put("max_watch_streams", int(self.max_watch_streams));
+        put("max_negatives", int(self.max_negatives));
+        put("max_texts_per_request", int(self.max_texts_per_request));
+        let big = |v: Option<u64>| v.map(|v| Value::Integer(v.min(i64::MAX as u64) as i64));
+        put("max_label_point_pairs", big(self.max_label_point_pairs));
+        put(
+            "max_job_attempts",
+            self.max_job_attempts.map(|v| Value::Integer(v as i64)),
+        );
+        put("max_image_pixels", big(self.max_image_pixels));
         out
     }
 
@@ -256,6 +291,9 @@ pub fn check(command: ConfigCommand) -> Result<()> {
     if let Some(p) = config.exposure_problem() {
         problems.push(p);
     }
+    if let Some(p) = config.metrics_exposure_problem() {
+        problems.push(p);
+    }
     if let Err(e) = config::load_tokens(&config.auth) {
         problems.push(e.to_string());
     }
@@ -316,6 +354,8 @@ fn start_jobs(
             concurrency: config.jobs.max_running_jobs.max(1),
             image_tower,
             device: config.server.device,
+            max_attempts: config.jobs.max_job_attempts,
+            max_image_pixels: config.jobs.max_image_pixels,
         },
         move |scene| {
             // Serve the new volume now rather than at the next rescan.
@@ -395,9 +435,16 @@ pub fn serve(config: &Config, towers: Loaded, ready: impl FnOnce(SocketAddr)) ->
         "gRPC gate"
     );
     let metrics_addr = config.observability.metrics_addr;
+    let metrics_tokens = if config.observability.metrics_require_token {
+        options.tokens.clone()
+    } else {
+        Vec::new()
+    };
     runtime()?.block_on(async move {
         if let Some(addr) = metrics_addr {
-            let local = lesv_server::metrics::serve(addr, metrics, api::shutdown_signal()).await?;
+            let local =
+                lesv_server::metrics::serve(addr, metrics, metrics_tokens, api::shutdown_signal())
+                    .await?;
             tracing::info!(addr = %local, "serving Prometheus metrics on /metrics");
             println!("lesv: metrics on {local}");
         }

@@ -74,7 +74,12 @@ pub fn extract_scene(
         )));
     }
     let key = cache_key(tower, options);
-    let cache_dir = open_cache_dir(&scene.dir, &key, fallback_root, tower, options)?;
+    let access = scene
+        .frames
+        .first()
+        .map(|f| f.access.clone())
+        .unwrap_or_default();
+    let cache_dir = open_cache_dir(&scene.dir, &access, &key, fallback_root, tower, options)?;
     let todo: Vec<usize> = (0..scene.frames.len())
         .filter(|&i| scene.frames[i].feature_path.is_none())
         .collect();
@@ -92,9 +97,10 @@ pub fn extract_scene(
         }
         let frame = &scene.frames[index];
         let decode_started = Instant::now();
-        let bytes = std::fs::read(&frame.image_path).map_err(|e| {
-            FeatureError::Scene(frame.error(format!("{}: {e}", frame.image_path.display())))
-        })?;
+        let bytes = frame
+            .access
+            .read(&frame.image_path)
+            .map_err(|e| FeatureError::Scene(frame.error(e.to_string())))?;
         let path = cache_dir.join(format!("{index:05}-{:08x}.npy", crc32fast::hash(&bytes)));
         drop(bytes);
         if cached_map_is_whole(&path, tower.embedding_dim()) {
@@ -116,6 +122,8 @@ pub fn extract_scene(
             let mut half = vec![f16::ZERO; map.data.len()];
             half::slice::HalfFloatSliceExt::convert_from_f32_slice(&mut half[..], &map.data);
             let partial = cache_dir.join(format!(".{index:05}-{}.partial", std::process::id()));
+            // Never write through something already there (a planted symlink).
+            let _ = std::fs::remove_file(&partial);
             npy::write_f16(&partial, &[map.height, map.width, map.dim], &half)?;
             std::fs::rename(&partial, &path)
                 .map_err(|e| FeatureError::Scene(crate::scene_io::SceneError::io(&path, e)))?;
@@ -175,6 +183,7 @@ fn cache_key(tower: &ImageTower, options: &ExtractOptions) -> String {
 /// directory cannot be written, with a `cache.json` saying what made its files.
 fn open_cache_dir(
     scene_dir: &Path,
+    access: &crate::scene_io::Access,
     key: &str,
     fallback_root: Option<&Path>,
     tower: &ImageTower,
@@ -186,10 +195,30 @@ fn open_cache_dir(
         "embedding_space": tower.embedding_space(),
         "options": options,
     });
+    // A confined job (its frames' access) must not write through a symlink out of its
+    // root: the deepest existing part of the directory must resolve inside, before and
+    // after it is created.
+    let inside = |dir: &Path| -> bool {
+        let mut at = Some(dir);
+        while let Some(p) = at {
+            if let Ok(real) = p.canonicalize() {
+                return access.contains(&real);
+            }
+            at = p.parent();
+        }
+        false
+    };
     let try_dir = |dir: PathBuf| -> std::io::Result<PathBuf> {
+        let refuse = || std::io::Error::other("it leads outside the allowed root (a symlink?)");
+        if !inside(&dir) {
+            return Err(refuse());
+        }
         std::fs::create_dir_all(&dir)?;
+        if !inside(&dir) {
+            return Err(refuse());
+        }
         let note = dir.join("cache.json");
-        if !note.exists() {
+        if std::fs::symlink_metadata(&note).is_err() {
             std::fs::write(&note, serde_json::to_vec_pretty(&describe).expect("json"))?;
         }
         Ok(dir)

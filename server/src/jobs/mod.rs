@@ -179,6 +179,10 @@ pub struct JobsConfig {
     pub image_tower: Option<Arc<ImageTower>>,
     /// Where the fusion step runs.
     pub device: crate::gpu::ComputeDevice,
+    /// Starts a job gets before a worker death ends it FAILED.
+    pub max_attempts: u32,
+    /// Largest image (colour, depth, feature map) a job decodes, in pixels.
+    pub max_image_pixels: u64,
 }
 
 /// The queue and its workers.
@@ -186,6 +190,7 @@ pub struct Jobs {
     store: JobStore,
     scenes_root: PathBuf,
     allowed_roots: Vec<PathBuf>,
+    max_image_pixels: u64,
     image_tower: Option<Arc<ImageTower>>,
     device: crate::gpu::ComputeDevice,
     /// Where feature maps are cached when a scene directory is not writable.
@@ -290,7 +295,7 @@ impl Jobs {
         on_published: impl Fn(&str) + Send + Sync + 'static,
     ) -> Result<Arc<Jobs>, JobError> {
         let store = JobStore::open(&data_dir.join(DB_FILE))?;
-        let requeued = store.recover()?;
+        let requeued = store.recover(config.max_attempts.max(1))?;
         if !requeued.is_empty() {
             tracing::warn!(jobs = ?requeued, "re-running jobs interrupted by a restart");
         }
@@ -317,6 +322,7 @@ impl Jobs {
             image_tower: config.image_tower,
             device: config.device,
             feature_cache: data_dir.join("feature-cache"),
+            max_image_pixels: config.max_image_pixels,
             events: broadcast::channel(1024).0,
             cancels: DashMap::new(),
             wake: (Mutex::new(()), Condvar::new()),
@@ -365,7 +371,8 @@ impl Jobs {
                 }
             )));
         }
-        let scene = scene_io::read_scene(&source)
+        let scene = scene_io::read_scene_with(&source, &self.access_for(&source))
+            .and_then(|scene| scene.check_files().map(|()| scene))
             .map_err(|e| invalid(format!("not a usable scene: {e}")))?;
         if features::needs_extraction(&scene) {
             let Some(tower) = &self.image_tower else {
@@ -553,12 +560,29 @@ impl Jobs {
         }))
     }
 
+    /// What a job reading `source` may touch: the allowed root it lies under (and the
+    /// server's own feature cache), symlinks followed, and images up to the pixel cap.
+    /// A source under no root (the roots changed since it was queued) reads nothing.
+    fn access_for(&self, source: &Path) -> scene_io::Access {
+        let mut roots: Vec<PathBuf> = self
+            .allowed_roots
+            .iter()
+            .filter(|root| source.starts_with(root))
+            .cloned()
+            .collect();
+        if !roots.is_empty() {
+            let _ = std::fs::create_dir_all(&self.feature_cache);
+            roots.push(self.feature_cache.clone());
+        }
+        scene_io::Access::confined(&roots, self.max_image_pixels)
+    }
+
     fn fuse(
         &self,
         job: &JobRecord,
         cancel: Arc<AtomicBool>,
     ) -> Result<serde_json::Value, FusionError> {
-        let scene = scene_io::read_scene(&job.spec.source)?;
+        let scene = scene_io::read_scene_with(&job.spec.source, &self.access_for(&job.spec.source))?;
         let o = &job.spec.options;
         let extracting = features::needs_extraction(&scene);
         let defaults = FusionOptions::default();

@@ -242,13 +242,24 @@ impl JobStore {
     }
 
     /// At start: jobs left `running` by a process that died go back to the queue (or to
-    /// cancelled, when a cancel was asked). Returns the requeued ids.
-    pub fn recover(&self) -> Result<Vec<String>, JobError> {
+    /// cancelled, when a cancel was asked, or to failed once they have been started
+    /// `max_attempts` times: a job that kills its worker must not do so forever). Returns
+    /// the requeued ids.
+    pub fn recover(&self, max_attempts: u32) -> Result<Vec<String>, JobError> {
         let db = self.db();
         db.execute(
             "UPDATE jobs SET state = 'cancelled', finished_at = ?1, message = 'cancelled (the server stopped while it ran)' \
              WHERE state = 'running' AND cancel = 1",
             [now()],
+        )
+        .map_err(db_error)?;
+        db.execute(
+            "UPDATE jobs SET state = 'failed', finished_at = ?1, \
+             message = 'the worker died ' || attempts || ' times while running this job (last in stage ' || \
+             CASE WHEN stage = '' THEN 'starting' ELSE stage END || \
+             '); it is not run again (jobs.max_job_attempts); check the scene''s files and the server''s memory limit' \
+             WHERE state = 'running' AND attempts >= ?2",
+            params![now(), max_attempts],
         )
         .map_err(db_error)?;
         let mut statement = db

@@ -30,6 +30,8 @@ fn start(data: &Path, roots: Vec<PathBuf>) -> (Arc<Jobs>, Arc<AtomicUsize>) {
             concurrency: 1,
             image_tower: None,
             device: crate::gpu::ComputeDevice::Cpu,
+            max_attempts: 3,
+            max_image_pixels: crate::scene_io::DEFAULT_MAX_IMAGE_PIXELS,
         },
         move |_| {
             counter.fetch_add(1, Ordering::SeqCst);

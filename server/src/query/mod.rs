@@ -39,4 +39,8 @@ pub enum QueryError {
     /// A fault on our side (e.g. the text tower failed at run time).
     #[error("{0}")]
     Internal(String),
+    /// The scene's data cannot be what was published (e.g. cosines outside [-1, 1]: a
+    /// shard changed on disk after it was verified).
+    #[error("{0}")]
+    DataLoss(String),
 }

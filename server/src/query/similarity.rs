@@ -256,7 +256,7 @@ pub fn scores(
     budget: &Budget,
 ) -> Result<Vec<f32>, QueryError> {
     let parts = index.volume().feature_rows();
-    scores_in(
+    let scores = scores_in(
         ScanSource {
             parts: &parts,
             gpu: index.gpu(),
@@ -264,7 +264,9 @@ pub fn scores(
         query,
         mode,
         budget,
-    )
+    )?;
+    index.check_mapping()?;
+    Ok(scores)
 }
 
 /// [`scores`] over any rows.
@@ -275,14 +277,35 @@ pub fn scores_in(
     budget: &Budget,
 ) -> Result<Vec<f32>, QueryError> {
     let queries = mode_queries(query, mode)?;
-    let cos = cosines_in(source, &queries, budget)?;
     let mut s: Vec<f32> = if queries.len() == 1 {
-        cos
+        cosines_in(source, &queries, budget)?
     } else {
-        cos.par_chunks_exact(queries.len())
-            .map(|c| voxel_score(mode, c))
-            .collect()
+        // With negatives, every voxel's score comes from q cosines: work item by work
+        // item, never a voxels x q array (60 000 negatives would want 240 KB a voxel).
+        let (isa, q, flat) = (Isa::detect(), queries.len(), flatten(&queries));
+        let mut scores = vec![0f32; source.voxel_count()];
+        let chunks = chunks(source.parts);
+        let mut rest = scores.as_mut_slice();
+        let mut work = Vec::with_capacity(chunks.len());
+        for chunk in &chunks {
+            let (out, tail) = rest.split_at_mut(chunk.rows.len());
+            work.push((chunk, out));
+            rest = tail;
+        }
+        work.into_par_iter().try_for_each_init(Vec::new, |scratch, (chunk, out)| {
+            budget.check()?;
+            score_rows(isa, chunk.rows, &flat, q, mode, scratch, out, budget)
+        })?;
+        scores
     };
+    if !matches!(mode, ScoreMode::Relevancy { .. }) {
+        let (lo, hi) = range(&s);
+        check_cosines(lo, hi)?;
+        if let ScoreMode::Cosine = mode {
+            // f16 rounding of unit features can put a cosine a hair past 1.
+            s.par_iter_mut().for_each(|v| *v = v.clamp(-1.0, 1.0));
+        }
+    }
     if let ScoreMode::Normalized = mode {
         let (lo, hi) = range(&s);
         let span = hi - lo;
@@ -290,6 +313,56 @@ pub fn scores_in(
             .for_each(|v| *v = if span > 0.0 { (*v - lo) / span } else { 0.0 });
     }
     Ok(s)
+}
+
+/// Unit features and a unit query give cosines in [-1, 1], up to f16/int8 rounding;
+/// anything well outside means the features are not the ones that were verified.
+fn check_cosines(lo: f32, hi: f32) -> Result<(), QueryError> {
+    const SLACK: f32 = 0.02;
+    if lo < -1.0 - SLACK || hi > 1.0 + SLACK {
+        return Err(QueryError::DataLoss(format!(
+            "the scene's features give cosines in [{lo}, {hi}], outside [-1, 1]: its shards changed after they were verified; the scene is being checked again (lesv verify)"
+        )));
+    }
+    Ok(())
+}
+
+/// Cosines held at once while scoring a work item with negatives (1 MiB of f32).
+const SCORE_SCRATCH: usize = 1 << 18;
+
+/// Scores of `rows` in `mode` (one per row) into `out`, from `q` queries back to back in
+/// `flat`. With negatives (`q > 1`) the cosines pass through `scratch` a block of rows at
+/// a time, at most [`SCORE_SCRATCH`] floats, and the budget is checked between blocks.
+#[allow(clippy::too_many_arguments)]
+fn score_rows(
+    isa: Isa,
+    rows: FeatureRows<'_>,
+    flat: &[f32],
+    q: usize,
+    mode: &ScoreMode,
+    scratch: &mut Vec<f32>,
+    out: &mut [f32],
+    budget: &Budget,
+) -> Result<(), QueryError> {
+    if q == 1 {
+        kernel::dot_rows(isa, rows, flat, out);
+        return Ok(());
+    }
+    let per_block = (SCORE_SCRATCH / q).max(1);
+    let mut start = 0;
+    while start < rows.len() {
+        let n = per_block.min(rows.len() - start);
+        scratch.resize(n * q, 0.0);
+        kernel::dot_rows(isa, rows.slice(start, n), flat, scratch);
+        for (v, score) in out[start..start + n].iter_mut().enumerate() {
+            *score = voxel_score(mode, &scratch[v * q..(v + 1) * q]);
+        }
+        start += n;
+        if start < rows.len() {
+            budget.check()?;
+        }
+    }
+    Ok(())
 }
 
 /// (min, max) of `scores`, NaN ignored. Sixteen lanes of running bounds, so the compiler
@@ -359,7 +432,7 @@ pub fn search(
     budget: &Budget,
 ) -> Result<Ranked, QueryError> {
     let parts = index.volume().feature_rows();
-    search_in(
+    let ranked = search_in(
         ScanSource {
             parts: &parts,
             gpu: index.gpu(),
@@ -368,7 +441,9 @@ pub fn search(
         mode,
         selection,
         budget,
-    )
+    )?;
+    index.check_mapping()?;
+    Ok(ranked)
 }
 
 /// [`search`] over any rows.
@@ -417,24 +492,27 @@ pub fn search_in(
     let pool = chunks(source.parts)
         .par_iter()
         .try_fold(
-            || (fresh(), Vec::new()),
+            || (fresh(), (Vec::new(), Vec::new())),
             |(mut pool, mut buf), chunk| {
                 budget.check()?;
-                buf.resize(chunk.rows.len() * q, 0.0);
-                kernel::dot_rows(isa, chunk.rows, &flat, &mut buf);
-                if q > 1 {
-                    // Each voxel's score over its q cosines, in place (v <= v * q).
-                    for v in 0..chunk.rows.len() {
-                        buf[v] = voxel_score(mode, &buf[v * q..(v + 1) * q]);
-                    }
-                }
-                pool.offer(chunk.first, &buf[..chunk.rows.len()]);
+                let (scores, scratch) = &mut buf;
+                scores.resize(chunk.rows.len(), 0.0);
+                score_rows(isa, chunk.rows, &flat, q, mode, scratch, scores, budget)?;
+                pool.offer(chunk.first, scores);
                 Ok::<_, QueryError>((pool, buf))
             },
         )
         .map(|r| r.map(|(pool, _)| pool))
         .try_reduce(fresh, |a, b| Ok(a.merge(b)))?;
     let mut ranked = pool.finish();
+    if !matches!(mode, ScoreMode::Relevancy { .. }) {
+        check_cosines(ranked.scene_min, ranked.scene_max)?;
+    }
+    if let ScoreMode::Cosine = mode {
+        ranked.scores.iter_mut().for_each(|v| *v = v.clamp(-1.0, 1.0));
+        ranked.scene_min = ranked.scene_min.max(-1.0);
+        ranked.scene_max = ranked.scene_max.min(1.0);
+    }
     if let ScoreMode::Normalized = mode {
         let span = ranked.scene_max - ranked.scene_min;
         let lo = ranked.scene_min;

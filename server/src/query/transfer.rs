@@ -136,6 +136,18 @@ impl SceneIndex {
         self.gpu.as_ref()
     }
 
+    /// DATA_LOSS when a shard's file shrank under its mapping while this scene was read:
+    /// what was read past the end was zeros, not the scene.
+    pub fn check_mapping(&self) -> Result<(), QueryError> {
+        if self.volume.faulted() {
+            return Err(QueryError::DataLoss(format!(
+                "scene {:?}: a shard file shrank on disk while it was being read; the scene is being checked again (lesv verify)",
+                self.volume.scene_id()
+            )));
+        }
+        Ok(())
+    }
+
     pub fn volume(&self) -> &Volume {
         &self.volume
     }
@@ -223,6 +235,7 @@ impl SceneIndex {
         labels: &LabelMatrix,
         params: TransferParams,
         want_features: bool,
+        budget: &super::Budget,
     ) -> Result<TransferResult, QueryError> {
         let dim = self.volume.feature_dim();
         if labels.dim() != dim {
@@ -246,48 +259,70 @@ impl SceneIndex {
         let k = NonZero::new(params.k.min(self.volume.voxel_count()).max(1)).unwrap();
         let inv_two_sigma_sq = 1.0 / (2.0 * params.sigma * params.sigma);
         let reach_sq = params.max_distance * params.max_distance;
-        let per_point: Vec<(i32, f32, Vec<f32>)> = points
-            .par_iter()
-            .with_min_len(256)
-            .map(|p| {
-                let mut mean = vec![0f32; dim];
-                let mut total = 0f64;
-                if self.volume.voxel_count() > 0 {
-                    for nn in self.tree.nearest_n::<SquaredEuclidean>(p, k) {
-                        let d2 = nn.distance as f64;
-                        if d2 > reach_sq {
-                            continue;
-                        }
-                        let w = (-d2 * inv_two_sigma_sq).exp();
-                        total += w;
-                        self.add_feature(nn.item as usize, w as f32, &mut mean);
-                    }
-                }
-                let norm = mean.iter().map(|v| v * v).sum::<f32>().sqrt();
-                if total <= 0.0 || norm < 1e-12 {
-                    mean.fill(f32::NAN);
-                    return (-1, f32::NAN, mean);
-                }
-                mean.iter_mut().for_each(|v| *v /= norm);
-                let (mut best, mut best_score) = (0usize, f32::NEG_INFINITY);
-                for (c, row) in labels.rows.chunks_exact(dim).enumerate() {
-                    let score: f32 = row.iter().zip(&mean).map(|(a, b)| a * b).sum();
-                    if score > best_score {
-                        (best, best_score) = (c, score);
-                    }
-                }
-                (best as i32, best_score, mean)
-            })
+        let n = points.len();
+        let mut labels_out = vec![-1i32; n];
+        let mut scores_out = vec![f32::NAN; n];
+        // Features only when asked: N x D floats is the largest thing a transfer can hold.
+        let mut features_out = want_features.then(|| vec![f32::NAN; n * dim]);
+        const BLOCK: usize = 256;
+        let feature_blocks: Box<dyn Iterator<Item = Option<&mut [f32]>> + Send> =
+            match features_out.as_mut() {
+                Some(f) => Box::new(f.chunks_mut(BLOCK * dim).map(Some)),
+                None => Box::new(std::iter::repeat_with(|| None)),
+            };
+        let work: Vec<_> = points
+            .chunks(BLOCK)
+            .zip(labels_out.chunks_mut(BLOCK))
+            .zip(scores_out.chunks_mut(BLOCK))
+            .zip(feature_blocks)
             .collect();
-        let mut result = TransferResult {
-            labels: per_point.iter().map(|r| r.0).collect(),
-            scores: per_point.iter().map(|r| r.1).collect(),
-            features: None,
-        };
-        if want_features {
-            result.features = Some(per_point.into_iter().flat_map(|r| r.2).collect());
-        }
-        Ok(result)
+        // Blocks of 256 points: the budget is checked between them, so a long chunk stops
+        // soon after its deadline or its caller.
+        work.into_par_iter().try_for_each_init(
+            || vec![0f32; dim],
+            |mean, (((block, labels_block), scores_block), mut features_block)| {
+                budget.check()?;
+                for (i, p) in block.iter().enumerate() {
+                    mean.fill(0.0);
+                    let mut total = 0f64;
+                    if self.volume.voxel_count() > 0 {
+                        for nn in self.tree.nearest_n::<SquaredEuclidean>(p, k) {
+                            let d2 = nn.distance as f64;
+                            if d2 > reach_sq {
+                                continue;
+                            }
+                            let w = (-d2 * inv_two_sigma_sq).exp();
+                            total += w;
+                            self.add_feature(nn.item as usize, w as f32, mean);
+                        }
+                    }
+                    let norm = mean.iter().map(|v| v * v).sum::<f32>().sqrt();
+                    if total <= 0.0 || norm < 1e-12 {
+                        continue; // unlabelled: -1, NaN
+                    }
+                    mean.iter_mut().for_each(|v| *v /= norm);
+                    let (mut best, mut best_score) = (0usize, f32::NEG_INFINITY);
+                    for (c, row) in labels.rows.chunks_exact(dim).enumerate() {
+                        let score: f32 = row.iter().zip(mean.iter()).map(|(a, b)| a * b).sum();
+                        if score > best_score {
+                            (best, best_score) = (c, score);
+                        }
+                    }
+                    labels_block[i] = best as i32;
+                    scores_block[i] = best_score;
+                    if let Some(f) = features_block.as_deref_mut() {
+                        f[i * dim..(i + 1) * dim].copy_from_slice(mean);
+                    }
+                }
+                Ok::<_, QueryError>(())
+            },
+        )?;
+        self.check_mapping()?;
+        Ok(TransferResult {
+            labels: labels_out,
+            scores: scores_out,
+            features: features_out,
+        })
     }
 }
 
@@ -315,7 +350,7 @@ mod tests {
         rows[0] = 1.0; // label 0: unrelated axis
         let labels = LabelMatrix::new(2, 4, rows).unwrap();
         let params = index.params(1, 0.0, 0.0).unwrap();
-        let out = index.transfer(&[centre], &labels, params, true).unwrap();
+        let out = index.transfer(&[centre], &labels, params, true, &crate::query::Budget::unlimited()).unwrap();
         assert_eq!(out.labels, vec![1]);
         assert!((out.scores[0] - 1.0).abs() < 1e-3);
         let got = out.features.unwrap();
@@ -328,7 +363,7 @@ mod tests {
         let labels = LabelMatrix::new(1, 4, vec![1.0, 0.0, 0.0, 0.0]).unwrap();
         let params = index.params(0, 0.0, 0.0).unwrap();
         let out = index
-            .transfer(&[[1e6, 1e6, 1e6]], &labels, params, false)
+            .transfer(&[[1e6, 1e6, 1e6]], &labels, params, false, &crate::query::Budget::unlimited())
             .unwrap();
         assert_eq!(out.labels, vec![-1]);
         assert!(out.scores[0].is_nan());
@@ -337,7 +372,7 @@ mod tests {
         assert_eq!(empty.volume().voxel_count(), 0);
         let params = empty.params(0, 0.0, 0.0).unwrap();
         let out = empty
-            .transfer(&[[0.0, 0.0, 0.0]], &labels, params, false)
+            .transfer(&[[0.0, 0.0, 0.0]], &labels, params, false, &crate::query::Budget::unlimited())
             .unwrap();
         assert_eq!(out.labels, vec![-1]);
     }

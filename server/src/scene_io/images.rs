@@ -1,10 +1,9 @@
 //! Per-frame rasters: depth, dense features, colour.
 
-use std::fs::File;
 use std::io::BufReader;
 use std::path::Path;
 
-use super::SceneError;
+use super::{Access, SceneError};
 use super::npy;
 use super::transforms::Frame;
 
@@ -114,17 +113,20 @@ pub(crate) fn raster_index(
         .then(|| y as usize * width as usize + x as usize)
 }
 
-fn decode_png(path: &Path) -> Result<(png::OutputInfo, Vec<u8>), SceneError> {
+fn decode_png(path: &Path, access: &Access) -> Result<(png::OutputInfo, Vec<u8>), SceneError> {
     let bad = |reason: String| SceneError::BadFile {
         path: path.into(),
         reason,
     };
-    let file = File::open(path).map_err(|e| SceneError::io(path, e))?;
+    let file = access.open(path)?;
     let mut decoder = png::Decoder::new(BufReader::new(file));
     decoder.set_transformations(png::Transformations::EXPAND);
     let mut reader = decoder
         .read_info()
         .map_err(|e| bad(format!("not a readable PNG: {e}")))?;
+    // The header's size, checked before a buffer is sized from it.
+    let (width, height) = (reader.info().width, reader.info().height);
+    access.check_pixels(path, width as u64, height as u64)?;
     let size = reader
         .output_buffer_size()
         .ok_or_else(|| bad("PNG is too large".into()))?;
@@ -137,6 +139,22 @@ fn decode_png(path: &Path) -> Result<(png::OutputInfo, Vec<u8>), SceneError> {
 }
 
 impl Frame {
+    /// An `.npy` of this frame through its access rules: the first `image_dims` axes are
+    /// pixels, capped like any image's.
+    fn read_npy(&self, path: &Path, image_dims: usize) -> Result<npy::NpyArray, SceneError> {
+        let file = self.access.open(path)?;
+        npy::read_f32_file(file, path, |shape| {
+            let pixels = shape.iter().take(image_dims).product::<usize>() as u64;
+            if pixels > self.access.max_pixels() {
+                return Err(format!(
+                    "shape {shape:?} is {pixels} pixels, more than the {} allowed (jobs.max_image_pixels)",
+                    self.access.max_pixels()
+                ));
+            }
+            Ok(())
+        })
+    }
+
     /// The frame's depth map in metres. 16-bit PNG: `value * depth_scale`, 0 = invalid.
     /// `.npy`: float metres; 0, negative-zero, NaN and inf mark invalid pixels (the common
     /// sensor conventions); a negative depth is an error.
@@ -149,7 +167,7 @@ impl Frame {
         let ext = super::extension(path);
         let depth = match ext.as_str() {
             "png" => {
-                let (info, buf) = decode_png(path).map_err(in_frame)?;
+                let (info, buf) = decode_png(path, &self.access).map_err(in_frame)?;
                 if info.color_type != png::ColorType::Grayscale
                     || info.bit_depth != png::BitDepth::Sixteen
                 {
@@ -175,7 +193,7 @@ impl Frame {
                 }
             }
             "npy" => {
-                let array = npy::read_f32(path).map_err(in_frame)?;
+                let array = self.read_npy(path, 1).map_err(in_frame)?;
                 let (h, w) = match array.shape.as_slice() {
                     [h, w] | [h, w, 1] => (*h, *w),
                     s => {
@@ -230,7 +248,9 @@ impl Frame {
             .feature_path
             .as_ref()
             .ok_or_else(|| self.error("has no feature_file_path"))?;
-        let array = npy::read_f32(path).map_err(|e| self.error(e.to_string()))?;
+        let array = self
+            .read_npy(path, 2)
+            .map_err(|e| self.error(e.to_string()))?;
         let [h, w, dim] = array.shape[..] else {
             return Err(self.error(format!(
                 "{}: features must have shape (h, w, D), found {:?}",
@@ -278,7 +298,7 @@ impl Frame {
         let ext = super::extension(path);
         match ext.as_str() {
             "png" => {
-                let (info, buf) = decode_png(path).map_err(in_frame)?;
+                let (info, buf) = decode_png(path, &self.access).map_err(in_frame)?;
                 let channels = info.color_type.samples();
                 let bytes_per_sample = if info.bit_depth == png::BitDepth::Sixteen {
                     2
@@ -304,9 +324,16 @@ impl Frame {
                 })
             }
             "jpg" | "jpeg" => {
-                let file =
-                    File::open(path).map_err(|e| self.error(format!("{}: {e}", path.display())))?;
+                let file = self.access.open(path).map_err(in_frame)?;
                 let mut decoder = jpeg_decoder::Decoder::new(BufReader::new(file));
+                decoder.read_info().map_err(|e| {
+                    self.error(format!("{}: not a readable JPEG: {e}", path.display()))
+                })?;
+                if let Some(info) = decoder.info() {
+                    self.access
+                        .check_pixels(path, info.width as u64, info.height as u64)
+                        .map_err(in_frame)?;
+                }
                 let pixels = decoder.decode().map_err(|e| {
                     self.error(format!("{}: not a readable JPEG: {e}", path.display()))
                 })?;

@@ -6,6 +6,7 @@
 //! clouds (`.npy`, `.ply`). Depends on nothing else in the crate. Errors name the frame
 //! and the file.
 
+mod access;
 mod images;
 pub mod npy;
 pub mod ply;
@@ -16,7 +17,8 @@ use std::path::{Path, PathBuf};
 
 pub(crate) use images::raster_index;
 pub use images::{DepthMap, FeatureMap, RgbImage};
-pub use transforms::{Frame, Intrinsics, Scene, read_scene};
+pub use access::{Access, DEFAULT_MAX_IMAGE_PIXELS};
+pub use transforms::{Frame, Intrinsics, Scene, read_scene, read_scene_with};
 
 #[derive(Debug, thiserror::Error)]
 pub enum SceneError {
@@ -36,6 +38,9 @@ pub enum SceneError {
     },
     #[error("{path}: {reason}")]
     BadScene { path: PathBuf, reason: String },
+    /// Said the same whether the file exists or not: nothing about the host is revealed.
+    #[error("{path}: is not a readable file inside the allowed root ({roots})")]
+    Outside { path: PathBuf, roots: String },
 }
 
 impl SceneError {

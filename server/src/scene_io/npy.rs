@@ -25,6 +25,14 @@ type NpyReader = npyz::NpyFile<BufReader<File>>;
 /// numpy writes it without the byte-order mark (`f4`, `i8`, ...).
 fn open(path: &Path) -> Result<(NpyReader, Vec<usize>, String), SceneError> {
     let file = File::open(path).map_err(|e| SceneError::io(path, e))?;
+    open_file(file, path)
+}
+
+/// [`open`] on a file already opened (e.g. through a job's access rules). Refuses a
+/// header whose shape needs more bytes than the file holds, so a crafted header cannot
+/// make the reader allocate what is not there.
+fn open_file(file: File, path: &Path) -> Result<(NpyReader, Vec<usize>, String), SceneError> {
+    let file_len = file.metadata().map_err(|e| SceneError::io(path, e))?.len();
     let npy = npyz::NpyFile::new(BufReader::new(file))
         .map_err(|e| bad(path, format!("not a readable .npy file: {e}")))?;
     if npy.order() == npyz::Order::Fortran {
@@ -46,6 +54,21 @@ fn open(path: &Path) -> Result<(NpyReader, Vec<usize>, String), SceneError> {
             ));
         }
     };
+    let item = match dtype.as_bytes().last() {
+        Some(d) if d.is_ascii_digit() => (d - b'0') as u64,
+        _ => 1,
+    };
+    let needed = shape
+        .iter()
+        .try_fold(item, |acc, &d| acc.checked_mul(d as u64));
+    if needed.is_none_or(|n| n > file_len) {
+        return Err(bad(
+            path,
+            format!(
+                "its header claims shape {shape:?} of {dtype}, more data than the file's {file_len} bytes hold"
+            ),
+        ));
+    }
     Ok((npy, shape, dtype))
 }
 
@@ -63,7 +86,19 @@ pub fn header(path: &Path) -> Result<(Vec<usize>, String), SceneError> {
 }
 
 pub fn read_f32(path: &Path) -> Result<NpyArray, SceneError> {
-    let (npy, shape, dtype) = open(path)?;
+    let file = File::open(path).map_err(|e| SceneError::io(path, e))?;
+    read_f32_file(file, path, |_| Ok(()))
+}
+
+/// [`read_f32`] from an opened `file` (`path` names it in errors); `check_shape` may
+/// refuse the header's shape before any data is read.
+pub fn read_f32_file(
+    file: File,
+    path: &Path,
+    check_shape: impl FnOnce(&[usize]) -> Result<(), String>,
+) -> Result<NpyArray, SceneError> {
+    let (npy, shape, dtype) = open_file(file, path)?;
+    check_shape(&shape).map_err(|reason| bad(path, reason))?;
     let read_err = |e: std::io::Error| bad(path, format!("array data unreadable ({dtype}): {e}"));
     let data: Vec<f32> = match dtype.as_str() {
         "f2" => npy

@@ -18,7 +18,7 @@ use std::path::{Path, PathBuf};
 
 use glam::{DMat4, DVec4};
 
-use super::SceneError;
+use super::{Access, SceneError};
 use super::transforms::{Frame, Intrinsics, Scene};
 
 /// True when `dir` looks like a ScanNet export (pose/ and intrinsic/ folders).
@@ -26,8 +26,8 @@ pub fn is_scannet_dir(dir: &Path) -> bool {
     dir.join("pose").is_dir() && dir.join("intrinsic").is_dir()
 }
 
-fn read_matrix4(path: &Path) -> Result<DMat4, SceneError> {
-    let text = std::fs::read_to_string(path).map_err(|e| SceneError::io(path, e))?;
+fn read_matrix4(path: &Path, access: &Access) -> Result<DMat4, SceneError> {
+    let text = String::from_utf8_lossy(&access.read(path)?).into_owned();
     let values: Vec<f64> = text
         .split_whitespace()
         .map(|t| t.parse::<f64>())
@@ -65,8 +65,8 @@ fn frame_numbers(dir: &Path) -> Result<Vec<u64>, SceneError> {
     Ok(numbers)
 }
 
-fn png_size(path: &Path) -> Result<(u32, u32), SceneError> {
-    let file = std::fs::File::open(path).map_err(|e| SceneError::io(path, e))?;
+fn png_size(path: &Path, access: &Access) -> Result<(u32, u32), SceneError> {
+    let file = access.open(path)?;
     let reader = png::Decoder::new(std::io::BufReader::new(file))
         .read_info()
         .map_err(|e| SceneError::BadFile {
@@ -77,12 +77,12 @@ fn png_size(path: &Path) -> Result<(u32, u32), SceneError> {
     Ok((info.width, info.height))
 }
 
-pub fn read_scannet(dir: &Path) -> Result<Scene, SceneError> {
+pub fn read_scannet(dir: &Path, access: &Access) -> Result<Scene, SceneError> {
     let bad = |reason: String| SceneError::BadScene {
         path: dir.into(),
         reason,
     };
-    let k = read_matrix4(&dir.join("intrinsic/intrinsic_depth.txt"))?;
+    let k = read_matrix4(&dir.join("intrinsic/intrinsic_depth.txt"), access)?;
     let (fx, fy, cx, cy) = (k.x_axis.x, k.y_axis.y, k.z_axis.x, k.z_axis.y);
     if ![fx, fy, cx, cy].iter().all(|v| v.is_finite()) || fx <= 0.0 || fy <= 0.0 {
         return Err(bad(format!(
@@ -94,7 +94,7 @@ pub fn read_scannet(dir: &Path) -> Result<Scene, SceneError> {
         return Err(bad("pose/ holds no N.txt files".into()));
     }
     let first_depth = dir.join(format!("depth/{}.png", numbers[0]));
-    let (width, height) = png_size(&first_depth)?;
+    let (width, height) = png_size(&first_depth, access)?;
     let intrinsics = Intrinsics {
         fx,
         fy,
@@ -109,7 +109,7 @@ pub fn read_scannet(dir: &Path) -> Result<Scene, SceneError> {
     let mut skipped = 0;
     for n in numbers {
         let pose_path = dir.join(format!("pose/{n}.txt"));
-        let pose = read_matrix4(&pose_path)?;
+        let pose = read_matrix4(&pose_path, access)?;
         if !pose.to_cols_array().iter().all(|v| v.is_finite()) {
             skipped += 1;
             continue;
@@ -131,6 +131,7 @@ pub fn read_scannet(dir: &Path) -> Result<Scene, SceneError> {
             depth_path: Some(dir.join(format!("depth/{n}.png"))),
             feature_path: existing(dir.join(format!("features/{n}.npy"))),
             depth_scale: 0.001,
+            access: access.clone(),
         });
     }
     if skipped > 0 {
@@ -139,9 +140,10 @@ pub fn read_scannet(dir: &Path) -> Result<Scene, SceneError> {
     if frames.is_empty() {
         return Err(bad("every pose is invalid (non-finite)".into()));
     }
-    let embedding_space = std::fs::read_to_string(dir.join("features/embedding_space.txt"))
+    let embedding_space = access
+        .read(&dir.join("features/embedding_space.txt"))
         .ok()
-        .map(|s| s.trim().to_string())
+        .map(|s| String::from_utf8_lossy(&s).trim().to_string())
         .filter(|s| !s.is_empty());
     Ok(Scene {
         dir: dir.into(),

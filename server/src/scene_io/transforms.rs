@@ -33,6 +33,8 @@ pub struct Frame {
     pub feature_path: Option<PathBuf>,
     /// Metres per unit of a 16-bit depth PNG.
     pub depth_scale: f64,
+    /// Where its files may be read from and how large they may be.
+    pub access: super::Access,
 }
 
 impl Frame {
@@ -57,6 +59,7 @@ impl Frame {
             depth_path: None,
             feature_path: None,
             depth_scale: 0.001,
+            access: super::Access::default(),
         }
     }
 
@@ -159,6 +162,29 @@ pub struct Scene {
     pub embedding_space: Option<String>,
 }
 
+impl Scene {
+    /// Refuses the scene unless every file its frames name passes `access` (a job's
+    /// submission check; each file is checked again when it is opened).
+    pub fn check_files(&self) -> Result<(), SceneError> {
+        for frame in &self.frames {
+            let files = [
+                ("file_path", Some(&frame.image_path)),
+                ("depth_file_path", frame.depth_path.as_ref()),
+                ("feature_file_path", frame.feature_path.as_ref()),
+            ];
+            for (what, path) in files {
+                if let Some(path) = path {
+                    frame
+                        .access
+                        .check(path)
+                        .map_err(|e| frame.error(format!("{what}: {e}")))?;
+                }
+            }
+        }
+        Ok(())
+    }
+}
+
 #[derive(Deserialize)]
 struct RawIntrinsics {
     camera_model: Option<String>,
@@ -197,13 +223,19 @@ struct RawTransforms {
     frames: Vec<RawFrame>,
 }
 
-/// Reads `transforms.json` from `path` (the file, or the directory holding it).
+/// Reads `transforms.json` from `path` (the file, or the directory holding it), or a
+/// ScanNet export; files may be read from anywhere.
 pub fn read_scene(path: &Path) -> Result<Scene, SceneError> {
+    read_scene_with(path, &super::Access::default())
+}
+
+/// [`read_scene`] with every file read through `access` (a job's confinement).
+pub fn read_scene_with(path: &Path, access: &super::Access) -> Result<Scene, SceneError> {
     if path.is_dir()
         && !path.join("transforms.json").exists()
         && super::scannet::is_scannet_dir(path)
     {
-        return super::scannet::read_scannet(path);
+        return super::scannet::read_scannet(path, access);
     }
     let file = if path.is_dir() {
         path.join("transforms.json")
@@ -217,7 +249,7 @@ pub fn read_scene(path: &Path) -> Result<Scene, SceneError> {
         });
     }
     let dir = file.parent().unwrap_or(Path::new(".")).to_path_buf();
-    let text = std::fs::read(&file).map_err(|e| SceneError::io(&file, e))?;
+    let text = access.read(&file)?;
     let bad_scene = |reason: String| SceneError::BadScene {
         path: file.clone(),
         reason,
@@ -266,6 +298,7 @@ pub fn read_scene(path: &Path) -> Result<Scene, SceneError> {
             depth_path: rf.depth_file_path.map(|p| dir.join(p)),
             feature_path: rf.feature_file_path.map(|p| dir.join(p)),
             depth_scale,
+            access: access.clone(),
         });
     }
     Ok(Scene {

@@ -644,7 +644,13 @@ pub fn ground_truth_miou(
     let points: Vec<[f32; 3]> = scene_io::read_points(&scene_dir.join("gt/points.npy"))?;
     let (c, d, e) = scene_io::read_matrix(&scene_dir.join("gt/label_embeddings.npy"))?;
     let labels = crate::query::LabelMatrix::new(c, d, e)?;
-    let result = index.transfer(&points, &labels, index.params(0, 0.0, 0.0)?, false)?;
+    let result = index.transfer(
+        &points,
+        &labels,
+        index.params(0, 0.0, 0.0)?,
+        false,
+        &crate::query::Budget::unlimited(),
+    )?;
     let (_, truth) = npy::read_i32(&scene_dir.join("gt/labels.npy"))?;
     Ok(mean_iou(&result.labels, &truth, c).0)
 }

@@ -10,6 +10,7 @@ compile_error!(
 );
 
 mod encoding;
+mod fault;
 mod error;
 mod key;
 mod manifest;

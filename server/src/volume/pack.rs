@@ -3,7 +3,7 @@
 //! Unpacking verifies the whole volume before publishing it atomically.
 
 use std::fs::{self, File};
-use std::io::{BufReader, BufWriter};
+use std::io::{BufReader, BufWriter, Read};
 use std::path::{Path, PathBuf};
 
 use super::error::{Result, VolumeError};
@@ -38,9 +38,21 @@ pub fn pack(volume_dir: &Path, out: &Path, level: i32) -> Result<u64> {
     Ok(fs::metadata(out).map_err(VolumeError::io(out))?.len())
 }
 
-/// Unpacks `archive` into `scenes_root/<scene id>` (the id from the archive's manifest
-/// unless `scene_id` renames it), verifying every checksum before publishing.
-pub fn unpack(archive: &Path, scenes_root: &Path, replace: bool) -> Result<PathBuf> {
+/// Largest manifest an archive may carry (a real one is a few KiB per shard).
+pub const MAX_MANIFEST_BYTES: u64 = 16 << 20;
+/// Largest shard an archive may carry.
+pub const MAX_SHARD_BYTES: u64 = 64 << 30;
+
+/// Unpacks `archive` into `scenes_root/<scene id>` (the id from the archive's manifest),
+/// verifying every checksum before publishing. With `expected_id`, an archive holding
+/// another scene is refused before anything is published (a file named `a.lesv.tar.zst`
+/// must not replace scene `b`).
+pub fn unpack(
+    archive: &Path,
+    scenes_root: &Path,
+    replace: bool,
+    expected_id: Option<&str>,
+) -> Result<PathBuf> {
     fs::create_dir_all(scenes_root).map_err(VolumeError::io(scenes_root))?;
     let nonce = std::time::SystemTime::now()
         .duration_since(std::time::UNIX_EPOCH)
@@ -49,6 +61,14 @@ pub fn unpack(archive: &Path, scenes_root: &Path, replace: bool) -> Result<PathB
     let staging = scenes_root.join(format!(".unpack-{}-{nonce}", std::process::id()));
     fs::create_dir(&staging).map_err(VolumeError::io(&staging))?;
     let result = unpack_into(archive, &staging).and_then(|scene_id| {
+        if let Some(expected) = expected_id
+            && expected != scene_id
+        {
+            return Err(VolumeError::InvalidInput(format!(
+                "{}: holds scene {scene_id:?}, not {expected:?}; name packed volumes <scene id>{PACKED_EXTENSION}",
+                archive.display()
+            )));
+        }
         let target = scenes_root.join(&scene_id);
         publish(&staging, &target, replace).map(|()| target)
     });
@@ -58,6 +78,11 @@ pub fn unpack(archive: &Path, scenes_root: &Path, replace: bool) -> Result<PathB
     result
 }
 
+/// Writes the archive's manifest, then the shards it lists, into `staging`. Anything
+/// else is refused: an entry before the manifest, a name it does not list, a repeat, an
+/// entry over its size cap ([`MAX_MANIFEST_BYTES`], [`MAX_SHARD_BYTES`]), or more entries
+/// than the manifest has shards. So a small archive cannot publish files nobody listed,
+/// nor fill the disk with one huge entry.
 fn unpack_into(archive: &Path, staging: &Path) -> Result<String> {
     let file = File::open(archive).map_err(VolumeError::io(archive))?;
     let decoder = zstd::Decoder::new(BufReader::new(file)).map_err(VolumeError::io(archive))?;
@@ -66,6 +91,8 @@ fn unpack_into(archive: &Path, staging: &Path) -> Result<String> {
         path: archive.into(),
         reason,
     };
+    // Shard file names the manifest lists and not yet seen; None until the manifest.
+    let mut expected: Option<std::collections::BTreeSet<String>> = None;
     for entry in tar.entries().map_err(|e| corrupt(e.to_string()))? {
         let mut entry = entry.map_err(|e| corrupt(format!("unreadable archive entry: {e}")))?;
         let name = entry
@@ -80,13 +107,42 @@ fn unpack_into(archive: &Path, staging: &Path) -> Result<String> {
                 "archive entry {file_name:?} is not a plain file name"
             )));
         }
+        let cap = match &mut expected {
+            None if file_name == MANIFEST_FILE => MAX_MANIFEST_BYTES,
+            None => {
+                return Err(corrupt(format!(
+                    "archive entry {file_name:?} comes before {MANIFEST_FILE}; packed volumes start with their manifest (lesv pack)"
+                )));
+            }
+            Some(names) => {
+                if !names.remove(&file_name) {
+                    return Err(corrupt(format!(
+                        "archive entry {file_name:?} is not a shard its manifest lists (or is repeated)"
+                    )));
+                }
+                MAX_SHARD_BYTES
+            }
+        };
+        let size = entry.header().size().map_err(|e| corrupt(e.to_string()))?;
+        if size > cap {
+            return Err(corrupt(format!(
+                "archive entry {file_name:?} is {size} bytes, more than the {cap} allowed"
+            )));
+        }
         let dest = staging.join(&file_name);
-        entry
-            .unpack(&dest)
+        let mut out = File::create(&dest).map_err(VolumeError::io(&dest))?;
+        let copied = std::io::copy(&mut (&mut entry).take(cap + 1), &mut out)
             .map_err(|e| corrupt(format!("entry {file_name}: {e}")))?;
-        File::open(&dest)
-            .and_then(|f| f.sync_all())
-            .map_err(VolumeError::io(&dest))?;
+        if copied > cap {
+            return Err(corrupt(format!(
+                "archive entry {file_name:?} holds more than the {cap} bytes allowed"
+            )));
+        }
+        out.sync_all().map_err(VolumeError::io(&dest))?;
+        if expected.is_none() {
+            let manifest = super::manifest::Manifest::read(staging)?;
+            expected = Some(manifest.shards.iter().map(|s| s.file.clone()).collect());
+        }
     }
     sync_dir(staging)?;
     let volume = Volume::open(staging)?;

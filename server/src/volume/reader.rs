@@ -116,6 +116,11 @@ impl Volume {
         self.shards.iter().map(Shard::features).collect()
     }
 
+    /// Whether a shard's file shrank under its mapping (see `volume::fault`).
+    pub fn faulted(&self) -> bool {
+        self.shards.iter().any(Shard::faulted)
+    }
+
     pub fn shards(&self) -> &[Shard] {
         &self.shards
     }

@@ -274,6 +274,8 @@ fn shard_release(map: &Mmap) {
 #[derive(Debug)]
 pub struct Shard {
     path: PathBuf,
+    /// Declared before `map`: it is unregistered before the mapping goes away.
+    watched: super::fault::Watched,
     map: Mmap,
     voxel_count: usize,
     feature_dim: usize,
@@ -306,9 +308,11 @@ impl Shard {
             }
             return Err(truncated("the shard header", FIXED_HEADER_LEN as u64));
         }
-        // SAFETY: the volume is immutable once published (writers publish new directories,
-        // never rewrite shards in place), so the mapping does not change under us.
+        // SAFETY: lesv never rewrites a published shard (writers publish new directories).
+        // Someone else may: a shrunk file is caught by the SIGBUS watch (volume::fault),
+        // changed bytes by the catalog's re-verification and the scans' range checks.
         let map = unsafe { Mmap::map(&file) }.map_err(VolumeError::io(path))?;
+        let watched = super::fault::watch(map.as_ptr(), map.len());
         let b = &map[..];
         if b[..8] != SHARD_MAGIC {
             return Err(VolumeError::BadMagic { path: path.into() });
@@ -423,6 +427,7 @@ impl Shard {
             encoding,
             header_crc: stored_crc,
             ranges,
+            watched,
             map,
         };
         // Keys are checked even without `verify_data` (8 bytes a voxel): every reader
@@ -442,11 +447,22 @@ impl Shard {
                 shard.keys()[at]
             )));
         }
+        if shard.faulted() {
+            return Err(malformed(
+                "the file shrank while it was being verified".into(),
+            ));
+        }
         // The checks just touched pages through the mapping (every page, with
         // `verify_data`); let go of those page-table entries so an idle scene costs
         // (almost) no resident memory. The pages stay in the page cache.
         shard.release();
         Ok(shard)
+    }
+
+    /// Whether a read of this shard's mapping went past the file's end (it was truncated
+    /// on disk after it was mapped): its data can no longer be trusted.
+    pub fn faulted(&self) -> bool {
+        self.watched.faulted()
     }
 
     pub fn path(&self) -> &Path {

@@ -311,7 +311,7 @@ fn pack_and_unpack_round_trip_and_reject_corrupt_archives() {
     let packed = pack(&dir.path().join("s"), &archive, 3).unwrap();
     assert!(packed > 0);
     let dest = tempfile::tempdir().unwrap();
-    let out = unpack(&archive, dest.path(), false).unwrap();
+    let out = unpack(&archive, dest.path(), false, None).unwrap();
     assert_eq!(out, dest.path().join("s"));
     let (a, b) = (
         Volume::open(&dir.path().join("s")).unwrap(),
@@ -323,7 +323,7 @@ fn pack_and_unpack_round_trip_and_reject_corrupt_archives() {
     }
     // Unpacking again without replace refuses and leaves the existing copy alone.
     assert!(matches!(
-        unpack(&archive, dest.path(), false),
+        unpack(&archive, dest.path(), false, None),
         Err(VolumeError::AlreadyExists { .. })
     ));
     // A damaged archive never publishes.
@@ -333,7 +333,7 @@ fn pack_and_unpack_round_trip_and_reject_corrupt_archives() {
     let broken = dir.path().join("broken.lesv.tar.zst");
     fs::write(&broken, bytes).unwrap();
     let dest2 = tempfile::tempdir().unwrap();
-    assert!(unpack(&broken, dest2.path(), false).is_err());
+    assert!(unpack(&broken, dest2.path(), false, None).is_err());
     assert_eq!(
         fs::read_dir(dest2.path()).unwrap().count(),
         0,
