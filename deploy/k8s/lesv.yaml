@@ -23,6 +23,8 @@ data:
     [observability]
     log_format = "json"
     metrics_addr = "0.0.0.0:9464"
+    # Prometheus scrapes with one of lesv-tokens' tokens (bearer_token_file).
+    metrics_require_token = true
 ---
 apiVersion: v1
 kind: Secret

@@ -272,11 +272,7 @@ impl Catalog {
                 continue;
             }
             // An unloaded scene waits for its next query, unless it was replaced.
-            if self
-                .cold
-                .get(&id)
-                .is_some_and(|c| c.stamp == stamp)
-            {
+            if self.cold.get(&id).is_some_and(|c| c.stamp == stamp) {
                 continue;
             }
             // A broken scene is retried only when its manifest changes.

@@ -58,9 +58,24 @@ impl Server {
     /// `lesv ARGS` (a `serve` command line, addresses included), once it says where it
     /// listens.
     pub fn spawn(args: &[&str]) -> Server {
-        let mut child = Command::new(LESV)
+        Server::spawn_program_env(LESV, args, &[])
+    }
+
+    /// [`Server::spawn`] with extra environment variables.
+    pub fn spawn_env(args: &[&str], env: &[(&str, &str)]) -> Server {
+        Server::spawn_program_env(LESV, args, env)
+    }
+
+    /// `PROGRAM ARGS` that ends up running `lesv serve` (e.g. `prlimit … -- lesv serve …`).
+    pub fn spawn_program(program: &str, args: &[&str]) -> Server {
+        Server::spawn_program_env(program, args, &[])
+    }
+
+    fn spawn_program_env(program: &str, args: &[&str], env: &[(&str, &str)]) -> Server {
+        let mut child = Command::new(program)
             .args(args)
             .env("RUST_LOG", "warn")
+            .envs(env.iter().copied())
             .stdout(Stdio::piped())
             .spawn()
             .expect("start lesv serve");

@@ -10,7 +10,7 @@ use std::task::{Context, Poll};
 use std::time::{Duration, Instant};
 
 use bytes::Bytes;
-use http_body::{Frame, SizeHint};
+use http_body::{Body as _, Frame, SizeHint};
 use subtle::ConstantTimeEq;
 use tokio::sync::{OwnedSemaphorePermit, Semaphore};
 use tonic::Status;
@@ -224,9 +224,9 @@ impl CallRecord {
     fn finish(self, code: tonic::Code) {
         let took = self.started.elapsed();
         self.state.metrics.observe_call(&self.rpc, code, took);
-        self.span.in_scope(|| {
-            tracing::debug!(code = ?code, ms = took.as_secs_f64() * 1e3, "call ended")
-        });
+        self.span.in_scope(
+            || tracing::debug!(code = ?code, ms = took.as_secs_f64() * 1e3, "call answered"),
+        );
     }
 }
 
@@ -313,13 +313,18 @@ impl http_body::Body for CallBody {
 
 impl Drop for CallBody {
     fn drop(&mut self) {
-        // Dropped before its end: the client reset the stream or went away.
+        // A body with nothing left (a trailers-only error) need not be polled to its
+        // end; one dropped with more to send was abandoned: the client went away.
         if let Some(record) = self.record.take() {
-            record.finish(tonic::Code::Cancelled);
+            let code = if self.inner.as_ref().is_some_and(|b| b.is_end_stream()) {
+                self.header_code.unwrap_or(tonic::Code::Ok)
+            } else {
+                tonic::Code::Cancelled
+            };
+            record.finish(code);
         }
     }
 }
-
 
 impl<S, B> tower::Service<http::Request<B>> for Guard<S>
 where

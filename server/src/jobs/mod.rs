@@ -582,7 +582,8 @@ impl Jobs {
         job: &JobRecord,
         cancel: Arc<AtomicBool>,
     ) -> Result<serde_json::Value, FusionError> {
-        let scene = scene_io::read_scene_with(&job.spec.source, &self.access_for(&job.spec.source))?;
+        let scene =
+            scene_io::read_scene_with(&job.spec.source, &self.access_for(&job.spec.source))?;
         let o = &job.spec.options;
         let extracting = features::needs_extraction(&scene);
         let defaults = FusionOptions::default();

@@ -272,3 +272,35 @@ fn cancelling_stops_a_running_job_and_publishes_nothing() {
         Err(JobError::NotFound(_))
     ));
 }
+
+#[test]
+fn a_job_whose_worker_dies_max_attempts_times_ends_failed_instead_of_running_forever() {
+    let tmp = tempfile::tempdir().unwrap();
+    let store = super::store::JobStore::open(&tmp.path().join("jobs.db")).unwrap();
+    store.insert("poison", &spec(tmp.path(), "room")).unwrap();
+    // Each round: a worker claims it, then the process dies (no finish), and the next
+    // start recovers the queue.
+    for attempt in 1..=3u32 {
+        let claimed = store.claim_next().unwrap().expect("the job is claimed");
+        assert_eq!((claimed.id.as_str(), claimed.attempts), ("poison", attempt));
+        store.progress("poison", "integrating", 0.4, 0).unwrap();
+        let requeued = store.recover(3).unwrap();
+        let job = store.get("poison").unwrap().unwrap();
+        if attempt < 3 {
+            assert_eq!(requeued, vec!["poison".to_string()]);
+            assert_eq!(job.state, JobState::Queued);
+        } else {
+            assert!(requeued.is_empty());
+            assert_eq!(job.state, JobState::Failed);
+            assert!(
+                job.message.contains("died 3 times") && job.message.contains("integrating"),
+                "{}",
+                job.message
+            );
+        }
+    }
+    assert!(
+        store.claim_next().unwrap().is_none(),
+        "a failed job is not run again"
+    );
+}

@@ -292,10 +292,11 @@ pub fn scores_in(
             work.push((chunk, out));
             rest = tail;
         }
-        work.into_par_iter().try_for_each_init(Vec::new, |scratch, (chunk, out)| {
-            budget.check()?;
-            score_rows(isa, chunk.rows, &flat, q, mode, scratch, out, budget)
-        })?;
+        work.into_par_iter()
+            .try_for_each_init(Vec::new, |scratch, (chunk, out)| {
+                budget.check()?;
+                score_rows(isa, chunk.rows, &flat, q, mode, scratch, out, budget)
+            })?;
         scores
     };
     if !matches!(mode, ScoreMode::Relevancy { .. }) {
@@ -509,7 +510,10 @@ pub fn search_in(
         check_cosines(ranked.scene_min, ranked.scene_max)?;
     }
     if let ScoreMode::Cosine = mode {
-        ranked.scores.iter_mut().for_each(|v| *v = v.clamp(-1.0, 1.0));
+        ranked
+            .scores
+            .iter_mut()
+            .for_each(|v| *v = v.clamp(-1.0, 1.0));
         ranked.scene_min = ranked.scene_min.max(-1.0);
         ranked.scene_max = ranked.scene_max.min(1.0);
     }

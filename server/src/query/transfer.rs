@@ -350,7 +350,15 @@ mod tests {
         rows[0] = 1.0; // label 0: unrelated axis
         let labels = LabelMatrix::new(2, 4, rows).unwrap();
         let params = index.params(1, 0.0, 0.0).unwrap();
-        let out = index.transfer(&[centre], &labels, params, true, &crate::query::Budget::unlimited()).unwrap();
+        let out = index
+            .transfer(
+                &[centre],
+                &labels,
+                params,
+                true,
+                &crate::query::Budget::unlimited(),
+            )
+            .unwrap();
         assert_eq!(out.labels, vec![1]);
         assert!((out.scores[0] - 1.0).abs() < 1e-3);
         let got = out.features.unwrap();
@@ -363,7 +371,13 @@ mod tests {
         let labels = LabelMatrix::new(1, 4, vec![1.0, 0.0, 0.0, 0.0]).unwrap();
         let params = index.params(0, 0.0, 0.0).unwrap();
         let out = index
-            .transfer(&[[1e6, 1e6, 1e6]], &labels, params, false, &crate::query::Budget::unlimited())
+            .transfer(
+                &[[1e6, 1e6, 1e6]],
+                &labels,
+                params,
+                false,
+                &crate::query::Budget::unlimited(),
+            )
             .unwrap();
         assert_eq!(out.labels, vec![-1]);
         assert!(out.scores[0].is_nan());
@@ -372,7 +386,13 @@ mod tests {
         assert_eq!(empty.volume().voxel_count(), 0);
         let params = empty.params(0, 0.0, 0.0).unwrap();
         let out = empty
-            .transfer(&[[0.0, 0.0, 0.0]], &labels, params, false, &crate::query::Budget::unlimited())
+            .transfer(
+                &[[0.0, 0.0, 0.0]],
+                &labels,
+                params,
+                false,
+                &crate::query::Budget::unlimited(),
+            )
             .unwrap();
         assert_eq!(out.labels, vec![-1]);
     }

@@ -181,7 +181,10 @@ mod tests {
         let refused = |p: PathBuf| {
             let open = access.open(&p).unwrap_err().to_string();
             let check = access.check(&p).unwrap_err().to_string();
-            assert!(open.contains("not a readable file inside the allowed root"), "{open}");
+            assert!(
+                open.contains("not a readable file inside the allowed root"),
+                "{open}"
+            );
             assert_eq!(open, check);
             open
         };
@@ -197,7 +200,10 @@ mod tests {
             b.replace("no-such-file.txt", "X")
         );
         // Unconfined, anything goes.
-        assert_eq!(Access::default().read(&scene.join("link.txt")).unwrap(), b"out");
+        assert_eq!(
+            Access::default().read(&scene.join("link.txt")).unwrap(),
+            b"out"
+        );
         assert!(access.check_pixels(Path::new("p"), 5, 2).is_ok());
         assert!(access.check_pixels(Path::new("p"), 5, 3).is_err());
     }

@@ -3,9 +3,9 @@
 use std::io::BufReader;
 use std::path::Path;
 
-use super::{Access, SceneError};
 use super::npy;
 use super::transforms::Frame;
+use super::{Access, SceneError};
 
 /// z-depth in metres, row-major; invalid pixels are NaN.
 #[derive(Clone, Debug)]

@@ -15,9 +15,9 @@ mod transforms;
 
 use std::path::{Path, PathBuf};
 
+pub use access::{Access, DEFAULT_MAX_IMAGE_PIXELS};
 pub(crate) use images::raster_index;
 pub use images::{DepthMap, FeatureMap, RgbImage};
-pub use access::{Access, DEFAULT_MAX_IMAGE_PIXELS};
 pub use transforms::{Frame, Intrinsics, Scene, read_scene, read_scene_with};
 
 #[derive(Debug, thiserror::Error)]

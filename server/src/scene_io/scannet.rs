@@ -18,8 +18,8 @@ use std::path::{Path, PathBuf};
 
 use glam::{DMat4, DVec4};
 
-use super::{Access, SceneError};
 use super::transforms::{Frame, Intrinsics, Scene};
+use super::{Access, SceneError};
 
 /// True when `dir` looks like a ScanNet export (pose/ and intrinsic/ folders).
 pub fn is_scannet_dir(dir: &Path) -> bool {

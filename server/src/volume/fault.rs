@@ -48,7 +48,8 @@ pub struct Watched(Option<usize>);
 impl Watched {
     /// Whether a read of this mapping went past the file's end.
     pub fn faulted(&self) -> bool {
-        self.0.is_some_and(|i| TABLE[i].faulted.load(Ordering::Acquire))
+        self.0
+            .is_some_and(|i| TABLE[i].faulted.load(Ordering::Acquire))
     }
 }
 
@@ -106,7 +107,11 @@ fn install() {
     }
 }
 
-extern "C" fn on_sigbus(signal: libc::c_int, info: *mut libc::siginfo_t, context: *mut libc::c_void) {
+extern "C" fn on_sigbus(
+    signal: libc::c_int,
+    info: *mut libc::siginfo_t,
+    context: *mut libc::c_void,
+) {
     // SAFETY: the kernel passes a valid siginfo for SA_SIGINFO handlers.
     let addr = unsafe { (*info).si_addr() } as usize;
     for slot in &TABLE {
@@ -146,8 +151,11 @@ extern "C" fn on_sigbus(signal: libc::c_int, info: *mut libc::siginfo_t, context
                     && previous.sa_sigaction != libc::SIG_IGN =>
             {
                 if previous.sa_flags & libc::SA_SIGINFO != 0 {
-                    let handler: extern "C" fn(libc::c_int, *mut libc::siginfo_t, *mut libc::c_void) =
-                        std::mem::transmute(previous.sa_sigaction);
+                    let handler: extern "C" fn(
+                        libc::c_int,
+                        *mut libc::siginfo_t,
+                        *mut libc::c_void,
+                    ) = std::mem::transmute(previous.sa_sigaction);
                     handler(signal, info, context);
                 } else {
                     let handler: extern "C" fn(libc::c_int) =

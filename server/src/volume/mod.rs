@@ -10,8 +10,8 @@ compile_error!(
 );
 
 mod encoding;
-mod fault;
 mod error;
+mod fault;
 mod key;
 mod manifest;
 mod pack;
