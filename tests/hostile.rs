@@ -184,6 +184,17 @@ fn jobs_read_nothing_outside_their_root_and_do_not_say_what_exists_there() {
     std::fs::rename(&features, &moved).unwrap();
     std::os::unix::fs::symlink(&moved, &features).unwrap();
     refused(&scene);
+    // The source itself: outside and existing, outside and missing, the same answer.
+    let source_error = |source: &Path| {
+        let out = submit(&url, source);
+        assert!(!out.status.success());
+        String::from_utf8_lossy(&out.stderr).replace(source.to_str().unwrap(), "SOURCE")
+    };
+    assert_eq!(
+        source_error(&outside),
+        source_error(&tmp.path().join("absent"))
+    );
+    assert!(source_error(&outside).contains("does not exist or is outside"));
     // A scene whose files are all inside still fuses.
     std::fs::remove_file(&features).unwrap();
     std::fs::rename(&moved, &features).unwrap();

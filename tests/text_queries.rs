@@ -512,10 +512,11 @@ async fn every_rpc_rejects_bad_input_with_the_documented_code_and_keeps_serving(
         ("no texts", vec![], Code::InvalidArgument),
         ("empty text", vec!["".to_string()], Code::InvalidArgument),
         ("too long", vec!["x".repeat(5000)], Code::InvalidArgument),
+        // Past limits.max_texts_per_request (1024): a limit, not a malformed request.
         (
             "too many",
             vec!["mug".to_string(); 1025],
-            Code::InvalidArgument,
+            Code::ResourceExhausted,
         ),
     ] {
         let got = client.encode_text(&texts).await.unwrap_err();

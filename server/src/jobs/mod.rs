@@ -348,18 +348,17 @@ impl Jobs {
     pub fn submit(&self, mut spec: JobSpec) -> Result<JobRecord, JobError> {
         let invalid = JobError::InvalidArgument;
         volume::validate_scene_id(&spec.scene_id).map_err(|e| invalid(e.to_string()))?;
-        let source = spec
-            .source
-            .canonicalize()
-            .map_err(|e| invalid(format!("source {}: {e}", spec.source.display())))?;
-        if !self
-            .allowed_roots
-            .iter()
-            .any(|root| source.starts_with(root))
-        {
+        // One answer for "missing" and "outside": a caller learns nothing of paths it may
+        // not read.
+        let source = spec.source.canonicalize().ok().filter(|source| {
+            self.allowed_roots
+                .iter()
+                .any(|root| source.starts_with(root))
+        });
+        let Some(source) = source else {
             return Err(invalid(format!(
-                "source {} is outside the directories this server may read ({}); start it with --allow-root DIR",
-                source.display(),
+                "source {} does not exist or is outside the directories this server may read ({}); start it with --allow-root DIR",
+                spec.source.display(),
                 if self.allowed_roots.is_empty() {
                     "none".to_string()
                 } else {
@@ -370,7 +369,7 @@ impl Jobs {
                         .join(", ")
                 }
             )));
-        }
+        };
         let scene = scene_io::read_scene_with(&source, &self.access_for(&source))
             .and_then(|scene| scene.check_files().map(|()| scene))
             .map_err(|e| invalid(format!("not a usable scene: {e}")))?;

@@ -19,7 +19,7 @@ use ort::value::Tensor;
 use tokenizers::Tokenizer;
 
 pub use cache::EmbeddingCache;
-pub use spec::{MODEL_FILE, Pooling, SPEC_FILE, TOKENIZER_FILE, TowerSpec, canonicalize};
+pub use spec::{MODEL_FILE, Pooling, SPEC_FILE, Side, TOKENIZER_FILE, TowerSpec, canonicalize};
 
 /// Longest text accepted, in bytes, before canonicalisation.
 pub const MAX_TEXT_BYTES: usize = 4096;
@@ -55,6 +55,13 @@ pub fn dev_tiny_tower() -> (PathBuf, PathBuf) {
         crate::onnx::dev_tool_path("LESV_TINY_TOWER", "models/tiny-text"),
         crate::onnx::dev_tool_path("ORT_DYLIB_PATH", "lib/libonnxruntime.so"),
     )
+}
+
+/// One text as the graph sees it: `max_length` ids and the attention mask (1 on the
+/// text's own tokens, 0 on padding).
+struct TokenRow {
+    ids: Vec<i64>,
+    mask: Vec<i64>,
 }
 
 /// A loaded text tower. Safe to share between threads: encoding runs under a lock (one
@@ -105,6 +112,10 @@ impl TextTower {
         tokenizer
             .with_truncation(Some(tokenizers::TruncationParams {
                 max_length: room,
+                direction: match spec.truncation_side {
+                    Side::Left => tokenizers::TruncationDirection::Left,
+                    Side::Right => tokenizers::TruncationDirection::Right,
+                },
                 ..Default::default()
             }))
             .map(|t| t.with_padding(None))
@@ -137,7 +148,7 @@ impl TextTower {
         };
         // Probe: the output must be finite and `embedding_dim` wide.
         let probe = tower
-            .run(&[tower.token_ids("a photo")?])
+            .run(&[tower.ids_of_canonical(&canonicalize(&tower.spec, "a photo"))?])
             .map_err(|e| TextError::Model {
                 path: model_path.clone(),
                 message: format!("probe encoding failed: {e}"),
@@ -175,21 +186,45 @@ impl TextTower {
     /// end-of-sequence appended when configured, truncated, padded).
     pub fn token_ids(&self, text: &str) -> Result<Vec<i64>, TextError> {
         let canonical = canonicalize(&self.spec, text);
-        self.ids_of_canonical(&canonical)
+        Ok(self.ids_of_canonical(&canonical)?.ids)
     }
 
-    fn ids_of_canonical(&self, canonical: &str) -> Result<Vec<i64>, TextError> {
+    fn ids_of_canonical(&self, canonical: &str) -> Result<TokenRow, TextError> {
         let spec = &self.spec;
         let encoding = self
             .tokenizer
-            .encode(canonical, true)
+            .encode(canonical, spec.add_special_tokens)
             .map_err(|e| TextError::Inference(format!("tokenizer: {e}")))?;
         let mut ids: Vec<i64> = encoding.get_ids().iter().map(|&i| i as i64).collect();
         let eos = spec.eos_id.filter(|_| spec.append_eos).map(i64::from);
-        ids.truncate(spec.max_length - usize::from(eos.is_some()));
+        let room = spec.max_length - usize::from(eos.is_some());
+        if ids.len() > room {
+            match spec.truncation_side {
+                Side::Right => ids.truncate(room),
+                Side::Left => {
+                    ids.drain(..ids.len() - room);
+                }
+            }
+        }
         ids.extend(eos);
-        ids.resize(spec.max_length, spec.pad_id as i64);
-        Ok(ids)
+        let tokens = ids.len();
+        let pads = spec.max_length - tokens;
+        if spec.padding_side == Side::Left {
+            ids.splice(0..0, std::iter::repeat_n(spec.pad_id as i64, pads));
+        } else {
+            ids.resize(spec.max_length, spec.pad_id as i64);
+        }
+        // The mask marks positions, not ids: a pad id can also be a real token (SigLIP
+        // pads with its end-of-sequence `</s>`).
+        let first = if spec.padding_side == Side::Left {
+            pads
+        } else {
+            0
+        };
+        let mask = (0..spec.max_length)
+            .map(|p| i64::from((first..first + tokens).contains(&p)))
+            .collect();
+        Ok(TokenRow { ids, mask })
     }
 
     /// Embeddings of `texts`, `(texts.len(), embedding_dim)` row-major, each unit length
@@ -210,7 +245,7 @@ impl TextTower {
                 )));
             }
             let c = canonicalize(&self.spec, text);
-            if c.is_empty() {
+            if c.trim().is_empty() {
                 return Err(TextError::InvalidInput(format!(
                     "text {i} ({text:?}) is empty after canonicalisation: give some words"
                 )));
@@ -261,20 +296,17 @@ impl TextTower {
     }
 
     /// One ONNX run over `batch` (each `max_length` ids): pooled, unnormalised rows.
-    fn run(&self, batch: &[Vec<i64>]) -> Result<Vec<f32>, TextError> {
+    fn run(&self, batch: &[TokenRow]) -> Result<Vec<f32>, TextError> {
         let spec = &self.spec;
         let (rows, len, dim) = (batch.len(), spec.max_length, spec.embedding_dim);
-        let flat: Vec<i64> = batch.iter().flatten().copied().collect();
+        let flat: Vec<i64> = batch.iter().flat_map(|r| r.ids.iter().copied()).collect();
         let infer = |e: ort::Error| TextError::Inference(e.to_string());
         let ids = Tensor::from_array(([rows, len], flat.clone())).map_err(infer)?;
         let mut session = self.session.lock().unwrap_or_else(|p| p.into_inner());
         let outputs = match &spec.attention_mask {
             None => session.run(ort::inputs![spec.input_ids.as_str() => ids]),
             Some(mask_name) => {
-                let mask: Vec<i64> = flat
-                    .iter()
-                    .map(|&i| i64::from(i != spec.pad_id as i64))
-                    .collect();
+                let mask: Vec<i64> = batch.iter().flat_map(|r| r.mask.iter().copied()).collect();
                 let mask = Tensor::from_array(([rows, len], mask)).map_err(infer)?;
                 session
                     .run(ort::inputs![spec.input_ids.as_str() => ids, mask_name.as_str() => mask])
@@ -314,21 +346,23 @@ impl TextTower {
                 }
                 let positions = shape[1];
                 let mut out = Vec::with_capacity(rows * dim);
-                for (r, ids) in batch.iter().enumerate() {
+                for (r, row) in batch.iter().enumerate() {
                     let token = |p: usize| &data[(r * positions + p) * dim..][..dim];
                     match pooling {
                         Pooling::LastToken => out.extend_from_slice(token(positions - 1)),
                         Pooling::Eos => {
                             let eos = spec.eos_id.map(i64::from);
-                            let p = ids
+                            let p = row
+                                .ids
                                 .iter()
-                                .position(|&i| Some(i) == eos)
+                                .zip(&row.mask)
+                                .position(|(&i, &m)| m == 1 && Some(i) == eos)
                                 .unwrap_or(positions - 1);
                             out.extend_from_slice(token(p.min(positions - 1)));
                         }
                         Pooling::Mean => {
-                            let used: Vec<usize> = (0..positions.min(ids.len()))
-                                .filter(|&p| ids[p] != spec.pad_id as i64)
+                            let used: Vec<usize> = (0..positions.min(row.mask.len()))
+                                .filter(|&p| row.mask[p] == 1)
                                 .collect();
                             let mut mean = vec![0f32; dim];
                             for &p in &used {

@@ -30,6 +30,16 @@ pub enum Pooling {
     Mean,
 }
 
+/// Which end of a sequence padding goes to, or truncation cuts from (HF's
+/// `padding_side` / `truncation_side`).
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Side {
+    Left,
+    #[default]
+    Right,
+}
+
 /// The contents of `text_tower.json`. Field names are the file's keys.
 #[derive(Clone, Debug, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
@@ -56,6 +66,21 @@ pub struct TowerSpec {
     pub lowercase: bool,
     #[serde(default)]
     pub strip_punctuation: bool,
+    /// Runs of whitespace become one space and the ends are trimmed (default). Off for
+    /// tokenizers that see every space (SigLIP2's Gemma tokenizer), so the ids stay the
+    /// checkpoint's own.
+    #[serde(default = "default_true")]
+    pub collapse_whitespace: bool,
+    /// Where padding goes (SigLIP: right; SigLIP2's tokenizer: left, so the pooled last
+    /// position holds the last real token) and which end truncation cuts.
+    #[serde(default)]
+    pub padding_side: Side,
+    #[serde(default)]
+    pub truncation_side: Side,
+    /// Whether the tokenizer's post-processor adds its special tokens (HF's
+    /// `add_special_tokens`, default true).
+    #[serde(default = "default_true")]
+    pub add_special_tokens: bool,
     /// Graph input names. `attention_mask` is fed (1 for tokens, 0 for padding) only when
     /// named; SigLIP's text tower takes none.
     #[serde(default = "default_input_ids")]
@@ -140,9 +165,21 @@ impl TowerSpec {
 }
 
 /// The canonical form of a query text: what is tokenized and what the cache is keyed by.
-/// Lower-casing and dropping ASCII punctuation follow `spec`; whitespace is always
-/// collapsed and trimmed. `scripts/make-tiny-text-tower.py` implements the same rules.
+/// Lower-casing, dropping ASCII punctuation and collapsing whitespace follow `spec`
+/// (SigLIP's own tokenizer: lower-case, drop `string.punctuation`, collapse and trim).
+/// `scripts/make-tiny-text-tower.py` and `deploy/models/export_siglip_text.py` implement
+/// the same rules.
 pub fn canonicalize(spec: &TowerSpec, text: &str) -> String {
+    if !spec.collapse_whitespace {
+        let kept = text
+            .chars()
+            .filter(|c| !(spec.strip_punctuation && c.is_ascii_punctuation()));
+        return if spec.lowercase {
+            kept.collect::<String>().to_lowercase()
+        } else {
+            kept.collect()
+        };
+    }
     let mut out = String::with_capacity(text.len());
     for word in text.split_whitespace() {
         let word: String = word

@@ -52,7 +52,16 @@ fn matches_python_onnxruntime_on_the_same_ids() {
             "token ids of {text:?}"
         );
     }
-    let raw = tower.run(&reference.ids).unwrap();
+    let rows: Vec<super::TokenRow> = reference
+        .texts
+        .iter()
+        .map(|t| {
+            tower
+                .ids_of_canonical(&canonicalize(tower.spec(), t))
+                .unwrap()
+        })
+        .collect();
+    let raw = tower.run(&rows).unwrap();
     let encoded = tower.encode(&reference.texts).unwrap();
     let dim = tower.embedding_dim();
     let mut worst = 0f32;
@@ -216,4 +225,83 @@ fn canonicalisation_follows_the_spec() {
         canonicalize(&spec, "  A Red-Car,\tplease! "),
         "A Red-Car, please!"
     );
+}
+
+/// The tiny tower with `edit` applied to its description, in a directory of its own.
+fn edited_tower(edit: impl Fn(&mut serde_json::Value)) -> (tempfile::TempDir, TextTower) {
+    let (dir, _) = tiny_tower();
+    let tmp = tempfile::tempdir().unwrap();
+    for file in [MODEL_FILE, TOKENIZER_FILE] {
+        std::fs::copy(dir.join(file), tmp.path().join(file)).unwrap();
+    }
+    let mut spec: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(dir.join(SPEC_FILE)).unwrap()).unwrap();
+    edit(&mut spec);
+    std::fs::write(tmp.path().join(SPEC_FILE), spec.to_string()).unwrap();
+    let tower = load(tmp.path()).unwrap();
+    (tmp, tower)
+}
+
+#[test]
+fn padding_and_truncation_sides_and_the_mask_follow_the_description() {
+    let (_, right) = edited_tower(|_| {});
+    let (_, left) = edited_tower(|s| {
+        s["padding_side"] = "left".into();
+        s["truncation_side"] = "left".into();
+    });
+    let len = right.spec().max_length;
+    let row =
+        |t: &TextTower, text: &str| t.ids_of_canonical(&canonicalize(t.spec(), text)).unwrap();
+    let (r, l) = (row(&right, "a red chair"), row(&left, "a red chair"));
+    let n: usize = r.mask.iter().sum::<i64>() as usize;
+    assert!(n > 2 && n < len);
+    // The same tokens, at the other end; the mask covers exactly them.
+    assert_eq!(&l.ids[len - n..], &r.ids[..n]);
+    assert!(
+        l.ids[..len - n]
+            .iter()
+            .all(|&i| i == right.spec().pad_id as i64)
+    );
+    assert_eq!(l.mask, [vec![0; len - n], vec![1; n]].concat());
+    assert_eq!(r.mask, [vec![1; n], vec![0; len - n]].concat());
+    // The pad id is also a real token here? The mask still marks it (positions, not ids).
+    let (_, pad_is_eos) = edited_tower(|s| s["pad_id"] = 1.into());
+    let p = row(&pad_is_eos, "a red chair");
+    assert_eq!(p.ids[n - 1], 1, "the appended end-of-sequence");
+    assert_eq!(p.mask, r.mask);
+    // Too long: right truncation keeps the start, left keeps the end (eos still last).
+    let long: String = (0..200).map(|i| format!("word{i} ")).collect();
+    let (rl, ll) = (row(&right, &long), row(&left, &long));
+    assert_eq!(
+        (rl.mask.iter().sum::<i64>(), ll.mask.iter().sum::<i64>()),
+        (len as i64, len as i64)
+    );
+    assert_ne!(rl.ids[..8], ll.ids[..8]);
+    assert_eq!(rl.ids[len - 1], 1);
+    assert_eq!(ll.ids[len - 1], 1);
+    let tail = row(&right, "word199");
+    let tail_tokens = tail.mask.iter().sum::<i64>() as usize - 1; // without the eos
+    assert_eq!(
+        ll.ids[len - 1 - tail_tokens..len - 1],
+        tail.ids[..tail_tokens]
+    );
+}
+
+#[test]
+fn whitespace_is_kept_when_the_description_says_so() {
+    let (_, keep) = edited_tower(|s| {
+        s["collapse_whitespace"] = false.into();
+        s["strip_punctuation"] = false.into();
+    });
+    assert_eq!(
+        canonicalize(keep.spec(), "  Bear   NOSE!  "),
+        "  bear   nose!  "
+    );
+    let (_, collapse) = edited_tower(|_| {});
+    assert_eq!(
+        canonicalize(collapse.spec(), "  Bear   NOSE!  "),
+        "bear nose"
+    );
+    // Whitespace alone is still an empty text.
+    assert!(keep.encode(&["   ".to_string()]).is_err());
 }
