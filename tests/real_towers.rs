@@ -151,3 +151,36 @@ async fn exported_siglip_and_siglip2_text_towers_give_hugging_faces_embeddings()
         }
     }
 }
+
+#[test]
+fn the_radio_export_patches_scra_applies_the_head_and_writes_a_tower_lesv_runs() {
+    let Some(python) = hf_python() else { return };
+    let (_, runtime) = tiny_tower();
+    let tmp = tempfile::tempdir().unwrap();
+    let out = tmp.path().join("image-tower");
+    let said = run_python(
+        &python,
+        &[
+            "scripts/check-radio-export.py",
+            out.to_str().unwrap(),
+            "--lesv",
+            LESV,
+            "--onnxruntime",
+            runtime.to_str().unwrap(),
+        ],
+    );
+    for step in [
+        "scra: equals its definition",
+        "head: applied to each of 20 spatial tokens",
+        "64x80: 20 tokens of 32",
+        "32x144: 18 tokens of 32",
+        "lesv extract: 2 frames",
+    ] {
+        assert!(said.contains(step), "missing {step:?} in:\n{said}");
+    }
+    let spec: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(out.join("image_tower.json")).unwrap())
+            .unwrap();
+    assert_eq!(spec["scra"], true);
+    assert_eq!(spec["input_size"], serde_json::json!([64, 80]));
+}

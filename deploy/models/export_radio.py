@@ -24,8 +24,13 @@ The script checks itself before writing image_tower.json: onnxruntime's output o
 image must match PyTorch's (cosine > 0.999 per token) at the native size and at a second,
 non-square size (the graph must take any multiple of the step).
 
+The export uses torch's dynamo exporter (torch.onnx.export(dynamo=True), opset 18: timm's
+position-embedding resampling is antialiased bicubic, which opset 17 cannot express).
+scripts/check-radio-export.py tests everything here but the hub model itself on a timm
+VisionTransformer stand-in (tests/real_towers.rs runs it).
+
 Needs (on a machine with internet, or with the checkpoint in the torch hub cache):
-    pip install torch torchvision timm einops onnx onnxruntime numpy
+    pip install torch torchvision timm einops onnx onnxscript onnxruntime numpy
 """
 import argparse
 import json
@@ -78,28 +83,104 @@ class ScraAttention:
         return Scra()
 
 
-def load(version, adaptor, scra, scaling):
+def make_tower(radio, adaptor, scra, scaling):
+    """The graph LESV runs: `radio`'s backbone (its last block's attention replaced by SCRA
+    when `scra`) with the `adaptor`'s summary head applied to every spatial token.
+    `radio` is a RADIO model from torch hub, or anything with its interface: `adaptors`
+    (name -> module with `head_mlp`), `model.blocks` (timm ViT blocks), and a forward that
+    takes RGB in [0, 1] and returns `.features` (B, N, C) without prefix tokens."""
     import torch
 
-    model = torch.hub.load("NVlabs/RADIO", "radio_model", version=version, progress=True,
-                           skip_validation=True, adaptor_names=[adaptor])
-    model.eval()
-    head = model.adaptors[adaptor].head_mlp
-    model.adaptors = None  # the backbone alone; the head is applied to every token below
+    head = radio.adaptors[adaptor].head_mlp
+    radio.adaptors = None  # the backbone alone; the head is applied to every token below
     if scra:
-        last = model.model.blocks[-1]
+        last = radio.model.blocks[-1]
         last.attn = ScraAttention.make(last.attn, scaling)
 
     class Tower(torch.nn.Module):
         def __init__(self):
             super().__init__()
-            self.model, self.head = model, head
+            self.model, self.head = radio, head
 
         def forward(self, pixel_values):
             spatial = self.model(pixel_values).features  # (B, N, C), [0,1] input normalised inside
             return self.head(spatial)
 
-    return Tower().eval(), model
+    return Tower().eval()
+
+
+def load(version, adaptor):
+    import torch
+
+    model = torch.hub.load("NVlabs/RADIO", "radio_model", version=version, progress=True,
+                           skip_validation=True, adaptor_names=[adaptor])
+    return model.eval()
+
+
+def export(tower, radio, out_dir, *, embedding_space, scra, input_size=None, max_batch=4, opset=18,
+           describe=""):
+    """Writes OUT_DIR/image.onnx and image_tower.json for `tower` (from make_tower), after
+    checking onnxruntime against PyTorch at the native size and a second, non-square one."""
+    import torch
+    import onnxruntime as ort
+
+    os.makedirs(out_dir, exist_ok=True)
+    patch = int(radio.patch_size)
+    step = int(getattr(radio, "min_resolution_step", patch))
+    if input_size:
+        native = list(input_size)
+    else:
+        preferred = radio.preferred_resolution
+        native = [int(preferred[0]), int(preferred[1])]
+    native = [max(step, s // step * step) for s in native]
+
+    path = os.path.join(out_dir, "image.onnx")
+    probe = torch.rand(1, 3, native[0], native[1], generator=torch.Generator().manual_seed(0))
+    with torch.no_grad():
+        torch.onnx.export(tower, (probe,), path, input_names=["pixel_values"],
+                          output_names=["features"], opset_version=opset, dynamo=True, verbose=False,
+                          dynamic_shapes={"pixel_values": {0: torch.export.Dim.AUTO,
+                                                           2: torch.export.Dim.AUTO,
+                                                           3: torch.export.Dim.AUTO}})
+    session = ort.InferenceSession(path, providers=["CPUExecutionProvider"])
+    dim = None
+    # Native size, then a non-square one: the graph must accept any multiple of the step.
+    for h, w in [native, [max(step, native[0] - 2 * step), native[1] + 4 * step]]:
+        x = torch.rand(1, 3, h, w, generator=torch.Generator().manual_seed(h * 7919 + w))
+        with torch.no_grad():
+            want = tower(x).numpy()[0]
+        got = session.run(["features"], {"pixel_values": x.numpy()})[0][0]
+        if got.shape != want.shape or got.shape[0] != (h // patch) * (w // patch):
+            raise SystemExit(f"{h}x{w}: onnx {got.shape} vs torch {want.shape}; "
+                             f"expected {(h // patch) * (w // patch)} tokens")
+        cos = (got * want).sum(-1) / (np.linalg.norm(got, axis=-1) * np.linalg.norm(want, axis=-1))
+        if cos.min() < 0.999:
+            raise SystemExit(f"{h}x{w}: onnxruntime disagrees with PyTorch (min token cosine {cos.min():.4f})")
+        dim = got.shape[1]
+        print(f"{h}x{w}: {got.shape[0]} tokens of {dim}, min cosine to PyTorch {cos.min():.5f}")
+
+    spec = {
+        "embedding_space": embedding_space,
+        "embedding_dim": int(dim),
+        "patch_size": patch,
+        "input_size": native,
+        "resolution_step": step,
+        "normalize_in_graph": True,
+        "input": "pixel_values",
+        "output": "features",
+        "output_layout": "tokens",
+        "prefix_tokens": 0,
+        "language_aligned": True,
+        "scra": bool(scra),
+        "max_batch": max_batch,
+    }
+    with open(os.path.join(out_dir, "image_tower.json"), "w") as f:
+        json.dump(spec, f, indent=2)
+    print(f"wrote {out_dir}: {describe}D={dim}, patch {patch}, "
+          f"native {native[0]}x{native[1]}, step {step}, SCRA {'on' if spec['scra'] else 'off'}")
+    if math.prod(native) > 1024 * 1024:
+        print("note: a native size above 1024x1024 makes every crop slow on CPU")
+    return spec
 
 
 def main():
@@ -115,68 +196,14 @@ def main():
     parser.add_argument("--no-scra", action="store_true", help="keep the last block's attention")
     parser.add_argument("--scra-scaling", type=float, default=10.0)
     parser.add_argument("--max-batch", type=int, default=4)
-    parser.add_argument("--opset", type=int, default=17)
+    parser.add_argument("--opset", type=int, default=18)
     args = parser.parse_args()
 
-    import torch
-    import onnxruntime as ort
-
-    os.makedirs(args.out_dir, exist_ok=True)
-    tower, radio = load(args.version, args.adaptor, not args.no_scra, args.scra_scaling)
-    patch = int(radio.patch_size)
-    step = int(getattr(radio, "min_resolution_step", patch))
-    if args.input_size:
-        native = list(args.input_size)
-    else:
-        preferred = radio.preferred_resolution
-        native = [int(preferred[0]), int(preferred[1])]
-    native = [max(step, s // step * step) for s in native]
-
-    path = os.path.join(args.out_dir, "image.onnx")
-    probe = torch.rand(1, 3, native[0], native[1], generator=torch.Generator().manual_seed(0))
-    with torch.no_grad():
-        torch.onnx.export(tower, (probe,), path, input_names=["pixel_values"],
-                          output_names=["features"], opset_version=args.opset,
-                          dynamic_axes={"pixel_values": {0: "batch", 2: "height", 3: "width"},
-                                        "features": {0: "batch", 1: "tokens"}})
-    session = ort.InferenceSession(path, providers=["CPUExecutionProvider"])
-    dim = None
-    # Native size, then a non-square one: the graph must accept any multiple of the step.
-    for h, w in [native, [native[0] - 2 * step, native[1] + 4 * step]]:
-        x = torch.rand(1, 3, h, w, generator=torch.Generator().manual_seed(h * 7919 + w))
-        with torch.no_grad():
-            want = tower(x).numpy()[0]
-        got = session.run(["features"], {"pixel_values": x.numpy()})[0][0]
-        if got.shape != want.shape or got.shape[0] != (h // patch) * (w // patch):
-            raise SystemExit(f"{h}x{w}: onnx {got.shape} vs torch {want.shape}; "
-                             f"expected {(h // patch) * (w // patch)} tokens")
-        cos = (got * want).sum(-1) / (np.linalg.norm(got, axis=-1) * np.linalg.norm(want, axis=-1))
-        if cos.min() < 0.999:
-            raise SystemExit(f"{h}x{w}: onnxruntime disagrees with PyTorch (min token cosine {cos.min():.4f})")
-        dim = got.shape[1]
-        print(f"{h}x{w}: {got.shape[0]} tokens of {dim}, min cosine to PyTorch {cos.min():.5f}")
-
-    spec = {
-        "embedding_space": args.embedding_space or SPACES[args.adaptor],
-        "embedding_dim": int(dim),
-        "patch_size": patch,
-        "input_size": native,
-        "resolution_step": step,
-        "normalize_in_graph": True,
-        "input": "pixel_values",
-        "output": "features",
-        "output_layout": "tokens",
-        "prefix_tokens": 0,
-        "language_aligned": True,
-        "scra": not args.no_scra,
-        "max_batch": args.max_batch,
-    }
-    with open(os.path.join(args.out_dir, "image_tower.json"), "w") as f:
-        json.dump(spec, f, indent=2)
-    print(f"wrote {args.out_dir}: {args.version} + {args.adaptor}, D={dim}, patch {patch}, "
-          f"native {native[0]}x{native[1]}, step {step}, SCRA {'on' if spec['scra'] else 'off'}")
-    if math.prod(native) > 1024 * 1024:
-        print("note: a native size above 1024x1024 makes every crop slow on CPU")
+    radio = load(args.version, args.adaptor)
+    tower = make_tower(radio, args.adaptor, not args.no_scra, args.scra_scaling)
+    export(tower, radio, args.out_dir, embedding_space=args.embedding_space or SPACES[args.adaptor],
+           scra=not args.no_scra, input_size=args.input_size, max_batch=args.max_batch,
+           opset=args.opset, describe=f"{args.version} + {args.adaptor}, ")
 
 
 if __name__ == "__main__":
