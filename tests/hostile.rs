@@ -467,17 +467,19 @@ async fn transfers_and_texts_are_bounded_and_stop_at_their_deadline() {
         "{e:?}"
     );
     assert!(started.elapsed() < Duration::from_secs(3));
-    // The cores are free again: a scan answers promptly.
-    tokio::time::sleep(Duration::from_millis(700)).await;
-    let started = Instant::now();
+    // The server stopped scoring: over a second after the deadline it uses (almost) no
+    // CPU, where the abandoned transfer would keep both cores busy for many seconds.
+    tokio::time::sleep(Duration::from_millis(500)).await;
+    let before = cpu_seconds(server.child.id());
+    tokio::time::sleep(Duration::from_secs(1)).await;
+    let used = cpu_seconds(server.child.id()) - before;
+    assert!(
+        used < 0.3,
+        "the server used {used:.2} s of CPU in the second after the deadline"
+    );
     similarity_code(&mut client, top_k("s", unit(64, 9)))
         .await
         .unwrap();
-    assert!(
-        started.elapsed() < Duration::from_millis(800),
-        "a scan took {:?}: the abandoned transfer still runs",
-        started.elapsed()
-    );
     alive(&mut server);
     drop(client);
     drop(server);
@@ -520,6 +522,15 @@ async fn transfers_and_texts_are_bounded_and_stop_at_their_deadline() {
         "{e:?}"
     );
     alive(&mut server);
+}
+
+/// User + system CPU seconds of process `pid` so far (`/proc/PID/stat`).
+fn cpu_seconds(pid: u32) -> f64 {
+    let stat = std::fs::read_to_string(format!("/proc/{pid}/stat")).unwrap();
+    // Fields after the command name (which may hold spaces) start after the last ')'.
+    let fields: Vec<&str> = stat[stat.rfind(')').unwrap() + 2..].split(' ').collect();
+    let ticks: f64 = fields[11].parse::<f64>().unwrap() + fields[12].parse::<f64>().unwrap();
+    ticks / unsafe { libc::sysconf(libc::_SC_CLK_TCK) } as f64
 }
 
 fn http_get(addr: &str, path: &str, token: Option<&str>) -> String {

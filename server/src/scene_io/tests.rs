@@ -288,3 +288,33 @@ fn f16_npy_files_round_trip_with_an_aligned_header() {
         assert_eq!(array.data, want);
     }
 }
+
+#[test]
+fn headers_claiming_more_than_the_file_holds_or_the_pixel_cap_allows_are_refused_before_allocating()
+{
+    let tmp = tempfile::tempdir().unwrap();
+    // An .npy header claiming 60 000 x 60 000 float32 over a few bytes of data.
+    let path = tmp.path().join("huge.npy");
+    let header = "{'descr': '<f4', 'fortran_order': False, 'shape': (60000, 60000), }";
+    let mut bytes = b"\x93NUMPY\x01\x00".to_vec();
+    let padded = format!("{header:<118}\n");
+    bytes.extend((padded.len() as u16).to_le_bytes());
+    bytes.extend(padded.as_bytes());
+    bytes.extend([0u8; 64]);
+    fs::write(&path, &bytes).unwrap();
+    let e = npy::read_f32(&path).unwrap_err().to_string();
+    assert!(e.contains("more data than the file's"), "{e}");
+    // A real depth map of a scene, over a frame's pixel cap: refused, naming the cap.
+    small_scene(tmp.path());
+    let scene = read_scene_with(tmp.path(), &Access::with_max_pixels(100)).unwrap();
+    let e = scene.frames[0].load_depth().unwrap_err().to_string();
+    assert!(e.contains("jobs.max_image_pixels"), "{e}");
+    let e = scene.frames[0].load_features(None).unwrap_err().to_string();
+    assert!(e.contains("jobs.max_image_pixels"), "{e}");
+    let e = scene.frames[0].load_rgb().unwrap_err().to_string();
+    assert!(e.contains("jobs.max_image_pixels"), "{e}");
+    // Under the default cap the same frame reads.
+    read_scene(tmp.path()).unwrap().frames[0]
+        .load_depth()
+        .unwrap();
+}
