@@ -366,35 +366,30 @@ where
         }
         // Health checks take no permit (probes must work under load); watches take a
         // watch permit; everything else a call permit.
-        let permit = if watch {
-            match state.watch_permits.clone().try_acquire_owned() {
-                Ok(permit) => Some(permit),
-                Err(_) => {
-                    state.metrics.shed.inc();
-                    return refuse(
-                        Status::resource_exhausted(format!(
-                            "the server is at its limit of {} open watch streams (limits.max_watch_streams); close one or retry later",
-                            state.max_watch_streams
-                        )),
-                        &state,
-                    );
-                }
-            }
-        } else if health {
+        let pool = if health && !watch {
             None
+        } else if watch {
+            Some(&state.watch_permits)
         } else {
-            match state.permits.clone().try_acquire_owned() {
-                Ok(permit) => Some(permit),
-                Err(_) => {
-                    state.metrics.shed.inc();
-                    return refuse(
-                        Status::resource_exhausted(format!(
-                            "the server is at its limit of {} calls in flight; retry with backoff",
-                            state.max_concurrent
-                        )),
-                        &state,
-                    );
-                }
+            Some(&state.permits)
+        };
+        let permit = match pool.map(|p| p.clone().try_acquire_owned()) {
+            None => None,
+            Some(Ok(permit)) => Some(permit),
+            Some(Err(_)) => {
+                state.metrics.shed.inc();
+                let full = if watch {
+                    format!(
+                        "the server is at its limit of {} open watch streams (limits.max_watch_streams); close one or retry later",
+                        state.max_watch_streams
+                    )
+                } else {
+                    format!(
+                        "the server is at its limit of {} calls in flight; retry with backoff",
+                        state.max_concurrent
+                    )
+                };
+                return refuse(Status::resource_exhausted(full), &state);
             }
         };
         let deadline = (!watch && !health).then(|| state.deadline(request.headers_mut()));
