@@ -14,9 +14,14 @@ use half::f16;
 
 use crate::volume::FeatureRows;
 
-/// The instruction set a kernel runs on.
+/// The instruction set a kernel runs on. Only [`Isa::detect`], [`Isa::available`] and
+/// [`Isa::portable`] make one, so holding an `Isa` means this CPU can run its kernel: safe
+/// code cannot ask for AVX-512 on a CPU without it.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
-pub enum Isa {
+pub struct Isa(Level);
+
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+enum Level {
     Portable,
     Avx2,
     Avx512,
@@ -36,57 +41,88 @@ impl Isa {
                     if is_x86_feature_detected!("avx512vnni")
                         && is_x86_feature_detected!("avx512bw")
                     {
-                        return Isa::Avx512Vnni;
+                        return Isa(Level::Avx512Vnni);
                     }
-                    return Isa::Avx512;
+                    return Isa(Level::Avx512);
                 }
                 if is_x86_feature_detected!("avx2")
                     && is_x86_feature_detected!("fma")
                     && is_x86_feature_detected!("f16c")
                 {
-                    return Isa::Avx2;
+                    return Isa(Level::Avx2);
                 }
             }
-            Isa::Portable
+            Isa(Level::Portable)
         })
     }
 
     /// Every kernel this CPU can run, widest first (for tests and the benchmark).
     pub fn available() -> Vec<Isa> {
         let best = Isa::detect();
-        [Isa::Avx512Vnni, Isa::Avx512, Isa::Avx2, Isa::Portable]
-            .into_iter()
-            .filter(|&isa| isa as u8 <= best as u8)
-            .collect()
+        [
+            Level::Avx512Vnni,
+            Level::Avx512,
+            Level::Avx2,
+            Level::Portable,
+        ]
+        .into_iter()
+        .filter(|&level| level as u8 <= best.0 as u8)
+        .map(Isa)
+        .collect()
+    }
+
+    /// Plain Rust, on any CPU.
+    pub fn portable() -> Isa {
+        Isa(Level::Portable)
     }
 
     pub fn name(self) -> &'static str {
-        match self {
-            Isa::Portable => "portable",
-            Isa::Avx2 => "avx2+f16c+fma",
-            Isa::Avx512 => "avx512f",
-            Isa::Avx512Vnni => "avx512f+vnni",
+        match self.0 {
+            Level::Portable => "portable",
+            Level::Avx2 => "avx2+f16c+fma",
+            Level::Avx512 => "avx512f",
+            Level::Avx512Vnni => "avx512f+vnni",
         }
     }
 }
 
 /// `out[v * q + j] = rows[v] · queries[j]` for every row `v` and query `j`, where
 /// `queries` holds `q` rows of `rows.dim()` floats back to back.
+///
+/// Safe whatever the caller passes: the lengths are checked here, once per call, before
+/// any SIMD kernel reads a byte (a mismatch is a panic that names it, never a read past a
+/// slice), and `isa` can only be one this CPU runs.
 pub fn dot_rows(isa: Isa, rows: FeatureRows<'_>, queries: &[f32], out: &mut [f32]) {
     let dim = rows.dim();
+    assert!(dim > 0, "feature rows of width 0");
+    if let Err(why) = rows.check() {
+        panic!("inconsistent feature rows: {why}");
+    }
+    assert!(
+        queries.len().is_multiple_of(dim),
+        "queries hold {} floats, not whole rows of {dim}",
+        queries.len()
+    );
     let q = queries.len() / dim;
-    debug_assert_eq!(out.len(), rows.len() * q);
+    assert_eq!(
+        out.len(),
+        rows.len() * q,
+        "out holds {} scores for {} rows x {q} queries",
+        out.len(),
+        rows.len()
+    );
     #[cfg(target_arch = "x86_64")]
-    if let (Isa::Avx512Vnni, FeatureRows::Int8 { .. }) = (isa, rows) {
-        // SAFETY: `isa` says the CPU has AVX-512F, BW and VNNI.
+    if let (Level::Avx512Vnni, FeatureRows::Int8 { .. }) = (isa.0, rows) {
+        // SAFETY: `isa` was detected, so the CPU has AVX-512F, BW and VNNI; the lengths
+        // were checked above.
         unsafe { x86::dot_rows_int8_vnni(rows, queries, out) };
         return;
     }
     #[cfg(target_arch = "x86_64")]
-    if matches!(isa, Isa::Avx512 | Isa::Avx512Vnni) && q == 1 && dim < 256 {
+    if matches!(isa.0, Level::Avx512 | Level::Avx512Vnni) && q == 1 && dim < 256 {
         // One query (the common case): four rows at a time share each query load and
         // their reductions, so the per-row fixed cost stops showing at small D.
-        // SAFETY: `isa` says the CPU has AVX-512F.
+        // SAFETY: `isa` was detected, so the CPU has AVX-512F; lengths checked above.
         unsafe { x86::dot_rows_one_query_avx512(rows, queries, out) };
         return;
     }
@@ -116,12 +152,13 @@ pub fn dot_rows(isa: Isa, rows: FeatureRows<'_>, queries: &[f32], out: &mut [f32
 
 #[inline]
 fn dot_f16(isa: Isa, row: &[f16], query: &[f32], scratch: &mut Vec<f32>) -> f32 {
-    match isa {
-        // SAFETY: `isa` comes from `Isa::detect`/`available`, so the CPU has the features.
+    match isa.0 {
+        // SAFETY: only detection makes an `Isa`, so the CPU has the features; the kernels
+        // read min(row, query) lanes.
         #[cfg(target_arch = "x86_64")]
-        Isa::Avx512 | Isa::Avx512Vnni => unsafe { x86::dot_f16_avx512(row, query) },
+        Level::Avx512 | Level::Avx512Vnni => unsafe { x86::dot_f16_avx512(row, query) },
         #[cfg(target_arch = "x86_64")]
-        Isa::Avx2 => unsafe { x86::dot_f16_avx2(row, query) },
+        Level::Avx2 => unsafe { x86::dot_f16_avx2(row, query) },
         _ => {
             use half::slice::HalfFloatSliceExt;
             scratch.resize(row.len(), 0.0);
@@ -133,12 +170,12 @@ fn dot_f16(isa: Isa, row: &[f16], query: &[f32], scratch: &mut Vec<f32>) -> f32 
 
 #[inline]
 fn dot_i8(isa: Isa, row: &[i8], query: &[f32]) -> f32 {
-    match isa {
+    match isa.0 {
         // SAFETY: as in `dot_f16`.
         #[cfg(target_arch = "x86_64")]
-        Isa::Avx512 | Isa::Avx512Vnni => unsafe { x86::dot_i8_avx512(row, query) },
+        Level::Avx512 | Level::Avx512Vnni => unsafe { x86::dot_i8_avx512(row, query) },
         #[cfg(target_arch = "x86_64")]
-        Isa::Avx2 => unsafe { x86::dot_i8_avx2(row, query) },
+        Level::Avx2 => unsafe { x86::dot_i8_avx2(row, query) },
         _ => portable_dot(row, query, |c| c as f32),
     }
 }
@@ -177,6 +214,11 @@ mod x86 {
     /// query's `128 * sum(q)` is taken off again. The query is quantised symmetrically,
     /// `q ~ qscale * k / 127`, which adds at most half a query step per element to the
     /// f32-query result (see the test's bound).
+    ///
+    /// # Safety
+    /// The CPU must have AVX-512F, BW and VNNI; `rows` must be int8 rows that pass
+    /// `FeatureRows::check`, `queries` whole rows of `rows.dim()`, and `out` exactly
+    /// `rows.len() * queries.len() / dim` long (`dot_rows` checks all of it).
     #[target_feature(enable = "avx512f,avx512bw,avx512vnni")]
     pub unsafe fn dot_rows_int8_vnni(rows: FeatureRows<'_>, queries: &[f32], out: &mut [f32]) {
         let FeatureRows::Int8 { dim, codes, scales } = rows else {
@@ -263,6 +305,9 @@ mod x86 {
     }
 
     /// Four 16-lane sums -> their four totals, in one shuffle tree.
+    ///
+    /// # Safety
+    /// The CPU must have AVX-512F.
     #[target_feature(enable = "avx512f")]
     unsafe fn reduce4(a: [__m512; 4]) -> [f32; 4] {
         // 512 -> 256: add the halves of each.
@@ -285,6 +330,10 @@ mod x86 {
     }
 
     /// `out[v] = rows[v] · query` for every row, four rows per pass.
+    ///
+    /// # Safety
+    /// The CPU must have AVX-512F; `rows` must pass `FeatureRows::check`, `query` hold
+    /// `rows.dim()` floats and `out` `rows.len()` (`dot_rows` checks all of it).
     #[target_feature(enable = "avx512f")]
     pub unsafe fn dot_rows_one_query_avx512(rows: FeatureRows<'_>, query: &[f32], out: &mut [f32]) {
         let dim = rows.dim();
@@ -359,6 +408,8 @@ mod x86 {
         }
     }
 
+    /// # Safety
+    /// The CPU must have AVX-512F. Any lengths: `min(row, query)` lanes are read.
     #[target_feature(enable = "avx512f")]
     pub unsafe fn dot_f16_avx512(row: &[f16], query: &[f32]) -> f32 {
         let n = row.len().min(query.len());
@@ -394,6 +445,8 @@ mod x86 {
         }
     }
 
+    /// # Safety
+    /// The CPU must have AVX2, FMA and F16C. Any lengths: `min(row, query)` lanes are read.
     #[target_feature(enable = "avx2,fma,f16c")]
     pub unsafe fn dot_f16_avx2(row: &[f16], query: &[f32]) -> f32 {
         let n = row.len().min(query.len());
@@ -423,6 +476,8 @@ mod x86 {
         }
     }
 
+    /// # Safety
+    /// The CPU must have AVX-512F. Any lengths: `min(row, query)` lanes are read.
     #[target_feature(enable = "avx512f")]
     pub unsafe fn dot_i8_avx512(row: &[i8], query: &[f32]) -> f32 {
         let n = row.len().min(query.len());
@@ -454,6 +509,8 @@ mod x86 {
         }
     }
 
+    /// # Safety
+    /// The CPU must have AVX2 and FMA. Any lengths: `min(row, query)` lanes are read.
     #[target_feature(enable = "avx2,fma")]
     pub unsafe fn dot_i8_avx2(row: &[i8], query: &[f32]) -> f32 {
         let n = row.len().min(query.len());
@@ -485,6 +542,8 @@ mod x86 {
         }
     }
 
+    /// # Safety
+    /// The CPU must have AVX2.
     #[target_feature(enable = "avx2")]
     unsafe fn horizontal_sum_256(v: __m256) -> f32 {
         let pair = _mm_add_ps(_mm256_castps256_ps128(v), _mm256_extractf128_ps(v, 1));
@@ -502,7 +561,7 @@ mod tests {
     /// `sum |x_i| * max|q| / 254`.
     fn int8_tolerance(isa: Isa, row: &[f32], query: &[f32], want: f32) -> f32 {
         let rounding = 1e-4 * (1.0 + want.abs());
-        if isa != Isa::Avx512Vnni {
+        if isa.0 != Level::Avx512Vnni {
             return rounding;
         }
         let qmax = query.iter().fold(0f32, |m, v| m.max(v.abs()));
@@ -617,6 +676,58 @@ mod tests {
     #[test]
     fn the_detected_kernel_is_the_widest_available() {
         assert_eq!(Isa::available()[0], Isa::detect());
-        assert_eq!(*Isa::available().last().unwrap(), Isa::Portable);
+        assert_eq!(*Isa::available().last().unwrap(), Isa::portable());
+    }
+}
+
+#[cfg(test)]
+mod soundness {
+    use super::*;
+
+    #[test]
+    fn inconsistent_rows_and_lengths_panic_before_any_kernel_reads() {
+        let codes = vec![1i8; 64];
+        let scales = vec![1.0f32; 4]; // claims 4 rows of 64, holds 1
+        let query = vec![0.1f32; 64];
+        for isa in Isa::available() {
+            let rows = FeatureRows::Int8 {
+                dim: 64,
+                codes: &codes,
+                scales: &scales,
+            };
+            assert!(rows.check().is_err());
+            assert!(FeatureRows::int8(64, &codes, &scales).is_err());
+            let mut out = vec![0f32; 4];
+            let caught = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| {
+                dot_rows(isa, rows, &query, &mut out)
+            }));
+            assert!(
+                caught.is_err(),
+                "{}: inconsistent int8 rows were scanned",
+                isa.name()
+            );
+            let values = vec![f16::ONE; 100];
+            let rows = FeatureRows::F16 {
+                dim: 64,
+                values: &values,
+            };
+            assert!(FeatureRows::f16(64, &values).is_err());
+            let caught = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| {
+                dot_rows(isa, rows, &query, &mut [0f32; 1])
+            }));
+            assert!(
+                caught.is_err(),
+                "{}: a partial f16 row was scanned",
+                isa.name()
+            );
+            // A short output buffer, or queries that are not whole rows.
+            let good = FeatureRows::f16(64, &values[..64]).unwrap();
+            for (q, n) in [(&query[..], 0usize), (&query[..63], 1)] {
+                let caught = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| {
+                    dot_rows(isa, good, q, &mut vec![0f32; n])
+                }));
+                assert!(caught.is_err(), "{}: bad lengths were scanned", isa.name());
+            }
+        }
     }
 }

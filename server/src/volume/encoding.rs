@@ -69,6 +69,45 @@ pub enum FeatureRows<'a> {
 }
 
 impl<'a> FeatureRows<'a> {
+    /// f16 rows of width `dim`, checked: `values` must hold whole rows.
+    pub fn f16(dim: usize, values: &'a [f16]) -> Result<FeatureRows<'a>, String> {
+        let rows = FeatureRows::F16 { dim, values };
+        rows.check().map(|()| rows)
+    }
+
+    /// int8 rows of width `dim` with one scale each, checked: `codes` must hold exactly
+    /// `scales.len()` rows.
+    pub fn int8(dim: usize, codes: &'a [i8], scales: &'a [f32]) -> Result<FeatureRows<'a>, String> {
+        let rows = FeatureRows::Int8 { dim, codes, scales };
+        rows.check().map(|()| rows)
+    }
+
+    /// Whether the parts agree: a width of at least 1 and whole rows (int8: one scale per
+    /// row). The SIMD kernels check this before reading (`query::kernel::dot_rows`), so
+    /// rows built by hand can be wrong but never unsound.
+    pub fn check(&self) -> Result<(), String> {
+        match *self {
+            FeatureRows::F16 { dim, values } => {
+                if dim == 0 || !values.len().is_multiple_of(dim) {
+                    return Err(format!(
+                        "{} f16 values are not whole rows of {dim}",
+                        values.len()
+                    ));
+                }
+            }
+            FeatureRows::Int8 { dim, codes, scales } => {
+                if dim == 0 || Some(codes.len()) != scales.len().checked_mul(dim) {
+                    return Err(format!(
+                        "{} int8 codes are not {} rows of {dim}",
+                        codes.len(),
+                        scales.len()
+                    ));
+                }
+            }
+        }
+        Ok(())
+    }
+
     pub fn dim(&self) -> usize {
         match *self {
             FeatureRows::F16 { dim, .. } | FeatureRows::Int8 { dim, .. } => dim,
