@@ -12,8 +12,8 @@
 //!    resolution (default 256 on the long side) -- or, when SCGA runs, at the working
 //!    image's token grid, where SCGA ([`scga`]) aggregates over the whole image before
 //!    the result is bilinearly upsampled to the output resolution.
-//! 4. Every cell is L2-normalised. The map covers the whole image, as DESIGN.md's feature
-//!    files do, so fusion reads it like any other.
+//! 4. Every cell is L2-normalised. The map covers the whole image, as feature files do
+//!    (README.md, "Formats", **Scene input**), so fusion reads it like any other.
 //!
 //! [`extract_scene`] runs this frame by frame for the frames of a scene that have no
 //! feature file, caching the maps beside the scene as f16 `.npy`.

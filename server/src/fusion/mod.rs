@@ -1,6 +1,6 @@
 //! Volume fusion: scene frames in, a fused voxel feature volume out.
 //!
-//! Implements DESIGN.md method steps 2-4: voxels are allocated from back-projected depth
+//! Implements the method's steps 2-4 (README.md, "Formats", **Fusion**): voxels are allocated from back-projected depth
 //! at one octree level; the `geometry` stage integrates a multi-level TSDF, blends it,
 //! extracts a mesh and renders its depth into every view, which gives each pixel a
 //! confidence `w_conf = exp(-|D_mesh - D| / (2 sigma))`; then for every voxel `i` and view

@@ -1,4 +1,4 @@
-//! Multi-level TSDF fusion (DESIGN.md method step 2): the finest level's holes and
+//! Multi-level TSDF fusion (README.md, "Formats", **Fusion** step 2): the finest level's holes and
 //! low-confidence corners are filled from the next coarser level, coarsest first.
 //!
 //! At every corner of the finer level:

@@ -1,4 +1,4 @@
-//! Scene geometry (DESIGN.md method steps 2-3): a sparse TSDF at the corners of several
+//! Scene geometry (README.md, "Formats", **Fusion** steps 2-3): a sparse TSDF at the corners of several
 //! octree levels, their multi-level blend, the mesh of its zero level set, and that
 //! mesh's depth rendered into each view, which gives every pixel its confidence.
 //!

@@ -1,5 +1,5 @@
 //! Mesh depth rendered into a view (`D_mesh,k`) and the per-pixel confidence it gives
-//! (DESIGN.md method step 3): `w_conf = exp(-|D_mesh - D_ren| / (2 sigma))`.
+//! (README.md, "Formats", **Fusion** steps 3-4): `w_conf = exp(-|D_mesh - D_ren| / (2 sigma))`.
 //!
 //! A plain z-buffer rasteriser on the CPU: triangles are projected with the frame's own
 //! pinhole model at the depth map's resolution, depth is interpolated perspective-correct
