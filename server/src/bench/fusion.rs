@@ -40,7 +40,7 @@ impl FusionRun {
 
     /// Samples per second of the fusing stage.
     pub fn samples_per_second(&self) -> f64 {
-        self.samples as f64 / self.stage("fusing").max(1e-9)
+        self.samples as f64 / self.stage(crate::fusion::Stage::Fusing.name()).max(1e-9)
     }
 }
 

@@ -143,7 +143,13 @@ pub fn complete_scene(
         tower,
         &extract.options(),
         None,
-        &|done, total| progress.update(lesv_server::jobs::EXTRACTING, done as u64, total as u64),
+        &|done, total| {
+            progress.update(
+                lesv_server::fusion::Stage::ExtractingFeatures.name(),
+                done as u64,
+                total as u64,
+            )
+        },
         &|| false,
     )?;
     Ok((scene, Some(report)))

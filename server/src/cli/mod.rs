@@ -512,7 +512,7 @@ fn fuse(args: FuseArgs) -> Result<()> {
         &args.data.join("scenes"),
         &args.scene_id,
         &options,
-        &|p| progress.update(p.stage, p.done, p.total),
+        &|p| progress.update(p.stage.name(), p.done, p.total),
     )?;
     progress.finish();
     if args.json {

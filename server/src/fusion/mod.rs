@@ -119,10 +119,54 @@ pub enum FusionError {
     Gpu(#[from] crate::gpu::GpuError),
 }
 
+/// The stages of a fusion job, in the order they first run (the tile stages repeat per
+/// tile). Progress consumers match on this, so a new or renamed stage is a compile error
+/// wherever it is not handled.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
+pub enum Stage {
+    /// Image-only frames through the image tower (jobs and `lesv extract`), before fusion.
+    ExtractingFeatures,
+    ReadingFrames,
+    PlanningOctree,
+    AllocatingVoxels,
+    TsdfWeights,
+    TsdfMarking,
+    TsdfIntegrating,
+    Meshing,
+    RenderingMeshDepth,
+    Fusing,
+    Publishing,
+}
+
+impl Stage {
+    /// What progress lines, job records and `stage_seconds` call it.
+    pub const fn name(self) -> &'static str {
+        match self {
+            Stage::ExtractingFeatures => "extracting features",
+            Stage::ReadingFrames => "reading frames",
+            Stage::PlanningOctree => "planning octree",
+            Stage::AllocatingVoxels => "allocating voxels",
+            Stage::TsdfWeights => "tsdf: weights",
+            Stage::TsdfMarking => "tsdf: marking",
+            Stage::TsdfIntegrating => "tsdf: integrating",
+            Stage::Meshing => "meshing",
+            Stage::RenderingMeshDepth => "rendering mesh depth",
+            Stage::Fusing => "fusing",
+            Stage::Publishing => "publishing",
+        }
+    }
+}
+
+impl std::fmt::Display for Stage {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(self.name())
+    }
+}
+
 /// Where fusion is, for progress displays.
 #[derive(Clone, Debug)]
 pub struct Progress {
-    pub stage: &'static str,
+    pub stage: Stage,
     pub done: u64,
     pub total: u64,
     /// Voxels allocated so far (0 until the allocation pass ends).
@@ -167,7 +211,7 @@ struct StageClock {
     state: std::sync::Mutex<StageTimes>,
 }
 
-type StageTimes = (Vec<(String, f64)>, Option<(&'static str, Instant)>);
+type StageTimes = (Vec<(String, f64)>, Option<(Stage, Instant)>);
 
 impl StageClock {
     fn new() -> StageClock {
@@ -176,14 +220,14 @@ impl StageClock {
         }
     }
 
-    fn observe(&self, stage: &'static str) {
+    fn observe(&self, stage: Stage) {
         let mut state = self.state.lock().unwrap_or_else(|p| p.into_inner());
         let (done, current) = &mut *state;
         match current {
             Some((name, _)) if *name == stage => {}
             _ => {
                 if let Some((name, since)) = current.take() {
-                    add_stage(done, name, since.elapsed().as_secs_f64());
+                    add_stage(done, name.name(), since.elapsed().as_secs_f64());
                 }
                 *current = Some((stage, Instant::now()));
             }
@@ -194,7 +238,7 @@ impl StageClock {
         let mut state = self.state.lock().unwrap_or_else(|p| p.into_inner());
         let (done, current) = &mut *state;
         if let Some((name, since)) = current.take() {
-            add_stage(done, name, since.elapsed().as_secs_f64());
+            add_stage(done, name.name(), since.elapsed().as_secs_f64());
         }
         std::mem::take(done)
     }
@@ -243,7 +287,7 @@ pub fn fuse(
     let mut footprints = Vec::with_capacity(frame_count);
     for_each_frame_depth(
         &mut store,
-        "reading frames",
+        Stage::ReadingFrames,
         progress,
         &cancelled,
         |frame, depth| {
@@ -318,7 +362,7 @@ pub fn fuse(
     if min_level < level {
         for_each_frame_depth(
             &mut store,
-            "planning octree",
+            Stage::PlanningOctree,
             progress,
             &cancelled,
             |frame, depth| {
@@ -347,7 +391,7 @@ pub fn fuse(
     let mut leaves: FxHashSet<u64> = FxHashSet::default();
     for_each_frame_depth(
         &mut store,
-        "allocating voxels",
+        Stage::AllocatingVoxels,
         progress,
         &cancelled,
         |frame, depth| {
@@ -577,7 +621,7 @@ pub fn fuse(
         crate::scene_io::ply::write_mesh(path, &vertices, &triangles)?;
     }
     progress(Progress {
-        stage: "publishing",
+        stage: Stage::Publishing,
         done: 1,
         total: 1,
         voxels: written,
@@ -661,13 +705,17 @@ fn build_tsdf(
     let seen: Vec<usize> = (0..frames.len())
         .filter(|&k| frames[k].may_see_box(lo, hi))
         .collect();
-    for (stage, integrate) in [("tsdf: marking", false), ("tsdf: integrating", true)] {
+    for (stage, integrate) in [(Stage::TsdfMarking, false), (Stage::TsdfIntegrating, true)] {
         for &k in &seen {
             if cancelled() {
                 return Err(FusionError::Cancelled);
             }
             progress(Progress {
-                stage: if at.is_none() { "tsdf: weights" } else { stage },
+                stage: if at.is_none() {
+                    Stage::TsdfWeights
+                } else {
+                    stage
+                },
                 done: k as u64,
                 total: frames.len() as u64,
                 voxels: at.map_or(0, |a| a.voxels),
@@ -840,7 +888,7 @@ fn tile_geometry(
         )?,
     };
     progress(Progress {
-        stage: "meshing",
+        stage: Stage::Meshing,
         done: 0,
         total: 1,
         voxels: at.voxels,
@@ -960,7 +1008,7 @@ fn fuse_tile(
     confidence: Option<(&geometry::Mesh, f64)>,
     samples: &std::sync::atomic::AtomicU64,
     gpu: Option<&GpuFusion>,
-    progress: &dyn Fn(&'static str, usize),
+    progress: &dyn Fn(Stage, usize),
     scratch: &mut Scratch,
     emit: &mut EmitSums<'_>,
 ) -> Result<(), FusionError> {
@@ -984,7 +1032,7 @@ fn fuse_tile(
     if let Some((mesh, sigma)) = confidence {
         let chunk_frames = 2 * rayon::current_num_threads();
         for chunk in seen.chunks(chunk_frames) {
-            progress("rendering mesh depth", chunk[0]);
+            progress(Stage::RenderingMeshDepth, chunk[0]);
             let data: Vec<Arc<FrameData>> = chunk
                 .iter()
                 .map(|&k| store.get(k))
@@ -1029,7 +1077,7 @@ fn fuse_tile(
                 continue;
             }
             progress(
-                "fusing",
+                Stage::Fusing,
                 (b * seen.len() + i) * frames.len()
                     / (keys.len().div_ceil(per_batch) * seen.len()).max(1),
             );
@@ -1147,7 +1195,7 @@ fn fuse_frame(
 /// Loads every frame in turn (reporting `stage` progress) and hands its depth map to `visit`.
 fn for_each_frame_depth(
     store: &mut FrameStore,
-    stage: &'static str,
+    stage: Stage,
     progress: &(dyn Fn(Progress) + Sync),
     cancelled: &dyn Fn() -> bool,
     mut visit: impl FnMut(&crate::scene_io::Frame, &crate::scene_io::DepthMap),

@@ -21,7 +21,7 @@ use serde::{Deserialize, Serialize};
 use tokio::sync::broadcast;
 
 use crate::features::{self, ExtractOptions, FeatureError, ImageTower};
-use crate::fusion::{self, FusionError, FusionOptions};
+use crate::fusion::{self, FusionError, FusionOptions, Stage};
 use crate::scene_io;
 use crate::volume::{self, Manifest};
 pub use store::JobStore;
@@ -201,23 +201,21 @@ pub struct Jobs {
     on_published: Box<dyn Fn(&str) + Send + Sync>,
 }
 
-/// The progress stage of feature extraction (the first half of an image-only job).
-pub const EXTRACTING: &str = "extracting features";
-
-/// Share of the fusion each fusion stage covers, for one overall fraction.
-fn stage_span(stage: &str) -> (f64, f64) {
+/// Share of the fusion each fusion stage covers, for one overall fraction. Extraction
+/// comes before fusion and has its own share of the job (see `Jobs::fuse`).
+fn stage_span(stage: Stage) -> (f64, f64) {
     match stage {
-        "reading frames" => (0.0, 0.04),
-        "planning octree" => (0.04, 0.08),
-        "allocating voxels" => (0.08, 0.15),
-        "tsdf: weights" => (0.15, 0.25),
-        "tsdf: marking" => (0.25, 0.32),
-        "tsdf: integrating" => (0.32, 0.45),
-        "meshing" => (0.45, 0.55),
+        Stage::ExtractingFeatures => (0.0, 0.0),
+        Stage::ReadingFrames => (0.0, 0.04),
+        Stage::PlanningOctree => (0.04, 0.08),
+        Stage::AllocatingVoxels => (0.08, 0.15),
+        Stage::TsdfWeights => (0.15, 0.25),
+        Stage::TsdfMarking => (0.25, 0.32),
+        Stage::TsdfIntegrating => (0.32, 0.45),
+        Stage::Meshing => (0.45, 0.55),
         // Rendering and fusing alternate frame by frame: one span, counted in frames.
-        "rendering mesh depth" | "fusing" => (0.55, 0.97),
-        "publishing" => (0.97, 1.0),
-        _ => (0.0, 1.0),
+        Stage::RenderingMeshDepth | Stage::Fusing => (0.55, 0.97),
+        Stage::Publishing => (0.97, 1.0),
     }
 }
 
@@ -240,15 +238,15 @@ fn fusion_fraction(p: &fusion::Progress) -> f64 {
 #[test]
 fn the_stage_spans_cover_the_job_in_order() {
     let stages = [
-        "reading frames",
-        "planning octree",
-        "allocating voxels",
-        "tsdf: weights",
-        "tsdf: marking",
-        "tsdf: integrating",
-        "meshing",
-        "fusing",
-        "publishing",
+        Stage::ReadingFrames,
+        Stage::PlanningOctree,
+        Stage::AllocatingVoxels,
+        Stage::TsdfWeights,
+        Stage::TsdfMarking,
+        Stage::TsdfIntegrating,
+        Stage::Meshing,
+        Stage::Fusing,
+        Stage::Publishing,
     ];
     let mut end = 0.0;
     for stage in stages {
@@ -261,9 +259,12 @@ fn the_stage_spans_cover_the_job_in_order() {
         end = b;
     }
     assert_eq!(end, 1.0);
-    assert_eq!(stage_span("rendering mesh depth"), stage_span("fusing"));
+    assert_eq!(
+        stage_span(Stage::RenderingMeshDepth),
+        stage_span(Stage::Fusing)
+    );
     // Across tiles the fraction only grows: tile 0's fusing ends below tile 1's marking.
-    let at = |stage: &'static str, done: u64, tile: u64| {
+    let at = |stage: Stage, done: u64, tile: u64| {
         fusion_fraction(&fusion::Progress {
             stage,
             done,
@@ -274,12 +275,12 @@ fn the_stage_spans_cover_the_job_in_order() {
         })
     };
     let order = [
-        at("tsdf: marking", 0, 0),
-        at("fusing", 9, 0),
-        at("tsdf: marking", 0, 1),
-        at("meshing", 0, 1),
-        at("fusing", 10, 2),
-        at("publishing", 5, 0),
+        at(Stage::TsdfMarking, 0, 0),
+        at(Stage::Fusing, 9, 0),
+        at(Stage::TsdfMarking, 0, 1),
+        at(Stage::Meshing, 0, 1),
+        at(Stage::Fusing, 10, 2),
+        at(Stage::Publishing, 5, 0),
     ];
     assert!(order.windows(2).all(|w| w[0] < w[1]), "{order:?}");
     assert!((order[4] - TILE_SPAN.1).abs() < 1e-9);
@@ -605,28 +606,30 @@ impl Jobs {
         let last = Mutex::new((
             Instant::now() - Duration::from_secs(1),
             Instant::now() - Duration::from_secs(1),
-            String::new(),
+            None::<Stage>,
         ));
         // With image-only frames, extraction is the first half of the job.
         let (offset, share) = if extracting { (0.5, 0.5) } else { (0.0, 1.0) };
         let progress = |p: fusion::Progress| {
-            let fraction = if p.stage == EXTRACTING {
+            let fraction = if p.stage == Stage::ExtractingFeatures {
                 0.5 * (p.done as f64 / p.total.max(1) as f64)
             } else {
                 offset + share * fusion_fraction(&p)
             };
             let mut last = last.lock().unwrap_or_else(|e| e.into_inner());
-            let stage_changed = last.2 != p.stage;
+            let stage_changed = last.2 != Some(p.stage);
             if stage_changed || last.0.elapsed() >= Duration::from_millis(100) {
                 last.0 = Instant::now();
                 let mut snapshot = job.clone();
                 snapshot.state = JobState::Running;
                 (snapshot.stage, snapshot.fraction, snapshot.voxels) =
-                    (p.stage.into(), fraction, p.voxels);
+                    (p.stage.name().into(), fraction, p.voxels);
                 if stage_changed || last.1.elapsed() >= Duration::from_millis(500) {
                     last.1 = Instant::now();
-                    last.2 = p.stage.into();
-                    let _ = self.store.progress(&job.id, p.stage, fraction, p.voxels);
+                    last.2 = Some(p.stage);
+                    let _ = self
+                        .store
+                        .progress(&job.id, p.stage.name(), fraction, p.voxels);
                 }
                 let _ = self.events.send(snapshot);
             }
@@ -646,7 +649,7 @@ impl Jobs {
                 Some(&self.feature_cache),
                 &|done, total| {
                     progress(fusion::Progress {
-                        stage: EXTRACTING,
+                        stage: Stage::ExtractingFeatures,
                         done: done as u64,
                         total: total as u64,
                         voxels: 0,

@@ -240,7 +240,7 @@ fn cancelling_stops_a_running_job_and_publishes_nothing() {
     // Wait until it is fusing, then cancel.
     loop {
         let e = events.blocking_recv().unwrap();
-        if e.id == job.id && e.stage == "fusing" {
+        if e.id == job.id && e.stage == Stage::Fusing.name() {
             break;
         }
     }
