@@ -13,6 +13,7 @@ pub mod geometry;
 pub mod gpu;
 pub mod jobs;
 pub mod metrics;
+mod morton;
 pub mod onnx;
 pub mod query;
 pub mod scene_io;

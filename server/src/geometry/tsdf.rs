@@ -75,28 +75,13 @@ const MORTON_OFFSET: i32 = 1 << 19;
 
 /// Interleaved bits of a corner.
 pub(crate) fn morton(c: &Corner) -> u64 {
-    fn spread(v: i32) -> u64 {
-        let mut x = (v + MORTON_OFFSET).clamp(0, 0x1f_ffff) as u64;
-        x = (x | (x << 32)) & 0x1f00000000ffff;
-        x = (x | (x << 16)) & 0x1f0000ff0000ff;
-        x = (x | (x << 8)) & 0x100f00f00f00f00f;
-        x = (x | (x << 4)) & 0x10c30c30c30c30c3;
-        (x | (x << 2)) & 0x1249249249249249
-    }
+    let spread = |v: i32| crate::morton::spread3((v + MORTON_OFFSET).clamp(0, 0x1f_ffff) as u64);
     spread(c[0]) | (spread(c[1]) << 1) | (spread(c[2]) << 2)
 }
 
 /// Inverse of [`morton`].
 fn unmorton(key: u64) -> Corner {
-    fn compact(mut x: u64) -> i32 {
-        x &= 0x1249249249249249;
-        x = (x | (x >> 2)) & 0x10c30c30c30c30c3;
-        x = (x | (x >> 4)) & 0x100f00f00f00f00f;
-        x = (x | (x >> 8)) & 0x1f0000ff0000ff;
-        x = (x | (x >> 16)) & 0x1f00000000ffff;
-        x = (x | (x >> 32)) & 0x1f_ffff;
-        x as i32 - MORTON_OFFSET
-    }
+    let compact = |x: u64| crate::morton::compact3(x) as i32 - MORTON_OFFSET;
     [compact(key), compact(key >> 1), compact(key >> 2)]
 }
 

@@ -65,26 +65,14 @@ impl VoxelKey {
     }
 }
 
-/// Spread the low 19 bits of `v` so that bit `b` lands at bit `3b`.
+/// The low 19 bits of `v` spread so that bit `b` lands at bit `3b`.
 fn spread3(v: u32) -> u64 {
-    let mut x = v as u64 & 0x7ffff;
-    x = (x | (x << 32)) & 0x001f_0000_0000_ffff;
-    x = (x | (x << 16)) & 0x001f_0000_ff00_00ff;
-    x = (x | (x << 8)) & 0x100f_00f0_0f00_f00f;
-    x = (x | (x << 4)) & 0x10c3_0c30_c30c_30c3;
-    x = (x | (x << 2)) & 0x1249_2492_4924_9249;
-    x
+    crate::morton::spread3(u64::from(v & 0x7ffff))
 }
 
 /// Inverse of [`spread3`]: gather every third bit.
 fn compact3(v: u64) -> u32 {
-    let mut x = v & 0x1249_2492_4924_9249;
-    x = (x | (x >> 2)) & 0x10c3_0c30_c30c_30c3;
-    x = (x | (x >> 4)) & 0x100f_00f0_0f00_f00f;
-    x = (x | (x >> 8)) & 0x001f_0000_ff00_00ff;
-    x = (x | (x >> 16)) & 0x001f_0000_0000_ffff;
-    x = (x | (x >> 32)) & 0x7ffff;
-    x as u32
+    (crate::morton::compact3(v) & 0x7ffff) as u32
 }
 
 /// The cube the octree subdivides: voxel `(level, i, j, k)` has edge
