@@ -240,31 +240,13 @@ impl SceneQueryService {
             pb::ScoreMode::Cosine | pb::ScoreMode::Unspecified => ScoreMode::Cosine,
             pb::ScoreMode::Normalized => ScoreMode::Normalized,
             pb::ScoreMode::Relevancy => {
-                let negatives = if negatives.is_empty() {
-                    let canonical: Vec<String> = query::DEFAULT_NEGATIVES
-                        .iter()
-                        .map(|s| s.to_string())
-                        .collect();
-                    let rows = query::text_embeddings(&scene.index, tower, &canonical).map_err(|e| match e {
-                        QueryError::FailedPrecondition(m) => Status::failed_precondition(format!(
-                            "RELEVANCY encodes its default negatives as text, which fails here ({m}); \
-                             or pass negatives as embeddings"
-                        )),
-                        other => query_status(other),
-                    })?;
-                    let dim = scene.index.volume().feature_dim();
-                    rows.chunks_exact(dim).map(<[f32]>::to_vec).collect()
-                } else {
-                    negatives
-                        .iter()
-                        .enumerate()
-                        .map(|(i, n)| {
-                            let what = format!("negative {i}");
-                            let input = Self::input(Some(n), &what)?;
-                            query::query_embedding(&scene.index, tower, input).map_err(query_status)
-                        })
-                        .collect::<Result<_, _>>()?
-                };
+                let given = negatives
+                    .iter()
+                    .enumerate()
+                    .map(|(i, n)| Self::input(Some(n), &format!("negative {i}")))
+                    .collect::<Result<Vec<_>, _>>()?;
+                let negatives = query::relevancy_negatives(&scene.index, tower, &given)
+                    .map_err(query_status)?;
                 ScoreMode::Relevancy { negatives }
             }
         };

@@ -71,6 +71,42 @@ pub fn query_embedding(
     }
 }
 
+/// The negatives of a RELEVANCY query on `index`: `given` (texts or embeddings), or LERF's
+/// canonical ones ("object", "things", "stuff", "texture") encoded by the tower.
+pub fn relevancy_negatives(
+    index: &SceneIndex,
+    tower: Option<&TextTower>,
+    given: &[QueryInput<'_>],
+) -> Result<Vec<Vec<f32>>, QueryError> {
+    if given.is_empty() {
+        let canonical: Vec<String> = super::DEFAULT_NEGATIVES
+            .iter()
+            .map(|s| s.to_string())
+            .collect();
+        let rows = text_embeddings(index, tower, &canonical).map_err(|e| match e {
+            QueryError::FailedPrecondition(m) => QueryError::FailedPrecondition(format!(
+                "RELEVANCY encodes its default negatives as text, which fails here ({m}); \
+                 or pass negatives as embeddings"
+            )),
+            other => other,
+        })?;
+        let dim = index.volume().feature_dim();
+        return Ok(rows.chunks_exact(dim).map(<[f32]>::to_vec).collect());
+    }
+    given
+        .iter()
+        .enumerate()
+        .map(|(i, &input)| {
+            query_embedding(index, tower, input).map_err(|e| match e {
+                QueryError::InvalidArgument(m) => {
+                    QueryError::InvalidArgument(format!("negative {i}: {m}"))
+                }
+                other => other,
+            })
+        })
+        .collect()
+}
+
 /// A label matrix from text prompts (encoded by the tower) for point transfer.
 pub fn label_matrix(
     index: &SceneIndex,

@@ -13,7 +13,7 @@ mod similarity;
 mod transfer;
 
 pub use budget::{Budget, CancelOnDrop};
-pub use embed::{QueryInput, label_matrix, query_embedding, text_embeddings};
+pub use embed::{QueryInput, label_matrix, query_embedding, relevancy_negatives, text_embeddings};
 pub use similarity::{
     DEFAULT_NEGATIVES, MAX_TOP_K, MaskStats, RELEVANCY_TEMPERATURE, Ranked, ScanSource, ScoreMode,
     Selection, cosines, cosines_in, default_mask_threshold, mask_stats, scores, scores_in, search,
