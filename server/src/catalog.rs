@@ -91,6 +91,18 @@ fn modified(path: &Path) -> Option<SystemTime> {
 /// a new manifest — makes the catalog open and verify the scene again.
 pub type Stamp = Vec<(std::ffi::OsString, u64, Option<SystemTime>, u64)>;
 
+/// [`Stamp`] of one file (a packed volume).
+fn file_stamp(path: &Path) -> Option<Stamp> {
+    use std::os::unix::fs::MetadataExt;
+    let m = std::fs::metadata(path).ok()?;
+    Some(vec![(
+        path.file_name()?.to_os_string(),
+        m.len(),
+        m.modified().ok(),
+        m.ino(),
+    )])
+}
+
 fn stamp_of(dir: &Path) -> Option<Stamp> {
     use std::os::unix::fs::MetadataExt;
     let mut files: Stamp = std::fs::read_dir(dir)
@@ -245,11 +257,21 @@ impl Catalog {
                 continue; // staging directories of writers in flight
             }
             let dir = if let Some(stem) = name.strip_suffix(PACKED_EXTENSION) {
+                // A broken archive is tried again only when the file changes (not logged
+                // at every rescan).
+                let archive_stamp = file_stamp(&path);
+                if archive_stamp.is_some()
+                    && self.broken.get(stem).is_some_and(|b| b.1 == archive_stamp)
+                {
+                    seen.push(stem.to_string());
+                    continue;
+                }
                 match self.unpacked(&path, stem) {
                     Ok(dir) => dir,
                     Err(e) => {
                         tracing::error!(archive = %path.display(), error = %e, "cannot unpack scene");
-                        self.broken.insert(stem.to_string(), (e.to_string(), None));
+                        self.broken
+                            .insert(stem.to_string(), (e.to_string(), archive_stamp));
                         seen.push(stem.to_string());
                         continue;
                     }
