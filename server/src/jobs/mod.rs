@@ -1,5 +1,6 @@
-//! Fusion jobs: a durable queue (SQLite under `DATA_DIR/jobs.db`) and background workers
-//! that run `fusion::fuse` and publish volumes the catalog then serves.
+//! Fusion jobs: a durable queue (the [`JobQueue`] seam; SQLite under `DATA_DIR/jobs.db`
+//! by default) and background workers that run `fusion::fuse` and publish volumes the
+//! catalog then serves.
 //!
 //! Guarantees: a submitted job is on disk before `submit` returns; a job that was running
 //! when the process died is re-run on the next start (or, when its volume had already
@@ -7,9 +8,13 @@
 //! succeeded only after its volume is published; a cancelled or failed job leaves no
 //! volume (fusion writes into a staging directory that is removed unless published).
 //!
-//! Depends on `scene_io` and `fusion`. Knows nothing of gRPC.
+//! Depends on `scene_io`, `features`, `fusion` and `volume`. Knows nothing of gRPC.
 
+mod queue;
 mod store;
+
+pub use queue::JobQueue;
+pub use store::SqliteQueue;
 
 use std::path::{Path, PathBuf};
 use std::sync::atomic::{AtomicBool, Ordering};
@@ -24,7 +29,6 @@ use crate::features::{self, ExtractOptions, FeatureError, ImageTower};
 use crate::fusion::{self, FusionError, FusionOptions, Stage};
 use crate::scene_io;
 use crate::volume::{self, Manifest};
-pub use store::JobStore;
 
 /// File name of the job database inside the data directory.
 pub const DB_FILE: &str = "jobs.db";
@@ -187,7 +191,7 @@ pub struct JobsConfig {
 
 /// The queue and its workers.
 pub struct Jobs {
-    store: JobStore,
+    store: Box<dyn JobQueue>,
     scenes_root: PathBuf,
     allowed_roots: Vec<PathBuf>,
     max_image_pixels: u64,
@@ -295,7 +299,17 @@ impl Jobs {
         config: JobsConfig,
         on_published: impl Fn(&str) + Send + Sync + 'static,
     ) -> Result<Arc<Jobs>, JobError> {
-        let store = JobStore::open(&data_dir.join(DB_FILE))?;
+        let queue = SqliteQueue::open(&data_dir.join(DB_FILE))?;
+        Jobs::start_with(Box::new(queue), data_dir, config, on_published)
+    }
+
+    /// [`Jobs::start`] on any queue (`data_dir` still holds the volumes and caches).
+    pub fn start_with(
+        store: Box<dyn JobQueue>,
+        data_dir: &Path,
+        config: JobsConfig,
+        on_published: impl Fn(&str) + Send + Sync + 'static,
+    ) -> Result<Arc<Jobs>, JobError> {
         let requeued = store.recover(config.max_attempts.max(1))?;
         if !requeued.is_empty() {
             tracing::warn!(jobs = ?requeued, "re-running jobs interrupted by a restart");

@@ -7,9 +7,11 @@ use std::sync::Mutex;
 
 use rusqlite::{Connection, OptionalExtension, Row, params};
 
+use super::queue::JobQueue;
 use super::{JobError, JobRecord, JobSpec, JobState, now};
 
-pub struct JobStore {
+/// The SQLite sibling of [`JobQueue`].
+pub struct SqliteQueue {
     db: Mutex<Connection>,
 }
 
@@ -67,9 +69,9 @@ fn record(row: &Row<'_>) -> rusqlite::Result<JobRecord> {
     })
 }
 
-impl JobStore {
+impl SqliteQueue {
     /// Opens (creating if needed) the job database at `path`.
-    pub fn open(path: &Path) -> Result<JobStore, JobError> {
+    pub fn open(path: &Path) -> Result<SqliteQueue, JobError> {
         if let Some(parent) = path.parent() {
             std::fs::create_dir_all(parent)
                 .map_err(|e| JobError::Store(format!("cannot create {}: {e}", parent.display())))?;
@@ -83,14 +85,16 @@ impl JobStore {
         db.pragma_update(None, "synchronous", "FULL")
             .map_err(db_error)?;
         db.execute_batch(SCHEMA).map_err(db_error)?;
-        Ok(JobStore { db: Mutex::new(db) })
+        Ok(SqliteQueue { db: Mutex::new(db) })
     }
 
     fn db(&self) -> std::sync::MutexGuard<'_, Connection> {
         self.db.lock().unwrap_or_else(|p| p.into_inner())
     }
+}
 
-    pub fn insert(&self, id: &str, spec: &JobSpec) -> Result<JobRecord, JobError> {
+impl JobQueue for SqliteQueue {
+    fn insert(&self, id: &str, spec: &JobSpec) -> Result<JobRecord, JobError> {
         let options = serde_json::to_string(&spec.options).expect("serialisable");
         // One lock for both statements: a worker must not claim the job in between, or
         // the caller would be told it is running before it was ever queued.
@@ -108,7 +112,7 @@ impl JobStore {
         .map_err(db_error)
     }
 
-    pub fn get(&self, id: &str) -> Result<Option<JobRecord>, JobError> {
+    fn get(&self, id: &str) -> Result<Option<JobRecord>, JobError> {
         self.db()
             .query_row(
                 &format!("SELECT {COLUMNS} FROM jobs WHERE id = ?1"),
@@ -120,7 +124,7 @@ impl JobStore {
     }
 
     /// How many jobs are in each state (states with none left out).
-    pub fn state_counts(&self) -> Result<Vec<(String, u64)>, JobError> {
+    fn state_counts(&self) -> Result<Vec<(String, u64)>, JobError> {
         let db = self.db();
         let mut statement = db
             .prepare("SELECT state, COUNT(*) FROM jobs GROUP BY state ORDER BY state")
@@ -134,7 +138,7 @@ impl JobStore {
     }
 
     /// Newest first.
-    pub fn list(&self, state: Option<JobState>, limit: usize) -> Result<Vec<JobRecord>, JobError> {
+    fn list(&self, state: Option<JobState>, limit: usize) -> Result<Vec<JobRecord>, JobError> {
         let db = self.db();
         let sql = format!(
             "SELECT {COLUMNS} FROM jobs WHERE (?1 IS NULL OR state = ?1) ORDER BY seq DESC LIMIT ?2"
@@ -148,7 +152,7 @@ impl JobStore {
 
     /// Moves the oldest queued job to running (one transaction, so two workers never
     /// take the same job) and returns it.
-    pub fn claim_next(&self) -> Result<Option<JobRecord>, JobError> {
+    fn claim_next(&self) -> Result<Option<JobRecord>, JobError> {
         let mut db = self.db();
         let tx = db.transaction().map_err(db_error)?;
         let id: Option<String> = tx
@@ -179,13 +183,7 @@ impl JobStore {
         Ok(Some(job))
     }
 
-    pub fn progress(
-        &self,
-        id: &str,
-        stage: &str,
-        fraction: f64,
-        voxels: u64,
-    ) -> Result<(), JobError> {
+    fn progress(&self, id: &str, stage: &str, fraction: f64, voxels: u64) -> Result<(), JobError> {
         self.db()
             .execute(
                 "UPDATE jobs SET stage = ?2, fraction = ?3, voxels = ?4 WHERE id = ?1 AND state = 'running'",
@@ -196,7 +194,7 @@ impl JobStore {
     }
 
     /// Records a final state. `result` is the fusion report (JSON) of a succeeded job.
-    pub fn finish(
+    fn finish(
         &self,
         id: &str,
         state: JobState,
@@ -223,7 +221,7 @@ impl JobStore {
 
     /// Marks a job for cancellation; a queued one is cancelled at once. Returns the job
     /// as it is afterwards.
-    pub fn request_cancel(&self, id: &str) -> Result<Option<JobRecord>, JobError> {
+    fn request_cancel(&self, id: &str) -> Result<Option<JobRecord>, JobError> {
         {
             let db = self.db();
             db.execute(
@@ -245,7 +243,7 @@ impl JobStore {
     /// cancelled, when a cancel was asked, or to failed once they have been started
     /// `max_attempts` times: a job that kills its worker must not do so forever). Returns
     /// the requeued ids.
-    pub fn recover(&self, max_attempts: u32) -> Result<Vec<String>, JobError> {
+    fn recover(&self, max_attempts: u32) -> Result<Vec<String>, JobError> {
         let db = self.db();
         db.execute(
             "UPDATE jobs SET state = 'cancelled', finished_at = ?1, message = 'cancelled (the server stopped while it ran)' \

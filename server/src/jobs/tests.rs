@@ -190,7 +190,7 @@ fn a_job_running_when_the_process_died_is_rerun_on_start() {
     let data = tmp.path().join("data");
     // Simulate the dead process: a job row left `running`, and a stale staging dir.
     {
-        let store = JobStore::open(&data.join(DB_FILE)).unwrap();
+        let store = SqliteQueue::open(&data.join(DB_FILE)).unwrap();
         store
             .insert("job-dead", &spec(&scene.canonicalize().unwrap(), "room"))
             .unwrap();
@@ -276,7 +276,7 @@ fn cancelling_stops_a_running_job_and_publishes_nothing() {
 #[test]
 fn a_job_whose_worker_dies_max_attempts_times_ends_failed_instead_of_running_forever() {
     let tmp = tempfile::tempdir().unwrap();
-    let store = super::store::JobStore::open(&tmp.path().join("jobs.db")).unwrap();
+    let store = SqliteQueue::open(&tmp.path().join("jobs.db")).unwrap();
     store.insert("poison", &spec(tmp.path(), "room")).unwrap();
     // Each round: a worker claims it, then the process dies (no finish), and the next
     // start recovers the queue.
