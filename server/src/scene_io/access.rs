@@ -122,7 +122,16 @@ impl Access {
         if !self.contains(&lexical(path)) {
             return Err(self.outside(path));
         }
-        let file = File::open(path).map_err(|_| self.outside(path))?;
+        // Non-blocking, so a FIFO planted in the scene cannot hang the worker on open (it
+        // is then refused as not a regular file); regular files read as usual.
+        let file = {
+            use std::os::unix::fs::OpenOptionsExt;
+            std::fs::OpenOptions::new()
+                .read(true)
+                .custom_flags(libc::O_NONBLOCK)
+                .open(path)
+                .map_err(|_| self.outside(path))?
+        };
         let real = opened_path(&file).ok_or_else(|| self.outside(path))?;
         if !self.contains(&real) || !file.metadata().is_ok_and(|m| m.is_file()) {
             return Err(self.outside(path));
@@ -199,6 +208,11 @@ mod tests {
             a.replace("secret.txt", "X"),
             b.replace("no-such-file.txt", "X")
         );
+        // A FIFO inside the root is refused at once, not waited on.
+        let fifo = scene.join("pipe.png");
+        let c = std::ffi::CString::new(fifo.to_str().unwrap()).unwrap();
+        assert_eq!(unsafe { libc::mkfifo(c.as_ptr(), 0o600) }, 0);
+        assert!(access.open(&fifo).is_err());
         // Unconfined, anything goes.
         assert_eq!(
             Access::default().read(&scene.join("link.txt")).unwrap(),
