@@ -4,6 +4,7 @@
 //! `volume -> query` when answering, and `api` translates gRPC to and from `query`.
 
 pub mod api;
+pub mod auth;
 pub mod bench;
 pub mod catalog;
 pub mod config;

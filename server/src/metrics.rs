@@ -177,7 +177,7 @@ pub async fn serve(
         axum::routing::get(move |headers: axum::http::HeaderMap| {
             let (metrics, tokens) = (metrics.clone(), tokens.clone());
             async move {
-                if !crate::api::bearer_matches(&tokens, &headers) {
+                if !crate::auth::bearer_matches(&tokens, &headers) {
                     return (
                         axum::http::StatusCode::UNAUTHORIZED,
                         "send `authorization: Bearer <token>`\n",

@@ -11,7 +11,6 @@ use std::time::{Duration, Instant};
 
 use bytes::Bytes;
 use http_body::{Body as _, Frame, SizeHint};
-use subtle::ConstantTimeEq;
 use tokio::sync::{OwnedSemaphorePermit, Semaphore};
 use tonic::Status;
 use tracing::Instrument;
@@ -86,7 +85,7 @@ impl State {
     /// `authorization: Bearer <token>` matching one of the tokens, compared in constant
     /// time (every token is compared, so the time does not say which one matched).
     fn authorized(&self, headers: &http::HeaderMap) -> bool {
-        bearer_matches(&self.tokens, headers)
+        crate::auth::bearer_matches(&self.tokens, headers)
     }
 
     /// The metrics label of `path`: the method, or `other` for a path no service has.
@@ -116,27 +115,6 @@ impl State {
         }
         deadline
     }
-}
-
-/// Whether `headers` carry `authorization: Bearer <one of tokens>` (always, when there
-/// are no tokens). Constant time in the token compared.
-pub fn bearer_matches(tokens: &[Vec<u8>], headers: &http::HeaderMap) -> bool {
-    if tokens.is_empty() {
-        return true;
-    }
-    let Some(given) = headers
-        .get(http::header::AUTHORIZATION)
-        .and_then(|v| v.to_str().ok())
-        .and_then(|v| v.strip_prefix("Bearer "))
-    else {
-        return false;
-    };
-    let given = given.trim().as_bytes();
-    let mut ok = subtle::Choice::from(0);
-    for token in tokens {
-        ok |= token.as_slice().ct_eq(given);
-    }
-    ok.into()
 }
 
 /// `{digits}{H|M|S|m|u|n}` (the gRPC wire format, at most 8 digits).

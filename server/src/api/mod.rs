@@ -19,7 +19,7 @@ use crate::config::Limits;
 use crate::jobs::Jobs;
 use crate::metrics::Metrics;
 use crate::text::TextTower;
-pub use guard::{GuardConfig, bearer_matches};
+pub use guard::GuardConfig;
 pub use reconstruction::{ReconstructionService, pb_features};
 pub use scene_query::SceneQueryService;
 
