@@ -63,7 +63,7 @@ pub struct Catalog {
     data_dir: PathBuf,
     scenes: DashMap<String, Arc<LoadedScene>>,
     cold: DashMap<String, ColdScene>,
-    /// Scene id -> why it could not be loaded, and the manifest time it was tried at.
+    /// Scene id -> why it could not be loaded, and the files' stamp it was tried at.
     broken: DashMap<String, (String, Option<Stamp>)>,
     /// Mapped bytes allowed for loaded scenes; 0 = no budget.
     budget: AtomicU64,
@@ -89,28 +89,27 @@ fn modified(path: &Path) -> Option<SystemTime> {
 /// What a volume directory's files are now: name, length, modification time and inode of
 /// each (sorted). Any change — a shard truncated, rewritten in place or replaced, not only
 /// a new manifest — makes the catalog open and verify the scene again.
-pub type Stamp = Vec<(std::ffi::OsString, u64, Option<SystemTime>, u64)>;
+pub type Stamp = Vec<StampEntry>;
+
+fn stamp_entry(name: std::ffi::OsString, m: &std::fs::Metadata) -> StampEntry {
+    use std::os::unix::fs::MetadataExt;
+    (name, m.len(), m.modified().ok(), m.ino())
+}
+
+type StampEntry = (std::ffi::OsString, u64, Option<SystemTime>, u64);
 
 /// [`Stamp`] of one file (a packed volume).
 fn file_stamp(path: &Path) -> Option<Stamp> {
-    use std::os::unix::fs::MetadataExt;
     let m = std::fs::metadata(path).ok()?;
-    Some(vec![(
-        path.file_name()?.to_os_string(),
-        m.len(),
-        m.modified().ok(),
-        m.ino(),
-    )])
+    Some(vec![stamp_entry(path.file_name()?.to_os_string(), &m)])
 }
 
 fn stamp_of(dir: &Path) -> Option<Stamp> {
-    use std::os::unix::fs::MetadataExt;
     let mut files: Stamp = std::fs::read_dir(dir)
         .ok()?
         .filter_map(|e| {
             let e = e.ok()?;
-            let m = e.metadata().ok()?;
-            Some((e.file_name(), m.len(), m.modified().ok(), m.ino()))
+            Some(stamp_entry(e.file_name(), &e.metadata().ok()?))
         })
         .collect();
     files.sort();

@@ -63,13 +63,8 @@ impl SceneQueryService {
         Ok(())
     }
 
-    /// A scan found the scene's data not as verified: have the catalog check it again
-    /// (in the background), so later calls get DATA_LOSS at once.
     fn scan_failed(&self, scene: &str, status: Status) -> Status {
-        if status.code() == tonic::Code::DataLoss {
-            let (catalog, id) = (self.catalog.clone(), scene.to_string());
-            tokio::task::spawn_blocking(move || catalog.reverify(&id));
-        }
+        reverify_on_data_loss(&self.catalog, scene, &status);
         status
     }
 
@@ -96,6 +91,15 @@ impl SceneQueryService {
                 "no scene {id:?} on this server; ListScenes shows the loaded ones"
             ))),
         }
+    }
+}
+
+/// A call found `scene`'s data not as verified: have the catalog check it again (in the
+/// background), so later calls get DATA_LOSS at once.
+fn reverify_on_data_loss(catalog: &Arc<Catalog>, scene: &str, status: &Status) {
+    if status.code() == tonic::Code::DataLoss {
+        let (catalog, id) = (catalog.clone(), scene.to_string());
+        tokio::task::spawn_blocking(move || catalog.reverify(&id));
     }
 }
 
@@ -503,11 +507,8 @@ impl SceneQuery for SceneQueryService {
                     offset += n;
                     response
                 });
-                if let Err(status) = &reply
-                    && status.code() == tonic::Code::DataLoss
-                {
-                    let (catalog, id) = (catalog.clone(), scene_id.clone());
-                    tokio::task::spawn_blocking(move || catalog.reverify(&id));
+                if let Err(status) = &reply {
+                    reverify_on_data_loss(&catalog, &scene_id, status);
                 }
                 let failed = reply.is_err();
                 if tx.send(reply).await.is_err() || failed {
@@ -573,7 +574,6 @@ impl SceneQuery for SceneQueryService {
     ) -> Result<Response<Self::SimilarityStream>, Status> {
         let budget = Budget::with_deadline(deadline(&request)?);
         let r = request.into_inner();
-        let r_scene = r.scene.clone();
         let (scene, chunk, embedding, mode) = self.scan_request(
             &r.scene,
             r.chunk_voxels,
@@ -607,7 +607,7 @@ impl SceneQuery for SceneQueryService {
             })
         })
         .await
-        .map_err(|e| self.scan_failed(&r_scene, e))?;
+        .map_err(|e| self.scan_failed(scene.index.volume().scene_id(), e))?;
         self.count_scan(&scene);
         self.check_answer_size(
             scored.ranked.voxels.len(),
@@ -645,7 +645,6 @@ impl SceneQuery for SceneQueryService {
     ) -> Result<Response<Self::MaskStream>, Status> {
         let budget = Budget::with_deadline(deadline(&request)?);
         let r = request.into_inner();
-        let r_scene = r.scene.clone();
         let (scene, chunk, embedding, mode) = self.scan_request(
             &r.scene,
             r.chunk_voxels,
@@ -678,7 +677,7 @@ impl SceneQuery for SceneQueryService {
             ))
         })
         .await
-        .map_err(|e| self.scan_failed(&r_scene, e))?;
+        .map_err(|e| self.scan_failed(scene.index.volume().scene_id(), e))?;
         self.count_scan(&scene);
         self.check_answer_size(scored.ranked.voxels.len(), "raise the threshold")?;
         let stats = pb::MaskStats {

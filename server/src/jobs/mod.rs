@@ -319,6 +319,11 @@ impl Jobs {
             JobError::Store(format!("cannot create {}: {e}", scenes_root.display()))
         })?;
         remove_stale_staging(&scenes_root);
+        // Made now, so that a job's access rules can name it (a root must exist).
+        let feature_cache = data_dir.join("feature-cache");
+        std::fs::create_dir_all(&feature_cache).map_err(|e| {
+            JobError::Store(format!("cannot create {}: {e}", feature_cache.display()))
+        })?;
         let allowed_roots = config
             .allowed_roots
             .iter()
@@ -336,7 +341,7 @@ impl Jobs {
             allowed_roots,
             image_tower: config.image_tower,
             device: config.device,
-            feature_cache: data_dir.join("feature-cache"),
+            feature_cache,
             max_image_pixels: config.max_image_pixels,
             events: broadcast::channel(1024).0,
             cancels: DashMap::new(),
@@ -585,7 +590,6 @@ impl Jobs {
             .cloned()
             .collect();
         if !roots.is_empty() {
-            let _ = std::fs::create_dir_all(&self.feature_cache);
             roots.push(self.feature_cache.clone());
         }
         scene_io::Access::confined(&roots, self.max_image_pixels)

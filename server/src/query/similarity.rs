@@ -169,6 +169,22 @@ fn chunks<'a>(parts: &[FeatureRows<'a>]) -> Vec<Chunk<'a>> {
     out
 }
 
+/// Each chunk paired with its part of `out` (`per_row` values a row), for parallel work.
+fn with_outputs<'c, 'o, 'r>(
+    chunks: &'c [Chunk<'r>],
+    out: &'o mut [f32],
+    per_row: usize,
+) -> Vec<(&'c Chunk<'r>, &'o mut [f32])> {
+    let mut rest = out;
+    let mut work = Vec::with_capacity(chunks.len());
+    for chunk in chunks {
+        let (part, tail) = rest.split_at_mut(chunk.rows.len() * per_row);
+        work.push((chunk, part));
+        rest = tail;
+    }
+    work
+}
+
 /// `queries` (unit rows, `q` of them) back to back, the layout the kernels take.
 fn flatten(queries: &[Vec<f32>]) -> Vec<f32> {
     queries.iter().flatten().copied().collect()
@@ -206,18 +222,13 @@ pub fn cosines_in(
     let flat = flatten(queries);
     let mut scores = vec![0f32; source.voxel_count() * q];
     let chunks = chunks(source.parts);
-    let mut rest = scores.as_mut_slice();
-    let mut work = Vec::with_capacity(chunks.len());
-    for chunk in &chunks {
-        let (out, tail) = rest.split_at_mut(chunk.rows.len() * q);
-        work.push((chunk, out));
-        rest = tail;
-    }
-    work.into_par_iter().try_for_each(|(chunk, out)| {
-        budget.check()?;
-        kernel::dot_rows(isa, chunk.rows, &flat, out);
-        Ok(())
-    })?;
+    with_outputs(&chunks, &mut scores, q)
+        .into_par_iter()
+        .try_for_each(|(chunk, out)| {
+            budget.check()?;
+            kernel::dot_rows(isa, chunk.rows, &flat, out);
+            Ok(())
+        })?;
     Ok(scores)
 }
 
@@ -282,20 +293,14 @@ pub fn scores_in(
     } else {
         // With negatives, every voxel's score comes from q cosines: work item by work
         // item, never a voxels x q array (60 000 negatives would want 240 KB a voxel).
-        let (isa, q, flat) = (Isa::detect(), queries.len(), flatten(&queries));
+        let (isa, flat) = (Isa::detect(), flatten(&queries));
         let mut scores = vec![0f32; source.voxel_count()];
         let chunks = chunks(source.parts);
-        let mut rest = scores.as_mut_slice();
-        let mut work = Vec::with_capacity(chunks.len());
-        for chunk in &chunks {
-            let (out, tail) = rest.split_at_mut(chunk.rows.len());
-            work.push((chunk, out));
-            rest = tail;
-        }
-        work.into_par_iter()
+        with_outputs(&chunks, &mut scores, 1)
+            .into_par_iter()
             .try_for_each_init(Vec::new, |scratch, (chunk, out)| {
                 budget.check()?;
-                score_rows(isa, chunk.rows, &flat, q, mode, scratch, out, budget)
+                score_rows(isa, chunk.rows, &flat, mode, scratch, out, budget)
             })?;
         scores
     };
@@ -331,20 +336,20 @@ fn check_cosines(lo: f32, hi: f32) -> Result<(), QueryError> {
 /// Cosines held at once while scoring a work item with negatives (1 MiB of f32).
 const SCORE_SCRATCH: usize = 1 << 18;
 
-/// Scores of `rows` in `mode` (one per row) into `out`, from `q` queries back to back in
-/// `flat`. With negatives (`q > 1`) the cosines pass through `scratch` a block of rows at
-/// a time, at most [`SCORE_SCRATCH`] floats, and the budget is checked between blocks.
-#[allow(clippy::too_many_arguments)]
+/// Scores of `rows` in `mode` (one per row) into `out`, from the queries back to back in
+/// `flat`. With negatives (more than one query) the cosines pass through `scratch` a block
+/// of rows at a time, at most [`SCORE_SCRATCH`] floats, and the budget is checked between
+/// blocks.
 fn score_rows(
     isa: Isa,
     rows: FeatureRows<'_>,
     flat: &[f32],
-    q: usize,
     mode: &ScoreMode,
     scratch: &mut Vec<f32>,
     out: &mut [f32],
     budget: &Budget,
 ) -> Result<(), QueryError> {
+    let q = flat.len() / rows.dim().max(1);
     if q == 1 {
         kernel::dot_rows(isa, rows, flat, out);
         return Ok(());
@@ -485,7 +490,6 @@ pub fn search_in(
         });
     }
     let queries = mode_queries(query, mode)?;
-    let q = queries.len();
     let flat = flatten(&queries);
     let isa = Isa::detect();
     let floor = selection.min_score.unwrap_or(f32::NEG_INFINITY);
@@ -498,7 +502,7 @@ pub fn search_in(
                 budget.check()?;
                 let (scores, scratch) = &mut buf;
                 scores.resize(chunk.rows.len(), 0.0);
-                score_rows(isa, chunk.rows, &flat, q, mode, scratch, scores, budget)?;
+                score_rows(isa, chunk.rows, &flat, mode, scratch, scores, budget)?;
                 pool.offer(chunk.first, scores);
                 Ok::<_, QueryError>((pool, buf))
             },

@@ -265,11 +265,10 @@ impl SceneIndex {
         // Features only when asked: N x D floats is the largest thing a transfer can hold.
         let mut features_out = want_features.then(|| vec![f32::NAN; n * dim]);
         const BLOCK: usize = 256;
-        let feature_blocks: Box<dyn Iterator<Item = Option<&mut [f32]>> + Send> =
-            match features_out.as_mut() {
-                Some(f) => Box::new(f.chunks_mut(BLOCK * dim).map(Some)),
-                None => Box::new(std::iter::repeat_with(|| None)),
-            };
+        let feature_blocks: Vec<Option<&mut [f32]>> = match features_out.as_mut() {
+            Some(f) => f.chunks_mut(BLOCK * dim).map(Some).collect(),
+            None => (0..n.div_ceil(BLOCK)).map(|_| None).collect(),
+        };
         let work: Vec<_> = points
             .chunks(BLOCK)
             .zip(labels_out.chunks_mut(BLOCK))
