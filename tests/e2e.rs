@@ -6,8 +6,7 @@ use std::process::Command;
 
 use common::*;
 use lesv_client::{Client, Labels, TransferOptions};
-use lesv_server::scene_io::npy;
-use lesv_server::synthetic;
+use lesv_scene::npy;
 
 #[test]
 fn fuse_serve_transfer_scores_the_synthetic_room_and_the_depth_weight_matters() {
@@ -108,10 +107,10 @@ fn transfer_reads_ply_points_and_returns_features_on_request() {
         "s",
     ]);
     let (_, truth) = npy::read_i32(&demo.scene.join("gt/labels.npy")).unwrap();
-    let points = lesv_server::scene_io::read_points(&demo.scene.join("gt/points.npy")).unwrap();
+    let points = lesv_scene::read_points(&demo.scene.join("gt/points.npy")).unwrap();
     let ply = demo.data.join("points.ply");
     let colours = vec![[0u8; 3]; points.len()];
-    lesv_server::scene_io::ply::write_coloured_points(&ply, &points, &colours).unwrap();
+    lesv_scene::ply::write_coloured_points(&ply, &points, &colours).unwrap();
     let server = Server::start(&demo.data);
     let (pred, feats) = (demo.data.join("p.npy"), demo.data.join("f.npy"));
     lesv_ok(&[
@@ -132,7 +131,7 @@ fn transfer_reads_ply_points_and_returns_features_on_request() {
     let (_, p) = npy::read_i32(&pred).unwrap();
     assert_eq!(p.len(), truth.len());
     assert!(
-        synthetic::mean_iou(&p, &truth, 12).0 >= 0.70,
+        lesv_eval::mean_iou(&p, &truth, 12).0 >= 0.70,
         "unseen seed 3 scores too"
     );
     let f = npy::read_f32(&feats).unwrap();
@@ -147,8 +146,7 @@ fn transfer_reads_ply_points_and_returns_features_on_request() {
 #[tokio::test(flavor = "multi_thread")]
 async fn bad_requests_get_the_right_status_codes_and_say_why() {
     let tmp = tempfile::tempdir().unwrap();
-    lesv_server::volume::write_random_volume(&tmp.path().join("scenes"), "r", 5_000, 16, 5_000, 1)
-        .unwrap();
+    lesv_volume::write_random_volume(&tmp.path().join("scenes"), "r", 5_000, 16, 5_000, 1).unwrap();
     let server = Server::start(tmp.path());
     let mut client = Client::connect(&server.url()).await.unwrap();
     let labels = Labels::new(2, 16, vec![0.25; 32]).unwrap();
@@ -235,7 +233,7 @@ async fn bad_requests_get_the_right_status_codes_and_say_why() {
 async fn corrupt_shard_is_data_loss_and_a_new_volume_is_served_without_restart() {
     let tmp = tempfile::tempdir().unwrap();
     let scenes = tmp.path().join("scenes");
-    lesv_server::volume::write_random_volume(&scenes, "bad", 3_000, 8, 1_000, 1).unwrap();
+    lesv_volume::write_random_volume(&scenes, "bad", 3_000, 8, 1_000, 1).unwrap();
     let shard = scenes.join("bad/shard-00001.lsv");
     let mut bytes = std::fs::read(&shard).unwrap();
     let n = bytes.len();
@@ -255,7 +253,7 @@ async fn corrupt_shard_is_data_loss_and_a_new_volume_is_served_without_restart()
     );
 
     // Publish a good volume while the server runs: the rescan picks it up.
-    lesv_server::volume::write_random_volume(&scenes, "late", 2_000, 8, 1_000, 2).unwrap();
+    lesv_volume::write_random_volume(&scenes, "late", 2_000, 8, 1_000, 2).unwrap();
     let mut found = false;
     for _ in 0..50 {
         if client.get_scene("late").await.is_ok() {
@@ -272,8 +270,7 @@ async fn corrupt_shard_is_data_loss_and_a_new_volume_is_served_without_restart()
 fn grpcurl_lists_the_services_and_health_is_serving() {
     let grpcurl = grpcurl();
     let tmp = tempfile::tempdir().unwrap();
-    lesv_server::volume::write_random_volume(&tmp.path().join("scenes"), "r", 100, 4, 100, 1)
-        .unwrap();
+    lesv_volume::write_random_volume(&tmp.path().join("scenes"), "r", 100, 4, 100, 1).unwrap();
     let server = Server::start(tmp.path());
     let run = |args: &[&str]| {
         let out = Command::new(&grpcurl).args(args).output().unwrap();
@@ -384,7 +381,7 @@ fn store_write_peak_memory_does_not_grow_with_volume_size() {
 async fn packed_volume_dropped_into_scenes_is_unpacked_to_the_cache_and_served() {
     let tmp = tempfile::tempdir().unwrap();
     let source = tmp.path().join("source");
-    lesv_server::volume::write_random_volume(&source, "packed", 4_000, 8, 1_500, 5).unwrap();
+    lesv_volume::write_random_volume(&source, "packed", 4_000, 8, 1_500, 5).unwrap();
     let data = tmp.path().join("data");
     std::fs::create_dir_all(data.join("scenes")).unwrap();
     let archive = data.join("scenes/packed.lesv.tar.zst");
@@ -402,8 +399,8 @@ async fn packed_volume_dropped_into_scenes_is_unpacked_to_the_cache_and_served()
     );
     assert!(data.join("cache/packed/manifest.json").is_file());
     // The served features are the packed ones: transfer at a voxel centre returns its feature.
-    let volume = lesv_server::volume::Volume::open(&source.join("packed")).unwrap();
-    let key = lesv_server::volume::VoxelKey::decode(volume.shards()[1].keys()[10]).unwrap();
+    let volume = lesv_volume::Volume::open(&source.join("packed")).unwrap();
+    let key = lesv_volume::VoxelKey::decode(volume.shards()[1].keys()[10]).unwrap();
     let centre = volume.root_cube().centre_f32(key).to_array();
     let expected: Vec<f32> = volume.shards()[1].feature(10);
     let labels = Labels::new(1, 8, expected.clone()).unwrap();
@@ -495,7 +492,7 @@ fn on_noisy_depth_confidence_raises_miou_and_multi_level_tsdf_leaves_fewer_holes
     );
     let vertices = on["geometry"]["mesh_vertices"].as_u64().unwrap();
     assert_eq!(
-        lesv_server::scene_io::read_points(&mesh).unwrap().len() as u64,
+        lesv_scene::read_points(&mesh).unwrap().len() as u64,
         vertices,
         "the PLY holds the mesh"
     );

@@ -215,7 +215,7 @@ fn jobs_read_nothing_outside_their_root_and_do_not_say_what_exists_there() {
 async fn many_negatives_are_refused_or_scored_in_chunks_never_all_at_once() {
     let tmp = tempfile::tempdir().unwrap();
     let scenes = tmp.path().join("scenes");
-    lesv_server::volume::write_random_volume(&scenes, "big", 200_000, 64, 65_536, 1).unwrap();
+    lesv_volume::write_random_volume(&scenes, "big", 200_000, 64, 65_536, 1).unwrap();
     let mut server = limited_server(tmp.path(), &["--max-negatives", "20000"]);
     let mut client = raw(&server).await;
     let negatives = |n: usize| -> Vec<pb::Query> {
@@ -285,8 +285,7 @@ async fn a_shard_truncated_under_a_loaded_scene_is_data_loss_for_that_scene_only
     let tmp = tempfile::tempdir().unwrap();
     let scenes = tmp.path().join("scenes");
     for (i, id) in ["victim", "bystander"].iter().enumerate() {
-        lesv_server::volume::write_random_volume(&scenes, id, 40_000, 64, 20_000, i as u64)
-            .unwrap();
+        lesv_volume::write_random_volume(&scenes, id, 40_000, 64, 20_000, i as u64).unwrap();
     }
     // No rescans: the query itself must meet the truncated mapping.
     let mut server = limited_server(tmp.path(), &["--rescan-secs", "0", "--prefetch", "false"]);
@@ -324,8 +323,8 @@ async fn a_shard_truncated_under_a_loaded_scene_is_data_loss_for_that_scene_only
 async fn a_shard_rewritten_in_place_is_caught_by_the_scan_and_by_the_rescan() {
     let tmp = tempfile::tempdir().unwrap();
     let scenes = tmp.path().join("scenes");
-    lesv_server::volume::write_random_volume(&scenes, "victim", 40_000, 64, 40_000, 5).unwrap();
-    lesv_server::volume::write_random_volume(&scenes, "other", 40_000, 64, 40_000, 6).unwrap();
+    lesv_volume::write_random_volume(&scenes, "victim", 40_000, 64, 40_000, 5).unwrap();
+    lesv_volume::write_random_volume(&scenes, "other", 40_000, 64, 40_000, 6).unwrap();
     let mut server = limited_server(tmp.path(), &["--rescan-secs", "0"]);
     let mut client = raw(&server).await;
     // A query of all-positive components, so huge feature values give huge cosines.
@@ -377,7 +376,7 @@ async fn a_shard_rewritten_in_place_is_caught_by_the_scan_and_by_the_rescan() {
     // With rescans on, a changed shard is noticed from its file alone (size, time, inode).
     let tmp = tempfile::tempdir().unwrap();
     let scenes = tmp.path().join("scenes");
-    lesv_server::volume::write_random_volume(&scenes, "victim", 20_000, 64, 20_000, 5).unwrap();
+    lesv_volume::write_random_volume(&scenes, "victim", 20_000, 64, 20_000, 5).unwrap();
     let server = Server::start_with(tmp.path(), &[]);
     let mut client = raw(&server).await;
     client
@@ -417,7 +416,7 @@ async fn a_shard_rewritten_in_place_is_caught_by_the_scan_and_by_the_rescan() {
 async fn transfers_and_texts_are_bounded_and_stop_at_their_deadline() {
     let tmp = tempfile::tempdir().unwrap();
     let scenes = tmp.path().join("scenes");
-    lesv_server::volume::write_random_volume(&scenes, "s", 50_000, 64, 50_000, 2).unwrap();
+    lesv_volume::write_random_volume(&scenes, "s", 50_000, 64, 50_000, 2).unwrap();
     let mut server = limited_server(tmp.path(), &["--max-label-point-pairs", "4000000000"]);
     let mut client = raw(&server).await;
     let info = client
@@ -553,7 +552,7 @@ fn http_get(addr: &str, path: &str, token: Option<&str>) -> String {
 async fn metrics_cannot_be_inflated_and_can_require_a_token() {
     let tmp = tempfile::tempdir().unwrap();
     let scenes = tmp.path().join("scenes");
-    lesv_server::volume::write_random_volume(&scenes, "s", 300_000, 64, 300_000, 2).unwrap();
+    lesv_volume::write_random_volume(&scenes, "s", 300_000, 64, 300_000, 2).unwrap();
     let token = "a-long-enough-token-0123456789";
     let port = std::net::TcpListener::bind("127.0.0.1:0")
         .unwrap()
@@ -651,7 +650,7 @@ async fn metrics_cannot_be_inflated_and_can_require_a_token() {
 async fn streams_hold_their_permit_and_watch_streams_are_capped() {
     let tmp = tempfile::tempdir().unwrap();
     let scenes = tmp.path().join("scenes");
-    lesv_server::volume::write_random_volume(&scenes, "s", 300_000, 64, 300_000, 2).unwrap();
+    lesv_volume::write_random_volume(&scenes, "s", 300_000, 64, 300_000, 2).unwrap();
     let server = Server::start_with(
         tmp.path(),
         &["--max-concurrent-requests", "1", "--max-watch-streams", "3"],
@@ -794,7 +793,7 @@ fn an_image_whose_header_claims_billions_of_pixels_fails_the_job_not_the_server(
 fn unpack_publishes_only_what_the_manifest_lists_and_never_another_scenes_cache() {
     let tmp = tempfile::tempdir().unwrap();
     let scenes = tmp.path().join("src");
-    lesv_server::volume::write_random_volume(&scenes, "b", 2_000, 16, 2_000, 1).unwrap();
+    lesv_volume::write_random_volume(&scenes, "b", 2_000, 16, 2_000, 1).unwrap();
     let dir = scenes.join("b");
     // An archive with the volume plus a file nobody listed.
     let crafted = tmp.path().join("b.lesv.tar.zst");

@@ -249,8 +249,7 @@ fn cli_submit_watch_list_and_cancel() {
 #[tokio::test(flavor = "multi_thread")]
 async fn a_server_without_jobs_writes_no_database_and_says_so() {
     let tmp = tempfile::tempdir().unwrap();
-    lesv_server::volume::write_random_volume(&tmp.path().join("scenes"), "r", 100, 4, 100, 1)
-        .unwrap();
+    lesv_volume::write_random_volume(&tmp.path().join("scenes"), "r", 100, 4, 100, 1).unwrap();
     let server = Server::start_with(tmp.path(), &["--no-jobs"]);
     let mut client = Client::connect(&server.url()).await.unwrap();
     assert_eq!(client.list_scenes().await.unwrap().len(), 1);
@@ -264,7 +263,7 @@ async fn a_server_without_jobs_writes_no_database_and_says_so() {
 
 /// The tiny image tower `scripts/setup-tools` makes, or a panic saying so.
 fn tiny_image_tower() -> std::path::PathBuf {
-    let dir = lesv_server::features::dev_tiny_image_tower();
+    let dir = lesv_models::features::dev_tiny_image_tower();
     assert!(
         dir.join("image_tower.json").exists(),
         "the tiny image tower is missing ({}): run scripts/setup-tools",
@@ -425,10 +424,8 @@ async fn an_image_only_scene_is_extracted_fused_and_queried_by_text() {
 
     // The fused image features carry the scene's classes: prototypes from half of the
     // ground-truth points label the other half far above chance (1 in 12).
-    let points: Vec<[f32; 3]> =
-        lesv_server::scene_io::read_points(&demo.scene.join("gt/points.npy")).unwrap();
-    let (_, truth) =
-        lesv_server::scene_io::npy::read_i32(&demo.scene.join("gt/labels.npy")).unwrap();
+    let points: Vec<[f32; 3]> = lesv_scene::read_points(&demo.scene.join("gt/points.npy")).unwrap();
+    let (_, truth) = lesv_scene::npy::read_i32(&demo.scene.join("gt/labels.npy")).unwrap();
     let dim = 64;
     let one = lesv_client::Labels::new(1, dim, vec![1.0; dim]).unwrap();
     let transferred = client
@@ -444,7 +441,7 @@ async fn an_image_only_scene_is_extracted_fused_and_queried_by_text() {
         .await
         .unwrap();
     // A random tower's features share a large common component: centre them first.
-    let classes = lesv_server::synthetic::CLASS_NAMES.len();
+    let classes = lesv_synthetic::CLASS_NAMES.len();
     let features = &transferred.features;
     let mut mean = vec![0f32; dim];
     // Points with no voxel in reach have no feature (NaN, label -1).
@@ -493,7 +490,7 @@ async fn an_image_only_scene_is_extracted_fused_and_queried_by_text() {
         predicted.push(best as i32);
         expected.push(truth[i]);
     }
-    let (miou, _) = lesv_server::synthetic::mean_iou(&predicted, &expected, classes);
+    let (miou, _) = lesv_eval::mean_iou(&predicted, &expected, classes);
     eprintln!("image-feature prototype mIoU {:.1}", miou * 100.0);
     assert!(miou > 0.3, "prototype mIoU {miou}");
 }

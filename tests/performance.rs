@@ -10,7 +10,7 @@ use lesv_client::{Client, Query, ScoreMode, SimilarityOptions};
 
 /// "gpu" when an adapter exists, else "cpu" (or a panic under LESV_REQUIRE_GPU=1).
 fn gpu_device(test: &str) -> &'static str {
-    match lesv_server::gpu::Gpu::shared() {
+    match lesv_gpu::Gpu::shared() {
         Ok(gpu) => {
             eprintln!("{test}: GPU {}", gpu.name());
             "gpu"
@@ -100,10 +100,10 @@ async fn a_server_scanning_on_the_gpu_answers_as_the_cpu_server_does() {
     }
     let tmp = tempfile::tempdir().unwrap();
     for (id, encoding) in [
-        ("f", lesv_server::volume::FeatureEncoding::F16),
-        ("q", lesv_server::volume::FeatureEncoding::Int8),
+        ("f", lesv_volume::FeatureEncoding::F16),
+        ("q", lesv_volume::FeatureEncoding::Int8),
     ] {
-        lesv_server::volume::write_random_volume_as(
+        lesv_volume::write_random_volume_as(
             &tmp.path().join("scenes"),
             id,
             20_000,

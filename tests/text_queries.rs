@@ -16,8 +16,8 @@ use lesv_client::{
     Client, Labels, MaskOptions, Query, ScoreMode, SimilarityOptions, TransferOptions,
 };
 use lesv_proto::v1 as pb;
-use lesv_server::scene_io::{self, npy};
-use lesv_server::synthetic::{self, CLASS_NAMES};
+use lesv_scene::{self as scene_io, npy};
+use lesv_synthetic::CLASS_NAMES;
 use tonic::Code;
 
 fn tower_flags() -> Vec<String> {
@@ -90,8 +90,8 @@ async fn text_labels_match_raw_embeddings_and_masks_cover_the_large_classes() {
         )
         .await
         .unwrap();
-    let (raw_miou, _) = synthetic::mean_iou(&raw.labels, &truth, CLASS_NAMES.len());
-    let (text_miou, _) = synthetic::mean_iou(&text.labels, &truth, CLASS_NAMES.len());
+    let (raw_miou, _) = lesv_eval::mean_iou(&raw.labels, &truth, CLASS_NAMES.len());
+    let (text_miou, _) = lesv_eval::mean_iou(&text.labels, &truth, CLASS_NAMES.len());
     assert!(raw_miou >= 0.70, "raw-embedding mIoU {raw_miou}");
     assert!(
         (text_miou - raw_miou).abs() < 1e-3,

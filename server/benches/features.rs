@@ -7,17 +7,17 @@
 //! the cost of SCGA and of the windows at 640 x 480, and the seam measure of Gaussian vs
 //! uniform blending.
 
-use lesv_server::features::{ExtractOptions, ImageTower, window};
-use lesv_server::scene_io::RgbImage;
-use lesv_server::synthetic::{self, SyntheticOptions};
+use lesv_models::features::{ExtractOptions, ImageTower, window};
+use lesv_scene::RgbImage;
+use lesv_synthetic::{self as synthetic, SyntheticOptions};
 
 mod common;
 
 use common::lesv;
 
 fn main() {
-    let tower_dir = lesv_server::features::dev_tiny_image_tower();
-    let (_, runtime) = lesv_server::text::dev_tiny_tower();
+    let tower_dir = lesv_models::features::dev_tiny_image_tower();
+    let (_, runtime) = lesv_models::text::dev_tiny_tower();
     assert!(
         tower_dir.join("image_tower.json").exists() && runtime.exists(),
         "run scripts/setup-tools first (tiny image tower and ONNX Runtime)"
@@ -41,7 +41,7 @@ fn main() {
         dir
     };
     let extract = |dir: &std::path::Path, extra: &[&str]| -> serde_json::Value {
-        let _ = std::fs::remove_dir_all(dir.join(lesv_server::features::CACHE_DIR));
+        let _ = std::fs::remove_dir_all(dir.join(lesv_models::features::CACHE_DIR));
         let mut args = vec![
             "extract",
             dir.to_str().unwrap(),

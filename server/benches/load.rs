@@ -29,7 +29,7 @@ fn main() {
         .ok()
         .and_then(|v| v.parse().ok())
         .unwrap_or(200);
-    let (text_dir, runtime_lib) = lesv_server::text::dev_tiny_tower();
+    let (text_dir, runtime_lib) = lesv_models::text::dev_tiny_tower();
     assert!(
         text_dir.join("text_tower.json").exists(),
         "run scripts/setup-tools first"
@@ -94,8 +94,7 @@ fn main() {
         .enable_all()
         .build()
         .unwrap();
-    let points: Vec<[f32; 3]> =
-        lesv_server::scene_io::read_points(&scene.join("gt/points.npy")).unwrap();
+    let points: Vec<[f32; 3]> = lesv_scene::read_points(&scene.join("gt/points.npy")).unwrap();
     let points: Vec<[f32; 3]> = points.into_iter().step_by(60).take(1000).collect();
     let (results, wall, job) = runtime.block_on(async {
         let mut control = Client::connect(&url).await.unwrap();

@@ -15,12 +15,12 @@ use std::sync::Arc;
 use std::time::Duration;
 
 use lesv_client::{Client, Query, SimilarityOptions};
+use lesv_models::text::TextTower;
+use lesv_query::{self as query, Budget, ScoreMode};
 use lesv_server::api::{self, ServeOptions};
 use lesv_server::bench::{median, read_floor};
 use lesv_server::catalog::{Catalog, Lookup};
-use lesv_server::query::{self, Budget, ScoreMode};
-use lesv_server::text::TextTower;
-use lesv_server::volume::write_random_volume;
+use lesv_volume::write_random_volume;
 
 fn env_usize(name: &str, default: usize) -> usize {
     std::env::var(name)
@@ -177,7 +177,7 @@ fn main() -> anyhow::Result<()> {
 }
 
 fn tiny_tower() -> Option<Arc<TextTower>> {
-    let (dir, runtime) = lesv_server::text::dev_tiny_tower();
+    let (dir, runtime) = lesv_models::text::dev_tiny_tower();
     if !dir.exists() || !runtime.exists() {
         return None;
     }

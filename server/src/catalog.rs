@@ -16,9 +16,10 @@ use std::time::SystemTime;
 
 use dashmap::DashMap;
 
-use crate::gpu::{Gpu, GpuFeatures};
-use crate::query::SceneIndex;
-use crate::volume::{self, MANIFEST_FILE, Manifest, PACKED_EXTENSION, Volume, VolumeError};
+use lesv_gpu::Gpu;
+use lesv_query::SceneIndex;
+use lesv_query::gpu::GpuFeatures;
+use lesv_volume::{self as volume, MANIFEST_FILE, Manifest, PACKED_EXTENSION, Volume, VolumeError};
 
 /// What is known of a scene without its volume mapped: enough to list it.
 #[derive(Clone, Debug)]

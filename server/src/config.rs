@@ -32,7 +32,7 @@ pub struct ServerSection {
     pub insecure: bool,
     /// Where scans and fusion run: `auto` (a real GPU when present, else the CPU),
     /// `cpu`, or `gpu` (any adapter, software ones included; an error without one).
-    pub device: crate::gpu::ComputeDevice,
+    pub device: lesv_gpu::ComputeDevice,
     /// Ask the kernel to read a scene's shards into the page cache as it loads
     /// (`madvise(WILLNEED)`), so the first query does not wait on the disk.
     pub prefetch: bool,
@@ -145,21 +145,21 @@ impl Default for Config {
                 addr: SocketAddr::from(([127, 0, 0, 1], 50051)),
                 rescan_secs: 2,
                 insecure: false,
-                device: crate::gpu::ComputeDevice::Auto,
+                device: lesv_gpu::ComputeDevice::Auto,
                 prefetch: true,
             },
             models: ModelsSection {
                 text_model: None,
                 image_model: None,
                 onnxruntime: None,
-                text_cache: crate::text::DEFAULT_CACHE_ENTRIES,
+                text_cache: lesv_models::text::DEFAULT_CACHE_ENTRIES,
             },
             jobs: JobsSection {
                 allow_roots: Vec::new(),
                 max_running_jobs: 1,
                 no_jobs: false,
                 max_job_attempts: 3,
-                max_image_pixels: crate::scene_io::DEFAULT_MAX_IMAGE_PIXELS,
+                max_image_pixels: lesv_scene::DEFAULT_MAX_IMAGE_PIXELS,
             },
             auth: AuthSection::default(),
             tls: TlsSection::default(),

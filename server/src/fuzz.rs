@@ -11,8 +11,8 @@
 use std::path::{Path, PathBuf};
 use std::time::Duration;
 
-use crate::scene_io::{self, npy, ply};
-use crate::volume;
+use lesv_scene::{self as scene_io, npy, ply};
+use lesv_volume as volume;
 
 fn corpus_dir(target: &str) -> PathBuf {
     Path::new(env!("CARGO_MANIFEST_DIR"))
@@ -149,7 +149,7 @@ fn fuzz_volume_manifest_and_shards() {
 #[test]
 #[ignore = "rewrites the committed fuzz corpus"]
 fn write_fuzz_corpus() {
-    use crate::synthetic::{self, SyntheticOptions};
+    use lesv_synthetic::{self as synthetic, SyntheticOptions};
     let tmp = tempfile::tempdir().unwrap();
     let scene = tmp.path().join("scene");
     synthetic::generate(

@@ -1,26 +1,17 @@
-//! LESV engine and service.
+//! The LESV service: the gRPC API, the scene catalog, configuration, metrics, auth, the
+//! benchmarks, and (in `main.rs`) the `lesv` binary and its CLI.
 //!
-//! Data flows one way: `scene_io -> fusion -> volume` when building a scene,
-//! `volume -> query` when answering, and `api` translates gRPC to and from `query`.
+//! The engine lives in the crates below this one (`docs/ARCHITECTURE.md`): building a
+//! scene is `lesv-scene -> lesv-geometry -> lesv-fusion -> lesv-volume` (run by
+//! `lesv-jobs`), answering is `lesv-volume -> lesv-query <- lesv-models`; `api` only
+//! translates between gRPC and `lesv-query`.
 
 pub mod api;
 pub mod auth;
 pub mod bench;
 pub mod catalog;
 pub mod config;
-pub mod features;
-pub mod fusion;
-pub mod geometry;
-pub mod gpu;
-pub mod jobs;
 pub mod metrics;
-mod morton;
-pub mod onnx;
-pub mod query;
-pub mod scene_io;
-pub mod synthetic;
-pub mod text;
-pub mod volume;
 
 #[cfg(test)]
 mod fuzz;

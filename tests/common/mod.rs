@@ -6,8 +6,8 @@ use std::io::{BufRead, BufReader};
 use std::path::{Path, PathBuf};
 use std::process::{Child, Command, Stdio};
 
-use lesv_server::scene_io::npy;
-use lesv_server::synthetic;
+use lesv_scene::npy;
+use lesv_synthetic as synthetic;
 
 pub const LESV: &str = env!("CARGO_BIN_EXE_lesv");
 
@@ -140,13 +140,13 @@ pub fn miou_of(pred: &Path, truth: &Path) -> f64 {
     let (_, p) = npy::read_i32(pred).unwrap();
     let (_, t) = npy::read_i32(truth).unwrap();
     assert_eq!(p.len(), t.len());
-    synthetic::mean_iou(&p, &t, synthetic::CLASS_NAMES.len()).0
+    lesv_eval::mean_iou(&p, &t, synthetic::CLASS_NAMES.len()).0
 }
 
 /// The tiny text tower and ONNX Runtime that `scripts/setup-tools` makes, or a panic
 /// saying so (text tests must not pass vacuously).
 pub fn tiny_tower() -> (PathBuf, PathBuf) {
-    let (dir, runtime) = lesv_server::text::dev_tiny_tower();
+    let (dir, runtime) = lesv_models::text::dev_tiny_tower();
     assert!(
         dir.join("text_tower.json").exists() && runtime.exists(),
         "the tiny text tower or ONNX Runtime is missing ({} / {}): run scripts/setup-tools",

@@ -16,10 +16,10 @@ use tonic::transport::Server;
 
 use crate::catalog::Catalog;
 use crate::config::Limits;
-use crate::jobs::Jobs;
 use crate::metrics::Metrics;
-use crate::text::TextTower;
 pub use guard::GuardConfig;
+use lesv_jobs::Jobs;
+use lesv_models::text::TextTower;
 pub use reconstruction::{ReconstructionService, pb_features};
 pub use scene_query::SceneQueryService;
 

@@ -8,9 +8,9 @@ use lesv_proto::v1::{self as pb, reconstruction_server::Reconstruction};
 use tokio::sync::broadcast::error::RecvError;
 use tonic::{Request, Response, Status};
 
-use crate::features::ExtractOptions;
-use crate::jobs::{JobError, JobOptions, JobRecord, JobSpec, JobState, Jobs};
-use crate::volume::FeatureEncoding;
+use lesv_jobs::{JobError, JobOptions, JobRecord, JobSpec, JobState, Jobs};
+use lesv_models::features::ExtractOptions;
+use lesv_volume::FeatureEncoding;
 
 pub struct ReconstructionService {
     jobs: Arc<Jobs>,
@@ -216,11 +216,11 @@ impl Reconstruction for ReconstructionService {
                 )));
             }
         };
-        if r.limit as usize > crate::jobs::MAX_LIST {
+        if r.limit as usize > lesv_jobs::MAX_LIST {
             return Err(Status::invalid_argument(format!(
                 "limit {} is over {}",
                 r.limit,
-                crate::jobs::MAX_LIST
+                lesv_jobs::MAX_LIST
             )));
         }
         let limit = if r.limit == 0 { 100 } else { r.limit as usize };

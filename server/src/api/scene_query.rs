@@ -10,10 +10,10 @@ use tokio_stream::StreamExt;
 use tonic::{Request, Response, Status, Streaming};
 
 use crate::catalog::{Catalog, LoadedScene, Lookup, SceneSummary};
-use crate::query::{
-    self, Budget, LabelMatrix, QueryError, QueryInput, Ranked, ScoreMode, Selection,
+use lesv_models::text::TextTower;
+use lesv_query::{
+    self as query, Budget, LabelMatrix, QueryError, QueryInput, Ranked, ScoreMode, Selection,
 };
-use crate::text::TextTower;
 
 /// Voxels per response message unless the request says otherwise, and the most it may ask.
 const DEFAULT_CHUNK_VOXELS: usize = 65_536;
@@ -542,7 +542,7 @@ impl SceneQuery for SceneQueryService {
         let (t, input) = (tower.clone(), texts.clone());
         let rows = run_blocking(&budget, move || {
             t.encode(&input).map_err(|e| match e {
-                crate::text::TextError::InvalidInput(m) => QueryError::InvalidArgument(m),
+                lesv_models::text::TextError::InvalidInput(m) => QueryError::InvalidArgument(m),
                 other => QueryError::Internal(other.to_string()),
             })
         })

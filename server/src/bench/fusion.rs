@@ -7,9 +7,8 @@ use std::process::Command;
 use serde::Serialize;
 
 use super::{BenchOptions, Check};
-use crate::query::SceneIndex;
-use crate::synthetic;
-use crate::volume::Volume;
+use lesv_query::SceneIndex;
+use lesv_volume::Volume;
 
 #[derive(Clone, Debug, Serialize)]
 pub struct FusionRun {
@@ -40,7 +39,7 @@ impl FusionRun {
 
     /// Samples per second of the fusing stage.
     pub fn samples_per_second(&self) -> f64 {
-        self.samples as f64 / self.stage(crate::fusion::Stage::Fusing.name()).max(1e-9)
+        self.samples as f64 / self.stage(lesv_fusion::Stage::Fusing.name()).max(1e-9)
     }
 }
 
@@ -102,7 +101,7 @@ fn fuse(
         peak_rss_bytes: number("peak_rss_bytes") as u64,
         device: report["device"].as_str().unwrap_or("cpu").into(),
         tiles: number("tiles") as u64,
-        miou: synthetic::ground_truth_miou(scene, &index)?,
+        miou: lesv_eval::ground_truth_miou(scene, &index)?,
     })
 }
 

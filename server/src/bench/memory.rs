@@ -8,8 +8,8 @@ use serde::Serialize;
 
 use super::{BenchOptions, ms};
 use crate::catalog::{Catalog, Lookup};
-use crate::query::{Budget, ScoreMode, Selection, search};
-use crate::volume::{Volume, write_random_volume};
+use lesv_query::{Budget, ScoreMode, Selection, search};
+use lesv_volume::{Volume, write_random_volume};
 
 #[derive(Clone, Debug, Serialize)]
 pub struct MemoryResult {

@@ -23,7 +23,7 @@ use std::time::{Duration, Instant};
 
 use serde::Serialize;
 
-use crate::gpu::ComputeDevice;
+use lesv_gpu::ComputeDevice;
 
 pub use scan::read_floor;
 
@@ -113,7 +113,7 @@ pub fn run(options: &BenchOptions) -> anyhow::Result<Report> {
     let machine = Machine {
         cpu: cpu_model(),
         threads: rayon::current_num_threads(),
-        kernel: crate::query::kernel::Isa::detect().name(),
+        kernel: lesv_query::kernel::Isa::detect().name(),
         gpu: gpu.as_ref().map(|g| g.name()),
         gpu_is_software: gpu.as_ref().is_some_and(|g| g.is_software()),
     };

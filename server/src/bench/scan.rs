@@ -9,9 +9,10 @@ use rayon::prelude::*;
 use serde::Serialize;
 
 use super::{BenchOptions, Check, available_memory, median, ms};
-use crate::gpu::{Gpu, GpuFeatures};
-use crate::query::{Budget, ScanSource, ScoreMode, Selection, cosines_in, search_in};
-use crate::volume::{FeatureRows, quantize_row};
+use lesv_gpu::Gpu;
+use lesv_query::gpu::GpuFeatures;
+use lesv_query::{Budget, ScanSource, ScoreMode, Selection, cosines_in, search_in};
+use lesv_volume::{FeatureRows, quantize_row};
 
 /// One size, every kernel. Times are medians in milliseconds; `None` = not run (with
 /// the reason in `skipped`).

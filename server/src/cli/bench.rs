@@ -4,8 +4,8 @@ use std::path::PathBuf;
 
 use anyhow::{Result, bail};
 use clap::Args;
+use lesv_gpu::ComputeDevice;
 use lesv_server::bench::{self, BenchOptions};
-use lesv_server::gpu::ComputeDevice;
 
 #[derive(Args, Debug)]
 pub struct BenchArgs {

@@ -6,12 +6,12 @@ use std::path::{Path, PathBuf};
 
 use anyhow::Result;
 use clap::Args;
-use lesv_server::fusion::{self, FusionOptions};
-use lesv_server::query::SceneIndex;
-use lesv_server::scene_io;
-use lesv_server::synthetic::{self, ClassEmbeddings, SyntheticOptions, SyntheticSummary};
-use lesv_server::text::TextTower;
-use lesv_server::volume;
+use lesv_fusion::{self as fusion, FusionOptions};
+use lesv_models::text::TextTower;
+use lesv_query::SceneIndex;
+use lesv_scene as scene_io;
+use lesv_synthetic::{self as synthetic, ClassEmbeddings, SyntheticOptions, SyntheticSummary};
+use lesv_volume as volume;
 
 use super::progress::Progress;
 use super::query::TextModelArgs;
@@ -110,7 +110,7 @@ pub fn demo(args: DemoArgs) -> Result<()> {
     );
     // Self-check in process: label the ground-truth points and score them.
     let index = SceneIndex::build(volume::Volume::open(&data.join("scenes/demo"))?);
-    let miou = synthetic::ground_truth_miou(&scene_dir, &index)?;
+    let miou = lesv_eval::ground_truth_miou(&scene_dir, &index)?;
     println!(
         "     point-transfer mIoU on the ground truth: {:.1}",
         miou * 100.0

@@ -6,9 +6,9 @@ use std::sync::Arc;
 
 use anyhow::{Context, Result, bail};
 use clap::Args;
-use lesv_server::features::{self, ExtractOptions, ImageTower};
-use lesv_server::scene_io::{self, Scene};
-use lesv_server::text::TextTower;
+use lesv_models::features::{self, ExtractOptions, ImageTower};
+use lesv_models::text::TextTower;
+use lesv_scene::{self as scene_io, Scene};
 
 use super::print_json;
 use super::progress::Progress;
@@ -33,7 +33,7 @@ impl ImageModelArgs {
         let Some(dir) = &self.image_model else {
             return Ok(None);
         };
-        let runtime = lesv_server::onnx::find_runtime(onnxruntime, dir);
+        let runtime = lesv_models::onnx::find_runtime(onnxruntime, dir);
         let tower = ImageTower::load(dir, &runtime)
             .with_context(|| format!("cannot load the image tower in {}", dir.display()))?;
         if let Some(text) = text
@@ -145,7 +145,7 @@ pub fn complete_scene(
         None,
         &|done, total| {
             progress.update(
-                lesv_server::fusion::Stage::ExtractingFeatures.name(),
+                lesv_fusion::Stage::ExtractingFeatures.name(),
                 done as u64,
                 total as u64,
             )

@@ -62,7 +62,7 @@ enum JobsCommand {
         octree_levels: Option<u32>,
         /// How the volume stores features: f16 (default) or int8 (half the bytes).
         #[arg(long, default_value = "f16")]
-        feature_encoding: lesv_server::volume::FeatureEncoding,
+        feature_encoding: lesv_volume::FeatureEncoding,
         /// For frames without features (the server's image tower computes them).
         #[command(flatten)]
         extract: super::features::ExtractArgs,
@@ -180,7 +180,7 @@ pub async fn run(args: JobsArgs) -> Result<()> {
                 octree_levels,
                 features: extract.to_pb(),
                 feature_encoding: match feature_encoding {
-                    lesv_server::volume::FeatureEncoding::F16 => String::new(),
+                    lesv_volume::FeatureEncoding::F16 => String::new(),
                     other => other.name().into(),
                 },
             };

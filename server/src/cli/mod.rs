@@ -13,10 +13,10 @@ use std::process::ExitCode;
 
 use anyhow::{Context, Result, bail};
 use clap::{Args, Parser, Subcommand};
-use lesv_server::fusion::{self, FusionOptions};
-use lesv_server::scene_io::{self, npy};
-use lesv_server::synthetic::{self, SyntheticOptions};
-use lesv_server::volume;
+use lesv_fusion::{self as fusion, FusionOptions};
+use lesv_scene::{self as scene_io, npy};
+use lesv_synthetic::{self as synthetic, SyntheticOptions};
+use lesv_volume as volume;
 use progress::Progress;
 use query::TextModelArgs;
 
@@ -166,10 +166,10 @@ struct FuseArgs {
     /// How the volume stores features: f16 (default) or int8 (one scale per voxel; half
     /// the bytes, so scans read half as much).
     #[arg(long, default_value = "f16")]
-    feature_encoding: lesv_server::volume::FeatureEncoding,
+    feature_encoding: lesv_volume::FeatureEncoding,
     /// Where the fusion step runs: auto (a real GPU when present), cpu, or gpu.
     #[arg(long, default_value = "auto")]
-    device: lesv_server::gpu::ComputeDevice,
+    device: lesv_gpu::ComputeDevice,
     /// For frames without a feature file: the image tower that computes them.
     #[command(flatten)]
     image: features::ImageModelArgs,
@@ -206,8 +206,8 @@ pub struct GeometryArgs {
 }
 
 impl GeometryArgs {
-    fn options(&self) -> lesv_server::geometry::GeometryOptions {
-        lesv_server::geometry::GeometryOptions {
+    fn options(&self) -> lesv_geometry::GeometryOptions {
+        lesv_geometry::GeometryOptions {
             levels: self.tsdf_levels,
             truncation_voxels: self.truncation_voxels,
             tau_q: self.tau_q,
@@ -485,7 +485,7 @@ fn scene_json(s: &lesv_client::SceneInfo) -> serde_json::Value {
 fn fuse(args: FuseArgs) -> Result<()> {
     let scene = scene_io::read_scene(&args.scene_dir)?;
     let progress = Progress::new();
-    let image_tower = match lesv_server::features::needs_extraction(&scene) {
+    let image_tower = match lesv_models::features::needs_extraction(&scene) {
         true => args.image.load(args.onnxruntime.as_deref(), None)?,
         false => None,
     };
@@ -631,7 +631,7 @@ fn miou(predicted: &Path, truth: &Path, classes: Option<&str>, json: bool) -> Re
             names.len()
         );
     }
-    let (mean, per_class) = synthetic::mean_iou(&pred, &gt, names.len());
+    let (mean, per_class) = lesv_eval::mean_iou(&pred, &gt, names.len());
     if json {
         let per: serde_json::Map<String, serde_json::Value> = names
             .iter()

@@ -7,8 +7,8 @@ use std::sync::Arc;
 use anyhow::{Context, Result, bail};
 use clap::{Args, ValueEnum};
 use lesv_client::{Client, MaskOptions, Query, ScoreMode, SimilarityOptions, Voxels};
-use lesv_server::scene_io::{self, npy, ply};
-use lesv_server::text::{self, TextTower};
+use lesv_models::text::{self, TextTower};
+use lesv_scene::{self as scene_io, npy, ply};
 
 use super::progress::Progress;
 use super::{ServerArgs, print_json};

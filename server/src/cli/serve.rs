@@ -8,12 +8,12 @@ use std::time::Duration;
 
 use anyhow::{Context, Result, bail};
 use clap::{Args, Subcommand};
+use lesv_models::features::ImageTower;
+use lesv_models::text::TextTower;
 use lesv_server::api::{self, ServeOptions, TlsFiles};
 use lesv_server::catalog::Catalog;
 use lesv_server::config::{self, Config, LogFormat};
-use lesv_server::features::ImageTower;
 use lesv_server::metrics::Metrics;
-use lesv_server::text::TextTower;
 
 use super::{print_json, runtime};
 
@@ -35,7 +35,7 @@ pub struct ServeArgs {
     rescan_secs: Option<u64>,
     /// Where scans and fusion run: auto (a real GPU when present), cpu, or gpu.
     #[arg(long)]
-    device: Option<lesv_server::gpu::ComputeDevice>,
+    device: Option<lesv_gpu::ComputeDevice>,
     /// Read shards into the page cache as scenes load (madvise WILLNEED; default true).
     #[arg(long)]
     prefetch: Option<bool>,
@@ -238,7 +238,7 @@ pub fn load_towers(config: &Config) -> Result<Loaded> {
     let m = &config.models;
     let text = match &m.text_model {
         Some(dir) => {
-            let runtime = lesv_server::onnx::find_runtime(m.onnxruntime.as_deref(), dir);
+            let runtime = lesv_models::onnx::find_runtime(m.onnxruntime.as_deref(), dir);
             let tower = TextTower::load(dir, &runtime, m.text_cache)
                 .with_context(|| format!("cannot load the text tower in {}", dir.display()))?;
             tracing::info!(model = %dir.display(), runtime = %runtime.display(),
@@ -337,7 +337,7 @@ fn start_jobs(
     data: &Path,
     catalog: &Arc<Catalog>,
     image_tower: Option<Arc<ImageTower>>,
-) -> Result<Arc<lesv_server::jobs::Jobs>> {
+) -> Result<Arc<lesv_jobs::Jobs>> {
     let allowed_roots = if config.jobs.allow_roots.is_empty() {
         let inbox = data.join("inbox");
         std::fs::create_dir_all(&inbox)
@@ -347,9 +347,9 @@ fn start_jobs(
         config.jobs.allow_roots.clone()
     };
     let published = catalog.clone();
-    let jobs = lesv_server::jobs::Jobs::start(
+    let jobs = lesv_jobs::Jobs::start(
         data,
-        lesv_server::jobs::JobsConfig {
+        lesv_jobs::JobsConfig {
             allowed_roots,
             concurrency: config.jobs.max_running_jobs.max(1),
             image_tower,

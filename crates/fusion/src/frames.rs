@@ -1,0 +1,255 @@
+//! Decoded frames for fusion. Up to a byte budget they stay in memory; past it they are
+//! written once, decoded, to a scratch file and read back from it on every later use.
+//! Fusion visits every frame many times (once per pass and per tile), so decoding
+//! again would cost far more than a read, and the file's pages live in the kernel's page
+//! cache rather than in this process: peak memory stays at the budget whatever the
+//! scene's size.
+
+use std::fs::File;
+use std::os::unix::fs::FileExt;
+use std::path::Path;
+use std::sync::Arc;
+
+use lesv_geometry::median_depth;
+use lesv_scene::{DepthMap, FeatureMap, RgbImage, Scene, SceneError};
+
+pub struct FrameData {
+    pub depth: DepthMap,
+    pub features: FeatureMap,
+    pub rgb: RgbImage,
+}
+
+impl FrameData {
+    fn bytes(&self) -> usize {
+        self.depth.data.len() * 4 + self.features.data.len() * 4 + self.rgb.data.len() * 3
+    }
+}
+
+/// An append-only scratch file, created on first use in `dir` (the system's temporary
+/// directory when `None`) and removed when dropped. Its pages live in the kernel's page
+/// cache, not in this process.
+pub struct Scratch {
+    file: Option<File>,
+    end: u64,
+    dir: Option<std::path::PathBuf>,
+}
+
+impl Scratch {
+    pub fn new(dir: Option<&Path>) -> Scratch {
+        Scratch {
+            file: None,
+            end: 0,
+            dir: dir.map(Path::to_path_buf),
+        }
+    }
+
+    /// Failures name the directory (the file itself has no name).
+    fn error(&self, e: std::io::Error) -> SceneError {
+        let dir = self.dir.clone().unwrap_or_else(std::env::temp_dir);
+        SceneError::io(&dir.join("(fusion scratch file)"), e)
+    }
+
+    /// Appends `parts` one after another; returns where the first starts.
+    pub fn append(&mut self, parts: &[&[u8]]) -> Result<u64, SceneError> {
+        if self.file.is_none() {
+            let file = match &self.dir {
+                Some(dir) => tempfile::tempfile_in(dir),
+                None => tempfile::tempfile(),
+            }
+            .map_err(|e| self.error(e))?;
+            self.file = Some(file);
+        }
+        let file = self.file.as_ref().expect("created above");
+        let (start, mut at) = (self.end, self.end);
+        for part in parts {
+            file.write_all_at(part, at).map_err(|e| self.error(e))?;
+            at += part.len() as u64;
+        }
+        self.end = at;
+        Ok(start)
+    }
+
+    /// Fills `out` from `offset` (written before by [`append`](Self::append)).
+    pub fn read(&self, offset: u64, out: &mut [u8]) -> Result<(), SceneError> {
+        let file = self.file.as_ref().expect("read after append");
+        file.read_exact_at(out, offset).map_err(|e| self.error(e))
+    }
+
+    /// Forgets everything written (the file is reused from its start).
+    pub fn clear(&mut self) {
+        self.end = 0;
+    }
+}
+
+/// Where a spilled frame lies in the scratch file, and its shapes.
+#[derive(Clone, Copy)]
+struct Spilled {
+    offset: u64,
+    depth: (u32, u32),
+    features: (usize, usize, usize),
+    rgb: (u32, u32),
+}
+
+pub struct FrameStore<'a> {
+    scene: &'a Scene,
+    cache: Vec<Option<Arc<FrameData>>>,
+    spilled: Vec<Option<Spilled>>,
+    spill: Scratch,
+    budget: usize,
+    used: usize,
+    dim: Option<usize>,
+    /// Each frame's [`median_depth`] once found (`Some(None)`: no finite depth).
+    medians: Vec<Option<Option<f64>>>,
+}
+
+impl<'a> FrameStore<'a> {
+    /// `scratch_dir`: where the spill file goes (`None`: the system's temporary dir).
+    pub fn new(scene: &'a Scene, budget: usize, scratch_dir: Option<&Path>) -> Self {
+        FrameStore {
+            scene,
+            cache: vec![None; scene.frames.len()],
+            spilled: vec![None; scene.frames.len()],
+            spill: Scratch::new(scratch_dir),
+            budget,
+            used: 0,
+            dim: None,
+            medians: vec![None; scene.frames.len()],
+        }
+    }
+
+    pub fn scene(&self) -> &'a Scene {
+        self.scene
+    }
+
+    /// Feature width, known once the first frame is loaded.
+    pub fn feature_dim(&self) -> Option<usize> {
+        self.dim
+    }
+
+    /// Bytes of frames kept in memory.
+    #[cfg(test)]
+    pub fn cached_bytes(&self) -> usize {
+        self.used
+    }
+
+    /// The median depth of frame `index`, whose depth map is `depth`: found once, then
+    /// remembered (every tile's TSDF marking asks for it).
+    pub fn median_depth(&mut self, index: usize, depth: &DepthMap) -> Option<f64> {
+        *self.medians[index].get_or_insert_with(|| median_depth(depth))
+    }
+
+    pub fn get(&mut self, index: usize) -> Result<Arc<FrameData>, SceneError> {
+        if let Some(data) = &self.cache[index] {
+            return Ok(data.clone());
+        }
+        if let Some(at) = self.spilled[index] {
+            return self.read_spilled(at).map(Arc::new);
+        }
+        let frame = &self.scene.frames[index];
+        let depth = frame.load_depth()?;
+        let features = frame.load_features(self.dim)?;
+        let rgb = frame.load_rgb()?;
+        self.dim = Some(features.dim);
+        let data = Arc::new(FrameData {
+            depth,
+            features,
+            rgb,
+        });
+        let bytes = data.bytes();
+        if self.used + bytes <= self.budget {
+            self.used += bytes;
+            self.cache[index] = Some(data.clone());
+        } else {
+            self.write_spilled(index, &data)?;
+        }
+        Ok(data)
+    }
+
+    fn write_spilled(&mut self, index: usize, data: &FrameData) -> Result<(), SceneError> {
+        let offset = self.spill.append(&[
+            bytemuck::cast_slice(&data.depth.data),
+            bytemuck::cast_slice(&data.features.data),
+            bytemuck::cast_slice(&data.rgb.data),
+        ])?;
+        self.spilled[index] = Some(Spilled {
+            offset,
+            depth: (data.depth.width, data.depth.height),
+            features: (data.features.width, data.features.height, data.features.dim),
+            rgb: (data.rgb.width, data.rgb.height),
+        });
+        Ok(())
+    }
+
+    fn read_spilled(&self, at: Spilled) -> Result<FrameData, SceneError> {
+        let read = |offset: u64, bytes: &mut [u8]| self.spill.read(offset, bytes);
+        let mut depth = vec![0f32; (at.depth.0 * at.depth.1) as usize];
+        let mut features = vec![0f32; at.features.0 * at.features.1 * at.features.2];
+        let mut rgb = vec![[0u8; 3]; (at.rgb.0 * at.rgb.1) as usize];
+        let mut offset = at.offset;
+        read(offset, bytemuck::cast_slice_mut(&mut depth))?;
+        offset += depth.len() as u64 * 4;
+        read(offset, bytemuck::cast_slice_mut(&mut features))?;
+        offset += features.len() as u64 * 4;
+        read(offset, bytemuck::cast_slice_mut(&mut rgb))?;
+        Ok(FrameData {
+            depth: DepthMap {
+                width: at.depth.0,
+                height: at.depth.1,
+                data: depth,
+            },
+            features: FeatureMap {
+                width: at.features.0,
+                height: at.features.1,
+                dim: at.features.2,
+                data: features,
+            },
+            rgb: RgbImage {
+                width: at.rgb.0,
+                height: at.rgb.1,
+                data: rgb,
+            },
+        })
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn frames_past_the_budget_come_back_from_the_scratch_file_unchanged() {
+        let dir = tempfile::tempdir().unwrap();
+        let options = lesv_synthetic::SyntheticOptions {
+            frames: 4,
+            ..Default::default()
+        };
+        lesv_synthetic::generate(dir.path(), &options).unwrap();
+        let scene = lesv_scene::read_scene(dir.path()).unwrap();
+        let mut all = FrameStore::new(&scene, usize::MAX, None);
+        // Room for one frame: the other three spill.
+        let one = all.get(0).unwrap().bytes();
+        let mut tight = FrameStore::new(&scene, one, Some(dir.path()));
+        for round in 0..2 {
+            for k in 0..4 {
+                let (a, b) = (all.get(k).unwrap(), tight.get(k).unwrap());
+                assert_eq!(a.depth.data.len(), b.depth.data.len());
+                assert!(
+                    a.depth
+                        .data
+                        .iter()
+                        .zip(&b.depth.data)
+                        .all(|(x, y)| x.to_bits() == y.to_bits()),
+                    "round {round} frame {k}: depth"
+                );
+                assert_eq!(a.features.data, b.features.data, "round {round} frame {k}");
+                assert_eq!(
+                    (a.features.width, a.features.dim),
+                    (b.features.width, b.features.dim)
+                );
+                assert_eq!(a.rgb.data, b.rgb.data);
+            }
+        }
+        assert_eq!(tight.cached_bytes(), one);
+        assert_eq!(tight.spilled.iter().flatten().count(), 3);
+    }
+}

@@ -1,0 +1,256 @@
+//! The fusion step on the GPU: a batch's voxel centres and sums live on the device while
+//! every frame that may see the batch is added in order (`shaders/fuse.wgsl`), then the
+//! sums come back once. Batches larger than one binding are split into parts.
+
+use std::sync::Arc;
+
+use bytemuck::{Pod, Zeroable};
+use glam::DVec3;
+
+use crate::FrameData;
+use lesv_gpu::{Gpu, GpuError};
+use lesv_scene::Frame;
+
+#[repr(C)]
+#[derive(Clone, Copy, Pod, Zeroable)]
+struct FrameParams {
+    world_to_cam: [[f32; 4]; 4],
+    fx: f32,
+    fy: f32,
+    cx: f32,
+    cy: f32,
+    image_w: u32,
+    image_h: u32,
+    depth_w: u32,
+    depth_h: u32,
+    map_w: u32,
+    map_h: u32,
+    rgb_w: u32,
+    rgb_h: u32,
+    dim: u32,
+    voxels: u32,
+    groups_x: u32,
+    depth_weight: u32,
+    has_confidence: u32,
+    inv_two_beta_sq: f32,
+    _pad: [u32; 2],
+}
+
+/// The compiled fusion kernel.
+pub struct GpuFusion {
+    gpu: Arc<Gpu>,
+    pipeline: wgpu::ComputePipeline,
+}
+
+struct Part {
+    voxels: usize,
+    centres: wgpu::Buffer,
+    feature_sums: wgpu::Buffer,
+    colour_weight_sums: wgpu::Buffer,
+}
+
+/// One batch's device-side state.
+pub struct GpuBatch {
+    parts: Vec<Part>,
+    taken: wgpu::Buffer,
+    dim: usize,
+    voxels: usize,
+}
+
+/// What a finished batch sums to, laid out as the CPU path's `BatchSums`.
+pub struct BatchTotals {
+    /// `sum w f`, voxel-major, `dim` per voxel.
+    pub feature: Vec<f32>,
+    /// `sum w rgb`, 3 per voxel.
+    pub colour: Vec<f32>,
+    /// `sum w`.
+    pub weight: Vec<f32>,
+    /// Voxel-view samples taken.
+    pub samples: u64,
+}
+
+impl GpuFusion {
+    pub fn new(gpu: Arc<Gpu>) -> GpuFusion {
+        GpuFusion {
+            pipeline: gpu.pipeline("fuse", include_str!("../../../shaders/fuse.wgsl")),
+            gpu,
+        }
+    }
+
+    pub fn gpu(&self) -> &Gpu {
+        &self.gpu
+    }
+
+    /// Uploads a batch's voxel centres with zeroed sums.
+    pub fn begin(&self, centres: &[DVec3], dim: usize) -> Result<GpuBatch, GpuError> {
+        let gpu = &self.gpu;
+        let max_voxels = (gpu.max_binding_bytes() / (4 * dim.max(4)) as u64) as usize;
+        if max_voxels == 0 {
+            return Err(GpuError::TooLarge(format!(
+                "one {dim}-wide feature sum exceeds the adapter's binding limit"
+            )));
+        }
+        let storage = wgpu::BufferUsages::STORAGE | wgpu::BufferUsages::COPY_SRC;
+        let parts = centres
+            .chunks(max_voxels)
+            .map(|chunk| {
+                let packed: Vec<[f32; 4]> = chunk
+                    .iter()
+                    .map(|c| [c.x as f32, c.y as f32, c.z as f32, 0.0])
+                    .collect();
+                Part {
+                    voxels: chunk.len(),
+                    centres: gpu.buffer_init(
+                        "centres",
+                        bytemuck::cast_slice(&packed),
+                        wgpu::BufferUsages::STORAGE,
+                    ),
+                    // Buffers are created zeroed (wgpu guarantees it).
+                    feature_sums: gpu.buffer(
+                        "feature sums",
+                        (chunk.len() * dim * 4) as u64,
+                        storage,
+                    ),
+                    colour_weight_sums: gpu.buffer(
+                        "colour sums",
+                        (chunk.len() * 16) as u64,
+                        storage,
+                    ),
+                }
+            })
+            .collect();
+        Ok(GpuBatch {
+            parts,
+            taken: gpu.buffer("taken", 4, storage),
+            dim,
+            voxels: centres.len(),
+        })
+    }
+
+    /// Adds one frame to every voxel of `batch` (queued; frames run in submission order).
+    #[allow(clippy::too_many_arguments)]
+    pub fn add_frame(
+        &self,
+        batch: &GpuBatch,
+        frame: &Frame,
+        data: &FrameData,
+        confidence: Option<&[u8]>,
+        depth_weight: bool,
+        inv_two_beta_sq: f64,
+    ) -> Result<(), GpuError> {
+        let gpu = &self.gpu;
+        let storage = wgpu::BufferUsages::STORAGE;
+        let map = &data.features;
+        if map.dim != batch.dim {
+            return Err(GpuError::Failed(format!(
+                "the frame's features are {}-wide, the batch's {}",
+                map.dim, batch.dim
+            )));
+        }
+        let map_bytes = (map.data.len() * 4) as u64;
+        if map_bytes > gpu.max_binding_bytes() {
+            return Err(GpuError::TooLarge(format!(
+                "a {} x {} x {} feature map ({map_bytes} bytes) exceeds the adapter's binding limit",
+                map.height, map.width, map.dim
+            )));
+        }
+        // Shaders may assume no NaN exists: invalid depth travels as the largest f32.
+        let depth: Vec<f32> = data
+            .depth
+            .data
+            .iter()
+            .map(|&d| if d.is_finite() { d } else { f32::MAX })
+            .collect();
+        let confidence: Vec<f32> = confidence
+            .map(|c| c.iter().map(|&v| v as f32 / 255.0).collect())
+            .unwrap_or_default();
+        let rgb: Vec<u32> = data
+            .rgb
+            .data
+            .iter()
+            .map(|p| p[0] as u32 | (p[1] as u32) << 8 | (p[2] as u32) << 16)
+            .collect();
+        let depth = gpu.buffer_init("depth", bytemuck::cast_slice(&depth), storage);
+        let has_confidence = !confidence.is_empty();
+        let confidence = gpu.buffer_init("confidence", bytemuck::cast_slice(&confidence), storage);
+        let feature_map = gpu.buffer_init("feature map", bytemuck::cast_slice(&map.data), storage);
+        let rgb_buffer = gpu.buffer_init("rgb", bytemuck::cast_slice(&rgb), storage);
+        let w2c = frame.world_to_cam.as_mat4().to_cols_array_2d();
+        let k = frame.intrinsics;
+        let mut encoder = gpu.encoder("fuse");
+        let mut uniforms = Vec::new();
+        for part in &batch.parts {
+            let (x, y) = gpu.grid(part.voxels as u32);
+            let params = FrameParams {
+                world_to_cam: w2c,
+                fx: k.fx as f32,
+                fy: k.fy as f32,
+                cx: k.cx as f32,
+                cy: k.cy as f32,
+                image_w: k.width,
+                image_h: k.height,
+                depth_w: data.depth.width,
+                depth_h: data.depth.height,
+                map_w: map.width as u32,
+                map_h: map.height as u32,
+                rgb_w: data.rgb.width,
+                rgb_h: data.rgb.height,
+                dim: batch.dim as u32,
+                voxels: part.voxels as u32,
+                groups_x: x,
+                depth_weight: depth_weight as u32,
+                has_confidence: has_confidence as u32,
+                inv_two_beta_sq: inv_two_beta_sq as f32,
+                _pad: [0; 2],
+            };
+            let uniform = gpu.uniform("frame", &params);
+            let entries = [
+                &uniform,
+                &part.centres,
+                &depth,
+                &confidence,
+                &feature_map,
+                &rgb_buffer,
+                &part.feature_sums,
+                &part.colour_weight_sums,
+                &batch.taken,
+            ];
+            gpu.dispatch(&mut encoder, "fuse", &self.pipeline, &entries, (x, y));
+            uniforms.push(uniform);
+        }
+        gpu.submit(encoder);
+        Ok(())
+    }
+
+    /// Waits for the batch's frames and reads its sums back.
+    pub fn finish(&self, batch: GpuBatch) -> Result<BatchTotals, GpuError> {
+        let gpu = &self.gpu;
+        let encoder = gpu.encoder("fuse read back");
+        let mut sources: Vec<(&wgpu::Buffer, u64)> = vec![(&batch.taken, 4)];
+        for part in &batch.parts {
+            sources.push((&part.feature_sums, (part.voxels * batch.dim * 4) as u64));
+            sources.push((&part.colour_weight_sums, (part.voxels * 16) as u64));
+        }
+        let bytes = gpu.read_back(encoder, &sources)?;
+        let mut totals = BatchTotals {
+            feature: Vec::with_capacity(batch.voxels * batch.dim),
+            colour: Vec::with_capacity(batch.voxels * 3),
+            weight: Vec::with_capacity(batch.voxels),
+            samples: u32::from_le_bytes(bytes[0][..4].try_into().unwrap()) as u64,
+        };
+        for pair in bytes[1..].chunks_exact(2) {
+            totals
+                .feature
+                .extend_from_slice(&bytemuck::pod_collect_to_vec::<u8, f32>(&pair[0]));
+            for cw in bytemuck::pod_collect_to_vec::<u8, [f32; 4]>(&pair[1]) {
+                totals.colour.extend_from_slice(&cw[..3]);
+                totals.weight.push(cw[3]);
+            }
+        }
+        Ok(totals)
+    }
+}
+
+#[cfg(test)]
+#[path = "gpu_tests.rs"]
+mod tests;

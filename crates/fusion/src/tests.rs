@@ -1,0 +1,193 @@
+use super::*;
+use lesv_query::SceneIndex;
+use lesv_scene::read_scene;
+use lesv_synthetic::{self as synthetic, SyntheticOptions};
+use lesv_volume::Volume;
+
+fn fused_miou(dir: &Path, data: &Path, id: &str, options: &FusionOptions) -> (f64, FusionReport) {
+    let scene = read_scene(dir).unwrap();
+    let report = fuse(&scene, data, id, options, &|_| {}).unwrap();
+    let index = SceneIndex::build(Volume::open(&data.join(id)).unwrap());
+    (lesv_eval::ground_truth_miou(dir, &index).unwrap(), report)
+}
+
+#[test]
+fn depth_weighted_fusion_labels_the_synthetic_room_and_beats_the_ablation() {
+    let scene_dir = tempfile::tempdir().unwrap();
+    let data = tempfile::tempdir().unwrap();
+    synthetic::generate(scene_dir.path(), &SyntheticOptions::default()).unwrap();
+    let options = FusionOptions {
+        batch_voxels: 20_000,
+        ..Default::default()
+    };
+    let (with_weight, report) = fused_miou(scene_dir.path(), data.path(), "a", &options);
+    let (without, _) = fused_miou(
+        scene_dir.path(),
+        data.path(),
+        "b",
+        &FusionOptions {
+            depth_weight: false,
+            ..options
+        },
+    );
+    eprintln!("mIoU with depth weight {with_weight:.3}, without {without:.3}; {report:?}");
+    assert!(report.shard_count > 1, "several spatial batches were used");
+    assert!(with_weight >= 0.70, "mIoU {with_weight}");
+    assert!(
+        with_weight > without + 0.02,
+        "depth weight {with_weight} vs none {without}"
+    );
+}
+
+#[test]
+fn tiles_give_the_whole_scene_geometry_and_nearly_its_features() {
+    // Small tiles build their TSDF over a margin and render their own mesh; one tile is
+    // the whole-scene method. The geometry must be the same; the features may differ
+    // only where a view's confidence came from a neighbour's surface.
+    let scene_dir = tempfile::tempdir().unwrap();
+    let data = tempfile::tempdir().unwrap();
+    synthetic::generate(scene_dir.path(), &SyntheticOptions::default()).unwrap();
+    let small = FusionOptions {
+        batch_voxels: 12_000,
+        ..Default::default()
+    };
+    let whole = FusionOptions {
+        batch_voxels: usize::MAX,
+        ..Default::default()
+    };
+    let (miou_tiled, tiled) = fused_miou(scene_dir.path(), data.path(), "small", &small);
+    let (miou_whole, one) = fused_miou(scene_dir.path(), data.path(), "whole", &whole);
+    assert!(tiled.tiles > 8 && one.tiles == 1, "{} tiles", tiled.tiles);
+    let (a, b) = (tiled.geometry.unwrap(), one.geometry.unwrap());
+    assert_eq!(
+        (a.mesh_triangles, a.mesh_vertices, a.mesh_boundary),
+        (b.mesh_triangles, b.mesh_vertices, b.mesh_boundary),
+        "the tiles' meshes join into the whole scene's"
+    );
+    let (a, b) = (
+        Volume::open(&data.path().join("small")).unwrap(),
+        Volume::open(&data.path().join("whole")).unwrap(),
+    );
+    assert!(a.shards().len() > 3 && b.shards().len() == 1);
+    let rows = |v: &Volume| -> std::collections::HashMap<u64, (f32, Vec<f32>)> {
+        let mut out = std::collections::HashMap::new();
+        for s in v.shards() {
+            for (i, &key) in s.keys().iter().enumerate() {
+                out.insert(key, (s.geometry()[i], s.feature(i)));
+            }
+        }
+        out
+    };
+    let (a, b) = (rows(&a), rows(&b));
+    let common: Vec<u64> = b.keys().filter(|k| a.contains_key(k)).copied().collect();
+    assert!(
+        common.len() as f64 >= 0.999 * b.len() as f64,
+        "{} of {}",
+        common.len(),
+        b.len()
+    );
+    let mut close = 0;
+    for key in &common {
+        let ((ga, fa), (gb, fb)) = (&a[key], &b[key]);
+        assert!(
+            ga.to_bits() == gb.to_bits(),
+            "geometry at {key}: {ga} vs {gb}"
+        );
+        let cos: f32 = fa.iter().zip(fb).map(|(x, y)| x * y).sum();
+        close += usize::from(cos > 0.999);
+    }
+    assert!(
+        close as f64 >= 0.98 * common.len() as f64,
+        "{close} of {} features close",
+        common.len()
+    );
+    assert!(
+        (miou_tiled - miou_whole).abs() < 0.005,
+        "mIoU {miou_tiled} vs {miou_whole}"
+    );
+}
+
+#[test]
+fn frames_that_cannot_see_a_box_are_culled_and_others_are_not() {
+    let scene_dir = tempfile::tempdir().unwrap();
+    synthetic::generate(
+        scene_dir.path(),
+        &SyntheticOptions {
+            frames: 1,
+            gt_density: 10.0,
+            ..Default::default()
+        },
+    )
+    .unwrap();
+    let frame = &read_scene(scene_dir.path()).unwrap().frames[0];
+    let ahead = frame.unproject(96.0, 72.0, 2.0);
+    assert!(frame.may_see_box(ahead - 0.1, ahead + 0.1));
+    let behind = frame.unproject(96.0, 72.0, -2.0);
+    assert!(!frame.may_see_box(behind - 0.1, behind + 0.1));
+    let left = frame.unproject(-300.0, 72.0, 2.0);
+    assert!(!frame.may_see_box(left - 0.1, left + 0.1));
+    // A box around the camera itself (corners behind it) is never culled.
+    assert!(frame.may_see_box(frame.position() - 1.0, frame.position() + 1.0));
+}
+
+#[test]
+fn octree_leaves_are_disjoint_and_coarser_far_from_the_cameras() {
+    let scene_dir = tempfile::tempdir().unwrap();
+    let data = tempfile::tempdir().unwrap();
+    synthetic::generate(
+        scene_dir.path(),
+        &SyntheticOptions {
+            frames: 12,
+            ..Default::default()
+        },
+    )
+    .unwrap();
+    let scene = read_scene(scene_dir.path()).unwrap();
+    // A fine finest level, so that most samples ask for coarser voxels.
+    let options = FusionOptions {
+        voxel_size: Some(0.01),
+        octree_levels: 4,
+        confidence: false,
+        ..Default::default()
+    };
+    fuse(&scene, data.path(), "oct", &options, &|_| {}).unwrap();
+    let volume = Volume::open(&data.path().join("oct")).unwrap();
+    let keys: Vec<VoxelKey> = volume.voxels().map(|(_, _, k)| k).collect();
+    let set: std::collections::HashSet<u64> = keys.iter().map(|k| k.encode()).collect();
+    let levels: std::collections::BTreeSet<u32> = keys.iter().map(|k| k.level).collect();
+    assert!(levels.len() >= 2, "one level only: {levels:?}");
+    let (min, max) = (*levels.first().unwrap(), *levels.last().unwrap());
+    assert!(max - min <= 3);
+    for k in &keys {
+        for up in min..k.level {
+            let s = k.level - up;
+            let parent = VoxelKey::new(up, k.i >> s, k.j >> s, k.k >> s).unwrap();
+            assert!(
+                !set.contains(&parent.encode()),
+                "{k:?} lies inside leaf {parent:?}"
+            );
+        }
+    }
+    // Coarse leaves sit farther from the nearest camera than fine ones.
+    let root = volume.root_cube();
+    let cameras: Vec<DVec3> = scene.frames.iter().map(|f| f.position()).collect();
+    let mean_distance = |level: u32| {
+        let d: Vec<f64> = keys
+            .iter()
+            .filter(|k| k.level == level)
+            .map(|k| {
+                cameras
+                    .iter()
+                    .map(|c| (root.centre(*k) - *c).length())
+                    .fold(f64::INFINITY, f64::min)
+            })
+            .collect();
+        d.iter().sum::<f64>() / d.len() as f64
+    };
+    assert!(
+        mean_distance(min) > mean_distance(max),
+        "coarse {} vs fine {}",
+        mean_distance(min),
+        mean_distance(max)
+    );
+}

@@ -1,0 +1,169 @@
+//! Mesh depth rendered into a view (`D_mesh,k`) and the per-pixel confidence it gives
+//! (README.md, "Formats", **Fusion** steps 3-4): `w_conf = exp(-|D_mesh - D_ren| / (2 sigma))`.
+//!
+//! A plain z-buffer rasteriser on the CPU: triangles are projected with the frame's own
+//! pinhole model at the depth map's resolution, depth is interpolated perspective-correct
+//! (linear in 1/z), the nearest surface wins. Triangles with a vertex behind the camera
+//! are skipped (the meshes here are scene-scale and the views look at them from outside).
+
+use lesv_scene::{DepthMap, Frame};
+
+use super::mesh::Mesh;
+
+/// z-depth of the mesh at each pixel of a `width x height` raster covering the frame's
+/// image; NaN where no triangle covers the pixel centre.
+pub fn render_depth(mesh: &Mesh, frame: &Frame, width: u32, height: u32) -> Vec<f32> {
+    let k = frame.intrinsics;
+    let (sx, sy) = (
+        width as f64 / k.width as f64,
+        height as f64 / k.height as f64,
+    );
+    let projected: Vec<Option<(f64, f64, f64)>> = mesh
+        .vertices
+        .iter()
+        .map(|v| {
+            frame
+                .project(glam::DVec3::new(v[0] as f64, v[1] as f64, v[2] as f64))
+                .map(|(u, w, z)| (u * sx, w * sy, z))
+        })
+        .collect();
+    let mut depth = vec![f32::INFINITY; (width * height) as usize];
+    for t in &mesh.triangles {
+        let (Some(a), Some(b), Some(c)) = (
+            projected[t[0] as usize],
+            projected[t[1] as usize],
+            projected[t[2] as usize],
+        ) else {
+            continue;
+        };
+        let area = (b.0 - a.0) * (c.1 - a.1) - (b.1 - a.1) * (c.0 - a.0);
+        if area.abs() < 1e-12 {
+            continue;
+        }
+        let x0 = a.0.min(b.0).min(c.0).floor().max(0.0) as i64;
+        let x1 = (a.0.max(b.0).max(c.0).ceil() as i64).min(width as i64 - 1);
+        let y0 = a.1.min(b.1).min(c.1).floor().max(0.0) as i64;
+        let y1 = (a.1.max(b.1).max(c.1).ceil() as i64).min(height as i64 - 1);
+        for y in y0..=y1 {
+            for x in x0..=x1 {
+                let (px, py) = (x as f64 + 0.5, y as f64 + 0.5);
+                let w0 = ((b.0 - px) * (c.1 - py) - (b.1 - py) * (c.0 - px)) / area;
+                let w1 = ((c.0 - px) * (a.1 - py) - (c.1 - py) * (a.0 - px)) / area;
+                let w2 = 1.0 - w0 - w1;
+                if w0 < 0.0 || w1 < 0.0 || w2 < 0.0 {
+                    continue;
+                }
+                let z = 1.0 / (w0 / a.2 + w1 / b.2 + w2 / c.2);
+                let slot = &mut depth[(y as u32 * width + x as u32) as usize];
+                if (z as f32) < *slot {
+                    *slot = z as f32;
+                }
+            }
+        }
+    }
+    depth
+        .iter_mut()
+        .filter(|d| d.is_infinite())
+        .for_each(|d| *d = f32::NAN);
+    depth
+}
+
+/// Per-pixel confidence of a frame's own depth against the mesh depth (same raster):
+/// `exp(-|D_mesh - D| / (2 sigma))`, 0 where the frame's depth is invalid. Where the mesh
+/// has no depth (a hole, or beyond it) there is no evidence either way: such pixels get
+/// the frame's median confidence, so that they count like a typical pixel of their view
+/// (1 would let them outweigh every pixel the mesh vouches for). Quantised to u8
+/// (255 = 1) to keep the maps of long sequences small.
+pub fn confidence(mesh_depth: &[f32], depth: &DepthMap, sigma: f64) -> Vec<u8> {
+    debug_assert_eq!(mesh_depth.len(), depth.data.len());
+    let inv = 1.0 / (2.0 * sigma);
+    let mut conf: Vec<Option<u8>> = mesh_depth
+        .iter()
+        .zip(&depth.data)
+        .map(|(&m, &d)| {
+            if !d.is_finite() {
+                Some(0)
+            } else if !m.is_finite() {
+                None
+            } else {
+                // Rounds to 0 beyond |D_mesh - D| = 2 sigma ln 510 (6.2 x 2 sigma; 16 cm at
+                // the defaults): such a pixel contributes nothing, and a voxel that only
+                // such pixels see gets no weight and is dropped as an outlier (flying
+                // pixels, noise). On the noisy room this pruning is most of the gain.
+                Some(((-((m - d).abs() as f64) * inv).exp() * 255.0).round() as u8)
+            }
+        })
+        .collect();
+    let mut known: Vec<u8> = mesh_depth
+        .iter()
+        .zip(&depth.data)
+        .zip(&conf)
+        .filter(|((m, d), _)| m.is_finite() && d.is_finite())
+        .filter_map(|(_, c)| *c)
+        .collect();
+    let median = if known.is_empty() {
+        255
+    } else {
+        let mid = known.len() / 2;
+        *known.select_nth_unstable(mid).1
+    };
+    conf.iter_mut().map(|c| c.unwrap_or(median)).collect()
+}
+
+#[cfg(test)]
+mod tests {
+    use glam::DVec3;
+
+    use super::*;
+
+    #[test]
+    fn a_plane_renders_at_its_depth_and_confidence_falls_with_disagreement() {
+        // Two triangles: the square [0, 1]^2 at z = 0.5, seen from (0.5, 0.5, 3) looking down.
+        let mesh = Mesh {
+            vertices: vec![
+                [0.0, 0.0, 0.5],
+                [1.0, 0.0, 0.5],
+                [1.0, 1.0, 0.5],
+                [0.0, 1.0, 0.5],
+            ],
+            triangles: vec![[0, 1, 2], [0, 2, 3]],
+            ..Default::default()
+        };
+        let frame = Frame::looking_down_for_tests(DVec3::new(0.5, 0.5, 3.0), 64, 64, 40.0);
+        let depth = render_depth(&mesh, &frame, 32, 32); // half resolution
+        let centre = depth[16 * 32 + 16];
+        assert!((centre - 2.5).abs() < 1e-5, "{centre}");
+        assert!(depth[0].is_nan(), "a corner pixel sees no mesh");
+        let covered = depth.iter().filter(|d| d.is_finite()).count();
+        // The square spans 40 / 2.5 = 16 px at full resolution, 8 at half: 64 pixels.
+        assert!((56..=72).contains(&covered), "{covered} pixels covered");
+
+        let mut frame_depth = DepthMap {
+            width: 32,
+            height: 32,
+            data: vec![2.5; 32 * 32],
+        };
+        frame_depth.data[16 * 32 + 16] = 2.7; // 0.2 m off the mesh
+        frame_depth.data[16 * 32 + 17] = f32::NAN;
+        let conf = confidence(&depth, &frame_depth, 0.1);
+        assert_eq!(conf[16 * 32 + 15], 255);
+        assert_eq!(conf[16 * 32 + 16], ((-1.0f64).exp() * 255.0).round() as u8); // exp(-0.2 / 0.2)
+        assert_eq!(conf[16 * 32 + 17], 0);
+        assert_eq!(
+            conf[0], 255,
+            "no mesh there: the frame's median (all others agree)"
+        );
+        // With most covered pixels off by 0.2 m, the median (and so the uncovered pixels) drops.
+        let off = DepthMap {
+            width: 32,
+            height: 32,
+            data: depth
+                .iter()
+                .map(|d| if d.is_finite() { d + 0.2 } else { 2.5 })
+                .collect(),
+        };
+        let conf = confidence(&depth, &off, 0.1);
+        assert_eq!(conf[0], conf[16 * 32 + 16]);
+        assert_eq!(conf[0], ((-1.0f64).exp() * 255.0).round() as u8);
+    }
+}

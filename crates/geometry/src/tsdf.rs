@@ -1,0 +1,702 @@
+//! A sparse TSDF at the corners of one octree level, integrated from depth maps.
+//!
+//! Corners live where depth says a surface is near: every valid depth pixel (subsampled
+//! to about one per cell) marks the cells its ray crosses within 1.5 cells of the surface
+//! (or the truncation, if shorter).
+//! Each corner is then updated from every view by projection: `sdf = D(pi(x)) - z(x)`,
+//! skipped when `sdf < -truncation` (occluded), else `phi += clamp(sdf / truncation,
+//! -1, 1)` with weight 1 per view. `phi = sum / weight`; a corner no view saw is NaN.
+
+use glam::DVec3;
+use rayon::prelude::*;
+use rustc_hash::FxHashMap;
+
+use super::CellBox;
+use lesv_scene::{DepthMap, Frame};
+
+/// Integer corner (or cell) coordinates of one level.
+pub type Corner = [i32; 3];
+
+pub struct TsdfGrid {
+    /// Edge of one cell, metres.
+    pub voxel_size: f64,
+    /// Truncation distance, metres.
+    pub truncation: f64,
+    origin: DVec3,
+    /// Only cells inside it are marked (a tile and its margin, in this level's cells).
+    region: CellBox,
+    /// A finite box (metres) holding every cell that can be marked: lets `allocate` skip
+    /// the pixels of a view that cannot reach the region.
+    limit: Option<(DVec3, DVec3)>,
+    /// Cells marked by `allocate`, as bitmasks of 4 x 4 x 4 bricks: brick key (a cell's
+    /// Morton key >> 6) -> bit `key & 63` set per marked cell. A band of cells is hit
+    /// many times per frame and by most frames; setting bits in a small map costs a
+    /// fraction of sorting every hit. Turned into corners at the first `integrate`.
+    marked: FxHashMap<u64, u64>,
+    /// Cells were marked since the corners were last built.
+    marked_changed: bool,
+    /// In Morton order, so that each run of `CHUNK` corners is a compact box that a
+    /// frame can skip at once when it cannot see it.
+    corners: Vec<Corner>,
+    /// Bounds (metres) of each run of `CHUNK` corners.
+    chunk_bounds: Vec<(DVec3, DVec3)>,
+    phi_sum: Vec<f32>,
+    weight: Vec<f32>,
+}
+
+/// Corners per culling box and per parallel work item.
+const CHUNK: usize = 2048;
+
+/// `items` sorted by Morton key without repeats: equal cells end up adjacent, and runs
+/// of corners come out spatially compact. Sorts the 8-byte keys, not the corners.
+fn sorted_unique(items: Vec<Corner>) -> Vec<Corner> {
+    let keys: Vec<u64> = items.into_par_iter().map(|c| morton(&c)).collect();
+    unique_keys(keys).into_par_iter().map(unmorton).collect()
+}
+
+/// Sorted, without repeats.
+fn unique_keys(mut keys: Vec<u64>) -> Vec<u64> {
+    keys.par_sort_unstable();
+    keys.dedup();
+    keys
+}
+
+/// `corners` in Morton order without repeats, in place. Sorting the 8-byte keys is
+/// several times faster than comparing coordinate triples, and the order keeps
+/// neighbours close for the hash lookups that follow.
+pub(crate) fn sort_dedup_corners(corners: &mut Vec<Corner>) {
+    *corners = sorted_unique(std::mem::take(corners));
+}
+
+/// Corner coordinates are offset by this before interleaving, so that the few cells a
+/// band reaches outside the root cube (negative indices) keep distinct keys. The finest
+/// level has at most 2^18 cells per axis; 21 bits per axis leave room on both sides.
+const MORTON_OFFSET: i32 = 1 << 19;
+
+/// Interleaved bits of a corner.
+pub(crate) fn morton(c: &Corner) -> u64 {
+    let spread =
+        |v: i32| lesv_volume::morton::spread3((v + MORTON_OFFSET).clamp(0, 0x1f_ffff) as u64);
+    spread(c[0]) | (spread(c[1]) << 1) | (spread(c[2]) << 2)
+}
+
+/// Inverse of [`morton`].
+fn unmorton(key: u64) -> Corner {
+    let compact = |x: u64| lesv_volume::morton::compact3(x) as i32 - MORTON_OFFSET;
+    [compact(key), compact(key >> 1), compact(key >> 2)]
+}
+
+/// Depth-map columns and rows that can show the box `[lo, hi]`: its corners' image
+/// bounds when the box is finite and wholly in front of the camera, else everything.
+fn pixel_window(
+    frame: &Frame,
+    lo: DVec3,
+    hi: DVec3,
+    width: u32,
+    height: u32,
+    sx: f64,
+    sy: f64,
+) -> (std::ops::Range<u32>, std::ops::Range<u32>) {
+    let all = (0..width, 0..height);
+    if !(lo.is_finite() && hi.is_finite()) {
+        return all;
+    }
+    if lo.cmpgt(hi).any() {
+        return (0..0, 0..0);
+    }
+    let Some((u0, u1, v0, v1)) = frame.box_image_bounds(lo, hi) else {
+        return all;
+    };
+    let (u0, u1, v0, v1) = (u0 / sx, u1 / sx, v0 / sy, v1 / sy);
+    let clamp = |x: f64, n: u32| x.clamp(0.0, n as f64) as u32;
+    (
+        clamp(u0.floor() - 1.0, width)..clamp(u1.ceil() + 1.0, width),
+        clamp(v0.floor() - 1.0, height)..clamp(v1.ceil() + 1.0, height),
+    )
+}
+
+/// The median of a depth map's finite values (`None` when it has none): what
+/// [`TsdfGrid::allocate`] sets its pixel stride by.
+pub fn median_depth(depth: &DepthMap) -> Option<f64> {
+    let mut depths: Vec<f32> = depth
+        .data
+        .iter()
+        .copied()
+        .filter(|d| d.is_finite())
+        .collect();
+    if depths.is_empty() {
+        return None;
+    }
+    let mid = depths.len() / 2;
+    Some(*depths.select_nth_unstable_by(mid, f32::total_cmp).1 as f64)
+}
+
+/// The corners set in `bricks` (Morton key >> 6 -> bit mask of its low 6 bits), in Morton
+/// order: bricks in key order, bits in ascending order.
+fn corners_of_bricks(bricks: FxHashMap<u64, u64>) -> Vec<Corner> {
+    let mut bricks: Vec<(u64, u64)> = bricks.into_iter().collect();
+    bricks.par_sort_unstable_by_key(|&(b, _)| b);
+    bricks
+        .par_iter()
+        .flat_map_iter(|&(brick, mut mask)| {
+            std::iter::from_fn(move || {
+                (mask != 0).then(|| {
+                    let bit = mask.trailing_zeros() as u64;
+                    mask &= mask - 1;
+                    unmorton((brick << 6) | bit)
+                })
+            })
+        })
+        .collect()
+}
+
+/// Every corner `base + [0, side)^3` of every `base`, in Morton order without repeats.
+/// Blocks overlap heavily (the blend's 3^3 fine corners per coarse cell share faces), so
+/// the set is kept as brick bit masks, a few bytes per distinct brick, rather than as a
+/// list of every repeat to sort (20 bytes per repeat, the peak of a tile's blend).
+pub(crate) fn corner_blocks(bases: &[Corner], side: i32) -> Vec<Corner> {
+    let bricks = bases
+        .par_chunks(1 << 12)
+        .fold(FxHashMap::default, |mut out: FxHashMap<u64, u64>, chunk| {
+            let mut bits = BrickBits::default();
+            for base in chunk {
+                for dz in 0..side {
+                    for dy in 0..side {
+                        for dx in 0..side {
+                            let key = morton(&[base[0] + dx, base[1] + dy, base[2] + dz]);
+                            bits.set(key, &mut out);
+                        }
+                    }
+                }
+            }
+            bits.flush(&mut out);
+            out
+        })
+        .reduce(FxHashMap::default, merge_bricks);
+    corners_of_bricks(bricks)
+}
+
+/// The union of two lists in Morton order without repeats, in that order.
+pub(crate) fn merge_sorted_corners(a: &[Corner], b: &[Corner]) -> Vec<Corner> {
+    let mut out = Vec::with_capacity(a.len().max(b.len()));
+    let (mut i, mut j) = (0, 0);
+    while i < a.len() && j < b.len() {
+        let (ka, kb) = (morton(&a[i]), morton(&b[j]));
+        out.push(if ka <= kb { a[i] } else { b[j] });
+        i += usize::from(ka <= kb);
+        j += usize::from(kb <= ka);
+    }
+    out.extend_from_slice(&a[i..]);
+    out.extend_from_slice(&b[j..]);
+    out
+}
+
+/// Sets corners' bits (by Morton key) in a map of brick masks. Consecutive keys mostly
+/// fall in one brick, so bits gather in the last brick until it changes, and the map is
+/// looked up once per run instead of once per key.
+struct BrickBits {
+    brick: u64,
+    bits: u64,
+}
+
+impl Default for BrickBits {
+    fn default() -> Self {
+        BrickBits {
+            brick: u64::MAX,
+            bits: 0,
+        }
+    }
+}
+
+impl BrickBits {
+    #[inline]
+    fn set(&mut self, key: u64, out: &mut FxHashMap<u64, u64>) {
+        if key >> 6 != self.brick {
+            self.flush(out);
+            self.brick = key >> 6;
+        }
+        self.bits |= 1 << (key & 63);
+    }
+
+    /// Hands the gathered bits to `out` (call once at the end).
+    fn flush(&mut self, out: &mut FxHashMap<u64, u64>) {
+        if self.bits != 0 {
+            *out.entry(self.brick).or_default() |= self.bits;
+            self.bits = 0;
+        }
+    }
+}
+
+/// ORs the masks of `b` into `a` (the larger one is kept and grown).
+fn merge_bricks(a: FxHashMap<u64, u64>, b: FxHashMap<u64, u64>) -> FxHashMap<u64, u64> {
+    let (mut big, small) = if a.len() >= b.len() { (a, b) } else { (b, a) };
+    for (brick, mask) in small {
+        *big.entry(brick).or_default() |= mask;
+    }
+    big
+}
+
+/// Bit `x + 4y + 16z` of a brick's cell for bit `morton(x, y, z)` (2 bits per axis).
+const MORTON_TO_LINEAR: [u8; 64] = {
+    let mut table = [0u8; 64];
+    let mut m = 0;
+    while m < 64 {
+        let x = (m & 1) | ((m >> 2) & 2);
+        let y = ((m >> 1) & 1) | ((m >> 3) & 2);
+        let z = ((m >> 2) & 1) | ((m >> 4) & 2);
+        table[m] = (x + 4 * y + 16 * z) as u8;
+        m += 1;
+    }
+    table
+};
+
+fn permute(mut mask: u64, table: impl Fn(usize) -> u8) -> u64 {
+    let mut out = 0;
+    while mask != 0 {
+        out |= 1 << table(mask.trailing_zeros() as usize);
+        mask &= mask - 1;
+    }
+    out
+}
+
+fn to_linear(mask: u64) -> u64 {
+    permute(mask, |m| MORTON_TO_LINEAR[m])
+}
+
+const LINEAR_TO_MORTON: [u8; 64] = {
+    let mut table = [0u8; 64];
+    let mut m = 0;
+    while m < 64 {
+        table[MORTON_TO_LINEAR[m] as usize] = m as u8;
+        m += 1;
+    }
+    table
+};
+
+fn to_morton(mask: u64) -> u64 {
+    permute(mask, |l| LINEAR_TO_MORTON[l])
+}
+
+/// A linear-layout brick mask dilated by one step along +x, +y and +z: the eight
+/// (brick offset, mask) parts, offset 0 being the brick itself.
+fn dilate(mask: u64) -> [([i32; 3], u64); 8] {
+    // Bits at the last x, y or z layer of the brick, and how far a step moves a bit.
+    const LAST: [u64; 3] = [
+        0x8888_8888_8888_8888,
+        0xf000_f000_f000_f000,
+        0xffff_0000_0000_0000,
+    ];
+    const STEP: [u32; 3] = [1, 4, 16];
+    let mut parts = [([0i32; 3], 0u64); 8];
+    parts[0].1 = mask;
+    let mut count = 1;
+    for axis in 0..3 {
+        for p in 0..count {
+            let (offset, m) = parts[p];
+            let inside = (m & !LAST[axis]) << STEP[axis];
+            let across = (m & LAST[axis]) >> (3 * STEP[axis]);
+            parts[p].1 = m | inside;
+            let mut next = offset;
+            next[axis] += 1;
+            parts[count + p] = (next, across);
+        }
+        count *= 2;
+    }
+    parts
+}
+
+impl TsdfGrid {
+    pub fn new(origin: DVec3, voxel_size: f64, truncation: f64) -> TsdfGrid {
+        TsdfGrid {
+            voxel_size,
+            truncation,
+            origin,
+            region: CellBox::ALL,
+            limit: None,
+            marked: FxHashMap::default(),
+            marked_changed: false,
+            corners: Vec::new(),
+            chunk_bounds: Vec::new(),
+            phi_sum: Vec::new(),
+            weight: Vec::new(),
+        }
+    }
+
+    /// Marks only cells of `region` (this level's cells) within `limit` (metres).
+    pub fn with_region(mut self, region: CellBox, limit: Option<(DVec3, DVec3)>) -> TsdfGrid {
+        self.region = region;
+        self.limit = limit;
+        self
+    }
+
+    pub fn origin(&self) -> DVec3 {
+        self.origin
+    }
+
+    pub fn position(&self, c: Corner) -> DVec3 {
+        self.origin + DVec3::new(c[0] as f64, c[1] as f64, c[2] as f64) * self.voxel_size
+    }
+
+    /// Marks the cells that the rays of `depth` cross within the band.
+    pub fn allocate(&mut self, frame: &Frame, depth: &DepthMap) {
+        if let Some(median) = median_depth(depth) {
+            self.allocate_with_median(frame, depth, median);
+        }
+    }
+
+    /// [`allocate`](Self::allocate) with the depth map's [`median_depth`] known (it sets
+    /// the pixel stride, and a scene fused in tiles would otherwise find it again for
+    /// every tile and level).
+    pub fn allocate_with_median(&mut self, frame: &Frame, depth: &DepthMap, median: f64) {
+        let k = frame.intrinsics;
+        let (sx, sy) = (
+            k.width as f64 / depth.width as f64,
+            k.height as f64 / depth.height as f64,
+        );
+        let focal = k.fx.max(k.fy) / sx.max(sy);
+        let eye = frame.position();
+        // Pixels are visited on a grid whose pitch is about one cell at the median depth.
+        let stride = ((self.voxel_size * focal / median / 1.5).floor() as u32).max(1);
+        // Cells within 1.5 cells of the surface along the ray (or the truncation, if
+        // shorter), in steps of 3/4 of a cell: enough corners around the zero crossing for
+        // the mesh; integration still updates every marked corner from every view.
+        let reach = self.truncation.min(1.5 * self.voxel_size);
+        let steps = (2.0 * reach / (self.voxel_size * 0.75)).ceil() as i32;
+        let (origin, size) = (self.origin, self.voxel_size);
+        let region = self.region;
+        // A pixel whose surface point is farther than the band from the region marks
+        // nothing there: skip it before walking its ray.
+        let (near_lo, near_hi) = region.metres(origin, size);
+        let margin = DVec3::splat(reach + size);
+        let (mut near_lo, mut near_hi) = (near_lo - margin, near_hi + margin);
+        if let Some((lo, hi)) = self.limit {
+            (near_lo, near_hi) = (near_lo.max(lo - margin), near_hi.min(hi + margin));
+        }
+        // Only the pixels where that box can appear (its image's bounds), on the same
+        // sampling grid as the whole image.
+        let (cols, rows) = pixel_window(frame, near_lo, near_hi, depth.width, depth.height, sx, sy);
+        let rows: Vec<u32> = (0..depth.height)
+            .step_by(stride as usize)
+            .filter(|r| rows.contains(r))
+            .collect();
+        let marked = rows
+            .par_iter()
+            .fold(
+                FxHashMap::default,
+                |mut bricks: FxHashMap<u64, u64>, &row| {
+                    let mut bits = BrickBits::default();
+                    for col in (0..depth.width)
+                        .step_by(stride as usize)
+                        .filter(|c| cols.contains(c))
+                    {
+                        let z = depth.data[(row * depth.width + col) as usize];
+                        if !z.is_finite() {
+                            continue;
+                        }
+                        let (u, v) = ((col as f64 + 0.5) * sx, (row as f64 + 0.5) * sy);
+                        let surface = frame.unproject(u, v, z as f64);
+                        if surface.cmplt(near_lo).any() || surface.cmpgt(near_hi).any() {
+                            continue;
+                        }
+                        let direction = (surface - eye).normalize_or_zero();
+                        for s in 0..=steps {
+                            let t = -reach + s as f64 * (2.0 * reach / steps as f64);
+                            let q = ((surface + direction * t - origin) / size).floor();
+                            let cell = [q.x as i32, q.y as i32, q.z as i32];
+                            if !region.contains(cell) {
+                                continue;
+                            }
+                            bits.set(morton(&cell), &mut bricks);
+                        }
+                    }
+                    bits.flush(&mut bricks);
+                    bricks
+                },
+            )
+            .reduce(FxHashMap::default, merge_bricks);
+        self.marked = merge_bricks(std::mem::take(&mut self.marked), marked);
+        self.marked_changed = true;
+    }
+
+    /// Turns marked cells into corners; `integrate` calls it when needed.
+    pub fn prepare(&mut self) {
+        self.build_corners();
+    }
+
+    fn build_corners(&mut self) {
+        if !self.marked_changed {
+            return;
+        }
+        self.marked_changed = false;
+        // (Re)built from scratch: marking after integration would lose sums, so refuse it.
+        assert!(
+            self.weight.iter().all(|&w| w == 0.0),
+            "TsdfGrid: allocate after integrate"
+        );
+        // The corners of a cell are the cell plus one step along +x, +y, +z: dilate each
+        // brick's mask by those steps (bits leaving the brick go to its neighbours).
+        let cell_bricks: Vec<(u64, u64)> = self.marked.iter().map(|(&b, &m)| (b, m)).collect();
+        let corners = cell_bricks
+            .par_chunks(1 << 12)
+            .fold(FxHashMap::default, |mut out: FxHashMap<u64, u64>, chunk| {
+                for &(brick, cells) in chunk {
+                    let base = unmorton(brick << 6);
+                    for (offset, mask) in dilate(to_linear(cells)) {
+                        if mask == 0 {
+                            continue;
+                        }
+                        let c = [
+                            base[0] + 4 * offset[0],
+                            base[1] + 4 * offset[1],
+                            base[2] + 4 * offset[2],
+                        ];
+                        *out.entry(morton(&c) >> 6).or_default() |= to_morton(mask);
+                    }
+                }
+                out
+            })
+            .reduce(FxHashMap::default, merge_bricks);
+        let corners = corners_of_bricks(corners);
+        self.phi_sum = vec![0.0; corners.len()];
+        self.weight = vec![0.0; corners.len()];
+        self.chunk_bounds = self.bounds_of(&corners);
+        self.corners = corners;
+    }
+
+    /// Updates every corner from one view.
+    pub fn integrate(&mut self, frame: &Frame, depth: &DepthMap) {
+        self.build_corners();
+        let (w, h) = (frame.intrinsics.width, frame.intrinsics.height);
+        let truncation = self.truncation;
+        let (origin, size) = (self.origin, self.voxel_size);
+        self.corners
+            .par_chunks(CHUNK)
+            .zip(self.phi_sum.par_chunks_mut(CHUNK))
+            .zip(self.weight.par_chunks_mut(CHUNK))
+            .zip(self.chunk_bounds.par_iter())
+            .for_each(|(((corners, phi), weight), &(lo, hi))| {
+                if !frame.may_see_box(lo, hi) {
+                    return;
+                }
+                for (i, c) in corners.iter().enumerate() {
+                    let p = origin + DVec3::new(c[0] as f64, c[1] as f64, c[2] as f64) * size;
+                    let Some((u, v, z)) = frame.project(p) else {
+                        continue;
+                    };
+                    if !(u >= 0.0 && v >= 0.0 && u < w as f64 && v < h as f64) {
+                        continue;
+                    }
+                    let d = depth.at_image_pixel(u, v, w, h) as f64;
+                    if !d.is_finite() {
+                        continue;
+                    }
+                    let sdf = d - z;
+                    if sdf < -truncation {
+                        continue;
+                    }
+                    phi[i] += (sdf / truncation).clamp(-1.0, 1.0) as f32;
+                    weight[i] += 1.0;
+                }
+            });
+    }
+
+    pub fn len(&self) -> usize {
+        self.corners.len()
+    }
+
+    /// The integrated state: corners (Morton order), phi sums and weights, for keeping
+    /// a grid outside memory and bringing it back with [`from_parts`](Self::from_parts).
+    pub fn parts(&self) -> (&[Corner], &[f32], &[f32]) {
+        (&self.corners, &self.phi_sum, &self.weight)
+    }
+
+    /// A grid integrated elsewhere, from its [`parts`](Self::parts); marks no more cells.
+    pub fn from_parts(
+        origin: DVec3,
+        voxel_size: f64,
+        truncation: f64,
+        corners: Vec<Corner>,
+        phi_sum: Vec<f32>,
+        weight: Vec<f32>,
+    ) -> TsdfGrid {
+        assert!(corners.len() == phi_sum.len() && corners.len() == weight.len());
+        let mut grid = TsdfGrid::new(origin, voxel_size, truncation);
+        grid.chunk_bounds = grid.bounds_of(&corners);
+        (grid.corners, grid.phi_sum, grid.weight) = (corners, phi_sum, weight);
+        grid
+    }
+
+    fn bounds_of(&self, corners: &[Corner]) -> Vec<(DVec3, DVec3)> {
+        corners
+            .par_chunks(CHUNK)
+            .map(|chunk| {
+                chunk.iter().fold(
+                    (DVec3::splat(f64::INFINITY), DVec3::splat(f64::NEG_INFINITY)),
+                    |(lo, hi), &c| {
+                        let p = self.position(c);
+                        (lo.min(p), hi.max(p))
+                    },
+                )
+            })
+            .collect()
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.corners.is_empty()
+    }
+
+    pub fn corners(&self) -> &[Corner] {
+        &self.corners
+    }
+
+    /// The weight of every corner, in `corners()` order (0 where no view saw it).
+    pub fn weights(&self) -> &[f32] {
+        &self.weight
+    }
+
+    /// `(phi, weight)` of corner number `i` (in `corners()` order).
+    pub fn at(&self, i: usize) -> (f32, f32) {
+        let w = self.weight[i];
+        (
+            if w > 0.0 {
+                self.phi_sum[i] / w
+            } else {
+                f32::NAN
+            },
+            w,
+        )
+    }
+
+    /// `(phi, weight)` at a corner: phi NaN when no view saw it (or it was never marked).
+    /// A binary search over the Morton-ordered corners; for many lookups at once, see
+    /// [`lookup_sorted`](Self::lookup_sorted).
+    pub fn get(&self, c: Corner) -> (f32, f32) {
+        let key = morton(&c);
+        match self.corners.binary_search_by_key(&key, morton) {
+            Ok(i) => self.at(i),
+            Err(_) => (f32::NAN, 0.0),
+        }
+    }
+
+    /// [`get`](Self::get) of every corner of `sorted` (Morton order, no repeats), by
+    /// walking both sorted lists side by side: no hash map of the corners is needed.
+    pub fn lookup_sorted(&self, sorted: &[Corner]) -> Vec<(f32, f32)> {
+        sorted
+            .par_chunks(1 << 15)
+            .flat_map_iter(|chunk| {
+                let first = morton(&chunk[0]);
+                let mut i = self.corners.partition_point(|c| morton(c) < first);
+                chunk.iter().map(move |c| {
+                    let key = morton(c);
+                    while i < self.corners.len() && morton(&self.corners[i]) < key {
+                        i += 1;
+                    }
+                    if i < self.corners.len() && self.corners[i] == *c {
+                        self.at(i)
+                    } else {
+                        (f32::NAN, 0.0)
+                    }
+                })
+            })
+            .collect()
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn marked_cells_become_exactly_their_corners_in_morton_order() {
+        // Cells scattered over brick edges and negative coordinates, some repeated.
+        let mut cells: Vec<Corner> = Vec::new();
+        let mut state = 7u64;
+        for _ in 0..3000 {
+            state = state
+                .wrapping_mul(6364136223846793005)
+                .wrapping_add(1442695040888963407);
+            let r = |shift: u32| ((state >> shift) % 23) as i32 - 9;
+            cells.push([r(10), r(20), r(30)]);
+        }
+        let mut grid = TsdfGrid::new(DVec3::ZERO, 1.0, 3.0);
+        for c in &cells {
+            let key = morton(c);
+            *grid.marked.entry(key >> 6).or_default() |= 1 << (key & 63);
+        }
+        grid.marked_changed = true;
+        grid.prepare();
+        let want = sorted_unique(
+            cells
+                .iter()
+                .flat_map(|c| {
+                    (0..8).map(move |d| {
+                        [c[0] + (d & 1), c[1] + ((d >> 1) & 1), c[2] + ((d >> 2) & 1)]
+                    })
+                })
+                .collect(),
+        );
+        assert_eq!(grid.corners(), want.as_slice());
+    }
+
+    #[test]
+    fn brick_masks_permute_both_ways() {
+        for bit in 0..64 {
+            assert_eq!(to_morton(to_linear(1 << bit)), 1 << bit);
+        }
+        // Morton index 7 = low bits of x, y, z: local (1, 1, 1), linear 1 + 4 + 16.
+        assert_eq!(to_linear(1 << 7), 1 << 21);
+        // Morton index 16 = the high bit of y: local (0, 2, 0), linear 8.
+        assert_eq!(to_linear(1 << 16), 1 << 8);
+        // Morton index 8 = the high bit of x: linear 2.
+        assert_eq!(to_linear(1 << 8), 1 << 2);
+    }
+
+    #[test]
+    fn corner_blocks_and_merges_give_the_brute_force_sets_in_morton_order() {
+        // Overlapping 3^3 blocks across brick edges and negative coordinates, in no order.
+        let bases: Vec<Corner> = (0..5_000)
+            .map(|i: i32| [(i * 7) % 23 - 6, (i * 13) % 19 - 9, (i * 5) % 17 * 2 - 3])
+            .collect();
+        let mut want: Vec<Corner> = bases
+            .iter()
+            .flat_map(|b| (0..27).map(move |d| [b[0] + d % 3, b[1] + d / 3 % 3, b[2] + d / 9]))
+            .collect();
+        sort_dedup_corners(&mut want);
+        assert_eq!(corner_blocks(&bases, 3), want);
+        assert!(corner_blocks(&[], 3).is_empty());
+        // A merge is the sorted union, whichever side holds a corner.
+        let other = sorted_unique(
+            (0..400)
+                .map(|i: i32| [i % 31 - 10, i % 7, i % 11 - 4])
+                .collect(),
+        );
+        let mut union = [want.clone(), other.clone()].concat();
+        sort_dedup_corners(&mut union);
+        assert_eq!(merge_sorted_corners(&want, &other), union);
+        assert_eq!(merge_sorted_corners(&other, &want), union);
+        assert_eq!(merge_sorted_corners(&[], &other), other);
+    }
+
+    #[test]
+    fn morton_keys_round_trip_and_order_without_collisions() {
+        let corners: Vec<Corner> = vec![
+            [0, 0, 0],
+            [-3, 5, 7],
+            [-1, -1, -1],
+            [262_144, 1, 2],
+            [5, -40, 9],
+            [5, -40, 9],
+        ];
+        for c in &corners {
+            assert_eq!(unmorton(morton(c)), *c);
+        }
+        let unique = sorted_unique(corners.clone());
+        assert_eq!(
+            unique.len(),
+            5,
+            "one duplicate removed, negatives kept apart"
+        );
+        let keys: Vec<u64> = unique.iter().map(morton).collect();
+        assert!(keys.windows(2).all(|w| w[0] < w[1]));
+    }
+}

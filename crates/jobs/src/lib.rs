@@ -1,0 +1,746 @@
+//! Fusion jobs: a durable queue (the [`JobQueue`] seam; SQLite under `DATA_DIR/jobs.db`
+//! by default) and background workers that run `fusion::fuse` and publish volumes the
+//! catalog then serves.
+//!
+//! Guarantees: a submitted job is on disk before `submit` returns; a job that was running
+//! when the process died is re-run on the next start (or, when its volume had already
+//! been published, marked succeeded after checking that volume); a job is reported
+//! succeeded only after its volume is published; a cancelled or failed job leaves no
+//! volume (fusion writes into a staging directory that is removed unless published).
+//!
+//! Depends on `scene_io`, `features`, `fusion` and `volume`. Knows nothing of gRPC.
+
+mod queue;
+mod store;
+
+pub use queue::JobQueue;
+pub use store::SqliteQueue;
+
+use std::path::{Path, PathBuf};
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::{Arc, Condvar, Mutex};
+use std::time::{Duration, Instant};
+
+use dashmap::DashMap;
+use serde::{Deserialize, Serialize};
+use tokio::sync::broadcast;
+
+use lesv_fusion::{self as fusion, FusionError, FusionOptions, Stage};
+use lesv_models::features::{self, ExtractOptions, FeatureError, ImageTower};
+use lesv_scene as scene_io;
+use lesv_volume::{self as volume, Manifest};
+
+/// File name of the job database inside the data directory.
+pub const DB_FILE: &str = "jobs.db";
+/// Most jobs one list call returns.
+pub const MAX_LIST: usize = 10_000;
+
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum JobState {
+    Queued,
+    Running,
+    Succeeded,
+    Failed,
+    Cancelled,
+}
+
+impl JobState {
+    pub fn name(self) -> &'static str {
+        match self {
+            JobState::Queued => "queued",
+            JobState::Running => "running",
+            JobState::Succeeded => "succeeded",
+            JobState::Failed => "failed",
+            JobState::Cancelled => "cancelled",
+        }
+    }
+
+    pub fn parse(name: &str) -> Option<JobState> {
+        [
+            JobState::Queued,
+            JobState::Running,
+            JobState::Succeeded,
+            JobState::Failed,
+            JobState::Cancelled,
+        ]
+        .into_iter()
+        .find(|s| s.name() == name)
+    }
+
+    pub fn is_final(self) -> bool {
+        matches!(
+            self,
+            JobState::Succeeded | JobState::Failed | JobState::Cancelled
+        )
+    }
+}
+
+/// Fusion options a job carries; `None` = the fusion default.
+#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
+pub struct JobOptions {
+    pub voxel_size: Option<f64>,
+    pub beta: Option<f64>,
+    pub embedding_space: Option<String>,
+    pub replace: bool,
+    pub batch_voxels: Option<usize>,
+    #[serde(default)]
+    pub no_confidence: bool,
+    #[serde(default)]
+    pub sigma: Option<f64>,
+    #[serde(default)]
+    pub tsdf_levels: Option<u32>,
+    #[serde(default)]
+    pub tau_q: Option<f64>,
+    #[serde(default)]
+    pub temperature: Option<f64>,
+    #[serde(default)]
+    pub octree_levels: Option<u32>,
+    /// How features are extracted for frames without a feature file (`None`: defaults).
+    #[serde(default)]
+    pub features: Option<ExtractOptions>,
+    /// How the volume stores features (f16 unless asked).
+    #[serde(default)]
+    pub feature_encoding: lesv_volume::FeatureEncoding,
+}
+
+impl JobOptions {
+    fn geometry(&self) -> lesv_geometry::GeometryOptions {
+        let d = lesv_geometry::GeometryOptions::default();
+        lesv_geometry::GeometryOptions {
+            levels: self.tsdf_levels.unwrap_or(d.levels),
+            tau_q: self.tau_q.unwrap_or(d.tau_q),
+            temperature: self.temperature.unwrap_or(d.temperature),
+            sigma: self.sigma,
+            ..d
+        }
+    }
+}
+
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct JobSpec {
+    pub scene_id: String,
+    /// Scene directory, canonical (absolute, no symlinks) once submitted.
+    pub source: PathBuf,
+    pub options: JobOptions,
+}
+
+/// A job as stored, plus what the worker knows about it.
+#[derive(Clone, Debug, PartialEq)]
+pub struct JobRecord {
+    pub id: String,
+    pub spec: JobSpec,
+    pub state: JobState,
+    pub stage: String,
+    pub fraction: f64,
+    pub voxels: u64,
+    pub message: String,
+    /// The fusion report of a succeeded job.
+    pub result: Option<serde_json::Value>,
+    pub attempts: u32,
+    pub cancel_requested: bool,
+    pub created_at: f64,
+    pub started_at: Option<f64>,
+    pub finished_at: Option<f64>,
+}
+
+impl JobRecord {
+    /// Seconds left, extrapolated from the time and fraction so far; `None` when unknown.
+    pub fn eta_seconds(&self) -> Option<f64> {
+        if self.state != JobState::Running || self.fraction <= 0.01 {
+            return None;
+        }
+        let elapsed = now() - self.started_at?;
+        Some((elapsed / self.fraction * (1.0 - self.fraction)).max(0.0))
+    }
+}
+
+#[derive(Debug, thiserror::Error)]
+pub enum JobError {
+    /// The submission cannot run as given; nothing was queued.
+    #[error("{0}")]
+    InvalidArgument(String),
+    #[error("no job {0:?}")]
+    NotFound(String),
+    #[error("job store: {0}")]
+    Store(String),
+}
+
+/// Unix time in seconds.
+pub fn now() -> f64 {
+    std::time::SystemTime::now()
+        .duration_since(std::time::UNIX_EPOCH)
+        .map_or(0.0, |d| d.as_secs_f64())
+}
+
+pub struct JobsConfig {
+    /// Directories submissions may read scenes from (canonicalised on start).
+    pub allowed_roots: Vec<PathBuf>,
+    /// Jobs running at once.
+    pub concurrency: usize,
+    /// Computes features for frames that have none (image-only scenes); without it such
+    /// scenes are refused at submission.
+    pub image_tower: Option<Arc<ImageTower>>,
+    /// Where the fusion step runs.
+    pub device: lesv_gpu::ComputeDevice,
+    /// Starts a job gets before a worker death ends it FAILED.
+    pub max_attempts: u32,
+    /// Largest image (colour, depth, feature map) a job decodes, in pixels.
+    pub max_image_pixels: u64,
+}
+
+/// The queue and its workers.
+pub struct Jobs {
+    store: Box<dyn JobQueue>,
+    scenes_root: PathBuf,
+    allowed_roots: Vec<PathBuf>,
+    max_image_pixels: u64,
+    image_tower: Option<Arc<ImageTower>>,
+    device: lesv_gpu::ComputeDevice,
+    /// Where feature maps are cached when a scene directory is not writable.
+    feature_cache: PathBuf,
+    events: broadcast::Sender<JobRecord>,
+    cancels: DashMap<String, Arc<AtomicBool>>,
+    wake: (Mutex<()>, Condvar),
+    on_published: Box<dyn Fn(&str) + Send + Sync>,
+}
+
+/// Share of the fusion each fusion stage covers, for one overall fraction. Extraction
+/// comes before fusion and has its own share of the job (see `Jobs::fuse`).
+fn stage_span(stage: Stage) -> (f64, f64) {
+    match stage {
+        Stage::ExtractingFeatures => (0.0, 0.0),
+        Stage::ReadingFrames => (0.0, 0.04),
+        Stage::PlanningOctree => (0.04, 0.08),
+        Stage::AllocatingVoxels => (0.08, 0.15),
+        Stage::TsdfWeights => (0.15, 0.25),
+        Stage::TsdfMarking => (0.25, 0.32),
+        Stage::TsdfIntegrating => (0.32, 0.45),
+        Stage::Meshing => (0.45, 0.55),
+        // Rendering and fusing alternate frame by frame: one span, counted in frames.
+        Stage::RenderingMeshDepth | Stage::Fusing => (0.55, 0.97),
+        Stage::Publishing => (0.97, 1.0),
+    }
+}
+
+/// The stages run once per spatial tile: together they cover `TILE_SPAN`.
+const TILE_SPAN: (f64, f64) = (0.25, 0.97);
+
+/// The overall fraction (0..1) of a fusion progress report.
+fn fusion_fraction(p: &fusion::Progress) -> f64 {
+    let (start, end) = stage_span(p.stage);
+    let within = start + (end - start) * (p.done as f64 / p.total.max(1) as f64);
+    let (first, last) = TILE_SPAN;
+    if p.tiles <= 1 || !(first..last).contains(&start) {
+        return within;
+    }
+    let in_tile = (within - first) / (last - first);
+    first + (last - first) * (p.tile as f64 + in_tile) / p.tiles as f64
+}
+
+#[cfg(test)]
+#[test]
+fn the_stage_spans_cover_the_job_in_order() {
+    let stages = [
+        Stage::ReadingFrames,
+        Stage::PlanningOctree,
+        Stage::AllocatingVoxels,
+        Stage::TsdfWeights,
+        Stage::TsdfMarking,
+        Stage::TsdfIntegrating,
+        Stage::Meshing,
+        Stage::Fusing,
+        Stage::Publishing,
+    ];
+    let mut end = 0.0;
+    for stage in stages {
+        let (a, b) = stage_span(stage);
+        assert_eq!(
+            a, end,
+            "{stage} does not start where the previous stage ended"
+        );
+        assert!(b > a);
+        end = b;
+    }
+    assert_eq!(end, 1.0);
+    assert_eq!(
+        stage_span(Stage::RenderingMeshDepth),
+        stage_span(Stage::Fusing)
+    );
+    // Across tiles the fraction only grows: tile 0's fusing ends below tile 1's marking.
+    let at = |stage: Stage, done: u64, tile: u64| {
+        fusion_fraction(&fusion::Progress {
+            stage,
+            done,
+            total: 10,
+            voxels: 0,
+            tile,
+            tiles: 3,
+        })
+    };
+    let order = [
+        at(Stage::TsdfMarking, 0, 0),
+        at(Stage::Fusing, 9, 0),
+        at(Stage::TsdfMarking, 0, 1),
+        at(Stage::Meshing, 0, 1),
+        at(Stage::Fusing, 10, 2),
+        at(Stage::Publishing, 5, 0),
+    ];
+    assert!(order.windows(2).all(|w| w[0] < w[1]), "{order:?}");
+    assert!((order[4] - TILE_SPAN.1).abs() < 1e-9);
+}
+
+impl Jobs {
+    /// Opens the queue under `data_dir`, requeues jobs a dead process left running,
+    /// removes staging directories such a process left behind, and starts the workers.
+    /// `on_published(scene_id)` runs after each published volume (e.g. a catalog refresh).
+    pub fn start(
+        data_dir: &Path,
+        config: JobsConfig,
+        on_published: impl Fn(&str) + Send + Sync + 'static,
+    ) -> Result<Arc<Jobs>, JobError> {
+        let queue = SqliteQueue::open(&data_dir.join(DB_FILE))?;
+        Jobs::start_with(Box::new(queue), data_dir, config, on_published)
+    }
+
+    /// [`Jobs::start`] on any queue (`data_dir` still holds the volumes and caches).
+    pub fn start_with(
+        store: Box<dyn JobQueue>,
+        data_dir: &Path,
+        config: JobsConfig,
+        on_published: impl Fn(&str) + Send + Sync + 'static,
+    ) -> Result<Arc<Jobs>, JobError> {
+        let requeued = store.recover(config.max_attempts.max(1))?;
+        if !requeued.is_empty() {
+            tracing::warn!(jobs = ?requeued, "re-running jobs interrupted by a restart");
+        }
+        let scenes_root = data_dir.join("scenes");
+        std::fs::create_dir_all(&scenes_root).map_err(|e| {
+            JobError::Store(format!("cannot create {}: {e}", scenes_root.display()))
+        })?;
+        remove_stale_staging(&scenes_root);
+        // Made now, so that a job's access rules can name it (a root must exist).
+        let feature_cache = data_dir.join("feature-cache");
+        std::fs::create_dir_all(&feature_cache).map_err(|e| {
+            JobError::Store(format!("cannot create {}: {e}", feature_cache.display()))
+        })?;
+        let allowed_roots = config
+            .allowed_roots
+            .iter()
+            .filter_map(|r| match r.canonicalize() {
+                Ok(c) => Some(c),
+                Err(e) => {
+                    tracing::warn!(root = %r.display(), error = %e, "allowed root is not usable; ignoring it");
+                    None
+                }
+            })
+            .collect();
+        let jobs = Arc::new(Jobs {
+            store,
+            scenes_root,
+            allowed_roots,
+            image_tower: config.image_tower,
+            device: config.device,
+            feature_cache,
+            max_image_pixels: config.max_image_pixels,
+            events: broadcast::channel(1024).0,
+            cancels: DashMap::new(),
+            wake: (Mutex::new(()), Condvar::new()),
+            on_published: Box::new(on_published),
+        });
+        for worker in 0..config.concurrency.max(1) {
+            let jobs = jobs.clone();
+            std::thread::Builder::new()
+                .name(format!("lesv-job-worker-{worker}"))
+                .spawn(move || jobs.work())
+                .map_err(|e| JobError::Store(format!("cannot start a worker: {e}")))?;
+        }
+        Ok(jobs)
+    }
+
+    pub fn allowed_roots(&self) -> &[PathBuf] {
+        &self.allowed_roots
+    }
+
+    /// Checks and queues a job. Refused (nothing queued) when the scene id is not valid,
+    /// the source is missing, outside the allowed roots or not a readable scene, or the
+    /// volume exists and `replace` is off.
+    pub fn submit(&self, mut spec: JobSpec) -> Result<JobRecord, JobError> {
+        let invalid = JobError::InvalidArgument;
+        volume::validate_scene_id(&spec.scene_id).map_err(|e| invalid(e.to_string()))?;
+        // One answer for "missing" and "outside": a caller learns nothing of paths it may
+        // not read.
+        let source = spec.source.canonicalize().ok().filter(|source| {
+            self.allowed_roots
+                .iter()
+                .any(|root| source.starts_with(root))
+        });
+        let Some(source) = source else {
+            return Err(invalid(format!(
+                "source {} does not exist or is outside the directories this server may read ({}); start it with --allow-root DIR",
+                spec.source.display(),
+                if self.allowed_roots.is_empty() {
+                    "none".to_string()
+                } else {
+                    self.allowed_roots
+                        .iter()
+                        .map(|r| r.display().to_string())
+                        .collect::<Vec<_>>()
+                        .join(", ")
+                }
+            )));
+        };
+        let scene = scene_io::read_scene_with(&source, &self.access_for(&source))
+            .and_then(|scene| scene.check_files().map(|()| scene))
+            .map_err(|e| invalid(format!("not a usable scene: {e}")))?;
+        if features::needs_extraction(&scene) {
+            let Some(tower) = &self.image_tower else {
+                let frame = scene.frames.iter().find(|f| f.feature_path.is_none());
+                return Err(invalid(format!(
+                    "frame {:?} has no feature_file_path and this server has no image tower to compute features from the images; start it with --image-model DIR (deploy/models/README.md)",
+                    frame.map(|f| f.name.as_str()).unwrap_or_default()
+                )));
+            };
+            let k = &scene.frames[0].intrinsics;
+            tower
+                .plan(
+                    k.width as usize,
+                    k.height as usize,
+                    &spec.options.features.clone().unwrap_or_default(),
+                )
+                .map_err(|e| invalid(format!("feature extraction: {e}")))?;
+        }
+        if !spec.options.replace && self.scenes_root.join(&spec.scene_id).exists() {
+            return Err(invalid(format!(
+                "scene {:?} already exists; set replace to overwrite it",
+                spec.scene_id
+            )));
+        }
+        if let Some(v) = spec
+            .options
+            .voxel_size
+            .filter(|v| !(v.is_finite() && *v > 0.0))
+        {
+            return Err(invalid(format!(
+                "voxel_size {v} must be a positive number of metres"
+            )));
+        }
+        if let Some(b) = spec.options.beta.filter(|b| !(b.is_finite() && *b > 0.0)) {
+            return Err(invalid(format!(
+                "beta {b} must be a positive number of metres"
+            )));
+        }
+        if spec.options.batch_voxels == Some(0) {
+            return Err(invalid("batch_voxels must be at least 1".into()));
+        }
+        spec.options.geometry().validate().map_err(invalid)?;
+        if let Some(l) = spec.options.octree_levels.filter(|l| !(1..=8).contains(l)) {
+            return Err(invalid(format!(
+                "octree_levels {l} must be between 1 and 8"
+            )));
+        }
+        spec.source = source;
+        let id = new_job_id();
+        let job = self.store.insert(&id, &spec)?;
+        tracing::info!(job = %id, scene = %spec.scene_id, source = %spec.source.display(), "job queued");
+        let _ = self.events.send(job.clone());
+        self.wake.1.notify_one();
+        Ok(job)
+    }
+
+    pub fn get(&self, id: &str) -> Result<JobRecord, JobError> {
+        self.store
+            .get(id)?
+            .ok_or_else(|| JobError::NotFound(id.into()))
+    }
+
+    /// Jobs per state, for metrics (empty when the database cannot be read).
+    pub fn state_counts(&self) -> Vec<(String, u64)> {
+        self.store.state_counts().unwrap_or_default()
+    }
+
+    pub fn list(&self, state: Option<JobState>, limit: usize) -> Result<Vec<JobRecord>, JobError> {
+        self.store.list(state, limit.clamp(1, MAX_LIST))
+    }
+
+    /// Cancels a queued job at once and a running one at its next frame or batch.
+    pub fn cancel(&self, id: &str) -> Result<JobRecord, JobError> {
+        let job = self
+            .store
+            .request_cancel(id)?
+            .ok_or_else(|| JobError::NotFound(id.into()))?;
+        if let Some(flag) = self.cancels.get(id) {
+            flag.store(true, Ordering::Relaxed);
+        }
+        if job.state == JobState::Cancelled {
+            let _ = self.events.send(job.clone());
+        }
+        Ok(job)
+    }
+
+    /// The job now and a receiver of every later snapshot (of all jobs: filter by id).
+    pub fn subscribe(
+        &self,
+        id: &str,
+    ) -> Result<(JobRecord, broadcast::Receiver<JobRecord>), JobError> {
+        let receiver = self.events.subscribe();
+        Ok((self.get(id)?, receiver))
+    }
+
+    fn work(self: Arc<Self>) {
+        loop {
+            match self.store.claim_next() {
+                Ok(Some(job)) => self.run(job),
+                Ok(None) => {
+                    let guard = self.wake.0.lock().unwrap_or_else(|p| p.into_inner());
+                    let _ = self.wake.1.wait_timeout(guard, Duration::from_secs(1));
+                }
+                Err(e) => {
+                    tracing::error!(error = %e, "cannot read the job queue");
+                    std::thread::sleep(Duration::from_secs(1));
+                }
+            }
+        }
+    }
+
+    fn publish_event(&self, id: &str) {
+        if let Ok(Some(job)) = self.store.get(id) {
+            let _ = self.events.send(job);
+        }
+    }
+
+    fn run(&self, job: JobRecord) {
+        let id = job.id.clone();
+        // Every log line of the job (its stages included) carries the job and scene.
+        let span = tracing::info_span!("job", job = %id, scene = %job.spec.scene_id);
+        let _entered = span.enter();
+        tracing::info!(job = %id, scene = %job.spec.scene_id, attempt = job.attempts, "job started");
+        let cancel = Arc::new(AtomicBool::new(job.cancel_requested));
+        self.cancels.insert(id.clone(), cancel.clone());
+        self.publish_event(&id);
+        let outcome = match self.already_published(&job) {
+            Some(report) => Ok(report),
+            None => {
+                std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| self.fuse(&job, cancel)))
+                    .unwrap_or_else(|panic| {
+                        let what = panic
+                            .downcast_ref::<String>()
+                            .cloned()
+                            .or_else(|| panic.downcast_ref::<&str>().map(|s| s.to_string()))
+                            .unwrap_or_default();
+                        Err(FusionError::Invalid(format!(
+                            "internal error (a bug; please report it): {what}"
+                        )))
+                    })
+            }
+        };
+        self.cancels.remove(&id);
+        let finished = match outcome {
+            Ok(report) => {
+                (self.on_published)(&job.spec.scene_id);
+                self.store
+                    .finish(&id, JobState::Succeeded, "", Some(&report))
+            }
+            Err(FusionError::Cancelled) => {
+                self.store
+                    .finish(&id, JobState::Cancelled, "cancelled while running", None)
+            }
+            Err(e) => self
+                .store
+                .finish(&id, JobState::Failed, &e.to_string(), None),
+        };
+        if let Err(e) = finished {
+            tracing::error!(job = %id, error = %e, "cannot record the job's end");
+        }
+        if let Ok(Some(done)) = self.store.get(&id) {
+            tracing::info!(job = %id, state = done.state.name(), message = %done.message, "job finished");
+            let _ = self.events.send(done);
+        }
+    }
+
+    /// A job re-run after a crash whose volume had been published before the crash: the
+    /// manifest names the job. Checked (every column's checksum) before it counts.
+    fn already_published(&self, job: &JobRecord) -> Option<serde_json::Value> {
+        if job.attempts <= 1 {
+            return None;
+        }
+        let dir = self.scenes_root.join(&job.spec.scene_id);
+        let manifest = Manifest::read(&dir).ok()?;
+        if manifest.provenance["job"]["job_id"] != job.id.as_str() {
+            return None;
+        }
+        let volume = volume::Volume::open(&dir).ok()?;
+        tracing::info!(job = %job.id, "volume was published before the restart; verified it");
+        Some(serde_json::json!({
+            "scene_id": job.spec.scene_id, "voxel_count": volume.voxel_count(), "shard_count": volume.shards().len(),
+            "feature_dim": volume.feature_dim(), "volume_dir": dir.display().to_string(),
+            "frames": manifest.provenance["frames"], "voxel_size": manifest.provenance["voxel_size"],
+            "beta": manifest.provenance["beta"], "seconds": 0.0,
+        }))
+    }
+
+    /// What a job reading `source` may touch: the allowed root it lies under (and the
+    /// server's own feature cache), symlinks followed, and images up to the pixel cap.
+    /// A source under no root (the roots changed since it was queued) reads nothing.
+    fn access_for(&self, source: &Path) -> scene_io::Access {
+        let mut roots: Vec<PathBuf> = self
+            .allowed_roots
+            .iter()
+            .filter(|root| source.starts_with(root))
+            .cloned()
+            .collect();
+        if !roots.is_empty() {
+            roots.push(self.feature_cache.clone());
+        }
+        scene_io::Access::confined(&roots, self.max_image_pixels)
+    }
+
+    fn fuse(
+        &self,
+        job: &JobRecord,
+        cancel: Arc<AtomicBool>,
+    ) -> Result<serde_json::Value, FusionError> {
+        let scene =
+            scene_io::read_scene_with(&job.spec.source, &self.access_for(&job.spec.source))?;
+        let o = &job.spec.options;
+        let extracting = features::needs_extraction(&scene);
+        let defaults = FusionOptions::default();
+        let options = FusionOptions {
+            voxel_size: o.voxel_size,
+            beta: o.beta,
+            embedding_space: o.embedding_space.clone(),
+            replace: o.replace || job.attempts > 1,
+            batch_voxels: o.batch_voxels.unwrap_or(defaults.batch_voxels),
+            cancel: Some(cancel),
+            provenance: serde_json::json!({ "job_id": job.id, "attempt": job.attempts }),
+            confidence: !o.no_confidence,
+            geometry: o.geometry(),
+            octree_levels: o.octree_levels.unwrap_or(defaults.octree_levels),
+            feature_encoding: o.feature_encoding,
+            device: self.device,
+            ..defaults
+        };
+        // Progress goes to watchers at most every 100 ms and to the database every 500 ms.
+        let last = Mutex::new((
+            Instant::now() - Duration::from_secs(1),
+            Instant::now() - Duration::from_secs(1),
+            None::<Stage>,
+        ));
+        // With image-only frames, extraction is the first half of the job.
+        let (offset, share) = if extracting { (0.5, 0.5) } else { (0.0, 1.0) };
+        let progress = |p: fusion::Progress| {
+            let fraction = if p.stage == Stage::ExtractingFeatures {
+                0.5 * (p.done as f64 / p.total.max(1) as f64)
+            } else {
+                offset + share * fusion_fraction(&p)
+            };
+            let mut last = last.lock().unwrap_or_else(|e| e.into_inner());
+            let stage_changed = last.2 != Some(p.stage);
+            if stage_changed || last.0.elapsed() >= Duration::from_millis(100) {
+                last.0 = Instant::now();
+                let mut snapshot = job.clone();
+                snapshot.state = JobState::Running;
+                (snapshot.stage, snapshot.fraction, snapshot.voxels) =
+                    (p.stage.name().into(), fraction, p.voxels);
+                if stage_changed || last.1.elapsed() >= Duration::from_millis(500) {
+                    last.1 = Instant::now();
+                    last.2 = Some(p.stage);
+                    let _ = self
+                        .store
+                        .progress(&job.id, p.stage.name(), fraction, p.voxels);
+                }
+                let _ = self.events.send(snapshot);
+            }
+        };
+        let (scene, extraction) = if extracting {
+            let tower = self.image_tower.as_ref().ok_or_else(|| {
+                FusionError::Invalid(
+                    "the scene needs feature extraction but this server has no image tower (--image-model)".into(),
+                )
+            })?;
+            let extract = o.features.clone().unwrap_or_default();
+            let cancel = options.cancel.clone();
+            let (scene, report) = features::extract_scene(
+                &scene,
+                tower,
+                &extract,
+                Some(&self.feature_cache),
+                &|done, total| {
+                    progress(fusion::Progress {
+                        stage: Stage::ExtractingFeatures,
+                        done: done as u64,
+                        total: total as u64,
+                        voxels: 0,
+                        tile: 0,
+                        tiles: 1,
+                    })
+                },
+                &|| cancel.as_ref().is_some_and(|c| c.load(Ordering::Relaxed)),
+            )
+            .map_err(|e| match e {
+                FeatureError::Cancelled => FusionError::Cancelled,
+                FeatureError::Scene(e) => FusionError::Scene(e),
+                other => FusionError::Invalid(other.to_string()),
+            })?;
+            (scene, Some(report))
+        } else {
+            (scene, None)
+        };
+        let mut options = options;
+        if let Some(report) = &extraction {
+            options.provenance["features"] = serde_json::to_value(report).expect("serialisable");
+        }
+        let report = fusion::fuse(
+            &scene,
+            &self.scenes_root,
+            &job.spec.scene_id,
+            &options,
+            &progress,
+        )?;
+        let mut value = serde_json::to_value(&report).expect("serialisable");
+        if let Some(extraction) = extraction {
+            value["features"] = serde_json::to_value(extraction).expect("serialisable");
+        }
+        value["volume_dir"] = self
+            .scenes_root
+            .join(&job.spec.scene_id)
+            .display()
+            .to_string()
+            .into();
+        Ok(value)
+    }
+}
+
+/// `job-<unix ms>-<random>`: sortable by submission and unique without coordination.
+fn new_job_id() -> String {
+    use rand::Rng;
+    let millis = (now() * 1000.0) as u64;
+    format!(
+        "job-{millis:x}-{:06x}",
+        rand::rng().random_range(0..0x100_0000u32)
+    )
+}
+
+/// Staging directories of writers that never finished: their process (the pid in the
+/// name, `.staging-<scene>-<pid>-<nonce>`) is gone. A live `lesv fuse` keeps its own.
+fn remove_stale_staging(scenes_root: &Path) {
+    let Ok(entries) = std::fs::read_dir(scenes_root) else {
+        return;
+    };
+    for entry in entries.flatten() {
+        let name = entry.file_name().to_string_lossy().into_owned();
+        let Some(rest) = name.strip_prefix(".staging-") else {
+            continue;
+        };
+        let pid = rest.rsplit('-').nth(1).and_then(|p| p.parse::<u32>().ok());
+        let alive = pid
+            .is_some_and(|p| p == std::process::id() || Path::new(&format!("/proc/{p}")).exists());
+        if !alive {
+            tracing::info!(dir = %entry.path().display(), "removing an unfinished staging directory");
+            let _ = std::fs::remove_dir_all(entry.path());
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests;

@@ -1,0 +1,416 @@
+//! Point transfer: each point takes its K nearest voxel centres (a k-d tree built once
+//! per scene on load), weights them `exp(-d^2 / (2 sigma^2))`, averages their features,
+//! and picks the label whose embedding has the highest cosine with that mean.
+
+use std::num::NonZero;
+
+use kiddo::SquaredEuclidean;
+use kiddo::immutable::float::kdtree::ImmutableKdTree;
+use rayon::prelude::*;
+
+use super::QueryError;
+use lesv_volume::{Volume, VoxelKey};
+
+/// Most neighbours a request may ask for.
+pub const MAX_K: usize = 64;
+
+/// A memory-mapped volume plus the spatial index over its voxel centres.
+pub struct SceneIndex {
+    volume: Volume,
+    tree: ImmutableKdTree<f32, u32, 3, 32>,
+    /// Global index of each shard's first voxel, plus the total at the end.
+    shard_starts: Vec<usize>,
+    finest_voxel_size: f64,
+    bounds: [[f32; 3]; 2],
+    /// The features on a GPU, when the server scans there.
+    gpu: Option<crate::gpu::GpuFeatures>,
+}
+
+/// `C x D` label embeddings, each row L2-normalised on construction.
+#[derive(Clone, Debug)]
+pub struct LabelMatrix {
+    count: usize,
+    dim: usize,
+    rows: Vec<f32>,
+}
+
+impl LabelMatrix {
+    pub fn new(count: usize, dim: usize, mut rows: Vec<f32>) -> Result<Self, QueryError> {
+        if count == 0 || dim == 0 {
+            return Err(QueryError::InvalidArgument(
+                "the label set is empty: give at least one label embedding".into(),
+            ));
+        }
+        if rows.len() != count * dim {
+            return Err(QueryError::InvalidArgument(format!(
+                "label embeddings hold {} floats, but {count} labels x {dim} dims need {}",
+                rows.len(),
+                count * dim
+            )));
+        }
+        for (c, row) in rows.chunks_exact_mut(dim).enumerate() {
+            if row.iter().any(|v| !v.is_finite()) {
+                return Err(QueryError::InvalidArgument(format!(
+                    "label embedding {c} holds NaN or infinite values"
+                )));
+            }
+            let norm = row.iter().map(|v| v * v).sum::<f32>().sqrt();
+            if norm < 1e-12 {
+                return Err(QueryError::InvalidArgument(format!(
+                    "label embedding {c} is all zeros"
+                )));
+            }
+            row.iter_mut().for_each(|v| *v /= norm);
+        }
+        Ok(LabelMatrix { count, dim, rows })
+    }
+
+    pub fn count(&self) -> usize {
+        self.count
+    }
+
+    pub fn dim(&self) -> usize {
+        self.dim
+    }
+}
+
+#[derive(Clone, Copy, Debug)]
+pub struct TransferParams {
+    pub k: usize,
+    /// Gaussian scale of the neighbour weights, metres.
+    pub sigma: f64,
+    /// Neighbours farther than this are ignored.
+    pub max_distance: f64,
+}
+
+#[derive(Clone, Debug, Default)]
+pub struct TransferResult {
+    /// Row of the label matrix per point, -1 when no voxel is within reach.
+    pub labels: Vec<i32>,
+    /// Cosine of each point's feature with its label (NaN when unlabelled).
+    pub scores: Vec<f32>,
+    /// `N x D` interpolated features (normalised), when asked for.
+    pub features: Option<Vec<f32>>,
+}
+
+impl SceneIndex {
+    pub fn build(volume: Volume) -> SceneIndex {
+        let root = volume.root_cube();
+        let mut centres = Vec::with_capacity(volume.voxel_count());
+        let mut shard_starts = Vec::with_capacity(volume.shards().len() + 1);
+        let (mut lo, mut hi) = ([f32::INFINITY; 3], [f32::NEG_INFINITY; 3]);
+        let mut finest_level = 0;
+        for shard in volume.shards() {
+            shard_starts.push(centres.len());
+            for &raw in shard.keys() {
+                let key = VoxelKey::decode(raw).expect("keys verified on open");
+                finest_level = finest_level.max(key.level);
+                let c = root.centre_f32(key).to_array();
+                for a in 0..3 {
+                    lo[a] = lo[a].min(c[a]);
+                    hi[a] = hi[a].max(c[a]);
+                }
+                centres.push(c);
+            }
+        }
+        shard_starts.push(centres.len());
+        let tree = ImmutableKdTree::new_from_slice(&centres);
+        let finest_voxel_size = root.voxel_size(finest_level);
+        SceneIndex {
+            volume,
+            tree,
+            shard_starts,
+            finest_voxel_size,
+            bounds: [lo, hi],
+            gpu: None,
+        }
+    }
+
+    /// Scans of this scene run on `features` (uploaded from this volume) from now on.
+    pub fn attach_gpu(&mut self, features: crate::gpu::GpuFeatures) {
+        debug_assert_eq!(features.voxel_count(), self.volume.voxel_count());
+        self.gpu = Some(features);
+    }
+
+    pub fn gpu(&self) -> Option<&crate::gpu::GpuFeatures> {
+        self.gpu.as_ref()
+    }
+
+    /// DATA_LOSS when a shard's file shrank under its mapping while this scene was read:
+    /// what was read past the end was zeros, not the scene.
+    pub fn check_mapping(&self) -> Result<(), QueryError> {
+        if self.volume.faulted() {
+            return Err(QueryError::DataLoss(format!(
+                "scene {:?}: a shard file shrank on disk while it was being read; the scene is being checked again (lesv verify)",
+                self.volume.scene_id()
+            )));
+        }
+        Ok(())
+    }
+
+    pub fn volume(&self) -> &Volume {
+        &self.volume
+    }
+
+    pub fn finest_voxel_size(&self) -> f64 {
+        self.finest_voxel_size
+    }
+
+    /// Min and max voxel centre.
+    pub fn bounds(&self) -> [[f32; 3]; 2] {
+        self.bounds
+    }
+
+    /// The key of voxel `global` (its index in volume order).
+    pub fn key(&self, global: usize) -> VoxelKey {
+        let (shard, local) = self.locate(global);
+        let raw = self.volume.shards()[shard].keys()[local];
+        VoxelKey::decode(raw).expect("keys verified on open")
+    }
+
+    /// Which shard holds voxel `global`, and its index there.
+    fn locate(&self, global: usize) -> (usize, usize) {
+        let shard = self.shard_starts.partition_point(|&s| s <= global) - 1;
+        (shard, global - self.shard_starts[shard])
+    }
+
+    /// Voxel `global`'s feature as f32.
+    pub fn feature(&self, global: usize) -> Vec<f32> {
+        let (shard, local) = self.locate(global);
+        self.volume.shards()[shard].feature(local)
+    }
+
+    /// `acc += weight * feature(global)`.
+    fn add_feature(&self, global: usize, weight: f32, acc: &mut [f32]) {
+        let (shard, local) = self.locate(global);
+        self.volume.shards()[shard]
+            .features()
+            .add_scaled(local, weight, acc);
+    }
+
+    /// Defaults for a request's zero fields: K = 8, sigma = the finest voxel size,
+    /// reach = 4 sigma. Checks the rest.
+    pub fn params(
+        &self,
+        k: u32,
+        sigma: f32,
+        max_distance: f32,
+    ) -> Result<TransferParams, QueryError> {
+        let k = if k == 0 { 8 } else { k as usize };
+        if k > MAX_K {
+            return Err(QueryError::InvalidArgument(format!(
+                "k = {k} neighbours is more than the maximum of {MAX_K}"
+            )));
+        }
+        let sigma = if sigma == 0.0 {
+            self.finest_voxel_size
+        } else {
+            sigma as f64
+        };
+        if !(sigma.is_finite() && sigma > 0.0) {
+            return Err(QueryError::InvalidArgument(format!(
+                "sigma {sigma} must be a positive number of metres"
+            )));
+        }
+        let max_distance = if max_distance == 0.0 {
+            4.0 * sigma
+        } else {
+            max_distance as f64
+        };
+        if !(max_distance.is_finite() && max_distance > 0.0) {
+            return Err(QueryError::InvalidArgument(format!(
+                "max_distance {max_distance} must be a positive number of metres"
+            )));
+        }
+        Ok(TransferParams {
+            k,
+            sigma,
+            max_distance,
+        })
+    }
+
+    pub fn transfer(
+        &self,
+        points: &[[f32; 3]],
+        labels: &LabelMatrix,
+        params: TransferParams,
+        want_features: bool,
+        budget: &super::Budget,
+    ) -> Result<TransferResult, QueryError> {
+        let dim = self.volume.feature_dim();
+        if labels.dim() != dim {
+            return Err(QueryError::InvalidArgument(format!(
+                "label embeddings are {} wide but scene {} has {dim}-dimensional features",
+                labels.dim(),
+                self.volume.scene_id()
+            )));
+        }
+        if points.is_empty() {
+            return Err(QueryError::InvalidArgument(
+                "the point chunk is empty: send at least one xyz triple".into(),
+            ));
+        }
+        if let Some(i) = points.iter().position(|p| p.iter().any(|v| !v.is_finite())) {
+            return Err(QueryError::InvalidArgument(format!(
+                "point {i} is not finite: {:?}",
+                points[i]
+            )));
+        }
+        let k = NonZero::new(params.k.min(self.volume.voxel_count()).max(1)).unwrap();
+        let inv_two_sigma_sq = 1.0 / (2.0 * params.sigma * params.sigma);
+        let reach_sq = params.max_distance * params.max_distance;
+        let n = points.len();
+        let mut labels_out = vec![-1i32; n];
+        let mut scores_out = vec![f32::NAN; n];
+        // Features only when asked: N x D floats is the largest thing a transfer can hold.
+        let mut features_out = want_features.then(|| vec![f32::NAN; n * dim]);
+        const BLOCK: usize = 256;
+        let feature_blocks: Vec<Option<&mut [f32]>> = match features_out.as_mut() {
+            Some(f) => f.chunks_mut(BLOCK * dim).map(Some).collect(),
+            None => (0..n.div_ceil(BLOCK)).map(|_| None).collect(),
+        };
+        let work: Vec<_> = points
+            .chunks(BLOCK)
+            .zip(labels_out.chunks_mut(BLOCK))
+            .zip(scores_out.chunks_mut(BLOCK))
+            .zip(feature_blocks)
+            .collect();
+        // Blocks of 256 points: the budget is checked between them, so a long chunk stops
+        // soon after its deadline or its caller.
+        work.into_par_iter().try_for_each_init(
+            || vec![0f32; dim],
+            |mean, (((block, labels_block), scores_block), mut features_block)| {
+                budget.check()?;
+                for (i, p) in block.iter().enumerate() {
+                    mean.fill(0.0);
+                    let mut total = 0f64;
+                    if self.volume.voxel_count() > 0 {
+                        for nn in self.tree.nearest_n::<SquaredEuclidean>(p, k) {
+                            let d2 = nn.distance as f64;
+                            if d2 > reach_sq {
+                                continue;
+                            }
+                            let w = (-d2 * inv_two_sigma_sq).exp();
+                            total += w;
+                            self.add_feature(nn.item as usize, w as f32, mean);
+                        }
+                    }
+                    let norm = mean.iter().map(|v| v * v).sum::<f32>().sqrt();
+                    if total <= 0.0 || norm < 1e-12 {
+                        continue; // unlabelled: -1, NaN
+                    }
+                    mean.iter_mut().for_each(|v| *v /= norm);
+                    let (mut best, mut best_score) = (0usize, f32::NEG_INFINITY);
+                    for (c, row) in labels.rows.chunks_exact(dim).enumerate() {
+                        let score: f32 = row.iter().zip(mean.iter()).map(|(a, b)| a * b).sum();
+                        if score > best_score {
+                            (best, best_score) = (c, score);
+                        }
+                    }
+                    labels_block[i] = best as i32;
+                    scores_block[i] = best_score;
+                    if let Some(f) = features_block.as_deref_mut() {
+                        f[i * dim..(i + 1) * dim].copy_from_slice(mean);
+                    }
+                }
+                Ok::<_, QueryError>(())
+            },
+        )?;
+        self.check_mapping()?;
+        Ok(TransferResult {
+            labels: labels_out,
+            scores: scores_out,
+            features: features_out,
+        })
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use lesv_volume::{Volume, write_random_volume};
+
+    fn index(voxels: usize) -> (tempfile::TempDir, SceneIndex) {
+        let dir = tempfile::tempdir().unwrap();
+        write_random_volume(dir.path(), "v", voxels, 4, 1_000, 3).unwrap();
+        let index = SceneIndex::build(Volume::open(&dir.path().join("v")).unwrap());
+        (dir, index)
+    }
+
+    #[test]
+    fn a_point_on_a_voxel_centre_with_k1_gets_that_voxels_feature() {
+        let (_dir, index) = index(2_500);
+        let shard = &index.volume().shards()[2];
+        let key = VoxelKey::decode(shard.keys()[7]).unwrap();
+        let centre = index.volume().root_cube().centre_f32(key).to_array();
+        let feature = shard.feature(7);
+        let mut rows = vec![0.0; 8];
+        rows[4..].copy_from_slice(&feature);
+        rows[0] = 1.0; // label 0: unrelated axis
+        let labels = LabelMatrix::new(2, 4, rows).unwrap();
+        let params = index.params(1, 0.0, 0.0).unwrap();
+        let out = index
+            .transfer(
+                &[centre],
+                &labels,
+                params,
+                true,
+                &crate::Budget::unlimited(),
+            )
+            .unwrap();
+        assert_eq!(out.labels, vec![1]);
+        assert!((out.scores[0] - 1.0).abs() < 1e-3);
+        let got = out.features.unwrap();
+        assert!(got.iter().zip(&feature).all(|(a, b)| (a - b).abs() < 2e-3));
+    }
+
+    #[test]
+    fn points_out_of_reach_and_empty_volumes_are_unlabelled_not_a_panic() {
+        let (_dir, index) = index(500);
+        let labels = LabelMatrix::new(1, 4, vec![1.0, 0.0, 0.0, 0.0]).unwrap();
+        let params = index.params(0, 0.0, 0.0).unwrap();
+        let out = index
+            .transfer(
+                &[[1e6, 1e6, 1e6]],
+                &labels,
+                params,
+                false,
+                &crate::Budget::unlimited(),
+            )
+            .unwrap();
+        assert_eq!(out.labels, vec![-1]);
+        assert!(out.scores[0].is_nan());
+
+        let (_dir, empty) = self::index(0);
+        assert_eq!(empty.volume().voxel_count(), 0);
+        let params = empty.params(0, 0.0, 0.0).unwrap();
+        let out = empty
+            .transfer(
+                &[[0.0, 0.0, 0.0]],
+                &labels,
+                params,
+                false,
+                &crate::Budget::unlimited(),
+            )
+            .unwrap();
+        assert_eq!(out.labels, vec![-1]);
+    }
+
+    #[test]
+    fn label_matrices_are_checked() {
+        assert!(LabelMatrix::new(0, 4, vec![]).is_err());
+        assert!(LabelMatrix::new(2, 2, vec![1.0; 3]).is_err());
+        assert!(
+            LabelMatrix::new(1, 2, vec![0.0, 0.0])
+                .unwrap_err()
+                .to_string()
+                .contains("all zeros")
+        );
+        assert!(
+            LabelMatrix::new(1, 2, vec![f32::NAN, 1.0])
+                .unwrap_err()
+                .to_string()
+                .contains("NaN")
+        );
+    }
+}

@@ -1,0 +1,696 @@
+//! Synthetic scenes for demos and tests: an analytic room with labelled objects (boxes,
+//! cylinders, spheres; some small, some occluding others), posed cameras, ray-cast
+//! z-depth, shaded RGB, and feature maps built from per-class unit embeddings pooled to
+//! patch resolution with noise. Written in the transforms.json layout users provide, plus
+//! ground truth: labelled surface points that at least one camera sees.
+//!
+//! Depends on `lesv-scene` (to write the same formats it reads), nothing else; scoring a
+//! fused volume against the ground truth written here is `lesv-eval`'s.
+
+mod shapes;
+
+use std::fs;
+use std::path::Path;
+
+use glam::{DMat4, DVec3, DVec4};
+use half::f16;
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use rand_distr::{Distribution, Normal};
+use serde::Serialize;
+
+use lesv_scene::{SceneError, npy};
+pub use shapes::{Hit, Object, Room, Shape, cast};
+
+/// How to build a synthetic scene. `Default` is the demo room.
+#[derive(Clone, Debug)]
+pub struct SyntheticOptions {
+    pub seed: u64,
+    pub frames: usize,
+    pub width: u32,
+    pub height: u32,
+    pub focal: f64,
+    /// Feature channels D.
+    pub dim: usize,
+    /// Pixels per feature cell (ViT patch size): features are `(h/patch, w/patch, D)`.
+    pub patch: u32,
+    /// Standard deviation of the Gaussian noise added to every feature channel.
+    pub feature_noise: f32,
+    /// Write feature maps (off for image-only scenes).
+    pub write_features: bool,
+    /// Ground-truth surface points per square metre on objects (the room gets a quarter).
+    pub gt_density: f64,
+    /// Class embeddings to build the features from, instead of random ones: e.g. a text
+    /// tower's encodings of [`CLASS_NAMES`], so that text queries and the features share
+    /// one space. `dim` must match.
+    pub class_embeddings: Option<ClassEmbeddings>,
+    /// Depth-sensor faults written into the depth maps (the ground truth stays exact).
+    pub depth_faults: DepthFaults,
+}
+
+/// Faults of a real depth sensor, applied to each written depth map in this order:
+/// flying pixels at depth edges, noise growing with z^2, dropouts.
+#[derive(Clone, Copy, Debug, Default, PartialEq)]
+pub struct DepthFaults {
+    /// Gaussian noise with standard deviation `noise * z^2` metres (structured-light and
+    /// stereo sensors: error grows with the square of the distance). E.g. 0.01.
+    pub noise: f64,
+    /// Share of pixels whose depth is lost (0 = invalid).
+    pub dropout: f64,
+    /// Probability that a pixel on a depth edge (a 4-neighbour more than 10 cm away)
+    /// takes a depth between its own and the neighbour's, as time-of-flight and stereo
+    /// sensors produce at silhouettes.
+    pub flying_pixels: f64,
+}
+
+impl DepthFaults {
+    pub fn any(&self) -> bool {
+        self.noise > 0.0 || self.dropout > 0.0 || self.flying_pixels > 0.0
+    }
+
+    /// The faulty copy of a `width x height` z-depth map (NaN = no surface).
+    pub fn apply(
+        &self,
+        depth: &[f32],
+        width: usize,
+        height: usize,
+        rng: &mut impl Rng,
+    ) -> Vec<f32> {
+        let mut out = depth.to_vec();
+        if self.flying_pixels > 0.0 {
+            for r in 0..height {
+                for c in 0..width {
+                    let d = depth[r * width + c];
+                    if !d.is_finite() {
+                        continue;
+                    }
+                    let neighbours = [
+                        (r.wrapping_sub(1), c),
+                        (r + 1, c),
+                        (r, c.wrapping_sub(1)),
+                        (r, c + 1),
+                    ];
+                    let far = neighbours
+                        .iter()
+                        .filter(|&&(nr, nc)| nr < height && nc < width)
+                        .map(|&(nr, nc)| depth[nr * width + nc])
+                        .find(|n| n.is_finite() && (n - d).abs() > 0.1);
+                    if let Some(n) = far
+                        && rng.random::<f64>() < self.flying_pixels
+                    {
+                        let t: f32 = rng.random_range(0.2..0.8);
+                        out[r * width + c] = d + (n - d) * t;
+                    }
+                }
+            }
+        }
+        if self.noise > 0.0 {
+            for d in out.iter_mut().filter(|d| d.is_finite()) {
+                let sigma = self.noise * (*d as f64).powi(2);
+                let n: f64 = rand_distr::Distribution::sample(
+                    &rand_distr::Normal::new(0.0, sigma).unwrap(),
+                    rng,
+                );
+                *d = (*d as f64 + n).max(0.01) as f32;
+            }
+        }
+        if self.dropout > 0.0 {
+            for d in out.iter_mut() {
+                if rng.random::<f64>() < self.dropout {
+                    *d = f32::NAN;
+                }
+            }
+        }
+        out
+    }
+}
+
+/// `(CLASS_NAMES.len(), dim)` row-major embeddings and the id of their space.
+#[derive(Clone, Debug)]
+pub struct ClassEmbeddings {
+    pub rows: Vec<f32>,
+    pub embedding_space: String,
+}
+
+impl Default for SyntheticOptions {
+    fn default() -> Self {
+        SyntheticOptions {
+            seed: 0,
+            frames: 32,
+            width: 192,
+            height: 144,
+            focal: 150.0,
+            dim: 64,
+            patch: 8,
+            feature_noise: 0.05,
+            write_features: true,
+            gt_density: 1500.0,
+            class_embeddings: None,
+            depth_faults: DepthFaults::default(),
+        }
+    }
+}
+
+pub const CLASS_NAMES: [&str; 12] = [
+    "floor",
+    "wall",
+    "ceiling",
+    "table",
+    "cabinet",
+    "sofa",
+    "lamp",
+    "trash bin",
+    "ball",
+    "mug",
+    "book",
+    "globe",
+];
+
+const CLASS_COLOURS: [[u8; 3]; 12] = [
+    [150, 120, 90],
+    [220, 215, 200],
+    [245, 245, 245],
+    [120, 70, 30],
+    [90, 90, 110],
+    [40, 80, 150],
+    [230, 200, 60],
+    [60, 130, 60],
+    [220, 40, 40],
+    [250, 250, 250],
+    [160, 30, 120],
+    [30, 160, 200],
+];
+
+/// The analytic scene: room, objects and cameras (camera-to-world, OpenGL axes).
+#[derive(Clone, Debug)]
+pub struct Layout {
+    pub room: Room,
+    pub objects: Vec<Object>,
+    pub cameras: Vec<DMat4>,
+}
+
+/// A summary of what [`generate`] wrote.
+#[derive(Clone, Debug, Serialize)]
+pub struct SyntheticSummary {
+    pub frames: usize,
+    pub classes: Vec<String>,
+    pub gt_points: usize,
+    pub dim: usize,
+}
+
+fn cuboid(min: [f64; 3], max: [f64; 3], label: u32) -> Object {
+    Object {
+        shape: Shape::Cuboid {
+            min: min.into(),
+            max: max.into(),
+        },
+        label,
+    }
+}
+
+/// The room and its objects for `seed`: the same furniture, shifted and resized a little.
+pub fn layout(options: &SyntheticOptions) -> Layout {
+    let mut rng = ChaCha8Rng::seed_from_u64(options.seed ^ 0x5eed_1a70);
+    let mut j = |scale: f64| (rng.random::<f64>() - 0.5) * 2.0 * scale;
+    let room = Room {
+        size: DVec3::new(6.0, 5.0, 2.8),
+        floor_label: 0,
+        wall_label: 1,
+        ceiling_label: 2,
+    };
+    let (cx, cy) = (3.0 + j(0.2), 2.5 + j(0.2));
+    let table_h = 0.74 + j(0.04);
+    let (tw, td) = (0.6 + j(0.08), 0.4 + j(0.05));
+    let mut objects = vec![
+        // Centre cluster: a table with a mug and a book on it, a ball and a bin on the floor.
+        cuboid([cx - tw, cy - td, 0.0], [cx + tw, cy + td, table_h], 3),
+        Object {
+            shape: Shape::Cylinder {
+                centre_xy: [cx - 0.25 + j(0.05), cy + 0.1],
+                radius: 0.05,
+                z0: table_h,
+                z1: table_h + 0.11,
+            },
+            label: 9,
+        },
+        cuboid(
+            [cx + 0.15, cy - 0.25, table_h],
+            [cx + 0.4, cy - 0.05, table_h + 0.05],
+            10,
+        ),
+        Object {
+            shape: Shape::Cylinder {
+                centre_xy: [cx + tw + 0.35, cy - 0.5 + j(0.1)],
+                radius: 0.17,
+                z0: 0.0,
+                z1: 0.45,
+            },
+            label: 7,
+        },
+        // Against the walls: a cabinet with a globe on top, a sofa hiding a ball, a floor lamp.
+        cuboid([0.05, 1.6 + j(0.2), 0.0], [0.55, 2.6 + j(0.2), 1.8], 4),
+        cuboid([2.0 + j(0.2), 4.15, 0.0], [4.1 + j(0.2), 4.95, 0.85], 5),
+        Object {
+            shape: Shape::Cylinder {
+                centre_xy: [5.6, 0.45 + j(0.1)],
+                radius: 0.1,
+                z0: 0.0,
+                z1: 1.6,
+            },
+            label: 6,
+        },
+    ];
+    let cabinet_top = match objects[4].shape {
+        Shape::Cuboid { min, max } => {
+            DVec3::new((min.x + max.x) / 2.0, (min.y + max.y) / 2.0, max.z)
+        }
+        _ => unreachable!(),
+    };
+    objects.push(Object {
+        shape: Shape::Sphere {
+            centre: cabinet_top + DVec3::new(0.0, 0.0, 0.15),
+            radius: 0.15,
+        },
+        label: 11,
+    });
+    // The ball sits in the gap between sofa and the centre, partly hidden by the sofa from
+    // the cameras on the far side, and by the table from others.
+    let ball_x = 3.0 + j(0.5);
+    objects.push(Object {
+        shape: Shape::Sphere {
+            centre: DVec3::new(ball_x, 3.85, 0.2),
+            radius: 0.2,
+        },
+        label: 8,
+    });
+
+    // Cameras on a ring between the centre cluster and the wall furniture; two of every
+    // three look inwards at the cluster, the third outwards at the walls.
+    let mut cameras = Vec::with_capacity(options.frames);
+    let centre = DVec3::new(3.0, 2.5, 0.0);
+    for f in 0..options.frames {
+        let angle = f as f64 / options.frames as f64 * std::f64::consts::TAU + j(0.08);
+        let radial = DVec3::new(angle.cos(), angle.sin(), 0.0);
+        let position =
+            centre + DVec3::new(1.85 * radial.x, 1.35 * radial.y, 1.3 + j(0.25).abs() * 1.6);
+        let target = if f % 3 == 2 {
+            position + radial * 2.0 + DVec3::new(j(0.5), j(0.5), -0.8 + j(0.3))
+        } else {
+            DVec3::new(cx + j(0.7), cy + j(0.7), 0.2 + j(0.3).abs() * 2.0)
+        };
+        cameras.push(look_at(position, target));
+    }
+    Layout {
+        room,
+        objects,
+        cameras,
+    }
+}
+
+/// OpenGL camera-to-world looking from `eye` at `target`, world +Z up.
+pub fn look_at(eye: DVec3, target: DVec3) -> DMat4 {
+    let forward = (target - eye).normalize();
+    let right = forward.cross(DVec3::Z).normalize();
+    let up = right.cross(forward);
+    DMat4::from_cols(
+        right.extend(0.0),
+        up.extend(0.0),
+        (-forward).extend(0.0),
+        DVec4::new(eye.x, eye.y, eye.z, 1.0),
+    )
+}
+
+/// Per-class unit embeddings, `(C, D)` row-major, deterministic in `seed`.
+pub fn class_embeddings(seed: u64, dim: usize) -> Vec<f32> {
+    let mut rng = ChaCha8Rng::seed_from_u64(seed ^ 0xe1be_dd11);
+    let normal = Normal::new(0.0f32, 1.0).unwrap();
+    let mut out = Vec::with_capacity(CLASS_NAMES.len() * dim);
+    for _ in 0..CLASS_NAMES.len() {
+        let row: Vec<f32> = (0..dim).map(|_| normal.sample(&mut rng)).collect();
+        let norm = row.iter().map(|v| v * v).sum::<f32>().sqrt();
+        out.extend(row.iter().map(|v| v / norm));
+    }
+    out
+}
+
+/// One rendered view.
+pub struct View {
+    /// z-depth per pixel (metres), NaN where no surface.
+    pub depth: Vec<f32>,
+    pub labels: Vec<u32>,
+    pub rgb: Vec<[u8; 3]>,
+}
+
+pub fn render(layout: &Layout, cam_to_world: &DMat4, options: &SyntheticOptions) -> View {
+    let (w, h) = (options.width as usize, options.height as usize);
+    let (cx, cy) = (options.width as f64 / 2.0, options.height as f64 / 2.0);
+    let eye = cam_to_world.w_axis.truncate();
+    let forward = -cam_to_world.z_axis.truncate();
+    let light = DVec3::new(0.3, 0.5, 1.0).normalize();
+    let mut view = View {
+        depth: vec![f32::NAN; w * h],
+        labels: vec![u32::MAX; w * h],
+        rgb: vec![[0; 3]; w * h],
+    };
+    for v in 0..h {
+        for u in 0..w {
+            let cam_dir = DVec3::new(
+                (u as f64 + 0.5 - cx) / options.focal,
+                -(v as f64 + 0.5 - cy) / options.focal,
+                -1.0,
+            );
+            let dir = cam_to_world.transform_vector3(cam_dir).normalize();
+            if let Some(hit) = cast(&layout.room, &layout.objects, eye, dir) {
+                let i = v * w + u;
+                view.depth[i] = (hit.t * dir.dot(forward)) as f32;
+                view.labels[i] = hit.label;
+                let shade = 0.45 + 0.55 * hit.normal.dot(light).abs();
+                let base = CLASS_COLOURS[hit.label as usize];
+                view.rgb[i] = base.map(|c| (c as f64 * shade).round().clamp(0.0, 255.0) as u8);
+            }
+        }
+    }
+    view
+}
+
+/// Feature map of a view: each patch averages its pixels' class embeddings, then noise.
+pub fn pooled_features(
+    view: &View,
+    embeddings: &[f32],
+    options: &SyntheticOptions,
+    rng: &mut ChaCha8Rng,
+) -> (usize, usize, Vec<f16>) {
+    let (w, patch, dim) = (options.width as usize, options.patch as usize, options.dim);
+    let (fw, fh) = (w.div_ceil(patch), (options.height as usize).div_ceil(patch));
+    let noise = Normal::new(0.0f32, options.feature_noise.max(0.0)).unwrap();
+    let mut out = Vec::with_capacity(fw * fh * dim);
+    let mut acc = vec![0f32; dim];
+    for r in 0..fh {
+        for c in 0..fw {
+            acc.fill(0.0);
+            let mut n = 0;
+            for v in r * patch..((r + 1) * patch).min(options.height as usize) {
+                for u in c * patch..((c + 1) * patch).min(w) {
+                    let label = view.labels[v * w + u];
+                    if label != u32::MAX {
+                        let e = &embeddings[label as usize * dim..(label as usize + 1) * dim];
+                        acc.iter_mut().zip(e).for_each(|(a, e)| *a += e);
+                        n += 1;
+                    }
+                }
+            }
+            let scale = if n > 0 { 1.0 / n as f32 } else { 0.0 };
+            out.extend(
+                acc.iter()
+                    .map(|a| f16::from_f32(a * scale + noise.sample(rng))),
+            );
+        }
+    }
+    (fh, fw, out)
+}
+
+fn write_png(
+    path: &Path,
+    width: u32,
+    height: u32,
+    colour: png::ColorType,
+    depth: png::BitDepth,
+    data: &[u8],
+) -> Result<(), SceneError> {
+    let file = fs::File::create(path).map_err(|e| SceneError::io(path, e))?;
+    let mut encoder = png::Encoder::new(std::io::BufWriter::new(file), width, height);
+    encoder.set_color(colour);
+    encoder.set_depth(depth);
+    let bad = |e: png::EncodingError| SceneError::BadFile {
+        path: path.into(),
+        reason: e.to_string(),
+    };
+    let mut writer = encoder.write_header().map_err(bad)?;
+    writer.write_image_data(data).map_err(bad)?;
+    writer.finish().map_err(bad)
+}
+
+/// Builds the scene into `out` (created if needed): `transforms.json`, `images/`,
+/// `depth/`, `features/`, and ground truth in `gt/` (`points.npy` (N, 3) f32,
+/// `labels.npy` (N,) i32, `label_embeddings.npy` (C, D) f32, `classes.json`).
+pub fn generate(out: &Path, options: &SyntheticOptions) -> Result<SyntheticSummary, SceneError> {
+    let layout = layout(options);
+    let (embeddings, embedding_space) = match &options.class_embeddings {
+        Some(given) => {
+            if given.rows.len() != CLASS_NAMES.len() * options.dim {
+                return Err(SceneError::BadScene {
+                    path: out.into(),
+                    reason: format!(
+                        "{} class embedding values given; {} classes x D={} need {}",
+                        given.rows.len(),
+                        CLASS_NAMES.len(),
+                        options.dim,
+                        CLASS_NAMES.len() * options.dim
+                    ),
+                });
+            }
+            (given.rows.clone(), given.embedding_space.clone())
+        }
+        None => (
+            class_embeddings(options.seed, options.dim),
+            format!("lesv-synthetic-seed{}", options.seed),
+        ),
+    };
+    for sub in ["images", "depth", "features", "gt"] {
+        fs::create_dir_all(out.join(sub)).map_err(|e| SceneError::io(&out.join(sub), e))?;
+    }
+    let mut rng = ChaCha8Rng::seed_from_u64(options.seed ^ 0x0fea_70e5);
+    // A separate stream, so that faults do not change the features or the ground truth.
+    let mut fault_rng = ChaCha8Rng::seed_from_u64(options.seed ^ 0xdead_0de9);
+    let mut frames_json = Vec::new();
+    let mut depths = Vec::with_capacity(layout.cameras.len());
+    for (f, cam) in layout.cameras.iter().enumerate() {
+        let view = render(&layout, cam, options);
+        let name = format!("frame_{f:05}");
+        let written_depth = if options.depth_faults.any() {
+            options.depth_faults.apply(
+                &view.depth,
+                options.width as usize,
+                options.height as usize,
+                &mut fault_rng,
+            )
+        } else {
+            view.depth.clone()
+        };
+        let rgb_bytes: Vec<u8> = view.rgb.iter().flatten().copied().collect();
+        write_png(
+            &out.join(format!("images/{name}.png")),
+            options.width,
+            options.height,
+            png::ColorType::Rgb,
+            png::BitDepth::Eight,
+            &rgb_bytes,
+        )?;
+        let depth_mm: Vec<u8> = written_depth
+            .iter()
+            .flat_map(|&d| {
+                if d.is_finite() {
+                    ((d * 1000.0).round().clamp(1.0, 65535.0) as u16).to_be_bytes()
+                } else {
+                    [0, 0]
+                }
+            })
+            .collect();
+        write_png(
+            &out.join(format!("depth/{name}.png")),
+            options.width,
+            options.height,
+            png::ColorType::Grayscale,
+            png::BitDepth::Sixteen,
+            &depth_mm,
+        )?;
+        let mut frame = serde_json::json!({
+            "file_path": format!("images/{name}.png"),
+            "depth_file_path": format!("depth/{name}.png"),
+            "transform_matrix": (0..4).map(|r| cam.row(r).to_array().to_vec()).collect::<Vec<_>>(),
+        });
+        if options.write_features {
+            let (fh, fw, features) = pooled_features(&view, &embeddings, options, &mut rng);
+            npy::write_f16(
+                &out.join(format!("features/{name}.npy")),
+                &[fh, fw, options.dim],
+                &features,
+            )?;
+            frame["feature_file_path"] = format!("features/{name}.npy").into();
+        }
+        frames_json.push(frame);
+        depths.push(view.depth);
+    }
+    let transforms = serde_json::json!({
+        "camera_model": "PINHOLE",
+        "fl_x": options.focal, "fl_y": options.focal,
+        "cx": options.width as f64 / 2.0, "cy": options.height as f64 / 2.0,
+        "w": options.width, "h": options.height,
+        "depth_unit_scale_factor": 0.001,
+        "embedding_space": embedding_space,
+        "frames": frames_json,
+    });
+    let path = out.join("transforms.json");
+    fs::write(&path, serde_json::to_vec_pretty(&transforms).unwrap())
+        .map_err(|e| SceneError::io(&path, e))?;
+
+    let (points, labels) = ground_truth(&layout, &depths, options, &mut rng);
+    let flat: Vec<f32> = points.iter().flatten().copied().collect();
+    npy::write_f32(&out.join("gt/points.npy"), &[points.len(), 3], &flat)?;
+    npy::write_i32(&out.join("gt/labels.npy"), &[labels.len()], &labels)?;
+    npy::write_f32(
+        &out.join("gt/label_embeddings.npy"),
+        &[CLASS_NAMES.len(), options.dim],
+        &embeddings,
+    )?;
+    let classes = serde_json::json!({ "classes": CLASS_NAMES, "colours": CLASS_COLOURS });
+    let path = out.join("gt/classes.json");
+    fs::write(&path, serde_json::to_vec_pretty(&classes).unwrap())
+        .map_err(|e| SceneError::io(&path, e))?;
+    Ok(SyntheticSummary {
+        frames: layout.cameras.len(),
+        classes: CLASS_NAMES.iter().map(|s| s.to_string()).collect(),
+        gt_points: points.len(),
+        dim: options.dim,
+    })
+}
+
+/// Area-weighted points on every surface, kept when some camera sees them (its depth at
+/// the point's pixel agrees within 2 cm + 1%).
+fn ground_truth(
+    layout: &Layout,
+    depths: &[Vec<f32>],
+    options: &SyntheticOptions,
+    rng: &mut ChaCha8Rng,
+) -> (Vec<[f32; 3]>, Vec<i32>) {
+    let s = layout.room.size;
+    let room_surfaces = [
+        (
+            cuboid([0.0, 0.0, 0.0], [s.x, s.y, 0.0], 0),
+            options.gt_density / 4.0,
+        ),
+        (
+            cuboid([0.0, 0.0, s.z], [s.x, s.y, s.z], 2),
+            options.gt_density / 4.0,
+        ),
+        (
+            cuboid([0.0, 0.0, 0.0], [s.x, 0.0, s.z], 1),
+            options.gt_density / 4.0,
+        ),
+        (
+            cuboid([0.0, s.y, 0.0], [s.x, s.y, s.z], 1),
+            options.gt_density / 4.0,
+        ),
+        (
+            cuboid([0.0, 0.0, 0.0], [0.0, s.y, s.z], 1),
+            options.gt_density / 4.0,
+        ),
+        (
+            cuboid([s.x, 0.0, 0.0], [s.x, s.y, s.z], 1),
+            options.gt_density / 4.0,
+        ),
+    ];
+    let objects = layout
+        .objects
+        .iter()
+        .map(|o| (o.clone(), options.gt_density));
+    let views: Vec<(DMat4, &Vec<f32>)> = layout
+        .cameras
+        .iter()
+        .map(|c| c.inverse())
+        .zip(depths)
+        .collect();
+    let (w, h) = (options.width as f64, options.height as f64);
+    let (mut points, mut labels) = (Vec::new(), Vec::new());
+    for (object, density) in room_surfaces.into_iter().chain(objects) {
+        let count = ((object.shape.area() * density).round() as usize).max(50);
+        for _ in 0..count {
+            let p = object
+                .shape
+                .sample_surface([rng.random(), rng.random(), rng.random()]);
+            let seen = views.iter().any(|(world_to_cam, depth)| {
+                let c = world_to_cam.transform_point3(p);
+                let z = -c.z;
+                if z <= 0.05 {
+                    return false;
+                }
+                let (u, v) = (
+                    options.focal * c.x / z + w / 2.0,
+                    h / 2.0 - options.focal * c.y / z,
+                );
+                if !(u >= 0.0 && v >= 0.0 && u < w && v < h) {
+                    return false;
+                }
+                let d = depth[v as usize * options.width as usize + u as usize] as f64;
+                d.is_finite() && (d - z).abs() < 0.02 + 0.01 * z
+            });
+            if seen {
+                points.push(p.as_vec3().to_array());
+                labels.push(object.label as i32);
+            }
+        }
+    }
+    (points, labels)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn rays_hit_the_nearest_surface() {
+        let layout = layout(&SyntheticOptions::default());
+        // Straight down from above the table centre: the table top.
+        let table = &layout.objects[0];
+        let Shape::Cuboid { min, max } = table.shape else {
+            panic!()
+        };
+        let above = DVec3::new((min.x + max.x) / 2.0 + 0.3, (min.y + max.y) / 2.0, 2.0);
+        let hit = cast(&layout.room, &layout.objects, above, -DVec3::Z).unwrap();
+        assert_eq!(hit.label, 3);
+        assert!((hit.t - (2.0 - max.z)).abs() < 1e-9);
+        // Straight up: the ceiling.
+        assert_eq!(
+            cast(&layout.room, &layout.objects, above, DVec3::Z)
+                .unwrap()
+                .label,
+            2
+        );
+    }
+
+    #[test]
+    fn generated_scene_reads_back_and_depth_matches_projection() {
+        let dir = tempfile::tempdir().unwrap();
+        let options = SyntheticOptions {
+            frames: 4,
+            gt_density: 200.0,
+            ..Default::default()
+        };
+        let summary = generate(dir.path(), &options).unwrap();
+        assert!(summary.gt_points > 500, "{summary:?}");
+        let scene = lesv_scene::read_scene(dir.path()).unwrap();
+        assert_eq!(scene.frames.len(), 4);
+        let frame = &scene.frames[1];
+        let depth = frame.load_depth().unwrap();
+        let features = frame.load_features(None).unwrap();
+        assert_eq!(
+            (features.height, features.width, features.dim),
+            (18, 24, 64)
+        );
+        // Unproject a pixel with its depth and project back: the same pixel and depth.
+        let (u, v) = (100.5, 60.5);
+        let z = depth.at_image_pixel(u, v, 192, 144) as f64;
+        assert!(z.is_finite());
+        let world = frame.unproject(u, v, z);
+        let (u2, v2, z2) = frame.project(world).unwrap();
+        assert!((u2 - u).abs() < 1e-6 && (v2 - v).abs() < 1e-6 && (z2 - z).abs() < 1e-6);
+        // The ray cast agrees: casting from the camera through that pixel hits at that depth.
+        let layout = layout(&options);
+        let dir = (world - frame.position()).normalize();
+        let hit = cast(&layout.room, &layout.objects, frame.position(), dir).unwrap();
+        assert!(
+            ((frame.position() + dir * hit.t) - world).length() < 2e-3,
+            "depth PNG is mm-quantised"
+        );
+    }
+}
