@@ -42,7 +42,7 @@ WORDS = """floor wall ceiling table cabinet sofa lamp trash bin ball mug book gl
 object things stuff texture a an the of photo in on red green blue car chair coffee
 bear nose door window plant bed desk shelf""".split()
 
-# Class names of the synthetic room (server/src/synthetic/mod.rs CLASS_NAMES).
+# Class names of the synthetic room (crates/synthetic/src/lib.rs CLASS_NAMES).
 CLASS_NAMES = ["floor", "wall", "ceiling", "table", "cabinet", "sofa", "lamp",
                "trash bin", "ball", "mug", "book", "globe"]
 
@@ -52,7 +52,7 @@ REFERENCE_TEXTS = CLASS_NAMES + ["Red Chair!", "a photo of a mug.", "  coffee   
 
 def canonicalize(text):
     """SigLIP2 canonicalisation, as text_tower.json asks: lowercase, drop ASCII
-    punctuation, collapse whitespace. Must match server/src/text/mod.rs."""
+    punctuation, collapse whitespace. Must match crates/models/src/text/mod.rs."""
     text = text.lower()
     text = "".join(ch for ch in text if ch not in string.punctuation)
     return " ".join(text.split())

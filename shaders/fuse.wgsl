@@ -1,5 +1,5 @@
 // One fusion step: every voxel of a batch against one frame. Matches the CPU loop in
-// server/src/fusion/mod.rs (`fuse_batch`): project the voxel centre, look up the depth
+// crates/fusion/src/backend.rs (`fuse_frame`): project the voxel centre, look up the depth
 // under it, weight w = exp(-(z - d)^2 / (2 beta^2)) (or 1), times the mesh-depth
 // confidence, then accumulate w * bilinear(feature map), w * rgb and w. One invocation
 // per voxel owns that voxel's sums, so frames accumulate in order: deterministic.

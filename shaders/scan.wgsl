@@ -1,5 +1,5 @@
 // Similarity scan: dot products of stored voxel features with up to MAX_QUERIES query
-// rows, one invocation per voxel. Matches server/src/query/kernel.rs.
+// rows, one invocation per voxel. Matches crates/query/src/kernel.rs.
 //
 // Features arrive packed in u32 words, each row padded to a whole number of words:
 //   encoding 0 (f16):  two halves per word (low half first), decoded by unpack2x16float;

@@ -11,29 +11,20 @@ use lesv_scene::npy;
 #[test]
 fn fuse_serve_transfer_scores_the_synthetic_room_and_the_depth_weight_matters() {
     let demo = demo_scene(0);
-    let (scene, data) = (demo.scene.to_str().unwrap(), demo.data.to_str().unwrap());
-    let report: serde_json::Value = serde_json::from_str(&lesv_ok(&[
-        "fuse",
-        scene,
-        "--data",
-        data,
-        "--scene-id",
+    let report = fuse(
+        &demo.scene,
+        &demo.data,
         "room",
-        "--json",
-        "--batch-voxels",
-        "30000",
-    ]))
-    .unwrap();
+        &["--json", "--batch-voxels", "30000"],
+    );
+    let report: serde_json::Value = serde_json::from_str(&report).unwrap();
     assert!(report["shard_count"].as_u64().unwrap() > 1, "{report}");
-    lesv_ok(&[
-        "fuse",
-        scene,
-        "--data",
-        data,
-        "--scene-id",
+    fuse(
+        &demo.scene,
+        &demo.data,
         "room-noweight",
-        "--no-depth-weight",
-    ]);
+        &["--no-depth-weight"],
+    );
     let server = Server::start(&demo.data);
     let gt = demo.scene.join("gt");
     let mut scores = Vec::new();
@@ -98,14 +89,7 @@ fn fuse_serve_transfer_scores_the_synthetic_room_and_the_depth_weight_matters() 
 #[test]
 fn transfer_reads_ply_points_and_returns_features_on_request() {
     let demo = demo_scene(3);
-    lesv_ok(&[
-        "fuse",
-        demo.scene.to_str().unwrap(),
-        "--data",
-        demo.data.to_str().unwrap(),
-        "--scene-id",
-        "s",
-    ]);
+    fuse(&demo.scene, &demo.data, "s", &[]);
     let (_, truth) = npy::read_i32(&demo.scene.join("gt/labels.npy")).unwrap();
     let points = lesv_scene::read_points(&demo.scene.join("gt/points.npy")).unwrap();
     let ply = demo.data.join("points.ply");
@@ -467,11 +451,9 @@ fn on_noisy_depth_confidence_raises_miou_and_multi_level_tsdf_leaves_fewer_holes
         scene,
         _tmp: tmp,
     };
-    let (scene, data) = (demo.scene.to_str().unwrap(), demo.data.to_str().unwrap());
     let fuse = |id: &str, extra: &[&str]| -> serde_json::Value {
-        let mut args = vec!["fuse", scene, "--data", data, "--scene-id", id, "--json"];
-        args.extend(extra);
-        serde_json::from_str(&lesv_ok(&args)).unwrap()
+        let args = [&["--json"], extra].concat();
+        serde_json::from_str(&common::fuse(&demo.scene, &demo.data, id, &args)).unwrap()
     };
     let on = fuse("on", &["--mesh", mesh.to_str().unwrap()]);
     let off = fuse("off", &["--no-confidence"]);

@@ -542,16 +542,8 @@ async fn crash_trials(trials: usize, seed: u64) {
     // The uninterrupted result, and how long it takes.
     let reference_data = demo.data.join("reference");
     let started = Instant::now();
-    let reference: serde_json::Value = serde_json::from_str(&lesv_ok(&[
-        "fuse",
-        demo.scene.to_str().unwrap(),
-        "--data",
-        reference_data.to_str().unwrap(),
-        "--scene-id",
-        "room",
-        "--json",
-    ]))
-    .unwrap();
+    let reference: serde_json::Value =
+        serde_json::from_str(&fuse(&demo.scene, &reference_data, "room", &["--json"])).unwrap();
     let fuse_ms = started.elapsed().as_millis() as u64;
     let mut rng = rand::rngs::StdRng::seed_from_u64(seed);
     let mut killed_running = 0;

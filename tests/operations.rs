@@ -86,14 +86,7 @@ async fn with_a_client_ca_only_clients_with_its_certificates_get_in() {
 /// A data directory holding the fused demo room as scene "r".
 fn room() -> Demo {
     let demo = demo_scene(0);
-    lesv_ok(&[
-        "fuse",
-        demo.scene.to_str().unwrap(),
-        "--data",
-        demo.data.to_str().unwrap(),
-        "--scene-id",
-        "r",
-    ]);
+    fuse(&demo.scene, &demo.data, "r", &[]);
     demo
 }
 
@@ -372,7 +365,7 @@ async fn metrics_count_calls_scans_scenes_and_jobs_and_logs_can_be_json() {
             "--log-format",
             "json",
         ])
-        .env("RUST_LOG", "info,lesv_server::api=debug")
+        .env("RUST_LOG", "info,lesv_service::api=debug")
         .stdout(Stdio::piped())
         .stderr(Stdio::piped())
         .spawn()
@@ -445,7 +438,7 @@ async fn metrics_count_calls_scans_scenes_and_jobs_and_logs_can_be_json() {
 #[test]
 fn every_configuration_key_has_a_serve_flag() {
     let help = String::from_utf8(lesv(&["serve", "--help"]).stdout).unwrap();
-    for (_, key) in lesv_server::config::KEYS {
+    for (_, key) in lesv_service::config::KEYS {
         // Tokens come from a file or the environment only: a flag would show them in `ps`.
         if *key == "tokens" {
             continue;
@@ -625,7 +618,7 @@ fn deploy_files_parse_and_agree_with_the_code() {
         find("ConfigMap")["data"]["lesv.toml"].as_str().unwrap(),
     )
     .unwrap();
-    let config = lesv_server::config::Config::resolve(Some(&toml_path), |_| None, &[]).unwrap();
+    let config = lesv_service::config::Config::resolve(Some(&toml_path), |_| None, &[]).unwrap();
     assert!(config.tls_enabled() && config.auth_enabled() && config.exposure_problem().is_none());
     // The Deployment mounts what it declares, exposes what the Service targets, and
     // probes with a verb the binary has.
@@ -668,8 +661,8 @@ fn deploy_files_parse_and_agree_with_the_code() {
     // deploy/lesv.toml is accepted and names every key.
     let example = repo_file("deploy/lesv.toml");
     std::fs::write(&toml_path, &example).unwrap();
-    lesv_server::config::Config::resolve(Some(&toml_path), |_| None, &[]).unwrap();
-    for (_, key) in lesv_server::config::KEYS {
+    lesv_service::config::Config::resolve(Some(&toml_path), |_| None, &[]).unwrap();
+    for (_, key) in lesv_service::config::KEYS {
         assert!(
             example.contains(key),
             "deploy/lesv.toml does not mention {key}"

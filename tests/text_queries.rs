@@ -43,14 +43,7 @@ fn text_scene(seed: u64, id: &str) -> Demo {
 }
 
 fn fuse_into(demo: &Demo, id: &str) {
-    lesv_ok(&[
-        "fuse",
-        demo.scene.to_str().unwrap(),
-        "--data",
-        demo.data.to_str().unwrap(),
-        "--scene-id",
-        id,
-    ]);
+    fuse(&demo.scene, &demo.data, id, &[]);
 }
 
 fn gt(demo: &Demo) -> (Vec<[f32; 3]>, Vec<i32>) {
@@ -203,14 +196,7 @@ async fn text_queries_need_a_tower_of_the_scenes_embedding_space() {
     let demo = text_scene(1, "demo");
     // A second scene with random class features (space "lesv-synthetic-seed1").
     let other = demo_scene_with(1, &[]);
-    lesv_ok(&[
-        "fuse",
-        other.scene.to_str().unwrap(),
-        "--data",
-        demo.data.to_str().unwrap(),
-        "--scene-id",
-        "plain",
-    ]);
+    fuse(&other.scene, &demo.data, "plain", &[]);
     let server = Server::start_with(&demo.data, &strs(&tower_flags()));
     let mut client = Client::connect(&server.url()).await.unwrap();
     let text = Query::Text("sofa".into());

@@ -281,6 +281,61 @@ pub struct Client {
     token: Option<tonic::metadata::MetadataValue<tonic::metadata::Ascii>>,
 }
 
+/// One chunk of a voxel stream: what Similarity and Mask responses share.
+trait VoxelChunk {
+    /// (chunk index, offset of its first voxel, its id/centre/size/score columns, voxels)
+    fn chunk(&self) -> (u32, u64, [&[u8]; 4], usize);
+}
+
+impl VoxelChunk for pb::SimilarityResponse {
+    fn chunk(&self) -> (u32, u64, [&[u8]; 4], usize) {
+        let columns = [
+            &self.voxel_ids[..],
+            &self.centres,
+            &self.sizes,
+            &self.scores,
+        ];
+        (
+            self.chunk_index,
+            self.voxel_offset,
+            columns,
+            self.voxel_count as usize,
+        )
+    }
+}
+
+impl VoxelChunk for pb::MaskResponse {
+    fn chunk(&self) -> (u32, u64, [&[u8]; 4], usize) {
+        let columns = [
+            &self.voxel_ids[..],
+            &self.centres,
+            &self.sizes,
+            &self.scores,
+        ];
+        (
+            self.chunk_index,
+            self.voxel_offset,
+            columns,
+            self.voxel_count as usize,
+        )
+    }
+}
+
+/// Reads a voxel stream into `voxels` (checking each chunk's order and sizes), showing
+/// each message to `each` first.
+async fn receive_voxels<M: VoxelChunk>(
+    mut stream: tonic::Streaming<M>,
+    voxels: &mut Voxels,
+    mut each: impl FnMut(&M),
+) -> Result<(), ClientError> {
+    while let Some(m) = stream.message().await? {
+        each(&m);
+        let (index, offset, columns, count) = m.chunk();
+        voxels.append_chunk(index, offset, columns, count)?;
+    }
+    Ok(())
+}
+
 fn le_f32(bytes: &[u8]) -> Vec<f32> {
     bytes
         .chunks_exact(4)
@@ -539,20 +594,17 @@ impl Client {
             min_score: options.min_score,
             chunk_voxels: options.chunk_voxels,
         });
-        let mut stream = self.inner.similarity(request).await?.into_inner();
+        let stream = self.inner.similarity(request).await?.into_inner();
         let mut answer = SimilarityAnswer::default();
         let mut total = None;
-        while let Some(m) = stream.message().await? {
-            answer.voxels.append_chunk(
-                m.chunk_index,
-                m.voxel_offset,
-                [&m.voxel_ids, &m.centres, &m.sizes, &m.scores],
-                m.voxel_count as usize,
-            )?;
-            answer.scene_voxels = m.scene_voxels;
-            answer.mode = m.mode();
+        let (mut scene_voxels, mut mode) = (0, answer.mode);
+        receive_voxels(stream, &mut answer.voxels, |m: &pb::SimilarityResponse| {
+            scene_voxels = m.scene_voxels;
+            mode = m.mode();
             total = Some(m.total_voxels);
-        }
+        })
+        .await?;
+        (answer.scene_voxels, answer.mode) = (scene_voxels, mode);
         if total.is_some_and(|t| t != answer.voxels.len() as u64) {
             return Err(ClientError::Protocol(format!(
                 "received {} of {} voxels",
@@ -578,21 +630,17 @@ impl Client {
             threshold: options.threshold,
             chunk_voxels: options.chunk_voxels,
         });
-        let mut stream = self.inner.mask(request).await?.into_inner();
+        let stream = self.inner.mask(request).await?.into_inner();
         let mut answer = MaskAnswer::default();
-        let mut have_stats = false;
-        while let Some(m) = stream.message().await? {
-            if let Some(stats) = m.stats {
-                answer.stats = stats;
-                have_stats = true;
+        let mut stats = None;
+        receive_voxels(stream, &mut answer.voxels, |m: &pb::MaskResponse| {
+            if let Some(s) = &m.stats {
+                stats = Some(s.clone());
             }
-            answer.voxels.append_chunk(
-                m.chunk_index,
-                m.voxel_offset,
-                [&m.voxel_ids, &m.centres, &m.sizes, &m.scores],
-                m.voxel_count as usize,
-            )?;
-        }
+        })
+        .await?;
+        let have_stats = stats.is_some();
+        answer.stats = stats.unwrap_or_default();
         if !have_stats || answer.stats.count != answer.voxels.len() as u64 {
             return Err(ClientError::Protocol(format!(
                 "the mask announced {} voxels and sent {}",

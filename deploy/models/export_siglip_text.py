@@ -49,7 +49,7 @@ MIN_COSINE = 0.9999
 
 
 def canonicalize(text, spec):
-    """Same rules as server/src/text/spec.rs `canonicalize`."""
+    """Same rules as crates/models/src/text/spec.rs `canonicalize`."""
     if spec["strip_punctuation"]:
         text = "".join(ch for ch in text if ch not in string.punctuation)
     if spec["lowercase"]:
@@ -99,7 +99,7 @@ def backend_tokenizer(checkpoint):
 
 
 def our_row(tokenizer_json, text, spec):
-    """LESV's ids and mask for `text` (server/src/text/mod.rs `ids_of_canonical`), on a
+    """LESV's ids and mask for `text` (crates/models/src/text/mod.rs `ids_of_canonical`), on a
     tokenizer read fresh from the written file."""
     from tokenizers import Tokenizer
     t = Tokenizer.from_file(tokenizer_json)

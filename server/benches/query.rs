@@ -17,9 +17,9 @@ use std::time::Duration;
 use lesv_client::{Client, Query, SimilarityOptions};
 use lesv_models::text::TextTower;
 use lesv_query::{self as query, Budget, ScoreMode};
-use lesv_server::api::{self, ServeOptions};
 use lesv_server::bench::{median, read_floor};
-use lesv_server::catalog::{Catalog, Lookup};
+use lesv_service::api::{self, ServeOptions};
+use lesv_service::catalog::{Catalog, Lookup};
 use lesv_volume::write_random_volume;
 
 fn env_usize(name: &str, default: usize) -> usize {

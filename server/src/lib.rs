@@ -1,17 +1,5 @@
-//! The LESV service: the gRPC API, the scene catalog, configuration, metrics, auth, the
-//! benchmarks, and (in `main.rs`) the `lesv` binary and its CLI.
-//!
-//! The engine lives in the crates below this one (`docs/ARCHITECTURE.md`): building a
-//! scene is `lesv-scene -> lesv-geometry -> lesv-fusion -> lesv-volume` (run by
-//! `lesv-jobs`), answering is `lesv-volume -> lesv-query <- lesv-models`; `api` only
-//! translates between gRPC and `lesv-query`.
+//! The `lesv` binary's library half: the benchmarks `lesv bench` runs (`bench`), kept in
+//! a library so that `benches/` and the integration tests can call them. The service is
+//! `lesv-service`, the engine the crates under `crates/` (docs/ARCHITECTURE.md).
 
-pub mod api;
-pub mod auth;
 pub mod bench;
-pub mod catalog;
-pub mod config;
-pub mod metrics;
-
-#[cfg(test)]
-mod fuzz;

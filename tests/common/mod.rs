@@ -29,6 +29,21 @@ pub fn lesv_ok(args: &[&str]) -> String {
     String::from_utf8(out.stdout).unwrap()
 }
 
+/// `lesv fuse SCENE --data DATA --scene-id ID EXTRA...`: its output (the test fails with
+/// lesv's message if the fusion does).
+pub fn fuse(scene: &Path, data: &Path, id: &str, extra: &[&str]) -> String {
+    let mut args = vec![
+        "fuse",
+        scene.to_str().unwrap(),
+        "--data",
+        data.to_str().unwrap(),
+        "--scene-id",
+        id,
+    ];
+    args.extend_from_slice(extra);
+    lesv_ok(&args)
+}
+
 /// A `lesv serve` process on an ephemeral port, killed on drop.
 pub struct Server {
     pub child: Child,

@@ -1,6 +1,8 @@
-//! The fusion step on the GPU: a batch's voxel centres and sums live on the device while
-//! every frame that may see the batch is added in order (`shaders/fuse.wgsl`), then the
-//! sums come back once. Batches larger than one binding are split into parts.
+//! The fusion step on the GPU, the CPU backend's sibling behind
+//! [`FusionBackend`](crate::backend::FusionBackend): a batch's voxel centres and sums
+//! live on the device while every frame that may see the batch is added in order
+//! (`shaders/fuse.wgsl`), then the sums come back once. Batches larger than one binding
+//! are split into parts.
 
 use std::sync::Arc;
 
@@ -8,6 +10,8 @@ use bytemuck::{Pod, Zeroable};
 use glam::DVec3;
 
 use crate::FrameData;
+use crate::FusionError;
+use crate::backend::{BatchSums, FusionBackend, FusionBatch, Weighting};
 use lesv_gpu::{Gpu, GpuError};
 use lesv_scene::Frame;
 
@@ -50,23 +54,23 @@ struct Part {
 }
 
 /// One batch's device-side state.
-pub struct GpuBatch {
+struct GpuBatch {
     parts: Vec<Part>,
     taken: wgpu::Buffer,
     dim: usize,
     voxels: usize,
 }
 
-/// What a finished batch sums to, laid out as the CPU path's `BatchSums`.
-pub struct BatchTotals {
+/// What a finished batch sums to, laid out as [`BatchSums`].
+struct BatchTotals {
     /// `sum w f`, voxel-major, `dim` per voxel.
-    pub feature: Vec<f32>,
+    feature: Vec<f32>,
     /// `sum w rgb`, 3 per voxel.
-    pub colour: Vec<f32>,
+    colour: Vec<f32>,
     /// `sum w`.
-    pub weight: Vec<f32>,
+    weight: Vec<f32>,
     /// Voxel-view samples taken.
-    pub samples: u64,
+    samples: u64,
 }
 
 impl GpuFusion {
@@ -82,7 +86,7 @@ impl GpuFusion {
     }
 
     /// Uploads a batch's voxel centres with zeroed sums.
-    pub fn begin(&self, centres: &[DVec3], dim: usize) -> Result<GpuBatch, GpuError> {
+    fn upload_batch(&self, centres: &[DVec3], dim: usize) -> Result<GpuBatch, GpuError> {
         let gpu = &self.gpu;
         let max_voxels = (gpu.max_binding_bytes() / (4 * dim.max(4)) as u64) as usize;
         if max_voxels == 0 {
@@ -128,15 +132,16 @@ impl GpuFusion {
     }
 
     /// Adds one frame to every voxel of `batch` (queued; frames run in submission order).
-    #[allow(clippy::too_many_arguments)]
-    pub fn add_frame(
+    fn queue_frame(
         &self,
         batch: &GpuBatch,
         frame: &Frame,
         data: &FrameData,
         confidence: Option<&[u8]>,
-        depth_weight: bool,
-        inv_two_beta_sq: f64,
+        Weighting {
+            depth_weight,
+            inv_two_beta_sq,
+        }: Weighting,
     ) -> Result<(), GpuError> {
         let gpu = &self.gpu;
         let storage = wgpu::BufferUsages::STORAGE;
@@ -223,7 +228,7 @@ impl GpuFusion {
     }
 
     /// Waits for the batch's frames and reads its sums back.
-    pub fn finish(&self, batch: GpuBatch) -> Result<BatchTotals, GpuError> {
+    fn read_sums(&self, batch: GpuBatch) -> Result<BatchTotals, GpuError> {
         let gpu = &self.gpu;
         let encoder = gpu.encoder("fuse read back");
         let mut sources: Vec<(&wgpu::Buffer, u64)> = vec![(&batch.taken, 4)];
@@ -248,6 +253,53 @@ impl GpuFusion {
             }
         }
         Ok(totals)
+    }
+}
+
+impl FusionBackend for GpuFusion {
+    fn name(&self) -> String {
+        self.gpu.name()
+    }
+
+    fn begin<'a>(
+        &'a self,
+        centres: &'a [DVec3],
+        dim: usize,
+    ) -> Result<Box<dyn FusionBatch + 'a>, FusionError> {
+        Ok(Box::new(QueuedBatch {
+            fusion: self,
+            batch: self.upload_batch(centres, dim)?,
+        }))
+    }
+}
+
+/// A batch on the device and the kernel that fills it.
+struct QueuedBatch<'a> {
+    fusion: &'a GpuFusion,
+    batch: GpuBatch,
+}
+
+impl FusionBatch for QueuedBatch<'_> {
+    fn add_frame(
+        &mut self,
+        frame: &Frame,
+        data: &FrameData,
+        confidence: Option<&[u8]>,
+        weighting: Weighting,
+    ) -> Result<(), FusionError> {
+        Ok(self
+            .fusion
+            .queue_frame(&self.batch, frame, data, confidence, weighting)?)
+    }
+
+    fn finish(self: Box<Self>) -> Result<(BatchSums, u64), FusionError> {
+        let totals = self.fusion.read_sums(self.batch)?;
+        let sums = BatchSums {
+            feature: totals.feature,
+            colour: totals.colour,
+            weight: totals.weight,
+        };
+        Ok((sums, totals.samples))
     }
 }
 

@@ -1,8 +1,9 @@
 use super::*;
+use glam::DVec3;
 use lesv_query::SceneIndex;
 use lesv_scene::read_scene;
 use lesv_synthetic::{self as synthetic, SyntheticOptions};
-use lesv_volume::Volume;
+use lesv_volume::{Volume, VoxelKey};
 
 fn fused_miou(dir: &Path, data: &Path, id: &str, options: &FusionOptions) -> (f64, FusionReport) {
     let scene = read_scene(dir).unwrap();

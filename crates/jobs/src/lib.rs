@@ -8,11 +8,15 @@
 //! succeeded only after its volume is published; a cancelled or failed job leaves no
 //! volume (fusion writes into a staging directory that is removed unless published).
 //!
-//! Depends on `scene_io`, `features`, `fusion` and `volume`. Knows nothing of gRPC.
+//! Depends on `lesv-scene`, `lesv-models` (features), `lesv-fusion` and `lesv-volume`.
+//! Knows nothing of gRPC. The build itself (extract, fuse, publish) is `pipeline`'s,
+//! shared with `lesv fuse`.
 
+pub mod pipeline;
 mod queue;
 mod store;
 
+pub use pipeline::{BuildContext, BuildReport, build};
 pub use queue::JobQueue;
 pub use store::SqliteQueue;
 
@@ -25,8 +29,8 @@ use dashmap::DashMap;
 use serde::{Deserialize, Serialize};
 use tokio::sync::broadcast;
 
-use lesv_fusion::{self as fusion, FusionError, FusionOptions, Stage};
-use lesv_models::features::{self, ExtractOptions, FeatureError, ImageTower};
+use lesv_fusion::{self as fusion, FusionError, Stage};
+use lesv_models::features::{self, ExtractOptions, ImageTower};
 use lesv_scene as scene_io;
 use lesv_volume::{self as volume, Manifest};
 
@@ -76,7 +80,8 @@ impl JobState {
     }
 }
 
-/// Fusion options a job carries; `None` = the fusion default.
+/// Fusion options a build carries (a job's, or `lesv fuse`'s); `None` = the fusion
+/// default. [`JobOptions::fusion_options`] maps them.
 #[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
 pub struct JobOptions {
     pub voxel_size: Option<f64>,
@@ -102,19 +107,15 @@ pub struct JobOptions {
     /// How the volume stores features (f16 unless asked).
     #[serde(default)]
     pub feature_encoding: lesv_volume::FeatureEncoding,
-}
-
-impl JobOptions {
-    fn geometry(&self) -> lesv_geometry::GeometryOptions {
-        let d = lesv_geometry::GeometryOptions::default();
-        lesv_geometry::GeometryOptions {
-            levels: self.tsdf_levels.unwrap_or(d.levels),
-            tau_q: self.tau_q.unwrap_or(d.tau_q),
-            temperature: self.temperature.unwrap_or(d.temperature),
-            sigma: self.sigma,
-            ..d
-        }
-    }
+    /// Voxel edge a depth sample asks for, in pixel footprints `z / f`.
+    #[serde(default)]
+    pub footprint_scale: Option<f64>,
+    /// TSDF truncation, in cells of each level.
+    #[serde(default)]
+    pub truncation_voxels: Option<f64>,
+    /// Ablation: every view weighs 1 instead of by depth agreement.
+    #[serde(default)]
+    pub no_depth_weight: bool,
 }
 
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -395,10 +396,9 @@ impl Jobs {
             .map_err(|e| invalid(format!("not a usable scene: {e}")))?;
         if features::needs_extraction(&scene) {
             let Some(tower) = &self.image_tower else {
-                let frame = scene.frames.iter().find(|f| f.feature_path.is_none());
-                return Err(invalid(format!(
-                    "frame {:?} has no feature_file_path and this server has no image tower to compute features from the images; start it with --image-model DIR (deploy/models/README.md)",
-                    frame.map(|f| f.name.as_str()).unwrap_or_default()
+                return Err(invalid(pipeline::missing_tower_message(
+                    &scene,
+                    "start the server with --image-model DIR",
                 )));
             };
             let k = &scene.frames[0].intrinsics;
@@ -433,7 +433,11 @@ impl Jobs {
         if spec.options.batch_voxels == Some(0) {
             return Err(invalid("batch_voxels must be at least 1".into()));
         }
-        spec.options.geometry().validate().map_err(invalid)?;
+        spec.options
+            .fusion_options()
+            .geometry
+            .validate()
+            .map_err(invalid)?;
         if let Some(l) = spec.options.octree_levels.filter(|l| !(1..=8).contains(l)) {
             return Err(invalid(format!(
                 "octree_levels {l} must be between 1 and 8"
@@ -602,24 +606,9 @@ impl Jobs {
     ) -> Result<serde_json::Value, FusionError> {
         let scene =
             scene_io::read_scene_with(&job.spec.source, &self.access_for(&job.spec.source))?;
-        let o = &job.spec.options;
-        let extracting = features::needs_extraction(&scene);
-        let defaults = FusionOptions::default();
-        let options = FusionOptions {
-            voxel_size: o.voxel_size,
-            beta: o.beta,
-            embedding_space: o.embedding_space.clone(),
-            replace: o.replace || job.attempts > 1,
-            batch_voxels: o.batch_voxels.unwrap_or(defaults.batch_voxels),
-            cancel: Some(cancel),
-            provenance: serde_json::json!({ "job_id": job.id, "attempt": job.attempts }),
-            confidence: !o.no_confidence,
-            geometry: o.geometry(),
-            octree_levels: o.octree_levels.unwrap_or(defaults.octree_levels),
-            feature_encoding: o.feature_encoding,
-            device: self.device,
-            ..defaults
-        };
+        let mut options = job.spec.options.clone();
+        // A re-run replaces what an interrupted attempt may have left.
+        options.replace |= job.attempts > 1;
         // Progress goes to watchers at most every 100 ms and to the database every 500 ms.
         let last = Mutex::new((
             Instant::now() - Duration::from_secs(1),
@@ -627,6 +616,7 @@ impl Jobs {
             None::<Stage>,
         ));
         // With image-only frames, extraction is the first half of the job.
+        let extracting = features::needs_extraction(&scene);
         let (offset, share) = if extracting { (0.5, 0.5) } else { (0.0, 1.0) };
         let progress = |p: fusion::Progress| {
             let fraction = if p.stage == Stage::ExtractingFeatures {
@@ -652,55 +642,18 @@ impl Jobs {
                 let _ = self.events.send(snapshot);
             }
         };
-        let (scene, extraction) = if extracting {
-            let tower = self.image_tower.as_ref().ok_or_else(|| {
-                FusionError::Invalid(
-                    "the scene needs feature extraction but this server has no image tower (--image-model)".into(),
-                )
-            })?;
-            let extract = o.features.clone().unwrap_or_default();
-            let cancel = options.cancel.clone();
-            let (scene, report) = features::extract_scene(
-                &scene,
-                tower,
-                &extract,
-                Some(&self.feature_cache),
-                &|done, total| {
-                    progress(fusion::Progress {
-                        stage: Stage::ExtractingFeatures,
-                        done: done as u64,
-                        total: total as u64,
-                        voxels: 0,
-                        tile: 0,
-                        tiles: 1,
-                    })
-                },
-                &|| cancel.as_ref().is_some_and(|c| c.load(Ordering::Relaxed)),
-            )
-            .map_err(|e| match e {
-                FeatureError::Cancelled => FusionError::Cancelled,
-                FeatureError::Scene(e) => FusionError::Scene(e),
-                other => FusionError::Invalid(other.to_string()),
-            })?;
-            (scene, Some(report))
-        } else {
-            (scene, None)
+        let context = BuildContext {
+            scenes_root: &self.scenes_root,
+            scene_id: &job.spec.scene_id,
+            device: self.device,
+            image_tower: self.image_tower.as_deref(),
+            feature_cache: Some(&self.feature_cache),
+            cancel: Some(cancel),
+            provenance: serde_json::json!({ "job_id": job.id, "attempt": job.attempts }),
+            mesh_out: None,
         };
-        let mut options = options;
-        if let Some(report) = &extraction {
-            options.provenance["features"] = serde_json::to_value(report).expect("serialisable");
-        }
-        let report = fusion::fuse(
-            &scene,
-            &self.scenes_root,
-            &job.spec.scene_id,
-            &options,
-            &progress,
-        )?;
+        let report = build(scene, &options, context, &progress)?;
         let mut value = serde_json::to_value(&report).expect("serialisable");
-        if let Some(extraction) = extraction {
-            value["features"] = serde_json::to_value(extraction).expect("serialisable");
-        }
         value["volume_dir"] = self
             .scenes_root
             .join(&job.spec.scene_id)

@@ -3,9 +3,14 @@
 //! K nearest voxels). Text queries are turned into embeddings by the `text` tower here,
 //! after the embedding-space guard.
 //!
-//! Depends on `volume` and `text`. Knows nothing of gRPC: `api` translates requests into
-//! these calls and errors into status codes.
+//! Scans run on a [`ScanBackend`] chosen once per loaded scene: [`CpuScan`] (SIMD) or
+//! [`gpu::GpuFeatures`] (wgpu).
+//!
+//! Depends on `lesv-volume`, `lesv-models` (the text tower) and `lesv-gpu`. Knows nothing
+//! of gRPC: `lesv-service`'s `api` translates requests into these calls and errors into
+//! status codes.
 
+mod backend;
 mod budget;
 mod embed;
 pub mod gpu;
@@ -13,12 +18,13 @@ pub mod kernel;
 mod similarity;
 mod transfer;
 
+pub use backend::{CpuScan, ScanBackend, ScanSource};
 pub use budget::{Budget, CancelOnDrop};
 pub use embed::{QueryInput, label_matrix, query_embedding, relevancy_negatives, text_embeddings};
 pub use similarity::{
-    DEFAULT_NEGATIVES, MAX_TOP_K, MaskStats, RELEVANCY_TEMPERATURE, Ranked, ScanSource, ScoreMode,
-    Selection, cosines, cosines_in, default_mask_threshold, mask_stats, scores, scores_in, search,
-    search_in, select, unit_query, voxel_rows,
+    DEFAULT_NEGATIVES, MAX_TOP_K, MaskStats, RELEVANCY_TEMPERATURE, Ranked, ScoreMode, Selection,
+    cosines, cosines_in, default_mask_threshold, mask_stats, scores, scores_in, search, search_in,
+    select, unit_query, voxel_rows,
 };
 pub use transfer::{LabelMatrix, SceneIndex, TransferParams, TransferResult};
 

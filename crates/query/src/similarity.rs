@@ -9,6 +9,7 @@ use rayon::prelude::*;
 
 use super::kernel::{self, Isa};
 use super::{Budget, QueryError, SceneIndex};
+use crate::backend::{ScanSource, chunks, flatten, with_outputs};
 use lesv_volume::FeatureRows;
 
 /// LERF's canonical negatives.
@@ -124,72 +125,6 @@ pub fn unit_query(
     }
     Ok(embedding.iter().map(|v| v / norm).collect())
 }
-
-/// Feature bytes one parallel work item reads: big enough to amortise scheduling, small
-/// enough that its scores stay in L2 and that both cores get an even share.
-const CHUNK_BYTES: usize = 1 << 20;
-
-/// A run of voxels inside one shard (the unit of parallel work and of budget checks).
-struct Chunk<'a> {
-    /// Global index of the first voxel.
-    first: usize,
-    rows: FeatureRows<'a>,
-}
-
-/// What a scan reads: every shard's feature rows in volume order, and their GPU copy
-/// when the scene has one. The benchmark builds these over in-memory rows.
-#[derive(Clone, Copy, Debug)]
-pub struct ScanSource<'a> {
-    pub parts: &'a [FeatureRows<'a>],
-    pub gpu: Option<&'a crate::gpu::GpuFeatures>,
-}
-
-impl ScanSource<'_> {
-    fn voxel_count(&self) -> usize {
-        self.parts.iter().map(|p| p.len()).sum()
-    }
-}
-
-fn chunks<'a>(parts: &[FeatureRows<'a>]) -> Vec<Chunk<'a>> {
-    let mut out = Vec::new();
-    let mut first = 0;
-    for &rows in parts {
-        let per_chunk = (CHUNK_BYTES / rows.encoding().bytes_per_voxel(rows.dim())).max(64);
-        let mut start = 0;
-        while start < rows.len() {
-            let count = per_chunk.min(rows.len() - start);
-            out.push(Chunk {
-                first: first + start,
-                rows: rows.slice(start, count),
-            });
-            start += count;
-        }
-        first += rows.len();
-    }
-    out
-}
-
-/// Each chunk paired with its part of `out` (`per_row` values a row), for parallel work.
-fn with_outputs<'c, 'o, 'r>(
-    chunks: &'c [Chunk<'r>],
-    out: &'o mut [f32],
-    per_row: usize,
-) -> Vec<(&'c Chunk<'r>, &'o mut [f32])> {
-    let mut rest = out;
-    let mut work = Vec::with_capacity(chunks.len());
-    for chunk in chunks {
-        let (part, tail) = rest.split_at_mut(chunk.rows.len() * per_row);
-        work.push((chunk, part));
-        rest = tail;
-    }
-    work
-}
-
-/// `queries` (unit rows, `q` of them) back to back, the layout the kernels take.
-fn flatten(queries: &[Vec<f32>]) -> Vec<f32> {
-    queries.iter().flatten().copied().collect()
-}
-
 /// Cosines of `queries` (unit rows) with every voxel, `queries.len()` scores per voxel,
 /// voxel-major, in volume order.
 pub fn cosines(
@@ -200,7 +135,7 @@ pub fn cosines(
     let parts = index.volume().feature_rows();
     let source = ScanSource {
         parts: &parts,
-        gpu: index.gpu(),
+        backend: index.scan_backend(),
     };
     cosines_in(source, queries, budget)
 }
@@ -211,25 +146,7 @@ pub fn cosines_in(
     queries: &[Vec<f32>],
     budget: &Budget,
 ) -> Result<Vec<f32>, QueryError> {
-    if let Some(gpu) = source.gpu {
-        budget.check()?;
-        return gpu
-            .dots(queries)
-            .map_err(|e| QueryError::Internal(format!("the GPU scan failed: {e}")));
-    }
-    let isa = Isa::detect();
-    let q = queries.len();
-    let flat = flatten(queries);
-    let mut scores = vec![0f32; source.voxel_count() * q];
-    let chunks = chunks(source.parts);
-    with_outputs(&chunks, &mut scores, q)
-        .into_par_iter()
-        .try_for_each(|(chunk, out)| {
-            budget.check()?;
-            kernel::dot_rows(isa, chunk.rows, &flat, out);
-            Ok(())
-        })?;
-    Ok(scores)
+    source.backend.cosines(source.parts, queries, budget)
 }
 
 /// The query rows a mode scans with: the query, then any negatives.
@@ -270,7 +187,7 @@ pub fn scores(
     let scores = scores_in(
         ScanSource {
             parts: &parts,
-            gpu: index.gpu(),
+            backend: index.scan_backend(),
         },
         query,
         mode,
@@ -441,7 +358,7 @@ pub fn search(
     let ranked = search_in(
         ScanSource {
             parts: &parts,
-            gpu: index.gpu(),
+            backend: index.scan_backend(),
         },
         query,
         mode,
@@ -461,7 +378,7 @@ pub fn search_in(
     budget: &Budget,
 ) -> Result<Ranked, QueryError> {
     // A GPU returns every score at once; select from them.
-    let streams = source.gpu.is_none()
+    let streams = !source.backend.answers_whole_scans()
         && !matches!(
             (mode, selection),
             (

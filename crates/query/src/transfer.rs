@@ -23,7 +23,8 @@ pub struct SceneIndex {
     finest_voxel_size: f64,
     bounds: [[f32; 3]; 2],
     /// The features on a GPU, when the server scans there.
-    gpu: Option<crate::gpu::GpuFeatures>,
+    /// Where this scene's scans run (the CPU unless the catalog chose a device).
+    scan: Box<dyn crate::ScanBackend>,
 }
 
 /// `C x D` label embeddings, each row L2-normalised on construction.
@@ -122,18 +123,17 @@ impl SceneIndex {
             shard_starts,
             finest_voxel_size,
             bounds: [lo, hi],
-            gpu: None,
+            scan: Box::new(crate::CpuScan),
         }
     }
 
-    /// Scans of this scene run on `features` (uploaded from this volume) from now on.
-    pub fn attach_gpu(&mut self, features: crate::gpu::GpuFeatures) {
-        debug_assert_eq!(features.voxel_count(), self.volume.voxel_count());
-        self.gpu = Some(features);
+    /// Scans of this scene run on `backend` (made from this volume's rows) from now on.
+    pub fn set_scan_backend(&mut self, backend: Box<dyn crate::ScanBackend>) {
+        self.scan = backend;
     }
 
-    pub fn gpu(&self) -> Option<&crate::gpu::GpuFeatures> {
-        self.gpu.as_ref()
+    pub fn scan_backend(&self) -> &dyn crate::ScanBackend {
+        self.scan.as_ref()
     }
 
     /// DATA_LOSS when a shard's file shrank under its mapping while this scene was read:

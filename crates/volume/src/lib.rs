@@ -1,14 +1,18 @@
-//! Volume store: the on-disk form of a fused scene and its reader and writer.
+//! Volume store: the stored form of a fused scene, its reader and writer, and the store
+//! they go through.
 //!
 //! Owns the format (see `FORMAT.md` beside this file): `manifest.json` plus shard files
-//! of 64-byte-aligned little-endian columns, memory-mapped and read in place. Depends on
-//! nothing else in the crate; `fusion` writes volumes, `query` and `api` read them.
+//! of 64-byte-aligned little-endian columns, read in place. Files are reached through the
+//! [`Directory`] seam (`directory.rs`): [`LocalDirectory`] memory-maps a local disk,
+//! [`RamDirectory`] holds files in memory. Depends on no other LESV crate;
+//! `lesv-fusion` writes volumes, `lesv-query` and `lesv-service` read them.
 
 #[cfg(target_endian = "big")]
 compile_error!(
     "the volume format is little-endian and read in place; big-endian targets are not supported"
 );
 
+mod directory;
 mod encoding;
 mod error;
 mod fault;
@@ -21,12 +25,13 @@ mod reader;
 mod shard;
 mod writer;
 
+pub use directory::{Directory, FileBytes, LocalDirectory, RamDirectory};
 pub use encoding::{FeatureEncoding, FeatureRows, quantize_row};
 pub use error::{Result, VolumeError};
 pub use key::{MAX_LEVEL, RootCube, VoxelKey};
 pub use manifest::{FORMAT_VERSION, MANIFEST_FILE, Manifest, ShardEntry};
 pub use pack::{PACKED_EXTENSION, pack, unpack};
-pub use random::{write_random_volume, write_random_volume_as};
+pub use random::{write_random_volume, write_random_volume_as, write_random_volume_in};
 pub use reader::{Volume, is_volume_dir};
 pub use shard::{ALIGN, Column, SHARD_MAGIC, SHARD_VERSION, Shard, ShardColumns};
 pub use writer::{VolumeSpec, VolumeWriter, validate_scene_id};

@@ -63,8 +63,13 @@ impl Manifest {
     }
 
     pub fn read(dir: &Path) -> Result<Manifest> {
+        Self::read_in(&crate::LocalDirectory, dir)
+    }
+
+    /// The manifest of the volume at `dir` in `directory`, checked.
+    pub fn read_in(directory: &dyn crate::Directory, dir: &Path) -> Result<Manifest> {
         let path = dir.join(MANIFEST_FILE);
-        let text = std::fs::read(&path).map_err(VolumeError::io(&path))?;
+        let text = directory.read(&path).map_err(VolumeError::io(&path))?;
         let manifest: Manifest =
             serde_json::from_slice(&text).map_err(|e| VolumeError::InvalidManifest {
                 path: path.clone(),

@@ -48,6 +48,30 @@ pub fn write_random_volume_as(
     seed: u64,
     encoding: FeatureEncoding,
 ) -> Result<Manifest> {
+    write_random_volume_in(
+        std::sync::Arc::new(crate::LocalDirectory),
+        scenes_root,
+        scene_id,
+        voxels,
+        dim,
+        shard_voxels,
+        seed,
+        encoding,
+    )
+}
+
+/// [`write_random_volume_as`] into any store.
+#[allow(clippy::too_many_arguments)]
+pub fn write_random_volume_in(
+    directory: std::sync::Arc<dyn crate::Directory>,
+    scenes_root: &Path,
+    scene_id: &str,
+    voxels: usize,
+    dim: usize,
+    shard_voxels: usize,
+    seed: u64,
+    encoding: FeatureEncoding,
+) -> Result<Manifest> {
     let mut rng = ChaCha8Rng::seed_from_u64(seed);
     let spec = VolumeSpec {
         scene_id: scene_id.into(),
@@ -60,7 +84,7 @@ pub fn write_random_volume_as(
         },
         provenance: serde_json::json!({ "generator": "random", "seed": seed }),
     };
-    let mut writer = VolumeWriter::create(scenes_root, spec, true)?;
+    let mut writer = VolumeWriter::create_in(directory, scenes_root, spec, true)?;
     // Mean gap between codes keeps the keys inside the 2^30-cell grid for any count we use.
     let max_gap = ((1u64 << 30) / (voxels as u64 + 1)).clamp(1, 200);
     let mut morton = 0u64;

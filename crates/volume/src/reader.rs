@@ -1,8 +1,9 @@
-//! Opening a published volume: the manifest, then every shard memory-mapped and checked
-//! against it.
+//! Opening a published volume: the manifest, then every shard opened from its
+//! `Directory` (memory-mapped on a local disk) and checked against it.
 
 use std::path::{Path, PathBuf};
 
+use super::directory::{Directory, LocalDirectory};
 use super::error::{Result, VolumeError};
 use super::key::{RootCube, VoxelKey};
 use super::manifest::{MANIFEST_FILE, Manifest};
@@ -24,11 +25,16 @@ impl Volume {
     /// `verify_data = false` checks structure, sizes and header checksums only, for callers
     /// that verified the same files moments ago.
     pub fn open_with(dir: &Path, verify_data: bool) -> Result<Volume> {
-        let manifest = Manifest::read(dir)?;
+        Self::open_in(&LocalDirectory, dir, verify_data)
+    }
+
+    /// [`Volume::open_with`] from any store.
+    pub fn open_in(directory: &dyn Directory, dir: &Path, verify_data: bool) -> Result<Volume> {
+        let manifest = Manifest::read_in(directory, dir)?;
         let mut shards = Vec::with_capacity(manifest.shards.len());
         for entry in &manifest.shards {
             let path = dir.join(&entry.file);
-            let shard = Shard::open(&path, verify_data)?;
+            let shard = Shard::open_in(directory, &path, verify_data)?;
             let mismatch = |what: String| {
                 Err(VolumeError::ManifestMismatch {
                     path: path.clone(),

@@ -1,13 +1,11 @@
 //! The shard file: a fixed header, a column table, and 64-byte-aligned little-endian
 //! columns that are memory-mapped and read in place. See FORMAT.md for the byte layout.
 
-use std::fs::File;
-use std::io::{BufWriter, Write};
 use std::path::{Path, PathBuf};
 
 use half::f16;
-use memmap2::Mmap;
 
+use super::directory::{Directory, FileBytes, LocalDirectory};
 use super::encoding::{FeatureEncoding, FeatureRows};
 use super::error::{Result, VolumeError};
 
@@ -183,7 +181,13 @@ fn header_len(columns: usize) -> u64 {
 
 /// Writes one shard file; returns the header's CRC (recorded in the manifest).
 /// Little-endian only: this crate does not build for big-endian targets (see mod.rs).
-pub(crate) fn write_shard(path: &Path, columns: &ShardColumns, feature_dim: usize) -> Result<u32> {
+/// Writes a shard file to `directory`; returns its header CRC and length.
+pub(crate) fn write_shard(
+    directory: &dyn Directory,
+    path: &Path,
+    columns: &ShardColumns,
+    feature_dim: usize,
+) -> Result<(u32, u64)> {
     let n = columns.len() as u64;
     let set = columns_for(columns.feature.encoding());
     let mut entries = Vec::with_capacity(set.len());
@@ -201,28 +205,21 @@ pub(crate) fn write_shard(path: &Path, columns: &ShardColumns, feature_dim: usiz
     }
     let header = encode_header(n, feature_dim as u32, &entries);
     let header_crc = le_u32(&header, 32);
-
-    let file = File::create(path).map_err(VolumeError::io(path))?;
-    let mut out = BufWriter::with_capacity(1 << 20, file);
-    let mut written = header.len() as u64;
-    out.write_all(&header).map_err(VolumeError::io(path))?;
-    for (column, entry) in set.iter().zip(&entries) {
-        let pad = entry.offset - written;
-        out.write_all(&[0u8; ALIGN as usize][..pad as usize])
-            .map_err(VolumeError::io(path))?;
-        out.write_all(columns.bytes(*column))
-            .map_err(VolumeError::io(path))?;
-        written = entry.offset + entry.length;
-    }
-    let pad = align_up(written) - written;
-    out.write_all(&[0u8; ALIGN as usize][..pad as usize])
+    let len = directory
+        .write(path, &mut |out| {
+            let mut written = header.len() as u64;
+            out.write_all(&header)?;
+            for (column, entry) in set.iter().zip(&entries) {
+                let pad = entry.offset - written;
+                out.write_all(&[0u8; ALIGN as usize][..pad as usize])?;
+                out.write_all(columns.bytes(*column))?;
+                written = entry.offset + entry.length;
+            }
+            let pad = align_up(written) - written;
+            out.write_all(&[0u8; ALIGN as usize][..pad as usize])
+        })
         .map_err(VolumeError::io(path))?;
-    let file = out.into_inner().map_err(|e| VolumeError::Io {
-        path: path.into(),
-        cause: e.into_error(),
-    })?;
-    file.sync_all().map_err(VolumeError::io(path))?;
-    Ok(header_crc)
+    Ok((header_crc, len))
 }
 
 /// Header bytes; the CRC field (bytes 32..36) covers the whole header with itself zeroed.
@@ -259,24 +256,13 @@ fn le_u64(b: &[u8], at: usize) -> u64 {
     u64::from_le_bytes(b[at..at + 8].try_into().unwrap())
 }
 
-/// `madvise(DONTNEED)` on a read-only shared file mapping: drops its page-table entries
-/// (and so this process's resident pages) without touching the file or the page cache.
-fn shard_release(map: &Mmap) {
-    // SAFETY: the mapping is shared, read-only and file-backed, so DONTNEED cannot lose
-    // data: the next access faults the same bytes back in from the page cache or file.
-    if let Err(e) = unsafe { map.unchecked_advise(memmap2::UncheckedAdvice::DontNeed) } {
-        tracing::debug!(error = %e, "madvise(DONTNEED) failed");
-    }
-}
-
-/// A memory-mapped shard whose header, lengths and checksums have been checked.
-/// Column accessors borrow straight from the mapping: nothing is copied to the heap.
+/// A shard whose header, lengths and checksums have been checked, read in place from
+/// its [`Directory`]'s bytes (a memory mapping on a local disk). Column accessors borrow
+/// straight from those bytes: nothing is copied to the heap.
 #[derive(Debug)]
 pub struct Shard {
     path: PathBuf,
-    /// Declared before `map`: it is unregistered before the mapping goes away.
-    watched: super::fault::Watched,
-    map: Mmap,
+    file: Box<dyn FileBytes>,
     voxel_count: usize,
     feature_dim: usize,
     encoding: FeatureEncoding,
@@ -286,12 +272,19 @@ pub struct Shard {
 }
 
 impl Shard {
-    /// Maps `path` and checks everything before trusting a byte: magic, version, header
-    /// CRC, column table, bounds, alignment, then (if `verify_data`) every column's CRC;
-    /// key order and validity always.
+    /// Maps `path` (a local file) and checks everything before trusting a byte; see
+    /// [`Shard::open_in`].
     pub fn open(path: &Path, verify_data: bool) -> Result<Shard> {
-        let file = File::open(path).map_err(VolumeError::io(path))?;
-        let file_len = file.metadata().map_err(VolumeError::io(path))?.len();
+        Self::open_in(&LocalDirectory, path, verify_data)
+    }
+
+    /// Opens `path` in `directory` and checks everything before trusting a byte: magic,
+    /// version, header CRC, column table, bounds, alignment, then (if `verify_data`) every
+    /// column's CRC; key order and validity always.
+    pub fn open_in(directory: &dyn Directory, path: &Path, verify_data: bool) -> Result<Shard> {
+        let file = directory.open(path).map_err(VolumeError::io(path))?;
+        let b = file.bytes();
+        let file_len = b.len() as u64;
         let truncated = |what: &str, needed: u64| VolumeError::Truncated {
             path: path.into(),
             what: what.into(),
@@ -299,21 +292,19 @@ impl Shard {
             actual: file_len,
         };
         if file_len < FIXED_HEADER_LEN as u64 {
-            if file_len >= 8 {
-                let mut magic = [0u8; 8];
-                std::io::Read::read_exact(&mut &file, &mut magic).map_err(VolumeError::io(path))?;
-                if magic != SHARD_MAGIC {
-                    return Err(VolumeError::BadMagic { path: path.into() });
-                }
+            if file_len >= 8 && b[..8] != SHARD_MAGIC {
+                return Err(VolumeError::BadMagic { path: path.into() });
             }
             return Err(truncated("the shard header", FIXED_HEADER_LEN as u64));
         }
-        // SAFETY: lesv never rewrites a published shard (writers publish new directories).
-        // Someone else may: a shrunk file is caught by the SIGBUS watch (volume::fault),
-        // changed bytes by the catalog's re-verification and the scans' range checks.
-        let map = unsafe { Mmap::map(&file) }.map_err(VolumeError::io(path))?;
-        let watched = super::fault::watch(map.as_ptr(), map.len());
-        let b = &map[..];
+        // Columns are cast in place: a `Directory` must hand out 64-aligned bytes (a
+        // mapping is page-aligned; `RamDirectory` aligns its buffers).
+        if !(b.as_ptr() as usize).is_multiple_of(ALIGN as usize) {
+            return Err(VolumeError::MalformedShard {
+                path: path.into(),
+                reason: "the store handed out bytes that are not 64-byte aligned".into(),
+            });
+        }
         if b[..8] != SHARD_MAGIC {
             return Err(VolumeError::BadMagic { path: path.into() });
         }
@@ -427,8 +418,7 @@ impl Shard {
             encoding,
             header_crc: stored_crc,
             ranges,
-            watched,
-            map,
+            file,
         };
         // Keys are checked even without `verify_data` (8 bytes a voxel): every reader
         // decodes them and may rely on them being valid and sorted.
@@ -462,7 +452,7 @@ impl Shard {
     /// Whether a read of this shard's mapping went past the file's end (it was truncated
     /// on disk after it was mapped): its data can no longer be trusted.
     pub fn faulted(&self) -> bool {
-        self.watched.faulted()
+        self.file.faulted()
     }
 
     pub fn path(&self) -> &Path {
@@ -486,7 +476,7 @@ impl Shard {
     }
 
     pub fn mapped_bytes(&self) -> usize {
-        self.map.len()
+        self.file.bytes().len()
     }
 
     fn column(&self, column: Column) -> &[u8] {
@@ -495,10 +485,10 @@ impl Shard {
             .position(|c| *c == column)
             .expect("only columns of the shard's encoding are asked for");
         let (start, end) = self.ranges[slot];
-        &self.map[start..end]
+        &self.file.bytes()[start..end]
     }
 
-    // The casts cannot fail: the map is page-aligned, every column offset is 64-aligned
+    // The casts cannot fail: the bytes start 64-aligned, every column offset is 64-aligned
     // and every length a multiple of the element size (all checked in `open`).
     pub fn keys(&self) -> &[u64] {
         bytemuck::cast_slice(self.column(Column::Keys))
@@ -512,46 +502,21 @@ impl Shard {
         bytemuck::cast_slice(self.column(Column::Colour))
     }
 
-    /// Asks the kernel to start reading the whole shard into the page cache (async).
-    /// One `madvise(WILLNEED)` reads ahead at most the device's readahead window (a few
-    /// MiB), so the shard is advised in 4 MiB pieces.
+    /// Asks for the whole shard to be read into memory ahead of use (async; on a local
+    /// disk, into the page cache).
     pub fn prefetch(&self) {
-        const PIECE: usize = 4 << 20;
-        for offset in (0..self.map.len()).step_by(PIECE) {
-            let len = PIECE.min(self.map.len() - offset);
-            if let Err(e) = self
-                .map
-                .advise_range(memmap2::Advice::WillNeed, offset, len)
-            {
-                tracing::debug!(path = %self.path.display(), error = %e, "madvise(WILLNEED) failed");
-                return;
-            }
-        }
+        self.file.prefetch();
     }
 
-    /// Drops this process's page-table entries for the shard (its resident memory); the
-    /// data stays in the page cache.
+    /// Drops this process's resident pages of the shard; on a local disk the data stays
+    /// in the page cache.
     pub fn release(&self) {
-        shard_release(&self.map);
+        self.file.release();
     }
 
-    /// Pages of the shard resident in the page cache, of all its pages (`mincore`).
+    /// Fraction of the shard resident in memory (on a local disk: in the page cache).
     pub fn cached_fraction(&self) -> f64 {
-        let page = 4096usize;
-        let pages = self.map.len().div_ceil(page);
-        let mut resident = vec![0u8; pages];
-        // SAFETY: the mapping is live and `resident` holds one byte per page.
-        let rc = unsafe {
-            libc::mincore(
-                self.map.as_ptr() as *mut libc::c_void,
-                self.map.len(),
-                resident.as_mut_ptr(),
-            )
-        };
-        if rc != 0 || pages == 0 {
-            return 0.0;
-        }
-        resident.iter().filter(|&&b| b & 1 == 1).count() as f64 / pages as f64
+        self.file.cached_fraction()
     }
 
     pub fn feature_encoding(&self) -> FeatureEncoding {

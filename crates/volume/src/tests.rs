@@ -389,3 +389,78 @@ fn int8_volumes_round_trip_within_a_code_step_and_record_their_encoding() {
         FeatureEncoding::F16
     );
 }
+
+/// The in-memory store writes the bytes the local one does, reads them back through the
+/// same checks, and publishes atomically; a damaged file is caught as on disk.
+#[test]
+fn an_in_memory_directory_holds_the_same_volume_as_a_local_one() {
+    let local = tempfile::tempdir().unwrap();
+    let ram = std::sync::Arc::new(RamDirectory::new());
+    let root = Path::new("/mem/scenes");
+    for encoding in [FeatureEncoding::F16, FeatureEncoding::Int8] {
+        let id = format!("v-{encoding}");
+        write_random_volume_as(local.path(), &id, 3000, 24, 1000, 5, encoding).unwrap();
+        write_random_volume_in(ram.clone(), root, &id, 3000, 24, 1000, 5, encoding).unwrap();
+        let on_disk = Volume::open(&local.path().join(&id)).unwrap();
+        let in_memory = Volume::open_in(&*ram, &root.join(&id), true).unwrap();
+        assert_eq!(in_memory.shards().len(), 3);
+        for (a, b) in on_disk.shards().iter().zip(in_memory.shards()) {
+            let name = a.path().file_name().unwrap();
+            let disk_bytes = fs::read(a.path()).unwrap();
+            assert_eq!(
+                disk_bytes,
+                ram.read(&root.join(&id).join(name)).unwrap(),
+                "{id}/{name:?}"
+            );
+            assert_eq!(a.keys(), b.keys());
+            assert_eq!(a.features().len(), b.features().len());
+        }
+    }
+    // Nothing of the writers' staging is left, and only the two volumes are there.
+    let files = ram.files();
+    assert!(
+        files
+            .iter()
+            .all(|f| !f.to_string_lossy().contains(".staging")),
+        "{files:?}"
+    );
+    assert_eq!(files.len(), 2 * 4, "{files:?}");
+    // Replacing swaps the volume whole; without replace it is refused.
+    let id = "v-f16";
+    let spec = |seed: u64| VolumeSpec {
+        scene_id: id.into(),
+        feature_dim: 24,
+        feature_encoding: FeatureEncoding::F16,
+        embedding_space: "random".into(),
+        root: RootCube {
+            origin: glam::DVec3::ZERO,
+            root_size: 1.0,
+        },
+        provenance: serde_json::json!({ "seed": seed }),
+    };
+    assert!(matches!(
+        VolumeWriter::create_in(ram.clone(), root, spec(1), false),
+        Err(VolumeError::AlreadyExists { .. })
+    ));
+    write_random_volume_in(
+        ram.clone(),
+        root,
+        id,
+        500,
+        24,
+        1000,
+        9,
+        FeatureEncoding::F16,
+    )
+    .unwrap();
+    let replaced = Volume::open_in(&*ram, &root.join(id), true).unwrap();
+    assert_eq!((replaced.shards().len(), replaced.voxel_count()), (1, 500));
+    // A flipped feature byte is a checksum mismatch, as on disk.
+    let shard = root.join(id).join("shard-00000.lsv");
+    let mut bytes = ram.read(&shard).unwrap();
+    let last = bytes.len() - 100;
+    bytes[last] ^= 0x40;
+    ram.put(&shard, bytes);
+    let err = Volume::open_in(&*ram, &root.join(id), true).unwrap_err();
+    assert!(matches!(err, VolumeError::ChecksumMismatch { .. }), "{err}");
+}

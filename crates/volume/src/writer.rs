@@ -1,11 +1,13 @@
-//! Streaming volume writer: shards go to disk as they come (memory is bounded by one
+//! Streaming volume writer: shards go to the store as they come (memory is bounded by one
 //! shard), and the finished volume appears atomically under its final name.
 
 use std::fs::{self, File};
 use std::path::{Path, PathBuf};
+use std::sync::Arc;
 
 use glam::DVec3;
 
+use super::directory::{Directory, LocalDirectory};
 use super::encoding::{FeatureEncoding, FeatureRows, quantize_row};
 use super::error::{Result, VolumeError};
 use super::key::{RootCube, VoxelKey};
@@ -25,6 +27,7 @@ pub struct VolumeSpec {
 }
 
 pub struct VolumeWriter {
+    directory: Arc<dyn Directory>,
     spec: VolumeSpec,
     staging: PathBuf,
     target: PathBuf,
@@ -56,15 +59,27 @@ impl VolumeWriter {
     /// a hidden staging directory beside it (same file system, so the final rename is
     /// atomic); a writer dropped before [`finish`](Self::finish) leaves nothing behind.
     pub fn create(scenes_root: &Path, spec: VolumeSpec, replace: bool) -> Result<VolumeWriter> {
+        Self::create_in(Arc::new(LocalDirectory), scenes_root, spec, replace)
+    }
+
+    /// [`VolumeWriter::create`] in any store.
+    pub fn create_in(
+        directory: Arc<dyn Directory>,
+        scenes_root: &Path,
+        spec: VolumeSpec,
+        replace: bool,
+    ) -> Result<VolumeWriter> {
         validate_scene_id(&spec.scene_id)?;
         if spec.feature_dim == 0 {
             return Err(VolumeError::InvalidInput(
                 "feature dimension must be at least 1".into(),
             ));
         }
-        fs::create_dir_all(scenes_root).map_err(VolumeError::io(scenes_root))?;
+        directory
+            .create_dir_all(scenes_root)
+            .map_err(VolumeError::io(scenes_root))?;
         let target = scenes_root.join(&spec.scene_id);
-        if target.exists() && !replace {
+        if directory.exists(&target) && !replace {
             return Err(VolumeError::AlreadyExists { path: target });
         }
         let nonce = std::time::SystemTime::now()
@@ -76,8 +91,11 @@ impl VolumeWriter {
             spec.scene_id,
             std::process::id()
         ));
-        fs::create_dir(&staging).map_err(VolumeError::io(&staging))?;
+        directory
+            .create_dir(&staging)
+            .map_err(VolumeError::io(&staging))?;
         Ok(VolumeWriter {
+            directory,
             spec,
             staging,
             target,
@@ -121,7 +139,7 @@ impl VolumeWriter {
         self.levels = Some((min_level, max_level));
         let file = format!("shard-{:05}.lsv", self.shards.len());
         let path = self.staging.join(&file);
-        let header_crc32 = match (self.spec.feature_encoding, columns.feature) {
+        let (header_crc32, bytes) = match (self.spec.feature_encoding, columns.feature) {
             (FeatureEncoding::Int8, FeatureRows::F16 { .. }) => {
                 let dim = self.spec.feature_dim;
                 let mut codes = vec![0i8; columns.len() * dim];
@@ -142,16 +160,15 @@ impl VolumeWriter {
                     },
                     ..*columns
                 };
-                write_shard(&path, &quantised, dim)?
+                write_shard(&*self.directory, &path, &quantised, dim)?
             }
             (FeatureEncoding::F16, FeatureRows::Int8 { .. }) => {
                 return Err(VolumeError::InvalidInput(
                     "int8 feature rows cannot be written to an f16 volume".into(),
                 ));
             }
-            _ => write_shard(&path, columns, self.spec.feature_dim)?,
+            _ => write_shard(&*self.directory, &path, columns, self.spec.feature_dim)?,
         };
-        let bytes = fs::metadata(&path).map_err(VolumeError::io(&path))?.len();
         self.shards.push(ShardEntry {
             file,
             voxel_count: columns.len() as u64,
@@ -186,12 +203,11 @@ impl VolumeWriter {
         };
         let path = self.staging.join(MANIFEST_FILE);
         let json = serde_json::to_vec_pretty(&manifest).expect("manifest serialises");
-        fs::write(&path, json).map_err(VolumeError::io(&path))?;
-        File::open(&path)
-            .and_then(|f| f.sync_all())
+        self.directory
+            .write(&path, &mut |out| out.write_all(&json))
             .map_err(VolumeError::io(&path))?;
-        sync_dir(&self.staging)?;
-        publish(&self.staging, &self.target, self.replace)?;
+        self.directory
+            .publish(&self.staging, &self.target, self.replace)?;
         self.finished = true;
         Ok(manifest)
     }
@@ -200,7 +216,7 @@ impl VolumeWriter {
 impl Drop for VolumeWriter {
     fn drop(&mut self) {
         if !self.finished {
-            let _ = fs::remove_dir_all(&self.staging);
+            let _ = self.directory.remove_dir_all(&self.staging);
         }
     }
 }
@@ -211,10 +227,11 @@ pub(crate) fn sync_dir(dir: &Path) -> Result<()> {
         .map_err(VolumeError::io(dir))
 }
 
-/// Moves a complete, synced `staging` directory to `target` so that readers see either
-/// the old volume or the new one, never a mix. Replacing uses `renameat2(RENAME_EXCHANGE)`,
+/// Syncs `staging` and moves it to `target` so that readers see either the old volume or
+/// the new one, never a mix (the local store's publish). Replacing uses `renameat2(RENAME_EXCHANGE)`,
 /// which std does not expose, to swap the two directories in one step.
 pub(crate) fn publish(staging: &Path, target: &Path, replace: bool) -> Result<()> {
+    sync_dir(staging)?;
     let parent = target.parent().unwrap_or(Path::new("."));
     if target.exists() {
         if !replace {

@@ -7,8 +7,8 @@ use std::time::{Duration, Instant};
 use serde::Serialize;
 
 use super::{BenchOptions, ms};
-use crate::catalog::{Catalog, Lookup};
 use lesv_query::{Budget, ScoreMode, Selection, search};
+use lesv_service::catalog::{Catalog, Lookup};
 use lesv_volume::{Volume, write_random_volume};
 
 #[derive(Clone, Debug, Serialize)]

@@ -11,7 +11,7 @@ use serde::Serialize;
 use super::{BenchOptions, Check, available_memory, median, ms};
 use lesv_gpu::Gpu;
 use lesv_query::gpu::GpuFeatures;
-use lesv_query::{Budget, ScanSource, ScoreMode, Selection, cosines_in, search_in};
+use lesv_query::{Budget, CpuScan, ScanSource, ScoreMode, Selection, cosines_in, search_in};
 use lesv_volume::{FeatureRows, quantize_row};
 
 /// One size, every kernel. Times are medians in milliseconds; `None` = not run (with
@@ -173,7 +173,7 @@ pub fn run(
         }];
         let f16_source = ScanSource {
             parts: &f16_parts,
-            gpu: None,
+            backend: &CpuScan,
         };
         let floor = median(runs, || {
             std::hint::black_box(read_floor(bytemuck::cast_slice(&values)));
@@ -204,7 +204,7 @@ pub fn run(
                 let resident = GpuFeatures::upload(gpu.clone(), &f16_parts)?;
                 let source = ScanSource {
                     parts: &f16_parts,
-                    gpu: Some(&resident),
+                    backend: &resident,
                 };
                 let t = median(runs.min(3), || {
                     std::hint::black_box(
@@ -240,7 +240,7 @@ pub fn run(
         }];
         let int8_source = ScanSource {
             parts: &int8_parts,
-            gpu: None,
+            backend: &CpuScan,
         };
         let int8_floor = median(runs, || {
             std::hint::black_box(

@@ -134,7 +134,7 @@ pub fn demo(args: DemoArgs) -> Result<()> {
     println!("3/3  serving on {} (Ctrl-C stops)", args.addr);
     let (dir, addr, has_text) = (args.dir.clone(), args.addr, tower.is_some());
     let has_image = image_tower.is_some();
-    let mut config = lesv_server::config::Config::default();
+    let mut config = lesv_service::config::Config::default();
     config.server.data = Some(data.clone());
     config.server.addr = args.addr;
     if has_image {

@@ -116,7 +116,7 @@ impl ExtractArgs {
         if o == ExtractOptions::default() {
             return None;
         }
-        Some(lesv_server::api::pb_features(&o))
+        Some(lesv_service::api::pb_features(&o))
     }
 }
 

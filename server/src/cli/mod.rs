@@ -13,7 +13,6 @@ use std::process::ExitCode;
 
 use anyhow::{Context, Result, bail};
 use clap::{Args, Parser, Subcommand};
-use lesv_fusion::{self as fusion, FusionOptions};
 use lesv_scene::{self as scene_io, npy};
 use lesv_synthetic::{self as synthetic, SyntheticOptions};
 use lesv_volume as volume;
@@ -203,18 +202,6 @@ pub struct GeometryArgs {
     /// TSDF truncation, in cells of each level.
     #[arg(long, default_value_t = 3.0)]
     truncation_voxels: f64,
-}
-
-impl GeometryArgs {
-    fn options(&self) -> lesv_geometry::GeometryOptions {
-        lesv_geometry::GeometryOptions {
-            levels: self.tsdf_levels,
-            truncation_voxels: self.truncation_voxels,
-            tau_q: self.tau_q,
-            temperature: self.temperature,
-            sigma: self.sigma,
-        }
-    }
 }
 
 #[derive(Args, Debug)]
@@ -489,31 +476,39 @@ fn fuse(args: FuseArgs) -> Result<()> {
         true => args.image.load(args.onnxruntime.as_deref(), None)?,
         false => None,
     };
-    let (scene, extraction) =
-        features::complete_scene(scene, image_tower.as_deref(), &args.extract, &progress)?;
-    let options = FusionOptions {
+    let g = &args.geometry;
+    let options = lesv_jobs::JobOptions {
         voxel_size: args.voxel_size,
         beta: args.beta,
-        depth_weight: !args.no_depth_weight,
-        octree_levels: args.octree_levels,
-        feature_encoding: args.feature_encoding,
-        device: args.device,
-        footprint_scale: args.footprint_scale,
-        confidence: !args.geometry.no_confidence,
-        geometry: args.geometry.options(),
-        mesh_out: args.mesh.clone(),
-        batch_voxels: args.batch_voxels,
-        embedding_space: args.embedding_space,
+        embedding_space: args.embedding_space.clone(),
         replace: args.force,
-        ..Default::default()
+        batch_voxels: Some(args.batch_voxels),
+        no_confidence: g.no_confidence,
+        sigma: g.sigma,
+        tsdf_levels: Some(g.tsdf_levels),
+        tau_q: Some(g.tau_q),
+        temperature: Some(g.temperature),
+        truncation_voxels: Some(g.truncation_voxels),
+        octree_levels: Some(args.octree_levels),
+        footprint_scale: Some(args.footprint_scale),
+        no_depth_weight: args.no_depth_weight,
+        features: Some(args.extract.options()),
+        feature_encoding: args.feature_encoding,
     };
-    let report = fusion::fuse(
-        &scene,
-        &args.data.join("scenes"),
-        &args.scene_id,
-        &options,
-        &|p| progress.update(p.stage.name(), p.done, p.total),
-    )?;
+    let context = lesv_jobs::BuildContext {
+        scenes_root: &args.data.join("scenes"),
+        scene_id: &args.scene_id,
+        device: args.device,
+        image_tower: image_tower.as_deref(),
+        feature_cache: None,
+        cancel: None,
+        provenance: serde_json::Value::Null,
+        mesh_out: args.mesh.clone(),
+    };
+    let built = lesv_jobs::build(scene, &options, context, &|p| {
+        progress.update(p.stage.name(), p.done, p.total)
+    })?;
+    let (report, extraction) = (built.fusion, built.features);
     progress.finish();
     if args.json {
         let mut value = serde_json::to_value(&report).expect("serialisable");

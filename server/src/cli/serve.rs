@@ -10,10 +10,10 @@ use anyhow::{Context, Result, bail};
 use clap::{Args, Subcommand};
 use lesv_models::features::ImageTower;
 use lesv_models::text::TextTower;
-use lesv_server::api::{self, ServeOptions, TlsFiles};
-use lesv_server::catalog::Catalog;
-use lesv_server::config::{self, Config, LogFormat};
-use lesv_server::metrics::Metrics;
+use lesv_service::api::{self, ServeOptions, TlsFiles};
+use lesv_service::catalog::Catalog;
+use lesv_service::config::{self, Config, LogFormat};
+use lesv_service::metrics::Metrics;
 
 use super::{print_json, runtime};
 
@@ -443,7 +443,7 @@ pub fn serve(config: &Config, towers: Loaded, ready: impl FnOnce(SocketAddr)) ->
     runtime()?.block_on(async move {
         if let Some(addr) = metrics_addr {
             let local =
-                lesv_server::metrics::serve(addr, metrics, metrics_tokens, api::shutdown_signal())
+                lesv_service::metrics::serve(addr, metrics, metrics_tokens, api::shutdown_signal())
                     .await?;
             tracing::info!(addr = %local, "serving Prometheus metrics on /metrics");
             println!("lesv: metrics on {local}");

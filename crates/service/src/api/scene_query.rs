@@ -274,6 +274,36 @@ impl SceneQueryService {
         Ok((scene, chunk, embedding, mode))
     }
 
+    /// The scan Similarity and Mask share: `selection` of `scene`'s voxels scored by
+    /// `embedding` in `mode`, off the async runtime, with `then` run on the result there
+    /// too; counted, and refused past the answer cap (`hint` says how to ask for less).
+    async fn scan<T: Send + 'static>(
+        &self,
+        scene: &Arc<LoadedScene>,
+        (embedding, mode): (Vec<f32>, ScoreMode),
+        selection: Selection,
+        budget: &Budget,
+        hint: &str,
+        then: impl FnOnce(&Scored) -> T + Send + 'static,
+    ) -> Result<(Scored, T), Status> {
+        let (s, b) = (scene.clone(), budget.clone());
+        let (scored, extra) = run_blocking(budget, move || {
+            let ranked = query::search(&s.index, &embedding, &mode, selection, &b)?;
+            let scored = Scored {
+                scene: s,
+                ranked,
+                mode,
+            };
+            let extra = then(&scored);
+            Ok((scored, extra))
+        })
+        .await
+        .map_err(|e| self.scan_failed(scene.index.volume().scene_id(), e))?;
+        self.count_scan(scene);
+        self.check_answer_size(scored.ranked.voxels.len(), hint)?;
+        Ok((scored, extra))
+    }
+
     /// Streams `scored.selected` in chunks of `chunk`, each built by `message`.
     fn stream_chunks<M: Send + 'static>(
         scored: Scored,
@@ -593,26 +623,20 @@ impl SceneQuery for SceneQueryService {
                 "top_k {k} must be between 1 and {max_k}; leave it out to get every voxel"
             )));
         }
-        let (s, b) = (scene.clone(), budget.clone());
-        let scored = run_blocking(&budget, move || {
-            let selection = Selection {
-                top_k: r.top_k.map(|k| k as usize),
-                min_score: r.min_score,
-            };
-            let ranked = query::search(&s.index, &embedding, &mode, selection, &b)?;
-            Ok(Scored {
-                scene: s,
-                ranked,
-                mode,
-            })
-        })
-        .await
-        .map_err(|e| self.scan_failed(scene.index.volume().scene_id(), e))?;
-        self.count_scan(&scene);
-        self.check_answer_size(
-            scored.ranked.voxels.len(),
-            "ask for top_k or a higher min_score",
-        )?;
+        let selection = Selection {
+            top_k: r.top_k.map(|k| k as usize),
+            min_score: r.min_score,
+        };
+        let (scored, ()) = self
+            .scan(
+                &scene,
+                (embedding, mode),
+                selection,
+                &budget,
+                "ask for top_k or a higher min_score",
+                |_| (),
+            )
+            .await?;
         let scene_voxels = scene.index.volume().voxel_count() as u64;
         let stream = Self::stream_chunks(
             scored,
@@ -657,29 +681,16 @@ impl SceneQuery for SceneQueryService {
             .threshold
             .unwrap_or_else(|| query::default_mask_threshold(&mode));
         in_range(threshold, &mode, "threshold")?;
-        let (s, b) = (scene.clone(), budget.clone());
-        let (scored, stats) = run_blocking(&budget, move || {
-            let ranked = query::search(
-                &s.index,
-                &embedding,
-                &mode,
+        let (scored, stats) = self
+            .scan(
+                &scene,
+                (embedding, mode),
                 Selection::min_score(threshold),
-                &b,
-            )?;
-            let stats = query::mask_stats(&s.index, &ranked);
-            Ok((
-                Scored {
-                    scene: s,
-                    ranked,
-                    mode,
-                },
-                stats,
-            ))
-        })
-        .await
-        .map_err(|e| self.scan_failed(scene.index.volume().scene_id(), e))?;
-        self.count_scan(&scene);
-        self.check_answer_size(scored.ranked.voxels.len(), "raise the threshold")?;
+                &budget,
+                "raise the threshold",
+                |scored| query::mask_stats(&scored.scene.index, &scored.ranked),
+            )
+            .await?;
         let stats = pb::MaskStats {
             count: stats.count as u64,
             bounds: stats.bounds.as_flattened().to_vec(),

@@ -5,7 +5,7 @@
 //!
 //! They run as ordinary tests (a few hundred inputs each, on stable); `scripts/fuzz
 //! [SECONDS]` runs each for a bounded time instead (`LESV_FUZZ_SECONDS`).
-//! `cargo test --release -p lesv-server --lib -- --ignored write_fuzz_corpus` rewrites
+//! `cargo test --release -p lesv-server --test fuzz -- --ignored write_fuzz_corpus` rewrites
 //! the corpus.
 
 use std::path::{Path, PathBuf};

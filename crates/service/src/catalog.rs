@@ -173,7 +173,7 @@ impl Catalog {
                 if let Some(gpu) = self.gpu.read().unwrap().clone() {
                     let parts = index.volume().feature_rows();
                     match GpuFeatures::upload(gpu, &parts) {
-                        Ok(features) => index.attach_gpu(features),
+                        Ok(features) => index.set_scan_backend(Box::new(features)),
                         Err(e) => {
                             tracing::warn!(scene = %id, error = %e, "features stay on the CPU")
                         }

@@ -183,6 +183,10 @@ impl Reconstruction for ReconstructionService {
                         .parse()
                         .map_err(Status::invalid_argument)?
                 },
+                // CLI-only knobs, not on the wire: the fusion defaults.
+                footprint_scale: None,
+                truncation_voxels: None,
+                no_depth_weight: false,
             },
         };
         let jobs = self.jobs.clone();

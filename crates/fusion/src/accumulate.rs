@@ -1,0 +1,149 @@
+//! The fusion stage of one tile: its voxels go through the chosen
+//! [`FusionBackend`] in sub-batches of bounded memory, each fed every frame that may see
+//! it, with the confidence maps of the tile's mesh rendered once per frame beforehand.
+
+use std::sync::Arc;
+
+use glam::DVec3;
+use lesv_geometry as geometry;
+use lesv_volume::{RootCube, VoxelKey};
+use rayon::prelude::*;
+
+use crate::backend::{BatchSums, FusionBackend, Weighting};
+use crate::frames::{FrameData, FrameStore, Scratch};
+use crate::octree::Grid;
+use crate::progress::{Stage, TileAt};
+use crate::{FusionError, Run};
+
+/// Receives each sub-batch's keys and sums.
+pub(crate) type EmitSums<'a> = dyn FnMut(&[u64], BatchSums) -> Result<(), FusionError> + 'a;
+
+/// Bytes of feature sums fused at once: a tile's voxels go through in sub-batches of
+/// this size, so the sums never need a whole tile's worth of memory.
+const SUMS_BYTES: usize = 8 << 20;
+
+/// Voxels fused at once: [`SUMS_BYTES`] of sums.
+pub(crate) fn sub_batch_voxels(dim: usize) -> usize {
+    (SUMS_BYTES / (4 * (dim + 4))).max(1024)
+}
+
+/// Bounds (metres) of the voxels of `keys`, grown by the coarsest one's edge.
+fn voxel_bounds(root: &RootCube, keys: &[u64], centres: &[DVec3]) -> (DVec3, DVec3) {
+    let coarsest = keys
+        .iter()
+        .map(|&k| VoxelKey::decode(k).expect("keys made here").level)
+        .min();
+    let half = coarsest.map_or(0.0, |l| root.voxel_size(l));
+    let lo = centres
+        .iter()
+        .fold(DVec3::splat(f64::INFINITY), |a, &c| a.min(c))
+        - half;
+    let hi = centres
+        .iter()
+        .fold(DVec3::splat(f64::NEG_INFINITY), |a, &c| a.max(c))
+        + half;
+    (lo, hi)
+}
+
+/// Fuses the voxels of one tile from every frame that can see them, handing each
+/// sub-batch's sums to `emit(keys, sums)` in key order. With a mesh, each frame's
+/// confidence comes from that mesh's depth, rendered once per frame for the tile.
+#[allow(clippy::too_many_arguments)]
+pub(crate) fn fuse_tile(
+    store: &mut FrameStore,
+    grid: &Grid,
+    keys: &[u64],
+    dim: usize,
+    confidence: Option<(&geometry::Mesh, f64)>,
+    backend: &dyn FusionBackend,
+    at: TileAt,
+    run: &Run,
+    scratch: &mut Scratch,
+    emit: &mut EmitSums<'_>,
+) -> Result<u64, FusionError> {
+    if keys.is_empty() {
+        return Ok(0);
+    }
+    let root = &grid.root;
+    let frames = &store.scene().frames;
+    let progress = |stage: Stage, k: usize| {
+        (run.progress)(at.progress(stage, k as u64, frames.len() as u64));
+    };
+    let weighting = Weighting {
+        depth_weight: run.options.depth_weight,
+        inv_two_beta_sq: 1.0 / (2.0 * grid.beta * grid.beta),
+    };
+    let mut samples = 0;
+    let centres: Vec<DVec3> = keys
+        .iter()
+        .map(|&k| root.centre(VoxelKey::decode(k).expect("keys made here")))
+        .collect();
+    // The tile's bounds let frames that cannot see it be skipped without reading them.
+    let (lo, hi) = voxel_bounds(root, keys, &centres);
+    let seen: Vec<usize> = (0..frames.len())
+        .filter(|&k| frames[k].may_see_box(lo, hi))
+        .collect();
+    // Confidence maps of the seen frames (one byte per depth pixel), rendered a few
+    // frames at a time in parallel, wait in the scratch file for every sub-batch.
+    let mut maps: Vec<(u64, usize)> = Vec::new();
+    scratch.clear();
+    if let Some((mesh, sigma)) = confidence {
+        let chunk_frames = 2 * rayon::current_num_threads();
+        for chunk in seen.chunks(chunk_frames) {
+            progress(Stage::RenderingMeshDepth, chunk[0]);
+            let data: Vec<Arc<FrameData>> = chunk
+                .iter()
+                .map(|&k| store.get(k))
+                .collect::<Result<_, _>>()?;
+            let rendered: Vec<Vec<u8>> = chunk
+                .par_iter()
+                .zip(&data)
+                .map(|(&k, data)| {
+                    let depth = &data.depth;
+                    let mesh_depth =
+                        geometry::render_depth(mesh, &frames[k], depth.width, depth.height);
+                    geometry::confidence(&mesh_depth, depth, sigma)
+                })
+                .collect();
+            for map in rendered {
+                maps.push((scratch.append(&[&map])?, map.len()));
+            }
+        }
+    }
+    let mut map = Vec::new();
+    let per_batch = sub_batch_voxels(dim);
+    for (b, (sub_keys, sub_centres)) in keys
+        .chunks(per_batch)
+        .zip(centres.chunks(per_batch))
+        .enumerate()
+    {
+        let (sub_lo, sub_hi) = voxel_bounds(root, sub_keys, sub_centres);
+        let mut batch = backend.begin(sub_centres, dim)?;
+        for (i, &k) in seen.iter().enumerate() {
+            let frame = &frames[k];
+            if !frame.may_see_box(sub_lo, sub_hi) {
+                continue;
+            }
+            progress(
+                Stage::Fusing,
+                (b * seen.len() + i) * frames.len()
+                    / (keys.len().div_ceil(per_batch) * seen.len()).max(1),
+            );
+            let data = store.get(k)?;
+            let frame_confidence = match confidence {
+                Some(_) => {
+                    let (offset, len) = maps[i];
+                    map.resize(len, 0);
+                    scratch.read(offset, &mut map)?;
+                    Some(map.as_slice())
+                }
+                None => None,
+            };
+            batch.add_frame(frame, &data, frame_confidence, weighting)?;
+        }
+        let (sums, taken) = batch.finish()?;
+        samples += taken;
+        emit(sub_keys, sums)?;
+    }
+    Ok(samples)
+}

@@ -1,0 +1,196 @@
+//! The fusion step's backends: where a batch of voxels accumulates its frames' samples.
+//! [`CpuFusion`] (rayon over voxels) and [`GpuFusion`](crate::gpu::GpuFusion) (wgpu) are
+//! siblings behind [`FusionBackend`]; [`backend`] picks one per run from the
+//! [`ComputeDevice`], and nothing else in the crate knows which it got. A new backend is
+//! a new implementation of the two traits here, added to [`backend`].
+
+use std::sync::atomic::{AtomicU64, Ordering};
+
+use glam::DVec3;
+use lesv_gpu::ComputeDevice;
+use lesv_scene::{Frame, raster_index};
+use rayon::prelude::*;
+
+use crate::gpu::GpuFusion;
+use crate::{FrameData, FusionError};
+
+/// Weighted sums for one batch: `feature` is `sum w f` (n x D), `colour` `sum w rgb`
+/// (n x 3), `weight` `sum w`.
+pub struct BatchSums {
+    pub feature: Vec<f32>,
+    pub colour: Vec<f32>,
+    pub weight: Vec<f32>,
+}
+
+/// How a sample is weighted, the same on every backend:
+/// `w = exp(-(z - D)^2 / (2 beta^2))` (1 without `depth_weight`) times the confidence.
+#[derive(Clone, Copy, Debug)]
+pub struct Weighting {
+    pub depth_weight: bool,
+    pub inv_two_beta_sq: f64,
+}
+
+/// Where the fusion step runs.
+pub trait FusionBackend: Sync {
+    /// "cpu" or the GPU's name, for the report and the manifest's provenance.
+    fn name(&self) -> String;
+    /// Starts a batch of voxels at `centres` with zeroed sums of `dim` features.
+    fn begin<'a>(
+        &'a self,
+        centres: &'a [DVec3],
+        dim: usize,
+    ) -> Result<Box<dyn FusionBatch + 'a>, FusionError>;
+}
+
+/// One batch on a backend: frames are added in order, then the sums come back once.
+pub trait FusionBatch {
+    /// Adds `frame`'s samples to every voxel of the batch, `confidence` (one byte per
+    /// depth pixel, 255 = 1) multiplying the weight when given.
+    fn add_frame(
+        &mut self,
+        frame: &Frame,
+        data: &FrameData,
+        confidence: Option<&[u8]>,
+        weighting: Weighting,
+    ) -> Result<(), FusionError>;
+    /// The sums, and how many (voxel, view) samples contributed.
+    fn finish(self: Box<Self>) -> Result<(BatchSums, u64), FusionError>;
+}
+
+/// The backend for `device`, chosen once per fusion run.
+pub fn backend(device: ComputeDevice) -> Result<Box<dyn FusionBackend>, FusionError> {
+    Ok(match device.resolve()? {
+        Some(gpu) => Box::new(GpuFusion::new(gpu)),
+        None => Box::new(CpuFusion),
+    })
+}
+
+/// The fusion step on the CPU: voxels in parallel tasks, each frame's samples in turn.
+pub struct CpuFusion;
+
+impl FusionBackend for CpuFusion {
+    fn name(&self) -> String {
+        "cpu".into()
+    }
+
+    fn begin<'a>(
+        &'a self,
+        centres: &'a [DVec3],
+        dim: usize,
+    ) -> Result<Box<dyn FusionBatch + 'a>, FusionError> {
+        let n = centres.len();
+        Ok(Box::new(CpuBatch {
+            centres,
+            dim,
+            sums: BatchSums {
+                feature: vec![0.0; n * dim],
+                colour: vec![0.0; n * 3],
+                weight: vec![0.0; n],
+            },
+            samples: AtomicU64::new(0),
+        }))
+    }
+}
+
+struct CpuBatch<'a> {
+    centres: &'a [DVec3],
+    dim: usize,
+    sums: BatchSums,
+    samples: AtomicU64,
+}
+
+impl FusionBatch for CpuBatch<'_> {
+    fn add_frame(
+        &mut self,
+        frame: &Frame,
+        data: &FrameData,
+        confidence: Option<&[u8]>,
+        weighting: Weighting,
+    ) -> Result<(), FusionError> {
+        fuse_frame(
+            frame,
+            data,
+            confidence,
+            self.centres,
+            &mut self.sums,
+            self.dim,
+            weighting,
+            &self.samples,
+        );
+        Ok(())
+    }
+
+    fn finish(self: Box<Self>) -> Result<(BatchSums, u64), FusionError> {
+        Ok((self.sums, self.samples.into_inner()))
+    }
+}
+
+/// Voxels handed to one rayon task: small enough to balance, large enough to amortise.
+const VOXELS_PER_TASK: usize = 2048;
+
+/// Adds one frame's samples to every voxel of a batch on the CPU.
+#[allow(clippy::too_many_arguments)]
+fn fuse_frame(
+    frame: &Frame,
+    data: &FrameData,
+    frame_confidence: Option<&[u8]>,
+    centres: &[DVec3],
+    sums: &mut BatchSums,
+    dim: usize,
+    weighting: Weighting,
+    samples: &AtomicU64,
+) {
+    let Weighting {
+        depth_weight,
+        inv_two_beta_sq,
+    } = weighting;
+    let (w, h) = (frame.intrinsics.width, frame.intrinsics.height);
+    let (dw, dh) = (data.depth.width, data.depth.height);
+    sums.feature
+        .par_chunks_mut(VOXELS_PER_TASK * dim)
+        .zip(sums.colour.par_chunks_mut(VOXELS_PER_TASK * 3))
+        .zip(sums.weight.par_chunks_mut(VOXELS_PER_TASK))
+        .zip(centres.par_chunks(VOXELS_PER_TASK))
+        .for_each(|(((feature, colour), weight), centres)| {
+            let mut sample = vec![0f32; dim];
+            let mut taken = 0u64;
+            for (v, &centre) in centres.iter().enumerate() {
+                let Some((u, px_v, z)) = frame.project(centre) else {
+                    continue;
+                };
+                if !(u >= 0.0 && px_v >= 0.0 && u < w as f64 && px_v < h as f64) {
+                    continue;
+                }
+                let Some(pixel) = raster_index(u, px_v, w, h, dw, dh) else {
+                    continue;
+                };
+                let surface = data.depth.data[pixel] as f64;
+                if !surface.is_finite() {
+                    continue;
+                }
+                let mut ws = if depth_weight {
+                    (-(z - surface).powi(2) * inv_two_beta_sq).exp() as f32
+                } else {
+                    1.0
+                };
+                if let Some(conf) = frame_confidence {
+                    ws *= conf[pixel] as f32 / 255.0;
+                }
+                if ws < 1e-8 {
+                    continue;
+                }
+                data.features.sample_bilinear(u, px_v, w, h, &mut sample);
+                for (acc, s) in feature[v * dim..(v + 1) * dim].iter_mut().zip(&sample) {
+                    *acc += ws * s;
+                }
+                if let Some(rgb) = data.rgb.at_image_pixel(u, px_v, w, h) {
+                    for c in 0..3 {
+                        colour[v * 3 + c] += ws * rgb[c] as f32;
+                    }
+                }
+                weight[v] += ws;
+                taken += 1;
+            }
+            samples.fetch_add(taken, Ordering::Relaxed);
+        });
+}

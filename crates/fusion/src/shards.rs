@@ -1,0 +1,147 @@
+//! Fused sums turned into the volume's columns: unit f16 features, mean colour, the
+//! blended TSDF at each centre, the weight; voxels no view weighted are dropped. Shards
+//! are written once half a tile's worth has gathered.
+
+use half::f16;
+use lesv_geometry as geometry;
+use lesv_volume::{FeatureRows, Manifest, RootCube, ShardColumns, VolumeWriter, VoxelKey};
+
+use crate::FusionError;
+use crate::accumulate::sub_batch_voxels;
+use crate::backend::BatchSums;
+
+#[derive(Default)]
+struct FusedColumns {
+    keys: Vec<u64>,
+    geometry: Vec<f32>,
+    colour: Vec<[u8; 4]>,
+    feature: Vec<f16>,
+    weight: Vec<f32>,
+}
+
+impl FusedColumns {
+    fn reserve(&mut self, voxels: usize, dim: usize) {
+        self.keys.reserve_exact(voxels);
+        self.geometry.reserve_exact(voxels);
+        self.colour.reserve_exact(voxels);
+        self.feature.reserve_exact(voxels * dim);
+        self.weight.reserve_exact(voxels);
+    }
+
+    /// Writes the gathered voxels as one shard (none when empty) and starts again;
+    /// returns how many it wrote.
+    fn write(&mut self, writer: &mut VolumeWriter, dim: usize) -> Result<u64, FusionError> {
+        if self.keys.is_empty() {
+            return Ok(0);
+        }
+        let count = self.keys.len() as u64;
+        writer.write_shard(&ShardColumns {
+            keys: &self.keys,
+            geometry: &self.geometry,
+            colour: &self.colour,
+            feature: FeatureRows::F16 {
+                dim,
+                values: &self.feature,
+            },
+            weight: &self.weight,
+        })?;
+        *self = FusedColumns::default();
+        Ok(count)
+    }
+}
+
+/// Gathers fused voxels into shards of a volume being written.
+pub(crate) struct ShardGatherer {
+    writer: VolumeWriter,
+    pending: FusedColumns,
+    dim: usize,
+    /// `FusionOptions::batch_voxels`.
+    batch: usize,
+    /// Voxels allocated in the whole scene (the most a shard could ever hold).
+    total_voxels: usize,
+    pub written: u64,
+    pub unobserved: u64,
+}
+
+impl ShardGatherer {
+    pub fn new(writer: VolumeWriter, dim: usize, batch: usize, total_voxels: usize) -> Self {
+        ShardGatherer {
+            writer,
+            pending: FusedColumns::default(),
+            dim,
+            batch,
+            total_voxels,
+            written: 0,
+            unobserved: 0,
+        }
+    }
+
+    /// Before a tile: voxels gathered from earlier tiles are written now, unless few, so
+    /// that they are not held through this tile's geometry (the peak of a tile's memory).
+    pub fn write_before_tile(&mut self) -> Result<(), FusionError> {
+        if self.pending.keys.len() >= self.batch.div_ceil(8) {
+            self.written += self.pending.write(&mut self.writer, self.dim)?;
+        }
+        Ok(())
+    }
+
+    /// One sub-batch's sums for `sub_keys`, sampling `field` (the tile's blended TSDF)
+    /// at each voxel centre when there is one.
+    pub fn add(
+        &mut self,
+        sub_keys: &[u64],
+        fused: BatchSums,
+        field: Option<&geometry::Field>,
+        root: &RootCube,
+    ) -> Result<(), FusionError> {
+        let dim = self.dim;
+        if self.pending.keys.is_empty() {
+            // The most it holds before a write: no growth by doubling and copying.
+            let most = self.batch.div_ceil(2).saturating_add(sub_batch_voxels(dim));
+            self.pending.reserve(most.min(self.total_voxels), dim);
+        }
+        for (v, &key) in sub_keys.iter().enumerate() {
+            let weight = fused.weight[v];
+            let feature = &fused.feature[v * dim..(v + 1) * dim];
+            let norm = feature.iter().map(|x| x * x).sum::<f32>().sqrt();
+            if weight <= 1e-6 || norm <= 1e-12 {
+                self.unobserved += 1;
+                continue;
+            }
+            self.pending.keys.push(key);
+            self.pending.geometry.push(match field {
+                Some(field) => field.sample(
+                    root.origin,
+                    root.centre(VoxelKey::decode(key).expect("keys made here")),
+                ),
+                None => f32::NAN,
+            });
+            let c = &fused.colour[v * 3..v * 3 + 3];
+            let channel = |x: f32| (x / weight).round().clamp(0.0, 255.0) as u8;
+            self.pending
+                .colour
+                .push([channel(c[0]), channel(c[1]), channel(c[2]), 255]);
+            self.pending
+                .feature
+                .extend(feature.iter().map(|x| f16::from_f32(x / norm)));
+            self.pending.weight.push(weight);
+        }
+        // A shard is written once half a tile's worth has gathered (small tiles share
+        // one; a tile never spans more than two).
+        if self.pending.keys.len() >= self.batch.div_ceil(2) {
+            self.written += self.pending.write(&mut self.writer, dim)?;
+        }
+        Ok(())
+    }
+
+    /// Writes what is left as a last shard.
+    pub fn write_rest(&mut self) -> Result<(), FusionError> {
+        self.written += self.pending.write(&mut self.writer, self.dim)?;
+        Ok(())
+    }
+
+    /// Publishes the volume.
+    pub fn finish(self) -> Result<Manifest, FusionError> {
+        Ok(self.writer.finish()?)
+    }
+}

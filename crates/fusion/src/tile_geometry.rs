@@ -1,0 +1,317 @@
+//! The geometry stage, tile by tile: a multi-level TSDF integrated from the frames that
+//! see the tile and its margin, blended (with the scene's `tau` when there are several
+//! tiles), meshed by surface nets; the mesh's rendered depth gives fusion its
+//! confidence. [`GeometryTally`] sums the tiles into the report and joins their meshes.
+
+use std::path::Path;
+use std::time::Instant;
+
+use glam::DVec3;
+use lesv_geometry::{self as geometry, CellBox, GeometryOptions, GeometryReport};
+use lesv_volume::RootCube;
+
+use crate::frames::{FrameStore, Scratch};
+use crate::octree::Grid;
+use crate::progress::{Progress, Stage, TileAt};
+use crate::tiles::{Ownership, Tile};
+use crate::{FusionError, FusionOptions, Run};
+
+/// What one tile's geometry hands to fusion.
+pub(crate) struct TileGeometry {
+    /// The blended TSDF at the finest level, exact over the tile's cells.
+    pub field: geometry::Field,
+    /// The mesh of the tile and its margin (owned triangles first).
+    pub mesh: geometry::Mesh,
+    /// TSDF corners per level, finest first (with the margin's).
+    pub corners: Vec<usize>,
+}
+
+/// Cells (finest level) around a tile whose TSDF is built with it, so that the blended
+/// field is exact over the tile and the cells its mesh needs: a corner's value depends
+/// on its own cells and on the next coarser level about one of that level's cells away
+/// (interpolation, surface cells), which sums to under two of the coarsest level's cells.
+/// (The tiling test finds the field exact even with a margin of one cell.)
+fn tile_margin(options: &GeometryOptions) -> i32 {
+    2 * (1i32 << (options.levels - 1)) + 2
+}
+
+/// Finest cells beyond a tile whose mesh is rendered with it: a view's nearest surface
+/// near the border may be a neighbour's, and the depth weight reaches about three voxels.
+/// Also how far a tile owns cells of nodes without voxels.
+pub(crate) const RENDER_REACH: i32 = 4;
+
+/// Marks and integrates `levels` over the frames that can see them.
+fn build_tsdf(
+    store: &mut FrameStore,
+    levels: &mut [geometry::TsdfGrid],
+    region: (DVec3, DVec3),
+    at: Option<TileAt>,
+    run: &Run,
+) -> Result<(), FusionError> {
+    let (lo, hi) = region;
+    let frames = &store.scene().frames;
+    let seen: Vec<usize> = (0..frames.len())
+        .filter(|&k| frames[k].may_see_box(lo, hi))
+        .collect();
+    for (stage, integrate) in [(Stage::TsdfMarking, false), (Stage::TsdfIntegrating, true)] {
+        for &k in &seen {
+            run.check_cancelled()?;
+            (run.progress)(Progress {
+                stage: if at.is_none() {
+                    Stage::TsdfWeights
+                } else {
+                    stage
+                },
+                done: k as u64,
+                total: frames.len() as u64,
+                voxels: at.map_or(0, |a| a.voxels),
+                tile: at.map_or(0, |a| a.index as u64),
+                tiles: at.map_or(1, |a| a.count as u64),
+            });
+            let data = store.get(k)?;
+            let median = store.median_depth(k, &data.depth);
+            let frame = &store.scene().frames[k];
+            for l in levels.iter_mut() {
+                if integrate {
+                    l.integrate(frame, &data.depth);
+                } else if let Some(median) = median {
+                    l.allocate_with_median(frame, &data.depth, median);
+                }
+            }
+        }
+        if !integrate {
+            levels.iter_mut().for_each(|l| l.prepare());
+        }
+    }
+    Ok(())
+}
+
+/// The region (metres) a tile's TSDF covers, clamped to the scene's root cube and margin.
+fn tile_bounds(root: &RootCube, voxel_size: f64, cells: CellBox, margin: f64) -> (DVec3, DVec3) {
+    let (lo, hi) = cells.metres(root.origin, voxel_size);
+    let (root_lo, root_hi) = (
+        root.origin - DVec3::splat(margin),
+        root.origin + DVec3::splat(root.root_size + margin),
+    );
+    (lo.max(root_lo), hi.min(root_hi))
+}
+
+/// First pass over a scene of several tiles: integrates each tile's TSDF once, keeps
+/// its levels in `spill` for the tile pass, and counts the weights of the corners each
+/// tile owns, which gives the blend's `tau` per fine level over the whole scene.
+pub(crate) fn integrate_tiles(
+    store: &mut FrameStore,
+    grid: &Grid,
+    tiles: &[Tile],
+    ownership: &Ownership,
+    spill: &mut Scratch,
+    run: &Run,
+) -> Result<(Vec<f32>, Vec<SavedTsdf>), FusionError> {
+    let g = &run.options.geometry;
+    let fine_levels = (g.levels - 1) as usize;
+    let mut histograms = vec![geometry::WeightHistogram::default(); fine_levels];
+    let mut saved = Vec::with_capacity(tiles.len());
+    for (t, tile) in tiles.iter().enumerate() {
+        let levels = tile_tsdf(store, grid, tile, None, run)?;
+        for (l, (grid, histogram)) in levels.iter().zip(&mut histograms).enumerate() {
+            let step = 1i32 << l;
+            for (c, &w) in grid.corners().iter().zip(grid.weights()) {
+                if ownership.owns(t, [c[0] * step, c[1] * step, c[2] * step]) {
+                    histogram.add(w);
+                }
+            }
+        }
+        // Kept in the scratch file (the page cache), so each tile is integrated once.
+        let mut tile_levels = Vec::with_capacity(levels.len());
+        for grid in &levels {
+            let (corners, phi, weight) = grid.parts();
+            let offset = spill.append(&[
+                bytemuck::cast_slice(corners),
+                bytemuck::cast_slice(phi),
+                bytemuck::cast_slice(weight),
+            ])?;
+            tile_levels.push((offset, corners.len()));
+        }
+        saved.push(SavedTsdf {
+            levels: tile_levels,
+        });
+    }
+    Ok((histograms.iter().map(|h| h.tau(g.tau_q)).collect(), saved))
+}
+
+/// Where a tile's integrated TSDF levels lie in the scratch file: (offset, corners).
+pub(crate) struct SavedTsdf {
+    levels: Vec<(u64, usize)>,
+}
+
+/// A tile's TSDF levels, marked and integrated from the frames that see its region.
+fn tile_tsdf(
+    store: &mut FrameStore,
+    grid: &Grid,
+    tile: &Tile,
+    at: Option<TileAt>,
+    run: &Run,
+) -> Result<Vec<geometry::TsdfGrid>, FusionError> {
+    let Grid {
+        root, voxel_size, ..
+    } = grid;
+    let voxel_size = *voxel_size;
+    let g = &run.options.geometry;
+    let margin = tile_margin(g);
+    let region = tile.core.grown(margin);
+    let bounds = tile_bounds(root, voxel_size, region, voxel_size * f64::from(margin));
+    // A single tile marks everything, as the whole-scene method does.
+    let limit = (region != CellBox::ALL).then_some(bounds);
+    let mut levels = geometry::tsdf_levels(root.origin, voxel_size, g, region, limit);
+    build_tsdf(store, &mut levels, bounds, at, run)?;
+    Ok(levels)
+}
+
+/// Reads back the levels [`integrate_tiles`] kept.
+fn load_tsdf(
+    spill: &Scratch,
+    saved: &SavedTsdf,
+    root: &RootCube,
+    voxel_size: f64,
+    options: &GeometryOptions,
+) -> Result<Vec<geometry::TsdfGrid>, FusionError> {
+    let mut levels = Vec::with_capacity(saved.levels.len());
+    for (l, &(offset, n)) in saved.levels.iter().enumerate() {
+        let mut corners = vec![[0i32; 3]; n];
+        let mut phi = vec![0f32; n];
+        let mut weight = vec![0f32; n];
+        let mut at = offset;
+        spill.read(at, bytemuck::cast_slice_mut(&mut corners))?;
+        at += n as u64 * 12;
+        spill.read(at, bytemuck::cast_slice_mut(&mut phi))?;
+        at += n as u64 * 4;
+        spill.read(at, bytemuck::cast_slice_mut(&mut weight))?;
+        let size = voxel_size * f64::from(1u32 << l);
+        levels.push(geometry::TsdfGrid::from_parts(
+            root.origin,
+            size,
+            size * options.truncation_voxels,
+            corners,
+            phi,
+            weight,
+        ));
+    }
+    Ok(levels)
+}
+
+#[allow(clippy::too_many_arguments)]
+pub(crate) fn tile_geometry(
+    store: &mut FrameStore,
+    grid: &Grid,
+    tile: &Tile,
+    ownership: &Ownership,
+    taus: Option<&[f32]>,
+    saved: Option<(&Scratch, &SavedTsdf)>,
+    at: TileAt,
+    run: &Run,
+) -> Result<TileGeometry, FusionError> {
+    let g = &run.options.geometry;
+    let root = &grid.root;
+    let levels = match saved {
+        Some((spill, saved)) => load_tsdf(spill, saved, root, grid.voxel_size, g)?,
+        None => tile_tsdf(store, grid, tile, Some(at), run)?,
+    };
+    (run.progress)(at.progress(Stage::Meshing, 0, 1));
+    let field = match taus {
+        Some(taus) => geometry::blend_levels_with(&levels, taus, g.temperature),
+        None => geometry::blend_levels(&levels, g.tau_q, g.temperature),
+    };
+    let corners = levels.iter().map(|l| l.len()).collect();
+    drop(levels);
+    let mesh =
+        geometry::surface_nets_in(&field, root.origin, tile.core.grown(RENDER_REACH), &|c| {
+            ownership.owns(at.index, c)
+        });
+    Ok(TileGeometry {
+        field,
+        mesh,
+        corners,
+    })
+}
+
+/// The tiles' geometry summed into one report, and their meshes kept for `mesh_out`.
+pub(crate) struct GeometryTally {
+    report: GeometryReport,
+    edges: geometry::EdgeTally,
+    seconds: f64,
+    meshes: Option<Vec<(usize, geometry::Mesh)>>,
+}
+
+impl GeometryTally {
+    pub fn new(options: &FusionOptions, sigma: f64) -> GeometryTally {
+        GeometryTally {
+            report: GeometryReport {
+                levels: options.geometry.levels,
+                corners: vec![0; options.geometry.levels as usize],
+                sigma,
+                ..Default::default()
+            },
+            edges: geometry::EdgeTally::default(),
+            seconds: 0.0,
+            meshes: options.mesh_out.is_some().then(Vec::new),
+        }
+    }
+
+    /// Counts tile `t`'s corners, owned vertices and triangles, and its boundary edges;
+    /// `started` is when its geometry began (for the report's seconds).
+    pub fn add(
+        &mut self,
+        t: usize,
+        tile: &Tile,
+        g: &TileGeometry,
+        ownership: &Ownership,
+        started: Instant,
+    ) {
+        tracing::debug!(
+            tile = t,
+            corners = ?g.corners,
+            triangles = g.mesh.triangles.len(),
+            "tile geometry"
+        );
+        let report = &mut self.report;
+        for (total, n) in report.corners.iter_mut().zip(&g.corners) {
+            *total += n;
+        }
+        report.mesh_vertices += g
+            .mesh
+            .cells
+            .iter()
+            .filter(|&&c| ownership.owns(t, c))
+            .count();
+        report.mesh_triangles += g.mesh.owned;
+        self.edges.add(&g.mesh, tile.core);
+        self.seconds += started.elapsed().as_secs_f64();
+    }
+
+    /// Keeps tile `t`'s mesh when the run writes one.
+    pub fn keep_mesh(&mut self, t: usize, mesh: geometry::Mesh) {
+        if let Some(meshes) = &mut self.meshes {
+            meshes.push((t, mesh));
+        }
+    }
+
+    /// The report; with `mesh_out`, the tiles' meshes joined and written there first.
+    pub fn finish(
+        mut self,
+        ownership: &Ownership,
+        mesh_out: Option<&Path>,
+    ) -> Result<GeometryReport, FusionError> {
+        self.report.mesh_boundary = self.edges.finish();
+        self.report.seconds = self.seconds;
+        if let (Some(path), Some(parts)) = (mesh_out, self.meshes) {
+            let owned: Vec<Vec<bool>> = parts
+                .iter()
+                .map(|(t, mesh)| mesh.cells.iter().map(|&c| ownership.owns(*t, c)).collect())
+                .collect();
+            let meshes: Vec<geometry::Mesh> = parts.into_iter().map(|(_, m)| m).collect();
+            let (vertices, triangles) = geometry::join_tiles(&meshes, &owned);
+            lesv_scene::ply::write_mesh(path, &vertices, &triangles)?;
+        }
+        Ok(self.report)
+    }
+}
