@@ -18,6 +18,7 @@ pub struct DepthMap {
 impl DepthMap {
     /// The depth under image pixel `(u, v)` of an image `image_w x image_h` (the map may
     /// have another resolution), nearest sample; NaN when invalid or outside.
+    #[inline]
     pub fn at_image_pixel(&self, u: f64, v: f64, image_w: u32, image_h: u32) -> f32 {
         raster_index(u, v, image_w, image_h, self.width, self.height)
             .map_or(f32::NAN, |i| self.data[i])
@@ -47,6 +48,7 @@ impl FeatureMap {
     /// Bilinear sample at image pixel `(u, v)` (continuous, pixel centres at +0.5) of an
     /// image `image_w x image_h`, into `out`. Cell centres sit at the middle of the pixels
     /// they cover; outside the outermost centres the border cells are held.
+    #[inline]
     pub fn sample_bilinear(&self, u: f64, v: f64, image_w: u32, image_h: u32, out: &mut [f32]) {
         out.fill(0.0);
         self.add_bilinear(u, v, image_w, image_h, 1.0, out);
@@ -92,6 +94,7 @@ pub struct RgbImage {
 }
 
 impl RgbImage {
+    #[inline]
     pub fn at_image_pixel(&self, u: f64, v: f64, image_w: u32, image_h: u32) -> Option<[u8; 3]> {
         raster_index(u, v, image_w, image_h, self.width, self.height).map(|i| self.data[i])
     }
@@ -99,6 +102,7 @@ impl RgbImage {
 
 /// Index of the sample under image pixel `(u, v)` in a `width x height` raster that
 /// covers an `image_w x image_h` image (nearest sample); `None` outside.
+#[inline]
 pub fn raster_index(
     u: f64,
     v: f64,

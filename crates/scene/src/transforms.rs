@@ -72,11 +72,16 @@ impl Frame {
     }
 
     /// Camera centre in world coordinates.
+    #[inline]
     pub fn position(&self) -> DVec3 {
         self.cam_to_world.w_axis.truncate()
     }
 
     /// World point -> (pixel u, pixel v, z-depth along the view axis). `None` behind the camera.
+    // `#[inline]` on the per-sample helpers here and in images.rs: fusion and geometry
+    // call them per voxel and per TSDF corner from other crates, where release builds
+    // (no LTO) would not inline them otherwise (tsdf integration ran 2x slower).
+    #[inline]
     pub fn project(&self, world: DVec3) -> Option<(f64, f64, f64)> {
         let cam = self.world_to_cam.transform_point3(world);
         let z = -cam.z; // OpenGL: the camera looks down -Z
@@ -136,6 +141,7 @@ impl Frame {
         Some(bounds)
     }
 
+    #[inline]
     pub fn unproject(&self, u: f64, v: f64, z: f64) -> DVec3 {
         let k = &self.intrinsics;
         let cam = DVec3::new((u - k.cx) / k.fx * z, -(v - k.cy) / k.fy * z, -z);

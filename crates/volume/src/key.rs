@@ -24,12 +24,16 @@ pub struct VoxelKey {
 
 impl VoxelKey {
     /// `None` when the level is deeper than [`MAX_LEVEL`] or a coordinate is outside the grid.
+    #[inline]
     pub fn new(level: u32, i: u32, j: u32, k: u32) -> Option<Self> {
         let cells = 1u64 << level.min(MAX_LEVEL);
         (level <= MAX_LEVEL && (i as u64) < cells && (j as u64) < cells && (k as u64) < cells)
             .then_some(Self { level, i, j, k })
     }
 
+    // `#[inline]` on the key helpers: called per voxel from other crates (see
+    // crates/scene/src/transforms.rs `project`).
+    #[inline]
     pub fn encode(self) -> u64 {
         let shift = MAX_LEVEL - self.level;
         let morton = spread3(self.i << shift)
@@ -40,6 +44,7 @@ impl VoxelKey {
 
     /// `None` for a value no [`VoxelKey::encode`] produces (level too deep, or bits below
     /// the level's cell size set).
+    #[inline]
     pub fn decode(key: u64) -> Option<Self> {
         let level = (key & ((1 << LEVEL_BITS) - 1)) as u32;
         if level > MAX_LEVEL || key >> 62 != 0 {
@@ -84,20 +89,24 @@ pub struct RootCube {
 }
 
 impl RootCube {
+    #[inline]
     pub fn voxel_size(&self, level: u32) -> f64 {
         self.root_size / (1u64 << level) as f64
     }
 
+    #[inline]
     pub fn centre(&self, key: VoxelKey) -> DVec3 {
         let size = self.voxel_size(key.level);
         self.origin + (DVec3::new(key.i as f64, key.j as f64, key.k as f64) + 0.5) * size
     }
 
+    #[inline]
     pub fn centre_f32(&self, key: VoxelKey) -> Vec3 {
         self.centre(key).as_vec3()
     }
 
     /// The voxel of `level` that contains `point`, or `None` outside the root cube.
+    #[inline]
     pub fn locate(&self, point: DVec3, level: u32) -> Option<VoxelKey> {
         let cell = (point - self.origin) / self.voxel_size(level);
         if !(cell.is_finite() && cell.min_element() >= 0.0) {
