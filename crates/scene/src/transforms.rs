@@ -118,7 +118,6 @@ impl Frame {
         }
     }
 
-    /// Pixel (u, v) at z-depth `z` -> world point. Inverse of [`project`](Self::project).
     /// Pixel bounds `(u_min, u_max, v_min, v_max)` of the box's corners, or `None` when
     /// a corner is behind the camera. With all corners in front, the box's image lies
     /// inside these bounds.
@@ -141,6 +140,7 @@ impl Frame {
         Some(bounds)
     }
 
+    /// Pixel (u, v) at z-depth `z` -> world point. Inverse of [`project`](Self::project).
     #[inline]
     pub fn unproject(&self, u: f64, v: f64, z: f64) -> DVec3 {
         let k = &self.intrinsics;
