@@ -37,9 +37,24 @@ pub fn pixel_ray(frame: &Frame, col: u32, row: u32) -> Ray {
     }
 }
 
-/// For each tile (row-major, `tiles_x` a row), the voxels whose box may cover it.
-fn bin(voxels: &[RenderVoxel], frame: &Frame, tiles_x: u32, tiles_y: u32) -> Vec<Vec<usize>> {
-    let mut tiles = vec![Vec::new(); (tiles_x * tiles_y) as usize];
+/// For each 16 x 16 tile of a view, the voxels whose box may cover it.
+pub struct TileBins {
+    tiles_x: u32,
+    lists: Vec<Vec<usize>>,
+}
+
+impl TileBins {
+    /// The voxels that may cover pixel `(col, row)`.
+    pub fn voxels_at(&self, col: u32, row: u32) -> &[usize] {
+        &self.lists[((row / TILE) * self.tiles_x + col / TILE) as usize]
+    }
+}
+
+/// Bins `voxels` to the tiles of `frame`'s image.
+pub fn tile_bins(voxels: &[RenderVoxel], frame: &Frame) -> TileBins {
+    let (width, height) = (frame.intrinsics.width, frame.intrinsics.height);
+    let (tiles_x, tiles_y) = (width.div_ceil(TILE).max(1), height.div_ceil(TILE).max(1));
+    let mut lists = vec![Vec::new(); (tiles_x * tiles_y) as usize];
     for (v, voxel) in voxels.iter().enumerate() {
         let half = DVec3::splat(0.5 * voxel.size as f64);
         let (lo, hi) = (
@@ -65,11 +80,11 @@ fn bin(voxels: &[RenderVoxel], frame: &Frame, tiles_x: u32, tiles_y: u32) -> Vec
         };
         for r in r0..=r1 {
             for c in c0..=c1 {
-                tiles[(r * tiles_x + c) as usize].push(v);
+                lists[(r * tiles_x + c) as usize].push(v);
             }
         }
     }
-    tiles
+    TileBins { tiles_x, lists }
 }
 
 /// Renders `frame`'s view of `voxels` with `samples` density samples per voxel chord.
@@ -80,8 +95,8 @@ pub fn render_view(
     background: [f32; 3],
 ) -> View {
     let (width, height) = (frame.intrinsics.width, frame.intrinsics.height);
-    let (tiles_x, tiles_y) = (width.div_ceil(TILE).max(1), height.div_ceil(TILE).max(1));
-    let tiles = bin(voxels, frame, tiles_x, tiles_y);
+    let bins = tile_bins(voxels, frame);
+    let (tiles, tiles_x) = (&bins.lists, bins.tiles_x);
     let pixels = (width * height) as usize;
     let mut view = View {
         width,
