@@ -3,17 +3,25 @@
 //! voxel's corners, volume rendering front to back through the octree's leaves, and the
 //! gradient that trains them.
 //!
-//! Now, on the CPU: the rendering of one ray and its exact gradient (`render`), whole
-//! views through tile-binned voxels (`image`), and fitting voxels to posed images with
-//! the photometric loss and Adam (`train`). To come: shared corner densities,
-//! spherical-harmonic colour, D-SSIM, subdivision and pruning, the wgpu kernels, and the
-//! rendered depth handed to fusion. Depends on `lesv-scene` (cameras) only.
+//! Now, on the CPU:
+//! - `render`: one ray through voxels, and its exact gradient;
+//! - `image`: whole views through voxels binned to tiles;
+//! - `octree`: the leaves along a ray, by walking the octree;
+//! - `train`: fitting voxels to posed images (photometric loss, Adam);
+//! - `sh`: spherical-harmonic colour (not yet used by the renderer).
+//!
+//! To come: corner densities shared between neighbours, SH colour in rendering and
+//! training, D-SSIM, subdivision and pruning, the wgpu kernels, and the rendered depth
+//! handed to fusion. Depends on `lesv-scene` (cameras) and `lesv-volume` (octree keys).
 
 pub mod image;
+pub mod octree;
 pub mod render;
+pub mod sh;
 pub mod train;
 
 pub use image::{TileBins, View, pixel_ray, render_view, tile_bins};
+pub use octree::LeafIndex;
 pub use train::{Target, TrainOptions, train};
 
 pub use render::{
