@@ -7,7 +7,8 @@
 //! - `render`: one ray through voxels, and its exact gradient;
 //! - `image`: whole views through voxels binned to tiles;
 //! - `octree`: the leaves along a ray, by walking the octree;
-//! - `train`: fitting voxels to posed images (photometric loss, Adam);
+//! - `train`: fitting an octree's leaves to posed images (photometric loss, Adam), each
+//!   random ray walking the octree;
 //! - `sh`: spherical-harmonic colour (not yet used by the renderer).
 //!
 //! To come: corner densities shared between neighbours, SH colour in rendering and

@@ -11,8 +11,9 @@ use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use rayon::prelude::*;
 
-use crate::image::{pixel_ray, tile_bins};
-use crate::render::{OutputGrad, RenderVoxel, VoxelGrads, backward, hits, render};
+use crate::image::pixel_ray;
+use crate::octree::LeafIndex;
+use crate::render::{OutputGrad, RenderVoxel, VoxelGrads, backward, render};
 
 /// One view to fit: its camera and its colours (row-major, `width x height`, in 0..1).
 pub struct Target<'a> {
@@ -80,16 +81,16 @@ impl Adam {
     }
 }
 
-/// Fits `voxels`' densities and colours to `targets`; `progress(iteration, loss)` hears
-/// each iteration's mean squared error. Returns the last iteration's loss.
+/// Fits `voxels`' densities and colours to `targets`; `leaves` finds the voxels along
+/// each ray (its leaf `n` is `voxels[n]`). `progress(iteration, loss)` hears each
+/// iteration's mean squared error. Returns the last iteration's loss.
 pub fn train(
     voxels: &mut [RenderVoxel],
+    leaves: &LeafIndex,
     targets: &[Target],
     options: &TrainOptions,
     mut progress: impl FnMut(usize, f32),
 ) -> f32 {
-    // The voxels do not move while training, so each view's tile bins hold throughout.
-    let bins: Vec<_> = targets.iter().map(|t| tile_bins(voxels, t.frame)).collect();
     let pixels: Vec<usize> = targets
         .iter()
         .map(|t| (t.frame.intrinsics.width * t.frame.intrinsics.height) as usize)
@@ -124,8 +125,7 @@ pub fn train(
                     let width = target.frame.intrinsics.width;
                     let (col, row) = (pixel as u32 % width, pixel as u32 / width);
                     let ray = pixel_ray(target.frame, col, row);
-                    let candidates = bins[view].voxels_at(col, row);
-                    let ray_hits = hits(frozen, candidates.iter().copied(), &ray);
+                    let ray_hits = leaves.hits(frozen, &ray);
                     let out = render(frozen, &ray_hits, &ray, options.samples, options.background);
                     let mut grad = OutputGrad::default();
                     for c in 0..3 {
@@ -177,29 +177,42 @@ pub fn train(
 mod tests {
     use super::*;
     use crate::image::render_view;
-    use glam::{DVec3, Vec3};
+    use glam::DVec3;
+    use lesv_volume::{RootCube, VoxelKey};
 
-    /// Voxels of 0.1 m over [-0.5, 0.5]^2 x [0, 0.4], with densities and colours from `f`.
-    fn grid(f: impl Fn(i32, i32, i32) -> ([f32; 8], [f32; 3])) -> Vec<RenderVoxel> {
-        let mut voxels = Vec::new();
+    /// The octree of the test scene: level-4 leaves are 0.1 m.
+    const ROOT: RootCube = RootCube {
+        origin: DVec3::new(-0.5, -0.5, 0.0),
+        root_size: 1.6,
+    };
+
+    /// The level-4 leaves over [-0.5, 0.5]^2 x [0, 0.4] (the rest of the root is empty).
+    fn keys() -> Vec<VoxelKey> {
+        let mut keys = Vec::new();
         for i in 0..10 {
             for j in 0..10 {
                 for k in 0..4 {
-                    let (density, rgb) = f(i, j, k);
-                    voxels.push(RenderVoxel {
-                        centre: Vec3::new(
-                            -0.45 + 0.1 * i as f32,
-                            -0.45 + 0.1 * j as f32,
-                            0.05 + 0.1 * k as f32,
-                        ),
-                        size: 0.1,
-                        density,
-                        rgb,
-                    });
+                    keys.push(VoxelKey::new(4, i, j, k).unwrap());
                 }
             }
         }
-        voxels
+        keys
+    }
+
+    /// The leaves' voxels, with densities and colours from `f(i, j, k)`.
+    fn grid(f: impl Fn(i32, i32, i32) -> ([f32; 8], [f32; 3])) -> Vec<RenderVoxel> {
+        keys()
+            .iter()
+            .map(|key| {
+                let (density, rgb) = f(key.i as i32, key.j as i32, key.k as i32);
+                RenderVoxel {
+                    centre: ROOT.centre_f32(*key),
+                    size: ROOT.voxel_size(key.level) as f32,
+                    density,
+                    rgb,
+                }
+            })
+            .collect()
     }
 
     /// A checkered floor one voxel thick, and a 0.3 m tall box on it.
@@ -245,7 +258,10 @@ mod tests {
             ..Default::default()
         };
         let mut losses = Vec::new();
-        let last = train(&mut field, &targets, &options, |_, l| losses.push(l));
+        let leaves = LeafIndex::new(ROOT, &keys());
+        let last = train(&mut field, &leaves, &targets, &options, |_, l| {
+            losses.push(l)
+        });
         assert!(last < 0.2 * losses[0], "loss {} -> {last}", losses[0]);
         // The centre view's depth where the truth is opaque: within a voxel, mostly.
         let centre = &frames[4];
