@@ -287,39 +287,19 @@ trait VoxelChunk {
     fn chunk(&self) -> (u32, u64, [&[u8]; 4], usize);
 }
 
-impl VoxelChunk for pb::SimilarityResponse {
-    fn chunk(&self) -> (u32, u64, [&[u8]; 4], usize) {
-        let columns = [
-            &self.voxel_ids[..],
-            &self.centres,
-            &self.sizes,
-            &self.scores,
-        ];
-        (
-            self.chunk_index,
-            self.voxel_offset,
-            columns,
-            self.voxel_count as usize,
-        )
-    }
+/// The two responses carry the same chunk fields; one impl for both.
+macro_rules! voxel_chunk {
+    ($($message:ty),*) => {$(
+        impl VoxelChunk for $message {
+            fn chunk(&self) -> (u32, u64, [&[u8]; 4], usize) {
+                let columns = [&self.voxel_ids[..], &self.centres, &self.sizes, &self.scores];
+                (self.chunk_index, self.voxel_offset, columns, self.voxel_count as usize)
+            }
+        }
+    )*};
 }
 
-impl VoxelChunk for pb::MaskResponse {
-    fn chunk(&self) -> (u32, u64, [&[u8]; 4], usize) {
-        let columns = [
-            &self.voxel_ids[..],
-            &self.centres,
-            &self.sizes,
-            &self.scores,
-        ];
-        (
-            self.chunk_index,
-            self.voxel_offset,
-            columns,
-            self.voxel_count as usize,
-        )
-    }
-}
+voxel_chunk!(pb::SimilarityResponse, pb::MaskResponse);
 
 /// Reads a voxel stream into `voxels` (checking each chunk's order and sizes), showing
 /// each message to `each` first.

@@ -81,10 +81,6 @@ impl GpuFusion {
         }
     }
 
-    pub fn gpu(&self) -> &Gpu {
-        &self.gpu
-    }
-
     /// Uploads a batch's voxel centres with zeroed sums.
     fn upload_batch(&self, centres: &[DVec3], dim: usize) -> Result<GpuBatch, GpuError> {
         let gpu = &self.gpu;
