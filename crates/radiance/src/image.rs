@@ -26,8 +26,13 @@ pub struct View {
 /// The ray through the centre of pixel `(col, row)` of `frame`; its reported depth is
 /// z-depth.
 pub fn pixel_ray(frame: &Frame, col: u32, row: u32) -> Ray {
+    image_ray(frame, col as f64 + 0.5, row as f64 + 0.5)
+}
+
+/// The ray through image point `(u, v)` (pixels, the top-left corner at 0) of `frame`.
+pub fn image_ray(frame: &Frame, u: f64, v: f64) -> Ray {
     let origin = frame.position();
-    let at_unit_depth = frame.unproject(col as f64 + 0.5, row as f64 + 0.5, 1.0);
+    let at_unit_depth = frame.unproject(u, v, 1.0);
     let d = at_unit_depth - origin;
     let length = d.length();
     Ray {

@@ -127,14 +127,18 @@ pub struct RayOutput {
     pub colour: [f32; 3],
     /// Expected depth (the steps' alpha-weighted depths, not normalised by opacity).
     pub depth: f32,
+    /// Depth of the step where the opacity first reaches one half (SVRaster's median
+    /// depth); `f32::INFINITY` where it never does.
+    pub median_depth: f32,
     /// What is left after the voxels: the background's weight.
     pub transmittance: f32,
 }
 
-/// One composited step: which voxel, where its density was sampled, its alpha.
+/// One composited step: which hit, where its density was sampled, its alpha.
 #[derive(Clone, Copy, Debug)]
 struct Step {
-    voxel: usize,
+    /// Index into the ray's hits.
+    hit: usize,
     /// Trilinear weights of the sample point.
     weights: [f32; 8],
     /// Interpolated raw density.
@@ -153,15 +157,16 @@ struct Step {
 fn steps(voxels: &[RenderVoxel], hits: &[Hit], ray: &Ray, samples: usize) -> Vec<(Step, f32)> {
     let samples = samples.max(1);
     let mut out = Vec::new();
+    let mut local = Vec::with_capacity(samples);
     let mut t = 1.0f32;
-    for hit in hits {
+    for (index, hit) in hits.iter().enumerate() {
         if t < EARLY_STOP_T {
             break;
         }
         let voxel = &voxels[hit.voxel];
         let step = (hit.b - hit.a) / samples as f32;
         let corner = voxel.centre - Vec3::splat(0.5 * voxel.size);
-        let mut local = Vec::with_capacity(samples);
+        local.clear();
         let mut optical = 0.0;
         for k in 0..samples {
             let at = hit.a + (k as f32 + 0.5) * step;
@@ -173,7 +178,7 @@ fn steps(voxels: &[RenderVoxel], hits: &[Hit], ray: &Ray, samples: usize) -> Vec
             optical += v;
             let alpha = 1.0 - (-v).exp();
             local.push(Step {
-                voxel: hit.voxel,
+                hit: index,
                 weights,
                 raw,
                 scale,
@@ -185,15 +190,16 @@ fn steps(voxels: &[RenderVoxel], hits: &[Hit], ray: &Ray, samples: usize) -> Vec
         if 1.0 - (-optical).exp() < MIN_ALPHA {
             continue;
         }
-        for s in local {
-            out.push((s, t));
+        for s in &local {
+            out.push((*s, t));
             t *= 1.0 - s.alpha;
         }
     }
     out
 }
 
-/// Renders `ray` through `hits` (front to back, from [`hits`]) over `background`.
+/// Renders `ray` through `hits` (front to back, from [`hits`]) over `background`, each
+/// voxel in its own `rgb`.
 pub fn render(
     voxels: &[RenderVoxel],
     hits: &[Hit],
@@ -201,17 +207,41 @@ pub fn render(
     samples: usize,
     background: [f32; 3],
 ) -> RayOutput {
+    let colours: Vec<[f32; 3]> = hits.iter().map(|h| voxels[h.voxel].rgb).collect();
+    render_lit(voxels, hits, &colours, ray, samples, background, None)
+}
+
+/// [`render`] with the colour of hit `n` given as `colours[n]` (view-dependent colour
+/// evaluated for this ray). With `max_weight`, each hit's largest blending weight
+/// `T alpha` along the ray is written to `max_weight[n]` (SVRaster's `max_w`, the
+/// pruning statistic).
+pub fn render_lit(
+    voxels: &[RenderVoxel],
+    hits: &[Hit],
+    colours: &[[f32; 3]],
+    ray: &Ray,
+    samples: usize,
+    background: [f32; 3],
+    mut max_weight: Option<&mut [f32]>,
+) -> RayOutput {
     let steps = steps(voxels, hits, ray, samples);
     let mut colour = [0.0f32; 3];
     let mut depth = 0.0;
+    let mut median_depth = f32::INFINITY;
     let mut t = 1.0;
     for (s, before) in &steps {
         let w = before * s.alpha;
-        for (out, c) in colour.iter_mut().zip(voxels[s.voxel].rgb) {
+        for (out, c) in colour.iter_mut().zip(colours[s.hit]) {
             *out += w * c;
         }
         depth += w * s.depth;
+        if let Some(max) = max_weight.as_deref_mut() {
+            max[s.hit] = max[s.hit].max(w);
+        }
         t = before * (1.0 - s.alpha);
+        if t <= 0.5 && median_depth == f32::INFINITY {
+            median_depth = s.depth;
+        }
     }
     for (out, c) in colour.iter_mut().zip(background) {
         *out += t * c;
@@ -219,6 +249,7 @@ pub fn render(
     RayOutput {
         colour,
         depth,
+        median_depth,
         transmittance: t,
     }
 }
@@ -231,38 +262,37 @@ pub struct OutputGrad {
     pub transmittance: f32,
 }
 
-/// Gradients per voxel, accumulated over rays.
-#[derive(Clone, Debug, PartialEq)]
-pub struct VoxelGrads {
-    pub density: Vec<[f32; 8]>,
-    pub rgb: Vec<[f32; 3]>,
+/// The gradient reaching one hit of a ray.
+#[derive(Clone, Copy, Debug, Default, PartialEq)]
+pub struct HitGrad {
+    /// With respect to the voxel's 8 raw corner densities.
+    pub density: [f32; 8],
+    /// With respect to the colour the voxel showed this ray.
+    pub colour: [f32; 3],
+    /// `sum |dL/dalpha * alpha|` over its steps: SVRaster's subdivision priority.
+    pub priority: f32,
 }
 
-impl VoxelGrads {
-    pub fn zeros(voxels: usize) -> VoxelGrads {
-        VoxelGrads {
-            density: vec![[0.0; 8]; voxels],
-            rgb: vec![[0.0; 3]; voxels],
-        }
-    }
-}
-
-/// Adds the gradient of a loss whose gradient at this ray's outputs is `grad` to
-/// `grads`, by a backward sweep over the composited steps: with `R_s` the colour
-/// composited behind step `s` (background included) and `RD_s` the depth behind it,
-/// `dC/dalpha_s = T_s c_s - R_s / (1 - alpha_s)`, `dD/dalpha_s = T_s t_s - RD_s / (1 -
-/// alpha_s)`, `dT/dalpha_s = -T / (1 - alpha_s)`; `dalpha/dv = 1 - alpha`, and the
-/// optical depth `v` reaches the corner parameters through `exp_linear_11` and the
-/// trilinear weights.
+/// The gradient of a loss whose gradient at this ray's outputs is `grad`, per hit (as
+/// [`render_lit`] rendered it), by a backward sweep over the composited steps: with
+/// `R_s` the colour composited behind step `s` (background included) and `RD_s` the
+/// depth behind it, `dC/dalpha_s = T_s c_s - R_s / (1 - alpha_s)`, `dD/dalpha_s = T_s
+/// t_s - RD_s / (1 - alpha_s)`, `dT/dalpha_s = -T / (1 - alpha_s)`; `dalpha/dv = 1 -
+/// alpha`, and the optical depth `v` reaches the corner parameters through
+/// `exp_linear_11` and the trilinear weights.
+#[allow(clippy::too_many_arguments)]
 pub fn backward(
     voxels: &[RenderVoxel],
     hits: &[Hit],
+    colours: &[[f32; 3]],
     ray: &Ray,
     samples: usize,
     background: [f32; 3],
     grad: &OutputGrad,
-    grads: &mut VoxelGrads,
+    out: &mut Vec<HitGrad>,
 ) {
+    out.clear();
+    out.resize(hits.len(), HitGrad::default());
     let steps = steps(voxels, hits, ray, samples);
     let t_end = steps
         .last()
@@ -270,22 +300,24 @@ pub fn backward(
     let mut behind = background.map(|c| t_end * c);
     let mut depth_behind = 0.0f32;
     for (s, before) in steps.iter().rev() {
-        let rgb = voxels[s.voxel].rgb;
+        let rgb = colours[s.hit];
         let w = before * s.alpha;
         let keep = 1.0 - s.alpha;
         let mut d_alpha = 0.0;
+        let g = &mut out[s.hit];
         for c in 0..3 {
-            grads.rgb[s.voxel][c] += grad.colour[c] * w;
+            g.colour[c] += grad.colour[c] * w;
             d_alpha += grad.colour[c] * (before * rgb[c] - behind[c] / keep);
             behind[c] += w * rgb[c];
         }
         d_alpha += grad.depth * (before * s.depth - depth_behind / keep);
         d_alpha -= grad.transmittance * t_end / keep;
+        g.priority += (d_alpha * s.alpha).abs();
         if !s.clamped {
             let d_v = d_alpha * keep;
             let d_raw = d_v * s.scale * exp_linear_11_grad(s.raw);
-            for (g, w) in grads.density[s.voxel].iter_mut().zip(&s.weights) {
-                *g += d_raw * w;
+            for (d, w) in g.density.iter_mut().zip(&s.weights) {
+                *d += d_raw * w;
             }
         }
         depth_behind += w * s.depth;
@@ -419,16 +451,22 @@ mod tests {
         for samples in [1, 3] {
             let hits = hits_of(&voxels, &ray);
             assert_eq!(hits.len(), 3);
-            let mut grads = VoxelGrads::zeros(voxels.len());
+            let colours: Vec<[f32; 3]> = hits.iter().map(|h| voxels[h.voxel].rgb).collect();
+            let mut per_hit = Vec::new();
             backward(
                 &voxels,
                 &hits,
+                &colours,
                 &ray,
                 samples,
                 [0.2, 0.3, 0.4],
                 &g,
-                &mut grads,
+                &mut per_hit,
             );
+            // Hits are in ray order; the voxels are too (they line up along x).
+            let grads: Vec<HitGrad> = (0..voxels.len())
+                .map(|v| per_hit[hits.iter().position(|h| h.voxel == v).unwrap()])
+                .collect();
             let h = 1e-2;
             let mut checked = 0;
             for v in 0..voxels.len() {
@@ -439,7 +477,7 @@ mod tests {
                     minus[v].density[k] -= h;
                     let fd = (loss(&plus, &ray, samples, &g) - loss(&minus, &ray, samples, &g))
                         / (2.0 * h);
-                    let an = grads.density[v][k];
+                    let an = grads[v].density[k];
                     assert!(
                         (fd - an).abs() <= 2e-3 + 0.03 * fd.abs().max(an.abs()),
                         "samples {samples}, voxel {v} corner {k}: finite difference {fd}, gradient {an}"
@@ -453,7 +491,7 @@ mod tests {
                     minus[v].rgb[c] -= h;
                     let fd = (loss(&plus, &ray, samples, &g) - loss(&minus, &ray, samples, &g))
                         / (2.0 * h);
-                    let an = grads.rgb[v][c];
+                    let an = grads[v].colour[c];
                     assert!(
                         (fd - an).abs() <= 1e-3 + 0.01 * fd.abs(),
                         "rgb {v}/{c}: {fd} vs {an}"

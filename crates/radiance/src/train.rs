@@ -1,34 +1,81 @@
-//! Fitting voxels to posed images: random rays from every view, SVRaster's default
-//! photometric loss (mean squared colour error), and Adam with SVRaster's settings
-//! (`src/config.py`: density lr 0.025, colour lr 0.01, betas 0.1 / 0.99, eps 1e-15).
+//! Fitting a [`Field`] to posed images, after SVRaster's `train.py` and `src/config.py`:
 //!
-//! What SVRaster adds on top and this does not do yet: corner densities shared between
-//! neighbouring voxels (here each voxel owns its 8), spherical-harmonic colour, D-SSIM,
-//! subdivision and pruning, and the learning-rate decay.
+//! - each iteration renders random `patch x patch` pixel patches of random views;
+//! - loss: photometric (mean squared error, SVRaster's default, or L1) +
+//!   `ssim_weight * (1 - SSIM)` per patch
+//!   (one window per patch; SVRaster's fused SSIM slides an 11 x 11 Gaussian) +
+//!   `inside_weight * T^2` (SVRaster's `lambda_T_inside`: inside a room every ray ends
+//!   on a surface);
+//! - Adam with SVRaster's rates and betas, sparse (only parameters a ray reached this
+//!   iteration move), rates cut tenfold for the last 5 % (`lr_decay_ckpt`);
+//! - SH degree raised by one every adaptation period, up to the field's;
+//! - every `adapt_every` iterations: voxels whose largest blending weight stayed under a
+//!   threshold (rising from 1e-4 to 0.05) are pruned, and the 5 % with the largest
+//!   subdivision priority (`sum |dL/dalpha alpha|`) are split, unless already finer than
+//!   a pixel's footprint; Adam starts afresh, as SVRaster re-creates its optimiser.
+//!
+//! One difference: SVRaster takes the pruning and footprint statistics from rendering
+//! every training view; here they are the maxima and minima seen by the training rays
+//! since the last adaptation (about as many rays as all views' pixels, by default).
+//!
+//! Every iteration's rays come from a generator seeded by `(seed, iteration)`, and the
+//! optimiser restarts at each adaptation, so training resumed from a checkpoint taken
+//! there ([`Trainer::iteration`], [`Trainer::field`]) continues exactly as if it had
+//! never stopped.
 
+use glam::Vec3;
 use lesv_scene::Frame;
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use rayon::prelude::*;
 
+use crate::field::Field;
 use crate::image::pixel_ray;
 use crate::octree::LeafIndex;
-use crate::render::{OutputGrad, RenderVoxel, VoxelGrads, backward, render};
+use crate::render::{HitGrad, OutputGrad, RenderVoxel, backward, render_lit};
+use crate::sh;
 
-/// One view to fit: its camera and its colours (row-major, `width x height`, in 0..1).
+/// One view to fit: its camera and its colours at the camera's resolution (row-major,
+/// `width x height`, in 0..1).
 pub struct Target<'a> {
     pub frame: &'a Frame,
     pub rgb: &'a [[f32; 3]],
 }
 
-#[derive(Clone, Debug)]
+/// The photometric term of the loss.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Photometric {
+    L1,
+    Mse,
+}
+
+#[derive(Clone, Debug, serde::Serialize, serde::Deserialize)]
+#[serde(default)]
 pub struct TrainOptions {
     pub iterations: usize,
-    pub rays_per_iteration: usize,
+    /// Patches rendered per iteration.
+    pub patches: usize,
+    /// Patch edge in pixels.
+    pub patch: u32,
     /// Density samples per voxel chord.
     pub samples: usize,
     pub density_lr: f32,
-    pub colour_lr: f32,
+    /// Rate of the view-independent colour term (SVRaster's `sh0_lr`).
+    pub sh0_lr: f32,
+    /// Rate of the higher SH terms (`shs_lr`).
+    pub shs_lr: f32,
+    pub photometric: Photometric,
+    pub ssim_weight: f32,
+    pub inside_weight: f32,
+    pub adapt_every: usize,
+    /// Pruning stops after this share of the iterations, subdivision after `subdivide_until`.
+    pub prune_until: f32,
+    pub subdivide_until: f32,
+    /// Share of voxels split at each adaptation.
+    pub subdivide_share: f32,
+    /// No voxel is split once the field has this many.
+    pub max_voxels: usize,
     pub background: [f32; 3],
     /// Seeds the ray sampling: the same options give the same field.
     pub seed: u64,
@@ -37,20 +84,42 @@ pub struct TrainOptions {
 impl Default for TrainOptions {
     fn default() -> Self {
         TrainOptions {
-            iterations: 500,
-            rays_per_iteration: 4096,
-            samples: 3,
+            iterations: 2000,
+            patches: 64,
+            patch: 8,
+            samples: 2,
             density_lr: 0.025,
-            colour_lr: 0.01,
+            sh0_lr: 0.01,
+            shs_lr: 0.00025,
+            photometric: Photometric::Mse,
+            ssim_weight: 0.02,
+            inside_weight: 0.0,
+            adapt_every: 250,
+            prune_until: 0.9,
+            subdivide_until: 0.75,
+            subdivide_share: 0.05,
+            max_voxels: 2_000_000,
             background: [0.0; 3],
-            seed: 0,
+            seed: 3721,
         }
     }
 }
 
-/// Adam over a flat parameter vector.
+/// Where training is, for progress displays.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct TrainStatus {
+    /// Iterations done.
+    pub iteration: usize,
+    pub iterations: usize,
+    /// The iteration's loss (all terms).
+    pub loss: f32,
+    /// PSNR of the iteration's rays, in dB.
+    pub psnr: f32,
+    pub voxels: usize,
+}
+
+/// Adam over a flat parameter vector, updating only the entries it is given.
 struct Adam {
-    lr: f32,
     m: Vec<f32>,
     v: Vec<f32>,
     step: i32,
@@ -61,232 +130,459 @@ const BETA2: f32 = 0.99;
 const EPS: f32 = 1e-15;
 
 impl Adam {
-    fn new(lr: f32, len: usize) -> Adam {
+    fn new(len: usize) -> Adam {
         Adam {
-            lr,
             m: vec![0.0; len],
             v: vec![0.0; len],
             step: 0,
         }
     }
 
-    fn update<'a>(&mut self, params: impl Iterator<Item = &'a mut f32>, grads: &[f32]) {
+    /// One step on `params[i]` for each `i` of `touched`, with `lr(i)`; zeroes the
+    /// gradients it used.
+    fn update(
+        &mut self,
+        params: &mut [f32],
+        grads: &mut [f32],
+        touched: &[u32],
+        lr: impl Fn(usize) -> f32,
+    ) {
         self.step += 1;
         let (c1, c2) = (1.0 - BETA1.powi(self.step), 1.0 - BETA2.powi(self.step));
-        for (((p, &g), m), v) in params.zip(grads).zip(&mut self.m).zip(&mut self.v) {
+        for &i in touched {
+            let i = i as usize;
+            let g = std::mem::take(&mut grads[i]);
+            let (m, v) = (&mut self.m[i], &mut self.v[i]);
             *m = BETA1 * *m + (1.0 - BETA1) * g;
             *v = BETA2 * *v + (1.0 - BETA2) * g * g;
-            *p -= self.lr * (*m / c1) / ((*v / c2).sqrt() + EPS);
+            params[i] -= lr(i) * (*m / c1) / ((*v / c2).sqrt() + EPS);
         }
     }
 }
 
-/// Fits `voxels`' densities and colours to `targets`; `leaves` finds the voxels along
-/// each ray (its leaf `n` is `voxels[n]`). `progress(iteration, loss)` hears each
-/// iteration's mean squared error. Returns the last iteration's loss.
-pub fn train(
-    voxels: &mut [RenderVoxel],
-    leaves: &LeafIndex,
-    targets: &[Target],
-    options: &TrainOptions,
-    mut progress: impl FnMut(usize, f32),
-) -> f32 {
-    let pixels: Vec<usize> = targets
-        .iter()
-        .map(|t| (t.frame.intrinsics.width * t.frame.intrinsics.height) as usize)
-        .collect();
-    let total: usize = pixels.iter().sum();
-    let mut density = Adam::new(options.density_lr, voxels.len() * 8);
-    let mut colour = Adam::new(options.colour_lr, voxels.len() * 3);
-    let mut rng = ChaCha8Rng::seed_from_u64(options.seed);
-    let mut loss = 0.0;
-    let rays = options.rays_per_iteration.max(1);
-    for iteration in 0..options.iterations {
-        // (view, pixel) of each ray, uniform over all pixels of all views.
-        let picks: Vec<(usize, usize)> = (0..rays)
+/// What one ray left for the scatter: its hit's gradient and statistics.
+struct HitRecord {
+    voxel: u32,
+    grad: HitGrad,
+    dir: Vec3,
+    max_weight: f32,
+    /// Pixel footprint where the ray enters the voxel (distance / focal length).
+    footprint: f32,
+}
+
+/// Training state; [`Trainer::step`] runs one iteration.
+pub struct Trainer<'a> {
+    field: Field,
+    targets: &'a [Target<'a>],
+    options: TrainOptions,
+    iteration: usize,
+    // Derived from the field, rebuilt at each adaptation.
+    leaves: LeafIndex,
+    density_adam: Adam,
+    sh_adam: Adam,
+    grid_grad: Vec<f32>,
+    sh_grad: Vec<f32>,
+    // Statistics since the last adaptation.
+    max_weight: Vec<f32>,
+    priority: Vec<f32>,
+    footprint: Vec<f32>,
+}
+
+impl<'a> Trainer<'a> {
+    /// Starts (or resumes, at `iteration`) fitting `field` to `targets`.
+    pub fn new(
+        field: Field,
+        targets: &'a [Target<'a>],
+        options: TrainOptions,
+        iteration: usize,
+    ) -> Trainer<'a> {
+        let mut trainer = Trainer {
+            leaves: field.leaf_index(),
+            field,
+            targets,
+            options,
+            iteration,
+            density_adam: Adam::new(0),
+            sh_adam: Adam::new(0),
+            grid_grad: Vec::new(),
+            sh_grad: Vec::new(),
+            max_weight: Vec::new(),
+            priority: Vec::new(),
+            footprint: Vec::new(),
+        };
+        trainer.restart();
+        trainer
+    }
+
+    pub fn field(&self) -> &Field {
+        &self.field
+    }
+
+    pub fn into_field(self) -> Field {
+        self.field
+    }
+
+    /// Iterations done.
+    pub fn iteration(&self) -> usize {
+        self.iteration
+    }
+
+    pub fn is_done(&self) -> bool {
+        self.iteration >= self.options.iterations
+    }
+
+    /// Whether the last step ended an adaptation period: a checkpoint taken now resumes
+    /// exactly.
+    pub fn at_adaptation(&self) -> bool {
+        self.iteration
+            .is_multiple_of(self.options.adapt_every.max(1))
+    }
+
+    /// The SH degree in use at `iteration`: one more per adaptation period.
+    fn active_degree(&self) -> usize {
+        (self.iteration / self.options.adapt_every.max(1)).min(self.field.sh_degree)
+    }
+
+    /// Fresh optimiser and statistics for the current field.
+    fn restart(&mut self) {
+        let (grid, sh) = (self.field.grid.len(), self.field.sh.len() * 3);
+        self.leaves = self.field.leaf_index();
+        self.density_adam = Adam::new(grid);
+        self.sh_adam = Adam::new(sh);
+        self.grid_grad = vec![0.0; grid];
+        self.sh_grad = vec![0.0; sh];
+        self.max_weight = vec![0.0; self.field.len()];
+        self.priority = vec![0.0; self.field.len()];
+        self.footprint = vec![f32::INFINITY; self.field.len()];
+    }
+
+    /// One iteration: render, backpropagate, update; then adapt the voxels at the end of
+    /// an adaptation period.
+    pub fn step(&mut self) -> TrainStatus {
+        let options = &self.options;
+        let mut rng = ChaCha8Rng::seed_from_u64(
+            options.seed ^ (self.iteration as u64).wrapping_mul(0x9e37_79b9_7f4a_7c15),
+        );
+        let patches: Vec<(usize, u32, u32, u32)> = (0..options.patches.max(1))
             .map(|_| {
-                let mut at = rng.random_range(0..total);
-                let mut view = 0;
-                while at >= pixels[view] {
-                    at -= pixels[view];
-                    view += 1;
-                }
-                (view, at)
+                let view = rng.random_range(0..self.targets.len());
+                let i = &self.targets[view].frame.intrinsics;
+                let edge = options.patch.max(1).min(i.width).min(i.height);
+                let col = rng.random_range(0..=i.width - edge);
+                let row = rng.random_range(0..=i.height - edge);
+                (view, col, row, edge)
             })
             .collect();
-        let frozen: &[RenderVoxel] = voxels;
-        let (grads, squared) = picks
-            .par_chunks(256)
+        let voxels = self.field.render_voxels();
+        let degree = self.active_degree();
+        let pixels: usize = patches.iter().map(|p| (p.3 * p.3) as usize).sum();
+        let context = PatchContext {
+            voxels: &voxels,
+            field: &self.field,
+            leaves: &self.leaves,
+            targets: self.targets,
+            options,
+            degree,
+            pixels,
+            patch_count: patches.len(),
+        };
+        let results: Vec<(Vec<HitRecord>, f64, f64)> = patches
+            .par_chunks(4)
             .map(|chunk| {
-                let mut grads = VoxelGrads::zeros(frozen.len());
-                let mut squared = 0.0f32;
-                for &(view, pixel) in chunk {
-                    let target = &targets[view];
-                    let width = target.frame.intrinsics.width;
-                    let (col, row) = (pixel as u32 % width, pixel as u32 / width);
-                    let ray = pixel_ray(target.frame, col, row);
-                    let ray_hits = leaves.hits(frozen, &ray);
-                    let out = render(frozen, &ray_hits, &ray, options.samples, options.background);
-                    let mut grad = OutputGrad::default();
-                    for c in 0..3 {
-                        let error = out.colour[c] - target.rgb[pixel][c];
-                        squared += error * error;
-                        grad.colour[c] = 2.0 * error / (3 * rays) as f32;
-                    }
-                    backward(
-                        frozen,
-                        &ray_hits,
-                        &ray,
-                        options.samples,
-                        options.background,
-                        &grad,
-                        &mut grads,
-                    );
+                let mut records = Vec::new();
+                let (mut loss, mut squared) = (0.0, 0.0);
+                for &patch in chunk {
+                    let (l, s) = context.patch(patch, &mut records);
+                    loss += l;
+                    squared += s;
                 }
-                (grads, squared)
+                (records, loss, squared)
             })
-            .reduce(
-                || (VoxelGrads::zeros(frozen.len()), 0.0),
-                |(mut a, sa), (b, sb)| {
-                    for (x, y) in a.density.iter_mut().zip(&b.density) {
-                        x.iter_mut().zip(y).for_each(|(x, y)| *x += y);
+            .collect();
+        // Scatter in a fixed order: the same options give the same field on any number
+        // of threads.
+        let per = self.field.sh_per_voxel();
+        let used = sh::coefficients(degree);
+        let mut grid_touched = Vec::new();
+        let mut sh_touched = Vec::new();
+        let mut voxel_seen = vec![false; self.field.len()];
+        let (mut loss, mut squared) = (0.0, 0.0);
+        for (records, l, s) in &results {
+            loss += l;
+            squared += s;
+            for r in records {
+                let v = r.voxel as usize;
+                for (c, g) in r.grad.density.iter().enumerate() {
+                    let point = self.field.corners[v][c] as usize;
+                    if self.grid_grad[point] == 0.0 && *g != 0.0 {
+                        grid_touched.push(point as u32);
                     }
-                    for (x, y) in a.rgb.iter_mut().zip(&b.rgb) {
-                        x.iter_mut().zip(y).for_each(|(x, y)| *x += y);
+                    self.grid_grad[point] += g;
+                }
+                let basis = sh::basis(degree, r.dir);
+                for (i, b) in basis[..used].iter().enumerate() {
+                    for c in 0..3 {
+                        self.sh_grad[(v * per + i) * 3 + c] += b * r.grad.colour[c];
                     }
-                    (a, sa + sb)
-                },
-            );
-        let flat_density: Vec<f32> = grads.density.iter().flatten().copied().collect();
-        let flat_rgb: Vec<f32> = grads.rgb.iter().flatten().copied().collect();
-        density.update(
-            voxels.iter_mut().flat_map(|v| v.density.iter_mut()),
-            &flat_density,
-        );
-        colour.update(voxels.iter_mut().flat_map(|v| v.rgb.iter_mut()), &flat_rgb);
-        for v in voxels.iter_mut() {
-            v.rgb.iter_mut().for_each(|c| *c = c.clamp(0.0, 1.0));
+                }
+                if !voxel_seen[v] {
+                    voxel_seen[v] = true;
+                    for i in 0..used * 3 {
+                        sh_touched.push((v * per * 3 + i) as u32);
+                    }
+                }
+                self.priority[v] += r.grad.priority;
+                self.max_weight[v] = self.max_weight[v].max(r.max_weight);
+                self.footprint[v] = self.footprint[v].min(r.footprint);
+            }
         }
-        loss = squared / (3 * rays) as f32;
-        progress(iteration, loss);
+        grid_touched.sort_unstable();
+        grid_touched.dedup();
+        let decay = if self.iteration as f32 >= 0.95 * options.iterations as f32 {
+            0.1
+        } else {
+            1.0
+        };
+        let (density_lr, sh0_lr, shs_lr) = (
+            options.density_lr * decay,
+            options.sh0_lr * decay,
+            options.shs_lr * decay,
+        );
+        self.density_adam.update(
+            &mut self.field.grid,
+            &mut self.grid_grad,
+            &grid_touched,
+            |_| density_lr,
+        );
+        let flat_sh: &mut [f32] = self.field.sh.as_flattened_mut();
+        self.sh_adam
+            .update(flat_sh, &mut self.sh_grad, &sh_touched, |i| {
+                if (i / 3) % per == 0 { sh0_lr } else { shs_lr }
+            });
+        self.iteration += 1;
+        let mse = squared / (3 * pixels) as f64;
+        let status = TrainStatus {
+            iteration: self.iteration,
+            iterations: self.options.iterations,
+            loss: loss as f32,
+            psnr: (-10.0 * mse.max(1e-12).log10()) as f32,
+            voxels: self.field.len(),
+        };
+        if self.at_adaptation() && !self.is_done() {
+            self.adapt();
+        }
+        status
     }
-    loss
+
+    /// Pruning and subdivision at the end of an adaptation period.
+    fn adapt(&mut self) {
+        let progress = self.iteration as f32 / self.options.iterations.max(1) as f32;
+        let (prune_until, subdivide_until) =
+            (self.options.prune_until, self.options.subdivide_until);
+        if progress <= prune_until {
+            // The threshold rises linearly from 1e-4 at the first adaptation to 0.05 at
+            // the last (SVRaster's prune_thres_init and _final).
+            let first = self.options.adapt_every as f32 / self.options.iterations.max(1) as f32;
+            let ramp = ((progress - first) / (prune_until - first).max(1e-6)).clamp(0.0, 1.0);
+            let threshold = 1e-4 + ramp * (0.05 - 1e-4);
+            let keep: Vec<bool> = self.max_weight.iter().map(|&w| w >= threshold).collect();
+            if keep.iter().any(|&k| k) && keep.iter().any(|&k| !k) {
+                let kept = |v: &[f32]| -> Vec<f32> {
+                    v.iter()
+                        .zip(&keep)
+                        .filter(|(_, k)| **k)
+                        .map(|(x, _)| *x)
+                        .collect()
+                };
+                let (priority, footprint) = (kept(&self.priority), kept(&self.footprint));
+                self.field.retain(&keep);
+                self.priority = priority;
+                self.footprint = footprint;
+            }
+        }
+        if progress <= subdivide_until && self.field.len() < self.options.max_voxels {
+            // Only voxels whose halves stay coarser than a pixel's footprint.
+            let candidates: Vec<(usize, f32)> = (0..self.field.len())
+                .filter(|&n| {
+                    let size = self.field.root.voxel_size(self.field.keys[n].level) as f32;
+                    0.5 * size > self.footprint[n]
+                        && self.field.keys[n].level < lesv_volume::MAX_LEVEL
+                })
+                .map(|n| (n, self.priority[n]))
+                .filter(|(_, p)| *p > 0.0)
+                .collect();
+            let room = (self.options.max_voxels - self.field.len()) / 7;
+            let want = ((self.field.len() as f32 * self.options.subdivide_share) as usize)
+                .min(room)
+                .min(candidates.len());
+            if want > 0 {
+                let mut by_priority = candidates;
+                by_priority.sort_by(|a, b| b.1.total_cmp(&a.1).then(a.0.cmp(&b.0)));
+                let mut split = vec![false; self.field.len()];
+                for (n, _) in &by_priority[..want] {
+                    split[*n] = true;
+                }
+                self.field.subdivide(&split);
+            }
+        }
+        self.restart();
+    }
 }
 
-#[cfg(test)]
-mod tests {
-    use super::*;
-    use crate::image::render_view;
-    use glam::DVec3;
-    use lesv_volume::{RootCube, VoxelKey};
+/// What every patch of one iteration shares.
+struct PatchContext<'a> {
+    voxels: &'a [RenderVoxel],
+    field: &'a Field,
+    leaves: &'a LeafIndex,
+    targets: &'a [Target<'a>],
+    options: &'a TrainOptions,
+    degree: usize,
+    /// Pixels and patches in the whole iteration (the loss is a mean over them).
+    pixels: usize,
+    patch_count: usize,
+}
 
-    /// The octree of the test scene: level-4 leaves are 0.1 m.
-    const ROOT: RootCube = RootCube {
-        origin: DVec3::new(-0.5, -0.5, 0.0),
-        root_size: 1.6,
-    };
+const SSIM_C1: f64 = 0.01 * 0.01;
+const SSIM_C2: f64 = 0.03 * 0.03;
 
-    /// The level-4 leaves over [-0.5, 0.5]^2 x [0, 0.4] (the rest of the root is empty).
-    fn keys() -> Vec<VoxelKey> {
-        let mut keys = Vec::new();
-        for i in 0..10 {
-            for j in 0..10 {
-                for k in 0..4 {
-                    keys.push(VoxelKey::new(4, i, j, k).unwrap());
+/// SSIM of one window of `x` against `y`, and its gradient with respect to each `x_i`.
+pub fn ssim_with_grad(x: &[f32], y: &[f32]) -> (f64, Vec<f64>) {
+    let n = x.len() as f64;
+    let mean = |v: &[f32]| v.iter().map(|&a| a as f64).sum::<f64>() / n;
+    let (mx, my) = (mean(x), mean(y));
+    let (mut sxx, mut syy, mut sxy) = (0.0, 0.0, 0.0);
+    for (&a, &b) in x.iter().zip(y) {
+        let (a, b) = (a as f64 - mx, b as f64 - my);
+        sxx += a * a;
+        syy += b * b;
+        sxy += a * b;
+    }
+    (sxx, syy, sxy) = (sxx / n, syy / n, sxy / n);
+    let (a1, a2) = (2.0 * mx * my + SSIM_C1, 2.0 * sxy + SSIM_C2);
+    let (b1, b2) = (mx * mx + my * my + SSIM_C1, sxx + syy + SSIM_C2);
+    let s = a1 * a2 / (b1 * b2);
+    let grad = x
+        .iter()
+        .zip(y)
+        .map(|(&a, &b)| {
+            let (da1, da2) = (2.0 * my / n, 2.0 * (b as f64 - my) / n);
+            let (db1, db2) = (2.0 * mx / n, 2.0 * (a as f64 - mx) / n);
+            s * (da1 / a1 + da2 / a2 - db1 / b1 - db2 / b2)
+        })
+        .collect();
+    (s, grad)
+}
+
+impl PatchContext<'_> {
+    /// Renders one patch, appends its hits' gradients, and returns its share of the loss
+    /// and its summed squared error.
+    fn patch(
+        &self,
+        (view, col0, row0, edge): (usize, u32, u32, u32),
+        out: &mut Vec<HitRecord>,
+    ) -> (f64, f64) {
+        let target = &self.targets[view];
+        let frame = target.frame;
+        let width = frame.intrinsics.width;
+        let focal = frame.intrinsics.fx.max(frame.intrinsics.fy) as f32;
+        let options = self.options;
+        let mut rays = Vec::with_capacity((edge * edge) as usize);
+        for row in row0..row0 + edge {
+            for col in col0..col0 + edge {
+                let ray = pixel_ray(frame, col, row);
+                let hits = self.leaves.hits(self.voxels, &ray);
+                let colours: Vec<[f32; 3]> = hits
+                    .iter()
+                    .map(|h| sh::colour(self.degree, self.field.coefficients(h.voxel), ray.dir))
+                    .collect();
+                let mut weights = vec![0.0f32; hits.len()];
+                let rendered = render_lit(
+                    self.voxels,
+                    &hits,
+                    &colours,
+                    &ray,
+                    options.samples,
+                    options.background,
+                    Some(&mut weights),
+                );
+                let truth = target.rgb[(row * width + col) as usize];
+                rays.push((ray, hits, colours, weights, rendered, truth));
+            }
+        }
+        let total = (3 * self.pixels) as f64;
+        let (mut loss, mut squared) = (0.0f64, 0.0f64);
+        let mut grads = vec![OutputGrad::default(); rays.len()];
+        for (g, (_, _, _, _, rendered, truth)) in grads.iter_mut().zip(&rays) {
+            for (c, (&got, &want)) in rendered.colour.iter().zip(truth).enumerate() {
+                let error = (got - want) as f64;
+                squared += error * error;
+                let (l, d) = match options.photometric {
+                    Photometric::L1 => (error.abs(), error.signum()),
+                    Photometric::Mse => (error * error, 2.0 * error),
+                };
+                loss += l / total;
+                g.colour[c] = (d / total) as f32;
+            }
+            let t = rendered.transmittance as f64;
+            loss += options.inside_weight as f64 * t * t / self.pixels as f64;
+            g.transmittance = (2.0 * options.inside_weight as f64 * t / self.pixels as f64) as f32;
+        }
+        if options.ssim_weight > 0.0 {
+            let windows = (3 * self.patch_count) as f64;
+            for c in 0..3 {
+                let x: Vec<f32> = rays.iter().map(|r| r.4.colour[c]).collect();
+                let y: Vec<f32> = rays.iter().map(|r| r.5[c]).collect();
+                let (s, d) = ssim_with_grad(&x, &y);
+                loss += options.ssim_weight as f64 * (1.0 - s) / windows;
+                for (g, d) in grads.iter_mut().zip(d) {
+                    g.colour[c] -= (options.ssim_weight as f64 * d / windows) as f32;
                 }
             }
         }
-        keys
-    }
-
-    /// The leaves' voxels, with densities and colours from `f(i, j, k)`.
-    fn grid(f: impl Fn(i32, i32, i32) -> ([f32; 8], [f32; 3])) -> Vec<RenderVoxel> {
-        keys()
-            .iter()
-            .map(|key| {
-                let (density, rgb) = f(key.i as i32, key.j as i32, key.k as i32);
-                RenderVoxel {
-                    centre: ROOT.centre_f32(*key),
-                    size: ROOT.voxel_size(key.level) as f32,
-                    density,
-                    rgb,
-                }
-            })
-            .collect()
-    }
-
-    /// A checkered floor one voxel thick, and a 0.3 m tall box on it.
-    fn truth() -> Vec<RenderVoxel> {
-        grid(|i, j, k| {
-            let in_box = (3..6).contains(&i) && (4..7).contains(&j) && k <= 2;
-            let solid = k == 0 || in_box;
-            let checker = (i + j + k) % 2 == 0;
-            let rgb = match (in_box, checker) {
-                (true, true) => [0.9, 0.2, 0.1],
-                (true, false) => [0.6, 0.1, 0.1],
-                (false, true) => [0.9, 0.9, 0.9],
-                (false, false) => [0.2, 0.3, 0.6],
-            };
-            ([if solid { 4.0 } else { -10.0 }; 8], rgb)
-        })
-    }
-
-    #[test]
-    fn fitting_views_of_a_box_on_a_floor_recovers_its_depth() {
-        let truth = truth();
-        // Nine views from above, on a 3 x 3 grid: parallax is the only depth cue.
-        let frames: Vec<Frame> = (0..9)
-            .map(|n| {
-                let (x, y) = ((n % 3) as f64 * 0.4 - 0.4, (n / 3) as f64 * 0.4 - 0.4);
-                Frame::looking_down_for_tests(DVec3::new(x, y, 1.6), 48, 48, 40.0)
-            })
-            .collect();
-        let images: Vec<Vec<[f32; 3]>> = frames
-            .iter()
-            .map(|f| render_view(&truth, f, 3, [0.0; 3]).colour)
-            .collect();
-        let targets: Vec<Target> = frames
-            .iter()
-            .zip(&images)
-            .map(|(frame, rgb)| Target { frame, rgb })
-            .collect();
-        // SVRaster's initialisation: empty space (density -10), grey.
-        let mut field = grid(|_, _, _| ([-10.0; 8], [0.5; 3]));
-        let options = TrainOptions {
-            iterations: 600,
-            rays_per_iteration: 2048,
-            ..Default::default()
-        };
-        let mut losses = Vec::new();
-        let leaves = LeafIndex::new(ROOT, &keys());
-        let last = train(&mut field, &leaves, &targets, &options, |_, l| {
-            losses.push(l)
-        });
-        assert!(last < 0.2 * losses[0], "loss {} -> {last}", losses[0]);
-        // The centre view's depth where the truth is opaque: within a voxel, mostly.
-        let centre = &frames[4];
-        let want = render_view(&truth, centre, 3, [0.0; 3]);
-        let got = render_view(&field, centre, 3, [0.0; 3]);
-        let mut errors: Vec<f32> = (0..want.depth.len())
-            .filter(|&p| want.transmittance[p] < 0.01 && got.transmittance[p] < 0.5)
-            .map(|p| {
-                let d = |v: &crate::image::View| v.depth[p] / (1.0 - v.transmittance[p]);
-                (d(&got) - d(&want)).abs()
-            })
-            .collect();
-        let opaque = want.transmittance.iter().filter(|&&t| t < 0.01).count();
-        errors.sort_by(f32::total_cmp);
-        let median = errors[errors.len() / 2];
-        eprintln!(
-            "depth error: median {median:.3} m over {} of {opaque} opaque pixels; loss {} -> {last}",
-            errors.len(),
-            losses[0]
-        );
-        assert!(
-            errors.len() as f32 > 0.9 * opaque as f32,
-            "{} of {opaque} pixels became opaque",
-            errors.len()
-        );
-        assert!(median < 0.05, "median depth error {median} m");
+        let mut per_hit = Vec::new();
+        for ((ray, hits, colours, weights, _, _), grad) in rays.iter().zip(&grads) {
+            backward(
+                self.voxels,
+                hits,
+                colours,
+                ray,
+                options.samples,
+                options.background,
+                grad,
+                &mut per_hit,
+            );
+            for ((hit, g), w) in hits.iter().zip(&per_hit).zip(weights) {
+                out.push(HitRecord {
+                    voxel: hit.voxel as u32,
+                    grad: *g,
+                    dir: ray.dir,
+                    max_weight: *w,
+                    footprint: hit.a.max(1e-3) / focal,
+                });
+            }
+        }
+        (loss, squared)
     }
 }
+
+/// Trains `field` on `targets` to the end, with `progress` after every iteration.
+/// Returns the last iteration's status.
+pub fn train(
+    field: &mut Field,
+    targets: &[Target],
+    options: &TrainOptions,
+    mut progress: impl FnMut(TrainStatus),
+) -> Option<TrainStatus> {
+    let mut trainer = Trainer::new(field.clone(), targets, options.clone(), 0);
+    let mut last = None;
+    while !trainer.is_done() {
+        let status = trainer.step();
+        progress(status);
+        last = Some(status);
+    }
+    *field = trainer.into_field();
+    last
+}
+
+#[cfg(test)]
+mod tests;
