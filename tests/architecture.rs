@@ -30,6 +30,7 @@ const ALLOWED: &[(&str, &[&str])] = &[
             "lesv-geometry",
             "lesv-gpu",
             "lesv-models",
+            "lesv-radiance",
             "lesv-scene",
             "lesv-volume",
         ],
@@ -46,6 +47,7 @@ const ALLOWED: &[(&str, &[&str])] = &[
             "lesv-gpu",
             "lesv-query",
             "lesv-jobs",
+            "lesv-radiance",
         ],
     ),
     (
@@ -61,6 +63,7 @@ const ALLOWED: &[(&str, &[&str])] = &[
             "lesv-fusion",
             "lesv-query",
             "lesv-jobs",
+            "lesv-radiance",
             "lesv-service",
             "lesv-synthetic",
             "lesv-eval",

@@ -41,7 +41,7 @@ use serde::Serialize;
 
 pub use backend::{BatchSums, CpuFusion, FusionBackend, FusionBatch, Weighting, backend};
 pub use frames::FrameData;
-pub use progress::{Progress, Stage};
+pub use progress::{Progress, Stage, Training};
 
 use frames::{FrameStore, Scratch};
 use octree::Grid;
@@ -331,6 +331,7 @@ pub fn fuse(
         voxels: shards.written,
         tile: 0,
         tiles: 1,
+        training: None,
     });
     let (written, unobserved) = (shards.written, shards.unobserved);
     let manifest = shards.finish()?;

@@ -206,6 +206,7 @@ pub(crate) fn for_each_frame_depth(
             voxels: 0,
             tile: 0,
             tiles: 1,
+            training: None,
         });
         let data = store.get(k)?;
         visit(frame, &data.depth);

@@ -10,6 +10,9 @@ use std::time::Instant;
 pub enum Stage {
     /// Image-only frames through the image tower (jobs and `lesv extract`), before fusion.
     ExtractingFeatures,
+    /// Frames without depth: a radiance field trained on the colours (issue 17), whose
+    /// rendered depth fusion then takes; `done` of `total` counts iterations.
+    Reconstructing,
     ReadingFrames,
     PlanningOctree,
     AllocatingVoxels,
@@ -27,6 +30,7 @@ impl Stage {
     pub const fn name(self) -> &'static str {
         match self {
             Stage::ExtractingFeatures => "extracting features",
+            Stage::Reconstructing => "reconstructing",
             Stage::ReadingFrames => "reading frames",
             Stage::PlanningOctree => "planning octree",
             Stage::AllocatingVoxels => "allocating voxels",
@@ -59,6 +63,29 @@ pub struct Progress {
     /// tile stages' `done` and `total` count within the tile).
     pub tile: u64,
     pub tiles: u64,
+    /// How training goes, in [`Stage::Reconstructing`].
+    pub training: Option<Training>,
+}
+
+/// The loss and PSNR of a reconstruction's latest iteration.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct Training {
+    pub loss: f32,
+    /// dB, on the iteration's rays.
+    pub psnr: f32,
+}
+
+impl Progress {
+    /// What a progress line says: the stage, and in reconstruction the loss and PSNR.
+    pub fn describe(&self) -> String {
+        match self.training {
+            Some(t) => format!(
+                "{} (iteration {} of {}, loss {:.4}, PSNR {:.1} dB)",
+                self.stage, self.done, self.total, t.loss, t.psnr
+            ),
+            None => self.stage.name().to_string(),
+        }
+    }
 }
 
 /// Wall time per progress stage: a stage lasts from its first report to the next stage's,
@@ -128,6 +155,7 @@ impl TileAt {
             voxels: self.voxels,
             tile: self.index as u64,
             tiles: self.count as u64,
+            training: None,
         }
     }
 }

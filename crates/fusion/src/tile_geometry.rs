@@ -67,6 +67,7 @@ fn build_tsdf(
                 voxels: at.map_or(0, |a| a.voxels),
                 tile: at.map_or(0, |a| a.index as u64),
                 tiles: at.map_or(1, |a| a.count as u64),
+                training: None,
             });
             let data = store.get(k)?;
             let median = store.median_depth(k, &data.depth);

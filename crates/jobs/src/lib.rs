@@ -116,6 +116,14 @@ pub struct JobOptions {
     /// Ablation: every view weighs 1 instead of by depth agreement.
     #[serde(default)]
     pub no_depth_weight: bool,
+    /// How frames without depth are reconstructed (`None`: the defaults).
+    #[serde(default)]
+    pub reconstruction: Option<lesv_radiance::ReconstructOptions>,
+    /// Render depth for frames without it from this trained field (the layout of
+    /// `lesv_radiance::store`, e.g. from `deploy/models/export_svraster.py`) instead of
+    /// training one.
+    #[serde(default)]
+    pub svraster: Option<PathBuf>,
 }
 
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -210,7 +218,7 @@ pub struct Jobs {
 /// comes before fusion and has its own share of the job (see `Jobs::fuse`).
 fn stage_span(stage: Stage) -> (f64, f64) {
     match stage {
-        Stage::ExtractingFeatures => (0.0, 0.0),
+        Stage::ExtractingFeatures | Stage::Reconstructing => (0.0, 0.0),
         Stage::ReadingFrames => (0.0, 0.04),
         Stage::PlanningOctree => (0.04, 0.08),
         Stage::AllocatingVoxels => (0.08, 0.15),
@@ -221,6 +229,47 @@ fn stage_span(stage: Stage) -> (f64, f64) {
         // Rendering and fusing alternate frame by frame: one span, counted in frames.
         Stage::RenderingMeshDepth | Stage::Fusing => (0.55, 0.97),
         Stage::Publishing => (0.97, 1.0),
+    }
+}
+
+/// How a job's fraction divides between the stages before fusion and fusion itself.
+#[derive(Clone, Copy)]
+struct PreFusionShares {
+    extraction: f64,
+    reconstruction: f64,
+}
+
+impl PreFusionShares {
+    /// Reconstruction (training) dwarfs fusion; extraction is about as long as fusion.
+    fn of(extracting: bool, reconstructing: bool) -> PreFusionShares {
+        match (extracting, reconstructing) {
+            (false, false) => PreFusionShares {
+                extraction: 0.0,
+                reconstruction: 0.0,
+            },
+            (true, false) => PreFusionShares {
+                extraction: 0.5,
+                reconstruction: 0.0,
+            },
+            (false, true) => PreFusionShares {
+                extraction: 0.0,
+                reconstruction: 0.8,
+            },
+            (true, true) => PreFusionShares {
+                extraction: 0.15,
+                reconstruction: 0.7,
+            },
+        }
+    }
+
+    fn fraction(&self, p: &fusion::Progress) -> f64 {
+        let within = p.done as f64 / p.total.max(1) as f64;
+        let before = self.extraction + self.reconstruction;
+        match p.stage {
+            Stage::ExtractingFeatures => self.extraction * within,
+            Stage::Reconstructing => self.extraction + self.reconstruction * within,
+            _ => before + (1.0 - before) * fusion_fraction(p),
+        }
     }
 }
 
@@ -277,6 +326,7 @@ fn the_stage_spans_cover_the_job_in_order() {
             voxels: 0,
             tile,
             tiles: 3,
+            training: None,
         })
     };
     let order = [
@@ -409,6 +459,23 @@ impl Jobs {
                     &spec.options.features.clone().unwrap_or_default(),
                 )
                 .map_err(|e| invalid(format!("feature extraction: {e}")))?;
+        }
+        if let Some(r) = &spec.options.reconstruction {
+            r.validate().map_err(invalid)?;
+        }
+        if let Some(dir) = &spec.options.svraster {
+            let field = dir
+                .canonicalize()
+                .ok()
+                .filter(|d| self.allowed_roots.iter().any(|root| d.starts_with(root)));
+            let Some(field) = field else {
+                return Err(invalid(format!(
+                    "svraster {} does not exist or is outside the directories this server may read",
+                    dir.display()
+                )));
+            };
+            lesv_radiance::store::load(&field).map_err(|e| invalid(format!("svraster: {e}")))?;
+            spec.options.svraster = Some(field);
         }
         if !spec.options.replace && self.scenes_root.join(&spec.scene_id).exists() {
             return Err(invalid(format!(
@@ -615,15 +682,14 @@ impl Jobs {
             Instant::now() - Duration::from_secs(1),
             None::<Stage>,
         ));
-        // With image-only frames, extraction is the first half of the job.
-        let extracting = features::needs_extraction(&scene);
-        let (offset, share) = if extracting { (0.5, 0.5) } else { (0.0, 1.0) };
+        // Extraction and reconstruction come first, each with its share of the job.
+        let shares = PreFusionShares::of(
+            features::needs_extraction(&scene),
+            lesv_radiance::needs_reconstruction(&scene) || options.svraster.is_some(),
+        );
         let progress = |p: fusion::Progress| {
-            let fraction = if p.stage == Stage::ExtractingFeatures {
-                0.5 * (p.done as f64 / p.total.max(1) as f64)
-            } else {
-                offset + share * fusion_fraction(&p)
-            };
+            let fraction = shares.fraction(&p);
+            let stage = p.describe();
             let mut last = last.lock().unwrap_or_else(|e| e.into_inner());
             let stage_changed = last.2 != Some(p.stage);
             if stage_changed || last.0.elapsed() >= Duration::from_millis(100) {
@@ -631,13 +697,11 @@ impl Jobs {
                 let mut snapshot = job.clone();
                 snapshot.state = JobState::Running;
                 (snapshot.stage, snapshot.fraction, snapshot.voxels) =
-                    (p.stage.name().into(), fraction, p.voxels);
+                    (stage.clone(), fraction, p.voxels);
                 if stage_changed || last.1.elapsed() >= Duration::from_millis(500) {
                     last.1 = Instant::now();
                     last.2 = Some(p.stage);
-                    let _ = self
-                        .store
-                        .progress(&job.id, p.stage.name(), fraction, p.voxels);
+                    let _ = self.store.progress(&job.id, &stage, fraction, p.voxels);
                 }
                 let _ = self.events.send(snapshot);
             }
@@ -651,6 +715,12 @@ impl Jobs {
             cancel: Some(cancel),
             provenance: serde_json::json!({ "job_id": job.id, "attempt": job.attempts }),
             mesh_out: None,
+            // Under the feature cache, which the job's access rules allow reading.
+            work_dir: Some(
+                self.feature_cache
+                    .join("reconstruction")
+                    .join(&job.spec.scene_id),
+            ),
         };
         let report = build(scene, &options, context, &progress)?;
         let mut value = serde_json::to_value(&report).expect("serialisable");

@@ -10,6 +10,7 @@ use std::sync::atomic::{AtomicBool, Ordering};
 use lesv_fusion::{self as fusion, FusionError, FusionOptions, FusionReport, Progress, Stage};
 use lesv_gpu::ComputeDevice;
 use lesv_models::features::{self, ExtractionReport, FeatureError, ImageTower};
+use lesv_radiance::{ReconstructError, ReconstructReport, reconstruct};
 use lesv_scene::Scene;
 use serde::Serialize;
 
@@ -32,6 +33,10 @@ pub struct BuildContext<'a> {
     pub provenance: serde_json::Value,
     /// Also write the scene's mesh here (binary PLY).
     pub mesh_out: Option<PathBuf>,
+    /// Where reconstruction keeps its checkpoint, field and rendered depth (`None`:
+    /// `reconstruction/<scene_id>` beside `scenes_root`). It must be readable under the
+    /// scene's access rules.
+    pub work_dir: Option<PathBuf>,
 }
 
 /// What a build did.
@@ -42,6 +47,9 @@ pub struct BuildReport {
     /// Present when frames needed features computed.
     #[serde(skip_serializing_if = "Option::is_none")]
     pub features: Option<ExtractionReport>,
+    /// Present when frames needed depth reconstructed.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub reconstruction: Option<ReconstructReport>,
 }
 
 impl JobOptions {
@@ -82,7 +90,8 @@ pub fn missing_tower_message(scene: &Scene, what_to_do: &str) -> String {
 }
 
 /// Extracts what the scene lacks, fuses it and publishes the volume. `progress` hears
-/// [`Stage::ExtractingFeatures`] first when frames need features, then fusion's stages.
+/// [`Stage::ExtractingFeatures`] first when frames need features, then
+/// [`Stage::Reconstructing`] when frames need depth, then fusion's stages.
 pub fn build(
     scene: Scene,
     options: &JobOptions,
@@ -117,6 +126,7 @@ pub fn build(
                     voxels: 0,
                     tile: 0,
                     tiles: 1,
+                    training: None,
                 })
             },
             &|| cancel.as_ref().is_some_and(|c| c.load(Ordering::Relaxed)),
@@ -132,6 +142,21 @@ pub fn build(
     } else {
         (scene, None)
     };
+    let (scene, reconstruction) = if lesv_radiance::needs_reconstruction(&scene) {
+        let work_dir = context.work_dir.clone().unwrap_or_else(|| {
+            let data = context.scenes_root.parent().unwrap_or(context.scenes_root);
+            data.join("reconstruction").join(context.scene_id)
+        });
+        let cancel = context.cancel.clone();
+        let (scene, report) = reconstruct_depth(&scene, options, &work_dir, progress, &|| {
+            cancel.as_ref().is_some_and(|c| c.load(Ordering::Relaxed))
+        })?;
+        fusion_options.provenance["reconstruction"] =
+            serde_json::to_value(&report).expect("serialisable");
+        (scene, Some(report))
+    } else {
+        (scene, None)
+    };
     let fusion = fusion::fuse(
         &scene,
         context.scenes_root,
@@ -139,5 +164,45 @@ pub fn build(
         &fusion_options,
         progress,
     )?;
-    Ok(BuildReport { fusion, features })
+    Ok(BuildReport {
+        fusion,
+        features,
+        reconstruction,
+    })
+}
+
+/// Depth for the frames without it: rendered from the field `options.svraster` names,
+/// or from one trained on the scene's colours.
+fn reconstruct_depth(
+    scene: &Scene,
+    options: &JobOptions,
+    work_dir: &Path,
+    progress: &(dyn Fn(Progress) + Sync),
+    cancelled: &(dyn Fn() -> bool + Sync),
+) -> Result<(Scene, ReconstructReport), FusionError> {
+    let reconstruction = options.reconstruction.clone().unwrap_or_default();
+    let map = |e: ReconstructError| match e {
+        ReconstructError::Cancelled => FusionError::Cancelled,
+        ReconstructError::Scene(e) => FusionError::Scene(e),
+        other => FusionError::Invalid(format!("reconstruction: {other}")),
+    };
+    if let Some(dir) = &options.svraster {
+        return lesv_radiance::reconstruct::from_field(scene, dir, &reconstruction, work_dir)
+            .map_err(map);
+    }
+    let on_iteration = |s: lesv_radiance::TrainStatus| {
+        progress(Progress {
+            stage: Stage::Reconstructing,
+            done: s.iteration as u64,
+            total: s.iterations as u64,
+            voxels: s.voxels as u64,
+            tile: 0,
+            tiles: 1,
+            training: Some(fusion::Training {
+                loss: s.loss,
+                psnr: s.psnr,
+            }),
+        })
+    };
+    reconstruct(scene, &reconstruction, work_dir, &on_iteration, cancelled).map_err(map)
 }

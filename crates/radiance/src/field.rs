@@ -95,6 +95,11 @@ impl Field {
         self.keys.is_empty()
     }
 
+    /// The parameters' size in memory (grid points, corner links, keys, SH), bytes.
+    pub fn bytes(&self) -> usize {
+        self.grid.len() * 4 + self.corners.len() * 32 + self.keys.len() * 16 + self.sh.len() * 12
+    }
+
     /// Coefficients per voxel.
     pub fn sh_per_voxel(&self) -> usize {
         sh::coefficients(self.sh_degree)

@@ -10,6 +10,9 @@
 //! - `field`: the trainable field (shared corner densities, SH), split and pruned;
 //! - `train`: fitting a field to posed images (L1 + D-SSIM, Adam, adaptive voxels);
 //! - `depth`: a trained field's depth map of a view;
+//! - `reconstruct`: the build stage: train on a scene's frames, render depth for those
+//!   without, checkpoint and resume;
+//! - `store`: the field's layout on disk (checkpoints, `--svraster` imports);
 //! - `sh`: spherical-harmonic colour.
 //!
 //! Depends on `lesv-scene` (cameras, depth maps) and `lesv-volume` (octree keys).
@@ -18,14 +21,19 @@ pub mod depth;
 pub mod field;
 pub mod image;
 pub mod octree;
+pub mod reconstruct;
 pub mod render;
 pub mod sh;
+pub mod store;
 pub mod train;
 
 pub use depth::render_depth;
 pub use field::Field;
 pub use image::{TileBins, View, image_ray, pixel_ray, render_view, tile_bins};
 pub use octree::LeafIndex;
+pub use reconstruct::{
+    ReconstructError, ReconstructOptions, ReconstructReport, needs_reconstruction, reconstruct,
+};
 pub use train::{Photometric, Target, TrainOptions, TrainStatus, Trainer, train};
 
 pub use render::{

@@ -121,6 +121,15 @@ pub fn hits(
     out
 }
 
+/// `hits` without what lies nearer than `near` along the ray (a camera's near plane: a
+/// voxel the ray crosses there starts at `near`).
+pub fn clip_near(hits: &mut Vec<Hit>, near: f32) {
+    hits.retain(|h| h.b > near);
+    for h in hits.iter_mut() {
+        h.a = h.a.max(near);
+    }
+}
+
 /// What one ray renders to.
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub struct RayOutput {

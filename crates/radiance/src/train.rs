@@ -4,8 +4,8 @@
 //! - loss: photometric (mean squared error, SVRaster's default, or L1) +
 //!   `ssim_weight * (1 - SSIM)` per patch
 //!   (one window per patch; SVRaster's fused SSIM slides an 11 x 11 Gaussian) +
-//!   `inside_weight * T^2` (SVRaster's `lambda_T_inside`: inside a room every ray ends
-//!   on a surface);
+//!   `inside_weight * T^2` (SVRaster's `lambda_T_inside`, 0.01 in its indoor setting:
+//!   every ray of a real capture ends on some surface);
 //! - Adam with SVRaster's rates and betas, sparse (only parameters a ray reached this
 //!   iteration move), rates cut tenfold for the last 5 % (`lr_decay_ckpt`);
 //! - SH degree raised by one every adaptation period, up to the field's;
@@ -32,7 +32,7 @@ use rayon::prelude::*;
 use crate::field::Field;
 use crate::image::pixel_ray;
 use crate::octree::LeafIndex;
-use crate::render::{HitGrad, OutputGrad, RenderVoxel, backward, render_lit};
+use crate::render::{HitGrad, OutputGrad, RenderVoxel, backward, clip_near, render_lit};
 use crate::sh;
 
 /// One view to fit: its camera and its colours at the camera's resolution (row-major,
@@ -50,7 +50,7 @@ pub enum Photometric {
     Mse,
 }
 
-#[derive(Clone, Debug, serde::Serialize, serde::Deserialize)]
+#[derive(Clone, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
 #[serde(default)]
 pub struct TrainOptions {
     pub iterations: usize,
@@ -77,6 +77,8 @@ pub struct TrainOptions {
     /// No voxel is split once the field has this many.
     pub max_voxels: usize,
     pub background: [f32; 3],
+    /// Nothing nearer a camera than this (metres) is rendered: the near plane.
+    pub near: f32,
     /// Seeds the ray sampling: the same options give the same field.
     pub seed: u64,
 }
@@ -93,13 +95,14 @@ impl Default for TrainOptions {
             shs_lr: 0.00025,
             photometric: Photometric::Mse,
             ssim_weight: 0.02,
-            inside_weight: 0.0,
+            inside_weight: 0.01,
             adapt_every: 250,
             prune_until: 0.9,
             subdivide_until: 0.75,
             subdivide_share: 0.05,
             max_voxels: 2_000_000,
             background: [0.0; 3],
+            near: 0.0,
             seed: 3721,
         }
     }
@@ -490,7 +493,8 @@ impl PatchContext<'_> {
         for row in row0..row0 + edge {
             for col in col0..col0 + edge {
                 let ray = pixel_ray(frame, col, row);
-                let hits = self.leaves.hits(self.voxels, &ray);
+                let mut hits = self.leaves.hits(self.voxels, &ray);
+                clip_near(&mut hits, options.near);
                 let colours: Vec<[f32; 3]> = hits
                     .iter()
                     .map(|h| sh::colour(self.degree, self.field.coefficients(h.voxel), ray.dir))

@@ -146,6 +146,7 @@ pub fn read_scannet(dir: &Path, access: &Access) -> Result<Scene, SceneError> {
         .map(|s| String::from_utf8_lossy(&s).trim().to_string())
         .filter(|s| !s.is_empty());
     Ok(Scene {
+        points_path: None,
         dir: dir.into(),
         frames,
         embedding_space,

@@ -166,6 +166,9 @@ pub struct Scene {
     pub frames: Vec<Frame>,
     /// `embedding_space` from transforms.json, when the producer recorded it.
     pub embedding_space: Option<String>,
+    /// Sparse points of the scene (nerfstudio's `ply_file_path`, e.g. COLMAP's points),
+    /// when given: reconstruction starts its voxels from them.
+    pub points_path: Option<PathBuf>,
 }
 
 impl Scene {
@@ -186,6 +189,12 @@ impl Scene {
                         .map_err(|e| frame.error(format!("{what}: {e}")))?;
                 }
             }
+        }
+        if let (Some(path), Some(frame)) = (&self.points_path, self.frames.first()) {
+            frame
+                .access
+                .check(path)
+                .map_err(|e| frame.error(format!("ply_file_path: {e}")))?;
         }
         Ok(())
     }
@@ -226,6 +235,7 @@ struct RawTransforms {
     intrinsics: RawIntrinsics,
     depth_unit_scale_factor: Option<f64>,
     embedding_space: Option<String>,
+    ply_file_path: Option<String>,
     frames: Vec<RawFrame>,
 }
 
@@ -308,6 +318,7 @@ pub fn read_scene_with(path: &Path, access: &super::Access) -> Result<Scene, Sce
         });
     }
     Ok(Scene {
+        points_path: raw.ply_file_path.map(|p| dir.join(p)),
         dir,
         frames,
         embedding_space: raw.embedding_space,

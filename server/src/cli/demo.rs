@@ -101,7 +101,7 @@ pub fn demo(args: DemoArgs) -> Result<()> {
         ..Default::default()
     };
     let report = fusion::fuse(&scene, &data.join("scenes"), "demo", &options, &|p| {
-        progress.update(p.stage.name(), p.done, p.total)
+        progress.update(p.stage.name(), p.stage.name(), p.done, p.total)
     })?;
     progress.finish();
     println!(

@@ -144,11 +144,8 @@ pub fn complete_scene(
         &extract.options(),
         None,
         &|done, total| {
-            progress.update(
-                lesv_fusion::Stage::ExtractingFeatures.name(),
-                done as u64,
-                total as u64,
-            )
+            let stage = lesv_fusion::Stage::ExtractingFeatures.name();
+            progress.update(stage, stage, done as u64, total as u64)
         },
         &|| false,
     )?;

@@ -66,6 +66,8 @@ enum JobsCommand {
         /// For frames without features (the server's image tower computes them).
         #[command(flatten)]
         extract: super::features::ExtractArgs,
+        #[command(flatten)]
+        reconstruct: super::reconstruct::ReconstructArgs,
     },
     /// Show one job.
     Get { id: String },
@@ -163,6 +165,7 @@ pub async fn run(args: JobsArgs) -> Result<()> {
             octree_levels,
             feature_encoding,
             extract,
+            reconstruct,
         } => {
             // The server reads the path; send it absolute so the server's cwd does not matter.
             let source = std::path::absolute(&scene_dir).unwrap_or(scene_dir);
@@ -183,6 +186,18 @@ pub async fn run(args: JobsArgs) -> Result<()> {
                     lesv_volume::FeatureEncoding::F16 => String::new(),
                     other => other.name().into(),
                 },
+                reconstruction: reconstruct.to_pb(),
+                // The server reads it: absolute, like the source.
+                svraster: reconstruct
+                    .svraster
+                    .as_ref()
+                    .map(|p| {
+                        std::path::absolute(p)
+                            .unwrap_or(p.clone())
+                            .display()
+                            .to_string()
+                    })
+                    .unwrap_or_default(),
             };
             let job = client
                 .submit_fusion(&source.display().to_string(), &scene_id, options)

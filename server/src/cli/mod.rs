@@ -6,6 +6,7 @@ mod features;
 mod jobs;
 mod progress;
 mod query;
+mod reconstruct;
 mod serve;
 
 use std::path::{Path, PathBuf};
@@ -177,6 +178,8 @@ struct FuseArgs {
     onnxruntime: Option<PathBuf>,
     #[command(flatten)]
     extract: features::ExtractArgs,
+    #[command(flatten)]
+    reconstruct: reconstruct::ReconstructArgs,
     #[arg(long)]
     json: bool,
 }
@@ -494,6 +497,8 @@ fn fuse(args: FuseArgs) -> Result<()> {
         no_depth_weight: args.no_depth_weight,
         features: Some(args.extract.options()),
         feature_encoding: args.feature_encoding,
+        reconstruction: args.reconstruct.options(),
+        svraster: args.reconstruct.svraster.clone(),
     };
     let context = lesv_jobs::BuildContext {
         scenes_root: &args.data.join("scenes"),
@@ -504,9 +509,10 @@ fn fuse(args: FuseArgs) -> Result<()> {
         cancel: None,
         provenance: serde_json::Value::Null,
         mesh_out: args.mesh.clone(),
+        work_dir: None,
     };
     let built = lesv_jobs::build(scene, &options, context, &|p| {
-        progress.update(p.stage.name(), p.done, p.total)
+        progress.update(p.stage.name(), &p.describe(), p.done, p.total)
     })?;
     let (report, extraction) = (built.fusion, built.features);
     progress.finish();

@@ -27,9 +27,10 @@ impl Progress {
         }
     }
 
-    pub fn update(&self, stage: &str, done: u64, total: u64) {
+    /// `stage` names the stage (a new one prints a line); `message` is what to show.
+    pub fn update(&self, stage: &str, message: &str, done: u64, total: u64) {
         if let Some(bar) = &self.bar {
-            bar.set_message(stage.to_string());
+            bar.set_message(message.to_string());
             bar.set_length(total.max(1));
             bar.set_position(done);
             return;
@@ -38,7 +39,7 @@ impl Progress {
         let mut last = self.last.lock().unwrap();
         if last.0 != stage || last.1 != decile {
             *last = (stage.to_string(), decile);
-            eprintln!("{stage}: {done}/{total}");
+            eprintln!("{message}: {done}/{total}");
         }
     }
 

@@ -487,7 +487,7 @@ pub async fn transfer(args: TransferArgs) -> Result<()> {
     let started = std::time::Instant::now();
     let out = client
         .transfer_points_with_progress(&args.scene, &points, &labels, options, |done, total| {
-            progress.update("transferring", done as u64, total as u64)
+            progress.update("transferring", "transferring", done as u64, total as u64)
         })
         .await?;
     progress.finish();

@@ -83,6 +83,8 @@ fn fitting_views_of_a_box_on_a_floor_recovers_its_depth_and_splits_voxels_where_
         patches: 32,
         adapt_every: 100,
         subdivide_share: 0.3,
+        // Rays that miss the floor see the background: no surface ends them.
+        inside_weight: 0.0,
         ..Default::default()
     };
     let mut statuses = Vec::new();
@@ -101,7 +103,7 @@ fn fitting_views_of_a_box_on_a_floor_recovers_its_depth_and_splits_voxels_where_
     // The centre view's depth where the truth is opaque: within a voxel, mostly.
     let centre = &frames[4];
     let want = render_view(&truth(), centre, 3, [0.0; 3]);
-    let got = crate::depth::render_depth(&field, centre, 2, centre.intrinsics.width);
+    let got = crate::depth::render_depth(&field, centre, 2, 0.0, centre.intrinsics.width);
     let mut errors: Vec<f32> = (0..want.depth.len())
         .filter(|&p| want.transmittance[p] < 0.01 && got.data[p].is_finite())
         .map(|p| (got.data[p] - want.depth[p] / (1.0 - want.transmittance[p])).abs())
@@ -145,6 +147,8 @@ fn training_resumed_at_an_adaptation_continues_exactly() {
         patches: 8,
         adapt_every: 20,
         subdivide_share: 0.3,
+        // Rays that miss the floor see the background: no surface ends them.
+        inside_weight: 0.0,
         ..Default::default()
     };
     let start = Field::new(ROOT, coarse_keys(), 1, crate::field::DENSITY_INIT);

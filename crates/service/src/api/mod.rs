@@ -20,7 +20,7 @@ use crate::metrics::Metrics;
 pub use guard::GuardConfig;
 use lesv_jobs::Jobs;
 use lesv_models::text::TextTower;
-pub use reconstruction::{ReconstructionService, pb_features};
+pub use reconstruction::{ReconstructionService, pb_features, pb_reconstruction};
 pub use scene_query::SceneQueryService;
 
 /// TLS material, PEM.

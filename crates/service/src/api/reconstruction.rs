@@ -85,7 +85,31 @@ fn pb_job(job: &JobRecord) -> pb::Job {
                 FeatureEncoding::F16 => String::new(),
                 other => other.name().into(),
             },
+            reconstruction: o.reconstruction.as_ref().map(pb_reconstruction),
+            svraster: o
+                .svraster
+                .as_ref()
+                .map(|p| p.display().to_string())
+                .unwrap_or_default(),
         }),
+    }
+}
+
+/// Reconstruction options in their request form.
+pub fn pb_reconstruction(o: &lesv_radiance::ReconstructOptions) -> pb::ReconstructionOptions {
+    pb::ReconstructionOptions {
+        iterations: Some(o.train.iterations as u32),
+        sh_degree: Some(o.sh_degree as u32),
+        ssim_weight: Some(o.train.ssim_weight),
+        inside_weight: Some(o.train.inside_weight),
+        photometric: match o.train.photometric {
+            lesv_radiance::Photometric::Mse => "mse".into(),
+            lesv_radiance::Photometric::L1 => "l1".into(),
+        },
+        init_level: Some(o.init_level),
+        patches: Some(o.train.patches as u32),
+        checkpoint_every: Some(o.checkpoint_every as u32),
+        max_voxels: Some(o.train.max_voxels as u32),
     }
 }
 
@@ -123,6 +147,40 @@ fn extract_options(pb: pb::FeatureExtraction) -> Result<ExtractOptions, Status> 
         uniform: pb.uniform,
         scga: !pb.no_scga,
         scga_scale: pb.scga_scale.unwrap_or(d.scga_scale),
+    })
+}
+
+/// The wire's reconstruction options; unset fields take the defaults. Ranges are the
+/// jobs layer's to check.
+fn reconstruct_options(
+    pb: pb::ReconstructionOptions,
+) -> Result<lesv_radiance::ReconstructOptions, Status> {
+    let d = lesv_radiance::ReconstructOptions::default();
+    let photometric = match pb.photometric.as_str() {
+        "" | "mse" => lesv_radiance::Photometric::Mse,
+        "l1" => lesv_radiance::Photometric::L1,
+        other => {
+            return Err(Status::invalid_argument(format!(
+                "photometric {other:?} must be \"mse\" or \"l1\""
+            )));
+        }
+    };
+    Ok(lesv_radiance::ReconstructOptions {
+        train: lesv_radiance::TrainOptions {
+            iterations: pb.iterations.map_or(d.train.iterations, |v| v as usize),
+            ssim_weight: pb.ssim_weight.unwrap_or(d.train.ssim_weight),
+            inside_weight: pb.inside_weight.unwrap_or(d.train.inside_weight),
+            photometric,
+            patches: pb.patches.map_or(d.train.patches, |v| v as usize),
+            max_voxels: pb.max_voxels.map_or(d.train.max_voxels, |v| v as usize),
+            ..d.train
+        },
+        sh_degree: pb.sh_degree.map_or(d.sh_degree, |v| v as usize),
+        init_level: pb.init_level.unwrap_or(d.init_level),
+        checkpoint_every: pb
+            .checkpoint_every
+            .map_or(d.checkpoint_every, |v| v as usize),
+        ..d
     })
 }
 
@@ -187,6 +245,8 @@ impl Reconstruction for ReconstructionService {
                 footprint_scale: None,
                 truncation_voxels: None,
                 no_depth_weight: false,
+                reconstruction: o.reconstruction.map(reconstruct_options).transpose()?,
+                svraster: Some(o.svraster).filter(|s| !s.is_empty()).map(Into::into),
             },
         };
         let jobs = self.jobs.clone();

@@ -1,0 +1,464 @@
+//! A scene's frames without depth get depth rendered from a field trained on all its
+//! frames' colours: the build pipeline's reconstruction stage.
+//!
+//! In `work_dir` (kept between attempts of a job):
+//! - `checkpoint/`: the field and iteration at the last adaptation that was a multiple
+//!   of `checkpoint_every`, with the options and scene it belongs to; a later run with
+//!   the same ones resumes there (exactly, see `train.rs`);
+//! - `field/`: the trained field (`store.rs` layout), for `--svraster` to reuse;
+//! - `depth/<frame>.npy`: each depth-free frame's rendered z-depth, float32 metres.
+
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+use glam::DVec3;
+use lesv_scene::{Frame, Scene, npy};
+use lesv_volume::RootCube;
+use serde::{Deserialize, Serialize};
+
+use crate::field::Field;
+use crate::octree::uniform_leaves;
+use crate::train::{Target, TrainOptions, TrainStatus, Trainer};
+use crate::{depth, store};
+
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(default)]
+pub struct ReconstructOptions {
+    pub train: TrainOptions,
+    /// SH degree of the colour (0 to 3).
+    pub sh_degree: usize,
+    /// Octree level of the initial dense grid over the scene's bound.
+    pub init_level: u32,
+    /// Raw density the grid starts at. SVRaster starts at -10 (empty) and trains 20 000
+    /// full-image iterations; with a CPU's budget of a few epochs a faint fog (-6, about 2 %
+    /// opacity per voxel) lets the gradient reach the surfaces first: on the 48-view
+    /// synthetic room, 97 % of pixels get a depth after 400 iterations, against 40 % from -10.
+    pub density_init: f32,
+    /// Scales the bound found from the cameras (SVRaster's `bound_scale`).
+    pub bound_scale: f64,
+    /// Checkpoint at every adaptation that is a multiple of this many iterations (0: never).
+    pub checkpoint_every: usize,
+    /// Rendered depth maps are at most this many samples wide.
+    pub depth_width: u32,
+}
+
+impl Default for ReconstructOptions {
+    fn default() -> Self {
+        ReconstructOptions {
+            train: TrainOptions::default(),
+            sh_degree: 3,
+            init_level: 5,
+            density_init: -6.0,
+            bound_scale: 1.0,
+            checkpoint_every: 500,
+            depth_width: 320,
+        }
+    }
+}
+
+impl ReconstructOptions {
+    /// Refuses options that cannot train, or would train without end or memory bound.
+    pub fn validate(&self) -> Result<(), String> {
+        let t = &self.train;
+        let checks: [(bool, String); 9] = [
+            (
+                (1..=1_000_000).contains(&t.iterations),
+                format!("iterations {} must be 1 to 1000000", t.iterations),
+            ),
+            (
+                self.sh_degree <= crate::sh::MAX_DEGREE,
+                format!("sh_degree {} must be 0 to 3", self.sh_degree),
+            ),
+            (
+                (1..=MAX_INIT_LEVEL).contains(&self.init_level),
+                format!("init_level {} must be 1 to {MAX_INIT_LEVEL}", self.init_level),
+            ),
+            (
+                (1..=4096).contains(&t.patches) && (1..=64).contains(&t.patch),
+                format!("patches {} (1 to 4096) of {} pixels (1 to 64)", t.patches, t.patch),
+            ),
+            (
+                (1..=16).contains(&t.samples),
+                format!("samples {} must be 1 to 16", t.samples),
+            ),
+            (
+                [t.ssim_weight, t.inside_weight].iter().all(|w| w.is_finite() && *w >= 0.0),
+                "ssim_weight and inside_weight must be finite and not negative".into(),
+            ),
+            (
+                [t.density_lr, t.sh0_lr, t.shs_lr].iter().all(|r| r.is_finite() && *r >= 0.0),
+                "learning rates must be finite and not negative".into(),
+            ),
+            (
+                t.adapt_every >= 1 && (1..=MAX_VOXELS).contains(&t.max_voxels),
+                format!("adapt_every must be at least 1 and max_voxels 1 to {MAX_VOXELS}"),
+            ),
+            (
+                self.bound_scale.is_finite()
+                    && self.bound_scale > 0.0
+                    && self.depth_width >= 1
+                    && self.density_init.is_finite()
+                    && t.near.is_finite()
+                    && t.near >= 0.0,
+                "bound_scale must be positive, depth_width at least 1, density_init finite and near not negative".into(),
+            ),
+        ];
+        match checks.into_iter().find(|(ok, _)| !ok) {
+            Some((_, why)) => Err(format!("reconstruction: {why}")),
+            None => Ok(()),
+        }
+    }
+}
+
+/// Deepest initial grid: 2^21 voxels before the frustum cull.
+pub const MAX_INIT_LEVEL: u32 = 7;
+/// Most voxels a field may grow to (about 3.5 GB of parameters at SH degree 3).
+pub const MAX_VOXELS: usize = 16_000_000;
+
+#[derive(Debug, thiserror::Error)]
+pub enum ReconstructError {
+    #[error(transparent)]
+    Scene(#[from] lesv_scene::SceneError),
+    #[error(transparent)]
+    Store(#[from] store::StoreError),
+    #[error("{0}")]
+    Invalid(String),
+    #[error("cancelled")]
+    Cancelled,
+}
+
+/// What reconstruction did, for the build report.
+#[derive(Clone, Debug, Serialize)]
+pub struct ReconstructReport {
+    pub iterations: usize,
+    /// The iteration training resumed at (0 when it started afresh).
+    pub resumed_at: usize,
+    pub loss: f32,
+    pub psnr: f32,
+    pub voxels: usize,
+    /// The field's parameters in memory (grid points, corner links, SH), bytes.
+    pub field_bytes: usize,
+    pub frames_rendered: usize,
+    pub seconds: f64,
+    pub field_dir: PathBuf,
+}
+
+/// Whether any frame lacks depth (the scene needs reconstruction).
+pub fn needs_reconstruction(scene: &Scene) -> bool {
+    scene.frames.iter().any(|f| f.depth_path.is_none())
+}
+
+/// The cube training starts from: with sparse points, their bound (the 1st to 99th
+/// percentile per axis, padded by 5 %); else, as SVRaster's default, from the cameras:
+/// for a forward-facing capture (every pair of views within 90 degrees) a cube ahead
+/// of them, otherwise the cameras' centre with twice their largest distance from it
+/// (SVRaster's `camera_max` with `bound_scale` 2, its indoor setting).
+pub fn initial_bound(frames: &[Frame], points: Option<&[[f32; 3]]>, scale: f64) -> RootCube {
+    let (centre, radius) = match points.filter(|p| p.len() >= 8) {
+        Some(points) => {
+            let axis = |a: usize| {
+                let mut v: Vec<f64> = points.iter().map(|p| p[a] as f64).collect();
+                v.sort_by(f64::total_cmp);
+                (v[v.len() / 100], v[v.len() - 1 - v.len() / 100])
+            };
+            let (x, y, z) = (axis(0), axis(1), axis(2));
+            let lo = DVec3::new(x.0, y.0, z.0);
+            let hi = DVec3::new(x.1, y.1, z.1);
+            ((lo + hi) * 0.5, 0.5 * 1.05 * (hi - lo).max_element())
+        }
+        None => {
+            let positions: Vec<DVec3> = frames.iter().map(|f| f.position()).collect();
+            let looks: Vec<DVec3> = frames
+                .iter()
+                .map(|f| -f.cam_to_world.z_axis.truncate().normalize())
+                .collect();
+            let centre = positions.iter().sum::<DVec3>() / positions.len() as f64;
+            let spread = positions
+                .iter()
+                .map(|p| p.distance(centre))
+                .fold(0.0, f64::max);
+            let forward = looks.iter().all(|a| looks.iter().all(|b| a.dot(*b) > 0.0));
+            if forward {
+                let look = (looks.iter().sum::<DVec3>()).normalize();
+                let extent = (2.0 * spread).max(1e-3);
+                (centre + extent * look, 0.8 * extent)
+            } else {
+                (centre, 2.0 * spread.max(1e-3))
+            }
+        }
+    };
+    let radius = radius * scale;
+    RootCube {
+        origin: centre - DVec3::splat(radius),
+        root_size: 2.0 * radius,
+    }
+}
+
+/// The leaves of `level` in `root` that some frame may see (the frustums' union), at
+/// raw `density` and grey.
+pub fn initial_field(
+    frames: &[Frame],
+    root: RootCube,
+    level: u32,
+    sh_degree: usize,
+    density: f32,
+) -> Field {
+    let size = root.voxel_size(level);
+    let keys = uniform_leaves(level)
+        .into_iter()
+        .filter(|&k| {
+            let lo = root.centre(k) - DVec3::splat(0.5 * size);
+            let hi = lo + DVec3::splat(size);
+            frames.iter().any(|f| f.may_see_box(lo, hi))
+        })
+        .collect();
+    Field::new(root, keys, sh_degree, density)
+}
+
+/// The frames' colours at their cameras' resolution, in 0..1.
+fn targets_of(frames: &[Frame]) -> Result<Vec<Vec<[f32; 3]>>, ReconstructError> {
+    frames
+        .iter()
+        .map(|frame| {
+            let image = frame.load_rgb()?;
+            let (w, h) = (frame.intrinsics.width, frame.intrinsics.height);
+            let mut out = Vec::with_capacity((w * h) as usize);
+            for row in 0..h {
+                for col in 0..w {
+                    let rgb = image
+                        .at_image_pixel(col as f64 + 0.5, row as f64 + 0.5, w, h)
+                        .unwrap_or([0; 3]);
+                    out.push(rgb.map(|c| c as f32 / 255.0));
+                }
+            }
+            Ok(out)
+        })
+        .collect()
+}
+
+/// What a checkpoint belongs to: a resumed run must train the same thing.
+#[derive(Clone, Serialize, Deserialize, PartialEq)]
+struct CheckpointState {
+    iteration: usize,
+    options: ReconstructOptions,
+    scene: String,
+    frames: usize,
+}
+
+fn save_checkpoint(
+    work_dir: &Path,
+    field: &Field,
+    state: &CheckpointState,
+) -> Result<(), ReconstructError> {
+    let (tmp, dir) = (work_dir.join("checkpoint.tmp"), work_dir.join("checkpoint"));
+    let _ = std::fs::remove_dir_all(&tmp);
+    store::save(field, &tmp, true)?;
+    let path = tmp.join("state.json");
+    std::fs::write(&path, serde_json::to_vec(state).expect("serialisable"))
+        .map_err(|e| store::StoreError::Io(format!("{}: {e}", path.display())))?;
+    // Swap in whole: a crash leaves either checkpoint (`.old` is read if it is the one).
+    let old = work_dir.join("checkpoint.old");
+    let _ = std::fs::remove_dir_all(&old);
+    if dir.exists() {
+        std::fs::rename(&dir, &old).map_err(|e| store::StoreError::Io(e.to_string()))?;
+    }
+    std::fs::rename(&tmp, &dir).map_err(|e| store::StoreError::Io(e.to_string()))?;
+    let _ = std::fs::remove_dir_all(&old);
+    Ok(())
+}
+
+/// The checkpoint in `work_dir` that belongs to this run, if any (a damaged or foreign
+/// one is ignored and replaced later).
+fn load_checkpoint(work_dir: &Path, want: &CheckpointState) -> Option<(Field, usize)> {
+    ["checkpoint", "checkpoint.old"].iter().find_map(|name| {
+        let dir = work_dir.join(name);
+        let state: CheckpointState =
+            serde_json::from_slice(&std::fs::read(dir.join("state.json")).ok()?).ok()?;
+        let same = state.options == want.options && state.scene == want.scene && state.frames == want.frames;
+        if !same {
+            tracing::warn!(dir = %dir.display(), "checkpoint of other options or another scene; training afresh");
+            return None;
+        }
+        match store::load(&dir) {
+            Ok(field) => Some((field, state.iteration)),
+            Err(e) => {
+                tracing::warn!(dir = %dir.display(), error = %e, "unreadable checkpoint; training afresh");
+                None
+            }
+        }
+    })
+}
+
+/// Trains a field on every frame's colours (resuming from `work_dir`'s checkpoint when
+/// it matches), renders depth for the frames without it, and returns the scene with
+/// those frames pointing at their rendered depth. `progress` hears every iteration;
+/// `cancelled` is asked between iterations.
+pub fn reconstruct(
+    scene: &Scene,
+    options: &ReconstructOptions,
+    work_dir: &Path,
+    progress: &(dyn Fn(TrainStatus) + Sync),
+    cancelled: &(dyn Fn() -> bool + Sync),
+) -> Result<(Scene, ReconstructReport), ReconstructError> {
+    let started = Instant::now();
+    options.validate().map_err(ReconstructError::Invalid)?;
+    if scene.frames.is_empty() {
+        return Err(ReconstructError::Invalid("the scene has no frames".into()));
+    }
+    std::fs::create_dir_all(work_dir)
+        .map_err(|e| store::StoreError::Io(format!("{}: {e}", work_dir.display())))?;
+    let images = targets_of(&scene.frames)?;
+    let targets: Vec<Target> = scene
+        .frames
+        .iter()
+        .zip(&images)
+        .map(|(frame, rgb)| Target { frame, rgb })
+        .collect();
+    let want = CheckpointState {
+        iteration: 0,
+        options: options.clone(),
+        scene: scene.dir.display().to_string(),
+        frames: scene.frames.len(),
+    };
+    let (field, resumed_at) = match load_checkpoint(work_dir, &want) {
+        Some(found) => found,
+        None => {
+            let points = match &scene.points_path {
+                Some(path) => {
+                    scene.frames[0].access.check(path)?;
+                    Some(lesv_scene::read_points(path)?)
+                }
+                None => None,
+            };
+            let root = initial_bound(&scene.frames, points.as_deref(), options.bound_scale);
+            (
+                initial_field(
+                    &scene.frames,
+                    root,
+                    options.init_level,
+                    options.sh_degree,
+                    options.density_init,
+                ),
+                0,
+            )
+        }
+    };
+    if field.is_empty() {
+        return Err(ReconstructError::Invalid(
+            "no voxel of the initial grid is in any camera's view".into(),
+        ));
+    }
+    let mut trainer = Trainer::new(field, &targets, options.train.clone(), resumed_at);
+    let mut last = None;
+    while !trainer.is_done() {
+        if cancelled() {
+            return Err(ReconstructError::Cancelled);
+        }
+        let status = trainer.step();
+        progress(status);
+        last = Some(status);
+        let every = options.checkpoint_every;
+        if every > 0
+            && trainer.at_adaptation()
+            && trainer.iteration().is_multiple_of(every)
+            && !trainer.is_done()
+        {
+            let state = CheckpointState {
+                iteration: trainer.iteration(),
+                ..want.clone()
+            };
+            save_checkpoint(work_dir, trainer.field(), &state)?;
+        }
+    }
+    let field = trainer.into_field();
+    let field_dir = work_dir.join("field");
+    let _ = std::fs::remove_dir_all(&field_dir);
+    store::save(&field, &field_dir, true)?;
+    let (scene, frames_rendered) = with_rendered_depth(scene, &field, options, work_dir)?;
+    for name in ["checkpoint", "checkpoint.old", "checkpoint.tmp"] {
+        let _ = std::fs::remove_dir_all(work_dir.join(name));
+    }
+    let status = last.unwrap_or(TrainStatus {
+        iteration: resumed_at,
+        iterations: options.train.iterations,
+        loss: f32::NAN,
+        psnr: f32::NAN,
+        voxels: field.len(),
+    });
+    Ok((
+        scene,
+        ReconstructReport {
+            iterations: options.train.iterations,
+            resumed_at,
+            loss: status.loss,
+            psnr: status.psnr,
+            voxels: field.len(),
+            field_bytes: field.bytes(),
+            frames_rendered,
+            seconds: started.elapsed().as_secs_f64(),
+            field_dir,
+        },
+    ))
+}
+
+/// `scene` with each depth-free frame's depth rendered from `field` into
+/// `work_dir/depth/`.
+pub fn with_rendered_depth(
+    scene: &Scene,
+    field: &Field,
+    options: &ReconstructOptions,
+    work_dir: &Path,
+) -> Result<(Scene, usize), ReconstructError> {
+    let depth_dir = work_dir.join("depth");
+    std::fs::create_dir_all(&depth_dir)
+        .map_err(|e| store::StoreError::Io(format!("{}: {e}", depth_dir.display())))?;
+    let mut out = scene.clone();
+    let mut rendered = 0;
+    for frame in out.frames.iter_mut().filter(|f| f.depth_path.is_none()) {
+        let map = depth::render_depth(
+            field,
+            frame,
+            options.train.samples,
+            options.train.near,
+            options.depth_width,
+        );
+        let path = depth_dir.join(format!("{:06}.npy", frame.index));
+        npy::write_f32(&path, &[map.height as usize, map.width as usize], &map.data)?;
+        frame.depth_path = Some(path);
+        rendered += 1;
+    }
+    Ok((out, rendered))
+}
+
+/// Depth for the frames without it, rendered from the field stored in `field_dir`
+/// (imported, or trained before) instead of training one.
+pub fn from_field(
+    scene: &Scene,
+    field_dir: &Path,
+    options: &ReconstructOptions,
+    work_dir: &Path,
+) -> Result<(Scene, ReconstructReport), ReconstructError> {
+    let started = Instant::now();
+    let field = store::load(field_dir)?;
+    if field.is_empty() {
+        return Err(ReconstructError::Invalid(format!(
+            "{}: the field has no voxels",
+            field_dir.display()
+        )));
+    }
+    let (scene, frames_rendered) = with_rendered_depth(scene, &field, options, work_dir)?;
+    Ok((
+        scene,
+        ReconstructReport {
+            iterations: 0,
+            resumed_at: 0,
+            loss: f32::NAN,
+            psnr: f32::NAN,
+            voxels: field.len(),
+            field_bytes: field.bytes(),
+            frames_rendered,
+            seconds: started.elapsed().as_secs_f64(),
+            field_dir: field_dir.to_path_buf(),
+        },
+    ))
+}

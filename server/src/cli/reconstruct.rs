@@ -1,0 +1,65 @@
+//! The reconstruction knobs `lesv fuse` and `lesv jobs submit` share (defaults: README,
+//! "Reconstruction"): how frames without depth get it.
+
+use std::path::PathBuf;
+
+use clap::Args;
+use lesv_radiance::{Photometric, ReconstructOptions, TrainOptions};
+
+#[derive(Args, Clone, Debug, Default)]
+pub struct ReconstructArgs {
+    /// Training iterations of the radiance field for frames without depth.
+    #[arg(long)]
+    pub iterations: Option<usize>,
+    /// Spherical-harmonic degree of its colour, 0 to 3.
+    #[arg(long)]
+    pub sh_degree: Option<usize>,
+    /// Weight of the D-SSIM loss term.
+    #[arg(long)]
+    pub ssim_weight: Option<f32>,
+    /// Weight of the final-transmittance term (scenes closed around the cameras, e.g. rooms).
+    #[arg(long)]
+    pub inside_weight: Option<f32>,
+    /// Photometric loss: mse or l1.
+    #[arg(long, value_parser = ["mse", "l1"])]
+    pub photometric: Option<String>,
+    /// Octree level of the initial grid over the scene's bound.
+    #[arg(long)]
+    pub init_level: Option<u32>,
+    /// Checkpoint the training every this many iterations (0: never).
+    #[arg(long)]
+    pub checkpoint_every: Option<usize>,
+    /// Render depth from this trained field (export_svraster.py's layout) instead of training.
+    #[arg(long, value_name = "DIR")]
+    pub svraster: Option<PathBuf>,
+}
+
+impl ReconstructArgs {
+    /// The options, `None` when every knob is at its default.
+    pub fn options(&self) -> Option<ReconstructOptions> {
+        let d = ReconstructOptions::default();
+        let o = ReconstructOptions {
+            train: TrainOptions {
+                iterations: self.iterations.unwrap_or(d.train.iterations),
+                ssim_weight: self.ssim_weight.unwrap_or(d.train.ssim_weight),
+                inside_weight: self.inside_weight.unwrap_or(d.train.inside_weight),
+                photometric: match self.photometric.as_deref() {
+                    Some("l1") => Photometric::L1,
+                    _ => Photometric::Mse,
+                },
+                ..d.train.clone()
+            },
+            sh_degree: self.sh_degree.unwrap_or(d.sh_degree),
+            init_level: self.init_level.unwrap_or(d.init_level),
+            checkpoint_every: self.checkpoint_every.unwrap_or(d.checkpoint_every),
+            ..d.clone()
+        };
+        (o != d).then_some(o)
+    }
+
+    /// The request form.
+    pub fn to_pb(&self) -> Option<lesv_proto::v1::ReconstructionOptions> {
+        self.options()
+            .map(|o| lesv_service::api::pb_reconstruction(&o))
+    }
+}
