@@ -38,6 +38,9 @@ pub struct SyntheticOptions {
     pub feature_noise: f32,
     /// Write feature maps (off for image-only scenes).
     pub write_features: bool,
+    /// Write depth maps (off for depth-free scenes, which need reconstruction); the
+    /// ground truth is the same either way.
+    pub write_depth: bool,
     /// Ground-truth surface points per square metre on objects (the room gets a quarter).
     pub gt_density: f64,
     /// Class embeddings to build the features from, instead of random ones: e.g. a text
@@ -144,6 +147,7 @@ impl Default for SyntheticOptions {
             patch: 8,
             feature_noise: 0.05,
             write_features: true,
+            write_depth: true,
             gt_density: 1500.0,
             class_embeddings: None,
             depth_faults: DepthFaults::default(),
@@ -486,29 +490,33 @@ pub fn generate(out: &Path, options: &SyntheticOptions) -> Result<SyntheticSumma
             png::BitDepth::Eight,
             &rgb_bytes,
         )?;
-        let depth_mm: Vec<u8> = written_depth
-            .iter()
-            .flat_map(|&d| {
-                if d.is_finite() {
-                    ((d * 1000.0).round().clamp(1.0, 65535.0) as u16).to_be_bytes()
-                } else {
-                    [0, 0]
-                }
-            })
-            .collect();
-        write_png(
-            &out.join(format!("depth/{name}.png")),
-            options.width,
-            options.height,
-            png::ColorType::Grayscale,
-            png::BitDepth::Sixteen,
-            &depth_mm,
-        )?;
+        if options.write_depth {
+            let depth_mm: Vec<u8> = written_depth
+                .iter()
+                .flat_map(|&d| {
+                    if d.is_finite() {
+                        ((d * 1000.0).round().clamp(1.0, 65535.0) as u16).to_be_bytes()
+                    } else {
+                        [0, 0]
+                    }
+                })
+                .collect();
+            write_png(
+                &out.join(format!("depth/{name}.png")),
+                options.width,
+                options.height,
+                png::ColorType::Grayscale,
+                png::BitDepth::Sixteen,
+                &depth_mm,
+            )?;
+        }
         let mut frame = serde_json::json!({
             "file_path": format!("images/{name}.png"),
-            "depth_file_path": format!("depth/{name}.png"),
             "transform_matrix": (0..4).map(|r| cam.row(r).to_array().to_vec()).collect::<Vec<_>>(),
         });
+        if options.write_depth {
+            frame["depth_file_path"] = format!("depth/{name}.png").into();
+        }
         if options.write_features {
             let (fh, fw, features) = pooled_features(&view, &embeddings, options, &mut rng);
             npy::write_f16(

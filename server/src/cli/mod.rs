@@ -235,6 +235,9 @@ struct DemoSceneArgs {
     /// Leave out feature maps (an image-only scene).
     #[arg(long)]
     no_features: bool,
+    /// Leave out depth maps (a depth-free scene: `lesv fuse` reconstructs its depth).
+    #[arg(long)]
+    no_depth: bool,
     /// Depth noise: standard deviation K * z^2 metres (e.g. 0.01).
     #[arg(long, default_value_t = 0.0)]
     depth_noise: f64,
@@ -380,6 +383,7 @@ fn run(command: Command) -> Result<()> {
                 },
                 dim: args.dim,
                 write_features: !args.no_features,
+                write_depth: !args.no_depth,
                 ..Default::default()
             };
             let tower = args.model.load()?;
@@ -514,13 +518,16 @@ fn fuse(args: FuseArgs) -> Result<()> {
     let built = lesv_jobs::build(scene, &options, context, &|p| {
         progress.update(p.stage.name(), &p.describe(), p.done, p.total)
     })?;
-    let (report, extraction) = (built.fusion, built.features);
+    let (report, extraction) = (built.fusion.clone(), built.features.clone());
     progress.finish();
     if args.json {
         let mut value = serde_json::to_value(&report).expect("serialisable");
         value["peak_rss_bytes"] = peak_rss_bytes().into();
         if let Some(extraction) = &extraction {
             value["features"] = serde_json::to_value(extraction).expect("serialisable");
+        }
+        if let Some(reconstruction) = &built.reconstruction {
+            value["reconstruction"] = serde_json::to_value(reconstruction).expect("serialisable");
         }
         print_json(&value);
     } else {

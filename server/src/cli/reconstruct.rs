@@ -29,6 +29,9 @@ pub struct ReconstructArgs {
     /// Checkpoint the training every this many iterations (0: never).
     #[arg(long)]
     pub checkpoint_every: Option<usize>,
+    /// Iterations between pruning and subdivision rounds (checkpoints fall on rounds).
+    #[arg(long)]
+    pub adapt_every: Option<usize>,
     /// Render depth from this trained field (export_svraster.py's layout) instead of training.
     #[arg(long, value_name = "DIR")]
     pub svraster: Option<PathBuf>,
@@ -43,6 +46,7 @@ impl ReconstructArgs {
                 iterations: self.iterations.unwrap_or(d.train.iterations),
                 ssim_weight: self.ssim_weight.unwrap_or(d.train.ssim_weight),
                 inside_weight: self.inside_weight.unwrap_or(d.train.inside_weight),
+                adapt_every: self.adapt_every.unwrap_or(d.train.adapt_every),
                 photometric: match self.photometric.as_deref() {
                     Some("l1") => Photometric::L1,
                     _ => Photometric::Mse,

@@ -110,6 +110,7 @@ pub fn pb_reconstruction(o: &lesv_radiance::ReconstructOptions) -> pb::Reconstru
         patches: Some(o.train.patches as u32),
         checkpoint_every: Some(o.checkpoint_every as u32),
         max_voxels: Some(o.train.max_voxels as u32),
+        adapt_every: Some(o.train.adapt_every as u32),
     }
 }
 
@@ -173,6 +174,7 @@ fn reconstruct_options(
             photometric,
             patches: pb.patches.map_or(d.train.patches, |v| v as usize),
             max_voxels: pb.max_voxels.map_or(d.train.max_voxels, |v| v as usize),
+            adapt_every: pb.adapt_every.map_or(d.train.adapt_every, |v| v as usize),
             ..d.train
         },
         sh_degree: pb.sh_degree.map_or(d.sh_degree, |v| v as usize),

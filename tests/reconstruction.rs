@@ -1,0 +1,265 @@
+//! Depth-free scenes end to end (issue 17): the real CLI and a real server train a
+//! radiance field on the colours, fuse its rendered depth, and resume training after
+//! SIGKILL from the checkpoint.
+
+mod common;
+
+use std::path::Path;
+use std::time::{Duration, Instant};
+
+use common::*;
+use lesv_client::{Client, FusionOptions, JobState};
+
+/// A small depth-free synthetic room: 12 views of 64 x 48.
+fn depth_free_room() -> Demo {
+    let extra: Vec<String> = [
+        "--no-depth",
+        "--frames",
+        "12",
+        "--width",
+        "64",
+        "--height",
+        "48",
+    ]
+    .iter()
+    .map(|s| s.to_string())
+    .collect();
+    demo_scene_with(3, &extra)
+}
+
+#[test]
+fn a_depth_free_scene_fuses_through_the_cli_and_its_field_fuses_again_without_training() {
+    let demo = depth_free_room();
+    let transforms = std::fs::read_to_string(demo.scene.join("transforms.json")).unwrap();
+    assert!(!transforms.contains("depth_file_path"));
+    let out = fuse(
+        &demo.scene,
+        &demo.data,
+        "trained",
+        &["--iterations", "150", "--adapt-every", "50", "--json"],
+    );
+    let report: serde_json::Value = serde_json::from_str(&out).unwrap();
+    let r = &report["reconstruction"];
+    assert_eq!(r["iterations"], 150, "{report}");
+    assert_eq!(r["frames_rendered"], 12, "{report}");
+    assert!(r["psnr"].as_f64().unwrap() > 10.0, "{report}");
+    assert!(report["voxel_count"].as_u64().unwrap() > 1000, "{report}");
+    lesv_ok(&["verify", demo.data.join("scenes/trained").to_str().unwrap()]);
+    // The manifest records how the depth came about.
+    let manifest: serde_json::Value = serde_json::from_slice(
+        &std::fs::read(demo.data.join("scenes/trained/manifest.json")).unwrap(),
+    )
+    .unwrap();
+    assert_eq!(
+        manifest["provenance"]["job"]["reconstruction"]["frames_rendered"],
+        12
+    );
+    // Every rendered depth map is valid somewhere, and inside the room (6 x 5 x 2.8 m).
+    let field = demo.data.join("reconstruction/trained/field");
+    let (mut valid, mut total) = (0, 0);
+    for n in 0..12 {
+        let depth = lesv_scene::npy::read_f32(
+            &demo
+                .data
+                .join(format!("reconstruction/trained/depth/{n:06}.npy")),
+        )
+        .unwrap();
+        let seen: Vec<f32> = depth
+            .data
+            .iter()
+            .copied()
+            .filter(|d| d.is_finite())
+            .collect();
+        assert!(!seen.is_empty(), "frame {n} has no depth");
+        assert!(seen.iter().all(|&d| d > 0.0 && d < 9.0), "frame {n}");
+        (valid, total) = (valid + seen.len(), total + depth.data.len());
+    }
+    assert!(valid * 5 > total, "{valid} of {total} pixels have a depth");
+    // The trained field, given back: depth rendered again, no training.
+    let again = fuse(
+        &demo.scene,
+        &demo.data,
+        "imported",
+        &["--svraster", field.to_str().unwrap(), "--json"],
+    );
+    let again: serde_json::Value = serde_json::from_str(&again).unwrap();
+    assert_eq!(again["reconstruction"]["iterations"], 0, "{again}");
+    assert_eq!(again["reconstruction"]["voxels"], r["voxels"], "{again}");
+    // The same field and the same fusion: the same volume.
+    assert_eq!(again["voxel_count"], report["voxel_count"]);
+    // A field that is not one is refused with its reason.
+    let bad = lesv(&[
+        "fuse",
+        demo.scene.to_str().unwrap(),
+        "--data",
+        demo.data.to_str().unwrap(),
+        "--scene-id",
+        "bad",
+        "--svraster",
+        demo.scene.to_str().unwrap(),
+    ]);
+    assert!(!bad.status.success());
+    let stderr = String::from_utf8_lossy(&bad.stderr);
+    assert!(stderr.contains("field.json"), "{stderr}");
+}
+
+async fn job(client: &mut Client, id: &str) -> lesv_client::Job {
+    client.get_job(id).await.unwrap()
+}
+
+async fn wait_for(
+    client: &mut Client,
+    id: &str,
+    done: impl Fn(&lesv_client::Job) -> bool,
+) -> lesv_client::Job {
+    let started = Instant::now();
+    loop {
+        let j = job(client, id).await;
+        if done(&j) {
+            return j;
+        }
+        assert!(
+            started.elapsed() < Duration::from_secs(180),
+            "timed out: {j:?}"
+        );
+        tokio::time::sleep(Duration::from_millis(20)).await;
+    }
+}
+
+fn server(data: &Path, root: &Path) -> Server {
+    Server::start_with(data, &["--allow-root", root.to_str().unwrap()])
+}
+
+#[tokio::test(flavor = "multi_thread")]
+async fn a_reconstruction_job_shows_its_training_and_resumes_from_its_checkpoint_after_sigkill() {
+    let demo = depth_free_room();
+    let root = demo.scene.parent().unwrap();
+    let mut server = server(&demo.data, root);
+    let mut client = Client::connect(&server.url()).await.unwrap();
+    let options = FusionOptions {
+        reconstruction: Some(lesv_proto::v1::ReconstructionOptions {
+            iterations: Some(240),
+            adapt_every: Some(40),
+            checkpoint_every: Some(40),
+            patches: Some(16),
+            ..Default::default()
+        }),
+        ..Default::default()
+    };
+    let submitted = client
+        .submit_fusion(demo.scene.to_str().unwrap(), "room", options)
+        .await
+        .unwrap();
+    // Training reports its iteration, loss and PSNR in the stage.
+    let training = wait_for(&mut client, &submitted.id, |j| {
+        j.stage.starts_with("reconstructing (iteration") && j.fraction > 0.3
+    })
+    .await;
+    assert!(training.stage.contains("PSNR"), "{training:?}");
+    let checkpoint = demo
+        .data
+        .join("feature-cache/reconstruction/room/checkpoint");
+    let started = Instant::now();
+    while !checkpoint.join("state.json").exists() {
+        assert!(started.elapsed() < Duration::from_secs(60), "no checkpoint");
+        tokio::time::sleep(Duration::from_millis(10)).await;
+    }
+    server.child.kill().unwrap(); // SIGKILL mid-training
+    server.child.wait().unwrap();
+    drop(server);
+    let state: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(checkpoint.join("state.json")).unwrap()).unwrap();
+    let saved_at = state["iteration"].as_u64().unwrap();
+    assert!(saved_at >= 40 && saved_at % 40 == 0, "{state}");
+
+    let server = self::server(&demo.data, root);
+    let mut client = Client::connect(&server.url()).await.unwrap();
+    let done = wait_for(&mut client, &submitted.id, |j| {
+        !matches!(j.state(), JobState::Queued | JobState::Running)
+    })
+    .await;
+    assert_eq!(done.state(), JobState::Succeeded, "{}", done.message);
+    assert_eq!(done.attempts, 2);
+    let manifest: serde_json::Value = serde_json::from_slice(
+        &std::fs::read(demo.data.join("scenes/room/manifest.json")).unwrap(),
+    )
+    .unwrap();
+    let r = &manifest["provenance"]["job"]["reconstruction"];
+    // Resumed where it was saved (or at a later checkpoint the first run still wrote).
+    assert!(r["resumed_at"].as_u64().unwrap() >= saved_at, "{r}");
+    assert_eq!(r["iterations"], 240);
+    // Finished: the checkpoint is gone, the field stays for reuse.
+    assert!(!checkpoint.exists());
+    assert!(
+        demo.data
+            .join("feature-cache/reconstruction/room/field/field.json")
+            .exists()
+    );
+    assert!(client.get_scene("room").await.unwrap().voxel_count > 1000);
+}
+
+#[tokio::test(flavor = "multi_thread")]
+async fn reconstruction_options_out_of_range_are_refused_at_submission() {
+    let demo = depth_free_room();
+    let root = demo.scene.parent().unwrap();
+    let server = server(&demo.data, root);
+    let mut client = Client::connect(&server.url()).await.unwrap();
+    let cases = [
+        (
+            lesv_proto::v1::ReconstructionOptions {
+                iterations: Some(0),
+                ..Default::default()
+            },
+            "iterations 0",
+        ),
+        (
+            lesv_proto::v1::ReconstructionOptions {
+                sh_degree: Some(4),
+                ..Default::default()
+            },
+            "sh_degree 4",
+        ),
+        (
+            lesv_proto::v1::ReconstructionOptions {
+                init_level: Some(12),
+                ..Default::default()
+            },
+            "init_level 12",
+        ),
+        (
+            lesv_proto::v1::ReconstructionOptions {
+                photometric: "huber".into(),
+                ..Default::default()
+            },
+            "photometric",
+        ),
+    ];
+    for (reconstruction, said) in cases {
+        let e = client
+            .submit_fusion(
+                demo.scene.to_str().unwrap(),
+                "room",
+                FusionOptions {
+                    reconstruction: Some(reconstruction),
+                    ..Default::default()
+                },
+            )
+            .await
+            .unwrap_err();
+        assert_eq!(e.code(), Some(tonic::Code::InvalidArgument), "{e:?}");
+        assert!(e.to_string().contains(said), "{said}: {e}");
+    }
+    // A field outside the allowed roots reads as missing.
+    let e = client
+        .submit_fusion(
+            demo.scene.to_str().unwrap(),
+            "room",
+            FusionOptions {
+                svraster: "/etc".into(),
+                ..Default::default()
+            },
+        )
+        .await
+        .unwrap_err();
+    assert!(e.to_string().contains("svraster"), "{e}");
+}
