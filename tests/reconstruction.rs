@@ -170,7 +170,7 @@ async fn a_reconstruction_job_shows_its_training_and_resumes_from_its_checkpoint
     let state: serde_json::Value =
         serde_json::from_slice(&std::fs::read(checkpoint.join("state.json")).unwrap()).unwrap();
     let saved_at = state["iteration"].as_u64().unwrap();
-    assert!(saved_at >= 40 && saved_at % 40 == 0, "{state}");
+    assert!(saved_at >= 40 && saved_at.is_multiple_of(40), "{state}");
 
     let server = self::server(&demo.data, root);
     let mut client = Client::connect(&server.url()).await.unwrap();

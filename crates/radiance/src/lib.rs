@@ -37,6 +37,6 @@ pub use reconstruct::{
 pub use train::{Photometric, Target, TrainOptions, TrainStatus, Trainer, train};
 
 pub use render::{
-    Hit, HitGrad, OutputGrad, Ray, RayOutput, RenderVoxel, backward, exp_linear_11, hits, render,
-    render_lit, trilinear_weights,
+    Hit, HitGrad, OutputGrad, Ray, RayOutput, RenderVoxel, Trace, backward, exp_linear_11, hits,
+    render, render_lit, trace, trilinear_weights,
 };

@@ -11,14 +11,16 @@
 
 use glam::DVec3;
 use lesv_volume::{RootCube, VoxelKey};
-use rustc_hash::FxHashMap;
+use rustc_hash::{FxHashMap, FxHashSet};
 
 use crate::render::{Hit, Ray, RenderVoxel, ray_box};
 
-/// Leaves by key, for point location.
+/// Leaves by key, for point location, and the cells above them, to skip empty space.
 pub struct LeafIndex {
     root: RootCube,
     leaves: FxHashMap<u64, usize>,
+    /// Every proper ancestor of a leaf: a cell neither leaf nor ancestor is empty.
+    ancestors: FxHashSet<u64>,
     /// Levels present, finest first.
     levels: Vec<u32>,
     finest: u32,
@@ -28,20 +30,46 @@ pub struct LeafIndex {
 /// far above f32 rounding of distances of a few metres.
 const NUDGE: f64 = 1e-4;
 
+/// A cell's hash key: level and coordinates packed (cheaper than the volume's Morton
+/// key, and only this index sees it).
+#[inline]
+fn pack(level: u32, i: u32, j: u32, k: u32) -> u64 {
+    ((level as u64) << 57) | ((i as u64) << 38) | ((j as u64) << 19) | k as u64
+}
+
+/// What holds a point.
+enum Cell {
+    /// Leaf `n`, of this level.
+    Leaf(usize, u32),
+    /// No leaf: the largest empty cell around the point, at this level.
+    Empty(VoxelKey),
+    /// Outside the root cube.
+    Outside,
+}
+
 impl LeafIndex {
     /// Indexes `keys` (the leaves of `root`'s octree; voxel `n` of a field is `keys[n]`).
     pub fn new(root: RootCube, keys: &[VoxelKey]) -> LeafIndex {
         let leaves = keys
             .iter()
             .enumerate()
-            .map(|(n, k)| (k.encode(), n))
+            .map(|(n, k)| (pack(k.level, k.i, k.j, k.k), n))
             .collect();
+        let mut ancestors = FxHashSet::default();
+        for k in keys {
+            for up in 1..=k.level {
+                if !ancestors.insert(pack(k.level - up, k.i >> up, k.j >> up, k.k >> up)) {
+                    break; // the rest are in already
+                }
+            }
+        }
         let mut levels: Vec<u32> = keys.iter().map(|k| k.level).collect();
         levels.sort_unstable_by(|a, b| b.cmp(a));
         levels.dedup();
         LeafIndex {
             root,
             leaves,
+            ancestors,
             finest: levels.first().copied().unwrap_or(0),
             levels,
         }
@@ -49,10 +77,42 @@ impl LeafIndex {
 
     /// The leaf containing `point`, if any.
     pub fn leaf_at(&self, point: DVec3) -> Option<usize> {
-        self.levels.iter().find_map(|&level| {
-            let key = self.root.locate(point, level)?;
-            self.leaves.get(&key.encode()).copied()
-        })
+        match self.cell_at(point, None) {
+            Cell::Leaf(n, _) => Some(n),
+            _ => None,
+        }
+    }
+
+    /// What holds `point`: `level` (a walk's previous leaf's; neighbours mostly share a
+    /// level) is tried first, then the octree is descended from the root, which also
+    /// finds the largest empty cell when no leaf holds the point. Leaves are disjoint,
+    /// so the order of the lookups changes nothing but their number.
+    #[inline]
+    fn cell_at(&self, point: DVec3, level: Option<u32>) -> Cell {
+        let Some(finest) = self.root.locate(point, self.finest) else {
+            return Cell::Outside;
+        };
+        let at = |l: u32| {
+            let up = self.finest - l;
+            (finest.i >> up, finest.j >> up, finest.k >> up)
+        };
+        if let Some(l) = level.filter(|&l| l <= self.finest) {
+            let (i, j, k) = at(l);
+            if let Some(&n) = self.leaves.get(&pack(l, i, j, k)) {
+                return Cell::Leaf(n, l);
+            }
+        }
+        for l in 0..=self.finest {
+            let (i, j, k) = at(l);
+            let key = pack(l, i, j, k);
+            if let Some(&n) = self.leaves.get(&key) {
+                return Cell::Leaf(n, l);
+            }
+            if !self.ancestors.contains(&key) {
+                return Cell::Empty(VoxelKey { level: l, i, j, k });
+            }
+        }
+        Cell::Empty(finest)
     }
 
     /// The leaves `ray` crosses inside the root cube, front to back, as [`Hit`]s on
@@ -67,10 +127,12 @@ impl LeafIndex {
         let finest = self.root.voxel_size(self.finest);
         let (origin, dir) = (ray.origin.as_dvec3(), ray.dir.as_dvec3());
         let mut t = enter as f64;
+        let mut level = None;
         while t < exit as f64 {
             let probe = origin + (t + NUDGE * finest) * dir;
-            match self.leaf_at(probe) {
-                Some(n) => {
+            match self.cell_at(probe, level) {
+                Cell::Leaf(n, found) => {
+                    level = Some(found);
                     let voxel = &voxels[n];
                     match ray_box(ray, voxel.centre, voxel.size) {
                         Some((a, b)) if (b as f64) > t => {
@@ -81,18 +143,14 @@ impl LeafIndex {
                         _ => t += NUDGE * finest * 10.0,
                     }
                 }
-                None => {
-                    // Empty space: leave the finest cell around the probe.
-                    let cell = self.root.locate(probe, self.finest);
-                    t = match cell {
-                        Some(key) => {
-                            let c = self.root.centre(key).as_vec3();
-                            ray_box(ray, c, finest as f32)
-                                .map_or(t + finest, |(_, b)| (b as f64).max(t + NUDGE * finest))
-                        }
-                        None => t + finest,
-                    };
+                Cell::Empty(key) => {
+                    // Leave the empty cell.
+                    let c = self.root.centre(key).as_vec3();
+                    let edge = self.root.voxel_size(key.level) as f32;
+                    t = ray_box(ray, c, edge)
+                        .map_or(t + finest, |(_, b)| (b as f64).max(t + NUDGE * finest));
                 }
+                Cell::Outside => t += finest,
             }
         }
         out

@@ -231,35 +231,62 @@ pub fn render_lit(
     ray: &Ray,
     samples: usize,
     background: [f32; 3],
-    mut max_weight: Option<&mut [f32]>,
+    max_weight: Option<&mut [f32]>,
 ) -> RayOutput {
-    let steps = steps(voxels, hits, ray, samples);
-    let mut colour = [0.0f32; 3];
-    let mut depth = 0.0;
-    let mut median_depth = f32::INFINITY;
-    let mut t = 1.0;
-    for (s, before) in &steps {
-        let w = before * s.alpha;
-        for (out, c) in colour.iter_mut().zip(colours[s.hit]) {
-            *out += w * c;
-        }
-        depth += w * s.depth;
-        if let Some(max) = max_weight.as_deref_mut() {
-            max[s.hit] = max[s.hit].max(w);
-        }
-        t = before * (1.0 - s.alpha);
-        if t <= 0.5 && median_depth == f32::INFINITY {
-            median_depth = s.depth;
-        }
+    trace(voxels, hits, ray, samples).render(colours, background, max_weight)
+}
+
+/// The steps a ray composites, computed once for both [`Trace::render`] and
+/// [`Trace::backward`].
+pub struct Trace {
+    steps: Vec<(Step, f32)>,
+    hits: usize,
+}
+
+/// Traces `ray` through `hits` with `samples` density samples per voxel chord.
+pub fn trace(voxels: &[RenderVoxel], hits: &[Hit], ray: &Ray, samples: usize) -> Trace {
+    Trace {
+        steps: steps(voxels, hits, ray, samples),
+        hits: hits.len(),
     }
-    for (out, c) in colour.iter_mut().zip(background) {
-        *out += t * c;
-    }
-    RayOutput {
-        colour,
-        depth,
-        median_depth,
-        transmittance: t,
+}
+
+impl Trace {
+    /// See [`render_lit`].
+    pub fn render(
+        &self,
+        colours: &[[f32; 3]],
+        background: [f32; 3],
+        mut max_weight: Option<&mut [f32]>,
+    ) -> RayOutput {
+        let steps = &self.steps;
+        let mut colour = [0.0f32; 3];
+        let mut depth = 0.0;
+        let mut median_depth = f32::INFINITY;
+        let mut t = 1.0;
+        for (s, before) in steps {
+            let w = before * s.alpha;
+            for (out, c) in colour.iter_mut().zip(colours[s.hit]) {
+                *out += w * c;
+            }
+            depth += w * s.depth;
+            if let Some(max) = max_weight.as_deref_mut() {
+                max[s.hit] = max[s.hit].max(w);
+            }
+            t = before * (1.0 - s.alpha);
+            if t <= 0.5 && median_depth == f32::INFINITY {
+                median_depth = s.depth;
+            }
+        }
+        for (out, c) in colour.iter_mut().zip(background) {
+            *out += t * c;
+        }
+        RayOutput {
+            colour,
+            depth,
+            median_depth,
+            transmittance: t,
+        }
     }
 }
 
@@ -300,36 +327,49 @@ pub fn backward(
     grad: &OutputGrad,
     out: &mut Vec<HitGrad>,
 ) {
-    out.clear();
-    out.resize(hits.len(), HitGrad::default());
-    let steps = steps(voxels, hits, ray, samples);
-    let t_end = steps
-        .last()
-        .map_or(1.0, |(s, before)| before * (1.0 - s.alpha));
-    let mut behind = background.map(|c| t_end * c);
-    let mut depth_behind = 0.0f32;
-    for (s, before) in steps.iter().rev() {
-        let rgb = colours[s.hit];
-        let w = before * s.alpha;
-        let keep = 1.0 - s.alpha;
-        let mut d_alpha = 0.0;
-        let g = &mut out[s.hit];
-        for c in 0..3 {
-            g.colour[c] += grad.colour[c] * w;
-            d_alpha += grad.colour[c] * (before * rgb[c] - behind[c] / keep);
-            behind[c] += w * rgb[c];
-        }
-        d_alpha += grad.depth * (before * s.depth - depth_behind / keep);
-        d_alpha -= grad.transmittance * t_end / keep;
-        g.priority += (d_alpha * s.alpha).abs();
-        if !s.clamped {
-            let d_v = d_alpha * keep;
-            let d_raw = d_v * s.scale * exp_linear_11_grad(s.raw);
-            for (d, w) in g.density.iter_mut().zip(&s.weights) {
-                *d += d_raw * w;
+    trace(voxels, hits, ray, samples).backward(colours, background, grad, out)
+}
+
+impl Trace {
+    /// See [`backward`].
+    pub fn backward(
+        &self,
+        colours: &[[f32; 3]],
+        background: [f32; 3],
+        grad: &OutputGrad,
+        out: &mut Vec<HitGrad>,
+    ) {
+        out.clear();
+        out.resize(self.hits, HitGrad::default());
+        let steps = &self.steps;
+        let t_end = steps
+            .last()
+            .map_or(1.0, |(s, before)| before * (1.0 - s.alpha));
+        let mut behind = background.map(|c| t_end * c);
+        let mut depth_behind = 0.0f32;
+        for (s, before) in steps.iter().rev() {
+            let rgb = colours[s.hit];
+            let w = before * s.alpha;
+            let keep = 1.0 - s.alpha;
+            let mut d_alpha = 0.0;
+            let g = &mut out[s.hit];
+            for c in 0..3 {
+                g.colour[c] += grad.colour[c] * w;
+                d_alpha += grad.colour[c] * (before * rgb[c] - behind[c] / keep);
+                behind[c] += w * rgb[c];
             }
+            d_alpha += grad.depth * (before * s.depth - depth_behind / keep);
+            d_alpha -= grad.transmittance * t_end / keep;
+            g.priority += (d_alpha * s.alpha).abs();
+            if !s.clamped {
+                let d_v = d_alpha * keep;
+                let d_raw = d_v * s.scale * exp_linear_11_grad(s.raw);
+                for (d, w) in g.density.iter_mut().zip(&s.weights) {
+                    *d += d_raw * w;
+                }
+            }
+            depth_behind += w * s.depth;
         }
-        depth_behind += w * s.depth;
     }
 }
 

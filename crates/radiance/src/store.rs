@@ -113,9 +113,8 @@ pub fn load(dir: &Path) -> Result<Field, StoreError> {
             ),
         ));
     }
-    if !(header.root_size.is_finite() && header.root_size > 0.0)
-        || !header.origin.iter().all(|v| v.is_finite())
-    {
+    let finite = header.root_size.is_finite() && header.origin.iter().all(|v| v.is_finite());
+    if !(finite && header.root_size > 0.0) {
         return Err(bad(
             &path,
             "origin and root_size must be finite, root_size > 0".into(),

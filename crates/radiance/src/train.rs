@@ -32,7 +32,7 @@ use rayon::prelude::*;
 use crate::field::Field;
 use crate::image::pixel_ray;
 use crate::octree::LeafIndex;
-use crate::render::{HitGrad, OutputGrad, RenderVoxel, backward, clip_near, render_lit};
+use crate::render::{HitGrad, OutputGrad, RenderVoxel, clip_near, trace};
 use crate::sh;
 
 /// One view to fit: its camera and its colours at the camera's resolution (row-major,
@@ -500,23 +500,16 @@ impl PatchContext<'_> {
                     .map(|h| sh::colour(self.degree, self.field.coefficients(h.voxel), ray.dir))
                     .collect();
                 let mut weights = vec![0.0f32; hits.len()];
-                let rendered = render_lit(
-                    self.voxels,
-                    &hits,
-                    &colours,
-                    &ray,
-                    options.samples,
-                    options.background,
-                    Some(&mut weights),
-                );
+                let traced = trace(self.voxels, &hits, &ray, options.samples);
+                let rendered = traced.render(&colours, options.background, Some(&mut weights));
                 let truth = target.rgb[(row * width + col) as usize];
-                rays.push((ray, hits, colours, weights, rendered, truth));
+                rays.push((ray, hits, colours, weights, rendered, truth, traced));
             }
         }
         let total = (3 * self.pixels) as f64;
         let (mut loss, mut squared) = (0.0f64, 0.0f64);
         let mut grads = vec![OutputGrad::default(); rays.len()];
-        for (g, (_, _, _, _, rendered, truth)) in grads.iter_mut().zip(&rays) {
+        for (g, (_, _, _, _, rendered, truth, _)) in grads.iter_mut().zip(&rays) {
             for (c, (&got, &want)) in rendered.colour.iter().zip(truth).enumerate() {
                 let error = (got - want) as f64;
                 squared += error * error;
@@ -544,17 +537,8 @@ impl PatchContext<'_> {
             }
         }
         let mut per_hit = Vec::new();
-        for ((ray, hits, colours, weights, _, _), grad) in rays.iter().zip(&grads) {
-            backward(
-                self.voxels,
-                hits,
-                colours,
-                ray,
-                options.samples,
-                options.background,
-                grad,
-                &mut per_hit,
-            );
+        for ((ray, hits, colours, weights, _, _, traced), grad) in rays.iter().zip(&grads) {
+            traced.backward(colours, options.background, grad, &mut per_hit);
             for ((hit, g), w) in hits.iter().zip(&per_hit).zip(weights) {
                 out.push(HitRecord {
                     voxel: hit.voxel as u32,

@@ -27,6 +27,8 @@ pub struct JobsArgs {
 }
 
 #[derive(Subcommand)]
+// Parsed once per process: the Submit variant's size does not matter.
+#[allow(clippy::large_enum_variant)]
 enum JobsCommand {
     /// Queue a fusion job of a scene directory (a path on the server's machine).
     Submit {
