@@ -2,7 +2,8 @@
 //! checkpoints written by transformers itself (`scripts/make-hf-checkpoints.py`), exported
 //! by `deploy/models/export_siglip_text.py`, loaded by a real server and compared with
 //! Hugging Face's own embeddings; and `deploy/models/export_radio.py` on a timm
-//! VisionTransformer standing in for RADIO (`scripts/check-radio-export.py`).
+//! VisionTransformer standing in for RADIO (`scripts/check-radio-export.py`); and
+//! `deploy/models/export_svraster.py` on a checkpoint in SVRaster's layout.
 //!
 //! They need PyTorch and transformers in `.tools/hf-venv` (`scripts/setup-tools --hf`, or
 //! `LESV_HF_PYTHON`). Without them they say so and skip, unless `LESV_REQUIRE_HF=1`
@@ -14,6 +15,7 @@ use std::path::{Path, PathBuf};
 use std::process::Command;
 
 use common::*;
+use lesv_scene::npy;
 
 fn repo() -> PathBuf {
     Path::new(env!("CARGO_MANIFEST_DIR"))
@@ -183,4 +185,73 @@ fn the_radio_export_patches_scra_applies_the_head_and_writes_a_tower_lesv_runs()
             .unwrap();
     assert_eq!(spec["scra"], true);
     assert_eq!(spec["input_size"], serde_json::json!([64, 80]));
+}
+
+/// `deploy/models/export_svraster.py` on a checkpoint in the reference layout: a field
+/// this repository trained, written the way SVRaster's `SVInOut.save` writes one
+/// (`scripts/make-svraster-checkpoint.py`: octpaths, sorted grid points, sh0 / shs), comes
+/// back as the same field, and `lesv fuse --svraster` fuses the same volume from it.
+#[test]
+fn an_svraster_checkpoint_exports_to_the_field_it_was_made_from() {
+    let Some(python) = hf_python() else { return };
+    let extra: Vec<String> = [
+        "--no-depth",
+        "--frames",
+        "8",
+        "--width",
+        "48",
+        "--height",
+        "36",
+    ]
+    .iter()
+    .map(|s| s.to_string())
+    .collect();
+    let demo = demo_scene_with(5, &extra);
+    let trained = fuse(
+        &demo.scene,
+        &demo.data,
+        "trained",
+        &["--iterations", "120", "--adapt-every", "40", "--json"],
+    );
+    let trained: serde_json::Value = serde_json::from_str(&trained).unwrap();
+    let field = demo.data.join("reconstruction/trained/field");
+    let checkpoint = demo.data.join("iter000120_model.pt");
+    let exported = demo.data.join("exported");
+    run_python(
+        &python,
+        &[
+            "scripts/make-svraster-checkpoint.py",
+            field.to_str().unwrap(),
+            checkpoint.to_str().unwrap(),
+        ],
+    );
+    run_python(
+        &python,
+        &[
+            "deploy/models/export_svraster.py",
+            checkpoint.to_str().unwrap(),
+            exported.to_str().unwrap(),
+        ],
+    );
+    let (_, keys) = npy::read_i32(&exported.join("keys.npy")).unwrap();
+    let (_, original_keys) = npy::read_i32(&field.join("keys.npy")).unwrap();
+    assert_eq!(keys, original_keys);
+    for file in ["density.npy", "sh.npy"] {
+        let a = npy::read_f32(&exported.join(file)).unwrap();
+        let b = npy::read_f32(&field.join(file)).unwrap();
+        assert_eq!(a.shape, b.shape, "{file}");
+        assert_eq!(a.data, b.data, "{file}");
+    }
+    let imported = fuse(
+        &demo.scene,
+        &demo.data,
+        "imported",
+        &["--svraster", exported.to_str().unwrap(), "--json"],
+    );
+    let imported: serde_json::Value = serde_json::from_str(&imported).unwrap();
+    assert_eq!(
+        imported["voxel_count"], trained["voxel_count"],
+        "{imported}"
+    );
+    assert_eq!(imported["reconstruction"]["frames_rendered"], 8);
 }

@@ -21,8 +21,7 @@ pub struct LeafIndex {
     leaves: FxHashMap<u64, usize>,
     /// Every proper ancestor of a leaf: a cell neither leaf nor ancestor is empty.
     ancestors: FxHashSet<u64>,
-    /// Levels present, finest first.
-    levels: Vec<u32>,
+    /// The finest level present.
     finest: u32,
 }
 
@@ -63,15 +62,11 @@ impl LeafIndex {
                 }
             }
         }
-        let mut levels: Vec<u32> = keys.iter().map(|k| k.level).collect();
-        levels.sort_unstable_by(|a, b| b.cmp(a));
-        levels.dedup();
         LeafIndex {
             root,
             leaves,
             ancestors,
-            finest: levels.first().copied().unwrap_or(0),
-            levels,
+            finest: keys.iter().map(|k| k.level).max().unwrap_or(0),
         }
     }
 

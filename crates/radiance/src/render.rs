@@ -159,13 +159,33 @@ struct Step {
     clamped: bool,
     /// Reported depth of the sample.
     depth: f32,
+    /// Distance of the sample along the ray, and the step's length (metres).
+    t: f32,
+    length: f32,
+}
+
+/// Where a ray enters and leaves one voxel: the trilinear weights there and the raw
+/// densities (for SVRaster's ascending-density regulariser).
+#[derive(Clone, Copy, Debug)]
+struct Chord {
+    hit: usize,
+    entry: [f32; 8],
+    exit: [f32; 8],
+    raw_entry: f32,
+    raw_exit: f32,
 }
 
 /// The steps of every voxel of `hits` the renderer composites, in order, with the
 /// transmittance before each, up to the early stop.
-fn steps(voxels: &[RenderVoxel], hits: &[Hit], ray: &Ray, samples: usize) -> Vec<(Step, f32)> {
+fn steps(
+    voxels: &[RenderVoxel],
+    hits: &[Hit],
+    ray: &Ray,
+    samples: usize,
+) -> (Vec<(Step, f32)>, Vec<Chord>) {
     let samples = samples.max(1);
     let mut out = Vec::new();
+    let mut chords = Vec::new();
     let mut local = Vec::with_capacity(samples);
     let mut t = 1.0f32;
     for (index, hit) in hits.iter().enumerate() {
@@ -194,17 +214,32 @@ fn steps(voxels: &[RenderVoxel], hits: &[Hit], ray: &Ray, samples: usize) -> Vec
                 alpha: alpha.min(MAX_ALPHA),
                 clamped: alpha > MAX_ALPHA,
                 depth: at * ray.depth_scale,
+                t: at,
+                length: step,
             });
         }
         if 1.0 - (-optical).exp() < MIN_ALPHA {
             continue;
         }
+        let at = |t: f32| {
+            let weights = trilinear_weights((ray.origin + t * ray.dir - corner) / voxel.size);
+            let raw = weights.iter().zip(&voxel.density).map(|(w, d)| w * d).sum();
+            (weights, raw)
+        };
+        let ((entry, raw_entry), (exit, raw_exit)) = (at(hit.a), at(hit.b));
+        chords.push(Chord {
+            hit: index,
+            entry,
+            exit,
+            raw_entry,
+            raw_exit,
+        });
         for s in &local {
             out.push((*s, t));
             t *= 1.0 - s.alpha;
         }
     }
-    out
+    (out, chords)
 }
 
 /// Renders `ray` through `hits` (front to back, from [`hits`]) over `background`, each
@@ -240,13 +275,16 @@ pub fn render_lit(
 /// [`Trace::backward`].
 pub struct Trace {
     steps: Vec<(Step, f32)>,
+    chords: Vec<Chord>,
     hits: usize,
 }
 
 /// Traces `ray` through `hits` with `samples` density samples per voxel chord.
 pub fn trace(voxels: &[RenderVoxel], hits: &[Hit], ray: &Ray, samples: usize) -> Trace {
+    let (steps, chords) = steps(voxels, hits, ray, samples);
     Trace {
-        steps: steps(voxels, hits, ray, samples),
+        steps,
+        chords,
         hits: hits.len(),
     }
 }
@@ -290,12 +328,54 @@ impl Trace {
     }
 }
 
-/// The loss's gradient with respect to a ray's outputs.
+/// The loss's gradient with respect to a ray's outputs, and the weights of the
+/// regularisers that act along it.
 #[derive(Clone, Copy, Debug, Default)]
 pub struct OutputGrad {
     pub colour: [f32; 3],
     pub depth: f32,
     pub transmittance: f32,
+    /// Weight of the distortion loss (Mip-NeRF 360's, as SVRaster's `lambda_dist`):
+    /// `sum_ij w_i w_j |t_i - t_j| + 1/3 sum_i w_i^2 len_i` over the steps, metres.
+    pub distortion: f32,
+    /// Weight of SVRaster's ascending regulariser: each voxel's blending weight times
+    /// how much its density falls from where the ray enters to where it leaves
+    /// (surfaces are solid behind), the weight held constant as there.
+    pub ascending: f32,
+}
+
+impl Trace {
+    /// The distortion loss of the ray (see [`OutputGrad::distortion`]).
+    pub fn distortion(&self) -> f32 {
+        let (mut prefix_w, mut prefix_wm, mut loss) = (0.0f32, 0.0f32, 0.0f32);
+        for (s, before) in &self.steps {
+            let w = before * s.alpha;
+            // Pairs with every earlier step, counted twice (i, j and j, i).
+            loss += 2.0 * w * (s.t * prefix_w - prefix_wm);
+            loss += w * w * s.length / 3.0;
+            prefix_w += w;
+            prefix_wm += w * s.t;
+        }
+        loss
+    }
+
+    /// The ascending regulariser's value (see [`OutputGrad::ascending`]).
+    pub fn ascending(&self) -> f32 {
+        let weights = self.hit_weights();
+        self.chords
+            .iter()
+            .map(|c| weights[c.hit] * (c.raw_entry - c.raw_exit).max(0.0))
+            .sum()
+    }
+
+    /// Each hit's blending weight (its steps' together).
+    fn hit_weights(&self) -> Vec<f32> {
+        let mut weights = vec![0.0f32; self.hits];
+        for (s, before) in &self.steps {
+            weights[s.hit] += before * s.alpha;
+        }
+        weights
+    }
 }
 
 /// The gradient reaching one hit of a ray.
@@ -347,11 +427,28 @@ impl Trace {
             .map_or(1.0, |(s, before)| before * (1.0 - s.alpha));
         let mut behind = background.map(|c| t_end * c);
         let mut depth_behind = 0.0f32;
+        // Distortion: dL/dw_i = 2 sum_j w_j |t_i - t_j| + 2/3 w_i len_i, from the sums
+        // of the steps before and after i; it reaches the alphas as a colour would.
+        let (total_w, total_wm) = steps.iter().fold((0.0f32, 0.0f32), |(w, wm), (s, b)| {
+            (w + b * s.alpha, wm + b * s.alpha * s.t)
+        });
+        let (mut suffix_w, mut suffix_wm, mut distortion_behind) = (0.0f32, 0.0f32, 0.0f32);
         for (s, before) in steps.iter().rev() {
             let rgb = colours[s.hit];
             let w = before * s.alpha;
             let keep = 1.0 - s.alpha;
             let mut d_alpha = 0.0;
+            if grad.distortion != 0.0 {
+                let prefix_w = total_w - suffix_w - w;
+                let prefix_wm = total_wm - suffix_wm - w * s.t;
+                let d_w = grad.distortion
+                    * (2.0 * (s.t * (prefix_w - suffix_w) - (prefix_wm - suffix_wm))
+                        + 2.0 / 3.0 * w * s.length);
+                d_alpha += before * d_w - distortion_behind / keep;
+                distortion_behind += w * d_w;
+                suffix_w += w;
+                suffix_wm += w * s.t;
+            }
             let g = &mut out[s.hit];
             for c in 0..3 {
                 g.colour[c] += grad.colour[c] * w;
@@ -369,6 +466,21 @@ impl Trace {
                 }
             }
             depth_behind += w * s.depth;
+        }
+        if grad.ascending != 0.0 {
+            let weights = self.hit_weights();
+            for c in &self.chords {
+                if c.raw_entry > c.raw_exit {
+                    let scale = grad.ascending * weights[c.hit];
+                    for (d, (a, b)) in out[c.hit]
+                        .density
+                        .iter_mut()
+                        .zip(c.entry.iter().zip(&c.exit))
+                    {
+                        *d += scale * (a - b);
+                    }
+                }
+            }
         }
     }
 }
@@ -468,12 +580,47 @@ mod tests {
         hits(voxels, 0..voxels.len(), ray)
     }
 
-    /// L = colour . wc + depth * wd + T * wt, for fixed weights.
+    /// L = colour . wc + depth * wd + T * wt + distortion * wdist, for fixed weights.
     fn loss(voxels: &[RenderVoxel], ray: &Ray, samples: usize, g: &OutputGrad) -> f32 {
         let out = render(voxels, &hits_of(voxels, ray), ray, samples, [0.2, 0.3, 0.4]);
+        let traced = trace(voxels, &hits_of(voxels, ray), ray, samples);
         (0..3).map(|c| out.colour[c] * g.colour[c]).sum::<f32>()
             + out.depth * g.depth
             + out.transmittance * g.transmittance
+            + traced.distortion() * g.distortion
+    }
+
+    #[test]
+    fn the_ascending_regulariser_raises_density_towards_the_exit() {
+        // One voxel whose density falls along x: entry corners (x = 0) at 2, exit at 0.
+        let mut voxel = cube(0.0, 0.0, [0.5; 3]);
+        voxel.density = std::array::from_fn(|c| if c >> 2 == 0 { 2.0 } else { 0.0 });
+        let voxels = [voxel];
+        let ray = ray_x(0.0, 0.0);
+        let hits = hits_of(&voxels, &ray);
+        let traced = trace(&voxels, &hits, &ray, 2);
+        assert!(traced.ascending() > 0.0);
+        let g = OutputGrad {
+            ascending: 1.0,
+            ..Default::default()
+        };
+        let mut out = Vec::new();
+        traced.backward(&[[0.5; 3]], [0.0; 3], &g, &mut out);
+        // Descent lowers the entry corners and raises the exit ones.
+        for c in 0..8 {
+            let d = out[0].density[c];
+            assert!(
+                if c >> 2 == 0 { d > 0.0 } else { d < 0.0 },
+                "corner {c}: {d}"
+            );
+        }
+        // A voxel whose density rises along the ray is left alone.
+        let mut rising = voxels;
+        rising[0].density = std::array::from_fn(|c| if c >> 2 == 0 { 0.0 } else { 2.0 });
+        let traced = trace(&rising, &hits, &ray, 2);
+        assert_eq!(traced.ascending(), 0.0);
+        traced.backward(&[[0.5; 3]], [0.0; 3], &g, &mut out);
+        assert!(out[0].density.iter().all(|&d| d == 0.0));
     }
 
     #[test]
@@ -496,6 +643,8 @@ mod tests {
             colour: [0.7, -0.4, 0.25],
             depth: 1.3,
             transmittance: -0.6,
+            distortion: 2.5,
+            ascending: 0.0,
         };
         for samples in [1, 3] {
             let hits = hits_of(&voxels, &ray);

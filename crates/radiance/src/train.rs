@@ -5,7 +5,8 @@
 //!   `ssim_weight * (1 - SSIM)` per patch
 //!   (one window per patch; SVRaster's fused SSIM slides an 11 x 11 Gaussian) +
 //!   `inside_weight * T^2` (SVRaster's `lambda_T_inside`, 0.01 in its indoor setting:
-//!   every ray of a real capture ends on some surface);
+//!   every ray of a real capture ends on some surface) + the distortion loss and the
+//!   ascending-density regulariser (`lambda_dist`, `lambda_ascending`, both 0.01 there);
 //! - Adam with SVRaster's rates and betas, sparse (only parameters a ray reached this
 //!   iteration move), rates cut tenfold for the last 5 % (`lr_decay_ckpt`);
 //! - SH degree raised by one every adaptation period, up to the field's;
@@ -68,6 +69,12 @@ pub struct TrainOptions {
     pub photometric: Photometric,
     pub ssim_weight: f32,
     pub inside_weight: f32,
+    /// Distortion loss weight (SVRaster's `lambda_dist`), from `distortion_from` of the
+    /// iterations on.
+    pub distortion_weight: f32,
+    pub distortion_from: f32,
+    /// Ascending-density weight (SVRaster's `lambda_ascending`).
+    pub ascending_weight: f32,
     pub adapt_every: usize,
     /// Pruning stops after this share of the iterations, subdivision after `subdivide_until`.
     pub prune_until: f32,
@@ -86,7 +93,7 @@ pub struct TrainOptions {
 impl Default for TrainOptions {
     fn default() -> Self {
         TrainOptions {
-            iterations: 2000,
+            iterations: 4000,
             patches: 64,
             patch: 8,
             samples: 2,
@@ -96,7 +103,10 @@ impl Default for TrainOptions {
             photometric: Photometric::Mse,
             ssim_weight: 0.02,
             inside_weight: 0.01,
-            adapt_every: 250,
+            distortion_weight: 0.01,
+            distortion_from: 0.15,
+            ascending_weight: 0.01,
+            adapt_every: 500,
             prune_until: 0.9,
             subdivide_until: 0.75,
             subdivide_share: 0.05,
@@ -287,6 +297,13 @@ impl<'a> Trainer<'a> {
             options,
             degree,
             pixels,
+            distortion: if self.iteration as f32
+                >= options.distortion_from * options.iterations as f32
+            {
+                options.distortion_weight
+            } else {
+                0.0
+            },
             patch_count: patches.len(),
         };
         let results: Vec<(Vec<HitRecord>, f64, f64)> = patches
@@ -442,6 +459,8 @@ struct PatchContext<'a> {
     degree: usize,
     /// Pixels and patches in the whole iteration (the loss is a mean over them).
     pixels: usize,
+    /// The distortion weight in force this iteration.
+    distortion: f32,
     patch_count: usize,
 }
 
@@ -520,6 +539,8 @@ impl PatchContext<'_> {
                 loss += l / total;
                 g.colour[c] = (d / total) as f32;
             }
+            g.distortion = self.distortion / self.pixels as f32;
+            g.ascending = options.ascending_weight / self.pixels as f32;
             let t = rendered.transmittance as f64;
             loss += options.inside_weight as f64 * t * t / self.pixels as f64;
             g.transmittance = (2.0 * options.inside_weight as f64 * t / self.pixels as f64) as f32;

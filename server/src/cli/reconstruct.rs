@@ -20,18 +20,30 @@ pub struct ReconstructArgs {
     /// Weight of the final-transmittance term (scenes closed around the cameras, e.g. rooms).
     #[arg(long)]
     pub inside_weight: Option<f32>,
+    /// Weight of the distortion loss (compact weights along each ray).
+    #[arg(long)]
+    pub distortion_weight: Option<f32>,
+    /// Weight of the ascending-density regulariser (surfaces solid behind).
+    #[arg(long)]
+    pub ascending_weight: Option<f32>,
     /// Photometric loss: mse or l1.
     #[arg(long, value_parser = ["mse", "l1"])]
     pub photometric: Option<String>,
     /// Octree level of the initial grid over the scene's bound.
     #[arg(long)]
     pub init_level: Option<u32>,
+    /// Raw density the initial grid starts at (SVRaster: -10, empty).
+    #[arg(long, allow_hyphen_values = true)]
+    pub density_init: Option<f32>,
     /// Checkpoint the training every this many iterations (0: never).
     #[arg(long)]
     pub checkpoint_every: Option<usize>,
     /// Iterations between pruning and subdivision rounds (checkpoints fall on rounds).
     #[arg(long)]
     pub adapt_every: Option<usize>,
+    /// Nothing nearer a camera than this many metres is rendered (the near plane).
+    #[arg(long)]
+    pub near: Option<f32>,
     /// Render depth from this trained field (export_svraster.py's layout) instead of training.
     #[arg(long, value_name = "DIR")]
     pub svraster: Option<PathBuf>,
@@ -47,6 +59,9 @@ impl ReconstructArgs {
                 ssim_weight: self.ssim_weight.unwrap_or(d.train.ssim_weight),
                 inside_weight: self.inside_weight.unwrap_or(d.train.inside_weight),
                 adapt_every: self.adapt_every.unwrap_or(d.train.adapt_every),
+                near: self.near.unwrap_or(d.train.near),
+                distortion_weight: self.distortion_weight.unwrap_or(d.train.distortion_weight),
+                ascending_weight: self.ascending_weight.unwrap_or(d.train.ascending_weight),
                 photometric: match self.photometric.as_deref() {
                     Some("l1") => Photometric::L1,
                     _ => Photometric::Mse,
@@ -55,6 +70,7 @@ impl ReconstructArgs {
             },
             sh_degree: self.sh_degree.unwrap_or(d.sh_degree),
             init_level: self.init_level.unwrap_or(d.init_level),
+            density_init: self.density_init.unwrap_or(d.density_init),
             checkpoint_every: self.checkpoint_every.unwrap_or(d.checkpoint_every),
             ..d.clone()
         };
