@@ -408,26 +408,6 @@ async fn packed_volume_dropped_into_scenes_is_unpacked_to_the_cache_and_served()
     }
 }
 
-/// Mean IoU of a served scene's transfer of the ground-truth points.
-fn served_miou(server: &Server, scene_id: &str, demo: &Demo) -> f64 {
-    let gt = demo.scene.join("gt");
-    let pred = demo.data.join(format!("{scene_id}.npy"));
-    lesv_ok(&[
-        "transfer",
-        "--server",
-        &server.url(),
-        "--scene",
-        scene_id,
-        "--points",
-        gt.join("points.npy").to_str().unwrap(),
-        "--label-embeddings",
-        gt.join("label_embeddings.npy").to_str().unwrap(),
-        "--out",
-        pred.to_str().unwrap(),
-    ]);
-    miou_of(&pred, &gt.join("labels.npy"))
-}
-
 #[test]
 fn on_noisy_depth_confidence_raises_miou_and_multi_level_tsdf_leaves_fewer_holes() {
     let tmp = tempfile::tempdir().unwrap();

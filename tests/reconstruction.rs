@@ -263,3 +263,42 @@ async fn reconstruction_options_out_of_range_are_refused_at_submission() {
         .unwrap_err();
     assert!(e.to_string().contains("svraster"), "{e}");
 }
+
+/// The method's check, at test size: the synthetic room with every depth map withheld
+/// (colours and features given) next to the same room with depth, both fused through
+/// the real CLI and scored by point transfer over gRPC. README "Reconstruction" has the
+/// full-size numbers (48 views of 160 x 120, 4000 iterations).
+#[test]
+fn the_depth_free_room_is_labelled_well_above_chance_next_to_its_depth_given_twin() {
+    let size: Vec<String> = ["--frames", "24", "--width", "96", "--height", "72"]
+        .iter()
+        .map(|s| s.to_string())
+        .collect();
+    let given = demo_scene_with(0, &size);
+    let mut no_depth = size.clone();
+    no_depth.push("--no-depth".into());
+    let free = demo_scene_with(0, &no_depth);
+    fuse(&given.scene, &given.data, "given", &[]);
+    let out = fuse(
+        &free.scene,
+        &free.data,
+        "free",
+        &["--iterations", "1500", "--json"],
+    );
+    let report: serde_json::Value = serde_json::from_str(&out).unwrap();
+    let given_server = Server::start(&given.data);
+    let free_server = Server::start(&free.data);
+    let with_depth = served_miou(&given_server, "given", &given);
+    let without = served_miou(&free_server, "free", &free);
+    eprintln!(
+        "mIoU with depth {with_depth:.3}, without {without:.3} (chance {:.3}); reconstruction {}",
+        1.0 / lesv_synthetic::CLASS_NAMES.len() as f64,
+        report["reconstruction"]
+    );
+    assert!(with_depth > 0.45, "{with_depth}");
+    assert!(without > MIN_DEPTH_FREE_MIOU, "{without}");
+}
+
+/// What the test-size depth-free room must reach: measured 0.346 (with depth 0.539, chance
+/// 0.083) on a 2-core Xeon; an untrained or misplaced field scores near chance.
+const MIN_DEPTH_FREE_MIOU: f64 = 0.25;

@@ -151,6 +151,26 @@ pub fn demo_scene_with(seed: u64, extra: &[String]) -> Demo {
     }
 }
 
+/// Mean IoU of a served scene's transfer of `demo`'s ground-truth points.
+pub fn served_miou(server: &Server, scene_id: &str, demo: &Demo) -> f64 {
+    let gt = demo.scene.join("gt");
+    let pred = demo.data.join(format!("{scene_id}.npy"));
+    lesv_ok(&[
+        "transfer",
+        "--server",
+        &server.url(),
+        "--scene",
+        scene_id,
+        "--points",
+        gt.join("points.npy").to_str().unwrap(),
+        "--label-embeddings",
+        gt.join("label_embeddings.npy").to_str().unwrap(),
+        "--out",
+        pred.to_str().unwrap(),
+    ]);
+    miou_of(&pred, &gt.join("labels.npy"))
+}
+
 pub fn miou_of(pred: &Path, truth: &Path) -> f64 {
     let (_, p) = npy::read_i32(pred).unwrap();
     let (_, t) = npy::read_i32(truth).unwrap();
