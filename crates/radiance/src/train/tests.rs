@@ -60,6 +60,14 @@ fn frames() -> Vec<Frame> {
         .collect()
 }
 
+fn targets<'a>(frames: &'a [Frame], images: &'a [Vec<[f32; 3]>]) -> Vec<Target<'a>> {
+    frames
+        .iter()
+        .zip(images)
+        .map(|(frame, rgb)| Target { frame, rgb })
+        .collect()
+}
+
 fn images(frames: &[Frame]) -> Vec<Vec<[f32; 3]>> {
     let truth = truth();
     frames
@@ -72,19 +80,19 @@ fn images(frames: &[Frame]) -> Vec<Vec<[f32; 3]>> {
 fn fitting_views_of_a_box_on_a_floor_recovers_its_depth_and_splits_voxels_where_it_matters() {
     let frames = frames();
     let images = images(&frames);
-    let targets: Vec<Target> = frames
-        .iter()
-        .zip(&images)
-        .map(|(frame, rgb)| Target { frame, rgb })
-        .collect();
+    let targets = targets(&frames, &images);
     let mut field = Field::new(ROOT, coarse_keys(), 1, crate::field::DENSITY_INIT);
     let options = TrainOptions {
         iterations: 1000,
         patches: 32,
         adapt_every: 100,
         subdivide_share: 0.3,
-        // Rays that miss the floor see the background: no surface ends them.
+        // Rays that miss the floor see the background: no surface ends them. The other
+        // regularisers are weighed for whole rooms (tests/reconstruction.rs); this checks
+        // the photometric fit alone.
         inside_weight: 0.0,
+        distortion_weight: 0.0,
+        ascending_weight: 0.0,
         ..Default::default()
     };
     let mut statuses = Vec::new();
@@ -137,11 +145,7 @@ fn fitting_views_of_a_box_on_a_floor_recovers_its_depth_and_splits_voxels_where_
 fn training_resumed_at_an_adaptation_continues_exactly() {
     let frames = frames();
     let images = images(&frames);
-    let targets: Vec<Target> = frames
-        .iter()
-        .zip(&images)
-        .map(|(frame, rgb)| Target { frame, rgb })
-        .collect();
+    let targets = targets(&frames, &images);
     let options = TrainOptions {
         iterations: 60,
         patches: 8,
