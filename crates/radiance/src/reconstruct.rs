@@ -173,17 +173,20 @@ pub fn initial_bound(frames: &[Frame], points: Option<&[[f32; 3]]>, scale: f64) 
                 .map(|f| -f.cam_to_world.z_axis.truncate().normalize())
                 .collect();
             let centre = positions.iter().sum::<DVec3>() / positions.len() as f64;
+            // One camera, or one position turning (no baseline, so no depth from
+            // parallax either): a unit of the scene's own scale, rather than nothing.
             let spread = positions
                 .iter()
                 .map(|p| p.distance(centre))
                 .fold(0.0, f64::max);
+            let spread = if spread > 1e-6 { spread } else { 0.5 };
             let forward = looks.iter().all(|a| looks.iter().all(|b| a.dot(*b) > 0.0));
             if forward {
                 let look = (looks.iter().sum::<DVec3>()).normalize();
-                let extent = (2.0 * spread).max(1e-3);
+                let extent = 2.0 * spread;
                 (centre + extent * look, 0.8 * extent)
             } else {
-                (centre, 2.0 * spread.max(1e-3))
+                (centre, 2.0 * spread)
             }
         }
     };
@@ -461,4 +464,96 @@ pub fn from_field(
             field_dir: field_dir.to_path_buf(),
         },
     ))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use glam::DMat4;
+
+    /// A camera at `eye` looking at `target` (world +Z up), OpenGL axes.
+    fn camera(eye: DVec3, target: DVec3) -> Frame {
+        let mut frame = Frame::looking_down_for_tests(eye, 32, 24, 30.0);
+        let forward = (target - eye).normalize();
+        let right = forward.cross(DVec3::Z).normalize();
+        let up = right.cross(forward);
+        frame.cam_to_world = DMat4::from_cols(
+            right.extend(0.0),
+            up.extend(0.0),
+            (-forward).extend(0.0),
+            eye.extend(1.0),
+        );
+        frame.world_to_cam = frame.cam_to_world.inverse();
+        frame
+    }
+
+    fn contains(root: &RootCube, p: DVec3) -> bool {
+        let rel = p - root.origin;
+        rel.min_element() >= 0.0 && rel.max_element() <= root.root_size
+    }
+
+    #[test]
+    fn the_initial_bound_follows_the_capture() {
+        // A ring looking inwards (a room, an object): the cameras' centre, twice their spread.
+        let ring: Vec<Frame> = (0..8)
+            .map(|n| {
+                let a = n as f64 * std::f64::consts::TAU / 8.0;
+                camera(DVec3::new(2.0 * a.cos(), 2.0 * a.sin(), 1.0), DVec3::ZERO)
+            })
+            .collect();
+        let root = initial_bound(&ring, None, 1.0);
+        assert!((root.root_size - 8.0).abs() < 1e-9, "{root:?}");
+        assert!(ring.iter().all(|f| contains(&root, f.position())));
+        // Forward-facing (every view within 90 degrees): a cube ahead of the cameras.
+        let forward: Vec<Frame> = (0..4)
+            .map(|n| {
+                camera(
+                    DVec3::new(n as f64 * 0.1, 0.0, 0.0),
+                    DVec3::new(0.15, 5.0, 0.0),
+                )
+            })
+            .collect();
+        let root = initial_bound(&forward, None, 1.0);
+        let centre = root.origin + DVec3::splat(0.5 * root.root_size);
+        assert!(centre.y > 0.2, "{root:?}");
+        // One camera: a cube of its own, not a point.
+        let one = initial_bound(&forward[..1], None, 1.0);
+        assert!(one.root_size > 0.5, "{one:?}");
+        // Sparse points win over cameras; a few outliers do not stretch the bound.
+        let mut points: Vec<[f32; 3]> = (0..1000)
+            .map(|n| {
+                [
+                    (n % 10) as f32 * 0.1,
+                    (n / 10 % 10) as f32 * 0.1,
+                    (n / 100) as f32 * 0.1,
+                ]
+            })
+            .collect();
+        points.push([100.0, 0.0, 0.0]);
+        let root = initial_bound(&ring, Some(&points), 1.0);
+        assert!(root.root_size < 1.2 && root.root_size > 0.9, "{root:?}");
+        assert!(contains(&root, DVec3::new(0.45, 0.45, 0.45)));
+    }
+
+    #[test]
+    fn the_initial_grid_keeps_only_what_a_camera_sees() {
+        let root = RootCube {
+            origin: DVec3::splat(-2.0),
+            root_size: 4.0,
+        };
+        // One camera looking along +x from the -x face: the cells behind it are dropped.
+        let frames = [camera(
+            DVec3::new(-1.0, 0.0, 0.0),
+            DVec3::new(2.0, 0.0, 0.0),
+        )];
+        let field = initial_field(&frames, root, 3, 1, -6.0);
+        assert!(
+            !field.is_empty() && field.len() < 512 / 2,
+            "{}",
+            field.len()
+        );
+        assert!(field.keys.iter().all(|k| root.centre(*k).x > -1.5));
+        assert!(field.grid.iter().all(|&d| d == -6.0));
+        assert_eq!(field.sh_degree, 1);
+    }
 }

@@ -1,0 +1,281 @@
+//! Radiance-field benchmark: `cargo bench -p lesv-server --bench radiance`.
+//!
+//! On the synthetic room with depth withheld (48 views of 160 x 120, `lesv demo-scene
+//! --no-depth`), measured in this run:
+//! - training: iterations/s and rays/s over the default schedule's first 1000
+//!   iterations, and the time until the training rays' PSNR (mean of 50 iterations)
+//!   first reaches 25 dB;
+//! - the forward pass alone, Rust against a numpy implementation of the same formulas
+//!   (trilinear corner density, exp-linear, per-step alpha compositing) on the same rays
+//!   and the same voxel chords, with the largest colour difference between the two (the
+//!   check that they compute the same thing).
+//!
+//! The numpy peer needs `python3` with numpy (`.tools/venv/bin/python` from
+//! `scripts/setup-tools`, else the system's); without one its rows are skipped.
+
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+use lesv_radiance::{Target, Trainer, reconstruct, render, trace};
+use lesv_scene::npy;
+
+mod common;
+
+use common::lesv;
+
+/// The peer: the same forward pass over padded hit lists, vectorised.
+const NUMPY_FORWARD: &str = r#"
+import sys, time, numpy as np
+d = sys.argv[1]
+centre = np.load(d + "/centre.npy"); size = np.load(d + "/size.npy")
+density = np.load(d + "/density.npy"); rgb = np.load(d + "/rgb.npy")
+origin = np.load(d + "/origin.npy"); direction = np.load(d + "/dir.npy")
+voxel = np.load(d + "/hit_voxel.npy"); a = np.load(d + "/hit_a.npy"); b = np.load(d + "/hit_b.npy")
+samples = int(sys.argv[2])
+corner_bits = np.array([[c >> 2 & 1, c >> 1 & 1, c & 1] for c in range(8)], dtype=np.float32)
+def forward():
+    valid = voxel >= 0
+    v = np.where(valid, voxel, 0)
+    step = (b - a) / samples                                  # (R, H)
+    k = (np.arange(samples, dtype=np.float32) + 0.5)          # (S,)
+    t = a[..., None] + k * step[..., None]                    # (R, H, S)
+    p = origin[:, None, None, :] + t[..., None] * direction[:, None, None, :]
+    lo = centre[v] - 0.5 * size[v][..., None]                 # (R, H, 3)
+    q = (p - lo[:, :, None, :]) / size[v][:, :, None, None]   # (R, H, S, 3)
+    w = np.prod(np.where(corner_bits == 1, q[..., None, :], 1 - q[..., None, :]), axis=-1)  # (R,H,S,8)
+    raw = np.einsum("rhsc,rhc->rhs", w, density[v])
+    act = np.where(raw > 1.1, raw, np.exp(0.9090909 * raw - 0.9046898))
+    optical = 100.0 * step[..., None] * act * valid[..., None]
+    voxel_alpha = 1 - np.exp(-optical.sum(-1))
+    optical = np.where((voxel_alpha < 1e-5)[..., None], 0.0, optical)
+    alpha = np.minimum(1 - np.exp(-optical), 0.99999).reshape(len(v), -1)  # (R, H*S)
+    keep = np.cumprod(1 - alpha, axis=1)
+    before = np.concatenate([np.ones((len(v), 1), np.float32), keep[:, :-1]], axis=1)
+    weight = (before * alpha).reshape(len(v), -1, samples).sum(-1)  # (R, H)
+    return np.einsum("rh,rhc->rc", weight, rgb[v] * valid[..., None])
+forward()
+runs = 3
+start = time.perf_counter()
+for _ in range(runs):
+    colour = forward()
+ms = (time.perf_counter() - start) / runs * 1000
+np.save(d + "/numpy_colour.npy", colour.astype(np.float32))
+print(ms)
+"#;
+
+fn python_with_numpy() -> Option<PathBuf> {
+    let repo = Path::new(env!("CARGO_MANIFEST_DIR")).parent().unwrap();
+    [
+        repo.join(".tools/venv/bin/python"),
+        PathBuf::from("python3"),
+    ]
+    .into_iter()
+    .find(|p| {
+        std::process::Command::new(p)
+            .args(["-c", "import numpy"])
+            .output()
+            .is_ok_and(|o| o.status.success())
+    })
+}
+
+fn main() {
+    let tmp = tempfile::tempdir().unwrap();
+    let dir = tmp.path().join("room");
+    eprintln!("building the depth-free room ...");
+    lesv(&[
+        "demo-scene",
+        "--out",
+        dir.to_str().unwrap(),
+        "--frames",
+        "48",
+        "--width",
+        "160",
+        "--height",
+        "120",
+        "--no-depth",
+    ]);
+    let scene = lesv_scene::read_scene(&dir).unwrap();
+    let images: Vec<Vec<[f32; 3]>> = scene
+        .frames
+        .iter()
+        .map(|f| {
+            let image = f.load_rgb().unwrap();
+            image
+                .data
+                .iter()
+                .map(|p| p.map(|c| c as f32 / 255.0))
+                .collect()
+        })
+        .collect();
+    let targets: Vec<Target> = scene
+        .frames
+        .iter()
+        .zip(&images)
+        .map(|(frame, rgb)| Target { frame, rgb })
+        .collect();
+    let options = lesv_radiance::ReconstructOptions::default();
+    let root = reconstruct::initial_bound(&scene.frames, None, options.bound_scale);
+    let field = reconstruct::initial_field(
+        &scene.frames,
+        root,
+        options.init_level,
+        options.sh_degree,
+        options.density_init,
+    );
+    let rays_per_iteration = options.train.patches * (options.train.patch as usize).pow(2);
+    let mut trainer = Trainer::new(field, &targets, options.train.clone(), 0);
+    let started = Instant::now();
+    let (mut recent, mut to_25db) = (Vec::new(), None);
+    let iterations = 1000;
+    for _ in 0..iterations {
+        let status = trainer.step();
+        recent.push(status.psnr);
+        if recent.len() > 50 {
+            recent.remove(0);
+        }
+        let mean = recent.iter().sum::<f32>() / recent.len() as f32;
+        if to_25db.is_none() && recent.len() == 50 && mean >= 25.0 {
+            to_25db = Some((started.elapsed().as_secs_f64(), status.iteration));
+        }
+    }
+    let seconds = started.elapsed().as_secs_f64();
+    println!(
+        "training, {iterations} iterations of {rays_per_iteration} rays: {:.1} iterations/s, {:.0} rays/s ({} voxels at the end)",
+        iterations as f64 / seconds,
+        (iterations * rays_per_iteration) as f64 / seconds,
+        trainer.field().len()
+    );
+    match to_25db {
+        Some((s, i)) => println!(
+            "time to 25 dB (training rays, mean of 50 iterations): {s:.1} s (iteration {i})"
+        ),
+        None => println!("25 dB not reached in {iterations} iterations"),
+    }
+
+    // The forward pass on the trained field: every 4th pixel of 8 views.
+    let field = trainer.into_field();
+    let voxels = field.render_voxels();
+    let leaves = field.leaf_index();
+    let samples = options.train.samples;
+    let mut rays = Vec::new();
+    for frame in scene.frames.iter().step_by(6) {
+        for row in (0..frame.intrinsics.height).step_by(2) {
+            for col in (0..frame.intrinsics.width).step_by(2) {
+                rays.push(lesv_radiance::pixel_ray(frame, col, row));
+            }
+        }
+    }
+    let hit_lists: Vec<_> = rays.iter().map(|r| leaves.hits(&voxels, r)).collect();
+    let started = Instant::now();
+    let walked: Vec<_> = rays.iter().map(|r| leaves.hits(&voxels, r)).collect();
+    let walk_ms = started.elapsed().as_secs_f64() * 1000.0;
+    assert_eq!(walked.len(), hit_lists.len());
+    let started = Instant::now();
+    let colours: Vec<[f32; 3]> = rays
+        .iter()
+        .zip(&hit_lists)
+        .map(|(r, h)| render(&voxels, h, r, samples, [0.0; 3]).colour)
+        .collect();
+    let rust_ms = started.elapsed().as_secs_f64() * 1000.0;
+    // Same steps through `trace`, as training runs them (a consistency check).
+    let traced = trace(&voxels, &hit_lists[0], &rays[0], samples).render(
+        &hit_lists[0]
+            .iter()
+            .map(|h| voxels[h.voxel].rgb)
+            .collect::<Vec<_>>(),
+        [0.0; 3],
+        None,
+    );
+    assert_eq!(traced.colour, colours[0]);
+    println!(
+        "forward pass, {} rays (one thread): octree walk {walk_ms:.1} ms, compositing {rust_ms:.1} ms ({:.0} rays/s)",
+        rays.len(),
+        rays.len() as f64 / (rust_ms / 1000.0)
+    );
+    let Some(python) = python_with_numpy() else {
+        println!("numpy peer: skipped (no python3 with numpy)");
+        return;
+    };
+    let out = tmp.path().join("forward");
+    std::fs::create_dir_all(&out).unwrap();
+    let longest = hit_lists.iter().map(Vec::len).max().unwrap_or(1).max(1);
+    let (n, h) = (rays.len(), longest);
+    let (mut hv, mut ha, mut hb) = (vec![-1i32; n * h], vec![0f32; n * h], vec![0f32; n * h]);
+    for (r, list) in hit_lists.iter().enumerate() {
+        for (k, hit) in list.iter().enumerate() {
+            hv[r * h + k] = hit.voxel as i32;
+            ha[r * h + k] = hit.a;
+            hb[r * h + k] = hit.b;
+        }
+    }
+    let flat3 = |v: Vec<[f32; 3]>| v.into_iter().flatten().collect::<Vec<f32>>();
+    let m = voxels.len();
+    npy::write_f32(
+        &out.join("centre.npy"),
+        &[m, 3],
+        &flat3(voxels.iter().map(|v| v.centre.to_array()).collect()),
+    )
+    .unwrap();
+    npy::write_f32(
+        &out.join("size.npy"),
+        &[m],
+        &voxels.iter().map(|v| v.size).collect::<Vec<_>>(),
+    )
+    .unwrap();
+    npy::write_f32(
+        &out.join("density.npy"),
+        &[m, 8],
+        &voxels.iter().flat_map(|v| v.density).collect::<Vec<_>>(),
+    )
+    .unwrap();
+    npy::write_f32(
+        &out.join("rgb.npy"),
+        &[m, 3],
+        &flat3(voxels.iter().map(|v| v.rgb).collect()),
+    )
+    .unwrap();
+    npy::write_f32(
+        &out.join("origin.npy"),
+        &[n, 3],
+        &flat3(rays.iter().map(|r| r.origin.to_array()).collect()),
+    )
+    .unwrap();
+    npy::write_f32(
+        &out.join("dir.npy"),
+        &[n, 3],
+        &flat3(rays.iter().map(|r| r.dir.to_array()).collect()),
+    )
+    .unwrap();
+    npy::write_i32(&out.join("hit_voxel.npy"), &[n, h], &hv).unwrap();
+    npy::write_f32(&out.join("hit_a.npy"), &[n, h], &ha).unwrap();
+    npy::write_f32(&out.join("hit_b.npy"), &[n, h], &hb).unwrap();
+    let result = std::process::Command::new(&python)
+        .args([
+            "-c",
+            NUMPY_FORWARD,
+            out.to_str().unwrap(),
+            &samples.to_string(),
+        ])
+        .output()
+        .unwrap();
+    assert!(
+        result.status.success(),
+        "numpy peer failed: {}",
+        String::from_utf8_lossy(&result.stderr)
+    );
+    let numpy_ms: f64 = String::from_utf8_lossy(&result.stdout)
+        .trim()
+        .parse()
+        .unwrap();
+    let theirs = npy::read_f32(&out.join("numpy_colour.npy")).unwrap();
+    let worst = colours
+        .iter()
+        .flatten()
+        .zip(&theirs.data)
+        .map(|(a, b)| (a - b).abs())
+        .fold(0.0f32, f32::max);
+    println!(
+        "numpy peer, same rays and chords: {numpy_ms:.1} ms; Rust (one thread) is {:.1}x faster; largest colour difference {worst:.2e}",
+        numpy_ms / rust_ms
+    );
+}
