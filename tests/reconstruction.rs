@@ -36,11 +36,40 @@ fn a_depth_free_scene_fuses_through_the_cli_and_its_field_fuses_again_without_tr
         &demo.scene,
         &demo.data,
         "trained",
-        &["--iterations", "150", "--adapt-every", "50", "--json"],
+        &[
+            "--iterations",
+            "300",
+            "--adapt-every",
+            "100",
+            "--hold-out-every",
+            "4",
+            "--json",
+        ],
     );
     let report: serde_json::Value = serde_json::from_str(&out).unwrap();
     let r = &report["reconstruction"];
-    assert_eq!(r["iterations"], 150, "{report}");
+    // Frames 3, 7 and 11 were left out of training and scored: better than an empty
+    // field (black) would do on them, and not better than the training rays.
+    let held_out = r["held_out_psnr"].as_f64().unwrap();
+    let scene = lesv_scene::read_scene(&demo.scene).unwrap();
+    let (mut squared, mut values) = (0.0f64, 0usize);
+    for n in [3, 7, 11] {
+        let image = scene.frames[n].load_rgb().unwrap();
+        squared += image
+            .data
+            .iter()
+            .flatten()
+            .map(|&c| (c as f64 / 255.0).powi(2))
+            .sum::<f64>();
+        values += image.data.len() * 3;
+    }
+    let black = -10.0 * (squared / values as f64).log10();
+    assert!(
+        held_out > black + 2.0,
+        "held out {held_out} dB, black {black} dB"
+    );
+    assert!(held_out < r["psnr"].as_f64().unwrap() + 5.0, "{report}");
+    assert_eq!(r["iterations"], 300, "{report}");
     assert_eq!(r["frames_rendered"], 12, "{report}");
     assert!(r["psnr"].as_f64().unwrap() > 10.0, "{report}");
     assert!(report["voxel_count"].as_u64().unwrap() > 1000, "{report}");
@@ -54,7 +83,7 @@ fn a_depth_free_scene_fuses_through_the_cli_and_its_field_fuses_again_without_tr
         manifest["provenance"]["job"]["reconstruction"]["frames_rendered"],
         12
     );
-    // Every rendered depth map is valid somewhere, and inside the room (6 x 5 x 2.8 m).
+    // Every trained frame's depth map is valid somewhere, and inside the room (6 x 5 x 2.8 m).
     let field = demo.data.join("reconstruction/trained/field");
     let (mut valid, mut total) = (0, 0);
     for n in 0..12 {
@@ -70,7 +99,8 @@ fn a_depth_free_scene_fuses_through_the_cli_and_its_field_fuses_again_without_tr
             .copied()
             .filter(|d| d.is_finite())
             .collect();
-        assert!(!seen.is_empty(), "frame {n} has no depth");
+        // A held-out frame may look where no trained frame did (11 faces a wall alone).
+        assert!(!seen.is_empty() || n % 4 == 3, "frame {n} has no depth");
         assert!(seen.iter().all(|&d| d > 0.0 && d < 9.0), "frame {n}");
         (valid, total) = (valid + seen.len(), total + depth.data.len());
     }

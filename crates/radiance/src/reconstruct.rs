@@ -40,6 +40,10 @@ pub struct ReconstructOptions {
     pub checkpoint_every: usize,
     /// Rendered depth maps are at most this many samples wide.
     pub depth_width: u32,
+    /// Evaluation: every this-many-th frame (the last of each group) is left out of
+    /// training and the trained field's PSNR on it is reported (0: train on all, as a
+    /// build should; SVRaster's `test_every` is 8).
+    pub hold_out_every: usize,
 }
 
 impl Default for ReconstructOptions {
@@ -52,6 +56,7 @@ impl Default for ReconstructOptions {
             bound_scale: 1.0,
             checkpoint_every: 500,
             depth_width: 320,
+            hold_out_every: 0,
         }
     }
 }
@@ -139,6 +144,9 @@ pub struct ReconstructReport {
     /// The field's parameters in memory (grid points, corner links, SH), bytes.
     pub field_bytes: usize,
     pub frames_rendered: usize,
+    /// PSNR of the held-out frames (`hold_out_every`), dB.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub held_out_psnr: Option<f32>,
     pub seconds: f64,
     pub field_dir: PathBuf,
 }
@@ -308,14 +316,27 @@ pub fn reconstruct(
     if scene.frames.is_empty() {
         return Err(ReconstructError::Invalid("the scene has no frames".into()));
     }
+    if options.hold_out_every > 1 && scene.frames.len() < options.hold_out_every {
+        return Err(ReconstructError::Invalid(format!(
+            "hold_out_every {} leaves no frame out of {}",
+            options.hold_out_every,
+            scene.frames.len()
+        )));
+    }
     std::fs::create_dir_all(work_dir)
         .map_err(|e| store::StoreError::Io(format!("{}: {e}", work_dir.display())))?;
     let images = targets_of(&scene.frames)?;
+    let held_out = |index: usize| {
+        let every = options.hold_out_every;
+        every > 1 && index % every == every - 1
+    };
     let targets: Vec<Target> = scene
         .frames
         .iter()
         .zip(&images)
-        .map(|(frame, rgb)| Target { frame, rgb })
+        .enumerate()
+        .filter(|(n, _)| !held_out(*n))
+        .map(|(_, (frame, rgb))| Target { frame, rgb })
         .collect();
     let want = CheckpointState {
         iteration: 0,
@@ -374,6 +395,16 @@ pub fn reconstruct(
         }
     }
     let field = trainer.into_field();
+    let held_out_frames: Vec<(&Frame, &[[f32; 3]])> = scene
+        .frames
+        .iter()
+        .zip(&images)
+        .enumerate()
+        .filter(|(n, _)| held_out(*n))
+        .map(|(_, (frame, rgb))| (frame, rgb.as_slice()))
+        .collect();
+    let held_out_psnr = (!held_out_frames.is_empty())
+        .then(|| held_out_psnr(&field, &held_out_frames, &options.train));
     let field_dir = work_dir.join("field");
     let _ = std::fs::remove_dir_all(&field_dir);
     store::save(&field, &field_dir, true)?;
@@ -398,10 +429,54 @@ pub fn reconstruct(
             voxels: field.len(),
             field_bytes: field.bytes(),
             frames_rendered,
+            held_out_psnr,
             seconds: started.elapsed().as_secs_f64(),
             field_dir,
         },
     ))
+}
+
+/// PSNR of `frames` (not trained on) rendered from `field`, every pixel, SH colour.
+fn held_out_psnr(field: &Field, frames: &[(&Frame, &[[f32; 3]])], options: &TrainOptions) -> f32 {
+    use rayon::prelude::*;
+    let voxels = field.render_voxels();
+    let leaves = field.leaf_index();
+    let (squared, count) = frames
+        .iter()
+        .map(|(frame, truth)| {
+            let width = frame.intrinsics.width;
+            let squared: f64 = (0..truth.len())
+                .into_par_iter()
+                .map(|p| {
+                    let ray = crate::image::pixel_ray(frame, p as u32 % width, p as u32 / width);
+                    let mut hits = leaves.hits(&voxels, &ray);
+                    crate::render::clip_near(&mut hits, options.near);
+                    let colours: Vec<[f32; 3]> = hits
+                        .iter()
+                        .map(|h| {
+                            crate::sh::colour(field.sh_degree, field.coefficients(h.voxel), ray.dir)
+                        })
+                        .collect();
+                    let out = crate::render::render_lit(
+                        &voxels,
+                        &hits,
+                        &colours,
+                        &ray,
+                        options.samples,
+                        options.background,
+                        None,
+                    );
+                    out.colour
+                        .iter()
+                        .zip(&truth[p])
+                        .map(|(a, b)| ((a - b) as f64).powi(2))
+                        .sum::<f64>()
+                })
+                .sum();
+            (squared, truth.len() * 3)
+        })
+        .fold((0.0, 0), |(s, n), (a, b)| (s + a, n + b));
+    (-10.0 * (squared / count.max(1) as f64).max(1e-12).log10()) as f32
 }
 
 /// `scene` with each depth-free frame's depth rendered from `field` into
@@ -460,6 +535,7 @@ pub fn from_field(
             voxels: field.len(),
             field_bytes: field.bytes(),
             frames_rendered,
+            held_out_psnr: None,
             seconds: started.elapsed().as_secs_f64(),
             field_dir: field_dir.to_path_buf(),
         },

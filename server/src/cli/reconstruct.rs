@@ -44,6 +44,9 @@ pub struct ReconstructArgs {
     /// Nothing nearer a camera than this many metres is rendered (the near plane).
     #[arg(long)]
     pub near: Option<f32>,
+    /// Evaluation: leave every N-th frame out of training and report the PSNR on them.
+    #[arg(long, value_name = "N")]
+    pub hold_out_every: Option<usize>,
     /// Render depth from this trained field (export_svraster.py's layout) instead of training.
     #[arg(long, value_name = "DIR")]
     pub svraster: Option<PathBuf>,
@@ -72,6 +75,7 @@ impl ReconstructArgs {
             init_level: self.init_level.unwrap_or(d.init_level),
             density_init: self.density_init.unwrap_or(d.density_init),
             checkpoint_every: self.checkpoint_every.unwrap_or(d.checkpoint_every),
+            hold_out_every: self.hold_out_every.unwrap_or(d.hold_out_every),
             ..d.clone()
         };
         (o != d).then_some(o)
