@@ -24,25 +24,8 @@ fn slow_options() -> FusionOptions {
     }
 }
 
-async fn wait_for(
-    client: &mut Client,
-    id: &str,
-    what: &str,
-    done: impl Fn(&lesv_client::Job) -> bool,
-) -> lesv_client::Job {
-    let started = Instant::now();
-    loop {
-        let job = client.get_job(id).await.unwrap();
-        if done(&job) {
-            return job;
-        }
-        assert!(
-            started.elapsed() < Duration::from_secs(120),
-            "timed out waiting for {what}: {job:?}"
-        );
-        tokio::time::sleep(Duration::from_millis(20)).await;
-    }
-}
+/// How long a job test waits for a state.
+const JOB_WAIT: Duration = Duration::from_secs(120);
 
 #[tokio::test(flavor = "multi_thread")]
 async fn a_job_killed_with_its_server_finishes_after_restart_and_publishes_once() {
@@ -56,7 +39,7 @@ async fn a_job_killed_with_its_server_finishes_after_restart_and_publishes_once(
         .unwrap();
     assert_eq!(job.state(), JobState::Queued);
     // Past voxel allocation, inside the geometry stage or later.
-    let running = wait_for(&mut client, &job.id, "a running job", |j| {
+    let running = wait_for_job(&mut client, &job.id, "a running job", JOB_WAIT, |j| {
         j.state() == JobState::Running && j.fraction >= 0.15
     })
     .await;
@@ -69,7 +52,7 @@ async fn a_job_killed_with_its_server_finishes_after_restart_and_publishes_once(
     drop(server);
     let server = job_server(&demo.data, root);
     let mut client = Client::connect(&server.url()).await.unwrap();
-    let done = wait_for(&mut client, &job.id, "the re-run", |j| {
+    let done = wait_for_job(&mut client, &job.id, "the re-run", JOB_WAIT, |j| {
         j.state() != JobState::Running && j.state() != JobState::Queued
     })
     .await;
@@ -128,7 +111,7 @@ async fn two_watchers_see_the_same_events_and_leaving_does_not_stop_the_job() {
             "no {stage:?} event: {seen_a:?}"
         );
     }
-    let first = wait_for(&mut client, &first.id, "the first job", |j| {
+    let first = wait_for_job(&mut client, &first.id, "the first job", JOB_WAIT, |j| {
         j.state() == JobState::Succeeded
     })
     .await;
@@ -573,9 +556,13 @@ async fn crash_trials(trials: usize, seed: u64) {
         }
         let server = job_server(&data, root);
         let mut client = Client::connect(&server.url()).await.unwrap();
-        let done = wait_for(&mut client, &job.id, "the job after restart", |j| {
-            !matches!(j.state(), JobState::Queued | JobState::Running)
-        })
+        let done = wait_for_job(
+            &mut client,
+            &job.id,
+            "the job after restart",
+            JOB_WAIT,
+            |j| !matches!(j.state(), JobState::Queued | JobState::Running),
+        )
         .await;
         assert_eq!(
             done.state(),

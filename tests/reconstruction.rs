@@ -133,28 +133,8 @@ fn a_depth_free_scene_fuses_through_the_cli_and_its_field_fuses_again_without_tr
     assert!(stderr.contains("field.json"), "{stderr}");
 }
 
-async fn job(client: &mut Client, id: &str) -> lesv_client::Job {
-    client.get_job(id).await.unwrap()
-}
-
-async fn wait_for(
-    client: &mut Client,
-    id: &str,
-    done: impl Fn(&lesv_client::Job) -> bool,
-) -> lesv_client::Job {
-    let started = Instant::now();
-    loop {
-        let j = job(client, id).await;
-        if done(&j) {
-            return j;
-        }
-        assert!(
-            started.elapsed() < Duration::from_secs(180),
-            "timed out: {j:?}"
-        );
-        tokio::time::sleep(Duration::from_millis(20)).await;
-    }
-}
+/// How long the job test waits for a state.
+const WAIT: Duration = Duration::from_secs(180);
 
 fn server(data: &Path, root: &Path) -> Server {
     Server::start_with(data, &["--allow-root", root.to_str().unwrap()])
@@ -181,7 +161,7 @@ async fn a_reconstruction_job_shows_its_training_and_resumes_from_its_checkpoint
         .await
         .unwrap();
     // Training reports its iteration, loss and PSNR in the stage.
-    let training = wait_for(&mut client, &submitted.id, |j| {
+    let training = wait_for_job(&mut client, &submitted.id, "training", WAIT, |j| {
         j.stage.starts_with("reconstructing (iteration") && j.fraction > 0.3
     })
     .await;
@@ -204,7 +184,7 @@ async fn a_reconstruction_job_shows_its_training_and_resumes_from_its_checkpoint
 
     let server = self::server(&demo.data, root);
     let mut client = Client::connect(&server.url()).await.unwrap();
-    let done = wait_for(&mut client, &submitted.id, |j| {
+    let done = wait_for_job(&mut client, &submitted.id, "the re-run", WAIT, |j| {
         !matches!(j.state(), JobState::Queued | JobState::Running)
     })
     .await;

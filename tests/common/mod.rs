@@ -210,3 +210,25 @@ pub fn which(name: &str) -> Result<PathBuf, ()> {
         })
         .ok_or(())
 }
+
+/// Polls job `id` until `done` holds, failing with `what` after `limit`.
+pub async fn wait_for_job(
+    client: &mut lesv_client::Client,
+    id: &str,
+    what: &str,
+    limit: std::time::Duration,
+    done: impl Fn(&lesv_client::Job) -> bool,
+) -> lesv_client::Job {
+    let started = std::time::Instant::now();
+    loop {
+        let job = client.get_job(id).await.unwrap();
+        if done(&job) {
+            return job;
+        }
+        assert!(
+            started.elapsed() < limit,
+            "timed out waiting for {what}: {job:?}"
+        );
+        tokio::time::sleep(std::time::Duration::from_millis(20)).await;
+    }
+}

@@ -9,7 +9,7 @@
 //! - `octree`: the leaves along a ray, by walking the octree;
 //! - `field`: the trainable field (shared corner densities, SH), split and pruned;
 //! - `train`: fitting a field to posed images (L1 + D-SSIM, Adam, adaptive voxels);
-//! - `depth`: a trained field's depth map of a view;
+//! - `depth`: a trained field made ready to render: depth maps, held-out colour;
 //! - `reconstruct`: the build stage: train on a scene's frames, render depth for those
 //!   without, checkpoint and resume;
 //! - `store`: the field's layout on disk (checkpoints, `--svraster` imports);
@@ -27,7 +27,7 @@ pub mod sh;
 pub mod store;
 pub mod train;
 
-pub use depth::render_depth;
+pub use depth::FieldRenderer;
 pub use field::Field;
 pub use image::{TileBins, View, image_ray, pixel_ray, render_view, tile_bins};
 pub use octree::LeafIndex;

@@ -16,10 +16,11 @@ use lesv_scene::{Frame, Scene, npy};
 use lesv_volume::RootCube;
 use serde::{Deserialize, Serialize};
 
+use crate::depth::FieldRenderer;
 use crate::field::Field;
 use crate::octree::uniform_leaves;
+use crate::store;
 use crate::train::{Target, TrainOptions, TrainStatus, Trainer};
-use crate::{depth, store};
 
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(default)]
@@ -266,14 +267,14 @@ fn save_checkpoint(
     store::save(field, &tmp, true)?;
     let path = tmp.join("state.json");
     std::fs::write(&path, serde_json::to_vec(state).expect("serialisable"))
-        .map_err(|e| store::StoreError::Io(format!("{}: {e}", path.display())))?;
+        .map_err(|e| store::io(&path, e))?;
     // Swap in whole: a crash leaves either checkpoint (`.old` is read if it is the one).
     let old = work_dir.join("checkpoint.old");
     let _ = std::fs::remove_dir_all(&old);
     if dir.exists() {
-        std::fs::rename(&dir, &old).map_err(|e| store::StoreError::Io(e.to_string()))?;
+        std::fs::rename(&dir, &old).map_err(|e| store::io(&dir, e))?;
     }
-    std::fs::rename(&tmp, &dir).map_err(|e| store::StoreError::Io(e.to_string()))?;
+    std::fs::rename(&tmp, &dir).map_err(|e| store::io(&tmp, e))?;
     let _ = std::fs::remove_dir_all(&old);
     Ok(())
 }
@@ -323,8 +324,7 @@ pub fn reconstruct(
             scene.frames.len()
         )));
     }
-    std::fs::create_dir_all(work_dir)
-        .map_err(|e| store::StoreError::Io(format!("{}: {e}", work_dir.display())))?;
+    std::fs::create_dir_all(work_dir).map_err(|e| store::io(work_dir, e))?;
     let images = targets_of(&scene.frames)?;
     let held_out = |index: usize| {
         let every = options.hold_out_every;
@@ -404,7 +404,7 @@ pub fn reconstruct(
         .map(|(_, (frame, rgb))| (frame, rgb.as_slice()))
         .collect();
     let held_out_psnr = (!held_out_frames.is_empty())
-        .then(|| held_out_psnr(&field, &held_out_frames, &options.train));
+        .then(|| FieldRenderer::new(&field, &options.train).psnr(&held_out_frames));
     let field_dir = work_dir.join("field");
     let _ = std::fs::remove_dir_all(&field_dir);
     store::save(&field, &field_dir, true)?;
@@ -436,49 +436,6 @@ pub fn reconstruct(
     ))
 }
 
-/// PSNR of `frames` (not trained on) rendered from `field`, every pixel, SH colour.
-fn held_out_psnr(field: &Field, frames: &[(&Frame, &[[f32; 3]])], options: &TrainOptions) -> f32 {
-    use rayon::prelude::*;
-    let voxels = field.render_voxels();
-    let leaves = field.leaf_index();
-    let (squared, count) = frames
-        .iter()
-        .map(|(frame, truth)| {
-            let width = frame.intrinsics.width;
-            let squared: f64 = (0..truth.len())
-                .into_par_iter()
-                .map(|p| {
-                    let ray = crate::image::pixel_ray(frame, p as u32 % width, p as u32 / width);
-                    let mut hits = leaves.hits(&voxels, &ray);
-                    crate::render::clip_near(&mut hits, options.near);
-                    let colours: Vec<[f32; 3]> = hits
-                        .iter()
-                        .map(|h| {
-                            crate::sh::colour(field.sh_degree, field.coefficients(h.voxel), ray.dir)
-                        })
-                        .collect();
-                    let out = crate::render::render_lit(
-                        &voxels,
-                        &hits,
-                        &colours,
-                        &ray,
-                        options.samples,
-                        options.background,
-                        None,
-                    );
-                    out.colour
-                        .iter()
-                        .zip(&truth[p])
-                        .map(|(a, b)| ((a - b) as f64).powi(2))
-                        .sum::<f64>()
-                })
-                .sum();
-            (squared, truth.len() * 3)
-        })
-        .fold((0.0, 0), |(s, n), (a, b)| (s + a, n + b));
-    (-10.0 * (squared / count.max(1) as f64).max(1e-12).log10()) as f32
-}
-
 /// `scene` with each depth-free frame's depth rendered from `field` into
 /// `work_dir/depth/`.
 pub fn with_rendered_depth(
@@ -488,18 +445,12 @@ pub fn with_rendered_depth(
     work_dir: &Path,
 ) -> Result<(Scene, usize), ReconstructError> {
     let depth_dir = work_dir.join("depth");
-    std::fs::create_dir_all(&depth_dir)
-        .map_err(|e| store::StoreError::Io(format!("{}: {e}", depth_dir.display())))?;
+    std::fs::create_dir_all(&depth_dir).map_err(|e| store::io(&depth_dir, e))?;
     let mut out = scene.clone();
     let mut rendered = 0;
+    let renderer = FieldRenderer::new(field, &options.train);
     for frame in out.frames.iter_mut().filter(|f| f.depth_path.is_none()) {
-        let map = depth::render_depth(
-            field,
-            frame,
-            options.train.samples,
-            options.train.near,
-            options.depth_width,
-        );
+        let map = renderer.depth_map(frame, options.depth_width);
         let path = depth_dir.join(format!("{:06}.npy", frame.index));
         npy::write_f32(&path, &[map.height as usize, map.width as usize], &map.data)?;
         frame.depth_path = Some(path);

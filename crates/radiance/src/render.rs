@@ -668,13 +668,16 @@ mod tests {
             let h = 1e-2;
             let mut checked = 0;
             for v in 0..voxels.len() {
-                for k in 0..8 {
+                // The central difference of the loss along one parameter of voxel v.
+                let fd = |param: &dyn Fn(&mut RenderVoxel) -> &mut f32| {
                     let mut plus = voxels.clone();
-                    plus[v].density[k] += h;
+                    *param(&mut plus[v]) += h;
                     let mut minus = voxels.clone();
-                    minus[v].density[k] -= h;
-                    let fd = (loss(&plus, &ray, samples, &g) - loss(&minus, &ray, samples, &g))
-                        / (2.0 * h);
+                    *param(&mut minus[v]) -= h;
+                    (loss(&plus, &ray, samples, &g) - loss(&minus, &ray, samples, &g)) / (2.0 * h)
+                };
+                for k in 0..8 {
+                    let fd = fd(&|voxel| &mut voxel.density[k]);
                     let an = grads[v].density[k];
                     assert!(
                         (fd - an).abs() <= 2e-3 + 0.03 * fd.abs().max(an.abs()),
@@ -683,12 +686,7 @@ mod tests {
                     checked += (an.abs() > 1e-3) as usize;
                 }
                 for c in 0..3 {
-                    let mut plus = voxels.clone();
-                    plus[v].rgb[c] += h;
-                    let mut minus = voxels.clone();
-                    minus[v].rgb[c] -= h;
-                    let fd = (loss(&plus, &ray, samples, &g) - loss(&minus, &ray, samples, &g))
-                        / (2.0 * h);
+                    let fd = fd(&|voxel| &mut voxel.rgb[c]);
                     let an = grads[v].colour[c];
                     assert!(
                         (fd - an).abs() <= 1e-3 + 0.01 * fd.abs(),

@@ -48,7 +48,8 @@ struct Header {
     voxels: usize,
 }
 
-fn io(path: &Path, e: impl std::fmt::Display) -> StoreError {
+/// A file-system error on `path`.
+pub(crate) fn io(path: &Path, e: impl std::fmt::Display) -> StoreError {
     StoreError::Io(format!("{}: {e}", path.display()))
 }
 

@@ -189,8 +189,10 @@ pub struct Trainer<'a> {
     targets: &'a [Target<'a>],
     options: TrainOptions,
     iteration: usize,
-    // Derived from the field, rebuilt at each adaptation.
+    // Derived from the field, rebuilt at each adaptation (the voxels' densities also
+    // after every update).
     leaves: LeafIndex,
+    voxels: Vec<RenderVoxel>,
     density_adam: Adam,
     sh_adam: Adam,
     grid_grad: Vec<f32>,
@@ -211,6 +213,7 @@ impl<'a> Trainer<'a> {
     ) -> Trainer<'a> {
         let mut trainer = Trainer {
             leaves: field.leaf_index(),
+            voxels: Vec::new(),
             field,
             targets,
             options,
@@ -260,6 +263,7 @@ impl<'a> Trainer<'a> {
     fn restart(&mut self) {
         let (grid, sh) = (self.field.grid.len(), self.field.sh.len() * 3);
         self.leaves = self.field.leaf_index();
+        self.voxels = self.field.render_voxels();
         self.density_adam = Adam::new(grid);
         self.sh_adam = Adam::new(sh);
         self.grid_grad = vec![0.0; grid];
@@ -286,11 +290,11 @@ impl<'a> Trainer<'a> {
                 (view, col, row, edge)
             })
             .collect();
-        let voxels = self.field.render_voxels();
+        let voxels = &self.voxels;
         let degree = self.active_degree();
         let pixels: usize = patches.iter().map(|p| (p.3 * p.3) as usize).sum();
         let context = PatchContext {
-            voxels: &voxels,
+            voxels,
             field: &self.field,
             leaves: &self.leaves,
             targets: self.targets,
@@ -379,6 +383,9 @@ impl<'a> Trainer<'a> {
             .update(flat_sh, &mut self.sh_grad, &sh_touched, |i| {
                 if (i / 3) % per == 0 { sh0_lr } else { shs_lr }
             });
+        for (n, voxel) in self.voxels.iter_mut().enumerate() {
+            voxel.density = self.field.corners[n].map(|g| self.field.grid[g as usize]);
+        }
         self.iteration += 1;
         let mse = squared / (3 * pixels) as f64;
         let status = TrainStatus {

@@ -111,7 +111,8 @@ fn fitting_views_of_a_box_on_a_floor_recovers_its_depth_and_splits_voxels_where_
     // The centre view's depth where the truth is opaque: within a voxel, mostly.
     let centre = &frames[4];
     let want = render_view(&truth(), centre, 3, [0.0; 3]);
-    let got = crate::depth::render_depth(&field, centre, 2, 0.0, centre.intrinsics.width);
+    let got = crate::depth::FieldRenderer::new(&field, &options)
+        .depth_map(centre, centre.intrinsics.width);
     let mut errors: Vec<f32> = (0..want.depth.len())
         .filter(|&p| want.transmittance[p] < 0.01 && got.data[p].is_finite())
         .map(|p| (got.data[p] - want.depth[p] / (1.0 - want.transmittance[p])).abs())
