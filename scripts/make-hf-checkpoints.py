@@ -1,14 +1,19 @@
 #!/usr/bin/env python3
-"""Writes small random-weight SigLIP and SigLIP2 checkpoints in Hugging Face's own layout,
-for testing deploy/models/export_siglip_text.py against the real architectures.
+"""Writes small random-weight SigLIP, SigLIP2 and Depth Anything checkpoints in Hugging
+Face's own layout, for testing deploy/models/export_siglip_text.py and
+export_depth_anything.py against the real architectures.
 
-    python scripts/make-hf-checkpoints.py OUT_DIR
+    python scripts/make-hf-checkpoints.py OUT_DIR [--only NAME]
 
 OUT_DIR/siglip   SiglipModel (v1, the RADIOv2.5 space) with a SentencePiece tokenizer
                  saved by transformers' own SiglipTokenizer: spiece.model, no
                  tokenizer.json, as google/siglip-so400m-patch14-384 ships it.
 OUT_DIR/siglip2  Siglip2Model with a Gemma-style BPE tokenizer (tokenizer.json; it pads
                  on the left), as google/siglip2-* ship it.
+OUT_DIR/depth-anything  DepthAnythingForDepthEstimation (a DINOv2 backbone, DPT neck and
+                 relative-depth head, as depth-anything/Depth-Anything-V2-*-hf) with the
+                 DPT image processor those checkpoints ship (keep_aspect_ratio,
+                 ensure_multiple_of 14), at size 70 instead of 518.
 
 Nothing is downloaded: the configs are written here, the weights are random (seeded),
 and the tokenizers are trained on a tiny corpus. Only the sizes differ from the real
@@ -107,19 +112,43 @@ def siglip2(out):
     return tokenizer
 
 
+def depth_anything(out):
+    import torch
+    from transformers import DepthAnythingConfig, DepthAnythingForDepthEstimation, DPTImageProcessor
+
+    torch.manual_seed(0)
+    config = DepthAnythingConfig(
+        backbone_config={"model_type": "dinov2", "image_size": 70, "patch_size": 14, "hidden_size": 32,
+                         "num_hidden_layers": 4, "num_attention_heads": 2, "intermediate_size": 64,
+                         "out_indices": [1, 2, 3, 4], "reshape_hidden_states": False},
+        reassemble_hidden_size=32, neck_hidden_sizes=[8, 16, 32, 32], fusion_hidden_size=16,
+        head_hidden_size=8, depth_estimation_type="relative")
+    model = DepthAnythingForDepthEstimation(config).eval()
+    spread_weights(model, 3)
+    model.save_pretrained(out)
+    processor = DPTImageProcessor(
+        size={"height": 70, "width": 70}, keep_aspect_ratio=True, ensure_multiple_of=14,
+        resample=3, do_pad=False, image_mean=[0.485, 0.456, 0.406], image_std=[0.229, 0.224, 0.225])
+    processor.save_pretrained(out)
+    return processor
+
+
 def main():
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("out_dir")
+    parser.add_argument("--only", choices=["siglip", "siglip2", "depth-anything"], help="write only this one")
     args = parser.parse_args()
     import transformers
     transformers.logging.set_verbosity_error()
     transformers.utils.logging.disable_progress_bar()
-    for name, make in [("siglip", siglip), ("siglip2", siglip2)]:
+    for name, make in [("siglip", siglip), ("siglip2", siglip2), ("depth-anything", depth_anything)]:
+        if args.only and name != args.only:
+            continue
         out = os.path.join(args.out_dir, name)
         os.makedirs(out, exist_ok=True)
-        tokenizer = make(out)
-        print(f"wrote {out}: {type(tokenizer).__name__}, vocab {len(tokenizer)}, "
-              f"files {sorted(os.listdir(out))}")
+        made = make(out)
+        size = f", vocab {len(made)}" if hasattr(made, "__len__") else ""
+        print(f"wrote {out}: {type(made).__name__}{size}, files {sorted(os.listdir(out))}")
 
 
 if __name__ == "__main__":

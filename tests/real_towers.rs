@@ -2,7 +2,8 @@
 //! checkpoints written by transformers itself (`scripts/make-hf-checkpoints.py`), exported
 //! by `deploy/models/export_siglip_text.py`, loaded by a real server and compared with
 //! Hugging Face's own embeddings; and `deploy/models/export_radio.py` on a timm
-//! VisionTransformer standing in for RADIO (`scripts/check-radio-export.py`); and
+//! VisionTransformer standing in for RADIO (`scripts/check-radio-export.py`);
+//! `deploy/models/export_depth_anything.py` on a random Depth Anything checkpoint; and
 //! `deploy/models/export_svraster.py` on a checkpoint in SVRaster's layout.
 //!
 //! They need PyTorch and transformers in `.tools/hf-venv` (`scripts/setup-tools --hf`, or
@@ -254,4 +255,76 @@ fn an_svraster_checkpoint_exports_to_the_field_it_was_made_from() {
         "{imported}"
     );
     assert_eq!(imported["reconstruction"]["frames_rendered"], 8);
+}
+
+/// `deploy/models/export_depth_anything.py` on a random-weight Depth Anything checkpoint
+/// written by transformers itself (DINOv2 backbone, DPT neck, relative-depth head, DPT
+/// processor): the graph keeps its input size dynamic, and LESV's depth tower gives the
+/// PyTorch model's output on the script's probe image.
+#[test]
+fn a_depth_anything_export_runs_in_lesv_as_in_pytorch() {
+    let Some(python) = hf_python() else { return };
+    let (_, runtime) = tiny_tower();
+    let tmp = tempfile::tempdir().unwrap();
+    let checkpoints = tmp.path().join("hf");
+    run_python(
+        &python,
+        &[
+            "scripts/make-hf-checkpoints.py",
+            checkpoints.to_str().unwrap(),
+            "--only",
+            "depth-anything",
+        ],
+    );
+    let out = tmp.path().join("depth-tower");
+    let said = run_python(
+        &python,
+        &[
+            "deploy/models/export_depth_anything.py",
+            checkpoints.join("depth-anything").to_str().unwrap(),
+            out.to_str().unwrap(),
+        ],
+    );
+    for step in [
+        "onnxruntime vs torch at 98x70",
+        "onnxruntime vs torch at 42x70",
+        "correlation",
+    ] {
+        assert!(said.contains(step), "missing {step:?} in:\n{said}");
+    }
+    let tower = lesv_models::depth::DepthTower::load(&out, &runtime).unwrap();
+    let reference: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(out.join("reference.json")).unwrap())
+            .unwrap();
+    let number = |key: &str| reference[key].as_u64().unwrap() as u32;
+    let rgb: Vec<u8> = reference["image_rgb"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|v| v.as_u64().unwrap() as u8)
+        .collect();
+    let image = lesv_scene::RgbImage {
+        width: number("width"),
+        height: number("height"),
+        data: rgb.chunks_exact(3).map(|c| [c[0], c[1], c[2]]).collect(),
+    };
+    let got = tower.predict(&image).unwrap();
+    assert_eq!((got.width, got.height), (98, 70));
+    let want: Vec<f32> = reference["disparity"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|v| v.as_f64().unwrap() as f32)
+        .collect();
+    let scale = want.iter().fold(0.0f32, |m, v| m.max(v.abs())).max(1e-6);
+    let worst = got
+        .data
+        .iter()
+        .zip(&want)
+        .map(|(a, b)| (a - b).abs() / scale)
+        .fold(0.0f32, f32::max);
+    assert!(
+        worst < 1e-3,
+        "largest difference {worst} of the output's range"
+    );
 }

@@ -131,13 +131,40 @@ fn a_depth_free_scene_fuses_through_the_cli_and_its_field_fuses_again_without_tr
     assert!(!bad.status.success());
     let stderr = String::from_utf8_lossy(&bad.stderr);
     assert!(stderr.contains("field.json"), "{stderr}");
+    // So is a depth tower that is not one, before any training.
+    let bad = lesv(&[
+        "fuse",
+        demo.scene.to_str().unwrap(),
+        "--data",
+        demo.data.to_str().unwrap(),
+        "--scene-id",
+        "bad",
+        "--depth-model",
+        demo.scene.to_str().unwrap(),
+    ]);
+    assert!(!bad.status.success());
+    let stderr = String::from_utf8_lossy(&bad.stderr);
+    assert!(stderr.contains("depth_tower.json"), "{stderr}");
 }
 
 /// How long the job test waits for a state.
 const WAIT: Duration = Duration::from_secs(180);
 
+/// A server whose jobs may read `root`, with the tiny depth tower as their prior.
 fn server(data: &Path, root: &Path) -> Server {
-    Server::start_with(data, &["--allow-root", root.to_str().unwrap()])
+    let depth = lesv_models::depth::dev_tiny_depth_tower();
+    let (_, runtime) = tiny_tower();
+    Server::start_with(
+        data,
+        &[
+            "--allow-root",
+            root.to_str().unwrap(),
+            "--depth-model",
+            depth.to_str().unwrap(),
+            "--onnxruntime",
+            runtime.to_str().unwrap(),
+        ],
+    )
 }
 
 #[tokio::test(flavor = "multi_thread")]
@@ -195,8 +222,10 @@ async fn a_reconstruction_job_shows_its_training_and_resumes_from_its_checkpoint
     )
     .unwrap();
     let r = &manifest["provenance"]["job"]["reconstruction"];
-    // Resumed where it was saved (or at a later checkpoint the first run still wrote).
+    // Resumed where it was saved (or at a later checkpoint the first run still wrote),
+    // the server's depth tower the prior of every frame.
     assert!(r["resumed_at"].as_u64().unwrap() >= saved_at, "{r}");
+    assert_eq!(r["frames_with_prior"], 12, "{r}");
     assert_eq!(r["iterations"], 240);
     // Finished: the checkpoint is gone, the field stays for reuse.
     assert!(!checkpoint.exists());
@@ -288,25 +317,71 @@ fn the_depth_free_room_is_labelled_well_above_chance_next_to_its_depth_given_twi
     let mut no_depth = size.clone();
     no_depth.push("--no-depth".into());
     let free = demo_scene_with(0, &no_depth);
+    // The same, with a monocular prior per frame (true disparity under a random scale and
+    // shift per frame, warped and noisy, as `lesv demo-scene --mono-depth` simulates it).
+    no_depth.push("--mono-depth".into());
+    let mono = demo_scene_with(0, &no_depth);
     fuse(&given.scene, &given.data, "given", &[]);
-    let out = fuse(
-        &free.scene,
-        &free.data,
-        "free",
-        &["--iterations", "1500", "--json"],
-    );
-    let report: serde_json::Value = serde_json::from_str(&out).unwrap();
+    let train = ["--iterations", "1500", "--json"];
+    let report: serde_json::Value =
+        serde_json::from_str(&fuse(&free.scene, &free.data, "free", &train)).unwrap();
+    let mono_report: serde_json::Value =
+        serde_json::from_str(&fuse(&mono.scene, &mono.data, "mono", &train)).unwrap();
+    assert_eq!(mono_report["reconstruction"]["frames_with_prior"], 24);
+    assert_eq!(report["reconstruction"]["frames_with_prior"], 0);
     let given_server = Server::start(&given.data);
     let free_server = Server::start(&free.data);
+    let mono_server = Server::start(&mono.data);
     let with_depth = served_miou(&given_server, "given", &given);
     let without = served_miou(&free_server, "free", &free);
+    let with_prior = served_miou(&mono_server, "mono", &mono);
     eprintln!(
-        "mIoU with depth {with_depth:.3}, without {without:.3} (chance {:.3}); reconstruction {}",
+        "mIoU with depth {with_depth:.3}, without {without:.3}, without but with a monocular prior {with_prior:.3} (chance {:.3}); reconstruction {}",
         1.0 / lesv_synthetic::CLASS_NAMES.len() as f64,
         report["reconstruction"]
     );
     assert!(with_depth > 0.45, "{with_depth}");
     assert!(without > MIN_DEPTH_FREE_MIOU, "{without}");
+    assert!(with_prior > MIN_DEPTH_FREE_MIOU, "{with_prior}");
+    // The prior's work is the depth: against the twin's true depth maps (the same
+    // cameras), the rendered depth is markedly closer with it than without.
+    let (plain, guided) = (
+        depth_error(&free, "free", &given),
+        depth_error(&mono, "mono", &given),
+    );
+    eprintln!(
+        "rendered depth: median relative error {plain:.3} without the prior, {guided:.3} with it"
+    );
+    assert!(guided < 0.8 * plain, "{guided} vs {plain}");
+}
+
+/// The median relative error of the depth `demo`'s reconstruction `id` rendered, against
+/// the depth maps of `truth` (the same scene with depth), over pixels both have.
+fn depth_error(demo: &Demo, id: &str, truth: &Demo) -> f64 {
+    let scene = lesv_scene::read_scene(&truth.scene).unwrap();
+    let mut errors = Vec::new();
+    for frame in &scene.frames {
+        let want = frame.load_depth().unwrap();
+        let got = lesv_scene::npy::read_f32(
+            &demo
+                .data
+                .join(format!("reconstruction/{id}/depth/{:06}.npy", frame.index)),
+        )
+        .unwrap();
+        let (gh, gw) = (got.shape[0], got.shape[1]);
+        let (w, h) = (frame.intrinsics.width, frame.intrinsics.height);
+        for (p, &d) in got.data.iter().enumerate() {
+            let u = ((p % gw) as f64 + 0.5) * w as f64 / gw as f64;
+            let v = ((p / gw) as f64 + 0.5) * h as f64 / gh as f64;
+            let t = want.at_image_pixel(u, v, w, h);
+            if d.is_finite() && t.is_finite() && t > 0.0 {
+                errors.push(((d - t) / t).abs() as f64);
+            }
+        }
+    }
+    assert!(!errors.is_empty());
+    errors.sort_by(f64::total_cmp);
+    errors[errors.len() / 2]
 }
 
 /// What the test-size depth-free room must reach: measured 0.346 (with depth 0.539, chance

@@ -111,7 +111,11 @@ fn main() {
         .frames
         .iter()
         .zip(&images)
-        .map(|(frame, rgb)| Target { frame, rgb })
+        .map(|(frame, rgb)| Target {
+            frame,
+            rgb,
+            prior: None,
+        })
         .collect();
     let options = lesv_radiance::ReconstructOptions::default();
     let root = reconstruct::initial_bound(&scene.frames, None, options.bound_scale);

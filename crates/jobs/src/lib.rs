@@ -30,6 +30,7 @@ use serde::{Deserialize, Serialize};
 use tokio::sync::broadcast;
 
 use lesv_fusion::{self as fusion, FusionError, Stage};
+use lesv_models::depth::DepthTower;
 use lesv_models::features::{self, ExtractOptions, ImageTower};
 use lesv_scene as scene_io;
 use lesv_volume::{self as volume, Manifest};
@@ -190,6 +191,9 @@ pub struct JobsConfig {
     /// Computes features for frames that have none (image-only scenes); without it such
     /// scenes are refused at submission.
     pub image_tower: Option<Arc<ImageTower>>,
+    /// Predicts monocular depth, the reconstruction's prior, for depth-free frames that
+    /// bring none of their own (`mono_depth_file_path`).
+    pub depth_tower: Option<Arc<DepthTower>>,
     /// Where the fusion step runs.
     pub device: lesv_gpu::ComputeDevice,
     /// Starts a job gets before a worker death ends it FAILED.
@@ -205,6 +209,7 @@ pub struct Jobs {
     allowed_roots: Vec<PathBuf>,
     max_image_pixels: u64,
     image_tower: Option<Arc<ImageTower>>,
+    depth_tower: Option<Arc<DepthTower>>,
     device: lesv_gpu::ComputeDevice,
     /// Where feature maps are cached when a scene directory is not writable.
     feature_cache: PathBuf,
@@ -391,6 +396,7 @@ impl Jobs {
             scenes_root,
             allowed_roots,
             image_tower: config.image_tower,
+            depth_tower: config.depth_tower,
             device: config.device,
             feature_cache,
             max_image_pixels: config.max_image_pixels,
@@ -711,6 +717,7 @@ impl Jobs {
             scene_id: &job.spec.scene_id,
             device: self.device,
             image_tower: self.image_tower.as_deref(),
+            depth_tower: self.depth_tower.as_deref(),
             feature_cache: Some(&self.feature_cache),
             cancel: Some(cancel),
             provenance: serde_json::json!({ "job_id": job.id, "attempt": job.attempts }),

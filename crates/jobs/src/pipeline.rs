@@ -9,9 +9,10 @@ use std::sync::atomic::{AtomicBool, Ordering};
 
 use lesv_fusion::{self as fusion, FusionError, FusionOptions, FusionReport, Progress, Stage};
 use lesv_gpu::ComputeDevice;
+use lesv_models::depth::DepthTower;
 use lesv_models::features::{self, ExtractionReport, FeatureError, ImageTower};
-use lesv_radiance::{ReconstructError, ReconstructReport, reconstruct};
-use lesv_scene::Scene;
+use lesv_radiance::{MonoDepth, ReconstructError, ReconstructReport, reconstruct};
+use lesv_scene::{DepthMap, Frame, Scene};
 use serde::Serialize;
 
 use crate::JobOptions;
@@ -24,6 +25,8 @@ pub struct BuildContext<'a> {
     pub device: ComputeDevice,
     /// Computes features for frames without a feature file; without one such scenes fail.
     pub image_tower: Option<&'a ImageTower>,
+    /// Predicts the monocular depth prior for depth-free frames without their own.
+    pub depth_tower: Option<&'a DepthTower>,
     /// Where feature maps go when the scene directory is not writable (`None`: beside
     /// the frames only).
     pub feature_cache: Option<&'a Path>,
@@ -148,9 +151,12 @@ pub fn build(
             data.join("reconstruction").join(context.scene_id)
         });
         let cancel = context.cancel.clone();
-        let (scene, report) = reconstruct_depth(&scene, options, &work_dir, progress, &|| {
-            cancel.as_ref().is_some_and(|c| c.load(Ordering::Relaxed))
-        })?;
+        let tower = context.depth_tower.map(TowerPrior);
+        let mono = tower.as_ref().map(|t| t as &dyn MonoDepth);
+        let (scene, report) =
+            reconstruct_depth(&scene, options, mono, &work_dir, progress, &|| {
+                cancel.as_ref().is_some_and(|c| c.load(Ordering::Relaxed))
+            })?;
         fusion_options.provenance["reconstruction"] =
             serde_json::to_value(&report).expect("serialisable");
         (scene, Some(report))
@@ -176,6 +182,7 @@ pub fn build(
 fn reconstruct_depth(
     scene: &Scene,
     options: &JobOptions,
+    mono: Option<&dyn MonoDepth>,
     work_dir: &Path,
     progress: &(dyn Fn(Progress) + Sync),
     cancelled: &(dyn Fn() -> bool + Sync),
@@ -204,5 +211,27 @@ fn reconstruct_depth(
             }),
         })
     };
-    reconstruct(scene, &reconstruction, work_dir, &on_iteration, cancelled).map_err(map)
+    reconstruct(
+        scene,
+        &reconstruction,
+        mono,
+        work_dir,
+        &on_iteration,
+        cancelled,
+    )
+    .map_err(map)
+}
+
+/// The depth tower as reconstruction's prior: each frame's colour image through it.
+struct TowerPrior<'a>(&'a DepthTower);
+
+impl MonoDepth for TowerPrior<'_> {
+    fn disparity(&self, frame: &Frame) -> Result<DepthMap, String> {
+        let image = frame.load_rgb().map_err(|e| e.to_string())?;
+        self.0.predict(&image).map_err(|e| e.to_string())
+    }
+
+    fn fingerprint(&self) -> String {
+        self.0.fingerprint().to_string()
+    }
 }

@@ -29,6 +29,7 @@ fn start(data: &Path, roots: Vec<PathBuf>) -> (Arc<Jobs>, Arc<AtomicUsize>) {
             allowed_roots: roots,
             concurrency: 1,
             image_tower: None,
+            depth_tower: None,
             device: lesv_gpu::ComputeDevice::Cpu,
             max_attempts: 3,
             max_image_pixels: lesv_scene::DEFAULT_MAX_IMAGE_PIXELS,

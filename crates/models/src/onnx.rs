@@ -61,6 +61,39 @@ pub fn environment(runtime: &Path) -> Result<Environment, String> {
     Ok(environment)
 }
 
+/// `image` resized (bilinear) to `width x height` as planar RGB, `(x / 255 - mean) /
+/// std` per channel: the `(3, H, W)` input of an image graph. Written here because only
+/// small resizes to a model's resolution step are needed, not an image library's.
+pub fn planar_rgb(
+    image: &lesv_scene::RgbImage,
+    width: usize,
+    height: usize,
+    mean: [f32; 3],
+    std: [f32; 3],
+) -> Vec<f32> {
+    let (w, h) = (image.width as usize, image.height as usize);
+    let mut out = vec![0f32; 3 * width * height];
+    let plane = width * height;
+    let source = |x: usize, y: usize, c: usize| image.data[y * w + x][c] as f32 / 255.0;
+    for y in 0..height {
+        let fy = ((y as f64 + 0.5) * h as f64 / height as f64 - 0.5).clamp(0.0, (h - 1) as f64);
+        let (y0, ty) = (fy.floor() as usize, (fy - fy.floor()) as f32);
+        let y1 = (y0 + 1).min(h - 1);
+        for x in 0..width {
+            let fx = ((x as f64 + 0.5) * w as f64 / width as f64 - 0.5).clamp(0.0, (w - 1) as f64);
+            let (x0, tx) = (fx.floor() as usize, (fx - fx.floor()) as f32);
+            let x1 = (x0 + 1).min(w - 1);
+            for c in 0..3 {
+                let top = source(x0, y0, c) * (1.0 - tx) + source(x1, y0, c) * tx;
+                let bottom = source(x0, y1, c) * (1.0 - tx) + source(x1, y1, c) * tx;
+                out[c * plane + y * width + x] =
+                    (top * (1.0 - ty) + bottom * ty - mean[c]) / std[c];
+            }
+        }
+    }
+    out
+}
+
 /// The input and output names of a loaded graph.
 pub fn io_names(session: &ort::session::Session) -> (Vec<String>, Vec<String>) {
     (

@@ -8,6 +8,7 @@
 //! - `image`: whole views through voxels binned to tiles;
 //! - `octree`: the leaves along a ray, by walking the octree;
 //! - `field`: the trainable field (shared corner densities, SH), split and pruned;
+//! - `prior`: the monocular depth prior's loss and alignment;
 //! - `train`: fitting a field to posed images (L1 + D-SSIM, Adam, adaptive voxels);
 //! - `depth`: a trained field made ready to render: depth maps, held-out colour;
 //! - `reconstruct`: the build stage: train on a scene's frames, render depth for those
@@ -21,6 +22,7 @@ pub mod depth;
 pub mod field;
 pub mod image;
 pub mod octree;
+pub mod prior;
 pub mod reconstruct;
 pub mod render;
 pub mod sh;
@@ -32,7 +34,8 @@ pub use field::Field;
 pub use image::{TileBins, View, image_ray, pixel_ray, render_view, tile_bins};
 pub use octree::LeafIndex;
 pub use reconstruct::{
-    ReconstructError, ReconstructOptions, ReconstructReport, needs_reconstruction, reconstruct,
+    MonoDepth, ReconstructError, ReconstructOptions, ReconstructReport, needs_reconstruction,
+    reconstruct,
 };
 pub use train::{Photometric, Target, TrainOptions, TrainStatus, Trainer, train};
 

@@ -12,7 +12,7 @@ use std::path::{Path, PathBuf};
 use std::time::Instant;
 
 use glam::DVec3;
-use lesv_scene::{Frame, Scene, npy};
+use lesv_scene::{DepthMap, Frame, Scene, npy};
 use lesv_volume::RootCube;
 use serde::{Deserialize, Serialize};
 
@@ -66,7 +66,7 @@ impl ReconstructOptions {
     /// Refuses options that cannot train, or would train without end or memory bound.
     pub fn validate(&self) -> Result<(), String> {
         let t = &self.train;
-        let checks: [(bool, String); 9] = [
+        let checks: [(bool, String); 11] = [
             (
                 (1..=1_000_000).contains(&t.iterations),
                 format!("iterations {} must be 1 to 1000000", t.iterations),
@@ -90,6 +90,21 @@ impl ReconstructOptions {
             (
                 [t.ssim_weight, t.inside_weight].iter().all(|w| w.is_finite() && *w >= 0.0),
                 "ssim_weight and inside_weight must be finite and not negative".into(),
+            ),
+            (
+                [t.distortion_weight, t.ascending_weight, t.depth_prior_weight]
+                    .iter()
+                    .all(|w| w.is_finite() && *w >= 0.0),
+                "distortion_weight, ascending_weight and depth_prior_weight must be finite and not negative".into(),
+            ),
+            (
+                (0.0..=1.0).contains(&t.depth_prior_from)
+                    && t.depth_prior_end_mult > 0.0
+                    && t.depth_prior_end_mult <= 1.0,
+                format!(
+                    "depth_prior_from {} must be 0 to 1 (and depth_prior_end_mult in (0, 1])",
+                    t.depth_prior_from
+                ),
             ),
             (
                 [t.density_lr, t.sh0_lr, t.shs_lr].iter().all(|r| r.is_finite() && *r >= 0.0),
@@ -145,6 +160,8 @@ pub struct ReconstructReport {
     /// The field's parameters in memory (grid points, corner links, SH), bytes.
     pub field_bytes: usize,
     pub frames_rendered: usize,
+    /// Frames trained with a monocular depth prior.
+    pub frames_with_prior: usize,
     /// PSNR of the held-out frames (`hold_out_every`), dB.
     #[serde(skip_serializing_if = "Option::is_none")]
     pub held_out_psnr: Option<f32>,
@@ -248,6 +265,74 @@ fn targets_of(frames: &[Frame]) -> Result<Vec<Vec<[f32; 3]>>, ReconstructError> 
         .collect()
 }
 
+/// A monocular depth model, for frames whose scene gives no prior of its own
+/// (`mono_depth_file_path`): the build's ONNX depth tower.
+pub trait MonoDepth: Sync {
+    /// `frame`'s relative inverse depth (see [`Target::prior`]), at any resolution.
+    fn disparity(&self, frame: &Frame) -> Result<DepthMap, String>;
+    /// Identifies the model: a checkpoint trained with another is not resumed.
+    fn fingerprint(&self) -> String;
+}
+
+/// Each frame's prior at its camera's resolution: the scene's own
+/// (`mono_depth_file_path`) or else `model`'s, if any.
+fn priors_of(
+    frames: &[Frame],
+    model: Option<&dyn MonoDepth>,
+) -> Result<Vec<Option<Vec<f32>>>, ReconstructError> {
+    frames
+        .iter()
+        .map(|frame| {
+            let map = match (frame.load_mono_depth()?, model) {
+                (Some(map), _) => map,
+                (None, Some(model)) => model
+                    .disparity(frame)
+                    .map_err(|e| ReconstructError::Invalid(format!("{}: {e}", frame.name)))?,
+                (None, None) => return Ok(None),
+            };
+            Ok(Some(resample(
+                &map,
+                frame.intrinsics.width,
+                frame.intrinsics.height,
+            )))
+        })
+        .collect()
+}
+
+/// `map` at `width x height` (both maps cover the whole image): bilinear where the four
+/// neighbours are predictions, the nearest value elsewhere.
+fn resample(map: &DepthMap, width: u32, height: u32) -> Vec<f32> {
+    if (map.width, map.height) == (width, height) {
+        return map.data.clone();
+    }
+    let (mw, mh) = (map.width as usize, map.height as usize);
+    let at = |x: usize, y: usize| map.data[y.min(mh - 1) * mw + x.min(mw - 1)];
+    let mut out = Vec::with_capacity((width * height) as usize);
+    for row in 0..height {
+        for col in 0..width {
+            let x = ((col as f32 + 0.5) * mw as f32 / width as f32 - 0.5).max(0.0);
+            let y = ((row as f32 + 0.5) * mh as f32 / height as f32 - 0.5).max(0.0);
+            let (x0, y0) = (x as usize, y as usize);
+            let (fx, fy) = (x - x0 as f32, y - y0 as f32);
+            let corners = [
+                at(x0, y0),
+                at(x0 + 1, y0),
+                at(x0, y0 + 1),
+                at(x0 + 1, y0 + 1),
+            ];
+            let value = if corners.iter().all(|&v| crate::prior::is_prediction(v)) {
+                let top = corners[0] * (1.0 - fx) + corners[1] * fx;
+                let bottom = corners[2] * (1.0 - fx) + corners[3] * fx;
+                top * (1.0 - fy) + bottom * fy
+            } else {
+                at((x + 0.5) as usize, (y + 0.5) as usize)
+            };
+            out.push(value);
+        }
+    }
+    out
+}
+
 /// What a checkpoint belongs to: a resumed run must train the same thing.
 #[derive(Clone, Serialize, Deserialize, PartialEq)]
 struct CheckpointState {
@@ -255,6 +340,9 @@ struct CheckpointState {
     options: ReconstructOptions,
     scene: String,
     frames: usize,
+    /// Which priors it trained with (`files`, a model's fingerprint, or none).
+    #[serde(default)]
+    prior: Option<String>,
 }
 
 fn save_checkpoint(
@@ -286,7 +374,10 @@ fn load_checkpoint(work_dir: &Path, want: &CheckpointState) -> Option<(Field, us
         let dir = work_dir.join(name);
         let state: CheckpointState =
             serde_json::from_slice(&std::fs::read(dir.join("state.json")).ok()?).ok()?;
-        let same = state.options == want.options && state.scene == want.scene && state.frames == want.frames;
+        let same = state.options == want.options
+            && state.scene == want.scene
+            && state.frames == want.frames
+            && state.prior == want.prior;
         if !same {
             tracing::warn!(dir = %dir.display(), "checkpoint of other options or another scene; training afresh");
             return None;
@@ -303,11 +394,13 @@ fn load_checkpoint(work_dir: &Path, want: &CheckpointState) -> Option<(Field, us
 
 /// Trains a field on every frame's colours (resuming from `work_dir`'s checkpoint when
 /// it matches), renders depth for the frames without it, and returns the scene with
-/// those frames pointing at their rendered depth. `progress` hears every iteration;
+/// those frames pointing at their rendered depth. Frames with a monocular depth prior
+/// (their own, or `mono`'s) train with it. `progress` hears every iteration;
 /// `cancelled` is asked between iterations.
 pub fn reconstruct(
     scene: &Scene,
     options: &ReconstructOptions,
+    mono: Option<&dyn MonoDepth>,
     work_dir: &Path,
     progress: &(dyn Fn(TrainStatus) + Sync),
     cancelled: &(dyn Fn() -> bool + Sync),
@@ -326,6 +419,13 @@ pub fn reconstruct(
     }
     std::fs::create_dir_all(work_dir).map_err(|e| store::io(work_dir, e))?;
     let images = targets_of(&scene.frames)?;
+    let priors = priors_of(&scene.frames, mono)?;
+    let frames_with_prior = priors.iter().filter(|p| p.is_some()).count();
+    let prior = match mono {
+        _ if frames_with_prior == 0 => None,
+        Some(model) => Some(model.fingerprint()),
+        None => Some("files".to_string()),
+    };
     let held_out = |index: usize| {
         let every = options.hold_out_every;
         every > 1 && index % every == every - 1
@@ -333,16 +433,21 @@ pub fn reconstruct(
     let targets: Vec<Target> = scene
         .frames
         .iter()
-        .zip(&images)
+        .zip(images.iter().zip(&priors))
         .enumerate()
         .filter(|(n, _)| !held_out(*n))
-        .map(|(_, (frame, rgb))| Target { frame, rgb })
+        .map(|(_, (frame, (rgb, prior)))| Target {
+            frame,
+            rgb,
+            prior: prior.as_deref(),
+        })
         .collect();
     let want = CheckpointState {
         iteration: 0,
         options: options.clone(),
         scene: scene.dir.display().to_string(),
         frames: scene.frames.len(),
+        prior,
     };
     let (field, resumed_at) = match load_checkpoint(work_dir, &want) {
         Some(found) => found,
@@ -429,6 +534,7 @@ pub fn reconstruct(
             voxels: field.len(),
             field_bytes: field.bytes(),
             frames_rendered,
+            frames_with_prior,
             held_out_psnr,
             seconds: started.elapsed().as_secs_f64(),
             field_dir,
@@ -486,6 +592,7 @@ pub fn from_field(
             voxels: field.len(),
             field_bytes: field.bytes(),
             frames_rendered,
+            frames_with_prior: 0,
             held_out_psnr: None,
             seconds: started.elapsed().as_secs_f64(),
             field_dir: field_dir.to_path_buf(),

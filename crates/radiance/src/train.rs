@@ -15,6 +15,11 @@
 //!   subdivision priority (`sum |dL/dalpha alpha|`) are split, unless already finer than
 //!   a pixel's footprint; Adam starts afresh, as SVRaster re-creates its optimiser.
 //!
+//! With a monocular depth prior (a target's `prior`), `depth_prior_weight` times the
+//! prior's loss ([`crate::prior`]) joins from `depth_prior_from` of the iterations on,
+//! its weight decaying to `depth_prior_end_mult` of itself by the end (SVRaster's
+//! `lambda_depthanythingv2`, `depthanythingv2_from`, `_end_mult`).
+//!
 //! One difference: SVRaster takes the pruning and footprint statistics from rendering
 //! every training view; here they are the maxima and minima seen by the training rays
 //! since the last adaptation (about as many rays as all views' pixels, by default).
@@ -33,7 +38,8 @@ use rayon::prelude::*;
 use crate::field::Field;
 use crate::image::pixel_ray;
 use crate::octree::LeafIndex;
-use crate::render::{HitGrad, OutputGrad, RenderVoxel, clip_near, trace};
+use crate::prior::{self, Alignment};
+use crate::render::{HitGrad, OutputGrad, RayOutput, RenderVoxel, clip_near, trace};
 use crate::sh;
 
 /// One view to fit: its camera and its colours at the camera's resolution (row-major,
@@ -41,6 +47,9 @@ use crate::sh;
 pub struct Target<'a> {
     pub frame: &'a Frame,
     pub rgb: &'a [[f32; 3]],
+    /// A monocular depth prior at the same resolution: relative inverse depth of any
+    /// scale and shift, 0 or NaN where there is no prediction.
+    pub prior: Option<&'a [f32]>,
 }
 
 /// The photometric term of the loss.
@@ -75,6 +84,18 @@ pub struct TrainOptions {
     pub distortion_from: f32,
     /// Ascending-density weight (SVRaster's `lambda_ascending`).
     pub ascending_weight: f32,
+    /// Weight of the monocular depth prior, where a target has one. SVRaster suggests 0.1
+    /// over 20 000 whole images; over this CPU budget 1 does best on the synthetic room
+    /// (median depth error 8.1 % at 0.1, 7.8 % at 1, 28 % at 3; mIoU 53.0, 57.7, 32.6).
+    pub depth_prior_weight: f32,
+    /// Share of the iterations after which the prior joins.
+    pub depth_prior_from: f32,
+    /// The prior's weight decays exponentially to this share of itself by the end.
+    pub depth_prior_end_mult: f32,
+    /// Shift the prior to each patch's own medians (true) instead of the whole view's
+    /// (false, as SVRaster's whole-image loss; on the synthetic room 7.8 % median depth
+    /// error against 16.2 % patch-wise); the scale is the view's either way.
+    pub depth_prior_patchwise: bool,
     pub adapt_every: usize,
     /// Pruning stops after this share of the iterations, subdivision after `subdivide_until`.
     pub prune_until: f32,
@@ -106,6 +127,10 @@ impl Default for TrainOptions {
             distortion_weight: 0.01,
             distortion_from: 0.15,
             ascending_weight: 0.01,
+            depth_prior_weight: 1.0,
+            depth_prior_from: 0.15,
+            depth_prior_end_mult: 0.1,
+            depth_prior_patchwise: false,
             adapt_every: 500,
             prune_until: 0.9,
             subdivide_until: 0.75,
@@ -197,6 +222,8 @@ pub struct Trainer<'a> {
     sh_adam: Adam,
     grid_grad: Vec<f32>,
     sh_grad: Vec<f32>,
+    /// Each target's prior alignment, from the field at the last adaptation.
+    alignment: Vec<Option<Alignment>>,
     // Statistics since the last adaptation.
     max_weight: Vec<f32>,
     priority: Vec<f32>,
@@ -225,6 +252,7 @@ impl<'a> Trainer<'a> {
             max_weight: Vec::new(),
             priority: Vec::new(),
             footprint: Vec::new(),
+            alignment: Vec::new(),
         };
         trainer.restart();
         trainer
@@ -254,6 +282,21 @@ impl<'a> Trainer<'a> {
             .is_multiple_of(self.options.adapt_every.max(1))
     }
 
+    /// The depth prior's weight in force this iteration.
+    fn prior_weight(&self) -> f32 {
+        let o = &self.options;
+        let (n, from) = (
+            o.iterations as f32,
+            o.depth_prior_from * o.iterations as f32,
+        );
+        let it = self.iteration as f32;
+        if it < from || o.depth_prior_weight <= 0.0 {
+            return 0.0;
+        }
+        let ratio = ((it - from) / (n - from).max(1.0)).clamp(0.0, 1.0);
+        o.depth_prior_weight * o.depth_prior_end_mult.powf(ratio)
+    }
+
     /// The SH degree in use at `iteration`: one more per adaptation period.
     fn active_degree(&self) -> usize {
         (self.iteration / self.options.adapt_every.max(1)).min(self.field.sh_degree)
@@ -271,6 +314,49 @@ impl<'a> Trainer<'a> {
         self.max_weight = vec![0.0; self.field.len()];
         self.priority = vec![0.0; self.field.len()];
         self.footprint = vec![f32::INFINITY; self.field.len()];
+        self.alignment = self
+            .targets
+            .iter()
+            .map(|target| target.prior.and_then(|p| self.align(target.frame, p)))
+            .collect();
+    }
+
+    /// How `prior` maps onto the field's inverse median depth in `frame`, from a grid of
+    /// about 1 024 of its pixels.
+    fn align(&self, frame: &Frame, prior: &[f32]) -> Option<Alignment> {
+        // The field at the start says nothing yet.
+        if self.options.depth_prior_weight <= 0.0 || self.iteration == 0 {
+            return None;
+        }
+        let (w, h) = (frame.intrinsics.width, frame.intrinsics.height);
+        let stride = ((w as f64 * h as f64 / 1024.0).sqrt() as u32).max(1);
+        let near = prior_near(&self.options, &self.field);
+        let pixels: Vec<(u32, u32)> = (0..h)
+            .step_by(stride as usize)
+            .flat_map(|row| (0..w).step_by(stride as usize).map(move |col| (col, row)))
+            .collect();
+        let pairs: Vec<(f32, f32)> = pixels
+            .par_iter()
+            .filter_map(|&(col, row)| {
+                let y = *prior.get((row * w + col) as usize)?;
+                if !prior::is_prediction(y) {
+                    return None;
+                }
+                let ray = pixel_ray(frame, col, row);
+                let median = self.median_depth(&ray, near);
+                (median.is_finite() && median > 0.0).then(|| (1.0 / median, y))
+            })
+            .collect();
+        Alignment::fit(&pairs)
+    }
+
+    fn median_depth(&self, ray: &crate::render::Ray, near: f32) -> f32 {
+        let mut hits = self.leaves.hits(&self.voxels, ray);
+        clip_near(&mut hits, near);
+        let colours = vec![[0.0f32; 3]; hits.len()];
+        trace(&self.voxels, &hits, ray, self.options.samples)
+            .render(&colours, self.options.background, None)
+            .median_depth
     }
 
     /// One iteration: render, backpropagate, update; then adapt the voxels at the end of
@@ -309,6 +395,8 @@ impl<'a> Trainer<'a> {
                 0.0
             },
             patch_count: patches.len(),
+            alignment: &self.alignment,
+            prior_weight: self.prior_weight(),
         };
         let results: Vec<(Vec<HitRecord>, f64, f64)> = patches
             .par_chunks(4)
@@ -469,6 +557,9 @@ struct PatchContext<'a> {
     /// The distortion weight in force this iteration.
     distortion: f32,
     patch_count: usize,
+    alignment: &'a [Option<Alignment>],
+    /// The depth prior's weight in force this iteration.
+    prior_weight: f32,
 }
 
 const SSIM_C1: f64 = 0.01 * 0.01;
@@ -528,14 +619,15 @@ impl PatchContext<'_> {
                 let mut weights = vec![0.0f32; hits.len()];
                 let traced = trace(self.voxels, &hits, &ray, options.samples);
                 let rendered = traced.render(&colours, options.background, Some(&mut weights));
-                let truth = target.rgb[(row * width + col) as usize];
-                rays.push((ray, hits, colours, weights, rendered, truth, traced));
+                let pixel = (row * width + col) as usize;
+                let truth = target.rgb[pixel];
+                rays.push((ray, hits, colours, weights, rendered, truth, traced, pixel));
             }
         }
         let total = (3 * self.pixels) as f64;
         let (mut loss, mut squared) = (0.0f64, 0.0f64);
         let mut grads = vec![OutputGrad::default(); rays.len()];
-        for (g, (_, _, _, _, rendered, truth, _)) in grads.iter_mut().zip(&rays) {
+        for (g, (_, _, _, _, rendered, truth, _, _)) in grads.iter_mut().zip(&rays) {
             for (c, (&got, &want)) in rendered.colour.iter().zip(truth).enumerate() {
                 let error = (got - want) as f64;
                 squared += error * error;
@@ -564,8 +656,17 @@ impl PatchContext<'_> {
                 }
             }
         }
+        if let (Some(prior), Some(alignment), true) =
+            (target.prior, self.alignment[view], self.prior_weight > 0.0)
+        {
+            let outputs: Vec<(RayOutput, f32)> = rays
+                .iter()
+                .map(|r| (r.4, prior.get(r.7).copied().unwrap_or(f32::NAN)))
+                .collect();
+            loss += self.prior_term(&outputs, &alignment, &mut grads);
+        }
         let mut per_hit = Vec::new();
-        for ((ray, hits, colours, weights, _, _, traced), grad) in rays.iter().zip(&grads) {
+        for ((ray, hits, colours, weights, _, _, traced, _), grad) in rays.iter().zip(&grads) {
             traced.backward(colours, options.background, grad, &mut per_hit);
             for ((hit, g), w) in hits.iter().zip(&per_hit).zip(weights) {
                 out.push(HitRecord {
@@ -578,6 +679,59 @@ impl PatchContext<'_> {
             }
         }
         (loss, squared)
+    }
+}
+
+/// See [`prior::NEAR_SHARE`].
+fn prior_near(options: &TrainOptions, field: &Field) -> f32 {
+    options
+        .near
+        .max(prior::NEAR_SHARE * field.root.root_size as f32)
+}
+
+impl PatchContext<'_> {
+    /// The depth prior's loss over one patch's rays (`(output, prior value)`), its
+    /// gradient added to `grads`.
+    fn prior_term(
+        &self,
+        outputs: &[(RayOutput, f32)],
+        alignment: &Alignment,
+        grads: &mut [OutputGrad],
+    ) -> f64 {
+        let near = prior_near(self.options, self.field);
+        let around = if self.options.depth_prior_patchwise {
+            let pairs: Vec<(f32, f32)> = outputs
+                .iter()
+                .filter(|(o, y)| prior::is_prediction(*y) && o.median_depth.is_finite())
+                .map(|(o, y)| (1.0 / o.median_depth.max(near), *y))
+                .collect();
+            if 2 * pairs.len() < outputs.len() {
+                return 0.0;
+            }
+            let (mut xs, mut ys): (Vec<f32>, Vec<f32>) = pairs.into_iter().unzip();
+            Some((prior::median(&mut xs), prior::median(&mut ys)))
+        } else {
+            None
+        };
+        let scale = self.prior_weight as f64 / self.pixels as f64;
+        let mut loss = 0.0;
+        for ((output, y), g) in outputs.iter().zip(grads) {
+            if !prior::is_prediction(*y) {
+                continue;
+            }
+            let target = match around {
+                Some((x_median, y_median)) => alignment.target_around(*y, x_median, y_median),
+                None => alignment.target(*y),
+            };
+            if let Some((l, d_depth, d_t)) =
+                prior::pixel_loss(output.depth, output.transmittance, target, near)
+            {
+                loss += scale * l as f64;
+                g.depth += (scale * d_depth as f64) as f32;
+                g.transmittance += (scale * d_t as f64) as f32;
+            }
+        }
+        loss
     }
 }
 

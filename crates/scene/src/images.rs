@@ -167,6 +167,24 @@ impl Frame {
             .depth_path
             .as_ref()
             .ok_or_else(|| self.error("has no depth_file_path"))?;
+        self.load_map(path, "depth", self.depth_scale as f32)
+    }
+
+    /// The frame's monocular depth prior (`mono_depth_file_path`): relative inverse depth
+    /// (disparity: larger is nearer) of any scale and shift, as Depth Anything and MiDaS
+    /// give it. 16-bit PNG values are taken as they are; 0 and non-finite values mark
+    /// pixels without a prediction. `None` when the frame names no prior.
+    pub fn load_mono_depth(&self) -> Result<Option<DepthMap>, SceneError> {
+        match &self.mono_depth_path {
+            Some(path) => self.load_map(path, "monocular depth", 1.0).map(Some),
+            None => Ok(None),
+        }
+    }
+
+    /// A per-pixel map of non-negative values: a 16-bit grayscale PNG (`value * scale`,
+    /// 0 = none) or an `(h, w)` float `.npy` (0, NaN and inf = none). `what` names it in
+    /// errors.
+    fn load_map(&self, path: &Path, what: &str, scale: f32) -> Result<DepthMap, SceneError> {
         let in_frame = |e: SceneError| self.error(e.to_string());
         let ext = super::extension(path);
         let depth = match ext.as_str() {
@@ -176,13 +194,12 @@ impl Frame {
                     || info.bit_depth != png::BitDepth::Sixteen
                 {
                     return Err(self.error(format!(
-                        "{}: depth PNG must be 16-bit grayscale, found {:?} {:?}",
+                        "{}: {what} PNG must be 16-bit grayscale, found {:?} {:?}",
                         path.display(),
                         info.bit_depth,
                         info.color_type
                     )));
                 }
-                let scale = self.depth_scale as f32;
                 let data = buf
                     .chunks_exact(2)
                     .map(|b| match u16::from_be_bytes([b[0], b[1]]) {
@@ -202,14 +219,14 @@ impl Frame {
                     [h, w] | [h, w, 1] => (*h, *w),
                     s => {
                         return Err(self.error(format!(
-                            "{}: depth must have shape (h, w), found {s:?}",
+                            "{}: {what} must have shape (h, w), found {s:?}",
                             path.display()
                         )));
                     }
                 };
                 if let Some(i) = array.data.iter().position(|&d| d < 0.0) {
                     return Err(self.error(format!(
-                        "{}: negative depth {} at pixel {}",
+                        "{}: negative {what} {} at pixel {}",
                         path.display(),
                         array.data[i],
                         i
@@ -234,13 +251,13 @@ impl Frame {
             }
             _ => {
                 return Err(self.error(format!(
-                    "{}: depth must be a 16-bit .png or a .npy",
+                    "{}: {what} must be a 16-bit .png or a .npy",
                     path.display()
                 )));
             }
         };
         if depth.width == 0 || depth.height == 0 {
-            return Err(self.error(format!("{}: depth map is empty", path.display())));
+            return Err(self.error(format!("{}: {what} map is empty", path.display())));
         }
         Ok(depth)
     }

@@ -129,6 +129,7 @@ pub fn read_scannet(dir: &Path, access: &Access) -> Result<Scene, SceneError> {
             world_to_cam: cam_to_world.inverse(),
             image_path,
             depth_path: Some(dir.join(format!("depth/{n}.png"))),
+            mono_depth_path: None,
             feature_path: existing(dir.join(format!("features/{n}.npy"))),
             depth_scale: 0.001,
             access: access.clone(),

@@ -30,6 +30,9 @@ pub struct Frame {
     pub world_to_cam: DMat4,
     pub image_path: PathBuf,
     pub depth_path: Option<PathBuf>,
+    /// A monocular depth prior for reconstruction (`mono_depth_file_path`), see
+    /// [`Frame::load_mono_depth`].
+    pub mono_depth_path: Option<PathBuf>,
     pub feature_path: Option<PathBuf>,
     /// Metres per unit of a 16-bit depth PNG.
     pub depth_scale: f64,
@@ -57,6 +60,7 @@ impl Frame {
             world_to_cam: cam_to_world.inverse(),
             image_path: PathBuf::new(),
             depth_path: None,
+            mono_depth_path: None,
             feature_path: None,
             depth_scale: 0.001,
             access: super::Access::default(),
@@ -179,6 +183,7 @@ impl Scene {
             let files = [
                 ("file_path", Some(&frame.image_path)),
                 ("depth_file_path", frame.depth_path.as_ref()),
+                ("mono_depth_file_path", frame.mono_depth_path.as_ref()),
                 ("feature_file_path", frame.feature_path.as_ref()),
             ];
             for (what, path) in files {
@@ -223,6 +228,7 @@ struct RawFrame {
     file_path: Option<String>,
     transform_matrix: Option<Vec<Vec<f64>>>,
     depth_file_path: Option<String>,
+    mono_depth_file_path: Option<String>,
     feature_file_path: Option<String>,
     depth_unit_scale_factor: Option<f64>,
     #[serde(flatten)]
@@ -312,6 +318,7 @@ pub fn read_scene_with(path: &Path, access: &super::Access) -> Result<Scene, Sce
             world_to_cam,
             image_path: dir.join(file_path),
             depth_path: rf.depth_file_path.map(|p| dir.join(p)),
+            mono_depth_path: rf.mono_depth_file_path.map(|p| dir.join(p)),
             feature_path: rf.feature_file_path.map(|p| dir.join(p)),
             depth_scale,
             access: access.clone(),

@@ -43,6 +43,8 @@ pub struct ServerSection {
 pub struct ModelsSection {
     pub text_model: Option<PathBuf>,
     pub image_model: Option<PathBuf>,
+    /// Depth tower: the monocular prior of reconstruction jobs.
+    pub depth_model: Option<PathBuf>,
     pub onnxruntime: Option<PathBuf>,
     pub text_cache: usize,
 }
@@ -151,6 +153,7 @@ impl Default for Config {
             models: ModelsSection {
                 text_model: None,
                 image_model: None,
+                depth_model: None,
                 onnxruntime: None,
                 text_cache: lesv_models::text::DEFAULT_CACHE_ENTRIES,
             },
@@ -225,6 +228,7 @@ pub const KEYS: &[(&str, &str)] = &[
     ("server", "prefetch"),
     ("models", "text_model"),
     ("models", "image_model"),
+    ("models", "depth_model"),
     ("models", "onnxruntime"),
     ("models", "text_cache"),
     ("jobs", "allow_roots"),
@@ -515,6 +519,7 @@ mod tests {
         all.server.data = Some("d".into());
         all.models.text_model = Some("t".into());
         all.models.image_model = Some("i".into());
+        all.models.depth_model = Some("dm".into());
         all.models.onnxruntime = Some("o".into());
         all.auth.tokens_file = Some("f".into());
         all.auth.tokens = vec!["x".repeat(16)];

@@ -41,6 +41,9 @@ pub struct SyntheticOptions {
     /// Write depth maps (off for depth-free scenes, which need reconstruction); the
     /// ground truth is the same either way.
     pub write_depth: bool,
+    /// Write a simulated monocular depth prior per frame (`mono/NAME.npy`, named by
+    /// `mono_depth_file_path`): see [`simulated_mono_depth`].
+    pub write_mono_depth: bool,
     /// Ground-truth surface points per square metre on objects (the room gets a quarter).
     pub gt_density: f64,
     /// Class embeddings to build the features from, instead of random ones: e.g. a text
@@ -49,6 +52,68 @@ pub struct SyntheticOptions {
     pub class_embeddings: Option<ClassEmbeddings>,
     /// Depth-sensor faults written into the depth maps (the ground truth stays exact).
     pub depth_faults: DepthFaults,
+    /// Which scene: the ring-captured room (default) or the walked corridor.
+    pub geometry: Geometry,
+}
+
+/// The synthetic scenes: the same classes, other shapes and captures.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Geometry {
+    /// A 6 x 5 x 2.8 m room, a table cluster in the middle and furniture at the walls,
+    /// seen from a ring of cameras between them.
+    #[default]
+    Room,
+    /// A 12 x 3 x 2.7 m corridor with furniture along both walls and a table, seen from
+    /// a walk down its middle, mostly looking ahead (a forward-moving capture).
+    Corridor,
+}
+
+/// What a monocular depth model might make of a view whose true z-depth is `depth`
+/// (`width x height`, NaN where nothing is hit): relative inverse depth under a random
+/// per-frame scale (x0.5 to x2) and shift (up to half the median disparity), warped by a
+/// smooth +-5 % field across the image and perturbed by 2 % noise per pixel; 0 where
+/// nothing is hit. Monocular models err in exactly these ways (affine ambiguity, low-
+/// frequency bias), so a prior that survives them is not tuned to perfect input.
+pub fn simulated_mono_depth(
+    depth: &[f32],
+    width: usize,
+    height: usize,
+    rng: &mut impl Rng,
+) -> Vec<f32> {
+    let mut disparities: Vec<f32> = depth
+        .iter()
+        .filter(|d| d.is_finite() && **d > 0.0)
+        .map(|d| 1.0 / d)
+        .collect();
+    disparities.sort_by(f32::total_cmp);
+    let median = disparities
+        .get(disparities.len() / 2)
+        .copied()
+        .unwrap_or(1.0);
+    let scale = 2f32.powf(rng.random_range(-1.0..1.0));
+    let shift = rng.random_range(0.0..0.5) * median;
+    let (fx, fy, phase) = (
+        rng.random_range(0.5..1.5),
+        rng.random_range(0.5..1.5),
+        rng.random_range(0.0..std::f32::consts::TAU),
+    );
+    depth
+        .iter()
+        .enumerate()
+        .map(|(p, &d)| {
+            if !(d.is_finite() && d > 0.0) {
+                return 0.0;
+            }
+            let (u, v) = (
+                (p % width) as f32 / width as f32,
+                (p / width) as f32 / height.max(1) as f32,
+            );
+            let warp = 1.0 + 0.05 * (std::f32::consts::TAU * (fx * u + fy * v) + phase).sin();
+            let noise = 1.0 + 0.02 * (rng.random::<f32>() * 2.0 - 1.0);
+            (scale * warp * noise / d + shift).max(0.0)
+        })
+        .collect()
 }
 
 /// Faults of a real depth sensor, applied to each written depth map in this order:
@@ -148,9 +213,11 @@ impl Default for SyntheticOptions {
             feature_noise: 0.05,
             write_features: true,
             write_depth: true,
+            write_mono_depth: false,
             gt_density: 1500.0,
             class_embeddings: None,
             depth_faults: DepthFaults::default(),
+            geometry: Geometry::Room,
         }
     }
 }
@@ -212,8 +279,106 @@ fn cuboid(min: [f64; 3], max: [f64; 3], label: u32) -> Object {
     }
 }
 
-/// The room and its objects for `seed`: the same furniture, shifted and resized a little.
+/// The scene and its cameras for `options.geometry` and `seed` (each seed shifts and
+/// resizes the furniture a little).
 pub fn layout(options: &SyntheticOptions) -> Layout {
+    match options.geometry {
+        Geometry::Room => room_layout(options),
+        Geometry::Corridor => corridor_layout(options),
+    }
+}
+
+fn corridor_layout(options: &SyntheticOptions) -> Layout {
+    let mut rng = ChaCha8Rng::seed_from_u64(options.seed ^ 0xc0_7717);
+    let mut j = |scale: f64| (rng.random::<f64>() - 0.5) * 2.0 * scale;
+    let room = Room {
+        size: DVec3::new(12.0, 3.0, 2.7),
+        floor_label: 0,
+        wall_label: 1,
+        ceiling_label: 2,
+    };
+    let cylinder = |x: f64, y: f64, radius: f64, height: f64, label: u32| Object {
+        shape: Shape::Cylinder {
+            centre_xy: [x, y],
+            radius,
+            z0: 0.0,
+            z1: height,
+        },
+        label,
+    };
+    let (cabinet_x, table_x) = (7.0 + j(0.3), 8.6 + j(0.3));
+    let table_h = 0.72 + j(0.04);
+    let mut objects = vec![
+        // Along the south wall (y = 0): cabinets, a lamp, bins.
+        cuboid([1.2 + j(0.2), 0.05, 0.0], [2.2, 0.5, 1.2 + j(0.1)], 4),
+        cuboid(
+            [cabinet_x - 0.5, 0.05, 0.0],
+            [cabinet_x + 0.5, 0.55, 1.6],
+            4,
+        ),
+        cylinder(3.2 + j(0.2), 0.25, 0.1, 1.6, 6),
+        cylinder(5.4 + j(0.3), 0.3, 0.18, 0.5, 7),
+        // Along the north wall (y = 3): sofas, a lamp, a bin.
+        cuboid([3.6 + j(0.2), 2.2, 0.0], [5.6, 2.95, 0.85], 5),
+        cuboid([10.0 + j(0.2), 2.25, 0.0], [11.6, 2.95, 0.8], 5),
+        cylinder(9.4 + j(0.2), 2.75, 0.1, 1.7, 6),
+        cylinder(1.0 + j(0.2), 2.7, 0.17, 0.45, 7),
+        // A table off the middle with a mug and a book; a ball on the floor.
+        cuboid([table_x - 0.5, 1.8, 0.0], [table_x + 0.5, 2.4, table_h], 3),
+        Object {
+            shape: Shape::Cylinder {
+                centre_xy: [table_x - 0.2, 2.1],
+                radius: 0.05,
+                z0: table_h,
+                z1: table_h + 0.11,
+            },
+            label: 9,
+        },
+        cuboid(
+            [table_x + 0.1, 1.9, table_h],
+            [table_x + 0.35, 2.1, table_h + 0.05],
+            10,
+        ),
+        Object {
+            shape: Shape::Sphere {
+                centre: DVec3::new(6.3 + j(0.4), 1.9, 0.22),
+                radius: 0.22,
+            },
+            label: 8,
+        },
+    ];
+    // A globe on the tall cabinet.
+    objects.push(Object {
+        shape: Shape::Sphere {
+            centre: DVec3::new(cabinet_x, 0.3, 1.75),
+            radius: 0.15,
+        },
+        label: 11,
+    });
+    // The walk: down the middle from x = 0.8 to 11.2 and back, the camera held at chest
+    // height; most frames look ahead along the walk, every third at a side wall.
+    let mut cameras = Vec::with_capacity(options.frames);
+    let n = options.frames.max(1);
+    for f in 0..n {
+        let s = f as f64 / n as f64 * 2.0;
+        let (along, ahead) = if s < 1.0 { (s, 1.0) } else { (2.0 - s, -1.0) };
+        let position = DVec3::new(0.8 + 10.4 * along, 1.5 + j(0.3), 1.5 + j(0.15));
+        let target = if f % 3 == 2 {
+            let side = if (f / 3) % 2 == 0 { 0.0 } else { 3.0 };
+            DVec3::new(position.x + ahead * 0.8 + j(0.4), side, 0.8 + j(0.3))
+        } else {
+            position + DVec3::new(ahead * 3.0, j(0.8), -0.6 + j(0.3))
+        };
+        cameras.push(look_at(position, target));
+    }
+    Layout {
+        room,
+        objects,
+        cameras,
+    }
+}
+
+fn room_layout(options: &SyntheticOptions) -> Layout {
     let mut rng = ChaCha8Rng::seed_from_u64(options.seed ^ 0x5eed_1a70);
     let mut j = |scale: f64| (rng.random::<f64>() - 0.5) * 2.0 * scale;
     let room = Room {
@@ -460,12 +625,17 @@ pub fn generate(out: &Path, options: &SyntheticOptions) -> Result<SyntheticSumma
             format!("lesv-synthetic-seed{}", options.seed),
         ),
     };
-    for sub in ["images", "depth", "features", "gt"] {
+    let mono_dir = options.write_mono_depth.then_some("mono");
+    for sub in ["images", "depth", "features", "gt"]
+        .into_iter()
+        .chain(mono_dir)
+    {
         fs::create_dir_all(out.join(sub)).map_err(|e| SceneError::io(&out.join(sub), e))?;
     }
     let mut rng = ChaCha8Rng::seed_from_u64(options.seed ^ 0x0fea_70e5);
     // A separate stream, so that faults do not change the features or the ground truth.
     let mut fault_rng = ChaCha8Rng::seed_from_u64(options.seed ^ 0xdead_0de9);
+    let mut mono_rng = ChaCha8Rng::seed_from_u64(options.seed ^ 0x000e_0de9);
     let mut frames_json = Vec::new();
     let mut depths = Vec::with_capacity(layout.cameras.len());
     for (f, cam) in layout.cameras.iter().enumerate() {
@@ -516,6 +686,12 @@ pub fn generate(out: &Path, options: &SyntheticOptions) -> Result<SyntheticSumma
         });
         if options.write_depth {
             frame["depth_file_path"] = format!("depth/{name}.png").into();
+        }
+        if options.write_mono_depth {
+            let (w, h) = (options.width as usize, options.height as usize);
+            let mono = simulated_mono_depth(&view.depth, w, h, &mut mono_rng);
+            npy::write_f32(&out.join(format!("mono/{name}.npy")), &[h, w], &mono)?;
+            frame["mono_depth_file_path"] = format!("mono/{name}.npy").into();
         }
         if options.write_features {
             let (fh, fw, features) = pooled_features(&view, &embeddings, options, &mut rng);
@@ -644,6 +820,49 @@ fn ground_truth(
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn the_corridor_is_walked_inside_and_every_class_but_the_ceiling_is_seen() {
+        let options = SyntheticOptions {
+            frames: 24,
+            width: 64,
+            height: 48,
+            focal: 50.0,
+            geometry: Geometry::Corridor,
+            ..Default::default()
+        };
+        let layout = layout(&options);
+        assert_eq!(layout.cameras.len(), 24);
+        let mut seen = [0usize; CLASS_NAMES.len()];
+        for cam in &layout.cameras {
+            let eye = cam.w_axis.truncate();
+            assert!(
+                eye.cmpgt(DVec3::ZERO).all() && eye.cmplt(layout.room.size).all(),
+                "{eye}"
+            );
+            let view = render(&layout, cam, &options);
+            // A closed corridor: every ray ends on a surface.
+            assert!(view.depth.iter().all(|d| d.is_finite() && *d > 0.0));
+            for &l in &view.labels {
+                seen[l as usize] += 1;
+            }
+        }
+        for (class, count) in seen.iter().enumerate() {
+            assert!(
+                class == 2 || *count > 0,
+                "{} never seen",
+                CLASS_NAMES[class]
+            );
+        }
+        // Not the room: longer than it is wide, the walk spans most of it.
+        let xs: Vec<f64> = layout.cameras.iter().map(|c| c.w_axis.x).collect();
+        let span = xs.iter().cloned().fold(f64::MIN, f64::max)
+            - xs.iter().cloned().fold(f64::MAX, f64::min);
+        assert!(
+            span > 8.0 && layout.room.size.x > 3.0 * layout.room.size.y,
+            "{span}"
+        );
+    }
 
     #[test]
     fn rays_hit_the_nearest_surface() {

@@ -144,6 +144,7 @@ pub fn demo(args: DemoArgs) -> Result<()> {
     let towers = super::serve::Loaded {
         text: tower,
         image: image_tower,
+        depth: None,
     };
     super::serve::serve(&config, towers, move |_| {
         let gt = dir.join("scene/gt");

@@ -180,6 +180,10 @@ struct FuseArgs {
     extract: features::ExtractArgs,
     #[command(flatten)]
     reconstruct: reconstruct::ReconstructArgs,
+    /// Depth tower directory (depth.onnx, depth_tower.json): the monocular depth prior
+    /// for frames without depth that bring no `mono_depth_file_path` of their own.
+    #[arg(long, value_name = "DIR", env = "LESV_DEPTH_MODEL")]
+    depth_model: Option<PathBuf>,
     #[arg(long)]
     json: bool,
 }
@@ -238,6 +242,15 @@ struct DemoSceneArgs {
     /// Leave out depth maps (a depth-free scene: `lesv fuse` reconstructs its depth).
     #[arg(long)]
     no_depth: bool,
+    /// Also write a simulated monocular depth prior per frame (`mono_depth_file_path`:
+    /// true disparity under a random scale and shift, a smooth warp and noise), for
+    /// reconstruction's depth prior.
+    #[arg(long)]
+    mono_depth: bool,
+    /// Which scene: room (a ring of views in a furnished room) or corridor (a walk down
+    /// a furnished corridor, mostly looking ahead).
+    #[arg(long, default_value = "room", value_parser = ["room", "corridor"])]
+    geometry: String,
     /// Depth noise: standard deviation K * z^2 metres (e.g. 0.01).
     #[arg(long, default_value_t = 0.0)]
     depth_noise: f64,
@@ -384,6 +397,11 @@ fn run(command: Command) -> Result<()> {
                 dim: args.dim,
                 write_features: !args.no_features,
                 write_depth: !args.no_depth,
+                write_mono_depth: args.mono_depth,
+                geometry: match args.geometry.as_str() {
+                    "corridor" => synthetic::Geometry::Corridor,
+                    _ => synthetic::Geometry::Room,
+                },
                 ..Default::default()
             };
             let tower = args.model.load()?;
@@ -483,6 +501,12 @@ fn fuse(args: FuseArgs) -> Result<()> {
         true => args.image.load(args.onnxruntime.as_deref(), None)?,
         false => None,
     };
+    let depth_tower = match lesv_radiance::needs_reconstruction(&scene) {
+        true => {
+            reconstruct::load_depth_tower(args.depth_model.as_deref(), args.onnxruntime.as_deref())?
+        }
+        false => None,
+    };
     let g = &args.geometry;
     let options = lesv_jobs::JobOptions {
         voxel_size: args.voxel_size,
@@ -509,6 +533,7 @@ fn fuse(args: FuseArgs) -> Result<()> {
         scene_id: &args.scene_id,
         device: args.device,
         image_tower: image_tower.as_deref(),
+        depth_tower: depth_tower.as_ref(),
         feature_cache: None,
         cancel: None,
         provenance: serde_json::Value::Null,

@@ -1,9 +1,11 @@
 //! The reconstruction knobs `lesv fuse` and `lesv jobs submit` share (defaults: README,
 //! "Reconstruction"): how frames without depth get it.
 
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 
+use anyhow::{Context, Result};
 use clap::Args;
+use lesv_models::depth::DepthTower;
 use lesv_radiance::{Photometric, ReconstructOptions, TrainOptions};
 
 #[derive(Args, Clone, Debug, Default)]
@@ -44,12 +46,36 @@ pub struct ReconstructArgs {
     /// Nothing nearer a camera than this many metres is rendered (the near plane).
     #[arg(long)]
     pub near: Option<f32>,
+    /// Weight of the monocular depth prior (frames' `mono_depth_file_path`, or
+    /// `--depth-model`'s predictions); 0 turns it off.
+    #[arg(long)]
+    pub depth_prior_weight: Option<f32>,
+    /// Share of the iterations after which the depth prior joins (0 to 1).
+    #[arg(long)]
+    pub depth_prior_from: Option<f32>,
+    /// Shift the depth prior to each training patch's own medians instead of the whole
+    /// view's (SVRaster's whole-image loss).
+    #[arg(long)]
+    pub depth_prior_patchwise: bool,
     /// Evaluation: leave every N-th frame out of training and report the PSNR on them.
     #[arg(long, value_name = "N")]
     pub hold_out_every: Option<usize>,
     /// Render depth from this trained field (export_svraster.py's layout) instead of training.
     #[arg(long, value_name = "DIR")]
     pub svraster: Option<PathBuf>,
+}
+
+/// The depth tower in `dir`, if one is named, with the runtime found as for the others.
+pub fn load_depth_tower(
+    dir: Option<&Path>,
+    onnxruntime: Option<&Path>,
+) -> Result<Option<DepthTower>> {
+    let Some(dir) = dir else { return Ok(None) };
+    let runtime = lesv_models::onnx::find_runtime(onnxruntime, dir);
+    let tower = DepthTower::load(dir, &runtime)
+        .with_context(|| format!("cannot load the depth tower in {}", dir.display()))?;
+    tracing::info!(model = %dir.display(), fingerprint = tower.fingerprint(), "depth tower loaded");
+    Ok(Some(tower))
 }
 
 impl ReconstructArgs {
@@ -65,6 +91,11 @@ impl ReconstructArgs {
                 near: self.near.unwrap_or(d.train.near),
                 distortion_weight: self.distortion_weight.unwrap_or(d.train.distortion_weight),
                 ascending_weight: self.ascending_weight.unwrap_or(d.train.ascending_weight),
+                depth_prior_weight: self
+                    .depth_prior_weight
+                    .unwrap_or(d.train.depth_prior_weight),
+                depth_prior_from: self.depth_prior_from.unwrap_or(d.train.depth_prior_from),
+                depth_prior_patchwise: self.depth_prior_patchwise,
                 photometric: match self.photometric.as_deref() {
                     Some("l1") => Photometric::L1,
                     _ => Photometric::Mse,

@@ -8,6 +8,7 @@ use std::time::Duration;
 
 use anyhow::{Context, Result, bail};
 use clap::{Args, Subcommand};
+use lesv_models::depth::DepthTower;
 use lesv_models::features::ImageTower;
 use lesv_models::text::TextTower;
 use lesv_service::api::{self, ServeOptions, TlsFiles};
@@ -45,6 +46,10 @@ pub struct ServeArgs {
     /// Image tower directory (image.onnx, image_tower.json), for image-only jobs.
     #[arg(long)]
     image_model: Option<PathBuf>,
+    /// Depth tower directory (depth.onnx, depth_tower.json): the monocular depth prior
+    /// for reconstruction jobs (frames without depth, and without their own prior).
+    #[arg(long)]
+    depth_model: Option<PathBuf>,
     /// ONNX Runtime shared library (default: ORT_DYLIB_PATH, the model directory,
     /// .tools/lib/libonnxruntime.so, then the system's libonnxruntime.so.1).
     #[arg(long)]
@@ -139,6 +144,7 @@ impl ServeArgs {
         put("prefetch", self.prefetch.map(Value::Boolean));
         put("text_model", self.text_model.as_deref().map(path));
         put("image_model", self.image_model.as_deref().map(path));
+        put("depth_model", self.depth_model.as_deref().map(path));
         put("onnxruntime", self.onnxruntime.as_deref().map(path));
         put(
             "text_cache",
@@ -230,6 +236,7 @@ pub fn wants_json_logs(config: &Config) -> bool {
 pub struct Loaded {
     pub text: Option<Arc<TextTower>>,
     pub image: Option<Arc<ImageTower>>,
+    pub depth: Option<Arc<DepthTower>>,
 }
 
 /// Loads the towers the configuration names (each a clear error when it cannot load, or
@@ -251,7 +258,10 @@ pub fn load_towers(config: &Config) -> Result<Loaded> {
         image_model: m.image_model.clone(),
     }
     .load(m.onnxruntime.as_deref(), text.as_deref())?;
-    Ok(Loaded { text, image })
+    let depth =
+        super::reconstruct::load_depth_tower(m.depth_model.as_deref(), m.onnxruntime.as_deref())?
+            .map(Arc::new);
+    Ok(Loaded { text, image, depth })
 }
 
 /// Reads the TLS files the configuration names, checking they parse as PEM.
@@ -337,6 +347,7 @@ fn start_jobs(
     data: &Path,
     catalog: &Arc<Catalog>,
     image_tower: Option<Arc<ImageTower>>,
+    depth_tower: Option<Arc<DepthTower>>,
 ) -> Result<Arc<lesv_jobs::Jobs>> {
     let allowed_roots = if config.jobs.allow_roots.is_empty() {
         let inbox = data.join("inbox");
@@ -353,6 +364,7 @@ fn start_jobs(
             allowed_roots,
             concurrency: config.jobs.max_running_jobs.max(1),
             image_tower,
+            depth_tower,
             device: config.server.device,
             max_attempts: config.jobs.max_job_attempts,
             max_image_pixels: config.jobs.max_image_pixels,
@@ -397,7 +409,7 @@ pub fn serve(config: &Config, towers: Loaded, ready: impl FnOnce(SocketAddr)) ->
     let jobs = if config.jobs.no_jobs {
         None
     } else {
-        Some(start_jobs(config, &data, &catalog, towers.image).context(
+        Some(start_jobs(config, &data, &catalog, towers.image, towers.depth).context(
             "cannot start the fusion job queue; pass --no-jobs to serve a read-only data directory",
         )?)
     };

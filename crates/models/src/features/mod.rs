@@ -455,10 +455,8 @@ impl ImageTower {
     }
 
     /// The working image as planar RGB in `[0, 1]` (normalised when the graph does not),
-    /// `3 x work_h x work_w`. Bilinear resize, written here because only this small,
-    /// mostly upward adjustment to the resolution step is ever needed.
+    /// `3 x work_h x work_w`.
     fn working_pixels(&self, image: &RgbImage, work_w: usize, work_h: usize) -> Vec<f32> {
-        let (w, h) = (image.width as usize, image.height as usize);
         let (mean, std) = if self.spec.normalize_in_graph {
             ([0.0; 3], [1.0; 3])
         } else {
@@ -467,27 +465,7 @@ impl ImageTower {
                 self.spec.std.unwrap_or([1.0; 3]),
             )
         };
-        let mut out = vec![0f32; 3 * work_w * work_h];
-        let plane = work_w * work_h;
-        let source = |x: usize, y: usize, c: usize| image.data[y * w + x][c] as f32 / 255.0;
-        for y in 0..work_h {
-            let fy = ((y as f64 + 0.5) * h as f64 / work_h as f64 - 0.5).clamp(0.0, (h - 1) as f64);
-            let (y0, ty) = (fy.floor() as usize, (fy - fy.floor()) as f32);
-            let y1 = (y0 + 1).min(h - 1);
-            for x in 0..work_w {
-                let fx =
-                    ((x as f64 + 0.5) * w as f64 / work_w as f64 - 0.5).clamp(0.0, (w - 1) as f64);
-                let (x0, tx) = (fx.floor() as usize, (fx - fx.floor()) as f32);
-                let x1 = (x0 + 1).min(w - 1);
-                for c in 0..3 {
-                    let top = source(x0, y0, c) * (1.0 - tx) + source(x1, y0, c) * tx;
-                    let bottom = source(x0, y1, c) * (1.0 - tx) + source(x1, y1, c) * tx;
-                    let value = top * (1.0 - ty) + bottom * ty;
-                    out[c * plane + y * work_w + x] = (value - mean[c]) / std[c];
-                }
-            }
-        }
-        out
+        crate::onnx::planar_rgb(image, work_w, work_h, mean, std)
     }
 
     /// One ONNX run over `count` crops of `h x w` (planar RGB, concatenated): each crop's

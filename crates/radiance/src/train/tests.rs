@@ -64,7 +64,11 @@ fn targets<'a>(frames: &'a [Frame], images: &'a [Vec<[f32; 3]>]) -> Vec<Target<'
     frames
         .iter()
         .zip(images)
-        .map(|(frame, rgb)| Target { frame, rgb })
+        .map(|(frame, rgb)| Target {
+            frame,
+            rgb,
+            prior: None,
+        })
         .collect()
 }
 
@@ -192,4 +196,110 @@ fn the_ssim_gradient_matches_finite_differences() {
             grad[i]
         );
     }
+}
+
+/// The box on a floor that fills every view below, all in one flat grey: colour says
+/// nothing about depth.
+fn textureless() -> Vec<RenderVoxel> {
+    let mut voxels = Vec::new();
+    for i in 0..16 {
+        for j in 0..16 {
+            for k in 0..4 {
+                let key = VoxelKey::new(4, i, j, k).unwrap();
+                let in_box = (6..10).contains(&i) && (6..10).contains(&j) && k <= 2;
+                voxels.push(RenderVoxel {
+                    centre: ROOT.centre_f32(key),
+                    size: ROOT.voxel_size(4) as f32,
+                    density: [if k == 0 || in_box { 4.0 } else { -10.0 }; 8],
+                    rgb: [0.5; 3],
+                });
+            }
+        }
+    }
+    voxels
+}
+
+#[test]
+fn a_monocular_prior_places_surfaces_that_colour_cannot() {
+    // Nine narrow views from above, every ray ending on the floor or the box.
+    let frames: Vec<Frame> = (0..9)
+        .map(|n| {
+            let (x, y) = ((n % 3) as f64 * 0.2 + 0.1, (n / 3) as f64 * 0.2 + 0.1);
+            Frame::looking_down_for_tests(DVec3::new(x, y, 1.6), 48, 48, 80.0)
+        })
+        .collect();
+    let grey = textureless();
+    let views: Vec<_> = frames
+        .iter()
+        .map(|f| render_view(&grey, f, 3, [0.0; 3]))
+        .collect();
+    let images: Vec<Vec<[f32; 3]>> = views.iter().map(|v| v.colour.clone()).collect();
+    // A monocular model's answer: the true disparity under its own scale and shift per
+    // view.
+    let priors: Vec<Vec<f32>> = views
+        .iter()
+        .enumerate()
+        .map(|(n, v)| {
+            v.depth
+                .iter()
+                .zip(&v.transmittance)
+                .map(|(d, t)| (0.5 + 0.3 * n as f32) * (1.0 - t) / d + 0.2)
+                .collect()
+        })
+        .collect();
+    let options = TrainOptions {
+        iterations: 800,
+        patches: 32,
+        adapt_every: 100,
+        subdivide_share: 0.3,
+        // Without texture, colour is fitted by a faint fog that pruning would tear:
+        // this checks where the surfaces go, not which voxels survive.
+        prune_until: 0.0,
+        depth_prior_weight: 1.0,
+        ..Default::default()
+    };
+    let coarse: Vec<VoxelKey> = (0..8)
+        .flat_map(|i| (0..8).flat_map(move |j| (0..2).map(move |k| (i, j, k))))
+        .map(|(i, j, k)| VoxelKey::new(3, i, j, k).unwrap())
+        .collect();
+    let centre = &frames[4];
+    let want = &views[4];
+    let depth_error = |with_prior: bool| {
+        let targets: Vec<Target> = frames
+            .iter()
+            .zip(images.iter().zip(&priors))
+            .map(|(frame, (rgb, prior))| Target {
+                frame,
+                rgb,
+                prior: with_prior.then_some(prior.as_slice()),
+            })
+            .collect();
+        let mut field = Field::new(ROOT, coarse.clone(), 1, -6.0);
+        let last = train(&mut field, &targets, &options, |_| {}).unwrap();
+        let got = crate::depth::FieldRenderer::new(&field, &options)
+            .depth_map(centre, centre.intrinsics.width);
+        eprintln!(
+            "prior {with_prior}: PSNR {:.1} dB, {} voxels, {} of {} pixels with depth",
+            last.psnr,
+            field.len(),
+            got.data.iter().filter(|d| d.is_finite()).count(),
+            got.data.len()
+        );
+        let mut errors: Vec<f32> = (0..want.depth.len())
+            .map(|p| {
+                let truth = want.depth[p] / (1.0 - want.transmittance[p]);
+                if got.data[p].is_finite() {
+                    (got.data[p] - truth).abs()
+                } else {
+                    truth
+                }
+            })
+            .collect();
+        errors.sort_by(f32::total_cmp);
+        errors[errors.len() / 2]
+    };
+    let (without, with) = (depth_error(false), depth_error(true));
+    eprintln!("median depth error: {without:.3} m without the prior, {with:.3} m with it");
+    assert!(with < 0.4 * without, "{with} vs {without}");
+    assert!(with < 0.03, "{with}");
 }

@@ -111,6 +111,14 @@ pub fn pb_reconstruction(o: &lesv_radiance::ReconstructOptions) -> pb::Reconstru
         checkpoint_every: Some(o.checkpoint_every as u32),
         max_voxels: Some(o.train.max_voxels as u32),
         adapt_every: Some(o.train.adapt_every as u32),
+        distortion_weight: Some(o.train.distortion_weight),
+        ascending_weight: Some(o.train.ascending_weight),
+        near: Some(o.train.near),
+        density_init: Some(o.density_init),
+        depth_prior_weight: Some(o.train.depth_prior_weight),
+        depth_prior_from: Some(o.train.depth_prior_from),
+        depth_prior_patchwise: o.train.depth_prior_patchwise,
+        hold_out_every: Some(o.hold_out_every as u32),
     }
 }
 
@@ -175,8 +183,16 @@ fn reconstruct_options(
             patches: pb.patches.map_or(d.train.patches, |v| v as usize),
             max_voxels: pb.max_voxels.map_or(d.train.max_voxels, |v| v as usize),
             adapt_every: pb.adapt_every.map_or(d.train.adapt_every, |v| v as usize),
+            distortion_weight: pb.distortion_weight.unwrap_or(d.train.distortion_weight),
+            ascending_weight: pb.ascending_weight.unwrap_or(d.train.ascending_weight),
+            near: pb.near.unwrap_or(d.train.near),
+            depth_prior_weight: pb.depth_prior_weight.unwrap_or(d.train.depth_prior_weight),
+            depth_prior_from: pb.depth_prior_from.unwrap_or(d.train.depth_prior_from),
+            depth_prior_patchwise: pb.depth_prior_patchwise,
             ..d.train
         },
+        density_init: pb.density_init.unwrap_or(d.density_init),
+        hold_out_every: pb.hold_out_every.map_or(d.hold_out_every, |v| v as usize),
         sh_degree: pb.sh_degree.map_or(d.sh_degree, |v| v as usize),
         init_level: pb.init_level.unwrap_or(d.init_level),
         checkpoint_every: pb

@@ -1,0 +1,186 @@
+//! The monocular depth prior, after SVRaster's `DepthAnythingv2Loss`
+//! (`src/utils/loss_utils.py`): a monocular model's relative inverse depth `Y` (any scale
+//! and shift) is mapped onto the field's own inverse depth `X`, the mapping fitted to the
+//! field's inverse median depth and held constant, and the loss is `(X - target)^2` on
+//! the rendered `X = opacity / max(expected depth, near)`, where the ray is more than half
+//! opaque and the target is beyond 100 units' disparity.
+//!
+//! SVRaster maps by the medians and mean absolute deviations over the whole image it
+//! renders: `target = (Y - med Y) * dev X / dev Y + med X`. Two differences here:
+//! - the deviations leave out the 10 % of values farthest from the median on each side
+//!   of it: a field early in a CPU budget has floaters right in front of the cameras,
+//!   whose inverse depths would otherwise set the scale. (A fitted line would not do: it
+//!   follows the field's geometry where that is still wrong, even inverted, while the
+//!   deviations' ratio only takes its scale, so the prior can still correct its shape);
+//! - the field's side is rendered past [`NEAR_SHARE`] of the scene's extent, not from
+//!   the camera, and the loss's depth is clamped there;
+//! - training renders small patches, so the statistics come from a grid over each view,
+//!   refreshed at every adaptation ([`Alignment::fit`]), and the medians may be each
+//!   patch's own instead (`depth_prior_patchwise`): a monocular map is right about local
+//!   shape far more often than about how distant regions relate.
+
+/// The prior's near distance, as a share of the scene's extent. A view paints floaters
+/// right before its own camera, seen by no other view, which early in training cover
+/// whole views: the alignment renders past them (they would pass for the scene's
+/// depth), and the loss clamps the depth there (their inverse depth would outweigh
+/// everything else, and grow without bound as they approach the camera).
+pub const NEAR_SHARE: f32 = 0.05;
+
+/// Inverse depths at or below this (depth beyond 100 units) give no loss.
+pub const MIN_TARGET: f32 = 0.01;
+
+/// How a view's prior maps onto the field's inverse depth.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct Alignment {
+    pub x_median: f32,
+    pub x_spread: f32,
+    pub y_median: f32,
+    pub y_spread: f32,
+}
+
+/// The median of `values` (reordered); NaN when empty.
+pub fn median(values: &mut [f32]) -> f32 {
+    if values.is_empty() {
+        return f32::NAN;
+    }
+    let mid = values.len() / 2;
+    *values.select_nth_unstable_by(mid, f32::total_cmp).1
+}
+
+/// The median and the mean absolute deviation from it over the values between the 10th
+/// and the 90th percentile (`values` is reordered).
+pub fn median_spread(values: &mut [f32]) -> (f32, f32) {
+    let centre = median(values);
+    values.sort_unstable_by(f32::total_cmp);
+    let cut = values.len() / 10;
+    let kept = &values[cut..values.len() - cut];
+    let spread = kept.iter().map(|v| (v - centre).abs()).sum::<f32>() / kept.len().max(1) as f32;
+    (centre, spread)
+}
+
+impl Alignment {
+    /// From pairs `(x, y)` of the field's inverse median depth and the prior at the same
+    /// pixels; `None` unless there are enough of them and both sides vary.
+    pub fn fit(pairs: &[(f32, f32)]) -> Option<Alignment> {
+        if pairs.len() < 16 {
+            return None;
+        }
+        let (mut xs, mut ys): (Vec<f32>, Vec<f32>) = pairs.iter().copied().unzip();
+        let (x_median, x_spread) = median_spread(&mut xs);
+        let (y_median, y_spread) = median_spread(&mut ys);
+        let positive = |v: f32| v.is_finite() && v > 0.0;
+        (positive(x_spread) && positive(y_spread) && x_median.is_finite() && y_median.is_finite())
+            .then_some(Alignment {
+                x_median,
+                x_spread,
+                y_median,
+                y_spread,
+            })
+    }
+
+    /// The inverse depth the prior asks for where it says `y`.
+    pub fn target(&self, y: f32) -> f32 {
+        self.target_around(y, self.x_median, self.y_median)
+    }
+
+    /// The same around other medians of the field's and the prior's values (a patch's).
+    pub fn target_around(&self, y: f32, x_median: f32, y_median: f32) -> f32 {
+        (y - y_median) * (self.x_spread / self.y_spread) + x_median
+    }
+}
+
+/// Whether a prior value marks a prediction (0 and non-finite values mark none).
+pub fn is_prediction(y: f32) -> bool {
+    y.is_finite() && y > 0.0
+}
+
+/// One pixel's prior loss `(X - target)^2` with `X = (1 - T) / max(depth, near)` from the
+/// ray's expected (not normalised) depth and transmittance, and its derivatives with
+/// respect to them: `(loss, d/d depth, d/d T)`. `None` where the mask excludes the pixel:
+/// a ray at most half opaque, a target beyond 100 units' disparity or nearer than `near`.
+pub fn pixel_loss(
+    depth: f32,
+    transmittance: f32,
+    target: f32,
+    near: f32,
+) -> Option<(f32, f32, f32)> {
+    let opacity = 1.0 - transmittance;
+    // A target nearer than the clamp is one no depth past it can meet: the alignment's
+    // scale was off for this view, and the pixel says nothing.
+    if opacity <= 0.5 || target <= MIN_TARGET || !target.is_finite() || target >= 1.0 / near {
+        return None;
+    }
+    let clamped = depth.max(near);
+    let x = opacity / clamped;
+    let error = x - target;
+    let d_x = 2.0 * error;
+    let d_depth = if depth > near {
+        -d_x * opacity / (clamped * clamped)
+    } else {
+        0.0
+    };
+    Some((error * error, d_depth, -d_x / clamped))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_pixel_gradient_matches_finite_differences() {
+        for &(depth, t, target) in &[(2.0f32, 0.2f32, 0.7f32), (0.8, 0.05, 0.9), (3.0, 0.4, 0.1)] {
+            let (_, d_depth, d_t) = pixel_loss(depth, t, target, 0.01).unwrap();
+            let h = 1e-3;
+            let at = |d: f32, t: f32| pixel_loss(d, t, target, 0.01).unwrap().0 as f64;
+            let fd_depth = (at(depth + h, t) - at(depth - h, t)) / (2.0 * h as f64);
+            let fd_t = (at(depth, t + h) - at(depth, t - h)) / (2.0 * h as f64);
+            assert!(
+                (fd_depth - d_depth as f64).abs() < 1e-3,
+                "{fd_depth} vs {d_depth}"
+            );
+            assert!((fd_t - d_t as f64).abs() < 1e-3, "{fd_t} vs {d_t}");
+        }
+        // Masked: a mostly transparent ray, a target at infinity.
+        assert!(pixel_loss(2.0, 0.6, 0.5, 0.01).is_none());
+        assert!(pixel_loss(2.0, 0.1, 0.005, 0.01).is_none());
+        assert!(pixel_loss(2.0, 0.1, 150.0, 0.01).is_none());
+        // Nearer than the clamp: the depth gets no gradient, the opacity still does.
+        let (_, d_depth, d_t) = pixel_loss(0.001, 0.1, 0.5, 0.01).unwrap();
+        assert_eq!(d_depth, 0.0);
+        assert!(d_t != 0.0);
+    }
+
+    #[test]
+    fn an_affine_prior_maps_onto_the_true_inverse_depth() {
+        // A prior that is 3 x the true disparity + 0.4 maps back onto the truth.
+        let truth: Vec<f32> = (0..100).map(|i| 0.2 + 0.01 * i as f32).collect();
+        let pairs: Vec<(f32, f32)> = truth.iter().map(|&x| (x, 3.0 * x + 0.4)).collect();
+        let a = Alignment::fit(&pairs).unwrap();
+        for &(x, y) in &pairs {
+            assert!((a.target(y) - x).abs() < 1e-4, "{a:?}");
+        }
+        // A prior that does not vary, too few pixels: no alignment.
+        let flat: Vec<(f32, f32)> = truth.iter().map(|&x| (x, 1.0)).collect();
+        assert!(Alignment::fit(&flat).is_none());
+        assert!(Alignment::fit(&pairs[..8]).is_none());
+        // One in twelve pixels a floater right before the camera (inverse depth 50), and
+        // most of the view one flat floor: the scale holds.
+        let mut hard: Vec<(f32, f32)> = (0..240)
+            .map(|i| {
+                if i % 4 == 0 {
+                    (0.8, 3.0 * 0.8 + 0.4)
+                } else {
+                    (0.5, 3.0 * 0.5 + 0.4)
+                }
+            })
+            .collect();
+        for p in hard.iter_mut().step_by(12) {
+            p.0 = 50.0;
+        }
+        let b = Alignment::fit(&hard).unwrap();
+        assert!((b.x_spread / b.y_spread - 1.0 / 3.0).abs() < 0.01, "{b:?}");
+        assert!((b.target(1.9) - 0.5).abs() < 0.01, "{b:?}");
+        let mut odd = [3.0, 1.0, 2.0, 100.0, 2.5];
+        assert_eq!(median(&mut odd), 2.5);
+    }
+}
