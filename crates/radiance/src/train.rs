@@ -85,8 +85,8 @@ pub struct TrainOptions {
     /// Ascending-density weight (SVRaster's `lambda_ascending`).
     pub ascending_weight: f32,
     /// Weight of the monocular depth prior, where a target has one. SVRaster suggests 0.1
-    /// over 20 000 whole images; over this CPU budget 1 does best on the synthetic room
-    /// (median depth error 8.1 % at 0.1, 7.8 % at 1, 28 % at 3; mIoU 53.0, 57.7, 32.6).
+    /// over 20 000 whole images; over this CPU budget, on the synthetic room and corridor
+    /// (README "Reconstruction"), 0.3 gives the best depth and the best mIoU over both.
     pub depth_prior_weight: f32,
     /// Share of the iterations after which the prior joins.
     pub depth_prior_from: f32,
@@ -127,7 +127,7 @@ impl Default for TrainOptions {
             distortion_weight: 0.01,
             distortion_from: 0.15,
             ascending_weight: 0.01,
-            depth_prior_weight: 1.0,
+            depth_prior_weight: 0.3,
             depth_prior_from: 0.15,
             depth_prior_end_mult: 0.1,
             depth_prior_patchwise: false,
