@@ -83,6 +83,46 @@ fn a_depth_free_scene_fuses_through_the_cli_and_its_field_fuses_again_without_tr
         manifest["provenance"]["job"]["reconstruction"]["frames_rendered"],
         12
     );
+    // The volume holds the field as its radiance columns (format version 2): at every
+    // voxel, the trained field's density at its corners and SH colour at its centre.
+    let volume = lesv_volume::Volume::open(&demo.data.join("scenes/trained")).unwrap();
+    assert_eq!(volume.manifest().format_version, 2);
+    assert_eq!(volume.manifest().radiance.map(|r| r.sh_degree), Some(3));
+    let trained =
+        lesv_radiance::store::load(&demo.data.join("reconstruction/trained/field")).unwrap();
+    let sampler = lesv_radiance::FieldSampler::new(&trained);
+    let root = volume.manifest().root_cube();
+    let (mut checked, mut inside) = (0, 0);
+    for shard in volume.shards() {
+        let rows = shard.radiance().unwrap();
+        for v in (0..shard.len()).step_by(97) {
+            let key = lesv_volume::VoxelKey::decode(shard.keys()[v]).unwrap();
+            let size = root.voxel_size(key.level);
+            let min = root.centre(key) - glam::DVec3::splat(0.5 * size);
+            for c in 0..8 {
+                let offset =
+                    glam::DVec3::new(((c >> 2) & 1) as f64, ((c >> 1) & 1) as f64, (c & 1) as f64);
+                let corner = min + offset * size;
+                let want = sampler.density_at(corner + (root.centre(key) - corner) * 1e-6);
+                assert!(
+                    (rows.density[v][c] - want).abs() < 1e-4,
+                    "voxel {v} corner {c}"
+                );
+            }
+            let sh = rows.coefficients_of(v);
+            assert_eq!(sh.len(), 16);
+            inside += usize::from(rows.density[v][0] > lesv_volume::EMPTY_DENSITY);
+            checked += 1;
+        }
+    }
+    assert!(
+        checked > 50 && inside * 2 > checked,
+        "{inside} of {checked} inside the field"
+    );
+    // The columns render colour, though only as far as the volume's voxels reach (the
+    // shell around the fused surfaces; README "Reconstruction").
+    let from_volume = lesv_radiance::field_of_volume(&volume).unwrap();
+    assert_eq!(from_volume.len() as u64, volume.manifest().voxel_count);
     // Every trained frame's depth map is valid somewhere, and inside the room (6 x 5 x 2.8 m).
     let field = demo.data.join("reconstruction/trained/field");
     let (mut valid, mut total) = (0, 0);

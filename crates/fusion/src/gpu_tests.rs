@@ -32,7 +32,7 @@ fn gpu_fusion_equals_cpu_fusion_on_the_synthetic_room() {
             device,
             ..Default::default()
         };
-        let report = fuse(&scene, data.path(), id, &options, &|_| {}).unwrap();
+        let report = fuse(&scene, data.path(), id, &options, None, &|_| {}).unwrap();
         (report, Volume::open(&data.path().join(id)).unwrap())
     };
     let (cpu_report, cpu) = run("cpu", ComputeDevice::Cpu);

@@ -180,12 +180,14 @@ impl Run<'_> {
     }
 }
 
-/// Fuses `scene` into `scenes_root/<scene_id>`.
+/// Fuses `scene` into `scenes_root/<scene_id>`; with `radiance`, the volume also holds
+/// the radiance columns it samples at every voxel (the field depth came from).
 pub fn fuse(
     scene: &Scene,
     scenes_root: &Path,
     scene_id: &str,
     options: &FusionOptions,
+    radiance: Option<&dyn lesv_volume::RadianceSampler>,
     progress: &(dyn Fn(Progress) + Sync),
 ) -> Result<FusionReport, FusionError> {
     let started = Instant::now();
@@ -265,9 +267,10 @@ pub fn fuse(
             "confidence": if options.confidence { serde_json::to_value(&options.geometry).unwrap() } else { "off (w_conf = 1)".into() },
             "job": options.provenance,
         }),
+        radiance_sh_degree: radiance.map(|r| r.sh_degree()),
     };
     let writer = VolumeWriter::create(scenes_root, spec, options.replace)?;
-    let mut shards = ShardGatherer::new(writer, dim, batch, keys.len());
+    let mut shards = ShardGatherer::new(writer, radiance, dim, batch, keys.len());
     let mut tally = with_geometry.then(|| GeometryTally::new(options, sigma));
     let mut samples = 0u64;
     let mut scratch = Scratch::new(Some(scenes_root));

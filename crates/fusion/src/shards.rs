@@ -4,7 +4,10 @@
 
 use half::f16;
 use lesv_geometry as geometry;
-use lesv_volume::{FeatureRows, Manifest, RootCube, ShardColumns, VolumeWriter, VoxelKey};
+use lesv_volume::{
+    FeatureRows, Manifest, RadianceRows, RadianceSampler, RootCube, ShardColumns, VolumeWriter,
+    VoxelKey,
+};
 
 use crate::FusionError;
 use crate::accumulate::sub_batch_voxels;
@@ -17,6 +20,9 @@ struct FusedColumns {
     colour: Vec<[u8; 4]>,
     feature: Vec<f16>,
     weight: Vec<f32>,
+    /// The radiance columns, when the volume has them.
+    density: Vec<[f32; 8]>,
+    sh: Vec<f16>,
 }
 
 impl FusedColumns {
@@ -30,12 +36,22 @@ impl FusedColumns {
 
     /// Writes the gathered voxels as one shard (none when empty) and starts again;
     /// returns how many it wrote.
-    fn write(&mut self, writer: &mut VolumeWriter, dim: usize) -> Result<u64, FusionError> {
+    fn write(
+        &mut self,
+        writer: &mut VolumeWriter,
+        dim: usize,
+        coefficients: Option<usize>,
+    ) -> Result<u64, FusionError> {
         if self.keys.is_empty() {
             return Ok(0);
         }
         let count = self.keys.len() as u64;
         writer.write_shard(&ShardColumns {
+            radiance: coefficients.map(|coefficients| RadianceRows {
+                coefficients,
+                density: &self.density,
+                sh: &self.sh,
+            }),
             keys: &self.keys,
             geometry: &self.geometry,
             colour: &self.colour,
@@ -51,8 +67,10 @@ impl FusedColumns {
 }
 
 /// Gathers fused voxels into shards of a volume being written.
-pub(crate) struct ShardGatherer {
+pub(crate) struct ShardGatherer<'a> {
     writer: VolumeWriter,
+    /// Fills the radiance columns, when the volume has them.
+    radiance: Option<&'a dyn RadianceSampler>,
     pending: FusedColumns,
     dim: usize,
     /// `FusionOptions::batch_voxels`.
@@ -63,10 +81,17 @@ pub(crate) struct ShardGatherer {
     pub unobserved: u64,
 }
 
-impl ShardGatherer {
-    pub fn new(writer: VolumeWriter, dim: usize, batch: usize, total_voxels: usize) -> Self {
+impl<'a> ShardGatherer<'a> {
+    pub fn new(
+        writer: VolumeWriter,
+        radiance: Option<&'a dyn RadianceSampler>,
+        dim: usize,
+        batch: usize,
+        total_voxels: usize,
+    ) -> Self {
         ShardGatherer {
             writer,
+            radiance,
             pending: FusedColumns::default(),
             dim,
             batch,
@@ -80,7 +105,10 @@ impl ShardGatherer {
     /// that they are not held through this tile's geometry (the peak of a tile's memory).
     pub fn write_before_tile(&mut self) -> Result<(), FusionError> {
         if self.pending.keys.len() >= self.batch.div_ceil(8) {
-            self.written += self.pending.write(&mut self.writer, self.dim)?;
+            let coefficients = self.coefficients();
+            self.written += self
+                .pending
+                .write(&mut self.writer, self.dim, coefficients)?;
         }
         Ok(())
     }
@@ -109,13 +137,18 @@ impl ShardGatherer {
                 continue;
             }
             self.pending.keys.push(key);
+            let voxel = VoxelKey::decode(key).expect("keys made here");
             self.pending.geometry.push(match field {
-                Some(field) => field.sample(
-                    root.origin,
-                    root.centre(VoxelKey::decode(key).expect("keys made here")),
-                ),
+                Some(field) => field.sample(root.origin, root.centre(voxel)),
                 None => f32::NAN,
             });
+            if let Some(radiance) = self.radiance {
+                let mut density = [0.0; 8];
+                let mut sh = vec![0.0; 3 * lesv_volume::sh_coefficients(radiance.sh_degree())];
+                radiance.sample(root, voxel, &mut density, &mut sh);
+                self.pending.density.push(density);
+                self.pending.sh.extend(sh.iter().map(|&c| f16::from_f32(c)));
+            }
             let c = &fused.colour[v * 3..v * 3 + 3];
             let channel = |x: f32| (x / weight).round().clamp(0.0, 255.0) as u8;
             self.pending
@@ -129,15 +162,24 @@ impl ShardGatherer {
         // A shard is written once half a tile's worth has gathered (small tiles share
         // one; a tile never spans more than two).
         if self.pending.keys.len() >= self.batch.div_ceil(2) {
-            self.written += self.pending.write(&mut self.writer, dim)?;
+            let coefficients = self.coefficients();
+            self.written += self.pending.write(&mut self.writer, dim, coefficients)?;
         }
         Ok(())
     }
 
     /// Writes what is left as a last shard.
     pub fn write_rest(&mut self) -> Result<(), FusionError> {
-        self.written += self.pending.write(&mut self.writer, self.dim)?;
+        let coefficients = self.coefficients();
+        self.written += self
+            .pending
+            .write(&mut self.writer, self.dim, coefficients)?;
         Ok(())
+    }
+
+    fn coefficients(&self) -> Option<usize> {
+        self.radiance
+            .map(|r| lesv_volume::sh_coefficients(r.sh_degree()))
     }
 
     /// Publishes the volume.

@@ -7,7 +7,7 @@ use lesv_volume::{Volume, VoxelKey};
 
 fn fused_miou(dir: &Path, data: &Path, id: &str, options: &FusionOptions) -> (f64, FusionReport) {
     let scene = read_scene(dir).unwrap();
-    let report = fuse(&scene, data, id, options, &|_| {}).unwrap();
+    let report = fuse(&scene, data, id, options, None, &|_| {}).unwrap();
     let index = SceneIndex::build(Volume::open(&data.join(id)).unwrap());
     (lesv_eval::ground_truth_miou(dir, &index).unwrap(), report)
 }
@@ -151,7 +151,7 @@ fn octree_leaves_are_disjoint_and_coarser_far_from_the_cameras() {
         confidence: false,
         ..Default::default()
     };
-    fuse(&scene, data.path(), "oct", &options, &|_| {}).unwrap();
+    fuse(&scene, data.path(), "oct", &options, None, &|_| {}).unwrap();
     let volume = Volume::open(&data.path().join("oct")).unwrap();
     let keys: Vec<VoxelKey> = volume.voxels().map(|(_, _, k)| k).collect();
     let set: std::collections::HashSet<u64> = keys.iter().map(|k| k.encode()).collect();

@@ -163,11 +163,23 @@ pub fn build(
     } else {
         (scene, None)
     };
+    // The field depth came from goes into the volume as its radiance columns.
+    let field = match &reconstruction {
+        Some(report) => Some(
+            lesv_radiance::store::load(&report.field_dir)
+                .map_err(|e| FusionError::Invalid(format!("reconstruction: {e}")))?,
+        ),
+        None => None,
+    };
+    let sampler = field.as_ref().map(lesv_radiance::FieldSampler::new);
     let fusion = fusion::fuse(
         &scene,
         context.scenes_root,
         context.scene_id,
         &fusion_options,
+        sampler
+            .as_ref()
+            .map(|s| s as &dyn lesv_volume::RadianceSampler),
         progress,
     )?;
     Ok(BuildReport {

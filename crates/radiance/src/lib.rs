@@ -10,6 +10,7 @@
 //! - `field`: the trainable field (shared corner densities, SH), split and pruned;
 //! - `prior`: the monocular depth prior's loss and alignment;
 //! - `train`: fitting a field to posed images (L1 + D-SSIM, Adam, adaptive voxels);
+//! - `columns`: a trained field as the volume's optional radiance columns;
 //! - `depth`: a trained field made ready to render: depth maps, held-out colour;
 //! - `reconstruct`: the build stage: train on a scene's frames, render depth for those
 //!   without, checkpoint and resume;
@@ -18,6 +19,7 @@
 //!
 //! Depends on `lesv-scene` (cameras, depth maps) and `lesv-volume` (octree keys).
 
+pub mod columns;
 pub mod depth;
 pub mod field;
 pub mod image;
@@ -29,6 +31,7 @@ pub mod sh;
 pub mod store;
 pub mod train;
 
+pub use columns::{FieldSampler, field_of_volume};
 pub use depth::FieldRenderer;
 pub use field::Field;
 pub use image::{TileBins, View, image_ray, pixel_ray, render_view, tile_bins};

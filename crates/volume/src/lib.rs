@@ -20,6 +20,7 @@ mod key;
 mod manifest;
 pub mod morton;
 mod pack;
+mod radiance;
 mod random;
 mod reader;
 mod shard;
@@ -29,8 +30,11 @@ pub use directory::{Directory, FileBytes, LocalDirectory, RamDirectory};
 pub use encoding::{FeatureEncoding, FeatureRows, quantize_row};
 pub use error::{Result, VolumeError};
 pub use key::{MAX_LEVEL, RootCube, VoxelKey};
-pub use manifest::{FORMAT_VERSION, MANIFEST_FILE, Manifest, ShardEntry};
+pub use manifest::{
+    FORMAT_VERSION, MANIFEST_FILE, Manifest, OLDEST_FORMAT_VERSION, RadianceInfo, ShardEntry,
+};
 pub use pack::{PACKED_EXTENSION, pack, unpack};
+pub use radiance::{EMPTY_DENSITY, RadianceRows, RadianceSampler, sh_coefficients};
 pub use random::{write_random_volume, write_random_volume_as, write_random_volume_in};
 pub use reader::{Volume, is_volume_dir};
 pub use shard::{ALIGN, Column, SHARD_MAGIC, SHARD_VERSION, Shard, ShardColumns};

@@ -10,7 +10,11 @@ use super::key::RootCube;
 
 pub const MANIFEST_FILE: &str = "manifest.json";
 pub const FORMAT_NAME: &str = "lesv-volume";
-pub const FORMAT_VERSION: u32 = 1;
+/// The version written. Version 2 added the optional radiance columns; version 1
+/// volumes (which never have them) are read as they are.
+pub const FORMAT_VERSION: u32 = 2;
+/// The oldest version read.
+pub const OLDEST_FORMAT_VERSION: u32 = 1;
 
 #[derive(Clone, Debug, Serialize, Deserialize, PartialEq)]
 pub struct Manifest {
@@ -32,9 +36,20 @@ pub struct Manifest {
     pub max_level: u32,
     pub voxel_count: u64,
     pub shards: Vec<ShardEntry>,
+    /// Present when every shard holds the radiance columns (format version 2).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub radiance: Option<RadianceInfo>,
     /// How the volume was made (free-form, for people; never read back as settings).
     #[serde(default)]
     pub provenance: serde_json::Value,
+}
+
+/// What the radiance columns hold.
+#[derive(Clone, Copy, Debug, Serialize, Deserialize, PartialEq, Eq)]
+#[serde(deny_unknown_fields)]
+pub struct RadianceInfo {
+    /// Spherical-harmonic degree of the colour (0 to 3): `3 (degree + 1)^2` values a voxel.
+    pub sh_degree: u32,
 }
 
 #[derive(Clone, Debug, Serialize, Deserialize, PartialEq)]
@@ -92,10 +107,18 @@ impl Manifest {
                 self.format
             ));
         }
-        if self.format_version != FORMAT_VERSION {
+        if !(OLDEST_FORMAT_VERSION..=FORMAT_VERSION).contains(&self.format_version) {
             return invalid(format!(
-                "format version {} is not supported (this build reads version {FORMAT_VERSION}); re-fuse the scene",
+                "format version {} is not supported (this build reads versions {OLDEST_FORMAT_VERSION} to {FORMAT_VERSION}); re-fuse the scene",
                 self.format_version
+            ));
+        }
+        if let Some(r) = self.radiance
+            && (self.format_version < 2 || r.sh_degree > 3)
+        {
+            return invalid(format!(
+                "radiance with SH degree {} in a version-{} volume (radiance needs version 2 and a degree of 0 to 3)",
+                r.sh_degree, self.format_version
             ));
         }
         if self.feature_dim == 0 {

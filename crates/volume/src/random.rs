@@ -83,6 +83,7 @@ pub fn write_random_volume_in(
             root_size: 10.24,
         },
         provenance: serde_json::json!({ "generator": "random", "seed": seed }),
+        radiance_sh_degree: None,
     };
     let mut writer = VolumeWriter::create_in(directory, scenes_root, spec, true)?;
     // Mean gap between codes keeps the keys inside the 2^30-cell grid for any count we use.
@@ -120,6 +121,7 @@ pub fn write_random_volume_in(
                 values: &feature,
             },
             weight: &weight,
+            radiance: None,
         })?;
         written += n;
     }

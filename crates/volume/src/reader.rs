@@ -62,6 +62,15 @@ impl Volume {
                     manifest.feature_encoding
                 ));
             }
+            let coefficients = shard.radiance().map_or(0, |r| r.coefficients);
+            let expected = manifest
+                .radiance
+                .map_or(0, |r| crate::sh_coefficients(r.sh_degree as usize));
+            if coefficients != expected {
+                return mismatch(format!(
+                    "shard has {coefficients} radiance SH coefficients per channel, the manifest {expected}"
+                ));
+            }
             if shard.mapped_bytes() as u64 != entry.bytes {
                 return mismatch(format!(
                     "file is {} bytes, manifest says {}",

@@ -8,6 +8,7 @@ use half::f16;
 use super::directory::{Directory, FileBytes, LocalDirectory};
 use super::encoding::{FeatureEncoding, FeatureRows};
 use super::error::{Result, VolumeError};
+use super::radiance::RadianceRows;
 
 pub const SHARD_MAGIC: [u8; 8] = *b"LESVSHRD";
 pub const SHARD_VERSION: u32 = 1;
@@ -33,7 +34,14 @@ pub enum Column {
     FeatureCodes = 6,
     /// `f32` per-voxel scale of the codes: `x = scale * code / 127` (int8 volumes).
     FeatureScale = 7,
+    /// `f32 x 8` a radiance field's raw density at the voxel's corners (optional).
+    RadianceDensity = 8,
+    /// `f16 x 3C` its SH colour coefficients, `C = (degree + 1)^2` (optional).
+    RadianceSh = 9,
 }
+
+/// The optional columns after an encoding's set, when a shard has radiance.
+const RADIANCE_COLUMNS: [Column; 2] = [Column::RadianceDensity, Column::RadianceSh];
 
 const F16_COLUMNS: [Column; 5] = [
     Column::Keys,
@@ -74,16 +82,20 @@ impl Column {
             Column::Weight => "weight",
             Column::FeatureCodes => "feature codes",
             Column::FeatureScale => "feature scale",
+            Column::RadianceDensity => "radiance density",
+            Column::RadianceSh => "radiance SH",
         }
     }
 
-    /// Bytes per voxel.
-    fn width(self, feature_dim: usize) -> u64 {
+    /// Bytes per voxel, with `coefficients` SH coefficients per channel.
+    fn width(self, feature_dim: usize, coefficients: usize) -> u64 {
         match self {
             Column::Keys => 8,
             Column::Geometry | Column::Weight | Column::Colour | Column::FeatureScale => 4,
             Column::Feature => 2 * feature_dim as u64,
             Column::FeatureCodes => feature_dim as u64,
+            Column::RadianceDensity => 32,
+            Column::RadianceSh => 6 * coefficients as u64,
         }
     }
 }
@@ -97,6 +109,8 @@ pub struct ShardColumns<'a> {
     /// Rows in the encoding they are written with.
     pub feature: FeatureRows<'a>,
     pub weight: &'a [f32],
+    /// The optional radiance columns (all shards of a volume have them or none).
+    pub radiance: Option<RadianceRows<'a>>,
 }
 
 impl ShardColumns<'_> {
@@ -114,6 +128,12 @@ impl ShardColumns<'_> {
             Column::Geometry => bytemuck::cast_slice(self.geometry),
             Column::Colour => bytemuck::cast_slice(self.colour),
             Column::Weight => bytemuck::cast_slice(self.weight),
+            Column::RadianceDensity => {
+                bytemuck::cast_slice(self.radiance.expect("asked with radiance").density)
+            }
+            Column::RadianceSh => {
+                bytemuck::cast_slice(self.radiance.expect("asked with radiance").sh)
+            }
             feature => match (feature, self.feature) {
                 (Column::Feature, FeatureRows::F16 { values, .. }) => bytemuck::cast_slice(values),
                 (Column::FeatureCodes, FeatureRows::Int8 { codes, .. }) => {
@@ -149,6 +169,18 @@ impl ShardColumns<'_> {
                 self.colour.len(),
                 self.weight.len(),
                 self.feature.dim()
+            )));
+        }
+        if let Some(r) = self.radiance
+            && (r.density.len() != n
+                || r.sh.len() != n * 3 * r.coefficients
+                || !(1..=16).contains(&r.coefficients))
+        {
+            return Err(VolumeError::InvalidInput(format!(
+                "radiance columns disagree: {n} keys, {} corner densities, {} SH values of {} coefficients (1 to 16)",
+                r.density.len(),
+                r.sh.len(),
+                r.coefficients
             )));
         }
         if let Some(w) = self.keys.windows(2).position(|w| w[0] >= w[1]) {
@@ -189,12 +221,24 @@ pub(crate) fn write_shard(
     feature_dim: usize,
 ) -> Result<(u32, u64)> {
     let n = columns.len() as u64;
-    let set = columns_for(columns.feature.encoding());
+    let coefficients = columns.radiance.map_or(0, |r| r.coefficients);
+    let set: Vec<Column> = columns_for(columns.feature.encoding())
+        .iter()
+        .chain(if coefficients > 0 {
+            &RADIANCE_COLUMNS[..]
+        } else {
+            &[]
+        })
+        .copied()
+        .collect();
     let mut entries = Vec::with_capacity(set.len());
     let mut offset = header_len(set.len());
-    for &column in set {
+    for &column in &set {
         let bytes = columns.bytes(column);
-        debug_assert_eq!(bytes.len() as u64, n * column.width(feature_dim));
+        debug_assert_eq!(
+            bytes.len() as u64,
+            n * column.width(feature_dim, coefficients)
+        );
         entries.push(ColumnEntry {
             id: column as u32,
             offset,
@@ -203,7 +247,7 @@ pub(crate) fn write_shard(
         });
         offset = align_up(offset + bytes.len() as u64);
     }
-    let header = encode_header(n, feature_dim as u32, &entries);
+    let header = encode_header(n, feature_dim as u32, coefficients as u32, &entries);
     let header_crc = le_u32(&header, 32);
     let len = directory
         .write(path, &mut |out| {
@@ -223,7 +267,12 @@ pub(crate) fn write_shard(
 }
 
 /// Header bytes; the CRC field (bytes 32..36) covers the whole header with itself zeroed.
-fn encode_header(voxel_count: u64, feature_dim: u32, entries: &[ColumnEntry]) -> Vec<u8> {
+fn encode_header(
+    voxel_count: u64,
+    feature_dim: u32,
+    coefficients: u32,
+    entries: &[ColumnEntry],
+) -> Vec<u8> {
     let len = header_len(entries.len()) as usize;
     let mut h = Vec::with_capacity(len);
     h.extend_from_slice(&SHARD_MAGIC);
@@ -233,7 +282,7 @@ fn encode_header(voxel_count: u64, feature_dim: u32, entries: &[ColumnEntry]) ->
     h.extend_from_slice(&feature_dim.to_le_bytes());
     h.extend_from_slice(&(entries.len() as u32).to_le_bytes());
     h.extend_from_slice(&0u32.to_le_bytes()); // header CRC, filled below
-    h.extend_from_slice(&0u32.to_le_bytes()); // reserved
+    h.extend_from_slice(&coefficients.to_le_bytes()); // radiance SH coefficients, 0: none
     for e in entries {
         h.extend_from_slice(&e.id.to_le_bytes());
         h.extend_from_slice(&0u32.to_le_bytes()); // reserved
@@ -267,7 +316,9 @@ pub struct Shard {
     feature_dim: usize,
     encoding: FeatureEncoding,
     header_crc: u32,
-    /// Byte ranges of `columns_for(encoding)`, in that order.
+    /// Radiance SH coefficients per channel; 0 when the shard has no radiance columns.
+    coefficients: usize,
+    /// Byte ranges of `columns_for(encoding)` and then the radiance columns, in order.
     ranges: Vec<(usize, usize)>,
 }
 
@@ -357,7 +408,22 @@ impl Shard {
         } else {
             FeatureEncoding::F16
         };
-        let set = columns_for(encoding);
+        // Version-1 volumes wrote 0 here (then reserved): no radiance columns.
+        let coefficients = le_u32(b, 36) as usize;
+        if coefficients > 16 {
+            return Err(malformed(format!(
+                "{coefficients} radiance SH coefficients per channel (at most 16)"
+            )));
+        }
+        let set: Vec<Column> = columns_for(encoding)
+            .iter()
+            .chain(if coefficients > 0 {
+                &RADIANCE_COLUMNS[..]
+            } else {
+                &[]
+            })
+            .copied()
+            .collect();
         let mut ranges = Vec::with_capacity(set.len());
         for (slot, column) in set.iter().enumerate() {
             let at = FIXED_HEADER_LEN + slot * COLUMN_ENTRY_LEN;
@@ -374,7 +440,7 @@ impl Shard {
                     column.name()
                 )));
             }
-            let expected_len = voxel_count.checked_mul(column.width(feature_dim));
+            let expected_len = voxel_count.checked_mul(column.width(feature_dim, coefficients));
             if expected_len != Some(entry.length) {
                 return Err(malformed(format!(
                     "column {} holds {} bytes, but {voxel_count} voxels need {:?}",
@@ -417,6 +483,7 @@ impl Shard {
             feature_dim,
             encoding,
             header_crc: stored_crc,
+            coefficients,
             ranges,
             file,
         };
@@ -482,6 +549,7 @@ impl Shard {
     fn column(&self, column: Column) -> &[u8] {
         let slot = columns_for(self.encoding)
             .iter()
+            .chain(&RADIANCE_COLUMNS)
             .position(|c| *c == column)
             .expect("only columns of the shard's encoding are asked for");
         let (start, end) = self.ranges[slot];
@@ -546,5 +614,14 @@ impl Shard {
 
     pub fn weight(&self) -> &[f32] {
         bytemuck::cast_slice(self.column(Column::Weight))
+    }
+
+    /// The radiance columns, when the shard has them.
+    pub fn radiance(&self) -> Option<RadianceRows<'_>> {
+        (self.coefficients > 0).then(|| RadianceRows {
+            coefficients: self.coefficients,
+            density: bytemuck::cast_slice(self.column(Column::RadianceDensity)),
+            sh: bytemuck::cast_slice(self.column(Column::RadianceSh)),
+        })
     }
 }

@@ -214,6 +214,7 @@ fn writer_rejects_unsorted_keys_and_ragged_columns_and_leaves_nothing() {
             root_size: 1.0,
         },
         provenance: serde_json::Value::Null,
+        radiance_sh_degree: None,
     };
     let key = |i| VoxelKey::new(3, i, 0, 0).unwrap().encode();
     let feature = [f16::ONE; 4];
@@ -228,6 +229,7 @@ fn writer_rejects_unsorted_keys_and_ragged_columns_and_leaves_nothing() {
                 values: &feature,
             },
             weight: &[1.0; 2],
+            radiance: None,
         };
         assert!(matches!(
             writer.write_shard(&unsorted),
@@ -242,6 +244,7 @@ fn writer_rejects_unsorted_keys_and_ragged_columns_and_leaves_nothing() {
                 values: &feature,
             },
             weight: &[1.0; 2],
+            radiance: None,
         };
         assert!(matches!(
             writer.write_shard(&ragged),
@@ -296,6 +299,7 @@ fn replacing_a_volume_swaps_it_whole_and_refuses_without_replace() {
             root_size: 1.0,
         },
         provenance: serde_json::Value::Null,
+        radiance_sh_degree: None,
     };
     assert!(matches!(
         VolumeWriter::create(dir.path(), spec, false),
@@ -437,6 +441,7 @@ fn an_in_memory_directory_holds_the_same_volume_as_a_local_one() {
             root_size: 1.0,
         },
         provenance: serde_json::json!({ "seed": seed }),
+        radiance_sh_degree: None,
     };
     assert!(matches!(
         VolumeWriter::create_in(ram.clone(), root, spec(1), false),
@@ -463,4 +468,106 @@ fn an_in_memory_directory_holds_the_same_volume_as_a_local_one() {
     ram.put(&shard, bytes);
     let err = Volume::open_in(&*ram, &root.join(id), true).unwrap_err();
     assert!(matches!(err, VolumeError::ChecksumMismatch { .. }), "{err}");
+}
+
+/// A two-voxel volume with radiance columns of SH degree 1, written through the writer.
+fn write_with_radiance(
+    root: &Path,
+    degree: Option<usize>,
+    shard_coefficients: Option<usize>,
+) -> Result<Manifest> {
+    let spec = VolumeSpec {
+        scene_id: "lit".into(),
+        feature_dim: 2,
+        feature_encoding: FeatureEncoding::F16,
+        embedding_space: "x".into(),
+        root: RootCube {
+            origin: glam::DVec3::ZERO,
+            root_size: 1.0,
+        },
+        provenance: serde_json::Value::Null,
+        radiance_sh_degree: degree,
+    };
+    let keys = [
+        VoxelKey::new(3, 1, 0, 0).unwrap().encode(),
+        VoxelKey::new(3, 2, 0, 0).unwrap().encode(),
+    ];
+    let feature = [f16::ONE; 4];
+    let density = [[1.5f32; 8], [-2.0; 8]];
+    let sh: Vec<f16> = (0..2 * 3 * 16)
+        .map(|i| f16::from_f32(i as f32 * 0.25))
+        .collect();
+    let mut writer = VolumeWriter::create(root, spec, true)?;
+    writer.write_shard(&ShardColumns {
+        keys: &keys,
+        geometry: &[0.0; 2],
+        colour: &[[0; 4]; 2],
+        feature: FeatureRows::F16 {
+            dim: 2,
+            values: &feature,
+        },
+        weight: &[1.0; 2],
+        radiance: shard_coefficients.map(|coefficients| RadianceRows {
+            coefficients,
+            density: &density,
+            sh: &sh[..2 * 3 * coefficients],
+        }),
+    })?;
+    writer.finish()
+}
+
+#[test]
+fn radiance_columns_round_trip_and_version_1_volumes_still_read() {
+    let dir = tempfile::tempdir().unwrap();
+    let manifest = write_with_radiance(dir.path(), Some(1), Some(4)).unwrap();
+    assert_eq!(
+        (manifest.format_version, manifest.radiance),
+        (2, Some(RadianceInfo { sh_degree: 1 }))
+    );
+    let volume = Volume::open(&dir.path().join("lit")).unwrap();
+    let rows = volume.shards()[0].radiance().unwrap();
+    assert_eq!(rows.coefficients, 4);
+    assert_eq!(rows.density, &[[1.5f32; 8], [-2.0; 8]]);
+    // Voxel 1's coefficients start after voxel 0's 12 values.
+    assert_eq!(rows.coefficients_of(1)[0], [3.0, 3.25, 3.5]);
+
+    // A shard that disagrees with the volume's radiance is refused by the writer.
+    for (degree, coefficients) in [(Some(1), None), (None, Some(4)), (Some(1), Some(9))] {
+        let other = tempfile::tempdir().unwrap();
+        let err = write_with_radiance(other.path(), degree, coefficients).unwrap_err();
+        assert!(matches!(err, VolumeError::InvalidInput(_)), "{err}");
+        assert_eq!(fs::read_dir(other.path()).unwrap().count(), 0);
+    }
+
+    // A manifest that claims no radiance while the shards hold it: a mismatch, named.
+    let path = dir.path().join("lit").join(MANIFEST_FILE);
+    let mut json: serde_json::Value = serde_json::from_slice(&fs::read(&path).unwrap()).unwrap();
+    json.as_object_mut().unwrap().remove("radiance");
+    fs::write(&path, json.to_string()).unwrap();
+    let err = Volume::open(&dir.path().join("lit")).unwrap_err();
+    assert!(matches!(err, VolumeError::ManifestMismatch { .. }), "{err}");
+    // Radiance in a version-1 manifest cannot be.
+    json["radiance"] = serde_json::json!({ "sh_degree": 1 });
+    json["format_version"] = 1.into();
+    fs::write(&path, json.to_string()).unwrap();
+    let err = Volume::open(&dir.path().join("lit")).unwrap_err();
+    assert!(matches!(err, VolumeError::InvalidManifest { .. }), "{err}");
+
+    // A version-1 volume (no radiance; its shards' reserved header word 0) reads as before.
+    let old = tempfile::tempdir().unwrap();
+    write_small(old.path(), "old", 8);
+    let path = old.path().join("old").join(MANIFEST_FILE);
+    let mut json: serde_json::Value = serde_json::from_slice(&fs::read(&path).unwrap()).unwrap();
+    json["format_version"] = 1.into();
+    fs::write(&path, json.to_string()).unwrap();
+    let volume = Volume::open_with(&old.path().join("old"), true).unwrap();
+    assert_eq!(volume.manifest().format_version, 1);
+    assert!(volume.shards().iter().all(|s| s.radiance().is_none()));
+    // A version from the future is refused with the versions this build reads.
+    json["format_version"] = 3.into();
+    fs::write(&path, json.to_string()).unwrap();
+    let err = Volume::open(&old.path().join("old"))
+        .unwrap_err()
+        .to_string();
+    assert!(err.contains("versions 1 to 2"), "{err}");
 }

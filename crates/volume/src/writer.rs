@@ -24,6 +24,8 @@ pub struct VolumeSpec {
     pub embedding_space: String,
     pub root: RootCube,
     pub provenance: serde_json::Value,
+    /// SH degree of the radiance columns every shard then holds (`None`: no radiance).
+    pub radiance_sh_degree: Option<usize>,
 }
 
 pub struct VolumeWriter {
@@ -75,6 +77,11 @@ impl VolumeWriter {
                 "feature dimension must be at least 1".into(),
             ));
         }
+        if spec.radiance_sh_degree.is_some_and(|d| d > 3) {
+            return Err(VolumeError::InvalidInput(
+                "the radiance SH degree must be 0 to 3".into(),
+            ));
+        }
         directory
             .create_dir_all(scenes_root)
             .map_err(VolumeError::io(scenes_root))?;
@@ -116,6 +123,13 @@ impl VolumeWriter {
             return Ok(());
         }
         columns.validate(self.spec.feature_dim)?;
+        let want = self.spec.radiance_sh_degree.map(crate::sh_coefficients);
+        if columns.radiance.map(|r| r.coefficients) != want {
+            return Err(VolumeError::InvalidInput(format!(
+                "the volume's radiance columns have {want:?} SH coefficients per channel, this shard {:?}",
+                columns.radiance.map(|r| r.coefficients)
+            )));
+        }
         if let Some(prev) = self.shards.last()
             && columns.keys[0] <= prev.last_key
         {
@@ -199,6 +213,9 @@ impl VolumeWriter {
             max_level,
             voxel_count: self.shards.iter().map(|s| s.voxel_count).sum(),
             shards: std::mem::take(&mut self.shards),
+            radiance: self.spec.radiance_sh_degree.map(|d| crate::RadianceInfo {
+                sh_degree: d as u32,
+            }),
             provenance: self.spec.provenance.clone(),
         };
         let path = self.staging.join(MANIFEST_FILE);

@@ -100,7 +100,7 @@ pub fn demo(args: DemoArgs) -> Result<()> {
         replace: true,
         ..Default::default()
     };
-    let report = fusion::fuse(&scene, &data.join("scenes"), "demo", &options, &|p| {
+    let report = fusion::fuse(&scene, &data.join("scenes"), "demo", &options, None, &|p| {
         progress.update(p.stage.name(), p.stage.name(), p.done, p.total)
     })?;
     progress.finish();
