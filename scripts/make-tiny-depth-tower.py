@@ -18,12 +18,17 @@ Deterministic in --seed. Needs numpy, onnx, onnxruntime (scripts/setup-tools).
 import argparse
 import json
 import os
+import sys
 
 import numpy as np
 import onnx
 from onnx import TensorProto, helper
 
 from tinyonnx import Graph
+
+# LESV's own preparation of an image, replayed in numpy (one copy, beside the export).
+sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), "..", "deploy", "models"))
+from export_depth_anything import lesv_pixels, lesv_size  # noqa: E402
 
 PATCH = 14
 WIDTH = 16
@@ -51,22 +56,6 @@ def build_model(rng):
     return g
 
 
-def working_pixels(image, width, height):
-    """Bilinear resize with half-pixel centres, then normalise: the Rust side's steps."""
-    h, w, _ = image.shape
-    src = image.astype(np.float32) / 255.0
-    fy = np.clip((np.arange(height) + 0.5) * h / height - 0.5, 0, h - 1)
-    fx = np.clip((np.arange(width) + 0.5) * w / width - 0.5, 0, w - 1)
-    y0, x0 = np.floor(fy).astype(int), np.floor(fx).astype(int)
-    y1, x1 = np.minimum(y0 + 1, h - 1), np.minimum(x0 + 1, w - 1)
-    ty, tx = (fy - y0)[:, None, None], (fx - x0)[None, :, None]
-    top = src[y0][:, x0] * (1 - tx) + src[y0][:, x1] * tx
-    bottom = src[y1][:, x0] * (1 - tx) + src[y1][:, x1] * tx
-    out = top * (1 - ty) + bottom * ty
-    out = (out - np.array(MEAN, np.float32)) / np.array(STD, np.float32)
-    return out.transpose(2, 0, 1)[None].astype(np.float32)
-
-
 def make(out_dir, seed):
     import onnxruntime as ort
     os.makedirs(out_dir, exist_ok=True)
@@ -89,12 +78,10 @@ def make(out_dir, seed):
     ys, xs = np.mgrid[0:height, 0:width]
     image = np.stack([127 + 120 * np.sin(xs / (4 + 2 * c) + ys / (3 + c) + c) for c in range(3)], -1)
     image = np.clip(image + rng.normal(0, 10, image.shape), 0, 255).astype(np.uint8)
-    to_w, to_h = INPUT_SIZE / width, INPUT_SIZE / height
-    scale = to_w if abs(1 - to_w) < abs(1 - to_h) else to_h
-    work_w = max(1, round(width * scale / PATCH)) * PATCH
-    work_h = max(1, round(height * scale / PATCH)) * PATCH
+    work_w, work_h = lesv_size(width, height, INPUT_SIZE, PATCH)
     session = ort.InferenceSession(path, providers=["CPUExecutionProvider"])
-    out = session.run(["predicted_depth"], {"pixel_values": working_pixels(image, work_w, work_h)})[0][0]
+    pixels = lesv_pixels(image, work_w, work_h, MEAN, STD)
+    out = session.run(["predicted_depth"], {"pixel_values": pixels})[0][0]
     spec = {
         "input_size": INPUT_SIZE,
         "resolution_step": PATCH,

@@ -293,29 +293,11 @@ fn a_depth_anything_export_runs_in_lesv_as_in_pytorch() {
         assert!(said.contains(step), "missing {step:?} in:\n{said}");
     }
     let tower = lesv_models::depth::DepthTower::load(&out, &runtime).unwrap();
-    let reference: serde_json::Value =
-        serde_json::from_str(&std::fs::read_to_string(out.join("reference.json")).unwrap())
-            .unwrap();
-    let number = |key: &str| reference[key].as_u64().unwrap() as u32;
-    let rgb: Vec<u8> = reference["image_rgb"]
-        .as_array()
-        .unwrap()
-        .iter()
-        .map(|v| v.as_u64().unwrap() as u8)
-        .collect();
-    let image = lesv_scene::RgbImage {
-        width: number("width"),
-        height: number("height"),
-        data: rgb.chunks_exact(3).map(|c| [c[0], c[1], c[2]]).collect(),
-    };
+    let (image, reference) = lesv_models::depth::read_reference(&out).unwrap();
     let got = tower.predict(&image).unwrap();
     assert_eq!((got.width, got.height), (98, 70));
-    let want: Vec<f32> = reference["disparity"]
-        .as_array()
-        .unwrap()
-        .iter()
-        .map(|v| v.as_f64().unwrap() as f32)
-        .collect();
+    assert_eq!((reference.width, reference.height), (98, 70));
+    let want = reference.data;
     let scale = want.iter().fold(0.0f32, |m, v| m.max(v.abs())).max(1e-6);
     let worst = got
         .data

@@ -157,34 +157,26 @@ fn a_depth_free_scene_fuses_through_the_cli_and_its_field_fuses_again_without_tr
     assert_eq!(again["reconstruction"]["voxels"], r["voxels"], "{again}");
     // The same field and the same fusion: the same volume.
     assert_eq!(again["voxel_count"], report["voxel_count"]);
-    // A field that is not one is refused with its reason.
-    let bad = lesv(&[
-        "fuse",
-        demo.scene.to_str().unwrap(),
-        "--data",
-        demo.data.to_str().unwrap(),
-        "--scene-id",
-        "bad",
-        "--svraster",
-        demo.scene.to_str().unwrap(),
-    ]);
-    assert!(!bad.status.success());
-    let stderr = String::from_utf8_lossy(&bad.stderr);
-    assert!(stderr.contains("field.json"), "{stderr}");
-    // So is a depth tower that is not one, before any training.
-    let bad = lesv(&[
-        "fuse",
-        demo.scene.to_str().unwrap(),
-        "--data",
-        demo.data.to_str().unwrap(),
-        "--scene-id",
-        "bad",
-        "--depth-model",
-        demo.scene.to_str().unwrap(),
-    ]);
-    assert!(!bad.status.success());
-    let stderr = String::from_utf8_lossy(&bad.stderr);
-    assert!(stderr.contains("depth_tower.json"), "{stderr}");
+    // A field that is not one is refused with its reason; so is a depth tower that is
+    // not one, before any training.
+    for (flag, reason) in [
+        ("--svraster", "field.json"),
+        ("--depth-model", "depth_tower.json"),
+    ] {
+        let bad = lesv(&[
+            "fuse",
+            demo.scene.to_str().unwrap(),
+            "--data",
+            demo.data.to_str().unwrap(),
+            "--scene-id",
+            "bad",
+            flag,
+            demo.scene.to_str().unwrap(),
+        ]);
+        assert!(!bad.status.success());
+        let stderr = String::from_utf8_lossy(&bad.stderr);
+        assert!(stderr.contains(reason), "{flag}: {stderr}");
+    }
 }
 
 /// How long the job test waits for a state.

@@ -121,6 +121,45 @@ pub fn dev_tiny_depth_tower() -> PathBuf {
     crate::onnx::dev_tool_path("LESV_TINY_DEPTH_TOWER", "models/tiny-depth")
 }
 
+/// The probe a tower directory's `reference.json` holds (written by
+/// `scripts/make-tiny-depth-tower.py` and `deploy/models/export_depth_anything.py`): an
+/// image and the output the tower must give on it. For tests.
+#[doc(hidden)]
+pub fn read_reference(dir: &Path) -> Result<(RgbImage, DepthMap), String> {
+    let path = dir.join("reference.json");
+    let text = std::fs::read(&path).map_err(|e| format!("{}: {e}", path.display()))?;
+    let value: serde_json::Value = serde_json::from_slice(&text).map_err(|e| e.to_string())?;
+    let number = |v: &serde_json::Value| v.as_u64().ok_or("not a number");
+    let (width, height) = (
+        number(&value["width"])? as u32,
+        number(&value["height"])? as u32,
+    );
+    let bytes: Vec<u8> = value["image_rgb"]
+        .as_array()
+        .ok_or("no image_rgb")?
+        .iter()
+        .map(|v| number(v).map(|b| b as u8))
+        .collect::<Result<_, _>>()?;
+    let shape = value["shape"].as_array().ok_or("no shape")?;
+    let data: Vec<f32> = value["disparity"]
+        .as_array()
+        .ok_or("no disparity")?
+        .iter()
+        .map(|v| v.as_f64().map(|x| x as f32).ok_or("not a number"))
+        .collect::<Result<_, _>>()?;
+    let image = RgbImage {
+        width,
+        height,
+        data: bytes.chunks_exact(3).map(|c| [c[0], c[1], c[2]]).collect(),
+    };
+    let output = DepthMap {
+        width: number(&shape[1])? as u32,
+        height: number(&shape[0])? as u32,
+        data,
+    };
+    Ok((image, output))
+}
+
 impl DepthTower {
     /// Loads the runtime (once per process) and the graph, and checks it on a probe image.
     pub fn load(model_dir: &Path, runtime: &Path) -> Result<DepthTower, DepthError> {
@@ -153,11 +192,7 @@ impl DepthTower {
             )));
         }
         identity.extend(serde_json::to_vec(&spec).expect("serialisable"));
-        let fingerprint = format!(
-            "{:08x}{:08x}",
-            crc32fast::hash(&identity),
-            identity.len() as u32
-        );
+        let fingerprint = crate::onnx::fingerprint(&identity);
         let tower = DepthTower {
             spec,
             session: Mutex::new(session),
@@ -260,43 +295,18 @@ mod tests {
     #[test]
     fn the_tiny_tower_matches_python_onnxruntime() {
         let dir = dev_tiny_depth_tower();
-        let reference: serde_json::Value =
-            serde_json::from_slice(&std::fs::read(dir.join("reference.json")).expect(
-                "the tiny depth tower (scripts/setup-tools, or scripts/make-tiny-depth-tower.py)",
-            ))
+        let (image, want) = read_reference(&dir).expect(
+            "the tiny depth tower (scripts/setup-tools, or scripts/make-tiny-depth-tower.py)",
+        );
+        let got = DepthTower::load(&dir, &runtime())
+            .unwrap()
+            .predict(&image)
             .unwrap();
-        let tower = DepthTower::load(&dir, &runtime()).unwrap();
-        let (w, h) = (
-            reference["width"].as_u64().unwrap() as u32,
-            reference["height"].as_u64().unwrap() as u32,
-        );
-        let rgb: Vec<u8> = reference["image_rgb"]
-            .as_array()
-            .unwrap()
-            .iter()
-            .map(|v| v.as_u64().unwrap() as u8)
-            .collect();
-        let image = RgbImage {
-            width: w,
-            height: h,
-            data: rgb.chunks_exact(3).map(|c| [c[0], c[1], c[2]]).collect(),
-        };
-        let got = tower.predict(&image).unwrap();
-        let want: Vec<f32> = reference["disparity"]
-            .as_array()
-            .unwrap()
-            .iter()
-            .map(|v| v.as_f64().unwrap() as f32)
-            .collect();
-        let shape = reference["shape"].as_array().unwrap();
-        assert_eq!(
-            (got.height as u64, got.width as u64),
-            (shape[0].as_u64().unwrap(), shape[1].as_u64().unwrap())
-        );
+        assert_eq!((got.width, got.height), (want.width, want.height));
         let worst = got
             .data
             .iter()
-            .zip(&want)
+            .zip(&want.data)
             .map(|(a, b)| (a - b).abs() / b.abs().max(1e-3))
             .fold(0.0f32, f32::max);
         assert!(worst < 1e-3, "largest relative difference {worst}");

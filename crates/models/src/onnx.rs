@@ -94,6 +94,11 @@ pub fn planar_rgb(
     out
 }
 
+/// Identifies a model by its bytes (graphs and description): CRC32 and length, hex.
+pub fn fingerprint(bytes: &[u8]) -> String {
+    format!("{:08x}{:08x}", crc32fast::hash(bytes), bytes.len() as u32)
+}
+
 /// The input and output names of a loaded graph.
 pub fn io_names(session: &ort::session::Session) -> (Vec<String>, Vec<String>) {
     (

@@ -26,6 +26,8 @@
 /// everything else, and grow without bound as they approach the camera).
 pub const NEAR_SHARE: f32 = 0.05;
 
+use glam::Vec3;
+
 /// Inverse depths at or below this (depth beyond 100 units) give no loss.
 pub const MIN_TARGET: f32 = 0.01;
 
@@ -122,6 +124,30 @@ pub fn pixel_loss(
     Some((error * error, d_depth, -d_x / clamped))
 }
 
+/// The normal prior at one pixel: `1 - n . m` between the normal `n` of the surface the
+/// rendered depths `z` make at the pixel and its right and lower neighbours (camera-space
+/// points `z_k * r_k`, `r_k` each pixel's ray scaled to unit depth) and the normal `m` the
+/// prior's depths make there. Returns the loss and its derivatives with respect to the
+/// three depths; `None` where either triangle is degenerate.
+pub fn normal_loss(z: [f32; 3], rays: [Vec3; 3], prior_z: [f32; 3]) -> Option<(f32, [f32; 3])> {
+    let normal = |z: [f32; 3]| {
+        let p = [rays[0] * z[0], rays[1] * z[1], rays[2] * z[2]];
+        let (a, b) = (p[1] - p[0], p[2] - p[0]);
+        let c = a.cross(b);
+        let length = c.length();
+        (length > 1e-12).then_some((c / length, length, a, b))
+    };
+    let (m, _, _, _) = normal(prior_z)?;
+    let (n, length, a, b) = normal(z)?;
+    let loss = 1.0 - n.dot(m);
+    // d loss / d n = -m; through the normalisation, then the cross product c = a x b.
+    let g_n = -m;
+    let g_c = (g_n - n * n.dot(g_n)) / length;
+    let (g_a, g_b) = (b.cross(g_c), g_c.cross(a));
+    let g_p = [-(g_a + g_b), g_a, g_b];
+    Some((loss, std::array::from_fn(|k| g_p[k].dot(rays[k]))))
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -148,6 +174,38 @@ mod tests {
         let (_, d_depth, d_t) = pixel_loss(0.001, 0.1, 0.5, 0.01).unwrap();
         assert_eq!(d_depth, 0.0);
         assert!(d_t != 0.0);
+    }
+
+    #[test]
+    fn the_normal_gradient_matches_finite_differences() {
+        let rays = [
+            Vec3::new(0.1, -0.05, -1.0),
+            Vec3::new(0.12, -0.05, -1.0),
+            Vec3::new(0.1, -0.07, -1.0),
+        ];
+        let prior = [2.0, 2.1, 1.95];
+        let z = [2.3, 2.25, 2.4];
+        let (loss, grad) = normal_loss(z, rays, prior).unwrap();
+        assert!(loss > 0.0 && loss < 2.0);
+        for k in 0..3 {
+            let h = 1e-3;
+            let (mut plus, mut minus) = (z, z);
+            plus[k] += h;
+            minus[k] -= h;
+            let fd = (normal_loss(plus, rays, prior).unwrap().0 as f64
+                - normal_loss(minus, rays, prior).unwrap().0 as f64)
+                / (2.0 * h as f64);
+            assert!(
+                (fd - grad[k] as f64).abs() < 2e-3 * fd.abs().max(0.1),
+                "{k}: {fd} vs {}",
+                grad[k]
+            );
+        }
+        // The same plane at another distance: no loss (normals ignore the prior's scale).
+        let scaled = prior.map(|p| 1.7 * p);
+        assert!(normal_loss(scaled, rays, prior).unwrap().0.abs() < 1e-5);
+        // Degenerate: all three on one ray.
+        assert!(normal_loss(z, [rays[0]; 3], prior).is_none());
     }
 
     #[test]

@@ -92,10 +92,10 @@ impl ReconstructOptions {
                 "ssim_weight and inside_weight must be finite and not negative".into(),
             ),
             (
-                [t.distortion_weight, t.ascending_weight, t.depth_prior_weight]
+                [t.distortion_weight, t.ascending_weight, t.depth_prior_weight, t.normal_prior_weight]
                     .iter()
                     .all(|w| w.is_finite() && *w >= 0.0),
-                "distortion_weight, ascending_weight and depth_prior_weight must be finite and not negative".into(),
+                "distortion_weight, ascending_weight, depth_prior_weight and normal_prior_weight must be finite and not negative".into(),
             ),
             (
                 (0.0..=1.0).contains(&t.depth_prior_from)

@@ -92,6 +92,9 @@ pub struct TrainOptions {
     pub depth_prior_from: f32,
     /// The prior's weight decays exponentially to this share of itself by the end.
     pub depth_prior_end_mult: f32,
+    /// Weight of the normal prior: the rendered depth's surface normals against those of
+    /// the aligned monocular depth, where a target has a prior (0: off).
+    pub normal_prior_weight: f32,
     /// Shift the prior to each patch's own medians (true) instead of the whole view's
     /// (false, as SVRaster's whole-image loss; on the synthetic room 7.8 % median depth
     /// error against 16.2 % patch-wise); the scale is the view's either way.
@@ -130,6 +133,7 @@ impl Default for TrainOptions {
             depth_prior_weight: 0.3,
             depth_prior_from: 0.15,
             depth_prior_end_mult: 0.1,
+            normal_prior_weight: 0.0,
             depth_prior_patchwise: false,
             adapt_every: 500,
             prune_until: 0.9,
@@ -282,19 +286,20 @@ impl<'a> Trainer<'a> {
             .is_multiple_of(self.options.adapt_every.max(1))
     }
 
-    /// The depth prior's weight in force this iteration.
-    fn prior_weight(&self) -> f32 {
+    /// The priors' schedule this iteration: 0 before `depth_prior_from`, then from 1
+    /// down to `depth_prior_end_mult` at the end; each prior's weight is scaled by it.
+    fn prior_schedule(&self) -> f32 {
         let o = &self.options;
         let (n, from) = (
             o.iterations as f32,
             o.depth_prior_from * o.iterations as f32,
         );
         let it = self.iteration as f32;
-        if it < from || o.depth_prior_weight <= 0.0 {
+        if it < from || !uses_priors(o) {
             return 0.0;
         }
         let ratio = ((it - from) / (n - from).max(1.0)).clamp(0.0, 1.0);
-        o.depth_prior_weight * o.depth_prior_end_mult.powf(ratio)
+        o.depth_prior_end_mult.powf(ratio)
     }
 
     /// The SH degree in use at `iteration`: one more per adaptation period.
@@ -325,7 +330,7 @@ impl<'a> Trainer<'a> {
     /// about 1 024 of its pixels.
     fn align(&self, frame: &Frame, prior: &[f32]) -> Option<Alignment> {
         // The field at the start says nothing yet.
-        if self.options.depth_prior_weight <= 0.0 || self.iteration == 0 {
+        if !uses_priors(&self.options) || self.iteration == 0 {
             return None;
         }
         let (w, h) = (frame.intrinsics.width, frame.intrinsics.height);
@@ -396,7 +401,7 @@ impl<'a> Trainer<'a> {
             },
             patch_count: patches.len(),
             alignment: &self.alignment,
-            prior_weight: self.prior_weight(),
+            prior_schedule: self.prior_schedule(),
         };
         let results: Vec<(Vec<HitRecord>, f64, f64)> = patches
             .par_chunks(4)
@@ -558,8 +563,8 @@ struct PatchContext<'a> {
     distortion: f32,
     patch_count: usize,
     alignment: &'a [Option<Alignment>],
-    /// The depth prior's weight in force this iteration.
-    prior_weight: f32,
+    /// [`Trainer::prior_schedule`] this iteration.
+    prior_schedule: f32,
 }
 
 const SSIM_C1: f64 = 0.01 * 0.01;
@@ -656,14 +661,20 @@ impl PatchContext<'_> {
                 }
             }
         }
-        if let (Some(prior), Some(alignment), true) =
-            (target.prior, self.alignment[view], self.prior_weight > 0.0)
-        {
+        if let (Some(prior), Some(alignment), true) = (
+            target.prior,
+            self.alignment[view],
+            self.prior_schedule > 0.0,
+        ) {
             let outputs: Vec<(RayOutput, f32)> = rays
                 .iter()
                 .map(|r| (r.4, prior.get(r.7).copied().unwrap_or(f32::NAN)))
                 .collect();
             loss += self.prior_term(&outputs, &alignment, &mut grads);
+            if options.normal_prior_weight > 0.0 {
+                loss +=
+                    self.normal_term(frame, (col0, row0, edge), &outputs, &alignment, &mut grads);
+            }
         }
         let mut per_hit = Vec::new();
         for ((ray, hits, colours, weights, _, _, traced, _), grad) in rays.iter().zip(&grads) {
@@ -713,7 +724,8 @@ impl PatchContext<'_> {
         } else {
             None
         };
-        let scale = self.prior_weight as f64 / self.pixels as f64;
+        let scale =
+            (self.options.depth_prior_weight * self.prior_schedule) as f64 / self.pixels as f64;
         let mut loss = 0.0;
         for ((output, y), g) in outputs.iter().zip(grads) {
             if !prior::is_prediction(*y) {
@@ -733,6 +745,77 @@ impl PatchContext<'_> {
         }
         loss
     }
+}
+
+impl PatchContext<'_> {
+    /// The normal prior over one patch (`outputs` row-major, `edge` wide): at each pixel
+    /// with a right and a lower neighbour in the patch, all three more than half opaque
+    /// and with a usable prior, [`prior::normal_loss`] between the rendered depths'
+    /// surface and the aligned prior's; gradients added to `grads`.
+    fn normal_term(
+        &self,
+        frame: &Frame,
+        (col0, row0, edge): (u32, u32, u32),
+        outputs: &[(RayOutput, f32)],
+        alignment: &Alignment,
+        grads: &mut [OutputGrad],
+    ) -> f64 {
+        let near = prior_near(self.options, self.field);
+        let k = &frame.intrinsics;
+        let ray = |p: usize| {
+            let (col, row) = (col0 + p as u32 % edge, row0 + p as u32 / edge);
+            Vec3::new(
+                ((col as f64 + 0.5 - k.cx) / k.fx) as f32,
+                (-(row as f64 + 0.5 - k.cy) / k.fy) as f32,
+                -1.0,
+            )
+        };
+        // Each pixel's rendered depth (normalised by opacity) and the prior's.
+        let depths: Vec<Option<(f32, f32)>> = outputs
+            .iter()
+            .map(|(o, y)| {
+                let opacity = 1.0 - o.transmittance;
+                let target = alignment.target(*y);
+                let usable = prior::is_prediction(*y)
+                    && opacity > 0.5
+                    && target > prior::MIN_TARGET
+                    && target < 1.0 / near;
+                usable.then(|| (o.depth / opacity, 1.0 / target))
+            })
+            .collect();
+        let scale =
+            (self.options.normal_prior_weight * self.prior_schedule) as f64 / self.pixels as f64;
+        let edge = edge as usize;
+        let mut loss = 0.0;
+        for p in 0..outputs.len() {
+            if p % edge + 1 >= edge || p / edge + 1 >= edge {
+                continue;
+            }
+            let at = [p, p + 1, p + edge];
+            let (Some(a), Some(b), Some(c)) = (depths[at[0]], depths[at[1]], depths[at[2]]) else {
+                continue;
+            };
+            let rays = at.map(ray);
+            let Some((l, d_z)) = prior::normal_loss([a.0, b.0, c.0], rays, [a.1, b.1, c.1]) else {
+                continue;
+            };
+            loss += scale * l as f64;
+            for (&q, d) in at.iter().zip(d_z) {
+                // z = D / (1 - T): dz/dD = 1 / (1 - T), dz/dT = D / (1 - T)^2.
+                let (o, _) = &outputs[q];
+                let opacity = 1.0 - o.transmittance;
+                let d = (scale * d as f64) as f32;
+                grads[q].depth += d / opacity;
+                grads[q].transmittance += d * o.depth / (opacity * opacity);
+            }
+        }
+        loss
+    }
+}
+
+/// Whether either prior is on.
+fn uses_priors(options: &TrainOptions) -> bool {
+    options.depth_prior_weight > 0.0 || options.normal_prior_weight > 0.0
 }
 
 /// Trains `field` on `targets` to the end, with `progress` after every iteration.

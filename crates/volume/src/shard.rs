@@ -68,6 +68,21 @@ pub fn columns_for(encoding: FeatureEncoding) -> &'static [Column] {
     }
 }
 
+/// Every column of a shard, in file order: its encoding's, then the radiance columns when
+/// it has `coefficients` SH coefficients per channel (0: none).
+fn column_set(encoding: FeatureEncoding, coefficients: usize) -> Vec<Column> {
+    let radiance: &[Column] = if coefficients > 0 {
+        &RADIANCE_COLUMNS
+    } else {
+        &[]
+    };
+    columns_for(encoding)
+        .iter()
+        .chain(radiance)
+        .copied()
+        .collect()
+}
+
 /// The slot that tells the encodings apart: the fourth column is `Feature` or
 /// `FeatureCodes`.
 const FEATURE_SLOT: usize = 3;
@@ -222,15 +237,7 @@ pub(crate) fn write_shard(
 ) -> Result<(u32, u64)> {
     let n = columns.len() as u64;
     let coefficients = columns.radiance.map_or(0, |r| r.coefficients);
-    let set: Vec<Column> = columns_for(columns.feature.encoding())
-        .iter()
-        .chain(if coefficients > 0 {
-            &RADIANCE_COLUMNS[..]
-        } else {
-            &[]
-        })
-        .copied()
-        .collect();
+    let set = column_set(columns.feature.encoding(), coefficients);
     let mut entries = Vec::with_capacity(set.len());
     let mut offset = header_len(set.len());
     for &column in &set {
@@ -415,15 +422,7 @@ impl Shard {
                 "{coefficients} radiance SH coefficients per channel (at most 16)"
             )));
         }
-        let set: Vec<Column> = columns_for(encoding)
-            .iter()
-            .chain(if coefficients > 0 {
-                &RADIANCE_COLUMNS[..]
-            } else {
-                &[]
-            })
-            .copied()
-            .collect();
+        let set = column_set(encoding, coefficients);
         let mut ranges = Vec::with_capacity(set.len());
         for (slot, column) in set.iter().enumerate() {
             let at = FIXED_HEADER_LEN + slot * COLUMN_ENTRY_LEN;

@@ -11,6 +11,22 @@ fn write_small(root: &Path, id: &str, dim: usize) -> Manifest {
     write_random_volume(root, id, 5_000, dim, 2_000, 7).unwrap()
 }
 
+/// A volume of 2-wide features over the unit cube.
+fn unit_spec(id: &str, radiance_sh_degree: Option<usize>) -> VolumeSpec {
+    VolumeSpec {
+        scene_id: id.into(),
+        feature_dim: 2,
+        feature_encoding: FeatureEncoding::F16,
+        embedding_space: "x".into(),
+        root: RootCube {
+            origin: glam::DVec3::ZERO,
+            root_size: 1.0,
+        },
+        provenance: serde_json::Value::Null,
+        radiance_sh_degree,
+    }
+}
+
 fn shard_path(root: &Path, id: &str, n: usize) -> PathBuf {
     root.join(id).join(format!("shard-{n:05}.lsv"))
 }
@@ -204,18 +220,7 @@ fn missing_shard_is_an_io_error_naming_it() {
 #[test]
 fn writer_rejects_unsorted_keys_and_ragged_columns_and_leaves_nothing() {
     let dir = tempfile::tempdir().unwrap();
-    let spec = VolumeSpec {
-        scene_id: "w".into(),
-        feature_dim: 2,
-        feature_encoding: FeatureEncoding::F16,
-        embedding_space: "x".into(),
-        root: RootCube {
-            origin: glam::DVec3::ZERO,
-            root_size: 1.0,
-        },
-        provenance: serde_json::Value::Null,
-        radiance_sh_degree: None,
-    };
+    let spec = unit_spec("w", None);
     let key = |i| VoxelKey::new(3, i, 0, 0).unwrap().encode();
     let feature = [f16::ONE; 4];
     {
@@ -476,18 +481,7 @@ fn write_with_radiance(
     degree: Option<usize>,
     shard_coefficients: Option<usize>,
 ) -> Result<Manifest> {
-    let spec = VolumeSpec {
-        scene_id: "lit".into(),
-        feature_dim: 2,
-        feature_encoding: FeatureEncoding::F16,
-        embedding_space: "x".into(),
-        root: RootCube {
-            origin: glam::DVec3::ZERO,
-            root_size: 1.0,
-        },
-        provenance: serde_json::Value::Null,
-        radiance_sh_degree: degree,
-    };
+    let spec = unit_spec("lit", degree);
     let keys = [
         VoxelKey::new(3, 1, 0, 0).unwrap().encode(),
         VoxelKey::new(3, 2, 0, 0).unwrap().encode(),

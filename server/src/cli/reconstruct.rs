@@ -50,6 +50,10 @@ pub struct ReconstructArgs {
     /// `--depth-model`'s predictions); 0 turns it off.
     #[arg(long)]
     pub depth_prior_weight: Option<f32>,
+    /// Weight of the normal prior (the rendered surface's normals against the aligned
+    /// monocular depth's); 0 turns it off.
+    #[arg(long)]
+    pub normal_prior_weight: Option<f32>,
     /// Share of the iterations after which the depth prior joins (0 to 1).
     #[arg(long)]
     pub depth_prior_from: Option<f32>,
@@ -95,6 +99,9 @@ impl ReconstructArgs {
                     .depth_prior_weight
                     .unwrap_or(d.train.depth_prior_weight),
                 depth_prior_from: self.depth_prior_from.unwrap_or(d.train.depth_prior_from),
+                normal_prior_weight: self
+                    .normal_prior_weight
+                    .unwrap_or(d.train.normal_prior_weight),
                 depth_prior_patchwise: self.depth_prior_patchwise,
                 photometric: match self.photometric.as_deref() {
                     Some("l1") => Photometric::L1,

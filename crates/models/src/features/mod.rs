@@ -253,11 +253,7 @@ impl ImageTower {
             );
         }
         fingerprint_bytes.extend(serde_json::to_vec(&spec).expect("serialisable"));
-        let fingerprint = format!(
-            "{:08x}{:08x}",
-            crc32fast::hash(&fingerprint_bytes),
-            fingerprint_bytes.len() as u32
-        );
+        let fingerprint = crate::onnx::fingerprint(&fingerprint_bytes);
         let tower = ImageTower {
             spec,
             dir: model_dir.into(),

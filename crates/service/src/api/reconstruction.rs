@@ -119,6 +119,7 @@ pub fn pb_reconstruction(o: &lesv_radiance::ReconstructOptions) -> pb::Reconstru
         depth_prior_from: Some(o.train.depth_prior_from),
         depth_prior_patchwise: o.train.depth_prior_patchwise,
         hold_out_every: Some(o.hold_out_every as u32),
+        normal_prior_weight: Some(o.train.normal_prior_weight),
     }
 }
 
@@ -189,6 +190,9 @@ fn reconstruct_options(
             depth_prior_weight: pb.depth_prior_weight.unwrap_or(d.train.depth_prior_weight),
             depth_prior_from: pb.depth_prior_from.unwrap_or(d.train.depth_prior_from),
             depth_prior_patchwise: pb.depth_prior_patchwise,
+            normal_prior_weight: pb
+                .normal_prior_weight
+                .unwrap_or(d.train.normal_prior_weight),
             ..d.train
         },
         density_init: pb.density_init.unwrap_or(d.density_init),
