@@ -16,7 +16,8 @@
 //!   a pixel's footprint; Adam starts afresh, as SVRaster re-creates its optimiser.
 //!
 //! With a monocular depth prior (a target's `prior`), `depth_prior_weight` times the
-//! prior's loss ([`crate::prior`]) joins from `depth_prior_from` of the iterations on,
+//! prior's depth loss and `normal_prior_weight` times its normal loss ([`crate::prior`])
+//! join from `depth_prior_from` of the iterations on,
 //! its weight decaying to `depth_prior_end_mult` of itself by the end (SVRaster's
 //! `lambda_depthanythingv2`, `depthanythingv2_from`, `_end_mult`).
 //!
@@ -93,7 +94,9 @@ pub struct TrainOptions {
     /// The prior's weight decays exponentially to this share of itself by the end.
     pub depth_prior_end_mult: f32,
     /// Weight of the normal prior: the rendered depth's surface normals against those of
-    /// the aligned monocular depth, where a target has a prior (0: off).
+    /// the aligned monocular depth, where a target has a prior (0: off). 0.05 took the
+    /// synthetic room from 5.5 % to 4.1 % median depth error and mIoU 55.4 to 61.2, the
+    /// corridor from 12.3 % to 8.7 % and 62.2 to 68.2 (README "Reconstruction").
     pub normal_prior_weight: f32,
     /// Shift the prior to each patch's own medians (true) instead of the whole view's
     /// (false, as SVRaster's whole-image loss; on the synthetic room 7.8 % median depth
@@ -133,7 +136,7 @@ impl Default for TrainOptions {
             depth_prior_weight: 0.3,
             depth_prior_from: 0.15,
             depth_prior_end_mult: 0.1,
-            normal_prior_weight: 0.0,
+            normal_prior_weight: 0.05,
             depth_prior_patchwise: false,
             adapt_every: 500,
             prune_until: 0.9,
