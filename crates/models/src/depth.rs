@@ -257,7 +257,7 @@ impl DepthTower {
             .map_err(infer)?;
         let dims: Vec<usize> = shape.iter().map(|&d| d as usize).collect();
         let (oh, ow) = match dims[..] {
-            [1, oh, ow] | [1, 1, oh, ow] => (oh, ow),
+            [1, oh, ow] | [1, 1, oh, ow] if oh > 0 && ow > 0 => (oh, ow),
             _ => {
                 return Err(DepthError::Inference(format!(
                     "output {:?} has shape {dims:?}; expected (1, H, W) or (1, 1, H, W)",

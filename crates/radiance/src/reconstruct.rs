@@ -305,6 +305,9 @@ fn resample(map: &DepthMap, width: u32, height: u32) -> Vec<f32> {
     if (map.width, map.height) == (width, height) {
         return map.data.clone();
     }
+    if map.width == 0 || map.height == 0 || map.data.len() != (map.width * map.height) as usize {
+        return vec![f32::NAN; (width * height) as usize];
+    }
     let (mw, mh) = (map.width as usize, map.height as usize);
     let at = |x: usize, y: usize| map.data[y.min(mh - 1) * mw + x.min(mw - 1)];
     let mut out = Vec::with_capacity((width * height) as usize);
@@ -667,6 +670,29 @@ mod tests {
         let root = initial_bound(&ring, Some(&points), 1.0);
         assert!(root.root_size < 1.2 && root.root_size > 0.9, "{root:?}");
         assert!(contains(&root, DVec3::new(0.45, 0.45, 0.45)));
+    }
+
+    #[test]
+    fn a_prior_map_is_resampled_to_the_camera_bilinearly_and_holes_stay_holes() {
+        let map = DepthMap {
+            width: 2,
+            height: 1,
+            data: vec![1.0, 3.0],
+        };
+        // Four pixels across: the outer two clamp to the ends, the inner two interpolate.
+        assert_eq!(resample(&map, 4, 1), vec![1.0, 1.5, 2.5, 3.0]);
+        // A neighbour without a prediction: the nearest value, never a blend with it.
+        let holed = DepthMap {
+            data: vec![1.0, 0.0],
+            ..map.clone()
+        };
+        assert_eq!(resample(&holed, 4, 1), vec![1.0, 1.0, 0.0, 0.0]);
+        let empty = DepthMap {
+            width: 0,
+            height: 0,
+            data: vec![],
+        };
+        assert!(resample(&empty, 3, 2).iter().all(|v| v.is_nan()));
     }
 
     #[test]
