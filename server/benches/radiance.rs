@@ -95,17 +95,10 @@ fn main() {
         "--no-depth",
     ]);
     let scene = lesv_scene::read_scene(&dir).unwrap();
-    let images: Vec<Vec<[f32; 3]>> = scene
+    let images: Vec<Vec<[u8; 3]>> = scene
         .frames
         .iter()
-        .map(|f| {
-            let image = f.load_rgb().unwrap();
-            image
-                .data
-                .iter()
-                .map(|p| p.map(|c| c as f32 / 255.0))
-                .collect()
-        })
+        .map(|f| f.load_rgb().unwrap().data)
         .collect();
     let targets: Vec<Target> = scene
         .frames

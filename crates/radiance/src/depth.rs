@@ -92,7 +92,7 @@ impl<'a> FieldRenderer<'a> {
     }
 
     /// PSNR (dB) of `frames` against their true colours (row-major, camera resolution).
-    pub fn psnr(&self, frames: &[(&Frame, &[[f32; 3]])]) -> f32 {
+    pub fn psnr(&self, frames: &[(&Frame, &[[u8; 3]])]) -> f32 {
         let (mut squared, mut count) = (0.0f64, 0usize);
         for (frame, truth) in frames {
             let width = frame.intrinsics.width;
@@ -108,7 +108,7 @@ impl<'a> FieldRenderer<'a> {
                         .colour
                         .iter()
                         .zip(&truth[p])
-                        .map(|(a, b)| ((a - b) as f64).powi(2))
+                        .map(|(a, b)| ((a - *b as f32 / 255.0) as f64).powi(2))
                         .sum::<f64>()
                 })
                 .sum::<f64>();

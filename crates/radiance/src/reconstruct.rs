@@ -244,8 +244,8 @@ pub fn initial_field(
     Field::new(root, keys, sh_degree, density)
 }
 
-/// The frames' colours at their cameras' resolution, in 0..1.
-fn targets_of(frames: &[Frame]) -> Result<Vec<Vec<[f32; 3]>>, ReconstructError> {
+/// The frames' colours at their cameras' resolution.
+fn targets_of(frames: &[Frame]) -> Result<Vec<Vec<[u8; 3]>>, ReconstructError> {
     frames
         .iter()
         .map(|frame| {
@@ -257,7 +257,7 @@ fn targets_of(frames: &[Frame]) -> Result<Vec<Vec<[f32; 3]>>, ReconstructError> 
                     let rgb = image
                         .at_image_pixel(col as f64 + 0.5, row as f64 + 0.5, w, h)
                         .unwrap_or([0; 3]);
-                    out.push(rgb.map(|c| c as f32 / 255.0));
+                    out.push(rgb);
                 }
             }
             Ok(out)
@@ -503,7 +503,7 @@ pub fn reconstruct(
         }
     }
     let field = trainer.into_field();
-    let held_out_frames: Vec<(&Frame, &[[f32; 3]])> = scene
+    let held_out_frames: Vec<(&Frame, &[[u8; 3]])> = scene
         .frames
         .iter()
         .zip(&images)

@@ -44,10 +44,10 @@ use crate::render::{HitGrad, OutputGrad, RayOutput, RenderVoxel, clip_near, trac
 use crate::sh;
 
 /// One view to fit: its camera and its colours at the camera's resolution (row-major,
-/// `width x height`, in 0..1).
+/// `width x height`, 8-bit as the images are: a quarter of the memory of floats).
 pub struct Target<'a> {
     pub frame: &'a Frame,
-    pub rgb: &'a [[f32; 3]],
+    pub rgb: &'a [[u8; 3]],
     /// A monocular depth prior at the same resolution: relative inverse depth of any
     /// scale and shift, 0 or NaN where there is no prediction.
     pub prior: Option<&'a [f32]>,
@@ -628,7 +628,7 @@ impl PatchContext<'_> {
                 let traced = trace(self.voxels, &hits, &ray, options.samples);
                 let rendered = traced.render(&colours, options.background, Some(&mut weights));
                 let pixel = (row * width + col) as usize;
-                let truth = target.rgb[pixel];
+                let truth = target.rgb[pixel].map(|c| c as f32 / 255.0);
                 rays.push((ray, hits, colours, weights, rendered, truth, traced, pixel));
             }
         }

@@ -60,7 +60,7 @@ fn frames() -> Vec<Frame> {
         .collect()
 }
 
-fn targets<'a>(frames: &'a [Frame], images: &'a [Vec<[f32; 3]>]) -> Vec<Target<'a>> {
+fn targets<'a>(frames: &'a [Frame], images: &'a [Vec<[u8; 3]>]) -> Vec<Target<'a>> {
     frames
         .iter()
         .zip(images)
@@ -72,11 +72,19 @@ fn targets<'a>(frames: &'a [Frame], images: &'a [Vec<[f32; 3]>]) -> Vec<Target<'
         .collect()
 }
 
-fn images(frames: &[Frame]) -> Vec<Vec<[f32; 3]>> {
+/// A rendering's colours as 8-bit pixels, as training takes them.
+fn pixels(colour: &[[f32; 3]]) -> Vec<[u8; 3]> {
+    colour
+        .iter()
+        .map(|c| c.map(|v| (v * 255.0).round().clamp(0.0, 255.0) as u8))
+        .collect()
+}
+
+fn images(frames: &[Frame]) -> Vec<Vec<[u8; 3]>> {
     let truth = truth();
     frames
         .iter()
-        .map(|f| render_view(&truth, f, 3, [0.0; 3]).colour)
+        .map(|f| pixels(&render_view(&truth, f, 3, [0.0; 3]).colour))
         .collect()
 }
 
@@ -233,7 +241,7 @@ fn a_monocular_prior_places_surfaces_that_colour_cannot() {
         .iter()
         .map(|f| render_view(&grey, f, 3, [0.0; 3]))
         .collect();
-    let images: Vec<Vec<[f32; 3]>> = views.iter().map(|v| v.colour.clone()).collect();
+    let images: Vec<Vec<[u8; 3]>> = views.iter().map(|v| pixels(&v.colour)).collect();
     // A monocular model's answer: the true disparity under its own scale and shift per
     // view.
     let priors: Vec<Vec<f32>> = views
