@@ -295,16 +295,8 @@ fn replacing_a_volume_swaps_it_whole_and_refuses_without_replace() {
         "no staging leftovers"
     );
     let spec = VolumeSpec {
-        scene_id: "s".into(),
         feature_dim: 4,
-        feature_encoding: FeatureEncoding::F16,
-        embedding_space: "x".into(),
-        root: RootCube {
-            origin: glam::DVec3::ZERO,
-            root_size: 1.0,
-        },
-        provenance: serde_json::Value::Null,
-        radiance_sh_degree: None,
+        ..unit_spec("s", None)
     };
     assert!(matches!(
         VolumeWriter::create(dir.path(), spec, false),
