@@ -11,7 +11,7 @@ use lesv_fusion::{self as fusion, FusionError, FusionOptions, FusionReport, Prog
 use lesv_gpu::ComputeDevice;
 use lesv_models::depth::DepthTower;
 use lesv_models::features::{self, ExtractionReport, FeatureError, ImageTower};
-use lesv_radiance::{MonoDepth, ReconstructError, ReconstructReport, reconstruct};
+use lesv_radiance::{MonoDepth, ReconstructError, ReconstructReport, Reconstructed, reconstruct};
 use lesv_scene::{DepthMap, Frame, Scene};
 use serde::Serialize;
 
@@ -153,24 +153,17 @@ pub fn build(
         let cancel = context.cancel.clone();
         let tower = context.depth_tower.map(TowerPrior);
         let mono = tower.as_ref().map(|t| t as &dyn MonoDepth);
-        let (scene, report) =
-            reconstruct_depth(&scene, options, mono, &work_dir, progress, &|| {
-                cancel.as_ref().is_some_and(|c| c.load(Ordering::Relaxed))
-            })?;
+        let done = reconstruct_depth(&scene, options, mono, &work_dir, progress, &|| {
+            cancel.as_ref().is_some_and(|c| c.load(Ordering::Relaxed))
+        })?;
         fusion_options.provenance["reconstruction"] =
-            serde_json::to_value(&report).expect("serialisable");
-        (scene, Some(report))
+            serde_json::to_value(&done.report).expect("serialisable");
+        (done.scene, Some((done.report, done.field)))
     } else {
         (scene, None)
     };
+    let (reconstruction, field) = reconstruction.unzip();
     // The field depth came from goes into the volume as its radiance columns.
-    let field = match &reconstruction {
-        Some(report) => Some(
-            lesv_radiance::store::load(&report.field_dir)
-                .map_err(|e| FusionError::Invalid(format!("reconstruction: {e}")))?,
-        ),
-        None => None,
-    };
     let sampler = field.as_ref().map(lesv_radiance::FieldSampler::new);
     let fusion = fusion::fuse(
         &scene,
@@ -198,7 +191,7 @@ fn reconstruct_depth(
     work_dir: &Path,
     progress: &(dyn Fn(Progress) + Sync),
     cancelled: &(dyn Fn() -> bool + Sync),
-) -> Result<(Scene, ReconstructReport), FusionError> {
+) -> Result<Reconstructed, FusionError> {
     let reconstruction = options.reconstruction.clone().unwrap_or_default();
     let map = |e: ReconstructError| match e {
         ReconstructError::Cancelled => FusionError::Cancelled,

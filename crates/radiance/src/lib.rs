@@ -37,8 +37,8 @@ pub use field::Field;
 pub use image::{TileBins, View, image_ray, pixel_ray, render_view, tile_bins};
 pub use octree::LeafIndex;
 pub use reconstruct::{
-    MonoDepth, ReconstructError, ReconstructOptions, ReconstructReport, needs_reconstruction,
-    reconstruct,
+    MonoDepth, ReconstructError, ReconstructOptions, ReconstructReport, Reconstructed,
+    needs_reconstruction, reconstruct,
 };
 pub use train::{Photometric, Target, TrainOptions, TrainStatus, Trainer, train};
 

@@ -148,6 +148,14 @@ pub enum ReconstructError {
     Cancelled,
 }
 
+/// What reconstruction gives the build: the scene with its depth-free frames pointing at
+/// rendered depth, the report, and the field (for the volume's radiance columns).
+pub struct Reconstructed {
+    pub scene: Scene,
+    pub report: ReconstructReport,
+    pub field: Field,
+}
+
 /// What reconstruction did, for the build report.
 #[derive(Clone, Debug, Serialize)]
 pub struct ReconstructReport {
@@ -407,7 +415,7 @@ pub fn reconstruct(
     work_dir: &Path,
     progress: &(dyn Fn(TrainStatus) + Sync),
     cancelled: &(dyn Fn() -> bool + Sync),
-) -> Result<(Scene, ReconstructReport), ReconstructError> {
+) -> Result<Reconstructed, ReconstructError> {
     let started = Instant::now();
     options.validate().map_err(ReconstructError::Invalid)?;
     if scene.frames.is_empty() {
@@ -527,22 +535,24 @@ pub fn reconstruct(
         psnr: f32::NAN,
         voxels: field.len(),
     });
-    Ok((
+    let report = ReconstructReport {
+        iterations: options.train.iterations,
+        resumed_at,
+        loss: status.loss,
+        psnr: status.psnr,
+        voxels: field.len(),
+        field_bytes: field.bytes(),
+        frames_rendered,
+        frames_with_prior,
+        held_out_psnr,
+        seconds: started.elapsed().as_secs_f64(),
+        field_dir,
+    };
+    Ok(Reconstructed {
         scene,
-        ReconstructReport {
-            iterations: options.train.iterations,
-            resumed_at,
-            loss: status.loss,
-            psnr: status.psnr,
-            voxels: field.len(),
-            field_bytes: field.bytes(),
-            frames_rendered,
-            frames_with_prior,
-            held_out_psnr,
-            seconds: started.elapsed().as_secs_f64(),
-            field_dir,
-        },
-    ))
+        report,
+        field,
+    })
 }
 
 /// `scene` with each depth-free frame's depth rendered from `field` into
@@ -575,7 +585,7 @@ pub fn from_field(
     field_dir: &Path,
     options: &ReconstructOptions,
     work_dir: &Path,
-) -> Result<(Scene, ReconstructReport), ReconstructError> {
+) -> Result<Reconstructed, ReconstructError> {
     let started = Instant::now();
     let field = store::load(field_dir)?;
     if field.is_empty() {
@@ -585,22 +595,24 @@ pub fn from_field(
         )));
     }
     let (scene, frames_rendered) = with_rendered_depth(scene, &field, options, work_dir)?;
-    Ok((
+    let report = ReconstructReport {
+        iterations: 0,
+        resumed_at: 0,
+        loss: f32::NAN,
+        psnr: f32::NAN,
+        voxels: field.len(),
+        field_bytes: field.bytes(),
+        frames_rendered,
+        frames_with_prior: 0,
+        held_out_psnr: None,
+        seconds: started.elapsed().as_secs_f64(),
+        field_dir: field_dir.to_path_buf(),
+    };
+    Ok(Reconstructed {
         scene,
-        ReconstructReport {
-            iterations: 0,
-            resumed_at: 0,
-            loss: f32::NAN,
-            psnr: f32::NAN,
-            voxels: field.len(),
-            field_bytes: field.bytes(),
-            frames_rendered,
-            frames_with_prior: 0,
-            held_out_psnr: None,
-            seconds: started.elapsed().as_secs_f64(),
-            field_dir: field_dir.to_path_buf(),
-        },
-    ))
+        report,
+        field,
+    })
 }
 
 #[cfg(test)]
