@@ -3,9 +3,10 @@
 //! points of the octree's leaves, spherical-harmonic colour, volume rendering front to
 //! back, the gradient that trains them, and the depth maps fusion takes from them.
 //!
-//! On the CPU:
 //! - `render`: one ray through voxels, and its exact gradient;
 //! - `image`: whole views through voxels binned to tiles;
+//! - `kernel`: batches of rays composited and backpropagated, on the CPU (rayon) or the
+//!   GPU (`gpu`, wgpu; `shaders/radiance_*.wgsl`), behind one trait;
 //! - `octree`: the leaves along a ray, by walking the octree;
 //! - `field`: the trainable field (shared corner densities, SH), split and pruned;
 //! - `prior`: the monocular depth prior's loss and alignment;
@@ -22,7 +23,9 @@
 pub mod columns;
 pub mod depth;
 pub mod field;
+pub mod gpu;
 pub mod image;
+pub mod kernel;
 pub mod octree;
 pub mod prior;
 pub mod reconstruct;
@@ -35,6 +38,7 @@ pub use columns::{FieldSampler, field_of_volume};
 pub use depth::FieldRenderer;
 pub use field::Field;
 pub use image::{TileBins, View, image_ray, pixel_ray, render_view, tile_bins};
+pub use kernel::{CpuKernel, Forward, KernelError, RayBatch, RayKernel, TracedBatch, kernel};
 pub use octree::LeafIndex;
 pub use reconstruct::{
     MonoDepth, ReconstructError, ReconstructOptions, ReconstructReport, Reconstructed,
