@@ -5,6 +5,10 @@
 //! - training: iterations/s and rays/s over the default schedule's first 1000
 //!   iterations, and the time until the training rays' PSNR (mean of 50 iterations)
 //!   first reaches 25 dB;
+//! - training's first 200 iterations with each ray kernel (the CPU's, and the GPU's
+//!   when wgpu finds an adapter: lavapipe, a software one, where there is no GPU);
+//! - one training iteration's batch of rays forward and backward through each kernel,
+//!   with their largest differences;
 //! - the forward pass alone, Rust against a numpy implementation of the same formulas
 //!   (trilinear corner density, exp-linear, per-step alpha compositing) on the same rays
 //!   and the same voxel chords, with the largest colour difference between the two (the
@@ -16,7 +20,10 @@
 use std::path::{Path, PathBuf};
 use std::time::Instant;
 
-use lesv_radiance::{Target, Trainer, reconstruct, render, trace};
+use lesv_radiance::{
+    CpuKernel, Forward, HitGrad, OutputGrad, RayBatch, RayKernel, RenderVoxel, Target, Trainer,
+    reconstruct, render, trace,
+};
 use lesv_scene::npy;
 
 mod common;
@@ -120,12 +127,38 @@ fn main() {
         options.density_init,
     );
     let rays_per_iteration = options.train.patches * (options.train.patch as usize).pow(2);
+    let gpu = lesv_gpu::ComputeDevice::Gpu.resolve().ok().flatten();
+    // The first 200 iterations through each kernel, from the same start.
+    let mut kernels: Vec<Box<dyn RayKernel>> = vec![Box::new(CpuKernel)];
+    if let Some(gpu) = &gpu {
+        kernels.push(Box::new(lesv_radiance::gpu::GpuKernel::new(gpu.clone())));
+    }
+    let mut rates = Vec::new();
+    for kernel in kernels {
+        let name = kernel.name();
+        let mut trainer =
+            Trainer::new(field.clone(), &targets, options.train.clone(), 0).with_kernel(kernel);
+        let started = Instant::now();
+        let mut psnr = 0.0;
+        for _ in 0..200 {
+            psnr = trainer.step().unwrap().psnr;
+        }
+        let rate = 200.0 / started.elapsed().as_secs_f64();
+        println!(
+            "training through the {name} kernel, first 200 iterations: {rate:.1} iterations/s, {:.0} rays/s (PSNR {psnr:.2} dB at 200)",
+            rate * rays_per_iteration as f64
+        );
+        rates.push(rate);
+    }
+    if let [cpu, gpu] = rates[..] {
+        println!("  GPU kernel / CPU kernel, iterations/s: {:.2}x", gpu / cpu);
+    }
     let mut trainer = Trainer::new(field, &targets, options.train.clone(), 0);
     let started = Instant::now();
     let (mut recent, mut to_25db) = (Vec::new(), None);
     let iterations = 1000;
     for _ in 0..iterations {
-        let status = trainer.step();
+        let status = trainer.step().unwrap();
         recent.push(status.psnr);
         if recent.len() > 50 {
             recent.remove(0);
@@ -189,6 +222,7 @@ fn main() {
         rays.len(),
         rays.len() as f64 / (rust_ms / 1000.0)
     );
+    kernel_rows(&voxels, &rays, &hit_lists, samples, gpu);
     let Some(python) = python_with_numpy() else {
         println!("numpy peer: skipped (no python3 with numpy)");
         return;
@@ -274,5 +308,78 @@ fn main() {
     println!(
         "numpy peer, same rays and chords: {numpy_ms:.1} ms; Rust (one thread) is {:.1}x faster; largest colour difference {worst:.2e}",
         numpy_ms / rust_ms
+    );
+}
+
+/// One training iteration's worth of rays (4 096) forward and backward through each
+/// kernel: the best of 3 runs each, and how far the GPU's results are from the CPU's.
+fn kernel_rows(
+    voxels: &[RenderVoxel],
+    rays: &[lesv_radiance::Ray],
+    hit_lists: &[Vec<lesv_radiance::Hit>],
+    samples: usize,
+    gpu: Option<std::sync::Arc<lesv_gpu::Gpu>>,
+) {
+    let mut batch = RayBatch::new();
+    for (ray, hits) in rays.iter().zip(hit_lists).take(4096) {
+        let colours: Vec<[f32; 3]> = hits.iter().map(|h| voxels[h.voxel].rgb).collect();
+        batch.push(*ray, hits, &colours);
+    }
+    let grads = vec![
+        OutputGrad {
+            colour: [1e-3, -1e-3, 5e-4],
+            depth: 1e-4,
+            transmittance: -1e-4,
+            distortion: 1e-4,
+            ascending: 1e-4,
+        };
+        batch.len()
+    ];
+    let run = |kernel: &dyn RayKernel| {
+        let (mut forward_ms, mut backward_ms) = (f64::MAX, f64::MAX);
+        let mut result: Option<(Forward, Vec<HitGrad>)> = None;
+        for _ in 0..3 {
+            let started = Instant::now();
+            let traced = kernel.trace(voxels, &batch, samples, [0.0; 3]).unwrap();
+            forward_ms = forward_ms.min(started.elapsed().as_secs_f64() * 1000.0);
+            let started = Instant::now();
+            let per_hit = traced.backward(&grads).unwrap();
+            backward_ms = backward_ms.min(started.elapsed().as_secs_f64() * 1000.0);
+            result = Some((traced.forward().clone(), per_hit));
+        }
+        println!(
+            "ray kernel {}: {} rays, {} hits: forward {forward_ms:.1} ms, backward {backward_ms:.1} ms ({:.0} rays/s both ways)",
+            kernel.name(),
+            batch.len(),
+            batch.hits.len(),
+            batch.len() as f64 / ((forward_ms + backward_ms) / 1000.0)
+        );
+        (forward_ms + backward_ms, result.unwrap())
+    };
+    let (cpu_ms, (cpu_forward, cpu_grads)) = run(&CpuKernel);
+    let Some(gpu) = gpu else {
+        println!("GPU kernel: skipped (no wgpu adapter)");
+        return;
+    };
+    let (gpu_ms, (gpu_forward, gpu_grads)) = run(&lesv_radiance::gpu::GpuKernel::new(gpu));
+    let colour = cpu_forward
+        .outputs
+        .iter()
+        .zip(&gpu_forward.outputs)
+        .flat_map(|(a, b)| (0..3).map(move |c| (a.colour[c] - b.colour[c]).abs()))
+        .fold(0.0f32, f32::max);
+    let largest = cpu_grads
+        .iter()
+        .flat_map(|g| g.density)
+        .fold(0.0f32, |m, d| m.max(d.abs()));
+    let density = cpu_grads
+        .iter()
+        .zip(&gpu_grads)
+        .flat_map(|(a, b)| (0..8).map(move |k| (a.density[k] - b.density[k]).abs()))
+        .fold(0.0f32, f32::max);
+    println!(
+        "  CPU / GPU time: {:.2}x; largest colour difference {colour:.1e}, largest density-gradient difference {:.1e} of the largest gradient",
+        cpu_ms / gpu_ms,
+        density / largest.max(f32::MIN_POSITIVE)
     );
 }

@@ -153,9 +153,15 @@ pub fn build(
         let cancel = context.cancel.clone();
         let tower = context.depth_tower.map(TowerPrior);
         let mono = tower.as_ref().map(|t| t as &dyn MonoDepth);
-        let done = reconstruct_depth(&scene, options, mono, &work_dir, progress, &|| {
-            cancel.as_ref().is_some_and(|c| c.load(Ordering::Relaxed))
-        })?;
+        let done = reconstruct_depth(
+            &scene,
+            options,
+            context.device,
+            mono,
+            &work_dir,
+            progress,
+            &|| cancel.as_ref().is_some_and(|c| c.load(Ordering::Relaxed)),
+        )?;
         fusion_options.provenance["reconstruction"] =
             serde_json::to_value(&done.report).expect("serialisable");
         (done.scene, Some((done.report, done.field)))
@@ -183,16 +189,20 @@ pub fn build(
 }
 
 /// Depth for the frames without it: rendered from the field `options.svraster` names,
-/// or from one trained on the scene's colours.
+/// or from one trained on the scene's colours (its rays composited on `device`).
 fn reconstruct_depth(
     scene: &Scene,
     options: &JobOptions,
+    device: ComputeDevice,
     mono: Option<&dyn MonoDepth>,
     work_dir: &Path,
     progress: &(dyn Fn(Progress) + Sync),
     cancelled: &(dyn Fn() -> bool + Sync),
 ) -> Result<Reconstructed, FusionError> {
-    let reconstruction = options.reconstruction.clone().unwrap_or_default();
+    let reconstruction = lesv_radiance::ReconstructOptions {
+        device,
+        ..options.reconstruction.clone().unwrap_or_default()
+    };
     let map = |e: ReconstructError| match e {
         ReconstructError::Cancelled => FusionError::Cancelled,
         ReconstructError::Scene(e) => FusionError::Scene(e),

@@ -70,6 +70,7 @@ struct Part {
     outputs: wgpu::Buffer,
     max_weight: wgpu::Buffer,
     entry_t: wgpu::Buffer,
+    hit_grads_bytes: u64,
 }
 
 struct GpuTraced<'a> {
@@ -134,11 +135,17 @@ impl RayKernel for GpuKernel {
         }
         let storage = wgpu::BufferUsages::STORAGE;
         let out = wgpu::BufferUsages::STORAGE | wgpu::BufferUsages::COPY_SRC;
-        let boxes: Vec<[f32; 4]> = voxels
+        // Arrays of vec4 bind at least 16 bytes: empty ones get one unused entry (here
+        // and for parts without hits below).
+        let mut boxes: Vec<[f32; 4]> = voxels
             .iter()
             .map(|v| [v.centre.x, v.centre.y, v.centre.z, v.size])
             .collect();
-        let density: Vec<[f32; 8]> = voxels.iter().map(|v| v.density).collect();
+        let mut density: Vec<[f32; 8]> = voxels.iter().map(|v| v.density).collect();
+        if voxels.is_empty() {
+            boxes.push([0.0; 4]);
+            density.push([0.0; 8]);
+        }
         let boxes = gpu.buffer_init("voxel boxes", bytemuck::cast_slice(&boxes), storage);
         let density = gpu.buffer_init("voxel density", bytemuck::cast_slice(&density), storage);
         let mut parts = Vec::new();
@@ -163,7 +170,7 @@ impl RayKernel for GpuKernel {
                 .iter()
                 .map(|o| o - hits.start as u32)
                 .collect();
-            let packed: Vec<[f32; 8]> = batch.hits[hits.clone()]
+            let mut packed: Vec<[f32; 8]> = batch.hits[hits.clone()]
                 .iter()
                 .zip(&batch.colours[hits.clone()])
                 .map(|(h, c)| {
@@ -179,6 +186,9 @@ impl RayKernel for GpuKernel {
                     ]
                 })
                 .collect();
+            if packed.is_empty() {
+                packed.push([0.0; 8]);
+            }
             let grid = gpu.grid((end - start) as u32);
             let params = Params {
                 rays: (end - start) as u32,
@@ -197,6 +207,8 @@ impl RayKernel for GpuKernel {
                 outputs: gpu.buffer("ray outputs", (end - start) as u64 * RAY_BYTES, out),
                 max_weight: gpu.buffer("max weights", hits.len() as u64 * 4, out),
                 entry_t: gpu.buffer("entry transmittance", hits.len() as u64 * 4, out),
+                // At least one entry of three vec4s, as above.
+                hit_grads_bytes: hits.len().max(1) as u64 * HIT_GRAD_BYTES,
                 hits,
             });
         }
@@ -319,7 +331,7 @@ impl TracedBatch for GpuTraced<'_> {
             );
             let hit_grads = gpu.buffer(
                 "hit grads",
-                part.hits.len() as u64 * HIT_GRAD_BYTES,
+                part.hit_grads_bytes,
                 wgpu::BufferUsages::STORAGE | wgpu::BufferUsages::COPY_SRC,
             );
             let [a, b, c, d, e, f] = self.inputs(part);

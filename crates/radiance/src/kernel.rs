@@ -41,6 +41,16 @@ impl RayBatch {
         self.offsets.push(self.hits.len() as u32);
     }
 
+    /// Appends `other`'s rays after this batch's.
+    pub fn append(&mut self, other: &RayBatch) {
+        let base = self.hits.len() as u32;
+        self.rays.extend_from_slice(&other.rays);
+        self.hits.extend_from_slice(&other.hits);
+        self.colours.extend_from_slice(&other.colours);
+        self.offsets
+            .extend(other.offsets.iter().skip(1).map(|o| o + base));
+    }
+
     pub fn len(&self) -> usize {
         self.rays.len()
     }

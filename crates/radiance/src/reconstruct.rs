@@ -12,12 +12,14 @@ use std::path::{Path, PathBuf};
 use std::time::Instant;
 
 use glam::DVec3;
+use lesv_gpu::ComputeDevice;
 use lesv_scene::{DepthMap, Frame, Scene, npy};
 use lesv_volume::RootCube;
 use serde::{Deserialize, Serialize};
 
 use crate::depth::FieldRenderer;
 use crate::field::Field;
+use crate::kernel::{KernelError, kernel};
 use crate::octree::uniform_leaves;
 use crate::store;
 use crate::train::{Target, TrainOptions, TrainStatus, Trainer};
@@ -45,6 +47,10 @@ pub struct ReconstructOptions {
     /// training and the trained field's PSNR on it is reported (0: train on all, as a
     /// build should; SVRaster's `test_every` is 8).
     pub hold_out_every: usize,
+    /// Where rays are composited while training (`auto`: a real GPU when there is one).
+    /// Not part of what a checkpoint belongs to: training resumes on any device.
+    #[serde(skip)]
+    pub device: ComputeDevice,
 }
 
 impl Default for ReconstructOptions {
@@ -58,6 +64,7 @@ impl Default for ReconstructOptions {
             checkpoint_every: 500,
             depth_width: 320,
             hold_out_every: 0,
+            device: ComputeDevice::Auto,
         }
     }
 }
@@ -140,6 +147,8 @@ pub const MAX_VOXELS: usize = 16_000_000;
 pub enum ReconstructError {
     #[error(transparent)]
     Scene(#[from] lesv_scene::SceneError),
+    #[error("training: {0}")]
+    Kernel(#[from] KernelError),
     #[error(transparent)]
     Store(#[from] store::StoreError),
     #[error("{0}")]
@@ -175,6 +184,10 @@ pub struct ReconstructReport {
     pub held_out_psnr: Option<f32>,
     pub seconds: f64,
     pub field_dir: PathBuf,
+    /// Where training composited its rays: "cpu" or the GPU's name (none for an
+    /// imported field).
+    #[serde(default, skip_serializing_if = "String::is_empty")]
+    pub device: String,
 }
 
 /// Whether any frame lacks depth (the scene needs reconstruction).
@@ -455,7 +468,11 @@ pub fn reconstruct(
         .collect();
     let want = CheckpointState {
         iteration: 0,
-        options: options.clone(),
+        // The device is not saved (serde skip), so a checkpoint compares as if on auto.
+        options: ReconstructOptions {
+            device: ComputeDevice::default(),
+            ..options.clone()
+        },
         scene: scene.dir.display().to_string(),
         frames: scene.frames.len(),
         prior,
@@ -488,13 +505,15 @@ pub fn reconstruct(
             "no voxel of the initial grid is in any camera's view".into(),
         ));
     }
-    let mut trainer = Trainer::new(field, &targets, options.train.clone(), resumed_at);
+    let mut trainer = Trainer::new(field, &targets, options.train.clone(), resumed_at)
+        .with_kernel(kernel(options.device)?);
+    let device = trainer.device();
     let mut last = None;
     while !trainer.is_done() {
         if cancelled() {
             return Err(ReconstructError::Cancelled);
         }
-        let status = trainer.step();
+        let status = trainer.step()?;
         progress(status);
         last = Some(status);
         let every = options.checkpoint_every;
@@ -547,6 +566,7 @@ pub fn reconstruct(
         held_out_psnr,
         seconds: started.elapsed().as_secs_f64(),
         field_dir,
+        device,
     };
     Ok(Reconstructed {
         scene,
@@ -607,6 +627,7 @@ pub fn from_field(
         held_out_psnr: None,
         seconds: started.elapsed().as_secs_f64(),
         field_dir: field_dir.to_path_buf(),
+        device: String::new(),
     };
     Ok(Reconstructed {
         scene,

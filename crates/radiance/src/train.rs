@@ -30,7 +30,6 @@
 //! there ([`Trainer::iteration`], [`Trainer::field`]) continues exactly as if it had
 //! never stopped.
 
-use glam::Vec3;
 use lesv_scene::Frame;
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
@@ -38,10 +37,15 @@ use rayon::prelude::*;
 
 use crate::field::Field;
 use crate::image::pixel_ray;
+use crate::kernel::{CpuKernel, KernelError, RayBatch, RayKernel};
 use crate::octree::LeafIndex;
 use crate::prior::{self, Alignment};
-use crate::render::{HitGrad, OutputGrad, RayOutput, RenderVoxel, clip_near, trace};
+use crate::render::{OutputGrad, RenderVoxel, clip_near, trace};
 use crate::sh;
+
+mod patch;
+pub use patch::ssim_with_grad;
+use patch::{Patch, PatchContext, prior_near};
 
 /// One view to fit: its camera and its colours at the camera's resolution (row-major,
 /// `width x height`, 8-bit as the images are: a quarter of the memory of floats).
@@ -205,16 +209,6 @@ impl Adam {
     }
 }
 
-/// What one ray left for the scatter: its hit's gradient and statistics.
-struct HitRecord {
-    voxel: u32,
-    grad: HitGrad,
-    dir: Vec3,
-    max_weight: f32,
-    /// Pixel footprint where the ray enters the voxel (distance / focal length).
-    footprint: f32,
-}
-
 /// Training state; [`Trainer::step`] runs one iteration.
 pub struct Trainer<'a> {
     field: Field,
@@ -235,6 +229,8 @@ pub struct Trainer<'a> {
     max_weight: Vec<f32>,
     priority: Vec<f32>,
     footprint: Vec<f32>,
+    /// Where rays are composited.
+    kernel: Box<dyn RayKernel>,
 }
 
 impl<'a> Trainer<'a> {
@@ -260,9 +256,21 @@ impl<'a> Trainer<'a> {
             priority: Vec::new(),
             footprint: Vec::new(),
             alignment: Vec::new(),
+            kernel: Box::new(CpuKernel),
         };
         trainer.restart();
         trainer
+    }
+
+    /// Composites rays with `kernel` instead of the CPU's (the same field to rounding).
+    pub fn with_kernel(mut self, kernel: Box<dyn RayKernel>) -> Trainer<'a> {
+        self.kernel = kernel;
+        self
+    }
+
+    /// Where rays are composited: "cpu" or the GPU's name.
+    pub fn device(&self) -> String {
+        self.kernel.name()
     }
 
     pub fn field(&self) -> &Field {
@@ -368,13 +376,13 @@ impl<'a> Trainer<'a> {
     }
 
     /// One iteration: render, backpropagate, update; then adapt the voxels at the end of
-    /// an adaptation period.
-    pub fn step(&mut self) -> TrainStatus {
+    /// an adaptation period. Fails only where the kernel does (a GPU's error).
+    pub fn step(&mut self) -> Result<TrainStatus, KernelError> {
         let options = &self.options;
         let mut rng = ChaCha8Rng::seed_from_u64(
             options.seed ^ (self.iteration as u64).wrapping_mul(0x9e37_79b9_7f4a_7c15),
         );
-        let patches: Vec<(usize, u32, u32, u32)> = (0..options.patches.max(1))
+        let patches: Vec<Patch> = (0..options.patches.max(1))
             .map(|_| {
                 let view = rng.random_range(0..self.targets.len());
                 let i = &self.targets[view].frame.intrinsics;
@@ -406,19 +414,34 @@ impl<'a> Trainer<'a> {
             alignment: &self.alignment,
             prior_schedule: self.prior_schedule(),
         };
-        let results: Vec<(Vec<HitRecord>, f64, f64)> = patches
-            .par_chunks(4)
-            .map(|chunk| {
-                let mut records = Vec::new();
-                let (mut loss, mut squared) = (0.0, 0.0);
-                for &patch in chunk {
-                    let (l, s) = context.patch(patch, &mut records);
-                    loss += l;
-                    squared += s;
-                }
-                (records, loss, squared)
-            })
+        // The rays of every patch in one batch, through the kernel forward; each patch's
+        // loss; the whole batch backward.
+        let per_patch: Vec<RayBatch> = patches.par_iter().map(|&p| context.rays(p)).collect();
+        let mut batch = RayBatch::new();
+        let mut starts = Vec::with_capacity(patches.len() + 1);
+        for rays in &per_patch {
+            starts.push(batch.len());
+            batch.append(rays);
+        }
+        starts.push(batch.len());
+        drop(per_patch);
+        let traced = self
+            .kernel
+            .trace(voxels, &batch, options.samples, options.background)?;
+        let forward = traced.forward();
+        let losses: Vec<(Vec<OutputGrad>, f64, f64)> = patches
+            .par_iter()
+            .enumerate()
+            .map(|(n, &p)| context.loss(p, &forward.outputs[starts[n]..starts[n + 1]]))
             .collect();
+        let (mut loss, mut squared) = (0.0, 0.0);
+        let mut grads = Vec::with_capacity(batch.len());
+        for (g, l, s) in losses {
+            grads.extend(g);
+            loss += l;
+            squared += s;
+        }
+        let per_hit = traced.backward(&grads)?;
         // Scatter in a fixed order: the same options give the same field on any number
         // of threads.
         let per = self.field.sh_per_voxel();
@@ -426,36 +449,41 @@ impl<'a> Trainer<'a> {
         let mut grid_touched = Vec::new();
         let mut sh_touched = Vec::new();
         let mut voxel_seen = vec![false; self.field.len()];
-        let (mut loss, mut squared) = (0.0, 0.0);
-        for (records, l, s) in &results {
-            loss += l;
-            squared += s;
-            for r in records {
-                let v = r.voxel as usize;
-                for (c, g) in r.grad.density.iter().enumerate() {
-                    let point = self.field.corners[v][c] as usize;
-                    if self.grid_grad[point] == 0.0 && *g != 0.0 {
-                        grid_touched.push(point as u32);
+        for (n, &(view, ..)) in patches.iter().enumerate() {
+            let k = &self.targets[view].frame.intrinsics;
+            let focal = k.fx.max(k.fy) as f32;
+            for r in starts[n]..starts[n + 1] {
+                let dir = batch.rays[r].dir;
+                let basis = sh::basis(degree, dir);
+                for h in batch.range(r) {
+                    let (hit, grad) = (&batch.hits[h], &per_hit[h]);
+                    let v = hit.voxel;
+                    for (c, g) in grad.density.iter().enumerate() {
+                        let point = self.field.corners[v][c] as usize;
+                        if self.grid_grad[point] == 0.0 && *g != 0.0 {
+                            grid_touched.push(point as u32);
+                        }
+                        self.grid_grad[point] += g;
                     }
-                    self.grid_grad[point] += g;
-                }
-                let basis = sh::basis(degree, r.dir);
-                for (i, b) in basis[..used].iter().enumerate() {
-                    for c in 0..3 {
-                        self.sh_grad[(v * per + i) * 3 + c] += b * r.grad.colour[c];
+                    for (i, b) in basis[..used].iter().enumerate() {
+                        for c in 0..3 {
+                            self.sh_grad[(v * per + i) * 3 + c] += b * grad.colour[c];
+                        }
                     }
-                }
-                if !voxel_seen[v] {
-                    voxel_seen[v] = true;
-                    for i in 0..used * 3 {
-                        sh_touched.push((v * per * 3 + i) as u32);
+                    if !voxel_seen[v] {
+                        voxel_seen[v] = true;
+                        for i in 0..used * 3 {
+                            sh_touched.push((v * per * 3 + i) as u32);
+                        }
                     }
+                    self.priority[v] += grad.priority;
+                    self.max_weight[v] = self.max_weight[v].max(forward.max_weight[h]);
+                    // The pixel's footprint where the ray enters the voxel.
+                    self.footprint[v] = self.footprint[v].min(hit.a.max(1e-3) / focal);
                 }
-                self.priority[v] += r.grad.priority;
-                self.max_weight[v] = self.max_weight[v].max(r.max_weight);
-                self.footprint[v] = self.footprint[v].min(r.footprint);
             }
         }
+        drop(traced);
         grid_touched.sort_unstable();
         grid_touched.dedup();
         let decay = if self.iteration as f32 >= 0.95 * options.iterations as f32 {
@@ -494,7 +522,7 @@ impl<'a> Trainer<'a> {
         if self.at_adaptation() && !self.is_done() {
             self.adapt();
         }
-        status
+        Ok(status)
     }
 
     /// Pruning and subdivision at the end of an adaptation period.
@@ -552,270 +580,6 @@ impl<'a> Trainer<'a> {
     }
 }
 
-/// What every patch of one iteration shares.
-struct PatchContext<'a> {
-    voxels: &'a [RenderVoxel],
-    field: &'a Field,
-    leaves: &'a LeafIndex,
-    targets: &'a [Target<'a>],
-    options: &'a TrainOptions,
-    degree: usize,
-    /// Pixels and patches in the whole iteration (the loss is a mean over them).
-    pixels: usize,
-    /// The distortion weight in force this iteration.
-    distortion: f32,
-    patch_count: usize,
-    alignment: &'a [Option<Alignment>],
-    /// [`Trainer::prior_schedule`] this iteration.
-    prior_schedule: f32,
-}
-
-const SSIM_C1: f64 = 0.01 * 0.01;
-const SSIM_C2: f64 = 0.03 * 0.03;
-
-/// SSIM of one window of `x` against `y`, and its gradient with respect to each `x_i`.
-pub fn ssim_with_grad(x: &[f32], y: &[f32]) -> (f64, Vec<f64>) {
-    let n = x.len() as f64;
-    let mean = |v: &[f32]| v.iter().map(|&a| a as f64).sum::<f64>() / n;
-    let (mx, my) = (mean(x), mean(y));
-    let (mut sxx, mut syy, mut sxy) = (0.0, 0.0, 0.0);
-    for (&a, &b) in x.iter().zip(y) {
-        let (a, b) = (a as f64 - mx, b as f64 - my);
-        sxx += a * a;
-        syy += b * b;
-        sxy += a * b;
-    }
-    (sxx, syy, sxy) = (sxx / n, syy / n, sxy / n);
-    let (a1, a2) = (2.0 * mx * my + SSIM_C1, 2.0 * sxy + SSIM_C2);
-    let (b1, b2) = (mx * mx + my * my + SSIM_C1, sxx + syy + SSIM_C2);
-    let s = a1 * a2 / (b1 * b2);
-    let grad = x
-        .iter()
-        .zip(y)
-        .map(|(&a, &b)| {
-            let (da1, da2) = (2.0 * my / n, 2.0 * (b as f64 - my) / n);
-            let (db1, db2) = (2.0 * mx / n, 2.0 * (a as f64 - mx) / n);
-            s * (da1 / a1 + da2 / a2 - db1 / b1 - db2 / b2)
-        })
-        .collect();
-    (s, grad)
-}
-
-impl PatchContext<'_> {
-    /// Renders one patch, appends its hits' gradients, and returns its share of the loss
-    /// and its summed squared error.
-    fn patch(
-        &self,
-        (view, col0, row0, edge): (usize, u32, u32, u32),
-        out: &mut Vec<HitRecord>,
-    ) -> (f64, f64) {
-        let target = &self.targets[view];
-        let frame = target.frame;
-        let width = frame.intrinsics.width;
-        let focal = frame.intrinsics.fx.max(frame.intrinsics.fy) as f32;
-        let options = self.options;
-        let mut rays = Vec::with_capacity((edge * edge) as usize);
-        for row in row0..row0 + edge {
-            for col in col0..col0 + edge {
-                let ray = pixel_ray(frame, col, row);
-                let mut hits = self.leaves.hits(self.voxels, &ray);
-                clip_near(&mut hits, options.near);
-                let colours: Vec<[f32; 3]> = hits
-                    .iter()
-                    .map(|h| sh::colour(self.degree, self.field.coefficients(h.voxel), ray.dir))
-                    .collect();
-                let mut weights = vec![0.0f32; hits.len()];
-                let traced = trace(self.voxels, &hits, &ray, options.samples);
-                let rendered = traced.render(&colours, options.background, Some(&mut weights));
-                let pixel = (row * width + col) as usize;
-                let truth = target.rgb[pixel].map(|c| c as f32 / 255.0);
-                rays.push((ray, hits, colours, weights, rendered, truth, traced, pixel));
-            }
-        }
-        let total = (3 * self.pixels) as f64;
-        let (mut loss, mut squared) = (0.0f64, 0.0f64);
-        let mut grads = vec![OutputGrad::default(); rays.len()];
-        for (g, (_, _, _, _, rendered, truth, _, _)) in grads.iter_mut().zip(&rays) {
-            for (c, (&got, &want)) in rendered.colour.iter().zip(truth).enumerate() {
-                let error = (got - want) as f64;
-                squared += error * error;
-                let (l, d) = match options.photometric {
-                    Photometric::L1 => (error.abs(), error.signum()),
-                    Photometric::Mse => (error * error, 2.0 * error),
-                };
-                loss += l / total;
-                g.colour[c] = (d / total) as f32;
-            }
-            g.distortion = self.distortion / self.pixels as f32;
-            g.ascending = options.ascending_weight / self.pixels as f32;
-            let t = rendered.transmittance as f64;
-            loss += options.inside_weight as f64 * t * t / self.pixels as f64;
-            g.transmittance = (2.0 * options.inside_weight as f64 * t / self.pixels as f64) as f32;
-        }
-        if options.ssim_weight > 0.0 {
-            let windows = (3 * self.patch_count) as f64;
-            for c in 0..3 {
-                let x: Vec<f32> = rays.iter().map(|r| r.4.colour[c]).collect();
-                let y: Vec<f32> = rays.iter().map(|r| r.5[c]).collect();
-                let (s, d) = ssim_with_grad(&x, &y);
-                loss += options.ssim_weight as f64 * (1.0 - s) / windows;
-                for (g, d) in grads.iter_mut().zip(d) {
-                    g.colour[c] -= (options.ssim_weight as f64 * d / windows) as f32;
-                }
-            }
-        }
-        if let (Some(prior), Some(alignment), true) = (
-            target.prior,
-            self.alignment[view],
-            self.prior_schedule > 0.0,
-        ) {
-            let outputs: Vec<(RayOutput, f32)> = rays
-                .iter()
-                .map(|r| (r.4, prior.get(r.7).copied().unwrap_or(f32::NAN)))
-                .collect();
-            loss += self.prior_term(&outputs, &alignment, &mut grads);
-            if options.normal_prior_weight > 0.0 {
-                loss +=
-                    self.normal_term(frame, (col0, row0, edge), &outputs, &alignment, &mut grads);
-            }
-        }
-        let mut per_hit = Vec::new();
-        for ((ray, hits, colours, weights, _, _, traced, _), grad) in rays.iter().zip(&grads) {
-            traced.backward(colours, options.background, grad, &mut per_hit);
-            for ((hit, g), w) in hits.iter().zip(&per_hit).zip(weights) {
-                out.push(HitRecord {
-                    voxel: hit.voxel as u32,
-                    grad: *g,
-                    dir: ray.dir,
-                    max_weight: *w,
-                    footprint: hit.a.max(1e-3) / focal,
-                });
-            }
-        }
-        (loss, squared)
-    }
-}
-
-/// See [`prior::NEAR_SHARE`].
-fn prior_near(options: &TrainOptions, field: &Field) -> f32 {
-    options
-        .near
-        .max(prior::NEAR_SHARE * field.root.root_size as f32)
-}
-
-impl PatchContext<'_> {
-    /// The depth prior's loss over one patch's rays (`(output, prior value)`), its
-    /// gradient added to `grads`.
-    fn prior_term(
-        &self,
-        outputs: &[(RayOutput, f32)],
-        alignment: &Alignment,
-        grads: &mut [OutputGrad],
-    ) -> f64 {
-        let near = prior_near(self.options, self.field);
-        let around = if self.options.depth_prior_patchwise {
-            let pairs: Vec<(f32, f32)> = outputs
-                .iter()
-                .filter(|(o, y)| prior::is_prediction(*y) && o.median_depth.is_finite())
-                .map(|(o, y)| (1.0 / o.median_depth.max(near), *y))
-                .collect();
-            if 2 * pairs.len() < outputs.len() {
-                return 0.0;
-            }
-            let (mut xs, mut ys): (Vec<f32>, Vec<f32>) = pairs.into_iter().unzip();
-            Some((prior::median(&mut xs), prior::median(&mut ys)))
-        } else {
-            None
-        };
-        let scale =
-            (self.options.depth_prior_weight * self.prior_schedule) as f64 / self.pixels as f64;
-        let mut loss = 0.0;
-        for ((output, y), g) in outputs.iter().zip(grads) {
-            if !prior::is_prediction(*y) {
-                continue;
-            }
-            let target = match around {
-                Some((x_median, y_median)) => alignment.target_around(*y, x_median, y_median),
-                None => alignment.target(*y),
-            };
-            if let Some((l, d_depth, d_t)) =
-                prior::pixel_loss(output.depth, output.transmittance, target, near)
-            {
-                loss += scale * l as f64;
-                g.depth += (scale * d_depth as f64) as f32;
-                g.transmittance += (scale * d_t as f64) as f32;
-            }
-        }
-        loss
-    }
-}
-
-impl PatchContext<'_> {
-    /// The normal prior over one patch (`outputs` row-major, `edge` wide): at each pixel
-    /// with a right and a lower neighbour in the patch, all three more than half opaque
-    /// and with a usable prior, [`prior::normal_loss`] between the rendered depths'
-    /// surface and the aligned prior's; gradients added to `grads`.
-    fn normal_term(
-        &self,
-        frame: &Frame,
-        (col0, row0, edge): (u32, u32, u32),
-        outputs: &[(RayOutput, f32)],
-        alignment: &Alignment,
-        grads: &mut [OutputGrad],
-    ) -> f64 {
-        let near = prior_near(self.options, self.field);
-        let k = &frame.intrinsics;
-        let ray = |p: usize| {
-            let (col, row) = (col0 + p as u32 % edge, row0 + p as u32 / edge);
-            Vec3::new(
-                ((col as f64 + 0.5 - k.cx) / k.fx) as f32,
-                (-(row as f64 + 0.5 - k.cy) / k.fy) as f32,
-                -1.0,
-            )
-        };
-        // Each pixel's rendered depth (normalised by opacity) and the prior's.
-        let depths: Vec<Option<(f32, f32)>> = outputs
-            .iter()
-            .map(|(o, y)| {
-                let opacity = 1.0 - o.transmittance;
-                let target = alignment.target(*y);
-                let usable = prior::is_prediction(*y)
-                    && opacity > 0.5
-                    && target > prior::MIN_TARGET
-                    && target < 1.0 / near;
-                usable.then(|| (o.depth / opacity, 1.0 / target))
-            })
-            .collect();
-        let scale =
-            (self.options.normal_prior_weight * self.prior_schedule) as f64 / self.pixels as f64;
-        let edge = edge as usize;
-        let mut loss = 0.0;
-        for p in 0..outputs.len() {
-            if p % edge + 1 >= edge || p / edge + 1 >= edge {
-                continue;
-            }
-            let at = [p, p + 1, p + edge];
-            let (Some(a), Some(b), Some(c)) = (depths[at[0]], depths[at[1]], depths[at[2]]) else {
-                continue;
-            };
-            let rays = at.map(ray);
-            let Some((l, d_z)) = prior::normal_loss([a.0, b.0, c.0], rays, [a.1, b.1, c.1]) else {
-                continue;
-            };
-            loss += scale * l as f64;
-            for (&q, d) in at.iter().zip(d_z) {
-                // z = D / (1 - T): dz/dD = 1 / (1 - T), dz/dT = D / (1 - T)^2.
-                let (o, _) = &outputs[q];
-                let opacity = 1.0 - o.transmittance;
-                let d = (scale * d as f64) as f32;
-                grads[q].depth += d / opacity;
-                grads[q].transmittance += d * o.depth / (opacity * opacity);
-            }
-        }
-        loss
-    }
-}
-
 /// Whether either prior is on.
 fn uses_priors(options: &TrainOptions) -> bool {
     options.depth_prior_weight > 0.0 || options.normal_prior_weight > 0.0
@@ -832,7 +596,9 @@ pub fn train(
     let mut trainer = Trainer::new(field.clone(), targets, options.clone(), 0);
     let mut last = None;
     while !trainer.is_done() {
-        let status = trainer.step();
+        let status = trainer.step().expect(
+            "the CPU kernel fails only on malformed batches, which the trainer never builds",
+        );
         progress(status);
         last = Some(status);
     }

@@ -30,8 +30,9 @@ pub struct ServerSection {
     pub rescan_secs: u64,
     /// Listen on a non-loopback address without TLS and tokens anyway.
     pub insecure: bool,
-    /// Where scans and fusion run: `auto` (a real GPU when present, else the CPU),
-    /// `cpu`, or `gpu` (any adapter, software ones included; an error without one).
+    /// Where scans, fusion and reconstruction's ray kernels run: `auto` (a real GPU when
+    /// present, else the CPU), `cpu`, or `gpu` (any adapter, software ones included; an
+    /// error without one).
     pub device: lesv_gpu::ComputeDevice,
     /// Ask the kernel to read a scene's shards into the page cache as it loads
     /// (`madvise(WILLNEED)`), so the first query does not wait on the disk.

@@ -167,7 +167,8 @@ struct FuseArgs {
     /// the bytes, so scans read half as much).
     #[arg(long, default_value = "f16")]
     feature_encoding: lesv_volume::FeatureEncoding,
-    /// Where the fusion step runs: auto (a real GPU when present), cpu, or gpu.
+    /// Where the fusion step and reconstruction's ray compositing run: auto (a real GPU
+    /// when present), cpu, or gpu.
     #[arg(long, default_value = "auto")]
     device: lesv_gpu::ComputeDevice,
     /// For frames without a feature file: the image tower that computes them.

@@ -174,13 +174,13 @@ fn training_resumed_at_an_adaptation_continues_exactly() {
     // Stop after 40 iterations (an adaptation), keep only the field, start again.
     let mut first = Trainer::new(start, &targets, options.clone(), 0);
     while first.iteration() < 40 {
-        first.step();
+        first.step().unwrap();
     }
     assert!(first.at_adaptation());
     let checkpoint = first.into_field();
     let mut second = Trainer::new(checkpoint, &targets, options, 40);
     while !second.is_done() {
-        second.step();
+        second.step().unwrap();
     }
     assert_eq!(second.into_field(), whole);
 }
@@ -310,4 +310,67 @@ fn a_monocular_prior_places_surfaces_that_colour_cannot() {
     eprintln!("median depth error: {without:.3} m without the prior, {with:.3} m with it");
     assert!(with < 0.4 * without, "{with} vs {without}");
     assert!(with < 0.03, "{with}");
+}
+
+#[test]
+fn training_through_the_gpu_kernel_follows_the_cpu() {
+    let Some(gpu) = lesv_gpu::adapter_for_test("gpu training") else {
+        return;
+    };
+    let frames = frames();
+    let images = images(&frames);
+    let targets = targets(&frames, &images);
+    let options = TrainOptions {
+        iterations: 300,
+        patches: 32,
+        adapt_every: 100,
+        subdivide_share: 0.3,
+        inside_weight: 0.0,
+        ..Default::default()
+    };
+    let start = Field::new(ROOT, coarse_keys(), 1, crate::field::DENSITY_INIT);
+    let run = |kernel: Box<dyn RayKernel>| {
+        let mut trainer =
+            Trainer::new(start.clone(), &targets, options.clone(), 0).with_kernel(kernel);
+        let mut statuses = Vec::new();
+        while !trainer.is_done() {
+            statuses.push(trainer.step().unwrap());
+        }
+        (trainer.into_field(), statuses)
+    };
+    let (cpu, cpu_run) = run(Box::new(CpuKernel));
+    let (on_gpu, gpu_run) = run(Box::new(crate::gpu::GpuKernel::new(gpu)));
+    // The same rays; rounding apart, the same losses, the same adaptation, the same views.
+    assert_eq!(
+        cpu.keys, on_gpu.keys,
+        "the adaptation split and pruned the same voxels"
+    );
+    for (i, (c, g)) in cpu_run.iter().zip(&gpu_run).enumerate() {
+        assert!(
+            (c.psnr - g.psnr).abs() < 0.05,
+            "iteration {i}: PSNR {} on the CPU, {} on the GPU",
+            c.psnr,
+            g.psnr
+        );
+    }
+    let mean = |s: &[TrainStatus]| s.iter().map(|s| s.loss).sum::<f32>() / s.len() as f32;
+    let (first, last) = (mean(&cpu_run[..30]), mean(&cpu_run[270..]));
+    assert!(
+        last < 0.5 * first,
+        "training fitted: loss {first}, then {last}"
+    );
+    for frame in &frames[..3] {
+        let (a, b) = (
+            render_view(&cpu.render_voxels(), frame, 3, [0.0; 3]),
+            render_view(&on_gpu.render_voxels(), frame, 3, [0.0; 3]),
+        );
+        let diff = a
+            .colour
+            .iter()
+            .zip(&b.colour)
+            .map(|(x, y)| (0..3).map(|c| (x[c] - y[c]).abs()).sum::<f32>() / 3.0)
+            .sum::<f32>()
+            / a.colour.len() as f32;
+        assert!(diff < 2e-3, "mean colour difference {diff}");
+    }
 }
