@@ -28,6 +28,43 @@ fn depth_free_room() -> Demo {
 }
 
 #[test]
+fn a_depth_free_scene_trains_through_the_gpu_kernel_as_through_the_cpu() {
+    let Some(_gpu) = lesv_gpu::adapter_for_test("reconstruction --device gpu") else {
+        return;
+    };
+    let demo = depth_free_room();
+    let run = |id: &str, device: &str| -> serde_json::Value {
+        let out = fuse(
+            &demo.scene,
+            &demo.data,
+            id,
+            &[
+                "--iterations",
+                "120",
+                "--adapt-every",
+                "60",
+                "--device",
+                device,
+                "--json",
+            ],
+        );
+        serde_json::from_str(&out).unwrap()
+    };
+    let (cpu, gpu) = (run("on-cpu", "cpu"), run("on-gpu", "gpu"));
+    let (cpu, gpu) = (&cpu["reconstruction"], &gpu["reconstruction"]);
+    assert_eq!(cpu["device"], "cpu", "{cpu}");
+    let device = gpu["device"].as_str().unwrap();
+    assert!(device != "cpu" && !device.is_empty(), "{gpu}");
+    // The same rays composited on either: the same adaptation, about the same fit.
+    assert_eq!(cpu["voxels"], gpu["voxels"], "{cpu} {gpu}");
+    let (a, b) = (cpu["psnr"].as_f64().unwrap(), gpu["psnr"].as_f64().unwrap());
+    assert!(
+        (a - b).abs() < 0.1 && a > 10.0,
+        "PSNR {a} on the CPU, {b} on {device}"
+    );
+}
+
+#[test]
 fn a_depth_free_scene_fuses_through_the_cli_and_its_field_fuses_again_without_training() {
     let demo = depth_free_room();
     let transforms = std::fs::read_to_string(demo.scene.join("transforms.json")).unwrap();
