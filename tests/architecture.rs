@@ -15,7 +15,7 @@ const ALLOWED: &[(&str, &[&str])] = &[
     ("lesv-volume", &[]),
     ("lesv-scene", &[]),
     ("lesv-gpu", &[]),
-    ("lesv-radiance", &["lesv-scene", "lesv-volume"]),
+    ("lesv-radiance", &["lesv-gpu", "lesv-scene", "lesv-volume"]),
     ("lesv-geometry", &["lesv-scene", "lesv-volume"]),
     ("lesv-models", &["lesv-scene"]),
     (
