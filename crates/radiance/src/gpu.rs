@@ -298,13 +298,7 @@ impl TracedBatch for GpuTraced<'_> {
     }
 
     fn backward(&self, grads: &[OutputGrad]) -> Result<Vec<HitGrad>, KernelError> {
-        if grads.len() != self.batch.len() {
-            return Err(KernelError::Invalid(format!(
-                "{} output gradients for {} rays",
-                grads.len(),
-                self.batch.len()
-            )));
-        }
+        self.batch.check_grads(grads)?;
         let gpu = &self.kernel.gpu;
         let mut encoder = gpu.encoder("radiance backward");
         let mut outputs = Vec::new();

@@ -87,6 +87,20 @@ impl RayBatch {
     }
 }
 
+impl RayBatch {
+    /// Whether `grads` holds one output gradient per ray.
+    pub fn check_grads(&self, grads: &[OutputGrad]) -> Result<(), KernelError> {
+        if grads.len() == self.len() {
+            return Ok(());
+        }
+        Err(KernelError::Invalid(format!(
+            "{} output gradients for {} rays",
+            grads.len(),
+            self.len()
+        )))
+    }
+}
+
 /// What the forward pass gives: one output per ray, and each hit's largest blending
 /// weight along its ray (SVRaster's `max_w`, the pruning statistic).
 #[derive(Clone, Debug, Default, PartialEq)]
@@ -192,13 +206,7 @@ impl TracedBatch for CpuTraced<'_> {
     }
 
     fn backward(&self, grads: &[OutputGrad]) -> Result<Vec<HitGrad>, KernelError> {
-        if grads.len() != self.batch.len() {
-            return Err(KernelError::Invalid(format!(
-                "{} output gradients for {} rays",
-                grads.len(),
-                self.batch.len()
-            )));
-        }
+        self.batch.check_grads(grads)?;
         let per_ray: Vec<Vec<HitGrad>> = (0..self.batch.len())
             .into_par_iter()
             .map(|r| {
