@@ -256,12 +256,28 @@ async fn a_reconstruction_job_shows_its_training_and_resumes_from_its_checkpoint
         .submit_fusion(demo.scene.to_str().unwrap(), "room", options)
         .await
         .unwrap();
-    // Training reports its iteration, loss and PSNR in the stage.
+    // Training reports its iteration, loss and PSNR in the stage, and as numbers.
     let training = wait_for_job(&mut client, &submitted.id, "training", WAIT, |j| {
         j.stage.starts_with("reconstructing (iteration") && j.fraction > 0.3
     })
     .await;
     assert!(training.stage.contains("PSNR"), "{training:?}");
+    let numbers = training
+        .training
+        .expect("the job carries its training numbers");
+    assert_eq!(numbers.iterations, 240, "{numbers:?}");
+    assert!(
+        numbers.iteration > 0 && numbers.iteration <= 240,
+        "{numbers:?}"
+    );
+    assert!(numbers.loss > 0.0 && numbers.psnr > 5.0, "{numbers:?}");
+    // The same numbers as the stage text, which is written at the same moment.
+    assert!(
+        training
+            .stage
+            .contains(&format!("PSNR {:.1} dB", numbers.psnr)),
+        "{training:?}"
+    );
     let checkpoint = demo
         .data
         .join("feature-cache/reconstruction/room/checkpoint");

@@ -152,6 +152,28 @@ pub struct JobRecord {
     pub created_at: f64,
     pub started_at: Option<f64>,
     pub finished_at: Option<f64>,
+    /// The last training iteration's numbers, once a reconstruction has run.
+    pub training: Option<TrainingProgress>,
+}
+
+/// Where a running job is, as its worker records it.
+#[derive(Clone, Debug, PartialEq)]
+pub struct JobProgress {
+    pub stage: String,
+    pub fraction: f64,
+    pub voxels: u64,
+    /// While reconstructing.
+    pub training: Option<TrainingProgress>,
+}
+
+/// One training iteration of a reconstruction, for watchers.
+#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
+pub struct TrainingProgress {
+    pub iteration: u64,
+    pub iterations: u64,
+    pub loss: f32,
+    /// dB, on the iteration's rays.
+    pub psnr: f32,
 }
 
 impl JobRecord {
@@ -696,6 +718,12 @@ impl Jobs {
         let progress = |p: fusion::Progress| {
             let fraction = shares.fraction(&p);
             let stage = p.describe();
+            let training = p.training.map(|t| TrainingProgress {
+                iteration: p.done,
+                iterations: p.total,
+                loss: t.loss,
+                psnr: t.psnr,
+            });
             let mut last = last.lock().unwrap_or_else(|e| e.into_inner());
             let stage_changed = last.2 != Some(p.stage);
             if stage_changed || last.0.elapsed() >= Duration::from_millis(100) {
@@ -704,10 +732,17 @@ impl Jobs {
                 snapshot.state = JobState::Running;
                 (snapshot.stage, snapshot.fraction, snapshot.voxels) =
                     (stage.clone(), fraction, p.voxels);
+                snapshot.training = training.or(snapshot.training);
                 if stage_changed || last.1.elapsed() >= Duration::from_millis(500) {
                     last.1 = Instant::now();
                     last.2 = Some(p.stage);
-                    let _ = self.store.progress(&job.id, &stage, fraction, p.voxels);
+                    let progress = JobProgress {
+                        stage: stage.clone(),
+                        fraction,
+                        voxels: p.voxels,
+                        training,
+                    };
+                    let _ = self.store.progress(&job.id, &progress);
                 }
                 let _ = self.events.send(snapshot);
             }

@@ -7,7 +7,7 @@
 //! Every method is one atomic step: a crash between two calls loses nothing that was
 //! acknowledged.
 
-use super::{JobError, JobRecord, JobSpec, JobState};
+use super::{JobError, JobProgress, JobRecord, JobSpec, JobState};
 
 pub trait JobQueue: Send + Sync {
     /// Adds a queued job and returns it.
@@ -20,7 +20,7 @@ pub trait JobQueue: Send + Sync {
     /// Marks the oldest queued job running (one more attempt) and returns it.
     fn claim_next(&self) -> Result<Option<JobRecord>, JobError>;
     /// Records where a running job is.
-    fn progress(&self, id: &str, stage: &str, fraction: f64, voxels: u64) -> Result<(), JobError>;
+    fn progress(&self, id: &str, progress: &JobProgress) -> Result<(), JobError>;
     /// Ends a job in `state` with its message and (on success) its report.
     fn finish(
         &self,

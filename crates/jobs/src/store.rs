@@ -8,7 +8,7 @@ use std::sync::Mutex;
 use rusqlite::{Connection, OptionalExtension, Row, params};
 
 use super::queue::JobQueue;
-use super::{JobError, JobRecord, JobSpec, JobState, now};
+use super::{JobError, JobProgress, JobRecord, JobSpec, JobState, now};
 
 /// The SQLite sibling of [`JobQueue`].
 pub struct SqliteQueue {
@@ -32,13 +32,16 @@ CREATE TABLE IF NOT EXISTS jobs (
     cancel       INTEGER NOT NULL DEFAULT 0,
     created_at   REAL NOT NULL,
     started_at   REAL,
-    finished_at  REAL
+    finished_at  REAL,
+    -- JSON: the last training iteration's numbers (TrainingProgress), while and after
+    -- a reconstruction runs.
+    training     TEXT
 );
 CREATE INDEX IF NOT EXISTS jobs_state ON jobs(state, seq);
 ";
 
 const COLUMNS: &str = "id, scene_id, source, options, state, stage, fraction, voxels, message, result, \
-                       attempts, cancel, created_at, started_at, finished_at";
+                       attempts, cancel, created_at, started_at, finished_at, training";
 
 fn db_error(e: rusqlite::Error) -> JobError {
     JobError::Store(e.to_string())
@@ -66,6 +69,9 @@ fn record(row: &Row<'_>) -> rusqlite::Result<JobRecord> {
         created_at: row.get(12)?,
         started_at: row.get(13)?,
         finished_at: row.get(14)?,
+        training: row
+            .get::<_, Option<String>>(15)?
+            .and_then(|t| serde_json::from_str(&t).ok()),
     })
 }
 
@@ -85,6 +91,16 @@ impl SqliteQueue {
         db.pragma_update(None, "synchronous", "FULL")
             .map_err(db_error)?;
         db.execute_batch(SCHEMA).map_err(db_error)?;
+        // Databases made before the training column get it (SQLite has no ADD COLUMN IF
+        // NOT EXISTS).
+        let has_training = db
+            .prepare("SELECT 1 FROM pragma_table_info('jobs') WHERE name = 'training'")
+            .and_then(|mut q| q.exists([]))
+            .map_err(db_error)?;
+        if !has_training {
+            db.execute_batch("ALTER TABLE jobs ADD COLUMN training TEXT")
+                .map_err(db_error)?;
+        }
         Ok(SqliteQueue { db: Mutex::new(db) })
     }
 
@@ -183,11 +199,24 @@ impl JobQueue for SqliteQueue {
         Ok(Some(job))
     }
 
-    fn progress(&self, id: &str, stage: &str, fraction: f64, voxels: u64) -> Result<(), JobError> {
+    fn progress(&self, id: &str, progress: &JobProgress) -> Result<(), JobError> {
+        let training = progress
+            .training
+            .as_ref()
+            .map(|t| serde_json::to_string(t).expect("serialisable"));
+        // A stage without training keeps the last training numbers: they say how the
+        // reconstruction ended.
         self.db()
             .execute(
-                "UPDATE jobs SET stage = ?2, fraction = ?3, voxels = ?4 WHERE id = ?1 AND state = 'running'",
-                params![id, stage, fraction, voxels as i64],
+                "UPDATE jobs SET stage = ?2, fraction = ?3, voxels = ?4, training = COALESCE(?5, training) \
+                 WHERE id = ?1 AND state = 'running'",
+                params![
+                    id,
+                    progress.stage,
+                    progress.fraction,
+                    progress.voxels as i64,
+                    training
+                ],
             )
             .map_err(db_error)?;
         Ok(())

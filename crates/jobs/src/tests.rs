@@ -284,7 +284,17 @@ fn a_job_whose_worker_dies_max_attempts_times_ends_failed_instead_of_running_for
     for attempt in 1..=3u32 {
         let claimed = store.claim_next().unwrap().expect("the job is claimed");
         assert_eq!((claimed.id.as_str(), claimed.attempts), ("poison", attempt));
-        store.progress("poison", "integrating", 0.4, 0).unwrap();
+        store
+            .progress(
+                "poison",
+                &JobProgress {
+                    stage: "integrating".into(),
+                    fraction: 0.4,
+                    voxels: 0,
+                    training: None,
+                },
+            )
+            .unwrap();
         let requeued = store.recover(3).unwrap();
         let job = store.get("poison").unwrap().unwrap();
         if attempt < 3 {
@@ -303,5 +313,62 @@ fn a_job_whose_worker_dies_max_attempts_times_ends_failed_instead_of_running_for
     assert!(
         store.claim_next().unwrap().is_none(),
         "a failed job is not run again"
+    );
+}
+
+#[test]
+fn a_database_from_before_the_training_column_opens_and_keeps_its_jobs() {
+    let tmp = tempfile::tempdir().unwrap();
+    let path = tmp.path().join("jobs.db");
+    {
+        // The schema as it was: no training column.
+        let db = rusqlite::Connection::open(&path).unwrap();
+        db.execute_batch(
+            "CREATE TABLE jobs (seq INTEGER PRIMARY KEY AUTOINCREMENT, id TEXT NOT NULL UNIQUE,
+             scene_id TEXT NOT NULL, source TEXT NOT NULL, options TEXT NOT NULL, state TEXT NOT NULL,
+             stage TEXT NOT NULL DEFAULT '', fraction REAL NOT NULL DEFAULT 0,
+             voxels INTEGER NOT NULL DEFAULT 0, message TEXT NOT NULL DEFAULT '', result TEXT,
+             attempts INTEGER NOT NULL DEFAULT 0, cancel INTEGER NOT NULL DEFAULT 0,
+             created_at REAL NOT NULL, started_at REAL, finished_at REAL);
+             INSERT INTO jobs (id, scene_id, source, options, state, created_at)
+             VALUES ('old', 'room', '/scenes/room', '{}', 'queued', 1.0);",
+        )
+        .unwrap();
+    }
+    let store = SqliteQueue::open(&path).unwrap();
+    let old = store.get("old").unwrap().expect("the old job survives");
+    assert_eq!((old.spec.scene_id.as_str(), old.training), ("room", None));
+    store.claim_next().unwrap().unwrap();
+    let training = TrainingProgress {
+        iteration: 120,
+        iterations: 400,
+        loss: 0.02,
+        psnr: 24.5,
+    };
+    let at = |stage: &str, training| JobProgress {
+        stage: stage.into(),
+        fraction: 0.3,
+        voxels: 10,
+        training,
+    };
+    store
+        .progress("old", &at("reconstructing", Some(training)))
+        .unwrap();
+    assert_eq!(store.get("old").unwrap().unwrap().training, Some(training));
+    // A later stage keeps the last training numbers.
+    store.progress("old", &at("fusing", None)).unwrap();
+    let job = store.get("old").unwrap().unwrap();
+    assert_eq!(
+        (job.stage.as_str(), job.training),
+        ("fusing", Some(training))
+    );
+    // Opening again does not add the column twice.
+    drop(store);
+    assert!(
+        SqliteQueue::open(&path)
+            .unwrap()
+            .get("old")
+            .unwrap()
+            .is_some()
     );
 }

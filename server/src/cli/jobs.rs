@@ -105,6 +105,9 @@ pub fn job_json(job: &Job) -> serde_json::Value {
         "stage": job.stage, "fraction": job.fraction, "voxels": job.voxels, "eta_seconds": job.eta_seconds,
         "message": job.message, "attempts": job.attempts, "created_at": job.created_at,
         "started_at": job.started_at, "finished_at": job.finished_at,
+        "training": job.training.as_ref().map(|t| serde_json::json!({
+            "iteration": t.iteration, "iterations": t.iterations, "loss": t.loss, "psnr": t.psnr,
+        })),
         "result": job.result.as_ref().map(|r| serde_json::json!({
             "voxel_count": r.voxel_count, "shard_count": r.shard_count, "frames": r.frames,
             "feature_dim": r.feature_dim, "voxel_size": r.voxel_size, "beta": r.beta,

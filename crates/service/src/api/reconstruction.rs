@@ -68,6 +68,12 @@ fn pb_job(job: &JobRecord) -> pb::Job {
         started_at: job.started_at.unwrap_or(0.0),
         finished_at: job.finished_at.unwrap_or(0.0),
         attempts: job.attempts,
+        training: job.training.map(|t| pb::Training {
+            iteration: t.iteration,
+            iterations: t.iterations,
+            loss: t.loss,
+            psnr: t.psnr,
+        }),
         options: Some(pb::FusionOptions {
             voxel_size: o.voxel_size.map(|v| v as f32),
             beta: o.beta.map(|v| v as f32),
