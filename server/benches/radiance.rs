@@ -5,8 +5,9 @@
 //! - training: iterations/s and rays/s over the default schedule's first 1000
 //!   iterations, and the time until the training rays' PSNR (mean of 50 iterations)
 //!   first reaches 25 dB;
-//! - training's first 200 iterations with each ray kernel (the CPU's, and the GPU's
-//!   when wgpu finds an adapter: lavapipe, a software one, where there is no GPU);
+//! - training's first 600 iterations with each ray kernel (the CPU's, and the GPU's
+//!   when wgpu finds an adapter: lavapipe, a software one, where there is no GPU), and
+//!   each one's time to 25 dB;
 //! - one training iteration's batch of rays forward and backward through each kernel,
 //!   with their largest differences;
 //! - the forward pass alone, Rust against a numpy implementation of the same formulas
@@ -128,7 +129,8 @@ fn main() {
     );
     let rays_per_iteration = options.train.patches * (options.train.patch as usize).pow(2);
     let gpu = lesv_gpu::ComputeDevice::Gpu.resolve().ok().flatten();
-    // The first 200 iterations through each kernel, from the same start.
+    // The first 600 iterations through each kernel, from the same start: speed, and
+    // the time until the training rays' PSNR (mean of 50 iterations) reaches 25 dB.
     let mut kernels: Vec<Box<dyn RayKernel>> = vec![Box::new(CpuKernel)];
     if let Some(gpu) = &gpu {
         kernels.push(Box::new(lesv_radiance::gpu::GpuKernel::new(gpu.clone())));
@@ -139,13 +141,25 @@ fn main() {
         let mut trainer =
             Trainer::new(field.clone(), &targets, options.train.clone(), 0).with_kernel(kernel);
         let started = Instant::now();
-        let mut psnr = 0.0;
-        for _ in 0..200 {
-            psnr = trainer.step().unwrap().psnr;
+        let (mut recent, mut to_25db) = (Vec::new(), None);
+        for _ in 0..600 {
+            let status = trainer.step().unwrap();
+            recent.push(status.psnr);
+            if recent.len() > 50 {
+                recent.remove(0);
+            }
+            let mean = recent.iter().sum::<f32>() / recent.len() as f32;
+            if to_25db.is_none() && recent.len() == 50 && mean >= 25.0 {
+                to_25db = Some((started.elapsed().as_secs_f64(), status.iteration));
+            }
         }
-        let rate = 200.0 / started.elapsed().as_secs_f64();
+        let rate = 600.0 / started.elapsed().as_secs_f64();
+        let reached = match to_25db {
+            Some((s, i)) => format!("25 dB after {s:.1} s (iteration {i})"),
+            None => "25 dB not reached".into(),
+        };
         println!(
-            "training through the {name} kernel, first 200 iterations: {rate:.1} iterations/s, {:.0} rays/s (PSNR {psnr:.2} dB at 200)",
+            "training through the {name} kernel, first 600 iterations: {rate:.1} iterations/s, {:.0} rays/s; {reached}",
             rate * rays_per_iteration as f64
         );
         rates.push(rate);
