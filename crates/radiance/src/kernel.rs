@@ -223,3 +223,57 @@ impl TracedBatch for CpuTraced<'_> {
         Ok(per_ray.into_iter().flatten().collect())
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use glam::Vec3;
+
+    fn ray(x: f32) -> Ray {
+        Ray {
+            origin: Vec3::new(x, 0.0, 0.0),
+            dir: Vec3::Z,
+            depth_scale: 1.0,
+        }
+    }
+
+    fn hit(voxel: usize) -> Hit {
+        Hit {
+            voxel,
+            a: voxel as f32,
+            b: voxel as f32 + 0.5,
+        }
+    }
+
+    #[test]
+    fn appended_batches_are_the_batch_of_all_their_rays() {
+        let (mut first, mut second, mut whole) =
+            (RayBatch::new(), RayBatch::new(), RayBatch::new());
+        let rays: [(f32, Vec<Hit>); 4] = [
+            (0.0, vec![hit(0), hit(2)]),
+            (1.0, vec![]),
+            (2.0, vec![hit(1)]),
+            (3.0, vec![hit(3), hit(0), hit(2)]),
+        ];
+        for (n, (x, hits)) in rays.iter().enumerate() {
+            let colours = vec![[*x; 3]; hits.len()];
+            whole.push(ray(*x), hits, &colours);
+            let half = if n < 2 { &mut first } else { &mut second };
+            half.push(ray(*x), hits, &colours);
+        }
+        let mut appended = first.clone();
+        appended.append(&second);
+        assert_eq!(appended.offsets, [0, 2, 2, 3, 6]);
+        assert_eq!(appended.offsets, whole.offsets);
+        assert_eq!(appended.hits, whole.hits);
+        assert_eq!(appended.colours, whole.colours);
+        assert_eq!(appended.range(3), 3..6);
+        appended.check(4).unwrap();
+        // A hit past the voxels is refused.
+        assert!(appended.check(3).is_err());
+        // Appending an empty batch changes nothing.
+        let before = appended.offsets.clone();
+        appended.append(&RayBatch::new());
+        assert_eq!(appended.offsets, before);
+    }
+}
