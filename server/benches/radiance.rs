@@ -5,9 +5,9 @@
 //! - training: iterations/s and rays/s over the default schedule's first 1000
 //!   iterations, and the time until the training rays' PSNR (mean of 50 iterations)
 //!   first reaches 25 dB;
-//! - training's first 600 iterations with each ray kernel (the CPU's, and the GPU's
-//!   when wgpu finds an adapter: lavapipe, a software one, where there is no GPU), and
-//!   each one's time to 25 dB;
+//! - training's first 600 iterations with each ray kernel (the CPU's, timed inside its
+//!   1000, and the GPU's when wgpu finds an adapter: lavapipe, a software one, where
+//!   there is no GPU), and each one's time to 25 dB;
 //! - one training iteration's batch of rays forward and backward through each kernel,
 //!   with their largest differences;
 //! - the forward pass alone, Rust against a numpy implementation of the same formulas
@@ -128,72 +128,48 @@ fn main() {
         options.density_init,
     );
     let rays_per_iteration = options.train.patches * (options.train.patch as usize).pow(2);
-    let gpu = lesv_gpu::ComputeDevice::Gpu.resolve().ok().flatten();
-    // The first 600 iterations through each kernel, from the same start: speed, and
-    // the time until the training rays' PSNR (mean of 50 iterations) reaches 25 dB.
-    let mut kernels: Vec<Box<dyn RayKernel>> = vec![Box::new(CpuKernel)];
-    if let Some(gpu) = &gpu {
-        kernels.push(Box::new(lesv_radiance::gpu::GpuKernel::new(gpu.clone())));
-    }
-    let mut rates = Vec::new();
-    for kernel in kernels {
-        let name = kernel.name();
-        let mut trainer =
-            Trainer::new(field.clone(), &targets, options.train.clone(), 0).with_kernel(kernel);
-        let started = Instant::now();
-        let (mut recent, mut to_25db) = (Vec::new(), None);
-        for _ in 0..600 {
-            let status = trainer.step().unwrap();
-            recent.push(status.psnr);
-            if recent.len() > 50 {
-                recent.remove(0);
-            }
-            let mean = recent.iter().sum::<f32>() / recent.len() as f32;
-            if to_25db.is_none() && recent.len() == 50 && mean >= 25.0 {
-                to_25db = Some((started.elapsed().as_secs_f64(), status.iteration));
-            }
-        }
-        let rate = 600.0 / started.elapsed().as_secs_f64();
-        let reached = match to_25db {
-            Some((s, i)) => format!("25 dB after {s:.1} s (iteration {i})"),
-            None => "25 dB not reached".into(),
-        };
-        println!(
-            "training through the {name} kernel, first 600 iterations: {rate:.1} iterations/s, {:.0} rays/s; {reached}",
-            rate * rays_per_iteration as f64
-        );
-        rates.push(rate);
-    }
-    if let [cpu, gpu] = rates[..] {
-        println!("  GPU kernel / CPU kernel, iterations/s: {:.2}x", gpu / cpu);
-    }
-    let mut trainer = Trainer::new(field, &targets, options.train.clone(), 0);
-    let started = Instant::now();
-    let (mut recent, mut to_25db) = (Vec::new(), None);
-    let iterations = 1000;
-    for _ in 0..iterations {
-        let status = trainer.step().unwrap();
-        recent.push(status.psnr);
-        if recent.len() > 50 {
-            recent.remove(0);
-        }
-        let mean = recent.iter().sum::<f32>() / recent.len() as f32;
-        if to_25db.is_none() && recent.len() == 50 && mean >= 25.0 {
-            to_25db = Some((started.elapsed().as_secs_f64(), status.iteration));
-        }
-    }
-    let seconds = started.elapsed().as_secs_f64();
+    // The CPU kernel over the first 1000 iterations, the GPU's (when there is one) over
+    // the first 600, from the same start; both compared over their first 600.
+    let mut trainer = Trainer::new(field.clone(), &targets, options.train.clone(), 0);
+    let cpu = timed_training(&mut trainer, 1000);
+    let (iterations, seconds) = (1000, cpu.seconds);
     println!(
         "training, {iterations} iterations of {rays_per_iteration} rays: {:.1} iterations/s, {:.0} rays/s ({} voxels at the end)",
         iterations as f64 / seconds,
         (iterations * rays_per_iteration) as f64 / seconds,
         trainer.field().len()
     );
-    match to_25db {
+    match cpu.to_25db {
         Some((s, i)) => println!(
             "time to 25 dB (training rays, mean of 50 iterations): {s:.1} s (iteration {i})"
         ),
         None => println!("25 dB not reached in {iterations} iterations"),
+    }
+    let gpu = lesv_gpu::ComputeDevice::Gpu.resolve().ok().flatten();
+    let mut rows = vec![("cpu".to_string(), cpu)];
+    if let Some(gpu) = &gpu {
+        let kernel = lesv_radiance::gpu::GpuKernel::new(gpu.clone());
+        let name = kernel.name();
+        let mut on_gpu = Trainer::new(field.clone(), &targets, options.train.clone(), 0)
+            .with_kernel(Box::new(kernel));
+        rows.push((name, timed_training(&mut on_gpu, FIRST)));
+    }
+    for (name, run) in &rows {
+        let reached = match run.to_25db {
+            Some((s, i)) => format!("25 dB after {s:.1} s (iteration {i})"),
+            None => "25 dB not reached".into(),
+        };
+        let rate = FIRST as f64 / run.first_seconds;
+        println!(
+            "training through the {name} kernel, first {FIRST} iterations: {rate:.1} iterations/s, {:.0} rays/s; {reached}",
+            rate * rays_per_iteration as f64
+        );
+    }
+    if let [(_, cpu), (_, gpu)] = &rows[..] {
+        println!(
+            "  GPU kernel / CPU kernel, iterations/s: {:.2}x",
+            cpu.first_seconds / gpu.first_seconds
+        );
     }
 
     // The forward pass on the trained field: every 4th pixel of 8 views.
@@ -323,6 +299,43 @@ fn main() {
         "numpy peer, same rays and chords: {numpy_ms:.1} ms; Rust (one thread) is {:.1}x faster; largest colour difference {worst:.2e}",
         numpy_ms / rust_ms
     );
+}
+
+/// Iterations over which the kernels' training speeds are compared.
+const FIRST: usize = 600;
+
+/// How a training run went: seconds for its first [`FIRST`] iterations and in all, and
+/// when the training rays' PSNR (mean of 50 iterations) first reached 25 dB (seconds,
+/// iteration).
+struct TimedTraining {
+    first_seconds: f64,
+    seconds: f64,
+    to_25db: Option<(f64, usize)>,
+}
+
+/// Runs `iterations` (at least [`FIRST`]) of `trainer`, timed.
+fn timed_training(trainer: &mut Trainer, iterations: usize) -> TimedTraining {
+    let started = Instant::now();
+    let (mut recent, mut to_25db, mut first_seconds) = (Vec::new(), None, 0.0);
+    for n in 1..=iterations {
+        let status = trainer.step().unwrap();
+        recent.push(status.psnr);
+        if recent.len() > 50 {
+            recent.remove(0);
+        }
+        let mean = recent.iter().sum::<f32>() / recent.len() as f32;
+        if to_25db.is_none() && recent.len() == 50 && mean >= 25.0 {
+            to_25db = Some((started.elapsed().as_secs_f64(), status.iteration));
+        }
+        if n == FIRST {
+            first_seconds = started.elapsed().as_secs_f64();
+        }
+    }
+    TimedTraining {
+        first_seconds,
+        seconds: started.elapsed().as_secs_f64(),
+        to_25db,
+    }
 }
 
 /// One training iteration's worth of rays (4 096) forward and backward through each

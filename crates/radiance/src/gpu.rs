@@ -70,7 +70,6 @@ struct Part {
     outputs: wgpu::Buffer,
     max_weight: wgpu::Buffer,
     entry_t: wgpu::Buffer,
-    hit_grads_bytes: u64,
 }
 
 struct GpuTraced<'a> {
@@ -207,8 +206,6 @@ impl RayKernel for GpuKernel {
                 outputs: gpu.buffer("ray outputs", (end - start) as u64 * RAY_BYTES, out),
                 max_weight: gpu.buffer("max weights", hits.len() as u64 * 4, out),
                 entry_t: gpu.buffer("entry transmittance", hits.len() as u64 * 4, out),
-                // At least one entry of three vec4s, as above.
-                hit_grads_bytes: hits.len().max(1) as u64 * HIT_GRAD_BYTES,
                 hits,
             });
         }
@@ -325,7 +322,8 @@ impl TracedBatch for GpuTraced<'_> {
             );
             let hit_grads = gpu.buffer(
                 "hit grads",
-                part.hit_grads_bytes,
+                // At least one entry of three vec4s, as for the inputs.
+                part.hits.len().max(1) as u64 * HIT_GRAD_BYTES,
                 wgpu::BufferUsages::STORAGE | wgpu::BufferUsages::COPY_SRC,
             );
             let [a, b, c, d, e, f] = self.inputs(part);
