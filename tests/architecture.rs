@@ -16,6 +16,10 @@ const ALLOWED: &[(&str, &[&str])] = &[
     ("lesv-scene", &[]),
     ("lesv-gpu", &[]),
     ("lesv-radiance", &["lesv-gpu", "lesv-scene", "lesv-volume"]),
+    (
+        "lesv-render",
+        &["lesv-radiance", "lesv-scene", "lesv-volume"],
+    ),
     ("lesv-geometry", &["lesv-scene", "lesv-volume"]),
     ("lesv-models", &["lesv-scene"]),
     (

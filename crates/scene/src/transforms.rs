@@ -44,18 +44,23 @@ impl Frame {
     /// A pinhole camera at `eye` looking down world -Z (+Y up), for geometry tests.
     #[doc(hidden)]
     pub fn looking_down_for_tests(eye: DVec3, width: u32, height: u32, focal: f64) -> Frame {
-        let cam_to_world = DMat4::from_translation(eye);
+        let intrinsics = Intrinsics {
+            fx: focal,
+            fy: focal,
+            cx: width as f64 / 2.0,
+            cy: height as f64 / 2.0,
+            width,
+            height,
+        };
+        Frame::posed("test", intrinsics, DMat4::from_translation(eye))
+    }
+
+    /// A frame that is only a camera (no files): what a renderer looks through.
+    pub fn posed(name: &str, intrinsics: Intrinsics, cam_to_world: DMat4) -> Frame {
         Frame {
             index: 0,
-            name: "test".into(),
-            intrinsics: Intrinsics {
-                fx: focal,
-                fy: focal,
-                cx: width as f64 / 2.0,
-                cy: height as f64 / 2.0,
-                width,
-                height,
-            },
+            name: name.into(),
+            intrinsics,
             cam_to_world,
             world_to_cam: cam_to_world.inverse(),
             image_path: PathBuf::new(),
