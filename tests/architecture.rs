@@ -52,6 +52,7 @@ const ALLOWED: &[(&str, &[&str])] = &[
             "lesv-query",
             "lesv-jobs",
             "lesv-radiance",
+            "lesv-render",
         ],
     ),
     (

@@ -22,7 +22,10 @@ use pb::reconstruction_client::ReconstructionClient;
 use pb::scene_query_client::SceneQueryClient;
 use tonic::transport::Channel;
 
-pub use lesv_proto::v1::{FusionOptions, Job, JobEvent, JobState, SceneInfo};
+pub use lesv_proto::v1::{Camera, FusionOptions, Job, JobEvent, JobState, SceneInfo};
+pub use render::{RenderOptions, RenderedView};
+
+mod render;
 
 /// Points per request chunk by default: 64 Ki points = 768 KiB of xyz.
 pub const DEFAULT_CHUNK_POINTS: usize = 65_536;
@@ -108,6 +111,21 @@ impl Labels {
         match &self.kind {
             LabelKind::Embeddings { count, .. } => *count,
             LabelKind::Texts(t) => t.len(),
+        }
+    }
+
+    /// The wire's two forms: embeddings or prompts (one of them empty).
+    fn to_pb(&self) -> (Option<pb::LabelEmbeddings>, Vec<String>) {
+        match &self.kind {
+            LabelKind::Embeddings { count, dim, data } => (
+                Some(pb::LabelEmbeddings {
+                    data: data.iter().flat_map(|v| v.to_le_bytes()).collect(),
+                    count: *count as u32,
+                    dim: *dim as u32,
+                }),
+                vec![],
+            ),
+            LabelKind::Texts(t) => (None, t.clone()),
         }
     }
 
@@ -473,20 +491,8 @@ impl Client {
                 } else {
                     String::new()
                 },
-                labels: match (&labels.kind, first) {
-                    (LabelKind::Embeddings { count, dim, data }, true) => {
-                        Some(pb::LabelEmbeddings {
-                            data: data.iter().flat_map(|v| v.to_le_bytes()).collect(),
-                            count: *count as u32,
-                            dim: *dim as u32,
-                        })
-                    }
-                    _ => None,
-                },
-                label_texts: match (&labels.kind, first) {
-                    (LabelKind::Texts(t), true) => t.clone(),
-                    _ => vec![],
-                },
+                labels: first.then(|| labels.to_pb().0).flatten(),
+                label_texts: if first { labels.to_pb().1 } else { vec![] },
                 points: part
                     .iter()
                     .flatten()

@@ -229,14 +229,53 @@ impl SceneIndex {
         })
     }
 
-    pub fn transfer(
+    /// Each voxel's best label (its row of `labels`), in volume order: the label whose
+    /// embedding has the highest cosine with the voxel's feature. A block of voxels at
+    /// a time, so no voxels x labels array is ever held; the budget is checked between
+    /// blocks.
+    pub fn voxel_labels(
         &self,
-        points: &[[f32; 3]],
         labels: &LabelMatrix,
-        params: TransferParams,
-        want_features: bool,
         budget: &super::Budget,
-    ) -> Result<TransferResult, QueryError> {
+    ) -> Result<Vec<i32>, QueryError> {
+        self.check_label_width(labels)?;
+        let isa = crate::kernel::Isa::detect();
+        let parts = self.volume.feature_rows();
+        let chunks = crate::backend::chunks(&parts);
+        let mut out = vec![-1i32; self.volume.voxel_count()];
+        let mut rest = out.as_mut_slice();
+        let mut work = Vec::with_capacity(chunks.len());
+        for chunk in &chunks {
+            let (part, tail) = rest.split_at_mut(chunk.rows.len());
+            work.push((chunk, part));
+            rest = tail;
+        }
+        // 1 MiB of cosines at a time.
+        let per_block = ((1 << 18) / labels.count()).max(1);
+        work.into_par_iter()
+            .try_for_each_init(Vec::new, |scratch, (chunk, out)| {
+                let mut start = 0;
+                while start < chunk.rows.len() {
+                    budget.check()?;
+                    let n = per_block.min(chunk.rows.len() - start);
+                    scratch.resize(n * labels.count(), 0.0);
+                    crate::kernel::dot_rows(isa, chunk.rows.slice(start, n), &labels.rows, scratch);
+                    for (v, cosines) in scratch.chunks_exact(labels.count()).enumerate() {
+                        let best = cosines
+                            .iter()
+                            .enumerate()
+                            .max_by(|a, b| a.1.total_cmp(b.1).then(b.0.cmp(&a.0)));
+                        out[start + v] = best.map_or(-1, |(c, _)| c as i32);
+                    }
+                    start += n;
+                }
+                Ok::<_, QueryError>(())
+            })?;
+        self.check_mapping()?;
+        Ok(out)
+    }
+
+    fn check_label_width(&self, labels: &LabelMatrix) -> Result<(), QueryError> {
         let dim = self.volume.feature_dim();
         if labels.dim() != dim {
             return Err(QueryError::InvalidArgument(format!(
@@ -245,6 +284,19 @@ impl SceneIndex {
                 self.volume.scene_id()
             )));
         }
+        Ok(())
+    }
+
+    pub fn transfer(
+        &self,
+        points: &[[f32; 3]],
+        labels: &LabelMatrix,
+        params: TransferParams,
+        want_features: bool,
+        budget: &super::Budget,
+    ) -> Result<TransferResult, QueryError> {
+        self.check_label_width(labels)?;
+        let dim = self.volume.feature_dim();
         if points.is_empty() {
             return Err(QueryError::InvalidArgument(
                 "the point chunk is empty: send at least one xyz triple".into(),
@@ -394,6 +446,42 @@ mod tests {
             )
             .unwrap();
         assert_eq!(out.labels, vec![-1]);
+    }
+
+    #[test]
+    fn every_voxel_takes_the_label_nearest_its_feature() {
+        let (_dir, index) = index(3_000);
+        // Three random unit labels; the best of each voxel computed here in f64.
+        let rows: Vec<f32> = (0..12)
+            .map(|i| ((i * 7919 % 23) as f32 - 11.0) / 11.0)
+            .collect();
+        let labels = LabelMatrix::new(3, 4, rows).unwrap();
+        let got = index
+            .voxel_labels(&labels, &crate::Budget::unlimited())
+            .unwrap();
+        assert_eq!(got.len(), 3_000);
+        let mut ties = 0;
+        for (v, &label) in got.iter().enumerate() {
+            let feature = index.feature(v);
+            let cos: Vec<f64> = labels
+                .rows
+                .chunks_exact(4)
+                .map(|r| r.iter().zip(&feature).map(|(a, b)| (a * b) as f64).sum())
+                .collect();
+            let best = (0..3).max_by(|&a, &b| cos[a].total_cmp(&cos[b])).unwrap();
+            if label != best as i32 {
+                // Only a near tie may go either way (f16 features).
+                assert!((cos[best] - cos[label as usize]).abs() < 1e-3, "voxel {v}");
+                ties += 1;
+            }
+        }
+        assert!(ties < 30, "{ties} ties");
+        let wide = LabelMatrix::new(1, 5, vec![1.0; 5]).unwrap();
+        assert!(
+            index
+                .voxel_labels(&wide, &crate::Budget::unlimited())
+                .is_err()
+        );
     }
 
     #[test]

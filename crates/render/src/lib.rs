@@ -6,14 +6,16 @@
 //! - with radiance columns (a reconstructed scene, `crates/volume/src/FORMAT.md` version
 //!   2), each voxel's corner densities and SH colour, as the radiance field renders them
 //!   (`lesv_radiance::render`);
-//! - otherwise the voxels' geometry: each voxel is an opaque cube in its fused colour, so
-//!   a pixel sees the first voxel its ray crosses, at the middle of its chord.
+//! - otherwise the voxels' geometry: a pixel sees the fused surface where its ray meets
+//!   it, placed inside the voxels by their TSDF (`SceneRenderer::surface`), in the
+//!   colour of the voxel there.
 //!
-//! Per-voxel values (a query's scores, a label per voxel; computed by `lesv-query`) are
-//! composited with the same blending weights as colour: a pixel's score is the weighted
-//! mean of the scores along its ray, its label the label of the voxel that contributes
-//! most. A pixel "sees something" where the ray's opacity reaches one half (its median
-//! depth exists); elsewhere depth and score are NaN and the label is -1.
+//! Per-voxel values (a query's scores, a label per voxel; computed by `lesv-query`) go
+//! with colour: through a radiance field, a pixel's score is the blending-weighted mean
+//! of the scores along its ray and its label that of the voxel that weighs most, and a
+//! pixel sees something where the ray's opacity reaches one half (its median depth);
+//! through the geometry, a pixel takes the score and label of the voxel where its ray
+//! meets the surface. Where a pixel sees nothing, depth and score are NaN, the label -1.
 //!
 //! Depends on `lesv-radiance` (the octree walk and the compositing), `lesv-scene` (the
 //! camera model of transforms.json) and `lesv-volume`.
@@ -21,7 +23,7 @@
 use std::ops::Range;
 
 use glam::{DMat4, DVec4};
-use lesv_radiance::render::{RenderVoxel, trace};
+use lesv_radiance::render::{Hit, Ray, RenderVoxel, trace};
 use lesv_radiance::{LeafIndex, image_ray, sh};
 use lesv_scene::{Frame, Intrinsics};
 use lesv_volume::{Volume, VoxelKey};
@@ -29,10 +31,6 @@ use rayon::prelude::*;
 
 /// Largest image side a camera may ask for.
 pub const MAX_SIDE: u32 = 16_384;
-
-/// Raw density of a voxel rendered as geometry: opaque past a chord of a micrometre
-/// (optical depth `STEP_SZ_SCALE * length * density`).
-const OPAQUE: f32 = 1.0e4;
 
 #[derive(Debug, thiserror::Error)]
 pub enum RenderError {
@@ -97,6 +95,11 @@ impl Camera {
         })
     }
 
+    /// [`Camera::new`] with the pose as transforms.json writes it: 16 numbers, row-major.
+    pub fn from_rows(intrinsics: Intrinsics, rows: [f64; 16]) -> Result<Camera, RenderError> {
+        Camera::new(intrinsics, DMat4::from_cols_array(&rows).transpose())
+    }
+
     /// The same view at `width x height` pixels (focal lengths and principal point
     /// scaled per axis).
     pub fn resized(&self, width: u32, height: u32) -> Result<Camera, RenderError> {
@@ -134,7 +137,7 @@ impl Camera {
 pub enum Geometry {
     /// The volume's radiance columns: densities and SH colour.
     Radiance,
-    /// The voxels themselves, as opaque cubes in their fused colour.
+    /// The voxels' fused surface (their TSDF) in their fused colour.
     Voxels,
 }
 
@@ -180,6 +183,10 @@ pub struct SceneRenderer {
     /// SH degree and coefficients per voxel (voxel-major), with radiance columns.
     sh: Option<(usize, Vec<[f32; 3]>)>,
     samples: usize,
+    /// Without radiance columns: each voxel's TSDF (truncation units, NaN unknown)...
+    tsdf: Vec<f32>,
+    /// ... and the truncation distance, in voxels (of each voxel's own size).
+    truncation: f32,
 }
 
 /// One pixel's answer.
@@ -201,19 +208,23 @@ impl SceneRenderer {
                 sh: Some((field.sh_degree, field.sh)),
                 // As training renders (`TrainOptions::samples`' default).
                 samples: 2,
+                tsdf: Vec::new(),
+                truncation: 0.0,
             };
         }
         let root = volume.root_cube();
         let mut keys = Vec::with_capacity(volume.voxel_count());
         let mut voxels = Vec::with_capacity(volume.voxel_count());
+        let mut tsdf = Vec::with_capacity(volume.voxel_count());
         for shard in volume.shards() {
+            tsdf.extend_from_slice(shard.geometry());
             for (&raw, rgba) in shard.keys().iter().zip(shard.colour()) {
                 let key = VoxelKey::decode(raw).expect("keys verified on open");
                 keys.push(key);
                 voxels.push(RenderVoxel {
                     centre: root.centre_f32(key),
                     size: root.voxel_size(key.level) as f32,
-                    density: [OPAQUE; 8],
+                    density: [0.0; 8], // unused: the TSDF places the surface
                     rgb: [0, 1, 2].map(|c| rgba[c] as f32 / 255.0),
                 });
             }
@@ -223,6 +234,8 @@ impl SceneRenderer {
             voxels,
             sh: None,
             samples: 1,
+            tsdf,
+            truncation: truncation(volume),
         }
     }
 
@@ -298,6 +311,9 @@ impl SceneRenderer {
     fn pixel(&self, frame: &Frame, u: f64, v: f64, layers: &VoxelLayers<'_>) -> Pixel {
         let ray = image_ray(frame, u, v);
         let hits = self.leaves.hits(&self.voxels, &ray);
+        if self.sh.is_none() {
+            return self.surface_pixel(&ray, &hits, layers);
+        }
         let colours: Vec<[f32; 3]> = hits
             .iter()
             .map(|h| match &self.sh {
@@ -346,6 +362,73 @@ impl SceneRenderer {
         }
     }
 }
+
+impl SceneRenderer {
+    /// A pixel of a volume rendered by its geometry: where the ray meets the surface.
+    fn surface_pixel(&self, ray: &Ray, hits: &[Hit], layers: &VoxelLayers<'_>) -> Pixel {
+        let Some((voxel, t)) = self.surface(ray, hits) else {
+            return Pixel {
+                colour: [0; 3],
+                depth: f32::NAN,
+                score: f32::NAN,
+                label: -1,
+            };
+        };
+        Pixel {
+            colour: self.voxels[voxel].rgb.map(|c| (c * 255.0).round() as u8),
+            depth: t * ray.depth_scale,
+            score: layers.scores.map_or(f32::NAN, |s| s[voxel]),
+            label: layers.labels.map_or(-1, |l| l[voxel]),
+        }
+    }
+
+    /// Where `ray` meets the fused surface, and the voxel there. The voxels are a band
+    /// around the surface, mostly one cell thick, each with its TSDF at its centre
+    /// (truncation units: positive in front of the surface, negative behind). Along
+    /// the run of touching voxels the ray enters first, the surface is where the TSDF
+    /// changes sign, interpolated between the two centres (as a TSDF ray caster does);
+    /// where it does not change sign along the run, where the run's last voxel's own
+    /// TSDF puts it (`phi * truncation` beyond its centre), inside that voxel. Without
+    /// a TSDF, the first voxel is an opaque cube cut at the middle of its chord.
+    fn surface(&self, ray: &Ray, hits: &[Hit]) -> Option<(usize, f32)> {
+        let first = hits.first()?;
+        let along = |h: &Hit| (self.voxels[h.voxel].centre - ray.origin).dot(ray.dir);
+        let phi = |h: &Hit| self.tsdf.get(h.voxel).copied().unwrap_or(f32::NAN);
+        if !phi(first).is_finite() {
+            return Some((first.voxel, 0.5 * (first.a + first.b)));
+        }
+        let mut last = first;
+        for pair in hits.windows(2).take(RUN) {
+            let (h0, h1) = (&pair[0], &pair[1]);
+            let (f0, f1) = (phi(h0), phi(h1));
+            let touching = h1.a - h0.b <= 1e-3 * self.voxels[h0.voxel].size;
+            if f0 <= 0.0 || !touching || !f1.is_finite() {
+                break;
+            }
+            if f1 <= 0.0 {
+                let (t0, t1) = (along(h0), along(h1));
+                let t = (t0 + (t1 - t0) * f0 / (f0 - f1)).clamp(h0.a, h1.b);
+                let voxel = if t < h0.b { h0.voxel } else { h1.voxel };
+                return Some((voxel, t));
+            }
+            last = h1;
+        }
+        let size = self.voxels[last.voxel].size;
+        let t = along(last) + phi(last) * self.truncation * size;
+        Some((last.voxel, t.clamp(last.a, last.b)))
+    }
+}
+
+/// The TSDF's truncation distance in voxels, from the fusion's provenance
+/// (`truncation_voxels`; the fusion's default, 3, when the manifest does not say).
+fn truncation(volume: &Volume) -> f32 {
+    let p = &volume.manifest().provenance;
+    p["confidence"]["truncation_voxels"].as_f64().unwrap_or(3.0) as f32
+}
+
+/// Touching voxels followed along a ray: the fused band is a few cells thick at most,
+/// so a longer run is a ray grazing along a surface.
+const RUN: usize = 8;
 
 #[cfg(test)]
 mod tests;

@@ -21,6 +21,8 @@ fn root() -> RootCube {
 struct TestVoxel {
     key: VoxelKey,
     rgb: [u8; 3],
+    /// TSDF at the centre, truncation units.
+    tsdf: f32,
 }
 
 /// A wall of voxels in the plane z = -1.5 + SIZE/2 (cells k = 4), x in [-1, 1), y in
@@ -34,6 +36,7 @@ fn scene() -> Vec<TestVoxel> {
             out.push(TestVoxel {
                 key: VoxelKey::new(LEVEL, i, j, 4).unwrap(),
                 rgb,
+                tsdf: 0.0,
             });
         }
     }
@@ -43,6 +46,7 @@ fn scene() -> Vec<TestVoxel> {
                 out.push(TestVoxel {
                     key: VoxelKey::new(LEVEL, i, j, k).unwrap(),
                     rgb: [0, 255, 0],
+                    tsdf: 0.0,
                 });
             }
         }
@@ -83,7 +87,7 @@ fn volume(dir: &std::path::Path, voxels: &[TestVoxel], radiance: Option<f32>) ->
     writer
         .write_shard(&ShardColumns {
             keys: &keys,
-            geometry: &vec![0.0; n],
+            geometry: &voxels.iter().map(|v| v.tsdf).collect::<Vec<_>>(),
             colour: &colour,
             feature: FeatureRows::F16 {
                 dim: 2,
@@ -123,7 +127,7 @@ fn ground(col: u32, row: u32, z: f64) -> (f64, f64) {
 }
 
 #[test]
-fn voxels_render_as_opaque_cubes_with_the_nearest_in_front() {
+fn voxels_render_by_their_surface_with_the_nearest_in_front() {
     let dir = tempfile::tempdir().unwrap();
     let voxels = scene();
     let renderer = SceneRenderer::new(&volume(dir.path(), &voxels, None));
@@ -177,10 +181,13 @@ fn voxels_render_as_opaque_cubes_with_the_nearest_in_front() {
                 continue;
             };
             match depth {
-                // A cube's chord is cut at its middle: inside the nearest cell.
+                // TSDF 0: the surface through the nearest cell's centre.
                 Some(z) => {
                     let d = view.depth[p] as f64;
-                    assert!((d - z).abs() <= 0.5 * SIZE, "{col},{row}: {d} vs {z}");
+                    assert!(
+                        (d - z).abs() <= 0.5 * SIZE + 1e-6,
+                        "{col},{row}: {d} vs {z}"
+                    );
                     assert_eq!(scores[p], 0.25 * label as f32);
                 }
                 None => assert!(view.depth[p].is_nan() && scores[p].is_nan()),
@@ -282,4 +289,54 @@ fn bad_cameras_and_layers_are_refused() {
         )
         .unwrap_err();
     assert!(err.to_string().contains("3 values for"), "{err}");
+}
+
+#[test]
+fn the_tsdf_places_the_surface_inside_the_band() {
+    let at = |voxels: &[TestVoxel]| {
+        let dir = tempfile::tempdir().unwrap();
+        let renderer = SceneRenderer::new(&volume(dir.path(), voxels, None));
+        let view = renderer.render(&camera(), &VoxelLayers::default()).unwrap();
+        view.depth[31 * 64 + 33] as f64 // a ray next to the axis: nearly head on
+    };
+    let cell = |k: u32, tsdf: f32| TestVoxel {
+        key: VoxelKey::new(LEVEL, 16, 16, k).unwrap(),
+        rgb: [9, 9, 9],
+        tsdf,
+    };
+    let centre = |k: u32| 2.0 - (k as f64 + 0.5) * SIZE; // depth of cell k's centre
+    // One cell, TSDF +0.1 (truncation 3 voxels, the default): the surface lies 0.3
+    // voxels beyond its centre.
+    let one = at(&[cell(8, 0.1)]);
+    assert!((one - (centre(8) + 0.3 * SIZE)).abs() < 3e-3, "{one}");
+    // TSDF -0.1: 0.3 voxels nearer; past the cell's face it stays on the face.
+    let one = at(&[cell(8, -0.1)]);
+    assert!((one - (centre(8) - 0.3 * SIZE)).abs() < 3e-3, "{one}");
+    let clipped = at(&[cell(8, 0.9)]);
+    assert!(
+        (clipped - (centre(8) + 0.5 * SIZE)).abs() < 3e-3,
+        "{clipped}"
+    );
+    // Two touching cells, +0.3 in front and -0.1 behind: the zero crossing, 3/4 of the
+    // way from the first centre to the second.
+    let mut two = vec![cell(9, 0.3), cell(8, -0.1)];
+    two.sort_by_key(|v| v.key.encode());
+    let crossing = at(&two);
+    assert!(
+        (crossing - (centre(9) + 0.75 * SIZE)).abs() < 3e-3,
+        "{crossing}"
+    );
+}
+
+#[test]
+fn a_camera_from_transforms_rows_sits_where_its_last_column_says() {
+    let k = camera().intrinsics;
+    let rows = [
+        1.0, 0.0, 0.0, 0.25, //
+        0.0, 1.0, 0.0, -0.5, //
+        0.0, 0.0, 1.0, 0.75, //
+        0.0, 0.0, 0.0, 1.0,
+    ];
+    let c = Camera::from_rows(k, rows).unwrap();
+    assert_eq!(c.frame().position(), DVec3::new(0.25, -0.5, 0.75));
 }

@@ -386,3 +386,38 @@ impl Frame {
         }
     }
 }
+
+/// Writes a PNG of `width x height` pixels of `colour` at `depth` bits (`data` as the
+/// png crate takes it: rows top first, 16-bit samples big-endian).
+pub fn write_png(
+    path: &Path,
+    width: u32,
+    height: u32,
+    colour: png::ColorType,
+    depth: png::BitDepth,
+    data: &[u8],
+) -> Result<(), SceneError> {
+    let file = std::fs::File::create(path).map_err(|e| SceneError::io(path, e))?;
+    let mut encoder = png::Encoder::new(std::io::BufWriter::new(file), width, height);
+    encoder.set_color(colour);
+    encoder.set_depth(depth);
+    let bad = |e: png::EncodingError| SceneError::BadFile {
+        path: path.into(),
+        reason: e.to_string(),
+    };
+    let mut writer = encoder.write_header().map_err(bad)?;
+    writer.write_image_data(data).map_err(bad)?;
+    writer.finish().map_err(bad)
+}
+
+/// Writes 8-bit RGB pixels (row-major, top first) as a PNG.
+pub fn write_rgb_png(path: &Path, width: u32, height: u32, rgb: &[u8]) -> Result<(), SceneError> {
+    write_png(
+        path,
+        width,
+        height,
+        png::ColorType::Rgb,
+        png::BitDepth::Eight,
+        rgb,
+    )
+}

@@ -10,8 +10,8 @@
 //! scene stays listed (its summary is kept) and is mapped again by its next query.
 
 use std::path::{Path, PathBuf};
-use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
+use std::sync::{Arc, OnceLock};
 use std::time::SystemTime;
 
 use dashmap::DashMap;
@@ -19,6 +19,7 @@ use dashmap::DashMap;
 use lesv_gpu::Gpu;
 use lesv_query::SceneIndex;
 use lesv_query::gpu::GpuFeatures;
+use lesv_render::SceneRenderer;
 use lesv_volume::{self as volume, MANIFEST_FILE, Manifest, PACKED_EXTENSION, Volume, VolumeError};
 
 /// What is known of a scene without its volume mapped: enough to list it.
@@ -34,6 +35,8 @@ pub struct SceneSummary {
 
 pub struct LoadedScene {
     pub index: SceneIndex,
+    /// Built on the scene's first Render call and kept while it stays loaded.
+    renderer: OnceLock<SceneRenderer>,
     stamp: Option<Stamp>,
     dir: PathBuf,
     /// The catalog clock at the last query (for LRU unloading).
@@ -41,6 +44,13 @@ pub struct LoadedScene {
 }
 
 impl LoadedScene {
+    /// The scene made ready to render (built on first use: an octree index over every
+    /// voxel, about 100 bytes a voxel).
+    pub fn renderer(&self) -> &SceneRenderer {
+        self.renderer
+            .get_or_init(|| SceneRenderer::new(self.index.volume()))
+    }
+
     pub fn summary(&self) -> SceneSummary {
         let volume = self.index.volume();
         SceneSummary {
@@ -181,6 +191,7 @@ impl Catalog {
                 }
                 Ok(LoadedScene {
                     index,
+                    renderer: OnceLock::new(),
                     stamp,
                     dir: dir.into(),
                     last_used: AtomicU64::new(self.tick()),

@@ -121,6 +121,8 @@ pub struct Limits {
     pub max_texts_per_request: usize,
     /// Labels x points one TransferPoints chunk may score (its cost is this times D).
     pub max_label_point_pairs: u64,
+    /// Pixels one Render call may ask for (width x height).
+    pub max_render_pixels: u64,
 }
 
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -215,6 +217,7 @@ impl Default for Limits {
             max_negatives: 64,
             max_texts_per_request: 1024,
             max_label_point_pairs: 1 << 26,
+            max_render_pixels: 1 << 24,
         }
     }
 }
@@ -253,6 +256,7 @@ pub const KEYS: &[(&str, &str)] = &[
     ("limits", "max_negatives"),
     ("limits", "max_texts_per_request"),
     ("limits", "max_label_point_pairs"),
+    ("limits", "max_render_pixels"),
     ("observability", "log_format"),
     ("observability", "metrics_addr"),
     ("observability", "metrics_require_token"),
@@ -388,9 +392,10 @@ impl Config {
             || l.max_negatives == 0
             || l.max_texts_per_request == 0
             || l.max_label_point_pairs == 0
+            || l.max_render_pixels == 0
         {
             return invalid(
-                "max_points_per_request, max_results, max_concurrent_requests, max_watch_streams, max_negatives, max_texts_per_request and max_label_point_pairs must be at least 1"
+                "max_points_per_request, max_results, max_concurrent_requests, max_watch_streams, max_negatives, max_texts_per_request, max_label_point_pairs and max_render_pixels must be at least 1"
                     .into(),
             );
         }

@@ -489,27 +489,6 @@ pub fn pooled_features(
     (fh, fw, out)
 }
 
-fn write_png(
-    path: &Path,
-    width: u32,
-    height: u32,
-    colour: png::ColorType,
-    depth: png::BitDepth,
-    data: &[u8],
-) -> Result<(), SceneError> {
-    let file = fs::File::create(path).map_err(|e| SceneError::io(path, e))?;
-    let mut encoder = png::Encoder::new(std::io::BufWriter::new(file), width, height);
-    encoder.set_color(colour);
-    encoder.set_depth(depth);
-    let bad = |e: png::EncodingError| SceneError::BadFile {
-        path: path.into(),
-        reason: e.to_string(),
-    };
-    let mut writer = encoder.write_header().map_err(bad)?;
-    writer.write_image_data(data).map_err(bad)?;
-    writer.finish().map_err(bad)
-}
-
 /// Builds the scene into `out` (created if needed): `transforms.json`, `images/`,
 /// `depth/`, `features/`, and ground truth in `gt/` (`points.npy` (N, 3) f32,
 /// `labels.npy` (N,) i32, `label_embeddings.npy` (C, D) f32, `classes.json`).
@@ -563,7 +542,7 @@ pub fn generate(out: &Path, options: &SyntheticOptions) -> Result<SyntheticSumma
             view.depth.clone()
         };
         let rgb_bytes: Vec<u8> = view.rgb.iter().flatten().copied().collect();
-        write_png(
+        lesv_scene::write_png(
             &out.join(format!("images/{name}.png")),
             options.width,
             options.height,
@@ -582,7 +561,7 @@ pub fn generate(out: &Path, options: &SyntheticOptions) -> Result<SyntheticSumma
                     }
                 })
                 .collect();
-            write_png(
+            lesv_scene::write_png(
                 &out.join(format!("depth/{name}.png")),
                 options.width,
                 options.height,

@@ -7,6 +7,7 @@ mod jobs;
 mod progress;
 mod query;
 mod reconstruct;
+mod render;
 mod serve;
 
 use std::path::{Path, PathBuf};
@@ -48,6 +49,9 @@ enum Command {
     Query(query::QueryArgs),
     /// The voxels of a served scene that match a query (optionally as a .ply).
     Mask(query::MaskArgs),
+    /// Render a served scene from a camera (a transforms.json frame): colour, depth, and a
+    /// query's scores (with a heatmap) or labels per pixel.
+    Render(render::RenderArgs),
     /// Encode texts with a server's (or a local) text tower.
     Encode(query::EncodeArgs),
     /// Fusion jobs on a server: submit, get, list, watch, cancel.
@@ -356,6 +360,7 @@ fn run(command: Command) -> Result<()> {
         Command::Query(args) => runtime()?.block_on(query::query(args)),
         Command::Mask(args) => runtime()?.block_on(query::mask(args)),
         Command::Encode(args) => runtime()?.block_on(query::encode(args)),
+        Command::Render(args) => runtime()?.block_on(render::render(args)),
         Command::Scenes(args) => runtime()?.block_on(async {
             let mut client = connect(&args.server).await?;
             let scenes = client.list_scenes().await?;

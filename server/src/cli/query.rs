@@ -54,7 +54,7 @@ pub enum Mode {
 }
 
 impl Mode {
-    fn to_pb(mode: Option<Mode>) -> ScoreMode {
+    pub(super) fn to_pb(mode: Option<Mode>) -> ScoreMode {
         match mode {
             None => ScoreMode::Unspecified,
             Some(Mode::Cosine) => ScoreMode::Cosine,
@@ -99,43 +99,16 @@ pub struct QueryInputArgs {
 
 impl QueryInputArgs {
     fn query(&self) -> Result<Query> {
-        if let Some(text) = &self.text {
-            return Ok(Query::Text(text.clone()));
-        }
-        let path = self
-            .embedding
-            .as_ref()
-            .expect("clap requires text or embedding");
-        let (rows, dim, data) = scene_io::read_matrix(path)?;
-        if self.row >= rows {
-            bail!(
-                "{} has {rows} rows; --row {} is out of range",
-                path.display(),
-                self.row
-            );
-        }
-        Ok(Query::Embedding(
-            data[self.row * dim..(self.row + 1) * dim].to_vec(),
-        ))
+        read_query(self.text.as_deref(), self.embedding.as_deref(), self.row)?
+            .context("give --text or --embedding")
     }
 
     fn negatives(&self) -> Vec<Query> {
-        self.negatives
-            .iter()
-            .filter(|n| !n.trim().is_empty())
-            .map(|n| Query::Text(n.trim().into()))
-            .collect()
+        negatives(&self.negatives)
     }
 
     async fn client(&self, server: &ServerArgs) -> Result<Client> {
-        let client = super::connect(&server.server).await?;
-        Ok(match self.timeout {
-            Some(t) if t > 0.0 && t.is_finite() => {
-                client.with_timeout(std::time::Duration::from_secs_f64(t))
-            }
-            Some(t) => bail!("--timeout {t} must be a positive number of seconds"),
-            None => client,
-        })
+        client_with_timeout(&server.server, self.timeout).await
     }
 }
 
@@ -188,8 +161,52 @@ pub struct EncodeArgs {
     json: bool,
 }
 
+/// A client of `server` whose calls carry `--timeout` seconds as their deadline.
+pub(super) async fn client_with_timeout(server: &str, timeout: Option<f64>) -> Result<Client> {
+    let client = super::connect(server).await?;
+    Ok(match timeout {
+        Some(t) if t > 0.0 && t.is_finite() => {
+            client.with_timeout(std::time::Duration::from_secs_f64(t))
+        }
+        Some(t) => bail!("--timeout {t} must be a positive number of seconds"),
+        None => client,
+    })
+}
+
+/// A query from `--text`, or row `row` of the `--embedding` matrix; `None` without either.
+pub(super) fn read_query(
+    text: Option<&str>,
+    embedding: Option<&Path>,
+    row: usize,
+) -> Result<Option<Query>> {
+    if let Some(text) = text {
+        return Ok(Some(Query::Text(text.into())));
+    }
+    let Some(path) = embedding else {
+        return Ok(None);
+    };
+    let (rows, dim, data) = scene_io::read_matrix(path)?;
+    if row >= rows {
+        bail!(
+            "{} has {rows} rows; --row {row} is out of range",
+            path.display()
+        );
+    }
+    Ok(Some(Query::Embedding(
+        data[row * dim..(row + 1) * dim].to_vec(),
+    )))
+}
+
+/// `--negatives a,b` as text queries (blank entries skipped).
+pub(super) fn negatives(list: &[String]) -> Vec<Query> {
+    list.iter()
+        .filter(|n| !n.trim().is_empty())
+        .map(|n| Query::Text(n.trim().into()))
+        .collect()
+}
+
 /// A colour ramp for scores in [lo, hi]: dark blue -> cyan -> yellow -> red.
-fn ramp(score: f32, lo: f32, hi: f32) -> [u8; 3] {
+pub(super) fn ramp(score: f32, lo: f32, hi: f32) -> [u8; 3] {
     let t = if hi > lo {
         ((score - lo) / (hi - lo)).clamp(0.0, 1.0)
     } else {
@@ -447,9 +464,14 @@ fn prompts(list: &str) -> Vec<String> {
         .collect()
 }
 
-pub async fn transfer(args: TransferArgs) -> Result<()> {
-    let points = scene_io::read_points(&args.points)?;
-    let (labels, names) = match (&args.label_embeddings, &args.labels, &args.labels_file) {
+/// A label set from the CLI's three forms (embeddings, a comma list of prompts, or a
+/// file of prompts), with the prompts as names; `None` when none is given.
+pub(super) fn read_labels(
+    embeddings: Option<&Path>,
+    list: Option<&str>,
+    file: Option<&Path>,
+) -> Result<Option<(lesv_client::Labels, Option<Vec<String>>)>> {
+    Ok(Some(match (embeddings, list, file) {
         (Some(path), _, _) => {
             let (count, dim, data) = scene_io::read_matrix(path)?;
             (lesv_client::Labels::new(count, dim, data)?, None)
@@ -472,10 +494,20 @@ pub async fn transfer(args: TransferArgs) -> Result<()> {
             }
             (lesv_client::Labels::texts(names.clone())?, Some(names))
         }
-        (None, None, None) => bail!(
-            "give the labels: --label-embeddings E.npy (a float (C, D) matrix), --labels \"a,b,c\" or --labels-file F"
-        ),
-    };
+        (None, None, None) => return Ok(None),
+    }))
+}
+
+pub async fn transfer(args: TransferArgs) -> Result<()> {
+    let points = scene_io::read_points(&args.points)?;
+    let (labels, names) = read_labels(
+        args.label_embeddings.as_deref(),
+        args.labels.as_deref(),
+        args.labels_file.as_deref(),
+    )?
+    .context(
+        "give the labels: --label-embeddings E.npy (a float (C, D) matrix), --labels \"a,b,c\" or --labels-file F",
+    )?;
     let mut client = super::connect(&args.server.server).await?;
     let progress = Progress::new();
     let options = lesv_client::TransferOptions {

@@ -116,6 +116,9 @@ pub struct ServeArgs {
     /// Labels x points one TransferPoints chunk may score.
     #[arg(long)]
     max_label_point_pairs: Option<u64>,
+    /// Pixels one Render call may ask for.
+    #[arg(long)]
+    max_render_pixels: Option<u64>,
     /// Starts a job gets; one whose worker died that often ends FAILED.
     #[arg(long)]
     max_job_attempts: Option<u32>,
@@ -197,6 +200,7 @@ impl ServeArgs {
         put("max_texts_per_request", int(self.max_texts_per_request));
         let big = |v: Option<u64>| v.map(|v| Value::Integer(v.min(i64::MAX as u64) as i64));
         put("max_label_point_pairs", big(self.max_label_point_pairs));
+        put("max_render_pixels", big(self.max_render_pixels));
         put(
             "max_job_attempts",
             self.max_job_attempts.map(|v| Value::Integer(v as i64)),

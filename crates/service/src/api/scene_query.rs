@@ -9,6 +9,8 @@ use lesv_proto::v1::{self as pb, scene_query_server::SceneQuery};
 use tokio_stream::StreamExt;
 use tonic::{Request, Response, Status, Streaming};
 
+mod render;
+
 use crate::catalog::{Catalog, LoadedScene, Lookup, SceneSummary};
 use lesv_models::text::TextTower;
 use lesv_query::{
@@ -304,6 +306,38 @@ impl SceneQueryService {
         Ok((scored, extra))
     }
 
+    /// A request's label set: `labels` (C x D embeddings) or `label_texts` (prompts for
+    /// the text tower), `None` when it brings neither.
+    async fn label_set(
+        &self,
+        scene: &Arc<LoadedScene>,
+        labels: Option<&pb::LabelEmbeddings>,
+        texts: &[String],
+        budget: &Budget,
+    ) -> Result<Option<LabelMatrix>, Status> {
+        match (labels, texts.is_empty()) {
+            (Some(matrix), true) => {
+                let rows = unpack_f32(&matrix.data, 1, "labels.data")?;
+                LabelMatrix::new(matrix.count as usize, matrix.dim as usize, rows)
+                    .map(Some)
+                    .map_err(query_status)
+            }
+            (None, false) => {
+                self.check_text_count(texts.len(), "label_texts")?;
+                let (scene, tower, texts) = (scene.clone(), self.tower.clone(), texts.to_vec());
+                run_blocking(budget, move || {
+                    query::label_matrix(&scene.index, tower.as_deref(), &texts)
+                })
+                .await
+                .map(Some)
+            }
+            (Some(_), false) => Err(Status::invalid_argument(
+                "the request carries both labels and label_texts: give one label set",
+            )),
+            (None, true) => Ok(None),
+        }
+    }
+
     /// Streams `scored.selected` in chunks of `chunk`, each built by `message`.
     fn stream_chunks<M: Send + 'static>(
         scored: Scored,
@@ -385,6 +419,7 @@ type TransferStream =
     Pin<Box<dyn Stream<Item = Result<pb::TransferPointsResponse, Status>> + Send>>;
 type SimilarityStream = Pin<Box<dyn Stream<Item = Result<pb::SimilarityResponse, Status>> + Send>>;
 type MaskStream = Pin<Box<dyn Stream<Item = Result<pb::MaskResponse, Status>> + Send>>;
+type RenderStream = Pin<Box<dyn Stream<Item = Result<pb::RenderResponse, Status>> + Send>>;
 
 #[tonic::async_trait]
 impl SceneQuery for SceneQueryService {
@@ -421,32 +456,14 @@ impl SceneQuery for SceneQueryService {
             }
         };
         let scene = self.scene(&first.scene)?;
-        let labels = match (&first.labels, first.label_texts.is_empty()) {
-            (Some(label_msg), true) => {
-                let rows = unpack_f32(&label_msg.data, 1, "labels.data")?;
-                LabelMatrix::new(label_msg.count as usize, label_msg.dim as usize, rows)
-                    .map_err(query_status)?
-            }
-            (None, false) => {
-                self.check_text_count(first.label_texts.len(), "label_texts")?;
-                let (scene, tower, texts) =
-                    (scene.clone(), self.tower.clone(), first.label_texts.clone());
-                run_blocking(&budget, move || {
-                    query::label_matrix(&scene.index, tower.as_deref(), &texts)
-                })
-                .await?
-            }
-            (Some(_), false) => {
-                return Err(Status::invalid_argument(
-                    "the first chunk carries both labels and label_texts: give one label set",
-                ));
-            }
-            (None, true) => {
-                return Err(Status::invalid_argument(
+        let labels = self
+            .label_set(&scene, first.labels.as_ref(), &first.label_texts, &budget)
+            .await?
+            .ok_or_else(|| {
+                Status::invalid_argument(
                     "the first chunk must carry the labels: a C x D embedding matrix (labels) or text prompts (label_texts)",
-                ));
-            }
-        };
+                )
+            })?;
         let params = scene
             .index
             .params(first.k, first.sigma, first.max_distance)
@@ -718,5 +735,14 @@ impl SceneQuery for SceneQueryService {
                 }
             });
         Ok(Response::new(stream))
+    }
+
+    type RenderStream = RenderStream;
+
+    async fn render(
+        &self,
+        request: Request<pb::RenderRequest>,
+    ) -> Result<Response<Self::RenderStream>, Status> {
+        self.render_view(request).await.map(Response::new)
     }
 }

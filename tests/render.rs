@@ -1,0 +1,292 @@
+//! Render: a training view of the synthetic room rendered by a real server, against the
+//! room's own depth and label maps; `lesv render`'s files; the RPC's limits.
+
+mod common;
+
+use common::*;
+use lesv_client::{Client, Labels, Query, RenderOptions};
+use lesv_scene::npy;
+use lesv_synthetic::{self as synthetic, SyntheticOptions};
+
+/// The room `demo_scene(0)` writes, and the view of frame `k` (depth, labels) from the
+/// generator itself, at the frame's size.
+fn truth(scene: &std::path::Path, k: usize) -> synthetic::View {
+    let frames = lesv_scene::read_scene(scene).unwrap().frames;
+    let options = SyntheticOptions::default();
+    assert_eq!(frames[k].intrinsics.width, options.width);
+    synthetic::render(
+        &synthetic::layout(&options),
+        &frames[k].cam_to_world,
+        &options,
+    )
+}
+
+#[test]
+fn a_training_view_renders_the_frames_depth_and_labels() {
+    let demo = demo_scene(0);
+    fuse(&demo.scene, &demo.data, "room", &[]);
+    let server = Server::start(&demo.data);
+    let gt = demo.scene.join("gt");
+    // "Within one voxel": of the voxel the true surface point lies in (the octree is
+    // coarser where pixels are larger), the finest where none holds it.
+    let volume = lesv_volume::Volume::open(&demo.data.join("scenes/room")).unwrap();
+    let root = volume.root_cube();
+    let keys: Vec<lesv_volume::VoxelKey> = volume.voxels().map(|(_, _, key)| key).collect();
+    let leaves = lesv_radiance::LeafIndex::new(root, &keys);
+    let finest = root.voxel_size(volume.manifest().max_level);
+    let voxel_at = |p: glam::DVec3| {
+        leaves
+            .leaf_at(p)
+            .map_or(finest, |n| root.voxel_size(keys[n].level))
+    };
+    let out = demo.data.join("view");
+    let file = |name: &str| out.join(name).to_str().unwrap().to_string();
+    std::fs::create_dir_all(&out).unwrap();
+    let (mut near, mut total, mut correct, mut labelled) = (0usize, 0usize, 0usize, 0usize);
+    let mut within_finest = 0usize;
+    for k in [3usize, 10, 17, 25, 31] {
+        let frame = k.to_string();
+        let summary: serde_json::Value = serde_json::from_str(&lesv_ok(&[
+            "render",
+            "--server",
+            &server.url(),
+            "--scene",
+            "room",
+            "--camera",
+            demo.scene.join("transforms.json").to_str().unwrap(),
+            "--frame",
+            &frame,
+            "--out",
+            &file("view.png"),
+            "--depth-out",
+            &file("depth.npy"),
+            "--label-embeddings",
+            gt.join("label_embeddings.npy").to_str().unwrap(),
+            "--labels-out",
+            &file("labels.npy"),
+            "--json",
+        ]))
+        .unwrap();
+        assert_eq!(summary["geometry"], "voxels", "{summary}");
+        assert_eq!(
+            (summary["width"].as_u64(), summary["height"].as_u64()),
+            (Some(192), Some(144))
+        );
+        let view = truth(&demo.scene, k);
+        let frame_k = &lesv_scene::read_scene(&demo.scene).unwrap().frames[k];
+        let depth = npy::read_f32(std::path::Path::new(&file("depth.npy"))).unwrap();
+        assert_eq!(depth.shape, vec![144, 192]);
+        let (shape, labels) = npy::read_i32(std::path::Path::new(&file("labels.npy"))).unwrap();
+        assert_eq!(shape, vec![144, 192]);
+        for (p, (&want, &got)) in view.depth.iter().zip(&depth.data).enumerate() {
+            if want.is_finite() {
+                let (u, v) = ((p % 192) as f64 + 0.5, (p / 192) as f64 + 0.5);
+                let voxel = voxel_at(frame_k.unproject(u, v, want as f64));
+                total += 1;
+                near += ((got - want).abs() as f64 <= voxel) as usize;
+                within_finest += ((got - want).abs() as f64 <= finest) as usize;
+            }
+            if view.labels[p] != u32::MAX {
+                labelled += 1;
+                correct += (labels[p] == view.labels[p] as i32) as usize;
+            }
+        }
+        let png = std::fs::read(file("view.png")).unwrap();
+        assert_eq!(&png[1..4], b"PNG");
+    }
+    let (near, accuracy) = (near as f64 / total as f64, correct as f64 / labelled as f64);
+    let within_finest = within_finest as f64 / total as f64;
+    eprintln!(
+        "depth within one voxel: {near:.3} (within {finest:.3} m: {within_finest:.3}); label accuracy {accuracy:.3}"
+    );
+    // Measured 0.939 (the misses: half-voxel fringes at silhouettes, and surfaces seen
+    // at grazing angles, where the TSDF's distance along the fusion's views is not the
+    // distance along this ray); labels 0.972.
+    assert!(near >= 0.92, "{near}");
+    assert!(accuracy >= 0.93, "{accuracy}");
+}
+
+#[test]
+fn scores_heatmaps_bands_and_limits() {
+    let demo = demo_scene(1);
+    fuse(&demo.scene, &demo.data, "room", &[]);
+    let server = Server::start_with(&demo.data, &["--max-render-pixels", "100000"]);
+    let gt = demo.scene.join("gt");
+    let (rows, dim, embeddings) =
+        lesv_scene::read_matrix(&gt.join("label_embeddings.npy")).unwrap();
+    let transforms = demo.scene.join("transforms.json");
+    let runtime = tokio::runtime::Runtime::new().unwrap();
+    runtime.block_on(async {
+        let mut client = Client::connect(&server.url()).await.unwrap();
+        let frames = lesv_scene::read_scene(&demo.scene).unwrap().frames;
+        let camera = lesv_server_camera(&frames[9]);
+        let view = truth(&demo.scene, 9);
+        // The sofa's (class 9 when seen, else the table, 3) embedding as the query: its
+        // pixels score higher than the rest.
+        let class = if view.labels.contains(&9) { 9 } else { 3 };
+        let query = Query::Embedding(embeddings[class * dim..(class + 1) * dim].to_vec());
+        let options = RenderOptions {
+            query: Some(query.clone()),
+            labels: Some(Labels::new(rows, dim, embeddings.clone()).unwrap()),
+            ..Default::default()
+        };
+        let whole = client.render("room", &camera, &options).await.unwrap();
+        let scores = whole.scores.clone().unwrap();
+        let mean = |of: bool| {
+            let picked: Vec<f32> = (0..scores.len())
+                .filter(|&p| scores[p].is_finite() && (view.labels[p] == class as u32) == of)
+                .map(|p| scores[p])
+                .collect();
+            picked.iter().sum::<f32>() / picked.len().max(1) as f32
+        };
+        assert!(
+            mean(true) > mean(false) + 0.2,
+            "{} vs {}",
+            mean(true),
+            mean(false)
+        );
+        // Bands of 7 rows make up the same view.
+        let banded = client
+            .render(
+                "room",
+                &camera,
+                &RenderOptions {
+                    chunk_rows: 7,
+                    ..options.clone()
+                },
+            )
+            .await
+            .unwrap();
+        assert_eq!(banded.colour, whole.colour);
+        assert_eq!(banded.labels, whole.labels);
+        let bits = |v: &[f32]| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
+        assert_eq!(bits(&banded.depth), bits(&whole.depth));
+        // Limits and bad cameras.
+        let big = lesv_client::Camera {
+            width: 1000,
+            height: 1000,
+            ..camera.clone()
+        };
+        let err = client
+            .render("room", &big, &RenderOptions::default())
+            .await
+            .unwrap_err();
+        assert_eq!(err.code(), Some(tonic::Code::ResourceExhausted), "{err}");
+        let skewed = lesv_client::Camera {
+            camera_to_world: vec![1.0; 16],
+            ..camera.clone()
+        };
+        let err = client
+            .render("room", &skewed, &RenderOptions::default())
+            .await
+            .unwrap_err();
+        assert_eq!(err.code(), Some(tonic::Code::InvalidArgument), "{err}");
+        assert!(err.to_string().contains("bottom row"), "{err}");
+        let short = lesv_client::Camera {
+            camera_to_world: vec![1.0; 12],
+            ..camera.clone()
+        };
+        let err = client
+            .render("room", &short, &RenderOptions::default())
+            .await
+            .unwrap_err();
+        assert!(err.to_string().contains("16"), "{err}");
+        let wrong = RenderOptions {
+            query: Some(Query::Embedding(vec![1.0; dim + 1])),
+            ..Default::default()
+        };
+        let err = client.render("room", &camera, &wrong).await.unwrap_err();
+        assert_eq!(err.code(), Some(tonic::Code::InvalidArgument), "{err}");
+        let err = client
+            .render("nowhere", &camera, &RenderOptions::default())
+            .await
+            .unwrap_err();
+        assert_eq!(err.code(), Some(tonic::Code::NotFound), "{err}");
+        let mut hurried = client
+            .clone()
+            .with_timeout(std::time::Duration::from_micros(1));
+        let err = hurried.render("room", &camera, &options).await.unwrap_err();
+        assert_eq!(err.code(), Some(tonic::Code::DeadlineExceeded), "{err}");
+    });
+
+    // The CLI's score map and heatmap, at another size.
+    let out = demo.data.join("heat");
+    std::fs::create_dir_all(&out).unwrap();
+    let file = |name: &str| out.join(name).to_str().unwrap().to_string();
+    npy::write_f32(
+        std::path::Path::new(&file("e.npy")),
+        &[rows, dim],
+        &embeddings,
+    )
+    .unwrap();
+    lesv_ok(&[
+        "render",
+        "--server",
+        &server.url(),
+        "--scene",
+        "room",
+        "--camera",
+        transforms.to_str().unwrap(),
+        "--frame",
+        "9",
+        "--width",
+        "96",
+        "--height",
+        "72",
+        "--out",
+        &file("v.png"),
+        "--embedding",
+        &file("e.npy"),
+        "--row",
+        "3",
+        "--scores-out",
+        &file("s.npy"),
+        "--heatmap-out",
+        &file("h.png"),
+    ]);
+    let scores = npy::read_f32(std::path::Path::new(&file("s.npy"))).unwrap();
+    assert_eq!(scores.shape, vec![72, 96]);
+    let heat = image_size(&file("h.png"));
+    assert_eq!(heat.1, 72);
+    assert!(
+        heat.0 > 96 + 8,
+        "the colour scale sits right of the view: {heat:?}"
+    );
+    // Outputs that need a query or labels say so.
+    let bad = lesv(&[
+        "render",
+        "--server",
+        &server.url(),
+        "--scene",
+        "room",
+        "--camera",
+        transforms.to_str().unwrap(),
+        "--out",
+        &file("x.png"),
+        "--heatmap-out",
+        &file("x2.png"),
+    ]);
+    assert!(!bad.status.success());
+    assert!(String::from_utf8_lossy(&bad.stderr).contains("need a query"));
+}
+
+/// A frame as the wire's camera (what `lesv render --camera` sends).
+fn lesv_server_camera(frame: &lesv_scene::Frame) -> lesv_client::Camera {
+    let k = frame.intrinsics;
+    lesv_client::Camera {
+        width: k.width,
+        height: k.height,
+        fl_x: k.fx,
+        fl_y: k.fy,
+        cx: k.cx,
+        cy: k.cy,
+        camera_to_world: frame.cam_to_world.transpose().to_cols_array().to_vec(),
+    }
+}
+
+/// (width, height) from a PNG's header.
+fn image_size(path: &str) -> (u32, u32) {
+    let bytes = std::fs::read(path).unwrap();
+    let be = |at: usize| u32::from_be_bytes(bytes[at..at + 4].try_into().unwrap());
+    (be(16), be(20))
+}
