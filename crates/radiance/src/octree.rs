@@ -113,6 +113,17 @@ impl LeafIndex {
     /// The leaves `ray` crosses inside the root cube, front to back, as [`Hit`]s on
     /// `voxels` (the field whose voxel `n` is the index's leaf `n`).
     pub fn hits(&self, voxels: &[RenderVoxel], ray: &Ray) -> Vec<Hit> {
+        self.hits_until(voxels, ray, |_| false)
+    }
+
+    /// [`hits`](Self::hits) up to the first prefix for which `enough` is true (a caller
+    /// that needs only the nearest leaves stops the walk there).
+    pub fn hits_until(
+        &self,
+        voxels: &[RenderVoxel],
+        ray: &Ray,
+        mut enough: impl FnMut(&[Hit]) -> bool,
+    ) -> Vec<Hit> {
         let mut out = Vec::new();
         let size = self.root.root_size as f32;
         let centre = (self.root.origin + 0.5 * self.root.root_size).as_vec3();
@@ -133,6 +144,9 @@ impl LeafIndex {
                         Some((a, b)) if (b as f64) > t => {
                             out.push(Hit { voxel: n, a, b });
                             t = b as f64;
+                            if enough(&out) {
+                                break;
+                            }
                         }
                         // Grazing an edge within rounding: step over it.
                         _ => t += NUDGE * finest * 10.0,

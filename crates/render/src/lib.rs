@@ -310,10 +310,15 @@ impl SceneRenderer {
 
     fn pixel(&self, frame: &Frame, u: f64, v: f64, layers: &VoxelLayers<'_>) -> Pixel {
         let ray = image_ray(frame, u, v);
-        let hits = self.leaves.hits(&self.voxels, &ray);
         if self.sh.is_none() {
+            // The surface lies within the first run of touching voxels.
+            let hits = self.leaves.hits_until(&self.voxels, &ray, |h| {
+                h.len() > RUN
+                    || matches!(h, [.., h0, h1] if h1.a - h0.b > 1e-3 * self.voxels[h0.voxel].size)
+            });
             return self.surface_pixel(&ray, &hits, layers);
         }
+        let hits = self.leaves.hits(&self.voxels, &ray);
         let colours: Vec<[f32; 3]> = hits
             .iter()
             .map(|h| match &self.sh {
