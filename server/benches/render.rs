@@ -5,6 +5,7 @@
 //! - with depth (`lesv demo-scene`): the voxels' fused surface (TSDF);
 //! - with depth withheld and a short reconstruction (`--no-depth`, 500 iterations): the
 //!   volume's radiance columns, composited front to back.
+//!
 //! Each renders frame 0 at its own size and at 1024 x 768, colour and depth alone and
 //! with a score layer and a label layer, best of 3; the renderer's one-time set-up (the
 //! octree index) is timed too.
