@@ -1,4 +1,6 @@
-//! Scoring fused volumes: point-transfer mIoU against labelled ground-truth points.
+//! Scoring fused volumes: point-transfer mIoU against labelled ground-truth points, and
+//! the field's protocols on their datasets' own layouts (`scannet`: ScanNet 19/15/10 and
+//! ScanNet200 by point transfer of the scan's vertices).
 //!
 //! Reads the ground truth `lesv-synthetic` writes (`gt/points.npy`, `gt/labels.npy`,
 //! `gt/label_embeddings.npy`) through `lesv-scene` and answers with `lesv-query`, so the
@@ -6,6 +8,8 @@
 //! benchmarks; nothing in the serving path depends on it.
 
 use std::path::Path;
+
+pub mod scannet;
 
 use lesv_scene::{self as scene_io, npy};
 
@@ -29,29 +33,67 @@ pub fn ground_truth_miou(scene_dir: &Path, index: &lesv_query::SceneIndex) -> an
 /// Mean intersection-over-union over the classes present in `truth`, and each class's IoU
 /// (`None` for classes absent from the ground truth). Predictions of -1 count as wrong.
 pub fn mean_iou(predicted: &[i32], truth: &[i32], classes: usize) -> (f64, Vec<Option<f64>>) {
+    let scores = segmentation(predicted, truth, classes);
+    (scores.miou, scores.classes.iter().map(|c| c.iou).collect())
+}
+
+/// One class's scores.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct ClassScore {
+    /// Intersection over union; `None` when the class is absent from the ground truth.
+    pub iou: Option<f64>,
+    /// Share of the class's points predicted as it; `None` when absent.
+    pub accuracy: Option<f64>,
+    /// Ground-truth points of the class.
+    pub points: u64,
+}
+
+/// Semantic-segmentation scores of predicted labels against the truth.
+#[derive(Clone, Debug, PartialEq)]
+pub struct Segmentation {
+    /// Mean IoU and mean class accuracy over the classes present in the truth (0 to 1).
+    pub miou: f64,
+    pub macc: f64,
+    pub classes: Vec<ClassScore>,
+}
+
+/// Scores `predicted` against `truth` (rows of `classes` labels). Truth outside
+/// `0..classes` (e.g. -1) marks a point that is not scored; a prediction outside it (-1:
+/// nothing in reach) is wrong for the point's class and no class's false positive.
+pub fn segmentation(predicted: &[i32], truth: &[i32], classes: usize) -> Segmentation {
     let (mut tp, mut fp, mut fn_) = (
         vec![0u64; classes],
         vec![0u64; classes],
         vec![0u64; classes],
     );
+    let class = |v: i32| (v >= 0 && (v as usize) < classes).then_some(v as usize);
     for (&p, &t) in predicted.iter().zip(truth) {
-        if p == t {
-            tp[t as usize] += 1;
-        } else {
-            fn_[t as usize] += 1;
-            if p >= 0 && (p as usize) < classes {
-                fp[p as usize] += 1;
+        let Some(t) = class(t) else { continue };
+        match class(p) {
+            Some(p) if p == t => tp[t] += 1,
+            Some(p) => {
+                fn_[t] += 1;
+                fp[p] += 1;
             }
+            None => fn_[t] += 1,
         }
     }
-    let per_class: Vec<Option<f64>> = (0..classes)
-        .map(|c| (tp[c] + fn_[c] > 0).then(|| tp[c] as f64 / (tp[c] + fp[c] + fn_[c]) as f64))
+    let per_class: Vec<ClassScore> = (0..classes)
+        .map(|c| {
+            let points = tp[c] + fn_[c];
+            ClassScore {
+                iou: (points > 0).then(|| tp[c] as f64 / (tp[c] + fp[c] + fn_[c]) as f64),
+                accuracy: (points > 0).then(|| tp[c] as f64 / points as f64),
+                points,
+            }
+        })
         .collect();
-    let present: Vec<f64> = per_class.iter().flatten().copied().collect();
-    (
-        present.iter().sum::<f64>() / present.len().max(1) as f64,
-        per_class,
-    )
+    let mean = |values: Vec<f64>| values.iter().sum::<f64>() / values.len().max(1) as f64;
+    Segmentation {
+        miou: mean(per_class.iter().filter_map(|c| c.iou).collect()),
+        macc: mean(per_class.iter().filter_map(|c| c.accuracy).collect()),
+        classes: per_class,
+    }
 }
 
 #[cfg(test)]
@@ -66,5 +108,22 @@ mod tests {
         assert!((per[1].unwrap() - 1.0 / 3.0).abs() < 1e-12);
         assert_eq!(per[2], None);
         assert!((miou - (0.5 + 1.0 / 3.0) / 2.0).abs() < 1e-12);
+    }
+
+    #[test]
+    fn class_accuracy_and_ignored_points_match_a_hand_count() {
+        // truth -1 is not scored (its prediction 1 is no false positive); prediction -1
+        // is a miss. class 0: tp 1, fn 2 (one of them -1), fp 1 -> IoU 1/4, acc 1/3;
+        // class 1: tp 1, fn 0, fp 1 -> IoU 1/2, acc 1.
+        let s = segmentation(&[0, 1, -1, 1, 0, 1], &[0, 0, 0, 1, 2, -1], 3);
+        assert_eq!(s.classes[0].points, 3);
+        assert!((s.classes[0].iou.unwrap() - 0.25).abs() < 1e-12);
+        assert!((s.classes[0].accuracy.unwrap() - 1.0 / 3.0).abs() < 1e-12);
+        assert!((s.classes[1].iou.unwrap() - 0.5).abs() < 1e-12);
+        assert_eq!(s.classes[1].accuracy, Some(1.0));
+        // class 2: one point predicted 0 -> IoU 0, acc 0.
+        assert_eq!(s.classes[2].iou, Some(0.0));
+        assert!((s.miou - (0.25 + 0.5 + 0.0) / 3.0).abs() < 1e-12);
+        assert!((s.macc - (1.0 / 3.0 + 1.0 + 0.0) / 3.0).abs() < 1e-12);
     }
 }

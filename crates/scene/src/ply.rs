@@ -1,8 +1,9 @@
-//! Vertex positions from PLY files (ascii, binary little- and big-endian).
+//! Vertex positions (and other scalar vertex properties, e.g. ScanNet's `label`) from PLY
+//! files (ascii, binary little- and big-endian).
 //!
 //! Written here because the PLY crates on crates.io are unmaintained and heavier than
-//! this: we need only the `vertex` element's `x y z`, skipping every other property and
-//! any elements before it. Also writes coloured point clouds (binary little-endian).
+//! this: we need only a few scalar properties of the `vertex` element, skipping every
+//! other property and any elements before it. Also writes coloured point clouds (binary little-endian).
 
 use std::io::{BufRead, BufReader, Read, Write};
 use std::path::Path;
@@ -58,6 +59,29 @@ fn read_scalar(bytes: &[u8], t: &str, enc: Encoding) -> f64 {
 
 /// Reads the `x y z` of every vertex, as f32 triples.
 pub fn read_points(path: &Path) -> Result<Vec<[f32; 3]>, SceneError> {
+    let rows = read_vertex_properties(path, &["x", "y", "z"])?;
+    Ok(rows
+        .chunks_exact(3)
+        .map(|r| [r[0] as f32, r[1] as f32, r[2] as f32])
+        .collect())
+}
+
+/// Each vertex's position and its integer property `label` (e.g. ScanNet's
+/// `*_vh_clean_2.labels.ply`, whose `label` is the NYU40 class id).
+pub fn read_labelled_points(
+    path: &Path,
+    label: &str,
+) -> Result<(Vec<[f32; 3]>, Vec<i64>), SceneError> {
+    let rows = read_vertex_properties(path, &["x", "y", "z", label])?;
+    let points = rows
+        .chunks_exact(4)
+        .map(|r| [r[0] as f32, r[1] as f32, r[2] as f32])
+        .collect();
+    Ok((points, rows.chunks_exact(4).map(|r| r[3] as i64).collect()))
+}
+
+/// The named scalar properties of every vertex, vertex-major (`names.len()` values each).
+pub fn read_vertex_properties(path: &Path, names: &[&str]) -> Result<Vec<f64>, SceneError> {
     let bad = |reason: String| SceneError::BadFile {
         path: path.into(),
         reason,
@@ -117,18 +141,34 @@ pub fn read_points(path: &Path) -> Result<Vec<[f32; 3]>, SceneError> {
         }
     }
     let encoding = encoding.ok_or_else(|| bad("header has no format line".into()))?;
-    let mut points = Vec::new();
+    let mut points: Vec<f64> = Vec::new();
     for element in &elements {
         let is_vertex = element.name == "vertex";
         let index_of = |n: &str| element.properties.iter().position(|p| p.0 == n);
-        let xyz = if is_vertex {
-            match (index_of("x"), index_of("y"), index_of("z")) {
-                (Some(x), Some(y), Some(z)) => Some([x, y, z]),
-                _ => return Err(bad("vertex element lacks x, y or z".into())),
+        let xyz: Option<Vec<usize>> = if is_vertex {
+            let found: Option<Vec<usize>> = names.iter().map(|n| index_of(n)).collect();
+            match found {
+                Some(found) => Some(found),
+                None => {
+                    return Err(bad(format!(
+                        "vertex element lacks one of the properties {}",
+                        names.join(", ")
+                    )));
+                }
             }
         } else {
             None
         };
+        if let Some(xyz) = &xyz
+            && let Some(&list) = xyz
+                .iter()
+                .find(|&&i| element.properties[i].2.starts_with("list:"))
+        {
+            return Err(bad(format!(
+                "vertex property {} is a list, not a number",
+                element.properties[list].0
+            )));
+        }
         if encoding == Encoding::Ascii {
             for row in 0..element.count {
                 next_line(&mut reader, &mut line).map_err(|_| {
@@ -137,21 +177,18 @@ pub fn read_points(path: &Path) -> Result<Vec<[f32; 3]>, SceneError> {
                         element.name, element.count
                     ))
                 })?;
-                if let Some(xyz) = xyz {
+                if let Some(xyz) = &xyz {
                     let words: Vec<&str> = line.split_whitespace().collect();
-                    let mut p = [0f32; 3];
                     for (slot, &idx) in xyz.iter().enumerate() {
-                        p[slot] = words
-                            .get(idx)
-                            .and_then(|w| w.parse().ok())
-                            .ok_or_else(|| bad(format!("vertex {row}: unreadable coordinate")))?;
+                        points.push(words.get(idx).and_then(|w| w.parse().ok()).ok_or_else(
+                            || bad(format!("vertex {row}: unreadable {}", names[slot])),
+                        )?);
                     }
-                    points.push(p);
                 }
             }
         } else {
             for row in 0..element.count {
-                let mut p = [0f32; 3];
+                let mut p = vec![0f64; names.len()];
                 for (idx, (_, size, t)) in element.properties.iter().enumerate() {
                     let mut buf = [0u8; 8];
                     let short = |_| {
@@ -176,14 +213,14 @@ pub fn read_points(path: &Path) -> Result<Vec<[f32; 3]>, SceneError> {
                         continue;
                     }
                     reader.read_exact(&mut buf[..*size]).map_err(short)?;
-                    if let Some(xyz) = xyz
-                        && let Some(slot) = xyz.iter().position(|&i| i == idx)
-                    {
-                        p[slot] = read_scalar(&buf[..*size], t, encoding) as f32;
+                    if let Some(xyz) = &xyz {
+                        for (slot, _) in xyz.iter().enumerate().filter(|(_, i)| **i == idx) {
+                            p[slot] = read_scalar(&buf[..*size], t, encoding);
+                        }
                     }
                 }
                 if xyz.is_some() {
-                    points.push(p);
+                    points.extend_from_slice(&p);
                 }
             }
         }

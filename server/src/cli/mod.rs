@@ -2,6 +2,7 @@
 
 mod bench;
 mod demo;
+mod eval;
 mod features;
 mod jobs;
 mod progress;
@@ -104,6 +105,9 @@ enum Command {
         #[arg(long)]
         json: bool,
     },
+    /// The field's evaluation protocols against a served scene (ScanNet).
+    #[command(subcommand)]
+    Eval(eval::EvalCommand),
     /// Mean IoU of predicted labels against ground truth (both int32 .npy).
     Miou {
         predicted: PathBuf,
@@ -361,6 +365,7 @@ fn run(command: Command) -> Result<()> {
         Command::Mask(args) => runtime()?.block_on(query::mask(args)),
         Command::Encode(args) => runtime()?.block_on(query::encode(args)),
         Command::Render(args) => runtime()?.block_on(render::render(args)),
+        Command::Eval(command) => eval::run(command),
         Command::Scenes(args) => runtime()?.block_on(async {
             let mut client = connect(&args.server).await?;
             let scenes = client.list_scenes().await?;
