@@ -146,14 +146,10 @@ fn scannet_protocol_scores_the_scans_vertices_as_counted_here() {
         .collect();
     let (mut ious, mut accs) = (Vec::new(), Vec::new());
     let classes = report["classes"].as_array().unwrap();
-    for c in 0..19 {
+    for (c, name) in names19.iter().enumerate() {
         let gt_c = truth_row.iter().filter(|&&t| t == c).count();
         if gt_c == 0 {
-            assert!(
-                !classes.iter().any(|r| r["name"] == names19[c]),
-                "{}",
-                names19[c]
-            );
+            assert!(!classes.iter().any(|r| r["name"] == *name), "{}", *name);
             continue;
         }
         let both = (0..kept.len())
@@ -166,7 +162,7 @@ fn scannet_protocol_scores_the_scans_vertices_as_counted_here() {
             100.0 * both as f64 / either as f64,
             100.0 * both as f64 / gt_c as f64,
         );
-        let reported = classes.iter().find(|r| r["name"] == names19[c]).unwrap();
+        let reported = classes.iter().find(|r| r["name"] == *name).unwrap();
         assert!(
             (reported["iou"].as_f64().unwrap() - iou).abs() < 1e-9,
             "{reported}"
