@@ -290,3 +290,127 @@ fn image_size(path: &str) -> (u32, u32) {
     let be = |at: usize| u32::from_be_bytes(bytes[at..at + 4].try_into().unwrap());
     (be(16), be(20))
 }
+
+#[test]
+fn an_edit_is_a_new_version_the_server_renders() {
+    let demo = demo_scene(3);
+    fuse(&demo.scene, &demo.data, "room", &[]);
+    let server = Server::start(&demo.data); // it rescans every second
+    let gt = demo.scene.join("gt");
+    let embeddings = gt.join("label_embeddings.npy");
+    let (rows, dim, matrix) = lesv_scene::read_matrix(&embeddings).unwrap();
+    let frames = lesv_scene::read_scene(&demo.scene).unwrap().frames;
+    let runtime = tokio::runtime::Runtime::new().unwrap();
+    let mut client = runtime.block_on(Client::connect(&server.url())).unwrap();
+    let labels = Labels::new(rows, dim, matrix).unwrap();
+    let options = RenderOptions {
+        labels: Some(labels),
+        ..Default::default()
+    };
+    let render = |client: &mut Client, scene: &str, k: usize| {
+        runtime
+            .block_on(client.render(scene, &lesv_server_camera(&frames[k]), &options))
+            .unwrap()
+    };
+    // The view that shows the most sofa (class 5) and table (class 3).
+    let count = |v: &lesv_client::RenderedView, c: i32| {
+        v.labels
+            .as_ref()
+            .unwrap()
+            .iter()
+            .filter(|&&l| l == c)
+            .count()
+    };
+    let views: Vec<_> = (0..frames.len())
+        .step_by(4)
+        .map(|k| (k, render(&mut client, "room", k)))
+        .collect();
+    let (sofa_k, sofa_view) = views.iter().max_by_key(|(_, v)| count(v, 5)).unwrap();
+    let (table_k, table_view) = views.iter().max_by_key(|(_, v)| count(v, 3)).unwrap();
+    let sofa_before = count(sofa_view, 5);
+    assert!(sofa_before > 500, "{sofa_before}");
+
+    let voxels_before = runtime
+        .block_on(client.get_scene("room"))
+        .unwrap()
+        .voxel_count;
+    let edit = |extra: &[&str]| {
+        let mut args = vec![
+            "edit",
+            "--data",
+            demo.data.to_str().unwrap(),
+            "--scene",
+            "room",
+            "--embedding",
+            embeddings.to_str().unwrap(),
+            "--json",
+        ];
+        args.extend_from_slice(extra);
+        serde_json::from_str::<serde_json::Value>(&lesv_ok(&args)).unwrap()
+    };
+    let pink = edit(&["--row", "3", "--recolor", "255,0,255", "--as", "room-pink"]);
+    assert!(pink["recoloured"].as_u64().unwrap() > 0, "{pink}");
+    let removed = edit(&["--row", "5", "--delete"]);
+    let n = removed["removed"].as_u64().unwrap();
+    assert!(
+        n > 0 && removed["voxels"].as_u64().unwrap() == voxels_before - n,
+        "{removed}"
+    );
+    // The server picks the new version up at its next rescan.
+    let deadline = std::time::Instant::now() + std::time::Duration::from_secs(30);
+    loop {
+        let info = runtime.block_on(client.get_scene("room"));
+        if info.is_ok_and(|i| i.voxel_count == voxels_before - n) {
+            break;
+        }
+        assert!(
+            std::time::Instant::now() < deadline,
+            "the edit was not served"
+        );
+        std::thread::sleep(std::time::Duration::from_millis(200));
+    }
+    let after = render(&mut client, "room", *sofa_k);
+    let sofa_after = count(&after, 5);
+    assert!(
+        sofa_after * 10 < sofa_before,
+        "{sofa_after} of {sofa_before} sofa pixels left"
+    );
+    // Behind the sofa: what was sofa is now something farther away.
+    let (before_depth, after_depth) = (&sofa_view.depth, &after.depth);
+    let sofa_pixels: Vec<usize> = (0..before_depth.len())
+        .filter(|&p| sofa_view.labels.as_ref().unwrap()[p] == 5)
+        .collect();
+    let farther = sofa_pixels
+        .iter()
+        .filter(|&&p| !(after_depth[p] <= before_depth[p] + 0.05))
+        .count();
+    assert!(
+        farther * 10 >= sofa_pixels.len() * 9,
+        "{farther} of {}",
+        sofa_pixels.len()
+    );
+    // The recoloured copy: the table's pixels are pink.
+    loop {
+        if runtime.block_on(client.get_scene("room-pink")).is_ok() {
+            break;
+        }
+        assert!(
+            std::time::Instant::now() < deadline,
+            "the copy was not served"
+        );
+        std::thread::sleep(std::time::Duration::from_millis(200));
+    }
+    let pink_view = render(&mut client, "room-pink", *table_k);
+    let table: Vec<usize> = (0..table_view.depth.len())
+        .filter(|&p| table_view.labels.as_ref().unwrap()[p] == 3)
+        .collect();
+    let pinked = table
+        .iter()
+        .filter(|&&p| pink_view.colour[3 * p..3 * p + 3] == [255, 0, 255])
+        .count();
+    assert!(
+        pinked * 10 >= table.len() * 8,
+        "{pinked} of {} table pixels pink",
+        table.len()
+    );
+}

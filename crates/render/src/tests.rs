@@ -340,3 +340,38 @@ fn a_camera_from_transforms_rows_sits_where_its_last_column_says() {
     let c = Camera::from_rows(k, rows).unwrap();
     assert_eq!(c.frame().position(), DVec3::new(0.25, -0.5, 0.75));
 }
+
+#[test]
+fn an_edit_recolours_the_radiance_field_and_removes_voxels_from_the_view() {
+    let dir = tempfile::tempdir().unwrap();
+    let voxels = scene();
+    let before = volume(dir.path(), &voxels, Some(50.0));
+    // Recolour the red half green, remove the green block.
+    let edit = |v: usize| {
+        let voxel = &voxels[v];
+        if voxel.rgb == [0, 255, 0] {
+            lesv_volume::VoxelEdit::Remove
+        } else if voxel.rgb == [255, 0, 0] {
+            lesv_volume::VoxelEdit::Recolour([0, 200, 0])
+        } else {
+            lesv_volume::VoxelEdit::Keep
+        }
+    };
+    lesv_volume::write_edited(&before, dir.path(), "edited", serde_json::json!({}), edit).unwrap();
+    let after = Volume::open(&dir.path().join("edited")).unwrap();
+    let renderer = SceneRenderer::new(&after);
+    assert_eq!(renderer.geometry(), Geometry::Radiance);
+    let view = renderer.render(&camera(), &VoxelLayers::default()).unwrap();
+    let [r, g, b] = view.colour[40 * 64 + 16]; // lower left: the red wall, now green
+    assert!(
+        r < 10 && (195..=205).contains(&g) && b < 10,
+        "{:?}",
+        [r, g, b]
+    );
+    // Where the block was (upper right, in front of the blue wall), the wall shows.
+    let p = 20 * 64 + 36;
+    let wall_front = 2.0 - 5.0 * SIZE;
+    assert!((view.depth[p] as f64) > wall_front, "{}", view.depth[p]);
+    let [r, g, b] = view.colour[p];
+    assert!(r < 10 && g < 10 && b > 245, "{:?}", [r, g, b]);
+}

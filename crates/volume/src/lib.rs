@@ -13,6 +13,7 @@ compile_error!(
 );
 
 mod directory;
+mod edit;
 mod encoding;
 mod error;
 mod fault;
@@ -27,6 +28,7 @@ mod shard;
 mod writer;
 
 pub use directory::{Directory, FileBytes, LocalDirectory, RamDirectory};
+pub use edit::{EditCounts, SH_C0, VoxelEdit, write_edited};
 pub use encoding::{FeatureEncoding, FeatureRows, quantize_row};
 pub use error::{Result, VolumeError};
 pub use key::{MAX_LEVEL, RootCube, VoxelKey};

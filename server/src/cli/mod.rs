@@ -2,6 +2,7 @@
 
 mod bench;
 mod demo;
+mod edit;
 mod eval;
 mod features;
 mod jobs;
@@ -105,6 +106,8 @@ enum Command {
         #[arg(long)]
         json: bool,
     },
+    /// A new version of a scene with the voxels a query selects recoloured or removed.
+    Edit(edit::EditArgs),
     /// The field's evaluation protocols against a served scene (ScanNet).
     #[command(subcommand)]
     Eval(eval::EvalCommand),
@@ -366,6 +369,7 @@ fn run(command: Command) -> Result<()> {
         Command::Encode(args) => runtime()?.block_on(query::encode(args)),
         Command::Render(args) => runtime()?.block_on(render::render(args)),
         Command::Eval(command) => eval::run(command),
+        Command::Edit(args) => runtime()?.block_on(edit::edit(args)),
         Command::Scenes(args) => runtime()?.block_on(async {
             let mut client = connect(&args.server).await?;
             let scenes = client.list_scenes().await?;
