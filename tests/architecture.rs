@@ -69,6 +69,7 @@ const ALLOWED: &[(&str, &[&str])] = &[
             "lesv-query",
             "lesv-jobs",
             "lesv-radiance",
+            "lesv-render",
             "lesv-service",
             "lesv-synthetic",
             "lesv-eval",

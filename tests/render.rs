@@ -382,7 +382,7 @@ fn an_edit_is_a_new_version_the_server_renders() {
         .collect();
     let farther = sofa_pixels
         .iter()
-        .filter(|&&p| !(after_depth[p] <= before_depth[p] + 0.05))
+        .filter(|&&p| after_depth[p].is_nan() || after_depth[p] > before_depth[p] + 0.05)
         .count();
     assert!(
         farther * 10 >= sofa_pixels.len() * 9,
