@@ -15,6 +15,8 @@ pub struct RenderOptions {
     pub labels: Option<Labels>,
     /// Rows per response band (0 = server default).
     pub chunk_rows: u32,
+    /// With a query: render only the voxels scoring at least this.
+    pub min_score: Option<f32>,
 }
 
 /// A rendered view, row-major from the top-left pixel.
@@ -57,6 +59,7 @@ impl Client {
             labels,
             label_texts,
             chunk_rows: options.chunk_rows,
+            min_score: options.min_score,
         });
         let mut stream = self.inner.render(request).await?.into_inner();
         let mut view = RenderedView {

@@ -47,6 +47,7 @@ fn bench(name: &str, scene: &std::path::Path, volume: &std::path::Path) {
     let layered = VoxelLayers {
         scores: Some(&scores),
         labels: Some(&labels),
+        visible: None,
     };
     for camera in [native, native.resized(1024, 768).unwrap()] {
         let mp = camera.width() as f64 * camera.height() as f64 / 1e6;

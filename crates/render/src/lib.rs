@@ -158,6 +158,9 @@ pub struct VoxelLayers<'a> {
     pub scores: Option<&'a [f32]>,
     /// A label per voxel: each pixel gets the label of the voxel that weighs most.
     pub labels: Option<&'a [i32]>,
+    /// Which voxels to render (all when `None`): a selection rendered alone, what lies
+    /// in front of it left out (Dr. Splat's 3D protocol renders a query's selection so).
+    pub visible: Option<&'a [bool]>,
 }
 
 /// A band of rendered rows, row-major.
@@ -256,6 +259,7 @@ impl SceneRenderer {
         let lengths = [
             ("scores", layers.scores.map(<[f32]>::len)),
             ("labels", layers.labels.map(<[i32]>::len)),
+            ("visible", layers.visible.map(<[bool]>::len)),
         ];
         for (name, len) in lengths {
             if let Some(len) = len.filter(|&len| len != n) {
@@ -310,6 +314,14 @@ impl SceneRenderer {
 
     fn pixel(&self, frame: &Frame, u: f64, v: f64, layers: &VoxelLayers<'_>) -> Pixel {
         let ray = image_ray(frame, u, v);
+        if let Some(visible) = layers.visible {
+            let mut hits = self.leaves.hits(&self.voxels, &ray);
+            hits.retain(|h| visible[h.voxel]);
+            return match self.sh {
+                None => self.surface_pixel(&ray, &hits, layers),
+                Some(_) => self.composited_pixel(&ray, &hits, layers),
+            };
+        }
         if self.sh.is_none() {
             // The surface lies within the first run of touching voxels.
             let hits = self.leaves.hits_until(&self.voxels, &ray, |h| {
@@ -319,6 +331,11 @@ impl SceneRenderer {
             return self.surface_pixel(&ray, &hits, layers);
         }
         let hits = self.leaves.hits(&self.voxels, &ray);
+        self.composited_pixel(&ray, &hits, layers)
+    }
+
+    /// A pixel of a volume rendered through its radiance field: `hits` composited.
+    fn composited_pixel(&self, ray: &Ray, hits: &[Hit], layers: &VoxelLayers<'_>) -> Pixel {
         let colours: Vec<[f32; 3]> = hits
             .iter()
             .map(|h| match &self.sh {
@@ -330,7 +347,7 @@ impl SceneRenderer {
                 None => self.voxels[h.voxel].rgb,
             })
             .collect();
-        let traced = trace(&self.voxels, &hits, &ray, self.samples);
+        let traced = trace(&self.voxels, hits, ray, self.samples);
         let mut weights = vec![0.0f32; hits.len()];
         let out = traced.render(&colours, [0.0; 3], Some(&mut weights));
         if !out.median_depth.is_finite() {

@@ -149,6 +149,7 @@ fn voxels_render_by_their_surface_with_the_nearest_in_front() {
             &VoxelLayers {
                 scores: Some(&scores),
                 labels: Some(&labels),
+                visible: None,
             },
         )
         .unwrap();
@@ -285,6 +286,7 @@ fn bad_cameras_and_layers_are_refused() {
             &VoxelLayers {
                 scores: Some(&short),
                 labels: None,
+                visible: None,
             },
         )
         .unwrap_err();
@@ -374,4 +376,30 @@ fn an_edit_recolours_the_radiance_field_and_removes_voxels_from_the_view() {
     assert!((view.depth[p] as f64) > wall_front, "{}", view.depth[p]);
     let [r, g, b] = view.colour[p];
     assert!(r < 10 && g < 10 && b > 245, "{:?}", [r, g, b]);
+}
+
+#[test]
+fn a_selection_renders_alone() {
+    let dir = tempfile::tempdir().unwrap();
+    let voxels = scene();
+    let renderer = SceneRenderer::new(&volume(dir.path(), &voxels, None));
+    // Only the wall: the block in front of it is not drawn, the wall shows through.
+    let wall: Vec<bool> = voxels.iter().map(|v| v.key.k == 4).collect();
+    let layers = VoxelLayers {
+        visible: Some(&wall),
+        ..Default::default()
+    };
+    let view = renderer.render(&camera(), &layers).unwrap();
+    let p = 20 * 64 + 36; // the block's pixel, in front of the blue wall
+    assert!((view.depth[p] as f64 - (2.0 - 4.5 * SIZE)).abs() <= 0.5 * SIZE + 1e-6);
+    assert_eq!(view.colour[p], [0, 0, 255]);
+    // Only the block: the wall around it is empty.
+    let block: Vec<bool> = wall.iter().map(|w| !w).collect();
+    let layers = VoxelLayers {
+        visible: Some(&block),
+        ..Default::default()
+    };
+    let view = renderer.render(&camera(), &layers).unwrap();
+    assert_eq!(view.colour[p], [0, 255, 0]);
+    assert!(view.depth[40 * 64 + 16].is_nan());
 }

@@ -45,6 +45,9 @@ pub struct RenderArgs {
     /// Score mode (default cosine).
     #[arg(long, value_enum)]
     mode: Option<Mode>,
+    /// Render only the voxels the query scores at least this (the selection alone).
+    #[arg(long)]
+    min_score: Option<f32>,
     /// Relevancy negatives, comma-separated.
     #[arg(long, value_delimiter = ',')]
     negatives: Vec<String>,
@@ -120,6 +123,7 @@ pub async fn render(args: RenderArgs) -> Result<()> {
         negatives: negatives(&args.negatives),
         labels: labels.map(|(l, _)| l),
         chunk_rows: 0,
+        min_score: args.min_score,
     };
     let mut client = client_with_timeout(&args.server.server, args.timeout).await?;
     let started = std::time::Instant::now();

@@ -88,6 +88,18 @@ impl SceneQueryService {
             }
             None => None,
         };
+        let min_score = match (r.min_score, &query) {
+            (Some(floor), Some((_, mode))) => {
+                in_range(floor, mode, "min_score")?;
+                Some(floor)
+            }
+            (Some(_), None) => {
+                return Err(Status::invalid_argument(
+                    "min_score selects the voxels a query scores: give a query",
+                ));
+            }
+            (None, _) => None,
+        };
         let labels = self
             .label_set(&scene, r.labels.as_ref(), &r.label_texts, &budget)
             .await?;
@@ -121,9 +133,13 @@ impl SceneQueryService {
                 },
                 None => None,
             };
+            let visible: Option<Vec<bool>> = min_score
+                .zip(scores.as_ref())
+                .map(|(floor, scores)| scores.iter().map(|&s| s >= floor).collect());
             let layers = VoxelLayers {
                 scores: scores.as_deref(),
                 labels: labels.as_deref(),
+                visible: visible.as_deref(),
             };
             let renderer = scene.renderer();
             let geometry = renderer.geometry().name();
