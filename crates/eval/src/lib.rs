@@ -1,6 +1,7 @@
 //! Scoring fused volumes: point-transfer mIoU against labelled ground-truth points, and
 //! the field's protocols on their datasets' own layouts (`scannet`: ScanNet 19/15/10 and
-//! ScanNet200 by point transfer of the scan's vertices).
+//! ScanNet200 by point transfer of the scan's vertices; `lerf`: LERF-OVS's 2D protocol of
+//! LangSplat and 3D protocol of Dr. Splat, from rendered views).
 //!
 //! Reads the ground truth `lesv-synthetic` writes (`gt/points.npy`, `gt/labels.npy`,
 //! `gt/label_embeddings.npy`) through `lesv-scene` and answers with `lesv-query`, so the
@@ -9,6 +10,7 @@
 
 use std::path::Path;
 
+pub mod lerf;
 pub mod scannet;
 
 use lesv_scene::{self as scene_io, npy};
