@@ -248,3 +248,172 @@ fn nyu40_of(name: &str) -> u16 {
         _ => u16::MAX,
     }
 }
+
+fn tower_flags() -> Vec<String> {
+    let (dir, runtime) = tiny_tower();
+    vec![
+        "--text-model".into(),
+        dir.display().to_string(),
+        "--onnxruntime".into(),
+        runtime.display().to_string(),
+    ]
+}
+
+#[test]
+fn lerf_protocols_score_labelled_views_as_counted_here() {
+    use lesv_eval::lerf;
+    let flags = tower_flags();
+    let demo = demo_scene_with(4, &flags);
+    fuse(&demo.scene, &demo.data, "lerf", &[]);
+    let flag_refs: Vec<&str> = flags.iter().map(String::as_str).collect();
+    let server = Server::start_with(&demo.data, &flag_refs);
+    let scene = lesv_scene::read_scene(&demo.scene).unwrap();
+    let options = lesv_synthetic::SyntheticOptions::default();
+    let layout = lesv_synthetic::layout(&options);
+    // LERF-OVS's layout: label/<scene>/frame_XXXXX.json, one per labelled view; each
+    // category present in the view as a box polygon around its pixels.
+    let labels = demo.data.join("label/lerf");
+    std::fs::create_dir_all(&labels).unwrap();
+    let (w, h) = (options.width as usize, options.height as usize);
+    for k in [3usize, 12, 21, 29] {
+        let view = lesv_synthetic::render(&layout, &scene.frames[k].cam_to_world, &options);
+        let mut objects = Vec::new();
+        for class in ["table", "sofa", "cabinet"] {
+            let c = CLASS_NAMES.iter().position(|n| *n == class).unwrap() as u32;
+            let pixels: Vec<usize> = (0..w * h).filter(|&p| view.labels[p] == c).collect();
+            if pixels.len() < 200 {
+                continue;
+            }
+            let xs = pixels.iter().map(|p| p % w);
+            let ys = pixels.iter().map(|p| p / w);
+            let (x0, x1) = (xs.clone().min().unwrap(), xs.max().unwrap());
+            let (y0, y1) = (ys.clone().min().unwrap(), ys.max().unwrap());
+            objects.push(serde_json::json!({
+                "category": class, "bbox": [x0, y0, x1, y1],
+                "segmentation": [[x0, y0], [x1, y0], [x1, y1], [x0, y1]],
+            }));
+        }
+        let image = scene.frames[k]
+            .image_path
+            .file_name()
+            .unwrap()
+            .to_str()
+            .unwrap()
+            .to_string();
+        let json = serde_json::json!({
+            "info": {"name": image, "width": w, "height": h}, "objects": objects,
+        });
+        let stem = image.rsplit_once('.').unwrap().0.to_string();
+        std::fs::write(labels.join(format!("{stem}.json")), json.to_string()).unwrap();
+    }
+    let transforms = demo.scene.join("transforms.json");
+    let run = |protocol: &str| -> serde_json::Value {
+        serde_json::from_str(&lesv_ok(&[
+            "eval",
+            protocol,
+            "--server",
+            &server.url(),
+            "--scene",
+            "lerf",
+            "--camera",
+            transforms.to_str().unwrap(),
+            "--labels",
+            labels.to_str().unwrap(),
+            "--json",
+        ]))
+        .unwrap()
+    };
+    let frames = lerf::read_labels(&labels).unwrap();
+    let url = server.url();
+    for protocol in ["lerf-2d", "lerf-3d"] {
+        let report = run(protocol);
+        let results = report["results"].as_array().unwrap();
+        let queries: usize = frames.iter().map(|f| f.categories.len()).sum();
+        assert!(queries >= 3, "{queries}");
+        assert_eq!(results.len(), queries);
+        let (mut ious, mut hits) = (Vec::new(), 0);
+        // Each query again through `lesv render`, scored here from its files.
+        for frame in &frames {
+            let k = scene
+                .frames
+                .iter()
+                .position(|f| f.image_path.file_name().unwrap().to_str() == Some(&frame.image))
+                .unwrap()
+                .to_string();
+            for category in &frame.categories {
+                let (scores, depth) = (demo.data.join("s.npy"), demo.data.join("d.npy"));
+                let mut args = vec![
+                    "render",
+                    "--server",
+                    &url,
+                    "--scene",
+                    "lerf",
+                    "--camera",
+                    transforms.to_str().unwrap(),
+                    "--frame",
+                    &k,
+                    "--out",
+                ];
+                let png = demo.data.join("v.png");
+                args.extend([
+                    png.to_str().unwrap(),
+                    "--text",
+                    &category.name,
+                    "--mode",
+                    "relevancy",
+                ]);
+                args.extend([
+                    "--scores-out",
+                    scores.to_str().unwrap(),
+                    "--depth-out",
+                    depth.to_str().unwrap(),
+                ]);
+                if protocol == "lerf-3d" {
+                    args.extend(["--min-score", "0.5"]);
+                }
+                lesv_ok(&args);
+                let truth = lerf::category_mask(frame, category);
+                let (iou, hit) = if protocol == "lerf-2d" {
+                    let s = npy::read_f32(&scores).unwrap().data;
+                    let mask = lerf::langsplat_mask(&s, w as u32, h as u32, 0.4);
+                    (
+                        lerf::iou(&mask, &truth),
+                        lerf::localised(&s, w as u32, h as u32, &category.boxes),
+                    )
+                } else {
+                    let d = npy::read_f32(&depth).unwrap().data;
+                    let mask: Vec<bool> = d.iter().map(|v| v.is_finite()).collect();
+                    let iou = lerf::iou(&mask, &truth);
+                    (iou, iou >= 0.25)
+                };
+                let row = results
+                    .iter()
+                    .find(|r| {
+                        r["frame"] == frame.image.as_str()
+                            && r["category"] == category.name.as_str()
+                    })
+                    .unwrap();
+                assert!(
+                    (row["iou"].as_f64().unwrap() - 100.0 * iou).abs() < 1e-9,
+                    "{row}"
+                );
+                ious.push(100.0 * iou);
+                hits += hit as usize;
+            }
+        }
+        let n = ious.len() as f64;
+        let rate = if protocol == "lerf-2d" {
+            "localization"
+        } else {
+            "acc25"
+        };
+        assert!((report["miou"].as_f64().unwrap() - ious.iter().sum::<f64>() / n).abs() < 1e-9);
+        assert!((report[rate].as_f64().unwrap() - 100.0 * hits as f64 / n).abs() < 1e-9);
+        eprintln!(
+            "{protocol}: mIoU {:.1}, {rate} {:.1}",
+            report["miou"], report[rate]
+        );
+        // The queries find their objects: a box polygon over an object is mostly object.
+        assert!(report["miou"].as_f64().unwrap() > 20.0, "{report}");
+    }
+}

@@ -5,6 +5,8 @@ use std::path::PathBuf;
 
 use anyhow::{Context, Result, bail};
 use clap::{Args, Subcommand};
+use lesv_client::RenderOptions;
+use lesv_eval::lerf;
 use lesv_eval::scannet::{self, ClassSet};
 
 use super::query::{client_with_timeout, read_labels};
@@ -15,6 +17,38 @@ pub enum EvalCommand {
     /// ScanNet semantic segmentation: the scan's vertices labelled by point transfer
     /// with the benchmark's class names; mIoU and mAcc over the classes present.
     Scannet(ScannetArgs),
+    /// LERF-OVS, LangSplat's 2D protocol: each labelled view's relevancy per category,
+    /// smoothed and thresholded, against the category's polygons (mIoU), and whether its
+    /// peak lies in the category's box (localisation accuracy).
+    #[command(name = "lerf-2d")]
+    Lerf2d(LerfArgs),
+    /// LERF-OVS, Dr. Splat's 3D protocol: the voxels each category's query selects,
+    /// rendered alone into the labelled view, against its polygons (mIoU, Acc@25).
+    #[command(name = "lerf-3d")]
+    Lerf3d(LerfArgs),
+}
+
+#[derive(Args)]
+pub struct LerfArgs {
+    #[command(flatten)]
+    server: ServerArgs,
+    #[arg(long)]
+    scene: String,
+    /// The scene's transforms.json (or its directory): the labelled frames' cameras, found
+    /// by image file name.
+    #[arg(long)]
+    camera: PathBuf,
+    /// The scene's label directory (LERF-OVS's label/<scene>/, frame_*.json).
+    #[arg(long)]
+    labels: PathBuf,
+    /// lerf-2d: the mask threshold after normalisation (LangSplat's 0.4). lerf-3d: the
+    /// relevancy a voxel must reach to be selected (default 0.5: closer to the category
+    /// than to every negative).
+    #[arg(long)]
+    threshold: Option<f32>,
+    /// Deadline for each call, seconds.
+    #[arg(long)]
+    timeout: Option<f64>,
 }
 
 #[derive(Args)]
@@ -52,6 +86,8 @@ fn parse_classes(text: &str) -> Result<ClassSet, String> {
 pub fn run(command: EvalCommand) -> Result<()> {
     match command {
         EvalCommand::Scannet(args) => super::runtime()?.block_on(scannet_eval(args)),
+        EvalCommand::Lerf2d(args) => super::runtime()?.block_on(lerf_eval(args, false)),
+        EvalCommand::Lerf3d(args) => super::runtime()?.block_on(lerf_eval(args, true)),
     }
 }
 
@@ -139,6 +175,111 @@ async fn scannet_eval(args: ScannetArgs) -> Result<()> {
                 s.points
             );
         }
+    }
+    Ok(())
+}
+
+/// Frame `image` (a file name) of `scene`'s transforms.json as a camera at `size`.
+fn camera_for(
+    scene: &lesv_scene::Scene,
+    transforms: &std::path::Path,
+    image: &str,
+    size: (u32, u32),
+) -> Result<lesv_client::Camera> {
+    let frame = scene
+        .frames
+        .iter()
+        .find(|f| f.image_path.file_name().and_then(|n| n.to_str()) == Some(image))
+        .with_context(|| {
+            format!(
+                "no frame of {} has the image {image:?}",
+                transforms.display()
+            )
+        })?;
+    Ok(super::render::camera_of_frame(frame, Some(size)))
+}
+
+async fn lerf_eval(args: LerfArgs, three_d: bool) -> Result<()> {
+    let frames = lerf::read_labels(&args.labels)?;
+    let scene = lesv_scene::read_scene(&args.camera)?;
+    let mut client = client_with_timeout(&args.server.server, args.timeout).await?;
+    let threshold = args.threshold.unwrap_or(if three_d { 0.5 } else { 0.4 });
+    let mut rows = Vec::new();
+    let (mut ious, mut hits) = (Vec::new(), 0usize);
+    for frame in &frames {
+        let camera = camera_for(
+            &scene,
+            &args.camera,
+            &frame.image,
+            (frame.width, frame.height),
+        )?;
+        for category in &frame.categories {
+            let options = RenderOptions {
+                query: Some(lesv_client::Query::Text(category.name.clone())),
+                mode: lesv_client::ScoreMode::Relevancy,
+                min_score: three_d.then_some(threshold),
+                ..Default::default()
+            };
+            let view = client
+                .render(&args.scene, &camera, &options)
+                .await
+                .with_context(|| format!("rendering {:?} in {}", category.name, frame.image))?;
+            let truth = lerf::category_mask(frame, category);
+            let (w, h) = (frame.width, frame.height);
+            let (predicted, localised) = if three_d {
+                (
+                    view.depth
+                        .iter()
+                        .map(|d| d.is_finite())
+                        .collect::<Vec<bool>>(),
+                    None,
+                )
+            } else {
+                let relevancy = view.scores.as_deref().unwrap_or(&[]);
+                (
+                    lerf::langsplat_mask(relevancy, w, h, threshold),
+                    Some(lerf::localised(relevancy, w, h, &category.boxes)),
+                )
+            };
+            let iou = lerf::iou(&predicted, &truth);
+            ious.push(iou);
+            hits += localised.unwrap_or(iou >= 0.25) as usize;
+            rows.push(serde_json::json!({
+                "frame": frame.image, "category": category.name, "iou": 100.0 * iou,
+                "localised": localised,
+                "pixels": truth.iter().filter(|&&t| t).count(),
+                "predicted_pixels": predicted.iter().filter(|&&p| p).count(),
+            }));
+        }
+    }
+    let n = ious.len().max(1) as f64;
+    let miou = 100.0 * ious.iter().sum::<f64>() / n;
+    let rate = 100.0 * hits as f64 / n;
+    let (rate_name, protocol) = if three_d {
+        ("acc25", "Dr. Splat 3D")
+    } else {
+        ("localization", "LangSplat 2D")
+    };
+    if args.server.json {
+        print_json(&serde_json::json!({
+            "scene": args.scene, "protocol": protocol, "miou": miou, rate_name: rate,
+            "threshold": threshold, "frames": frames.len(), "queries": ious.len(), "results": rows,
+        }));
+        return Ok(());
+    }
+    println!(
+        "LERF-OVS ({protocol}), scene {}: mIoU {miou:.2}, {rate_name} {rate:.2} over {} queries in {} frames",
+        args.scene,
+        ious.len(),
+        frames.len()
+    );
+    for row in &rows {
+        println!(
+            "  {:>20}  {:>24}  IoU {:6.2}",
+            row["frame"].as_str().unwrap_or(""),
+            row["category"].as_str().unwrap_or(""),
+            row["iou"].as_f64().unwrap_or(0.0)
+        );
     }
     Ok(())
 }

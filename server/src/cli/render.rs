@@ -84,13 +84,18 @@ pub fn camera_of(path: &Path, frame: usize, size: Option<(u32, u32)>) -> Result<
             path.display()
         );
     };
+    Ok(camera_of_frame(f, size))
+}
+
+/// A frame's camera on the wire, at `size` when given (the intrinsics scaled).
+pub fn camera_of_frame(f: &lesv_scene::Frame, size: Option<(u32, u32)>) -> Camera {
     let k = f.intrinsics;
     let (width, height) = size.unwrap_or((k.width, k.height));
     let (sx, sy) = (
         width as f64 / k.width as f64,
         height as f64 / k.height as f64,
     );
-    Ok(Camera {
+    Camera {
         width,
         height,
         fl_x: k.fx * sx,
@@ -98,7 +103,7 @@ pub fn camera_of(path: &Path, frame: usize, size: Option<(u32, u32)>) -> Result<
         cx: k.cx * sx,
         cy: k.cy * sy,
         camera_to_world: f.cam_to_world.transpose().to_cols_array().to_vec(),
-    })
+    }
 }
 
 pub async fn render(args: RenderArgs) -> Result<()> {
