@@ -22,6 +22,10 @@
 
 use std::ops::Range;
 
+mod heatmap;
+
+pub use heatmap::{heatmap, ramp, score_range};
+
 use glam::{DMat4, DVec4};
 use lesv_radiance::render::{Hit, Ray, RenderVoxel, trace};
 use lesv_radiance::{LeafIndex, image_ray, sh};

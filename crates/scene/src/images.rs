@@ -398,16 +398,34 @@ pub fn write_png(
     data: &[u8],
 ) -> Result<(), SceneError> {
     let file = std::fs::File::create(path).map_err(|e| SceneError::io(path, e))?;
-    let mut encoder = png::Encoder::new(std::io::BufWriter::new(file), width, height);
-    encoder.set_color(colour);
-    encoder.set_depth(depth);
-    let bad = |e: png::EncodingError| SceneError::BadFile {
+    encode_png(
+        std::io::BufWriter::new(file),
+        width,
+        height,
+        colour,
+        depth,
+        data,
+    )
+    .map_err(|e| SceneError::BadFile {
         path: path.into(),
         reason: e.to_string(),
-    };
-    let mut writer = encoder.write_header().map_err(bad)?;
-    writer.write_image_data(data).map_err(bad)?;
-    writer.finish().map_err(bad)
+    })
+}
+
+fn encode_png(
+    out: impl std::io::Write,
+    width: u32,
+    height: u32,
+    colour: png::ColorType,
+    depth: png::BitDepth,
+    data: &[u8],
+) -> Result<(), png::EncodingError> {
+    let mut encoder = png::Encoder::new(out, width, height);
+    encoder.set_color(colour);
+    encoder.set_depth(depth);
+    let mut writer = encoder.write_header()?;
+    writer.write_image_data(data)?;
+    writer.finish()
 }
 
 /// Writes 8-bit RGB pixels (row-major, top first) as a PNG.
@@ -420,4 +438,19 @@ pub fn write_rgb_png(path: &Path, width: u32, height: u32, rgb: &[u8]) -> Result
         png::BitDepth::Eight,
         rgb,
     )
+}
+
+/// 8-bit RGB pixels as PNG bytes (`None` when `rgb` is not `width x height x 3`).
+pub fn rgb_png_bytes(width: u32, height: u32, rgb: &[u8]) -> Option<Vec<u8>> {
+    let mut out = Vec::new();
+    encode_png(
+        &mut out,
+        width,
+        height,
+        png::ColorType::Rgb,
+        png::BitDepth::Eight,
+        rgb,
+    )
+    .ok()?;
+    Some(out)
 }

@@ -37,6 +37,9 @@ pub struct ServerSection {
     /// Ask the kernel to read a scene's shards into the page cache as it loads
     /// (`madvise(WILLNEED)`), so the first query does not wait on the disk.
     pub prefetch: bool,
+    /// Where the browser viewer is served (plain HTTP: the page and its JSON endpoints);
+    /// unset = no viewer.
+    pub http: Option<SocketAddr>,
 }
 
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -152,6 +155,7 @@ impl Default for Config {
                 insecure: false,
                 device: lesv_gpu::ComputeDevice::Auto,
                 prefetch: true,
+                http: None,
             },
             models: ModelsSection {
                 text_model: None,
@@ -230,6 +234,7 @@ pub const KEYS: &[(&str, &str)] = &[
     ("server", "insecure"),
     ("server", "device"),
     ("server", "prefetch"),
+    ("server", "http"),
     ("models", "text_model"),
     ("models", "image_model"),
     ("models", "depth_model"),
@@ -454,6 +459,17 @@ impl Config {
                 "refusing to listen on {} (not loopback) without {}: anyone who can reach it could read every scene and submit jobs; configure them, or pass --insecure (server.insecure) if the network is trusted",
                 self.server.addr,
                 missing.join(" and ")
+            )
+        })
+    }
+
+    /// Why the viewer is exposed, if it is: plain HTTP on a non-loopback address without
+    /// tokens (its endpoints answer queries on every scene), and not `insecure`.
+    pub fn http_exposure_problem(&self) -> Option<String> {
+        let addr = self.server.http?;
+        (!addr.ip().is_loopback() && !self.auth_enabled() && !self.server.insecure).then(|| {
+            format!(
+                "the viewer's address {addr} (server.http) is not loopback and no tokens are set: anyone who can reach it can query every scene; set tokens (the page then asks for one), serve it on 127.0.0.1, or pass --insecure"
             )
         })
     }

@@ -205,26 +205,6 @@ pub(super) fn negatives(list: &[String]) -> Vec<Query> {
         .collect()
 }
 
-/// A colour ramp for scores in [lo, hi]: dark blue -> cyan -> yellow -> red.
-pub(super) fn ramp(score: f32, lo: f32, hi: f32) -> [u8; 3] {
-    let t = if hi > lo {
-        ((score - lo) / (hi - lo)).clamp(0.0, 1.0)
-    } else {
-        1.0
-    };
-    const STOPS: [[f32; 3]; 4] = [
-        [20.0, 30.0, 140.0],
-        [0.0, 200.0, 220.0],
-        [250.0, 220.0, 0.0],
-        [220.0, 20.0, 20.0],
-    ];
-    let x = t * 3.0;
-    let i = (x.floor() as usize).min(2);
-    let f = x - i as f32;
-    let (a, b) = (STOPS[i], STOPS[i + 1]);
-    [0, 1, 2].map(|c| (a[c] + (b[c] - a[c]) * f).round() as u8)
-}
-
 fn write_voxel_ply(path: &Path, voxels: &Voxels) -> Result<()> {
     let (lo, hi) = voxels
         .scores
@@ -232,7 +212,11 @@ fn write_voxel_ply(path: &Path, voxels: &Voxels) -> Result<()> {
         .fold((f32::INFINITY, f32::NEG_INFINITY), |(lo, hi), &v| {
             (lo.min(v), hi.max(v))
         });
-    let colours: Vec<[u8; 3]> = voxels.scores.iter().map(|&s| ramp(s, lo, hi)).collect();
+    let colours: Vec<[u8; 3]> = voxels
+        .scores
+        .iter()
+        .map(|&s| lesv_render::ramp(s, lo, hi))
+        .collect();
     ply::write_coloured_points(path, &voxels.centres, &colours)?;
     Ok(())
 }

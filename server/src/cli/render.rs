@@ -3,12 +3,12 @@
 
 use std::path::{Path, PathBuf};
 
-use anyhow::{Context, Result, bail};
+use anyhow::{Result, bail};
 use clap::Args;
-use lesv_client::{Camera, RenderOptions, RenderedView};
+use lesv_client::{Camera, RenderOptions};
 use lesv_scene::{self as scene_io, npy};
 
-use super::query::{Mode, client_with_timeout, negatives, ramp, read_labels, read_query};
+use super::query::{Mode, client_with_timeout, negatives, read_labels, read_query};
 use super::{ServerArgs, print_json};
 
 #[derive(Args, Debug)]
@@ -141,12 +141,13 @@ pub async fn render(args: RenderArgs) -> Result<()> {
         npy::write_f32(path, &shape, &view.depth)?;
     }
     let scores = view.scores.as_deref().unwrap_or(&[]);
-    let range = score_range(scores);
+    let range = lesv_render::score_range(scores);
     if let Some(path) = &args.scores_out {
         npy::write_f32(path, &shape, scores)?;
     }
     if let Some(path) = &args.heatmap_out {
-        write_heatmap(path, &view, range)?;
+        let (total, rgb) = lesv_render::heatmap(w, h, &view.colour, scores, range);
+        scene_io::write_rgb_png(path, total, h, &rgb)?;
     }
     if let (Some(path), Some(labels)) = (&args.labels_out, &view.labels) {
         npy::write_i32(path, &shape, labels)?;
@@ -170,101 +171,5 @@ pub async fn render(args: RenderArgs) -> Result<()> {
             println!("  scores from {lo:.4} to {hi:.4} over the pixels that see the scene");
         }
     }
-    Ok(())
-}
-
-/// (min, max) of the finite scores, `None` when there are none.
-fn score_range(scores: &[f32]) -> Option<(f32, f32)> {
-    let finite = scores.iter().copied().filter(|s| s.is_finite());
-    let (lo, hi) = finite.fold((f32::INFINITY, f32::NEG_INFINITY), |(lo, hi), s| {
-        (lo.min(s), hi.max(s))
-    });
-    (lo <= hi).then_some((lo, hi))
-}
-
-/// 3 x 5 glyphs of the characters a scale label uses, a row of 3 bits each (top first).
-fn glyph(c: char) -> [u8; 5] {
-    match c {
-        '0' => [7, 5, 5, 5, 7],
-        '1' => [2, 6, 2, 2, 7],
-        '2' => [7, 1, 7, 4, 7],
-        '3' => [7, 1, 7, 1, 7],
-        '4' => [5, 5, 7, 1, 1],
-        '5' => [7, 4, 7, 1, 7],
-        '6' => [7, 4, 7, 5, 7],
-        '7' => [7, 1, 1, 1, 1],
-        '8' => [7, 5, 7, 5, 7],
-        '9' => [7, 5, 7, 1, 7],
-        '-' => [0, 0, 7, 0, 0],
-        '.' => [0, 0, 0, 0, 2],
-        _ => [0; 5],
-    }
-}
-
-/// The heatmap: the view's colour, where the view sees the scene blended half and half
-/// with the score's ramp colour (min-max over the view), and on the right a colour
-/// scale from the lowest score (bottom) to the highest (top), labelled with both.
-/// Written by hand: a bar and two numbers do not warrant a plotting or font crate.
-pub fn write_heatmap(path: &Path, view: &RenderedView, range: Option<(f32, f32)>) -> Result<()> {
-    let (w, h) = (view.width as usize, view.height as usize);
-    let scores = view.scores.as_deref().context("the view has no scores")?;
-    let (lo, hi) = range.unwrap_or((0.0, 1.0));
-    let scale = (h / 120).max(1); // glyph pixel size
-    let label = |v: f32| format!("{v:.2}");
-    let text_width = [label(lo), label(hi)]
-        .iter()
-        .map(|t| t.chars().count() * 4 * scale)
-        .max()
-        .unwrap_or(0);
-    let bar = (w / 24).max(8);
-    let margin = 2 * scale;
-    let total = w + margin + bar + margin + text_width + margin;
-    let mut out = vec![0u8; total * h * 3];
-    for y in 0..h {
-        for x in 0..w {
-            let p = y * w + x;
-            let base = [0, 1, 2].map(|c| view.colour[p * 3 + c]);
-            let rgb = if scores[p].is_finite() {
-                let heat = ramp(scores[p], lo, hi);
-                [0, 1, 2].map(|c| ((base[c] as u16 + heat[c] as u16) / 2) as u8)
-            } else {
-                base
-            };
-            out[(y * total + x) * 3..][..3].copy_from_slice(&rgb);
-        }
-        // The bar: top = hi, bottom = lo.
-        let t = if h > 1 {
-            1.0 - y as f32 / (h - 1) as f32
-        } else {
-            1.0
-        };
-        let rgb = ramp(lo + t * (hi - lo), lo, hi);
-        for x in w + margin..w + margin + bar {
-            out[(y * total + x) * 3..][..3].copy_from_slice(&rgb);
-        }
-    }
-    let left = w + margin + bar + margin;
-    let mut text = |s: &str, top: usize| {
-        for (n, c) in s.chars().enumerate() {
-            for (r, bits) in glyph(c).iter().enumerate() {
-                for b in 0..3 {
-                    if bits >> (2 - b) & 1 == 0 {
-                        continue;
-                    }
-                    for dy in 0..scale {
-                        for dx in 0..scale {
-                            let (x, y) = (left + (n * 4 + b) * scale + dx, top + r * scale + dy);
-                            if x < total && y < h {
-                                out[(y * total + x) * 3..][..3].fill(255);
-                            }
-                        }
-                    }
-                }
-            }
-        }
-    };
-    text(&label(hi), 0);
-    text(&label(lo), h.saturating_sub(5 * scale));
-    scene_io::write_rgb_png(path, total as u32, h as u32, &out)?;
     Ok(())
 }

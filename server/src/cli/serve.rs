@@ -40,6 +40,9 @@ pub struct ServeArgs {
     /// Read shards into the page cache as scenes load (madvise WILLNEED; default true).
     #[arg(long)]
     prefetch: Option<bool>,
+    /// Serve the browser viewer on this address (plain HTTP): /?scene=ID&text=sofa.
+    #[arg(long)]
+    http: Option<SocketAddr>,
     /// Text tower directory (text.onnx, tokenizer.json, text_tower.json).
     #[arg(long)]
     text_model: Option<PathBuf>,
@@ -145,6 +148,7 @@ impl ServeArgs {
         );
         put("device", self.device.map(|d| Value::String(d.to_string())));
         put("prefetch", self.prefetch.map(Value::Boolean));
+        put("http", self.http.map(|a| Value::String(a.to_string())));
         put("text_model", self.text_model.as_deref().map(path));
         put("image_model", self.image_model.as_deref().map(path));
         put("depth_model", self.depth_model.as_deref().map(path));
@@ -308,6 +312,9 @@ pub fn check(command: ConfigCommand) -> Result<()> {
     if let Some(p) = config.metrics_exposure_problem() {
         problems.push(p);
     }
+    if let Some(p) = config.http_exposure_problem() {
+        problems.push(p);
+    }
     if let Err(e) = config::load_tokens(&config.auth) {
         problems.push(e.to_string());
     }
@@ -386,7 +393,10 @@ fn start_jobs(
 
 /// Serves until SIGINT/SIGTERM; `ready` runs once the listener is bound.
 pub fn serve(config: &Config, towers: Loaded, ready: impl FnOnce(SocketAddr)) -> Result<()> {
-    if let Some(problem) = config.exposure_problem() {
+    for problem in [config.exposure_problem(), config.http_exposure_problem()]
+        .into_iter()
+        .flatten()
+    {
         tracing::error!("{problem}");
         bail!("{problem}");
     }
