@@ -393,9 +393,9 @@ fn start_jobs(
 
 /// Serves until SIGINT/SIGTERM; `ready` runs once the listener is bound.
 pub fn serve(config: &Config, towers: Loaded, ready: impl FnOnce(SocketAddr)) -> Result<()> {
-    for problem in [config.exposure_problem(), config.http_exposure_problem()]
-        .into_iter()
-        .flatten()
+    if let Some(problem) = config
+        .exposure_problem()
+        .or_else(|| config.http_exposure_problem())
     {
         tracing::error!("{problem}");
         bail!("{problem}");
