@@ -48,6 +48,8 @@ pub fn fuse(scene: &Path, data: &Path, id: &str, extra: &[&str]) -> String {
 pub struct Server {
     pub child: Child,
     pub addr: String,
+    /// The viewer's address, when started with `--http`.
+    pub viewer: Option<String>,
 }
 
 impl Server {
@@ -95,6 +97,7 @@ impl Server {
             .spawn()
             .expect("start lesv serve");
         let mut lines = BufReader::new(child.stdout.take().unwrap()).lines();
+        let mut viewer = None;
         let addr = loop {
             let line = lines
                 .next()
@@ -103,8 +106,15 @@ impl Server {
             if let Some(addr) = line.strip_prefix("lesv: listening on ") {
                 break addr.to_string();
             }
+            if let Some(url) = line.strip_prefix("lesv: viewer on ") {
+                viewer = Some(url.trim_end_matches('/').to_string());
+            }
         };
-        Server { child, addr }
+        Server {
+            child,
+            addr,
+            viewer,
+        }
     }
 
     pub fn url(&self) -> String {

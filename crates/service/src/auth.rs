@@ -1,4 +1,4 @@
-//! Bearer tokens: the one check the gRPC gate and the metrics endpoint share.
+//! Bearer tokens: the one check the gRPC gate, the metrics endpoint and the viewer share.
 
 use subtle::ConstantTimeEq;
 
@@ -15,7 +15,12 @@ pub fn bearer_matches(tokens: &[Vec<u8>], headers: &http::HeaderMap) -> bool {
     else {
         return false;
     };
-    let given = given.trim().as_bytes();
+    token_matches(tokens, given.trim().as_bytes())
+}
+
+/// Whether `given` is one of `tokens`, in constant time in the token compared (the
+/// viewer's `?token=`, which a page's `<img>` cannot send as a header).
+pub fn token_matches(tokens: &[Vec<u8>], given: &[u8]) -> bool {
     let mut ok = subtle::Choice::from(0);
     for token in tokens {
         ok |= token.as_slice().ct_eq(given);

@@ -466,7 +466,21 @@ pub fn serve(config: &Config, towers: Loaded, ready: impl FnOnce(SocketAddr)) ->
     } else {
         Vec::new()
     };
+    let viewer = config.server.http.map(|addr| {
+        let viewer = lesv_service::viewer::Viewer::new(
+            catalog.clone(),
+            options.tower.clone(),
+            options.tokens.clone(),
+            config.limits.clone(),
+        );
+        (addr, viewer)
+    });
     runtime()?.block_on(async move {
+        if let Some((addr, viewer)) = viewer {
+            let local = lesv_service::viewer::serve(addr, viewer, api::shutdown_signal()).await?;
+            tracing::info!(addr = %local, "serving the viewer");
+            println!("lesv: viewer on http://{local}/");
+        }
         if let Some(addr) = metrics_addr {
             let local =
                 lesv_service::metrics::serve(addr, metrics, metrics_tokens, api::shutdown_signal())
