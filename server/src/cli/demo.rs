@@ -25,6 +25,9 @@ pub struct DemoArgs {
     addr: SocketAddr,
     #[arg(long, default_value_t = 0)]
     seed: u64,
+    /// The browser viewer's address (another free port when this one is taken).
+    #[arg(long, default_value = "127.0.0.1:8080")]
+    http: SocketAddr,
     /// Build, fuse and check, then exit instead of serving.
     #[arg(long)]
     no_serve: bool,
@@ -137,6 +140,11 @@ pub fn demo(args: DemoArgs) -> Result<()> {
     let mut config = lesv_service::config::Config::default();
     config.server.data = Some(data.clone());
     config.server.addr = args.addr;
+    // A demo should not fail because something else holds the viewer's usual port.
+    config.server.http = Some(match std::net::TcpListener::bind(args.http) {
+        Ok(_) => args.http,
+        Err(_) => SocketAddr::new(args.http.ip(), 0),
+    });
     if has_image {
         config.jobs.allow_roots = vec![args.dir.clone()];
     }
@@ -157,8 +165,13 @@ pub fn demo(args: DemoArgs) -> Result<()> {
             "  grpcurl -plaintext -d '{{\"scene\":\"demo\"}}' {addr} lesv.v1.SceneQuery/GetScene"
         );
         if has_text {
+            println!("  the viewer: open the address above with /?scene=demo&text=sofa");
             println!(
                 "  grpcurl -plaintext -d '{{\"scene\":\"demo\",\"query\":{{\"text\":\"sofa\"}},\"top_k\":3}}' {addr} lesv.v1.SceneQuery/Similarity"
+            );
+            println!(
+                "  {lesv} render --server http://{addr} --scene demo --camera {} --frame 3 --out view.png --text sofa --heatmap-out sofa.png",
+                dir.join("scene/transforms.json").display()
             );
             println!(
                 "  {lesv} mask --server http://{addr} --scene demo --text globe --ply globe.ply"
