@@ -224,39 +224,13 @@ fn scannet_protocol_scores_the_scans_vertices_as_counted_here() {
     assert!(String::from_utf8_lossy(&bad.stderr).contains("not 19, 15, 10 or 200"));
 }
 
+/// NYU40 id of a ScanNet 20 class name (the benchmark's table, checked in lesv-eval).
 fn nyu40_of(name: &str) -> u16 {
-    match name {
-        "wall" => 1,
-        "floor" => 2,
-        "cabinet" => 3,
-        "bed" => 4,
-        "chair" => 5,
-        "sofa" => 6,
-        "table" => 7,
-        "door" => 8,
-        "window" => 9,
-        "bookshelf" => 10,
-        "picture" => 11,
-        "counter" => 12,
-        "desk" => 14,
-        "curtain" => 16,
-        "refrigerator" => 24,
-        "shower curtain" => 28,
-        "toilet" => 33,
-        "sink" => 34,
-        "bathtub" => 36,
-        _ => u16::MAX,
-    }
-}
-
-fn tower_flags() -> Vec<String> {
-    let (dir, runtime) = tiny_tower();
-    vec![
-        "--text-model".into(),
-        dir.display().to_string(),
-        "--onnxruntime".into(),
-        runtime.display().to_string(),
-    ]
+    lesv_eval::scannet::ClassSet::Classes19
+        .classes()
+        .iter()
+        .find(|(_, n)| n == name)
+        .map_or(u16::MAX, |(id, _)| *id as u16)
 }
 
 #[test]

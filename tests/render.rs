@@ -358,17 +358,18 @@ fn an_edit_is_a_new_version_the_server_renders() {
     );
     // The server picks the new version up at its next rescan.
     let deadline = std::time::Instant::now() + std::time::Duration::from_secs(30);
-    loop {
-        let info = runtime.block_on(client.get_scene("room"));
-        if info.is_ok_and(|i| i.voxel_count == voxels_before - n) {
-            break;
+    let wait_for = |client: &mut Client, scene: &str, voxels: Option<u64>| loop {
+        let info = runtime.block_on(client.get_scene(scene));
+        if info.is_ok_and(|i| voxels.is_none_or(|v| i.voxel_count == v)) {
+            return;
         }
         assert!(
             std::time::Instant::now() < deadline,
-            "the edit was not served"
+            "{scene}: the edit was not served"
         );
         std::thread::sleep(std::time::Duration::from_millis(200));
-    }
+    };
+    wait_for(&mut client, "room", Some(voxels_before - n));
     let after = render(&mut client, "room", *sofa_k);
     let sofa_after = count(&after, 5);
     assert!(
@@ -390,16 +391,7 @@ fn an_edit_is_a_new_version_the_server_renders() {
         sofa_pixels.len()
     );
     // The recoloured copy: the table's pixels are pink.
-    loop {
-        if runtime.block_on(client.get_scene("room-pink")).is_ok() {
-            break;
-        }
-        assert!(
-            std::time::Instant::now() < deadline,
-            "the copy was not served"
-        );
-        std::thread::sleep(std::time::Duration::from_millis(200));
-    }
+    wait_for(&mut client, "room-pink", None);
     let pink_view = render(&mut client, "room-pink", *table_k);
     let table: Vec<usize> = (0..table_view.depth.len())
         .filter(|&p| table_view.labels.as_ref().unwrap()[p] == 3)

@@ -20,16 +20,6 @@ use lesv_scene::{self as scene_io, npy};
 use lesv_synthetic::CLASS_NAMES;
 use tonic::Code;
 
-fn tower_flags() -> Vec<String> {
-    let (dir, runtime) = tiny_tower();
-    vec![
-        "--text-model".into(),
-        dir.display().to_string(),
-        "--onnxruntime".into(),
-        runtime.display().to_string(),
-    ]
-}
-
 fn strs(v: &[String]) -> Vec<&str> {
     v.iter().map(String::as_str).collect()
 }

@@ -10,16 +10,6 @@ use std::path::{Path, PathBuf};
 
 use common::*;
 
-fn tower_flags() -> Vec<String> {
-    let (dir, runtime) = tiny_tower();
-    vec![
-        "--text-model".into(),
-        dir.display().to_string(),
-        "--onnxruntime".into(),
-        runtime.display().to_string(),
-    ]
-}
-
 /// A synthetic room with text-tower features, served with the viewer.
 fn viewer_server() -> (Demo, Server) {
     let flags = tower_flags();

@@ -201,6 +201,17 @@ pub fn tiny_tower() -> (PathBuf, PathBuf) {
     (dir, runtime)
 }
 
+/// The `--text-model` and `--onnxruntime` flags of the tiny text tower.
+pub fn tower_flags() -> Vec<String> {
+    let (dir, runtime) = tiny_tower();
+    vec![
+        "--text-model".into(),
+        dir.display().to_string(),
+        "--onnxruntime".into(),
+        runtime.display().to_string(),
+    ]
+}
+
 /// Where grpcurl is: on PATH, or in .tools/bin.
 pub fn grpcurl() -> PathBuf {
     let root = Path::new(env!("CARGO_MANIFEST_DIR")).parent().unwrap();

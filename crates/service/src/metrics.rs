@@ -195,6 +195,17 @@ pub async fn serve(
             }
         }),
     );
+    spawn_http(addr, app, shutdown, "the metrics endpoint").await
+}
+
+/// Binds `addr` and serves `app` on it in the background until `shutdown` resolves
+/// (the metrics endpoint and the viewer); returns the bound address.
+pub(crate) async fn spawn_http(
+    addr: SocketAddr,
+    app: axum::Router,
+    shutdown: impl std::future::Future<Output = ()> + Send + 'static,
+    what: &'static str,
+) -> std::io::Result<SocketAddr> {
     let listener = tokio::net::TcpListener::bind(addr).await?;
     let local = listener.local_addr()?;
     tokio::spawn(async move {
@@ -202,7 +213,7 @@ pub async fn serve(
             .with_graceful_shutdown(shutdown)
             .await
         {
-            tracing::warn!(error = %e, "the metrics endpoint stopped");
+            tracing::warn!(error = %e, "{what} stopped");
         }
     });
     Ok(local)

@@ -106,6 +106,16 @@ impl Viewer {
         ))
     }
 
+    /// The call's scene, once its token is checked.
+    fn authorised_scene(
+        &self,
+        headers: &HeaderMap,
+        params: &Params,
+    ) -> Result<Arc<LoadedScene>, ApiError> {
+        self.authorise(headers, params)?;
+        self.scene(params)
+    }
+
     fn scene(&self, params: &Params) -> Result<Arc<LoadedScene>, ApiError> {
         let id = params
             .get("scene")
@@ -224,8 +234,7 @@ async fn voxels(
     headers: HeaderMap,
     Query(p): Query<Params>,
 ) -> Result<Response, ApiError> {
-    v.authorise(&headers, &p)?;
-    let scene = v.scene(&p)?;
+    let scene = v.authorised_scene(&headers, &p)?;
     blocking(move || {
         let volume = scene.index.volume();
         let step = stride(volume.voxel_count(), &p)?;
@@ -258,8 +267,7 @@ async fn scores(
     headers: HeaderMap,
     Query(p): Query<Params>,
 ) -> Result<Response, ApiError> {
-    v.authorise(&headers, &p)?;
-    let scene = v.scene(&p)?;
+    let scene = v.authorised_scene(&headers, &p)?;
     blocking(move || {
         let (scores, _) = v.scores(&scene, &p)?;
         let step = stride(scores.len(), &p)?;
@@ -307,8 +315,7 @@ async fn cameras(
     headers: HeaderMap,
     Query(p): Query<Params>,
 ) -> Result<Response, ApiError> {
-    v.authorise(&headers, &p)?;
-    let scene = v.scene(&p)?;
+    let scene = v.authorised_scene(&headers, &p)?;
     let list = blocking(move || Ok(source_cameras(&scene))).await?;
     Ok(axum::Json(serde_json::json!({ "cameras": list })).into_response())
 }
@@ -388,8 +395,7 @@ async fn render(
     headers: HeaderMap,
     Query(p): Query<Params>,
 ) -> Result<Response, ApiError> {
-    v.authorise(&headers, &p)?;
-    let scene = v.scene(&p)?;
+    let scene = v.authorised_scene(&headers, &p)?;
     blocking(move || {
         let camera = camera(&scene, &p, v.limits.max_render_pixels)?;
         let (scores, _) = v.scores(&scene, &p)?;
@@ -455,15 +461,5 @@ pub async fn serve(
         .route("/api/cameras", get(cameras))
         .route("/api/render", get(render))
         .with_state(viewer);
-    let listener = tokio::net::TcpListener::bind(addr).await?;
-    let local = listener.local_addr()?;
-    tokio::spawn(async move {
-        if let Err(e) = axum::serve(listener, app)
-            .with_graceful_shutdown(shutdown)
-            .await
-        {
-            tracing::warn!(error = %e, "the viewer stopped");
-        }
-    });
-    Ok(local)
+    crate::metrics::spawn_http(addr, app, shutdown, "the viewer").await
 }

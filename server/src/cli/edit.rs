@@ -10,7 +10,7 @@ use lesv_query::{self as query, Budget, QueryInput, ScoreMode, Selection};
 use lesv_volume::{self as volume, VoxelEdit};
 
 use super::print_json;
-use super::query::{TextModelArgs, read_query};
+use super::query::{QuerySourceArgs, TextModelArgs};
 
 #[derive(Clone, Copy, Debug, ValueEnum)]
 pub enum EditMode {
@@ -26,15 +26,10 @@ pub struct EditArgs {
     data: PathBuf,
     #[arg(long)]
     scene: String,
-    /// Select the voxels matching this text (encoded by --text-model, or by the text
-    /// tower of the server at --server) ...
-    #[arg(long, conflicts_with = "embedding")]
-    text: Option<String>,
-    /// ... or this float (D,) / (C, D) .npy embedding (row --row).
-    #[arg(long)]
-    embedding: Option<PathBuf>,
-    #[arg(long, default_value_t = 0)]
-    row: usize,
+    /// Select the voxels matching a query (--text is encoded by --text-model, or by the
+    /// text tower of the server at --server).
+    #[command(flatten)]
+    query: QuerySourceArgs,
     /// Score mode (default normalized, as Mask).
     #[arg(long, value_enum)]
     mode: Option<EditMode>,
@@ -67,16 +62,18 @@ pub struct EditArgs {
 /// The query as an embedding: `--embedding`, or `--text` through the local tower or the
 /// server's (whose embedding space must be the scene's).
 async fn embedding(args: &EditArgs, index: &query::SceneIndex) -> Result<Vec<f32>> {
-    if let Some(lesv_client::Query::Embedding(e)) =
-        read_query(None, args.embedding.as_deref(), args.row)?
-    {
-        return Ok(query::query_embedding(
-            index,
-            None,
-            QueryInput::Embedding(&e),
-        )?);
-    }
-    let text = args.text.as_deref().context("give --text or --embedding")?;
+    let text = match args.query.read()? {
+        Some(lesv_client::Query::Embedding(e)) => {
+            return Ok(query::query_embedding(
+                index,
+                None,
+                QueryInput::Embedding(&e),
+            )?);
+        }
+        Some(lesv_client::Query::Text(text)) => text,
+        None => bail!("give --text or --embedding"),
+    };
+    let text = text.as_str();
     if let Some(tower) = args.model.load()? {
         return Ok(query::query_embedding(
             index,
@@ -154,7 +151,7 @@ pub async fn edit(args: EditArgs) -> Result<()> {
     };
     let target = args.as_scene.clone().unwrap_or_else(|| args.scene.clone());
     let note = serde_json::json!({
-        "text": args.text, "embedding": args.embedding.as_ref().map(|p| p.display().to_string()),
+        "text": args.query.text, "embedding": args.query.embedding.as_ref().map(|p| p.display().to_string()),
         "mode": mode.name(), "threshold": threshold, "selected": ranked.voxels.len(),
         "action": match action { VoxelEdit::Recolour(rgb) => format!("recolour {rgb:?}"), _ => "remove".into() },
         "from": args.scene,

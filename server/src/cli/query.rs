@@ -417,15 +417,8 @@ pub struct TransferArgs {
     /// Points: float (N, 3) .npy, or .ply vertices.
     #[arg(long)]
     points: PathBuf,
-    /// Label embeddings: float (C, D) .npy.
-    #[arg(long, conflicts_with_all = ["labels", "labels_file"])]
-    label_embeddings: Option<PathBuf>,
-    /// Label prompts, comma-separated (encoded by the server's text tower).
-    #[arg(long, conflicts_with = "labels_file")]
-    labels: Option<String>,
-    /// Label prompts, one per line (blank lines and lines starting with # are skipped).
-    #[arg(long)]
-    labels_file: Option<PathBuf>,
+    #[command(flatten)]
+    labels: LabelArgs,
     /// Output: int32 (N,) row indices of the labels (-1: no voxel within reach).
     #[arg(long)]
     out: PathBuf,
@@ -446,6 +439,50 @@ fn prompts(list: &str) -> Vec<String> {
         .map(|s| s.trim().to_string())
         .filter(|s| !s.is_empty())
         .collect()
+}
+
+/// A label set on the command line: embeddings, or prompts (a list or a file).
+#[derive(Args, Debug, Default)]
+pub struct LabelArgs {
+    /// Label embeddings: float (C, D) .npy.
+    #[arg(long, conflicts_with_all = ["labels", "labels_file"])]
+    pub label_embeddings: Option<PathBuf>,
+    /// Label prompts, comma-separated (encoded by the server's text tower).
+    #[arg(long, conflicts_with = "labels_file")]
+    pub labels: Option<String>,
+    /// Label prompts, one per line (blank lines and lines starting with # are skipped).
+    #[arg(long)]
+    pub labels_file: Option<PathBuf>,
+}
+
+impl LabelArgs {
+    /// The label set and its prompts (`None` without any of the three flags).
+    pub fn read(&self) -> Result<Option<(lesv_client::Labels, Option<Vec<String>>)>> {
+        read_labels(
+            self.label_embeddings.as_deref(),
+            self.labels.as_deref(),
+            self.labels_file.as_deref(),
+        )
+    }
+}
+
+/// An optional query on the command line: text, or one row of an embedding matrix.
+#[derive(Args, Debug, Default)]
+pub struct QuerySourceArgs {
+    /// Query this text (encoded by a text tower) ...
+    #[arg(long, conflicts_with = "embedding")]
+    pub text: Option<String>,
+    /// ... or row --row of this float (C, D) or (D,) .npy embedding.
+    #[arg(long)]
+    pub embedding: Option<PathBuf>,
+    #[arg(long, default_value_t = 0)]
+    pub row: usize,
+}
+
+impl QuerySourceArgs {
+    pub fn read(&self) -> Result<Option<Query>> {
+        read_query(self.text.as_deref(), self.embedding.as_deref(), self.row)
+    }
 }
 
 /// A label set from the CLI's three forms (embeddings, a comma list of prompts, or a
@@ -484,12 +521,7 @@ pub(super) fn read_labels(
 
 pub async fn transfer(args: TransferArgs) -> Result<()> {
     let points = scene_io::read_points(&args.points)?;
-    let (labels, names) = read_labels(
-        args.label_embeddings.as_deref(),
-        args.labels.as_deref(),
-        args.labels_file.as_deref(),
-    )?
-    .context(
+    let (labels, names) = args.labels.read()?.context(
         "give the labels: --label-embeddings E.npy (a float (C, D) matrix), --labels \"a,b,c\" or --labels-file F",
     )?;
     let mut client = super::connect(&args.server.server).await?;

@@ -8,7 +8,7 @@ use clap::Args;
 use lesv_client::{Camera, RenderOptions};
 use lesv_scene::{self as scene_io, npy};
 
-use super::query::{Mode, client_with_timeout, negatives, read_labels, read_query};
+use super::query::{LabelArgs, Mode, QuerySourceArgs, client_with_timeout, negatives};
 use super::{ServerArgs, print_json};
 
 #[derive(Args, Debug)]
@@ -34,14 +34,9 @@ pub struct RenderArgs {
     /// z-depth, float32 (H, W) .npy, metres, NaN where the view sees nothing.
     #[arg(long)]
     depth_out: Option<PathBuf>,
-    /// Score every pixel against this text (needs the server's text tower) ...
-    #[arg(long, conflicts_with = "embedding")]
-    text: Option<String>,
-    /// ... or against row --row of this float (C, D) or (D,) .npy.
-    #[arg(long)]
-    embedding: Option<PathBuf>,
-    #[arg(long, default_value_t = 0)]
-    row: usize,
+    /// Score every pixel against a query (--text needs the server's text tower).
+    #[command(flatten)]
+    query: QuerySourceArgs,
     /// Score mode (default cosine).
     #[arg(long, value_enum)]
     mode: Option<Mode>,
@@ -57,15 +52,9 @@ pub struct RenderArgs {
     /// The scores as a heatmap over the view, with a colour scale (PNG).
     #[arg(long)]
     heatmap_out: Option<PathBuf>,
-    /// Label every pixel: float (C, D) label embeddings ...
-    #[arg(long, conflicts_with_all = ["labels", "labels_file"])]
-    label_embeddings: Option<PathBuf>,
-    /// ... or prompts, comma-separated ...
-    #[arg(long, conflicts_with = "labels_file")]
-    labels: Option<String>,
-    /// ... or prompts, one per line.
-    #[arg(long)]
-    labels_file: Option<PathBuf>,
+    /// Label every pixel with this label set.
+    #[command(flatten)]
+    labels: LabelArgs,
     /// Labels, int32 (H, W) .npy: rows of the label set, -1 where the view sees nothing.
     #[arg(long)]
     labels_out: Option<PathBuf>,
@@ -107,15 +96,11 @@ pub fn camera_of_frame(f: &lesv_scene::Frame, size: Option<(u32, u32)>) -> Camer
 }
 
 pub async fn render(args: RenderArgs) -> Result<()> {
-    let query = read_query(args.text.as_deref(), args.embedding.as_deref(), args.row)?;
+    let query = args.query.read()?;
     if query.is_none() && (args.scores_out.is_some() || args.heatmap_out.is_some()) {
         bail!("--scores-out and --heatmap-out need a query: give --text or --embedding");
     }
-    let labels = read_labels(
-        args.label_embeddings.as_deref(),
-        args.labels.as_deref(),
-        args.labels_file.as_deref(),
-    )?;
+    let labels = args.labels.read()?;
     if labels.is_none() && args.labels_out.is_some() {
         bail!("--labels-out needs labels: --label-embeddings, --labels or --labels-file");
     }
