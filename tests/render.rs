@@ -8,11 +8,14 @@ use lesv_client::{Client, Labels, Query, RenderOptions};
 use lesv_scene::npy;
 use lesv_synthetic::{self as synthetic, SyntheticOptions};
 
-/// The room `demo_scene(0)` writes, and the view of frame `k` (depth, labels) from the
+/// The room `demo_scene(seed)` writes, and the view of frame `k` (depth, labels) from the
 /// generator itself, at the frame's size.
-fn truth(scene: &std::path::Path, k: usize) -> synthetic::View {
+fn truth(scene: &std::path::Path, k: usize, seed: u64) -> synthetic::View {
     let frames = lesv_scene::read_scene(scene).unwrap().frames;
-    let options = SyntheticOptions::default();
+    let options = SyntheticOptions {
+        seed,
+        ..Default::default()
+    };
     assert_eq!(frames[k].intrinsics.width, options.width);
     synthetic::render(
         &synthetic::layout(&options),
@@ -21,9 +24,11 @@ fn truth(scene: &std::path::Path, k: usize) -> synthetic::View {
     )
 }
 
-#[test]
-fn a_training_view_renders_the_frames_depth_and_labels() {
-    let demo = demo_scene(0);
+/// Training views of the room of `seed` rendered by a server: (pixels with depth within
+/// one voxel of the truth, pixels with a true depth, within the finest voxel, labels
+/// right, labelled pixels).
+fn training_views(seed: u64, frames: &[usize]) -> [usize; 5] {
+    let demo = demo_scene(seed);
     fuse(&demo.scene, &demo.data, "room", &[]);
     let server = Server::start(&demo.data);
     let gt = demo.scene.join("gt");
@@ -44,7 +49,7 @@ fn a_training_view_renders_the_frames_depth_and_labels() {
     std::fs::create_dir_all(&out).unwrap();
     let (mut near, mut total, mut correct, mut labelled) = (0usize, 0usize, 0usize, 0usize);
     let mut within_finest = 0usize;
-    for k in [3usize, 10, 17, 25, 31] {
+    for &k in frames {
         let frame = k.to_string();
         let summary: serde_json::Value = serde_json::from_str(&lesv_ok(&[
             "render",
@@ -72,7 +77,7 @@ fn a_training_view_renders_the_frames_depth_and_labels() {
             (summary["width"].as_u64(), summary["height"].as_u64()),
             (Some(192), Some(144))
         );
-        let view = truth(&demo.scene, k);
+        let view = truth(&demo.scene, k, seed);
         let frame_k = &lesv_scene::read_scene(&demo.scene).unwrap().frames[k];
         let depth = npy::read_f32(std::path::Path::new(&file("depth.npy"))).unwrap();
         assert_eq!(depth.shape, vec![144, 192]);
@@ -94,15 +99,34 @@ fn a_training_view_renders_the_frames_depth_and_labels() {
         let png = std::fs::read(file("view.png")).unwrap();
         assert_eq!(&png[1..4], b"PNG");
     }
-    let (near, accuracy) = (near as f64 / total as f64, correct as f64 / labelled as f64);
-    let within_finest = within_finest as f64 / total as f64;
-    eprintln!(
-        "depth within one voxel: {near:.3} (within {finest:.3} m: {within_finest:.3}); label accuracy {accuracy:.3}"
-    );
-    // Measured 0.939 (the misses: half-voxel fringes at silhouettes, and surfaces seen
-    // at grazing angles, where the TSDF's distance along the fusion's views is not the
-    // distance along this ray); labels 0.972.
-    assert!(near >= 0.92, "{near}");
+    [near, total, within_finest, correct, labelled]
+}
+
+#[test]
+fn a_training_view_renders_the_frames_depth_and_labels() {
+    // Seed 0 is the room the renderer's surface estimate was chosen on; seed 7, another
+    // layout, was not looked at before this test.
+    let mut sums = [0usize; 5];
+    for (seed, frames) in [(0, [3, 10, 17, 25, 31]), (7, [4, 11, 18, 26, 30])] {
+        let counts = training_views(seed, &frames);
+        let share = |a: usize, b: usize| a as f64 / b as f64;
+        eprintln!(
+            "seed {seed}: depth within one voxel {:.3} (within the finest: {:.3}); labels {:.3}",
+            share(counts[0], counts[1]),
+            share(counts[2], counts[1]),
+            share(counts[3], counts[4])
+        );
+        assert!(
+            share(counts[0], counts[1]) >= 0.93,
+            "seed {seed}: {counts:?}"
+        );
+        for (s, c) in sums.iter_mut().zip(counts) {
+            *s += c;
+        }
+    }
+    let near = sums[0] as f64 / sums[1] as f64;
+    let accuracy = sums[3] as f64 / sums[4] as f64;
+    assert!(near >= 0.95, "{near}");
     assert!(accuracy >= 0.93, "{accuracy}");
 }
 
@@ -120,7 +144,7 @@ fn scores_heatmaps_bands_and_limits() {
         let mut client = Client::connect(&server.url()).await.unwrap();
         let frames = lesv_scene::read_scene(&demo.scene).unwrap().frames;
         let camera = lesv_server_camera(&frames[9]);
-        let view = truth(&demo.scene, 9);
+        let view = truth(&demo.scene, 9, 1);
         // The sofa's (class 9 when seen, else the table, 3) embedding as the query: its
         // pixels score higher than the rest.
         let class = if view.labels.contains(&9) { 9 } else { 3 };

@@ -7,8 +7,8 @@
 //!   2), each voxel's corner densities and SH colour, as the radiance field renders them
 //!   (`lesv_radiance::render`);
 //! - otherwise the voxels' geometry: a pixel sees the fused surface where its ray meets
-//!   it, placed inside the voxels by their TSDF (`SceneRenderer::surface`), in the
-//!   colour of the voxel there.
+//!   it, placed inside the first voxels it crosses by their TSDF
+//!   (`SceneRenderer::surface`), in the colour of the voxel there.
 //!
 //! Per-voxel values (a query's scores, a label per voxel; computed by `lesv-query`) go
 //! with colour: through a radiance field, a pixel's score is the blending-weighted mean
@@ -409,39 +409,42 @@ impl SceneRenderer {
     }
 
     /// Where `ray` meets the fused surface, and the voxel there. The voxels are a band
-    /// around the surface, mostly one cell thick, each with its TSDF at its centre
-    /// (truncation units: positive in front of the surface, negative behind). Along
-    /// the run of touching voxels the ray enters first, the surface is where the TSDF
-    /// changes sign, interpolated between the two centres (as a TSDF ray caster does);
-    /// where it does not change sign along the run, where the run's last voxel's own
-    /// TSDF puts it (`phi * truncation` beyond its centre), inside that voxel. Without
-    /// a TSDF, the first voxel is an opaque cube cut at the middle of its chord.
+    /// around the surface, mostly one or two cells thick, each with its TSDF at its
+    /// centre (truncation units: positive in front of the surface, negative behind).
+    /// Each voxel of the run of touching voxels the ray enters first says where the
+    /// surface is along the ray: `phi * truncation` beyond its centre, kept inside its
+    /// own chord; the surface is the mean of those estimates (each a noisy measurement
+    /// of the same surface: averaging them beats the zero crossing of the two nearest,
+    /// measured on the synthetic rooms), in the voxel whose chord holds it. Without a
+    /// TSDF, the first voxel is an opaque cube cut at the middle of its chord.
     fn surface(&self, ray: &Ray, hits: &[Hit]) -> Option<(usize, f32)> {
         let first = hits.first()?;
-        let along = |h: &Hit| (self.voxels[h.voxel].centre - ray.origin).dot(ray.dir);
         let phi = |h: &Hit| self.tsdf.get(h.voxel).copied().unwrap_or(f32::NAN);
         if !phi(first).is_finite() {
             return Some((first.voxel, 0.5 * (first.a + first.b)));
         }
-        let mut last = first;
-        for pair in hits.windows(2).take(RUN) {
-            let (h0, h1) = (&pair[0], &pair[1]);
-            let (f0, f1) = (phi(h0), phi(h1));
+        let mut run = 1;
+        while run < hits.len().min(RUN + 1) {
+            let (h0, h1) = (&hits[run - 1], &hits[run]);
             let touching = h1.a - h0.b <= 1e-3 * self.voxels[h0.voxel].size;
-            if f0 <= 0.0 || !touching || !f1.is_finite() {
+            if !touching || !phi(h1).is_finite() {
                 break;
             }
-            if f1 <= 0.0 {
-                let (t0, t1) = (along(h0), along(h1));
-                let t = (t0 + (t1 - t0) * f0 / (f0 - f1)).clamp(h0.a, h1.b);
-                let voxel = if t < h0.b { h0.voxel } else { h1.voxel };
-                return Some((voxel, t));
-            }
-            last = h1;
+            run += 1;
         }
-        let size = self.voxels[last.voxel].size;
-        let t = along(last) + phi(last) * self.truncation * size;
-        Some((last.voxel, t.clamp(last.a, last.b)))
+        let run = &hits[..run];
+        let estimate = |h: &Hit| {
+            let voxel = &self.voxels[h.voxel];
+            let along = (voxel.centre - ray.origin).dot(ray.dir);
+            (along + phi(h) * self.truncation * voxel.size).clamp(h.a, h.b)
+        };
+        let t = run.iter().map(estimate).sum::<f32>() / run.len() as f32;
+        let voxel = run
+            .iter()
+            .find(|h| t <= h.b)
+            .unwrap_or(&run[run.len() - 1])
+            .voxel;
+        Some((voxel, t))
     }
 }
 

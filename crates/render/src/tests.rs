@@ -26,8 +26,8 @@ struct TestVoxel {
 }
 
 /// A wall of voxels in the plane z = -1.5 + SIZE/2 (cells k = 4), x in [-1, 1), y in
-/// [-1, 1): red on the left half (x < 0), blue on the right; and a green block two cells
-/// thick at z ≈ -0.5 (k = 12) over x, y in [0, 0.5).
+/// [-1, 1): red on the left half (x < 0), blue on the right; and a green block one cell
+/// thick (k = 13; its front face at z = -0.25) over x, y in [0, 0.5).
 fn scene() -> Vec<TestVoxel> {
     let mut out = Vec::new();
     for i in 8..24 {
@@ -42,13 +42,13 @@ fn scene() -> Vec<TestVoxel> {
     }
     for i in 16..20 {
         for j in 16..20 {
-            for k in 12..14 {
-                out.push(TestVoxel {
-                    key: VoxelKey::new(LEVEL, i, j, k).unwrap(),
-                    rgb: [0, 255, 0],
-                    tsdf: 0.0,
-                });
-            }
+            out.push(TestVoxel {
+                key: VoxelKey::new(LEVEL, i, j, 13).unwrap(),
+                rgb: [0, 255, 0],
+                // Its front face (z = -0.25) as the surface, truncation 3 voxels: the
+                // cell's centre is half a voxel behind it.
+                tsdf: -0.5 / 3.0,
+            });
         }
     }
     out.sort_by_key(|v| v.key.encode());
@@ -319,15 +319,13 @@ fn the_tsdf_places_the_surface_inside_the_band() {
         (clipped - (centre(8) + 0.5 * SIZE)).abs() < 3e-3,
         "{clipped}"
     );
-    // Two touching cells, +0.3 in front and -0.1 behind: the zero crossing, 3/4 of the
-    // way from the first centre to the second.
+    // Two touching cells, +0.3 in front and -0.1 behind: the first says 0.9 voxels
+    // beyond its centre (kept in its chord: 0.5), the second 0.3 before its own (0.7
+    // beyond the first's); the surface is their mean, 0.6 beyond the first centre.
     let mut two = vec![cell(9, 0.3), cell(8, -0.1)];
     two.sort_by_key(|v| v.key.encode());
-    let crossing = at(&two);
-    assert!(
-        (crossing - (centre(9) + 0.75 * SIZE)).abs() < 3e-3,
-        "{crossing}"
-    );
+    let mean = at(&two);
+    assert!((mean - (centre(9) + 0.6 * SIZE)).abs() < 3e-3, "{mean}");
 }
 
 #[test]
