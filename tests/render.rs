@@ -230,7 +230,14 @@ fn scores_heatmaps_bands_and_limits() {
             .clone()
             .with_timeout(std::time::Duration::from_micros(1));
         let err = hurried.render("room", &camera, &options).await.unwrap_err();
-        assert_eq!(err.code(), Some(tonic::Code::DeadlineExceeded), "{err}");
+        // The server's deadline, or the client's own timer when it fires first.
+        assert!(
+            matches!(
+                err.code(),
+                Some(tonic::Code::DeadlineExceeded | tonic::Code::Cancelled)
+            ),
+            "{err}"
+        );
     });
 
     // The CLI's score map and heatmap, at another size.
