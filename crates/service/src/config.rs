@@ -549,6 +549,7 @@ mod tests {
         all.tls.tls_key = Some("k".into());
         all.tls.tls_client_ca = Some("ca".into());
         all.observability.metrics_addr = Some("127.0.0.1:9000".parse().unwrap());
+        all.server.http = Some("127.0.0.1:8080".parse().unwrap());
         all.jobs.allow_roots = vec!["r".into()];
         let table: toml::Table = toml::from_str(&toml::to_string(&all).unwrap()).unwrap();
         let mut found: Vec<(String, String)> = Vec::new();
