@@ -288,16 +288,23 @@ async fn scores(
     .await
 }
 
-/// The cameras of the scene a volume was fused from, as the render endpoint takes them.
-fn source_cameras(scene: &LoadedScene) -> Vec<serde_json::Value> {
+/// The frames of the scene a volume was fused from (none when it cannot be read).
+fn source_frames(scene: &LoadedScene) -> Vec<lesv_scene::Frame> {
     let provenance = &scene.index.volume().manifest().provenance;
-    let Some(source) = provenance["source"].as_str() else {
-        return Vec::new();
-    };
-    let Ok(read) = lesv_scene::read_scene(std::path::Path::new(source)) else {
-        return Vec::new();
-    };
-    read.frames
+    provenance["source"]
+        .as_str()
+        .and_then(|source| lesv_scene::read_scene(std::path::Path::new(source)).ok())
+        .map_or_else(Vec::new, |read| read.frames)
+}
+
+async fn cameras(
+    State(v): State<Viewer>,
+    headers: HeaderMap,
+    Query(p): Query<Params>,
+) -> Result<Response, ApiError> {
+    let scene = v.authorised_scene(&headers, &p)?;
+    let list: Vec<serde_json::Value> = blocking(move || Ok(source_frames(&scene)))
+        .await?
         .iter()
         .map(|f| {
             let k = f.intrinsics;
@@ -307,16 +314,7 @@ fn source_cameras(scene: &LoadedScene) -> Vec<serde_json::Value> {
                 "pose": f.cam_to_world.transpose().to_cols_array(),
             })
         })
-        .collect()
-}
-
-async fn cameras(
-    State(v): State<Viewer>,
-    headers: HeaderMap,
-    Query(p): Query<Params>,
-) -> Result<Response, ApiError> {
-    let scene = v.authorised_scene(&headers, &p)?;
-    let list = blocking(move || Ok(source_cameras(&scene))).await?;
+        .collect();
     Ok(axum::Json(serde_json::json!({ "cameras": list })).into_response())
 }
 
@@ -331,32 +329,14 @@ fn camera(scene: &LoadedScene, p: &Params, max_pixels: u64) -> Result<Camera, Ap
         let k: usize = k
             .parse()
             .map_err(|_| bad(format!("frame {k:?} is not an index")))?;
-        let cameras = source_cameras(scene);
-        let c = cameras.get(k).ok_or_else(|| {
+        let frames = source_frames(scene);
+        let f = frames.get(k).ok_or_else(|| {
             bad(format!(
                 "the scene has {} cameras; frame {k} is not one",
-                cameras.len()
+                frames.len()
             ))
         })?;
-        let get = |n: &str| c[n].as_f64().unwrap_or(0.0);
-        let pose: Vec<f64> = c["pose"]
-            .as_array()
-            .map(|a| a.iter().filter_map(|v| v.as_f64()).collect())
-            .unwrap_or_default();
-        let intrinsics = lesv_scene::Intrinsics {
-            fx: get("fl_x"),
-            fy: get("fl_y"),
-            cx: get("cx"),
-            cy: get("cy"),
-            width: get("width") as u32,
-            height: get("height") as u32,
-        };
-        let camera = Camera::from_rows(
-            intrinsics,
-            pose.try_into()
-                .map_err(|_| bad("a camera without a pose"))?,
-        );
-        let camera = camera.map_err(|e| bad(e.to_string()))?;
+        let camera = Camera::new(f.intrinsics, f.cam_to_world).map_err(|e| bad(e.to_string()))?;
         match (p.get("width"), p.get("height")) {
             (Some(_), Some(_)) => camera
                 .resized(number("width")? as u32, number("height")? as u32)
