@@ -87,11 +87,7 @@ async fn similarity_code(
 }
 
 fn scores_of(chunks: &[pb::SimilarityResponse]) -> Vec<f32> {
-    chunks
-        .iter()
-        .flat_map(|c| c.scores.chunks_exact(4))
-        .map(|b| f32::from_le_bytes(b.try_into().unwrap()))
-        .collect()
+    chunks.iter().flat_map(|c| c.scores.iter().copied()).collect()
 }
 
 /// A room scene under `root/room` whose transforms.json is rewritten by `edit`.
@@ -427,17 +423,14 @@ async fn transfers_and_texts_are_bounded_and_stop_at_their_deadline() {
     let (lo, hi) = (info.bounds[..3].to_vec(), info.bounds[3..].to_vec());
     // Points spread through the scene's box, so each has voxels in reach.
     let chunk = |points: usize, labels: usize| {
-        let mut pts: Vec<u8> = Vec::with_capacity(points * 12);
+        let mut pts: Vec<f32> = Vec::with_capacity(points * 3);
         for i in 0..points {
             for a in 0..3 {
                 let t = ((i * (a + 7) * 2654435761) % 1000) as f32 / 1000.0;
-                pts.extend((lo[a] + t * (hi[a] - lo[a])).to_le_bytes());
+                pts.push(lo[a] + t * (hi[a] - lo[a]));
             }
         }
-        let data: Vec<u8> = (0..labels)
-            .flat_map(|c| unit(64, c as u64 + 1))
-            .flat_map(f32::to_le_bytes)
-            .collect();
+        let data: Vec<f32> = (0..labels).flat_map(|c| unit(64, c as u64 + 1)).collect();
         pb::TransferPointsRequest {
             scene: "s".into(),
             labels: Some(pb::LabelEmbeddings {

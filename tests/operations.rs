@@ -694,3 +694,51 @@ fn deploy_files_parse_and_agree_with_the_code() {
         assert!(dockerfile.contains(want), "Dockerfile lacks {want}");
     }
 }
+
+/// A newcomer's first commands on a machine without a GPU (and without the runtime dir a
+/// desktop session sets) print no driver noise: `device = auto` does not wake Mesa's
+/// Vulkan drivers where no GPU device node exists.
+#[test]
+fn first_contact_without_a_gpu_is_quiet() {
+    if lesv_gpu::hardware_gpu_may_exist() {
+        eprintln!("skipped: this machine has a GPU device node, so `auto` probes it");
+        return;
+    }
+    let demo = demo_scene(0);
+    let quiet = |args: &[&str]| {
+        let mut cmd = Command::new(LESV);
+        cmd.args(args)
+            .env_remove("XDG_RUNTIME_DIR")
+            .env_remove("WGPU_BACKEND")
+            .env_remove("RUST_LOG");
+        cmd
+    };
+    let scene = demo.scene.to_str().unwrap();
+    let data = demo.data.to_str().unwrap();
+    let out = quiet(&["fuse", scene, "--data", data, "--scene-id", "q"])
+        .output()
+        .unwrap();
+    assert!(out.status.success());
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(!stderr.contains("XDG_RUNTIME_DIR"), "fuse printed: {stderr}");
+    assert!(!stderr.to_lowercase().contains("error"), "fuse printed: {stderr}");
+
+    let mut child = quiet(&["serve", "--data", data, "--addr", "127.0.0.1:0"])
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap();
+    let mut lines = BufReader::new(child.stdout.take().unwrap()).lines();
+    while let Some(Ok(line)) = lines.next() {
+        if line.starts_with("lesv: listening on ") {
+            break;
+        }
+    }
+    child.kill().unwrap();
+    let mut stderr = String::new();
+    child.stderr.take().unwrap().read_to_string(&mut stderr).unwrap();
+    child.wait().unwrap();
+    assert!(stderr.contains("scans run on the CPU"), "serve said: {stderr}");
+    assert!(!stderr.contains("XDG_RUNTIME_DIR"), "serve printed: {stderr}");
+    assert!(!stderr.contains("ERROR") && !stderr.contains("error:"), "serve printed: {stderr}");
+}

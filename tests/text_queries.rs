@@ -503,11 +503,7 @@ async fn every_rpc_rejects_bad_input_with_the_documented_code_and_keeps_serving(
         let request = pb::TransferPointsRequest {
             scene: "demo".into(),
             label_texts: labels,
-            points: points[..4]
-                .iter()
-                .flatten()
-                .flat_map(|v| v.to_le_bytes())
-                .collect(),
+            points: points[..4].as_flattened().to_vec(),
             ..Default::default()
         };
         let got = raw
@@ -527,11 +523,11 @@ async fn every_rpc_rejects_bad_input_with_the_documented_code_and_keeps_serving(
         scene: "demo".into(),
         label_texts: vec!["sofa".into()],
         labels: Some(pb::LabelEmbeddings {
-            data: vec![0; 256],
+            data: vec![0.0; 64],
             count: 1,
             dim: 64,
         }),
-        points: vec![0; 12],
+        points: vec![0.0; 12],
         ..Default::default()
     };
     let got = raw
@@ -628,14 +624,43 @@ fn readme_grpcurl_lines_work() {
             "{line}\n{}{stdout}",
             String::from_utf8_lossy(&out.stderr)
         );
+        // grpcurl prints one JSON object per message; every array in them is numbers.
+        let messages: Vec<serde_json::Value> = serde_json::Deserializer::from_str(&stdout)
+            .into_iter()
+            .collect::<Result<_, _>>()
+            .unwrap_or_else(|e| panic!("{line} printed no JSON ({e}):\n{stdout}"));
+        let numbers = |m: &serde_json::Value, key: &str| -> Vec<f64> {
+            m[key]
+                .as_array()
+                .unwrap_or_else(|| panic!("{line}: {key} is not an array:\n{stdout}"))
+                .iter()
+                .map(|v| match v {
+                    serde_json::Value::Number(n) => n.as_f64().unwrap(),
+                    // proto3 JSON writes 64-bit integers as decimal strings.
+                    serde_json::Value::String(s) => s.parse::<u64>().unwrap() as f64,
+                    other => panic!("{line}: {key} holds {other}"),
+                })
+                .collect()
+        };
         if line.contains("/Similarity") || line.contains("/Mask") {
-            assert!(
-                stdout.contains("\"voxelIds\""),
-                "{line} returned no voxels:\n{stdout}"
-            );
+            let with_voxels: Vec<_> = messages.iter().filter(|m| m.get("voxelIds").is_some()).collect();
+            assert!(!with_voxels.is_empty(), "{line} returned no voxels:\n{stdout}");
+            for m in with_voxels {
+                let n = m["voxelCount"].as_u64().unwrap() as usize;
+                assert_eq!(numbers(m, "voxelIds").len(), n, "{line}");
+                assert_eq!(numbers(m, "centres").len(), 3 * n, "{line}");
+                assert_eq!(numbers(m, "sizes").len(), n, "{line}");
+                let scores = numbers(m, "scores");
+                assert_eq!(scores.len(), n, "{line}");
+                assert!(scores.iter().all(|s| s.is_finite()), "{line}");
+            }
         }
         if line.contains("/TransferPoints") {
-            assert!(stdout.contains("\"labels\""), "{stdout}");
+            assert_eq!(messages.len(), 1, "{stdout}");
+            let labels = numbers(&messages[0], "labels");
+            assert_eq!(labels.len(), 2, "{stdout}");
+            assert!(labels.iter().all(|&l| (0.0..3.0).contains(&l)), "{stdout}");
+            assert_eq!(numbers(&messages[0], "scores").len(), 2, "{stdout}");
         }
     }
 }

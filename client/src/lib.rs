@@ -119,7 +119,7 @@ impl Labels {
         match &self.kind {
             LabelKind::Embeddings { count, dim, data } => (
                 Some(pb::LabelEmbeddings {
-                    data: data.iter().flat_map(|v| v.to_le_bytes()).collect(),
+                    data: data.clone(),
                     count: *count as u32,
                     dim: *dim as u32,
                 }),
@@ -215,42 +215,41 @@ impl Voxels {
         self.ids.is_empty()
     }
 
-    /// Appends one response chunk (packed ids, centres, sizes, scores) after checking
-    /// that it comes in order and its arrays agree on the count.
-    fn append_chunk(
-        &mut self,
-        chunk_index: u32,
-        offset: u64,
-        bytes: [&[u8]; 4],
-        count: usize,
-    ) -> Result<(), ClientError> {
+    /// Appends one response chunk after checking that it comes in order and its
+    /// arrays agree on the count.
+    fn append_chunk(&mut self, chunk: ChunkColumns<'_>) -> Result<(), ClientError> {
+        let ChunkColumns {
+            index,
+            offset,
+            ids,
+            centres,
+            sizes,
+            scores,
+            count,
+        } = chunk;
         if offset != self.ids.len() as u64 {
             return Err(ClientError::Protocol(format!(
-                "chunk {chunk_index} arrived out of order"
+                "chunk {index} arrived out of order"
             )));
         }
-        let [ids, centres, sizes, scores] = bytes;
-        if ids.len() != count * 8
-            || centres.len() != count * 12
-            || sizes.len() != count * 4
-            || scores.len() != count * 4
+        if ids.len() != count
+            || centres.len() != count * 3
+            || sizes.len() != count
+            || scores.len() != count
         {
             return Err(ClientError::Protocol(format!(
-                "a chunk of {count} voxels carried {} id, {} centre, {} size and {} score bytes",
+                "a chunk of {count} voxels carried {} ids, {} centre coordinates, {} sizes and {} scores",
                 ids.len(),
                 centres.len(),
                 sizes.len(),
                 scores.len()
             )));
         }
-        self.ids.extend(
-            ids.chunks_exact(8)
-                .map(|b| u64::from_le_bytes(b.try_into().unwrap())),
-        );
+        self.ids.extend_from_slice(ids);
         self.centres
-            .extend(le_f32(centres).chunks_exact(3).map(|c| [c[0], c[1], c[2]]));
-        self.sizes.extend(le_f32(sizes));
-        self.scores.extend(le_f32(scores));
+            .extend(centres.chunks_exact(3).map(|c| [c[0], c[1], c[2]]));
+        self.sizes.extend_from_slice(sizes);
+        self.scores.extend_from_slice(scores);
         Ok(())
     }
 }
@@ -299,19 +298,36 @@ pub struct Client {
     token: Option<tonic::metadata::MetadataValue<tonic::metadata::Ascii>>,
 }
 
-/// One chunk of a voxel stream: what Similarity and Mask responses share.
+/// One chunk of a voxel stream, borrowed from its message.
+struct ChunkColumns<'a> {
+    index: u32,
+    offset: u64,
+    ids: &'a [u64],
+    centres: &'a [f32],
+    sizes: &'a [f32],
+    scores: &'a [f32],
+    count: usize,
+}
+
+/// What Similarity and Mask responses share.
 trait VoxelChunk {
-    /// (chunk index, offset of its first voxel, its id/centre/size/score columns, voxels)
-    fn chunk(&self) -> (u32, u64, [&[u8]; 4], usize);
+    fn columns(&self) -> ChunkColumns<'_>;
 }
 
 /// The two responses carry the same chunk fields; one impl for both.
 macro_rules! voxel_chunk {
     ($($message:ty),*) => {$(
         impl VoxelChunk for $message {
-            fn chunk(&self) -> (u32, u64, [&[u8]; 4], usize) {
-                let columns = [&self.voxel_ids[..], &self.centres, &self.sizes, &self.scores];
-                (self.chunk_index, self.voxel_offset, columns, self.voxel_count as usize)
+            fn columns(&self) -> ChunkColumns<'_> {
+                ChunkColumns {
+                    index: self.chunk_index,
+                    offset: self.voxel_offset,
+                    ids: &self.voxel_ids,
+                    centres: &self.centres,
+                    sizes: &self.sizes,
+                    scores: &self.scores,
+                    count: self.voxel_count as usize,
+                }
             }
         }
     )*};
@@ -328,17 +344,9 @@ async fn receive_voxels<M: VoxelChunk>(
 ) -> Result<(), ClientError> {
     while let Some(m) = stream.message().await? {
         each(&m);
-        let (index, offset, columns, count) = m.chunk();
-        voxels.append_chunk(index, offset, columns, count)?;
+        voxels.append_chunk(m.columns())?;
     }
     Ok(())
-}
-
-fn le_f32(bytes: &[u8]) -> Vec<f32> {
-    bytes
-        .chunks_exact(4)
-        .map(|b| f32::from_le_bytes(b.try_into().unwrap()))
-        .collect()
 }
 
 /// How to reach a server that asks for TLS or a bearer token.
@@ -493,11 +501,7 @@ impl Client {
                 },
                 labels: first.then(|| labels.to_pb().0).flatten(),
                 label_texts: if first { labels.to_pb().1 } else { vec![] },
-                points: part
-                    .iter()
-                    .flatten()
-                    .flat_map(|v| v.to_le_bytes())
-                    .collect(),
+                points: part.as_flattened().to_vec(),
                 return_features: options.return_features,
                 k: options.k,
                 sigma: options.sigma,
@@ -521,14 +525,22 @@ impl Client {
                     message.chunk_index
                 )));
             }
-            out.labels.extend(
-                message
-                    .labels
-                    .chunks_exact(4)
-                    .map(|b| i32::from_le_bytes(b.try_into().unwrap())),
-            );
-            out.scores.extend(le_f32(&message.scores));
-            out.features.extend(le_f32(&message.features));
+            let n = message.point_count as usize;
+            if message.labels.len() != n
+                || message.scores.len() != n
+                || (options.return_features && (n == 0) != message.features.is_empty())
+            {
+                return Err(ClientError::Protocol(format!(
+                    "chunk {} of {n} points carried {} labels, {} scores and {} feature values",
+                    message.chunk_index,
+                    message.labels.len(),
+                    message.scores.len(),
+                    message.features.len()
+                )));
+            }
+            out.labels.extend_from_slice(&message.labels);
+            out.scores.extend_from_slice(&message.scores);
+            out.features.extend_from_slice(&message.features);
             received += 1;
             progress(out.labels.len(), points.len());
         }

@@ -6,6 +6,9 @@ pub mod v1 {
     tonic::include_proto!("lesv.v1");
 }
 
+#[doc(hidden)]
+pub mod revision1;
+
 /// Encoded `FileDescriptorSet` of every lesv proto, for gRPC server reflection.
 pub const FILE_DESCRIPTOR_SET: &[u8] =
     include_bytes!(concat!(env!("OUT_DIR"), "/lesv_descriptor.bin"));

@@ -65,11 +65,38 @@ impl ComputeDevice {
         match self {
             ComputeDevice::Cpu => Ok(None),
             ComputeDevice::Gpu => Gpu::shared().map(Some),
+            // Probing is not free of side effects: Mesa's Vulkan drivers print
+            // `XDG_RUNTIME_DIR is invalid` on a headless box. Where no GPU device node
+            // exists, `auto` could only find a software adapter it would refuse anyway.
+            ComputeDevice::Auto if !hardware_gpu_may_exist() => Ok(None),
             ComputeDevice::Auto => Ok(Gpu::shared()
                 .ok()
                 .filter(|gpu| gpu.info.device_type != wgpu::DeviceType::Cpu)),
         }
     }
+}
+
+/// Whether this machine could hold a hardware GPU: on Linux, a DRM render node
+/// (`/dev/dri/renderD*`: Mesa's AMD and Intel drivers, NVIDIA's too), an NVIDIA device
+/// (`/dev/nvidia0`…) or WSL's `/dev/dxg`; elsewhere, always (no cheap test).
+pub fn hardware_gpu_may_exist() -> bool {
+    if !cfg!(target_os = "linux") {
+        return true;
+    }
+    let any_named = |dir: &str, prefix: &str, digits: bool| {
+        std::fs::read_dir(dir).is_ok_and(|entries| {
+            entries.flatten().any(|entry| {
+                let name = entry.file_name();
+                let name = name.to_string_lossy();
+                name.strip_prefix(prefix).is_some_and(|rest| {
+                    !digits || (!rest.is_empty() && rest.bytes().all(|b| b.is_ascii_digit()))
+                })
+            })
+        })
+    };
+    any_named("/dev/dri", "renderD", false)
+        || any_named("/dev", "nvidia", true)
+        || std::path::Path::new("/dev/dxg").exists()
 }
 
 /// An opened adapter and device, with the limits it was opened with.

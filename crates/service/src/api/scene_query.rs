@@ -172,15 +172,24 @@ fn pb_mode(mode: &ScoreMode) -> pb::ScoreMode {
     }
 }
 
-/// Packed rows of one chunk of voxels: ids, centres, sizes, scores.
-fn voxel_bytes(scene: &LoadedScene, globals: &[usize], chunk_scores: &[f32]) -> [Vec<u8>; 4] {
-    let (keys, centres, sizes) = query::voxel_rows(&scene.index, globals);
-    [
-        keys.iter().flat_map(|k| k.to_le_bytes()).collect(),
-        pack(centres.as_flattened(), f32::to_le_bytes),
-        pack(&sizes, f32::to_le_bytes),
-        pack(chunk_scores, f32::to_le_bytes),
-    ]
+/// One chunk of voxels as the wire's parallel arrays (centres flat, 3 a voxel).
+struct VoxelChunk {
+    voxel_ids: Vec<u64>,
+    centres: Vec<f32>,
+    sizes: Vec<f32>,
+    scores: Vec<f32>,
+}
+
+impl VoxelChunk {
+    fn of(scene: &LoadedScene, globals: &[usize], chunk_scores: &[f32]) -> VoxelChunk {
+        let (voxel_ids, centres, sizes) = query::voxel_rows(&scene.index, globals);
+        VoxelChunk {
+            voxel_ids,
+            centres: centres.into_flattened(),
+            sizes,
+            scores: chunk_scores.to_vec(),
+        }
+    }
 }
 
 /// A scored, selected answer, ready to be streamed in chunks.
@@ -317,8 +326,7 @@ impl SceneQueryService {
     ) -> Result<Option<LabelMatrix>, Status> {
         match (labels, texts.is_empty()) {
             (Some(matrix), true) => {
-                let rows = unpack_f32(&matrix.data, 1, "labels.data")?;
-                LabelMatrix::new(matrix.count as usize, matrix.dim as usize, rows)
+                LabelMatrix::new(matrix.count as usize, matrix.dim as usize, matrix.data.clone())
                     .map(Some)
                     .map_err(query_status)
             }
@@ -343,7 +351,7 @@ impl SceneQueryService {
         scored: Scored,
         chunk: usize,
         budget: Budget,
-        message: impl Fn(&Scored, usize, usize, [Vec<u8>; 4], usize) -> M + Send + 'static,
+        message: impl Fn(&Scored, usize, usize, VoxelChunk, usize) -> M + Send + 'static,
     ) -> Pin<Box<dyn Stream<Item = Result<M, Status>> + Send>> {
         let (tx, rx) = tokio::sync::mpsc::channel(4);
         tokio::task::spawn_blocking(move || {
@@ -364,9 +372,9 @@ impl SceneQueryService {
                     let _ = tx.blocking_send(Err(query_status(e)));
                     return;
                 }
-                let bytes = voxel_bytes(&scored.scene, globals, chunk_scores);
+                let rows = VoxelChunk::of(&scored.scene, globals, chunk_scores);
                 if tx
-                    .blocking_send(Ok(message(&scored, i, offset, bytes, globals.len())))
+                    .blocking_send(Ok(message(&scored, i, offset, rows, globals.len())))
                     .is_err()
                 {
                     return; // the client went away
@@ -397,22 +405,15 @@ fn scene_info(summary: &SceneSummary) -> pb::SceneInfo {
     }
 }
 
-/// Packed little-endian f32 -> values; the length must be a multiple of `group` floats.
-fn unpack_f32(bytes: &[u8], group: usize, what: &str) -> Result<Vec<f32>, Status> {
-    if !bytes.len().is_multiple_of(4 * group) {
+/// A flat xyz list -> points; its length must be a multiple of 3.
+fn xyz_points(flat: &[f32], what: &str) -> Result<Vec<[f32; 3]>, Status> {
+    if !flat.len().is_multiple_of(3) {
         return Err(Status::invalid_argument(format!(
-            "{what} is {} bytes, not a whole number of {group} little-endian float32 values",
-            bytes.len()
+            "{what} holds {} numbers, not a whole number of x, y, z triples",
+            flat.len()
         )));
     }
-    Ok(bytes
-        .chunks_exact(4)
-        .map(|b| f32::from_le_bytes(b.try_into().unwrap()))
-        .collect())
-}
-
-fn pack<T: Copy>(values: &[T], to_le: impl Fn(T) -> [u8; 4]) -> Vec<u8> {
-    values.iter().flat_map(|&v| to_le(v)).collect()
+    Ok(flat.chunks_exact(3).map(|c| [c[0], c[1], c[2]]).collect())
 }
 
 type TransferStream =
@@ -504,27 +505,25 @@ impl SceneQuery for SceneQueryService {
                         .await;
                     return;
                 }
-                let result = unpack_f32(&message.points, 3, &format!("chunk {chunk_index} points"))
-                    .and_then(|flat| {
-                        let total = offset + (flat.len() / 3) as u64;
+                let result = xyz_points(&message.points, &format!("chunk {chunk_index} points"))
+                    .and_then(|points| {
+                        let total = offset + points.len() as u64;
                         if total > max_points {
                             return Err(Status::resource_exhausted(format!(
                                 "this call has sent {total} points, more than this server's limit of {max_points} per call (limits.max_points_per_request); split the cloud over several calls"
                             )));
                         }
-                        let pairs = (flat.len() / 3) as u64 * labels.count() as u64;
+                        let pairs = points.len() as u64 * labels.count() as u64;
                         if pairs > max_pairs {
                             return Err(Status::resource_exhausted(format!(
                                 "chunk {chunk_index}: {} points x {} labels is {pairs} label-point pairs, more than this server's limit of {max_pairs} per chunk (limits.max_label_point_pairs); send smaller chunks or fewer labels",
-                                flat.len() / 3,
+                                points.len(),
                                 labels.count()
                             )));
                         }
-                        Ok(flat)
+                        Ok(points)
                     })
-                    .and_then(|flat| {
-                        let points: Vec<[f32; 3]> =
-                            flat.chunks_exact(3).map(|c| [c[0], c[1], c[2]]).collect();
+                    .and_then(|points| {
                         let (scene, labels) = (scene.clone(), labels.clone());
                         tokio::task::block_in_place(|| {
                             scene
@@ -544,12 +543,9 @@ impl SceneQuery for SceneQueryService {
                         chunk_index,
                         point_offset: offset,
                         point_count: n as u32,
-                        labels: pack(&r.labels, i32::to_le_bytes),
-                        scores: pack(&r.scores, f32::to_le_bytes),
-                        features: r
-                            .features
-                            .map(|f| pack(&f, f32::to_le_bytes))
-                            .unwrap_or_default(),
+                        labels: r.labels,
+                        scores: r.scores,
+                        features: r.features.unwrap_or_default(),
                     };
                     offset += n;
                     response
@@ -659,18 +655,17 @@ impl SceneQuery for SceneQueryService {
             scored,
             chunk,
             budget,
-            move |scored, i, offset, bytes, count| {
-                let [voxel_ids, centres, sizes, scores] = bytes;
+            move |scored, i, offset, rows, count| {
                 pb::SimilarityResponse {
                     chunk_index: i as u32,
                     voxel_offset: offset as u64,
                     voxel_count: count as u32,
                     total_voxels: scored.ranked.voxels.len() as u64,
                     scene_voxels,
-                    voxel_ids,
-                    centres,
-                    sizes,
-                    scores,
+                    voxel_ids: rows.voxel_ids,
+                    centres: rows.centres,
+                    sizes: rows.sizes,
+                    scores: rows.scores,
                     mode: pb_mode(&scored.mode) as i32,
                 }
             },
@@ -721,17 +716,16 @@ impl SceneQuery for SceneQueryService {
             scene_voxels: scene.index.volume().voxel_count() as u64,
         };
         let stream =
-            Self::stream_chunks(scored, chunk, budget, move |_, i, offset, bytes, count| {
-                let [voxel_ids, centres, sizes, scores] = bytes;
+            Self::stream_chunks(scored, chunk, budget, move |_, i, offset, rows, count| {
                 pb::MaskResponse {
                     stats: (i == 0).then(|| stats.clone()),
                     chunk_index: i as u32,
                     voxel_offset: offset as u64,
                     voxel_count: count as u32,
-                    voxel_ids,
-                    centres,
-                    sizes,
-                    scores,
+                    voxel_ids: rows.voxel_ids,
+                    centres: rows.centres,
+                    sizes: rows.sizes,
+                    scores: rows.scores,
                 }
             });
         Ok(Response::new(stream))
