@@ -87,7 +87,10 @@ async fn similarity_code(
 }
 
 fn scores_of(chunks: &[pb::SimilarityResponse]) -> Vec<f32> {
-    chunks.iter().flat_map(|c| c.scores.iter().copied()).collect()
+    chunks
+        .iter()
+        .flat_map(|c| c.scores.iter().copied())
+        .collect()
 }
 
 /// A room scene under `root/room` whose transforms.json is rewritten by `edit`.

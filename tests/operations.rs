@@ -720,8 +720,14 @@ fn first_contact_without_a_gpu_is_quiet() {
         .unwrap();
     assert!(out.status.success());
     let stderr = String::from_utf8_lossy(&out.stderr);
-    assert!(!stderr.contains("XDG_RUNTIME_DIR"), "fuse printed: {stderr}");
-    assert!(!stderr.to_lowercase().contains("error"), "fuse printed: {stderr}");
+    assert!(
+        !stderr.contains("XDG_RUNTIME_DIR"),
+        "fuse printed: {stderr}"
+    );
+    assert!(
+        !stderr.to_lowercase().contains("error"),
+        "fuse printed: {stderr}"
+    );
 
     let mut child = quiet(&["serve", "--data", data, "--addr", "127.0.0.1:0"])
         .stdout(Stdio::piped())
@@ -736,9 +742,23 @@ fn first_contact_without_a_gpu_is_quiet() {
     }
     child.kill().unwrap();
     let mut stderr = String::new();
-    child.stderr.take().unwrap().read_to_string(&mut stderr).unwrap();
+    child
+        .stderr
+        .take()
+        .unwrap()
+        .read_to_string(&mut stderr)
+        .unwrap();
     child.wait().unwrap();
-    assert!(stderr.contains("scans run on the CPU"), "serve said: {stderr}");
-    assert!(!stderr.contains("XDG_RUNTIME_DIR"), "serve printed: {stderr}");
-    assert!(!stderr.contains("ERROR") && !stderr.contains("error:"), "serve printed: {stderr}");
+    assert!(
+        stderr.contains("scans run on the CPU"),
+        "serve said: {stderr}"
+    );
+    assert!(
+        !stderr.contains("XDG_RUNTIME_DIR"),
+        "serve printed: {stderr}"
+    );
+    assert!(
+        !stderr.contains("ERROR") && !stderr.contains("error:"),
+        "serve printed: {stderr}"
+    );
 }

@@ -643,8 +643,14 @@ fn readme_grpcurl_lines_work() {
                 .collect()
         };
         if line.contains("/Similarity") || line.contains("/Mask") {
-            let with_voxels: Vec<_> = messages.iter().filter(|m| m.get("voxelIds").is_some()).collect();
-            assert!(!with_voxels.is_empty(), "{line} returned no voxels:\n{stdout}");
+            let with_voxels: Vec<_> = messages
+                .iter()
+                .filter(|m| m.get("voxelIds").is_some())
+                .collect();
+            assert!(
+                !with_voxels.is_empty(),
+                "{line} returned no voxels:\n{stdout}"
+            );
             for m in with_voxels {
                 let n = m["voxelCount"].as_u64().unwrap() as usize;
                 assert_eq!(numbers(m, "voxelIds").len(), n, "{line}");

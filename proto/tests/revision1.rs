@@ -27,7 +27,10 @@ fn revision_2_voxel_chunks_read_as_revision_1_bytes_and_back() {
     let new = similarity_r2();
     let wire = new.encode_to_vec();
     let old = r1::SimilarityResponse::decode(&wire[..]).unwrap();
-    assert_eq!(old.voxel_ids, r1::le_bytes(&new.voxel_ids, u64::to_le_bytes));
+    assert_eq!(
+        old.voxel_ids,
+        r1::le_bytes(&new.voxel_ids, u64::to_le_bytes)
+    );
     assert_eq!(old.centres, r1::le_bytes(&new.centres, f32::to_le_bytes));
     assert_eq!(old.sizes, r1::le_bytes(&new.sizes, f32::to_le_bytes));
     assert_eq!(old.scores, r1::le_bytes(&new.scores, f32::to_le_bytes));
@@ -84,7 +87,10 @@ fn a_varint_array_would_not_have_been_compatible() {
         #[prost(int32, repeated, tag = "4")]
         labels: Vec<i32>,
     }
-    let wire = VarintLabels { labels: vec![-1, 1] }.encode_to_vec();
+    let wire = VarintLabels {
+        labels: vec![-1, 1],
+    }
+    .encode_to_vec();
     let old = r1::TransferPointsResponse::decode(&wire[..]).unwrap();
     assert_ne!(old.labels, r1::le_bytes(&[-1i32, 1], i32::to_le_bytes));
     assert_eq!(old.labels.len(), 11, "varint -1 is 10 bytes, 1 is one");

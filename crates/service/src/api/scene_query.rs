@@ -325,11 +325,13 @@ impl SceneQueryService {
         budget: &Budget,
     ) -> Result<Option<LabelMatrix>, Status> {
         match (labels, texts.is_empty()) {
-            (Some(matrix), true) => {
-                LabelMatrix::new(matrix.count as usize, matrix.dim as usize, matrix.data.clone())
-                    .map(Some)
-                    .map_err(query_status)
-            }
+            (Some(matrix), true) => LabelMatrix::new(
+                matrix.count as usize,
+                matrix.dim as usize,
+                matrix.data.clone(),
+            )
+            .map(Some)
+            .map_err(query_status),
             (None, false) => {
                 self.check_text_count(texts.len(), "label_texts")?;
                 let (scene, tower, texts) = (scene.clone(), self.tower.clone(), texts.to_vec());
@@ -655,19 +657,17 @@ impl SceneQuery for SceneQueryService {
             scored,
             chunk,
             budget,
-            move |scored, i, offset, rows, count| {
-                pb::SimilarityResponse {
-                    chunk_index: i as u32,
-                    voxel_offset: offset as u64,
-                    voxel_count: count as u32,
-                    total_voxels: scored.ranked.voxels.len() as u64,
-                    scene_voxels,
-                    voxel_ids: rows.voxel_ids,
-                    centres: rows.centres,
-                    sizes: rows.sizes,
-                    scores: rows.scores,
-                    mode: pb_mode(&scored.mode) as i32,
-                }
+            move |scored, i, offset, rows, count| pb::SimilarityResponse {
+                chunk_index: i as u32,
+                voxel_offset: offset as u64,
+                voxel_count: count as u32,
+                total_voxels: scored.ranked.voxels.len() as u64,
+                scene_voxels,
+                voxel_ids: rows.voxel_ids,
+                centres: rows.centres,
+                sizes: rows.sizes,
+                scores: rows.scores,
+                mode: pb_mode(&scored.mode) as i32,
             },
         );
         Ok(Response::new(stream))
