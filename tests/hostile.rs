@@ -820,7 +820,7 @@ fn unpack_publishes_only_what_the_manifest_lists_and_never_another_scenes_cache(
     ]);
     assert!(!out.status.success());
     assert!(
-        String::from_utf8_lossy(&out.stderr).contains("not a shard its manifest lists"),
+        String::from_utf8_lossy(&out.stderr).contains("not a file its manifest lists"),
         "{out:?}"
     );
     assert!(!data.join("scenes/b").exists());

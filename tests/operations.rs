@@ -83,6 +83,16 @@ async fn with_a_client_ca_only_clients_with_its_certificates_get_in() {
     assert!(refused, "a client without a certificate got in");
 }
 
+/// Kills a server started with a piped stderr and returns all it wrote there.
+fn stop_and_read_stderr(child: &mut std::process::Child) -> String {
+    child.kill().unwrap();
+    let mut stderr = String::new();
+    let mut pipe = child.stderr.take().unwrap();
+    pipe.read_to_string(&mut stderr).unwrap();
+    child.wait().unwrap();
+    stderr
+}
+
 /// A data directory holding the fused demo room as scene "r".
 fn room() -> Demo {
     let demo = demo_scene(0);
@@ -405,15 +415,7 @@ async fn metrics_count_calls_scans_scenes_and_jobs_and_logs_can_be_json() {
     ] {
         assert!(text.contains(&want), "{want} missing from\n{text}");
     }
-    child.kill().unwrap();
-    child.wait().unwrap();
-    let mut stderr = String::new();
-    child
-        .stderr
-        .take()
-        .unwrap()
-        .read_to_string(&mut stderr)
-        .unwrap();
+    let stderr = stop_and_read_stderr(&mut child);
     let logged: Vec<serde_json::Value> = stderr
         .lines()
         .map(|l| serde_json::from_str(l).unwrap_or_else(|e| panic!("not JSON ({e}): {l}")))
@@ -740,15 +742,7 @@ fn first_contact_without_a_gpu_is_quiet() {
             break;
         }
     }
-    child.kill().unwrap();
-    let mut stderr = String::new();
-    child
-        .stderr
-        .take()
-        .unwrap()
-        .read_to_string(&mut stderr)
-        .unwrap();
-    child.wait().unwrap();
+    let stderr = stop_and_read_stderr(&mut child);
     assert!(
         stderr.contains("scans run on the CPU"),
         "serve said: {stderr}"

@@ -129,6 +129,14 @@ impl Labels {
         }
     }
 
+    /// `(count, dim, row-major data)` for embeddings, `None` for text prompts.
+    pub fn embeddings(&self) -> Option<(usize, usize, &[f32])> {
+        match &self.kind {
+            LabelKind::Embeddings { count, dim, data } => Some((*count, *dim, data)),
+            LabelKind::Texts(_) => None,
+        }
+    }
+
     /// Embedding width, or `None` for text prompts.
     pub fn dim(&self) -> Option<usize> {
         match &self.kind {

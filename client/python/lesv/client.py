@@ -95,6 +95,17 @@ def _negatives(negatives: Optional[Iterable[Union[str, ArrayLike]]]) -> List[pb.
     return out
 
 
+def _scan(scene, text, embedding, mode, negatives, chunk_voxels) -> Dict[str, Any]:
+    """The fields Similarity and Mask requests share."""
+    return dict(
+        scene=scene,
+        query=_query(text, embedding),
+        mode=_mode(mode),
+        negatives=_negatives(negatives),
+        chunk_voxels=chunk_voxels,
+    )
+
+
 def _array(values, dtype) -> np.ndarray:
     return np.fromiter(values, dtype=dtype, count=len(values))
 
@@ -334,13 +345,7 @@ class Client:
         neither: every voxel in volume order. ``mode``: "cosine" (default), "normalized"
         or "relevancy" (against ``negatives``: texts or embeddings).
         """
-        request = pb.SimilarityRequest(
-            scene=scene,
-            query=_query(text, embedding),
-            mode=_mode(mode),
-            negatives=_negatives(negatives),
-            chunk_voxels=chunk_voxels,
-        )
+        request = pb.SimilarityRequest(**_scan(scene, text, embedding, mode, negatives, chunk_voxels))
         if top_k is not None:
             request.top_k = top_k
         if min_score is not None:
@@ -359,13 +364,7 @@ class Client:
     ) -> Mask:
         """The voxels whose score passes ``threshold`` (default: the mode's, 0.7 for the
         default "normalized"), with count, bounds and score statistics in ``.stats``."""
-        request = pb.MaskRequest(
-            scene=scene,
-            query=_query(text, embedding),
-            mode=_mode(mode),
-            negatives=_negatives(negatives),
-            chunk_voxels=chunk_voxels,
-        )
+        request = pb.MaskRequest(**_scan(scene, text, embedding, mode, negatives, chunk_voxels))
         if threshold is not None:
             request.threshold = threshold
         return self._voxels((self._query.Mask, request), "Mask", with_stats=True)

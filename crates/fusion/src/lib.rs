@@ -324,9 +324,14 @@ pub fn fuse(
         }
     }
     shards.write_rest()?;
-    let geometry_report = tally
-        .map(|t| t.finish(&ownership, options.mesh_out.as_deref()))
-        .transpose()?;
+    let geometry_report = match tally {
+        Some(tally) => {
+            let (report, mesh) = tally.finish(&ownership, options.mesh_out.as_deref())?;
+            shards.write_mesh(&mesh.vertices, &mesh.triangles)?;
+            Some(report)
+        }
+        None => None,
+    };
     (run.progress)(Progress {
         stage: Stage::Publishing,
         done: 1,

@@ -186,4 +186,13 @@ impl<'a> ShardGatherer<'a> {
     pub fn finish(self) -> Result<Manifest, FusionError> {
         Ok(self.writer.finish()?)
     }
+
+    /// Keeps the scene's surface with the volume.
+    pub fn write_mesh(
+        &mut self,
+        vertices: &[[f32; 3]],
+        triangles: &[[u32; 3]],
+    ) -> Result<(), FusionError> {
+        Ok(self.writer.write_mesh(vertices, triangles)?)
+    }
 }

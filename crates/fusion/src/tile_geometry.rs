@@ -235,7 +235,8 @@ pub(crate) fn tile_geometry(
     })
 }
 
-/// The tiles' geometry summed into one report, and their meshes kept for `mesh_out`.
+/// The tiles' geometry summed into one report, and their meshes, joined at the end into
+/// the scene's surface (stored with the volume, and written to `mesh_out` when asked).
 pub(crate) struct GeometryTally {
     report: GeometryReport,
     edges: geometry::EdgeTally,
@@ -254,7 +255,7 @@ impl GeometryTally {
             },
             edges: geometry::EdgeTally::default(),
             seconds: 0.0,
-            meshes: options.mesh_out.is_some().then(Vec::new),
+            meshes: Some(Vec::new()),
         }
     }
 
@@ -296,23 +297,37 @@ impl GeometryTally {
         }
     }
 
-    /// The report; with `mesh_out`, the tiles' meshes joined and written there first.
+    /// The report and the scene's surface (the tiles' meshes joined), written to
+    /// `mesh_out` first when given.
     pub fn finish(
         mut self,
         ownership: &Ownership,
         mesh_out: Option<&Path>,
-    ) -> Result<GeometryReport, FusionError> {
+    ) -> Result<(GeometryReport, SceneMesh), FusionError> {
         self.report.mesh_boundary = self.edges.finish();
         self.report.seconds = self.seconds;
-        if let (Some(path), Some(parts)) = (mesh_out, self.meshes) {
-            let owned: Vec<Vec<bool>> = parts
-                .iter()
-                .map(|(t, mesh)| mesh.cells.iter().map(|&c| ownership.owns(*t, c)).collect())
-                .collect();
-            let meshes: Vec<geometry::Mesh> = parts.into_iter().map(|(_, m)| m).collect();
-            let (vertices, triangles) = geometry::join_tiles(&meshes, &owned);
+        let parts = self.meshes.unwrap_or_default();
+        let owned: Vec<Vec<bool>> = parts
+            .iter()
+            .map(|(t, mesh)| mesh.cells.iter().map(|&c| ownership.owns(*t, c)).collect())
+            .collect();
+        let meshes: Vec<geometry::Mesh> = parts.into_iter().map(|(_, m)| m).collect();
+        let (vertices, triangles) = geometry::join_tiles(&meshes, &owned);
+        if let Some(path) = mesh_out {
             lesv_scene::ply::write_mesh(path, &vertices, &triangles)?;
         }
-        Ok(self.report)
+        Ok((
+            self.report,
+            SceneMesh {
+                vertices,
+                triangles,
+            },
+        ))
     }
+}
+
+/// The joined surface of every tile.
+pub(crate) struct SceneMesh {
+    pub vertices: Vec<[f32; 3]>,
+    pub triangles: Vec<[u32; 3]>,
 }

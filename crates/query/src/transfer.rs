@@ -287,6 +287,15 @@ impl SceneIndex {
         Ok(())
     }
 
+    /// For each point, the voxel whose centre is nearest (global index, volume order):
+    /// how a stored mesh's vertices take their voxels' colours, scores and labels.
+    pub fn nearest_voxels(&self, points: &[[f32; 3]]) -> Vec<usize> {
+        points
+            .par_iter()
+            .map(|p| self.tree.nearest_one::<SquaredEuclidean>(p).item as usize)
+            .collect()
+    }
+
     pub fn transfer(
         &self,
         points: &[[f32; 3]],

@@ -209,3 +209,63 @@ pub fn read_i32(path: &Path) -> Result<(Vec<usize>, Vec<i32>), SceneError> {
     };
     Ok((shape, data))
 }
+
+/// Writes named arrays as an `.npz` archive, as `numpy.savez` does (one stored `.npy` per
+/// array), so that `numpy.load(path)["name"]` reads each back.
+pub struct NpzWriter {
+    path: std::path::PathBuf,
+    zip: zip::ZipWriter<BufWriter<File>>,
+}
+
+impl NpzWriter {
+    pub fn create(path: &Path) -> Result<NpzWriter, SceneError> {
+        let file = File::create(path).map_err(|e| SceneError::io(path, e))?;
+        Ok(NpzWriter {
+            path: path.into(),
+            zip: zip::ZipWriter::new(BufWriter::new(file)),
+        })
+    }
+
+    /// Adds `name` (without `.npy`): `data` in C order with `shape`.
+    pub fn add<T: npyz::Serialize + npyz::AutoSerialize + Copy>(
+        &mut self,
+        name: &str,
+        shape: &[usize],
+        data: &[T],
+    ) -> Result<(), SceneError> {
+        let expected: usize = shape.iter().product();
+        if data.len() != expected {
+            return Err(bad(
+                &self.path,
+                format!("array {name}: {} values for shape {shape:?}", data.len()),
+            ));
+        }
+        let dims: Vec<u64> = shape.iter().map(|&d| d as u64).collect();
+        let mut npy = Vec::with_capacity(128 + std::mem::size_of_val(data));
+        let io = |e: std::io::Error| SceneError::io(&self.path, e);
+        let mut writer = npyz::WriteOptions::new()
+            .default_dtype()
+            .shape(&dims)
+            .writer(&mut npy)
+            .begin_nd()
+            .map_err(io)?;
+        writer.extend(data.iter().copied()).map_err(io)?;
+        writer.finish().map_err(io)?;
+        let options = zip::write::SimpleFileOptions::default()
+            .compression_method(zip::CompressionMethod::Stored)
+            .large_file(npy.len() as u64 >= zip::ZIP64_BYTES_THR);
+        let zipped = |e: zip::result::ZipError| bad(&self.path, e.to_string());
+        self.zip
+            .start_file(format!("{name}.npy"), options)
+            .map_err(zipped)?;
+        use std::io::Write;
+        self.zip.write_all(&npy).map_err(io)
+    }
+
+    pub fn finish(self) -> Result<(), SceneError> {
+        let path = self.path;
+        let mut file = self.zip.finish().map_err(|e| bad(&path, e.to_string()))?;
+        use std::io::Write;
+        file.flush().map_err(|e| SceneError::io(&path, e))
+    }
+}

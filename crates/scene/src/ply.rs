@@ -3,7 +3,8 @@
 //!
 //! Written here because the PLY crates on crates.io are unmaintained and heavier than
 //! this: we need only a few scalar properties of the `vertex` element, skipping every
-//! other property and any elements before it. Also writes coloured point clouds (binary little-endian).
+//! other property and any elements before it. Also writes point clouds and meshes with
+//! per-vertex properties (binary little-endian).
 
 use std::io::{BufRead, BufReader, Read, Write};
 use std::path::Path;
@@ -231,48 +232,79 @@ pub fn read_vertex_properties(path: &Path, names: &[&str]) -> Result<Vec<f64>, S
     Err(bad("no vertex element".into()))
 }
 
-/// Writes points with RGB colours as a binary little-endian PLY.
-pub fn write_coloured_points(
+/// One per-vertex property column of a PLY being written.
+#[derive(Clone, Copy, Debug)]
+pub enum PlyColumn<'a> {
+    /// `uchar red`, `uchar green`, `uchar blue`, as MeshLab, CloudCompare and Open3D read
+    /// vertex colours.
+    Rgb(&'a [[u8; 3]]),
+    F32(&'a str, &'a [f32]),
+    I32(&'a str, &'a [i32]),
+}
+
+impl PlyColumn<'_> {
+    fn len(&self) -> usize {
+        match self {
+            PlyColumn::Rgb(v) => v.len(),
+            PlyColumn::F32(_, v) => v.len(),
+            PlyColumn::I32(_, v) => v.len(),
+        }
+    }
+}
+
+/// Writes vertices with extra scalar properties (and, when `triangles` is not empty,
+/// faces as `uchar`-counted `uint` index lists) as a binary little-endian PLY, readable by
+/// MeshLab, CloudCompare, Open3D and Blender. Every column must have one value per vertex.
+pub fn write_ply(
     path: &Path,
-    points: &[[f32; 3]],
-    colours: &[[u8; 3]],
+    vertices: &[[f32; 3]],
+    columns: &[PlyColumn<'_>],
+    triangles: &[[u32; 3]],
 ) -> Result<(), SceneError> {
+    if let Some(column) = columns.iter().find(|c| c.len() != vertices.len()) {
+        return Err(SceneError::BadFile {
+            path: path.into(),
+            reason: format!(
+                "a PLY column has {} values for {} vertices ({column:?})",
+                column.len(),
+                vertices.len()
+            ),
+        });
+    }
     let io = |e| SceneError::io(path, e);
+    let mut header = format!(
+        "ply\nformat binary_little_endian 1.0\ncomment written by lesv\nelement vertex {}\nproperty float x\nproperty float y\nproperty float z\n",
+        vertices.len()
+    );
+    for column in columns {
+        match column {
+            PlyColumn::Rgb(_) => {
+                header.push_str("property uchar red\nproperty uchar green\nproperty uchar blue\n")
+            }
+            PlyColumn::F32(name, _) => header.push_str(&format!("property float {name}\n")),
+            PlyColumn::I32(name, _) => header.push_str(&format!("property int {name}\n")),
+        }
+    }
+    if !triangles.is_empty() {
+        header.push_str(&format!(
+            "element face {}\nproperty list uchar uint vertex_indices\n",
+            triangles.len()
+        ));
+    }
+    header.push_str("end_header\n");
     let mut out = std::io::BufWriter::new(std::fs::File::create(path).map_err(io)?);
-    write!(
-        out,
-        "ply\nformat binary_little_endian 1.0\ncomment written by lesv\nelement vertex {}\nproperty float x\nproperty float y\nproperty float z\nproperty uchar red\nproperty uchar green\nproperty uchar blue\nend_header\n",
-        points.len()
-    )
-    .map_err(io)?;
-    for (p, c) in points.iter().zip(colours) {
+    out.write_all(header.as_bytes()).map_err(io)?;
+    for (i, p) in vertices.iter().enumerate() {
         for v in p {
             out.write_all(&v.to_le_bytes()).map_err(io)?;
         }
-        out.write_all(c).map_err(io)?;
-    }
-    out.flush().map_err(io)
-}
-
-/// Writes a triangle mesh as a binary little-endian PLY (vertices, then faces as
-/// `uchar`-counted `uint` index lists), readable by MeshLab, CloudCompare and Blender.
-pub fn write_mesh(
-    path: &Path,
-    vertices: &[[f32; 3]],
-    triangles: &[[u32; 3]],
-) -> Result<(), SceneError> {
-    let io = |e| SceneError::io(path, e);
-    let mut out = std::io::BufWriter::new(std::fs::File::create(path).map_err(io)?);
-    write!(
-        out,
-        "ply\nformat binary_little_endian 1.0\ncomment written by lesv\nelement vertex {}\nproperty float x\nproperty float y\nproperty float z\nelement face {}\nproperty list uchar uint vertex_indices\nend_header\n",
-        vertices.len(),
-        triangles.len()
-    )
-    .map_err(io)?;
-    for p in vertices {
-        for v in p {
-            out.write_all(&v.to_le_bytes()).map_err(io)?;
+        for column in columns {
+            match column {
+                PlyColumn::Rgb(v) => out.write_all(&v[i]),
+                PlyColumn::F32(_, v) => out.write_all(&v[i].to_le_bytes()),
+                PlyColumn::I32(_, v) => out.write_all(&v[i].to_le_bytes()),
+            }
+            .map_err(io)?;
         }
     }
     for t in triangles {
@@ -282,4 +314,22 @@ pub fn write_mesh(
         }
     }
     out.flush().map_err(io)
+}
+
+/// Writes points with RGB colours as a binary little-endian PLY.
+pub fn write_coloured_points(
+    path: &Path,
+    points: &[[f32; 3]],
+    colours: &[[u8; 3]],
+) -> Result<(), SceneError> {
+    write_ply(path, points, &[PlyColumn::Rgb(colours)], &[])
+}
+
+/// Writes a triangle mesh as a binary little-endian PLY (vertices, then faces).
+pub fn write_mesh(
+    path: &Path,
+    vertices: &[[f32; 3]],
+    triangles: &[[u32; 3]],
+) -> Result<(), SceneError> {
+    write_ply(path, vertices, &[], triangles)
 }

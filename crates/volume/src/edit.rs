@@ -42,7 +42,8 @@ pub struct EditCounts {
 
 /// Writes `volume` with `edit(v)` applied to each voxel `v` (volume order, as scans
 /// number them) as `scenes_root/<scene_id>` (replacing the volume there), with `note`
-/// appended to the provenance's `edits` list.
+/// appended to the provenance's `edits` list. The stored mesh is kept only when no voxel
+/// is removed.
 pub fn write_edited(
     volume: &Volume,
     scenes_root: &Path,
@@ -155,6 +156,13 @@ pub fn write_edited(
                     sh,
                 }),
         })?;
+    }
+    // Recolouring keeps the surface (its colours come from the voxels when exported);
+    // removing voxels drops it, since it would still show what was removed.
+    if counts.removed == 0
+        && let Some(mesh) = volume.mesh()?
+    {
+        writer.write_mesh(&mesh.vertices, &mesh.triangles)?;
     }
     Ok((writer.finish()?, counts))
 }

@@ -19,6 +19,7 @@ mod error;
 mod fault;
 mod key;
 mod manifest;
+mod mesh;
 pub mod morton;
 mod pack;
 mod radiance;
@@ -33,8 +34,10 @@ pub use encoding::{FeatureEncoding, FeatureRows, quantize_row};
 pub use error::{Result, VolumeError};
 pub use key::{MAX_LEVEL, RootCube, VoxelKey};
 pub use manifest::{
-    FORMAT_VERSION, MANIFEST_FILE, Manifest, OLDEST_FORMAT_VERSION, RadianceInfo, ShardEntry,
+    FORMAT_VERSION, MANIFEST_FILE, MESH_FILE, Manifest, MeshEntry, OLDEST_FORMAT_VERSION,
+    RadianceInfo, ShardEntry,
 };
+pub use mesh::StoredMesh;
 pub use pack::{PACKED_EXTENSION, pack, unpack};
 pub use radiance::{EMPTY_DENSITY, RadianceRows, RadianceSampler, sh_coefficients};
 pub use random::{write_random_volume, write_random_volume_as, write_random_volume_in};

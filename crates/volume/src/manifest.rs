@@ -39,6 +39,10 @@ pub struct Manifest {
     /// Present when every shard holds the radiance columns (format version 2).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub radiance: Option<RadianceInfo>,
+    /// The scene's surface as fusion extracted it (a PLY file beside the shards), when it
+    /// was kept. Optional: readers that do not know it ignore it.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub mesh: Option<MeshEntry>,
     /// How the volume was made (free-form, for people; never read back as settings).
     #[serde(default)]
     pub provenance: serde_json::Value,
@@ -51,6 +55,23 @@ pub struct RadianceInfo {
     /// Spherical-harmonic degree of the colour (0 to 3): `3 (degree + 1)^2` values a voxel.
     pub sh_degree: u32,
 }
+
+/// The stored surface mesh: a binary little-endian PLY of float `x y z` vertices and
+/// triangle faces, checked like a shard.
+#[derive(Clone, Debug, Serialize, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct MeshEntry {
+    /// File name inside the volume directory.
+    pub file: String,
+    pub vertices: u64,
+    pub triangles: u64,
+    /// File length in bytes, and the CRC32 of the whole file.
+    pub bytes: u64,
+    pub crc32: u32,
+}
+
+/// The stored mesh's file name.
+pub const MESH_FILE: &str = "mesh.ply";
 
 #[derive(Clone, Debug, Serialize, Deserialize, PartialEq)]
 pub struct ShardEntry {
@@ -75,6 +96,14 @@ impl Manifest {
             origin: self.origin.into(),
             root_size: self.root_size,
         }
+    }
+
+    /// Every file the volume consists of besides the manifest: the shards, then the mesh.
+    pub fn files(&self) -> Vec<String> {
+        let shards = self.shards.iter().map(|s| s.file.clone());
+        shards
+            .chain(self.mesh.iter().map(|m| m.file.clone()))
+            .collect()
     }
 
     pub fn read(dir: &Path) -> Result<Manifest> {
@@ -145,13 +174,17 @@ impl Manifest {
                 ));
             }
         }
-        for shard in &self.shards {
-            if shard.file.contains(['/', '\\']) || shard.file.starts_with('.') {
+        let mut names: Vec<String> = self.files();
+        for name in &names {
+            if name.contains(['/', '\\']) || name.starts_with('.') || name == MANIFEST_FILE {
                 return invalid(format!(
-                    "shard file name {:?} must be a plain name inside the volume directory",
-                    shard.file
+                    "file name {name:?} must be a plain name inside the volume directory"
                 ));
             }
+        }
+        names.sort();
+        if names.windows(2).any(|w| w[0] == w[1]) {
+            return invalid("two entries name the same file".into());
         }
         Ok(())
     }

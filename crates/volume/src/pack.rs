@@ -21,7 +21,7 @@ pub fn pack(volume_dir: &Path, out: &Path, level: i32) -> Result<u64> {
     let encoder = zstd::Encoder::new(BufWriter::new(file), level).map_err(VolumeError::io(&tmp))?;
     let mut tar = tar::Builder::new(encoder);
     let mut names = vec![MANIFEST_FILE.to_string()];
-    names.extend(volume.manifest().shards.iter().map(|s| s.file.clone()));
+    names.extend(volume.manifest().files());
     for name in &names {
         let path = volume_dir.join(name);
         tar.append_path_with_name(&path, name)
@@ -117,7 +117,7 @@ fn unpack_into(archive: &Path, staging: &Path) -> Result<String> {
             Some(names) => {
                 if !names.remove(&file_name) {
                     return Err(corrupt(format!(
-                        "archive entry {file_name:?} is not a shard its manifest lists (or is repeated)"
+                        "archive entry {file_name:?} is not a file its manifest lists (or is repeated)"
                     )));
                 }
                 MAX_SHARD_BYTES
@@ -141,7 +141,7 @@ fn unpack_into(archive: &Path, staging: &Path) -> Result<String> {
         out.sync_all().map_err(VolumeError::io(&dest))?;
         if expected.is_none() {
             let manifest = super::manifest::Manifest::read(staging)?;
-            expected = Some(manifest.shards.iter().map(|s| s.file.clone()).collect());
+            expected = Some(manifest.files().into_iter().collect());
         }
     }
     sync_dir(staging)?;

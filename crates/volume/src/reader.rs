@@ -95,6 +95,30 @@ impl Volume {
             shard.release();
             shards.push(shard);
         }
+        if let Some(mesh) = &manifest.mesh {
+            let path = dir.join(&mesh.file);
+            let file = directory.open(&path).map_err(VolumeError::io(&path))?;
+            let bytes = file.bytes();
+            if bytes.len() as u64 != mesh.bytes {
+                return Err(VolumeError::ManifestMismatch {
+                    path,
+                    what: format!(
+                        "mesh is {} bytes, manifest says {}",
+                        bytes.len(),
+                        mesh.bytes
+                    ),
+                });
+            }
+            let computed = crc32fast::hash(bytes);
+            if verify_data && computed != mesh.crc32 {
+                return Err(VolumeError::ChecksumMismatch {
+                    path,
+                    what: "mesh".into(),
+                    stored: mesh.crc32,
+                    computed,
+                });
+            }
+        }
         Ok(Volume {
             dir: dir.into(),
             manifest,
@@ -138,6 +162,31 @@ impl Volume {
 
     pub fn shards(&self) -> &[Shard] {
         &self.shards
+    }
+
+    /// The stored surface mesh (`None` when the volume keeps none), read from `directory`
+    /// and checked against the manifest's length and checksum.
+    pub fn mesh_in(&self, directory: &dyn Directory) -> Result<Option<crate::StoredMesh>> {
+        let Some(entry) = &self.manifest.mesh else {
+            return Ok(None);
+        };
+        let path = self.dir.join(&entry.file);
+        let bytes = directory.read(&path).map_err(VolumeError::io(&path))?;
+        let computed = crc32fast::hash(&bytes);
+        if bytes.len() as u64 != entry.bytes || computed != entry.crc32 {
+            return Err(VolumeError::ChecksumMismatch {
+                path,
+                what: "mesh".into(),
+                stored: entry.crc32,
+                computed,
+            });
+        }
+        crate::mesh::decode(&bytes, entry, &path).map(Some)
+    }
+
+    /// [`Volume::mesh_in`] on the local file system.
+    pub fn mesh(&self) -> Result<Option<crate::StoredMesh>> {
+        self.mesh_in(&LocalDirectory)
     }
 
     pub fn scene_id(&self) -> &str {

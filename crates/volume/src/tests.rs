@@ -557,3 +557,127 @@ fn radiance_columns_round_trip_and_version_1_volumes_still_read() {
         .to_string();
     assert!(err.contains("versions 1 to 2"), "{err}");
 }
+
+/// A two-voxel volume that keeps a one-triangle mesh.
+fn write_with_mesh(root: &Path, id: &str) -> Manifest {
+    let keys = [
+        VoxelKey::new(3, 1, 0, 0).unwrap().encode(),
+        VoxelKey::new(3, 2, 0, 0).unwrap().encode(),
+    ];
+    let mut writer = VolumeWriter::create(root, unit_spec(id, None), true).unwrap();
+    writer
+        .write_shard(&ShardColumns {
+            keys: &keys,
+            geometry: &[0.0; 2],
+            colour: &[[9; 4]; 2],
+            feature: FeatureRows::F16 {
+                dim: 2,
+                values: &[f16::ONE; 4],
+            },
+            weight: &[1.0; 2],
+            radiance: None,
+        })
+        .unwrap();
+    // Out-of-range indices and non-finite positions are refused, leaving the volume whole.
+    assert!(writer.write_mesh(&[[0.0; 3]], &[[0, 1, 0]]).is_err());
+    assert!(writer.write_mesh(&[[f32::NAN, 0.0, 0.0]], &[]).is_err());
+    writer.write_mesh(&MESH.0, &MESH.1).unwrap();
+    writer.finish().unwrap()
+}
+
+const MESH: ([[f32; 3]; 3], [[u32; 3]; 1]) = (
+    [[0.1, 0.2, 0.3], [0.4, 0.2, 0.3], [0.1, 0.6, 0.3]],
+    [[0, 1, 2]],
+);
+
+#[test]
+fn a_stored_mesh_round_trips_is_checked_and_travels_with_the_volume() {
+    let tmp = tempfile::tempdir().unwrap();
+    let manifest = write_with_mesh(tmp.path(), "m");
+    let entry = manifest.mesh.clone().unwrap();
+    assert_eq!(
+        (entry.file.as_str(), entry.vertices, entry.triangles),
+        (MESH_FILE, 3, 1)
+    );
+    let dir = tmp.path().join("m");
+    let volume = Volume::open(&dir).unwrap();
+    let mesh = volume.mesh().unwrap().unwrap();
+    assert_eq!(
+        (mesh.vertices, mesh.triangles),
+        (MESH.0.to_vec(), MESH.1.to_vec())
+    );
+
+    // Packed and unpacked, the mesh comes along.
+    let archive = tmp.path().join("m.lesv.tar.zst");
+    pack(&dir, &archive, 3).unwrap();
+    let other = tmp.path().join("other");
+    let unpacked = unpack(&archive, &other, false, Some("m")).unwrap();
+    let again = Volume::open(&unpacked).unwrap().mesh().unwrap().unwrap();
+    assert_eq!(again.triangles, MESH.1.to_vec());
+
+    // Recolouring keeps it; removing a voxel drops it.
+    let (recoloured, _) = write_edited(
+        &volume,
+        tmp.path(),
+        "m-red",
+        serde_json::Value::Null,
+        |_| VoxelEdit::Recolour([255, 0, 0]),
+    )
+    .unwrap();
+    assert_eq!(recoloured.mesh, manifest.mesh);
+    let (cut, counts) = write_edited(&volume, tmp.path(), "m-cut", serde_json::Value::Null, |v| {
+        if v == 0 {
+            VoxelEdit::Remove
+        } else {
+            VoxelEdit::Keep
+        }
+    })
+    .unwrap();
+    assert_eq!(counts.removed, 1);
+    assert!(cut.mesh.is_none() && !tmp.path().join("m-cut").join(MESH_FILE).exists());
+
+    // A changed byte is a checksum mismatch naming the mesh; a cut file a size mismatch.
+    let mesh_path = dir.join(MESH_FILE);
+    let len = fs::metadata(&mesh_path).unwrap().len();
+    flip_byte(&mesh_path, len - 2);
+    match Volume::open(&dir) {
+        Err(VolumeError::ChecksumMismatch { what, .. }) => assert_eq!(what, "mesh"),
+        other => panic!(
+            "expected a mesh checksum mismatch, got {:?}",
+            other.map(|_| ())
+        ),
+    }
+    let unverified = Volume::open_with(&dir, false).unwrap();
+    assert!(matches!(
+        unverified.mesh(),
+        Err(VolumeError::ChecksumMismatch { .. })
+    ));
+    let bytes = fs::read(&mesh_path).unwrap();
+    fs::write(&mesh_path, &bytes[..bytes.len() - 5]).unwrap();
+    assert!(matches!(
+        Volume::open(&dir),
+        Err(VolumeError::ManifestMismatch { .. })
+    ));
+}
+
+#[test]
+fn a_manifest_whose_mesh_name_escapes_or_repeats_is_invalid() {
+    let tmp = tempfile::tempdir().unwrap();
+    write_with_mesh(tmp.path(), "m");
+    let path = tmp.path().join("m").join(MANIFEST_FILE);
+    let original = fs::read_to_string(&path).unwrap();
+    for name in ["../mesh.ply", "shard-00000.lsv", ".hidden", "manifest.json"] {
+        fs::write(
+            &path,
+            original.replace("\"mesh.ply\"", &format!("{name:?}")),
+        )
+        .unwrap();
+        assert!(
+            matches!(
+                Manifest::read(&tmp.path().join("m")),
+                Err(VolumeError::InvalidManifest { .. })
+            ),
+            "a mesh named {name:?} was accepted"
+        );
+    }
+}

@@ -11,7 +11,9 @@ use super::directory::{Directory, LocalDirectory};
 use super::encoding::{FeatureEncoding, FeatureRows, quantize_row};
 use super::error::{Result, VolumeError};
 use super::key::{RootCube, VoxelKey};
-use super::manifest::{FORMAT_NAME, FORMAT_VERSION, MANIFEST_FILE, Manifest, ShardEntry};
+use super::manifest::{
+    FORMAT_NAME, FORMAT_VERSION, MANIFEST_FILE, MESH_FILE, Manifest, MeshEntry, ShardEntry,
+};
 use super::shard::{ShardColumns, write_shard};
 
 /// What a volume is, fixed before the first shard is written.
@@ -35,6 +37,7 @@ pub struct VolumeWriter {
     target: PathBuf,
     replace: bool,
     shards: Vec<ShardEntry>,
+    mesh: Option<MeshEntry>,
     levels: Option<(u32, u32)>,
     finished: bool,
 }
@@ -108,6 +111,7 @@ impl VolumeWriter {
             target,
             replace,
             shards: Vec::new(),
+            mesh: None,
             levels: None,
             finished: false,
         })
@@ -196,6 +200,24 @@ impl VolumeWriter {
         Ok(())
     }
 
+    /// Keeps the scene's surface with the volume (`manifest.json` "mesh"); a second call
+    /// replaces the first.
+    pub fn write_mesh(&mut self, vertices: &[[f32; 3]], triangles: &[[u32; 3]]) -> Result<()> {
+        let bytes = crate::mesh::encode(vertices, triangles)?;
+        let path = self.staging.join(MESH_FILE);
+        self.directory
+            .write(&path, &mut |out| out.write_all(&bytes))
+            .map_err(VolumeError::io(&path))?;
+        self.mesh = Some(MeshEntry {
+            file: MESH_FILE.into(),
+            vertices: vertices.len() as u64,
+            triangles: triangles.len() as u64,
+            bytes: bytes.len() as u64,
+            crc32: crc32fast::hash(&bytes),
+        });
+        Ok(())
+    }
+
     /// Writes the manifest, syncs everything, and moves the volume into place in one
     /// rename (an existing volume of the same id is swapped out atomically when replacing).
     pub fn finish(mut self) -> Result<Manifest> {
@@ -216,6 +238,7 @@ impl VolumeWriter {
             radiance: self.spec.radiance_sh_degree.map(|d| crate::RadianceInfo {
                 sh_degree: d as u32,
             }),
+            mesh: self.mesh.take(),
             provenance: self.spec.provenance.clone(),
         };
         let path = self.staging.join(MANIFEST_FILE);

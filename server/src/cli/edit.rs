@@ -2,37 +2,26 @@
 //! selects them) are recoloured or removed, published atomically in the data directory
 //! (a running server picks it up at its next rescan).
 
-use std::path::PathBuf;
-
 use anyhow::{Context, Result, bail};
-use clap::{Args, ValueEnum};
-use lesv_query::{self as query, Budget, QueryInput, ScoreMode, Selection};
+use clap::Args;
+use lesv_query::{self as query, Budget, Selection};
 use lesv_volume::{self as volume, VoxelEdit};
 
+use super::local::{LocalMode, LocalSceneArgs};
 use super::print_json;
-use super::query::{QuerySourceArgs, TextModelArgs};
-
-#[derive(Clone, Copy, Debug, ValueEnum)]
-pub enum EditMode {
-    Cosine,
-    Normalized,
-    Relevancy,
-}
+use super::query::QuerySourceArgs;
 
 #[derive(Args)]
 pub struct EditArgs {
-    /// Data directory holding the scene (DATA_DIR/scenes/ID).
-    #[arg(long)]
-    data: PathBuf,
-    #[arg(long)]
-    scene: String,
+    #[command(flatten)]
+    scene: LocalSceneArgs,
     /// Select the voxels matching a query (--text is encoded by --text-model, or by the
     /// text tower of the server at --server).
     #[command(flatten)]
     query: QuerySourceArgs,
     /// Score mode (default normalized, as Mask).
     #[arg(long, value_enum)]
-    mode: Option<EditMode>,
+    mode: Option<LocalMode>,
     /// Voxels scoring at least this are edited (default: Mask's for the mode).
     #[arg(long)]
     threshold: Option<f32>,
@@ -50,79 +39,22 @@ pub struct EditArgs {
     /// Write the edit as this scene instead of replacing --scene.
     #[arg(long = "as")]
     as_scene: Option<String>,
-    /// Encode --text with this server's text tower (when no --text-model is given).
-    #[arg(long, env = "LESV_SERVER")]
-    server: Option<String>,
-    #[command(flatten)]
-    model: TextModelArgs,
     #[arg(long)]
     json: bool,
 }
 
-/// The query as an embedding: `--embedding`, or `--text` through the local tower or the
-/// server's (whose embedding space must be the scene's).
-async fn embedding(args: &EditArgs, index: &query::SceneIndex) -> Result<Vec<f32>> {
-    let text = match args.query.read()? {
-        Some(lesv_client::Query::Embedding(e)) => {
-            return Ok(query::query_embedding(
-                index,
-                None,
-                QueryInput::Embedding(&e),
-            )?);
-        }
-        Some(lesv_client::Query::Text(text)) => text,
-        None => bail!("give --text or --embedding"),
-    };
-    let text = text.as_str();
-    if let Some(tower) = args.model.load()? {
-        return Ok(query::query_embedding(
-            index,
-            Some(&tower),
-            QueryInput::Text(text),
-        )?);
-    }
-    let Some(server) = &args.server else {
-        bail!("--text needs a text tower: --text-model DIR, or --server URL to use the server's");
-    };
-    let mut client = super::connect(server).await?;
-    let answer = client.encode_text(&[text.to_string()]).await?;
-    let space = &index.volume().manifest().embedding_space;
-    if &answer.embedding_space != space {
-        bail!(
-            "the server's text tower encodes into {:?}, but scene {} was fused in {space:?}",
-            answer.embedding_space,
-            args.scene
-        );
-    }
-    let values = &answer
-        .embeddings
-        .first()
-        .context("no embedding came back")?
-        .values;
-    Ok(query::query_embedding(
-        index,
-        None,
-        QueryInput::Embedding(values),
-    )?)
-}
-
 pub async fn edit(args: EditArgs) -> Result<()> {
-    let scenes = args.data.join("scenes");
-    let dir = scenes.join(&args.scene);
-    let volume = volume::Volume::open(&dir)
-        .with_context(|| format!("cannot open scene {} in {}", args.scene, scenes.display()))?;
-    let index = query::SceneIndex::build(volume);
-    let query = embedding(&args, &index).await?;
-    let mode = match args.mode.unwrap_or(EditMode::Normalized) {
-        EditMode::Cosine => ScoreMode::Cosine,
-        EditMode::Normalized => ScoreMode::Normalized,
-        EditMode::Relevancy => {
-            let tower = args.model.load()?;
-            ScoreMode::Relevancy {
-                negatives: query::relevancy_negatives(&index, tower.as_deref(), &[])?,
-            }
-        }
-    };
+    let index = args.scene.open()?;
+    let scenes = args.scene.data.join("scenes");
+    let query = args
+        .scene
+        .query_embedding(&args.query, &index)
+        .await?
+        .context("give --text or --embedding")?;
+    let mode = args
+        .mode
+        .unwrap_or(LocalMode::Normalized)
+        .resolve(&index, &args.scene.model)?;
     let threshold = args
         .threshold
         .unwrap_or_else(|| query::default_mask_threshold(&mode));
@@ -149,12 +81,15 @@ pub async fn edit(args: EditArgs) -> Result<()> {
         Some(other) => bail!("--recolor takes R,G,B (three numbers 0-255), not {other:?}"),
         None => VoxelEdit::Remove,
     };
-    let target = args.as_scene.clone().unwrap_or_else(|| args.scene.clone());
+    let target = args
+        .as_scene
+        .clone()
+        .unwrap_or_else(|| args.scene.scene.clone());
     let note = serde_json::json!({
         "text": args.query.text, "embedding": args.query.embedding.as_ref().map(|p| p.display().to_string()),
         "mode": mode.name(), "threshold": threshold, "selected": ranked.voxels.len(),
         "action": match action { VoxelEdit::Recolour(rgb) => format!("recolour {rgb:?}"), _ => "remove".into() },
-        "from": args.scene,
+        "from": args.scene.scene,
     });
     let (manifest, counts) = volume::write_edited(index.volume(), &scenes, &target, note, |v| {
         if selected[v] { action } else { VoxelEdit::Keep }

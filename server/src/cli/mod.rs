@@ -4,8 +4,10 @@ mod bench;
 mod demo;
 mod edit;
 mod eval;
+mod export;
 mod features;
 mod jobs;
+mod local;
 mod progress;
 mod query;
 mod reconstruct;
@@ -108,6 +110,9 @@ enum Command {
     },
     /// A new version of a scene with the voxels a query selects recoloured or removed.
     Edit(edit::EditArgs),
+    /// A scene's voxels (colour, size, and a query's score or a label set's label) as .ply
+    /// or .npz, and optionally its surface mesh as .ply.
+    Export(export::ExportArgs),
     /// The field's evaluation protocols against a served scene (ScanNet).
     #[command(subcommand)]
     Eval(eval::EvalCommand),
@@ -370,6 +375,7 @@ fn run(command: Command) -> Result<()> {
         Command::Render(args) => runtime()?.block_on(render::render(args)),
         Command::Eval(command) => eval::run(command),
         Command::Edit(args) => runtime()?.block_on(edit::edit(args)),
+        Command::Export(args) => runtime()?.block_on(export::export(args)),
         Command::Scenes(args) => runtime()?.block_on(async {
             let mut client = connect(&args.server).await?;
             let scenes = client.list_scenes().await?;
