@@ -22,6 +22,7 @@ mod accumulate;
 pub mod backend;
 mod frames;
 pub mod gpu;
+mod mesh_spill;
 mod octree;
 mod progress;
 mod shards;
@@ -271,7 +272,7 @@ pub fn fuse(
     };
     let writer = VolumeWriter::create(scenes_root, spec, options.replace)?;
     let mut shards = ShardGatherer::new(writer, radiance, dim, batch, keys.len());
-    let mut tally = with_geometry.then(|| GeometryTally::new(options, sigma));
+    let mut tally = with_geometry.then(|| GeometryTally::new(options, sigma, Some(scenes_root)));
     let mut samples = 0u64;
     let mut scratch = Scratch::new(Some(scenes_root));
     for (t, tile) in tiles.iter().enumerate() {
@@ -320,18 +321,11 @@ pub fn fuse(
             },
         )?;
         if let (Some(tally), Some(g)) = (&mut tally, geometry) {
-            tally.keep_mesh(t, g.mesh);
+            tally.keep_mesh(t, &g.mesh, &ownership)?;
         }
     }
     shards.write_rest()?;
-    let geometry_report = match tally {
-        Some(tally) => {
-            let (report, mesh) = tally.finish(&ownership, options.mesh_out.as_deref())?;
-            shards.write_mesh(&mesh.vertices, &mesh.triangles)?;
-            Some(report)
-        }
-        None => None,
-    };
+    let geometry_report = tally.map(|t| t.finish(shards.writer())).transpose()?;
     (run.progress)(Progress {
         stage: Stage::Publishing,
         done: 1,
@@ -343,6 +337,11 @@ pub fn fuse(
     });
     let (written, unobserved) = (shards.written, shards.unobserved);
     let manifest = shards.finish()?;
+    if let (Some(path), Some(mesh)) = (&options.mesh_out, &manifest.mesh) {
+        // The stored mesh is a plain binary PLY: `mesh_out` is a copy of it.
+        let stored = scenes_root.join(scene_id).join(&mesh.file);
+        std::fs::copy(&stored, path).map_err(|e| lesv_scene::SceneError::io(path, e))?;
+    }
     Ok(FusionReport {
         scene_id: scene_id.into(),
         frames: frame_count,

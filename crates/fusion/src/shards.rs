@@ -187,12 +187,8 @@ impl<'a> ShardGatherer<'a> {
         Ok(self.writer.finish()?)
     }
 
-    /// Keeps the scene's surface with the volume.
-    pub fn write_mesh(
-        &mut self,
-        vertices: &[[f32; 3]],
-        triangles: &[[u32; 3]],
-    ) -> Result<(), FusionError> {
-        Ok(self.writer.write_mesh(vertices, triangles)?)
+    /// The volume being written (for the scene's mesh).
+    pub fn writer(&mut self) -> &mut VolumeWriter {
+        &mut self.writer
     }
 }

@@ -70,6 +70,20 @@ fn tiles_give_the_whole_scene_geometry_and_nearly_its_features() {
         Volume::open(&data.path().join("whole")).unwrap(),
     );
     assert!(a.shards().len() > 3 && b.shards().len() == 1);
+    // The stored meshes: the tiles' parts, spilled and joined by cell, are the whole
+    // scene's mesh (vertices in the same cell order; triangles the same set).
+    let (mesh_a, mesh_b) = (a.mesh().unwrap().unwrap(), b.mesh().unwrap().unwrap());
+    assert_eq!(
+        mesh_a.vertices.len(),
+        b.manifest().mesh.as_ref().unwrap().vertices as usize
+    );
+    assert!(mesh_a.triangles.len() > 10_000);
+    assert_eq!(mesh_a.vertices, mesh_b.vertices);
+    let sorted = |mut t: Vec<[u32; 3]>| {
+        t.sort_unstable();
+        t
+    };
+    assert_eq!(sorted(mesh_a.triangles), sorted(mesh_b.triangles));
     let rows = |v: &Volume| -> std::collections::HashMap<u64, (f32, Vec<f32>)> {
         let mut out = std::collections::HashMap::new();
         for s in v.shards() {

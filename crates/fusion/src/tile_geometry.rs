@@ -8,9 +8,10 @@ use std::time::Instant;
 
 use glam::DVec3;
 use lesv_geometry::{self as geometry, CellBox, GeometryOptions, GeometryReport};
-use lesv_volume::RootCube;
+use lesv_volume::{RootCube, VolumeWriter};
 
 use crate::frames::{FrameStore, Scratch};
+use crate::mesh_spill::MeshSpill;
 use crate::octree::Grid;
 use crate::progress::{Progress, Stage, TileAt};
 use crate::tiles::{Ownership, Tile};
@@ -241,11 +242,13 @@ pub(crate) struct GeometryTally {
     report: GeometryReport,
     edges: geometry::EdgeTally,
     seconds: f64,
-    meshes: Option<Vec<(usize, geometry::Mesh)>>,
+    mesh: MeshSpill,
 }
 
 impl GeometryTally {
-    pub fn new(options: &FusionOptions, sigma: f64) -> GeometryTally {
+    /// `scratch_dir`: where the tiles' meshes wait to be joined (the system's temporary
+    /// directory when `None`).
+    pub fn new(options: &FusionOptions, sigma: f64, scratch_dir: Option<&Path>) -> GeometryTally {
         GeometryTally {
             report: GeometryReport {
                 levels: options.geometry.levels,
@@ -255,7 +258,7 @@ impl GeometryTally {
             },
             edges: geometry::EdgeTally::default(),
             seconds: 0.0,
-            meshes: Some(Vec::new()),
+            mesh: MeshSpill::new(scratch_dir),
         }
     }
 
@@ -290,44 +293,21 @@ impl GeometryTally {
         self.seconds += started.elapsed().as_secs_f64();
     }
 
-    /// Keeps tile `t`'s mesh when the run writes one.
-    pub fn keep_mesh(&mut self, t: usize, mesh: geometry::Mesh) {
-        if let Some(meshes) = &mut self.meshes {
-            meshes.push((t, mesh));
-        }
+    /// Sets tile `t`'s part of the scene's mesh aside.
+    pub fn keep_mesh(
+        &mut self,
+        t: usize,
+        mesh: &geometry::Mesh,
+        ownership: &Ownership,
+    ) -> Result<(), FusionError> {
+        self.mesh.add(&mesh.owned_part(|c| ownership.owns(t, c)))
     }
 
-    /// The report and the scene's surface (the tiles' meshes joined), written to
-    /// `mesh_out` first when given.
-    pub fn finish(
-        mut self,
-        ownership: &Ownership,
-        mesh_out: Option<&Path>,
-    ) -> Result<(GeometryReport, SceneMesh), FusionError> {
+    /// The report, and the scene's mesh joined from the tiles' into `writer`.
+    pub fn finish(mut self, writer: &mut VolumeWriter) -> Result<GeometryReport, FusionError> {
         self.report.mesh_boundary = self.edges.finish();
         self.report.seconds = self.seconds;
-        let parts = self.meshes.unwrap_or_default();
-        let owned: Vec<Vec<bool>> = parts
-            .iter()
-            .map(|(t, mesh)| mesh.cells.iter().map(|&c| ownership.owns(*t, c)).collect())
-            .collect();
-        let meshes: Vec<geometry::Mesh> = parts.into_iter().map(|(_, m)| m).collect();
-        let (vertices, triangles) = geometry::join_tiles(&meshes, &owned);
-        if let Some(path) = mesh_out {
-            lesv_scene::ply::write_mesh(path, &vertices, &triangles)?;
-        }
-        Ok((
-            self.report,
-            SceneMesh {
-                vertices,
-                triangles,
-            },
-        ))
+        self.mesh.write_into(writer)?;
+        Ok(self.report)
     }
-}
-
-/// The joined surface of every tile.
-pub(crate) struct SceneMesh {
-    pub vertices: Vec<[f32; 3]>,
-    pub triangles: Vec<[u32; 3]>,
 }

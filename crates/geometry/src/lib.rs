@@ -17,7 +17,7 @@ pub use blend::{
     Field, WeightHistogram, blend_levels, blend_levels_with, blend_value, level_tau, quantile,
     single_level,
 };
-pub use mesh::{EdgeTally, Mesh, MeshBoundary, join_tiles, surface_nets, surface_nets_in};
+pub use mesh::{EdgeTally, Mesh, MeshBoundary, OwnedPart, surface_nets, surface_nets_in};
 pub use render::{confidence, render_depth};
 pub use tsdf::{Corner, TsdfGrid, median_depth};
 

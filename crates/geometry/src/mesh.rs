@@ -251,34 +251,30 @@ impl EdgeTally {
     }
 }
 
-/// One mesh from the meshes of a scene's tiles: each tile's owned triangles, and the
-/// vertices of the cells it owns (`owned_vertices[i][v]`), shared across tiles by cell.
-pub fn join_tiles(parts: &[Mesh], owned_vertices: &[Vec<bool>]) -> (Vec<[f32; 3]>, Vec<[u32; 3]>) {
-    let mut vertices: Vec<(u64, [f32; 3])> = parts
-        .iter()
-        .zip(owned_vertices)
-        .flat_map(|(mesh, owned)| {
-            (0..mesh.vertices.len())
-                .filter(|&v| owned[v])
-                .map(|v| (mesh.vertex_id(v as u32), mesh.vertices[v]))
-        })
-        .collect();
-    vertices.par_sort_unstable_by_key(|&(key, _)| key);
-    vertices.dedup_by_key(|&mut (key, _)| key);
-    let index = |key: u64| {
-        vertices
-            .binary_search_by_key(&key, |&(k, _)| k)
-            .expect("a triangle's cells are owned by some tile") as u32
-    };
-    let triangles = parts
-        .iter()
-        .flat_map(|mesh| {
-            mesh.triangles[..mesh.owned]
-                .iter()
-                .map(|t| t.map(|v| index(mesh.vertex_id(v))))
-        })
-        .collect();
-    (vertices.into_iter().map(|(_, p)| p).collect(), triangles)
+/// What a tile contributes to the scene's mesh: the vertices of the cells it owns, with
+/// their ids, and its owned triangles as vertex ids (vertices shared across tiles by
+/// cell, each owned by one tile), ready to be joined with the other tiles' by id.
+pub struct OwnedPart {
+    pub vertices: Vec<(u64, [f32; 3])>,
+    pub triangles: Vec<[u64; 3]>,
+}
+
+impl Mesh {
+    /// This tile mesh's [`OwnedPart`]: `owns(cell)` says which vertices are its own.
+    pub fn owned_part(&self, owns: impl Fn(Corner) -> bool) -> OwnedPart {
+        let vertices = (0..self.vertices.len())
+            .filter(|&v| self.cells.get(v).is_none_or(|&c| owns(c)))
+            .map(|v| (self.vertex_id(v as u32), self.vertices[v]))
+            .collect();
+        let triangles = self.triangles[..self.owned]
+            .iter()
+            .map(|t| t.map(|v| self.vertex_id(v)))
+            .collect();
+        OwnedPart {
+            vertices,
+            triangles,
+        }
+    }
 }
 
 /// The edges of a sorted list that appear exactly once. A parallel sort beats a hash map

@@ -37,7 +37,7 @@ pub use manifest::{
     FORMAT_VERSION, MANIFEST_FILE, MESH_FILE, Manifest, MeshEntry, OLDEST_FORMAT_VERSION,
     RadianceInfo, ShardEntry,
 };
-pub use mesh::StoredMesh;
+pub use mesh::{MeshSink, StoredMesh};
 pub use pack::{PACKED_EXTENSION, pack, unpack};
 pub use radiance::{EMPTY_DENSITY, RadianceRows, RadianceSampler, sh_coefficients};
 pub use random::{write_random_volume, write_random_volume_as, write_random_volume_in};

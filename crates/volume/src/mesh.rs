@@ -21,30 +21,108 @@ fn header(vertices: usize, triangles: usize) -> String {
     )
 }
 
-pub(crate) fn encode(vertices: &[[f32; 3]], triangles: &[[u32; 3]]) -> Result<Vec<u8>> {
-    if let Some(t) = triangles
-        .iter()
-        .find(|t| t.iter().any(|&i| i as usize >= vertices.len()))
-    {
-        return Err(VolumeError::InvalidInput(format!(
-            "mesh triangle {t:?} names a vertex beyond the {} given",
-            vertices.len()
-        )));
+/// Where a mesh is written: its vertices, then its triangles, in as many pieces as the
+/// writer likes (a large scene's mesh never has to be in memory at once), each checked
+/// as it comes: positions finite, indices below the vertex count, counts as announced.
+pub struct MeshSink<'a> {
+    out: &'a mut dyn std::io::Write,
+    crc: crc32fast::Hasher,
+    bytes: u64,
+    vertices: u64,
+    triangles: u64,
+    written_vertices: u64,
+    written_triangles: u64,
+}
+
+impl<'a> MeshSink<'a> {
+    pub(crate) fn new(
+        out: &'a mut dyn std::io::Write,
+        vertices: u64,
+        triangles: u64,
+    ) -> std::io::Result<MeshSink<'a>> {
+        let mut sink = MeshSink {
+            out,
+            crc: crc32fast::Hasher::new(),
+            bytes: 0,
+            vertices,
+            triangles,
+            written_vertices: 0,
+            written_triangles: 0,
+        };
+        sink.put(header(vertices as usize, triangles as usize).as_bytes())?;
+        Ok(sink)
     }
-    if vertices.iter().flatten().any(|v| !v.is_finite()) {
-        return Err(VolumeError::InvalidInput(
-            "a mesh vertex is not finite".into(),
-        ));
+
+    fn put(&mut self, bytes: &[u8]) -> std::io::Result<()> {
+        self.crc.update(bytes);
+        self.bytes += bytes.len() as u64;
+        self.out.write_all(bytes)
     }
-    let head = header(vertices.len(), triangles.len());
-    let mut out = Vec::with_capacity(head.len() + vertices.len() * 12 + triangles.len() * 13);
-    out.extend_from_slice(head.as_bytes());
-    out.extend(vertices.iter().flatten().flat_map(|v| v.to_le_bytes()));
-    for t in triangles {
-        out.push(3);
-        out.extend(t.iter().flat_map(|i| i.to_le_bytes()));
+
+    fn invalid(reason: String) -> std::io::Error {
+        std::io::Error::new(std::io::ErrorKind::InvalidInput, reason)
     }
-    Ok(out)
+
+    /// The next vertices (all of them come before any triangle).
+    pub fn vertices(&mut self, vertices: &[[f32; 3]]) -> std::io::Result<()> {
+        if self.written_triangles > 0
+            || self.written_vertices + vertices.len() as u64 > self.vertices
+        {
+            return Err(Self::invalid(format!(
+                "more than the {} mesh vertices announced, or vertices after triangles",
+                self.vertices
+            )));
+        }
+        if vertices.iter().flatten().any(|v| !v.is_finite()) {
+            return Err(Self::invalid("a mesh vertex is not finite".into()));
+        }
+        let bytes: Vec<u8> = vertices
+            .iter()
+            .flatten()
+            .flat_map(|v| v.to_le_bytes())
+            .collect();
+        self.written_vertices += vertices.len() as u64;
+        self.put(&bytes)
+    }
+
+    /// The next triangles, as indices into the vertices.
+    pub fn triangles(&mut self, triangles: &[[u32; 3]]) -> std::io::Result<()> {
+        if self.written_vertices != self.vertices
+            || self.written_triangles + triangles.len() as u64 > self.triangles
+        {
+            return Err(Self::invalid(format!(
+                "triangles before all {} vertices, or more than the {} announced",
+                self.vertices, self.triangles
+            )));
+        }
+        if let Some(t) = triangles
+            .iter()
+            .find(|t| t.iter().any(|&i| u64::from(i) >= self.vertices))
+        {
+            return Err(Self::invalid(format!(
+                "mesh triangle {t:?} names a vertex beyond the {} given",
+                self.vertices
+            )));
+        }
+        let mut bytes = Vec::with_capacity(triangles.len() * 13);
+        for t in triangles {
+            bytes.push(3);
+            bytes.extend(t.iter().flat_map(|i| i.to_le_bytes()));
+        }
+        self.written_triangles += triangles.len() as u64;
+        self.put(&bytes)
+    }
+
+    /// The file's length and CRC32, once every announced vertex and triangle came.
+    pub(crate) fn finish(self) -> std::io::Result<(u64, u32)> {
+        if (self.written_vertices, self.written_triangles) != (self.vertices, self.triangles) {
+            return Err(Self::invalid(format!(
+                "{} of {} mesh vertices and {} of {} triangles were written",
+                self.written_vertices, self.vertices, self.written_triangles, self.triangles
+            )));
+        }
+        Ok((self.bytes, self.crc.finalize()))
+    }
 }
 
 pub(crate) fn decode(bytes: &[u8], entry: &MeshEntry, path: &Path) -> Result<StoredMesh> {

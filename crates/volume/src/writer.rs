@@ -14,6 +14,7 @@ use super::key::{RootCube, VoxelKey};
 use super::manifest::{
     FORMAT_NAME, FORMAT_VERSION, MANIFEST_FILE, MESH_FILE, Manifest, MeshEntry, ShardEntry,
 };
+use super::mesh::MeshSink;
 use super::shard::{ShardColumns, write_shard};
 
 /// What a volume is, fixed before the first shard is written.
@@ -203,17 +204,42 @@ impl VolumeWriter {
     /// Keeps the scene's surface with the volume (`manifest.json` "mesh"); a second call
     /// replaces the first.
     pub fn write_mesh(&mut self, vertices: &[[f32; 3]], triangles: &[[u32; 3]]) -> Result<()> {
-        let bytes = crate::mesh::encode(vertices, triangles)?;
+        self.write_mesh_with(vertices.len() as u64, triangles.len() as u64, &mut |sink| {
+            sink.vertices(vertices)?;
+            sink.triangles(triangles)
+        })
+    }
+
+    /// [`VolumeWriter::write_mesh`] of a mesh of `vertices` and `triangles` that `fill`
+    /// hands to the sink piece by piece (vertices first).
+    pub fn write_mesh_with(
+        &mut self,
+        vertices: u64,
+        triangles: u64,
+        fill: &mut dyn FnMut(&mut MeshSink<'_>) -> std::io::Result<()>,
+    ) -> Result<()> {
         let path = self.staging.join(MESH_FILE);
-        self.directory
-            .write(&path, &mut |out| out.write_all(&bytes))
-            .map_err(VolumeError::io(&path))?;
+        let mut sums = None;
+        let written = self.directory.write(&path, &mut |out| {
+            let mut sink = MeshSink::new(out, vertices, triangles)?;
+            fill(&mut sink)?;
+            sums = Some(sink.finish()?);
+            Ok(())
+        });
+        let (bytes, crc32) = match (written, sums) {
+            (Ok(_), Some(sums)) => sums,
+            (Err(e), _) if e.kind() == std::io::ErrorKind::InvalidInput => {
+                return Err(VolumeError::InvalidInput(e.to_string()));
+            }
+            (Err(e), _) => return Err(VolumeError::io(&path)(e)),
+            (Ok(_), None) => unreachable!("the sink finished"),
+        };
         self.mesh = Some(MeshEntry {
             file: MESH_FILE.into(),
-            vertices: vertices.len() as u64,
-            triangles: triangles.len() as u64,
-            bytes: bytes.len() as u64,
-            crc32: crc32fast::hash(&bytes),
+            vertices,
+            triangles,
+            bytes,
+            crc32,
         });
         Ok(())
     }
