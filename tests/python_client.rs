@@ -175,4 +175,59 @@ async fn python_rust_and_cli_give_identical_labels() {
         assert_eq!(py, rust, "{form}: Python and Rust clients differ");
         assert_eq!(cli, rust, "{form}: the CLI and the Rust client differ");
     }
+
+    // And a Similarity answer: the same voxels and scores, best first, from all three.
+    let rust = client
+        .similarity(
+            "room",
+            &lesv_client::Query::Text("sofa".into()),
+            &lesv_client::SimilarityOptions {
+                top_k: Some(50),
+                ..Default::default()
+            },
+        )
+        .await
+        .unwrap()
+        .voxels;
+    let cli: serde_json::Value = serde_json::from_str(&lesv_ok(&[
+        "query",
+        "--server",
+        &server.url(),
+        "--scene",
+        "room",
+        "--text",
+        "sofa",
+        "--top-k",
+        "50",
+        "--json",
+    ]))
+    .unwrap();
+    let script = format!(
+        "import lesv, json\n\
+         with lesv.Client({addr:?}) as c:\n    \
+             v = c.similarity('room', text='sofa', top_k=50)\n\
+         print(json.dumps({{'ids': [int(i) for i in v.ids], 'scores': [float(s) for s in v.scores]}}))\n",
+        addr = server.addr,
+    );
+    let run = Command::new(&python)
+        .args(["-c", &script])
+        .output()
+        .unwrap();
+    assert!(
+        run.status.success(),
+        "{}",
+        String::from_utf8_lossy(&run.stderr)
+    );
+    let py: serde_json::Value = serde_json::from_slice(&run.stdout).unwrap();
+    assert_eq!(rust.len(), 50);
+    for (i, voxel) in cli["voxels"].as_array().unwrap().iter().enumerate() {
+        assert_eq!(voxel["id"].as_u64().unwrap(), rust.ids[i], "CLI voxel {i}");
+        assert_eq!(
+            py["ids"][i].as_u64().unwrap(),
+            rust.ids[i],
+            "Python voxel {i}"
+        );
+        assert_eq!(voxel["score"].as_f64().unwrap() as f32, rust.scores[i]);
+        assert_eq!(py["scores"][i].as_f64().unwrap() as f32, rust.scores[i]);
+    }
 }

@@ -154,7 +154,8 @@ def test_fusion_jobs(client, room):
     seen = list(client.watch_job(job.id))
     assert seen and seen[-1].done and seen[-1].state == "SUCCEEDED", seen[-1]
     fractions = [j.fraction for j in seen]
-    assert fractions == sorted(fractions)
+    drops = [(a.stage, a.fraction, b.stage, b.fraction) for a, b in zip(seen, seen[1:]) if b.fraction < a.fraction]
+    assert not drops, drops
     done = client.get_job(job.id)
     assert done.result["voxel_count"] > 0 and done.result["frames"] > 0
     assert job.id in [j.id for j in client.list_jobs(state="succeeded")]

@@ -89,8 +89,13 @@ pub(crate) fn fuse_tile(
     scratch.clear();
     if let Some((mesh, sigma)) = confidence {
         let chunk_frames = 2 * rayon::current_num_threads();
-        for chunk in seen.chunks(chunk_frames) {
-            progress(Stage::RenderingMeshDepth, chunk[0]);
+        for (c, chunk) in seen.chunks(chunk_frames).enumerate() {
+            // Counted over the frames that see the tile, scaled to the scene's frames
+            // as every stage of a tile is.
+            progress(
+                Stage::RenderingMeshDepth,
+                c * chunk_frames * frames.len() / seen.len(),
+            );
             let data: Vec<Arc<FrameData>> = chunk
                 .iter()
                 .map(|&k| store.get(k))

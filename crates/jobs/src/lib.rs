@@ -253,8 +253,9 @@ fn stage_span(stage: Stage) -> (f64, f64) {
         Stage::TsdfMarking => (0.25, 0.32),
         Stage::TsdfIntegrating => (0.32, 0.45),
         Stage::Meshing => (0.45, 0.55),
-        // Rendering and fusing alternate frame by frame: one span, counted in frames.
-        Stage::RenderingMeshDepth | Stage::Fusing => (0.55, 0.97),
+        // A tile renders its mesh into every frame that sees it, then fuses them.
+        Stage::RenderingMeshDepth => (0.55, 0.70),
+        Stage::Fusing => (0.70, 0.97),
         Stage::Publishing => (0.97, 1.0),
     }
 }
@@ -326,6 +327,7 @@ fn the_stage_spans_cover_the_job_in_order() {
         Stage::TsdfMarking,
         Stage::TsdfIntegrating,
         Stage::Meshing,
+        Stage::RenderingMeshDepth,
         Stage::Fusing,
         Stage::Publishing,
     ];
@@ -340,10 +342,6 @@ fn the_stage_spans_cover_the_job_in_order() {
         end = b;
     }
     assert_eq!(end, 1.0);
-    assert_eq!(
-        stage_span(Stage::RenderingMeshDepth),
-        stage_span(Stage::Fusing)
-    );
     // Across tiles the fraction only grows: tile 0's fusing ends below tile 1's marking.
     let at = |stage: Stage, done: u64, tile: u64| {
         fusion_fraction(&fusion::Progress {
@@ -356,8 +354,11 @@ fn the_stage_spans_cover_the_job_in_order() {
             training: None,
         })
     };
+    // Within a tile, rendering its mesh into every frame comes before fusing any.
     let order = [
         at(Stage::TsdfMarking, 0, 0),
+        at(Stage::RenderingMeshDepth, 9, 0),
+        at(Stage::Fusing, 0, 0),
         at(Stage::Fusing, 9, 0),
         at(Stage::TsdfMarking, 0, 1),
         at(Stage::Meshing, 0, 1),
@@ -365,7 +366,7 @@ fn the_stage_spans_cover_the_job_in_order() {
         at(Stage::Publishing, 5, 0),
     ];
     assert!(order.windows(2).all(|w| w[0] < w[1]), "{order:?}");
-    assert!((order[4] - TILE_SPAN.1).abs() < 1e-9);
+    assert!((order[6] - TILE_SPAN.1).abs() < 1e-9);
 }
 
 impl Jobs {
