@@ -149,6 +149,7 @@ pub fn demo(args: DemoArgs) -> Result<()> {
         config.jobs.allow_roots = vec![args.dir.clone()];
     }
     let rgb_dir = std::path::absolute(&rgb_dir).unwrap_or(rgb_dir);
+    let data_dir = std::path::absolute(&data).unwrap_or(data);
     let towers = super::serve::Loaded {
         text: tower,
         image: image_tower,
@@ -175,6 +176,13 @@ pub fn demo(args: DemoArgs) -> Result<()> {
             );
             println!(
                 "  {lesv} mask --server http://{addr} --scene demo --text globe --ply globe.ply"
+            );
+            println!(
+                "  {lesv} export --data {} --scene demo --text sofa --server http://{addr} --out demo.ply --mesh-out demo-mesh.ply",
+                data_dir.display()
+            );
+            println!(
+                "  .tools/client-venv/bin/python -c \"import lesv; print(lesv.Client('{addr}').similarity('demo', text='sofa', top_k=3).scores)\"   # the Python client (pip install ./client/python)"
             );
             println!(
                 "  {lesv} transfer --server http://{addr} --scene demo --points {} --labels \"{}\" --out pred.npy",
