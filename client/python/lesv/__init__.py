@@ -7,6 +7,7 @@
 See README.md beside this package, and the service's proto/lesv/v1/*.proto.
 """
 
+from .camera import Camera
 from .client import DEFAULT_CHUNK_POINTS, Client
 from .errors import (
     DataLoss,
@@ -19,12 +20,14 @@ from .errors import (
     Unauthenticated,
     Unavailable,
 )
-from .results import JOB_STATES, Job, Mask, MaskStats, SceneInfo, Transfer, Voxels
+from .results import JOB_STATES, Job, Mask, MaskStats, SceneInfo, Transfer, View, Voxels
 
 __version__ = "0.2.0"
 
 __all__ = [
     "Client",
+    "Camera",
+    "View",
     "DEFAULT_CHUNK_POINTS",
     "LesvError",
     "NotFound",

@@ -10,7 +10,8 @@ import numpy as np
 from google.protobuf import json_format
 
 from . import errors
-from .results import JOB_STATES, Job, Mask, MaskStats, SceneInfo, Transfer, Voxels
+from .camera import Camera
+from .results import JOB_STATES, Job, Mask, MaskStats, SceneInfo, Transfer, View, Voxels
 from .v1 import reconstruction_pb2 as rpb
 from .v1 import reconstruction_pb2_grpc as rgrpc
 from .v1 import scene_query_pb2 as pb
@@ -456,6 +457,79 @@ class Client:
             labels=result_labels,
             scores=np.concatenate(out_scores) if out_scores else np.zeros(0, np.float32),
             features=features,
+        )
+
+    def render(
+        self,
+        scene: str,
+        camera: Camera,
+        text: Optional[str] = None,
+        embedding: Optional[ArrayLike] = None,
+        mode: Optional[str] = None,
+        negatives: Optional[Iterable[Union[str, ArrayLike]]] = None,
+        labels: Optional[Sequence[str]] = None,
+        label_embeddings: Optional[ArrayLike] = None,
+        min_score: Optional[float] = None,
+        chunk_rows: int = 0,
+    ) -> View:
+        """What ``camera`` sees of ``scene``: colour and depth per pixel, and with a query
+        (``text=`` / ``embedding=``) its score per pixel, with a label set (``labels=`` texts
+        or ``label_embeddings=`` (C, D)) a label per pixel. ``min_score`` renders only the
+        voxels scoring at least that."""
+        request = pb.RenderRequest(
+            scene=scene,
+            camera=camera.to_pb(pb),
+            mode=_mode(mode),
+            negatives=_negatives(negatives),
+            chunk_rows=chunk_rows,
+        )
+        if text is not None or embedding is not None:
+            request.query.CopyFrom(_query(text, embedding))
+        if min_score is not None:
+            request.min_score = min_score
+        if labels is not None and label_embeddings is not None:
+            raise ValueError("give at most one of labels= (texts) or label_embeddings= (C, D)")
+        if labels is not None:
+            if isinstance(labels, str):
+                raise ValueError("labels= is a list of texts, not one string")
+            request.label_texts.extend(labels)
+        elif label_embeddings is not None:
+            matrix = _matrix(label_embeddings, "label_embeddings")
+            request.labels.count, request.labels.dim = matrix.shape
+            request.labels.MergeFromString(_packed_floats(1, matrix))
+        want_scores = request.HasField("query")
+        want_labels = labels is not None or label_embeddings is not None
+        w, h = camera.width, camera.height
+        colour, depth, scores, label_rows = [], [], [], []
+        rows, geometry, view_mode = 0, "", ""
+        for band in self._stream(self._query.Render, request, "Render"):
+            pixels = band.row_count * band.width
+            if (
+                (band.width, band.height, band.row_offset) != (w, h, rows)
+                or len(band.colour) != 3 * pixels
+                or len(band.depth) != pixels
+                or (pixels and want_scores != bool(len(band.scores)))
+                or (pixels and want_labels != bool(len(band.labels)))
+            ):
+                raise _protocol(f"band {band.chunk_index} does not follow rows 0..{rows} of the {w} x {h} view")
+            colour.append(np.frombuffer(band.colour, np.uint8))
+            depth.append(_array(band.depth, np.float32))
+            if want_scores:
+                scores.append(_array(band.scores, np.float32))
+            if want_labels:
+                label_rows.append(_array(band.labels, np.int32))
+            rows += band.row_count
+            geometry, view_mode = band.geometry, pb.ScoreMode.Name(band.mode)
+        if rows != h:
+            raise _protocol(f"received {rows} of the view's {h} rows")
+        plane = lambda parts, dtype: np.concatenate(parts).astype(dtype, copy=False).reshape(h, w)
+        return View(
+            colour=np.concatenate(colour).reshape(h, w, 3),
+            depth=plane(depth, np.float32),
+            scores=plane(scores, np.float32) if want_scores else None,
+            labels=plane(label_rows, np.int32) if want_labels else None,
+            geometry=geometry,
+            mode=view_mode,
         )
 
     # -- fusion jobs ------------------------------------------------------------------

@@ -89,6 +89,23 @@ class Transfer:
     features: Optional[np.ndarray] = None
 
 
+@dataclass(eq=False)
+class View:
+    """What a camera sees of a scene (``Render``), row-major from the top-left pixel."""
+
+    #: uint8 (H, W, 3); black where the view sees nothing.
+    colour: np.ndarray
+    #: float32 (H, W) z-depth along the camera axis, metres; NaN where nothing is seen.
+    depth: np.ndarray
+    #: float32 (H, W) scores of the query in ``mode`` (NaN where nothing is seen), or None.
+    scores: Optional[np.ndarray]
+    #: int32 (H, W) rows of the label set (-1 where nothing is seen), or None.
+    labels: Optional[np.ndarray]
+    #: "radiance" or "voxels": what was composited.
+    geometry: str
+    mode: str
+
+
 #: Job states, as the wire names them.
 JOB_STATES = ("QUEUED", "RUNNING", "SUCCEEDED", "FAILED", "CANCELLED")
 

@@ -184,3 +184,29 @@ def test_tokens(room):
 def test_unreachable_server_is_unavailable():
     with lesv.Client("127.0.0.1:1", timeout=5) as client, pytest.raises(lesv.Unavailable):
         client.list_scenes()
+
+
+def test_render_matches_the_cli(client, room, server, tmp_path):
+    transforms = room.scene / "transforms.json"
+    camera = lesv.Camera.from_transforms(transforms, 3)
+    view = client.render("demo", camera, text="sofa", labels=room.classes, chunk_rows=7)
+    h, w = camera.height, camera.width
+    assert view.colour.shape == (h, w, 3) and view.colour.dtype == np.uint8
+    assert view.depth.shape == (h, w) and view.scores.shape == (h, w) and view.labels.shape == (h, w)
+    seen = np.isfinite(view.depth)
+    assert seen.mean() > 0.9 and view.colour[seen].mean() > 10
+    assert np.all(view.labels[seen] >= 0) and np.all(view.labels[~seen] == -1)
+    out = {name: tmp_path / f"{name}.npy" for name in ("depth", "scores", "labels")}
+    run_lesv(
+        "render", "--server", server.url, "--scene", "demo", "--camera", str(transforms), "--frame", "3",
+        "--out", str(tmp_path / "view.png"), "--text", "sofa", "--labels", ",".join(room.classes),
+        "--depth-out", str(out["depth"]), "--scores-out", str(out["scores"]), "--labels-out", str(out["labels"]),
+    )
+    assert np.array_equal(np.load(out["depth"]), view.depth, equal_nan=True)
+    assert np.array_equal(np.load(out["scores"]), view.scores, equal_nan=True)
+    assert np.array_equal(np.load(out["labels"]), view.labels)
+    plain = client.render("demo", camera)
+    assert plain.scores is None and plain.labels is None
+    assert np.array_equal(plain.colour, view.colour)
+    with pytest.raises(ValueError, match="frame 99"):
+        lesv.Camera.from_transforms(transforms, 99)
