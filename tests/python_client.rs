@@ -44,6 +44,17 @@ fn python() -> Option<PathBuf> {
     None
 }
 
+/// `python -c script`'s standard output; the test fails with its stderr if it fails.
+fn run_python(python: &Path, script: &str) -> Vec<u8> {
+    let run = Command::new(python).args(["-c", script]).output().unwrap();
+    assert!(
+        run.status.success(),
+        "python failed:\n{script}\n{}",
+        String::from_utf8_lossy(&run.stderr)
+    );
+    run.stdout
+}
+
 #[test]
 fn python_client_suite_passes_against_a_real_server() {
     let Some(python) = python() else { return };
@@ -156,15 +167,7 @@ async fn python_rust_and_cli_give_identical_labels() {
             points = gt.join("points.npy"),
             out = py_out,
         );
-        let run = Command::new(&python)
-            .args(["-c", &script])
-            .output()
-            .unwrap();
-        assert!(
-            run.status.success(),
-            "python ({form}):\n{}",
-            String::from_utf8_lossy(&run.stderr)
-        );
+        run_python(&python, &script);
         let (_, py) = npy::read_i32(&py_out).unwrap();
 
         assert_eq!(rust.len(), points.len());
@@ -209,16 +212,7 @@ async fn python_rust_and_cli_give_identical_labels() {
          print(json.dumps({{'ids': [int(i) for i in v.ids], 'scores': [float(s) for s in v.scores]}}))\n",
         addr = server.addr,
     );
-    let run = Command::new(&python)
-        .args(["-c", &script])
-        .output()
-        .unwrap();
-    assert!(
-        run.status.success(),
-        "{}",
-        String::from_utf8_lossy(&run.stderr)
-    );
-    let py: serde_json::Value = serde_json::from_slice(&run.stdout).unwrap();
+    let py: serde_json::Value = serde_json::from_slice(&run_python(&python, &script)).unwrap();
     assert_eq!(rust.len(), 50);
     for (i, voxel) in cli["voxels"].as_array().unwrap().iter().enumerate() {
         assert_eq!(voxel["id"].as_u64().unwrap(), rust.ids[i], "CLI voxel {i}");
