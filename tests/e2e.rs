@@ -205,6 +205,57 @@ async fn bad_requests_get_the_right_status_codes_and_say_why() {
         "{err}"
     );
 
+    // Crafted on the wire: a flat xyz list that is not whole triples, and a label matrix
+    // whose numbers do not fill count x dim.
+    use lesv_proto::v1 as pb;
+    let crafted = [
+        (
+            pb::TransferPointsRequest {
+                scene: "r".into(),
+                label_texts: vec![],
+                labels: Some(pb::LabelEmbeddings {
+                    data: vec![0.25; 32],
+                    count: 2,
+                    dim: 16,
+                }),
+                points: vec![1.0, 2.0, 3.0, 4.0],
+                ..Default::default()
+            },
+            "not a whole number of x, y, z triples",
+        ),
+        (
+            pb::TransferPointsRequest {
+                scene: "r".into(),
+                labels: Some(pb::LabelEmbeddings {
+                    data: vec![0.25; 31],
+                    count: 2,
+                    dim: 16,
+                }),
+                points: vec![1.0, 2.0, 3.0],
+                ..Default::default()
+            },
+            "32",
+        ),
+    ];
+    for (request, says) in crafted {
+        let err = client
+            .raw()
+            .transfer_points(tokio_stream::iter(vec![request]))
+            .await;
+        let status = match err {
+            Err(status) => status,
+            Ok(response) => {
+                let mut stream = response.into_inner();
+                stream
+                    .message()
+                    .await
+                    .expect_err("a crafted request was answered")
+            }
+        };
+        assert_eq!(status.code(), tonic::Code::InvalidArgument, "{status:?}");
+        assert!(status.message().contains(says), "{}", status.message());
+    }
+
     // Good requests still work on the same connection after all that.
     let ok = client
         .transfer_points("r", &points[..5], &labels, Default::default())
