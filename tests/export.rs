@@ -228,8 +228,18 @@ fn export_refuses_what_it_cannot_do_with_a_clear_message() {
         assert!(stderr.contains(message), "{extra:?}: {stderr}");
     }
     assert!(!mesh.exists(), "a refused export left a file");
-    // Without a query or labels: colour, size and TSDF, every voxel.
-    lesv_ok(&["export", "--data", data, "--scene", "room", "--out", out]);
+    // Without a query or labels: colour, size and TSDF, every voxel; the data directory
+    // from LESV_DATA, as `serve` takes it.
+    let plain = std::process::Command::new(LESV)
+        .args(["export", "--scene", "room", "--out", out])
+        .env("LESV_DATA", data)
+        .output()
+        .unwrap();
+    assert!(
+        plain.status.success(),
+        "{}",
+        String::from_utf8_lossy(&plain.stderr)
+    );
     let header = ply_header(&ply_out);
     assert!(header.iter().any(|l| l == "property uchar red"));
     assert!(

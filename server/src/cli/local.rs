@@ -13,8 +13,8 @@ use super::query::{QuerySourceArgs, TextModelArgs};
 /// A scene of a data directory, and where its texts get encoded.
 #[derive(Args)]
 pub struct LocalSceneArgs {
-    /// Data directory holding the scene (DATA_DIR/scenes/ID).
-    #[arg(long)]
+    /// Data directory holding the scene (DATA_DIR/scenes/ID); as `serve`, LESV_DATA too.
+    #[arg(long, env = "LESV_DATA")]
     pub data: PathBuf,
     #[arg(long)]
     pub scene: String,
