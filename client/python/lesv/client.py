@@ -107,6 +107,19 @@ def _scan(scene, text, embedding, mode, negatives, chunk_voxels) -> Dict[str, An
     )
 
 
+def _set_labels(request, labels: Optional[Sequence[str]], label_embeddings: Optional[ArrayLike]) -> None:
+    """A request's label set (TransferPoints, Render): ``label_texts`` from ``labels``, or
+    the ``labels`` matrix from ``label_embeddings``; neither leaves both unset."""
+    if labels is not None:
+        if isinstance(labels, str):
+            raise ValueError("labels= is a list of texts, not one string")
+        request.label_texts.extend(labels)
+    elif label_embeddings is not None:
+        matrix = _matrix(label_embeddings, "label_embeddings")
+        request.labels.count, request.labels.dim = matrix.shape
+        request.labels.MergeFromString(_packed_floats(1, matrix))
+
+
 def _array(values, dtype) -> np.ndarray:
     return np.fromiter(values, dtype=dtype, count=len(values))
 
@@ -404,14 +417,7 @@ class Client:
         )
         if (labels is None) == (label_embeddings is None):
             raise ValueError("give exactly one of labels= (texts) or label_embeddings= (C, D)")
-        if labels is not None:
-            if isinstance(labels, str):
-                raise ValueError("labels= is a list of texts, not one string")
-            first.label_texts.extend(labels)
-        else:
-            matrix = _matrix(label_embeddings, "label_embeddings")
-            first.labels.count, first.labels.dim = matrix.shape
-            first.labels.MergeFromString(_packed_floats(1, matrix))
+        _set_labels(first, labels, label_embeddings)
         n = pts.shape[0]
         if n == 0:  # nothing to label (the server refuses an empty chunk)
             empty = np.zeros(0, np.int32)
@@ -489,14 +495,7 @@ class Client:
             request.min_score = min_score
         if labels is not None and label_embeddings is not None:
             raise ValueError("give at most one of labels= (texts) or label_embeddings= (C, D)")
-        if labels is not None:
-            if isinstance(labels, str):
-                raise ValueError("labels= is a list of texts, not one string")
-            request.label_texts.extend(labels)
-        elif label_embeddings is not None:
-            matrix = _matrix(label_embeddings, "label_embeddings")
-            request.labels.count, request.labels.dim = matrix.shape
-            request.labels.MergeFromString(_packed_floats(1, matrix))
+        _set_labels(request, labels, label_embeddings)
         want_scores = request.HasField("query")
         want_labels = labels is not None or label_embeddings is not None
         w, h = camera.width, camera.height

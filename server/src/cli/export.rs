@@ -77,24 +77,21 @@ struct VoxelTable {
 
 fn voxel_table(index: &SceneIndex) -> VoxelTable {
     let volume = index.volume();
-    let root = volume.root_cube();
-    let n = volume.voxel_count();
-    let mut table = VoxelTable {
-        ids: Vec::with_capacity(n),
-        centres: Vec::with_capacity(n),
-        sizes: Vec::with_capacity(n),
-        colours: Vec::with_capacity(n),
-        tsdf: Vec::with_capacity(n),
-    };
-    for (shard, local, key) in volume.voxels() {
-        let [r, g, b, _] = volume.shards()[shard].colour()[local];
-        table.ids.push(key.encode());
-        table.centres.push(root.centre_f32(key).to_array());
-        table.sizes.push(root.voxel_size(key.level) as f32);
-        table.colours.push([r, g, b]);
-        table.tsdf.push(volume.shards()[shard].geometry()[local]);
+    // Ids, centres and sizes as the Similarity RPC computes them, so the two agree.
+    let every: Vec<usize> = (0..volume.voxel_count()).collect();
+    let (ids, centres, sizes) = query::voxel_rows(index, &every);
+    let (mut colours, mut tsdf) = (Vec::with_capacity(ids.len()), Vec::with_capacity(ids.len()));
+    for shard in volume.shards() {
+        colours.extend(shard.colour().iter().map(|&[r, g, b, _]| [r, g, b]));
+        tsdf.extend_from_slice(shard.geometry());
     }
-    table
+    VoxelTable {
+        ids,
+        centres,
+        sizes,
+        colours,
+        tsdf,
+    }
 }
 
 /// The label set of `--label-embeddings` / `--labels` / `--labels-file`, and its names.
