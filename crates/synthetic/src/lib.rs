@@ -8,6 +8,7 @@
 //! fused volume against the ground truth written here is `lesv-eval`'s.
 
 mod corridor;
+mod heldout;
 mod shapes;
 
 use std::fs;
@@ -53,7 +54,8 @@ pub struct SyntheticOptions {
     pub class_embeddings: Option<ClassEmbeddings>,
     /// Depth-sensor faults written into the depth maps (the ground truth stays exact).
     pub depth_faults: DepthFaults,
-    /// Which scene: the ring-captured room (default) or the walked corridor.
+    /// Which scene: the ring-captured room (default), the walked corridor, the cluttered
+    /// room or the multi-room flat.
     pub geometry: Geometry,
 }
 
@@ -68,6 +70,43 @@ pub enum Geometry {
     /// A 12 x 3 x 2.7 m corridor with furniture along both walls and a table, seen from
     /// a walk down its middle, mostly looking ahead (a forward-moving capture).
     Corridor,
+    /// The room with small and thin things added at places each seed draws afresh:
+    /// chairs on four legs, bottles, a monitor, a plant, a railing in front of a wall,
+    /// a toilet and a sink (the classes after the room's twelve).
+    Cluttered,
+    /// A flat of three rooms behind interior walls with doorways, each furnished from the
+    /// whole catalogue and captured by its own ring of cameras; the walls, doors and
+    /// furniture move with the seed.
+    #[serde(rename = "multiroom")]
+    MultiRoom,
+}
+
+impl Geometry {
+    /// The classes this scene's labels index: the room's twelve, or all of
+    /// [`ALL_CLASS_NAMES`] for the scenes with the small-object catalogue.
+    pub fn class_names(self) -> &'static [&'static str] {
+        match self {
+            Geometry::Room | Geometry::Corridor => CLASS_NAMES,
+            Geometry::Cluttered | Geometry::MultiRoom => &ALL_CLASS_NAMES,
+        }
+    }
+
+    /// The command-line name (`lesv demo-scene --geometry`).
+    pub fn name(self) -> &'static str {
+        match self {
+            Geometry::Room => "room",
+            Geometry::Corridor => "corridor",
+            Geometry::Cluttered => "cluttered",
+            Geometry::MultiRoom => "multiroom",
+        }
+    }
+
+    pub const ALL: [Geometry; 4] = [
+        Geometry::Room,
+        Geometry::Corridor,
+        Geometry::Cluttered,
+        Geometry::MultiRoom,
+    ];
 }
 
 /// What a monocular depth model might make of a view whose true z-depth is `depth`
@@ -118,7 +157,7 @@ pub fn simulated_mono_depth(
 }
 
 /// Faults of a real depth sensor, applied to each written depth map in this order:
-/// flying pixels at depth edges, noise growing with z^2, dropouts.
+/// flying pixels at depth edges, the view's scale error, noise growing with z^2, dropouts.
 #[derive(Clone, Copy, Debug, Default, PartialEq)]
 pub struct DepthFaults {
     /// Gaussian noise with standard deviation `noise * z^2` metres (structured-light and
@@ -126,6 +165,10 @@ pub struct DepthFaults {
     pub noise: f64,
     /// Share of pixels whose depth is lost (0 = invalid).
     pub dropout: f64,
+    /// Standard deviation of a per-view depth scale error: each view's depth is
+    /// multiplied by `1 + e`, `e ~ N(0, scale_error)` drawn once per view (a miscalibrated
+    /// or drifting sensor; e.g. 0.03).
+    pub scale_error: f64,
     /// Probability that a pixel on a depth edge (a 4-neighbour more than 10 cm away)
     /// takes a depth between its own and the neighbour's, as time-of-flight and stereo
     /// sensors produce at silhouettes.
@@ -134,7 +177,7 @@ pub struct DepthFaults {
 
 impl DepthFaults {
     pub fn any(&self) -> bool {
-        self.noise > 0.0 || self.dropout > 0.0 || self.flying_pixels > 0.0
+        self.noise > 0.0 || self.dropout > 0.0 || self.flying_pixels > 0.0 || self.scale_error > 0.0
     }
 
     /// The faulty copy of a `width x height` z-depth map (NaN = no surface).
@@ -172,6 +215,11 @@ impl DepthFaults {
                     }
                 }
             }
+        }
+        if self.scale_error > 0.0 {
+            let e: f64 = Normal::new(0.0, self.scale_error).unwrap().sample(rng);
+            let scale = (1.0 + e).max(0.5) as f32;
+            out.iter_mut().for_each(|d| *d *= scale);
         }
         if self.noise > 0.0 {
             for d in out.iter_mut().filter(|d| d.is_finite()) {
@@ -223,7 +271,9 @@ impl Default for SyntheticOptions {
     }
 }
 
-pub const CLASS_NAMES: [&str; 12] = [
+/// Every synthetic class: the room's twelve, then the small and thin things of the
+/// cluttered and multi-room scenes.
+pub const ALL_CLASS_NAMES: [&str; 19] = [
     "floor",
     "wall",
     "ceiling",
@@ -236,9 +286,19 @@ pub const CLASS_NAMES: [&str; 12] = [
     "mug",
     "book",
     "globe",
+    "chair",
+    "plant",
+    "bottle",
+    "monitor",
+    "railing",
+    "toilet",
+    "sink",
 ];
 
-const CLASS_COLOURS: [[u8; 3]; 12] = [
+/// The room's and the corridor's classes (the first twelve of [`ALL_CLASS_NAMES`]).
+pub const CLASS_NAMES: &[&str] = ALL_CLASS_NAMES.split_at(12).0;
+
+const CLASS_COLOURS: [[u8; 3]; 19] = [
     [150, 120, 90],
     [220, 215, 200],
     [245, 245, 245],
@@ -251,6 +311,13 @@ const CLASS_COLOURS: [[u8; 3]; 12] = [
     [250, 250, 250],
     [160, 30, 120],
     [30, 160, 200],
+    [180, 110, 60],
+    [50, 150, 50],
+    [100, 180, 120],
+    [30, 30, 35],
+    [140, 140, 150],
+    [235, 235, 240],
+    [200, 205, 215],
 ];
 
 /// The analytic scene: room, objects and cameras (camera-to-world, OpenGL axes).
@@ -286,10 +353,12 @@ pub fn layout(options: &SyntheticOptions) -> Layout {
     match options.geometry {
         Geometry::Room => room_layout(options),
         Geometry::Corridor => corridor::layout(options),
+        Geometry::Cluttered => heldout::cluttered_layout(options),
+        Geometry::MultiRoom => heldout::multiroom_layout(options),
     }
 }
 
-fn room_layout(options: &SyntheticOptions) -> Layout {
+pub(crate) fn room_layout(options: &SyntheticOptions) -> Layout {
     let mut rng = ChaCha8Rng::seed_from_u64(options.seed ^ 0x5eed_1a70);
     let mut j = |scale: f64| (rng.random::<f64>() - 0.5) * 2.0 * scale;
     let room = Room {
@@ -400,12 +469,13 @@ pub fn look_at(eye: DVec3, target: DVec3) -> DMat4 {
     )
 }
 
-/// Per-class unit embeddings, `(C, D)` row-major, deterministic in `seed`.
-pub fn class_embeddings(seed: u64, dim: usize) -> Vec<f32> {
+/// Per-class unit embeddings, `(classes, D)` row-major, deterministic in `seed` (a
+/// longer list starts with the shorter one's rows).
+pub fn class_embeddings(seed: u64, dim: usize, classes: usize) -> Vec<f32> {
     let mut rng = ChaCha8Rng::seed_from_u64(seed ^ 0xe1be_dd11);
     let normal = Normal::new(0.0f32, 1.0).unwrap();
-    let mut out = Vec::with_capacity(CLASS_NAMES.len() * dim);
-    for _ in 0..CLASS_NAMES.len() {
+    let mut out = Vec::with_capacity(classes * dim);
+    for _ in 0..classes {
         let row: Vec<f32> = (0..dim).map(|_| normal.sample(&mut rng)).collect();
         let norm = row.iter().map(|v| v * v).sum::<f32>().sqrt();
         out.extend(row.iter().map(|v| v / norm));
@@ -494,24 +564,25 @@ pub fn pooled_features(
 /// `labels.npy` (N,) i32, `label_embeddings.npy` (C, D) f32, `classes.json`).
 pub fn generate(out: &Path, options: &SyntheticOptions) -> Result<SyntheticSummary, SceneError> {
     let layout = layout(options);
+    let class_names = options.geometry.class_names();
     let (embeddings, embedding_space) = match &options.class_embeddings {
         Some(given) => {
-            if given.rows.len() != CLASS_NAMES.len() * options.dim {
+            if given.rows.len() != class_names.len() * options.dim {
                 return Err(SceneError::BadScene {
                     path: out.into(),
                     reason: format!(
                         "{} class embedding values given; {} classes x D={} need {}",
                         given.rows.len(),
-                        CLASS_NAMES.len(),
+                        class_names.len(),
                         options.dim,
-                        CLASS_NAMES.len() * options.dim
+                        class_names.len() * options.dim
                     ),
                 });
             }
             (given.rows.clone(), given.embedding_space.clone())
         }
         None => (
-            class_embeddings(options.seed, options.dim),
+            class_embeddings(options.seed, options.dim, class_names.len()),
             format!("lesv-synthetic-seed{}", options.seed),
         ),
     };
@@ -614,16 +685,20 @@ pub fn generate(out: &Path, options: &SyntheticOptions) -> Result<SyntheticSumma
     npy::write_i32(&out.join("gt/labels.npy"), &[labels.len()], &labels)?;
     npy::write_f32(
         &out.join("gt/label_embeddings.npy"),
-        &[CLASS_NAMES.len(), options.dim],
+        &[class_names.len(), options.dim],
         &embeddings,
     )?;
-    let classes = serde_json::json!({ "classes": CLASS_NAMES, "colours": CLASS_COLOURS });
+    let classes = serde_json::json!({
+        "classes": class_names,
+        "colours": &CLASS_COLOURS[..class_names.len()],
+        "geometry": options.geometry,
+    });
     let path = out.join("gt/classes.json");
     fs::write(&path, serde_json::to_vec_pretty(&classes).unwrap())
         .map_err(|e| SceneError::io(&path, e))?;
     Ok(SyntheticSummary {
         frames: layout.cameras.len(),
-        classes: CLASS_NAMES.iter().map(|s| s.to_string()).collect(),
+        classes: class_names.iter().map(|s| s.to_string()).collect(),
         gt_points: points.len(),
         dim: options.dim,
     })
@@ -664,10 +739,12 @@ fn ground_truth(
             options.gt_density / 4.0,
         ),
     ];
-    let objects = layout
-        .objects
-        .iter()
-        .map(|o| (o.clone(), options.gt_density));
+    // Interior walls (the multi-room scene's) are sampled as densely as the room's.
+    let objects = layout.objects.iter().map(|o| {
+        let structural = o.label <= 2;
+        let density = options.gt_density / if structural { 4.0 } else { 1.0 };
+        (o.clone(), density)
+    });
     let views: Vec<(DMat4, &Vec<f32>)> = layout
         .cameras
         .iter()
@@ -723,7 +800,7 @@ mod tests {
         };
         let layout = layout(&options);
         assert_eq!(layout.cameras.len(), 24);
-        let mut seen = [0usize; CLASS_NAMES.len()];
+        let mut seen = vec![0usize; CLASS_NAMES.len()];
         for cam in &layout.cameras {
             let eye = cam.w_axis.truncate();
             assert!(

@@ -49,7 +49,9 @@ pub fn generate_scene(
     tower: Option<&TextTower>,
 ) -> Result<SyntheticSummary> {
     if let Some(tower) = tower {
-        let names: Vec<String> = synthetic::CLASS_NAMES
+        let names: Vec<String> = options
+            .geometry
+            .class_names()
             .iter()
             .map(|s| s.to_string())
             .collect();

@@ -264,9 +264,12 @@ struct DemoSceneArgs {
     /// reconstruction's depth prior.
     #[arg(long)]
     mono_depth: bool,
-    /// Which scene: room (a ring of views in a furnished room) or corridor (a walk down
-    /// a furnished corridor, mostly looking ahead).
-    #[arg(long, default_value = "room", value_parser = ["room", "corridor"])]
+    /// Which scene: room (a ring of views in a furnished room), corridor (a walk down
+    /// a furnished corridor, mostly looking ahead), cluttered (the room with chairs,
+    /// bottles, a monitor, a plant, a railing, a toilet and a sink where the seed puts
+    /// them) or multiroom (a flat of three furnished rooms behind walls with doorways;
+    /// give it 64 frames or more).
+    #[arg(long, default_value = "room", value_parser = ["room", "corridor", "cluttered", "multiroom"])]
     geometry: String,
     /// Depth noise: standard deviation K * z^2 metres (e.g. 0.01).
     #[arg(long, default_value_t = 0.0)]
@@ -277,6 +280,9 @@ struct DemoSceneArgs {
     /// Probability of a flying pixel on each depth edge pixel (e.g. 0.5).
     #[arg(long, default_value_t = 0.0)]
     flying_pixels: f64,
+    /// Per-view depth scale error: each view's depth times 1 + N(0, S) (e.g. 0.03).
+    #[arg(long, default_value_t = 0.0)]
+    depth_scale_error: f64,
     /// Build the class features from this text tower's encodings of the class names
     /// (D becomes the tower's width), so text queries work on the scene.
     #[command(flatten)]
@@ -414,15 +420,16 @@ fn run(command: Command) -> Result<()> {
                     noise: args.depth_noise,
                     dropout: args.depth_dropout,
                     flying_pixels: args.flying_pixels,
+                    scale_error: args.depth_scale_error,
                 },
                 dim: args.dim,
                 write_features: !args.no_features,
                 write_depth: !args.no_depth,
                 write_mono_depth: args.mono_depth,
-                geometry: match args.geometry.as_str() {
-                    "corridor" => synthetic::Geometry::Corridor,
-                    _ => synthetic::Geometry::Room,
-                },
+                geometry: synthetic::Geometry::ALL
+                    .into_iter()
+                    .find(|g| g.name() == args.geometry)
+                    .expect("clap checked the name"),
                 ..Default::default()
             };
             let tower = args.model.load()?;
