@@ -44,11 +44,16 @@ KINDS = {
 }
 
 # lesv configurations: `lesv fuse` arguments. `lesv-plain` is lesv run as the plain
-# method (one level, no confidence); the rest are the defaults and ablations of them.
+# method (one level, no confidence); `method` the method as the paper has it (multi-level
+# TSDF and confidence, none of the refinements); the rest the defaults and ablations.
 CONFIGS = {
     "full": [],
     "lesv-plain": ["--no-confidence", "--octree-levels", "1", "--tsdf-levels", "1"],
     "no-confidence": ["--no-confidence"],
+    "no-edge-taps": ["--no-edge-taps"],
+    "no-depth-fit": ["--no-depth-fit"],
+    "residual-sigma": ["--residual-sigma"],
+    "method": ["--no-edge-taps", "--no-depth-fit"],
 }
 
 

@@ -1,8 +1,10 @@
 // One fusion step: every voxel of a batch against one frame. Matches the CPU loop in
 // crates/fusion/src/backend.rs (`fuse_frame`): project the voxel centre, look up the depth
-// under it, weight w = exp(-(z - d)^2 / (2 beta^2)) (or 1), times the mesh-depth
-// confidence, then accumulate w * bilinear(feature map), w * rgb and w. One invocation
-// per voxel owns that voxel's sums, so frames accumulate in order: deterministic.
+// under it (times the view's fitted scale), weight w = exp(-(z - d)^2 / (2 beta^2)) (or
+// 1), times the mesh-depth confidence, then accumulate w * bilinear(feature map), w * rgb
+// and w. Edge-aware taps (crates/fusion/src/taps.rs) weight each bilinear tap by its
+// cell's depth agreement with z and renormalise. One invocation per voxel owns that
+// voxel's sums, so frames accumulate in order: deterministic.
 
 struct Frame {
     world_to_cam: mat4x4<f32>,
@@ -17,7 +19,8 @@ struct Frame {
     depth_weight: u32,       // 0: w = 1 (ablation)
     has_confidence: u32,
     inv_two_beta_sq: f32,
-    _pad0: u32, _pad1: u32,
+    depth_scale: f32,
+    edge_aware_taps: u32,
 }
 
 @group(0) @binding(0) var<uniform> frame: Frame;
@@ -29,6 +32,18 @@ struct Frame {
 @group(0) @binding(6) var<storage, read_write> feature_sums: array<f32>;
 @group(0) @binding(7) var<storage, read_write> colour_weight_sums: array<vec4<f32>>;
 @group(0) @binding(8) var<storage, read_write> taken: atomic<u32>;
+// Each feature cell's (min, max) depth; (max f32, -max f32) for a cell without depth.
+@group(0) @binding(9) var<storage, read> cell_depths: array<vec2<f32>>;
+
+// How far z lies outside a cell's depth range (scaled by the view's scale); 0 inside or
+// for a cell without depth.
+fn tap_gap(cell: u32, z: f32) -> f32 {
+    let range = cell_depths[cell];
+    if range.x > range.y {
+        return 0.0;
+    }
+    return max(max(range.x * frame.depth_scale - z, z - range.y * frame.depth_scale), 0.0);
+}
 
 // Nearest sample of a width x height raster covering the image; -1 outside.
 fn raster_index(u: f32, v: f32, width: u32, height: u32) -> i32 {
@@ -61,10 +76,11 @@ fn main(@builtin(workgroup_id) group: vec3<u32>, @builtin(local_invocation_index
         return;
     }
     // Invalid depth arrives as the largest f32 (shaders may assume no NaN exists).
-    let surface = depth[pixel];
-    if surface >= 3.0e38 {
+    let raw = depth[pixel];
+    if raw >= 3.0e38 {
         return;
     }
+    let surface = raw * frame.depth_scale;
     var w = 1.0;
     if frame.depth_weight != 0u {
         let d = z - surface;
@@ -85,15 +101,29 @@ fn main(@builtin(workgroup_id) group: vec3<u32>, @builtin(local_invocation_index
     let y1 = min(y0 + 1u, frame.map_h - 1u);
     let tx = fx - f32(x0);
     let ty = fy - f32(y0);
-    let w00 = w * (1.0 - tx) * (1.0 - ty);
-    let w01 = w * tx * (1.0 - ty);
-    let w10 = w * (1.0 - tx) * ty;
-    let w11 = w * tx * ty;
+    let cells = vec4<u32>(y0 * frame.map_w + x0, y0 * frame.map_w + x1,
+                          y1 * frame.map_w + x0, y1 * frame.map_w + x1);
+    var taps = vec4<f32>((1.0 - tx) * (1.0 - ty), tx * (1.0 - ty), (1.0 - tx) * ty, tx * ty);
+    if frame.edge_aware_taps != 0u {
+        var agreed = taps;
+        for (var t = 0u; t < 4u; t++) {
+            let gap = tap_gap(cells[t], z);
+            agreed[t] *= exp(-gap * gap * frame.inv_two_beta_sq);
+        }
+        let sum = agreed.x + agreed.y + agreed.z + agreed.w;
+        if sum >= 1e-3 {
+            taps = agreed / sum;
+        }
+    }
+    let w00 = taps.x * w;
+    let w01 = taps.y * w;
+    let w10 = taps.z * w;
+    let w11 = taps.w * w;
     let d = frame.dim;
-    let a = (y0 * frame.map_w + x0) * d;
-    let b = (y0 * frame.map_w + x1) * d;
-    let c = (y1 * frame.map_w + x0) * d;
-    let e = (y1 * frame.map_w + x1) * d;
+    let a = cells.x * d;
+    let b = cells.y * d;
+    let c = cells.z * d;
+    let e = cells.w * d;
     let out = voxel * d;
     for (var i = 0u; i < d; i++) {
         feature_sums[out + i] += w00 * feature_map[a + i] + w01 * feature_map[b + i]

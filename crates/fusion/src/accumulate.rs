@@ -45,6 +45,14 @@ fn voxel_bounds(root: &RootCube, keys: &[u64], centres: &[DVec3]) -> (DVec3, DVe
     (lo, hi)
 }
 
+/// What fusing a tile did.
+pub(crate) struct TileFused {
+    /// (voxel, view) samples taken.
+    pub samples: u64,
+    /// The fitted depth scale of each view that had one.
+    pub depth_scales: Vec<f32>,
+}
+
 /// Fuses the voxels of one tile from every frame that can see them, handing each
 /// sub-batch's sums to `emit(keys, sums)` in key order. With a mesh, each frame's
 /// confidence comes from that mesh's depth, rendered once per frame for the tile.
@@ -60,20 +68,26 @@ pub(crate) fn fuse_tile(
     run: &Run,
     scratch: &mut Scratch,
     emit: &mut EmitSums<'_>,
-) -> Result<u64, FusionError> {
+) -> Result<TileFused, FusionError> {
+    let mut fused = TileFused {
+        samples: 0,
+        depth_scales: Vec::new(),
+    };
     if keys.is_empty() {
-        return Ok(0);
+        return Ok(fused);
     }
     let root = &grid.root;
     let frames = &store.scene().frames;
     let progress = |stage: Stage, k: usize| {
         (run.progress)(at.progress(stage, k as u64, frames.len() as u64));
     };
+    let refinements = run.options.refinements;
     let weighting = Weighting {
         depth_weight: run.options.depth_weight,
         inv_two_beta_sq: 1.0 / (2.0 * grid.beta * grid.beta),
+        depth_scale: 1.0,
+        edge_aware_taps: refinements.edge_aware_taps,
     };
-    let mut samples = 0;
     let centres: Vec<DVec3> = keys
         .iter()
         .map(|&k| root.centre(VoxelKey::decode(k).expect("keys made here")))
@@ -84,8 +98,9 @@ pub(crate) fn fuse_tile(
         .filter(|&k| frames[k].may_see_box(lo, hi))
         .collect();
     // Confidence maps of the seen frames (one byte per depth pixel), rendered a few
-    // frames at a time in parallel, wait in the scratch file for every sub-batch.
-    let mut maps: Vec<(u64, usize)> = Vec::new();
+    // frames at a time in parallel, wait in the scratch file for every sub-batch, with
+    // each view's fitted depth scale.
+    let mut maps: Vec<(u64, usize, f32)> = Vec::new();
     scratch.clear();
     if let Some((mesh, sigma)) = confidence {
         let chunk_frames = 2 * rayon::current_num_threads();
@@ -100,18 +115,28 @@ pub(crate) fn fuse_tile(
                 .iter()
                 .map(|&k| store.get(k))
                 .collect::<Result<_, _>>()?;
-            let rendered: Vec<Vec<u8>> = chunk
+            let rendered: Vec<(Vec<u8>, Option<f32>)> = chunk
                 .par_iter()
                 .zip(&data)
                 .map(|(&k, data)| {
                     let depth = &data.depth;
                     let mesh_depth =
                         geometry::render_depth(mesh, &frames[k], depth.width, depth.height);
-                    geometry::confidence(&mesh_depth, depth, sigma)
+                    let fit = (refinements.fit_depth_scale || refinements.residual_sigma)
+                        .then(|| geometry::fit_depth(&mesh_depth, depth))
+                        .flatten();
+                    let scale = fit.filter(|_| refinements.fit_depth_scale).map(|f| f.scale);
+                    let sigma = match fit.filter(|_| refinements.residual_sigma) {
+                        Some(f) => sigma.max(1.4826 * f.residual),
+                        None => sigma,
+                    };
+                    let map = geometry::confidence(&mesh_depth, depth, scale.unwrap_or(1.0), sigma);
+                    (map, scale)
                 })
                 .collect();
-            for map in rendered {
-                maps.push((scratch.append(&[&map])?, map.len()));
+            for (map, scale) in rendered {
+                fused.depth_scales.extend(scale);
+                maps.push((scratch.append(&[&map])?, map.len(), scale.unwrap_or(1.0)));
             }
         }
     }
@@ -135,20 +160,24 @@ pub(crate) fn fuse_tile(
                     / (keys.len().div_ceil(per_batch) * seen.len()).max(1),
             );
             let data = store.get(k)?;
-            let frame_confidence = match confidence {
+            let (frame_confidence, depth_scale) = match confidence {
                 Some(_) => {
-                    let (offset, len) = maps[i];
+                    let (offset, len, scale) = maps[i];
                     map.resize(len, 0);
                     scratch.read(offset, &mut map)?;
-                    Some(map.as_slice())
+                    (Some(map.as_slice()), scale)
                 }
-                None => None,
+                None => (None, 1.0),
+            };
+            let weighting = Weighting {
+                depth_scale,
+                ..weighting
             };
             batch.add_frame(frame, &data, frame_confidence, weighting)?;
         }
         let (sums, taken) = batch.finish()?;
-        samples += taken;
+        fused.samples += taken;
         emit(sub_keys, sums)?;
     }
-    Ok(samples)
+    Ok(fused)
 }

@@ -12,7 +12,7 @@ use lesv_scene::{Frame, raster_index};
 use rayon::prelude::*;
 
 use crate::gpu::GpuFusion;
-use crate::{FrameData, FusionError};
+use crate::{FrameData, FusionError, taps};
 
 /// Weighted sums for one batch: `feature` is `sum w f` (n x D), `colour` `sum w rgb`
 /// (n x 3), `weight` `sum w`.
@@ -23,11 +23,16 @@ pub struct BatchSums {
 }
 
 /// How a sample is weighted, the same on every backend:
-/// `w = exp(-(z - D)^2 / (2 beta^2))` (1 without `depth_weight`) times the confidence.
+/// `w = exp(-(z - s D)^2 / (2 beta^2))` (1 without `depth_weight`) times the confidence,
+/// with `s` the view's `depth_scale`; with `edge_aware_taps` the feature taps are
+/// weighted by their cells' depth agreement ([`crate::taps`]).
 #[derive(Clone, Copy, Debug)]
 pub struct Weighting {
     pub depth_weight: bool,
     pub inv_two_beta_sq: f64,
+    /// The view's fitted depth scale (1: its depth as read).
+    pub depth_scale: f32,
+    pub edge_aware_taps: bool,
 }
 
 /// Where the fusion step runs.
@@ -143,6 +148,8 @@ fn fuse_frame(
     let Weighting {
         depth_weight,
         inv_two_beta_sq,
+        depth_scale,
+        edge_aware_taps,
     } = weighting;
     let (w, h) = (frame.intrinsics.width, frame.intrinsics.height);
     let (dw, dh) = (data.depth.width, data.depth.height);
@@ -152,7 +159,6 @@ fn fuse_frame(
         .zip(sums.weight.par_chunks_mut(VOXELS_PER_TASK))
         .zip(centres.par_chunks(VOXELS_PER_TASK))
         .for_each(|(((feature, colour), weight), centres)| {
-            let mut sample = vec![0f32; dim];
             let mut taken = 0u64;
             for (v, &centre) in centres.iter().enumerate() {
                 let Some((u, px_v, z)) = frame.project(centre) else {
@@ -164,7 +170,7 @@ fn fuse_frame(
                 let Some(pixel) = raster_index(u, px_v, w, h, dw, dh) else {
                     continue;
                 };
-                let surface = data.depth.data[pixel] as f64;
+                let surface = (data.depth.data[pixel] * depth_scale) as f64;
                 if !surface.is_finite() {
                     continue;
                 }
@@ -179,10 +185,19 @@ fn fuse_frame(
                 if ws < 1e-8 {
                     continue;
                 }
-                data.features.sample_bilinear(u, px_v, w, h, &mut sample);
-                for (acc, s) in feature[v * dim..(v + 1) * dim].iter_mut().zip(&sample) {
-                    *acc += ws * s;
-                }
+                let edge = edge_aware_taps.then_some((
+                    &data.cells,
+                    z as f32,
+                    depth_scale,
+                    inv_two_beta_sq as f32,
+                ));
+                let taps = taps::taps(&data.features, u, px_v, w, h, edge);
+                taps::add_taps(
+                    &data.features,
+                    taps,
+                    ws,
+                    &mut feature[v * dim..(v + 1) * dim],
+                );
                 if let Some(rgb) = data.rgb.at_image_pixel(u, px_v, w, h) {
                     for c in 0..3 {
                         colour[v * 3 + c] += ws * rgb[c] as f32;

@@ -13,13 +13,27 @@ use std::sync::Arc;
 use lesv_geometry::median_depth;
 use lesv_scene::{DepthMap, FeatureMap, RgbImage, Scene, SceneError};
 
+use crate::taps::CellDepths;
+
 pub struct FrameData {
     pub depth: DepthMap,
     pub features: FeatureMap,
     pub rgb: RgbImage,
+    /// Each feature cell's depth range, for edge-aware taps.
+    pub cells: CellDepths,
 }
 
 impl FrameData {
+    pub fn new(depth: DepthMap, features: FeatureMap, rgb: RgbImage) -> FrameData {
+        let cells = CellDepths::new(&depth, features.width, features.height);
+        FrameData {
+            depth,
+            features,
+            rgb,
+            cells,
+        }
+    }
+
     fn bytes(&self) -> usize {
         self.depth.data.len() * 4 + self.features.data.len() * 4 + self.rgb.data.len() * 3
     }
@@ -150,11 +164,7 @@ impl<'a> FrameStore<'a> {
         let features = frame.load_features(self.dim)?;
         let rgb = frame.load_rgb()?;
         self.dim = Some(features.dim);
-        let data = Arc::new(FrameData {
-            depth,
-            features,
-            rgb,
-        });
+        let data = Arc::new(FrameData::new(depth, features, rgb));
         let bytes = data.bytes();
         if self.used + bytes <= self.budget {
             self.used += bytes;
@@ -191,24 +201,24 @@ impl<'a> FrameStore<'a> {
         read(offset, bytemuck::cast_slice_mut(&mut features))?;
         offset += features.len() as u64 * 4;
         read(offset, bytemuck::cast_slice_mut(&mut rgb))?;
-        Ok(FrameData {
-            depth: DepthMap {
+        Ok(FrameData::new(
+            DepthMap {
                 width: at.depth.0,
                 height: at.depth.1,
                 data: depth,
             },
-            features: FeatureMap {
+            FeatureMap {
                 width: at.features.0,
                 height: at.features.1,
                 dim: at.features.2,
                 data: features,
             },
-            rgb: RgbImage {
+            RgbImage {
                 width: at.rgb.0,
                 height: at.rgb.1,
                 data: rgb,
             },
-        })
+        ))
     }
 }
 

@@ -37,7 +37,8 @@ struct FrameParams {
     depth_weight: u32,
     has_confidence: u32,
     inv_two_beta_sq: f32,
-    _pad: [u32; 2],
+    depth_scale: f32,
+    edge_aware_taps: u32,
 }
 
 /// The compiled fusion kernel.
@@ -137,6 +138,8 @@ impl GpuFusion {
         Weighting {
             depth_weight,
             inv_two_beta_sq,
+            depth_scale,
+            edge_aware_taps,
         }: Weighting,
     ) -> Result<(), GpuError> {
         let gpu = &self.gpu;
@@ -171,6 +174,15 @@ impl GpuFusion {
             .iter()
             .map(|p| p[0] as u32 | (p[1] as u32) << 8 | (p[2] as u32) << 16)
             .collect();
+        // Cells without depth travel as (largest f32, -largest f32): their gap is 0 in
+        // the kernel as in the CPU loop.
+        let cells: Vec<[f32; 2]> = data
+            .cells
+            .ranges
+            .iter()
+            .map(|r| r.map(|d| d.clamp(-f32::MAX, f32::MAX)))
+            .collect();
+        let cells = gpu.buffer_init("cell depths", bytemuck::cast_slice(&cells), storage);
         let depth = gpu.buffer_init("depth", bytemuck::cast_slice(&depth), storage);
         let has_confidence = !confidence.is_empty();
         let confidence = gpu.buffer_init("confidence", bytemuck::cast_slice(&confidence), storage);
@@ -202,7 +214,8 @@ impl GpuFusion {
                 depth_weight: depth_weight as u32,
                 has_confidence: has_confidence as u32,
                 inv_two_beta_sq: inv_two_beta_sq as f32,
-                _pad: [0; 2],
+                depth_scale,
+                edge_aware_taps: edge_aware_taps as u32,
             };
             let uniform = gpu.uniform("frame", &params);
             let entries = [
@@ -215,6 +228,7 @@ impl GpuFusion {
                 &part.feature_sums,
                 &part.colour_weight_sums,
                 &batch.taken,
+                &cells,
             ];
             gpu.dispatch(&mut encoder, "fuse", &self.pipeline, &entries, (x, y));
             uniforms.push(uniform);

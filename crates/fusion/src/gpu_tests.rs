@@ -21,6 +21,12 @@ fn gpu_fusion_equals_cpu_fusion_on_the_synthetic_room() {
         &SyntheticOptions {
             frames: 10,
             gt_density: 50.0,
+            // Each view's depth off by its own scale: the fitted scales differ from 1, so
+            // the kernel's scaled depth and edge-aware taps are checked too.
+            depth_faults: synthetic::DepthFaults {
+                scale_error: 0.03,
+                ..Default::default()
+            },
             ..Default::default()
         },
     )

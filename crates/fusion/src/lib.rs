@@ -26,6 +26,7 @@ mod mesh_spill;
 mod octree;
 mod progress;
 mod shards;
+pub mod taps;
 mod tile_geometry;
 mod tiles;
 
@@ -92,6 +93,37 @@ pub struct FusionOptions {
     pub feature_encoding: FeatureEncoding,
     /// Where the fusion step runs (`auto`: a real GPU when present, else the CPU).
     pub device: ComputeDevice,
+    /// Corrections of each view's samples beyond the method's formulas.
+    pub refinements: Refinements,
+}
+
+/// Corrections of each view's samples beyond the method's formulas, each its own switch
+/// for ablations (README, "Fusion accuracy"; scored by the held-out suite,
+/// `scripts/heldout`). The two that need the mesh do nothing without confidence.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize)]
+pub struct Refinements {
+    /// Weight each bilinear feature tap by whether its cell's pixels can show the voxel's
+    /// surface ([`taps`]): features stop bleeding across depth edges.
+    pub edge_aware_taps: bool,
+    /// Fit each view's depth scale to the mesh rendered into it (a robust median,
+    /// [`lesv_geometry::fit_depth`]) and correct its depth before weighting its samples.
+    pub fit_depth_scale: bool,
+    /// The confidence's sigma per view: the larger of `sigma` and 1.4826 x the view's
+    /// median residual against the mesh (its noise, as a standard deviation), so that a
+    /// noisy view's ordinary pixels are not all treated as outliers. Off by default: on
+    /// the noisy held-out scenes it cost 0.7 to 1.4 mIoU (a noisy view's samples should
+    /// weigh less, and a fixed sigma does that).
+    pub residual_sigma: bool,
+}
+
+impl Default for Refinements {
+    fn default() -> Self {
+        Refinements {
+            edge_aware_taps: true,
+            fit_depth_scale: true,
+            residual_sigma: false,
+        }
+    }
 }
 
 impl Default for FusionOptions {
@@ -113,6 +145,7 @@ impl Default for FusionOptions {
             mesh_out: None,
             feature_encoding: FeatureEncoding::F16,
             device: ComputeDevice::Auto,
+            refinements: Refinements::default(),
         }
     }
 }
@@ -149,6 +182,8 @@ pub struct FusionReport {
     pub geometry: Option<GeometryReport>,
     /// (voxel, view) pairs that contributed a feature sample.
     pub samples: u64,
+    /// The views' fitted depth scales, when fitted (`Refinements::fit_depth_scale`).
+    pub depth_fit: Option<DepthFitReport>,
     /// Wall time per stage, seconds, in the order the stages first ran (tile stages
     /// summed over the tiles).
     pub stage_seconds: Vec<(String, f64)>,
@@ -274,6 +309,7 @@ pub fn fuse(
     let mut shards = ShardGatherer::new(writer, radiance, dim, batch, keys.len());
     let mut tally = with_geometry.then(|| GeometryTally::new(options, sigma, Some(scenes_root)));
     let mut samples = 0u64;
+    let mut depth_scales: Vec<f32> = Vec::new();
     let mut scratch = Scratch::new(Some(scenes_root));
     for (t, tile) in tiles.iter().enumerate() {
         run.check_cancelled()?;
@@ -303,7 +339,7 @@ pub fn fuse(
             }
             None => None,
         };
-        samples += accumulate::fuse_tile(
+        let fused = accumulate::fuse_tile(
             &mut store,
             &grid,
             tile_keys,
@@ -320,6 +356,8 @@ pub fn fuse(
                 shards.add(sub_keys, sums, geometry.as_ref().map(|g| &g.field), &root)
             },
         )?;
+        samples += fused.samples;
+        depth_scales.extend(fused.depth_scales);
         if let (Some(tally), Some(g)) = (&mut tally, geometry) {
             tally.keep_mesh(t, &g.mesh, &ownership)?;
         }
@@ -356,10 +394,37 @@ pub fn fuse(
         confidence: options.confidence,
         geometry: geometry_report,
         samples,
+        depth_fit: DepthFitReport::of(&mut depth_scales),
         stage_seconds: clock.finish(),
         tiles: tiles.len(),
         device,
     })
+}
+
+/// How far the fitted depth scales moved the views (each tile fits the views that see
+/// it, so a view seen by several tiles counts once per tile).
+#[derive(Clone, Debug, Serialize)]
+pub struct DepthFitReport {
+    /// (tile, view) pairs whose scale was fitted.
+    pub fits: usize,
+    /// Median and largest `|scale - 1|` over them.
+    pub median_correction: f64,
+    pub max_correction: f64,
+}
+
+impl DepthFitReport {
+    fn of(scales: &mut [f32]) -> Option<DepthFitReport> {
+        if scales.is_empty() {
+            return None;
+        }
+        let mut corrections: Vec<f64> = scales.iter().map(|s| (*s as f64 - 1.0).abs()).collect();
+        corrections.sort_by(f64::total_cmp);
+        Some(DepthFitReport {
+            fits: corrections.len(),
+            median_correction: corrections[corrections.len() / 2],
+            max_correction: *corrections.last().unwrap(),
+        })
+    }
 }
 
 /// Hands memory freed so far back to the system (glibc keeps freed pages for reuse, so

@@ -206,3 +206,49 @@ fn octree_leaves_are_disjoint_and_coarser_far_from_the_cameras() {
         mean_distance(max)
     );
 }
+
+#[test]
+fn views_off_by_their_own_scale_are_fitted_back_and_clean_ones_left_alone() {
+    let data = tempfile::tempdir().unwrap();
+    let fitted = |scale_error: f64| {
+        let scene_dir = tempfile::tempdir().unwrap();
+        let options = SyntheticOptions {
+            frames: 12,
+            gt_density: 100.0,
+            depth_faults: synthetic::DepthFaults {
+                scale_error,
+                ..Default::default()
+            },
+            ..Default::default()
+        };
+        synthetic::generate(scene_dir.path(), &options).unwrap();
+        let scene = read_scene(scene_dir.path()).unwrap();
+        let id = format!("s{}", (scale_error * 1000.0) as u32);
+        let run = |refinements| {
+            let options = FusionOptions {
+                refinements,
+                replace: true,
+                ..Default::default()
+            };
+            fuse(&scene, data.path(), &id, &options, None, &|_| {}).unwrap()
+        };
+        let on = run(Refinements::default());
+        let off = run(Refinements {
+            fit_depth_scale: false,
+            ..Default::default()
+        });
+        assert!(off.depth_fit.is_none(), "nothing fitted when switched off");
+        on.depth_fit.expect("fitted")
+    };
+    // The synthetic views are off by N(0, 3 %) each: the largest correction of 12 is
+    // well above 1 %, and the clean views (depth exact to the mm) need almost none.
+    let noisy = fitted(0.03);
+    let clean = fitted(0.0);
+    eprintln!("scale error 3 %: {noisy:?}; clean: {clean:?}");
+    assert!(noisy.fits >= 12, "{noisy:?}");
+    assert!(
+        noisy.max_correction > 0.015 && noisy.median_correction > 0.005,
+        "{noisy:?}"
+    );
+    assert!(clean.max_correction < 0.005, "{clean:?}");
+}

@@ -74,13 +74,16 @@ pub fn render_depth(mesh: &Mesh, frame: &Frame, width: u32, height: u32) -> Vec<
 /// the frame's median confidence, so that they count like a typical pixel of their view
 /// (1 would let them outweigh every pixel the mesh vouches for). Quantised to u8
 /// (255 = 1) to keep the maps of long sequences small.
-pub fn confidence(mesh_depth: &[f32], depth: &DepthMap, sigma: f64) -> Vec<u8> {
+/// `scale` multiplies the frame's depth first (a view's fitted scale, see [`fit_depth`];
+/// 1 leaves it as it is).
+pub fn confidence(mesh_depth: &[f32], depth: &DepthMap, scale: f32, sigma: f64) -> Vec<u8> {
     debug_assert_eq!(mesh_depth.len(), depth.data.len());
     let inv = 1.0 / (2.0 * sigma);
     let mut conf: Vec<Option<u8>> = mesh_depth
         .iter()
         .zip(&depth.data)
         .map(|(&m, &d)| {
+            let d = d * scale;
             if !d.is_finite() {
                 Some(0)
             } else if !m.is_finite() {
@@ -108,6 +111,51 @@ pub fn confidence(mesh_depth: &[f32], depth: &DepthMap, sigma: f64) -> Vec<u8> {
         *known.select_nth_unstable(mid).1
     };
     conf.iter_mut().map(|c| c.unwrap_or(median)).collect()
+}
+
+/// How one view's depth agrees with the mesh rendered into it.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct DepthFit {
+    /// The scale that maps the view's depth onto the mesh's: the median of
+    /// `D_mesh / D` over the pixels where the two are within 20 % of each other (the rest
+    /// are occlusions, holes and flying pixels, not the sensor's scale).
+    pub scale: f32,
+    /// The median of `|D_mesh - scale * D|` over those pixels, metres: the view's typical
+    /// disagreement once its scale is corrected.
+    pub residual: f64,
+    /// How many pixels the fit used.
+    pub pixels: usize,
+}
+
+/// Pixels a [`fit_depth`] needs: fewer say too little about a view's scale.
+pub const MIN_FIT_PIXELS: usize = 256;
+
+/// A robust fit of the view's depth scale against the mesh's depth (`mesh_depth`, NaN
+/// where the mesh has none); `None` when fewer than [`MIN_FIT_PIXELS`] pixels agree
+/// within 20 %. A depth sensor's miscalibration and drift are mostly such a scale; the
+/// mesh, fused from every view, averages them out, so each view can be brought onto it.
+pub fn fit_depth(mesh_depth: &[f32], depth: &DepthMap) -> Option<DepthFit> {
+    let pairs: Vec<(f32, f32)> = mesh_depth
+        .iter()
+        .zip(&depth.data)
+        .filter(|(m, d)| m.is_finite() && d.is_finite() && **d > 0.0)
+        .map(|(&m, &d)| (m, d))
+        .filter(|(m, d)| (0.8..1.25).contains(&(m / d)))
+        .collect();
+    if pairs.len() < MIN_FIT_PIXELS {
+        return None;
+    }
+    let median = |mut values: Vec<f32>| {
+        let mid = values.len() / 2;
+        *values.select_nth_unstable_by(mid, f32::total_cmp).1
+    };
+    let scale = median(pairs.iter().map(|(m, d)| m / d).collect());
+    let residual = median(pairs.iter().map(|(m, d)| (m - scale * d).abs()).collect());
+    Some(DepthFit {
+        scale,
+        residual: residual as f64,
+        pixels: pairs.len(),
+    })
 }
 
 #[cfg(test)]
@@ -145,7 +193,7 @@ mod tests {
         };
         frame_depth.data[16 * 32 + 16] = 2.7; // 0.2 m off the mesh
         frame_depth.data[16 * 32 + 17] = f32::NAN;
-        let conf = confidence(&depth, &frame_depth, 0.1);
+        let conf = confidence(&depth, &frame_depth, 1.0, 0.1);
         assert_eq!(conf[16 * 32 + 15], 255);
         assert_eq!(conf[16 * 32 + 16], ((-1.0f64).exp() * 255.0).round() as u8); // exp(-0.2 / 0.2)
         assert_eq!(conf[16 * 32 + 17], 0);
@@ -162,8 +210,53 @@ mod tests {
                 .map(|d| if d.is_finite() { d + 0.2 } else { 2.5 })
                 .collect(),
         };
-        let conf = confidence(&depth, &off, 0.1);
+        let conf = confidence(&depth, &off, 1.0, 0.1);
         assert_eq!(conf[0], conf[16 * 32 + 16]);
         assert_eq!(conf[0], ((-1.0f64).exp() * 255.0).round() as u8);
+    }
+
+    #[test]
+    fn a_view_off_by_three_percent_is_fitted_back_onto_the_mesh() {
+        let mesh = Mesh {
+            vertices: vec![
+                [0.0, 0.0, 0.5],
+                [1.0, 0.0, 0.5],
+                [1.0, 1.0, 0.5],
+                [0.0, 1.0, 0.5],
+            ],
+            triangles: vec![[0, 1, 2], [0, 2, 3]],
+            ..Default::default()
+        };
+        let frame = Frame::looking_down_for_tests(DVec3::new(0.5, 0.5, 1.5), 64, 64, 40.0);
+        let rendered = render_depth(&mesh, &frame, 64, 64);
+        // The sensor reads 3 % short, and a tenth of its pixels are something else
+        // (an occluder half a metre nearer): the fit ignores those.
+        let data = rendered
+            .iter()
+            .enumerate()
+            .map(|(i, &m)| if i % 10 == 0 { m - 0.5 } else { m / 1.03 })
+            .collect();
+        let sensor = DepthMap {
+            width: 64,
+            height: 64,
+            data,
+        };
+        let fit = fit_depth(&rendered, &sensor).unwrap();
+        assert!((fit.scale - 1.03).abs() < 1e-3, "{fit:?}");
+        assert!(fit.residual < 1e-3, "{fit:?}");
+        let covered = rendered.iter().filter(|m| m.is_finite()).count();
+        assert!(
+            fit.pixels < covered && fit.pixels > covered * 8 / 10,
+            "{fit:?}"
+        );
+        // Corrected, the confidence is full where the sensor saw the plane.
+        let conf = confidence(&rendered, &sensor, fit.scale, 0.01);
+        let i = (0..conf.len())
+            .find(|&i| rendered[i].is_finite() && i % 10 != 0)
+            .unwrap();
+        assert_eq!(conf[i], 255);
+        // Too little overlap says nothing.
+        let empty = vec![f32::NAN; rendered.len()];
+        assert_eq!(fit_depth(&empty, &sensor), None);
     }
 }

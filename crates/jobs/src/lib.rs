@@ -117,6 +117,15 @@ pub struct JobOptions {
     /// Ablation: every view weighs 1 instead of by depth agreement.
     #[serde(default)]
     pub no_depth_weight: bool,
+    /// Ablations of the fusion's refinements (`lesv_fusion::Refinements`): edge-aware
+    /// taps and the depth-scale fit are on unless switched off here; the per-view sigma
+    /// is off unless `residual_sigma` asks.
+    #[serde(default)]
+    pub no_edge_taps: bool,
+    #[serde(default)]
+    pub no_depth_fit: bool,
+    #[serde(default)]
+    pub residual_sigma: bool,
     /// How frames without depth are reconstructed (`None`: the defaults).
     #[serde(default)]
     pub reconstruction: Option<lesv_radiance::ReconstructOptions>,

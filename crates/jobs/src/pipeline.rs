@@ -78,6 +78,11 @@ impl JobOptions {
                 sigma: self.sigma,
             },
             feature_encoding: self.feature_encoding,
+            refinements: lesv_fusion::Refinements {
+                edge_aware_taps: !self.no_edge_taps,
+                fit_depth_scale: !self.no_depth_fit,
+                residual_sigma: self.residual_sigma,
+            },
             ..d
         }
     }

@@ -174,6 +174,16 @@ struct FuseArgs {
     /// Ablation: weight every view 1 instead of by depth agreement.
     #[arg(long, hide = true)]
     no_depth_weight: bool,
+    /// Ablation: plain bilinear feature taps, also across depth edges.
+    #[arg(long)]
+    no_edge_taps: bool,
+    /// Ablation: take each view's depth scale as read, not fitted to the mesh.
+    #[arg(long)]
+    no_depth_fit: bool,
+    /// Experiment: each view's confidence sigma from its residuals against the mesh (at
+    /// least --sigma); off by default, it cost mIoU on noisy depth.
+    #[arg(long)]
+    residual_sigma: bool,
     #[command(flatten)]
     geometry: GeometryArgs,
     /// Write the scene's mesh (from the multi-level TSDF) as a PLY.
@@ -551,6 +561,9 @@ fn fuse(args: FuseArgs) -> Result<()> {
         octree_levels: Some(args.octree_levels),
         footprint_scale: Some(args.footprint_scale),
         no_depth_weight: args.no_depth_weight,
+        no_edge_taps: args.no_edge_taps,
+        no_depth_fit: args.no_depth_fit,
+        residual_sigma: args.residual_sigma,
         features: Some(args.extract.options()),
         feature_encoding: args.feature_encoding,
         reconstruction: args.reconstruct.options(),

@@ -1,0 +1,206 @@
+//! Edge-aware feature taps. A voxel's feature is the bilinear blend of the four feature
+//! cells around its pixel; at a depth edge some of those cells show another surface (the
+//! wall behind a chair leg, the table under a bottle), and blending them in bleeds that
+//! surface's feature onto the voxel. Each cell's depth range (the least and greatest
+//! depth of the pixels it covers) says whether the cell can show the voxel's surface at
+//! all: a tap whose range lies more than `beta` from the voxel's depth `z` is weighted
+//! down by `exp(-gap^2 / (2 beta^2))` and the four taps renormalised. A cell that sees
+//! the voxel's surface anywhere keeps its full weight, so mixed cells (all a ViT patch
+//! can offer) stay, and the cell under the voxel's own pixel always agrees when its
+//! depth does. The GPU kernel (`shaders/fuse.wgsl`) does the same arithmetic.
+
+use lesv_scene::{DepthMap, FeatureMap};
+
+/// Each feature cell's depth range, `(min, max)` over the valid depth pixels it covers
+/// (`(+inf, -inf)` for a cell without any: no evidence, so its taps keep their weight).
+#[derive(Clone, Debug, Default)]
+pub struct CellDepths {
+    pub width: usize,
+    pub height: usize,
+    /// `(min, max)` per cell, row-major.
+    pub ranges: Vec<[f32; 2]>,
+}
+
+impl CellDepths {
+    /// The ranges of the cells of a `map_w x map_h` feature map over `depth` (both cover
+    /// the whole image, so a depth pixel's cell is found by proportion).
+    pub fn new(depth: &DepthMap, map_w: usize, map_h: usize) -> CellDepths {
+        let mut ranges = vec![[f32::INFINITY, f32::NEG_INFINITY]; map_w * map_h];
+        let (dw, dh) = (depth.width as usize, depth.height as usize);
+        for y in 0..dh {
+            let row = (y * map_h / dh.max(1)).min(map_h.saturating_sub(1));
+            for x in 0..dw {
+                let d = depth.data[y * dw + x];
+                if !d.is_finite() {
+                    continue;
+                }
+                let col = (x * map_w / dw.max(1)).min(map_w.saturating_sub(1));
+                let r = &mut ranges[row * map_w + col];
+                r[0] = r[0].min(d);
+                r[1] = r[1].max(d);
+            }
+        }
+        CellDepths {
+            width: map_w,
+            height: map_h,
+            ranges,
+        }
+    }
+
+    /// How far (metres) depth `z` lies outside cell `(row, col)`'s range once the view's
+    /// depth is scaled by `scale`; 0 inside it or for a cell without depth.
+    #[inline]
+    fn gap(&self, row: usize, col: usize, z: f32, scale: f32) -> f32 {
+        let [lo, hi] = self.ranges[row * self.width + col];
+        if lo > hi {
+            return 0.0;
+        }
+        (lo * scale - z).max(z - hi * scale).max(0.0)
+    }
+}
+
+/// Tap weights below this sum mean every tap disagrees (a surface thinner than the
+/// depth map resolves): the plain bilinear weights are used instead of dividing by ~0.
+pub const MIN_TAP_WEIGHT: f32 = 1e-3;
+
+/// The four bilinear taps of image pixel `(u, v)`: cells `[(y0, x0), (y0, x1), (y1, x0),
+/// (y1, x1)]` and their weights, summing to 1. With `edge` = `Some((cells, z, scale,
+/// inv_two_beta_sq))`, each weight is multiplied by its cell's depth agreement with `z`
+/// and the four renormalised (see the module's comment).
+#[inline]
+pub fn taps(
+    map: &FeatureMap,
+    u: f64,
+    v: f64,
+    image_w: u32,
+    image_h: u32,
+    edge: Option<(&CellDepths, f32, f32, f32)>,
+) -> ([(usize, usize); 4], [f32; 4]) {
+    let fx = (u * map.width as f64 / image_w as f64 - 0.5).clamp(0.0, (map.width - 1) as f64);
+    let fy = (v * map.height as f64 / image_h as f64 - 0.5).clamp(0.0, (map.height - 1) as f64);
+    let (x0, y0) = (fx.floor() as usize, fy.floor() as usize);
+    let (x1, y1) = ((x0 + 1).min(map.width - 1), (y0 + 1).min(map.height - 1));
+    let (tx, ty) = ((fx - x0 as f64) as f32, (fy - y0 as f64) as f32);
+    let cells = [(y0, x0), (y0, x1), (y1, x0), (y1, x1)];
+    let mut weights = [
+        (1.0 - tx) * (1.0 - ty),
+        tx * (1.0 - ty),
+        (1.0 - tx) * ty,
+        tx * ty,
+    ];
+    if let Some((depths, z, scale, inv_two_beta_sq)) = edge {
+        let mut agreed = weights;
+        for (w, &(r, c)) in agreed.iter_mut().zip(&cells) {
+            let gap = depths.gap(r, c, z, scale);
+            *w *= (-gap * gap * inv_two_beta_sq).exp();
+        }
+        let sum: f32 = agreed.iter().sum();
+        if sum >= MIN_TAP_WEIGHT {
+            weights = agreed.map(|w| w / sum);
+        }
+    }
+    (cells, weights)
+}
+
+/// `out += weight * (the taps' blend of the map's cells)`, the four cells' slices zipped
+/// so that the loop vectorises.
+#[inline]
+pub fn add_taps(
+    map: &FeatureMap,
+    (cells, weights): ([(usize, usize); 4], [f32; 4]),
+    weight: f32,
+    out: &mut [f32],
+) {
+    let [w00, w01, w10, w11] = weights.map(|w| w * weight);
+    let (a, b) = (
+        map.cell(cells[0].0, cells[0].1),
+        map.cell(cells[1].0, cells[1].1),
+    );
+    let (c, d) = (
+        map.cell(cells[2].0, cells[2].1),
+        map.cell(cells[3].0, cells[3].1),
+    );
+    for ((((o, a), b), c), d) in out.iter_mut().zip(a).zip(b).zip(c).zip(d) {
+        *o += w00 * a + w01 * b + w10 * c + w11 * d;
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// A 2-cell-wide map over an 8 x 4 image: the left cell shows a near surface (1 m),
+    /// the right one a far wall (3 m).
+    fn edge_scene() -> (FeatureMap, CellDepths) {
+        let map = FeatureMap {
+            width: 2,
+            height: 1,
+            dim: 2,
+            data: vec![1.0, 0.0, 0.0, 1.0],
+        };
+        let depth = DepthMap {
+            width: 8,
+            height: 4,
+            data: (0..32).map(|i| if i % 8 < 4 { 1.0 } else { 3.0 }).collect(),
+        };
+        let cells = CellDepths::new(&depth, 2, 1);
+        (map, cells)
+    }
+
+    #[test]
+    fn a_tap_across_a_depth_edge_is_dropped_and_the_rest_renormalised() {
+        let (map, cells) = edge_scene();
+        assert_eq!(cells.ranges, vec![[1.0, 1.0], [3.0, 3.0]]);
+        // Halfway between the cell centres: plain bilinear mixes the two halves.
+        let mut plain = [0.0; 2];
+        add_taps(&map, taps(&map, 4.0, 2.0, 8, 4, None), 1.0, &mut plain);
+        assert!((plain[0] - 0.5).abs() < 1e-6 && (plain[1] - 0.5).abs() < 1e-6);
+        // A voxel at 1 m takes the near cell alone, one at 3 m the wall alone.
+        let beta = 0.05f32;
+        let inv = 1.0 / (2.0 * beta * beta);
+        for (z, want) in [(1.0, [1.0, 0.0]), (3.0, [0.0, 1.0])] {
+            let mut out = [0.0; 2];
+            let t = taps(&map, 4.0, 2.0, 8, 4, Some((&cells, z, 1.0, inv)));
+            add_taps(&map, t, 1.0, &mut out);
+            assert!(
+                (out[0] - want[0]).abs() < 1e-6 && (out[1] - want[1]).abs() < 1e-6,
+                "{z}: {out:?}"
+            );
+        }
+        // A view whose depth reads 3 % short, corrected by its scale, agrees the same.
+        let short = DepthMap {
+            width: 8,
+            height: 4,
+            data: (0..32)
+                .map(|i| if i % 8 < 4 { 1.0 / 1.03 } else { 3.0 / 1.03 })
+                .collect(),
+        };
+        let cells = CellDepths::new(&short, 2, 1);
+        let (_, w) = taps(&map, 4.0, 2.0, 8, 4, Some((&cells, 3.0, 1.03, inv)));
+        assert!(w[0] < 1e-6 && (w[1] - 1.0).abs() < 1e-6, "{w:?}");
+    }
+
+    #[test]
+    fn when_every_tap_disagrees_the_plain_blend_is_kept() {
+        let (map, cells) = edge_scene();
+        let inv = 1.0 / (2.0 * 0.05f32 * 0.05);
+        // 2 m: neither the near cell nor the wall.
+        let (_, agreed) = taps(&map, 4.0, 2.0, 8, 4, Some((&cells, 2.0, 1.0, inv)));
+        let (_, plain) = taps(&map, 4.0, 2.0, 8, 4, None);
+        assert_eq!(agreed, plain);
+        // And a cell without depth keeps its weight: nothing says it shows another surface.
+        let hole = DepthMap {
+            width: 8,
+            height: 4,
+            data: (0..32)
+                .map(|i| if i % 8 < 4 { 1.0 } else { f32::NAN })
+                .collect(),
+        };
+        let cells = CellDepths::new(&hole, 2, 1);
+        let (_, w) = taps(&map, 4.0, 2.0, 8, 4, Some((&cells, 1.0, 1.0, inv)));
+        assert!(
+            (w[0] - 0.5).abs() < 1e-6 && (w[1] - 0.5).abs() < 1e-6,
+            "{w:?}"
+        );
+    }
+}
