@@ -217,7 +217,7 @@ fn chairs_around(centre: [f64; 2], half: [f64; 2], rng: &mut ChaCha8Rng, out: &m
 /// table, things on it, a plant, a railing before a wall, a toilet and a sink.
 pub(crate) fn cluttered_layout(options: &SyntheticOptions) -> Layout {
     let mut layout = room_layout(options);
-    let mut rng = ChaCha8Rng::seed_from_u64(options.seed ^ 0xc1_077e_2ed);
+    let mut rng = ChaCha8Rng::seed_from_u64(options.seed ^ 0x000c_1077_e2ed);
     let Shape::Cuboid { min, max } = layout.objects[0].shape else {
         unreachable!("the room's first object is its table")
     };
@@ -455,7 +455,7 @@ fn room_ring(room: Rect, frames: usize, rng: &mut ChaCha8Rng, out: &mut Vec<DMat
 /// Three rooms in a 9 x 7 m flat: a living room across the west, a room and a bathroom
 /// in the east, split by interior walls with doorways at places the seed draws.
 pub(crate) fn multiroom_layout(options: &SyntheticOptions) -> Layout {
-    let mut rng = ChaCha8Rng::seed_from_u64(options.seed ^ 0x3_0f_f1a7);
+    let mut rng = ChaCha8Rng::seed_from_u64(options.seed ^ 0x030f_f1a7);
     let size = DVec3::new(9.0, 7.0, 2.7);
     let room = Room {
         size,
