@@ -53,7 +53,10 @@ CONFIGS = {
     "no-edge-taps": ["--no-edge-taps"],
     "no-depth-fit": ["--no-depth-fit"],
     "residual-sigma": ["--residual-sigma"],
-    "method": ["--no-edge-taps", "--no-depth-fit"],
+    "no-incidence": ["--no-incidence-weight"],
+    "no-distance": ["--no-distance-weight"],
+    "method": ["--no-edge-taps", "--no-depth-fit", "--no-incidence-weight",
+               "--no-distance-weight"],
 }
 
 
@@ -261,9 +264,10 @@ def main():
             centres, features = plain_fusion(scene, size)
             plain_seconds = time.perf_counter() - started
             predicted = plain_transfer(centres, features, size, points, labels)
-            score, _ = miou(predicted, truth, len(labels))
+            score, classes = miou(predicted, truth, len(labels))
             row["voxel_size"] = size
-            row["plain"] = {"miou": score, "voxels": len(centres), "seconds": plain_seconds}
+            row["plain"] = {"miou": score, "voxels": len(centres), "seconds": plain_seconds,
+                            "classes": classes}
             rows.append((row, scene, points, truth, labels))
             print(f"{kind} seed {seed}: plain {100 * score:.1f} ({len(centres)} voxels of "
                   f"{size:.4f} m)", file=sys.stderr)
@@ -275,7 +279,7 @@ def main():
                 run([args.lesv, "transfer", "--server", server.url, "--scene",
                      f"{row['kind']}-{row['seed']}-{config}", "--points", scene / "gt/points.npy",
                      "--label-embeddings", scene / "gt/label_embeddings.npy", "--out", out])
-                row[config]["miou"], _ = miou(np.load(out), truth, len(labels))
+                row[config]["miou"], row[config]["classes"] = miou(np.load(out), truth, len(labels))
     finally:
         server.close()
     results = [r for r, *_ in rows]

@@ -281,7 +281,8 @@ pub struct TransferOptions {
     pub k: u32,
     /// Gaussian scale, metres (0 = the scene's finest voxel size).
     pub sigma: f32,
-    /// Reach, metres (0 = 4 sigma).
+    /// Reach, metres (0 = 4 sigma, and a point beyond it takes its nearest voxel's
+    /// label; set, a point beyond it gets -1).
     pub max_distance: f32,
     pub return_features: bool,
     /// Points per chunk (0 = [`DEFAULT_CHUNK_POINTS`]).
@@ -290,9 +291,12 @@ pub struct TransferOptions {
 
 #[derive(Clone, Debug, Default)]
 pub struct Transferred {
-    /// Label row per point; -1 where no voxel was within reach.
+    /// Label row per point; -1 where no voxel was within a reach the caller set.
     pub labels: Vec<i32>,
     pub scores: Vec<f32>,
+    /// Distance from each point to its nearest voxel's cube, metres (0 inside one);
+    /// empty from a server older than 0.3.
+    pub distances: Vec<f32>,
     /// `N x D` when asked for.
     pub features: Vec<f32>,
 }
@@ -534,20 +538,31 @@ impl Client {
                 )));
             }
             let n = message.point_count as usize;
+            // Distances come with every chunk, or (servers before 0.3) with none: the
+            // first chunk says which.
+            let with_distances = if received == 0 {
+                !message.distances.is_empty()
+            } else {
+                !out.distances.is_empty()
+            };
+            let distances_ok = message.distances.len() == if with_distances { n } else { 0 };
             if message.labels.len() != n
                 || message.scores.len() != n
+                || !distances_ok
                 || (options.return_features && (n == 0) != message.features.is_empty())
             {
                 return Err(ClientError::Protocol(format!(
-                    "chunk {} of {n} points carried {} labels, {} scores and {} feature values",
+                    "chunk {} of {n} points carried {} labels, {} scores, {} distances and {} feature values",
                     message.chunk_index,
                     message.labels.len(),
                     message.scores.len(),
+                    message.distances.len(),
                     message.features.len()
                 )));
             }
             out.labels.extend_from_slice(&message.labels);
             out.scores.extend_from_slice(&message.scores);
+            out.distances.extend_from_slice(&message.distances);
             out.features.extend_from_slice(&message.features);
             received += 1;
             progress(out.labels.len(), points.len());

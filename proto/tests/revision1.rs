@@ -72,6 +72,8 @@ fn a_revision_1_transfer_request_is_read_as_numbers() {
         labels: vec![-1, 1],
         scores: vec![f32::NAN, 0.75],
         features: vec![],
+        // Added after revision 2 (lesv 0.3): a revision-1 reader skips it.
+        distances: vec![0.0, 0.01],
     };
     let old = r1::TransferPointsResponse::decode(&answer.encode_to_vec()[..]).unwrap();
     assert_eq!(old.labels, r1::le_bytes(&[-1i32, 1], i32::to_le_bytes));

@@ -400,9 +400,10 @@ class Client:
 
         ``points``: (N, 3) xyz in the scene's frame, metres. The label set is ``labels``
         (C prompts for the server's text tower) or ``label_embeddings`` (C, D). Returns
-        int32 (N,) rows of the label set, -1 where no voxel is within reach; with
-        ``return_scores`` or ``return_features`` a :class:`Transfer` with the scores
-        (and (N, D) features). Points go up in chunks of ``chunk_points`` on one stream,
+        int32 (N,) rows of the label set: without ``max_distance``, a point beyond the
+        neighbours' reach takes its nearest voxel's label; with it, such a point gets
+        -1. With ``return_scores`` or ``return_features`` a :class:`Transfer` with the
+        scores, each point's distance to its nearest voxel (and (N, D) features). Points go up in chunks of ``chunk_points`` on one stream,
         answered in order as they arrive.
         """
         pts = _matrix(points, "points", 3)
@@ -424,7 +425,8 @@ class Client:
             if not (return_scores or return_features):
                 return empty
             features = np.zeros((0, 0), np.float32) if return_features else None
-            return Transfer(labels=empty, scores=np.zeros(0, np.float32), features=features)
+            return Transfer(labels=empty, scores=np.zeros(0, np.float32), features=features,
+                            distances=np.zeros(0, np.float32))
         starts = list(range(0, n, chunk_points))
 
         def requests():
@@ -435,7 +437,7 @@ class Client:
                 message.MergeFromString(_packed_floats(3, pts[start : start + chunk_points]))
                 yield message
 
-        out_labels, out_scores, out_features = [], [], []
+        out_labels, out_scores, out_features, out_distances = [], [], [], []
         received = 0
         for i, m in enumerate(self._stream(self._query.TransferPoints, requests(), "TransferPoints")):
             if i >= len(starts):
@@ -445,8 +447,15 @@ class Client:
                 raise _protocol(f"chunk {m.chunk_index} arrived out of order")
             if len(m.labels) != expected or len(m.scores) != expected:
                 raise _protocol(f"chunk {i} of {expected} points carried {len(m.labels)} labels")
+            # Distances come with every chunk, or (servers before 0.3) with none.
+            if i == 0:
+                with_distances = len(m.distances) > 0
+            if len(m.distances) != (expected if with_distances else 0):
+                raise _protocol(f"chunk {i} of {expected} points carried {len(m.distances)} distances")
             out_labels.append(_array(m.labels, np.int32))
             out_scores.append(_array(m.scores, np.float32))
+            if len(m.distances):
+                out_distances.append(_array(m.distances, np.float32))
             if return_features:
                 out_features.append(_array(m.features, np.float32))
             received += expected
@@ -463,6 +472,7 @@ class Client:
             labels=result_labels,
             scores=np.concatenate(out_scores) if out_scores else np.zeros(0, np.float32),
             features=features,
+            distances=np.concatenate(out_distances) if out_distances else None,
         )
 
     def render(

@@ -81,12 +81,16 @@ class Mask(Voxels):
 class Transfer:
     """Point transfer with scores (and features when asked)."""
 
-    #: int32 (N,): row of the label set, -1 where no voxel was within reach.
+    #: int32 (N,): row of the label set, -1 where no voxel was within a
+    #: ``max_distance`` the caller set (without one, the nearest voxel's label).
     labels: np.ndarray
     #: float32 (N,): cosine of each point's feature with its label (NaN for -1).
     scores: np.ndarray
     #: float32 (N, D) interpolated features, when ``return_features``.
     features: Optional[np.ndarray] = None
+    #: float32 (N,): distance from each point to its nearest voxel's cube, metres (0
+    #: inside one); None from a server before lesv 0.3.
+    distances: Optional[np.ndarray] = None
 
 
 @dataclass(eq=False)

@@ -107,8 +107,15 @@ def test_transfer_with_texts_and_with_embeddings(client, room):
 
 def test_transfer_far_points_and_empty_input(client, room):
     far = np.array([[1e3, 1e3, 1e3]], np.float32)
+    # Beyond reach: the nearest voxel's label, and how far away it is.
     out = client.transfer("demo", far, labels=room.classes, return_scores=True)
+    assert 0 <= out.labels[0] < len(room.classes) and np.isfinite(out.scores[0])
+    assert out.distances.shape == (1,) and 1.6e3 < out.distances[0] < 1.8e3
+    # A reach the caller sets is a hard limit.
+    out = client.transfer("demo", far, labels=room.classes, max_distance=0.5, return_scores=True)
     assert out.labels.tolist() == [-1] and np.isnan(out.scores[0])
+    near = client.transfer("demo", room.points[:100], labels=room.classes, return_scores=True)
+    assert (near.distances < 0.1).all()
     # No points, no call: an empty answer.
     assert client.transfer("demo", np.zeros((0, 3)), labels=room.classes).shape == (0,)
 

@@ -45,6 +45,35 @@ fn voxel_bounds(root: &RootCube, keys: &[u64], centres: &[DVec3]) -> (DVec3, DVe
     (lo, hi)
 }
 
+/// Multiplies a view's confidence map by how good a look each pixel is: the incidence
+/// (|cos| of normal and ray, at least 0.1; no mesh there: 1) and, with
+/// `(metres of a feature cell per metre of depth, voxel size)`, the distance weight
+/// `min(1, (DISTANCE_CELL_VOXELS * voxel / cell)^2)` (see [`crate::Refinements`]).
+fn view_quality(
+    map: &mut [u8],
+    incidence: Option<&[f32]>,
+    depth: &lesv_scene::DepthMap,
+    cell: Option<(f64, f64)>,
+) {
+    if incidence.is_none() && cell.is_none() {
+        return;
+    }
+    for (i, c) in map.iter_mut().enumerate() {
+        let mut w = 1.0f32;
+        if let Some(cos) = incidence.map(|inc| inc[i]).filter(|c| c.is_finite()) {
+            w *= cos.clamp(0.1, 1.0);
+        }
+        if let Some((per_metre, voxel)) = cell {
+            let z = depth.data[i] as f64;
+            if z.is_finite() && z > 0.0 {
+                let ratio = crate::DISTANCE_CELL_VOXELS * voxel / (z * per_metre);
+                w *= ratio.min(1.0).powi(2) as f32;
+            }
+        }
+        *c = (*c as f32 * w).round() as u8;
+    }
+}
+
 /// What fusing a tile did.
 pub(crate) struct TileFused {
     /// (voxel, view) samples taken.
@@ -120,8 +149,18 @@ pub(crate) fn fuse_tile(
                 .zip(&data)
                 .map(|(&k, data)| {
                     let depth = &data.depth;
-                    let mesh_depth =
-                        geometry::render_depth(mesh, &frames[k], depth.width, depth.height);
+                    let (mesh_depth, incidence) = if refinements.incidence_weight {
+                        let (d, c) = geometry::render_depth_incidence(
+                            mesh,
+                            &frames[k],
+                            depth.width,
+                            depth.height,
+                        );
+                        (d, Some(c))
+                    } else {
+                        let d = geometry::render_depth(mesh, &frames[k], depth.width, depth.height);
+                        (d, None)
+                    };
                     let fit = (refinements.fit_depth_scale || refinements.residual_sigma)
                         .then(|| geometry::fit_depth(&mesh_depth, depth))
                         .flatten();
@@ -130,7 +169,19 @@ pub(crate) fn fuse_tile(
                         Some(f) => sigma.max(1.4826 * f.residual),
                         None => sigma,
                     };
-                    let map = geometry::confidence(&mesh_depth, depth, scale.unwrap_or(1.0), sigma);
+                    let mut map =
+                        geometry::confidence(&mesh_depth, depth, scale.unwrap_or(1.0), sigma);
+                    let metres_per_cell = refinements.distance_weight.then(|| {
+                        frames[k].intrinsics.width as f64
+                            / data.features.width as f64
+                            / frames[k].intrinsics.fx
+                    });
+                    view_quality(
+                        &mut map,
+                        incidence.as_deref(),
+                        depth,
+                        metres_per_cell.map(|m| (m, grid.voxel_size)),
+                    );
                     (map, scale)
                 })
                 .collect();

@@ -114,7 +114,19 @@ pub struct Refinements {
     /// the noisy held-out scenes it cost 0.7 to 1.4 mIoU (a noisy view's samples should
     /// weigh less, and a fixed sigma does that).
     pub residual_sigma: bool,
+    /// Weight each pixel by how squarely its view sees the mesh there (|cos| of the
+    /// surface normal and the ray, at least 0.1): grazing looks count less.
+    pub incidence_weight: bool,
+    /// Weight each pixel by how fine its feature cell is against the voxels: 1 while a
+    /// cell spans at most [`DISTANCE_CELL_VOXELS`] voxels at the pixel's depth, falling
+    /// with the square beyond (a far view's cell blurs many voxels into one feature).
+    pub distance_weight: bool,
 }
+
+/// Voxels a feature cell may span before [`Refinements::distance_weight`] counts its
+/// view less: 4 is what a ViT patch of 8 pixels spans at the default voxel size (two
+/// pixel footprints) at the median depth, so only views farther than usual lose weight.
+pub const DISTANCE_CELL_VOXELS: f64 = 4.0;
 
 impl Default for Refinements {
     fn default() -> Self {
@@ -122,6 +134,8 @@ impl Default for Refinements {
             edge_aware_taps: true,
             fit_depth_scale: true,
             residual_sigma: false,
+            incidence_weight: true,
+            distance_weight: true,
         }
     }
 }

@@ -18,7 +18,9 @@ pub use blend::{
     single_level,
 };
 pub use mesh::{EdgeTally, Mesh, MeshBoundary, OwnedPart, surface_nets, surface_nets_in};
-pub use render::{DepthFit, MIN_FIT_PIXELS, confidence, fit_depth, render_depth};
+pub use render::{
+    DepthFit, MIN_FIT_PIXELS, confidence, fit_depth, render_depth, render_depth_incidence,
+};
 pub use tsdf::{Corner, TsdfGrid, median_depth};
 
 /// Knobs of the geometry stage; defaults in [`Default`].

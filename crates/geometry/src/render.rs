@@ -13,6 +13,29 @@ use super::mesh::Mesh;
 /// z-depth of the mesh at each pixel of a `width x height` raster covering the frame's
 /// image; NaN where no triangle covers the pixel centre.
 pub fn render_depth(mesh: &Mesh, frame: &Frame, width: u32, height: u32) -> Vec<f32> {
+    rasterise(mesh, frame, width, height, false).0
+}
+
+/// [`render_depth`], and at each pixel how squarely the view sees the surface there: the
+/// |cosine| between the visible triangle's normal and the pixel's viewing ray (NaN where
+/// no triangle covers the pixel).
+pub fn render_depth_incidence(
+    mesh: &Mesh,
+    frame: &Frame,
+    width: u32,
+    height: u32,
+) -> (Vec<f32>, Vec<f32>) {
+    let (depth, incidence) = rasterise(mesh, frame, width, height, true);
+    (depth, incidence.expect("asked for"))
+}
+
+fn rasterise(
+    mesh: &Mesh,
+    frame: &Frame,
+    width: u32,
+    height: u32,
+    with_incidence: bool,
+) -> (Vec<f32>, Option<Vec<f32>>) {
     let k = frame.intrinsics;
     let (sx, sy) = (
         width as f64 / k.width as f64,
@@ -28,6 +51,8 @@ pub fn render_depth(mesh: &Mesh, frame: &Frame, width: u32, height: u32) -> Vec<
         })
         .collect();
     let mut depth = vec![f32::INFINITY; (width * height) as usize];
+    let mut incidence = with_incidence.then(|| vec![f32::NAN; depth.len()]);
+    let (fx, fy, cx, cy) = (k.fx * sx, k.fy * sy, k.cx * sx, k.cy * sy);
     for t in &mesh.triangles {
         let (Some(a), Some(b), Some(c)) = (
             projected[t[0] as usize],
@@ -40,6 +65,18 @@ pub fn render_depth(mesh: &Mesh, frame: &Frame, width: u32, height: u32) -> Vec<
         if area.abs() < 1e-12 {
             continue;
         }
+        // The triangle's unit normal in camera axes, for the incidence.
+        let normal = with_incidence.then(|| {
+            let vertex = |i: u32| {
+                let v = mesh.vertices[i as usize];
+                glam::DVec3::new(v[0] as f64, v[1] as f64, v[2] as f64)
+            };
+            let (p0, p1, p2) = (vertex(t[0]), vertex(t[1]), vertex(t[2]));
+            frame
+                .world_to_cam
+                .transform_vector3((p1 - p0).cross(p2 - p0))
+                .normalize_or_zero()
+        });
         let x0 = a.0.min(b.0).min(c.0).floor().max(0.0) as i64;
         let x1 = (a.0.max(b.0).max(c.0).ceil() as i64).min(width as i64 - 1);
         let y0 = a.1.min(b.1).min(c.1).floor().max(0.0) as i64;
@@ -54,9 +91,14 @@ pub fn render_depth(mesh: &Mesh, frame: &Frame, width: u32, height: u32) -> Vec<
                     continue;
                 }
                 let z = 1.0 / (w0 / a.2 + w1 / b.2 + w2 / c.2);
-                let slot = &mut depth[(y as u32 * width + x as u32) as usize];
-                if (z as f32) < *slot {
-                    *slot = z as f32;
+                let at = (y as u32 * width + x as u32) as usize;
+                if (z as f32) < depth[at] {
+                    depth[at] = z as f32;
+                    if let (Some(out), Some(n)) = (incidence.as_mut(), normal) {
+                        // The pixel's ray in camera axes (OpenGL: -Z ahead, +Y up).
+                        let ray = glam::DVec3::new((px - cx) / fx, -(py - cy) / fy, -1.0);
+                        out[at] = (n.dot(ray).abs() / ray.length()) as f32;
+                    }
                 }
             }
         }
@@ -65,10 +107,9 @@ pub fn render_depth(mesh: &Mesh, frame: &Frame, width: u32, height: u32) -> Vec<
         .iter_mut()
         .filter(|d| d.is_infinite())
         .for_each(|d| *d = f32::NAN);
-    depth
+    (depth, incidence)
 }
 
-/// Per-pixel confidence of a frame's own depth against the mesh depth (same raster):
 /// `exp(-|D_mesh - D| / (2 sigma))`, 0 where the frame's depth is invalid. Where the mesh
 /// has no depth (a hole, or beyond it) there is no evidence either way: such pixels get
 /// the frame's median confidence, so that they count like a typical pixel of their view

@@ -126,6 +126,10 @@ pub struct JobOptions {
     pub no_depth_fit: bool,
     #[serde(default)]
     pub residual_sigma: bool,
+    #[serde(default)]
+    pub no_incidence_weight: bool,
+    #[serde(default)]
+    pub no_distance_weight: bool,
     /// How frames without depth are reconstructed (`None`: the defaults).
     #[serde(default)]
     pub reconstruction: Option<lesv_radiance::ReconstructOptions>,

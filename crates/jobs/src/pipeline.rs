@@ -82,6 +82,8 @@ impl JobOptions {
                 edge_aware_taps: !self.no_edge_taps,
                 fit_depth_scale: !self.no_depth_fit,
                 residual_sigma: self.residual_sigma,
+                incidence_weight: !self.no_incidence_weight,
+                distance_weight: !self.no_distance_weight,
             },
             ..d
         }

@@ -1,6 +1,11 @@
 //! Point transfer: each point takes its K nearest voxel centres (a k-d tree built once
 //! per scene on load), weights them `exp(-d^2 / (2 sigma^2))`, averages their features,
-//! and picks the label whose embedding has the highest cosine with that mean.
+//! and picks the label whose embedding has the highest cosine with that mean. `d` is the
+//! distance from the point to the voxel's cube, not its centre (0 inside it): a coarse
+//! voxel of an octree stands for all of its cube, so a point on a far wall that a coarse
+//! voxel covers is on it, not 4 fine voxels away from its centre. A point with no voxel
+//! within reach takes its nearest voxel's label (unless the caller set a hard reach),
+//! and every point's distance to its nearest voxel comes back with the labels.
 
 use std::num::NonZero;
 
@@ -82,12 +87,19 @@ pub struct TransferParams {
     pub sigma: f64,
     /// Neighbours farther than this are ignored.
     pub max_distance: f64,
+    /// A point with no voxel within `max_distance` takes its nearest voxel's label
+    /// (`false`: -1). On unless the request set `max_distance` itself: a caller who asks
+    /// for a reach gets it as a hard limit.
+    pub nearest_beyond_reach: bool,
 }
 
 #[derive(Clone, Debug, Default)]
 pub struct TransferResult {
-    /// Row of the label matrix per point, -1 when no voxel is within reach.
+    /// Row of the label matrix per point, -1 when no voxel is within reach (and
+    /// `nearest_beyond_reach` is off).
     pub labels: Vec<i32>,
+    /// Distance from each point to its nearest voxel's cube, metres (0 inside a voxel).
+    pub distances: Vec<f32>,
     /// Cosine of each point's feature with its label (NaN when unlabelled).
     pub scores: Vec<f32>,
     /// `N x D` interpolated features (normalised), when asked for.
@@ -180,6 +192,17 @@ impl SceneIndex {
         self.volume.shards()[shard].feature(local)
     }
 
+    /// Squared distance from `p` to voxel `global`'s cube (0 inside it).
+    fn cube_distance_sq(&self, global: usize, p: &[f32; 3]) -> f64 {
+        let root = self.volume.root_cube();
+        let key = self.key(global);
+        let centre = root.centre_f32(key).to_array();
+        let half = root.voxel_size(key.level) / 2.0;
+        (0..3)
+            .map(|a| ((p[a] - centre[a]).abs() as f64 - half).max(0.0).powi(2))
+            .sum()
+    }
+
     /// `acc += weight * feature(global)`.
     fn add_feature(&self, global: usize, weight: f32, acc: &mut [f32]) {
         let (shard, local) = self.locate(global);
@@ -189,7 +212,7 @@ impl SceneIndex {
     }
 
     /// Defaults for a request's zero fields: K = 8, sigma = the finest voxel size,
-    /// reach = 4 sigma. Checks the rest.
+    /// reach = 4 sigma with the nearest voxel's label beyond it. Checks the rest.
     pub fn params(
         &self,
         k: u32,
@@ -212,7 +235,8 @@ impl SceneIndex {
                 "sigma {sigma} must be a positive number of metres"
             )));
         }
-        let max_distance = if max_distance == 0.0 {
+        let nearest_beyond_reach = max_distance == 0.0;
+        let max_distance = if nearest_beyond_reach {
             4.0 * sigma
         } else {
             max_distance as f64
@@ -226,6 +250,7 @@ impl SceneIndex {
             k,
             sigma,
             max_distance,
+            nearest_beyond_reach,
         })
     }
 
@@ -323,6 +348,7 @@ impl SceneIndex {
         let n = points.len();
         let mut labels_out = vec![-1i32; n];
         let mut scores_out = vec![f32::NAN; n];
+        let mut distances_out = vec![f32::NAN; n];
         // Features only when asked: N x D floats is the largest thing a transfer can hold.
         let mut features_out = want_features.then(|| vec![f32::NAN; n * dim]);
         const BLOCK: usize = 256;
@@ -334,26 +360,39 @@ impl SceneIndex {
             .chunks(BLOCK)
             .zip(labels_out.chunks_mut(BLOCK))
             .zip(scores_out.chunks_mut(BLOCK))
+            .zip(distances_out.chunks_mut(BLOCK))
             .zip(feature_blocks)
             .collect();
         // Blocks of 256 points: the budget is checked between them, so a long chunk stops
         // soon after its deadline or its caller.
         work.into_par_iter().try_for_each_init(
             || vec![0f32; dim],
-            |mean, (((block, labels_block), scores_block), mut features_block)| {
+            |mean, ((((block, labels_block), scores_block), distances_block), mut features_block)| {
                 budget.check()?;
                 for (i, p) in block.iter().enumerate() {
                     mean.fill(0.0);
                     let mut total = 0f64;
+                    let mut nearest: Option<(f64, usize)> = None;
                     if self.volume.voxel_count() > 0 {
                         for nn in self.tree.nearest_n::<SquaredEuclidean>(p, k) {
-                            let d2 = nn.distance as f64;
+                            let voxel = nn.item as usize;
+                            let d2 = self.cube_distance_sq(voxel, p);
+                            if nearest.is_none_or(|(best, _)| d2 < best) {
+                                nearest = Some((d2, voxel));
+                            }
                             if d2 > reach_sq {
                                 continue;
                             }
                             let w = (-d2 * inv_two_sigma_sq).exp();
                             total += w;
-                            self.add_feature(nn.item as usize, w as f32, mean);
+                            self.add_feature(voxel, w as f32, mean);
+                        }
+                    }
+                    if let Some((d2, voxel)) = nearest {
+                        distances_block[i] = d2.sqrt() as f32;
+                        if total <= 0.0 && params.nearest_beyond_reach {
+                            self.add_feature(voxel, 1.0, mean);
+                            total = 1.0;
                         }
                     }
                     let norm = mean.iter().map(|v| v * v).sum::<f32>().sqrt();
@@ -381,6 +420,7 @@ impl SceneIndex {
         Ok(TransferResult {
             labels: labels_out,
             scores: scores_out,
+            distances: distances_out,
             features: features_out,
         })
     }
@@ -426,35 +466,82 @@ mod tests {
     }
 
     #[test]
-    fn points_out_of_reach_and_empty_volumes_are_unlabelled_not_a_panic() {
+    fn a_point_out_of_reach_takes_its_nearest_voxel_unless_the_reach_was_set() {
         let (_dir, index) = index(500);
-        let labels = LabelMatrix::new(1, 4, vec![1.0, 0.0, 0.0, 0.0]).unwrap();
-        let params = index.params(0, 0.0, 0.0).unwrap();
-        let out = index
-            .transfer(
-                &[[1e6, 1e6, 1e6]],
-                &labels,
-                params,
-                false,
-                &crate::Budget::unlimited(),
-            )
+        let labels = LabelMatrix::new(2, 4, vec![1.0, 0.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0]).unwrap();
+        // 500 m off one side of the 1 km volume (f32 keeps distances exact to cm there).
+        let far = [1500f32, 500.0, 500.0];
+        let run = |index: &SceneIndex, params| {
+            index
+                .transfer(&[far], &labels, params, false, &crate::Budget::unlimited())
+                .unwrap()
+        };
+        // By default: the nearest voxel's label, scored, and how far it is.
+        let nearest = run(&index, index.params(0, 0.0, 0.0).unwrap());
+        // The voxel whose cube is nearest (all 500 are one size: near the centre-nearest).
+        let voxel = (0..500)
+            .min_by(|&a, &b| {
+                index
+                    .cube_distance_sq(a, &far)
+                    .total_cmp(&index.cube_distance_sq(b, &far))
+            })
             .unwrap();
-        assert_eq!(out.labels, vec![-1]);
-        assert!(out.scores[0].is_nan());
+        let feature = index.feature(voxel);
+        let best = if feature[0] >= feature[1] { 0 } else { 1 };
+        assert_eq!(nearest.labels, vec![best]);
+        assert!(nearest.scores[0].is_finite());
+        let centre = index
+            .volume()
+            .root_cube()
+            .centre_f32(index.key(voxel))
+            .to_array();
+        let to_centre = (0..3)
+            .map(|a| (far[a] - centre[a]).powi(2))
+            .sum::<f32>()
+            .sqrt();
+        assert!(
+            nearest.distances[0] > 400.0 && nearest.distances[0] < to_centre,
+            "{:?} vs {to_centre}",
+            nearest.distances
+        );
+        // A reach the caller set is a hard limit.
+        let limited = run(&index, index.params(0, 0.0, 1.0).unwrap());
+        assert_eq!(limited.labels, vec![-1]);
+        assert!(limited.scores[0].is_nan());
+        assert_eq!(limited.distances, nearest.distances);
 
         let (_dir, empty) = self::index(0);
         assert_eq!(empty.volume().voxel_count(), 0);
-        let params = empty.params(0, 0.0, 0.0).unwrap();
-        let out = empty
-            .transfer(
-                &[[0.0, 0.0, 0.0]],
-                &labels,
-                params,
-                false,
-                &crate::Budget::unlimited(),
-            )
-            .unwrap();
+        let out = run(&empty, empty.params(0, 0.0, 0.0).unwrap());
         assert_eq!(out.labels, vec![-1]);
+        assert!(out.distances[0].is_nan());
+    }
+
+    #[test]
+    fn distances_are_to_a_voxels_cube_so_a_coarse_voxel_covers_its_corners() {
+        let (_dir, index) = index(2_000);
+        let voxel = 123;
+        let key = index.key(voxel);
+        let root = index.volume().root_cube();
+        let half = root.voxel_size(key.level) as f32 / 2.0;
+        let centre = root.centre_f32(key).to_array();
+        let corner = centre.map(|c| c + half * 0.98);
+        assert_eq!(
+            index.cube_distance_sq(voxel, &corner),
+            0.0,
+            "inside its cube"
+        );
+        let outside = [centre[0] + half + 0.25, centre[1], centre[2]];
+        let d = index.cube_distance_sq(voxel, &outside).sqrt();
+        assert!((d - 0.25).abs() < 1e-4, "{d}");
+        // A point by a corner of the cube, far from its centre, is as near as the cube.
+        let beside = [
+            centre[0] + half + 0.01,
+            centre[1] + half * 0.9,
+            centre[2] - half * 0.9,
+        ];
+        let d = index.cube_distance_sq(voxel, &beside).sqrt();
+        assert!((d - 0.01).abs() < 1e-4, "{d}");
     }
 
     #[test]

@@ -184,6 +184,12 @@ struct FuseArgs {
     /// least --sigma); off by default, it cost mIoU on noisy depth.
     #[arg(long)]
     residual_sigma: bool,
+    /// Ablation: grazing views count as much as square ones.
+    #[arg(long)]
+    no_incidence_weight: bool,
+    /// Ablation: far views (feature cells spanning many voxels) count as much as near ones.
+    #[arg(long)]
+    no_distance_weight: bool,
     #[command(flatten)]
     geometry: GeometryArgs,
     /// Write the scene's mesh (from the multi-level TSDF) as a PLY.
@@ -564,6 +570,8 @@ fn fuse(args: FuseArgs) -> Result<()> {
         no_edge_taps: args.no_edge_taps,
         no_depth_fit: args.no_depth_fit,
         residual_sigma: args.residual_sigma,
+        no_incidence_weight: args.no_incidence_weight,
+        no_distance_weight: args.no_distance_weight,
         features: Some(args.extract.options()),
         feature_encoding: args.feature_encoding,
         reconstruction: args.reconstruct.options(),

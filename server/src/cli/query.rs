@@ -419,7 +419,8 @@ pub struct TransferArgs {
     points: PathBuf,
     #[command(flatten)]
     labels: LabelArgs,
-    /// Output: int32 (N,) row indices of the labels (-1: no voxel within reach).
+    /// Output: int32 (N,) row indices of the labels (-1: no voxel within a
+    /// --max-distance given; without one, a point beyond reach takes its nearest voxel's).
     #[arg(long)]
     out: PathBuf,
     /// Also write float32 (N,) cosine scores here.
@@ -428,10 +429,20 @@ pub struct TransferArgs {
     /// Also write float32 (N, D) interpolated features here.
     #[arg(long)]
     features_out: Option<PathBuf>,
+    /// Also write float32 (N,) distances here: each point's to its nearest voxel's cube,
+    /// metres (0 inside one).
+    #[arg(long)]
+    distances_out: Option<PathBuf>,
+    /// Neighbours per point (0: the server's default, 8).
     #[arg(long, default_value_t = 0)]
     k: u32,
+    /// Gaussian scale of the neighbour weights, metres (0: the finest voxel size).
     #[arg(long, default_value_t = 0.0)]
     sigma: f32,
+    /// Hard reach, metres: a point with no voxel this near gets -1 (0: 4 sigma, beyond
+    /// which a point takes its nearest voxel's label).
+    #[arg(long, default_value_t = 0.0)]
+    max_distance: f32,
 }
 
 fn prompts(list: &str) -> Vec<String> {
@@ -529,6 +540,7 @@ pub async fn transfer(args: TransferArgs) -> Result<()> {
     let options = lesv_client::TransferOptions {
         k: args.k,
         sigma: args.sigma,
+        max_distance: args.max_distance,
         return_features: args.features_out.is_some(),
         ..Default::default()
     };
@@ -543,6 +555,12 @@ pub async fn transfer(args: TransferArgs) -> Result<()> {
     npy::write_i32(&args.out, &[out.labels.len()], &out.labels)?;
     if let Some(path) = &args.scores_out {
         npy::write_f32(path, &[out.scores.len()], &out.scores)?;
+    }
+    if let Some(path) = &args.distances_out {
+        if out.distances.len() != out.labels.len() {
+            anyhow::bail!("the server sent no distances (it is older than lesv 0.3)");
+        }
+        npy::write_f32(path, &[out.distances.len()], &out.distances)?;
     }
     if let Some(path) = &args.features_out {
         let dim = if out.labels.is_empty() {

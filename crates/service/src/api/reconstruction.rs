@@ -276,6 +276,8 @@ impl Reconstruction for ReconstructionService {
                 no_edge_taps: false,
                 no_depth_fit: false,
                 residual_sigma: false,
+                no_incidence_weight: false,
+                no_distance_weight: false,
                 reconstruction: o.reconstruction.map(reconstruct_options).transpose()?,
                 svraster: Some(o.svraster).filter(|s| !s.is_empty()).map(Into::into),
             },

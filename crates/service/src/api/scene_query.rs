@@ -548,6 +548,7 @@ impl SceneQuery for SceneQueryService {
                         labels: r.labels,
                         scores: r.scores,
                         features: r.features.unwrap_or_default(),
+                        distances: r.distances,
                     };
                     offset += n;
                     response
