@@ -205,10 +205,9 @@ mod tests {
 
     use super::*;
 
-    #[test]
-    fn a_plane_renders_at_its_depth_and_confidence_falls_with_disagreement() {
-        // Two triangles: the square [0, 1]^2 at z = 0.5, seen from (0.5, 0.5, 3) looking down.
-        let mesh = Mesh {
+    /// Two triangles: the square [0, 1]^2 at z = 0.5.
+    fn unit_square() -> Mesh {
+        Mesh {
             vertices: vec![
                 [0.0, 0.0, 0.5],
                 [1.0, 0.0, 0.5],
@@ -217,7 +216,13 @@ mod tests {
             ],
             triangles: vec![[0, 1, 2], [0, 2, 3]],
             ..Default::default()
-        };
+        }
+    }
+
+    #[test]
+    fn a_plane_renders_at_its_depth_and_confidence_falls_with_disagreement() {
+        // The square seen from (0.5, 0.5, 3) looking down.
+        let mesh = unit_square();
         let frame = Frame::looking_down_for_tests(DVec3::new(0.5, 0.5, 3.0), 64, 64, 40.0);
         let depth = render_depth(&mesh, &frame, 32, 32); // half resolution
         let centre = depth[16 * 32 + 16];
@@ -258,16 +263,7 @@ mod tests {
 
     #[test]
     fn a_view_off_by_three_percent_is_fitted_back_onto_the_mesh() {
-        let mesh = Mesh {
-            vertices: vec![
-                [0.0, 0.0, 0.5],
-                [1.0, 0.0, 0.5],
-                [1.0, 1.0, 0.5],
-                [0.0, 1.0, 0.5],
-            ],
-            triangles: vec![[0, 1, 2], [0, 2, 3]],
-            ..Default::default()
-        };
+        let mesh = unit_square();
         let frame = Frame::looking_down_for_tests(DVec3::new(0.5, 0.5, 1.5), 64, 64, 40.0);
         let rendered = render_depth(&mesh, &frame, 64, 64);
         // The sensor reads 3 % short, and a tenth of its pixels are something else
@@ -299,5 +295,31 @@ mod tests {
         // Too little overlap says nothing.
         let empty = vec![f32::NAN; rendered.len()];
         assert_eq!(fit_depth(&empty, &sensor), None);
+    }
+
+    #[test]
+    fn incidence_is_one_straight_on_and_falls_with_the_rays_angle() {
+        let frame = Frame::looking_down_for_tests(DVec3::new(0.5, 0.5, 1.5), 64, 64, 40.0);
+        let (depth, incidence) = render_depth_incidence(&unit_square(), &frame, 64, 64);
+        let plain = render_depth(&unit_square(), &frame, 64, 64);
+        assert!(
+            depth
+                .iter()
+                .zip(&plain)
+                .all(|(a, b)| a.to_bits() == b.to_bits())
+        );
+        // Where depth is NaN, so is the incidence; elsewhere the plane faces the camera,
+        // so the cosine is that of the pixel's ray with the optical axis.
+        for (i, (&d, &c)) in depth.iter().zip(&incidence).enumerate() {
+            assert_eq!(d.is_nan(), c.is_nan(), "pixel {i}");
+            if d.is_nan() {
+                continue;
+            }
+            let (x, y) = ((i % 64) as f64 + 0.5 - 32.0, (i / 64) as f64 + 0.5 - 32.0);
+            let want = 1.0 / (1.0 + (x * x + y * y) / (40.0 * 40.0)).sqrt();
+            assert!((c as f64 - want).abs() < 1e-4, "pixel {i}: {c} vs {want}");
+        }
+        let off_axis = incidence[2 * 64 + 2];
+        assert!(off_axis.is_nan() || off_axis < 0.8, "{off_axis}");
     }
 }
