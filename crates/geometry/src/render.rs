@@ -171,9 +171,13 @@ pub struct DepthFit {
 /// Pixels a [`fit_depth`] needs: fewer say too little about a view's scale.
 pub const MIN_FIT_PIXELS: usize = 256;
 
+/// The least share of a view's valid depth pixels a [`fit_depth`] needs: a tile whose mesh
+/// covers a sliver of the view (a far corner, all noise) says little about its scale.
+pub const MIN_FIT_SHARE: f64 = 0.05;
+
 /// A robust fit of the view's depth scale against the mesh's depth (`mesh_depth`, NaN
-/// where the mesh has none); `None` when fewer than [`MIN_FIT_PIXELS`] pixels agree
-/// within 20 %. A depth sensor's miscalibration and drift are mostly such a scale; the
+/// where the mesh has none); `None` when fewer than [`MIN_FIT_PIXELS`] pixels, or
+/// [`MIN_FIT_SHARE`] of the view's valid ones, agree within 20 %. A depth sensor's miscalibration and drift are mostly such a scale; the
 /// mesh, fused from every view, averages them out, so each view can be brought onto it.
 pub fn fit_depth(mesh_depth: &[f32], depth: &DepthMap) -> Option<DepthFit> {
     let pairs: Vec<(f32, f32)> = mesh_depth
@@ -183,7 +187,12 @@ pub fn fit_depth(mesh_depth: &[f32], depth: &DepthMap) -> Option<DepthFit> {
         .map(|(&m, &d)| (m, d))
         .filter(|(m, d)| (0.8..1.25).contains(&(m / d)))
         .collect();
-    if pairs.len() < MIN_FIT_PIXELS {
+    let valid = depth
+        .data
+        .iter()
+        .filter(|d| d.is_finite() && **d > 0.0)
+        .count();
+    if pairs.len() < MIN_FIT_PIXELS.max((valid as f64 * MIN_FIT_SHARE) as usize) {
         return None;
     }
     let median = |mut values: Vec<f32>| {
@@ -292,9 +301,23 @@ mod tests {
             .find(|&i| rendered[i].is_finite() && i % 10 != 0)
             .unwrap();
         assert_eq!(conf[i], 255);
-        // Too little overlap says nothing.
+        // Too little overlap says nothing: no mesh, or a mesh over a sliver of the view
+        // (300 pixels, enough in number but under 5 % of a fully valid 128 x 128 view).
         let empty = vec![f32::NAN; rendered.len()];
         assert_eq!(fit_depth(&empty, &sensor), None);
+        let everywhere = DepthMap {
+            width: 128,
+            height: 128,
+            data: vec![2.0; 128 * 128],
+        };
+        let sliver: Vec<f32> = (0..128 * 128)
+            .map(|i| if i < 300 { 2.06 } else { f32::NAN })
+            .collect();
+        assert_eq!(fit_depth(&sliver, &everywhere), None);
+        let half: Vec<f32> = (0..128 * 128)
+            .map(|i| if i < 8192 { 2.06 } else { f32::NAN })
+            .collect();
+        assert!((fit_depth(&half, &everywhere).unwrap().scale - 1.03).abs() < 1e-4);
     }
 
     #[test]
