@@ -153,9 +153,13 @@ def plain_transfer(centres, features, size, points, labels, k=8):
     size), -1 where none is in reach. Voxels are cells of one grid, so the candidates
     are the cells within 4 cells of the point's."""
     sigma, reach = size, 4.0 * size
-    keys = np.floor(centres / size).astype(np.int64)
     span = 1 << 20
-    flat = ((keys[:, 0] + span // 2) * span + (keys[:, 1] + span // 2)) * span + keys[:, 2] + span // 2
+
+    def flat_key(cells):  # one int64 per cell (|index| < 2^19 per axis)
+        c = cells + span // 2
+        return (c[:, 0] * span + c[:, 1]) * span + c[:, 2]
+
+    flat = flat_key(np.floor(centres / size).astype(np.int64))
     order = np.argsort(flat)
     flat = flat[order]
     cell = np.floor(points / size).astype(np.int64)
@@ -169,8 +173,7 @@ def plain_transfer(centres, features, size, points, labels, k=8):
                 gap = np.maximum(np.abs([dx, dy, dz]) - 1, 0) * size
                 if np.sqrt((gap ** 2).sum()) > reach:
                     continue
-                c = cell + [dx, dy, dz]
-                q = ((c[:, 0] + span // 2) * span + (c[:, 1] + span // 2)) * span + c[:, 2] + span // 2
+                q = flat_key(cell + [dx, dy, dz])
                 at = np.minimum(np.searchsorted(flat, q), len(flat) - 1)
                 hit = flat[at] == q
                 idx = order[at]

@@ -192,12 +192,8 @@ fn fuse_frame(
                     inv_two_beta_sq as f32,
                 ));
                 let taps = taps::taps(&data.features, u, px_v, w, h, edge);
-                taps::add_taps(
-                    &data.features,
-                    taps,
-                    ws,
-                    &mut feature[v * dim..(v + 1) * dim],
-                );
+                data.features
+                    .add_taps(taps, ws, &mut feature[v * dim..(v + 1) * dim]);
                 if let Some(rgb) = data.rgb.at_image_pixel(u, px_v, w, h) {
                     for c in 0..3 {
                         colour[v * 3 + c] += ws * rgb[c] as f32;

@@ -9,7 +9,7 @@
 //! can offer) stay, and the cell under the voxel's own pixel always agrees when its
 //! depth does. The GPU kernel (`shaders/fuse.wgsl`) does the same arithmetic.
 
-use lesv_scene::{DepthMap, FeatureMap};
+use lesv_scene::{BilinearTaps, DepthMap, FeatureMap};
 
 /// Each feature cell's depth range, `(min, max)` over the valid depth pixels it covers
 /// (`(+inf, -inf)` for a cell without any: no evidence, so its taps keep their weight).
@@ -63,10 +63,9 @@ impl CellDepths {
 /// depth map resolves): the plain bilinear weights are used instead of dividing by ~0.
 pub const MIN_TAP_WEIGHT: f32 = 1e-3;
 
-/// The four bilinear taps of image pixel `(u, v)`: cells `[(y0, x0), (y0, x1), (y1, x0),
-/// (y1, x1)]` and their weights, summing to 1. With `edge` = `Some((cells, z, scale,
-/// inv_two_beta_sq))`, each weight is multiplied by its cell's depth agreement with `z`
-/// and the four renormalised (see the module's comment).
+/// The bilinear taps of image pixel `(u, v)` ([`FeatureMap::bilinear_taps`]). With
+/// `edge` = `Some((cells, z, scale, inv_two_beta_sq))`, each weight is multiplied by its
+/// cell's depth agreement with `z` and the four renormalised (see the module's comment).
 #[inline]
 pub fn taps(
     map: &FeatureMap,
@@ -75,54 +74,20 @@ pub fn taps(
     image_w: u32,
     image_h: u32,
     edge: Option<(&CellDepths, f32, f32, f32)>,
-) -> ([(usize, usize); 4], [f32; 4]) {
-    let fx = (u * map.width as f64 / image_w as f64 - 0.5).clamp(0.0, (map.width - 1) as f64);
-    let fy = (v * map.height as f64 / image_h as f64 - 0.5).clamp(0.0, (map.height - 1) as f64);
-    let (x0, y0) = (fx.floor() as usize, fy.floor() as usize);
-    let (x1, y1) = ((x0 + 1).min(map.width - 1), (y0 + 1).min(map.height - 1));
-    let (tx, ty) = ((fx - x0 as f64) as f32, (fy - y0 as f64) as f32);
-    let cells = [(y0, x0), (y0, x1), (y1, x0), (y1, x1)];
-    let mut weights = [
-        (1.0 - tx) * (1.0 - ty),
-        tx * (1.0 - ty),
-        (1.0 - tx) * ty,
-        tx * ty,
-    ];
+) -> BilinearTaps {
+    let mut taps = map.bilinear_taps(u, v, image_w, image_h);
     if let Some((depths, z, scale, inv_two_beta_sq)) = edge {
-        let mut agreed = weights;
-        for (w, &(r, c)) in agreed.iter_mut().zip(&cells) {
+        let mut agreed = taps.weights;
+        for (w, &(r, c)) in agreed.iter_mut().zip(&taps.cells) {
             let gap = depths.gap(r, c, z, scale);
             *w *= (-gap * gap * inv_two_beta_sq).exp();
         }
         let sum: f32 = agreed.iter().sum();
         if sum >= MIN_TAP_WEIGHT {
-            weights = agreed.map(|w| w / sum);
+            taps.weights = agreed.map(|w| w / sum);
         }
     }
-    (cells, weights)
-}
-
-/// `out += weight * (the taps' blend of the map's cells)`, the four cells' slices zipped
-/// so that the loop vectorises.
-#[inline]
-pub fn add_taps(
-    map: &FeatureMap,
-    (cells, weights): ([(usize, usize); 4], [f32; 4]),
-    weight: f32,
-    out: &mut [f32],
-) {
-    let [w00, w01, w10, w11] = weights.map(|w| w * weight);
-    let (a, b) = (
-        map.cell(cells[0].0, cells[0].1),
-        map.cell(cells[1].0, cells[1].1),
-    );
-    let (c, d) = (
-        map.cell(cells[2].0, cells[2].1),
-        map.cell(cells[3].0, cells[3].1),
-    );
-    for ((((o, a), b), c), d) in out.iter_mut().zip(a).zip(b).zip(c).zip(d) {
-        *o += w00 * a + w01 * b + w10 * c + w11 * d;
-    }
+    taps
 }
 
 #[cfg(test)]
@@ -153,7 +118,7 @@ mod tests {
         assert_eq!(cells.ranges, vec![[1.0, 1.0], [3.0, 3.0]]);
         // Halfway between the cell centres: plain bilinear mixes the two halves.
         let mut plain = [0.0; 2];
-        add_taps(&map, taps(&map, 4.0, 2.0, 8, 4, None), 1.0, &mut plain);
+        map.add_taps(taps(&map, 4.0, 2.0, 8, 4, None), 1.0, &mut plain);
         assert!((plain[0] - 0.5).abs() < 1e-6 && (plain[1] - 0.5).abs() < 1e-6);
         // A voxel at 1 m takes the near cell alone, one at 3 m the wall alone.
         let beta = 0.05f32;
@@ -161,7 +126,7 @@ mod tests {
         for (z, want) in [(1.0, [1.0, 0.0]), (3.0, [0.0, 1.0])] {
             let mut out = [0.0; 2];
             let t = taps(&map, 4.0, 2.0, 8, 4, Some((&cells, z, 1.0, inv)));
-            add_taps(&map, t, 1.0, &mut out);
+            map.add_taps(t, 1.0, &mut out);
             assert!(
                 (out[0] - want[0]).abs() < 1e-6 && (out[1] - want[1]).abs() < 1e-6,
                 "{z}: {out:?}"
@@ -176,7 +141,7 @@ mod tests {
                 .collect(),
         };
         let cells = CellDepths::new(&short, 2, 1);
-        let (_, w) = taps(&map, 4.0, 2.0, 8, 4, Some((&cells, 3.0, 1.03, inv)));
+        let w = taps(&map, 4.0, 2.0, 8, 4, Some((&cells, 3.0, 1.03, inv))).weights;
         assert!(w[0] < 1e-6 && (w[1] - 1.0).abs() < 1e-6, "{w:?}");
     }
 
@@ -185,8 +150,8 @@ mod tests {
         let (map, cells) = edge_scene();
         let inv = 1.0 / (2.0 * 0.05f32 * 0.05);
         // 2 m: neither the near cell nor the wall.
-        let (_, agreed) = taps(&map, 4.0, 2.0, 8, 4, Some((&cells, 2.0, 1.0, inv)));
-        let (_, plain) = taps(&map, 4.0, 2.0, 8, 4, None);
+        let agreed = taps(&map, 4.0, 2.0, 8, 4, Some((&cells, 2.0, 1.0, inv)));
+        let plain = taps(&map, 4.0, 2.0, 8, 4, None);
         assert_eq!(agreed, plain);
         // And a cell without depth keeps its weight: nothing says it shows another surface.
         let hole = DepthMap {
@@ -197,7 +162,7 @@ mod tests {
                 .collect(),
         };
         let cells = CellDepths::new(&hole, 2, 1);
-        let (_, w) = taps(&map, 4.0, 2.0, 8, 4, Some((&cells, 1.0, 1.0, inv)));
+        let w = taps(&map, 4.0, 2.0, 8, 4, Some((&cells, 1.0, 1.0, inv))).weights;
         assert!(
             (w[0] - 0.5).abs() < 1e-6 && (w[1] - 0.5).abs() < 1e-6,
             "{w:?}"

@@ -54,8 +54,7 @@ impl FeatureMap {
         self.add_bilinear(u, v, image_w, image_h, 1.0, out);
     }
 
-    /// `out += weight * sample_bilinear(u, v, ...)`, in one pass (the four taps' slices are
-    /// zipped, so the loop vectorises).
+    /// `out += weight * sample_bilinear(u, v, ...)`, in one pass.
     pub fn add_bilinear(
         &self,
         u: f64,
@@ -65,24 +64,48 @@ impl FeatureMap {
         weight: f32,
         out: &mut [f32],
     ) {
+        self.add_taps(self.bilinear_taps(u, v, image_w, image_h), weight, out);
+    }
+
+    /// The four bilinear taps of image pixel `(u, v)`: cells `[(y0, x0), (y0, x1),
+    /// (y1, x0), (y1, x1)]` and their weights, summing to 1.
+    #[inline]
+    pub fn bilinear_taps(&self, u: f64, v: f64, image_w: u32, image_h: u32) -> BilinearTaps {
         let fx = (u * self.width as f64 / image_w as f64 - 0.5).clamp(0.0, (self.width - 1) as f64);
         let fy =
             (v * self.height as f64 / image_h as f64 - 0.5).clamp(0.0, (self.height - 1) as f64);
         let (x0, y0) = (fx.floor() as usize, fy.floor() as usize);
         let (x1, y1) = ((x0 + 1).min(self.width - 1), (y0 + 1).min(self.height - 1));
         let (tx, ty) = ((fx - x0 as f64) as f32, (fy - y0 as f64) as f32);
-        let [w00, w01, w10, w11] = [
-            weight * (1.0 - tx) * (1.0 - ty),
-            weight * tx * (1.0 - ty),
-            weight * (1.0 - tx) * ty,
-            weight * tx * ty,
-        ];
-        let (a, b) = (self.cell(y0, x0), self.cell(y0, x1));
-        let (c, d) = (self.cell(y1, x0), self.cell(y1, x1));
+        BilinearTaps {
+            cells: [(y0, x0), (y0, x1), (y1, x0), (y1, x1)],
+            weights: [
+                (1.0 - tx) * (1.0 - ty),
+                tx * (1.0 - ty),
+                (1.0 - tx) * ty,
+                tx * ty,
+            ],
+        }
+    }
+
+    /// `out += weight * (the taps' blend of the cells)`, the four cells' slices zipped so
+    /// that the loop vectorises.
+    #[inline]
+    pub fn add_taps(&self, taps: BilinearTaps, weight: f32, out: &mut [f32]) {
+        let [w00, w01, w10, w11] = taps.weights.map(|w| w * weight);
+        let [a, b, c, d] = taps.cells.map(|(r, col)| self.cell(r, col));
         for ((((o, a), b), c), d) in out.iter_mut().zip(a).zip(b).zip(c).zip(d) {
             *o += w00 * a + w01 * b + w10 * c + w11 * d;
         }
     }
+}
+
+/// Four cells of a feature map and their weights (see [`FeatureMap::bilinear_taps`]).
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct BilinearTaps {
+    /// `(row, col)` of each tap.
+    pub cells: [(usize, usize); 4],
+    pub weights: [f32; 4],
 }
 
 /// 8-bit RGB, row-major.
