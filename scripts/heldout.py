@@ -55,6 +55,7 @@ CONFIGS = {
     "residual-sigma": ["--residual-sigma"],
     "no-incidence": ["--no-incidence-weight"],
     "no-distance": ["--no-distance-weight"],
+    "refine": ["--refine-share", "0.1"],
     "method": ["--no-edge-taps", "--no-depth-fit", "--no-incidence-weight",
                "--no-distance-weight"],
 }

@@ -25,6 +25,7 @@ pub mod gpu;
 mod mesh_spill;
 mod octree;
 mod progress;
+pub mod refine;
 mod shards;
 pub mod taps;
 mod tile_geometry;
@@ -95,6 +96,9 @@ pub struct FusionOptions {
     pub device: ComputeDevice,
     /// Corrections of each view's samples beyond the method's formulas.
     pub refinements: Refinements,
+    /// Finer where it matters ([`refine`]): at most this share of the finest voxels is
+    /// split once below `voxel_size` where depth and features are sharp (0: never).
+    pub refine_share: f64,
 }
 
 /// Corrections of each view's samples beyond the method's formulas, each its own switch
@@ -140,6 +144,12 @@ impl Default for Refinements {
     }
 }
 
+/// [`FusionOptions::refine_share`]'s default: off. Splitting up to 10 % of the finest
+/// voxels changed the held-out tuning scenes by -0.6 to +0.5 mIoU, -0.03 on average
+/// (README, "Fusion accuracy"): the features, a ViT patch per 8 pixels, are coarser
+/// than the voxels already, so children mostly repeat their parent's feature.
+pub const DEFAULT_REFINE_SHARE: f64 = 0.0;
+
 impl Default for FusionOptions {
     fn default() -> Self {
         FusionOptions {
@@ -160,6 +170,7 @@ impl Default for FusionOptions {
             feature_encoding: FeatureEncoding::F16,
             device: ComputeDevice::Auto,
             refinements: Refinements::default(),
+            refine_share: DEFAULT_REFINE_SHARE,
         }
     }
 }
@@ -198,6 +209,8 @@ pub struct FusionReport {
     pub samples: u64,
     /// The views' fitted depth scales, when fitted (`Refinements::fit_depth_scale`).
     pub depth_fit: Option<DepthFitReport>,
+    /// Finest voxels split below `voxel_size` ([`refine`]).
+    pub refined: refine::RefineReport,
     /// Wall time per stage, seconds, in the order the stages first ran (tile stages
     /// summed over the tiles).
     pub stage_seconds: Vec<(String, f64)>,
@@ -267,6 +280,7 @@ pub fn fuse(
         beta,
     } = grid;
     let keys = octree::allocate_leaves(&mut store, &grid, &run)?;
+    let (keys, refined) = refine::split_sharp(&mut store, &grid, keys, options.refine_share, &run)?;
 
     // Geometry and fusion run tile by tile (see `tiles`); a scene within one batch of
     // voxels is a single tile.
@@ -318,6 +332,7 @@ pub fn fuse(
             "job": options.provenance,
         }),
         radiance_sh_degree: radiance.map(|r| r.sh_degree()),
+        base_level: Some(level),
     };
     let writer = VolumeWriter::create(scenes_root, spec, options.replace)?;
     let mut shards = ShardGatherer::new(writer, radiance, dim, batch, keys.len());
@@ -409,6 +424,7 @@ pub fn fuse(
         geometry: geometry_report,
         samples,
         depth_fit: DepthFitReport::of(&mut depth_scales),
+        refined,
         stage_seconds: clock.finish(),
         tiles: tiles.len(),
         device,

@@ -163,6 +163,7 @@ fn octree_leaves_are_disjoint_and_coarser_far_from_the_cameras() {
         voxel_size: Some(0.01),
         octree_levels: 4,
         confidence: false,
+        refine_share: 0.0,
         ..Default::default()
     };
     fuse(&scene, data.path(), "oct", &options, None, &|_| {}).unwrap();
@@ -251,4 +252,107 @@ fn views_off_by_their_own_scale_are_fitted_back_and_clean_ones_left_alone() {
         "{noisy:?}"
     );
     assert!(clean.max_correction < 0.005, "{clean:?}");
+}
+
+#[test]
+fn sharp_voxels_are_split_within_the_budget_on_small_things_and_nothing_else_moves() {
+    let scene_dir = tempfile::tempdir().unwrap();
+    let data = tempfile::tempdir().unwrap();
+    synthetic::generate(
+        scene_dir.path(),
+        &SyntheticOptions {
+            frames: 24,
+            geometry: synthetic::Geometry::Cluttered,
+            ..Default::default()
+        },
+    )
+    .unwrap();
+    let scene = read_scene(scene_dir.path()).unwrap();
+    let options = |share: f64| FusionOptions {
+        refine_share: share,
+        batch_voxels: 30_000,
+        ..Default::default()
+    };
+    let plain = fuse(&scene, data.path(), "plain", &options(0.0), None, &|_| {}).unwrap();
+    // A share small enough to bind: more voxels are sharp than 0.5 % of the finest.
+    let share = 0.005;
+    let fine = fuse(&scene, data.path(), "fine", &options(share), None, &|_| {}).unwrap();
+    assert_eq!(plain.refined.split, 0);
+    let keys = |id: &str| -> Vec<VoxelKey> {
+        let volume = Volume::open(&data.path().join(id)).unwrap();
+        volume.voxels().map(|(_, _, k)| k).collect()
+    };
+    let (before, after) = (keys("plain"), keys("fine"));
+    let level = plain.level;
+    let finest = before.iter().filter(|k| k.level == level).count() as u64;
+    let r = fine.refined;
+    eprintln!("{r:?} of {finest} finest voxels; {} tiles", fine.tiles);
+    assert!(r.split > 100);
+    // The budget counts the finest voxels allocated, a few of which no view then saw.
+    let budget = finest as f64 * share;
+    assert!(
+        (r.split as f64) >= budget.floor() && (r.split as f64) < budget * 1.05,
+        "{} split, a budget of {budget} for {finest} finest voxels",
+        r.split
+    );
+    assert!(r.children >= r.split && r.children <= 8 * r.split);
+    // The split voxels' children replace them; every other leaf is where it was. (A
+    // voxel no view saw is dropped when stored, a child as any other, so the stored
+    // counts may fall a little short of the report's.)
+    let children: Vec<&VoxelKey> = after.iter().filter(|k| k.level == level + 1).collect();
+    assert!(children.len() as u64 <= r.children && children.len() as u64 * 100 >= r.children * 98);
+    let parent = |k: &VoxelKey| VoxelKey::new(level, k.i >> 1, k.j >> 1, k.k >> 1).unwrap();
+    let parents: std::collections::BTreeSet<VoxelKey> =
+        children.iter().map(|k| parent(k)).collect();
+    assert!(parents.len() as u64 <= r.split && parents.len() as u64 * 100 >= r.split * 98);
+    let before_set: std::collections::HashSet<VoxelKey> = before.iter().copied().collect();
+    let kept: Vec<&VoxelKey> = after.iter().filter(|k| k.level <= level).collect();
+    assert!(
+        kept.iter()
+            .all(|k| before_set.contains(k) && !parents.contains(k)),
+        "an unsplit leaf moved"
+    );
+    let gone = before.len() - kept.len();
+    assert!(
+        gone as u64 * 100 >= r.split * 97 && gone as u64 <= r.split,
+        "{gone} leaves gone for {} split",
+        r.split
+    );
+    // The volume says which level is the voxel size, so query defaults do not shrink.
+    let volume = Volume::open(&data.path().join("fine")).unwrap();
+    assert_eq!(
+        (volume.manifest().base_level, volume.manifest().max_level),
+        (Some(level), level + 1)
+    );
+    let index = SceneIndex::build(volume);
+    assert!((index.base_voxel_size() - fine.voxel_size).abs() < 1e-9);
+    assert!((index.finest_voxel_size() - fine.voxel_size / 2.0).abs() < 1e-9);
+    // Splits go to small and thin things: label each voxel by the ground-truth points
+    // nearest it; the split ones are objects (not floor, walls or ceiling) far more
+    // often than voxels are in general.
+    let points: Vec<[f32; 3]> =
+        lesv_scene::read_points(&scene_dir.path().join("gt/points.npy")).unwrap();
+    let (_, truth) = lesv_scene::npy::read_i32(&scene_dir.path().join("gt/labels.npy")).unwrap();
+    let mut object = vec![None; index.volume().voxel_count()];
+    for (voxel, label) in index.nearest_voxels(&points).into_iter().zip(&truth) {
+        object[voxel] = Some(*label > 2);
+    }
+    let share_of_objects = |pick: &dyn Fn(&VoxelKey) -> bool| {
+        let picked: Vec<bool> = after
+            .iter()
+            .zip(&object)
+            .filter(|(k, o)| pick(k) && o.is_some())
+            .map(|(_, o)| o.unwrap())
+            .collect();
+        picked.iter().filter(|&&o| o).count() as f64 / picked.len() as f64
+    };
+    let (split, all) = (
+        share_of_objects(&|k| k.level > level),
+        share_of_objects(&|_| true),
+    );
+    eprintln!("objects: {split:.3} of split voxels, {all:.3} of all");
+    assert!(split > 1.5 * all, "split {split:.3} vs all {all:.3}");
+    // A share outside [0, 1] is refused.
+    let err = fuse(&scene, data.path(), "bad", &options(1.5), None, &|_| {}).unwrap_err();
+    assert!(err.to_string().contains("refine share"), "{err}");
 }

@@ -130,6 +130,10 @@ pub struct JobOptions {
     pub no_incidence_weight: bool,
     #[serde(default)]
     pub no_distance_weight: bool,
+    /// Share of the finest voxels that may be split below the voxel size where the scene
+    /// is sharp (`None`: the fusion's default; 0: never).
+    #[serde(default)]
+    pub refine_share: Option<f64>,
     /// How frames without depth are reconstructed (`None`: the defaults).
     #[serde(default)]
     pub reconstruction: Option<lesv_radiance::ReconstructOptions>,

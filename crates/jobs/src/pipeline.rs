@@ -85,6 +85,7 @@ impl JobOptions {
                 incidence_weight: !self.no_incidence_weight,
                 distance_weight: !self.no_distance_weight,
             },
+            refine_share: self.refine_share.unwrap_or(d.refine_share),
             ..d
         }
     }

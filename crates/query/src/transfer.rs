@@ -26,8 +26,11 @@ pub struct SceneIndex {
     /// Global index of each shard's first voxel, plus the total at the end.
     shard_starts: Vec<usize>,
     finest_voxel_size: f64,
+    /// The edge fusion was asked for (the manifest's base level): the scale of defaults.
+    base_voxel_size: f64,
     bounds: [[f32; 3]; 2],
-    /// The features on a GPU, when the server scans there.
+    /// Each voxel's surface normal, computed on the first transfer ([`Self::normals`]).
+    normals: std::sync::OnceLock<Vec<[f32; 3]>>,
     /// Where this scene's scans run (the CPU unless the catalog chose a device).
     scan: Box<dyn crate::ScanBackend>,
 }
@@ -91,6 +94,13 @@ pub struct TransferParams {
     /// (`false`: -1). On unless the request set `max_distance` itself: a caller who asks
     /// for a reach gets it as a hard limit.
     pub nearest_beyond_reach: bool,
+    /// Surface-aware weights: each neighbour's weight is also multiplied by
+    /// `exp(-h^2 / (2 plane_sigma^2))`, `h` the point's distance from the neighbour's
+    /// tangent plane (its normal from the voxel centres around it), so that a point takes
+    /// the surface it lies on rather than one meeting it at an edge. `None`: off, the
+    /// default of every request: on the held-out tuning scenes it cost 0.08 to 0.13 mIoU
+    /// (README, "Fusion accuracy"); the K-blend's averaging is worth more than the edge.
+    pub plane_sigma: Option<f64>,
 }
 
 #[derive(Clone, Debug, Default)]
@@ -129,12 +139,15 @@ impl SceneIndex {
         shard_starts.push(centres.len());
         let tree = ImmutableKdTree::new_from_slice(&centres);
         let finest_voxel_size = root.voxel_size(finest_level);
+        let base_voxel_size = root.voxel_size(volume.manifest().base_level().min(finest_level));
         SceneIndex {
             volume,
             tree,
             shard_starts,
             finest_voxel_size,
+            base_voxel_size,
             bounds: [lo, hi],
+            normals: std::sync::OnceLock::new(),
             scan: Box::new(crate::CpuScan),
         }
     }
@@ -166,6 +179,12 @@ impl SceneIndex {
 
     pub fn finest_voxel_size(&self) -> f64 {
         self.finest_voxel_size
+    }
+
+    /// The voxel size the volume was fused at; voxels split finer where the scene is
+    /// sharp make [`Self::finest_voxel_size`] smaller than this.
+    pub fn base_voxel_size(&self) -> f64 {
+        self.base_voxel_size
     }
 
     /// Min and max voxel centre.
@@ -203,6 +222,28 @@ impl SceneIndex {
             .sum()
     }
 
+    /// Each voxel's unit normal: the direction in which its [`NORMAL_NEIGHBOURS`] nearest
+    /// centres spread least (the plane they lie on); zero where they do not span a plane.
+    fn normals(&self) -> &[[f32; 3]] {
+        self.normals.get_or_init(|| {
+            let k = NonZero::new(NORMAL_NEIGHBOURS.min(self.volume.voxel_count()).max(1)).unwrap();
+            let root = self.volume.root_cube();
+            (0..self.volume.voxel_count())
+                .into_par_iter()
+                .map(|v| {
+                    let c = root.centre_f32(self.key(v)).to_array();
+                    let near: Vec<[f32; 3]> = self
+                        .tree
+                        .nearest_n::<SquaredEuclidean>(&c, k)
+                        .iter()
+                        .map(|nn| root.centre_f32(self.key(nn.item as usize)).to_array())
+                        .collect();
+                    plane_normal(&near)
+                })
+                .collect()
+        })
+    }
+
     /// `acc += weight * feature(global)`.
     fn add_feature(&self, global: usize, weight: f32, acc: &mut [f32]) {
         let (shard, local) = self.locate(global);
@@ -211,7 +252,7 @@ impl SceneIndex {
             .add_scaled(local, weight, acc);
     }
 
-    /// Defaults for a request's zero fields: K = 8, sigma = the finest voxel size,
+    /// Defaults for a request's zero fields: K = 8, sigma = the fused voxel size,
     /// reach = 4 sigma with the nearest voxel's label beyond it. Checks the rest.
     pub fn params(
         &self,
@@ -226,7 +267,7 @@ impl SceneIndex {
             )));
         }
         let sigma = if sigma == 0.0 {
-            self.finest_voxel_size
+            self.base_voxel_size
         } else {
             sigma as f64
         };
@@ -251,6 +292,7 @@ impl SceneIndex {
             sigma,
             max_distance,
             nearest_beyond_reach,
+            plane_sigma: None,
         })
     }
 
@@ -345,6 +387,9 @@ impl SceneIndex {
         let k = NonZero::new(params.k.min(self.volume.voxel_count()).max(1)).unwrap();
         let inv_two_sigma_sq = 1.0 / (2.0 * params.sigma * params.sigma);
         let reach_sq = params.max_distance * params.max_distance;
+        let normals = params.plane_sigma.map(|_| self.normals());
+        let inv_two_plane_sq = params.plane_sigma.map_or(0.0, |s| 1.0 / (2.0 * s * s));
+        let root = self.volume.root_cube();
         let n = points.len();
         let mut labels_out = vec![-1i32; n];
         let mut scores_out = vec![f32::NAN; n];
@@ -383,7 +428,13 @@ impl SceneIndex {
                             if d2 > reach_sq {
                                 continue;
                             }
-                            let w = (-d2 * inv_two_sigma_sq).exp();
+                            let mut w = (-d2 * inv_two_sigma_sq).exp();
+                            if let Some(normals) = normals {
+                                let nv = normals[voxel];
+                                let c = root.centre_f32(self.key(voxel)).to_array();
+                                let off: f32 = (0..3).map(|a| nv[a] * (p[a] - c[a])).sum();
+                                w *= (-(off as f64).powi(2) * inv_two_plane_sq).exp();
+                            }
                             total += w;
                             self.add_feature(voxel, w as f32, mean);
                         }
@@ -424,6 +475,69 @@ impl SceneIndex {
             features: features_out,
         })
     }
+}
+
+/// Neighbours whose centres fix a voxel's normal.
+const NORMAL_NEIGHBOURS: usize = 12;
+
+/// The unit normal of the plane `points` lie closest to: the covariance's eigenvector of
+/// least eigenvalue, by power iteration on `trace - C` (a 3 x 3 needs no solver crate);
+/// zero when the points are too few or do not lie on a plane more than a line.
+fn plane_normal(points: &[[f32; 3]]) -> [f32; 3] {
+    if points.len() < 3 {
+        return [0.0; 3];
+    }
+    let n = points.len() as f64;
+    let mut mean = [0f64; 3];
+    for p in points {
+        (0..3).for_each(|a| mean[a] += p[a] as f64 / n);
+    }
+    let mut cov = [[0f64; 3]; 3];
+    for p in points {
+        let d = [
+            p[0] as f64 - mean[0],
+            p[1] as f64 - mean[1],
+            p[2] as f64 - mean[2],
+        ];
+        for a in 0..3 {
+            for b in 0..3 {
+                cov[a][b] += d[a] * d[b] / n;
+            }
+        }
+    }
+    let trace = cov[0][0] + cov[1][1] + cov[2][2];
+    if trace <= 0.0 {
+        return [0.0; 3];
+    }
+    let mut v = [0.577f64, 0.577, 0.577];
+    let mut eigen = 0.0;
+    for _ in 0..32 {
+        let mut next = [0f64; 3];
+        for a in 0..3 {
+            next[a] = trace * v[a] - (0..3).map(|b| cov[a][b] * v[b]).sum::<f64>();
+        }
+        let len = next.iter().map(|x| x * x).sum::<f64>().sqrt();
+        if len == 0.0 {
+            return [0.0; 3];
+        }
+        eigen = len;
+        v = next.map(|x| x / len);
+    }
+    // A plane: the least spread (trace - eigen) well below the middle one, and the
+    // middle one not negligible (points along a line). The middle comes from the other
+    // two's sum and product (the sum of the principal 2 x 2 minors is the eigenvalues'
+    // pairwise products).
+    let least = trace - eigen;
+    let minors = cov[0][0] * cov[1][1] - cov[0][1] * cov[1][0] + cov[0][0] * cov[2][2]
+        - cov[0][2] * cov[2][0]
+        + cov[1][1] * cov[2][2]
+        - cov[1][2] * cov[2][1];
+    let (sum, product) = (trace - least, minors - least * (trace - least));
+    let middle = (sum - (sum * sum - 4.0 * product).max(0.0).sqrt()) / 2.0;
+    if middle < 4.0 * least || middle < 0.05 * sum {
+        return [0.0; 3];
+    }
+    v.map(|x| x as f32)
 }
 
 #[cfg(test)]
@@ -542,6 +656,125 @@ mod tests {
         ];
         let d = index.cube_distance_sq(voxel, &beside).sqrt();
         assert!((d - 0.01).abs() < 1e-4, "{d}");
+    }
+
+    #[test]
+    fn plane_normals_are_the_least_spread_and_zero_off_a_plane() {
+        let mut plane = Vec::new();
+        for i in 0..5 {
+            for j in 0..5 {
+                let (x, y) = (i as f32 * 0.1, j as f32 * 0.1);
+                plane.push([x, y, 0.3 * x + 0.002 * ((i * 7 + j * 3) % 5) as f32]);
+            }
+        }
+        let n = plane_normal(&plane);
+        let want = [-0.3f32, 0.0, 1.0].map(|v| v / 1.09f32.sqrt());
+        let cos: f32 = (0..3).map(|a| n[a] * want[a]).sum();
+        assert!(cos.abs() > 0.995, "{n:?}");
+        let line: Vec<[f32; 3]> = (0..10).map(|i| [i as f32 * 0.1, 0.0, 0.0]).collect();
+        assert_eq!(plane_normal(&line), [0.0; 3]);
+        let blob: Vec<[f32; 3]> = (0..27)
+            .map(|i| [(i % 3) as f32, ((i / 3) % 3) as f32, (i / 9) as f32])
+            .collect();
+        assert_eq!(
+            plane_normal(&blob),
+            [0.0; 3],
+            "a cube of points has no plane"
+        );
+        assert_eq!(plane_normal(&plane[..2]), [0.0; 3]);
+    }
+
+    #[test]
+    fn surface_aware_weights_favour_the_surface_a_point_lies_on_at_an_edge() {
+        // A floor (feature e0) meeting a wall (feature e1) along an edge: points on the
+        // wall just above the floor.
+        let dir = tempfile::tempdir().unwrap();
+        let level = 6;
+        let mut keys = Vec::new();
+        for i in 0..16u32 {
+            for j in 0..16u32 {
+                keys.push((VoxelKey::new(level, i, j, 0).unwrap().encode(), 0)); // floor
+                if i > 0 {
+                    keys.push((VoxelKey::new(level, 0, j, i).unwrap().encode(), 1)); // wall
+                }
+            }
+        }
+        keys.sort_unstable();
+        let dim = 4;
+        let mut feature = vec![half::f16::ZERO; keys.len() * dim];
+        for (v, (_, surface)) in keys.iter().enumerate() {
+            feature[v * dim + surface] = half::f16::ONE;
+        }
+        let root = lesv_volume::RootCube {
+            origin: Default::default(),
+            root_size: 1.0,
+        };
+        let raw: Vec<u64> = keys.iter().map(|k| k.0).collect();
+        let mut writer = lesv_volume::VolumeWriter::create(
+            dir.path(),
+            lesv_volume::VolumeSpec {
+                scene_id: "edge".into(),
+                feature_dim: dim,
+                feature_encoding: lesv_volume::FeatureEncoding::F16,
+                embedding_space: "test".into(),
+                root,
+                provenance: Default::default(),
+                radiance_sh_degree: None,
+                base_level: None,
+            },
+            false,
+        )
+        .unwrap();
+        writer
+            .write_shard(&lesv_volume::ShardColumns {
+                keys: &raw,
+                geometry: &vec![0.0; raw.len()],
+                colour: &vec![[0; 4]; raw.len()],
+                feature: lesv_volume::FeatureRows::f16(dim, &feature).unwrap(),
+                weight: &vec![1.0; raw.len()],
+                radiance: None,
+            })
+            .unwrap();
+        writer.finish().unwrap();
+        let index = SceneIndex::build(Volume::open(&dir.path().join("edge")).unwrap());
+        let s = root.voxel_size(level) as f32;
+        let labels = LabelMatrix::new(2, dim, vec![1., 0., 0., 0., 0., 1., 0., 0.]).unwrap();
+        let points: Vec<[f32; 3]> = (0..8)
+            .map(|t| {
+                [
+                    0.5 * s,
+                    (8.0 + 0.1 * t as f32) * s,
+                    (1.3 + 0.1 * t as f32) * s,
+                ]
+            })
+            .collect();
+        let margins = |plane_sigma: Option<f64>| -> Vec<f32> {
+            let params = TransferParams {
+                plane_sigma,
+                ..index.params(0, 0.0, 0.0).unwrap()
+            };
+            let out = index
+                .transfer(&points, &labels, params, true, &crate::Budget::unlimited())
+                .unwrap();
+            let f = out.features.unwrap();
+            f.chunks_exact(dim).map(|row| row[1] - row[0]).collect()
+        };
+        let (blend, aware) = (margins(None), margins(Some(s as f64 * 0.5)));
+        eprintln!("wall margins without planes {blend:?}, with {aware:?}");
+        // By the edge the floor's voxels, off the point's plane, count less: the nearest
+        // point turns from the floor to the wall. Higher up the floor is out of reach anyway.
+        assert!(blend[0] < 0.0 && aware[0] > 0.05, "{blend:?} vs {aware:?}");
+        for (t, (b, a)) in blend.iter().zip(&aware).enumerate() {
+            assert!(*a > 0.0);
+            if t < 3 {
+                assert!(
+                    *a > *b + 0.05,
+                    "point {t}: wall margin {a} with planes vs {b} without"
+                );
+            } else {
+                assert!(*a > *b - 0.01, "point {t}: {a} vs {b}");
+            }
+        }
     }
 
     #[test]

@@ -66,6 +66,7 @@ fn volume(dir: &std::path::Path, voxels: &[TestVoxel], radiance: Option<f32>) ->
         root: root(),
         provenance: serde_json::Value::Null,
         radiance_sh_degree: radiance.map(|_| 0),
+        base_level: None,
     };
     let keys: Vec<u64> = voxels.iter().map(|v| v.key.encode()).collect();
     let n = keys.len();

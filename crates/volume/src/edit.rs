@@ -72,6 +72,7 @@ pub fn write_edited(
         root: volume.root_cube(),
         provenance,
         radiance_sh_degree: manifest.radiance.map(|r| r.sh_degree as usize),
+        base_level: manifest.base_level,
     };
     let mut writer = VolumeWriter::create(scenes_root, spec, true)?;
     let mut counts = EditCounts::default();

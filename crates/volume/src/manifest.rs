@@ -34,6 +34,11 @@ pub struct Manifest {
     /// Shallowest and deepest level of any voxel.
     pub min_level: u32,
     pub max_level: u32,
+    /// The level whose voxels have the edge fusion was asked for (`--voxel-size`); levels
+    /// below it hold voxels split finer where the scene is sharp. Absent (older volumes,
+    /// other writers): `max_level`. Queries scale their defaults by this level's edge.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub base_level: Option<u32>,
     pub voxel_count: u64,
     pub shards: Vec<ShardEntry>,
     /// Present when every shard holds the radiance columns (format version 2).
@@ -123,6 +128,11 @@ impl Manifest {
         Ok(manifest)
     }
 
+    /// The level of the voxel size the volume was made at: `base_level`, else the deepest.
+    pub fn base_level(&self) -> u32 {
+        self.base_level.unwrap_or(self.max_level)
+    }
+
     fn check(&self, path: &Path) -> Result<()> {
         let invalid = |reason: String| {
             Err(VolumeError::InvalidManifest {
@@ -158,6 +168,14 @@ impl Manifest {
             && self.origin.iter().all(|v| v.is_finite()))
         {
             return invalid("the root cube (origin, root_size) is not finite and positive".into());
+        }
+        if let Some(base) = self.base_level
+            && base > self.max_level
+        {
+            return invalid(format!(
+                "base_level {base} is deeper than max_level {}",
+                self.max_level
+            ));
         }
         let total: u64 = self.shards.iter().map(|s| s.voxel_count).sum();
         if total != self.voxel_count {

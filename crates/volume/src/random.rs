@@ -84,6 +84,7 @@ pub fn write_random_volume_in(
         },
         provenance: serde_json::json!({ "generator": "random", "seed": seed }),
         radiance_sh_degree: None,
+        base_level: None,
     };
     let mut writer = VolumeWriter::create_in(directory, scenes_root, spec, true)?;
     // Mean gap between codes keeps the keys inside the 2^30-cell grid for any count we use.

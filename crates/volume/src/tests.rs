@@ -24,6 +24,7 @@ fn unit_spec(id: &str, radiance_sh_degree: Option<usize>) -> VolumeSpec {
         },
         provenance: serde_json::Value::Null,
         radiance_sh_degree,
+        base_level: None,
     }
 }
 
@@ -203,6 +204,51 @@ fn manifest_that_lies_about_counts_is_rejected() {
     let err = Volume::open(&dir.path().join("s")).unwrap_err();
     assert!(matches!(err, VolumeError::InvalidManifest { .. }), "{err}");
     assert!(err.to_string().contains("manifest.json"));
+}
+
+#[test]
+fn a_base_level_is_kept_clamped_read_back_and_checked() {
+    let dir = tempfile::tempdir().unwrap();
+    write_small(dir.path(), "s", 8);
+    let m = Volume::open(&dir.path().join("s")).unwrap().manifest().clone();
+    assert_eq!((m.base_level, m.base_level()), (None, m.max_level), "absent: the deepest");
+    // Written: clamped into the levels the shards hold; read back as written.
+    let mut writer = VolumeWriter::create(
+        dir.path(),
+        VolumeSpec {
+            base_level: Some(9),
+            ..unit_spec("b", None)
+        },
+        false,
+    )
+    .unwrap();
+    let keys = [
+        VoxelKey::new(2, 1, 1, 1).unwrap().encode(),
+        VoxelKey::new(4, 15, 15, 15).unwrap().encode(),
+    ];
+    let feature = [f16::ONE; 4];
+    writer
+        .write_shard(&ShardColumns {
+            keys: &keys,
+            geometry: &[0.0; 2],
+            colour: &[[0; 4]; 2],
+            feature: FeatureRows::f16(2, &feature).unwrap(),
+            weight: &[1.0; 2],
+            radiance: None,
+        })
+        .unwrap();
+    let written = writer.finish().unwrap();
+    assert_eq!((written.min_level, written.max_level), (2, 4));
+    assert_eq!(written.base_level, Some(written.max_level));
+    let read = Volume::open(&dir.path().join("b")).unwrap();
+    assert_eq!(read.manifest().base_level(), 4);
+    // A manifest whose base level lies below its deepest level is refused.
+    let path = dir.path().join("b").join(MANIFEST_FILE);
+    let mut json: serde_json::Value = serde_json::from_slice(&fs::read(&path).unwrap()).unwrap();
+    json["base_level"] = (written.max_level + 1).into();
+    fs::write(&path, serde_json::to_vec(&json).unwrap()).unwrap();
+    let err = Volume::open(&dir.path().join("b")).unwrap_err();
+    assert!(err.to_string().contains("base_level"), "{err}");
 }
 
 #[test]
@@ -439,6 +485,7 @@ fn an_in_memory_directory_holds_the_same_volume_as_a_local_one() {
         },
         provenance: serde_json::json!({ "seed": seed }),
         radiance_sh_degree: None,
+        base_level: None,
     };
     assert!(matches!(
         VolumeWriter::create_in(ram.clone(), root, spec(1), false),

@@ -29,6 +29,9 @@ pub struct VolumeSpec {
     pub provenance: serde_json::Value,
     /// SH degree of the radiance columns every shard then holds (`None`: no radiance).
     pub radiance_sh_degree: Option<usize>,
+    /// The level of the voxel size asked for, when finer voxels may lie below it
+    /// (`Manifest::base_level`); clamped to the levels written.
+    pub base_level: Option<u32>,
 }
 
 pub struct VolumeWriter {
@@ -259,6 +262,7 @@ impl VolumeWriter {
             root_size: self.spec.root.root_size,
             min_level,
             max_level,
+            base_level: self.spec.base_level.map(|b| b.clamp(min_level, max_level)),
             voxel_count: self.shards.iter().map(|s| s.voxel_count).sum(),
             shards: std::mem::take(&mut self.shards),
             radiance: self.spec.radiance_sh_degree.map(|d| crate::RadianceInfo {

@@ -190,6 +190,11 @@ struct FuseArgs {
     /// Ablation: far views (feature cells spanning many voxels) count as much as near ones.
     #[arg(long)]
     no_distance_weight: bool,
+    /// Most finest voxels split once below --voxel-size where depth and features are
+    /// sharp (small and thin things), as a share of them, e.g. 0.1; 0 (the default)
+    /// never splits: on the held-out scenes it did not pay.
+    #[arg(long, default_value_t = lesv_fusion::DEFAULT_REFINE_SHARE)]
+    refine_share: f64,
     #[command(flatten)]
     geometry: GeometryArgs,
     /// Write the scene's mesh (from the multi-level TSDF) as a PLY.
@@ -572,6 +577,7 @@ fn fuse(args: FuseArgs) -> Result<()> {
         residual_sigma: args.residual_sigma,
         no_incidence_weight: args.no_incidence_weight,
         no_distance_weight: args.no_distance_weight,
+        refine_share: Some(args.refine_share),
         features: Some(args.extract.options()),
         feature_encoding: args.feature_encoding,
         reconstruction: args.reconstruct.options(),

@@ -278,6 +278,7 @@ impl Reconstruction for ReconstructionService {
                 residual_sigma: false,
                 no_incidence_weight: false,
                 no_distance_weight: false,
+                refine_share: None,
                 reconstruction: o.reconstruction.map(reconstruct_options).transpose()?,
                 svraster: Some(o.svraster).filter(|s| !s.is_empty()).map(Into::into),
             },
