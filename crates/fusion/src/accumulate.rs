@@ -19,8 +19,12 @@ use crate::{FusionError, Run};
 pub(crate) type EmitSums<'a> = dyn FnMut(&[u64], BatchSums) -> Result<(), FusionError> + 'a;
 
 /// Bytes of feature sums fused at once: a tile's voxels go through in sub-batches of
-/// this size, so the sums never need a whole tile's worth of memory.
-const SUMS_BYTES: usize = 8 << 20;
+/// this size, so the sums never need more than this. Every sub-batch reads each frame
+/// that sees it again (from the scratch file, past the frame cache), so larger is
+/// faster: at 8 MiB the 200-view, D = 256 room spent 7.1 s fusing against 5.6 s at
+/// 64 MiB, which holds a whole tile of 2^17 voxels up to D = 124 (two sub-batches at
+/// D = 256); peak RSS rose from about 90 to 150 MiB there.
+const SUMS_BYTES: usize = 64 << 20;
 
 /// Voxels fused at once: [`SUMS_BYTES`] of sums.
 pub(crate) fn sub_batch_voxels(dim: usize) -> usize {

@@ -84,8 +84,18 @@ impl FusionBackend for CpuFusion {
         dim: usize,
     ) -> Result<Box<dyn FusionBatch + 'a>, FusionError> {
         let n = centres.len();
+        let chunk_bounds = centres
+            .chunks(VOXELS_PER_TASK)
+            .map(|chunk| {
+                chunk.iter().fold(
+                    (DVec3::splat(f64::INFINITY), DVec3::splat(f64::NEG_INFINITY)),
+                    |(lo, hi), &c| (lo.min(c), hi.max(c)),
+                )
+            })
+            .collect();
         Ok(Box::new(CpuBatch {
             centres,
+            chunk_bounds,
             dim,
             sums: BatchSums {
                 feature: vec![0.0; n * dim],
@@ -99,6 +109,9 @@ impl FusionBackend for CpuFusion {
 
 struct CpuBatch<'a> {
     centres: &'a [DVec3],
+    /// Bounds of each task's run of centres: a run the frame cannot see is skipped whole
+    /// (the runs are Morton-ordered, so spatially compact).
+    chunk_bounds: Vec<(DVec3, DVec3)>,
     dim: usize,
     sums: BatchSums,
     samples: AtomicU64,
@@ -117,6 +130,7 @@ impl FusionBatch for CpuBatch<'_> {
             data,
             confidence,
             self.centres,
+            &self.chunk_bounds,
             &mut self.sums,
             self.dim,
             weighting,
@@ -140,6 +154,7 @@ fn fuse_frame(
     data: &FrameData,
     frame_confidence: Option<&[u8]>,
     centres: &[DVec3],
+    chunk_bounds: &[(DVec3, DVec3)],
     sums: &mut BatchSums,
     dim: usize,
     weighting: Weighting,
@@ -158,7 +173,11 @@ fn fuse_frame(
         .zip(sums.colour.par_chunks_mut(VOXELS_PER_TASK * 3))
         .zip(sums.weight.par_chunks_mut(VOXELS_PER_TASK))
         .zip(centres.par_chunks(VOXELS_PER_TASK))
-        .for_each(|(((feature, colour), weight), centres)| {
+        .zip(chunk_bounds.par_iter())
+        .for_each(|((((feature, colour), weight), centres), &(lo, hi))| {
+            if !frame.may_see_box(lo, hi) {
+                return;
+            }
             let mut taken = 0u64;
             for (v, &centre) in centres.iter().enumerate() {
                 let Some((u, px_v, z)) = frame.project(centre) else {
@@ -192,8 +211,12 @@ fn fuse_frame(
                     inv_two_beta_sq as f32,
                 ));
                 let taps = taps::taps(&data.features, u, px_v, w, h, edge);
-                data.features
-                    .add_taps(taps, ws, &mut feature[v * dim..(v + 1) * dim]);
+                taps::add_taps(
+                    &data.features,
+                    taps,
+                    ws,
+                    &mut feature[v * dim..(v + 1) * dim],
+                );
                 if let Some(rgb) = data.rgb.at_image_pixel(u, px_v, w, h) {
                     for c in 0..3 {
                         colour[v * 3 + c] += ws * rgb[c] as f32;

@@ -95,13 +95,44 @@ impl Scratch {
     }
 }
 
-/// Where a spilled frame lies in the scratch file, and its shapes.
+/// Where a spilled frame lies in the scratch file, and its shapes. The layout is depth,
+/// the cells' depth ranges, features, colour: depth first, so that the passes that need
+/// only depth ([`FrameStore::depth`]) read only its bytes, and the ranges are stored
+/// rather than found again on every read.
 #[derive(Clone, Copy)]
 struct Spilled {
     offset: u64,
     depth: (u32, u32),
     features: (usize, usize, usize),
     rgb: (u32, u32),
+}
+
+impl Spilled {
+    fn depth_bytes(&self) -> u64 {
+        u64::from(self.depth.0) * u64::from(self.depth.1) * 4
+    }
+
+    fn cells(&self) -> usize {
+        self.features.0 * self.features.1
+    }
+}
+
+/// A frame's depth map: borrowed from a frame in memory, or read on its own from the
+/// scratch file.
+pub enum Depth {
+    Cached(Arc<FrameData>),
+    Read(DepthMap),
+}
+
+impl std::ops::Deref for Depth {
+    type Target = DepthMap;
+
+    fn deref(&self) -> &DepthMap {
+        match self {
+            Depth::Cached(frame) => &frame.depth,
+            Depth::Read(depth) => depth,
+        }
+    }
 }
 
 pub struct FrameStore<'a> {
@@ -152,6 +183,24 @@ impl<'a> FrameStore<'a> {
         *self.medians[index].get_or_insert_with(|| median_depth(depth))
     }
 
+    /// Frame `index`'s depth map alone: the passes over depth (extent, octree, TSDF) read
+    /// a spilled frame's depth bytes and nothing else.
+    pub fn depth(&mut self, index: usize) -> Result<Depth, SceneError> {
+        if self.cache[index].is_none()
+            && let Some(at) = self.spilled[index]
+        {
+            let mut data = vec![0f32; (at.depth.0 * at.depth.1) as usize];
+            self.spill
+                .read(at.offset, bytemuck::cast_slice_mut(&mut data))?;
+            return Ok(Depth::Read(DepthMap {
+                width: at.depth.0,
+                height: at.depth.1,
+                data,
+            }));
+        }
+        self.get(index).map(Depth::Cached)
+    }
+
     pub fn get(&mut self, index: usize) -> Result<Arc<FrameData>, SceneError> {
         if let Some(data) = &self.cache[index] {
             return Ok(data.clone());
@@ -178,6 +227,7 @@ impl<'a> FrameStore<'a> {
     fn write_spilled(&mut self, index: usize, data: &FrameData) -> Result<(), SceneError> {
         let offset = self.spill.append(&[
             bytemuck::cast_slice(&data.depth.data),
+            bytemuck::cast_slice(&data.cells.ranges),
             bytemuck::cast_slice(&data.features.data),
             bytemuck::cast_slice(&data.rgb.data),
         ])?;
@@ -193,32 +243,40 @@ impl<'a> FrameStore<'a> {
     fn read_spilled(&self, at: Spilled) -> Result<FrameData, SceneError> {
         let read = |offset: u64, bytes: &mut [u8]| self.spill.read(offset, bytes);
         let mut depth = vec![0f32; (at.depth.0 * at.depth.1) as usize];
+        let mut ranges = vec![[0f32; 2]; at.cells()];
         let mut features = vec![0f32; at.features.0 * at.features.1 * at.features.2];
         let mut rgb = vec![[0u8; 3]; (at.rgb.0 * at.rgb.1) as usize];
         let mut offset = at.offset;
         read(offset, bytemuck::cast_slice_mut(&mut depth))?;
-        offset += depth.len() as u64 * 4;
+        offset += at.depth_bytes();
+        read(offset, bytemuck::cast_slice_mut(&mut ranges))?;
+        offset += ranges.len() as u64 * 8;
         read(offset, bytemuck::cast_slice_mut(&mut features))?;
         offset += features.len() as u64 * 4;
         read(offset, bytemuck::cast_slice_mut(&mut rgb))?;
-        Ok(FrameData::new(
-            DepthMap {
+        Ok(FrameData {
+            depth: DepthMap {
                 width: at.depth.0,
                 height: at.depth.1,
                 data: depth,
             },
-            FeatureMap {
+            cells: CellDepths {
+                width: at.features.0,
+                height: at.features.1,
+                ranges,
+            },
+            features: FeatureMap {
                 width: at.features.0,
                 height: at.features.1,
                 dim: at.features.2,
                 data: features,
             },
-            RgbImage {
+            rgb: RgbImage {
                 width: at.rgb.0,
                 height: at.rgb.1,
                 data: rgb,
             },
-        ))
+        })
     }
 }
 
@@ -252,6 +310,18 @@ mod tests {
                     "round {round} frame {k}: depth"
                 );
                 assert_eq!(a.features.data, b.features.data, "round {round} frame {k}");
+                assert_eq!(a.cells.ranges, b.cells.ranges, "the stored cell ranges");
+                let depth = tight.depth(k).unwrap();
+                assert!(matches!(depth, Depth::Read(_)) == (k != 0));
+                assert!(
+                    a.depth
+                        .data
+                        .iter()
+                        .zip(&depth.data)
+                        .all(|(x, y)| x.to_bits() == y.to_bits())
+                        && (depth.width, depth.height) == (a.depth.width, a.depth.height),
+                    "frame {k}: depth read alone"
+                );
                 assert_eq!(
                     (a.features.width, a.features.dim),
                     (b.features.width, b.features.dim)

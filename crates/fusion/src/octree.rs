@@ -208,8 +208,8 @@ pub(crate) fn for_each_frame_depth(
             tiles: 1,
             training: None,
         });
-        let data = store.get(k)?;
-        visit(frame, &data.depth);
+        let depth = store.depth(k)?;
+        visit(frame, &depth);
     }
     Ok(())
 }

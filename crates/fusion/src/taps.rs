@@ -80,7 +80,9 @@ pub fn taps(
         let mut agreed = taps.weights;
         for (w, &(r, c)) in agreed.iter_mut().zip(&taps.cells) {
             let gap = depths.gap(r, c, z, scale);
-            *w *= (-gap * gap * inv_two_beta_sq).exp();
+            if gap > 0.0 {
+                *w *= (-gap * gap * inv_two_beta_sq).exp();
+            }
         }
         let sum: f32 = agreed.iter().sum();
         if sum >= MIN_TAP_WEIGHT {
@@ -88,6 +90,48 @@ pub fn taps(
         }
     }
     taps
+}
+
+/// `out += weight * (the taps' blend of their cells)`: [`FeatureMap::add_taps`], with
+/// AVX2 + FMA when the CPU has them (8 lanes fused instead of the build's 4-lane SSE,
+/// which the `x86-64-v2` target leaves; `.cargo/config.toml`). The fusion step's inner
+/// loop: four feature rows into one voxel's sums per sample.
+#[inline]
+pub fn add_taps(map: &FeatureMap, taps: BilinearTaps, weight: f32, out: &mut [f32]) {
+    #[cfg(target_arch = "x86_64")]
+    if std::is_x86_feature_detected!("avx2") && std::is_x86_feature_detected!("fma") {
+        let rows = taps.cells.map(|(r, c)| map.cell(r, c));
+        let weights = taps.weights.map(|w| w * weight);
+        // SAFETY: the CPU has AVX2 and FMA (checked above); the rows and `out` are
+        // slices, read and written within their lengths.
+        unsafe { blend_avx2(weights, rows, out) };
+        return;
+    }
+    map.add_taps(taps, weight, out);
+}
+
+/// `out[i] += sum_t weights[t] * rows[t][i]` over `min` of the lengths.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+unsafe fn blend_avx2(weights: [f32; 4], rows: [&[f32]; 4], out: &mut [f32]) {
+    use std::arch::x86_64::*;
+    let n = rows.iter().map(|r| r.len()).fold(out.len(), usize::min);
+    let w = weights.map(|w| _mm256_set1_ps(w));
+    let mut i = 0;
+    while i + 8 <= n {
+        // SAFETY: i + 8 <= n, which no slice is shorter than.
+        unsafe {
+            let mut acc = _mm256_loadu_ps(out.as_ptr().add(i));
+            for t in 0..4 {
+                acc = _mm256_fmadd_ps(w[t], _mm256_loadu_ps(rows[t].as_ptr().add(i)), acc);
+            }
+            _mm256_storeu_ps(out.as_mut_ptr().add(i), acc);
+        }
+        i += 8;
+    }
+    for j in i..n {
+        out[j] += (0..4).map(|t| weights[t] * rows[t][j]).sum::<f32>();
+    }
 }
 
 #[cfg(test)]
@@ -110,6 +154,30 @@ mod tests {
         };
         let cells = CellDepths::new(&depth, 2, 1);
         (map, cells)
+    }
+
+    #[test]
+    fn the_simd_blend_equals_the_plain_one_at_every_width() {
+        for dim in [1, 7, 8, 64, 67, 256] {
+            let map = FeatureMap {
+                width: 3,
+                height: 2,
+                dim,
+                data: (0..6 * dim)
+                    .map(|i| ((i * 37 % 101) as f32 - 50.0) / 17.0)
+                    .collect(),
+            };
+            let taps = map.bilinear_taps(5.0, 3.0, 12, 8);
+            let (mut plain, mut fast) = (vec![0.5; dim], vec![0.5; dim]);
+            map.add_taps(taps, 0.7, &mut plain);
+            add_taps(&map, taps, 0.7, &mut fast);
+            for (a, b) in plain.iter().zip(&fast) {
+                assert!(
+                    (a - b).abs() <= 1e-5 * a.abs().max(1.0),
+                    "D = {dim}: {a} vs {b}"
+                );
+            }
+        }
     }
 
     #[test]

@@ -70,14 +70,14 @@ fn build_tsdf(
                 tiles: at.map_or(1, |a| a.count as u64),
                 training: None,
             });
-            let data = store.get(k)?;
-            let median = store.median_depth(k, &data.depth);
+            let depth = store.depth(k)?;
+            let median = store.median_depth(k, &depth);
             let frame = &store.scene().frames[k];
             for l in levels.iter_mut() {
                 if integrate {
-                    l.integrate(frame, &data.depth);
+                    l.integrate(frame, &depth);
                 } else if let Some(median) = median {
-                    l.allocate_with_median(frame, &data.depth, median);
+                    l.allocate_with_median(frame, &depth, median);
                 }
             }
         }

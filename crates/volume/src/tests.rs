@@ -210,8 +210,15 @@ fn manifest_that_lies_about_counts_is_rejected() {
 fn a_base_level_is_kept_clamped_read_back_and_checked() {
     let dir = tempfile::tempdir().unwrap();
     write_small(dir.path(), "s", 8);
-    let m = Volume::open(&dir.path().join("s")).unwrap().manifest().clone();
-    assert_eq!((m.base_level, m.base_level()), (None, m.max_level), "absent: the deepest");
+    let m = Volume::open(&dir.path().join("s"))
+        .unwrap()
+        .manifest()
+        .clone();
+    assert_eq!(
+        (m.base_level, m.base_level()),
+        (None, m.max_level),
+        "absent: the deepest"
+    );
     // Written: clamped into the levels the shards hold; read back as written.
     let mut writer = VolumeWriter::create(
         dir.path(),
