@@ -133,9 +133,11 @@ pub(crate) fn fuse_tile(
     // Confidence maps of the seen frames (one byte per depth pixel), rendered a few
     // frames at a time in parallel, wait in the scratch file for every sub-batch, with
     // each view's fitted depth scale.
-    let mut maps: Vec<(u64, usize, f32)> = Vec::new();
+    // Each map covers the window of its view that the tile's voxels project into.
+    let mut maps: Vec<(u64, geometry::Window, f32)> = Vec::new();
     scratch.clear();
     if let Some((mesh, sigma)) = confidence {
+        let raster = geometry::MeshRaster::new(mesh);
         let chunk_frames = 2 * rayon::current_num_threads();
         for (c, chunk) in seen.chunks(chunk_frames).enumerate() {
             // Counted over the frames that see the tile, scaled to the scene's frames
@@ -148,25 +150,33 @@ pub(crate) fn fuse_tile(
                 .iter()
                 .map(|&k| store.get(k))
                 .collect::<Result<_, _>>()?;
-            let rendered: Vec<(Vec<u8>, Option<f32>)> = chunk
+            let rendered: Vec<(Vec<u8>, geometry::Window, Option<f32>)> = chunk
                 .par_iter()
                 .zip(&data)
                 .map(|(&k, data)| {
-                    let depth = &data.depth;
-                    let (mesh_depth, incidence) = if refinements.incidence_weight {
-                        let (d, c) = geometry::render_depth_incidence(
-                            mesh,
-                            &frames[k],
-                            depth.width,
-                            depth.height,
-                        );
-                        (d, Some(c))
-                    } else {
-                        let d = geometry::render_depth(mesh, &frames[k], depth.width, depth.height);
-                        (d, None)
+                    let full = &data.depth;
+                    let window =
+                        geometry::Window::of_box(&frames[k], full.width, full.height, lo, hi)
+                            .unwrap_or(geometry::Window {
+                                x0: 0,
+                                y0: 0,
+                                width: 0,
+                                height: 0,
+                            });
+                    let (mesh_depth, incidence) = raster.render(
+                        &frames[k],
+                        full.width,
+                        full.height,
+                        window,
+                        refinements.incidence_weight,
+                    );
+                    let depth = &lesv_scene::DepthMap {
+                        width: window.width,
+                        height: window.height,
+                        data: window.crop(&full.data, full.width),
                     };
                     let fit = (refinements.fit_depth_scale || refinements.residual_sigma)
-                        .then(|| geometry::fit_depth(&mesh_depth, depth))
+                        .then(|| geometry::fit_depth_in(&mesh_depth, depth, data.valid_pixels))
                         .flatten();
                     let scale = fit.filter(|_| refinements.fit_depth_scale).map(|f| f.scale);
                     let sigma = match fit.filter(|_| refinements.residual_sigma) {
@@ -186,12 +196,12 @@ pub(crate) fn fuse_tile(
                         depth,
                         metres_per_cell.map(|m| (m, grid.voxel_size)),
                     );
-                    (map, scale)
+                    (map, window, scale)
                 })
                 .collect();
-            for (map, scale) in rendered {
+            for (map, window, scale) in rendered {
                 fused.depth_scales.extend(scale);
-                maps.push((scratch.append(&[&map])?, map.len(), scale.unwrap_or(1.0)));
+                maps.push((scratch.append(&[&map])?, window, scale.unwrap_or(1.0)));
             }
         }
     }
@@ -217,10 +227,16 @@ pub(crate) fn fuse_tile(
             let data = store.get(k)?;
             let (frame_confidence, depth_scale) = match confidence {
                 Some(_) => {
-                    let (offset, len, scale) = maps[i];
-                    map.resize(len, 0);
-                    scratch.read(offset, &mut map)?;
-                    (Some(map.as_slice()), scale)
+                    let (offset, window, scale) = maps[i];
+                    map.resize(window.len(), 0);
+                    if !map.is_empty() {
+                        scratch.read(offset, &mut map)?;
+                    }
+                    let confidence = crate::Confidence {
+                        map: map.as_slice(),
+                        window,
+                    };
+                    (Some(confidence), scale)
                 }
                 None => (None, 1.0),
             };

@@ -35,6 +35,39 @@ pub struct Weighting {
     pub edge_aware_taps: bool,
 }
 
+/// One view's confidence (one byte per depth pixel, 255 = 1) over the window of its
+/// depth raster that a tile's voxels project into; pixels outside the window weigh 0.
+#[derive(Clone, Copy, Debug)]
+pub struct Confidence<'a> {
+    pub map: &'a [u8],
+    pub window: lesv_geometry::Window,
+}
+
+impl Confidence<'_> {
+    /// The confidence (0..1) of depth-raster pixel `pixel` of a raster `raster_width` wide.
+    #[inline]
+    pub fn at(&self, pixel: usize, raster_width: u32) -> f32 {
+        let (x, y) = (pixel % raster_width as usize, pixel / raster_width as usize);
+        self.window
+            .index(x as u32, y as u32)
+            .map_or(0.0, |i| self.map[i] as f32 / 255.0)
+    }
+
+    /// The whole raster's map (`raster_width x raster_height`), 0 outside the window.
+    pub fn full(&self, raster_width: u32, raster_height: u32) -> Vec<u8> {
+        let w = self.window;
+        if (w.x0, w.y0, w.width, w.height) == (0, 0, raster_width, raster_height) {
+            return self.map.to_vec();
+        }
+        let mut out = vec![0u8; raster_width as usize * raster_height as usize];
+        for (row, values) in self.map.chunks_exact(w.width.max(1) as usize).enumerate() {
+            let at = (w.y0 as usize + row) * raster_width as usize + w.x0 as usize;
+            out[at..at + values.len()].copy_from_slice(values);
+        }
+        out
+    }
+}
+
 /// Where the fusion step runs.
 pub trait FusionBackend: Sync {
     /// "cpu" or the GPU's name, for the report and the manifest's provenance.
@@ -49,13 +82,13 @@ pub trait FusionBackend: Sync {
 
 /// One batch on a backend: frames are added in order, then the sums come back once.
 pub trait FusionBatch {
-    /// Adds `frame`'s samples to every voxel of the batch, `confidence` (one byte per
-    /// depth pixel, 255 = 1) multiplying the weight when given.
+    /// Adds `frame`'s samples to every voxel of the batch, `confidence` multiplying the
+    /// weight when given.
     fn add_frame(
         &mut self,
         frame: &Frame,
         data: &FrameData,
-        confidence: Option<&[u8]>,
+        confidence: Option<Confidence<'_>>,
         weighting: Weighting,
     ) -> Result<(), FusionError>;
     /// The sums, and how many (voxel, view) samples contributed.
@@ -122,7 +155,7 @@ impl FusionBatch for CpuBatch<'_> {
         &mut self,
         frame: &Frame,
         data: &FrameData,
-        confidence: Option<&[u8]>,
+        confidence: Option<Confidence<'_>>,
         weighting: Weighting,
     ) -> Result<(), FusionError> {
         fuse_frame(
@@ -152,7 +185,7 @@ const VOXELS_PER_TASK: usize = 2048;
 fn fuse_frame(
     frame: &Frame,
     data: &FrameData,
-    frame_confidence: Option<&[u8]>,
+    frame_confidence: Option<Confidence<'_>>,
     centres: &[DVec3],
     chunk_bounds: &[(DVec3, DVec3)],
     sums: &mut BatchSums,
@@ -199,7 +232,7 @@ fn fuse_frame(
                     1.0
                 };
                 if let Some(conf) = frame_confidence {
-                    ws *= conf[pixel] as f32 / 255.0;
+                    ws *= conf.at(pixel, dw);
                 }
                 if ws < 1e-8 {
                     continue;
@@ -227,4 +260,39 @@ fn fuse_frame(
             }
             samples.fetch_add(taken, Ordering::Relaxed);
         });
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_windowed_confidence_reads_as_its_whole_raster_with_zeros_around() {
+        let window = lesv_geometry::Window {
+            x0: 2,
+            y0: 1,
+            width: 3,
+            height: 2,
+        };
+        let map: Vec<u8> = vec![10, 20, 30, 40, 50, 255];
+        let c = Confidence { map: &map, window };
+        let full = c.full(6, 4);
+        assert_eq!(
+            full,
+            vec![
+                0, 0, 0, 0, 0, 0, //
+                0, 0, 10, 20, 30, 0, //
+                0, 0, 40, 50, 255, 0, //
+                0, 0, 0, 0, 0, 0,
+            ]
+        );
+        for (pixel, &v) in full.iter().enumerate() {
+            assert_eq!(c.at(pixel, 6), v as f32 / 255.0, "pixel {pixel}");
+        }
+        let whole = Confidence {
+            map: &full,
+            window: lesv_geometry::Window::full(6, 4),
+        };
+        assert_eq!(whole.full(6, 4), full);
+    }
 }

@@ -21,12 +21,15 @@ pub struct FrameData {
     pub rgb: RgbImage,
     /// Each feature cell's depth range, for edge-aware taps.
     pub cells: CellDepths,
+    /// Valid depth pixels in the view (a depth-scale fit needs a share of them).
+    pub valid_pixels: usize,
 }
 
 impl FrameData {
     pub fn new(depth: DepthMap, features: FeatureMap, rgb: RgbImage) -> FrameData {
         let cells = CellDepths::new(&depth, features.width, features.height);
         FrameData {
+            valid_pixels: lesv_geometry::valid_pixels(&depth),
             depth,
             features,
             rgb,
@@ -105,6 +108,7 @@ struct Spilled {
     depth: (u32, u32),
     features: (usize, usize, usize),
     rgb: (u32, u32),
+    valid_pixels: usize,
 }
 
 impl Spilled {
@@ -236,6 +240,7 @@ impl<'a> FrameStore<'a> {
             depth: (data.depth.width, data.depth.height),
             features: (data.features.width, data.features.height, data.features.dim),
             rgb: (data.rgb.width, data.rgb.height),
+            valid_pixels: data.valid_pixels,
         });
         Ok(())
     }
@@ -255,6 +260,7 @@ impl<'a> FrameStore<'a> {
         offset += features.len() as u64 * 4;
         read(offset, bytemuck::cast_slice_mut(&mut rgb))?;
         Ok(FrameData {
+            valid_pixels: at.valid_pixels,
             depth: DepthMap {
                 width: at.depth.0,
                 height: at.depth.1,

@@ -11,7 +11,7 @@ use glam::DVec3;
 
 use crate::FrameData;
 use crate::FusionError;
-use crate::backend::{BatchSums, FusionBackend, FusionBatch, Weighting};
+use crate::backend::{BatchSums, Confidence, FusionBackend, FusionBatch, Weighting};
 use lesv_gpu::{Gpu, GpuError};
 use lesv_scene::Frame;
 
@@ -134,7 +134,7 @@ impl GpuFusion {
         batch: &GpuBatch,
         frame: &Frame,
         data: &FrameData,
-        confidence: Option<&[u8]>,
+        confidence: Option<Confidence<'_>>,
         Weighting {
             depth_weight,
             inv_two_beta_sq,
@@ -165,8 +165,14 @@ impl GpuFusion {
             .iter()
             .map(|&d| if d.is_finite() { d } else { f32::MAX })
             .collect();
+        // The kernel reads a whole raster's map: the window goes up inside zeros.
         let confidence: Vec<f32> = confidence
-            .map(|c| c.iter().map(|&v| v as f32 / 255.0).collect())
+            .map(|c| {
+                c.full(data.depth.width, data.depth.height)
+                    .iter()
+                    .map(|&v| v as f32 / 255.0)
+                    .collect()
+            })
             .unwrap_or_default();
         let rgb: Vec<u32> = data
             .rgb
@@ -294,7 +300,7 @@ impl FusionBatch for QueuedBatch<'_> {
         &mut self,
         frame: &Frame,
         data: &FrameData,
-        confidence: Option<&[u8]>,
+        confidence: Option<Confidence<'_>>,
         weighting: Weighting,
     ) -> Result<(), FusionError> {
         Ok(self

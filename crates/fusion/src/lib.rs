@@ -42,7 +42,9 @@ use lesv_scene::{Scene, SceneError};
 use lesv_volume::{FeatureEncoding, VolumeError, VolumeSpec, VolumeWriter};
 use serde::Serialize;
 
-pub use backend::{BatchSums, CpuFusion, FusionBackend, FusionBatch, Weighting, backend};
+pub use backend::{
+    BatchSums, Confidence, CpuFusion, FusionBackend, FusionBatch, Weighting, backend,
+};
 pub use frames::FrameData;
 pub use progress::{Progress, Stage, Training};
 

@@ -19,7 +19,8 @@ pub use blend::{
 };
 pub use mesh::{EdgeTally, Mesh, MeshBoundary, OwnedPart, surface_nets, surface_nets_in};
 pub use render::{
-    DepthFit, MIN_FIT_PIXELS, confidence, fit_depth, render_depth, render_depth_incidence,
+    DepthFit, MIN_FIT_PIXELS, MeshRaster, Window, confidence, fit_depth, fit_depth_in,
+    render_depth, render_depth_incidence, valid_pixels,
 };
 pub use tsdf::{Corner, TsdfGrid, median_depth};
 

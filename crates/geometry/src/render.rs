@@ -6,6 +6,7 @@
 //! (linear in 1/z), the nearest surface wins. Triangles with a vertex behind the camera
 //! are skipped (the meshes here are scene-scale and the views look at them from outside).
 
+use glam::DVec3;
 use lesv_scene::{DepthMap, Frame};
 
 use super::mesh::Mesh;
@@ -13,7 +14,9 @@ use super::mesh::Mesh;
 /// z-depth of the mesh at each pixel of a `width x height` raster covering the frame's
 /// image; NaN where no triangle covers the pixel centre.
 pub fn render_depth(mesh: &Mesh, frame: &Frame, width: u32, height: u32) -> Vec<f32> {
-    rasterise(mesh, frame, width, height, false).0
+    MeshRaster::new(mesh)
+        .render(frame, width, height, Window::full(width, height), false)
+        .0
 }
 
 /// [`render_depth`], and at each pixel how squarely the view sees the surface there: the
@@ -25,89 +28,249 @@ pub fn render_depth_incidence(
     width: u32,
     height: u32,
 ) -> (Vec<f32>, Vec<f32>) {
-    let (depth, incidence) = rasterise(mesh, frame, width, height, true);
+    let (depth, incidence) =
+        MeshRaster::new(mesh).render(frame, width, height, Window::full(width, height), true);
     (depth, incidence.expect("asked for"))
 }
 
-fn rasterise(
-    mesh: &Mesh,
-    frame: &Frame,
-    width: u32,
-    height: u32,
-    with_incidence: bool,
-) -> (Vec<f32>, Option<Vec<f32>>) {
-    let k = frame.intrinsics;
-    let (sx, sy) = (
-        width as f64 / k.width as f64,
-        height as f64 / k.height as f64,
-    );
-    let projected: Vec<Option<(f64, f64, f64)>> = mesh
-        .vertices
-        .iter()
-        .map(|v| {
-            frame
-                .project(glam::DVec3::new(v[0] as f64, v[1] as f64, v[2] as f64))
-                .map(|(u, w, z)| (u * sx, w * sy, z))
-        })
-        .collect();
-    let mut depth = vec![f32::INFINITY; (width * height) as usize];
-    let mut incidence = with_incidence.then(|| vec![f32::NAN; depth.len()]);
-    let (fx, fy, cx, cy) = (k.fx * sx, k.fy * sy, k.cx * sx, k.cy * sy);
-    for t in &mesh.triangles {
-        let (Some(a), Some(b), Some(c)) = (
-            projected[t[0] as usize],
-            projected[t[1] as usize],
-            projected[t[2] as usize],
-        ) else {
-            continue;
-        };
-        let area = (b.0 - a.0) * (c.1 - a.1) - (b.1 - a.1) * (c.0 - a.0);
-        if area.abs() < 1e-12 {
-            continue;
+/// A rectangle of raster pixels, `[x0, x0 + width) x [y0, y0 + height)`: the part of a
+/// view a tile's voxels can project into, so that a tile renders and weighs only those.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct Window {
+    pub x0: u32,
+    pub y0: u32,
+    pub width: u32,
+    pub height: u32,
+}
+
+impl Window {
+    /// The whole `width x height` raster.
+    pub fn full(width: u32, height: u32) -> Window {
+        Window {
+            x0: 0,
+            y0: 0,
+            width,
+            height,
         }
-        // The triangle's unit normal in camera axes, for the incidence.
-        let normal = with_incidence.then(|| {
-            let vertex = |i: u32| {
+    }
+
+    pub fn len(&self) -> usize {
+        self.width as usize * self.height as usize
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.len() == 0
+    }
+
+    /// The pixels of a `width x height` raster of `frame` that points of the box
+    /// `[lo, hi]` can fall in (by [`lesv_scene::raster_index`]'s rounding): the bounds of
+    /// its corners' images; the whole raster when a corner is behind the camera; `None`
+    /// when the view cannot see the box.
+    pub fn of_box(frame: &Frame, width: u32, height: u32, lo: DVec3, hi: DVec3) -> Option<Window> {
+        if !frame.may_see_box(lo, hi) {
+            return None;
+        }
+        let Some((u0, u1, v0, v1)) = frame.box_image_bounds(lo, hi) else {
+            return Some(Window::full(width, height));
+        };
+        let k = frame.intrinsics;
+        let (sx, sy) = (
+            width as f64 / k.width as f64,
+            height as f64 / k.height as f64,
+        );
+        let clamp = |v: f64, n: u32| v.clamp(0.0, n as f64) as u32;
+        let (x0, x1) = (
+            clamp((u0 * sx).floor(), width),
+            clamp((u1 * sx).floor() + 1.0, width),
+        );
+        let (y0, y1) = (
+            clamp((v0 * sy).floor(), height),
+            clamp((v1 * sy).floor() + 1.0, height),
+        );
+        (x1 > x0 && y1 > y0).then_some(Window {
+            x0,
+            y0,
+            width: x1 - x0,
+            height: y1 - y0,
+        })
+    }
+
+    /// Index in the window of raster pixel `(x, y)`, if it lies inside.
+    #[inline]
+    pub fn index(&self, x: u32, y: u32) -> Option<usize> {
+        let (dx, dy) = (x.wrapping_sub(self.x0), y.wrapping_sub(self.y0));
+        (dx < self.width && dy < self.height)
+            .then(|| dy as usize * self.width as usize + dx as usize)
+    }
+
+    /// The window's part of a full-raster `values` (row-major, `raster_width` wide).
+    pub fn crop<T: Copy>(&self, values: &[T], raster_width: u32) -> Vec<T> {
+        let mut out = Vec::with_capacity(self.len());
+        for y in self.y0..self.y0 + self.height {
+            let row = (y * raster_width + self.x0) as usize;
+            out.extend_from_slice(&values[row..row + self.width as usize]);
+        }
+        out
+    }
+}
+
+/// Triangles per culling chunk of a [`MeshRaster`].
+const CHUNK_TRIANGLES: usize = 256;
+
+/// A mesh ready to be rendered into many views: its triangles in chunks with bounds, so
+/// that a view skips the chunks it cannot see (a surface-nets mesh lists triangles in
+/// cell order, so a chunk is a compact patch of surface), and only the vertices of the
+/// chunks it keeps are projected.
+pub struct MeshRaster<'a> {
+    mesh: &'a Mesh,
+    /// Triangles per chunk, and each chunk's bounds.
+    chunk_triangles: usize,
+    chunks: Vec<(DVec3, DVec3)>,
+}
+
+impl<'a> MeshRaster<'a> {
+    pub fn new(mesh: &'a Mesh) -> MeshRaster<'a> {
+        let chunks = mesh
+            .triangles
+            .chunks(CHUNK_TRIANGLES)
+            .map(|chunk| {
+                let mut bounds = (DVec3::splat(f64::INFINITY), DVec3::splat(f64::NEG_INFINITY));
+                for &i in chunk.iter().flatten() {
+                    let v = mesh.vertices[i as usize];
+                    let p = DVec3::new(v[0] as f64, v[1] as f64, v[2] as f64);
+                    bounds = (bounds.0.min(p), bounds.1.max(p));
+                }
+                bounds
+            })
+            .collect();
+        MeshRaster {
+            mesh,
+            chunk_triangles: CHUNK_TRIANGLES,
+            chunks,
+        }
+    }
+
+    /// Every triangle in one chunk that every view keeps: the reference culling is
+    /// checked against.
+    #[cfg(test)]
+    fn without_culling(mesh: &'a Mesh) -> MeshRaster<'a> {
+        MeshRaster {
+            mesh,
+            chunk_triangles: mesh.triangles.len().max(1),
+            chunks: vec![(DVec3::splat(-1e9), DVec3::splat(1e9))],
+        }
+    }
+
+    /// Depth (and, `with_incidence`, the incidence) of the `window` of a `width x height`
+    /// raster of `frame`, row-major over the window; NaN where no triangle covers a pixel.
+    pub fn render(
+        &self,
+        frame: &Frame,
+        width: u32,
+        height: u32,
+        window: Window,
+        with_incidence: bool,
+    ) -> (Vec<f32>, Option<Vec<f32>>) {
+        let mesh = self.mesh;
+        let k = frame.intrinsics;
+        let (sx, sy) = (
+            width as f64 / k.width as f64,
+            height as f64 / k.height as f64,
+        );
+        // Projected vertices, filled as the kept chunks need them: NaN x = not yet,
+        // infinite x = behind the camera.
+        let mut projected = vec![(f64::NAN, 0.0, 0.0); mesh.vertices.len()];
+        let mut project = |i: u32| -> Option<(f64, f64, f64)> {
+            let slot = &mut projected[i as usize];
+            if slot.0.is_nan() {
                 let v = mesh.vertices[i as usize];
-                glam::DVec3::new(v[0] as f64, v[1] as f64, v[2] as f64)
+                *slot = frame
+                    .project(DVec3::new(v[0] as f64, v[1] as f64, v[2] as f64))
+                    .map_or((f64::INFINITY, 0.0, 0.0), |(u, w, z)| (u * sx, w * sy, z));
+            }
+            slot.0.is_finite().then_some(*slot)
+        };
+        let mut depth = vec![f32::INFINITY; window.len()];
+        let mut incidence = with_incidence.then(|| vec![f32::NAN; depth.len()]);
+        let (fx, fy, cx, cy) = (k.fx * sx, k.fy * sy, k.cx * sx, k.cy * sy);
+        let (wx0, wy0) = (window.x0 as i64, window.y0 as i64);
+        let (wx1, wy1) = (
+            wx0 + window.width as i64 - 1,
+            wy0 + window.height as i64 - 1,
+        );
+        for (c, &(lo, hi)) in self.chunks.iter().enumerate() {
+            // A chunk whose image misses the window (or the view) is skipped whole.
+            let misses = match frame.box_image_bounds(lo, hi) {
+                Some((u0, u1, v0, v1)) => {
+                    u1 * sx < wx0 as f64
+                        || u0 * sx > (wx1 + 1) as f64
+                        || v1 * sy < wy0 as f64
+                        || v0 * sy > (wy1 + 1) as f64
+                }
+                None => !frame.may_see_box(lo, hi),
             };
-            let (p0, p1, p2) = (vertex(t[0]), vertex(t[1]), vertex(t[2]));
-            frame
-                .world_to_cam
-                .transform_vector3((p1 - p0).cross(p2 - p0))
-                .normalize_or_zero()
-        });
-        let x0 = a.0.min(b.0).min(c.0).floor().max(0.0) as i64;
-        let x1 = (a.0.max(b.0).max(c.0).ceil() as i64).min(width as i64 - 1);
-        let y0 = a.1.min(b.1).min(c.1).floor().max(0.0) as i64;
-        let y1 = (a.1.max(b.1).max(c.1).ceil() as i64).min(height as i64 - 1);
-        for y in y0..=y1 {
-            for x in x0..=x1 {
-                let (px, py) = (x as f64 + 0.5, y as f64 + 0.5);
-                let w0 = ((b.0 - px) * (c.1 - py) - (b.1 - py) * (c.0 - px)) / area;
-                let w1 = ((c.0 - px) * (a.1 - py) - (c.1 - py) * (a.0 - px)) / area;
-                let w2 = 1.0 - w0 - w1;
-                if w0 < 0.0 || w1 < 0.0 || w2 < 0.0 {
+            if misses {
+                continue;
+            }
+            let start = c * self.chunk_triangles;
+            let end = (start + self.chunk_triangles).min(mesh.triangles.len());
+            for t in &mesh.triangles[start..end] {
+                let (Some(a), Some(b), Some(c)) = (project(t[0]), project(t[1]), project(t[2]))
+                else {
+                    continue;
+                };
+                let area = (b.0 - a.0) * (c.1 - a.1) - (b.1 - a.1) * (c.0 - a.0);
+                if area.abs() < 1e-12 {
                     continue;
                 }
-                let z = 1.0 / (w0 / a.2 + w1 / b.2 + w2 / c.2);
-                let at = (y as u32 * width + x as u32) as usize;
-                if (z as f32) < depth[at] {
-                    depth[at] = z as f32;
-                    if let (Some(out), Some(n)) = (incidence.as_mut(), normal) {
-                        // The pixel's ray in camera axes (OpenGL: -Z ahead, +Y up).
-                        let ray = glam::DVec3::new((px - cx) / fx, -(py - cy) / fy, -1.0);
-                        out[at] = (n.dot(ray).abs() / ray.length()) as f32;
+                let x0 = (a.0.min(b.0).min(c.0).floor() as i64).max(wx0);
+                let x1 = (a.0.max(b.0).max(c.0).ceil() as i64).min(wx1);
+                let y0 = (a.1.min(b.1).min(c.1).floor() as i64).max(wy0);
+                let y1 = (a.1.max(b.1).max(c.1).ceil() as i64).min(wy1);
+                if x0 > x1 || y0 > y1 {
+                    continue;
+                }
+                // The triangle's unit normal in camera axes, for the incidence.
+                let normal = with_incidence.then(|| {
+                    let vertex = |i: u32| {
+                        let v = mesh.vertices[i as usize];
+                        DVec3::new(v[0] as f64, v[1] as f64, v[2] as f64)
+                    };
+                    let (p0, p1, p2) = (vertex(t[0]), vertex(t[1]), vertex(t[2]));
+                    frame
+                        .world_to_cam
+                        .transform_vector3((p1 - p0).cross(p2 - p0))
+                        .normalize_or_zero()
+                });
+                for y in y0..=y1 {
+                    for x in x0..=x1 {
+                        let (px, py) = (x as f64 + 0.5, y as f64 + 0.5);
+                        let w0 = ((b.0 - px) * (c.1 - py) - (b.1 - py) * (c.0 - px)) / area;
+                        let w1 = ((c.0 - px) * (a.1 - py) - (c.1 - py) * (a.0 - px)) / area;
+                        let w2 = 1.0 - w0 - w1;
+                        if w0 < 0.0 || w1 < 0.0 || w2 < 0.0 {
+                            continue;
+                        }
+                        let z = 1.0 / (w0 / a.2 + w1 / b.2 + w2 / c.2);
+                        let at = ((y - wy0) * window.width as i64 + (x - wx0)) as usize;
+                        if (z as f32) < depth[at] {
+                            depth[at] = z as f32;
+                            if let (Some(out), Some(n)) = (incidence.as_mut(), normal) {
+                                // The pixel's ray in camera axes (OpenGL: -Z ahead, +Y up).
+                                let ray = DVec3::new((px - cx) / fx, -(py - cy) / fy, -1.0);
+                                out[at] = (n.dot(ray).abs() / ray.length()) as f32;
+                            }
+                        }
                     }
                 }
             }
         }
+        depth
+            .iter_mut()
+            .filter(|d| d.is_infinite())
+            .for_each(|d| *d = f32::NAN);
+        (depth, incidence)
     }
-    depth
-        .iter_mut()
-        .filter(|d| d.is_infinite())
-        .for_each(|d| *d = f32::NAN);
-    (depth, incidence)
 }
 
 /// `exp(-|D_mesh - D| / (2 sigma))`, 0 where the frame's depth is invalid. Where the mesh
@@ -180,6 +343,21 @@ pub const MIN_FIT_SHARE: f64 = 0.05;
 /// [`MIN_FIT_SHARE`] of the view's valid ones, agree within 20 %. A depth sensor's miscalibration and drift are mostly such a scale; the
 /// mesh, fused from every view, averages them out, so each view can be brought onto it.
 pub fn fit_depth(mesh_depth: &[f32], depth: &DepthMap) -> Option<DepthFit> {
+    fit_depth_in(mesh_depth, depth, valid_pixels(depth))
+}
+
+/// Valid (finite, positive) pixels of a depth map.
+pub fn valid_pixels(depth: &DepthMap) -> usize {
+    depth
+        .data
+        .iter()
+        .filter(|d| d.is_finite() && **d > 0.0)
+        .count()
+}
+
+/// [`fit_depth`] over a window of a view (`mesh_depth` and `depth` both cropped to it),
+/// whose whole depth map has `view_valid` valid pixels ([`MIN_FIT_SHARE`] is of those).
+pub fn fit_depth_in(mesh_depth: &[f32], depth: &DepthMap, view_valid: usize) -> Option<DepthFit> {
     let pairs: Vec<(f32, f32)> = mesh_depth
         .iter()
         .zip(&depth.data)
@@ -187,12 +365,7 @@ pub fn fit_depth(mesh_depth: &[f32], depth: &DepthMap) -> Option<DepthFit> {
         .map(|(&m, &d)| (m, d))
         .filter(|(m, d)| (0.8..1.25).contains(&(m / d)))
         .collect();
-    let valid = depth
-        .data
-        .iter()
-        .filter(|d| d.is_finite() && **d > 0.0)
-        .count();
-    if pairs.len() < MIN_FIT_PIXELS.max((valid as f64 * MIN_FIT_SHARE) as usize) {
+    if pairs.len() < MIN_FIT_PIXELS.max((view_valid as f64 * MIN_FIT_SHARE) as usize) {
         return None;
     }
     let median = |mut values: Vec<f32>| {
@@ -226,6 +399,80 @@ mod tests {
             triangles: vec![[0, 1, 2], [0, 2, 3]],
             ..Default::default()
         }
+    }
+
+    /// A wavy 60 x 60-quad patch over [0, 3]^2 (7200 triangles: many culling chunks).
+    fn wavy_patch() -> Mesh {
+        let n = 60u32;
+        let mut mesh = Mesh::default();
+        for j in 0..=n {
+            for i in 0..=n {
+                let (x, y) = (3.0 * i as f32 / n as f32, 3.0 * j as f32 / n as f32);
+                mesh.vertices
+                    .push([x, y, 0.2 * (x * 2.0).sin() * (y * 3.0).cos()]);
+            }
+        }
+        for j in 0..n {
+            for i in 0..n {
+                let v = j * (n + 1) + i;
+                mesh.triangles.push([v, v + 1, v + n + 2]);
+                mesh.triangles.push([v, v + n + 2, v + n + 1]);
+            }
+        }
+        mesh
+    }
+
+    #[test]
+    fn a_window_renders_what_the_whole_view_shows_there_and_culling_drops_nothing() {
+        let mesh = wavy_patch();
+        let frame = Frame::looking_down_for_tests(DVec3::new(1.2, 1.7, 2.5), 96, 80, 45.0);
+        let raster = MeshRaster::new(&mesh);
+        let (full, full_incidence) = raster.render(&frame, 96, 80, Window::full(96, 80), true);
+        // Every triangle, without culling: the reference.
+        let reference = MeshRaster::without_culling(&mesh)
+            .render(&frame, 96, 80, Window::full(96, 80), false)
+            .0;
+        let same = |a: &[f32], b: &[f32]| {
+            a.iter()
+                .zip(b)
+                .all(|(x, y)| x.to_bits() == y.to_bits() || (x.is_nan() && y.is_nan()))
+        };
+        assert!(same(&full, &reference));
+        let covered = full.iter().filter(|d| d.is_finite()).count();
+        assert!(covered > 1500, "{covered} pixels covered");
+        // A window of the raster is exactly the crop of the whole render.
+        let window = Window {
+            x0: 17,
+            y0: 9,
+            width: 41,
+            height: 33,
+        };
+        let (part, part_incidence) = raster.render(&frame, 96, 80, window, true);
+        assert!(same(&part, &window.crop(&full, 96)));
+        assert!(same(
+            &part_incidence.unwrap(),
+            &window.crop(&full_incidence.unwrap(), 96)
+        ));
+        // A box's window holds the raster pixel of every point inside the box.
+        let (lo, hi) = (DVec3::new(0.4, 0.9, -0.1), DVec3::new(1.1, 1.3, 0.3));
+        let w = Window::of_box(&frame, 48, 40, lo, hi).unwrap();
+        assert!(w.len() < 48 * 40 / 2, "{w:?}");
+        for i in 0..200 {
+            let t = DVec3::new(
+                (i % 7) as f64 / 6.0,
+                (i % 11) as f64 / 10.0,
+                (i % 5) as f64 / 4.0,
+            );
+            let p = lo + (hi - lo) * t;
+            let (u, v, _) = frame.project(p).unwrap();
+            let pixel = lesv_scene::raster_index(u, v, 96, 80, 48, 40).unwrap();
+            assert!(
+                w.index((pixel % 48) as u32, (pixel / 48) as u32).is_some(),
+                "{p:?}"
+            );
+        }
+        let behind = DVec3::new(1.2, 1.7, 3.0);
+        assert_eq!(Window::of_box(&frame, 48, 40, behind, behind + 0.1), None);
     }
 
     #[test]
