@@ -188,6 +188,27 @@ pub(crate) fn allocate_leaves(
     Ok(keys)
 }
 
+/// Between frames of a pass over the scene: stops if cancelled, else reports `stage` at
+/// frame `k` of `total`.
+pub(crate) fn frame_progress(
+    run: &Run,
+    stage: Stage,
+    k: usize,
+    total: usize,
+) -> Result<(), FusionError> {
+    run.check_cancelled()?;
+    (run.progress)(Progress {
+        stage,
+        done: k as u64,
+        total: total as u64,
+        voxels: 0,
+        tile: 0,
+        tiles: 1,
+        training: None,
+    });
+    Ok(())
+}
+
 /// Loads every frame in turn (reporting `stage` progress) and hands its depth map to `visit`.
 pub(crate) fn for_each_frame_depth(
     store: &mut FrameStore,
@@ -196,18 +217,8 @@ pub(crate) fn for_each_frame_depth(
     mut visit: impl FnMut(&Frame, &DepthMap),
 ) -> Result<(), FusionError> {
     let frames = &store.scene().frames;
-    let total = frames.len() as u64;
     for (k, frame) in frames.iter().enumerate() {
-        run.check_cancelled()?;
-        (run.progress)(Progress {
-            stage,
-            done: k as u64,
-            total,
-            voxels: 0,
-            tile: 0,
-            tiles: 1,
-            training: None,
-        });
+        frame_progress(run, stage, k, frames.len())?;
         let depth = store.depth(k)?;
         visit(frame, &depth);
     }

@@ -21,7 +21,7 @@ use rayon::prelude::*;
 
 use crate::frames::FrameStore;
 use crate::octree::Grid;
-use crate::progress::{Progress, Stage};
+use crate::progress::Stage;
 use crate::{FusionError, Run};
 
 /// A depth edge is a jump between neighbouring pixels of more than this many beta.
@@ -69,18 +69,8 @@ pub(crate) fn split_sharp(
     let mut children = vec![0u8; keys.len()];
     let mut sharp = vec![0u32; keys.len()];
     let frames = &store.scene().frames;
-    let total = frames.len() as u64;
     for (k, frame) in frames.iter().enumerate() {
-        run.check_cancelled()?;
-        (run.progress)(Progress {
-            stage: Stage::AllocatingVoxels,
-            done: k as u64,
-            total,
-            voxels: 0,
-            tile: 0,
-            tiles: 1,
-            training: None,
-        });
+        crate::octree::frame_progress(run, Stage::AllocatingVoxels, k, frames.len())?;
         let data = store.get(k)?;
         for (leaf, child, is_sharp) in
             frame_samples(frame, &data.depth, &data.features, grid, &keys)
