@@ -55,6 +55,14 @@ fn quick_bench_runs_every_part_and_its_checks_hold() {
     assert!(
         fusion["large"]["voxels"].as_u64().unwrap() > fusion["room"]["voxels"].as_u64().unwrap()
     );
+    // The fusing stage's two ceilings, at the room's D.
+    let floors = &fusion["floors"];
+    assert_eq!(floors["dim"], fusion["room"]["dim"], "{floors}");
+    assert_eq!(floors["dim"].as_u64(), Some(64), "{floors}");
+    for ceiling in ["blend_samples_per_second", "sums_samples_per_second"] {
+        let rate = floors[ceiling].as_f64().unwrap();
+        assert!(rate.is_finite() && rate > 1e5, "{ceiling}: {floors}");
+    }
     let memory = &report["memory"];
     assert!(memory["shard_bytes"].as_u64().unwrap() > 0, "{memory}");
     let checks = report["checks"].as_array().unwrap();

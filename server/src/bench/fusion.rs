@@ -14,6 +14,8 @@ use lesv_volume::Volume;
 pub struct FusionRun {
     pub label: String,
     pub frames: u64,
+    /// Feature width.
+    pub dim: usize,
     pub voxels: u64,
     pub samples: u64,
     /// Geometry and fusion together, as `lesv fuse` reports it (for the room: the median
@@ -55,6 +57,58 @@ pub struct FusionResult {
     pub peak_rss_ratio: f64,
     /// f16 mIoU - int8 mIoU, in mIoU points (0..100).
     pub int8_miou_drop: f64,
+    /// What the room's fusing stage could reach at most, at its D.
+    pub floors: FusingFloors,
+}
+
+/// Two ceilings on the fusing stage's samples/s (a sample: one voxel seen in one view,
+/// four feature taps blended into the voxel's sums).
+#[derive(Clone, Debug, Serialize)]
+pub struct FusingFloors {
+    pub dim: usize,
+    /// The tap blend alone (`lesv_fusion::taps::add_taps`) with its rows in cache, on
+    /// every thread: the arithmetic ceiling.
+    pub blend_samples_per_second: f64,
+    /// The streaming-read floor's bytes/s over the `8 D` bytes a sample moves (its sums
+    /// row read and written back): the memory ceiling when the sums are out of cache.
+    pub sums_samples_per_second: f64,
+}
+
+impl FusingFloors {
+    fn measure(dim: usize) -> FusingFloors {
+        use rayon::prelude::*;
+        let map = lesv_scene::FeatureMap {
+            width: 2,
+            height: 2,
+            dim,
+            data: (0..4 * dim).map(|i| (i % 7) as f32 * 0.1).collect(),
+        };
+        let taps = map.bilinear_taps(1.0, 1.0, 2, 2);
+        let per_thread = 400_000usize;
+        let threads = rayon::current_num_threads();
+        let started = std::time::Instant::now();
+        let sink: f32 = (0..threads)
+            .into_par_iter()
+            .map(|_| {
+                let mut out = vec![0f32; dim];
+                for _ in 0..per_thread {
+                    lesv_fusion::taps::add_taps(&map, taps, 1e-6, &mut out);
+                }
+                out[0]
+            })
+            .sum();
+        let blend = (threads * per_thread) as f64 / started.elapsed().as_secs_f64();
+        std::hint::black_box(sink);
+        let bytes = vec![1u8; 256 << 20];
+        let started = std::time::Instant::now();
+        std::hint::black_box(super::read_floor(&bytes));
+        let bandwidth = bytes.len() as f64 / started.elapsed().as_secs_f64();
+        FusingFloors {
+            dim,
+            blend_samples_per_second: blend,
+            sums_samples_per_second: bandwidth / (8 * dim) as f64,
+        }
+    }
 }
 
 fn lesv(binary: &Path, args: &[&str]) -> anyhow::Result<String> {
@@ -94,6 +148,7 @@ fn fuse(
     Ok(FusionRun {
         label: label.into(),
         frames: number("frames") as u64,
+        dim: number("feature_dim") as usize,
         voxels: number("voxel_count") as u64,
         samples: number("samples") as u64,
         seconds: number("seconds"),
@@ -196,7 +251,9 @@ pub fn run(
             room_int8.miou * 100.0
         ),
     });
+    let floors = FusingFloors::measure(base.dim);
     Ok(FusionResult {
+        floors,
         time_per_sample_ratio: (eight.seconds / eight.samples as f64)
             / (base.seconds / base.samples as f64),
         voxel_ratio: eight.voxels as f64 / base.voxels as f64,
@@ -246,4 +303,13 @@ pub fn print(f: &FusionResult) {
         f.voxel_ratio, f.time_per_sample_ratio, f.peak_rss_ratio
     );
     println!("  int8 mIoU drop: {:.2} points", f.int8_miou_drop);
+    let (fl, rate) = (&f.floors, f.room.samples_per_second());
+    println!(
+        "  room fusing {rate:.3e} samples/s at D = {}: {:.3} of the tap blend's in-cache rate ({:.3e}/s, the arithmetic ceiling), {:.3} of the sums rows' read-floor rate ({:.3e}/s, the memory ceiling)",
+        fl.dim,
+        rate / fl.blend_samples_per_second,
+        fl.blend_samples_per_second,
+        rate / fl.sums_samples_per_second,
+        fl.sums_samples_per_second
+    );
 }
