@@ -59,8 +59,10 @@ pub(crate) fn split_sharp(
     if share == 0.0 || finest >= MAX_LEVEL {
         return Ok((keys, RefineReport::default()));
     }
-    let level_of = |k: u64| (k & 0x1f) as u32;
-    let finest_count = keys.iter().filter(|&&k| level_of(k) == finest).count();
+    let finest_count = keys
+        .iter()
+        .filter(|&&k| VoxelKey::decode(k).is_some_and(|v| v.level == finest))
+        .count();
     let budget = ((finest_count as f64) * share).floor() as usize;
     if budget == 0 {
         return Ok((keys, RefineReport::default()));
