@@ -11,6 +11,7 @@ use rayon::prelude::*;
 
 use crate::backend::{BatchSums, FusionBackend, Weighting};
 use crate::frames::{FrameData, FrameStore, Scratch};
+use crate::geometry_backend::RasterView;
 use crate::octree::Grid;
 use crate::progress::{Stage, TileAt};
 use crate::{FusionError, Run};
@@ -137,7 +138,7 @@ pub(crate) fn fuse_tile(
     let mut maps: Vec<(u64, geometry::Window, f32)> = Vec::new();
     scratch.clear();
     if let Some((mesh, sigma)) = confidence {
-        let raster = geometry::MeshRaster::new(mesh);
+        let raster = run.geometry.mesh_depth(mesh)?;
         let chunk_frames = 2 * rayon::current_num_threads();
         for (c, chunk) in seen.chunks(chunk_frames).enumerate() {
             // Counted over the frames that see the tile, scaled to the scene's frames
@@ -150,26 +151,38 @@ pub(crate) fn fuse_tile(
                 .iter()
                 .map(|&k| store.get(k))
                 .collect::<Result<_, _>>()?;
-            let rendered: Vec<(Vec<u8>, geometry::Window, Option<f32>)> = chunk
-                .par_iter()
+            let views: Vec<RasterView<'_>> = chunk
+                .iter()
                 .zip(&data)
                 .map(|(&k, data)| {
                     let full = &data.depth;
-                    let window =
-                        geometry::Window::of_box(&frames[k], full.width, full.height, lo, hi)
-                            .unwrap_or(geometry::Window {
-                                x0: 0,
-                                y0: 0,
-                                width: 0,
-                                height: 0,
-                            });
-                    let (mesh_depth, incidence) = raster.render(
-                        &frames[k],
-                        full.width,
-                        full.height,
-                        window,
-                        refinements.incidence_weight,
-                    );
+                    RasterView {
+                        frame: &frames[k],
+                        width: full.width,
+                        height: full.height,
+                        window: geometry::Window::of_box(
+                            &frames[k],
+                            full.width,
+                            full.height,
+                            lo,
+                            hi,
+                        )
+                        .unwrap_or(geometry::Window {
+                            x0: 0,
+                            y0: 0,
+                            width: 0,
+                            height: 0,
+                        }),
+                    }
+                })
+                .collect();
+            let depths = raster.render(&views, refinements.incidence_weight)?;
+            let rendered: Vec<(Vec<u8>, geometry::Window, Option<f32>)> = chunk
+                .par_iter()
+                .zip(&data)
+                .zip(views.par_iter().zip(depths))
+                .map(|((&k, data), (view, (mesh_depth, incidence)))| {
+                    let (full, window) = (&data.depth, view.window);
                     let depth = &lesv_scene::DepthMap {
                         width: window.width,
                         height: window.height,

@@ -21,7 +21,9 @@
 mod accumulate;
 pub mod backend;
 mod frames;
+pub mod geometry_backend;
 pub mod gpu;
+mod gpu_geometry;
 mod mesh_spill;
 mod octree;
 mod progress;
@@ -46,6 +48,9 @@ pub use backend::{
     BatchSums, Confidence, CpuFusion, FusionBackend, FusionBatch, Weighting, backend,
 };
 pub use frames::FrameData;
+pub use geometry_backend::{
+    CpuGeometry, GeometryBackend, GpuGeometry, MeshDepth, RasterView, TsdfBatch, geometry_backend,
+};
 pub use progress::{Progress, Stage, Training};
 
 use frames::{FrameStore, Scratch};
@@ -226,6 +231,8 @@ pub struct FusionReport {
 struct Run<'a> {
     options: &'a FusionOptions,
     progress: &'a (dyn Fn(Progress) + Sync),
+    /// Where TSDF integration and mesh-depth rendering run.
+    geometry: &'a dyn GeometryBackend,
 }
 
 impl Run<'_> {
@@ -258,12 +265,14 @@ pub fn fuse(
     let started = Instant::now();
     lesv_volume::validate_scene_id(scene_id)?;
     let clock = StageClock::new();
+    let geometry_backend = geometry_backend(options.device)?;
     let run = Run {
         options,
         progress: &|p: Progress| {
             clock.observe(p.stage);
             progress(p)
         },
+        geometry: geometry_backend.as_ref(),
     };
     let frame_count = scene.frames.len();
     std::fs::create_dir_all(scenes_root).map_err(|e| SceneError::io(scenes_root, e))?;

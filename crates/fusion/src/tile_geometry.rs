@@ -54,38 +54,42 @@ fn build_tsdf(
     let seen: Vec<usize> = (0..frames.len())
         .filter(|&k| frames[k].may_see_box(lo, hi))
         .collect();
-    for (stage, integrate) in [(Stage::TsdfMarking, false), (Stage::TsdfIntegrating, true)] {
-        for &k in &seen {
-            run.check_cancelled()?;
-            (run.progress)(Progress {
-                stage: if at.is_none() {
-                    Stage::TsdfWeights
-                } else {
-                    stage
-                },
-                done: k as u64,
-                total: frames.len() as u64,
-                voxels: at.map_or(0, |a| a.voxels),
-                tile: at.map_or(0, |a| a.index as u64),
-                tiles: at.map_or(1, |a| a.count as u64),
-                training: None,
-            });
-            let depth = store.depth(k)?;
-            let median = store.median_depth(k, &depth);
+    let progress = |stage: Stage, k: usize| {
+        (run.progress)(Progress {
+            stage: if at.is_none() {
+                Stage::TsdfWeights
+            } else {
+                stage
+            },
+            done: k as u64,
+            total: frames.len() as u64,
+            voxels: at.map_or(0, |a| a.voxels),
+            tile: at.map_or(0, |a| a.index as u64),
+            tiles: at.map_or(1, |a| a.count as u64),
+            training: None,
+        })
+    };
+    // Marking stays on the CPU (a hash set of cells); integration runs on the backend.
+    for &k in &seen {
+        run.check_cancelled()?;
+        progress(Stage::TsdfMarking, k);
+        let depth = store.depth(k)?;
+        if let Some(median) = store.median_depth(k, &depth) {
             let frame = &store.scene().frames[k];
-            for l in levels.iter_mut() {
-                if integrate {
-                    l.integrate(frame, &depth);
-                } else if let Some(median) = median {
-                    l.allocate_with_median(frame, &depth, median);
-                }
-            }
-        }
-        if !integrate {
-            levels.iter_mut().for_each(|l| l.prepare());
+            levels
+                .iter_mut()
+                .for_each(|l| l.allocate_with_median(frame, &depth, median));
         }
     }
-    Ok(())
+    levels.iter_mut().for_each(|l| l.prepare());
+    let mut batch = run.geometry.begin_tsdf(levels)?;
+    for &k in &seen {
+        run.check_cancelled()?;
+        progress(Stage::TsdfIntegrating, k);
+        let depth = store.depth(k)?;
+        batch.add_view(&store.scene().frames[k], &depth)?;
+    }
+    batch.finish()
 }
 
 /// The region (metres) a tile's TSDF covers, clamped to the scene's root cube and margin.

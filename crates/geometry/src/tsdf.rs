@@ -510,6 +510,14 @@ impl TsdfGrid {
         (&self.corners, &self.phi_sum, &self.weight)
     }
 
+    /// The corners (Morton order) with their phi sums and weights open for writing, the
+    /// corners built first if cells were marked since: for a backend that integrates
+    /// views elsewhere (a GPU) and hands the sums back.
+    pub fn sums_mut(&mut self) -> (&[Corner], &mut [f32], &mut [f32]) {
+        self.build_corners();
+        (&self.corners, &mut self.phi_sum, &mut self.weight)
+    }
+
     /// A grid integrated elsewhere, from its [`parts`](Self::parts); marks no more cells.
     pub fn from_parts(
         origin: DVec3,

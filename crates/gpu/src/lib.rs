@@ -199,21 +199,38 @@ impl Gpu {
     }
 
     pub fn pipeline(&self, label: &str, source: &str) -> wgpu::ComputePipeline {
+        self.pipelines(label, source, &["main"])
+            .pop()
+            .expect("one entry point asked for")
+    }
+
+    /// One pipeline per entry point of a module compiled once, in `entry_points` order.
+    pub fn pipelines(
+        &self,
+        label: &str,
+        source: &str,
+        entry_points: &[&str],
+    ) -> Vec<wgpu::ComputePipeline> {
         let module = self
             .device
             .create_shader_module(wgpu::ShaderModuleDescriptor {
                 label: Some(label),
                 source: wgpu::ShaderSource::Wgsl(source.into()),
             });
-        self.device
-            .create_compute_pipeline(&wgpu::ComputePipelineDescriptor {
-                label: Some(label),
-                layout: None,
-                module: &module,
-                entry_point: Some("main"),
-                compilation_options: Default::default(),
-                cache: None,
+        entry_points
+            .iter()
+            .map(|&entry| {
+                self.device
+                    .create_compute_pipeline(&wgpu::ComputePipelineDescriptor {
+                        label: Some(label),
+                        layout: None,
+                        module: &module,
+                        entry_point: Some(entry),
+                        compilation_options: Default::default(),
+                        cache: None,
+                    })
             })
+            .collect()
     }
 
     /// One compute pass of `pipeline` over a `grid` of workgroups, with `buffers` bound
@@ -224,13 +241,27 @@ impl Gpu {
         label: &str,
         pipeline: &wgpu::ComputePipeline,
         buffers: &[&wgpu::Buffer],
+        grid: (u32, u32),
+    ) {
+        let bound: Vec<(u32, &wgpu::Buffer)> = (0..).zip(buffers.iter().copied()).collect();
+        self.dispatch_bound(encoder, label, pipeline, &bound, grid);
+    }
+
+    /// [`dispatch`](Self::dispatch) with each buffer at the binding it names: for the
+    /// entry points of one module that each use only some of its bindings (a pipeline's
+    /// derived layout holds only those).
+    pub fn dispatch_bound(
+        &self,
+        encoder: &mut wgpu::CommandEncoder,
+        label: &str,
+        pipeline: &wgpu::ComputePipeline,
+        buffers: &[(u32, &wgpu::Buffer)],
         (x, y): (u32, u32),
     ) {
         let entries: Vec<wgpu::BindGroupEntry> = buffers
             .iter()
-            .enumerate()
-            .map(|(i, b)| wgpu::BindGroupEntry {
-                binding: i as u32,
+            .map(|&(binding, b)| wgpu::BindGroupEntry {
+                binding,
                 resource: b.as_entire_binding(),
             })
             .collect();
