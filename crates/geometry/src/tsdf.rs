@@ -191,19 +191,24 @@ pub(crate) fn merge_sorted_corners(a: &[Corner], b: &[Corner]) -> Vec<Corner> {
     out
 }
 
-/// Sets corners' bits (by Morton key) in a map of brick masks. Consecutive keys mostly
-/// fall in one brick, so bits gather in the last brick until it changes, and the map is
-/// looked up once per run instead of once per key.
+/// Sets corners' bits (by Morton key) in a map of brick masks, through a small
+/// direct-mapped cache of recently touched bricks: a ray's steps and its neighbours'
+/// fall in a handful of bricks, so bits gather in the cache and the map is looked up
+/// once per brick evicted instead of once per key (a single last-brick slot flushed on
+/// every alternation between two bricks, which most rays cross).
 struct BrickBits {
-    brick: u64,
-    bits: u64,
+    /// (brick, bits) by the brick key's low bits; bits 0 = empty slot.
+    slots: [(u64, u64); BRICK_SLOTS],
 }
+
+/// Slots of [`BrickBits`]: the low six bits of a brick key are its position in a 4 x 4
+/// x 4 block of bricks (16 cells a side), so neighbouring bricks never share a slot.
+const BRICK_SLOTS: usize = 64;
 
 impl Default for BrickBits {
     fn default() -> Self {
         BrickBits {
-            brick: u64::MAX,
-            bits: 0,
+            slots: [(0, 0); BRICK_SLOTS],
         }
     }
 }
@@ -211,18 +216,24 @@ impl Default for BrickBits {
 impl BrickBits {
     #[inline]
     fn set(&mut self, key: u64, out: &mut FxHashMap<u64, u64>) {
-        if key >> 6 != self.brick {
-            self.flush(out);
-            self.brick = key >> 6;
+        let brick = key >> 6;
+        let slot = &mut self.slots[brick as usize % BRICK_SLOTS];
+        if slot.0 != brick {
+            if slot.1 != 0 {
+                *out.entry(slot.0).or_default() |= slot.1;
+            }
+            *slot = (brick, 0);
         }
-        self.bits |= 1 << (key & 63);
+        slot.1 |= 1 << (key & 63);
     }
 
     /// Hands the gathered bits to `out` (call once at the end).
     fn flush(&mut self, out: &mut FxHashMap<u64, u64>) {
-        if self.bits != 0 {
-            *out.entry(self.brick).or_default() |= self.bits;
-            self.bits = 0;
+        for slot in &mut self.slots {
+            if slot.1 != 0 {
+                *out.entry(slot.0).or_default() |= slot.1;
+            }
+            *slot = (0, 0);
         }
     }
 }
@@ -236,7 +247,9 @@ fn merge_bricks(a: FxHashMap<u64, u64>, b: FxHashMap<u64, u64>) -> FxHashMap<u64
     big
 }
 
-/// Bit `x + 4y + 16z` of a brick's cell for bit `morton(x, y, z)` (2 bits per axis).
+/// Bit `x + 4y + 16z` of a brick's cell for bit `morton(x, y, z)` (2 bits per axis):
+/// the reference [`to_linear`] is tested against.
+#[cfg(test)]
 const MORTON_TO_LINEAR: [u8; 64] = {
     let mut table = [0u8; 64];
     let mut m = 0;
@@ -250,31 +263,54 @@ const MORTON_TO_LINEAR: [u8; 64] = {
     table
 };
 
-fn permute(mut mask: u64, table: impl Fn(usize) -> u8) -> u64 {
-    let mut out = 0;
-    while mask != 0 {
-        out |= 1 << table(mask.trailing_zeros() as usize);
-        mask &= mask - 1;
-    }
-    out
+/// Exchanging index bits `i < j` of a 64-bit mask's positions: the lower positions of
+/// the pairs (bit `i` set, `j` clear) and how far above them their partners lie.
+struct IndexSwap {
+    lower: u64,
+    delta: u32,
 }
 
+impl IndexSwap {
+    const fn new(i: u32, j: u32) -> IndexSwap {
+        let mut lower = 0u64;
+        let mut p = 0;
+        while p < 64 {
+            if (p >> i) & 1 == 1 && (p >> j) & 1 == 0 {
+                lower |= 1 << p;
+            }
+            p += 1;
+        }
+        IndexSwap {
+            lower,
+            delta: (1 << j) - (1 << i),
+        }
+    }
+
+    /// One delta swap.
+    #[inline]
+    fn apply(&self, mask: u64) -> u64 {
+        let t = ((mask >> self.delta) ^ mask) & self.lower;
+        mask ^ t ^ (t << self.delta)
+    }
+}
+
+const SWAP_1_3: IndexSwap = IndexSwap::new(1, 3);
+const SWAP_2_3: IndexSwap = IndexSwap::new(2, 3);
+const SWAP_3_4: IndexSwap = IndexSwap::new(3, 4);
+
+/// A brick's mask from Morton layout (index bits x0 y0 z0 x1 y1 z1) to linear layout
+/// (x0 x1 y0 y1 z0 z1, bit `x + 4y + 16z`): three exchanges of index bits, a few
+/// instructions where walking the set bits through a table took up to 64 steps
+/// (building a tile's corners spent most of its time there).
+#[inline]
 fn to_linear(mask: u64) -> u64 {
-    permute(mask, |m| MORTON_TO_LINEAR[m])
+    SWAP_3_4.apply(SWAP_2_3.apply(SWAP_1_3.apply(mask)))
 }
 
-const LINEAR_TO_MORTON: [u8; 64] = {
-    let mut table = [0u8; 64];
-    let mut m = 0;
-    while m < 64 {
-        table[MORTON_TO_LINEAR[m] as usize] = m as u8;
-        m += 1;
-    }
-    table
-};
-
+/// The inverse of [`to_linear`].
+#[inline]
 fn to_morton(mask: u64) -> u64 {
-    permute(mask, |l| LINEAR_TO_MORTON[l])
+    SWAP_1_3.apply(SWAP_2_3.apply(SWAP_3_4.apply(mask)))
 }
 
 /// A linear-layout brick mask dilated by one step along +x, +y and +z: the eight
@@ -399,13 +435,16 @@ impl TsdfGrid {
                             continue;
                         }
                         let direction = (surface - eye).normalize_or_zero();
+                        // Steps are shorter than a cell: skip those that stay in the last.
+                        let mut last = [i32::MIN; 3];
                         for s in 0..=steps {
                             let t = -reach + s as f64 * (2.0 * reach / steps as f64);
                             let q = ((surface + direction * t - origin) / size).floor();
                             let cell = [q.x as i32, q.y as i32, q.z as i32];
-                            if !region.contains(cell) {
+                            if cell == last || !region.contains(cell) {
                                 continue;
                             }
+                            last = cell;
                             bits.set(morton(&cell), &mut bricks);
                         }
                     }
@@ -649,7 +688,18 @@ mod tests {
     #[test]
     fn brick_masks_permute_both_ways() {
         for bit in 0..64 {
+            assert_eq!(to_linear(1 << bit), 1 << MORTON_TO_LINEAR[bit]);
             assert_eq!(to_morton(to_linear(1 << bit)), 1 << bit);
+        }
+        // Many bits at once move as each does alone.
+        let mut mask = 0x9e37_79b9_7f4a_7c15u64;
+        for _ in 0..1000 {
+            mask = mask.rotate_left(7).wrapping_mul(0x2545_f491_4f6c_dd1d) ^ (mask >> 3);
+            let by_bits = (0..64)
+                .filter(|b| mask >> b & 1 == 1)
+                .fold(0u64, |out, b| out | 1 << MORTON_TO_LINEAR[b]);
+            assert_eq!(to_linear(mask), by_bits);
+            assert_eq!(to_morton(to_linear(mask)), mask);
         }
         // Morton index 7 = low bits of x, y, z: local (1, 1, 1), linear 1 + 4 + 16.
         assert_eq!(to_linear(1 << 7), 1 << 21);
