@@ -125,9 +125,9 @@ fn pixel(x: i32, y: i32) -> u32 {
     return u32(y - i32(view.y0)) * view.width + u32(x - i32(view.x0));
 }
 
-@compute @workgroup_size(64)
-fn raster(@builtin(workgroup_id) group: vec3<u32>, @builtin(local_invocation_index) lane: u32) {
-    let t = item(group, lane);
+// Every pixel centre triangle `t` covers: the nearest depth first (`pick_winner` false),
+// then, once every triangle has been drawn, the lowest index at that depth.
+fn cover(t: u32, pick_winner: bool) {
     if t >= view.triangles {
         return;
     }
@@ -138,32 +138,27 @@ fn raster(@builtin(workgroup_id) group: vec3<u32>, @builtin(local_invocation_ind
     for (var y = s.lo.y; y <= s.hi.y; y++) {
         for (var x = s.lo.x; x <= s.hi.x; x++) {
             let z = depth_at(s, x, y);
-            if z > 0.0 {
-                atomicMin(&depth_bits[pixel(x, y)], bitcast<u32>(z));
+            if z <= 0.0 {
+                continue;
+            }
+            let at = pixel(x, y);
+            if !pick_winner {
+                atomicMin(&depth_bits[at], bitcast<u32>(z));
+            } else if bitcast<u32>(z) == atomicLoad(&depth_bits[at]) {
+                atomicMin(&winner[at], t);
             }
         }
     }
 }
 
 @compute @workgroup_size(64)
+fn raster(@builtin(workgroup_id) group: vec3<u32>, @builtin(local_invocation_index) lane: u32) {
+    cover(item(group, lane), false);
+}
+
+@compute @workgroup_size(64)
 fn winner_pass(@builtin(workgroup_id) group: vec3<u32>, @builtin(local_invocation_index) lane: u32) {
-    let t = item(group, lane);
-    if t >= view.triangles {
-        return;
-    }
-    let s = setup(t);
-    if !s.ok {
-        return;
-    }
-    for (var y = s.lo.y; y <= s.hi.y; y++) {
-        for (var x = s.lo.x; x <= s.hi.x; x++) {
-            let z = depth_at(s, x, y);
-            let at = pixel(x, y);
-            if z > 0.0 && bitcast<u32>(z) == atomicLoad(&depth_bits[at]) {
-                atomicMin(&winner[at], t);
-            }
-        }
-    }
+    cover(item(group, lane), true);
 }
 
 @compute @workgroup_size(64)

@@ -15,14 +15,36 @@ use crate::backend::{BatchSums, Confidence, FusionBackend, FusionBatch, Weightin
 use lesv_gpu::{Gpu, GpuError};
 use lesv_scene::Frame;
 
+/// The head of every fusion kernel's per-view uniform: the view's pose and its pinhole
+/// intrinsics at the raster a kernel samples (the WGSL structs spell the same fields out).
 #[repr(C)]
 #[derive(Clone, Copy, Pod, Zeroable)]
-struct FrameParams {
+pub(crate) struct CameraParams {
     world_to_cam: [[f32; 4]; 4],
     fx: f32,
     fy: f32,
     cx: f32,
     cy: f32,
+}
+
+impl CameraParams {
+    /// `frame`'s camera for a raster `sx` and `sy` times the image's size.
+    pub(crate) fn new(frame: &Frame, sx: f64, sy: f64) -> CameraParams {
+        let k = frame.intrinsics;
+        CameraParams {
+            world_to_cam: frame.world_to_cam.as_mat4().to_cols_array_2d(),
+            fx: (k.fx * sx) as f32,
+            fy: (k.fy * sy) as f32,
+            cx: (k.cx * sx) as f32,
+            cy: (k.cy * sy) as f32,
+        }
+    }
+}
+
+#[repr(C)]
+#[derive(Clone, Copy, Pod, Zeroable)]
+struct FrameParams {
+    camera: CameraParams,
     image_w: u32,
     image_h: u32,
     depth_w: u32,
@@ -194,18 +216,13 @@ impl GpuFusion {
         let confidence = gpu.buffer_init("confidence", bytemuck::cast_slice(&confidence), storage);
         let feature_map = gpu.buffer_init("feature map", bytemuck::cast_slice(&map.data), storage);
         let rgb_buffer = gpu.buffer_init("rgb", bytemuck::cast_slice(&rgb), storage);
-        let w2c = frame.world_to_cam.as_mat4().to_cols_array_2d();
         let k = frame.intrinsics;
         let mut encoder = gpu.encoder("fuse");
         let mut uniforms = Vec::new();
         for part in &batch.parts {
             let (x, y) = gpu.grid(part.voxels as u32);
             let params = FrameParams {
-                world_to_cam: w2c,
-                fx: k.fx as f32,
-                fy: k.fy as f32,
-                cx: k.cx as f32,
-                cy: k.cy as f32,
+                camera: CameraParams::new(frame, 1.0, 1.0),
                 image_w: k.width,
                 image_h: k.height,
                 depth_w: data.depth.width,

@@ -14,16 +14,13 @@ use lesv_scene::{DepthMap, Frame};
 
 use crate::FusionError;
 use crate::geometry_backend::{GeometryBackend, MeshDepth, RasterView, Rendered, TsdfBatch};
+use crate::gpu::CameraParams;
 
 /// `View` of `shaders/tsdf.wgsl`.
 #[repr(C)]
 #[derive(Clone, Copy, Pod, Zeroable)]
 struct TsdfParams {
-    world_to_cam: [[f32; 4]; 4],
-    fx: f32,
-    fy: f32,
-    cx: f32,
-    cy: f32,
+    camera: CameraParams,
     image_w: u32,
     image_h: u32,
     depth_w: u32,
@@ -37,11 +34,7 @@ struct TsdfParams {
 #[repr(C)]
 #[derive(Clone, Copy, Pod, Zeroable)]
 struct RasterParams {
-    world_to_cam: [[f32; 4]; 4],
-    fx: f32,
-    fy: f32,
-    cx: f32,
-    cy: f32,
+    camera: CameraParams,
     x0: u32,
     y0: u32,
     width: u32,
@@ -211,11 +204,7 @@ impl TsdfBatch for GpuTsdf<'_> {
         for part in &self.parts {
             let (x, y) = gpu.grid(part.corners as u32);
             let params = TsdfParams {
-                world_to_cam: frame.world_to_cam.as_mat4().to_cols_array_2d(),
-                fx: k.fx as f32,
-                fy: k.fy as f32,
-                cx: k.cx as f32,
-                cy: k.cy as f32,
+                camera: CameraParams::new(frame, 1.0, 1.0),
                 image_w: k.width,
                 image_h: k.height,
                 depth_w: depth.width,
@@ -316,11 +305,7 @@ impl MeshDepth for GpuMeshDepth<'_> {
             let (tx, ty) = gpu.grid(mesh.triangle_count);
             let (px, py) = gpu.grid(pixels as u32);
             let params = |groups_x: u32| RasterParams {
-                world_to_cam: view.frame.world_to_cam.as_mat4().to_cols_array_2d(),
-                fx: (k.fx * sx) as f32,
-                fy: (k.fy * sy) as f32,
-                cx: (k.cx * sx) as f32,
-                cy: (k.cy * sy) as f32,
+                camera: CameraParams::new(view.frame, sx, sy),
                 x0: w.x0,
                 y0: w.y0,
                 width: w.width,
@@ -364,7 +349,7 @@ impl MeshDepth for GpuMeshDepth<'_> {
                 (4, &depth_bits),
                 (5, &winners),
             ];
-            pass("raster", raster, &triangles_pass[..4], (tx, ty));
+            pass("raster", raster, &triangles_pass, (tx, ty));
             if with_incidence {
                 pass("winner", winner, &triangles_pass, (tx, ty));
             }
