@@ -63,6 +63,16 @@ struct FrameParams {
     edge_aware_taps: u32,
 }
 
+/// A depth map's values for a kernel: shaders may assume no NaN exists, so invalid
+/// depth travels as the largest f32.
+pub(crate) fn depth_without_nan(depth: &lesv_scene::DepthMap) -> Vec<f32> {
+    depth
+        .data
+        .iter()
+        .map(|&d| if d.is_finite() { d } else { f32::MAX })
+        .collect()
+}
+
 /// The compiled fusion kernel.
 pub struct GpuFusion {
     gpu: Arc<Gpu>,
@@ -180,13 +190,7 @@ impl GpuFusion {
                 map.height, map.width, map.dim
             )));
         }
-        // Shaders may assume no NaN exists: invalid depth travels as the largest f32.
-        let depth: Vec<f32> = data
-            .depth
-            .data
-            .iter()
-            .map(|&d| if d.is_finite() { d } else { f32::MAX })
-            .collect();
+        let depth = depth_without_nan(&data.depth);
         // The kernel reads a whole raster's map: the window goes up inside zeros.
         let confidence: Vec<f32> = confidence
             .map(|c| {

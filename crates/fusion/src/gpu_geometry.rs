@@ -14,7 +14,7 @@ use lesv_scene::{DepthMap, Frame};
 
 use crate::FusionError;
 use crate::geometry_backend::{GeometryBackend, MeshDepth, RasterView, Rendered, TsdfBatch};
-use crate::gpu::CameraParams;
+use crate::gpu::{CameraParams, depth_without_nan};
 
 /// `View` of `shaders/tsdf.wgsl`.
 #[repr(C)]
@@ -70,15 +70,6 @@ impl GpuGeometry {
     fn per_binding(&self, bytes: usize) -> usize {
         (self.gpu.max_binding_bytes() / bytes as u64) as usize
     }
-}
-
-/// Invalid depth travels as the largest f32: shaders may assume no NaN exists.
-fn depth_without_nan(depth: &DepthMap) -> Vec<f32> {
-    depth
-        .data
-        .iter()
-        .map(|&d| if d.is_finite() { d } else { f32::MAX })
-        .collect()
 }
 
 impl GeometryBackend for GpuGeometry {
