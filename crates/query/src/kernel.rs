@@ -25,6 +25,9 @@ enum Level {
     Portable,
     Avx2,
     Avx512,
+    /// AVX-512 with BW: int8 rows meet a 16-bit copy of the query in `vpmaddwd` (32
+    /// products per instruction, half the work of converting every code to f32).
+    Avx512Bw,
     /// AVX-512 with VNNI and BW: int8 rows meet an int8 copy of the query in
     /// `vpdpbusd` (64 products per instruction), so int8 scans stay memory-bound.
     Avx512Vnni,
@@ -42,6 +45,10 @@ impl Isa {
                         && is_x86_feature_detected!("avx512bw")
                     {
                         return Isa(Level::Avx512Vnni);
+                    }
+                    if is_x86_feature_detected!("avx512bw") && is_x86_feature_detected!("avx512vl")
+                    {
+                        return Isa(Level::Avx512Bw);
                     }
                     return Isa(Level::Avx512);
                 }
@@ -61,6 +68,7 @@ impl Isa {
         let best = Isa::detect();
         [
             Level::Avx512Vnni,
+            Level::Avx512Bw,
             Level::Avx512,
             Level::Avx2,
             Level::Portable,
@@ -81,6 +89,7 @@ impl Isa {
             Level::Portable => "portable",
             Level::Avx2 => "avx2+f16c+fma",
             Level::Avx512 => "avx512f",
+            Level::Avx512Bw => "avx512f+bw",
             Level::Avx512Vnni => "avx512f+vnni",
         }
     }
@@ -119,7 +128,17 @@ pub fn dot_rows(isa: Isa, rows: FeatureRows<'_>, queries: &[f32], out: &mut [f32
         return;
     }
     #[cfg(target_arch = "x86_64")]
-    if matches!(isa.0, Level::Avx512 | Level::Avx512Vnni) && q == 1 && dim < 256 {
+    if let (Level::Avx512Bw, FeatureRows::Int8 { .. }) = (isa.0, rows)
+        && queries.iter().all(|v| v.is_finite())
+    {
+        // SAFETY: `isa` was detected, so the CPU has AVX-512F, BW and VL; the lengths
+        // were checked above. (A query with NaN or infinity cannot be quantised: it takes
+        // the f32 kernels below, whose scores show it.)
+        unsafe { x86::dot_rows_int8_bw(rows, queries, out) };
+        return;
+    }
+    #[cfg(target_arch = "x86_64")]
+    if matches!(isa.0, Level::Avx512 | Level::Avx512Bw | Level::Avx512Vnni) && q == 1 && dim < 256 {
         // One query (the common case): four rows at a time share each query load and
         // their reductions, so the per-row fixed cost stops showing at small D.
         // SAFETY: `isa` was detected, so the CPU has AVX-512F; lengths checked above.
@@ -156,7 +175,9 @@ fn dot_f16(isa: Isa, row: &[f16], query: &[f32], scratch: &mut Vec<f32>) -> f32 
         // SAFETY: only detection makes an `Isa`, so the CPU has the features; the kernels
         // read min(row, query) lanes.
         #[cfg(target_arch = "x86_64")]
-        Level::Avx512 | Level::Avx512Vnni => unsafe { x86::dot_f16_avx512(row, query) },
+        Level::Avx512 | Level::Avx512Bw | Level::Avx512Vnni => unsafe {
+            x86::dot_f16_avx512(row, query)
+        },
         #[cfg(target_arch = "x86_64")]
         Level::Avx2 => unsafe { x86::dot_f16_avx2(row, query) },
         _ => {
@@ -173,7 +194,9 @@ fn dot_i8(isa: Isa, row: &[i8], query: &[f32]) -> f32 {
     match isa.0 {
         // SAFETY: as in `dot_f16`.
         #[cfg(target_arch = "x86_64")]
-        Level::Avx512 | Level::Avx512Vnni => unsafe { x86::dot_i8_avx512(row, query) },
+        Level::Avx512 | Level::Avx512Bw | Level::Avx512Vnni => unsafe {
+            x86::dot_i8_avx512(row, query)
+        },
         #[cfg(target_arch = "x86_64")]
         Level::Avx2 => unsafe { x86::dot_i8_avx2(row, query) },
         _ => portable_dot(row, query, |c| c as f32),
@@ -204,6 +227,11 @@ mod x86 {
     use half::f16;
 
     use lesv_volume::FeatureRows;
+
+    /// How far ahead (bytes) the row kernels prefetch: a page, so the stream stays ahead
+    /// of the loads across the 4 KiB edges where hardware prefetchers stop (a prefetch
+    /// past the rows' end is harmless: it never faults).
+    const PREFETCH_AHEAD: usize = 4096;
 
     // Each kernel keeps four accumulators so consecutive FMAs do not wait on each other,
     // and finishes a width that is not a multiple of its lane count with scalar code.
@@ -304,6 +332,113 @@ mod x86 {
         }
     }
 
+    /// The largest 16-bit query code for rows of `dim` int8 codes: products of at most
+    /// 127 x k summed over whole 32-lane blocks must stay inside an i32.
+    pub fn int8_bw_query_steps(dim: usize) -> i32 {
+        let lanes = dim.div_ceil(32) as i64 * 32;
+        (i32::MAX as i64 / (127 * lanes)).min(i16::MAX as i64) as i32
+    }
+
+    /// int8 rows against 16-bit copies of the queries: each code is widened to 16 bits
+    /// (`vpmovsxbw`) and meets the query in `vpmaddwd`, three instructions per 32 codes
+    /// where the f32 kernel needs six. The query is quantised symmetrically to
+    /// [`int8_bw_query_steps`] steps (at least 14 000 for D <= 1152), which adds at most
+    /// half a step per element (see the test's bound).
+    ///
+    /// # Safety
+    /// The CPU must have AVX-512F, BW and VL; `rows` must be int8 rows that pass
+    /// `FeatureRows::check`, `queries` whole rows of `rows.dim()` finite floats, and `out`
+    /// exactly `rows.len() * queries.len() / dim` long (`dot_rows` checks the lengths).
+    #[target_feature(enable = "avx512f,avx512bw,avx512vl")]
+    pub unsafe fn dot_rows_int8_bw(rows: FeatureRows<'_>, queries: &[f32], out: &mut [f32]) {
+        let FeatureRows::Int8 { dim, codes, scales } = rows else {
+            unreachable!("int8 rows only")
+        };
+        let q = queries.len() / dim;
+        let blocks = dim.div_ceil(32);
+        let steps = int8_bw_query_steps(dim);
+        // Each query: 16-bit codes padded with zeros to whole blocks, and its step.
+        let mut qcodes = vec![0i16; q * blocks * 32];
+        let mut qstep = vec![0f32; q];
+        for j in 0..q {
+            let query = &queries[j * dim..(j + 1) * dim];
+            let max = query.iter().fold(0f32, |m, v| m.max(v.abs()));
+            if max > 0.0 {
+                let inv = steps as f32 / max;
+                for (k, &v) in qcodes[j * blocks * 32..].iter_mut().zip(query) {
+                    *k = (v * inv).round().clamp(-(steps as f32), steps as f32) as i16;
+                }
+                qstep[j] = max / steps as f32;
+            }
+        }
+        let tail = dim - (blocks - 1) * 32;
+        let tail_mask: __mmask32 = if tail == 32 {
+            u32::MAX
+        } else {
+            (1u32 << tail) - 1
+        };
+        // Masked-off lanes load 0 and meet a 0 query code.
+        // SAFETY: the mask keeps each load inside the row's `dim` bytes.
+        let load = |row: *const i8, b: usize| unsafe {
+            let mask = if b + 1 == blocks { tail_mask } else { u32::MAX };
+            widen_codes(mask, row.add(32 * b))
+        };
+        let mut first = 0;
+        if q == 1 {
+            // One query: four rows per pass share each query block and one reduction.
+            let qrow = qcodes.as_ptr();
+            let rows_count = out.len();
+            unsafe {
+                while first + 4 <= rows_count {
+                    let pass = codes.as_ptr().add(first * dim);
+                    for line in (0..4 * dim).step_by(64) {
+                        _mm_prefetch::<_MM_HINT_T0>(pass.wrapping_add(PREFETCH_AHEAD + line));
+                    }
+                    let mut acc = [_mm512_setzero_si512(); 4];
+                    for b in 0..blocks {
+                        let k = _mm512_loadu_si512(qrow.add(32 * b) as *const __m512i);
+                        for (r, a) in acc.iter_mut().enumerate() {
+                            let c = load(pass.add(r * dim), b);
+                            *a = _mm512_add_epi32(*a, _mm512_madd_epi16(c, k));
+                        }
+                    }
+                    // Lanes below 2^24 convert exactly; beyond, within one part in 10^7.
+                    let sums = reduce4(acc.map(|a| _mm512_cvtepi32_ps(a)));
+                    for (r, sum) in sums.iter().enumerate() {
+                        out[first + r] = sum * qstep[0] * (scales[first + r] / 127.0);
+                    }
+                    first += 4;
+                }
+            }
+        }
+        unsafe {
+            for (v, slot) in out.chunks_exact_mut(q).enumerate().skip(first) {
+                let row = codes.as_ptr().add(v * dim);
+                _mm_prefetch::<_MM_HINT_T0>(row.wrapping_add(PREFETCH_AHEAD));
+                let step = scales[v] / 127.0;
+                for (j, s) in slot.iter_mut().enumerate() {
+                    let qrow = qcodes.as_ptr().add(j * blocks * 32);
+                    let mut acc = _mm512_setzero_si512();
+                    for b in 0..blocks {
+                        let k = _mm512_loadu_si512(qrow.add(32 * b) as *const __m512i);
+                        acc = _mm512_add_epi32(acc, _mm512_madd_epi16(load(row, b), k));
+                    }
+                    *s = _mm512_reduce_add_epi32(acc) as f32 * qstep[j] * step;
+                }
+            }
+        }
+    }
+
+    /// The (masked) 32 codes at `at`, sign-extended to 16 bits.
+    ///
+    /// # Safety
+    /// The CPU must have AVX-512BW and VL; the bytes the mask selects must be readable.
+    #[inline]
+    #[target_feature(enable = "avx512f,avx512bw,avx512vl")]
+    unsafe fn widen_codes(mask: __mmask32, at: *const i8) -> __m512i {
+        _mm512_cvtepi8_epi16(unsafe { _mm256_maskz_loadu_epi8(mask, at) })
+    }
+
     /// Four 16-lane sums -> their four totals, in one shuffle tree.
     ///
     /// # Safety
@@ -341,8 +476,19 @@ mod x86 {
         let blocks = dim / 16;
         let q = query.as_ptr();
         let mut v = 0;
+        // The four rows are one contiguous run of bytes: prefetch each of its lines a
+        // fixed distance ahead, as the one-row kernels do (at small D the hardware
+        // prefetchers alone left the scan at 0.65 of the read floor).
+        let (bytes, row_bytes) = match rows {
+            FeatureRows::F16 { values, .. } => (values.as_ptr() as *const i8, 2 * dim),
+            FeatureRows::Int8 { codes, .. } => (codes.as_ptr(), dim),
+        };
         unsafe {
             while v + 4 <= count {
+                let pass = bytes.wrapping_add(v * row_bytes + PREFETCH_AHEAD);
+                for line in (0..4 * row_bytes).step_by(64) {
+                    _mm_prefetch::<_MM_HINT_T0>(pass.wrapping_add(line));
+                }
                 let mut acc = [_mm512_setzero_ps(); 4];
                 match rows {
                     FeatureRows::F16 { values, .. } => {
@@ -557,15 +703,18 @@ mod tests {
     use super::*;
     use lesv_volume::quantize_row;
 
-    /// f32 rounding, plus (VNNI only) half a query step on every element:
-    /// `sum |x_i| * max|q| / 254`.
+    /// f32 rounding, plus (the kernels that quantise the query) half a query step on
+    /// every element: `sum |x_i| * max|q| / (2 * steps)`.
     fn int8_tolerance(isa: Isa, row: &[f32], query: &[f32], want: f32) -> f32 {
         let rounding = 1e-4 * (1.0 + want.abs());
-        if isa.0 != Level::Avx512Vnni {
-            return rounding;
-        }
+        let steps = match isa.0 {
+            Level::Avx512Vnni => 127.0,
+            #[cfg(target_arch = "x86_64")]
+            Level::Avx512Bw => x86::int8_bw_query_steps(row.len()) as f32,
+            _ => return rounding,
+        };
         let qmax = query.iter().fold(0f32, |m, v| m.max(v.abs()));
-        rounding + row.iter().map(|v| v.abs()).sum::<f32>() * qmax / 254.0 * 1.01
+        rounding + row.iter().map(|v| v.abs()).sum::<f32>() * qmax / (2.0 * steps) * 1.01
     }
 
     #[test]

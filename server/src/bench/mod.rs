@@ -194,6 +194,31 @@ pub fn median(runs: usize, mut f: impl FnMut()) -> Duration {
     times[times.len() / 2]
 }
 
+/// The medians of several measurements taken in turn (a, b, a, b, ...), so that a
+/// ratio between them is not skewed by the machine's state drifting between two blocks
+/// of runs (on a shared 2-core machine the read bandwidth alone moves ±15 % over
+/// seconds).
+pub fn medians_interleaved<const N: usize>(
+    runs: usize,
+    mut measurements: [&mut dyn FnMut(); N],
+) -> [Duration; N] {
+    for f in measurements.iter_mut() {
+        f();
+    }
+    let mut times = [(); N].map(|_| Vec::with_capacity(runs.max(1)));
+    for _ in 0..runs.max(1) {
+        for (f, times) in measurements.iter_mut().zip(&mut times) {
+            let t = Instant::now();
+            f();
+            times.push(t.elapsed());
+        }
+    }
+    times.map(|mut t| {
+        t.sort();
+        t[t.len() / 2]
+    })
+}
+
 fn ms(d: Duration) -> f64 {
     d.as_secs_f64() * 1e3
 }

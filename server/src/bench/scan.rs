@@ -8,7 +8,7 @@ use half::f16;
 use rayon::prelude::*;
 use serde::Serialize;
 
-use super::{BenchOptions, Check, available_memory, median, ms};
+use super::{BenchOptions, Check, available_memory, median, medians_interleaved, ms};
 use lesv_gpu::Gpu;
 use lesv_query::gpu::GpuFeatures;
 use lesv_query::{Budget, CpuScan, ScanSource, ScoreMode, Selection, cosines_in, search_in};
@@ -175,14 +175,20 @@ pub fn run(
             parts: &f16_parts,
             backend: &CpuScan,
         };
-        let floor = median(runs, || {
-            std::hint::black_box(read_floor(bytemuck::cast_slice(&values)));
-        });
-        let f16_top = median(runs, || {
-            std::hint::black_box(
-                search_in(f16_source, &q, &ScoreMode::Cosine, top, &budget).unwrap(),
-            );
-        });
+        // In turn, so that their ratio sees the same machine.
+        let [floor, f16_top] = medians_interleaved(
+            runs,
+            [
+                &mut || {
+                    std::hint::black_box(read_floor(bytemuck::cast_slice(&values)));
+                },
+                &mut || {
+                    std::hint::black_box(
+                        search_in(f16_source, &q, &ScoreMode::Cosine, top, &budget).unwrap(),
+                    );
+                },
+            ],
+        );
         let f16_all = median(runs.min(3), || {
             std::hint::black_box(
                 cosines_in(f16_source, std::slice::from_ref(&q), &budget).unwrap(),
@@ -242,17 +248,22 @@ pub fn run(
             parts: &int8_parts,
             backend: &CpuScan,
         };
-        let int8_floor = median(runs, || {
-            std::hint::black_box(
-                read_floor(bytemuck::cast_slice(&codes))
-                    ^ read_floor(bytemuck::cast_slice(&scales)),
-            );
-        });
-        let int8_top = median(runs, || {
-            std::hint::black_box(
-                search_in(int8_source, &q, &ScoreMode::Cosine, top, &budget).unwrap(),
-            );
-        });
+        let [int8_floor, int8_top] = medians_interleaved(
+            runs,
+            [
+                &mut || {
+                    std::hint::black_box(
+                        read_floor(bytemuck::cast_slice(&codes))
+                            ^ read_floor(bytemuck::cast_slice(&scales)),
+                    );
+                },
+                &mut || {
+                    std::hint::black_box(
+                        search_in(int8_source, &q, &ScoreMode::Cosine, top, &budget).unwrap(),
+                    );
+                },
+            ],
+        );
         let int8_ranked = search_in(int8_source, &q, &ScoreMode::Cosine, top, &budget)?;
         let overlap = int8_ranked
             .voxels
