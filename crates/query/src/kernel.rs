@@ -120,26 +120,27 @@ pub fn dot_rows(isa: Isa, rows: FeatureRows<'_>, queries: &[f32], out: &mut [f32
         out.len(),
         rows.len()
     );
+    // The integer kernels quantise the query; one with NaN or infinity cannot be, and
+    // takes the f32 kernels below, whose scores show it.
     #[cfg(target_arch = "x86_64")]
-    if let (Level::Avx512Vnni, FeatureRows::Int8 { .. }) = (isa.0, rows) {
-        // SAFETY: `isa` was detected, so the CPU has AVX-512F, BW and VNNI; the lengths
-        // were checked above.
-        unsafe { x86::dot_rows_int8_vnni(rows, queries, out) };
-        return;
-    }
-    #[cfg(target_arch = "x86_64")]
-    if let (Level::Avx512Bw, FeatureRows::Int8 { .. }) = (isa.0, rows)
+    if let FeatureRows::Int8 { .. } = rows
+        && matches!(isa.0, Level::Avx512Vnni | Level::Avx512Bw)
         && queries.iter().all(|v| v.is_finite())
     {
-        // SAFETY: `isa` was detected, so the CPU has AVX-512F, BW and VL; the lengths
-        // were checked above. (A query with NaN or infinity cannot be quantised: it takes
-        // the f32 kernels below, whose scores show it.)
-        unsafe { x86::dot_rows_int8_bw(rows, queries, out) };
+        // SAFETY: `isa` was detected, so the CPU has AVX-512F, BW and VL (and VNNI for
+        // its kernel); the lengths were checked above.
+        unsafe {
+            if isa.0 == Level::Avx512Vnni {
+                x86::dot_rows_int8_vnni(rows, queries, out)
+            } else {
+                x86::dot_rows_int8_bw(rows, queries, out)
+            }
+        };
         return;
     }
     #[cfg(target_arch = "x86_64")]
     if matches!(isa.0, Level::Avx512 | Level::Avx512Bw | Level::Avx512Vnni) && q == 1 && dim < 256 {
-        // One query (the common case): four rows at a time share each query load and
+        // One query (the common case): eight rows at a time share each query load and
         // their reductions, so the per-row fixed cost stops showing at small D.
         // SAFETY: `isa` was detected, so the CPU has AVX-512F; lengths checked above.
         unsafe { x86::dot_rows_one_query_avx512(rows, queries, out) };
@@ -221,482 +222,7 @@ fn portable_dot<T: Copy>(row: &[T], query: &[f32], to_f32: impl Fn(T) -> f32) ->
 }
 
 #[cfg(target_arch = "x86_64")]
-mod x86 {
-    use std::arch::x86_64::*;
-
-    use half::f16;
-
-    use lesv_volume::FeatureRows;
-
-    /// How far ahead (bytes) the row kernels prefetch: a page, so the stream stays ahead
-    /// of the loads across the 4 KiB edges where hardware prefetchers stop (a prefetch
-    /// past the rows' end is harmless: it never faults).
-    const PREFETCH_AHEAD: usize = 4096;
-
-    // Each kernel keeps four accumulators so consecutive FMAs do not wait on each other,
-    // and finishes a width that is not a multiple of its lane count with scalar code.
-    // SAFETY (all loads below): lanes i..i+W are read only while i + W <= n.
-
-    /// int8 rows against int8 copies of the queries: `vpdpbusd` multiplies unsigned by
-    /// signed bytes, so the codes are flipped to unsigned (`c + 128`, an XOR) and the
-    /// query's `128 * sum(q)` is taken off again. The query is quantised symmetrically,
-    /// `q ~ qscale * k / 127`, which adds at most half a query step per element to the
-    /// f32-query result (see the test's bound).
-    ///
-    /// # Safety
-    /// The CPU must have AVX-512F, BW and VNNI; `rows` must be int8 rows that pass
-    /// `FeatureRows::check`, `queries` whole rows of `rows.dim()`, and `out` exactly
-    /// `rows.len() * queries.len() / dim` long (`dot_rows` checks all of it).
-    #[target_feature(enable = "avx512f,avx512bw,avx512vnni")]
-    pub unsafe fn dot_rows_int8_vnni(rows: FeatureRows<'_>, queries: &[f32], out: &mut [f32]) {
-        let FeatureRows::Int8 { dim, codes, scales } = rows else {
-            unreachable!("int8 rows only")
-        };
-        let q = queries.len() / dim;
-        let blocks = dim.div_ceil(64);
-        // Each query: codes padded to whole 64-byte blocks, its scale, and 128 * sum.
-        let mut qcodes = vec![0i8; q * blocks * 64];
-        let mut qscale = vec![0f32; q];
-        let mut offset = vec![0i32; q];
-        for j in 0..q {
-            let query = &queries[j * dim..(j + 1) * dim];
-            let scale = lesv_volume::quantize_row(
-                query,
-                &mut qcodes[j * blocks * 64..j * blocks * 64 + dim],
-            );
-            qscale[j] = scale / 127.0;
-            offset[j] = 128
-                * qcodes[j * blocks * 64..(j + 1) * blocks * 64]
-                    .iter()
-                    .map(|&k| k as i32)
-                    .sum::<i32>();
-        }
-        let flip = _mm512_set1_epi8(-128);
-        let tail = dim - (blocks - 1) * 64;
-        let tail_mask: __mmask64 = if tail == 64 {
-            u64::MAX
-        } else {
-            (1u64 << tail) - 1
-        };
-        let mut first = 0;
-        if q == 1 {
-            // One query: four rows per pass share each query block and one reduction.
-            let qrow = qcodes.as_ptr();
-            let rows_count = out.len();
-            unsafe {
-                while first + 4 <= rows_count {
-                    let mut acc = [_mm512_setzero_si512(); 4];
-                    for b in 0..blocks {
-                        let mask = if b + 1 == blocks { tail_mask } else { u64::MAX };
-                        let k = _mm512_loadu_si512(qrow.add(64 * b) as *const __m512i);
-                        for (r, a) in acc.iter_mut().enumerate() {
-                            let row = codes.as_ptr().add((first + r) * dim + 64 * b);
-                            _mm_prefetch::<_MM_HINT_T0>(row.wrapping_add(4096));
-                            let f = _mm512_xor_si512(_mm512_maskz_loadu_epi8(mask, row), flip);
-                            *a = _mm512_dpbusd_epi32(*a, f, k);
-                        }
-                    }
-                    // Lanes stay below 2^24 for D < 2048, so f32 sums of them are exact
-                    // there and within one part in 10^7 beyond.
-                    let sums = reduce4(acc.map(|a| _mm512_cvtepi32_ps(a)));
-                    for (r, sum) in sums.iter().enumerate() {
-                        out[first + r] =
-                            (sum - offset[0] as f32) * qscale[0] * (scales[first + r] / 127.0);
-                    }
-                    first += 4;
-                }
-            }
-        }
-        unsafe {
-            for (v, slot) in out.chunks_exact_mut(q).enumerate().skip(first) {
-                let row = codes.as_ptr().add(v * dim);
-                let step = scales[v] / 127.0;
-                for (j, s) in slot.iter_mut().enumerate() {
-                    let qrow = qcodes.as_ptr().add(j * blocks * 64);
-                    let mut acc = _mm512_setzero_si512();
-                    for b in 0..blocks {
-                        if j == 0 {
-                            _mm_prefetch::<_MM_HINT_T0>(row.add(64 * b).wrapping_add(4096));
-                        }
-                        let mask = if b + 1 == blocks { tail_mask } else { u64::MAX };
-                        // Masked-off lanes load 0, flip to 128, and meet a 0 query byte.
-                        let f =
-                            _mm512_xor_si512(_mm512_maskz_loadu_epi8(mask, row.add(64 * b)), flip);
-                        let k = _mm512_loadu_si512(qrow.add(64 * b) as *const __m512i);
-                        acc = _mm512_dpbusd_epi32(acc, f, k);
-                    }
-                    let total = _mm512_reduce_add_epi32(acc) - offset[j];
-                    *s = total as f32 * qscale[j] * step;
-                }
-            }
-        }
-    }
-
-    /// The largest 16-bit query code for rows of `dim` int8 codes: products of at most
-    /// 127 x k summed over whole 32-lane blocks must stay inside an i32.
-    pub fn int8_bw_query_steps(dim: usize) -> i32 {
-        let lanes = dim.div_ceil(32) as i64 * 32;
-        (i32::MAX as i64 / (127 * lanes)).min(i16::MAX as i64) as i32
-    }
-
-    /// int8 rows against 16-bit copies of the queries: each code is widened to 16 bits
-    /// (`vpmovsxbw`) and meets the query in `vpmaddwd`, three instructions per 32 codes
-    /// where the f32 kernel needs six. The query is quantised symmetrically to
-    /// [`int8_bw_query_steps`] steps (at least 14 000 for D <= 1152), which adds at most
-    /// half a step per element (see the test's bound).
-    ///
-    /// # Safety
-    /// The CPU must have AVX-512F, BW and VL; `rows` must be int8 rows that pass
-    /// `FeatureRows::check`, `queries` whole rows of `rows.dim()` finite floats, and `out`
-    /// exactly `rows.len() * queries.len() / dim` long (`dot_rows` checks the lengths).
-    #[target_feature(enable = "avx512f,avx512bw,avx512vl")]
-    pub unsafe fn dot_rows_int8_bw(rows: FeatureRows<'_>, queries: &[f32], out: &mut [f32]) {
-        let FeatureRows::Int8 { dim, codes, scales } = rows else {
-            unreachable!("int8 rows only")
-        };
-        let q = queries.len() / dim;
-        let blocks = dim.div_ceil(32);
-        let steps = int8_bw_query_steps(dim);
-        // Each query: 16-bit codes padded with zeros to whole blocks, and its step.
-        let mut qcodes = vec![0i16; q * blocks * 32];
-        let mut qstep = vec![0f32; q];
-        for j in 0..q {
-            let query = &queries[j * dim..(j + 1) * dim];
-            let max = query.iter().fold(0f32, |m, v| m.max(v.abs()));
-            if max > 0.0 {
-                let inv = steps as f32 / max;
-                for (k, &v) in qcodes[j * blocks * 32..].iter_mut().zip(query) {
-                    *k = (v * inv).round().clamp(-(steps as f32), steps as f32) as i16;
-                }
-                qstep[j] = max / steps as f32;
-            }
-        }
-        let tail = dim - (blocks - 1) * 32;
-        let tail_mask: __mmask32 = if tail == 32 {
-            u32::MAX
-        } else {
-            (1u32 << tail) - 1
-        };
-        // Masked-off lanes load 0 and meet a 0 query code.
-        // SAFETY: the mask keeps each load inside the row's `dim` bytes.
-        let load = |row: *const i8, b: usize| unsafe {
-            let mask = if b + 1 == blocks { tail_mask } else { u32::MAX };
-            widen_codes(mask, row.add(32 * b))
-        };
-        let mut first = 0;
-        if q == 1 {
-            // One query: four rows per pass share each query block and one reduction.
-            let qrow = qcodes.as_ptr();
-            let rows_count = out.len();
-            unsafe {
-                while first + 4 <= rows_count {
-                    let pass = codes.as_ptr().add(first * dim);
-                    for line in (0..4 * dim).step_by(64) {
-                        _mm_prefetch::<_MM_HINT_T0>(pass.wrapping_add(PREFETCH_AHEAD + line));
-                    }
-                    let mut acc = [_mm512_setzero_si512(); 4];
-                    for b in 0..blocks {
-                        let k = _mm512_loadu_si512(qrow.add(32 * b) as *const __m512i);
-                        for (r, a) in acc.iter_mut().enumerate() {
-                            let c = load(pass.add(r * dim), b);
-                            *a = _mm512_add_epi32(*a, _mm512_madd_epi16(c, k));
-                        }
-                    }
-                    // Lanes below 2^24 convert exactly; beyond, within one part in 10^7.
-                    let sums = reduce4(acc.map(|a| _mm512_cvtepi32_ps(a)));
-                    for (r, sum) in sums.iter().enumerate() {
-                        out[first + r] = sum * qstep[0] * (scales[first + r] / 127.0);
-                    }
-                    first += 4;
-                }
-            }
-        }
-        unsafe {
-            for (v, slot) in out.chunks_exact_mut(q).enumerate().skip(first) {
-                let row = codes.as_ptr().add(v * dim);
-                _mm_prefetch::<_MM_HINT_T0>(row.wrapping_add(PREFETCH_AHEAD));
-                let step = scales[v] / 127.0;
-                for (j, s) in slot.iter_mut().enumerate() {
-                    let qrow = qcodes.as_ptr().add(j * blocks * 32);
-                    let mut acc = _mm512_setzero_si512();
-                    for b in 0..blocks {
-                        let k = _mm512_loadu_si512(qrow.add(32 * b) as *const __m512i);
-                        acc = _mm512_add_epi32(acc, _mm512_madd_epi16(load(row, b), k));
-                    }
-                    *s = _mm512_reduce_add_epi32(acc) as f32 * qstep[j] * step;
-                }
-            }
-        }
-    }
-
-    /// The (masked) 32 codes at `at`, sign-extended to 16 bits.
-    ///
-    /// # Safety
-    /// The CPU must have AVX-512BW and VL; the bytes the mask selects must be readable.
-    #[inline]
-    #[target_feature(enable = "avx512f,avx512bw,avx512vl")]
-    unsafe fn widen_codes(mask: __mmask32, at: *const i8) -> __m512i {
-        _mm512_cvtepi8_epi16(unsafe { _mm256_maskz_loadu_epi8(mask, at) })
-    }
-
-    /// Four 16-lane sums -> their four totals, in one shuffle tree.
-    ///
-    /// # Safety
-    /// The CPU must have AVX-512F.
-    #[target_feature(enable = "avx512f")]
-    unsafe fn reduce4(a: [__m512; 4]) -> [f32; 4] {
-        // 512 -> 256: add the halves of each.
-        let half = |v: __m512| {
-            _mm256_add_ps(
-                _mm512_castps512_ps256(v),
-                _mm256_castpd_ps(_mm512_extractf64x4_pd(_mm512_castps_pd(v), 1)),
-            )
-        };
-        let (h0, h1, h2, h3) = (half(a[0]), half(a[1]), half(a[2]), half(a[3]));
-        // Interleave pairwise and add: after two rounds lane groups hold the four sums.
-        let s01 = _mm256_hadd_ps(h0, h1);
-        let s23 = _mm256_hadd_ps(h2, h3);
-        let s = _mm256_hadd_ps(s01, s23); // [r0 r1 r2 r3 | r0 r1 r2 r3] partial
-        let t = _mm_add_ps(_mm256_castps256_ps128(s), _mm256_extractf128_ps(s, 1));
-        let mut sums = [0f32; 4];
-        // SAFETY: `sums` holds four floats.
-        unsafe { _mm_storeu_ps(sums.as_mut_ptr(), t) };
-        sums
-    }
-
-    /// `out[v] = rows[v] · query` for every row, four rows per pass.
-    ///
-    /// # Safety
-    /// The CPU must have AVX-512F; `rows` must pass `FeatureRows::check`, `query` hold
-    /// `rows.dim()` floats and `out` `rows.len()` (`dot_rows` checks all of it).
-    #[target_feature(enable = "avx512f")]
-    pub unsafe fn dot_rows_one_query_avx512(rows: FeatureRows<'_>, query: &[f32], out: &mut [f32]) {
-        let dim = rows.dim();
-        let count = rows.len();
-        let blocks = dim / 16;
-        let q = query.as_ptr();
-        let mut v = 0;
-        // The four rows are one contiguous run of bytes: prefetch each of its lines a
-        // fixed distance ahead, as the one-row kernels do (at small D the hardware
-        // prefetchers alone left the scan at 0.65 of the read floor).
-        let (bytes, row_bytes) = match rows {
-            FeatureRows::F16 { values, .. } => (values.as_ptr() as *const i8, 2 * dim),
-            FeatureRows::Int8 { codes, .. } => (codes.as_ptr(), dim),
-        };
-        unsafe {
-            while v + 4 <= count {
-                let pass = bytes.wrapping_add(v * row_bytes + PREFETCH_AHEAD);
-                for line in (0..4 * row_bytes).step_by(64) {
-                    _mm_prefetch::<_MM_HINT_T0>(pass.wrapping_add(line));
-                }
-                let mut acc = [_mm512_setzero_ps(); 4];
-                match rows {
-                    FeatureRows::F16 { values, .. } => {
-                        let base = values.as_ptr() as *const u16;
-                        for b in 0..blocks {
-                            let qv = _mm512_loadu_ps(q.add(16 * b));
-                            for (r, a) in acc.iter_mut().enumerate() {
-                                let h = _mm256_loadu_si256(
-                                    base.add((v + r) * dim + 16 * b) as *const __m256i
-                                );
-                                *a = _mm512_fmadd_ps(_mm512_cvtph_ps(h), qv, *a);
-                            }
-                        }
-                    }
-                    FeatureRows::Int8 { codes, .. } => {
-                        let base = codes.as_ptr();
-                        for b in 0..blocks {
-                            let qv = _mm512_loadu_ps(q.add(16 * b));
-                            for (r, a) in acc.iter_mut().enumerate() {
-                                let c = _mm_loadu_si128(
-                                    base.add((v + r) * dim + 16 * b) as *const __m128i
-                                );
-                                *a = _mm512_fmadd_ps(
-                                    _mm512_cvtepi32_ps(_mm512_cvtepi8_epi32(c)),
-                                    qv,
-                                    *a,
-                                );
-                            }
-                        }
-                    }
-                }
-                let mut sums = reduce4(acc);
-                if blocks * 16 < dim {
-                    let mut tail = [0f32; 16];
-                    for (r, sum) in sums.iter_mut().enumerate() {
-                        rows.decode_tail(v + r, blocks * 16, &mut tail);
-                        *sum += tail[..dim - blocks * 16]
-                            .iter()
-                            .zip(&query[blocks * 16..])
-                            .map(|(a, b)| a * b)
-                            .sum::<f32>();
-                    }
-                }
-                if let FeatureRows::Int8 { scales, .. } = rows {
-                    for (r, sum) in sums.iter_mut().enumerate() {
-                        *sum *= scales[v + r] / 127.0;
-                    }
-                }
-                out[v..v + 4].copy_from_slice(&sums);
-                v += 4;
-            }
-            // The last rows one at a time.
-            for v in v..count {
-                out[v] = match rows {
-                    FeatureRows::F16 { values, .. } => {
-                        dot_f16_avx512(&values[v * dim..(v + 1) * dim], query)
-                    }
-                    FeatureRows::Int8 { codes, scales, .. } => {
-                        dot_i8_avx512(&codes[v * dim..(v + 1) * dim], query) * scales[v] / 127.0
-                    }
-                };
-            }
-        }
-    }
-
-    /// # Safety
-    /// The CPU must have AVX-512F. Any lengths: `min(row, query)` lanes are read.
-    #[target_feature(enable = "avx512f")]
-    pub unsafe fn dot_f16_avx512(row: &[f16], query: &[f32]) -> f32 {
-        let n = row.len().min(query.len());
-        let (r, q) = (row.as_ptr() as *const u16, query.as_ptr());
-        let mut acc = [_mm512_setzero_ps(); 4];
-        let mut i = 0;
-        unsafe {
-            while i + 64 <= n {
-                // Two lines, 4 KiB ahead: the stream stays ahead of the loads even across
-                // the 4 KiB page edges where hardware prefetchers stop (a prefetch past
-                // the row's end is harmless: it never faults).
-                _mm_prefetch::<_MM_HINT_T0>(r.add(i).wrapping_add(2048) as *const i8);
-                _mm_prefetch::<_MM_HINT_T0>(r.add(i).wrapping_add(2048 + 32) as *const i8);
-                for (l, a) in acc.iter_mut().enumerate() {
-                    let h = _mm256_loadu_si256(r.add(i + 16 * l) as *const __m256i);
-                    *a =
-                        _mm512_fmadd_ps(_mm512_cvtph_ps(h), _mm512_loadu_ps(q.add(i + 16 * l)), *a);
-                }
-                i += 64;
-            }
-            while i + 16 <= n {
-                let h = _mm256_loadu_si256(r.add(i) as *const __m256i);
-                acc[0] = _mm512_fmadd_ps(_mm512_cvtph_ps(h), _mm512_loadu_ps(q.add(i)), acc[0]);
-                i += 16;
-            }
-            let sum = _mm512_add_ps(_mm512_add_ps(acc[0], acc[1]), _mm512_add_ps(acc[2], acc[3]));
-            let mut total = _mm512_reduce_add_ps(sum);
-            while i < n {
-                total += row[i].to_f32() * query[i];
-                i += 1;
-            }
-            total
-        }
-    }
-
-    /// # Safety
-    /// The CPU must have AVX2, FMA and F16C. Any lengths: `min(row, query)` lanes are read.
-    #[target_feature(enable = "avx2,fma,f16c")]
-    pub unsafe fn dot_f16_avx2(row: &[f16], query: &[f32]) -> f32 {
-        let n = row.len().min(query.len());
-        let (r, q) = (row.as_ptr() as *const u16, query.as_ptr());
-        let mut acc = [_mm256_setzero_ps(); 4];
-        let mut i = 0;
-        unsafe {
-            while i + 32 <= n {
-                for (l, a) in acc.iter_mut().enumerate() {
-                    let h = _mm_loadu_si128(r.add(i + 8 * l) as *const __m128i);
-                    *a = _mm256_fmadd_ps(_mm256_cvtph_ps(h), _mm256_loadu_ps(q.add(i + 8 * l)), *a);
-                }
-                i += 32;
-            }
-            while i + 8 <= n {
-                let h = _mm_loadu_si128(r.add(i) as *const __m128i);
-                acc[0] = _mm256_fmadd_ps(_mm256_cvtph_ps(h), _mm256_loadu_ps(q.add(i)), acc[0]);
-                i += 8;
-            }
-            let sum = _mm256_add_ps(_mm256_add_ps(acc[0], acc[1]), _mm256_add_ps(acc[2], acc[3]));
-            let mut total = horizontal_sum_256(sum);
-            while i < n {
-                total += row[i].to_f32() * query[i];
-                i += 1;
-            }
-            total
-        }
-    }
-
-    /// # Safety
-    /// The CPU must have AVX-512F. Any lengths: `min(row, query)` lanes are read.
-    #[target_feature(enable = "avx512f")]
-    pub unsafe fn dot_i8_avx512(row: &[i8], query: &[f32]) -> f32 {
-        let n = row.len().min(query.len());
-        let (r, q) = (row.as_ptr(), query.as_ptr());
-        let mut acc = [_mm512_setzero_ps(); 4];
-        let mut i = 0;
-        unsafe {
-            while i + 64 <= n {
-                for (l, a) in acc.iter_mut().enumerate() {
-                    let c = _mm_loadu_si128(r.add(i + 16 * l) as *const __m128i);
-                    let f = _mm512_cvtepi32_ps(_mm512_cvtepi8_epi32(c));
-                    *a = _mm512_fmadd_ps(f, _mm512_loadu_ps(q.add(i + 16 * l)), *a);
-                }
-                i += 64;
-            }
-            while i + 16 <= n {
-                let c = _mm_loadu_si128(r.add(i) as *const __m128i);
-                let f = _mm512_cvtepi32_ps(_mm512_cvtepi8_epi32(c));
-                acc[0] = _mm512_fmadd_ps(f, _mm512_loadu_ps(q.add(i)), acc[0]);
-                i += 16;
-            }
-            let sum = _mm512_add_ps(_mm512_add_ps(acc[0], acc[1]), _mm512_add_ps(acc[2], acc[3]));
-            let mut total = _mm512_reduce_add_ps(sum);
-            while i < n {
-                total += row[i] as f32 * query[i];
-                i += 1;
-            }
-            total
-        }
-    }
-
-    /// # Safety
-    /// The CPU must have AVX2 and FMA. Any lengths: `min(row, query)` lanes are read.
-    #[target_feature(enable = "avx2,fma")]
-    pub unsafe fn dot_i8_avx2(row: &[i8], query: &[f32]) -> f32 {
-        let n = row.len().min(query.len());
-        let (r, q) = (row.as_ptr(), query.as_ptr());
-        let mut acc = [_mm256_setzero_ps(); 4];
-        let mut i = 0;
-        unsafe {
-            while i + 32 <= n {
-                for (l, a) in acc.iter_mut().enumerate() {
-                    let c = _mm_loadl_epi64(r.add(i + 8 * l) as *const __m128i);
-                    let f = _mm256_cvtepi32_ps(_mm256_cvtepi8_epi32(c));
-                    *a = _mm256_fmadd_ps(f, _mm256_loadu_ps(q.add(i + 8 * l)), *a);
-                }
-                i += 32;
-            }
-            while i + 8 <= n {
-                let c = _mm_loadl_epi64(r.add(i) as *const __m128i);
-                let f = _mm256_cvtepi32_ps(_mm256_cvtepi8_epi32(c));
-                acc[0] = _mm256_fmadd_ps(f, _mm256_loadu_ps(q.add(i)), acc[0]);
-                i += 8;
-            }
-            let sum = _mm256_add_ps(_mm256_add_ps(acc[0], acc[1]), _mm256_add_ps(acc[2], acc[3]));
-            let mut total = horizontal_sum_256(sum);
-            while i < n {
-                total += row[i] as f32 * query[i];
-                i += 1;
-            }
-            total
-        }
-    }
-
-    /// # Safety
-    /// The CPU must have AVX2.
-    #[target_feature(enable = "avx2")]
-    unsafe fn horizontal_sum_256(v: __m256) -> f32 {
-        let pair = _mm_add_ps(_mm256_castps256_ps128(v), _mm256_extractf128_ps(v, 1));
-        let quad = _mm_add_ps(pair, _mm_movehl_ps(pair, pair));
-        _mm_cvtss_f32(_mm_add_ss(quad, _mm_shuffle_ps(quad, quad, 1)))
-    }
-}
+mod x86;
 
 #[cfg(test)]
 mod tests {
@@ -817,6 +343,41 @@ mod tests {
                             rows.encoding()
                         );
                     }
+                }
+            }
+        }
+    }
+
+    #[test]
+    fn a_query_that_is_not_finite_scores_nan_on_every_kernel() {
+        let (dim, count) = (64, 9);
+        let codes: Vec<i8> = (0..dim * count).map(|i| (i % 21) as i8 - 10).collect();
+        let scales = vec![0.5f32; count];
+        let values: Vec<f16> = (0..dim * count).map(|i| f16::from_f32(i as f32)).collect();
+        for bad in [f32::NAN, f32::INFINITY] {
+            let mut query = vec![0.1f32; dim];
+            query[5] = bad;
+            for isa in Isa::available() {
+                for rows in [
+                    FeatureRows::Int8 {
+                        dim,
+                        codes: &codes,
+                        scales: &scales,
+                    },
+                    FeatureRows::F16 {
+                        dim,
+                        values: &values,
+                    },
+                ] {
+                    let mut out = vec![0f32; count];
+                    dot_rows(isa, rows, &query, &mut out);
+                    // NaN or +-inf (a zero code at the bad lane gives NaN too).
+                    assert!(
+                        out.iter().all(|s| !s.is_finite()),
+                        "{} {:?} with {bad}: {out:?}",
+                        isa.name(),
+                        rows.encoding()
+                    );
                 }
             }
         }
