@@ -242,16 +242,20 @@ impl<'a> MeshRaster<'a> {
                         .transform_vector3((p1 - p0).cross(p2 - p0))
                         .normalize_or_zero()
                 });
+                // Reciprocals once per triangle: the pixel loop then multiplies (five
+                // divisions a pixel were most of its cost).
+                let inv_area = 1.0 / area;
+                let (ia, ib, ic) = (1.0 / a.2, 1.0 / b.2, 1.0 / c.2);
                 for y in y0..=y1 {
                     for x in x0..=x1 {
                         let (px, py) = (x as f64 + 0.5, y as f64 + 0.5);
-                        let w0 = ((b.0 - px) * (c.1 - py) - (b.1 - py) * (c.0 - px)) / area;
-                        let w1 = ((c.0 - px) * (a.1 - py) - (c.1 - py) * (a.0 - px)) / area;
+                        let w0 = ((b.0 - px) * (c.1 - py) - (b.1 - py) * (c.0 - px)) * inv_area;
+                        let w1 = ((c.0 - px) * (a.1 - py) - (c.1 - py) * (a.0 - px)) * inv_area;
                         let w2 = 1.0 - w0 - w1;
                         if w0 < 0.0 || w1 < 0.0 || w2 < 0.0 {
                             continue;
                         }
-                        let z = 1.0 / (w0 / a.2 + w1 / b.2 + w2 / c.2);
+                        let z = 1.0 / (w0 * ia + w1 * ib + w2 * ic);
                         let at = ((y - wy0) * window.width as i64 + (x - wx0)) as usize;
                         if (z as f32) < depth[at] {
                             depth[at] = z as f32;

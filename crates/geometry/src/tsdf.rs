@@ -399,6 +399,7 @@ impl TsdfGrid {
         let reach = self.truncation.min(1.5 * self.voxel_size);
         let steps = (2.0 * reach / (self.voxel_size * 0.75)).ceil() as i32;
         let (origin, size) = (self.origin, self.voxel_size);
+        let inv_size = 1.0 / size;
         let region = self.region;
         // A pixel whose surface point is farther than the band from the region marks
         // nothing there: skip it before walking its ray.
@@ -435,11 +436,15 @@ impl TsdfGrid {
                             continue;
                         }
                         let direction = (surface - eye).normalize_or_zero();
+                        // The walk in cell units, from `reach` before the surface to
+                        // `reach` beyond it: one multiply-add a step instead of three
+                        // divisions by the cell size (on the path to every cell test).
+                        let start = (surface - direction * reach - origin) * inv_size;
+                        let delta = direction * (2.0 * reach / steps as f64) * inv_size;
                         // Steps are shorter than a cell: skip those that stay in the last.
                         let mut last = [i32::MIN; 3];
                         for s in 0..=steps {
-                            let t = -reach + s as f64 * (2.0 * reach / steps as f64);
-                            let q = ((surface + direction * t - origin) / size).floor();
+                            let q = (start + delta * s as f64).floor();
                             let cell = [q.x as i32, q.y as i32, q.z as i32];
                             if cell == last || !region.contains(cell) {
                                 continue;
