@@ -2,15 +2,13 @@
 //! [`FusionBackend`] in sub-batches of bounded memory, each fed every frame that may see
 //! it, with the confidence maps of the tile's mesh rendered once per frame beforehand.
 
-use std::sync::Arc;
-
 use glam::DVec3;
 use lesv_geometry as geometry;
 use lesv_volume::{RootCube, VoxelKey};
 use rayon::prelude::*;
 
 use crate::backend::{BatchSums, FusionBackend, Weighting};
-use crate::frames::{FrameData, FrameStore, Scratch};
+use crate::frames::{Depth, FrameStore, Scratch};
 use crate::geometry_backend::RasterView;
 use crate::octree::Grid;
 use crate::progress::{Stage, TileAt};
@@ -147,33 +145,25 @@ pub(crate) fn fuse_tile(
                 Stage::RenderingMeshDepth,
                 c * chunk_frames * frames.len() / seen.len(),
             );
-            let data: Vec<Arc<FrameData>> = chunk
+            // Depth alone: a spilled frame's features are not read for its confidence.
+            let data: Vec<Depth> = chunk
                 .iter()
-                .map(|&k| store.get(k))
+                .map(|&k| store.depth(k))
                 .collect::<Result<_, _>>()?;
             let views: Vec<RasterView<'_>> = chunk
                 .iter()
                 .zip(&data)
-                .map(|(&k, data)| {
-                    let full = &data.depth;
-                    RasterView {
-                        frame: &frames[k],
-                        width: full.width,
-                        height: full.height,
-                        window: geometry::Window::of_box(
-                            &frames[k],
-                            full.width,
-                            full.height,
-                            lo,
-                            hi,
-                        )
+                .map(|(&k, full)| RasterView {
+                    frame: &frames[k],
+                    width: full.width,
+                    height: full.height,
+                    window: geometry::Window::of_box(&frames[k], full.width, full.height, lo, hi)
                         .unwrap_or(geometry::Window {
                             x0: 0,
                             y0: 0,
                             width: 0,
                             height: 0,
                         }),
-                    }
                 })
                 .collect();
             let depths = raster.render(&views, refinements.incidence_weight)?;
@@ -181,15 +171,15 @@ pub(crate) fn fuse_tile(
                 .par_iter()
                 .zip(&data)
                 .zip(views.par_iter().zip(depths))
-                .map(|((&k, data), (view, (mesh_depth, incidence)))| {
-                    let (full, window) = (&data.depth, view.window);
+                .map(|((&k, full), (view, (mesh_depth, incidence)))| {
+                    let window = view.window;
                     let depth = &lesv_scene::DepthMap {
                         width: window.width,
                         height: window.height,
                         data: window.crop(&full.data, full.width),
                     };
                     let fit = (refinements.fit_depth_scale || refinements.residual_sigma)
-                        .then(|| geometry::fit_depth_in(&mesh_depth, depth, data.valid_pixels))
+                        .then(|| geometry::fit_depth_in(&mesh_depth, depth, full.valid_pixels()))
                         .flatten();
                     let scale = fit.filter(|_| refinements.fit_depth_scale).map(|f| f.scale);
                     let sigma = match fit.filter(|_| refinements.residual_sigma) {
@@ -200,7 +190,7 @@ pub(crate) fn fuse_tile(
                         geometry::confidence(&mesh_depth, depth, scale.unwrap_or(1.0), sigma);
                     let metres_per_cell = refinements.distance_weight.then(|| {
                         frames[k].intrinsics.width as f64
-                            / data.features.width as f64
+                            / full.feature_width() as f64
                             / frames[k].intrinsics.fx
                     });
                     view_quality(

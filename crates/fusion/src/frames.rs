@@ -125,7 +125,29 @@ impl Spilled {
 /// scratch file.
 pub enum Depth {
     Cached(Arc<FrameData>),
-    Read(DepthMap),
+    Read {
+        depth: DepthMap,
+        valid_pixels: usize,
+        feature_width: usize,
+    },
+}
+
+impl Depth {
+    /// The frame's valid depth pixels ([`FrameData::valid_pixels`]).
+    pub fn valid_pixels(&self) -> usize {
+        match self {
+            Depth::Cached(frame) => frame.valid_pixels,
+            Depth::Read { valid_pixels, .. } => *valid_pixels,
+        }
+    }
+
+    /// Columns of the frame's feature map.
+    pub fn feature_width(&self) -> usize {
+        match self {
+            Depth::Cached(frame) => frame.features.width,
+            Depth::Read { feature_width, .. } => *feature_width,
+        }
+    }
 }
 
 impl std::ops::Deref for Depth {
@@ -134,7 +156,7 @@ impl std::ops::Deref for Depth {
     fn deref(&self) -> &DepthMap {
         match self {
             Depth::Cached(frame) => &frame.depth,
-            Depth::Read(depth) => depth,
+            Depth::Read { depth, .. } => depth,
         }
     }
 }
@@ -187,8 +209,8 @@ impl<'a> FrameStore<'a> {
         *self.medians[index].get_or_insert_with(|| median_depth(depth))
     }
 
-    /// Frame `index`'s depth map alone: the passes over depth (extent, octree, TSDF) read
-    /// a spilled frame's depth bytes and nothing else.
+    /// Frame `index`'s depth map alone: the passes over depth (extent, octree, TSDF, the
+    /// mesh-depth confidence) read a spilled frame's depth bytes and nothing else.
     pub fn depth(&mut self, index: usize) -> Result<Depth, SceneError> {
         if self.cache[index].is_none()
             && let Some(at) = self.spilled[index]
@@ -196,11 +218,15 @@ impl<'a> FrameStore<'a> {
             let mut data = vec![0f32; (at.depth.0 * at.depth.1) as usize];
             self.spill
                 .read(at.offset, bytemuck::cast_slice_mut(&mut data))?;
-            return Ok(Depth::Read(DepthMap {
-                width: at.depth.0,
-                height: at.depth.1,
-                data,
-            }));
+            return Ok(Depth::Read {
+                depth: DepthMap {
+                    width: at.depth.0,
+                    height: at.depth.1,
+                    data,
+                },
+                valid_pixels: at.valid_pixels,
+                feature_width: at.features.0,
+            });
         }
         self.get(index).map(Depth::Cached)
     }
@@ -318,7 +344,12 @@ mod tests {
                 assert_eq!(a.features.data, b.features.data, "round {round} frame {k}");
                 assert_eq!(a.cells.ranges, b.cells.ranges, "the stored cell ranges");
                 let depth = tight.depth(k).unwrap();
-                assert!(matches!(depth, Depth::Read(_)) == (k != 0));
+                assert!(matches!(depth, Depth::Read { .. }) == (k != 0));
+                assert_eq!(
+                    (depth.valid_pixels(), depth.feature_width()),
+                    (a.valid_pixels, a.features.width),
+                    "frame {k}: what the depth read alone says of the frame"
+                );
                 assert!(
                     a.depth
                         .data

@@ -692,8 +692,8 @@ mod tests {
 
     #[test]
     fn brick_masks_permute_both_ways() {
-        for bit in 0..64 {
-            assert_eq!(to_linear(1 << bit), 1 << MORTON_TO_LINEAR[bit]);
+        for (bit, &linear) in MORTON_TO_LINEAR.iter().enumerate() {
+            assert_eq!(to_linear(1 << bit), 1 << linear);
             assert_eq!(to_morton(to_linear(1 << bit)), 1 << bit);
         }
         // Many bits at once move as each does alone.
