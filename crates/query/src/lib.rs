@@ -15,6 +15,7 @@ mod budget;
 mod embed;
 pub mod gpu;
 pub mod kernel;
+mod pool;
 mod similarity;
 mod transfer;
 
