@@ -182,16 +182,8 @@ pub fn print(report: &Report) {
 
 /// Median of `runs` timed calls after one warm-up.
 pub fn median(runs: usize, mut f: impl FnMut()) -> Duration {
-    f();
-    let mut times: Vec<Duration> = (0..runs.max(1))
-        .map(|_| {
-            let t = Instant::now();
-            f();
-            t.elapsed()
-        })
-        .collect();
-    times.sort();
-    times[times.len() / 2]
+    let [t] = medians_interleaved(runs, [&mut f]);
+    t
 }
 
 /// The medians of several measurements taken in turn (a, b, a, b, ...), so that a

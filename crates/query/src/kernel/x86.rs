@@ -69,7 +69,7 @@ pub unsafe fn dot_rows_int8_vnni(rows: FeatureRows<'_>, queries: &[f32], out: &m
                     let k = _mm512_loadu_si512(qrow.add(64 * b) as *const __m512i);
                     for (r, a) in acc.iter_mut().enumerate() {
                         let row = codes.as_ptr().add((first + r) * dim + 64 * b);
-                        _mm_prefetch::<_MM_HINT_T0>(row.wrapping_add(4096));
+                        _mm_prefetch::<_MM_HINT_T0>(row.wrapping_add(PREFETCH_AHEAD));
                         let f = _mm512_xor_si512(_mm512_maskz_loadu_epi8(mask, row), flip);
                         *a = _mm512_dpbusd_epi32(*a, f, k);
                     }
@@ -94,7 +94,7 @@ pub unsafe fn dot_rows_int8_vnni(rows: FeatureRows<'_>, queries: &[f32], out: &m
                 let mut acc = _mm512_setzero_si512();
                 for b in 0..blocks {
                     if j == 0 {
-                        _mm_prefetch::<_MM_HINT_T0>(row.add(64 * b).wrapping_add(4096));
+                        _mm_prefetch::<_MM_HINT_T0>(row.add(64 * b).wrapping_add(PREFETCH_AHEAD));
                     }
                     let mask = if b + 1 == blocks { tail_mask } else { u64::MAX };
                     // Masked-off lanes load 0, flip to 128, and meet a 0 query byte.
@@ -181,9 +181,10 @@ pub unsafe fn dot_rows_int8_bw(rows: FeatureRows<'_>, queries: &[f32], out: &mut
                         *a = _mm512_add_epi32(*a, _mm512_madd_epi16(c, k));
                     }
                 }
-                let sums = reduce8_epi32(acc);
+                // Lanes below 2^24 convert exactly; beyond, within one part in 10^7.
+                let sums = reduce8(acc.map(|a| _mm512_cvtepi32_ps(a)));
                 let scaled = _mm256_mul_ps(
-                    _mm256_mul_ps(_mm256_cvtepi32_ps(sums), step),
+                    _mm256_mul_ps(sums, step),
                     _mm256_loadu_ps(scales.as_ptr().add(first)),
                 );
                 _mm256_storeu_ps(out.as_mut_ptr().add(first), scaled);
@@ -232,30 +233,6 @@ unsafe fn reduce8(a: [__m512; 8]) -> __m256 {
     _mm256_add_ps(
         _mm256_permute2f128_ps(t0, t1, 0x20),
         _mm256_permute2f128_ps(t0, t1, 0x31),
-    )
-}
-
-/// Eight 16-lane integer sums -> their eight totals (lane r = row r), in one tree.
-///
-/// # Safety
-/// The CPU must have AVX-512F.
-#[inline]
-#[target_feature(enable = "avx512f,avx2")]
-unsafe fn reduce8_epi32(a: [__m512i; 8]) -> __m256i {
-    // 512 -> 256: add the halves of each.
-    let half =
-        |v: __m512i| _mm256_add_epi32(_mm512_castsi512_si256(v), _mm512_extracti64x4_epi64(v, 1));
-    let h = a.map(half);
-    // Pairwise adds: after two rounds each 128-bit lane holds four rows' partials.
-    let s01 = _mm256_hadd_epi32(h[0], h[1]);
-    let s23 = _mm256_hadd_epi32(h[2], h[3]);
-    let s45 = _mm256_hadd_epi32(h[4], h[5]);
-    let s67 = _mm256_hadd_epi32(h[6], h[7]);
-    let t0 = _mm256_hadd_epi32(s01, s23); // [r0 r1 r2 r3 | r0 r1 r2 r3]
-    let t1 = _mm256_hadd_epi32(s45, s67); // [r4 r5 r6 r7 | r4 r5 r6 r7]
-    _mm256_add_epi32(
-        _mm256_permute2x128_si256(t0, t1, 0x20),
-        _mm256_permute2x128_si256(t0, t1, 0x31),
     )
 }
 
