@@ -6,6 +6,8 @@ use std::io::{BufRead, BufReader};
 use std::path::{Path, PathBuf};
 use std::process::{Child, Command, Stdio};
 
+pub mod postgres;
+
 use lesv_scene::npy;
 use lesv_synthetic as synthetic;
 

@@ -1,39 +1,42 @@
-//! Fusion jobs: a durable queue (the [`JobQueue`] seam; SQLite under `DATA_DIR/jobs.db`
-//! by default) and background workers that run `fusion::fuse` and publish volumes the
-//! catalog then serves.
+//! Fusion jobs: a durable queue (the [`JobQueue`] seam: SQLite under `DATA_DIR/jobs.db`
+//! by default, or PostgreSQL shared by many processes) and background workers that run
+//! `fusion::fuse` and publish volumes the catalog then serves.
 //!
-//! Guarantees: a submitted job is on disk before `submit` returns; a job that was running
-//! when the process died is re-run on the next start (or, when its volume had already
-//! been published, marked succeeded after checking that volume); a job is reported
-//! succeeded only after its volume is published; a cancelled or failed job leaves no
-//! volume (fusion writes into a staging directory that is removed unless published).
+//! Guarantees: a submitted job is stored before `submit` returns; a job that was running
+//! when its process died is re-run (SQLite: at the next start; PostgreSQL: by any worker
+//! once its lease runs out), or, when its volume had already been published, marked
+//! succeeded after checking that volume; a job is reported succeeded only after its
+//! volume is published, and only by the worker holding it; a cancelled or failed job
+//! leaves no volume (fusion writes into a staging directory that is removed unless
+//! published).
 //!
 //! Depends on `lesv-scene`, `lesv-models` (features), `lesv-fusion` and `lesv-volume`.
 //! Knows nothing of gRPC. The build itself (extract, fuse, publish) is `pipeline`'s,
 //! shared with `lesv fuse`.
 
 pub mod pipeline;
+mod postgres;
 mod queue;
-mod store;
+mod sqlite;
+mod worker;
 
 pub use pipeline::{BuildContext, BuildReport, build};
-pub use queue::JobQueue;
-pub use store::SqliteQueue;
+pub use postgres::PostgresQueue;
+pub use queue::{JobQueue, Lease, QueueLocation, open_queue, redact_url};
+pub use sqlite::SqliteQueue;
 
 use std::path::{Path, PathBuf};
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::{Arc, Condvar, Mutex};
-use std::time::{Duration, Instant};
 
 use dashmap::DashMap;
 use serde::{Deserialize, Serialize};
 use tokio::sync::broadcast;
 
-use lesv_fusion::{self as fusion, FusionError, Stage};
 use lesv_models::depth::DepthTower;
 use lesv_models::features::{self, ExtractOptions, ImageTower};
 use lesv_scene as scene_io;
-use lesv_volume::{self as volume, Manifest};
+use lesv_volume as volume;
 
 /// File name of the job database inside the data directory.
 pub const DB_FILE: &str = "jobs.db";
@@ -225,7 +228,8 @@ pub fn now() -> f64 {
 pub struct JobsConfig {
     /// Directories submissions may read scenes from (canonicalised on start).
     pub allowed_roots: Vec<PathBuf>,
-    /// Jobs running at once.
+    /// Jobs this process runs at once; 0 runs none (`serve --no-workers` on a shared
+    /// queue: it takes submissions, `lesv worker` processes run them).
     pub concurrency: usize,
     /// Computes features for frames that have none (image-only scenes); without it such
     /// scenes are refused at submission.
@@ -253,141 +257,17 @@ pub struct Jobs {
     /// Where feature maps are cached when a scene directory is not writable.
     feature_cache: PathBuf,
     events: broadcast::Sender<JobRecord>,
+    /// The jobs this process runs, each with the flag that stops it.
     cancels: DashMap<String, Arc<AtomicBool>>,
     wake: (Mutex<()>, Condvar),
     on_published: Box<dyn Fn(&str) + Send + Sync>,
-}
-
-/// Share of the fusion each fusion stage covers, for one overall fraction. Extraction
-/// comes before fusion and has its own share of the job (see `Jobs::fuse`).
-fn stage_span(stage: Stage) -> (f64, f64) {
-    match stage {
-        Stage::ExtractingFeatures | Stage::Reconstructing => (0.0, 0.0),
-        Stage::ReadingFrames => (0.0, 0.04),
-        Stage::PlanningOctree => (0.04, 0.08),
-        Stage::AllocatingVoxels => (0.08, 0.15),
-        Stage::TsdfWeights => (0.15, 0.25),
-        Stage::TsdfMarking => (0.25, 0.32),
-        Stage::TsdfIntegrating => (0.32, 0.45),
-        Stage::Meshing => (0.45, 0.55),
-        // A tile renders its mesh into every frame that sees it, then fuses them.
-        Stage::RenderingMeshDepth => (0.55, 0.70),
-        Stage::Fusing => (0.70, 0.97),
-        Stage::Publishing => (0.97, 1.0),
-    }
-}
-
-/// How a job's fraction divides between the stages before fusion and fusion itself.
-#[derive(Clone, Copy)]
-struct PreFusionShares {
-    extraction: f64,
-    reconstruction: f64,
-}
-
-impl PreFusionShares {
-    /// Reconstruction (training) dwarfs fusion; extraction is about as long as fusion.
-    fn of(extracting: bool, reconstructing: bool) -> PreFusionShares {
-        match (extracting, reconstructing) {
-            (false, false) => PreFusionShares {
-                extraction: 0.0,
-                reconstruction: 0.0,
-            },
-            (true, false) => PreFusionShares {
-                extraction: 0.5,
-                reconstruction: 0.0,
-            },
-            (false, true) => PreFusionShares {
-                extraction: 0.0,
-                reconstruction: 0.8,
-            },
-            (true, true) => PreFusionShares {
-                extraction: 0.15,
-                reconstruction: 0.7,
-            },
-        }
-    }
-
-    fn fraction(&self, p: &fusion::Progress) -> f64 {
-        let within = p.done as f64 / p.total.max(1) as f64;
-        let before = self.extraction + self.reconstruction;
-        match p.stage {
-            Stage::ExtractingFeatures => self.extraction * within,
-            Stage::Reconstructing => self.extraction + self.reconstruction * within,
-            _ => before + (1.0 - before) * fusion_fraction(p),
-        }
-    }
-}
-
-/// The stages run once per spatial tile: together they cover `TILE_SPAN`.
-const TILE_SPAN: (f64, f64) = (0.25, 0.97);
-
-/// The overall fraction (0..1) of a fusion progress report.
-fn fusion_fraction(p: &fusion::Progress) -> f64 {
-    let (start, end) = stage_span(p.stage);
-    let within = start + (end - start) * (p.done as f64 / p.total.max(1) as f64);
-    let (first, last) = TILE_SPAN;
-    if p.tiles <= 1 || !(first..last).contains(&start) {
-        return within;
-    }
-    let in_tile = (within - first) / (last - first);
-    first + (last - first) * (p.tile as f64 + in_tile) / p.tiles as f64
-}
-
-#[cfg(test)]
-#[test]
-fn the_stage_spans_cover_the_job_in_order() {
-    let stages = [
-        Stage::ReadingFrames,
-        Stage::PlanningOctree,
-        Stage::AllocatingVoxels,
-        Stage::TsdfWeights,
-        Stage::TsdfMarking,
-        Stage::TsdfIntegrating,
-        Stage::Meshing,
-        Stage::RenderingMeshDepth,
-        Stage::Fusing,
-        Stage::Publishing,
-    ];
-    let mut end = 0.0;
-    for stage in stages {
-        let (a, b) = stage_span(stage);
-        assert_eq!(
-            a, end,
-            "{stage} does not start where the previous stage ended"
-        );
-        assert!(b > a);
-        end = b;
-    }
-    assert_eq!(end, 1.0);
-    // Across tiles the fraction only grows: tile 0's fusing ends below tile 1's marking.
-    let at = |stage: Stage, done: u64, tile: u64| {
-        fusion_fraction(&fusion::Progress {
-            stage,
-            done,
-            total: 10,
-            voxels: 0,
-            tile,
-            tiles: 3,
-            training: None,
-        })
-    };
-    // Within a tile, rendering its mesh into every frame comes before fusing any.
-    let order = [
-        at(Stage::TsdfMarking, 0, 0),
-        at(Stage::RenderingMeshDepth, 9, 0),
-        at(Stage::Fusing, 0, 0),
-        at(Stage::Fusing, 9, 0),
-        at(Stage::TsdfMarking, 0, 1),
-        at(Stage::Meshing, 0, 1),
-        at(Stage::Fusing, 10, 2),
-        at(Stage::Publishing, 5, 0),
-    ];
-    assert!(order.windows(2).all(|w| w[0] < w[1]), "{order:?}");
-    assert!((order[6] - TILE_SPAN.1).abs() < 1e-9);
+    max_attempts: u32,
+    /// Set by [`Jobs::stop`]: workers claim nothing more.
+    stopping: AtomicBool,
 }
 
 impl Jobs {
-    /// Opens the queue under `data_dir`, requeues jobs a dead process left running,
+    /// Opens the SQLite queue under `data_dir`, requeues jobs a dead process left running,
     /// removes staging directories such a process left behind, and starts the workers.
     /// `on_published(scene_id)` runs after each published volume (e.g. a catalog refresh).
     pub fn start(
@@ -399,7 +279,8 @@ impl Jobs {
         Jobs::start_with(Box::new(queue), data_dir, config, on_published)
     }
 
-    /// [`Jobs::start`] on any queue (`data_dir` still holds the volumes and caches).
+    /// [`Jobs::start`] on any queue (`data_dir` still holds the volumes and caches). On a
+    /// queue with leases, a thread renews those of the jobs this process runs.
     pub fn start_with(
         store: Box<dyn JobQueue>,
         data_dir: &Path,
@@ -444,15 +325,60 @@ impl Jobs {
             cancels: DashMap::new(),
             wake: (Mutex::new(()), Condvar::new()),
             on_published: Box::new(on_published),
+            max_attempts: config.max_attempts.max(1),
+            stopping: AtomicBool::new(false),
         });
-        for worker in 0..config.concurrency.max(1) {
-            let jobs = jobs.clone();
+        let spawn = |name: String, body: Box<dyn FnOnce() + Send>| {
             std::thread::Builder::new()
-                .name(format!("lesv-job-worker-{worker}"))
-                .spawn(move || jobs.work())
-                .map_err(|e| JobError::Store(format!("cannot start a worker: {e}")))?;
+                .name(name)
+                .spawn(body)
+                .map(drop)
+                .map_err(|e| JobError::Store(format!("cannot start a worker: {e}")))
+        };
+        for worker in 0..config.concurrency {
+            let jobs = jobs.clone();
+            spawn(
+                format!("lesv-job-worker-{worker}"),
+                Box::new(move || jobs.work()),
+            )?;
+        }
+        if let Some(every) = jobs
+            .store
+            .lease_renewal()
+            .filter(|_| config.concurrency > 0)
+        {
+            let jobs = jobs.clone();
+            spawn(
+                "lesv-job-leases".into(),
+                Box::new(move || jobs.renew_leases(every)),
+            )?;
         }
         Ok(jobs)
+    }
+
+    /// Whether other processes share the queue (and run some of its jobs).
+    pub fn is_shared(&self) -> bool {
+        self.store.is_shared()
+    }
+
+    /// Stops taking jobs and gives the running ones back to the queue, for another worker
+    /// to take now (a worker stopping on SIGTERM). Their builds are told to stop; what
+    /// they still write is not recorded.
+    pub fn stop(&self) {
+        self.stopping.store(true, Ordering::Relaxed);
+        let running: Vec<String> = self.cancels.iter().map(|e| e.key().clone()).collect();
+        if running.is_empty() {
+            return;
+        }
+        match self.store.release(&running) {
+            Ok(()) => tracing::info!(jobs = ?running, "gave running jobs back to the queue"),
+            Err(e) => {
+                tracing::warn!(error = %e, "cannot give running jobs back; they run again once their leases run out")
+            }
+        }
+        for entry in self.cancels.iter() {
+            entry.value().store(true, Ordering::Relaxed);
+        }
     }
 
     pub fn allowed_roots(&self) -> &[PathBuf] {
@@ -604,98 +530,6 @@ impl Jobs {
         Ok((self.get(id)?, receiver))
     }
 
-    fn work(self: Arc<Self>) {
-        loop {
-            match self.store.claim_next() {
-                Ok(Some(job)) => self.run(job),
-                Ok(None) => {
-                    let guard = self.wake.0.lock().unwrap_or_else(|p| p.into_inner());
-                    let _ = self.wake.1.wait_timeout(guard, Duration::from_secs(1));
-                }
-                Err(e) => {
-                    tracing::error!(error = %e, "cannot read the job queue");
-                    std::thread::sleep(Duration::from_secs(1));
-                }
-            }
-        }
-    }
-
-    fn publish_event(&self, id: &str) {
-        if let Ok(Some(job)) = self.store.get(id) {
-            let _ = self.events.send(job);
-        }
-    }
-
-    fn run(&self, job: JobRecord) {
-        let id = job.id.clone();
-        // Every log line of the job (its stages included) carries the job and scene.
-        let span = tracing::info_span!("job", job = %id, scene = %job.spec.scene_id);
-        let _entered = span.enter();
-        tracing::info!(job = %id, scene = %job.spec.scene_id, attempt = job.attempts, "job started");
-        let cancel = Arc::new(AtomicBool::new(job.cancel_requested));
-        self.cancels.insert(id.clone(), cancel.clone());
-        self.publish_event(&id);
-        let outcome = match self.already_published(&job) {
-            Some(report) => Ok(report),
-            None => {
-                std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| self.fuse(&job, cancel)))
-                    .unwrap_or_else(|panic| {
-                        let what = panic
-                            .downcast_ref::<String>()
-                            .cloned()
-                            .or_else(|| panic.downcast_ref::<&str>().map(|s| s.to_string()))
-                            .unwrap_or_default();
-                        Err(FusionError::Invalid(format!(
-                            "internal error (a bug; please report it): {what}"
-                        )))
-                    })
-            }
-        };
-        self.cancels.remove(&id);
-        let finished = match outcome {
-            Ok(report) => {
-                (self.on_published)(&job.spec.scene_id);
-                self.store
-                    .finish(&id, JobState::Succeeded, "", Some(&report))
-            }
-            Err(FusionError::Cancelled) => {
-                self.store
-                    .finish(&id, JobState::Cancelled, "cancelled while running", None)
-            }
-            Err(e) => self
-                .store
-                .finish(&id, JobState::Failed, &e.to_string(), None),
-        };
-        if let Err(e) = finished {
-            tracing::error!(job = %id, error = %e, "cannot record the job's end");
-        }
-        if let Ok(Some(done)) = self.store.get(&id) {
-            tracing::info!(job = %id, state = done.state.name(), message = %done.message, "job finished");
-            let _ = self.events.send(done);
-        }
-    }
-
-    /// A job re-run after a crash whose volume had been published before the crash: the
-    /// manifest names the job. Checked (every column's checksum) before it counts.
-    fn already_published(&self, job: &JobRecord) -> Option<serde_json::Value> {
-        if job.attempts <= 1 {
-            return None;
-        }
-        let dir = self.scenes_root.join(&job.spec.scene_id);
-        let manifest = Manifest::read(&dir).ok()?;
-        if manifest.provenance["job"]["job_id"] != job.id.as_str() {
-            return None;
-        }
-        let volume = volume::Volume::open(&dir).ok()?;
-        tracing::info!(job = %job.id, "volume was published before the restart; verified it");
-        Some(serde_json::json!({
-            "scene_id": job.spec.scene_id, "voxel_count": volume.voxel_count(), "shard_count": volume.shards().len(),
-            "feature_dim": volume.feature_dim(), "volume_dir": dir.display().to_string(),
-            "frames": manifest.provenance["frames"], "voxel_size": manifest.provenance["voxel_size"],
-            "beta": manifest.provenance["beta"], "seconds": 0.0,
-        }))
-    }
-
     /// What a job reading `source` may touch: the allowed root it lies under (and the
     /// server's own feature cache), symlinks followed, and images up to the pixel cap.
     /// A source under no root (the roots changed since it was queued) reads nothing.
@@ -710,87 +544,6 @@ impl Jobs {
             roots.push(self.feature_cache.clone());
         }
         scene_io::Access::confined(&roots, self.max_image_pixels)
-    }
-
-    fn fuse(
-        &self,
-        job: &JobRecord,
-        cancel: Arc<AtomicBool>,
-    ) -> Result<serde_json::Value, FusionError> {
-        let scene =
-            scene_io::read_scene_with(&job.spec.source, &self.access_for(&job.spec.source))?;
-        let mut options = job.spec.options.clone();
-        // A re-run replaces what an interrupted attempt may have left.
-        options.replace |= job.attempts > 1;
-        // Progress goes to watchers at most every 100 ms and to the database every 500 ms.
-        let last = Mutex::new((
-            Instant::now() - Duration::from_secs(1),
-            Instant::now() - Duration::from_secs(1),
-            None::<Stage>,
-        ));
-        // Extraction and reconstruction come first, each with its share of the job.
-        let shares = PreFusionShares::of(
-            features::needs_extraction(&scene),
-            lesv_radiance::needs_reconstruction(&scene) || options.svraster.is_some(),
-        );
-        let progress = |p: fusion::Progress| {
-            let fraction = shares.fraction(&p);
-            let stage = p.describe();
-            let training = p.training.map(|t| TrainingProgress {
-                iteration: p.done,
-                iterations: p.total,
-                loss: t.loss,
-                psnr: t.psnr,
-            });
-            let mut last = last.lock().unwrap_or_else(|e| e.into_inner());
-            let stage_changed = last.2 != Some(p.stage);
-            if stage_changed || last.0.elapsed() >= Duration::from_millis(100) {
-                last.0 = Instant::now();
-                let mut snapshot = job.clone();
-                snapshot.state = JobState::Running;
-                (snapshot.stage, snapshot.fraction, snapshot.voxels) =
-                    (stage.clone(), fraction, p.voxels);
-                snapshot.training = training.or(snapshot.training);
-                if stage_changed || last.1.elapsed() >= Duration::from_millis(500) {
-                    last.1 = Instant::now();
-                    last.2 = Some(p.stage);
-                    let progress = JobProgress {
-                        stage: stage.clone(),
-                        fraction,
-                        voxels: p.voxels,
-                        training,
-                    };
-                    let _ = self.store.progress(&job.id, &progress);
-                }
-                let _ = self.events.send(snapshot);
-            }
-        };
-        let context = BuildContext {
-            scenes_root: &self.scenes_root,
-            scene_id: &job.spec.scene_id,
-            device: self.device,
-            image_tower: self.image_tower.as_deref(),
-            depth_tower: self.depth_tower.as_deref(),
-            feature_cache: Some(&self.feature_cache),
-            cancel: Some(cancel),
-            provenance: serde_json::json!({ "job_id": job.id, "attempt": job.attempts }),
-            mesh_out: None,
-            // Under the feature cache, which the job's access rules allow reading.
-            work_dir: Some(
-                self.feature_cache
-                    .join("reconstruction")
-                    .join(&job.spec.scene_id),
-            ),
-        };
-        let report = build(scene, &options, context, &progress)?;
-        let mut value = serde_json::to_value(&report).expect("serialisable");
-        value["volume_dir"] = self
-            .scenes_root
-            .join(&job.spec.scene_id)
-            .display()
-            .to_string()
-            .into();
-        Ok(value)
     }
 }
 

@@ -1,5 +1,7 @@
 use std::sync::atomic::AtomicUsize;
-use std::time::Duration;
+use std::time::{Duration, Instant};
+
+use lesv_fusion::Stage;
 
 use super::*;
 use lesv_synthetic::{self as synthetic, SyntheticOptions};
@@ -195,7 +197,7 @@ fn a_job_running_when_the_process_died_is_rerun_on_start() {
         store
             .insert("job-dead", &spec(&scene.canonicalize().unwrap(), "room"))
             .unwrap();
-        assert_eq!(store.claim_next().unwrap().unwrap().id, "job-dead");
+        assert_eq!(store.claim_next(3).unwrap().unwrap().id, "job-dead");
         std::fs::create_dir_all(data.join("scenes/.staging-room-999999999-1")).unwrap();
     }
     let (jobs, _) = start(&data, vec![tmp.path().join("inbox")]);
@@ -282,7 +284,7 @@ fn a_job_whose_worker_dies_max_attempts_times_ends_failed_instead_of_running_for
     // Each round: a worker claims it, then the process dies (no finish), and the next
     // start recovers the queue.
     for attempt in 1..=3u32 {
-        let claimed = store.claim_next().unwrap().expect("the job is claimed");
+        let claimed = store.claim_next(3).unwrap().expect("the job is claimed");
         assert_eq!((claimed.id.as_str(), claimed.attempts), ("poison", attempt));
         store
             .progress(
@@ -311,7 +313,7 @@ fn a_job_whose_worker_dies_max_attempts_times_ends_failed_instead_of_running_for
         }
     }
     assert!(
-        store.claim_next().unwrap().is_none(),
+        store.claim_next(3).unwrap().is_none(),
         "a failed job is not run again"
     );
 }
@@ -338,7 +340,7 @@ fn a_database_from_before_the_training_column_opens_and_keeps_its_jobs() {
     let store = SqliteQueue::open(&path).unwrap();
     let old = store.get("old").unwrap().expect("the old job survives");
     assert_eq!((old.spec.scene_id.as_str(), old.training), ("room", None));
-    store.claim_next().unwrap().unwrap();
+    store.claim_next(3).unwrap().unwrap();
     let training = TrainingProgress {
         iteration: 120,
         iterations: 400,

@@ -67,6 +67,17 @@ pub struct JobsSection {
     /// Largest image a job decodes (colour, depth or feature map), in pixels; checked
     /// from the file's header before anything is allocated.
     pub max_image_pixels: u64,
+    /// Where jobs are kept: unset (or `sqlite`) is `data/jobs.db`, owned by this one
+    /// process; `postgres://…` is a PostgreSQL database shared with other servers and
+    /// `lesv worker`s (its password is redacted wherever the configuration is shown).
+    pub job_queue: Option<String>,
+    /// Run no jobs here (a shared queue only): this server takes submissions and answers
+    /// for jobs, `lesv worker` processes run them.
+    pub no_workers: bool,
+    /// Seconds a running job's lease lasts on a shared queue: a worker renews it every
+    /// third of that, and a job whose worker stopped renewing (killed, machine gone) is
+    /// run again by another that long after.
+    pub job_lease_secs: f64,
 }
 
 #[derive(Clone, Default, PartialEq, Serialize, Deserialize)]
@@ -170,6 +181,9 @@ impl Default for Config {
                 no_jobs: false,
                 max_job_attempts: 3,
                 max_image_pixels: lesv_scene::DEFAULT_MAX_IMAGE_PIXELS,
+                job_queue: None,
+                no_workers: false,
+                job_lease_secs: 30.0,
             },
             auth: AuthSection::default(),
             tls: TlsSection::default(),
@@ -245,6 +259,9 @@ pub const KEYS: &[(&str, &str)] = &[
     ("jobs", "no_jobs"),
     ("jobs", "max_job_attempts"),
     ("jobs", "max_image_pixels"),
+    ("jobs", "job_queue"),
+    ("jobs", "no_workers"),
+    ("jobs", "job_lease_secs"),
     ("auth", "tokens_file"),
     ("auth", "tokens"),
     ("tls", "tls_cert"),
@@ -430,6 +447,20 @@ impl Config {
         if self.jobs.max_running_jobs == 0 {
             return invalid("max_running_jobs must be at least 1".into());
         }
+        let queue = lesv_jobs::QueueLocation::parse(self.jobs.job_queue.as_deref())
+            .map_err(|e| ConfigError::Invalid(e.to_string()))?;
+        if self.jobs.no_workers && !queue.is_shared() {
+            return invalid(
+                "no_workers needs a shared job queue (job_queue = \"postgres://…\"): with the SQLite queue nothing else could run the jobs"
+                    .into(),
+            );
+        }
+        if !(self.jobs.job_lease_secs.is_finite() && self.jobs.job_lease_secs >= 3.0) {
+            return invalid(format!(
+                "job_lease_secs {} must be at least 3 seconds",
+                self.jobs.job_lease_secs
+            ));
+        }
         Ok(())
     }
 
@@ -485,9 +516,11 @@ impl Config {
         })
     }
 
-    /// The effective configuration as TOML, with tokens redacted.
+    /// The effective configuration as TOML, with tokens and the job queue's password
+    /// redacted.
     pub fn to_toml_redacted(&self) -> String {
         let mut shown = self.clone();
+        shown.jobs.job_queue = shown.jobs.job_queue.as_deref().map(lesv_jobs::redact_url);
         shown.auth.tokens = shown
             .auth
             .tokens
@@ -551,6 +584,7 @@ mod tests {
         all.observability.metrics_addr = Some("127.0.0.1:9000".parse().unwrap());
         all.server.http = Some("127.0.0.1:8080".parse().unwrap());
         all.jobs.allow_roots = vec!["r".into()];
+        all.jobs.job_queue = Some("postgres://db/lesv".into());
         let table: toml::Table = toml::from_str(&toml::to_string(&all).unwrap()).unwrap();
         let mut found: Vec<(String, String)> = Vec::new();
         for (section, value) in &table {
@@ -565,6 +599,38 @@ mod tests {
             .collect();
         listed.sort();
         assert_eq!(found, listed);
+    }
+
+    #[test]
+    fn a_shared_queue_is_checked_and_its_password_never_shown() {
+        let env = |var: &str| {
+            (var == "LESV_JOB_QUEUE").then(|| "postgres://lesv:hunter2@db:5432/lesv".to_string())
+        };
+        let no_workers = [("no_workers", toml::Value::Boolean(true))];
+        let config = Config::resolve(None, env, &no_workers).unwrap();
+        assert_eq!(
+            config.jobs.job_queue.as_deref(),
+            Some("postgres://lesv:hunter2@db:5432/lesv")
+        );
+        let shown = config.to_toml_redacted();
+        assert!(
+            !shown.contains("hunter2") && shown.contains("postgres://lesv:***@db:5432/lesv"),
+            "{shown}"
+        );
+        // Without a shared queue nothing would run the jobs.
+        let refused = Config::resolve(None, |_| None, &no_workers).unwrap_err();
+        assert!(
+            refused.to_string().contains("shared job queue"),
+            "{refused}"
+        );
+        let bad = |var: &str| (var == "LESV_JOB_QUEUE").then(|| "redis://x:hunter2@h".to_string());
+        let refused = Config::resolve(None, bad, &[]).unwrap_err().to_string();
+        assert!(
+            !refused.contains("hunter2") && refused.contains("postgres://"),
+            "{refused}"
+        );
+        let short = [("job_lease_secs", toml::Value::Float(0.5))];
+        assert!(Config::resolve(None, env, &short).is_err());
     }
 
     #[test]

@@ -13,6 +13,7 @@ mod query;
 mod reconstruct;
 mod render;
 mod serve;
+mod worker;
 
 use std::path::{Path, PathBuf};
 use std::process::ExitCode;
@@ -40,6 +41,8 @@ struct Cli {
 enum Command {
     /// Serve every scene under DATA_DIR/scenes over gRPC.
     Serve(serve::ServeArgs),
+    /// Run fusion jobs from a shared queue (--job-queue postgres://…), and nothing else.
+    Worker(worker::WorkerArgs),
     /// Configuration: `lesv config check` resolves and checks what `serve` would use.
     #[command(subcommand)]
     Config(serve::ConfigCommand),
@@ -318,6 +321,7 @@ pub fn main() -> ExitCode {
     // errors are reported again, through the logger, when the command runs).
     let json_logs = match &cli.command {
         Command::Serve(args) => args.resolve().is_ok_and(|c| serve::wants_json_logs(&c)),
+        Command::Worker(args) => args.resolve().is_ok_and(|c| serve::wants_json_logs(&c)),
         _ => false,
     };
     let filter =
@@ -391,6 +395,7 @@ fn run(command: Command) -> Result<()> {
             let towers = serve::load_towers(&config)?;
             serve::serve(&config, towers, |_| {})
         }
+        Command::Worker(args) => worker::run(args),
         Command::Config(command) => serve::check(command),
         Command::Jobs(args) => runtime()?.block_on(jobs::run(args)),
         Command::Fuse(args) => fuse(args),

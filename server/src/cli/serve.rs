@@ -25,18 +25,14 @@ pub struct ServeArgs {
     /// Configuration file (TOML; `deploy/lesv.toml` lists every key).
     #[arg(long, env = "LESV_CONFIG")]
     pub config: Option<PathBuf>,
-    /// Data directory: volumes live in DATA_DIR/scenes/<scene id>/.
-    #[arg(long)]
-    data: Option<PathBuf>,
+    #[command(flatten)]
+    pub node: NodeArgs,
     /// Listen address (default 127.0.0.1:50051).
     #[arg(long)]
     addr: Option<SocketAddr>,
     /// Seconds between scans for new or replaced volumes (0: only at start; default 2).
     #[arg(long)]
     rescan_secs: Option<u64>,
-    /// Where scans and fusion run: auto (a real GPU when present), cpu, or gpu.
-    #[arg(long)]
-    device: Option<lesv_gpu::ComputeDevice>,
     /// Read shards into the page cache as scenes load (madvise WILLNEED; default true).
     #[arg(long)]
     prefetch: Option<bool>,
@@ -46,29 +42,16 @@ pub struct ServeArgs {
     /// Text tower directory (text.onnx, tokenizer.json, text_tower.json).
     #[arg(long)]
     text_model: Option<PathBuf>,
-    /// Image tower directory (image.onnx, image_tower.json), for image-only jobs.
-    #[arg(long)]
-    image_model: Option<PathBuf>,
-    /// Depth tower directory (depth.onnx, depth_tower.json): the monocular depth prior
-    /// for reconstruction jobs (frames without depth, and without their own prior).
-    #[arg(long)]
-    depth_model: Option<PathBuf>,
-    /// ONNX Runtime shared library (default: ORT_DYLIB_PATH, the model directory,
-    /// .tools/lib/libonnxruntime.so, then the system's libonnxruntime.so.1).
-    #[arg(long)]
-    onnxruntime: Option<PathBuf>,
     /// Text embeddings kept in the cache.
     #[arg(long)]
     text_cache: Option<usize>,
-    /// Directories fusion jobs may read scenes from (repeatable; default DATA_DIR/inbox).
-    #[arg(long = "allow-root", value_delimiter = ',')]
-    allow_roots: Vec<PathBuf>,
-    /// Fusion jobs running at once.
-    #[arg(long)]
-    max_running_jobs: Option<usize>,
     /// Serve queries only: no Reconstruction service, no job database.
     #[arg(long)]
     no_jobs: bool,
+    /// Take submissions but run no jobs here (a shared --job-queue only: `lesv worker`
+    /// processes run them).
+    #[arg(long)]
+    no_workers: bool,
     /// Bearer tokens, one per line: every call but health checks must carry one.
     #[arg(long)]
     tokens_file: Option<PathBuf>,
@@ -98,9 +81,6 @@ pub struct ServeArgs {
     /// Mapped bytes of loaded scenes; least recently queried ones are unloaded beyond it.
     #[arg(long)]
     scene_memory_budget_bytes: Option<u64>,
-    /// text or json.
-    #[arg(long)]
-    log_format: Option<String>,
     /// Serve Prometheus metrics on http://ADDR/metrics.
     #[arg(long)]
     metrics_addr: Option<SocketAddr>,
@@ -122,12 +102,89 @@ pub struct ServeArgs {
     /// Pixels one Render call may ask for.
     #[arg(long)]
     max_render_pixels: Option<u64>,
+}
+
+/// The flags a server and a worker share: the data directory, the device, the towers jobs
+/// use, the job queue and its limits, logging.
+#[derive(Args, Debug, Default)]
+pub struct NodeArgs {
+    /// Data directory: volumes live in DATA_DIR/scenes/<scene id>/.
+    #[arg(long)]
+    data: Option<PathBuf>,
+    /// Where scans and fusion run: auto (a real GPU when present), cpu, or gpu.
+    #[arg(long)]
+    device: Option<lesv_gpu::ComputeDevice>,
+    /// Image tower directory (image.onnx, image_tower.json), for image-only jobs.
+    #[arg(long)]
+    image_model: Option<PathBuf>,
+    /// Depth tower directory (depth.onnx, depth_tower.json): the monocular depth prior
+    /// for reconstruction jobs (frames without depth, and without their own prior).
+    #[arg(long)]
+    depth_model: Option<PathBuf>,
+    /// ONNX Runtime shared library (default: ORT_DYLIB_PATH, the model directory,
+    /// .tools/lib/libonnxruntime.so, then the system's libonnxruntime.so.1).
+    #[arg(long)]
+    onnxruntime: Option<PathBuf>,
+    /// Directories fusion jobs may read scenes from (repeatable; default DATA_DIR/inbox).
+    #[arg(long = "allow-root", value_delimiter = ',')]
+    allow_roots: Vec<PathBuf>,
+    /// Fusion jobs running at once.
+    #[arg(long)]
+    max_running_jobs: Option<usize>,
+    /// text or json.
+    #[arg(long)]
+    log_format: Option<String>,
     /// Starts a job gets; one whose worker died that often ends FAILED.
     #[arg(long)]
     max_job_attempts: Option<u32>,
     /// Largest image (colour, depth, feature map) a job decodes, in pixels.
     #[arg(long)]
     max_image_pixels: Option<u64>,
+    /// Where jobs are kept: sqlite (DATA_DIR/jobs.db, this process only; the default) or
+    /// postgres://USER@HOST:PORT/DB, shared with other servers and `lesv worker`s.
+    /// (LESV_JOB_QUEUE keeps a password off the command line.)
+    #[arg(long)]
+    job_queue: Option<String>,
+    /// Seconds a running job's lease lasts on a shared queue (default 30).
+    #[arg(long)]
+    job_lease_secs: Option<f64>,
+}
+
+impl NodeArgs {
+    pub(super) fn overrides(&self) -> Vec<(&'static str, toml::Value)> {
+        use toml::Value;
+        let path = |p: &Path| Value::String(p.display().to_string());
+        let big = |v: Option<u64>| v.map(|v| Value::Integer(v.min(i64::MAX as u64) as i64));
+        let mut out: Vec<(&'static str, Value)> = Vec::new();
+        let mut put = |key: &'static str, value: Option<Value>| {
+            if let Some(v) = value {
+                out.push((key, v));
+            }
+        };
+        put("data", self.data.as_deref().map(path));
+        put("device", self.device.map(|d| Value::String(d.to_string())));
+        put("image_model", self.image_model.as_deref().map(path));
+        put("depth_model", self.depth_model.as_deref().map(path));
+        put("onnxruntime", self.onnxruntime.as_deref().map(path));
+        put(
+            "allow_roots",
+            (!self.allow_roots.is_empty())
+                .then(|| Value::Array(self.allow_roots.iter().map(|p| path(p)).collect())),
+        );
+        put(
+            "max_running_jobs",
+            self.max_running_jobs.map(|v| Value::Integer(v as i64)),
+        );
+        put("log_format", self.log_format.clone().map(Value::String));
+        put(
+            "max_job_attempts",
+            self.max_job_attempts.map(|v| Value::Integer(v as i64)),
+        );
+        put("max_image_pixels", big(self.max_image_pixels));
+        put("job_queue", self.job_queue.clone().map(Value::String));
+        put("job_lease_secs", self.job_lease_secs.map(Value::Float));
+        out
+    }
 }
 
 impl ServeArgs {
@@ -140,33 +197,23 @@ impl ServeArgs {
                 out.push((key, v));
             }
         };
-        put("data", self.data.as_deref().map(path));
         put("addr", self.addr.map(|a| Value::String(a.to_string())));
         put(
             "rescan_secs",
             self.rescan_secs.map(|v| Value::Integer(v as i64)),
         );
-        put("device", self.device.map(|d| Value::String(d.to_string())));
         put("prefetch", self.prefetch.map(Value::Boolean));
         put("http", self.http.map(|a| Value::String(a.to_string())));
         put("text_model", self.text_model.as_deref().map(path));
-        put("image_model", self.image_model.as_deref().map(path));
-        put("depth_model", self.depth_model.as_deref().map(path));
-        put("onnxruntime", self.onnxruntime.as_deref().map(path));
         put(
             "text_cache",
             self.text_cache.map(|v| Value::Integer(v as i64)),
         );
-        put(
-            "allow_roots",
-            (!self.allow_roots.is_empty())
-                .then(|| Value::Array(self.allow_roots.iter().map(|p| path(p)).collect())),
-        );
-        put(
-            "max_running_jobs",
-            self.max_running_jobs.map(|v| Value::Integer(v as i64)),
-        );
         put("no_jobs", self.no_jobs.then_some(Value::Boolean(true)));
+        put(
+            "no_workers",
+            self.no_workers.then_some(Value::Boolean(true)),
+        );
         put("tokens_file", self.tokens_file.as_deref().map(path));
         put("tls_cert", self.tls_cert.as_deref().map(path));
         put("tls_key", self.tls_key.as_deref().map(path));
@@ -190,7 +237,6 @@ impl ServeArgs {
             self.scene_memory_budget_bytes
                 .map(|v| Value::Integer(v as i64)),
         );
-        put("log_format", self.log_format.clone().map(Value::String));
         put(
             "metrics_addr",
             self.metrics_addr.map(|a| Value::String(a.to_string())),
@@ -205,11 +251,7 @@ impl ServeArgs {
         let big = |v: Option<u64>| v.map(|v| Value::Integer(v.min(i64::MAX as u64) as i64));
         put("max_label_point_pairs", big(self.max_label_point_pairs));
         put("max_render_pixels", big(self.max_render_pixels));
-        put(
-            "max_job_attempts",
-            self.max_job_attempts.map(|v| Value::Integer(v as i64)),
-        );
-        put("max_image_pixels", big(self.max_image_pixels));
+        out.extend(self.node.overrides());
         out
     }
 
@@ -262,14 +304,26 @@ pub fn load_towers(config: &Config) -> Result<Loaded> {
         }
         None => None,
     };
+    let (image, depth) = load_job_towers(config, text.as_deref())?;
+    Ok(Loaded { text, image, depth })
+}
+
+/// The towers jobs use: image (features for image-only frames) and depth
+/// (reconstruction's prior).
+pub type JobTowers = (Option<Arc<ImageTower>>, Option<Arc<DepthTower>>);
+
+/// Loads the [`JobTowers`] the configuration names; the image tower is checked to share
+/// `text`'s space when one is given.
+pub fn load_job_towers(config: &Config, text: Option<&TextTower>) -> Result<JobTowers> {
+    let m = &config.models;
     let image = super::features::ImageModelArgs {
         image_model: m.image_model.clone(),
     }
-    .load(m.onnxruntime.as_deref(), text.as_deref())?;
+    .load(m.onnxruntime.as_deref(), text)?;
     let depth =
         super::reconstruct::load_depth_tower(m.depth_model.as_deref(), m.onnxruntime.as_deref())?
             .map(Arc::new);
-    Ok(Loaded { text, image, depth })
+    Ok((image, depth))
 }
 
 /// Reads the TLS files the configuration names, checking they parse as PEM.
@@ -352,13 +406,15 @@ pub fn check(command: ConfigCommand) -> Result<()> {
     Ok(())
 }
 
-/// The durable job queue and its workers; published volumes refresh `catalog`.
-fn start_jobs(
+/// The durable job queue the configuration names, with `workers` of this process's own
+/// (0: none); `on_published(scene)` runs after each volume they publish.
+pub fn start_jobs(
     config: &Config,
     data: &Path,
-    catalog: &Arc<Catalog>,
+    workers: usize,
     image_tower: Option<Arc<ImageTower>>,
     depth_tower: Option<Arc<DepthTower>>,
+    on_published: impl Fn(&str) + Send + Sync + 'static,
 ) -> Result<Arc<lesv_jobs::Jobs>> {
     let allowed_roots = if config.jobs.allow_roots.is_empty() {
         let inbox = data.join("inbox");
@@ -368,26 +424,27 @@ fn start_jobs(
     } else {
         config.jobs.allow_roots.clone()
     };
-    let published = catalog.clone();
-    let jobs = lesv_jobs::Jobs::start(
+    let location = lesv_jobs::QueueLocation::parse(config.jobs.job_queue.as_deref())?;
+    let queue = lesv_jobs::open_queue(
+        &location,
+        data,
+        Duration::from_secs_f64(config.jobs.job_lease_secs),
+    )?;
+    let jobs = lesv_jobs::Jobs::start_with(
+        queue,
         data,
         lesv_jobs::JobsConfig {
             allowed_roots,
-            concurrency: config.jobs.max_running_jobs.max(1),
+            concurrency: workers,
             image_tower,
             depth_tower,
             device: config.server.device,
             max_attempts: config.jobs.max_job_attempts,
             max_image_pixels: config.jobs.max_image_pixels,
         },
-        move |scene| {
-            // Serve the new volume now rather than at the next rescan.
-            if let Err(e) = published.refresh() {
-                tracing::warn!(scene, error = %e, "refresh after publishing failed");
-            }
-        },
+        on_published,
     )?;
-    tracing::info!(roots = ?jobs.allowed_roots(), "fusion jobs accepted from");
+    tracing::info!(roots = ?jobs.allowed_roots(), workers, shared = location.is_shared(), "fusion jobs accepted from");
     Ok(jobs)
 }
 
@@ -423,9 +480,23 @@ pub fn serve(config: &Config, towers: Loaded, ready: impl FnOnce(SocketAddr)) ->
     let jobs = if config.jobs.no_jobs {
         None
     } else {
-        Some(start_jobs(config, &data, &catalog, towers.image, towers.depth).context(
-            "cannot start the fusion job queue; pass --no-jobs to serve a read-only data directory",
-        )?)
+        let workers = if config.jobs.no_workers {
+            0
+        } else {
+            config.jobs.max_running_jobs
+        };
+        let published = catalog.clone();
+        let refresh = move |scene: &str| {
+            // Serve the new volume now rather than at the next rescan.
+            if let Err(e) = published.refresh() {
+                tracing::warn!(scene, error = %e, "refresh after publishing failed");
+            }
+        };
+        Some(
+            start_jobs(config, &data, workers, towers.image, towers.depth, refresh).context(
+                "cannot start the fusion job queue; pass --no-jobs to serve a read-only data directory",
+            )?,
+        )
     };
     let metrics = Arc::new(Metrics::new());
     {

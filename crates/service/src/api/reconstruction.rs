@@ -221,7 +221,11 @@ fn job_id(id: &str) -> Result<&str, Status> {
     Ok(id)
 }
 
-/// The jobs layer reads SQLite synchronously; keep that off the async threads.
+/// How often a watcher reads a job from a shared queue (workers record progress every
+/// 500 ms).
+const SHARED_POLL: std::time::Duration = std::time::Duration::from_millis(500);
+
+/// The jobs layer reads its database synchronously; keep that off the async threads.
 async fn blocking<T: Send + 'static>(
     work: impl FnOnce() -> Result<T, JobError> + Send + 'static,
 ) -> Result<T, Status> {
@@ -364,19 +368,37 @@ impl Reconstruction for ReconstructionService {
             {
                 return;
             }
+            // On a shared queue another process may run the job: its progress reaches this
+            // one only through the queue, read every `SHARED_POLL`.
+            let shared = jobs.is_shared();
+            let mut polled = tokio::time::Instant::now();
             while !last.state.is_final() {
-                let next = match events.recv().await {
-                    Ok(job) if job.id == id => job,
-                    Ok(_) => continue,
-                    // Fell behind: the store has the current state.
-                    Err(RecvError::Lagged(_)) => match jobs.get(&id) {
-                        Ok(job) => job,
-                        Err(e) => {
-                            let _ = tx.send(Err(status(e))).await;
-                            return;
+                let received = if shared {
+                    let due = polled + SHARED_POLL;
+                    tokio::time::timeout_at(due, events.recv()).await.ok()
+                } else {
+                    Some(events.recv().await)
+                };
+                let read_store = match &received {
+                    Some(Ok(job)) => shared && polled.elapsed() >= SHARED_POLL && job.id != id,
+                    // Fell behind (or it is time to poll): the store has the current state.
+                    Some(Err(RecvError::Lagged(_))) | None => true,
+                    Some(Err(RecvError::Closed)) => return,
+                };
+                let next = match received {
+                    Some(Ok(job)) if job.id == id => job,
+                    _ if read_store => {
+                        polled = tokio::time::Instant::now();
+                        let (jobs, id) = (jobs.clone(), id.clone());
+                        match blocking(move || jobs.get(&id)).await {
+                            Ok(job) => job,
+                            Err(e) => {
+                                let _ = tx.send(Err(e)).await;
+                                return;
+                            }
                         }
-                    },
-                    Err(RecvError::Closed) => return,
+                    }
+                    _ => continue,
                 };
                 if next == last {
                     continue;

@@ -1,4 +1,4 @@
-//! The durable job table: SQLite in WAL mode with `synchronous = FULL`, so a job that was
+//! The durable job table of one process: SQLite in WAL mode with `synchronous = FULL`, so a job that was
 //! acknowledged survives a crash or power loss. One connection behind a mutex: the queue
 //! sees a handful of writes per second, far below what SQLite serialises comfortably.
 
@@ -7,7 +7,7 @@ use std::sync::Mutex;
 
 use rusqlite::{Connection, OptionalExtension, Row, params};
 
-use super::queue::JobQueue;
+use super::queue::{COLUMNS, GAVE_UP_MESSAGE_SQL, JobQueue, StoredJob};
 use super::{JobError, JobProgress, JobRecord, JobSpec, JobState, now};
 
 /// The SQLite sibling of [`JobQueue`].
@@ -40,39 +40,30 @@ CREATE TABLE IF NOT EXISTS jobs (
 CREATE INDEX IF NOT EXISTS jobs_state ON jobs(state, seq);
 ";
 
-const COLUMNS: &str = "id, scene_id, source, options, state, stage, fraction, voxels, message, result, \
-                       attempts, cancel, created_at, started_at, finished_at, training";
-
 fn db_error(e: rusqlite::Error) -> JobError {
     JobError::Store(e.to_string())
 }
 
 fn record(row: &Row<'_>) -> rusqlite::Result<JobRecord> {
-    let options: String = row.get(3)?;
-    let state: String = row.get(4)?;
-    let result: Option<String> = row.get(9)?;
-    Ok(JobRecord {
+    Ok(StoredJob {
         id: row.get(0)?,
-        spec: JobSpec {
-            scene_id: row.get(1)?,
-            source: row.get::<_, String>(2)?.into(),
-            options: serde_json::from_str(&options).unwrap_or_default(),
-        },
-        state: JobState::parse(&state).unwrap_or(JobState::Failed),
+        scene_id: row.get(1)?,
+        source: row.get(2)?,
+        options: row.get(3)?,
+        state: row.get(4)?,
         stage: row.get(5)?,
         fraction: row.get(6)?,
-        voxels: row.get::<_, i64>(7)? as u64,
+        voxels: row.get(7)?,
         message: row.get(8)?,
-        result: result.and_then(|r| serde_json::from_str(&r).ok()),
-        attempts: row.get::<_, i64>(10)? as u32,
-        cancel_requested: row.get::<_, i64>(11)? != 0,
+        result: row.get(9)?,
+        attempts: row.get(10)?,
+        cancel: row.get::<_, i64>(11)? != 0,
         created_at: row.get(12)?,
         started_at: row.get(13)?,
         finished_at: row.get(14)?,
-        training: row
-            .get::<_, Option<String>>(15)?
-            .and_then(|t| serde_json::from_str(&t).ok()),
-    })
+        training: row.get(15)?,
+    }
+    .into_record())
 }
 
 impl SqliteQueue {
@@ -168,7 +159,9 @@ impl JobQueue for SqliteQueue {
 
     /// Moves the oldest queued job to running (one transaction, so two workers never
     /// take the same job) and returns it.
-    fn claim_next(&self) -> Result<Option<JobRecord>, JobError> {
+    /// (No leases: a job is never taken from the process that owns this file, so
+    /// `max_attempts` applies at `recover`.)
+    fn claim_next(&self, _max_attempts: u32) -> Result<Option<JobRecord>, JobError> {
         let mut db = self.db();
         let tx = db.transaction().map_err(db_error)?;
         let id: Option<String> = tx
@@ -229,14 +222,15 @@ impl JobQueue for SqliteQueue {
         state: JobState,
         message: &str,
         result: Option<&serde_json::Value>,
-    ) -> Result<(), JobError> {
+    ) -> Result<bool, JobError> {
         let result = result.map(|r| r.to_string());
         let fraction_sql = if state == JobState::Succeeded {
             ", fraction = 1"
         } else {
             ""
         };
-        self.db()
+        let changed = self
+            .db()
             .execute(
                 &format!(
                     "UPDATE jobs SET state = ?2, message = ?3, result = ?4, finished_at = ?5, stage = ''{fraction_sql} \
@@ -245,7 +239,7 @@ impl JobQueue for SqliteQueue {
                 params![id, state.name(), message, result, now()],
             )
             .map_err(db_error)?;
-        Ok(())
+        Ok(changed > 0)
     }
 
     /// Marks a job for cancellation; a queued one is cancelled at once. Returns the job
@@ -281,11 +275,10 @@ impl JobQueue for SqliteQueue {
         )
         .map_err(db_error)?;
         db.execute(
-            "UPDATE jobs SET state = 'failed', finished_at = ?1, \
-             message = 'the worker died ' || attempts || ' times while running this job (last in stage ' || \
-             CASE WHEN stage = '' THEN 'starting' ELSE stage END || \
-             '); it is not run again (jobs.max_job_attempts); check the scene''s files and the server''s memory limit' \
-             WHERE state = 'running' AND attempts >= ?2",
+            &format!(
+                "UPDATE jobs SET state = 'failed', finished_at = ?1, message = {GAVE_UP_MESSAGE_SQL} \
+                 WHERE state = 'running' AND attempts >= ?2"
+            ),
             params![now(), max_attempts],
         )
         .map_err(db_error)?;
