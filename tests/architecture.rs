@@ -39,6 +39,7 @@ const ALLOWED: &[(&str, &[&str])] = &[
             "lesv-volume",
         ],
     ),
+    ("lesv-store", &["lesv-volume"]),
     ("lesv-synthetic", &["lesv-scene"]),
     ("lesv-eval", &["lesv-query", "lesv-scene"]),
     (
@@ -53,6 +54,7 @@ const ALLOWED: &[(&str, &[&str])] = &[
             "lesv-jobs",
             "lesv-radiance",
             "lesv-render",
+            "lesv-store",
         ],
     ),
     (
@@ -71,6 +73,7 @@ const ALLOWED: &[(&str, &[&str])] = &[
             "lesv-radiance",
             "lesv-render",
             "lesv-service",
+            "lesv-store",
             "lesv-synthetic",
             "lesv-eval",
         ],

@@ -581,11 +581,6 @@ async fn sigterm_lets_calls_in_flight_finish_then_stops() {
     assert!(Client::connect(&server.url()).await.is_err());
 }
 
-fn repo_file(path: &str) -> String {
-    let root = Path::new(env!("CARGO_MANIFEST_DIR")).parent().unwrap();
-    std::fs::read_to_string(root.join(path)).unwrap_or_else(|e| panic!("{path}: {e}"))
-}
-
 #[test]
 fn deploy_files_parse_and_agree_with_the_code() {
     use yaml_rust2::{Yaml, YamlLoader};

@@ -12,6 +12,7 @@ use std::sync::Mutex;
 use std::time::{Duration, Instant};
 
 use common::postgres::Postgres;
+use common::s3::S3;
 use common::*;
 use lesv_client::{Client, FusionOptions, JobState};
 use lesv_jobs::{JobOptions, JobQueue, JobSpec, Lease, PostgresQueue};
@@ -185,6 +186,63 @@ fn a_queue_that_cannot_be_reached_or_named_is_a_clear_error() {
         !out.status.success() && stderr.contains("postgres://") && !stderr.contains("hunter2"),
         "{stderr}"
     );
+    // A volume store that cannot be reached, or named, stops the process at start.
+    let closed = std::net::TcpListener::bind("127.0.0.1:0").unwrap();
+    let endpoint = format!("http://{}", closed.local_addr().unwrap());
+    drop(closed);
+    let tmp = tempfile::tempdir().unwrap();
+    let data = tmp.path().to_str().unwrap();
+    let started = Instant::now();
+    let out = Command::new(LESV)
+        .args([
+            "serve",
+            "--data",
+            data,
+            "--addr",
+            "127.0.0.1:0",
+            "--no-jobs",
+        ])
+        .args(["--volume-store", "s3://lesv/x", "--s3-endpoint", &endpoint])
+        .env("AWS_ACCESS_KEY_ID", "k")
+        .env("AWS_SECRET_ACCESS_KEY", "s")
+        .output()
+        .unwrap();
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(
+        !out.status.success() && stderr.contains("cannot list the volume store s3://lesv/x"),
+        "{stderr}"
+    );
+    assert!(
+        started.elapsed() < Duration::from_secs(60),
+        "{:?}",
+        started.elapsed()
+    );
+    let out = lesv(&[
+        "serve",
+        "--data",
+        data,
+        "--no-jobs",
+        "--volume-store",
+        "gs://bucket/x",
+    ]);
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(
+        !out.status.success() && stderr.contains("expected s3://BUCKET/PREFIX or file:///PATH"),
+        "{stderr}"
+    );
+    let out = lesv(&[
+        "serve",
+        "--data",
+        data,
+        "--no-jobs",
+        "--s3-endpoint",
+        "http://h:9000",
+    ]);
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(
+        !out.status.success() && stderr.contains("s3_endpoint needs an s3:// volume_store"),
+        "{stderr}"
+    );
 }
 
 /// A `lesv worker` process, killed on drop.
@@ -192,6 +250,17 @@ struct Worker(Child);
 
 impl Worker {
     fn start(url: &str, data: &Path, root: &Path, lease_secs: &str) -> Worker {
+        Worker::start_with(url, data, root, lease_secs, &[], &[])
+    }
+
+    fn start_with(
+        url: &str,
+        data: &Path,
+        root: &Path,
+        lease_secs: &str,
+        extra: &[&str],
+        env: &[(&str, &str)],
+    ) -> Worker {
         let mut child = Command::new(LESV)
             .args(["worker", "--job-queue", url, "--job-lease-secs", lease_secs])
             .args([
@@ -200,7 +269,9 @@ impl Worker {
                 "--allow-root",
                 root.to_str().unwrap(),
             ])
+            .args(extra)
             .env("RUST_LOG", "warn")
+            .envs(env.iter().copied())
             .stdout(Stdio::piped())
             .spawn()
             .expect("start lesv worker");
@@ -332,11 +403,65 @@ async fn a_stopped_then_a_killed_worker_hand_the_job_on_and_it_publishes_once() 
     assert_eq!(scene.voxel_count, done.result.unwrap().voxel_count);
 }
 
+/// Where the volumes of a scale-out test go: a real S3-compatible server, or, where none
+/// is installed (and none is required), a shared directory through the same code.
+struct VolumeStore {
+    s3: Option<S3>,
+    url: String,
+    flags: Vec<String>,
+}
+
+impl VolumeStore {
+    fn start(tmp: &Path, prefix: &str) -> VolumeStore {
+        match S3::start() {
+            Some(s3) => {
+                let url = s3.url(prefix);
+                let flags = vec![
+                    "--volume-store".to_string(),
+                    url.clone(),
+                    "--s3-endpoint".to_string(),
+                    s3.endpoint.clone(),
+                ];
+                VolumeStore {
+                    s3: Some(s3),
+                    url,
+                    flags,
+                }
+            }
+            None => {
+                let url = format!("file://{}", tmp.join("shared-volumes").display());
+                let flags = vec!["--volume-store".to_string(), url.clone()];
+                VolumeStore {
+                    s3: None,
+                    url,
+                    flags,
+                }
+            }
+        }
+    }
+
+    fn flags(&self) -> Vec<&str> {
+        self.flags.iter().map(String::as_str).collect()
+    }
+
+    fn env(&self) -> Vec<(&'static str, &'static str)> {
+        self.s3.as_ref().map(|s| s.env()).unwrap_or_default()
+    }
+
+    fn volumes(&self) -> lesv_store::ObjectVolumes {
+        match &self.s3 {
+            Some(s3) => s3.volumes(self.url.rsplit('/').next().unwrap()),
+            None => lesv_store::ObjectVolumes::connect(&self.url, None).unwrap(),
+        }
+    }
+}
+
 #[tokio::test(flavor = "multi_thread")]
 async fn four_workers_run_twenty_jobs_each_exactly_once() {
     let Some(pg) = Postgres::start() else { return };
     let url = pg.database("many");
     let tmp = tempfile::tempdir().unwrap();
+    let store = VolumeStore::start(tmp.path(), "team");
     let (root, data) = (tmp.path().join("inbox"), tmp.path().join("data"));
     let scene = root.join("small");
     lesv_ok(&[
@@ -374,8 +499,13 @@ async fn four_workers_run_twenty_jobs_each_exactly_once() {
             .unwrap();
         ids.push(job.id);
     }
+    // Each worker on a machine of its own, as far as files go: its own data directory,
+    // the volumes it makes reaching others only through the store.
     let workers: Vec<Worker> = (0..4)
-        .map(|_| Worker::start(&url, &data, &root, "30"))
+        .map(|i| {
+            let own = tmp.path().join(format!("worker-{i}"));
+            Worker::start_with(&url, &own, &root, "30", &store.flags(), &store.env())
+        })
         .collect();
     let started = Instant::now();
     loop {
@@ -397,6 +527,7 @@ async fn four_workers_run_twenty_jobs_each_exactly_once() {
         tokio::time::sleep(Duration::from_millis(250)).await;
     }
     drop(workers);
+    let mut voxels = Vec::new();
     for id in ids.iter() {
         let job = client.get_job(id).await.unwrap();
         assert_eq!(
@@ -404,6 +535,7 @@ async fn four_workers_run_twenty_jobs_each_exactly_once() {
             (JobState::Succeeded, 1),
             "{job:?}"
         );
+        voxels.push(job.result.unwrap().voxel_count);
     }
     // No finished job holds a lease, and the queue spread the jobs over the workers.
     let held = pg.sql(
@@ -417,15 +549,240 @@ async fn four_workers_run_twenty_jobs_each_exactly_once() {
         .parse()
         .unwrap();
     assert!(owners >= 2, "one worker ran every job");
-    let scenes: Vec<String> = std::fs::read_dir(data.join("scenes"))
-        .unwrap()
-        .map(|e| e.unwrap().file_name().to_string_lossy().into_owned())
-        .filter(|n| !n.starts_with('.'))
-        .collect();
-    assert_eq!(scenes.len(), 20, "{scenes:?}");
-    // A server started after the jobs serves every volume.
+    // Twenty volumes in the store, one committed version each.
+    let latest = store.volumes().latest().unwrap();
+    assert_eq!(latest.len(), 20, "{latest:?}");
+    // A server started after the jobs, on an empty disk, serves every volume from the
+    // store: listed at once, each fetched and verified by its first query.
     drop(server);
-    let late = Server::start_with(&data, &["--no-jobs"]);
+    let fresh = tmp.path().join("late-server");
+    let late = Server::start_env(
+        &fresh,
+        &[&["--no-jobs"][..], &store.flags()[..]].concat(),
+        &store.env(),
+    );
     let mut client = Client::connect(&late.url()).await.unwrap();
     assert_eq!(client.list_scenes().await.unwrap().len(), 20);
+    for i in 0..20 {
+        let id = format!("small-{i:02}");
+        let scene = client.get_scene(&id).await.unwrap();
+        assert_eq!(scene.voxel_count, voxels[i], "{id}");
+        let copy = fresh.join("scenes").join(&id);
+        assert_eq!(
+            lesv_store::local_version(&copy).as_ref(),
+            Some(&latest[i].version),
+            "{id}"
+        );
+    }
+}
+
+#[tokio::test(flavor = "multi_thread")]
+async fn store_bytes_are_verified_on_fill_and_new_versions_are_picked_up() {
+    let tmp = tempfile::tempdir().unwrap();
+    let store = VolumeStore::start(tmp.path(), "verified");
+    let volumes = store.volumes();
+    let built = tmp.path().join("built");
+    let make = |name: &str, voxels: usize, seed: u64| {
+        let root = built.join(name);
+        lesv_volume::write_random_volume(&root, "room", voxels, 16, 1000, seed).unwrap();
+        root.join("room")
+    };
+    let first = volumes.upload("room", &make("one", 3000, 1)).unwrap();
+    let data = tmp.path().join("server");
+    let server = Server::start_env(
+        &data,
+        &[&["--no-jobs"][..], &store.flags()[..]].concat(),
+        &store.env(),
+    );
+    let mut client = Client::connect(&server.url()).await.unwrap();
+    assert_eq!(client.get_scene("room").await.unwrap().voxel_count, 3000);
+    let cached = data.join("scenes/room");
+    assert_eq!(lesv_store::local_version(&cached), Some(first));
+
+    // A new version is served within a rescan or two.
+    let second = volumes.upload("room", &make("two", 2000, 2)).unwrap();
+    let served = |client: &mut Client| {
+        let mut client = client.clone();
+        async move { client.get_scene("room").await.map(|s| s.voxel_count) }
+    };
+    let started = Instant::now();
+    while served(&mut client).await.unwrap() != 2000 {
+        assert!(
+            started.elapsed() < Duration::from_secs(30),
+            "the new version was not picked up"
+        );
+        tokio::time::sleep(Duration::from_millis(200)).await;
+    }
+    assert_eq!(lesv_store::local_version(&cached).as_ref(), Some(&second));
+
+    // A version whose bytes were damaged after it was made (one bit of a shard's data)
+    // never replaces the served copy...
+    let damaged = make("three", 2500, 3);
+    let shard = damaged.join("shard-00001.lsv");
+    let mut bytes = std::fs::read(&shard).unwrap();
+    let at = bytes.len() - 64;
+    bytes[at] ^= 0x10;
+    std::fs::write(&shard, bytes).unwrap();
+    let bad = volumes.upload("room", &damaged).unwrap();
+    tokio::time::sleep(Duration::from_secs(4)).await;
+    assert_eq!(served(&mut client).await.unwrap(), 2000);
+    assert_eq!(lesv_store::local_version(&cached).as_ref(), Some(&second));
+    // ... and a server that has no copy answers DATA_LOSS, saying why.
+    let other = tmp.path().join("other-server");
+    let fresh = Server::start_env(
+        &other,
+        &[&["--no-jobs"][..], &store.flags()[..]].concat(),
+        &store.env(),
+    );
+    let mut fresh_client = Client::connect(&fresh.url()).await.unwrap();
+    let err = fresh_client.get_scene("room").await.unwrap_err();
+    assert_eq!(err.code(), Some(tonic::Code::DataLoss), "{err}");
+    let message = err.to_string();
+    assert!(
+        message.contains(&bad) && message.contains("checks"),
+        "{err}"
+    );
+    assert!(!other.join("scenes/room").exists());
+    drop(server);
+}
+
+#[test]
+fn scaled_deploy_files_parse_and_agree_with_the_code() {
+    use yaml_rust2::{Yaml, YamlLoader};
+    let docs =
+        YamlLoader::load_from_str(&repo_file("deploy/k8s/lesv-scaled.yaml")).expect("valid YAML");
+    let kind = |d: &Yaml| d["kind"].as_str().unwrap_or_default().to_string();
+    let named = |k: &str, name: &str| {
+        docs.iter()
+            .find(|d| kind(d) == k && d["metadata"]["name"].as_str() == Some(name))
+            .unwrap_or_else(|| panic!("no {k} {name}"))
+            .clone()
+    };
+    let secret = named("Secret", "lesv-store");
+    let secret_env = |var: &str| secret["stringData"][var].as_str().map(str::to_string);
+    let tmp = tempfile::tempdir().unwrap();
+    let toml_path = tmp.path().join("lesv.toml");
+    std::fs::write(
+        &toml_path,
+        named("ConfigMap", "lesv-scaled-config")["data"]["lesv.toml"]
+            .as_str()
+            .unwrap(),
+    )
+    .unwrap();
+    let flags = |args: &Yaml| -> Vec<String> {
+        args.as_vec()
+            .unwrap()
+            .iter()
+            .map(|a| a.as_str().unwrap().to_string())
+            .collect()
+    };
+    let query = named("Deployment", "lesv-query");
+    let worker = named("Deployment", "lesv-worker");
+    assert!(query["spec"]["replicas"].as_i64().unwrap() >= 2);
+    assert!(worker["spec"]["replicas"].as_i64().unwrap() >= 2);
+    for (deployment, verb) in [(&query, "serve"), (&worker, "worker")] {
+        let pod = &deployment["spec"]["template"]["spec"];
+        let container = &pod["containers"][0];
+        let args = flags(&container["args"]);
+        assert_eq!(args[0], verb);
+        // The secret the pods take their environment from is the one declared.
+        assert_eq!(
+            container["envFrom"][0]["secretRef"]["name"].as_str(),
+            Some("lesv-store")
+        );
+        let volumes: Vec<&str> = pod["volumes"]
+            .as_vec()
+            .unwrap()
+            .iter()
+            .map(|v| v["name"].as_str().unwrap())
+            .collect();
+        for mount in container["volumeMounts"].as_vec().unwrap() {
+            assert!(
+                volumes.contains(&mount["name"].as_str().unwrap()),
+                "{mount:?}"
+            );
+        }
+        // Its flags are the binary's, and with the secret's environment the
+        // configuration is one this verb accepts.
+        let help = String::from_utf8(lesv(&[verb, "--help"]).stdout).unwrap();
+        for flag in args.iter().filter(|a| a.starts_with("--")) {
+            assert!(help.contains(flag.as_str()), "lesv {verb} has no {flag}");
+        }
+        let overrides: Vec<(&str, toml::Value)> = if args.iter().any(|a| a == "--no-workers") {
+            vec![("no_workers", toml::Value::Boolean(true))]
+        } else {
+            Vec::new()
+        };
+        let config =
+            lesv_service::config::Config::resolve(Some(&toml_path), secret_env, &overrides)
+                .unwrap();
+        assert!(
+            config
+                .store
+                .volume_store
+                .as_deref()
+                .unwrap()
+                .starts_with("s3://")
+        );
+        assert!(
+            config
+                .jobs
+                .job_queue
+                .as_deref()
+                .unwrap()
+                .starts_with("postgres://")
+        );
+        if verb == "serve" {
+            assert!(
+                config.tls_enabled()
+                    && config.auth_enabled()
+                    && config.exposure_problem().is_none()
+            );
+        }
+    }
+    assert_eq!(
+        named("Service", "lesv-query")["spec"]["selector"]["role"].as_str(),
+        Some("query")
+    );
+
+    // The laptop's Compose file: the queue, the store, one server and two workers, all
+    // configured through variables this configuration knows.
+    let compose = &YamlLoader::load_from_str(&repo_file("deploy/compose/compose.yaml"))
+        .expect("valid YAML")[0];
+    let services = &compose["services"];
+    for name in ["postgres", "s3", "server", "worker"] {
+        assert!(!services[name].is_badvalue(), "no service {name}");
+    }
+    assert_eq!(services["worker"]["deploy"]["replicas"].as_i64(), Some(2));
+    for (name, verb) in [("server", "serve"), ("worker", "worker")] {
+        let service = &services[name];
+        let env = service["environment"]
+            .as_hash()
+            .expect("an environment (anchors resolved)");
+        let vars: std::collections::HashMap<String, String> = env
+            .iter()
+            .map(|(k, v)| {
+                (
+                    k.as_str().unwrap().to_string(),
+                    v.as_str().unwrap().to_string(),
+                )
+            })
+            .collect();
+        for var in vars.keys().filter(|v| v.starts_with("LESV_")) {
+            let key = var.trim_start_matches("LESV_").to_ascii_lowercase();
+            assert!(
+                lesv_service::config::KEYS.iter().any(|(_, k)| *k == key),
+                "{var} is not a configuration variable"
+            );
+        }
+        let config =
+            lesv_service::config::Config::resolve(None, |v| vars.get(v).cloned(), &[]).unwrap();
+        assert!(config.store.s3_endpoint.is_some() && config.store.volume_store.is_some());
+        let command = flags(&service["command"]);
+        assert_eq!(command[0], verb);
+        let help = String::from_utf8(lesv(&[verb, "--help"]).stdout).unwrap();
+        for flag in command.iter().filter(|a| a.starts_with("--")) {
+            assert!(help.contains(flag.as_str()), "lesv {verb} has no {flag}");
+        }
+    }
 }

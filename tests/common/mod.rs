@@ -7,6 +7,7 @@ use std::path::{Path, PathBuf};
 use std::process::{Child, Command, Stdio};
 
 pub mod postgres;
+pub mod s3;
 
 use lesv_scene::npy;
 use lesv_synthetic as synthetic;
@@ -61,6 +62,11 @@ impl Server {
 
     /// A server with extra `serve` flags (e.g. `--text-model DIR`).
     pub fn start_with(data: &Path, extra: &[&str]) -> Server {
+        Server::start_env(data, extra, &[])
+    }
+
+    /// [`Server::start_with`] with extra environment variables.
+    pub fn start_env(data: &Path, extra: &[&str], env: &[(&str, &str)]) -> Server {
         let mut args = vec![
             "serve",
             "--data",
@@ -71,7 +77,7 @@ impl Server {
             "1",
         ];
         args.extend(extra);
-        Server::spawn(&args)
+        Server::spawn_env(&args, env)
     }
 
     /// `lesv ARGS` (a `serve` command line, addresses included), once it says where it
@@ -254,4 +260,10 @@ pub async fn wait_for_job(
         );
         tokio::time::sleep(std::time::Duration::from_millis(20)).await;
     }
+}
+
+/// A file of the repository, as text.
+pub fn repo_file(path: &str) -> String {
+    let root = Path::new(env!("CARGO_MANIFEST_DIR")).parent().unwrap();
+    std::fs::read_to_string(root.join(path)).unwrap_or_else(|e| panic!("{path}: {e}"))
 }

@@ -260,20 +260,24 @@ pub struct Jobs {
     /// The jobs this process runs, each with the flag that stops it.
     cancels: DashMap<String, Arc<AtomicBool>>,
     wake: (Mutex<()>, Condvar),
-    on_published: Box<dyn Fn(&str) + Send + Sync>,
+    on_published: Box<OnPublished>,
     max_attempts: u32,
     /// Set by [`Jobs::stop`]: workers claim nothing more.
     stopping: AtomicBool,
 }
 
+/// What runs after each volume is published (an error fails the job).
+type OnPublished = dyn Fn(&str) -> Result<(), String> + Send + Sync;
+
 impl Jobs {
     /// Opens the SQLite queue under `data_dir`, requeues jobs a dead process left running,
     /// removes staging directories such a process left behind, and starts the workers.
-    /// `on_published(scene_id)` runs after each published volume (e.g. a catalog refresh).
+    /// `on_published(scene_id)` runs after each volume is published here (a catalog
+    /// refresh, an upload to the volume store); an error from it fails the job.
     pub fn start(
         data_dir: &Path,
         config: JobsConfig,
-        on_published: impl Fn(&str) + Send + Sync + 'static,
+        on_published: impl Fn(&str) -> Result<(), String> + Send + Sync + 'static,
     ) -> Result<Arc<Jobs>, JobError> {
         let queue = SqliteQueue::open(&data_dir.join(DB_FILE))?;
         Jobs::start_with(Box::new(queue), data_dir, config, on_published)
@@ -285,7 +289,7 @@ impl Jobs {
         store: Box<dyn JobQueue>,
         data_dir: &Path,
         config: JobsConfig,
-        on_published: impl Fn(&str) + Send + Sync + 'static,
+        on_published: impl Fn(&str) -> Result<(), String> + Send + Sync + 'static,
     ) -> Result<Arc<Jobs>, JobError> {
         let requeued = store.recover(config.max_attempts.max(1))?;
         if !requeued.is_empty() {

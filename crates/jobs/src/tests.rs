@@ -38,6 +38,7 @@ fn start(data: &Path, roots: Vec<PathBuf>) -> (Arc<Jobs>, Arc<AtomicUsize>) {
         },
         move |_| {
             counter.fetch_add(1, Ordering::SeqCst);
+            Ok(())
         },
     )
     .unwrap();

@@ -223,11 +223,17 @@ impl Jobs {
         };
         self.cancels.remove(&id);
         let finished = match outcome {
-            Ok(report) => {
-                (self.on_published)(&job.spec.scene_id);
-                self.store
-                    .finish(&id, JobState::Succeeded, "", Some(&report))
-            }
+            Ok(report) => match (self.on_published)(&job.spec.scene_id) {
+                Ok(()) => self
+                    .store
+                    .finish(&id, JobState::Succeeded, "", Some(&report)),
+                Err(e) => self.store.finish(
+                    &id,
+                    JobState::Failed,
+                    &format!("the volume was built but could not be published: {e}"),
+                    None,
+                ),
+            },
             Err(FusionError::Cancelled) => {
                 self.store
                     .finish(&id, JobState::Cancelled, "cancelled while running", None)

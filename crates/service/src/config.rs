@@ -14,6 +14,7 @@ pub struct Config {
     pub server: ServerSection,
     pub models: ModelsSection,
     pub jobs: JobsSection,
+    pub store: StoreSection,
     pub auth: AuthSection,
     pub tls: TlsSection,
     pub limits: Limits,
@@ -78,6 +79,37 @@ pub struct JobsSection {
     /// third of that, and a job whose worker stopped renewing (killed, machine gone) is
     /// run again by another that long after.
     pub job_lease_secs: f64,
+}
+
+/// Where published volumes are kept for every node (`lesv_store`).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct StoreSection {
+    /// Unset: volumes live in `data/scenes` only. `s3://BUCKET/PREFIX` (an S3 bucket;
+    /// credentials and region from the standard AWS environment) or `file:///PATH` (a
+    /// directory every node mounts): workers upload each volume they publish there,
+    /// servers list its scenes and keep verified copies in `data/scenes`.
+    pub volume_store: Option<String>,
+    /// An S3-compatible server to use instead of AWS (MinIO, Ceph, moto), e.g.
+    /// `http://127.0.0.1:9000`.
+    pub s3_endpoint: Option<String>,
+    /// Disk a server's copies of store scenes may take in `data/scenes`; copies of
+    /// scenes not loaded go, least recently queried first (0 = no bound).
+    pub store_cache_bytes: u64,
+    /// Seconds a superseded version stays in the store before a worker deletes it (a
+    /// server may be fetching it).
+    pub store_gc_grace_secs: f64,
+}
+
+impl Default for StoreSection {
+    fn default() -> Self {
+        StoreSection {
+            volume_store: None,
+            s3_endpoint: None,
+            store_cache_bytes: 50 << 30,
+            store_gc_grace_secs: 3600.0,
+        }
+    }
 }
 
 #[derive(Clone, Default, PartialEq, Serialize, Deserialize)]
@@ -185,6 +217,7 @@ impl Default for Config {
                 no_workers: false,
                 job_lease_secs: 30.0,
             },
+            store: StoreSection::default(),
             auth: AuthSection::default(),
             tls: TlsSection::default(),
             limits: Limits::default(),
@@ -262,6 +295,10 @@ pub const KEYS: &[(&str, &str)] = &[
     ("jobs", "job_queue"),
     ("jobs", "no_workers"),
     ("jobs", "job_lease_secs"),
+    ("store", "volume_store"),
+    ("store", "s3_endpoint"),
+    ("store", "store_cache_bytes"),
+    ("store", "store_gc_grace_secs"),
     ("auth", "tokens_file"),
     ("auth", "tokens"),
     ("tls", "tls_cert"),
@@ -455,6 +492,34 @@ impl Config {
                     .into(),
             );
         }
+        let store = &self.store;
+        if let Some(url) = &store.volume_store
+            && !(url.starts_with("s3://") || url.starts_with("file:///"))
+        {
+            return invalid(format!(
+                "volume_store {url:?}: expected s3://BUCKET/PREFIX or file:///PATH"
+            ));
+        }
+        if let Some(endpoint) = &store.s3_endpoint {
+            if !store
+                .volume_store
+                .as_deref()
+                .is_some_and(|u| u.starts_with("s3://"))
+            {
+                return invalid("s3_endpoint needs an s3:// volume_store".into());
+            }
+            if !(endpoint.starts_with("http://") || endpoint.starts_with("https://")) {
+                return invalid(format!(
+                    "s3_endpoint {endpoint:?}: expected http://HOST:PORT or https://HOST"
+                ));
+            }
+        }
+        if !(store.store_gc_grace_secs.is_finite() && store.store_gc_grace_secs >= 0.0) {
+            return invalid(format!(
+                "store_gc_grace_secs {} must be a number of seconds, 0 or more",
+                store.store_gc_grace_secs
+            ));
+        }
         if !(self.jobs.job_lease_secs.is_finite() && self.jobs.job_lease_secs >= 3.0) {
             return invalid(format!(
                 "job_lease_secs {} must be at least 3 seconds",
@@ -585,6 +650,8 @@ mod tests {
         all.server.http = Some("127.0.0.1:8080".parse().unwrap());
         all.jobs.allow_roots = vec!["r".into()];
         all.jobs.job_queue = Some("postgres://db/lesv".into());
+        all.store.volume_store = Some("s3://bucket/volumes".into());
+        all.store.s3_endpoint = Some("http://127.0.0.1:9000".into());
         let table: toml::Table = toml::from_str(&toml::to_string(&all).unwrap()).unwrap();
         let mut found: Vec<(String, String)> = Vec::new();
         for (section, value) in &table {

@@ -119,12 +119,17 @@ impl Manifest {
     pub fn read_in(directory: &dyn crate::Directory, dir: &Path) -> Result<Manifest> {
         let path = dir.join(MANIFEST_FILE);
         let text = directory.read(&path).map_err(VolumeError::io(&path))?;
+        Manifest::parse(&text, &path)
+    }
+
+    /// A manifest from its bytes (read from `path`, named in errors), checked.
+    pub fn parse(text: &[u8], path: &Path) -> Result<Manifest> {
         let manifest: Manifest =
-            serde_json::from_slice(&text).map_err(|e| VolumeError::InvalidManifest {
-                path: path.clone(),
+            serde_json::from_slice(text).map_err(|e| VolumeError::InvalidManifest {
+                path: path.to_path_buf(),
                 reason: e.to_string(),
             })?;
-        manifest.check(&path)?;
+        manifest.check(path)?;
         Ok(manifest)
     }
 

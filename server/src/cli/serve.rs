@@ -15,6 +15,7 @@ use lesv_service::api::{self, ServeOptions, TlsFiles};
 use lesv_service::catalog::Catalog;
 use lesv_service::config::{self, Config, LogFormat};
 use lesv_service::metrics::Metrics;
+use lesv_store::ObjectVolumes;
 
 use super::{print_json, runtime};
 
@@ -52,6 +53,10 @@ pub struct ServeArgs {
     /// processes run them).
     #[arg(long)]
     no_workers: bool,
+    /// Disk this server's copies of --volume-store scenes may take (default 50 GiB;
+    /// 0 = no bound).
+    #[arg(long)]
+    store_cache_bytes: Option<u64>,
     /// Bearer tokens, one per line: every call but health checks must carry one.
     #[arg(long)]
     tokens_file: Option<PathBuf>,
@@ -148,6 +153,17 @@ pub struct NodeArgs {
     /// Seconds a running job's lease lasts on a shared queue (default 30).
     #[arg(long)]
     job_lease_secs: Option<f64>,
+    /// Where published volumes are kept for every node: s3://BUCKET/PREFIX (AWS
+    /// environment for credentials) or file:///PATH; default DATA_DIR/scenes only.
+    #[arg(long)]
+    volume_store: Option<String>,
+    /// An S3-compatible server for --volume-store s3://… (MinIO, Ceph, moto).
+    #[arg(long)]
+    s3_endpoint: Option<String>,
+    /// Seconds a superseded version stays in the store before a worker deletes it
+    /// (default 3600).
+    #[arg(long)]
+    store_gc_grace_secs: Option<f64>,
 }
 
 impl NodeArgs {
@@ -183,6 +199,9 @@ impl NodeArgs {
         put("max_image_pixels", big(self.max_image_pixels));
         put("job_queue", self.job_queue.clone().map(Value::String));
         put("job_lease_secs", self.job_lease_secs.map(Value::Float));
+        put("volume_store", self.volume_store.clone().map(Value::String));
+        put("s3_endpoint", self.s3_endpoint.clone().map(Value::String));
+        put("store_gc_grace_secs", self.store_gc_grace_secs.map(Value::Float));
         out
     }
 }
@@ -213,6 +232,11 @@ impl ServeArgs {
         put(
             "no_workers",
             self.no_workers.then_some(Value::Boolean(true)),
+        );
+        put(
+            "store_cache_bytes",
+            self.store_cache_bytes
+                .map(|v| Value::Integer(v.min(i64::MAX as u64) as i64)),
         );
         put("tokens_file", self.tokens_file.as_deref().map(path));
         put("tls_cert", self.tls_cert.as_deref().map(path));
@@ -406,6 +430,46 @@ pub fn check(command: ConfigCommand) -> Result<()> {
     Ok(())
 }
 
+/// The volume store the configuration names, opened (None: volumes stay in
+/// DATA_DIR/scenes).
+pub fn open_volume_store(config: &Config) -> Result<Option<Arc<ObjectVolumes>>> {
+    let Some(url) = config.store.volume_store.as_deref() else {
+        return Ok(None);
+    };
+    let volumes = ObjectVolumes::connect(url, config.store.s3_endpoint.as_deref())?;
+    // Reached now, so that a wrong bucket or endpoint stops the process at start.
+    volumes
+        .latest()
+        .with_context(|| format!("cannot list the volume store {url}"))?;
+    tracing::info!(store = url, endpoint = ?config.store.s3_endpoint, "volumes kept in the store");
+    Ok(Some(Arc::new(volumes)))
+}
+
+/// What runs after a job publishes `scene` into `data/scenes`: with a volume store, the
+/// upload (the job fails if it does) and the removal of the scene's old versions; then
+/// `then(scene)`.
+pub fn after_publish(
+    store: Option<Arc<ObjectVolumes>>,
+    config: &Config,
+    data: &Path,
+    then: impl Fn(&str) + Send + Sync + 'static,
+) -> impl Fn(&str) -> std::result::Result<(), String> + Send + Sync + 'static {
+    let scenes = data.join("scenes");
+    let grace = Duration::from_secs_f64(config.store.store_gc_grace_secs);
+    move |scene: &str| {
+        if let Some(store) = &store {
+            store
+                .upload(scene, &scenes.join(scene))
+                .map_err(|e| e.to_string())?;
+            if let Err(e) = store.collect_garbage(Some(scene), grace) {
+                tracing::warn!(scene, error = %e, "cannot remove the scene's old versions from the store");
+            }
+        }
+        then(scene);
+        Ok(())
+    }
+}
+
 /// The durable job queue the configuration names, with `workers` of this process's own
 /// (0: none); `on_published(scene)` runs after each volume they publish.
 pub fn start_jobs(
@@ -414,7 +478,7 @@ pub fn start_jobs(
     workers: usize,
     image_tower: Option<Arc<ImageTower>>,
     depth_tower: Option<Arc<DepthTower>>,
-    on_published: impl Fn(&str) + Send + Sync + 'static,
+    on_published: impl Fn(&str) -> std::result::Result<(), String> + Send + Sync + 'static,
 ) -> Result<Arc<lesv_jobs::Jobs>> {
     let allowed_roots = if config.jobs.allow_roots.is_empty() {
         let inbox = data.join("inbox");
@@ -473,6 +537,10 @@ pub fn serve(config: &Config, towers: Loaded, ready: impl FnOnce(SocketAddr)) ->
         Ok(None) => tracing::info!(device = %config.server.device, "scans run on the CPU"),
         Err(e) => bail!("--device {}: {e}", config.server.device),
     }
+    let store = open_volume_store(config)?;
+    if let Some(store) = &store {
+        catalog.set_volume_store(store.clone(), config.store.store_cache_bytes);
+    }
     let loaded = catalog
         .refresh()
         .with_context(|| format!("cannot read {}", catalog.scenes_dir().display()))?;
@@ -492,8 +560,9 @@ pub fn serve(config: &Config, towers: Loaded, ready: impl FnOnce(SocketAddr)) ->
                 tracing::warn!(scene, error = %e, "refresh after publishing failed");
             }
         };
+        let on_published = after_publish(store, config, &data, refresh);
         Some(
-            start_jobs(config, &data, workers, towers.image, towers.depth, refresh).context(
+            start_jobs(config, &data, workers, towers.image, towers.depth, on_published).context(
                 "cannot start the fusion job queue; pass --no-jobs to serve a read-only data directory",
             )?,
         )

@@ -48,10 +48,17 @@ pub fn run(args: WorkerArgs) -> Result<()> {
     )?;
     let (image, depth) = serve::load_job_towers(&config, None)?;
     let workers = config.jobs.max_running_jobs;
-    let jobs = serve::start_jobs(&config, &data, workers, image, depth, |scene| {
+    let store = serve::open_volume_store(&config)?;
+    if store.is_none() {
+        tracing::warn!(
+            "no --volume-store: volumes stay in this worker's data directory, where no other machine's server sees them"
+        );
+    }
+    let on_published = serve::after_publish(store, &config, &data, |scene| {
         tracing::info!(scene, "published a volume")
-    })
-    .context("cannot start the worker")?;
+    });
+    let jobs = serve::start_jobs(&config, &data, workers, image, depth, on_published)
+        .context("cannot start the worker")?;
     // One machine-readable line on stdout, for scripts that wait for the worker.
     println!("lesv: worker running up to {workers} job(s)");
     runtime()?.block_on(api::shutdown_signal());
