@@ -647,6 +647,65 @@ async fn store_bytes_are_verified_on_fill_and_new_versions_are_picked_up() {
 }
 
 #[test]
+fn the_store_verb_pushes_lists_pulls_and_collects() {
+    let tmp = tempfile::tempdir().unwrap();
+    let store = VolumeStore::start(tmp.path(), "verb");
+    let run = |args: &[&str]| {
+        let out = Command::new(LESV)
+            .arg("store")
+            .args(args)
+            .args(store.flags())
+            .envs(store.env())
+            .env("RUST_LOG", "warn")
+            .output()
+            .unwrap();
+        let text = |b: &[u8]| String::from_utf8_lossy(b).into_owned();
+        (out.status.success(), text(&out.stdout), text(&out.stderr))
+    };
+    let data = tmp.path().join("data");
+    for (i, id) in ["a", "b"].iter().enumerate() {
+        lesv_volume::write_random_volume(&data.join("scenes"), id, 2000, 16, 1000, i as u64)
+            .unwrap();
+    }
+    // A data directory goes in whole, and is listed.
+    let (ok, out, err) = run(&["push", data.to_str().unwrap()]);
+    assert!(ok, "{err}");
+    assert_eq!(out.lines().count(), 2, "{out}");
+    let (ok, out, err) = run(&["list", "--json"]);
+    assert!(ok, "{err}");
+    let listed: serde_json::Value = serde_json::from_str(&out).unwrap();
+    let scenes: Vec<&str> = listed
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|v| v["scene"].as_str().unwrap())
+        .collect();
+    assert_eq!(scenes, ["a", "b"]);
+    // A second version of one scene; with no grace the first goes.
+    std::thread::sleep(Duration::from_millis(5));
+    let (ok, _, err) = run(&["push", data.join("scenes/a").to_str().unwrap()]);
+    assert!(ok, "{err}");
+    let (ok, out, err) = run(&["gc", "--grace-secs", "0"]);
+    assert!(ok && out.contains("removed 1 superseded version(s)"), "{out}{err}");
+    // Pulled out verified, marked with its version.
+    let other = tmp.path().join("other");
+    let (ok, _, err) = run(&["pull", "a", "--data", other.to_str().unwrap()]);
+    assert!(ok, "{err}");
+    lesv_volume::Volume::open(&other.join("scenes/a")).unwrap();
+    assert!(lesv_store::local_version(&other.join("scenes/a")).is_some());
+    // A damaged volume is not put in, and an unknown scene is not pulled.
+    let shard = data.join("scenes/b/shard-00001.lsv");
+    let mut bytes = std::fs::read(&shard).unwrap();
+    let at = bytes.len() - 64;
+    bytes[at] ^= 1;
+    std::fs::write(&shard, bytes).unwrap();
+    let (ok, _, err) = run(&["push", data.join("scenes/b").to_str().unwrap()]);
+    assert!(!ok && err.contains("is not a sound volume"), "{err}");
+    let (ok, _, err) = run(&["pull", "nowhere", "--data", other.to_str().unwrap()]);
+    assert!(!ok && err.contains("no scene \"nowhere\""), "{err}");
+}
+
+#[test]
 fn scaled_deploy_files_parse_and_agree_with_the_code() {
     use yaml_rust2::{Yaml, YamlLoader};
     let docs =

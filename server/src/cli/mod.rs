@@ -13,6 +13,7 @@ mod query;
 mod reconstruct;
 mod render;
 mod serve;
+mod store;
 mod worker;
 
 use std::path::{Path, PathBuf};
@@ -43,6 +44,9 @@ enum Command {
     Serve(serve::ServeArgs),
     /// Run fusion jobs from a shared queue (--job-queue postgres://…), and nothing else.
     Worker(worker::WorkerArgs),
+    /// The shared volume store (--volume-store): list, push local volumes, pull one
+    /// (verified), remove superseded versions.
+    Store(store::StoreArgs),
     /// Configuration: `lesv config check` resolves and checks what `serve` would use.
     #[command(subcommand)]
     Config(serve::ConfigCommand),
@@ -396,6 +400,7 @@ fn run(command: Command) -> Result<()> {
             serve::serve(&config, towers, |_| {})
         }
         Command::Worker(args) => worker::run(args),
+        Command::Store(args) => store::run(args),
         Command::Config(command) => serve::check(command),
         Command::Jobs(args) => runtime()?.block_on(jobs::run(args)),
         Command::Fuse(args) => fuse(args),

@@ -201,7 +201,10 @@ impl NodeArgs {
         put("job_lease_secs", self.job_lease_secs.map(Value::Float));
         put("volume_store", self.volume_store.clone().map(Value::String));
         put("s3_endpoint", self.s3_endpoint.clone().map(Value::String));
-        put("store_gc_grace_secs", self.store_gc_grace_secs.map(Value::Float));
+        put(
+            "store_gc_grace_secs",
+            self.store_gc_grace_secs.map(Value::Float),
+        );
         out
     }
 }
