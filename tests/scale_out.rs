@@ -150,6 +150,49 @@ fn claims_are_exclusive_and_a_lapsed_lease_passes_the_job_on() {
 }
 
 #[test]
+fn a_queue_asked_for_tls_gets_it_verified() {
+    let tmp = tempfile::tempdir().unwrap();
+    let (_, cert, key) = certificates(tmp.path());
+    let Some(pg) = Postgres::start_with_tls(Some((&cert, &key))) else {
+        return;
+    };
+    let url = pg.database("tls");
+    let ca = tmp.path().join("ca.pem");
+    let lease = Duration::from_secs(30);
+    // Verified against the CA that signed the server's certificate: connected over TLS.
+    let verified = format!("{url}?sslmode=verify-full&sslrootcert={}", ca.display());
+    let queue = PostgresQueue::connect(&verified, lease).unwrap();
+    queue.insert("tls-job", &spec("tls")).unwrap();
+    assert!(queue.get("tls-job").unwrap().is_some());
+    let over_tls = pg.sql(
+        "tls",
+        "SELECT COUNT(*) FROM pg_stat_ssl JOIN pg_stat_activity USING (pid) \
+         WHERE application_name = 'lesv' AND ssl",
+    );
+    assert_eq!(over_tls, "1\n", "the queue's connection is not encrypted");
+    drop(queue);
+    // A server whose certificate no trusted CA signed is refused, not used in the clear.
+    let other = tempfile::tempdir().unwrap();
+    certificates(other.path());
+    let untrusted = format!(
+        "{url}?sslmode=require&sslrootcert={}",
+        other.path().join("ca.pem").display()
+    );
+    let err = PostgresQueue::connect(&untrusted, lease)
+        .err()
+        .unwrap()
+        .to_string();
+    assert!(err.contains("certificate"), "{err}");
+    // A CA file that is not there is a clear error naming it.
+    let missing = format!("{url}?sslmode=require&sslrootcert=/nonexistent/ca.pem");
+    let err = PostgresQueue::connect(&missing, lease)
+        .err()
+        .unwrap()
+        .to_string();
+    assert!(err.contains("sslrootcert /nonexistent/ca.pem"), "{err}");
+}
+
+#[test]
 fn a_queue_that_cannot_be_reached_or_named_is_a_clear_error() {
     // Nothing listens on port 1; the password must not reach the message.
     let e = PostgresQueue::connect(
@@ -686,7 +729,10 @@ fn the_store_verb_pushes_lists_pulls_and_collects() {
     let (ok, _, err) = run(&["push", data.join("scenes/a").to_str().unwrap()]);
     assert!(ok, "{err}");
     let (ok, out, err) = run(&["gc", "--grace-secs", "0"]);
-    assert!(ok && out.contains("removed 1 superseded version(s)"), "{out}{err}");
+    assert!(
+        ok && out.contains("removed 1 superseded version(s)"),
+        "{out}{err}"
+    );
     // Pulled out verified, marked with its version.
     let other = tmp.path().join("other");
     let (ok, _, err) = run(&["pull", "a", "--data", other.to_str().unwrap()]);

@@ -44,6 +44,12 @@ fn free_port() -> u16 {
 impl Postgres {
     /// A fresh cluster, or `None` (with a message) when PostgreSQL is not installed.
     pub fn start() -> Option<Postgres> {
+        Postgres::start_with_tls(None)
+    }
+
+    /// [`Postgres::start`] taking TLS connections too, with this certificate chain and
+    /// key (PEM files).
+    pub fn start_with_tls(tls: Option<(&Path, &Path)>) -> Option<Postgres> {
         let Some(bin) = server_bin() else {
             assert!(
                 std::env::var("LESV_REQUIRE_POSTGRES").is_err(),
@@ -89,11 +95,28 @@ impl Postgres {
                 "--no-sync",
             ],
         );
-        let options = format!(
+        let mut options = format!(
             "-p {} -k {} -c listen_addresses=127.0.0.1 -c fsync=off -c synchronous_commit=off -c full_page_writes=off",
             postgres.port,
             postgres.data.display()
         );
+        if let Some((cert, key)) = tls {
+            // The server reads them as its own user, and wants the key private.
+            use std::os::unix::fs::PermissionsExt;
+            for (from, name) in [(cert, "server.crt"), (key, "server.key")] {
+                let to = postgres.data.join(name);
+                std::fs::copy(from, &to).unwrap();
+                std::fs::set_permissions(&to, std::fs::Permissions::from_mode(0o600)).unwrap();
+                if let Some(user) = &postgres.run_as {
+                    let chown = Command::new("chown")
+                        .args([&format!("{user}:"), to.to_str().unwrap()])
+                        .status()
+                        .unwrap();
+                    assert!(chown.success());
+                }
+            }
+            options.push_str(" -c ssl=on -c ssl_cert_file=server.crt -c ssl_key_file=server.key");
+        }
         let log = postgres.data.join("server.log");
         postgres.run(
             "pg_ctl",

@@ -76,6 +76,8 @@ type Request = Box<dyn FnOnce(&mut Session) + Send>;
 /// The connection thread's state.
 struct Session {
     config: postgres::Config,
+    /// Set when the URL asks for TLS (`sslmode=require`).
+    tls: Option<tokio_postgres_rustls::MakeRustlsConnect>,
     client: Option<Client>,
 }
 
@@ -83,10 +85,81 @@ impl Session {
     fn client(&mut self) -> Result<&mut Client, postgres::Error> {
         if self.client.as_ref().is_none_or(Client::is_closed) {
             self.client = None;
-            self.client = Some(self.config.connect(NoTls)?);
+            self.client = Some(match &self.tls {
+                Some(tls) => self.config.connect(tls.clone())?,
+                None => self.config.connect(NoTls)?,
+            });
         }
         Ok(self.client.as_mut().expect("connected above"))
     }
+}
+
+/// The connection settings of `url`, and its TLS when it asks for TLS. Takes libpq's
+/// forms that rust-postgres does not: `sslmode=verify-ca`/`verify-full` (TLS with the
+/// certificate verified, which every TLS connection here is) and `sslrootcert=PATH`
+/// (the CA to verify against; else `PGSSLROOTCERT`, else the public web roots).
+fn connection_settings(
+    url: &str,
+) -> Result<
+    (
+        postgres::Config,
+        Option<tokio_postgres_rustls::MakeRustlsConnect>,
+    ),
+    JobError,
+> {
+    let bad =
+        |what: String| JobError::InvalidArgument(format!("job queue {}: {what}", redact_url(url)));
+    let mut root_cert = std::env::var_os("PGSSLROOTCERT").map(std::path::PathBuf::from);
+    let mut kept = Vec::new();
+    let (base, query) = url.split_once('?').unwrap_or((url, ""));
+    for pair in query.split('&').filter(|p| !p.is_empty()) {
+        match pair.split_once('=') {
+            Some(("sslrootcert", path)) => root_cert = Some(path.into()),
+            Some(("sslmode", "verify-ca" | "verify-full")) => {
+                kept.push("sslmode=require".to_string())
+            }
+            _ => kept.push(pair.to_string()),
+        }
+    }
+    let cleaned = if kept.is_empty() {
+        base.to_string()
+    } else {
+        format!("{base}?{}", kept.join("&"))
+    };
+    let config: postgres::Config = cleaned
+        .parse()
+        .map_err(|e| bad(format!("not a PostgreSQL connection string: {e}")))?;
+    if config.get_ssl_mode() != postgres::config::SslMode::Require {
+        return Ok((config, None));
+    }
+    let mut roots = rustls::RootCertStore::empty();
+    match &root_cert {
+        Some(path) => {
+            use rustls::pki_types::{CertificateDer, pem::PemObject};
+            let certs = CertificateDer::pem_file_iter(path)
+                .and_then(|certs| certs.collect::<Result<Vec<_>, _>>())
+                .map_err(|e| bad(format!("sslrootcert {}: {e}", path.display())))?;
+            if certs.is_empty() {
+                return Err(bad(format!(
+                    "sslrootcert {}: no certificate in it",
+                    path.display()
+                )));
+            }
+            for cert in certs {
+                roots
+                    .add(cert)
+                    .map_err(|e| bad(format!("sslrootcert {}: {e}", path.display())))?;
+            }
+        }
+        None => roots.extend(webpki_roots::TLS_SERVER_ROOTS.iter().cloned()),
+    }
+    let tls = rustls::ClientConfig::builder()
+        .with_root_certificates(roots)
+        .with_no_client_auth();
+    Ok((
+        config,
+        Some(tokio_postgres_rustls::MakeRustlsConnect::new(tls)),
+    ))
 }
 
 fn pg_error(e: postgres::Error) -> JobError {
@@ -137,12 +210,7 @@ impl PostgresQueue {
     /// Connects to `url` (creating or migrating the schema) with `lease` as each running
     /// job's lease: a job whose worker stops renewing it is claimed again that long after.
     pub fn connect(url: &str, lease: Duration) -> Result<PostgresQueue, JobError> {
-        let mut config: postgres::Config = url.parse().map_err(|e| {
-            JobError::InvalidArgument(format!(
-                "job queue {}: not a PostgreSQL connection string: {e}",
-                redact_url(url)
-            ))
-        })?;
+        let (mut config, tls) = connection_settings(url)?;
         if config.get_connect_timeout().is_none() {
             config.connect_timeout(Duration::from_secs(10));
         }
@@ -155,6 +223,7 @@ impl PostgresQueue {
             .spawn(move || {
                 let mut session = Session {
                     config,
+                    tls,
                     client: None,
                 };
                 // Ends when the queue (the only sender) is dropped.

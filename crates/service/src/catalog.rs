@@ -585,7 +585,21 @@ impl Catalog {
         Ok(dir)
     }
 
-    /// The scene, mapped again first when the memory budget had unloaded it.
+    /// [`Catalog::get`] from an async task: a scene that must first be mapped or fetched
+    /// from the volume store (seconds) is loaded with the task's worker thread handed
+    /// over (`block_in_place`), so the runtime's other calls keep running meanwhile.
+    pub fn get_from_task(&self, id: &str) -> Lookup {
+        use tokio::runtime::{Handle, RuntimeFlavor};
+        let multi_thread =
+            Handle::try_current().is_ok_and(|h| h.runtime_flavor() == RuntimeFlavor::MultiThread);
+        if self.scenes.contains_key(id) || !multi_thread {
+            return self.get(id);
+        }
+        tokio::task::block_in_place(|| self.get(id))
+    }
+
+    /// The scene, mapped again first when the memory budget had unloaded it (fetched
+    /// first when it is a store scene without a local copy).
     pub fn get(&self, id: &str) -> Lookup {
         if let Some(scene) = self.scenes.get(id).map(|s| s.clone()) {
             if scene.index.volume().faulted() {

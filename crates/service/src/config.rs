@@ -70,7 +70,8 @@ pub struct JobsSection {
     pub max_image_pixels: u64,
     /// Where jobs are kept: unset (or `sqlite`) is `data/jobs.db`, owned by this one
     /// process; `postgres://…` is a PostgreSQL database shared with other servers and
-    /// `lesv worker`s (its password is redacted wherever the configuration is shown).
+    /// `lesv worker`s (its password is redacted wherever the configuration is shown;
+    /// `?sslmode=require` connects over verified TLS).
     pub job_queue: Option<String>,
     /// Run no jobs here (a shared queue only): this server takes submissions and answers
     /// for jobs, `lesv worker` processes run them.

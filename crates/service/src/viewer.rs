@@ -121,7 +121,7 @@ impl Viewer {
             .get("scene")
             .filter(|s| !s.is_empty())
             .ok_or_else(|| bad("give ?scene=ID"))?;
-        match self.catalog.get(id) {
+        match self.catalog.get_from_task(id) {
             Lookup::Found(scene) => Ok(scene),
             Lookup::Broken(reason) => Err(ApiError(
                 StatusCode::INTERNAL_SERVER_ERROR,

@@ -84,7 +84,7 @@ impl SceneQueryService {
                 "scene is empty: name the scene to query (ListScenes shows them)",
             ));
         }
-        match self.catalog.get(id) {
+        match self.catalog.get_from_task(id) {
             Lookup::Found(scene) => Ok(scene),
             Lookup::Broken(reason) => Err(Status::data_loss(format!(
                 "scene {id:?} cannot be served: {reason}"
