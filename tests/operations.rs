@@ -589,18 +589,7 @@ fn deploy_files_parse_and_agree_with_the_code() {
     // probes with a verb the binary has.
     let pod = &find("Deployment")["spec"]["template"]["spec"];
     let container = &pod["containers"][0];
-    let volumes: Vec<&str> = pod["volumes"]
-        .as_vec()
-        .unwrap()
-        .iter()
-        .map(|v| v["name"].as_str().unwrap())
-        .collect();
-    for mount in container["volumeMounts"].as_vec().unwrap() {
-        assert!(
-            volumes.contains(&mount["name"].as_str().unwrap()),
-            "{mount:?}"
-        );
-    }
+    assert_mounts_declared(pod);
     let ports: Vec<&str> = container["ports"]
         .as_vec()
         .unwrap()

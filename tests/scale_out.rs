@@ -795,18 +795,7 @@ fn scaled_deploy_files_parse_and_agree_with_the_code() {
             container["envFrom"][0]["secretRef"]["name"].as_str(),
             Some("lesv-store")
         );
-        let volumes: Vec<&str> = pod["volumes"]
-            .as_vec()
-            .unwrap()
-            .iter()
-            .map(|v| v["name"].as_str().unwrap())
-            .collect();
-        for mount in container["volumeMounts"].as_vec().unwrap() {
-            assert!(
-                volumes.contains(&mount["name"].as_str().unwrap()),
-                "{mount:?}"
-            );
-        }
+        assert_mounts_declared(pod);
         // Its flags are the binary's, and with the secret's environment the
         // configuration is one this verb accepts.
         let help = String::from_utf8(lesv(&[verb, "--help"]).stdout).unwrap();

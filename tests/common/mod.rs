@@ -298,3 +298,19 @@ pub fn certificates(dir: &Path) -> (Vec<u8>, std::path::PathBuf, std::path::Path
     std::fs::write(dir.join("ca.pem"), ca.pem()).unwrap();
     (ca.pem().into_bytes(), cert_path, key_path)
 }
+
+/// Every volume a Kubernetes pod spec's first container mounts is one the pod declares.
+pub fn assert_mounts_declared(pod: &yaml_rust2::Yaml) {
+    let volumes: Vec<&str> = pod["volumes"]
+        .as_vec()
+        .unwrap()
+        .iter()
+        .map(|v| v["name"].as_str().unwrap())
+        .collect();
+    for mount in pod["containers"][0]["volumeMounts"].as_vec().unwrap() {
+        assert!(
+            volumes.contains(&mount["name"].as_str().unwrap()),
+            "{mount:?} mounts a volume the pod does not declare"
+        );
+    }
+}

@@ -278,12 +278,8 @@ impl ObjectVolumes {
             let fail = self.object_error(format!("uploading {}", target));
             let store = self.store.clone();
             self.wait(async move { put_file(store, &path, target).await })
-                .map_err(|e| match e {
-                    PutError::Io(source) => StoreError::Io {
-                        what: format!("reading {}", dir.join(&name).display()),
-                        source,
-                    },
-                    PutError::Store(source) => fail(source),
+                .map_err(|e| {
+                    e.into_store_error(format!("reading {}", dir.join(&name).display()), fail)
                 })?;
         }
         // The local directory now holds that version's bytes: say so, so that a server
@@ -418,12 +414,8 @@ impl ObjectVolumes {
             let store = self.store.clone();
             let fail = self.object_error(format!("reading {source}"));
             self.wait(async move { get_file(store, source, &target).await })
-                .map_err(|e| match e {
-                    PutError::Io(source) => StoreError::Io {
-                        what: format!("writing {}", staging.join(&name).display()),
-                        source,
-                    },
-                    PutError::Store(source) => fail(source),
+                .map_err(|e| {
+                    e.into_store_error(format!("writing {}", staging.join(&name).display()), fail)
                 })?;
         }
         // Every checksum, before the copy may replace anything.
@@ -509,9 +501,27 @@ struct VersionEntry {
     objects: Vec<ObjectPath>,
 }
 
-enum PutError {
+/// What went wrong moving one file: the local side or the store's.
+enum TransferError {
     Io(std::io::Error),
     Store(object_store::Error),
+}
+
+impl TransferError {
+    /// `local` says what was being done to the local file; `store` wraps the store's.
+    fn into_store_error(
+        self,
+        local: String,
+        store: impl FnOnce(object_store::Error) -> StoreError,
+    ) -> StoreError {
+        match self {
+            TransferError::Io(source) => StoreError::Io {
+                what: local,
+                source,
+            },
+            TransferError::Store(source) => store(source),
+        }
+    }
 }
 
 /// Uploads one local file: one PUT when small, parts of [`PART_BYTES`] otherwise.
@@ -519,18 +529,23 @@ async fn put_file(
     store: Arc<dyn ObjectStore>,
     path: &Path,
     target: ObjectPath,
-) -> std::result::Result<(), PutError> {
-    let len = tokio::fs::metadata(path).await.map_err(PutError::Io)?.len();
+) -> std::result::Result<(), TransferError> {
+    let len = tokio::fs::metadata(path)
+        .await
+        .map_err(TransferError::Io)?
+        .len();
     if len as usize <= PART_BYTES {
-        let bytes = tokio::fs::read(path).await.map_err(PutError::Io)?;
+        let bytes = tokio::fs::read(path).await.map_err(TransferError::Io)?;
         store
             .put(&target, PutPayload::from(bytes))
             .await
-            .map_err(PutError::Store)?;
+            .map_err(TransferError::Store)?;
         return Ok(());
     }
     let mut writer = object_store::buffered::BufWriter::with_capacity(store, target, PART_BYTES);
-    let mut file = tokio::fs::File::open(path).await.map_err(PutError::Io)?;
+    let mut file = tokio::fs::File::open(path)
+        .await
+        .map_err(TransferError::Io)?;
     let copied = tokio::io::copy(&mut file, &mut writer).await;
     let closed = match copied {
         Ok(_) => writer.shutdown().await,
@@ -539,7 +554,7 @@ async fn put_file(
     if let Err(e) = closed {
         let _ = writer.abort().await;
         // BufWriter reports the store's errors as io::Error; keep the text either way.
-        return Err(PutError::Io(e));
+        return Err(TransferError::Io(e));
     }
     Ok(())
 }
@@ -549,19 +564,19 @@ async fn get_file(
     store: Arc<dyn ObjectStore>,
     source: ObjectPath,
     target: &Path,
-) -> std::result::Result<(), PutError> {
+) -> std::result::Result<(), TransferError> {
     let mut stream = store
         .get(&source)
         .await
-        .map_err(PutError::Store)?
+        .map_err(TransferError::Store)?
         .into_stream();
     let mut file = tokio::fs::File::create(target)
         .await
-        .map_err(PutError::Io)?;
-    while let Some(chunk) = stream.try_next().await.map_err(PutError::Store)? {
-        file.write_all(&chunk).await.map_err(PutError::Io)?;
+        .map_err(TransferError::Io)?;
+    while let Some(chunk) = stream.try_next().await.map_err(TransferError::Store)? {
+        file.write_all(&chunk).await.map_err(TransferError::Io)?;
     }
-    file.sync_all().await.map_err(PutError::Io)?;
+    file.sync_all().await.map_err(TransferError::Io)?;
     Ok(())
 }
 
