@@ -570,13 +570,17 @@ async fn get_file(
         .await
         .map_err(TransferError::Store)?
         .into_stream();
-    let mut file = tokio::fs::File::create(target)
+    let file = tokio::fs::File::create(target)
         .await
         .map_err(TransferError::Io)?;
+    // Each write of a tokio file is a trip to the blocking pool, and stores stream small
+    // chunks (8 KiB from a local directory): gather them into large writes.
+    let mut file = tokio::io::BufWriter::with_capacity(4 << 20, file);
     while let Some(chunk) = stream.try_next().await.map_err(TransferError::Store)? {
         file.write_all(&chunk).await.map_err(TransferError::Io)?;
     }
-    file.sync_all().await.map_err(TransferError::Io)?;
+    file.flush().await.map_err(TransferError::Io)?;
+    file.get_ref().sync_all().await.map_err(TransferError::Io)?;
     Ok(())
 }
 
