@@ -50,8 +50,8 @@ pub fn run(args: WorkerArgs) -> Result<()> {
     let workers = config.jobs.max_running_jobs;
     let store = serve::open_volume_store(&config)?;
     if store.is_none() {
-        tracing::warn!(
-            "no --volume-store: volumes stay in this worker's data directory, where no other machine's server sees them"
+        tracing::info!(
+            "no --volume-store: published volumes stay in DATA_DIR/scenes, which servers must share to serve them"
         );
     }
     let on_published = serve::after_publish(store, &config, &data, |scene| {
