@@ -565,16 +565,22 @@ async fn get_file(
     source: ObjectPath,
     target: &Path,
 ) -> std::result::Result<(), TransferError> {
-    let mut stream = store
-        .get(&source)
-        .await
-        .map_err(TransferError::Store)?
-        .into_stream();
+    let got = store.get(&source).await.map_err(TransferError::Store)?;
+    if let object_store::GetResultPayload::File(file, _) = got.payload {
+        // A directory store hands over the open file: copy it in one blocking pass rather
+        // than as the 8 KiB chunks its stream would give.
+        let (range, target) = (got.range, target.to_path_buf());
+        return tokio::task::spawn_blocking(move || copy_range(file, range, &target))
+            .await
+            .map_err(|e| TransferError::Io(std::io::Error::other(e)))?
+            .map_err(TransferError::Io);
+    }
+    let mut stream = got.into_stream();
     let file = tokio::fs::File::create(target)
         .await
         .map_err(TransferError::Io)?;
     // Each write of a tokio file is a trip to the blocking pool, and stores stream small
-    // chunks (8 KiB from a local directory): gather them into large writes.
+    // chunks: gather them into large writes.
     let mut file = tokio::io::BufWriter::with_capacity(4 << 20, file);
     while let Some(chunk) = stream.try_next().await.map_err(TransferError::Store)? {
         file.write_all(&chunk).await.map_err(TransferError::Io)?;
@@ -582,6 +588,26 @@ async fn get_file(
     file.flush().await.map_err(TransferError::Io)?;
     file.get_ref().sync_all().await.map_err(TransferError::Io)?;
     Ok(())
+}
+
+/// Bytes `range` of `file` into a new file at `target`, synced.
+fn copy_range(
+    mut file: std::fs::File,
+    range: std::ops::Range<u64>,
+    target: &Path,
+) -> std::io::Result<()> {
+    use std::io::{Read, Seek, SeekFrom};
+    file.seek(SeekFrom::Start(range.start))?;
+    let mut out = std::fs::File::create(target)?;
+    let want = range.end - range.start;
+    let copied = std::io::copy(&mut file.take(want), &mut out)?;
+    if copied != want {
+        return Err(std::io::Error::new(
+            std::io::ErrorKind::UnexpectedEof,
+            format!("the stored file ended after {copied} of {want} bytes"),
+        ));
+    }
+    out.sync_all()
 }
 
 #[cfg(test)]
