@@ -60,11 +60,7 @@ async fn a_job_killed_with_its_server_finishes_after_restart_and_publishes_once(
     assert_eq!(done.attempts, 2);
     let result = done.result.unwrap();
     // Published once, complete, and served without another restart.
-    let entries: Vec<String> = std::fs::read_dir(demo.data.join("scenes"))
-        .unwrap()
-        .map(|e| e.unwrap().file_name().to_string_lossy().into_owned())
-        .collect();
-    assert_eq!(entries, vec!["room".to_string()]);
+    assert_eq!(dir_names(&demo.data.join("scenes")), ["room"]);
     lesv_ok(&["verify", demo.data.join("scenes/room").to_str().unwrap()]);
     let scene = client.get_scene("room").await.unwrap();
     assert_eq!(scene.voxel_count, result.voxel_count);
@@ -578,10 +574,7 @@ async fn crash_trials(trials: usize, seed: u64) {
             reference["voxel_count"].as_u64().unwrap(),
             "trial {trial}: the volume differs from the uninterrupted fusion"
         );
-        let entries: Vec<String> = std::fs::read_dir(data.join("scenes"))
-            .unwrap()
-            .map(|e| e.unwrap().file_name().to_string_lossy().into_owned())
-            .collect();
+        let entries = dir_names(&data.join("scenes"));
         assert_eq!(
             entries,
             vec!["room".to_string()],

@@ -230,9 +230,7 @@ fn a_queue_that_cannot_be_reached_or_named_is_a_clear_error() {
         "{stderr}"
     );
     // A volume store that cannot be reached, or named, stops the process at start.
-    let closed = std::net::TcpListener::bind("127.0.0.1:0").unwrap();
-    let endpoint = format!("http://{}", closed.local_addr().unwrap());
-    drop(closed);
+    let endpoint = format!("http://127.0.0.1:{}", free_port());
     let tmp = tempfile::tempdir().unwrap();
     let data = tmp.path().to_str().unwrap();
     let started = Instant::now();
@@ -427,11 +425,7 @@ async fn a_stopped_then_a_killed_worker_hand_the_job_on_and_it_publishes_once() 
     assert_eq!(done.state(), JobState::Succeeded, "{}", done.message);
     assert_eq!(done.attempts, 2);
     // One volume, complete, served by the server that ran none of it.
-    let entries: Vec<String> = std::fs::read_dir(demo.data.join("scenes"))
-        .unwrap()
-        .map(|e| e.unwrap().file_name().to_string_lossy().into_owned())
-        .collect();
-    assert_eq!(entries, vec!["room".to_string()]);
+    assert_eq!(dir_names(&demo.data.join("scenes")), ["room"]);
     lesv_ok(&["verify", demo.data.join("scenes/room").to_str().unwrap()]);
     let started = Instant::now();
     let scene = loop {

@@ -33,14 +33,6 @@ fn server_bin() -> Option<PathBuf> {
     found.pop().map(|(_, bin)| bin)
 }
 
-fn free_port() -> u16 {
-    std::net::TcpListener::bind("127.0.0.1:0")
-        .unwrap()
-        .local_addr()
-        .unwrap()
-        .port()
-}
-
 impl Postgres {
     /// A fresh cluster, or `None` (with a message) when PostgreSQL is not installed.
     pub fn start() -> Option<Postgres> {
@@ -78,7 +70,7 @@ impl Postgres {
             _dir: dir,
             data,
             bin,
-            port: free_port(),
+            port: super::free_port(),
             run_as,
         };
         postgres.run(
@@ -165,18 +157,24 @@ impl Postgres {
         );
     }
 
+    /// How the client programs (createdb, psql) reach the server.
+    fn client_args(&self) -> [String; 6] {
+        [
+            "-h",
+            "127.0.0.1",
+            "-p",
+            &self.port.to_string(),
+            "-U",
+            "lesv",
+        ]
+        .map(String::from)
+    }
+
     /// A new, empty database and its URL.
     pub fn database(&self, name: &str) -> String {
         let out = Command::new(self.bin.join("createdb"))
-            .args([
-                "-h",
-                "127.0.0.1",
-                "-p",
-                &self.port.to_string(),
-                "-U",
-                "lesv",
-                name,
-            ])
+            .args(self.client_args())
+            .arg(name)
             .output()
             .unwrap();
         assert!(
@@ -190,14 +188,7 @@ impl Postgres {
     /// One SQL statement through psql, its rows as text (`|`-separated).
     pub fn sql(&self, database: &str, statement: &str) -> String {
         let out = Command::new(self.bin.join("psql"))
-            .args([
-                "-h",
-                "127.0.0.1",
-                "-p",
-                &self.port.to_string(),
-                "-U",
-                "lesv",
-            ])
+            .args(self.client_args())
             .args([
                 "-d",
                 database,

@@ -299,7 +299,7 @@ impl Jobs {
         std::fs::create_dir_all(&scenes_root).map_err(|e| {
             JobError::Store(format!("cannot create {}: {e}", scenes_root.display()))
         })?;
-        remove_stale_staging(&scenes_root);
+        volume::remove_dead_staging(&scenes_root, volume::STAGING_PREFIX);
         // Made now, so that a job's access rules can name it (a root must exist).
         let feature_cache = data_dir.join("feature-cache");
         std::fs::create_dir_all(&feature_cache).map_err(|e| {
@@ -559,27 +559,6 @@ fn new_job_id() -> String {
         "job-{millis:x}-{:06x}",
         rand::rng().random_range(0..0x100_0000u32)
     )
-}
-
-/// Staging directories of writers that never finished: their process (the pid in the
-/// name, `.staging-<scene>-<pid>-<nonce>`) is gone. A live `lesv fuse` keeps its own.
-fn remove_stale_staging(scenes_root: &Path) {
-    let Ok(entries) = std::fs::read_dir(scenes_root) else {
-        return;
-    };
-    for entry in entries.flatten() {
-        let name = entry.file_name().to_string_lossy().into_owned();
-        let Some(rest) = name.strip_prefix(".staging-") else {
-            continue;
-        };
-        let pid = rest.rsplit('-').nth(1).and_then(|p| p.parse::<u32>().ok());
-        let alive = pid
-            .is_some_and(|p| p == std::process::id() || Path::new(&format!("/proc/{p}")).exists());
-        if !alive {
-            tracing::info!(dir = %entry.path().display(), "removing an unfinished staging directory");
-            let _ = std::fs::remove_dir_all(entry.path());
-        }
-    }
 }
 
 #[cfg(test)]

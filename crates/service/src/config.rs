@@ -494,26 +494,15 @@ impl Config {
             );
         }
         let store = &self.store;
-        if let Some(url) = &store.volume_store
-            && !(url.starts_with("s3://") || url.starts_with("file:///"))
-        {
-            return invalid(format!(
-                "volume_store {url:?}: expected s3://BUCKET/PREFIX or file:///PATH"
-            ));
-        }
-        if let Some(endpoint) = &store.s3_endpoint {
-            if !store
-                .volume_store
-                .as_deref()
-                .is_some_and(|u| u.starts_with("s3://"))
-            {
+        match &store.volume_store {
+            Some(url) => {
+                lesv_store::Location::parse(url, store.s3_endpoint.as_deref())
+                    .map_err(|e| ConfigError::Invalid(e.to_string()))?;
+            }
+            None if store.s3_endpoint.is_some() => {
                 return invalid("s3_endpoint needs an s3:// volume_store".into());
             }
-            if !(endpoint.starts_with("http://") || endpoint.starts_with("https://")) {
-                return invalid(format!(
-                    "s3_endpoint {endpoint:?}: expected http://HOST:PORT or https://HOST"
-                ));
-            }
+            None => {}
         }
         if !(store.store_gc_grace_secs.is_finite() && store.store_gc_grace_secs >= 0.0) {
             return invalid(format!(

@@ -31,8 +31,59 @@ use lesv_volume::{Directory, LocalDirectory, MANIFEST_FILE, Manifest, Volume};
 /// The file in a downloaded volume directory naming the store version it holds.
 pub const VERSION_FILE: &str = ".lesv-store-version";
 
-/// How the hidden staging directories of downloads in flight begin.
-pub const STAGING_PREFIX: &str = ".store-";
+/// How the hidden staging directories of downloads in flight begin:
+/// `.store-<scene>-<pid>-<nonce>`.
+const STAGING_PREFIX: &str = ".store-";
+
+/// Removes the staging directories of fills under `scenes_root` whose process is gone.
+pub fn remove_dead_fills(scenes_root: &Path) {
+    lesv_volume::remove_dead_staging(scenes_root, STAGING_PREFIX);
+}
+
+/// Where a store is, as its URL says.
+#[derive(Clone, Debug, PartialEq, Eq)]
+pub enum Location {
+    /// `s3://BUCKET/PREFIX`.
+    S3 { bucket: String, prefix: String },
+    /// `file:///PATH`: a directory every node mounts.
+    Directory(PathBuf),
+}
+
+impl Location {
+    /// `url` checked; `endpoint` (an S3-compatible server) is for `s3://` only.
+    pub fn parse(url: &str, endpoint: Option<&str>) -> Result<Location> {
+        let bad = |why: &str| StoreError::Location(url.to_string(), why.to_string());
+        if let Some(rest) = url.strip_prefix("s3://") {
+            let (bucket, prefix) = rest.split_once('/').unwrap_or((rest, ""));
+            if bucket.is_empty() {
+                return Err(bad("no bucket: expected s3://BUCKET/PREFIX"));
+            }
+            if let Some(endpoint) = endpoint
+                && !(endpoint.starts_with("http://") || endpoint.starts_with("https://"))
+            {
+                return Err(bad(&format!(
+                    "S3 endpoint {endpoint:?}: expected http://HOST:PORT or https://HOST"
+                )));
+            }
+            return Ok(Location::S3 {
+                bucket: bucket.to_string(),
+                prefix: prefix.to_string(),
+            });
+        }
+        if let Some(path) = url.strip_prefix("file://") {
+            if endpoint.is_some() {
+                return Err(bad("an S3 endpoint was given for a file:// store"));
+            }
+            if !path.starts_with('/') {
+                return Err(bad("a file:// store needs an absolute path"));
+            }
+            return Ok(Location::Directory(path.into()));
+        }
+        Err(bad(
+            "expected s3://BUCKET/PREFIX or file:///PATH (no other scheme is supported)",
+        ))
+    }
+}
 
 /// Largest single PUT; larger files go up in parts of this size (S3 allows 5 GiB a PUT,
 /// but parts retry cheaply and bound memory).
@@ -157,12 +208,9 @@ impl ObjectVolumes {
         credentials: Option<(&str, &str)>,
     ) -> Result<ObjectVolumes> {
         let bad = |why: &str| StoreError::Location(url.to_string(), why.to_string());
-        let (store, prefix): (Arc<dyn ObjectStore>, &str) =
-            if let Some(rest) = url.strip_prefix("s3://") {
-                let (bucket, prefix) = rest.split_once('/').unwrap_or((rest, ""));
-                if bucket.is_empty() {
-                    return Err(bad("no bucket: expected s3://BUCKET/PREFIX"));
-                }
+        let (store, prefix): (Arc<dyn ObjectStore>, String) = match Location::parse(url, endpoint)?
+        {
+            Location::S3 { bucket, prefix } => {
                 // Retries bounded well inside a job's or a query's patience (the crate's
                 // default retries for 3 minutes); an unreachable host fails in seconds.
                 let retry = object_store::RetryConfig {
@@ -173,7 +221,7 @@ impl ObjectVolumes {
                 let client =
                     object_store::ClientOptions::new().with_connect_timeout(Duration::from_secs(5));
                 let mut builder = object_store::aws::AmazonS3Builder::from_env()
-                    .with_bucket_name(bucket)
+                    .with_bucket_name(&bucket)
                     .with_retry(retry)
                     .with_client_options(client);
                 if let Some((key, secret)) = credentials {
@@ -193,23 +241,15 @@ impl ObjectVolumes {
                 }
                 let s3 = builder.build().map_err(|e| bad(&e.to_string()))?;
                 (Arc::new(s3), prefix)
-            } else if let Some(path) = url.strip_prefix("file://") {
-                if endpoint.is_some() {
-                    return Err(bad("an S3 endpoint was given for a file:// store"));
-                }
-                if !path.starts_with('/') {
-                    return Err(bad("a file:// store needs an absolute path"));
-                }
-                std::fs::create_dir_all(path).map_err(|e| bad(&e.to_string()))?;
-                let local = object_store::local::LocalFileSystem::new_with_prefix(path)
+            }
+            Location::Directory(path) => {
+                std::fs::create_dir_all(&path).map_err(|e| bad(&e.to_string()))?;
+                let local = object_store::local::LocalFileSystem::new_with_prefix(&path)
                     .map_err(|e| bad(&e.to_string()))?;
-                (Arc::new(local), "")
-            } else {
-                return Err(bad(
-                    "expected s3://BUCKET/PREFIX or file:///PATH (no other scheme is supported)",
-                ));
-            };
-        ObjectVolumes::with_store(store, prefix, url)
+                (Arc::new(local), String::new())
+            }
+        };
+        ObjectVolumes::with_store(store, &prefix, url)
     }
 
     /// Over any object store (tests use the in-memory one).
@@ -385,8 +425,9 @@ impl ObjectVolumes {
         std::fs::create_dir_all(scenes_root)
             .map_err(io(format!("creating {}", scenes_root.display())))?;
         let staging = scenes_root.join(format!(
-            "{STAGING_PREFIX}{}-{:016x}",
+            "{STAGING_PREFIX}{}-{}-{:016x}",
             version.scene,
+            std::process::id(),
             rand::random::<u64>()
         ));
         let result = self.fill(version, &staging, scenes_root);

@@ -43,7 +43,9 @@ pub use radiance::{EMPTY_DENSITY, RadianceRows, RadianceSampler, sh_coefficients
 pub use random::{write_random_volume, write_random_volume_as, write_random_volume_in};
 pub use reader::{Volume, is_volume_dir};
 pub use shard::{ALIGN, Column, SHARD_MAGIC, SHARD_VERSION, Shard, ShardColumns};
-pub use writer::{VolumeSpec, VolumeWriter, validate_scene_id};
+pub use writer::{
+    STAGING_PREFIX, VolumeSpec, VolumeWriter, remove_dead_staging, validate_scene_id,
+};
 
 #[cfg(test)]
 mod tests;

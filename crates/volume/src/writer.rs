@@ -101,7 +101,7 @@ impl VolumeWriter {
             .unwrap_or_default()
             .as_nanos();
         let staging = scenes_root.join(format!(
-            ".staging-{}-{}-{nonce}",
+            "{STAGING_PREFIX}{}-{}-{nonce}",
             spec.scene_id,
             std::process::id()
         ));
@@ -300,6 +300,31 @@ pub(crate) fn sync_dir(dir: &Path) -> Result<()> {
 /// Syncs `staging` and moves it to `target` so that readers see either the old volume or
 /// the new one, never a mix (the local store's publish). Replacing uses `renameat2(RENAME_EXCHANGE)`,
 /// which std does not expose, to swap the two directories in one step.
+/// How a writer's staging directory begins: `.staging-<scene>-<pid>-<nonce>`.
+pub const STAGING_PREFIX: &str = ".staging-";
+
+/// Removes the staging directories under `scenes_root` named `<prefix>…-<pid>-<nonce>`
+/// whose process is gone (writers or fills that never finished). A live process's own
+/// are kept, this one's included.
+pub fn remove_dead_staging(scenes_root: &Path, prefix: &str) {
+    let Ok(entries) = fs::read_dir(scenes_root) else {
+        return;
+    };
+    for entry in entries.flatten() {
+        let name = entry.file_name().to_string_lossy().into_owned();
+        let Some(rest) = name.strip_prefix(prefix) else {
+            continue;
+        };
+        let pid = rest.rsplit('-').nth(1).and_then(|p| p.parse::<u32>().ok());
+        let alive = pid
+            .is_some_and(|p| p == std::process::id() || Path::new(&format!("/proc/{p}")).exists());
+        if !alive {
+            tracing::info!(dir = %entry.path().display(), "removing an unfinished staging directory");
+            let _ = fs::remove_dir_all(entry.path());
+        }
+    }
+}
+
 pub(crate) fn publish(staging: &Path, target: &Path, replace: bool) -> Result<()> {
     sync_dir(staging)?;
     let parent = target.parent().unwrap_or(Path::new("."));

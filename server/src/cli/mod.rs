@@ -635,9 +635,10 @@ fn fuse(args: FuseArgs) -> Result<()> {
     Ok(())
 }
 
-/// `lesv verify`: one volume, or every volume of a data directory.
-fn verify(path: &Path, json: bool) -> Result<()> {
-    let dirs: Vec<PathBuf> = if path.join(volume::MANIFEST_FILE).exists() {
+/// `path` if it is a volume, else every volume directory of the data directory `path`
+/// (sorted; hidden staging directories left out).
+fn volume_dirs(path: &Path) -> Result<Vec<PathBuf>> {
+    Ok(if path.join(volume::MANIFEST_FILE).exists() {
         vec![path.to_path_buf()]
     } else if path.join("scenes").is_dir() {
         let mut dirs: Vec<PathBuf> = std::fs::read_dir(path.join("scenes"))
@@ -658,7 +659,12 @@ fn verify(path: &Path, json: bool) -> Result<()> {
             path.display(),
             volume::MANIFEST_FILE
         );
-    };
+    })
+}
+
+/// `lesv verify`: one volume, or every volume of a data directory.
+fn verify(path: &Path, json: bool) -> Result<()> {
+    let dirs = volume_dirs(path)?;
     let mut results = Vec::new();
     let mut damaged = 0;
     for dir in &dirs {

@@ -70,25 +70,7 @@ pub fn run(args: StoreArgs) -> Result<()> {
             }
         }
         StoreCommand::Push { path } => {
-            let dirs: Vec<PathBuf> = if lesv_volume::is_volume_dir(&path) {
-                vec![path.clone()]
-            } else {
-                let scenes = path.join("scenes");
-                let mut dirs: Vec<PathBuf> = std::fs::read_dir(&scenes)
-                    .with_context(|| {
-                        format!(
-                            "{} is neither a volume nor a data directory",
-                            path.display()
-                        )
-                    })?
-                    .flatten()
-                    .map(|e| e.path())
-                    .filter(|p| lesv_volume::is_volume_dir(p))
-                    .collect();
-                dirs.sort();
-                dirs
-            };
-            for dir in dirs {
+            for dir in super::volume_dirs(&path)? {
                 // The store takes only volumes that pass every check.
                 let volume = lesv_volume::Volume::open(&dir)
                     .with_context(|| format!("{} is not a sound volume", dir.display()))?;

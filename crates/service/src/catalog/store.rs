@@ -15,21 +15,20 @@ impl Catalog {
     /// bytes (0 = no bound) of their copies in `scenes/`. Takes effect at the next refresh.
     pub fn set_volume_store(&self, volumes: Arc<ObjectVolumes>, disk_budget: u64) {
         // Fills cut short by a crash leave hidden staging directories; nothing reads them.
-        if let Ok(entries) = std::fs::read_dir(self.scenes_dir()) {
-            for entry in entries.flatten() {
-                if entry
-                    .file_name()
-                    .to_string_lossy()
-                    .starts_with(lesv_store::STAGING_PREFIX)
-                {
-                    let _ = std::fs::remove_dir_all(entry.path());
-                }
-            }
-        }
+        lesv_store::remove_dead_fills(&self.scenes_dir());
         *self.store.write().unwrap() = Some(StoreCache {
             volumes,
             disk_budget,
         });
+    }
+
+    /// The volume store, when one is configured.
+    fn volumes(&self) -> Option<Arc<ObjectVolumes>> {
+        self.store
+            .read()
+            .unwrap()
+            .as_ref()
+            .map(|s| s.volumes.clone())
     }
 
     /// Every scene's newest version in the volume store (None without a store), their
@@ -38,8 +37,7 @@ impl Catalog {
         &self,
         seen: &mut Vec<String>,
     ) -> Option<std::collections::HashMap<String, String>> {
-        let volumes = self.store.read().unwrap().as_ref()?.volumes.clone();
-        match volumes.latest() {
+        match self.volumes()?.latest() {
             Ok(latest) => {
                 let latest: std::collections::HashMap<_, _> =
                     latest.into_iter().map(|v| (v.scene, v.version)).collect();
@@ -75,18 +73,8 @@ impl Catalog {
         {
             return false;
         }
-        let Some(volumes) = self
-            .store
-            .read()
-            .unwrap()
-            .as_ref()
-            .map(|s| s.volumes.clone())
-        else {
+        let Some(volumes) = self.volumes() else {
             return false;
-        };
-        let stored = StoredVersion {
-            scene: id.to_string(),
-            version: version.to_string(),
         };
         if self.scenes.contains_key(id) {
             let _guard = self.loading.lock().unwrap_or_else(|p| p.into_inner());
@@ -106,6 +94,10 @@ impl Catalog {
                 }
             };
         }
+        let stored = StoredVersion {
+            scene: id.to_string(),
+            version: version.to_string(),
+        };
         match volumes.manifest(&stored) {
             Ok(manifest) => {
                 self.broken.remove(id);
@@ -139,11 +131,7 @@ impl Catalog {
         version: &str,
     ) -> Result<(PathBuf, Option<Stamp>), String> {
         let volumes = self
-            .store
-            .read()
-            .unwrap()
-            .as_ref()
-            .map(|s| s.volumes.clone())
+            .volumes()
             .ok_or_else(|| "no volume store is configured".to_string())?;
         let stored = StoredVersion {
             scene: id.to_string(),
