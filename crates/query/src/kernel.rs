@@ -3,7 +3,8 @@
 //!
 //! The instruction set is picked once at run time, so one binary runs anywhere and uses
 //! the widest unit present: AVX-512F (16 lanes, `vcvtph2ps` / `vpmovsxbd` in-register
-//! conversion), then AVX2 + FMA + F16C (8 lanes), then a portable loop. Hand-written
+//! conversion), then AVX2 + FMA + F16C (8 lanes; eight f16 rows per pass for one query,
+//! int8 rows against a 16-bit query in `vpmaddwd`), then a portable loop. Hand-written
 //! because no maintained crate offers a fused f16 x f32 (or i8 x f32) dot product with
 //! run-time dispatch; `half` converts slices but leaves the multiply to a second pass,
 //! which doubles the memory traffic of a bandwidth-bound scan.
@@ -124,18 +125,29 @@ pub fn dot_rows(isa: Isa, rows: FeatureRows<'_>, queries: &[f32], out: &mut [f32
     // takes the f32 kernels below, whose scores show it.
     #[cfg(target_arch = "x86_64")]
     if let FeatureRows::Int8 { .. } = rows
-        && matches!(isa.0, Level::Avx512Vnni | Level::Avx512Bw)
+        && matches!(isa.0, Level::Avx512Vnni | Level::Avx512Bw | Level::Avx2)
         && queries.iter().all(|v| v.is_finite())
     {
-        // SAFETY: `isa` was detected, so the CPU has AVX-512F, BW and VL (and VNNI for
-        // its kernel); the lengths were checked above.
+        // SAFETY: `isa` was detected, so the CPU has what its kernel needs (AVX-512F, BW
+        // and VL, and VNNI for its kernel; or AVX2 and FMA); the lengths were checked
+        // above.
         unsafe {
-            if isa.0 == Level::Avx512Vnni {
-                x86::dot_rows_int8_vnni(rows, queries, out)
-            } else {
-                x86::dot_rows_int8_bw(rows, queries, out)
+            match isa.0 {
+                Level::Avx512Vnni => x86::dot_rows_int8_vnni(rows, queries, out),
+                Level::Avx512Bw => x86::dot_rows_int8_bw(rows, queries, out),
+                _ => x86::dot_rows_int8_avx2(rows, queries, out),
             }
         };
+        return;
+    }
+    #[cfg(target_arch = "x86_64")]
+    if let FeatureRows::F16 { .. } = rows
+        && isa.0 == Level::Avx2
+        && q == 1
+    {
+        // SAFETY: `isa` was detected, so the CPU has AVX2, FMA and F16C; lengths checked
+        // above.
+        unsafe { x86::dot_rows_one_query_f16_avx2(rows, queries, out) };
         return;
     }
     #[cfg(target_arch = "x86_64")]
@@ -236,7 +248,7 @@ mod tests {
         let steps = match isa.0 {
             Level::Avx512Vnni => 127.0,
             #[cfg(target_arch = "x86_64")]
-            Level::Avx512Bw => x86::int8_bw_query_steps(row.len()) as f32,
+            Level::Avx512Bw | Level::Avx2 => x86::int8_bw_query_steps(row.len()) as f32,
             _ => return rounding,
         };
         let qmax = query.iter().fold(0f32, |m, v| m.max(v.abs()));
@@ -302,7 +314,16 @@ mod tests {
     #[test]
     fn one_query_block_kernel_matches_row_by_row_for_odd_counts_and_widths() {
         for isa in Isa::available() {
-            for (count, width) in [(1, 16), (3, 17), (4, 64), (9, 7), (13, 256), (6, 1152)] {
+            for (count, width) in [
+                (1, 16),
+                (3, 17),
+                (4, 64),
+                (9, 7),
+                (10, 40),
+                (13, 256),
+                (6, 1152),
+                (17, 1152),
+            ] {
                 let values: Vec<f32> = (0..count * width)
                     .map(|i| ((i * 31) % 17) as f32 / 9.0 - 0.9)
                     .collect();

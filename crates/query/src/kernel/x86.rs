@@ -116,6 +116,29 @@ pub fn int8_bw_query_steps(dim: usize) -> i32 {
     (i32::MAX as i64 / (127 * lanes)).min(i16::MAX as i64) as i32
 }
 
+/// Each query row of `dim` floats as [`int8_bw_query_steps`] symmetric 16-bit steps,
+/// padded with zeros to `stride` codes, and the step of each (the BW and AVX2 int8
+/// kernels share it, so they quantise a query alike). Any split of the row's products
+/// into i32 lanes stays inside an i32, since the bound covers the whole row's sum.
+fn query_codes_i16(queries: &[f32], dim: usize, stride: usize) -> (Vec<i16>, Vec<f32>) {
+    let q = queries.len() / dim;
+    let steps = int8_bw_query_steps(dim);
+    let mut qcodes = vec![0i16; q * stride];
+    let mut qstep = vec![0f32; q];
+    for j in 0..q {
+        let query = &queries[j * dim..(j + 1) * dim];
+        let max = query.iter().fold(0f32, |m, v| m.max(v.abs()));
+        if max > 0.0 {
+            let inv = steps as f32 / max;
+            for (k, &v) in qcodes[j * stride..].iter_mut().zip(query) {
+                *k = (v * inv).round().clamp(-(steps as f32), steps as f32) as i16;
+            }
+            qstep[j] = max / steps as f32;
+        }
+    }
+    (qcodes, qstep)
+}
+
 /// int8 rows against 16-bit copies of the queries: each code is widened to 16 bits
 /// (`vpmovsxbw`) and meets the query in `vpmaddwd`, three instructions per 32 codes
 /// where the f32 kernel needs six. The query is quantised symmetrically to
@@ -133,21 +156,7 @@ pub unsafe fn dot_rows_int8_bw(rows: FeatureRows<'_>, queries: &[f32], out: &mut
     };
     let q = queries.len() / dim;
     let blocks = dim.div_ceil(32);
-    let steps = int8_bw_query_steps(dim);
-    // Each query: 16-bit codes padded with zeros to whole blocks, and its step.
-    let mut qcodes = vec![0i16; q * blocks * 32];
-    let mut qstep = vec![0f32; q];
-    for j in 0..q {
-        let query = &queries[j * dim..(j + 1) * dim];
-        let max = query.iter().fold(0f32, |m, v| m.max(v.abs()));
-        if max > 0.0 {
-            let inv = steps as f32 / max;
-            for (k, &v) in qcodes[j * blocks * 32..].iter_mut().zip(query) {
-                *k = (v * inv).round().clamp(-(steps as f32), steps as f32) as i16;
-            }
-            qstep[j] = max / steps as f32;
-        }
-    }
+    let (qcodes, qstep) = query_codes_i16(queries, dim, blocks * 32);
     let tail = dim - (blocks - 1) * 32;
     let tail_mask: __mmask32 = if tail == 32 {
         u32::MAX
@@ -223,7 +232,16 @@ unsafe fn reduce8(a: [__m512; 8]) -> __m256 {
             _mm256_castpd_ps(_mm512_extractf64x4_pd(_mm512_castps_pd(v), 1)),
         )
     };
-    let h = a.map(half);
+    unsafe { reduce8_256(a.map(half)) }
+}
+
+/// Eight 8-lane sums -> their eight totals (lane r = row r), in one tree.
+///
+/// # Safety
+/// The CPU must have AVX2.
+#[inline]
+#[target_feature(enable = "avx2")]
+unsafe fn reduce8_256(h: [__m256; 8]) -> __m256 {
     let s01 = _mm256_hadd_ps(h[0], h[1]);
     let s23 = _mm256_hadd_ps(h[2], h[3]);
     let s45 = _mm256_hadd_ps(h[4], h[5]);
@@ -359,6 +377,175 @@ pub unsafe fn dot_rows_one_query_avx512(rows: FeatureRows<'_>, query: &[f32], ou
                     dot_i8_avx512(&codes[v * dim..(v + 1) * dim], query) * scales[v] / 127.0
                 }
             };
+        }
+    }
+}
+
+/// Prefetches the line [`PREFETCH_AHEAD`] past `at`.
+#[inline(always)]
+fn prefetch_line(at: *const i8) {
+    // SAFETY: a prefetch never faults, whatever the address.
+    unsafe { _mm_prefetch::<_MM_HINT_T0>(at.wrapping_add(PREFETCH_AHEAD)) };
+}
+
+/// `out[v] = rows[v] · query` for f16 rows on AVX2, eight rows per pass (they share each
+/// query load and one reduction tree) with every line prefetched a page ahead: without
+/// either, the one-row kernel left this scan at 0.71-0.87 of the read floor on a Zen
+/// core.
+///
+/// # Safety
+/// The CPU must have AVX2, FMA and F16C; `rows` must be f16 rows that pass
+/// `FeatureRows::check`, `query` hold `rows.dim()` floats and `out` `rows.len()`
+/// (`dot_rows` checks all of it).
+#[target_feature(enable = "avx2,fma,f16c")]
+pub unsafe fn dot_rows_one_query_f16_avx2(rows: FeatureRows<'_>, query: &[f32], out: &mut [f32]) {
+    const PASS: usize = 8;
+    let FeatureRows::F16 { dim, values } = rows else {
+        unreachable!("f16 rows only")
+    };
+    let count = rows.len();
+    let blocks = dim / 8;
+    let (base, q) = (values.as_ptr() as *const u16, query.as_ptr());
+    let mut v = 0;
+    unsafe {
+        while v + PASS <= count {
+            // Row after row, so the pass reads one sequential stream; the eight rows'
+            // vector sums meet in one reduction tree.
+            let mut acc = [_mm256_setzero_ps(); PASS];
+            for (r, total) in acc.iter_mut().enumerate() {
+                let row = base.add((v + r) * dim);
+                let mut a = [_mm256_setzero_ps(); 4];
+                let mut b = 0;
+                while b + 4 <= blocks {
+                    // One line (64 bytes) an iteration: prefetch the line a page ahead.
+                    prefetch_line(row.add(8 * b) as *const i8);
+                    for (l, a) in a.iter_mut().enumerate() {
+                        let h = _mm_loadu_si128(row.add(8 * (b + l)) as *const __m128i);
+                        *a = _mm256_fmadd_ps(
+                            _mm256_cvtph_ps(h),
+                            _mm256_loadu_ps(q.add(8 * (b + l))),
+                            *a,
+                        );
+                    }
+                    b += 4;
+                }
+                while b < blocks {
+                    let h = _mm_loadu_si128(row.add(8 * b) as *const __m128i);
+                    a[0] = _mm256_fmadd_ps(_mm256_cvtph_ps(h), _mm256_loadu_ps(q.add(8 * b)), a[0]);
+                    b += 1;
+                }
+                *total = _mm256_add_ps(_mm256_add_ps(a[0], a[1]), _mm256_add_ps(a[2], a[3]));
+            }
+            let mut sums = [0f32; PASS];
+            _mm256_storeu_ps(sums.as_mut_ptr(), reduce8_256(acc));
+            if blocks * 8 < dim {
+                let mut tail = [0f32; 8];
+                for (r, sum) in sums.iter_mut().enumerate() {
+                    rows.decode_tail(v + r, blocks * 8, &mut tail);
+                    *sum += tail[..dim - blocks * 8]
+                        .iter()
+                        .zip(&query[blocks * 8..])
+                        .map(|(a, b)| a * b)
+                        .sum::<f32>();
+                }
+            }
+            out[v..v + PASS].copy_from_slice(&sums);
+            v += PASS;
+        }
+        for v in v..count {
+            out[v] = dot_f16_avx2(&values[v * dim..(v + 1) * dim], query);
+        }
+    }
+}
+
+/// int8 rows against 16-bit copies of the queries on AVX2, as [`dot_rows_int8_bw`] does
+/// on AVX-512: each 16 codes are widened to 16 bits (`vpmovsxbw`) and meet the query in
+/// `vpmaddwd`, three instructions where converting every code to f32 takes eight; one
+/// query takes eight rows per pass, prefetched a page ahead. The query is quantised as
+/// the BW kernel's is ([`query_codes_i16`]).
+///
+/// # Safety
+/// The CPU must have AVX2 and FMA; `rows` must be int8 rows that pass
+/// `FeatureRows::check`, `queries` whole rows of `rows.dim()` finite floats, and `out`
+/// exactly `rows.len() * queries.len() / dim` long (`dot_rows` checks the lengths).
+#[target_feature(enable = "avx2,fma")]
+pub unsafe fn dot_rows_int8_avx2(rows: FeatureRows<'_>, queries: &[f32], out: &mut [f32]) {
+    const PASS: usize = 8;
+    let FeatureRows::Int8 { dim, codes, scales } = rows else {
+        unreachable!("int8 rows only")
+    };
+    let q = queries.len() / dim;
+    let blocks = dim.div_ceil(16);
+    let full = dim / 16;
+    let (qcodes, qstep) = query_codes_i16(queries, dim, blocks * 16);
+    // Full blocks of 16 codes load straight from the row; a last, partial block goes
+    // through a zero-padded copy (AVX2 has no masked byte loads), its padding meeting
+    // zero query codes. Kept out of the full blocks' loop: a copy there spilled the
+    // accumulators to the stack.
+    // SAFETY (both): the block lies inside the row; the copy reads only its bytes.
+    let block = |row: *const i8, b: usize| unsafe {
+        _mm256_cvtepi8_epi16(_mm_loadu_si128(row.add(16 * b) as *const __m128i))
+    };
+    let partial = |row: *const i8| unsafe {
+        let mut padded = [0i8; 16];
+        for (i, p) in padded.iter_mut().enumerate().take(dim - 16 * full) {
+            *p = *row.add(16 * full + i);
+        }
+        _mm256_cvtepi8_epi16(_mm_loadu_si128(padded.as_ptr() as *const __m128i))
+    };
+    // `acc + row · query`, four accumulators over the full blocks.
+    let dot = |row: *const i8, qrow: *const i16| unsafe {
+        let mut a = [_mm256_setzero_si256(); 4];
+        let mut b = 0;
+        while b + 4 <= full {
+            // One line (64 codes) an iteration: prefetch the line a page ahead.
+            prefetch_line(row.add(16 * b));
+            for (l, a) in a.iter_mut().enumerate() {
+                let k = _mm256_loadu_si256(qrow.add(16 * (b + l)) as *const __m256i);
+                *a = _mm256_add_epi32(*a, _mm256_madd_epi16(block(row, b + l), k));
+            }
+            b += 4;
+        }
+        while b < full {
+            let k = _mm256_loadu_si256(qrow.add(16 * b) as *const __m256i);
+            a[1] = _mm256_add_epi32(a[1], _mm256_madd_epi16(block(row, b), k));
+            b += 1;
+        }
+        if full < blocks {
+            let k = _mm256_loadu_si256(qrow.add(16 * full) as *const __m256i);
+            a[2] = _mm256_add_epi32(a[2], _mm256_madd_epi16(partial(row), k));
+        }
+        _mm256_add_epi32(_mm256_add_epi32(a[0], a[1]), _mm256_add_epi32(a[2], a[3]))
+    };
+    let mut first = 0;
+    unsafe {
+        if q == 1 {
+            let qrow = qcodes.as_ptr();
+            let step = _mm256_set1_ps(qstep[0] / 127.0);
+            while first + PASS <= out.len() {
+                let pass = codes.as_ptr().add(first * dim);
+                // Row after row (one sequential stream); one reduction tree.
+                let mut acc = [_mm256_setzero_si256(); PASS];
+                for (r, total) in acc.iter_mut().enumerate() {
+                    *total = dot(pass.add(r * dim), qrow);
+                }
+                // Lanes below 2^24 convert exactly; beyond, within one part in 10^7.
+                let sums = reduce8_256(acc.map(|a| _mm256_cvtepi32_ps(a)));
+                let scaled = _mm256_mul_ps(
+                    _mm256_mul_ps(sums, step),
+                    _mm256_loadu_ps(scales.as_ptr().add(first)),
+                );
+                _mm256_storeu_ps(out.as_mut_ptr().add(first), scaled);
+                first += PASS;
+            }
+        }
+        for (v, slot) in out.chunks_exact_mut(q).enumerate().skip(first) {
+            let row = codes.as_ptr().add(v * dim);
+            let step = scales[v] / 127.0;
+            for (j, s) in slot.iter_mut().enumerate() {
+                let acc = dot(row, qcodes.as_ptr().add(j * blocks * 16));
+                *s = horizontal_sum_256(_mm256_cvtepi32_ps(acc)) * qstep[j] * step;
+            }
         }
     }
 }
