@@ -12,6 +12,7 @@ use std::sync::Arc;
 
 use lesv_geometry::median_depth;
 use lesv_scene::{DepthMap, FeatureMap, RgbImage, Scene, SceneError};
+use rayon::prelude::*;
 
 use crate::taps::CellDepths;
 
@@ -173,6 +174,14 @@ pub struct FrameStore<'a> {
     medians: Vec<Option<Option<f64>>>,
 }
 
+/// Decodes one frame (its features checked against `dim` once known).
+fn load(frame: &lesv_scene::Frame, dim: Option<usize>) -> Result<FrameData, SceneError> {
+    let depth = frame.load_depth()?;
+    let features = frame.load_features(dim)?;
+    let rgb = frame.load_rgb()?;
+    Ok(FrameData::new(depth, features, rgb))
+}
+
 impl<'a> FrameStore<'a> {
     /// `scratch_dir`: where the spill file goes (`None`: the system's temporary dir).
     pub fn new(scene: &'a Scene, budget: usize, scratch_dir: Option<&Path>) -> Self {
@@ -238,12 +247,40 @@ impl<'a> FrameStore<'a> {
         if let Some(at) = self.spilled[index] {
             return self.read_spilled(at).map(Arc::new);
         }
-        let frame = &self.scene.frames[index];
-        let depth = frame.load_depth()?;
-        let features = frame.load_features(self.dim)?;
-        let rgb = frame.load_rgb()?;
-        self.dim = Some(features.dim);
-        let data = Arc::new(FrameData::new(depth, features, rgb));
+        let data = load(&self.scene.frames[index], self.dim)?;
+        self.keep(index, data)
+    }
+
+    /// Decodes the frames of `indices` not yet loaded, several at once (rayon), and keeps
+    /// each as [`get`](Self::get) would, in index order: what is cached and what spills
+    /// is the same as loading them one by one, and so is the error (the first failing
+    /// frame's). The first pass over the scene calls this a few frames ahead, so that
+    /// decoding (PNG, `.npy`) uses every core.
+    pub fn load_ahead(&mut self, indices: std::ops::Range<usize>) -> Result<(), SceneError> {
+        let mut todo: Vec<usize> = indices
+            .filter(|&k| self.cache[k].is_none() && self.spilled[k].is_none())
+            .collect();
+        if self.dim.is_none()
+            && let Some(first) = todo.first().copied()
+        {
+            // The first frame fixes D, which every other frame is checked against.
+            self.get(first)?;
+            todo.remove(0);
+        }
+        let frames = &self.scene.frames;
+        let dim = self.dim;
+        let loaded: Vec<Result<FrameData, SceneError>> =
+            todo.par_iter().map(|&k| load(&frames[k], dim)).collect();
+        for (k, data) in todo.into_iter().zip(loaded) {
+            self.keep(k, data?)?;
+        }
+        Ok(())
+    }
+
+    /// Keeps frame `index`'s decoded data: in memory within the budget, else spilled.
+    fn keep(&mut self, index: usize, data: FrameData) -> Result<Arc<FrameData>, SceneError> {
+        self.dim = Some(data.features.dim);
+        let data = Arc::new(data);
         let bytes = data.bytes();
         if self.used + bytes <= self.budget {
             self.used += bytes;
@@ -368,5 +405,46 @@ mod tests {
         }
         assert_eq!(tight.cached_bytes(), one);
         assert_eq!(tight.spilled.iter().flatten().count(), 3);
+    }
+
+    #[test]
+    fn frames_loaded_ahead_are_kept_as_one_by_one_and_fail_at_the_first_bad_frame() {
+        let dir = tempfile::tempdir().unwrap();
+        let options = lesv_synthetic::SyntheticOptions {
+            frames: 5,
+            ..Default::default()
+        };
+        lesv_synthetic::generate(dir.path(), &options).unwrap();
+        let scene = lesv_scene::read_scene(dir.path()).unwrap();
+        let mut one_by_one = FrameStore::new(&scene, usize::MAX, None);
+        let two = 2 * one_by_one.get(0).unwrap().bytes();
+        let mut ahead = FrameStore::new(&scene, two, Some(dir.path()));
+        ahead.load_ahead(0..3).unwrap();
+        ahead.load_ahead(3..5).unwrap();
+        // The same split as loading in order: the first two in memory, the rest spilled.
+        assert_eq!(
+            ahead.cache.iter().map(Option::is_some).collect::<Vec<_>>(),
+            [true, true, false, false, false]
+        );
+        assert_eq!(ahead.spilled.iter().flatten().count(), 3);
+        for k in 0..5 {
+            let (a, b) = (one_by_one.get(k).unwrap(), ahead.get(k).unwrap());
+            assert_eq!(a.features.data, b.features.data, "frame {k}");
+            assert_eq!(a.cells.ranges, b.cells.ranges, "frame {k}");
+            assert_eq!(a.rgb.data, b.rgb.data, "frame {k}");
+        }
+        // Frames 2 and 4 lose their depth: the error names frame 2's file.
+        let depth_of = |k: usize| scene.frames[k].depth_path.clone().unwrap();
+        for k in [2, 4] {
+            std::fs::remove_file(depth_of(k)).unwrap();
+        }
+        let mut broken = FrameStore::new(&scene, usize::MAX, None);
+        let err = broken.load_ahead(0..5).unwrap_err().to_string();
+        let name = depth_of(2)
+            .file_name()
+            .unwrap()
+            .to_string_lossy()
+            .into_owned();
+        assert!(err.contains(&name), "{err}");
     }
 }

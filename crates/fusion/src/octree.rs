@@ -39,12 +39,31 @@ pub(crate) fn measure(store: &mut FrameStore, run: &Run) -> Result<Extent, Fusio
     let (mut lo, mut hi) = (DVec3::splat(f64::INFINITY), DVec3::splat(f64::NEG_INFINITY));
     let mut footprints = Vec::with_capacity(frame_count);
     for_each_frame_depth(store, Stage::ReadingFrames, run, |frame, depth| {
-        let mut depths: Vec<f32> = Vec::new();
-        for_each_depth_point(frame, depth, |p, z| {
-            lo = lo.min(p);
-            hi = hi.max(p);
-            depths.push(z);
-        });
+        // Rows in parallel; bounds and the median do not depend on the order.
+        let none = || {
+            let far = DVec3::splat(f64::INFINITY);
+            (far, -far, Vec::new())
+        };
+        let (frame_lo, frame_hi, mut depths) = (0..depth.height)
+            .into_par_iter()
+            .map(|row| {
+                let (mut lo, mut hi, mut depths) = none();
+                for_each_point_in_row(frame, depth, row, |p, z| {
+                    lo = lo.min(p);
+                    hi = hi.max(p);
+                    depths.push(z);
+                });
+                (lo, hi, depths)
+            })
+            .reduce(
+                none,
+                |(lo, hi, mut depths), (row_lo, row_hi, row_depths)| {
+                    depths.extend(row_depths);
+                    (lo.min(row_lo), hi.max(row_hi), depths)
+                },
+            );
+        lo = lo.min(frame_lo);
+        hi = hi.max(frame_hi);
         if !depths.is_empty() {
             let mid = depths.len() / 2;
             let median = *depths.select_nth_unstable_by(mid, f32::total_cmp).1 as f64;
@@ -146,11 +165,11 @@ pub(crate) fn allocate_leaves(
     // FxHash: the keys are already well-mixed integers, and SipHash was most of these passes.
     let mut blocked: FxHashSet<u64> = FxHashSet::default();
     if min_level < level {
-        for_each_frame_depth(store, Stage::PlanningOctree, run, |frame, depth| {
-            let wanted = depth_point_keys(frame, depth, |p, z| {
-                root.locate(p, wanted_level(z, frame))
-                    .map(|key| key.encode())
-            });
+        let wanted = |frame: &Frame, p: DVec3, z: f32| {
+            root.locate(p, wanted_level(z, frame))
+                .map(|key| key.encode())
+        };
+        for_each_frame_keys(store, Stage::PlanningOctree, run, wanted, |wanted| {
             for key in wanted {
                 let key = VoxelKey::decode(key).expect("keys made here");
                 // Every strict ancestor of a wanted voxel must not be a leaf. Walk up
@@ -168,18 +187,19 @@ pub(crate) fn allocate_leaves(
         })?;
     }
     let mut leaves: FxHashSet<u64> = FxHashSet::default();
-    for_each_frame_depth(store, Stage::AllocatingVoxels, run, |frame, depth| {
-        leaves.extend(depth_point_keys(frame, depth, |p, z| {
-            let mut at = wanted_level(z, frame);
-            while let Some(key) = root.locate(p, at) {
-                if at < level && blocked.contains(&key.encode()) {
-                    at += 1;
-                    continue;
-                }
-                return Some(key.encode());
+    let leaf = |frame: &Frame, p: DVec3, z: f32| {
+        let mut at = wanted_level(z, frame);
+        while let Some(key) = root.locate(p, at) {
+            if at < level && blocked.contains(&key.encode()) {
+                at += 1;
+                continue;
             }
-            None
-        }));
+            return Some(key.encode());
+        }
+        None
+    };
+    for_each_frame_keys(store, Stage::AllocatingVoxels, run, leaf, |keys| {
+        leaves.extend(keys)
     })?;
     drop(blocked);
     let mut keys: Vec<u64> = leaves.into_iter().collect();
@@ -209,6 +229,29 @@ pub(crate) fn frame_progress(
     Ok(())
 }
 
+/// `key(frame, world point, z)` of every valid depth pixel of every frame
+/// ([`depth_point_keys`]), handed to `consume` frame by frame in order. `consume` fills
+/// a set, which is serial: the next frame's keys are found while it takes the last's.
+fn for_each_frame_keys(
+    store: &mut FrameStore,
+    stage: Stage,
+    run: &Run,
+    key: impl Fn(&Frame, DVec3, f32) -> Option<u64> + Sync,
+    mut consume: impl FnMut(Vec<u64>) + Send,
+) -> Result<(), FusionError> {
+    let mut pending: Option<Vec<u64>> = None;
+    for_each_frame_depth(store, stage, run, |frame, depth| {
+        let last = pending.take();
+        let (keys, ()) = rayon::join(
+            || depth_point_keys(frame, depth, |p, z| key(frame, p, z)),
+            || last.into_iter().for_each(&mut consume),
+        );
+        pending = Some(keys);
+    })?;
+    pending.into_iter().for_each(consume);
+    Ok(())
+}
+
 /// Loads every frame in turn (reporting `stage` progress) and hands its depth map to `visit`.
 pub(crate) fn for_each_frame_depth(
     store: &mut FrameStore,
@@ -217,8 +260,13 @@ pub(crate) fn for_each_frame_depth(
     mut visit: impl FnMut(&Frame, &DepthMap),
 ) -> Result<(), FusionError> {
     let frames = &store.scene().frames;
+    // A few frames ahead at a time: the first pass decodes them on every core.
+    let ahead = rayon::current_num_threads().max(1);
     for (k, frame) in frames.iter().enumerate() {
         frame_progress(run, stage, k, frames.len())?;
+        if k % ahead == 0 {
+            store.load_ahead(k..(k + ahead).min(frames.len()))?;
+        }
         let depth = store.depth(k)?;
         visit(frame, &depth);
     }
@@ -233,24 +281,11 @@ fn depth_point_keys(
     depth: &DepthMap,
     key: impl Fn(DVec3, f32) -> Option<u64> + Sync,
 ) -> Vec<u64> {
-    let k = frame.intrinsics;
-    let (sx, sy) = (
-        k.width as f64 / depth.width as f64,
-        k.height as f64 / depth.height as f64,
-    );
     (0..depth.height)
         .into_par_iter()
         .flat_map_iter(|row| {
-            let mut out: Vec<u64> = (0..depth.width)
-                .filter_map(|col| {
-                    let z = depth.data[(row * depth.width + col) as usize];
-                    if !z.is_finite() {
-                        return None;
-                    }
-                    let (u, v) = ((col as f64 + 0.5) * sx, (row as f64 + 0.5) * sy);
-                    key(frame.unproject(u, v, z as f64), z)
-                })
-                .collect();
+            let mut out: Vec<u64> = Vec::new();
+            for_each_point_in_row(frame, depth, row, |p, z| out.extend(key(p, z)));
             out.sort_unstable();
             out.dedup();
             out
@@ -258,20 +293,24 @@ fn depth_point_keys(
         .collect()
 }
 
-/// Calls `visit(world point, z)` for every valid depth pixel, at the pixel's centre.
-fn for_each_depth_point(frame: &Frame, depth: &DepthMap, mut visit: impl FnMut(DVec3, f32)) {
+/// Calls `visit(world point, z)` for every valid depth pixel of `row`, at the pixel's
+/// centre.
+fn for_each_point_in_row(
+    frame: &Frame,
+    depth: &DepthMap,
+    row: u32,
+    mut visit: impl FnMut(DVec3, f32),
+) {
     let k = frame.intrinsics;
     let (sx, sy) = (
         k.width as f64 / depth.width as f64,
         k.height as f64 / depth.height as f64,
     );
-    for row in 0..depth.height {
-        for col in 0..depth.width {
-            let z = depth.data[(row * depth.width + col) as usize];
-            if z.is_finite() {
-                let (u, v) = ((col as f64 + 0.5) * sx, (row as f64 + 0.5) * sy);
-                visit(frame.unproject(u, v, z as f64), z);
-            }
+    for col in 0..depth.width {
+        let z = depth.data[(row * depth.width + col) as usize];
+        if z.is_finite() {
+            let (u, v) = ((col as f64 + 0.5) * sx, (row as f64 + 0.5) * sy);
+            visit(frame.unproject(u, v, z as f64), z);
         }
     }
 }
