@@ -353,15 +353,21 @@ impl<'a> FrameStore<'a> {
 mod tests {
     use super::*;
 
-    #[test]
-    fn frames_past_the_budget_come_back_from_the_scratch_file_unchanged() {
+    /// A synthetic scene of `frames` frames in a fresh directory.
+    fn scene_of(frames: usize) -> (tempfile::TempDir, Scene) {
         let dir = tempfile::tempdir().unwrap();
         let options = lesv_synthetic::SyntheticOptions {
-            frames: 4,
+            frames,
             ..Default::default()
         };
         lesv_synthetic::generate(dir.path(), &options).unwrap();
         let scene = lesv_scene::read_scene(dir.path()).unwrap();
+        (dir, scene)
+    }
+
+    #[test]
+    fn frames_past_the_budget_come_back_from_the_scratch_file_unchanged() {
+        let (dir, scene) = scene_of(4);
         let mut all = FrameStore::new(&scene, usize::MAX, None);
         // Room for one frame: the other three spill.
         let one = all.get(0).unwrap().bytes();
@@ -409,13 +415,7 @@ mod tests {
 
     #[test]
     fn frames_loaded_ahead_are_kept_as_one_by_one_and_fail_at_the_first_bad_frame() {
-        let dir = tempfile::tempdir().unwrap();
-        let options = lesv_synthetic::SyntheticOptions {
-            frames: 5,
-            ..Default::default()
-        };
-        lesv_synthetic::generate(dir.path(), &options).unwrap();
-        let scene = lesv_scene::read_scene(dir.path()).unwrap();
+        let (dir, scene) = scene_of(5);
         let mut one_by_one = FrameStore::new(&scene, usize::MAX, None);
         let two = 2 * one_by_one.get(0).unwrap().bytes();
         let mut ahead = FrameStore::new(&scene, two, Some(dir.path()));

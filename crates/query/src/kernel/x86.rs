@@ -348,17 +348,7 @@ pub unsafe fn dot_rows_one_query_avx512(rows: FeatureRows<'_>, query: &[f32], ou
             }
             let mut sums = [0f32; PASS];
             _mm256_storeu_ps(sums.as_mut_ptr(), reduce8(acc));
-            if blocks * 16 < dim {
-                let mut tail = [0f32; 16];
-                for (r, sum) in sums.iter_mut().enumerate() {
-                    rows.decode_tail(v + r, blocks * 16, &mut tail);
-                    *sum += tail[..dim - blocks * 16]
-                        .iter()
-                        .zip(&query[blocks * 16..])
-                        .map(|(a, b)| a * b)
-                        .sum::<f32>();
-                }
-            }
+            add_tails(rows, v, blocks * 16, query, &mut sums);
             if let FeatureRows::Int8 { scales, .. } = rows {
                 for (r, sum) in sums.iter_mut().enumerate() {
                     *sum *= scales[v + r] / 127.0;
@@ -378,6 +368,24 @@ pub unsafe fn dot_rows_one_query_avx512(rows: FeatureRows<'_>, query: &[f32], ou
                 }
             };
         }
+    }
+}
+
+/// Adds to `sums[r]` the dot product of lanes `from..` of row `first + r` with the
+/// query's: the few lanes past a kernel's whole blocks (fewer than 16).
+fn add_tails(rows: FeatureRows<'_>, first: usize, from: usize, query: &[f32], sums: &mut [f32]) {
+    let dim = rows.dim();
+    if from >= dim {
+        return;
+    }
+    let mut tail = [0f32; 16];
+    for (r, sum) in sums.iter_mut().enumerate() {
+        rows.decode_tail(first + r, from, &mut tail);
+        *sum += tail[..dim - from]
+            .iter()
+            .zip(&query[from..])
+            .map(|(a, b)| a * b)
+            .sum::<f32>();
     }
 }
 
@@ -438,17 +446,7 @@ pub unsafe fn dot_rows_one_query_f16_avx2(rows: FeatureRows<'_>, query: &[f32], 
             }
             let mut sums = [0f32; PASS];
             _mm256_storeu_ps(sums.as_mut_ptr(), reduce8_256(acc));
-            if blocks * 8 < dim {
-                let mut tail = [0f32; 8];
-                for (r, sum) in sums.iter_mut().enumerate() {
-                    rows.decode_tail(v + r, blocks * 8, &mut tail);
-                    *sum += tail[..dim - blocks * 8]
-                        .iter()
-                        .zip(&query[blocks * 8..])
-                        .map(|(a, b)| a * b)
-                        .sum::<f32>();
-                }
-            }
+            add_tails(rows, v, blocks * 8, query, &mut sums);
             out[v..v + PASS].copy_from_slice(&sums);
             v += PASS;
         }
