@@ -25,6 +25,13 @@ pub(crate) type EmitSums<'a> = dyn FnMut(&[u64], BatchSums) -> Result<(), Fusion
 /// D = 256); peak RSS rose from about 90 to 150 MiB there.
 const SUMS_BYTES: usize = 64 << 20;
 
+/// Most frames handed to the backend at once, and about the most bytes of their decoded
+/// data: each voxel takes a group's frames in turn while its row of sums is in cache
+/// (`backend::fuse_frames`), so a group of eight moves an eighth of the sums' bytes a
+/// single frame would. The group's frames are held in memory meanwhile.
+const FRAME_GROUP: usize = 8;
+const FRAME_GROUP_BYTES: usize = 32 << 20;
+
 /// Voxels fused at once: [`SUMS_BYTES`] of sums.
 pub(crate) fn sub_batch_voxels(dim: usize) -> usize {
     (SUMS_BYTES / (4 * (dim + 4))).max(1024)
@@ -208,8 +215,11 @@ pub(crate) fn fuse_tile(
             }
         }
     }
-    let mut map = Vec::new();
     let per_batch = sub_batch_voxels(dim);
+    // Frames go to the backend in groups (see FRAME_GROUP_BYTES), each with its own
+    // confidence map read back from the scratch file.
+    let mut group: Vec<(usize, std::sync::Arc<crate::FrameData>, Vec<u8>)> = Vec::new();
+    let mut spare_maps: Vec<Vec<u8>> = Vec::new();
     for (b, (sub_keys, sub_centres)) in keys
         .chunks(per_batch)
         .zip(centres.chunks(per_batch))
@@ -217,37 +227,61 @@ pub(crate) fn fuse_tile(
     {
         let (sub_lo, sub_hi) = voxel_bounds(root, sub_keys, sub_centres);
         let mut batch = backend.begin(sub_centres, dim)?;
-        for (i, &k) in seen.iter().enumerate() {
-            let frame = &frames[k];
-            if !frame.may_see_box(sub_lo, sub_hi) {
-                continue;
-            }
+        let seeing: Vec<usize> = (0..seen.len())
+            .filter(|&i| frames[seen[i]].may_see_box(sub_lo, sub_hi))
+            .collect();
+        let mut group_bytes = 0;
+        for (n, &i) in seeing.iter().enumerate() {
+            let k = seen[i];
             progress(
                 Stage::Fusing,
                 (b * seen.len() + i) * frames.len()
                     / (keys.len().div_ceil(per_batch) * seen.len()).max(1),
             );
             let data = store.get(k)?;
-            let (frame_confidence, depth_scale) = match confidence {
-                Some(_) => {
-                    let (offset, window, scale) = maps[i];
-                    map.resize(window.len(), 0);
-                    if !map.is_empty() {
-                        scratch.read(offset, &mut map)?;
-                    }
-                    let confidence = crate::Confidence {
-                        map: map.as_slice(),
-                        window,
-                    };
-                    (Some(confidence), scale)
+            let mut map = spare_maps.pop().unwrap_or_default();
+            if confidence.is_some() {
+                let (offset, window, _) = maps[i];
+                map.resize(window.len(), 0);
+                if !map.is_empty() {
+                    scratch.read(offset, &mut map)?;
                 }
-                None => (None, 1.0),
-            };
-            let weighting = Weighting {
-                depth_scale,
-                ..weighting
-            };
-            batch.add_frame(frame, &data, frame_confidence, weighting)?;
+            }
+            group_bytes += data.bytes() + map.len();
+            group.push((i, data, map));
+            if group_bytes < FRAME_GROUP_BYTES && group.len() < FRAME_GROUP && n + 1 < seeing.len()
+            {
+                continue;
+            }
+            let inputs: Vec<crate::FrameInput<'_>> = group
+                .iter()
+                .map(|(i, data, map)| {
+                    let (frame_confidence, depth_scale) = match confidence {
+                        Some(_) => {
+                            let (_, window, scale) = maps[*i];
+                            let confidence = crate::Confidence {
+                                map: map.as_slice(),
+                                window,
+                            };
+                            (Some(confidence), scale)
+                        }
+                        None => (None, 1.0),
+                    };
+                    crate::FrameInput {
+                        frame: &frames[seen[*i]],
+                        data,
+                        confidence: frame_confidence,
+                        weighting: Weighting {
+                            depth_scale,
+                            ..weighting
+                        },
+                    }
+                })
+                .collect();
+            batch.add_frames(&inputs)?;
+            drop(inputs);
+            spare_maps.extend(group.drain(..).map(|(_, _, map)| map));
+            group_bytes = 0;
         }
         let (sums, taken) = batch.finish()?;
         fused.samples += taken;

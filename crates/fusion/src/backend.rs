@@ -80,17 +80,22 @@ pub trait FusionBackend: Sync {
     ) -> Result<Box<dyn FusionBatch + 'a>, FusionError>;
 }
 
+/// One frame's share of a batch, as [`FusionBatch::add_frames`] takes it.
+#[derive(Clone, Copy)]
+pub struct FrameInput<'a> {
+    pub frame: &'a Frame,
+    pub data: &'a FrameData,
+    /// Multiplies each sample's weight when given.
+    pub confidence: Option<Confidence<'a>>,
+    pub weighting: Weighting,
+}
+
 /// One batch on a backend: frames are added in order, then the sums come back once.
 pub trait FusionBatch {
-    /// Adds `frame`'s samples to every voxel of the batch, `confidence` multiplying the
-    /// weight when given.
-    fn add_frame(
-        &mut self,
-        frame: &Frame,
-        data: &FrameData,
-        confidence: Option<Confidence<'_>>,
-        weighting: Weighting,
-    ) -> Result<(), FusionError>;
+    /// Adds the samples of `frames` to every voxel of the batch. Each voxel takes its
+    /// samples in frame order whatever the grouping, so the sums do not depend on how
+    /// the caller groups frames into calls.
+    fn add_frames(&mut self, frames: &[FrameInput<'_>]) -> Result<(), FusionError>;
     /// The sums, and how many (voxel, view) samples contributed.
     fn finish(self: Box<Self>) -> Result<(BatchSums, u64), FusionError>;
 }
@@ -151,22 +156,13 @@ struct CpuBatch<'a> {
 }
 
 impl FusionBatch for CpuBatch<'_> {
-    fn add_frame(
-        &mut self,
-        frame: &Frame,
-        data: &FrameData,
-        confidence: Option<Confidence<'_>>,
-        weighting: Weighting,
-    ) -> Result<(), FusionError> {
-        fuse_frame(
-            frame,
-            data,
-            confidence,
+    fn add_frames(&mut self, frames: &[FrameInput<'_>]) -> Result<(), FusionError> {
+        fuse_frames(
+            frames,
             self.centres,
             &self.chunk_bounds,
             &mut self.sums,
             self.dim,
-            weighting,
             &self.samples,
         );
         Ok(())
@@ -180,27 +176,18 @@ impl FusionBatch for CpuBatch<'_> {
 /// Voxels handed to one rayon task: small enough to balance, large enough to amortise.
 const VOXELS_PER_TASK: usize = 2048;
 
-/// Adds one frame's samples to every voxel of a batch on the CPU.
-#[allow(clippy::too_many_arguments)]
-fn fuse_frame(
-    frame: &Frame,
-    data: &FrameData,
-    frame_confidence: Option<Confidence<'_>>,
+/// Adds a group of frames' samples to every voxel of a batch on the CPU. Voxel by
+/// voxel, each voxel taking every frame of the group in turn: its row of sums stays
+/// in cache across the group's frames instead of coming back from memory once per
+/// frame (at D = 256 a sample moves 2 KiB of sums).
+fn fuse_frames(
+    frames: &[FrameInput<'_>],
     centres: &[DVec3],
     chunk_bounds: &[(DVec3, DVec3)],
     sums: &mut BatchSums,
     dim: usize,
-    weighting: Weighting,
     samples: &AtomicU64,
 ) {
-    let Weighting {
-        depth_weight,
-        inv_two_beta_sq,
-        depth_scale,
-        edge_aware_taps,
-    } = weighting;
-    let (w, h) = (frame.intrinsics.width, frame.intrinsics.height);
-    let (dw, dh) = (data.depth.width, data.depth.height);
     sums.feature
         .par_chunks_mut(VOXELS_PER_TASK * dim)
         .zip(sums.colour.par_chunks_mut(VOXELS_PER_TASK * 3))
@@ -208,58 +195,91 @@ fn fuse_frame(
         .zip(centres.par_chunks(VOXELS_PER_TASK))
         .zip(chunk_bounds.par_iter())
         .for_each(|((((feature, colour), weight), centres), &(lo, hi))| {
-            if !frame.may_see_box(lo, hi) {
+            // Only the frames that may see this run of voxels.
+            let seeing: Vec<&FrameInput<'_>> = frames
+                .iter()
+                .filter(|f| f.frame.may_see_box(lo, hi))
+                .collect();
+            if seeing.is_empty() {
                 return;
             }
             let mut taken = 0u64;
             for (v, &centre) in centres.iter().enumerate() {
-                let Some((u, px_v, z)) = frame.project(centre) else {
-                    continue;
+                let sums = VoxelSums {
+                    feature: &mut feature[v * dim..(v + 1) * dim],
+                    colour: &mut colour[v * 3..(v + 1) * 3],
+                    weight: &mut weight[v],
                 };
-                if !(u >= 0.0 && px_v >= 0.0 && u < w as f64 && px_v < h as f64) {
-                    continue;
-                }
-                let Some(pixel) = raster_index(u, px_v, w, h, dw, dh) else {
-                    continue;
-                };
-                let surface = (data.depth.data[pixel] * depth_scale) as f64;
-                if !surface.is_finite() {
-                    continue;
-                }
-                let mut ws = if depth_weight {
-                    (-(z - surface).powi(2) * inv_two_beta_sq).exp() as f32
-                } else {
-                    1.0
-                };
-                if let Some(conf) = frame_confidence {
-                    ws *= conf.at(pixel, dw);
-                }
-                if ws < 1e-8 {
-                    continue;
-                }
-                let edge = edge_aware_taps.then_some((
-                    &data.cells,
-                    z as f32,
-                    depth_scale,
-                    inv_two_beta_sq as f32,
-                ));
-                let taps = taps::taps(&data.features, u, px_v, w, h, edge);
-                taps::add_taps(
-                    &data.features,
-                    taps,
-                    ws,
-                    &mut feature[v * dim..(v + 1) * dim],
-                );
-                if let Some(rgb) = data.rgb.at_image_pixel(u, px_v, w, h) {
-                    for c in 0..3 {
-                        colour[v * 3 + c] += ws * rgb[c] as f32;
-                    }
-                }
-                weight[v] += ws;
-                taken += 1;
+                taken += sample_voxel(&seeing, centre, sums);
             }
             samples.fetch_add(taken, Ordering::Relaxed);
         });
+}
+
+/// One voxel's running sums.
+struct VoxelSums<'a> {
+    feature: &'a mut [f32],
+    colour: &'a mut [f32],
+    weight: &'a mut f32,
+}
+
+/// Adds one voxel's sample from each of `frames`, in order; returns how many it took.
+#[inline]
+fn sample_voxel(frames: &[&FrameInput<'_>], centre: DVec3, sums: VoxelSums<'_>) -> u64 {
+    let mut taken = 0;
+    for f in frames {
+        let (frame, data) = (f.frame, f.data);
+        let Weighting {
+            depth_weight,
+            inv_two_beta_sq,
+            depth_scale,
+            edge_aware_taps,
+        } = f.weighting;
+        let (w, h) = (frame.intrinsics.width, frame.intrinsics.height);
+        let (dw, dh) = (data.depth.width, data.depth.height);
+        let Some((u, px_v, z)) = frame.project(centre) else {
+            continue;
+        };
+        if !(u >= 0.0 && px_v >= 0.0 && u < w as f64 && px_v < h as f64) {
+            continue;
+        }
+        let Some(pixel) = raster_index(u, px_v, w, h, dw, dh) else {
+            continue;
+        };
+        let surface = (data.depth.data[pixel] * depth_scale) as f64;
+        if !surface.is_finite() {
+            continue;
+        }
+        let mut ws = if depth_weight {
+            let exponent = (z - surface).powi(2) * inv_two_beta_sq;
+            // exp(-18.5) < 1e-8: such a sample would be dropped below anyway, so the
+            // exponential is not taken for the many voxels a view sees occluded.
+            if exponent > 18.5 {
+                continue;
+            }
+            (-exponent).exp() as f32
+        } else {
+            1.0
+        };
+        if let Some(conf) = f.confidence {
+            ws *= conf.at(pixel, dw);
+        }
+        if ws < 1e-8 {
+            continue;
+        }
+        let edge =
+            edge_aware_taps.then_some((&data.cells, z as f32, depth_scale, inv_two_beta_sq as f32));
+        let taps = taps::taps(&data.features, u, px_v, w, h, edge);
+        taps::add_taps(&data.features, taps, ws, sums.feature);
+        if let Some(rgb) = data.rgb.at_image_pixel(u, px_v, w, h) {
+            for (sum, &c) in sums.colour.iter_mut().zip(&rgb) {
+                *sum += ws * c as f32;
+            }
+        }
+        *sums.weight += ws;
+        taken += 1;
+    }
+    taken
 }
 
 #[cfg(test)]

@@ -38,7 +38,7 @@ impl FrameData {
         }
     }
 
-    fn bytes(&self) -> usize {
+    pub(crate) fn bytes(&self) -> usize {
         self.depth.data.len() * 4 + self.features.data.len() * 4 + self.rgb.data.len() * 3
     }
 }

@@ -11,7 +11,7 @@ use glam::DVec3;
 
 use crate::FrameData;
 use crate::FusionError;
-use crate::backend::{BatchSums, Confidence, FusionBackend, FusionBatch, Weighting};
+use crate::backend::{BatchSums, Confidence, FrameInput, FusionBackend, FusionBatch, Weighting};
 use lesv_gpu::{Gpu, GpuError};
 use lesv_scene::Frame;
 
@@ -317,16 +317,12 @@ struct QueuedBatch<'a> {
 }
 
 impl FusionBatch for QueuedBatch<'_> {
-    fn add_frame(
-        &mut self,
-        frame: &Frame,
-        data: &FrameData,
-        confidence: Option<Confidence<'_>>,
-        weighting: Weighting,
-    ) -> Result<(), FusionError> {
-        Ok(self
-            .fusion
-            .queue_frame(&self.batch, frame, data, confidence, weighting)?)
+    fn add_frames(&mut self, frames: &[FrameInput<'_>]) -> Result<(), FusionError> {
+        for f in frames {
+            self.fusion
+                .queue_frame(&self.batch, f.frame, f.data, f.confidence, f.weighting)?;
+        }
+        Ok(())
     }
 
     fn finish(self: Box<Self>) -> Result<(BatchSums, u64), FusionError> {

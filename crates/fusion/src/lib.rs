@@ -45,7 +45,7 @@ use lesv_volume::{FeatureEncoding, VolumeError, VolumeSpec, VolumeWriter};
 use serde::Serialize;
 
 pub use backend::{
-    BatchSums, Confidence, CpuFusion, FusionBackend, FusionBatch, Weighting, backend,
+    BatchSums, Confidence, CpuFusion, FrameInput, FusionBackend, FusionBatch, Weighting, backend,
 };
 pub use frames::FrameData;
 pub use geometry_backend::{
