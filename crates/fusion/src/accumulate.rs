@@ -27,9 +27,12 @@ const SUMS_BYTES: usize = 64 << 20;
 
 /// Most frames handed to the backend at once, and about the most bytes of their decoded
 /// data: each voxel takes a group's frames in turn while its row of sums is in cache
-/// (`backend::fuse_frames`), so a group of eight moves an eighth of the sums' bytes a
-/// single frame would. The group's frames are held in memory meanwhile.
-const FRAME_GROUP: usize = 8;
+/// (`backend::fuse_frames`), so a group of four moves a quarter of the sums' bytes a
+/// single frame would. The group's frames are held in memory meanwhile. On the
+/// 200-view, D = 256 room (2 cores) fusing took 3.8-4.1 s with groups of 1, 3.8 s with
+/// 4 and 4.0-4.2 s with 8 on a quiet host; with the other core busy streaming memory,
+/// groups of 8 cut it from 8.0-8.7 to 6.3-6.9 s.
+const FRAME_GROUP: usize = 4;
 const FRAME_GROUP_BYTES: usize = 32 << 20;
 
 /// Voxels fused at once: [`SUMS_BYTES`] of sums.

@@ -7,6 +7,7 @@
 mod blend;
 mod bricks;
 mod mesh;
+mod project;
 mod render;
 mod tsdf;
 
@@ -18,6 +19,7 @@ pub use blend::{
     single_level,
 };
 pub use mesh::{EdgeTally, Mesh, MeshBoundary, OwnedPart, surface_nets, surface_nets_in};
+pub use project::{RasterHit, RasterProjector};
 pub use render::{
     DepthFit, MIN_FIT_PIXELS, MeshRaster, Window, confidence, fit_depth, fit_depth_in,
     render_depth, render_depth_incidence, valid_pixels,

@@ -12,6 +12,7 @@ use rayon::prelude::*;
 use rustc_hash::FxHashMap;
 
 use super::CellBox;
+use crate::project::RasterProjector;
 use lesv_scene::{DepthMap, Frame};
 
 /// Integer corner (or cell) coordinates of one level.
@@ -510,27 +511,24 @@ impl TsdfGrid {
     /// Updates every corner from one view.
     pub fn integrate(&mut self, frame: &Frame, depth: &DepthMap) {
         self.build_corners();
-        let (w, h) = (frame.intrinsics.width, frame.intrinsics.height);
         let truncation = self.truncation;
         let (origin, size) = (self.origin, self.voxel_size);
+        let projector = RasterProjector::new(frame, depth.width, depth.height);
         self.corners
             .par_chunks(CHUNK)
             .zip(self.phi_sum.par_chunks_mut(CHUNK))
             .zip(self.weight.par_chunks_mut(CHUNK))
             .zip(self.chunk_bounds.par_iter())
-            .for_each(|(((corners, phi), weight), &(lo, hi))| {
+            .for_each_init(Vec::new, |hits, (((corners, phi), weight), &(lo, hi))| {
                 if !frame.may_see_box(lo, hi) {
                     return;
                 }
-                for (i, c) in corners.iter().enumerate() {
-                    let p = origin + DVec3::new(c[0] as f64, c[1] as f64, c[2] as f64) * size;
-                    let Some((u, v, z)) = frame.project(p) else {
+                projector.project_corners(origin, size, corners, hits);
+                for (i, hit) in hits.iter().enumerate() {
+                    let Some((pixel, z)) = *hit else {
                         continue;
                     };
-                    if !(u >= 0.0 && v >= 0.0 && u < w as f64 && v < h as f64) {
-                        continue;
-                    }
-                    let d = depth.at_image_pixel(u, v, w, h) as f64;
+                    let d = depth.data[pixel] as f64;
                     if !d.is_finite() {
                         continue;
                     }

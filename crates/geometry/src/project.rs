@@ -1,0 +1,222 @@
+//! Lattice points projected into a frame's depth raster, four at a time.
+//!
+//! TSDF integration projects every corner of a tile into every view that may see it:
+//! hundreds of millions of projections on a 200-view scene, each with four divisions.
+//! [`RasterProjector::project_corners`] does exactly what [`Frame::project`] followed by
+//! [`lesv_scene::raster_index`] does per point — the same IEEE operations in the same
+//! order, so the same bits — on four points per instruction with AVX where the CPU has
+//! it (the build's x86-64-v2 baseline has only two f64 lanes and no 256-bit divide).
+//! Hand-written: no maintained crate vectorises glam's `DMat4` transforms this way.
+
+use glam::DVec3;
+use lesv_scene::{Frame, raster_index};
+
+use crate::tsdf::Corner;
+
+/// Where a point fell: the depth pixel's index and the point's camera depth.
+pub type RasterHit = Option<(usize, f64)>;
+
+/// One frame's camera and a depth raster's size.
+pub struct RasterProjector<'a> {
+    frame: &'a Frame,
+    raster: (u32, u32),
+}
+
+impl<'a> RasterProjector<'a> {
+    /// Projects into `frame`'s image and on into a `width x height` raster covering it.
+    pub fn new(frame: &'a Frame, width: u32, height: u32) -> Self {
+        RasterProjector {
+            frame,
+            raster: (width, height),
+        }
+    }
+
+    /// One world point: `frame.project` inside the image, then `raster_index`.
+    #[inline]
+    pub fn project(&self, p: DVec3) -> RasterHit {
+        let (w, h) = (self.frame.intrinsics.width, self.frame.intrinsics.height);
+        let (u, v, z) = self.frame.project(p)?;
+        if !(u >= 0.0 && v >= 0.0 && u < w as f64 && v < h as f64) {
+            return None;
+        }
+        raster_index(u, v, w, h, self.raster.0, self.raster.1).map(|i| (i, z))
+    }
+
+    /// `out[i]` = [`project`](Self::project) of the point `origin + corners[i] * size`.
+    pub fn project_corners(
+        &self,
+        origin: DVec3,
+        size: f64,
+        corners: &[Corner],
+        out: &mut Vec<RasterHit>,
+    ) {
+        out.clear();
+        out.resize(corners.len(), None);
+        let mut done = 0;
+        #[cfg(target_arch = "x86_64")]
+        if std::is_x86_feature_detected!("avx") {
+            // SAFETY: the CPU has AVX (checked above).
+            done = unsafe { self.project_corners_avx(origin, size, corners, out) };
+        }
+        for (c, hit) in corners[done..].iter().zip(&mut out[done..]) {
+            *hit = self.project(corner_point(origin, size, c));
+        }
+    }
+
+    /// Whole groups of four corners; returns how many corners it did.
+    ///
+    /// # Safety
+    /// The CPU must have AVX.
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx")]
+    unsafe fn project_corners_avx(
+        &self,
+        origin: DVec3,
+        size: f64,
+        corners: &[Corner],
+        out: &mut [RasterHit],
+    ) -> usize {
+        use std::arch::x86_64::*;
+        let m = &self.frame.world_to_cam;
+        let k = &self.frame.intrinsics;
+        let (image_w, image_h) = (k.width as f64, k.height as f64);
+        let (raster_w, raster_h) = (self.raster.0 as f64, self.raster.1 as f64);
+        let s = _mm256_set1_pd;
+        let zero = s(0.0);
+        let mut lanes = [0f64; 4];
+        let mut rows = [0f64; 4];
+        let mut cols = [0f64; 4];
+        let mut depths = [0f64; 4];
+        let mut groups = corners.chunks_exact(4);
+        for (group, hits) in (&mut groups).zip(out.chunks_exact_mut(4)) {
+            let axis = |a: usize| {
+                let c = |i: usize| group[i][a] as f64;
+                _mm256_set_pd(c(3), c(2), c(1), c(0))
+            };
+            // origin + corner * size, per axis (DVec3 arithmetic: multiply, then add).
+            let p = [
+                _mm256_add_pd(s(origin.x), _mm256_mul_pd(axis(0), s(size))),
+                _mm256_add_pd(s(origin.y), _mm256_mul_pd(axis(1), s(size))),
+                _mm256_add_pd(s(origin.z), _mm256_mul_pd(axis(2), s(size))),
+            ];
+            // DMat4::transform_point3: x_axis * x, then + y_axis * y, + z_axis * z,
+            // + w_axis, in that order.
+            let row = |get: fn(glam::DVec4) -> f64| {
+                let mut r = _mm256_mul_pd(s(get(m.x_axis)), p[0]);
+                r = _mm256_add_pd(_mm256_mul_pd(s(get(m.y_axis)), p[1]), r);
+                r = _mm256_add_pd(_mm256_mul_pd(s(get(m.z_axis)), p[2]), r);
+                _mm256_add_pd(s(get(m.w_axis)), r)
+            };
+            let (cam_x, cam_y, cam_z) = (row(|v| v.x), row(|v| v.y), row(|v| v.z));
+            // Frame::project: z = -cam.z; u = fx * x / z + cx; v = cy - fy * y / z.
+            let z = _mm256_sub_pd(zero, cam_z);
+            let u = _mm256_add_pd(_mm256_div_pd(_mm256_mul_pd(s(k.fx), cam_x), z), s(k.cx));
+            let v = _mm256_sub_pd(s(k.cy), _mm256_div_pd(_mm256_mul_pd(s(k.fy), cam_y), z));
+            // raster_index: floor(u * width / image_w), floor(v * height / image_h).
+            let col = _mm256_floor_pd(_mm256_div_pd(_mm256_mul_pd(u, s(raster_w)), s(image_w)));
+            let rw = _mm256_floor_pd(_mm256_div_pd(_mm256_mul_pd(v, s(raster_h)), s(image_h)));
+            // SAFETY: each array holds four f64.
+            unsafe {
+                _mm256_storeu_pd(lanes.as_mut_ptr(), u);
+                _mm256_storeu_pd(rows.as_mut_ptr(), v);
+                _mm256_storeu_pd(cols.as_mut_ptr(), col);
+                _mm256_storeu_pd(depths.as_mut_ptr(), z);
+            }
+            let mut yrow = [0f64; 4];
+            // SAFETY: four f64.
+            unsafe { _mm256_storeu_pd(yrow.as_mut_ptr(), rw) };
+            for i in 0..4 {
+                let (u, v, z, x, y) = (lanes[i], rows[i], depths[i], cols[i], yrow[i]);
+                // The same tests, in the same order, as `project` and `raster_index`.
+                let inside = z > 1e-9
+                    && u >= 0.0
+                    && v >= 0.0
+                    && u < image_w
+                    && v < image_h
+                    && x >= 0.0
+                    && y >= 0.0
+                    && x < raster_w
+                    && y < raster_h;
+                hits[i] = if inside {
+                    Some((y as usize * self.raster.0 as usize + x as usize, z))
+                } else {
+                    None
+                };
+            }
+        }
+        corners.len() - groups.remainder().len()
+    }
+}
+
+/// The world point of a lattice corner.
+#[inline]
+pub fn corner_point(origin: DVec3, size: f64, c: &Corner) -> DVec3 {
+    origin + DVec3::new(c[0] as f64, c[1] as f64, c[2] as f64) * size
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use glam::{DMat4, DQuat};
+    use lesv_scene::Intrinsics;
+
+    fn frame(rotation: DQuat, position: DVec3) -> Frame {
+        let intrinsics = Intrinsics {
+            fx: 211.3,
+            fy: 197.9,
+            cx: 161.7,
+            cy: 119.2,
+            width: 320,
+            height: 240,
+        };
+        Frame::posed(
+            "test",
+            intrinsics,
+            DMat4::from_rotation_translation(rotation, position),
+        )
+    }
+
+    #[test]
+    fn four_at_a_time_gives_the_same_bits_as_one_by_one() {
+        let frames = [
+            frame(DQuat::IDENTITY, DVec3::new(0.3, -0.2, 2.5)),
+            frame(
+                DQuat::from_euler(glam::EulerRot::XYZ, 0.4, -1.1, 0.2),
+                DVec3::new(-1.7, 0.9, 0.4),
+            ),
+        ];
+        let origin = DVec3::new(-2.013, -1.507, -1.999);
+        let size = 0.0151;
+        // A lattice block around the cameras, with points behind them, off the image
+        // edges and on them; an odd count leaves a remainder for the scalar tail.
+        let mut corners: Vec<Corner> = Vec::new();
+        let mut state = 12345u64;
+        for _ in 0..20_003 {
+            state = state
+                .wrapping_mul(6364136223846793005)
+                .wrapping_add(1442695040888963407);
+            let c = |shift: u32| ((state >> shift) % 300) as i32 - 20;
+            corners.push([c(11), c(27), c(43)]);
+        }
+        for f in &frames {
+            for (dw, dh) in [(320, 240), (160, 120), (97, 61)] {
+                let projector = RasterProjector::new(f, dw, dh);
+                let mut out = Vec::new();
+                projector.project_corners(origin, size, &corners, &mut out);
+                assert_eq!(out.len(), corners.len());
+                let mut hits = 0;
+                for (c, got) in corners.iter().zip(&out) {
+                    let want = projector.project(corner_point(origin, size, c));
+                    assert_eq!(
+                        got.map(|(i, z)| (i, z.to_bits())),
+                        want.map(|(i, z)| (i, z.to_bits())),
+                        "corner {c:?} into {dw}x{dh}"
+                    );
+                    hits += usize::from(want.is_some());
+                }
+                // The block straddles the view: some corners land, some do not.
+                assert!(hits > 100 && hits < corners.len() - 100, "{hits} hits");
+            }
+        }
+    }
+}
