@@ -208,3 +208,24 @@ pub struct GeometryReport {
     pub sigma: f64,
     pub seconds: f64,
 }
+
+/// Helpers the unit tests share.
+#[cfg(test)]
+pub(crate) mod test_util {
+    use crate::Corner;
+
+    /// `count` pseudo-random lattice points, each coordinate in `offset..offset + span`
+    /// (a fixed linear congruential sequence from `seed`: the same points every run).
+    pub fn random_lattice(count: usize, seed: u64, span: u64, offset: i32) -> Vec<Corner> {
+        let mut state = seed;
+        (0..count)
+            .map(|_| {
+                state = state
+                    .wrapping_mul(6364136223846793005)
+                    .wrapping_add(1442695040888963407);
+                let c = |shift: u32| ((state >> shift) % span) as i32 + offset;
+                [c(11), c(27), c(43)]
+            })
+            .collect()
+    }
+}

@@ -189,15 +189,7 @@ mod tests {
         let size = 0.0151;
         // A lattice block around the cameras, with points behind them, off the image
         // edges and on them; an odd count leaves a remainder for the scalar tail.
-        let mut corners: Vec<Corner> = Vec::new();
-        let mut state = 12345u64;
-        for _ in 0..20_003 {
-            state = state
-                .wrapping_mul(6364136223846793005)
-                .wrapping_add(1442695040888963407);
-            let c = |shift: u32| ((state >> shift) % 300) as i32 - 20;
-            corners.push([c(11), c(27), c(43)]);
-        }
+        let corners = crate::test_util::random_lattice(20_003, 12345, 300, -20);
         for f in &frames {
             for (dw, dh) in [(320, 240), (160, 120), (97, 61)] {
                 let projector = RasterProjector::new(f, dw, dh);

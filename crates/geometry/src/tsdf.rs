@@ -659,15 +659,7 @@ mod tests {
     #[test]
     fn marked_cells_become_exactly_their_corners_in_morton_order() {
         // Cells scattered over brick edges and negative coordinates, some repeated.
-        let mut cells: Vec<Corner> = Vec::new();
-        let mut state = 7u64;
-        for _ in 0..3000 {
-            state = state
-                .wrapping_mul(6364136223846793005)
-                .wrapping_add(1442695040888963407);
-            let r = |shift: u32| ((state >> shift) % 23) as i32 - 9;
-            cells.push([r(10), r(20), r(30)]);
-        }
+        let cells = crate::test_util::random_lattice(3000, 7, 23, -9);
         let mut grid = TsdfGrid::new(DVec3::ZERO, 1.0, 3.0);
         for c in &cells {
             let key = morton(c);
