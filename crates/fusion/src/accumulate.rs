@@ -233,7 +233,6 @@ pub(crate) fn fuse_tile(
         let seeing: Vec<usize> = (0..seen.len())
             .filter(|&i| frames[seen[i]].may_see_box(sub_lo, sub_hi))
             .collect();
-        let mut group_bytes = 0;
         for (n, &i) in seeing.iter().enumerate() {
             let k = seen[i];
             progress(
@@ -250,8 +249,8 @@ pub(crate) fn fuse_tile(
                     scratch.read(offset, &mut map)?;
                 }
             }
-            group_bytes += data.bytes() + map.len();
             group.push((i, data, map));
+            let group_bytes: usize = group.iter().map(|(_, d, m)| d.bytes() + m.len()).sum();
             if group_bytes < FRAME_GROUP_BYTES && group.len() < FRAME_GROUP && n + 1 < seeing.len()
             {
                 continue;
@@ -284,7 +283,6 @@ pub(crate) fn fuse_tile(
             batch.add_frames(&inputs)?;
             drop(inputs);
             spare_maps.extend(group.drain(..).map(|(_, _, map)| map));
-            group_bytes = 0;
         }
         let (sums, taken) = batch.finish()?;
         fused.samples += taken;

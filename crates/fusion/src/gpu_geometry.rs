@@ -90,7 +90,7 @@ impl GeometryBackend for GpuGeometry {
             let (origin, size) = (level.origin(), level.voxel_size);
             let (cs, phi, weight) = level.sums_mut();
             corners.extend(cs.iter().map(|c| {
-                let p = origin + glam::DVec3::new(c[0] as f64, c[1] as f64, c[2] as f64) * size;
+                let p = lesv_geometry::corner_point(origin, size, c);
                 [p.x as f32, p.y as f32, p.z as f32, truncation]
             }));
             sums.extend(phi.iter().zip(weight.iter()).map(|(&p, &w)| [p, w]));

@@ -19,7 +19,7 @@ pub use blend::{
     single_level,
 };
 pub use mesh::{EdgeTally, Mesh, MeshBoundary, OwnedPart, surface_nets, surface_nets_in};
-pub use project::{RasterHit, RasterProjector};
+pub use project::{RasterHit, RasterProjector, corner_point};
 pub use render::{
     DepthFit, MIN_FIT_PIXELS, MeshRaster, Window, confidence, fit_depth, fit_depth_in,
     render_depth, render_depth_incidence, valid_pixels,

@@ -83,10 +83,13 @@ impl<'a> RasterProjector<'a> {
         let (raster_w, raster_h) = (self.raster.0 as f64, self.raster.1 as f64);
         let s = _mm256_set1_pd;
         let zero = s(0.0);
-        let mut lanes = [0f64; 4];
-        let mut rows = [0f64; 4];
-        let mut cols = [0f64; 4];
-        let mut depths = [0f64; 4];
+        // The four lanes of a vector, for the scalar tests below.
+        let lanes = |v: __m256d| {
+            let mut out = [0f64; 4];
+            // SAFETY: `out` holds four f64.
+            unsafe { _mm256_storeu_pd(out.as_mut_ptr(), v) };
+            out
+        };
         let mut groups = corners.chunks_exact(4);
         for (group, hits) in (&mut groups).zip(out.chunks_exact_mut(4)) {
             let axis = |a: usize| {
@@ -113,20 +116,11 @@ impl<'a> RasterProjector<'a> {
             let u = _mm256_add_pd(_mm256_div_pd(_mm256_mul_pd(s(k.fx), cam_x), z), s(k.cx));
             let v = _mm256_sub_pd(s(k.cy), _mm256_div_pd(_mm256_mul_pd(s(k.fy), cam_y), z));
             // raster_index: floor(u * width / image_w), floor(v * height / image_h).
-            let col = _mm256_floor_pd(_mm256_div_pd(_mm256_mul_pd(u, s(raster_w)), s(image_w)));
-            let rw = _mm256_floor_pd(_mm256_div_pd(_mm256_mul_pd(v, s(raster_h)), s(image_h)));
-            // SAFETY: each array holds four f64.
-            unsafe {
-                _mm256_storeu_pd(lanes.as_mut_ptr(), u);
-                _mm256_storeu_pd(rows.as_mut_ptr(), v);
-                _mm256_storeu_pd(cols.as_mut_ptr(), col);
-                _mm256_storeu_pd(depths.as_mut_ptr(), z);
-            }
-            let mut yrow = [0f64; 4];
-            // SAFETY: four f64.
-            unsafe { _mm256_storeu_pd(yrow.as_mut_ptr(), rw) };
-            for i in 0..4 {
-                let (u, v, z, x, y) = (lanes[i], rows[i], depths[i], cols[i], yrow[i]);
+            let x = _mm256_floor_pd(_mm256_div_pd(_mm256_mul_pd(u, s(raster_w)), s(image_w)));
+            let y = _mm256_floor_pd(_mm256_div_pd(_mm256_mul_pd(v, s(raster_h)), s(image_h)));
+            let (u, v, z, x, y) = (lanes(u), lanes(v), lanes(z), lanes(x), lanes(y));
+            for (i, hit) in hits.iter_mut().enumerate() {
+                let (u, v, z, x, y) = (u[i], v[i], z[i], x[i], y[i]);
                 // The same tests, in the same order, as `project` and `raster_index`.
                 let inside = z > 1e-9
                     && u >= 0.0
@@ -137,7 +131,7 @@ impl<'a> RasterProjector<'a> {
                     && y >= 0.0
                     && x < raster_w
                     && y < raster_h;
-                hits[i] = if inside {
+                *hit = if inside {
                     Some((y as usize * self.raster.0 as usize + x as usize, z))
                 } else {
                     None
@@ -148,7 +142,8 @@ impl<'a> RasterProjector<'a> {
     }
 }
 
-/// The world point of a lattice corner.
+/// The world point of a lattice corner (`origin + c * size`): the one formula, which
+/// the AVX path mirrors operation for operation.
 #[inline]
 pub fn corner_point(origin: DVec3, size: f64, c: &Corner) -> DVec3 {
     origin + DVec3::new(c[0] as f64, c[1] as f64, c[2] as f64) * size

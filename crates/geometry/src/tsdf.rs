@@ -12,7 +12,7 @@ use rayon::prelude::*;
 use rustc_hash::FxHashMap;
 
 use super::CellBox;
-use crate::project::RasterProjector;
+use crate::project::{RasterProjector, corner_point};
 use lesv_scene::{DepthMap, Frame};
 
 /// Integer corner (or cell) coordinates of one level.
@@ -371,7 +371,7 @@ impl TsdfGrid {
     }
 
     pub fn position(&self, c: Corner) -> DVec3 {
-        self.origin + DVec3::new(c[0] as f64, c[1] as f64, c[2] as f64) * self.voxel_size
+        corner_point(self.origin, self.voxel_size, &c)
     }
 
     /// Marks the cells that the rays of `depth` cross within the band.
