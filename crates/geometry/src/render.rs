@@ -114,6 +114,12 @@ impl Window {
     }
 }
 
+/// Half a pixel, and a little more: pixel `x` can be covered when its centre `x + 0.5`
+/// lies within a triangle's bounds `[lo, hi]`, i.e. for `ceil(lo - 0.5) <= x <=
+/// floor(hi - 0.5)`; the extra 1e-7 pixel widens that so that rounding in the inside
+/// test (which decides) never meets a pixel the bounds left out.
+const CENTRE_SLACK: f64 = 0.5 + 1e-7;
+
 /// Triangles per culling chunk of a [`MeshRaster`].
 const CHUNK_TRIANGLES: usize = 256;
 
@@ -223,10 +229,14 @@ impl<'a> MeshRaster<'a> {
                 if area.abs() < 1e-12 {
                     continue;
                 }
-                let x0 = (a.0.min(b.0).min(c.0).floor() as i64).max(wx0);
-                let x1 = (a.0.max(b.0).max(c.0).ceil() as i64).min(wx1);
-                let y0 = (a.1.min(b.1).min(c.1).floor() as i64).max(wy0);
-                let y1 = (a.1.max(b.1).max(c.1).ceil() as i64).min(wy1);
+                // The pixels whose centres (x + 0.5) can lie in the triangle's bounds.
+                // The triangles of a surface-nets mesh are mostly smaller than a pixel,
+                // and most cover no centre at all: they end here, before the pixel loop.
+                // (The slack keeps every centre the inside test below could accept.)
+                let x0 = ((a.0.min(b.0).min(c.0) - CENTRE_SLACK).ceil() as i64).max(wx0);
+                let x1 = ((a.0.max(b.0).max(c.0) - 1.0 + CENTRE_SLACK).floor() as i64).min(wx1);
+                let y0 = ((a.1.min(b.1).min(c.1) - CENTRE_SLACK).ceil() as i64).max(wy0);
+                let y1 = ((a.1.max(b.1).max(c.1) - 1.0 + CENTRE_SLACK).floor() as i64).min(wy1);
                 if x0 > x1 || y0 > y1 {
                     continue;
                 }
@@ -477,6 +487,64 @@ mod tests {
         }
         let behind = DVec3::new(1.2, 1.7, 3.0);
         assert_eq!(Window::of_box(&frame, 48, 40, behind, behind + 0.1), None);
+    }
+
+    /// Every pixel tested against every triangle, with the renderer's own inside test
+    /// and depth: what the bounds and culling may only speed up.
+    fn brute_force_depth(mesh: &Mesh, frame: &Frame, width: u32, height: u32) -> Vec<f32> {
+        let k = frame.intrinsics;
+        let (sx, sy) = (
+            width as f64 / k.width as f64,
+            height as f64 / k.height as f64,
+        );
+        let vertex = |i: u32| {
+            let v = mesh.vertices[i as usize];
+            let (u, w, z) = frame
+                .project(DVec3::new(v[0] as f64, v[1] as f64, v[2] as f64))
+                .unwrap();
+            (u * sx, w * sy, z)
+        };
+        let mut depth = vec![f32::INFINITY; (width * height) as usize];
+        for t in &mesh.triangles {
+            let (a, b, c) = (vertex(t[0]), vertex(t[1]), vertex(t[2]));
+            let area = (b.0 - a.0) * (c.1 - a.1) - (b.1 - a.1) * (c.0 - a.0);
+            if area.abs() < 1e-12 {
+                continue;
+            }
+            let (inv_area, ia, ib, ic) = (1.0 / area, 1.0 / a.2, 1.0 / b.2, 1.0 / c.2);
+            for (at, d) in depth.iter_mut().enumerate() {
+                let px = (at as u32 % width) as f64 + 0.5;
+                let py = (at as u32 / width) as f64 + 0.5;
+                let w0 = ((b.0 - px) * (c.1 - py) - (b.1 - py) * (c.0 - px)) * inv_area;
+                let w1 = ((c.0 - px) * (a.1 - py) - (c.1 - py) * (a.0 - px)) * inv_area;
+                let w2 = 1.0 - w0 - w1;
+                if w0 >= 0.0 && w1 >= 0.0 && w2 >= 0.0 {
+                    *d = d.min((1.0 / (w0 * ia + w1 * ib + w2 * ic)) as f32);
+                }
+            }
+        }
+        depth
+            .iter()
+            .map(|&d| if d.is_finite() { d } else { f32::NAN })
+            .collect()
+    }
+
+    #[test]
+    fn sub_pixel_triangles_cover_exactly_the_pixel_centres_inside_them() {
+        // The wavy patch seen from far away: most triangles are smaller than a pixel
+        // (the case of a fine surface-nets mesh in a small view), some cover a centre.
+        let mesh = wavy_patch();
+        let frame = Frame::looking_down_for_tests(DVec3::new(1.4, 1.6, 6.0), 48, 40, 60.0);
+        let fast = render_depth(&mesh, &frame, 48, 40);
+        let reference = brute_force_depth(&mesh, &frame, 48, 40);
+        let covered = reference.iter().filter(|d| d.is_finite()).count();
+        assert!(covered > 400, "{covered} pixels covered");
+        for (i, (a, b)) in fast.iter().zip(&reference).enumerate() {
+            assert!(
+                a.to_bits() == b.to_bits() || (a.is_nan() && b.is_nan()),
+                "pixel {i}: {a} vs {b}"
+            );
+        }
     }
 
     #[test]
