@@ -27,13 +27,21 @@ struct Frame {
 @group(0) @binding(1) var<storage, read> centres: array<vec4<f32>>;
 @group(0) @binding(2) var<storage, read> depth: array<f32>;
 @group(0) @binding(3) var<storage, read> confidence: array<f32>;
-@group(0) @binding(4) var<storage, read> feature_map: array<f32>;
+// The frame's f16 feature map, two values per word (the lower half first), as the
+// CPU holds it: half the upload of f32.
+@group(0) @binding(4) var<storage, read> feature_map: array<u32>;
 @group(0) @binding(5) var<storage, read> rgb: array<u32>;
 @group(0) @binding(6) var<storage, read_write> feature_sums: array<f32>;
 @group(0) @binding(7) var<storage, read_write> colour_weight_sums: array<vec4<f32>>;
 @group(0) @binding(8) var<storage, read_write> taken: atomic<u32>;
 // Each feature cell's (min, max) depth; (max f32, -max f32) for a cell without depth.
 @group(0) @binding(9) var<storage, read> cell_depths: array<vec2<f32>>;
+
+// Feature value j of the map, widened exactly.
+fn feature(j: u32) -> f32 {
+    let pair = unpack2x16float(feature_map[j >> 1u]);
+    return select(pair.x, pair.y, (j & 1u) == 1u);
+}
 
 // How far z lies outside a cell's depth range (scaled by the view's scale); 0 inside or
 // for a cell without depth.
@@ -126,8 +134,8 @@ fn main(@builtin(workgroup_id) group: vec3<u32>, @builtin(local_invocation_index
     let e = cells.w * d;
     let out = voxel * d;
     for (var i = 0u; i < d; i++) {
-        feature_sums[out + i] += w00 * feature_map[a + i] + w01 * feature_map[b + i]
-            + w10 * feature_map[c + i] + w11 * feature_map[e + i];
+        feature_sums[out + i] += w00 * feature(a + i) + w01 * feature(b + i)
+            + w10 * feature(c + i) + w11 * feature(e + i);
     }
     var cw = colour_weight_sums[voxel];
     let at = raster_index(u, v, frame.rgb_w, frame.rgb_h);

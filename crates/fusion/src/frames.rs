@@ -10,6 +10,7 @@ use std::os::unix::fs::FileExt;
 use std::path::Path;
 use std::sync::Arc;
 
+use half::f16;
 use lesv_geometry::median_depth;
 use lesv_scene::{DepthMap, FeatureMap, RgbImage, Scene, SceneError};
 use rayon::prelude::*;
@@ -18,7 +19,9 @@ use crate::taps::CellDepths;
 
 pub struct FrameData {
     pub depth: DepthMap,
-    pub features: FeatureMap,
+    /// In f16, as feature maps are stored: half the bytes of f32 to cache, spill and
+    /// sample (the fusion step reads four cells of it per sample).
+    pub features: FeatureMap<f16>,
     pub rgb: RgbImage,
     /// Each feature cell's depth range, for edge-aware taps.
     pub cells: CellDepths,
@@ -27,7 +30,7 @@ pub struct FrameData {
 }
 
 impl FrameData {
-    pub fn new(depth: DepthMap, features: FeatureMap, rgb: RgbImage) -> FrameData {
+    pub fn new(depth: DepthMap, features: FeatureMap<f16>, rgb: RgbImage) -> FrameData {
         let cells = CellDepths::new(&depth, features.width, features.height);
         FrameData {
             valid_pixels: lesv_geometry::valid_pixels(&depth),
@@ -39,7 +42,7 @@ impl FrameData {
     }
 
     pub(crate) fn bytes(&self) -> usize {
-        self.depth.data.len() * 4 + self.features.data.len() * 4 + self.rgb.data.len() * 3
+        self.depth.data.len() * 4 + self.features.data.len() * 2 + self.rgb.data.len() * 3
     }
 }
 
@@ -177,7 +180,7 @@ pub struct FrameStore<'a> {
 /// Decodes one frame (its features checked against `dim` once known).
 fn load(frame: &lesv_scene::Frame, dim: Option<usize>) -> Result<FrameData, SceneError> {
     let depth = frame.load_depth()?;
-    let features = frame.load_features(dim)?;
+    let features = frame.load_features_f16(dim)?;
     let rgb = frame.load_rgb()?;
     Ok(FrameData::new(depth, features, rgb))
 }
@@ -312,7 +315,7 @@ impl<'a> FrameStore<'a> {
         let read = |offset: u64, bytes: &mut [u8]| self.spill.read(offset, bytes);
         let mut depth = vec![0f32; (at.depth.0 * at.depth.1) as usize];
         let mut ranges = vec![[0f32; 2]; at.cells()];
-        let mut features = vec![0f32; at.features.0 * at.features.1 * at.features.2];
+        let mut features = vec![f16::ZERO; at.features.0 * at.features.1 * at.features.2];
         let mut rgb = vec![[0u8; 3]; (at.rgb.0 * at.rgb.1) as usize];
         let mut offset = at.offset;
         read(offset, bytemuck::cast_slice_mut(&mut depth))?;
@@ -320,7 +323,7 @@ impl<'a> FrameStore<'a> {
         read(offset, bytemuck::cast_slice_mut(&mut ranges))?;
         offset += ranges.len() as u64 * 8;
         read(offset, bytemuck::cast_slice_mut(&mut features))?;
-        offset += features.len() as u64 * 4;
+        offset += features.len() as u64 * 2;
         read(offset, bytemuck::cast_slice_mut(&mut rgb))?;
         Ok(FrameData {
             valid_pixels: at.valid_pixels,

@@ -183,7 +183,7 @@ impl GpuFusion {
                 map.dim, batch.dim
             )));
         }
-        let map_bytes = (map.data.len() * 4) as u64;
+        let map_bytes = (map.data.len() * 2) as u64;
         if map_bytes > gpu.max_binding_bytes() {
             return Err(GpuError::TooLarge(format!(
                 "a {} x {} x {} feature map ({map_bytes} bytes) exceeds the adapter's binding limit",
@@ -218,7 +218,13 @@ impl GpuFusion {
         let depth = gpu.buffer_init("depth", bytemuck::cast_slice(&depth), storage);
         let has_confidence = !confidence.is_empty();
         let confidence = gpu.buffer_init("confidence", bytemuck::cast_slice(&confidence), storage);
-        let feature_map = gpu.buffer_init("feature map", bytemuck::cast_slice(&map.data), storage);
+        // f16 pairs in u32 words (the kernel's `feature`): an odd count gets one pad value.
+        let halves: std::borrow::Cow<[half::f16]> = if map.data.len().is_multiple_of(2) {
+            (&map.data[..]).into()
+        } else {
+            [&map.data[..], &[half::f16::ZERO]].concat().into()
+        };
+        let feature_map = gpu.buffer_init("feature map", bytemuck::cast_slice(&halves), storage);
         let rgb_buffer = gpu.buffer_init("rgb", bytemuck::cast_slice(&rgb), storage);
         let k = frame.intrinsics;
         let mut encoder = gpu.encoder("fuse");

@@ -15,6 +15,7 @@
 //! its parent's cell, so every stage after this one places it by that cell, and its
 //! geometry column samples the blended field at its own centre.
 
+use half::f16;
 use lesv_scene::{DepthMap, FeatureMap, Frame};
 use lesv_volume::{MAX_LEVEL, VoxelKey};
 use rayon::prelude::*;
@@ -123,7 +124,7 @@ pub(crate) fn split_sharp(
 fn frame_samples(
     frame: &Frame,
     depth: &DepthMap,
-    features: &FeatureMap,
+    features: &FeatureMap<f16>,
     grid: &Grid,
     keys: &[u64],
 ) -> Vec<(usize, u8, bool)> {
@@ -195,19 +196,29 @@ fn frame_samples(
 
 /// Per feature cell: whether its largest `1 - cos` to a 4-neighbour is more than
 /// [`FEATURE_EDGE_RATIO`] times the median over the map's cells.
-fn feature_edges(features: &FeatureMap) -> Vec<bool> {
+fn feature_edges(features: &FeatureMap<f16>) -> Vec<bool> {
     let (w, h, d) = (features.width, features.height, features.dim);
     let norms: Vec<f32> = features
         .data
         .chunks_exact(d.max(1))
-        .map(|c| c.iter().map(|v| v * v).sum::<f32>().sqrt().max(1e-12))
+        .map(|c| {
+            c.iter()
+                .map(|v| v.to_f32() * v.to_f32())
+                .sum::<f32>()
+                .sqrt()
+                .max(1e-12)
+        })
         .collect();
     let cosine = |a: usize, b: usize| -> f32 {
         let (fa, fb) = (
             &features.data[a * d..(a + 1) * d],
             &features.data[b * d..(b + 1) * d],
         );
-        fa.iter().zip(fb).map(|(x, y)| x * y).sum::<f32>() / (norms[a] * norms[b])
+        fa.iter()
+            .zip(fb)
+            .map(|(x, y)| x.to_f32() * y.to_f32())
+            .sum::<f32>()
+            / (norms[a] * norms[b])
     };
     let contrast: Vec<f32> = (0..w * h)
         .map(|c| {

@@ -9,6 +9,7 @@
 //! can offer) stay, and the cell under the voxel's own pixel always agrees when its
 //! depth does. The GPU kernel (`shaders/fuse.wgsl`) does the same arithmetic.
 
+use half::f16;
 use lesv_scene::{BilinearTaps, DepthMap, FeatureMap};
 
 /// Each feature cell's depth range, `(min, max)` over the valid depth pixels it covers
@@ -67,8 +68,8 @@ pub const MIN_TAP_WEIGHT: f32 = 1e-3;
 /// `edge` = `Some((cells, z, scale, inv_two_beta_sq))`, each weight is multiplied by its
 /// cell's depth agreement with `z` and the four renormalised (see the module's comment).
 #[inline]
-pub fn taps(
-    map: &FeatureMap,
+pub fn taps<T>(
+    map: &FeatureMap<T>,
     u: f64,
     v: f64,
     image_w: u32,
@@ -92,19 +93,24 @@ pub fn taps(
     taps
 }
 
-/// `out += weight * (the taps' blend of their cells)`: [`FeatureMap::add_taps`], with
-/// AVX2 + FMA when the CPU has them (8 lanes fused instead of the build's 4-lane SSE,
-/// which the `x86-64-v2` target leaves; `.cargo/config.toml`). The fusion step's inner
-/// loop: four feature rows into one voxel's sums per sample.
+/// `out += weight * (the taps' blend of their cells)`: [`FeatureMap::add_taps`] on the
+/// f16 map, sampled in place: with AVX2 + FMA + F16C when the CPU has them, eight f16
+/// lanes widened and fused at a time (the build's `x86-64-v2` target has none of the
+/// three; `.cargo/config.toml`). The fusion step's inner loop: four feature rows into
+/// one voxel's sums per sample. Both paths widen each value exactly; they differ only
+/// by FMA's rounding.
 #[inline]
-pub fn add_taps(map: &FeatureMap, taps: BilinearTaps, weight: f32, out: &mut [f32]) {
+pub fn add_taps(map: &FeatureMap<f16>, taps: BilinearTaps, weight: f32, out: &mut [f32]) {
     #[cfg(target_arch = "x86_64")]
-    if std::is_x86_feature_detected!("avx2") && std::is_x86_feature_detected!("fma") {
+    if std::is_x86_feature_detected!("avx2")
+        && std::is_x86_feature_detected!("fma")
+        && std::is_x86_feature_detected!("f16c")
+    {
         let rows = taps.cells.map(|(r, c)| map.cell(r, c));
         let weights = taps.weights.map(|w| w * weight);
-        // SAFETY: the CPU has AVX2 and FMA (checked above); the rows and `out` are
-        // slices, read and written within their lengths.
-        unsafe { blend_avx2(weights, rows, out) };
+        // SAFETY: the CPU has AVX2, FMA and F16C (checked above); the rows and `out`
+        // are slices, read and written within their lengths.
+        unsafe { blend_f16_avx2(weights, rows, out) };
         return;
     }
     map.add_taps(taps, weight, out);
@@ -112,25 +118,28 @@ pub fn add_taps(map: &FeatureMap, taps: BilinearTaps, weight: f32, out: &mut [f3
 
 /// `out[i] += sum_t weights[t] * rows[t][i]` over `min` of the lengths.
 #[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx2,fma")]
-unsafe fn blend_avx2(weights: [f32; 4], rows: [&[f32]; 4], out: &mut [f32]) {
+#[target_feature(enable = "avx2,fma,f16c")]
+unsafe fn blend_f16_avx2(weights: [f32; 4], rows: [&[f16]; 4], out: &mut [f32]) {
     use std::arch::x86_64::*;
     let n = rows.iter().map(|r| r.len()).fold(out.len(), usize::min);
     let w = weights.map(|w| _mm256_set1_ps(w));
     let mut i = 0;
     while i + 8 <= n {
-        // SAFETY: i + 8 <= n, which no slice is shorter than.
+        // SAFETY: i + 8 <= n, which no slice is shorter than; eight f16 are 16 bytes.
         unsafe {
             let mut acc = _mm256_loadu_ps(out.as_ptr().add(i));
             for t in 0..4 {
-                acc = _mm256_fmadd_ps(w[t], _mm256_loadu_ps(rows[t].as_ptr().add(i)), acc);
+                let row = _mm_loadu_si128(rows[t].as_ptr().add(i).cast());
+                acc = _mm256_fmadd_ps(w[t], _mm256_cvtph_ps(row), acc);
             }
             _mm256_storeu_ps(out.as_mut_ptr().add(i), acc);
         }
         i += 8;
     }
     for j in i..n {
-        out[j] += (0..4).map(|t| weights[t] * rows[t][j]).sum::<f32>();
+        out[j] += (0..4)
+            .map(|t| weights[t] * rows[t][j].to_f32())
+            .sum::<f32>();
     }
 }
 
@@ -164,7 +173,7 @@ mod tests {
                 height: 2,
                 dim,
                 data: (0..6 * dim)
-                    .map(|i| ((i * 37 % 101) as f32 - 50.0) / 17.0)
+                    .map(|i| f16::from_f32(((i * 37 % 101) as f32 - 50.0) / 17.0))
                     .collect(),
             };
             let taps = map.bilinear_taps(5.0, 3.0, 12, 8);

@@ -31,40 +31,21 @@ impl DepthMap {
 
 /// A dense `(h, w, D)` feature map covering the whole image: cell `(r, c)` covers image
 /// pixels `[c*W/w, (c+1)*W/w) x [r*H/h, (r+1)*H/h)`.
+///
+/// Values are f32 unless `T` says otherwise: fusion holds the maps in f16, as they are
+/// stored (half the bytes to keep, spill and sample; [`Frame::load_features_f16`]).
 #[derive(Clone, Debug)]
-pub struct FeatureMap {
+pub struct FeatureMap<T = f32> {
     pub width: usize,
     pub height: usize,
     pub dim: usize,
-    pub data: Vec<f32>,
+    pub data: Vec<T>,
 }
 
-impl FeatureMap {
-    pub fn cell(&self, row: usize, col: usize) -> &[f32] {
+impl<T> FeatureMap<T> {
+    pub fn cell(&self, row: usize, col: usize) -> &[T] {
         let at = (row * self.width + col) * self.dim;
         &self.data[at..at + self.dim]
-    }
-
-    /// Bilinear sample at image pixel `(u, v)` (continuous, pixel centres at +0.5) of an
-    /// image `image_w x image_h`, into `out`. Cell centres sit at the middle of the pixels
-    /// they cover; outside the outermost centres the border cells are held.
-    #[inline]
-    pub fn sample_bilinear(&self, u: f64, v: f64, image_w: u32, image_h: u32, out: &mut [f32]) {
-        out.fill(0.0);
-        self.add_bilinear(u, v, image_w, image_h, 1.0, out);
-    }
-
-    /// `out += weight * sample_bilinear(u, v, ...)`, in one pass.
-    pub fn add_bilinear(
-        &self,
-        u: f64,
-        v: f64,
-        image_w: u32,
-        image_h: u32,
-        weight: f32,
-        out: &mut [f32],
-    ) {
-        self.add_taps(self.bilinear_taps(u, v, image_w, image_h), weight, out);
     }
 
     /// The four bilinear taps of image pixel `(u, v)`: cells `[(y0, x0), (y0, x1),
@@ -87,6 +68,30 @@ impl FeatureMap {
             ],
         }
     }
+}
+
+impl<T: Copy + Into<f32>> FeatureMap<T> {
+    /// Bilinear sample at image pixel `(u, v)` (continuous, pixel centres at +0.5) of an
+    /// image `image_w x image_h`, into `out`. Cell centres sit at the middle of the pixels
+    /// they cover; outside the outermost centres the border cells are held.
+    #[inline]
+    pub fn sample_bilinear(&self, u: f64, v: f64, image_w: u32, image_h: u32, out: &mut [f32]) {
+        out.fill(0.0);
+        self.add_bilinear(u, v, image_w, image_h, 1.0, out);
+    }
+
+    /// `out += weight * sample_bilinear(u, v, ...)`, in one pass.
+    pub fn add_bilinear(
+        &self,
+        u: f64,
+        v: f64,
+        image_w: u32,
+        image_h: u32,
+        weight: f32,
+        out: &mut [f32],
+    ) {
+        self.add_taps(self.bilinear_taps(u, v, image_w, image_h), weight, out);
+    }
 
     /// `out += weight * (the taps' blend of the cells)`, the four cells' slices zipped so
     /// that the loop vectorises.
@@ -94,8 +99,8 @@ impl FeatureMap {
     pub fn add_taps(&self, taps: BilinearTaps, weight: f32, out: &mut [f32]) {
         let [w00, w01, w10, w11] = taps.weights.map(|w| w * weight);
         let [a, b, c, d] = taps.cells.map(|(r, col)| self.cell(r, col));
-        for ((((o, a), b), c), d) in out.iter_mut().zip(a).zip(b).zip(c).zip(d) {
-            *o += w00 * a + w01 * b + w10 * c + w11 * d;
+        for ((((o, &a), &b), &c), &d) in out.iter_mut().zip(a).zip(b).zip(c).zip(d) {
+            *o += w00 * a.into() + w01 * b.into() + w10 * c.into() + w11 * d.into();
         }
     }
 }
@@ -168,9 +173,13 @@ fn decode_png(path: &Path, access: &Access) -> Result<(png::OutputInfo, Vec<u8>)
 impl Frame {
     /// An `.npy` of this frame through its access rules: the first `image_dims` axes are
     /// pixels, capped like any image's.
-    fn read_npy(&self, path: &Path, image_dims: usize) -> Result<npy::NpyArray, SceneError> {
+    fn read_npy<T: npy::NpyFloat>(
+        &self,
+        path: &Path,
+        image_dims: usize,
+    ) -> Result<npy::NpyArray<T>, SceneError> {
         let file = self.access.open(path)?;
-        npy::read_f32_file(file, path, |shape| {
+        npy::read_float_file(file, path, |shape| {
             let pixels = shape.iter().take(image_dims).product::<usize>() as u64;
             if pixels > self.access.max_pixels() {
                 return Err(format!(
@@ -237,7 +246,7 @@ impl Frame {
                 }
             }
             "npy" => {
-                let array = self.read_npy(path, 1).map_err(in_frame)?;
+                let array = self.read_npy::<f32>(path, 1).map_err(in_frame)?;
                 let (h, w) = match array.shape.as_slice() {
                     [h, w] | [h, w, 1] => (*h, *w),
                     s => {
@@ -288,12 +297,28 @@ impl Frame {
     /// The frame's dense feature map, `(h, w, D)` f16/f32. NaN or infinite values are an
     /// error (a broken feature extractor), as is a width `expected_dim` does not match.
     pub fn load_features(&self, expected_dim: Option<usize>) -> Result<FeatureMap, SceneError> {
+        self.load_features_as(expected_dim)
+    }
+
+    /// [`load_features`](Self::load_features) kept in f16: an f16 file as it is stored,
+    /// wider ones rounded to f16 (a volume's features are f16 anyway).
+    pub fn load_features_f16(
+        &self,
+        expected_dim: Option<usize>,
+    ) -> Result<FeatureMap<half::f16>, SceneError> {
+        self.load_features_as(expected_dim)
+    }
+
+    fn load_features_as<T: npy::NpyFloat + std::fmt::Display>(
+        &self,
+        expected_dim: Option<usize>,
+    ) -> Result<FeatureMap<T>, SceneError> {
         let path = self
             .feature_path
             .as_ref()
             .ok_or_else(|| self.error("has no feature_file_path"))?;
         let array = self
-            .read_npy(path, 2)
+            .read_npy::<T>(path, 2)
             .map_err(|e| self.error(e.to_string()))?;
         let [h, w, dim] = array.shape[..] else {
             return Err(self.error(format!(
@@ -317,7 +342,11 @@ impl Frame {
                 path.display()
             )));
         }
-        if let Some(i) = array.data.iter().position(|v| !v.is_finite()) {
+        if let Some(i) = array
+            .data
+            .iter()
+            .position(|v| !npy::NpyFloat::is_finite(*v))
+        {
             let (cell, channel) = (i / dim, i % dim);
             return Err(self.error(format!(
                 "{}: feature value at row {}, column {}, channel {channel} is {} (NaN/inf); re-extract this frame's features",

@@ -10,11 +10,12 @@ use npyz::WriterBuilder;
 
 use super::SceneError;
 
-/// A float array read from `.npy`, converted to f32, in C (row-major) order.
+/// A float array read from `.npy`, converted to `T` (f32 unless asked), in C
+/// (row-major) order.
 #[derive(Clone, Debug)]
-pub struct NpyArray {
+pub struct NpyArray<T = f32> {
     pub shape: Vec<usize>,
-    pub data: Vec<f32>,
+    pub data: Vec<T>,
     /// The file's element type without its byte-order mark (`f2`, `f4`, `f8`).
     pub dtype: String,
 }
@@ -90,6 +91,45 @@ pub fn read_f32(path: &Path) -> Result<NpyArray, SceneError> {
     read_f32_file(file, path, |_| Ok(()))
 }
 
+/// The element types an `.npy` float array may be read as: f32, or f16 (feature maps,
+/// which are f16 on disk and stay so in memory, without a widened copy).
+pub trait NpyFloat: Copy + npyz::Deserialize + 'static {
+    fn from_f16(v: f16) -> Self;
+    fn from_f32(v: f32) -> Self;
+    fn from_f64(v: f64) -> Self;
+    fn is_finite(self) -> bool;
+}
+
+impl NpyFloat for f32 {
+    fn from_f16(v: f16) -> f32 {
+        v.to_f32()
+    }
+    fn from_f32(v: f32) -> f32 {
+        v
+    }
+    fn from_f64(v: f64) -> f32 {
+        v as f32
+    }
+    fn is_finite(self) -> bool {
+        f32::is_finite(self)
+    }
+}
+
+impl NpyFloat for f16 {
+    fn from_f16(v: f16) -> f16 {
+        v
+    }
+    fn from_f32(v: f32) -> f16 {
+        f16::from_f32(v)
+    }
+    fn from_f64(v: f64) -> f16 {
+        f16::from_f64(v)
+    }
+    fn is_finite(self) -> bool {
+        f16::is_finite(self)
+    }
+}
+
 /// [`read_f32`] from an opened `file` (`path` names it in errors); `check_shape` may
 /// refuse the header's shape before any data is read.
 pub fn read_f32_file(
@@ -97,22 +137,37 @@ pub fn read_f32_file(
     path: &Path,
     check_shape: impl FnOnce(&[usize]) -> Result<(), String>,
 ) -> Result<NpyArray, SceneError> {
+    read_float_file(file, path, check_shape)
+}
+
+/// [`read_f32_file`], converting to `T` (a file of `T` is read without conversion).
+pub fn read_float_file<T: NpyFloat>(
+    file: File,
+    path: &Path,
+    check_shape: impl FnOnce(&[usize]) -> Result<(), String>,
+) -> Result<NpyArray<T>, SceneError> {
     let (npy, shape, dtype) = open_file(file, path)?;
     check_shape(&shape).map_err(|reason| bad(path, reason))?;
     let read_err = |e: std::io::Error| bad(path, format!("array data unreadable ({dtype}): {e}"));
-    let data: Vec<f32> = match dtype.as_str() {
+    // `map` into the same type reuses the vector in place.
+    let data: Vec<T> = match dtype.as_str() {
         "f2" => npy
             .into_vec::<f16>()
             .map_err(read_err)?
             .into_iter()
-            .map(f16::to_f32)
+            .map(T::from_f16)
             .collect(),
-        "f4" => npy.into_vec::<f32>().map_err(read_err)?,
+        "f4" => npy
+            .into_vec::<f32>()
+            .map_err(read_err)?
+            .into_iter()
+            .map(T::from_f32)
+            .collect(),
         "f8" => npy
             .into_vec::<f64>()
             .map_err(read_err)?
             .into_iter()
-            .map(|v| v as f32)
+            .map(T::from_f64)
             .collect(),
         _ => {
             return Err(bad(

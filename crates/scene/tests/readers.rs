@@ -318,3 +318,40 @@ fn headers_claiming_more_than_the_file_holds_or_the_pixel_cap_allows_are_refused
         .load_depth()
         .unwrap();
 }
+
+#[test]
+fn features_load_as_f16_verbatim_from_f16_files_and_rounded_from_wider_ones() {
+    let dir = tempfile::tempdir().unwrap();
+    small_scene(dir.path());
+    let scene = read_scene(dir.path()).unwrap();
+    // The generated features are f16 on disk: the f16 map holds exactly their bits.
+    let wide = scene.frames[0].load_features(None).unwrap();
+    let half = scene.frames[0].load_features_f16(None).unwrap();
+    assert_eq!(
+        (half.width, half.height, half.dim),
+        (wide.width, wide.height, wide.dim)
+    );
+    assert!(
+        half.data
+            .iter()
+            .zip(&wide.data)
+            .all(|(h, w)| h.to_f32() == *w)
+    );
+    // An f32 file is rounded to the nearest f16; a NaN is refused as in f32.
+    let path = dir.path().join("features/frame_00001.npy");
+    let values: Vec<f32> = (0..2 * 3 * 4).map(|i| 0.1 + i as f32 / 3.0).collect();
+    npy::write_f32(&path, &[2, 3, 4], &values).unwrap();
+    let rounded = scene.frames[1].load_features_f16(None).unwrap();
+    assert_eq!((rounded.height, rounded.width, rounded.dim), (2, 3, 4));
+    for (h, v) in rounded.data.iter().zip(&values) {
+        assert_eq!(*h, ::half::f16::from_f32(*v));
+    }
+    let mut broken = values.clone();
+    broken[5] = f32::NAN;
+    npy::write_f32(&path, &[2, 3, 4], &broken).unwrap();
+    let err = scene.frames[1]
+        .load_features_f16(None)
+        .unwrap_err()
+        .to_string();
+    assert!(err.contains("NaN") && err.contains("channel 1"), "{err}");
+}

@@ -81,7 +81,9 @@ impl FusingFloors {
             width: 2,
             height: 2,
             dim,
-            data: (0..4 * dim).map(|i| (i % 7) as f32 * 0.1).collect(),
+            data: (0..4 * dim)
+                .map(|i| half::f16::from_f32((i % 7) as f32 * 0.1))
+                .collect(),
         };
         let taps = map.bilinear_taps(1.0, 1.0, 2, 2);
         let per_thread = 400_000usize;
