@@ -41,38 +41,45 @@ fn tile_margin(options: &GeometryOptions) -> i32 {
 /// Also how far a tile owns cells of nodes without voxels.
 pub(crate) const RENDER_REACH: i32 = 4;
 
-/// Marks and integrates `levels` over the frames that can see them.
-fn build_tsdf(
+/// The frames that may see the box `(lo, hi)`.
+fn frames_seeing(store: &FrameStore, (lo, hi): (DVec3, DVec3)) -> Vec<usize> {
+    let frames = &store.scene().frames;
+    (0..frames.len())
+        .filter(|&k| frames[k].may_see_box(lo, hi))
+        .collect()
+}
+
+/// Reports a TSDF stage at frame `k` of the scene (of a tile's, with `at`; without, as
+/// the multi-tile first pass's one stage, [`Stage::TsdfWeights`]).
+fn tsdf_progress(run: &Run, at: Option<TileAt>, stage: Stage, k: usize, frames: usize) {
+    (run.progress)(Progress {
+        stage: if at.is_none() {
+            Stage::TsdfWeights
+        } else {
+            stage
+        },
+        done: k as u64,
+        total: frames as u64,
+        voxels: at.map_or(0, |a| a.voxels),
+        tile: at.map_or(0, |a| a.index as u64),
+        tiles: at.map_or(1, |a| a.count as u64),
+        training: None,
+    })
+}
+
+/// Marks the cells of `levels` that the rays of frames `seen` cross near their surface.
+/// Marking stays on the CPU (a hash set of cells).
+fn mark_tsdf(
     store: &mut FrameStore,
     levels: &mut [geometry::TsdfGrid],
-    region: (DVec3, DVec3),
+    seen: &[usize],
     at: Option<TileAt>,
     run: &Run,
 ) -> Result<(), FusionError> {
-    let (lo, hi) = region;
-    let frames = &store.scene().frames;
-    let seen: Vec<usize> = (0..frames.len())
-        .filter(|&k| frames[k].may_see_box(lo, hi))
-        .collect();
-    let progress = |stage: Stage, k: usize| {
-        (run.progress)(Progress {
-            stage: if at.is_none() {
-                Stage::TsdfWeights
-            } else {
-                stage
-            },
-            done: k as u64,
-            total: frames.len() as u64,
-            voxels: at.map_or(0, |a| a.voxels),
-            tile: at.map_or(0, |a| a.index as u64),
-            tiles: at.map_or(1, |a| a.count as u64),
-            training: None,
-        })
-    };
-    // Marking stays on the CPU (a hash set of cells); integration runs on the backend.
-    for &k in &seen {
+    let frames = store.scene().frames.len();
+    for &k in seen {
         run.check_cancelled()?;
-        progress(Stage::TsdfMarking, k);
+        tsdf_progress(run, at, Stage::TsdfMarking, k, frames);
         let depth = store.depth(k)?;
         if let Some(median) = store.median_depth(k, &depth) {
             let frame = &store.scene().frames[k];
@@ -81,11 +88,23 @@ fn build_tsdf(
                 .for_each(|l| l.allocate_with_median(frame, &depth, median));
         }
     }
+    Ok(())
+}
+
+/// Integrates the marked `levels` from frames `seen`, on the geometry backend.
+fn integrate_tsdf(
+    store: &mut FrameStore,
+    levels: &mut [geometry::TsdfGrid],
+    seen: &[usize],
+    at: Option<TileAt>,
+    run: &Run,
+) -> Result<(), FusionError> {
+    let frames = store.scene().frames.len();
     levels.iter_mut().for_each(|l| l.prepare());
     let mut batch = run.geometry.begin_tsdf(levels)?;
-    for &k in &seen {
+    for &k in seen {
         run.check_cancelled()?;
-        progress(Stage::TsdfIntegrating, k);
+        tsdf_progress(run, at, Stage::TsdfIntegrating, k, frames);
         let depth = store.depth(k)?;
         batch.add_view(&store.scene().frames[k], &depth)?;
     }
@@ -117,8 +136,33 @@ pub(crate) fn integrate_tiles(
     let fine_levels = (g.levels - 1) as usize;
     let mut histograms = vec![geometry::WeightHistogram::default(); fine_levels];
     let mut saved = Vec::with_capacity(tiles.len());
+    // Every view marks the scene's cells once; each tile takes its part (marking tile
+    // by tile walked the rays into each tile's margin again, and read every view's depth
+    // once more per tile: on the 200-view room, 2.9 of its 4.3 s of TSDF).
+    let margin = tile_margin(g);
+    let scene_bounds = tile_bounds(
+        &grid.root,
+        grid.voxel_size,
+        CellBox::ALL,
+        grid.voxel_size * f64::from(margin),
+    );
+    let mut scene = geometry::tsdf_levels(
+        grid.root.origin,
+        grid.voxel_size,
+        g,
+        CellBox::ALL,
+        Some(scene_bounds),
+    );
+    let seen = frames_seeing(store, scene_bounds);
+    mark_tsdf(store, &mut scene, &seen, None, run)?;
     for (t, tile) in tiles.iter().enumerate() {
-        let levels = tile_tsdf(store, grid, tile, None, run)?;
+        let (region, bounds) = tile_region(grid, tile, g);
+        let mut levels =
+            geometry::tsdf_levels(grid.root.origin, grid.voxel_size, g, region, Some(bounds));
+        for (level, scene_level) in levels.iter_mut().zip(&scene) {
+            level.mark_from(scene_level);
+        }
+        integrate_tsdf(store, &mut levels, &frames_seeing(store, bounds), None, run)?;
         for (l, (grid, histogram)) in levels.iter().zip(&mut histograms).enumerate() {
             let step = 1i32 << l;
             for (c, &w) in grid.corners().iter().zip(grid.weights()) {
@@ -150,6 +194,19 @@ pub(crate) struct SavedTsdf {
     levels: Vec<(u64, usize)>,
 }
 
+/// A tile's cells (with its margin) and the region (metres) they cover.
+fn tile_region(grid: &Grid, tile: &Tile, g: &GeometryOptions) -> (CellBox, (DVec3, DVec3)) {
+    let margin = tile_margin(g);
+    let region = tile.core.grown(margin);
+    let bounds = tile_bounds(
+        &grid.root,
+        grid.voxel_size,
+        region,
+        grid.voxel_size * f64::from(margin),
+    );
+    (region, bounds)
+}
+
 /// A tile's TSDF levels, marked and integrated from the frames that see its region.
 fn tile_tsdf(
     store: &mut FrameStore,
@@ -158,18 +215,14 @@ fn tile_tsdf(
     at: Option<TileAt>,
     run: &Run,
 ) -> Result<Vec<geometry::TsdfGrid>, FusionError> {
-    let Grid {
-        root, voxel_size, ..
-    } = grid;
-    let voxel_size = *voxel_size;
     let g = &run.options.geometry;
-    let margin = tile_margin(g);
-    let region = tile.core.grown(margin);
-    let bounds = tile_bounds(root, voxel_size, region, voxel_size * f64::from(margin));
+    let (region, bounds) = tile_region(grid, tile, g);
     // A single tile marks everything, as the whole-scene method does.
     let limit = (region != CellBox::ALL).then_some(bounds);
-    let mut levels = geometry::tsdf_levels(root.origin, voxel_size, g, region, limit);
-    build_tsdf(store, &mut levels, bounds, at, run)?;
+    let mut levels = geometry::tsdf_levels(grid.root.origin, grid.voxel_size, g, region, limit);
+    let seen = frames_seeing(store, bounds);
+    mark_tsdf(store, &mut levels, &seen, at, run)?;
+    integrate_tsdf(store, &mut levels, &seen, at, run)?;
     Ok(levels)
 }
 

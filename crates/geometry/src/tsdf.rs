@@ -463,6 +463,49 @@ impl TsdfGrid {
         self.marked_changed = true;
     }
 
+    /// Marks the cells of this grid's region that `scene` marked: `scene` is a grid of
+    /// the same lattice whose region holds this one's (a whole scene, marked once from
+    /// every view), so that a scene fused in tiles walks each view's rays once rather
+    /// than once per tile. The cells are those this grid would have marked itself from
+    /// the views `scene` was marked from, when its limit was `scene`'s or wider: a cell
+    /// is marked by a pixel whose surface lies within the band of it, which the skip
+    /// tests of [`allocate_with_median`](Self::allocate_with_median) never drop.
+    pub fn mark_from(&mut self, scene: &TsdfGrid) {
+        assert!(
+            self.voxel_size == scene.voxel_size && self.origin == scene.origin,
+            "TsdfGrid::mark_from: another lattice"
+        );
+        let region = self.region;
+        let mut part = FxHashMap::default();
+        for (&brick, &mask) in &scene.marked {
+            // A brick is the 4 x 4 x 4 cells from `base`.
+            let base = unmorton(brick << 6);
+            let (lo, hi) = (base, base.map(|v| v + 4));
+            if (0..3).any(|a| hi[a] <= region.lo[a] || lo[a] >= region.hi[a]) {
+                continue;
+            }
+            let kept = if (0..3).all(|a| region.lo[a] <= lo[a] && hi[a] <= region.hi[a]) {
+                mask
+            } else {
+                let mut kept = 0u64;
+                let mut bits = mask;
+                while bits != 0 {
+                    let bit = bits.trailing_zeros() as u64;
+                    bits &= bits - 1;
+                    if region.contains(unmorton((brick << 6) | bit)) {
+                        kept |= 1 << bit;
+                    }
+                }
+                kept
+            };
+            if kept != 0 {
+                *part.entry(brick).or_default() |= kept;
+            }
+        }
+        self.marked = merge_bricks(std::mem::take(&mut self.marked), part);
+        self.marked_changed = true;
+    }
+
     /// Turns marked cells into corners; `integrate` calls it when needed.
     pub fn prepare(&mut self) {
         self.build_corners();
@@ -655,6 +698,7 @@ impl TsdfGrid {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::CellBox;
 
     #[test]
     fn marked_cells_become_exactly_their_corners_in_morton_order() {
@@ -751,5 +795,72 @@ mod tests {
         );
         let keys: Vec<u64> = unique.iter().map(morton).collect();
         assert!(keys.windows(2).all(|w| w[0] < w[1]));
+    }
+
+    #[test]
+    fn a_tile_marked_from_the_marked_scene_equals_the_tile_marked_from_the_views() {
+        // Two views of a bumpy depth field (with holes), cells of 4 cm.
+        let views: Vec<(Frame, DepthMap)> = [DVec3::new(1.2, 1.7, 2.5), DVec3::new(0.4, 0.9, 2.2)]
+            .into_iter()
+            .map(|eye| {
+                let (w, h) = (64u32, 48u32);
+                let data = (0..w * h)
+                    .map(|i| {
+                        let (x, y) = ((i % w) as f32, (i / w) as f32);
+                        if i % 37 == 0 {
+                            f32::NAN
+                        } else {
+                            2.0 + 0.3 * (x / 7.0).sin() * (y / 5.0).cos()
+                        }
+                    })
+                    .collect();
+                let frame = Frame::looking_down_for_tests(eye, w, h, 50.0);
+                (
+                    frame,
+                    DepthMap {
+                        width: w,
+                        height: h,
+                        data,
+                    },
+                )
+            })
+            .collect();
+        let (origin, size, truncation) = (DVec3::new(-0.3, -0.2, -0.1), 0.04, 0.12);
+        let limit = (DVec3::new(-1.0, -1.0, -1.0), DVec3::new(3.0, 3.0, 1.0));
+        let mut scene =
+            TsdfGrid::new(origin, size, truncation).with_region(CellBox::ALL, Some(limit));
+        for (frame, depth) in &views {
+            scene.allocate(frame, depth);
+        }
+        // Tiles that split space with sides through bricks, with the limits fusion
+        // gives them.
+        let (far, lo) = (1000, [13, 22, 15]);
+        let tiles = [
+            ([-far, -far, -far], [lo[0], far, far]),
+            ([lo[0], -far, -far], [far, lo[1], far]),
+            ([lo[0], lo[1], -far], [far, far, lo[2]]),
+            ([lo[0], lo[1], lo[2]], [far, far, far]),
+        ];
+        let mut union = Vec::new();
+        for (lo, hi) in tiles {
+            let region = CellBox { lo, hi };
+            let (box_lo, box_hi) = region.metres(origin, size);
+            let tile_limit = Some((box_lo.max(limit.0), box_hi.min(limit.1)));
+            let mut direct =
+                TsdfGrid::new(origin, size, truncation).with_region(region, tile_limit);
+            for (frame, depth) in &views {
+                direct.allocate(frame, depth);
+            }
+            let mut part = TsdfGrid::new(origin, size, truncation).with_region(region, tile_limit);
+            part.mark_from(&scene);
+            direct.prepare();
+            part.prepare();
+            assert!(direct.len() > 200, "{} corners", direct.len());
+            assert_eq!(part.corners(), direct.corners());
+            union.extend_from_slice(part.corners());
+        }
+        scene.prepare();
+        sort_dedup_corners(&mut union);
+        assert_eq!(union, scene.corners(), "the tiles hold the scene's cells");
     }
 }
