@@ -136,13 +136,33 @@ impl FusionBackend for CpuFusion {
             chunk_bounds,
             dim,
             sums: BatchSums {
-                feature: vec![0.0; n * dim],
+                feature: zeroed_written(n * dim),
                 colour: vec![0.0; n * 3],
                 weight: vec![0.0; n],
             },
             samples: AtomicU64::new(0),
         }))
     }
+}
+
+/// `len` zeros, written rather than mapped: a zeroed allocation this large comes from
+/// fresh pages the kernel maps on first touch, and the fusion step's first touch of
+/// each is a read then a write (two faults a page, the second a copy-on-write that
+/// shoots down the other cores' TLB entries). Writing them here, on every thread,
+/// takes one fault a page, outside the sampling loop.
+fn zeroed_written(len: usize) -> Vec<f32> {
+    let mut values: Vec<f32> = Vec::with_capacity(len);
+    values
+        .spare_capacity_mut()
+        .par_chunks_mut(1 << 16)
+        .for_each(|chunk| {
+            chunk.iter_mut().for_each(|v| {
+                v.write(0.0);
+            })
+        });
+    // SAFETY: every element up to `len` was written just above.
+    unsafe { values.set_len(len) };
+    values
 }
 
 struct CpuBatch<'a> {
