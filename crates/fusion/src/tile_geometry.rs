@@ -67,6 +67,25 @@ fn tsdf_progress(run: &Run, at: Option<TileAt>, stage: Stage, k: usize, frames: 
     })
 }
 
+/// Calls `view(store, k, depth)` for each frame `k` of `seen` in order, reporting
+/// `stage` and checking for cancellation before each.
+fn each_view(
+    store: &mut FrameStore,
+    seen: &[usize],
+    (stage, at): (Stage, Option<TileAt>),
+    run: &Run,
+    mut view: impl FnMut(&mut FrameStore, usize, &lesv_scene::DepthMap) -> Result<(), FusionError>,
+) -> Result<(), FusionError> {
+    let frames = store.scene().frames.len();
+    for &k in seen {
+        run.check_cancelled()?;
+        tsdf_progress(run, at, stage, k, frames);
+        let depth = store.depth(k)?;
+        view(store, k, &depth)?;
+    }
+    Ok(())
+}
+
 /// Marks the cells of `levels` that the rays of frames `seen` cross near their surface.
 /// Marking stays on the CPU (a hash set of cells).
 fn mark_tsdf(
@@ -76,19 +95,21 @@ fn mark_tsdf(
     at: Option<TileAt>,
     run: &Run,
 ) -> Result<(), FusionError> {
-    let frames = store.scene().frames.len();
-    for &k in seen {
-        run.check_cancelled()?;
-        tsdf_progress(run, at, Stage::TsdfMarking, k, frames);
-        let depth = store.depth(k)?;
-        if let Some(median) = store.median_depth(k, &depth) {
-            let frame = &store.scene().frames[k];
-            levels
-                .iter_mut()
-                .for_each(|l| l.allocate_with_median(frame, &depth, median));
-        }
-    }
-    Ok(())
+    each_view(
+        store,
+        seen,
+        (Stage::TsdfMarking, at),
+        run,
+        |store, k, depth| {
+            if let Some(median) = store.median_depth(k, depth) {
+                let frame = &store.scene().frames[k];
+                levels
+                    .iter_mut()
+                    .for_each(|l| l.allocate_with_median(frame, depth, median));
+            }
+            Ok(())
+        },
+    )
 }
 
 /// Integrates the marked `levels` from frames `seen`, on the geometry backend.
@@ -99,15 +120,15 @@ fn integrate_tsdf(
     at: Option<TileAt>,
     run: &Run,
 ) -> Result<(), FusionError> {
-    let frames = store.scene().frames.len();
     levels.iter_mut().for_each(|l| l.prepare());
     let mut batch = run.geometry.begin_tsdf(levels)?;
-    for &k in seen {
-        run.check_cancelled()?;
-        tsdf_progress(run, at, Stage::TsdfIntegrating, k, frames);
-        let depth = store.depth(k)?;
-        batch.add_view(&store.scene().frames[k], &depth)?;
-    }
+    each_view(
+        store,
+        seen,
+        (Stage::TsdfIntegrating, at),
+        run,
+        |store, k, depth| batch.add_view(&store.scene().frames[k], depth),
+    )?;
     batch.finish()
 }
 
