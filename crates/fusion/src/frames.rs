@@ -42,7 +42,9 @@ impl FrameData {
     }
 
     pub(crate) fn bytes(&self) -> usize {
-        self.depth.data.len() * 4 + self.features.data.len() * 2 + self.rgb.data.len() * 3
+        size_of_val(self.depth.data.as_slice())
+            + size_of_val(self.features.data.as_slice())
+            + size_of_val(self.rgb.data.as_slice())
     }
 }
 
@@ -321,9 +323,9 @@ impl<'a> FrameStore<'a> {
         read(offset, bytemuck::cast_slice_mut(&mut depth))?;
         offset += at.depth_bytes();
         read(offset, bytemuck::cast_slice_mut(&mut ranges))?;
-        offset += ranges.len() as u64 * 8;
+        offset += size_of_val(ranges.as_slice()) as u64;
         read(offset, bytemuck::cast_slice_mut(&mut features))?;
-        offset += features.len() as u64 * 2;
+        offset += size_of_val(features.as_slice()) as u64;
         read(offset, bytemuck::cast_slice_mut(&mut rgb))?;
         Ok(FrameData {
             valid_pixels: at.valid_pixels,

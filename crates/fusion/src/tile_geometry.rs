@@ -132,9 +132,14 @@ fn integrate_tsdf(
     batch.finish()
 }
 
-/// The region (metres) a tile's TSDF covers, clamped to the scene's root cube and margin.
-fn tile_bounds(root: &RootCube, voxel_size: f64, cells: CellBox, margin: f64) -> (DVec3, DVec3) {
-    let (lo, hi) = cells.metres(root.origin, voxel_size);
+/// The region (metres) a TSDF over `cells` covers, clamped to the scene's root cube
+/// grown by the tile margin.
+fn tsdf_bounds(grid: &Grid, cells: CellBox, g: &GeometryOptions) -> (DVec3, DVec3) {
+    let Grid {
+        root, voxel_size, ..
+    } = grid;
+    let margin = voxel_size * f64::from(tile_margin(g));
+    let (lo, hi) = cells.metres(root.origin, *voxel_size);
     let (root_lo, root_hi) = (
         root.origin - DVec3::splat(margin),
         root.origin + DVec3::splat(root.root_size + margin),
@@ -160,13 +165,7 @@ pub(crate) fn integrate_tiles(
     // Every view marks the scene's cells once; each tile takes its part (marking tile
     // by tile walked the rays into each tile's margin again, and read every view's depth
     // once more per tile: on the 200-view room, 2.9 of its 4.3 s of TSDF).
-    let margin = tile_margin(g);
-    let scene_bounds = tile_bounds(
-        &grid.root,
-        grid.voxel_size,
-        CellBox::ALL,
-        grid.voxel_size * f64::from(margin),
-    );
+    let scene_bounds = tsdf_bounds(grid, CellBox::ALL, g);
     let mut scene = geometry::tsdf_levels(
         grid.root.origin,
         grid.voxel_size,
@@ -217,15 +216,8 @@ pub(crate) struct SavedTsdf {
 
 /// A tile's cells (with its margin) and the region (metres) they cover.
 fn tile_region(grid: &Grid, tile: &Tile, g: &GeometryOptions) -> (CellBox, (DVec3, DVec3)) {
-    let margin = tile_margin(g);
-    let region = tile.core.grown(margin);
-    let bounds = tile_bounds(
-        &grid.root,
-        grid.voxel_size,
-        region,
-        grid.voxel_size * f64::from(margin),
-    );
-    (region, bounds)
+    let region = tile.core.grown(tile_margin(g));
+    (region, tsdf_bounds(grid, region, g))
 }
 
 /// A tile's TSDF levels, marked and integrated from the frames that see its region.
@@ -233,7 +225,7 @@ fn tile_tsdf(
     store: &mut FrameStore,
     grid: &Grid,
     tile: &Tile,
-    at: Option<TileAt>,
+    at: TileAt,
     run: &Run,
 ) -> Result<Vec<geometry::TsdfGrid>, FusionError> {
     let g = &run.options.geometry;
@@ -242,8 +234,8 @@ fn tile_tsdf(
     let limit = (region != CellBox::ALL).then_some(bounds);
     let mut levels = geometry::tsdf_levels(grid.root.origin, grid.voxel_size, g, region, limit);
     let seen = frames_seeing(store, bounds);
-    mark_tsdf(store, &mut levels, &seen, at, run)?;
-    integrate_tsdf(store, &mut levels, &seen, at, run)?;
+    mark_tsdf(store, &mut levels, &seen, Some(at), run)?;
+    integrate_tsdf(store, &mut levels, &seen, Some(at), run)?;
     Ok(levels)
 }
 
@@ -294,7 +286,7 @@ pub(crate) fn tile_geometry(
     let root = &grid.root;
     let levels = match saved {
         Some((spill, saved)) => load_tsdf(spill, saved, root, grid.voxel_size, g)?,
-        None => tile_tsdf(store, grid, tile, Some(at), run)?,
+        None => tile_tsdf(store, grid, tile, at, run)?,
     };
     (run.progress)(at.progress(Stage::Meshing, 0, 1));
     let field = match taus {

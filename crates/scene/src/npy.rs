@@ -88,7 +88,7 @@ pub fn header(path: &Path) -> Result<(Vec<usize>, String), SceneError> {
 
 pub fn read_f32(path: &Path) -> Result<NpyArray, SceneError> {
     let file = File::open(path).map_err(|e| SceneError::io(path, e))?;
-    read_f32_file(file, path, |_| Ok(()))
+    read_float_file(file, path, |_| Ok(()))
 }
 
 /// The element types an `.npy` float array may be read as: f32, or f16 (feature maps,
@@ -130,17 +130,9 @@ impl NpyFloat for f16 {
     }
 }
 
-/// [`read_f32`] from an opened `file` (`path` names it in errors); `check_shape` may
-/// refuse the header's shape before any data is read.
-pub fn read_f32_file(
-    file: File,
-    path: &Path,
-    check_shape: impl FnOnce(&[usize]) -> Result<(), String>,
-) -> Result<NpyArray, SceneError> {
-    read_float_file(file, path, check_shape)
-}
-
-/// [`read_f32_file`], converting to `T` (a file of `T` is read without conversion).
+/// A float array from an opened `file` (`path` names it in errors), converted to `T`
+/// (a file of `T` is read without conversion); `check_shape` may refuse the header's
+/// shape before any data is read.
 pub fn read_float_file<T: NpyFloat>(
     file: File,
     path: &Path,
