@@ -359,9 +359,11 @@ impl Catalog {
                 }
                 Err(reason) => {
                     tracing::error!(scene = %id, error = %reason, "scene cannot be served");
+                    // Broken first, then gone: a query between the two steps must find
+                    // it broken (DATA_LOSS), never missing.
+                    self.broken.insert(id.clone(), (reason, stamp));
                     self.scenes.remove(&id);
                     self.cold.remove(&id);
-                    self.broken.insert(id, (reason, stamp));
                 }
             }
         }
@@ -484,7 +486,6 @@ impl Catalog {
                 self.scenes.insert(id.to_string(), Arc::new(scene));
             }
             Err(reason) => {
-                self.scenes.remove(id);
                 let has_store = self.store.read().unwrap().is_some();
                 match local_version(&current.dir).filter(|_| has_store) {
                     // A copy of a store scene: the store still has the good bytes.
@@ -505,10 +506,14 @@ impl Catalog {
                                 last_used: current.last_used.load(Ordering::Relaxed),
                             },
                         );
+                        // Unloaded before removed: the next query fetches it.
+                        self.scenes.remove(id);
                     }
                     None => {
                         tracing::error!(scene = %id, error = %reason, "scene failed its checks; answering DATA_LOSS");
+                        // Broken before removed, as in `refresh`.
                         self.broken.insert(id.to_string(), (reason, stamp));
+                        self.scenes.remove(id);
                     }
                 }
             }
