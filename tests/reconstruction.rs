@@ -414,6 +414,9 @@ fn the_depth_free_room_is_labelled_well_above_chance_next_to_its_depth_given_twi
         serde_json::from_str(&fuse(&mono.scene, &mono.data, "mono", &train)).unwrap();
     assert_eq!(mono_report["reconstruction"]["frames_with_prior"], 24);
     assert_eq!(report["reconstruction"]["frames_with_prior"], 0);
+    // Every view fits its prior to the field, so every view fuses the sharpened depth.
+    assert_eq!(mono_report["reconstruction"]["frames_depth_from_prior"], 24);
+    assert_eq!(report["reconstruction"]["frames_depth_from_prior"], 0);
     let given_server = Server::start(&given.data);
     let free_server = Server::start(&free.data);
     let mono_server = Server::start(&mono.data);
@@ -428,6 +431,10 @@ fn the_depth_free_room_is_labelled_well_above_chance_next_to_its_depth_given_twi
     assert!(with_depth > 0.45, "{with_depth}");
     assert!(without > MIN_DEPTH_FREE_MIOU, "{without}");
     assert!(with_prior > MIN_DEPTH_FREE_MIOU, "{with_prior}");
+    // The prior's sharp depth is what fusion takes: it labels markedly better than the
+    // field's depth alone (0.466 against 0.384 when this was written; without the
+    // sharpening the prior gave about 0.37).
+    assert!(with_prior > without + 0.04, "{with_prior} vs {without}");
     // The prior's work is the depth: against the twin's true depth maps (the same
     // cameras), the rendered depth is markedly closer with it than without.
     let (plain, guided) = (

@@ -217,7 +217,7 @@ fn reconstruct_depth(
         other => FusionError::Invalid(format!("reconstruction: {other}")),
     };
     if let Some(dir) = &options.svraster {
-        return lesv_radiance::reconstruct::from_field(scene, dir, &reconstruction, work_dir)
+        return lesv_radiance::reconstruct::from_field(scene, dir, &reconstruction, mono, work_dir)
             .map_err(map);
     }
     let on_iteration = |s: lesv_radiance::TrainStatus| {

@@ -91,6 +91,106 @@ impl Alignment {
     }
 }
 
+/// How far (relative) a view's aligned prior may stray from the field's depth at a pixel
+/// and still be the depth fusion takes there ([`depth_from_prior`]): wider than the
+/// prior's own smooth errors after alignment (a few per cent), narrower than where a
+/// monocular model is plainly wrong (a mirror, a window, a thin object missed).
+pub const PRIOR_DEPTH_TOLERANCE: f32 = 0.25;
+
+/// Fewest pixels with both a field depth and a prediction that a view's fit needs.
+const MIN_FIT_PIXELS: usize = 64;
+
+/// `x ~ a * y + b` by least squares on `pairs` `(x, y)`, refitted three times on the 80 %
+/// of pairs nearest the last line: the field's floaters and the prior's wrong regions
+/// are the far residuals, and must not set the line. `None` with too few pairs, a
+/// degenerate fit, or a scale that is not positive (the two disagree on which is near).
+pub fn fit_line_trimmed(pairs: &[(f32, f32)]) -> Option<(f64, f64)> {
+    if pairs.len() < MIN_FIT_PIXELS {
+        return None;
+    }
+    let solve = |kept: &mut dyn Iterator<Item = &(f32, f32)>| {
+        let (mut n, mut sx, mut sy, mut syy, mut sxy) = (0.0f64, 0.0, 0.0, 0.0, 0.0);
+        for &(x, y) in kept {
+            let (x, y) = (x as f64, y as f64);
+            n += 1.0;
+            sx += x;
+            sy += y;
+            syy += y * y;
+            sxy += x * y;
+        }
+        let det = n * syy - sy * sy;
+        // det = n^2 var(y): a prior that does not vary fits no line.
+        (det > 1e-9 * n * syy).then(|| {
+            let a = (n * sxy - sx * sy) / det;
+            (a, (sx - a * sy) / n)
+        })
+    };
+    let mut line = solve(&mut pairs.iter())?;
+    let mut residuals = vec![0f32; pairs.len()];
+    for _ in 0..3 {
+        let (a, b) = line;
+        for (r, &(x, y)) in residuals.iter_mut().zip(pairs) {
+            *r = (a * y as f64 + b - x as f64).abs() as f32;
+        }
+        let mut sorted = residuals.clone();
+        let cut = (sorted.len() * 4 / 5).min(sorted.len() - 1);
+        let limit = *sorted.select_nth_unstable_by(cut, f32::total_cmp).1;
+        line = solve(
+            &mut pairs
+                .iter()
+                .zip(&residuals)
+                .filter(|(_, r)| **r <= limit)
+                .map(|(p, _)| p),
+        )?;
+    }
+    (line.0.is_finite() && line.1.is_finite() && line.0 > 0.0).then_some(line)
+}
+
+/// A view's depth for fusion from its monocular prior, sharpened where the field is
+/// soft: the prior (inverse depth of unknown scale and shift, at the depth map's
+/// resolution) is mapped onto the field's inverse depth `field` by [`fit_line_trimmed`],
+/// and taken wherever it lies within [`PRIOR_DEPTH_TOLERANCE`] of the field's depth; the
+/// field's depth is kept elsewhere, and NaN (nothing there) wherever the field has none.
+///
+/// Why: a field trained for a few CPU minutes has voxels of 10 cm or more on a room's
+/// surfaces, so its depth is right in the large (the views agree on it) but rounds off
+/// edges and flattens objects into the walls behind them, while a monocular map is sharp
+/// in the small and wrong only smoothly across the view. `None` when the view cannot be
+/// fitted (too few pixels with both, or the two disagree on which way is near): the
+/// field's depth stands.
+pub fn depth_from_prior(field: &[f32], prior: &[f32]) -> Option<Vec<f32>> {
+    assert_eq!(
+        field.len(),
+        prior.len(),
+        "depth_from_prior: maps of two sizes"
+    );
+    let pairs: Vec<(f32, f32)> = field
+        .iter()
+        .zip(prior)
+        .filter(|(d, y)| d.is_finite() && **d > 0.0 && is_prediction(**y))
+        .map(|(d, y)| (1.0 / d, *y))
+        .collect();
+    let (a, b) = fit_line_trimmed(&pairs)?;
+    Some(
+        field
+            .iter()
+            .zip(prior)
+            .map(|(&d, &y)| {
+                let inverse = a * y as f64 + b;
+                if !(d.is_finite() && is_prediction(y) && inverse > 0.0) {
+                    return d;
+                }
+                let sharpened = (1.0 / inverse) as f32;
+                if (sharpened - d).abs() <= PRIOR_DEPTH_TOLERANCE * d {
+                    sharpened
+                } else {
+                    d
+                }
+            })
+            .collect(),
+    )
+}
+
 /// Whether a prior value marks a prediction (0 and non-finite values mark none).
 pub fn is_prediction(y: f32) -> bool {
     y.is_finite() && y > 0.0
@@ -240,5 +340,74 @@ mod tests {
         assert!((b.target(1.9) - 0.5).abs() < 0.01, "{b:?}");
         let mut odd = [3.0, 1.0, 2.0, 100.0, 2.5];
         assert_eq!(median(&mut odd), 2.5);
+    }
+
+    #[test]
+    fn a_prior_sharpens_the_field_where_they_agree_and_nowhere_else() {
+        // A 40 x 30 view: a floor receding from 2 to 3.5 m up the view, a box standing
+        // on it 0.6 m nearer. The field saw it soft (the box flattened 60 % of the way
+        // into what is behind, everything off by a smooth ±3 %); the prior is 2 x the
+        // true disparity + 0.3.
+        let (w, h) = (40usize, 30usize);
+        let truth: Vec<f32> = (0..w * h)
+            .map(|p| {
+                let (x, y) = (p % w, p / w);
+                let floor = 3.5 - 1.5 * y as f32 / h as f32;
+                if (12..28).contains(&x) && (8..22).contains(&y) {
+                    floor - 0.6
+                } else {
+                    floor
+                }
+            })
+            .collect();
+        let mut field: Vec<f32> = truth
+            .iter()
+            .enumerate()
+            .map(|(p, &t)| {
+                let (x, y) = (p % w, p / w);
+                let behind = 3.5 - 1.5 * y as f32 / h as f32;
+                let inside = (12..28).contains(&x) && (8..22).contains(&y);
+                let soft = if inside { t + 0.6 * (behind - t) } else { t };
+                soft * (1.0 + 0.03 * ((p % w) as f32 / w as f32 - 0.5))
+            })
+            .collect();
+        let mut prior: Vec<f32> = truth.iter().map(|t| 2.0 / t + 0.3).collect();
+        // Where the field saw nothing, nothing is made up; where the prior has no
+        // prediction, or is wildly wrong (a mirror's reflection), the field stands.
+        field[0] = f32::NAN;
+        prior[1] = 0.0;
+        prior[2] = 2.0 / 30.0 + 0.3;
+        let out = depth_from_prior(&field, &prior).unwrap();
+        assert!(out[0].is_nan());
+        assert_eq!((out[1], out[2]), (field[1], field[2]));
+        let worst = (3..w * h)
+            .map(|p| (out[p] - truth[p]).abs() / truth[p])
+            .fold(0f32, f32::max);
+        assert!(worst < 0.02, "worst relative error {worst}");
+        let field_worst = (3..w * h)
+            .map(|p| (field[p] - truth[p]).abs() / truth[p])
+            .fold(0f32, f32::max);
+        assert!(field_worst > 0.1, "{field_worst}");
+        // A prior inverted against the field, one that does not vary, or too few
+        // pixels: no fit, the field's depth stands.
+        let inverted: Vec<f32> = truth.iter().map(|t| 5.0 - 2.0 / t).collect();
+        assert!(depth_from_prior(&field, &inverted).is_none());
+        assert!(depth_from_prior(&field, &vec![1.0; w * h]).is_none());
+        assert!(depth_from_prior(&field[..40], &prior[..40]).is_none());
+    }
+
+    #[test]
+    fn the_trimmed_line_ignores_a_fifth_of_outliers() {
+        let mut pairs: Vec<(f32, f32)> = (0..500)
+            .map(|i| {
+                let y = 0.2 + 0.002 * i as f32;
+                (0.5 * y + 0.1, y)
+            })
+            .collect();
+        for p in pairs.iter_mut().step_by(6) {
+            p.0 = 20.0; // floaters before the camera
+        }
+        let (a, b) = fit_line_trimmed(&pairs).unwrap();
+        assert!((a - 0.5).abs() < 1e-4 && (b - 0.1).abs() < 1e-4, "{a} {b}");
     }
 }

@@ -47,6 +47,11 @@ pub struct ReconstructOptions {
     /// training and the trained field's PSNR on it is reported (0: train on all, as a
     /// build should; SVRaster's `test_every` is 8).
     pub hold_out_every: usize,
+    /// Frames with a monocular prior take their fusion depth from it, mapped onto the
+    /// field's depth per view, where the two agree ([`crate::prior::depth_from_prior`]);
+    /// off, fusion takes the field's median depth alone. Rendering only: a checkpoint
+    /// trained with either serves both.
+    pub depth_from_prior: bool,
     /// Where rays are composited while training (`auto`: a real GPU when there is one).
     /// Not part of what a checkpoint belongs to: training resumes on any device.
     #[serde(skip)]
@@ -64,6 +69,7 @@ impl Default for ReconstructOptions {
             checkpoint_every: 500,
             depth_width: 320,
             hold_out_every: 0,
+            depth_from_prior: true,
             device: ComputeDevice::Auto,
         }
     }
@@ -179,6 +185,9 @@ pub struct ReconstructReport {
     pub frames_rendered: usize,
     /// Frames trained with a monocular depth prior.
     pub frames_with_prior: usize,
+    /// Rendered frames whose fusion depth was sharpened by their prior
+    /// (`depth_from_prior`; a view the prior cannot be fitted to keeps the field's).
+    pub frames_depth_from_prior: usize,
     /// PSNR of the held-out frames (`hold_out_every`), dB.
     #[serde(skip_serializing_if = "Option::is_none")]
     pub held_out_psnr: Option<f32>,
@@ -468,9 +477,11 @@ pub fn reconstruct(
         .collect();
     let want = CheckpointState {
         iteration: 0,
-        // The device is not saved (serde skip), so a checkpoint compares as if on auto.
+        // The device is not saved (serde skip), so a checkpoint compares as if on auto;
+        // how depth is rendered afterwards does not change what trains.
         options: ReconstructOptions {
             device: ComputeDevice::default(),
+            depth_from_prior: true,
             ..options.clone()
         },
         scene: scene.dir.display().to_string(),
@@ -543,7 +554,7 @@ pub fn reconstruct(
     let field_dir = work_dir.join("field");
     let _ = std::fs::remove_dir_all(&field_dir);
     store::save(&field, &field_dir, true)?;
-    let (scene, frames_rendered) = with_rendered_depth(scene, &field, options, work_dir)?;
+    let rendered = with_rendered_depth(scene, &field, options, &priors, work_dir)?;
     for name in ["checkpoint", "checkpoint.old", "checkpoint.tmp"] {
         let _ = std::fs::remove_dir_all(work_dir.join(name));
     }
@@ -561,49 +572,87 @@ pub fn reconstruct(
         psnr: status.psnr,
         voxels: field.len(),
         field_bytes: field.bytes(),
-        frames_rendered,
+        frames_rendered: rendered.frames,
         frames_with_prior,
+        frames_depth_from_prior: rendered.from_prior,
         held_out_psnr,
         seconds: started.elapsed().as_secs_f64(),
         field_dir,
         device,
     };
     Ok(Reconstructed {
-        scene,
+        scene: rendered.scene,
         report,
         field,
     })
 }
 
+/// What [`with_rendered_depth`] made.
+pub struct RenderedDepth {
+    /// The scene, its depth-free frames pointing at their rendered depth.
+    pub scene: Scene,
+    /// Frames rendered.
+    pub frames: usize,
+    /// Of those, frames whose depth their prior sharpened.
+    pub from_prior: usize,
+}
+
 /// `scene` with each depth-free frame's depth rendered from `field` into
-/// `work_dir/depth/`.
+/// `work_dir/depth/`; `priors` (each frame's prior at its camera's resolution, as
+/// training takes them) sharpen it when `options.depth_from_prior`.
 pub fn with_rendered_depth(
     scene: &Scene,
     field: &Field,
     options: &ReconstructOptions,
+    priors: &[Option<Vec<f32>>],
     work_dir: &Path,
-) -> Result<(Scene, usize), ReconstructError> {
+) -> Result<RenderedDepth, ReconstructError> {
     let depth_dir = work_dir.join("depth");
     std::fs::create_dir_all(&depth_dir).map_err(|e| store::io(&depth_dir, e))?;
     let mut out = scene.clone();
-    let mut rendered = 0;
+    let (mut frames, mut from_prior) = (0, 0);
     let renderer = FieldRenderer::new(field, &options.train);
-    for frame in out.frames.iter_mut().filter(|f| f.depth_path.is_none()) {
-        let map = renderer.depth_map(frame, options.depth_width);
+    for (frame, prior) in out
+        .frames
+        .iter_mut()
+        .zip(priors)
+        .filter(|(f, _)| f.depth_path.is_none())
+    {
+        let mut map = renderer.depth_map(frame, options.depth_width);
+        if let Some(prior) = prior.as_ref().filter(|_| options.depth_from_prior) {
+            // The prior at the map's resolution (the same, up to `depth_width`).
+            let (w, h) = (frame.intrinsics.width, frame.intrinsics.height);
+            let camera_prior = DepthMap {
+                width: w,
+                height: h,
+                data: prior.clone(),
+            };
+            let prior = resample(&camera_prior, map.width, map.height);
+            if let Some(sharpened) = crate::prior::depth_from_prior(&map.data, &prior) {
+                map.data = sharpened;
+                from_prior += 1;
+            }
+        }
         let path = depth_dir.join(format!("{:06}.npy", frame.index));
         npy::write_f32(&path, &[map.height as usize, map.width as usize], &map.data)?;
         frame.depth_path = Some(path);
-        rendered += 1;
+        frames += 1;
     }
-    Ok((out, rendered))
+    Ok(RenderedDepth {
+        scene: out,
+        frames,
+        from_prior,
+    })
 }
 
 /// Depth for the frames without it, rendered from the field stored in `field_dir`
-/// (imported, or trained before) instead of training one.
+/// (imported, or trained before) instead of training one; sharpened by the frames'
+/// priors (their own, or `mono`'s) as [`reconstruct`] does.
 pub fn from_field(
     scene: &Scene,
     field_dir: &Path,
     options: &ReconstructOptions,
+    mono: Option<&dyn MonoDepth>,
     work_dir: &Path,
 ) -> Result<Reconstructed, ReconstructError> {
     let started = Instant::now();
@@ -614,7 +663,12 @@ pub fn from_field(
             field_dir.display()
         )));
     }
-    let (scene, frames_rendered) = with_rendered_depth(scene, &field, options, work_dir)?;
+    let priors = if options.depth_from_prior {
+        priors_of(&scene.frames, mono)?
+    } else {
+        vec![None; scene.frames.len()]
+    };
+    let rendered = with_rendered_depth(scene, &field, options, &priors, work_dir)?;
     let report = ReconstructReport {
         iterations: 0,
         resumed_at: 0,
@@ -622,15 +676,16 @@ pub fn from_field(
         psnr: f32::NAN,
         voxels: field.len(),
         field_bytes: field.bytes(),
-        frames_rendered,
+        frames_rendered: rendered.frames,
         frames_with_prior: 0,
+        frames_depth_from_prior: rendered.from_prior,
         held_out_psnr: None,
         seconds: started.elapsed().as_secs_f64(),
         field_dir: field_dir.to_path_buf(),
         device: String::new(),
     };
     Ok(Reconstructed {
-        scene,
+        scene: rendered.scene,
         report,
         field,
     })

@@ -61,6 +61,11 @@ pub struct ReconstructArgs {
     /// view's (SVRaster's whole-image loss).
     #[arg(long)]
     pub depth_prior_patchwise: bool,
+    /// Fuse the field's median depth alone. By default a frame with a prior takes its
+    /// fusion depth from the prior mapped onto the field's depth (a robust line per
+    /// view), wherever the two agree within 25 %.
+    #[arg(long)]
+    pub no_depth_from_prior: bool,
     /// Evaluation: leave every N-th frame out of training and report the PSNR on them.
     #[arg(long, value_name = "N")]
     pub hold_out_every: Option<usize>,
@@ -114,6 +119,7 @@ impl ReconstructArgs {
             density_init: self.density_init.unwrap_or(d.density_init),
             checkpoint_every: self.checkpoint_every.unwrap_or(d.checkpoint_every),
             hold_out_every: self.hold_out_every.unwrap_or(d.hold_out_every),
+            depth_from_prior: !self.no_depth_from_prior,
             ..d.clone()
         };
         (o != d).then_some(o)

@@ -126,6 +126,7 @@ pub fn pb_reconstruction(o: &lesv_radiance::ReconstructOptions) -> pb::Reconstru
         depth_prior_patchwise: o.train.depth_prior_patchwise,
         hold_out_every: Some(o.hold_out_every as u32),
         normal_prior_weight: Some(o.train.normal_prior_weight),
+        no_depth_from_prior: !o.depth_from_prior,
     }
 }
 
@@ -203,6 +204,7 @@ fn reconstruct_options(
         },
         density_init: pb.density_init.unwrap_or(d.density_init),
         hold_out_every: pb.hold_out_every.map_or(d.hold_out_every, |v| v as usize),
+        depth_from_prior: !pb.no_depth_from_prior,
         sh_degree: pb.sh_degree.map_or(d.sh_degree, |v| v as usize),
         init_level: pb.init_level.unwrap_or(d.init_level),
         checkpoint_every: pb
