@@ -158,6 +158,9 @@ pub fn fit_line_trimmed(pairs: &[(f32, f32)]) -> Option<(f64, f64)> {
 /// in the small and wrong only smoothly across the view. `None` when the view cannot be
 /// fitted (too few pixels with both, or the two disagree on which way is near): the
 /// field's depth stands.
+///
+/// # Panics
+/// When `field` and `prior` differ in length (resample the prior to the map first).
 pub fn depth_from_prior(field: &[f32], prior: &[f32]) -> Option<Vec<f32>> {
     assert_eq!(
         field.len(),
