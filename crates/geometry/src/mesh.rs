@@ -128,9 +128,9 @@ fn cell_vertex_position(field: &Field, cell: Corner, origin: DVec3) -> [f32; 3] 
             cell[2] + ((d >> 2) & 1),
         ]
     };
-    let values: Vec<f32> = (0..8)
-        .map(|d| value(field, corner(d)).expect("surface cells are complete"))
-        .collect();
+    let values: [f32; 8] = std::array::from_fn(|d| {
+        value(field, corner(d as i32)).expect("surface cells are complete")
+    });
     let (mut sum, mut crossings) = (DVec3::ZERO, 0);
     for a in 0..8i32 {
         for axis in 0..3 {
