@@ -491,29 +491,31 @@ pub unsafe fn dot_rows_int8_avx2(rows: FeatureRows<'_>, queries: &[f32], out: &m
         }
         _mm256_cvtepi8_epi16(_mm_loadu_si128(padded.as_ptr() as *const __m128i))
     };
-    // `acc + row · query`, four accumulators over the full blocks.
+    // `row · query` in one accumulator: a pass's eight rows are independent chains for
+    // the out-of-order core to overlap, and at small D the three adds that joined four
+    // accumulators were a tenth of a row's instructions.
     let dot = |row: *const i8, qrow: *const i16| unsafe {
-        let mut a = [_mm256_setzero_si256(); 4];
+        let mut a = _mm256_setzero_si256();
         let mut b = 0;
         while b + 4 <= full {
             // One line (64 codes) an iteration: prefetch the line a page ahead.
             prefetch_line(row.add(16 * b));
-            for (l, a) in a.iter_mut().enumerate() {
+            for l in 0..4 {
                 let k = _mm256_loadu_si256(qrow.add(16 * (b + l)) as *const __m256i);
-                *a = _mm256_add_epi32(*a, _mm256_madd_epi16(block(row, b + l), k));
+                a = _mm256_add_epi32(a, _mm256_madd_epi16(block(row, b + l), k));
             }
             b += 4;
         }
         while b < full {
             let k = _mm256_loadu_si256(qrow.add(16 * b) as *const __m256i);
-            a[1] = _mm256_add_epi32(a[1], _mm256_madd_epi16(block(row, b), k));
+            a = _mm256_add_epi32(a, _mm256_madd_epi16(block(row, b), k));
             b += 1;
         }
         if full < blocks {
             let k = _mm256_loadu_si256(qrow.add(16 * full) as *const __m256i);
-            a[2] = _mm256_add_epi32(a[2], _mm256_madd_epi16(partial(row), k));
+            a = _mm256_add_epi32(a, _mm256_madd_epi16(partial(row), k));
         }
-        _mm256_add_epi32(_mm256_add_epi32(a[0], a[1]), _mm256_add_epi32(a[2], a[3]))
+        a
     };
     let mut first = 0;
     unsafe {
