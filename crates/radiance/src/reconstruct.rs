@@ -304,29 +304,32 @@ pub trait MonoDepth: Sync {
     fn fingerprint(&self) -> String;
 }
 
-/// Each frame's prior at its camera's resolution: the scene's own
-/// (`mono_depth_file_path`) or else `model`'s, if any.
+/// Each frame's prior at its camera's resolution ([`prior_of`]).
 fn priors_of(
     frames: &[Frame],
     model: Option<&dyn MonoDepth>,
 ) -> Result<Vec<Option<Vec<f32>>>, ReconstructError> {
-    frames
-        .iter()
-        .map(|frame| {
-            let map = match (frame.load_mono_depth()?, model) {
-                (Some(map), _) => map,
-                (None, Some(model)) => model
-                    .disparity(frame)
-                    .map_err(|e| ReconstructError::Invalid(format!("{}: {e}", frame.name)))?,
-                (None, None) => return Ok(None),
-            };
-            Ok(Some(resample(
-                &map,
-                frame.intrinsics.width,
-                frame.intrinsics.height,
-            )))
-        })
-        .collect()
+    frames.iter().map(|frame| prior_of(frame, model)).collect()
+}
+
+/// `frame`'s prior at its camera's resolution: the scene's own (`mono_depth_file_path`)
+/// or else `model`'s, if any.
+fn prior_of(
+    frame: &Frame,
+    model: Option<&dyn MonoDepth>,
+) -> Result<Option<Vec<f32>>, ReconstructError> {
+    let map = match (frame.load_mono_depth()?, model) {
+        (Some(map), _) => map,
+        (None, Some(model)) => model
+            .disparity(frame)
+            .map_err(|e| ReconstructError::Invalid(format!("{}: {e}", frame.name)))?,
+        (None, None) => return Ok(None),
+    };
+    Ok(Some(resample(
+        &map,
+        frame.intrinsics.width,
+        frame.intrinsics.height,
+    )))
 }
 
 /// `map` at `width x height` (both maps cover the whole image): bilinear where the four
@@ -663,11 +666,19 @@ pub fn from_field(
             field_dir.display()
         )));
     }
-    let priors = if options.depth_from_prior {
-        priors_of(&scene.frames, mono)?
-    } else {
-        vec![None; scene.frames.len()]
-    };
+    // Only the frames rendered here need a prior (no training): a frame with its own
+    // depth is neither read for one nor run through the depth tower.
+    let priors = scene
+        .frames
+        .iter()
+        .map(|frame| {
+            if options.depth_from_prior && frame.depth_path.is_none() {
+                prior_of(frame, mono)
+            } else {
+                Ok(None)
+            }
+        })
+        .collect::<Result<Vec<_>, _>>()?;
     let rendered = with_rendered_depth(scene, &field, options, &priors, work_dir)?;
     let report = ReconstructReport {
         iterations: 0,
