@@ -171,9 +171,6 @@ impl Mesh {
     }
 }
 
-/// Edges as pairs of vertex ids, smaller first.
-type Edges = Vec<(u64, u64)>;
-
 /// Counts the open edges of a mesh made tile by tile, holding only each tile's edges
 /// near its borders: an edge whose cells both lie at least one cell inside the tile's
 /// owned box on its upper sides is used only by quads of that tile (a quad's cells are
@@ -193,28 +190,62 @@ impl EdgeTally {
             lo: owned.lo,
             hi: owned.hi.map(|v| if v == i32::MAX { v } else { v - 1 }),
         };
-        let settled = |v: u32| {
-            mesh.cells
-                .get(v as usize)
-                .is_none_or(|&c| inner.contains(c))
+        let settled: Vec<bool> = (0..mesh.vertices.len())
+            .into_par_iter()
+            .map(|v| mesh.cells.get(v).is_none_or(|&c| inner.contains(c)))
+            .collect();
+        let triangles = &mesh.triangles[..mesh.owned];
+        let edges = || {
+            triangles
+                .iter()
+                .flat_map(|t| [(t[0], t[1]), (t[1], t[2]), (t[2], t[0])])
+                .map(|(a, b)| (a.min(b), a.max(b)))
         };
-        let (mut local, seams): (Edges, Edges) = mesh.triangles[..mesh.owned]
-            .par_iter()
-            .flat_map_iter(|t| [(t[0], t[1]), (t[1], t[2]), (t[2], t[0])])
-            .map(|(a, b)| {
+        // Settled edges are counted by their vertices' indices in this mesh, grouped by
+        // the lower one (counting sort): each vertex's few edges are then sorted alone,
+        // several times faster than sorting every edge by its two cells' Morton keys.
+        let mut starts = vec![0u32; mesh.vertices.len() + 1];
+        for (a, b) in edges() {
+            if settled[a as usize] && settled[b as usize] {
+                starts[a as usize + 1] += 1;
+            } else {
                 let (ka, kb) = (mesh.vertex_id(a), mesh.vertex_id(b));
-                ((ka.min(kb), ka.max(kb)), settled(a) && settled(b))
-            })
-            .partition_map(|(edge, settled)| {
-                if settled {
-                    rayon::iter::Either::Left(edge)
-                } else {
-                    rayon::iter::Either::Right(edge)
-                }
+                self.seams.push((ka.min(kb), ka.max(kb)));
+            }
+        }
+        for v in 1..starts.len() {
+            starts[v] += starts[v - 1];
+        }
+        let mut fill = starts.clone();
+        let mut uppers = vec![0u32; *starts.last().unwrap_or(&0) as usize];
+        for (a, b) in edges() {
+            if settled[a as usize] && settled[b as usize] {
+                let at = &mut fill[a as usize];
+                uppers[*at as usize] = b;
+                *at += 1;
+            }
+        }
+        let open = (0..mesh.vertices.len())
+            .into_par_iter()
+            .fold(
+                || (Vec::new(), Vec::new()),
+                |(mut open, mut ends): (Vec<(u64, u64)>, Vec<u32>), a| {
+                    ends.clear();
+                    ends.extend_from_slice(&uppers[starts[a] as usize..starts[a + 1] as usize]);
+                    ends.sort_unstable();
+                    for b in used_once(&ends) {
+                        let (ka, kb) = (mesh.vertex_id(a as u32), mesh.vertex_id(b));
+                        open.push((ka.min(kb), ka.max(kb)));
+                    }
+                    (open, ends)
+                },
+            )
+            .map(|(open, _)| open)
+            .reduce(Vec::new, |mut a, mut b| {
+                a.append(&mut b);
+                a
             });
-        local.par_sort_unstable();
-        self.open.extend(used_once(&local));
-        self.seams.extend(seams);
+        self.open.extend(open);
     }
 
     pub fn finish(mut self) -> MeshBoundary {
@@ -277,9 +308,8 @@ impl Mesh {
     }
 }
 
-/// The edges of a sorted list that appear exactly once. A parallel sort beats a hash map
-/// of counts here (hundreds of thousands of edges).
-fn used_once(sorted: &[(u64, u64)]) -> Vec<(u64, u64)> {
+/// The items of a sorted list that appear exactly once (edges, or a vertex's other ends).
+fn used_once<T: Copy + PartialEq>(sorted: &[T]) -> Vec<T> {
     let mut open = Vec::new();
     let mut i = 0;
     while i < sorted.len() {
@@ -343,5 +373,37 @@ mod tests {
         let boundary = mesh.boundary();
         assert!(boundary.boundary_edges > 0);
         assert_eq!(boundary.holes, 1);
+    }
+
+    #[test]
+    fn open_edges_are_the_ones_a_single_triangle_uses_and_loops_are_counted_apart() {
+        // Two triangles sharing the edge 1-2 (4 open edges, one loop), and one apart
+        // (3 more, a second loop); the shared edge is listed once each way round.
+        let mesh = Mesh {
+            vertices: vec![[0.0; 3]; 7],
+            triangles: vec![[0, 1, 2], [2, 1, 3], [4, 5, 6]],
+            cells: Vec::new(),
+            owned: 3,
+        };
+        assert_eq!(
+            mesh.boundary(),
+            MeshBoundary {
+                boundary_edges: 7,
+                holes: 2
+            }
+        );
+        // Closing the pair into a tetrahedron leaves only the lone triangle open.
+        let closed = Mesh {
+            triangles: vec![[0, 1, 2], [2, 1, 3], [0, 3, 1], [0, 2, 3], [4, 5, 6]],
+            owned: 5,
+            ..mesh
+        };
+        assert_eq!(
+            closed.boundary(),
+            MeshBoundary {
+                boundary_edges: 3,
+                holes: 1
+            }
+        );
     }
 }
