@@ -3,11 +3,14 @@
 //! are written once half a tile's worth has gathered.
 
 use half::f16;
+use half::slice::HalfFloatSliceExt;
 use lesv_geometry as geometry;
 use lesv_volume::{
     FeatureRows, Manifest, RadianceRows, RadianceSampler, RootCube, ShardColumns, VolumeWriter,
     VoxelKey,
 };
+
+use rayon::prelude::*;
 
 use crate::FusionError;
 use crate::accumulate::sub_batch_voxels;
@@ -128,36 +131,67 @@ impl<'a> ShardGatherer<'a> {
             let most = self.batch.div_ceil(2).saturating_add(sub_batch_voxels(dim));
             self.pending.reserve(most.min(self.total_voxels), dim);
         }
-        for (v, &key) in sub_keys.iter().enumerate() {
-            let weight = fused.weight[v];
-            let feature = &fused.feature[v * dim..(v + 1) * dim];
-            let norm = feature.iter().map(|x| x * x).sum::<f32>().sqrt();
-            if weight <= 1e-6 || norm <= 1e-12 {
-                self.unobserved += 1;
-                continue;
-            }
-            self.pending.keys.push(key);
-            let voxel = VoxelKey::decode(key).expect("keys made here");
-            self.pending.geometry.push(match field {
-                Some(field) => field.sample(root.origin, root.centre(voxel)),
-                None => f32::NAN,
-            });
-            if let Some(radiance) = self.radiance {
-                let mut density = [0.0; 8];
-                let mut sh = vec![0.0; 3 * lesv_volume::sh_coefficients(radiance.sh_degree())];
-                radiance.sample(root, voxel, &mut density, &mut sh);
-                self.pending.density.push(density);
-                self.pending.sh.extend(sh.iter().map(|&c| f16::from_f32(c)));
-            }
-            let c = &fused.colour[v * 3..v * 3 + 3];
+        // Which voxels stay (some view weighted them), with their feature sums' norms;
+        // their columns are then filled in place, the costly ones in parallel.
+        let norms: Vec<f32> = (0..sub_keys.len())
+            .into_par_iter()
+            .map(|v| {
+                let feature = &fused.feature[v * dim..(v + 1) * dim];
+                let norm = feature.iter().map(|x| x * x).sum::<f32>().sqrt();
+                let observed = fused.weight[v] > 1e-6 && norm > 1e-12;
+                if observed { norm } else { 0.0 }
+            })
+            .collect();
+        let kept: Vec<usize> = (0..sub_keys.len()).filter(|&v| norms[v] > 0.0).collect();
+        self.unobserved += (sub_keys.len() - kept.len()) as u64;
+        let pending = &mut self.pending;
+        let at = pending.keys.len();
+        pending.keys.extend(kept.iter().map(|&v| sub_keys[v]));
+        pending.weight.extend(kept.iter().map(|&v| fused.weight[v]));
+        pending.colour.extend(kept.iter().map(|&v| {
+            let (c, weight) = (&fused.colour[v * 3..v * 3 + 3], fused.weight[v]);
             let channel = |x: f32| (x / weight).round().clamp(0.0, 255.0) as u8;
-            self.pending
-                .colour
-                .push([channel(c[0]), channel(c[1]), channel(c[2]), 255]);
-            self.pending
-                .feature
-                .extend(feature.iter().map(|x| f16::from_f32(x / norm)));
-            self.pending.weight.push(weight);
+            [channel(c[0]), channel(c[1]), channel(c[2]), 255]
+        }));
+        let voxel = |k: u64| VoxelKey::decode(k).expect("keys made here");
+        pending.geometry.resize(at + kept.len(), f32::NAN);
+        if let Some(field) = field {
+            pending.geometry[at..]
+                .par_iter_mut()
+                .zip(&pending.keys[at..])
+                .for_each(|(g, &k)| *g = field.sample(root.origin, root.centre(voxel(k))));
+        }
+        pending.feature.resize((at + kept.len()) * dim, f16::ZERO);
+        pending.feature[at * dim..]
+            .par_chunks_mut(dim)
+            .zip(&kept)
+            .for_each_init(Vec::new, |unit, (row, &v)| {
+                // One slice conversion a row: half's SIMD path (F16C), not a feature
+                // test per value.
+                unit.clear();
+                unit.extend(
+                    fused.feature[v * dim..(v + 1) * dim]
+                        .iter()
+                        .map(|x| x / norms[v]),
+                );
+                row.convert_from_f32_slice(unit);
+            });
+        if let Some(radiance) = self.radiance {
+            let width = 3 * lesv_volume::sh_coefficients(radiance.sh_degree());
+            pending.density.resize(at + kept.len(), [0.0; 8]);
+            pending.sh.resize((at + kept.len()) * width, f16::ZERO);
+            pending.density[at..]
+                .par_iter_mut()
+                .zip(pending.sh[at * width..].par_chunks_mut(width))
+                .zip(&pending.keys[at..])
+                .for_each_init(
+                    || vec![0.0; width],
+                    |sh, ((density, out), &k)| {
+                        sh.fill(0.0);
+                        radiance.sample(root, voxel(k), density, sh);
+                        out.convert_from_f32_slice(sh);
+                    },
+                );
         }
         // A shard is written once half a tile's worth has gathered (small tiles share
         // one; a tile never spans more than two).
