@@ -35,6 +35,12 @@ const SUMS_BYTES: usize = 64 << 20;
 const FRAME_GROUP: usize = 4;
 const FRAME_GROUP_BYTES: usize = 32 << 20;
 
+/// Frames whose mesh depth is rendered at once, per thread: views take unequal times (how
+/// much of the mesh each sees), and with 2 a thread one core idled for part of each
+/// group. 8 hold up to 8 x 9 bytes a depth pixel per thread (depth, incidence and
+/// confidence): 22 MiB a thread at 640 x 480.
+const RENDER_FRAMES_PER_THREAD: usize = 8;
+
 /// Voxels fused at once: [`SUMS_BYTES`] of sums.
 pub(crate) fn sub_batch_voxels(dim: usize) -> usize {
     (SUMS_BYTES / (4 * (dim + 4))).max(1024)
@@ -147,7 +153,7 @@ pub(crate) fn fuse_tile(
     scratch.clear();
     if let Some((mesh, sigma)) = confidence {
         let raster = run.geometry.mesh_depth(mesh)?;
-        let chunk_frames = 2 * rayon::current_num_threads();
+        let chunk_frames = RENDER_FRAMES_PER_THREAD * rayon::current_num_threads();
         for (c, chunk) in seen.chunks(chunk_frames).enumerate() {
             // Counted over the frames that see the tile, scaled to the scene's frames
             // as every stage of a tile is.

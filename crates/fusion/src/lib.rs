@@ -289,6 +289,7 @@ pub fn fuse(
         level,
         voxel_size,
         beta,
+        ..
     } = grid;
     let keys = octree::allocate_leaves(&mut store, &grid, &run)?;
     let (keys, refined) = refine::split_sharp(&mut store, &grid, keys, options.refine_share, &run)?;

@@ -22,6 +22,8 @@ pub(crate) struct Grid {
     pub voxel_size: f64,
     /// Depth tolerance of the fusion weight, metres.
     pub beta: f64,
+    /// Bounds (metres) of the back-projected depth: where the scene's surfaces are.
+    pub points: (DVec3, DVec3),
 }
 
 /// What pass 1 learns: the bounds of the back-projected depth, each frame's median pixel
@@ -127,6 +129,7 @@ impl Grid {
             level,
             voxel_size,
             beta,
+            points: (lo, hi),
         })
     }
 }
@@ -260,8 +263,9 @@ pub(crate) fn for_each_frame_depth(
     mut visit: impl FnMut(&Frame, &DepthMap),
 ) -> Result<(), FusionError> {
     let frames = &store.scene().frames;
-    // A few frames ahead at a time: the first pass decodes them on every core.
-    let ahead = rayon::current_num_threads().max(1);
+    // A few frames ahead at a time: the first pass decodes them on every core (four a
+    // core, as frames take unequal times to decode).
+    let ahead = 4 * rayon::current_num_threads().max(1);
     for (k, frame) in frames.iter().enumerate() {
         frame_progress(run, stage, k, frames.len())?;
         if k % ahead == 0 {

@@ -133,6 +133,7 @@ fn frame_samples(
         level,
         voxel_size,
         beta,
+        ..
     } = *grid;
     let k = frame.intrinsics;
     let (w, h) = (depth.width as usize, depth.height as usize);

@@ -166,12 +166,15 @@ pub(crate) fn integrate_tiles(
     // by tile walked the rays into each tile's margin again, and read every view's depth
     // once more per tile: on the 200-view room, 2.9 of its 4.3 s of TSDF).
     let scene_bounds = tsdf_bounds(grid, CellBox::ALL, g);
-    let mut scene = geometry::tsdf_levels(
-        grid.root.origin,
-        grid.voxel_size,
-        g,
-        CellBox::ALL,
-        Some(scene_bounds),
+    let mut scene = dense_marks(
+        geometry::tsdf_levels(
+            grid.root.origin,
+            grid.voxel_size,
+            g,
+            CellBox::ALL,
+            Some(scene_bounds),
+        ),
+        dense_box(grid, scene_bounds, g),
     );
     let seen = frames_seeing(store, scene_bounds);
     mark_tsdf(store, &mut scene, &seen, None, run)?;
@@ -214,6 +217,26 @@ pub(crate) struct SavedTsdf {
     levels: Vec<(u64, usize)>,
 }
 
+/// Where marks of a TSDF over `bounds` are kept dense: those bounds around the scene's
+/// surfaces (grown by the tile margin, which holds the coarsest level's band).
+fn dense_box(grid: &Grid, (lo, hi): (DVec3, DVec3), g: &GeometryOptions) -> (DVec3, DVec3) {
+    let margin = DVec3::splat(grid.voxel_size * f64::from(tile_margin(g)));
+    let (points_lo, points_hi) = grid.points;
+    (lo.max(points_lo - margin), hi.min(points_hi + margin))
+}
+
+/// `levels`, marking the cells within `(lo, hi)` (metres) in place
+/// ([`geometry::TsdfGrid::with_dense_marks`]).
+fn dense_marks(
+    levels: Vec<geometry::TsdfGrid>,
+    (lo, hi): (DVec3, DVec3),
+) -> Vec<geometry::TsdfGrid> {
+    levels
+        .into_iter()
+        .map(|l| l.with_dense_marks(lo, hi))
+        .collect()
+}
+
 /// A tile's cells (with its margin) and the region (metres) they cover.
 fn tile_region(grid: &Grid, tile: &Tile, g: &GeometryOptions) -> (CellBox, (DVec3, DVec3)) {
     let region = tile.core.grown(tile_margin(g));
@@ -232,7 +255,8 @@ fn tile_tsdf(
     let (region, bounds) = tile_region(grid, tile, g);
     // A single tile marks everything, as the whole-scene method does.
     let limit = (region != CellBox::ALL).then_some(bounds);
-    let mut levels = geometry::tsdf_levels(grid.root.origin, grid.voxel_size, g, region, limit);
+    let levels = geometry::tsdf_levels(grid.root.origin, grid.voxel_size, g, region, limit);
+    let mut levels = dense_marks(levels, dense_box(grid, bounds, g));
     let seen = frames_seeing(store, bounds);
     mark_tsdf(store, &mut levels, &seen, Some(at), run)?;
     integrate_tsdf(store, &mut levels, &seen, Some(at), run)?;

@@ -6,6 +6,7 @@
 
 mod blend;
 mod bricks;
+mod marks;
 mod mesh;
 mod project;
 mod render;

@@ -12,6 +12,7 @@ use rayon::prelude::*;
 use rustc_hash::FxHashMap;
 
 use super::CellBox;
+use crate::marks::{BrickBits, Marks, merge_bricks};
 use crate::project::{RasterProjector, corner_point};
 use lesv_scene::{DepthMap, Frame};
 
@@ -29,11 +30,9 @@ pub struct TsdfGrid {
     /// A finite box (metres) holding every cell that can be marked: lets `allocate` skip
     /// the pixels of a view that cannot reach the region.
     limit: Option<(DVec3, DVec3)>,
-    /// Cells marked by `allocate`, as bitmasks of 4 x 4 x 4 bricks: brick key (a cell's
-    /// Morton key >> 6) -> bit `key & 63` set per marked cell. A band of cells is hit
-    /// many times per frame and by most frames; setting bits in a small map costs a
-    /// fraction of sorting every hit. Turned into corners at the first `integrate`.
-    marked: FxHashMap<u64, u64>,
+    /// Cells marked by `allocate` (bit masks of bricks; setting bits costs a fraction of
+    /// sorting every hit). Turned into corners at the first `integrate`.
+    marks: Marks,
     /// Cells were marked since the corners were last built.
     marked_changed: bool,
     /// In Morton order, so that each run of `CHUNK` corners is a compact box that a
@@ -82,7 +81,7 @@ pub(crate) fn morton(c: &Corner) -> u64 {
 }
 
 /// Inverse of [`morton`].
-fn unmorton(key: u64) -> Corner {
+pub(crate) fn unmorton(key: u64) -> Corner {
     let compact = |x: u64| lesv_volume::morton::compact3(x) as i32 - MORTON_OFFSET;
     [compact(key), compact(key >> 1), compact(key >> 2)]
 }
@@ -192,62 +191,6 @@ pub(crate) fn merge_sorted_corners(a: &[Corner], b: &[Corner]) -> Vec<Corner> {
     out
 }
 
-/// Sets corners' bits (by Morton key) in a map of brick masks, through a small
-/// direct-mapped cache of recently touched bricks: a ray's steps and its neighbours'
-/// fall in a handful of bricks, so bits gather in the cache and the map is looked up
-/// once per brick evicted instead of once per key (a single last-brick slot flushed on
-/// every alternation between two bricks, which most rays cross).
-struct BrickBits {
-    /// (brick, bits) by the brick key's low bits; bits 0 = empty slot.
-    slots: [(u64, u64); BRICK_SLOTS],
-}
-
-/// Slots of [`BrickBits`]: the low six bits of a brick key are its position in a 4 x 4
-/// x 4 block of bricks (16 cells a side), so neighbouring bricks never share a slot.
-const BRICK_SLOTS: usize = 64;
-
-impl Default for BrickBits {
-    fn default() -> Self {
-        BrickBits {
-            slots: [(0, 0); BRICK_SLOTS],
-        }
-    }
-}
-
-impl BrickBits {
-    #[inline]
-    fn set(&mut self, key: u64, out: &mut FxHashMap<u64, u64>) {
-        let brick = key >> 6;
-        let slot = &mut self.slots[brick as usize % BRICK_SLOTS];
-        if slot.0 != brick {
-            if slot.1 != 0 {
-                *out.entry(slot.0).or_default() |= slot.1;
-            }
-            *slot = (brick, 0);
-        }
-        slot.1 |= 1 << (key & 63);
-    }
-
-    /// Hands the gathered bits to `out` (call once at the end).
-    fn flush(&mut self, out: &mut FxHashMap<u64, u64>) {
-        for slot in &mut self.slots {
-            if slot.1 != 0 {
-                *out.entry(slot.0).or_default() |= slot.1;
-            }
-            *slot = (0, 0);
-        }
-    }
-}
-
-/// ORs the masks of `b` into `a` (the larger one is kept and grown).
-fn merge_bricks(a: FxHashMap<u64, u64>, b: FxHashMap<u64, u64>) -> FxHashMap<u64, u64> {
-    let (mut big, small) = if a.len() >= b.len() { (a, b) } else { (b, a) };
-    for (brick, mask) in small {
-        *big.entry(brick).or_default() |= mask;
-    }
-    big
-}
-
 /// Bit `x + 4y + 16z` of a brick's cell for bit `morton(x, y, z)` (2 bits per axis):
 /// the reference [`to_linear`] is tested against.
 #[cfg(test)]
@@ -350,7 +293,7 @@ impl TsdfGrid {
             origin,
             region: CellBox::ALL,
             limit: None,
-            marked: FxHashMap::default(),
+            marks: Marks::default(),
             marked_changed: false,
             corners: Vec::new(),
             chunk_bounds: Vec::new(),
@@ -363,6 +306,31 @@ impl TsdfGrid {
     pub fn with_region(mut self, region: CellBox, limit: Option<(DVec3, DVec3)>) -> TsdfGrid {
         self.region = region;
         self.limit = limit;
+        self
+    }
+
+    /// Keeps the marks of the cells within `[lo, hi]` (metres) in a dense array of brick
+    /// masks when that takes at most 16 MiB: marking then sets bits in place there, from
+    /// every thread, instead of gathering them in maps to merge (the band's cells are hit
+    /// by many rays of many views). Cells outside go to the map: what is marked is the
+    /// same either way. Call before marking.
+    pub fn with_dense_marks(mut self, lo: DVec3, hi: DVec3) -> TsdfGrid {
+        assert!(
+            self.marks.bricks().is_empty(),
+            "TsdfGrid::with_dense_marks after marking"
+        );
+        let cell = |p: DVec3, round: fn(f64) -> f64| {
+            let q = (p - self.origin) / self.voxel_size;
+            [q.x, q.y, q.z].map(|v| round(v).clamp(-1e9, 1e9) as i32)
+        };
+        if lo.is_finite() && hi.is_finite() {
+            let (mut lo, mut hi) = (cell(lo, f64::floor), cell(hi, f64::ceil));
+            for a in 0..3 {
+                lo[a] = lo[a].max(self.region.lo[a]);
+                hi[a] = hi[a].min(self.region.hi[a]);
+            }
+            self.marks = Marks::with_dense_box(lo, hi);
+        }
         self
     }
 
@@ -413,6 +381,7 @@ impl TsdfGrid {
         // Only the pixels where that box can appear (its image's bounds), on the same
         // sampling grid as the whole image.
         let (cols, rows) = pixel_window(frame, near_lo, near_hi, depth.width, depth.height, sx, sy);
+        let dense = self.marks.dense();
         let rows: Vec<u32> = (0..depth.height)
             .step_by(stride as usize)
             .filter(|r| rows.contains(r))
@@ -451,7 +420,9 @@ impl TsdfGrid {
                                 continue;
                             }
                             last = cell;
-                            bits.set(morton(&cell), &mut bricks);
+                            if !dense.is_some_and(|d| d.set(cell)) {
+                                bits.set(morton(&cell), &mut bricks);
+                            }
                         }
                     }
                     bits.flush(&mut bricks);
@@ -459,7 +430,7 @@ impl TsdfGrid {
                 },
             )
             .reduce(FxHashMap::default, merge_bricks);
-        self.marked = merge_bricks(std::mem::take(&mut self.marked), marked);
+        self.marks.or_bricks(marked);
         self.marked_changed = true;
     }
 
@@ -477,7 +448,7 @@ impl TsdfGrid {
         );
         let region = self.region;
         let mut part = FxHashMap::default();
-        for (&brick, &mask) in &scene.marked {
+        for (brick, mask) in scene.marks.bricks() {
             // A brick is the 4 x 4 x 4 cells from `base`.
             let base = unmorton(brick << 6);
             let (lo, hi) = (base, base.map(|v| v + 4));
@@ -502,7 +473,7 @@ impl TsdfGrid {
                 *part.entry(brick).or_default() |= kept;
             }
         }
-        self.marked = merge_bricks(std::mem::take(&mut self.marked), part);
+        self.marks.or_bricks(part);
         self.marked_changed = true;
     }
 
@@ -523,7 +494,7 @@ impl TsdfGrid {
         );
         // The corners of a cell are the cell plus one step along +x, +y, +z: dilate each
         // brick's mask by those steps (bits leaving the brick go to its neighbours).
-        let cell_bricks: Vec<(u64, u64)> = self.marked.iter().map(|(&b, &m)| (b, m)).collect();
+        let cell_bricks = self.marks.bricks();
         let corners = cell_bricks
             .par_chunks(1 << 12)
             .fold(FxHashMap::default, |mut out: FxHashMap<u64, u64>, chunk| {
@@ -707,7 +678,7 @@ mod tests {
         let mut grid = TsdfGrid::new(DVec3::ZERO, 1.0, 3.0);
         for c in &cells {
             let key = morton(c);
-            *grid.marked.entry(key >> 6).or_default() |= 1 << (key & 63);
+            grid.marks.or_brick(key >> 6, 1 << (key & 63));
         }
         grid.marked_changed = true;
         grid.prepare();
