@@ -198,9 +198,8 @@ pub fn blend_levels_with(levels: &[TsdfGrid], taus: &[f32], temperature: f64) ->
             .collect();
         let filled = super::tsdf::corner_blocks(&bases, 3);
         drop(bases);
-        let domain = super::tsdf::merge_sorted_corners(fine.corners(), &filled);
+        let (domain, found) = fine.union_with(&filled);
         drop(filled);
-        let found = fine.lookup_sorted(&domain);
         let values: Vec<f32> = domain
             .par_iter()
             .zip(found)

@@ -176,21 +176,6 @@ pub(crate) fn corner_blocks(bases: &[Corner], side: i32) -> Vec<Corner> {
     corners_of_bricks(bricks)
 }
 
-/// The union of two lists in Morton order without repeats, in that order.
-pub(crate) fn merge_sorted_corners(a: &[Corner], b: &[Corner]) -> Vec<Corner> {
-    let mut out = Vec::with_capacity(a.len().max(b.len()));
-    let (mut i, mut j) = (0, 0);
-    while i < a.len() && j < b.len() {
-        let (ka, kb) = (morton(&a[i]), morton(&b[j]));
-        out.push(if ka <= kb { a[i] } else { b[j] });
-        i += usize::from(ka <= kb);
-        j += usize::from(kb <= ka);
-    }
-    out.extend_from_slice(&a[i..]);
-    out.extend_from_slice(&b[j..]);
-    out
-}
-
 /// Bit `x + 4y + 16z` of a brick's cell for bit `morton(x, y, z)` (2 bits per axis):
 /// the reference [`to_linear`] is tested against.
 #[cfg(test)]
@@ -633,7 +618,7 @@ impl TsdfGrid {
 
     /// `(phi, weight)` at a corner: phi NaN when no view saw it (or it was never marked).
     /// A binary search over the Morton-ordered corners; for many lookups at once, see
-    /// [`lookup_sorted`](Self::lookup_sorted).
+    /// [`union_with`](Self::union_with).
     pub fn get(&self, c: Corner) -> (f32, f32) {
         let key = morton(&c);
         match self.corners.binary_search_by_key(&key, morton) {
@@ -642,27 +627,29 @@ impl TsdfGrid {
         }
     }
 
-    /// [`get`](Self::get) of every corner of `sorted` (Morton order, no repeats), by
-    /// walking both sorted lists side by side: no hash map of the corners is needed.
-    pub fn lookup_sorted(&self, sorted: &[Corner]) -> Vec<(f32, f32)> {
-        sorted
-            .par_chunks(1 << 15)
-            .flat_map_iter(|chunk| {
-                let first = morton(&chunk[0]);
-                let mut i = self.corners.partition_point(|c| morton(c) < first);
-                chunk.iter().map(move |c| {
-                    let key = morton(c);
-                    while i < self.corners.len() && morton(&self.corners[i]) < key {
-                        i += 1;
-                    }
-                    if i < self.corners.len() && self.corners[i] == *c {
-                        self.at(i)
-                    } else {
-                        (f32::NAN, 0.0)
-                    }
-                })
-            })
-            .collect()
+    /// The union of this grid's corners and `others` (Morton order, no repeats), in
+    /// Morton order, with [`get`](Self::get) of each: one walk down both lists, their
+    /// keys made once (a merge, then a lookup walk, each making keys per step, took
+    /// most of the blend's time outside the values).
+    pub fn union_with(&self, others: &[Corner]) -> (Vec<Corner>, Vec<(f32, f32)>) {
+        let keys = |corners: &[Corner]| -> Vec<u64> { corners.par_iter().map(morton).collect() };
+        let (mine, theirs) = (keys(&self.corners), keys(others));
+        let most = mine.len() + theirs.len();
+        let (mut corners, mut values) = (Vec::with_capacity(most), Vec::with_capacity(most));
+        let (mut i, mut j) = (0, 0);
+        while i < mine.len() || j < theirs.len() {
+            if j == theirs.len() || (i < mine.len() && mine[i] <= theirs[j]) {
+                corners.push(self.corners[i]);
+                values.push(self.at(i));
+                j += usize::from(j < theirs.len() && mine[i] == theirs[j]);
+                i += 1;
+            } else {
+                corners.push(others[j]);
+                values.push((f32::NAN, 0.0));
+                j += 1;
+            }
+        }
+        (corners, values)
     }
 }
 
@@ -719,6 +706,13 @@ mod tests {
         assert_eq!(to_linear(1 << 8), 1 << 2);
     }
 
+    /// The sorted union of two corner lists.
+    fn union_of(a: &[Corner], b: &[Corner]) -> Vec<Corner> {
+        let mut union = [a, b].concat();
+        sort_dedup_corners(&mut union);
+        union
+    }
+
     #[test]
     fn corner_blocks_and_merges_give_the_brute_force_sets_in_morton_order() {
         // Overlapping 3^3 blocks across brick edges and negative coordinates, in no order.
@@ -738,11 +732,22 @@ mod tests {
                 .map(|i: i32| [i % 31 - 10, i % 7, i % 11 - 4])
                 .collect(),
         );
-        let mut union = [want.clone(), other.clone()].concat();
-        sort_dedup_corners(&mut union);
-        assert_eq!(merge_sorted_corners(&want, &other), union);
-        assert_eq!(merge_sorted_corners(&other, &want), union);
-        assert_eq!(merge_sorted_corners(&[], &other), other);
+        // Each corner of the union with the grid's value there, NaN where it has none.
+        let grid = |corners: &[Corner]| {
+            let n = corners.len();
+            let weight: Vec<f32> = (0..n).map(|i| (i % 3) as f32).collect();
+            let phi: Vec<f32> = (0..n).map(|i| i as f32 * 0.5).collect();
+            TsdfGrid::from_parts(DVec3::ZERO, 1.0, 3.0, corners.to_vec(), phi, weight)
+        };
+        for (mine, theirs) in [(&want, &other), (&other, &want), (&Vec::new(), &other)] {
+            let grid = grid(mine);
+            let (corners, values) = grid.union_with(theirs);
+            assert_eq!(corners, union_of(mine, theirs));
+            for (c, v) in corners.iter().zip(values) {
+                let want = grid.get(*c);
+                assert!(want.1 == v.1 && (want.0 == v.0 || want.0.is_nan() && v.0.is_nan()));
+            }
+        }
     }
 
     #[test]
