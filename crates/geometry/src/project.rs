@@ -2,7 +2,7 @@
 //!
 //! TSDF integration projects every corner of a tile into every view that may see it:
 //! hundreds of millions of projections on a 200-view scene, each with four divisions.
-//! [`RasterProjector::project_corners`] does exactly what [`Frame::project`] followed by
+//! [`RasterProjector::for_each_hit`] does exactly what [`Frame::project`] followed by
 //! [`lesv_scene::raster_index`] does per point — the same IEEE operations in the same
 //! order, so the same bits — on four points per instruction with AVX where the CPU has
 //! it (the build's x86-64-v2 baseline has only two f64 lanes and no 256-bit divide).
@@ -42,24 +42,28 @@ impl<'a> RasterProjector<'a> {
         raster_index(u, v, w, h, self.raster.0, self.raster.1).map(|i| (i, z))
     }
 
-    /// `out[i]` = [`project`](Self::project) of the point `origin + corners[i] * size`.
-    pub fn project_corners(
+    /// Calls `hit(i, pixel, z)` for each corner `i` whose point `origin + corners[i] *
+    /// size` [`project`](Self::project)s to `Some((pixel, z))`, in order. The caller
+    /// updates its sums right there: no list of every corner's outcome is written and
+    /// read back (24 bytes a corner, most of them misses).
+    #[inline]
+    pub fn for_each_hit(
         &self,
         origin: DVec3,
         size: f64,
         corners: &[Corner],
-        out: &mut Vec<RasterHit>,
+        mut hit: impl FnMut(usize, usize, f64),
     ) {
-        out.clear();
-        out.resize(corners.len(), None);
         let mut done = 0;
         #[cfg(target_arch = "x86_64")]
         if std::is_x86_feature_detected!("avx") {
             // SAFETY: the CPU has AVX (checked above).
-            done = unsafe { self.project_corners_avx(origin, size, corners, out) };
+            done = unsafe { self.hits_avx(origin, size, corners, &mut hit) };
         }
-        for (c, hit) in corners[done..].iter().zip(&mut out[done..]) {
-            *hit = self.project(corner_point(origin, size, c));
+        for (i, c) in corners.iter().enumerate().skip(done) {
+            if let Some((pixel, z)) = self.project(corner_point(origin, size, c)) {
+                hit(i, pixel, z);
+            }
         }
     }
 
@@ -69,12 +73,12 @@ impl<'a> RasterProjector<'a> {
     /// The CPU must have AVX.
     #[cfg(target_arch = "x86_64")]
     #[target_feature(enable = "avx")]
-    unsafe fn project_corners_avx(
+    unsafe fn hits_avx(
         &self,
         origin: DVec3,
         size: f64,
         corners: &[Corner],
-        out: &mut [RasterHit],
+        hit: &mut impl FnMut(usize, usize, f64),
     ) -> usize {
         use std::arch::x86_64::*;
         let m = &self.frame.world_to_cam;
@@ -90,8 +94,9 @@ impl<'a> RasterProjector<'a> {
             unsafe { _mm256_storeu_pd(out.as_mut_ptr(), v) };
             out
         };
-        let mut groups = corners.chunks_exact(4);
-        for (group, hits) in (&mut groups).zip(out.chunks_exact_mut(4)) {
+        let groups = corners.chunks_exact(4);
+        let done = corners.len() - groups.remainder().len();
+        for (g, group) in groups.enumerate() {
             let axis = |a: usize| {
                 let c = |i: usize| group[i][a] as f64;
                 _mm256_set_pd(c(3), c(2), c(1), c(0))
@@ -118,27 +123,41 @@ impl<'a> RasterProjector<'a> {
             // raster_index: floor(u * width / image_w), floor(v * height / image_h).
             let x = _mm256_floor_pd(_mm256_div_pd(_mm256_mul_pd(u, s(raster_w)), s(image_w)));
             let y = _mm256_floor_pd(_mm256_div_pd(_mm256_mul_pd(v, s(raster_h)), s(image_h)));
-            let (u, v, z, x, y) = (lanes(u), lanes(v), lanes(z), lanes(x), lanes(y));
-            for (i, hit) in hits.iter_mut().enumerate() {
-                let (u, v, z, x, y) = (u[i], v[i], z[i], x[i], y[i]);
-                // The same tests, in the same order, as `project` and `raster_index`.
-                let inside = z > 1e-9
-                    && u >= 0.0
-                    && v >= 0.0
-                    && u < image_w
-                    && v < image_h
-                    && x >= 0.0
-                    && y >= 0.0
-                    && x < raster_w
-                    && y < raster_h;
-                *hit = if inside {
-                    Some((y as usize * self.raster.0 as usize + x as usize, z))
-                } else {
-                    None
-                };
+            // The same tests as `project` and `raster_index` (ordered compares: false
+            // on NaN, as there), all lanes at once.
+            let (ge, lt) = (
+                |a, b| _mm256_cmp_pd::<_CMP_GE_OQ>(a, b),
+                |a, b| _mm256_cmp_pd::<_CMP_LT_OQ>(a, b),
+            );
+            let mut inside = _mm256_cmp_pd::<_CMP_GT_OQ>(z, s(1e-9));
+            for test in [
+                ge(u, zero),
+                ge(v, zero),
+                lt(u, s(image_w)),
+                lt(v, s(image_h)),
+                ge(x, zero),
+                ge(y, zero),
+                lt(x, s(raster_w)),
+                lt(y, s(raster_h)),
+            ] {
+                inside = _mm256_and_pd(inside, test);
+            }
+            let mut mask = _mm256_movemask_pd(inside);
+            if mask == 0 {
+                continue;
+            }
+            let (z, x, y) = (lanes(z), lanes(x), lanes(y));
+            while mask != 0 {
+                let i = mask.trailing_zeros() as usize;
+                mask &= mask - 1;
+                hit(
+                    4 * g + i,
+                    y[i] as usize * self.raster.0 as usize + x[i] as usize,
+                    z[i],
+                );
             }
         }
-        corners.len() - groups.remainder().len()
+        done
     }
 }
 
@@ -188,9 +207,13 @@ mod tests {
         for f in &frames {
             for (dw, dh) in [(320, 240), (160, 120), (97, 61)] {
                 let projector = RasterProjector::new(f, dw, dh);
-                let mut out = Vec::new();
-                projector.project_corners(origin, size, &corners, &mut out);
-                assert_eq!(out.len(), corners.len());
+                let mut out = vec![None; corners.len()];
+                let mut last = None;
+                projector.for_each_hit(origin, size, &corners, |i, pixel, z| {
+                    assert!(last < Some(i), "hits in order, each once");
+                    last = Some(i);
+                    out[i] = Some((pixel, z));
+                });
                 let mut hits = 0;
                 for (c, got) in corners.iter().zip(&out) {
                     let want = projector.project(corner_point(origin, size, c));

@@ -518,26 +518,22 @@ impl TsdfGrid {
             .zip(self.phi_sum.par_chunks_mut(CHUNK))
             .zip(self.weight.par_chunks_mut(CHUNK))
             .zip(self.chunk_bounds.par_iter())
-            .for_each_init(Vec::new, |hits, (((corners, phi), weight), &(lo, hi))| {
+            .for_each(|(((corners, phi), weight), &(lo, hi))| {
                 if !frame.may_see_box(lo, hi) {
                     return;
                 }
-                projector.project_corners(origin, size, corners, hits);
-                for (i, hit) in hits.iter().enumerate() {
-                    let Some((pixel, z)) = *hit else {
-                        continue;
-                    };
+                projector.for_each_hit(origin, size, corners, |i, pixel, z| {
                     let d = depth.data[pixel] as f64;
                     if !d.is_finite() {
-                        continue;
+                        return;
                     }
                     let sdf = d - z;
                     if sdf < -truncation {
-                        continue;
+                        return;
                     }
                     phi[i] += (sdf / truncation).clamp(-1.0, 1.0) as f32;
                     weight[i] += 1.0;
-                }
+                });
             });
     }
 
