@@ -89,6 +89,21 @@ pub(crate) fn measure(store: &mut FrameStore, run: &Run) -> Result<Extent, Fusio
     })
 }
 
+/// `x.log2().floor().max(0.0) as u32`, read from `x`'s exponent bits where that is sure
+/// to agree (a finite `x >= 1` more than 2^-40 below the next power of two, where log2's
+/// rounding cannot reach it), else that formula itself: log2 ran for every depth pixel
+/// of both octree passes, a tenth of their time.
+fn floor_log2_at_least_0(x: f64) -> u32 {
+    const MANTISSA: u64 = (1 << 52) - 1;
+    if x >= 1.0 && x.is_finite() {
+        let bits = x.to_bits();
+        if bits & MANTISSA < MANTISSA - (1 << 12) {
+            return ((bits >> 52) as u32) - 1023;
+        }
+    }
+    x.log2().floor().max(0.0) as u32
+}
+
 impl Grid {
     /// The voxel size (given, or twice the median footprint), beta, and the root cube.
     pub fn choose(extent: Extent, options: &FusionOptions) -> Result<Grid, FusionError> {
@@ -162,7 +177,7 @@ pub(crate) fn allocate_leaves(
     let wanted_level = |z: f32, frame: &Frame| -> u32 {
         let footprint =
             options.footprint_scale * z as f64 / frame.intrinsics.fx.max(frame.intrinsics.fy);
-        let coarser = (footprint / voxel_size).log2().floor().max(0.0) as u32;
+        let coarser = floor_log2_at_least_0(footprint / voxel_size);
         level.saturating_sub(coarser).max(min_level)
     };
     // FxHash: the keys are already well-mixed integers, and SipHash was most of these passes.
@@ -315,6 +330,48 @@ fn for_each_point_in_row(
         if z.is_finite() {
             let (u, v) = ((col as f64 + 0.5) * sx, (row as f64 + 0.5) * sy);
             visit(frame.unproject(u, v, z as f64), z);
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::floor_log2_at_least_0;
+
+    #[test]
+    fn the_exponent_gives_the_levels_log2_gives() {
+        let formula = |x: f64| x.log2().floor().max(0.0) as u32;
+        let mut values = vec![
+            0.0,
+            -1.0,
+            0.5,
+            1.0,
+            f64::NAN,
+            f64::INFINITY,
+            f64::MIN_POSITIVE,
+        ];
+        // Powers of two and their neighbours a few ulps either side, where log2 rounds.
+        for e in 0..60 {
+            let p = 2f64.powi(e);
+            let mut below = p;
+            let mut above = p;
+            for _ in 0..5000 {
+                below = below.next_down();
+                above = above.next_up();
+                values.extend([below, above]);
+            }
+            values.push(p);
+        }
+        // And spread values (a cheap LCG), as footprints over voxel sizes come.
+        let mut state = 0x9e37_79b9_7f4a_7c15u64;
+        for _ in 0..200_000 {
+            state = state
+                .wrapping_mul(6364136223846793005)
+                .wrapping_add(1442695040888963407);
+            values.push((state >> 11) as f64 / (1u64 << 53) as f64 * 300.0);
+        }
+        for x in values {
+            assert_eq!(floor_log2_at_least_0(x), formula(x), "{x:e}");
         }
     }
 }
