@@ -159,7 +159,10 @@ impl<'a> ShardGatherer<'a> {
             pending.geometry[at..]
                 .par_iter_mut()
                 .zip(&pending.keys[at..])
-                .for_each(|(g, &k)| *g = field.sample(root.origin, root.centre(voxel(k))));
+                .for_each_init(
+                    || field.reader(),
+                    |field, (g, &k)| *g = field.sample(root.origin, root.centre(voxel(k))),
+                );
         }
         pending.feature.resize((at + kept.len()) * dim, f16::ZERO);
         pending.feature[at * dim..]

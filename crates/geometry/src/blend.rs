@@ -12,7 +12,7 @@
 
 use rayon::prelude::*;
 
-use super::bricks::BrickMap;
+use super::bricks::{BrickMap, BrickReader};
 use super::tsdf::{Corner, TsdfGrid};
 
 /// The blended value at one corner; see the module documentation for the rules.
@@ -76,10 +76,53 @@ impl Field {
         self.values.get(c)
     }
 
+    /// A reader for many nearby lookups (one parallel task's), through a cache of bricks.
+    pub fn reader(&self) -> FieldReader<'_> {
+        FieldReader {
+            voxel_size: self.voxel_size,
+            values: self.values.reader(),
+        }
+    }
+
+    #[cfg(test)]
+    fn at_finer_corner(&self, c: Corner) -> f32 {
+        self.reader().at_finer_corner(c)
+    }
+
+    /// Cells (by min corner) whose 8 corners are all known and not all of one sign.
+    pub fn surface_cells(&self) -> Vec<Corner> {
+        self.values.par_filter_map(|c, v, near| {
+            let (mut neg, mut pos) = (v < 0.0, v >= 0.0);
+            for d in 1..8 {
+                let w = near.get([c[0] + (d & 1), c[1] + ((d >> 1) & 1), c[2] + ((d >> 2) & 1)]);
+                if w.is_nan() {
+                    return None;
+                }
+                neg |= w < 0.0;
+                pos |= w >= 0.0;
+            }
+            (neg && pos).then_some(c)
+        })
+    }
+}
+
+/// [`Field`] lookups through a [`BrickReader`](super::bricks::BrickReader).
+pub struct FieldReader<'a> {
+    pub(crate) voxel_size: f64,
+    values: BrickReader<'a, f32>,
+}
+
+impl FieldReader<'_> {
+    /// [`Field::get`].
+    #[inline]
+    pub fn get(&mut self, c: Corner) -> f32 {
+        self.values.get(c)
+    }
+
     /// The field at fine-level corner `c`, where this field is one level coarser: the
     /// trilinear interpolation of the coarse corners around `c / 2`, NaN when a corner
     /// with non-zero weight is missing or NaN.
-    fn at_finer_corner(&self, c: Corner) -> f32 {
+    fn at_finer_corner(&mut self, c: Corner) -> f32 {
         let base = [c[0].div_euclid(2), c[1].div_euclid(2), c[2].div_euclid(2)];
         let odd = [
             c[0].rem_euclid(2) == 1,
@@ -101,22 +144,6 @@ impl Field {
             sum += w * v;
         }
         sum
-    }
-
-    /// Cells (by min corner) whose 8 corners are all known and not all of one sign.
-    pub fn surface_cells(&self) -> Vec<Corner> {
-        self.values.par_filter_map(|c, v, near| {
-            let (mut neg, mut pos) = (v < 0.0, v >= 0.0);
-            for d in 1..8 {
-                let w = near.get([c[0] + (d & 1), c[1] + ((d >> 1) & 1), c[2] + ((d >> 2) & 1)]);
-                if w.is_nan() {
-                    return None;
-                }
-                neg |= w < 0.0;
-                pos |= w >= 0.0;
-            }
-            (neg && pos).then_some(c)
-        })
     }
 }
 
@@ -203,15 +230,18 @@ pub fn blend_levels_with(levels: &[TsdfGrid], taus: &[f32], temperature: f64) ->
         let values: Vec<f32> = domain
             .par_iter()
             .zip(found)
-            .map(|(&c, (phi, weight))| {
-                blend_value(
-                    phi,
-                    weight,
-                    field.at_finer_corner(c),
-                    tau,
-                    temperature as f32,
-                )
-            })
+            .map_init(
+                || field.reader(),
+                |coarse, (&c, (phi, weight))| {
+                    blend_value(
+                        phi,
+                        weight,
+                        coarse.at_finer_corner(c),
+                        tau,
+                        temperature as f32,
+                    )
+                },
+            )
             .collect();
         field = Field::from_sorted(fine.voxel_size, &domain, |i| values[i]);
     }

@@ -17,6 +17,42 @@ const CELLS: usize = 64;
 
 type Brick<T> = [T; CELLS];
 
+/// Bricks a [`BrickReader`] remembers: a cell's 8 corners, or a corner's coarser
+/// neighbours, fall in at most 8 bricks, and the work comes in Morton order.
+const READER_SLOTS: usize = 16;
+
+/// [`BrickMap::get`] through a small direct-mapped cache of bricks looked up last: most
+/// lookups of a surface walk then cost a compare instead of hashing a brick key.
+pub struct BrickReader<'a, T: Copy> {
+    map: &'a BrickMap<T>,
+    /// (brick key, its brick or none), by the key's low bits.
+    slots: [(Corner, Option<&'a Brick<T>>); READER_SLOTS],
+}
+
+impl<T: Copy + Send + Sync + PartialEq> BrickReader<'_, T> {
+    /// The value at corner `c` (the map's `empty` when unset).
+    #[inline]
+    pub fn get(&mut self, c: Corner) -> T {
+        let key = brick_of(c);
+        // Bricks adjacent along any axis take different slots.
+        let at = ((key[0] & 1) | ((key[1] & 1) << 1) | ((key[2] & 3) << 2)) as usize;
+        let slot = &mut self.slots[at];
+        if slot.0 != key {
+            *slot = (
+                key,
+                self.map
+                    .index
+                    .get(&key)
+                    .map(|&b| &self.map.bricks[b as usize]),
+            );
+        }
+        match slot.1 {
+            Some(brick) => brick[slot_of(c)],
+            None => self.map.empty,
+        }
+    }
+}
+
 /// Sparse values at corners; a corner never set reads as `empty`. A value that is not
 /// equal to itself (NaN) counts as empty too.
 pub struct BrickMap<T: Copy> {
@@ -123,6 +159,14 @@ impl<T: Copy + Send + Sync + PartialEq> BrickMap<T> {
         match self.index.get(&brick_of(c)) {
             Some(&b) => self.bricks[b as usize][slot_of(c)],
             None => self.empty,
+        }
+    }
+
+    /// A reader for many nearby [`get`](Self::get)s, e.g. one parallel task's.
+    pub fn reader(&self) -> BrickReader<'_, T> {
+        BrickReader {
+            map: self,
+            slots: [([i32::MIN; 3], None); READER_SLOTS],
         }
     }
 
@@ -243,12 +287,21 @@ mod tests {
         for &c in &corners {
             inserted.insert(c, value(c));
         }
+        let mut reader = map.reader();
         for &c in &corners {
             assert_eq!(map.get(c), value(c), "{c:?}");
+            assert_eq!(reader.get(c), value(c), "{c:?}");
             assert_eq!(inserted.get(c), value(c), "{c:?}");
         }
         assert!(map.get([0, 0, 5]).is_nan());
         assert!(map.get([100, 0, 0]).is_nan());
+        // The reader in a scattered order, unset corners and bricks among them: every
+        // answer is the map's, whatever its cache held.
+        for i in 0..5000i32 {
+            let c = [(i * 7) % 29 - 12, (i * 13) % 17 - 8, (i * 5) % 31 - 14];
+            let (a, b) = (reader.get(c), map.get(c));
+            assert!(a == b || (a.is_nan() && b.is_nan()), "{c:?}: {a} vs {b}");
+        }
         assert_eq!(map.iter().count(), corners.len() - 1, "one repeat");
         // The neighbourhood sees the same values as get(), inside the brick and past it.
         let checked = map.par_filter_map(|c, v, near| {

@@ -16,8 +16,8 @@ use glam::DVec3;
 use serde::Serialize;
 
 pub use blend::{
-    Field, WeightHistogram, blend_levels, blend_levels_with, blend_value, level_tau, quantile,
-    single_level,
+    Field, FieldReader, WeightHistogram, blend_levels, blend_levels_with, blend_value, level_tau,
+    quantile, single_level,
 };
 pub use mesh::{EdgeTally, Mesh, MeshBoundary, OwnedPart, surface_nets, surface_nets_in};
 pub use project::{RasterHit, RasterProjector, corner_point};
@@ -170,6 +170,13 @@ impl Field {
     /// Trilinear sample at world point `p` (corners at `origin + c * voxel_size`); NaN
     /// when a corner with weight is unknown.
     pub fn sample(&self, origin: DVec3, p: DVec3) -> f32 {
+        self.reader().sample(origin, p)
+    }
+}
+
+impl FieldReader<'_> {
+    /// [`Field::sample`].
+    pub fn sample(&mut self, origin: DVec3, p: DVec3) -> f32 {
         let q = (p - origin) / self.voxel_size;
         let base = q.floor();
         let f = q - base;

@@ -8,7 +8,7 @@ use rayon::prelude::*;
 use rustc_hash::FxHashMap;
 
 use super::CellBox;
-use super::blend::Field;
+use super::blend::{Field, FieldReader};
 use super::bricks::BrickMap;
 use super::tsdf::{Corner, morton};
 
@@ -33,7 +33,7 @@ pub struct MeshBoundary {
     pub holes: usize,
 }
 
-fn value(field: &Field, c: Corner) -> Option<f32> {
+fn value(field: &mut FieldReader<'_>, c: Corner) -> Option<f32> {
     Some(field.get(c)).filter(|v| !v.is_nan())
 }
 
@@ -55,7 +55,10 @@ pub fn surface_nets_in(
     super::tsdf::sort_dedup_corners(&mut cells); // deterministic vertex order
     let vertices: Vec<[f32; 3]> = cells
         .par_iter()
-        .map(|&cell| cell_vertex_position(field, cell, origin))
+        .map_init(
+            || field.reader(),
+            |f, &cell| cell_vertex_position(f, cell, origin),
+        )
         .collect();
     let cell_vertex = BrickMap::from_grouped(&cells, u32::MAX, |i| i as u32);
     // Each crossed edge from corner c along `axis` is shared by the four cells whose min
@@ -66,43 +69,47 @@ pub fn surface_nets_in(
     let quads: Vec<([u32; 6], bool)> = cells
         .par_iter()
         .filter(|&&c| keep.contains(c))
-        .flat_map_iter(|&c| {
-            let mut out = Vec::new();
-            let own = owned(c);
-            let Some(v0) = value(field, c) else {
-                return out;
-            };
-            for axis in 0..3 {
-                let mut next = c;
-                next[axis] += 1;
-                let Some(v1) = value(field, next) else {
-                    continue;
+        .map_init(
+            || (field.reader(), cell_vertex.reader()),
+            |(field, cell_vertex), &c| {
+                let mut out = Vec::new();
+                let own = owned(c);
+                let Some(v0) = value(field, c) else {
+                    return out;
                 };
-                if (v0 < 0.0) == (v1 < 0.0) {
-                    continue;
+                for axis in 0..3 {
+                    let mut next = c;
+                    next[axis] += 1;
+                    let Some(v1) = value(field, next) else {
+                        continue;
+                    };
+                    if (v0 < 0.0) == (v1 < 0.0) {
+                        continue;
+                    }
+                    let (b, d) = ((axis + 1) % 3, (axis + 2) % 3);
+                    let mut cell = |db: i32, dd: i32| {
+                        let mut k = c;
+                        k[b] -= db;
+                        k[d] -= dd;
+                        Some(cell_vertex.get(k)).filter(|&i| i != u32::MAX)
+                    };
+                    let (Some(q0), Some(q1), Some(q2), Some(q3)) =
+                        (cell(0, 0), cell(1, 0), cell(1, 1), cell(0, 1))
+                    else {
+                        continue;
+                    };
+                    // Wind the quad so that its normal points from inside (< 0) to outside.
+                    let quad = if v0 < 0.0 {
+                        [q0, q1, q2, q0, q2, q3]
+                    } else {
+                        [q0, q2, q1, q0, q3, q2]
+                    };
+                    out.push((quad, own));
                 }
-                let (b, d) = ((axis + 1) % 3, (axis + 2) % 3);
-                let cell = |db: i32, dd: i32| {
-                    let mut k = c;
-                    k[b] -= db;
-                    k[d] -= dd;
-                    Some(cell_vertex.get(k)).filter(|&i| i != u32::MAX)
-                };
-                let (Some(q0), Some(q1), Some(q2), Some(q3)) =
-                    (cell(0, 0), cell(1, 0), cell(1, 1), cell(0, 1))
-                else {
-                    continue;
-                };
-                // Wind the quad so that its normal points from inside (< 0) to outside.
-                let quad = if v0 < 0.0 {
-                    [q0, q1, q2, q0, q2, q3]
-                } else {
-                    [q0, q2, q1, q0, q3, q2]
-                };
-                out.push((quad, own));
-            }
-            out
-        })
+                out
+            },
+        )
+        .flatten_iter()
         .collect();
     let owned_quads = quads.iter().filter(|(_, own)| *own).count();
     let triangles = quads
@@ -120,7 +127,7 @@ pub fn surface_nets_in(
 }
 
 /// The surface-nets vertex of a crossed cell: the mean of its edges' zero crossings.
-fn cell_vertex_position(field: &Field, cell: Corner, origin: DVec3) -> [f32; 3] {
+fn cell_vertex_position(field: &mut FieldReader<'_>, cell: Corner, origin: DVec3) -> [f32; 3] {
     let corner = |d: i32| {
         [
             cell[0] + (d & 1),
