@@ -38,12 +38,25 @@ impl Marks {
         self.dense.as_ref()
     }
 
+    /// Empty marks over this one's dense box grown by a brick on its upper sides (where
+    /// a cell's corners reach), when that is still kept dense.
+    pub(crate) fn grown_by_a_brick(&self) -> Option<Marks> {
+        let dense = self.dense.as_ref()?;
+        let lo = dense.lo.map(|b| b * 4);
+        let hi = [0, 1, 2].map(|a| (dense.lo[a] + dense.dims[a] + 1) * 4);
+        Some(Marks::with_dense_box(lo, hi)).filter(|m| m.dense.is_some())
+    }
+
     /// ORs `mask` into brick `brick`'s bits.
     pub(crate) fn or_brick(&mut self, brick: u64, mask: u64) {
-        if let Some(word) = self.dense.as_mut().and_then(|d| d.word_of_brick(brick)) {
-            *word.get_mut() |= mask;
-        } else {
-            *self.map.entry(brick).or_default() |= mask;
+        self.or_brick_at(unmorton(brick << 6), mask);
+    }
+
+    /// ORs `mask` into the bits of the brick whose first cell is `base`.
+    pub(crate) fn or_brick_at(&mut self, base: Corner, mask: u64) {
+        match self.dense.as_mut().and_then(|d| d.word_at(base)) {
+            Some(word) => *word.get_mut() |= mask,
+            None => *self.map.entry(morton(&base) >> 6).or_default() |= mask,
         }
     }
 
@@ -103,8 +116,8 @@ impl DenseBricks {
         inside.then(|| ((z * self.dims[1] + y) * self.dims[0] + x) as usize)
     }
 
-    fn word_of_brick(&mut self, brick: u64) -> Option<&mut AtomicU64> {
-        let base = unmorton(brick << 6);
+    /// The mask of the brick whose first cell is `base`, if it is in the box.
+    fn word_at(&mut self, base: Corner) -> Option<&mut AtomicU64> {
         let at = self.index(base.map(|v| v >> 2))?;
         Some(&mut self.words[at])
     }

@@ -131,10 +131,9 @@ pub fn median_depth(depth: &DepthMap) -> Option<f64> {
     Some(*depths.select_nth_unstable_by(mid, f32::total_cmp).1 as f64)
 }
 
-/// The corners set in `bricks` (Morton key >> 6 -> bit mask of its low 6 bits), in Morton
-/// order: bricks in key order, bits in ascending order.
-fn corners_of_bricks(bricks: FxHashMap<u64, u64>) -> Vec<Corner> {
-    let mut bricks: Vec<(u64, u64)> = bricks.into_iter().collect();
+/// The corners set in `bricks` ((Morton key >> 6, bit mask of its low 6 bits), a brick
+/// once at most), in Morton order: bricks in key order, bits in ascending order.
+fn corners_of_bricks(mut bricks: Vec<(u64, u64)>) -> Vec<Corner> {
     bricks.par_sort_unstable_by_key(|&(b, _)| b);
     bricks
         .par_iter()
@@ -173,7 +172,7 @@ pub(crate) fn corner_blocks(bases: &[Corner], side: i32) -> Vec<Corner> {
             out
         })
         .reduce(FxHashMap::default, merge_bricks);
-    corners_of_bricks(bricks)
+    corners_of_bricks(bricks.into_iter().collect())
 }
 
 /// Bit `x + 4y + 16z` of a brick's cell for bit `morton(x, y, z)` (2 bits per axis):
@@ -480,26 +479,39 @@ impl TsdfGrid {
         // The corners of a cell are the cell plus one step along +x, +y, +z: dilate each
         // brick's mask by those steps (bits leaving the brick go to its neighbours).
         let cell_bricks = self.marks.bricks();
-        let corners = cell_bricks
-            .par_chunks(1 << 12)
-            .fold(FxHashMap::default, |mut out: FxHashMap<u64, u64>, chunk| {
-                for &(brick, cells) in chunk {
-                    let base = unmorton(brick << 6);
-                    for (offset, mask) in dilate(to_linear(cells)) {
-                        if mask == 0 {
-                            continue;
-                        }
-                        let c = [
-                            base[0] + 4 * offset[0],
-                            base[1] + 4 * offset[1],
-                            base[2] + 4 * offset[2],
-                        ];
-                        *out.entry(morton(&c) >> 6).or_default() |= to_morton(mask);
-                    }
+        // Each part of a brick's dilated mask, with the first cell of its brick.
+        let parts = |brick: u64, cells: u64| {
+            let base = unmorton(brick << 6);
+            dilate(to_linear(cells))
+                .into_iter()
+                .filter(|&(_, mask)| mask != 0)
+                .map(move |(offset, mask)| {
+                    let c = [0, 1, 2].map(|a| base[a] + 4 * offset[a]);
+                    (c, to_morton(mask))
+                })
+        };
+        let corners: Vec<(u64, u64)> = match self.marks.grown_by_a_brick() {
+            // ORs into a dense array, one after another, beat a parallel fold of maps.
+            Some(mut dense) => {
+                for &(brick, cells) in &cell_bricks {
+                    parts(brick, cells).for_each(|(c, mask)| dense.or_brick_at(c, mask));
                 }
-                out
-            })
-            .reduce(FxHashMap::default, merge_bricks);
+                dense.bricks()
+            }
+            None => cell_bricks
+                .par_chunks(1 << 12)
+                .fold(FxHashMap::default, |mut out: FxHashMap<u64, u64>, chunk| {
+                    for &(brick, cells) in chunk {
+                        for (c, mask) in parts(brick, cells) {
+                            *out.entry(morton(&c) >> 6).or_default() |= mask;
+                        }
+                    }
+                    out
+                })
+                .reduce(FxHashMap::default, merge_bricks)
+                .into_iter()
+                .collect(),
+        };
         let corners = corners_of_bricks(corners);
         self.phi_sum = vec![0.0; corners.len()];
         self.weight = vec![0.0; corners.len()];
@@ -658,14 +670,26 @@ mod tests {
     fn marked_cells_become_exactly_their_corners_in_morton_order() {
         // Cells scattered over brick edges and negative coordinates, some repeated.
         let cells = crate::test_util::random_lattice(3000, 7, 23, -9);
-        let mut grid = TsdfGrid::new(DVec3::ZERO, 1.0, 3.0);
-        for c in &cells {
-            let key = morton(c);
-            grid.marks.or_brick(key >> 6, 1 << (key & 63));
+        // Marks in the map alone, and dense over a box holding some of them (the rest,
+        // and the corners past it, in the map): the same corners either way.
+        let map = TsdfGrid::new(DVec3::ZERO, 1.0, 3.0);
+        let dense = TsdfGrid::new(DVec3::ZERO, 1.0, 3.0)
+            .with_dense_marks(DVec3::new(-5.0, -9.0, 0.0), DVec3::new(9.0, 7.0, 11.0));
+        assert!(dense.marks.dense().is_some());
+        for mut grid in [map, dense] {
+            for c in &cells {
+                let key = morton(c);
+                grid.marks.or_brick(key >> 6, 1 << (key & 63));
+            }
+            grid.marked_changed = true;
+            grid.prepare();
+            assert_eq!(grid.corners(), corners_of(&cells).as_slice());
         }
-        grid.marked_changed = true;
-        grid.prepare();
-        let want = sorted_unique(
+    }
+
+    /// The corners of `cells`, sorted by Morton key.
+    fn corners_of(cells: &[Corner]) -> Vec<Corner> {
+        sorted_unique(
             cells
                 .iter()
                 .flat_map(|c| {
@@ -674,8 +698,7 @@ mod tests {
                     })
                 })
                 .collect(),
-        );
-        assert_eq!(grid.corners(), want.as_slice());
+        )
     }
 
     #[test]
