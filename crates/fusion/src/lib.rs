@@ -348,7 +348,8 @@ pub fn fuse(
     };
     let writer = VolumeWriter::create(scenes_root, spec, options.replace)?;
     let mut shards = ShardGatherer::new(writer, radiance, dim, batch, keys.len());
-    let mut tally = with_geometry.then(|| GeometryTally::new(options, sigma, Some(scenes_root)));
+    let mut tally =
+        with_geometry.then(|| GeometryTally::new(options, sigma, tiles.len(), Some(scenes_root)));
     let mut samples = 0u64;
     let mut depth_scales: Vec<f32> = Vec::new();
     let mut scratch = Scratch::new(Some(scenes_root));

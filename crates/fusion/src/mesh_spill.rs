@@ -2,7 +2,8 @@
 //! scratch file as its geometry finishes; at the end the vertices are sorted by id once
 //! (20 bytes each) and the triangles are streamed into the volume's mesh file tile by
 //! tile, mapped from vertex ids to indices. Keeping the tiles' meshes in memory instead
-//! nearly tripled the peak memory of a 20-tile fusion (195 against 69 MiB).
+//! nearly tripled the peak memory of a 20-tile fusion (195 against 69 MiB). A scene of
+//! one tile holds its one part instead.
 
 use lesv_geometry::OwnedPart;
 use lesv_volume::{MeshSink, VolumeWriter};
@@ -23,18 +24,36 @@ struct SpilledPart {
 pub(crate) struct MeshSpill {
     scratch: Scratch,
     parts: Vec<SpilledPart>,
+    /// A scene of one tile keeps its one part here: nothing comes after it to make room
+    /// for, and spilling it and reading it back was a third of the room's fusing stage.
+    held: Option<OwnedPart>,
+    hold: bool,
 }
 
 impl MeshSpill {
-    pub fn new(scratch_dir: Option<&std::path::Path>) -> MeshSpill {
+    /// For a scene of `tiles` tiles.
+    pub fn new(scratch_dir: Option<&std::path::Path>, tiles: usize) -> MeshSpill {
         MeshSpill {
             scratch: Scratch::new(scratch_dir),
             parts: Vec::new(),
+            held: None,
+            hold: tiles == 1,
         }
     }
 
-    /// Spills one tile's owned part.
-    pub fn add(&mut self, part: &OwnedPart) -> Result<(), FusionError> {
+    /// Takes one tile's owned part.
+    pub fn add(&mut self, part: OwnedPart) -> Result<(), FusionError> {
+        if self.hold && self.held.is_none() && self.parts.is_empty() {
+            self.held = Some(part);
+            return Ok(());
+        }
+        if let Some(held) = self.held.take() {
+            self.spill(&held)?;
+        }
+        self.spill(&part)
+    }
+
+    fn spill(&mut self, part: &OwnedPart) -> Result<(), FusionError> {
         let mut vertices = Vec::with_capacity(part.vertices.len() * 20);
         for (id, p) in &part.vertices {
             vertices.extend(id.to_le_bytes());
@@ -63,6 +82,26 @@ impl MeshSpill {
 
     /// Joins the parts into `writer`'s mesh; returns its vertex and triangle counts.
     pub fn write_into(self, writer: &mut VolumeWriter) -> Result<(u64, u64), FusionError> {
+        if let Some(OwnedPart {
+            mut vertices,
+            triangles,
+        }) = self.held
+        {
+            vertices.par_sort_unstable_by_key(|&(id, _)| id);
+            vertices.dedup_by_key(|&mut (id, _)| id);
+            let ids: Vec<u64> = vertices.iter().map(|&(id, _)| id).collect();
+            let positions: Vec<[f32; 3]> = vertices.iter().map(|&(_, p)| p).collect();
+            drop(vertices);
+            let counts = (ids.len() as u64, triangles.len() as u64);
+            writer.write_mesh_with(counts.0, counts.1, &mut |sink: &mut MeshSink<'_>| {
+                sink.vertices(&positions)?;
+                for piece in triangles.chunks(TRIANGLES_PER_STEP) {
+                    sink.triangles(&indices_of(&ids, piece)?)?;
+                }
+                Ok(())
+            })?;
+            return Ok(counts);
+        }
         let mut vertices: Vec<(u64, [f32; 3])> =
             Vec::with_capacity(self.parts.iter().map(|p| p.vertices).sum());
         for part in &self.parts {
@@ -97,24 +136,15 @@ impl MeshSpill {
                     let bytes = self
                         .read(start + first as u64 * 24, n * 24)
                         .map_err(std::io::Error::other)?;
-                    let mapped = bytes
+                    let piece: Vec<[u64; 3]> = bytes
                         .chunks_exact(24)
                         .map(|c| {
                             std::array::from_fn(|a| {
-                                let id =
-                                    u64::from_le_bytes(c[8 * a..8 * a + 8].try_into().unwrap());
-                                ids.binary_search(&id).map(|i| i as u32).map_err(|_| {
-                                    std::io::Error::other(format!(
-                                        "a triangle names vertex {id:#x}, which no tile owns"
-                                    ))
-                                })
+                                u64::from_le_bytes(c[8 * a..8 * a + 8].try_into().unwrap())
                             })
                         })
-                        .map(|t: [Result<u32, std::io::Error>; 3]| {
-                            let [a, b, c] = t;
-                            Ok([a?, b?, c?])
-                        })
-                        .collect::<std::io::Result<Vec<[u32; 3]>>>()?;
+                        .collect();
+                    let mapped = indices_of(&ids, &piece)?;
                     sink.triangles(&mapped)?;
                 }
             }
@@ -122,4 +152,22 @@ impl MeshSpill {
         })?;
         Ok(counts)
     }
+}
+
+/// The triangles with each vertex id replaced by its index in `ids` (sorted), in
+/// parallel; an error names an id that is not there.
+fn indices_of(ids: &[u64], triangles: &[[u64; 3]]) -> std::io::Result<Vec<[u32; 3]>> {
+    triangles
+        .par_iter()
+        .map(|t| {
+            let index = |id: u64| {
+                ids.binary_search(&id).map(|i| i as u32).map_err(|_| {
+                    std::io::Error::other(format!(
+                        "a triangle names vertex {id:#x}, which no tile owns"
+                    ))
+                })
+            };
+            Ok([index(t[0])?, index(t[1])?, index(t[2])?])
+        })
+        .collect()
 }

@@ -340,9 +340,14 @@ pub(crate) struct GeometryTally {
 }
 
 impl GeometryTally {
-    /// `scratch_dir`: where the tiles' meshes wait to be joined (the system's temporary
-    /// directory when `None`).
-    pub fn new(options: &FusionOptions, sigma: f64, scratch_dir: Option<&Path>) -> GeometryTally {
+    /// For a scene of `tiles` tiles; `scratch_dir`: where the tiles' meshes wait to be
+    /// joined (the system's temporary directory when `None`).
+    pub fn new(
+        options: &FusionOptions,
+        sigma: f64,
+        tiles: usize,
+        scratch_dir: Option<&Path>,
+    ) -> GeometryTally {
         GeometryTally {
             report: GeometryReport {
                 levels: options.geometry.levels,
@@ -352,7 +357,7 @@ impl GeometryTally {
             },
             edges: geometry::EdgeTally::default(),
             seconds: 0.0,
-            mesh: MeshSpill::new(scratch_dir),
+            mesh: MeshSpill::new(scratch_dir, tiles),
         }
     }
 
@@ -394,7 +399,7 @@ impl GeometryTally {
         mesh: &geometry::Mesh,
         ownership: &Ownership,
     ) -> Result<(), FusionError> {
-        self.mesh.add(&mesh.owned_part(|c| ownership.owns(t, c)))
+        self.mesh.add(mesh.owned_part(|c| ownership.owns(t, c)))
     }
 
     /// The report, and the scene's mesh joined from the tiles' into `writer`.

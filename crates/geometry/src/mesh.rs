@@ -299,13 +299,14 @@ pub struct OwnedPart {
 
 impl Mesh {
     /// This tile mesh's [`OwnedPart`]: `owns(cell)` says which vertices are its own.
-    pub fn owned_part(&self, owns: impl Fn(Corner) -> bool) -> OwnedPart {
+    pub fn owned_part(&self, owns: impl Fn(Corner) -> bool + Sync) -> OwnedPart {
         let vertices = (0..self.vertices.len())
+            .into_par_iter()
             .filter(|&v| self.cells.get(v).is_none_or(|&c| owns(c)))
             .map(|v| (self.vertex_id(v as u32), self.vertices[v]))
             .collect();
         let triangles = self.triangles[..self.owned]
-            .iter()
+            .par_iter()
             .map(|t| t.map(|v| self.vertex_id(v)))
             .collect();
         OwnedPart {
