@@ -38,15 +38,6 @@ impl Marks {
         self.dense.as_ref()
     }
 
-    /// Empty marks over this one's dense box grown by a brick on its upper sides (where
-    /// a cell's corners reach), when that is still kept dense.
-    pub(crate) fn grown_by_a_brick(&self) -> Option<Marks> {
-        let dense = self.dense.as_ref()?;
-        let lo = dense.lo.map(|b| b * 4);
-        let hi = [0, 1, 2].map(|a| (dense.lo[a] + dense.dims[a] + 1) * 4);
-        Some(Marks::with_dense_box(lo, hi)).filter(|m| m.dense.is_some())
-    }
-
     /// ORs `mask` into brick `brick`'s bits.
     pub(crate) fn or_brick(&mut self, brick: u64, mask: u64) {
         self.or_brick_at(unmorton(brick << 6), mask);

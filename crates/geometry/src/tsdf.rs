@@ -490,28 +490,19 @@ impl TsdfGrid {
                     (c, to_morton(mask))
                 })
         };
-        let corners: Vec<(u64, u64)> = match self.marks.grown_by_a_brick() {
-            // ORs into a dense array, one after another, beat a parallel fold of maps.
-            Some(mut dense) => {
-                for &(brick, cells) in &cell_bricks {
-                    parts(brick, cells).for_each(|(c, mask)| dense.or_brick_at(c, mask));
-                }
-                dense.bricks()
-            }
-            None => cell_bricks
-                .par_chunks(1 << 12)
-                .fold(FxHashMap::default, |mut out: FxHashMap<u64, u64>, chunk| {
-                    for &(brick, cells) in chunk {
-                        for (c, mask) in parts(brick, cells) {
-                            *out.entry(morton(&c) >> 6).or_default() |= mask;
-                        }
+        let corners: Vec<(u64, u64)> = cell_bricks
+            .par_chunks(1 << 12)
+            .fold(FxHashMap::default, |mut out: FxHashMap<u64, u64>, chunk| {
+                for &(brick, cells) in chunk {
+                    for (c, mask) in parts(brick, cells) {
+                        *out.entry(morton(&c) >> 6).or_default() |= mask;
                     }
-                    out
-                })
-                .reduce(FxHashMap::default, merge_bricks)
-                .into_iter()
-                .collect(),
-        };
+                }
+                out
+            })
+            .reduce(FxHashMap::default, merge_bricks)
+            .into_iter()
+            .collect();
         let corners = corners_of_bricks(corners);
         self.phi_sum = vec![0.0; corners.len()];
         self.weight = vec![0.0; corners.len()];
