@@ -40,14 +40,10 @@ impl Marks {
 
     /// ORs `mask` into brick `brick`'s bits.
     pub(crate) fn or_brick(&mut self, brick: u64, mask: u64) {
-        self.or_brick_at(unmorton(brick << 6), mask);
-    }
-
-    /// ORs `mask` into the bits of the brick whose first cell is `base`.
-    pub(crate) fn or_brick_at(&mut self, base: Corner, mask: u64) {
+        let base = unmorton(brick << 6);
         match self.dense.as_mut().and_then(|d| d.word_at(base)) {
             Some(word) => *word.get_mut() |= mask,
-            None => *self.map.entry(morton(&base) >> 6).or_default() |= mask,
+            None => *self.map.entry(brick).or_default() |= mask,
         }
     }
 

@@ -131,9 +131,10 @@ pub fn median_depth(depth: &DepthMap) -> Option<f64> {
     Some(*depths.select_nth_unstable_by(mid, f32::total_cmp).1 as f64)
 }
 
-/// The corners set in `bricks` ((Morton key >> 6, bit mask of its low 6 bits), a brick
-/// once at most), in Morton order: bricks in key order, bits in ascending order.
-fn corners_of_bricks(mut bricks: Vec<(u64, u64)>) -> Vec<Corner> {
+/// The corners set in `bricks` (Morton key >> 6 -> bit mask of its low 6 bits), in Morton
+/// order: bricks in key order, bits in ascending order.
+fn corners_of_bricks(bricks: FxHashMap<u64, u64>) -> Vec<Corner> {
+    let mut bricks: Vec<(u64, u64)> = bricks.into_iter().collect();
     bricks.par_sort_unstable_by_key(|&(b, _)| b);
     bricks
         .par_iter()
@@ -172,7 +173,7 @@ pub(crate) fn corner_blocks(bases: &[Corner], side: i32) -> Vec<Corner> {
             out
         })
         .reduce(FxHashMap::default, merge_bricks);
-    corners_of_bricks(bricks.into_iter().collect())
+    corners_of_bricks(bricks)
 }
 
 /// Bit `x + 4y + 16z` of a brick's cell for bit `morton(x, y, z)` (2 bits per axis):
@@ -479,30 +480,26 @@ impl TsdfGrid {
         // The corners of a cell are the cell plus one step along +x, +y, +z: dilate each
         // brick's mask by those steps (bits leaving the brick go to its neighbours).
         let cell_bricks = self.marks.bricks();
-        // Each part of a brick's dilated mask, with the first cell of its brick.
-        let parts = |brick: u64, cells: u64| {
-            let base = unmorton(brick << 6);
-            dilate(to_linear(cells))
-                .into_iter()
-                .filter(|&(_, mask)| mask != 0)
-                .map(move |(offset, mask)| {
-                    let c = [0, 1, 2].map(|a| base[a] + 4 * offset[a]);
-                    (c, to_morton(mask))
-                })
-        };
-        let corners: Vec<(u64, u64)> = cell_bricks
+        let corners = cell_bricks
             .par_chunks(1 << 12)
             .fold(FxHashMap::default, |mut out: FxHashMap<u64, u64>, chunk| {
                 for &(brick, cells) in chunk {
-                    for (c, mask) in parts(brick, cells) {
-                        *out.entry(morton(&c) >> 6).or_default() |= mask;
+                    let base = unmorton(brick << 6);
+                    for (offset, mask) in dilate(to_linear(cells)) {
+                        if mask == 0 {
+                            continue;
+                        }
+                        let c = [
+                            base[0] + 4 * offset[0],
+                            base[1] + 4 * offset[1],
+                            base[2] + 4 * offset[2],
+                        ];
+                        *out.entry(morton(&c) >> 6).or_default() |= to_morton(mask);
                     }
                 }
                 out
             })
-            .reduce(FxHashMap::default, merge_bricks)
-            .into_iter()
-            .collect();
+            .reduce(FxHashMap::default, merge_bricks);
         let corners = corners_of_bricks(corners);
         self.phi_sum = vec![0.0; corners.len()];
         self.weight = vec![0.0; corners.len()];
