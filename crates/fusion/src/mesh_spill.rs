@@ -87,9 +87,7 @@ impl MeshSpill {
             triangles,
         }) = self.held
         {
-            vertices.par_sort_unstable_by_key(|&(id, _)| id);
-            vertices.dedup_by_key(|&mut (id, _)| id);
-            let ids: Vec<u64> = vertices.iter().map(|&(id, _)| id).collect();
+            let ids = sort_by_id(&mut vertices);
             let positions: Vec<[f32; 3]> = vertices.iter().map(|&(_, p)| p).collect();
             drop(vertices);
             let counts = (ids.len() as u64, triangles.len() as u64);
@@ -114,9 +112,7 @@ impl MeshSpill {
                 (id, p)
             }));
         }
-        vertices.par_sort_unstable_by_key(|&(id, _)| id);
-        vertices.dedup_by_key(|&mut (id, _)| id);
-        let ids: Vec<u64> = vertices.iter().map(|&(id, _)| id).collect();
+        let ids = sort_by_id(&mut vertices);
         let triangles: u64 = self.parts.iter().map(|p| p.triangles as u64).sum();
         let counts = (ids.len() as u64, triangles);
         let mut vertices = Some(vertices);
@@ -170,4 +166,12 @@ fn indices_of(ids: &[u64], triangles: &[[u64; 3]]) -> std::io::Result<Vec<[u32; 
             Ok([index(t[0])?, index(t[1])?, index(t[2])?])
         })
         .collect()
+}
+
+/// Sorts `vertices` by id, each id once (a vertex shared by tiles comes from each), and
+/// returns the ids in that order.
+fn sort_by_id(vertices: &mut Vec<(u64, [f32; 3])>) -> Vec<u64> {
+    vertices.par_sort_unstable_by_key(|&(id, _)| id);
+    vertices.dedup_by_key(|&mut (id, _)| id);
+    vertices.iter().map(|&(id, _)| id).collect()
 }
