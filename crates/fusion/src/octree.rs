@@ -177,53 +177,81 @@ pub(crate) fn allocate_leaves(
     let wanted_level = |z: f32, frame: &Frame| -> u32 {
         let footprint =
             options.footprint_scale * z as f64 / frame.intrinsics.fx.max(frame.intrinsics.fy);
-        let coarser = floor_log2_at_least_0(footprint / voxel_size);
-        level.saturating_sub(coarser).max(min_level)
+        let levels_up = floor_log2_at_least_0(footprint / voxel_size);
+        level.saturating_sub(levels_up).max(min_level)
     };
-    // FxHash: the keys are already well-mixed integers, and SipHash was most of these passes.
+    // One pass over the frames finds every depth sample's finest cell and the level it
+    // asks for (deduplicated: a sample key, see `sample_key`); the voxels asked for
+    // block their ancestors as they come. The leaves then follow from the sample keys
+    // alone: a second pass over the frames would project every pixel again to get the
+    // same cells (`locate` at a coarser level is the finest cell shifted, exactly: the
+    // levels' edges differ by powers of two).
+    // FxHash: the keys are already well-mixed integers, and SipHash was most of this pass.
+    let mut samples: FxHashSet<u64> = FxHashSet::default();
     let mut blocked: FxHashSet<u64> = FxHashSet::default();
-    if min_level < level {
-        let wanted = |frame: &Frame, p: DVec3, z: f32| {
-            root.locate(p, wanted_level(z, frame))
-                .map(|key| key.encode())
-        };
-        for_each_frame_keys(store, Stage::PlanningOctree, run, wanted, |wanted| {
-            for key in wanted {
-                let key = VoxelKey::decode(key).expect("keys made here");
-                // Every strict ancestor of a wanted voxel must not be a leaf. Walk up
-                // from the parent; an ancestor already blocked has its own ancestors
-                // blocked too (they were added with it), so stop there.
-                for up in (min_level..key.level).rev() {
-                    let shift = key.level - up;
-                    let parent = VoxelKey::new(up, key.i >> shift, key.j >> shift, key.k >> shift)
-                        .expect("an ancestor of a voxel inside the root");
-                    if !blocked.insert(parent.encode()) {
-                        break;
-                    }
-                }
-            }
-        })?;
-    }
-    let mut leaves: FxHashSet<u64> = FxHashSet::default();
-    let leaf = |frame: &Frame, p: DVec3, z: f32| {
-        let mut at = wanted_level(z, frame);
-        while let Some(key) = root.locate(p, at) {
-            if at < level && blocked.contains(&key.encode()) {
-                at += 1;
+    let sample = |frame: &Frame, p: DVec3, z: f32| {
+        root.locate(p, level)
+            .map(|cell| sample_key(cell, wanted_level(z, frame)))
+    };
+    for_each_frame_keys(store, Stage::PlanningOctree, run, sample, |found| {
+        for key in found {
+            if !samples.insert(key) {
                 continue;
             }
-            return Some(key.encode());
+            let (cell, wanted) = split_sample_key(key, level);
+            // Every strict ancestor of a wanted voxel must not be a leaf. Walk up from
+            // the parent; an ancestor already blocked has its own ancestors blocked too
+            // (they were added with it), so stop there.
+            for up in (min_level..wanted).rev() {
+                if !blocked.insert(coarser(cell, up).encode()) {
+                    break;
+                }
+            }
         }
-        None
-    };
-    for_each_frame_keys(store, Stage::AllocatingVoxels, run, leaf, |keys| {
-        leaves.extend(keys)
     })?;
-    drop(blocked);
-    let mut keys: Vec<u64> = leaves.into_iter().collect();
+    frame_progress(run, Stage::AllocatingVoxels, 0, 1)?;
+    // A sample's leaf: the voxel it asks for, or the first finer one not blocked.
+    let leaf = |key: &u64| {
+        let (cell, mut at) = split_sample_key(*key, level);
+        while at < level && blocked.contains(&coarser(cell, at).encode()) {
+            at += 1;
+        }
+        coarser(cell, at).encode()
+    };
+    let samples: Vec<u64> = samples.into_iter().collect();
+    let mut keys: Vec<u64> = samples.par_iter().map(leaf).collect();
+    drop((samples, blocked));
     keys.par_sort_unstable();
+    keys.dedup();
 
     Ok(keys)
+}
+
+/// A depth sample as one `u64`: its finest cell's key with the level bits holding the
+/// level the sample asks for instead (`wanted <= cell.level`).
+fn sample_key(cell: VoxelKey, wanted: u32) -> u64 {
+    debug_assert!(wanted <= cell.level);
+    (cell.encode() & !LEVEL_MASK) | wanted as u64
+}
+
+/// Inverse of [`sample_key`], given the finest level: the cell and the wanted level.
+fn split_sample_key(key: u64, finest: u32) -> (VoxelKey, u32) {
+    let cell = VoxelKey::decode((key & !LEVEL_MASK) | finest as u64).expect("keys made here");
+    (cell, (key & LEVEL_MASK) as u32)
+}
+
+/// The low bits of an encoded key that hold its level (see lesv_volume's key layout).
+const LEVEL_MASK: u64 = 0x1f;
+
+/// The voxel of `level` (no finer than `cell`'s) that contains `cell`.
+fn coarser(cell: VoxelKey, level: u32) -> VoxelKey {
+    let shift = cell.level - level;
+    VoxelKey {
+        level,
+        i: cell.i >> shift,
+        j: cell.j >> shift,
+        k: cell.k >> shift,
+    }
 }
 
 /// Between frames of a pass over the scene: stops if cancelled, else reports `stage` at
@@ -336,7 +364,52 @@ fn for_each_point_in_row(
 
 #[cfg(test)]
 mod tests {
-    use super::floor_log2_at_least_0;
+    use super::{coarser, floor_log2_at_least_0, sample_key, split_sample_key};
+    use glam::DVec3;
+    use lesv_volume::RootCube;
+
+    #[test]
+    fn a_coarser_level_locates_the_finest_cell_shifted() {
+        // The leaves are derived from finest cells alone; this is what makes that exact,
+        // including points on and next to cell faces.
+        let root = RootCube {
+            origin: DVec3::new(-2.37, 0.11, -7.9),
+            root_size: 13.312,
+        };
+        let finest = 9;
+        let mut state = 0x2545_f491_4f6c_dd1du64;
+        let mut next = || {
+            state ^= state << 13;
+            state ^= state >> 7;
+            state ^= state << 17;
+            (state >> 11) as f64 / (1u64 << 53) as f64
+        };
+        let edge = root.voxel_size(finest);
+        for n in 0..100_000 {
+            let mut p = root.origin + DVec3::new(next(), next(), next()) * root.root_size;
+            if n % 2 == 0 {
+                // Snap to a face of the finest grid, then nudge by an ulp or two.
+                p.x = root.origin.x + ((p.x - root.origin.x) / edge).round() * edge;
+                p.x = match n % 6 {
+                    0 => p.x.next_down(),
+                    2 => p.x.next_up(),
+                    _ => p.x,
+                };
+            }
+            let Some(cell) = root.locate(p, finest) else {
+                continue;
+            };
+            for level in 0..=finest {
+                assert_eq!(
+                    root.locate(p, level),
+                    Some(coarser(cell, level)),
+                    "{p:?} at {level}"
+                );
+                let (back, wanted) = split_sample_key(sample_key(cell, level), finest);
+                assert_eq!((back, wanted), (cell, level));
+            }
+        }
+    }
 
     #[test]
     fn the_exponent_gives_the_levels_log2_gives() {
