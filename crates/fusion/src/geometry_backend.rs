@@ -96,9 +96,9 @@ impl TsdfBatch for CpuTsdf<'_> {
     }
 }
 
-struct CpuMeshDepth<'a>(MeshRaster<'a>);
+struct CpuMeshDepth(MeshRaster);
 
-impl MeshDepth for CpuMeshDepth<'_> {
+impl MeshDepth for CpuMeshDepth {
     fn render(
         &self,
         views: &[RasterView<'_>],

@@ -125,45 +125,80 @@ const CHUNK_TRIANGLES: usize = 256;
 
 /// A mesh ready to be rendered into many views: its triangles in chunks with bounds, so
 /// that a view skips the chunks it cannot see (a surface-nets mesh lists triangles in
-/// cell order, so a chunk is a compact patch of surface), and only the vertices of the
-/// chunks it keeps are projected.
-pub struct MeshRaster<'a> {
-    mesh: &'a Mesh,
-    /// Triangles per chunk, and each chunk's bounds.
-    chunk_triangles: usize,
-    chunks: Vec<(DVec3, DVec3)>,
+/// cell order, so a chunk is a compact patch of surface). Each chunk holds its own
+/// vertices, copied, and its triangles as indices into them: a view projects a kept
+/// chunk's vertices in one pass into a buffer that stays in cache, instead of filling
+/// a projection of the whole mesh's vertices as the triangles ask for them (a check
+/// and a scattered read per corner, and a buffer of the whole mesh per view).
+pub struct MeshRaster {
+    chunks: Vec<RasterChunk>,
+    /// The chunks' vertices, chunk after chunk.
+    vertices: Vec<[f32; 3]>,
+    /// The chunks' triangles, as indices into their chunk's vertices.
+    triangles: Vec<[u16; 3]>,
+    /// False: every chunk is drawn (the reference culling is checked against).
+    cull: bool,
 }
 
-impl<'a> MeshRaster<'a> {
-    pub fn new(mesh: &'a Mesh) -> MeshRaster<'a> {
-        let chunks = mesh
-            .triangles
-            .chunks(CHUNK_TRIANGLES)
-            .map(|chunk| {
-                let mut bounds = (DVec3::splat(f64::INFINITY), DVec3::splat(f64::NEG_INFINITY));
-                for &i in chunk.iter().flatten() {
+/// One chunk of a [`MeshRaster`]: bounds, and where its vertices and triangles are.
+struct RasterChunk {
+    lo: DVec3,
+    hi: DVec3,
+    vertices: std::ops::Range<usize>,
+    triangles: std::ops::Range<usize>,
+}
+
+impl MeshRaster {
+    pub fn new(mesh: &Mesh) -> MeshRaster {
+        let mut raster = MeshRaster {
+            chunks: Vec::with_capacity(mesh.triangles.len().div_ceil(CHUNK_TRIANGLES)),
+            vertices: Vec::new(),
+            triangles: Vec::with_capacity(mesh.triangles.len()),
+            cull: true,
+        };
+        // Mesh vertex -> (chunk, index in it), so that each chunk copies a vertex once.
+        let mut local: Vec<(u32, u16)> = vec![(u32::MAX, 0); mesh.vertices.len()];
+        for (c, chunk) in mesh.triangles.chunks(CHUNK_TRIANGLES).enumerate() {
+            let (vertices_from, triangles_from) = (raster.vertices.len(), raster.triangles.len());
+            let mut bounds = (DVec3::splat(f64::INFINITY), DVec3::splat(f64::NEG_INFINITY));
+            for t in chunk {
+                let mut corner = |i: u32, raster: &mut MeshRaster| {
+                    let slot = &mut local[i as usize];
+                    if slot.0 != c as u32 {
+                        let v = mesh.vertices[i as usize];
+                        *slot = (c as u32, (raster.vertices.len() - vertices_from) as u16);
+                        raster.vertices.push(v);
+                    }
+                    slot.1
+                };
+                let local = [
+                    corner(t[0], &mut raster),
+                    corner(t[1], &mut raster),
+                    corner(t[2], &mut raster),
+                ];
+                raster.triangles.push(local);
+                for &i in t {
                     let v = mesh.vertices[i as usize];
                     let p = DVec3::new(v[0] as f64, v[1] as f64, v[2] as f64);
                     bounds = (bounds.0.min(p), bounds.1.max(p));
                 }
-                bounds
-            })
-            .collect();
-        MeshRaster {
-            mesh,
-            chunk_triangles: CHUNK_TRIANGLES,
-            chunks,
+            }
+            raster.chunks.push(RasterChunk {
+                lo: bounds.0,
+                hi: bounds.1,
+                vertices: vertices_from..raster.vertices.len(),
+                triangles: triangles_from..raster.triangles.len(),
+            });
         }
+        raster
     }
 
-    /// Every triangle in one chunk that every view keeps: the reference culling is
-    /// checked against.
+    /// Every chunk drawn in every view: the reference culling is checked against.
     #[cfg(test)]
-    fn without_culling(mesh: &'a Mesh) -> MeshRaster<'a> {
+    fn without_culling(mesh: &Mesh) -> MeshRaster {
         MeshRaster {
-            mesh,
-            chunk_triangles: mesh.triangles.len().max(1),
-            chunks: vec![(DVec3::splat(-1e9), DVec3::splat(1e9))],
+            cull: false,
+            ..MeshRaster::new(mesh)
         }
     }
 
@@ -177,25 +212,13 @@ impl<'a> MeshRaster<'a> {
         window: Window,
         with_incidence: bool,
     ) -> (Vec<f32>, Option<Vec<f32>>) {
-        let mesh = self.mesh;
         let k = frame.intrinsics;
         let (sx, sy) = (
             width as f64 / k.width as f64,
             height as f64 / k.height as f64,
         );
-        // Projected vertices, filled as the kept chunks need them: NaN x = not yet,
-        // infinite x = behind the camera.
-        let mut projected = vec![(f64::NAN, 0.0, 0.0); mesh.vertices.len()];
-        let mut project = |i: u32| -> Option<(f64, f64, f64)> {
-            let slot = &mut projected[i as usize];
-            if slot.0.is_nan() {
-                let v = mesh.vertices[i as usize];
-                *slot = frame
-                    .project(DVec3::new(v[0] as f64, v[1] as f64, v[2] as f64))
-                    .map_or((f64::INFINITY, 0.0, 0.0), |(u, w, z)| (u * sx, w * sy, z));
-            }
-            slot.0.is_finite().then_some(*slot)
-        };
+        // A kept chunk's projected vertices; infinite x = behind the camera.
+        let mut projected: Vec<(f64, f64, f64)> = Vec::with_capacity(3 * CHUNK_TRIANGLES);
         let mut depth = vec![f32::INFINITY; window.len()];
         let mut incidence = with_incidence.then(|| vec![f32::NAN; depth.len()]);
         let (fx, fy, cx, cy) = (k.fx * sx, k.fy * sy, k.cx * sx, k.cy * sy);
@@ -204,7 +227,8 @@ impl<'a> MeshRaster<'a> {
             wx0 + window.width as i64 - 1,
             wy0 + window.height as i64 - 1,
         );
-        for (c, &(lo, hi)) in self.chunks.iter().enumerate() {
+        for chunk in &self.chunks {
+            let (lo, hi) = (chunk.lo, chunk.hi);
             // A chunk whose image misses the window (or the view) is skipped whole.
             let misses = match frame.box_image_bounds(lo, hi) {
                 Some((u0, u1, v0, v1)) => {
@@ -215,16 +239,25 @@ impl<'a> MeshRaster<'a> {
                 }
                 None => !frame.may_see_box(lo, hi),
             };
-            if misses {
+            if misses && self.cull {
                 continue;
             }
-            let start = c * self.chunk_triangles;
-            let end = (start + self.chunk_triangles).min(mesh.triangles.len());
-            for t in &mesh.triangles[start..end] {
-                let (Some(a), Some(b), Some(c)) = (project(t[0]), project(t[1]), project(t[2]))
-                else {
+            let vertices = &self.vertices[chunk.vertices.clone()];
+            projected.clear();
+            projected.extend(vertices.iter().map(|v| {
+                frame
+                    .project(DVec3::new(v[0] as f64, v[1] as f64, v[2] as f64))
+                    .map_or((f64::INFINITY, 0.0, 0.0), |(u, w, z)| (u * sx, w * sy, z))
+            }));
+            for t in &self.triangles[chunk.triangles.clone()] {
+                let (a, b, c) = (
+                    projected[t[0] as usize],
+                    projected[t[1] as usize],
+                    projected[t[2] as usize],
+                );
+                if !(a.0.is_finite() && b.0.is_finite() && c.0.is_finite()) {
                     continue;
-                };
+                }
                 let area = (b.0 - a.0) * (c.1 - a.1) - (b.1 - a.1) * (c.0 - a.0);
                 if area.abs() < 1e-12 {
                     continue;
@@ -242,8 +275,8 @@ impl<'a> MeshRaster<'a> {
                 }
                 // The triangle's unit normal in camera axes, for the incidence.
                 let normal = with_incidence.then(|| {
-                    let vertex = |i: u32| {
-                        let v = mesh.vertices[i as usize];
+                    let vertex = |i: u16| {
+                        let v = vertices[i as usize];
                         DVec3::new(v[0] as f64, v[1] as f64, v[2] as f64)
                     };
                     let (p0, p1, p2) = (vertex(t[0]), vertex(t[1]), vertex(t[2]));
