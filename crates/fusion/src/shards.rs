@@ -164,21 +164,33 @@ impl<'a> ShardGatherer<'a> {
                     |field, (g, &k)| *g = field.sample(root.origin, root.centre(voxel(k))),
                 );
         }
-        pending.feature.resize((at + kept.len()) * dim, f16::ZERO);
-        pending.feature[at * dim..]
+        // The rows are written straight into the column's spare room, on every thread:
+        // zeroing it first (a resize) was a serial pass over fresh pages that took
+        // longer than the conversion.
+        pending.feature.reserve(kept.len() * dim); // reserved above: no-op as a rule
+        let rows = pending.feature.spare_capacity_mut();
+        rows[..kept.len() * dim]
             .par_chunks_mut(dim)
             .zip(&kept)
-            .for_each_init(Vec::new, |unit, (row, &v)| {
-                // One slice conversion a row: half's SIMD path (F16C), not a feature
-                // test per value.
-                unit.clear();
-                unit.extend(
-                    fused.feature[v * dim..(v + 1) * dim]
-                        .iter()
-                        .map(|x| x / norms[v]),
-                );
-                row.convert_from_f32_slice(unit);
-            });
+            .for_each_init(
+                || (Vec::new(), vec![f16::ZERO; dim]),
+                |(unit, half), (row, &v)| {
+                    // One slice conversion a row: half's SIMD path (F16C), not a feature
+                    // test per value.
+                    unit.clear();
+                    unit.extend(
+                        fused.feature[v * dim..(v + 1) * dim]
+                            .iter()
+                            .map(|x| x / norms[v]),
+                    );
+                    half.convert_from_f32_slice(unit);
+                    for (slot, &x) in row.iter_mut().zip(half.iter()) {
+                        slot.write(x);
+                    }
+                },
+            );
+        // SAFETY: every value from the old length to the new one was written just above.
+        unsafe { pending.feature.set_len((at + kept.len()) * dim) };
         if let Some(radiance) = self.radiance {
             let width = 3 * lesv_volume::sh_coefficients(radiance.sh_degree());
             pending.density.resize(at + kept.len(), [0.0; 8]);
