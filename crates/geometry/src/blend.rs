@@ -215,6 +215,7 @@ pub fn blend_levels(levels: &[TsdfGrid], tau_q: f64, temperature: f64) -> Field 
 pub fn blend_levels_with(levels: &[TsdfGrid], taus: &[f32], temperature: f64) -> Field {
     let coarsest = levels.last().expect("at least one level");
     let mut field = single_level(coarsest);
+    let temperature = temperature as f32;
     for (l, fine) in levels.iter().enumerate().rev().skip(1) {
         let tau = taus[l];
         // Domain: the fine corners, plus the 3^3 fine corners of each coarse surface cell.
@@ -225,25 +226,44 @@ pub fn blend_levels_with(levels: &[TsdfGrid], taus: &[f32], temperature: f64) ->
             .collect();
         let filled = super::tsdf::corner_blocks(&bases, 3);
         drop(bases);
-        let (domain, found) = fine.union_with(&filled);
-        drop(filled);
-        let values: Vec<f32> = domain
+        // The fine corners first, each blended with the coarse field there ...
+        let values: Vec<f32> = fine
+            .corners()
             .par_iter()
-            .zip(found)
+            .enumerate()
             .map_init(
                 || field.reader(),
-                |coarse, (&c, (phi, weight))| {
-                    blend_value(
-                        phi,
-                        weight,
-                        coarse.at_finer_corner(c),
-                        tau,
-                        temperature as f32,
-                    )
+                |coarse, (i, &c)| {
+                    let (phi, weight) = fine.at(i);
+                    let phi_coarse = coarse.at_finer_corner(c);
+                    blend_value(phi, weight, phi_coarse, tau, temperature)
                 },
             )
             .collect();
-        field = Field::from_sorted(fine.voxel_size, &domain, |i| values[i]);
+        let mut blended = Field::from_sorted(fine.voxel_size, fine.corners(), |i| values[i]);
+        drop(values);
+        // ... then the filled corners still without a value: the coarse field there,
+        // which is the blend where the fine phi is NaN. (Merging the two corner lists
+        // into one sorted domain first was a serial walk that took a third of the
+        // blend.)
+        let fills: Vec<(Corner, f32)> = filled
+            .par_iter()
+            .map_init(
+                || (field.reader(), blended.reader()),
+                |(coarse, so_far), &c| {
+                    if !so_far.get(c).is_nan() {
+                        return None;
+                    }
+                    Some((c, coarse.at_finer_corner(c))).filter(|(_, v)| !v.is_nan())
+                },
+            )
+            .flatten_iter()
+            .collect();
+        drop(filled);
+        for (c, v) in fills {
+            blended.values.insert(c, v);
+        }
+        field = blended;
     }
     field
 }
@@ -351,5 +371,83 @@ mod tests {
         let v = blended.get(centre);
         assert!((v + 1.0 / 6.0).abs() < 1e-4, "filled value {v}");
         assert!(blended.surface_cells().len() > alone.surface_cells().len());
+    }
+
+    #[test]
+    fn the_blend_is_its_definition_at_every_corner_of_its_domain() {
+        use glam::DVec3;
+        // Three levels of a tilted, bumpy surface seen from two views, the fine level
+        // with a hole: the fine corners, the filled ones and the corners beyond both.
+        let frames = [
+            lesv_scene::Frame::looking_down_for_tests(DVec3::new(0.5, 0.5, 3.0), 64, 64, 40.0),
+            lesv_scene::Frame::looking_down_for_tests(DVec3::new(0.8, 0.3, 2.6), 64, 64, 45.0),
+        ];
+        let depth = |hole: bool| lesv_scene::DepthMap {
+            width: 64,
+            height: 64,
+            data: (0..64 * 64)
+                .map(|i| {
+                    let (r, c) = (i / 64, i % 64);
+                    if hole && (20..36).contains(&r) && (18..40).contains(&c) {
+                        f32::NAN
+                    } else {
+                        2.4 + 0.004 * c as f32 + 0.03 * ((r as f32) * 0.4).sin()
+                    }
+                })
+                .collect(),
+        };
+        let mut levels: Vec<TsdfGrid> = [(0.04, true), (0.08, false), (0.16, false)]
+            .iter()
+            .map(|&(size, hole)| {
+                let mut grid = TsdfGrid::new(DVec3::ZERO, size, 3.0 * size);
+                for f in &frames {
+                    grid.allocate(f, &depth(hole));
+                }
+                for f in &frames {
+                    grid.integrate(f, &depth(hole));
+                }
+                grid
+            })
+            .collect();
+        let taus = [1.3f32, 1.7];
+        let blended = blend_levels_with(&levels, &taus, 0.5);
+        // The definition, one level at a time from the coarsest, with plain lookups.
+        let mut coarse = single_level(levels.last().unwrap());
+        for l in (0..levels.len() - 1).rev() {
+            let fine = &levels[l];
+            let mut domain: Vec<Corner> = fine.corners().to_vec();
+            for cell in coarse.surface_cells() {
+                for d in 0..27 {
+                    domain.push([
+                        cell[0] * 2 + d % 3,
+                        cell[1] * 2 + d / 3 % 3,
+                        cell[2] * 2 + d / 9,
+                    ]);
+                }
+            }
+            crate::tsdf::sort_dedup_corners(&mut domain);
+            let want = Field::from_pairs(
+                fine.voxel_size,
+                domain.iter().map(|&c| {
+                    let (phi, weight) = fine.get(c);
+                    (
+                        c,
+                        blend_value(phi, weight, coarse.at_finer_corner(c), taus[l], 0.5),
+                    )
+                }),
+            );
+            coarse = want;
+        }
+        levels.clear();
+        let got: Vec<(Corner, u32)> = sorted(blended.values.iter());
+        let want: Vec<(Corner, u32)> = sorted(coarse.values.iter());
+        assert!(want.len() > 1000, "{} corners", want.len());
+        assert_eq!(got, want);
+    }
+
+    fn sorted(entries: impl Iterator<Item = (Corner, f32)>) -> Vec<(Corner, u32)> {
+        let mut out: Vec<(Corner, u32)> = entries.map(|(c, v)| (c, v.to_bits())).collect();
+        out.sort();
+        out
     }
 }

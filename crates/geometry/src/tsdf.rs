@@ -613,39 +613,13 @@ impl TsdfGrid {
     }
 
     /// `(phi, weight)` at a corner: phi NaN when no view saw it (or it was never marked).
-    /// A binary search over the Morton-ordered corners; for many lookups at once, see
-    /// [`union_with`](Self::union_with).
+    /// A binary search over the Morton-ordered corners.
     pub fn get(&self, c: Corner) -> (f32, f32) {
         let key = morton(&c);
         match self.corners.binary_search_by_key(&key, morton) {
             Ok(i) => self.at(i),
             Err(_) => (f32::NAN, 0.0),
         }
-    }
-
-    /// The union of this grid's corners and `others` (Morton order, no repeats), in
-    /// Morton order, with [`get`](Self::get) of each: one walk down both lists, their
-    /// keys made once (a merge, then a lookup walk, each making keys per step, took
-    /// most of the blend's time outside the values).
-    pub fn union_with(&self, others: &[Corner]) -> (Vec<Corner>, Vec<(f32, f32)>) {
-        let keys = |corners: &[Corner]| -> Vec<u64> { corners.par_iter().map(morton).collect() };
-        let (mine, theirs) = (keys(&self.corners), keys(others));
-        let most = mine.len() + theirs.len();
-        let (mut corners, mut values) = (Vec::with_capacity(most), Vec::with_capacity(most));
-        let (mut i, mut j) = (0, 0);
-        while i < mine.len() || j < theirs.len() {
-            if j == theirs.len() || (i < mine.len() && mine[i] <= theirs[j]) {
-                corners.push(self.corners[i]);
-                values.push(self.at(i));
-                j += usize::from(j < theirs.len() && mine[i] == theirs[j]);
-                i += 1;
-            } else {
-                corners.push(others[j]);
-                values.push((f32::NAN, 0.0));
-                j += 1;
-            }
-        }
-        (corners, values)
     }
 }
 
@@ -713,15 +687,8 @@ mod tests {
         assert_eq!(to_linear(1 << 8), 1 << 2);
     }
 
-    /// The sorted union of two corner lists.
-    fn union_of(a: &[Corner], b: &[Corner]) -> Vec<Corner> {
-        let mut union = [a, b].concat();
-        sort_dedup_corners(&mut union);
-        union
-    }
-
     #[test]
-    fn corner_blocks_and_merges_give_the_brute_force_sets_in_morton_order() {
+    fn corner_blocks_give_the_brute_force_set_in_morton_order() {
         // Overlapping 3^3 blocks across brick edges and negative coordinates, in no order.
         let bases: Vec<Corner> = (0..5_000)
             .map(|i: i32| [(i * 7) % 23 - 6, (i * 13) % 19 - 9, (i * 5) % 17 * 2 - 3])
@@ -733,28 +700,6 @@ mod tests {
         sort_dedup_corners(&mut want);
         assert_eq!(corner_blocks(&bases, 3), want);
         assert!(corner_blocks(&[], 3).is_empty());
-        // A merge is the sorted union, whichever side holds a corner.
-        let other = sorted_unique(
-            (0..400)
-                .map(|i: i32| [i % 31 - 10, i % 7, i % 11 - 4])
-                .collect(),
-        );
-        // Each corner of the union with the grid's value there, NaN where it has none.
-        let grid = |corners: &[Corner]| {
-            let n = corners.len();
-            let weight: Vec<f32> = (0..n).map(|i| (i % 3) as f32).collect();
-            let phi: Vec<f32> = (0..n).map(|i| i as f32 * 0.5).collect();
-            TsdfGrid::from_parts(DVec3::ZERO, 1.0, 3.0, corners.to_vec(), phi, weight)
-        };
-        for (mine, theirs) in [(&want, &other), (&other, &want), (&Vec::new(), &other)] {
-            let grid = grid(mine);
-            let (corners, values) = grid.union_with(theirs);
-            assert_eq!(corners, union_of(mine, theirs));
-            for (c, v) in corners.iter().zip(values) {
-                let want = grid.get(*c);
-                assert!(want.1 == v.1 && (want.0 == v.0 || want.0.is_nan() && v.0.is_nan()));
-            }
-        }
     }
 
     #[test]
