@@ -122,18 +122,10 @@ impl FusionBackend for CpuFusion {
         dim: usize,
     ) -> Result<Box<dyn FusionBatch + 'a>, FusionError> {
         let n = centres.len();
-        let chunk_bounds = centres
-            .chunks(VOXELS_PER_TASK)
-            .map(|chunk| {
-                chunk.iter().fold(
-                    (DVec3::splat(f64::INFINITY), DVec3::splat(f64::NEG_INFINITY)),
-                    |(lo, hi), &c| (lo.min(c), hi.max(c)),
-                )
-            })
-            .collect();
         Ok(Box::new(CpuBatch {
             centres,
-            chunk_bounds,
+            chunk_bounds: run_bounds(centres, VOXELS_PER_TASK),
+            run_bounds: run_bounds(centres, VOXELS_PER_RUN),
             dim,
             sums: BatchSums {
                 feature: zeroed_written(n * dim),
@@ -165,11 +157,32 @@ fn zeroed_written(len: usize) -> Vec<f32> {
     values
 }
 
+/// The bounds of each run of `run` centres, grown by a micrometre: a box a frame cannot
+/// see ([`Frame::may_see_box`]) holds no centre the frame's projection takes, with room
+/// to spare for rounding (a centre on the box's face would otherwise project exactly as
+/// the corner that decided).
+fn run_bounds(centres: &[DVec3], run: usize) -> Vec<(DVec3, DVec3)> {
+    const GROWTH: f64 = 1e-6;
+    centres
+        .par_chunks(run)
+        .map(|chunk| {
+            let (lo, hi) = chunk.iter().fold(
+                (DVec3::splat(f64::INFINITY), DVec3::splat(f64::NEG_INFINITY)),
+                |(lo, hi), &c| (lo.min(c), hi.max(c)),
+            );
+            (lo - GROWTH, hi + GROWTH)
+        })
+        .collect()
+}
+
 struct CpuBatch<'a> {
     centres: &'a [DVec3],
-    /// Bounds of each task's run of centres: a run the frame cannot see is skipped whole
-    /// (the runs are Morton-ordered, so spatially compact).
+    /// Bounds of each task's centres: a task the frame cannot see skips it whole (the
+    /// centres are Morton-ordered, so a task's and a run's are spatially compact).
     chunk_bounds: Vec<(DVec3, DVec3)>,
+    /// Bounds of each run of [`VOXELS_PER_RUN`] centres, tested the same way within a
+    /// task.
+    run_bounds: Vec<(DVec3, DVec3)>,
     dim: usize,
     sums: BatchSums,
     samples: AtomicU64,
@@ -181,6 +194,7 @@ impl FusionBatch for CpuBatch<'_> {
             frames,
             self.centres,
             &self.chunk_bounds,
+            &self.run_bounds,
             &mut self.sums,
             self.dim,
             &self.samples,
@@ -196,6 +210,12 @@ impl FusionBatch for CpuBatch<'_> {
 /// Voxels handed to one rayon task: small enough to balance, large enough to amortise.
 const VOXELS_PER_TASK: usize = 2048;
 
+/// Voxels whose box is tested against each frame of a task before any of them is
+/// projected. Most (voxel, frame) pairs a task's frames offer lie outside the frame (on
+/// the 48-view room, 2.7 M of 3.8 M projections before runs were tested), and a run's
+/// test costs eight projections where its voxels' would cost 64.
+const VOXELS_PER_RUN: usize = 64;
+
 /// Adds a group of frames' samples to every voxel of a batch on the CPU. Voxel by
 /// voxel, each voxel taking every frame of the group in turn: its row of sums stays
 /// in cache across the group's frames instead of coming back from memory once per
@@ -204,18 +224,20 @@ fn fuse_frames(
     frames: &[FrameInput<'_>],
     centres: &[DVec3],
     chunk_bounds: &[(DVec3, DVec3)],
+    run_bounds: &[(DVec3, DVec3)],
     sums: &mut BatchSums,
     dim: usize,
     samples: &AtomicU64,
 ) {
+    const RUNS_PER_TASK: usize = VOXELS_PER_TASK / VOXELS_PER_RUN;
     sums.feature
         .par_chunks_mut(VOXELS_PER_TASK * dim)
         .zip(sums.colour.par_chunks_mut(VOXELS_PER_TASK * 3))
         .zip(sums.weight.par_chunks_mut(VOXELS_PER_TASK))
         .zip(centres.par_chunks(VOXELS_PER_TASK))
-        .zip(chunk_bounds.par_iter())
-        .for_each(|((((feature, colour), weight), centres), &(lo, hi))| {
-            // Only the frames that may see this run of voxels.
+        .zip(chunk_bounds.par_iter().zip(run_bounds.par_chunks(RUNS_PER_TASK)))
+        .for_each(|((((feature, colour), weight), centres), (&(lo, hi), runs))| {
+            // Only the frames that may see this task's voxels, then each run's.
             let seeing: Vec<&FrameInput<'_>> = frames
                 .iter()
                 .filter(|f| f.frame.may_see_box(lo, hi))
@@ -223,14 +245,24 @@ fn fuse_frames(
             if seeing.is_empty() {
                 return;
             }
+            let mut run_seeing: Vec<&FrameInput<'_>> = Vec::with_capacity(seeing.len());
             let mut taken = 0u64;
-            for (v, &centre) in centres.iter().enumerate() {
-                let sums = VoxelSums {
-                    feature: &mut feature[v * dim..(v + 1) * dim],
-                    colour: &mut colour[v * 3..(v + 1) * 3],
-                    weight: &mut weight[v],
-                };
-                taken += sample_voxel(&seeing, centre, sums);
+            for (r, &(lo, hi)) in runs.iter().enumerate() {
+                run_seeing.clear();
+                run_seeing.extend(seeing.iter().filter(|f| f.frame.may_see_box(lo, hi)));
+                if run_seeing.is_empty() {
+                    continue;
+                }
+                let first = r * VOXELS_PER_RUN;
+                let last = (first + VOXELS_PER_RUN).min(centres.len());
+                for v in first..last {
+                    let sums = VoxelSums {
+                        feature: &mut feature[v * dim..(v + 1) * dim],
+                        colour: &mut colour[v * 3..(v + 1) * 3],
+                        weight: &mut weight[v],
+                    };
+                    taken += sample_voxel(&run_seeing, centres[v], sums);
+                }
             }
             samples.fetch_add(taken, Ordering::Relaxed);
         });
