@@ -8,7 +8,7 @@ use std::sync::atomic::{AtomicU64, Ordering};
 
 use glam::DVec3;
 use lesv_gpu::ComputeDevice;
-use lesv_scene::{Frame, raster_index};
+use lesv_scene::{Frame, raster_cell};
 use rayon::prelude::*;
 
 use crate::gpu::GpuFusion;
@@ -44,12 +44,11 @@ pub struct Confidence<'a> {
 }
 
 impl Confidence<'_> {
-    /// The confidence (0..1) of depth-raster pixel `pixel` of a raster `raster_width` wide.
+    /// The confidence (0..1) of depth-raster pixel `(x, y)`.
     #[inline]
-    pub fn at(&self, pixel: usize, raster_width: u32) -> f32 {
-        let (x, y) = (pixel % raster_width as usize, pixel / raster_width as usize);
+    pub fn at(&self, x: u32, y: u32) -> f32 {
         self.window
-            .index(x as u32, y as u32)
+            .index(x, y)
             .map_or(0.0, |i| self.map[i] as f32 / 255.0)
     }
 
@@ -295,9 +294,10 @@ fn sample_voxel(frames: &[&FrameInput<'_>], centre: DVec3, sums: VoxelSums<'_>) 
         if !(u >= 0.0 && px_v >= 0.0 && u < w as f64 && px_v < h as f64) {
             continue;
         }
-        let Some(pixel) = raster_index(u, px_v, w, h, dw, dh) else {
+        let Some((x, y)) = raster_cell(u, px_v, w, h, dw, dh) else {
             continue;
         };
+        let pixel = y as usize * dw as usize + x as usize;
         let surface = (data.depth.data[pixel] * depth_scale) as f64;
         if !surface.is_finite() {
             continue;
@@ -314,7 +314,7 @@ fn sample_voxel(frames: &[&FrameInput<'_>], centre: DVec3, sums: VoxelSums<'_>) 
             1.0
         };
         if let Some(conf) = f.confidence {
-            ws *= conf.at(pixel, dw);
+            ws *= conf.at(x, y);
         }
         if ws < 1e-8 {
             continue;
@@ -323,7 +323,13 @@ fn sample_voxel(frames: &[&FrameInput<'_>], centre: DVec3, sums: VoxelSums<'_>) 
             edge_aware_taps.then_some((&data.cells, z as f32, depth_scale, inv_two_beta_sq as f32));
         let taps = taps::taps(&data.features, u, px_v, w, h, edge);
         taps::add_taps(&data.features, taps, ws, sums.feature);
-        if let Some(rgb) = data.rgb.at_image_pixel(u, px_v, w, h) {
+        // A colour raster the depth's size has the depth's pixel (the same arithmetic).
+        let rgb = if (data.rgb.width, data.rgb.height) == (dw, dh) {
+            data.rgb.data.get(pixel).copied()
+        } else {
+            data.rgb.at_image_pixel(u, px_v, w, h)
+        };
+        if let Some(rgb) = rgb {
             for (sum, &c) in sums.colour.iter_mut().zip(&rgb) {
                 *sum += ws * c as f32;
             }
@@ -359,7 +365,8 @@ mod tests {
             ]
         );
         for (pixel, &v) in full.iter().enumerate() {
-            assert_eq!(c.at(pixel, 6), v as f32 / 255.0, "pixel {pixel}");
+            let (x, y) = (pixel as u32 % 6, pixel as u32 / 6);
+            assert_eq!(c.at(x, y), v as f32 / 255.0, "pixel {pixel}");
         }
         let whole = Confidence {
             map: &full,

@@ -139,10 +139,23 @@ pub fn raster_index(
     width: u32,
     height: u32,
 ) -> Option<usize> {
+    raster_cell(u, v, image_w, image_h, width, height)
+        .map(|(x, y)| y as usize * width as usize + x as usize)
+}
+
+/// Column and row of [`raster_index`]'s sample (`index = row * width + column`).
+#[inline]
+pub fn raster_cell(
+    u: f64,
+    v: f64,
+    image_w: u32,
+    image_h: u32,
+    width: u32,
+    height: u32,
+) -> Option<(u32, u32)> {
     let x = (u * width as f64 / image_w as f64).floor();
     let y = (v * height as f64 / image_h as f64).floor();
-    (x >= 0.0 && y >= 0.0 && x < width as f64 && y < height as f64)
-        .then(|| y as usize * width as usize + x as usize)
+    (x >= 0.0 && y >= 0.0 && x < width as f64 && y < height as f64).then(|| (x as u32, y as u32))
 }
 
 fn decode_png(path: &Path, access: &Access) -> Result<(png::OutputInfo, Vec<u8>), SceneError> {
