@@ -234,37 +234,43 @@ fn fuse_frames(
         .zip(sums.colour.par_chunks_mut(VOXELS_PER_TASK * 3))
         .zip(sums.weight.par_chunks_mut(VOXELS_PER_TASK))
         .zip(centres.par_chunks(VOXELS_PER_TASK))
-        .zip(chunk_bounds.par_iter().zip(run_bounds.par_chunks(RUNS_PER_TASK)))
-        .for_each(|((((feature, colour), weight), centres), (&(lo, hi), runs))| {
-            // Only the frames that may see this task's voxels, then each run's.
-            let seeing: Vec<&FrameInput<'_>> = frames
-                .iter()
-                .filter(|f| f.frame.may_see_box(lo, hi))
-                .collect();
-            if seeing.is_empty() {
-                return;
-            }
-            let mut run_seeing: Vec<&FrameInput<'_>> = Vec::with_capacity(seeing.len());
-            let mut taken = 0u64;
-            for (r, &(lo, hi)) in runs.iter().enumerate() {
-                run_seeing.clear();
-                run_seeing.extend(seeing.iter().filter(|f| f.frame.may_see_box(lo, hi)));
-                if run_seeing.is_empty() {
-                    continue;
+        .zip(
+            chunk_bounds
+                .par_iter()
+                .zip(run_bounds.par_chunks(RUNS_PER_TASK)),
+        )
+        .for_each(
+            |((((feature, colour), weight), centres), (&(lo, hi), runs))| {
+                // Only the frames that may see this task's voxels, then each run's.
+                let seeing: Vec<&FrameInput<'_>> = frames
+                    .iter()
+                    .filter(|f| f.frame.may_see_box(lo, hi))
+                    .collect();
+                if seeing.is_empty() {
+                    return;
                 }
-                let first = r * VOXELS_PER_RUN;
-                let last = (first + VOXELS_PER_RUN).min(centres.len());
-                for v in first..last {
-                    let sums = VoxelSums {
-                        feature: &mut feature[v * dim..(v + 1) * dim],
-                        colour: &mut colour[v * 3..(v + 1) * 3],
-                        weight: &mut weight[v],
-                    };
-                    taken += sample_voxel(&run_seeing, centres[v], sums);
+                let mut run_seeing: Vec<&FrameInput<'_>> = Vec::with_capacity(seeing.len());
+                let mut taken = 0u64;
+                for (r, &(lo, hi)) in runs.iter().enumerate() {
+                    run_seeing.clear();
+                    run_seeing.extend(seeing.iter().filter(|f| f.frame.may_see_box(lo, hi)));
+                    if run_seeing.is_empty() {
+                        continue;
+                    }
+                    let first = r * VOXELS_PER_RUN;
+                    let last = (first + VOXELS_PER_RUN).min(centres.len());
+                    for v in first..last {
+                        let sums = VoxelSums {
+                            feature: &mut feature[v * dim..(v + 1) * dim],
+                            colour: &mut colour[v * 3..(v + 1) * 3],
+                            weight: &mut weight[v],
+                        };
+                        taken += sample_voxel(&run_seeing, centres[v], sums);
+                    }
                 }
-            }
-            samples.fetch_add(taken, Ordering::Relaxed);
-        });
+                samples.fetch_add(taken, Ordering::Relaxed);
+            },
+        );
 }
 
 /// One voxel's running sums.

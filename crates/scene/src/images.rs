@@ -155,7 +155,7 @@ pub fn raster_cell(
 ) -> Option<(u32, u32)> {
     let x = (u * width as f64 / image_w as f64).floor();
     let y = (v * height as f64 / image_h as f64).floor();
-    (x >= 0.0 && y >= 0.0 && x < width as f64 && y < height as f64).then(|| (x as u32, y as u32))
+    (x >= 0.0 && y >= 0.0 && x < width as f64 && y < height as f64).then_some((x as u32, y as u32))
 }
 
 fn decode_png(path: &Path, access: &Access) -> Result<(png::OutputInfo, Vec<u8>), SceneError> {

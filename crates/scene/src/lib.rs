@@ -16,10 +16,10 @@ mod transforms;
 use std::path::{Path, PathBuf};
 
 pub use access::{Access, DEFAULT_MAX_IMAGE_PIXELS};
-pub use images::{raster_cell, raster_index};
 pub use images::{
     BilinearTaps, DepthMap, FeatureMap, RgbImage, rgb_png_bytes, write_png, write_rgb_png,
 };
+pub use images::{raster_cell, raster_index};
 pub use transforms::{Frame, Intrinsics, Scene, read_scene, read_scene_with};
 
 #[derive(Debug, thiserror::Error)]
