@@ -39,6 +39,11 @@ pub trait FileBytes: Send + Sync + std::fmt::Debug {
     }
 }
 
+/// What [`Directory::write_unsynced`] left to do: make the file durable. It may run on
+/// any thread, and must have run, without error, before the file's directory is
+/// published.
+pub type PendingSync = Box<dyn FnOnce() -> io::Result<()> + Send>;
+
 /// A store of volume files.
 pub trait Directory: Send + Sync + std::fmt::Debug {
     /// Opens `path` for reading in place.
@@ -54,6 +59,16 @@ pub trait Directory: Send + Sync + std::fmt::Debug {
         path: &Path,
         fill: &mut dyn FnMut(&mut dyn Write) -> io::Result<()>,
     ) -> io::Result<u64>;
+    /// [`write`](Self::write), except that the file is durable only once the returned
+    /// [`PendingSync`] has run: a volume writer has its shards and mesh synced on another
+    /// thread while it goes on, and waits for them before it publishes.
+    fn write_unsynced(
+        &self,
+        path: &Path,
+        fill: &mut dyn FnMut(&mut dyn Write) -> io::Result<()>,
+    ) -> io::Result<(u64, PendingSync)> {
+        Ok((self.write(path, fill)?, Box::new(|| Ok(()))))
+    }
     /// Whether a file or directory exists at `path`.
     fn exists(&self, path: &Path) -> bool;
     fn create_dir_all(&self, path: &Path) -> io::Result<()>;
@@ -203,11 +218,21 @@ impl Directory for LocalDirectory {
         path: &Path,
         fill: &mut dyn FnMut(&mut dyn Write) -> io::Result<()>,
     ) -> io::Result<u64> {
+        let (len, sync) = self.write_unsynced(path, fill)?;
+        sync()?;
+        Ok(len)
+    }
+
+    fn write_unsynced(
+        &self,
+        path: &Path,
+        fill: &mut dyn FnMut(&mut dyn Write) -> io::Result<()>,
+    ) -> io::Result<(u64, PendingSync)> {
         let mut out = BufWriter::with_capacity(1 << 20, File::create(path)?);
         fill(&mut out)?;
         let file = out.into_inner().map_err(|e| e.into_error())?;
-        file.sync_all()?;
-        Ok(file.metadata()?.len())
+        let len = file.metadata()?.len();
+        Ok((len, Box::new(move || file.sync_all())))
     }
 
     fn exists(&self, path: &Path) -> bool {

@@ -28,7 +28,7 @@ mod reader;
 mod shard;
 mod writer;
 
-pub use directory::{Directory, FileBytes, LocalDirectory, RamDirectory};
+pub use directory::{Directory, FileBytes, LocalDirectory, PendingSync, RamDirectory};
 pub use edit::{EditCounts, SH_C0, VoxelEdit, write_edited};
 pub use encoding::{FeatureEncoding, FeatureRows, quantize_row};
 pub use error::{Result, VolumeError};

@@ -5,7 +5,7 @@ use std::path::{Path, PathBuf};
 
 use half::f16;
 
-use super::directory::{Directory, FileBytes, LocalDirectory};
+use super::directory::{Directory, FileBytes, LocalDirectory, PendingSync};
 use super::encoding::{FeatureEncoding, FeatureRows};
 use super::error::{Result, VolumeError};
 use super::radiance::RadianceRows;
@@ -234,7 +234,7 @@ pub(crate) fn write_shard(
     path: &Path,
     columns: &ShardColumns,
     feature_dim: usize,
-) -> Result<(u32, u64)> {
+) -> Result<(u32, u64, PendingSync)> {
     let n = columns.len() as u64;
     let coefficients = columns.radiance.map_or(0, |r| r.coefficients);
     let set = column_set(columns.feature.encoding(), coefficients);
@@ -256,8 +256,8 @@ pub(crate) fn write_shard(
     }
     let header = encode_header(n, feature_dim as u32, coefficients as u32, &entries);
     let header_crc = le_u32(&header, 32);
-    let len = directory
-        .write(path, &mut |out| {
+    let (len, sync) = directory
+        .write_unsynced(path, &mut |out| {
             let mut written = header.len() as u64;
             out.write_all(&header)?;
             for (column, entry) in set.iter().zip(&entries) {
@@ -270,7 +270,7 @@ pub(crate) fn write_shard(
             out.write_all(&[0u8; ALIGN as usize][..pad as usize])
         })
         .map_err(VolumeError::io(path))?;
-    Ok((header_crc, len))
+    Ok((header_crc, len, sync))
 }
 
 /// Header bytes; the CRC field (bytes 32..36) covers the whole header with itself zeroed.

@@ -521,6 +521,125 @@ fn an_in_memory_directory_holds_the_same_volume_as_a_local_one() {
     assert!(matches!(err, VolumeError::ChecksumMismatch { .. }), "{err}");
 }
 
+/// A store whose files fail to become durable when their names contain `fail`: the
+/// in-memory store otherwise, its syncs run on the writer's sync threads.
+#[derive(Debug)]
+struct FailingSyncs {
+    inner: RamDirectory,
+    fail: &'static str,
+}
+
+impl Directory for FailingSyncs {
+    fn open(&self, path: &Path) -> std::io::Result<Box<dyn FileBytes>> {
+        self.inner.open(path)
+    }
+    fn write(
+        &self,
+        path: &Path,
+        fill: &mut dyn FnMut(&mut dyn std::io::Write) -> std::io::Result<()>,
+    ) -> std::io::Result<u64> {
+        let (len, sync) = self.write_unsynced(path, fill)?;
+        sync()?;
+        Ok(len)
+    }
+    fn write_unsynced(
+        &self,
+        path: &Path,
+        fill: &mut dyn FnMut(&mut dyn std::io::Write) -> std::io::Result<()>,
+    ) -> std::io::Result<(u64, PendingSync)> {
+        let len = self.inner.write(path, fill)?;
+        let fails = path.to_string_lossy().contains(self.fail);
+        let sync: PendingSync = Box::new(move || {
+            // Later than the writer's next steps, as a disk's flush would be.
+            std::thread::sleep(std::time::Duration::from_millis(20));
+            if fails {
+                Err(std::io::Error::other("the disk refused the flush"))
+            } else {
+                Ok(())
+            }
+        });
+        Ok((len, sync))
+    }
+    fn exists(&self, path: &Path) -> bool {
+        self.inner.exists(path)
+    }
+    fn create_dir_all(&self, path: &Path) -> std::io::Result<()> {
+        self.inner.create_dir_all(path)
+    }
+    fn create_dir(&self, path: &Path) -> std::io::Result<()> {
+        self.inner.create_dir(path)
+    }
+    fn remove_dir_all(&self, path: &Path) -> std::io::Result<()> {
+        self.inner.remove_dir_all(path)
+    }
+    fn publish(&self, staging: &Path, target: &Path, replace: bool) -> Result<()> {
+        self.inner.publish(staging, target, replace)
+    }
+}
+
+/// Shards and the mesh are synced on threads of their own while the writer goes on; a
+/// sync that fails, shard or mesh, fails `finish` with the file's name and nothing is
+/// published. When every sync succeeds the volume is published whole.
+#[test]
+fn a_file_that_fails_to_sync_fails_the_publish_and_publishes_nothing() {
+    let root = Path::new("/mem/scenes");
+    for fail in ["shard-00001", "mesh", "none"] {
+        let store = std::sync::Arc::new(FailingSyncs {
+            inner: RamDirectory::new(),
+            fail,
+        });
+        let directory: std::sync::Arc<dyn Directory> = store.clone();
+        let mut spec = unit_spec("synced", None);
+        spec.feature_dim = 2;
+        let mut writer = VolumeWriter::create_in(directory, root, spec, false).unwrap();
+        for s in 0..3u32 {
+            let keys: Vec<u64> = (0..4)
+                .map(|i| {
+                    VoxelKey {
+                        level: 4,
+                        i: s * 4 + i,
+                        j: 0,
+                        k: 0,
+                    }
+                    .encode()
+                })
+                .collect();
+            let features: Vec<f16> = (0..8).map(|i| f16::from_f32(i as f32 / 8.0)).collect();
+            writer
+                .write_shard(&ShardColumns {
+                    radiance: None,
+                    keys: &keys,
+                    geometry: &[0.0; 4],
+                    colour: &[[1, 2, 3, 255]; 4],
+                    feature: FeatureRows::F16 {
+                        dim: 2,
+                        values: &features,
+                    },
+                    weight: &[1.0; 4],
+                })
+                .unwrap();
+        }
+        writer
+            .write_mesh(&[[0.0; 3], [1.0, 0.0, 0.0], [0.0, 1.0, 0.0]], &[[0, 1, 2]])
+            .unwrap();
+        let published = writer.finish();
+        let target = root.join("synced");
+        if fail == "none" {
+            let manifest = published.unwrap();
+            assert_eq!((manifest.shards.len(), manifest.voxel_count), (3, 12));
+            let volume = Volume::open_in(&*store, &target, true).unwrap();
+            assert_eq!(volume.voxel_count(), 12);
+            continue;
+        }
+        let err = published.unwrap_err();
+        assert!(
+            matches!(&err, VolumeError::Io { path, .. } if path.to_string_lossy().contains(fail)),
+            "{fail}: {err}"
+        );
+        assert!(!store.exists(&target), "{fail}: a volume was published");
+    }
+}
+
 /// A two-voxel volume with radiance columns of SH degree 1, written through the writer.
 fn write_with_radiance(
     root: &Path,

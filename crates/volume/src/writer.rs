@@ -3,11 +3,11 @@
 
 use std::fs::{self, File};
 use std::path::{Path, PathBuf};
-use std::sync::Arc;
+use std::sync::{Arc, Mutex};
 
 use glam::DVec3;
 
-use super::directory::{Directory, LocalDirectory};
+use super::directory::{Directory, LocalDirectory, PendingSync};
 use super::encoding::{FeatureEncoding, FeatureRows, quantize_row};
 use super::error::{Result, VolumeError};
 use super::key::{RootCube, VoxelKey};
@@ -43,7 +43,16 @@ pub struct VolumeWriter {
     shards: Vec<ShardEntry>,
     mesh: Option<MeshEntry>,
     levels: Option<(u32, u32)>,
+    /// The files written whose syncs may still be running ([`VolumeWriter::finish`]
+    /// waits for them before it publishes).
+    syncs: Vec<(PathBuf, PendingFile)>,
     finished: bool,
+}
+
+/// A written file's sync: on its thread, or done.
+enum PendingFile {
+    Syncing(std::thread::JoinHandle<std::io::Result<()>>),
+    Done(std::io::Result<()>),
 }
 
 /// Scene ids become directory names: keep them to a safe alphabet.
@@ -117,6 +126,7 @@ impl VolumeWriter {
             shards: Vec::new(),
             mesh: None,
             levels: None,
+            syncs: Vec::new(),
             finished: false,
         })
     }
@@ -161,7 +171,7 @@ impl VolumeWriter {
         self.levels = Some((min_level, max_level));
         let file = format!("shard-{:05}.lsv", self.shards.len());
         let path = self.staging.join(&file);
-        let (header_crc32, bytes) = match (self.spec.feature_encoding, columns.feature) {
+        let (header_crc32, bytes, sync) = match (self.spec.feature_encoding, columns.feature) {
             (FeatureEncoding::Int8, FeatureRows::F16 { .. }) => {
                 let dim = self.spec.feature_dim;
                 let mut codes = vec![0i8; columns.len() * dim];
@@ -191,6 +201,7 @@ impl VolumeWriter {
             }
             _ => write_shard(&*self.directory, &path, columns, self.spec.feature_dim)?,
         };
+        self.sync_later(path, sync);
         self.shards.push(ShardEntry {
             file,
             voxel_count: columns.len() as u64,
@@ -223,14 +234,17 @@ impl VolumeWriter {
     ) -> Result<()> {
         let path = self.staging.join(MESH_FILE);
         let mut sums = None;
-        let written = self.directory.write(&path, &mut |out| {
+        let written = self.directory.write_unsynced(&path, &mut |out| {
             let mut sink = MeshSink::new(out, vertices, triangles)?;
             fill(&mut sink)?;
             sums = Some(sink.finish()?);
             Ok(())
         });
         let (bytes, crc32) = match (written, sums) {
-            (Ok(_), Some(sums)) => sums,
+            (Ok((_, sync)), Some(sums)) => {
+                self.sync_later(path, sync);
+                sums
+            }
             (Err(e), _) if e.kind() == std::io::ErrorKind::InvalidInput => {
                 return Err(VolumeError::InvalidInput(e.to_string()));
             }
@@ -247,9 +261,50 @@ impl VolumeWriter {
         Ok(())
     }
 
+    /// Has `sync` make the file at `path` durable on a thread of its own, so that the
+    /// caller goes on (fusing the next tile, meshing) while the disk takes it; `finish`
+    /// waits for it. On the 48-view room the shard's fsync took 39 ms and the mesh's
+    /// 14 ms, on the job's path before this.
+    fn sync_later(&mut self, path: PathBuf, sync: PendingSync) {
+        // Whoever takes the sync out of the slot runs it: the thread, or this one when no
+        // thread could be started.
+        let slot = Arc::new(Mutex::new(Some(sync)));
+        let take = |slot: &Mutex<Option<PendingSync>>| {
+            let sync = slot.lock().unwrap_or_else(|e| e.into_inner()).take();
+            sync.map_or(Ok(()), |sync| sync())
+        };
+        let theirs = Arc::clone(&slot);
+        let spawned = std::thread::Builder::new()
+            .name("lesv-fsync".into())
+            .spawn(move || take(&theirs));
+        let pending = match spawned {
+            Ok(handle) => PendingFile::Syncing(handle),
+            Err(_) => PendingFile::Done(take(&slot)),
+        };
+        self.syncs.push((path, pending));
+    }
+
+    /// Waits for every file's sync; the first error, if any.
+    fn wait_for_syncs(&mut self) -> Result<()> {
+        let mut first = Ok(());
+        for (path, pending) in self.syncs.drain(..) {
+            let done = match pending {
+                PendingFile::Syncing(handle) => handle
+                    .join()
+                    .unwrap_or_else(|_| Err(std::io::Error::other("the sync's thread panicked"))),
+                PendingFile::Done(done) => done,
+            };
+            if let (Ok(()), Err(e)) = (&first, done) {
+                first = Err(VolumeError::io(&path)(e));
+            }
+        }
+        first
+    }
+
     /// Writes the manifest, syncs everything, and moves the volume into place in one
     /// rename (an existing volume of the same id is swapped out atomically when replacing).
     pub fn finish(mut self) -> Result<Manifest> {
+        self.wait_for_syncs()?;
         let (min_level, max_level) = self.levels.unwrap_or((0, 0));
         let manifest = Manifest {
             format: FORMAT_NAME.into(),
