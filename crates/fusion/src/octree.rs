@@ -46,11 +46,12 @@ pub(crate) fn measure(store: &mut FrameStore, run: &Run) -> Result<Extent, Fusio
             let far = DVec3::splat(f64::INFINITY);
             (far, -far, Vec::new())
         };
+        let columns = PixelRays::new(frame, depth);
         let (frame_lo, frame_hi, mut depths) = (0..depth.height)
             .into_par_iter()
             .map(|row| {
                 let (mut lo, mut hi, mut depths) = none();
-                for_each_point_in_row(frame, depth, row, |p, z| {
+                for_each_point_in_row(frame, depth, &columns, row, |p, z| {
                     lo = lo.min(p);
                     hi = hi.max(p);
                     depths.push(z);
@@ -328,11 +329,12 @@ fn depth_point_keys(
     depth: &DepthMap,
     key: impl Fn(DVec3, f32) -> Option<u64> + Sync,
 ) -> Vec<u64> {
+    let columns = PixelRays::new(frame, depth);
     (0..depth.height)
         .into_par_iter()
         .flat_map_iter(|row| {
             let mut out: Vec<u64> = Vec::new();
-            for_each_point_in_row(frame, depth, row, |p, z| out.extend(key(p, z)));
+            for_each_point_in_row(frame, depth, &columns, row, |p, z| out.extend(key(p, z)));
             out.sort_unstable();
             out.dedup();
             out
@@ -345,19 +347,35 @@ fn depth_point_keys(
 fn for_each_point_in_row(
     frame: &Frame,
     depth: &DepthMap,
+    columns: &PixelRays,
     row: u32,
     mut visit: impl FnMut(DVec3, f32),
 ) {
-    let k = frame.intrinsics;
-    let (sx, sy) = (
-        k.width as f64 / depth.width as f64,
-        k.height as f64 / depth.height as f64,
-    );
-    for col in 0..depth.width {
-        let z = depth.data[(row * depth.width + col) as usize];
+    let y = frame.ray_y((row as f64 + 0.5) * columns.sy);
+    let values = &depth.data[(row * depth.width) as usize..][..depth.width as usize];
+    for (&z, &x) in values.iter().zip(&columns.x) {
         if z.is_finite() {
-            let (u, v) = ((col as f64 + 0.5) * sx, (row as f64 + 0.5) * sy);
-            visit(frame.unproject(u, v, z as f64), z);
+            visit(frame.unproject_ray(x, y, z as f64), z);
+        }
+    }
+}
+
+/// [`Frame::ray_x`] of each depth column's centre, found once a frame (see
+/// [`for_each_point_in_row`]), and the rows' pixel pitch in the image.
+struct PixelRays {
+    x: Vec<f64>,
+    sy: f64,
+}
+
+impl PixelRays {
+    fn new(frame: &Frame, depth: &DepthMap) -> PixelRays {
+        let k = frame.intrinsics;
+        let sx = k.width as f64 / depth.width as f64;
+        PixelRays {
+            x: (0..depth.width)
+                .map(|col| frame.ray_x((col as f64 + 0.5) * sx))
+                .collect(),
+            sy: k.height as f64 / depth.height as f64,
         }
     }
 }

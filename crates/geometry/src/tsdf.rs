@@ -367,6 +367,10 @@ impl TsdfGrid {
         // sampling grid as the whole image.
         let (cols, rows) = pixel_window(frame, near_lo, near_hi, depth.width, depth.height, sx, sy);
         let dense = self.marks.dense();
+        // Each column's ray factor once, not a division per pixel (`Frame::ray_x`).
+        let ray_x: Vec<f64> = (0..depth.width)
+            .map(|col| frame.ray_x((col as f64 + 0.5) * sx))
+            .collect();
         let rows: Vec<u32> = (0..depth.height)
             .step_by(stride as usize)
             .filter(|r| rows.contains(r))
@@ -377,6 +381,7 @@ impl TsdfGrid {
                 FxHashMap::default,
                 |mut bricks: FxHashMap<u64, u64>, &row| {
                     let mut bits = BrickBits::default();
+                    let ray_y = frame.ray_y((row as f64 + 0.5) * sy);
                     for col in (0..depth.width)
                         .step_by(stride as usize)
                         .filter(|c| cols.contains(c))
@@ -385,8 +390,7 @@ impl TsdfGrid {
                         if !z.is_finite() {
                             continue;
                         }
-                        let (u, v) = ((col as f64 + 0.5) * sx, (row as f64 + 0.5) * sy);
-                        let surface = frame.unproject(u, v, z as f64);
+                        let surface = frame.unproject_ray(ray_x[col as usize], ray_y, z as f64);
                         if surface.cmplt(near_lo).any() || surface.cmpgt(near_hi).any() {
                             continue;
                         }

@@ -152,9 +152,29 @@ impl Frame {
     /// Pixel (u, v) at z-depth `z` -> world point. Inverse of [`project`](Self::project).
     #[inline]
     pub fn unproject(&self, u: f64, v: f64, z: f64) -> DVec3 {
-        let k = &self.intrinsics;
-        let cam = DVec3::new((u - k.cx) / k.fx * z, -(v - k.cy) / k.fy * z, -z);
-        self.cam_to_world.transform_point3(cam)
+        self.unproject_ray(self.ray_x(u), self.ray_y(v), z)
+    }
+
+    /// Camera x per metre of depth at image column `u`: the factor of
+    /// [`unproject`](Self::unproject) that a whole column shares, so that a caller
+    /// walking every pixel divides once a column and once a row, not twice a pixel.
+    #[inline]
+    pub fn ray_x(&self, u: f64) -> f64 {
+        (u - self.intrinsics.cx) / self.intrinsics.fx
+    }
+
+    /// Camera y per metre of depth at image row `v` (see [`ray_x`](Self::ray_x)).
+    #[inline]
+    pub fn ray_y(&self, v: f64) -> f64 {
+        -(v - self.intrinsics.cy) / self.intrinsics.fy
+    }
+
+    /// [`unproject`](Self::unproject) from [`ray_x`](Self::ray_x) and
+    /// [`ray_y`](Self::ray_y): the same operations in the same order, so the same bits.
+    #[inline]
+    pub fn unproject_ray(&self, x: f64, y: f64, z: f64) -> DVec3 {
+        self.cam_to_world
+            .transform_point3(DVec3::new(x * z, y * z, -z))
     }
 }
 
