@@ -35,17 +35,24 @@ pub struct TsdfGrid {
     marks: Marks,
     /// Cells were marked since the corners were last built.
     marked_changed: bool,
-    /// In Morton order, so that each run of `CHUNK` corners is a compact box that a
+    /// In Morton order, so that each run of `CULL` corners is a compact box that a
     /// frame can skip at once when it cannot see it.
     corners: Vec<Corner>,
-    /// Bounds (metres) of each run of `CHUNK` corners.
+    /// Bounds (metres) of each run of `CULL` corners.
     chunk_bounds: Vec<(DVec3, DVec3)>,
     phi_sum: Vec<f32>,
     weight: Vec<f32>,
 }
 
-/// Corners per culling box and per parallel work item.
+/// Corners per parallel work item.
 const CHUNK: usize = 2048;
+
+/// Corners per culling box: a run of corners far smaller than a work item, as a Morton
+/// run of sparse surface corners spans much more space than its count suggests. On the
+/// room, boxes of 2048 corners let 18 M of 32 M corner projections through (6 M hit);
+/// the box test costs 8 projections, 3% of a run of 256.
+const CULL: usize = 256;
+const _: () = assert!(CHUNK % CULL == 0);
 
 /// `items` sorted by Morton key without repeats: equal cells end up adjacent, and runs
 /// of corners come out spatially compact. Sorts the 8-byte keys, not the corners.
@@ -521,23 +528,29 @@ impl TsdfGrid {
             .par_chunks(CHUNK)
             .zip(self.phi_sum.par_chunks_mut(CHUNK))
             .zip(self.weight.par_chunks_mut(CHUNK))
-            .zip(self.chunk_bounds.par_iter())
-            .for_each(|(((corners, phi), weight), &(lo, hi))| {
-                if !frame.may_see_box(lo, hi) {
-                    return;
+            .zip(self.chunk_bounds.par_chunks(CHUNK / CULL))
+            .for_each(|(((corners, phi), weight), bounds)| {
+                let runs = corners
+                    .chunks(CULL)
+                    .zip(phi.chunks_mut(CULL))
+                    .zip(weight.chunks_mut(CULL));
+                for (((corners, phi), weight), &(lo, hi)) in runs.zip(bounds) {
+                    if !frame.may_see_box(lo, hi) {
+                        continue;
+                    }
+                    projector.for_each_hit(origin, size, corners, |i, pixel, z| {
+                        let d = depth.data[pixel] as f64;
+                        if !d.is_finite() {
+                            return;
+                        }
+                        let sdf = d - z;
+                        if sdf < -truncation {
+                            return;
+                        }
+                        phi[i] += (sdf / truncation).clamp(-1.0, 1.0) as f32;
+                        weight[i] += 1.0;
+                    });
                 }
-                projector.for_each_hit(origin, size, corners, |i, pixel, z| {
-                    let d = depth.data[pixel] as f64;
-                    if !d.is_finite() {
-                        return;
-                    }
-                    let sdf = d - z;
-                    if sdf < -truncation {
-                        return;
-                    }
-                    phi[i] += (sdf / truncation).clamp(-1.0, 1.0) as f32;
-                    weight[i] += 1.0;
-                });
             });
     }
 
@@ -577,7 +590,7 @@ impl TsdfGrid {
 
     fn bounds_of(&self, corners: &[Corner]) -> Vec<(DVec3, DVec3)> {
         corners
-            .par_chunks(CHUNK)
+            .par_chunks(CULL)
             .map(|chunk| {
                 chunk.iter().fold(
                     (DVec3::splat(f64::INFINITY), DVec3::splat(f64::NEG_INFINITY)),
