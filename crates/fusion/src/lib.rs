@@ -377,6 +377,7 @@ pub fn fuse(
                     &run,
                 )?;
                 tally.add(t, tile, &g, &ownership, started);
+                tally.keep_mesh(t, &g.mesh, &ownership, shards.writer())?;
                 Some(g)
             }
             None => None,
@@ -400,9 +401,6 @@ pub fn fuse(
         )?;
         samples += fused.samples;
         depth_scales.extend(fused.depth_scales);
-        if let (Some(tally), Some(g)) = (&mut tally, geometry) {
-            tally.keep_mesh(t, &g.mesh, &ownership)?;
-        }
     }
     shards.write_rest()?;
     let geometry_report = tally.map(|t| t.finish(shards.writer())).transpose()?;

@@ -5,7 +5,7 @@
 //! nearly tripled the peak memory of a 20-tile fusion (195 against 69 MiB). A scene of
 //! one tile holds its one part instead.
 
-use lesv_geometry::OwnedPart;
+use lesv_geometry::{Corner, IndexedPart, Mesh, OwnedPart};
 use lesv_volume::{MeshSink, VolumeWriter};
 use rayon::prelude::*;
 
@@ -24,10 +24,12 @@ struct SpilledPart {
 pub(crate) struct MeshSpill {
     scratch: Scratch,
     parts: Vec<SpilledPart>,
-    /// A scene of one tile keeps its one part here: nothing comes after it to make room
-    /// for, and spilling it and reading it back was a third of the room's fusing stage.
-    held: Option<OwnedPart>,
-    hold: bool,
+    /// A scene of one tile writes its mesh into the volume as soon as it is made, joined
+    /// on its own (`Mesh::owned_indexed`): nothing comes after it to join, spilling it and
+    /// reading it back was a third of the room's fusing stage, and its sync then overlaps
+    /// the fusion instead of holding up the publish. Its counts, once written.
+    written: Option<(u64, u64)>,
+    one_tile: bool,
 }
 
 impl MeshSpill {
@@ -36,21 +38,43 @@ impl MeshSpill {
         MeshSpill {
             scratch: Scratch::new(scratch_dir),
             parts: Vec::new(),
-            held: None,
-            hold: tiles == 1,
+            written: None,
+            one_tile: tiles == 1,
         }
     }
 
-    /// Takes one tile's owned part.
-    pub fn add(&mut self, part: OwnedPart) -> Result<(), FusionError> {
-        if self.hold && self.held.is_none() && self.parts.is_empty() {
-            self.held = Some(part);
-            return Ok(());
+    /// Takes one tile's mesh: the part whose cells `owns` says are the tile's. In a
+    /// scene of one tile that is the scene's mesh, written into `writer` now.
+    pub fn add(
+        &mut self,
+        mesh: &Mesh,
+        owns: impl Fn(Corner) -> bool + Sync,
+        writer: &mut VolumeWriter,
+    ) -> Result<(), FusionError> {
+        if !self.one_tile {
+            return self.spill(&mesh.owned_part(owns));
         }
-        if let Some(held) = self.held.take() {
-            self.spill(&held)?;
+        if self.written.is_some() {
+            return Err(FusionError::Invalid(
+                "a scene of one tile gave a second tile mesh".into(),
+            ));
         }
-        self.spill(&part)
+        let part = (mesh.owned_indexed(owns)).map_err(|id| FusionError::Invalid(no_owner(id)))?;
+        let IndexedPart {
+            vertices,
+            triangles,
+            ..
+        } = part;
+        let counts = (vertices.len() as u64, triangles.len() as u64);
+        writer.write_mesh_with(counts.0, counts.1, &mut |sink: &mut MeshSink<'_>| {
+            sink.vertices(&vertices)?;
+            for piece in triangles.chunks(TRIANGLES_PER_STEP) {
+                sink.triangles(piece)?;
+            }
+            Ok(())
+        })?;
+        self.written = Some(counts);
+        Ok(())
     }
 
     fn spill(&mut self, part: &OwnedPart) -> Result<(), FusionError> {
@@ -80,24 +104,10 @@ impl MeshSpill {
         Ok(bytes)
     }
 
-    /// Joins the parts into `writer`'s mesh; returns its vertex and triangle counts.
+    /// Joins the parts into `writer`'s mesh (a scene of one tile wrote its own already);
+    /// returns its vertex and triangle counts.
     pub fn write_into(self, writer: &mut VolumeWriter) -> Result<(u64, u64), FusionError> {
-        if let Some(OwnedPart {
-            mut vertices,
-            triangles,
-        }) = self.held
-        {
-            let ids = sort_by_id(&mut vertices);
-            let positions: Vec<[f32; 3]> = vertices.iter().map(|&(_, p)| p).collect();
-            drop(vertices);
-            let counts = (ids.len() as u64, triangles.len() as u64);
-            writer.write_mesh_with(counts.0, counts.1, &mut |sink: &mut MeshSink<'_>| {
-                sink.vertices(&positions)?;
-                for piece in triangles.chunks(TRIANGLES_PER_STEP) {
-                    sink.triangles(&indices_of(&ids, piece)?)?;
-                }
-                Ok(())
-            })?;
+        if let Some(counts) = self.written {
             return Ok(counts);
         }
         let mut vertices: Vec<(u64, [f32; 3])> =
@@ -157,15 +167,16 @@ fn indices_of(ids: &[u64], triangles: &[[u64; 3]]) -> std::io::Result<Vec<[u32; 
         .par_iter()
         .map(|t| {
             let index = |id: u64| {
-                ids.binary_search(&id).map(|i| i as u32).map_err(|_| {
-                    std::io::Error::other(format!(
-                        "a triangle names vertex {id:#x}, which no tile owns"
-                    ))
-                })
+                (ids.binary_search(&id).map(|i| i as u32))
+                    .map_err(|_| std::io::Error::other(no_owner(id)))
             };
             Ok([index(t[0])?, index(t[1])?, index(t[2])?])
         })
         .collect()
+}
+
+fn no_owner(id: u64) -> String {
+    format!("a triangle names vertex {id:#x}, which no tile owns")
 }
 
 /// Sorts `vertices` by id, each id once (a vertex shared by tiles comes from each), and

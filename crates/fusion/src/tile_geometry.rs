@@ -393,13 +393,15 @@ impl GeometryTally {
     }
 
     /// Sets tile `t`'s part of the scene's mesh aside.
+    /// (In a scene of one tile, the scene's mesh: written into `writer` now.)
     pub fn keep_mesh(
         &mut self,
         t: usize,
         mesh: &geometry::Mesh,
         ownership: &Ownership,
+        writer: &mut VolumeWriter,
     ) -> Result<(), FusionError> {
-        self.mesh.add(mesh.owned_part(|c| ownership.owns(t, c)))
+        self.mesh.add(mesh, |c| ownership.owns(t, c), writer)
     }
 
     /// The report, and the scene's mesh joined from the tiles' into `writer`.

@@ -19,7 +19,9 @@ pub use blend::{
     Field, FieldReader, WeightHistogram, blend_levels, blend_levels_with, blend_value, level_tau,
     quantile, single_level,
 };
-pub use mesh::{EdgeTally, Mesh, MeshBoundary, OwnedPart, surface_nets, surface_nets_in};
+pub use mesh::{
+    EdgeTally, IndexedPart, Mesh, MeshBoundary, OwnedPart, surface_nets, surface_nets_in,
+};
 pub use project::{RasterHit, RasterProjector, corner_point};
 pub use render::{
     DepthFit, MIN_FIT_PIXELS, MeshRaster, Window, confidence, fit_depth, fit_depth_in,

@@ -314,6 +314,57 @@ impl Mesh {
             triangles,
         }
     }
+
+    /// This mesh's [`OwnedPart`] joined on its own: its owned vertices in id order, each
+    /// id once, and its owned triangles as indices into them (what the scene's mesh is
+    /// when one tile makes all of it). Surface nets lists vertices in their cells' Morton
+    /// order, so the ids already rise and nothing is sorted or searched (sorting the part
+    /// and searching it for each triangle corner took a sixth of the room's fusing
+    /// stage); other meshes are sorted. `Err(id)`: an owned triangle uses vertex `id`,
+    /// which is not owned.
+    pub fn owned_indexed(&self, owns: impl Fn(Corner) -> bool + Sync) -> Result<IndexedPart, u64> {
+        let mut kept: Vec<(u64, u32)> = (0..self.vertices.len())
+            .into_par_iter()
+            .filter(|&v| self.cells.get(v).is_none_or(|&c| owns(c)))
+            .map(|v| (self.vertex_id(v as u32), v as u32))
+            .collect();
+        if !kept.is_sorted_by(|a, b| a.0 < b.0) {
+            kept.par_sort_unstable();
+        }
+        // Mesh vertex -> its index in the part (u32::MAX: not owned).
+        let mut rank = vec![u32::MAX; self.vertices.len()];
+        let mut part = IndexedPart {
+            ids: Vec::with_capacity(kept.len()),
+            vertices: Vec::with_capacity(kept.len()),
+            triangles: Vec::new(),
+        };
+        for &(id, v) in &kept {
+            if part.ids.last() != Some(&id) {
+                part.ids.push(id);
+                part.vertices.push(self.vertices[v as usize]);
+            }
+            rank[v as usize] = (part.ids.len() - 1) as u32;
+        }
+        part.triangles = self.triangles[..self.owned]
+            .par_iter()
+            .map(|t| {
+                let index = |v: u32| match rank[v as usize] {
+                    u32::MAX => Err(self.vertex_id(v)),
+                    r => Ok(r),
+                };
+                Ok([index(t[0])?, index(t[1])?, index(t[2])?])
+            })
+            .collect::<Result<_, u64>>()?;
+        Ok(part)
+    }
+}
+
+/// An [`OwnedPart`] joined on its own (see [`Mesh::owned_indexed`]): `ids[i]` is the id
+/// of `vertices[i]`, rising, and `triangles` index `vertices`.
+pub struct IndexedPart {
+    pub ids: Vec<u64>,
+    pub vertices: Vec<[f32; 3]>,
+    pub triangles: Vec<[u32; 3]>,
 }
 
 /// The items of a sorted list that appear exactly once (edges, or a vertex's other ends).
@@ -412,6 +463,76 @@ mod tests {
                 boundary_edges: 3,
                 holes: 1
             }
+        );
+    }
+
+    /// The join `owned_indexed` skips, done the long way: the owned part's vertices
+    /// sorted by id, and each triangle corner's id searched for.
+    fn joined_by_search(part: OwnedPart) -> (Vec<[f32; 3]>, Vec<[u32; 3]>) {
+        let mut vertices = part.vertices;
+        vertices.sort_by_key(|&(id, _)| id);
+        let ids: Vec<u64> = vertices.iter().map(|&(id, _)| id).collect();
+        let triangles = (part.triangles.iter())
+            .map(|t| t.map(|id| ids.binary_search(&id).unwrap() as u32))
+            .collect();
+        (vertices.into_iter().map(|(_, p)| p).collect(), triangles)
+    }
+
+    #[test]
+    fn a_mesh_joined_on_its_own_is_its_owned_part_sorted_and_searched() {
+        let mesh = surface_nets(&sphere(None), DVec3::ZERO);
+        assert!(mesh.triangles.len() > 20 && mesh.cells.len() == mesh.vertices.len());
+        let owns_all = |_: Corner| true;
+        let part = mesh.owned_indexed(owns_all).unwrap();
+        assert_eq!(
+            (part.vertices.clone(), part.triangles.clone()),
+            joined_by_search(mesh.owned_part(owns_all))
+        );
+        // Surface nets lists vertices in id order: the join keeps the mesh as it is.
+        assert_eq!(part.vertices, mesh.vertices);
+        assert_eq!(part.triangles, mesh.triangles[..mesh.owned]);
+        assert!(part.ids.windows(2).all(|w| w[0] < w[1]));
+
+        // Vertices listed out of id order are put in it, triangles following them.
+        let mut shuffled = mesh.clone();
+        let n = mesh.vertices.len() as u32;
+        let new_index = |v: u32| (v * 7 + 3) % n; // a permutation: gcd(7, n) = 1 here
+        assert_ne!(n % 7, 0);
+        for v in 0..n {
+            shuffled.vertices[new_index(v) as usize] = mesh.vertices[v as usize];
+            shuffled.cells[new_index(v) as usize] = mesh.cells[v as usize];
+        }
+        for t in &mut shuffled.triangles {
+            *t = t.map(new_index);
+        }
+        let part = shuffled.owned_indexed(owns_all).unwrap();
+        assert_eq!(part.vertices, mesh.vertices);
+        assert_eq!(part.triangles, mesh.triangles[..mesh.owned]);
+
+        // Owning half the cells: the part is the owned part, joined; a triangle that uses
+        // a vertex not owned is an error naming that vertex.
+        let owns = |c: Corner| c[0] < 2;
+        let triangle_owned = |t: &[u32; 3]| t.iter().all(|&v| owns(mesh.cells[v as usize]));
+        let mut half = mesh.clone();
+        half.triangles.retain(triangle_owned);
+        half.owned = half.triangles.len();
+        assert!(half.owned > 0 && half.owned < mesh.owned);
+        let part = half.owned_indexed(owns).unwrap();
+        assert!(part.vertices.len() < mesh.vertices.len());
+        assert_eq!(
+            (part.vertices, part.triangles),
+            joined_by_search(half.owned_part(owns))
+        );
+        let stray = mesh.triangles.iter().find(|t| !triangle_owned(t)).unwrap();
+        let unowned = *stray
+            .iter()
+            .find(|&&v| !owns(mesh.cells[v as usize]))
+            .unwrap();
+        half.triangles.insert(0, *stray);
+        half.owned += 1;
+        assert_eq!(
+            half.owned_indexed(owns).err(),
+            Some(morton(&mesh.cells[unowned as usize]))
         );
     }
 }
