@@ -40,39 +40,31 @@ pub(crate) fn measure(store: &mut FrameStore, run: &Run) -> Result<Extent, Fusio
     let frame_count = store.scene().frames.len();
     let (mut lo, mut hi) = (DVec3::splat(f64::INFINITY), DVec3::splat(f64::NEG_INFINITY));
     let mut footprints = Vec::with_capacity(frame_count);
-    for_each_frame_depth(store, Stage::ReadingFrames, run, |frame, depth| {
-        // Rows in parallel; bounds and the median do not depend on the order.
-        let none = || {
-            let far = DVec3::splat(f64::INFINITY);
-            (far, -far, Vec::new())
-        };
+    // Frame by frame, several frames at once: a frame's depth is too little work to
+    // split by rows on every core. Bounds and the median do not depend on the order.
+    let measured = map_frame_depths(store, Stage::ReadingFrames, run, |frame, depth| {
+        let (mut lo, mut hi) = (DVec3::splat(f64::INFINITY), DVec3::splat(f64::NEG_INFINITY));
+        let mut depths = Vec::with_capacity(depth.data.len());
         let columns = PixelRays::new(frame, depth);
-        let (frame_lo, frame_hi, mut depths) = (0..depth.height)
-            .into_par_iter()
-            .map(|row| {
-                let (mut lo, mut hi, mut depths) = none();
-                for_each_point_in_row(frame, depth, &columns, row, |p, z| {
-                    lo = lo.min(p);
-                    hi = hi.max(p);
-                    depths.push(z);
-                });
-                (lo, hi, depths)
-            })
-            .reduce(
-                none,
-                |(lo, hi, mut depths), (row_lo, row_hi, row_depths)| {
-                    depths.extend(row_depths);
-                    (lo.min(row_lo), hi.max(row_hi), depths)
-                },
-            );
-        lo = lo.min(frame_lo);
-        hi = hi.max(frame_hi);
-        if !depths.is_empty() {
+        for row in 0..depth.height {
+            for_each_point_in_row(frame, depth, &columns, row, |p, z| {
+                lo = lo.min(p);
+                hi = hi.max(p);
+                depths.push(z);
+            });
+        }
+        let footprint = (!depths.is_empty()).then(|| {
             let mid = depths.len() / 2;
             let median = *depths.select_nth_unstable_by(mid, f32::total_cmp).1 as f64;
-            footprints.push(median / frame.intrinsics.fx.max(frame.intrinsics.fy));
-        }
+            median / frame.intrinsics.fx.max(frame.intrinsics.fy)
+        });
+        (lo, hi, footprint)
     })?;
+    for (frame_lo, frame_hi, footprint) in measured {
+        lo = lo.min(frame_lo);
+        hi = hi.max(frame_hi);
+        footprints.extend(footprint);
+    }
     let dim = store
         .feature_dim()
         .ok_or_else(|| FusionError::Invalid("the scene has no frames".into()))?;
@@ -319,6 +311,32 @@ pub(crate) fn for_each_frame_depth(
         visit(frame, &depth);
     }
     Ok(())
+}
+
+/// `measure(frame, depth)` of every frame, in order: like [`for_each_frame_depth`], but
+/// the frames decoded together are measured together too, on every core.
+fn map_frame_depths<T: Send>(
+    store: &mut FrameStore,
+    stage: Stage,
+    run: &Run,
+    measure: impl Fn(&Frame, &DepthMap) -> T + Sync,
+) -> Result<Vec<T>, FusionError> {
+    let frames = &store.scene().frames;
+    let ahead = 4 * rayon::current_num_threads().max(1);
+    let mut out = Vec::with_capacity(frames.len());
+    for start in (0..frames.len()).step_by(ahead) {
+        let end = (start + ahead).min(frames.len());
+        frame_progress(run, stage, start, frames.len())?;
+        store.load_ahead(start..end)?;
+        let depths = (start..end)
+            .map(|k| store.depth(k))
+            .collect::<Result<Vec<_>, _>>()?;
+        let measured: Vec<T> = (depths.par_iter().enumerate())
+            .map(|(i, depth)| measure(&frames[start + i], depth))
+            .collect();
+        out.extend(measured);
+    }
+    Ok(out)
 }
 
 /// `key(world point, z)` of every valid depth pixel, without repeats within a row: rows

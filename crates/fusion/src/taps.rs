@@ -28,14 +28,17 @@ impl CellDepths {
     pub fn new(depth: &DepthMap, map_w: usize, map_h: usize) -> CellDepths {
         let mut ranges = vec![[f32::INFINITY, f32::NEG_INFINITY]; map_w * map_h];
         let (dw, dh) = (depth.width as usize, depth.height as usize);
+        // Each depth column's cell column once, not a division per pixel.
+        let cols: Vec<usize> = (0..dw)
+            .map(|x| (x * map_w / dw.max(1)).min(map_w.saturating_sub(1)))
+            .collect();
         for y in 0..dh {
             let row = (y * map_h / dh.max(1)).min(map_h.saturating_sub(1));
-            for x in 0..dw {
-                let d = depth.data[y * dw + x];
+            let values = &depth.data[y * dw..(y + 1) * dw];
+            for (&d, &col) in values.iter().zip(&cols) {
                 if !d.is_finite() {
                     continue;
                 }
-                let col = (x * map_w / dw.max(1)).min(map_w.saturating_sub(1));
                 let r = &mut ranges[row * map_w + col];
                 r[0] = r[0].min(d);
                 r[1] = r[1].max(d);
