@@ -8,7 +8,7 @@ use lesv_volume::{RootCube, VoxelKey};
 use rayon::prelude::*;
 use rustc_hash::FxHashSet;
 
-use crate::frames::FrameStore;
+use crate::frames::{Depth, FrameStore};
 use crate::progress::{Progress, Stage};
 use crate::{FusionError, FusionOptions, Run};
 
@@ -270,7 +270,8 @@ pub(crate) fn frame_progress(
 
 /// `key(frame, world point, z)` of every valid depth pixel of every frame
 /// ([`depth_point_keys`]), handed to `consume` frame by frame in order. `consume` fills
-/// a set, which is serial: the next frame's keys are found while it takes the last's.
+/// a set, which is serial: the next group's keys are found (a frame a core) while it
+/// takes the last group's.
 fn for_each_frame_keys(
     store: &mut FrameStore,
     stage: Stage,
@@ -278,86 +279,87 @@ fn for_each_frame_keys(
     key: impl Fn(&Frame, DVec3, f32) -> Option<u64> + Sync,
     mut consume: impl FnMut(Vec<u64>) + Send,
 ) -> Result<(), FusionError> {
-    let mut pending: Option<Vec<u64>> = None;
-    for_each_frame_depth(store, stage, run, |frame, depth| {
-        let last = pending.take();
+    let mut pending: Vec<Vec<u64>> = Vec::new();
+    for_each_frame_group(store, stage, run, |frames, depths| {
+        let last = std::mem::take(&mut pending);
         let (keys, ()) = rayon::join(
-            || depth_point_keys(frame, depth, |p, z| key(frame, p, z)),
+            || {
+                (frames.par_iter().zip(depths))
+                    .map(|(frame, depth)| depth_point_keys(frame, depth, |p, z| key(frame, p, z)))
+                    .collect()
+            },
             || last.into_iter().for_each(&mut consume),
         );
-        pending = Some(keys);
+        pending = keys;
     })?;
     pending.into_iter().for_each(consume);
     Ok(())
 }
 
-/// Loads every frame in turn (reporting `stage` progress) and hands its depth map to `visit`.
-pub(crate) fn for_each_frame_depth(
-    store: &mut FrameStore,
-    stage: Stage,
-    run: &Run,
-    mut visit: impl FnMut(&Frame, &DepthMap),
-) -> Result<(), FusionError> {
-    let frames = &store.scene().frames;
-    // A few frames ahead at a time: the first pass decodes them on every core (four a
-    // core, as frames take unequal times to decode).
-    let ahead = 4 * rayon::current_num_threads().max(1);
-    for (k, frame) in frames.iter().enumerate() {
-        frame_progress(run, stage, k, frames.len())?;
-        if k % ahead == 0 {
-            store.load_ahead(k..(k + ahead).min(frames.len()))?;
-        }
-        let depth = store.depth(k)?;
-        visit(frame, &depth);
-    }
-    Ok(())
-}
-
-/// `measure(frame, depth)` of every frame, in order: like [`for_each_frame_depth`], but
-/// the frames decoded together are measured together too, on every core.
+/// `measure(frame, depth)` of every frame, in order, the frames of a group on every core.
 fn map_frame_depths<T: Send>(
     store: &mut FrameStore,
     stage: Stage,
     run: &Run,
     measure: impl Fn(&Frame, &DepthMap) -> T + Sync,
 ) -> Result<Vec<T>, FusionError> {
-    let frames = &store.scene().frames;
-    let ahead = 4 * rayon::current_num_threads().max(1);
-    let mut out = Vec::with_capacity(frames.len());
-    for start in (0..frames.len()).step_by(ahead) {
-        let end = (start + ahead).min(frames.len());
-        frame_progress(run, stage, start, frames.len())?;
-        store.load_ahead(start..end)?;
-        let depths = (start..end)
-            .map(|k| store.depth(k))
-            .collect::<Result<Vec<_>, _>>()?;
-        let measured: Vec<T> = (depths.par_iter().enumerate())
-            .map(|(i, depth)| measure(&frames[start + i], depth))
+    let mut out = Vec::with_capacity(store.scene().frames.len());
+    for_each_frame_group(store, stage, run, |frames, depths| {
+        let measured: Vec<T> = (frames.par_iter().zip(depths))
+            .map(|(frame, depth)| measure(frame, depth))
             .collect();
         out.extend(measured);
-    }
+    })?;
     Ok(out)
 }
 
-/// `key(world point, z)` of every valid depth pixel, without repeats within a row: rows
-/// run in parallel, and neighbouring pixels mostly give the same voxel, so the caller's
-/// set sees a fraction of the pixels.
+/// Loads the frames a few at a time, in order (reporting `stage` progress), and hands
+/// each group's frames and depth maps to `visit`. A group is decoded on every core (four
+/// frames a core, as frames take unequal times to decode), and its frames are worked on
+/// a frame a core too: one frame's depth is too little work to split by rows.
+fn for_each_frame_group(
+    store: &mut FrameStore,
+    stage: Stage,
+    run: &Run,
+    mut visit: impl FnMut(&[Frame], &[Depth]),
+) -> Result<(), FusionError> {
+    let frames = &store.scene().frames;
+    let ahead = 4 * rayon::current_num_threads().max(1);
+    for start in (0..frames.len()).step_by(ahead) {
+        let group = start..(start + ahead).min(frames.len());
+        frame_progress(run, stage, start, frames.len())?;
+        store.load_ahead(group.clone())?;
+        let depths = (group.clone())
+            .map(|k| store.depth(k))
+            .collect::<Result<Vec<_>, _>>()?;
+        visit(&frames[group], &depths);
+    }
+    Ok(())
+}
+
+/// `key(world point, z)` of every valid depth pixel, sorted, without repeats:
+/// neighbouring pixels (across rows too) mostly give the same voxel, so the caller's set
+/// sees a fraction of the pixels.
 fn depth_point_keys(
     frame: &Frame,
     depth: &DepthMap,
-    key: impl Fn(DVec3, f32) -> Option<u64> + Sync,
+    key: impl Fn(DVec3, f32) -> Option<u64>,
 ) -> Vec<u64> {
     let columns = PixelRays::new(frame, depth);
-    (0..depth.height)
-        .into_par_iter()
-        .flat_map_iter(|row| {
-            let mut out: Vec<u64> = Vec::new();
-            for_each_point_in_row(frame, depth, &columns, row, |p, z| out.extend(key(p, z)));
-            out.sort_unstable();
-            out.dedup();
-            out
-        })
-        .collect()
+    let mut out: Vec<u64> = Vec::new();
+    for row in 0..depth.height {
+        for_each_point_in_row(frame, depth, &columns, row, |p, z| {
+            // A pixel mostly gives its left neighbour's voxel: skipped before the sort.
+            if let Some(k) = key(p, z)
+                && out.last() != Some(&k)
+            {
+                out.push(k);
+            }
+        });
+    }
+    out.sort_unstable();
+    out.dedup();
+    out
 }
 
 /// Calls `visit(world point, z)` for every valid depth pixel of `row`, at the pixel's
