@@ -3,7 +3,7 @@
 //! (20 bytes each) and the triangles are streamed into the volume's mesh file tile by
 //! tile, mapped from vertex ids to indices. Keeping the tiles' meshes in memory instead
 //! nearly tripled the peak memory of a 20-tile fusion (195 against 69 MiB). A scene of
-//! one tile holds its one part instead.
+//! one tile writes its mesh into the volume as soon as it is made instead.
 
 use lesv_geometry::{Corner, IndexedPart, Mesh, OwnedPart};
 use lesv_volume::{MeshSink, VolumeWriter};

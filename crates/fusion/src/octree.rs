@@ -40,8 +40,7 @@ pub(crate) fn measure(store: &mut FrameStore, run: &Run) -> Result<Extent, Fusio
     let frame_count = store.scene().frames.len();
     let (mut lo, mut hi) = (DVec3::splat(f64::INFINITY), DVec3::splat(f64::NEG_INFINITY));
     let mut footprints = Vec::with_capacity(frame_count);
-    // Frame by frame, several frames at once: a frame's depth is too little work to
-    // split by rows on every core. Bounds and the median do not depend on the order.
+    // Bounds and the median do not depend on the order of the pixels.
     let measured = map_frame_depths(store, Stage::ReadingFrames, run, |frame, depth| {
         let (mut lo, mut hi) = (DVec3::splat(f64::INFINITY), DVec3::splat(f64::NEG_INFINITY));
         let mut depths = Vec::with_capacity(depth.data.len());

@@ -39,7 +39,7 @@ pub struct TsdfGrid {
     /// frame can skip at once when it cannot see it.
     corners: Vec<Corner>,
     /// Bounds (metres) of each run of `CULL` corners.
-    chunk_bounds: Vec<(DVec3, DVec3)>,
+    cull_bounds: Vec<(DVec3, DVec3)>,
     phi_sum: Vec<f32>,
     weight: Vec<f32>,
 }
@@ -288,7 +288,7 @@ impl TsdfGrid {
             marks: Marks::default(),
             marked_changed: false,
             corners: Vec::new(),
-            chunk_bounds: Vec::new(),
+            cull_bounds: Vec::new(),
             phi_sum: Vec::new(),
             weight: Vec::new(),
         }
@@ -514,7 +514,7 @@ impl TsdfGrid {
         let corners = corners_of_bricks(corners);
         self.phi_sum = vec![0.0; corners.len()];
         self.weight = vec![0.0; corners.len()];
-        self.chunk_bounds = self.bounds_of(&corners);
+        self.cull_bounds = self.bounds_of(&corners);
         self.corners = corners;
     }
 
@@ -528,7 +528,7 @@ impl TsdfGrid {
             .par_chunks(CHUNK)
             .zip(self.phi_sum.par_chunks_mut(CHUNK))
             .zip(self.weight.par_chunks_mut(CHUNK))
-            .zip(self.chunk_bounds.par_chunks(CHUNK / CULL))
+            .zip(self.cull_bounds.par_chunks(CHUNK / CULL))
             .for_each(|(((corners, phi), weight), bounds)| {
                 let runs = corners
                     .chunks(CULL)
@@ -583,7 +583,7 @@ impl TsdfGrid {
     ) -> TsdfGrid {
         assert!(corners.len() == phi_sum.len() && corners.len() == weight.len());
         let mut grid = TsdfGrid::new(origin, voxel_size, truncation);
-        grid.chunk_bounds = grid.bounds_of(&corners);
+        grid.cull_bounds = grid.bounds_of(&corners);
         (grid.corners, grid.phi_sum, grid.weight) = (corners, phi_sum, weight);
         grid
     }

@@ -194,6 +194,14 @@ impl FileBytes for HeldBytes {
     }
 }
 
+/// A [`Directory::write_unsynced`]'s outcome made durable now: [`Directory::write`] for a
+/// store whose files sync apart from their writing.
+pub(crate) fn synced(written: io::Result<(u64, PendingSync)>) -> io::Result<u64> {
+    let (len, sync) = written?;
+    sync()?;
+    Ok(len)
+}
+
 impl Directory for LocalDirectory {
     fn open(&self, path: &Path) -> io::Result<Box<dyn FileBytes>> {
         let file = File::open(path)?;
@@ -218,9 +226,7 @@ impl Directory for LocalDirectory {
         path: &Path,
         fill: &mut dyn FnMut(&mut dyn Write) -> io::Result<()>,
     ) -> io::Result<u64> {
-        let (len, sync) = self.write_unsynced(path, fill)?;
-        sync()?;
-        Ok(len)
+        synced(self.write_unsynced(path, fill))
     }
 
     fn write_unsynced(

@@ -538,9 +538,7 @@ impl Directory for FailingSyncs {
         path: &Path,
         fill: &mut dyn FnMut(&mut dyn std::io::Write) -> std::io::Result<()>,
     ) -> std::io::Result<u64> {
-        let (len, sync) = self.write_unsynced(path, fill)?;
-        sync()?;
-        Ok(len)
+        crate::directory::synced(self.write_unsynced(path, fill))
     }
     fn write_unsynced(
         &self,
