@@ -120,6 +120,50 @@ impl Window {
 /// test (which decides) never meets a pixel the bounds left out.
 const CENTRE_SLACK: f64 = 0.5 + 1e-7;
 
+/// The pixel columns and rows whose centres a projected corner's coordinates allow, as
+/// `[first column, first row, -last column, -last row]`: a triangle's are the lane-wise
+/// minimum of its corners' (then clamped to the window), which is exactly what its
+/// bounds give, since rounding a difference with a constant, `ceil`, `floor` and the
+/// saturating casts all keep order. Found once per projected corner, not three times
+/// per triangle; negated last ones let one minimum serve all four lanes.
+#[derive(Clone, Copy)]
+struct CentreSpan([i32; 4]);
+
+impl CentreSpan {
+    #[inline]
+    fn of(u: f64, v: f64) -> CentreSpan {
+        if u.is_finite() && v.is_finite() {
+            CentreSpan([
+                (u - CENTRE_SLACK).ceil() as i32,
+                (v - CENTRE_SLACK).ceil() as i32,
+                -((u - 1.0 + CENTRE_SLACK).floor()) as i32,
+                -((v - 1.0 + CENTRE_SLACK).floor()) as i32,
+            ])
+        } else if !u.is_finite() {
+            // Behind the camera (see `render`), or no column: the triangle is dropped
+            // whatever its bounds, so this corner widens nothing.
+            CentreSpan([i32::MAX; 4])
+        } else {
+            // No row: every pixel, so the triangle goes on to the tests on its
+            // coordinates.
+            CentreSpan([i32::MIN + 1; 4])
+        }
+    }
+
+    /// `[x0, y0, x1, y1]` of a triangle with corners `corners` in a window whose own span
+    /// is `window` (`[x0, y0, -x1, -y1]`): empty when `x0 > x1` or `y0 > y1`.
+    #[inline]
+    fn of_triangle(corners: [CentreSpan; 3], window: [i32; 4]) -> [i32; 4] {
+        let lane = |i: usize| corners[0].0[i].min(corners[1].0[i]).min(corners[2].0[i]);
+        [
+            lane(0).max(window[0]),
+            lane(1).max(window[1]),
+            -lane(2).max(window[2]),
+            -lane(3).max(window[3]),
+        ]
+    }
+}
+
 /// Triangles per culling chunk of a [`MeshRaster`].
 const CHUNK_TRIANGLES: usize = 256;
 
@@ -217,8 +261,10 @@ impl MeshRaster {
             width as f64 / k.width as f64,
             height as f64 / k.height as f64,
         );
-        // A kept chunk's projected vertices; infinite x = behind the camera.
+        // A kept chunk's projected vertices (infinite x = behind the camera), and each
+        // one's pixel bounds (see `CentreSpan`).
         let mut projected: Vec<(f64, f64, f64)> = Vec::with_capacity(3 * CHUNK_TRIANGLES);
+        let mut spans: Vec<CentreSpan> = Vec::with_capacity(3 * CHUNK_TRIANGLES);
         let mut depth = vec![f32::INFINITY; window.len()];
         let mut incidence = with_incidence.then(|| vec![f32::NAN; depth.len()]);
         let (fx, fy, cx, cy) = (k.fx * sx, k.fy * sy, k.cx * sx, k.cy * sy);
@@ -227,6 +273,16 @@ impl MeshRaster {
             wx0 + window.width as i64 - 1,
             wy0 + window.height as i64 - 1,
         );
+        // The window's pixel rays in camera axes, per column and per row, for the
+        // incidence.
+        let (ray_x, ray_y): (Vec<f64>, Vec<f64>) = if with_incidence {
+            (
+                (wx0..=wx1).map(|x| (x as f64 + 0.5 - cx) / fx).collect(),
+                (wy0..=wy1).map(|y| -(y as f64 + 0.5 - cy) / fy).collect(),
+            )
+        } else {
+            (Vec::new(), Vec::new())
+        };
         for chunk in &self.chunks {
             let (lo, hi) = (chunk.lo, chunk.hi);
             // A chunk whose image misses the window (or the view) is skipped whole.
@@ -249,7 +305,25 @@ impl MeshRaster {
                     .project(DVec3::new(v[0] as f64, v[1] as f64, v[2] as f64))
                     .map_or((f64::INFINITY, 0.0, 0.0), |(u, w, z)| (u * sx, w * sy, z))
             }));
+            spans.clear();
+            spans.extend(projected.iter().map(|&(u, v, _)| CentreSpan::of(u, v)));
+            let window_span = [wx0 as i32, wy0 as i32, -(wx1 as i32), -(wy1 as i32)];
             for t in &self.triangles[chunk.triangles.clone()] {
+                // The pixels whose centres (x + 0.5) can lie in the triangle's bounds.
+                // The triangles of a surface-nets mesh are mostly smaller than a pixel,
+                // and most cover no centre at all: they end here, before anything else
+                // is asked of them, on the corners' spans alone.
+                let [x0, y0, x1, y1] = CentreSpan::of_triangle(
+                    [
+                        spans[t[0] as usize],
+                        spans[t[1] as usize],
+                        spans[t[2] as usize],
+                    ],
+                    window_span,
+                );
+                if x0 > x1 || y0 > y1 {
+                    continue;
+                }
                 let (a, b, c) = (
                     projected[t[0] as usize],
                     projected[t[1] as usize],
@@ -262,19 +336,25 @@ impl MeshRaster {
                 if area.abs() < 1e-12 {
                     continue;
                 }
-                // The pixels whose centres (x + 0.5) can lie in the triangle's bounds.
-                // The triangles of a surface-nets mesh are mostly smaller than a pixel,
-                // and most cover no centre at all: they end here, before the pixel loop.
-                // (The slack keeps every centre the inside test below could accept.)
-                let x0 = ((a.0.min(b.0).min(c.0) - CENTRE_SLACK).ceil() as i64).max(wx0);
-                let x1 = ((a.0.max(b.0).max(c.0) - 1.0 + CENTRE_SLACK).floor() as i64).min(wx1);
-                let y0 = ((a.1.min(b.1).min(c.1) - CENTRE_SLACK).ceil() as i64).max(wy0);
-                let y1 = ((a.1.max(b.1).max(c.1) - 1.0 + CENTRE_SLACK).floor() as i64).min(wy1);
+                // A corner projected to an infinite or NaN row spans everything: its
+                // triangle takes the bounds from the coordinates, as they always were.
+                let (x0, x1, y0, y1) = if [a, b, c].iter().all(|p| p.1.is_finite()) {
+                    (x0 as i64, x1 as i64, y0 as i64, y1 as i64)
+                } else {
+                    (
+                        ((a.0.min(b.0).min(c.0) - CENTRE_SLACK).ceil() as i64).max(wx0),
+                        ((a.0.max(b.0).max(c.0) - 1.0 + CENTRE_SLACK).floor() as i64).min(wx1),
+                        ((a.1.min(b.1).min(c.1) - CENTRE_SLACK).ceil() as i64).max(wy0),
+                        ((a.1.max(b.1).max(c.1) - 1.0 + CENTRE_SLACK).floor() as i64).min(wy1),
+                    )
+                };
                 if x0 > x1 || y0 > y1 {
                     continue;
                 }
-                // The triangle's unit normal in camera axes, for the incidence.
-                let normal = with_incidence.then(|| {
+                // The triangle's unit normal in camera axes, for the incidence: found at
+                // its first nearest pixel, as most triangles that get here have none.
+                let mut normal: Option<DVec3> = None;
+                let unit_normal = || {
                     let vertex = |i: u16| {
                         let v = vertices[i as usize];
                         DVec3::new(v[0] as f64, v[1] as f64, v[2] as f64)
@@ -284,11 +364,12 @@ impl MeshRaster {
                         .world_to_cam
                         .transform_vector3((p1 - p0).cross(p2 - p0))
                         .normalize_or_zero()
-                });
+                };
                 // Reciprocals once per triangle: the pixel loop then multiplies (five
-                // divisions a pixel were most of its cost).
+                // divisions a pixel were most of its cost). The depths' at its first
+                // pixel inside.
                 let inv_area = 1.0 / area;
-                let (ia, ib, ic) = (1.0 / a.2, 1.0 / b.2, 1.0 / c.2);
+                let mut inverse_depths: Option<(f64, f64, f64)> = None;
                 for y in y0..=y1 {
                     for x in x0..=x1 {
                         let (px, py) = (x as f64 + 0.5, y as f64 + 0.5);
@@ -298,13 +379,20 @@ impl MeshRaster {
                         if w0 < 0.0 || w1 < 0.0 || w2 < 0.0 {
                             continue;
                         }
+                        let (ia, ib, ic) = *inverse_depths
+                            .get_or_insert_with(|| (1.0 / a.2, 1.0 / b.2, 1.0 / c.2));
                         let z = 1.0 / (w0 * ia + w1 * ib + w2 * ic);
                         let at = ((y - wy0) * window.width as i64 + (x - wx0)) as usize;
                         if (z as f32) < depth[at] {
                             depth[at] = z as f32;
-                            if let (Some(out), Some(n)) = (incidence.as_mut(), normal) {
+                            if let Some(out) = incidence.as_mut() {
+                                let n = *normal.get_or_insert_with(unit_normal);
                                 // The pixel's ray in camera axes (OpenGL: -Z ahead, +Y up).
-                                let ray = DVec3::new((px - cx) / fx, -(py - cy) / fy, -1.0);
+                                let ray = DVec3::new(
+                                    ray_x[(x - wx0) as usize],
+                                    ray_y[(y - wy0) as usize],
+                                    -1.0,
+                                );
                                 out[at] = (n.dot(ray).abs() / ray.length()) as f32;
                             }
                         }
@@ -520,6 +608,68 @@ mod tests {
         }
         let behind = DVec3::new(1.2, 1.7, 3.0);
         assert_eq!(Window::of_box(&frame, 48, 40, behind, behind + 0.1), None);
+    }
+
+    /// A triangle's pixel bounds from its corners' spans are those its coordinates give,
+    /// for corners on and beside pixel centres, far outside the window, and beyond
+    /// `i32`; a corner without a column (behind the camera) never widens them.
+    #[test]
+    fn corner_spans_give_a_triangles_bounds_exactly() {
+        let (wx0, wy0, wx1, wy1) = (3i64, 2i64, 40i64, 30i64);
+        let window = [wx0 as i32, wy0 as i32, -(wx1 as i32), -(wy1 as i32)];
+        let bounds = |p: [(f64, f64); 3]| {
+            let (a, b, c) = (p[0], p[1], p[2]);
+            [
+                ((a.0.min(b.0).min(c.0) - CENTRE_SLACK).ceil() as i64).max(wx0),
+                ((a.1.min(b.1).min(c.1) - CENTRE_SLACK).ceil() as i64).max(wy0),
+                ((a.0.max(b.0).max(c.0) - 1.0 + CENTRE_SLACK).floor() as i64).min(wx1),
+                ((a.1.max(b.1).max(c.1) - 1.0 + CENTRE_SLACK).floor() as i64).min(wy1),
+            ]
+        };
+        let empty = |b: [i64; 4]| b[0] > b[2] || b[1] > b[3];
+        // Coordinates near centres (k + 0.5, within the slack and just past it), near
+        // pixel edges, and extreme.
+        let mut values = vec![-1e300, -5e9, -3e9, 1e10, 4e9, 1e300, -0.7, 0.2];
+        for k in [-2.0, 0.0, 1.0, 7.0, 29.0, 30.0, 40.0, 41.0] {
+            for d in [0.0, 1e-7, -1e-7, 2e-7, -2e-7, 0.3, -0.3, 0.5, 0.499_999_9] {
+                values.push(k + 0.5 + d);
+            }
+        }
+        let mut state = 7u64;
+        let mut pick = || {
+            state = state
+                .wrapping_mul(6364136223846793005)
+                .wrapping_add(1442695040888963407);
+            values[(state >> 33) as usize % values.len()]
+        };
+        let (mut kept, mut dropped) = (0, 0);
+        for _ in 0..200_000 {
+            let p = [(pick(), pick()), (pick(), pick()), (pick(), pick())];
+            let spans = p.map(|(u, v)| CentreSpan::of(u, v));
+            let [x0, y0, x1, y1] = CentreSpan::of_triangle(spans, window).map(|v| v as i64);
+            let want = bounds(p);
+            if empty(want) {
+                assert!(x0 > x1 || y0 > y1, "{p:?}: {want:?}");
+                dropped += 1;
+            } else {
+                assert_eq!([x0, y0, x1, y1], want, "{p:?}");
+                kept += 1;
+            }
+            // A corner behind the camera: never widens, so never keeps what the other
+            // two drop.
+            let behind = CentreSpan::of(f64::INFINITY, 0.0);
+            let [x0, y0, x1, y1] = CentreSpan::of_triangle([spans[0], spans[1], behind], window);
+            if empty(bounds([p[0], p[1], p[1]])) {
+                assert!(x0 > x1 || y0 > y1, "{p:?}");
+            }
+        }
+        assert!(kept > 10_000 && dropped > 10_000, "{kept} {dropped}");
+        // A corner with a column but no row spans the whole window.
+        let no_row = CentreSpan::of(5.5, f64::NAN);
+        assert_eq!(
+            CentreSpan::of_triangle([no_row, no_row, no_row], window),
+            [3, 2, 40, 30]
+        );
     }
 
     /// Every pixel tested against every triangle, with the renderer's own inside test
