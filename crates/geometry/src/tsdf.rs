@@ -14,6 +14,7 @@ use rustc_hash::FxHashMap;
 use super::CellBox;
 use crate::marks::{BrickBits, Marks, merge_bricks};
 use crate::project::{RasterProjector, corner_point};
+use crate::rays::RayWalk;
 use lesv_scene::{DepthMap, Frame};
 
 /// Integer corner (or cell) coordinates of one level.
@@ -382,6 +383,21 @@ impl TsdfGrid {
             .step_by(stride as usize)
             .filter(|r| rows.contains(r))
             .collect();
+        let cols: Vec<u32> = (0..depth.width)
+            .step_by(stride as usize)
+            .filter(|c| cols.contains(c))
+            .collect();
+        let walk = RayWalk {
+            frame,
+            eye,
+            origin,
+            inv_size,
+            reach,
+            steps,
+            region,
+            near_lo,
+            near_hi,
+        };
         let marked = rows
             .par_iter()
             .fold(
@@ -389,38 +405,13 @@ impl TsdfGrid {
                 |mut bricks: FxHashMap<u64, u64>, &row| {
                     let mut bits = BrickBits::default();
                     let ray_y = frame.ray_y((row as f64 + 0.5) * sy);
-                    for col in (0..depth.width)
-                        .step_by(stride as usize)
-                        .filter(|c| cols.contains(c))
-                    {
-                        let z = depth.data[(row * depth.width + col) as usize];
-                        if !z.is_finite() {
-                            continue;
+                    let width = depth.width as usize;
+                    let depths = &depth.data[row as usize * width..][..width];
+                    walk.row(&cols, &ray_x, ray_y, depths, &mut |cell| {
+                        if !dense.is_some_and(|d| d.set(cell)) {
+                            bits.set(morton(&cell), &mut bricks);
                         }
-                        let surface = frame.unproject_ray(ray_x[col as usize], ray_y, z as f64);
-                        if surface.cmplt(near_lo).any() || surface.cmpgt(near_hi).any() {
-                            continue;
-                        }
-                        let direction = (surface - eye).normalize_or_zero();
-                        // The walk in cell units, from `reach` before the surface to
-                        // `reach` beyond it: one multiply-add a step instead of three
-                        // divisions by the cell size (on the path to every cell test).
-                        let start = (surface - direction * reach - origin) * inv_size;
-                        let delta = direction * (2.0 * reach / steps as f64) * inv_size;
-                        // Steps are shorter than a cell: skip those that stay in the last.
-                        let mut last = [i32::MIN; 3];
-                        for s in 0..=steps {
-                            let q = (start + delta * s as f64).floor();
-                            let cell = [q.x as i32, q.y as i32, q.z as i32];
-                            if cell == last || !region.contains(cell) {
-                                continue;
-                            }
-                            last = cell;
-                            if !dense.is_some_and(|d| d.set(cell)) {
-                                bits.set(morton(&cell), &mut bricks);
-                            }
-                        }
-                    }
+                    });
                     bits.flush(&mut bricks);
                     bricks
                 },
