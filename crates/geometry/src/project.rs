@@ -20,14 +20,21 @@ pub type RasterHit = Option<(usize, f64)>;
 pub struct RasterProjector<'a> {
     frame: &'a Frame,
     raster: (u32, u32),
+    /// Whether the raster's columns (rows) are the image's, scaled by exactly 1 (see
+    /// [`scale_keeps_floor`]): the AVX path then skips that axis's multiply and divide.
+    same_columns: bool,
+    same_rows: bool,
 }
 
 impl<'a> RasterProjector<'a> {
     /// Projects into `frame`'s image and on into a `width x height` raster covering it.
     pub fn new(frame: &'a Frame, width: u32, height: u32) -> Self {
+        let k = &frame.intrinsics;
         RasterProjector {
             frame,
             raster: (width, height),
+            same_columns: width == k.width && scale_keeps_floor(width),
+            same_rows: height == k.height && scale_keeps_floor(height),
         }
     }
 
@@ -120,9 +127,18 @@ impl<'a> RasterProjector<'a> {
             let z = _mm256_sub_pd(zero, cam_z);
             let u = _mm256_add_pd(_mm256_div_pd(_mm256_mul_pd(s(k.fx), cam_x), z), s(k.cx));
             let v = _mm256_sub_pd(s(k.cy), _mm256_div_pd(_mm256_mul_pd(s(k.fy), cam_y), z));
-            // raster_index: floor(u * width / image_w), floor(v * height / image_h).
-            let x = _mm256_floor_pd(_mm256_div_pd(_mm256_mul_pd(u, s(raster_w)), s(image_w)));
-            let y = _mm256_floor_pd(_mm256_div_pd(_mm256_mul_pd(v, s(raster_h)), s(image_h)));
+            // raster_index: floor(u * width / image_w), floor(v * height / image_h);
+            // floor(u), floor(v) where that is the same (two of the four divisions).
+            let x = _mm256_floor_pd(if self.same_columns {
+                u
+            } else {
+                _mm256_div_pd(_mm256_mul_pd(u, s(raster_w)), s(image_w))
+            });
+            let y = _mm256_floor_pd(if self.same_rows {
+                v
+            } else {
+                _mm256_div_pd(_mm256_mul_pd(v, s(raster_h)), s(image_h))
+            });
             // The same tests as `project` and `raster_index` (ordered compares: false
             // on NaN, as there), all lanes at once.
             let (ge, lt) = (
@@ -159,6 +175,16 @@ impl<'a> RasterProjector<'a> {
         }
         done
     }
+}
+
+/// Whether `floor(u * n / n)`, each operation rounded as [`raster_index`] does it, is
+/// `floor(u)` for every `u` in `[0, n)`, checked for this `n`. Rounding keeps order, so
+/// `u * n / n` is at least `k` for `u >= k` (`k * n` and its quotient are exact for
+/// whole `k`), and below `k` for every `u < k` when it is for the largest one, `k`'s
+/// predecessor: `n` tests in all.
+fn scale_keeps_floor(n: u32) -> bool {
+    let w = n as f64;
+    (1..=n).all(|k| ((k as f64).next_down() * w / w).floor() < k as f64)
 }
 
 /// The world point of a lattice corner (`origin + c * size`): the one formula, which
@@ -207,6 +233,11 @@ mod tests {
         for f in &frames {
             for (dw, dh) in [(320, 240), (160, 120), (97, 61)] {
                 let projector = RasterProjector::new(f, dw, dh);
+                // The image's own size takes the path without the raster's scaling.
+                assert_eq!(
+                    (projector.same_columns, projector.same_rows),
+                    (dw == 320, dh == 240)
+                );
                 let mut out = vec![None; corners.len()];
                 let mut last = None;
                 projector.for_each_hit(origin, size, &corners, |i, pixel, z| {
@@ -226,6 +257,29 @@ mod tests {
                 }
                 // The block straddles the view: some corners land, some do not.
                 assert!(hits > 100 && hits < corners.len() - 100, "{hits} hits");
+            }
+        }
+    }
+
+    /// What skipping the scale relies on, checked the long way: around every whole
+    /// number below `n` (its neighbours and itself) and between them.
+    #[test]
+    fn a_raster_the_images_size_keeps_each_pixels_floor() {
+        for n in [1u32, 61, 97, 120, 160, 240, 320, 480, 640, 968, 1296] {
+            assert!(scale_keeps_floor(n), "{n}");
+            let w = n as f64;
+            for k in 0..n {
+                let k = k as f64;
+                let near = [
+                    k.next_down(),
+                    k,
+                    k.next_up(),
+                    k + 0.5,
+                    (k + 1.0).next_down(),
+                ];
+                for u in near.into_iter().filter(|u| (0.0..w).contains(u)) {
+                    assert_eq!((u * w / w).floor(), u.floor(), "{u} in {n}");
+                }
             }
         }
     }
