@@ -376,8 +376,7 @@ pub fn fuse(
                     at,
                     &run,
                 )?;
-                tally.add(t, tile, &g, &ownership, started);
-                tally.keep_mesh(t, &g.mesh, &ownership, shards.writer())?;
+                tally.add(t, tile, &g, &ownership, started, shards.writer())?;
                 Some(g)
             }
             None => None,

@@ -8,6 +8,7 @@
 
 use glam::DVec3;
 use lesv_scene::{DepthMap, Frame};
+use rayon::prelude::*;
 
 use super::mesh::Mesh;
 
@@ -192,44 +193,89 @@ struct RasterChunk {
     triangles: std::ops::Range<usize>,
 }
 
+/// One chunk of a [`MeshRaster`] as it is built: its own vertices and triangles.
+struct ChunkPart {
+    vertices: Vec<[f32; 3]>,
+    triangles: Vec<[u16; 3]>,
+    lo: DVec3,
+    hi: DVec3,
+}
+
+impl ChunkPart {
+    /// Chunk number `c`, its triangles `chunk`; `local` maps a mesh vertex to (chunk,
+    /// index in it) for the chunks built with it so far.
+    fn new(mesh: &Mesh, chunk: &[[u32; 3]], c: u32, local: &mut [(u32, u16)]) -> ChunkPart {
+        let mut vertices = Vec::new();
+        let (mut lo, mut hi) = (DVec3::splat(f64::INFINITY), DVec3::splat(f64::NEG_INFINITY));
+        let triangles = chunk
+            .iter()
+            .map(|t| {
+                t.map(|i| {
+                    let v = mesh.vertices[i as usize];
+                    let p = DVec3::new(v[0] as f64, v[1] as f64, v[2] as f64);
+                    (lo, hi) = (lo.min(p), hi.max(p));
+                    let slot = &mut local[i as usize];
+                    if slot.0 != c {
+                        *slot = (c, vertices.len() as u16);
+                        vertices.push(v);
+                    }
+                    slot.1
+                })
+            })
+            .collect();
+        ChunkPart {
+            vertices,
+            triangles,
+            lo,
+            hi,
+        }
+    }
+}
+
 impl MeshRaster {
     pub fn new(mesh: &Mesh) -> MeshRaster {
+        // Runs of chunks on every thread, each run with its own map of mesh vertex ->
+        // (chunk, index in it), so that a chunk copies a vertex once; then laid end to
+        // end. A few runs a thread: a map is as long as the mesh's vertices.
+        let chunks: Vec<&[[u32; 3]]> = mesh.triangles.chunks(CHUNK_TRIANGLES).collect();
+        let per_run = chunks
+            .len()
+            .div_ceil(4 * rayon::current_num_threads())
+            .max(1);
+        let parts: Vec<ChunkPart> = chunks
+            .par_chunks(per_run)
+            .enumerate()
+            .flat_map_iter(|(r, run)| {
+                let mut local = vec![(u32::MAX, 0u16); mesh.vertices.len()];
+                let parts: Vec<ChunkPart> = run
+                    .iter()
+                    .enumerate()
+                    .map(|(i, chunk)| {
+                        ChunkPart::new(mesh, chunk, (r * per_run + i) as u32, &mut local)
+                    })
+                    .collect();
+                parts
+            })
+            .collect();
         let mut raster = MeshRaster {
-            chunks: Vec::with_capacity(mesh.triangles.len().div_ceil(CHUNK_TRIANGLES)),
-            vertices: Vec::new(),
+            chunks: Vec::with_capacity(parts.len()),
+            vertices: Vec::with_capacity(parts.iter().map(|p| p.vertices.len()).sum()),
             triangles: Vec::with_capacity(mesh.triangles.len()),
             cull: true,
         };
-        // Mesh vertex -> (chunk, index in it), so that each chunk copies a vertex once.
-        let mut local: Vec<(u32, u16)> = vec![(u32::MAX, 0); mesh.vertices.len()];
-        for (c, chunk) in mesh.triangles.chunks(CHUNK_TRIANGLES).enumerate() {
+        for ChunkPart {
+            vertices,
+            triangles,
+            lo,
+            hi,
+        } in parts
+        {
             let (vertices_from, triangles_from) = (raster.vertices.len(), raster.triangles.len());
-            let mut bounds = (DVec3::splat(f64::INFINITY), DVec3::splat(f64::NEG_INFINITY));
-            for t in chunk {
-                let mut corner = |i: u32, raster: &mut MeshRaster| {
-                    let slot = &mut local[i as usize];
-                    if slot.0 != c as u32 {
-                        let v = mesh.vertices[i as usize];
-                        *slot = (c as u32, (raster.vertices.len() - vertices_from) as u16);
-                        raster.vertices.push(v);
-                    }
-                    slot.1
-                };
-                let local = [
-                    corner(t[0], &mut raster),
-                    corner(t[1], &mut raster),
-                    corner(t[2], &mut raster),
-                ];
-                raster.triangles.push(local);
-                for &i in t {
-                    let v = mesh.vertices[i as usize];
-                    let p = DVec3::new(v[0] as f64, v[1] as f64, v[2] as f64);
-                    bounds = (bounds.0.min(p), bounds.1.max(p));
-                }
-            }
+            raster.vertices.extend_from_slice(&vertices);
+            raster.triangles.extend_from_slice(&triangles);
             raster.chunks.push(RasterChunk {
-                lo: bounds.0,
-                hi: bounds.1,
+                lo,
+                hi,
                 vertices: vertices_from..raster.vertices.len(),
                 triangles: triangles_from..raster.triangles.len(),
             });
