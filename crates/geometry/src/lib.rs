@@ -9,6 +9,7 @@ mod bricks;
 mod marks;
 mod mesh;
 mod project;
+mod raster_corners;
 mod rays;
 mod render;
 mod tsdf;

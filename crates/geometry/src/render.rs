@@ -11,6 +11,7 @@ use lesv_scene::{DepthMap, Frame};
 use rayon::prelude::*;
 
 use super::mesh::Mesh;
+use super::raster_corners::{CENTRE_SLACK, CentreSpan, project_corners};
 
 /// z-depth of the mesh at each pixel of a `width x height` raster covering the frame's
 /// image; NaN where no triangle covers the pixel centre.
@@ -112,56 +113,6 @@ impl Window {
             out.extend_from_slice(&values[row..row + self.width as usize]);
         }
         out
-    }
-}
-
-/// Half a pixel, and a little more: pixel `x` can be covered when its centre `x + 0.5`
-/// lies within a triangle's bounds `[lo, hi]`, i.e. for `ceil(lo - 0.5) <= x <=
-/// floor(hi - 0.5)`; the extra 1e-7 pixel widens that so that rounding in the inside
-/// test (which decides) never meets a pixel the bounds left out.
-const CENTRE_SLACK: f64 = 0.5 + 1e-7;
-
-/// The pixel columns and rows whose centres a projected corner's coordinates allow, as
-/// `[first column, first row, -last column, -last row]`: a triangle's are the lane-wise
-/// minimum of its corners' (then clamped to the window), which is exactly what its
-/// bounds give, since rounding a difference with a constant, `ceil`, `floor` and the
-/// saturating casts all keep order. Found once per projected corner, not three times
-/// per triangle; negated last ones let one minimum serve all four lanes.
-#[derive(Clone, Copy)]
-struct CentreSpan([i32; 4]);
-
-impl CentreSpan {
-    #[inline]
-    fn of(u: f64, v: f64) -> CentreSpan {
-        if u.is_finite() && v.is_finite() {
-            CentreSpan([
-                (u - CENTRE_SLACK).ceil() as i32,
-                (v - CENTRE_SLACK).ceil() as i32,
-                -((u - 1.0 + CENTRE_SLACK).floor()) as i32,
-                -((v - 1.0 + CENTRE_SLACK).floor()) as i32,
-            ])
-        } else if !u.is_finite() {
-            // Behind the camera (see `render`), or no column: the triangle is dropped
-            // whatever its bounds, so this corner widens nothing.
-            CentreSpan([i32::MAX; 4])
-        } else {
-            // No row: every pixel, so the triangle goes on to the tests on its
-            // coordinates.
-            CentreSpan([i32::MIN + 1; 4])
-        }
-    }
-
-    /// `[x0, y0, x1, y1]` of a triangle with corners `corners` in a window whose own span
-    /// is `window` (`[x0, y0, -x1, -y1]`): empty when `x0 > x1` or `y0 > y1`.
-    #[inline]
-    fn of_triangle(corners: [CentreSpan; 3], window: [i32; 4]) -> [i32; 4] {
-        let lane = |i: usize| corners[0].0[i].min(corners[1].0[i]).min(corners[2].0[i]);
-        [
-            lane(0).max(window[0]),
-            lane(1).max(window[1]),
-            -lane(2).max(window[2]),
-            -lane(3).max(window[3]),
-        ]
     }
 }
 
@@ -345,14 +296,7 @@ impl MeshRaster {
                 continue;
             }
             let vertices = &self.vertices[chunk.vertices.clone()];
-            projected.clear();
-            projected.extend(vertices.iter().map(|v| {
-                frame
-                    .project(DVec3::new(v[0] as f64, v[1] as f64, v[2] as f64))
-                    .map_or((f64::INFINITY, 0.0, 0.0), |(u, w, z)| (u * sx, w * sy, z))
-            }));
-            spans.clear();
-            spans.extend(projected.iter().map(|&(u, v, _)| CentreSpan::of(u, v)));
+            project_corners(frame, (sx, sy), vertices, &mut projected, &mut spans);
             let window_span = [wx0 as i32, wy0 as i32, -(wx1 as i32), -(wy1 as i32)];
             for t in &self.triangles[chunk.triangles.clone()] {
                 // The pixels whose centres (x + 0.5) can lie in the triangle's bounds.
@@ -654,68 +598,6 @@ mod tests {
         }
         let behind = DVec3::new(1.2, 1.7, 3.0);
         assert_eq!(Window::of_box(&frame, 48, 40, behind, behind + 0.1), None);
-    }
-
-    /// A triangle's pixel bounds from its corners' spans are those its coordinates give,
-    /// for corners on and beside pixel centres, far outside the window, and beyond
-    /// `i32`; a corner without a column (behind the camera) never widens them.
-    #[test]
-    fn corner_spans_give_a_triangles_bounds_exactly() {
-        let (wx0, wy0, wx1, wy1) = (3i64, 2i64, 40i64, 30i64);
-        let window = [wx0 as i32, wy0 as i32, -(wx1 as i32), -(wy1 as i32)];
-        let bounds = |p: [(f64, f64); 3]| {
-            let (a, b, c) = (p[0], p[1], p[2]);
-            [
-                ((a.0.min(b.0).min(c.0) - CENTRE_SLACK).ceil() as i64).max(wx0),
-                ((a.1.min(b.1).min(c.1) - CENTRE_SLACK).ceil() as i64).max(wy0),
-                ((a.0.max(b.0).max(c.0) - 1.0 + CENTRE_SLACK).floor() as i64).min(wx1),
-                ((a.1.max(b.1).max(c.1) - 1.0 + CENTRE_SLACK).floor() as i64).min(wy1),
-            ]
-        };
-        let empty = |b: [i64; 4]| b[0] > b[2] || b[1] > b[3];
-        // Coordinates near centres (k + 0.5, within the slack and just past it), near
-        // pixel edges, and extreme.
-        let mut values = vec![-1e300, -5e9, -3e9, 1e10, 4e9, 1e300, -0.7, 0.2];
-        for k in [-2.0, 0.0, 1.0, 7.0, 29.0, 30.0, 40.0, 41.0] {
-            for d in [0.0, 1e-7, -1e-7, 2e-7, -2e-7, 0.3, -0.3, 0.5, 0.499_999_9] {
-                values.push(k + 0.5 + d);
-            }
-        }
-        let mut state = 7u64;
-        let mut pick = || {
-            state = state
-                .wrapping_mul(6364136223846793005)
-                .wrapping_add(1442695040888963407);
-            values[(state >> 33) as usize % values.len()]
-        };
-        let (mut kept, mut dropped) = (0, 0);
-        for _ in 0..200_000 {
-            let p = [(pick(), pick()), (pick(), pick()), (pick(), pick())];
-            let spans = p.map(|(u, v)| CentreSpan::of(u, v));
-            let [x0, y0, x1, y1] = CentreSpan::of_triangle(spans, window).map(|v| v as i64);
-            let want = bounds(p);
-            if empty(want) {
-                assert!(x0 > x1 || y0 > y1, "{p:?}: {want:?}");
-                dropped += 1;
-            } else {
-                assert_eq!([x0, y0, x1, y1], want, "{p:?}");
-                kept += 1;
-            }
-            // A corner behind the camera: never widens, so never keeps what the other
-            // two drop.
-            let behind = CentreSpan::of(f64::INFINITY, 0.0);
-            let [x0, y0, x1, y1] = CentreSpan::of_triangle([spans[0], spans[1], behind], window);
-            if empty(bounds([p[0], p[1], p[1]])) {
-                assert!(x0 > x1 || y0 > y1, "{p:?}");
-            }
-        }
-        assert!(kept > 10_000 && dropped > 10_000, "{kept} {dropped}");
-        // A corner with a column but no row spans the whole window.
-        let no_row = CentreSpan::of(5.5, f64::NAN);
-        assert_eq!(
-            CentreSpan::of_triangle([no_row, no_row, no_row], window),
-            [3, 2, 40, 30]
-        );
     }
 
     /// Every pixel tested against every triangle, with the renderer's own inside test
