@@ -4,6 +4,7 @@
 //!
 //! Depends on `scene_io` only (frames and depth maps in); `fusion` drives it.
 
+mod avx;
 mod blend;
 mod bricks;
 mod marks;
@@ -225,6 +226,25 @@ pub struct GeometryReport {
 #[cfg(test)]
 pub(crate) mod test_util {
     use crate::Corner;
+    use glam::{DMat4, DQuat, DVec3};
+    use lesv_scene::{Frame, Intrinsics};
+
+    /// A 320 x 240 camera, off-centre and not square, rotated and placed as given.
+    pub fn frame(rotation: DQuat, position: DVec3) -> Frame {
+        let intrinsics = Intrinsics {
+            fx: 211.3,
+            fy: 197.9,
+            cx: 161.7,
+            cy: 119.2,
+            width: 320,
+            height: 240,
+        };
+        Frame::posed(
+            "test",
+            intrinsics,
+            DMat4::from_rotation_translation(rotation, position),
+        )
+    }
 
     /// `count` pseudo-random lattice points, each coordinate in `offset..offset + span`
     /// (a fixed linear congruential sequence from `seed`: the same points every run).

@@ -94,13 +94,7 @@ impl<'a> RasterProjector<'a> {
         let (raster_w, raster_h) = (self.raster.0 as f64, self.raster.1 as f64);
         let s = _mm256_set1_pd;
         let zero = s(0.0);
-        // The four lanes of a vector, for the scalar tests below.
-        let lanes = |v: __m256d| {
-            let mut out = [0f64; 4];
-            // SAFETY: `out` holds four f64.
-            unsafe { _mm256_storeu_pd(out.as_mut_ptr(), v) };
-            out
-        };
+        use crate::avx::lanes;
         let groups = corners.chunks_exact(4);
         let done = corners.len() - groups.remainder().len();
         for (g, group) in groups.enumerate() {
@@ -114,15 +108,7 @@ impl<'a> RasterProjector<'a> {
                 _mm256_add_pd(s(origin.y), _mm256_mul_pd(axis(1), s(size))),
                 _mm256_add_pd(s(origin.z), _mm256_mul_pd(axis(2), s(size))),
             ];
-            // DMat4::transform_point3: x_axis * x, then + y_axis * y, + z_axis * z,
-            // + w_axis, in that order.
-            let row = |get: fn(glam::DVec4) -> f64| {
-                let mut r = _mm256_mul_pd(s(get(m.x_axis)), p[0]);
-                r = _mm256_add_pd(_mm256_mul_pd(s(get(m.y_axis)), p[1]), r);
-                r = _mm256_add_pd(_mm256_mul_pd(s(get(m.z_axis)), p[2]), r);
-                _mm256_add_pd(s(get(m.w_axis)), r)
-            };
-            let (cam_x, cam_y, cam_z) = (row(|v| v.x), row(|v| v.y), row(|v| v.z));
+            let [cam_x, cam_y, cam_z] = crate::avx::transform_point3(m, p);
             // Frame::project: z = -cam.z; u = fx * x / z + cx; v = cy - fy * y / z.
             let z = _mm256_sub_pd(zero, cam_z);
             let u = _mm256_add_pd(_mm256_div_pd(_mm256_mul_pd(s(k.fx), cam_x), z), s(k.cx));
@@ -197,24 +183,8 @@ pub fn corner_point(origin: DVec3, size: f64, c: &Corner) -> DVec3 {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use glam::{DMat4, DQuat};
-    use lesv_scene::Intrinsics;
-
-    fn frame(rotation: DQuat, position: DVec3) -> Frame {
-        let intrinsics = Intrinsics {
-            fx: 211.3,
-            fy: 197.9,
-            cx: 161.7,
-            cy: 119.2,
-            width: 320,
-            height: 240,
-        };
-        Frame::posed(
-            "test",
-            intrinsics,
-            DMat4::from_rotation_translation(rotation, position),
-        )
-    }
+    use crate::test_util::frame;
+    use glam::DQuat;
 
     #[test]
     fn four_at_a_time_gives_the_same_bits_as_one_by_one() {

@@ -110,26 +110,14 @@ unsafe fn project_avx(
     let s = _mm256_set1_pd;
     let m = &frame.world_to_cam;
     let k = &frame.intrinsics;
-    let lanes = |v: __m256d| {
-        let mut out = [0f64; 4];
-        // SAFETY: `out` holds four f64.
-        unsafe { _mm256_storeu_pd(out.as_mut_ptr(), v) };
-        out
-    };
+    use crate::avx::lanes;
     for group in vertices.chunks_exact(4) {
         let axis = |a: usize| {
             let c = |i: usize| group[i][a] as f64;
             _mm256_set_pd(c(3), c(2), c(1), c(0))
         };
         let p = [axis(0), axis(1), axis(2)];
-        // DMat4::transform_point3: x_axis * x, then + y_axis * y, + z_axis * z, + w_axis.
-        let row = |get: fn(glam::DVec4) -> f64| {
-            let mut r = _mm256_mul_pd(s(get(m.x_axis)), p[0]);
-            r = _mm256_add_pd(_mm256_mul_pd(s(get(m.y_axis)), p[1]), r);
-            r = _mm256_add_pd(_mm256_mul_pd(s(get(m.z_axis)), p[2]), r);
-            _mm256_add_pd(s(get(m.w_axis)), r)
-        };
-        let (cam_x, cam_y, cam_z) = (row(|v| v.x), row(|v| v.y), row(|v| v.z));
+        let [cam_x, cam_y, cam_z] = crate::avx::transform_point3(m, p);
         // Frame::project: z = -cam.z, behind when z <= 1e-9 (so a NaN z is in front);
         // u = fx * x / z + cx, v = cy - fy * y / z; then the raster's scale.
         // (-cam.z flips the sign bit, as a NaN's too: xor, not 0 - cam.z.)
@@ -155,8 +143,7 @@ unsafe fn project_avx(
 #[cfg(test)]
 mod tests {
     use super::*;
-    use glam::{DMat4, DQuat};
-    use lesv_scene::Intrinsics;
+    use glam::DQuat;
 
     /// A triangle's pixel bounds from its corners' spans are those its coordinates give,
     /// for corners on and beside pixel centres, far outside the window, and beyond
@@ -224,21 +211,9 @@ mod tests {
     /// of the camera, behind it and on its plane.
     #[test]
     fn four_corners_at_a_time_project_as_one_by_one() {
-        let intrinsics = Intrinsics {
-            fx: 211.3,
-            fy: 197.9,
-            cx: 161.7,
-            cy: 119.2,
-            width: 320,
-            height: 240,
-        };
-        let frame = Frame::posed(
-            "test",
-            intrinsics,
-            DMat4::from_rotation_translation(
-                DQuat::from_euler(glam::EulerRot::XYZ, 0.4, -1.1, 0.2),
-                DVec3::new(-0.7, 0.9, 0.4),
-            ),
+        let frame = crate::test_util::frame(
+            DQuat::from_euler(glam::EulerRot::XYZ, 0.4, -1.1, 0.2),
+            DVec3::new(-0.7, 0.9, 0.4),
         );
         let mut vertices: Vec<[f32; 3]> = crate::test_util::random_lattice(4099, 99, 400, -200)
             .into_iter()

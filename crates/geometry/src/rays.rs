@@ -121,15 +121,9 @@ impl RayWalk<'_> {
             let p = [
                 _mm256_mul_pd(rx, z),
                 _mm256_mul_pd(ry, z),
-                _mm256_sub_pd(s(0.0), z),
+                _mm256_xor_pd(z, s(-0.0)), // -z: the sign bit flipped, as a zero's too
             ];
-            let row = |get: fn(glam::DVec4) -> f64| {
-                let mut r = _mm256_mul_pd(s(get(m.x_axis)), p[0]);
-                r = _mm256_add_pd(_mm256_mul_pd(s(get(m.y_axis)), p[1]), r);
-                r = _mm256_add_pd(_mm256_mul_pd(s(get(m.z_axis)), p[2]), r);
-                _mm256_add_pd(s(get(m.w_axis)), r)
-            };
-            let surface = [row(|v| v.x), row(|v| v.y), row(|v| v.z)];
+            let surface = crate::avx::transform_point3(m, p);
             // A finite depth (|z| < inf is false on NaN), its surface point inside the
             // near box (ordered compares, false on NaN, as `cmplt` / `cmpgt` are).
             let abs_z = _mm256_andnot_pd(s(-0.0), z);
@@ -253,12 +247,13 @@ mod tests {
         )
         .inverse();
         let frame = Frame::posed("test", intrinsics, pose);
-        // Depths of a slanted wall, with holes, NaN, infinities, and a few far off.
+        // Depths of a slanted wall, with holes, NaN, infinities, zeros and a few far off.
         let depth: Vec<f32> = (0..64)
             .map(|c| match c % 13 {
                 3 => f32::NAN,
                 5 => f32::INFINITY,
                 7 => f32::NEG_INFINITY,
+                9 => 0.0,
                 11 => 40.0,
                 _ => 1.2 + 0.013 * c as f32,
             })

@@ -53,7 +53,7 @@ const CHUNK: usize = 2048;
 /// room, boxes of 2048 corners let 18 M of 32 M corner projections through (6 M hit);
 /// the box test costs 8 projections, 3% of a run of 256.
 const CULL: usize = 256;
-const _: () = assert!(CHUNK % CULL == 0);
+const _: () = assert!(CHUNK.is_multiple_of(CULL));
 
 /// `items` sorted by Morton key without repeats: equal cells end up adjacent, and runs
 /// of corners come out spatially compact. Sorts the 8-byte keys, not the corners.
