@@ -376,7 +376,8 @@ pub fn fuse(
                     at,
                     &run,
                 )?;
-                tally.add(t, tile, &g, &ownership, started, shards.writer())?;
+                tally.add(t, tile, &g, &ownership, started);
+                tally.keep_mesh(t, &g.mesh, &ownership, shards.writer())?;
                 Some(g)
             }
             None => None,

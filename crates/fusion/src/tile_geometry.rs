@@ -361,11 +361,8 @@ impl GeometryTally {
         }
     }
 
-    /// Counts tile `t`'s corners, owned vertices and triangles, and its boundary edges,
-    /// and sets its part of the scene's mesh aside (in a scene of one tile, the scene's
-    /// mesh: written into `writer` now); `started` is when its geometry began (for the
-    /// report's seconds). The counting and the mesh's part run side by side: each is
-    /// mostly one core's work.
+    /// Counts tile `t`'s corners, owned vertices and triangles, and its boundary edges;
+    /// `started` is when its geometry began (for the report's seconds).
     pub fn add(
         &mut self,
         t: usize,
@@ -373,34 +370,38 @@ impl GeometryTally {
         g: &TileGeometry,
         ownership: &Ownership,
         started: Instant,
-        writer: &mut VolumeWriter,
-    ) -> Result<(), FusionError> {
+    ) {
         tracing::debug!(
             tile = t,
             corners = ?g.corners,
             triangles = g.mesh.triangles.len(),
             "tile geometry"
         );
-        let (report, edges, mesh) = (&mut self.report, &mut self.edges, &mut self.mesh);
-        let ((), kept) = rayon::join(
-            || {
-                for (total, n) in report.corners.iter_mut().zip(&g.corners) {
-                    *total += n;
-                }
-                report.mesh_vertices += g
-                    .mesh
-                    .cells
-                    .iter()
-                    .filter(|&&c| ownership.owns(t, c))
-                    .count();
-                report.mesh_triangles += g.mesh.owned;
-                edges.add(&g.mesh, tile.core);
-            },
-            || mesh.add(&g.mesh, |c| ownership.owns(t, c), writer),
-        );
-        kept?;
+        let report = &mut self.report;
+        for (total, n) in report.corners.iter_mut().zip(&g.corners) {
+            *total += n;
+        }
+        report.mesh_vertices += g
+            .mesh
+            .cells
+            .iter()
+            .filter(|&&c| ownership.owns(t, c))
+            .count();
+        report.mesh_triangles += g.mesh.owned;
+        self.edges.add(&g.mesh, tile.core);
         self.seconds += started.elapsed().as_secs_f64();
-        Ok(())
+    }
+
+    /// Sets tile `t`'s part of the scene's mesh aside.
+    /// (In a scene of one tile, the scene's mesh: written into `writer` now.)
+    pub fn keep_mesh(
+        &mut self,
+        t: usize,
+        mesh: &geometry::Mesh,
+        ownership: &Ownership,
+        writer: &mut VolumeWriter,
+    ) -> Result<(), FusionError> {
+        self.mesh.add(mesh, |c| ownership.owns(t, c), writer)
     }
 
     /// The report, and the scene's mesh joined from the tiles' into `writer`.
