@@ -59,6 +59,24 @@ impl CentreSpan {
     }
 }
 
+/// `[x0, y0, x1, y1]`: the pixels whose centres can lie in the bounds of a triangle
+/// with corners `(u, v)` `corners`, within the window `lo..=hi` (columns and rows), from
+/// the coordinates themselves: what [`CentreSpan::of_triangle`] gives, and the rule for
+/// a corner without a row (the slack keeps every centre the inside test can accept).
+pub(crate) fn bounds_of_coordinates(
+    corners: [(f64, f64); 3],
+    (x_lo, y_lo): (i64, i64),
+    (x_hi, y_hi): (i64, i64),
+) -> [i64; 4] {
+    let [a, b, c] = corners;
+    [
+        ((a.0.min(b.0).min(c.0) - CENTRE_SLACK).ceil() as i64).max(x_lo),
+        ((a.1.min(b.1).min(c.1) - CENTRE_SLACK).ceil() as i64).max(y_lo),
+        ((a.0.max(b.0).max(c.0) - 1.0 + CENTRE_SLACK).floor() as i64).min(x_hi),
+        ((a.1.max(b.1).max(c.1) - 1.0 + CENTRE_SLACK).floor() as i64).min(y_hi),
+    ]
+}
+
 /// Projects `vertices` into `frame`'s image scaled by `scale` (a raster's pixels per
 /// image pixel): `projected` gets `(u, v, z)` per vertex (`(inf, 0, 0)` behind the
 /// camera) and `spans` its [`CentreSpan`]; both are cleared first.
@@ -152,15 +170,7 @@ mod tests {
     fn corner_spans_give_a_triangles_bounds_exactly() {
         let (wx0, wy0, wx1, wy1) = (3i64, 2i64, 40i64, 30i64);
         let window = [wx0 as i32, wy0 as i32, -(wx1 as i32), -(wy1 as i32)];
-        let bounds = |p: [(f64, f64); 3]| {
-            let (a, b, c) = (p[0], p[1], p[2]);
-            [
-                ((a.0.min(b.0).min(c.0) - CENTRE_SLACK).ceil() as i64).max(wx0),
-                ((a.1.min(b.1).min(c.1) - CENTRE_SLACK).ceil() as i64).max(wy0),
-                ((a.0.max(b.0).max(c.0) - 1.0 + CENTRE_SLACK).floor() as i64).min(wx1),
-                ((a.1.max(b.1).max(c.1) - 1.0 + CENTRE_SLACK).floor() as i64).min(wy1),
-            ]
-        };
+        let bounds = |p: [(f64, f64); 3]| bounds_of_coordinates(p, (wx0, wy0), (wx1, wy1));
         let empty = |b: [i64; 4]| b[0] > b[2] || b[1] > b[3];
         // Coordinates near centres (k + 0.5, within the slack and just past it), near
         // pixel edges, and extreme.

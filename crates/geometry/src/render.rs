@@ -11,7 +11,7 @@ use lesv_scene::{DepthMap, Frame};
 use rayon::prelude::*;
 
 use super::mesh::Mesh;
-use super::raster_corners::{CENTRE_SLACK, CentreSpan, project_corners};
+use super::raster_corners::{CentreSpan, bounds_of_coordinates, project_corners};
 
 /// z-depth of the mesh at each pixel of a `width x height` raster covering the frame's
 /// image; NaN where no triangle covers the pixel centre.
@@ -188,18 +188,20 @@ impl MeshRaster {
         // Runs of chunks on every thread, each run with its own map of mesh vertex ->
         // (chunk, index in it), so that a chunk copies a vertex once; then laid end to
         // end. A few runs a thread: a map is as long as the mesh's vertices.
-        let chunks: Vec<&[[u32; 3]]> = mesh.triangles.chunks(CHUNK_TRIANGLES).collect();
-        let per_run = chunks
+        let per_run = mesh
+            .triangles
             .len()
+            .div_ceil(CHUNK_TRIANGLES)
             .div_ceil(4 * rayon::current_num_threads())
             .max(1);
-        let parts: Vec<ChunkPart> = chunks
-            .par_chunks(per_run)
+        let parts: Vec<ChunkPart> = mesh
+            .triangles
+            .par_chunks(per_run * CHUNK_TRIANGLES)
             .enumerate()
             .flat_map_iter(|(r, run)| {
                 let mut local = vec![(u32::MAX, 0u16); mesh.vertices.len()];
                 let parts: Vec<ChunkPart> = run
-                    .iter()
+                    .chunks(CHUNK_TRIANGLES)
                     .enumerate()
                     .map(|(i, chunk)| {
                         ChunkPart::new(mesh, chunk, (r * per_run + i) as u32, &mut local)
@@ -280,6 +282,8 @@ impl MeshRaster {
         } else {
             (Vec::new(), Vec::new())
         };
+        // The window as a corner's span is kept (see `CentreSpan`).
+        let window_span = [wx0 as i32, wy0 as i32, -(wx1 as i32), -(wy1 as i32)];
         for chunk in &self.chunks {
             let (lo, hi) = (chunk.lo, chunk.hi);
             // A chunk whose image misses the window (or the view) is skipped whole.
@@ -297,7 +301,6 @@ impl MeshRaster {
             }
             let vertices = &self.vertices[chunk.vertices.clone()];
             project_corners(frame, (sx, sy), vertices, &mut projected, &mut spans);
-            let window_span = [wx0 as i32, wy0 as i32, -(wx1 as i32), -(wy1 as i32)];
             for t in &self.triangles[chunk.triangles.clone()] {
                 // The pixels whose centres (x + 0.5) can lie in the triangle's bounds.
                 // The triangles of a surface-nets mesh are mostly smaller than a pixel,
@@ -328,15 +331,11 @@ impl MeshRaster {
                 }
                 // A corner projected to an infinite or NaN row spans everything: its
                 // triangle takes the bounds from the coordinates, as they always were.
-                let (x0, x1, y0, y1) = if [a, b, c].iter().all(|p| p.1.is_finite()) {
-                    (x0 as i64, x1 as i64, y0 as i64, y1 as i64)
+                let [x0, y0, x1, y1] = if [a, b, c].iter().all(|p| p.1.is_finite()) {
+                    [x0, y0, x1, y1].map(i64::from)
                 } else {
-                    (
-                        ((a.0.min(b.0).min(c.0) - CENTRE_SLACK).ceil() as i64).max(wx0),
-                        ((a.0.max(b.0).max(c.0) - 1.0 + CENTRE_SLACK).floor() as i64).min(wx1),
-                        ((a.1.min(b.1).min(c.1) - CENTRE_SLACK).ceil() as i64).max(wy0),
-                        ((a.1.max(b.1).max(c.1) - 1.0 + CENTRE_SLACK).floor() as i64).min(wy1),
-                    )
+                    let corners = [(a.0, a.1), (b.0, b.1), (c.0, c.1)];
+                    bounds_of_coordinates(corners, (wx0, wy0), (wx1, wy1))
                 };
                 if x0 > x1 || y0 > y1 {
                     continue;
