@@ -403,6 +403,8 @@ pub fn fuse(
         depth_scales.extend(fused.depth_scales);
     }
     shards.write_rest()?;
+    // The last tile's buffers go back before the scene's mesh is joined.
+    release_freed_memory();
     let geometry_report = tally.map(|t| t.finish(shards.writer())).transpose()?;
     (run.progress)(Progress {
         stage: Stage::Publishing,

@@ -1,11 +1,18 @@
 //! The scene's mesh, assembled without holding it: each tile's owned part goes to a
-//! scratch file as its geometry finishes; at the end the vertices are sorted by id once
-//! (20 bytes each) and the triangles are streamed into the volume's mesh file tile by
-//! tile, mapped from vertex ids to indices. Keeping the tiles' meshes in memory instead
-//! nearly tripled the peak memory of a 20-tile fusion (195 against 69 MiB). A scene of
-//! one tile writes its mesh into the volume as soon as it is made instead.
+//! scratch file as its geometry finishes, its vertices in id order; at the end the parts'
+//! vertices are merged in id order twice, a piece of each part at a time (once for the
+//! ids alone, 8 bytes a vertex, once to stream the positions into the volume's mesh
+//! file), and the triangles are streamed after them tile by tile, mapped from vertex ids
+//! to indices. Keeping the tiles' meshes in memory instead nearly tripled the peak
+//! memory of a 20-tile fusion (195 against 69 MiB); sorting all the parts' (id, position)
+//! pairs at once (32 bytes a vertex with the ids) was the 8x room's peak. A scene of one
+//! tile writes its mesh into the volume as soon as it is made instead.
+
+use std::cmp::Reverse;
+use std::collections::BinaryHeap;
 
 use lesv_geometry::{Corner, IndexedPart, Mesh, OwnedPart};
+use lesv_scene::SceneError;
 use lesv_volume::{MeshSink, VolumeWriter};
 use rayon::prelude::*;
 
@@ -14,6 +21,12 @@ use crate::frames::Scratch;
 
 /// Triangles mapped and written per step of the final pass.
 const TRIANGLES_PER_STEP: usize = 1 << 16;
+
+/// A spilled vertex: its id (u64) and position (3 x f32), little-endian.
+const VERTEX_BYTES: usize = 20;
+
+/// Vertices read from each part at a time while the parts are merged.
+const VERTICES_PER_READ: usize = 1 << 12;
 
 struct SpilledPart {
     offset: u64,
@@ -52,7 +65,7 @@ impl MeshSpill {
         writer: &mut VolumeWriter,
     ) -> Result<(), FusionError> {
         if !self.one_tile {
-            return self.spill(&mesh.owned_part(owns));
+            return self.spill(mesh.owned_part(owns));
         }
         if self.written.is_some() {
             return Err(FusionError::Invalid(
@@ -77,8 +90,12 @@ impl MeshSpill {
         Ok(())
     }
 
-    fn spill(&mut self, part: &OwnedPart) -> Result<(), FusionError> {
-        let mut vertices = Vec::with_capacity(part.vertices.len() * 20);
+    fn spill(&mut self, mut part: OwnedPart) -> Result<(), FusionError> {
+        // In id order, as the final merge reads them (surface nets' parts mostly are).
+        if !part.vertices.is_sorted_by_key(|&(id, _)| id) {
+            part.vertices.par_sort_unstable_by_key(|&(id, _)| id);
+        }
+        let mut vertices = Vec::with_capacity(part.vertices.len() * VERTEX_BYTES);
         for (id, p) in &part.vertices {
             vertices.extend(id.to_le_bytes());
             vertices.extend(p.iter().flat_map(|v| v.to_le_bytes()));
@@ -98,10 +115,52 @@ impl MeshSpill {
         Ok(())
     }
 
-    fn read(&self, offset: u64, len: usize) -> Result<Vec<u8>, FusionError> {
+    fn read(&self, offset: u64, len: usize) -> Result<Vec<u8>, SceneError> {
         let mut bytes = vec![0u8; len];
         self.scratch.read(offset, &mut bytes)?;
         Ok(bytes)
+    }
+
+    /// Calls `each(id, position)` for the parts' vertices in id order, each id once: a
+    /// vertex that several tiles hold comes from the first of them.
+    fn merge_vertices(
+        &self,
+        each: &mut dyn FnMut(u64, [f32; 3]) -> std::io::Result<()>,
+    ) -> std::io::Result<()> {
+        let io = std::io::Error::other;
+        let mut parts: Vec<PartVertices> = (self.parts.iter())
+            .map(|part| PartVertices {
+                spill: self,
+                next: part.offset,
+                left: part.vertices,
+                piece: Vec::new(),
+                at: 0,
+            })
+            .collect();
+        // (id, part): of equal ids the first part's comes out first.
+        let mut heads = BinaryHeap::with_capacity(parts.len());
+        for (i, part) in parts.iter_mut().enumerate() {
+            if let Some((id, _)) = part.head().map_err(io)? {
+                heads.push(Reverse((id, i)));
+            }
+        }
+        let mut last = None;
+        while let Some(Reverse((id, i))) = heads.pop() {
+            let part = &mut parts[i];
+            let (_, position) = part
+                .head()
+                .map_err(io)?
+                .expect("a part in the heap has a head");
+            part.at += 1;
+            if last != Some(id) {
+                each(id, position)?;
+                last = Some(id);
+            }
+            if let Some((next, _)) = part.head().map_err(io)? {
+                heads.push(Reverse((next, i)));
+            }
+        }
+        Ok(())
     }
 
     /// Joins the parts into `writer`'s mesh (a scene of one tile wrote its own already);
@@ -110,33 +169,29 @@ impl MeshSpill {
         if let Some(counts) = self.written {
             return Ok(counts);
         }
-        let mut vertices: Vec<(u64, [f32; 3])> =
-            Vec::with_capacity(self.parts.iter().map(|p| p.vertices).sum());
-        for part in &self.parts {
-            let bytes = self.read(part.offset, part.vertices * 20)?;
-            vertices.extend(bytes.chunks_exact(20).map(|c| {
-                let id = u64::from_le_bytes(c[..8].try_into().unwrap());
-                let p = std::array::from_fn(|a| {
-                    f32::from_le_bytes(c[8 + 4 * a..12 + 4 * a].try_into().unwrap())
-                });
-                (id, p)
-            }));
-        }
-        let ids = sort_by_id(&mut vertices);
+        // The ids first (the mesh's header needs the count; the triangles, the ids).
+        let mut ids: Vec<u64> = Vec::with_capacity(self.parts.iter().map(|p| p.vertices).sum());
+        self.merge_vertices(&mut |id, _| {
+            ids.push(id);
+            Ok(())
+        })
+        .map_err(|e| FusionError::Invalid(format!("reading the spilled mesh: {e}")))?;
+        ids.shrink_to_fit();
         let triangles: u64 = self.parts.iter().map(|p| p.triangles as u64).sum();
         let counts = (ids.len() as u64, triangles);
-        let mut vertices = Some(vertices);
         writer.write_mesh_with(counts.0, counts.1, &mut |sink: &mut MeshSink<'_>| {
-            // Positions go out in pieces, and the sorted pairs are freed before the
-            // triangles are read back.
-            let sorted = vertices.take().unwrap_or_default();
-            for piece in sorted.chunks(TRIANGLES_PER_STEP) {
-                let positions: Vec<[f32; 3]> = piece.iter().map(|&(_, p)| p).collect();
-                sink.vertices(&positions)?;
-            }
-            drop(sorted);
+            let mut positions = Vec::with_capacity(TRIANGLES_PER_STEP);
+            self.merge_vertices(&mut |_, position| {
+                positions.push(position);
+                if positions.len() == TRIANGLES_PER_STEP {
+                    sink.vertices(&positions)?;
+                    positions.clear();
+                }
+                Ok(())
+            })?;
+            sink.vertices(&positions)?;
             for part in &self.parts {
-                let start = part.offset + part.vertices as u64 * 20;
+                let start = part.offset + (part.vertices * VERTEX_BYTES) as u64;
                 for first in (0..part.triangles).step_by(TRIANGLES_PER_STEP) {
                     let n = TRIANGLES_PER_STEP.min(part.triangles - first);
                     let bytes = self
@@ -160,6 +215,43 @@ impl MeshSpill {
     }
 }
 
+/// One spilled part's vertices, read a piece at a time.
+struct PartVertices<'a> {
+    spill: &'a MeshSpill,
+    /// Where the next unread vertex starts in the scratch file.
+    next: u64,
+    /// Vertices not yet read.
+    left: usize,
+    piece: Vec<(u64, [f32; 3])>,
+    /// The piece's next vertex.
+    at: usize,
+}
+
+impl PartVertices<'_> {
+    /// The next vertex, reading the part's next piece first when this one is done.
+    fn head(&mut self) -> Result<Option<(u64, [f32; 3])>, SceneError> {
+        if self.at == self.piece.len() {
+            if self.left == 0 {
+                return Ok(None);
+            }
+            let n = self.left.min(VERTICES_PER_READ);
+            let bytes = self.spill.read(self.next, n * VERTEX_BYTES)?;
+            self.piece.clear();
+            self.piece.extend(bytes.chunks_exact(VERTEX_BYTES).map(|c| {
+                let id = u64::from_le_bytes(c[..8].try_into().unwrap());
+                let p = std::array::from_fn(|a| {
+                    f32::from_le_bytes(c[8 + 4 * a..12 + 4 * a].try_into().unwrap())
+                });
+                (id, p)
+            }));
+            self.at = 0;
+            self.left -= n;
+            self.next += (n * VERTEX_BYTES) as u64;
+        }
+        Ok(Some(self.piece[self.at]))
+    }
+}
+
 /// The triangles with each vertex id replaced by its index in `ids` (sorted), in
 /// parallel; an error names an id that is not there.
 fn indices_of(ids: &[u64], triangles: &[[u64; 3]]) -> std::io::Result<Vec<[u32; 3]>> {
@@ -179,10 +271,46 @@ fn no_owner(id: u64) -> String {
     format!("a triangle names vertex {id:#x}, which no tile owns")
 }
 
-/// Sorts `vertices` by id, each id once (a vertex shared by tiles comes from each), and
-/// returns the ids in that order.
-fn sort_by_id(vertices: &mut Vec<(u64, [f32; 3])>) -> Vec<u64> {
-    vertices.par_sort_unstable_by_key(|&(id, _)| id);
-    vertices.dedup_by_key(|&mut (id, _)| id);
-    vertices.iter().map(|&(id, _)| id).collect()
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn parts_merge_in_id_order_each_id_once_from_the_first_part_that_holds_it() {
+        let dir = tempfile::tempdir().unwrap();
+        let mut spill = MeshSpill::new(Some(dir.path()), 3);
+        // Part 0 sorted, past one read's piece; part 1 unsorted and sharing ids with
+        // part 0 (at other positions, to see whose is kept); part 2 empty.
+        let big = 3 * VERTICES_PER_READ + 17;
+        let part = |ids: &mut dyn Iterator<Item = u64>, tag: f32| OwnedPart {
+            vertices: ids.map(|id| (id, [id as f32, tag, 0.0])).collect(),
+            triangles: Vec::new(),
+        };
+        spill
+            .spill(part(&mut (0..big as u64).map(|i| 3 * i), 0.0))
+            .unwrap();
+        spill
+            .spill(part(&mut (0..1000u64).rev().map(|i| 7 * i + 1), 1.0))
+            .unwrap();
+        spill.spill(part(&mut std::iter::empty(), 2.0)).unwrap();
+        let mut merged = Vec::new();
+        spill
+            .merge_vertices(&mut |id, p| {
+                merged.push((id, p));
+                Ok(())
+            })
+            .unwrap();
+        let mut expected: Vec<(u64, [f32; 3])> = (0..big as u64)
+            .map(|i| (3 * i, [(3 * i) as f32, 0.0, 0.0]))
+            .collect();
+        for i in 0..1000u64 {
+            let id = 7 * i + 1;
+            if id % 3 != 0 {
+                expected.push((id, [id as f32, 1.0, 0.0]));
+            }
+        }
+        expected.sort_by_key(|&(id, _)| id);
+        assert!(expected.len() < big + 1000, "the parts share ids");
+        assert_eq!(merged, expected);
+    }
 }

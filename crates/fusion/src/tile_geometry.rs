@@ -373,6 +373,7 @@ impl GeometryTally {
     ) {
         tracing::debug!(
             tile = t,
+            voxels = tile.keys.len(),
             corners = ?g.corners,
             triangles = g.mesh.triangles.len(),
             "tile geometry"
