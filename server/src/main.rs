@@ -4,5 +4,6 @@
 mod cli;
 
 fn main() -> std::process::ExitCode {
+    lesv_fusion::tune_allocator();
     cli::main()
 }
