@@ -122,12 +122,13 @@ impl MeshSpill {
     }
 
     /// Calls `each(id, position)` for the parts' vertices in id order, each id once: a
-    /// vertex that several tiles hold comes from the first of them.
-    fn merge_vertices(
+    /// vertex that several tiles hold comes from the first of them. A failed read of the
+    /// scratch file is `E` by `wrap` (the caller's error: the mesh sink's is `io::Error`).
+    fn merge_vertices<E>(
         &self,
-        each: &mut dyn FnMut(u64, [f32; 3]) -> std::io::Result<()>,
-    ) -> std::io::Result<()> {
-        let io = std::io::Error::other;
+        wrap: impl Fn(SceneError) -> E,
+        each: &mut dyn FnMut(u64, [f32; 3]) -> Result<(), E>,
+    ) -> Result<(), E> {
         let mut parts: Vec<PartVertices> = (self.parts.iter())
             .map(|part| PartVertices {
                 spill: self,
@@ -140,7 +141,7 @@ impl MeshSpill {
         // (id, part): of equal ids the first part's comes out first.
         let mut heads = BinaryHeap::with_capacity(parts.len());
         for (i, part) in parts.iter_mut().enumerate() {
-            if let Some((id, _)) = part.head().map_err(io)? {
+            if let Some((id, _)) = part.head().map_err(&wrap)? {
                 heads.push(Reverse((id, i)));
             }
         }
@@ -149,14 +150,14 @@ impl MeshSpill {
             let part = &mut parts[i];
             let (_, position) = part
                 .head()
-                .map_err(io)?
+                .map_err(&wrap)?
                 .expect("a part in the heap has a head");
             part.at += 1;
             if last != Some(id) {
                 each(id, position)?;
                 last = Some(id);
             }
-            if let Some((next, _)) = part.head().map_err(io)? {
+            if let Some((next, _)) = part.head().map_err(&wrap)? {
                 heads.push(Reverse((next, i)));
             }
         }
@@ -171,17 +172,16 @@ impl MeshSpill {
         }
         // The ids first (the mesh's header needs the count; the triangles, the ids).
         let mut ids: Vec<u64> = Vec::with_capacity(self.parts.iter().map(|p| p.vertices).sum());
-        self.merge_vertices(&mut |id, _| {
+        self.merge_vertices(FusionError::Scene, &mut |id, _| {
             ids.push(id);
             Ok(())
-        })
-        .map_err(|e| FusionError::Invalid(format!("reading the spilled mesh: {e}")))?;
+        })?;
         ids.shrink_to_fit();
         let triangles: u64 = self.parts.iter().map(|p| p.triangles as u64).sum();
         let counts = (ids.len() as u64, triangles);
         writer.write_mesh_with(counts.0, counts.1, &mut |sink: &mut MeshSink<'_>| {
             let mut positions = Vec::with_capacity(TRIANGLES_PER_STEP);
-            self.merge_vertices(&mut |_, position| {
+            self.merge_vertices(std::io::Error::other, &mut |_, position| {
                 positions.push(position);
                 if positions.len() == TRIANGLES_PER_STEP {
                     sink.vertices(&positions)?;
@@ -295,7 +295,7 @@ mod tests {
         spill.spill(part(&mut std::iter::empty(), 2.0)).unwrap();
         let mut merged = Vec::new();
         spill
-            .merge_vertices(&mut |id, p| {
+            .merge_vertices(FusionError::Scene, &mut |id, p| {
                 merged.push((id, p));
                 Ok(())
             })
