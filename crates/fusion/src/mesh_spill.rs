@@ -134,6 +134,7 @@ impl MeshSpill {
                 spill: self,
                 next: part.offset,
                 left: part.vertices,
+                bytes: Vec::new(),
                 piece: Vec::new(),
                 at: 0,
             })
@@ -222,6 +223,8 @@ struct PartVertices<'a> {
     next: u64,
     /// Vertices not yet read.
     left: usize,
+    /// The piece as read, kept for the next read (one buffer a part, not one a piece).
+    bytes: Vec<u8>,
     piece: Vec<(u64, [f32; 3])>,
     /// The piece's next vertex.
     at: usize,
@@ -235,15 +238,17 @@ impl PartVertices<'_> {
                 return Ok(None);
             }
             let n = self.left.min(VERTICES_PER_READ);
-            let bytes = self.spill.read(self.next, n * VERTEX_BYTES)?;
+            self.bytes.resize(n * VERTEX_BYTES, 0);
+            self.spill.scratch.read(self.next, &mut self.bytes)?;
             self.piece.clear();
-            self.piece.extend(bytes.chunks_exact(VERTEX_BYTES).map(|c| {
-                let id = u64::from_le_bytes(c[..8].try_into().unwrap());
-                let p = std::array::from_fn(|a| {
-                    f32::from_le_bytes(c[8 + 4 * a..12 + 4 * a].try_into().unwrap())
-                });
-                (id, p)
-            }));
+            self.piece
+                .extend(self.bytes.chunks_exact(VERTEX_BYTES).map(|c| {
+                    let id = u64::from_le_bytes(c[..8].try_into().unwrap());
+                    let p = std::array::from_fn(|a| {
+                        f32::from_le_bytes(c[8 + 4 * a..12 + 4 * a].try_into().unwrap())
+                    });
+                    (id, p)
+                }));
             self.at = 0;
             self.left -= n;
             self.next += (n * VERTEX_BYTES) as u64;
