@@ -26,10 +26,10 @@ pub trait GeometryBackend: Sync {
     fn mesh_depth<'a>(&'a self, mesh: &'a Mesh) -> Result<Box<dyn MeshDepth + 'a>, FusionError>;
 }
 
-/// Views integrated into a tile's levels: added in order, then the sums are in the
-/// levels once [`finish`](Self::finish) returns.
+/// Views integrated into a tile's levels: added in order, a group at a time, then the
+/// sums are in the levels once [`finish`](Self::finish) returns.
 pub trait TsdfBatch {
-    fn add_view(&mut self, frame: &Frame, depth: &DepthMap) -> Result<(), FusionError>;
+    fn add_views(&mut self, views: &[(&Frame, &DepthMap)]) -> Result<(), FusionError>;
     fn finish(self: Box<Self>) -> Result<(), FusionError>;
 }
 
@@ -63,7 +63,7 @@ pub fn geometry_backend(device: ComputeDevice) -> Result<Box<dyn GeometryBackend
     })
 }
 
-/// The geometry stage on the CPU: `TsdfGrid::integrate` and [`MeshRaster`].
+/// The geometry stage on the CPU: [`lesv_geometry::integrate_views`] and [`MeshRaster`].
 pub struct CpuGeometry;
 
 impl GeometryBackend for CpuGeometry {
@@ -86,8 +86,8 @@ impl GeometryBackend for CpuGeometry {
 struct CpuTsdf<'a>(&'a mut [TsdfGrid]);
 
 impl TsdfBatch for CpuTsdf<'_> {
-    fn add_view(&mut self, frame: &Frame, depth: &DepthMap) -> Result<(), FusionError> {
-        self.0.iter_mut().for_each(|l| l.integrate(frame, depth));
+    fn add_views(&mut self, views: &[(&Frame, &DepthMap)]) -> Result<(), FusionError> {
+        lesv_geometry::integrate_views(self.0, views);
         Ok(())
     }
 

@@ -179,10 +179,11 @@ struct GpuTsdf<'a> {
     parts: Vec<TsdfPart>,
 }
 
-impl TsdfBatch for GpuTsdf<'_> {
-    fn add_view(&mut self, frame: &Frame, depth: &DepthMap) -> Result<(), FusionError> {
+impl GpuTsdf<'_> {
+    /// Queues one view's update of every part.
+    fn add_view(&mut self, frame: &Frame, depth: &DepthMap) {
         if self.parts.is_empty() {
-            return Ok(());
+            return;
         }
         let gpu = &self.geometry.gpu;
         let depth_buffer = gpu.buffer_init(
@@ -214,6 +215,14 @@ impl TsdfBatch for GpuTsdf<'_> {
             );
         }
         gpu.submit(encoder);
+    }
+}
+
+impl TsdfBatch for GpuTsdf<'_> {
+    fn add_views(&mut self, views: &[(&Frame, &DepthMap)]) -> Result<(), FusionError> {
+        for &(frame, depth) in views {
+            self.add_view(frame, depth);
+        }
         Ok(())
     }
 

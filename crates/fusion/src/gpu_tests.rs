@@ -143,8 +143,10 @@ fn gpu_tsdf_integration_and_mesh_depth_equal_the_cpu_on_the_synthetic_room() {
         .map(|backend| {
             let mut levels = marked();
             let mut batch = backend.begin_tsdf(&mut levels).unwrap();
-            for (frame, depth) in scene.frames.iter().zip(&depths) {
-                batch.add_view(frame, depth).unwrap();
+            // In groups of three, as fusion adds them.
+            let views: Vec<_> = scene.frames.iter().zip(&depths).collect();
+            for group in views.chunks(3) {
+                batch.add_views(group).unwrap();
             }
             batch.finish().unwrap();
             levels

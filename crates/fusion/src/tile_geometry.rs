@@ -10,7 +10,7 @@ use glam::DVec3;
 use lesv_geometry::{self as geometry, CellBox, GeometryOptions, GeometryReport};
 use lesv_volume::{RootCube, VolumeWriter};
 
-use crate::frames::{FrameStore, Scratch};
+use crate::frames::{Depth, FrameStore, Scratch};
 use crate::mesh_spill::MeshSpill;
 use crate::octree::Grid;
 use crate::progress::{Progress, Stage, TileAt};
@@ -67,21 +67,37 @@ fn tsdf_progress(run: &Run, at: Option<TileAt>, stage: Stage, k: usize, frames: 
     })
 }
 
-/// Calls `view(store, k, depth)` for each frame `k` of `seen` in order, reporting
-/// `stage` and checking for cancellation before each.
-fn each_view(
+/// Views marked or integrated together: with their depth maps in memory at once, one
+/// parallel pass takes them all (see [`geometry::integrate_views`]).
+const VIEWS_PER_PASS: usize = 8;
+/// And at most this many of their depth pixels (4 MiB), so that large frames hold
+/// little more memory than one does.
+const PIXELS_PER_PASS: usize = 1 << 20;
+
+/// Calls `views(store, group)` for the frames of `seen` in order, a group of up to
+/// [`VIEWS_PER_PASS`] at a time with their depth maps, reporting `stage` and checking
+/// for cancellation before reading each.
+fn each_view_group(
     store: &mut FrameStore,
     seen: &[usize],
     (stage, at): (Stage, Option<TileAt>),
     run: &Run,
-    mut view: impl FnMut(&mut FrameStore, usize, &lesv_scene::DepthMap) -> Result<(), FusionError>,
+    mut views: impl FnMut(&mut FrameStore, &[(usize, Depth)]) -> Result<(), FusionError>,
 ) -> Result<(), FusionError> {
     let frames = store.scene().frames.len();
-    for &k in seen {
+    let mut group = Vec::with_capacity(VIEWS_PER_PASS);
+    let mut pixels = 0;
+    for (n, &k) in seen.iter().enumerate() {
         run.check_cancelled()?;
         tsdf_progress(run, at, stage, k, frames);
         let depth = store.depth(k)?;
-        view(store, k, &depth)?;
+        pixels += depth.data.len();
+        group.push((k, depth));
+        if group.len() == VIEWS_PER_PASS || pixels >= PIXELS_PER_PASS || n + 1 == seen.len() {
+            views(store, &group)?;
+            group.clear();
+            pixels = 0;
+        }
     }
     Ok(())
 }
@@ -95,18 +111,20 @@ fn mark_tsdf(
     at: Option<TileAt>,
     run: &Run,
 ) -> Result<(), FusionError> {
-    each_view(
+    let scene = store.scene();
+    each_view_group(
         store,
         seen,
         (Stage::TsdfMarking, at),
         run,
-        |store, k, depth| {
-            if let Some(median) = store.median_depth(k, depth) {
-                let frame = &store.scene().frames[k];
-                levels
-                    .iter_mut()
-                    .for_each(|l| l.allocate_with_median(frame, depth, median));
+        |store, group| {
+            let mut views = Vec::with_capacity(group.len());
+            for (k, depth) in group {
+                if let Some(median) = store.median_depth(*k, depth) {
+                    views.push((&scene.frames[*k], &**depth, median));
+                }
             }
+            geometry::mark_views(levels, &views);
             Ok(())
         },
     )
@@ -122,12 +140,19 @@ fn integrate_tsdf(
 ) -> Result<(), FusionError> {
     levels.iter_mut().for_each(|l| l.prepare());
     let mut batch = run.geometry.begin_tsdf(levels)?;
-    each_view(
+    let scene = store.scene();
+    each_view_group(
         store,
         seen,
         (Stage::TsdfIntegrating, at),
         run,
-        |store, k, depth| batch.add_view(&store.scene().frames[k], depth),
+        |_, group| {
+            let views: Vec<_> = group
+                .iter()
+                .map(|(k, depth)| (&scene.frames[*k], &**depth))
+                .collect();
+            batch.add_views(&views)
+        },
     )?;
     batch.finish()
 }

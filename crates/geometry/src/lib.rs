@@ -30,7 +30,7 @@ pub use render::{
     DepthFit, MIN_FIT_PIXELS, MeshRaster, Window, confidence, fit_depth, fit_depth_in,
     render_depth, render_depth_incidence, valid_pixels,
 };
-pub use tsdf::{Corner, TsdfGrid, median_depth};
+pub use tsdf::{Corner, TsdfGrid, integrate_views, mark_views, median_depth};
 
 /// Knobs of the geometry stage; defaults in [`Default`].
 #[derive(Clone, Debug, PartialEq, Serialize)]

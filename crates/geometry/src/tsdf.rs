@@ -346,6 +346,12 @@ impl TsdfGrid {
     /// the pixel stride, and a scene fused in tiles would otherwise find it again for
     /// every tile and level).
     pub fn allocate_with_median(&mut self, frame: &Frame, depth: &DepthMap, median: f64) {
+        mark_views(std::slice::from_mut(self), &[(frame, depth, median)]);
+    }
+
+    /// How this level marks from one view: the rows and columns of pixels to walk, and
+    /// the walk ([`allocate_with_median`](Self::allocate_with_median)).
+    fn mark_plan<'a>(&self, frame: &'a Frame, depth: &'a DepthMap, median: f64) -> MarkPlan<'a> {
         let k = frame.intrinsics;
         let (sx, sy) = (
             k.width as f64 / depth.width as f64,
@@ -374,7 +380,6 @@ impl TsdfGrid {
         // Only the pixels where that box can appear (its image's bounds), on the same
         // sampling grid as the whole image.
         let (cols, rows) = pixel_window(frame, near_lo, near_hi, depth.width, depth.height, sx, sy);
-        let dense = self.marks.dense();
         // Each column's ray factor once, not a division per pixel (`Frame::ray_x`).
         let ray_x: Vec<f64> = (0..depth.width)
             .map(|col| frame.ray_x((col as f64 + 0.5) * sx))
@@ -398,27 +403,14 @@ impl TsdfGrid {
             near_lo,
             near_hi,
         };
-        let marked = rows
-            .par_iter()
-            .fold(
-                FxHashMap::default,
-                |mut bricks: FxHashMap<u64, u64>, &row| {
-                    let mut bits = BrickBits::default();
-                    let ray_y = frame.ray_y((row as f64 + 0.5) * sy);
-                    let width = depth.width as usize;
-                    let depths = &depth.data[row as usize * width..][..width];
-                    walk.row(&cols, &ray_x, ray_y, depths, &mut |cell| {
-                        if !dense.is_some_and(|d| d.set(cell)) {
-                            bits.set(morton(&cell), &mut bricks);
-                        }
-                    });
-                    bits.flush(&mut bricks);
-                    bricks
-                },
-            )
-            .reduce(FxHashMap::default, merge_bricks);
-        self.marks.or_bricks(marked);
-        self.marked_changed = true;
+        MarkPlan {
+            walk,
+            depth,
+            rows,
+            cols,
+            ray_x,
+            sy,
+        }
     }
 
     /// Marks the cells of this grid's region that `scene` marked: `scene` is a grid of
@@ -511,38 +503,7 @@ impl TsdfGrid {
 
     /// Updates every corner from one view.
     pub fn integrate(&mut self, frame: &Frame, depth: &DepthMap) {
-        self.build_corners();
-        let truncation = self.truncation;
-        let (origin, size) = (self.origin, self.voxel_size);
-        let projector = RasterProjector::new(frame, depth.width, depth.height);
-        self.corners
-            .par_chunks(CHUNK)
-            .zip(self.phi_sum.par_chunks_mut(CHUNK))
-            .zip(self.weight.par_chunks_mut(CHUNK))
-            .zip(self.cull_bounds.par_chunks(CHUNK / CULL))
-            .for_each(|(((corners, phi), weight), bounds)| {
-                let runs = corners
-                    .chunks(CULL)
-                    .zip(phi.chunks_mut(CULL))
-                    .zip(weight.chunks_mut(CULL));
-                for (((corners, phi), weight), &(lo, hi)) in runs.zip(bounds) {
-                    if !frame.may_see_box(lo, hi) {
-                        continue;
-                    }
-                    projector.for_each_hit(origin, size, corners, |i, pixel, z| {
-                        let d = depth.data[pixel] as f64;
-                        if !d.is_finite() {
-                            return;
-                        }
-                        let sdf = d - z;
-                        if sdf < -truncation {
-                            return;
-                        }
-                        phi[i] += (sdf / truncation).clamp(-1.0, 1.0) as f32;
-                        weight[i] += 1.0;
-                    });
-                }
-            });
+        integrate_views(std::slice::from_mut(self), &[(frame, depth)]);
     }
 
     pub fn len(&self) -> usize {
@@ -631,172 +592,141 @@ impl TsdfGrid {
     }
 }
 
-#[cfg(test)]
-mod tests {
-    use super::*;
-    use crate::CellBox;
+/// One level's marking from one view ([`TsdfGrid::mark_plan`]).
+struct MarkPlan<'a> {
+    walk: RayWalk<'a>,
+    depth: &'a DepthMap,
+    /// The pixel rows and columns walked.
+    rows: Vec<u32>,
+    cols: Vec<u32>,
+    /// Each depth column's [`Frame::ray_x`], and the raster's row scale.
+    ray_x: Vec<f64>,
+    sy: f64,
+}
 
-    #[test]
-    fn marked_cells_become_exactly_their_corners_in_morton_order() {
-        // Cells scattered over brick edges and negative coordinates, some repeated.
-        let cells = crate::test_util::random_lattice(3000, 7, 23, -9);
-        // Marks in the map alone, and dense over a box holding some of them (the rest,
-        // and the corners past it, in the map): the same corners either way.
-        let map = TsdfGrid::new(DVec3::ZERO, 1.0, 3.0);
-        let dense = TsdfGrid::new(DVec3::ZERO, 1.0, 3.0)
-            .with_dense_marks(DVec3::new(-5.0, -9.0, 0.0), DVec3::new(9.0, 7.0, 11.0));
-        assert!(dense.marks.dense().is_some());
-        for mut grid in [map, dense] {
-            for c in &cells {
-                let key = morton(c);
-                grid.marks.or_brick(key >> 6, 1 << (key & 63));
-            }
-            grid.marked_changed = true;
-            grid.prepare();
-            assert_eq!(grid.corners(), corners_of(&cells).as_slice());
-        }
-    }
-
-    /// The corners of `cells`, sorted by Morton key.
-    fn corners_of(cells: &[Corner]) -> Vec<Corner> {
-        sorted_unique(
-            cells
+/// Marks every grid of `levels` from each of `views` (frame, depth, the depth's
+/// [`median_depth`]): what [`TsdfGrid::allocate_with_median`] per view and level marks,
+/// in one parallel pass over all their pixel rows (marks are a set: order does not
+/// matter). One pass per view and level paid a pass's start and its map merge for a few
+/// dozen rows.
+pub fn mark_views(levels: &mut [TsdfGrid], views: &[(&Frame, &DepthMap, f64)]) {
+    let plans: Vec<(usize, MarkPlan)> = views
+        .iter()
+        .flat_map(|&(frame, depth, median)| {
+            levels
                 .iter()
-                .flat_map(|c| {
-                    (0..8).map(move |d| {
-                        [c[0] + (d & 1), c[1] + ((d >> 1) & 1), c[2] + ((d >> 2) & 1)]
-                    })
-                })
-                .collect(),
-        )
-    }
-
-    #[test]
-    fn brick_masks_permute_both_ways() {
-        for (bit, &linear) in MORTON_TO_LINEAR.iter().enumerate() {
-            assert_eq!(to_linear(1 << bit), 1 << linear);
-            assert_eq!(to_morton(to_linear(1 << bit)), 1 << bit);
-        }
-        // Many bits at once move as each does alone.
-        let mut mask = 0x9e37_79b9_7f4a_7c15u64;
-        for _ in 0..1000 {
-            mask = mask.rotate_left(7).wrapping_mul(0x2545_f491_4f6c_dd1d) ^ (mask >> 3);
-            let by_bits = (0..64)
-                .filter(|b| mask >> b & 1 == 1)
-                .fold(0u64, |out, b| out | 1 << MORTON_TO_LINEAR[b]);
-            assert_eq!(to_linear(mask), by_bits);
-            assert_eq!(to_morton(to_linear(mask)), mask);
-        }
-        // Morton index 7 = low bits of x, y, z: local (1, 1, 1), linear 1 + 4 + 16.
-        assert_eq!(to_linear(1 << 7), 1 << 21);
-        // Morton index 16 = the high bit of y: local (0, 2, 0), linear 8.
-        assert_eq!(to_linear(1 << 16), 1 << 8);
-        // Morton index 8 = the high bit of x: linear 2.
-        assert_eq!(to_linear(1 << 8), 1 << 2);
-    }
-
-    #[test]
-    fn corner_blocks_give_the_brute_force_set_in_morton_order() {
-        // Overlapping 3^3 blocks across brick edges and negative coordinates, in no order.
-        let bases: Vec<Corner> = (0..5_000)
-            .map(|i: i32| [(i * 7) % 23 - 6, (i * 13) % 19 - 9, (i * 5) % 17 * 2 - 3])
-            .collect();
-        let mut want: Vec<Corner> = bases
-            .iter()
-            .flat_map(|b| (0..27).map(move |d| [b[0] + d % 3, b[1] + d / 3 % 3, b[2] + d / 9]))
-            .collect();
-        sort_dedup_corners(&mut want);
-        assert_eq!(corner_blocks(&bases, 3), want);
-        assert!(corner_blocks(&[], 3).is_empty());
-    }
-
-    #[test]
-    fn morton_keys_round_trip_and_order_without_collisions() {
-        let corners: Vec<Corner> = vec![
-            [0, 0, 0],
-            [-3, 5, 7],
-            [-1, -1, -1],
-            [262_144, 1, 2],
-            [5, -40, 9],
-            [5, -40, 9],
-        ];
-        for c in &corners {
-            assert_eq!(unmorton(morton(c)), *c);
-        }
-        let unique = sorted_unique(corners.clone());
-        assert_eq!(
-            unique.len(),
-            5,
-            "one duplicate removed, negatives kept apart"
-        );
-        let keys: Vec<u64> = unique.iter().map(morton).collect();
-        assert!(keys.windows(2).all(|w| w[0] < w[1]));
-    }
-
-    #[test]
-    fn a_tile_marked_from_the_marked_scene_equals_the_tile_marked_from_the_views() {
-        // Two views of a bumpy depth field (with holes), cells of 4 cm.
-        let views: Vec<(Frame, DepthMap)> = [DVec3::new(1.2, 1.7, 2.5), DVec3::new(0.4, 0.9, 2.2)]
-            .into_iter()
-            .map(|eye| {
-                let (w, h) = (64u32, 48u32);
-                let data = (0..w * h)
-                    .map(|i| {
-                        let (x, y) = ((i % w) as f32, (i / w) as f32);
-                        if i % 37 == 0 {
-                            f32::NAN
-                        } else {
-                            2.0 + 0.3 * (x / 7.0).sin() * (y / 5.0).cos()
-                        }
-                    })
-                    .collect();
-                let frame = Frame::looking_down_for_tests(eye, w, h, 50.0);
-                (
-                    frame,
-                    DepthMap {
-                        width: w,
-                        height: h,
-                        data,
-                    },
-                )
-            })
-            .collect();
-        let (origin, size, truncation) = (DVec3::new(-0.3, -0.2, -0.1), 0.04, 0.12);
-        let limit = (DVec3::new(-1.0, -1.0, -1.0), DVec3::new(3.0, 3.0, 1.0));
-        let mut scene =
-            TsdfGrid::new(origin, size, truncation).with_region(CellBox::ALL, Some(limit));
-        for (frame, depth) in &views {
-            scene.allocate(frame, depth);
-        }
-        // Tiles that split space with sides through bricks, with the limits fusion
-        // gives them.
-        let (far, lo) = (1000, [13, 22, 15]);
-        let tiles = [
-            ([-far, -far, -far], [lo[0], far, far]),
-            ([lo[0], -far, -far], [far, lo[1], far]),
-            ([lo[0], lo[1], -far], [far, far, lo[2]]),
-            ([lo[0], lo[1], lo[2]], [far, far, far]),
-        ];
-        let mut union = Vec::new();
-        for (lo, hi) in tiles {
-            let region = CellBox { lo, hi };
-            let (box_lo, box_hi) = region.metres(origin, size);
-            let tile_limit = Some((box_lo.max(limit.0), box_hi.min(limit.1)));
-            let mut direct =
-                TsdfGrid::new(origin, size, truncation).with_region(region, tile_limit);
-            for (frame, depth) in &views {
-                direct.allocate(frame, depth);
-            }
-            let mut part = TsdfGrid::new(origin, size, truncation).with_region(region, tile_limit);
-            part.mark_from(&scene);
-            direct.prepare();
-            part.prepare();
-            assert!(direct.len() > 200, "{} corners", direct.len());
-            assert_eq!(part.corners(), direct.corners());
-            union.extend_from_slice(part.corners());
-        }
-        scene.prepare();
-        sort_dedup_corners(&mut union);
-        assert_eq!(union, scene.corners(), "the tiles hold the scene's cells");
+                .enumerate()
+                .map(move |(l, level)| (l, level.mark_plan(frame, depth, median)))
+        })
+        .collect();
+    let rows: Vec<(usize, u32)> = plans
+        .iter()
+        .enumerate()
+        .flat_map(|(p, (_, plan))| plan.rows.iter().map(move |&row| (p, row)))
+        .collect();
+    let dense: Vec<_> = levels.iter().map(|l| l.marks.dense()).collect();
+    let empty = || vec![FxHashMap::default(); levels.len()];
+    let marked = rows
+        .par_iter()
+        .fold(empty, |mut maps: Vec<FxHashMap<u64, u64>>, &(p, row)| {
+            let (l, plan) = &plans[p];
+            let (bricks, dense) = (&mut maps[*l], dense[*l]);
+            let mut bits = BrickBits::default();
+            let ray_y = plan.walk.frame.ray_y((row as f64 + 0.5) * plan.sy);
+            let width = plan.depth.width as usize;
+            let depths = &plan.depth.data[row as usize * width..][..width];
+            plan.walk
+                .row(&plan.cols, &plan.ray_x, ray_y, depths, &mut |cell| {
+                    if !dense.is_some_and(|d| d.set(cell)) {
+                        bits.set(morton(&cell), bricks);
+                    }
+                });
+            bits.flush(bricks);
+            maps
+        })
+        .reduce(empty, |a, b| {
+            a.into_iter()
+                .zip(b)
+                .map(|(a, b)| merge_bricks(a, b))
+                .collect()
+        });
+    drop((plans, dense));
+    for (level, marked) in levels.iter_mut().zip(marked) {
+        level.marks.or_bricks(marked);
+        level.marked_changed = true;
     }
 }
+
+/// Updates every corner of every grid of `levels` from each of `views`, in order: the
+/// sums [`TsdfGrid::integrate`] per view and level would give, bit for bit (each
+/// corner's terms are added in view order). One parallel pass takes all the views: each
+/// work item is a run of one level's corners, updated from every view while it is in
+/// cache. One pass per view and level instead left the threads unevenly loaded (a view
+/// sees a few bunched runs of a tile) and paid a pass's start for a few runs' work: on
+/// the 200-view room, integration scaled 1.3x on two threads.
+pub fn integrate_views(levels: &mut [TsdfGrid], views: &[(&Frame, &DepthMap)]) {
+    let projectors: Vec<RasterProjector> = views
+        .iter()
+        .map(|&(frame, depth)| RasterProjector::new(frame, depth.width, depth.height))
+        .collect();
+    let mut items = Vec::new();
+    for level in levels.iter_mut() {
+        level.build_corners();
+        let TsdfGrid {
+            truncation,
+            origin,
+            voxel_size,
+            corners,
+            cull_bounds,
+            phi_sum,
+            weight,
+            ..
+        } = level;
+        let runs = corners
+            .chunks(CHUNK)
+            .zip(phi_sum.chunks_mut(CHUNK))
+            .zip(weight.chunks_mut(CHUNK))
+            .zip(cull_bounds.chunks(CHUNK / CULL));
+        items.extend(runs.map(|(((corners, phi), weight), bounds)| {
+            (
+                *truncation,
+                *origin,
+                *voxel_size,
+                corners,
+                phi,
+                weight,
+                bounds,
+            )
+        }));
+    }
+    items
+        .into_par_iter()
+        .for_each(|(truncation, origin, size, corners, phi, weight, bounds)| {
+            let runs = corners
+                .chunks(CULL)
+                .zip(phi.chunks_mut(CULL))
+                .zip(weight.chunks_mut(CULL));
+            for (((corners, phi), weight), &(lo, hi)) in runs.zip(bounds) {
+                for (&(frame, depth), projector) in views.iter().zip(&projectors) {
+                    if !frame.may_see_box(lo, hi) {
+                        continue;
+                    }
+                    projector.for_each_hit(origin, size, corners, |i, pixel, z| {
+                        let d = depth.data[pixel] as f64;
+                        if !d.is_finite() {
+                            return;
+                        }
+                        let sdf = d - z;
+                        if sdf < -truncation {
+                            return;
+                        }
+                        phi[i] += (sdf / truncation).clamp(-1.0, 1.0) as f32;
+                        weight[i] += 1.0;
+                    });
+                }
+            }
+        });
+}
+
+#[cfg(test)]
+mod tests;
