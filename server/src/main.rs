@@ -3,6 +3,10 @@
 
 mod cli;
 
+/// Large buffers on huge pages (see `LargePages`).
+#[global_allocator]
+static ALLOCATOR: lesv_fusion::LargePages = lesv_fusion::LargePages;
+
 fn main() -> std::process::ExitCode {
     lesv_fusion::tune_allocator();
     cli::main()

@@ -24,6 +24,7 @@ mod frames;
 pub mod geometry_backend;
 pub mod gpu;
 mod gpu_geometry;
+mod memory;
 mod mesh_spill;
 mod octree;
 mod progress;
@@ -51,9 +52,11 @@ pub use frames::FrameData;
 pub use geometry_backend::{
     CpuGeometry, GeometryBackend, GpuGeometry, MeshDepth, RasterView, TsdfBatch, geometry_backend,
 };
+pub use memory::{LARGE, LargePages, tune_allocator};
 pub use progress::{Progress, Stage, Training};
 
 use frames::{FrameStore, Scratch};
+use memory::release_freed_memory;
 use octree::Grid;
 use progress::{StageClock, TileAt};
 use shards::ShardGatherer;
@@ -467,33 +470,6 @@ impl DepthFitReport {
             median_correction: corrections[corrections.len() / 2],
             max_correction: *corrections.last().unwrap(),
         })
-    }
-}
-
-/// Sets the C allocator (glibc's malloc) up for a process that fuses scenes: one arena
-/// for every thread. Call it once, first thing in `main`, before any thread starts.
-/// [`release_freed_memory`]'s `malloc_trim` cannot shrink the free top of the other
-/// threads' arenas, so the buffers that rayon's workers freed (a pass's hash sets, a
-/// tile's renders and sums) stayed resident into the next tile: the 8x room peaked at
-/// 97-99 MiB, against 87-88 MiB with one arena; the bench room went from 88-89 to
-/// 83-86 MiB and room-200 from 159 to 147 MiB, for no job time that paired runs could
-/// resolve (the room's fastest of 10: 0.824 against 0.829 s). Fusion allocates per
-/// frame, tile or batch, not per sample, so the one arena's lock is rarely contended.
-pub fn tune_allocator() {
-    #[cfg(all(target_os = "linux", target_env = "gnu"))]
-    // SAFETY: mallopt only sets one of malloc's parameters.
-    unsafe {
-        libc::mallopt(libc::M_ARENA_MAX, 1);
-    }
-}
-
-/// Hands memory freed so far back to the system (glibc keeps freed pages for reuse, so
-/// a pass's hash sets or a tile's buffers would otherwise stay resident).
-fn release_freed_memory() {
-    #[cfg(all(target_os = "linux", target_env = "gnu"))]
-    // SAFETY: malloc_trim only returns free heap pages to the kernel.
-    unsafe {
-        libc::malloc_trim(0);
     }
 }
 
