@@ -217,10 +217,25 @@ impl<'a> FrameStore<'a> {
         self.used
     }
 
-    /// The median depth of frame `index`, whose depth map is `depth`: found once, then
-    /// remembered (every tile's TSDF marking asks for it).
-    pub fn median_depth(&mut self, index: usize, depth: &DepthMap) -> Option<f64> {
-        *self.medians[index].get_or_insert_with(|| median_depth(depth))
+    /// The median depths of the frames of `views` (index, depth map): those not known
+    /// yet found at once, a frame per thread (a median is a selection over every pixel,
+    /// which one thread doing view after view made a tenth of the room's marking), then
+    /// remembered (every tile's TSDF marking asks for them).
+    pub fn median_depths(&mut self, views: &[(usize, &DepthMap)]) -> Vec<Option<f64>> {
+        let known = &self.medians;
+        let found: Vec<Option<Option<f64>>> = views
+            .par_iter()
+            .map(|&(k, depth)| known[k].is_none().then(|| median_depth(depth)))
+            .collect();
+        for (&(k, _), median) in views.iter().zip(found) {
+            if median.is_some() {
+                self.medians[k] = median;
+            }
+        }
+        views
+            .iter()
+            .map(|&(k, _)| self.medians[k].expect("found above"))
+            .collect()
     }
 
     /// Frame `index`'s depth map alone: the passes over depth (extent, octree, TSDF, the
@@ -451,5 +466,33 @@ mod tests {
             .to_string_lossy()
             .into_owned();
         assert!(err.contains(&name), "{err}");
+    }
+
+    #[test]
+    fn median_depths_are_each_views_own_found_once() {
+        let (_dir, scene) = scene_of(3);
+        let mut store = FrameStore::new(&scene, usize::MAX, None);
+        let depths: Vec<Depth> = (0..3).map(|k| store.depth(k).unwrap()).collect();
+        let want: Vec<Option<f64>> = depths.iter().map(|d| median_depth(d)).collect();
+        assert!(want.iter().all(Option::is_some));
+        assert!(
+            want[0] != want[1] || want[1] != want[2],
+            "views of one depth"
+        );
+        // Asked in another order, with a repeat: each frame's own median.
+        let order = [2, 0, 2, 1];
+        let views: Vec<(usize, &DepthMap)> = order.iter().map(|&k| (k, &*depths[k])).collect();
+        let medians = store.median_depths(&views);
+        assert_eq!(medians, order.map(|k| want[k]).to_vec());
+        // Remembered: asked again with a map of no finite depth, frame 1 keeps its median.
+        let empty = DepthMap {
+            width: 2,
+            height: 1,
+            data: vec![f32::NAN; 2],
+        };
+        assert_eq!(store.median_depths(&[(1, &empty)]), vec![want[1]]);
+        let (_dir, scene) = scene_of(1);
+        let mut fresh = FrameStore::new(&scene, usize::MAX, None);
+        assert_eq!(fresh.median_depths(&[(0, &empty)]), vec![None]);
     }
 }

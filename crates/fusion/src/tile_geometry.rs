@@ -118,12 +118,14 @@ fn mark_tsdf(
         (Stage::TsdfMarking, at),
         run,
         |store, group| {
-            let mut views = Vec::with_capacity(group.len());
-            for (k, depth) in group {
-                if let Some(median) = store.median_depth(*k, depth) {
-                    views.push((&scene.frames[*k], &**depth, median));
-                }
-            }
+            let maps: Vec<(usize, &lesv_scene::DepthMap)> =
+                group.iter().map(|(k, depth)| (*k, &**depth)).collect();
+            let medians = store.median_depths(&maps);
+            let views: Vec<_> = maps
+                .iter()
+                .zip(medians)
+                .filter_map(|(&(k, depth), median)| Some((&scene.frames[k], depth, median?)))
+                .collect();
             geometry::mark_views(levels, &views);
             Ok(())
         },
