@@ -52,7 +52,7 @@ pub use frames::FrameData;
 pub use geometry_backend::{
     CpuGeometry, GeometryBackend, GpuGeometry, MeshDepth, RasterView, TsdfBatch, geometry_backend,
 };
-pub use memory::{LARGE, LargePages, tune_allocator};
+pub use memory::{LargePages, tune_allocator};
 pub use progress::{Progress, Stage, Training};
 
 use frames::{FrameStore, Scratch};

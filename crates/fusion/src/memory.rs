@@ -32,25 +32,27 @@ pub(crate) fn release_freed_memory() {
 }
 
 /// The global allocator for a process that fuses scenes (`#[global_allocator]` in
-/// `lesv`'s `main`): the system's, except that a block of [`LARGE`] bytes or more is an
+/// `lesv`'s `main`): the system's, except that a block of `LARGE` (4 MiB) or more is an
 /// anonymous mapping of its own, advised onto transparent huge pages (2 MiB), and
 /// unmapped when freed.
 ///
 /// Fusion allocates its big buffers (a tile's feature sums, decoded frames, rendered
 /// views, TSDF levels) afresh per tile or group of frames, and the kernel faulted every
-/// 4 KiB page of them in anew: 275 k faults in one `lesv fuse` of the 200-view room (2-core
-/// AMD EPYC VM), most of its 1.7 s of system time. With 2 MiB pages the faults were 10x
-/// fewer and the job 10 % faster, fusing most of all (its sums, rows of 1 KiB spread over
-/// 56 MiB, miss the TLB far less). glibc does this itself only when told so by the
-/// environment at start (`GLIBC_TUNABLES=glibc.malloc.hugetlb=1`), and no maintained crate
-/// does it over the system allocator: hence these few lines. Where the kernel keeps huge
+/// 4 KiB page of them in anew: 266 k faults in one `lesv fuse` of the 200-view room (2-core
+/// AMD EPYC VM). With these blocks on 2 MiB pages, 211 k (the rest are smaller blocks),
+/// and the job's median of 4 paired runs fell from 9.08 to 7.95 s, fusing most of all
+/// (its sums, rows of 1 KiB spread over 56 MiB, miss the TLB far less); freed blocks also
+/// leave at once, which took the 8x room's peak RSS from 1.15x to 1.04x of the room's.
+/// glibc puts its own blocks on huge pages only when told so by the environment at start
+/// (`GLIBC_TUNABLES=glibc.malloc.hugetlb=1`), and no maintained crate does this over the
+/// system allocator: hence these few lines. Where the kernel keeps huge
 /// pages off (`transparent_hugepage=never`), the advice is refused and the mapping keeps
 /// 4 KiB pages; elsewhere than Linux, this is the system allocator.
 pub struct LargePages;
 
 /// Blocks from this size up get a mapping of their own: well above glibc's own mmap
 /// threshold (128 KiB to 32 MiB), so that only buffers of a few huge pages are mapped.
-pub const LARGE: usize = 4 << 20;
+const LARGE: usize = 4 << 20;
 
 #[cfg(target_os = "linux")]
 mod mapped {
@@ -147,10 +149,9 @@ unsafe impl GlobalAlloc for LargePages {
     }
 
     unsafe fn alloc_zeroed(&self, layout: Layout) -> *mut u8 {
-        #[cfg(target_os = "linux")]
         if is_large(layout) {
-            // A fresh anonymous mapping reads as zeros.
-            return mapped::map(layout.size());
+            // SAFETY: the caller's contract; a fresh anonymous mapping reads as zeros.
+            return unsafe { self.alloc(layout) };
         }
         // SAFETY: forwarded with the caller's contract.
         unsafe { System.alloc_zeroed(layout) }

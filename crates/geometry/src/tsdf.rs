@@ -351,7 +351,12 @@ impl TsdfGrid {
 
     /// How this level marks from one view: the rows and columns of pixels to walk, and
     /// the walk ([`allocate_with_median`](Self::allocate_with_median)).
-    fn mark_plan<'a>(&self, frame: &'a Frame, depth: &'a DepthMap, median: f64) -> MarkPlan<'a> {
+    /// `ray_x`: each depth column's [`Frame::ray_x`] (the same for every level).
+    fn mark_plan<'a>(
+        &self,
+        (frame, depth, median): (&'a Frame, &'a DepthMap, f64),
+        ray_x: &'a [f64],
+    ) -> MarkPlan<'a> {
         let k = frame.intrinsics;
         let (sx, sy) = (
             k.width as f64 / depth.width as f64,
@@ -380,10 +385,6 @@ impl TsdfGrid {
         // Only the pixels where that box can appear (its image's bounds), on the same
         // sampling grid as the whole image.
         let (cols, rows) = pixel_window(frame, near_lo, near_hi, depth.width, depth.height, sx, sy);
-        // Each column's ray factor once, not a division per pixel (`Frame::ray_x`).
-        let ray_x: Vec<f64> = (0..depth.width)
-            .map(|col| frame.ray_x((col as f64 + 0.5) * sx))
-            .collect();
         let rows: Vec<u32> = (0..depth.height)
             .step_by(stride as usize)
             .filter(|r| rows.contains(r))
@@ -600,7 +601,7 @@ struct MarkPlan<'a> {
     rows: Vec<u32>,
     cols: Vec<u32>,
     /// Each depth column's [`Frame::ray_x`], and the raster's row scale.
-    ray_x: Vec<f64>,
+    ray_x: &'a [f64],
     sy: f64,
 }
 
@@ -610,13 +611,24 @@ struct MarkPlan<'a> {
 /// matter). One pass per view and level paid a pass's start and its map merge for a few
 /// dozen rows.
 pub fn mark_views(levels: &mut [TsdfGrid], views: &[(&Frame, &DepthMap, f64)]) {
+    // Each column's ray factor once per view, not a division per pixel or per level.
+    let ray_x: Vec<Vec<f64>> = views
+        .iter()
+        .map(|&(frame, depth, _)| {
+            let sx = frame.intrinsics.width as f64 / depth.width as f64;
+            (0..depth.width)
+                .map(|col| frame.ray_x((col as f64 + 0.5) * sx))
+                .collect()
+        })
+        .collect();
     let plans: Vec<(usize, MarkPlan)> = views
         .iter()
-        .flat_map(|&(frame, depth, median)| {
+        .zip(&ray_x)
+        .flat_map(|(&view, ray_x)| {
             levels
                 .iter()
                 .enumerate()
-                .map(move |(l, level)| (l, level.mark_plan(frame, depth, median)))
+                .map(move |(l, level)| (l, level.mark_plan(view, ray_x)))
         })
         .collect();
     let rows: Vec<(usize, u32)> = plans
@@ -636,7 +648,7 @@ pub fn mark_views(levels: &mut [TsdfGrid], views: &[(&Frame, &DepthMap, f64)]) {
             let width = plan.depth.width as usize;
             let depths = &plan.depth.data[row as usize * width..][..width];
             plan.walk
-                .row(&plan.cols, &plan.ray_x, ray_y, depths, &mut |cell| {
+                .row(&plan.cols, plan.ray_x, ray_y, depths, &mut |cell| {
                     if !dense.is_some_and(|d| d.set(cell)) {
                         bits.set(morton(&cell), bricks);
                     }
@@ -650,7 +662,6 @@ pub fn mark_views(levels: &mut [TsdfGrid], views: &[(&Frame, &DepthMap, f64)]) {
                 .map(|(a, b)| merge_bricks(a, b))
                 .collect()
         });
-    drop((plans, dense));
     for (level, marked) in levels.iter_mut().zip(marked) {
         level.marks.or_bricks(marked);
         level.marked_changed = true;
@@ -661,9 +672,8 @@ pub fn mark_views(levels: &mut [TsdfGrid], views: &[(&Frame, &DepthMap, f64)]) {
 /// sums [`TsdfGrid::integrate`] per view and level would give, bit for bit (each
 /// corner's terms are added in view order). One parallel pass takes all the views: each
 /// work item is a run of one level's corners, updated from every view while it is in
-/// cache. One pass per view and level instead left the threads unevenly loaded (a view
-/// sees a few bunched runs of a tile) and paid a pass's start for a few runs' work: on
-/// the 200-view room, integration scaled 1.3x on two threads.
+/// cache, rather than one pass per view and level that walks every run again for each
+/// (on one thread, the 200-view room's TSDF took 3.09 s against 3.82 s).
 pub fn integrate_views(levels: &mut [TsdfGrid], views: &[(&Frame, &DepthMap)]) {
     let projectors: Vec<RasterProjector> = views
         .iter()
