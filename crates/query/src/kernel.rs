@@ -323,6 +323,10 @@ mod tests {
                 (13, 256),
                 (6, 1152),
                 (17, 1152),
+                // Several whole passes of the one-query kernels and a part one.
+                (53, 64),
+                (37, 17),
+                (40, 48),
             ] {
                 let values: Vec<f32> = (0..count * width)
                     .map(|i| ((i * 31) % 17) as f32 / 9.0 - 0.9)

@@ -6,7 +6,7 @@ use std::sync::atomic::{AtomicU32, Ordering};
 
 use rayon::prelude::*;
 
-use crate::similarity::{Ranked, range};
+use crate::similarity::{Bounds, Ranked};
 
 /// Candidates of a streaming scan. With a `top_k`, `cut` is a lower bound of the k-th
 /// best score seen (so most voxels are rejected with one comparison) and the pool is
@@ -84,13 +84,31 @@ impl<'a> Pool<'a> {
 
     /// Offers the scores of the voxels `first..first + scores.len()`.
     pub(crate) fn offer(&mut self, first: usize, scores: &[f32]) {
-        let (lo, hi) = range(scores);
+        // Blocks of scores pass through one vector sweep that widens the range and finds
+        // the block's best; only a block whose best reaches the bar is looked at score by
+        // score (a compare and branch per score cost a tenth of the scan at D = 64).
+        const BLOCK: usize = 64;
+        let mut bounds = Bounds::default();
+        self.cut = self.cut.max(self.shared.get());
+        for (b, block) in scores.chunks(BLOCK).enumerate() {
+            if bounds.add(block) >= self.bar() {
+                self.take(first + b * BLOCK, block);
+            }
+        }
+        let (lo, hi) = bounds.finish();
         self.lo = self.lo.min(lo);
         self.hi = self.hi.max(hi);
-        // Both bounds are numbers (the floor may be -inf), so one comparison with the
-        // larger is the two; NaN scores fail it.
-        self.cut = self.cut.max(self.shared.get());
-        let mut bar = self.floor.max(self.cut);
+    }
+
+    /// The least score a candidate needs. Both bounds are numbers (the floor may be
+    /// -inf), so one comparison with the larger is the two; NaN scores fail it.
+    fn bar(&self) -> f32 {
+        self.floor.max(self.cut)
+    }
+
+    /// Takes in the scores at or above the bar, pruning whenever the pool doubles.
+    fn take(&mut self, first: usize, scores: &[f32]) {
+        let mut bar = self.bar();
         for (v, &score) in scores.iter().enumerate() {
             if score >= bar {
                 self.candidates.push((score, first + v));
@@ -98,7 +116,7 @@ impl<'a> Pool<'a> {
                     && self.candidates.len() >= 2 * k.max(512)
                 {
                     self.prune(k);
-                    bar = self.floor.max(self.cut);
+                    bar = self.bar();
                 }
             }
         }
@@ -195,5 +213,81 @@ mod tests {
         assert_eq!(cut.get(), -1.0 + 3999.0 / 4000.0);
         cut.raise(-2.0);
         assert_eq!(cut.get(), -1.0 + 3999.0 / 4000.0);
+    }
+
+    /// Scores with NaN, infinities and ties, offered in uneven pieces (block edges
+    /// anywhere), keep what a plain filter and sort keeps, and the range ignores NaN.
+    #[test]
+    fn offered_pieces_keep_the_plain_selection_and_range() {
+        let mut state = 0x2545_F491_4F6C_DD1Du64;
+        let scores: Vec<f32> = (0..5000)
+            .map(|i| {
+                state ^= state << 13;
+                state ^= state >> 7;
+                state ^= state << 17;
+                match i % 997 {
+                    5 => f32::NAN,
+                    11 => f32::NEG_INFINITY,
+                    400 => f32::INFINITY,
+                    // Coarse values, so many scores tie.
+                    _ => (state % 2000) as f32 / 1000.0 - 1.0,
+                }
+            })
+            .collect();
+        let pieces = [0usize, 1, 63, 64, 65, 7, 128, 1000, 2500, 1172];
+        assert_eq!(pieces.iter().sum::<usize>(), scores.len());
+        for (top_k, floor) in [
+            (Some(1), f32::NEG_INFINITY),
+            (Some(10), f32::NEG_INFINITY),
+            (Some(600), f32::NEG_INFINITY),
+            (Some(10_000), f32::NEG_INFINITY),
+            (None, 0.5),
+            (Some(50), 0.9),
+        ] {
+            let shared = SharedCut::default();
+            let mut pool = Pool::new(top_k, floor, &shared);
+            let mut first = 0;
+            for &n in &pieces {
+                pool.offer(first, &scores[first..first + n]);
+                first += n;
+            }
+            let ranked = pool.finish();
+            let mut want: Vec<(f32, usize)> = scores
+                .iter()
+                .copied()
+                .enumerate()
+                .filter(|&(_, s)| s >= floor)
+                .map(|(i, s)| (s, i))
+                .collect();
+            match top_k {
+                Some(k) => {
+                    want.sort_by(best_first);
+                    want.truncate(k);
+                }
+                None => want.sort_by_key(|c| c.1),
+            }
+            assert_eq!(ranked.voxels, want.iter().map(|c| c.1).collect::<Vec<_>>());
+            assert_eq!(ranked.scores, want.iter().map(|c| c.0).collect::<Vec<_>>());
+            assert_eq!(
+                (ranked.scene_min, ranked.scene_max),
+                (f32::NEG_INFINITY, f32::INFINITY)
+            );
+        }
+        // Without the infinities the bounds are the finite extremes, NaN still ignored.
+        let finite: Vec<f32> = scores
+            .iter()
+            .map(|s| if s.is_infinite() { 0.0 } else { *s })
+            .collect();
+        let shared = SharedCut::default();
+        let mut pool = Pool::new(Some(3), f32::NEG_INFINITY, &shared);
+        pool.offer(0, &finite);
+        let plain = finite
+            .iter()
+            .filter(|s| !s.is_nan())
+            .fold((f32::INFINITY, f32::NEG_INFINITY), |(lo, hi), &s| {
+                (lo.min(s), hi.max(s))
+            });
+        let ranked = pool.finish();
+        assert_eq!((ranked.scene_min, ranked.scene_max), plain);
     }
 }

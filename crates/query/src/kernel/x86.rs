@@ -13,6 +13,11 @@ use lesv_volume::FeatureRows;
 /// past the rows' end is harmless: it never faults).
 const PREFETCH_AHEAD: usize = 4096;
 
+// 256-bit loads of f16 rows are `_mm256_lddqu_si256`, not `_mm256_loadu_si256`: the
+// build's x86-64-v2 tuning (`.cargo/config.toml`) splits every unaligned 256-bit load into
+// two 128-bit loads and an insert, which cost the D = 64 f16 scan about 5 %; LLVM leaves
+// `vlddqu`, the same load on every CPU with AVX, whole.
+
 // Each kernel keeps four accumulators so consecutive FMAs do not wait on each other,
 // and finishes a width that is not a multiple of its lane count with scalar code.
 // SAFETY (all loads below): lanes i..i+W are read only while i + W <= n.
@@ -323,7 +328,7 @@ pub unsafe fn dot_rows_one_query_avx512(rows: FeatureRows<'_>, query: &[f32], ou
                     for b in 0..blocks {
                         let qv = _mm512_loadu_ps(q.add(16 * b));
                         for (r, a) in acc.iter_mut().enumerate() {
-                            let h = _mm256_loadu_si256(
+                            let h = _mm256_lddqu_si256(
                                 base.add((v + r) * dim + 16 * b) as *const __m256i
                             );
                             *a = _mm512_fmadd_ps(_mm512_cvtph_ps(h), qv, *a);
@@ -566,13 +571,13 @@ pub unsafe fn dot_f16_avx512(row: &[f16], query: &[f32]) -> f32 {
             _mm_prefetch::<_MM_HINT_T0>(r.add(i).wrapping_add(2048) as *const i8);
             _mm_prefetch::<_MM_HINT_T0>(r.add(i).wrapping_add(2048 + 32) as *const i8);
             for (l, a) in acc.iter_mut().enumerate() {
-                let h = _mm256_loadu_si256(r.add(i + 16 * l) as *const __m256i);
+                let h = _mm256_lddqu_si256(r.add(i + 16 * l) as *const __m256i);
                 *a = _mm512_fmadd_ps(_mm512_cvtph_ps(h), _mm512_loadu_ps(q.add(i + 16 * l)), *a);
             }
             i += 64;
         }
         while i + 16 <= n {
-            let h = _mm256_loadu_si256(r.add(i) as *const __m256i);
+            let h = _mm256_lddqu_si256(r.add(i) as *const __m256i);
             acc[0] = _mm512_fmadd_ps(_mm512_cvtph_ps(h), _mm512_loadu_ps(q.add(i)), acc[0]);
             i += 16;
         }
