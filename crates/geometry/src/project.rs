@@ -4,8 +4,8 @@
 //! hundreds of millions of projections on a 200-view scene, each with four divisions.
 //! [`RasterProjector::for_each_hit`] does exactly what [`Frame::project`] followed by
 //! [`lesv_scene::raster_index`] does per point — the same IEEE operations in the same
-//! order, so the same bits — on four points per instruction with AVX where the CPU has
-//! it (the build's x86-64-v2 baseline has only two f64 lanes and no 256-bit divide).
+//! order, so the same bits — on eight points per instruction with AVX-512, or four with
+//! AVX, where the CPU has them (the build's x86-64-v2 baseline has only two f64 lanes).
 //! Hand-written: no maintained crate vectorises glam's `DMat4` transforms this way.
 
 use glam::DVec3;
@@ -63,9 +63,16 @@ impl<'a> RasterProjector<'a> {
     ) {
         let mut done = 0;
         #[cfg(target_arch = "x86_64")]
-        if std::is_x86_feature_detected!("avx") {
-            // SAFETY: the CPU has AVX (checked above).
-            done = unsafe { self.hits_avx(origin, size, corners, &mut hit) };
+        {
+            if std::is_x86_feature_detected!("avx512f") {
+                // SAFETY: the CPU has AVX-512F (checked above).
+                done = unsafe { self.hits_avx512(origin, size, corners, &mut hit) };
+            }
+            if std::is_x86_feature_detected!("avx") {
+                let mut rest = |i: usize, pixel: usize, z: f64| hit(done + i, pixel, z);
+                // SAFETY: the CPU has AVX (checked above).
+                done += unsafe { self.hits_avx(origin, size, &corners[done..], &mut rest) };
+            }
         }
         for (i, c) in corners.iter().enumerate().skip(done) {
             if let Some((pixel, z)) = self.project(corner_point(origin, size, c)) {
@@ -161,6 +168,118 @@ impl<'a> RasterProjector<'a> {
         }
         done
     }
+
+    /// [`hits_avx`](Self::hits_avx) eight corners at a time: on a core with whole 512-bit
+    /// units (AMD Zen 5, Intel since Skylake-SP) the divisions, a projection's main cost,
+    /// take half the instructions. Returns how many corners it did (whole groups of
+    /// eight).
+    ///
+    /// # Safety
+    /// The CPU must have AVX-512F.
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx512f")]
+    unsafe fn hits_avx512(
+        &self,
+        origin: DVec3,
+        size: f64,
+        corners: &[Corner],
+        hit: &mut impl FnMut(usize, usize, f64),
+    ) -> usize {
+        use std::arch::x86_64::*;
+        let m = &self.frame.world_to_cam;
+        let k = &self.frame.intrinsics;
+        let (image_w, image_h) = (k.width as f64, k.height as f64);
+        let (raster_w, raster_h) = (self.raster.0 as f64, self.raster.1 as f64);
+        let s = _mm512_set1_pd;
+        let zero = s(0.0);
+        use crate::avx::lanes_x8;
+        // A group's 24 coordinates, x y z x y z ..., picked apart into one axis each.
+        let pick = |a: i32| {
+            _mm512_setr_epi32(
+                a,
+                a + 3,
+                a + 6,
+                a + 9,
+                a + 12,
+                a + 15,
+                a + 18,
+                a + 21,
+                0,
+                0,
+                0,
+                0,
+                0,
+                0,
+                0,
+                0,
+            )
+        };
+        let axes = [pick(0), pick(1), pick(2)];
+        let groups = corners.chunks_exact(8);
+        let done = corners.len() - groups.remainder().len();
+        for (g, group) in groups.enumerate() {
+            let at = group.as_ptr() as *const i32;
+            // SAFETY: a group is 24 i32: 16 loaded whole, then 8 under a mask (the masked
+            // lanes are not read).
+            let (head, tail) = unsafe {
+                (
+                    _mm512_loadu_si512(at as *const __m512i),
+                    _mm512_maskz_loadu_epi32(0x00ff, at.add(16)),
+                )
+            };
+            let axis = |a: usize| {
+                let coords = _mm512_permutex2var_epi32(head, axes[a], tail);
+                _mm512_cvtepi32_pd(_mm512_castsi512_si256(coords))
+            };
+            // origin + corner * size, per axis (DVec3 arithmetic: multiply, then add).
+            let p = [
+                _mm512_add_pd(s(origin.x), _mm512_mul_pd(axis(0), s(size))),
+                _mm512_add_pd(s(origin.y), _mm512_mul_pd(axis(1), s(size))),
+                _mm512_add_pd(s(origin.z), _mm512_mul_pd(axis(2), s(size))),
+            ];
+            let [cam_x, cam_y, cam_z] = crate::avx::transform_point3_x8(m, p);
+            let z = _mm512_sub_pd(zero, cam_z);
+            let u = _mm512_add_pd(_mm512_div_pd(_mm512_mul_pd(s(k.fx), cam_x), z), s(k.cx));
+            let v = _mm512_sub_pd(s(k.cy), _mm512_div_pd(_mm512_mul_pd(s(k.fy), cam_y), z));
+            const FLOOR: i32 = _MM_FROUND_TO_NEG_INF | _MM_FROUND_NO_EXC;
+            let x = _mm512_roundscale_pd::<FLOOR>(if self.same_columns {
+                u
+            } else {
+                _mm512_div_pd(_mm512_mul_pd(u, s(raster_w)), s(image_w))
+            });
+            let y = _mm512_roundscale_pd::<FLOOR>(if self.same_rows {
+                v
+            } else {
+                _mm512_div_pd(_mm512_mul_pd(v, s(raster_h)), s(image_h))
+            });
+            // The same ordered compares as `hits_avx`'s, into one mask.
+            let ge = |a, b| _mm512_cmp_pd_mask::<_CMP_GE_OQ>(a, b);
+            let lt = |a, b| _mm512_cmp_pd_mask::<_CMP_LT_OQ>(a, b);
+            let mut mask = _mm512_cmp_pd_mask::<_CMP_GT_OQ>(z, s(1e-9))
+                & ge(u, zero)
+                & ge(v, zero)
+                & lt(u, s(image_w))
+                & lt(v, s(image_h))
+                & ge(x, zero)
+                & ge(y, zero)
+                & lt(x, s(raster_w))
+                & lt(y, s(raster_h));
+            if mask == 0 {
+                continue;
+            }
+            let (z, x, y) = (lanes_x8(z), lanes_x8(x), lanes_x8(y));
+            while mask != 0 {
+                let i = mask.trailing_zeros() as usize;
+                mask &= mask - 1;
+                hit(
+                    8 * g + i,
+                    y[i] as usize * self.raster.0 as usize + x[i] as usize,
+                    z[i],
+                );
+            }
+        }
+        done
+    }
 }
 
 /// Whether `floor(u * n / n)`, each operation rounded as [`raster_index`] does it, is
@@ -227,6 +346,36 @@ mod tests {
                 }
                 // The block straddles the view: some corners land, some do not.
                 assert!(hits > 100 && hits < corners.len() - 100, "{hits} hits");
+                // Each vector path alone, over its whole groups, gives those same bits
+                // (`for_each_hit` above took the widest this CPU has, then the others
+                // for the rest).
+                #[cfg(target_arch = "x86_64")]
+                {
+                    let check = |done: usize, path: &[Option<(usize, u64)>], name: &str| {
+                        assert!(done + 8 > corners.len(), "{name} did {done}");
+                        for (i, got) in path.iter().enumerate().take(done) {
+                            assert_eq!(*got, out[i].map(|(p, z)| (p, z.to_bits())), "{name} {i}");
+                        }
+                    };
+                    let mut path = vec![None; corners.len()];
+                    let mut record =
+                        |i: usize, pixel: usize, z: f64| path[i] = Some((pixel, z.to_bits()));
+                    if std::is_x86_feature_detected!("avx") {
+                        // SAFETY: the CPU has AVX (checked above).
+                        let done =
+                            unsafe { projector.hits_avx(origin, size, &corners, &mut record) };
+                        check(done, &path, "avx");
+                    }
+                    let mut path = vec![None; corners.len()];
+                    let mut record =
+                        |i: usize, pixel: usize, z: f64| path[i] = Some((pixel, z.to_bits()));
+                    if std::is_x86_feature_detected!("avx512f") {
+                        // SAFETY: the CPU has AVX-512F (checked above).
+                        let done =
+                            unsafe { projector.hits_avx512(origin, size, &corners, &mut record) };
+                        check(done, &path, "avx512");
+                    }
+                }
             }
         }
     }
