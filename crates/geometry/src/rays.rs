@@ -2,7 +2,8 @@
 //! points (`TsdfGrid::allocate_with_median`): every cell a ray steps through, within
 //! the level's region, is handed on to be marked.
 //!
-//! Four pixels at a time with AVX where the CPU has it, each one's rays otherwise. Both
+//! Eight pixels at a time with AVX-512, or four with AVX, where the CPU has them, each
+//! one's rays otherwise. Both
 //! do the same f64 operations in the same order (glam's, written out), so they hand on
 //! the same cells; the marks are a set, so the order they come in does not matter.
 
@@ -46,9 +47,15 @@ impl RayWalk<'_> {
     ) {
         let mut done = 0;
         #[cfg(target_arch = "x86_64")]
-        if std::is_x86_feature_detected!("avx") {
-            // SAFETY: the CPU has AVX (checked above).
-            done = unsafe { self.row_avx(cols, ray_x, ray_y, depth, mark) };
+        {
+            if std::is_x86_feature_detected!("avx512f") {
+                // SAFETY: the CPU has AVX-512F (checked above).
+                done = unsafe { self.row_avx512(cols, ray_x, ray_y, depth, mark) };
+            }
+            if std::is_x86_feature_detected!("avx") {
+                // SAFETY: the CPU has AVX (checked above).
+                done += unsafe { self.row_avx(&cols[done..], ray_x, ray_y, depth, mark) };
+            }
         }
         for &col in &cols[done..] {
             let col = col as usize;
@@ -202,6 +209,115 @@ impl RayWalk<'_> {
         }
         done
     }
+
+    /// [`row_avx`](Self::row_avx) eight pixels at a time, for the first multiple of
+    /// eight of `cols`; returns how many it walked. The cells stay whole f64 numbers
+    /// until they are handed on: inside the i32 range, comparing them is comparing the
+    /// i32 cells the scalar walk compares.
+    ///
+    /// # Safety
+    /// The CPU must have AVX-512F.
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx512f")]
+    unsafe fn row_avx512(
+        &self,
+        cols: &[u32],
+        ray_x: &[f64],
+        ray_y: f64,
+        depth: &[f32],
+        mark: &mut impl FnMut(Corner),
+    ) -> usize {
+        use std::arch::x86_64::*;
+        let s = _mm512_set1_pd;
+        let m = &self.frame.cam_to_world;
+        let lt = |a, b| _mm512_cmp_pd_mask::<_CMP_LT_OQ>(a, b);
+        let gt = |a, b| _mm512_cmp_pd_mask::<_CMP_GT_OQ>(a, b);
+        let step = 2.0 * self.reach / self.steps as f64;
+        let region_lo = self.region.lo.map(|v| s(v as f64));
+        let region_hi = self.region.hi.map(|v| s(v as f64));
+        let (near_lo, near_hi) = (self.near_lo.to_array(), self.near_hi.to_array());
+        let (eye, origin) = (self.eye.to_array(), self.origin.to_array());
+        let sign = _mm512_set1_epi64(i64::MIN);
+        const FLOOR: i32 = _MM_FROUND_TO_NEG_INF | _MM_FROUND_NO_EXC;
+        let groups = cols.chunks_exact(8);
+        let done = cols.len() - groups.remainder().len();
+        for group in groups {
+            let zs: [f64; 8] = std::array::from_fn(|i| depth[group[i] as usize] as f64);
+            let rxs: [f64; 8] = std::array::from_fn(|i| ray_x[group[i] as usize]);
+            // SAFETY: each array holds eight f64.
+            let (z, rx) = unsafe { (_mm512_loadu_pd(zs.as_ptr()), _mm512_loadu_pd(rxs.as_ptr())) };
+            // Frame::unproject_ray, as in `row_avx`; -z flips the sign bit.
+            let p = [
+                _mm512_mul_pd(rx, z),
+                _mm512_mul_pd(s(ray_y), z),
+                _mm512_castsi512_pd(_mm512_xor_si512(_mm512_castpd_si512(z), sign)),
+            ];
+            let surface = crate::avx::transform_point3_x8(m, p);
+            let mut walked = lt(_mm512_abs_pd(z), s(f64::INFINITY));
+            for a in 0..3 {
+                walked &= !(lt(surface[a], s(near_lo[a])) | gt(surface[a], s(near_hi[a])));
+            }
+            if walked == 0 {
+                continue;
+            }
+            let v = [0, 1, 2].map(|a| _mm512_sub_pd(surface[a], s(eye[a])));
+            let dot = _mm512_add_pd(
+                _mm512_add_pd(_mm512_mul_pd(v[0], v[0]), _mm512_mul_pd(v[1], v[1])),
+                _mm512_mul_pd(v[2], v[2]),
+            );
+            let rcp = _mm512_div_pd(s(1.0), _mm512_sqrt_pd(dot));
+            let usable = lt(rcp, s(f64::INFINITY)) & gt(rcp, s(0.0));
+            let direction = v.map(|c| _mm512_maskz_mul_pd(usable, c, rcp));
+            let inv = s(self.inv_size);
+            let start = [0, 1, 2].map(|a| {
+                let back = _mm512_sub_pd(surface[a], _mm512_mul_pd(direction[a], s(self.reach)));
+                _mm512_mul_pd(_mm512_sub_pd(back, s(origin[a])), inv)
+            });
+            let delta = direction.map(|d| _mm512_mul_pd(_mm512_mul_pd(d, s(step)), inv));
+            let mut last = [s(i32::MIN as f64); 3];
+            for step_index in 0..=self.steps {
+                let t = s(step_index as f64);
+                // floor(start + delta t), NaN to 0, clamped to the i32 range: `as i32`.
+                let cell = [0, 1, 2].map(|a| {
+                    let q = _mm512_roundscale_pd::<FLOOR>(_mm512_add_pd(
+                        start[a],
+                        _mm512_mul_pd(delta[a], t),
+                    ));
+                    let q = _mm512_maskz_mov_pd(_mm512_cmp_pd_mask::<_CMP_ORD_Q>(q, q), q);
+                    _mm512_min_pd(_mm512_max_pd(q, s(i32::MIN as f64)), s(i32::MAX as f64))
+                });
+                let (mut inside, mut same) = (walked, u8::MAX);
+                for a in 0..3 {
+                    inside &= _mm512_cmp_pd_mask::<_CMP_GE_OQ>(cell[a], region_lo[a])
+                        & lt(cell[a], region_hi[a]);
+                    same &= _mm512_cmp_pd_mask::<_CMP_EQ_OQ>(cell[a], last[a]);
+                }
+                for a in 0..3 {
+                    last[a] = _mm512_mask_mov_pd(last[a], inside, cell[a]);
+                }
+                let mut lanes = inside & !same;
+                if lanes == 0 {
+                    continue;
+                }
+                let mut out = [[0i32; 8]; 3];
+                for a in 0..3 {
+                    // SAFETY: `out[a]` holds eight i32.
+                    unsafe {
+                        _mm256_storeu_si256(
+                            out[a].as_mut_ptr().cast(),
+                            _mm512_cvttpd_epi32(cell[a]),
+                        )
+                    };
+                }
+                while lanes != 0 {
+                    let l = lanes.trailing_zeros() as usize;
+                    lanes &= lanes - 1;
+                    mark([out[0][l], out[1][l], out[2][l]]);
+                }
+            }
+        }
+        done
+    }
 }
 
 #[cfg(test)]
@@ -300,6 +416,33 @@ mod tests {
             want.sort_unstable();
             got.sort_unstable();
             assert_eq!(got, want);
+            // Each vector path alone, over its whole groups (`row` took the widest this
+            // CPU has, then the others for the rest).
+            #[cfg(target_arch = "x86_64")]
+            for width in [4, 8] {
+                let runs = match width {
+                    4 => std::is_x86_feature_detected!("avx"),
+                    _ => std::is_x86_feature_detected!("avx512f"),
+                };
+                if !runs {
+                    continue;
+                }
+                let mut got = Vec::new();
+                let mut mark = |cell| got.push(cell);
+                // SAFETY: the CPU has what the path needs (checked above).
+                let done = unsafe {
+                    match width {
+                        4 => walk.row_avx(&cols, &ray_x, ray_y, &depth, &mut mark),
+                        _ => walk.row_avx512(&cols, &ray_x, ray_y, &depth, &mut mark),
+                    }
+                };
+                assert_eq!(done, cols.len() / width * width);
+                let mut want =
+                    cells_one_by_one(&walk, &cols[..done], &ray_x, ray_y, &depth).concat();
+                want.sort_unstable();
+                got.sort_unstable();
+                assert_eq!(got, want, "{width} pixels at a time");
+            }
         }
     }
 }
