@@ -34,11 +34,54 @@ enum Level {
     Avx512Vnni,
 }
 
+/// Names a widest kernel to use (`portable`, `avx2+f16c+fma`, `avx512f`, `avx512f+bw`,
+/// `avx512f+vnni`, as [`Isa::name`] gives them): with it, one machine times every kernel
+/// below its own (`lesv bench`); the detected one still caps it.
+pub const KERNEL_ENV: &str = "LESV_CPU_KERNEL";
+
+/// Every level, widest first.
+const LEVELS: [Level; 5] = [
+    Level::Avx512Vnni,
+    Level::Avx512Bw,
+    Level::Avx512,
+    Level::Avx2,
+    Level::Portable,
+];
+
 impl Isa {
-    /// The best this CPU has (detected once).
+    /// The best this CPU has (detected once), or [`KERNEL_ENV`]'s kernel when it names
+    /// a narrower one this CPU runs.
     pub fn detect() -> Isa {
         static ISA: OnceLock<Isa> = OnceLock::new();
         *ISA.get_or_init(|| {
+            let best = Isa::widest();
+            let asked = std::env::var_os(KERNEL_ENV);
+            Isa::at_most(best, asked.as_deref()).unwrap_or_else(|| {
+                tracing::warn!(
+                    "{KERNEL_ENV}={asked:?} names no kernel this CPU runs; using {}",
+                    best.name()
+                );
+                best
+            })
+        })
+    }
+
+    /// `best`, or the narrower kernel `asked` names; `None` when it names none at or
+    /// below `best`.
+    fn at_most(best: Isa, asked: Option<&std::ffi::OsStr>) -> Option<Isa> {
+        let Some(asked) = asked else {
+            return Some(best);
+        };
+        LEVELS
+            .into_iter()
+            .map(Isa)
+            .filter(|isa| isa.0 as u8 <= best.0 as u8)
+            .find(|isa| asked.to_str() == Some(isa.name()))
+    }
+
+    /// The widest kernel this CPU runs.
+    fn widest() -> Isa {
+        {
             #[cfg(target_arch = "x86_64")]
             {
                 if is_x86_feature_detected!("avx512f") {
@@ -61,23 +104,17 @@ impl Isa {
                 }
             }
             Isa(Level::Portable)
-        })
+        }
     }
 
     /// Every kernel this CPU can run, widest first (for tests and the benchmark).
     pub fn available() -> Vec<Isa> {
         let best = Isa::detect();
-        [
-            Level::Avx512Vnni,
-            Level::Avx512Bw,
-            Level::Avx512,
-            Level::Avx2,
-            Level::Portable,
-        ]
-        .into_iter()
-        .filter(|&level| level as u8 <= best.0 as u8)
-        .map(Isa)
-        .collect()
+        LEVELS
+            .into_iter()
+            .filter(|&level| level as u8 <= best.0 as u8)
+            .map(Isa)
+            .collect()
     }
 
     /// Plain Rust, on any CPU.
@@ -406,6 +443,23 @@ mod tests {
                 }
             }
         }
+    }
+
+    #[test]
+    fn the_kernel_variable_picks_a_narrower_kernel_never_a_wider_one() {
+        let vnni = Isa(Level::Avx512Vnni);
+        let at_most = |best, asked: &str| Isa::at_most(best, Some(std::ffi::OsStr::new(asked)));
+        assert_eq!(Isa::at_most(vnni, None), Some(vnni));
+        for level in LEVELS {
+            assert_eq!(at_most(vnni, Isa(level).name()), Some(Isa(level)));
+        }
+        assert_eq!(
+            at_most(Isa(Level::Avx2), "avx2+f16c+fma"),
+            Some(Isa(Level::Avx2))
+        );
+        assert_eq!(at_most(Isa(Level::Avx2), "avx512f"), None);
+        assert_eq!(at_most(vnni, "AVX2"), None);
+        assert_eq!(at_most(vnni, ""), None);
     }
 
     #[test]

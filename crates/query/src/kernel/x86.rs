@@ -13,7 +13,7 @@ use lesv_volume::FeatureRows;
 /// past the rows' end is harmless: it never faults).
 const PREFETCH_AHEAD: usize = 4096;
 
-// 256-bit loads of f16 rows are `_mm256_lddqu_si256`, not `_mm256_loadu_si256`: the
+// 256-bit loads are `_mm256_lddqu_si256` (and [`load8`]), not `_mm256_loadu_*`: the
 // build's x86-64-v2 tuning (`.cargo/config.toml`) splits every unaligned 256-bit load into
 // two 128-bit loads and an insert, which cost the D = 64 f16 scan about 5 %; LLVM leaves
 // `vlddqu`, the same load on every CPU with AVX, whole.
@@ -197,10 +197,8 @@ pub unsafe fn dot_rows_int8_bw(rows: FeatureRows<'_>, queries: &[f32], out: &mut
                 }
                 // Lanes below 2^24 convert exactly; beyond, within one part in 10^7.
                 let sums = reduce8(acc.map(|a| _mm512_cvtepi32_ps(a)));
-                let scaled = _mm256_mul_ps(
-                    _mm256_mul_ps(sums, step),
-                    _mm256_loadu_ps(scales.as_ptr().add(first)),
-                );
+                let scaled =
+                    _mm256_mul_ps(_mm256_mul_ps(sums, step), load8(scales.as_ptr().add(first)));
                 _mm256_storeu_ps(out.as_mut_ptr().add(first), scaled);
                 first += 8;
             }
@@ -394,6 +392,16 @@ fn add_tails(rows: FeatureRows<'_>, first: usize, from: usize, query: &[f32], su
     }
 }
 
+/// Eight f32 at `at`, loaded whole (`vlddqu`; see the note at the top).
+///
+/// # Safety
+/// The CPU must have AVX; the 32 bytes at `at` must be readable.
+#[inline]
+#[target_feature(enable = "avx")]
+unsafe fn load8(at: *const f32) -> __m256 {
+    unsafe { _mm256_castsi256_ps(_mm256_lddqu_si256(at.cast())) }
+}
+
 /// Prefetches the line [`PREFETCH_AHEAD`] past `at`.
 #[inline(always)]
 fn prefetch_line(at: *const i8) {
@@ -434,17 +442,13 @@ pub unsafe fn dot_rows_one_query_f16_avx2(rows: FeatureRows<'_>, query: &[f32], 
                     prefetch_line(row.add(8 * b) as *const i8);
                     for (l, a) in a.iter_mut().enumerate() {
                         let h = _mm_loadu_si128(row.add(8 * (b + l)) as *const __m128i);
-                        *a = _mm256_fmadd_ps(
-                            _mm256_cvtph_ps(h),
-                            _mm256_loadu_ps(q.add(8 * (b + l))),
-                            *a,
-                        );
+                        *a = _mm256_fmadd_ps(_mm256_cvtph_ps(h), load8(q.add(8 * (b + l))), *a);
                     }
                     b += 4;
                 }
                 while b < blocks {
                     let h = _mm_loadu_si128(row.add(8 * b) as *const __m128i);
-                    a[0] = _mm256_fmadd_ps(_mm256_cvtph_ps(h), _mm256_loadu_ps(q.add(8 * b)), a[0]);
+                    a[0] = _mm256_fmadd_ps(_mm256_cvtph_ps(h), load8(q.add(8 * b)), a[0]);
                     b += 1;
                 }
                 *total = _mm256_add_ps(_mm256_add_ps(a[0], a[1]), _mm256_add_ps(a[2], a[3]));
@@ -506,18 +510,18 @@ pub unsafe fn dot_rows_int8_avx2(rows: FeatureRows<'_>, queries: &[f32], out: &m
             // One line (64 codes) an iteration: prefetch the line a page ahead.
             prefetch_line(row.add(16 * b));
             for l in 0..4 {
-                let k = _mm256_loadu_si256(qrow.add(16 * (b + l)) as *const __m256i);
+                let k = _mm256_lddqu_si256(qrow.add(16 * (b + l)) as *const __m256i);
                 a = _mm256_add_epi32(a, _mm256_madd_epi16(block(row, b + l), k));
             }
             b += 4;
         }
         while b < full {
-            let k = _mm256_loadu_si256(qrow.add(16 * b) as *const __m256i);
+            let k = _mm256_lddqu_si256(qrow.add(16 * b) as *const __m256i);
             a = _mm256_add_epi32(a, _mm256_madd_epi16(block(row, b), k));
             b += 1;
         }
         if full < blocks {
-            let k = _mm256_loadu_si256(qrow.add(16 * full) as *const __m256i);
+            let k = _mm256_lddqu_si256(qrow.add(16 * full) as *const __m256i);
             a = _mm256_add_epi32(a, _mm256_madd_epi16(partial(row), k));
         }
         a
@@ -536,10 +540,8 @@ pub unsafe fn dot_rows_int8_avx2(rows: FeatureRows<'_>, queries: &[f32], out: &m
                 }
                 // Lanes below 2^24 convert exactly; beyond, within one part in 10^7.
                 let sums = reduce8_256(acc.map(|a| _mm256_cvtepi32_ps(a)));
-                let scaled = _mm256_mul_ps(
-                    _mm256_mul_ps(sums, step),
-                    _mm256_loadu_ps(scales.as_ptr().add(first)),
-                );
+                let scaled =
+                    _mm256_mul_ps(_mm256_mul_ps(sums, step), load8(scales.as_ptr().add(first)));
                 _mm256_storeu_ps(out.as_mut_ptr().add(first), scaled);
                 first += PASS;
             }
@@ -603,13 +605,13 @@ pub unsafe fn dot_f16_avx2(row: &[f16], query: &[f32]) -> f32 {
         while i + 32 <= n {
             for (l, a) in acc.iter_mut().enumerate() {
                 let h = _mm_loadu_si128(r.add(i + 8 * l) as *const __m128i);
-                *a = _mm256_fmadd_ps(_mm256_cvtph_ps(h), _mm256_loadu_ps(q.add(i + 8 * l)), *a);
+                *a = _mm256_fmadd_ps(_mm256_cvtph_ps(h), load8(q.add(i + 8 * l)), *a);
             }
             i += 32;
         }
         while i + 8 <= n {
             let h = _mm_loadu_si128(r.add(i) as *const __m128i);
-            acc[0] = _mm256_fmadd_ps(_mm256_cvtph_ps(h), _mm256_loadu_ps(q.add(i)), acc[0]);
+            acc[0] = _mm256_fmadd_ps(_mm256_cvtph_ps(h), load8(q.add(i)), acc[0]);
             i += 8;
         }
         let sum = _mm256_add_ps(_mm256_add_ps(acc[0], acc[1]), _mm256_add_ps(acc[2], acc[3]));
@@ -668,14 +670,14 @@ pub unsafe fn dot_i8_avx2(row: &[i8], query: &[f32]) -> f32 {
             for (l, a) in acc.iter_mut().enumerate() {
                 let c = _mm_loadl_epi64(r.add(i + 8 * l) as *const __m128i);
                 let f = _mm256_cvtepi32_ps(_mm256_cvtepi8_epi32(c));
-                *a = _mm256_fmadd_ps(f, _mm256_loadu_ps(q.add(i + 8 * l)), *a);
+                *a = _mm256_fmadd_ps(f, load8(q.add(i + 8 * l)), *a);
             }
             i += 32;
         }
         while i + 8 <= n {
             let c = _mm_loadl_epi64(r.add(i) as *const __m128i);
             let f = _mm256_cvtepi32_ps(_mm256_cvtepi8_epi32(c));
-            acc[0] = _mm256_fmadd_ps(f, _mm256_loadu_ps(q.add(i)), acc[0]);
+            acc[0] = _mm256_fmadd_ps(f, load8(q.add(i)), acc[0]);
             i += 8;
         }
         let sum = _mm256_add_ps(_mm256_add_ps(acc[0], acc[1]), _mm256_add_ps(acc[2], acc[3]));
