@@ -151,22 +151,36 @@ impl<'a> RasterProjector<'a> {
             ] {
                 inside = _mm256_and_pd(inside, test);
             }
-            let mut mask = _mm256_movemask_pd(inside);
+            let mask = _mm256_movemask_pd(inside);
             if mask == 0 {
                 continue;
             }
-            let (z, x, y) = (lanes(z), lanes(x), lanes(y));
-            while mask != 0 {
-                let i = mask.trailing_zeros() as usize;
-                mask &= mask - 1;
-                hit(
-                    4 * g + i,
-                    y[i] as usize * self.raster.0 as usize + x[i] as usize,
-                    z[i],
-                );
-            }
+            self.emit(4 * g, mask as u32, &lanes(z), &lanes(x), &lanes(y), hit);
         }
         done
+    }
+
+    /// `hit` for each lane set in `mask`, lowest first: corner `first + lane`, at the
+    /// raster pixel of its floored `x`, `y`, with its depth `z`.
+    #[inline]
+    fn emit(
+        &self,
+        first: usize,
+        mut mask: u32,
+        z: &[f64],
+        x: &[f64],
+        y: &[f64],
+        hit: &mut impl FnMut(usize, usize, f64),
+    ) {
+        while mask != 0 {
+            let i = mask.trailing_zeros() as usize;
+            mask &= mask - 1;
+            hit(
+                first + i,
+                y[i] as usize * self.raster.0 as usize + x[i] as usize,
+                z[i],
+            );
+        }
     }
 
     /// [`hits_avx`](Self::hits_avx) eight corners at a time: on a core with whole 512-bit
@@ -255,7 +269,7 @@ impl<'a> RasterProjector<'a> {
             // The same ordered compares as `hits_avx`'s, into one mask.
             let ge = |a, b| _mm512_cmp_pd_mask::<_CMP_GE_OQ>(a, b);
             let lt = |a, b| _mm512_cmp_pd_mask::<_CMP_LT_OQ>(a, b);
-            let mut mask = _mm512_cmp_pd_mask::<_CMP_GT_OQ>(z, s(1e-9))
+            let mask = _mm512_cmp_pd_mask::<_CMP_GT_OQ>(z, s(1e-9))
                 & ge(u, zero)
                 & ge(v, zero)
                 & lt(u, s(image_w))
@@ -267,16 +281,14 @@ impl<'a> RasterProjector<'a> {
             if mask == 0 {
                 continue;
             }
-            let (z, x, y) = (lanes_x8(z), lanes_x8(x), lanes_x8(y));
-            while mask != 0 {
-                let i = mask.trailing_zeros() as usize;
-                mask &= mask - 1;
-                hit(
-                    8 * g + i,
-                    y[i] as usize * self.raster.0 as usize + x[i] as usize,
-                    z[i],
-                );
-            }
+            self.emit(
+                8 * g,
+                mask as u32,
+                &lanes_x8(z),
+                &lanes_x8(x),
+                &lanes_x8(y),
+                hit,
+            );
         }
         done
     }
