@@ -63,12 +63,19 @@ pub unsafe fn dot_rows_int8_vnni(rows: FeatureRows<'_>, queries: &[f32], out: &m
     };
     let mut first = 0;
     if q == 1 {
-        // One query: four rows per pass share each query block and one reduction.
+        // One query: eight rows per pass share each query block, one reduction tree and
+        // one vector scaling (four, each scaled on its own, left the per-row cost
+        // showing at D = 64).
         let qrow = qcodes.as_ptr();
         let rows_count = out.len();
+        let (off, qs, levels) = (
+            _mm256_set1_ps(offset[0] as f32),
+            _mm256_set1_ps(qscale[0]),
+            _mm256_set1_ps(127.0),
+        );
         unsafe {
-            while first + 4 <= rows_count {
-                let mut acc = [_mm512_setzero_si512(); 4];
+            while first + 8 <= rows_count {
+                let mut acc = [_mm512_setzero_si512(); 8];
                 for b in 0..blocks {
                     let mask = if b + 1 == blocks { tail_mask } else { u64::MAX };
                     let k = _mm512_loadu_si512(qrow.add(64 * b) as *const __m512i);
@@ -81,12 +88,12 @@ pub unsafe fn dot_rows_int8_vnni(rows: FeatureRows<'_>, queries: &[f32], out: &m
                 }
                 // Lanes stay below 2^24 for D < 2048, so f32 sums of them are exact
                 // there and within one part in 10^7 beyond.
-                let sums = reduce4(acc.map(|a| _mm512_cvtepi32_ps(a)));
-                for (r, sum) in sums.iter().enumerate() {
-                    out[first + r] =
-                        (sum - offset[0] as f32) * qscale[0] * (scales[first + r] / 127.0);
-                }
-                first += 4;
+                // Each row's (sum - offset) * qscale * (scale / 127), in that order.
+                let sums = reduce8(acc.map(|a| _mm512_cvtepi32_ps(a)));
+                let step = _mm256_div_ps(load8(scales.as_ptr().add(first)), levels);
+                let scaled = _mm256_mul_ps(_mm256_mul_ps(_mm256_sub_ps(sums, off), qs), step);
+                _mm256_storeu_ps(out.as_mut_ptr().add(first), scaled);
+                first += 8;
             }
         }
     }
@@ -265,31 +272,6 @@ unsafe fn reduce8_256(h: [__m256; 8]) -> __m256 {
 #[target_feature(enable = "avx512f,avx512bw,avx512vl")]
 unsafe fn widen_codes(mask: __mmask32, at: *const i8) -> __m512i {
     _mm512_cvtepi8_epi16(unsafe { _mm256_maskz_loadu_epi8(mask, at) })
-}
-
-/// Four 16-lane sums -> their four totals, in one shuffle tree.
-///
-/// # Safety
-/// The CPU must have AVX-512F.
-#[target_feature(enable = "avx512f")]
-unsafe fn reduce4(a: [__m512; 4]) -> [f32; 4] {
-    // 512 -> 256: add the halves of each.
-    let half = |v: __m512| {
-        _mm256_add_ps(
-            _mm512_castps512_ps256(v),
-            _mm256_castpd_ps(_mm512_extractf64x4_pd(_mm512_castps_pd(v), 1)),
-        )
-    };
-    let (h0, h1, h2, h3) = (half(a[0]), half(a[1]), half(a[2]), half(a[3]));
-    // Interleave pairwise and add: after two rounds lane groups hold the four sums.
-    let s01 = _mm256_hadd_ps(h0, h1);
-    let s23 = _mm256_hadd_ps(h2, h3);
-    let s = _mm256_hadd_ps(s01, s23); // [r0 r1 r2 r3 | r0 r1 r2 r3] partial
-    let t = _mm_add_ps(_mm256_castps256_ps128(s), _mm256_extractf128_ps(s, 1));
-    let mut sums = [0f32; 4];
-    // SAFETY: `sums` holds four floats.
-    unsafe { _mm_storeu_ps(sums.as_mut_ptr(), t) };
-    sums
 }
 
 /// `out[v] = rows[v] · query` for every row, eight rows per pass (they share each
