@@ -81,30 +81,25 @@ impl Isa {
 
     /// The widest kernel this CPU runs.
     fn widest() -> Isa {
+        #[cfg(target_arch = "x86_64")]
         {
-            #[cfg(target_arch = "x86_64")]
-            {
-                if is_x86_feature_detected!("avx512f") {
-                    if is_x86_feature_detected!("avx512vnni")
-                        && is_x86_feature_detected!("avx512bw")
-                    {
-                        return Isa(Level::Avx512Vnni);
-                    }
-                    if is_x86_feature_detected!("avx512bw") && is_x86_feature_detected!("avx512vl")
-                    {
-                        return Isa(Level::Avx512Bw);
-                    }
-                    return Isa(Level::Avx512);
+            if is_x86_feature_detected!("avx512f") {
+                if is_x86_feature_detected!("avx512vnni") && is_x86_feature_detected!("avx512bw") {
+                    return Isa(Level::Avx512Vnni);
                 }
-                if is_x86_feature_detected!("avx2")
-                    && is_x86_feature_detected!("fma")
-                    && is_x86_feature_detected!("f16c")
-                {
-                    return Isa(Level::Avx2);
+                if is_x86_feature_detected!("avx512bw") && is_x86_feature_detected!("avx512vl") {
+                    return Isa(Level::Avx512Bw);
                 }
+                return Isa(Level::Avx512);
             }
-            Isa(Level::Portable)
+            if is_x86_feature_detected!("avx2")
+                && is_x86_feature_detected!("fma")
+                && is_x86_feature_detected!("f16c")
+            {
+                return Isa(Level::Avx2);
+            }
         }
+        Isa(Level::Portable)
     }
 
     /// Every kernel this CPU can run, widest first (for tests and the benchmark).
