@@ -208,27 +208,12 @@ impl<'a> RasterProjector<'a> {
         let zero = s(0.0);
         use crate::avx::lanes_x8;
         // A group's 24 coordinates, x y z x y z ..., picked apart into one axis each.
-        let pick = |a: i32| {
-            _mm512_setr_epi32(
-                a,
-                a + 3,
-                a + 6,
-                a + 9,
-                a + 12,
-                a + 15,
-                a + 18,
-                a + 21,
-                0,
-                0,
-                0,
-                0,
-                0,
-                0,
-                0,
-                0,
-            )
-        };
-        let axes = [pick(0), pick(1), pick(2)];
+        let axes = [0, 1, 2].map(|a| {
+            let index: [i32; 16] =
+                std::array::from_fn(|i| if i < 8 { a + 3 * i as i32 } else { 0 });
+            // SAFETY: `index` holds sixteen i32.
+            unsafe { _mm512_loadu_si512(index.as_ptr().cast()) }
+        });
         let groups = corners.chunks_exact(8);
         let done = corners.len() - groups.remainder().len();
         for (g, group) in groups.enumerate() {
@@ -363,29 +348,35 @@ mod tests {
                 // for the rest).
                 #[cfg(target_arch = "x86_64")]
                 {
-                    let check = |done: usize, path: &[Option<(usize, u64)>], name: &str| {
-                        assert!(done + 8 > corners.len(), "{name} did {done}");
+                    let check = |done: usize, path: &[Option<(usize, u64)>], width: usize| {
+                        assert_eq!(done, corners.len() / width * width, "{width} at a time");
                         for (i, got) in path.iter().enumerate().take(done) {
-                            assert_eq!(*got, out[i].map(|(p, z)| (p, z.to_bits())), "{name} {i}");
+                            assert_eq!(
+                                *got,
+                                out[i].map(|(p, z)| (p, z.to_bits())),
+                                "{width} at a time, {i}"
+                            );
                         }
                     };
-                    let mut path = vec![None; corners.len()];
-                    let mut record =
-                        |i: usize, pixel: usize, z: f64| path[i] = Some((pixel, z.to_bits()));
-                    if std::is_x86_feature_detected!("avx") {
-                        // SAFETY: the CPU has AVX (checked above).
-                        let done =
-                            unsafe { projector.hits_avx(origin, size, &corners, &mut record) };
-                        check(done, &path, "avx");
-                    }
-                    let mut path = vec![None; corners.len()];
-                    let mut record =
-                        |i: usize, pixel: usize, z: f64| path[i] = Some((pixel, z.to_bits()));
-                    if std::is_x86_feature_detected!("avx512f") {
-                        // SAFETY: the CPU has AVX-512F (checked above).
-                        let done =
-                            unsafe { projector.hits_avx512(origin, size, &corners, &mut record) };
-                        check(done, &path, "avx512");
+                    for width in [4, 8] {
+                        let runs = match width {
+                            4 => std::is_x86_feature_detected!("avx"),
+                            _ => std::is_x86_feature_detected!("avx512f"),
+                        };
+                        if !runs {
+                            continue;
+                        }
+                        let mut path = vec![None; corners.len()];
+                        let mut record =
+                            |i: usize, pixel: usize, z: f64| path[i] = Some((pixel, z.to_bits()));
+                        // SAFETY: the CPU has what the path needs (checked above).
+                        let done = unsafe {
+                            match width {
+                                4 => projector.hits_avx(origin, size, &corners, &mut record),
+                                _ => projector.hits_avx512(origin, size, &corners, &mut record),
+                            }
+                        };
+                        check(done, &path, width);
                     }
                 }
             }

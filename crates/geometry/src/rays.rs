@@ -3,9 +3,9 @@
 //! the level's region, is handed on to be marked.
 //!
 //! Eight pixels at a time with AVX-512, or four with AVX, where the CPU has them, each
-//! one's rays otherwise. Both
-//! do the same f64 operations in the same order (glam's, written out), so they hand on
-//! the same cells; the marks are a set, so the order they come in does not matter.
+//! one's rays otherwise. All do the same f64 operations in the same order (glam's,
+//! written out), so they hand on the same cells; the marks are a set, so the order they
+//! come in does not matter.
 
 use glam::DVec3;
 use lesv_scene::Frame;
