@@ -224,6 +224,9 @@ pub(crate) fn fuse_tile(
             }
         }
     }
+    // The rendered views are gone: their heap goes back before the sums and frames of
+    // fusing, the tile's peak, are allocated.
+    crate::memory::release_freed_memory();
     let per_batch = sub_batch_voxels(dim);
     // Frames go to the backend in groups (see FRAME_GROUP_BYTES), each with its own
     // confidence map read back from the scratch file.

@@ -4,25 +4,47 @@
 
 use std::alloc::{GlobalAlloc, Layout, System};
 
-/// Sets the C allocator (glibc's malloc) up for a process that fuses scenes: one arena
-/// for every thread. Call it once, first thing in `main`, before any thread starts.
-/// [`release_freed_memory`]'s `malloc_trim` cannot shrink the free top of the other
-/// threads' arenas, so the buffers that rayon's workers freed (a pass's hash sets, a
-/// tile's renders and sums) stayed resident into the next tile: the 8x room peaked at
-/// 97-99 MiB, against 87-88 MiB with one arena; the bench room went from 88-89 to
-/// 83-86 MiB and room-200 from 159 to 147 MiB, for no job time that paired runs could
-/// resolve (the room's fastest of 10: 0.824 against 0.829 s). Fusion allocates per
-/// frame, tile or batch, not per sample, so the one arena's lock is rarely contended.
+/// Sets the C allocator (glibc's malloc) up for a process that fuses scenes. Call it
+/// once, first thing in `main`, before any thread starts.
+///
+/// - One arena for every thread: [`release_freed_memory`]'s `malloc_trim` cannot shrink
+///   the free top of the other threads' arenas, so the buffers that rayon's workers freed
+///   (a pass's hash sets, a tile's renders and sums) stayed resident into the next tile:
+///   the 8x room peaked at 97-99 MiB, against 87-88 MiB with one arena; the bench room
+///   went from 88-89 to 83-86 MiB and room-200 from 159 to 147 MiB, for no job time that
+///   paired runs could resolve. Fusion allocates per frame, tile or batch, not per
+///   sample, so the one arena's lock is rarely contended.
+/// - Fixed thresholds, so that memory goes back to the system only where fusion says
+///   ([`release_freed_memory`], at the ends of its stages). By default glibc maps a
+///   block of 128 KiB or more on its own until one such is freed, and hands the heap's
+///   free top back on every `free` that leaves more than twice that: a tile's rendered
+///   views (a few hundred KiB each, a batch of them at a time) came from fresh pages
+///   that the kernel faulted in and cleared, view after view. One `lesv fuse` of
+///   room-200 took 140-240 k page faults; with blocks under [`LARGE`] from the heap and
+///   the heap kept between release points, 80 k; its median job time of 6 paired runs
+///   fell from 8.51 to 7.90 s (kernel time 2.44 -> 1.89 s) and its peak RSS from
+///   142-144 to 136-137 MiB. In `lesv bench` the room peaked at 76 MiB (78 before) and
+///   the 8x room at 79 (81). On a VM whose balloon reports free pages to the host (this
+///   project's machines), a fresh page also costs the host a fault: the kernel's page
+///   clearing was 7 % of the job's CPU time.
 pub fn tune_allocator() {
     #[cfg(all(target_os = "linux", target_env = "gnu"))]
     // SAFETY: mallopt only sets one of malloc's parameters.
     unsafe {
         libc::mallopt(libc::M_ARENA_MAX, 1);
+        libc::mallopt(libc::M_MMAP_THRESHOLD, LARGE as i32);
+        libc::mallopt(libc::M_TRIM_THRESHOLD, KEPT_FREE_TOP as i32);
     }
 }
 
+/// Free heap the C allocator keeps at its top between [`release_freed_memory`] calls: more
+/// than fusion frees between two of them (a batch of rendered views is tens of MiB).
+const KEPT_FREE_TOP: usize = 256 << 20;
+
 /// Hands memory freed so far back to the system (glibc keeps freed pages for reuse, so
-/// a pass's hash sets or a tile's buffers would otherwise stay resident).
+/// a pass's hash sets or a tile's buffers would otherwise stay resident). Fusion calls it
+/// where a stage's buffers are gone and the next stage's differ: after planning, after a
+/// tile's rendering, between tiles and at the end.
 pub(crate) fn release_freed_memory() {
     #[cfg(all(target_os = "linux", target_env = "gnu"))]
     // SAFETY: malloc_trim only returns free heap pages to the kernel.
@@ -257,5 +279,38 @@ mod tests {
             assert!(!q.is_null() && (q as usize).is_multiple_of(1 << 16));
             LargePages.dealloc(q, aligned);
         }
+    }
+
+    /// This thread's minor page faults so far.
+    #[cfg(target_env = "gnu")]
+    fn faults() -> i64 {
+        // SAFETY: all zeros is a valid rusage, and getrusage only writes the one given.
+        let usage = unsafe {
+            let mut usage: libc::rusage = std::mem::zeroed();
+            assert_eq!(libc::getrusage(libc::RUSAGE_THREAD, &mut usage), 0);
+            usage
+        };
+        usage.ru_minflt as i64
+    }
+
+    #[test]
+    #[cfg(target_env = "gnu")]
+    fn a_freed_batch_of_views_is_reused_not_faulted_in_again() {
+        tune_allocator();
+        // A tile's batch of rendered views: blocks of a few hundred KiB, written, then
+        // all freed. glibc's defaults hand the freed top back and fault it in again
+        // for the next batch (32 x 128 pages a batch).
+        let batch = || {
+            let views: Vec<Vec<u8>> = (1..=32).map(|i| vec![i as u8; 512 << 10]).collect();
+            std::hint::black_box(&views);
+        };
+        batch();
+        let before = faults();
+        (0..4).for_each(|_| batch());
+        let again = faults() - before;
+        assert!(
+            again < 1000,
+            "{again} page faults for four batches the heap held"
+        );
     }
 }
