@@ -296,6 +296,26 @@ mod tests {
     #[test]
     #[cfg(target_env = "gnu")]
     fn a_freed_batch_of_views_is_reused_not_faulted_in_again() {
+        // In a process of its own: another test's `malloc_trim` (every fused scene ends
+        // with one) would hand this one's freed heap back between its batches.
+        const CHILD: &str = "LESV_MALLOC_TEST_CHILD";
+        const NAME: &str = "memory::tests::a_freed_batch_of_views_is_reused_not_faulted_in_again";
+        if std::env::var_os(CHILD).is_none() {
+            let out = std::process::Command::new(std::env::current_exe().unwrap())
+                .args(["--exact", NAME, "--test-threads=1"])
+                .env(CHILD, "1")
+                .output()
+                .unwrap();
+            let (stdout, stderr) = (
+                String::from_utf8_lossy(&out.stdout),
+                String::from_utf8_lossy(&out.stderr),
+            );
+            assert!(
+                out.status.success() && stdout.contains("1 passed"),
+                "{stdout}\n{stderr}"
+            );
+            return;
+        }
         tune_allocator();
         // A tile's batch of rendered views: blocks of a few hundred KiB, written, then
         // all freed. glibc's defaults hand the freed top back and fault it in again
