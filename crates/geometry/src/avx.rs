@@ -57,3 +57,15 @@ pub(crate) fn lanes_x8(v: __m512d) -> [f64; 8] {
     unsafe { _mm512_storeu_pd(out.as_mut_ptr(), v) };
     out
 }
+
+/// The vector widths (in f64 lanes) whose AVX paths this CPU runs: 4 with AVX, 8 with
+/// AVX-512F; the tests check each path alone against the scalar one.
+#[cfg(test)]
+pub(crate) fn widths_run_here() -> impl Iterator<Item = usize> {
+    [
+        (4, std::is_x86_feature_detected!("avx")),
+        (8, std::is_x86_feature_detected!("avx512f")),
+    ]
+    .into_iter()
+    .filter_map(|(width, runs)| runs.then_some(width))
+}

@@ -358,18 +358,11 @@ mod tests {
                             );
                         }
                     };
-                    for width in [4, 8] {
-                        let runs = match width {
-                            4 => std::is_x86_feature_detected!("avx"),
-                            _ => std::is_x86_feature_detected!("avx512f"),
-                        };
-                        if !runs {
-                            continue;
-                        }
+                    for width in crate::avx::widths_run_here() {
                         let mut path = vec![None; corners.len()];
                         let mut record =
                             |i: usize, pixel: usize, z: f64| path[i] = Some((pixel, z.to_bits()));
-                        // SAFETY: the CPU has what the path needs (checked above).
+                        // SAFETY: the CPU has what the path needs (`widths_run_here`).
                         let done = unsafe {
                             match width {
                                 4 => projector.hits_avx(origin, size, &corners, &mut record),

@@ -419,17 +419,10 @@ mod tests {
             // Each vector path alone, over its whole groups (`row` took the widest this
             // CPU has, then the others for the rest).
             #[cfg(target_arch = "x86_64")]
-            for width in [4, 8] {
-                let runs = match width {
-                    4 => std::is_x86_feature_detected!("avx"),
-                    _ => std::is_x86_feature_detected!("avx512f"),
-                };
-                if !runs {
-                    continue;
-                }
+            for width in crate::avx::widths_run_here() {
                 let mut got = Vec::new();
                 let mut mark = |cell| got.push(cell);
-                // SAFETY: the CPU has what the path needs (checked above).
+                // SAFETY: the CPU has what the path needs (`widths_run_here`).
                 let done = unsafe {
                     match width {
                         4 => walk.row_avx(&cols, &ray_x, ray_y, &depth, &mut mark),
