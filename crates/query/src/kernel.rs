@@ -265,8 +265,11 @@ fn portable_dot<T: Copy>(row: &[T], query: &[f32], to_f32: impl Fn(T) -> f32) ->
     sum
 }
 
+mod bounds;
 #[cfg(target_arch = "x86_64")]
 mod x86;
+
+pub use bounds::{SCORE_BLOCK, scan_bounds};
 
 #[cfg(test)]
 mod tests {

@@ -6,7 +6,8 @@ use std::sync::atomic::{AtomicU32, Ordering};
 
 use rayon::prelude::*;
 
-use crate::similarity::{Bounds, Ranked};
+use crate::kernel::{self, Isa};
+use crate::similarity::Ranked;
 
 /// Candidates of a streaming scan. With a `top_k`, `cut` is a lower bound of the k-th
 /// best score seen (so most voxels are rejected with one comparison) and the pool is
@@ -84,18 +85,16 @@ impl<'a> Pool<'a> {
 
     /// Offers the scores of the voxels `first..first + scores.len()`.
     pub(crate) fn offer(&mut self, first: usize, scores: &[f32]) {
-        // Blocks of scores pass through one vector sweep that widens the range and finds
-        // the block's best; only a block whose best reaches the bar is looked at score by
-        // score (a compare and branch per score cost a tenth of the scan at D = 64).
-        const BLOCK: usize = 64;
-        let mut bounds = Bounds::default();
+        // One vector sweep widens the range and finds each block's best; only a block
+        // whose best reaches the bar is looked at score by score (a compare and branch
+        // per score cost a tenth of the scan at D = 64).
         self.cut = self.cut.max(self.shared.get());
-        for (b, block) in scores.chunks(BLOCK).enumerate() {
-            if bounds.add(block) >= self.bar() {
-                self.take(first + b * BLOCK, block);
+        let (lo, hi) = kernel::scan_bounds(Isa::detect(), scores, |start, best| {
+            if best >= self.bar() {
+                let block = &scores[start..scores.len().min(start + kernel::SCORE_BLOCK)];
+                self.take(first + start, block);
             }
-        }
-        let (lo, hi) = bounds.finish();
+        });
         self.lo = self.lo.min(lo);
         self.hi = self.hi.max(hi);
     }

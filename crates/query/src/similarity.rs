@@ -291,70 +291,7 @@ fn score_rows(
 
 /// (min, max) of `scores`, NaN ignored.
 pub(crate) fn range(scores: &[f32]) -> (f32, f32) {
-    let mut bounds = Bounds::default();
-    bounds.add(scores);
-    bounds.finish()
-}
-
-const LANES: usize = 8;
-
-/// The running (min, max) of scores, NaN ignored, in eight lanes so the compiler keeps
-/// them in vector registers (one loop-carried pair per score cost more than the dot
-/// products at small D; sixteen spilled the build's sixteen SSE registers). Each bound is
-/// a compare-and-select, `if v < lo { v }`, one `minps` per four lanes on x86, where
-/// `f32::min`'s NaN rules take three instructions.
-pub(crate) struct Bounds {
-    lo: [f32; LANES],
-    hi: [f32; LANES],
-}
-
-impl Default for Bounds {
-    fn default() -> Self {
-        Bounds {
-            lo: [f32::INFINITY; LANES],
-            hi: [f32::NEG_INFINITY; LANES],
-        }
-    }
-}
-
-impl Bounds {
-    /// Widens the bounds by `scores` and returns their best (NaN ignored; -inf when
-    /// there is none), so a caller can skip a block no score of which can be chosen.
-    #[inline]
-    pub(crate) fn add(&mut self, scores: &[f32]) -> f32 {
-        let mut best = [f32::NEG_INFINITY; LANES];
-        let mut groups = scores.chunks_exact(LANES);
-        let mut sweep = |group: &[f32]| {
-            for l in 0..LANES {
-                let v = group[l];
-                self.lo[l] = if v < self.lo[l] { v } else { self.lo[l] };
-                best[l] = if v > best[l] { v } else { best[l] };
-            }
-        };
-        for group in &mut groups {
-            sweep(group);
-        }
-        // The last few through a copy padded with NaN, which both bounds ignore, so
-        // every score takes the one vector path.
-        let rest = groups.remainder();
-        if !rest.is_empty() {
-            let mut padded = [f32::NAN; LANES];
-            padded[..rest.len()].copy_from_slice(rest);
-            sweep(&padded);
-        }
-        for (hi, &b) in self.hi.iter_mut().zip(&best) {
-            *hi = if b > *hi { b } else { *hi };
-        }
-        best.iter()
-            .fold(f32::NEG_INFINITY, |m, &v| if v > m { v } else { m })
-    }
-
-    pub(crate) fn finish(&self) -> (f32, f32) {
-        (
-            self.lo.iter().copied().fold(f32::INFINITY, f32::min),
-            self.hi.iter().copied().fold(f32::NEG_INFINITY, f32::max),
-        )
-    }
+    kernel::scan_bounds(Isa::detect(), scores, |_, _| {})
 }
 
 /// Global voxel indices chosen by `selection` from materialised scores: best first when

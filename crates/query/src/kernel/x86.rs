@@ -287,6 +287,8 @@ pub unsafe fn dot_rows_one_query_avx512(rows: FeatureRows<'_>, query: &[f32], ou
     let count = rows.len();
     let blocks = dim / 16;
     let q = query.as_ptr();
+    // f16 rows of whole blocks need neither tails nor scales: their sums go straight out.
+    let whole_f16 = matches!(rows, FeatureRows::F16 { .. }) && dim.is_multiple_of(16);
     let mut v = 0;
     // A pass's rows are one contiguous run of bytes: prefetch each of its lines a
     // fixed distance ahead, as the one-row kernels do (at small D the hardware
@@ -331,15 +333,21 @@ pub unsafe fn dot_rows_one_query_avx512(rows: FeatureRows<'_>, query: &[f32], ou
                     }
                 }
             }
-            let mut sums = [0f32; PASS];
-            _mm256_storeu_ps(sums.as_mut_ptr(), reduce8(acc));
-            add_tails(rows, v, blocks * 16, query, &mut sums);
-            if let FeatureRows::Int8 { scales, .. } = rows {
-                for (r, sum) in sums.iter_mut().enumerate() {
-                    *sum *= scales[v + r] / 127.0;
+            let sums = reduce8(acc);
+            if whole_f16 {
+                // SAFETY: `v + PASS <= count`, the length of `out`.
+                _mm256_storeu_ps(out.as_mut_ptr().add(v), sums);
+            } else {
+                let mut sums_out = [0f32; PASS];
+                _mm256_storeu_ps(sums_out.as_mut_ptr(), sums);
+                add_tails(rows, v, blocks * 16, query, &mut sums_out);
+                if let FeatureRows::Int8 { scales, .. } = rows {
+                    for (r, sum) in sums_out.iter_mut().enumerate() {
+                        *sum *= scales[v + r] / 127.0;
+                    }
                 }
+                out[v..v + PASS].copy_from_slice(&sums_out);
             }
-            out[v..v + PASS].copy_from_slice(&sums);
             v += PASS;
         }
         // The last rows one at a time.
