@@ -3,6 +3,7 @@
 //! leaves, allocated where depth samples land at the level their footprint asks for.
 
 use glam::DVec3;
+use itertools::{EitherOrBoth, Itertools};
 use lesv_scene::{DepthMap, Frame};
 use lesv_volume::{RootCube, VoxelKey};
 use rayon::prelude::*;
@@ -178,18 +179,31 @@ pub(crate) fn allocate_leaves(
     // alone: a second pass over the frames would project every pixel again to get the
     // same cells (`locate` at a coarser level is the finest cell shifted, exactly: the
     // levels' edges differ by powers of two).
-    // FxHash: the keys are already well-mixed integers, and SipHash was most of this pass.
-    let mut samples: FxHashSet<u64> = FxHashSet::default();
+    // The sample keys are one sorted, distinct list that each group of frames' own
+    // (sorted, distinct) keys merge into: a stream through memory, where a hash set of
+    // them missed the cache on nearly every insert (room-200: 7.3 M keys offered, 740 k
+    // distinct, 0.39 s of the pass on one core).
+    // FxHash for the blocked ancestors: the keys are already well-mixed integers, and
+    // SipHash was most of this pass.
+    let mut samples: Vec<u64> = Vec::new();
+    let mut merged: Vec<u64> = Vec::new();
     let mut blocked: FxHashSet<u64> = FxHashSet::default();
     let sample = |frame: &Frame, p: DVec3, z: f32| {
         root.locate(p, level)
             .map(|cell| sample_key(cell, wanted_level(z, frame)))
     };
     for_each_frame_keys(store, Stage::PlanningOctree, run, sample, |found| {
-        for key in found {
-            if !samples.insert(key) {
-                continue;
-            }
+        merged.clear();
+        merged.reserve(samples.len() + found.len());
+        for entry in samples.iter().merge_join_by(&found, |a, b| a.cmp(b)) {
+            let key = match entry {
+                EitherOrBoth::Left(&key) | EitherOrBoth::Both(&key, _) => {
+                    merged.push(key);
+                    continue;
+                }
+                EitherOrBoth::Right(&key) => key,
+            };
+            merged.push(key);
             let (cell, wanted) = split_sample_key(key, level);
             // Every strict ancestor of a wanted voxel must not be a leaf. Walk up from
             // the parent; an ancestor already blocked has its own ancestors blocked too
@@ -200,6 +214,7 @@ pub(crate) fn allocate_leaves(
                 }
             }
         }
+        std::mem::swap(&mut samples, &mut merged);
     })?;
     frame_progress(run, Stage::AllocatingVoxels, 0, 1)?;
     // A sample's leaf: the voxel it asks for, or the first finer one not blocked.
@@ -210,7 +225,7 @@ pub(crate) fn allocate_leaves(
         }
         coarser(cell, at).encode()
     };
-    let samples: Vec<u64> = samples.into_iter().collect();
+    drop(merged);
     let mut keys: Vec<u64> = samples.par_iter().map(leaf).collect();
     drop((samples, blocked));
     keys.par_sort_unstable();
@@ -268,9 +283,9 @@ pub(crate) fn frame_progress(
 }
 
 /// `key(frame, world point, z)` of every valid depth pixel of every frame
-/// ([`depth_point_keys`]), handed to `consume` frame by frame in order. `consume` fills
-/// a set, which is serial: the next group's keys are found (a frame a core) while it
-/// takes the last group's.
+/// ([`depth_point_keys`]), handed to `consume` a group of frames at a time, in order, as
+/// one sorted list without repeats. `consume` is serial: the next group's keys are
+/// found and merged (a frame a core) while it takes the last group's.
 fn for_each_frame_keys(
     store: &mut FrameStore,
     stage: Stage,
@@ -278,18 +293,18 @@ fn for_each_frame_keys(
     key: impl Fn(&Frame, DVec3, f32) -> Option<u64> + Sync,
     mut consume: impl FnMut(Vec<u64>) + Send,
 ) -> Result<(), FusionError> {
-    let mut pending: Vec<Vec<u64>> = Vec::new();
+    let mut pending: Option<Vec<u64>> = None;
     for_each_frame_group(store, stage, run, |frames, depths| {
-        let last = std::mem::take(&mut pending);
+        let last = pending.take();
         let (keys, ()) = rayon::join(
             || {
                 (frames.par_iter().zip(depths))
                     .map(|(frame, depth)| depth_point_keys(frame, depth, |p, z| key(frame, p, z)))
-                    .collect()
+                    .reduce(Vec::new, |a, b| a.into_iter().merge(b).dedup().collect())
             },
             || last.into_iter().for_each(&mut consume),
         );
-        pending = keys;
+        pending = Some(keys);
     })?;
     pending.into_iter().for_each(consume);
     Ok(())
