@@ -37,6 +37,20 @@ impl FusedColumns {
         self.weight.reserve_exact(voxels);
     }
 
+    /// Empties the columns but keeps their memory: the next shard's rows go into pages
+    /// already mapped. Fresh ones cost a page clearing each, and on room-200 (D = 256)
+    /// filling each new shard's f16 rows took 60-69 ms of a tile's serial hand-over for
+    /// that alone.
+    fn clear(&mut self) {
+        self.keys.clear();
+        self.geometry.clear();
+        self.colour.clear();
+        self.feature.clear();
+        self.weight.clear();
+        self.density.clear();
+        self.sh.clear();
+    }
+
     /// Writes the gathered voxels as one shard (none when empty) and starts again;
     /// returns how many it wrote.
     fn write(
@@ -64,7 +78,7 @@ impl FusedColumns {
             },
             weight: &self.weight,
         })?;
-        *self = FusedColumns::default();
+        self.clear();
         Ok(count)
     }
 }
@@ -105,7 +119,8 @@ impl<'a> ShardGatherer<'a> {
     }
 
     /// Before a tile: voxels gathered from earlier tiles are written now, unless few, so
-    /// that they are not held through this tile's geometry (the peak of a tile's memory).
+    /// that they are not held through this tile's geometry (the peak of a tile's memory;
+    /// the columns' emptied memory is, see `FusedColumns::clear`).
     pub fn write_before_tile(&mut self) -> Result<(), FusionError> {
         if self.pending.keys.len() >= self.batch.div_ceil(8) {
             let coefficients = self.coefficients();
