@@ -34,6 +34,14 @@ enum Level {
     Avx512Vnni,
 }
 
+/// Which vector unit a kernel runs on: every AVX-512 level shares the float kernels.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+enum Unit {
+    Portable,
+    Avx2,
+    Avx512,
+}
+
 /// Names a widest kernel to use (`portable`, `avx2+f16c+fma`, `avx512f`, `avx512f+bw`,
 /// `avx512f+vnni`, as [`Isa::name`] gives them): with it, one machine times every kernel
 /// below its own (`lesv bench`); the detected one still caps it.
@@ -117,6 +125,15 @@ impl Isa {
         Isa(Level::Portable)
     }
 
+    /// The vector unit this level's float kernels use (the integer extensions aside).
+    fn unit(self) -> Unit {
+        match self.0 {
+            Level::Avx512 | Level::Avx512Bw | Level::Avx512Vnni => Unit::Avx512,
+            Level::Avx2 => Unit::Avx2,
+            Level::Portable => Unit::Portable,
+        }
+    }
+
     pub fn name(self) -> &'static str {
         match self.0 {
             Level::Portable => "portable",
@@ -183,7 +200,7 @@ pub fn dot_rows(isa: Isa, rows: FeatureRows<'_>, queries: &[f32], out: &mut [f32
         return;
     }
     #[cfg(target_arch = "x86_64")]
-    if matches!(isa.0, Level::Avx512 | Level::Avx512Bw | Level::Avx512Vnni) && q == 1 && dim < 256 {
+    if isa.unit() == Unit::Avx512 && q == 1 && dim < 256 {
         // One query (the common case): eight rows at a time share each query load and
         // their reductions, so the per-row fixed cost stops showing at small D.
         // SAFETY: `isa` was detected, so the CPU has AVX-512F; lengths checked above.
@@ -216,15 +233,13 @@ pub fn dot_rows(isa: Isa, rows: FeatureRows<'_>, queries: &[f32], out: &mut [f32
 
 #[inline]
 fn dot_f16(isa: Isa, row: &[f16], query: &[f32], scratch: &mut Vec<f32>) -> f32 {
-    match isa.0 {
+    match isa.unit() {
         // SAFETY: only detection makes an `Isa`, so the CPU has the features; the kernels
         // read min(row, query) lanes.
         #[cfg(target_arch = "x86_64")]
-        Level::Avx512 | Level::Avx512Bw | Level::Avx512Vnni => unsafe {
-            x86::dot_f16_avx512(row, query)
-        },
+        Unit::Avx512 => unsafe { x86::dot_f16_avx512(row, query) },
         #[cfg(target_arch = "x86_64")]
-        Level::Avx2 => unsafe { x86::dot_f16_avx2(row, query) },
+        Unit::Avx2 => unsafe { x86::dot_f16_avx2(row, query) },
         _ => {
             use half::slice::HalfFloatSliceExt;
             scratch.resize(row.len(), 0.0);
@@ -236,14 +251,12 @@ fn dot_f16(isa: Isa, row: &[f16], query: &[f32], scratch: &mut Vec<f32>) -> f32 
 
 #[inline]
 fn dot_i8(isa: Isa, row: &[i8], query: &[f32]) -> f32 {
-    match isa.0 {
+    match isa.unit() {
         // SAFETY: as in `dot_f16`.
         #[cfg(target_arch = "x86_64")]
-        Level::Avx512 | Level::Avx512Bw | Level::Avx512Vnni => unsafe {
-            x86::dot_i8_avx512(row, query)
-        },
+        Unit::Avx512 => unsafe { x86::dot_i8_avx512(row, query) },
         #[cfg(target_arch = "x86_64")]
-        Level::Avx2 => unsafe { x86::dot_i8_avx2(row, query) },
+        Unit::Avx2 => unsafe { x86::dot_i8_avx2(row, query) },
         _ => portable_dot(row, query, |c| c as f32),
     }
 }

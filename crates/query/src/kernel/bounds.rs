@@ -8,7 +8,7 @@
 //! for the low one), which is exactly what `maxps` / `minps` do with `v` as the first
 //! operand, so each version gives the portable one's answer (up to the sign of a zero).
 
-use super::{Isa, Level};
+use super::{Isa, Unit};
 
 /// Scores a block holds: the unit the pool takes in or skips at once.
 pub const SCORE_BLOCK: usize = 64;
@@ -37,15 +37,13 @@ pub fn scan_bounds(isa: Isa, scores: &[f32], mut on_block: impl FnMut(usize, f32
 /// Each block's best into `maxima` (one per block), and the window's (min, max).
 fn window_bounds(isa: Isa, window: &[f32], maxima: &mut [f32]) -> (f32, f32) {
     debug_assert_eq!(maxima.len(), window.len().div_ceil(SCORE_BLOCK));
-    match isa.0 {
+    match isa.unit() {
         // SAFETY: only detection makes an `Isa`, so the CPU has what the kernel needs;
         // they read `window` through its own length and write one best per block.
         #[cfg(target_arch = "x86_64")]
-        Level::Avx512 | Level::Avx512Bw | Level::Avx512Vnni => unsafe {
-            x86::window_bounds_avx512(window, maxima)
-        },
+        Unit::Avx512 => unsafe { x86::window_bounds_avx512(window, maxima) },
         #[cfg(target_arch = "x86_64")]
-        Level::Avx2 => unsafe { x86::window_bounds_avx2(window, maxima) },
+        Unit::Avx2 => unsafe { x86::window_bounds_avx2(window, maxima) },
         _ => portable_window_bounds(window, maxima),
     }
 }
