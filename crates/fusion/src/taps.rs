@@ -102,21 +102,79 @@ pub fn taps<T>(
 /// three; `.cargo/config.toml`). The fusion step's inner loop: four feature rows into
 /// one voxel's sums per sample. Both paths widen each value exactly; they differ only
 /// by FMA's rounding.
+/// With AVX-512 (a core with whole 512-bit units: AMD Zen 5, Intel since Skylake-SP),
+/// sixteen lanes at a time, each lane doing the same fused operations in the same order
+/// as the eight-lane path's, so the sums are the same bits.
 #[inline]
 pub fn add_taps(map: &FeatureMap<f16>, taps: BilinearTaps, weight: f32, out: &mut [f32]) {
     #[cfg(target_arch = "x86_64")]
-    if std::is_x86_feature_detected!("avx2")
-        && std::is_x86_feature_detected!("fma")
-        && std::is_x86_feature_detected!("f16c")
-    {
+    if let Some(unit) = blend_unit() {
         let rows = taps.cells.map(|(r, c)| map.cell(r, c));
         let weights = taps.weights.map(|w| w * weight);
-        // SAFETY: the CPU has AVX2, FMA and F16C (checked above); the rows and `out`
-        // are slices, read and written within their lengths.
-        unsafe { blend_f16_avx2(weights, rows, out) };
+        // SAFETY: `blend_unit` found what each kernel needs on this CPU; the rows and
+        // `out` are slices, read and written within their lengths.
+        unsafe {
+            match unit {
+                BlendUnit::Avx512 => blend_f16_avx512(weights, rows, out),
+                BlendUnit::Avx2 => blend_f16_avx2(weights, rows, out),
+            }
+        };
         return;
     }
     map.add_taps(taps, weight, out);
+}
+
+/// The vector blend this CPU runs, if any.
+#[cfg(target_arch = "x86_64")]
+#[derive(Clone, Copy)]
+enum BlendUnit {
+    Avx512,
+    Avx2,
+}
+
+/// Detected once: the blend runs for every sample of a fusion.
+#[cfg(target_arch = "x86_64")]
+fn blend_unit() -> Option<BlendUnit> {
+    static UNIT: std::sync::OnceLock<Option<BlendUnit>> = std::sync::OnceLock::new();
+    *UNIT.get_or_init(|| {
+        let avx2 = std::is_x86_feature_detected!("avx2")
+            && std::is_x86_feature_detected!("fma")
+            && std::is_x86_feature_detected!("f16c");
+        if avx2 && std::is_x86_feature_detected!("avx512f") {
+            Some(BlendUnit::Avx512)
+        } else {
+            avx2.then_some(BlendUnit::Avx2)
+        }
+    })
+}
+
+/// [`blend_f16_avx2`] sixteen lanes at a time, the last eight-lane block and the scalar
+/// rest through it (the same operations per element as it does alone).
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f,avx2,fma,f16c")]
+unsafe fn blend_f16_avx512(weights: [f32; 4], rows: [&[f16]; 4], out: &mut [f32]) {
+    use std::arch::x86_64::*;
+    let n = rows.iter().map(|r| r.len()).fold(out.len(), usize::min);
+    let w = weights.map(|w| _mm512_set1_ps(w));
+    let mut i = 0;
+    while i + 16 <= n {
+        // SAFETY: i + 16 <= n, which no slice is shorter than; sixteen f16 are 32 bytes
+        // (`vlddqu`: the build's tuning would split a plain unaligned 256-bit load).
+        unsafe {
+            let mut acc = _mm512_loadu_ps(out.as_ptr().add(i));
+            for t in 0..4 {
+                let row = _mm256_lddqu_si256(rows[t].as_ptr().add(i).cast());
+                acc = _mm512_fmadd_ps(w[t], _mm512_cvtph_ps(row), acc);
+            }
+            _mm512_storeu_ps(out.as_mut_ptr().add(i), acc);
+        }
+        i += 16;
+    }
+    if i < n {
+        // SAFETY: the CPU has what the AVX2 kernel needs (enabled above); the slices
+        // from `i` are within their lengths.
+        unsafe { blend_f16_avx2(weights, rows.map(|r| &r[i..]), &mut out[i..]) };
+    }
 }
 
 /// `out[i] += sum_t weights[t] * rows[t][i]` over `min` of the lengths.
@@ -170,7 +228,7 @@ mod tests {
 
     #[test]
     fn the_simd_blend_equals_the_plain_one_at_every_width() {
-        for dim in [1, 7, 8, 64, 67, 256] {
+        for dim in [1, 7, 8, 15, 16, 17, 24, 31, 64, 67, 256] {
             let map = FeatureMap {
                 width: 3,
                 height: 2,
@@ -183,6 +241,23 @@ mod tests {
             let (mut plain, mut fast) = (vec![0.5; dim], vec![0.5; dim]);
             map.add_taps(taps, 0.7, &mut plain);
             add_taps(&map, taps, 0.7, &mut fast);
+            // The sixteen-lane kernel gives the eight-lane one's bits, tails included.
+            #[cfg(target_arch = "x86_64")]
+            if let Some(BlendUnit::Avx512) = blend_unit() {
+                let rows = taps.cells.map(|(r, c)| map.cell(r, c));
+                let weights = taps.weights.map(|w| w * 0.7);
+                let (mut eight, mut sixteen) = (vec![0.5; dim], vec![0.5; dim]);
+                // SAFETY: `blend_unit` found AVX-512F, AVX2, FMA and F16C.
+                unsafe {
+                    blend_f16_avx2(weights, rows, &mut eight);
+                    blend_f16_avx512(weights, rows, &mut sixteen);
+                }
+                assert_eq!(
+                    eight.iter().map(|v| v.to_bits()).collect::<Vec<_>>(),
+                    sixteen.iter().map(|v| v.to_bits()).collect::<Vec<_>>(),
+                    "D = {dim}"
+                );
+            }
             for (a, b) in plain.iter().zip(&fast) {
                 assert!(
                     (a - b).abs() <= 1e-5 * a.abs().max(1.0),
