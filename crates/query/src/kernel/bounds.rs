@@ -55,12 +55,14 @@ fn portable_window_bounds(window: &[f32], maxima: &mut [f32]) -> (f32, f32) {
     let mut hi = [f32::NEG_INFINITY; LANES];
     for (block, slot) in window.chunks(SCORE_BLOCK).zip(maxima.iter_mut()) {
         let mut best = [f32::NEG_INFINITY; LANES];
-        for group in block.chunks(LANES) {
-            // A short group is padded with NaN, which both bounds ignore.
-            let mut padded = [f32::NAN; LANES];
-            padded[..group.len()].copy_from_slice(group);
+        let groups = block.chunks_exact(LANES);
+        // A short last group is padded with NaN, which both bounds ignore.
+        let mut padded = [f32::NAN; LANES];
+        padded[..groups.remainder().len()].copy_from_slice(groups.remainder());
+        let rest = (!groups.remainder().is_empty()).then_some(&padded[..]);
+        for group in groups.chain(rest) {
             for l in 0..LANES {
-                let v = padded[l];
+                let v = group[l];
                 lo[l] = if v < lo[l] { v } else { lo[l] };
                 best[l] = if v > best[l] { v } else { best[l] };
             }
@@ -119,11 +121,14 @@ mod x86 {
         let mut hi = _mm256_set1_ps(f32::NEG_INFINITY);
         for (block, slot) in window.chunks(SCORE_BLOCK).zip(maxima.iter_mut()) {
             let mut best = _mm256_set1_ps(f32::NEG_INFINITY);
-            for group in block.chunks(8) {
-                let mut padded = [f32::NAN; 8];
-                padded[..group.len()].copy_from_slice(group);
-                // SAFETY: `padded` holds eight floats.
-                let v = unsafe { _mm256_loadu_ps(padded.as_ptr()) };
+            let groups = block.chunks_exact(8);
+            // The last few through a copy padded with NaN, which both bounds ignore.
+            let mut padded = [f32::NAN; 8];
+            padded[..groups.remainder().len()].copy_from_slice(groups.remainder());
+            let rest = (!groups.remainder().is_empty()).then_some(&padded[..]);
+            for group in groups.chain(rest) {
+                // SAFETY: every group holds eight floats.
+                let v = unsafe { _mm256_loadu_ps(group.as_ptr()) };
                 lo = _mm256_min_ps(v, lo);
                 best = _mm256_max_ps(v, best);
             }
