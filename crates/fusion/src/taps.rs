@@ -102,6 +102,7 @@ pub fn taps<T>(
 /// three; `.cargo/config.toml`). The fusion step's inner loop: four feature rows into
 /// one voxel's sums per sample. Both paths widen each value exactly; they differ only
 /// by FMA's rounding.
+///
 /// With AVX-512 (a core with whole 512-bit units: AMD Zen 5, Intel since Skylake-SP),
 /// sixteen lanes at a time, each lane doing the same fused operations in the same order
 /// as the eight-lane path's, so the sums are the same bits.

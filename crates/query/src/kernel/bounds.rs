@@ -55,18 +55,13 @@ fn portable_window_bounds(window: &[f32], maxima: &mut [f32]) -> (f32, f32) {
     let mut hi = [f32::NEG_INFINITY; LANES];
     for (block, slot) in window.chunks(SCORE_BLOCK).zip(maxima.iter_mut()) {
         let mut best = [f32::NEG_INFINITY; LANES];
-        let groups = block.chunks_exact(LANES);
-        // A short last group is padded with NaN, which both bounds ignore.
-        let mut padded = [f32::NAN; LANES];
-        padded[..groups.remainder().len()].copy_from_slice(groups.remainder());
-        let rest = (!groups.remainder().is_empty()).then_some(&padded[..]);
-        for group in groups.chain(rest) {
+        for_each_group_of_8(block, |group| {
             for l in 0..LANES {
                 let v = group[l];
                 lo[l] = if v < lo[l] { v } else { lo[l] };
                 best[l] = if v > best[l] { v } else { best[l] };
             }
-        }
+        });
         *slot = best
             .iter()
             .fold(f32::NEG_INFINITY, |m, &v| if v > m { v } else { m });
@@ -80,6 +75,22 @@ fn portable_window_bounds(window: &[f32], maxima: &mut [f32]) -> (f32, f32) {
         hi.iter()
             .fold(f32::NEG_INFINITY, |m, &v| if v > m { v } else { m }),
     )
+}
+
+/// `visit(group)` for each eight scores of `block` in order, a short last group padded
+/// with NaN, which both bounds ignore (so every score takes the one vector path).
+#[inline(always)]
+fn for_each_group_of_8(block: &[f32], mut visit: impl FnMut(&[f32; 8])) {
+    let groups = block.chunks_exact(8);
+    let rest = groups.remainder();
+    for group in groups {
+        visit(group.try_into().expect("chunks of eight"));
+    }
+    if !rest.is_empty() {
+        let mut padded = [f32::NAN; 8];
+        padded[..rest.len()].copy_from_slice(rest);
+        visit(&padded);
+    }
 }
 
 #[cfg(target_arch = "x86_64")]
@@ -121,17 +132,12 @@ mod x86 {
         let mut hi = _mm256_set1_ps(f32::NEG_INFINITY);
         for (block, slot) in window.chunks(SCORE_BLOCK).zip(maxima.iter_mut()) {
             let mut best = _mm256_set1_ps(f32::NEG_INFINITY);
-            let groups = block.chunks_exact(8);
-            // The last few through a copy padded with NaN, which both bounds ignore.
-            let mut padded = [f32::NAN; 8];
-            padded[..groups.remainder().len()].copy_from_slice(groups.remainder());
-            let rest = (!groups.remainder().is_empty()).then_some(&padded[..]);
-            for group in groups.chain(rest) {
-                // SAFETY: every group holds eight floats.
+            super::for_each_group_of_8(block, |group| {
+                // SAFETY: a group is eight floats.
                 let v = unsafe { _mm256_loadu_ps(group.as_ptr()) };
                 lo = _mm256_min_ps(v, lo);
                 best = _mm256_max_ps(v, best);
-            }
+            });
             hi = _mm256_max_ps(best, hi);
             *slot = horizontal(best, |a, b| _mm_max_ps(a, b));
         }
