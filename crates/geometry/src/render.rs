@@ -407,38 +407,56 @@ impl MeshRaster {
 pub fn confidence(mesh_depth: &[f32], depth: &DepthMap, scale: f32, sigma: f64) -> Vec<u8> {
     debug_assert_eq!(mesh_depth.len(), depth.data.len());
     let inv = 1.0 / (2.0 * sigma);
-    let mut conf: Vec<Option<u8>> = mesh_depth
+    // One pass writes each pixel's confidence and counts the known ones by value (a
+    // u8's median is where the counts pass half): no list of them to select from, and
+    // no second list of optional values. A pixel the mesh has no depth for holds 0
+    // until a second pass, only where there are such pixels, gives it the median.
+    let mut counts = [0u32; 256];
+    let mut unknown = false;
+    let mut conf: Vec<u8> = mesh_depth
         .iter()
         .zip(&depth.data)
         .map(|(&m, &d)| {
-            let d = d * scale;
-            if !d.is_finite() {
-                Some(0)
+            let scaled = d * scale;
+            if !scaled.is_finite() {
+                // Known, as 0, where the mesh and the unscaled depth both are.
+                counts[0] += u32::from(m.is_finite() && d.is_finite());
+                0
             } else if !m.is_finite() {
-                None
+                unknown = true;
+                0
             } else {
                 // Rounds to 0 beyond |D_mesh - D| = 2 sigma ln 510 (6.2 x 2 sigma; 16 cm at
                 // the defaults): such a pixel contributes nothing, and a voxel that only
                 // such pixels see gets no weight and is dropped as an outlier (flying
                 // pixels, noise). On the noisy room this pruning is most of the gain.
-                Some(((-((m - d).abs() as f64) * inv).exp() * 255.0).round() as u8)
+                let c = ((-((m - scaled).abs() as f64) * inv).exp() * 255.0).round() as u8;
+                counts[c as usize] += 1;
+                c
             }
         })
         .collect();
-    let mut known: Vec<u8> = mesh_depth
-        .iter()
-        .zip(&depth.data)
-        .zip(&conf)
-        .filter(|((m, d), _)| m.is_finite() && d.is_finite())
-        .filter_map(|(_, c)| *c)
-        .collect();
-    let median = if known.is_empty() {
-        255
-    } else {
-        let mid = known.len() / 2;
-        *known.select_nth_unstable(mid).1
-    };
-    conf.iter_mut().map(|c| c.unwrap_or(median)).collect()
+    if unknown {
+        let known: u32 = counts.iter().sum();
+        let median = if known == 0 {
+            255
+        } else {
+            // The value at sorted position known / 2.
+            let mut below = 0;
+            (0..=255u8)
+                .find(|&c| {
+                    below += counts[c as usize];
+                    below > known / 2
+                })
+                .expect("the counts add up to known")
+        };
+        for ((c, &m), &d) in conf.iter_mut().zip(mesh_depth).zip(&depth.data) {
+            if !m.is_finite() && (d * scale).is_finite() {
+                *c = median;
+            }
+        }
+    }
+    conf
 }
 
 /// How one view's depth agrees with the mesh rendered into it.
@@ -510,6 +528,85 @@ mod tests {
     use glam::DVec3;
 
     use super::*;
+
+    /// [`confidence`] as first written: each pixel's optional value, then the median of
+    /// the known ones by selection.
+    fn confidence_reference(
+        mesh_depth: &[f32],
+        depth: &DepthMap,
+        scale: f32,
+        sigma: f64,
+    ) -> Vec<u8> {
+        let inv = 1.0 / (2.0 * sigma);
+        let mut conf: Vec<Option<u8>> = mesh_depth
+            .iter()
+            .zip(&depth.data)
+            .map(|(&m, &d)| {
+                let d = d * scale;
+                if !d.is_finite() {
+                    Some(0)
+                } else if !m.is_finite() {
+                    None
+                } else {
+                    Some(((-((m - d).abs() as f64) * inv).exp() * 255.0).round() as u8)
+                }
+            })
+            .collect();
+        let mut known: Vec<u8> = mesh_depth
+            .iter()
+            .zip(&depth.data)
+            .zip(&conf)
+            .filter(|((m, d), _)| m.is_finite() && d.is_finite())
+            .filter_map(|(_, c)| *c)
+            .collect();
+        let median = if known.is_empty() {
+            255
+        } else {
+            let mid = known.len() / 2;
+            *known.select_nth_unstable(mid).1
+        };
+        conf.iter_mut().map(|c| c.unwrap_or(median)).collect()
+    }
+
+    #[test]
+    fn confidence_is_its_first_form_on_every_kind_of_pixel() {
+        // Mesh and sensor depths near each other, holes in either, infinities, and scales
+        // that keep, shift and overflow the depth; the lengths give both parities of the
+        // known count.
+        let mut seed = 0x9e37_79b9_7f4a_7c15u64;
+        let mut next = move || {
+            seed ^= seed << 13;
+            seed ^= seed >> 7;
+            seed ^= seed << 17;
+            seed
+        };
+        for (case, len) in [0usize, 1, 2, 7, 64, 999, 4096].into_iter().enumerate() {
+            for &(scale, sigma) in &[(1.0f32, 0.0075), (1.03, 0.02), (f32::MAX, 0.01), (0.0, 0.1)] {
+                for holes in [0u64, 3, 50, 100] {
+                    let mut pick = |base: f32| -> f32 {
+                        let r = next();
+                        match r % 100 {
+                            x if x < holes / 2 => f32::NAN,
+                            x if x < holes / 2 + 1 && holes > 0 => f32::INFINITY,
+                            _ => base + ((r >> 8) % 1000) as f32 * 1e-4,
+                        }
+                    };
+                    let mesh: Vec<f32> = (0..len).map(|_| pick(2.0)).collect();
+                    let data: Vec<f32> = (0..len).map(|_| pick(2.02)).collect();
+                    let depth = DepthMap {
+                        width: len as u32,
+                        height: 1,
+                        data,
+                    };
+                    assert_eq!(
+                        confidence(&mesh, &depth, scale, sigma),
+                        confidence_reference(&mesh, &depth, scale, sigma),
+                        "case {case}: {len} pixels, scale {scale}, sigma {sigma}, holes {holes}%"
+                    );
+                }
+            }
+        }
+    }
 
     /// Two triangles: the square [0, 1]^2 at z = 0.5.
     fn unit_square() -> Mesh {
