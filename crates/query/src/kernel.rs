@@ -371,6 +371,9 @@ mod tests {
                 (13, 256),
                 (6, 1152),
                 (17, 1152),
+                // Whole passes of rows whose last block is a part one.
+                (11, 300),
+                (9, 130),
                 // Several whole passes of the one-query kernels and a part one.
                 (53, 64),
                 (37, 17),

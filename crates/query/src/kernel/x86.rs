@@ -63,7 +63,7 @@ pub unsafe fn dot_rows_int8_vnni(rows: FeatureRows<'_>, queries: &[f32], out: &m
     };
     let mut first = 0;
     if q == 1 {
-        // One query: eight rows per pass share each query block, one reduction tree and
+        // One query: eight rows per pass share one reduction tree and
         // one vector scaling (four, each scaled on its own, left the per-row cost
         // showing at D = 64).
         let qrow = qcodes.as_ptr();
@@ -75,14 +75,18 @@ pub unsafe fn dot_rows_int8_vnni(rows: FeatureRows<'_>, queries: &[f32], out: &m
         );
         unsafe {
             while first + 8 <= rows_count {
+                // Row after row, each one's blocks in turn: the pass reads its bytes in
+                // order. (Block after block across the eight rows read eight strided
+                // streams, which held int8 scans at D >= 128 to 0.75-0.9 of their floor.)
                 let mut acc = [_mm512_setzero_si512(); 8];
-                for b in 0..blocks {
-                    let mask = if b + 1 == blocks { tail_mask } else { u64::MAX };
-                    let k = _mm512_loadu_si512(qrow.add(64 * b) as *const __m512i);
-                    for (r, a) in acc.iter_mut().enumerate() {
-                        let row = codes.as_ptr().add((first + r) * dim + 64 * b);
-                        _mm_prefetch::<_MM_HINT_T0>(row.wrapping_add(PREFETCH_AHEAD));
-                        let f = _mm512_xor_si512(_mm512_maskz_loadu_epi8(mask, row), flip);
+                for (r, a) in acc.iter_mut().enumerate() {
+                    let row = codes.as_ptr().add((first + r) * dim);
+                    for b in 0..blocks {
+                        let mask = if b + 1 == blocks { tail_mask } else { u64::MAX };
+                        let k = _mm512_loadu_si512(qrow.add(64 * b) as *const __m512i);
+                        let at = row.add(64 * b);
+                        _mm_prefetch::<_MM_HINT_T0>(at.wrapping_add(PREFETCH_AHEAD));
+                        let f = _mm512_xor_si512(_mm512_maskz_loadu_epi8(mask, at), flip);
                         *a = _mm512_dpbusd_epi32(*a, f, k);
                     }
                 }
@@ -194,10 +198,11 @@ pub unsafe fn dot_rows_int8_bw(rows: FeatureRows<'_>, queries: &[f32], out: &mut
                 for line in (0..8 * dim).step_by(64) {
                     _mm_prefetch::<_MM_HINT_T0>(pass.wrapping_add(PREFETCH_AHEAD + line));
                 }
+                // Row after row, in the order of the pass's bytes (as the VNNI kernel).
                 let mut acc = [_mm512_setzero_si512(); 8];
-                for b in 0..blocks {
-                    let k = _mm512_loadu_si512(qrow.add(32 * b) as *const __m512i);
-                    for (r, a) in acc.iter_mut().enumerate() {
+                for (r, a) in acc.iter_mut().enumerate() {
+                    for b in 0..blocks {
+                        let k = _mm512_loadu_si512(qrow.add(32 * b) as *const __m512i);
                         let c = load(pass.add(r * dim), b);
                         *a = _mm512_add_epi32(*a, _mm512_madd_epi16(c, k));
                     }
