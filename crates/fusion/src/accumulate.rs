@@ -64,6 +64,35 @@ fn voxel_bounds(root: &RootCube, keys: &[u64], centres: &[DVec3]) -> (DVec3, DVe
     (lo, hi)
 }
 
+/// The window of each view a tile renders, weighs and keeps: the pixels its voxels take
+/// samples at, and those its `mesh` covers, within the window of its bounds `[lo, hi]`
+/// (what a view of it showed before: the same pixels, so the same maps and fits, from a
+/// window that no longer spans the whole view where the box reaches behind the camera).
+fn tile_windows<'a>(
+    centres: &[DVec3],
+    mesh: &geometry::Mesh,
+    lo: DVec3,
+    hi: DVec3,
+) -> impl Fn(&lesv_scene::Frame, u32, u32) -> geometry::Window + 'a {
+    use geometry::{PointRuns, Window, Within};
+    let voxels = PointRuns::new(centres.to_vec());
+    let vertices = PointRuns::new(
+        mesh.vertices
+            .iter()
+            .map(|v| DVec3::new(v[0] as f64, v[1] as f64, v[2] as f64))
+            .collect(),
+    );
+    move |frame, width, height| {
+        let Some(whole) = Window::of_box(frame, width, height, lo, hi) else {
+            return Window::EMPTY;
+        };
+        let seen = voxels
+            .image_bounds(frame, Within::Image)
+            .union(vertices.image_bounds(frame, Within::Front));
+        Window::of_bounds(frame, width, height, seen).map_or(Window::EMPTY, |w| w.intersect(&whole))
+    }
+}
+
 /// Multiplies a view's confidence map by how good a look each pixel is: the incidence
 /// (|cos| of normal and ray, at least 0.1; no mesh there: 1) and, with
 /// `(metres of a feature cell per metre of depth, voxel size)`, the distance weight
@@ -153,6 +182,7 @@ pub(crate) fn fuse_tile(
     scratch.clear();
     if let Some((mesh, sigma)) = confidence {
         let raster = run.geometry.mesh_depth(mesh)?;
+        let window_of = tile_windows(&centres, mesh, lo, hi);
         let chunk_frames = RENDER_FRAMES_PER_THREAD * rayon::current_num_threads();
         for (c, chunk) in seen.chunks(chunk_frames).enumerate() {
             // Counted over the frames that see the tile, scaled to the scene's frames
@@ -167,19 +197,13 @@ pub(crate) fn fuse_tile(
                 .map(|&k| store.depth(k))
                 .collect::<Result<_, _>>()?;
             let views: Vec<RasterView<'_>> = chunk
-                .iter()
+                .par_iter()
                 .zip(&data)
                 .map(|(&k, full)| RasterView {
                     frame: &frames[k],
                     width: full.width,
                     height: full.height,
-                    window: geometry::Window::of_box(&frames[k], full.width, full.height, lo, hi)
-                        .unwrap_or(geometry::Window {
-                            x0: 0,
-                            y0: 0,
-                            width: 0,
-                            height: 0,
-                        }),
+                    window: window_of(&frames[k], full.width, full.height),
                 })
                 .collect();
             let depths = raster.render(&views, refinements.incidence_weight)?;

@@ -14,6 +14,7 @@ mod raster_corners;
 mod rays;
 mod render;
 mod tsdf;
+mod window;
 
 use glam::DVec3;
 use serde::Serialize;
@@ -27,10 +28,11 @@ pub use mesh::{
 };
 pub use project::{RasterHit, RasterProjector, corner_point};
 pub use render::{
-    DepthFit, MIN_FIT_PIXELS, MeshRaster, Window, confidence, fit_depth, fit_depth_in,
-    render_depth, render_depth_incidence, valid_pixels,
+    DepthFit, MIN_FIT_PIXELS, MeshRaster, confidence, fit_depth, fit_depth_in, render_depth,
+    render_depth_incidence, valid_pixels,
 };
 pub use tsdf::{Corner, TsdfGrid, integrate_views, mark_views, median_depth};
+pub use window::{ImageBounds, PointRuns, Window, Within};
 
 /// Knobs of the geometry stage; defaults in [`Default`].
 #[derive(Clone, Debug, PartialEq, Serialize)]

@@ -12,6 +12,7 @@ use rayon::prelude::*;
 
 use super::mesh::Mesh;
 use super::raster_corners::{CentreSpan, bounds_of_coordinates, project_corners};
+use super::window::Window;
 
 /// z-depth of the mesh at each pixel of a `width x height` raster covering the frame's
 /// image; NaN where no triangle covers the pixel centre.
@@ -33,87 +34,6 @@ pub fn render_depth_incidence(
     let (depth, incidence) =
         MeshRaster::new(mesh).render(frame, width, height, Window::full(width, height), true);
     (depth, incidence.expect("asked for"))
-}
-
-/// A rectangle of raster pixels, `[x0, x0 + width) x [y0, y0 + height)`: the part of a
-/// view a tile's voxels can project into, so that a tile renders and weighs only those.
-#[derive(Clone, Copy, Debug, PartialEq, Eq)]
-pub struct Window {
-    pub x0: u32,
-    pub y0: u32,
-    pub width: u32,
-    pub height: u32,
-}
-
-impl Window {
-    /// The whole `width x height` raster.
-    pub fn full(width: u32, height: u32) -> Window {
-        Window {
-            x0: 0,
-            y0: 0,
-            width,
-            height,
-        }
-    }
-
-    pub fn len(&self) -> usize {
-        self.width as usize * self.height as usize
-    }
-
-    pub fn is_empty(&self) -> bool {
-        self.len() == 0
-    }
-
-    /// The pixels of a `width x height` raster of `frame` that points of the box
-    /// `[lo, hi]` can fall in (by [`lesv_scene::raster_index`]'s rounding): the bounds of
-    /// its corners' images; the whole raster when a corner is behind the camera; `None`
-    /// when the view cannot see the box.
-    pub fn of_box(frame: &Frame, width: u32, height: u32, lo: DVec3, hi: DVec3) -> Option<Window> {
-        if !frame.may_see_box(lo, hi) {
-            return None;
-        }
-        let Some((u0, u1, v0, v1)) = frame.box_image_bounds(lo, hi) else {
-            return Some(Window::full(width, height));
-        };
-        let k = frame.intrinsics;
-        let (sx, sy) = (
-            width as f64 / k.width as f64,
-            height as f64 / k.height as f64,
-        );
-        let clamp = |v: f64, n: u32| v.clamp(0.0, n as f64) as u32;
-        let (x0, x1) = (
-            clamp((u0 * sx).floor(), width),
-            clamp((u1 * sx).floor() + 1.0, width),
-        );
-        let (y0, y1) = (
-            clamp((v0 * sy).floor(), height),
-            clamp((v1 * sy).floor() + 1.0, height),
-        );
-        (x1 > x0 && y1 > y0).then_some(Window {
-            x0,
-            y0,
-            width: x1 - x0,
-            height: y1 - y0,
-        })
-    }
-
-    /// Index in the window of raster pixel `(x, y)`, if it lies inside.
-    #[inline]
-    pub fn index(&self, x: u32, y: u32) -> Option<usize> {
-        let (dx, dy) = (x.wrapping_sub(self.x0), y.wrapping_sub(self.y0));
-        (dx < self.width && dy < self.height)
-            .then(|| dy as usize * self.width as usize + dx as usize)
-    }
-
-    /// The window's part of a full-raster `values` (row-major, `raster_width` wide).
-    pub fn crop<T: Copy>(&self, values: &[T], raster_width: u32) -> Vec<T> {
-        let mut out = Vec::with_capacity(self.len());
-        for y in self.y0..self.y0 + self.height {
-            let row = (y * raster_width + self.x0) as usize;
-            out.extend_from_slice(&values[row..row + self.width as usize]);
-        }
-        out
-    }
 }
 
 /// Triangles per culling chunk of a [`MeshRaster`].
