@@ -315,11 +315,15 @@ pub(crate) fn fuse_tile(
                 .collect();
             batch.add_frames(&inputs)?;
             drop(inputs);
-            spare_maps.extend(group.drain(..).map(|(_, _, map)| map));
+            for (_, data, map) in group.drain(..) {
+                store.recycle(data);
+                spare_maps.push(map);
+            }
         }
         let (sums, taken) = batch.finish()?;
         fused.samples += taken;
         emit(sub_keys, sums)?;
     }
+    store.release_spare();
     Ok(fused)
 }

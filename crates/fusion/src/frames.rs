@@ -177,7 +177,14 @@ pub struct FrameStore<'a> {
     dim: Option<usize>,
     /// Each frame's [`median_depth`] once found (`Some(None)`: no finite depth).
     medians: Vec<Option<Option<f64>>>,
+    /// Buffers of spilled frames read back and handed in again ([`recycle`](Self::recycle)),
+    /// for the next reads to fill.
+    spare: Vec<FrameData>,
 }
+
+/// Read-back frames whose buffers [`FrameStore::recycle`] keeps: a group of frames being
+/// fused, and the next one's first.
+const SPARE_FRAMES: usize = 6;
 
 /// Decodes one frame (its features checked against `dim` once known).
 fn load(frame: &lesv_scene::Frame, dim: Option<usize>) -> Result<FrameData, SceneError> {
@@ -199,7 +206,27 @@ impl<'a> FrameStore<'a> {
             used: 0,
             dim: None,
             medians: vec![None; scene.frames.len()],
+            spare: Vec::new(),
         }
+    }
+
+    /// Takes back a frame [`get`](Self::get) gave: when it was read back from the scratch
+    /// file and nothing else holds it, its buffers are kept for the next frames read back.
+    /// Fusing reads every spilled frame again for each batch of voxels that it sees, and
+    /// buffers made afresh each time came from pages that the kernel faulted in and
+    /// cleared (at ScanNet's size, 7.4 MB of features a frame, a fifth of the job's CPU).
+    pub fn recycle(&mut self, data: Arc<FrameData>) {
+        if self.spare.len() < SPARE_FRAMES
+            && let Ok(data) = Arc::try_unwrap(data)
+        {
+            self.spare.push(data);
+        }
+    }
+
+    /// Lets go of the buffers [`recycle`](Self::recycle) kept (where a tile's fusing ends,
+    /// so that they do not stay resident through the next tile's geometry).
+    pub fn release_spare(&mut self) {
+        self.spare.clear();
     }
 
     pub fn scene(&self) -> &'a Scene {
@@ -328,12 +355,23 @@ impl<'a> FrameStore<'a> {
         Ok(())
     }
 
-    fn read_spilled(&self, at: Spilled) -> Result<FrameData, SceneError> {
+    fn read_spilled(&mut self, at: Spilled) -> Result<FrameData, SceneError> {
+        // A recycled frame's buffers, every byte overwritten below: sized anew only where
+        // the shapes differ.
+        let (mut depth, mut ranges, mut features, mut rgb) = match self.spare.pop() {
+            Some(frame) => (
+                frame.depth.data,
+                frame.cells.ranges,
+                frame.features.data,
+                frame.rgb.data,
+            ),
+            None => Default::default(),
+        };
+        depth.resize((at.depth.0 * at.depth.1) as usize, 0.0);
+        ranges.resize(at.cells(), [0.0; 2]);
+        features.resize(at.features.0 * at.features.1 * at.features.2, f16::ZERO);
+        rgb.resize((at.rgb.0 * at.rgb.1) as usize, [0; 3]);
         let read = |offset: u64, bytes: &mut [u8]| self.spill.read(offset, bytes);
-        let mut depth = vec![0f32; (at.depth.0 * at.depth.1) as usize];
-        let mut ranges = vec![[0f32; 2]; at.cells()];
-        let mut features = vec![f16::ZERO; at.features.0 * at.features.1 * at.features.2];
-        let mut rgb = vec![[0u8; 3]; (at.rgb.0 * at.rgb.1) as usize];
         let mut offset = at.offset;
         read(offset, bytemuck::cast_slice_mut(&mut depth))?;
         offset += at.depth_bytes();
@@ -427,8 +465,19 @@ mod tests {
                     (b.features.width, b.features.dim)
                 );
                 assert_eq!(a.rgb.data, b.rgb.data);
+                // In the second round, frames read back go through recycled buffers: the
+                // next frame read fills them whole (a stale byte would fail above).
+                if round == 1 {
+                    drop(depth);
+                    let before = tight.spare.len();
+                    tight.recycle(b);
+                    assert_eq!(tight.spare.len(), before + usize::from(k != 0), "frame {k}");
+                }
             }
         }
+        assert!(!tight.spare.is_empty());
+        tight.release_spare();
+        assert!(tight.spare.is_empty());
         assert_eq!(tight.cached_bytes(), one);
         assert_eq!(tight.spilled.iter().flatten().count(), 3);
     }
