@@ -59,26 +59,7 @@ impl Window {
         let Some((u0, u1, v0, v1)) = frame.box_image_bounds(lo, hi) else {
             return Some(Window::full(width, height));
         };
-        let k = frame.intrinsics;
-        let (sx, sy) = (
-            width as f64 / k.width as f64,
-            height as f64 / k.height as f64,
-        );
-        let clamp = |v: f64, n: u32| v.clamp(0.0, n as f64) as u32;
-        let (x0, x1) = (
-            clamp((u0 * sx).floor(), width),
-            clamp((u1 * sx).floor() + 1.0, width),
-        );
-        let (y0, y1) = (
-            clamp((v0 * sy).floor(), height),
-            clamp((v1 * sy).floor() + 1.0, height),
-        );
-        (x1 > x0 && y1 > y0).then_some(Window {
-            x0,
-            y0,
-            width: x1 - x0,
-            height: y1 - y0,
-        })
+        Window::around(frame, width, height, ImageBounds { u0, u1, v0, v1 }, 0.0)
     }
 
     /// The pixels of a `width x height` raster of `frame` that image points within
@@ -94,6 +75,18 @@ impl Window {
         if bounds.is_empty() {
             return None;
         }
+        Window::around(frame, width, height, bounds, 1.0)
+    }
+
+    /// The raster pixels holding image points within `bounds`, `margin` pixels wider
+    /// on every side, clipped to the raster.
+    fn around(
+        frame: &Frame,
+        width: u32,
+        height: u32,
+        b: ImageBounds,
+        margin: f64,
+    ) -> Option<Window> {
         let k = frame.intrinsics;
         let (sx, sy) = (
             width as f64 / k.width as f64,
@@ -101,12 +94,12 @@ impl Window {
         );
         let clamp = |v: f64, n: u32| v.clamp(0.0, n as f64) as u32;
         let (x0, x1) = (
-            clamp((bounds.u0 * sx).floor() - 1.0, width),
-            clamp((bounds.u1 * sx).floor() + 2.0, width),
+            clamp((b.u0 * sx).floor() - margin, width),
+            clamp((b.u1 * sx).floor() + 1.0 + margin, width),
         );
         let (y0, y1) = (
-            clamp((bounds.v0 * sy).floor() - 1.0, height),
-            clamp((bounds.v1 * sy).floor() + 2.0, height),
+            clamp((b.v0 * sy).floor() - margin, height),
+            clamp((b.v1 * sy).floor() + 1.0 + margin, height),
         );
         (x1 > x0 && y1 > y0).then_some(Window {
             x0,
