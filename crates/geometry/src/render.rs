@@ -185,7 +185,10 @@ impl MeshRaster {
         let mut projected: Vec<(f64, f64, f64)> = Vec::with_capacity(3 * CHUNK_TRIANGLES);
         let mut spans: Vec<CentreSpan> = Vec::with_capacity(3 * CHUNK_TRIANGLES);
         let mut depth = vec![f32::INFINITY; window.len()];
-        let mut incidence = with_incidence.then(|| vec![f32::NAN; depth.len()]);
+        // With the incidence, `|n . ray|` of each pixel's nearest triangle so far: divided
+        // by the ray's length once, for the winner, after every triangle is drawn (a
+        // square root and a division for every write were a sixth of the rasteriser).
+        let mut facing = with_incidence.then(|| vec![0f64; depth.len()]);
         let (fx, fy, cx, cy) = (k.fx * sx, k.fy * sy, k.cx * sx, k.cy * sy);
         let (wx0, wy0) = (window.x0 as i64, window.y0 as i64);
         let (wx1, wy1) = (
@@ -202,6 +205,8 @@ impl MeshRaster {
         } else {
             (Vec::new(), Vec::new())
         };
+        // Window pixel (x, y)'s ray in camera axes (OpenGL: -Z ahead, +Y up).
+        let pixel_ray = |x: i64, y: i64| DVec3::new(ray_x[x as usize], ray_y[y as usize], -1.0);
         // The window as a corner's span is kept (see `CentreSpan`).
         let window_span = [wx0 as i32, wy0 as i32, -(wx1 as i32), -(wy1 as i32)];
         for chunk in &self.chunks {
@@ -294,21 +299,30 @@ impl MeshRaster {
                         let at = ((y - wy0) * window.width as i64 + (x - wx0)) as usize;
                         if (z as f32) < depth[at] {
                             depth[at] = z as f32;
-                            if let Some(out) = incidence.as_mut() {
+                            if let Some(facing) = facing.as_mut() {
                                 let n = *normal.get_or_insert_with(unit_normal);
-                                // The pixel's ray in camera axes (OpenGL: -Z ahead, +Y up).
-                                let ray = DVec3::new(
-                                    ray_x[(x - wx0) as usize],
-                                    ray_y[(y - wy0) as usize],
-                                    -1.0,
-                                );
-                                out[at] = (n.dot(ray).abs() / ray.length()) as f32;
+                                facing[at] = n.dot(pixel_ray(x - wx0, y - wy0)).abs();
                             }
                         }
                     }
                 }
             }
         }
+        let incidence = facing.map(|facing| {
+            let w = window.width.max(1) as usize;
+            depth
+                .iter()
+                .zip(&facing)
+                .enumerate()
+                .map(|(at, (d, &f))| match d.is_finite() {
+                    true => {
+                        let ray = pixel_ray((at % w) as i64, (at / w) as i64);
+                        (f / ray.length()) as f32
+                    }
+                    false => f32::NAN,
+                })
+                .collect()
+        });
         depth
             .iter_mut()
             .filter(|d| d.is_infinite())
