@@ -68,12 +68,12 @@ fn voxel_bounds(root: &RootCube, keys: &[u64], centres: &[DVec3]) -> (DVec3, DVe
 /// samples at, and those its `mesh` covers, within the window of its bounds `[lo, hi]`
 /// (what a view of it showed before: the same pixels, so the same maps and fits, from a
 /// window that no longer spans the whole view where the box reaches behind the camera).
-fn tile_windows<'a>(
+fn tile_windows(
     centres: &[DVec3],
     mesh: &geometry::Mesh,
     lo: DVec3,
     hi: DVec3,
-) -> impl Fn(&lesv_scene::Frame, u32, u32) -> geometry::Window + 'a {
+) -> impl Fn(&lesv_scene::Frame, u32, u32) -> geometry::Window + Sync + use<> {
     use geometry::{PointRuns, Window, Within};
     let voxels = PointRuns::new(centres.to_vec());
     let vertices = PointRuns::new(

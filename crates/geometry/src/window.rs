@@ -265,45 +265,49 @@ impl PointRuns {
         let k = frame.intrinsics;
         let (w, h) = (k.width as f64, k.height as f64);
         let mut total = ImageBounds::EMPTY;
-        // What a box's points can add: `None` when nothing (all behind the camera),
-        // `Some(None)` when its points must be looked at, `Some(Some(b))` when `b`.
-        let of_box = |lo: DVec3, hi: DVec3| -> Option<Option<ImageBounds>> {
-            match frame.box_image_bounds(lo, hi) {
-                Some((u0, u1, v0, v1)) => {
-                    let b = ImageBounds { u0, u1, v0, v1 };
-                    // Any finite corners give finite images; else look at the points.
-                    Some((!b.is_empty()).then(|| match within {
-                        Within::Front => b,
-                        Within::Image => b.clipped(w, h),
-                    }))
+        let of_box = |lo: DVec3, hi: DVec3| match frame.box_image_bounds(lo, hi) {
+            Some((u0, u1, v0, v1)) => {
+                let b = ImageBounds { u0, u1, v0, v1 };
+                // Any finite corners give finite images; else look at the points.
+                match (b.is_empty(), within) {
+                    (true, _) => BoxImage::SeePoints,
+                    (false, Within::Front) => BoxImage::Bounded(b),
+                    (false, Within::Image) => BoxImage::Bounded(b.clipped(w, h)),
                 }
-                // A corner behind the camera, and (the view cannot see the box) so are
-                // all eight: so is the box, and every point.
-                None if !frame.may_see_box(lo, hi) => None,
-                None => Some(None),
             }
+            // A corner behind the camera, and (the view cannot see the box) so are all
+            // eight: so is the box, and every point.
+            None if !frame.may_see_box(lo, hi) => BoxImage::Behind,
+            None => BoxImage::SeePoints,
         };
+        let runs = || self.points.chunks(RUN_POINTS).zip(&self.runs);
         for (b, &(lo, hi)) in self.blocks.iter().enumerate() {
             match of_box(lo, hi) {
-                None => continue,
-                Some(Some(bounds)) if total.union(bounds) == total => continue,
+                BoxImage::Behind => continue,
+                BoxImage::Bounded(bounds) if total.union(bounds) == total => continue,
                 _ => {}
             }
-            let first = b * BLOCK_RUNS;
-            for (r, &(lo, hi)) in self.runs.iter().enumerate().skip(first).take(BLOCK_RUNS) {
+            for (run, &(lo, hi)) in runs().skip(b * BLOCK_RUNS).take(BLOCK_RUNS) {
                 let bounds = match of_box(lo, hi) {
-                    None => continue,
-                    Some(Some(bounds)) => bounds,
-                    Some(None) => {
-                        let run = &self.points[r * RUN_POINTS..];
-                        points_bounds(frame, &run[..run.len().min(RUN_POINTS)], within)
-                    }
+                    BoxImage::Behind => continue,
+                    BoxImage::Bounded(bounds) => bounds,
+                    BoxImage::SeePoints => points_bounds(frame, run, within),
                 };
                 total = total.union(bounds);
             }
         }
         total
     }
+}
+
+/// What a box of points can add to a view's bounds.
+enum BoxImage {
+    /// Nothing: the box, and every point in it, is behind the camera.
+    Behind,
+    /// Its points must be projected one by one (it reaches behind the camera).
+    SeePoints,
+    /// These bounds, its corners' images: it is wholly in front.
+    Bounded(ImageBounds),
 }
 
 /// The bounds of the images of the points of `run` that `within` asks for.
